@@ -1,0 +1,38 @@
+"""The error tree of the ``hild`` package.
+
+Every error names what was wrong: the file, the key or signal, the value and the limit it broke.
+Errors raised while handling another exception chain it with ``from err``.
+"""
+
+from __future__ import annotations
+
+
+class HildError(Exception):
+    """Base of every error raised by ``hild``."""
+
+
+class ConfigError(HildError, ValueError):
+    """A configuration, scenario or gains file (or a CLI argument) is wrong.
+
+    Nothing has been applied when this is raised: loading is all-or-nothing.
+    """
+
+
+class ScenarioError(ConfigError):
+    """A scenario file is wrong (a key, a type, a range or a trajectory)."""
+
+
+class GainsError(ConfigError):
+    """A gains file is wrong."""
+
+
+class ControlError(HildError, ArithmeticError):
+    """A control law or the plant model was given something it cannot work with."""
+
+
+class SimulationError(HildError, RuntimeError):
+    """An offline simulation could not run to its end."""
+
+
+class RecordingError(HildError, ValueError):
+    """A recording given to identification is unusable: what is missing or wrong is named."""

@@ -1,0 +1,42 @@
+"""Where the shipped configuration lives, and how names like ``realistic`` resolve to files."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from hild.errors import ConfigError
+
+#: Environment override for the folder of shipped configs (documented in the README).
+CONFIG_DIR_ENV = "HILD_CONFIG_DIR"
+
+
+def config_dir() -> Path:
+    """The folder holding the shipped configs: ``$HILD_CONFIG_DIR`` if set, else the installed ``hild.configs``."""
+    env = os.environ.get(CONFIG_DIR_ENV)
+    if env:
+        return Path(env)
+    import hild.configs
+
+    return Path(hild.configs.__file__).resolve().parent
+
+
+def resolve(name_or_path: str, kind: str, suffix: str = ".toml") -> Path:
+    """Resolve ``name_or_path``: an existing file path, or the name of a shipped file under ``configs/<kind>``.
+
+    ``kind`` is a subfolder such as ``"scenarios"`` or ``"gains"`` (empty for the top folder).
+    """
+    p = Path(name_or_path)
+    if p.suffix == suffix or os.sep in name_or_path:
+        if not p.is_file():
+            raise ConfigError(f"{kind or 'config'} file {name_or_path!r} does not exist")
+        return p
+    folder = config_dir() / kind if kind else config_dir()
+    candidate = folder / f"{name_or_path}{suffix}"
+    if candidate.is_file():
+        return candidate
+    shipped = sorted(f.stem for f in folder.glob(f"*{suffix}"))
+    raise ConfigError(
+        f"no {kind or 'config'} named {name_or_path!r}: shipped ones are {', '.join(shipped) or 'none'}; "
+        f"or give a path to a {suffix} file"
+    )
