@@ -1,0 +1,130 @@
+"""Physical parameters of the electro-hydraulic servo axis (SI units throughout).
+
+The paper's set (m, V_t, rho, A, K, B, k_sv, C_d, beta_e) with the corrections of the project's reading of it:
+C_t = 4e-12 m^3/(s Pa) (the paper's 4e-3 is impossible in SI), P_s = 10 MPa and w = 0.5 m (missing in the paper),
+u in +-10 V, and a first-order valve lag. The same object describes the controllers' nominal model and the
+emulated "true" plant; for the Monte Carlo its fields may be numpy arrays (one value per plant).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hild.schema import Field
+
+Scalar = Any  # float, or a numpy array for vectorised use
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Parameters of the valve-controlled symmetric cylinder, eq. (1)-(5) of the paper.
+
+    Attributes
+    ----------
+    m : kg, moving mass.
+    V_t : m^3, total actuator volume.
+    rho : kg/m^3, oil density.
+    A : m^2, piston area.
+    K : N/m, load spring stiffness.
+    B : N s/m, viscous damping.
+    C_t : m^3/(s Pa), total leakage coefficient.
+    k_sv : m/V, valve spool gain (x_v = k_sv u).
+    C_d : -, discharge coefficient.
+    beta_e : Pa, effective bulk modulus.
+    P_s : Pa, supply pressure (return at 0 Pa); also the relief bound on |P_L|.
+    w : m, area gradient of the spool.
+    u_max : V, amplifier input range (+-).
+    valve_tau : s, first-order valve lag (0: the valve follows u at once, as eq. 1 assumes).
+    """
+
+    m: Scalar = 300.0
+    V_t: Scalar = 9e-5
+    rho: Scalar = 900.0
+    A: Scalar = 3.14e-4
+    K: Scalar = 1500.0
+    B: Scalar = 1200.0
+    C_t: Scalar = 4e-12
+    k_sv: Scalar = 5.9e-7
+    C_d: Scalar = 0.62
+    beta_e: Scalar = 6.9e8
+    P_s: Scalar = 1.0e7
+    w: Scalar = 0.5
+    u_max: Scalar = 10.0
+    valve_tau: Scalar = 0.0
+
+    # -- lumped values used by the model, the controllers and identification ---------------------------------
+    @property
+    def flow_gain(self) -> Scalar:
+        """C_d w k_sv / sqrt(rho) [m^3/(s V sqrt(Pa))]: Q_L = flow_gain * u * sqrt(P_s - sign(u) P_L)."""
+        return self.C_d * self.w * self.k_sv / np.sqrt(self.rho)
+
+    @property
+    def beta_over_vt(self) -> Scalar:
+        """beta_e / V_t [Pa/m^3]."""
+        return self.beta_e / self.V_t
+
+    @property
+    def natural_frequency(self) -> Scalar:
+        """Hydraulic natural frequency sqrt(4 beta_e A^2 / (V_t m)) [rad/s]."""
+        return np.sqrt(4.0 * self.beta_e * self.A**2 / (self.V_t * self.m))
+
+    def no_load_flow(self, u: float) -> Scalar:
+        """Valve flow at command ``u`` [V] with P_L = 0 [m^3/s]."""
+        return self.flow_gain * u * np.sqrt(self.P_s)
+
+    def scaled(self, **factors: float) -> PlantParams:
+        """A copy with fields multiplied by ``factors`` (e.g. ``B=1.3``)."""
+        return dataclasses.replace(self, **{k: getattr(self, k) * f for k, f in factors.items()})
+
+    def replace(self, **values: Any) -> PlantParams:
+        return dataclasses.replace(self, **values)
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def spread(self, rng: np.random.Generator, n: int, rel: float, names: tuple[str, ...]) -> PlantParams:
+        """``n`` plants with the named fields drawn uniformly in [1-rel, 1+rel] x their value (arrays)."""
+        values: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            base = getattr(self, f.name)
+            if f.name in names:
+                values[f.name] = base * rng.uniform(1.0 - rel, 1.0 + rel, n)
+            else:
+                values[f.name] = np.full(n, float(base))
+        return PlantParams(**values)
+
+    def pick(self, i: int) -> PlantParams:
+        """Plant ``i`` of a vectorised set, as plain floats."""
+        return PlantParams(**{f.name: float(np.asarray(getattr(self, f.name))[i]) for f in dataclasses.fields(self)})
+
+
+#: Field names that identification and Monte Carlo spread act on.
+UNCERTAIN = ("m", "K", "B", "C_t", "C_d", "beta_e")
+
+_UNITS = {
+    "m": "kg", "V_t": "m^3", "rho": "kg/m^3", "A": "m^2", "K": "N/m", "B": "N s/m", "C_t": "m^3/(s Pa)",
+    "k_sv": "m/V", "C_d": "-", "beta_e": "Pa", "P_s": "Pa", "w": "m", "u_max": "V", "valve_tau": "s",
+}
+
+
+def params_spec() -> dict[str, Any]:
+    """Schema of a ``[nominal]``/``[truth]`` table: every field optional and positive, with its unit; a ``scale``
+    sub-table multiplies fields after the explicit values are applied."""
+    spec: dict[str, Any] = {}
+    for f in dataclasses.fields(PlantParams):
+        spec[f.name] = Field(float, default=None, min=0.0, min_exclusive=f.name != "valve_tau", unit=_UNITS[f.name])
+    spec["scale"] = {
+        f.name: Field(float, default=None, min=0.0, min_exclusive=True, unit="x") for f in dataclasses.fields(PlantParams)
+    }
+    return spec
+
+
+def params_from_table(table: dict[str, Any], base: PlantParams) -> PlantParams:
+    """Apply a table validated against :func:`params_spec`: explicit values override ``base``, then ``scale``."""
+    values = {k: v for k, v in table.items() if k != "scale" and v is not None}
+    factors = {k: v for k, v in table.get("scale", {}).items() if v is not None}
+    return base.replace(**values).scaled(**factors)

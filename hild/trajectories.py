@@ -1,0 +1,195 @@
+"""Reference trajectories with their first three derivatives, as pure functions of time.
+
+Every trajectory maps t [s] to ``(y_d, y_d', y_d'', y_d''')`` in m, m/s, m/s^2, m/s^3 and starts at t = 0.
+Backstepping needs y_d''' exactly, so steps and squares go through a 4th-order prefilter ``(a/(s+a))^4`` whose
+response to a step is known in closed form; the sum over the edges so far is exact, with no filter state, and so
+the same reference can be evaluated by the offline simulation, the real-time loop and the tests alike.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+Ref = tuple[float, float, float, float]
+TWO_PI = 2.0 * math.pi
+
+
+class Trajectory:
+    """Base class: ``eval(t)`` gives the reference and its derivatives."""
+
+    name = "trajectory"
+    #: Largest |y_d| the trajectory reaches [m] (for limit checks before a run).
+    peak: float = 0.0
+
+    def eval(self, t: float) -> Ref:
+        raise NotImplementedError
+
+    def __call__(self, t: float) -> Ref:
+        return self.eval(t)
+
+
+@dataclass(frozen=True)
+class Sine(Trajectory):
+    amplitude: float = 0.01  # m
+    frequency: float = 1.0  # Hz
+    offset: float = 0.0  # m
+    name = "sine"
+
+    @property
+    def peak(self) -> float:  # type: ignore[override]
+        return abs(self.offset) + abs(self.amplitude)
+
+    def eval(self, t: float) -> Ref:
+        w = TWO_PI * self.frequency
+        a = self.amplitude
+        s, c = math.sin(w * t), math.cos(w * t)
+        return self.offset + a * s, a * w * c, -a * w * w * s, -a * w * w * w * c
+
+
+@dataclass(frozen=True)
+class MultiSine(Trajectory):
+    components: tuple[tuple[float, float], ...] = ((0.005, 0.5), (0.003, 1.0), (0.002, 2.0))  # (m, Hz)
+    name = "multisine"
+
+    @property
+    def peak(self) -> float:  # type: ignore[override]
+        return sum(abs(a) for a, _ in self.components)
+
+    def eval(self, t: float) -> Ref:
+        y = y1 = y2 = y3 = 0.0
+        for a, f in self.components:
+            w = TWO_PI * f
+            s, c = math.sin(w * t), math.cos(w * t)
+            y += a * s
+            y1 += a * w * c
+            y2 -= a * w * w * s
+            y3 -= a * w * w * w * c
+        return y, y1, y2, y3
+
+
+@dataclass(frozen=True)
+class Chirp(Trajectory):
+    """A linear chirp ``a sin(phi(t))`` from f0 to f1 over ``sweep`` seconds, then at f1 (phase continuous)."""
+
+    amplitude: float = 0.005
+    f0: float = 0.1
+    f1: float = 5.0
+    sweep: float = 10.0
+    name = "chirp"
+
+    @property
+    def peak(self) -> float:  # type: ignore[override]
+        return abs(self.amplitude)
+
+    def eval(self, t: float) -> Ref:
+        k = (self.f1 - self.f0) / self.sweep
+        if t <= self.sweep:
+            phi = TWO_PI * (self.f0 * t + 0.5 * k * t * t)
+            d1 = TWO_PI * (self.f0 + k * t)
+            d2 = TWO_PI * k
+        else:
+            phi = TWO_PI * (self.f0 * self.sweep + 0.5 * k * self.sweep**2 + self.f1 * (t - self.sweep))
+            d1 = TWO_PI * self.f1
+            d2 = 0.0
+        a = self.amplitude
+        s, c = math.sin(phi), math.cos(phi)
+        return (
+            a * s,
+            a * c * d1,
+            a * (c * d2 - s * d1 * d1),
+            a * (-c * d1**3 - 3.0 * s * d1 * d2),
+        )
+
+
+def _step_response(a: float, tau: float) -> Ref:
+    """Response of (a/(s+a))^4 to a unit step, tau >= 0 after the step: value and three derivatives."""
+    x = a * tau
+    e = math.exp(-x)
+    x2 = x * x
+    x3 = x2 * x
+    y = 1.0 - e * (1.0 + x + 0.5 * x2 + x3 / 6.0)
+    y1 = a * e * x3 / 6.0
+    y2 = a * a * e * (0.5 * x2 - x3 / 6.0)
+    y3 = a**3 * e * (x - x2 + x3 / 6.0)
+    return y, y1, y2, y3
+
+
+#: Beyond this many time constants a step's transient is below 1e-12 of its size and is dropped.
+_SETTLED = 40.0
+
+
+@dataclass(frozen=True)
+class FilteredSteps(Trajectory):
+    """Steps at given times through the prefilter: ``y_d`` goes to ``levels[i]`` at ``times[i]``."""
+
+    times: tuple[float, ...] = (0.0,)
+    levels: tuple[float, ...] = (0.01,)
+    prefilter: float = 20.0  # rad/s, the pole a of (a/(s+a))^4
+    name = "steps"
+
+    @property
+    def peak(self) -> float:  # type: ignore[override]
+        return max(abs(v) for v in self.levels)
+
+    def eval(self, t: float) -> Ref:
+        a = self.prefilter
+        y = y1 = y2 = y3 = 0.0
+        prev = 0.0
+        base = 0.0
+        horizon = _SETTLED / a
+        for ti, level in zip(self.times, self.levels, strict=True):
+            if ti > t:
+                break
+            jump = level - prev
+            prev = level
+            if t - ti > horizon:
+                base += jump
+                continue
+            r = _step_response(a, t - ti)
+            y += jump * r[0]
+            y1 += jump * r[1]
+            y2 += jump * r[2]
+            y3 += jump * r[3]
+        return base + y, y1, y2, y3
+
+
+@dataclass(frozen=True)
+class Square(Trajectory):
+    """A square wave between +amplitude and -amplitude through the prefilter; starts at 0 and rises first."""
+
+    amplitude: float = 0.01
+    frequency: float = 0.5
+    prefilter: float = 20.0
+    name = "square"
+
+    @property
+    def peak(self) -> float:  # type: ignore[override]
+        return abs(self.amplitude)
+
+    def eval(self, t: float) -> Ref:
+        a = self.prefilter
+        half = 0.5 / self.frequency
+        n = math.floor(t / half)  # edges at 0, half, 2 half, ... ; n = index of the last edge
+        y = y1 = y2 = y3 = 0.0
+        horizon = _SETTLED / a
+        first = max(0, n - int(horizon / half) - 1)
+        level = self.amplitude if first % 2 == 0 else -self.amplitude
+        # The settled part: the level before edge `first`.
+        settled = 0.0 if first == 0 else -level
+        for k in range(first, n + 1):
+            lvl = self.amplitude if k % 2 == 0 else -self.amplitude
+            jump = lvl - (0.0 if k == 0 else -lvl)
+            r = _step_response(a, t - k * half)
+            y += jump * r[0]
+            y1 += jump * r[1]
+            y2 += jump * r[2]
+            y3 += jump * r[3]
+        return settled + y, y1, y2, y3
+
+
+def filtered_waypoints(points: Sequence[tuple[float, float]], prefilter: float) -> FilteredSteps:
+    """A user trajectory: hold each (time s, position m) waypoint from its time on, smoothed by the prefilter."""
+    pts = sorted(points)
+    return FilteredSteps(tuple(p[0] for p in pts), tuple(p[1] for p in pts), prefilter)
