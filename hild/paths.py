@@ -16,20 +16,26 @@ def config_dir() -> Path:
     env = os.environ.get(CONFIG_DIR_ENV)
     if env:
         return Path(env)
-    import hild.configs
+    try:
+        import hild.configs
+    except ModuleNotFoundError:  # running from a source checkout that is not installed
+        import hild
 
+        return Path(hild.__file__).resolve().parent.parent / "configs"
     return Path(hild.configs.__file__).resolve().parent
 
 
-def resolve(name_or_path: str, kind: str, suffix: str = ".toml") -> Path:
+def resolve(name_or_path: str, kind: str, suffix: str = ".toml", what: str = "") -> Path:
     """Resolve ``name_or_path``: an existing file path, or the name of a shipped file under ``configs/<kind>``.
 
-    ``kind`` is a subfolder such as ``"scenarios"`` or ``"gains"`` (empty for the top folder).
+    ``kind`` is a subfolder such as ``"scenarios"`` or ``"gains"`` (empty for the top folder); ``what`` names the
+    thing in messages (default: ``kind`` without its plural s).
     """
+    what = what or (kind.rstrip("s") if kind else "config")
     p = Path(name_or_path)
     if p.suffix == suffix or os.sep in name_or_path:
         if not p.is_file():
-            raise ConfigError(f"{kind or 'config'} file {name_or_path!r} does not exist")
+            raise ConfigError(f"{what} file {name_or_path!r} does not exist")
         return p
     folder = config_dir() / kind if kind else config_dir()
     candidate = folder / f"{name_or_path}{suffix}"
@@ -37,6 +43,6 @@ def resolve(name_or_path: str, kind: str, suffix: str = ".toml") -> Path:
         return candidate
     shipped = sorted(f.stem for f in folder.glob(f"*{suffix}"))
     raise ConfigError(
-        f"no {kind or 'config'} named {name_or_path!r}: shipped ones are {', '.join(shipped) or 'none'}; "
+        f"no {what} named {name_or_path!r}: shipped ones are {', '.join(shipped) or 'none'}; "
         f"or give a path to a {suffix} file"
     )

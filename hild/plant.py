@@ -70,6 +70,7 @@ class Plant:
             raise ValueError("valve_tau must be either zero for every plant or positive for every plant")
         self.has_lag = bool(np.all(tau > 0))
         self._inv_tau = 1.0 / p.valve_tau if self.has_lag else 0.0
+        self.derivatives = self._make_derivatives()
         self.reset()
 
     def reset(self, y: Any = 0.0, v: Any = 0.0, p_l: Any = None, u_v: Any = 0.0) -> None:
@@ -91,12 +92,19 @@ class Plant:
         rad = o.maximum(o.where(u_v >= 0.0, self._Ps - p_l, self._Ps + p_l), 0.0)
         return self._kq * u_v * o.sqrt(rad)
 
-    def derivatives(self, y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
-        """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
-        dv = (self._A * p_l - self._B * v - self._K * y - f_load) / self._m
-        dp = self._ch * (self.flow(u_v, p_l) - self._A * v - self._Ct * p_l)
-        du = (u - u_v) * self._inv_tau
-        return v, dv, dp, du
+    def _make_derivatives(self) -> Any:
+        # A closure over local constants: this is the inner loop of every simulation, and attribute lookups
+        # and method calls cost more than the arithmetic here.
+        kq, ch, area, m, b, k, ct, ps = self._kq, self._ch, self._A, self._m, self._B, self._K, self._Ct, self._Ps
+        inv_tau = self._inv_tau
+        where, maximum, sqrt = self.ops.where, self.ops.maximum, self.ops.sqrt
+
+        def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+            """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
+            q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
+            return v, (area * p_l - b * v - k * y - f_load) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
+
+        return derivatives
 
     def step(self, u: Any, f_load: Any, dt: float, substeps: int = 1) -> None:
         """Advance by ``dt`` [s] with ``u`` and ``f_load`` held; RK4 in ``substeps`` equal steps."""

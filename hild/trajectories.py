@@ -22,6 +22,8 @@ class Trajectory:
     name = "trajectory"
     #: Largest |y_d| the trajectory reaches [m] (for limit checks before a run).
     peak: float = 0.0
+    #: Highest frequency the trajectory contains [Hz] (error content well above it is the loop's own).
+    top_frequency: float = 0.0
 
     def eval(self, t: float) -> Ref:
         raise NotImplementedError
@@ -41,6 +43,10 @@ class Sine(Trajectory):
     def peak(self) -> float:  # type: ignore[override]
         return abs(self.offset) + abs(self.amplitude)
 
+    @property
+    def top_frequency(self) -> float:  # type: ignore[override]
+        return self.frequency
+
     def eval(self, t: float) -> Ref:
         w = TWO_PI * self.frequency
         a = self.amplitude
@@ -56,6 +62,10 @@ class MultiSine(Trajectory):
     @property
     def peak(self) -> float:  # type: ignore[override]
         return sum(abs(a) for a, _ in self.components)
+
+    @property
+    def top_frequency(self) -> float:  # type: ignore[override]
+        return max(f for _, f in self.components)
 
     def eval(self, t: float) -> Ref:
         y = y1 = y2 = y3 = 0.0
@@ -82,6 +92,10 @@ class Chirp(Trajectory):
     @property
     def peak(self) -> float:  # type: ignore[override]
         return abs(self.amplitude)
+
+    @property
+    def top_frequency(self) -> float:  # type: ignore[override]
+        return max(self.f0, self.f1)
 
     def eval(self, t: float) -> Ref:
         k = (self.f1 - self.f0) / self.sweep
@@ -133,6 +147,10 @@ class FilteredSteps(Trajectory):
     def peak(self) -> float:  # type: ignore[override]
         return max(abs(v) for v in self.levels)
 
+    @property
+    def top_frequency(self) -> float:  # type: ignore[override]
+        return self.prefilter / TWO_PI  # the prefilter's corner
+
     def eval(self, t: float) -> Ref:
         a = self.prefilter
         y = y1 = y2 = y3 = 0.0
@@ -167,6 +185,10 @@ class Square(Trajectory):
     @property
     def peak(self) -> float:  # type: ignore[override]
         return abs(self.amplitude)
+
+    @property
+    def top_frequency(self) -> float:  # type: ignore[override]
+        return self.prefilter / TWO_PI
 
     def eval(self, t: float) -> Ref:
         a = self.prefilter

@@ -93,33 +93,42 @@ class BacksteppingLaw:
         self.s1 = self.s2 = self.s3 = NAN
         self.g3 = NAN
 
+    def alpha2_terms(
+        self, x1: Any, x2: Any, d2: Any, yd: Any, yd1: Any, yd2: Any
+    ) -> tuple[Any, Any, Any, Any, Any, Any, Any, Any]:
+        """(s1, s2, f2, alpha2, d alpha2/d x1, d/d x2, d/d yd, d/d yd') with the analytic partials.
+
+        alpha2 also depends on yd'' (partial 1) and d2_hat (partial -1).
+        """
+        k1, k2 = self.k1, self.k2
+        s1 = x1 - yd
+        s2 = x2 - yd1 + k1 * s1
+        sq = s2 * s2 + self.e2sq
+        rt = self.ops.sqrt(sq)
+        rho_d = self.rho2 * self.e2sq / (sq * rt)  # rho2 * d sat(s2) / d s2
+        f2 = -self.b * x2 - self.c * x1
+        alpha2 = -k2 * s2 - s1 - f2 - d2 + yd2 - k1 * (x2 - yd1) - self.rho2 * s2 / rt
+        return (
+            s1, s2, f2, alpha2,
+            self.c - k1 * (k2 + rho_d) - 1.0,
+            self.b - k1 - k2 - rho_d,
+            k1 * (k2 + rho_d) + 1.0,
+            k1 + k2 + rho_d,
+        )
+
     def __call__(
         self, x1: Any, x2: Any, x3: Any, p_l: Any, d2: Any, d3: Any, d2dot: Any,
         yd: Any, yd1: Any, yd2: Any, yd3: Any,
     ) -> Any:
+        """The command [V] from the state estimates, disturbance estimates and the reference."""
         o = self.ops
-        k1, k2, k3 = self.k1, self.k2, self.k3
-        b, c = self.b, self.c
-        s1 = x1 - yd
-        s2 = x2 - yd1 + k1 * s1
-        sq = s2 * s2 + self.e2sq
-        rt = o.sqrt(sq)
-        rho_d = self.rho2 * self.e2sq / (sq * rt)
-        f2 = -b * x2 - c * x1
-        alpha2 = -k2 * s2 - s1 - f2 - d2 + yd2 - k1 * (x2 - yd1) - self.rho2 * s2 / rt
+        s1, s2, f2, alpha2, da_x1, da_x2, da_yd, da_yd1 = self.alpha2_terms(x1, x2, d2, yd, yd1, yd2)
         s3 = x3 - alpha2
-        da_x1 = c - k1 * (k2 + rho_d) - 1.0
-        da_x2 = b - k1 - k2 - rho_d
-        da_yd = k1 * (k2 + rho_d) + 1.0
-        da_yd1 = k1 + k2 + rho_d
-        alpha2_dot = (
-            da_x1 * x2 + da_x2 * (x3 + f2 + d2) + da_yd * yd1 + da_yd1 * yd2 + yd3 - d2dot
-        )
+        alpha2_dot = da_x1 * x2 + da_x2 * (x3 + f2 + d2) + da_yd * yd1 + da_yd1 * yd2 + yd3 - d2dot
         f3 = -self.e * x2 - self.a * x3
-        num = -k3 * s3 - s2 - f3 - d3 + alpha2_dot - self.rho3 * s3 / o.sqrt(s3 * s3 + self.e3sq)
+        num = -self.k3 * s3 - s2 - f3 - d3 + alpha2_dot - self.rho3 * s3 / o.sqrt(s3 * s3 + self.e3sq)
         ps = self.ps
-        rad = o.maximum(o.where(num >= 0.0, ps - p_l, ps + p_l), self.floor)
-        g3 = self.g * o.sqrt(rad)
+        g3 = self.g * o.sqrt(o.maximum(o.where(num >= 0.0, ps - p_l, ps + p_l), self.floor))
         self.s1, self.s2, self.s3, self.g3 = s1, s2, s3, g3
         return o.clip(num / g3, -self.u_max, self.u_max)
 

@@ -1,0 +1,136 @@
+"""Speed of the control laws and of the offline simulation, measured side by side in one run.
+
+    python benchmarks/bench_core.py [--json PATH] [--plants 256] [--repeat 5]
+
+Reports, for each controller:
+  * one ``step`` on plain floats: median and p99 [us] over single timed calls, and the same law on numpy
+    arrays of one element (what using numpy for per-sample maths would cost), as a ratio;
+  * a 10 s closed-loop run at 1 kHz on the realistic scenario (scalar path): median wall time [s];
+  * the Monte Carlo: N plants x 10 s vectorised: plant-runs per second, and the ratio to the scalar loop's
+    plant-runs per second measured in the same run.
+A fixed pure-Python float workload is timed first as the machine's yardstick: on a noisy shared machine, compare
+ratios, not absolute times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from hild import controllers  # noqa: E402
+from hild.gains import load_gains  # noqa: E402
+from hild.ops import ARRAY  # noqa: E402
+from hild.scenario import load_scenario  # noqa: E402
+from hild.simulate import batch, build_controller, closed_loop, spread_plants  # noqa: E402
+
+
+def percentile(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q / 100.0 * len(s)))]
+
+
+def time_calls(fn, n: int) -> list[float]:  # noqa: ANN001
+    out = []
+    clock = time.perf_counter_ns
+    for _ in range(n):
+        t0 = clock()
+        fn()
+        out.append((clock() - t0) / 1e3)
+    return out
+
+
+def yardstick() -> float:
+    """Median time [us] of a fixed ~40-flop float expression: the machine's speed today."""
+    a, b, c = 1.1, 2.2, 3.3
+
+    def work() -> float:
+        x = a * b + c
+        y = (x * x - a) / (b + 1.0) + math.sqrt(c * c + 1.0)
+        return (x * y - a * c) / (1.0 + y * y) + (a - b) * (c - x) * 0.5 + y / (x + 1.0) - c * 0.25
+
+    return statistics.median(time_calls(work, 20000))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--plants", type=int, default=256)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--duration", type=float, default=10.0)
+    args = ap.parse_args()
+    sc = load_scenario("realistic")
+    gains = load_gains("tuned")
+    ts = 1.0 / sc.rate
+    result: dict = {"yardstick_us": yardstick(), "controllers": {}}
+    rng = np.random.default_rng(0)
+    for name in controllers.NAMES:
+        g = gains.for_controller(name)
+        c = controllers.make(name, g, sc.nominal, ts)
+        ys = (0.01 * rng.standard_normal(64)).tolist()
+        pls = (1e6 * rng.standard_normal(64)).tolist()
+        i = [0]
+
+        def step_float(c=c, ys=ys, pls=pls, i=i) -> None:  # noqa: ANN001
+            k = i[0] = (i[0] + 1) & 63
+            c.step(ys[k], pls[k], 0.005, 0.03, 0.1, 1.0)
+
+        cv = controllers.make(name, g, sc.nominal, ts, ARRAY)
+        cv.reset(np.zeros(1), np.zeros(1))
+        ya, pa = np.array([0.001]), np.array([1e5])
+
+        def step_array(cv=cv, ya=ya, pa=pa) -> None:  # noqa: ANN001
+            cv.step(ya, pa, 0.005, 0.03, 0.1, 1.0)
+
+        fl = time_calls(step_float, 50000)
+        ar = time_calls(step_array, 5000)
+        walls = []
+        for r in range(args.repeat):
+            ctrl = build_controller(name, gains, sc, sc.rate)
+            t0 = time.perf_counter()
+            closed_loop(sc, "sine", ctrl, seed=r + 1, duration=args.duration)
+            walls.append(time.perf_counter() - t0)
+        plants = spread_plants(sc, args.plants)
+        t0 = time.perf_counter()
+        batch(sc, "sine", build_controller(name, gains, sc, sc.rate, vector=True), plants, seed=1,
+              duration=args.duration)
+        mc_wall = time.perf_counter() - t0
+        scalar_rps = 1.0 / statistics.median(walls)
+        mc_rps = args.plants / mc_wall
+        result["controllers"][name] = {
+            "step_float_median_us": statistics.median(fl),
+            "step_float_p99_us": percentile(fl, 99),
+            "step_numpy1_median_us": statistics.median(ar),
+            "numpy1_over_float": statistics.median(ar) / statistics.median(fl),
+            "closed_loop_10s_median_s": statistics.median(walls),
+            "closed_loop_10s_max_s": max(walls),
+            "mc_plants": args.plants,
+            "mc_wall_s": mc_wall,
+            "mc_plant_runs_per_s": mc_rps,
+            "scalar_plant_runs_per_s": scalar_rps,
+            "mc_over_scalar": mc_rps / scalar_rps,
+        }
+    print(f"yardstick (fixed float expression): {result['yardstick_us']:.3f} us")
+    hdr = (f"{'controller':<13} {'step us p50':>11} {'p99':>7} {'numpy1/float':>12} {'10 s run s':>10} "
+           f"{'max':>6} {'MC runs/s':>9} {'MC/scalar':>9}")
+    print(hdr)
+    print("-" * len(hdr))
+    for name, r in result["controllers"].items():
+        print(f"{name:<13} {r['step_float_median_us']:>11.2f} {r['step_float_p99_us']:>7.2f} "
+              f"{r['numpy1_over_float']:>11.1f}x {r['closed_loop_10s_median_s']:>10.3f} "
+              f"{r['closed_loop_10s_max_s']:>6.3f} {r['mc_plant_runs_per_s']:>9.1f} {r['mc_over_scalar']:>8.1f}x")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,7 @@
+"""``python -m hild.cli``."""
+
+import sys
+
+from hild.cli import main
+
+sys.exit(main())

@@ -1,0 +1,166 @@
+"""``hild simulate``: offline closed-loop comparison of the controllers, and the Monte Carlo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+from hild.cli.common import Progress, fraction, nonneg_int, positive_float, positive_int
+from hild.controllers import NAMES
+from hild.errors import ConfigError
+from hild.gains import GainSet, load_gains
+from hild.report import paper_note, plot, table
+from hild.scenario import Scenario, load_scenario
+from hild.simulate import RunResult, batch, build_controller, closed_loop, spread_plants, summarize_batch
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "simulate",
+        help="offline closed-loop simulation: compare controllers, Monte Carlo over plants",
+        description="Run scenarios x trajectories x controllers offline (no CAN, no real time) and print the "
+        "tracking metrics; mean over seeds.",
+    )
+    p.add_argument("--scenario", action="append", metavar="NAME|PATH",
+                   help="scenario name (shipped: paper, realistic) or TOML path; repeat for several "
+                   "(default: realistic)")
+    p.add_argument("--trajectory", default=None, metavar="NAME|all",
+                   help="trajectory of the scenario, or 'all' (default: the scenario's own)")
+    p.add_argument("--controller", default="all", choices=(*NAMES, "all"))
+    p.add_argument("--gains", default="tuned", metavar="tuned|paper|PATH", help="gain set (default: tuned)")
+    p.add_argument("--seeds", type=positive_int, default=None, metavar="N",
+                   help="number of noise seeds to average (default: the scenario's list)")
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds per run")
+    p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate")
+    p.add_argument("--delay", type=nonneg_int, default=0, metavar="SAMPLES", help="extra loop delay in samples")
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the rows as JSON")
+    p.add_argument("--plot", type=Path, default=None, metavar="PATH.png",
+                   help="the paper's Fig. 2-5 in one figure, for the first scenario and trajectory")
+    p.add_argument("--monte-carlo", type=positive_int, default=None, metavar="N",
+                   help="also run N plants spread around the nominal model, vectorised")
+    p.add_argument("--spread", type=fraction, default=None, metavar="REL",
+                   help="Monte Carlo spread, +-REL of nominal (default: the scenario's, 0.3)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def _seeds(scenario: Scenario, n: int | None) -> list[int]:
+    seeds = list(scenario.seeds)
+    if n is None:
+        return seeds
+    while len(seeds) < n:
+        seeds.append(max(seeds) + 1)
+    return seeds[:n]
+
+
+def _trajectories(scenario: Scenario, name: str | None) -> list[str]:
+    if name is None:
+        return [scenario.trajectory]
+    if name == "all":
+        return list(scenario.trajectories)
+    scenario.trajectory_named(name)
+    return [name]
+
+
+def run(args: argparse.Namespace) -> int:
+    scenarios = [load_scenario(s) for s in (args.scenario or ["realistic"])]
+    gains = load_gains(args.gains)
+    ctrl_names = list(NAMES) if args.controller == "all" else [args.controller]
+    if args.plot is not None and args.plot.suffix.lower() != ".png":
+        raise ConfigError(f"--plot {args.plot}: expected a .png path")
+    plan = []
+    for sc in scenarios:
+        rate = args.rate or sc.rate
+        for tname in _trajectories(sc, args.trajectory):
+            for cname in ctrl_names:
+                plan.append((sc, tname, cname, rate, _seeds(sc, args.seeds)))
+    total = sum(len(p[4]) for p in plan)
+    progress = Progress(total, "simulate", quiet=args.quiet)
+    rows: list[dict[str, Any]] = []
+    plotted: list[RunResult] = []
+    for sc, tname, cname, rate, seeds in plan:
+        results = []
+        for i, seed in enumerate(seeds):
+            ctrl = build_controller(cname, gains, sc, rate)
+            record = args.plot is not None and i == 0 and sc is scenarios[0] and tname == plan[0][1]
+            r = closed_loop(sc, tname, ctrl, seed=seed, rate=rate, duration=args.duration, delay=args.delay,
+                            record=record, gains_name=gains.name)
+            results.append(r)
+            if record:
+                plotted.append(r)
+            progress.advance(f"{sc.name} {tname} {cname} seed {seed}")
+        rows.append(_row(results, sc, gains))
+    progress.close()
+    mc_rows = []
+    if args.monte_carlo:
+        mc_rows = _monte_carlo(args, scenarios, ctrl_names, gains)
+    print(table(rows))
+    note = paper_note(rows)
+    if note:
+        print()
+        print(note)
+    if mc_rows:
+        print()
+        print(f"Monte Carlo: {args.monte_carlo} plants, +-{mc_rows[0]['spread'] * 100:.0f}% on "
+              f"{', '.join(mc_rows[0]['parameters'])} (mu over stable runs)")
+        print(table(mc_rows, MC_COLUMNS))
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows + mc_rows, indent=2) + "\n")
+    if args.plot is not None and plotted:
+        plot(plotted, args.plot, title=f"{plotted[0].scenario} / {plotted[0].trajectory} / gains {gains.name}")
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
+def _row(results: list[RunResult], sc: Scenario, gains: GainSet) -> dict[str, Any]:
+    r0 = results[0]
+    row: dict[str, Any] = {
+        "kind": "run", "scenario": sc.name, "trajectory": r0.trajectory, "controller": r0.controller,
+        "gains": gains.name, "rate": r0.rate, "duration": r0.duration, "seeds": [r.seed for r in results],
+    }
+    keys = r0.metrics.as_dict().keys()
+    for k in keys:
+        vals = [r.metrics.as_dict()[k] for r in results]
+        row[k] = statistics.fmean(vals)
+        if len(vals) > 1:
+            row[k + "_std"] = statistics.stdev(vals)
+    row["wall_s"] = statistics.fmean(r.wall_s for r in results)
+    return row
+
+
+MC_COLUMNS = (
+    ("scenario", "scenario", "{}"),
+    ("trajectory", "trajectory", "{}"),
+    ("controller", "controller", "{}"),
+    ("n", "plants", "{}"),
+    ("mu_p50_mm", "mu p50 mm", "{:.4f}"),
+    ("mu_p95_mm", "mu p95 mm", "{:.4f}"),
+    ("mu_max_mm", "mu max mm", "{:.4f}"),
+    ("unstable", "unstable", "{}"),
+    ("saturated", "saturated", "{}"),
+    ("plant_runs_per_s", "runs/s", "{:.0f}"),
+)
+
+
+def _monte_carlo(args: argparse.Namespace, scenarios: list[Scenario], ctrl_names: list[str],
+                 gains: GainSet) -> list[dict[str, Any]]:
+    rows = []
+    jobs = [(sc, t, c) for sc in scenarios for t in _trajectories(sc, args.trajectory) for c in ctrl_names]
+    progress = Progress(len(jobs), "monte carlo", quiet=args.quiet)
+    for sc, tname, cname in jobs:
+        rate = args.rate or sc.rate
+        plants = spread_plants(sc, args.monte_carlo, args.spread)
+        ctrl = build_controller(cname, gains, sc, rate, vector=True)
+        res = batch(sc, tname, ctrl, plants, seed=sc.monte_carlo.seed, rate=rate, duration=args.duration,
+                    delay=args.delay, progress=lambda k, n, c=cname: progress.fraction(k / n, c))
+        progress.advance(cname)
+        row = {"kind": "monte_carlo", "scenario": sc.name, "trajectory": tname, "controller": cname,
+               "gains": gains.name, "spread": args.spread or sc.monte_carlo.spread,
+               "parameters": list(sc.monte_carlo.parameters), **summarize_batch(res)}
+        rows.append(row)
+    progress.close()
+    return rows

@@ -1,0 +1,159 @@
+"""Control-law properties: analytic partials, observer poles and convergence, bounded outputs, one code path."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hild import controllers
+from hild.controllers.backstepping import BacksteppingLaw
+from hild.controllers.observer import design
+from hild.gains import GainSet
+from hild.ops import ARRAY, FLOAT
+from hild.params import PlantParams
+from hild.scenario import Scenario
+from hild.simulate import build_controller, closed_loop
+
+NOMINAL = PlantParams()
+
+
+def _law(rho2: float = 0.8) -> BacksteppingLaw:
+    g = controllers.EsoBsmcGains(k1=80, k2=70, k3=60, omega_o1=100, omega_o2=600, mu2=1.5, eps2=0.05, delta2=rho2 / 1.5)
+    return BacksteppingLaw(NOMINAL, g, FLOAT)
+
+
+finite = st.floats(-1.0, 1.0, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(x1=finite, x2=finite, d2=finite, yd=finite, yd1=finite, yd2=finite)
+def test_alpha2_partials_match_finite_differences(x1, x2, d2, yd, yd1, yd2) -> None:  # noqa: ANN001
+    law = _law()
+    x1, yd = 0.02 * x1, 0.02 * yd  # positions within +-20 mm, velocities +-1 m/s
+    _, _, _, a2, da_x1, da_x2, da_yd, da_yd1 = law.alpha2_terms(x1, x2, d2, yd, yd1, yd2)
+
+    def alpha(**kw: float) -> float:
+        args = {"x1": x1, "x2": x2, "d2": d2, "yd": yd, "yd1": yd1, "yd2": yd2, **kw}
+        return law.alpha2_terms(**args)[3]
+
+    for name, analytic, h in (("x1", da_x1, 1e-7), ("x2", da_x2, 1e-6), ("yd", da_yd, 1e-7), ("yd1", da_yd1, 1e-6)):
+        base = {"x1": x1, "x2": x2, "yd": yd, "yd1": yd1}[name]
+        numeric = (alpha(**{name: base + h}) - alpha(**{name: base - h})) / (2 * h)
+        assert numeric == pytest.approx(analytic, rel=1e-5, abs=1e-3), name
+    assert (alpha(yd2=yd2 + 1e-3) - a2) / 1e-3 == pytest.approx(1.0, rel=1e-6)
+    assert (alpha(d2=d2 + 1e-3) - a2) / 1e-3 == pytest.approx(-1.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("omega", [50.0, 100.0, 600.0])
+def test_observer_error_poles_are_at_exp_minus_omega_ts(omega: float) -> None:
+    b, c = NOMINAL.B / NOMINAL.m, NOMINAL.K / NOMINAL.m
+    obs = design(np.array([[0, 1, 0], [-c, -b, 1], [0, 0, 0]]), np.array([0, 1, 0]), 1e-3, omega)
+    eig = np.linalg.eigvals(obs.error_matrix)
+    # A triple pole is numerically ill-conditioned (spread ~ eps^(1/3)); the characteristic polynomial is exact.
+    np.testing.assert_allclose(np.poly(eig), np.poly([math.exp(-omega * 1e-3)] * 3), atol=1e-9)
+
+
+def test_eso_estimates_converge_to_the_true_lumped_disturbances(realistic: Scenario, tuned: GainSet) -> None:
+    quiet = realistic.with_overrides(noise=type(realistic.noise)())  # no noise: estimates vs truth alone
+    r = closed_loop(quiet, "sine", build_controller("eso-bsmc", tuned, quiet, 1000.0), seed=1, record=True)
+    tr = r.traces
+    assert tr is not None
+    settled = ((tr.t > 0.5) & (tr.t < 3.95)) | (tr.t > 4.3)  # away from the start and the 200 N load step
+    d2_err = np.sqrt(np.mean((tr.d2_hat - tr.d2_true)[settled] ** 2))
+    d3_err = np.sqrt(np.mean((tr.d3_hat - tr.d3_true)[settled] ** 2))
+    assert np.ptp(tr.d2_true[settled]) > 0.5  # there is something to estimate (m/s^2) ...
+    assert d2_err < 0.02 * np.ptp(tr.d2_true[settled])  # ... and the estimate follows it
+    assert np.ptp(tr.d3_true[settled]) > 20.0  # m/s^3
+    assert d3_err < 0.05 * np.ptp(tr.d3_true[settled])
+    v_err = np.sqrt(np.mean((tr.v_hat - tr.v)[settled] ** 2))
+    assert v_err < 1e-3  # m/s, against a 63 mm/s peak
+
+
+def test_eso_estimates_a_constant_load_exactly() -> None:
+    # Exact model, constant 300 N load from t = 0: d2 = -F/m, d3 = 0 once settled.
+    from hild.plant import Plant
+
+    ts = 1e-3
+    c = controllers.EsoBsmc(controllers.EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, ts)
+    p = Plant(NOMINAL)
+    for _ in range(3000):
+        u = c.step(p.y, p.p_l, 0.0, 0.0, 0.0, 0.0)
+        p.step(u, 300.0, ts, 2)
+    assert c.d2_hat == pytest.approx(-300.0 / NOMINAL.m, rel=1e-3)
+    assert abs(c.d3_hat) < 0.05
+    assert abs(p.y) < 1e-7  # and it holds position against the load
+
+
+states = st.tuples(
+    st.floats(-0.2, 0.2), st.floats(-1.2e7, 1.2e7), st.floats(-0.2, 0.2), st.floats(-2.0, 2.0),
+    st.floats(-100.0, 100.0), st.floats(-1e4, 1e4),
+)
+
+
+@pytest.mark.parametrize("name", controllers.NAMES)
+@settings(max_examples=100, deadline=None)
+@given(seq=st.lists(states, min_size=1, max_size=20))
+def test_commands_are_finite_and_within_limits_for_any_state(name: str, seq: list, tuned: GainSet) -> None:  # noqa: ANN001
+    c = controllers.make(name, tuned.for_controller(name), NOMINAL, 1e-3)
+    c.reset(seq[0][0], seq[0][1])
+    for y, p_l, yd, yd1, yd2, yd3 in seq:
+        u = c.step(y, p_l, yd, yd1, yd2, yd3)
+        assert math.isfinite(u)
+        assert abs(u) <= c.u_max
+
+
+@pytest.mark.parametrize("name", controllers.NAMES)
+def test_array_controller_runs_the_same_law_as_the_scalar_one(name: str, tuned: GainSet) -> None:
+    scalar = controllers.make(name, tuned.for_controller(name), NOMINAL, 1e-3, FLOAT)
+    vector = controllers.make(name, tuned.for_controller(name), NOMINAL, 1e-3, ARRAY)
+    rng = np.random.default_rng(0)
+    offsets = np.array([0.0, 1e-4, -2e-4])
+    scalars = [controllers.make(name, tuned.for_controller(name), NOMINAL, 1e-3, FLOAT) for _ in offsets]
+    vector.reset(offsets.copy(), np.zeros(3))
+    for s, off in zip(scalars, offsets, strict=True):
+        s.reset(float(off), 0.0)
+    del scalar
+    for k in range(400):
+        t = k * 1e-3
+        ref = (0.01 * math.sin(6.28 * t), 0.0628 * math.cos(6.28 * t), -0.39 * math.sin(6.28 * t), 0.0)
+        y = offsets + 1e-3 * rng.standard_normal(3)
+        pl = 1e5 * rng.standard_normal(3)
+        uv = vector.step(y, pl, *ref)
+        us = [s.step(float(y[i]), float(pl[i]), *ref) for i, s in enumerate(scalars)]
+        np.testing.assert_allclose(uv, us, rtol=1e-9, atol=1e-12)
+
+
+def test_pid_integrator_holds_while_saturated_in_the_direction_of_the_error() -> None:
+    g = controllers.PIDGains(kp=1e4, ki=1e5, kd=0.0)
+    c = controllers.PID(g, NOMINAL, 1e-3)
+    for _ in range(100):
+        u = c.step(0.0, 0.0, 0.01, 0.0, 0.0, 0.0)  # 10 mm error: P alone saturates
+    assert u == 10.0
+    held = c.i_term
+    c.step(0.0, 0.0, 0.01, 0.0, 0.0, 0.0)
+    assert c.i_term == held  # no wind-up
+    c.step(0.0, 0.0, -0.01, 0.0, 0.0, 0.0)
+    assert c.i_term < held  # integrates again once the error turns
+
+
+def test_pid_derivative_acts_on_measurement_not_on_reference_steps() -> None:
+    c = controllers.PID(controllers.PIDGains(kp=0.0, ki=0.0, kd=5.0), NOMINAL, 1e-3)
+    c.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert c.step(0.0, 0.0, 0.01, 0.0, 0.0, 0.0) == 0.0  # a reference step: no kick
+    assert c.step(1e-4, 0.0, 0.01, 0.0, 0.0, 0.0) < 0.0  # moving up: damping pushes down
+
+
+def test_applied_command_feeds_the_pressure_observer() -> None:
+    a = controllers.EsoBsmc(controllers.EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, 1e-3)
+    b = controllers.EsoBsmc(controllers.EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, 1e-3)
+    ua = a.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0)
+    b.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0)
+    b.applied(0.0)  # the supervisor sent null instead
+    a2, b2 = a.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0), b.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0)
+    assert ua != 0.0
+    assert a.d3_hat != b.d3_hat  # the observer saw a different input
+    assert math.isfinite(a2) and math.isfinite(b2)

@@ -1,0 +1,107 @@
+"""Scenario and gains files: the shipped ones load; wrong ones are refused with the message a user needs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hild.errors import GainsError, ScenarioError
+from hild.gains import gains_to_toml, load_gains
+from hild.scenario import load_scenario, scenario_from_dict
+from hild.trajectories import FilteredSteps, MultiSine
+
+
+def test_shipped_scenarios() -> None:
+    r = load_scenario("realistic")
+    assert r.truth.B == pytest.approx(1.3 * r.nominal.B)
+    assert r.truth.valve_tau == 0.002
+    assert r.noise.position == 4e-5
+    assert r.load.force(5.0) == pytest.approx(250.0)  # 200 N step + 50 N sin(2.5 pi)
+    p = load_scenario("paper")
+    assert p.truth == p.nominal
+    assert p.load.is_zero
+    assert set(r.trajectories) >= {"sine", "square", "multisine", "chirp"}
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    return f
+
+
+def test_unknown_key_is_named(tmp_path: Path) -> None:
+    f = _write(tmp_path, '[scenario]\nname = "x"\n[noise]\npostion = 1e-5\n')
+    with pytest.raises(ScenarioError, match=r"unknown key 'noise.postion'.*known keys here: input, position"):
+        load_scenario(str(f))
+
+
+def test_wrong_type_names_key_and_expected_type(tmp_path: Path) -> None:
+    f = _write(tmp_path, '[scenario]\nname = "x"\nrate = "fast"\n')
+    with pytest.raises(ScenarioError, match=r"scenario.rate = 'fast': expected number in \[50, 20000\] \[Hz\]"):
+        load_scenario(str(f))
+
+
+def test_out_of_range_names_the_limit(tmp_path: Path) -> None:
+    f = _write(tmp_path, '[scenario]\nname = "x"\n[truth]\nscale = { B = -1.0 }\n')
+    with pytest.raises(ScenarioError, match=r"truth.scale.B = -1.0: out of range, expected number in \(0, inf\]"):
+        load_scenario(str(f))
+
+
+def test_every_problem_is_listed_at_once(tmp_path: Path) -> None:
+    f = _write(tmp_path, '[scenario]\nduration = -1\n[noise]\ninput = "a"\n[load]\nsteps = [[1.0]]\n')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(str(f))
+    text = str(info.value)
+    assert "missing key 'scenario.name'" in text
+    assert "scenario.duration = -1" in text
+    assert "noise.input = 'a'" in text
+
+
+def test_bad_trajectory_definitions(tmp_path: Path) -> None:
+    base = '[scenario]\nname = "x"\n'
+    with pytest.raises(ScenarioError, match=r"trajectories.t.type = 'ramp': expected one of sine, square"):
+        load_scenario(str(_write(tmp_path, base + '[trajectories.t]\ntype = "ramp"\n')))
+    with pytest.raises(ScenarioError, match=r"trajectories.w.points\[1\] = \[1.0\]: expected \[time s, position m\]"):
+        load_scenario(str(_write(tmp_path, base + '[trajectories.w]\ntype = "waypoints"\npoints = [[0, 0], [1.0]]\n')))
+    with pytest.raises(ScenarioError, match=r"scenario.trajectory = 'nope': not a trajectory of this scenario"):
+        load_scenario(str(_write(tmp_path, '[scenario]\nname = "x"\ntrajectory = "nope"\n')))
+
+
+def test_user_trajectories(tmp_path: Path) -> None:
+    f = _write(tmp_path, '[scenario]\nname = "x"\ntrajectory = "w"\n'
+               '[trajectories.w]\ntype = "waypoints"\npoints = [[0, 0.0], [1, 0.005], [2, -0.002]]\n'
+               '[trajectories.m]\ntype = "multisine"\ncomponents = [[0.001, 3.0]]\n')
+    s = load_scenario(str(f))
+    assert isinstance(s.trajectories["w"], FilteredSteps)
+    assert isinstance(s.trajectories["m"], MultiSine)
+    assert s.trajectories["w"](1.9)[0] == pytest.approx(0.005, abs=1e-6)
+
+
+def test_syntax_error_and_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(str(_write(tmp_path, "[scenario\n")))
+    with pytest.raises(ScenarioError, match="does not exist"):
+        load_scenario(str(tmp_path / "missing.toml"))
+    with pytest.raises(ScenarioError, match="no scenario named 'nope': shipped ones are paper, realistic"):
+        load_scenario("nope")
+
+
+def test_faults_are_validated() -> None:
+    s = scenario_from_dict({"scenario": {"name": "f"}, "faults": [{"kind": "drop", "target": "position", "at": 1.0}]})
+    assert s.faults[0].kind == "drop"
+    with pytest.raises(ScenarioError, match=r"faults\[0\].kind = 'explode': expected string one of 'drop'"):
+        scenario_from_dict({"scenario": {"name": "f"}, "faults": [{"kind": "explode"}]})
+
+
+def test_gains_round_trip_and_errors(tmp_path: Path) -> None:
+    g = load_gains("tuned")
+    f = tmp_path / "g.toml"
+    f.write_text(gains_to_toml(g, "copy"))
+    assert load_gains(str(f)).gains == g.gains
+    f.write_text(gains_to_toml(g).replace("k1 = 80.0", "k1 = -80.0"))
+    with pytest.raises(GainsError, match=r"eso_bsmc.k1 = -80.0: out of range, expected number in \(0, inf\] \[1/s\]"):
+        load_gains(str(f))
+    f.write_text("[pid]\nkp = 1.0\nki = 1.0\nkd = 1.0\n")
+    with pytest.raises(GainsError, match=r"missing section\(s\) \[backstepping\], \[eso_bsmc\]"):
+        load_gains(str(f))
