@@ -26,11 +26,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hild import controllers  # noqa: E402
-from hild.gains import load_gains  # noqa: E402
-from hild.ops import ARRAY  # noqa: E402
-from hild.scenario import load_scenario  # noqa: E402
-from hild.simulate import batch, build_controller, closed_loop, spread_plants  # noqa: E402
+from hild import controllers
+from hild.gains import load_gains
+from hild.ops import ARRAY
+from hild.scenario import load_scenario
+from hild.simulate import batch, build_controller, closed_loop, spread_plants
 
 
 def percentile(xs: list[float], q: float) -> float:
@@ -38,7 +38,7 @@ def percentile(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q / 100.0 * len(s)))]
 
 
-def time_calls(fn, n: int) -> list[float]:  # noqa: ANN001
+def time_calls(fn, n: int) -> list[float]:
     out = []
     clock = time.perf_counter_ns
     for _ in range(n):
@@ -79,7 +79,7 @@ def main() -> int:
         pls = (1e6 * rng.standard_normal(64)).tolist()
         i = [0]
 
-        def step_float(c=c, ys=ys, pls=pls, i=i) -> None:  # noqa: ANN001
+        def step_float(c=c, ys=ys, pls=pls, i=i) -> None:
             k = i[0] = (i[0] + 1) & 63
             c.step(ys[k], pls[k], 0.005, 0.03, 0.1, 1.0)
 
@@ -87,7 +87,7 @@ def main() -> int:
         cv.reset(np.zeros(1), np.zeros(1))
         ya, pa = np.array([0.001]), np.array([1e5])
 
-        def step_array(cv=cv, ya=ya, pa=pa) -> None:  # noqa: ANN001
+        def step_array(cv=cv, ya=ya, pa=pa) -> None:
             cv.step(ya, pa, 0.005, 0.03, 0.1, 1.0)
 
         fl = time_calls(step_float, 50000)
@@ -100,8 +100,9 @@ def main() -> int:
             walls.append(time.perf_counter() - t0)
         plants = spread_plants(sc, args.plants)
         t0 = time.perf_counter()
-        batch(sc, "sine", build_controller(name, gains, sc, sc.rate, vector=True), plants, seed=1,
-              duration=args.duration)
+        batch(
+            sc, "sine", build_controller(name, gains, sc, sc.rate, vector=True), plants, seed=1, duration=args.duration
+        )
         mc_wall = time.perf_counter() - t0
         scalar_rps = 1.0 / statistics.median(walls)
         mc_rps = args.plants / mc_wall
@@ -119,14 +120,18 @@ def main() -> int:
             "mc_over_scalar": mc_rps / scalar_rps,
         }
     print(f"yardstick (fixed float expression): {result['yardstick_us']:.3f} us")
-    hdr = (f"{'controller':<13} {'step us p50':>11} {'p99':>7} {'numpy1/float':>12} {'10 s run s':>10} "
-           f"{'max':>6} {'MC runs/s':>9} {'MC/scalar':>9}")
+    hdr = (
+        f"{'controller':<13} {'step us p50':>11} {'p99':>7} {'numpy1/float':>12} {'10 s run s':>10} "
+        f"{'max':>6} {'MC runs/s':>9} {'MC/scalar':>9}"
+    )
     print(hdr)
     print("-" * len(hdr))
     for name, r in result["controllers"].items():
-        print(f"{name:<13} {r['step_float_median_us']:>11.2f} {r['step_float_p99_us']:>7.2f} "
-              f"{r['numpy1_over_float']:>11.1f}x {r['closed_loop_10s_median_s']:>10.3f} "
-              f"{r['closed_loop_10s_max_s']:>6.3f} {r['mc_plant_runs_per_s']:>9.1f} {r['mc_over_scalar']:>8.1f}x")
+        print(
+            f"{name:<13} {r['step_float_median_us']:>11.2f} {r['step_float_p99_us']:>7.2f} "
+            f"{r['numpy1_over_float']:>11.1f}x {r['closed_loop_10s_median_s']:>10.3f} "
+            f"{r['closed_loop_10s_max_s']:>6.3f} {r['mc_plant_runs_per_s']:>9.1f} {r['mc_over_scalar']:>8.1f}x"
+        )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0

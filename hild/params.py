@@ -106,8 +106,20 @@ class PlantParams:
 UNCERTAIN = ("m", "K", "B", "C_t", "C_d", "beta_e")
 
 _UNITS = {
-    "m": "kg", "V_t": "m^3", "rho": "kg/m^3", "A": "m^2", "K": "N/m", "B": "N s/m", "C_t": "m^3/(s Pa)",
-    "k_sv": "m/V", "C_d": "-", "beta_e": "Pa", "P_s": "Pa", "w": "m", "u_max": "V", "valve_tau": "s",
+    "m": "kg",
+    "V_t": "m^3",
+    "rho": "kg/m^3",
+    "A": "m^2",
+    "K": "N/m",
+    "B": "N s/m",
+    "C_t": "m^3/(s Pa)",
+    "k_sv": "m/V",
+    "C_d": "-",
+    "beta_e": "Pa",
+    "P_s": "Pa",
+    "w": "m",
+    "u_max": "V",
+    "valve_tau": "s",
 }
 
 
@@ -118,7 +130,8 @@ def params_spec() -> dict[str, Any]:
     for f in dataclasses.fields(PlantParams):
         spec[f.name] = Field(float, default=None, min=0.0, min_exclusive=f.name != "valve_tau", unit=_UNITS[f.name])
     spec["scale"] = {
-        f.name: Field(float, default=None, min=0.0, min_exclusive=True, unit="x") for f in dataclasses.fields(PlantParams)
+        f.name: Field(float, default=None, min=0.0, min_exclusive=True, unit="x")
+        for f in dataclasses.fields(PlantParams)
     }
     return spec
 

@@ -31,7 +31,16 @@ from hild.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filter
 
 TRAJECTORY_TYPES = ("sine", "square", "multisine", "chirp", "waypoints")
 FAULT_KINDS = (
-    "drop", "delay", "freeze", "corrupt_crc", "wrong_dlc", "silent", "error_frames", "bus_off", "offset", "spike",
+    "drop",
+    "delay",
+    "freeze",
+    "corrupt_crc",
+    "wrong_dlc",
+    "silent",
+    "error_frames",
+    "bus_off",
+    "offset",
+    "spike",
 )
 FAULT_TARGETS = ("position", "pressure", "valve_status", "all")
 
@@ -76,14 +85,23 @@ SCENARIO_SPEC: dict[str, Any] = {
 }
 
 _TRAJ_SPECS: dict[str, dict[str, Field]] = {
-    "sine": {"amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"), "frequency": Field(float, default=1.0, **_POS,
-             unit="Hz"), "offset": Field(float, default=0.0, unit="m")},
-    "square": {"amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"), "frequency": Field(float, default=0.5, **_POS,
-               unit="Hz"), "prefilter": Field(float, default=20.0, **_POS, unit="rad/s")},
+    "sine": {
+        "amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"),
+        "frequency": Field(float, default=1.0, **_POS, unit="Hz"),
+        "offset": Field(float, default=0.0, unit="m"),
+    },
+    "square": {
+        "amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"),
+        "frequency": Field(float, default=0.5, **_POS, unit="Hz"),
+        "prefilter": Field(float, default=20.0, **_POS, unit="rad/s"),
+    },
     "multisine": {"components": Field(list, default=[[0.005, 0.5], [0.003, 1.0], [0.002, 2.0]], item=list)},
-    "chirp": {"amplitude": Field(float, default=0.005, min=-0.5, max=0.5, unit="m"), "f0": Field(float, default=0.1, **_POS, unit="Hz"),
-              "f1": Field(float, default=5.0, **_POS, unit="Hz"), "sweep": Field(float, default=10.0, **_POS,
-              unit="s")},
+    "chirp": {
+        "amplitude": Field(float, default=0.005, min=-0.5, max=0.5, unit="m"),
+        "f0": Field(float, default=0.1, **_POS, unit="Hz"),
+        "f1": Field(float, default=5.0, **_POS, unit="Hz"),
+        "sweep": Field(float, default=10.0, **_POS, unit="s"),
+    },
     "waypoints": {"points": Field(list, item=list), "prefilter": Field(float, default=20.0, **_POS, unit="rad/s")},
 }
 
@@ -231,8 +249,9 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
         nominal=nominal,
         truth=truth,
         noise=Noise(**v["noise"]),
-        load=LoadProfile(load["sine_amplitude"], load["sine_frequency"], tuple((float(a), float(b))
-                                                                            for a, b in load["steps"])),
+        load=LoadProfile(
+            load["sine_amplitude"], load["sine_frequency"], tuple((float(a), float(b)) for a, b in load["steps"])
+        ),
         trajectories=trajectories,
         trajectory=s["trajectory"],
         duration=s["duration"],
@@ -272,7 +291,9 @@ def _semantic_checks(v: dict[str, Any], trajectories: dict[str, Trajectory]) -> 
     names = {f.name for f in dataclasses.fields(PlantParams)}
     for p in v["monte_carlo"]["parameters"]:
         if p not in names:
-            problems.append(f"monte_carlo.parameters: {p!r} is not a plant parameter (one of {', '.join(sorted(names))})")
+            problems.append(
+                f"monte_carlo.parameters: {p!r} is not a plant parameter (one of {', '.join(sorted(names))})"
+            )
     for section in ("nominal", "truth"):
         tau = v[section].get("valve_tau")
         if tau is not None and tau > 0.05:
@@ -312,4 +333,3 @@ def _trajectory(name: str, table: Any, source: str) -> Trajectory:
 
 def scenario_path_names() -> list[str]:
     return sorted(p.stem for p in (paths.config_dir() / "scenarios").glob("*.toml"))
-

@@ -87,7 +87,7 @@ def closed_loop(
     if abs(controller.ts - ts) > 1e-12:
         raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
     traj = scenario.trajectory_named(trajectory)
-    n = int(round(duration * rate)) + 1
+    n = round(duration * rate) + 1
     rng = np.random.default_rng(seed)
     nz = scenario.noise
     pos_noise = (rng.standard_normal(n) * nz.position).tolist()
@@ -125,7 +125,9 @@ def closed_loop(
     tt = np.arange(n) * ts
     metrics = compute(tt, np.array(e), np.array(us), controller.u_max, hf_cutoff(traj.top_frequency))
     traces = rec.finish(scenario, u_valve_noise=np.array(in_noise)) if rec is not None else None
-    return RunResult(scenario.name, trajectory, controller.name, gains_name, seed, rate, duration, metrics, traces, wall)
+    return RunResult(
+        scenario.name, trajectory, controller.name, gains_name, seed, rate, duration, metrics, traces, wall
+    )
 
 
 class _Recorder:
@@ -134,7 +136,9 @@ class _Recorder:
     def __init__(self, n: int) -> None:
         self.cols = {k: np.zeros(n) for k in Traces.__dataclass_fields__ if k not in ("d2_true", "d3_true")}
 
-    def sample(self, k: int, t: float, yd: float, plant: Plant, y_meas: float, u: float, f: float, c: Controller) -> None:
+    def sample(
+        self, k: int, t: float, yd: float, plant: Plant, y_meas: float, u: float, f: float, c: Controller
+    ) -> None:
         c_ = self.cols
         c_["t"][k] = t
         c_["yd"][k] = yd
@@ -228,7 +232,7 @@ def batch(
     duration = scenario.duration if duration is None else duration
     ts = 1.0 / rate
     traj = scenario.trajectory_named(trajectory)
-    n = int(round(duration * rate)) + 1
+    n = round(duration * rate) + 1
     m = int(np.asarray(plants.m).shape[0])
     rng = np.random.default_rng(seed)
     nz = scenario.noise
@@ -248,7 +252,11 @@ def batch(
             yd, yd1, yd2, yd3 = traj.eval(t)
             y_true = plant.y
             y_meas = y_true + rng.standard_normal(m) * nz.position if nz.position else y_true
-            p_l = plant.p_l + (rng.standard_normal(m) - rng.standard_normal(m)) * nz.pressure if nz.pressure else plant.p_l
+            p_l = (
+                plant.p_l + (rng.standard_normal(m) - rng.standard_normal(m)) * nz.pressure
+                if nz.pressure
+                else plant.p_l
+            )
             u = controller.step(y_meas, p_l, yd, yd1, yd2, yd3)
             e[:, k] = y_true - yd
             us[:, k] = u

@@ -215,3 +215,68 @@ def filtered_waypoints(points: Sequence[tuple[float, float]], prefilter: float) 
     """A user trajectory: hold each (time s, position m) waypoint from its time on, smoothed by the prefilter."""
     pts = sorted(points)
     return FilteredSteps(tuple(p[0] for p in pts), tuple(p[1] for p in pts), prefilter)
+
+
+def _smoothstep7(x: float) -> tuple[float, float, float, float]:
+    """w(x) = 35x^4 - 84x^5 + 70x^6 - 20x^7 on [0, 1] and its derivatives: 0 -> 1 with w', w'', w''' = 0 at both
+    ends (so a blended reference keeps a continuous third derivative)."""
+    if x <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    if x >= 1.0:
+        return 1.0, 0.0, 0.0, 0.0
+    x2 = x * x
+    x3 = x2 * x
+    x4 = x3 * x
+    w = x4 * (35.0 - 84.0 * x + 70.0 * x2 - 20.0 * x3)
+    w1 = x3 * (140.0 - 420.0 * x + 420.0 * x2 - 140.0 * x3)
+    w2 = x2 * (420.0 - 1680.0 * x + 2100.0 * x2 - 840.0 * x3)
+    w3 = x * (840.0 - 5040.0 * x + 8400.0 * x2 - 4200.0 * x3)
+    return w, w1, w2, w3
+
+
+class SoftStart(Trajectory):
+    """Blend from a held position ``y0`` into ``inner`` over ``duration`` seconds (bumpless start).
+
+    ``yd = y0 + w(t/T) (r(t) - y0)`` with the 7th-order smoothstep w, and the exact derivatives of the product.
+    """
+
+    name = "soft-start"
+
+    def __init__(self, inner: Trajectory, y0: float, duration: float) -> None:
+        self.inner = inner
+        self.y0 = y0
+        self.duration = duration
+        self.peak = max(abs(y0), inner.peak)
+        self.top_frequency = inner.top_frequency
+
+    def eval(self, t: float) -> Ref:
+        r, r1, r2, r3 = self.inner.eval(t)
+        if self.duration <= 0.0 or t >= self.duration:
+            return r, r1, r2, r3
+        inv = 1.0 / self.duration
+        w, w1, w2, w3 = _smoothstep7(t * inv)
+        w1 *= inv
+        w2 *= inv * inv
+        w3 *= inv * inv * inv
+        d = r - self.y0
+        return (
+            self.y0 + w * d,
+            w1 * d + w * r1,
+            w2 * d + 2.0 * w1 * r1 + w * r2,
+            w3 * d + 3.0 * w2 * r1 + 3.0 * w1 * r2 + w * r3,
+        )
+
+
+@dataclass(frozen=True)
+class Hold(Trajectory):
+    """Hold a fixed position (a rig at rest under control)."""
+
+    position: float = 0.0
+    name = "hold"
+
+    @property
+    def peak(self) -> float:  # type: ignore[override]
+        return abs(self.position)
+
+    def eval(self, t: float) -> Ref:
+        return self.position, 0.0, 0.0, 0.0

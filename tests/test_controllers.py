@@ -31,7 +31,7 @@ finite = st.floats(-1.0, 1.0, allow_nan=False)
 
 @settings(max_examples=200, deadline=None)
 @given(x1=finite, x2=finite, d2=finite, yd=finite, yd1=finite, yd2=finite)
-def test_alpha2_partials_match_finite_differences(x1, x2, d2, yd, yd1, yd2) -> None:  # noqa: ANN001
+def test_alpha2_partials_match_finite_differences(x1, x2, d2, yd, yd1, yd2) -> None:
     law = _law()
     x1, yd = 0.02 * x1, 0.02 * yd  # positions within +-20 mm, velocities +-1 m/s
     _, _, _, a2, da_x1, da_x2, da_yd, da_yd1 = law.alpha2_terms(x1, x2, d2, yd, yd1, yd2)
@@ -89,15 +89,19 @@ def test_eso_estimates_a_constant_load_exactly() -> None:
 
 
 states = st.tuples(
-    st.floats(-0.2, 0.2), st.floats(-1.2e7, 1.2e7), st.floats(-0.2, 0.2), st.floats(-2.0, 2.0),
-    st.floats(-100.0, 100.0), st.floats(-1e4, 1e4),
+    st.floats(-0.2, 0.2),
+    st.floats(-1.2e7, 1.2e7),
+    st.floats(-0.2, 0.2),
+    st.floats(-2.0, 2.0),
+    st.floats(-100.0, 100.0),
+    st.floats(-1e4, 1e4),
 )
 
 
 @pytest.mark.parametrize("name", controllers.NAMES)
 @settings(max_examples=100, deadline=None)
 @given(seq=st.lists(states, min_size=1, max_size=20))
-def test_commands_are_finite_and_within_limits_for_any_state(name: str, seq: list, tuned: GainSet) -> None:  # noqa: ANN001
+def test_commands_are_finite_and_within_limits_for_any_state(name: str, seq: list, tuned: GainSet) -> None:
     c = controllers.make(name, tuned.for_controller(name), NOMINAL, 1e-3)
     c.reset(seq[0][0], seq[0][1])
     for y, p_l, yd, yd1, yd2, yd3 in seq:

@@ -34,8 +34,9 @@ def test_sine_error() -> None:
 def test_time_weighting_favours_late_errors() -> None:
     early = np.where(T < 1.0, 1e-3, 0.0)
     late = np.where(T > 9.0, 1e-3, 0.0)
-    assert compute(T, early, np.zeros_like(T)).mu_mm == pytest.approx(compute(T, late, np.zeros_like(T)).mu_mm,
-                                                                       rel=1e-3)
+    assert compute(T, early, np.zeros_like(T)).mu_mm == pytest.approx(
+        compute(T, late, np.zeros_like(T)).mu_mm, rel=1e-3
+    )
     assert compute(T, late, np.zeros_like(T)).E_mm > 10 * compute(T, early, np.zeros_like(T)).E_mm
 
 

@@ -14,7 +14,7 @@ from hild.trajectories import FilteredSteps, MultiSine
 
 def test_shipped_scenarios() -> None:
     r = load_scenario("realistic")
-    assert r.truth.B == pytest.approx(1.3 * r.nominal.B)
+    assert pytest.approx(1.3 * r.nominal.B) == r.truth.B
     assert r.truth.valve_tau == 0.002
     assert r.noise.position == 4e-5
     assert r.load.force(5.0) == pytest.approx(250.0)  # 200 N step + 50 N sin(2.5 pi)
@@ -69,9 +69,12 @@ def test_bad_trajectory_definitions(tmp_path: Path) -> None:
 
 
 def test_user_trajectories(tmp_path: Path) -> None:
-    f = _write(tmp_path, '[scenario]\nname = "x"\ntrajectory = "w"\n'
-               '[trajectories.w]\ntype = "waypoints"\npoints = [[0, 0.0], [1, 0.005], [2, -0.002]]\n'
-               '[trajectories.m]\ntype = "multisine"\ncomponents = [[0.001, 3.0]]\n')
+    f = _write(
+        tmp_path,
+        '[scenario]\nname = "x"\ntrajectory = "w"\n'
+        '[trajectories.w]\ntype = "waypoints"\npoints = [[0, 0.0], [1, 0.005], [2, -0.002]]\n'
+        '[trajectories.m]\ntype = "multisine"\ncomponents = [[0.001, 3.0]]\n',
+    )
     s = load_scenario(str(f))
     assert isinstance(s.trajectories["w"], FilteredSteps)
     assert isinstance(s.trajectories["m"], MultiSine)

@@ -48,8 +48,9 @@ def test_vectorised_batch_matches_scalar_runs(realistic: Scenario, tuned: GainSe
     for name in ORDER:
         res = batch(quiet, "sine", build_controller(name, tuned, quiet, 1000.0, vector=True), plants, seed=0)
         for i in range(3):
-            single = closed_loop(quiet, "sine", build_controller(name, tuned, quiet, 1000.0), seed=0,
-                                 truth=plants.pick(i))
+            single = closed_loop(
+                quiet, "sine", build_controller(name, tuned, quiet, 1000.0), seed=0, truth=plants.pick(i)
+            )
             assert res.metrics["mu_mm"][i] == pytest.approx(single.metrics.mu_mm, rel=1e-9), name
             assert res.metrics["chatter"][i] == pytest.approx(single.metrics.chatter, rel=1e-6, abs=1e-12), name
 
@@ -57,27 +58,56 @@ def test_vectorised_batch_matches_scalar_runs(realistic: Scenario, tuned: GainSe
 def test_monte_carlo_flags_unstable_plants(realistic: Scenario, tuned: GainSet) -> None:
     short = realistic.with_overrides(duration=2.0)
     plants = spread_plants(short, 8, 0.3)
-    ok = summarize_batch(batch(short, "sine", build_controller("eso-bsmc", tuned, short, 1000.0, vector=True),
-                               plants, seed=1))
+    ok = summarize_batch(
+        batch(short, "sine", build_controller("eso-bsmc", tuned, short, 1000.0, vector=True), plants, seed=1)
+    )
     assert ok["unstable"] == 0 and ok["saturated"] == 0
     assert ok["mu_p95_mm"] < 0.05
     # 20 samples of extra loop delay destabilise it: the batch must say so rather than report a mean.
-    bad = batch(short, "sine", build_controller("eso-bsmc", tuned, short, 1000.0, vector=True), plants, seed=1,
-                delay=20)
+    bad = batch(
+        short, "sine", build_controller("eso-bsmc", tuned, short, 1000.0, vector=True), plants, seed=1, delay=20
+    )
     assert bad.unstable.all()
     assert bad.saturated.all()
 
 
 def test_simulate_cli_writes_json_rows_and_a_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, png = tmp_path / "rows.json", tmp_path / "fig.png"
-    rc = main(["simulate", "--scenario", "paper", "--trajectory", "all", "--controller", "eso-bsmc", "--seeds", "1",
-               "--duration", "1.5", "--json", str(out), "--plot", str(png), "--quiet"])
+    rc = main(
+        [
+            "simulate",
+            "--scenario",
+            "paper",
+            "--trajectory",
+            "all",
+            "--controller",
+            "eso-bsmc",
+            "--seeds",
+            "1",
+            "--duration",
+            "1.5",
+            "--json",
+            str(out),
+            "--plot",
+            str(png),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     rows = json.loads(out.read_text())
     assert {r["trajectory"] for r in rows} == {"sine", "square", "multisine", "chirp"}
     for r in rows:
-        assert {"scenario", "trajectory", "controller", "gains", "mu_mm", "sigma_mm", "E_mm", "max_mm",
-                "max_ss_mm"} <= set(r)
+        assert {
+            "scenario",
+            "trajectory",
+            "controller",
+            "gains",
+            "mu_mm",
+            "sigma_mm",
+            "E_mm",
+            "max_mm",
+            "max_ss_mm",
+        } <= set(r)
         assert r["scenario"] == "paper" and r["gains"] == "tuned"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = capsys.readouterr().out
@@ -86,8 +116,25 @@ def test_simulate_cli_writes_json_rows_and_a_plot(tmp_path: Path, capsys: pytest
 
 def test_simulate_cli_monte_carlo_reports_percentiles(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "mc.json"
-    assert main(["simulate", "--controller", "pid", "--seeds", "1", "--duration", "1", "--monte-carlo", "4",
-                 "--json", str(out), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--controller",
+                "pid",
+                "--seeds",
+                "1",
+                "--duration",
+                "1",
+                "--monte-carlo",
+                "4",
+                "--json",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     mc = [r for r in json.loads(out.read_text()) if r["kind"] == "monte_carlo"]
     assert len(mc) == 1
     assert {"mu_p50_mm", "mu_p95_mm", "mu_max_mm", "unstable", "saturated"} <= set(mc[0])
@@ -105,8 +152,9 @@ def test_simulate_cli_monte_carlo_reports_percentiles(tmp_path: Path, capsys: py
     ],
 )
 def test_bad_arguments_are_refused_by_name(args: list[str], message: str) -> None:
-    proc = subprocess.run([sys.executable, "-m", "hild", "simulate", *args, "--quiet"], capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "hild", "simulate", *args, "--quiet"], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2
     assert message in proc.stderr
     assert proc.stdout == ""  # nothing ran

@@ -14,6 +14,7 @@ from hild.errors import ConfigError, HildError
 #: subcommand -> module (imported lazily, so ``hild simulate`` does not import zenoh or rerun)
 COMMANDS = {
     "simulate": "hild.cli.simulate",
+    "check-config": "hild.cli.check_config",
 }
 
 
@@ -24,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"hild {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, module in COMMANDS.items():
+    for _name, module in COMMANDS.items():
         importlib.import_module(module).add_parser(sub)
     return parser
 

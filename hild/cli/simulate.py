@@ -25,25 +25,52 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         description="Run scenarios x trajectories x controllers offline (no CAN, no real time) and print the "
         "tracking metrics; mean over seeds.",
     )
-    p.add_argument("--scenario", action="append", metavar="NAME|PATH",
-                   help="scenario name (shipped: paper, realistic) or TOML path; repeat for several "
-                   "(default: realistic)")
-    p.add_argument("--trajectory", default=None, metavar="NAME|all",
-                   help="trajectory of the scenario, or 'all' (default: the scenario's own)")
+    p.add_argument(
+        "--scenario",
+        action="append",
+        metavar="NAME|PATH",
+        help="scenario name (shipped: paper, realistic) or TOML path; repeat for several (default: realistic)",
+    )
+    p.add_argument(
+        "--trajectory",
+        default=None,
+        metavar="NAME|all",
+        help="trajectory of the scenario, or 'all' (default: the scenario's own)",
+    )
     p.add_argument("--controller", default="all", choices=(*NAMES, "all"))
     p.add_argument("--gains", default="tuned", metavar="tuned|paper|PATH", help="gain set (default: tuned)")
-    p.add_argument("--seeds", type=positive_int, default=None, metavar="N",
-                   help="number of noise seeds to average (default: the scenario's list)")
+    p.add_argument(
+        "--seeds",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="number of noise seeds to average (default: the scenario's list)",
+    )
     p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds per run")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate")
     p.add_argument("--delay", type=nonneg_int, default=0, metavar="SAMPLES", help="extra loop delay in samples")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the rows as JSON")
-    p.add_argument("--plot", type=Path, default=None, metavar="PATH.png",
-                   help="the paper's Fig. 2-5 in one figure, for the first scenario and trajectory")
-    p.add_argument("--monte-carlo", type=positive_int, default=None, metavar="N",
-                   help="also run N plants spread around the nominal model, vectorised")
-    p.add_argument("--spread", type=fraction, default=None, metavar="REL",
-                   help="Monte Carlo spread, +-REL of nominal (default: the scenario's, 0.3)")
+    p.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        metavar="PATH.png",
+        help="the paper's Fig. 2-5 in one figure, for the first scenario and trajectory",
+    )
+    p.add_argument(
+        "--monte-carlo",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="also run N plants spread around the nominal model, vectorised",
+    )
+    p.add_argument(
+        "--spread",
+        type=fraction,
+        default=None,
+        metavar="REL",
+        help="Monte Carlo spread, +-REL of nominal (default: the scenario's, 0.3)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -87,8 +114,17 @@ def run(args: argparse.Namespace) -> int:
         for i, seed in enumerate(seeds):
             ctrl = build_controller(cname, gains, sc, rate)
             record = args.plot is not None and i == 0 and sc is scenarios[0] and tname == plan[0][1]
-            r = closed_loop(sc, tname, ctrl, seed=seed, rate=rate, duration=args.duration, delay=args.delay,
-                            record=record, gains_name=gains.name)
+            r = closed_loop(
+                sc,
+                tname,
+                ctrl,
+                seed=seed,
+                rate=rate,
+                duration=args.duration,
+                delay=args.delay,
+                record=record,
+                gains_name=gains.name,
+            )
             results.append(r)
             if record:
                 plotted.append(r)
@@ -105,8 +141,10 @@ def run(args: argparse.Namespace) -> int:
         print(note)
     if mc_rows:
         print()
-        print(f"Monte Carlo: {args.monte_carlo} plants, +-{mc_rows[0]['spread'] * 100:.0f}% on "
-              f"{', '.join(mc_rows[0]['parameters'])} (mu over stable runs)")
+        print(
+            f"Monte Carlo: {args.monte_carlo} plants, +-{mc_rows[0]['spread'] * 100:.0f}% on "
+            f"{', '.join(mc_rows[0]['parameters'])} (mu over stable runs)"
+        )
         print(table(mc_rows, MC_COLUMNS))
     if args.json is not None:
         args.json.write_text(json.dumps(rows + mc_rows, indent=2) + "\n")
@@ -119,8 +157,14 @@ def run(args: argparse.Namespace) -> int:
 def _row(results: list[RunResult], sc: Scenario, gains: GainSet) -> dict[str, Any]:
     r0 = results[0]
     row: dict[str, Any] = {
-        "kind": "run", "scenario": sc.name, "trajectory": r0.trajectory, "controller": r0.controller,
-        "gains": gains.name, "rate": r0.rate, "duration": r0.duration, "seeds": [r.seed for r in results],
+        "kind": "run",
+        "scenario": sc.name,
+        "trajectory": r0.trajectory,
+        "controller": r0.controller,
+        "gains": gains.name,
+        "rate": r0.rate,
+        "duration": r0.duration,
+        "seeds": [r.seed for r in results],
     }
     keys = r0.metrics.as_dict().keys()
     for k in keys:
@@ -146,8 +190,9 @@ MC_COLUMNS = (
 )
 
 
-def _monte_carlo(args: argparse.Namespace, scenarios: list[Scenario], ctrl_names: list[str],
-                 gains: GainSet) -> list[dict[str, Any]]:
+def _monte_carlo(
+    args: argparse.Namespace, scenarios: list[Scenario], ctrl_names: list[str], gains: GainSet
+) -> list[dict[str, Any]]:
     rows = []
     jobs = [(sc, t, c) for sc in scenarios for t in _trajectories(sc, args.trajectory) for c in ctrl_names]
     progress = Progress(len(jobs), "monte carlo", quiet=args.quiet)
@@ -155,12 +200,28 @@ def _monte_carlo(args: argparse.Namespace, scenarios: list[Scenario], ctrl_names
         rate = args.rate or sc.rate
         plants = spread_plants(sc, args.monte_carlo, args.spread)
         ctrl = build_controller(cname, gains, sc, rate, vector=True)
-        res = batch(sc, tname, ctrl, plants, seed=sc.monte_carlo.seed, rate=rate, duration=args.duration,
-                    delay=args.delay, progress=lambda k, n, c=cname: progress.fraction(k / n, c))
+        res = batch(
+            sc,
+            tname,
+            ctrl,
+            plants,
+            seed=sc.monte_carlo.seed,
+            rate=rate,
+            duration=args.duration,
+            delay=args.delay,
+            progress=lambda k, n, c=cname: progress.fraction(k / n, c),
+        )
         progress.advance(cname)
-        row = {"kind": "monte_carlo", "scenario": sc.name, "trajectory": tname, "controller": cname,
-               "gains": gains.name, "spread": args.spread or sc.monte_carlo.spread,
-               "parameters": list(sc.monte_carlo.parameters), **summarize_batch(res)}
+        row = {
+            "kind": "monte_carlo",
+            "scenario": sc.name,
+            "trajectory": tname,
+            "controller": cname,
+            "gains": gains.name,
+            "spread": args.spread or sc.monte_carlo.spread,
+            "parameters": list(sc.monte_carlo.parameters),
+            **summarize_batch(res),
+        }
         rows.append(row)
     progress.close()
     return rows

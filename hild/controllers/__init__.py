@@ -33,6 +33,15 @@ def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOA
 
 
 __all__ = [
-    "NAMES", "PID", "REGISTRY", "SIGNALS", "Backstepping", "BacksteppingGains", "Controller", "EsoBsmc",
-    "EsoBsmcGains", "PIDGains", "make",
+    "NAMES",
+    "PID",
+    "REGISTRY",
+    "SIGNALS",
+    "Backstepping",
+    "BacksteppingGains",
+    "Controller",
+    "EsoBsmc",
+    "EsoBsmcGains",
+    "PIDGains",
+    "make",
 ]

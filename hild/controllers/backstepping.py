@@ -22,7 +22,7 @@ and a model-based velocity observer.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -61,7 +61,7 @@ class BacksteppingGains:
     g3_floor: float = 0.05
     u_max: float = 10.0
 
-    SPEC = {
+    SPEC: ClassVar[dict[str, Field]] = {
         "k1": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
         "k2": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
         "k3": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
@@ -109,7 +109,10 @@ class BacksteppingLaw:
         f2 = -self.b * x2 - self.c * x1
         alpha2 = -k2 * s2 - s1 - f2 - d2 + yd2 - k1 * (x2 - yd1) - self.rho2 * s2 / rt
         return (
-            s1, s2, f2, alpha2,
+            s1,
+            s2,
+            f2,
+            alpha2,
             self.c - k1 * (k2 + rho_d) - 1.0,
             self.b - k1 - k2 - rho_d,
             k1 * (k2 + rho_d) + 1.0,
@@ -117,8 +120,18 @@ class BacksteppingLaw:
         )
 
     def __call__(
-        self, x1: Any, x2: Any, x3: Any, p_l: Any, d2: Any, d3: Any, d2dot: Any,
-        yd: Any, yd1: Any, yd2: Any, yd3: Any,
+        self,
+        x1: Any,
+        x2: Any,
+        x3: Any,
+        p_l: Any,
+        d2: Any,
+        d3: Any,
+        d2dot: Any,
+        yd: Any,
+        yd1: Any,
+        yd2: Any,
+        yd3: Any,
     ) -> Any:
         """The command [V] from the state estimates, disturbance estimates and the reference."""
         o = self.ops
@@ -183,5 +196,3 @@ class Backstepping(Controller):
         self.v_hat = z2
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u
-
-

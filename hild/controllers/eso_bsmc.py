@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -47,7 +47,7 @@ class EsoBsmcGains:
     g3_floor: float = 0.05
     u_max: float = 10.0
 
-    SPEC = {
+    SPEC: ClassVar[dict[str, Field]] = {
         "k1": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
         "k2": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
         "k3": Field(float, min=0.0, min_exclusive=True, unit="1/s"),

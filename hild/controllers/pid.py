@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from hild.controllers.base import NAN, Controller
 from hild.ops import FLOAT, Ops
@@ -25,7 +25,7 @@ class PIDGains:
     derivative_tau: float = 1e-3  # s, derivative filter time constant
     u_max: float = 10.0  # V
 
-    SPEC = {
+    SPEC: ClassVar[dict[str, Field]] = {
         "kp": Field(float, min=0.0, unit="V/m"),
         "ki": Field(float, min=0.0, unit="V/(m s)"),
         "kd": Field(float, min=0.0, unit="V s/m"),

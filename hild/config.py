@@ -1,0 +1,325 @@
+"""The daemon's configuration: one TOML file, typed and validated at start-up, unknown keys rejected.
+
+Shipped: ``configs/rig.toml`` (a real rig on can0), ``configs/vcan.toml`` (daemon and ``hild-sim`` on vcan0),
+``configs/sim.toml`` (the embedded simulation on the in-process virtual bus). ``hild check-config PATH`` checks one.
+Loading is all-or-nothing: a :class:`~hild.errors.ConfigError` lists every problem, naming the key, the value and
+the expected type or range, and the daemon touches nothing (no bus is opened) before a config has passed.
+No environment variable changes a loaded config (``HILD_CONFIG_DIR`` only moves where shipped names resolve).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from hild import controllers, paths
+from hild.errors import ConfigError
+from hild.gains import GainSet, load_gains
+from hild.scenario import Scenario, load_scenario
+from hild.schema import Field, load_toml, validate
+
+WAIT_STRATEGIES = ("sleep", "sleep+spin", "spin")
+EMULATOR_MODES = ("lockstep", "thread")
+
+_POS = {"min": 0.0, "min_exclusive": True}
+
+CONFIG_SPEC: dict[str, Any] = {
+    "rig": {
+        "name": Field(str, default="rig"),
+        "description": Field(str, default=""),
+    },
+    "loop": {
+        "rate": Field(float, default=1000.0, min=100.0, max=10000.0, unit="Hz"),
+        "wait": Field(str, default="sleep+spin", choices=WAIT_STRATEGIES),
+        "spin_margin": Field(float, default=200e-6, min=0.0, max=0.01, unit="s"),
+        "overrun_streak_trip": Field(int, default=20, min=1, max=100000, unit="cycles"),
+        "duration": Field(float, default=0.0, min=0.0, unit="s (0: until stopped)"),
+        "watchdog_lateness": Field(float, default=0.5, min=0.0, max=1.0, unit="s: no WATCHDOG=1 while later"),
+    },
+    "realtime": {
+        "sched_fifo": Field(bool, default=True),
+        "priority": Field(int, default=80, min=1, max=99),
+        "cpus": Field(list, default=[], item=int, min=0),
+        "mlockall": Field(bool, default=True),
+        "gc": Field(str, default="freeze", choices=("freeze", "default")),
+    },
+    "can": {
+        "interface": Field(str, default="socketcan"),
+        "channel": Field(str, default="can0"),
+        "bitrate": Field(int, default=1_000_000, min=10_000, max=1_000_000, unit="bit/s"),
+        "dbc": Field(str, default="", unit="path; empty: the shipped configs/hild.dbc"),
+        "rx_queue_size": Field(int, default=4096, min=16, max=1_000_000, unit="frames (virtual bus)"),
+        "max_frames_per_read": Field(int, default=256, min=4, max=100_000),
+        "max_counter_gap": Field(int, default=3, min=1, max=14, unit="lost frames accepted between two"),
+    },
+    "control": {
+        "controller": Field(str, default="eso-bsmc", choices=controllers.NAMES),
+        "gains": Field(str, default="tuned", unit="name or path"),
+        "model": Field(str, default="realistic", unit="scenario name or path whose [nominal] is the model"),
+    },
+    "reference": {
+        "scenario": Field(str, default="realistic", unit="scenario name or path defining the trajectories"),
+        "trajectory": Field(str, default="sine"),
+        "soft_start": Field(float, default=1.0, min=0.0, max=60.0, unit="s"),
+        "autostart": Field(bool, default=True),
+        "offset": Field(float, default=0.0, min=-0.5, max=0.5, unit="m, added to the trajectory"),
+    },
+    "safety": {
+        "position_min": Field(float, default=-0.05, min=-0.5, max=0.5, unit="m"),
+        "position_max": Field(float, default=0.05, min=-0.5, max=0.5, unit="m"),
+        "pressure_max": Field(float, default=9.8e6, **_POS, max=40e6, unit="Pa (each chamber and |P_L|)"),
+        "command_limit": Field(float, default=10.0, **_POS, max=10.0, unit="V"),
+        "command_rate_limit": Field(float, default=5000.0, **_POS, unit="V/s"),
+        "saturation_cycles": Field(int, default=500, min=1, unit="cycles at the limit that trip"),
+        "following_error": Field(float, default=0.005, **_POS, max=0.5, unit="m"),
+        "following_error_cycles": Field(int, default=20, min=1, unit="cycles"),
+        "stale_cycles": Field(int, default=5, min=1, max=1000, unit="cycles without a fresh valid sample"),
+        "e2e_errors": Field(int, default=10, min=1, unit="bad frames within e2e_window that trip"),
+        "e2e_window": Field(int, default=1000, min=1, unit="cycles"),
+        "amp_status_timeout": Field(float, default=0.05, **_POS, max=10.0, unit="s"),
+        "ready_cycles": Field(int, default=20, min=1, unit="fresh valid cycles before READY"),
+        "send_failures": Field(int, default=10, min=1, unit="consecutive failed command sends that trip"),
+        "fault_file": Field(str, default="", unit="path that keeps a fault latched across restarts"),
+    },
+    "telemetry": {
+        "enabled": Field(bool, default=True),
+        "prefix": Field(str, default="hild"),
+        "mode": Field(str, default="peer", choices=("peer", "client")),
+        "listen": Field(list, default=["tcp/127.0.0.1:0"], item=str),
+        "connect": Field(list, default=[], item=str),
+        "batch_cycles": Field(int, default=50, min=1, max=10000),
+        "status_rate": Field(float, default=5.0, **_POS, max=100.0, unit="Hz"),
+        "multicast_scouting": Field(bool, default=False),
+    },
+    "sim": {
+        "scenario": Field(str, default="realistic", unit="scenario name or path of the emulated plant"),
+        "emulator": Field(str, default="lockstep", choices=EMULATOR_MODES),
+    },
+}
+
+
+@dataclass(frozen=True)
+class Section:
+    """Base of the typed sections: built from a validated table."""
+
+    @classmethod
+    def of(cls, table: dict[str, Any]) -> Any:
+        return cls(**{f.name: table[f.name] for f in fields(cls)})
+
+
+@dataclass(frozen=True)
+class RigConfig(Section):
+    name: str
+    description: str
+
+
+@dataclass(frozen=True)
+class LoopConfig(Section):
+    rate: float
+    wait: str
+    spin_margin: float
+    overrun_streak_trip: int
+    duration: float
+    watchdog_lateness: float
+
+    @property
+    def period_ns(self) -> int:
+        return round(1e9 / self.rate)
+
+
+@dataclass(frozen=True)
+class RealtimeConfig(Section):
+    sched_fifo: bool
+    priority: int
+    cpus: list[int]
+    mlockall: bool
+    gc: str
+
+
+@dataclass(frozen=True)
+class CanConfig(Section):
+    interface: str
+    channel: str
+    bitrate: int
+    dbc: str
+    rx_queue_size: int
+    max_frames_per_read: int
+    max_counter_gap: int
+
+    @property
+    def dbc_path(self) -> Path:
+        return Path(self.dbc) if self.dbc else paths.config_dir() / "hild.dbc"
+
+
+@dataclass(frozen=True)
+class ControlConfig(Section):
+    controller: str
+    gains: str
+    model: str
+
+
+@dataclass(frozen=True)
+class ReferenceConfig(Section):
+    scenario: str
+    trajectory: str
+    soft_start: float
+    autostart: bool
+    offset: float
+
+
+@dataclass(frozen=True)
+class SafetyConfig(Section):
+    position_min: float
+    position_max: float
+    pressure_max: float
+    command_limit: float
+    command_rate_limit: float
+    saturation_cycles: int
+    following_error: float
+    following_error_cycles: int
+    stale_cycles: int
+    e2e_errors: int
+    e2e_window: int
+    amp_status_timeout: float
+    ready_cycles: int
+    send_failures: int
+    fault_file: str
+
+
+@dataclass(frozen=True)
+class TelemetryConfig(Section):
+    enabled: bool
+    prefix: str
+    mode: str
+    listen: list[str]
+    connect: list[str]
+    batch_cycles: int
+    status_rate: float
+    multicast_scouting: bool
+
+
+@dataclass(frozen=True)
+class SimConfig(Section):
+    scenario: str
+    emulator: str
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """A validated daemon configuration, with the files it names already loaded."""
+
+    rig: RigConfig
+    loop: LoopConfig
+    realtime: RealtimeConfig
+    can: CanConfig
+    control: ControlConfig
+    reference: ReferenceConfig
+    safety: SafetyConfig
+    telemetry: TelemetryConfig
+    sim: SimConfig
+    gains: GainSet
+    model: Scenario  # its .nominal is the controller's model
+    trajectories: Scenario  # its .trajectories hold the reference
+    source: str = ""
+
+    def summary(self) -> dict[str, Any]:
+        """What the daemon reports about its config (status queries, start-up log)."""
+        return {
+            "source": self.source,
+            "rig": self.rig.name,
+            "rate_hz": self.loop.rate,
+            "can": f"{self.can.interface}:{self.can.channel}",
+            "controller": self.control.controller,
+            "gains": self.gains.name,
+            "model": self.model.name,
+            "trajectory": self.reference.trajectory,
+            "limits": {
+                "position_m": [self.safety.position_min, self.safety.position_max],
+                "pressure_max_pa": self.safety.pressure_max,
+                "command_limit_v": self.safety.command_limit,
+                "following_error_m": self.safety.following_error,
+            },
+        }
+
+
+def load_config(path: str | os.PathLike[str], overrides: dict[str, dict[str, Any]] | None = None) -> DaemonConfig:
+    """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
+    options) are applied to the raw table before validation, so they are checked like the file itself."""
+    p = paths.resolve(str(path), "", what="config") if not Path(path).is_file() else Path(path)
+    raw = load_toml(p)
+    for section, values in (overrides or {}).items():
+        raw.setdefault(section, {})
+        if not isinstance(raw[section], dict):
+            break
+        raw[section].update(values)
+    return config_from_dict(raw, str(p))
+
+
+def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonConfig:
+    v = validate(raw, CONFIG_SPEC, source)
+    problems: list[str] = []
+    s = v["safety"]
+    if s["position_min"] >= s["position_max"]:
+        problems.append(
+            f"safety.position_min = {s['position_min']!r} must be below safety.position_max = {s['position_max']!r}"
+        )
+    if v["can"]["dbc"] and not Path(v["can"]["dbc"]).is_file():
+        problems.append(f"can.dbc = {v['can']['dbc']!r}: no such file")
+    ncpu = os.cpu_count() or 1
+    for cpu in v["realtime"]["cpus"]:
+        if cpu >= ncpu:
+            problems.append(f"realtime.cpus: CPU {cpu} does not exist (this host has {ncpu})")
+    gains = model = traj = None
+    for key, loader in (
+        ("control.gains", load_gains),
+        ("control.model", load_scenario),
+        ("reference.scenario", load_scenario),
+    ):
+        section, name = key.split(".")
+        try:
+            obj = loader(v[section][name])
+        except ConfigError as err:
+            problems.append(f"{key} = {v[section][name]!r}: {err}")
+            continue
+        if key == "control.gains":
+            gains = obj
+        elif key == "control.model":
+            model = obj
+        else:
+            traj = obj
+    if traj is not None:
+        r = v["reference"]
+        if r["trajectory"] not in traj.trajectories:
+            problems.append(
+                f"reference.trajectory = {r['trajectory']!r}: not defined in scenario {traj.name!r} "
+                f"(defined: {', '.join(traj.trajectories)})"
+            )
+        else:
+            lo, hi = s["position_min"], s["position_max"]
+            peak = traj.trajectories[r["trajectory"]].peak
+            if r["offset"] - peak < lo or r["offset"] + peak > hi:
+                problems.append(
+                    f"reference.trajectory = {r['trajectory']!r} spans "
+                    f"{r['offset'] - peak:+.4f}..{r['offset'] + peak:+.4f} m,"
+                    f" outside safety.position_min/max = {lo}..{hi} m"
+                )
+    if problems:
+        raise ConfigError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
+    assert gains is not None and model is not None and traj is not None
+    return DaemonConfig(
+        rig=RigConfig.of(v["rig"]),
+        loop=LoopConfig.of(v["loop"]),
+        realtime=RealtimeConfig.of(v["realtime"]),
+        can=CanConfig.of(v["can"]),
+        control=ControlConfig.of(v["control"]),
+        reference=ReferenceConfig.of(v["reference"]),
+        safety=SafetyConfig.of(v["safety"]),
+        telemetry=TelemetryConfig.of(v["telemetry"]),
+        sim=SimConfig.of(v["sim"]),
+        gains=gains,
+        model=model,
+        trajectories=traj,
+        source=source,
+    )

@@ -1,0 +1,56 @@
+"""Daemon configs: the shipped ones pass; wrong ones are refused naming the key, before anything runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hild.cli import main
+from hild.config import load_config
+from hild.errors import ConfigError
+from hild.paths import config_dir
+
+
+@pytest.mark.parametrize("name", ["sim", "vcan", "rig"])
+def test_shipped_configs_pass(name: str) -> None:
+    cfg = load_config(config_dir() / f"{name}.toml")
+    assert cfg.loop.period_ns == 1_000_000
+    assert cfg.control.controller == "eso-bsmc"
+    assert cfg.trajectories.trajectory_named(cfg.reference.trajectory)
+    assert cfg.summary()["rig"] == cfg.rig.name
+
+
+def _cfg(tmp_path: Path, text: str) -> Path:
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    return f
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[loop]\nrat = 1000\n", r"unknown key 'loop.rat'"),
+        ("[loop]\nrate = 50.0\n", r"loop.rate = 50.0: out of range, expected number in \[100, 10000\] \[Hz\]"),
+        ("[loop]\nwait = 'busy'\n", r"loop.wait = 'busy': expected string one of 'sleep', 'sleep\+spin', 'spin'"),
+        ("[control]\ncontroller = 'lqr'\n", r"control.controller = 'lqr'"),
+        ("[control]\ngains = 'fast'\n", r"control.gains = 'fast': no gain named 'fast'"),
+        ("[safety]\nposition_min = 0.02\nposition_max = 0.01\n", r"safety.position_min = 0.02 must be below"),
+        (
+            "[reference]\ntrajectory = 'sine'\n[safety]\nposition_max = 0.005\n",
+            r"spans -0.0100..\+0.0100 m, outside safety.position_min/max",
+        ),
+        ("[realtime]\ncpus = [999]\n", r"realtime.cpus: CPU 999 does not exist"),
+        ("[can]\nbitrate = 'fast'\n", r"can.bitrate = 'fast': expected integer"),
+    ],
+)
+def test_bad_configs_name_the_key(tmp_path: Path, text: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(_cfg(tmp_path, text))
+
+
+def test_check_config_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["check-config", str(config_dir() / "sim.toml")]) == 0
+    assert "ok" in capsys.readouterr().out
+    assert main(["check-config", str(_cfg(tmp_path, "[safety]\nfollowing_error = -1\n"))]) == 2
+    assert "safety.following_error = -1" in capsys.readouterr().err

@@ -1,0 +1,237 @@
+"""The supervisor's lifecycle and every trip, on an injected clock."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+
+from hild.config import CONFIG_SPEC, SafetyConfig
+from hild.schema import validate
+from hild.supervisor import AmpState, BusState, Fault, State, Supervisor
+
+PERIOD = 1e-3
+NS = 1_000_000  # one cycle in ns
+LIMITS = SafetyConfig.of(validate({}, CONFIG_SPEC["safety"], "defaults"))
+
+
+class Rig:
+    """Good inputs, one cycle at a time; tests spoil one input and watch the supervisor."""
+
+    def __init__(self, limits: SafetyConfig = LIMITS) -> None:
+        self.sup = Supervisor(limits, PERIOD, overrun_streak_trip=5)
+        self.now = 0
+        self.inputs = dict(
+            position=0.0,
+            p1=5e6,
+            p2=5e6,
+            position_age_ns=200_000,
+            pressure_age_ns=300_000,
+            sensor_fault=False,
+            bad_frames=0,
+            bus_state=BusState.ACTIVE,
+            amp_state=AmpState.DISABLED,
+            amp_age_ns=2 * NS,
+            overrun_streak=0,
+        )
+
+    def cycle(self, **changes: object) -> bool:
+        self.now += NS
+        args = {**self.inputs, **changes}
+        return self.sup.check(self.now, **args)  # type: ignore[arg-type]
+
+    def to_active(self) -> None:
+        for _ in range(LIMITS.ready_cycles):
+            self.cycle()
+        assert self.sup.state is State.READY
+        self.sup.request_start()
+        assert self.cycle()
+        self.inputs["amp_state"] = AmpState.ENABLED
+        assert self.sup.state is State.ACTIVE
+
+
+def test_init_to_ready_needs_ready_cycles_of_good_inputs() -> None:
+    r = Rig()
+    for _ in range(LIMITS.ready_cycles - 1):
+        assert not r.cycle()
+    r.cycle(position_age_ns=10**12)  # one stale cycle restarts the count
+    for _ in range(LIMITS.ready_cycles - 1):
+        r.cycle()
+    assert r.sup.state is State.INIT
+    r.cycle()
+    assert r.sup.state is State.READY
+    assert [e.state for e in r.sup.take_events()] == [State.READY]
+
+
+def test_ready_waits_for_a_start_request_then_activates_once() -> None:
+    r = Rig()
+    for _ in range(LIMITS.ready_cycles + 10):
+        assert not r.cycle()
+    assert r.sup.state is State.READY
+    r.sup.request_start()
+    assert r.cycle()
+    assert r.sup.just_activated and r.sup.arming
+    assert r.cycle(amp_state=AmpState.ENABLED)
+    assert not r.sup.just_activated
+
+
+TRIPS = [
+    (dict(position_age_ns=LIMITS.stale_cycles * NS + 1), Fault.POSITION_STALE),
+    (dict(pressure_age_ns=LIMITS.stale_cycles * NS + 1), Fault.PRESSURE_STALE),
+    (dict(sensor_fault=True), Fault.SENSOR_FAULT),
+    (dict(bus_state=BusState.BUS_OFF), Fault.BUS_OFF),
+    (dict(bus_state=BusState.ERROR_PASSIVE), Fault.BUS_ERROR_PASSIVE),
+    (dict(position=LIMITS.position_max + 1e-6), Fault.POSITION_LIMIT),
+    (dict(p1=LIMITS.pressure_max + 1.0), Fault.PRESSURE_LIMIT),
+    (dict(p1=9.7e6, p2=0.0), Fault.NONE),  # P_L = 9.7 MPa < 9.8: fine
+    (dict(amp_state=AmpState.WATCHDOG_LATCHED), Fault.AMP_WATCHDOG),
+    (dict(amp_state=AmpState.FAULT), Fault.AMP_FAULT),
+    (dict(amp_age_ns=int(LIMITS.amp_status_timeout * 1e9) + 1), Fault.AMP_STATUS_STALE),
+    (dict(overrun_streak=5), Fault.OVERRUN_STREAK),
+    (dict(bad_frames=LIMITS.e2e_errors + 1), Fault.E2E_ERRORS),
+]
+
+
+@pytest.mark.parametrize(("bad", "fault"), TRIPS)
+def test_each_input_trip_latches_with_its_reason(bad: dict, fault: Fault) -> None:
+    r = Rig()
+    r.to_active()
+    for _ in range(60):  # past the arming window
+        assert r.cycle()
+    r.sup.take_events()
+    allowed = r.cycle(**bad)
+    if fault is Fault.NONE:
+        assert allowed and r.sup.state is State.ACTIVE
+        return
+    assert not allowed
+    assert r.sup.state is State.FAULT and r.sup.fault is fault
+    (ev,) = r.sup.take_events()
+    assert ev.fault is fault and ev.reason and ev.previous is State.ACTIVE
+    for _ in range(100):  # good inputs again: still latched
+        assert not r.cycle()
+    assert r.sup.state is State.FAULT and r.sup.fault is fault
+
+
+def test_the_amplifier_may_report_its_old_latch_while_arming() -> None:
+    r = Rig()
+    r.to_active()
+    for _ in range(r.sup.arm_cycles - 1):
+        assert r.cycle(amp_state=AmpState.WATCHDOG_LATCHED)
+    assert r.cycle(amp_state=AmpState.ENABLED)
+
+
+def test_an_amplifier_that_never_enables_trips() -> None:
+    r = Rig()
+    r.to_active()
+    r.inputs["amp_state"] = AmpState.DISABLED
+    for _ in range(r.sup.arm_cycles + 1):
+        r.cycle()
+    assert r.sup.fault is Fault.AMP_NOT_ENABLED
+
+
+def test_e2e_errors_count_within_a_sliding_window() -> None:
+    lim = replace(LIMITS, e2e_errors=3, e2e_window=10)
+    r = Rig(lim)
+    r.to_active()
+    for _ in range(5):  # 3 bad frames every 10 cycles stays at the limit, never above
+        r.cycle(bad_frames=3)
+        for _ in range(9):
+            assert r.cycle()
+    assert r.sup.state is State.ACTIVE
+    r.cycle(bad_frames=2)
+    r.cycle(bad_frames=2)
+    assert r.sup.fault is Fault.E2E_ERRORS
+
+
+def test_reset_goes_back_through_init_and_needs_a_new_start() -> None:
+    r = Rig()
+    r.to_active()
+    r.cycle(sensor_fault=True)
+    assert r.sup.state is State.FAULT
+    r.sup.request_reset()
+    assert not r.cycle()
+    assert r.sup.state is State.INIT and r.sup.fault is Fault.NONE
+    r.inputs["amp_state"] = AmpState.DISABLED
+    for _ in range(LIMITS.ready_cycles + 5):
+        assert not r.cycle()
+    assert r.sup.state is State.READY
+
+
+def test_stop_wins_from_any_state() -> None:
+    for make_state in ("init", "active", "fault"):
+        r = Rig()
+        if make_state != "init":
+            r.to_active()
+        if make_state == "fault":
+            r.cycle(bus_state=BusState.BUS_OFF)
+        r.sup.request_stop()
+        assert not r.cycle()
+        assert r.sup.state is State.STOPPED
+        r.sup.request_reset()
+        assert not r.cycle()
+        assert r.sup.state is State.STOPPED
+
+
+def _active_rig(**limits: object) -> Rig:
+    r = Rig(replace(LIMITS, **limits))
+    r.to_active()
+    return r
+
+
+def test_shape_clamps_magnitude_and_slew() -> None:
+    r = _active_rig(command_limit=5.0, command_rate_limit=1000.0)  # 1 V per cycle
+    sup = r.sup
+    assert sup.shape(0.5, 0.0, 0.0, r.now) == 0.5
+    assert sup.shape(9.0, 0.0, 0.0, r.now) == pytest.approx(1.5)  # slew
+    for _ in range(5):
+        u = sup.shape(9.0, 0.0, 0.0, r.now)
+    assert u == 5.0  # magnitude
+
+
+def test_sustained_saturation_trips() -> None:
+    r = _active_rig(saturation_cycles=10, command_rate_limit=1e9)
+    for _ in range(9):
+        assert r.sup.shape(-20.0, 0.0, 0.0, r.now) == -10.0
+    assert r.sup.shape(-20.0, 0.0, 0.0, r.now) == 0.0
+    assert r.sup.fault is Fault.COMMAND_SATURATED
+
+
+def test_following_error_trips_after_its_cycles() -> None:
+    r = _active_rig(following_error=0.001, following_error_cycles=3)
+    r.sup.shape(0.1, 0.0015, 0.0, r.now)
+    r.sup.shape(0.1, 0.0015, 0.0, r.now)
+    r.sup.shape(0.1, 0.0, 0.0, r.now)  # back inside: the count restarts
+    r.sup.shape(0.1, 0.0015, 0.0, r.now)
+    r.sup.shape(0.1, 0.0015, 0.0, r.now)
+    assert r.sup.state is State.ACTIVE
+    assert r.sup.shape(0.1, 0.0015, 0.0, r.now) == 0.0
+    assert r.sup.fault is Fault.FOLLOWING_ERROR
+    assert "1.500 mm" in r.sup.reason
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_output_trips(bad: float) -> None:
+    r = _active_rig()
+    assert r.sup.shape(bad, 0.0, 0.0, r.now) == 0.0
+    assert r.sup.fault is Fault.NONFINITE_OUTPUT
+
+
+def test_send_failures_in_a_row_trip() -> None:
+    r = _active_rig(send_failures=3)
+    r.sup.sent(False, r.now)
+    r.sup.sent(False, r.now)
+    r.sup.sent(True, r.now)
+    r.sup.sent(False, r.now)
+    r.sup.sent(False, r.now)
+    assert r.sup.state is State.ACTIVE
+    r.sup.sent(False, r.now)
+    assert r.sup.fault is Fault.SEND_FAILURES
+
+
+def test_a_fault_latched_by_a_previous_run_holds_until_reset() -> None:
+    r = Rig()
+    r.sup.latch_from_previous_run("position limit", 0)
+    for _ in range(50):
+        assert not r.cycle()
+    assert r.sup.fault is Fault.LATCHED_BEFORE_START and "position limit" in r.sup.reason
