@@ -1,0 +1,221 @@
+"""The CAN codec of hild: one :class:`MessageCodec` per DBC message, with a fast path generated from the DBC.
+
+cantools loads and checks the DBC and stays the reference; the hot path never calls it. At load time
+each message's layout (:mod:`drivers.layout`) is turned into Python source (:mod:`drivers.codegen`) that
+is compiled once. The tests hold the fast path to cantools on every message.
+
+Hot-path use, three frames a cycle::
+
+    proto = Protocol.load(path)
+    cmd = proto["VALVE_COMMAND"]
+    frame = cmd.pack(counter, command_v, enable, rearm)      # bytes; EncodeError if a value is out of range
+    pos = proto["SENSOR_POSITION"]
+    buf = pos.new_buffer()
+    status = pos.decode_into(data, buf)                      # FrameStatus; never raises for a bad frame
+
+``pack`` and ``decode_into`` are plain functions stored on the codec (no bound-method or ``*args`` tuple per
+call). For counter checking across frames, see :class:`drivers.e2e.E2EReceiver`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator, Mapping
+from enum import IntEnum
+from pathlib import Path
+from typing import Any
+
+import cantools
+
+from drivers import codegen, crc
+from drivers.errors import EncodeError, ProtocolError
+from drivers.layout import COUNTER_BITS, MessageLayout, message_layout
+
+#: File name of the shipped DBC in the configuration folder.
+DBC_NAME = "hild.dbc"
+
+
+class FrameStatus(IntEnum):
+    """What was wrong with a received frame (``OK`` if nothing)."""
+
+    OK = 0
+    WRONG_DLC = 1
+    BAD_CRC = 2
+    OUT_OF_RANGE = 3
+    REPEATED_COUNTER = 4  #: same alive counter as the previous frame: the sender is frozen
+    COUNTER_JUMP = 5  #: more frames lost than the message's E2EMaxLostFrames
+    UNKNOWN_ID = 6  #: no message of the protocol has this identifier
+
+
+Values = tuple[float | int, ...]
+
+
+class MessageCodec:
+    """Encoder and decoder of one message.
+
+    Attributes
+    ----------
+    name, frame_id, dlc : str, int, int
+        As in the DBC.
+    cycle_time_ms : int
+        ``GenMsgCycleTime`` of the message [ms].
+    max_lost_frames : int
+        ``E2EMaxLostFrames``: lost frames in a row a receiver tolerates.
+    signal_names, units : tuple[str, ...]
+        The payload signals in start-bit order (the order of ``pack`` arguments and of decoded values),
+        without the counter and CRC; and their units.
+    layout : MessageLayout
+        What the fast path was generated from.
+    source : str
+        The generated source (for inspection).
+    pack : Callable[..., bytes]
+        ``pack(counter, v0, v1, ...)`` with physical values in ``signal_names`` order; raises
+        :class:`EncodeError` for a value outside its range (or NaN/inf) and for a counter outside 0..15.
+    decode_into : Callable[[bytes | bytearray, list], FrameStatus]
+        ``decode_into(data, out)``: ``WRONG_DLC`` / ``BAD_CRC`` leave ``out`` untouched; otherwise the alive
+        counter goes to ``out[n]``, and with ``OK`` the values go to ``out[0..n-1]`` (``OUT_OF_RANGE`` leaves
+        them untouched). ``out`` needs ``n + 1`` slots: :meth:`new_buffer`.
+    """
+
+    __slots__ = (
+        "cycle_time_ms",
+        "decode_into",
+        "dlc",
+        "frame_id",
+        "layout",
+        "max_lost_frames",
+        "name",
+        "pack",
+        "signal_names",
+        "source",
+        "units",
+    )
+
+    def __init__(self, layout: MessageLayout) -> None:
+        self.layout = layout
+        self.name = layout.name
+        self.frame_id = layout.frame_id
+        self.dlc = layout.dlc
+        self.cycle_time_ms = layout.cycle_time_ms
+        self.max_lost_frames = layout.max_lost_frames
+        self.signal_names = tuple(s.name for s in layout.signals)
+        self.units = tuple(s.unit for s in layout.signals)
+        self.source = codegen.generate_source(layout)
+        namespace = self._namespace()
+        exec(compile(self.source, f"<{DBC_NAME}:{layout.name}>", "exec"), namespace)
+        self.pack: Callable[..., bytes] = namespace["pack"]
+        self.decode_into: Callable[[bytes | bytearray, list[Any]], FrameStatus] = namespace["decode_into"]
+
+    def _namespace(self) -> dict[str, Any]:
+        layout = self.layout
+
+        def range_error(index: int, value: Any) -> EncodeError:
+            sig = layout.signals[index]
+            where = f"message {layout.name!r}, signal {sig.name!r}: value {value!r}"
+            if not math.isfinite(value):
+                problem = f"is not finite (range [{sig.minimum:g}, {sig.maximum:g}] {sig.unit})"
+            elif value < sig.minimum:
+                problem = f"is below the minimum {sig.minimum:g} {sig.unit}"
+            else:
+                problem = f"is above the maximum {sig.maximum:g} {sig.unit}"
+            return EncodeError(f"{where} {problem}")
+
+        def counter_error(value: object) -> EncodeError:
+            return EncodeError(
+                f"message {layout.name!r}, signal {layout.counter_name!r}: alive counter {value!r} "
+                f"is not an integer in [0, {(1 << COUNTER_BITS) - 1}]"
+            )
+
+        return {
+            "__builtins__": {"round": round, "int": int, "len": len},
+            "T": crc.TABLE,
+            "C0": crc.data_id_register(layout.frame_id),
+            "OK": FrameStatus.OK,
+            "WRONG_DLC": FrameStatus.WRONG_DLC,
+            "BAD_CRC": FrameStatus.BAD_CRC,
+            "OUT_OF_RANGE": FrameStatus.OUT_OF_RANGE,
+            "_range_error": range_error,
+            "_counter_error": counter_error,
+        }
+
+    def new_buffer(self) -> list[Any]:
+        """A list with room for the decoded values and the counter (``n + 1`` slots, NaN / -1)."""
+        return [math.nan] * len(self.signal_names) + [-1]
+
+    def unpack(self, data: bytes | bytearray) -> tuple[FrameStatus, int, Values]:
+        """Decode one frame without state: ``(status, counter, values)``.
+
+        ``counter`` is -1 and ``values`` empty when the frame could not be read (wrong DLC, bad CRC);
+        ``values`` is empty when it is out of range. Allocates; for tools and tests, not the hot path.
+        """
+        buf = self.new_buffer()
+        status = self.decode_into(data, buf)
+        values = tuple(buf[:-1]) if status is FrameStatus.OK else ()
+        return status, buf[-1], values
+
+    def __repr__(self) -> str:
+        return f"MessageCodec({self.name}, id={self.frame_id:#x}, dlc={self.dlc}, {self.signal_names})"
+
+
+class Protocol(Mapping[str, MessageCodec]):
+    """All messages of a DBC, by name (``proto["VALVE_COMMAND"]``) and by frame ID (:meth:`by_id`).
+
+    Parameters
+    ----------
+    database : cantools.database.can.Database
+        The loaded DBC; kept as :attr:`database`, the reference the fast path is tested against.
+    """
+
+    def __init__(self, database: Any) -> None:
+        self.database = database
+        self._by_name: dict[str, MessageCodec] = {}
+        self._by_id: dict[int, MessageCodec] = {}
+        for message in database.messages:
+            codec = MessageCodec(message_layout(message, database))
+            if codec.frame_id in self._by_id:
+                raise ProtocolError(
+                    f"message {codec.name!r}: ID {codec.frame_id:#x} is already used by "
+                    f"{self._by_id[codec.frame_id].name!r}"
+                )
+            self._by_name[codec.name] = codec
+            self._by_id[codec.frame_id] = codec
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> Protocol:
+        """Load and check a DBC (default: the shipped ``hild.dbc``); :class:`ProtocolError` if unusable."""
+        dbc = Path(path) if path is not None else default_dbc_path()
+        try:
+            database = cantools.database.load_file(str(dbc), database_format="dbc", strict=True)
+        except (OSError, cantools.database.Error, ValueError) as err:
+            raise ProtocolError(f"DBC {str(dbc)!r} cannot be loaded: {err}") from err
+        return cls(database)
+
+    def __getitem__(self, name: str) -> MessageCodec:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise KeyError(f"no message {name!r} in the DBC; it has {', '.join(self._by_name)}") from None
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._by_name)
+
+    def __len__(self) -> int:
+        return len(self._by_name)
+
+    def by_id(self, frame_id: int) -> MessageCodec | None:
+        """The codec of ``frame_id``, or None if the protocol has no such message."""
+        return self._by_id.get(frame_id)
+
+    def unpack(self, frame_id: int, data: bytes | bytearray) -> tuple[FrameStatus, int, Values]:
+        """Stateless decode of any frame: as :meth:`MessageCodec.unpack`, ``UNKNOWN_ID`` for a foreign ID."""
+        codec = self._by_id.get(frame_id)
+        if codec is None:
+            return FrameStatus.UNKNOWN_ID, -1, ()
+        return codec.unpack(data)
+
+
+def default_dbc_path() -> Path:
+    """The shipped DBC: ``hild.dbc`` in the configuration folder (:func:`hild.paths.config_dir`)."""
+    from hild.paths import config_dir
+
+    return config_dir() / DBC_NAME
