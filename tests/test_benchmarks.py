@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from benchmarks import bench_codec
+from benchmarks import bench_codec, bench_driver
 
 
 def test_bench_codec_reports_every_message_and_variant(tmp_path: Path) -> None:
@@ -30,3 +30,18 @@ def test_bench_codec_reports_every_message_and_variant(tmp_path: Path) -> None:
         for s in stats.values():
             assert s["samples"] == 10
             assert 0 <= s["median_us"] <= s["p99_us"]
+
+
+def test_bench_driver_reports_read_and_write_against_python_can(tmp_path: Path) -> None:
+    out = tmp_path / "driver.json"
+    assert bench_driver.main(["--rounds", "2", "--calls", "5", "--json", str(out)]) == 0
+    results = json.loads(out.read_text())
+    assert results["bad_frames"] == 0  # the rig's frames were all accepted
+    assert set(results["stats"]) == {
+        "read/driver",
+        "read/python-can",
+        "write/driver",
+        "write/python-can",
+        "write/python-can new Message",
+    }
+    assert results["stats"]["read/python-can"]["over_python_can"] == 1.0

@@ -1,0 +1,163 @@
+"""Cost per control cycle of CanDriver on python-can's ``virtual`` bus, against bare python-can.
+
+Per cycle the loop calls ``read`` with three frames waiting (position, pressure, valve status; successive
+alive counters) and ``write`` once. The reference, measured in the same run, is what python-can alone costs
+for the same traffic: draining three frames with ``recv(timeout=0)`` until None, and one ``send`` of a
+prepared message. The ratio ``driver / python-can`` is the driver's own overhead (decode, E2E, bookkeeping;
+encode, CRC). A fifth variant shows why ``write`` reuses one ``can.Message`` (with ``bytes`` data, which the
+virtual bus's deep copy shares instead of copying): send with a new ``can.Message`` per call.
+
+The rig's frames are queued before each timed call (untimed); each call is timed on its own with
+``time.perf_counter_ns``, minus the median cost of an empty timed call; variants interleave round by round.
+
+Usage::
+
+    python -m benchmarks.bench_driver [--rounds 60] [--calls 200] [--json PATH]   # from the repository root
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+from can.interfaces.virtual import VirtualBus
+
+from benchmarks.bench_codec import timer_overhead_ns
+from drivers.can_config import CanConfig
+from drivers.can_driver import CanDriver
+from drivers.codec import Protocol
+
+DBC = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
+MS = 1_000_000
+
+
+def timed_with_setup(setup: Callable[[], Any], fn: Callable[[], Any], calls: int, out: list[int]) -> None:
+    from time import perf_counter_ns as clock
+
+    for _ in range(calls):
+        setup()
+        t0 = clock()
+        fn()
+        t1 = clock()
+        out.append(t1 - t0)
+
+
+class Rig:
+    """Sends the three cyclic input frames with successive counters; drains what the driver sends."""
+
+    def __init__(self, proto: Protocol, channel: str) -> None:
+        self.bus = VirtualBus(channel=channel)
+        self.cycle = 0
+        self.frames = [
+            [
+                can.Message(arbitration_id=proto[name].frame_id, is_extended_id=False, data=data)
+                for data in (proto[name].pack(c, *values) for c in range(16))
+            ]
+            for name, values in (
+                ("SENSOR_POSITION", (0.0123, 0)),
+                ("SENSOR_PRESSURE", (12.5e6, 3.2e6, 0)),
+                ("VALVE_STATUS", (1.25, 0, 1)),
+            )
+        ]
+
+    def send_cycle(self) -> None:
+        i = self.cycle = (self.cycle + 1) & 15
+        for per_message in self.frames:
+            self.bus.send(per_message[i])
+
+    def drain(self) -> None:
+        while self.bus.recv(0) is not None:
+            pass
+
+
+def run(rounds: int, calls: int) -> dict[str, Any]:
+    proto = Protocol.load(DBC)
+    overhead = timer_overhead_ns()
+    drv = CanDriver(CanConfig(channel="bench-driver", rx_queue_size=4096), proto)
+    drv.open()
+    rig = Rig(proto, "bench-driver")
+    raw_rx = VirtualBus(channel="bench-raw", rx_queue_size=4096)
+    raw_rig = Rig(proto, "bench-raw")
+    command = proto["VALVE_COMMAND"].pack(0, 1.0, 1, 0)
+    prepared = can.Message(arbitration_id=0x100, is_extended_id=False, data=command)
+    prepared.data = command  # type: ignore[assignment]  # bytes, as the driver sets it
+    now = [0]
+
+    def driver_read() -> None:
+        now[0] += MS
+        drv.read(now[0])
+
+    def raw_read() -> None:
+        recv = raw_rx.recv
+        while recv(0.0) is not None:
+            pass
+
+    def driver_write() -> None:
+        drv.write(1.0, True, now_ns=now[0])
+
+    def raw_send() -> None:
+        raw_rx.send(prepared, 0.0)
+
+    def new_message_send() -> None:
+        raw_rx.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=command), 0.0)
+
+    variants: dict[str, tuple[Callable[[], Any], Callable[[], Any]]] = {
+        "read/driver": (rig.send_cycle, driver_read),
+        "read/python-can": (raw_rig.send_cycle, raw_read),
+        "write/driver": (rig.drain, driver_write),
+        "write/python-can": (raw_rig.drain, raw_send),
+        "write/python-can new Message": (raw_rig.drain, new_message_send),
+    }
+    samples: dict[str, list[int]] = {name: [] for name in variants}
+    names = list(variants)
+    for name in names:
+        timed_with_setup(*variants[name], calls, [])  # warm up
+    for r in range(rounds):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            timed_with_setup(*variants[name], calls, samples[name])
+    bad = sum(drv.stats.rx_bad.values())
+    drv.close()
+    for bus in (rig.bus, raw_rx, raw_rig.bus):
+        bus.shutdown()
+    stats: dict[str, Any] = {}
+    for name, raw in samples.items():
+        costs = sorted(max(0.0, s - overhead) / 1000.0 for s in raw)
+        stats[name] = {"median_us": statistics.median(costs), "p99_us": costs[int(0.99 * (len(costs) - 1))]}
+    for op, ref in (("read", "read/python-can"), ("write", "write/python-can")):
+        for name in stats:
+            if name.startswith(op + "/"):
+                stats[name]["over_python_can"] = stats[name]["median_us"] / stats[ref]["median_us"]
+    results: dict[str, Any] = {"timer_overhead_ns": overhead, "rounds": rounds, "calls": calls}
+    results.update(bad_frames=bad, stats=stats)
+    return results
+
+
+def print_table(results: dict[str, Any]) -> None:
+    print(f"timer overhead subtracted: {results['timer_overhead_ns']:.0f} ns per call")
+    print(f"bad frames seen by the driver during the run: {results['bad_frames']}")
+    print(f"{'operation':<30} {'median µs':>10} {'p99 µs':>8} {'/ python-can':>13}")
+    for name, s in results["stats"].items():
+        print(f"{name:<30} {s['median_us']:>10.2f} {s['p99_us']:>8.2f} {s['over_python_can']:>12.2f}x")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rounds", type=int, default=60, help="interleaved rounds (default 60)")
+    parser.add_argument("--calls", type=int, default=200, help="timed calls per variant and round")
+    parser.add_argument("--json", type=Path, help="also write the results as JSON to this path")
+    args = parser.parse_args(argv)
+    results = run(args.rounds, args.calls)
+    print_table(results)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,301 @@
+"""The python-can implementation of :class:`~drivers.base.IODriver`: any python-can interface, by config.
+
+Receive: :meth:`CanDriver.read` drains the receive queue without blocking (``recv(timeout=0)`` until it is
+empty, at most ``max_frames_per_read`` frames), runs each sensor frame through its E2E receiver, keeps the
+newest valid sample per message and counts the ones it overwrote. Error frames update the bus state. On
+SocketCAN the kernel filters everything but the three receive IDs (error frames pass separately, python-can
+enables them); on other interfaces foreign frames are counted and dropped here.
+
+Send: :meth:`CanDriver.write` packs the valve command with the next alive counter and sends it with timeout
+0; ENOBUFS (SocketCAN's default ``txqueuelen`` is 10: raise it with ``ip link set can0 txqueuelen 1000``) and
+any other send refusal are counted and reported as False. One ``can.Message`` per sent ID is reused: every
+python-can interface serialises or copies the message inside ``send``.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import can
+
+from drivers.base import NO_SAMPLE_AGE_NS, IODriver, Measurement
+from drivers.busload import BusLoad, frame_bits
+from drivers.can_config import CanConfig
+from drivers.can_inputs import Input
+from drivers.codec import FrameStatus, MessageCodec, Protocol
+from drivers.errorframes import record_error_frame
+from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError
+
+log = logging.getLogger(__name__)
+
+#: The signals, in start-bit order, the driver maps by position; checked against the DBC at construction.
+EXPECTED_SIGNALS = {
+    "VALVE_COMMAND": ("VALVE_Command", "VALVE_Enable", "VALVE_Rearm"),
+    "SENSOR_POSITION": ("POS_Position", "POS_Status"),
+    "SENSOR_PRESSURE": ("PRES_P1", "PRES_P2", "PRES_Status"),
+    "VALVE_STATUS": ("AMP_Applied", "AMP_RxErrors", "AMP_State"),
+    "HILD_HEARTBEAT": ("HB_Fault", "HB_BusLoad", "HB_State"),
+}
+_BITS = tuple(frame_bits(n) for n in range(9))
+_BITS_WORST = tuple(frame_bits(n, worst_case=True) for n in range(9))
+_OK = FrameStatus.OK
+_UNKNOWN = FrameStatus.UNKNOWN_ID
+
+
+def _codec(protocol: Protocol, name: str) -> MessageCodec:
+    if name not in protocol:
+        raise DriverConfigError(f"the DBC has no message {name!r}, which the CAN driver needs")
+    codec = protocol[name]
+    if codec.signal_names != EXPECTED_SIGNALS[name]:
+        raise DriverConfigError(
+            f"message {name!r} has signals {codec.signal_names}; the CAN driver maps {EXPECTED_SIGNALS[name]}"
+        )
+    return codec
+
+
+class CanDriver(IODriver):
+    """The hild node on a CAN bus through python-can.
+
+    Parameters
+    ----------
+    config : CanConfig, optional
+        Interface, channel, bitrate and bounds (default: the ``virtual`` bus ``"hild"``).
+    protocol : Protocol, optional
+        The loaded DBC (default: loaded from ``config.dbc``, or the shipped one).
+    bus_factory : callable, optional
+        Makes the bus from keyword arguments; ``can.Bus`` by default, always with ``ignore_config=True``.
+    """
+
+    def __init__(
+        self,
+        config: CanConfig | None = None,
+        protocol: Protocol | None = None,
+        bus_factory: Callable[..., can.BusABC] = can.Bus,
+    ) -> None:
+        super().__init__()
+        self.config = config if config is not None else CanConfig()
+        self.protocol = protocol if protocol is not None else Protocol.load(self.config.dbc)
+        cmd, hb = _codec(self.protocol, "VALVE_COMMAND"), _codec(self.protocol, "HILD_HEARTBEAT")
+        lost = self.config.max_lost_frames
+        self._pos = Input(_codec(self.protocol, "SENSOR_POSITION"), lost)
+        self._pres = Input(_codec(self.protocol, "SENSOR_PRESSURE"), lost)
+        self._amp = Input(_codec(self.protocol, "VALVE_STATUS"), lost)
+        self._inputs = {inp.frame_id: inp for inp in (self._pos, self._pres, self._amp)}
+        self._foreign = frozenset(c.frame_id for c in self.protocol.values()) - set(self._inputs)
+        self._pack_cmd, self._pack_hb = cmd.pack, hb.pack
+        self._cmd_msg = can.Message(arbitration_id=cmd.frame_id, is_extended_id=False, data=bytes(cmd.dlc))
+        self._hb_msg = can.Message(arbitration_id=hb.frame_id, is_extended_id=False, data=bytes(hb.dlc))
+        self._cmd_counter = self._hb_counter = 15  # the first frame of each carries 0
+        self._hb_period_ns = hb.cycle_time_ms * 1_000_000
+        self._hb_due_ns: int | None = None
+        self._bus_factory = bus_factory
+        self._bus: can.BusABC | None = None
+        self._max_frames = self.config.max_frames_per_read
+        self._bits = self._bits_worst = 0
+        self._load_since_ns: int | None = None
+
+    @property
+    def receive_ids(self) -> tuple[int, ...]:
+        """The IDs this node receives (the kernel filter on SocketCAN)."""
+        return tuple(sorted(self._inputs))
+
+    # -- lifecycle ---------------------------------------------------------------------------------------
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments ``open`` gives the bus factory."""
+        cfg = self.config
+        kwargs: dict[str, Any] = dict(cfg.bus_options)
+        kwargs.update(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate, ignore_config=True)
+        if cfg.interface == "virtual":
+            kwargs["rx_queue_size"] = cfg.rx_queue_size
+        if cfg.interface == "socketcan":
+            kwargs["can_filters"] = [
+                {"can_id": frame_id, "can_mask": 0x7FF, "extended": False} for frame_id in self.receive_ids
+            ]
+        return kwargs
+
+    def _open(self) -> None:
+        cfg = self.config
+        try:
+            self._bus = self._bus_factory(**self.bus_kwargs())
+        except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as err:
+            raise DriverInitError(
+                f"cannot open python-can interface {cfg.interface!r} channel {cfg.channel!r}: {err}"
+            ) from err
+        log.info(
+            "CAN %s %s open, receiving %s", cfg.interface, cfg.channel, [hex(i) for i in self.receive_ids]
+        )
+
+    def _close(self) -> None:
+        bus = self._bus
+        if bus is None:
+            return
+        if not self.write(0.0, False, now_ns=self.measurement.read_ns):
+            log.warning("CAN close: the safe valve command (0 V, disabled) could not be queued")
+        self._bus = None
+        try:
+            bus.shutdown()
+        except (can.CanError, OSError) as err:
+            log.warning("CAN close: shutting the bus down failed: %s", err)
+
+    def _require_bus(self) -> can.BusABC:
+        if self._bus is None:
+            raise DriverOperationError(
+                f"the CAN driver on {self.config.channel!r} is {'closed' if self._closed else 'not open'}"
+            )
+        return self._bus
+
+    # -- hot path ----------------------------------------------------------------------------------------
+
+    def read(self, now_ns: int) -> Measurement:
+        """Drain the receive queue (bounded), keep the newest valid sample per message; never blocks."""
+        recv = self._require_bus().recv
+        if self._load_since_ns is None:
+            self._load_since_ns = now_ns  # the bus-load window starts at the first read
+        stats = self.stats
+        rx_frames, rx_bad, inputs = stats.rx_frames, stats.rx_bad, self._inputs
+        pos, pres, amp = self._pos, self._pres, self._amp
+        pos.begin_read()
+        pres.begin_read()
+        amp.begin_read()
+        frames = bits = worst = 0
+        truncated = False
+        try:
+            while True:
+                if frames >= self._max_frames:
+                    truncated = True
+                    break
+                msg = recv(0.0)
+                if msg is None:
+                    break
+                frames += 1
+                if msg.is_error_frame:
+                    record_error_frame(stats, msg.arbitration_id, msg.data)
+                    continue
+                arb = msg.arbitration_id
+                rx_frames[arb] = rx_frames.get(arb, 0) + 1
+                dlc = msg.dlc if msg.dlc <= 8 else 8
+                bits += _BITS[dlc]
+                worst += _BITS_WORST[dlc]
+                inp = inputs.get(arb)
+                if inp is None or msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+                    if arb in self._foreign and not (msg.is_extended_id or msg.is_remote_frame):
+                        stats.foreign_frames += 1
+                    else:
+                        rx_bad[_UNKNOWN] += 1
+                    continue
+                status = inp.accept(msg.data, now_ns)
+                if status is not _OK:
+                    rx_bad[status] += 1
+        except (can.CanError, OSError) as err:
+            stats.rx_errors += 1
+            log.debug("CAN receive failed: %s", err)
+        self._bits += bits
+        self._bits_worst += worst
+        if truncated:
+            stats.truncated_reads += 1
+        return self._fill(now_ns, frames, truncated)
+
+    def _fill(self, now_ns: int, frames: int, truncated: bool) -> Measurement:
+        m, stats = self.measurement, self.stats
+        pos, pres, amp = self._pos, self._pres, self._amp
+        m.read_ns, m.frames, m.truncated = now_ns, frames, truncated
+        m.overwritten = pos.overwritten + pres.overwritten + amp.overwritten
+        stats.overwritten += m.overwritten
+        m.bus_state = stats.bus_state
+
+        v = pos.values
+        m.position, m.position_sensor = v[0], v[1]
+        m.position_status, m.position_bad, m.position_lost = pos.status, pos.bad, pos.lost_since_last_read()
+        m.position_age_ns = now_ns - pos.sample_ns if pos.has_sample else NO_SAMPLE_AGE_NS
+        m.position_valid = pos.has_sample and pos.status is _OK and v[1] == 0
+
+        v = pres.values
+        m.p1, m.p2, m.pressure_sensor = v[0], v[1], v[2]
+        m.pressure_status, m.pressure_bad, m.pressure_lost = (
+            pres.status,
+            pres.bad,
+            pres.lost_since_last_read(),
+        )
+        m.pressure_age_ns = now_ns - pres.sample_ns if pres.has_sample else NO_SAMPLE_AGE_NS
+        m.pressure_valid = pres.has_sample and pres.status is _OK and v[2] == 0
+
+        v = amp.values
+        m.amp_applied, m.amp_rx_errors, m.amp_state = v[0], v[1], (v[2] if amp.has_sample else -1)
+        m.amp_status, m.amp_bad, m.amp_lost = amp.status, amp.bad, amp.lost_since_last_read()
+        m.amp_age_ns = now_ns - amp.sample_ns if amp.has_sample else NO_SAMPLE_AGE_NS
+        m.amp_valid = amp.has_sample and amp.status is _OK
+
+        stats.lost_frames += m.position_lost + m.pressure_lost + m.amp_lost
+        return m
+
+    def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:
+        """Send VALVE_COMMAND; False (and counted) if it could not be queued.
+
+        Raises :class:`~drivers.errors.EncodeError` if ``command_v`` is outside [-10, 10] V or not finite.
+        """
+        self._require_bus()
+        counter = (self._cmd_counter + 1) & 15
+        data = self._pack_cmd(counter, command_v, 1 if enable else 0, 1 if rearm else 0)
+        self._cmd_counter = counter
+        return self._send(self._cmd_msg, data)
+
+    def heartbeat(self, state: int, fault: int, bus_load: float, now_ns: int) -> bool:
+        """Send HILD_HEARTBEAT if its cycle is due (first call: at once); False if a due one failed.
+
+        ``bus_load`` [%] is rounded and saturated to [0, 100] (NaN reads as 100). Missed cycles are not
+        caught up: after a gap the next one is due one cycle from now.
+        """
+        self._require_bus()
+        due = self._hb_due_ns
+        if due is not None and now_ns < due:
+            return True
+        due = now_ns if due is None else due + self._hb_period_ns
+        self._hb_due_ns = due if due > now_ns else now_ns + self._hb_period_ns
+        load = 100 if not bus_load <= 100 else max(0, round(bus_load))
+        counter = (self._hb_counter + 1) & 15
+        data = self._pack_hb(counter, fault, load, state)
+        self._hb_counter = counter
+        return self._send(self._hb_msg, data)
+
+    def _send(self, msg: can.Message, data: bytes) -> bool:
+        msg.data = data  # type: ignore[assignment]  # python-can copies/serialises any bytes-like in send
+        stats = self.stats
+        try:
+            self._bus.send(msg, 0.0)  # type: ignore[union-attr]
+        except (can.CanOperationError, OSError) as err:
+            code = err.error_code if isinstance(err, can.CanError) else err.errno
+            if code == errno.ENOBUFS:
+                stats.enobufs += 1
+            elif code is None:
+                stats.tx_full += 1
+            else:
+                stats.tx_errors += 1
+            return False
+        except can.CanTimeoutError:
+            stats.tx_full += 1
+            return False
+        except can.CanError:
+            stats.tx_errors += 1
+            return False
+        arb = msg.arbitration_id
+        stats.tx_frames[arb] = stats.tx_frames.get(arb, 0) + 1
+        self._bits += _BITS[msg.dlc]
+        self._bits_worst += _BITS_WORST[msg.dlc]
+        return True
+
+    def bus_load(self, now_ns: int) -> BusLoad:
+        """Bits this node sent and received per second since the previous call (or the first read).
+
+        Data frames only, at their nominal and worst-case stuffed lengths; zero for an empty window.
+        """
+        since, self._load_since_ns = self._load_since_ns, now_ns
+        bits, worst = self._bits, self._bits_worst
+        self._bits = self._bits_worst = 0
+        if since is None or now_ns <= since:
+            return BusLoad(0.0, 0.0, float(self.config.bitrate))
+        seconds = (now_ns - since) * 1e-9
+        return BusLoad(bits / seconds, worst / seconds, float(self.config.bitrate))
