@@ -74,6 +74,8 @@ class CanConfig:
         ):
             raise fail("max_lost_frames", "must be an integer in [0, 14] or absent (the DBC's value)")
         if self.dbc is not None and not isinstance(self.dbc, Path):
+            if not isinstance(self.dbc, str) or not self.dbc:
+                raise fail("dbc", "must be the path of a DBC file")
             object.__setattr__(self, "dbc", Path(self.dbc))
         if not isinstance(self.bus_options, Mapping):
             raise fail("bus_options", "must be a table of keyword arguments for can.Bus")

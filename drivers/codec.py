@@ -218,4 +218,9 @@ def default_dbc_path() -> Path:
     """The shipped DBC: ``hild.dbc`` in the configuration folder (:func:`hild.paths.config_dir`)."""
     from hild.paths import config_dir
 
-    return config_dir() / DBC_NAME
+    try:
+        return config_dir() / DBC_NAME
+    except ImportError as err:
+        raise ProtocolError(
+            f"the shipped {DBC_NAME} cannot be located ({err}); give the DBC path or set HILD_CONFIG_DIR"
+        ) from err

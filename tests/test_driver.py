@@ -466,3 +466,18 @@ def test_any_frame_sequence_never_raises_and_valid_means_ok(frames: list[tuple[i
             assert accepted <= len(frames)
     finally:
         rig.bus.shutdown()
+
+
+def test_config_names_the_dbc(channel: str, rig: FakeRig) -> None:
+    config = CanConfig.from_mapping({"channel": channel, "dbc": str(DBC_PATH), "max_lost_frames": 0})
+    with CanDriver(config) as drv:
+        rig.send("SENSOR_POSITION", 0.1, 0, counter=1)
+        rig.send("SENSOR_POSITION", 0.1, 0, counter=3)  # one lost: a jump with max_lost_frames = 0
+        assert drv.read(0).position_status is FrameStatus.COUNTER_JUMP
+    with pytest.raises(DriverConfigError, match="dbc"):
+        CanConfig(dbc=3)  # type: ignore[arg-type]
+
+
+def test_default_dbc_is_found_through_the_config_dir(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HILD_CONFIG_DIR", str(DBC_PATH.parent))
+    assert set(Protocol.load()) == set(PROTOCOL)
