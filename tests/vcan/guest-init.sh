@@ -39,6 +39,7 @@ fail() {
 P9_RO="trans=virtio,version=9p2000.L,msize=512000,cache=loose,ro"
 P9_RW="trans=virtio,version=9p2000.L,msize=512000"
 
+/bin/busybox --install -s /bin
 mkdir -p /proc /sys /dev /lower /ovl "$NEWROOT"
 mount -t proc proc /proc || fail "mount /proc"
 mount -t sysfs sysfs /sys || fail "mount /sys"

@@ -7,13 +7,14 @@
 #
 # The VM boots Debian's stock kernel (linux-image-amd64) under qemu with TCG (no KVM needed), sees the
 # host's root file system read-only over 9p under a tmpfs overlay, and runs CMD in the caller's
-# folder with the caller's PATH, HILD_* variables and HILD_TEST_VCAN=1. The caller's folder itself is
-# shared read-write, so what CMD writes there (pytest cache, reports) lands on the host; everything
-# else it writes is discarded at power-off. CMD's stdout goes to our stdout, its stderr to our
-# stderr, and its exit code becomes ours.
+# folder with the caller's PATH and HILD_* variables, plus HILD_TEST_VCAN=1 and HILD_VCAN_GUEST=1.
+# The caller's folder is shared read-write, so what CMD writes there (pytest cache, reports) lands
+# on the host; everything else it writes is discarded at power-off. CMD's stdout goes to our
+# stdout, its stderr to our stderr, and its exit code becomes ours.
 #
-# Only the kernel is downloaded (once, with `apt-get download`, unpacked into the cache folder, never
-# into /): vmlinuz and the few modules the VM needs are kept, about 12 MB.
+# The guest's /tmp, /run, /dev/shm are its own (empty tmpfs); a caller's folder under /tmp is still
+# shared. Only the kernel is downloaded (once, with `apt-get download`, about 70 MB, unpacked into the
+# cache folder, never into /): the kernel image and the few modules the VM needs are kept, ~75 MB.
 #
 # Exit codes: CMD's own; 124 when the VM did not finish within the timeout; 125 when the VM failed
 # before it could report an exit code (see its console on stderr); 2 for bad usage or missing tools.
@@ -65,7 +66,7 @@ Options:
   --check           report what is missing (tools, cached kernel) and how to install it; then exit
   --cache DIR       kernel cache folder (default \${XDG_CACHE_HOME:-\$HOME/.cache}/hild-vcan;
                     env HILD_VCAN_CACHE); the kernel is downloaded into it once
-  --timeout SEC     stop the VM after SEC seconds, boot included, exit 124 (default 900;
+  --timeout SEC     stop the VM after SEC (> 0) seconds, boot included, exit 124 (default 900;
                     env HILD_VCAN_TIMEOUT)
   --memory SIZE     guest memory, qemu syntax (default 1G; env HILD_VCAN_MEMORY)
   --cpus N          guest CPUs (default 1; env HILD_VCAN_CPUS)
@@ -139,8 +140,14 @@ check() {
     if kernel_cached; then
         echo "kernel: cached in $cache_dir/kernel ($(tail -n 1 "$cache_dir/kernel/ready"))"
     else
-        echo "kernel: not cached yet; the first run downloads $kernel_package into $cache_dir (about 70 MB,"
-        echo "        12 MB kept); that needs the apt lists (apt-get update) and access to the archive"
+        local package
+        package="$(resolve_kernel_package)"
+        echo "kernel: not cached yet; the first run downloads $package into $cache_dir (about 70 MB,"
+        echo "        75 MB kept)"
+        if ! apt-cache show "$package" >/dev/null 2>&1; then
+            echo "missing: the apt lists do not know $package; run: apt-get update"
+            status=1
+        fi
     fi
     if [[ -e /dev/kvm ]]; then
         echo "note: /dev/kvm exists but is not used; the VM runs under TCG"
@@ -154,7 +161,7 @@ check() {
 resolve_kernel_package() {
     local target
     target="$(apt-cache depends --important "$kernel_package" 2>/dev/null \
-        | awk '$1 == "Depends:" && $2 ~ /^linux-image-/ { print $2; exit }')"
+        | awk '$1 == "Depends:" && $2 ~ /^linux-image-/ { print $2; exit }' || true)"
     echo "${target:-$kernel_package}"
 }
 
@@ -265,21 +272,23 @@ ensure_kernel() {
 
 # --- One run ---------------------------------------------------------------------------------
 
+# A value inside a qemu option string: commas are doubled.
+qemu_escape() {
+    printf '%s' "${1//,/,,}"
+}
+
 # Quote a value for POSIX sh (guest.conf is read by busybox sh).
 sh_quote() {
     printf "'%s'" "${1//\'/\'\\\'\'}"
 }
 
-# Build the initramfs: static busybox, the init script, the kept modules.
+# Build the initramfs: static busybox (the init installs its applets), the init script, the modules.
 build_initramfs() {
     local root="$run_dir/initramfs" bb
     bb="$(command -v busybox)"
     mkdir -p "$root"/{bin,sbin,etc,proc,sys,dev,lower,ovl,newroot}
     cp "$bb" "$root/bin/busybox"
-    local applet
-    for applet in $("$bb" --list); do
-        [[ $applet == busybox ]] || ln -s busybox "$root/bin/$applet"
-    done
+    ln -s busybox "$root/bin/sh"
     ln -s ../bin/busybox "$root/sbin/modprobe" # kernel module requests from the guest kernel
     cp "$GUEST_INIT" "$root/init"
     chmod 0755 "$root/init"
@@ -305,7 +314,7 @@ write_job() {
         for name in "${PASS_ENV[@]}" "${extra_env[@]}" $(compgen -e | grep '^HILD_' || true); do
             [[ -v $name ]] && printf 'export %s=%q\n' "$name" "${!name}"
         done
-        echo "export HILD_TEST_VCAN=1"
+        echo "export HILD_TEST_VCAN=1 HILD_VCAN_GUEST=1"
         # Colours only when our stdout is a terminal, as a program on the host would decide.
         if [[ -t 1 ]]; then
             printf 'export TERM=%q\n' "${TERM:-xterm}"
@@ -332,14 +341,14 @@ run_vm() {
         -kernel "$kernel" -initrd "$run_dir/initramfs.cpio"
         -append "console=ttyS0 $console_level panic=-1 rdinit=/init"
         # ttyS0: kernel console and the job's stderr; ttyS1: the job's stdout.
-        -chardev "file,id=ser0,path=$run_dir/stderr.fifo" -serial chardev:ser0
-        -chardev "file,id=ser1,path=$run_dir/stdout.fifo" -serial chardev:ser1
+        -chardev "file,id=ser0,path=$(qemu_escape "$run_dir/stderr.fifo")" -serial chardev:ser0
+        -chardev "file,id=ser1,path=$(qemu_escape "$run_dir/stdout.fifo")" -serial chardev:ser1
         # Host root read-only; control folder and (unless --no-share-cwd) the caller's folder writable.
         -virtfs "local,path=/,mount_tag=hildroot,security_model=none,readonly=on,multidevs=remap"
-        -virtfs "local,path=$run_dir/ctl,mount_tag=hildctl,security_model=none"
+        -virtfs "local,path=$(qemu_escape "$run_dir/ctl"),mount_tag=hildctl,security_model=none"
     )
     if [[ $share_cwd -eq 1 ]]; then
-        qemu+=(-virtfs "local,path=$cwd,mount_tag=hildcwd,security_model=none,multidevs=remap")
+        qemu+=(-virtfs "local,path=$(qemu_escape "$cwd"),mount_tag=hildcwd,security_model=none,multidevs=remap")
     fi
     # The serial lines reach our stdout and stderr through cat, which writes to the descriptors we
     # inherited: had qemu reopened /dev/stdout, a caller writing to a file would later write over
@@ -361,6 +370,10 @@ run_vm() {
     if [[ $status -eq 124 || $status -eq 137 ]]; then
         log "timeout: the VM did not finish within ${timeout_s} s (--timeout)"
         return 124
+    fi
+    if [[ $status -gt 128 ]]; then
+        log "qemu ended by signal $((status - 128))"
+        return "$status"
     fi
     log "the VM stopped without an exit code (qemu status $status); see its console above"
     return 125
@@ -390,7 +403,7 @@ main() {
         exit
     fi
     [[ $# -gt 0 ]] || { usage >&2; exit 2; }
-    [[ $timeout_s =~ ^[0-9]+$ ]] || die "--timeout must be whole seconds, not '$timeout_s'"
+    [[ $timeout_s =~ ^[1-9][0-9]*$ ]] || die "--timeout must be whole seconds > 0, not '$timeout_s'"
     [[ $cpus =~ ^[1-9][0-9]*$ ]] || die "--cpus must be a positive number, not '$cpus'"
     local missing
     missing="$(missing_packages | sort -u | tr '\n' ' ')"
