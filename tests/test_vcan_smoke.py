@@ -17,6 +17,7 @@ from pathlib import Path
 
 import can
 import pytest
+from can.interfaces.socketcan import SocketcanBus
 from can_peer import (
     BURST_DONE_ID,
     BURST_ID,
@@ -80,6 +81,12 @@ def bus() -> Iterator[can.BusABC]:
         yield opened
 
 
+def _raw_socket(bus: can.BusABC) -> socket.socket:
+    """The kernel socket under a socketcan bus, for the socket options python-can does not expose."""
+    assert isinstance(bus, SocketcanBus), f"expected a socketcan bus, got {type(bus).__name__}"
+    return bus.socket
+
+
 def _command(arbitration_id: int, data: bytes = b"") -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
@@ -105,7 +112,7 @@ def test_kernel_filters_let_through_only_the_wanted_ids(
     rounds = 5
     with open_bus("socketcan", CHANNEL, can_filters=wanted) as filtered:
         # The filters sit in the kernel (CAN_RAW_FILTER), not in python-can's user-space fallback.
-        installed = filtered.socket.getsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, 64)
+        installed = _raw_socket(filtered).getsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, 64)
         assert installed == struct.pack(
             "=4I", 0x105, 0x7FF | CAN_EFF_FLAG, BURST_DONE_ID, 0x7FF | CAN_EFF_FLAG
         )
@@ -125,10 +132,10 @@ def test_kernel_filters_let_through_only_the_wanted_ids(
 def test_error_frames_are_received_when_enabled_and_only_then(
     peer: subprocess.Popen[bytes], bus: can.BusABC
 ) -> None:
-    err_filter = bus.socket.getsockopt(socket.SOL_CAN_RAW, CAN_RAW_ERR_FILTER)
+    err_filter = _raw_socket(bus).getsockopt(socket.SOL_CAN_RAW, CAN_RAW_ERR_FILTER)
     assert err_filter == CAN_ERR_MASK, f"error frames not enabled: mask 0x{err_filter:X}"
     with open_bus("socketcan", CHANNEL, ignore_rx_error_frames=True) as deaf:
-        assert deaf.socket.getsockopt(socket.SOL_CAN_RAW, CAN_RAW_ERR_FILTER) == 0
+        assert _raw_socket(deaf).getsockopt(socket.SOL_CAN_RAW, CAN_RAW_ERR_FILTER) == 0
         bus.send(_command(ERRORS_ID))
         errors, _ = collect_until(bus, ERRORS_DONE_ID, REPLY_TIMEOUT_S)
         deaf_seen, _ = collect_until(deaf, ERRORS_DONE_ID, REPLY_TIMEOUT_S)
