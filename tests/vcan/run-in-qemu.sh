@@ -36,7 +36,8 @@ readonly CACHE_FORMAT=1
 readonly PASS_ENV=(PATH HOME USER LOGNAME LANG LC_ALL LC_CTYPE LC_MESSAGES TZ CI VIRTUAL_ENV
     PYTHONPATH PYTHONHASHSEED PYTHONDONTWRITEBYTECODE PYTHONWARNINGS PYTEST_ADDOPTS PY_COLORS NO_COLOR)
 
-cache_dir="${HILD_VCAN_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/hild-vcan}"
+home_dir=~ # from the password database when HOME is unset
+cache_dir="${HILD_VCAN_CACHE:-${XDG_CACHE_HOME:-$home_dir/.cache}/hild-vcan}"
 timeout_s="${HILD_VCAN_TIMEOUT:-900}"
 memory="${HILD_VCAN_MEMORY:-1G}"
 cpus="${HILD_VCAN_CPUS:-1}"
@@ -136,6 +137,9 @@ check() {
         status=1
     else
         echo "tools: all present ($(qemu-system-x86_64 --version | head -n 1))"
+    fi
+    if ! command -v xz >/dev/null 2>&1; then
+        echo "optional: xz-utils (extracts vmlinux when the kernel is first cached: each boot ~2.5 s faster)"
     fi
     if kernel_cached; then
         echo "kernel: cached in $cache_dir/kernel ($(tail -n 1 "$cache_dir/kernel/ready"))"
@@ -323,7 +327,7 @@ write_job() {
             echo "export TERM=dumb"
         fi
         printf 'export PWD=%q\n' "$cwd"
-        printf 'cd -- %q || exit 126\n' "$cwd"
+        printf 'cd -- %q || { echo "run-in-qemu.sh: %q is not there in the VM" >&2; exit 126; }\n' "$cwd" "$cwd"
         printf 'exec'
         printf ' %q' "$@"
         printf '\n'
@@ -375,7 +379,7 @@ run_vm() {
         log "qemu ended by signal $((status - 128))"
         return "$status"
     fi
-    log "the VM stopped without an exit code (qemu status $status); see its console above"
+    log "the VM stopped without an exit code (qemu status $status); see its console above (--verbose: all of it)"
     return 125
 }
 
