@@ -67,8 +67,34 @@ ERROR_FRAMES = (
 IDLE_LIMIT_S = 120.0
 
 
+def in_named_network_namespace() -> bool:
+    """True when this process runs in a named network namespace (``ip netns add``, as tests/netns.py does).
+
+    The namespace's bind mount under /run/netns has the same device and inode as /proc/self/ns/net.
+    """
+    try:
+        own = os.stat("/proc/self/ns/net")
+        return any(
+            (named := os.stat(entry.path)).st_ino == own.st_ino and named.st_dev == own.st_dev
+            for entry in os.scandir("/run/netns")
+        )
+    except OSError:  # no /proc or no /run/netns: not in a namespace made that way
+        return False
+
+
 def open_bus(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
-    """Open a python-can bus, ignoring any python-can configuration file of the machine."""
+    """Open a python-can bus, ignoring any python-can configuration file of the machine.
+
+    Raises
+    ------
+    RuntimeError
+        For ``udp_multicast`` outside a network namespace: it would send to the real network.
+    """
+    if interface == "udp_multicast" and not in_named_network_namespace():
+        raise RuntimeError(
+            f"udp_multicast on {channel} would reach the host's network: "
+            "use it only inside a network namespace made by the test (tests/netns.py)"
+        )
     return can.Bus(interface=interface, channel=channel, ignore_config=True, **kwargs)
 
 

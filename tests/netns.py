@@ -89,10 +89,12 @@ class NetNamespace:
         self._procs.append(proc)
         return proc
 
-    def run(self, argv: Sequence[str], timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
+    def run(
+        self, argv: Sequence[str], timeout_s: float = 30.0, cwd: str | os.PathLike[str] | None = None
+    ) -> subprocess.CompletedProcess[str]:
         """Run ``argv`` inside the namespace to completion; raise if it fails (output in the message)."""
         done = subprocess.run(
-            self.command(argv), capture_output=True, text=True, timeout=timeout_s, check=False
+            self.command(argv), capture_output=True, text=True, timeout=timeout_s, check=False, cwd=cwd
         )
         if done.returncode != 0:
             raise RuntimeError(

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from can_peer import PING_ID, PONG_ID, invert, ping_payload, wait_ready
+from can_peer import PING_ID, PONG_ID, in_named_network_namespace, invert, open_bus, ping_payload, wait_ready
 from netns import CAN_MULTICAST_GROUP, network_namespace, unavailable_reason
 
 pytestmark = pytest.mark.netns
@@ -53,3 +53,16 @@ def test_namespace_is_private_and_deleted_even_when_the_test_fails() -> None:
     assert sleeper.returncode is not None, "the leftover process was not ended"
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout
     assert name not in listed.split()
+
+
+def test_the_peer_refuses_udp_multicast_on_the_host_network() -> None:
+    if in_named_network_namespace():
+        pytest.skip("this test process already runs in a network namespace of its own")
+    with pytest.raises(RuntimeError, match="would reach the host's network"):
+        open_bus("udp_multicast", CAN_MULTICAST_GROUP)
+
+
+def test_a_process_in_the_namespace_knows_it_is_in_one() -> None:
+    with network_namespace() as ns:
+        code = "import sys, can_peer; sys.exit(0 if can_peer.in_named_network_namespace() else 1)"
+        ns.run([sys.executable, "-c", code], cwd=Path(PEER).parent)
