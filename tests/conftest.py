@@ -1,33 +1,42 @@
-"""Shared fixtures: the shipped scenarios, gains and DBC, loaded once per session."""
+"""Shared fixtures: the shipped scenarios, gains and DBC, loaded once per session.
+
+Imports of the project happen inside the fixtures: the kernel-CAN tests run in a VM where every import costs
+15-25x, and they need none of this.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
-
-from drivers.codec import Protocol
-from hild.gains import GainSet, load_gains
-from hild.scenario import Scenario, load_scenario
 
 DBC_PATH = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
 
 
 @pytest.fixture(scope="session")
-def protocol() -> Protocol:
+def protocol() -> Any:
+    from drivers.codec import Protocol
+
     return Protocol.load(DBC_PATH)
 
 
 @pytest.fixture(scope="session")
-def realistic() -> Scenario:
+def realistic() -> Any:
+    from hild.scenario import load_scenario
+
     return load_scenario("realistic")
 
 
 @pytest.fixture(scope="session")
-def paper() -> Scenario:
+def paper() -> Any:
+    from hild.scenario import load_scenario
+
     return load_scenario("paper")
 
 
 @pytest.fixture(scope="session")
-def tuned() -> GainSet:
+def tuned() -> Any:
+    from hild.gains import load_gains
+
     return load_gains("tuned")

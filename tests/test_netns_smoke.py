@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from can_peer import PING_ID, PONG_ID, in_named_network_namespace, invert, open_bus, ping_payload, wait_ready
-from netns import CAN_MULTICAST_GROUP, network_namespace, unavailable_reason
+from tests.can_peer import PING_ID, PONG_ID, in_named_network_namespace, invert, open_bus, ping_payload, wait_ready
+from tests.netns import CAN_MULTICAST_GROUP, network_namespace, unavailable_reason
 
 pytestmark = pytest.mark.netns
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import can
 import pytest
 from can.interfaces.socketcan import SocketcanBus
-from can_peer import (
+from tests.can_peer import (
     BURST_DONE_ID,
     BURST_ID,
     ERROR_FRAMES,
