@@ -146,6 +146,11 @@ class Supervisor:
             return
         self._go(State.FAULT, now_ns, reason, fault)
 
+    def stop(self, reason: str, now_ns: int) -> None:
+        """End the run: STOPPED, unless a fault is latched (which stays the final state)."""
+        if self.state not in (State.STOPPED, State.FAULT):
+            self._go(State.STOPPED, now_ns, reason)
+
     def latch_from_previous_run(self, reason: str, now_ns: int) -> None:
         self.trip(Fault.LATCHED_BEFORE_START, f"fault latched by a previous run: {reason}", now_ns)
 

@@ -178,6 +178,7 @@ class Backstepping(Controller):
         self._z2 = z
         self._x3_prev = self.law.am * p_l0 + z
         self.v_hat = z
+        self.y_hat = y0 + z
         self.s1 = self.s2 = self.s3 = z
 
     def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
@@ -193,6 +194,6 @@ class Backstepping(Controller):
         x3 = law.am * p_l
         self._x3_prev = x3
         u = law(z1, z2, x3, p_l, 0.0, 0.0, 0.0, yd, yd1, yd2, yd3)
-        self.v_hat = z2
+        self.y_hat, self.v_hat = z1, z2
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u

@@ -5,7 +5,7 @@ through the sample period ``ts`` given at construction. The same object runs on 
 loop and, built with ``ops=ARRAY``, on numpy arrays (one entry per plant) in the Monte Carlo.
 
 Signals for telemetry are plain attributes, NaN where a law has no such signal:
-``v_hat`` (velocity estimate, m/s), ``d2_hat`` (m/s^2), ``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s), ``s3``
+``y_hat`` (position estimate, m), ``v_hat`` (velocity estimate, m/s), ``d2_hat`` (m/s^2), ``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s), ``s3``
 (m/s^2), ``p_term``, ``i_term``, ``d_term`` (V).
 """
 
@@ -20,7 +20,7 @@ from hild.params import PlantParams
 NAN = math.nan
 
 #: Names of the internal signals every controller exposes, in telemetry order.
-SIGNALS = ("v_hat", "d2_hat", "d3_hat", "s1", "s2", "s3", "p_term", "i_term", "d_term")
+SIGNALS = ("y_hat", "v_hat", "d2_hat", "d3_hat", "s1", "s2", "s3", "p_term", "i_term", "d_term")
 
 
 class Controller:
@@ -28,6 +28,7 @@ class Controller:
 
     name: ClassVar[str] = ""
 
+    y_hat: Any = NAN
     v_hat: Any = NAN
     d2_hat: Any = NAN
     d3_hat: Any = NAN

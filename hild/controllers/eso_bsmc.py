@@ -98,6 +98,7 @@ class EsoBsmc(Controller):
         self._q_prev = z
         self._d2dot = z
         self.v_hat = self.d2_hat = self.d3_hat = z
+        self.y_hat = y0 + z
         self.s1 = self.s2 = self.s3 = z
 
     def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
@@ -130,7 +131,7 @@ class EsoBsmc(Controller):
         self._x3_prev = x3m
         self._pl_prev = p_l
         self._q_prev = law.g3 * u - law.e * z2
-        self.v_hat, self.d2_hat, self.d3_hat = z2, z3, w2
+        self.y_hat, self.v_hat, self.d2_hat, self.d3_hat = z1, z2, z3, w2
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u
 
