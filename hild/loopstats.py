@@ -6,6 +6,11 @@ are computed afterwards (or from a status request, off the hot path) by :meth:`C
 
 Percentiles use the nearest-rank definition: the p-quantile of ``n`` sorted samples is the sample of rank
 ``ceil(p * n)``, an observed value (never an interpolation between two), as latency tools report them.
+
+A summary sorts the window (a few ms for 65k cycles) and holds the GIL meanwhile, which delays the loop if it
+runs in another thread: compute it after the run or rarely. For a live status the recorder keeps running
+counters that cost one comparison per cycle: :attr:`CycleRecorder.late_count`, ``max_lateness_ns`` and
+``max_compute_ns``.
 """
 
 from __future__ import annotations
@@ -71,6 +76,7 @@ class LoopSummary:
     period: Percentiles
     compute: Percentiles
     max_lateness_ns: int  # over every recorded cycle, not just the window
+    max_compute_ns: int  # likewise
     late_threshold_ns: int
     late_per_10k: float  # cycles of the window later than late_threshold_ns, per 10000
 
@@ -82,12 +88,19 @@ class CycleRecorder:
     ----------
     capacity : int
         Cycles kept; older ones are overwritten. 65536 cycles (65 s at 1 kHz) take 1.5 MiB.
+    late_threshold_ns : int
+        Cycles woken later than this are counted in :attr:`late_count` (over the whole run) [ns].
     """
 
-    def __init__(self, capacity: int = 65536) -> None:
+    def __init__(self, capacity: int = 65536, late_threshold_ns: int = 100_000) -> None:
         if not isinstance(capacity, int) or capacity <= 0:
             raise ConfigError(f"recorder capacity must be a positive integer of cycles, got {capacity!r}")
+        if not isinstance(late_threshold_ns, int) or late_threshold_ns < 0:
+            raise ConfigError(
+                f"recorder late_threshold_ns must be an integer >= 0, got {late_threshold_ns!r}"
+            )
         self.capacity = capacity
+        self.late_threshold_ns = late_threshold_ns
         zeros = bytes(8 * capacity)
         self._lateness = array("q", zeros)
         self._period = array("q", zeros)
@@ -95,6 +108,8 @@ class CycleRecorder:
         self.count = 0  # cycles recorded
         self.compute_count = 0  # compute times recorded (one behind while a cycle runs)
         self.max_lateness_ns = 0
+        self.max_compute_ns = 0
+        self.late_count = 0  # cycles later than late_threshold_ns, whole run
 
     def record(self, lateness_ns: int, period_ns: int, previous_compute_ns: int) -> None:
         """Record a cycle's wake-up and the compute time of the cycle before it (ignored for the first)."""
@@ -106,8 +121,12 @@ class CycleRecorder:
         if n:
             self._compute[(n - 1) % cap] = previous_compute_ns
             self.compute_count = n
+            if previous_compute_ns > self.max_compute_ns:
+                self.max_compute_ns = previous_compute_ns
         if lateness_ns > self.max_lateness_ns:
             self.max_lateness_ns = lateness_ns
+        if lateness_ns > self.late_threshold_ns:
+            self.late_count += 1
         self.count = n + 1
 
     def record_last_compute(self, compute_ns: int) -> None:
@@ -115,10 +134,11 @@ class CycleRecorder:
         if self.count:
             self._compute[(self.count - 1) % self.capacity] = compute_ns
             self.compute_count = self.count
+            self.max_compute_ns = max(self.max_compute_ns, compute_ns)
 
     def reset(self) -> None:
         """Forget every sample (the arrays are kept)."""
-        self.count = self.compute_count = self.max_lateness_ns = 0
+        self.count = self.compute_count = self.max_lateness_ns = self.max_compute_ns = self.late_count = 0
 
     def _window(self, data: array, n: int) -> list[int]:
         """The last ``min(n, capacity)`` samples of ``data`` in chronological order."""
@@ -140,8 +160,13 @@ class CycleRecorder:
         """Compute times of the cycles in the window whose cycle has ended, oldest first [ns]."""
         return self._window(self._compute, self.compute_count)
 
-    def summary(self, late_threshold_ns: int = 100_000) -> LoopSummary:
-        """Percentiles of the window and the rate of cycles later than ``late_threshold_ns`` per 10k."""
+    def summary(self, late_threshold_ns: int | None = None) -> LoopSummary:
+        """Percentiles of the window and the rate of cycles later than ``late_threshold_ns`` per 10k.
+
+        The threshold defaults to the recorder's own. Allocates and sorts: not for the hot path.
+        """
+        if late_threshold_ns is None:
+            late_threshold_ns = self.late_threshold_ns
         late = self.lateness()
         window = len(late)
         over = count_above(late, late_threshold_ns)
@@ -152,6 +177,7 @@ class CycleRecorder:
             period=percentiles(self.periods()),
             compute=percentiles(self.compute()),
             max_lateness_ns=self.max_lateness_ns,
+            max_compute_ns=self.max_compute_ns,
             late_threshold_ns=late_threshold_ns,
             late_per_10k=(1e4 * over / window) if window else 0.0,
         )

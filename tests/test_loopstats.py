@@ -69,7 +69,19 @@ def test_summary_counts_late_cycles_per_10k_and_overall_max() -> None:
     # the window holds records 1001..2000: of them 1100, 1200, ..., 1900 are late
     assert s.late_per_10k == pytest.approx(1e4 * 9 / 1000)
     assert s.max_lateness_ns == 150_000 and s.late_threshold_ns == 100_000
+    assert rec.late_count == 20  # the running counter covers the whole run, not only the window
     assert rec.summary(late_threshold_ns=200_000).late_per_10k == 0.0
+
+
+def test_running_maxima_without_a_summary() -> None:
+    rec = CycleRecorder(2, late_threshold_ns=50)
+    for late, comp in ((10, 0), (40, 700), (30, 900), (60, 5)):
+        rec.record(late, 1000, comp)
+    assert (rec.max_lateness_ns, rec.late_count, rec.max_compute_ns) == (60, 1, 900)
+    rec.record_last_compute(1200)
+    assert rec.summary().max_compute_ns == 1200
+    with pytest.raises(ConfigError, match="late_threshold_ns"):
+        CycleRecorder(4, late_threshold_ns=-1)
 
 
 def test_reset_and_validation() -> None:

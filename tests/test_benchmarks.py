@@ -1,0 +1,78 @@
+"""The timing benchmarks run end to end (briefly, on wall time: they measure the real clock by design)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(script: str, out: Path, *args: str) -> dict[str, object]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args, "--json", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(out.read_text())  # type: ignore[no-any-return]
+
+
+def test_bench_wakeup_reports_every_configuration(tmp_path: Path) -> None:
+    result = _run(
+        "bench_wakeup.py",
+        tmp_path / "w.json",
+        *(
+            "--seconds",
+            "0.2",
+            "--chunk",
+            "0.1",
+            "--rate",
+            "1000",
+            "2000",
+            "--margins",
+            "200",
+            "500",
+            "--no-fifo",
+        ),
+    )
+    rates = result["rates"]
+    assert isinstance(rates, dict) and set(rates) == {"1000", "2000"}
+    names_1k = [r["name"] for r in rates["1000"]["rows"]]
+    assert names_1k == ["sleep", "sleep+spin 200", "sleep+spin 500", "spin"]
+    # a 500 µs margin is not below the 2 kHz period: that configuration is left out, not run wrong
+    assert [r["name"] for r in rates["2000"]["rows"]] == ["sleep", "sleep+spin 200", "spin"]
+    for rate, block in rates.items():
+        for row in block["rows"]:
+            expected = 0.2 * float(rate)
+            assert 0.5 * expected <= row["cycles"] + row["skipped"] <= expected + 4, row
+            assert row["lateness_us"]["p50"] <= row["lateness_us"]["p99"] <= row["lateness_us"]["max"]
+            assert 0.0 < row["cpu_share"] <= 1.05
+        (run,) = block["runs"]  # one run: its rows are the table's
+        assert run == block["rows"]
+        best = next(r for r in run if r["name"] == block["best_per_run"][0])
+        # the reference p99 is floored at 1 µs: the best row's ratio is 1, or its p99 in µs if below 1
+        assert best["p99_vs_best"] == pytest.approx(min(1.0, best["lateness_us"]["p99"]))
+        assert all(r["p99_vs_best"] >= best["p99_vs_best"] for r in run)
+
+
+def test_bench_gc_reports_each_policy(tmp_path: Path) -> None:
+    result = _run(
+        "bench_gc.py", tmp_path / "g.json", "--seconds", "0.3", "--chunk", "0.3", "--no-fifo", "--no-heavy"
+    )
+    rows = result["rows"]
+    assert isinstance(rows, list)
+    assert [r["gc"] for r in rows] == ["default", "freeze", "freeze+disable"]
+    disabled = rows[2]
+    assert disabled["gc_collections"] == [0, 0, 0]  # the policy really stops collections in the loop
+    assert disabled["garbage_left_by_loop"] >= 0.5 * disabled["cycles"]  # one reference cycle per cycle
+    assert result["full_collection_ms"] > 0
