@@ -14,7 +14,17 @@ pause of each generation seen in the loop, and the reference cost of one full co
 
 Run::
 
-    PYTHONPATH=. python benchmarks/bench_gc.py --json out/gc.json
+    PYTHONPATH=. python benchmarks/bench_gc.py --repeat 3 --json out/gc.json
+    PYTHONPATH=. python benchmarks/bench_gc.py --repeat 3 --garbage 0 --json out/gc0.json
+
+What it showed on a 2-vCPU VM (loaded by other processes), 1 kHz, median of 3 runs of 10 s: one full
+collection of the daemon's heap (110k tracked objects) takes 27-65 ms unfrozen and 8 µs with the start-up
+heap frozen. In the loop, a young collection runs only when tracked objects accumulate: with one reference
+cycle per cycle, ~1 per second with pauses up to 240-350 µs; with none, never, collector on or not (CPython
+counts net allocations). Under SCHED_FIFO the three policies' tails are alike within the run-to-run noise
+(p99 5-17 µs, 1-4 overruns per 10k), because no full collection fell into a 10 s window. What freeze buys
+is the removal of the 27-65 ms full collection; what disable adds is no young-collection pause, at the price
+that any reference cycle the loop makes is never freed (1 per cycle: 10k objects per 10 s).
 """
 
 from __future__ import annotations
@@ -92,7 +102,7 @@ class AllocatingWork:
         if len(self.batch) >= 100:
             self.handed_on.append(self.batch)
             self.batch = []
-        status = {"index": tick.index, "late": tick.lateness_ns}
+        status: dict[str, float] = {"index": tick.index, "late": tick.lateness_ns}  # freed at return
         status["x"] = x
         for _ in range(self.garbage_cycles):
             node: dict[str, Any] = {"value": x}

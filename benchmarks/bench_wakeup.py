@@ -7,14 +7,27 @@ float arithmetic per cycle standing in for the control law, the GC frozen and di
 timer slack 1 ns, as the daemon runs. Reported per configuration: wake-up lateness p50/p90/p99/p99.9/max,
 cycles more than 100 µs late per 10k, overruns (cycles that ended after the next deadline) per 10k
 deadlines, the loop thread's CPU share, the work's in-loop compute time against its back-to-back time, and
-p99 as a ratio to the best configuration's p99 of the same run (floored at 1 µs).
+p99 as a ratio to the best configuration's p99 of the same run (floored at 1 µs). A last table gives, for
+the sleep-only configurations, the share of wake-ups later than each candidate margin: the share of cycles a
+sleep+spin margin of that size would not cover.
 
 Run from a checkout (or anywhere once ``hild`` is installed)::
 
-    PYTHONPATH=. python benchmarks/bench_wakeup.py --rate 1000 2000 --json out/wakeup.json
+    PYTHONPATH=. python benchmarks/bench_wakeup.py --rate 1000 2000 --default-slack --repeat 3 --json w.json
 
 On a rig PC with PREEMPT_RT the same command gives that host's tails; ``--cpu N`` pins the loop to an isolated
 CPU, ``--default-slack`` adds the two sleeping strategies with the kernel's default 50 µs timer slack.
+
+How the default margin (200 µs, :data:`hild.timing.DEFAULT_MARGIN_NS`) was chosen, on a 2-vCPU VM (not
+PREEMPT_RT, other processes keeping the load at 2.4-2.8), 1 kHz, SCHED_FIFO, median of 3 runs of 10 s: the
+sleep's own wake-up is later than 100 µs in 8.6 % of cycles, than 200 µs in 0.76 %, than 300 µs in 0.16 %.
+With a 100 µs margin p99 is 88 µs and 77 cycles per 10k are > 100 µs late (12 % CPU); with 200 µs, 19.5 µs
+and 24 per 10k (21 % CPU); 300 and 500 µs are not distinguishable from 200 µs in the noise (p99 23 / 20 µs,
+21 / 17 per 10k) and cost 32 / 52 % CPU. At 2 kHz the sleep is tighter (0.62 % later than 100 µs) and
+100 µs already gives 16 per 10k at 24 % CPU against 13 per 10k at 44 % for 200 µs. Under the normal policy
+on the loaded VM every extra µs of spin makes overruns more frequent (1 kHz: sleep 46, 200 µs margin 228,
+pure spin 382 per 10k): a spinning thread spends its fair share and is preempted, so sleep+spin pays only
+with SCHED_FIFO.
 """
 
 from __future__ import annotations

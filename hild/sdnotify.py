@@ -101,7 +101,7 @@ class Notifier:
             except OSError as err:
                 self._fail(f"cannot open a notify socket: {err}")
                 log.warning("systemd notify off: %s", self.last_error)
-        if unset_environment and env is None:
+        if unset_environment and environ is os.environ:
             for key in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
                 os.environ.pop(key, None)
 

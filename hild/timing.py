@@ -8,10 +8,12 @@ Wait strategies (:class:`WaitStrategy`):
 
 ``sleep``
     ``time.sleep`` until the deadline. Cheapest in CPU; wakes late by the kernel's timer latency
-    (p50 ~140 µs on a non-real-time VM, a few µs on PREEMPT_RT).
+    (measured on a non-real-time VM under SCHED_FIFO with 1 ns timer slack: p50 45 µs, p99 190 µs).
 ``sleep+spin``
     ``time.sleep`` until ``deadline - margin``, then read the clock until the deadline. The margin absorbs the
-    timer latency; the spin costs about ``margin / period`` of a CPU.
+    timer latency; the spin costs about ``margin / period`` of a CPU. It pays under SCHED_FIFO; under the
+    normal policy on a loaded host the spin spends the thread's fair share and the loop is preempted more
+    often than with ``sleep`` (``benchmarks/bench_wakeup.py`` has the figures and the margin's choice).
 ``spin``
     Read the clock until the deadline. A CPU is burnt; under SCHED_FIFO the kernel's RT throttling
     (``sched_rt_runtime_us``) takes the CPU away from a thread that never sleeps. For comparison only.
