@@ -1,0 +1,255 @@
+"""A preallocated ring of telemetry rows, in process memory or in shared memory.
+
+The loop calls :meth:`TelemetryRing.write` once per cycle with the row's fields positionally; the row is
+packed in place with :data:`~hild.telemetry.schema.ROW` (``struct.pack_into``), so nothing is allocated per
+row beyond the argument tuple. A :class:`RingReader` takes every row written since its last take as one
+contiguous ``bytes`` (handling the wrap) and counts the rows it lost when it fell more than the capacity
+behind.
+
+Layout of the buffer (the same in a ``bytearray`` and in a ``multiprocessing.shared_memory`` segment)::
+
+    offset 0   4s  magic b"HILR"
+    offset 4   u16 schema version of the rows
+    offset 6   u16 row size
+    offset 8   u32 capacity (rows)
+    offset 16  u64 rows written so far (native byte order, 8-byte aligned: one store per update)
+    offset 32  capacity * row size bytes of rows; row ``seq`` lives in slot ``seq % capacity``
+
+A reader in another process (:meth:`TelemetryRing.attach`) runs concurrently with the writer: it re-reads the
+counter after copying and discards any row the writer may have been overwriting meanwhile (counted as lost).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import sys
+from multiprocessing import resource_tracker, shared_memory
+
+from hild.telemetry.errors import TelemetryError
+from hild.telemetry.schema import FIELDS, ROW, ROW_SIZE, SCHEMA_VERSION
+
+_MAGIC = b"HILR"
+_CONTROL = struct.Struct("<4sHHI")
+_COUNTER = struct.Struct("Q")  # native, aligned: written with a single 8-byte store
+_COUNTER_OFFSET = 16
+DATA_OFFSET = 32
+
+_FLOAT_CODES = frozenset("fd")
+_INT_LIMITS = {"B": 0xFF, "H": 0xFFFF, "I": 0xFFFF_FFFF, "Q": 0xFFFF_FFFF_FFFF_FFFF}
+
+
+def _sanitize(values: tuple[float | int, ...]) -> tuple[float | int, ...]:
+    """Make a row packable: floats beyond float32 become +-inf, integers are clamped to their range."""
+    out: list[float | int] = []
+    for (_name, code, _unit, _doc), v in zip(FIELDS, values, strict=True):
+        if code in _FLOAT_CODES:
+            try:
+                f = float(v)
+            except (TypeError, ValueError):
+                f = math.nan
+            if code == "f" and math.isfinite(f) and abs(f) > 3.4028234e38:
+                f = math.copysign(math.inf, f)
+            out.append(f)
+        else:
+            try:
+                i = int(v)
+            except (TypeError, ValueError, OverflowError):
+                i = 0
+            out.append(min(max(i, 0), _INT_LIMITS[code]))
+    return tuple(out)
+
+
+class TelemetryRing:
+    """A ring of ``capacity`` rows; write one row per cycle, read with :meth:`reader`.
+
+    Parameters
+    ----------
+    capacity : rows held (e.g. 4096 = 4 s at 1 kHz); a reader that falls further behind loses rows.
+    buffer : optional writable buffer of at least :func:`buffer_size` bytes (e.g. a shared memory segment's
+        ``buf``); a private ``bytearray`` by default.
+    """
+
+    def __init__(self, capacity: int = 4096, buffer: memoryview | bytearray | None = None) -> None:
+        if not isinstance(capacity, int) or not 2 <= capacity <= 0xFFFF_FFFF:
+            raise TelemetryError(f"ring capacity {capacity!r}: expected an integer in [2, 2**32-1] rows")
+        size = buffer_size(capacity)
+        self._buf = memoryview(bytearray(size) if buffer is None else buffer)
+        if len(self._buf) < size:
+            raise TelemetryError(f"ring buffer of {len(self._buf)} bytes: {capacity} rows need {size}")
+        _CONTROL.pack_into(self._buf, 0, _MAGIC, SCHEMA_VERSION, ROW_SIZE, capacity)
+        _COUNTER.pack_into(self._buf, _COUNTER_OFFSET, 0)
+        self.capacity = capacity
+        self.bad_rows = 0  # rows whose values did not fit their fields and were clamped
+        self._written = 0
+        self._offset = DATA_OFFSET
+        self._end = DATA_OFFSET + capacity * ROW_SIZE
+        self._shm: shared_memory.SharedMemory | None = None
+
+    @classmethod
+    def create_shared(cls, capacity: int = 4096, name: str | None = None) -> TelemetryRing:
+        """A ring in a new shared memory segment (``ring.name`` names it for :meth:`attach`)."""
+        shm = shared_memory.SharedMemory(name=name, create=True, size=buffer_size(capacity))
+        ring = cls(capacity, shm.buf)
+        ring._shm = shm
+        return ring
+
+    @staticmethod
+    def attach(name: str) -> RingReader:
+        """Attach to a shared ring made by another process and return a reader at its current end."""
+        try:
+            shm = _attach_untracked(name)
+        except FileNotFoundError as err:
+            raise TelemetryError(f"shared telemetry ring {name!r} does not exist") from err
+        magic, version, row_size, capacity = _CONTROL.unpack_from(shm.buf, 0)
+        if magic != _MAGIC or version != SCHEMA_VERSION or row_size != ROW_SIZE:
+            shm.close()
+            raise TelemetryError(
+                f"shared ring {name!r}: magic {magic!r} version {version} row size {row_size}, "
+                f"expected {_MAGIC!r} version {SCHEMA_VERSION} row size {ROW_SIZE}"
+            )
+        return RingReader(shm.buf, capacity, concurrent=True, shm=shm)
+
+    @property
+    def name(self) -> str | None:
+        """Name of the shared memory segment, or None for a private ring."""
+        return self._shm.name if self._shm is not None else None
+
+    @property
+    def written(self) -> int:
+        """Rows written since creation."""
+        return self._written
+
+    def write(self, *values: float | int) -> None:
+        """Append one row, fields positionally in :data:`~hild.telemetry.schema.FIELD_NAMES` order.
+
+        Never raises for out-of-range values: they are clamped (and counted in :attr:`bad_rows`).
+        """
+        off = self._offset
+        try:
+            ROW.pack_into(self._buf, off, *values)
+        except (struct.error, OverflowError, TypeError):
+            if len(values) != len(FIELDS):
+                raise TelemetryError(
+                    f"telemetry row has {len(values)} fields, expected {len(FIELDS)}"
+                ) from None
+            ROW.pack_into(self._buf, off, *_sanitize(values))
+            self.bad_rows += 1
+        off += ROW_SIZE
+        self._offset = DATA_OFFSET if off >= self._end else off
+        self._written += 1
+        _COUNTER.pack_into(self._buf, _COUNTER_OFFSET, self._written)
+
+    def reader(self, from_start: bool = False) -> RingReader:
+        """A reader in this process; it starts at the current end unless ``from_start``."""
+        r = RingReader(self._buf, self.capacity, concurrent=False)
+        if not from_start:
+            r.seq = self._written
+        return r
+
+    def close(self) -> None:
+        """Release the shared memory mapping (the segment stays until :meth:`unlink`)."""
+        if self._shm is not None:
+            self._buf.release()
+            self._shm.close()
+
+    def unlink(self) -> None:
+        """Remove the shared memory segment (owner only); call after :meth:`close`."""
+        if self._shm is not None:
+            self._shm.unlink()
+            self._shm = None
+
+
+def _attach_untracked(name: str) -> shared_memory.SharedMemory:
+    """Open an existing segment without letting this process's resource tracker unlink it at exit.
+
+    Before Python 3.13 attaching registers the segment with the tracker, which removes it when the
+    attaching process ends, under the creator's feet; undo that registration.
+    """
+    if sys.version_info >= (3, 13):
+        return shared_memory.SharedMemory(name=name, create=False, track=False)  # type: ignore[call-arg]
+    shm = shared_memory.SharedMemory(name=name, create=False)
+    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    return shm
+
+
+def buffer_size(capacity: int) -> int:
+    """Bytes a ring of ``capacity`` rows needs."""
+    return DATA_OFFSET + capacity * ROW_SIZE
+
+
+class RingReader:
+    """A cursor over a ring: :meth:`take` returns every row written since the last take."""
+
+    def __init__(
+        self,
+        buf: memoryview,
+        capacity: int,
+        *,
+        concurrent: bool,
+        shm: shared_memory.SharedMemory | None = None,
+    ) -> None:
+        self._buf = buf
+        self.capacity = capacity
+        self._concurrent = concurrent
+        self._shm = shm
+        self.seq = _COUNTER.unpack_from(buf, _COUNTER_OFFSET)[0]
+        self.lost = 0  # cumulative rows lost (overwritten before they were taken)
+
+    def written(self) -> int:
+        """The writer's row counter as this reader sees it now."""
+        return int(_COUNTER.unpack_from(self._buf, _COUNTER_OFFSET)[0])
+
+    def pending(self) -> int:
+        """Rows waiting to be taken (may exceed the capacity: the excess is lost at the next take)."""
+        return max(0, self.written() - self.seq)
+
+    def take(self, max_rows: int | None = None) -> tuple[int, bytes, int]:
+        """Take the rows written since the last take, oldest first.
+
+        Returns ``(first_seq, rows, lost)``: the sequence number of the first row, the rows as one contiguous
+        ``bytes`` (``len(rows) // ROW_SIZE`` rows, possibly none) and the rows lost since the last take
+        because the writer lapped this reader. ``max_rows`` takes at most that many (the oldest).
+        """
+        cap = self.capacity
+        w = self.written()
+        start = self.seq
+        lost = 0
+        if w - start > cap:
+            lost = w - start - cap
+            start = w - cap
+        end = w if w > start else start
+        if max_rows is not None and end - start > max_rows:
+            end = start + max_rows
+        rows = self._copy(start, end)
+        if self._concurrent and end > start:
+            # The writer may have been writing row w2 (slot of w2 - cap) or later while we copied.
+            safe_from = self.written() - cap + 1
+            if safe_from > start:
+                cut = min(safe_from, end) - start
+                rows = rows[cut * ROW_SIZE :]
+                lost += cut
+                start += cut
+        self.seq = end
+        self.lost += lost
+        return start, rows, lost
+
+    def _copy(self, start: int, end: int) -> bytes:
+        n = end - start
+        if n <= 0:
+            return b""
+        cap = self.capacity
+        a = DATA_OFFSET + (start % cap) * ROW_SIZE
+        first = min(n, cap - start % cap)
+        if first == n:
+            return bytes(self._buf[a : a + n * ROW_SIZE])
+        return bytes(self._buf[a : a + first * ROW_SIZE]) + bytes(
+            self._buf[DATA_OFFSET : DATA_OFFSET + (n - first) * ROW_SIZE]
+        )
+
+    def close(self) -> None:
+        """Release an attached shared memory mapping."""
+        if self._shm is not None:
+            self._buf.release()
+            self._shm.close()
+            self._shm = None

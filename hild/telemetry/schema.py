@@ -1,0 +1,205 @@
+"""The telemetry row and batch formats, version 1: one fixed row per control cycle, rows sent in batches.
+
+A row is a little-endian, unpadded C struct (:data:`ROW`, :data:`ROW_SIZE` bytes). A batch is a header
+(:data:`HEADER` followed by the UTF-8 rig name) and then ``count`` rows back to back. The byte layout is
+documented, with a decoding example, in ``docs/telemetry.md``; :data:`DTYPE` is the numpy structured dtype
+of a row and is what every decoder in this package uses.
+
+A decoder built for one schema rejects a batch of another (magic, version, schema id or row size differ)
+with a :class:`~hild.telemetry.errors.SchemaError` naming what differs, instead of decoding garbage.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+import zlib
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from hild.telemetry.errors import SchemaError
+
+#: Version of the row and header layout; bumped on any change to :data:`FIELDS` or :data:`HEADER`.
+SCHEMA_VERSION = 1
+#: First four bytes of every batch.
+MAGIC = b"HILT"
+
+
+class LoopState(IntEnum):
+    """Lifecycle state carried in the ``state`` field."""
+
+    INIT = 0
+    READY = 1
+    ACTIVE = 2
+    FAULT = 3
+    STOPPED = 4
+
+
+#: (name, struct code, unit, meaning) of every row field, in row order.
+FIELDS: tuple[tuple[str, str, str, str], ...] = (
+    ("cycle", "Q", "", "cycle index since loop start"),
+    ("t", "d", "s", "scheduled time of the cycle since loop start"),
+    ("yd", "f", "m", "reference position"),
+    ("yd1", "f", "m/s", "reference velocity"),
+    ("y", "f", "m", "measured position"),
+    ("y_hat", "f", "m", "estimated position (NaN if none)"),
+    ("v_hat", "f", "m/s", "estimated velocity (NaN if none)"),
+    ("p1", "f", "Pa", "chamber 1 pressure"),
+    ("p2", "f", "Pa", "chamber 2 pressure"),
+    ("u", "f", "V", "valve command sent"),
+    ("enable", "B", "", "valve enable sent (0/1)"),
+    ("s1", "f", "m", "sliding surface 1 (NaN if none)"),
+    ("s2", "f", "m/s", "sliding surface 2 (NaN if none)"),
+    ("s3", "f", "m/s^2", "sliding surface 3 (NaN if none)"),
+    ("d2_hat", "f", "m/s^2", "ESO disturbance estimate d2 (NaN if none)"),
+    ("d3_hat", "f", "m/s^3", "ESO disturbance estimate d3 (NaN if none)"),
+    ("p_term", "f", "V", "PID proportional term (NaN if none)"),
+    ("i_term", "f", "V", "PID integral term (NaN if none)"),
+    ("d_term", "f", "V", "PID derivative term (NaN if none)"),
+    ("lateness_us", "f", "us", "wake-up lateness against the scheduled time"),
+    ("compute_us", "f", "us", "time from wake-up to command sent"),
+    ("state", "B", "", "lifecycle state, see LoopState"),
+    ("fault", "H", "", "latched fault code (0 = none)"),
+    ("overruns", "I", "", "cumulative overrun count"),
+    ("e2e_errors", "I", "", "cumulative E2E check failures"),
+    ("stale", "I", "", "cumulative stale-sensor cycles"),
+    ("truth_y", "f", "m", "emulator's true position (NaN on a real rig)"),
+)
+
+FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)
+FIELD_UNITS: dict[str, str] = {f[0]: f[2] for f in FIELDS}
+ROW_FORMAT = "<" + "".join(f[1] for f in FIELDS)
+#: The row struct: ``ROW.pack_into(buf, offset, *values)``, values in :data:`FIELD_NAMES` order.
+ROW = struct.Struct(ROW_FORMAT)
+ROW_SIZE = ROW.size
+N_FIELDS = len(FIELDS)
+
+_NP_CODES = {"Q": "<u8", "d": "<f8", "f": "<f4", "B": "u1", "H": "<u2", "I": "<u4"}
+FIELD_OFFSETS: dict[str, int] = {}
+_offset = 0
+for _name, _code, _unit, _doc in FIELDS:
+    FIELD_OFFSETS[_name] = _offset
+    _offset += struct.calcsize("<" + _code)
+del _name, _code, _unit, _doc, _offset
+
+#: numpy structured dtype of one row (packed, little-endian): ``np.frombuffer(rows, DTYPE)``.
+DTYPE = np.dtype(
+    {
+        "names": list(FIELD_NAMES),
+        "formats": [_NP_CODES[f[1]] for f in FIELDS],
+        "offsets": [FIELD_OFFSETS[n] for n in FIELD_NAMES],
+        "itemsize": ROW_SIZE,
+    }
+)
+
+#: CRC-32 of the canonical schema text (``name:code`` pairs and the version): any layout change changes it.
+SCHEMA_ID = zlib.crc32(f"v{SCHEMA_VERSION};{ROW_FORMAT};{','.join(FIELD_NAMES)}".encode())
+
+#: Batch header: magic, version, row size, schema id, first sequence number, first cycle, row count,
+#: cumulative rows lost by the producer, rig name length; then the rig name and the rows.
+HEADER = struct.Struct("<4sHHIQQIIB")
+HEADER_SIZE = HEADER.size
+
+_RIG_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def check_rig_name(rig: str) -> str:
+    """Return ``rig`` if it can stand in a key expression and a header, else raise :class:`SchemaError`."""
+    if not isinstance(rig, str) or not _RIG_RE.fullmatch(rig):
+        raise SchemaError(f"rig name {rig!r}: expected 1-64 characters of A-Z a-z 0-9 _ -")
+    return rig
+
+
+@dataclass(frozen=True)
+class BatchHeader:
+    """The decoded header of a batch; ``rows_offset`` is where the rows start in the message."""
+
+    rig: str
+    first_seq: int
+    first_cycle: int
+    count: int
+    lost: int
+    rows_offset: int
+
+
+def encode_header(rig: str, first_seq: int, first_cycle: int, count: int, lost: int) -> bytes:
+    """The header bytes of a batch of ``count`` rows from ``rig``."""
+    name = check_rig_name(rig).encode()
+    return (
+        HEADER.pack(
+            MAGIC, SCHEMA_VERSION, ROW_SIZE, SCHEMA_ID, first_seq, first_cycle, count, lost, len(name)
+        )
+        + name
+    )
+
+
+def encode_batch(rig: str, first_seq: int, rows: bytes | bytearray | memoryview, lost: int = 0) -> bytes:
+    """A whole batch: header then ``rows`` (a multiple of :data:`ROW_SIZE` bytes, possibly empty)."""
+    n, rest = divmod(len(rows), ROW_SIZE)
+    if rest:
+        raise SchemaError(f"rows: {len(rows)} bytes is not a multiple of the row size {ROW_SIZE}")
+    first_cycle = struct.unpack_from("<Q", rows, 0)[0] if n else 0
+    return encode_header(rig, first_seq, first_cycle, n, lost) + bytes(rows)
+
+
+def decode_header(buf: bytes | bytearray | memoryview) -> BatchHeader:
+    """Check and decode the header of a batch; raise :class:`SchemaError` on any mismatch."""
+    if len(buf) < HEADER_SIZE:
+        raise SchemaError(f"batch: {len(buf)} bytes is shorter than the {HEADER_SIZE}-byte header")
+    magic, version, row_size, schema_id, first_seq, first_cycle, count, lost, n = HEADER.unpack_from(buf, 0)
+    if magic != MAGIC:
+        raise SchemaError(f"batch magic {bytes(magic)!r}: expected {MAGIC!r} (not a hild telemetry batch)")
+    if version != SCHEMA_VERSION:
+        raise SchemaError(
+            f"batch schema version {version}: this decoder reads version {SCHEMA_VERSION}; "
+            "use a hild of the producer's version"
+        )
+    if schema_id != SCHEMA_ID:
+        raise SchemaError(
+            f"batch schema id {schema_id:#010x}: expected {SCHEMA_ID:#010x} for version {version}"
+        )
+    if row_size != ROW_SIZE:
+        raise SchemaError(f"batch row size {row_size}: expected {ROW_SIZE}")
+    rows_offset = HEADER_SIZE + n
+    expected = rows_offset + count * ROW_SIZE
+    if len(buf) != expected:
+        raise SchemaError(f"batch length {len(buf)} bytes: expected {expected} for {count} rows")
+    try:
+        rig = bytes(buf[HEADER_SIZE:rows_offset]).decode()
+    except UnicodeDecodeError as err:
+        raise SchemaError(f"batch rig name is not UTF-8: {err}") from err
+    return BatchHeader(rig, first_seq, first_cycle, count, lost, rows_offset)
+
+
+def decode_batch(buf: bytes | bytearray | memoryview) -> tuple[BatchHeader, np.ndarray]:
+    """Decode a batch into its header and a structured array of :data:`DTYPE` (a view on ``buf``)."""
+    header = decode_header(buf)
+    rows = np.frombuffer(buf, dtype=DTYPE, count=header.count, offset=header.rows_offset)
+    return header, rows
+
+
+def rows_to_array(rows: bytes | bytearray | memoryview) -> np.ndarray:
+    """View raw rows (a multiple of :data:`ROW_SIZE` bytes) as a structured array of :data:`DTYPE`."""
+    if len(rows) % ROW_SIZE:
+        raise SchemaError(f"rows: {len(rows)} bytes is not a multiple of the row size {ROW_SIZE}")
+    return np.frombuffer(rows, dtype=DTYPE)
+
+
+def describe() -> dict[str, Any]:
+    """The schema as plain data (answered by the query key, and printed by the docs)."""
+    return {
+        "version": SCHEMA_VERSION,
+        "schema_id": SCHEMA_ID,
+        "magic": MAGIC.decode(),
+        "row_format": ROW_FORMAT,
+        "row_size": ROW_SIZE,
+        "header_format": HEADER.format,
+        "header_size": HEADER_SIZE,
+        "fields": [
+            {"name": n, "code": c, "offset": FIELD_OFFSETS[n], "unit": u, "doc": d} for n, c, u, d in FIELDS
+        ],
+        "states": {s.name: int(s) for s in LoopState},
+    }
