@@ -3,6 +3,7 @@
 Keys (all optional; see ``docs/telemetry.md``):
 
 ``rig``                rig name, the ``<rig>`` of every key expression (``[A-Za-z0-9_-]``, default ``"rig"``)
+``prefix``             first chunk(s) of every key expression (default ``"hild"``: ``hild/<rig>/...``)
 ``enabled``            publish at all (default true)
 ``mode``               Zenoh mode, ``"peer"`` (default) or ``"client"`` (client needs ``connect``)
 ``listen``             endpoints to listen on (default ``["tcp/127.0.0.1:7447"]``; ``[]`` listens nowhere)
@@ -14,6 +15,7 @@ Keys (all optional; see ``docs/telemetry.md``):
 ``congestion``         ``"drop"`` (default) or ``"block"`` for the telemetry publisher
 ``drop_wait_us``       how long a put may wait for a full queue before dropping (default 100 us)
 ``close_timeout_s``    bounded wait for the Zenoh session to close (default 2 s)
+``status_rate``        how often the daemon hands over a status, Hz (default 5; read by the daemon)
 
 Nothing listens beyond loopback unless an endpoint names another address.
 """
@@ -38,6 +40,7 @@ DEFAULT_LISTEN = (f"tcp/127.0.0.1:{DEFAULT_PORT}",)
 #: Spec of the ``[telemetry]`` table, for :func:`hild.schema.validate`.
 TELEMETRY_SPEC: dict[str, Field] = {
     "rig": Field(str, default="rig"),
+    "prefix": Field(str, default="hild"),
     "enabled": Field(bool, default=True),
     "mode": Field(str, default="peer", choices=("peer", "client")),
     "listen": Field(list, default=list(DEFAULT_LISTEN), item=str),
@@ -49,7 +52,10 @@ TELEMETRY_SPEC: dict[str, Field] = {
     "congestion": Field(str, default="drop", choices=("drop", "block")),
     "drop_wait_us": Field(int, default=100, min=0, max=1_000_000, unit="us"),
     "close_timeout_s": Field(float, default=2.0, min=0.0, max=60.0, unit="s"),
+    "status_rate": Field(float, default=5.0, min=0.0, min_exclusive=True, max=100.0, unit="Hz"),
 }
+
+_PREFIX_RE = re.compile(r"[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*")
 
 _ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic)/(\[[0-9A-Fa-f:.]+\]|[^/\[\]:]+):(\d{1,5})")
 
@@ -63,6 +69,13 @@ def check_endpoint(endpoint: str, key: str) -> str:
             "(proto tcp, udp, tls or quic; e.g. 'tcp/127.0.0.1:7447')"
         )
     return endpoint
+
+
+def check_prefix(prefix: str, key: str) -> str:
+    """Return ``prefix`` if it is ``/``-separated chunks of ``[A-Za-z0-9_-]``, else raise ConfigError."""
+    if not isinstance(prefix, str) or not _PREFIX_RE.fullmatch(prefix):
+        raise ConfigError(f"{key} = {prefix!r}: expected chunks of A-Z a-z 0-9 _ - separated by '/'")
+    return prefix
 
 
 def is_loopback(endpoint: str) -> bool:
@@ -84,6 +97,7 @@ class TelemetryConfig:
     """Validated telemetry settings (units in the key names); see the module docstring for each key."""
 
     rig: str = "rig"
+    prefix: str = "hild"
     enabled: bool = True
     mode: str = "peer"
     listen: tuple[str, ...] = DEFAULT_LISTEN
@@ -95,6 +109,7 @@ class TelemetryConfig:
     congestion: str = "drop"
     drop_wait_us: int = 100
     close_timeout_s: float = 2.0
+    status_rate: float = 5.0
     extra: Mapping[str, str] = field(default_factory=dict)  # raw Zenoh "key": json5 overrides (tests, tools)
 
     def __post_init__(self) -> None:
@@ -102,6 +117,7 @@ class TelemetryConfig:
             check_rig_name(self.rig)
         except SchemaError as err:
             raise ConfigError(f"telemetry.rig: {err}") from err
+        check_prefix(self.prefix, "telemetry.prefix")
         for ep in self.listen:
             check_endpoint(ep, "listen")
         for ep in self.connect:

@@ -1,6 +1,6 @@
 """Zenoh publication of a rig's telemetry, driven by the control loop itself, without threads.
 
-Key expressions, all under ``hild/<rig>/``:
+Key expressions, all under ``hild/<rig>/`` (``hild`` is the configurable ``prefix``):
 
 ``hild/<rig>/telemetry``  batches of rows (:mod:`hild.telemetry.schema`), congestion control DROP by default
 ``hild/<rig>/status``     JSON object: the daemon's status dict plus ``telemetry`` counters, a few Hz
@@ -41,9 +41,9 @@ WORK_BUDGET_NS = 300_000
 EVENT_QUEUE = 256
 
 
-def key(rig: str, leaf: str) -> str:
-    """The key expression ``hild/<rig>/<leaf>``."""
-    return f"hild/{rig}/{leaf}"
+def key(rig: str, leaf: str, prefix: str = "hild") -> str:
+    """The key expression ``<prefix>/<rig>/<leaf>`` (prefix ``hild`` by default)."""
+    return f"{prefix}/{rig}/{leaf}"
 
 
 class TelemetryPublisher:
@@ -96,19 +96,19 @@ class TelemetryPublisher:
         try:
             self._session = zenoh.open(zenoh_config_for(cfg))
             self._pub = self._session.declare_publisher(
-                key(cfg.rig, "telemetry"), congestion_control=cc, priority=zenoh.Priority.DATA
+                key(cfg.rig, "telemetry", cfg.prefix), congestion_control=cc, priority=zenoh.Priority.DATA
             )
             self._status_pub = self._session.declare_publisher(
-                key(cfg.rig, "status"),
+                key(cfg.rig, "status", cfg.prefix),
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.DATA_LOW,
             )
             self._event_pub = self._session.declare_publisher(
-                key(cfg.rig, "events"),
+                key(cfg.rig, "events", cfg.prefix),
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.DATA_HIGH,
             )
-            self._query_key = key(cfg.rig, "query")
+            self._query_key = key(cfg.rig, "query", cfg.prefix)
             self._queryable = self._session.declare_queryable(self._query_key, zenoh.handlers.RingChannel(8))
         except zenoh.ZError as err:
             raise TransportError(

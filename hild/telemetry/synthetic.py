@@ -175,12 +175,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", action="append", help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN[0]})")
     p.add_argument("--connect", action="append", default=[], help="Zenoh connect endpoint (repeatable)")
     p.add_argument("--work-us", type=float, default=30.0, help="float work per cycle (default 30 us)")
+    p.add_argument(
+        "--wait-subscriber",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S seconds for a subscriber before starting (default: start at once)",
+    )
     a = p.parse_args(argv)
     cfg = TelemetryConfig(rig=a.rig, listen=tuple(a.listen or DEFAULT_LISTEN), connect=tuple(a.connect))
     ring = TelemetryRing(cfg.ring_cycles)
     pub = TelemetryPublisher(cfg, ring)
     n_work = calibrate_work(a.work_us)
     write, service = ring.write, pub.service
+    t_wait = time.monotonic() + a.wait_subscriber
+    while time.monotonic() < t_wait and not pub.has_subscribers():
+        time.sleep(0.02)
 
     def body(cycle: int, t: float, late_us: float) -> None:
         spin_work(n_work)
