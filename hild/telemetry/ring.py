@@ -34,6 +34,7 @@ _CONTROL = struct.Struct("<4sHHI")
 _COUNTER = struct.Struct("Q")  # native, aligned: written with a single 8-byte store
 _COUNTER_OFFSET = 16
 DATA_OFFSET = 32
+_CREATED_HERE: set[str] = set()  # segments this process created (and whose tracker registration it owns)
 
 _FLOAT_CODES = frozenset("fd")
 _INT_LIMITS = {"B": 0xFF, "H": 0xFFFF, "I": 0xFFFF_FFFF, "Q": 0xFFFF_FFFF_FFFF_FFFF}
@@ -90,6 +91,7 @@ class TelemetryRing:
     def create_shared(cls, capacity: int = 4096, name: str | None = None) -> TelemetryRing:
         """A ring in a new shared memory segment (``ring.name`` names it for :meth:`attach`)."""
         shm = shared_memory.SharedMemory(name=name, create=True, size=buffer_size(capacity))
+        _CREATED_HERE.add(shm.name)
         ring = cls(capacity, shm.buf)
         ring._shm = shm
         return ring
@@ -169,7 +171,8 @@ def _attach_untracked(name: str) -> shared_memory.SharedMemory:
     if sys.version_info >= (3, 13):
         return shared_memory.SharedMemory(name=name, create=False, track=False)  # type: ignore[call-arg]
     shm = shared_memory.SharedMemory(name=name, create=False)
-    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    if name not in _CREATED_HERE:  # the creator's own registration is the one that must stay
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
     return shm
 
 

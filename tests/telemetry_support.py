@@ -1,0 +1,98 @@
+"""Helpers of the telemetry tests: free loopback ports, a Rerun CLI with a HOME of its own, .rrd contents."""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+_CHUNK = re.compile(r"^Chunk\(\S+\) with (\d+) rows .* - (/\S+) - data columns: \[(.*)\]$")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rerun_cli(home: Path) -> tuple[list[str], dict[str, str]]:
+    """The ``rerun`` command beside this Python and an environment whose HOME is ``home``, analytics off."""
+    exe = str(Path(sys.executable).with_name("rerun"))
+    env = {**os.environ, "HOME": str(home)}
+    home.mkdir(parents=True, exist_ok=True)
+    subprocess.run([exe, "analytics", "disable"], env=env, capture_output=True, timeout=60, check=True)
+    return [exe], env
+
+
+def rrd_scalar_rows(path: Path, home: Path) -> dict[str, int]:
+    """Rows of ``Scalars`` per entity path in an .rrd, read back by ``rerun rrd print``."""
+    cmd, env = rerun_cli(home)
+    out = subprocess.run([*cmd, "rrd", "print", str(path)], env=env, capture_output=True, text=True,
+                         timeout=120, check=True).stdout  # fmt: skip
+    rows: dict[str, int] = {}
+    for line in out.splitlines():
+        m = _CHUNK.match(line.strip())
+        if m and "Scalars:scalars" in m.group(3):
+            rows[m.group(2)] = rows.get(m.group(2), 0) + int(m.group(1))
+    return rows
+
+
+def _subscriber(port: int, key: str) -> int:
+    """Count rows until SIGTERM (SIGSTOP/SIGCONT stall it), then print one JSON line."""
+    import json
+    import signal
+    import time
+
+    import zenoh
+
+    from hild.telemetry.config import zenoh_config
+    from hild.telemetry.schema import decode_header
+
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
+    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
+    print("READY", flush=True)
+    rows = missing = 0
+    nxt = None
+    cycles_in_order = True
+    last_cycle = -1
+    while not stop:
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.002)
+            continue
+        h = decode_header(sample.payload.to_bytes())
+        if nxt is not None and h.first_seq > nxt:
+            missing += h.first_seq - nxt
+        nxt = h.first_seq + h.count
+        if h.count:
+            cycles_in_order &= h.first_cycle > last_cycle
+            last_cycle = h.first_cycle
+        rows += h.count
+    print(json.dumps({"rows": rows, "missing": missing, "in_order": cycles_in_order}), flush=True)
+    return 0
+
+
+def _router(port: int) -> int:
+    """A Zenoh router on 127.0.0.1:port (no scouting) until killed."""
+    import time
+
+    import zenoh
+
+    from hild.telemetry.config import zenoh_config
+
+    session = zenoh.open(zenoh_config("router", [f"tcp/127.0.0.1:{port}"], []))
+    print("READY", flush=True)
+    while not session.is_closed():
+        time.sleep(0.5)
+    return 0
+
+
+if __name__ == "__main__":
+    role, port = sys.argv[1], int(sys.argv[2])
+    raise SystemExit(_subscriber(port, sys.argv[3]) if role == "sub" else _router(port))
