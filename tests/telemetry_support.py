@@ -41,7 +41,7 @@ def rrd_scalar_rows(path: Path, home: Path) -> dict[str, int]:
     return rows
 
 
-def _subscriber(port: int, key: str) -> int:
+def _subscriber(port: int, key: str, mode: str = "peer") -> int:
     """Count rows until SIGTERM (SIGSTOP/SIGCONT stall it), then print one JSON line."""
     import json
     import signal
@@ -54,7 +54,7 @@ def _subscriber(port: int, key: str) -> int:
 
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
+    session = zenoh.open(zenoh_config(mode, [], [f"tcp/127.0.0.1:{port}"]))
     sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
     print("READY", flush=True)
     rows = missing = 0
@@ -79,7 +79,7 @@ def _subscriber(port: int, key: str) -> int:
 
 
 def _router(port: int) -> int:
-    """A Zenoh router on 127.0.0.1:port (no scouting) until killed."""
+    """A Zenoh router on 127.0.0.1:port (no scouting) until killed; clients route through it."""
     import time
 
     import zenoh
@@ -95,4 +95,4 @@ def _router(port: int) -> int:
 
 if __name__ == "__main__":
     role, port = sys.argv[1], int(sys.argv[2])
-    raise SystemExit(_subscriber(port, sys.argv[3]) if role == "sub" else _router(port))
+    raise SystemExit(_subscriber(port, *sys.argv[3:]) if role == "sub" else _router(port))

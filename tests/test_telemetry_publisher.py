@@ -1,0 +1,186 @@
+"""The publisher over loopback Zenoh: every row delivered in order, queries, events, failures counted."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import zenoh
+
+from hild.telemetry.config import TelemetryConfig, zenoh_config
+from hild.telemetry.publisher import TelemetryPublisher
+from hild.telemetry.ring import TelemetryRing
+from hild.telemetry.schema import SCHEMA_VERSION, decode_batch
+from hild.telemetry.synthetic import paced_loop, synthetic_row
+from tests.telemetry_support import free_port
+
+
+def _wait(cond: Any, timeout_s: float = 10.0, poll: Any = None) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if poll is not None:
+            poll()
+        if cond():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+@pytest.fixture
+def link() -> Iterator[tuple[TelemetryPublisher, Any]]:
+    """A publisher listening on a free loopback port and a peer session connected to it."""
+    port = free_port()
+    cfg = TelemetryConfig(rig="t1", listen=(f"tcp/127.0.0.1:{port}",), batch_cycles=50, close_timeout_s=2.0)
+    pub = TelemetryPublisher(cfg, TelemetryRing(8192))
+    peer = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
+    yield pub, peer
+    pub.close()
+    peer.close()
+
+
+def test_every_row_of_a_paced_1khz_run_arrives_in_order(link: tuple[TelemetryPublisher, Any]) -> None:
+    pub, peer = link
+    sub = peer.declare_subscriber("hild/*/telemetry", zenoh.handlers.FifoChannel(1024))
+    assert _wait(pub.has_subscribers)
+    assert pub.ring is not None
+    write, service = pub.ring.write, pub.service
+    written: list[int] = []
+
+    def body(cycle: int, t: float, late: float) -> None:
+        write(*synthetic_row(cycle, t, late))
+        written.append(cycle)
+        service(0)
+
+    stats = paced_loop(4.0, body)
+    pub.flush()
+    got: list[int] = []
+    seqs: list[tuple[int, int]] = []
+
+    def drain() -> None:
+        while (sample := sub.try_recv()) is not None:
+            h, rows = decode_batch(sample.payload.to_bytes())
+            assert str(sample.key_expr) == "hild/t1/telemetry" and h.rig == "t1"
+            seqs.append((h.first_seq, h.count))
+            got.extend(rows["cycle"].tolist())
+
+    assert _wait(lambda: len(got) >= len(written), poll=drain)
+    assert stats.cycles == len(written) >= 3500
+    assert got == written  # every row, in cycle order, none twice
+    assert all(a + n == b for (a, n), (b, _) in itertools.pairwise(seqs))  # contiguous sequence numbers
+    assert pub.stats()["rows_sent"] == len(written) and pub.stats()["rows_lost"] == 0
+
+
+def test_a_query_gets_status_config_and_schema(link: tuple[TelemetryPublisher, Any]) -> None:
+    pub, peer = link
+    pub.status({"state": "ACTIVE", "fault": "NONE", "cycles": 12})
+    pub.set_info({"controller": "eso-bsmc", "rate_hz": 1000.0})
+    doc: dict[str, Any] = {}
+    for _attempt in range(3):  # the queryable's declaration may still be on its way to the peer
+        replies = peer.get("hild/t1/query", timeout=2.0)
+
+        def poll(replies: Any = replies) -> None:
+            pub.service()
+            reply = replies.try_recv()
+            if reply is not None and reply.ok is not None:
+                doc.update(json.loads(reply.ok.payload.to_bytes()))
+
+        if _wait(lambda: bool(doc), timeout_s=2.5, poll=poll):
+            break
+    assert doc, "no reply to the query"
+    assert doc["rig"] == "t1" and doc["status"]["state"] == "ACTIVE" and doc["status"]["cycles"] == 12
+    assert doc["config"]["listen"] == list(pub.cfg.listen) and doc["info"]["controller"] == "eso-bsmc"
+    assert doc["schema"]["version"] == SCHEMA_VERSION and len(doc["schema"]["fields"]) == 27
+    assert pub.queries_answered == 1
+
+
+def test_events_and_status_are_published_as_json(link: tuple[TelemetryPublisher, Any]) -> None:
+    pub, peer = link
+    events = peer.declare_subscriber("hild/t1/events", zenoh.handlers.FifoChannel(64))
+    status = peer.declare_subscriber("hild/t1/status", zenoh.handlers.FifoChannel(64))
+    assert _wait(lambda: pub._event_pub.matching_status.matching and pub._status_pub.matching_status.matching)
+    pub.event("fault", "position 0.21 m beyond the limit 0.2 m", state="FAULT", previous="ACTIVE")
+    pub.event("state", "operator stop", state="STOPPED", previous="FAULT")
+    pub.status({"state": "STOPPED", "fault": "POSITION_LIMIT"})
+    got_e: list[dict[str, Any]] = []
+    got_s: list[dict[str, Any]] = []
+
+    def poll() -> None:
+        pub.service()
+        while (e := events.try_recv()) is not None:
+            got_e.append(json.loads(e.payload.to_bytes()))
+        while (s := status.try_recv()) is not None:
+            got_s.append(json.loads(s.payload.to_bytes()))
+
+    assert _wait(lambda: len(got_e) == 2 and len(got_s) == 1, poll=poll)
+    assert [e["kind"] for e in got_e] == ["fault", "state"]
+    assert got_e[0]["reason"].startswith("position 0.21 m") and got_e[0]["rig"] == "t1"
+    assert got_s[0]["fault"] == "POSITION_LIMIT" and got_s[0]["telemetry"]["events_sent"] == 2
+
+
+def test_messages_sent_to_its_keys_change_nothing(link: tuple[TelemetryPublisher, Any]) -> None:
+    pub, peer = link
+    before = pub.query_doc()
+    for leaf in ("telemetry", "status", "events", "query", "control"):
+        peer.put(f"hild/t1/{leaf}", b'{"state": "ACTIVE", "u": 10}')
+    time.sleep(0.2)
+    for _ in range(50):
+        pub.service()
+    after = pub.query_doc()
+    before["status"].pop("mono_ns"), after["status"].pop("mono_ns")
+    assert after == before
+
+
+def test_a_failed_put_is_counted_never_raised() -> None:
+    cfg = TelemetryConfig(rig="t2", listen=(f"tcp/127.0.0.1:{free_port()}",), batch_cycles=5)
+    pub = TelemetryPublisher(cfg)
+    assert pub.ring is not None
+    pub._session.close()  # the session is gone under the publisher
+    for c in range(20):
+        pub.ring.write(*synthetic_row(c, c * 1e-3))
+        pub.service()
+    pub.event("fault", "x")
+    pub.flush()
+    assert pub.put_errors >= 4 and pub.rows_sent == 0 and pub.last_error
+    assert pub.close() is True
+
+
+def test_service_does_nothing_when_the_cycle_has_no_time_left() -> None:
+    now = [1_000_000_000]
+    cfg = TelemetryConfig(rig="t3", listen=(f"tcp/127.0.0.1:{free_port()}",), batch_cycles=5)
+    pub = TelemetryPublisher(cfg, clock_ns=lambda: now[0])
+    assert pub.ring is not None
+    try:
+        for c in range(10):
+            pub.ring.write(*synthetic_row(c, c * 1e-3))
+        pub.service(until_ns=now[0] + 100_000)  # 100 us left: below the budget
+        assert pub.batches_sent == 0
+        pub.service(until_ns=now[0] + 900_000)
+        assert pub.batches_sent == 1 and pub.rows_sent == 10
+    finally:
+        pub.close()
+
+
+def test_close_waits_a_bounded_time_for_a_session_that_hangs() -> None:
+    cfg = TelemetryConfig(rig="t4", listen=(f"tcp/127.0.0.1:{free_port()}",))
+    pub = TelemetryPublisher(cfg)
+    real = pub._session
+    release = threading.Event()
+
+    class Hanging:
+        def close(self) -> None:
+            release.wait(30)
+
+    pub._session = Hanging()  # type: ignore[assignment]
+    t0 = time.monotonic()
+    try:
+        assert pub.close(timeout_s=0.3) is False
+        assert time.monotonic() - t0 < 2.0
+        assert pub.close() is True  # idempotent
+    finally:
+        release.set()
+        real.close()

@@ -1,0 +1,152 @@
+"""``hild view`` and the .rrd writer: what Rerun reads back is every row, under the right entities."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from hild.telemetry import view
+from hild.telemetry.ingest import Ingest, write_rrd
+from hild.telemetry.rerun_log import ENTITIES
+from hild.telemetry.schema import DTYPE, ROW, ROW_SIZE, encode_batch
+from hild.telemetry.synthetic import synthetic_row
+from tests.telemetry_support import free_port, rrd_scalar_rows
+
+ENTITY_PATHS = [e.path for e in ENTITIES]
+
+
+@pytest.fixture
+def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A HOME of the test's own for everything Rerun (SDK and CLI, analytics disabled there)."""
+    h = tmp_path / "home"
+    h.mkdir()
+    monkeypatch.setenv("HOME", str(h))
+    return h
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="hild")
+    view.add_parser(parser.add_subparsers(dest="command", required=True))
+    return parser.parse_args(["view", *argv])
+
+
+@pytest.fixture
+def producers() -> Iterator[list[subprocess.Popen[str]]]:
+    started: list[subprocess.Popen[str]] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+
+
+def _producer(rig: str, port: int, seconds: float) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "hild.telemetry.synthetic", "--rig", rig, "--duration", str(seconds),
+           "--listen", f"tcp/127.0.0.1:{port}", "--wait-subscriber", "30"]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+
+
+def _cycles(p: subprocess.Popen[str]) -> int:
+    out, _ = p.communicate(timeout=30)
+    m = re.search(r": (\d+) cycles,", out)
+    assert m, out
+    return int(m.group(1))
+
+
+def test_view_save_records_every_row_of_two_live_rigs(
+    tmp_path: Path, home: Path, producers: list[subprocess.Popen[str]]
+) -> None:
+    ports = [free_port(), free_port()]
+    for rig, port in zip(("v1", "v2"), ports, strict=True):
+        producers.append(_producer(rig, port, 2.5))
+    out = tmp_path / "live.rrd"
+    args = _args("--save", str(out), "--zenoh-connect", f"tcp/127.0.0.1:{ports[0]}",
+                 "--zenoh-connect", f"tcp/127.0.0.1:{ports[1]}", "--duration", "60")  # fmt: skip
+    ended: list[float] = []
+
+    def stop() -> bool:  # one second after both producers have ended
+        if not ended and all(p.poll() is not None for p in producers):
+            ended.append(time.monotonic())
+        return bool(ended) and time.monotonic() - ended[0] > 1.0
+
+    assert view.run(args, stop=stop) == 0
+    rows = rrd_scalar_rows(out, home)
+    for rig, p in zip(("v1", "v2"), producers, strict=True):
+        n = _cycles(p)
+        assert n > 2000
+        for path in ENTITY_PATHS:
+            assert rows.get(f"/rigs/{rig}/{path}") == n, (rig, path, rows)
+
+
+def test_write_rrd_from_an_array_and_from_batches(tmp_path: Path, home: Path) -> None:
+    raw = b"".join(ROW.pack(*synthetic_row(c, c * 1e-3)) for c in range(2500))
+    arr = np.frombuffer(raw, DTYPE)
+    st = write_rrd(tmp_path / "a.rrd", arr, rig="sim", chunk_rows=1000)
+    assert st["rigs"]["sim"]["rows"] == 2500
+    batches = [encode_batch("b1", i, raw[i * ROW_SIZE : (i + 50) * ROW_SIZE]) for i in range(0, 2500, 50)]
+    write_rrd(tmp_path / "b.rrd", batches)
+    for name, rig in (("a.rrd", "sim"), ("b.rrd", "b1")):
+        rows = rrd_scalar_rows(tmp_path / name, home)
+        assert {p: rows.get(f"/rigs/{rig}/{p}") for p in ENTITY_PATHS} == dict.fromkeys(ENTITY_PATHS, 2500)
+
+
+def test_a_batch_of_another_schema_version_is_refused_and_said(
+    tmp_path: Path, home: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    rec = rr.RecordingStream("hild-test", make_default=False)
+    rec.save(str(tmp_path / "x.rrd"))
+    ing = Ingest(rec)
+    good = encode_batch("r", 0, ROW.pack(*synthetic_row(0, 0.0)))
+    bad = bytearray(good)
+    struct.pack_into("<H", bad, 4, 2)
+    with caplog.at_level(logging.WARNING):
+        assert ing.feed_batch(bytes(bad), "r") == 0
+        assert ing.feed_batch(bytes(bad), "r") == 0
+    assert ing.rejected == 2 and not ing.rigs
+    assert sum("schema version 2" in r.getMessage() for r in caplog.records) == 1  # said once
+    assert ing.feed_batch(good, "other") == 0  # a batch naming another rig than its key is refused too
+    assert ing.feed_batch(good, "r") == 1 and "r" in ing.rigs
+    rec.disconnect()
+
+
+def test_gaps_and_producer_losses_are_counted(tmp_path: Path, home: Path) -> None:
+    rec = rr.RecordingStream("hild-test", make_default=False)
+    rec.save(str(tmp_path / "g.rrd"))
+    ing = Ingest(rec)
+    rows = b"".join(ROW.pack(*synthetic_row(c, c * 1e-3)) for c in range(10))
+    ing.feed_batch(encode_batch("g", 0, rows[: 5 * ROW_SIZE]))
+    ing.feed_batch(encode_batch("g", 8, rows[5 * ROW_SIZE :], lost=3))  # rows 5..7 never arrived
+    ing.flush()
+    s = ing.stats()["rigs"]["g"]
+    assert (s["rows"], s["missing"], s["producer_lost"], s["logged"]) == (10, 3, 3, 10)
+    rec.disconnect()
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [(["--rig", "a/b"], "--rig"), (["--connect", "http://x"], "--connect"),
+     (["--zenoh-connect", "7447"], "endpoint"), (["--duration", "0"], "--duration"),
+     (["--prefix", "/x"], "--prefix")],
+)  # fmt: skip
+def test_bad_options_are_named(argv: list[str], match: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert view.run(_args(*argv)) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_serve_binds_loopback_unless_told() -> None:
+    a = _args("--serve")
+    assert (a.serve, a.bind, a.port, a.rig) == (True, "127.0.0.1", 9876, "*")
+    assert _args("--serve", "--bind", "0.0.0.0").bind == "0.0.0.0"
+    with pytest.raises(SystemExit):
+        _args("--serve", "--connect", "rerun+http://127.0.0.1:9876/proxy")
