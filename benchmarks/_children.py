@@ -26,16 +26,11 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from hild.telemetry.config import TelemetryConfig, zenoh_config
+from hild.telemetry.pacing import paced_loop, quantiles_us, set_timer_slack_ns, spin_work
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import decode_header
-from hild.telemetry.synthetic import (
-    paced_loop,
-    quantiles_us,
-    set_timer_slack_ns,
-    spin_work,
-    synthetic_row,
-)
+from hild.telemetry.synthetic import synthetic_row
 
 _STOP = False
 _DRAIN = True

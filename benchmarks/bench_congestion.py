@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from hild.telemetry.config import zenoh_config
-from hild.telemetry.synthetic import quantiles_us
+from hild.telemetry.pacing import quantiles_us
 
 CHILD = str(Path(__file__).resolve().parent / "_children.py")
 

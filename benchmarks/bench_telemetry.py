@@ -34,7 +34,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hild.telemetry.synthetic import calibrate_work
+from hild.telemetry.pacing import calibrate_work
 
 CHILD = str(Path(__file__).resolve().parent / "_children.py")
 

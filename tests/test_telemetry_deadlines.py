@@ -17,15 +17,9 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from hild.telemetry.config import TelemetryConfig
+from hild.telemetry.pacing import LoopStats, calibrate_work, paced_loop, quantiles_us, spin_work
 from hild.telemetry.publisher import TelemetryPublisher
-from hild.telemetry.synthetic import (
-    LoopStats,
-    calibrate_work,
-    paced_loop,
-    quantiles_us,
-    spin_work,
-    synthetic_row,
-)
+from hild.telemetry.synthetic import synthetic_row
 from tests.telemetry_support import free_port
 
 SUPPORT = "tests.telemetry_support"

@@ -13,10 +13,11 @@ import pytest
 import zenoh
 
 from hild.telemetry.config import TelemetryConfig, zenoh_config
+from hild.telemetry.pacing import paced_loop
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import SCHEMA_VERSION, decode_batch
-from hild.telemetry.synthetic import paced_loop, synthetic_row
+from hild.telemetry.synthetic import synthetic_row
 from tests.telemetry_support import free_port
 
 

@@ -92,6 +92,7 @@ class TelemetryRing:
         """A ring in a new shared memory segment (``ring.name`` names it for :meth:`attach`)."""
         shm = shared_memory.SharedMemory(name=name, create=True, size=buffer_size(capacity))
         _CREATED_HERE.add(shm.name)
+        assert shm.buf is not None
         ring = cls(capacity, shm.buf)
         ring._shm = shm
         return ring
@@ -103,14 +104,16 @@ class TelemetryRing:
             shm = _attach_untracked(name)
         except FileNotFoundError as err:
             raise TelemetryError(f"shared telemetry ring {name!r} does not exist") from err
-        magic, version, row_size, capacity = _CONTROL.unpack_from(shm.buf, 0)
+        buf = shm.buf
+        assert buf is not None  # an open segment always has its mapping
+        magic, version, row_size, capacity = _CONTROL.unpack_from(buf, 0)
         if magic != _MAGIC or version != SCHEMA_VERSION or row_size != ROW_SIZE:
             shm.close()
             raise TelemetryError(
                 f"shared ring {name!r}: magic {magic!r} version {version} row size {row_size}, "
                 f"expected {_MAGIC!r} version {SCHEMA_VERSION} row size {ROW_SIZE}"
             )
-        return RingReader(shm.buf, capacity, concurrent=True, shm=shm)
+        return RingReader(buf, capacity, concurrent=True, shm=shm)
 
     @property
     def name(self) -> str | None:

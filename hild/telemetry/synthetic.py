@@ -4,8 +4,8 @@ It paces like the daemon (absolute deadlines, sleep to ``deadline - margin`` the
 ``perf_counter_ns``, skip missed deadlines, never catch up) and publishes through the real
 :class:`~hild.telemetry.publisher.TelemetryPublisher`, so ``hild view`` can be tried without a rig::
 
-    python -m hild.telemetry.synthetic --rig demo --duration 30
-    hild view --rig demo
+    python -m hild.telemetry.synthetic --rig demo --duration 30 [--plant]
+    hild view --rig demo      # or: python -m hild.telemetry.view --rig demo
 """
 
 from __future__ import annotations
@@ -13,11 +13,10 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import random
 import time
-from array import array
-from collections.abc import Callable
-from dataclasses import dataclass
 
+from hild.telemetry.pacing import calibrate_work, paced_loop, quantiles_us, set_timer_slack_ns, spin_work
 from hild.telemetry.schema import LoopState
 
 NAN = math.nan
@@ -68,98 +67,45 @@ def synthetic_row(
     )
 
 
-@dataclass
-class LoopStats:
-    """Timing of a paced run: lateness of each executed cycle (us) and deadlines skipped."""
+class PlantRig:
+    """A closed loop on the plant model: the ESO-BSMC law tracks a 10 mm, 0.5 Hz filtered square wave.
 
-    cycles: int
-    overruns: int
-    lateness_us: array
-    compute_us: array
-    cpu_s: float
-    wall_s: float
-
-
-def spin_work(n: int) -> float:
-    """About ``n`` iterations of scalar float work (stands in for the control law)."""
-    x = 0.1
-    for _ in range(n):
-        x = math.sin(x * 1.0001 + 0.3) * 0.9 + 0.05
-    return x
-
-
-def calibrate_work(target_us: float) -> int:
-    """Iterations of :func:`spin_work` that take about ``target_us`` back to back on this machine."""
-    n = 1000
-    t0 = time.perf_counter_ns()
-    spin_work(n)
-    per = (time.perf_counter_ns() - t0) / n / 1e3
-    return max(1, round(target_us / per))
-
-
-def set_timer_slack_ns(ns: int = 1) -> bool:
-    """Set this thread's timer slack (Linux prctl PR_SET_TIMERSLACK); return whether it worked."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        return int(libc.prctl(29, ns, 0, 0, 0)) == 0
-    except (OSError, AttributeError):
-        return False
-
-
-def paced_loop(
-    duration_s: float,
-    body: Callable[[int, float, float], None],
-    period_ns: int = 1_000_000,
-    margin_ns: int = 200_000,
-    clock: Callable[[], int] = time.perf_counter_ns,
-    sleep: Callable[[float], None] = time.sleep,
-) -> LoopStats:
-    """Run ``body(cycle, t_s, lateness_us)`` at absolute deadlines for ``duration_s``.
-
-    ``t_s`` is the cycle's scheduled time since start. A cycle that ends past the next deadline skips the
-    missed deadlines (counted in ``overruns``); cycle indices skip with them.
+    The plant (:class:`hild.plant.Plant`, nominal parameters) is stepped in lock step, one period after each
+    command; the position sensor has 0.04 mm of Gaussian noise. ``gains`` are ESO-BSMC's k1, k2, k3 [1/s],
+    omega_o1, omega_o2 [rad/s].
     """
-    n_max = int(duration_s * 1e9 / period_ns)
-    lateness = array("d", bytes(8 * n_max))
-    compute = array("d", bytes(8 * n_max))
-    start = clock()
-    cpu0 = time.process_time()
-    due = start + period_ns
-    cycle = 1
-    done = overruns = 0
-    while cycle <= n_max:
-        rem = due - margin_ns - clock()
-        if rem > 0:
-            sleep(rem * 1e-9)
-        now = clock()
-        while now < due:
-            now = clock()
-        late_us = (now - due) * 1e-3
-        body(cycle, (due - start) * 1e-9, late_us)
-        end = clock()
-        lateness[done] = late_us
-        compute[done] = (end - now) * 1e-3
-        done += 1
-        due += period_ns
-        cycle += 1
-        if end >= due:
-            k = (end - due) // period_ns + 1
-            overruns += k
-            due += k * period_ns
-            cycle += k
-    return LoopStats(
-        done, overruns, lateness[:done], compute[:done], time.process_time() - cpu0, (clock() - start) * 1e-9
-    )
 
+    def __init__(self, ts: float, gains: tuple[float, ...] = (80.0, 80.0, 80.0, 100.0, 600.0), seed: int = 1):
+        from hild.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
+        from hild.params import PlantParams
+        from hild.plant import Plant
+        from hild.trajectories import Square
 
-def quantiles_us(values: array, qs: tuple[float, ...] = (0.5, 0.9, 0.99, 0.999)) -> dict[str, float]:
-    """Nearest-rank quantiles of ``values``, keyed ``p50``, ``p90``, ``p99``, ``p99.9``."""
-    s = sorted(values)
-    if not s:
-        return {f"p{q * 100:g}": math.nan for q in qs}
-    return {f"p{q * 100:g}": s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))] for q in qs}
+        p = PlantParams()
+        self.plant = Plant(p)
+        self.ctrl = EsoBsmc(EsoBsmcGains(*gains), p, ts)
+        self.ref = Square(amplitude=0.01, frequency=0.5, prefilter=20.0).eval
+        self.ts, self.u_max = ts, float(p.u_max)
+        self.rng = random.Random(seed)
+        self.overruns = 0
+
+    def row(self, cycle: int, t: float, lateness_us: float, compute_us: float) -> tuple[float, ...]:
+        """Measure, control, step the plant one period; return the cycle's row."""
+        plant, ctrl = self.plant, self.ctrl
+        y = plant.y + self.rng.gauss(0.0, 4e-5)
+        p1, p2 = plant.chamber_pressures()
+        yd, yd1, yd2, yd3 = self.ref(t)
+        u = ctrl.step(y, p1 - p2, yd, yd1, yd2, yd3)
+        sent = min(self.u_max, max(-self.u_max, u))
+        if sent != u:
+            ctrl.applied(sent)
+        truth = plant.y
+        plant.step(sent, 0.0, self.ts, 2)
+        return (
+            cycle, t, yd, yd1, y, NAN, ctrl.v_hat, p1, p2, sent, 1, ctrl.s1, ctrl.s2, ctrl.s3,
+            ctrl.d2_hat, ctrl.d3_hat, NAN, NAN, NAN, lateness_us, compute_us, int(LoopState.ACTIVE), 0,
+            self.overruns, 0, 0, truth,
+        )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", action="append", help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN[0]})")
     p.add_argument("--connect", action="append", default=[], help="Zenoh connect endpoint (repeatable)")
     p.add_argument("--work-us", type=float, default=30.0, help="float work per cycle (default 30 us)")
+    p.add_argument("--plant", action="store_true", help="close the loop on the plant model (ESO-BSMC law)")
     p.add_argument(
         "--wait-subscriber",
         type=float,
@@ -183,18 +130,28 @@ def main(argv: list[str] | None = None) -> int:
         help="wait up to S seconds for a subscriber before starting (default: start at once)",
     )
     a = p.parse_args(argv)
+    if not (a.duration > 0 and 1.0 <= a.rate <= 10_000.0):
+        p.error(f"--duration {a.duration} must be > 0 and --rate {a.rate} in [1, 10000] Hz")
     cfg = TelemetryConfig(rig=a.rig, listen=tuple(a.listen or DEFAULT_LISTEN), connect=tuple(a.connect))
     ring = TelemetryRing(cfg.ring_cycles)
     pub = TelemetryPublisher(cfg, ring)
-    n_work = calibrate_work(a.work_us)
-    write, service = ring.write, pub.service
+    pub.set_info({"producer": "synthetic", "plant": bool(a.plant), "rate_hz": a.rate})
+    rig = PlantRig(1.0 / a.rate) if a.plant else None
+    n_work = 0 if rig else calibrate_work(a.work_us)
+    make_row = rig.row if rig else synthetic_row
+    write, service, clock = ring.write, pub.service, time.perf_counter_ns
+    status_every = max(1, round(a.rate / cfg.status_rate))
     t_wait = time.monotonic() + a.wait_subscriber
     while time.monotonic() < t_wait and not pub.has_subscribers():
         time.sleep(0.02)
+    pub.event("state", "synthetic producer started", state="ACTIVE", previous="READY")
 
     def body(cycle: int, t: float, late_us: float) -> None:
+        c0 = clock()
         spin_work(n_work)
-        write(*synthetic_row(cycle, t, late_us, 0.0))
+        write(*make_row(cycle, t, late_us, (clock() - c0) * 1e-3))
+        if cycle % status_every == 0:
+            pub.status({"state": "ACTIVE", "fault": "NONE", "cycles": cycle})
         service()
 
     set_timer_slack_ns(1)
@@ -203,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     gc.disable()
     stats = paced_loop(a.duration, body, period_ns=round(1e9 / a.rate))
     gc.enable()
+    pub.event(
+        "state", f"synthetic producer done after {stats.cycles} cycles", state="STOPPED", previous="ACTIVE"
+    )
     pub.close()
     q = quantiles_us(stats.lateness_us)
     print(f"{a.rig}: {stats.cycles} cycles, {stats.overruns} overruns, lateness {q} us, sent {pub.stats()}")

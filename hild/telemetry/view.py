@@ -242,7 +242,11 @@ def _install_sigterm(stopped: threading.Event) -> Callable[[], None]:
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
     old = signal.signal(signal.SIGTERM, lambda _s, _f: stopped.set())
-    return lambda: signal.signal(signal.SIGTERM, old)
+
+    def restore() -> None:
+        signal.signal(signal.SIGTERM, old)
+
+    return restore
 
 
 def _close_bounded(session: Any, timeout_s: float) -> None:
