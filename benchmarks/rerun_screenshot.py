@@ -24,8 +24,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from hild.telemetry.config import zenoh_config
-from hild.telemetry.schema import decode_batch
+from hild.telemetry.config import zenoh_config  # noqa: E402
+from hild.telemetry.schema import decode_batch  # noqa: E402
 
 
 def free_port() -> int:
@@ -105,16 +105,50 @@ def main() -> int:
     rows: list[object] = []
     session = None
     try:
-        viewer = subprocess.Popen([rerun, "--headless", "--bind", "127.0.0.1", "--port", str(vport),
-                                   "--memory-limit", "1GiB", "--hide-welcome-screen", "--window-size", a.size],
-                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-        producer = subprocess.Popen([sys.executable, "-m", "hild.telemetry.synthetic", "--plant", "--rig", "sim1",
-                                     "--duration", str(a.seconds), "--listen", f"tcp/127.0.0.1:{zport}",
-                                     "--wait-subscriber", "30"], cwd=ROOT, stdout=subprocess.DEVNULL)  # fmt: skip
+        viewer_cmd = [
+            rerun,
+            "--headless",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(vport),
+            "--memory-limit",
+            "1GiB",
+            "--hide-welcome-screen",
+            "--window-size",
+            a.size,
+        ]
+        viewer = subprocess.Popen(viewer_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        rig_cmd = [
+            sys.executable,
+            "-m",
+            "hild.telemetry.synthetic",
+            "--plant",
+            "--rig",
+            "sim1",
+            "--duration",
+            str(a.seconds),
+            "--listen",
+            f"tcp/127.0.0.1:{zport}",
+            "--wait-subscriber",
+            "30",
+        ]
+        producer = subprocess.Popen(rig_cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
         time.sleep(2.0)
-        hview = subprocess.Popen([sys.executable, "-m", "hild.telemetry.view", "--rig", "sim1", "--zenoh-connect",
-                                  f"tcp/127.0.0.1:{zport}", "--connect", url, "--duration", str(a.seconds + 30)],
-                                 cwd=ROOT, env={**env, "PYTHONPATH": str(ROOT)})  # fmt: skip
+        view_cmd = [
+            sys.executable,
+            "-m",
+            "hild.telemetry.view",
+            "--rig",
+            "sim1",
+            "--zenoh-connect",
+            f"tcp/127.0.0.1:{zport}",
+            "--connect",
+            url,
+            "--duration",
+            str(a.seconds + 30),
+        ]
+        hview = subprocess.Popen(view_cmd, cwd=ROOT, env={**env, "PYTHONPATH": str(ROOT)})
         time.sleep(1.0)  # hild view is the first subscriber: the producer starts for it, events included
         session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{zport}"]))
         sub = session.declare_subscriber("hild/*/telemetry", zenoh.handlers.FifoChannel(4096))
