@@ -157,6 +157,34 @@ def table(modes: list[Mode], rounds: int) -> str:
     return "\n".join(lines)
 
 
+def plot(modes: list[Mode], path: Path) -> None:
+    """Grouped bars of the pooled lateness quantiles per mode (log scale), with overruns in the labels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    qs = ["p50", "p90", "p99", "p99.9"]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    width = 0.8 / len(modes)
+    for i, m in enumerate(modes):
+        vals = [max(m.final["lateness"][q], 0.01) for q in qs]
+        ax.bar(
+            [k + i * width for k in range(len(qs))],
+            vals,
+            width,
+            label=f"{m.name} ({m.final['overruns']} overruns)",
+        )
+    ax.set_xticks([k + 0.4 - width / 2 for k in range(len(qs))], qs)
+    ax.set_yscale("log")
+    ax.set_ylabel("wake-up lateness [us]")
+    ax.set_title("1 kHz loop: telemetry off / in the loop / in a separate process (pooled slices)")
+    ax.legend()
+    ax.grid(True, axis="y", which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rounds", type=int, default=20)
@@ -172,6 +200,7 @@ def main() -> int:
     p.add_argument("--batch", type=int, default=50, help="rows per message (default 50)")
     p.add_argument("--port", type=int, default=17600, help="first loopback port (one per mode)")
     p.add_argument("--json", type=Path, help="also write every slice's raw result here")
+    p.add_argument("--plot", type=Path, help="also draw the pooled quantiles to this PNG")
     args = p.parse_args()
     names = (
         args.modes.split(",")
@@ -206,6 +235,8 @@ def main() -> int:
         f"work {args.work_us:g} us = {args.n_work} iterations\n"
     )
     print(table(modes, args.rounds))
+    if args.plot:
+        plot(modes, args.plot)
     if args.json:
         args.json.write_text(
             json.dumps({m.name: {"slices": m.slices, "final": m.final} for m in modes}, indent=1)

@@ -60,7 +60,7 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("i_term", "f", "V", "PID integral term (NaN if none)"),
     ("d_term", "f", "V", "PID derivative term (NaN if none)"),
     ("lateness_us", "f", "us", "wake-up lateness against the scheduled time"),
-    ("compute_us", "f", "us", "time from wake-up to command sent"),
+    ("compute_us", "f", "us", "the cycle's own time (sensors read to command sent)"),
     ("state", "B", "", "lifecycle state, see LoopState"),
     ("fault", "H", "", "latched fault code (0 = none)"),
     ("overruns", "I", "", "cumulative overrun count"),
