@@ -104,6 +104,8 @@ def test_events_and_status_are_published_as_json(link: tuple[TelemetryPublisher,
     events = peer.declare_subscriber("hild/t1/events", zenoh.handlers.FifoChannel(64))
     status = peer.declare_subscriber("hild/t1/status", zenoh.handlers.FifoChannel(64))
     assert _wait(lambda: pub._event_pub.matching_status.matching and pub._status_pub.matching_status.matching)
+    assert pub.ring is not None
+    pub.ring.write(*synthetic_row(41, 0.041))
     pub.event("fault", "position 0.21 m beyond the limit 0.2 m", state="FAULT", previous="ACTIVE")
     pub.event("state", "operator stop", state="STOPPED", previous="FAULT")
     pub.status({"state": "STOPPED", "fault": "POSITION_LIMIT"})
@@ -120,6 +122,7 @@ def test_events_and_status_are_published_as_json(link: tuple[TelemetryPublisher,
     assert _wait(lambda: len(got_e) == 2 and len(got_s) == 1, poll=poll)
     assert [e["kind"] for e in got_e] == ["fault", "state"]
     assert got_e[0]["reason"].startswith("position 0.21 m") and got_e[0]["rig"] == "t1"
+    assert got_e[0]["cycle"] == 41 and got_e[0]["t"] == pytest.approx(0.041)
     assert got_s[0]["fault"] == "POSITION_LIMIT" and got_s[0]["telemetry"]["events_sent"] == 2
 
 
@@ -146,7 +149,7 @@ def test_a_failed_put_is_counted_never_raised() -> None:
         pub.service()
     pub.event("fault", "x")
     pub.flush()
-    assert pub.put_errors >= 4 and pub.rows_sent == 0 and pub.last_error
+    assert pub.put_errors >= 4 and pub.rows_sent == 0 and pub.rows_failed == 20 and pub.last_error
     assert pub.close() is True
 
 

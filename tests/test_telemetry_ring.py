@@ -40,6 +40,13 @@ def test_take_returns_rows_since_last_take_in_order() -> None:
     assert r.pending() == 0
 
 
+def test_last_row_is_known_across_the_wrap() -> None:
+    ring = TelemetryRing(4)
+    assert ring.last() is None
+    _write(ring, 10, 6)
+    assert ring.last() == (15, pytest.approx(15e-3))
+
+
 def test_reader_lapped_by_the_writer_counts_the_rows_lost() -> None:
     ring = TelemetryRing(8)
     r = ring.reader()

@@ -85,6 +85,7 @@ class TelemetryPublisher:
         self._status_due = False
         self._info: dict[str, Any] = {}
         self.rows_sent = 0
+        self.rows_failed = 0  # rows taken from the ring whose put failed
         self.batches_sent = 0
         self.bytes_sent = 0
         self.put_errors = 0
@@ -143,10 +144,16 @@ class TelemetryPublisher:
         self._status_due = True
 
     def event(self, kind: str, reason: str, **fields: Any) -> None:
-        """Queue an event (a state change, a fault) with its reason and any JSON-able fields."""
+        """Queue an event (a state change, a fault) with its reason and any JSON-able fields.
+
+        Unless given, ``cycle`` and ``t`` are those of the last row written, so viewers place the event on
+        the rows' timeline.
+        """
         if len(self._events) == EVENT_QUEUE:
             self.events_dropped += 1
-        self._events.append({"kind": kind, "reason": reason, "mono_ns": self._clock(), **fields})
+        last = self.ring.last() if self.ring is not None else None
+        where = {"cycle": last[0], "t": last[1]} if last is not None else {}
+        self._events.append({"kind": kind, "reason": reason, "mono_ns": self._clock(), **where, **fields})
 
     def set_info(self, info: Mapping[str, Any]) -> None:
         """Set the configuration summary returned by the query key (controller, period, limits...)."""
@@ -162,6 +169,7 @@ class TelemetryPublisher:
             self._pub.put(payload)
         except Exception as err:  # a telemetry failure must never reach the loop
             self._failed(err)
+            self.rows_failed += len(rows) // ROW_SIZE
             return
         self.rows_sent += len(rows) // ROW_SIZE
         self.batches_sent += 1
@@ -211,6 +219,7 @@ class TelemetryPublisher:
             "rows_written": self._reader.written(),
             "rows_sent": self.rows_sent,
             "rows_lost": self._reader.lost,
+            "rows_failed": self.rows_failed,
             "rows_clamped": self.ring.bad_rows if self.ring is not None else 0,
             "batches_sent": self.batches_sent,
             "bytes_sent": self.bytes_sent,

@@ -33,6 +33,7 @@ _MAGIC = b"HILR"
 _CONTROL = struct.Struct("<4sHHI")
 _COUNTER = struct.Struct("Q")  # native, aligned: written with a single 8-byte store
 _COUNTER_OFFSET = 16
+_CYCLE_T = struct.Struct("<Qd")  # the first two fields of a row
 DATA_OFFSET = 32
 _CREATED_HERE: set[str] = set()  # segments this process created (and whose tracker registration it owns)
 
@@ -144,6 +145,13 @@ class TelemetryRing:
         self._offset = DATA_OFFSET if off >= self._end else off
         self._written += 1
         _COUNTER.pack_into(self._buf, _COUNTER_OFFSET, self._written)
+
+    def last(self) -> tuple[int, float] | None:
+        """``(cycle, t)`` of the last row written, or None before the first."""
+        if not self._written:
+            return None
+        off = self._offset - ROW_SIZE if self._offset > DATA_OFFSET else self._end - ROW_SIZE
+        return _CYCLE_T.unpack_from(self._buf, off)  # type: ignore[return-value]
 
     def reader(self, from_start: bool = False) -> RingReader:
         """A reader in this process; it starts at the current end unless ``from_start``."""

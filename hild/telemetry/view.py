@@ -113,6 +113,9 @@ def open_recording(args: argparse.Namespace) -> Any:
                 rr.GrpcServerSink(bind_ip=args.bind, port=args.port, server_memory_limit=args.memory_limit)
             )
         elif args.connect:
+            host, port = _url_host_port(args.connect)
+            if not port_open(port, host):  # a gRPC sink with no server behind it buffers without bound
+                raise ViewerError(f"no Rerun viewer answers at {args.connect} (start one: rerun --bind ADDR)")
             sinks.append(rr.GrpcSink(args.connect))
         elif args.spawn or not args.save:
             spawn_viewer(args.port, args.memory_limit)
@@ -134,6 +137,13 @@ def viewer_executable() -> str:
     if beside.exists():
         return str(beside)
     raise ViewerError("no 'rerun' viewer executable on PATH or beside this Python (pip install rerun-sdk)")
+
+
+def _url_host_port(url: str) -> tuple[str, int]:
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url.replace("rerun+", "", 1).replace("rerun://", "http://", 1))
+    return parts.hostname or "127.0.0.1", parts.port or DEFAULT_GRPC_PORT
 
 
 def port_open(port: int, host: str = "127.0.0.1") -> bool:
@@ -195,7 +205,11 @@ def serve(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> d
         session = zenoh.open(zenoh_config(args.zenoh_mode, args.zenoh_listen, connect))
     except zenoh.ZError as err:
         raise TransportError(f"cannot open the Zenoh session (connect {connect}): {err}") from err
-    rec = open_recording(args)
+    try:
+        rec = open_recording(args)
+    except ViewerError:
+        _close_bounded(session, 2.0)
+        raise
     ingest = Ingest(rec, flush_s=args.flush_ms / 1e3, window_s=args.window)
     fifo = zenoh.handlers.FifoChannel
     subs = {leaf: session.declare_subscriber(f"{args.prefix}/{args.rig}/{leaf}", fifo(1024))
