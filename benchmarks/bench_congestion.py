@@ -31,9 +31,7 @@ def run(cc: str, drop_wait_us: int, stalled: bool, seconds: float, port: int) ->
     import zenoh
 
     session = zenoh.open(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"], [], drop_wait_us=drop_wait_us))
-    sub = subprocess.Popen(
-        [sys.executable, CHILD, "sub", "--port", str(port)], stdout=subprocess.PIPE, text=True
-    )
+    sub = subprocess.Popen([sys.executable, CHILD, "sub", "--port", str(port)], stdout=subprocess.PIPE, text=True)
     try:
         ccv = zenoh.CongestionControl.DROP if cc == "drop" else zenoh.CongestionControl.BLOCK
         pub = session.declare_publisher("hild/bench/telemetry", congestion_control=ccv)

@@ -136,15 +136,10 @@ def table(modes: list[Mode], rounds: int) -> str:
     for m in modes:
         f, lat = m.final, m.final["lateness"]
         ratios = [
-            s["lateness"]["p99"] / max(r["lateness"]["p99"], 1e-3)
-            for s, r in zip(m.slices, ref.slices, strict=True)
+            s["lateness"]["p99"] / max(r["lateness"]["p99"], 1e-3) for s, r in zip(m.slices, ref.slices, strict=True)
         ]
         sub = f.get("sub")
-        delivery = (
-            f"{sub['rows'] / max(f['rows_written'], 1):.4f} ({sub['rows']}/{f['rows_written']})"
-            if sub
-            else "-"
-        )
+        delivery = f"{sub['rows'] / max(f['rows_written'], 1):.4f} ({sub['rows']}/{f['rows_written']})" if sub else "-"
         payload = f"{sub['bytes'] / f['wall_s']:.0f}" if sub else "-"
         lines.append(
             f"| {m.name} | {lat['p50']:.1f} | {lat['p90']:.1f} | {lat['p99']:.0f} | {lat['p99.9']:.0f} "
@@ -238,9 +233,7 @@ def main() -> int:
     if args.plot:
         plot(modes, args.plot)
     if args.json:
-        args.json.write_text(
-            json.dumps({m.name: {"slices": m.slices, "final": m.final} for m in modes}, indent=1)
-        )
+        args.json.write_text(json.dumps({m.name: {"slices": m.slices, "final": m.final} for m in modes}, indent=1))
     return 0
 
 

@@ -77,9 +77,7 @@ def _wait_match(pub: TelemetryPublisher) -> None:
         time.sleep(0.02)
 
 
-def test_deadlines_hold_while_the_subscriber_is_stalled(
-    n_work: int, procs: list[subprocess.Popen[str]]
-) -> None:
+def test_deadlines_hold_while_the_subscriber_is_stalled(n_work: int, procs: list[subprocess.Popen[str]]) -> None:
     off = _timed(3.0, lambda c, t, late: spin_work(n_work))
     port = free_port()
     pub = TelemetryPublisher(TelemetryConfig(rig="s1", listen=(f"tcp/127.0.0.1:{port}",)))

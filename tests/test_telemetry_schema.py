@@ -106,9 +106,7 @@ def test_documented_numpy_decoding_works_on_a_raw_message() -> None:
     rows = b"".join(s.ROW.pack(i, i * 1e-3, *([0.5] * 8), 1, *([0.25] * 10), 2, 0, 0, 0, 0, math.nan)
                     for i in range(3))  # fmt: skip
     msg = s.encode_batch("demo", 7, rows)
-    magic, version, row_size, _sid, first_seq, first_cycle, count, lost, n = struct.unpack_from(
-        "<4sHHIQQIIB", msg
-    )
+    magic, version, row_size, _sid, first_seq, first_cycle, count, lost, n = struct.unpack_from("<4sHHIQQIIB", msg)
     assert (magic, version, row_size, first_seq, first_cycle, count, lost) == (b"HILT", 1, 108, 7, 0, 3, 0)
     names = list(s.FIELD_NAMES)
     formats = [s.DTYPE.fields[f][0] for f in names]

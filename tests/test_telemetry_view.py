@@ -144,9 +144,7 @@ def test_bad_options_are_named(argv: list[str], match: str, capsys: pytest.Captu
     assert match in capsys.readouterr().err
 
 
-def test_connect_to_a_viewer_that_is_not_there_fails_at_once(
-    home: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_connect_to_a_viewer_that_is_not_there_fails_at_once(home: Path, capsys: pytest.CaptureFixture[str]) -> None:
     url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
     args = _args("--connect", url, "--zenoh-connect", f"tcp/127.0.0.1:{free_port()}", "--duration", "1")
     t0 = time.monotonic()

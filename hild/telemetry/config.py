@@ -177,9 +177,7 @@ def zenoh_config(
     c.insert_json5("scouting/gossip/enabled", json.dumps(bool(gossip)))
     c.insert_json5("transport/shared_memory/enabled", "false")
     if drop_wait_us is not None:
-        c.insert_json5(
-            "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(int(drop_wait_us))
-        )
+        c.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(int(drop_wait_us)))
     for key, value in (extra or {}).items():
         c.insert_json5(key, value)
     return c

@@ -78,9 +78,7 @@ class Ingest:
         if st is None:
             st = self.rigs[rig] = RigState(RigLog(self.rec, rig), last_flush=self._clock())
             if self._send_bp:
-                self.rec.send_blueprint(
-                    blueprint(self.rigs, self._window_s), make_active=True, make_default=True
-                )
+                self.rec.send_blueprint(blueprint(self.rigs, self._window_s), make_active=True, make_default=True)
             log.info("telemetry from rig %r", rig)
         return st
 
@@ -201,9 +199,7 @@ def write_rrd(
         source = rows_to_array(source)
     if isinstance(source, np.ndarray):
         if source.dtype != DTYPE:
-            raise SchemaError(
-                f"rows have dtype {source.dtype}, expected the row dtype of schema v{SCHEMA_VERSION}"
-            )
+            raise SchemaError(f"rows have dtype {source.dtype}, expected the row dtype of schema v{SCHEMA_VERSION}")
         check_rig_name(rig)
         st = ing._rig(rig)
         for i in range(0, len(source), chunk_rows):

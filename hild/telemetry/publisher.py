@@ -279,8 +279,6 @@ class TelemetryPublisher:
 
         threading.Thread(target=_close, name="hild-telemetry-close", daemon=True).start()
         if not done.wait(timeout):
-            log.warning(
-                "telemetry session did not close within %.1f s; leaving it to the process exit", timeout
-            )
+            log.warning("telemetry session did not close within %.1f s; leaving it to the process exit", timeout)
             return False
         return True

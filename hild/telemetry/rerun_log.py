@@ -109,9 +109,7 @@ ENTITIES: tuple[Entity, ...] = (
     ),
 )
 
-LINK = Entity(
-    "link", ("rows lost at the producer", "rows missing at the viewer"), lambda r: [], (RED, ORANGE)
-)
+LINK = Entity("link", ("rows lost at the producer", "rows missing at the viewer"), lambda r: [], (RED, ORANGE))
 
 
 def rig_path(rig: str, leaf: str = "") -> str:
@@ -128,9 +126,7 @@ class RigLog:
         self.last_t = 0.0
         for ent in (*ENTITIES, LINK):
             colors = list(ent.colors) if ent.colors else None
-            rec.log(
-                rig_path(rig, ent.path), rr.SeriesLines(names=list(ent.names), colors=colors), static=True
-            )
+            rec.log(rig_path(rig, ent.path), rr.SeriesLines(names=list(ent.names), colors=colors), static=True)
 
     def log_rows(self, rows: Rows) -> None:
         """Send ``rows`` (structured array of the row dtype, by cycle) as one column block per entity."""
@@ -150,9 +146,7 @@ class RigLog:
     def log_link(self, t: float, cycle: int, producer_lost: int, viewer_missing: int) -> None:
         """Log the loss counters of the link at one instant."""
         indexes = [rr.TimeColumn("t", duration=np.array([t])), rr.TimeColumn("cycle", sequence=[cycle])]
-        self._send(
-            LINK.path, indexes, [np.array([float(producer_lost)]), np.array([float(viewer_missing)])], 1
-        )
+        self._send(LINK.path, indexes, [np.array([float(producer_lost)]), np.array([float(viewer_missing)])], 1)
 
     def _send(self, leaf: str, indexes: list[Any], series: list[np.ndarray], n: int) -> None:
         k = len(series)
@@ -166,9 +160,7 @@ class RigLog:
         self.rec.set_time("t", duration=float(t) if isinstance(t, int | float) else self.last_t)
         level = "ERROR" if str(doc.get("kind", "")).lower() in ("fault", "error") else "INFO"
         fields = {k: v for k, v in doc.items() if k not in ("kind", "reason", "rig", "mono_ns")}
-        text = f"{doc.get('kind', '?')}: {doc.get('reason', '')}" + (
-            f"  {json.dumps(fields)}" if fields else ""
-        )
+        text = f"{doc.get('kind', '?')}: {doc.get('reason', '')}" + (f"  {json.dumps(fields)}" if fields else "")
         self.rec.log(rig_path(self.rig, "events"), rr.TextLog(text, level=level))
 
     def log_status(self, doc: dict[str, Any]) -> None:
@@ -181,9 +173,7 @@ class RigLog:
         self.rec.log(rig_path(self.rig, "status"), rr.TextDocument(body))
 
 
-def _ts(
-    name: str, origin: str, contents: Any = "$origin/**", window_s: float | None = 10.0
-) -> rrb.TimeSeriesView:
+def _ts(name: str, origin: str, contents: Any = "$origin/**", window_s: float | None = 10.0) -> rrb.TimeSeriesView:
     ranges = None
     if window_s is not None:
         ranges = rrb.VisibleTimeRange(
@@ -217,12 +207,8 @@ def rig_layout(rig: str, window_s: float | None = 10.0) -> rrb.Container:
         ),
         rrb.Vertical(
             ts("Pressures [MPa]", "pressure"),
-            rrb.Horizontal(
-                ts("d2_hat [m/s²]", "disturbance/d2_hat"), ts("d3_hat [m/s³]", "disturbance/d3_hat")
-            ),
-            rrb.Horizontal(
-                ts("s1 [m]", "sliding/s1"), ts("s2 [m/s]", "sliding/s2"), ts("s3 [m/s²]", "sliding/s3")
-            ),
+            rrb.Horizontal(ts("d2_hat [m/s²]", "disturbance/d2_hat"), ts("d3_hat [m/s³]", "disturbance/d3_hat")),
+            rrb.Horizontal(ts("s1 [m]", "sliding/s1"), ts("s2 [m/s]", "sliding/s2"), ts("s3 [m/s²]", "sliding/s3")),
         ),
         rrb.Vertical(
             ts("Timing [us]", "timing"),

@@ -136,9 +136,7 @@ class TelemetryRing:
             ROW.pack_into(self._buf, off, *values)
         except (struct.error, OverflowError, TypeError):
             if len(values) != len(FIELDS):
-                raise TelemetryError(
-                    f"telemetry row has {len(values)} fields, expected {len(FIELDS)}"
-                ) from None
+                raise TelemetryError(f"telemetry row has {len(values)} fields, expected {len(FIELDS)}") from None
             ROW.pack_into(self._buf, off, *_sanitize(values))
             self.bad_rows += 1
         off += ROW_SIZE

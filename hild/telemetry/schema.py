@@ -129,10 +129,7 @@ def encode_header(rig: str, first_seq: int, first_cycle: int, count: int, lost: 
     """The header bytes of a batch of ``count`` rows from ``rig``."""
     name = check_rig_name(rig).encode()
     return (
-        HEADER.pack(
-            MAGIC, SCHEMA_VERSION, ROW_SIZE, SCHEMA_ID, first_seq, first_cycle, count, lost, len(name)
-        )
-        + name
+        HEADER.pack(MAGIC, SCHEMA_VERSION, ROW_SIZE, SCHEMA_ID, first_seq, first_cycle, count, lost, len(name)) + name
     )
 
 
@@ -158,9 +155,7 @@ def decode_header(buf: bytes | bytearray | memoryview) -> BatchHeader:
             "use a hild of the producer's version"
         )
     if schema_id != SCHEMA_ID:
-        raise SchemaError(
-            f"batch schema id {schema_id:#010x}: expected {SCHEMA_ID:#010x} for version {version}"
-        )
+        raise SchemaError(f"batch schema id {schema_id:#010x}: expected {SCHEMA_ID:#010x} for version {version}")
     if row_size != ROW_SIZE:
         raise SchemaError(f"batch row size {row_size}: expected {ROW_SIZE}")
     rows_offset = HEADER_SIZE + n
@@ -198,8 +193,6 @@ def describe() -> dict[str, Any]:
         "row_size": ROW_SIZE,
         "header_format": HEADER.format,
         "header_size": HEADER_SIZE,
-        "fields": [
-            {"name": n, "code": c, "offset": FIELD_OFFSETS[n], "unit": u, "doc": d} for n, c, u, d in FIELDS
-        ],
+        "fields": [{"name": n, "code": c, "offset": FIELD_OFFSETS[n], "unit": u, "doc": d} for n, c, u, d in FIELDS],
         "states": {s.name: int(s) for s in LoopState},
     }

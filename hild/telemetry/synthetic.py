@@ -22,9 +22,7 @@ from hild.telemetry.schema import LoopState
 NAN = math.nan
 
 
-def synthetic_row(
-    cycle: int, t: float, lateness_us: float = 0.0, compute_us: float = 0.0
-) -> tuple[float, ...]:
+def synthetic_row(cycle: int, t: float, lateness_us: float = 0.0, compute_us: float = 0.0) -> tuple[float, ...]:
     """One plausible row: a 0.5 Hz sine reference tracked with a small lag, pressures, a sliding-mode law."""
     w = 2.0 * math.pi * 0.5
     yd = 0.05 * math.sin(w * t)
@@ -160,9 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     gc.disable()
     stats = paced_loop(a.duration, body, period_ns=round(1e9 / a.rate))
     gc.enable()
-    pub.event(
-        "state", f"synthetic producer done after {stats.cycles} cycles", state="STOPPED", previous="ACTIVE"
-    )
+    pub.event("state", f"synthetic producer done after {stats.cycles} cycles", state="STOPPED", previous="ACTIVE")
     pub.close()
     q = quantiles_us(stats.lateness_us)
     print(f"{a.rig}: {stats.cycles} cycles, {stats.overruns} overruns, lateness {q} us, sent {pub.stats()}")

@@ -58,13 +58,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     r = p.add_argument_group("Rerun (where the plots go)")
     r.add_argument("--save", metavar="FILE.rrd", help="write a recording file (may go with one live sink)")
     live = r.add_mutually_exclusive_group()
-    live.add_argument(
-        "--spawn", action="store_true", help="spawn a local viewer (the default without --save)"
-    )
+    live.add_argument("--spawn", action="store_true", help="spawn a local viewer (the default without --save)")
     live.add_argument("--serve", action="store_true", help="serve gRPC for viewers to connect to")
-    live.add_argument(
-        "--connect", metavar="URL", help="stream to a viewer, e.g. rerun+http://HOST:9876/proxy"
-    )
+    live.add_argument("--connect", metavar="URL", help="stream to a viewer, e.g. rerun+http://HOST:9876/proxy")
     r.add_argument("--bind", default="127.0.0.1", help="address --serve listens on (default 127.0.0.1)")
     r.add_argument("--port", type=int, default=DEFAULT_GRPC_PORT, help="gRPC port of --serve/--spawn")
     r.add_argument(
@@ -109,9 +105,7 @@ def open_recording(args: argparse.Namespace) -> Any:
         if args.save:
             sinks.append(rr.FileSink(args.save))
         if args.serve:
-            sinks.append(
-                rr.GrpcServerSink(bind_ip=args.bind, port=args.port, server_memory_limit=args.memory_limit)
-            )
+            sinks.append(rr.GrpcServerSink(bind_ip=args.bind, port=args.port, server_memory_limit=args.memory_limit))
         elif args.connect:
             host, port = _url_host_port(args.connect)
             if not port_open(port, host):  # a gRPC sink with no server behind it buffers without bound
@@ -169,9 +163,7 @@ def spawn_viewer(port: int, memory_limit: str, timeout_s: float = 20.0) -> None:
     t_end = time.monotonic() + timeout_s
     while not port_open(port):
         if time.monotonic() > t_end:
-            raise ViewerError(
-                f"the Rerun viewer did not start listening on 127.0.0.1:{port} in {timeout_s:g} s"
-            )
+            raise ViewerError(f"the Rerun viewer did not start listening on 127.0.0.1:{port} in {timeout_s:g} s")
         time.sleep(0.1)
 
 
