@@ -158,3 +158,12 @@ def test_serve_binds_loopback_unless_told() -> None:
     assert _args("--serve", "--bind", "0.0.0.0").bind == "0.0.0.0"
     with pytest.raises(SystemExit):
         _args("--serve", "--connect", "rerun+http://127.0.0.1:9876/proxy")
+
+
+def test_hild_cli_has_the_view_command_without_importing_zenoh_or_rerun() -> None:
+    code = (
+        "import sys; from hild.cli import build_parser; a = build_parser().parse_args(['view', '--rig', 'r1']); "
+        "print(a.func.__module__, 'zenoh' in sys.modules, 'rerun' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split() == ["hild.telemetry.view", "False", "False"]

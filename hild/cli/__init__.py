@@ -15,6 +15,7 @@ from hild.errors import ConfigError, HildError
 COMMANDS = {
     "simulate": "hild.cli.simulate",
     "check-config": "hild.cli.check_config",
+    "view": "hild.telemetry.view",
 }
 
 
