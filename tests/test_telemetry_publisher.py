@@ -124,6 +124,7 @@ def test_events_and_status_are_published_as_json(link: tuple[TelemetryPublisher,
     assert got_e[0]["reason"].startswith("position 0.21 m") and got_e[0]["rig"] == "t1"
     assert got_e[0]["cycle"] == 41 and got_e[0]["t"] == pytest.approx(0.041)
     assert got_s[0]["fault"] == "POSITION_LIMIT" and got_s[0]["telemetry"]["events_sent"] == 2
+    assert got_s[0]["telemetry"]["subscribers"] is False  # nobody subscribes to hild/t1/telemetry here
 
 
 def test_messages_sent_to_its_keys_change_nothing(link: tuple[TelemetryPublisher, Any]) -> None:

@@ -231,7 +231,12 @@ class TelemetryPublisher:
         }
 
     def _status_doc(self) -> dict[str, Any]:
-        return {"rig": self.cfg.rig, "mono_ns": self._clock(), **self._status, "telemetry": self.stats()}
+        tel = self.stats()
+        try:
+            tel["subscribers"] = self.has_subscribers()
+        except Exception as err:  # a closed session: the status still goes out (or fails and is counted)
+            tel["subscribers"] = f"unknown: {err}"
+        return {"rig": self.cfg.rig, "mono_ns": self._clock(), **self._status, "telemetry": tel}
 
     def query_doc(self) -> dict[str, Any]:
         """The reply to a query: current status, configuration summaries and the row schema."""
