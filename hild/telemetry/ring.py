@@ -17,6 +17,10 @@ Layout of the buffer (the same in a ``bytearray`` and in a ``multiprocessing.sha
 
 A reader in another process (:meth:`TelemetryRing.attach`) runs concurrently with the writer: it re-reads the
 counter after copying and discards any row the writer may have been overwriting meanwhile (counted as lost).
+The writer stores a row before the counter that announces it; Python issues no memory barrier, so this relies
+on the CPU keeping stores in order, as x86-64 does. On a weakly ordered CPU (aarch64) a concurrent reader could
+in principle see the counter before the row: there, publish from the loop's own process (the default path,
+where writer and reader are the same thread).
 """
 
 from __future__ import annotations
