@@ -1,4 +1,4 @@
-"""Helpers of the telemetry tests: free loopback ports, a Rerun CLI with a HOME of its own, .rrd contents."""
+"""Support code of the telemetry tests: free loopback ports, a Rerun CLI with a HOME of its own, .rrd contents."""
 
 from __future__ import annotations
 

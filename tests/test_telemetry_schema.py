@@ -102,7 +102,7 @@ def test_rig_names_that_cannot_stand_in_a_key_are_refused(bad: str) -> None:
 
 
 def test_documented_numpy_decoding_works_on_a_raw_message() -> None:
-    """The recipe of docs/telemetry.md, written out without the package's helpers."""
+    """The recipe of docs/telemetry.md, written out without the package's own decoder."""
     rows = b"".join(s.ROW.pack(i, i * 1e-3, *([0.5] * 8), 1, *([0.25] * 10), 2, 0, 0, 0, 0, math.nan)
                     for i in range(3))  # fmt: skip
     msg = s.encode_batch("demo", 7, rows)

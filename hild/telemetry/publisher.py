@@ -12,7 +12,7 @@ cycle after the command is sent. :meth:`service` does at most one Zenoh operatio
 status or one query reply), so its cost is bounded and spread. Queries are taken with ``try_recv`` from a
 ring channel of 8, so no Python callback thread ever runs in the loop's process. Nothing received over Zenoh
 changes anything: a query only reads. A failed put is counted, never raised. :meth:`close` is for after the
-valve is safe: it flushes, then closes the session in a helper thread joined for at most ``close_timeout_s``.
+valve is safe: it flushes, then closes the session in a daemon thread joined for at most ``close_timeout_s``.
 """
 
 from __future__ import annotations
