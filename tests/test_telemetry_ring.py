@@ -143,3 +143,19 @@ def test_attach_refuses_a_missing_segment() -> None:
 
 def test_row_field_count_matches_the_schema() -> None:
     assert len(synthetic_row(0, 0.0)) == N_FIELDS and ROW_SIZE == 108
+
+
+def test_a_reader_from_the_start_sees_the_rows_already_written() -> None:
+    from hild.telemetry.ring import TelemetryRing
+    from hild.telemetry.schema import N_FIELDS, rows_to_array
+
+    ring = TelemetryRing(8)
+    for i in range(5):
+        ring.write(i, *([0.0] * (N_FIELDS - 1)))
+    _, rows, lost = ring.reader(from_start=True).take()
+    assert list(rows_to_array(rows)["cycle"]) == [0, 1, 2, 3, 4] and lost == 0
+    for i in range(5, 12):
+        ring.write(i, *([0.0] * (N_FIELDS - 1)))
+    _, rows, _ = ring.reader(from_start=True).take()
+    assert list(rows_to_array(rows)["cycle"]) == list(range(4, 12))  # the 8 the ring still holds
+    assert ring.reader().pending() == 0

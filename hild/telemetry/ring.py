@@ -156,10 +156,10 @@ class TelemetryRing:
         return _CYCLE_T.unpack_from(self._buf, off)  # type: ignore[return-value]
 
     def reader(self, from_start: bool = False) -> RingReader:
-        """A reader in this process; it starts at the current end unless ``from_start``."""
+        """A reader in this process; it starts at the current end, or with ``from_start`` at the oldest row the
+        ring still holds."""
         r = RingReader(self._buf, self.capacity, concurrent=False)
-        if not from_start:
-            r.seq = self._written
+        r.seq = max(0, self._written - self.capacity) if from_start else self._written
         return r
 
     def close(self) -> None:
