@@ -14,13 +14,18 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from drivers.can_config import CanConfig
+from drivers.errors import DriverConfigError
 from hild import controllers, paths
 from hild.errors import ConfigError
 from hild.gains import GainSet, load_gains
 from hild.scenario import Scenario, load_scenario
 from hild.schema import Field, load_toml, validate
+from hild.telemetry.config import TELEMETRY_SPEC, TelemetryConfig
 
-WAIT_STRATEGIES = ("sleep", "sleep+spin", "spin")
+#: "auto": sleep, then spin the last ``spin_margin`` under SCHED_FIFO; plain sleep when FIFO was refused (a
+#: spinning thread under the normal policy uses up its share and is preempted: more overruns, not fewer).
+WAIT_STRATEGIES = ("auto", "sleep", "sleep+spin", "spin")
 EMULATOR_MODES = ("lockstep", "thread")
 
 _POS = {"min": 0.0, "min_exclusive": True}
@@ -32,11 +37,10 @@ CONFIG_SPEC: dict[str, Any] = {
     },
     "loop": {
         "rate": Field(float, default=1000.0, min=100.0, max=10000.0, unit="Hz"),
-        "wait": Field(str, default="sleep+spin", choices=WAIT_STRATEGIES),
+        "wait": Field(str, default="auto", choices=WAIT_STRATEGIES),
         "spin_margin": Field(float, default=200e-6, min=0.0, max=0.01, unit="s"),
         "overrun_streak_trip": Field(int, default=20, min=1, max=100000, unit="cycles"),
         "duration": Field(float, default=0.0, min=0.0, unit="s (0: until stopped)"),
-        "watchdog_lateness": Field(float, default=0.5, min=0.0, max=1.0, unit="s: no WATCHDOG=1 while later"),
     },
     "realtime": {
         "sched_fifo": Field(bool, default=True),
@@ -50,9 +54,10 @@ CONFIG_SPEC: dict[str, Any] = {
         "channel": Field(str, default="can0"),
         "bitrate": Field(int, default=1_000_000, min=10_000, max=1_000_000, unit="bit/s"),
         "dbc": Field(str, default="", unit="path; empty: the shipped configs/hild.dbc"),
+        "bus_options": Field(dict, default={}, unit="extra keyword arguments for can.Bus"),
         "rx_queue_size": Field(int, default=4096, min=16, max=1_000_000, unit="frames (virtual bus)"),
         "max_frames_per_read": Field(int, default=256, min=4, max=100_000),
-        "max_counter_gap": Field(int, default=3, min=1, max=14, unit="lost frames accepted between two"),
+        "max_lost_frames": Field(int, default=None, min=0, max=14, unit="lost frames in a row still OK (absent: the DBC's)"),
     },
     "control": {
         "controller": Field(str, default="eso-bsmc", choices=controllers.NAMES),
@@ -83,16 +88,7 @@ CONFIG_SPEC: dict[str, Any] = {
         "send_failures": Field(int, default=10, min=1, unit="consecutive failed command sends that trip"),
         "fault_file": Field(str, default="", unit="path that keeps a fault latched across restarts"),
     },
-    "telemetry": {
-        "enabled": Field(bool, default=True),
-        "prefix": Field(str, default="hild"),
-        "mode": Field(str, default="peer", choices=("peer", "client")),
-        "listen": Field(list, default=["tcp/127.0.0.1:0"], item=str),
-        "connect": Field(list, default=[], item=str),
-        "batch_cycles": Field(int, default=50, min=1, max=10000),
-        "status_rate": Field(float, default=5.0, **_POS, max=100.0, unit="Hz"),
-        "multicast_scouting": Field(bool, default=False),
-    },
+    "telemetry": {k: f for k, f in TELEMETRY_SPEC.items() if k != "rig"},  # the rig is [rig].name
     "sim": {
         "scenario": Field(str, default="realistic", unit="scenario name or path of the emulated plant"),
         "emulator": Field(str, default="lockstep", choices=EMULATOR_MODES),
@@ -122,7 +118,6 @@ class LoopConfig(Section):
     spin_margin: float
     overrun_streak_trip: int
     duration: float
-    watchdog_lateness: float
 
     @property
     def period_ns(self) -> int:
@@ -136,21 +131,6 @@ class RealtimeConfig(Section):
     cpus: list[int]
     mlockall: bool
     gc: str
-
-
-@dataclass(frozen=True)
-class CanConfig(Section):
-    interface: str
-    channel: str
-    bitrate: int
-    dbc: str
-    rx_queue_size: int
-    max_frames_per_read: int
-    max_counter_gap: int
-
-    @property
-    def dbc_path(self) -> Path:
-        return Path(self.dbc) if self.dbc else paths.config_dir() / "hild.dbc"
 
 
 @dataclass(frozen=True)
@@ -189,18 +169,6 @@ class SafetyConfig(Section):
 
 
 @dataclass(frozen=True)
-class TelemetryConfig(Section):
-    enabled: bool
-    prefix: str
-    mode: str
-    listen: list[str]
-    connect: list[str]
-    batch_cycles: int
-    status_rate: float
-    multicast_scouting: bool
-
-
-@dataclass(frozen=True)
 class SimConfig(Section):
     scenario: str
     emulator: str
@@ -213,11 +181,11 @@ class DaemonConfig:
     rig: RigConfig
     loop: LoopConfig
     realtime: RealtimeConfig
-    can: CanConfig
+    can: CanConfig  # the driver's own config (drivers.can_config), checked by it
     control: ControlConfig
     reference: ReferenceConfig
     safety: SafetyConfig
-    telemetry: TelemetryConfig
+    telemetry: TelemetryConfig  # hild.telemetry.config, with the rig name of [rig]
     sim: SimConfig
     gains: GainSet
     model: Scenario  # its .nominal is the controller's model
@@ -265,8 +233,17 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         problems.append(
             f"safety.position_min = {s['position_min']!r} must be below safety.position_max = {s['position_max']!r}"
         )
-    if v["can"]["dbc"] and not Path(v["can"]["dbc"]).is_file():
-        problems.append(f"can.dbc = {v['can']['dbc']!r}: no such file")
+    can_table = {k: val for k, val in v["can"].items() if val is not None and val != ""}
+    can_cfg = None
+    if "dbc" not in can_table:
+        can_table["dbc"] = str(paths.config_dir() / "hild.dbc")
+    if not Path(can_table["dbc"]).is_file():
+        problems.append(f"can.dbc = {can_table['dbc']!r}: no such file")
+    else:
+        try:
+            can_cfg = CanConfig(**can_table)
+        except DriverConfigError as err:
+            problems.append(str(err).replace("CAN config ", "can."))
     ncpu = os.cpu_count() or 1
     for cpu in v["realtime"]["cpus"]:
         if cpu >= ncpu:
@@ -305,18 +282,26 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
                     f"{r['offset'] - peak:+.4f}..{r['offset'] + peak:+.4f} m,"
                     f" outside safety.position_min/max = {lo}..{hi} m"
                 )
+    tel_cfg = None
+    try:
+        tv = dict(v["telemetry"])
+        tel_cfg = TelemetryConfig(rig=v["rig"]["name"], **{**tv, "listen": tuple(tv["listen"]),
+                                                           "connect": tuple(tv["connect"])})
+    except ConfigError as err:
+        problems.append(str(err).replace("telemetry.rig", "rig.name"))
     if problems:
         raise ConfigError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
-    assert gains is not None and model is not None and traj is not None
+    assert tel_cfg is not None
+    assert gains is not None and model is not None and traj is not None and can_cfg is not None
     return DaemonConfig(
         rig=RigConfig.of(v["rig"]),
         loop=LoopConfig.of(v["loop"]),
         realtime=RealtimeConfig.of(v["realtime"]),
-        can=CanConfig.of(v["can"]),
+        can=can_cfg,
         control=ControlConfig.of(v["control"]),
         reference=ReferenceConfig.of(v["reference"]),
         safety=SafetyConfig.of(v["safety"]),
-        telemetry=TelemetryConfig.of(v["telemetry"]),
+        telemetry=tel_cfg,
         sim=SimConfig.of(v["sim"]),
         gains=gains,
         model=model,

@@ -32,7 +32,7 @@ def _cfg(tmp_path: Path, text: str) -> Path:
     [
         ("[loop]\nrat = 1000\n", r"unknown key 'loop.rat'"),
         ("[loop]\nrate = 50.0\n", r"loop.rate = 50.0: out of range, expected number in \[100, 10000\] \[Hz\]"),
-        ("[loop]\nwait = 'busy'\n", r"loop.wait = 'busy': expected string one of 'sleep', 'sleep\+spin', 'spin'"),
+        ("[loop]\nwait = 'busy'\n", r"loop.wait = 'busy': expected string one of 'auto', 'sleep', 'sleep\+spin', 'spin'"),
         ("[control]\ncontroller = 'lqr'\n", r"control.controller = 'lqr'"),
         ("[control]\ngains = 'fast'\n", r"control.gains = 'fast': no gain named 'fast'"),
         ("[safety]\nposition_min = 0.02\nposition_max = 0.01\n", r"safety.position_min = 0.02 must be below"),
@@ -54,3 +54,11 @@ def test_check_config_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert "ok" in capsys.readouterr().out
     assert main(["check-config", str(_cfg(tmp_path, "[safety]\nfollowing_error = -1\n"))]) == 2
     assert "safety.following_error = -1" in capsys.readouterr().err
+
+
+def test_can_section_is_checked_by_the_driver_config(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"can.bitrate = 123456: must be one of"):
+        load_config(_cfg(tmp_path, "[can]\nbitrate = 123456\n"))
+    cfg = load_config(_cfg(tmp_path, "[can]\ninterface = 'virtual'\nchannel = 'x'\nmax_lost_frames = 1\n"))
+    assert cfg.can.interface == "virtual" and cfg.can.max_lost_frames == 1
+    assert cfg.can.dbc is not None and cfg.can.dbc.name == "hild.dbc"
