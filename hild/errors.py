@@ -36,3 +36,8 @@ class SimulationError(HildError, RuntimeError):
 
 class RecordingError(HildError, ValueError):
     """A recording given to identification is unusable: what is missing or wrong is named."""
+
+
+class ExcitationError(HildError, ValueError):
+    """An excitation profile would leave the supervisor's limits (position, velocity, pressure or command) on
+    the nominal model; nothing has moved when this is raised."""

@@ -6,7 +6,9 @@ keys; a bad file raises :class:`~hild.errors.ScenarioError` listing every proble
 File layout (all SI; every section optional except ``[scenario]``)::
 
     [scenario]      name, description, duration [s], rate [Hz], substeps, seeds, trajectory (default)
-    [nominal]       the controllers' model: values override the project's parameter set; scale = {B = 1.1}
+    [nominal]       the controllers' model: values override the project's parameter set (or the [nominal] table
+                    of the file named by scenario.nominal_file, e.g. a model ``hild identify`` wrote; a relative
+                    path is relative to the scenario file); scale = {B = 1.1}
     [truth]         the plant: values override the nominal model; scale = {...} multiplies
     [noise]         position [m rms], input [V rms], pressure [Pa rms per chamber]
     [load]          sine_amplitude [N], sine_frequency [Hz], steps = [[t s, F N], ...] (cumulative)
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from hild import paths
@@ -47,6 +50,7 @@ SCENARIO_SPEC: dict[str, Any] = {
         "seeds": Field(list, default=[1, 2, 3], item=int, min=0),
         "trajectory": Field(str, default="sine"),
         "initial_position": Field(float, default=0.0, min=-0.5, max=0.5, unit="m"),
+        "nominal_file": Field(str, default=""),
     },
     "nominal": params_spec(),
     "truth": params_spec(),
@@ -215,13 +219,19 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
             faults.append(FaultSpec(**validate(table, FAULT_SPEC, source, f"faults[{i}]")))
         except ConfigError as err:
             problems.extend(_lines(err, source))
+    nominal_base = PlantParams()
     if v is not None:
         problems.extend(_semantic_checks(v, trajectories))
+        if v["scenario"]["nominal_file"]:
+            try:
+                nominal_base = load_nominal_file(_beside(v["scenario"]["nominal_file"], source))
+            except ConfigError as err:
+                problems.append(f"scenario.nominal_file: {err}")
     if problems:
         raise ScenarioError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
     assert v is not None
     s = v["scenario"]
-    nominal = params_from_table(v["nominal"], PlantParams())
+    nominal = params_from_table(v["nominal"], nominal_base)
     truth = params_from_table(v["truth"], nominal)
     load = v["load"]
     mc = v["monte_carlo"]
@@ -245,6 +255,22 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
         faults=tuple(faults),
         source=source,
     )
+
+
+def load_nominal_file(path: str | Path) -> PlantParams:
+    """The ``[nominal]`` table of a TOML file (a model written by ``hild identify``, or any file with one),
+    validated like a scenario's ``[nominal]``, over the project's parameter set."""
+    raw = load_toml(path)
+    if "nominal" not in raw:
+        raise ConfigError(f"{path}: no [nominal] table")
+    return params_from_table(validate(raw["nominal"], params_spec(), str(path), "nominal"), PlantParams())
+
+
+def _beside(name: str, source: str) -> Path:
+    p = Path(name)
+    if p.is_absolute() or not Path(source).is_file():
+        return p
+    return Path(source).parent / p
 
 
 def _lines(err: ConfigError, source: str) -> list[str]:

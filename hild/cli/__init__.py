@@ -14,6 +14,8 @@ from hild.errors import ConfigError, HildError
 #: subcommand -> module (imported lazily, so ``hild simulate`` does not import zenoh or rerun)
 COMMANDS = {
     "simulate": "hild.cli.simulate",
+    "excite": "hild.cli.excite",
+    "identify": "hild.cli.identify",
 }
 
 

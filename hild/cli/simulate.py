@@ -14,7 +14,7 @@ from hild.controllers import NAMES
 from hild.errors import ConfigError
 from hild.gains import GainSet, load_gains
 from hild.report import paper_note, plot, table
-from hild.scenario import Scenario, load_scenario
+from hild.scenario import Scenario, load_nominal_file, load_scenario
 from hild.simulate import RunResult, batch, build_controller, closed_loop, spread_plants, summarize_batch
 
 
@@ -32,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="trajectory of the scenario, or 'all' (default: the scenario's own)")
     p.add_argument("--controller", default="all", choices=(*NAMES, "all"))
     p.add_argument("--gains", default="tuned", metavar="tuned|paper|PATH", help="gain set (default: tuned)")
+    p.add_argument("--nominal", type=Path, default=None, metavar="MODEL.toml",
+                   help="the controllers' nominal model from this file's [nominal] table (e.g. what hild identify "
+                   "wrote); the simulated plant stays each scenario's truth")
     p.add_argument("--seeds", type=positive_int, default=None, metavar="N",
                    help="number of noise seeds to average (default: the scenario's list)")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds per run")
@@ -68,6 +71,9 @@ def _trajectories(scenario: Scenario, name: str | None) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     scenarios = [load_scenario(s) for s in (args.scenario or ["realistic"])]
+    if args.nominal is not None:
+        nominal = load_nominal_file(args.nominal)
+        scenarios = [sc.with_overrides(nominal=nominal) for sc in scenarios]
     gains = load_gains(args.gains)
     ctrl_names = list(NAMES) if args.controller == "all" else [args.controller]
     if args.plot is not None and args.plot.suffix.lower() != ".png":

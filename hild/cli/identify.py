@@ -1,0 +1,96 @@
+"""``hild identify``: estimate the plant's parameters from a recording and write them as a nominal model."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hild.cli.common import Progress, positive_float
+from hild.errors import ConfigError
+from hild.ident.identify import METHODS, IdentifyOptions, identify
+from hild.ident.model import model_toml
+from hild.ident.plot import plot_identification
+from hild.ident.recording import read_recording
+from hild.ident.report import estimate_rows, estimate_table, fit_table, summary
+from hild.params import PlantParams
+from hild.scenario import load_nominal_file, load_scenario
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "identify",
+        help="estimate the plant model (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise) from a recording",
+        description="Identify the plant from a recording (.csv, .parquet, candump .log with --dbc, .rrd): checks "
+        "it, fits the motion equation by equation error and the pressure parameters by output error on the "
+        "simulated response, estimates the noise, and writes a model file whose [nominal] table scenarios and "
+        "controllers read.",
+    )
+    p.add_argument("recording", type=Path, metavar="RECORDING")
+    p.add_argument("--nominal", default=None, metavar="SCENARIO|FILE",
+                   help="where A, V_t, rho, w, k_sv and u_max come from: a scenario's nominal model or a file with "
+                   "a [nominal] table (default: the project's parameter set)")
+    p.add_argument("--mass", type=positive_float, default=None, metavar="KG", help="the moving mass, if known")
+    p.add_argument("--supply-pressure", type=positive_float, default=None, metavar="PA",
+                   help="the supply pressure, if known (default: the median of p1 + p2)")
+    p.add_argument("--method", choices=METHODS, default="combined",
+                   help="combined (default): motion by equation error, pressure by output error; ee; oe")
+    p.add_argument("--segment", type=positive_float, default=1.0, metavar="S",
+                   help="segment length of the simulated response [s] (default: 1)")
+    p.add_argument("--dbc", type=Path, default=None, metavar="DBC", help="DBC for a candump .log recording")
+    p.add_argument("--out", type=Path, default=None, metavar="MODEL.toml", help="write the model file")
+    p.add_argument("--plot", type=Path, default=None, metavar="FIT.png", help="measured against model response")
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the estimates as JSON")
+    p.add_argument("--truth", default=None, metavar="SCENARIO",
+                   help="compare with a scenario's true plant and noise (for simulated recordings)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def _base(spec: str | None) -> PlantParams:
+    if spec is None:
+        return PlantParams()
+    path = Path(spec)
+    if path.is_file():
+        return load_nominal_file(path)
+    return load_scenario(spec).nominal
+
+
+def run(args: argparse.Namespace) -> int:
+    for opt, suffix in (("out", ".toml"), ("plot", ".png"), ("json", ".json")):
+        value = getattr(args, opt)
+        if value is not None and value.suffix.lower() != suffix:
+            raise ConfigError(f"--{opt} {value}: expected a {suffix} path")
+    options = {"dbc": args.dbc} if args.dbc is not None else {}
+    rec = read_recording(args.recording, **options)
+    base = _base(args.nominal)
+    progress = Progress(1, "identify", quiet=args.quiet)
+    ident = identify(rec, base, IdentifyOptions(method=args.method, mass=args.mass,
+                                                supply_pressure=args.supply_pressure, segment_s=args.segment),
+                     progress=lambda what: progress.show(what))
+    progress.advance("done")
+    progress.close()
+    truth = noise = None
+    if args.truth is not None:
+        sc = load_scenario(args.truth)
+        truth = sc.truth
+        noise = {"position": sc.noise.position, "input": sc.noise.input, "pressure": sc.noise.pressure}
+    rows = estimate_rows(ident, truth, noise)
+    print(f"{ident.source}: {ident.samples} samples at {ident.rate:g} Hz, method {ident.method}, "
+          f"{ident.wall_s:.1f} s")
+    print(estimate_table(rows))
+    print()
+    print("fit on the simulated response (segments from the measured state):")
+    print(fit_table(ident))
+    snr = ", ".join(f"{k} {v[0]:.3g} / {v[1]:.3g}" for k, v in ident.snr.items())
+    print(f"excitation per band, SNR of position / load pressure: {snr}")
+    if args.out is not None:
+        args.out.write_text(model_toml(ident, f"identified from {args.recording.name}"))
+        print(f"wrote {args.out}", file=sys.stderr)
+    if args.plot is not None:
+        plot_identification(ident, rec, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    if args.json is not None:
+        args.json.write_text(json.dumps(summary(ident) | {"rows": rows}, indent=2, default=float) + "\n")
+    return 0

@@ -1,0 +1,146 @@
+"""Identify the plant from a recording: checks, equation error, output error, noise, fit quality.
+
+What a recording of y, P_L = p1 - p2 and u can tell (A, the piston area, is geometry and is taken as known):
+
+* the motion equation ``m y'' = A P_L - B y' - K y - F_0`` gives A/m, B/m, K/m: with A known, **m, B and K**
+  (``mass`` given: m is fixed and B, K are fitted), and the constant load F_0 as a nuisance;
+* the pressure equation ``V_t/(4 beta_e) P_L' = k_q u_v sqrt(P_s - sign(u_v) P_L) - A y' - C_t P_L`` gives
+  ``4 beta_e/V_t`` (from the A y' term, A known), then the **flow gain** ``k_q = C_d w k_sv / sqrt(rho)``,
+  **C_t**, the **valve lag** tau (the phase between command and flow) and a valve null offset;
+* p1 + p2 gives the **supply pressure** (symmetric, critically lapped valve), the spectra the **sensor noises**
+  and the pressure equation's residual the **input noise**.
+
+Not separable from these signals: C_d, w, k_sv and rho (only k_q), beta_e and V_t (only their ratio). Without
+A, one scale is free: (A, m, B, K, k_q, C_t) x s with beta_e/V_t / s leaves every signal unchanged.
+
+Methods (``method``): ``ee`` both equations by equation error (:mod:`hild.ident.equation_error`); ``oe`` every
+parameter by output error from the EE start (:mod:`hild.ident.output_error`); ``combined`` (default) the motion
+equation by equation error and the pressure parameters by output error. The motion equation has no process
+noise, so EE is consistent there and tighter than OE; the pressure equation carries the unmeasured input noise
+and the measured velocity's noise in its regressors, which bias EE (beta_e/V_t by tens of percent at the
+realistic noise) but not OE. ``benchmarks/bench_commissioning.py`` measures all three.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hild.ident.checks import MIN_SNR, check_recording
+from hild.ident.equation_error import equation_error, input_noise
+from hild.ident.estimate import Estimate, to_params
+from hild.ident.noise import sensor_noise
+from hild.ident.output_error import output_error
+from hild.ident.recording import Recording
+from hild.ident.segments import TAU_MIN, Response, SegmentSimulator, values_vector
+from hild.params import PlantParams
+
+log = logging.getLogger(__name__)
+
+METHODS = ("combined", "ee", "oe")
+MOTION = ("m", "B", "K", "load_offset")
+PRESSURE = ("flow_gain", "beta_over_vt", "C_t", "valve_tau", "valve_offset")
+
+
+@dataclass(frozen=True)
+class IdentifyOptions:
+    method: str = "combined"
+    mass: float | None = None  # kg; None: identified
+    supply_pressure: float | None = None  # Pa; None: median of p1 + p2
+    segment_s: float = 1.0
+    cutoff_motion: float = 15.0  # Hz
+    cutoff_pressure: float = 40.0  # Hz
+    max_nfev: int = 40
+    min_snr: float = MIN_SNR
+
+
+@dataclass
+class Identification:
+    """The result: lumped estimates, noise levels, fit quality, and the parameter set they make."""
+
+    estimates: dict[str, Estimate]
+    noise: dict[str, Estimate]
+    params: PlantParams
+    method: str
+    fit: dict[str, dict[str, float]]  # method -> {"nrmse_y", "nrmse_p_l"} on the simulated response
+    snr: dict[str, tuple[float, float]]
+    response: Response
+    source: str
+    samples: int
+    rate: float
+    wall_s: float = 0.0
+    ee: dict[str, Estimate] = field(default_factory=dict)  # the equation-error estimates, for comparison
+
+    def values(self) -> dict[str, float]:
+        return {k: e.value for k, e in self.estimates.items()}
+
+
+def _supply(rec: Recording, given: float | None) -> Estimate:
+    if given is not None:
+        return Estimate.fixed(given, "given")
+    s = rec.p1 + rec.p2
+    per_block = np.array([float(np.mean(s[i:i + 1000])) for i in range(0, rec.n - 999, 1000)])
+    std = float(np.std(per_block, ddof=1) / math.sqrt(per_block.size)) if per_block.size > 1 else 0.0
+    return Estimate.normal(float(np.median(s)), std, "spread over blocks")
+
+
+def identify(rec: Recording, base: PlantParams, options: IdentifyOptions = IdentifyOptions(),
+             progress: Callable[[str], None] | None = None) -> Identification:
+    """Identify ``rec``; ``base`` supplies A and what the recording cannot separate (V_t, rho, w, k_sv, u_max)."""
+    if options.method not in METHODS:
+        raise ValueError(f"method {options.method!r}: expected one of {', '.join(METHODS)}")
+    t0 = time.perf_counter()
+
+    def say(what: str) -> None:
+        log.info(what)
+        if progress is not None:
+            progress(what)
+
+    snr = check_recording(rec, float(base.u_max), min_snr=options.min_snr)
+    area = float(base.A)
+    p_s = _supply(rec, options.supply_pressure)
+    noise = sensor_noise(rec)
+    say("equation error")
+    ee = equation_error(rec, area, p_s.value, options.mass, options.cutoff_motion, options.cutoff_pressure,
+                        block_s=0.5).estimates
+    ee_values = {k: e.value for k, e in ee.items()}
+    sim = SegmentSimulator(rec, base, p_s.value, options.segment_s)
+    fit = {"ee": _quality(sim, ee_values)}
+    estimates = dict(ee)
+    if options.method != "ee":
+        start = dict(ee_values)
+        start["valve_tau"] = min(max(start["valve_tau"], 1e-3), 0.02)
+        if options.method == "combined":
+            free = PRESSURE
+        else:
+            free = tuple(k for k in (*MOTION, *PRESSURE) if not (k == "m" and options.mass is not None))
+        oe = output_error(sim, start, free, options.max_nfev,
+                          progress=lambda i: say(f"output error, Jacobian {i}"))
+        estimates.update(oe.estimates)
+        fit[options.method] = _quality(sim, {k: e.value for k, e in estimates.items()})
+    estimates["P_s"] = p_s
+    values = {k: e.value for k, e in estimates.items()}
+    say("input noise")
+    noise["input"] = input_noise(rec, values, area, p_s.value, noise["position"].value, noise["pressure"].value,
+                                 options.cutoff_pressure)
+    tau = values["valve_tau"]
+    if tau < 0.5 / rec.rate:
+        # A lag under half a sample period is below what the loop resolves, and a plant model with one would need
+        # a finer integration step than the loop's: the model gets none.
+        values["valve_tau"] = 0.0
+    params = to_params(values, base)
+    response = sim.response(values_vector(values))
+    return Identification(estimates, noise, params, options.method, fit, snr, response, rec.source, rec.n, rec.rate,
+                          time.perf_counter() - t0, ee)
+
+
+def _quality(sim: SegmentSimulator, values: dict[str, float]) -> dict[str, float]:
+    v = dict(values)
+    v["valve_tau"] = max(v.get("valve_tau", TAU_MIN), TAU_MIN)
+    r = sim.response(values_vector(v))
+    return {"nrmse_y": r.nrmse_y, "nrmse_p_l": r.nrmse_p_l}
