@@ -268,7 +268,7 @@ def load_nominal_file(path: str | Path) -> PlantParams:
 
 def _beside(name: str, source: str) -> Path:
     p = Path(name)
-    if p.is_absolute() or not Path(source).is_file():
+    if p.is_absolute() or source.startswith("<"):
         return p
     return Path(source).parent / p
 

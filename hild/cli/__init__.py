@@ -16,6 +16,7 @@ COMMANDS = {
     "simulate": "hild.cli.simulate",
     "excite": "hild.cli.excite",
     "identify": "hild.cli.identify",
+    "tune": "hild.cli.tune",
 }
 
 

@@ -71,7 +71,7 @@ def basic_problems(rec: Recording, u_max: float) -> list[str]:
         return problems
     period = float(np.median(dt))
     if period >= 0.02:
-        hint = " (is t in ms?)" if 0.5 <= period * (1e3 if rec.units.get("t") == "s" else 1.0) <= 20.0 else ""
+        hint = " (is t in ms?)" if rec.units.get("t", "s") == "s" and 0.05 <= period <= 20.0 else ""
         problems.append(f"t: sample period {period:.6g} s is above 20 ms (50 Hz){hint}; identification needs >= 200 Hz")
     elif period > 0.005:
         problems.append(f"t: sample period {period * 1e3:.3g} ms (below 200 Hz); identification needs >= 200 Hz")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from hild.ident.estimate import Z95, Estimate, delta
+from hild.ident.estimate import Z95, Estimate, delta, t95
 from hild.ident.filters import StateVariableFilter, blocks, lag_coeffs, sandwich, valve_lag
 from hild.ident.recording import Recording
 
@@ -41,6 +41,7 @@ class EquationErrorResult:
 
 
 def _lstsq(x: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares with the columns scaled to unit rms (the constant column would otherwise swamp the rest)."""
     scale = np.sqrt(np.mean(x * x, axis=0))
     scale[scale == 0] = 1.0
     coef, *_ = np.linalg.lstsq(x / scale, target, rcond=None)
@@ -72,11 +73,13 @@ def motion(rec: Recording, area: float, mass: float | None, cutoff: float, skip:
         def phys(c: np.ndarray) -> np.ndarray:
             k = c[1] * mass
             return np.array([mass, c[0] * mass, k, area * pl0 - k * y0 - c[2] * mass])
-    cov = sandwich(x, r, blocks(len(r), block))
+    groups = blocks(len(r), block)
+    cov = sandwich(x, r, groups)
     vals, std = delta(phys, coef, cov)
-    out = {"B": Estimate.normal(vals[1], std[1]), "K": Estimate.normal(vals[2], std[2]),
-           "load_offset": Estimate.normal(vals[3], std[3])}
-    out["m"] = Estimate.fixed(mass, "given") if mass is not None else Estimate.normal(vals[0], std[0])
+    z = t95(len(groups))
+    out = {"B": Estimate.normal(vals[1], std[1], z=z), "K": Estimate.normal(vals[2], std[2], z=z),
+           "load_offset": Estimate.normal(vals[3], std[3], z=z)}
+    out["m"] = Estimate.fixed(mass, "given") if mass is not None else Estimate.normal(vals[0], std[0], z=z)
     return out, r
 
 
@@ -118,7 +121,8 @@ def pressure(rec: Recording, area: float, p_s: float, cutoff: float, skip: int, 
     h = max(1e-5, 0.02 * tau)
     dphi = (reg.design(tau + h)[:, 0] - reg.design(max(tau - h, 0.0))[:, 0]) / (tau + h - max(tau - h, 0.0))
     jac = np.column_stack([x, coef[0] * dphi])
-    cov = sandwich(jac, r, blocks(len(r), block))
+    groups = blocks(len(r), block)
+    cov = sandwich(jac, r, groups)
     theta = np.append(coef, tau)
     pl0 = float(rec.p_l[0])
 
@@ -130,7 +134,8 @@ def pressure(rec: Recording, area: float, p_s: float, cutoff: float, skip: int, 
 
     vals, std = delta(phys, theta, cov)
     names = ("flow_gain", "beta_over_vt", "C_t", "valve_tau", "valve_offset")
-    out = {n: Estimate.normal(v, s) for n, v, s in zip(names, vals, std, strict=True)}
+    z = t95(len(groups))
+    out = {n: Estimate.normal(v, s, z=z) for n, v, s in zip(names, vals, std, strict=True)}
     lo_tau = max(out["valve_tau"].low, 0.0)
     out["valve_tau"] = Estimate(out["valve_tau"].value, lo_tau, out["valve_tau"].high, "sandwich")
     return out, r, reg.f

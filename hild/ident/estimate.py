@@ -51,16 +51,24 @@ class Estimate:
         return self.low <= x <= self.high
 
     @classmethod
-    def normal(cls, value: float, std: float, interval: str = "sandwich") -> Estimate:
-        return cls(value, value - Z95 * std, value + Z95 * std, interval)
+    def normal(cls, value: float, std: float, interval: str = "sandwich", z: float = Z95) -> Estimate:
+        return cls(value, value - z * std, value + z * std, interval)
 
     @classmethod
-    def lognormal(cls, value: float, log_std: float, interval: str = "sandwich, log scale") -> Estimate:
-        return cls(value, value * math.exp(-Z95 * log_std), value * math.exp(Z95 * log_std), interval)
+    def lognormal(cls, value: float, log_std: float, interval: str = "sandwich, log scale", z: float = Z95) -> Estimate:
+        return cls(value, value * math.exp(-z * log_std), value * math.exp(z * log_std), interval)
 
     @classmethod
     def fixed(cls, value: float, interval: str = "fixed") -> Estimate:
         return cls(value, value, value, interval)
+
+
+def t95(clusters: int) -> float:
+    """The 97.5% quantile of Student's t with ``clusters - 1`` degrees of freedom: the cluster-robust covariance
+    is estimated from ``clusters`` independent blocks, so its intervals use t, not the normal's 1.96."""
+    from scipy.stats import t
+
+    return float(t.ppf(0.975, max(clusters - 1, 1)))
 
 
 def delta(g: Callable[[np.ndarray], np.ndarray], theta: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

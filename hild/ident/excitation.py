@@ -10,7 +10,8 @@ velocity) and ``s`` one of
 
 * :class:`Multisine`: harmonics of ``1/period`` between ``f_lo`` and ``f_hi`` [Hz], log-spaced so every decade gets
   the same number of lines, amplitudes ``~ f^-slope`` (``slope = 0``: flat position spectrum, ``1``: flat velocity,
-  which is flat flow and so flat valve command), Schroeder phases for a low crest factor;
+  which is flat flow and so flat valve command), Schroeder phases refined by clipping iterations for a low crest
+  factor (a random-phase multisine has 3-4, these about 1.5-2);
 * :class:`Sweep`: a linear or logarithmic chirp from ``f_lo`` to ``f_hi`` over the profile's duration, amplitude
   ``(f_lo / f(t))^slope``.
 
@@ -23,6 +24,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from hild.ident import jets
 from hild.ident.jets import Jet
@@ -31,7 +33,7 @@ from hild.trajectories import TWO_PI, Ref, Trajectory
 
 @dataclass(frozen=True)
 class Multisine:
-    """Sum of harmonics of ``1/period``; unit peak over one period; phases after Schroeder (1970)."""
+    """Sum of harmonics of ``1/period``; unit peak over one period; low-crest phases (:func:`_low_crest_phases`)."""
 
     f_lo: float = 0.2
     f_hi: float = 20.0
@@ -48,17 +50,19 @@ class Multisine:
         if k_hi < k_lo:
             raise ValueError(f"no harmonic of 1/{self.period} s between {self.f_lo} and {self.f_hi} Hz")
         ks = np.unique(np.round(np.geomspace(k_lo, k_hi, self.components)).astype(int))
-        f = ks / self.period
-        a = f ** (-self.slope)
-        power = a * a / np.sum(a * a)
-        # Schroeder's phases for a given power distribution: phi_k = -2 pi sum_{l<k} (k - l) p_l.
-        idx = np.arange(len(f))
-        phi = np.array([-TWO_PI * np.sum((k - idx[:k]) * power[:k]) for k in idx])
-        grid = np.arange(0.0, self.period, 1.0 / (40.0 * float(f[-1])))
-        peak = float(np.max(np.abs(np.sin(np.outer(grid, TWO_PI * f) + phi) @ a)))
-        object.__setattr__(self, "frequencies", tuple(float(x) for x in f))
-        object.__setattr__(self, "amplitudes", tuple(float(x) for x in a / peak))
-        object.__setattr__(self, "phases", tuple(float(x) for x in phi))
+        a = (ks / self.period) ** (-self.slope)
+        phi = _low_crest_phases(ks, a)
+        # Normalise to unit peak: a fine grid over one period, then the maximum refined between grid points.
+        n = 1 << math.ceil(math.log2(64 * int(ks[-1])))
+        grid = np.arange(n) * self.period / n
+        x = np.sin(np.outer(grid, TWO_PI * ks / self.period) + phi) @ a
+        i = int(np.argmax(np.abs(x)))
+        res = minimize_scalar(lambda t: -abs(float(np.sin(TWO_PI * ks / self.period * t + phi) @ a)),
+                              bracket=(grid[i - 1] if i else -grid[1], grid[i], grid[i] + grid[1]))
+        peak = max(float(np.max(np.abs(x))), -float(res.fun))
+        object.__setattr__(self, "frequencies", tuple(float(k / self.period) for k in ks))
+        object.__setattr__(self, "amplitudes", tuple(float(v) for v in a / peak))
+        object.__setattr__(self, "phases", tuple(float(v) for v in phi))
 
     @property
     def crest_factor(self) -> float:
@@ -118,6 +122,31 @@ class Sweep:
             amp = (b**-s, -s * c * b ** (-s - 1.0), s * (s + 1.0) * c * c * b ** (-s - 2.0),
                    -s * (s + 1.0) * (s + 2.0) * c**3 * b ** (-s - 3.0))
         return jets.mul(amp, jets.sin_of(phase))
+
+
+def _low_crest_phases(ks: np.ndarray, a: np.ndarray, iterations: int = 200) -> np.ndarray:
+    """Phases for a low peak: Schroeder's (1970) for the given powers on harmonic numbers ``ks``,
+    ``phi_k = -2 pi sum_{l<k} (h_k - h_l) p_l``, then clipping iterations (clip the signal at 90% of its peak, keep
+    the phases of the clipped signal's spectrum at the lines), keeping the best."""
+    p = a * a / np.sum(a * a)
+    phi = np.array([-TWO_PI * np.sum((ks[i] - ks[:i]) * p[:i]) for i in range(len(ks))])
+    n = 1 << math.ceil(math.log2(16 * int(ks[-1])))
+    spec = np.zeros(n // 2 + 1, dtype=complex)
+
+    def signal(ph: np.ndarray) -> np.ndarray:
+        spec[:] = 0.0
+        spec[ks] = 0.5 * n * a * np.exp(1j * (ph - 0.5 * math.pi))  # a sin(w t + ph) = a cos(w t + ph - pi/2)
+        return np.fft.irfft(spec, n)
+
+    best, best_peak = phi, float(np.max(np.abs(signal(phi))))
+    for _ in range(iterations):
+        x = signal(phi)
+        c = 0.9 * float(np.max(np.abs(x)))
+        phi = np.angle(np.fft.rfft(np.clip(x, -c, c))[ks]) + 0.5 * math.pi
+        peak = float(np.max(np.abs(signal(phi))))
+        if peak < best_peak:
+            best, best_peak = phi, peak
+    return best
 
 
 Shape = Multisine | Sweep

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from hild.ident.estimate import Estimate
+from hild.ident.estimate import Estimate, t95
 from hild.ident.filters import sandwich
 from hild.ident.segments import SIM_PARAMS, TAU_MIN, SegmentSimulator
 
@@ -112,11 +112,12 @@ def output_error(sim: SegmentSimulator, start: dict[str, float], free: tuple[str
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     values = prob.values(res.x)
     estimates: dict[str, Estimate] = {}
+    z = t95(len(prob.groups))
     for i, k in enumerate(free):
         if k in LOG_PARAMS:
-            estimates[k] = Estimate.lognormal(values[k], float(std[i]))
+            estimates[k] = Estimate.lognormal(values[k], float(std[i]), z=z)
         else:
-            estimates[k] = Estimate.normal(values[k], float(std[i]))
+            estimates[k] = Estimate.normal(values[k], float(std[i]), z=z)
     if "valve_tau" in free and values["valve_tau"] <= TAU_MIN * 1.0001:
         estimates["valve_tau"] = Estimate(values["valve_tau"], 0.0, estimates["valve_tau"].high,
                                           f"at the lower bound {TAU_MIN * 1e3:g} ms: no lag seen")

@@ -1,0 +1,117 @@
+"""The tuner: its plants, its cost, one small but real optimisation, the check and the CLI.
+
+The real optimisation here is small (8 plants x 2 s, one trajectory, 16 evaluations, ~10 s) and starts from gains
+4x too low on a plant the hand-tuned gains were not made for (flow gain x2), identified from a recording. It must
+reach a mean error within 1.5x of what the hand-tuned gains reach on the realistic scenario, and stay stable in a
+Monte Carlo with and without 2 samples of extra delay. The full-size check (48 plants x 5 s inside the optimiser,
+128 plants x 10 s after, three trajectories) runs in benchmarks/bench_commissioning.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hild import controllers
+from hild.cli import main
+from hild.gains import load_gains
+from hild.ident.identify import Identification
+from hild.ident.model import load_model, model_toml
+from hild.ident.tune import TuneSpec, Tuner, get_gain, set_gains, tuning_plants
+from hild.ident.tune_check import Variant, check, monte_carlo_plants, tuning_scenario
+from hild.ops import ARRAY
+from hild.params import PlantParams
+from hild.scenario import Scenario, load_scenario
+from hild.simulate import batch, closed_loop
+
+
+def test_plants_spread_within_the_wider_of_spread_and_interval() -> None:
+    p = PlantParams(valve_tau=0.002)
+    plants = tuning_plants(p, {"beta_e": 0.5, "B": 0.01}, 0.1, ("B", "beta_e", "valve_tau"), 400, 3)
+    for name, rel in (("B", 0.1), ("beta_e", 0.5), ("valve_tau", 0.1)):
+        x = np.asarray(getattr(plants, name)) / getattr(p, name)
+        assert x.min() >= 1 - rel and x.max() <= 1 + rel and np.ptp(x) > 1.8 * rel, name
+    assert np.all(np.asarray(plants.m) == p.m)  # not spread: every plant has the nominal value
+
+
+def test_k_sets_all_three_backstepping_gains() -> None:
+    g = set_gains(load_gains("tuned").for_controller("eso-bsmc"), {"k": 55.0, "omega_o1": 90.0})
+    assert (g.k1, g.k2, g.k3, g.omega_o1) == (55.0, 55.0, 55.0, 90.0)
+    assert get_gain(g, "k") == 55.0
+
+
+@pytest.fixture(scope="module")
+def small_tuner(realistic: Scenario) -> Tuner:
+    g0 = load_gains("tuned").for_controller("eso-bsmc")
+    spec = TuneSpec("eso-bsmc", ("sine",), plants=8, duration=2.0, delay=2, evaluations=4)
+    return Tuner(realistic, g0, spec, monte_carlo_plants(realistic, None, 8, 0.3, 1))
+
+
+def test_cost_is_deterministic_and_penalises_instability(small_tuner: Tuner) -> None:
+    g0 = small_tuner.start
+    again = small_tuner.evaluate(g0)
+    assert small_tuner._cost(again) == pytest.approx(small_tuner.start_eval.cost, rel=1e-12)
+    assert small_tuner.start_eval.unstable == 0 and small_tuner.start_eval.unstable_delayed == 0
+    wild = small_tuner.evaluate(set_gains(g0, {"omega_o1": 800.0}))  # the position ESO on 0.04 mm noise
+    assert wild.unstable + wild.unstable_delayed > 0
+    assert small_tuner._cost(wild) > small_tuner.start_eval.cost + 5.0
+
+
+def test_tuning_from_poor_gains_on_an_identified_plant(flow2_identified: tuple[Scenario, Identification],
+                                                       tmp_path: Path) -> None:
+    sc, ident = flow2_identified
+    path = tmp_path / "model.toml"
+    path.write_text(model_toml(ident))
+    model = load_model(path)
+    tsc = tuning_scenario(sc, model)
+    hand = load_gains("tuned").for_controller("eso-bsmc")
+    poor = dataclasses.replace(hand, k1=20.0, k2=20.0, k3=20.0, omega_o1=25.0, omega_o2=150.0)
+    spec = TuneSpec("eso-bsmc", ("sine",), plants=8, duration=2.0, delay=2, evaluations=16)
+    tuner = Tuner(tsc, poor, spec, monte_carlo_plants(sc, model, 8, 0.3, spec.seed))
+    best = tuner.run()
+    assert best.cost < 0.5 * tuner.start_eval.cost
+    # On the true plant (not the model), against the hand-tuned gains on the scenario they were tuned for.
+    c = controllers.make("eso-bsmc", best.gains, model.nominal, 1e-3)
+    mu_tuned = closed_loop(sc, "sine", c, seed=1, duration=5.0).metrics.mu_mm
+    realistic = load_scenario("realistic")
+    c = controllers.make("eso-bsmc", hand, realistic.nominal, 1e-3)
+    mu_hand = closed_loop(realistic, "sine", c, seed=1, duration=5.0).metrics.mu_mm
+    assert mu_tuned <= 1.5 * mu_hand, (mu_tuned, mu_hand)
+    plants = monte_carlo_plants(sc, model, 16, 0.3, seed=99)
+    for delay in (0, 2):
+        c = controllers.make("eso-bsmc", best.gains, model.nominal, 1e-3, ARRAY)
+        res = batch(tsc, "sine", c, plants, seed=3, duration=3.0, delay=delay)
+        assert not res.unstable.any(), f"delay {delay}: {int(res.unstable.sum())} unstable"
+
+
+def test_check_rows_compare_variants(realistic: Scenario) -> None:
+    sc = realistic.with_overrides(duration=2.0)
+    gains = load_gains("tuned")
+    variants = [Variant("a", "pid", gains.for_controller("pid"), sc.nominal),
+                Variant("b", "eso-bsmc", gains.for_controller("eso-bsmc"), sc.nominal)]
+    rows = check(variants, sc, sc, monte_carlo_plants(sc, None, 4, 0.3, 1), ("sine",), seeds=(1,))
+    assert [r["variant"] for r in rows] == ["a", "b"]
+    assert rows[1]["mu_mm"] < rows[0]["mu_mm"]  # ESO-BSMC beats PID, as everywhere
+    assert rows[0]["mc_n"] == 4 and rows[1]["mc_unstable_delayed"] == 0
+
+
+def test_cli_tune_writes_a_gain_set_that_loads(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, report, js = tmp_path / "g.toml", tmp_path / "r.txt", tmp_path / "r.json"
+    code = main(["tune", "--controller", "pid", "--evaluations", "3", "--plants", "4", "--duration", "2",
+                 "--trajectory", "sine", "--check-plants", "4", "--check-duration", "2", "--check-trajectories",
+                 "sine", "--out", str(out), "--report", str(report), "--json", str(js), "--quiet"])
+    assert code == 0
+    g = load_gains(str(out))
+    assert g.for_controller("eso-bsmc") == load_gains("tuned").for_controller("eso-bsmc")  # untouched sections
+    text = report.read_text()
+    assert "pid: cost" in text and "pid tuned / nominal" in text and "MC p95 mu" in text
+    assert capsys.readouterr().out.strip().startswith("pid: cost")
+
+
+def test_cli_tune_names_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["tune", "--trajectory", "zigzag", "--no-check"]) == 2
+    assert "no trajectory 'zigzag'" in capsys.readouterr().err
+    assert main(["tune", "--out", "g.json", "--no-check"]) == 2
