@@ -6,9 +6,9 @@ keys; a bad file raises :class:`~hild.errors.ScenarioError` listing every proble
 File layout (all SI; every section optional except ``[scenario]``)::
 
     [scenario]      name, description, duration [s], rate [Hz], substeps, seeds, trajectory (default)
-    [nominal]       the controllers' model: values override the project's parameter set (or the [nominal] table
-                    of the file named by scenario.nominal_file, e.g. a model ``hild identify`` wrote; a relative
-                    path is relative to the scenario file); scale = {B = 1.1}
+    [nominal]       the controllers' model: values override the project's parameter set (or the [nominal]
+                    table of the file scenario.nominal_file names, e.g. a model ``hild identify`` wrote; a
+                    relative path is relative to the scenario file); scale = {B = 1.1}
     [truth]         the plant: values override the nominal model; scale = {...} multiplies
     [noise]         position [m rms], input [V rms], pressure [Pa rms per chamber]
     [load]          sine_amplitude [N], sine_frequency [Hz], steps = [[t s, F N], ...] (cumulative)

@@ -2,16 +2,28 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from hild.ident.config import config_from_dict
 from hild.ident.experiment import safe_controller, simulate_excitation
 from hild.ident.recording import Recording
 from hild.scenario import Noise, Scenario, load_scenario
 
+#: Plants the hand-tuned gains were not made for (flow gain x2, bulk modulus x0.6), next to the benchmarks.
+BENCH_SCENARIOS = Path(__file__).resolve().parent.parent / "benchmarks" / "scenarios"
+
+
+def scenario(name: str) -> Scenario:
+    """A shipped scenario, or one of the benchmark's by name (flow2, beta06)."""
+    path = BENCH_SCENARIOS / f"{name}.toml"
+    return load_scenario(str(path) if path.is_file() else name)
+
 
 def record(name: str, seed: int = 1, noise: Noise | None = None) -> tuple[Scenario, Recording]:
     """The default excitation (multisine, 5 mm, 0.2-20 Hz, 20 s) on a scenario's true plant, recorded."""
-    sc = load_scenario(name)
+    sc = scenario(name)
     if noise is not None:
         sc = sc.with_overrides(noise=noise)
     profile = config_from_dict({}).profile()
-    return sc, simulate_excitation(sc, profile, safe_controller("pid", "tuned", 0.5, sc, sc.rate), seed=seed)
+    controller = safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate)
+    return sc, simulate_excitation(sc, profile, controller, seed=seed)

@@ -73,8 +73,10 @@ def test_multisine_spectrum_is_flat_over_its_band_and_empty_outside() -> None:
     rng = np.random.default_rng(0)
     w = 2 * np.pi * np.array(ms.frequencies)
     a = np.array(ms.amplitudes)
-    random = [np.max(np.abs(y := np.sin(np.outer(t, w) + rng.uniform(0, 2 * np.pi, w.size)) @ a)) / np.std(y)
-              for _ in range(20)]
+    random = [
+        np.max(np.abs(y := np.sin(np.outer(t, w) + rng.uniform(0, 2 * np.pi, w.size)) @ a)) / np.std(y)
+        for _ in range(20)
+    ]
     assert ms.crest_factor < 2.0 < np.median(random)  # random phases: ~3
     assert ms.frequencies[0] == pytest.approx(1.0) and ms.frequencies[-1] == pytest.approx(50.0)
 
@@ -136,11 +138,18 @@ def test_open_loop_prediction_simulates_the_nominal_plant() -> None:
     cmd = OpenLoopCommand(Multisine(0.2, 20.0, 10.0, 40, 0.0), 0.2, 20.0, 1.0)
     pred = predict_open_loop(cmd, p, 1000.0)
     assert pred.command == pytest.approx(0.2, rel=1e-3)
-    assert 1e-4 < max(abs(pred.position[0]), pred.position[1]) < 0.02  # mm-scale drift, as the integrator gives
+    assert (
+        1e-4 < max(abs(pred.position[0]), pred.position[1]) < 0.02
+    )  # mm-scale drift, as the integrator gives
     check(pred, Limits(), p)
     with pytest.raises(ExcitationError, match="position"):
-        check(predict_open_loop(OpenLoopCommand(Multisine(0.2, 20.0, 10.0, 40, 0.0), 5.0, 20.0, 1.0), p, 1000.0),
-              Limits(), p)
+        check(
+            predict_open_loop(
+                OpenLoopCommand(Multisine(0.2, 20.0, 10.0, 40, 0.0), 5.0, 20.0, 1.0), p, 1000.0
+            ),
+            Limits(),
+            p,
+        )
 
 
 def test_cli_refuses_inconsistent_options(capsys: pytest.CaptureFixture[str]) -> None:

@@ -5,8 +5,9 @@ K 3%, flow gain 4%, C_t 8% and P_s 0.1% are well excited. beta_e/V_t (12%) is se
 a small difference of two large flows near the 16 Hz resonance; the valve lag (30%) by the phase it adds, 14
 degrees at the excitation's top 20 Hz. Input noise (15%) is inferred from the pressure equation's residual.
 
-The 95% intervals cover the truth up to a bias of 0.3% (BIAS) that the intervals do not include: m and B come out
-0.1-0.3% low because the loop feeds the position noise back into the pressure the motion equation regresses on.
+The 95% intervals cover the truth up to a bias of 0.3% (BIAS) that the intervals do not include: m and B come
+out 0.1-0.3% low because the loop feeds the position noise back into the pressure the motion equation
+regresses on.
 """
 
 from __future__ import annotations
@@ -26,8 +27,16 @@ from hild.scenario import Noise, Scenario, load_scenario, scenario_from_dict
 from tests.ident_support import record
 
 BIAS = 0.003
-TOLERANCE = {"m": 0.01, "B": 0.02, "K": 0.03, "flow_gain": 0.04, "beta_over_vt": 0.12, "C_t": 0.08,
-             "valve_tau": 0.30, "P_s": 0.001}
+TOLERANCE = {
+    "m": 0.01,
+    "B": 0.02,
+    "K": 0.03,
+    "flow_gain": 0.04,
+    "beta_over_vt": 0.12,
+    "C_t": 0.08,
+    "valve_tau": 0.30,
+    "P_s": 0.001,
+}
 
 
 def test_recovers_the_realistic_true_plant(realistic_identified: Identification) -> None:
@@ -36,7 +45,9 @@ def test_recovers_the_realistic_true_plant(realistic_identified: Identification)
         est = realistic_identified.estimates[name]
         assert est.value == pytest.approx(truth[name], rel=tol), name
         if name != "P_s":
-            assert est.low * (1 - BIAS) <= truth[name] <= est.high * (1 + BIAS), f"{name}: {truth[name]} vs {est}"
+            assert est.low * (1 - BIAS) <= truth[name] <= est.high * (1 + BIAS), (
+                f"{name}: {truth[name]} vs {est}"
+            )
             assert 0.0 < est.rel_halfwidth < 3 * tol, name
 
 
@@ -44,7 +55,9 @@ def test_recovers_the_noise_levels(realistic_identified: Identification) -> None
     noise = realistic_identified.noise
     assert noise["position"].value == pytest.approx(4e-5, rel=0.05)
     assert noise["input"].value == pytest.approx(0.1, rel=0.15)
-    assert noise["pressure"].value < 1e3  # the realistic scenario has none; 1 kPa is the transducer resolution
+    assert (
+        noise["pressure"].value < 1e3
+    )  # the realistic scenario has none; 1 kPa is the transducer resolution
 
 
 def test_pressure_noise_is_measured_from_p1_plus_p2() -> None:
@@ -64,7 +77,7 @@ def test_fit_quality_is_reported_and_better_than_equation_error(realistic_identi
 
 
 def test_equation_error_is_exact_without_noise_and_biased_with_it() -> None:
-    """Why the pressure parameters come from output error: the pressure equation's regressors carry the noise."""
+    """Why the pressure parameters come from output error: the pressure equation's regressors carry noise."""
     sc, clean = record("realistic", noise=Noise())
     truth = lumped_of(sc.truth)
     est = equation_error(clean, sc.nominal.A, float(sc.truth.P_s)).estimates
@@ -93,18 +106,24 @@ def test_a_plant_far_from_nominal_is_recovered(flow2_identified: tuple[Scenario,
     assert ident.params.beta_e == pytest.approx(sc.truth.beta_e, rel=0.2)
 
 
-def test_model_file_round_trips_and_scenarios_read_it(realistic_identified: Identification, tmp_path: Path) -> None:
+def test_model_file_round_trips_and_scenarios_read_it(
+    realistic_identified: Identification, tmp_path: Path
+) -> None:
     path = tmp_path / "model.toml"
     path.write_text(model_toml(realistic_identified, "test"))
     model = load_model(path)
     for f in ("m", "B", "K", "C_d", "beta_e", "C_t", "valve_tau", "P_s", "A", "V_t"):
-        assert getattr(model.nominal, f) == pytest.approx(getattr(realistic_identified.params, f), rel=1e-12), f
+        assert getattr(model.nominal, f) == pytest.approx(
+            getattr(realistic_identified.params, f), rel=1e-12
+        ), f
     assert model.noise["position"] == pytest.approx(realistic_identified.noise["position"].value)
     assert 0 < model.uncertainty["beta_e"] < 0.3 and "A" not in model.uncertainty
-    sc = scenario_from_dict({"scenario": {"name": "x", "nominal_file": "model.toml"}, "nominal": {"scale": {"B": 2.0}}},
-                            str(tmp_path / "s.toml"))
+    sc = scenario_from_dict(
+        {"scenario": {"name": "x", "nominal_file": "model.toml"}, "nominal": {"scale": {"B": 2.0}}},
+        str(tmp_path / "s.toml"),
+    )
     assert sc.nominal.m == pytest.approx(model.nominal.m)
-    assert sc.nominal.B == pytest.approx(2.0 * model.nominal.B)  # the scenario's own [nominal] applies on top
+    assert pytest.approx(2.0 * model.nominal.B) == sc.nominal.B  # the scenario's own [nominal] applies on top
     assert sc.truth == sc.nominal
 
 
@@ -120,22 +139,50 @@ def test_scenario_names_a_bad_nominal_file(tmp_path: Path) -> None:
         load_model(bad)
 
 
-def test_cli_identify_writes_model_plot_and_json(realistic_recording: tuple[Scenario, Recording], tmp_path: Path,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_identify_writes_model_plot_and_json(
+    realistic_recording: tuple[Scenario, Recording], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     _, rec = realistic_recording
     rec_path = tmp_path / "rec.parquet"
     rec.write(rec_path)
     out, png, js = tmp_path / "m.toml", tmp_path / "fit.png", tmp_path / "e.json"
-    code = main(["identify", str(rec_path), "--method", "ee", "--truth", "realistic", "--out", str(out), "--plot",
-                 str(png), "--json", str(js), "--quiet"])
+    code = main(
+        [
+            "identify",
+            str(rec_path),
+            "--method",
+            "ee",
+            "--truth",
+            "realistic",
+            "--out",
+            str(out),
+            "--plot",
+            str(png),
+            "--json",
+            str(js),
+            "--quiet",
+        ]
+    )
     assert code == 0
     text = capsys.readouterr().out
     assert "beta_over_vt" in text and "in CI" in text and "nrmse position" in text
     assert load_model(out).info["method"] == "ee"
     assert png.stat().st_size > 10_000 and js.stat().st_size > 1000
     # The simulate CLI takes the model as the controllers' nominal model.
-    code = main(["simulate", "--nominal", str(out), "--controller", "pid", "--seeds", "1", "--duration", "1",
-                 "--quiet"])
+    code = main(
+        [
+            "simulate",
+            "--nominal",
+            str(out),
+            "--controller",
+            "pid",
+            "--seeds",
+            "1",
+            "--duration",
+            "1",
+            "--quiet",
+        ]
+    )
     assert code == 0
 
 

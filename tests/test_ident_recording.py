@@ -1,4 +1,4 @@
-"""Recordings: CSV and Parquet round trips, units, candump + DBC and .rrd readers, and bad recordings named."""
+"""Recordings: CSV and Parquet round trips, units, candump + DBC and .rrd readers, bad recordings named."""
 
 from __future__ import annotations
 
@@ -89,7 +89,9 @@ def test_time_that_does_not_increase_is_named(rec: Recording) -> None:
 
 
 def test_too_short(rec: Recording) -> None:
-    _problem(rec.slice(0, 1500), r"too short: 1500 samples over 1.5 s; identification needs at least 2000 samples")
+    _problem(
+        rec.slice(0, 1500), r"too short: 1500 samples over 1.5 s; identification needs at least 2000 samples"
+    )
 
 
 def test_saturated_command(rec: Recording) -> None:
@@ -99,16 +101,25 @@ def test_saturated_command(rec: Recording) -> None:
 
 
 def test_position_in_mm_labelled_m(rec: Recording) -> None:
-    _problem(_copy(rec, y=rec.y * 1e3 + 1.0), r"y: \|position\| reaches .* above 0.5 m for column unit 'm' \(is it in mm\?\)")
+    _problem(
+        _copy(rec, y=rec.y * 1e3 + 1.0),
+        r"y: \|position\| reaches .* above 0.5 m for column unit 'm' \(is it in mm\?\)",
+    )
 
 
 def test_pressures_in_bar_labelled_pa(rec: Recording) -> None:
-    _problem(_copy(rec, p1=rec.p1 / 1e5, p2=rec.p2 / 1e5),
-             r"median p1 \+ p2 = 100 Pa, below 1 bar: not a pressurised axis in unit 'Pa' \(is it in bar or MPa\?\)")
+    _problem(
+        _copy(rec, p1=rec.p1 / 1e5, p2=rec.p2 / 1e5),
+        r"median p1 \+ p2 = 100 Pa, below 1 bar: "
+        r"not a pressurised axis in unit 'Pa' \(is it in bar or MPa\?\)",
+    )
 
 
 def test_command_in_mv_labelled_v(rec: Recording) -> None:
-    _problem(_copy(rec, u=rec.u * 1e3), r"u: \|command\| reaches .* beyond the amplifier range \+-10 V \(is it in mV\?\)")
+    _problem(
+        _copy(rec, u=rec.u * 1e3),
+        r"u: \|command\| reaches .* beyond the amplifier range \+-10 V \(is it in mV\?\)",
+    )
 
 
 def test_time_in_ms_labelled_s(rec: Recording) -> None:
@@ -134,12 +145,14 @@ def test_missing_column_and_unknown_unit(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match=r"missing column\(s\) for p2"):
         read_recording(f)
     f.write_text("t_s,u_V,y_ft,p1_Pa,p2_Pa\n0,0,0,1,1\n")
-    with pytest.raises(RecordingError, match=r"column 'y_ft': unit 'ft' is not a unit of y \(expected one of m, mm, um\)"):
+    with pytest.raises(
+        RecordingError, match=r"column 'y_ft': unit 'ft' is not a unit of y \(expected one of m, mm, um\)"
+    ):
         read_recording(f)
     f.write_text("t_s,u_V,y_m,p1_Pa,p2_Pa\n0,0,0,1\n")
     with pytest.raises(RecordingError, match="4 values per row but 5 column names"):
         read_recording(f)
-    with pytest.raises(RecordingError, match="unknown recording format '.txt'"):
+    with pytest.raises(RecordingError, match=r"unknown recording format '\.txt'"):
         (tmp_path / "a.txt").write_text("x")
         read_recording(tmp_path / "a.txt")
 
@@ -156,25 +169,33 @@ def test_resample_holds_the_command_and_interpolates_sensors(rec: Recording) -> 
 # -- candump ------------------------------------------------------------------------------------------------
 
 
-def _candump(rec: Recording, path: Path, dbc: Path, drop: tuple[int, ...] = (), jitter: float = 3e-4,
-             u_unit: str = "V") -> None:
+def _candump(
+    rec: Recording, path: Path, dbc: Path, drop: tuple[int, ...] = (), jitter: float = 3e-4, u_unit: str = "V"
+) -> None:
     import can
     import cantools
 
     dbc.write_text(DBC.replace("{u_unit}", u_unit))
     db = cantools.database.load_file(str(dbc))
-    pos, pres, cmd = (db.get_message_by_name(n) for n in ("SENSOR_POSITION", "SENSOR_PRESSURE", "VALVE_COMMAND"))
+    pos, pres, cmd = (
+        db.get_message_by_name(n) for n in ("SENSOR_POSITION", "SENSOR_PRESSURE", "VALVE_COMMAND")
+    )
     rng = np.random.default_rng(2)
     writer = can.CanutilsLogWriter(str(path))
     for k in range(rec.n):
         if k in drop:
             continue
         t = 1.7e9 + rec.t[k] + rng.uniform(0.0, jitter)
-        for m, vals, dt in ((pos, {"POS_Position": rec.y[k]}, 0.0),
-                            (pres, {"PRES_P1": rec.p1[k], "PRES_P2": rec.p2[k]}, 2e-5),
-                            (cmd, {"VALVE_Command": rec.u[k], "VALVE_Enable": 1}, 5e-5)):
-            writer.on_message_received(can.Message(timestamp=t + dt, arbitration_id=m.frame_id, data=m.encode(vals),
-                                                   is_extended_id=False))
+        for m, vals, dt in (
+            (pos, {"POS_Position": rec.y[k]}, 0.0),
+            (pres, {"PRES_P1": rec.p1[k], "PRES_P2": rec.p2[k]}, 2e-5),
+            (cmd, {"VALVE_Command": rec.u[k], "VALVE_Enable": 1}, 5e-5),
+        ):
+            writer.on_message_received(
+                can.Message(
+                    timestamp=t + dt, arbitration_id=m.frame_id, data=m.encode(vals), is_extended_id=False
+                )
+            )
     writer.stop()
 
 
@@ -205,7 +226,9 @@ def test_candump_unit_and_dbc_errors(rec: Recording, tmp_path: Path) -> None:
 # -- rrd ----------------------------------------------------------------------------------------------------
 
 
-def test_rrd_with_the_telemetry_layout(rec: Recording, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_rrd_with_the_telemetry_layout(
+    rec: Recording, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import rerun as rr
 
     monkeypatch.setenv("HOME", str(tmp_path))
@@ -214,11 +237,17 @@ def test_rrd_with_the_telemetry_layout(rec: Recording, tmp_path: Path, monkeypat
     path = tmp_path / "run.rrd"
     stream.save(str(path))
     index = [rr.TimeColumn("t", duration=short.t + 5.0)]
-    for leaf, series in (("tracking", [short.yd * 1e3, short.y * 1e3]), ("command", [short.u]),
-                         ("pressure", [short.p1 / 1e6, short.p2 / 1e6])):
+    for leaf, series in (
+        ("tracking", [short.yd * 1e3, short.y * 1e3]),
+        ("command", [short.u]),
+        ("pressure", [short.p1 / 1e6, short.p2 / 1e6]),
+    ):
         flat = np.column_stack(series).ravel()
-        stream.send_columns(f"rigs/bench/{leaf}", indexes=index,
-                            columns=rr.Scalars.columns(scalars=flat).partition([len(series)] * short.n))
+        stream.send_columns(
+            f"rigs/bench/{leaf}",
+            indexes=index,
+            columns=rr.Scalars.columns(scalars=flat).partition([len(series)] * short.n),
+        )
     stream.flush()
     stream.disconnect()
     back = read_recording(path)
@@ -228,3 +257,13 @@ def test_rrd_with_the_telemetry_layout(rec: Recording, tmp_path: Path, monkeypat
     np.testing.assert_allclose(back.p2, short.p2, rtol=1e-12)
     with pytest.raises(RecordingError, match=r"no entity 'rigs/other/tracking'"):
         read_recording(path, rig="other")
+
+
+def test_position_in_mm_within_the_range_is_caught_by_the_mass(rec: Recording) -> None:
+    """A position 1000x too large that still fits 0.5 m passes the range check, not the motion equation."""
+    from hild.ident.identify import identify
+    from hild.params import PlantParams
+
+    small = _copy(rec, y=rec.y * 1e3 * 0.05)  # a 0.25 mm-scale run written in mm, labelled m
+    with pytest.raises(RecordingError, match=r"moving mass of .* x the nominal 300 kg: check the units of y"):
+        identify(small, PlantParams())

@@ -1,10 +1,11 @@
 """The tuner: its plants, its cost, one small but real optimisation, the check and the CLI.
 
-The real optimisation here is small (8 plants x 2 s, one trajectory, 16 evaluations, ~10 s) and starts from gains
-4x too low on a plant the hand-tuned gains were not made for (flow gain x2), identified from a recording. It must
-reach a mean error within 1.5x of what the hand-tuned gains reach on the realistic scenario, and stay stable in a
-Monte Carlo with and without 2 samples of extra delay. The full-size check (48 plants x 5 s inside the optimiser,
-128 plants x 10 s after, three trajectories) runs in benchmarks/bench_commissioning.py.
+The real optimisation here is small (8 plants x 2 s, one trajectory, 16 evaluations, ~10 s) and starts from
+gains 4x too low on a plant the hand-tuned gains were not made for (flow gain x2), identified from a
+recording. It must reach a mean error within 1.5x of what the hand-tuned gains reach on the realistic
+scenario, and stay stable in a Monte Carlo with and without 2 samples of extra delay. The full-size check (48
+plants x 5 s inside the optimiser, 128 plants x 10 s after, three trajectories) runs in
+benchmarks/bench_commissioning.py.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from hild.cli import main
 from hild.gains import load_gains
 from hild.ident.identify import Identification
 from hild.ident.model import load_model, model_toml
-from hild.ident.tune import TuneSpec, Tuner, get_gain, set_gains, tuning_plants
+from hild.ident.tune import Tuner, TuneSpec, get_gain, set_gains, tuning_plants
 from hild.ident.tune_check import Variant, check, monte_carlo_plants, tuning_scenario
 from hild.ops import ARRAY
 from hild.params import PlantParams
@@ -60,8 +61,9 @@ def test_cost_is_deterministic_and_penalises_instability(small_tuner: Tuner) -> 
     assert small_tuner._cost(wild) > small_tuner.start_eval.cost + 5.0
 
 
-def test_tuning_from_poor_gains_on_an_identified_plant(flow2_identified: tuple[Scenario, Identification],
-                                                       tmp_path: Path) -> None:
+def test_tuning_from_poor_gains_on_an_identified_plant(
+    flow2_identified: tuple[Scenario, Identification], tmp_path: Path
+) -> None:
     sc, ident = flow2_identified
     path = tmp_path / "model.toml"
     path.write_text(model_toml(ident))
@@ -90,8 +92,10 @@ def test_tuning_from_poor_gains_on_an_identified_plant(flow2_identified: tuple[S
 def test_check_rows_compare_variants(realistic: Scenario) -> None:
     sc = realistic.with_overrides(duration=2.0)
     gains = load_gains("tuned")
-    variants = [Variant("a", "pid", gains.for_controller("pid"), sc.nominal),
-                Variant("b", "eso-bsmc", gains.for_controller("eso-bsmc"), sc.nominal)]
+    variants = [
+        Variant("a", "pid", gains.for_controller("pid"), sc.nominal),
+        Variant("b", "eso-bsmc", gains.for_controller("eso-bsmc"), sc.nominal),
+    ]
     rows = check(variants, sc, sc, monte_carlo_plants(sc, None, 4, 0.3, 1), ("sine",), seeds=(1,))
     assert [r["variant"] for r in rows] == ["a", "b"]
     assert rows[1]["mu_mm"] < rows[0]["mu_mm"]  # ESO-BSMC beats PID, as everywhere
@@ -100,12 +104,39 @@ def test_check_rows_compare_variants(realistic: Scenario) -> None:
 
 def test_cli_tune_writes_a_gain_set_that_loads(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out, report, js = tmp_path / "g.toml", tmp_path / "r.txt", tmp_path / "r.json"
-    code = main(["tune", "--controller", "pid", "--evaluations", "3", "--plants", "4", "--duration", "2",
-                 "--trajectory", "sine", "--check-plants", "4", "--check-duration", "2", "--check-trajectories",
-                 "sine", "--out", str(out), "--report", str(report), "--json", str(js), "--quiet"])
+    code = main(
+        [
+            "tune",
+            "--controller",
+            "pid",
+            "--evaluations",
+            "3",
+            "--plants",
+            "4",
+            "--duration",
+            "2",
+            "--trajectory",
+            "sine",
+            "--check-plants",
+            "4",
+            "--check-duration",
+            "2",
+            "--check-trajectories",
+            "sine",
+            "--out",
+            str(out),
+            "--report",
+            str(report),
+            "--json",
+            str(js),
+            "--quiet",
+        ]
+    )
     assert code == 0
     g = load_gains(str(out))
-    assert g.for_controller("eso-bsmc") == load_gains("tuned").for_controller("eso-bsmc")  # untouched sections
+    assert g.for_controller("eso-bsmc") == load_gains("tuned").for_controller(
+        "eso-bsmc"
+    )  # untouched sections
     text = report.read_text()
     assert "pid: cost" in text and "pid tuned / nominal" in text and "MC p95 mu" in text
     assert capsys.readouterr().out.strip().startswith("pid: cost")

@@ -21,29 +21,57 @@ from hild.scenario import load_nominal_file, load_scenario
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "identify",
-        help="estimate the plant model (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise) from a recording",
-        description="Identify the plant from a recording (.csv, .parquet, candump .log with --dbc, .rrd): checks "
+        help="estimate the plant (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise) from a recording",
+        description="Identify the plant from a recording (.csv, .parquet, candump .log with --dbc, .rrd): "
+        "checks "
         "it, fits the motion equation by equation error and the pressure parameters by output error on the "
-        "simulated response, estimates the noise, and writes a model file whose [nominal] table scenarios and "
+        "simulated response, estimates the noise, and writes a model file whose [nominal] table scenarios "
+        "and "
         "controllers read.",
     )
     p.add_argument("recording", type=Path, metavar="RECORDING")
-    p.add_argument("--nominal", default=None, metavar="SCENARIO|FILE",
-                   help="where A, V_t, rho, w, k_sv and u_max come from: a scenario's nominal model or a file with "
-                   "a [nominal] table (default: the project's parameter set)")
-    p.add_argument("--mass", type=positive_float, default=None, metavar="KG", help="the moving mass, if known")
-    p.add_argument("--supply-pressure", type=positive_float, default=None, metavar="PA",
-                   help="the supply pressure, if known (default: the median of p1 + p2)")
-    p.add_argument("--method", choices=METHODS, default="combined",
-                   help="combined (default): motion by equation error, pressure by output error; ee; oe")
-    p.add_argument("--segment", type=positive_float, default=1.0, metavar="S",
-                   help="segment length of the simulated response [s] (default: 1)")
+    p.add_argument(
+        "--nominal",
+        default=None,
+        metavar="SCENARIO|FILE",
+        help="where A, V_t, rho, w, k_sv and u_max come from: a scenario's nominal model or a file with "
+        "a [nominal] table (default: the project's parameter set)",
+    )
+    p.add_argument(
+        "--mass", type=positive_float, default=None, metavar="KG", help="the moving mass, if known"
+    )
+    p.add_argument(
+        "--supply-pressure",
+        type=positive_float,
+        default=None,
+        metavar="PA",
+        help="the supply pressure, if known (default: the median of p1 + p2)",
+    )
+    p.add_argument(
+        "--method",
+        choices=METHODS,
+        default="combined",
+        help="combined (default): motion by equation error, pressure by output error; ee; oe",
+    )
+    p.add_argument(
+        "--segment",
+        type=positive_float,
+        default=1.0,
+        metavar="S",
+        help="segment length of the simulated response [s] (default: 1)",
+    )
     p.add_argument("--dbc", type=Path, default=None, metavar="DBC", help="DBC for a candump .log recording")
     p.add_argument("--out", type=Path, default=None, metavar="MODEL.toml", help="write the model file")
-    p.add_argument("--plot", type=Path, default=None, metavar="FIT.png", help="measured against model response")
+    p.add_argument(
+        "--plot", type=Path, default=None, metavar="FIT.png", help="measured against model response"
+    )
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the estimates as JSON")
-    p.add_argument("--truth", default=None, metavar="SCENARIO",
-                   help="compare with a scenario's true plant and noise (for simulated recordings)")
+    p.add_argument(
+        "--truth",
+        default=None,
+        metavar="SCENARIO",
+        help="compare with a scenario's true plant and noise (for simulated recordings)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -66,9 +94,14 @@ def run(args: argparse.Namespace) -> int:
     rec = read_recording(args.recording, **options)
     base = _base(args.nominal)
     progress = Progress(1, "identify", quiet=args.quiet)
-    ident = identify(rec, base, IdentifyOptions(method=args.method, mass=args.mass,
-                                                supply_pressure=args.supply_pressure, segment_s=args.segment),
-                     progress=lambda what: progress.show(what))
+    ident = identify(
+        rec,
+        base,
+        IdentifyOptions(
+            method=args.method, mass=args.mass, supply_pressure=args.supply_pressure, segment_s=args.segment
+        ),
+        progress=lambda what: progress.show(what),
+    )
     progress.advance("done")
     progress.close()
     truth = noise = None
@@ -77,8 +110,10 @@ def run(args: argparse.Namespace) -> int:
         truth = sc.truth
         noise = {"position": sc.noise.position, "input": sc.noise.input, "pressure": sc.noise.pressure}
     rows = estimate_rows(ident, truth, noise)
-    print(f"{ident.source}: {ident.samples} samples at {ident.rate:g} Hz, method {ident.method}, "
-          f"{ident.wall_s:.1f} s")
+    print(
+        f"{ident.source}: {ident.samples} samples at {ident.rate:g} Hz, method {ident.method}, "
+        f"{ident.wall_s:.1f} s"
+    )
     print(estimate_table(rows))
     print()
     print("fit on the simulated response (segments from the measured state):")

@@ -33,8 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--controller", default="all", choices=(*NAMES, "all"))
     p.add_argument("--gains", default="tuned", metavar="tuned|paper|PATH", help="gain set (default: tuned)")
     p.add_argument("--nominal", type=Path, default=None, metavar="MODEL.toml",
-                   help="the controllers' nominal model from this file's [nominal] table (e.g. what hild identify "
-                   "wrote); the simulated plant stays each scenario's truth")
+                   help="the controllers' nominal model from this file's [nominal] table (e.g. what hild "
+                   "identify wrote); the simulated plant stays each scenario's truth")
     p.add_argument("--seeds", type=positive_int, default=None, metavar="N",
                    help="number of noise seeds to average (default: the scenario's list)")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds per run")

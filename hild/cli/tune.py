@@ -1,4 +1,5 @@
-"""``hild tune``: tune the controllers' gains on the identified model, then check them against the current ones."""
+"""``hild tune``: tune the controllers' gains on the identified model, then check them against the current
+ones."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from hild.controllers import NAMES
 from hild.errors import ConfigError
 from hild.gains import GainSet, gains_to_toml, load_gains
 from hild.ident.model import load_model
-from hild.ident.tune import SEARCH, TuneSpec, Tuner, get_gain
+from hild.ident.tune import SEARCH, Tuner, TuneSpec, get_gain
 from hild.ident.tune_check import COLUMNS, Variant, check, monte_carlo_plants, tuning_scenario
 from hild.report import table
 from hild.scenario import load_scenario
@@ -30,30 +31,66 @@ def _names(text: str) -> tuple[str, ...]:
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "tune",
-        help="tune the controllers' gains on the identified model by Monte Carlo, and report against the current",
-        description="Optimise each controller's gains (Nelder-Mead in log-gains) on a Monte Carlo cost: p95 of mu, "
-        "max error and command chatter over plants spread around the model, saturation and instability penalties, "
-        "stability required with extra loop delay. Writes the gains file and a report against the starting gains.",
+        help="tune the controllers' gains on the identified model by Monte Carlo; report against the current",
+        description="Optimise each controller's gains (a scaling search, then Nelder-Mead, in log-gains) on "
+        "a Monte Carlo cost: p95 of mu, max error and command chatter over plants spread around the model, "
+        "saturation and instability penalties, stability required with extra loop delay. Writes the gains "
+        "file and a report against the starting gains.",
     )
-    p.add_argument("--scenario", default="realistic", metavar="NAME|PATH",
-                   help="trajectories, load, rate and spread; its true plant is the evaluation plant of the check")
-    p.add_argument("--model", type=Path, default=None, metavar="MODEL.toml",
-                   help="model file from hild identify (default: tune on the scenario's nominal model)")
+    p.add_argument(
+        "--scenario",
+        default="realistic",
+        metavar="NAME|PATH",
+        help="trajectories, load, rate and spread; its true plant is the evaluation plant of the check",
+    )
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        metavar="MODEL.toml",
+        help="model file from hild identify (default: tune on the scenario's nominal model)",
+    )
     p.add_argument("--controller", default="eso-bsmc", choices=(*NAMES, "all"))
-    p.add_argument("--gains", default="tuned", metavar="NAME|PATH", help="starting (current) gains (default: tuned)")
-    p.add_argument("--trajectory", type=_names, default=("sine", "square"), metavar="A,B",
-                   help="trajectories of the cost (default: sine,square)")
+    p.add_argument(
+        "--gains", default="tuned", metavar="NAME|PATH", help="starting (current) gains (default: tuned)"
+    )
+    p.add_argument(
+        "--trajectory",
+        type=_names,
+        default=("sine", "square"),
+        metavar="A,B",
+        help="trajectories of the cost (default: sine,square)",
+    )
     p.add_argument("--plants", type=positive_int, default=48, help="Monte Carlo plants inside the optimiser")
-    p.add_argument("--duration", type=positive_float, default=5.0, metavar="S", help="seconds per optimiser run")
+    p.add_argument(
+        "--duration", type=positive_float, default=5.0, metavar="S", help="seconds per optimiser run"
+    )
     p.add_argument("--evaluations", type=positive_int, default=40, help="cost evaluations per controller")
-    p.add_argument("--spread", type=fraction, default=None, metavar="REL",
-                   help="parameter spread, +-REL (default: the scenario's); widened to the identified intervals")
+    p.add_argument(
+        "--spread",
+        type=fraction,
+        default=None,
+        metavar="REL",
+        help="parameter spread, +-REL (default: the scenario's); widened to the identified intervals",
+    )
     p.add_argument("--delay", type=nonneg_int, default=2, metavar="SAMPLES", help="required delay margin")
-    p.add_argument("--check-plants", type=positive_int, default=128, help="plants of the final Monte Carlo check")
-    p.add_argument("--check-trajectories", type=_names, default=None, metavar="A,B",
-                   help="trajectories of the final check (default: every trajectory of the cost, plus multisine)")
-    p.add_argument("--check-duration", type=positive_float, default=None, metavar="S",
-                   help="seconds per run of the final check (default: the scenario's)")
+    p.add_argument(
+        "--check-plants", type=positive_int, default=128, help="plants of the final Monte Carlo check"
+    )
+    p.add_argument(
+        "--check-trajectories",
+        type=_names,
+        default=None,
+        metavar="A,B",
+        help="trajectories of the final check (default: every trajectory of the cost, plus multisine)",
+    )
+    p.add_argument(
+        "--check-duration",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="seconds per run of the final check (default: the scenario's)",
+    )
     p.add_argument("--no-check", action="store_true", help="skip the final check")
     p.add_argument("--out", type=Path, default=None, metavar="GAINS.toml", help="write the tuned gain set")
     p.add_argument("--report", type=Path, default=None, metavar="REPORT.txt", help="write the report")
@@ -83,20 +120,32 @@ def run(args: argparse.Namespace) -> int:
         plants = monte_carlo_plants(sc, model, args.plants, spread, spec.seed)
         progress = Progress(args.evaluations + 1, f"tune {cname}", quiet=args.quiet)
         t0 = time.perf_counter()
-        tuner = Tuner(tsc, start.for_controller(cname), spec, plants,
-                      progress=lambda i, c: progress.advance(f"evaluation {i}, cost {c:.3f}"))
+
+        def report(i: int, cost: float, p: Progress = progress) -> None:
+            p.advance(f"evaluation {i}, cost {cost:.3f}")
+
+        tuner = Tuner(tsc, start.for_controller(cname), spec, plants, progress=report)
         progress.advance(f"start cost {tuner.start_eval.cost:.3f}")
         best = tuner.run()
         progress.close()
         wall = time.perf_counter() - t0
         tuned[cname] = best.gains
-        gains_txt = ", ".join(f"{n} {get_gain(start.for_controller(cname), n):.4g} -> {get_gain(best.gains, n):.4g}"
-                              for n, _, _ in SEARCH[cname])
-        lines.append(f"{cname}: cost {tuner.start_eval.cost:.3f} -> {best.cost:.3f} after {len(tuner.history)} "
-                     f"evaluations in {wall:.0f} s; {gains_txt}")
-        summary[cname] = {"start_cost": tuner.start_eval.cost, "cost": best.cost, "evaluations": len(tuner.history),
-                          "wall_s": wall, "start": tuner.start_eval.per_trajectory,
-                          "tuned": best.per_trajectory}
+        gains_txt = ", ".join(
+            f"{n} {get_gain(start.for_controller(cname), n):.4g} -> {get_gain(best.gains, n):.4g}"
+            for n, _, _ in SEARCH[cname]
+        )
+        lines.append(
+            f"{cname}: cost {tuner.start_eval.cost:.3f} -> {best.cost:.3f} after {len(tuner.history)} "
+            f"evaluations in {wall:.0f} s; {gains_txt}"
+        )
+        summary[cname] = {
+            "start_cost": tuner.start_eval.cost,
+            "cost": best.cost,
+            "evaluations": len(tuner.history),
+            "wall_s": wall,
+            "start": tuner.start_eval.per_trajectory,
+            "tuned": best.per_trajectory,
+        }
     result = GainSet("tuned-" + sc.name, tuned, str(args.out or ""))
     what = f"model {args.model.name}" if args.model is not None else f"the nominal model of {sc.name}"
     if args.out is not None:
@@ -107,11 +156,15 @@ def run(args: argparse.Namespace) -> int:
         rows = _check(args, sc, tsc, model, start, result, names, spread)
     text = "\n".join(lines)
     if rows:
-        text += (f"\n\nCheck. 'current': the gains of {start.source or start.name}; 'tuned': these; each on the nominal "
-                 f"model of {sc.name} or on the identified one. mu, max, chatter: on the true plant of {sc.name}, mean "
-                 f"of 3 seeds, {sc.duration:g} s. MC: {args.check_plants} plants around the "
-                 f"{'identified' if model else 'nominal'} model (+-{spread:.0%}, {sc.duration:g} s), p95 of mu over "
-                 f"stable runs; '+delay': with {args.delay} extra samples of loop delay.\n" + table(rows, COLUMNS))
+        text += (
+            f"\n\nCheck. 'current': the gains of {start.source or start.name}; 'tuned': these; each on the "
+            f"nominal model of {sc.name} or on the identified one. mu, max, chatter: on the true plant of "
+            f"{sc.name}, mean "
+            f"of 3 seeds, {sc.duration:g} s. MC: {args.check_plants} plants around the "
+            f"{'identified' if model else 'nominal'} model (+-{spread:.0%}, {sc.duration:g} s), "
+            f"p95 of mu over "
+            f"stable runs; '+delay': with {args.delay} extra samples of loop delay.\n" + table(rows, COLUMNS)
+        )
     print(text)
     if args.report is not None:
         args.report.write_text(text + "\n")
@@ -120,8 +173,16 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check(args: argparse.Namespace, sc: Any, tsc: Any, model: Any, start: GainSet, result: GainSet,
-           names: list[str], spread: float) -> list[dict[str, Any]]:
+def _check(
+    args: argparse.Namespace,
+    sc: Any,
+    tsc: Any,
+    model: Any,
+    start: GainSet,
+    result: GainSet,
+    names: list[str],
+    spread: float,
+) -> list[dict[str, Any]]:
     trajectories = args.check_trajectories or tuple(dict.fromkeys((*args.trajectory, "multisine")))
     variants = []
     for cname in names:
@@ -129,10 +190,18 @@ def _check(args: argparse.Namespace, sc: Any, tsc: Any, model: Any, start: GainS
         variants.append(Variant(f"{cname} current / nominal", cname, current, sc.nominal))
         if model is not None:
             variants.append(Variant(f"{cname} current / identified", cname, current, model.nominal))
-        variants.append(Variant(f"{cname} tuned / " + ("identified" if model is not None else "nominal"), cname,
-                                result.for_controller(cname), model.nominal if model is not None else sc.nominal))
+        variants.append(
+            Variant(
+                f"{cname} tuned / " + ("identified" if model is not None else "nominal"),
+                cname,
+                result.for_controller(cname),
+                model.nominal if model is not None else sc.nominal,
+            )
+        )
     plants = monte_carlo_plants(sc, model, args.check_plants, spread, seed=23)
     progress = Progress(len(variants) * len(trajectories), "check", quiet=args.quiet)
-    rows = check(variants, sc, tsc, plants, trajectories, delay=args.delay, progress=lambda w: progress.advance(w))
+    rows = check(
+        variants, sc, tsc, plants, trajectories, delay=args.delay, progress=lambda w: progress.advance(w)
+    )
     progress.close()
     return rows

@@ -1,1 +1,1 @@
-"""Commissioning: excite the axis, identify the plant from the recording, tune the controllers on the model."""
+"""Commissioning: excite the axis, identify the plant from the recording, tune the controllers on it."""

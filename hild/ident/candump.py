@@ -1,18 +1,20 @@
 """A recording from a candump log of the control bus, decoded with the DBC.
 
-python-can's :class:`can.LogReader` reads the candump ``.log`` (``(timestamp) iface ID#DATA``); cantools decodes
-the frames with the DBC (the project's ``configs/hild.dbc`` when it is installed, or ``dbc=``). One sample per
-valve-command frame: the loop sends the command right after it has read the sensors, so the latest position and
-pressure frames before a command are the measurement it was computed from (the recording's sample order).
+python-can's :class:`can.LogReader` reads the candump ``.log`` (``(timestamp) iface ID#DATA``); cantools
+decodes the frames with the DBC (the project's ``configs/hild.dbc`` when it is installed, or ``dbc=``). One
+sample per valve-command frame: the loop sends the command right after it has read the sensors, so the latest
+position and pressure frames before a command are the measurement it was computed from (the recording's sample
+order).
 
-Bus timestamps scatter by up to a millisecond (software timestamps of the logging host), while the loop runs on
-absolute deadlines, so samples are snapped to the grid ``t0 + k T`` (T fitted to the frames' times); up to
-:data:`MAX_FILL` missing cycles in a row are filled (sensors interpolated, command held), longer holes stay NaN
-and the recording checks name them. Frames are decoded without E2E checks (CRC, alive counter).
+Bus timestamps scatter by up to a millisecond (software timestamps of the logging host), while the loop runs
+on absolute deadlines, so samples are snapped to the grid ``t0 + k T`` (T fitted to the frames' times); up to
+:data:`MAX_FILL` missing cycles in a row are filled (sensors interpolated, command held), longer holes stay
+NaN and the recording checks name them. Frames are decoded without E2E checks (CRC, alive counter).
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from pathlib import Path
@@ -54,7 +56,9 @@ def _database(dbc: str | Path | None) -> Any:
         raise RecordingError(f"{path}: cannot load the DBC: {err}") from err
 
 
-def _signal_plan(db: Any, signals: dict[str, tuple[str, str]], source: str) -> dict[int, list[tuple[str, str, float]]]:
+def _signal_plan(
+    db: Any, signals: dict[str, tuple[str, str]], source: str
+) -> dict[int, list[tuple[str, str, float]]]:
     """frame id -> [(recording signal, DBC signal, factor to SI)], with units checked against the DBC."""
     plan: dict[int, list[tuple[str, str, float]]] = {}
     for name, (msg_name, sig_name) in signals.items():
@@ -66,14 +70,16 @@ def _signal_plan(db: Any, signals: dict[str, tuple[str, str]], source: str) -> d
         si = SIGNALS[name]
         unit = (sig.unit or "").strip()
         if unit not in UNITS[si]:
-            raise RecordingError(f"{source}: {msg_name}.{sig_name} is in {unit!r}; {name} needs one of "
-                                 f"{', '.join(UNITS[si])}")
+            raise RecordingError(
+                f"{source}: {msg_name}.{sig_name} is in {unit!r}; {name} needs one of {', '.join(UNITS[si])}"
+            )
         plan.setdefault(msg.frame_id, []).append((name, sig_name, UNITS[si][unit]))
     return plan
 
 
-def read_candump(path: str | Path, dbc: str | Path | None = None,
-                 signals: dict[str, tuple[str, str]] | None = None) -> Recording:
+def read_candump(
+    path: str | Path, dbc: str | Path | None = None, signals: dict[str, tuple[str, str]] | None = None
+) -> Recording:
     """Read a candump ``.log`` into a :class:`Recording` (see the module docstring)."""
     import can
 
@@ -95,7 +101,7 @@ def read_candump(path: str | Path, dbc: str | Path | None = None,
                 continue
             try:
                 decoded = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
-            except Exception:  # noqa: BLE001 - cantools raises several kinds for a bad payload
+            except Exception:
                 undecodable += 1
                 continue
             for name, sig, factor in entries:
@@ -107,8 +113,10 @@ def read_candump(path: str | Path, dbc: str | Path | None = None,
     if undecodable:
         log.warning("%s: %d frame(s) could not be decoded and were skipped", source, undecodable)
     if len(rows) < 2:
-        raise RecordingError(f"{source}: {len(rows)} valve-command frame(s) after the first sensor frames; "
-                             f"a recording needs the loop's frames {', '.join(f'{m}.{s}' for m, s in signals.values())}")
+        raise RecordingError(
+            f"{source}: {len(rows)} valve-command frame(s) after the first sensor frames; "
+            f"a recording needs the loop's frames {', '.join(f'{m}.{s}' for m, s in signals.values())}"
+        )
     return _on_grid(np.array(rows), source, undecodable)
 
 
@@ -117,14 +125,16 @@ def _on_grid(rows: np.ndarray, source: str, undecodable: int) -> Recording:
     period = float(np.median(np.diff(t)))
     if not period > 0:
         raise RecordingError(f"{source}: command frames do not advance in time")
-    # Cycle index of each frame by its step from the previous one (robust to dropped frames and to jitter below
-    # half a period), then the period fitted over all of them.
+    # Cycle index of each frame by its step from the previous one (robust to dropped frames and to jitter
+    # below half a period), then the period fitted over all of them.
     k = np.concatenate([[0], np.cumsum(np.rint(np.diff(t) / period).astype(int))])
     period = float(np.polyfit(k, t - t[0], 1)[0])
     if np.any(np.diff(k) <= 0):
         i = int(np.argmax(np.diff(k) <= 0))
-        raise RecordingError(f"{source}: two command frames in one cycle at t = {t[i] - t[0]:.6f} s: timestamps jitter "
-                             f"by more than half the {period * 1e3:.3g} ms period")
+        raise RecordingError(
+            f"{source}: two command frames in one cycle at t = {t[i] - t[0]:.6f} s: timestamps jitter "
+            f"by more than half the {period * 1e3:.3g} ms period"
+        )
     n = int(k[-1]) + 1
     grid = np.full((n, 4), math.nan)
     grid[k] = rows[:, 1:]
@@ -141,9 +151,9 @@ def _on_grid(rows: np.ndarray, source: str, undecodable: int) -> Recording:
 def _fill(grid: np.ndarray, have: np.ndarray) -> None:
     """Fill holes of up to MAX_FILL cycles in place: sensors (columns 1-3) linearly, the command held."""
     idx = np.flatnonzero(have)
-    for a, b in zip(idx[:-1], idx[1:], strict=True):
+    for a, b in itertools.pairwise(idx):
         gap = b - a - 1
         if 0 < gap <= MAX_FILL:
             w = np.arange(1, gap + 1) / (gap + 1)
-            grid[a + 1:b, 0] = grid[a, 0]
-            grid[a + 1:b, 1:] = grid[a, 1:] + np.outer(w, grid[b, 1:] - grid[a, 1:])
+            grid[a + 1 : b, 0] = grid[a, 0]
+            grid[a + 1 : b, 1:] = grid[a, 1:] + np.outer(w, grid[b, 1:] - grid[a, 1:])

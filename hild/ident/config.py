@@ -1,4 +1,5 @@
-"""The excitation config: an ``[excite]`` table (and ``[limits]``) in a TOML file, validated by :mod:`hild.schema`.
+"""The excitation config: an ``[excite]`` table (and ``[limits]``) in a TOML file, validated by
+:mod:`hild.schema`.
 
 Shipped default: ``configs/excite.toml``. Layout (SI)::
 
@@ -35,7 +36,7 @@ from hild.ident.excitation import ExcitationProfile, Multisine, OpenLoopCommand,
 from hild.ident.limits import LIMITS_SPEC, Limits
 from hild.schema import Field, load_toml, validate
 
-_POS = {"min": 0.0, "min_exclusive": True}
+_POS: dict[str, Any] = {"min": 0.0, "min_exclusive": True}
 
 EXCITE_SPEC: dict[str, Any] = {
     "kind": Field(str, default="multisine", choices=("multisine", "chirp")),
@@ -85,8 +86,10 @@ class ExciteConfig:
         return OpenLoopCommand(self.shape(open_loop=True), amp, v["duration"], v["ramp"])
 
 
-def config_from_dict(raw: dict[str, Any], source: str = "<excite>", overrides: dict[str, Any] | None = None) -> ExciteConfig:
-    """Validate an excitation table (``overrides`` are CLI values applied to ``[excite]`` before validation)."""
+def config_from_dict(
+    raw: dict[str, Any], source: str = "<excite>", overrides: dict[str, Any] | None = None
+) -> ExciteConfig:
+    """Validate an excitation table (``overrides``: CLI values applied to ``[excite]`` before validation)."""
     raw = dict(raw)
     if overrides:
         raw["excite"] = {**raw.get("excite", {}), **{k: v for k, v in overrides.items() if v is not None}}
@@ -96,12 +99,18 @@ def config_from_dict(raw: dict[str, Any], source: str = "<excite>", overrides: d
     if e["f_hi"] <= e["f_lo"]:
         problems.append(f"excite.f_hi = {e['f_hi']!r}: must be above excite.f_lo = {e['f_lo']!r} [Hz]")
     if 2.0 * e["ramp"] >= e["duration"]:
-        problems.append(f"excite.ramp = {e['ramp']!r}: two ramps must fit in excite.duration = {e['duration']!r} [s]")
+        problems.append(
+            f"excite.ramp = {e['ramp']!r}: two ramps must fit in excite.duration = {e['duration']!r} [s]"
+        )
     if e["kind"] == "multisine":
         if e["f_lo"] * e["period"] < 1.0 - 1e-9:
-            problems.append(f"excite.period = {e['period']!r}: shorter than one cycle of excite.f_lo = {e['f_lo']!r} Hz")
+            problems.append(
+                f"excite.period = {e['period']!r}: shorter than one cycle of excite.f_lo = {e['f_lo']!r} Hz"
+            )
         if e["period"] > e["duration"]:
-            problems.append(f"excite.period = {e['period']!r}: longer than excite.duration = {e['duration']!r} [s]")
+            problems.append(
+                f"excite.period = {e['period']!r}: longer than excite.duration = {e['duration']!r} [s]"
+            )
     try:
         limits = Limits.from_table(v["limits"])
     except ConfigError as err:

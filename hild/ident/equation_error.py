@@ -5,12 +5,14 @@ Motion (eq. 4 with a constant load F_0), y and P_L measured, A known::
 
     F[y''] = (1/m) A F[P_L] - (B/m) F[y'] - (K/m) F[y] + b F[1]          -> m, B, K (and F_0 from b)
 
-(with ``mass`` given, ``A/m`` is fixed and only B/m, K/m, b are fitted). Pressure (eq. 2-3 with the valve lag and
+(with ``mass`` given, ``A/m`` is fixed and only B/m, K/m, b are fitted). Pressure (eq. 2-3 with the valve lag
+and
 a constant null-offset flow q_0)::
 
-    F[P_L'] = c k_q F[u_v sqrt(P_s - sign(u_v) P_L)] - c A F[y'] - c C_t F[P_L] + a_0 F[1],   c = 4 beta_e / V_t
+    F[P_L'] = c k_q F[u_v sqrt(P_s - sign(u_v) P_L)] - c A F[y'] - c C_t F[P_L] + a_0 F[1],  c = 4 beta_e/V_t
 
-linear in (c k_q, c, c C_t, a_0) for a given valve lag tau (u_v = the lagged command), which is found by a bounded
+linear in (c k_q, c, c C_t, a_0) for a given valve lag tau (u_v = the lagged command), which is found by a
+bounded
 scalar search on the residual (separable least squares). Covariances: cluster-robust sandwich over blocks.
 """
 
@@ -41,7 +43,7 @@ class EquationErrorResult:
 
 
 def _lstsq(x: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares with the columns scaled to unit rms (the constant column would otherwise swamp the rest)."""
+    """Least squares on columns scaled to unit rms (the constant column would otherwise swamp the rest)."""
     scale = np.sqrt(np.mean(x * x, axis=0))
     scale[scale == 0] = 1.0
     coef, *_ = np.linalg.lstsq(x / scale, target, rcond=None)
@@ -49,8 +51,9 @@ def _lstsq(x: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return coef, target - x @ coef
 
 
-def motion(rec: Recording, area: float, mass: float | None, cutoff: float, skip: int, block: int
-           ) -> tuple[dict[str, Estimate], np.ndarray]:
+def motion(
+    rec: Recording, area: float, mass: float | None, cutoff: float, skip: int, block: int
+) -> tuple[dict[str, Estimate], np.ndarray]:
     """The motion equation: estimates of m (unless given), B, K and the load offset F_0."""
     f = StateVariableFilter(cutoff, rec.rate)
     y0, pl0 = float(rec.y[0]), float(rec.p_l[0])
@@ -73,12 +76,16 @@ def motion(rec: Recording, area: float, mass: float | None, cutoff: float, skip:
         def phys(c: np.ndarray) -> np.ndarray:
             k = c[1] * mass
             return np.array([mass, c[0] * mass, k, area * pl0 - k * y0 - c[2] * mass])
+
     groups = blocks(len(r), block)
     cov = sandwich(x, r, groups)
     vals, std = delta(phys, coef, cov)
     z = t95(len(groups))
-    out = {"B": Estimate.normal(vals[1], std[1], z=z), "K": Estimate.normal(vals[2], std[2], z=z),
-           "load_offset": Estimate.normal(vals[3], std[3], z=z)}
+    out = {
+        "B": Estimate.normal(vals[1], std[1], z=z),
+        "K": Estimate.normal(vals[2], std[2], z=z),
+        "load_offset": Estimate.normal(vals[3], std[3], z=z),
+    }
     out["m"] = Estimate.fixed(mass, "given") if mass is not None else Estimate.normal(vals[0], std[0], z=z)
     return out, r
 
@@ -92,13 +99,18 @@ class _Pressure:
         pl = rec.p_l
         self.pl = pl
         self.target = self.f.apply(pl - pl[0], 1)[skip:]
-        self.base = np.column_stack([-area * self.f.apply(rec.y - rec.y[0], 1), -self.f.apply(pl - pl[0]),
-                                     self.f.apply(np.ones(rec.n))])[skip:]
+        self.base = np.column_stack(
+            [
+                -area * self.f.apply(rec.y - rec.y[0], 1),
+                -self.f.apply(pl - pl[0]),
+                self.f.apply(np.ones(rec.n)),
+            ]
+        )[skip:]
 
     def design(self, tau: float) -> np.ndarray:
         uv = valve_lag(self.rec.u, tau, self.rec.rate)
         phi = uv * np.sqrt(np.maximum(np.where(uv >= 0.0, self.p_s - self.pl, self.p_s + self.pl), 0.0))
-        return np.column_stack([self.f.apply(phi)[self.skip:], self.base])
+        return np.column_stack([self.f.apply(phi)[self.skip :], self.base])
 
     def fit(self, tau: float) -> tuple[np.ndarray, np.ndarray]:
         return _lstsq(self.design(tau), self.target)
@@ -107,8 +119,9 @@ class _Pressure:
         return float(np.sum(self.fit(tau)[1] ** 2))
 
 
-def pressure(rec: Recording, area: float, p_s: float, cutoff: float, skip: int, block: int
-             ) -> tuple[dict[str, Estimate], np.ndarray, StateVariableFilter]:
+def pressure(
+    rec: Recording, area: float, p_s: float, cutoff: float, skip: int, block: int
+) -> tuple[dict[str, Estimate], np.ndarray, StateVariableFilter]:
     """The pressure equation: flow gain, beta_e/V_t, C_t, valve lag and the valve null offset."""
     reg = _Pressure(rec, area, p_s, cutoff, skip)
     grid = np.linspace(0.0, TAU_MAX, 21)
@@ -141,21 +154,28 @@ def pressure(rec: Recording, area: float, p_s: float, cutoff: float, skip: int, 
     return out, r, reg.f
 
 
-def equation_error(rec: Recording, area: float, p_s: float, mass: float | None = None,
-                   cutoff_motion: float = 15.0, cutoff_pressure: float = 40.0, block_s: float = 0.5
-                   ) -> EquationErrorResult:
+def equation_error(
+    rec: Recording,
+    area: float,
+    p_s: float,
+    mass: float | None = None,
+    cutoff_motion: float = 15.0,
+    cutoff_pressure: float = 40.0,
+    block_s: float = 0.5,
+) -> EquationErrorResult:
     """Both equations; cutoffs [Hz] of the state-variable filters, ``block_s`` the covariance block length."""
-    skip = int(round(max(0.2, 10.0 / (2.0 * math.pi * min(cutoff_motion, cutoff_pressure))) * rec.rate))
-    block = max(int(round(block_s * rec.rate)), 1)
+    skip = round(max(0.2, 10.0 / (2.0 * math.pi * min(cutoff_motion, cutoff_pressure))) * rec.rate)
+    block = max(round(block_s * rec.rate), 1)
     est_m, r_m = motion(rec, area, mass, cutoff_motion, skip, block)
     est_p, r_p, fp = pressure(rec, area, p_s, cutoff_pressure, skip, block)
     return EquationErrorResult({**est_m, **est_p}, r_p, r_m, fp)
 
 
-def pressure_residual(rec: Recording, values: dict[str, float], area: float, p_s: float, cutoff: float = 40.0
-                      ) -> tuple[np.ndarray, StateVariableFilter]:
+def pressure_residual(
+    rec: Recording, values: dict[str, float], area: float, p_s: float, cutoff: float = 40.0
+) -> tuple[np.ndarray, StateVariableFilter]:
     """The filtered pressure equation's residual [Pa/s] at given lumped ``values`` (no fit)."""
-    skip = int(round(max(0.2, 10.0 / (2.0 * math.pi * cutoff)) * rec.rate))
+    skip = round(max(0.2, 10.0 / (2.0 * math.pi * cutoff)) * rec.rate)
     reg = _Pressure(rec, area, p_s, cutoff, skip)
     c = 4.0 * values["beta_over_vt"]
     kq = values["flow_gain"]
@@ -164,10 +184,19 @@ def pressure_residual(rec: Recording, values: dict[str, float], area: float, p_s
     return reg.target - reg.design(values["valve_tau"]) @ coef, reg.f
 
 
-def input_noise(rec: Recording, values: dict[str, float], area: float, p_s: float, position_noise: float,
-                pressure_noise: float, cutoff: float = 40.0, block_s: float = 0.5) -> Estimate:
+def input_noise(
+    rec: Recording,
+    values: dict[str, float],
+    area: float,
+    p_s: float,
+    position_noise: float,
+    pressure_noise: float,
+    cutoff: float = 40.0,
+    block_s: float = 0.5,
+) -> Estimate:
     """Input noise [V rms] from the pressure equation's residual at ``values``: what the sensor noises do not
-    explain of it, divided by what white input noise gives through the valve lag, the flow gain and the filter.
+    explain of it, divided by what white input noise gives through the valve lag, the flow gain and the
+    filter.
 
     Model errors add to the residual, so this is an upper bound that is tight when ``values`` are right. The
     interval comes from the spread of the residual's mean square over blocks of ``block_s``.

@@ -1,8 +1,8 @@
 """Estimates with confidence intervals, and what a set of them means as plant parameters.
 
 Identification estimates *lumped* parameters: only these are identifiable from position, load pressure and
-command (see :mod:`hild.ident.identify`). :data:`LUMPED` names them with their unit; :func:`to_params` writes them
-into a :class:`~hild.params.PlantParams` over a base that supplies what the recording cannot tell apart
+command (see :mod:`hild.ident.identify`). :data:`LUMPED` names them with their unit; :func:`to_params` writes
+them into a :class:`~hild.params.PlantParams` over a base that supplies what the recording cannot tell apart
 (V_t, rho, w, k_sv: the flow gain goes into C_d, beta_e/V_t into beta_e).
 """
 
@@ -55,7 +55,9 @@ class Estimate:
         return cls(value, value - z * std, value + z * std, interval)
 
     @classmethod
-    def lognormal(cls, value: float, log_std: float, interval: str = "sandwich, log scale", z: float = Z95) -> Estimate:
+    def lognormal(
+        cls, value: float, log_std: float, interval: str = "sandwich, log scale", z: float = Z95
+    ) -> Estimate:
         return cls(value, value * math.exp(-z * log_std), value * math.exp(z * log_std), interval)
 
     @classmethod
@@ -64,14 +66,17 @@ class Estimate:
 
 
 def t95(clusters: int) -> float:
-    """The 97.5% quantile of Student's t with ``clusters - 1`` degrees of freedom: the cluster-robust covariance
-    is estimated from ``clusters`` independent blocks, so its intervals use t, not the normal's 1.96."""
+    """The 97.5% quantile of Student's t with ``clusters - 1`` degrees of freedom: the cluster-robust
+    covariance is estimated from ``clusters`` independent blocks, so its intervals use t, not the normal's
+    1.96."""
     from scipy.stats import t
 
     return float(t.ppf(0.975, max(clusters - 1, 1)))
 
 
-def delta(g: Callable[[np.ndarray], np.ndarray], theta: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def delta(
+    g: Callable[[np.ndarray], np.ndarray], theta: np.ndarray, cov: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Values and standard deviations of ``g(theta)`` by the delta method (central differences)."""
     theta = np.asarray(theta, dtype=float)
     g0 = np.asarray(g(theta), dtype=float)
@@ -105,7 +110,12 @@ def to_params(values: dict[str, float], base: PlantParams) -> PlantParams:
 def lumped_of(p: PlantParams) -> dict[str, float]:
     """The lumped values of a parameter set (for comparisons with an identification)."""
     return {
-        "m": float(p.m), "B": float(p.B), "K": float(p.K), "flow_gain": float(p.flow_gain),
-        "beta_over_vt": float(p.beta_over_vt), "C_t": float(p.C_t), "valve_tau": float(p.valve_tau),
+        "m": float(p.m),
+        "B": float(p.B),
+        "K": float(p.K),
+        "flow_gain": float(p.flow_gain),
+        "beta_over_vt": float(p.beta_over_vt),
+        "C_t": float(p.C_t),
+        "valve_tau": float(p.valve_tau),
         "P_s": float(p.P_s),
     }

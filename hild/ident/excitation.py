@@ -1,18 +1,19 @@
 """Excitation profiles for identification: a Schroeder-phased multisine and a chirp, with soft start and stop.
 
-A profile is a :class:`~hild.trajectories.Trajectory` (the reference the daemon's loop tracks, with exact first
-three derivatives), built from a *shape* of unit peak::
+A profile is a :class:`~hild.trajectories.Trajectory` (the reference the daemon's loop tracks, with exact
+first three derivatives), built from a *shape* of unit peak::
 
     y_d(t) = offset + amplitude * E(t) * s(t)
 
 where ``E`` is the raised-cosine envelope of :func:`hild.ident.jets.raised_cosine` (0 at both ends, with zero
 velocity) and ``s`` one of
 
-* :class:`Multisine`: harmonics of ``1/period`` between ``f_lo`` and ``f_hi`` [Hz], log-spaced so every decade gets
-  the same number of lines, amplitudes ``~ f^-slope`` (``slope = 0``: flat position spectrum, ``1``: flat velocity,
-  which is flat flow and so flat valve command), Schroeder phases refined by clipping iterations for a low crest
-  factor (a random-phase multisine has 3-4, these about 1.5-2);
-* :class:`Sweep`: a linear or logarithmic chirp from ``f_lo`` to ``f_hi`` over the profile's duration, amplitude
+* :class:`Multisine`: harmonics of ``1/period`` between ``f_lo`` and ``f_hi`` [Hz], log-spaced so every decade
+  gets the same number of lines, amplitudes ``~ f^-slope`` (``slope = 0``: flat position spectrum, ``1``: flat
+  velocity, which is flat flow and so flat valve command), Schroeder phases refined by clipping iterations
+  for a low crest factor (a random-phase multisine has 3-4, these about 1.5-2);
+* :class:`Sweep`: a linear or logarithmic chirp from ``f_lo`` to ``f_hi`` over the profile's duration,
+  amplitude
   ``(f_lo / f(t))^slope``.
 
 :class:`OpenLoopCommand` plays the same shape as a valve command in volts, for runs without a position loop.
@@ -33,7 +34,7 @@ from hild.trajectories import TWO_PI, Ref, Trajectory
 
 @dataclass(frozen=True)
 class Multisine:
-    """Sum of harmonics of ``1/period``; unit peak over one period; low-crest phases (:func:`_low_crest_phases`)."""
+    """Sum of harmonics of ``1/period``, unit peak over one period, low-crest phases."""
 
     f_lo: float = 0.2
     f_hi: float = 20.0
@@ -57,8 +58,10 @@ class Multisine:
         grid = np.arange(n) * self.period / n
         x = np.sin(np.outer(grid, TWO_PI * ks / self.period) + phi) @ a
         i = int(np.argmax(np.abs(x)))
-        res = minimize_scalar(lambda t: -abs(float(np.sin(TWO_PI * ks / self.period * t + phi) @ a)),
-                              bracket=(grid[i - 1] if i else -grid[1], grid[i], grid[i] + grid[1]))
+        res = minimize_scalar(
+            lambda t: -abs(float(np.sin(TWO_PI * ks / self.period * t + phi) @ a)),
+            bracket=(grid[i - 1] if i else -grid[1], grid[i], grid[i] + grid[1]),
+        )
         peak = max(float(np.max(np.abs(x))), -float(res.fun))
         object.__setattr__(self, "frequencies", tuple(float(k / self.period) for k in ks))
         object.__setattr__(self, "amplitudes", tuple(float(v) for v in a / peak))
@@ -111,23 +114,31 @@ class Sweep:
         if self.law == "log":
             lam = math.log(f1 / f0) / big_t
             f = f0 * math.exp(lam * t)
-            phase: Jet = (TWO_PI * f0 * math.expm1(lam * t) / lam, TWO_PI * f, TWO_PI * f * lam,
-                          TWO_PI * f * lam * lam)
+            phase: Jet = (
+                TWO_PI * f0 * math.expm1(lam * t) / lam,
+                TWO_PI * f,
+                TWO_PI * f * lam,
+                TWO_PI * f * lam * lam,
+            )
             amp = jets.exp_of((-s * lam * t, -s * lam, 0.0, 0.0))
         else:
             k = (f1 - f0) / big_t
             phase = (TWO_PI * (f0 * t + 0.5 * k * t * t), TWO_PI * (f0 + k * t), TWO_PI * k, 0.0)
             c = k / f0
             b = 1.0 + c * t
-            amp = (b**-s, -s * c * b ** (-s - 1.0), s * (s + 1.0) * c * c * b ** (-s - 2.0),
-                   -s * (s + 1.0) * (s + 2.0) * c**3 * b ** (-s - 3.0))
+            amp = (
+                b**-s,
+                -s * c * b ** (-s - 1.0),
+                s * (s + 1.0) * c * c * b ** (-s - 2.0),
+                -s * (s + 1.0) * (s + 2.0) * c**3 * b ** (-s - 3.0),
+            )
         return jets.mul(amp, jets.sin_of(phase))
 
 
 def _low_crest_phases(ks: np.ndarray, a: np.ndarray, iterations: int = 200) -> np.ndarray:
     """Phases for a low peak: Schroeder's (1970) for the given powers on harmonic numbers ``ks``,
-    ``phi_k = -2 pi sum_{l<k} (h_k - h_l) p_l``, then clipping iterations (clip the signal at 90% of its peak, keep
-    the phases of the clipped signal's spectrum at the lines), keeping the best."""
+    ``phi_k = -2 pi sum_{l<k} (h_k - h_l) p_l``, then clipping iterations (clip the signal at 90% of its peak,
+    keep the phases of the clipped signal's spectrum at the lines), keeping the best."""
     p = a * a / np.sum(a * a)
     phi = np.array([-TWO_PI * np.sum((ks[i] - ks[:i]) * p[:i]) for i in range(len(ks))])
     n = 1 << math.ceil(math.log2(16 * int(ks[-1])))
@@ -154,7 +165,7 @@ Shape = Multisine | Sweep
 
 @dataclass(frozen=True)
 class ExcitationProfile(Trajectory):
-    """``offset + amplitude * E(t) * shape(t)`` [m]: a position reference for a closed-loop identification run."""
+    """``offset + amplitude * E(t) * shape(t)`` [m]: the position reference of a closed-loop run."""
 
     shape: Shape = field(default_factory=Multisine)
     amplitude: float = 0.005  # m, peak excursion about the offset
@@ -183,8 +194,8 @@ class ExcitationProfile(Trajectory):
         return self.offset + y, y1, y2, y3
 
     def sample(self, rate: float) -> tuple[np.ndarray, np.ndarray]:
-        """The profile on the grid ``k / rate`` over its duration: times [s] and a (n, 4) array of the jets."""
-        n = int(round(self.duration * rate)) + 1
+        """The profile on the grid ``k / rate`` over its duration: times [s] and an (n, 4) array of jets."""
+        n = round(self.duration * rate) + 1
         t = np.arange(n) / rate
         return t, np.array([self.eval(float(x)) for x in t])
 
@@ -203,6 +214,6 @@ class OpenLoopCommand:
         return self.amplitude_v * env * self.shape.jet(t)[0] if env else 0.0
 
     def sample(self, rate: float) -> tuple[np.ndarray, np.ndarray]:
-        n = int(round(self.duration * rate)) + 1
+        n = round(self.duration * rate) + 1
         t = np.arange(n) / rate
         return t, np.array([self.command(float(x)) for x in t])

@@ -1,10 +1,10 @@
 """Run an excitation on a simulated plant and record it exactly as the rig would be recorded.
 
-The sample order is the real-time loop's (see :mod:`hild.simulate`): at t_k the sensors are read with their noise
-(position, and each chamber pressure separately), the command u_k is computed (the safe controller tracking the
-profile, or the open-loop command) and recorded, then held on the plant over [t_k, t_k+1) with the input noise
-added, through the valve lag. The recording holds what a rig gives: the command sent and the noisy sensors; the
-input noise and the true state stay unknown to identification.
+The sample order is the real-time loop's (see :mod:`hild.simulate`): at t_k the sensors are read with their
+noise (position, and each chamber pressure separately), the command u_k is computed (the safe controller
+tracking the profile, or the open-loop command) and recorded, then held on the plant over [t_k, t_k+1) with
+the input noise added, through the valve lag. The recording holds what a rig gives: the command sent and the
+noisy sensors; the input noise and the true state stay unknown to identification.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from hild.controllers.base import Controller
 from hild.gains import load_gains
 from hild.ident.excitation import ExcitationProfile, OpenLoopCommand
 from hild.ident.recording import Recording
+from hild.params import PlantParams
 from hild.plant import Plant
 from hild.scenario import Scenario
 
@@ -28,14 +29,18 @@ log = logging.getLogger(__name__)
 Progress = Callable[[int, int], None]
 
 
-def safe_controller(name: str, gains: str, gain_scale: float, scenario: Scenario, rate: float) -> Controller:
-    """Controller ``name`` with the proportional parts of gain set ``gains`` scaled by ``gain_scale``."""
+def safe_controller(
+    name: str, gains: str, gain_scale: float, nominal: PlantParams, rate: float
+) -> Controller:
+    """Controller ``name`` on the ``nominal`` model at ``rate`` [Hz], with the gains of gain set ``gains``
+    (name or path) scaled by ``gain_scale``: kp, ki, kd for the PID, k1, k2, k3 for the backstepping laws (the
+    observers keep their bandwidths)."""
     g = load_gains(gains).for_controller(name)
     if name == "pid":
         g = dataclasses.replace(g, kp=g.kp * gain_scale, ki=g.ki * gain_scale, kd=g.kd * gain_scale)
     else:
         g = dataclasses.replace(g, k1=g.k1 * gain_scale, k2=g.k2 * gain_scale, k3=g.k3 * gain_scale)
-    return controllers.make(name, g, scenario.nominal, 1.0 / rate)
+    return controllers.make(name, g, nominal, 1.0 / rate)
 
 
 def simulate_excitation(
@@ -50,8 +55,9 @@ def simulate_excitation(
 ) -> Recording:
     """Play ``excitation`` on the scenario's true plant with its noise and valve lag; return the recording.
 
-    ``controller`` tracks an :class:`ExcitationProfile` (closed loop); with an :class:`OpenLoopCommand` it must be
-    None. The scenario's load profile acts only if ``with_load`` (an unmeasured load biases identification).
+    ``controller`` tracks an :class:`ExcitationProfile` (closed loop); with an :class:`OpenLoopCommand` it
+    must be None. The scenario's load profile acts only if ``with_load`` (an unmeasured load biases
+    identification).
     """
     closed = isinstance(excitation, ExcitationProfile)
     if closed and controller is None:
@@ -62,7 +68,7 @@ def simulate_excitation(
     ts = 1.0 / rate
     if controller is not None and abs(controller.ts - ts) > 1e-12:
         raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
-    n = int(round(excitation.duration * rate)) + 1
+    n = round(excitation.duration * rate) + 1
     rng = np.random.default_rng(seed)
     nz = scenario.noise
     n_y = (rng.standard_normal(n) * nz.position).tolist()
@@ -71,7 +77,9 @@ def simulate_excitation(
     n_p2 = (rng.standard_normal(n) * nz.pressure).tolist()
     truth = scenario.truth
     plant = Plant(truth)
-    y0 = excitation.offset if closed else scenario.initial_position
+    profile = excitation if isinstance(excitation, ExcitationProfile) else None
+    command = excitation if isinstance(excitation, OpenLoopCommand) else None
+    y0 = profile.offset if profile is not None else scenario.initial_position
     plant.reset(y0)
     if controller is not None:
         controller.reset(plant.y, plant.p_l)
@@ -85,12 +93,12 @@ def simulate_excitation(
         y = plant.y + n_y[k]
         p1 = 0.5 * (ps + plant.p_l) + n_p1[k]
         p2 = 0.5 * (ps - plant.p_l) + n_p2[k]
-        if closed:
-            ref = excitation.eval(t)
-            u = controller.step(y, p1 - p2, *ref)  # type: ignore[union-attr]
+        if profile is not None and controller is not None:
+            ref = profile.eval(t)
+            u = controller.step(y, p1 - p2, *ref)
             yd = ref[0]
-        else:
-            u = min(max(excitation.command(t), -u_max), u_max)
+        elif command is not None:
+            u = min(max(command.command(t), -u_max), u_max)
             yd = float("nan")
         cols[:, k] = (t, u, y, p1, p2, yd)
         plant.step(u + n_u[k], load(t) if load is not None else 0.0, ts, scenario.substeps)
@@ -105,4 +113,6 @@ def simulate_excitation(
         "excitation": type(excitation.shape).__name__.lower(),
     }
     yd_col = cols[5] if closed else None
-    return Recording(cols[0], cols[1], cols[2], cols[3], cols[4], yd_col, f"simulation of {scenario.name}", meta)
+    return Recording(
+        cols[0], cols[1], cols[2], cols[3], cols[4], yd_col, f"simulation of {scenario.name}", meta
+    )

@@ -5,9 +5,10 @@ goes through the same low-pass ``F(s) = (w / (s + w))^4`` and its derivatives th
 (bilinear discretisation, so d/dt and the filter commute exactly in the discrete domain): a linear equation in
 the signals holds for the filtered signals too, with the noise cut above ``w``.
 
-The covariance of a least-squares estimate uses the *cluster-robust sandwich*: with residuals that are correlated
-within a block of samples (filtered or simulated residuals are) but independent between blocks,
-``cov = (J'J)^-1 (sum_g J_g' r_g r_g' J_g) (J'J)^-1``. The plain ``s^2 (J'J)^-1`` would understate it many times.
+The covariance of a least-squares estimate uses the *cluster-robust sandwich*: with residuals that are
+correlated within a block of samples (filtered or simulated residuals are) but independent between blocks,
+``cov = (J'J)^-1 (sum_g J_g' r_g r_g' J_g) (J'J)^-1``. The plain ``s^2 (J'J)^-1`` would understate it many
+times.
 """
 
 from __future__ import annotations
@@ -42,8 +43,8 @@ class StateVariableFilter:
         return sps.lfilter(b, a, x)
 
     def energy(self, k: int = 0, extra: tuple[np.ndarray, np.ndarray] | None = None, n: int = 20000) -> float:
-        """Sum of squares of the impulse response of ``s^k F`` (times ``extra`` = (b, a) if given): white noise of
-        variance s^2 comes out with variance s^2 * energy."""
+        """Sum of squares of the impulse response of ``s^k F`` (times ``extra`` = (b, a) if given): white
+        noise of variance s^2 comes out with variance s^2 * energy."""
         imp = np.zeros(n)
         imp[0] = 1.0
         h = self.apply(imp, k)
@@ -55,9 +56,10 @@ class StateVariableFilter:
 def valve_lag(u: np.ndarray, tau: float, rate: float) -> np.ndarray:
     """The valve's input at the sample instants for the command ``u`` held over each period, through the lag.
 
-    Exact for a first-order lag with a zero-order-hold input: ``uv[k+1] = a uv[k] + (1-a) u[k]``, a = e^(-Ts/tau),
-    starting at rest at ``u[0]``. Without a lag (``tau`` < 1% of the period) the held command jumps at the sample
-    instants; the mean of its two one-sided values, ``(u[k-1] + u[k]) / 2``, is then the consistent point value.
+    Exact for a first-order lag with a zero-order-hold input: ``uv[k+1] = a uv[k] + (1-a) u[k]``, a =
+    e^(-Ts/tau), starting at rest at ``u[0]``. Without a lag (``tau`` < 1% of the period) the held command
+    jumps at the sample instants; the mean of its two one-sided values, ``(u[k-1] + u[k]) / 2``, is then the
+    consistent point value.
     """
     ts = 1.0 / rate
     if tau < 0.01 * ts:

@@ -3,22 +3,22 @@
 What a recording of y, P_L = p1 - p2 and u can tell (A, the piston area, is geometry and is taken as known):
 
 * the motion equation ``m y'' = A P_L - B y' - K y - F_0`` gives A/m, B/m, K/m: with A known, **m, B and K**
-  (``mass`` given: m is fixed and B, K are fitted), and the constant load F_0 as a nuisance;
-* the pressure equation ``V_t/(4 beta_e) P_L' = k_q u_v sqrt(P_s - sign(u_v) P_L) - A y' - C_t P_L`` gives
-  ``4 beta_e/V_t`` (from the A y' term, A known), then the **flow gain** ``k_q = C_d w k_sv / sqrt(rho)``,
-  **C_t**, the **valve lag** tau (the phase between command and flow) and a valve null offset;
-* p1 + p2 gives the **supply pressure** (symmetric, critically lapped valve), the spectra the **sensor noises**
-  and the pressure equation's residual the **input noise**.
+  (``mass`` given: m is fixed and B, K are fitted), and the constant load F_0 as a nuisance; * the pressure
+  equation ``V_t/(4 beta_e) P_L' = k_q u_v sqrt(P_s - sign(u_v) P_L) - A y' - C_t P_L`` gives ``4 beta_e/V_t``
+  (from the A y' term, A known), then the **flow gain** ``k_q = C_d w k_sv / sqrt(rho)``, **C_t**, the **valve
+  lag** tau (the phase between command and flow) and a valve null offset; * p1 + p2 gives the **supply
+  pressure** (symmetric, critically lapped valve), the spectra the **sensor noises** and the pressure
+  equation's residual the **input noise**.
 
 Not separable from these signals: C_d, w, k_sv and rho (only k_q), beta_e and V_t (only their ratio). Without
 A, one scale is free: (A, m, B, K, k_q, C_t) x s with beta_e/V_t / s leaves every signal unchanged.
 
 Methods (``method``): ``ee`` both equations by equation error (:mod:`hild.ident.equation_error`); ``oe`` every
-parameter by output error from the EE start (:mod:`hild.ident.output_error`); ``combined`` (default) the motion
-equation by equation error and the pressure parameters by output error. The motion equation has no process
-noise, so EE is consistent there and tighter than OE; the pressure equation carries the unmeasured input noise
-and the measured velocity's noise in its regressors, which bias EE (beta_e/V_t by tens of percent at the
-realistic noise) but not OE. ``benchmarks/bench_commissioning.py`` measures all three.
+parameter by output error from the EE start (:mod:`hild.ident.output_error`); ``combined`` (default) the
+motion equation by equation error and the pressure parameters by output error. The motion equation has no
+process noise, so EE is consistent there and tighter than OE; the pressure equation carries the unmeasured
+input noise and the measured velocity's noise in its regressors, which bias EE (beta_e/V_t by tens of percent
+at the realistic noise) but not OE. ``benchmarks/bench_commissioning.py`` measures all three.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hild.errors import RecordingError
 from hild.ident.checks import MIN_SNR, check_recording
 from hild.ident.equation_error import equation_error, input_noise
 from hild.ident.estimate import Estimate, to_params
@@ -84,14 +85,18 @@ def _supply(rec: Recording, given: float | None) -> Estimate:
     if given is not None:
         return Estimate.fixed(given, "given")
     s = rec.p1 + rec.p2
-    per_block = np.array([float(np.mean(s[i:i + 1000])) for i in range(0, rec.n - 999, 1000)])
+    per_block = np.array([float(np.mean(s[i : i + 1000])) for i in range(0, rec.n - 999, 1000)])
     std = float(np.std(per_block, ddof=1) / math.sqrt(per_block.size)) if per_block.size > 1 else 0.0
     return Estimate.normal(float(np.median(s)), std, "spread over blocks")
 
 
-def identify(rec: Recording, base: PlantParams, options: IdentifyOptions = IdentifyOptions(),
-             progress: Callable[[str], None] | None = None) -> Identification:
-    """Identify ``rec``; ``base`` supplies A and what the recording cannot separate (V_t, rho, w, k_sv, u_max)."""
+def identify(
+    rec: Recording,
+    base: PlantParams,
+    options: IdentifyOptions = IdentifyOptions(),
+    progress: Callable[[str], None] | None = None,
+) -> Identification:
+    """Identify ``rec``; ``base`` supplies A and what the recording cannot separate (V_t, rho, w, k_sv)."""
     if options.method not in METHODS:
         raise ValueError(f"method {options.method!r}: expected one of {', '.join(METHODS)}")
     t0 = time.perf_counter()
@@ -106,8 +111,10 @@ def identify(rec: Recording, base: PlantParams, options: IdentifyOptions = Ident
     p_s = _supply(rec, options.supply_pressure)
     noise = sensor_noise(rec)
     say("equation error")
-    ee = equation_error(rec, area, p_s.value, options.mass, options.cutoff_motion, options.cutoff_pressure,
-                        block_s=0.5).estimates
+    ee = equation_error(
+        rec, area, p_s.value, options.mass, options.cutoff_motion, options.cutoff_pressure, block_s=0.5
+    ).estimates
+    _plausible(ee, base, rec.source)
     ee_values = {k: e.value for k, e in ee.items()}
     sim = SegmentSimulator(rec, base, p_s.value, options.segment_s)
     fit = {"ee": _quality(sim, ee_values)}
@@ -115,28 +122,64 @@ def identify(rec: Recording, base: PlantParams, options: IdentifyOptions = Ident
     if options.method != "ee":
         start = dict(ee_values)
         start["valve_tau"] = min(max(start["valve_tau"], 1e-3), 0.02)
+        free: tuple[str, ...]
         if options.method == "combined":
             free = PRESSURE
         else:
             free = tuple(k for k in (*MOTION, *PRESSURE) if not (k == "m" and options.mass is not None))
-        oe = output_error(sim, start, free, options.max_nfev,
-                          progress=lambda i: say(f"output error, Jacobian {i}"))
+        oe = output_error(
+            sim, start, free, options.max_nfev, progress=lambda i: say(f"output error, Jacobian {i}")
+        )
         estimates.update(oe.estimates)
         fit[options.method] = _quality(sim, {k: e.value for k, e in estimates.items()})
     estimates["P_s"] = p_s
     values = {k: e.value for k, e in estimates.items()}
     say("input noise")
-    noise["input"] = input_noise(rec, values, area, p_s.value, noise["position"].value, noise["pressure"].value,
-                                 options.cutoff_pressure)
+    noise["input"] = input_noise(
+        rec,
+        values,
+        area,
+        p_s.value,
+        noise["position"].value,
+        noise["pressure"].value,
+        options.cutoff_pressure,
+    )
     tau = values["valve_tau"]
     if tau < 0.5 / rec.rate:
-        # A lag under half a sample period is below what the loop resolves, and a plant model with one would need
-        # a finer integration step than the loop's: the model gets none.
+        # A lag under half a sample period is below what the loop resolves, and a plant model with one would
+        # need a finer integration step than the loop's: the model gets none.
         values["valve_tau"] = 0.0
     params = to_params(values, base)
     response = sim.response(values_vector(values))
-    return Identification(estimates, noise, params, options.method, fit, snr, response, rec.source, rec.n, rec.rate,
-                          time.perf_counter() - t0, ee)
+    return Identification(
+        estimates,
+        noise,
+        params,
+        options.method,
+        fit,
+        snr,
+        response,
+        rec.source,
+        rec.n,
+        rec.rate,
+        time.perf_counter() - t0,
+        ee,
+    )
+
+
+#: An identified mass this far from the nominal one is a unit or area error, not a plant.
+IMPLAUSIBLE = 30.0
+
+
+def _plausible(ee: dict[str, Estimate], base: PlantParams, source: str) -> None:
+    """Refuse a recording whose motion equation gives a mass no cylinder of this class has."""
+    m, m0 = ee["m"].value, float(base.m)
+    if not (m > 0 and math.isfinite(m)) or not (1.0 / IMPLAUSIBLE < m / m0 < IMPLAUSIBLE):
+        raise RecordingError(
+            f"{source or 'recording'}: the motion equation gives a moving mass of {m:.4g} kg, "
+            f"{m / m0:.3g} x the nominal {m0:g} kg: check the units of y (m; mm gives 1/1000) and of p1, "
+            f"p2 (Pa), and the piston area A = {float(base.A):g} m^2"
+        )
 
 
 def _quality(sim: SegmentSimulator, values: dict[str, float]) -> dict[str, float]:

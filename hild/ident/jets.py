@@ -57,9 +57,9 @@ def exp_of(phi: Jet) -> Jet:
 def raised_cosine(t: float, duration: float, ramp: float) -> Jet:
     """Envelope 0 -> 1 over ``ramp`` s as ``(1 - cos)/2``, 1 in the middle, 1 -> 0 over the last ``ramp`` s.
 
-    Zero, with zero derivatives, outside ``[0, duration]``. Value and slope are continuous everywhere; the second
-    derivative jumps by ``(pi/ramp)^2 / 2`` at the ramp ends (multiplied by a bounded signal, a jolt of a few
-    mm/s^2 for ramps of a second, far below what any excitation itself asks).
+    Zero, with zero derivatives, outside ``[0, duration]``. Value and slope are continuous everywhere; the
+    second derivative jumps by ``(pi/ramp)^2 / 2`` at the ramp ends (multiplied by a bounded signal, a jolt of
+    a few mm/s^2 for ramps of a second, far below what any excitation itself asks).
     """
     if t <= 0.0 or t >= duration:
         return ZERO

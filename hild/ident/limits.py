@@ -1,4 +1,5 @@
-"""Will an excitation stay inside the supervisor's envelope? A check on the nominal model, before anything moves.
+"""Will an excitation stay inside the supervisor's envelope? A check on the nominal model, before anything
+moves.
 
 Closed loop, the reference is assumed tracked exactly and the nominal model gives what that takes (eq. 3-4)::
 
@@ -8,7 +9,8 @@ Closed loop, the reference is assumed tracked exactly and the nominal model give
 
 Open loop, the nominal plant is simulated with the command. Peak pressure and command are multiplied by
 ``margin`` (model error, tracking error, valve lag) before they are compared with the limits; positions get
-``position_allowance`` on each side. A profile that fails raises :class:`~hild.errors.ExcitationError` naming the
+``position_allowance`` on each side. A profile that fails raises :class:`~hild.errors.ExcitationError` naming
+the
 quantity, its predicted peak, the time it occurs and the limit.
 """
 
@@ -54,7 +56,8 @@ class Limits:
         lim = cls(**table)
         if lim.position_max - lim.position_min <= 2.0 * lim.position_allowance:
             raise ConfigError(
-                f"limits.position_min = {lim.position_min!r}, limits.position_max = {lim.position_max!r}: the range "
+                f"limits.position_min = {lim.position_min!r}, limits.position_max = {lim.position_max!r}: "
+                f"the range "
                 f"must exceed twice limits.position_allowance = {lim.position_allowance!r} [m]"
             )
         return lim
@@ -90,8 +93,14 @@ def predict_closed_loop(profile: ExcitationProfile, p: PlantParams, rate: float)
     rad = np.maximum(np.where(q >= 0.0, p.P_s - p_l, p.P_s + p_l), 1e-3 * p.P_s)
     u = q / (p.flow_gain * np.sqrt(rad))
     ip, iu = int(np.argmax(np.abs(p_l))), int(np.argmax(np.abs(u)))
-    return Prediction((float(y.min()), float(y.max())), float(np.max(np.abs(y1))), float(abs(p_l[ip])),
-                      float(abs(u[iu])), float(t[ip]), float(t[iu]))
+    return Prediction(
+        (float(y.min()), float(y.max())),
+        float(np.max(np.abs(y1))),
+        float(abs(p_l[ip])),
+        float(abs(u[iu])),
+        float(t[ip]),
+        float(t[iu]),
+    )
 
 
 def predict_open_loop(command: OpenLoopCommand, p: PlantParams, rate: float, y0: float = 0.0) -> Prediction:
@@ -105,8 +114,14 @@ def predict_open_loop(command: OpenLoopCommand, p: PlantParams, rate: float, y0:
         ys[k], vs[k], pls[k] = plant.y, plant.v, plant.p_l
         plant.step(float(u[k]), 0.0, 1.0 / rate, 2)
     ip, iu = int(np.argmax(np.abs(pls))), int(np.argmax(np.abs(u)))
-    return Prediction((float(ys.min()), float(ys.max())), float(np.max(np.abs(vs))), float(abs(pls[ip])),
-                      float(abs(u[iu])), float(t[ip]), float(t[iu]))
+    return Prediction(
+        (float(ys.min()), float(ys.max())),
+        float(np.max(np.abs(vs))),
+        float(abs(pls[ip])),
+        float(abs(u[iu])),
+        float(t[ip]),
+        float(t[iu]),
+    )
 
 
 def check(pred: Prediction, limits: Limits, p: PlantParams, what: str = "excitation") -> None:
@@ -115,22 +130,32 @@ def check(pred: Prediction, limits: Limits, p: PlantParams, what: str = "excitat
     problems = []
     lo, hi = pred.position
     if lo - a < limits.position_min:
-        problems.append(f"position {lo * 1e3:+.2f} mm - allowance {a * 1e3:.1f} mm is below limits.position_min "
-                        f"= {limits.position_min * 1e3:+.2f} mm")
+        problems.append(
+            f"position {lo * 1e3:+.2f} mm - allowance {a * 1e3:.1f} mm is below limits.position_min "
+            f"= {limits.position_min * 1e3:+.2f} mm"
+        )
     if hi + a > limits.position_max:
-        problems.append(f"position {hi * 1e3:+.2f} mm + allowance {a * 1e3:.1f} mm is above limits.position_max "
-                        f"= {limits.position_max * 1e3:+.2f} mm")
+        problems.append(
+            f"position {hi * 1e3:+.2f} mm + allowance {a * 1e3:.1f} mm is above limits.position_max "
+            f"= {limits.position_max * 1e3:+.2f} mm"
+        )
     if pred.velocity * m > limits.velocity_max:
-        problems.append(f"velocity {pred.velocity:.3f} m/s x margin {m:g} exceeds limits.velocity_max = "
-                        f"{limits.velocity_max:g} m/s")
+        problems.append(
+            f"velocity {pred.velocity:.3f} m/s x margin {m:g} exceeds limits.velocity_max = "
+            f"{limits.velocity_max:g} m/s"
+        )
     p_cap = min(limits.pressure_max, float(p.P_s))
     if pred.pressure * m > p_cap:
-        problems.append(f"load pressure {pred.pressure / 1e6:.3f} MPa at t = {pred.t_pressure:.2f} s x margin {m:g} "
-                        f"exceeds {p_cap / 1e6:.3f} MPa (limits.pressure_max, capped at the supply pressure)")
+        problems.append(
+            f"load pressure {pred.pressure / 1e6:.3f} MPa at t = {pred.t_pressure:.2f} s x margin {m:g} "
+            f"exceeds {p_cap / 1e6:.3f} MPa (limits.pressure_max, capped at the supply pressure)"
+        )
     u_cap = min(limits.command_max, float(p.u_max))
     if pred.command * m > u_cap:
-        problems.append(f"command {pred.command:.3f} V at t = {pred.t_command:.2f} s x margin {m:g} exceeds "
-                        f"{u_cap:g} V (limits.command_max, capped at the amplifier range)")
+        problems.append(
+            f"command {pred.command:.3f} V at t = {pred.t_command:.2f} s x margin {m:g} exceeds "
+            f"{u_cap:g} V (limits.command_max, capped at the amplifier range)"
+        )
     if not all(math.isfinite(x) for x in (lo, hi, pred.velocity, pred.pressure, pred.command)):
         problems.append("the nominal model's prediction is not finite")
     if problems:

@@ -1,5 +1,5 @@
-"""The model file ``hild identify`` writes: the identified plant as a scenario's ``[nominal]`` table, plus what the
-tuner needs (uncertainties, noise) and the estimates with their intervals. Layout::
+"""The model file ``hild identify`` writes: the identified plant as a scenario's ``[nominal]`` table, plus
+what the tuner needs (uncertainties, noise) and the estimates with their intervals. Layout::
 
     [model]        source, method, samples, rate_Hz, nrmse_position, nrmse_load_pressure, description
     [nominal]      every PlantParams field, SI: what a scenario's [nominal] holds (hild.params.params_spec)
@@ -26,23 +26,42 @@ from hild.params import PlantParams, params_from_table, params_spec
 from hild.schema import Field, load_toml, validate
 
 #: [nominal] field -> the lumped estimate its uncertainty comes from.
-UNCERTAINTY_OF = {"m": "m", "B": "B", "K": "K", "C_d": "flow_gain", "beta_e": "beta_over_vt", "C_t": "C_t",
-                  "valve_tau": "valve_tau", "P_s": "P_s"}
+UNCERTAINTY_OF = {
+    "m": "m",
+    "B": "B",
+    "K": "K",
+    "C_d": "flow_gain",
+    "beta_e": "beta_over_vt",
+    "C_t": "C_t",
+    "valve_tau": "valve_tau",
+    "P_s": "P_s",
+}
 NOISE_KEYS = ("position", "input", "pressure")
 NOISE_UNITS = {"position": "m rms", "input": "V rms", "pressure": "Pa rms per chamber"}
 MAX_REL = 10.0
 
-_EST = {"value": Field(float, default=None), "low": Field(float, default=None), "high": Field(float, default=None),
-        "unit": Field(str, default=""), "interval": Field(str, default="")}
+_EST = {
+    "value": Field(float, default=None),
+    "low": Field(float, default=None),
+    "high": Field(float, default=None),
+    "unit": Field(str, default=""),
+    "interval": Field(str, default=""),
+}
 
 MODEL_SPEC: dict[str, Any] = {
     "model": {
-        "source": Field(str, default=""), "method": Field(str, default=""), "description": Field(str, default=""),
-        "samples": Field(int, default=0, min=0), "rate_Hz": Field(float, default=0.0, min=0.0),
-        "nrmse_position": Field(float, default=None, min=0.0), "nrmse_load_pressure": Field(float, default=None, min=0.0),
+        "source": Field(str, default=""),
+        "method": Field(str, default=""),
+        "description": Field(str, default=""),
+        "samples": Field(int, default=0, min=0),
+        "rate_Hz": Field(float, default=0.0, min=0.0),
+        "nrmse_position": Field(float, default=None, min=0.0),
+        "nrmse_load_pressure": Field(float, default=None, min=0.0),
     },
     "nominal": params_spec(),
-    "uncertainty": {k: Field(float, default=None, min=0.0, max=MAX_REL, unit="relative") for k in UNCERTAINTY_OF},
+    "uncertainty": {
+        k: Field(float, default=None, min=0.0, max=MAX_REL, unit="relative") for k in UNCERTAINTY_OF
+    },
     "noise": {k: Field(float, default=0.0, min=0.0, unit=u) for k, u in NOISE_UNITS.items()},
     "estimates": {k: dict(_EST) for k in (*LUMPED, *(f"noise_{n}" for n in NOISE_KEYS))},
 }
@@ -67,9 +86,16 @@ def _num(x: float) -> str:
 def model_toml(ident: Any, description: str = "") -> str:
     """Render an :class:`~hild.ident.identify.Identification` as a model file."""
     fit = ident.fit.get(ident.method, {})
-    lines = ["# The plant identified by `hild identify`; a scenario's [nominal] model (see hild.ident.model).", "",
-             "[model]", f"source = {_quote(ident.source)}", f"method = {_quote(ident.method)}",
-             f"description = {_quote(description)}", f"samples = {int(ident.samples)}", f"rate_Hz = {_num(ident.rate)}"]
+    lines = [
+        "# The plant identified by `hild identify`; a scenario's [nominal] model (see hild.ident.model).",
+        "",
+        "[model]",
+        f"source = {_quote(ident.source)}",
+        f"method = {_quote(ident.method)}",
+        f"description = {_quote(description)}",
+        f"samples = {int(ident.samples)}",
+        f"rate_Hz = {_num(ident.rate)}",
+    ]
     for key, name in (("nrmse_y", "nrmse_position"), ("nrmse_p_l", "nrmse_load_pressure")):
         if key in fit and math.isfinite(fit[key]):
             lines.append(f"{name} = {_num(fit[key])}")
@@ -107,13 +133,20 @@ def model_from_dict(raw: dict[str, Any], source: str = "<model>") -> Model:
     if not any(x is not None for x in v["nominal"].values() if not isinstance(x, dict)):
         raise ConfigError(f"{source}: [nominal] is empty: not a model file")
     nominal = params_from_table(v["nominal"], PlantParams())
-    estimates = {k: Estimate(e["value"], e["low"] if e["low"] is not None else e["value"],
-                             e["high"] if e["high"] is not None else e["value"], e["interval"])
-                 for k, e in v["estimates"].items() if e["value"] is not None}
+    estimates = {
+        k: Estimate(
+            e["value"],
+            e["low"] if e["low"] is not None else e["value"],
+            e["high"] if e["high"] is not None else e["value"],
+            e["interval"],
+        )
+        for k, e in v["estimates"].items()
+        if e["value"] is not None
+    }
     unc = {k: x for k, x in v["uncertainty"].items() if x is not None}
     return Model(nominal, unc, dict(v["noise"]), dict(v["model"]), estimates, source)
 
 
 def load_model(path: str | Path) -> Model:
-    """Read a model file written by ``hild identify``; a wrong one raises :class:`ConfigError` naming the key."""
+    """Read a model file ``hild identify`` wrote; a wrong one raises :class:`ConfigError` naming the key."""
     return model_from_dict(load_toml(path), str(path))

@@ -4,8 +4,8 @@ The parameters minimise the normalised misfit between the measured position and 
 response to the recorded command, over segments started from the measured state (:mod:`hild.ident.segments`).
 Positive parameters are fitted in log scale (scale-free steps, positivity for free); the constant load and the
 valve null offset linearly. The Jacobian comes from one vectorised simulation of every forward-difference
-variant at once. Covariance: cluster-robust sandwich with one cluster per segment (the residuals of one segment
-are one correlated drift, segments are nearly independent), mapped to intervals in log scale.
+variant at once. Covariance: cluster-robust sandwich with one cluster per segment (the residuals of one
+segment are one correlated drift, segments are nearly independent), mapped to intervals in log scale.
 """
 
 from __future__ import annotations
@@ -50,15 +50,21 @@ class _Problem:
     def _groups(self) -> list[np.ndarray]:
         n, length = self.sim.count, self.sim.length
         half = n * length
-        return [np.concatenate([np.arange(j * length, (j + 1) * length),
-                                half + np.arange(j * length, (j + 1) * length)]) for j in range(n)]
+        return [
+            np.concatenate(
+                [np.arange(j * length, (j + 1) * length), half + np.arange(j * length, (j + 1) * length)]
+            )
+            for j in range(n)
+        ]
 
     def x0(self) -> np.ndarray:
         return np.array([self._to_x(k, self.start[k]) for k in self.free])
 
     @staticmethod
     def _to_x(name: str, value: float) -> float:
-        return math.log(max(value, TAU_MIN if name == "valve_tau" else 1e-300)) if name in LOG_PARAMS else value
+        return (
+            math.log(max(value, TAU_MIN if name == "valve_tau" else 1e-300)) if name in LOG_PARAMS else value
+        )
 
     def values(self, x: np.ndarray) -> dict[str, float]:
         out = dict(self.start)
@@ -90,8 +96,13 @@ class _Problem:
         return ((r[1:] - r[0]) / np.array(steps)[:, None]).T
 
 
-def output_error(sim: SegmentSimulator, start: dict[str, float], free: tuple[str, ...], max_nfev: int = 40,
-                 progress: Callable[[int], None] | None = None) -> OutputErrorResult:
+def output_error(
+    sim: SegmentSimulator,
+    start: dict[str, float],
+    free: tuple[str, ...],
+    max_nfev: int = 40,
+    progress: Callable[[int], None] | None = None,
+) -> OutputErrorResult:
     """Fit ``free`` (names of :data:`SIM_PARAMS`) from ``start`` (values of all of them)."""
     prob = _Problem(sim, start, free)
     lo = [math.log(TAU_MIN) if k == "valve_tau" else -np.inf for k in free]
@@ -105,8 +116,17 @@ def output_error(sim: SegmentSimulator, start: dict[str, float], free: tuple[str
             progress(calls[0])
         return prob.jac(x)
 
-    res = least_squares(prob.fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=max_nfev,
-                        xtol=1e-8, ftol=1e-10)
+    res = least_squares(
+        prob.fun,
+        x0,
+        jac=jac,
+        bounds=(lo, hi),
+        method="trf",
+        x_scale="jac",
+        max_nfev=max_nfev,
+        xtol=1e-8,
+        ftol=1e-10,
+    )
     jmat = prob.jac(res.x)
     cov = sandwich(jmat, res.fun, prob.groups)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
@@ -119,7 +139,13 @@ def output_error(sim: SegmentSimulator, start: dict[str, float], free: tuple[str
         else:
             estimates[k] = Estimate.normal(values[k], float(std[i]), z=z)
     if "valve_tau" in free and values["valve_tau"] <= TAU_MIN * 1.0001:
-        estimates["valve_tau"] = Estimate(values["valve_tau"], 0.0, estimates["valve_tau"].high,
-                                          f"at the lower bound {TAU_MIN * 1e3:g} ms: no lag seen")
+        estimates["valve_tau"] = Estimate(
+            values["valve_tau"],
+            0.0,
+            estimates["valve_tau"].high,
+            f"at the lower bound {TAU_MIN * 1e3:g} ms: no lag seen",
+        )
     log.info("output error: cost %.4g after %d evaluations (%s)", res.cost, res.nfev, res.message)
-    return OutputErrorResult(estimates, values, float(res.cost), int(res.nfev), bool(res.success), str(res.message))
+    return OutputErrorResult(
+        estimates, values, float(res.cost), int(res.nfev), bool(res.success), str(res.message)
+    )

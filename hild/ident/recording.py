@@ -3,13 +3,14 @@
 A :class:`Recording` holds SI arrays sampled at (nearly) uniform times, plus metadata (rate, source, free
 key/values). Two file formats carry it losslessly, both with the units in the column names:
 
-* CSV: ``# key = value`` metadata lines, then the header ``t_s,u_V,y_m,p1_Pa,p2_Pa[,yd_m]`` and one row per sample;
-* Parquet: the same column names, metadata in the schema's key/value metadata.
+* CSV: ``# key = value`` metadata lines, then the header ``t_s,u_V,y_m,p1_Pa,p2_Pa[,yd_m]`` and one row per
+sample; * Parquet: the same column names, metadata in the schema's key/value metadata.
 
 Column names are ``<signal>_<unit>``; any unit of :data:`UNITS` is accepted and converted (``y_mm`` is read as
 millimetres), so a file labelled in mm is fine, while values that do not fit the labelled unit are caught by
-:func:`hild.ident.checks.check_recording`. Readers for a candump log with a DBC (:mod:`hild.ident.candump`) and for
-a Rerun ``.rrd`` (:mod:`hild.ident.rrd`) return the same object; :func:`read_recording` dispatches on the suffix.
+:func:`hild.ident.checks.check_recording`. Readers for a candump log with a DBC (:mod:`hild.ident.candump`)
+and for a Rerun ``.rrd`` (:mod:`hild.ident.rrd`) return the same object; :func:`read_recording` dispatches on
+the suffix.
 """
 
 from __future__ import annotations
@@ -80,10 +81,19 @@ class Recording:
 
     def slice(self, start: int, stop: int) -> Recording:
         yd = self.yd[start:stop] if self.yd is not None else None
-        return Recording(self.t[start:stop], self.u[start:stop], self.y[start:stop], self.p1[start:stop],
-                         self.p2[start:stop], yd, self.source, dict(self.meta), dict(self.units))
+        return Recording(
+            self.t[start:stop],
+            self.u[start:stop],
+            self.y[start:stop],
+            self.p1[start:stop],
+            self.p2[start:stop],
+            yd,
+            self.source,
+            dict(self.meta),
+            dict(self.units),
+        )
 
-    # -- files ------------------------------------------------------------------------------------------------
+    # -- files --------------------------------------------------------------------------------------------
     def metadata(self) -> dict[str, str]:
         return {"format": FORMAT_TAG, "rate_Hz": f"{self.rate:.6g}", "source": self.source, **self.meta}
 
@@ -101,7 +111,9 @@ class Recording:
 
         cols = self.columns()
         table = pa.table({f"{k}_{SIGNALS[k]}": v for k, v in cols.items()})
-        table = table.replace_schema_metadata({k.encode(): str(v).encode() for k, v in self.metadata().items()})
+        table = table.replace_schema_metadata(
+            {k.encode(): str(v).encode() for k, v in self.metadata().items()}
+        )
         pq.write_table(table, str(path))
 
     def write(self, path: str | Path) -> None:
@@ -112,38 +124,55 @@ class Recording:
         elif suffix in (".parquet", ".pq"):
             self.write_parquet(path)
         else:
-            raise RecordingError(f"{path}: cannot write a recording as {suffix or 'no suffix'!r}; use .csv or .parquet")
+            raise RecordingError(
+                f"{path}: cannot write a recording as {suffix or 'no suffix'!r}; use .csv or .parquet"
+            )
 
 
 def split_column(name: str, source: str) -> tuple[str, str, float]:
     """``'y_mm'`` -> ``('y', 'm', 1e-3)``: the signal, its SI unit and the factor to SI."""
     signal, sep, unit = name.strip().rpartition("_")
     if not sep or signal not in SIGNALS:
-        raise RecordingError(f"{source}: column {name!r} is not <signal>_<unit> with a signal of "
-                             f"{', '.join(SIGNALS)} (e.g. y_m, p1_Pa)")
+        raise RecordingError(
+            f"{source}: column {name!r} is not <signal>_<unit> with a signal of "
+            f"{', '.join(SIGNALS)} (e.g. y_m, p1_Pa)"
+        )
     si = SIGNALS[signal]
     if unit not in UNITS[si]:
-        raise RecordingError(f"{source}: column {name!r}: unit {unit!r} is not a unit of {signal} "
-                             f"(expected one of {', '.join(UNITS[si])})")
+        raise RecordingError(
+            f"{source}: column {name!r}: unit {unit!r} is not a unit of {signal} "
+            f"(expected one of {', '.join(UNITS[si])})"
+        )
     return signal, si, UNITS[si][unit]
 
 
 def from_columns(named: dict[str, np.ndarray], source: str, meta: dict[str, str]) -> Recording:
-    """Build a recording from ``{column name with unit: values}``; converts to SI and names what is missing."""
+    """A recording from ``{column name with unit: values}``, in SI; names what is missing."""
     cols: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
     for name, values in named.items():
-        signal, si, factor = split_column(name, source)
+        signal, _, factor = split_column(name, source)
         if signal in cols:
             raise RecordingError(f"{source}: signal {signal!r} appears twice (column {name!r})")
         cols[signal] = np.asarray(values, dtype=float) * factor
         units[signal] = name.rpartition("_")[2]
     missing = [s for s in REQUIRED if s not in cols]
     if missing:
-        raise RecordingError(f"{source}: missing column(s) for {', '.join(missing)} "
-                             f"(a recording needs t_s, u_V, y_m, p1_Pa, p2_Pa; units may vary)")
-    return Recording(cols["t"], cols["u"], cols["y"], cols["p1"], cols["p2"], cols.get("yd"),
-                     meta.pop("source", "") or source, meta, units)
+        raise RecordingError(
+            f"{source}: missing column(s) for {', '.join(missing)} "
+            f"(a recording needs t_s, u_V, y_m, p1_Pa, p2_Pa; units may vary)"
+        )
+    return Recording(
+        cols["t"],
+        cols["u"],
+        cols["y"],
+        cols["p1"],
+        cols["p2"],
+        cols.get("yd"),
+        meta.pop("source", "") or source,
+        meta,
+        units,
+    )
 
 
 def read_csv(path: str | Path) -> Recording:
@@ -164,7 +193,7 @@ def read_csv(path: str | Path) -> Recording:
         raise RecordingError(f"{p}: no header line (expected e.g. t_s,u_V,y_m,p1_Pa,p2_Pa)")
     names = [c.strip() for c in lines[i].split(",")]
     try:
-        data = np.loadtxt(io.StringIO("\n".join(lines[i + 1:])), delimiter=",", ndmin=2)
+        data = np.loadtxt(io.StringIO("\n".join(lines[i + 1 :])), delimiter=",", ndmin=2)
     except ValueError as err:
         raise RecordingError(f"{p}: a row is not {len(names)} comma-separated numbers: {err}") from err
     if data.size == 0:
@@ -184,7 +213,9 @@ def read_parquet(path: str | Path) -> Recording:
         table = pq.read_table(str(p))
     except (OSError, ValueError) as err:
         raise RecordingError(f"{p}: not a readable Parquet file: {err}") from err
-    md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")}
+    md = {
+        k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")
+    }
     md.pop("format", None)
     md.pop("rate_Hz", None)
     return from_columns({n: table.column(n).to_numpy() for n in table.column_names}, str(p), md)

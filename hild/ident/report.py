@@ -1,4 +1,5 @@
-"""Tables of an identification: estimates with intervals (against a known truth when there is one), noise, fit."""
+"""Tables of an identification: estimates with intervals (against a known truth when there is one), noise,
+fit."""
 
 from __future__ import annotations
 
@@ -12,17 +13,24 @@ from hild.params import PlantParams
 from hild.report import table
 
 
-def estimate_rows(ident: Identification, truth: PlantParams | None = None,
-                  truth_noise: dict[str, float] | None = None) -> list[dict[str, Any]]:
+def estimate_rows(
+    ident: Identification, truth: PlantParams | None = None, truth_noise: dict[str, float] | None = None
+) -> list[dict[str, Any]]:
     """One row per estimate (lumped parameters, then noise levels)."""
     true = lumped_of(truth) if truth is not None else {}
     rows = []
     items = [(k, e, LUMPED[k][0]) for k, e in ident.estimates.items()]
     items += [(f"noise {k}", e, NOISE_UNITS[k]) for k, e in ident.noise.items()]
     for name, e, unit in items:
-        row: dict[str, Any] = {"name": name, "value": e.value, "low": e.low, "high": e.high,
-                               "pm": 100.0 * e.rel_halfwidth if math.isfinite(e.rel_halfwidth) else math.nan,
-                               "unit": unit, "interval": e.interval}
+        row: dict[str, Any] = {
+            "name": name,
+            "value": e.value,
+            "low": e.low,
+            "high": e.high,
+            "pm": 100.0 * e.rel_halfwidth if math.isfinite(e.rel_halfwidth) else math.nan,
+            "unit": unit,
+            "interval": e.interval,
+        }
         tv = true.get(name)
         if tv is None and truth_noise is not None and name.startswith("noise "):
             tv = truth_noise.get(name[6:])
@@ -56,15 +64,26 @@ def estimate_table(rows: list[dict[str, Any]]) -> str:
 
 def fit_table(ident: Identification) -> str:
     rows = [{"method": m, "nrmse_y": q["nrmse_y"], "nrmse_p_l": q["nrmse_p_l"]} for m, q in ident.fit.items()]
-    return table(rows, (("method", "method", "{}"), ("nrmse_y", "nrmse position", "{:.4f}"),
-                        ("nrmse_p_l", "nrmse load pressure", "{:.4f}")))
+    return table(
+        rows,
+        (
+            ("method", "method", "{}"),
+            ("nrmse_y", "nrmse position", "{:.4f}"),
+            ("nrmse_p_l", "nrmse load pressure", "{:.4f}"),
+        ),
+    )
 
 
 def summary(ident: Identification) -> dict[str, Any]:
     """JSON-able summary."""
     return {
-        "source": ident.source, "method": ident.method, "samples": ident.samples, "rate_Hz": ident.rate,
-        "wall_s": ident.wall_s, "fit": ident.fit, "band_snr": {k: list(v) for k, v in ident.snr.items()},
+        "source": ident.source,
+        "method": ident.method,
+        "samples": ident.samples,
+        "rate_Hz": ident.rate,
+        "wall_s": ident.wall_s,
+        "fit": ident.fit,
+        "band_snr": {k: list(v) for k, v in ident.snr.items()},
         "estimates": {k: vars(e) | {"unit": LUMPED[k][0]} for k, e in ident.estimates.items()},
         "equation_error": {k: vars(e) for k, e in ident.ee.items()},
         "noise": {k: vars(e) | {"unit": NOISE_UNITS[k]} for k, e in ident.noise.items()},

@@ -2,9 +2,10 @@
 
 The reader is driven by a *layout*: for each recording signal, the entity path, the index of the series within
 that entity's ``Scalars`` and the unit it is logged in. :data:`TELEMETRY_LAYOUT` is the daemon's telemetry
-(``rigs/<rig>/tracking`` = [yd, y, ...] in mm, ``command`` = [u] in V, ``pressure`` = [p1, p2, ...] in MPa, on the
-``t`` duration timeline); another layout can be passed. Chunks are read with :class:`rerun.chunk.RrdReader`, every
-signal is sorted by time, and the samples common to all signals (same time stamp) make the recording.
+(``rigs/<rig>/tracking`` = [yd, y, ...] in mm, ``command`` = [u] in V, ``pressure`` = [p1, p2, ...] in MPa, on
+the ``t`` duration timeline); another layout can be passed. Chunks are read with
+:class:`rerun.chunk.RrdReader`, every signal is sorted by time, and the samples common to all signals (same
+time stamp) make the recording.
 """
 
 from __future__ import annotations
@@ -42,13 +43,13 @@ SCALARS = "Scalars:scalars"
 
 
 def _chunks(path: Path) -> dict[str, list[tuple[np.ndarray, list[list[float]]]]]:
-    """entity path (no leading slash) -> [(time [s], rows of scalars)] over the chunks that have the timeline."""
+    """entity path (no leading slash) -> [(time [s], rows of scalars)] over the chunks on the timeline."""
     from rerun.chunk import RrdReader
 
     try:
         reader = RrdReader(path)
         chunks = list(reader.stream())
-    except Exception as err:  # noqa: BLE001 - the bindings raise plain exceptions for a bad file
+    except Exception as err:
         raise RecordingError(f"{path}: not a readable .rrd: {err}") from err
     out: dict[str, list[tuple[np.ndarray, list[list[float]]]]] = {}
     for ch in chunks:
@@ -76,19 +77,24 @@ def read_rrd(path: str | Path, rig: str | None = None, layout: dict[str, Series]
     if rig is None and any("{rig}" in s.entity for s in layout.values()):
         rigs = sorted({e.split("/")[1] for e in entities if e.startswith("rigs/") and e.count("/") >= 2})
         if len(rigs) != 1:
-            raise RecordingError(f"{p}: {'no rig' if not rigs else 'rigs ' + ', '.join(rigs)} in the file: "
-                                 f"name one (rig=)")
+            raise RecordingError(
+                f"{p}: {'no rig' if not rigs else 'rigs ' + ', '.join(rigs)} in the file: name one (rig=)"
+            )
         rig = rigs[0]
     series: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for name, s in layout.items():
         entity = s.entity.format(rig=rig)
         if entity not in entities:
             if name in REQUIRED:
-                raise RecordingError(f"{p}: no entity {entity!r} (for {name}); entities with scalars on timeline "
-                                     f"{TIMELINE!r}: {', '.join(sorted(entities)) or 'none'}")
+                raise RecordingError(
+                    f"{p}: no entity {entity!r} (for {name}); entities with scalars on timeline "
+                    f"{TIMELINE!r}: {', '.join(sorted(entities)) or 'none'}"
+                )
             continue
         if s.unit not in UNITS[SIGNALS[name]]:
-            raise RecordingError(f"layout: {name} in {s.unit!r}, expected one of {', '.join(UNITS[SIGNALS[name]])}")
+            raise RecordingError(
+                f"layout: {name} in {s.unit!r}, expected one of {', '.join(UNITS[SIGNALS[name]])}"
+            )
         ts, vals = [], []
         for t, rows in entities[entity]:
             if any(len(r) <= s.index for r in rows):
@@ -102,11 +108,21 @@ def read_rrd(path: str | Path, rig: str | None = None, layout: dict[str, Series]
     for t, _ in series.values():
         common = np.intersect1d(common, t)
     if common.size < 2:
-        raise RecordingError(f"{p}: the signals share {common.size} time stamp(s): they must be logged per cycle")
+        raise RecordingError(
+            f"{p}: the signals share {common.size} time stamp(s): they must be logged per cycle"
+        )
     cols = {}
     for name, (t, v) in series.items():
         _, first = np.unique(t, return_index=True)
         t_u, v_u = t[first], v[first]
         cols[name] = v_u[np.searchsorted(t_u, common)]
-    return Recording(common - common[0], cols["u"], cols["y"], cols["p1"], cols["p2"], cols.get("yd"), str(p),
-                     {"rrd_rig": rig or "", "rrd_t0_s": f"{common[0]:.9g}"})
+    return Recording(
+        common - common[0],
+        cols["u"],
+        cols["y"],
+        cols["p1"],
+        cols["p2"],
+        cols.get("yd"),
+        str(p),
+        {"rrd_rig": rig or "", "rrd_t0_s": f"{common[0]:.9g}"},
+    )

@@ -1,18 +1,23 @@
-"""Tune a controller's gains on an (identified) model: a scaling search, then Nelder-Mead, in log-gains, over a
-Monte Carlo cost.
+"""Tune a controller's gains on an (identified) model: a scaling search, then Nelder-Mead, in log-gains, over
+a Monte Carlo cost.
 
 The cost of a gain vector, on ``n`` plants drawn around the model (every uncertain parameter uniform within
-+-max(spread, its identified 95% half-width)), the same plants and noise seeds at every evaluation (common random
-numbers: the cost is a deterministic function of the gains)::
++-max(spread, its identified 95% half-width)), the same plants and noise seeds at every evaluation (common
+random numbers: the cost is a deterministic function of the gains)::
 
     J = mean over trajectories of  [ p95(mu) / 10 um  +  p95(max_ss) / 100 um  +  p95(chatter) / 50 mV ]
         + 1 per % of samples saturated  +  5 per unstable run (nominal delay, and ``delay`` extra samples)
+        + 10 x (worst oscillation with ``delay`` / limit-cycle threshold - 0.5), when positive
 
 The scales are the exchange rates a servo engineer signs: 10 um of mean error weighs as much as 100 um of peak
 error after the start or 50 mV of command chatter (std of the command's increments, what wears the valve and
 what noise-fed observers produce). max_ss is max |e| after 1 s (the start from rest excluded). "Unstable" is
-:func:`hild.simulate.classify_unstable` (divergence, or a limit cycle above the trajectory's band); the run with
-``delay`` extra samples is the required delay margin. Unstable runs enter the percentiles at 100x the scales.
+:func:`hild.simulate.classify_unstable` (divergence, or a limit cycle above the trajectory's band); the run
+with ``delay`` extra samples is the required delay margin, and the last term keeps its stable runs away from
+the edge: their error content above the band (what classify_unstable calls a limit cycle past 0.1 mm rms) may
+reach half the threshold before it costs, and costs one unstable run at the threshold, so the optimiser does
+not park the gains on the stability boundary, where a wider Monte Carlo finds the plant that crosses it.
+Unstable runs enter the percentiles at 100x the scales.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from hild import controllers
 from hild.ops import ARRAY
 from hild.params import PlantParams
 from hild.scenario import Scenario
-from hild.simulate import batch
+from hild.simulate import LIMIT_CYCLE_MM, batch
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +47,8 @@ SEARCH: dict[str, tuple[tuple[str, float, float], ...]] = {
     "eso-bsmc": (("k", 5.0, 1000.0), ("omega_o1", 10.0, 1000.0), ("omega_o2", 30.0, 5000.0)),
 }
 UNSTABLE_CAP = 100.0  # x the scale
+#: With the extra delay, oscillation above this fraction of the limit-cycle threshold costs (module doc).
+MARGIN = 0.5
 
 
 @dataclass(frozen=True)
@@ -75,6 +82,9 @@ class Evaluation:
     per_trajectory: dict[str, dict[str, float]]  # p95 mu/max_ss/chatter, saturation %, unstable counts
     unstable: int
     unstable_delayed: int
+    #: With the extra delay, the worst stable run's error content above the band over the limit-cycle
+    #: threshold of classify_unstable (1 = at the threshold).
+    oscillation: float = 0.0
     cost: float = math.nan
 
 
@@ -92,8 +102,14 @@ def set_gains(g: Any, values: dict[str, float]) -> Any:
     return dataclasses.replace(g, **changes)
 
 
-def tuning_plants(nominal: PlantParams, uncertainty: dict[str, float], spread: float, names: tuple[str, ...], n: int,
-                  seed: int) -> PlantParams:
+def tuning_plants(
+    nominal: PlantParams,
+    uncertainty: dict[str, float],
+    spread: float,
+    names: tuple[str, ...],
+    n: int,
+    seed: int,
+) -> PlantParams:
     """``n`` plants around ``nominal``: each of ``names`` uniform within +-max(spread, uncertainty[name])."""
     rng = np.random.default_rng(seed)
     values: dict[str, Any] = {}
@@ -110,8 +126,14 @@ def tuning_plants(nominal: PlantParams, uncertainty: dict[str, float], spread: f
 class Tuner:
     """The cost function over one controller's gains on one tuning scenario and one set of plants."""
 
-    def __init__(self, scenario: Scenario, start: Any, spec: TuneSpec, plants: PlantParams,
-                 progress: Callable[[int, float], None] | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        start: Any,
+        spec: TuneSpec,
+        plants: PlantParams,
+        progress: Callable[[int, float], None] | None = None,
+    ) -> None:
         self.sc, self.start, self.spec, self.plants = scenario, start, spec, plants
         self.space = SEARCH[spec.controller]
         self.progress = progress
@@ -120,20 +142,29 @@ class Tuner:
         first.cost = self._cost(first)
         self.start_eval = first
 
-    # -- parametrisation ----------------------------------------------------------------------------------------
+    # -- parametrisation -------------------------------------------------------------------------------
     def x_of(self, g: Any) -> np.ndarray:
         return np.log([get_gain(g, n) for n, _, _ in self.space])
 
     def gains_of(self, x: np.ndarray) -> Any:
-        vals = {n: float(np.exp(np.clip(xi, math.log(lo), math.log(hi)))) for (n, lo, hi), xi in zip(self.space, x,
-                                                                                                      strict=True)}
+        vals = {
+            n: float(np.exp(np.clip(xi, math.log(lo), math.log(hi))))
+            for (n, lo, hi), xi in zip(self.space, x, strict=True)
+        }
         return set_gains(self.start, vals)
 
-    # -- evaluation -----------------------------------------------------------------------------------------------
+    # -- evaluation ------------------------------------------------------------------------------------
     def _run(self, g: Any, trajectory: str, delay: int) -> Any:
         ctrl = controllers.make(self.spec.controller, g, self.sc.nominal, 1.0 / self.sc.rate, ARRAY)
-        return batch(self.sc, trajectory, ctrl, self.plants, seed=self.spec.seed, duration=self.spec.duration,
-                     delay=delay)
+        return batch(
+            self.sc,
+            trajectory,
+            ctrl,
+            self.plants,
+            seed=self.spec.seed,
+            duration=self.spec.duration,
+            delay=delay,
+        )
 
     def evaluate(self, g: Any) -> Evaluation:
         per: dict[str, dict[str, float]] = {}
@@ -150,9 +181,11 @@ class Tuner:
                 "unstable": int(res.unstable.sum()),
             }
             unstable += int(res.unstable.sum())
-        delayed = self._run(g, self.spec.trajectories[0], self.spec.delay) if self.spec.delay else None
-        ud = int(delayed.unstable.sum()) if delayed is not None else 0
-        return Evaluation(g, per, unstable, ud)
+        if not self.spec.delay:
+            return Evaluation(g, per, unstable, 0)
+        delayed = self._run(g, self.spec.trajectories[0], self.spec.delay)
+        hf = np.where(delayed.unstable, 0.0, np.nan_to_num(delayed.metrics["hf_mm"], nan=0.0))
+        return Evaluation(g, per, unstable, int(delayed.unstable.sum()), float(np.max(hf)) / LIMIT_CYCLE_MM)
 
     def _cost(self, ev: Evaluation) -> float:
         w = self.spec.weights
@@ -162,7 +195,9 @@ class Tuner:
             perf += v["mu_p95"] / w.mu_mm + v["max_p95"] / w.max_mm + v["chatter_p95"] / w.chatter_v
             sat += v["saturation_pct"]
         n = len(ev.per_trajectory)
-        return perf / n + w.saturation * sat / n + w.unstable * (ev.unstable + ev.unstable_delayed)
+        # One unstable run's worth at the threshold.
+        margin = w.unstable * 2.0 * max(0.0, ev.oscillation - MARGIN)
+        return perf / n + w.saturation * sat / n + w.unstable * (ev.unstable + ev.unstable_delayed) + margin
 
     def cost(self, x: np.ndarray) -> float:
         ev = self.evaluate(self.gains_of(x))
@@ -174,8 +209,8 @@ class Tuner:
         return ev.cost
 
     def run(self) -> Evaluation:
-        """A coarse search along the uniform scaling of every gain (x2 steps while it improves), then Nelder-Mead
-        from the best point; returns the best evaluation (the start if nothing beat it)."""
+        """A coarse search along the uniform scaling of every gain (x2 steps while it improves), then
+        Nelder-Mead from the best point; returns the best evaluation (the start if nothing beat it)."""
         x0 = self.x_of(self.start)
         lo = np.array([math.log(b) for _, b, _ in self.space])
         hi = np.array([math.log(b) for _, _, b in self.space])
@@ -194,10 +229,21 @@ class Tuner:
                 break
         left = budget - len(self.history)
         if left > len(x0) + 1:
-            simplex = np.vstack([best_x] + [best_x + math.log(1.6) * np.eye(len(x0))[i] for i in range(len(x0))])
-            minimize(self.cost, best_x, method="Nelder-Mead", bounds=list(zip(lo, hi, strict=True)),
-                     options={"maxfev": left, "initial_simplex": np.clip(simplex, lo, hi), "xatol": 0.01,
-                              "fatol": 1e-3})
+            simplex = np.vstack(
+                [best_x] + [best_x + math.log(1.6) * np.eye(len(x0))[i] for i in range(len(x0))]
+            )
+            minimize(
+                self.cost,
+                best_x,
+                method="Nelder-Mead",
+                bounds=list(zip(lo, hi, strict=True)),
+                options={
+                    "maxfev": left,
+                    "initial_simplex": np.clip(simplex, lo, hi),
+                    "xatol": 0.01,
+                    "fatol": 1e-3,
+                },
+            )
         best = min(self.history, key=lambda e: e.cost, default=self.start_eval)
         return best if best.cost < self.start_eval.cost else self.start_eval
 

@@ -1,11 +1,11 @@
 """The tuning scenario, and the full check that compares gain sets after tuning.
 
-:func:`tuning_scenario` turns a scenario and an identified model into what the tuner optimises on: the model is
-both the controllers' nominal model and the plant; the scenario gives the trajectories, the load, the rate and the
-Monte Carlo spread; the model's identified noise replaces the scenario's. :func:`check` then runs, per variant
-(a gain set on a nominal model) and trajectory: the scalar closed loop on an evaluation plant (mean of seeds: mu,
-max after 1 s, chatter) and a full-length Monte Carlo around the model at the nominal delay and with the
-required extra delay (p95 of mu over stable runs, unstable and saturated counts).
+:func:`tuning_scenario` turns a scenario and an identified model into what the tuner optimises on: the model
+is both the controllers' nominal model and the plant; the scenario gives the trajectories, the load, the rate
+and the Monte Carlo spread; the model's identified noise replaces the scenario's. :func:`check` then runs, per
+variant (a gain set on a nominal model) and trajectory: the scalar closed loop on an evaluation plant (mean of
+seeds: mu, max after 1 s, chatter) and a full-length Monte Carlo around the model at the nominal delay and
+with the required extra delay (p95 of mu over stable runs, unstable and saturated counts).
 """
 
 from __future__ import annotations
@@ -42,7 +42,9 @@ def tuning_scenario(sc: Scenario, model: Model | None) -> Scenario:
     if model is None:
         return sc
     nz = model.noise
-    noise = Noise(position=nz.get("position", 0.0), input=nz.get("input", 0.0), pressure=nz.get("pressure", 0.0))
+    noise = Noise(
+        position=nz.get("position", 0.0), input=nz.get("input", 0.0), pressure=nz.get("pressure", 0.0)
+    )
     return sc.with_overrides(nominal=model.nominal, truth=model.nominal, noise=noise)
 
 
@@ -51,16 +53,25 @@ def spread_names(p: PlantParams) -> tuple[str, ...]:
 
 
 def monte_carlo_plants(sc: Scenario, model: Model | None, n: int, spread: float, seed: int) -> PlantParams:
-    """Plants around the model (or, without one, around the scenario's nominal with its truth's other fields)."""
+    """Plants around the model (without one: around the scenario's nominal, its truth's other fields)."""
     if model is not None:
         return tuning_plants(model.nominal, model.uncertainty, spread, spread_names(model.nominal), n, seed)
     base = sc.truth.replace(**{k: getattr(sc.nominal, k) for k in SPREAD})
     return tuning_plants(base, {}, spread, spread_names(base), n, seed)
 
 
-def check(variants: list[Variant], sc_eval: Scenario, sc_mc: Scenario, plants: PlantParams,
-          trajectories: tuple[str, ...], *, seeds: tuple[int, ...] = (1, 2, 3), delay: int = 2, mc_seed: int = 5,
-          progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+def check(
+    variants: list[Variant],
+    sc_eval: Scenario,
+    sc_mc: Scenario,
+    plants: PlantParams,
+    trajectories: tuple[str, ...],
+    *,
+    seeds: tuple[int, ...] = (1, 2, 3),
+    delay: int = 2,
+    mc_seed: int = 5,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
     """One row per variant x trajectory; see the module docstring."""
     rows = []
     for v in variants:
