@@ -41,6 +41,7 @@ from hild.ident.config import config_from_dict  # noqa: E402
 from hild.ident.estimate import lumped_of  # noqa: E402
 from hild.ident.experiment import safe_controller, simulate_excitation  # noqa: E402
 from hild.ident.identify import METHODS, IdentifyOptions, identify  # noqa: E402
+from hild.ident.tune_check import COLUMNS as CHECK_COLUMNS  # noqa: E402
 from hild.ident.tune_check import monte_carlo_plants  # noqa: E402
 from hild.report import table  # noqa: E402
 from hild.scenario import Scenario, load_scenario  # noqa: E402
@@ -189,14 +190,14 @@ def section_tune(work: Path, quick: bool) -> dict[str, Any]:
     t_opt = res["tuning"]["eso-bsmc"]["wall_s"]
     print(
         f"\n== 2. hild tune --controller eso-bsmc on the identified realistic model ({evals} evaluations "
-        f"of 48 "
-        f"plants x 5 s, check {check_plants} plants x 10 s)"
+        f"of 48 plants x 5 s, check {check_plants} plants x 10 s)"
     )
     print(
         f"optimisation {t_opt:.0f} s, check {t_all - t_opt:.0f} s, total {t_all:.0f} s; "
         f"one 48-plant x 5 s batch: {t_batch:.2f} s; optimisation = {t_opt / t_batch:.0f} batches, "
         f"total = {t_all / t_batch:.0f} batches"
     )
+    print(table(res["check"], CHECK_COLUMNS))
     return {
         "optimise_s": t_opt,
         "total_s": t_all,

@@ -15,6 +15,7 @@ from hild.ident import jets
 from hild.ident.config import config_from_dict
 from hild.ident.excitation import ExcitationProfile, Multisine, OpenLoopCommand, Sweep
 from hild.ident.limits import Limits, check, predict_closed_loop, predict_open_loop
+from hild.ident.plan import plan_excitation
 from hild.params import PlantParams
 
 PROFILES = {
@@ -167,3 +168,23 @@ def test_cli_check_prints_the_prediction(capsys: pytest.CaptureFixture[str]) -> 
     err = capsys.readouterr().err
     assert "closed-loop chirp of 5 mm, 0.2-20 Hz over 20 s" in err
     assert "inside the limits" in err
+
+
+def test_plan_is_what_the_daemon_arms() -> None:
+    cfg = config_from_dict({})
+    p = PlantParams()
+    plan = plan_excitation(cfg, p, 1000.0)
+    assert plan.closed_loop and plan.start_position == 0.0 and plan.duration == 20.0
+    assert plan.excitation.eval(0.0) == (0.0, 0.0, 0.0, 0.0)
+    ctrl = plan.controller(p, 1000.0)
+    assert ctrl.name == "pid" and ctrl.gains.kp == pytest.approx(0.5 * 1000.0)
+    # The daemon passes its supervisor's limits; a tighter envelope refuses the same profile.
+    with pytest.raises(ExcitationError, match=r"above limits.position_max = \+4.00 mm"):
+        plan_excitation(cfg, p, 1000.0, limits=Limits(position_min=-0.004, position_max=0.004))
+    open_plan = plan_excitation(cfg, p, 1000.0, open_loop=True, amplitude_v=0.1)
+    assert not open_plan.closed_loop and open_plan.start_position is None
+    assert open_plan.excitation.command(10.0) != 0.0
+    with pytest.raises(ConfigError, match="an open-loop excitation is played without a controller"):
+        open_plan.controller(p, 1000.0)
+    with pytest.raises(ConfigError, match="needs open_loop"):
+        plan_excitation(cfg, p, 1000.0, amplitude_v=0.1)

@@ -267,3 +267,15 @@ def test_position_in_mm_within_the_range_is_caught_by_the_mass(rec: Recording) -
     small = _copy(rec, y=rec.y * 1e3 * 0.05)  # a 0.25 mm-scale run written in mm, labelled m
     with pytest.raises(RecordingError, match=r"moving mass of .* x the nominal 300 kg: check the units of y"):
         identify(small, PlantParams())
+
+
+def test_from_rows_takes_the_daemons_structured_rows(rec: Recording) -> None:
+    dtype = [("cycle", "u8"), ("t", "f8"), ("yd", "f4"), ("y", "f4"), ("p1", "f4"), ("p2", "f4"), ("u", "f4")]
+    rows = np.zeros(rec.n, dtype=dtype)
+    for k in ("t", "yd", "y", "p1", "p2", "u"):
+        rows[k] = rec.columns()[k]
+    back = Recording.from_rows(rows, source="rig A", meta={"rig": "A"})
+    assert back.n == rec.n and back.source == "rig A" and back.meta == {"rig": "A"}
+    np.testing.assert_allclose(back.y, rec.y, rtol=1e-6)  # float32 telemetry
+    with pytest.raises(RecordingError, match=r"no field\(s\) p2"):
+        Recording.from_rows({k: rec.columns()[k] for k in ("t", "u", "y", "p1")})

@@ -9,8 +9,8 @@ from pathlib import Path
 from hild.cli.common import Progress, nonneg_int, positive_float
 from hild.errors import ConfigError
 from hild.ident.config import load_config
-from hild.ident.experiment import safe_controller, simulate_excitation
-from hild.ident.limits import check, predict_closed_loop, predict_open_loop
+from hild.ident.experiment import simulate_excitation
+from hild.ident.plan import plan_excitation
 from hild.scenario import load_scenario
 
 
@@ -91,38 +91,21 @@ def run(args: argparse.Namespace) -> int:
     }
     cfg = load_config(args.config, overrides)
     sc = load_scenario(args.scenario)
-    rate = sc.rate
-    if cfg.values["f_hi"] >= 0.45 * rate:
-        raise ConfigError(
-            f"excite.f_hi = {cfg.values['f_hi']:g} Hz: must stay below 0.45 x the {rate:g} Hz rate"
-        )
-    if args.open_loop:
-        excitation = cfg.open_loop()
-        pred = predict_open_loop(excitation, sc.nominal, rate, sc.initial_position)
-        what = f"open-loop {cfg.values['kind']} of {excitation.amplitude_v:g} V"
-    else:
-        excitation = cfg.profile()  # type: ignore[assignment]
-        pred = predict_closed_loop(excitation, sc.nominal, rate)  # type: ignore[arg-type]
-        what = f"closed-loop {cfg.values['kind']} of {cfg.values['amplitude'] * 1e3:g} mm"
-    band = f"{cfg.values['f_lo']:g}-{cfg.values['f_hi']:g} Hz over {cfg.values['duration']:g} s"
-    print(f"{what}, {band}; predicted on the nominal model of {sc.name}:", file=sys.stderr)
-    for line in pred.lines():
+    plan = plan_excitation(cfg, sc.nominal, sc.rate, open_loop=args.open_loop, y0=sc.initial_position)
+    print(f"{plan.description}; predicted on the nominal model of {sc.name}:", file=sys.stderr)
+    for line in plan.prediction.lines():
         print(f"  {line}", file=sys.stderr)
-    check(pred, cfg.limits, sc.nominal, what)
-    print(f"  inside the limits (margin x{cfg.limits.margin:g})", file=sys.stderr)
+    print(f"  inside the limits (margin x{plan.limits.margin:g})", file=sys.stderr)
     if not args.simulate:
         return 0
-    controller = None
-    if not args.open_loop:
-        v = cfg.values
-        controller = safe_controller(v["controller"], v["gains"], v["gain_scale"], sc.nominal, rate)
+    controller = plan.controller(sc.nominal, sc.rate) if plan.closed_loop else None
     progress = Progress(1, "excite", quiet=args.quiet)
     rec = simulate_excitation(
         sc,
-        excitation,
+        plan.excitation,
         controller,
         seed=args.seed,
-        rate=rate,
+        rate=sc.rate,
         with_load=args.with_load,
         progress=lambda k, n: progress.fraction(k / n),
     )

@@ -93,6 +93,23 @@ class Recording:
             dict(self.units),
         )
 
+    @classmethod
+    def from_rows(cls, rows: Any, source: str = "", meta: dict[str, str] | None = None) -> Recording:
+        """From per-cycle rows with fields ``t``, ``u``, ``y``, ``p1``, ``p2`` (SI) and optionally ``yd``: a
+        numpy structured array (e.g. the daemon's telemetry rows) or a mapping of column arrays."""
+        names = rows.dtype.names if hasattr(rows, "dtype") and rows.dtype.names else tuple(rows)
+        missing = [k for k in REQUIRED if k not in names]
+        if missing:
+            raise RecordingError(
+                f"{source or 'rows'}: no field(s) {', '.join(missing)} (have {', '.join(names)})"
+            )
+
+        def col(k: str) -> np.ndarray:
+            return np.asarray(rows[k], dtype=float).copy()
+
+        yd = col("yd") if "yd" in names else None
+        return cls(col("t"), col("u"), col("y"), col("p1"), col("p2"), yd, source, dict(meta or {}))
+
     # -- files --------------------------------------------------------------------------------------------
     def metadata(self) -> dict[str, str]:
         return {"format": FORMAT_TAG, "rate_Hz": f"{self.rate:.6g}", "source": self.source, **self.meta}
