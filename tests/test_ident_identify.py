@@ -191,3 +191,16 @@ def test_cli_identify_names_a_missing_recording(tmp_path: Path, capsys: pytest.C
     assert "nope.csv' does not exist" in capsys.readouterr().err
     assert main(["identify", str(tmp_path / "nope.csv"), "--out", "x.json"]) == 2
     assert "--out x.json: expected a .toml path" in capsys.readouterr().err
+
+
+def test_an_unmeasured_changing_load_is_refused_not_identified() -> None:
+    """The realistic scenario's load (50 N sine + 200 N step) acting during the run: no model explains it."""
+    from hild.errors import RecordingError
+    from hild.ident.config import config_from_dict
+    from hild.ident.experiment import safe_controller, simulate_excitation
+
+    sc = load_scenario("realistic")
+    ctrl = safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate)
+    rec = simulate_excitation(sc, config_from_dict({}).profile(), ctrl, seed=1, with_load=True)
+    with pytest.raises(RecordingError, match=r"does not explain the recording: position nrmse 0\.\d+"):
+        identify(rec, sc.nominal, IdentifyOptions(method="ee"))

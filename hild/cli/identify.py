@@ -60,6 +60,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="S",
         help="segment length of the simulated response [s] (default: 1)",
     )
+    p.add_argument(
+        "--accept-poor-fit",
+        action="store_true",
+        help="keep a model whose simulated position misses the recording by more than 20%% rms",
+    )
     p.add_argument("--dbc", type=Path, default=None, metavar="DBC", help="DBC for a candump .log recording")
     p.add_argument("--out", type=Path, default=None, metavar="MODEL.toml", help="write the model file")
     p.add_argument(
@@ -98,7 +103,11 @@ def run(args: argparse.Namespace) -> int:
         rec,
         base,
         IdentifyOptions(
-            method=args.method, mass=args.mass, supply_pressure=args.supply_pressure, segment_s=args.segment
+            method=args.method,
+            mass=args.mass,
+            supply_pressure=args.supply_pressure,
+            max_nrmse_y=None if args.accept_poor_fit else 0.2,
+            segment_s=args.segment,
         ),
         progress=lambda what: progress.show(what),
     )

@@ -19,6 +19,12 @@ motion equation by equation error and the pressure parameters by output error. T
 process noise, so EE is consistent there and tighter than OE; the pressure equation carries the unmeasured
 input noise and the measured velocity's noise in its regressors, which bias EE (beta_e/V_t by tens of percent
 at the realistic noise) but not OE. ``benchmarks/bench_commissioning.py`` measures all three.
+
+Refused with :class:`~hild.errors.RecordingError`: a recording that fails
+:func:`~hild.ident.checks.check_recording`, a motion equation whose mass is far from any plausible one
+(units), and a model whose simulated position misses the recording by more than ``max_nrmse_y`` (an
+unmeasured load that changed during the run does that: keep the load constant while the excitation runs; a
+constant one is identified as ``load_offset``).
 """
 
 from __future__ import annotations
@@ -58,6 +64,8 @@ class IdentifyOptions:
     cutoff_pressure: float = 40.0  # Hz
     max_nfev: int = 40
     min_snr: float = MIN_SNR
+    #: Above this normalised rms position misfit the model does not explain the recording (None: accept any).
+    max_nrmse_y: float | None = 0.2
 
 
 @dataclass
@@ -151,6 +159,14 @@ def identify(
         values["valve_tau"] = 0.0
     params = to_params(values, base)
     response = sim.response(values_vector(values))
+    nrmse_y = fit[options.method]["nrmse_y"]
+    if options.max_nrmse_y is not None and not nrmse_y <= options.max_nrmse_y:
+        raise RecordingError(
+            f"{rec.source or 'recording'}: the identified model does not explain the recording: position "
+            f"nrmse {nrmse_y:.3g} on the simulated response, above {options.max_nrmse_y:g} (a good fit is "
+            f"below 0.1): an unmeasured load that changed during the run, a nonlinearity the model lacks "
+            f"(friction, end stops) or a sensor fault; the model is refused"
+        )
     return Identification(
         estimates,
         noise,
