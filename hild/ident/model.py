@@ -94,7 +94,7 @@ def model_toml(ident: Any, description: str = "") -> str:
         f"method = {_quote(ident.method)}",
         f"description = {_quote(description)}",
         f"samples = {int(ident.samples)}",
-        f"rate_Hz = {_num(ident.rate)}",
+        f"rate_Hz = {_num(round(ident.rate, 6))}",
     ]
     for key, name in (("nrmse_y", "nrmse_position"), ("nrmse_p_l", "nrmse_load_pressure")):
         if key in fit and math.isfinite(fit[key]):

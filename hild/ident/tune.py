@@ -219,7 +219,7 @@ class Tuner:
         for direction in (math.log(2.0), -math.log(2.0)):
             x = x0
             moved = False
-            while len(self.history) < budget // 3:
+            while len(self.history) < min(budget, max(2, budget // 3)):
                 x = np.clip(x + direction, lo, hi)
                 c = self.cost(x)
                 if c >= best_c:
