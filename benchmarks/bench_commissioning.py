@@ -2,6 +2,9 @@
 plants, and what the tuned gains do against the hand-tuned ones on plants those were not made for.
 
     python benchmarks/bench_commissioning.py [--json PATH] [--quick] [--seeds 3] [--repeat 3]
+        [--sections 0,1,2,3]
+
+0. What the excitation costs the loop: one eval(t) of the default profile, as a ratio to a sine's.
 
 1. Identification of the realistic scenario's true plant from a 20 s excitation recording (the scenario's
    noise): true vs identified with 95% intervals; `hild identify` wall time (median of --repeat runs,
@@ -46,6 +49,7 @@ from hild.ident.tune_check import monte_carlo_plants  # noqa: E402
 from hild.report import table  # noqa: E402
 from hild.scenario import Scenario, load_scenario  # noqa: E402
 from hild.simulate import batch, build_controller  # noqa: E402
+from hild.trajectories import Sine  # noqa: E402
 
 SCENARIOS = ROOT / "benchmarks" / "scenarios"
 PARAMS = ("m", "B", "K", "flow_gain", "beta_over_vt", "C_t", "valve_tau")
@@ -78,6 +82,29 @@ def timed(fn: Any, repeat: int) -> tuple[float, Any]:
         out = fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), out
+
+
+def section_profile() -> dict[str, float]:
+    """What the excitation costs the loop per cycle: eval(t) of the default profile against a sine's."""
+    profile = config_from_dict({}).profile()
+    sine = Sine()
+    out = {}
+    for name, fn in (("profile", profile.eval), ("sine", sine.eval)):
+        ns = []
+        clock = time.perf_counter_ns
+        for k in range(20000):
+            t0 = clock()
+            fn(k * 1e-3)
+            ns.append(clock() - t0)
+        ns.sort()
+        out[name + "_p50_us"] = ns[len(ns) // 2] / 1e3
+        out[name + "_p99_us"] = ns[int(0.99 * len(ns))] / 1e3
+    print("\n== 0. the excitation in the loop: one eval(t) of the default profile (34-line multisine)")
+    print(
+        f"profile p50 {out['profile_p50_us']:.2f} us, p99 {out['profile_p99_us']:.2f} us; sine p50 "
+        f"{out['sine_p50_us']:.2f} us; ratio {out['profile_p50_us'] / out['sine_p50_us']:.0f}x"
+    )
+    return out
 
 
 def section_identify(work: Path, repeat: int, seeds: int) -> dict[str, Any]:
@@ -270,13 +297,20 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--sections", default="0,1,2,3", help="which sections to run (2 needs 1)")
     args = ap.parse_args()
+    sections = {int(x) for x in args.sections.split(",")}
     result: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        result["identify"] = section_identify(work, args.repeat, args.seeds)
-        result["tune"] = section_tune(work, args.quick)
-        result["plants"] = section_plants(work, args.quick)
+        if 0 in sections:
+            result["profile"] = section_profile()
+        if 1 in sections or 2 in sections:
+            result["identify"] = section_identify(work, args.repeat, args.seeds)
+        if 2 in sections:
+            result["tune"] = section_tune(work, args.quick)
+        if 3 in sections:
+            result["plants"] = section_plants(work, args.quick)
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
     return 0
