@@ -40,3 +40,30 @@ def tuned() -> Any:
     from hild.gains import load_gains
 
     return load_gains("tuned")
+
+
+# -- commissioning: recordings of 20 s excitations with known true plants, and their identification ----------
+
+
+@pytest.fixture(scope="session")
+def realistic_recording() -> Any:
+    from tests.ident_support import record
+
+    return record("realistic")
+
+
+@pytest.fixture(scope="session")
+def realistic_identified(realistic_recording: Any) -> Any:
+    from hild.ident.identify import identify
+
+    sc, rec = realistic_recording
+    return identify(rec, sc.nominal)
+
+
+@pytest.fixture(scope="session")
+def flow2_identified() -> Any:
+    from hild.ident.identify import identify
+    from tests.ident_support import record
+
+    sc, rec = record("flow2")
+    return sc, identify(rec, sc.nominal)

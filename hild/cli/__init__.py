@@ -16,6 +16,9 @@ COMMANDS = {
     "simulate": "hild.cli.simulate",
     "check-config": "hild.cli.check_config",
     "view": "hild.telemetry.view",
+    "excite": "hild.cli.excite",
+    "identify": "hild.cli.identify",
+    "tune": "hild.cli.tune",
 }
 
 
