@@ -1,0 +1,37 @@
+"""The hild plant emulator: a CAN node playing the servo-hydraulic rig (sensors and valve amplifier).
+
+Lock-step use, inside a control loop (each cycle, before the loop reads its driver)::
+
+    emulator = Emulator(scenario, bus, protocol)
+    emulator.step(now_ns)
+
+Or :class:`EmulatorThread` (a thread of the caller's process), or ``hild-sim`` (a process of its own).
+"""
+
+from __future__ import annotations
+
+from sim_target.amplifier import AmpState, ValveAmplifier
+from sim_target.emulator import Emulator, EmulatorStats
+from sim_target.errors import FaultSpecError, SimBusError, SimConfigError, SimError, SimOperationError
+from sim_target.faults import check_fault, describe, parse_fault
+from sim_target.plant_node import Truth
+from sim_target.runner import EmulatorThread, Pacer, run_paced
+
+__all__ = [
+    "AmpState",
+    "Emulator",
+    "EmulatorStats",
+    "EmulatorThread",
+    "FaultSpecError",
+    "Pacer",
+    "SimBusError",
+    "SimConfigError",
+    "SimError",
+    "SimOperationError",
+    "Truth",
+    "ValveAmplifier",
+    "check_fault",
+    "describe",
+    "parse_fault",
+    "run_paced",
+]

@@ -1,0 +1,414 @@
+"""The plant emulator: a CAN node that plays the servo-hydraulic rig (sensor node and valve amplifier).
+
+:meth:`Emulator.step` does one round on the caller's time, on any python-can bus:
+
+1. drain the bus without blocking (at most ``max_frames_per_step`` frames): VALVE_COMMAND frames go to the
+   :class:`~sim_target.amplifier.ValveAmplifier` and take effect from the plant's current grid instant;
+   every other frame (heartbeat, error frames, foreign IDs, extended, remote or FD frames) is ignored and
+   counted;
+2. send the error frames of bus-wide faults that are due;
+3. integrate the plant on its grid (:mod:`sim_target.plant_node`) up to the last instant at or before
+   ``now_ns``, running the amplifier's watchdog at every instant and, at every instant, sampling and sending
+   the messages that are due (:mod:`sim_target.sensors`) with noise, faults and the encoding's quantisation;
+4. send the frames held back by latency or a delay fault whose time has come;
+5. update :attr:`Emulator.truth`.
+
+Time is only ever what the caller passes: the first ``now_ns`` is the emulator's start, faults' ``at`` count
+from it. A gap longer than ``max_gap`` s is not integrated in full: the plant is held over its older part and
+integrated over the last ``max_gap`` s (bounded work per call, counted in ``stats.skipped_ns``); message
+instants older than ``max_backlog`` s are skipped, not sent in a burst (counted as ``missed``, the alive
+counter does not advance, as for a node that stalled). A ``now_ns`` earlier than the previous one is ignored.
+``step`` never raises for bus trouble or bad frames: they are counted.
+"""
+
+from __future__ import annotations
+
+import heapq
+import random
+from collections.abc import Sequence
+from typing import Any
+
+import can
+
+from drivers.can_driver import EXPECTED_SIGNALS
+from drivers.codec import MessageCodec, Protocol
+from hild.scenario import FaultSpec, Scenario
+from sim_target.amplifier import AmpState, ValveAmplifier
+from sim_target.errors import SimConfigError
+from sim_target.injection import CORRUPT_CRC, DELAY, DROP, FREEZE, SILENT, VALUE, WRONG_DLC, FaultPlan, MessageFaults
+from sim_target.plant_node import PlantNode, Truth
+from sim_target.sensors import MessageTx
+
+_ENABLED = int(AmpState.ENABLED)
+_SKIP = DROP | SILENT
+
+
+class EmulatorStats:
+    """Counters of an emulator run (the per-message ones are on its transmitters)."""
+
+    __slots__ = (
+        "clock_backwards",
+        "commands_in_bus_off",
+        "error_frames_failed",
+        "error_frames_sent",
+        "gaps",
+        "held_peak",
+        "ignored",
+        "rx_errors",
+        "rx_frames",
+        "rx_truncated",
+        "skipped_ns",
+        "steps",
+    )
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, 0)
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+class Emulator:
+    """The rig on a CAN bus, stepped on the caller's clock.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The plant (``truth``, ``initial_position``, ``load``, ``noise``) and ``emulator`` (rates, watchdog,
+        integration rate, sensor latency); its ``faults`` unless ``faults`` is given.
+    bus : can.BusABC
+        Any python-can bus; the emulator does not own it (the caller shuts it down).
+    protocol : Protocol, optional
+        The loaded DBC; default the shipped one.
+    seed : int, optional
+        Seed of the noise and fault draws; default the scenario's first seed.
+    faults : sequence of FaultSpec, optional
+        Replaces the scenario's faults.
+    start_latched : bool
+        The amplifier powers up WATCHDOG_LATCHED (default) or DISABLED.
+    sensor_phase : float
+        Offset of the position and pressure schedules from the start [s], in [0, 1).
+    max_frames_per_step, max_gap, max_backlog, max_lost
+        Drain bound [frames]; integrated part of a long gap [s]; oldest message instant still sent after a
+        gap [s]; E2E counter tolerance of the command frames (default the DBC's).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        bus: can.BusABC,
+        protocol: Protocol | None = None,
+        *,
+        seed: int | None = None,
+        faults: Sequence[FaultSpec] | None = None,
+        start_latched: bool = True,
+        sensor_phase: float = 0.0,
+        max_frames_per_step: int = 64,
+        max_gap: float = 1.0,
+        max_backlog: float = 0.01,
+        max_lost: int | None = None,
+    ) -> None:
+        spec = scenario.emulator
+        _check_range("max_frames_per_step", max_frames_per_step, 1, 100_000)
+        _check_range("max_gap", max_gap, 0.001, 60.0)
+        _check_range("max_backlog", max_backlog, 0.001, 1.0)
+        _check_range("sensor_phase", sensor_phase, 0.0, 1.0, hi_open=True)
+        self.scenario = scenario
+        self.spec = spec
+        self.protocol = protocol if protocol is not None else Protocol.load()
+        cmd = _codec(self.protocol, "VALVE_COMMAND")
+        self.seed = scenario.seeds[0] if seed is None else int(seed)
+        self._bus = bus
+        self._node = PlantNode(scenario, spec.integration_rate, random.Random(f"{self.seed}/input"))
+        u_max = min(float(scenario.truth.u_max), cmd.layout.signals[0].maximum)
+        self.amplifier = ValveAmplifier(cmd, spec.watchdog, u_max, start_latched, max_lost)
+        self._cmd_id = cmd.frame_id
+        phase = round(sensor_phase * 1e9)
+        self._pos = MessageTx(_codec(self.protocol, "SENSOR_POSITION"), spec.position_rate, phase)
+        self._pres = MessageTx(_codec(self.protocol, "SENSOR_PRESSURE"), spec.pressure_rate, phase)
+        self._status = MessageTx(_codec(self.protocol, "VALVE_STATUS"), spec.status_rate)
+        pos_sig = self._pos.codec.layout.signals[0]
+        self._pos_lo, self._pos_hi = pos_sig.minimum, pos_sig.maximum
+        self._pres_hi = self._pres.codec.layout.signals[0].maximum
+        self._amp_hi = self._status.codec.layout.signals[0].maximum
+        self._p_s = float(scenario.truth.P_s)
+        self._sigma_pos, self._sigma_pres = scenario.noise.position, scenario.noise.pressure
+        self._gauss_pos = random.Random(f"{self.seed}/position").gauss
+        self._gauss_pres = random.Random(f"{self.seed}/pressure").gauss
+        self.faults = FaultPlan(scenario.faults if faults is None else faults, random.Random(f"{self.seed}/faults"))
+        self._pos_faults, self._pres_faults, self._status_faults = self.faults.messages
+        self._bus_faults = self.faults.bus
+        self._latency_ns = round(spec.sensor_latency * 1e9)
+        self._held: list[tuple[int, int, MessageTx, bytes]] = []  # a heap on (send time, sequence)
+        self._seq = 0
+        self._err_msg = can.Message(arbitration_id=0, is_error_frame=True, is_extended_id=False, data=bytes(8))
+        self._max_frames = max_frames_per_step
+        self._max_gap_ns = round(max_gap * 1e9)
+        self._backlog_ns = round(max_backlog * 1e9)
+        self._origin: int | None = None
+        self._now = 0
+        self.stats = EmulatorStats()
+        self.truth = Truth()
+        self._node.fill(self.truth, 0)
+        self.truth.amp_state = self.amplifier.state
+
+    # -- properties ----------------------------------------------------------------------------------------
+    @property
+    def origin_ns(self) -> int | None:
+        """The caller's clock at the first step (None before it)."""
+        return self._origin
+
+    @property
+    def transmitters(self) -> tuple[MessageTx, MessageTx, MessageTx]:
+        """Position, pressure and valve-status transmitters (their counts)."""
+        return self._pos, self._pres, self._status
+
+    # -- the step ------------------------------------------------------------------------------------------
+    def step(self, now_ns: int) -> None:
+        """Advance the emulated rig to ``now_ns`` (the caller's monotonic clock) and send what is due."""
+        origin = self._origin
+        if origin is None:
+            origin = self._origin = now_ns
+        now = now_ns - origin
+        stats = self.stats
+        stats.steps += 1
+        if now < self._now:
+            stats.clock_backwards += 1
+            return
+        self._now = now
+        node = self._node
+        self._drain(node.t_ns)
+        bus_faults = self._bus_faults
+        if bus_faults is not None and now >= bus_faults.next_ns:
+            bus_faults.run(now, self._send_error)
+        if now - node.t_ns > self._backlog_ns:
+            self._after_gap(now)
+        amp = self.amplifier
+        pos_s, pres_s, st_s = self._pos.schedule, self._pres.schedule, self._status.schedule
+        held = self._held
+        tick, advance = amp.tick, node.advance
+        while True:
+            t = node.t_ns
+            u = tick(t)
+            if held and held[0][0] <= t:
+                self._flush(t)
+            while pos_s.due <= t:
+                self._position(t)
+                pos_s.advance()
+            while pres_s.due <= t:
+                self._pressure(t)
+                pres_s.advance()
+            while st_s.due <= t:
+                self._amp_status(t)
+                st_s.advance()
+            if node.t_next_ns > now:
+                break
+            advance(u, amp.state == _ENABLED)
+        if held and held[0][0] <= now:
+            self._flush(now)
+        truth = self.truth
+        node.fill(truth, origin)
+        truth.u_amp = amp.output
+        truth.amp_state = amp.state
+
+    def _drain(self, t: int) -> None:
+        recv = self._bus.recv
+        stats = self.stats
+        cmd_id = self._cmd_id
+        receive = self.amplifier.receive
+        bus_faults = self._bus_faults
+        off = bus_faults is not None and bus_faults.is_off(t)
+        n = 0
+        try:
+            while True:
+                if n >= self._max_frames:
+                    stats.rx_truncated += 1
+                    break
+                msg = recv(0.0)
+                if msg is None:
+                    break
+                n += 1
+                if (
+                    msg.arbitration_id != cmd_id
+                    or msg.is_error_frame
+                    or msg.is_extended_id
+                    or msg.is_remote_frame
+                    or msg.is_fd
+                ):
+                    stats.ignored += 1
+                elif off:
+                    stats.commands_in_bus_off += 1
+                else:
+                    receive(msg.data, t)
+        except (can.CanError, OSError):
+            stats.rx_errors += 1
+        stats.rx_frames += n
+
+    def _after_gap(self, now: int) -> None:
+        if now - self._node.t_ns > self._max_gap_ns:
+            self.stats.skipped_ns += self._node.jump(now - self._max_gap_ns)
+            self.stats.gaps += 1
+        oldest = now - self._backlog_ns
+        for tx in (self._pos, self._pres, self._status):
+            tx.missed += tx.schedule.skip_before(oldest)
+
+    # -- producing frames ----------------------------------------------------------------------------------
+    def _position(self, t: int) -> None:
+        tx = self._pos
+        faults = self._pos_faults
+        flags = faults.decide(t) if faults is not None else 0
+        if flags & (SILENT | FREEZE):
+            self._repeat(tx, flags, t + self._latency_ns, faults)
+            return
+        y = self._node.plant.y
+        if self._sigma_pos:
+            y += self._gauss_pos(0.0, self._sigma_pos)
+        if flags & VALUE:
+            y += faults.offset  # type: ignore[union-attr]
+        status = 0
+        lo, hi = self._pos_lo, self._pos_hi
+        if not lo <= y <= hi:  # out of the measuring range, or NaN: clamped and flagged
+            status = 1
+            y = hi if y > hi else (lo if y < lo else 0.0)
+        data = tx.last = tx.pack(tx.next_counter(), y, status)
+        self._out(tx, data, flags, t + self._latency_ns, faults)
+
+    def _pressure(self, t: int) -> None:
+        tx = self._pres
+        faults = self._pres_faults
+        flags = faults.decide(t) if faults is not None else 0
+        if flags & (SILENT | FREEZE):
+            self._repeat(tx, flags, t + self._latency_ns, faults)
+            return
+        p_l, p_s = self._node.plant.p_l, self._p_s
+        p1 = 0.5 * (p_s + p_l)
+        p2 = 0.5 * (p_s - p_l)
+        sigma = self._sigma_pres
+        if sigma:
+            p1 += self._gauss_pres(0.0, sigma)
+            p2 += self._gauss_pres(0.0, sigma)
+        if flags & VALUE:
+            p1 += faults.offset  # type: ignore[union-attr]
+        hi = self._pres_hi
+        status = 0
+        if not (p1 <= hi and p2 <= hi):  # above the transducer range, or NaN
+            status = 1
+        p1 = 0.0 if not p1 > 0.0 else (hi if p1 > hi else p1)
+        p2 = 0.0 if not p2 > 0.0 else (hi if p2 > hi else p2)
+        data = tx.last = tx.pack(tx.next_counter(), p1, p2, status)
+        self._out(tx, data, flags, t + self._latency_ns, faults)
+
+    def _amp_status(self, t: int) -> None:
+        tx = self._status
+        faults = self._status_faults
+        flags = faults.decide(t) if faults is not None else 0
+        if flags & (SILENT | FREEZE):
+            self._repeat(tx, flags, t, faults)
+            return
+        amp = self.amplifier
+        u, hi = amp.output, self._amp_hi
+        u = hi if u > hi else (-hi if u < -hi else u)
+        data = tx.last = tx.pack(tx.next_counter(), u, amp.rx_errors, amp.state)
+        self._out(tx, data, flags, t, faults)
+
+    def _repeat(self, tx: MessageTx, flags: int, send_at: int, faults: MessageFaults | None) -> None:
+        if flags & SILENT or tx.last is None:
+            tx.suppressed += 1
+            return
+        tx.frozen += 1
+        self._out(tx, tx.last, flags & ~FREEZE, send_at, faults)
+
+    def _out(self, tx: MessageTx, data: bytes, flags: int, send_at: int, faults: MessageFaults | None) -> None:
+        if flags:
+            if flags & _SKIP:
+                tx.dropped += 1
+                return
+            if flags & CORRUPT_CRC:
+                data = data[:-1] + bytes((data[-1] ^ 0xFF,))
+            if flags & WRONG_DLC:
+                data = data[:-1]
+            if flags & DELAY:
+                send_at += faults.delay_ns  # type: ignore[union-attr]
+        if send_at <= self._node.t_ns:
+            self._send(tx, data)
+            return
+        self._seq += 1
+        heapq.heappush(self._held, (send_at, self._seq, tx, data))
+        if len(self._held) > self.stats.held_peak:
+            self.stats.held_peak = len(self._held)
+
+    def _flush(self, t: int) -> None:
+        held = self._held
+        while held and held[0][0] <= t:
+            _, _, tx, data = heapq.heappop(held)
+            self._send(tx, data)
+
+    def _send(self, tx: MessageTx, data: bytes) -> None:
+        msg = tx.msg
+        msg.data = data  # type: ignore[assignment]  # python-can copies or serialises it in send
+        msg.dlc = len(data)
+        try:
+            self._bus.send(msg, 0.0)
+        except (can.CanError, OSError):
+            tx.failed += 1
+            return
+        tx.sent += 1
+
+    def _send_error(self, error_class: int, data: bytes) -> None:
+        msg = self._err_msg
+        msg.arbitration_id = error_class
+        msg.data = data  # type: ignore[assignment]
+        try:
+            self._bus.send(msg, 0.0)
+        except (can.CanError, OSError):
+            self.stats.error_frames_failed += 1
+            return
+        self.stats.error_frames_sent += 1
+
+    # -- reporting -----------------------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        """Counts of the run so far (allocates; for the end of a run, not the loop)."""
+        amp, rx = self.amplifier, self.amplifier.receiver
+        return {
+            "time_s": self._now * 1e-9,
+            "steps": self.stats.steps,
+            "integration_steps": self._node.steps,
+            "frames": {tx.name: tx.counts() for tx in self.transmitters},
+            "commands": {
+                "valid": amp.valid,
+                "bad": amp.bad,
+                "bad_crc": rx.bad_crc,
+                "wrong_dlc": rx.wrong_dlc,
+                "repeated_counter": rx.repeated,
+                "counter_jump": rx.jumps,
+                "out_of_range": rx.out_of_range,
+                "lost_frames": rx.lost,
+            },
+            "amplifier": {
+                "state": AmpState(amp.state).name,
+                "watchdog_trips": amp.trips,
+                "rearms": amp.rearms,
+                "rx_errors": amp.rx_errors,
+            },
+            "faults": self.faults.summary(),
+            "stats": self.stats.as_dict(),
+        }
+
+
+def _codec(protocol: Protocol, name: str) -> MessageCodec:
+    if name not in protocol:
+        raise SimConfigError(f"the DBC has no message {name!r}, which the emulator needs")
+    codec = protocol[name]
+    if codec.signal_names != EXPECTED_SIGNALS[name]:
+        raise SimConfigError(
+            f"message {name!r} has signals {codec.signal_names}; the emulator maps {EXPECTED_SIGNALS[name]}"
+        )
+    return codec
+
+
+def _check_range(name: str, value: float, lo: float, hi: float, hi_open: bool = False) -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and lo <= value <= hi
+    if not ok or (hi_open and value >= hi):
+        close = ")" if hi_open else "]"
+        raise SimConfigError(f"emulator {name} = {value!r}: expected a number in [{lo:g}, {hi:g}{close}")

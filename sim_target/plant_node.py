@@ -1,0 +1,168 @@
+"""The true plant of the emulator on its fixed integration grid, and the truth it exposes.
+
+The plant (:class:`hild.plant.Plant` with the scenario's true parameters, valve lag included) advances in
+steps of ``h = 1 / integration_rate``: grid instant ``n`` is ``round(n * 1e9 / integration_rate)`` ns after the
+emulator's start. Over each step the spool drive, plus input noise while the amplifier drives (a fresh sample
+per step, held over it), and the load ``F_L`` at the step's start are held (a zero-order hold, as in the
+offline simulation), and RK4 integrates one step. A plant driven here with the command sequence of an offline
+run at the same step gives the same trajectory to the last bit.
+"""
+
+from __future__ import annotations
+
+import random
+
+from hild.plant import Plant
+from hild.scenario import Scenario
+
+
+class Truth:
+    """The emulated plant's state at the emulator's current grid instant, updated in place by each step.
+
+    Attributes
+    ----------
+    t_ns : int
+        The instant on the caller's clock [ns] (the emulator's start plus the grid time; <= the last ``now_ns``).
+    t : float
+        Seconds since the emulator's start.
+    y, v, p_l : float
+        Position [m], velocity [m/s], load pressure P_1 - P_2 [Pa].
+    p1, p2 : float
+        Chamber pressures [Pa].
+    u_amp : float
+        The amplifier's output, what AMP_Applied reports [V].
+    u_applied : float
+        The plant input over the last step: ``u_amp`` plus input noise [V].
+    u_valve : float
+        The valve's effective input after its lag [V] (``u_applied`` without lag).
+    f_load : float
+        External load force at ``t`` [N].
+    amp_state : int
+        The amplifier's state (:class:`~sim_target.amplifier.AmpState`).
+    """
+
+    __slots__ = ("amp_state", "f_load", "p1", "p2", "p_l", "t", "t_ns", "u_amp", "u_applied", "u_valve", "v", "y")
+
+    def __init__(self) -> None:
+        self.t_ns = 0
+        self.t = self.y = self.v = self.p_l = self.p1 = self.p2 = 0.0
+        self.u_amp = self.u_applied = self.u_valve = self.f_load = 0.0
+        self.amp_state = 0
+
+    def as_dict(self) -> dict[str, float]:
+        """A plain copy (allocates; for logs and tests)."""
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+class PlantNode:
+    """The plant on the integration grid.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its ``truth`` parameters, ``initial_position``, ``load`` and ``noise.input`` are used.
+    integration_rate : float
+        Grid rate [Hz].
+    rng : random.Random
+        Input noise source.
+
+    Attributes
+    ----------
+    plant : Plant
+        The integrated model (``y``, ``v``, ``p_l``, ``u_v``).
+    n : int
+        Grid index of the plant's state.
+    t_ns, t_next_ns : int
+        Grid time of the state and of the next instant [ns since the start].
+    u_applied : float
+        Plant input over the last step [V].
+    """
+
+    __slots__ = (
+        "_gauss",
+        "_h",
+        "_h_ns",
+        "_load",
+        "_sigma",
+        "n",
+        "plant",
+        "steps",
+        "t_next_ns",
+        "t_ns",
+        "u_applied",
+    )
+
+    def __init__(self, scenario: Scenario, integration_rate: float, rng: random.Random) -> None:
+        self.plant = _float_plant(Plant(scenario.truth))
+        self.plant.reset(scenario.initial_position)
+        self._h = 1.0 / integration_rate
+        self._h_ns = 1e9 / integration_rate
+        self._load = None if scenario.load.is_zero else scenario.load.force
+        self._sigma = scenario.noise.input
+        self._gauss = rng.gauss
+        self.n = 0
+        self.t_ns = 0
+        self.t_next_ns = round(self._h_ns)
+        self.u_applied = 0.0
+        self.steps = 0
+
+    @property
+    def step_ns(self) -> float:
+        """Grid step [ns] (a float: the grid instants are rounded from it, so they do not drift)."""
+        return self._h_ns
+
+    def load(self, t: float) -> float:
+        """F_L at ``t`` [s since the start] [N]."""
+        return 0.0 if self._load is None else self._load(t)
+
+    def advance(self, u_amp: float, driving: bool) -> None:
+        """Integrate one grid step with ``u_amp`` [V] held, plus input noise if the amplifier is ``driving``."""
+        h = self._h
+        n = self.n
+        u = u_amp + self._gauss(0.0, self._sigma) if driving and self._sigma else u_amp
+        load = self._load
+        self.plant.step(u, load(n * h) if load is not None else 0.0, h, 1)
+        self.u_applied = u
+        n += 1
+        self.n = n
+        self.t_ns = self.t_next_ns
+        self.t_next_ns = round((n + 1) * self._h_ns)
+        self.steps += 1
+
+    def jump(self, t_ns: int) -> int:
+        """Move the grid to the last instant at or before ``t_ns`` without integrating (the state is held);
+        return the ns skipped."""
+        n = max(self.n, int(t_ns // self._h_ns))
+        while round(n * self._h_ns) > t_ns:
+            n -= 1
+        if n <= self.n:
+            return 0
+        before = self.t_ns
+        self.n = n
+        self.t_ns = round(n * self._h_ns)
+        self.t_next_ns = round((n + 1) * self._h_ns)
+        return self.t_ns - before
+
+    def fill(self, truth: Truth, origin_ns: int) -> None:
+        """Copy the state into ``truth``."""
+        p = self.plant
+        truth.t_ns = origin_ns + self.t_ns
+        truth.t = t = self.n * self._h
+        truth.y, truth.v, truth.p_l = p.y, p.v, p.p_l  # plain floats (see _float_plant)
+        truth.p1, truth.p2 = p.chamber_pressures()
+        truth.u_applied = self.u_applied
+        truth.u_valve = p.u_v if p.has_lag else self.u_applied
+        truth.f_load = self.load(t)
+
+
+def _float_plant(plant: Plant) -> Plant:
+    """``plant`` with its flow gain as a plain float.
+
+    :attr:`hild.params.PlantParams.flow_gain` divides by ``np.sqrt(rho)``, which is a ``numpy.float64`` even for
+    scalar parameters; through the flow term it turns every state of a scalar plant into a numpy scalar, and an
+    RK4 step costs ~14 us instead of ~5 us. The same value as a float gives bit-identical arithmetic.
+    """
+    if type(plant._kq) is not float:  # numpy.float64 is a float subclass
+        plant._kq = float(plant._kq)
+        plant.derivatives = plant._make_derivatives()
+    return plant

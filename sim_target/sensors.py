@@ -1,0 +1,126 @@
+"""The emulator's transmitters: each message on its own periodic schedule, with its alive counter and counts.
+
+A message is due at ``phase + round(k * 1e9 / rate)`` ns after the emulator's start (k = 0, 1, ...): its own
+clock, not the controller's. It is sampled at the first integration-grid instant at or after that (at most one
+grid step late) and sent in the same step, or later if a latency or a delay fault holds it back.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import can
+
+from drivers.codec import MessageCodec
+
+
+class Schedule:
+    """Due instants of one periodic message [ns since the emulator's start].
+
+    Attributes
+    ----------
+    due : int
+        The next due instant.
+    k : int
+        Its index.
+    """
+
+    __slots__ = ("_period_ns", "_phase_ns", "due", "k")
+
+    def __init__(self, rate_hz: float, phase_ns: int = 0) -> None:
+        self._period_ns = 1e9 / rate_hz
+        self._phase_ns = phase_ns
+        self.k = 0
+        self.due = phase_ns
+
+    @property
+    def period_ns(self) -> float:
+        return self._period_ns
+
+    def advance(self) -> None:
+        """Move to the next instant."""
+        k = self.k + 1
+        self.k = k
+        self.due = self._phase_ns + round(k * self._period_ns)
+
+    def skip_before(self, t_ns: int) -> int:
+        """Skip the instants before ``t_ns``; return how many were skipped."""
+        if self.due >= t_ns:
+            return 0
+        k = max(self.k, math.ceil((t_ns - self._phase_ns) / self._period_ns))
+        while self._phase_ns + round(k * self._period_ns) < t_ns:
+            k += 1
+        skipped = k - self.k
+        self.k = k
+        self.due = self._phase_ns + round(k * self._period_ns)
+        return skipped
+
+
+class MessageTx:
+    """One message the emulator sends.
+
+    Attributes
+    ----------
+    codec : MessageCodec
+    pack : callable
+        ``codec.pack``.
+    msg : can.Message
+        Reused for every send (python-can copies or serialises it inside ``send``).
+    schedule : Schedule
+    counter : int
+        Alive counter of the last frame packed (15 before the first, so the first carries 0).
+    last : bytes or None
+        The last clean frame packed (what a freeze repeats).
+    sent, failed : int
+        Frames handed to the bus, and sends the bus refused.
+    dropped, suppressed, frozen, missed : int
+        Frames not sent by a drop fault; not produced because the node was silent or bus-off; repeated by a
+        freeze; instants skipped after a stall longer than the backlog bound.
+    """
+
+    __slots__ = (
+        "codec",
+        "counter",
+        "dropped",
+        "failed",
+        "frame_id",
+        "frozen",
+        "last",
+        "missed",
+        "msg",
+        "name",
+        "pack",
+        "schedule",
+        "sent",
+        "suppressed",
+    )
+
+    def __init__(self, codec: MessageCodec, rate_hz: float, phase_ns: int = 0) -> None:
+        self.codec = codec
+        self.name = codec.name
+        self.frame_id = codec.frame_id
+        self.pack = codec.pack
+        self.msg = can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=bytes(codec.dlc))
+        self.schedule = Schedule(rate_hz, phase_ns)
+        self.counter = 15
+        self.last: bytes | None = None
+        self.sent = self.failed = self.dropped = self.suppressed = self.frozen = self.missed = 0
+
+    def next_counter(self) -> int:
+        """Advance the alive counter and return it (0, 1, ..., 15, 0, ...)."""
+        c = (self.counter + 1) & 15
+        self.counter = c
+        return c
+
+    def counts(self) -> dict[str, Any]:
+        """The counts as a dict (allocates; for summaries)."""
+        return {
+            "id": f"{self.frame_id:#05x}",
+            "sent": self.sent,
+            "failed": self.failed,
+            "dropped": self.dropped,
+            "suppressed": self.suppressed,
+            "frozen": self.frozen,
+            "missed": self.missed,
+        }
