@@ -139,6 +139,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exit_:  # argparse has printed the message naming the argument
         return int(exit_.code or 0)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = _StopFlag()
+    stop.install()  # from here on SIGTERM/SIGINT end the run through the summary, even during start-up
+    try:
+        return _main(args, stop)
+    finally:
+        stop.restore()
+
+
+def _main(args: argparse.Namespace, stop: _StopFlag) -> int:
     try:
         can_cfg, sim_cfg, source = read_config(args.config)
         scenario = load_scenario(args.scenario or sim_cfg["scenario"])
@@ -167,14 +176,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"hild-sim: error: {scenario.source}: {err}", file=sys.stderr)
         return 2
     log.info("emulating %s on %s:%s (config %s), seed %d", scenario.name, interface, channel, source, emulator.seed)
-    result = _run(emulator, bus, args.duration)
+    result = _run(emulator, bus, args.duration, stop)
     print(format_summary(emulator, result, f"{interface}:{channel}"))
     return 0
 
 
-def _run(emulator: Emulator, bus: can.BusABC, duration: float | None) -> dict[str, Any]:
-    stop = _StopFlag()
-    stop.install()
+def _run(emulator: Emulator, bus: can.BusABC, duration: float | None, stop: _StopFlag) -> dict[str, Any]:
     gc.collect()
     gc.freeze()  # start-up objects leave the collector's generations: collections stay short
     set_timer_slack(1)
@@ -187,7 +194,6 @@ def _run(emulator: Emulator, bus: can.BusABC, duration: float | None) -> dict[st
     finally:
         wall = (time.monotonic_ns() - t0) * 1e-9
         cpu = time.process_time() - cpu0
-        stop.restore()
         gc.unfreeze()
         bus.shutdown()
     return {"wall_s": wall, "cpu_s": cpu, "pacer": pacer, "signal": stop.signal}

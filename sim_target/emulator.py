@@ -44,7 +44,25 @@ _SKIP = DROP | SILENT
 
 
 class EmulatorStats:
-    """Counters of an emulator run (the per-message ones are on its transmitters)."""
+    """Counters of an emulator run (the per-message ones are on its transmitters).
+
+    Attributes
+    ----------
+    steps, rx_frames, ignored : int
+        Calls of ``step``; frames drained; frames drained that were not a command for the rig.
+    rx_truncated, rx_errors : int
+        Drains stopped at ``max_frames_per_step``; receive calls that raised.
+    commands_in_bus_off : int
+        Command frames discarded because they came while a bus_off fault was active.
+    error_frames_sent, error_frames_failed : int
+        Error frames of bus-wide faults sent, and refused by the bus.
+    gaps, skipped_ns : int
+        Gaps longer than ``max_gap``, and the time held over them without integrating [ns].
+    held_peak : int
+        Most frames held back at once (latency, delay faults).
+    clock_backwards : int
+        Calls with a ``now_ns`` earlier than the previous one (ignored).
+    """
 
     __slots__ = (
         "clock_backwards",
@@ -62,8 +80,9 @@ class EmulatorStats:
     )
 
     def __init__(self) -> None:
-        for name in self.__slots__:
-            setattr(self, name, 0)
+        self.steps = self.rx_frames = self.ignored = self.rx_truncated = self.rx_errors = 0
+        self.commands_in_bus_off = self.error_frames_sent = self.error_frames_failed = 0
+        self.gaps = self.skipped_ns = self.held_peak = self.clock_backwards = 0
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in self.__slots__}

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from drivers.errorframes import (
     CAN_ERR_BUSERROR,
@@ -250,6 +251,6 @@ class FaultPlan:
         bus = [f for f in self.faults if f.kind in BUS_KINDS]
         self.bus = BusFaults(bus) if bus else None
 
-    def summary(self) -> list[dict[str, object]]:
+    def summary(self) -> list[dict[str, Any]]:
         """Per fault: its ``--fault`` label, frames acted on, error frames sent."""
         return [{"fault": f.label, "frames": f.hits, "error_frames": f.events} for f in self.faults]

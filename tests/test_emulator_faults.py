@@ -155,7 +155,7 @@ def test_faults_of_the_shipped_fault_scenario_all_show(realistic: Scenario) -> N
     scenario = load_scenario("faults")
     with LockStep(scenario) as rig:
         rig.rearm()
-        states = Counter()
+        states: Counter[BusState] = Counter()
         for _ in range(12_000):
             m = rig.cycle(0.2)
             states[m.bus_state] += 1

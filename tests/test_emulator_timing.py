@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
+from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -127,5 +128,6 @@ def test_schedule_skip_and_advance() -> None:
     [("max_frames_per_step", 0), ("max_gap", 0.0), ("max_backlog", 5.0), ("sensor_phase", 1.0), ("max_gap", "1")],
 )
 def test_bad_emulator_arguments_name_the_argument(realistic: Scenario, key: str, value: object) -> None:
+    kwargs: dict[str, Any] = {key: value}
     with pytest.raises(SimConfigError, match=rf"emulator {key} = {value!r}"):
-        LockStep(realistic, **{key: value})
+        LockStep(realistic, **kwargs)

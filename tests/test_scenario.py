@@ -86,7 +86,7 @@ def test_syntax_error_and_missing_file(tmp_path: Path) -> None:
         load_scenario(str(_write(tmp_path, "[scenario\n")))
     with pytest.raises(ScenarioError, match="does not exist"):
         load_scenario(str(tmp_path / "missing.toml"))
-    with pytest.raises(ScenarioError, match="no scenario named 'nope': shipped ones are paper, realistic"):
+    with pytest.raises(ScenarioError, match=r"no scenario named 'nope': shipped ones are faults, paper, realistic"):
         load_scenario("nope")
 
 
