@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from benchmarks import bench_codec, bench_driver
+from benchmarks import bench_codec, bench_driver, bench_emulator
 
 
 def test_bench_codec_reports_every_message_and_variant(tmp_path: Path) -> None:
@@ -45,3 +45,19 @@ def test_bench_driver_reports_read_and_write_against_python_can(tmp_path: Path) 
         "write/python-can new Message",
     }
     assert results["stats"]["read/python-can"]["over_python_can"] == 1.0
+
+
+def test_bench_emulator_reports_lockstep_thread_and_process(tmp_path: Path) -> None:
+    out = tmp_path / "emulator.json"
+    assert bench_emulator.main(["--seconds", "0.3", "--cycles", "400", "--json", str(out)]) == 0
+    results = json.loads(out.read_text())
+    lockstep = results["lockstep"]
+    assert lockstep["bad_frames"] == 0
+    assert set(lockstep["stats"]) == {"step()", "step() on a null bus", "python-can traffic", "2 RK4 steps"}
+    for s in lockstep["stats"].values():
+        assert s["samples"] == 400 and 0 <= s["median_us"] <= s["p90_us"] <= s["p99_us"]
+    for name in ("thread/reference", "thread/emulator", "process/reference", "process/emulator"):
+        r = results[name]
+        assert r["rate_hz"] > 100  # ~1000 position sends (or reference ticks) per second
+        assert 0 < r["emulator_cpu_share"] < 2
+    assert results["thread/emulator"]["received_hz"] > 200  # the driver in the main loop got the frames
