@@ -12,7 +12,8 @@ time: ratios and medians are what to compare, tails are mostly the hypervisor's)
    1 kHz loop in the main thread (sleep + spin, ``CanDriver.read`` and ``write`` each cycle). Reference: the
    same two loops with a thread that only paces (no emulator).
 3. **process** — the emulator loop as ``hild-sim`` runs it (main thread of its own process, same pacer), sending
-   to a receiver bus in that process. Reference: a process pacing the same loop with no work.
+   to a receiver bus in that process, stepped at 2 kHz (the integration rate, the default) and at 1 kHz
+   (``hild-sim --rate 1000``). Reference: a process pacing the same loop at the same rate with no work.
 
 For 2 and 3: position frames sent per second, the period between successive position sends (p1 / p50 / p99,
 from ``perf_counter_ns`` taken in ``send``), CPU share of the emulator's thread or process, and, for 2, the
@@ -51,6 +52,14 @@ from sim_target.runner import EmulatorThread, Pacer, run_paced, set_timer_slack
 DBC = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
 MS = 1_000_000
 POSITION_ID = 0x110
+PACED = (
+    "thread/reference",
+    "thread/emulator",
+    "process/reference",
+    "process/emulator",
+    "process/reference 1 kHz",
+    "process/emulator 1 kHz",
+)
 
 
 class NullBus:
@@ -199,7 +208,7 @@ def lockstep(scenario: Scenario, proto: Protocol, cycles: int) -> dict[str, Any]
 # -- 2. thread ---------------------------------------------------------------------------------------------------
 def threaded(scenario: Scenario, proto: Protocol, seconds: float, with_emulator: bool) -> dict[str, Any]:
     channel = f"bench-emu-thread-{int(with_emulator)}"
-    emu_bus = VirtualBus(channel=channel, rx_queue_size=8192)
+    emu_bus = VirtualBus(channel=channel, rx_queue_size=0)  # unbounded: the reference never drains it
     rec = RecordingBus(emu_bus, POSITION_ID, int(seconds * 1500) + 100)
     drv = CanDriver(CanConfig(channel=channel, rx_queue_size=8192, max_frames_per_read=256), proto)
     drv.open()
@@ -267,7 +276,7 @@ def threaded(scenario: Scenario, proto: Protocol, seconds: float, with_emulator:
 
 
 # -- 3. process --------------------------------------------------------------------------------------------------
-def _child(conn: Any, seconds: float, with_emulator: bool) -> None:
+def _child(conn: Any, seconds: float, with_emulator: bool, rate: float) -> None:
     proto = Protocol.load(DBC)
     scenario = load_scenario("realistic")
     bus = VirtualBus(channel="bench-emu-process", rx_queue_size=0)
@@ -276,7 +285,8 @@ def _child(conn: Any, seconds: float, with_emulator: bool) -> None:
     gc.collect()
     gc.freeze()
     set_timer_slack(1)
-    pacer = Pacer(500_000, time.monotonic_ns, time.sleep, 200_000)
+    pacer = Pacer(round(1e9 / rate), time.monotonic_ns, time.sleep, 200_000)
+    ticks_per_ms = max(1, round(rate / 1000.0))
     t0 = time.monotonic_ns()
     c0 = time.process_time()
     pacer.start(t0)
@@ -288,7 +298,7 @@ def _child(conn: Any, seconds: float, with_emulator: bool) -> None:
         k = 0
         while pacer.wait() < end:
             k += 1
-            if k % 2 == 0:
+            if k % ticks_per_ms == 0:
                 rec.record()
     cpu = time.process_time() - c0
     wall = (time.monotonic_ns() - t0) * 1e-9
@@ -300,10 +310,10 @@ def _child(conn: Any, seconds: float, with_emulator: bool) -> None:
     conn.close()
 
 
-def in_process(seconds: float, with_emulator: bool) -> dict[str, Any]:
+def in_process(seconds: float, with_emulator: bool, rate: float = 2000.0) -> dict[str, Any]:
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(child, seconds, with_emulator))
+    proc = ctx.Process(target=_child, args=(child, seconds, with_emulator, rate))
     proc.start()
     try:
         if not parent.poll(seconds + 60.0):
@@ -326,10 +336,10 @@ def print_tables(results: dict[str, Any]) -> None:
     print(f"bad frames seen by the driver: {ls['bad_frames']}")
     print(f"step() / (traffic + RK4): {ls['stats']['step()']['over_traffic_plus_rk4']:.2f}x\n")
     cols = ("rate_hz", "period_p1_us", "period_p50_us", "period_p99_us", "within_100us", "emulator_cpu_share")
-    print(f"{'real time, ' + str(results['seconds']) + ' s':<22} " + " ".join(f"{c:>18}" for c in cols))
-    for name in ("thread/reference", "thread/emulator", "process/reference", "process/emulator"):
+    print(f"{'real time, ' + str(results['seconds']) + ' s':<24} " + " ".join(f"{c:>18}" for c in cols))
+    for name in PACED:
         r = results[name]
-        print(f"{name:<22} " + " ".join(f"{r[c]:>18.3f}" for c in cols))
+        print(f"{name:<24} " + " ".join(f"{r[c]:>18.3f}" for c in cols))
     print("\nmain 1 kHz loop beside the thread: wake late p50 / p99 µs, cycles > 100 µs late, loop CPU share")
     for name in ("thread/reference", "thread/emulator"):
         r = results[name]
@@ -354,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     results["thread/emulator"] = threaded(scenario, proto, args.seconds, with_emulator=True)
     results["process/reference"] = in_process(args.seconds, with_emulator=False)
     results["process/emulator"] = in_process(args.seconds, with_emulator=True)
+    results["process/reference 1 kHz"] = in_process(args.seconds, with_emulator=False, rate=1000.0)
+    results["process/emulator 1 kHz"] = in_process(args.seconds, with_emulator=True, rate=1000.0)
     print_tables(results)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

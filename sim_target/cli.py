@@ -3,16 +3,17 @@
 ::
 
     hild-sim --config configs/vcan.toml [--scenario NAME|PATH] [--interface I] [--channel C]
-             [--fault KIND[:TARGET][:KEY=VALUE]...]... [--duration S] [--seed N] [--start-disabled]
-             [--log-level LEVEL]
+             [--fault KIND[:TARGET][:KEY=VALUE]...]... [--duration S] [--rate HZ] [--seed N]
+             [--start-disabled] [--log-level LEVEL]
 
 The config's ``[can]`` section (interface, channel, bitrate, dbc, rx_queue_size) says where the bus is and its
 ``[sim]`` section which scenario to emulate; the other sections are the daemon's and are not read here. The
-emulator runs in the main thread (no other Python thread competes for the GIL), stepping at the scenario's
-``[emulator] integration_rate`` on absolute deadlines (sleep, then spin the last 200 us). SIGTERM and SIGINT
-stop it cleanly: the bus is shut down and a summary is printed (frames sent per message, commands received,
-watchdog trips, faults injected, CPU time). Exit status: 0 done, 1 the bus could not be opened, 2 a bad argument,
-config, scenario or fault (the message names it).
+emulator runs in the main thread (no other Python thread competes for the GIL), stepping at ``--rate`` (default
+the scenario's ``[emulator] integration_rate``) on absolute deadlines (sleep, then spin the last 200 us; the spin
+is most of its CPU: a lower rate halves it, and commands then take effect up to one step period early, see
+:mod:`sim_target.emulator`). SIGTERM and SIGINT stop it cleanly: the bus is shut down and a summary is printed
+(frames sent per message, commands received, watchdog trips, faults injected, CPU time). Exit status: 0 done,
+1 the bus could not be opened, 2 a bad argument, config, scenario or fault (the message names it).
 """
 
 from __future__ import annotations
@@ -75,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="inject a fault, KIND[:TARGET][:KEY=VALUE]..., e.g. drop:position:at=2:duration=0.1:probability=0.5",
     )
     parser.add_argument("--duration", type=positive_float, help="run for S seconds (default: until SIGTERM/SIGINT)")
+    parser.add_argument(
+        "--rate", type=positive_float, help="steps per second [Hz] (default: the scenario's integration rate)"
+    )
     parser.add_argument("--seed", type=nonneg_int, help="noise and fault seed (default: the scenario's first seed)")
     parser.add_argument(
         "--start-disabled", action="store_true", help="amplifier powers up DISABLED instead of WATCHDOG_LATCHED"
@@ -176,16 +180,21 @@ def _main(args: argparse.Namespace, stop: _StopFlag) -> int:
         print(f"hild-sim: error: {scenario.source}: {err}", file=sys.stderr)
         return 2
     log.info("emulating %s on %s:%s (config %s), seed %d", scenario.name, interface, channel, source, emulator.seed)
-    result = _run(emulator, bus, args.duration, stop)
+    rate = args.rate or emulator.spec.integration_rate
+    if not 10.0 <= rate <= 100_000.0:
+        bus.shutdown()
+        print(f"hild-sim: error: argument --rate: {rate:g} Hz is outside [10, 100000] Hz", file=sys.stderr)
+        return 2
+    result = _run(emulator, bus, args.duration, rate, stop)
     print(format_summary(emulator, result, f"{interface}:{channel}"))
     return 0
 
 
-def _run(emulator: Emulator, bus: can.BusABC, duration: float | None, stop: _StopFlag) -> dict[str, Any]:
+def _run(emulator: Emulator, bus: can.BusABC, duration: float | None, rate: float, stop: _StopFlag) -> dict[str, Any]:
     gc.collect()
     gc.freeze()  # start-up objects leave the collector's generations: collections stay short
     set_timer_slack(1)
-    pacer = Pacer(round(1e9 / emulator.spec.integration_rate), time.monotonic_ns, time.sleep, SPIN_MARGIN_NS)
+    pacer = Pacer(round(1e9 / rate), time.monotonic_ns, time.sleep, SPIN_MARGIN_NS)
     t0 = time.monotonic_ns()
     cpu0 = time.process_time()
     pacer.start(t0)
@@ -196,7 +205,7 @@ def _run(emulator: Emulator, bus: can.BusABC, duration: float | None, stop: _Sto
         cpu = time.process_time() - cpu0
         gc.unfreeze()
         bus.shutdown()
-    return {"wall_s": wall, "cpu_s": cpu, "pacer": pacer, "signal": stop.signal}
+    return {"wall_s": wall, "cpu_s": cpu, "pacer": pacer, "signal": stop.signal, "rate": rate}
 
 
 def format_summary(emulator: Emulator, result: dict[str, Any], where: str) -> str:
@@ -230,7 +239,7 @@ def format_summary(emulator: Emulator, result: dict[str, Any], where: str) -> st
     for f in s["faults"]:
         lines.append(f"  {f['fault']:<48} frames {f['frames']}, error frames {f['error_frames']}")
     lines.append(
-        f"loop: {st['steps']} steps at {emulator.spec.integration_rate:g} Hz, {pacer.skipped} deadlines skipped, "
+        f"loop: {st['steps']} steps at {result['rate']:g} Hz, {pacer.skipped} deadlines skipped, "
         f"latest wake {pacer.late_max_ns / 1e3:.0f} us late, {st['gaps']} gaps over the bound "
         f"({st['skipped_ns'] / 1e9:.3f} s held)"
     )

@@ -3,9 +3,10 @@
 :meth:`Emulator.step` does one round on the caller's time, on any python-can bus:
 
 1. drain the bus without blocking (at most ``max_frames_per_step`` frames): VALVE_COMMAND frames go to the
-   :class:`~sim_target.amplifier.ValveAmplifier` and take effect from the plant's current grid instant;
-   every other frame (heartbeat, error frames, foreign IDs, extended, remote or FD frames) is ignored and
-   counted;
+   :class:`~sim_target.amplifier.ValveAmplifier` and take effect from the plant's current grid instant (the
+   last one at or before the previous call's ``now_ns``: in lock-step, the cycle in which the loop sent them;
+   stepped on a real clock, up to one step period before they arrived); every other frame (heartbeat, error
+   frames, foreign IDs, extended, remote or FD frames) is ignored and counted;
 2. send the error frames of bus-wide faults that are due;
 3. integrate the plant on its grid (:mod:`sim_target.plant_node`) up to the last instant at or before
    ``now_ns``, running the amplifier's watchdog at every instant and, at every instant, sampling and sending

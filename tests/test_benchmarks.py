@@ -56,7 +56,7 @@ def test_bench_emulator_reports_lockstep_thread_and_process(tmp_path: Path) -> N
     assert set(lockstep["stats"]) == {"step()", "step() on a null bus", "python-can traffic", "2 RK4 steps"}
     for s in lockstep["stats"].values():
         assert s["samples"] == 400 and 0 <= s["median_us"] <= s["p90_us"] <= s["p99_us"]
-    for name in ("thread/reference", "thread/emulator", "process/reference", "process/emulator"):
+    for name in bench_emulator.PACED:
         r = results[name]
         assert r["rate_hz"] > 100  # ~1000 position sends (or reference ticks) per second
         assert 0 < r["emulator_cpu_share"] < 2

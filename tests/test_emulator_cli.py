@@ -28,7 +28,7 @@ def test_short_run_feeds_a_driver_and_prints_the_summary(capsys: pytest.CaptureF
         code = main(
             [
                 "--config", SIM_CONFIG, "--interface", "virtual", "--channel", channel, "--duration", "0.3",
-                "--seed", "4", "--fault", "corrupt_crc:pressure:at=0.1:duration=0.05",
+                "--seed", "4", "--rate", "1000", "--fault", "corrupt_crc:pressure:at=0.1:duration=0.05",
             ]
         )  # fmt: skip
         m = driver.read(1)
@@ -47,6 +47,7 @@ def test_short_run_feeds_a_driver_and_prints_the_summary(capsys: pytest.CaptureF
     assert f"SENSOR_POSITION  0x110  {received[0x110]:>8}" in out  # what it says it sent is what arrived
     assert "amplifier: WATCHDOG_LATCHED" in out
     assert "corrupt_crc:pressure:at=0.1:duration=0.05" in out
+    assert "steps at 1000 Hz" in out
     assert "CPU:" in out and "% of" in out
 
 
@@ -80,6 +81,8 @@ def test_sigterm_stops_cleanly_with_a_summary(tmp_path: Path) -> None:
         (["--duration", "-1"], "argument --duration: '-1' must be a positive"),
         (["--duration", "soon"], "argument --duration: 'soon' is not a number"),
         (["--seed", "x"], "argument --seed: 'x' is not an integer"),
+        (["--rate", "0"], "argument --rate: '0' must be a positive"),
+        (["--rate", "5"], "argument --rate: 5 Hz is outside [10, 100000] Hz"),
         (["--fault", "drop:positon"], "argument --fault: --fault 'drop:positon': target = 'positon'"),
         (["--fault", "spike:position"], "argument --fault: --fault 'spike:position' (spike): value = 0.0"),
         (["--log-level", "loud"], "argument --log-level: invalid choice: 'loud'"),
