@@ -9,8 +9,9 @@ time: ratios and medians are what to compare, tails are mostly the hypervisor's)
    ``recv``, the frames sent from prepared messages to one receiver), and two RK4 steps of ``hild.plant.Plant``;
    and ``step()`` of a second emulator on a bus that neither receives nor sends (its own logic alone).
 2. **thread** — :class:`~sim_target.runner.EmulatorThread` at the integration rate (2 kHz), with a daemon-like
-   1 kHz loop in the main thread (sleep + spin, ``CanDriver.read`` and ``write`` each cycle). Reference: the
-   same two loops with a thread that only paces (no emulator).
+   1 kHz loop in the main thread (sleep + spin, ``CanDriver.read`` and ``write`` each cycle); and the same with
+   the emulator thread only sleeping (``spin_margin=0``: it then holds the GIL only while it works). Reference:
+   the same two loops with a thread that only paces (no emulator).
 3. **process** — the emulator loop as ``hild-sim`` runs it (main thread of its own process, same pacer), sending
    to a receiver bus in that process, stepped at 2 kHz (the integration rate, the default) and at 1 kHz
    (``hild-sim --rate 1000``). Reference: a process pacing the same loop at the same rate with no work.
@@ -55,6 +56,7 @@ POSITION_ID = 0x110
 PACED = (
     "thread/reference",
     "thread/emulator",
+    "thread/emulator no spin",
     "process/reference",
     "process/emulator",
     "process/reference 1 kHz",
@@ -206,8 +208,10 @@ def lockstep(scenario: Scenario, proto: Protocol, cycles: int) -> dict[str, Any]
 
 
 # -- 2. thread ---------------------------------------------------------------------------------------------------
-def threaded(scenario: Scenario, proto: Protocol, seconds: float, with_emulator: bool) -> dict[str, Any]:
-    channel = f"bench-emu-thread-{int(with_emulator)}"
+def threaded(
+    scenario: Scenario, proto: Protocol, seconds: float, with_emulator: bool, spin_margin: float = 200e-6
+) -> dict[str, Any]:
+    channel = f"bench-emu-thread-{int(with_emulator)}-{spin_margin:g}"
     emu_bus = VirtualBus(channel=channel, rx_queue_size=0)  # unbounded: the reference never drains it
     rec = RecordingBus(emu_bus, POSITION_ID, int(seconds * 1500) + 100)
     drv = CanDriver(CanConfig(channel=channel, rx_queue_size=8192, max_frames_per_read=256), proto)
@@ -216,7 +220,7 @@ def threaded(scenario: Scenario, proto: Protocol, seconds: float, with_emulator:
     cpu = {"s": 0.0}
     if with_emulator:
         emu = Emulator(scenario, rec, proto, start_latched=False)  # type: ignore[arg-type]
-        runner: Any = EmulatorThread(emu)
+        runner: Any = EmulatorThread(emu, spin_margin=spin_margin)
     else:
 
         def pace_only() -> None:
@@ -341,7 +345,7 @@ def print_tables(results: dict[str, Any]) -> None:
         r = results[name]
         print(f"{name:<24} " + " ".join(f"{r[c]:>18.3f}" for c in cols))
     print("\nmain 1 kHz loop beside the thread: wake late p50 / p99 µs, cycles > 100 µs late, loop CPU share")
-    for name in ("thread/reference", "thread/emulator"):
+    for name in PACED[:3]:
         r = results[name]
         print(
             f"{name:<22} {r['loop_late_p50_us']:>8.1f} {r['loop_late_p99_us']:>8.1f} "
@@ -362,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {"seconds": args.seconds, "lockstep": lockstep(scenario, proto, args.cycles)}
     results["thread/reference"] = threaded(scenario, proto, args.seconds, with_emulator=False)
     results["thread/emulator"] = threaded(scenario, proto, args.seconds, with_emulator=True)
+    results["thread/emulator no spin"] = threaded(scenario, proto, args.seconds, with_emulator=True, spin_margin=0.0)
     results["process/reference"] = in_process(args.seconds, with_emulator=False)
     results["process/emulator"] = in_process(args.seconds, with_emulator=True)
     results["process/reference 1 kHz"] = in_process(args.seconds, with_emulator=False, rate=1000.0)
