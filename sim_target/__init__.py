@@ -11,11 +11,12 @@ Or :class:`EmulatorThread` (a thread of the caller's process), or ``hild-sim`` (
 from __future__ import annotations
 
 from sim_target.amplifier import AmpState, ValveAmplifier
-from sim_target.emulator import Emulator, EmulatorStats
+from sim_target.emulator import Emulator
 from sim_target.errors import FaultSpecError, SimBusError, SimConfigError, SimError, SimOperationError
 from sim_target.faults import check_fault, describe, parse_fault
 from sim_target.plant_node import Truth
 from sim_target.runner import EmulatorThread, Pacer, run_paced
+from sim_target.stats import EmulatorStats
 
 __all__ = [
     "AmpState",

@@ -24,69 +24,23 @@ counter does not advance, as for a node that stalled). A ``now_ns`` earlier than
 
 from __future__ import annotations
 
-import heapq
 import random
 from collections.abc import Sequence
 from typing import Any
 
 import can
 
-from drivers.can_driver import EXPECTED_SIGNALS
-from drivers.codec import MessageCodec, Protocol
+from drivers.codec import Protocol
 from hild.scenario import FaultSpec, Scenario
 from sim_target.amplifier import AmpState, ValveAmplifier
 from sim_target.errors import SimConfigError
-from sim_target.injection import CORRUPT_CRC, DELAY, DROP, FREEZE, SILENT, VALUE, WRONG_DLC, FaultPlan, MessageFaults
+from sim_target.injection import FREEZE, SILENT, VALUE, FaultPlan, MessageFaults
+from sim_target.outbox import Outbox
 from sim_target.plant_node import PlantNode, Truth
-from sim_target.sensors import MessageTx
+from sim_target.sensors import MessageTx, message_codec
+from sim_target.stats import EmulatorStats, summarize
 
 _ENABLED = int(AmpState.ENABLED)
-_SKIP = DROP | SILENT
-
-
-class EmulatorStats:
-    """Counters of an emulator run (the per-message ones are on its transmitters).
-
-    Attributes
-    ----------
-    steps, rx_frames, ignored : int
-        Calls of ``step``; frames drained; frames drained that were not a command for the rig.
-    rx_truncated, rx_errors : int
-        Drains stopped at ``max_frames_per_step``; receive calls that raised.
-    commands_in_bus_off : int
-        Command frames discarded because they came while a bus_off fault was active.
-    error_frames_sent, error_frames_failed : int
-        Error frames of bus-wide faults sent, and refused by the bus.
-    gaps, skipped_ns : int
-        Gaps longer than ``max_gap``, and the time held over them without integrating [ns].
-    held_peak : int
-        Most frames held back at once (latency, delay faults).
-    clock_backwards : int
-        Calls with a ``now_ns`` earlier than the previous one (ignored).
-    """
-
-    __slots__ = (
-        "clock_backwards",
-        "commands_in_bus_off",
-        "error_frames_failed",
-        "error_frames_sent",
-        "gaps",
-        "held_peak",
-        "ignored",
-        "rx_errors",
-        "rx_frames",
-        "rx_truncated",
-        "skipped_ns",
-        "steps",
-    )
-
-    def __init__(self) -> None:
-        self.steps = self.rx_frames = self.ignored = self.rx_truncated = self.rx_errors = 0
-        self.commands_in_bus_off = self.error_frames_sent = self.error_frames_failed = 0
-        self.gaps = self.skipped_ns = self.held_peak = self.clock_backwards = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return {name: getattr(self, name) for name in self.__slots__}
 
 
 class Emulator:
@@ -137,7 +91,7 @@ class Emulator:
         self.scenario = scenario
         self.spec = spec
         self.protocol = protocol if protocol is not None else Protocol.load()
-        cmd = _codec(self.protocol, "VALVE_COMMAND")
+        cmd = message_codec(self.protocol, "VALVE_COMMAND")
         self.seed = scenario.seeds[0] if seed is None else int(seed)
         self._bus = bus
         self._node = PlantNode(scenario, spec.integration_rate, random.Random(f"{self.seed}/input"))
@@ -145,9 +99,9 @@ class Emulator:
         self.amplifier = ValveAmplifier(cmd, spec.watchdog, u_max, start_latched, max_lost)
         self._cmd_id = cmd.frame_id
         phase = round(sensor_phase * 1e9)
-        self._pos = MessageTx(_codec(self.protocol, "SENSOR_POSITION"), spec.position_rate, phase)
-        self._pres = MessageTx(_codec(self.protocol, "SENSOR_PRESSURE"), spec.pressure_rate, phase)
-        self._status = MessageTx(_codec(self.protocol, "VALVE_STATUS"), spec.status_rate)
+        self._pos = MessageTx(message_codec(self.protocol, "SENSOR_POSITION"), spec.position_rate, phase)
+        self._pres = MessageTx(message_codec(self.protocol, "SENSOR_PRESSURE"), spec.pressure_rate, phase)
+        self._status = MessageTx(message_codec(self.protocol, "VALVE_STATUS"), spec.status_rate)
         pos_sig = self._pos.codec.layout.signals[0]
         self._pos_lo, self._pos_hi = pos_sig.minimum, pos_sig.maximum
         self._pres_hi = self._pres.codec.layout.signals[0].maximum
@@ -160,9 +114,7 @@ class Emulator:
         self._pos_faults, self._pres_faults, self._status_faults = self.faults.messages
         self._bus_faults = self.faults.bus
         self._latency_ns = round(spec.sensor_latency * 1e9)
-        self._held: list[tuple[int, int, MessageTx, bytes]] = []  # a heap on (send time, sequence)
-        self._seq = 0
-        self._err_msg = can.Message(arbitration_id=0, is_error_frame=True, is_extended_id=False, data=bytes(8))
+        self.outbox = Outbox(bus)
         self._max_frames = max_frames_per_step
         self._max_gap_ns = round(max_gap * 1e9)
         self._backlog_ns = round(max_backlog * 1e9)
@@ -201,18 +153,19 @@ class Emulator:
         self._drain(node.t_ns)
         bus_faults = self._bus_faults
         if bus_faults is not None and now >= bus_faults.next_ns:
-            bus_faults.run(now, self._send_error)
+            bus_faults.run(now, self.outbox.send_error)
         if now - node.t_ns > self._backlog_ns:
             self._after_gap(now)
         amp = self.amplifier
         pos_s, pres_s, st_s = self._pos.schedule, self._pres.schedule, self._status.schedule
-        held = self._held
+        outbox = self.outbox
+        held = outbox.held
         tick, advance = amp.tick, node.advance
         while True:
             t = node.t_ns
             u = tick(t)
             if held and held[0][0] <= t:
-                self._flush(t)
+                outbox.flush(t)
             while pos_s.due <= t:
                 self._position(t)
                 pos_s.advance()
@@ -226,7 +179,7 @@ class Emulator:
                 break
             advance(u, amp.state == _ENABLED)
         if held and held[0][0] <= now:
-            self._flush(now)
+            outbox.flush(now)
         truth = self.truth
         node.fill(truth, origin)
         truth.u_amp = amp.output
@@ -292,7 +245,7 @@ class Emulator:
             status = 1
             y = hi if y > hi else (lo if y < lo else 0.0)
         data = tx.last = tx.pack(tx.next_counter(), y, status)
-        self._out(tx, data, flags, t + self._latency_ns, faults)
+        self.outbox.out(tx, data, flags, t + self._latency_ns, faults, self._node.t_ns)
 
     def _pressure(self, t: int) -> None:
         tx = self._pres
@@ -317,7 +270,7 @@ class Emulator:
         p1 = 0.0 if not p1 > 0.0 else (hi if p1 > hi else p1)
         p2 = 0.0 if not p2 > 0.0 else (hi if p2 > hi else p2)
         data = tx.last = tx.pack(tx.next_counter(), p1, p2, status)
-        self._out(tx, data, flags, t + self._latency_ns, faults)
+        self.outbox.out(tx, data, flags, t + self._latency_ns, faults, self._node.t_ns)
 
     def _amp_status(self, t: int) -> None:
         tx = self._status
@@ -330,101 +283,28 @@ class Emulator:
         u, hi = amp.output, self._amp_hi
         u = hi if u > hi else (-hi if u < -hi else u)
         data = tx.last = tx.pack(tx.next_counter(), u, amp.rx_errors, amp.state)
-        self._out(tx, data, flags, t, faults)
+        self.outbox.out(tx, data, flags, t, faults, self._node.t_ns)
 
     def _repeat(self, tx: MessageTx, flags: int, send_at: int, faults: MessageFaults | None) -> None:
         if flags & SILENT or tx.last is None:
             tx.suppressed += 1
             return
         tx.frozen += 1
-        self._out(tx, tx.last, flags & ~FREEZE, send_at, faults)
-
-    def _out(self, tx: MessageTx, data: bytes, flags: int, send_at: int, faults: MessageFaults | None) -> None:
-        if flags:
-            if flags & _SKIP:
-                tx.dropped += 1
-                return
-            if flags & CORRUPT_CRC:
-                data = data[:-1] + bytes((data[-1] ^ 0xFF,))
-            if flags & WRONG_DLC:
-                data = data[:-1]
-            if flags & DELAY:
-                send_at += faults.delay_ns  # type: ignore[union-attr]
-        if send_at <= self._node.t_ns:
-            self._send(tx, data)
-            return
-        self._seq += 1
-        heapq.heappush(self._held, (send_at, self._seq, tx, data))
-        if len(self._held) > self.stats.held_peak:
-            self.stats.held_peak = len(self._held)
-
-    def _flush(self, t: int) -> None:
-        held = self._held
-        while held and held[0][0] <= t:
-            _, _, tx, data = heapq.heappop(held)
-            self._send(tx, data)
-
-    def _send(self, tx: MessageTx, data: bytes) -> None:
-        msg = tx.msg
-        msg.data = data  # type: ignore[assignment]  # python-can copies or serialises it in send
-        msg.dlc = len(data)
-        try:
-            self._bus.send(msg, 0.0)
-        except (can.CanError, OSError):
-            tx.failed += 1
-            return
-        tx.sent += 1
-
-    def _send_error(self, error_class: int, data: bytes) -> None:
-        msg = self._err_msg
-        msg.arbitration_id = error_class
-        msg.data = data  # type: ignore[assignment]
-        try:
-            self._bus.send(msg, 0.0)
-        except (can.CanError, OSError):
-            self.stats.error_frames_failed += 1
-            return
-        self.stats.error_frames_sent += 1
+        self.outbox.out(tx, tx.last, flags & ~FREEZE, send_at, faults, self._node.t_ns)
 
     # -- reporting -----------------------------------------------------------------------------------------
+    @property
+    def time_ns(self) -> int:
+        """The last ``now_ns`` stepped to, from the start [ns]."""
+        return self._now
+
+    @property
+    def integration_steps(self) -> int:
+        return self._node.steps
+
     def summary(self) -> dict[str, Any]:
         """Counts of the run so far (allocates; for the end of a run, not the loop)."""
-        amp, rx = self.amplifier, self.amplifier.receiver
-        return {
-            "time_s": self._now * 1e-9,
-            "steps": self.stats.steps,
-            "integration_steps": self._node.steps,
-            "frames": {tx.name: tx.counts() for tx in self.transmitters},
-            "commands": {
-                "valid": amp.valid,
-                "bad": amp.bad,
-                "bad_crc": rx.bad_crc,
-                "wrong_dlc": rx.wrong_dlc,
-                "repeated_counter": rx.repeated,
-                "counter_jump": rx.jumps,
-                "out_of_range": rx.out_of_range,
-                "lost_frames": rx.lost,
-            },
-            "amplifier": {
-                "state": AmpState(amp.state).name,
-                "watchdog_trips": amp.trips,
-                "rearms": amp.rearms,
-                "rx_errors": amp.rx_errors,
-            },
-            "faults": self.faults.summary(),
-            "stats": self.stats.as_dict(),
-        }
-
-
-def _codec(protocol: Protocol, name: str) -> MessageCodec:
-    if name not in protocol:
-        raise SimConfigError(f"the DBC has no message {name!r}, which the emulator needs")
-    codec = protocol[name]
-    if codec.signal_names != EXPECTED_SIGNALS[name]:
-        raise SimConfigError(
-            f"message {name!r} has signals {codec.signal_names}; the emulator maps {EXPECTED_SIGNALS[name]}"
-        )
-    return codec
+        return summarize(self)
 
 
 def _check_range(name: str, value: float, lo: float, hi: float, hi_open: bool = False) -> None:

@@ -12,7 +12,9 @@ from typing import Any
 
 import can
 
-from drivers.codec import MessageCodec
+from drivers.can_driver import EXPECTED_SIGNALS
+from drivers.codec import MessageCodec, Protocol
+from sim_target.errors import SimConfigError
 
 
 class Schedule:
@@ -124,3 +126,15 @@ class MessageTx:
             "frozen": self.frozen,
             "missed": self.missed,
         }
+
+
+def message_codec(protocol: Protocol, name: str) -> MessageCodec:
+    """The codec of message ``name``, checked to carry the signals the emulator maps (in that order)."""
+    if name not in protocol:
+        raise SimConfigError(f"the DBC has no message {name!r}, which the emulator needs")
+    codec = protocol[name]
+    if codec.signal_names != EXPECTED_SIGNALS[name]:
+        raise SimConfigError(
+            f"message {name!r} has signals {codec.signal_names}; the emulator maps {EXPECTED_SIGNALS[name]}"
+        )
+    return codec

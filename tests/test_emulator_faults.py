@@ -70,7 +70,7 @@ def test_delay_holds_frames_back_the_daemon_sees_the_gap(realistic: Scenario) ->
     assert ms[60].position_age_ns == 0  # then the frame sampled at 50 ms arrives
     assert ms[60].position == pytest.approx(truths[50]["y"], abs=0.5e-7)
     assert ms[60].position != pytest.approx(truths[60]["y"], abs=1e-6)
-    assert rig.emulator.stats.held_peak == 10
+    assert rig.emulator.outbox.held_peak == 10
 
 
 def test_freeze_repeats_payload_and_counter(realistic: Scenario) -> None:

@@ -110,7 +110,7 @@ def test_sensor_latency_holds_each_frame_back_and_keeps_its_sample(realistic: Sc
                 # the frame sent at k ms carries the sample of k - 2 ms
                 assert decode(frames[0])[2][0] == pytest.approx(truth_at[k - 2], abs=0.5e-7 + 1e-12)
             rig.driver.write(1.0, True, now_ns=k * MS)
-        assert rig.emulator.stats.held_peak >= 2
+        assert rig.emulator.outbox.held_peak >= 2
 
 
 def test_schedule_skip_and_advance() -> None:
