@@ -138,7 +138,12 @@ class Emulator:
 
     # -- the step ------------------------------------------------------------------------------------------
     def step(self, now_ns: int) -> None:
-        """Advance the emulated rig to ``now_ns`` (the caller's monotonic clock) and send what is due."""
+        """Advance the emulated rig to ``now_ns`` (the caller's monotonic clock) and send what is due.
+
+        In lock-step, pass each cycle's *deadline* (not the time the loop woke): the message schedules start at
+        the first ``now_ns``, so a cycle woken earlier (relative to its deadline) than the first one was would
+        find its frames not yet due.
+        """
         origin = self._origin
         if origin is None:
             origin = self._origin = now_ns

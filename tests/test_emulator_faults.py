@@ -253,3 +253,13 @@ def test_a_bad_fault_of_a_scenario_is_refused_naming_its_index(realistic: Scenar
     faults = [fault("drop", "position"), fault("offset", "all", value=1.0)]
     with pytest.raises(FaultSpecError, match=r"faults\[1\] \(offset\): target = 'all'"):
         LockStep(variant(realistic, faults=faults))
+
+
+def test_readings_beyond_the_encodable_range_are_clamped_and_flagged(realistic: Scenario) -> None:
+    faults = [fault("offset", "position", at=0.02, duration=0.01, value=1.0)]
+    faults.append(fault("offset", "pressure", at=0.02, duration=0.01, value=50e6))
+    ms, _, _ = run(realistic, faults, cycles=40)
+    for m in ms[20:30]:
+        assert m.position == 0.5 and m.position_sensor == 1 and not m.position_valid
+        assert m.p1 == 40e6 and m.pressure_sensor == 1 and not m.pressure_valid
+    assert ms[30].position_valid and ms[30].pressure_valid

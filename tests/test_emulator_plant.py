@@ -74,6 +74,9 @@ def test_frames_decode_to_truth_plus_noise_of_the_configured_rms(realistic: Scen
     inputs = []
     commands = command_sequence(3001)
     with LockStep(scenario) as rig:
+        for _ in range(5):
+            rig.cycle(1.0)  # latched: no drive, and no input noise either
+            assert rig.emulator.truth.u_applied == 0.0
         rig.rearm()
         for u in commands:
             truth = rig.emulator.truth

@@ -131,3 +131,12 @@ def test_bad_emulator_arguments_name_the_argument(realistic: Scenario, key: str,
     kwargs: dict[str, Any] = {key: value}
     with pytest.raises(SimConfigError, match=rf"emulator {key} = {value!r}"):
         LockStep(realistic, **kwargs)
+
+
+def test_the_emulator_refuses_a_protocol_without_its_messages() -> None:
+    from sim_target.sensors import message_codec
+
+    with pytest.raises(SimConfigError, match="the DBC has no message 'VALVE_STATUS'"):
+        message_codec({}, "VALVE_STATUS")  # type: ignore[arg-type]
+    with pytest.raises(SimConfigError, match="message 'HILD_HEARTBEAT' has signals"):
+        message_codec({"HILD_HEARTBEAT": PROTOCOL["VALVE_COMMAND"]}, "HILD_HEARTBEAT")  # type: ignore[arg-type]
