@@ -1,0 +1,169 @@
+"""A synthetic telemetry producer: a paced loop that writes plausible rows, for demos, tests and benchmarks.
+
+It paces like the daemon (absolute deadlines, sleep to ``deadline - margin`` then spin on
+``perf_counter_ns``, skip missed deadlines, never catch up) and publishes through the real
+:class:`~hild.telemetry.publisher.TelemetryPublisher`, so ``hild view`` can be tried without a rig::
+
+    python -m hild.telemetry.synthetic --rig demo --duration 30 [--plant]
+    hild view --rig demo      # or: python -m hild.telemetry.view --rig demo
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import math
+import random
+import time
+
+from hild.telemetry.pacing import calibrate_work, paced_loop, quantiles_us, set_timer_slack_ns, spin_work
+from hild.telemetry.schema import LoopState
+
+NAN = math.nan
+
+
+def synthetic_row(cycle: int, t: float, lateness_us: float = 0.0, compute_us: float = 0.0) -> tuple[float, ...]:
+    """One plausible row: a 0.5 Hz sine reference tracked with a small lag, pressures, a sliding-mode law."""
+    w = 2.0 * math.pi * 0.5
+    yd = 0.05 * math.sin(w * t)
+    yd1 = 0.05 * w * math.cos(w * t)
+    truth = 0.05 * math.sin(w * (t - 0.004))
+    y = truth + 2e-6 * math.sin(977.0 * t)
+    e = yd - y
+    p1 = 5e6 + 2e6 * math.sin(w * t + 0.3)
+    p2 = 5e6 - 2e6 * math.sin(w * t + 0.3)
+    u = max(-10.0, min(10.0, 400.0 * e + 2.0 * yd1))
+    state = LoopState.ACTIVE if t >= 0.2 else LoopState.READY
+    return (
+        cycle,
+        t,
+        yd,
+        yd1,
+        y,
+        y + 1e-6,
+        yd1 - w * 2e-4,
+        p1,
+        p2,
+        u,
+        1,
+        e,
+        30.0 * e,
+        900.0 * e,
+        -0.3 * math.cos(w * t),
+        0.1 * math.sin(w * t),
+        NAN,
+        NAN,
+        NAN,
+        lateness_us,
+        compute_us,
+        int(state),
+        0,
+        0,
+        0,
+        0,
+        truth,
+    )
+
+
+class PlantRig:
+    """A closed loop on the plant model: the ESO-BSMC law tracks a 10 mm, 0.5 Hz filtered square wave.
+
+    The plant (:class:`hild.plant.Plant`, nominal parameters) is stepped in lock step, one period after each
+    command; the position sensor has 0.04 mm of Gaussian noise. ``gains`` are ESO-BSMC's k1, k2, k3 [1/s],
+    omega_o1, omega_o2 [rad/s].
+    """
+
+    def __init__(self, ts: float, gains: tuple[float, ...] = (80.0, 80.0, 80.0, 100.0, 600.0), seed: int = 1):
+        from hild.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
+        from hild.params import PlantParams
+        from hild.plant import Plant
+        from hild.trajectories import Square
+
+        p = PlantParams()
+        self.plant = Plant(p)
+        self.ctrl = EsoBsmc(EsoBsmcGains(*gains), p, ts)
+        self.ref = Square(amplitude=0.01, frequency=0.5, prefilter=20.0).eval
+        self.ts, self.u_max = ts, float(p.u_max)
+        self.rng = random.Random(seed)
+        self.overruns = 0
+
+    def row(self, cycle: int, t: float, lateness_us: float, compute_us: float) -> tuple[float, ...]:
+        """Measure, control, step the plant one period; return the cycle's row."""
+        plant, ctrl = self.plant, self.ctrl
+        y = plant.y + self.rng.gauss(0.0, 4e-5)
+        p1, p2 = plant.chamber_pressures()
+        yd, yd1, yd2, yd3 = self.ref(t)
+        u = ctrl.step(y, p1 - p2, yd, yd1, yd2, yd3)
+        sent = min(self.u_max, max(-self.u_max, u))
+        if sent != u:
+            ctrl.applied(sent)
+        truth = plant.y
+        plant.step(sent, 0.0, self.ts, 2)
+        return (
+            cycle, t, yd, yd1, y, NAN, ctrl.v_hat, p1, p2, sent, 1, ctrl.s1, ctrl.s2, ctrl.s3,
+            ctrl.d2_hat, ctrl.d3_hat, NAN, NAN, NAN, lateness_us, compute_us, int(LoopState.ACTIVE), 0,
+            self.overruns, 0, 0, truth,
+        )  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run a synthetic rig publishing over Zenoh (``python -m hild.telemetry.synthetic --help``)."""
+    from hild.telemetry.config import DEFAULT_LISTEN, TelemetryConfig
+    from hild.telemetry.publisher import TelemetryPublisher
+    from hild.telemetry.ring import TelemetryRing
+
+    p = argparse.ArgumentParser(prog="python -m hild.telemetry.synthetic", description=main.__doc__)
+    p.add_argument("--rig", default="demo")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds (default 10)")
+    p.add_argument("--rate", type=float, default=1000.0, help="cycles per second (default 1000)")
+    p.add_argument("--listen", action="append", help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN[0]})")
+    p.add_argument("--connect", action="append", default=[], help="Zenoh connect endpoint (repeatable)")
+    p.add_argument("--work-us", type=float, default=30.0, help="float work per cycle (default 30 us)")
+    p.add_argument("--plant", action="store_true", help="close the loop on the plant model (ESO-BSMC law)")
+    p.add_argument(
+        "--wait-subscriber",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S seconds for a subscriber before starting (default: start at once)",
+    )
+    a = p.parse_args(argv)
+    if not (a.duration > 0 and 1.0 <= a.rate <= 10_000.0):
+        p.error(f"--duration {a.duration} must be > 0 and --rate {a.rate} in [1, 10000] Hz")
+    cfg = TelemetryConfig(rig=a.rig, listen=tuple(a.listen or DEFAULT_LISTEN), connect=tuple(a.connect))
+    ring = TelemetryRing(cfg.ring_cycles)
+    pub = TelemetryPublisher(cfg, ring)
+    pub.set_info({"producer": "synthetic", "plant": bool(a.plant), "rate_hz": a.rate})
+    rig = PlantRig(1.0 / a.rate) if a.plant else None
+    n_work = 0 if rig else calibrate_work(a.work_us)
+    make_row = rig.row if rig else synthetic_row
+    write, service, clock = ring.write, pub.service, time.perf_counter_ns
+    status_every = max(1, round(a.rate / cfg.status_rate))
+    t_wait = time.monotonic() + a.wait_subscriber
+    while time.monotonic() < t_wait and not pub.has_subscribers():
+        time.sleep(0.02)
+    pub.event("state", "synthetic producer started", state="ACTIVE", previous="READY")
+
+    def body(cycle: int, t: float, late_us: float) -> None:
+        c0 = clock()
+        spin_work(n_work)
+        write(*make_row(cycle, t, late_us, (clock() - c0) * 1e-3))
+        if cycle % status_every == 0:
+            pub.status({"state": "ACTIVE", "fault": "NONE", "cycles": cycle})
+        service()
+
+    set_timer_slack_ns(1)
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    stats = paced_loop(a.duration, body, period_ns=round(1e9 / a.rate))
+    gc.enable()
+    pub.event("state", f"synthetic producer done after {stats.cycles} cycles", state="STOPPED", previous="ACTIVE")
+    pub.close()
+    q = quantiles_us(stats.lateness_us)
+    print(f"{a.rig}: {stats.cycles} cycles, {stats.overruns} overruns, lateness {q} us, sent {pub.stats()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
