@@ -1,0 +1,94 @@
+"""hild-sim as a process of its own on a real kernel vcan0, against the daemon-side CanDriver on socketcan.
+
+Needs a kernel with vcan0 up and HILD_TEST_VCAN=1 (tests/vcan/run-in-qemu.sh gives both inside a VM; on a rig
+PC see docs/testing.md). Inside the VM Python runs ~15 times slower: the emulator misses deadlines there, so the
+test asserts what arrives and what it means, never timing.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from drivers.base import BusState
+from drivers.can_config import CanConfig
+from drivers.can_driver import CanDriver
+from drivers.codec import FrameStatus
+
+pytestmark = [
+    pytest.mark.vcan,
+    pytest.mark.skipif(
+        os.environ.get("HILD_TEST_VCAN") != "1",
+        reason="needs a kernel vcan0 and HILD_TEST_VCAN=1: run under tests/vcan/run-in-qemu.sh, "
+        "or bring vcan0 up on a rig PC (docs/testing.md)",
+    ),
+]
+
+ROOT = Path(__file__).resolve().parents[1]
+START_TIMEOUT_S = 180.0  # importing numpy, scipy and cantools in the VM
+PHASE_TIMEOUT_S = 60.0
+MS = 1_000_000
+AMP_ENABLED, AMP_LATCHED = 1, 2
+
+
+def wait_for(driver: CanDriver, done: object, timeout_s: float, command: tuple[float, bool, bool]) -> bool:
+    """Read and write every ~2 ms until ``done(measurement)`` is true; False on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        now = time.monotonic_ns()
+        m = driver.read(now)
+        if done(m):  # type: ignore[operator]
+            return True
+        driver.write(command[0], command[1], command[2], now_ns=now)
+        time.sleep(0.002)
+    return False
+
+
+def test_hild_sim_on_vcan0_serves_the_driver_and_its_bus_off_reaches_it(tmp_path: Path) -> None:
+    # the test's loop cannot send every millisecond in the VM: a watchdog of 1 s instead of 5 ms
+    scenario = tmp_path / "slow.toml"
+    scenario.write_text('[scenario]\nname = "slow"\n[emulator]\nwatchdog = 1.0\n')
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    argv = [sys.executable, "-m", "sim_target.cli", "--config", str(ROOT / "configs" / "vcan.toml")]
+    argv += ["--scenario", str(scenario), "--rate", "1000", "--fault", "bus_off:at=20:duration=2"]
+    argv += ["--log-level", "info"]
+    driver = CanDriver(CanConfig(interface="socketcan", channel="vcan0"))
+    driver.open()
+    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        started = time.monotonic()
+        lines = [proc.stderr.readline()]  # python-can logs its socket first
+        while lines[-1] and "emulating slow on socketcan:vcan0" not in lines[-1]:
+            lines.append(proc.stderr.readline())
+        assert "emulating slow on socketcan:vcan0" in lines[-1], lines
+        assert time.monotonic() - started < START_TIMEOUT_S
+        # the amplifier powered up latched: it says so, and the sensors are valid
+        assert wait_for(driver, lambda m: m.amp_state == AMP_LATCHED and m.position_valid, PHASE_TIMEOUT_S,
+                        (0.0, False, False))  # fmt: skip
+        assert wait_for(driver, lambda m: m.amp_state != AMP_LATCHED, PHASE_TIMEOUT_S, (0.0, False, True))
+        assert wait_for(driver, lambda m: m.amp_state == AMP_ENABLED and m.amp_applied == 0.5, PHASE_TIMEOUT_S,
+                        (0.5, True, False))  # fmt: skip
+        # 20 s after its start the emulator reports bus-off through error frames, then the restart
+        assert wait_for(driver, lambda m: m.bus_state is BusState.BUS_OFF, PHASE_TIMEOUT_S, (0.5, True, False))
+        assert wait_for(driver, lambda m: m.bus_state is BusState.ACTIVE, PHASE_TIMEOUT_S, (0.5, True, False))
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=PHASE_TIMEOUT_S)
+    finally:
+        driver.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0
+    assert "(stopped by SIGTERM)" in out
+    assert "error frames                   4   failed 0" in out  # warning, passive, bus-off, restarted
+    stats = driver.stats
+    assert stats.bus_off_events == 1 and stats.error_passive_events == 1
+    assert stats.rx_frames[0x110] > 0 and stats.rx_frames[0x111] > 0 and stats.rx_frames[0x120] > 0
+    assert stats.rx_bad[FrameStatus.BAD_CRC] == stats.rx_bad[FrameStatus.WRONG_DLC] == 0
