@@ -10,9 +10,9 @@ time: ratios and medians are what to compare, tails are mostly the hypervisor's)
    and ``step()`` of a second emulator on a bus that neither receives nor sends (its own logic alone).
 2. **thread** — :class:`~sim_target.runner.EmulatorThread` at the integration rate (2 kHz), with a daemon-like
    1 kHz loop in the main thread (sleep + spin, ``CanDriver.read`` and ``write`` each cycle); and the same with
-   the emulator thread only sleeping (``spin_margin=0``: it then holds the GIL only while it works). Reference:
+   the emulator thread only sleeping (``wait="sleep"``: it then holds the GIL only while it works). Reference:
    the same two loops with a thread that only paces (no emulator).
-3. **process** — the emulator loop as ``hild-sim`` runs it (main thread of its own process, same pacer), sending
+3. **process** — the emulator loop as ``hild-sim`` runs it (main thread of its own process, same ticker), sending
    to a receiver bus in that process, stepped at 2 kHz (the integration rate, the default) and at 1 kHz
    (``hild-sim --rate 1000``). Reference: a process pacing the same loop at the same rate with no work.
 
@@ -48,7 +48,7 @@ from drivers.codec import Protocol
 from hild.plant import Plant
 from hild.scenario import Scenario, load_scenario
 from sim_target.emulator import Emulator
-from sim_target.runner import EmulatorThread, Pacer, run_paced, set_timer_slack
+from sim_target.runner import EmulatorThread, make_ticker, run_paced, set_timer_slack
 
 DBC = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
 MS = 1_000_000
@@ -56,7 +56,7 @@ POSITION_ID = 0x110
 PACED = (
     "thread/reference",
     "thread/emulator",
-    "thread/emulator no spin",
+    "thread/emulator sleep",
     "process/reference",
     "process/emulator",
     "process/reference 1 kHz",
@@ -209,9 +209,9 @@ def lockstep(scenario: Scenario, proto: Protocol, cycles: int) -> dict[str, Any]
 
 # -- 2. thread ---------------------------------------------------------------------------------------------------
 def threaded(
-    scenario: Scenario, proto: Protocol, seconds: float, with_emulator: bool, spin_margin: float = 200e-6
+    scenario: Scenario, proto: Protocol, seconds: float, with_emulator: bool, wait: str = "sleep+spin"
 ) -> dict[str, Any]:
-    channel = f"bench-emu-thread-{int(with_emulator)}-{spin_margin:g}"
+    channel = f"bench-emu-thread-{int(with_emulator)}-{wait}"
     emu_bus = VirtualBus(channel=channel, rx_queue_size=0)  # unbounded: the reference never drains it
     rec = RecordingBus(emu_bus, POSITION_ID, int(seconds * 1500) + 100)
     drv = CanDriver(CanConfig(channel=channel, rx_queue_size=8192, max_frames_per_read=256), proto)
@@ -220,17 +220,17 @@ def threaded(
     cpu = {"s": 0.0}
     if with_emulator:
         emu = Emulator(scenario, rec, proto, start_latched=False)  # type: ignore[arg-type]
-        runner: Any = EmulatorThread(emu, spin_margin=spin_margin)
+        runner: Any = EmulatorThread(emu, wait=wait)
     else:
 
         def pace_only() -> None:
             set_timer_slack(1)
             c0 = time.thread_time()
-            pacer = Pacer(500_000, time.monotonic_ns, time.sleep, 200_000)
-            pacer.start(time.monotonic_ns())
+            ticker = make_ticker(2000.0, time.monotonic_ns, time.sleep, wait)
+            ticker.start()
             k = 0
             while not stop.is_set():
-                pacer.wait()
+                ticker.wait()
                 k += 1
                 if k % 2 == 0:
                     rec.record()
@@ -240,17 +240,17 @@ def threaded(
     set_timer_slack(1)
     lateness: list[int] = [0] * int(seconds * 1000 + 100)
     n_late = frames = 0
-    pacer = Pacer(MS, time.monotonic_ns, time.sleep, 200_000)
+    loop = make_ticker(1000.0, time.monotonic_ns, time.sleep, "sleep+spin")
     runner.start()
     t0 = time.monotonic_ns()
-    pacer.start(t0 + MS)
+    loop.start(t0 + MS)
     c0 = time.thread_time()
     end = t0 + round(seconds * 1e9)
     while True:
-        deadline = pacer.deadline
-        now = pacer.wait()
+        tick = loop.wait()
+        now = tick.woke_ns
         if n_late < len(lateness):
-            lateness[n_late] = now - deadline
+            lateness[n_late] = tick.lateness_ns
             n_late += 1
         frames += drv.read(now).frames
         drv.write(0.5, True, now_ns=now)
@@ -289,25 +289,25 @@ def _child(conn: Any, seconds: float, with_emulator: bool, rate: float) -> None:
     gc.collect()
     gc.freeze()
     set_timer_slack(1)
-    pacer = Pacer(round(1e9 / rate), time.monotonic_ns, time.sleep, 200_000)
+    ticker = make_ticker(rate, time.monotonic_ns, time.sleep, "sleep+spin")
     ticks_per_ms = max(1, round(rate / 1000.0))
     t0 = time.monotonic_ns()
     c0 = time.process_time()
-    pacer.start(t0)
+    ticker.start(t0)
     end = t0 + round(seconds * 1e9)
     if with_emulator:
         emu = Emulator(scenario, rec, proto, start_latched=False)  # type: ignore[arg-type]
-        run_paced(emu, pacer, lambda: False, end)
+        run_paced(emu, ticker, lambda: False, end)
     else:
         k = 0
-        while pacer.wait() < end:
+        while ticker.wait().woke_ns < end:
             k += 1
             if k % ticks_per_ms == 0:
                 rec.record()
     cpu = time.process_time() - c0
     wall = (time.monotonic_ns() - t0) * 1e-9
     out = period_stats(rec.times, rec.n, wall)
-    out.update(emulator_cpu_share=cpu / wall, skipped_deadlines=pacer.skipped)
+    out.update(emulator_cpu_share=cpu / wall, skipped_deadlines=ticker.skipped)
     bus.shutdown()
     sink.shutdown()
     conn.send(out)
@@ -366,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {"seconds": args.seconds, "lockstep": lockstep(scenario, proto, args.cycles)}
     results["thread/reference"] = threaded(scenario, proto, args.seconds, with_emulator=False)
     results["thread/emulator"] = threaded(scenario, proto, args.seconds, with_emulator=True)
-    results["thread/emulator no spin"] = threaded(scenario, proto, args.seconds, with_emulator=True, spin_margin=0.0)
+    results["thread/emulator sleep"] = threaded(scenario, proto, args.seconds, with_emulator=True, wait="sleep")
     results["process/reference"] = in_process(args.seconds, with_emulator=False)
     results["process/emulator"] = in_process(args.seconds, with_emulator=True)
     results["process/reference 1 kHz"] = in_process(args.seconds, with_emulator=False, rate=1000.0)

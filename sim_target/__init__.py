@@ -15,7 +15,7 @@ from sim_target.emulator import Emulator
 from sim_target.errors import FaultSpecError, SimBusError, SimConfigError, SimError, SimOperationError
 from sim_target.faults import check_fault, describe, parse_fault
 from sim_target.plant_node import Truth
-from sim_target.runner import EmulatorThread, Pacer, run_paced
+from sim_target.runner import EmulatorThread, make_ticker, run_paced
 from sim_target.stats import EmulatorStats
 
 __all__ = [
@@ -24,7 +24,6 @@ __all__ = [
     "EmulatorStats",
     "EmulatorThread",
     "FaultSpecError",
-    "Pacer",
     "SimBusError",
     "SimConfigError",
     "SimError",
@@ -33,6 +32,7 @@ __all__ = [
     "ValveAmplifier",
     "check_fault",
     "describe",
+    "make_ticker",
     "parse_fault",
     "run_paced",
 ]

@@ -3,17 +3,18 @@
 ::
 
     hild-sim --config configs/vcan.toml [--scenario NAME|PATH] [--interface I] [--channel C]
-             [--fault KIND[:TARGET][:KEY=VALUE]...]... [--duration S] [--rate HZ] [--seed N]
-             [--start-disabled] [--log-level LEVEL]
+             [--fault KIND[:TARGET][:KEY=VALUE]...]... [--duration S] [--rate HZ] [--wait sleep+spin|sleep]
+             [--seed N] [--start-disabled] [--log-level LEVEL]
 
 The config's ``[can]`` section (interface, channel, bitrate, dbc, rx_queue_size) says where the bus is and its
 ``[sim]`` section which scenario to emulate; the other sections are the daemon's and are not read here. The
 emulator runs in the main thread (no other Python thread competes for the GIL), stepping at ``--rate`` (default
-the scenario's ``[emulator] integration_rate``) on absolute deadlines (sleep, then spin the last 200 us; the spin
-is most of its CPU: a lower rate halves it, and commands then take effect up to one step period early, see
-:mod:`sim_target.emulator`). SIGTERM and SIGINT stop it cleanly: the bus is shut down and a summary is printed
-(frames sent per message, commands received, watchdog trips, faults injected, CPU time). Exit status: 0 done,
-1 the bus could not be opened, 2 a bad argument, config, scenario or fault (the message names it).
+the scenario's ``[emulator] integration_rate``) on the absolute deadlines of a :class:`hild.timing.Ticker`
+(sleep, then spin the last 200 us; ``--wait sleep`` only sleeps). The spin is most of its CPU: a lower rate
+halves it, and commands then take effect up to one step period early (:mod:`sim_target.emulator`). SIGTERM and
+SIGINT stop it cleanly: the bus is shut down and a summary is printed (frames sent per message, commands
+received, watchdog trips, faults injected, the loop's wake lateness and step time, CPU time). Exit status:
+0 done, 1 the bus could not be opened, 2 a bad argument, config, scenario or fault (the message names it).
 """
 
 from __future__ import annotations
@@ -38,17 +39,19 @@ from hild import paths
 from hild.cli.common import nonneg_int, positive_float
 from hild.config import CONFIG_SPEC
 from hild.errors import ConfigError
+from hild.loopstats import CycleRecorder
 from hild.scenario import FaultSpec, load_scenario
 from hild.schema import load_toml, validate
+from hild.timing import Ticker
 from sim_target.emulator import Emulator
 from sim_target.errors import SimBusError, SimConfigError
 from sim_target.faults import parse_fault
-from sim_target.runner import Pacer, run_paced, set_timer_slack
+from sim_target.runner import WAITS, make_ticker, run_paced, set_timer_slack
 
 log = logging.getLogger(__name__)
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
-SPIN_MARGIN_NS = 200_000
+SPIN_MARGIN_S = 200e-6
 
 
 def fault_argument(text: str) -> FaultSpec:
@@ -78,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=positive_float, help="run for S seconds (default: until SIGTERM/SIGINT)")
     parser.add_argument(
         "--rate", type=positive_float, help="steps per second [Hz] (default: the scenario's integration rate)"
+    )
+    parser.add_argument(
+        "--wait", default="sleep+spin", choices=WAITS, help="how each deadline is awaited (default: sleep+spin)"
     )
     parser.add_argument("--seed", type=nonneg_int, help="noise and fault seed (default: the scenario's first seed)")
     parser.add_argument(
@@ -181,37 +187,45 @@ def _main(args: argparse.Namespace, stop: _StopFlag) -> int:
         return 2
     log.info("emulating %s on %s:%s (config %s), seed %d", scenario.name, interface, channel, source, emulator.seed)
     rate = args.rate or emulator.spec.integration_rate
-    if not 10.0 <= rate <= 100_000.0:
+    try:
+        if not 10.0 <= rate <= 100_000.0:
+            raise SimConfigError(f"argument --rate: {rate:g} Hz is outside [10, 100000] Hz")
+        recorder = CycleRecorder(capacity=1 << 16)
+        ticker = make_ticker(rate, time.monotonic_ns, time.sleep, args.wait, SPIN_MARGIN_S, recorder)
+    except SimConfigError as err:
         bus.shutdown()
-        print(f"hild-sim: error: argument --rate: {rate:g} Hz is outside [10, 100000] Hz", file=sys.stderr)
+        print(f"hild-sim: error: {err}", file=sys.stderr)
         return 2
-    result = _run(emulator, bus, args.duration, rate, stop)
+    result = _run(emulator, bus, args.duration, ticker, stop)
+    result.update(rate=rate, wait=args.wait, recorder=recorder)
     print(format_summary(emulator, result, f"{interface}:{channel}"))
     return 0
 
 
-def _run(emulator: Emulator, bus: can.BusABC, duration: float | None, rate: float, stop: _StopFlag) -> dict[str, Any]:
+def _run(
+    emulator: Emulator, bus: can.BusABC, duration: float | None, ticker: Ticker, stop: _StopFlag
+) -> dict[str, Any]:
     gc.collect()
     gc.freeze()  # start-up objects leave the collector's generations: collections stay short
     set_timer_slack(1)
-    pacer = Pacer(round(1e9 / rate), time.monotonic_ns, time.sleep, SPIN_MARGIN_NS)
     t0 = time.monotonic_ns()
     cpu0 = time.process_time()
-    pacer.start(t0)
+    ticker.start(t0)
     try:
-        run_paced(emulator, pacer, stop, None if duration is None else t0 + round(duration * 1e9))
+        run_paced(emulator, ticker, stop, None if duration is None else t0 + round(duration * 1e9))
     finally:
         wall = (time.monotonic_ns() - t0) * 1e-9
         cpu = time.process_time() - cpu0
         gc.unfreeze()
         bus.shutdown()
-    return {"wall_s": wall, "cpu_s": cpu, "pacer": pacer, "signal": stop.signal, "rate": rate}
+    return {"wall_s": wall, "cpu_s": cpu, "ticker": ticker, "signal": stop.signal}
 
 
 def format_summary(emulator: Emulator, result: dict[str, Any], where: str) -> str:
     """The end-of-run summary as text."""
     s = emulator.summary()
-    pacer: Pacer = result["pacer"]
+    ticker: Ticker = result["ticker"]
+    loop = result["recorder"].summary()
     wall, cpu = result["wall_s"], result["cpu_s"]
     lines = [
         f"hild-sim: scenario {emulator.scenario.name!r} on {where}, seed {emulator.seed}, "
@@ -238,10 +252,14 @@ def format_summary(emulator: Emulator, result: dict[str, Any], where: str) -> st
     lines.append("faults injected:" + ("" if s["faults"] else " none"))
     for f in s["faults"]:
         lines.append(f"  {f['fault']:<48} frames {f['frames']}, error frames {f['error_frames']}")
+    late, compute = loop.lateness, loop.compute
     lines.append(
-        f"loop: {st['steps']} steps at {result['rate']:g} Hz, {pacer.skipped} deadlines skipped, "
-        f"latest wake {pacer.late_max_ns / 1e3:.0f} us late, {st['gaps']} gaps over the bound "
-        f"({st['skipped_ns'] / 1e9:.3f} s held)"
+        f"loop: {st['steps']} steps at {result['rate']:g} Hz ({result['wait']}), {ticker.overruns} overruns, "
+        f"{ticker.skipped} deadlines skipped, {st['gaps']} gaps over the bound ({st['skipped_ns'] / 1e9:.3f} s held)"
+    )
+    lines.append(
+        f"  wake late p50 {late.p50 / 1e3:.1f} / p99 {late.p99 / 1e3:.1f} / max {loop.max_lateness_ns / 1e3:.0f} us; "
+        f"step p50 {compute.p50 / 1e3:.1f} / p99 {compute.p99 / 1e3:.1f} / max {loop.max_compute_ns / 1e3:.0f} us"
     )
     share = 100.0 * cpu / wall if wall > 0 else 0.0
     lines.append(f"CPU: {cpu:.3f} s = {share:.1f} % of {wall:.3f} s wall")

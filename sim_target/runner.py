@@ -1,14 +1,12 @@
-"""Running an emulator on a real clock: absolute deadlines, sleep until ~200 us before each, then spin.
+"""Running an emulator on a real clock: the loop's :class:`hild.timing.Ticker` (absolute deadlines, sleep until
+~200 us before each, then spin; missed deadlines skipped, never caught up in a burst; no ``time.sleep(0)``),
+calling :meth:`Emulator.step` with the wake time. After a late wake ``step`` integrates whatever time has
+passed, so the plant loses nothing; frames due meanwhile go out late, together.
 
-Sleeping to the deadline alone wakes ~140 us late at the median on a stock kernel; spinning the whole period
-burns a CPU (and is time-sliced or RT-throttled); sleeping to ``deadline - spin_margin`` then spinning on the
-clock wakes within a microsecond at the median for a few per cent of CPU more. ``time.sleep(0)`` is never used
-to yield (it costs ~100 us). A wake later than a whole period skips the missed deadlines (counted) instead of
-running them back to back: :meth:`Emulator.step` integrates whatever time has passed anyway.
-
-:class:`EmulatorThread` runs this in a thread of the caller's process (for the embedded simulation, where it
-competes for the GIL with the control loop: prefer the lock-step use there, the loop calling
-``emulator.step(now_ns)`` itself); ``hild-sim`` runs the same loop in the main thread of a process of its own.
+:class:`EmulatorThread` runs this in a thread of the caller's process (the embedded simulation: it competes for
+the GIL with the control loop, whose wake-ups it delays; the lock-step use, the loop calling
+``emulator.step(now_ns)`` itself, avoids that); ``hild-sim`` runs the same loop in the main thread of a process
+of its own.
 """
 
 from __future__ import annotations
@@ -19,15 +17,17 @@ import threading
 import time
 from collections.abc import Callable
 
+from hild.errors import ConfigError
+from hild.loopstats import CycleRecorder
+from hild.timing import Clock, Sleep, Ticker
 from sim_target.emulator import Emulator
 from sim_target.errors import SimConfigError, SimOperationError
 
 log = logging.getLogger(__name__)
 
-Clock = Callable[[], int]
-Sleep = Callable[[float], None]
-
 PR_SET_TIMERSLACK = 29
+#: Wait strategies a runner accepts (those of :class:`hild.timing.WaitStrategy` that sleep).
+WAITS = ("sleep+spin", "sleep")
 
 
 def set_timer_slack(ns: int = 1) -> bool:
@@ -39,71 +39,45 @@ def set_timer_slack(ns: int = 1) -> bool:
         return False
 
 
-class Pacer:
-    """Absolute deadlines every ``period_ns`` on ``clock``: sleep, then spin the last ``spin_margin_ns``.
-
-    Attributes
-    ----------
-    deadline : int
-        The next deadline [ns on ``clock``].
-    cycles, skipped : int
-        Deadlines waited for, and deadlines skipped because a wake came more than a period late.
-    late_max_ns : int
-        Latest wake after its deadline.
-    """
-
-    __slots__ = ("_clock", "_margin", "_period", "_sleep", "cycles", "deadline", "late_max_ns", "skipped")
-
-    def __init__(self, period_ns: int, clock: Clock, sleep: Sleep = time.sleep, spin_margin_ns: int = 200_000) -> None:
-        if period_ns <= 0:
-            raise SimConfigError(f"pacer period_ns = {period_ns!r}: expected a positive number of ns")
-        if spin_margin_ns < 0:
-            raise SimConfigError(f"pacer spin_margin_ns = {spin_margin_ns!r}: expected >= 0 ns")
-        self._period = int(period_ns)
-        self._clock = clock
-        self._sleep = sleep
-        self._margin = int(spin_margin_ns)
-        self.deadline = 0
-        self.cycles = self.skipped = self.late_max_ns = 0
-
-    def start(self, first_deadline_ns: int) -> None:
-        self.deadline = first_deadline_ns
-
-    def wait(self) -> int:
-        """Return at the next deadline (the clock's reading then, >= the deadline) and schedule the one after."""
-        deadline = self.deadline
-        clock = self._clock
-        now = clock()
-        remaining = deadline - now
-        if remaining > self._margin:
-            self._sleep((remaining - self._margin) * 1e-9)
-        while now < deadline:
-            now = clock()
-        late = now - deadline
-        if late > self.late_max_ns:
-            self.late_max_ns = late
-        period = self._period
-        if late >= period:
-            missed = late // period
-            self.skipped += missed
-            deadline += missed * period
-        self.deadline = deadline + period
-        self.cycles += 1
-        return now
+def make_ticker(
+    rate: float,
+    clock: Clock,
+    sleep: Sleep = time.sleep,
+    wait: str = "sleep+spin",
+    spin_margin: float = 200e-6,
+    recorder: CycleRecorder | None = None,
+) -> Ticker:
+    """A :class:`Ticker` stepping at ``rate`` [Hz]; :class:`SimConfigError` naming the bad argument."""
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not 1.0 <= rate <= 100_000.0:
+        raise SimConfigError(f"emulator runner rate = {rate!r}: expected a number in [1, 100000] Hz")
+    if wait not in WAITS:
+        raise SimConfigError(f"emulator runner wait = {wait!r}: expected one of {', '.join(WAITS)}")
+    period = round(1e9 / rate)
+    margin = round(spin_margin * 1e9) if wait == "sleep+spin" else 0
+    try:
+        return Ticker(period, strategy=wait, margin_ns=margin, clock=clock, sleep=sleep, recorder=recorder)
+    except ConfigError as err:
+        raise SimConfigError(
+            f"emulator runner spin_margin = {spin_margin!r} s: expected >= 0 and below the period {period} ns"
+        ) from err
 
 
-def run_paced(emulator: Emulator, pacer: Pacer, stop: Callable[[], bool], until_ns: int | None = None) -> None:
-    """Step ``emulator`` at every deadline of ``pacer`` until ``stop()`` is true or the clock passes ``until_ns``."""
-    step, wait = emulator.step, pacer.wait
-    while not stop():
-        now = wait()
-        step(now)
-        if until_ns is not None and now >= until_ns:
-            return
+def run_paced(emulator: Emulator, ticker: Ticker, stop: Callable[[], bool], until_ns: int | None = None) -> None:
+    """Step ``emulator`` at every deadline of ``ticker`` until ``stop()`` is true or the clock passes
+    ``until_ns``; the ticker must have been started."""
+    step, wait = emulator.step, ticker.wait
+    try:
+        while not stop():
+            now = wait().woke_ns
+            step(now)
+            if until_ns is not None and now >= until_ns:
+                return
+    finally:
+        ticker.stop()
 
 
 class EmulatorThread:
-    """An :class:`Emulator` stepped in a thread at ``rate`` (default its integration rate).
+    """An :class:`Emulator` stepped in a thread.
 
     Parameters
     ----------
@@ -111,17 +85,21 @@ class EmulatorThread:
     clock : callable
         Monotonic clock [ns]; the emulator's time.
     rate : float, optional
-        Steps per second [Hz].
+        Steps per second [Hz]; default the emulator's integration rate.
+    wait : str
+        ``"sleep+spin"`` (default) or ``"sleep"``.
     spin_margin : float
-        Spin before each deadline [s].
+        Spin before each deadline [s] (``sleep+spin``).
     sleep : callable
         ``time.sleep`` (injectable with the clock, for tests).
+    recorder : CycleRecorder, optional
+        Receives every step's lateness, period and compute time.
 
     Attributes
     ----------
-    pacer : Pacer
-        Its cycle counts.
-    error : BaseException or None
+    ticker : Ticker
+        Its deadlines and counts (cycles, overruns, skipped).
+    error : Exception or None
         What ended the thread, if it was not :meth:`stop`.
     cpu_s : float
         CPU time of the thread [s], set when it ends.
@@ -133,21 +111,20 @@ class EmulatorThread:
         clock: Clock = time.monotonic_ns,
         *,
         rate: float | None = None,
+        wait: str = "sleep+spin",
         spin_margin: float = 200e-6,
         sleep: Sleep = time.sleep,
+        recorder: CycleRecorder | None = None,
         name: str = "hild-emulator",
     ) -> None:
-        rate = emulator.spec.integration_rate if rate is None else rate
-        if not (isinstance(rate, int | float) and 1.0 <= rate <= 100_000.0):
-            raise SimConfigError(f"emulator thread rate = {rate!r}: expected a number in [1, 100000] Hz")
         self.emulator = emulator
-        self.rate = float(rate)
-        self._clock = clock
-        self.pacer = Pacer(round(1e9 / rate), clock, sleep, round(spin_margin * 1e9))
+        self.rate = float(emulator.spec.integration_rate if rate is None else rate)
+        self.ticker = make_ticker(emulator.spec.integration_rate if rate is None else rate, clock, sleep, wait,
+                                  spin_margin, recorder)  # fmt: skip
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._started = False
-        self.error: BaseException | None = None
+        self.error: Exception | None = None
         self.cpu_s = 0.0
 
     @property
@@ -169,6 +146,11 @@ class EmulatorThread:
             if self._thread.is_alive():
                 log.warning("the emulator thread did not stop within %.1f s", timeout)
 
+    def join(self, timeout: float | None = None) -> None:
+        """Wait for the thread to end (after :meth:`stop`, or an error)."""
+        if self._started:
+            self._thread.join(timeout)
+
     def __enter__(self) -> EmulatorThread:
         self.start()
         return self
@@ -180,8 +162,8 @@ class EmulatorThread:
         set_timer_slack(1)
         cpu0 = time.thread_time()
         try:
-            self.pacer.start(self._clock())
-            run_paced(self.emulator, self.pacer, self._stop.is_set)
+            self.ticker.start()
+            run_paced(self.emulator, self.ticker, self._stop.is_set)
         except Exception as err:  # the thread must not die silently: keep it for the owner, log it once
             self.error = err
             log.exception("the emulator thread stopped on an error")

@@ -47,14 +47,14 @@ def test_short_run_feeds_a_driver_and_prints_the_summary(capsys: pytest.CaptureF
     assert f"SENSOR_POSITION  0x110  {received[0x110]:>8}" in out  # what it says it sent is what arrived
     assert "amplifier: WATCHDOG_LATCHED" in out
     assert "corrupt_crc:pressure:at=0.1:duration=0.05" in out
-    assert "steps at 1000 Hz" in out
+    assert "steps at 1000 Hz (sleep+spin)" in out and "wake late p50" in out and "step p50" in out
     assert "CPU:" in out and "% of" in out
 
 
 def test_sigterm_stops_cleanly_with_a_summary(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_target.cli", "--config", SIM_CONFIG, "--log-level", "info"],
+        [sys.executable, "-m", "sim_target.cli", "--config", SIM_CONFIG, "--wait", "sleep", "--log-level", "info"],
         cwd=tmp_path,
         env=env,
         stdout=subprocess.PIPE,
@@ -72,7 +72,7 @@ def test_sigterm_stops_cleanly_with_a_summary(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
-    assert "(stopped by SIGTERM)" in out and "frames sent:" in out
+    assert "(stopped by SIGTERM)" in out and "frames sent:" in out and "steps at 2000 Hz (sleep)" in out
 
 
 @pytest.mark.parametrize(
@@ -86,6 +86,7 @@ def test_sigterm_stops_cleanly_with_a_summary(tmp_path: Path) -> None:
         (["--fault", "drop:positon"], "argument --fault: --fault 'drop:positon': target = 'positon'"),
         (["--fault", "spike:position"], "argument --fault: --fault 'spike:position' (spike): value = 0.0"),
         (["--log-level", "loud"], "argument --log-level: invalid choice: 'loud'"),
+        (["--wait", "spin"], "argument --wait: invalid choice: 'spin'"),
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--config", "no-such-config"], "no config named 'no-such-config'"),
         (["--scenario", "no-such-scenario"], "no scenario named 'no-such-scenario'"),

@@ -1,16 +1,17 @@
-"""The paced runners: Pacer on an injected clock, EmulatorThread on a fake clock and, briefly, the real one."""
+"""The paced runners: their Ticker and EmulatorThread on an injected clock and, briefly, on the real one."""
 
 from __future__ import annotations
 
 import threading
 import time
 from collections import Counter
+from typing import Any
 
 import pytest
 
 from hild.scenario import Scenario
 from sim_target.errors import SimConfigError, SimOperationError
-from sim_target.runner import EmulatorThread, Pacer
+from sim_target.runner import EmulatorThread, make_ticker, run_paced
 from tests.emu_support import MS, US, LockStep
 
 
@@ -37,45 +38,53 @@ class FakeTime:
         self.sleeps.append(seconds)
 
 
-def test_pacer_sleeps_to_the_margin_then_spins_to_the_deadline() -> None:
+def test_ticker_of_a_runner_sleeps_to_the_margin_then_spins() -> None:
     fake = FakeTime(tick_ns=1 * US)
-    pacer = Pacer(500 * US, fake.clock, fake.sleep, spin_margin_ns=200 * US)
-    pacer.start(1 * MS)
-    woke = pacer.wait()
-    assert fake.sleeps == [pytest.approx((1 * MS - 1 * US - 200 * US) * 1e-9)]
-    assert 1 * MS <= woke <= 1 * MS + 1 * US
-    assert pacer.deadline == 1 * MS + 500 * US
-    woke = pacer.wait()
-    assert 1500 * US <= woke <= 1501 * US
-    assert pacer.cycles == 2 and pacer.skipped == 0
+    ticker = make_ticker(2000.0, fake.clock, fake.sleep, "sleep+spin", 200e-6)
+    ticker.start(1 * MS)
+    tick = ticker.wait()
+    assert fake.sleeps == [pytest.approx((1 * MS - 2 * US - 200 * US) * 1e-9)]
+    assert 1 * MS <= tick.woke_ns <= 1 * MS + 1 * US
+    assert 1500 * US <= ticker.wait().woke_ns <= 1501 * US
+    assert all(s > 0 for s in fake.sleeps)  # never sleep(0) to yield
 
 
-def test_pacer_skips_missed_deadlines_and_stays_on_its_grid() -> None:
-    fake = FakeTime(tick_ns=1 * US, late={0: 1_300 * US})  # the first sleep overshoots by 1.3 ms
-    pacer = Pacer(500 * US, fake.clock, fake.sleep, spin_margin_ns=200 * US)
-    pacer.start(0)
-    pacer.wait()
-    woke = pacer.wait()  # deadline 0.5 ms, woken ~1.6 ms
-    assert woke > 1500 * US
-    assert pacer.skipped == 2  # the deadlines at 1.0 and 1.5 ms
-    assert pacer.deadline == 2 * MS
-    assert pacer.late_max_ns >= 1_100 * US
+def test_ticker_of_a_runner_that_only_sleeps() -> None:
+    fake = FakeTime(tick_ns=1 * US)
+    ticker = make_ticker(1000.0, fake.clock, fake.sleep, "sleep")
+    ticker.start(1 * MS)
+    ticker.wait()
+    assert fake.sleeps == [pytest.approx((1 * MS - 2 * US) * 1e-9)]
 
 
-def test_pacer_never_sleeps_for_less_than_the_margin() -> None:
-    fake = FakeTime(tick_ns=50 * US)
-    pacer = Pacer(250 * US, fake.clock, fake.sleep, spin_margin_ns=200 * US)
-    pacer.start(0)
-    for _ in range(20):
-        pacer.wait()
-    assert all(s > 0 for s in fake.sleeps)  # no sleep(0) to yield
-    assert all(s * 1e9 <= 250 * US - 200 * US for s in fake.sleeps)
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [
+        ({"rate": 0.0}, "rate = 0.0"),
+        ({"rate": True}, "rate = True"),
+        ({"wait": "spin"}, "wait = 'spin'"),
+        ({"rate": 10_000.0, "spin_margin": 200e-6}, "spin_margin = 0.0002 s"),
+        ({"spin_margin": -1e-6}, "spin_margin = -1e-06 s"),
+    ],
+)
+def test_runner_arguments_name_the_bad_one(kwargs: dict[str, Any], named: str) -> None:
+    args: dict[str, Any] = {"rate": 2000.0, "clock": time.monotonic_ns, **kwargs}
+    with pytest.raises(SimConfigError, match=named.replace("(", r"\(")):
+        make_ticker(**args)
 
 
-@pytest.mark.parametrize(("period", "margin"), [(0, 0), (-5, 0), (1000, -1)])
-def test_pacer_arguments_are_checked(period: int, margin: int) -> None:
-    with pytest.raises(SimConfigError, match="pacer"):
-        Pacer(period, time.monotonic_ns, time.sleep, margin)
+def test_a_late_wake_skips_deadlines_and_the_plant_integrates_the_gap(realistic: Scenario) -> None:
+    fake = FakeTime(tick_ns=1 * US, late={3: 3 * MS})  # one sleep overshoots by 3 ms
+    with LockStep(realistic) as rig:
+        ticker = make_ticker(2000.0, fake.clock, fake.sleep)
+        ticker.start(1 * MS)
+        run_paced(rig.emulator, ticker, lambda: False, until_ns=20 * MS)
+        assert ticker.skipped >= 5 and ticker.overruns == 1
+        emu = rig.emulator
+        assert emu.origin_ns is not None and emu.truth.t_ns >= 20 * MS - 500 * US
+        # every grid step since the start was integrated, although fewer steps were called
+        assert emu.integration_steps == (emu.truth.t_ns - emu.origin_ns) // (500 * US)
+        assert emu.stats.steps < emu.integration_steps
 
 
 def test_thread_steps_at_the_integration_rate_on_an_injected_clock(realistic: Scenario) -> None:
@@ -93,9 +102,9 @@ def test_thread_steps_at_the_integration_rate_on_an_injected_clock(realistic: Sc
         last_ms = (emu.truth.t_ns - emu.origin_ns) // MS
         assert counts[0x110] == counts[0x111] == last_ms + 1
         assert counts[0x120] == last_ms // 10 + 1
-        assert runner.pacer.skipped == 0
+        assert runner.ticker.skipped == 0
         # one step per 0.5 ms deadline: every step integrated one grid step
-        assert abs(emu.summary()["integration_steps"] - (runner.pacer.cycles - 1)) <= 1
+        assert abs(emu.integration_steps - (runner.ticker.cycles - 1)) <= 1
         assert runner.cpu_s > 0.0
 
 
@@ -105,6 +114,8 @@ def test_thread_start_stop_rules(realistic: Scenario) -> None:
         runner.stop()  # before start: nothing to do
         with pytest.raises(SimConfigError, match="rate = 0"):
             EmulatorThread(rig.emulator, rate=0)
+        with pytest.raises(SimConfigError, match="wait = 'spin'"):
+            EmulatorThread(rig.emulator, wait="spin")
         fake = FakeTime(until_ns=5 * MS)
         runner = EmulatorThread(rig.emulator, fake.clock, sleep=fake.sleep)
         with runner:
@@ -124,8 +135,8 @@ def test_an_error_in_the_thread_is_kept_not_lost(realistic: Scenario) -> None:
         fake = FakeTime()
         runner = EmulatorThread(rig.emulator, fake.clock, sleep=fake.sleep)
         runner.start()
-        runner._thread.join(30.0)
-        assert isinstance(runner.error, ZeroDivisionError)
+        runner.join(30.0)
+        assert isinstance(runner.error, ZeroDivisionError) and not runner.running
         runner.stop()
 
 
