@@ -320,8 +320,10 @@ def in_process(seconds: float, with_emulator: bool, rate: float = 2000.0) -> dic
     proc = ctx.Process(target=_child, args=(child, seconds, with_emulator, rate))
     proc.start()
     try:
-        if not parent.poll(seconds + 60.0):
-            raise RuntimeError("the benchmark child process did not report")
+        deadline = time.monotonic() + seconds + 60.0
+        while not parent.poll(0.5):
+            if not proc.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"the benchmark child process did not report (exit code {proc.exitcode})")
         result: dict[str, Any] = parent.recv()
     finally:
         proc.join(10.0)

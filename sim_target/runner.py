@@ -1,7 +1,9 @@
 """Running an emulator on a real clock: the loop's :class:`hild.timing.Ticker` (absolute deadlines, sleep until
 ~200 us before each, then spin; missed deadlines skipped, never caught up in a burst; no ``time.sleep(0)``),
-calling :meth:`Emulator.step` with the wake time. After a late wake ``step`` integrates whatever time has
-passed, so the plant loses nothing; frames due meanwhile go out late, together.
+calling :meth:`Emulator.step` with each cycle's deadline (its scheduled time, not the wake time: with wake
+times, the message instants, which start at the first one, would fall just after a later wake that came closer
+to its deadline, and go out one step late). After a late wake ``step`` integrates whatever time has passed, so
+the plant loses nothing; frames due meanwhile go out late, together.
 
 :class:`EmulatorThread` runs this in a thread of the caller's process (the embedded simulation: it competes for
 the GIL with the control loop, whose wake-ups it delays; the lock-step use, the loop calling
@@ -68,7 +70,7 @@ def run_paced(emulator: Emulator, ticker: Ticker, stop: Callable[[], bool], unti
     step, wait = emulator.step, ticker.wait
     try:
         while not stop():
-            now = wait().woke_ns
+            now = wait().scheduled_ns  # the deadline, not the wake time: the emulator's time stays on its grid
             step(now)
             if until_ns is not None and now >= until_ns:
                 return
