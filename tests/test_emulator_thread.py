@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from collections import Counter
@@ -10,9 +11,10 @@ from typing import Any
 import pytest
 
 from hild.scenario import Scenario
+from sim_target.emulator import Emulator
 from sim_target.errors import SimConfigError, SimOperationError
 from sim_target.runner import EmulatorThread, make_ticker, run_paced
-from tests.emu_support import MS, US, LockStep
+from tests.emu_support import MS, PROTOCOL, US, LockStep
 
 
 class FakeTime:
@@ -152,3 +154,32 @@ def test_thread_on_the_real_clock_feeds_the_daemon_driver(realistic: Scenario) -
         runner.stop()
         assert runner.error is None
     assert received > 200  # ~2.1 frames per ms; the VM may steal some time
+
+
+class StampingBus:
+    """Passes frames on to a bus and notes the fake clock's time at every position frame sent."""
+
+    def __init__(self, bus: Any, fake: FakeTime) -> None:
+        self.bus, self.fake, self.recv = bus, fake, bus.recv
+        self.sent_at: list[int] = []
+
+    def send(self, msg: Any, timeout: float | None = None) -> None:
+        self.bus.send(msg, timeout)
+        if msg.arbitration_id == 0x110:
+            self.sent_at.append(self.fake.t)
+
+
+def test_frames_keep_their_period_when_later_wakes_come_closer_to_their_deadline(realistic: Scenario) -> None:
+    # the first wake is 30 us late, the later ones about 1 us: the emulator steps on the deadlines, so each
+    # position frame goes out at the step of its own instant (1 ms apart), none half a step later
+    fake = FakeTime(tick_ns=1 * US, late={0: 230 * US})  # past the 200 us spin margin: 30 us late
+    with LockStep(realistic) as rig:
+        stamping = StampingBus(rig.bus, fake)
+        emu = Emulator(realistic, stamping, PROTOCOL)  # type: ignore[arg-type]
+        ticker = make_ticker(2000.0, fake.clock, fake.sleep)
+        ticker.start(1 * MS)
+        run_paced(emu, ticker, lambda: False, until_ns=50 * MS)
+    periods = [b - a for a, b in itertools.pairwise(stamping.sent_at)]
+    assert len(periods) >= 45
+    assert periods[0] == pytest.approx(1 * MS - 30 * US, abs=5 * US)  # the first frame went out with the late wake
+    assert all(abs(p - 1 * MS) <= 5 * US for p in periods[1:]), sorted(set(periods))
