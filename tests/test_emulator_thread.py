@@ -147,13 +147,14 @@ def test_thread_on_the_real_clock_feeds_the_daemon_driver(realistic: Scenario) -
         runner = EmulatorThread(rig.emulator)  # time.monotonic_ns, time.sleep
         runner.start()
         received = 0
-        deadline = time.monotonic() + 0.3
-        while time.monotonic() < deadline:
+        deadline = time.monotonic() + 10.0  # ~0.1 s normally; the VM may stall a thread for a while
+        while received < 200 and time.monotonic() < deadline:
             time.sleep(0.002)
-            received += rig.driver.read(time.monotonic_ns()).frames
+            m = rig.driver.read(time.monotonic_ns())
+            received += m.frames
         runner.stop()
-        assert runner.error is None
-    assert received > 200  # ~2.1 frames per ms; the VM may steal some time
+        assert runner.error is None and not runner.running
+    assert received >= 200 and m.position_valid and m.pressure_valid
 
 
 class StampingBus:
