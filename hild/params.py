@@ -60,7 +60,7 @@ class PlantParams:
     @property
     def flow_gain(self) -> Scalar:
         """C_d w k_sv / sqrt(rho) [m^3/(s V sqrt(Pa))]: Q_L = flow_gain * u * sqrt(P_s - sign(u) P_L)."""
-        return self.C_d * self.w * self.k_sv / np.sqrt(self.rho)
+        return self.C_d * self.w * self.k_sv / self.rho**0.5  # ** keeps a float a float (np.sqrt would not)
 
     @property
     def beta_over_vt(self) -> Scalar:
@@ -70,11 +70,11 @@ class PlantParams:
     @property
     def natural_frequency(self) -> Scalar:
         """Hydraulic natural frequency sqrt(4 beta_e A^2 / (V_t m)) [rad/s]."""
-        return np.sqrt(4.0 * self.beta_e * self.A**2 / (self.V_t * self.m))
+        return (4.0 * self.beta_e * self.A**2 / (self.V_t * self.m)) ** 0.5
 
     def no_load_flow(self, u: float) -> Scalar:
         """Valve flow at command ``u`` [V] with P_L = 0 [m^3/s]."""
-        return self.flow_gain * u * np.sqrt(self.P_s)
+        return self.flow_gain * u * self.P_s**0.5
 
     def scaled(self, **factors: float) -> PlantParams:
         """A copy with fields multiplied by ``factors`` (e.g. ``B=1.3``)."""

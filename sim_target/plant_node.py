@@ -93,7 +93,7 @@ class PlantNode:
     )
 
     def __init__(self, scenario: Scenario, integration_rate: float, rng: random.Random) -> None:
-        self.plant = _float_plant(Plant(scenario.truth))
+        self.plant = Plant(scenario.truth)
         self.plant.reset(scenario.initial_position)
         self._h = 1.0 / integration_rate
         self._h_ns = 1e9 / integration_rate
@@ -148,21 +148,8 @@ class PlantNode:
         p = self.plant
         truth.t_ns = origin_ns + self.t_ns
         truth.t = t = self.n * self._h
-        truth.y, truth.v, truth.p_l = p.y, p.v, p.p_l  # plain floats (see _float_plant)
+        truth.y, truth.v, truth.p_l = p.y, p.v, p.p_l
         truth.p1, truth.p2 = p.chamber_pressures()
         truth.u_applied = self.u_applied
         truth.u_valve = p.u_v if p.has_lag else self.u_applied
         truth.f_load = self.load(t)
-
-
-def _float_plant(plant: Plant) -> Plant:
-    """``plant`` with its flow gain as a plain float.
-
-    :attr:`hild.params.PlantParams.flow_gain` divides by ``np.sqrt(rho)``, which is a ``numpy.float64`` even for
-    scalar parameters; through the flow term it turns every state of a scalar plant into a numpy scalar, and an
-    RK4 step costs ~14 us instead of ~5 us. The same value as a float gives bit-identical arithmetic.
-    """
-    if type(plant._kq) is not float:  # numpy.float64 is a float subclass
-        plant._kq = float(plant._kq)
-        plant.derivatives = plant._make_derivatives()
-    return plant
