@@ -57,7 +57,9 @@ CONFIG_SPEC: dict[str, Any] = {
         "bus_options": Field(dict, default={}, unit="extra keyword arguments for can.Bus"),
         "rx_queue_size": Field(int, default=4096, min=16, max=1_000_000, unit="frames (virtual bus)"),
         "max_frames_per_read": Field(int, default=256, min=4, max=100_000),
-        "max_lost_frames": Field(int, default=None, min=0, max=14, unit="lost frames in a row still OK (absent: the DBC's)"),
+        "max_lost_frames": Field(
+            int, default=None, min=0, max=14, unit="lost frames in a row still OK (absent: the DBC's)"
+        ),
     },
     "control": {
         "controller": Field(str, default="eso-bsmc", choices=controllers.NAMES),
@@ -92,6 +94,9 @@ CONFIG_SPEC: dict[str, Any] = {
     "sim": {
         "scenario": Field(str, default="realistic", unit="scenario name or path of the emulated plant"),
         "emulator": Field(str, default="lockstep", choices=EMULATOR_MODES),
+        "amp_watchdog": Field(
+            float, default=0.0, min=0.0, max=1.0, unit="s; > 0 replaces the scenario's [emulator] watchdog"
+        ),
     },
 }
 
@@ -172,6 +177,7 @@ class SafetyConfig(Section):
 class SimConfig(Section):
     scenario: str
     emulator: str
+    amp_watchdog: float
 
 
 @dataclass(frozen=True)
@@ -285,8 +291,9 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
     tel_cfg = None
     try:
         tv = dict(v["telemetry"])
-        tel_cfg = TelemetryConfig(rig=v["rig"]["name"], **{**tv, "listen": tuple(tv["listen"]),
-                                                           "connect": tuple(tv["connect"])})
+        tel_cfg = TelemetryConfig(
+            rig=v["rig"]["name"], **{**tv, "listen": tuple(tv["listen"]), "connect": tuple(tv["connect"])}
+        )
     except ConfigError as err:
         problems.append(str(err).replace("telemetry.rig", "rig.name"))
     if problems:

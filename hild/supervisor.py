@@ -5,7 +5,7 @@ States (explicit transitions, each with a reason)::
     INIT --(bus up, sensors fresh and valid for ready_cycles, amplifier status seen)--> READY
     READY --(start requested / autostart)--> ACTIVE        (controller reset, soft start from the measured y)
     any --(trip)--> FAULT (latched: valve null, enable off) --(explicit reset)--> INIT
-    any --(stop)--> STOPPED
+    any --(stop)--> STOPPED                                (a latched fault keeps its code and reason)
 
 Trips: stale or invalid sensor samples beyond ``stale_cycles``; E2E errors beyond ``e2e_errors`` within
 ``e2e_window`` cycles; position and pressure limits; a command that stays at its limit; following error; a
@@ -147,8 +147,8 @@ class Supervisor:
         self._go(State.FAULT, now_ns, reason, fault)
 
     def stop(self, reason: str, now_ns: int) -> None:
-        """End the run: STOPPED, unless a fault is latched (which stays the final state)."""
-        if self.state not in (State.STOPPED, State.FAULT):
+        """End the run: STOPPED from any state; a latched fault keeps its code and reason."""
+        if self.state is not State.STOPPED:
             self._go(State.STOPPED, now_ns, reason)
 
     def latch_from_previous_run(self, reason: str, now_ns: int) -> None:

@@ -4,9 +4,9 @@ A controller is pure: state and measurement in, command out, with no clock, IO o
 through the sample period ``ts`` given at construction. The same object runs on plain floats in the real-time
 loop and, built with ``ops=ARRAY``, on numpy arrays (one entry per plant) in the Monte Carlo.
 
-Signals for telemetry are plain attributes, NaN where a law has no such signal:
-``y_hat`` (position estimate, m), ``v_hat`` (velocity estimate, m/s), ``d2_hat`` (m/s^2), ``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s), ``s3``
-(m/s^2), ``p_term``, ``i_term``, ``d_term`` (V).
+Signals for telemetry are plain attributes, NaN where a law has no such signal: ``y_hat`` (position estimate,
+m), ``v_hat`` (velocity estimate, m/s), ``d2_hat`` (m/s^2), ``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s),
+``s3`` (m/s^2), ``p_term``, ``i_term``, ``d_term`` (V).
 """
 
 from __future__ import annotations

@@ -1,0 +1,65 @@
+"""Start-up pieces shared by ``hild run`` and ``hild sim``: host report, real-time set-up, driver, telemetry."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict
+from typing import Any
+
+from drivers.can_driver import CanDriver
+from hild.config import DaemonConfig
+from hild.hostcheck import HostReport, format_host_report, probe_host
+from hild.rt import RtRequest, RtSetup, apply_realtime
+
+log = logging.getLogger(__name__)
+
+
+def host_report() -> HostReport:
+    """What the host lacks for a real-time loop (PREEMPT_RT, governor, isolated CPUs, limits), logged."""
+    report = probe_host()
+    for line in format_host_report(report).splitlines():
+        log.info("host: %s", line)
+    for finding in report.warnings:
+        log.warning("host: %s", getattr(finding, "text", finding))
+    return report
+
+
+def realtime(cfg: DaemonConfig) -> RtSetup:
+    """Apply the ``[realtime]`` section to the calling (loop) thread; every step reported, none fatal."""
+    rc = cfg.realtime
+    setup = apply_realtime(
+        RtRequest(
+            fifo_priority=rc.priority if rc.sched_fifo else None,
+            cpus=tuple(rc.cpus) if rc.cpus else None,
+            lock_memory=rc.mlockall,
+            timer_slack_ns=1,
+        )
+    )
+    for line in setup.format().splitlines():
+        log.info("realtime: %s", line)
+    return setup
+
+
+def wait_strategy(cfg: DaemonConfig, setup: RtSetup | None) -> str:
+    """The loop's wait: ``auto`` resolves to sleep+spin under SCHED_FIFO and to plain sleep without it."""
+    if cfg.loop.wait != "auto":
+        return cfg.loop.wait
+    return "sleep+spin" if setup is not None and setup.fifo else "sleep"
+
+
+def open_driver(cfg: DaemonConfig) -> CanDriver:
+    """The CAN driver of ``[can]``, opened (a DriverInitError names the interface and channel on failure)."""
+    driver = CanDriver(cfg.can)
+    driver.open()
+    log.info("CAN %s:%s open (bitrate %d)", cfg.can.interface, cfg.can.channel, cfg.can.bitrate)
+    return driver
+
+
+def summary(cfg: DaemonConfig, host: HostReport | None, setup: RtSetup | None) -> dict[str, Any]:
+    """Config, host and real-time facts for the status queryable."""
+    out: dict[str, Any] = {"config": cfg.summary()}
+    if host is not None:
+        out["host"] = asdict(host)
+    if setup is not None:
+        out["realtime"] = [{"step": s.name, "status": s.status.value, "detail": s.detail} for s in setup.steps]
+    return out
