@@ -15,6 +15,8 @@ from hild.errors import ConfigError, HildError
 COMMANDS = {
     "simulate": "hild.cli.simulate",
     "check-config": "hild.cli.check_config",
+    "run": "hild.cli.run",
+    "sim": "hild.cli.sim",
     "view": "hild.telemetry.view",
     "excite": "hild.cli.excite",
     "identify": "hild.cli.identify",

@@ -1,0 +1,83 @@
+"""``hild run``: the daemon on a rig (or on vcan0 against ``hild-sim``), as systemd runs it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from drivers.errors import DriverError
+from hild import runtime
+from hild.cli.common import positive_float
+from hild.config import load_config
+from hild.daemon import Daemon
+from hild.errors import HildError
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "run",
+        help="run the control daemon on the configured CAN bus",
+        description="Run the control daemon: real-time set-up, CAN driver, supervisor and loop. "
+        "Stops on SIGTERM/SIGINT (valve null, enable off); SIGUSR1 resets a latched fault.",
+    )
+    p.add_argument("--config", default="rig", metavar="PATH", help="daemon config (default: the shipped rig.toml)")
+    p.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of control (default: the config's, 0 = until stopped)",
+    )
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the run report as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = {"loop": {"duration": args.duration}} if args.duration is not None else None
+    cfg = load_config(args.config, overrides)  # all-or-nothing: nothing is opened before this passes
+    host = runtime.host_report()
+    try:
+        driver = runtime.open_driver(cfg)
+    except DriverError as err:
+        raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
+    telemetry = None
+    daemon = None
+    try:
+        setup = runtime.realtime(cfg)
+        daemon = Daemon(cfg, driver, wait=runtime.wait_strategy(cfg, setup))
+        if cfg.telemetry.enabled:
+            telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup))
+            daemon.telemetry = telemetry
+        report = daemon.run()
+    finally:
+        if daemon is None:
+            driver.close()  # sends the null command before letting go
+    print(json.dumps(_report_dict(report), indent=2) if args.json is None else f"report: {args.json}", file=sys.stderr)
+    if args.json is not None:
+        args.json.write_text(json.dumps(_report_dict(report), indent=2) + "\n")
+    return report.exit_code
+
+
+def open_telemetry(cfg, daemon, info):
+    """The Zenoh publisher on the daemon's ring, or None (logged) when the session cannot be opened."""
+    from hild.telemetry.errors import TelemetryError
+    from hild.telemetry.publisher import TelemetryPublisher
+
+    try:
+        pub = TelemetryPublisher(cfg.telemetry, ring=daemon.ring)
+    except TelemetryError as err:
+        log.error("telemetry disabled: %s", err)
+        return None
+    pub.set_info(info)
+    return pub
+
+
+def _report_dict(report) -> dict:
+    from dataclasses import asdict
+
+    return asdict(report)
