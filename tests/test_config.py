@@ -32,7 +32,7 @@ def _cfg(tmp_path: Path, text: str) -> Path:
     [
         ("[loop]\nrat = 1000\n", r"unknown key 'loop.rat'"),
         ("[loop]\nrate = 50.0\n", r"loop.rate = 50.0: out of range, expected number in \[100, 10000\] \[Hz\]"),
-        ("[loop]\nwait = 'busy'\n", r"loop.wait = 'busy': expected string one of 'auto', 'sleep', 'sleep\+spin', 'spin'"),
+        ("[loop]\nwait = 'busy'\n", r"loop.wait = 'busy': expected string one of 'auto', 'sleep', 'sleep\+spin'"),
         ("[control]\ncontroller = 'lqr'\n", r"control.controller = 'lqr'"),
         ("[control]\ngains = 'fast'\n", r"control.gains = 'fast': no gain named 'fast'"),
         ("[safety]\nposition_min = 0.02\nposition_max = 0.01\n", r"safety.position_min = 0.02 must be below"),

@@ -1,0 +1,92 @@
+"""Run the daemon against the embedded emulator on a fake clock: fast, deterministic, no wall-time sleeps."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers.can_driver import CanDriver
+from drivers.codec import Protocol
+from hild.config import DaemonConfig, load_config
+from hild.daemon import Daemon, RunReport
+from hild.scenario import FaultSpec, Scenario, load_scenario
+from hild.telemetry.schema import rows_to_array
+from sim_target.emulator import Emulator
+from tests.fakeclock import FakeClock
+
+_channels = itertools.count()
+
+
+@dataclass
+class SimRun:
+    cfg: DaemonConfig
+    daemon: Daemon
+    report: RunReport
+    rows: np.ndarray
+    commands: list[tuple[float, int, int]]  # every VALVE_COMMAND frame on the bus: (command V, enable, rearm)
+    emulator: Emulator
+
+    def first_row(self, cond: np.ndarray) -> int:
+        idx = np.flatnonzero(cond)
+        return int(self.rows["cycle"][idx[0]]) if idx.size else -1
+
+
+def sim_config(**sections: dict[str, Any]) -> DaemonConfig:
+    """The shipped sim config with overrides (section -> key -> value) and a channel of its own."""
+    overrides: dict[str, dict[str, Any]] = {
+        "can": {"channel": f"test-daemon-{next(_channels)}"},
+        "realtime": {"sched_fifo": False, "mlockall": False},
+    }
+    for k, v in sections.items():
+        overrides.setdefault(k, {}).update(v)
+    return load_config("sim", overrides)
+
+
+def run_sim(
+    cfg: DaemonConfig,
+    faults: tuple[FaultSpec, ...] = (),
+    scenario: Scenario | None = None,
+    on_cycle: Callable[[Daemon, int], None] | None = None,
+    seed: int = 1,
+) -> SimRun:
+    """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus."""
+    protocol = Protocol.load(cfg.can.dbc)
+    sc = scenario if scenario is not None else load_scenario(cfg.sim.scenario)
+    if faults:
+        sc = sc.with_overrides(faults=tuple(faults))
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    emu_bus = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=4096)
+    # No can_filters here: python-can filters in software and recv(timeout=0) gives up at the first frame
+    # that does not match, so a filtered virtual bus cannot be drained without blocking.
+    spy = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=1_000_000)
+    emulator = Emulator(sc, emu_bus, protocol, seed=seed)
+    driver = CanDriver(cfg.can, protocol)
+    driver.open()
+    daemon = Daemon(cfg, driver, plant=emulator, clock=clock, sleep=clock.sleep, install_signals=False)
+    if on_cycle is not None:
+        step = emulator.step
+
+        def stepped(now_ns: int) -> None:
+            on_cycle(daemon, now_ns)
+            step(now_ns)
+
+        emulator.step = stepped  # type: ignore[method-assign]
+    try:
+        report = daemon.run()
+    finally:
+        emu_bus.shutdown()
+    codec = protocol["VALVE_COMMAND"]
+    commands = []
+    while (msg := spy.recv(timeout=0)) is not None:
+        if msg.is_error_frame or msg.arbitration_id != codec.frame_id:  # CAN_ERR_RESTARTED is 0x100 too
+            continue
+        _, _, values = codec.unpack(bytes(msg.data))
+        commands.append((float(values[0]), int(values[1]), int(values[2])))
+    spy.shutdown()
+    _, data, _ = daemon.ring.reader(from_start=True).take()
+    return SimRun(cfg, daemon, report, rows_to_array(data), commands, emulator)
