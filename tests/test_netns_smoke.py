@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from tests.can_peer import PING_ID, PONG_ID, in_named_network_namespace, invert, open_bus, ping_payload, wait_ready
 from tests.netns import CAN_MULTICAST_GROUP, network_namespace, unavailable_reason
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import can
 import pytest
 from can.interfaces.socketcan import SocketcanBus
+
 from tests.can_peer import (
     BURST_DONE_ID,
     BURST_ID,
