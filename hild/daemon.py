@@ -99,6 +99,8 @@ class Daemon:
     notifier : systemd notifier (silent when NOTIFY_SOCKET is unset).
     clock : the loop's monotonic clock [ns]; tests inject a fake one together with ``sleep``.
     wait : the resolved wait strategy (``hild.runtime.wait_strategy``); ``auto`` means sleep+spin here.
+    controller, reference : replace the config's controller and trajectory (e.g. an identification run's safe
+        controller and excitation); the controller must be built for the loop's period.
     """
 
     def __init__(
@@ -114,6 +116,8 @@ class Daemon:
         sleep: Callable[[float], None] = time.sleep,
         install_signals: bool = True,
         wait: str | None = None,
+        controller: controllers.Controller | None = None,
+        reference: Trajectory | None = None,
     ) -> None:
         self.cfg = cfg
         self.driver = driver
@@ -140,11 +144,17 @@ class Daemon:
         self.ring = ring if ring is not None else TelemetryRing(max(capacity, cfg.telemetry.ring_cycles))
         self._compute = array("q", bytes(8 * capacity))
         self._plant_ns = array("q", bytes(8 * capacity))
-        self.controller = controllers.make(
-            cfg.control.controller, cfg.gains.for_controller(cfg.control.controller), cfg.model.nominal, self.period_s
-        )
+        if controller is None:
+            controller = controllers.make(
+                cfg.control.controller, cfg.gains.for_controller(cfg.control.controller), cfg.model.nominal, self.period_s
+            )
+        elif abs(controller.ts - self.period_s) > 1e-12:
+            raise ValueError(f"controller built for ts = {controller.ts} s, the loop's period is {self.period_s} s")
+        self.controller = controller
         self.supervisor = Supervisor(cfg.safety, self.period_s, lc.overrun_streak_trip)
-        self.base_reference: Trajectory = cfg.trajectories.trajectory_named(cfg.reference.trajectory)
+        self.base_reference: Trajectory = (
+            reference if reference is not None else cfg.trajectories.trajectory_named(cfg.reference.trajectory)
+        )
         self.reference: Trajectory = self.base_reference
         self.fault_file = FaultFile(cfg.safety.fault_file)
         self.signals = SignalFlags()
