@@ -146,7 +146,10 @@ class Daemon:
         self._plant_ns = array("q", bytes(8 * capacity))
         if controller is None:
             controller = controllers.make(
-                cfg.control.controller, cfg.gains.for_controller(cfg.control.controller), cfg.model.nominal, self.period_s
+                cfg.control.controller,
+                cfg.gains.for_controller(cfg.control.controller),
+                cfg.model.nominal,
+                self.period_s,
             )
         elif abs(controller.ts - self.period_s) > 1e-12:
             raise ValueError(f"controller built for ts = {controller.ts} s, the loop's period is {self.period_s} s")

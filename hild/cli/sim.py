@@ -168,8 +168,11 @@ def simulate_in_loop(
     seed: int | None = None,
     can_log: Path | None = None,
     telemetry: bool = False,
+    controller: Any = None,
+    reference: Any = None,
 ) -> tuple[RunReport, dict[str, Any]]:
-    """Run the daemon against the embedded emulator; returns the report and the summary dict."""
+    """Run the daemon against the embedded emulator; returns the report and the summary dict (whose ``_rows``
+    holds every telemetry row of the run). ``controller`` and ``reference`` replace the config's."""
     from sim_target.emulator import Emulator
     from sim_target.runner import EmulatorThread
 
@@ -193,7 +196,14 @@ def simulate_in_loop(
     try:
         setup = runtime.realtime(cfg)
         lockstep = cfg.sim.emulator == "lockstep"
-        daemon = Daemon(cfg, driver, plant=emulator if lockstep else None, wait=runtime.wait_strategy(cfg, setup))
+        daemon = Daemon(
+            cfg,
+            driver,
+            plant=emulator if lockstep else None,
+            wait=runtime.wait_strategy(cfg, setup),
+            controller=controller,
+            reference=reference,
+        )
         if telemetry:
             from hild.cli.run import open_telemetry
 
