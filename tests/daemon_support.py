@@ -53,8 +53,11 @@ def run_sim(
     scenario: Scenario | None = None,
     on_cycle: Callable[[Daemon, int], None] | None = None,
     seed: int = 1,
+    telemetry: Callable[[Daemon, FakeClock], Any] | None = None,
 ) -> SimRun:
-    """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus."""
+    """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus.
+
+    ``telemetry(daemon, clock)`` makes the publisher the loop services (on the fake clock), if given."""
     protocol = Protocol.load(cfg.can.dbc)
     sc = scenario if scenario is not None else load_scenario(cfg.sim.scenario)
     if faults:
@@ -68,6 +71,8 @@ def run_sim(
     driver = CanDriver(cfg.can, protocol)
     driver.open()
     daemon = Daemon(cfg, driver, plant=emulator, clock=clock, sleep=clock.sleep, install_signals=False)
+    if telemetry is not None:
+        daemon.telemetry = telemetry(daemon, clock)
     if on_cycle is not None:
         step = emulator.step
 

@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 _CHUNK = re.compile(r"^Chunk\(\S+\) with (\d+) rows .* - (/\S+) - data columns: \[(.*)\]$")
 
 
@@ -39,6 +41,19 @@ def rrd_scalar_rows(path: Path, home: Path) -> dict[str, int]:
         if m and "Scalars:scalars" in m.group(3):
             rows[m.group(2)] = rows.get(m.group(2), 0) + int(m.group(1))
     return rows
+
+
+def rrd_index(path: Path, entity: str, timeline: str) -> np.ndarray:
+    """The values of ``timeline`` of every ``Scalars`` row of ``entity`` in an .rrd (Rerun's own reader)."""
+    from rerun.chunk import RrdReader
+
+    parts = []
+    for ch in RrdReader(path).stream():
+        if ch.entity_path == entity and timeline in ch.timeline_names:
+            batch = ch.to_record_batch()
+            if "Scalars:scalars" in batch.schema.names:
+                parts.append(batch.column(timeline).cast("int64").to_numpy())
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
 
 def _subscriber(port: int, key: str, mode: str = "peer") -> int:

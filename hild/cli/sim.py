@@ -25,11 +25,12 @@ from drivers.busload import cyclic_load
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
 from hild import runtime
+from hild.cli import sim_telemetry
 from hild.cli.common import positive_float
 from hild.config import DaemonConfig, load_config
 from hild.controllers import NAMES
 from hild.daemon import Daemon, RunReport
-from hild.errors import ConfigError
+from hild.errors import ConfigError, HildError
 from hild.metrics import compute, hf_cutoff
 from hild.scenario import load_scenario
 
@@ -93,6 +94,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "`hild identify` reads",
     )
     p.add_argument("--telemetry", action="store_true", help="publish telemetry to Zenoh (loopback) while running")
+    sim_telemetry.add_options(p)
     p.add_argument(
         "--compare", action="store_true", help="also run `hild simulate` on the same scenario and seed and print both"
     )
@@ -100,31 +102,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.can_log is not None and args.can_log.suffix not in (".log", ".asc", ".blf", ".csv", ".trc"):
-        raise ConfigError(f"--can-log {args.can_log}: use a .log path (candump format)")
-    if args.record is not None and args.record.suffix != ".rrd":
-        raise ConfigError(f"--record {args.record}: expected a .rrd path")
-    overrides: dict[str, dict[str, Any]] = {
-        "control": {"controller": args.controller, "gains": args.gains, "model": args.scenario},
-        "reference": {"scenario": args.scenario, "trajectory": args.trajectory},
-        "sim": {"scenario": args.scenario},
-        "can": {"interface": "virtual", "channel": f"hild-sim-{os.getpid()}"},
-    }
-    if args.duration is not None:
-        overrides["loop"] = {"duration": args.duration}
-    if args.rate is not None:
-        overrides.setdefault("loop", {})["rate"] = args.rate
-    if args.emulator is not None:
-        overrides["sim"]["emulator"] = args.emulator
-    if args.telemetry:
-        overrides["telemetry"] = {"enabled": True}
-    cfg = load_config(args.config, overrides)
-    if cfg.loop.duration <= 0:
-        raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration)")
+    cfg = config_from_args(args)
     scenario = load_scenario(cfg.sim.scenario)
     faults = _faults(args.fault)
     report, out = simulate_in_loop(
-        cfg, scenario, faults=faults, seed=args.seed, can_log=args.can_log, telemetry=args.telemetry
+        cfg,
+        scenario,
+        faults=faults,
+        seed=args.seed,
+        can_log=args.can_log,
+        telemetry=args.telemetry,
+        wait_subscriber_s=args.wait_subscriber,
     )
     rows = out.pop("_rows")
     if args.compare:
@@ -146,6 +134,33 @@ def run(args: argparse.Namespace) -> int:
         )
         print(f"wrote {args.recording}", file=sys.stderr)
     return report.exit_code
+
+
+def config_from_args(args: argparse.Namespace) -> DaemonConfig:
+    """The daemon config of a ``hild sim`` run: the config file with the options applied, all checked first."""
+    if args.can_log is not None and args.can_log.suffix not in (".log", ".asc", ".blf", ".csv", ".trc"):
+        raise ConfigError(f"--can-log {args.can_log}: use a .log path (candump format)")
+    if args.record is not None and args.record.suffix != ".rrd":
+        raise ConfigError(f"--record {args.record}: expected a .rrd path")
+    overrides: dict[str, dict[str, Any]] = {
+        "control": {"controller": args.controller, "gains": args.gains, "model": args.scenario},
+        "reference": {"scenario": args.scenario, "trajectory": args.trajectory},
+        "sim": {"scenario": args.scenario},
+        "can": {"interface": "virtual", "channel": f"hild-sim-{os.getpid()}"},
+    }
+    if args.duration is not None:
+        overrides["loop"] = {"duration": args.duration}
+    if args.rate is not None:
+        overrides.setdefault("loop", {})["rate"] = args.rate
+    if args.emulator is not None:
+        overrides["sim"]["emulator"] = args.emulator
+    sim_telemetry.check_options(args)
+    for section, values in sim_telemetry.overrides(args).items():
+        overrides.setdefault(section, {}).update(values)
+    cfg = load_config(args.config, overrides)
+    if cfg.loop.duration <= 0:
+        raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration)")
+    return cfg
 
 
 def _faults(specs: list[str]) -> list[Any]:
@@ -170,9 +185,12 @@ def simulate_in_loop(
     telemetry: bool = False,
     controller: Any = None,
     reference: Any = None,
+    wait_subscriber_s: float = 0.0,
 ) -> tuple[RunReport, dict[str, Any]]:
     """Run the daemon against the embedded emulator; returns the report and the summary dict (whose ``_rows``
-    holds every telemetry row of the run). ``controller`` and ``reference`` replace the config's."""
+    holds every telemetry row of the run). ``controller`` and ``reference`` replace the config's. With
+    ``telemetry`` the run publishes (``HildError`` if the Zenoh session cannot be opened), after waiting up to
+    ``wait_subscriber_s`` for a subscriber."""
     from sim_target.emulator import Emulator
     from sim_target.runner import EmulatorThread
 
@@ -205,10 +223,7 @@ def simulate_in_loop(
             reference=reference,
         )
         if telemetry:
-            from hild.cli.run import open_telemetry
-
-            publisher = open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup))
-            daemon.telemetry = publisher
+            publisher = _open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup), wait_subscriber_s)
         if not lockstep:
             thread = EmulatorThread(emulator)
             thread.start()
@@ -221,8 +236,29 @@ def simulate_in_loop(
     rows = _rows(daemon)
     out = _summary(cfg, daemon, report, rows, emulator, protocol, lockstep)
     out["bus"]["frames_logged"] = frames_logged
+    if publisher is not None:
+        out["telemetry"] = {"rig": cfg.rig.name, **publisher.stats()}
     out["_rows"] = rows
     return report, out
+
+
+def _open_telemetry(cfg: DaemonConfig, daemon: Daemon, info: dict[str, Any], wait_s: float) -> Any:
+    """The daemon's publisher, after waiting up to ``wait_s`` for a subscriber; ``HildError`` (driver closed)
+    when it cannot be opened, since the run was asked to publish."""
+    from hild.cli.run import open_telemetry
+
+    publisher = open_telemetry(cfg, daemon, info)
+    if publisher is None:
+        daemon.driver.close()
+        raise HildError(
+            f"--telemetry: no Zenoh session for rig {cfg.rig.name!r} on listen {list(cfg.telemetry.listen)} "
+            f"connect {list(cfg.telemetry.connect)} (see the error above; another rig on the same port? "
+            "give each its own --zenoh-listen)"
+        )
+    if wait_s > 0:
+        sim_telemetry.wait_for_subscriber(publisher, wait_s)
+    daemon.telemetry = publisher
+    return publisher
 
 
 def _rows(daemon: Daemon) -> np.ndarray:
@@ -401,6 +437,8 @@ def _print(out: dict[str, Any]) -> None:
         f"{bus['bitrate'] / 1e6:g} Mbit/s; rx {sum(d.get('rx_frames', {}).values())} tx "
         f"{sum(d.get('tx_frames', {}).values())} frames, bad {sum(d.get('rx_bad', {}).values())}\n"
     )
+    if "telemetry" in out:
+        w(sim_telemetry.stats_line(out["telemetry"], out["telemetry"]["rig"]))
     w(f"  supervisor {sup['final_state']} {sup['fault']} {sup['reason']}\n")
     for ev in sup["events"]:
         w(
