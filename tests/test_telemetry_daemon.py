@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from hild.cli import main as hild_main
+from hild.ident.recording import read_recording
 from hild.telemetry.rerun_log import ENTITIES
 from hild.telemetry.schema import SCHEMA_ID, SCHEMA_VERSION
 from tests.daemon_telemetry_support import (
@@ -217,6 +218,8 @@ def test_several_rigs_at_once_each_on_its_own_endpoint(
         n = r.out["telemetry"]["rows_written"]
         assert stats["rigs"][f"multi{i}"]["rows"] == n and stats["rigs"][f"multi{i}"]["missing"] == 0
         assert rows[f"/rigs/multi{i}/tracking"] == n
+        # what hild identify reads from the viewer's file: the controlled part of that rig's run
+        assert read_recording(out, rig=f"multi{i}").n == round(SHORT_S * 1000)
 
 
 @pytest.mark.parametrize(

@@ -66,6 +66,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="keep a model whose simulated position misses the recording by more than 20%% rms",
     )
     p.add_argument("--dbc", type=Path, default=None, metavar="DBC", help="DBC for a candump .log recording")
+    p.add_argument(
+        "--rig", default=None, metavar="NAME", help="rig whose telemetry to read from an .rrd holding several"
+    )
     p.add_argument("--out", type=Path, default=None, metavar="MODEL.toml", help="write the model file")
     p.add_argument(
         "--plot", type=Path, default=None, metavar="FIT.png", help="measured against model response"
@@ -95,7 +98,11 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, opt)
         if value is not None and value.suffix.lower() != suffix:
             raise ConfigError(f"--{opt} {value}: expected a {suffix} path")
-    options = {"dbc": args.dbc} if args.dbc is not None else {}
+    options: dict[str, object] = {"dbc": args.dbc} if args.dbc is not None else {}
+    if args.rig is not None:
+        if args.recording.suffix.lower() != ".rrd":
+            raise ConfigError(f"--rig {args.rig}: only for an .rrd recording, not {args.recording.name}")
+        options["rig"] = args.rig
     rec = read_recording(args.recording, **options)
     base = _base(args.nominal)
     progress = Progress(1, "identify", quiet=args.quiet)
