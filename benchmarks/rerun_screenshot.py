@@ -1,18 +1,20 @@
-"""A PNG of the Rerun viewer showing a live run, made without a screen.
+"""A PNG of the Rerun viewer showing a live ``hild sim --telemetry`` run, made without a screen.
 
 Starts, each by its own handle: a headless Rerun viewer bound to 127.0.0.1 (software rendering through
-Mesa's llvmpipe/lavapipe Vulkan driver: ``apt-get install mesa-vulkan-drivers``), a synthetic rig closing the
-loop on the plant model (``python -m hild.telemetry.synthetic --plant``), and ``hild view`` streaming to
-the viewer. While the run is live it asks the viewer for a screenshot. The viewer gets a HOME of its own
-with analytics disabled. If the viewer cannot render, the same rows (collected here over Zenoh) are drawn
-with matplotlib instead and the script says so.
+Mesa's llvmpipe/lavapipe Vulkan driver: ``apt-get install mesa-vulkan-drivers``), the daemon against the
+embedded emulator (``hild sim --telemetry --rig sim1``, the realistic scenario's sine under ESO-BSMC, waiting
+for its first subscriber), and ``hild view`` streaming to the viewer. While the run is live it asks the viewer
+for a screenshot. The viewer gets a HOME of its own with analytics disabled. If the viewer cannot render, the
+same rows (collected here over Zenoh) are drawn with matplotlib instead and the script says so.
 
     python benchmarks/rerun_screenshot.py --out docs/rerun-view.png
+    python benchmarks/rerun_screenshot.py --sim-args "--trajectory step --controller pid"
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
 import signal
 import socket
 import subprocess
@@ -32,6 +34,12 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def end(p: subprocess.Popen[bytes] | None) -> None:
@@ -91,6 +99,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "rerun-view.png")
     ap.add_argument("--seconds", type=float, default=14.0, help="length of the live run (default 14)")
     ap.add_argument("--size", default="1920x1080")
+    ap.add_argument("--sim-args", default="", help="more hild sim options, e.g. \"--trajectory step\"")
     a = ap.parse_args()
     import zenoh
 
@@ -119,22 +128,15 @@ def main() -> int:
             a.size,
         ]
         viewer = subprocess.Popen(viewer_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        rig_cmd = [
-            sys.executable,
-            "-m",
-            "hild.telemetry.synthetic",
-            "--plant",
-            "--rig",
-            "sim1",
-            "--duration",
-            str(a.seconds),
-            "--listen",
-            f"tcp/127.0.0.1:{zport}",
-            "--wait-subscriber",
-            "30",
-        ]
+        rig_cmd = [sys.executable, "-m", "hild", "sim", "--telemetry", "--rig", "sim1", "--duration", str(a.seconds),
+                   "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--wait-subscriber", "60",
+                   *shlex.split(a.sim_args)]  # fmt: skip
         producer = subprocess.Popen(rig_cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
-        time.sleep(2.0)
+        t_end = time.monotonic() + 60
+        while not port_open(zport):  # the daemon listens once it is set up, then waits for hild view
+            if producer.poll() is not None or time.monotonic() > t_end:
+                raise RuntimeError(f"hild sim did not start listening on 127.0.0.1:{zport}")
+            time.sleep(0.1)
         view_cmd = [
             sys.executable,
             "-m",
@@ -146,16 +148,19 @@ def main() -> int:
             "--connect",
             url,
             "--duration",
-            str(a.seconds + 30),
+            str(a.seconds + 60),
         ]
         hview = subprocess.Popen(view_cmd, cwd=ROOT, env={**env, "PYTHONPATH": str(ROOT)})
-        time.sleep(1.0)  # hild view is the first subscriber: the producer starts for it, events included
         session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{zport}"]))
         sub = session.declare_subscriber("hild/*/telemetry", zenoh.handlers.FifoChannel(4096))
-        t_shot = time.monotonic() + a.seconds - 3.0
-        while time.monotonic() < t_shot:
+        t_shot = None
+        while t_shot is None or time.monotonic() < t_shot:
             while (s := sub.try_recv()) is not None:
                 rows.append(decode_batch(s.payload.to_bytes())[1].copy())
+                if t_shot is None:  # the loop runs: shoot three seconds before it ends
+                    t_shot = time.monotonic() + a.seconds - 3.0
+            if producer.poll() is not None:
+                raise RuntimeError("hild sim ended before the screenshot")
             time.sleep(0.01)
         try:
             from rerun.experimental import ViewerClient
@@ -166,7 +171,7 @@ def main() -> int:
             print(f"the headless viewer gave no screenshot ({err}); drawing the same rows with matplotlib")
             matplotlib_figure(rows, out)
             print(f"matplotlib figure written to {out}")
-        producer.wait(timeout=a.seconds + 30)
+        producer.wait(timeout=a.seconds + 60)
         hview.send_signal(signal.SIGTERM)
         hview.wait(timeout=30)
     finally:
