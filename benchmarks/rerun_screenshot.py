@@ -151,14 +151,18 @@ def main() -> int:
             str(a.seconds + 60),
         ]
         hview = subprocess.Popen(view_cmd, cwd=ROOT, env={**env, "PYTHONPATH": str(ROOT)})
+        # hild view must be the subscriber the daemon waits for: listen to the events first, and take the rows
+        # (for the matplotlib fallback) only once the loop runs
         session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{zport}"]))
-        sub = session.declare_subscriber("hild/*/telemetry", zenoh.handlers.FifoChannel(4096))
+        events = session.declare_subscriber("hild/sim1/events", zenoh.handlers.FifoChannel(64))
+        sub = None
         t_shot = None
         while t_shot is None or time.monotonic() < t_shot:
-            while (s := sub.try_recv()) is not None:
+            if t_shot is None and events.try_recv() is not None:  # the first state change: the loop runs
+                t_shot = time.monotonic() + a.seconds - 3.0  # three seconds before it ends
+                sub = session.declare_subscriber("hild/sim1/telemetry", zenoh.handlers.FifoChannel(4096))
+            while sub is not None and (s := sub.try_recv()) is not None:
                 rows.append(decode_batch(s.payload.to_bytes())[1].copy())
-                if t_shot is None:  # the loop runs: shoot three seconds before it ends
-                    t_shot = time.monotonic() + a.seconds - 3.0
             if producer.poll() is not None:
                 raise RuntimeError("hild sim ended before the screenshot")
             time.sleep(0.01)
