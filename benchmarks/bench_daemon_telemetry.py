@@ -38,6 +38,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from hild.telemetry.publisher import WORK_BUDGET_NS  # noqa: E402
+
 CHILD = str(Path(__file__).resolve().parent / "_daemon_child.py")
 QUANTILES = (("p50", 0.50), ("p90", 0.90), ("p99", 0.99), ("p99.9", 0.999))
 #: Lateness thresholds [µs] whose exceedances per 10k cycles are reported (a tail measure that, unlike a p99 of a
@@ -148,6 +150,8 @@ def summarize(slices: dict[str, list[dict[str, Any]]], received: dict[str, Any])
         "publisher_cpu_zenoh_threads": on["cpu"]["zenoh"],
         "publisher_cpu": in_loop + on["cpu"]["zenoh"],
         "service_us": quantiles_us(service) | {"max": float(service.max()) / 1e3 if service.size else math.nan},
+        # calls longer than the publisher's work budget: the only ones that can push the next wake-up late
+        "service_over_budget": int((service > WORK_BUDGET_NS).sum()),
         "p99_ratio_pooled": on["lateness_us"]["p99"] / max(off["lateness_us"]["p99"], 1e-3),
         "p99_difference_us": on["lateness_us"]["p99"] - off["lateness_us"]["p99"],
         "late_ratio": {k: on["late_per_10k"][k] / max(off["late_per_10k"][k], 1e-9) for k in on["late_per_10k"]},
@@ -182,13 +186,15 @@ def daemon_table(res: dict[str, Any]) -> str:
         " / ".join(f"{v:.2f}" for v in t["late_ratio"].values()),
         f"{t['publisher_cpu']:.2%} = {t['publisher_cpu_in_loop']:.2%} + {t['publisher_cpu_zenoh_threads']:.2%}",
         f"{sv['p50']:.1f} / {sv['p99']:.0f} / {sv['p99.9']:.0f} / {sv['max']:.0f}",
+        t["service_over_budget"],
         f"{t['payload_bytes_per_s']:.0f}",
         f"{t['tcp_bytes_per_s']:.0f} / {t['tcp_bytes_back_per_s']:.0f}",
     ]
     lines += ["", "| rows received / produced | gaps | p99 on / off: pooled (difference), per-round median (min-max) "
               "| late > 50 / 100 / 500 µs, on / off | publisher CPU: in the loop + Zenoh threads "
-              "| service() p50 / p99 / p99.9 / max (µs) | payload B/s | TCP B/s to the subscriber / back |",
-              "|" + "---|" * 8, "| " + " | ".join(map(str, cells)) + " |"]  # fmt: skip
+              "| service() p50 / p99 / p99.9 / max (µs) | service() > 300 µs | payload B/s "
+              "| TCP B/s to the subscriber / back |", "|" + "---|" * 9,
+              "| " + " | ".join(map(str, cells)) + " |"]  # fmt: skip
     return "\n".join(lines)
 
 
