@@ -166,7 +166,7 @@ def daemon_table(res: dict[str, Any]) -> str:
     """Markdown: one row per mode, then the telemetry figures."""
     lines = ["| telemetry | cycles | lateness p50 | p90 | p99 | p99.9 (µs) | overruns | skipped | max streak | "
              "late > 50 / 100 / 500 µs per 10k | compute p50 / p99 (µs) | loop thread CPU | Zenoh threads CPU | "
-             "other threads CPU | p99 / off p99 |", "|" + "---|" * 15]  # fmt: skip
+             "other threads CPU | slices ending in a fault | p99 / off p99 |", "|" + "---|" * 16]  # fmt: skip
     for mode in ("off", "on"):
         m, lat, c, cpu = res[mode], res[mode]["lateness_us"], res[mode]["compute_us"], res[mode]["cpu"]
         late = " / ".join(f"{v:.1f}" for v in m["late_per_10k"].values())
@@ -174,7 +174,7 @@ def daemon_table(res: dict[str, Any]) -> str:
         cells = [mode, m["cycles"], f"{lat['p50']:.1f}", f"{lat['p90']:.1f}", f"{lat['p99']:.0f}",
                  f"{lat['p99.9']:.0f}", m["overruns"], m["skipped"], m["max_overrun_streak"], late,
                  f"{c['p50']:.1f} / {c['p99']:.0f}", f"{cpu['loop']:.1%}", f"{cpu['zenoh']:.2%}",
-                 f"{cpu['other']:.1%}", f"{ratio:.2f}"]  # fmt: skip
+                 f"{cpu['other']:.1%}", " ".join(m["faults"]) or "0", f"{ratio:.2f}"]  # fmt: skip
         lines.append("| " + " | ".join(map(str, cells)) + " |")
     t, sv = res["telemetry"], res["telemetry"]["service_us"]
     per_round = t["p99_ratio_per_round"]
@@ -252,7 +252,7 @@ def view_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=60.0, help="seconds of loop per mode (default 60)")
     p.add_argument("--rounds", type=int, default=6, help="rounds: each mode runs seconds/rounds per round")
@@ -260,7 +260,7 @@ def main() -> int:
     p.add_argument("--view-rigs", default="1,4", help="rig counts of the view runs (default 1,4)")
     p.add_argument("--sections", default="daemon,view", help="daemon, view or both (default)")
     p.add_argument("--json", type=Path, help="write every figure here")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     os.environ.setdefault("HOME", tempfile.mkdtemp(prefix="bench-home-"))  # Rerun's files, not the user's
     result: dict[str, Any] = {"args": vars(a) | {"json": str(a.json)}}
     with tempfile.TemporaryDirectory() as d:

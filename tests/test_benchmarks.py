@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from benchmarks import bench_codec, bench_driver, bench_emulator
+from benchmarks import bench_codec, bench_daemon_telemetry, bench_driver, bench_emulator
 
 
 def test_bench_codec_reports_every_message_and_variant(tmp_path: Path) -> None:
@@ -61,3 +61,19 @@ def test_bench_emulator_reports_lockstep_thread_and_process(tmp_path: Path) -> N
         assert r["rate_hz"] > 100  # ~1000 position sends (or reference ticks) per second
         assert 0 < r["emulator_cpu_share"] < 2
     assert results["thread/emulator"]["received_hz"] > 200  # the driver in the main loop got the frames
+
+
+def test_bench_daemon_telemetry_runs_both_sections(tmp_path: Path) -> None:
+    out = tmp_path / "daemon-telemetry.json"
+    argv = ["--seconds", "2", "--rounds", "1", "--view-seconds", "1.5", "--view-rigs", "1", "--json", str(out)]
+    assert bench_daemon_telemetry.main(argv) == 0
+    results = json.loads(out.read_text())
+    d = results["daemon"]
+    assert d["off"]["cycles"] == d["on"]["cycles"] >= 2000 and d["off"]["cpu"]["zenoh"] == 0.0
+    tel = d["telemetry"]
+    assert tel["rows_received"] == tel["rows_produced"] == d["on"]["cycles"] and tel["first_seq_of_each_run"] == [0]
+    assert tel["tcp_bytes_per_s"] >= 0.9 * tel["payload_bytes_per_s"] > 50_000  # the last batch may be in flight
+    assert tel["publisher_cpu_zenoh_threads"] > 0
+    assert tel["service_us"]["p50"] <= tel["service_us"]["p99"] <= tel["service_us"]["max"]
+    (view,) = results["view"]
+    assert view["rigs"] == 1 and view["ingested"] == view["produced"] >= 1500
