@@ -83,8 +83,8 @@ class LoopProbe:
             self.end = {"wall": time.perf_counter(), "threads": thread_cpu_ns()}
             safe_stop(daemon)
 
-        Daemon.run = timed_run  # type: ignore[method-assign]
-        Daemon._safe_stop = timed_stop  # type: ignore[method-assign]
+        Daemon.run = timed_run  # type: ignore[method-assign,assignment]
+        Daemon._safe_stop = timed_stop  # type: ignore[method-assign,assignment]
 
     def _instrument(self, pub: Any, capacity: int, port: int | None) -> None:
         service, status, close = pub.service, pub.status, pub.close

@@ -40,7 +40,7 @@ def test_the_rrd_of_a_daemon_run_reads_as_its_controlled_part(run: dict[str, Pat
     np.testing.assert_allclose(rrd.t, csv.t - csv.t[0], atol=1e-9)  # the rrd reader starts its time at 0
     for name in ("u", "y", "p1", "p2", "yd"):
         np.testing.assert_allclose(getattr(rrd, name), getattr(csv, name), rtol=1e-9, atol=1e-12, err_msg=name)
-    assert np.isfinite(rrd.yd).all() and rrd.rate == pytest.approx(1000.0, rel=1e-6)
+    assert rrd.yd is not None and np.isfinite(rrd.yd).all() and rrd.rate == pytest.approx(1000.0, rel=1e-6)
     assert rrd.meta["rrd_rig"] == "bench2" and rrd.meta["rrd_window"].startswith("samples ")
     assert rigs_in(run["rrd"]) == ["bench2"]
 
@@ -49,7 +49,7 @@ def test_every_sample_of_the_run_when_asked(run: dict[str, Path]) -> None:
     out = json.loads(run["json"].read_text())
     whole = read_recording(run["rrd"], rig="bench2", control_only=False)
     assert whole.n == out["loop"]["cycles"]  # every cycle of the run: INIT, READY, re-arm and STOPPED included
-    assert np.isnan(whole.yd).sum() >= 3  # those have no reference
+    assert whole.yd is not None and np.isnan(whole.yd).sum() >= 3  # those have no reference
 
 
 def test_identify_reads_the_rrd_as_it_reads_the_csv(run: dict[str, Path]) -> None:
