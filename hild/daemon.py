@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
 import time
 from array import array
 from collections.abc import Callable
@@ -226,8 +227,10 @@ class Daemon:
         while True:
             tick = ticker.wait()
             now = tick.scheduled_ns
-            if flags.stop:
-                sup.request_stop()
+            if flags.stop and not sup.stop_requested:
+                cause = f"signal {signal.Signals(flags.stop_signal).name}" if flags.stop_signal else "stop requested"
+                self.report.stop_cause = cause
+                sup.request_stop(cause)
             if flags.reset:
                 flags.reset = False
                 sup.request_reset()
@@ -340,10 +343,10 @@ class Daemon:
                 break
             if max_cycles and active_start >= 0 and n - active_start >= max_cycles:
                 self.report.stop_cause = f"duration {self.cfg.loop.duration:g} s reached"
-                sup.request_stop()
+                sup.request_stop(self.report.stop_cause)
             elif max_cycles and n >= max_cycles + 10 * int(self.cfg.loop.rate) and active_start < 0:
                 self.report.stop_cause = "duration reached without ever becoming ACTIVE"
-                sup.request_stop()
+                sup.request_stop(self.report.stop_cause)
         self.report.active_from_cycle = active_start
         self.cycles_run = n
 
@@ -359,6 +362,7 @@ class Daemon:
                 log.info("%s -> %s: %s", ev.previous.name, ev.state.name, ev.reason)
             if ev.previous is State.FAULT and ev.state is State.INIT:
                 self.fault_file.clear()
+            self.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
             if ev.state is State.READY and self.cfg.reference.autostart:
                 self.supervisor.request_start()
             if self.telemetry is not None:

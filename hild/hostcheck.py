@@ -164,9 +164,7 @@ def probe_host(
         if gov is not None:
             governors.append((cpu, gov))
     cmdline = (_read(root, "proc/cmdline") or "").split(" -- ")[0].split()
-    isolation = tuple(
-        (key, value) for key, _, value in (w.partition("=") for w in cmdline) if key in ISOLATION_OPTIONS
-    )
+    isolation = tuple((key, value) for key, _, value in (w.partition("=") for w in cmdline) if key in ISOLATION_OPTIONS)
     status = _read(root, "proc/self/status")
     clocksource = _read(root, "sys/devices/system/clocksource/clocksource0/current_clocksource") or ""
     evidence = _vm_evidence(root, clocksource)

@@ -96,9 +96,7 @@ class CycleRecorder:
         if not isinstance(capacity, int) or capacity <= 0:
             raise ConfigError(f"recorder capacity must be a positive integer of cycles, got {capacity!r}")
         if not isinstance(late_threshold_ns, int) or late_threshold_ns < 0:
-            raise ConfigError(
-                f"recorder late_threshold_ns must be an integer >= 0, got {late_threshold_ns!r}"
-            )
+            raise ConfigError(f"recorder late_threshold_ns must be an integer >= 0, got {late_threshold_ns!r}")
         self.capacity = capacity
         self.late_threshold_ns = late_threshold_ns
         zeros = bytes(8 * capacity)

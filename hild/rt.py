@@ -83,9 +83,7 @@ class RtRequest:
         p = self.fifo_priority
         if p is not None and (not isinstance(p, int) or not 1 <= p <= 99):
             raise ConfigError(f"rt fifo_priority must be an integer in [1, 99] or unset, got {p!r}")
-        if self.cpus is not None and (
-            not self.cpus or any(not isinstance(c, int) or c < 0 for c in self.cpus)
-        ):
+        if self.cpus is not None and (not self.cpus or any(not isinstance(c, int) or c < 0 for c in self.cpus)):
             raise ConfigError(f"rt cpus must be a non-empty list of CPU numbers >= 0, got {self.cpus!r}")
         s = self.timer_slack_ns
         if s is not None and (not isinstance(s, int) or s < 1):
@@ -204,9 +202,7 @@ def set_affinity(cpus: Iterable[int], calls: Syscalls | None) -> RtStep:
     requested = "CPUs " + ",".join(str(c) for c in wanted)
     if calls is None:
         return _unsupported("affinity", requested)
-    return _attempt(
-        "affinity", requested, lambda: calls.sched_setaffinity(set(wanted)), "is every CPU online?"
-    )
+    return _attempt("affinity", requested, lambda: calls.sched_setaffinity(set(wanted)), "is every CPU online?")
 
 
 def lock_memory(calls: Syscalls | None, *, on_fault: bool = False) -> RtStep:

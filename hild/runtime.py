@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import asdict
 from typing import Any
 
 from drivers.can_driver import CanDriver
 from hild.config import DaemonConfig
 from hild.hostcheck import HostReport, format_host_report, probe_host
-from hild.rt import RtRequest, RtSetup, apply_realtime
+from hild.rt import RtRequest, RtSetup, apply_realtime, default_syscalls, set_affinity, set_sched_other
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +39,19 @@ def realtime(cfg: DaemonConfig) -> RtSetup:
     for line in setup.format().splitlines():
         log.info("realtime: %s", line)
     return setup
+
+
+def undo_realtime(setup: RtSetup | None) -> None:
+    """Put the calling thread back under the normal policy on all CPUs (for in-process runs: tests, tools).
+
+    A daemon process does not need this: it ends. Memory stays locked (harmless for a short-lived caller)."""
+    if setup is None:
+        return
+    calls = default_syscalls()
+    if setup.fifo:
+        set_sched_other(calls)
+    if setup.step("affinity").applied:
+        set_affinity(range(os.cpu_count() or 1), calls)
 
 
 def wait_strategy(cfg: DaemonConfig, setup: RtSetup | None) -> str:

@@ -106,6 +106,7 @@ class Supervisor:
         self.reason = ""
         self.start_requested = False
         self.stop_requested = False
+        self.stop_reason = ""
         self.reset_requested = False
 
     def reset_counters(self) -> None:
@@ -125,8 +126,10 @@ class Supervisor:
     def request_start(self) -> None:
         self.start_requested = True
 
-    def request_stop(self) -> None:
-        self.stop_requested = True
+    def request_stop(self, reason: str = "stop requested") -> None:
+        if not self.stop_requested:
+            self.stop_requested = True
+            self.stop_reason = reason
 
     def request_reset(self) -> None:
         self.reset_requested = True
@@ -177,7 +180,7 @@ class Supervisor:
         """
         lim = self.limits
         if self.stop_requested and self.state is not State.STOPPED:
-            self._go(State.STOPPED, now_ns, "stop requested")
+            self._go(State.STOPPED, now_ns, self.stop_reason)
         st = self.state
         if st is State.STOPPED:
             return False

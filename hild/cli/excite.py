@@ -24,9 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "(with its noise and valve "
         "lag) and writes the recording; on a rig the daemon plays the same profile.",
     )
-    p.add_argument(
-        "--config", default="excite", metavar="NAME|PATH", help="excitation config (default: excite)"
-    )
+    p.add_argument("--config", default="excite", metavar="NAME|PATH", help="excitation config (default: excite)")
     p.add_argument(
         "--scenario",
         default="realistic",
@@ -34,17 +32,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="nominal model for the check; its true plant for --simulate (default: realistic)",
     )
     p.add_argument("--kind", choices=("multisine", "chirp"), default=None, help="override excite.kind")
-    p.add_argument(
-        "--amplitude", type=positive_float, default=None, metavar="M", help="override excite.amplitude [m]"
-    )
+    p.add_argument("--amplitude", type=positive_float, default=None, metavar="M", help="override excite.amplitude [m]")
     p.add_argument("--f-lo", type=positive_float, default=None, metavar="HZ", help="override excite.f_lo")
     p.add_argument("--f-hi", type=positive_float, default=None, metavar="HZ", help="override excite.f_hi")
-    p.add_argument(
-        "--duration", type=positive_float, default=None, metavar="S", help="override excite.duration"
-    )
-    p.add_argument(
-        "--open-loop", action="store_true", help="play the shape as the valve command, no position loop"
-    )
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="override excite.duration")
+    p.add_argument("--open-loop", action="store_true", help="play the shape as the valve command, no position loop")
     p.add_argument(
         "--amplitude-v",
         type=positive_float,
@@ -52,12 +44,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="V",
         help="open-loop peak command [V] (override excite.amplitude_v)",
     )
-    p.add_argument(
-        "--simulate", action="store_true", help="play it on the scenario's true plant and record it"
-    )
-    p.add_argument(
-        "--check", action="store_true", help="only check it against the limits and print the peaks"
-    )
+    p.add_argument("--simulate", action="store_true", help="play it on the scenario's true plant and record it")
+    p.add_argument("--check", action="store_true", help="only check it against the limits and print the peaks")
     p.add_argument("--out", type=Path, default=None, metavar="REC.csv|REC.parquet", help="recording to write")
     p.add_argument("--seed", type=nonneg_int, default=1, help="noise seed of the simulation (default: 1)")
     p.add_argument(

@@ -37,9 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="where A, V_t, rho, w, k_sv and u_max come from: a scenario's nominal model or a file with "
         "a [nominal] table (default: the project's parameter set)",
     )
-    p.add_argument(
-        "--mass", type=positive_float, default=None, metavar="KG", help="the moving mass, if known"
-    )
+    p.add_argument("--mass", type=positive_float, default=None, metavar="KG", help="the moving mass, if known")
     p.add_argument(
         "--supply-pressure",
         type=positive_float,
@@ -67,9 +65,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument("--dbc", type=Path, default=None, metavar="DBC", help="DBC for a candump .log recording")
     p.add_argument("--out", type=Path, default=None, metavar="MODEL.toml", help="write the model file")
-    p.add_argument(
-        "--plot", type=Path, default=None, metavar="FIT.png", help="measured against model response"
-    )
+    p.add_argument("--plot", type=Path, default=None, metavar="FIT.png", help="measured against model response")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the estimates as JSON")
     p.add_argument(
         "--truth",
@@ -119,10 +115,7 @@ def run(args: argparse.Namespace) -> int:
         truth = sc.truth
         noise = {"position": sc.noise.position, "input": sc.noise.input, "pressure": sc.noise.pressure}
     rows = estimate_rows(ident, truth, noise)
-    print(
-        f"{ident.source}: {ident.samples} samples at {ident.rate:g} Hz, method {ident.method}, "
-        f"{ident.wall_s:.1f} s"
-    )
+    print(f"{ident.source}: {ident.samples} samples at {ident.rate:g} Hz, method {ident.method}, {ident.wall_s:.1f} s")
     print(estimate_table(rows))
     print()
     print("fit on the simulated response (segments from the measured state):")

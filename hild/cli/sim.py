@@ -193,6 +193,7 @@ def simulate_in_loop(
     driver.open()
     thread = None
     publisher = None
+    setup = None
     try:
         setup = runtime.realtime(cfg)
         lockstep = cfg.sim.emulator == "lockstep"
@@ -214,6 +215,7 @@ def simulate_in_loop(
             thread.start()
         report = daemon.run()
     finally:
+        runtime.undo_realtime(setup)
         if thread is not None:
             thread.stop()
         emu_bus.shutdown()

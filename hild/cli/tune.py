@@ -51,9 +51,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="model file from hild identify (default: tune on the scenario's nominal model)",
     )
     p.add_argument("--controller", default="eso-bsmc", choices=(*NAMES, "all"))
-    p.add_argument(
-        "--gains", default="tuned", metavar="NAME|PATH", help="starting (current) gains (default: tuned)"
-    )
+    p.add_argument("--gains", default="tuned", metavar="NAME|PATH", help="starting (current) gains (default: tuned)")
     p.add_argument(
         "--trajectory",
         type=_names,
@@ -62,9 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="trajectories of the cost (default: sine,square)",
     )
     p.add_argument("--plants", type=positive_int, default=48, help="Monte Carlo plants inside the optimiser")
-    p.add_argument(
-        "--duration", type=positive_float, default=5.0, metavar="S", help="seconds per optimiser run"
-    )
+    p.add_argument("--duration", type=positive_float, default=5.0, metavar="S", help="seconds per optimiser run")
     p.add_argument("--evaluations", type=positive_int, default=40, help="cost evaluations per controller")
     p.add_argument(
         "--spread",
@@ -74,9 +70,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="parameter spread, +-REL (default: the scenario's); widened to the identified intervals",
     )
     p.add_argument("--delay", type=nonneg_int, default=2, metavar="SAMPLES", help="required delay margin")
-    p.add_argument(
-        "--check-plants", type=positive_int, default=128, help="plants of the final Monte Carlo check"
-    )
+    p.add_argument("--check-plants", type=positive_int, default=128, help="plants of the final Monte Carlo check")
     p.add_argument(
         "--check-trajectories",
         type=_names,
@@ -200,8 +194,6 @@ def _check(
         )
     plants = monte_carlo_plants(sc, model, args.check_plants, spread, seed=23)
     progress = Progress(len(variants) * len(trajectories), "check", quiet=args.quiet)
-    rows = check(
-        variants, sc, tsc, plants, trajectories, delay=args.delay, progress=lambda w: progress.advance(w)
-    )
+    rows = check(variants, sc, tsc, plants, trajectories, delay=args.delay, progress=lambda w: progress.advance(w))
     progress.close()
     return rows

@@ -56,9 +56,7 @@ def _database(dbc: str | Path | None) -> Any:
         raise RecordingError(f"{path}: cannot load the DBC: {err}") from err
 
 
-def _signal_plan(
-    db: Any, signals: dict[str, tuple[str, str]], source: str
-) -> dict[int, list[tuple[str, str, float]]]:
+def _signal_plan(db: Any, signals: dict[str, tuple[str, str]], source: str) -> dict[int, list[tuple[str, str, float]]]:
     """frame id -> [(recording signal, DBC signal, factor to SI)], with units checked against the DBC."""
     plan: dict[int, list[tuple[str, str, float]]] = {}
     for name, (msg_name, sig_name) in signals.items():

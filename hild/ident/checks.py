@@ -46,9 +46,7 @@ MAX_PRESSURE = 1.0e8  # Pa (1000 bar)
 def _first_bad(t: np.ndarray, mask: np.ndarray) -> str:
     i = int(np.argmax(mask))
     return (
-        f"first at sample {i} (t = {t[i]:.6g} s)"
-        if t.shape[0] > i and math.isfinite(t[i])
-        else f"first at sample {i}"
+        f"first at sample {i} (t = {t[i]:.6g} s)" if t.shape[0] > i and math.isfinite(t[i]) else f"first at sample {i}"
     )
 
 
@@ -71,26 +69,19 @@ def basic_problems(rec: Recording, u_max: float) -> list[str]:
     dt = np.diff(t)
     if (dt <= 0).any():
         i = int(np.argmax(dt <= 0))
-        problems.append(
-            f"t: time does not increase at sample {i + 1} (t = {t[i]:.6g} s then {t[i + 1]:.6g} s)"
-        )
+        problems.append(f"t: time does not increase at sample {i + 1} (t = {t[i]:.6g} s then {t[i + 1]:.6g} s)")
         return problems
     period = float(np.median(dt))
     if period >= 0.02:
         hint = " (is t in ms?)" if rec.units.get("t", "s") == "s" and 0.05 <= period <= 20.0 else ""
-        problems.append(
-            f"t: sample period {period:.6g} s is above 20 ms (50 Hz){hint}; identification needs >= 200 Hz"
-        )
+        problems.append(f"t: sample period {period:.6g} s is above 20 ms (50 Hz){hint}; identification needs >= 200 Hz")
     elif period > 0.005:
-        problems.append(
-            f"t: sample period {period * 1e3:.3g} ms (below 200 Hz); identification needs >= 200 Hz"
-        )
+        problems.append(f"t: sample period {period * 1e3:.3g} ms (below 200 Hz); identification needs >= 200 Hz")
     gaps = dt > 5.0 * period
     if gaps.any():
         i = int(np.argmax(dt))
         problems.append(
-            f"t: {int(gaps.sum())} gap(s) over 5 sample periods, the longest {dt[i]:.6g} s "
-            f"at t = {t[i]:.6g} s"
+            f"t: {int(gaps.sum())} gap(s) over 5 sample periods, the longest {dt[i]:.6g} s at t = {t[i]:.6g} s"
         )
     jitter = np.abs(dt / period - 1.0)
     if np.percentile(jitter, 99) > 0.25:
@@ -119,22 +110,15 @@ def _unit_problems(rec: Recording, u_max: float) -> list[str]:
     ymax = float(np.max(np.abs(rec.y)))
     if ymax > MAX_POSITION:
         hint = " (is it in mm?)" if yu == "m" and ymax < 500.0 else ""
-        out.append(
-            f"y: |position| reaches {ymax:.6g} m, above {MAX_POSITION:g} m for column unit {yu!r}{hint}"
-        )
+        out.append(f"y: |position| reaches {ymax:.6g} m, above {MAX_POSITION:g} m for column unit {yu!r}{hint}")
     supply = float(np.median(rec.p1 + rec.p2))
     if supply < MIN_SUPPLY:
         raw = supply / {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5}.get(pu, 1.0)
         hint = " (is it in bar or MPa?)" if pu == "Pa" else ""
-        out.append(
-            f"p1, p2: median p1 + p2 = {raw:.6g} {pu}, below 1 bar: "
-            f"not a pressurised axis in unit {pu!r}{hint}"
-        )
+        out.append(f"p1, p2: median p1 + p2 = {raw:.6g} {pu}, below 1 bar: not a pressurised axis in unit {pu!r}{hint}")
     pmax = float(max(np.max(rec.p1), np.max(rec.p2)))
     if pmax > MAX_PRESSURE:
-        out.append(
-            f"p1, p2: pressure reaches {pmax:.6g} Pa, above {MAX_PRESSURE:g} Pa (1000 bar): wrong unit?"
-        )
+        out.append(f"p1, p2: pressure reaches {pmax:.6g} Pa, above {MAX_PRESSURE:g} Pa (1000 bar): wrong unit?")
     umax = float(np.max(np.abs(rec.u)))
     if umax > 1.05 * u_max:
         hint = " (is it in mV?)" if uu == "V" and umax > 100.0 else ""
@@ -169,9 +153,7 @@ def check_recording(
     """Raise :class:`RecordingError` listing every problem of ``rec``; return the band SNRs if usable."""
     problems = basic_problems(rec, u_max)
     if problems:
-        raise RecordingError(
-            f"{rec.source or 'recording'}: unusable for identification:\n  " + "\n  ".join(problems)
-        )
+        raise RecordingError(f"{rec.source or 'recording'}: unusable for identification:\n  " + "\n  ".join(problems))
     usable = tuple(b for b in bands if b.f_lo < 0.45 * rec.rate and b.f_lo * rec.duration >= 2.0)
     snr = band_snr(rec, usable)
     missing = []

@@ -99,18 +99,14 @@ def config_from_dict(
     if e["f_hi"] <= e["f_lo"]:
         problems.append(f"excite.f_hi = {e['f_hi']!r}: must be above excite.f_lo = {e['f_lo']!r} [Hz]")
     if 2.0 * e["ramp"] >= e["duration"]:
-        problems.append(
-            f"excite.ramp = {e['ramp']!r}: two ramps must fit in excite.duration = {e['duration']!r} [s]"
-        )
+        problems.append(f"excite.ramp = {e['ramp']!r}: two ramps must fit in excite.duration = {e['duration']!r} [s]")
     if e["kind"] == "multisine":
         if e["f_lo"] * e["period"] < 1.0 - 1e-9:
             problems.append(
                 f"excite.period = {e['period']!r}: shorter than one cycle of excite.f_lo = {e['f_lo']!r} Hz"
             )
         if e["period"] > e["duration"]:
-            problems.append(
-                f"excite.period = {e['period']!r}: longer than excite.duration = {e['duration']!r} [s]"
-            )
+            problems.append(f"excite.period = {e['period']!r}: longer than excite.duration = {e['duration']!r} [s]")
     try:
         limits = Limits.from_table(v["limits"])
     except ConfigError as err:

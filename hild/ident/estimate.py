@@ -55,9 +55,7 @@ class Estimate:
         return cls(value, value - z * std, value + z * std, interval)
 
     @classmethod
-    def lognormal(
-        cls, value: float, log_std: float, interval: str = "sandwich, log scale", z: float = Z95
-    ) -> Estimate:
+    def lognormal(cls, value: float, log_std: float, interval: str = "sandwich, log scale", z: float = Z95) -> Estimate:
         return cls(value, value * math.exp(-z * log_std), value * math.exp(z * log_std), interval)
 
     @classmethod
@@ -74,9 +72,7 @@ def t95(clusters: int) -> float:
     return float(t.ppf(0.975, max(clusters - 1, 1)))
 
 
-def delta(
-    g: Callable[[np.ndarray], np.ndarray], theta: np.ndarray, cov: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def delta(g: Callable[[np.ndarray], np.ndarray], theta: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Values and standard deviations of ``g(theta)`` by the delta method (central differences)."""
     theta = np.asarray(theta, dtype=float)
     g0 = np.asarray(g(theta), dtype=float)

@@ -29,9 +29,7 @@ log = logging.getLogger(__name__)
 Progress = Callable[[int, int], None]
 
 
-def safe_controller(
-    name: str, gains: str, gain_scale: float, nominal: PlantParams, rate: float
-) -> Controller:
+def safe_controller(name: str, gains: str, gain_scale: float, nominal: PlantParams, rate: float) -> Controller:
     """Controller ``name`` on the ``nominal`` model at ``rate`` [Hz], with the gains of gain set ``gains``
     (name or path) scaled by ``gain_scale``: kp, ki, kd for the PID, k1, k2, k3 for the backstepping laws (the
     observers keep their bandwidths)."""
@@ -113,6 +111,4 @@ def simulate_excitation(
         "excitation": type(excitation.shape).__name__.lower(),
     }
     yd_col = cols[5] if closed else None
-    return Recording(
-        cols[0], cols[1], cols[2], cols[3], cols[4], yd_col, f"simulation of {scenario.name}", meta
-    )
+    return Recording(cols[0], cols[1], cols[2], cols[3], cols[4], yd_col, f"simulation of {scenario.name}", meta)

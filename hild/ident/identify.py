@@ -135,9 +135,7 @@ def identify(
             free = PRESSURE
         else:
             free = tuple(k for k in (*MOTION, *PRESSURE) if not (k == "m" and options.mass is not None))
-        oe = output_error(
-            sim, start, free, options.max_nfev, progress=lambda i: say(f"output error, Jacobian {i}")
-        )
+        oe = output_error(sim, start, free, options.max_nfev, progress=lambda i: say(f"output error, Jacobian {i}"))
         estimates.update(oe.estimates)
         fit[options.method] = _quality(sim, {k: e.value for k, e in estimates.items()})
     estimates["P_s"] = p_s

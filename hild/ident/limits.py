@@ -141,8 +141,7 @@ def check(pred: Prediction, limits: Limits, p: PlantParams, what: str = "excitat
         )
     if pred.velocity * m > limits.velocity_max:
         problems.append(
-            f"velocity {pred.velocity:.3f} m/s x margin {m:g} exceeds limits.velocity_max = "
-            f"{limits.velocity_max:g} m/s"
+            f"velocity {pred.velocity:.3f} m/s x margin {m:g} exceeds limits.velocity_max = {limits.velocity_max:g} m/s"
         )
     p_cap = min(limits.pressure_max, float(p.P_s))
     if pred.pressure * m > p_cap:

@@ -59,9 +59,7 @@ MODEL_SPEC: dict[str, Any] = {
         "nrmse_load_pressure": Field(float, default=None, min=0.0),
     },
     "nominal": params_spec(),
-    "uncertainty": {
-        k: Field(float, default=None, min=0.0, max=MAX_REL, unit="relative") for k in UNCERTAINTY_OF
-    },
+    "uncertainty": {k: Field(float, default=None, min=0.0, max=MAX_REL, unit="relative") for k in UNCERTAINTY_OF},
     "noise": {k: Field(float, default=0.0, min=0.0, unit=u) for k, u in NOISE_UNITS.items()},
     "estimates": {k: dict(_EST) for k in (*LUMPED, *(f"noise_{n}" for n in NOISE_KEYS))},
 }

@@ -51,9 +51,7 @@ class _Problem:
         n, length = self.sim.count, self.sim.length
         half = n * length
         return [
-            np.concatenate(
-                [np.arange(j * length, (j + 1) * length), half + np.arange(j * length, (j + 1) * length)]
-            )
+            np.concatenate([np.arange(j * length, (j + 1) * length), half + np.arange(j * length, (j + 1) * length)])
             for j in range(n)
         ]
 
@@ -62,9 +60,7 @@ class _Problem:
 
     @staticmethod
     def _to_x(name: str, value: float) -> float:
-        return (
-            math.log(max(value, TAU_MIN if name == "valve_tau" else 1e-300)) if name in LOG_PARAMS else value
-        )
+        return math.log(max(value, TAU_MIN if name == "valve_tau" else 1e-300)) if name in LOG_PARAMS else value
 
     def values(self, x: np.ndarray) -> dict[str, float]:
         out = dict(self.start)
@@ -146,6 +142,4 @@ def output_error(
             f"at the lower bound {TAU_MIN * 1e3:g} ms: no lag seen",
         )
     log.info("output error: cost %.4g after %d evaluations (%s)", res.cost, res.nfev, res.message)
-    return OutputErrorResult(
-        estimates, values, float(res.cost), int(res.nfev), bool(res.success), str(res.message)
-    )
+    return OutputErrorResult(estimates, values, float(res.cost), int(res.nfev), bool(res.success), str(res.message))

@@ -34,16 +34,12 @@ def plot_identification(ident: Any, rec: Recording, path: str | Path, title: str
     axes[1].plot(rec.t, rec.p_l / 1e6, color="0.6", lw=0.8, label="measured")
     _segments(axes[1], r.t, r.p_l_sim / 1e6, color="tab:red", lw=1.0, label="model")
     axes[1].set_ylabel("load pressure [MPa]")
-    axes[1].set_title(
-        f"load pressure: nrmse {fit.get('nrmse_p_l', float('nan')):.3f}", fontsize=9, loc="right"
-    )
+    axes[1].set_title(f"load pressure: nrmse {fit.get('nrmse_p_l', float('nan')):.3f}", fontsize=9, loc="right")
     axes[2].plot(rec.t, rec.u, color="tab:green", lw=0.6)
     axes[2].set_ylabel("command [V]")
     _segments(axes[3], r.t, (r.y_sim - r.y) * 1e3, color="tab:blue", lw=0.6, label="position [mm]")
     ax2 = axes[3].twinx()
-    _segments(
-        ax2, r.t, (r.p_l_sim - r.p_l) / 1e6, color="tab:red", lw=0.6, alpha=0.6, label="load pressure [MPa]"
-    )
+    _segments(ax2, r.t, (r.p_l_sim - r.p_l) / 1e6, color="tab:red", lw=0.6, alpha=0.6, label="load pressure [MPa]")
     axes[3].set_ylabel("model - measured [mm]")
     ax2.set_ylabel("model - measured [MPa]")
     axes[3].set_xlabel("t [s]")

@@ -100,9 +100,7 @@ class Recording:
         names = rows.dtype.names if hasattr(rows, "dtype") and rows.dtype.names else tuple(rows)
         missing = [k for k in REQUIRED if k not in names]
         if missing:
-            raise RecordingError(
-                f"{source or 'rows'}: no field(s) {', '.join(missing)} (have {', '.join(names)})"
-            )
+            raise RecordingError(f"{source or 'rows'}: no field(s) {', '.join(missing)} (have {', '.join(names)})")
 
         def col(k: str) -> np.ndarray:
             return np.asarray(rows[k], dtype=float).copy()
@@ -128,9 +126,7 @@ class Recording:
 
         cols = self.columns()
         table = pa.table({f"{k}_{SIGNALS[k]}": v for k, v in cols.items()})
-        table = table.replace_schema_metadata(
-            {k.encode(): str(v).encode() for k, v in self.metadata().items()}
-        )
+        table = table.replace_schema_metadata({k.encode(): str(v).encode() for k, v in self.metadata().items()})
         pq.write_table(table, str(path))
 
     def write(self, path: str | Path) -> None:
@@ -141,9 +137,7 @@ class Recording:
         elif suffix in (".parquet", ".pq"):
             self.write_parquet(path)
         else:
-            raise RecordingError(
-                f"{path}: cannot write a recording as {suffix or 'no suffix'!r}; use .csv or .parquet"
-            )
+            raise RecordingError(f"{path}: cannot write a recording as {suffix or 'no suffix'!r}; use .csv or .parquet")
 
 
 def split_column(name: str, source: str) -> tuple[str, str, float]:
@@ -151,8 +145,7 @@ def split_column(name: str, source: str) -> tuple[str, str, float]:
     signal, sep, unit = name.strip().rpartition("_")
     if not sep or signal not in SIGNALS:
         raise RecordingError(
-            f"{source}: column {name!r} is not <signal>_<unit> with a signal of "
-            f"{', '.join(SIGNALS)} (e.g. y_m, p1_Pa)"
+            f"{source}: column {name!r} is not <signal>_<unit> with a signal of {', '.join(SIGNALS)} (e.g. y_m, p1_Pa)"
         )
     si = SIGNALS[signal]
     if unit not in UNITS[si]:
@@ -230,9 +223,7 @@ def read_parquet(path: str | Path) -> Recording:
         table = pq.read_table(str(p))
     except (OSError, ValueError) as err:
         raise RecordingError(f"{p}: not a readable Parquet file: {err}") from err
-    md = {
-        k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")
-    }
+    md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")}
     md.pop("format", None)
     md.pop("rate_Hz", None)
     return from_columns({n: table.column(n).to_numpy() for n in table.column_names}, str(p), md)

@@ -92,9 +92,7 @@ def read_rrd(path: str | Path, rig: str | None = None, layout: dict[str, Series]
                 )
             continue
         if s.unit not in UNITS[SIGNALS[name]]:
-            raise RecordingError(
-                f"layout: {name} in {s.unit!r}, expected one of {', '.join(UNITS[SIGNALS[name]])}"
-            )
+            raise RecordingError(f"layout: {name} in {s.unit!r}, expected one of {', '.join(UNITS[SIGNALS[name]])}")
         ts, vals = [], []
         for t, rows in entities[entity]:
             if any(len(r) <= s.index for r in rows):
@@ -108,9 +106,7 @@ def read_rrd(path: str | Path, rig: str | None = None, layout: dict[str, Series]
     for t, _ in series.values():
         common = np.intersect1d(common, t)
     if common.size < 2:
-        raise RecordingError(
-            f"{p}: the signals share {common.size} time stamp(s): they must be logged per cycle"
-        )
+        raise RecordingError(f"{p}: the signals share {common.size} time stamp(s): they must be logged per cycle")
     cols = {}
     for name, (t, v) in series.items():
         _, first = np.unique(t, return_index=True)

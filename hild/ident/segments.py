@@ -107,9 +107,7 @@ class SegmentSimulator:
         values = np.atleast_2d(np.asarray(values, dtype=float))
         nv = values.shape[0]
         plant = Plant(self.params(values), ARRAY)
-        uv0 = np.concatenate(
-            [valve_lag(self.rec.u, max(v[6], TAU_MIN), self.rate)[self.starts] for v in values]
-        )
+        uv0 = np.concatenate([valve_lag(self.rec.u, max(v[6], TAU_MIN), self.rate)[self.starts] for v in values])
         tile = (nv, 1)
         plant.reset(np.tile(self.y0, nv), np.tile(self.v0, nv), np.tile(self.pl0, nv), uv0)
         u = np.tile(self.u, tile) + np.repeat(values[:, 8], self.count)[:, None]

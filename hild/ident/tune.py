@@ -229,9 +229,7 @@ class Tuner:
                 break
         left = budget - len(self.history)
         if left > len(x0) + 1:
-            simplex = np.vstack(
-                [best_x] + [best_x + math.log(1.6) * np.eye(len(x0))[i] for i in range(len(x0))]
-            )
+            simplex = np.vstack([best_x] + [best_x + math.log(1.6) * np.eye(len(x0))[i] for i in range(len(x0))])
             minimize(
                 self.cost,
                 best_x,

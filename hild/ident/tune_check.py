@@ -42,9 +42,7 @@ def tuning_scenario(sc: Scenario, model: Model | None) -> Scenario:
     if model is None:
         return sc
     nz = model.noise
-    noise = Noise(
-        position=nz.get("position", 0.0), input=nz.get("input", 0.0), pressure=nz.get("pressure", 0.0)
-    )
+    noise = Noise(position=nz.get("position", 0.0), input=nz.get("input", 0.0), pressure=nz.get("pressure", 0.0))
     return sc.with_overrides(nominal=model.nominal, truth=model.nominal, noise=noise)
 
 
