@@ -127,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
         cfg, scenario, faults=faults, seed=args.seed, can_log=args.can_log, telemetry=args.telemetry
     )
     rows = out.pop("_rows")
+    for key in [k for k in out if k.startswith("_")]:
+        del out[key]
     if args.compare:
         out["offline"] = _offline(cfg, scenario, args.seed)
     _print(out)
@@ -224,6 +226,8 @@ def simulate_in_loop(
     out = _summary(cfg, daemon, report, rows, emulator, protocol, lockstep)
     out["bus"]["frames_logged"] = frames_logged
     out["_rows"] = rows
+    out["_lateness_ns"] = daemon.recorder.lateness()
+    out["_compute_ns"] = list(daemon._compute[: min(daemon.cycles_run, len(daemon._compute))])
     return report, out
 
 

@@ -1,0 +1,175 @@
+"""The daemon's loop against a bare reference loop, side by side in one run.
+
+    python -m benchmarks.bench_daemon [--seconds 60] [--chunk 5] [--rate 1000] [--json PATH]
+
+Both run on the same Ticker with the same wake-up strategy, real-time set-up and GC policy, in interleaved
+chunks (bare, daemon, bare, daemon, ...) so that the host's drifting noise hits both alike:
+
+* ``bare``: the Ticker alone, no work per cycle;
+* ``daemon``: ``hild sim`` (configs/sim.toml: ESO-BSMC on the realistic sine, the emulator in lock-step on the
+  virtual CAN bus): drain + supervise + control + command + heartbeat + telemetry row every cycle.
+
+Reported: wake-up lateness p50/p90/p99/p99.9/max [us], cycles > 100 us late and overruns per 10k cycles, the
+ratios daemon/bare of p90 and p99, and the daemon's cycle compute time (drain to telemetry row; the emulator's
+lock-step step is measured apart, since on a rig it is not in the loop). Runs unchanged on a rig PC.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from hild import runtime
+from hild.config import load_config
+from hild.gcpolicy import LoopGc
+from hild.loopstats import CycleRecorder, count_above, percentiles
+from hild.scenario import load_scenario
+from hild.timing import Ticker
+
+
+def bare_chunk(cfg: Any, seconds: float) -> tuple[list[int], int, int]:
+    setup = runtime.realtime(cfg)
+    try:
+        n = round(seconds * cfg.loop.rate)
+        rec = CycleRecorder(n + 8)
+        ticker = Ticker(
+            cfg.loop.period_ns,
+            strategy=runtime.wait_strategy(cfg, setup),
+            margin_ns=round(cfg.loop.spin_margin * 1e9),
+            recorder=rec,
+        )
+        with LoopGc("freeze+disable"):
+            ticker.start()
+            for _ in range(n):
+                ticker.wait()
+            ticker.stop()
+        return rec.lateness(), ticker.overruns, ticker.cycles
+    finally:
+        runtime.undo_realtime(setup)
+
+
+def daemon_chunk(cfg: Any, seconds: float, k: int) -> dict[str, Any]:
+    from hild.cli.sim import simulate_in_loop
+
+    c = load_config(cfg.source, {"loop": {"duration": seconds}, "can": {"channel": f"bench-daemon-{k}"}})
+    report, out = simulate_in_loop(c, load_scenario(c.sim.scenario))
+    return {
+        "lateness": out["_lateness_ns"],
+        "compute": out["_compute_ns"],
+        "overruns": report.overruns,
+        "cycles": report.cycles,
+        "fault": report.fault,
+        "plant_us": report.plant_step_us,
+        "mu_mm": out["metrics"].get("mu_mm"),
+    }
+
+
+def stats(lat: list[int], overruns: int, cycles: int) -> dict[str, float]:
+    p = percentiles(lat)
+    return {
+        "cycles": cycles,
+        "p50_us": p.p50 / 1e3,
+        "p90_us": p.p90 / 1e3,
+        "p99_us": p.p99 / 1e3,
+        "p999_us": p.p999 / 1e3,
+        "max_us": p.max / 1e3,
+        "late100_per_10k": count_above(lat, 100_000) * 1e4 / max(1, len(lat)),
+        "overruns_per_10k": overruns * 1e4 / max(1, cycles),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=60.0, help="total per configuration")
+    ap.add_argument("--chunk", type=float, default=5.0, help="seconds per interleaved chunk")
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--config", default="sim")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.ERROR)
+    cfg = load_config(args.config, {"loop": {"rate": args.rate}})
+    rounds = max(1, round(args.seconds / args.chunk))
+    bare_lat: list[int] = []
+    bare_ov = bare_cyc = 0
+    d_lat: list[int] = []
+    d_comp: list[int] = []
+    d_ov = d_cyc = 0
+    plant_p50 = []
+    mus = []
+    faults = []
+    t0 = time.monotonic()
+    for k in range(rounds):
+        order = ("bare", "daemon") if k % 2 == 0 else ("daemon", "bare")
+        for mode in order:
+            if mode == "bare":
+                lat, ov, cyc = bare_chunk(cfg, args.chunk)
+                bare_lat += lat
+                bare_ov += ov
+                bare_cyc += cyc
+            else:
+                r = daemon_chunk(cfg, args.chunk, k)
+                d_lat += r["lateness"]
+                d_comp += r["compute"]
+                d_ov += r["overruns"]
+                d_cyc += r["cycles"]
+                plant_p50.append(r["plant_us"].get("p50", 0.0))
+                mus.append(r["mu_mm"])
+                faults.append(r["fault"])
+        print(f"round {k + 1}/{rounds} done ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+    bare = stats(bare_lat, bare_ov, bare_cyc)
+    dmn = stats(d_lat, d_ov, d_cyc)
+    comp = percentiles(d_comp)
+    result = {
+        "rate_hz": args.rate,
+        "seconds_each": rounds * args.chunk,
+        "wait": runtime.wait_strategy(cfg, None) if cfg.loop.wait != "auto" else "auto",
+        "bare": bare,
+        "daemon": dmn,
+        "ratio_p90": max(dmn["p90_us"], 1.0) / max(bare["p90_us"], 1.0),
+        "ratio_p99": max(dmn["p99_us"], 1.0) / max(bare["p99_us"], 1.0),
+        "compute_us": {
+            "p50": comp.p50 / 1e3,
+            "p90": comp.p90 / 1e3,
+            "p99": comp.p99 / 1e3,
+            "p999": comp.p999 / 1e3,
+            "max": comp.max / 1e3,
+        },
+        "emulator_step_p50_us": statistics.median(plant_p50) if plant_p50 else None,
+        "daemon_mu_mm": mus,
+        "daemon_faults": faults,
+    }
+    hdr = (
+        f"{'loop':<8}{'cycles':>8}{'p50':>8}{'p90':>8}{'p99':>8}{'p99.9':>9}{'max':>9}"
+        f"{'>100us/10k':>12}{'overruns/10k':>14}"
+    )
+    print(hdr)
+    print("-" * len(hdr))
+    for name, r in (("bare", bare), ("daemon", dmn)):
+        print(
+            f"{name:<8}{r['cycles']:>8}{r['p50_us']:>8.1f}{r['p90_us']:>8.1f}{r['p99_us']:>8.1f}{r['p999_us']:>9.1f}"
+            f"{r['max_us']:>9.0f}{r['late100_per_10k']:>12.1f}{r['overruns_per_10k']:>14.1f}"
+        )
+    print(
+        f"daemon/bare: p90 {result['ratio_p90']:.2f}x, p99 {result['ratio_p99']:.2f}x "
+        "(values below 1 us are taken as 1 us: the clock read itself costs ~0.1 us)"
+    )
+    c = result["compute_us"]
+    print(
+        f"daemon cycle compute [us]: p50 {c['p50']:.1f}  p90 {c['p90']:.1f}  p99 {c['p99']:.1f}  "
+        f"p99.9 {c['p999']:.1f}  max {c['max']:.0f};  lock-step emulator step p50 "
+        f"{result['emulator_step_p50_us']:.1f} us (not in compute)"
+    )
+    print(f"daemon runs: mu {', '.join(f'{m:.4f}' for m in mus if m is not None)} mm; faults {set(faults)}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
