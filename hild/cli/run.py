@@ -57,9 +57,19 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if daemon is None:
             driver.close()  # sends the null command before letting go
-    print(json.dumps(_report_dict(report), indent=2) if args.json is None else f"report: {args.json}", file=sys.stderr)
+    from hild.runmetrics import run_metrics
+    from hild.telemetry.schema import rows_to_array
+
+    _, data, _ = daemon.ring.reader(from_start=True).take()
+    out = {
+        "report": _report_dict(report),
+        "metrics": run_metrics(cfg, rows_to_array(data), report),
+        "bus": driver.stats.as_dict(),
+    }
     if args.json is not None:
-        args.json.write_text(json.dumps(_report_dict(report), indent=2) + "\n")
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    else:
+        print(json.dumps(out, indent=2), file=sys.stderr)
     return report.exit_code
 
 

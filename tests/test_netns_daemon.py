@@ -1,0 +1,72 @@
+"""Daemon and emulator as two processes on a private network: python-can's udp_multicast inside a network
+namespace this test creates and removes (root only; skipped with the reason elsewhere)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from hild.paths import config_dir
+from tests.netns import CAN_MULTICAST_GROUP, network_namespace
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _config(tmp_path: Path) -> tuple[Path, Path]:
+    """The sim config on udp_multicast, and a realistic scenario whose amplifier watchdog tolerates this VM."""
+    cfg = (config_dir() / "sim.toml").read_text()
+    cfg = cfg.replace('interface = "virtual"', 'interface = "udp_multicast"')
+    cfg = cfg.replace('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"')
+    cfg = cfg.replace("duration = 10.0", "duration = 3.0")
+    path = tmp_path / "netns.toml"
+    path.write_text(cfg)
+    scenario = (config_dir() / "scenarios" / "realistic.toml").read_text() + "\n[emulator]\nwatchdog = 0.05\n"
+    sc = tmp_path / "realistic-vm.toml"
+    sc.write_text(scenario)
+    return path, sc
+
+
+def test_daemon_and_emulator_in_two_processes_over_udp_multicast(tmp_path: Path) -> None:
+    cfg, scenario = _config(tmp_path)
+    report = tmp_path / "run.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    with network_namespace() as ns:
+        emulator = ns.popen(
+            [
+                sys.executable,
+                "-m",
+                "sim_target.cli",
+                "--config",
+                str(cfg),
+                "--scenario",
+                str(scenario),
+                "--duration",
+                "60",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        try:
+            daemon = ns.run(
+                [sys.executable, "-m", "hild", "run", "--config", str(cfg), "--json", str(report)], timeout_s=120
+            )
+        finally:
+            emulator.terminate()
+            emu_out, emu_err = emulator.communicate(timeout=30)
+    assert daemon.returncode == 0
+    run = json.loads(report.read_text())
+    assert [e["to"] for e in run["report"]["events"]] == ["READY", "ACTIVE", "STOPPED"], run["report"]
+    assert run["report"]["fault"] == "NONE"
+    m = run["metrics"]
+    assert m["error_from"].startswith("measured")
+    assert m["mu_mm"] < 0.1  # 0.04 mm rms sensor noise plus ~0.02 mm of tracking error, through two processes
+    bad, rx = run["bus"]["rx_bad"], sum(run["bus"]["rx_frames"].values())
+    assert bad["BAD_CRC"] == bad["WRONG_DLC"] == bad["OUT_OF_RANGE"] == 0  # nothing garbled on the way
+    # A stalled process on this VM makes the other side see a few frames lost at once (a counter jump).
+    assert sum(bad.values()) <= 0.005 * rx
+    assert emulator.returncode is not None and "watchdog" in (emu_out + emu_err).lower()
