@@ -13,11 +13,11 @@ ID        meaning
 0x7F6     stop: the peer shuts its bus down and exits 0
 ========  ==========================================================================================
 
-Replies use IDs of their own, so a client on a bus that hands it back its own frames (udp_multicast
-does) tells requests and replies apart. Command line, for a peer inside a network namespace::
+Replies use IDs of their own, so a client on a bus that hands it back its own frames (as a netns's
+udp_multicast does) tells requests and replies apart. Command line (the udp_multicast one inside a netns only)::
 
     python tests/can_peer.py serve --interface socketcan --channel vcan0
-    python tests/can_peer.py ping --interface udp_multicast --channel 239.74.163.2 --count 100 --stop
+    ip netns exec NS python tests/can_peer.py ping --interface udp_multicast --channel 239.74.163.2 --count 100
 
 ``ping`` prints one JSON object: the requests, the replies and the IDs of frames it skipped.
 """
@@ -88,11 +88,11 @@ def open_bus(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
     Raises
     ------
     RuntimeError
-        For ``udp_multicast`` outside a network namespace: it would send to the real network.
+        For ``udp_multicast`` outside a netns (network namespace): it would send to the real network.
     """
-    if interface == "udp_multicast" and not in_named_network_namespace():
+    if interface == "udp_multicast" and not in_named_network_namespace():  # udp_multicast: netns only
         raise RuntimeError(
-            f"udp_multicast on {channel} would reach the host's network: "
+            f"udp_multicast on {channel} outside a netns would reach the host's network: "
             "use it only inside a network namespace made by the test (tests/netns.py)"
         )
     return can.Bus(interface=interface, channel=channel, ignore_config=True, **kwargs)
@@ -139,7 +139,7 @@ def serve(bus: can.BusABC, idle_limit_s: float = IDLE_LIMIT_S) -> int:
         elif msg.arbitration_id == STOP_ID:
             return 0
         else:
-            continue  # not a command (our own replies come back on udp_multicast)
+            continue  # not a command (our own replies come back on udp_multicast in the netns)
         last_command = time.monotonic()
     log.error("no command for %.0f s, giving up", idle_limit_s)
     return 3
