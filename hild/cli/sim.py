@@ -183,6 +183,19 @@ def simulate_in_loop(
     tap = FrameTap() if can_log is not None else None
     if faults:
         scenario = scenario.with_overrides(faults=tuple(scenario.faults) + tuple(faults))
+    em = scenario.emulator
+    if min(em.position_rate, em.pressure_rate) < cfg.loop.rate:
+        # The embedded rig samples at least as fast as the loop runs (at 2 kHz, 1 kHz sensors would feed every
+        # other cycle a stale sample); a rig's own sensor rates are what its scenario says.
+        log.info("emulated sensors raised to the loop's %g Hz", cfg.loop.rate)
+        scenario = scenario.with_overrides(
+            emulator=dataclasses.replace(
+                em,
+                position_rate=max(em.position_rate, cfg.loop.rate),
+                pressure_rate=max(em.pressure_rate, cfg.loop.rate),
+                integration_rate=max(em.integration_rate, 2 * cfg.loop.rate),
+            )
+        )
     if cfg.sim.amp_watchdog > 0:
         scenario = scenario.with_overrides(
             emulator=dataclasses.replace(scenario.emulator, watchdog=cfg.sim.amp_watchdog)
