@@ -20,7 +20,7 @@ from hild import controllers, paths
 from hild.errors import ConfigError
 from hild.gains import GainSet, load_gains
 from hild.scenario import Scenario, load_scenario
-from hild.schema import Field, load_toml, validate
+from hild.schema import Field, load_toml, positive, validate
 from hild.telemetry.config import TELEMETRY_SPEC, TelemetryConfig
 
 #: "auto": sleep, then spin the last ``spin_margin`` under SCHED_FIFO; plain sleep when FIFO was refused (a
@@ -28,7 +28,6 @@ from hild.telemetry.config import TELEMETRY_SPEC, TelemetryConfig
 WAIT_STRATEGIES = ("auto", "sleep", "sleep+spin", "spin")
 EMULATOR_MODES = ("lockstep", "thread")
 
-_POS = {"min": 0.0, "min_exclusive": True}
 
 CONFIG_SPEC: dict[str, Any] = {
     "rig": {
@@ -76,16 +75,16 @@ CONFIG_SPEC: dict[str, Any] = {
     "safety": {
         "position_min": Field(float, default=-0.05, min=-0.5, max=0.5, unit="m"),
         "position_max": Field(float, default=0.05, min=-0.5, max=0.5, unit="m"),
-        "pressure_max": Field(float, default=9.8e6, **_POS, max=40e6, unit="Pa (each chamber and |P_L|)"),
-        "command_limit": Field(float, default=10.0, **_POS, max=10.0, unit="V"),
-        "command_rate_limit": Field(float, default=5000.0, **_POS, unit="V/s"),
+        "pressure_max": positive(float, 9.8e6, max=40e6, unit="Pa (each chamber and |P_L|)"),
+        "command_limit": positive(float, 10.0, max=10.0, unit="V"),
+        "command_rate_limit": positive(float, 5000.0, unit="V/s"),
         "saturation_cycles": Field(int, default=500, min=1, unit="cycles at the limit that trip"),
-        "following_error": Field(float, default=0.005, **_POS, max=0.5, unit="m"),
+        "following_error": positive(float, 0.005, max=0.5, unit="m"),
         "following_error_cycles": Field(int, default=20, min=1, unit="cycles"),
         "stale_cycles": Field(int, default=5, min=1, max=1000, unit="cycles without a fresh valid sample"),
         "e2e_errors": Field(int, default=10, min=1, unit="bad frames within e2e_window that trip"),
         "e2e_window": Field(int, default=1000, min=1, unit="cycles"),
-        "amp_status_timeout": Field(float, default=0.05, **_POS, max=10.0, unit="s"),
+        "amp_status_timeout": positive(float, 0.05, max=10.0, unit="s"),
         "ready_cycles": Field(int, default=20, min=1, unit="fresh valid cycles before READY"),
         "send_failures": Field(int, default=10, min=1, unit="consecutive failed command sends that trip"),
         "fault_file": Field(str, default="", unit="path that keeps a fault latched across restarts"),
@@ -254,24 +253,21 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
     for cpu in v["realtime"]["cpus"]:
         if cpu >= ncpu:
             problems.append(f"realtime.cpus: CPU {cpu} does not exist (this host has {ncpu})")
-    gains = model = traj = None
-    for key, loader in (
-        ("control.gains", load_gains),
-        ("control.model", load_scenario),
-        ("reference.scenario", load_scenario),
-    ):
-        section, name = key.split(".")
-        try:
-            obj = loader(v[section][name])
-        except ConfigError as err:
-            problems.append(f"{key} = {v[section][name]!r}: {err}")
-            continue
-        if key == "control.gains":
-            gains = obj
-        elif key == "control.model":
-            model = obj
-        else:
-            traj = obj
+    gains: GainSet | None = None
+    model: Scenario | None = None
+    traj: Scenario | None = None
+    try:
+        gains = load_gains(v["control"]["gains"])
+    except ConfigError as err:
+        problems.append(f"control.gains = {v['control']['gains']!r}: {err}")
+    try:
+        model = load_scenario(v["control"]["model"])
+    except ConfigError as err:
+        problems.append(f"control.model = {v['control']['model']!r}: {err}")
+    try:
+        traj = load_scenario(v["reference"]["scenario"])
+    except ConfigError as err:
+        problems.append(f"reference.scenario = {v['reference']['scenario']!r}: {err}")
     if traj is not None:
         r = v["reference"]
         if r["trajectory"] not in traj.trajectories:

@@ -46,14 +46,16 @@ SAFE_STOP_FRAMES = 3
 
 
 class Truth(Protocol):
-    y: float
+    @property
+    def y(self) -> float: ...
 
 
 class LockstepPlant(Protocol):
     """An emulated rig stepped by the loop itself (``hild sim``): advance to ``now_ns``, send the sensor frames;
     ``truth.y`` is its true position at that instant."""
 
-    truth: Truth
+    @property
+    def truth(self) -> Truth: ...
 
     def step(self, now_ns: int) -> None: ...
 

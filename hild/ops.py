@@ -8,6 +8,7 @@ very same code across hundreds of plants at once on numpy arrays. Code written a
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,17 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 class Ops:
     """A namespace of elementwise functions; attributes are plain functions, bound once by the user."""
+
+    sqrt: Callable[..., Any]
+    exp: Callable[..., Any]
+    sin: Callable[..., Any]
+    cos: Callable[..., Any]
+    abs: Callable[..., Any]
+    maximum: Callable[..., Any]
+    minimum: Callable[..., Any]
+    where: Callable[..., Any]
+    clip: Callable[..., Any]
+    isfinite: Callable[..., Any]
 
     def __init__(self, name: str, **funcs: Any) -> None:
         self.name = name

@@ -29,7 +29,7 @@ from hild import paths
 from hild.errors import ConfigError, ScenarioError
 from hild.params import UNCERTAIN, PlantParams, params_from_table, params_spec
 from hild.plant import LoadProfile
-from hild.schema import Field, load_toml, validate
+from hild.schema import Field, load_toml, positive, validate
 from hild.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
 
 TRAJECTORY_TYPES = ("sine", "square", "multisine", "chirp", "waypoints")
@@ -47,13 +47,12 @@ FAULT_KINDS = (
 )
 FAULT_TARGETS = ("position", "pressure", "valve_status", "all")
 
-_POS = {"min": 0.0, "min_exclusive": True}
 
 SCENARIO_SPEC: dict[str, Any] = {
     "scenario": {
         "name": Field(str),
         "description": Field(str, default=""),
-        "duration": Field(float, default=10.0, **_POS, max=3600.0, unit="s"),
+        "duration": positive(float, 10.0, max=3600.0, unit="s"),
         "rate": Field(float, default=1000.0, min=50.0, max=20000.0, unit="Hz"),
         "substeps": Field(int, default=2, min=1, max=64),
         "seeds": Field(list, default=[1, 2, 3], item=int, min=0),
@@ -91,22 +90,22 @@ SCENARIO_SPEC: dict[str, Any] = {
 _TRAJ_SPECS: dict[str, dict[str, Field]] = {
     "sine": {
         "amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"),
-        "frequency": Field(float, default=1.0, **_POS, unit="Hz"),
+        "frequency": positive(float, 1.0, unit="Hz"),
         "offset": Field(float, default=0.0, unit="m"),
     },
     "square": {
         "amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"),
-        "frequency": Field(float, default=0.5, **_POS, unit="Hz"),
-        "prefilter": Field(float, default=20.0, **_POS, unit="rad/s"),
+        "frequency": positive(float, 0.5, unit="Hz"),
+        "prefilter": positive(float, 20.0, unit="rad/s"),
     },
     "multisine": {"components": Field(list, default=[[0.005, 0.5], [0.003, 1.0], [0.002, 2.0]], item=list)},
     "chirp": {
         "amplitude": Field(float, default=0.005, min=-0.5, max=0.5, unit="m"),
-        "f0": Field(float, default=0.1, **_POS, unit="Hz"),
-        "f1": Field(float, default=5.0, **_POS, unit="Hz"),
-        "sweep": Field(float, default=10.0, **_POS, unit="s"),
+        "f0": positive(float, 0.1, unit="Hz"),
+        "f1": positive(float, 5.0, unit="Hz"),
+        "sweep": positive(float, 10.0, unit="s"),
     },
-    "waypoints": {"points": Field(list, item=list), "prefilter": Field(float, default=20.0, **_POS, unit="rad/s")},
+    "waypoints": {"points": Field(list, item=list), "prefilter": positive(float, 20.0, unit="rad/s")},
 }
 
 FAULT_SPEC: dict[str, Field] = {

@@ -52,6 +52,17 @@ class Field:
 Spec = Mapping[str, "Field | Spec"]
 
 
+def positive(
+    kind: type = float,
+    default: Any = REQUIRED,
+    *,
+    max: float | None = None,
+    unit: str = "",
+) -> Field:
+    """A field that must be > 0."""
+    return Field(kind, default=default, min=0.0, min_exclusive=True, max=max, unit=unit)
+
+
 def _type_name(kind: type) -> str:
     return {float: "number", int: "integer", str: "string", bool: "boolean", list: "array", dict: "table"}.get(
         kind, kind.__name__

@@ -6,6 +6,7 @@ import argparse
 import json
 import statistics
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -201,6 +202,13 @@ MC_COLUMNS = (
 )
 
 
+def _fraction(progress: Progress, what: str) -> Callable[[int, int], None]:
+    def show(k: int, n: int) -> None:
+        progress.fraction(k / n, what)
+
+    return show
+
+
 def _monte_carlo(
     args: argparse.Namespace, scenarios: list[Scenario], ctrl_names: list[str], gains: GainSet
 ) -> list[dict[str, Any]]:
@@ -220,7 +228,7 @@ def _monte_carlo(
             rate=rate,
             duration=args.duration,
             delay=args.delay,
-            progress=lambda k, n, c=cname: progress.fraction(k / n, c),
+            progress=_fraction(progress, cname),
         )
         progress.advance(cname)
         row = {

@@ -29,7 +29,7 @@ def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOA
         raise ValueError(f"unknown controller {name!r}: expected one of {', '.join(NAMES)}") from err
     if not isinstance(gains, gains_cls):
         raise TypeError(f"controller {name!r} needs {gains_cls.__name__}, got {type(gains).__name__}")
-    return cls(gains, nominal, ts, ops)  # type: ignore[call-arg]
+    return cls(gains, nominal, ts, ops)  # type: ignore[call-arg,arg-type]
 
 
 __all__ = [
