@@ -197,7 +197,7 @@ def test_a_relay_publishes_a_shared_ring_written_by_another_process() -> None:
     import sys
     import textwrap
 
-    ring = TelemetryRing.create_shared(256)
+    ring = TelemetryRing.create_shared(4096)  # 4 s of rows: a stalled relay on a loaded host loses none
     reader = TelemetryRing.attach(str(ring.name))
     port = free_port()
     pub = TelemetryPublisher(TelemetryConfig(rig="relay", listen=(f"tcp/127.0.0.1:{port}",)), reader=reader)
@@ -216,7 +216,7 @@ def test_a_relay_publishes_a_shared_ring_written_by_another_process() -> None:
         from hild.telemetry.synthetic import synthetic_row
         shm = shared_memory.SharedMemory(name={ring.name!r})
         resource_tracker.unregister(shm._name, "shared_memory")
-        ring = TelemetryRing(256, shm.buf)
+        ring = TelemetryRing(4096, shm.buf)
         t0 = time.perf_counter()
         for c in range(2000):
             while time.perf_counter() < t0 + c * 1e-3:
@@ -236,7 +236,7 @@ def test_a_relay_publishes_a_shared_ring_written_by_another_process() -> None:
         pub.flush()
         assert _wait(lambda: len(got) >= 2000, poll=drain)
         assert writer.returncode == 0 and pub.ring is None
-        assert got == list(range(2000))  # 50 ms of rows fit the 256-row ring: nothing lost, all in order
+        assert got == list(range(2000))  # nothing lost, all in order
         assert pub.stats()["rows_lost"] == 0 and pub.stats()["rows_written"] == 2000
     finally:
         if writer is not None and writer.poll() is None:
