@@ -21,9 +21,13 @@ def _config(tmp_path: Path) -> tuple[Path, Path]:
     cfg = cfg.replace('interface = "virtual"', 'interface = "udp_multicast"')
     cfg = cfg.replace('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"')
     cfg = cfg.replace("duration = 10.0", "duration = 3.0")
+    # Two processes on a shared VM: either may be stopped for tens of ms; this test is about the wiring.
+    cfg = cfg.replace("stale_cycles = 20 ", "stale_cycles = 200 ").replace(
+        "amp_status_timeout = 0.2", "amp_status_timeout = 0.5"
+    )
     path = tmp_path / "netns.toml"
     path.write_text(cfg)
-    scenario = (config_dir() / "scenarios" / "realistic.toml").read_text() + "\n[emulator]\nwatchdog = 0.05\n"
+    scenario = (config_dir() / "scenarios" / "realistic.toml").read_text() + "\n[emulator]\nwatchdog = 0.2\n"
     sc = tmp_path / "realistic-vm.toml"
     sc.write_text(scenario)
     return path, sc
