@@ -115,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
         wait_subscriber_s=args.wait_subscriber,
     )
     rows = out.pop("_rows")
+    for key in [k for k in out if k.startswith("_")]:
+        del out[key]
     if args.compare:
         out["offline"] = _offline(cfg, scenario, args.seed)
     _print(out)
@@ -199,6 +201,19 @@ def simulate_in_loop(
     tap = FrameTap() if can_log is not None else None
     if faults:
         scenario = scenario.with_overrides(faults=tuple(scenario.faults) + tuple(faults))
+    em = scenario.emulator
+    if min(em.position_rate, em.pressure_rate) < cfg.loop.rate:
+        # The embedded rig samples at least as fast as the loop runs (at 2 kHz, 1 kHz sensors would feed every
+        # other cycle a stale sample); a rig's own sensor rates are what its scenario says.
+        log.info("emulated sensors raised to the loop's %g Hz", cfg.loop.rate)
+        scenario = scenario.with_overrides(
+            emulator=dataclasses.replace(
+                em,
+                position_rate=max(em.position_rate, cfg.loop.rate),
+                pressure_rate=max(em.pressure_rate, cfg.loop.rate),
+                integration_rate=max(em.integration_rate, 2 * cfg.loop.rate),
+            )
+        )
     if cfg.sim.amp_watchdog > 0:
         scenario = scenario.with_overrides(
             emulator=dataclasses.replace(scenario.emulator, watchdog=cfg.sim.amp_watchdog)
@@ -211,6 +226,7 @@ def simulate_in_loop(
     driver.open()
     thread = None
     publisher = None
+    setup = None
     try:
         setup = runtime.realtime(cfg)
         lockstep = cfg.sim.emulator == "lockstep"
@@ -229,6 +245,7 @@ def simulate_in_loop(
             thread.start()
         report = daemon.run()
     finally:
+        runtime.undo_realtime(setup)
         if thread is not None:
             thread.stop()
         emu_bus.shutdown()
@@ -239,6 +256,8 @@ def simulate_in_loop(
     if publisher is not None:
         out["telemetry"] = {"rig": cfg.rig.name, **publisher.stats()}
     out["_rows"] = rows
+    out["_lateness_ns"] = daemon.recorder.lateness()
+    out["_compute_ns"] = list(daemon._compute[: min(daemon.cycles_run, len(daemon._compute))])
     return report, out
 
 
