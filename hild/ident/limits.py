@@ -11,7 +11,8 @@ Open loop, the nominal plant is simulated with the command. Peak pressure and co
 ``margin`` (model error, tracking error, valve lag) before they are compared with the limits; positions get
 ``position_allowance`` on each side. A profile that fails raises :class:`~hild.errors.ExcitationError` naming
 the
-quantity, its predicted peak, the time it occurs and the limit.
+quantity, its predicted peak, the time it occurs and the limit (by the key it came from: ``limits.*`` of an
+excitation config, or ``safety.*`` of a daemon config when :func:`hild.ident.safety.daemon_limits` built them).
 """
 
 from __future__ import annotations
@@ -50,6 +51,15 @@ class Limits:
     velocity_max: float = 0.5
     margin: float = 1.5
     position_allowance: float = 0.002
+    #: Steepest command the supervisor passes unchanged [V/s] (its slew limit; none in an excitation config).
+    command_rate_max: float = math.inf
+    #: Where each limit came from, for the messages: ``(("position_min", "safety.position_min of rig.toml"),)``;
+    #: a limit not listed is named ``limits.<name>``.
+    labels: tuple[tuple[str, str], ...] = ()
+
+    def label(self, name: str) -> str:
+        """The config key limit ``name`` came from."""
+        return dict(self.labels).get(name, f"limits.{name}")
 
     @classmethod
     def from_table(cls, table: dict[str, Any]) -> Limits:
@@ -73,13 +83,15 @@ class Prediction:
     command: float  # |u| V
     t_pressure: float
     t_command: float
+    slew: float = 0.0  # max |du/dt| V/s
+    t_slew: float = 0.0
 
     def lines(self) -> list[str]:
         return [
             f"position {self.position[0] * 1e3:+.2f} .. {self.position[1] * 1e3:+.2f} mm",
             f"velocity {self.velocity * 1e3:.1f} mm/s",
             f"load pressure {self.pressure / 1e6:.3f} MPa (at {self.t_pressure:.2f} s)",
-            f"command {self.command:.3f} V (at {self.t_command:.2f} s)",
+            f"command {self.command:.3f} V (at {self.t_command:.2f} s), slew {self.slew:.3g} V/s",
         ]
 
 
@@ -100,7 +112,17 @@ def predict_closed_loop(profile: ExcitationProfile, p: PlantParams, rate: float)
         float(abs(u[iu])),
         float(t[ip]),
         float(t[iu]),
+        *_slew(u, t, rate),
     )
+
+
+def _slew(u: np.ndarray, t: np.ndarray, rate: float) -> tuple[float, float]:
+    """Steepest step of the command per second [V/s] and when it occurs [s]."""
+    if u.size < 2:
+        return 0.0, 0.0
+    du = np.abs(np.diff(u)) * rate
+    i = int(np.argmax(du))
+    return float(du[i]), float(t[i])
 
 
 def predict_open_loop(command: OpenLoopCommand, p: PlantParams, rate: float, y0: float = 0.0) -> Prediction:
@@ -121,6 +143,7 @@ def predict_open_loop(command: OpenLoopCommand, p: PlantParams, rate: float, y0:
         float(abs(u[iu])),
         float(t[ip]),
         float(t[iu]),
+        *_slew(u, t, rate),
     )
 
 
@@ -131,32 +154,37 @@ def check(pred: Prediction, limits: Limits, p: PlantParams, what: str = "excitat
     lo, hi = pred.position
     if lo - a < limits.position_min:
         problems.append(
-            f"position {lo * 1e3:+.2f} mm - allowance {a * 1e3:.1f} mm is below limits.position_min "
+            f"position {lo * 1e3:+.2f} mm - allowance {a * 1e3:.1f} mm is below {limits.label('position_min')} "
             f"= {limits.position_min * 1e3:+.2f} mm"
         )
     if hi + a > limits.position_max:
         problems.append(
-            f"position {hi * 1e3:+.2f} mm + allowance {a * 1e3:.1f} mm is above limits.position_max "
+            f"position {hi * 1e3:+.2f} mm + allowance {a * 1e3:.1f} mm is above {limits.label('position_max')} "
             f"= {limits.position_max * 1e3:+.2f} mm"
         )
     if pred.velocity * m > limits.velocity_max:
         problems.append(
-            f"velocity {pred.velocity:.3f} m/s x margin {m:g} exceeds limits.velocity_max = "
+            f"velocity {pred.velocity:.3f} m/s x margin {m:g} exceeds {limits.label('velocity_max')} = "
             f"{limits.velocity_max:g} m/s"
         )
     p_cap = min(limits.pressure_max, float(p.P_s))
     if pred.pressure * m > p_cap:
         problems.append(
             f"load pressure {pred.pressure / 1e6:.3f} MPa at t = {pred.t_pressure:.2f} s x margin {m:g} "
-            f"exceeds {p_cap / 1e6:.3f} MPa (limits.pressure_max, capped at the supply pressure)"
+            f"exceeds {p_cap / 1e6:.3f} MPa ({limits.label('pressure_max')}, capped at the supply pressure)"
         )
     u_cap = min(limits.command_max, float(p.u_max))
     if pred.command * m > u_cap:
         problems.append(
             f"command {pred.command:.3f} V at t = {pred.t_command:.2f} s x margin {m:g} exceeds "
-            f"{u_cap:g} V (limits.command_max, capped at the amplifier range)"
+            f"{u_cap:g} V ({limits.label('command_max')}, capped at the amplifier range)"
         )
-    if not all(math.isfinite(x) for x in (lo, hi, pred.velocity, pred.pressure, pred.command)):
+    if pred.slew * m > limits.command_rate_max:
+        problems.append(
+            f"command slew {pred.slew:.4g} V/s at t = {pred.t_slew:.2f} s x margin {m:g} exceeds "
+            f"{limits.label('command_rate_max')} = {limits.command_rate_max:g} V/s"
+        )
+    if not all(math.isfinite(x) for x in (lo, hi, pred.velocity, pred.pressure, pred.command, pred.slew)):
         problems.append("the nominal model's prediction is not finite")
     if problems:
         raise ExcitationError(f"{what} leaves the limits on the nominal model:\n  " + "\n  ".join(problems))

@@ -1,14 +1,15 @@
 """An identification run, planned: the excitation built from its config and checked against the limits.
 
-This is what ``hild excite`` does before it plays anything, and what the daemon calls before it arms a run on
-a rig::
+This is what ``hild excite`` does before it plays anything. Through the daemon,
+:func:`hild.ident.run.plan_for_daemon` calls it with the daemon config's ``[safety]`` limits (and checks the
+following error too), then arms the daemon with the result::
 
     plan = plan_excitation(load_config(path), nominal, rate, limits=supervisor_limits)  # raises if unsafe
     if plan.closed_loop:
         reference = plan.excitation          # a Trajectory: eval(t) -> (yd, yd', yd'', yd''')
         controller = plan.controller(nominal, rate)
     else:
-        command = plan.excitation.command    # t -> u [V]
+        command = plan.excitation.command    # t -> u [V]: hild.ident.openloop.OpenLoopController plays it
     ...  # run plan.duration s from rest at plan.start_position, log t, u, y, p1, p2, yd every cycle
     Recording.from_rows(rows, source="rig A").write("run.parquet")
 """
