@@ -15,6 +15,7 @@ import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -170,15 +171,21 @@ def simulate_in_loop(
     telemetry: bool = False,
     controller: Any = None,
     reference: Any = None,
+    clock: Callable[[], int] | None = None,
+    sleep: Callable[[float], None] | None = None,
 ) -> tuple[RunReport, dict[str, Any]]:
     """Run the daemon against the embedded emulator; returns the report and the summary dict (whose ``_rows``
-    holds every telemetry row of the run). ``controller`` and ``reference`` replace the config's."""
+    holds every telemetry row of the run). ``controller`` and ``reference`` replace the config's; ``clock``
+    and ``sleep`` replace the loop's (a fake clock runs the lock-step loop as fast as it computes; the
+    ``can_log`` timestamps then come from that clock too)."""
     from sim_target.emulator import Emulator
     from sim_target.runner import EmulatorThread
 
     protocol = Protocol.load(cfg.can.dbc)
     emu_bus = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=4096)
-    tap = FrameTap() if can_log is not None else None
+    tap = None
+    if can_log is not None:
+        tap = FrameTap(now=time.time if clock is None else lambda: clock() * 1e-9)
     if faults:
         scenario = scenario.with_overrides(faults=tuple(scenario.faults) + tuple(faults))
     if cfg.sim.amp_watchdog > 0:
@@ -203,6 +210,8 @@ def simulate_in_loop(
             wait=runtime.wait_strategy(cfg, setup),
             controller=controller,
             reference=reference,
+            clock=clock or time.perf_counter_ns,
+            sleep=sleep or time.sleep,
         )
         if telemetry:
             from hild.cli.run import open_telemetry
@@ -330,14 +339,15 @@ class FrameTap:
     messages for the log writer after the run.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, now: Callable[[], float] = time.time) -> None:
         self.frames: list[tuple[float, int, bool, bool, bytes, bool]] = []
+        self._now = now
 
     def attach(self, bus: can.BusABC, rx: bool) -> can.BusABC:
         """Record what ``bus`` sends; ``rx``: the frames are received ones from the daemon's point of view."""
         send = bus.send
         frames = self.frames
-        now = time.time
+        now = self._now
 
         def tapped(msg: can.Message, timeout: float | None = None) -> None:
             send(msg, timeout)  # raises when the frame was not sent: then it is not logged either
