@@ -1,4 +1,5 @@
-"""Recordings: CSV and Parquet round trips, units, candump + DBC and .rrd readers, bad recordings named."""
+"""Recordings: CSV and Parquet round trips, units, the .rrd reader, bad recordings named (candump logs:
+test_ident_candump.py)."""
 
 from __future__ import annotations
 
@@ -12,27 +13,6 @@ from hild.errors import RecordingError
 from hild.ident.checks import check_recording, resample_uniform
 from hild.ident.recording import Recording, read_recording
 from hild.scenario import Scenario
-
-# Three messages of the control bus, as the project's DBC lays them out (little-endian, scaled).
-DBC = """VERSION ""
-
-NS_ :
-
-BS_:
-
-BU_: HILD RIG
-
-BO_ 256 VALVE_COMMAND: 4 HILD
- SG_ VALVE_Command : 0|16@1- (0.001,0) [-10|10] "{u_unit}" RIG
- SG_ VALVE_Enable : 16|1@1+ (1,0) [0|1] "-" RIG
-
-BO_ 272 SENSOR_POSITION: 5 RIG
- SG_ POS_Position : 0|24@1- (1E-007,0) [-0.5|0.5] "m" HILD
-
-BO_ 273 SENSOR_PRESSURE: 6 RIG
- SG_ PRES_P1 : 0|16@1+ (1000,0) [0|40000000] "Pa" HILD
- SG_ PRES_P2 : 16|16@1+ (1000,0) [0|40000000] "Pa" HILD
-"""
 
 
 @pytest.fixture(scope="module")
@@ -164,63 +144,6 @@ def test_resample_holds_the_command_and_interpolates_sensors(rec: Recording) -> 
     even = resample_uniform(jittered, 1000.0)
     assert np.allclose(np.diff(even.t), 1e-3)
     assert set(np.unique(even.u)) <= set(np.unique(rec.u))
-
-
-# -- candump ------------------------------------------------------------------------------------------------
-
-
-def _candump(
-    rec: Recording, path: Path, dbc: Path, drop: tuple[int, ...] = (), jitter: float = 3e-4, u_unit: str = "V"
-) -> None:
-    import can
-    import cantools
-
-    dbc.write_text(DBC.replace("{u_unit}", u_unit))
-    db = cantools.database.load_file(str(dbc))
-    pos, pres, cmd = (
-        db.get_message_by_name(n) for n in ("SENSOR_POSITION", "SENSOR_PRESSURE", "VALVE_COMMAND")
-    )
-    rng = np.random.default_rng(2)
-    writer = can.CanutilsLogWriter(str(path))
-    for k in range(rec.n):
-        if k in drop:
-            continue
-        t = 1.7e9 + rec.t[k] + rng.uniform(0.0, jitter)
-        for m, vals, dt in (
-            (pos, {"POS_Position": rec.y[k]}, 0.0),
-            (pres, {"PRES_P1": rec.p1[k], "PRES_P2": rec.p2[k]}, 2e-5),
-            (cmd, {"VALVE_Command": rec.u[k], "VALVE_Enable": 1}, 5e-5),
-        ):
-            writer.on_message_received(
-                can.Message(
-                    timestamp=t + dt, arbitration_id=m.frame_id, data=m.encode(vals), is_extended_id=False
-                )
-            )
-    writer.stop()
-
-
-def test_candump_with_dbc_gives_the_recording(rec: Recording, tmp_path: Path) -> None:
-    short = rec.slice(0, 3000)
-    log, dbc = tmp_path / "run.log", tmp_path / "bus.dbc"
-    _candump(short, log, dbc, drop=(1000, 1001))
-    back = read_recording(log, dbc=dbc)
-    assert back.n == short.n and back.rate == pytest.approx(1000.0, rel=1e-4)
-    keep = np.ones(short.n, dtype=bool)
-    keep[[1000, 1001]] = False
-    assert np.max(np.abs(back.y - short.y)[keep]) <= 0.5e-7 + 1e-12  # 0.1 um resolution
-    assert np.max(np.abs(back.p1 - short.p1)[keep]) <= 500.0 + 1e-6  # 1 kPa resolution
-    assert np.max(np.abs(back.u - short.u)[keep]) <= 5e-4 + 1e-9  # 1 mV resolution
-    assert back.u[1000] == back.u[999] and back.u[1001] == back.u[999]  # dropped cycles: the command held
-
-
-def test_candump_unit_and_dbc_errors(rec: Recording, tmp_path: Path) -> None:
-    log, dbc = tmp_path / "run.log", tmp_path / "bus.dbc"
-    _candump(rec.slice(0, 100), log, dbc, u_unit="A")
-    with pytest.raises(RecordingError, match=r"VALVE_COMMAND.VALVE_Command is in 'A'; u needs one of V, mV"):
-        read_recording(log, dbc=dbc)
-    with pytest.raises(RecordingError, match="cannot load the DBC"):
-        (tmp_path / "bad.dbc").write_text("garbage")
-        read_recording(log, dbc=tmp_path / "bad.dbc")
 
 
 # -- rrd ----------------------------------------------------------------------------------------------------

@@ -1,20 +1,25 @@
-"""A recording from a candump log of the control bus, decoded with the DBC.
+"""A recording from a candump log of the control bus, decoded by the project's codec with its E2E checks.
 
-python-can's :class:`can.LogReader` reads the candump ``.log`` (``(timestamp) iface ID#DATA``); cantools
-decodes the frames with the DBC (the project's ``configs/hild.dbc`` when it is installed, or ``dbc=``). One
-sample per valve-command frame: the loop sends the command right after it has read the sensors, so the latest
-position and pressure frames before a command are the measurement it was computed from (the recording's sample
-order).
+python-can's :class:`can.LogReader` reads the candump ``.log`` (``(timestamp) iface ID#DATA``). Every frame
+of the three messages a recording needs goes through the codec generated from the DBC
+(:class:`drivers.codec.Protocol`) and one :class:`drivers.e2e.E2EReceiver` per message, exactly as the daemon's
+driver receives them: a frame with a wrong DLC, a bad CRC, a repeated alive counter (a frozen sender), a counter
+jump beyond the DBC's ``E2EMaxLostFrames`` or a value out of range is dropped, and so is a sensor frame whose
+status reports a sensor fault; the drops are counted by kind (``meta["candump_dropped"]``) and logged.
 
-Bus timestamps scatter by up to a millisecond (software timestamps of the logging host), while the loop runs
-on absolute deadlines, so samples are snapped to the grid ``t0 + k T`` (T fitted to the frames' times); up to
-:data:`MAX_FILL` missing cycles in a row are filled (sensors interpolated, command held), longer holes stay
-NaN and the recording checks name them. Frames are decoded without E2E checks (CRC, alive counter).
+One sample per accepted valve-command frame: the loop sends the command right after it has read the sensors,
+so the latest accepted position and pressure frames before a command are the measurement it was computed from
+(the daemon's own sample order; a rejected sensor frame leaves the previous sample, as the driver does). The
+samples are those of the longest run of consecutive command frames with ``VALVE_Enable = 1``: the controlled
+part of one run (the daemon sends enable off in INIT and READY, while re-arming, and on every way out).
+
+Bus timestamps scatter (software timestamps of the logging host, and a loop on a busy host sends late now
+and then), while the loop runs on absolute deadlines: samples are put on the grid ``t0 + k T`` by
+:func:`cycles_of` (T fitted to the frames' times) and short holes filled (:mod:`hild.ident.grid`).
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 from pathlib import Path
@@ -22,138 +27,173 @@ from typing import Any
 
 import numpy as np
 
-from hild import paths
+from drivers.codec import FrameStatus, MessageCodec, Protocol
+from drivers.e2e import E2EReceiver
+from drivers.errors import ProtocolError
 from hild.errors import RecordingError
-from hild.ident.recording import SIGNALS, UNITS, Recording
+from hild.ident.grid import on_grid
+from hild.ident.recording import UNITS, Recording
+
+TWO_PI = 2.0 * math.pi
 
 log = logging.getLogger(__name__)
 
-#: Recording signal -> (message, signal) of the project's DBC.
-DEFAULT_SIGNALS: dict[str, tuple[str, str]] = {
-    "u": ("VALVE_COMMAND", "VALVE_Command"),
-    "y": ("SENSOR_POSITION", "POS_Position"),
-    "p1": ("SENSOR_PRESSURE", "PRES_P1"),
-    "p2": ("SENSOR_PRESSURE", "PRES_P2"),
+#: Message -> its signals in the codec's order (the layout the daemon's driver maps).
+MESSAGES: dict[str, tuple[str, ...]] = {
+    "VALVE_COMMAND": ("VALVE_Command", "VALVE_Enable", "VALVE_Rearm"),
+    "SENSOR_POSITION": ("POS_Position", "POS_Status"),
+    "SENSOR_PRESSURE": ("PRES_P1", "PRES_P2", "PRES_Status"),
 }
-MAX_FILL = 5
-DBC_NAME = "hild.dbc"
+#: Recording signal -> (message, index of its signal, SI unit).
+SIGNALS: dict[str, tuple[str, int, str]] = {
+    "u": ("VALVE_COMMAND", 0, "V"),
+    "y": ("SENSOR_POSITION", 0, "m"),
+    "p1": ("SENSOR_PRESSURE", 0, "Pa"),
+    "p2": ("SENSOR_PRESSURE", 1, "Pa"),
+}
+_DROPS = ("wrong_dlc", "bad_crc", "repeated", "jumps", "out_of_range")
 
 
-def default_dbc() -> Path | None:
-    p = paths.config_dir() / DBC_NAME
-    return p if p.is_file() else None
-
-
-def _database(dbc: str | Path | None) -> Any:
-    import cantools
-
-    path = Path(dbc) if dbc is not None else default_dbc()
-    if path is None:
-        raise RecordingError(f"a candump log needs the DBC: give dbc= / --dbc (no {DBC_NAME} in the configs)")
+def _protocol(dbc: str | Path | None) -> Protocol:
     try:
-        return cantools.database.load_file(str(path))
-    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as err:
-        raise RecordingError(f"{path}: cannot load the DBC: {err}") from err
+        return Protocol.load(dbc)
+    except ProtocolError as err:
+        raise RecordingError(f"a candump log needs the project's DBC: {err}") from err
 
 
-def _signal_plan(
-    db: Any, signals: dict[str, tuple[str, str]], source: str
-) -> dict[int, list[tuple[str, str, float]]]:
-    """frame id -> [(recording signal, DBC signal, factor to SI)], with units checked against the DBC."""
-    plan: dict[int, list[tuple[str, str, float]]] = {}
-    for name, (msg_name, sig_name) in signals.items():
-        try:
-            msg = db.get_message_by_name(msg_name)
-            sig = msg.get_signal_by_name(sig_name)
-        except KeyError as err:
-            raise RecordingError(f"{source}: the DBC has no {msg_name}.{sig_name} for {name}") from err
-        si = SIGNALS[name]
-        unit = (sig.unit or "").strip()
+def _codecs(proto: Protocol, source: str) -> tuple[dict[str, MessageCodec], dict[str, float]]:
+    """The codecs of :data:`MESSAGES`, checked against the layout, and each recording signal's factor to SI."""
+    codecs: dict[str, MessageCodec] = {}
+    for name, expected in MESSAGES.items():
+        if name not in proto:
+            raise RecordingError(f"{source}: the DBC has no message {name!r}, which a recording needs")
+        codec = proto[name]
+        if codec.signal_names != expected:
+            raise RecordingError(f"{source}: message {name!r} has signals {codec.signal_names}; expected {expected}")
+        codecs[name] = codec
+    factors: dict[str, float] = {}
+    for sig, (name, i, si) in SIGNALS.items():
+        codec = codecs[name]
+        unit = codec.units[i].strip()
         if unit not in UNITS[si]:
             raise RecordingError(
-                f"{source}: {msg_name}.{sig_name} is in {unit!r}; {name} needs one of {', '.join(UNITS[si])}"
+                f"{source}: {name}.{codec.signal_names[i]} is in {unit!r}; {sig} needs one of {', '.join(UNITS[si])}"
             )
-        plan.setdefault(msg.frame_id, []).append((name, sig_name, UNITS[si][unit]))
-    return plan
+        factors[sig] = UNITS[si][unit]
+    return codecs, factors
 
 
-def read_candump(
-    path: str | Path, dbc: str | Path | None = None, signals: dict[str, tuple[str, str]] | None = None
-) -> Recording:
-    """Read a candump ``.log`` into a :class:`Recording` (see the module docstring)."""
+def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
+    """Read a candump ``.log`` into a :class:`Recording` (see the module docstring); ``dbc``: default the
+    shipped one."""
     import can
 
     source = str(path)
-    db = _database(dbc)
-    signals = dict(DEFAULT_SIGNALS if signals is None else signals)
-    missing = [s for s in ("u", "y", "p1", "p2") if s not in signals]
-    if missing:
-        raise RecordingError(f"{source}: no CAN signal given for {', '.join(missing)}")
-    plan = _signal_plan(db, signals, source)
-    cmd_id = db.get_message_by_name(signals["u"][0]).frame_id
-    latest: dict[str, float] = {}
-    rows: list[tuple[float, float, float, float, float]] = []
-    undecodable = 0
+    codecs, f = _codecs(_protocol(dbc), source)
+    rx = {c.frame_id: E2EReceiver(c) for c in codecs.values()}
+    pos_id, pres_id = codecs["SENSOR_POSITION"].frame_id, codecs["SENSOR_PRESSURE"].frame_id
+    y = p1 = p2 = math.nan
+    sensor_faults = 0
+    rows: list[tuple[float, float, float, float, float, bool]] = []
     try:
         for msg in can.LogReader(str(path)):
-            entries = plan.get(msg.arbitration_id)
-            if entries is None or msg.is_error_frame or msg.is_remote_frame:
+            r = rx.get(msg.arbitration_id)
+            if r is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 continue
-            try:
-                decoded = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
-            except Exception:
-                undecodable += 1
+            if r.receive(bytes(msg.data)) is not FrameStatus.OK:
                 continue
-            for name, sig, factor in entries:
-                latest[name] = float(decoded[sig]) * factor
-            if msg.arbitration_id == cmd_id and all(k in latest for k in ("y", "p1", "p2")):
-                rows.append((msg.timestamp, latest["u"], latest["y"], latest["p1"], latest["p2"]))
+            v = r.values
+            if msg.arbitration_id == pos_id:
+                if v[1]:
+                    sensor_faults += 1
+                else:
+                    y = v[0] * f["y"]
+            elif msg.arbitration_id == pres_id:
+                if v[2]:
+                    sensor_faults += 1
+                else:
+                    p1, p2 = v[0] * f["p1"], v[1] * f["p2"]
+            elif not (math.isnan(y) or math.isnan(p1)):  # a command, after the first sensor samples
+                rows.append((msg.timestamp, v[0] * f["u"], y, p1, p2, bool(v[1])))
     except (OSError, ValueError) as err:
         raise RecordingError(f"{source}: not a readable candump log: {err}") from err
-    if undecodable:
-        log.warning("%s: %d frame(s) could not be decoded and were skipped", source, undecodable)
-    if len(rows) < 2:
-        raise RecordingError(
-            f"{source}: {len(rows)} valve-command frame(s) after the first sensor frames; "
-            f"a recording needs the loop's frames {', '.join(f'{m}.{s}' for m, s in signals.values())}"
+    dropped = {k: sum(getattr(r, k) for r in rx.values()) for k in _DROPS}
+    dropped["sensor_fault"] = sensor_faults
+    if any(dropped.values()):
+        log.warning(
+            "%s: dropped %s", source, ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in dropped.items() if n)
         )
-    return _on_grid(np.array(rows), source, undecodable)
+    data = _longest_enabled(np.array(rows, dtype=float).reshape(-1, 6))
+    if data.shape[0] < 2:
+        raise RecordingError(
+            f"{source}: {data.shape[0]} accepted valve-command frame(s) with VALVE_Enable = 1 after the first "
+            f"sensor frames; a recording needs the loop's VALVE_COMMAND, SENSOR_POSITION and SENSOR_PRESSURE frames"
+        )
+    meta = {"candump_dropped": ", ".join(f"{k} {n}" for k, n in dropped.items())}
+    return _on_grid(data[:, :5], source, meta)
 
 
-def _on_grid(rows: np.ndarray, source: str, undecodable: int) -> Recording:
-    t = rows[:, 0]
-    period = float(np.median(np.diff(t)))
+def _longest_enabled(data: np.ndarray) -> np.ndarray:
+    """The longest run of consecutive rows whose enable column (5) is set."""
+    on = np.concatenate([[0], data[:, 5] > 0, [0]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(on))
+    if edges.size == 0:
+        return data[:0]
+    starts, stops = edges[0::2], edges[1::2]
+    i = int(np.argmax(stops - starts))
+    return data[starts[i] : stops[i]]
+
+
+def cycles_of(t: np.ndarray, source: str = "") -> tuple[np.ndarray, float]:
+    """Cycle index of each command frame from its timestamp [s] (from 0), and the loop period [s].
+
+    The loop sends on absolute deadlines and each frame leaves *after* its deadline, late by the wake-up and
+    the cycle's work: usually a fraction of a period, now and then several (a stalled host), while skipped
+    cycles leave gaps. The period is the one that lines the frames up best in their cycles (the largest
+    ``|mean(exp(2 pi i t / T))|``, searched around the median step over a window of frames that doubles until
+    it holds them all, so it does not drift over a long log); each frame then goes to the last cycle that
+    started at or before it, the cycle taken to start 0.4 period before the typical frame (frames up to 0.6
+    period later than the typical one land right), and a frame that lands in the same cycle as the next one
+    is moved back (it was the late one: the loop sends one command per cycle).
+
+    A frame so late that the loop skipped the next cycle cannot be told by its timestamp from the next
+    cycle's frame: it lands one cycle late (one sample off, its own cycle a filled hole).
+    """
+    x = t - t[0]
+    n = x.size
+    period = float(np.median(np.diff(x))) if n > 1 else 0.0
     if not period > 0:
         raise RecordingError(f"{source}: command frames do not advance in time")
-    # Cycle index of each frame by its step from the previous one (robust to dropped frames and to jitter
-    # below half a period), then the period fitted over all of them.
-    k = np.concatenate([[0], np.cumsum(np.rint(np.diff(t) / period).astype(int))])
-    period = float(np.polyfit(k, t - t[0], 1)[0])
-    if np.any(np.diff(k) <= 0):
-        i = int(np.argmax(np.diff(k) <= 0))
-        raise RecordingError(
-            f"{source}: two command frames in one cycle at t = {t[i] - t[0]:.6f} s: timestamps jitter "
-            f"by more than half the {period * 1e3:.3g} ms period"
-        )
-    n = int(k[-1]) + 1
-    grid = np.full((n, 4), math.nan)
-    grid[k] = rows[:, 1:]
-    have = np.zeros(n, dtype=bool)
-    have[k] = True
-    _fill(grid, have)
-    meta = {"candump_period_s": f"{period:.9g}", "candump_frames": str(len(rows))}
-    if undecodable:
-        meta["candump_undecodable"] = str(undecodable)
-    tt = np.arange(n) * period
+    m = min(n, 32)
+    while True:
+        span = 2.0 / m
+        trial = period * (1.0 + np.linspace(-span, span, 41))
+        lined_up = np.abs(np.mean(np.exp(1j * TWO_PI * x[:m, None] / trial[None, :]), axis=0))
+        period = float(trial[int(np.argmax(lined_up))])
+        if m == n:
+            break
+        m = min(n, 2 * m)
+    ramp = np.arange(n)
+    for _ in range(2):
+        phase = period / TWO_PI * float(np.angle(np.mean(np.exp(1j * TWO_PI / period * x))))
+        start = phase - 0.4 * period
+        k = np.floor((x - start) / period).astype(np.int64)
+        k = np.minimum.accumulate((k - ramp)[::-1])[::-1] + ramp  # one frame per cycle: the late one moves back
+        late = x - (start + k * period)
+        typical = (late >= 0.1 * period) & (late < 0.7 * period)
+        if np.count_nonzero(typical) >= 2:
+            period = float(np.polyfit(k[typical], x[typical], 1)[0])
+    return k - k[0], period
+
+
+def _on_grid(rows: np.ndarray, source: str, meta: dict[str, Any]) -> Recording:
+    k, period = cycles_of(rows[:, 0], source)
+    grid, filled = on_grid(k, rows[:, 1:])
+    meta = {
+        **meta,
+        "candump_period_s": f"{period:.9g}",
+        "candump_frames": str(rows.shape[0]),
+        "cycles_filled": str(filled),
+    }
+    tt = np.arange(grid.shape[0]) * period
     return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], None, source, meta)
-
-
-def _fill(grid: np.ndarray, have: np.ndarray) -> None:
-    """Fill holes of up to MAX_FILL cycles in place: sensors (columns 1-3) linearly, the command held."""
-    idx = np.flatnonzero(have)
-    for a, b in itertools.pairwise(idx):
-        gap = b - a - 1
-        if 0 < gap <= MAX_FILL:
-            w = np.arange(1, gap + 1) / (gap + 1)
-            grid[a + 1 : b, 0] = grid[a, 0]
-            grid[a + 1 : b, 1:] = grid[a, 1:] + np.outer(w, grid[b, 1:] - grid[a, 1:])
