@@ -3,48 +3,64 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from hild.cli.common import Progress, nonneg_int, positive_float
 from hild.errors import ConfigError
-from hild.ident.config import load_config
+from hild.ident.config import ExciteConfig, load_config
 from hild.ident.experiment import simulate_excitation
-from hild.ident.plan import plan_excitation
+from hild.ident.plan import ExcitationPlan, plan_excitation
 from hild.scenario import load_scenario
+
+MODES = ("check", "simulate", "sim", "run")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "excite",
         help="identification run: a chirp or multisine excitation, checked against the limits, recorded",
-        description="Build the excitation of an identification run from a config ([excite] and [limits]), "
-        "check it on the nominal model against the limits, and play it: closed loop with a safe controller "
-        "tracking it, or open loop as a small command. --simulate plays it on the scenario's true plant "
-        "(with its noise and valve "
-        "lag) and writes the recording; on a rig the daemon plays the same profile.",
+        description="Build the excitation of an identification run from an excitation config ([excite] and "
+        "[limits]), check it on the nominal model against the limits, and play it: closed loop with a safe "
+        "controller tracking it, or open loop as a small command. --sim and --run play it through the daemon "
+        "(checked first against the daemon config's [safety] limits, following error included) and record "
+        "the daemon's own rows: --sim against the embedded plant emulator on the virtual bus (as hild sim), "
+        "--run on the configured bus (a rig, or vcan0 with hild-sim on the other end). --simulate plays it "
+        "offline on the scenario's true plant; --check only checks.",
+    )
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--check", action="store_true", help="only check it against the limits and print the peaks")
+    mode.add_argument("--simulate", action="store_true", help="offline: play it on the scenario's true plant")
+    mode.add_argument("--sim", action="store_true", help="through the daemon against the embedded emulator")
+    mode.add_argument("--run", action="store_true", help="through the daemon on the configured CAN bus")
+    p.add_argument(
+        "--excite", default="excite", metavar="NAME|PATH", help="excitation config (default: the shipped excite)"
     )
     p.add_argument(
-        "--config", default="excite", metavar="NAME|PATH", help="excitation config (default: excite)"
+        "--config",
+        default=None,
+        metavar="NAME|PATH",
+        help="daemon config whose [safety] limits, model and rate apply (default: sim for --sim, rig for --run; "
+        "none for --check and --simulate: the excitation config's [limits] only)",
     )
     p.add_argument(
         "--scenario",
-        default="realistic",
+        default=None,
         metavar="NAME|PATH",
-        help="nominal model for the check; its true plant for --simulate (default: realistic)",
+        help="the emulated plant and nominal model (--sim, default: the daemon config's [sim] scenario); the "
+        "nominal model and true plant offline (--check, --simulate; default: realistic). Not with --run: a rig's "
+        "model is the daemon config's control.model",
     )
     p.add_argument("--kind", choices=("multisine", "chirp"), default=None, help="override excite.kind")
-    p.add_argument(
-        "--amplitude", type=positive_float, default=None, metavar="M", help="override excite.amplitude [m]"
-    )
+    p.add_argument("--amplitude", type=positive_float, default=None, metavar="M", help="override excite.amplitude [m]")
     p.add_argument("--f-lo", type=positive_float, default=None, metavar="HZ", help="override excite.f_lo")
     p.add_argument("--f-hi", type=positive_float, default=None, metavar="HZ", help="override excite.f_hi")
-    p.add_argument(
-        "--duration", type=positive_float, default=None, metavar="S", help="override excite.duration"
-    )
-    p.add_argument(
-        "--open-loop", action="store_true", help="play the shape as the valve command, no position loop"
-    )
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="override excite.duration")
+    p.add_argument("--open-loop", action="store_true", help="play the shape as the valve command, no position loop")
     p.add_argument(
         "--amplitude-v",
         type=positive_float,
@@ -52,13 +68,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="V",
         help="open-loop peak command [V] (override excite.amplitude_v)",
     )
-    p.add_argument(
-        "--simulate", action="store_true", help="play it on the scenario's true plant and record it"
-    )
-    p.add_argument(
-        "--check", action="store_true", help="only check it against the limits and print the peaks"
-    )
     p.add_argument("--out", type=Path, default=None, metavar="REC.csv|REC.parquet", help="recording to write")
+    p.add_argument(
+        "--can-log", type=Path, default=None, metavar="PATH.log", help="--sim: every CAN frame in candump format"
+    )
     p.add_argument("--seed", type=nonneg_int, default=1, help="noise seed of the simulation (default: 1)")
     p.add_argument(
         "--with-load",
@@ -69,18 +82,30 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
+def _mode(args: argparse.Namespace) -> str:
+    return next(m for m in MODES if getattr(args, m))
+
+
+def _check_options(args: argparse.Namespace, mode: str) -> None:
     if args.amplitude_v is not None and not args.open_loop:
         raise ConfigError("--amplitude-v is the open-loop command amplitude: give --open-loop with it")
-    if not (args.simulate or args.check):
-        raise ConfigError(
-            "give --simulate (play it on the scenario's plant and record it) or --check (limits only); "
-            "on a rig the daemon plays the profile"
-        )
-    if args.simulate and args.out is None:
-        raise ConfigError("--simulate needs --out REC.csv or REC.parquet")
+    if mode != "check" and args.out is None:
+        raise ConfigError(f"--{mode} needs --out REC.csv or REC.parquet")
     if args.out is not None and args.out.suffix.lower() not in (".csv", ".parquet"):
         raise ConfigError(f"--out {args.out}: expected a .csv or .parquet path")
+    if args.can_log is not None and (mode != "sim" or args.can_log.suffix != ".log"):
+        raise ConfigError(
+            f"--can-log {args.can_log}: a .log path, with --sim only (on a bus, log it with candump -L)"
+        )
+    if mode == "run" and args.scenario is not None:
+        raise ConfigError("--scenario is not for --run: a rig's nominal model is the daemon config's control.model")
+    if mode == "run" and args.with_load:
+        raise ConfigError("--with-load is for the simulations: a rig's load is whatever acts on it")
+
+
+def run(args: argparse.Namespace) -> int:
+    mode = _mode(args)
+    _check_options(args, mode)
     overrides = {
         "kind": args.kind,
         "amplitude": args.amplitude,
@@ -89,14 +114,15 @@ def run(args: argparse.Namespace) -> int:
         "duration": args.duration,
         "amplitude_v": args.amplitude_v,
     }
-    cfg = load_config(args.config, overrides)
-    sc = load_scenario(args.scenario)
-    plan = plan_excitation(cfg, sc.nominal, sc.rate, open_loop=args.open_loop, y0=sc.initial_position)
-    print(f"{plan.description}; predicted on the nominal model of {sc.name}:", file=sys.stderr)
-    for line in plan.prediction.lines():
-        print(f"  {line}", file=sys.stderr)
-    print(f"  inside the limits (margin x{plan.limits.margin:g})", file=sys.stderr)
-    if not args.simulate:
+    excite = load_config(args.excite, overrides)
+    if mode in ("sim", "run") or (mode == "check" and args.config is not None):
+        return _through_daemon(args, mode, excite)
+    if args.config is not None:
+        raise ConfigError("--config (a daemon config) is for --check, --sim and --run; --simulate runs no daemon")
+    sc = load_scenario(args.scenario or "realistic")
+    plan = plan_excitation(excite, sc.nominal, sc.rate, open_loop=args.open_loop, y0=sc.initial_position)
+    _print_plan(plan, f"the nominal model of {sc.name}")
+    if mode == "check":
         return 0
     controller = plan.controller(sc.nominal, sc.rate) if plan.closed_loop else None
     progress = Progress(1, "excite", quiet=args.quiet)
@@ -111,7 +137,81 @@ def run(args: argparse.Namespace) -> int:
     )
     progress.advance()
     progress.close()
-    rec.meta["config"] = cfg.source
+    rec.meta["config"] = excite.source
     rec.write(args.out)
     print(f"wrote {args.out}: {rec.n} samples at {rec.rate:g} Hz", file=sys.stderr)
     return 0
+
+
+def _print_plan(plan: ExcitationPlan, model: str) -> None:
+    print(f"{plan.description}; predicted on {model}:", file=sys.stderr)
+    for line in plan.prediction.lines():
+        print(f"  {line}", file=sys.stderr)
+    print(f"  inside the limits (margin x{plan.limits.margin:g})", file=sys.stderr)
+
+
+def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
+    from hild.config import load_config as load_daemon_config
+
+    name = args.config or ("rig" if mode == "run" else "sim")
+    if mode == "run":
+        return load_daemon_config(name)
+    overrides: dict[str, dict[str, Any]] = {}
+    if args.scenario is not None:
+        overrides = {"control": {"model": args.scenario}, "sim": {"scenario": args.scenario}}
+    if mode == "sim":
+        overrides["can"] = {"interface": "virtual", "channel": f"hild-excite-{os.getpid()}"}
+    cfg = load_daemon_config(name, overrides)
+    if mode == "sim" and args.scenario is None and cfg.control.model != cfg.sim.scenario:
+        # As in hild sim: the controller's nominal model is the emulated scenario's.
+        cfg = load_daemon_config(name, {**overrides, "control": {"model": cfg.sim.scenario}})
+    return cfg
+
+
+def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -> int:
+    from hild.ident.run import excite_in_loop, excite_on_bus, plan_for_daemon
+
+    cfg = _daemon_config(args, mode)  # all-or-nothing: nothing is opened before the plan has passed
+    scenario = load_scenario(cfg.sim.scenario) if mode == "sim" else None
+    start = scenario.initial_position if scenario is not None else None
+    drun = plan_for_daemon(excite, cfg, open_loop=args.open_loop, amplitude_v=args.amplitude_v, start_position=start)
+    _print_plan(drun.plan, f"{cfg.model.name}, the model of {cfg.source}")
+    what = "excursion from the start" if args.open_loop else "tracking error of the safe controller"
+    print(
+        f"  {what} {drun.following_error * 1e3:.3f} mm, inside safety.following_error "
+        f"{cfg.safety.following_error * 1e3:g} mm",
+        file=sys.stderr,
+    )
+    if mode == "check":
+        return 0
+    lead = f" after a {drun.lead:g} s lead-in (the soft start)" if drun.lead else ""
+    print(f"playing {drun.plan.duration:g} s{lead} through the daemon on {_where(cfg, mode)}", file=sys.stderr)
+    if mode == "sim":
+        assert scenario is not None
+        result = excite_in_loop(drun, scenario, seed=args.seed, with_load=args.with_load, can_log=args.can_log)
+    else:
+        result = excite_on_bus(drun)
+    rep = result.report
+    print(
+        f"daemon: {rep.cycles} cycles, {rep.overruns} overruns, {rep.skipped} skipped; {rep.final_state} "
+        f"{rep.fault} {rep.reason}".rstrip(),
+        file=sys.stderr,
+    )
+    if args.can_log is not None:
+        print(f"wrote {args.can_log}", file=sys.stderr)
+    rec = result.recording(f"hild excite --{mode} on {cfg.rig.name}")
+    rec.meta["excite_config"] = excite.source
+    rec.write(args.out)
+    err = rec.y - rec.yd if rec.yd is not None else np.zeros(1)
+    print(
+        f"wrote {args.out}: {rec.n} samples at {rec.rate:g} Hz; peak |y - y_d| {np.nanmax(np.abs(err)) * 1e3:.3f} mm, "
+        f"{rec.meta['cycles_filled']} skipped cycles filled",
+        file=sys.stderr,
+    )
+    return 0 if rep.exit_code == 0 else rep.exit_code
+
+
+def _where(cfg: Any, mode: str) -> str:
+    bus = f"{cfg.can.interface}:{cfg.can.channel}"
+    return f"the embedded emulator ({bus}, lock-step)" if mode == "sim" else bus
+
