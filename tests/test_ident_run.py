@@ -105,6 +105,9 @@ def test_recording_from_rows_puts_skipped_cycles_on_the_grid() -> None:
         recording_from_rows(_rows(3000, stop_at=1200), report, 1000.0, lead=0.5, duration=2.0)
     with pytest.raises(RecordingError, match="never started control"):
         recording_from_rows(rows, RunReport(), 1000.0, lead=0.0, duration=1.0)
+    # The window's last cycle skipped: filled from the cycle after it, the recording keeps its length.
+    tail = recording_from_rows(_rows(3000, skip=(2499,)), report, 1000.0, lead=0.5, duration=2.0)
+    assert tail.n == 2000 and tail.u[-1] == pytest.approx(2.498) and tail.meta["cycles_filled"] == "1"
     holes = recording_from_rows(_rows(3000, skip=tuple(range(1000, 1001 + MAX_FILL))), report, 1000.0, 0.0, 2.0)
     assert np.isnan(holes.u[1000 : 1001 + MAX_FILL]).all()
 
@@ -185,3 +188,20 @@ def test_cli_sim_plays_it_in_real_time_and_writes_recording_and_log(
     back, bus = read_recording(out), read_recording(log)
     assert back.n == 2000 and back.meta["mode"] == "closed-loop" and back.meta["scenario"] == "realistic"
     assert bus.n >= back.n and "bad_crc 0" in bus.meta["candump_dropped"]
+
+
+def test_cli_sim_fast_runs_on_the_simulated_clock(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--fast: the same lock-step path with every deadline met, as fast as it computes (the run's 10 s of
+    control and its start in a fraction of that), open loop here."""
+    out, log = tmp_path / "rec.csv", tmp_path / "run.log"
+    args = ["excite", "--sim", "--fast", "--open-loop", "--amplitude-v", "0.1", "--duration", "10"]
+    code = main([*args, "--out", str(out), "--can-log", str(log), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "daemon: 10023 cycles, 0 overruns, 0 skipped; STOPPED NONE" in err and "0 skipped cycles filled" in err
+    back, bus = read_recording(out), read_recording(log)
+    assert back.n == bus.n == 10000 and back.meta["mode"] == "open-loop"
+    assert bus.rate == pytest.approx(1000.0, rel=1e-6)  # the log's timestamps are the simulated clock's
+    assert np.max(np.abs(bus.u - back.u)) <= 0.5e-3 + 1e-9
+    assert main(["excite", "--run", "--fast", "--out", str(out)]) == 2
+    assert "--fast is for --sim" in capsys.readouterr().err

@@ -11,9 +11,10 @@ from typing import Any
 import numpy as np
 
 from hild.cli.common import Progress, nonneg_int, positive_float
-from hild.errors import ConfigError
+from hild.errors import ConfigError, RecordingError
 from hild.ident.config import ExciteConfig, load_config
 from hild.ident.experiment import simulate_excitation
+from hild.ident.grid import MAX_FILL
 from hild.ident.plan import ExcitationPlan, plan_excitation
 from hild.scenario import load_scenario
 
@@ -72,6 +73,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument(
         "--can-log", type=Path, default=None, metavar="PATH.log", help="--sim: every CAN frame in candump format"
     )
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="--sim: the lock-step loop on a simulated clock, as fast as it computes (repeatable, no stalls of "
+        "the host; the candump log's timestamps are that clock's)",
+    )
     p.add_argument("--seed", type=nonneg_int, default=1, help="noise seed of the simulation (default: 1)")
     p.add_argument(
         "--with-load",
@@ -99,6 +106,8 @@ def _check_options(args: argparse.Namespace, mode: str) -> None:
         )
     if mode == "run" and args.scenario is not None:
         raise ConfigError("--scenario is not for --run: a rig's nominal model is the daemon config's control.model")
+    if args.fast and mode != "sim":
+        raise ConfigError("--fast is for --sim: a bus runs on the real clock")
     if mode == "run" and args.with_load:
         raise ConfigError("--with-load is for the simulations: a rig's load is whatever acts on it")
 
@@ -161,6 +170,8 @@ def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
         overrides = {"control": {"model": args.scenario}, "sim": {"scenario": args.scenario}}
     if mode == "sim":
         overrides["can"] = {"interface": "virtual", "channel": f"hild-excite-{os.getpid()}"}
+    if args.fast:  # a loop that never sleeps gets no real-time priority
+        overrides["realtime"] = {"sched_fifo": False, "mlockall": False}
     cfg = load_daemon_config(name, overrides)
     if mode == "sim" and args.scenario is None and cfg.control.model != cfg.sim.scenario:
         # As in hild sim: the controller's nominal model is the emulated scenario's.
@@ -169,7 +180,7 @@ def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
 
 
 def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -> int:
-    from hild.ident.run import excite_in_loop, excite_on_bus, plan_for_daemon
+    from hild.ident.run import SimulatedClock, excite_in_loop, excite_on_bus, plan_for_daemon
 
     cfg = _daemon_config(args, mode)  # all-or-nothing: nothing is opened before the plan has passed
     scenario = load_scenario(cfg.sim.scenario) if mode == "sim" else None
@@ -188,7 +199,16 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     print(f"playing {drun.plan.duration:g} s{lead} through the daemon on {_where(cfg, mode)}", file=sys.stderr)
     if mode == "sim":
         assert scenario is not None
-        result = excite_in_loop(drun, scenario, seed=args.seed, with_load=args.with_load, can_log=args.can_log)
+        clock = SimulatedClock() if args.fast else None
+        result = excite_in_loop(
+            drun,
+            scenario,
+            seed=args.seed,
+            with_load=args.with_load,
+            can_log=args.can_log,
+            clock=clock,
+            sleep=clock.sleep if clock is not None else None,
+        )
     else:
         result = excite_on_bus(drun)
     rep = result.report
@@ -208,6 +228,13 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
         f"{rec.meta['cycles_filled']} skipped cycles filled",
         file=sys.stderr,
     )
+    holes = np.flatnonzero(np.isnan(rec.u))
+    if holes.size:
+        raise RecordingError(
+            f"{args.out}: the loop skipped more than {MAX_FILL} cycles in a row ({holes.size} samples missing, the "
+            f"first at t = {rec.t[holes[0]]:.3f} s): identification will refuse it; run again on a quieter host"
+            + (" or with --fast" if mode == "sim" else "")
+        )
     return 0 if rep.exit_code == 0 else rep.exit_code
 
 

@@ -18,26 +18,25 @@ import numpy as np
 MAX_FILL = 5
 
 
-def on_grid(k: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, int]:
-    """Place the rows of ``values`` (n x c: the command first, then sensors) at cycle indices ``k`` (strictly
-    increasing, from 0); return the (k[-1] + 1) x c grid with holes filled and the number of cycles filled."""
-    n = int(k[-1]) + 1
-    grid = np.full((n, values.shape[1]), math.nan)
+def on_grid(k: np.ndarray, values: np.ndarray, n: int | None = None) -> tuple[np.ndarray, int]:
+    """Place the rows of ``values`` (rows x columns: the command first, then sensors) at cycle indices ``k``
+    (strictly increasing, >= 0); return the first ``n`` cycles of the grid (default all, ``k[-1] + 1``) with
+    holes filled, and the number of them filled. Rows past ``n`` only serve to fill the holes before it."""
+    size = int(k[-1]) + 1
+    grid = np.full((size, values.shape[1]), math.nan)
     grid[k] = values
-    have = np.zeros(n, dtype=bool)
+    have = np.zeros(size, dtype=bool)
     have[k] = True
-    return grid, fill(grid, have)
+    fill(grid, have)
+    n = size if n is None else n
+    return grid[:n], int(np.count_nonzero(~have[:n] & np.isfinite(grid[:n, 0])))
 
 
-def fill(grid: np.ndarray, have: np.ndarray) -> int:
-    """Fill holes of up to MAX_FILL rows in place: column 0 (the command) held, the others linearly; return the
-    rows filled."""
-    filled = 0
+def fill(grid: np.ndarray, have: np.ndarray) -> None:
+    """Fill holes of up to MAX_FILL rows in place: column 0 (the command) held, the others linearly."""
     for a, b in itertools.pairwise(np.flatnonzero(have)):
         gap = int(b - a - 1)
         if 0 < gap <= MAX_FILL:
             w = np.arange(1, gap + 1) / (gap + 1)
             grid[a + 1 : b, 0] = grid[a, 0]
             grid[a + 1 : b, 1:] = grid[a, 1:] + np.outer(w, grid[b, 1:] - grid[a, 1:])
-            filled += gap
-    return filled

@@ -47,6 +47,23 @@ from hild.trajectories import Trajectory
 log = logging.getLogger(__name__)
 
 
+class SimulatedClock:
+    """A monotonic clock [ns] for the lock-step simulation that moves only when read (by ``read_cost_ns``) or
+    slept on: the loop runs as fast as it computes, every deadline met, its schedule that of the real clock.
+    ``clock`` and ``sleep`` of :func:`excite_in_loop` (``hild excite --sim --fast``)."""
+
+    def __init__(self, start_ns: int = 10**12, read_cost_ns: int = 2_000) -> None:
+        self.now = start_ns
+        self.read_cost_ns = read_cost_ns
+
+    def __call__(self) -> int:
+        self.now += self.read_cost_ns
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += round(seconds * 1e9)
+
+
 @dataclass(frozen=True)
 class DaemonExcitation:
     """A plan checked against a daemon config, and that config set up to play it.
@@ -161,9 +178,9 @@ def recording_from_rows(
             f"the run ended after {got:.3f} s of control, before the excitation's end at {lead + duration:g} s "
             f"({report.stop_cause or report.reason or 'stopped'})"
         )
-    sel = (k >= first) & (k < last)
+    sel = k >= first
     cols = np.column_stack([rows[c][sel].astype(float) for c in ("u", "y", "p1", "p2", "yd")])
-    grid, filled = on_grid(k[sel] - first, cols)
+    grid, filled = on_grid(k[sel] - first, cols, last - first)
     info = {
         "rate_loop_Hz": f"{rate:g}",
         "lead_in_s": f"{lead:g}",
