@@ -166,3 +166,22 @@ def test_the_daemon_limits_name_their_keys() -> None:
         plan(cfg=daemon_config(safety={"command_rate_limit": 50.0}))
     with pytest.raises(ExcitationError, match=r"excursion from the start position .* x margin 1.5 reaches"):
         plan(open_loop=True, amplitude_v=0.2)
+
+
+def test_candump_log_of_hild_sim_gives_its_recording(tmp_path: Path) -> None:
+    """A plain `hild sim` run (ESO-BSMC on the sine, the scenario's load acting) with --can-log and
+    --recording: the log read through the codec gives the samples of the recording."""
+    from hild.cli.sim import control_window, simulate_in_loop
+    from hild.ident.recording import Recording
+    from tests.fakeclock import FakeClock
+
+    cfg = daemon_config(loop={"duration": 2.0})
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    log = tmp_path / "sim.log"
+    report, out = simulate_in_loop(cfg, load_scenario("realistic"), seed=2, can_log=log, clock=clock, sleep=clock.sleep)
+    assert out["bus"]["frames_logged"] > 3 * 2000  # position, pressure, command each cycle, and more
+    rec = Recording.from_rows(control_window(out["_rows"], report, 1000.0, 2.0))
+    bus = read_recording(log)
+    assert bus.n == rec.n == 2000
+    assert np.max(np.abs(bus.u - rec.u)) <= 0.5e-3 + 1e-9
+    assert np.max(np.abs(bus.y - rec.y)) <= 1e-9 and np.max(np.abs(bus.p1 - rec.p1)) <= 1.0
