@@ -134,7 +134,8 @@ def run_main(a: argparse.Namespace) -> int:
     import numpy as np
 
     from hild.cli import build_parser
-    from hild.cli.sim import config_from_args, simulate_in_loop
+    from hild.cli.sim import config_from_args
+    from hild.embedded import simulate_in_loop
     from hild.scenario import load_scenario
 
     argv = ["sim", "--duration", str(a.seconds), "--seed", str(a.seed)]

@@ -55,7 +55,7 @@ def bare_chunk(cfg: Any, seconds: float) -> tuple[list[int], int, int]:
 
 
 def daemon_chunk(cfg: Any, seconds: float, k: int) -> dict[str, Any]:
-    from hild.cli.sim import simulate_in_loop
+    from hild.embedded import simulate_in_loop
 
     c = load_config(cfg.source, {"loop": {"duration": seconds}, "can": {"channel": f"bench-daemon-{k}"}})
     report, out = simulate_in_loop(c, load_scenario(c.sim.scenario))

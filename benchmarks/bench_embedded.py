@@ -38,7 +38,7 @@ GROUP = "239.74.163.2"  # IPv4 multicast group on the namespace's own loopback (
 
 
 def in_process(mode: str, seconds: float, k: int) -> dict[str, Any]:
-    from hild.cli.sim import simulate_in_loop
+    from hild.embedded import simulate_in_loop
     from hild.loopstats import percentiles
 
     cfg = load_config(

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from hild.config import DaemonConfig
-from hild.daemon import RunReport
+from hild.daemon import Daemon, RunReport
 from hild.metrics import compute, hf_cutoff
 
 
@@ -20,6 +20,18 @@ def control_window(rows: np.ndarray, report: RunReport, rate: float, duration: f
     return sel[: round(duration * rate) + 1] if duration > 0 else sel
 
 
+def daemon_rows(daemon: Daemon) -> np.ndarray:
+    """Every telemetry row the daemon's ring still holds (all of a run sized by ``loop.duration``)."""
+    from hild.telemetry.schema import rows_to_array
+
+    _, data, _ = daemon.ring.reader(from_start=True).take()
+    return rows_to_array(data)
+
+
+def _span(win: np.ndarray) -> float:
+    return float(win["t"][-1] - win["t"][0]) if win.size > 1 else 0.0
+
+
 def run_metrics(cfg: DaemonConfig, rows: np.ndarray, report: RunReport, scenario: str = "") -> dict[str, Any]:
     """Metrics of the controlled window against the emulator's truth when the rows carry it, else against the
     measured position (which then includes the sensor's noise)."""
@@ -30,7 +42,7 @@ def run_metrics(cfg: DaemonConfig, rows: np.ndarray, report: RunReport, scenario
         "controller": cfg.control.controller,
         "gains": cfg.gains.name,
         "rate": cfg.loop.rate,
-        "duration": float(win["t"][-1] - win["t"][0]) if win.size > 1 else 0.0,
+        "duration": cfg.loop.duration if cfg.loop.duration > 0 else _span(win),
         "rows": int(win.size),
     }
     if win.size <= 10:

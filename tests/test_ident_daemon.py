@@ -171,8 +171,9 @@ def test_the_daemon_limits_name_their_keys() -> None:
 def test_candump_log_of_hild_sim_gives_its_recording(tmp_path: Path) -> None:
     """A plain `hild sim` run (ESO-BSMC on the sine, the scenario's load acting) with --can-log and
     --recording: the log read through the codec gives the samples of the recording."""
-    from hild.cli.sim import control_window, simulate_in_loop
+    from hild.embedded import simulate_in_loop
     from hild.ident.recording import Recording
+    from hild.runmetrics import control_window
     from tests.fakeclock import FakeClock
 
     cfg = daemon_config(loop={"duration": 2.0})

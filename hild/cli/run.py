@@ -57,13 +57,11 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if daemon is None:
             driver.close()  # sends the null command before letting go
-    from hild.runmetrics import run_metrics
-    from hild.telemetry.schema import rows_to_array
+    from hild.runmetrics import daemon_rows, run_metrics
 
-    _, data, _ = daemon.ring.reader(from_start=True).take()
     out = {
         "report": _report_dict(report),
-        "metrics": run_metrics(cfg, rows_to_array(data), report),
+        "metrics": run_metrics(cfg, daemon_rows(daemon), report),
         "bus": driver.stats.as_dict(),
     }
     if args.json is not None:

@@ -219,7 +219,7 @@ def excite_in_loop(
     """Play ``run`` through the daemon against the embedded emulator of ``scenario`` (``hild sim``'s path:
     lock-step, every frame over the virtual bus). The scenario's load acts only if ``with_load`` (an
     unmeasured load biases identification)."""
-    from hild.cli.sim import simulate_in_loop
+    from hild.embedded import simulate_in_loop
 
     sc = scenario if with_load else scenario.with_overrides(load=LoadProfile(0.0, 0.0, ()))
     ctrl = run.controller()
