@@ -64,7 +64,7 @@ def test_daemon_and_emulator_in_two_processes_over_udp_multicast(tmp_path: Path)
             emu_out, emu_err = emulator.communicate(timeout=30)
     assert daemon.returncode == 0
     run = json.loads(report.read_text())
-    assert [e["to"] for e in run["report"]["events"]] == ["READY", "ACTIVE", "STOPPED"], run["report"]
+    assert [e["to"] for e in run["report"]["events"]] == ["READY", "ACTIVE", "STOPPED"], run["report"]["events"]
     assert run["report"]["fault"] == "NONE"
     m = run["metrics"]
     assert m["error_from"].startswith("measured")
