@@ -25,6 +25,9 @@ def _config(tmp_path: Path) -> tuple[Path, Path]:
     cfg = cfg.replace("stale_cycles = 20 ", "stale_cycles = 200 ").replace(
         "amp_status_timeout = 0.2", "amp_status_timeout = 0.5"
     )
+    # A stopped emulator process resumes with a jump of its alive counters, which the E2E check counts.
+    cfg = cfg.replace("[safety]\n", "[safety]\ne2e_errors = 500\n")
+    assert "e2e_errors = 500" in cfg and "stale_cycles = 200" in cfg
     path = tmp_path / "netns.toml"
     path.write_text(cfg)
     scenario = (config_dir() / "scenarios" / "realistic.toml").read_text() + "\n[emulator]\nwatchdog = 0.2\n"
