@@ -6,8 +6,8 @@ Side by side, in interleaved chunks of ``hild sim``-like runs (ESO-BSMC, realist
 
 * ``lockstep``: the loop steps the emulator itself once per cycle, before draining its driver (one thread);
 * ``thread``: the emulator in its own thread on its own clock (it shares the GIL with the loop);
-* ``process``: ``hild run`` and ``hild-sim`` as two processes on python-can's udp_multicast, inside a network
-  namespace made for the run and removed after it (root only; skipped with the reason otherwise).
+* ``process``: ``hild run`` and ``hild-sim`` as two processes on python-can's udp_multicast inside a netns (a
+  network namespace made for the run and removed after it; root only; skipped with the reason otherwise).
 
 Reported per mode: the loop's wake-up lateness p50/p90/p99/max (median over chunks), overruns per 10k cycles,
 the cycle compute time, and the tracking error mu on the *measured* position (the only one all three modes
@@ -68,7 +68,7 @@ def two_processes(seconds: float, workdir: Path) -> dict[str, Any]:
     from tests.netns import network_namespace
 
     cfg = (config_dir() / "sim.toml").read_text()
-    cfg = cfg.replace('interface = "virtual"', 'interface = "udp_multicast"')
+    cfg = cfg.replace('interface = "virtual"', 'interface = "udp_multicast"')  # run only inside the netns below
     cfg = cfg.replace('channel = "hild-sim"', f'channel = "{GROUP}"')
     cfg = cfg.replace("duration = 10.0", f"duration = {seconds}")
     cpath = workdir / "process.toml"
