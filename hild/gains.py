@@ -6,7 +6,6 @@ Shipped: ``configs/gains/tuned.toml`` (the default, tuned on the realistic scena
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -73,8 +72,8 @@ def gains_to_toml(gs: GainSet, description: str = "") -> str:
     for cname, (_, gains_cls, section) in REGISTRY.items():
         g = gs.gains[cname]
         lines.append(f"[{section}]")
-        for f in dataclasses.fields(g):
-            unit = gains_cls.SPEC[f.name].unit  # type: ignore[attr-defined]
-            lines.append(f"{f.name} = {float(getattr(g, f.name))!r}" + (f"   # {unit}" if unit else ""))
+        for name, fld in gains_cls.SPEC.items():  # type: ignore[attr-defined]  # the gains first, as in the files
+            unit = fld.unit
+            lines.append(f"{name} = {float(getattr(g, name))!r}" + (f"   # {unit}" if unit else ""))
         lines.append("")
     return "\n".join(lines)

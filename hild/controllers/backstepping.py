@@ -46,20 +46,26 @@ def _robust_fields() -> dict[str, Field]:
     }
 
 
+@dataclass(frozen=True, kw_only=True)
+class RobustGains:
+    """The robust terms, the g3 floor and the output limit, shared by both backstepping laws (keyword only)."""
+
+    mu2: float = 1.5  # -
+    eps2: float = 0.6  # m/s
+    delta2: float = 0.0  # m/s^2
+    mu3: float = 1.5  # -
+    eps3: float = 1.0  # m/s^2
+    delta3: float = 0.0  # m/s^3
+    g3_floor: float = 0.05  # x P_s
+    u_max: float = 10.0  # V
+
+
 @dataclass(frozen=True)
-class BacksteppingGains:
+class BacksteppingGains(RobustGains):
     k1: float  # 1/s
     k2: float  # 1/s
     k3: float  # 1/s
     observer_bandwidth: float = 200.0  # rad/s, velocity observer
-    mu2: float = 1.5
-    eps2: float = 0.6
-    delta2: float = 0.0
-    mu3: float = 1.5
-    eps3: float = 1.0
-    delta3: float = 0.0
-    g3_floor: float = 0.05
-    u_max: float = 10.0
 
     SPEC: ClassVar[dict[str, Field]] = {
         "k1": Field(float, min=0.0, min_exclusive=True, unit="1/s"),

@@ -22,7 +22,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from hild.controllers.backstepping import BacksteppingLaw, _robust_fields
+from hild.controllers.backstepping import BacksteppingLaw, RobustGains, _robust_fields
 from hild.controllers.base import Controller
 from hild.controllers.observer import design
 from hild.ops import FLOAT, Ops
@@ -31,21 +31,13 @@ from hild.schema import Field
 
 
 @dataclass(frozen=True)
-class EsoBsmcGains:
+class EsoBsmcGains(RobustGains):
     k1: float  # 1/s
     k2: float  # 1/s
     k3: float  # 1/s
     omega_o1: float  # rad/s, position ESO bandwidth
     omega_o2: float  # rad/s, pressure ESO bandwidth
     d2dot_tau: float = 0.01  # s
-    mu2: float = 1.5
-    eps2: float = 0.6
-    delta2: float = 0.0
-    mu3: float = 1.5
-    eps3: float = 1.0
-    delta3: float = 0.0
-    g3_floor: float = 0.05
-    u_max: float = 10.0
 
     SPEC: ClassVar[dict[str, Field]] = {
         "k1": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
