@@ -287,6 +287,8 @@ class Daemon:
                         t0_ns = now
                         if active_start < 0:
                             active_start = n
+                    elif tick.skipped:
+                        ctrl.skip(tick.skipped)  # rare: the last cycle overran; keep the observers on time
                     yd, yd1, yd2, yd3 = ref((now - t0_ns) * 1e-9)
                     u_req = ctrl.step(y, p_l, yd, yd1, yd2, yd3)
                     u = sup.shape(u_req, y, yd, c0)

@@ -161,3 +161,31 @@ def test_applied_command_feeds_the_pressure_observer() -> None:
     assert ua != 0.0
     assert a.d3_hat != b.d3_hat  # the observer saw a different input
     assert math.isfinite(a2) and math.isfinite(b2)
+
+
+@pytest.mark.parametrize("name", controllers.NAMES)
+def test_skip_keeps_the_estimates_on_time(name: str, tuned: GainSet) -> None:
+    # A plant coasting under a held command, sampled every period by one controller and with a 15-period gap
+    # by another that is told of the gap: their estimates agree after the gap, within what one correction
+    # removes; without skip() the second one's velocity estimate would be off by the whole gap.
+    from hild.plant import Plant
+
+    ts = 1e-3
+    a = controllers.make(name, tuned.for_controller(name), NOMINAL, ts)
+    b = controllers.make(name, tuned.for_controller(name), NOMINAL, ts)
+    c = controllers.make(name, tuned.for_controller(name), NOMINAL, ts)
+    p = Plant(NOMINAL)
+    ref = (0.0, 0.0, 0.0, 0.0)
+    for _ in range(300):
+        for ctrl in (a, b, c):
+            ctrl.step(p.y, p.p_l, *ref)
+            ctrl.applied(0.5)
+        p.step(0.5, 0.0, ts, 2)
+    for _ in range(15):
+        a.step(p.y, p.p_l, *ref)
+        a.applied(0.5)
+        p.step(0.5, 0.0, ts, 2)
+    b.skip(15)
+    for ctrl in (a, b, c):
+        ctrl.step(p.y, p.p_l, *ref)
+    assert abs(b.v_hat - a.v_hat) < 0.2 * abs(c.v_hat - a.v_hat) + 1e-4

@@ -182,3 +182,26 @@ def test_overrun_streak_trips(monkeypatch: pytest.MonkeyPatch) -> None:
     run = run_sim(cfg, on_cycle=stall)
     assert run.report.fault == Fault.OVERRUN_STREAK.name
     assert run.commands[-1][:2] == (0.0, 0)
+
+
+@pytest.mark.parametrize("stall_ms", [20, 60])
+def test_a_stalled_loop_resumes_without_a_kick(stall_ms: int, realistic) -> None:
+    # The host stops the process for a while (the loop skips those cycles): the observers are advanced over
+    # the gap, so the next correction does not read the whole gap as a disturbance and kick the valve.
+    from hild.embedded import embedded_scenario
+
+    done: dict[str, bool] = {}
+
+    def stall(daemon, now_ns):
+        if now_ns - daemon.ticker.origin_ns >= 2.0e9 and not done:
+            done["x"] = True
+            daemon.clock.now += stall_ms * 1_000_000
+
+    cfg = sim_config(loop={"duration": 3.0})
+    run = run_sim(cfg, scenario=embedded_scenario(cfg, realistic), on_cycle=stall)
+    assert run.report.fault == "NONE" and run.report.skipped >= stall_ms - 1
+    r = run.rows
+    after = (r["t"] > 2.0) & (r["t"] < 2.4)
+    assert np.abs(r["u"][after]).max() < 2.5  # V; without the catch-up: 8 V at 20 ms, saturated at 60 ms
+    assert r["p1"][after].max() < 7e6  # Pa; without it 9.2 MPa at 20 ms and 9.8 (the trip) at 60 ms
+    assert np.nanmax(np.abs(r["truth_y"][after] - r["yd"][after])) < 0.6e-3  # m; the reference ran on

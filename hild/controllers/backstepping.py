@@ -203,3 +203,13 @@ class Backstepping(Controller):
         self.y_hat, self.v_hat = z1, z2
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u
+
+    def skip(self, n: int) -> None:
+        w = self._x3_prev
+        z1, z2 = self._z1, self._z2
+        for _ in range(n):
+            z1, z2 = (
+                self._f11 * z1 + self._f12 * z2 + self._g1 * w,
+                self._f21 * z1 + self._f22 * z2 + self._g2 * w,
+            )
+        self._z1, self._z2 = z1, z2

@@ -64,6 +64,11 @@ class Controller:
         Observers and anti-windup then use what the valve really got. The default does nothing.
         """
 
+    def skip(self, n: int) -> None:
+        """``n`` sample periods passed without a step (the loop overran and skipped them) while the last
+        command was held. Laws with a model advance it over that time, so that the next step's correction sees
+        a time-consistent state rather than a jump of ``n`` periods in one. The default does nothing."""
+
     def signals(self) -> dict[str, Any]:
         """The internal signals by name (not for the hot path)."""
         return {k: getattr(self, k) for k in SIGNALS}

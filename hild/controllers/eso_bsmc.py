@@ -127,5 +127,22 @@ class EsoBsmc(Controller):
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u
 
+    def skip(self, n: int) -> None:
+        # Predictions only, with the inputs held: x3 as last measured, g3(P_L, u) u as last applied.
+        e = self.law.e
+        w = self._x3_prev
+        g3u = self._q_prev + e * self._z2
+        z1, z2, z3, w1, w2 = self._z1, self._z2, self._z3, self._w1, self._w2
+        for _ in range(n):
+            q = g3u - e * z2
+            z1, z2, z3 = (
+                self._f11 * z1 + self._f12 * z2 + self._f13 * z3 + self._g1 * w,
+                self._f21 * z1 + self._f22 * z2 + self._f23 * z3 + self._g2 * w,
+                self._f31 * z1 + self._f32 * z2 + self._f33 * z3 + self._g3 * w,
+            )
+            w1, w2 = self._h11 * w1 + self._h12 * w2 + self._j1 * q, self._h21 * w1 + self._h22 * w2 + self._j2 * q
+        self._z1, self._z2, self._z3, self._w1, self._w2 = z1, z2, z3, w1, w2
+        self._q_prev = g3u - e * z2
+
     def applied(self, u: Any) -> None:
         self._q_prev = self.law.g3_for(u, self._pl_prev) * u - self.law.e * self._z2

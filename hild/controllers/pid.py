@@ -48,6 +48,7 @@ class PID(Controller):
     def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
         z = 0.0 * y0
         self._y_prev = y0 + z
+        self._periods = 1  # sample periods since the last step (more after skipped ones)
         self._vf = z
         self._integral = z
         self._u = z
@@ -62,8 +63,9 @@ class PID(Controller):
         g = self.gains
         e = yd - y
         a = self._a
-        self._vf = a * self._vf + (1.0 - a) * (y - self._y_prev) / self.ts
+        self._vf = a * self._vf + (1.0 - a) * (y - self._y_prev) / (self.ts * self._periods)
         self._y_prev = y
+        self._periods = 1
         p_term = g.kp * e
         d_term = -g.kd * self._vf
         # Conditional integration: integrate unless the last output was saturated in the direction of e.
@@ -78,6 +80,10 @@ class PID(Controller):
         self.i_term = self._integral
         self.d_term = d_term
         return u
+
+    def skip(self, n: int) -> None:
+        # The next derivative spans n + 1 periods of motion.
+        self._periods += n
 
     def applied(self, u: Any) -> None:
         self._u = u
