@@ -57,7 +57,9 @@ def bare_chunk(cfg: Any, seconds: float) -> tuple[list[int], int, int]:
 def daemon_chunk(cfg: Any, seconds: float, k: int) -> dict[str, Any]:
     from hild.embedded import simulate_in_loop
 
-    c = load_config(cfg.source, {"loop": {"duration": seconds}, "can": {"channel": f"bench-daemon-{k}"}})
+    c = load_config(
+        cfg.source, {"loop": {"duration": seconds, "rate": cfg.loop.rate}, "can": {"channel": f"bench-daemon-{k}"}}
+    )
     report, out = simulate_in_loop(c, load_scenario(c.sim.scenario))
     return {
         "lateness": out["_lateness_ns"],
