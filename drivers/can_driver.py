@@ -27,7 +27,7 @@ from drivers.can_config import CanConfig
 from drivers.can_inputs import Input
 from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.errorframes import record_error_frame
-from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError
+from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -46,14 +46,10 @@ _UNKNOWN = FrameStatus.UNKNOWN_ID
 
 
 def _codec(protocol: Protocol, name: str) -> MessageCodec:
-    if name not in protocol:
-        raise DriverConfigError(f"the DBC has no message {name!r}, which the CAN driver needs")
-    codec = protocol[name]
-    if codec.signal_names != EXPECTED_SIGNALS[name]:
-        raise DriverConfigError(
-            f"message {name!r} has signals {codec.signal_names}; the CAN driver maps {EXPECTED_SIGNALS[name]}"
-        )
-    return codec
+    try:
+        return protocol.require(name, EXPECTED_SIGNALS[name], "the CAN driver")
+    except ProtocolError as err:
+        raise DriverConfigError(str(err)) from err
 
 
 class CanDriver(IODriver):

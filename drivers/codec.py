@@ -202,6 +202,16 @@ class Protocol(Mapping[str, MessageCodec]):
     def __len__(self) -> int:
         return len(self._by_name)
 
+    def require(self, name: str, signals: tuple[str, ...], user: str) -> MessageCodec:
+        """The codec of message ``name``, checked to carry exactly ``signals`` in that order (what ``user``, e.g.
+        "the CAN driver", maps by position); :class:`ProtocolError` naming what differs otherwise."""
+        codec = self._by_name.get(name)
+        if codec is None:
+            raise ProtocolError(f"the DBC has no message {name!r}, which {user} needs")
+        if codec.signal_names != signals:
+            raise ProtocolError(f"message {name!r} has signals {codec.signal_names}; {user} maps {signals}")
+        return codec
+
     def by_id(self, frame_id: int) -> MessageCodec | None:
         """The codec of ``frame_id``, or None if the protocol has no such message."""
         return self._by_id.get(frame_id)

@@ -14,6 +14,7 @@ import can
 
 from drivers.can_driver import EXPECTED_SIGNALS
 from drivers.codec import MessageCodec, Protocol
+from drivers.errors import ProtocolError
 from sim_target.errors import SimConfigError
 
 
@@ -130,11 +131,7 @@ class MessageTx:
 
 def message_codec(protocol: Protocol, name: str) -> MessageCodec:
     """The codec of message ``name``, checked to carry the signals the emulator maps (in that order)."""
-    if name not in protocol:
-        raise SimConfigError(f"the DBC has no message {name!r}, which the emulator needs")
-    codec = protocol[name]
-    if codec.signal_names != EXPECTED_SIGNALS[name]:
-        raise SimConfigError(
-            f"message {name!r} has signals {codec.signal_names}; the emulator maps {EXPECTED_SIGNALS[name]}"
-        )
-    return codec
+    try:
+        return protocol.require(name, EXPECTED_SIGNALS[name], "the emulator")
+    except ProtocolError as err:
+        raise SimConfigError(str(err)) from err

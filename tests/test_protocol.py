@@ -177,3 +177,16 @@ def test_rates_follow_the_loop_only_for_the_fastest_messages(protocol: Protocol)
         cyclic_load(protocol, 1e6, rates={"NOPE": 1.0})
     with pytest.raises(ValueError, match="bitrate"):
         load_of([(8, 1.0)], 0)
+
+
+def test_require_names_the_message_or_the_signals_that_differ(protocol) -> None:
+    import pytest
+
+    from drivers.errors import ProtocolError
+
+    cmd = protocol.require("VALVE_COMMAND", ("VALVE_Command", "VALVE_Enable", "VALVE_Rearm"), "the CAN driver")
+    assert cmd.frame_id == 0x100
+    with pytest.raises(ProtocolError, match="the DBC has no message 'NOPE', which the emulator needs"):
+        protocol.require("NOPE", (), "the emulator")
+    with pytest.raises(ProtocolError, match=r"message 'VALVE_COMMAND' has signals .*; a recording maps \('x',\)"):
+        protocol.require("VALVE_COMMAND", ("x",), "a recording")

@@ -65,12 +65,10 @@ def _codecs(proto: Protocol, source: str) -> tuple[dict[str, MessageCodec], dict
     """The codecs of :data:`MESSAGES`, checked against the layout, and each recording signal's factor to SI."""
     codecs: dict[str, MessageCodec] = {}
     for name, expected in MESSAGES.items():
-        if name not in proto:
-            raise RecordingError(f"{source}: the DBC has no message {name!r}, which a recording needs")
-        codec = proto[name]
-        if codec.signal_names != expected:
-            raise RecordingError(f"{source}: message {name!r} has signals {codec.signal_names}; expected {expected}")
-        codecs[name] = codec
+        try:
+            codecs[name] = proto.require(name, expected, "a recording")
+        except ProtocolError as err:
+            raise RecordingError(f"{source}: {err}") from err
     factors: dict[str, float] = {}
     for sig, (name, i, si) in SIGNALS.items():
         codec = codecs[name]
