@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -133,10 +134,17 @@ def test_bad_emulator_arguments_name_the_argument(realistic: Scenario, key: str,
         LockStep(realistic, **kwargs)
 
 
-def test_the_emulator_refuses_a_protocol_without_its_messages() -> None:
+def test_the_emulator_refuses_a_protocol_without_its_messages(tmp_path: Path) -> None:
+    from drivers.codec import Protocol, default_dbc_path
     from sim_target.sensors import message_codec
 
+    shipped = default_dbc_path().read_text()
+    renamed = tmp_path / "renamed_message.dbc"
+    renamed.write_text(shipped.replace("VALVE_STATUS", "AMP_STATUS"))
     with pytest.raises(SimConfigError, match="the DBC has no message 'VALVE_STATUS'"):
-        message_codec({}, "VALVE_STATUS")  # type: ignore[arg-type]
+        message_codec(Protocol.load(renamed), "VALVE_STATUS")
+    other_signal = tmp_path / "renamed_signal.dbc"
+    other_signal.write_text(shipped.replace("HB_Fault", "HB_FaultCode"))
     with pytest.raises(SimConfigError, match="message 'HILD_HEARTBEAT' has signals"):
-        message_codec({"HILD_HEARTBEAT": PROTOCOL["VALVE_COMMAND"]}, "HILD_HEARTBEAT")  # type: ignore[arg-type]
+        message_codec(Protocol.load(other_signal), "HILD_HEARTBEAT")
+    assert message_codec(PROTOCOL, "VALVE_STATUS").signal_names == PROTOCOL["VALVE_STATUS"].signal_names

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import can
@@ -169,16 +170,16 @@ def test_cli_sim_plays_it_in_real_time_and_writes_recording_and_log(
         "[excite]\nduration = 2.0\nperiod = 1.0\nramp = 0.5\nf_lo = 1.0\nf_hi = 10.0\namplitude = 0.002\n"
     )
     text = (Path(__file__).resolve().parents[1] / "configs" / "sim.toml").read_text()
-    for old, new in (
-        ("sched_fifo = true", "sched_fifo = false"),
-        ("mlockall = true", "mlockall = false"),
-        ("overrun_streak_trip = 50", "overrun_streak_trip = 500"),
-        ("stale_cycles = 20", "stale_cycles = 500"),
-        ("amp_status_timeout = 0.2", "amp_status_timeout = 0.5"),
-        ("amp_watchdog = 0.05", "amp_watchdog = 0.5"),
+    for key, value in (
+        ("sched_fifo", "false"),
+        ("mlockall", "false"),
+        ("overrun_streak_trip", "500"),
+        ("stale_cycles", "500"),
+        ("amp_status_timeout", "0.5"),
+        ("amp_watchdog", "0.5"),
     ):
-        assert old in text, old
-        text = text.replace(old, new)
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.MULTILINE)
+        assert n == 1, f"configs/sim.toml sets {key} {n} times, expected once"
     cfg = tmp_path / "sim.toml"
     cfg.write_text(text)
     out, log = tmp_path / "rec.parquet", tmp_path / "run.log"
