@@ -34,7 +34,10 @@ log = logging.getLogger(__name__)
 def embedded_scenario(cfg: DaemonConfig, scenario: Scenario) -> Scenario:
     """The scenario as the embedded emulator plays it: sensors at least at the loop rate (at 2 kHz, 1 kHz sensors
     would feed every other cycle a stale sample; a rig's own rates are what its scenario says), and the
-    amplifier watchdog of ``[sim] amp_watchdog`` when set."""
+    amplifier watchdog of ``[sim] amp_watchdog`` when set. Its control rate is the loop's: the emulator draws
+    the input noise once per control period, as ``hild simulate`` at that rate does."""
+    if scenario.rate != cfg.loop.rate:
+        scenario = scenario.with_overrides(rate=cfg.loop.rate)
     em = scenario.emulator
     if min(em.position_rate, em.pressure_rate) < cfg.loop.rate:
         log.info("emulated sensors raised to the loop's %g Hz", cfg.loop.rate)

@@ -2,10 +2,12 @@
 
 The plant (:class:`hild.plant.Plant` with the scenario's true parameters, valve lag included) advances in
 steps of ``h = 1 / integration_rate``: grid instant ``n`` is ``round(n * 1e9 / integration_rate)`` ns after the
-emulator's start. Over each step the spool drive, plus input noise while the amplifier drives (a fresh sample
-per step, held over it), and the load ``F_L`` at the step's start are held (a zero-order hold, as in the
-offline simulation), and RK4 integrates one step. A plant driven here with the command sequence of an offline
-run at the same step gives the same trajectory to the last bit.
+emulator's start. Over each step the spool drive, plus input noise while the amplifier drives, and the load
+``F_L`` at the step's start are held (a zero-order hold, as in the offline simulation), and RK4 integrates one
+step. The input noise is drawn once per control period of the scenario (``1 / scenario.rate`` on the grid's
+clock) and held over the grid steps inside it, as the offline simulation holds it over its control period: the
+same ``noise.input`` is the same disturbance in both, whatever the integration rate. A plant driven here with
+the command sequence of an offline run at the same step gives the same trajectory to the last bit.
 """
 
 from __future__ import annotations
@@ -83,6 +85,9 @@ class PlantNode:
         "_h",
         "_h_ns",
         "_load",
+        "_noise",
+        "_noise_k",
+        "_noise_per_step",
         "_sigma",
         "n",
         "plant",
@@ -100,6 +105,9 @@ class PlantNode:
         self._load = None if scenario.load.is_zero else scenario.load.force
         self._sigma = scenario.noise.input
         self._gauss = rng.gauss
+        self._noise_per_step = scenario.rate / integration_rate  # noise periods per grid step
+        self._noise_k = -1  # the noise period of the held draw
+        self._noise = 0.0
         self.n = 0
         self.t_ns = 0
         self.t_next_ns = round(self._h_ns)
@@ -119,7 +127,14 @@ class PlantNode:
         """Integrate one grid step with ``u_amp`` [V] held, plus input noise if the amplifier is ``driving``."""
         h = self._h
         n = self.n
-        u = u_amp + self._gauss(0.0, self._sigma) if driving and self._sigma else u_amp
+        if driving and self._sigma:
+            k = int(n * self._noise_per_step + 1e-9)  # the noise period this step starts in
+            if k != self._noise_k:
+                self._noise_k = k
+                self._noise = self._gauss(0.0, self._sigma)
+            u = u_amp + self._noise
+        else:
+            u = u_amp
         load = self._load
         self.plant.step(u, load(n * h) if load is not None else 0.0, h, 1)
         self.u_applied = u

@@ -12,6 +12,7 @@ import pytest
 
 from hild.plant import Plant
 from hild.scenario import Noise, Scenario
+from sim_target.plant_node import PlantNode
 from tests.emu_support import MS, PROTOCOL, LockStep, variant
 
 
@@ -93,8 +94,31 @@ def test_frames_decode_to_truth_plus_noise_of_the_configured_rms(realistic: Scen
         e = errors[key]
         assert abs(statistics.fmean(e)) < 5 * sigma / math.sqrt(n), key
         assert statistics.pstdev(e) == pytest.approx(sigma, rel=0.06), key
-    # input noise: a fresh draw per integration step while driving; u_applied is that of the last step
+    # input noise: one draw per 1 ms control period while driving; u_applied is that of the last step
     assert statistics.pstdev(inputs) == pytest.approx(noise.input, rel=0.06)
+
+
+@pytest.mark.parametrize("integration_rate", [1000.0, 2000.0, 2500.0, 4000.0])
+def test_input_noise_is_one_draw_per_control_period_whatever_the_grid(
+    realistic: Scenario, integration_rate: float
+) -> None:
+    """As the offline simulation: one N(0, noise.input) per control period (1 ms here), held over the grid
+    steps inside it (2.5 steps at 2.5 kHz: the period a step starts in), none while the amplifier is off."""
+    scenario = variant(realistic, noise=Noise(input=0.1))
+    node = PlantNode(scenario, integration_rate, random.Random(7))
+    periods = 4000
+    draws: dict[int, set[float]] = {}
+    for n in range(round(periods * integration_rate / scenario.rate)):
+        t_start = n / integration_rate
+        node.advance(0.0, driving=True)
+        draws.setdefault(int(t_start * scenario.rate + 1e-9), set()).add(node.u_applied)
+    assert sorted(draws) == list(range(periods))
+    assert all(len(held) == 1 for held in draws.values())
+    values = [next(iter(held)) for held in draws.values()]
+    assert statistics.pstdev(values) == pytest.approx(0.1, rel=0.05)
+    assert len(set(values)) == periods  # a fresh draw each period
+    node.advance(0.5, driving=False)
+    assert node.u_applied == 0.5
 
 
 def test_same_seed_same_frames_other_seed_other_noise(realistic: Scenario) -> None:

@@ -3,15 +3,14 @@ rows -> recording -> identification, closed and open loop; the plan checked agai
 before any bus is touched.
 
 Tolerances are those of tests/test_ident_identify.py: through the daemon (sensor frames quantised by the DBC,
-1 mV command steps, the command held by the emulated amplifier) the worst error over seeds 1-6 was m 0.24%,
-B 0.19%, K 0.61%, flow gain 0.69%, beta_e/V_t 3.5%, C_t 1.8%, valve lag 12.6%, every 95% interval covering the
-truth: no tolerance needs widening. The input noise differs: the emulator draws it per integration step
-(2 kHz), so per 1 ms loop sample it is 0.1 V / sqrt(2); identification finds 0.067-0.077 V.
+1 mV command steps, the command held by the emulated amplifier) the worst error over seeds 1-6 was m 0.25%,
+B 0.19%, K 0.65%, flow gain 0.90%, beta_e/V_t 5.7%, C_t 1.8%, valve lag 17.1% (offline: 0.22, 0.25, 0.67,
+0.54, 4.3, 1.9, 15.4%): no tolerance needs widening. The input noise is the scenario's 0.1 V per 1 ms control period, drawn
+by the emulator as by the offline simulation.
 """
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -54,8 +53,7 @@ def test_identification_through_the_daemon_recovers_the_realistic_plant(closed_i
             assert 0.0 < est.rel_halfwidth < 3 * tol, name
     noise = closed_identified.noise
     assert noise["position"].value == pytest.approx(sc.noise.position, rel=0.05)
-    per_loop_sample = sc.noise.input * math.sqrt(sc.rate / sc.emulator.integration_rate)
-    assert noise["input"].value == pytest.approx(per_loop_sample, rel=0.15)
+    assert noise["input"].value == pytest.approx(sc.noise.input, rel=0.15)
 
 
 def test_the_recording_is_what_the_daemon_sent_and_measured(closed: tuple[ExciteResult, Path]) -> None:
