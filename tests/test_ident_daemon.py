@@ -5,8 +5,8 @@ before any bus is touched.
 Tolerances are those of tests/test_ident_identify.py: through the daemon (sensor frames quantised by the DBC,
 1 mV command steps, the command held by the emulated amplifier) the worst error over seeds 1-6 was m 0.25%,
 B 0.19%, K 0.65%, flow gain 0.90%, beta_e/V_t 5.7%, C_t 1.8%, valve lag 17.1% (offline: 0.22, 0.25, 0.67,
-0.54, 4.3, 1.9, 15.4%): no tolerance needs widening. The input noise is the scenario's 0.1 V per 1 ms control period, drawn
-by the emulator as by the offline simulation.
+0.54, 4.3, 1.9, 15.4%): no tolerance needs widening. The input noise is the scenario's 0.1 V per 1 ms control
+period, drawn by the emulator as by the offline simulation.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pytest
 from hild.cli import main
 from hild.errors import ExcitationError, RecordingError
 from hild.ident.estimate import lumped_of
-from hild.ident.identify import Identification, identify
+from hild.ident.identify import Identification, IdentifyOptions, identify
 from hild.ident.openloop import OpenLoopController
 from hild.ident.recording import read_recording
 from hild.ident.run import ExciteResult
@@ -104,6 +104,29 @@ def test_open_loop_plays_the_planned_command_with_the_limits_armed() -> None:
     excursion = np.max(np.abs(rec.y - rec.yd))
     assert 0.5e-3 < excursion < run.cfg.safety.following_error
     assert excursion == pytest.approx(run.following_error, rel=0.3)  # the nominal model's prediction
+
+
+#: Open loop on the realistic plant: relative tolerance of a first model. The command the following-error
+#: bound allows (0.1 V) is as large as the input noise (0.1 V rms), which the open loop integrates into the
+#: position: over seeds 1-6 the worst errors were m 1.6%, B 4.1%, K 3.9%, flow gain 10.2%, C_t 13.9%,
+#: beta_e/V_t 24%, valve lag 85% (not identified).
+OPEN_LOOP_TOLERANCE = {"m": 0.03, "B": 0.06, "K": 0.06, "flow_gain": 0.15, "C_t": 0.20, "beta_over_vt": 0.35}
+
+
+def test_open_loop_gives_a_first_model_that_the_fit_check_flags() -> None:
+    """Open loop is for a first model: the motion parameters within a few %, the flow gain and leakage within
+    15-20%; the simulated response misses the position by more than the 20% gate, so the default refuses it
+    and ``max_nrmse_y=None`` (``--accept-poor-fit``) keeps it."""
+    sc = load_scenario("realistic")
+    rec = excite(plan(open_loop=True, amplitude_v=0.1)).recording()
+    with pytest.raises(RecordingError, match="does not explain the recording: position nrmse"):
+        identify(rec, sc.nominal)
+    ident = identify(rec, sc.nominal, IdentifyOptions(max_nrmse_y=None))
+    truth = lumped_of(sc.truth)
+    for name, tol in OPEN_LOOP_TOLERANCE.items():
+        assert ident.estimates[name].value == pytest.approx(truth[name], rel=tol), name
+    assert 0.2 < ident.fit[ident.method]["nrmse_y"] < 0.4
+    assert ident.noise["input"].value == pytest.approx(sc.noise.input, rel=0.15)
 
 
 @pytest.mark.parametrize(
