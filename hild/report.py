@@ -61,7 +61,7 @@ def paper_note(rows: Sequence[dict[str, Any]]) -> str:
     """How each sine row compares with the paper's Table 1 (mu)."""
     out = []
     for r in rows:
-        if r.get("trajectory") == "sine" and r.get("controller") in PAPER_TABLE1:
+        if r.get("trajectory") == "sine" and r.get("controller") in PAPER_TABLE1 and math.isfinite(r["mu_mm"]):
             ref = PAPER_TABLE1[r["controller"]][0]
             verdict = "beats" if r["mu_mm"] < ref else "does not beat"
             out.append(

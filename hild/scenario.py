@@ -5,7 +5,8 @@ keys; a bad file raises :class:`~hild.errors.ScenarioError` listing every proble
 
 File layout (all SI; every section optional except ``[scenario]``)::
 
-    [scenario]      name, description, duration [s], rate [Hz], substeps, seeds, trajectory (default)
+    [scenario]      name, description, duration [s], rate [Hz], substeps (RK4 steps per control period; at
+                    least what keeps a step within 1 ms), seeds, trajectory (default)
     [nominal]       the controllers' model: values override the project's parameter set (or the [nominal]
                     table of the file scenario.nominal_file names, e.g. a model ``hild identify`` wrote; a
                     relative path is relative to the scenario file); scale = {B = 1.1}
@@ -21,6 +22,7 @@ File layout (all SI; every section optional except ``[scenario]``)::
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +34,8 @@ from hild.plant import LoadProfile
 from hild.schema import Field, load_toml, positive, validate
 from hild.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
 
+#: The longest RK4 step of the offline plant [s]: the realistic scenario's at 1 kHz (substeps = 1).
+MAX_INTEGRATION_STEP = 1e-3
 TRAJECTORY_TYPES = ("sine", "square", "multisine", "chirp", "waypoints")
 FAULT_KINDS = (
     "drop",
@@ -82,7 +86,7 @@ SCENARIO_SPEC: dict[str, Any] = {
         "pressure_rate": Field(float, default=1000.0, min=1.0, max=10000.0, unit="Hz"),
         "status_rate": Field(float, default=100.0, min=1.0, max=1000.0, unit="Hz"),
         "watchdog": Field(float, default=0.005, min=0.0005, max=1.0, unit="s"),
-        "integration_rate": Field(float, default=2000.0, min=100.0, max=20000.0, unit="Hz"),
+        "integration_rate": Field(float, default=2000.0, min=1.0 / MAX_INTEGRATION_STEP, max=20000.0, unit="Hz"),
         "sensor_latency": Field(float, default=0.0, min=0.0, max=0.1, unit="s"),
     },
 }
@@ -184,6 +188,12 @@ class Scenario:
     emulator: EmulatorSpec = field(default_factory=EmulatorSpec)
     faults: tuple[FaultSpec, ...] = ()
     source: str = ""
+
+    def substeps_at(self, rate: float) -> int:
+        """RK4 steps per control period at ``rate`` [Hz]: ``substeps``, or more where the period would make a
+        step longer than :data:`MAX_INTEGRATION_STEP` (at 100 Hz, 10 ms steps diverge on the 2 ms valve lag and
+        the hydraulic mode; at 1 kHz and above nothing changes)."""
+        return max(self.substeps, math.ceil(1.0 / (rate * MAX_INTEGRATION_STEP) - 1e-9))
 
     def trajectory_named(self, name: str) -> Trajectory:
         try:

@@ -2,7 +2,8 @@
 
 The sample order matches the real-time loop: at t_k the sensors are sampled (noise added), the controller
 computes u_k from them and the reference at t_k, and u_k (plus input noise) is held on the plant over
-[t_k, t_k+1) while RK4 integrates it (``substeps`` steps per period). ``delay`` extra samples of loop delay can
+[t_k, t_k+1) while RK4 integrates it (``substeps`` steps per period, more at low rates:
+:meth:`~hild.scenario.Scenario.substeps_at`). ``delay`` extra samples of loop delay can
 be added (for robustness margins). The error is measured on the *true* position.
 """
 
@@ -98,7 +99,7 @@ def closed_loop(
     plant.reset(scenario.initial_position)
     controller.reset(plant.y, plant.p_l)
     load = scenario.load.force if not scenario.load.is_zero else None
-    sub = scenario.substeps
+    sub = scenario.substeps_at(rate)
     e = [0.0] * n
     us = [0.0] * n
     rec = _Recorder(n) if record else None
@@ -243,7 +244,7 @@ def batch(
     e = np.empty((m, n))
     us = np.empty((m, n))
     pending = [np.zeros(m)] * delay
-    sub = scenario.substeps
+    sub = scenario.substeps_at(rate)
     every = max(1, n // 100)
     t0 = time.perf_counter()
     with np.errstate(all="ignore"):

@@ -46,6 +46,10 @@ def test_out_of_range_names_the_limit(tmp_path: Path) -> None:
     f = _write(tmp_path, '[scenario]\nname = "x"\n[truth]\nscale = { B = -1.0 }\n')
     with pytest.raises(ScenarioError, match=r"truth.scale.B = -1.0: out of range, expected number in \(0, inf\]"):
         load_scenario(str(f))
+    # the emulator's RK4 step is at most 1 ms, as the offline plant's (hild.scenario.MAX_INTEGRATION_STEP)
+    f = _write(tmp_path, '[scenario]\nname = "x"\n[emulator]\nintegration_rate = 500.0\n')
+    with pytest.raises(ScenarioError, match=r"emulator.integration_rate = 500.0: out of range, .* \[1000, 20000\]"):
+        load_scenario(str(f))
 
 
 def test_every_problem_is_listed_at_once(tmp_path: Path) -> None:

@@ -166,3 +166,21 @@ def test_delay_margin_of_the_tuned_eso_bsmc(realistic: Scenario, tuned: GainSet)
         r = closed_loop(short, "sine", build_controller("eso-bsmc", tuned, short, 1000.0), seed=1, delay=delay)
         assert r.metrics.mu_mm < 0.05
         assert np.isfinite(r.metrics.hf_mm) and r.metrics.hf_mm < 0.05
+
+
+def test_low_control_rates_keep_the_plant_integration_step_within_1_ms(realistic: Scenario, tuned: GainSet) -> None:
+    """At 100 Hz one RK4 step per period (10 ms) diverged on the 2 ms valve lag: every controller gave NaN."""
+    assert [realistic.substeps_at(r) for r in (2000.0, 1000.0, 300.0, 100.0)] == [1, 1, 4, 10]
+    assert realistic.with_overrides(substeps=3).substeps_at(1000.0) == 3
+    for name, bound_mm in (("pid", 1.0), ("backstepping", 0.5), ("eso-bsmc", 0.2)):
+        m = closed_loop(realistic, "sine", build_controller(name, tuned, realistic, 100.0), seed=1, rate=100.0).metrics
+        assert m.mu_mm < bound_mm, name
+
+
+def test_a_diverged_run_is_named_not_compared(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    stiff = tmp_path / "stiff.toml"
+    stiff.write_text('[scenario]\nname = "stiff"\nduration = 1.0\n[truth]\nscale = {beta_e = 10000.0}\n')
+    assert main(["simulate", "--scenario", str(stiff), "--controller", "pid", "--seeds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "diverged: stiff / sine / pid (gains tuned, 1000 Hz): the simulated state became non-finite" in out
+    assert "RK4 steps of 0.5 ms" in out and "the paper's" not in out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 from collections.abc import Callable
@@ -147,6 +148,17 @@ def run(args: argparse.Namespace) -> int:
     if args.monte_carlo:
         mc_rows = _monte_carlo(args, scenarios, ctrl_names, gains)
     print(table(rows))
+    by_name = {sc.name: sc for sc in scenarios}
+    diverged = [row for row in rows if not math.isfinite(row["mu_mm"])]
+    if diverged:
+        print()
+        for d in diverged:
+            h_ms = 1e3 / (d["rate"] * by_name[d["scenario"]].substeps_at(d["rate"]))
+            print(
+                f"diverged: {d['scenario']} / {d['trajectory']} / {d['controller']} (gains {d['gains']}, "
+                f"{d['rate']:g} Hz): the simulated state became non-finite: the closed loop is unstable, or the "
+                f"plant is too stiff for RK4 steps of {h_ms:.3g} ms (raise [scenario] substeps)"
+            )
     note = paper_note(rows)
     if note:
         print()
