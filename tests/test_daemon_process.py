@@ -134,6 +134,15 @@ def test_a_bad_config_is_refused_by_name_and_nothing_touches_the_bus(
         listener.shutdown()
 
 
+def test_a_run_that_ends_with_a_latched_fault_exits_3(capsys: pytest.CaptureFixture[str]) -> None:
+    """A script (or systemd) can tell a run that ended in FAULT from a clean one: 3, not 0."""
+    assert main(["sim", "--duration", "1", "--fault", "silent:position:at=0.3"]) == 3
+    out = capsys.readouterr().out
+    assert "ACTIVE -> FAULT  POSITION_STALE" in out and "FAULT -> STOPPED   duration 1 s reached" in out
+    assert main(["sim", "--duration", "0.3"]) == 0
+    assert "supervisor STOPPED NONE" in capsys.readouterr().out
+
+
 def test_hild_sim_reproduces_the_offline_figures_and_the_ordering(tmp_path: Path) -> None:
     mu = {}
     for controller in ("pid", "backstepping", "eso-bsmc"):

@@ -6,7 +6,21 @@ import argparse
 import math
 import sys
 import time
-from typing import TextIO
+from typing import Any, TextIO
+
+#: Exit status of a daemon run (``hild run``, ``hild sim``) that ended with a fault latched.
+EXIT_FAULT = 3
+EXIT_STATUS_HELP = (
+    "Exit status: 0 stopped with no fault latched, 1 an error, 2 a bad config or argument, 3 stopped with a "
+    "fault latched, 128+N a fatal signal N."
+)
+
+
+def daemon_exit_code(report: Any) -> int:
+    """How a daemon run ended (a :class:`hild.daemon.RunReport`): its own code, else 3 with a fault latched."""
+    if report.exit_code:
+        return int(report.exit_code)
+    return EXIT_FAULT if report.fault != "NONE" else 0
 
 
 def positive_float(text: str) -> float:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from drivers.errors import DriverError
 from hild import runtime
-from hild.cli.common import positive_float
+from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
 from hild.config import load_config
 from hild.daemon import Daemon
 from hild.errors import HildError
@@ -23,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "run",
         help="run the control daemon on the configured CAN bus",
         description="Run the control daemon: real-time set-up, CAN driver, supervisor and loop. "
-        "Stops on SIGTERM/SIGINT (valve null, enable off); SIGUSR1 resets a latched fault.",
+        "Stops on SIGTERM/SIGINT (valve null, enable off); SIGUSR1 resets a latched fault. " + EXIT_STATUS_HELP,
     )
     p.add_argument("--config", default="rig", metavar="PATH", help="daemon config (default: the shipped rig.toml)")
     p.add_argument(
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
     else:
         print(json.dumps(out, indent=2), file=sys.stderr)
-    return report.exit_code
+    return daemon_exit_code(report)
 
 
 def open_telemetry(cfg, daemon, info):

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from hild.cli import sim_telemetry
-from hild.cli.common import positive_float
+from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
 from hild.config import DaemonConfig, load_config
 from hild.controllers import NAMES
 from hild.embedded import simulate_in_loop
@@ -28,7 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "sim",
         help="the daemon against the embedded plant emulator (no hardware)",
         description="Run the real daemon loop against the plant emulator on python-can's in-process "
-        "virtual bus, and report tracking, loop timing and bus figures.",
+        "virtual bus, and report tracking, loop timing and bus figures. " + EXIT_STATUS_HELP,
     )
     p.add_argument("--config", default="sim", metavar="PATH", help="daemon config (default: the shipped sim.toml)")
     p.add_argument(
@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             args.recording
         )
         print(f"wrote {args.recording}", file=sys.stderr)
-    return report.exit_code
+    return daemon_exit_code(report)
 
 
 def config_from_args(args: argparse.Namespace) -> DaemonConfig:
