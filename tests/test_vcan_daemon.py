@@ -1,0 +1,115 @@
+"""The product path on a real kernel vcan0: `hild run` against `hild-sim`, two processes, SocketCAN between them.
+
+Needs a kernel with vcan0 up and HILD_TEST_VCAN=1 (tests/vcan/run-in-qemu.sh gives both inside a VM; on a rig
+PC see docs/testing.md). Inside the VM (software emulation, no KVM) Python runs 15-50 times slower than on the
+host: the daemon computes a cycle in ~4 ms there, so it runs at 100 Hz with PID (whose gains hold the plant at
+100 Hz: tests/test_simulate.py), with sensors at 200 Hz and no real-time set-up; the emulator misses many of
+its own 1 ms deadlines. What is asserted is what does not depend on that: the lifecycle, every frame valid on
+both sides, the plant tracked, and the valve left at null with enable off.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = [
+    pytest.mark.vcan,
+    pytest.mark.skipif(
+        os.environ.get("HILD_TEST_VCAN") != "1",
+        reason="needs a kernel vcan0 and HILD_TEST_VCAN=1: run under tests/vcan/run-in-qemu.sh, "
+        "or bring vcan0 up on a rig PC (docs/testing.md)",
+    ),
+]
+
+ROOT = Path(__file__).resolve().parents[1]
+START_TIMEOUT_S = 180.0  # importing numpy, scipy and cantools in the VM
+RUN_TIMEOUT_S = 300.0
+RATE_HZ, DURATION_S = 100, 5.0
+
+SCENARIO = """\
+[scenario]
+name = "vm"
+rate = 100.0
+[emulator]
+watchdog = 1.0
+position_rate = 200.0
+pressure_rate = 200.0
+integration_rate = 1000.0
+"""
+
+
+def daemon_config(path: Path) -> None:
+    """configs/vcan.toml for the VM: each key set by name, and each must be there exactly once."""
+    text = (ROOT / "configs" / "vcan.toml").read_text()
+    for key, value in (
+        ("rate", f"{RATE_HZ:.1f}"),
+        ("duration", f"{DURATION_S}"),
+        ("overrun_streak_trip", "1000"),
+        ("sched_fifo", "false"),
+        ("mlockall", "false"),
+        ("controller", '"pid"'),
+        ("soft_start", "0.5"),
+        ("stale_cycles", "100"),
+        ("enabled", "false"),  # telemetry
+    ):
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.MULTILINE)
+        assert n == 1, f"configs/vcan.toml sets {key} {n} times, expected once"
+    path.write_text(text)
+
+
+def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(tmp_path: Path) -> None:
+    cfg, scenario, report = tmp_path / "vm.toml", tmp_path / "vm-scenario.toml", tmp_path / "run.json"
+    daemon_config(cfg)
+    scenario.write_text(SCENARIO)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    sim_argv = [sys.executable, "-m", "sim_target.cli", "--config", str(cfg), "--scenario", str(scenario)]
+    sim_argv += ["--rate", "1000", "--log-level", "info"]
+    sim = subprocess.Popen(sim_argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert sim.stderr is not None
+        started = time.monotonic()
+        lines = [sim.stderr.readline()]
+        while lines[-1] and "emulating vm on socketcan:vcan0" not in lines[-1]:
+            lines.append(sim.stderr.readline())
+        assert "emulating vm on socketcan:vcan0" in lines[-1], lines
+        assert time.monotonic() - started < START_TIMEOUT_S
+        daemon = subprocess.run(
+            [sys.executable, "-m", "hild", "run", "--config", str(cfg), "--json", str(report)],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=RUN_TIMEOUT_S,
+        )
+        assert daemon.returncode == 0, daemon.stderr
+        sim.send_signal(signal.SIGTERM)
+        sim_out, _ = sim.communicate(timeout=60)
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+            sim.wait()
+    assert sim.returncode == 0
+    out = json.loads(report.read_text())
+    run, bus, metrics = out["report"], out["bus"], out["metrics"]
+    lifecycle = [(e["from"], e["to"]) for e in run["events"]]
+    assert lifecycle == [("INIT", "READY"), ("READY", "ACTIVE"), ("ACTIVE", "STOPPED")], run["events"]
+    assert run["fault"] == "NONE" and run["stop_cause"] == f"duration {DURATION_S:g} s reached"
+    assert run["cycles"] >= 0.95 * RATE_HZ * DURATION_S
+    # every frame valid both ways: the daemon's decoder, and the emulated amplifier's
+    assert not any(bus["rx_bad"].values()) and bus["tx_errors"] == bus["enobufs"] == 0
+    received = re.search(r"commands received: (\d+) valid, 0 bad", sim_out)
+    assert received is not None, sim_out
+    assert int(received.group(1)) >= run["cycles"]  # each cycle's command, plus the null ones on the way out
+    # tracked: the 10 mm sine untracked would give mu ~6.4 mm; PID at 100 Hz offline gives 0.58 mm
+    assert metrics["rows"] == RATE_HZ * DURATION_S and metrics["mu_mm"] < 1.5
+    # the daemon's last commands were 0 V with enable off: the amplifier ended disabled, not latched
+    assert "amplifier: DISABLED, watchdog trips 0" in sim_out
