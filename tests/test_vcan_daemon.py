@@ -16,22 +16,12 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import pytest
+from tests.vcan_support import ROOT, VCAN_MARKS, start_hild_sim
 
-pytestmark = [
-    pytest.mark.vcan,
-    pytest.mark.skipif(
-        os.environ.get("HILD_TEST_VCAN") != "1",
-        reason="needs a kernel vcan0 and HILD_TEST_VCAN=1: run under tests/vcan/run-in-qemu.sh, "
-        "or bring vcan0 up on a rig PC (docs/testing.md)",
-    ),
-]
+pytestmark = VCAN_MARKS
 
-ROOT = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 180.0  # importing numpy, scipy and cantools in the VM
 RUN_TIMEOUT_S = 300.0
 RATE_HZ, DURATION_S = 100, 5.0
 
@@ -71,17 +61,8 @@ def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(tmp_
     daemon_config(cfg)
     scenario.write_text(SCENARIO)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    sim_argv = [sys.executable, "-m", "sim_target.cli", "--config", str(cfg), "--scenario", str(scenario)]
-    sim_argv += ["--rate", "1000", "--log-level", "info"]
-    sim = subprocess.Popen(sim_argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = start_hild_sim(["--config", str(cfg), "--scenario", str(scenario), "--rate", "1000"], "vm")
     try:
-        assert sim.stderr is not None
-        started = time.monotonic()
-        lines = [sim.stderr.readline()]
-        while lines[-1] and "emulating vm on socketcan:vcan0" not in lines[-1]:
-            lines.append(sim.stderr.readline())
-        assert "emulating vm on socketcan:vcan0" in lines[-1], lines
-        assert time.monotonic() - started < START_TIMEOUT_S
         daemon = subprocess.run(
             [sys.executable, "-m", "hild", "run", "--config", str(cfg), "--json", str(report)],
             cwd=ROOT,

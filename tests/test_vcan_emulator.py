@@ -7,31 +7,18 @@ test asserts what arrives and what it means, never timing.
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
-
-import pytest
 
 from drivers.base import BusState
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus
+from tests.vcan_support import ROOT, VCAN_MARKS, start_hild_sim
 
-pytestmark = [
-    pytest.mark.vcan,
-    pytest.mark.skipif(
-        os.environ.get("HILD_TEST_VCAN") != "1",
-        reason="needs a kernel vcan0 and HILD_TEST_VCAN=1: run under tests/vcan/run-in-qemu.sh, "
-        "or bring vcan0 up on a rig PC (docs/testing.md)",
-    ),
-]
+pytestmark = VCAN_MARKS
 
-ROOT = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 180.0  # importing numpy, scipy and cantools in the VM
 PHASE_TIMEOUT_S = 60.0
 MS = 1_000_000
 AMP_ENABLED, AMP_LATCHED = 1, 2
@@ -54,21 +41,16 @@ def test_hild_sim_on_vcan0_serves_the_driver_and_its_bus_off_reaches_it(tmp_path
     # the test's loop cannot send every millisecond in the VM: a watchdog of 1 s instead of 5 ms
     scenario = tmp_path / "slow.toml"
     scenario.write_text('[scenario]\nname = "slow"\n[emulator]\nwatchdog = 1.0\n')
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    argv = [sys.executable, "-m", "sim_target.cli", "--config", str(ROOT / "configs" / "vcan.toml")]
-    argv += ["--scenario", str(scenario), "--rate", "1000", "--fault", "bus_off:at=20:duration=2"]
-    argv += ["--log-level", "info"]
+    args = ["--config", str(ROOT / "configs" / "vcan.toml"), "--scenario", str(scenario), "--rate", "1000"]
+    args += ["--fault", "bus_off:at=20:duration=2"]
     driver = CanDriver(CanConfig(interface="socketcan", channel="vcan0"))
     driver.open()
-    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stderr is not None
-        started = time.monotonic()
-        lines = [proc.stderr.readline()]  # python-can logs its socket first
-        while lines[-1] and "emulating slow on socketcan:vcan0" not in lines[-1]:
-            lines.append(proc.stderr.readline())
-        assert "emulating slow on socketcan:vcan0" in lines[-1], lines
-        assert time.monotonic() - started < START_TIMEOUT_S
+        proc = start_hild_sim(args, "slow")
+    except BaseException:
+        driver.close()
+        raise
+    try:
         # the amplifier powered up latched: it says so, and the sensors are valid
         assert wait_for(driver, lambda m: m.amp_state == AMP_LATCHED and m.position_valid, PHASE_TIMEOUT_S,
                         (0.0, False, False))  # fmt: skip

@@ -7,7 +7,6 @@ python-can inside the VM takes seconds).
 
 from __future__ import annotations
 
-import os
 import socket
 import struct
 import subprocess
@@ -35,15 +34,9 @@ from tests.can_peer import (
     ping_payload,
     wait_ready,
 )
+from tests.vcan_support import VCAN_MARKS
 
-pytestmark = [
-    pytest.mark.vcan,
-    pytest.mark.skipif(
-        os.environ.get("HILD_TEST_VCAN") != "1",
-        reason="needs a kernel vcan0 and HILD_TEST_VCAN=1: run under tests/vcan/run-in-qemu.sh, "
-        "or bring vcan0 up on a rig PC (docs/testing.md)",
-    ),
-]
+pytestmark = VCAN_MARKS
 
 CHANNEL = "vcan0"
 PEER = str(Path(__file__).with_name("can_peer.py"))
