@@ -138,7 +138,7 @@ def run_main(a: argparse.Namespace) -> int:
     from hild.embedded import simulate_in_loop
     from hild.scenario import load_scenario
 
-    argv = ["sim", "--duration", str(a.seconds), "--seed", str(a.seed)]
+    argv = ["sim", "--duration", str(a.seconds), "--seed", str(a.seed), "--config", a.config]
     if a.rig:
         argv += ["--telemetry", "--rig", a.rig, "--zenoh-connect", a.connect, "--wait-subscriber", "60"]
     args = build_parser().parse_args(argv)
@@ -221,6 +221,7 @@ def main() -> int:
     r.add_argument("--seed", type=int, default=1)
     r.add_argument("--rig", default="")
     r.add_argument("--connect", default="")
+    r.add_argument("--config", default="sim")
     s = sp.add_parser("sub")
     s.add_argument("--listen", required=True)
     s.add_argument("--key", default="hild/*/telemetry")

@@ -63,9 +63,9 @@ def quantiles_us(ns: np.ndarray) -> dict[str, float]:
     return {k: float(s[max(0, math.ceil(q * s.size) - 1)]) / 1e3 for k, q in QUANTILES}
 
 
-def run_slice(mode: str, seconds: float, out_dir: Path, k: int, sub_ep: str) -> dict[str, Any]:
+def run_slice(mode: str, seconds: float, out_dir: Path, k: int, sub_ep: str, config: str) -> dict[str, Any]:
     npz = out_dir / f"{mode}{k}.npz"
-    argv = [sys.executable, CHILD, "run", "--seconds", str(seconds), "--out", str(npz)]
+    argv = [sys.executable, CHILD, "run", "--seconds", str(seconds), "--out", str(npz), "--config", config]
     if mode == "on":
         argv += ["--rig", f"bench{k}", "--connect", sub_ep]
     p = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 180)
@@ -90,7 +90,7 @@ def daemon_section(a: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         seconds = a.seconds / a.rounds
         for rnd in range(a.rounds):
             for mode in ("off", "on") if rnd % 2 == 0 else ("on", "off"):
-                r = run_slice(mode, seconds, out_dir, rnd, ep)
+                r = run_slice(mode, seconds, out_dir, rnd, ep, a.config)
                 slices[mode].append(r)
                 lat = quantiles_us(r["lateness_ns"])
                 print(f"round {rnd} {mode}: p99 {lat['p99']:.0f} us, {r['overruns']} overruns, "
@@ -260,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--view-rigs", default="1,4", help="rig counts of the view runs (default 1,4)")
     p.add_argument("--sections", default="daemon,view", help="daemon, view or both (default)")
     p.add_argument("--json", type=Path, help="write every figure here")
+    p.add_argument("--config", default="sim", help="daemon config of the daemon section (default: the shipped sim)")
     a = p.parse_args(argv)
     os.environ.setdefault("HOME", tempfile.mkdtemp(prefix="bench-home-"))  # Rerun's files, not the user's
     result: dict[str, Any] = {"args": vars(a) | {"json": str(a.json)}}

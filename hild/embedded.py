@@ -25,6 +25,7 @@ from hild import runtime
 from hild.config import DaemonConfig
 from hild.daemon import Daemon, RunReport
 from hild.errors import HildError
+from hild.rt import off_loop_cpus
 from hild.runmetrics import daemon_rows, run_metrics
 from hild.scenario import Scenario
 
@@ -104,11 +105,12 @@ def simulate_in_loop(
             clock=clock or time.perf_counter_ns,
             sleep=sleep or time.sleep,
         )
-        if telemetry:
-            publisher = open_telemetry_for_run(cfg, daemon, runtime.summary(cfg, host, setup), wait_subscriber_s)
-        if not lockstep:
-            thread = EmulatorThread(emulator)
-            thread.start()
+        with off_loop_cpus(setup):  # zenoh's runtime threads, an emulator thread: not on the loop's CPUs
+            if telemetry:
+                publisher = open_telemetry_for_run(cfg, daemon, runtime.summary(cfg, host, setup), wait_subscriber_s)
+            if not lockstep:
+                thread = EmulatorThread(emulator)
+                thread.start()
         report = daemon.run()
     finally:
         runtime.undo_realtime(setup)

@@ -8,7 +8,9 @@ What the host itself lacks (PREEMPT_RT, governor, isolated CPUs, RT throttling, 
 Scheduling and timer slack apply to the **calling thread**: call :func:`apply_realtime` from the loop thread.
 SCHED_FIFO is set with ``SCHED_RESET_ON_FORK`` so threads started later (a zenoh runtime, a logging thread)
 run under the normal policy and never compete with the loop at its priority. The CPU affinity, by contrast, is
-inherited by threads started later: start them before, or give them their own affinity.
+inherited by threads started later: start them inside :func:`off_loop_cpus`, which gives them the CPUs the
+process had, less the loop's (with ``cpus = [1]`` on an isolated CPU, zenoh's runtime threads would otherwise
+all run on the loop's CPU).
 Locked memory (``mlockall``) is process-wide.
 """
 
@@ -18,7 +20,8 @@ import ctypes
 import ctypes.util
 import logging
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
@@ -95,6 +98,9 @@ class RtSetup:
     """The outcome of :func:`apply_realtime`, step by step, in the order applied."""
 
     steps: tuple[RtStep, ...]
+    #: The loop thread's CPUs when the affinity step applied, and the CPUs the process had before, less those.
+    loop_cpus: frozenset[int] = frozenset()
+    other_cpus: frozenset[int] = frozenset()
 
     def step(self, name: str) -> RtStep:
         """The step called ``name`` (``mlockall``, ``affinity``, ``timer_slack``, ``sched_fifo``)."""
@@ -121,6 +127,7 @@ class Syscalls(Protocol):
 
     def sched_setscheduler(self, policy: int, priority: int) -> None: ...
     def sched_setaffinity(self, cpus: set[int]) -> None: ...
+    def sched_getaffinity(self) -> set[int]: ...
     def mlockall(self, flags: int) -> None: ...
     def set_timer_slack(self, ns: int) -> None: ...
     def get_timer_slack(self) -> int: ...
@@ -138,6 +145,9 @@ class LinuxSyscalls:
 
     def sched_setaffinity(self, cpus: set[int]) -> None:
         os.sched_setaffinity(0, cpus)
+
+    def sched_getaffinity(self) -> set[int]:
+        return set(os.sched_getaffinity(0))
 
     def mlockall(self, flags: int) -> None:
         if self._libc.mlockall(ctypes.c_int(flags)) != 0:
@@ -239,9 +249,17 @@ def apply_realtime(request: RtRequest | None = None, calls: Syscalls | None = No
     req = request or RtRequest()
     if calls is None:
         calls = default_syscalls()
+    before: set[int] = set()
+    if req.cpus and calls is not None:
+        try:
+            before = calls.sched_getaffinity()
+        except OSError:
+            before = set()
+    memory = lock_memory(calls) if req.lock_memory else RtStep("mlockall", "off", StepStatus.SKIPPED)
+    affinity = set_affinity(req.cpus, calls) if req.cpus else RtStep("affinity", "all CPUs", StepStatus.SKIPPED)
     steps = [
-        lock_memory(calls) if req.lock_memory else RtStep("mlockall", "off", StepStatus.SKIPPED),
-        set_affinity(req.cpus, calls) if req.cpus else RtStep("affinity", "all CPUs", StepStatus.SKIPPED),
+        memory,
+        affinity,
         (
             set_timer_slack(req.timer_slack_ns, calls)
             if req.timer_slack_ns is not None
@@ -253,4 +271,34 @@ def apply_realtime(request: RtRequest | None = None, calls: Syscalls | None = No
             else RtStep("sched_fifo", "SCHED_OTHER kept", StepStatus.SKIPPED)
         ),
     ]
-    return RtSetup(tuple(steps))
+    if not affinity.applied:
+        return RtSetup(tuple(steps))
+    loop = frozenset(req.cpus or ())
+    return RtSetup(tuple(steps), loop_cpus=loop, other_cpus=frozenset(before - loop))
+
+
+@contextmanager
+def off_loop_cpus(setup: RtSetup | None, calls: Syscalls | None = None) -> Iterator[None]:
+    """Threads started inside the block run off the loop's CPUs: the calling (loop) thread moves to
+    ``setup.other_cpus`` for the block, so what it starts inherits them, and back to ``setup.loop_cpus`` after.
+    A no-op when the loop was not pinned or no other CPU is left; never raises for a refused move (logged)."""
+    if setup is None or not setup.loop_cpus or not setup.other_cpus:
+        yield
+        return
+    if calls is None:
+        calls = default_syscalls()
+    try:
+        if calls is None:
+            raise OSError("no sched_setaffinity on this platform")
+        calls.sched_setaffinity(set(setup.other_cpus))
+    except OSError as err:
+        log.warning("threads started now share the loop's CPUs %s: %s", sorted(setup.loop_cpus), err)
+        yield
+        return
+    try:
+        yield
+    finally:
+        try:
+            calls.sched_setaffinity(set(setup.loop_cpus))
+        except OSError as err:
+            log.error("the loop thread could not return to CPUs %s: %s", sorted(setup.loop_cpus), err)

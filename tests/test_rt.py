@@ -20,6 +20,7 @@ from hild.rt import (
     apply_realtime,
     default_syscalls,
     lock_memory,
+    off_loop_cpus,
     set_affinity,
     set_sched_fifo,
     set_sched_other,
@@ -37,6 +38,7 @@ class FakeSyscalls:
         self.calls: list[tuple[str, object]] = []
         self.slack = 50_000
         self.slack_readback = slack_readback
+        self.mask = {0, 1, 2, 3}
 
     def _do(self, name: str, arg: object) -> None:
         self.calls.append((name, arg))
@@ -48,6 +50,10 @@ class FakeSyscalls:
 
     def sched_setaffinity(self, cpus: set[int]) -> None:
         self._do("sched_setaffinity", cpus)
+        self.mask = set(cpus)
+
+    def sched_getaffinity(self) -> set[int]:
+        return set(self.mask)
 
     def mlockall(self, flags: int) -> None:
         self._do("mlockall", flags)
@@ -172,3 +178,52 @@ def test_real_affinity_to_the_cpus_we_have() -> None:
     assert step.status is StepStatus.APPLIED
     bad = _in_thread(lambda: set_affinity([4096], LinuxSyscalls()))
     assert bad.status is StepStatus.REFUSED
+
+
+def test_threads_started_off_the_loop_cpus_get_the_others_and_the_loop_goes_back() -> None:
+    calls = FakeSyscalls()
+    setup = apply_realtime(RtRequest(cpus=(1,)), calls)
+    assert setup.loop_cpus == {1} and setup.other_cpus == {0, 2, 3}
+    with off_loop_cpus(setup, calls):
+        assert calls.mask == {0, 2, 3}  # what a thread started here inherits
+    assert calls.mask == {1}
+    # not pinned, or pinned to every CPU there is: nothing to move
+    for unpinned in (apply_realtime(RtRequest(), calls), apply_realtime(RtRequest(cpus=(0, 1, 2, 3)), calls)):
+        before = list(calls.calls)
+        with off_loop_cpus(unpinned, calls):
+            pass
+        assert calls.calls == before
+
+
+def test_a_refused_move_is_logged_and_the_block_still_runs(caplog: pytest.LogCaptureFixture) -> None:
+    calls = FakeSyscalls()
+    setup = apply_realtime(RtRequest(cpus=(1,)), calls)
+    calls.refuse = frozenset({"sched_setaffinity"})
+    ran = False
+    with off_loop_cpus(setup, calls):
+        ran = True
+    assert ran and calls.mask == {1}
+    assert "threads started now share the loop's CPUs [1]" in caplog.text
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one for the loop")
+def test_on_linux_a_thread_started_off_the_loop_cpus_runs_elsewhere() -> None:
+    import threading
+
+    cpus = sorted(os.sched_getaffinity(0))
+    seen: dict[str, set[int]] = {}
+
+    def loop_thread() -> None:
+        request = RtRequest(fifo_priority=None, cpus=(cpus[-1],), lock_memory=False, timer_slack_ns=None)
+        setup = apply_realtime(request, LinuxSyscalls())
+        with off_loop_cpus(setup):
+            worker = threading.Thread(target=lambda: seen.setdefault("worker", os.sched_getaffinity(0)))
+            worker.start()
+        worker.join()
+        seen["loop"] = os.sched_getaffinity(0)
+
+    t = threading.Thread(target=loop_thread)
+    t.start()
+    t.join()
+    assert seen["loop"] == {cpus[-1]}
+    assert seen["worker"] == set(cpus[:-1])

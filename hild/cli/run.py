@@ -14,6 +14,7 @@ from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
 from hild.config import load_config
 from hild.daemon import Daemon
 from hild.errors import HildError
+from hild.rt import off_loop_cpus
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         setup = runtime.realtime(cfg)
         daemon = Daemon(cfg, driver, wait=runtime.wait_strategy(cfg, setup))
         if cfg.telemetry.enabled:
-            telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup))
+            with off_loop_cpus(setup):  # zenoh's runtime threads inherit the CPUs: not the loop's
+                telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup))
             daemon.telemetry = telemetry
         report = daemon.run()
     finally:
