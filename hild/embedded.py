@@ -25,7 +25,7 @@ from hild import runtime
 from hild.config import DaemonConfig
 from hild.daemon import Daemon, RunReport
 from hild.errors import HildError
-from hild.rt import off_loop_cpus
+from hild.rt import RtSetup, off_loop_cpus
 from hild.runmetrics import daemon_rows, run_metrics
 from hild.scenario import Scenario
 
@@ -105,10 +105,11 @@ def simulate_in_loop(
             clock=clock or time.perf_counter_ns,
             sleep=sleep or time.sleep,
         )
-        with off_loop_cpus(setup):  # zenoh's runtime threads, an emulator thread: not on the loop's CPUs
-            if telemetry:
-                publisher = open_telemetry_for_run(cfg, daemon, runtime.summary(cfg, host, setup), wait_subscriber_s)
-            if not lockstep:
+        if telemetry:
+            info = runtime.summary(cfg, host, setup)
+            publisher = open_telemetry_for_run(cfg, daemon, info, setup, wait_subscriber_s)
+        if not lockstep:
+            with off_loop_cpus(setup):  # the emulator thread inherits the CPUs: not the loop's
                 thread = EmulatorThread(emulator)
                 thread.start()
         report = daemon.run()
@@ -129,13 +130,15 @@ def simulate_in_loop(
     return report, out
 
 
-def open_telemetry_for_run(cfg: DaemonConfig, daemon: Daemon, info: dict[str, Any], wait_s: float) -> Any:
+def open_telemetry_for_run(
+    cfg: DaemonConfig, daemon: Daemon, info: dict[str, Any], setup: RtSetup | None, wait_s: float
+) -> Any:
     """The daemon's publisher, after waiting up to ``wait_s`` for a subscriber; ``HildError`` (driver closed)
     when it cannot be opened, since the run was asked to publish."""
     from hild.cli.run import open_telemetry
     from hild.cli.sim_telemetry import wait_for_subscriber
 
-    publisher = open_telemetry(cfg, daemon, info)
+    publisher = open_telemetry(cfg, daemon, info, setup)
     if publisher is None:
         daemon.driver.close()
         raise HildError(

@@ -6,7 +6,10 @@ import argparse
 import math
 import sys
 import time
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, TextIO
+
+if TYPE_CHECKING:
+    from hild.daemon import RunReport
 
 #: Exit status of a daemon run (``hild run``, ``hild sim``) that ended with a fault latched.
 EXIT_FAULT = 3
@@ -16,10 +19,10 @@ EXIT_STATUS_HELP = (
 )
 
 
-def daemon_exit_code(report: Any) -> int:
-    """How a daemon run ended (a :class:`hild.daemon.RunReport`): its own code, else 3 with a fault latched."""
+def daemon_exit_code(report: RunReport) -> int:
+    """How a daemon run ended: its own code, else 3 with a fault latched."""
     if report.exit_code:
-        return int(report.exit_code)
+        return report.exit_code
     return EXIT_FAULT if report.fault != "NONE" else 0
 
 

@@ -52,8 +52,7 @@ def run(args: argparse.Namespace) -> int:
         setup = runtime.realtime(cfg)
         daemon = Daemon(cfg, driver, wait=runtime.wait_strategy(cfg, setup))
         if cfg.telemetry.enabled:
-            with off_loop_cpus(setup):  # zenoh's runtime threads inherit the CPUs: not the loop's
-                telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup))
+            telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup), setup)
             daemon.telemetry = telemetry
         report = daemon.run()
     finally:
@@ -73,13 +72,15 @@ def run(args: argparse.Namespace) -> int:
     return daemon_exit_code(report)
 
 
-def open_telemetry(cfg, daemon, info):
-    """The Zenoh publisher on the daemon's ring, or None (logged) when the session cannot be opened."""
+def open_telemetry(cfg, daemon, info, setup):
+    """The Zenoh publisher on the daemon's ring, or None (logged) when the session cannot be opened. The
+    session's runtime threads start off the loop's CPUs (``setup``: the loop thread's real-time set-up)."""
     from hild.telemetry.errors import TelemetryError
     from hild.telemetry.publisher import TelemetryPublisher
 
     try:
-        pub = TelemetryPublisher(cfg.telemetry, ring=daemon.ring)
+        with off_loop_cpus(setup):  # zenoh's threads inherit the calling thread's CPUs
+            pub = TelemetryPublisher(cfg.telemetry, ring=daemon.ring)
     except TelemetryError as err:
         log.error("telemetry disabled: %s", err)
         return None

@@ -41,7 +41,6 @@ from hild.ident.safety import (
     open_loop_excursion,
 )
 from hild.plant import LoadProfile
-from hild.rt import off_loop_cpus
 from hild.scenario import Scenario
 from hild.trajectories import Trajectory
 
@@ -279,8 +278,7 @@ def excite_on_bus(
             install_signals=install_signals,
         )
         if cfg.telemetry.enabled:
-            with off_loop_cpus(setup):  # zenoh's runtime threads inherit the CPUs: not the loop's
-                daemon.telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, None, setup))
+            daemon.telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, None, setup), setup)
         report = daemon.run()
     finally:
         if daemon is None:
