@@ -62,7 +62,7 @@ class LoopProbe:
     """
 
     def __init__(self, port: int | None) -> None:
-        from hild.daemon import Daemon
+        from hild.daemon.loop import Daemon
 
         self.daemon: Any = None
         self.start: dict[str, Any] = {}
@@ -133,10 +133,10 @@ class LoopProbe:
 def run_main(a: argparse.Namespace) -> int:
     import numpy as np
 
+    from hild.app.embedded import simulate_in_loop
     from hild.cli import build_parser
     from hild.cli.sim import config_from_args
-    from hild.embedded import simulate_in_loop
-    from hild.scenario import load_scenario
+    from hild.model.scenario import load_scenario
 
     argv = ["sim", "--duration", str(a.seconds), "--seed", str(a.seed), "--config", a.config]
     if a.rig:

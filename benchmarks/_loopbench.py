@@ -20,11 +20,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hild.gcpolicy import GcPolicy, LoopGc
-from hild.hostcheck import probe_host
-from hild.loopstats import CycleRecorder, count_above, percentiles
-from hild.rt import Syscalls, set_sched_fifo, set_sched_other, set_timer_slack
-from hild.timing import Tick, Ticker, WaitStrategy
+from hild.daemon.loopstats import CycleRecorder, count_above, percentiles
+from hild.daemon.timing import Tick, Ticker, WaitStrategy
+from hild.host.gcpolicy import GcPolicy, LoopGc
+from hild.host.hostcheck import probe_host
+from hild.host.rt import Syscalls, set_sched_fifo, set_sched_other, set_timer_slack
 
 LATE_NS = 100_000
 #: Wake-up lateness thresholds [µs] whose exceedance fractions every row reports (for choosing a margin).

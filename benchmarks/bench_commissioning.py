@@ -39,17 +39,17 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from hild.cli import main as hild  # noqa: E402
-from hild.gains import load_gains  # noqa: E402
-from hild.ident.config import config_from_dict  # noqa: E402
-from hild.ident.estimate import lumped_of  # noqa: E402
-from hild.ident.experiment import safe_controller, simulate_excitation  # noqa: E402
-from hild.ident.identify import METHODS, IdentifyOptions, identify  # noqa: E402
-from hild.ident.tune_check import COLUMNS as CHECK_COLUMNS  # noqa: E402
-from hild.ident.tune_check import monte_carlo_plants  # noqa: E402
-from hild.report import table  # noqa: E402
-from hild.scenario import Scenario, load_scenario  # noqa: E402
-from hild.simulate import batch, build_controller  # noqa: E402
-from hild.trajectories import Sine  # noqa: E402
+from hild.commission.config import config_from_dict  # noqa: E402
+from hild.commission.estimate import lumped_of  # noqa: E402
+from hild.commission.experiment import safe_controller, simulate_excitation  # noqa: E402
+from hild.commission.identify import METHODS, IdentifyOptions, identify  # noqa: E402
+from hild.commission.tune_check import COLUMNS as CHECK_COLUMNS  # noqa: E402
+from hild.commission.tune_check import monte_carlo_plants  # noqa: E402
+from hild.model.gains import load_gains  # noqa: E402
+from hild.model.report import table  # noqa: E402
+from hild.model.scenario import Scenario, load_scenario  # noqa: E402
+from hild.model.simulate import batch, build_controller  # noqa: E402
+from hild.model.trajectories import Sine  # noqa: E402
 
 SCENARIOS = ROOT / "benchmarks" / "scenarios"
 PARAMS = ("m", "B", "K", "flow_gain", "beta_over_vt", "C_t", "valve_tau")

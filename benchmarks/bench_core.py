@@ -26,11 +26,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hild import controllers
-from hild.gains import load_gains
-from hild.ops import ARRAY
-from hild.scenario import load_scenario
-from hild.simulate import batch, build_controller, closed_loop, spread_plants
+from hild.model import controllers
+from hild.model.gains import load_gains
+from hild.model.ops import ARRAY
+from hild.model.scenario import load_scenario
+from hild.model.simulate import batch, build_controller, closed_loop, spread_plants
 
 
 def percentile(xs: list[float], q: float) -> float:

@@ -25,12 +25,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hild import runtime
-from hild.config import load_config
-from hild.gcpolicy import LoopGc
-from hild.loopstats import CycleRecorder, count_above, percentiles
-from hild.scenario import load_scenario
-from hild.timing import Ticker
+from hild.app import runtime
+from hild.daemon.config import load_config
+from hild.daemon.loopstats import CycleRecorder, count_above, percentiles
+from hild.daemon.timing import Ticker
+from hild.host.gcpolicy import LoopGc
+from hild.model.scenario import load_scenario
 
 
 def bare_chunk(cfg: Any, seconds: float) -> tuple[list[int], int, int]:
@@ -55,7 +55,7 @@ def bare_chunk(cfg: Any, seconds: float) -> tuple[list[int], int, int]:
 
 
 def daemon_chunk(cfg: Any, seconds: float, k: int) -> dict[str, Any]:
-    from hild.embedded import simulate_in_loop
+    from hild.app.embedded import simulate_in_loop
 
     c = load_config(
         cfg.source, {"loop": {"duration": seconds, "rate": cfg.loop.rate}, "can": {"channel": f"bench-daemon-{k}"}}

@@ -56,7 +56,7 @@ def free_port() -> int:
 
 
 def quantiles_us(ns: np.ndarray) -> dict[str, float]:
-    """Nearest-rank quantiles of integer ns samples, in µs (as hild.loopstats computes them)."""
+    """Nearest-rank quantiles of integer ns samples, in µs (as hild.daemon.loopstats computes them)."""
     if ns.size == 0:
         return {k: math.nan for k, _ in QUANTILES}
     s = np.sort(ns)

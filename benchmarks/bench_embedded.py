@@ -29,17 +29,17 @@ from typing import Any
 
 import numpy as np
 
-from hild.config import load_config
+from hild.daemon.config import load_config
+from hild.model.scenario import load_scenario
 from hild.paths import config_dir
-from hild.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 GROUP = "239.74.163.2"  # IPv4 multicast group on the namespace's own loopback (tests/netns.py)
 
 
 def in_process(mode: str, seconds: float, k: int) -> dict[str, Any]:
-    from hild.embedded import simulate_in_loop
-    from hild.loopstats import percentiles
+    from hild.app.embedded import simulate_in_loop
+    from hild.daemon.loopstats import percentiles
 
     cfg = load_config(
         "sim",
@@ -82,7 +82,7 @@ def two_processes(seconds: float, workdir: Path) -> dict[str, Any]:
             [
                 sys.executable,
                 "-m",
-                "sim_target.cli",
+                "hild.cli.emulator",
                 "--config",
                 str(cpath),
                 "--scenario",

@@ -6,7 +6,7 @@ time: ratios and medians are what to compare, tails are mostly the hypervisor's)
 1. **lock-step step()** — the daemon's use: each cycle the loop's driver reads and writes (untimed), then
    ``emulator.step(now + 1 ms)`` is timed: drain one command, two RK4 steps at 2 kHz, two or three frames packed
    and sent to one receiver. References: the same python-can traffic alone (the command received, an empty
-   ``recv``, the frames sent from prepared messages to one receiver), and two RK4 steps of ``hild.plant.Plant``;
+   ``recv``, the frames sent from prepared messages to one receiver), and two RK4 steps of ``hild.model.plant.Plant``;
    and ``step()`` of a second emulator on a bus that neither receives nor sends (its own logic alone).
 2. **thread** — :class:`~sim_target.runner.EmulatorThread` at the integration rate (2 kHz), with a daemon-like
    1 kHz loop in the main thread (sleep + spin, ``CanDriver.read`` and ``write`` each cycle); and the same with
@@ -45,8 +45,8 @@ from benchmarks.bench_codec import timer_overhead_ns
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
-from hild.plant import Plant
-from hild.scenario import Scenario, load_scenario
+from hild.model.plant import Plant
+from hild.model.scenario import Scenario, load_scenario
 from sim_target.emulator import Emulator
 from sim_target.runner import EmulatorThread, make_ticker, run_paced, set_timer_slack
 

@@ -9,7 +9,7 @@ the embedded emulator (`hild excite --sim`), and what it costs.
    `hild identify` on the daemon's rows and on the candump log of the same run: true vs identified with 95%
    intervals, and the wall time of `hild identify` (median of --repeat in-process runs with file read) as a
    ratio to the offline simulation of the same excitation (`hild excite --simulate`'s work), measured here.
-   --fast: the same on the simulated clock (hild.ident.run.SimulatedClock: the lock-step loop as fast as it
+   --fast: the same on the simulated clock (hild.app.excite.SimulatedClock: the lock-step loop as fast as it
    computes, no stalls of the host).
 2. Over --seeds seeds, on the simulated clock: the worst and mean error per parameter and the interval
    coverage, through the daemon and offline.
@@ -32,15 +32,15 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from hild.app.excite import SimulatedClock, excite_in_loop, plan_for_daemon  # noqa: E402
 from hild.cli import main as hild  # noqa: E402
-from hild.config import load_config  # noqa: E402
-from hild.ident.config import config_from_dict  # noqa: E402
-from hild.ident.estimate import lumped_of  # noqa: E402
-from hild.ident.experiment import safe_controller, simulate_excitation  # noqa: E402
-from hild.ident.identify import identify  # noqa: E402
-from hild.ident.run import SimulatedClock, excite_in_loop, plan_for_daemon  # noqa: E402
-from hild.report import table  # noqa: E402
-from hild.scenario import load_scenario  # noqa: E402
+from hild.commission.config import config_from_dict  # noqa: E402
+from hild.commission.estimate import lumped_of  # noqa: E402
+from hild.commission.experiment import safe_controller, simulate_excitation  # noqa: E402
+from hild.commission.identify import identify  # noqa: E402
+from hild.daemon.config import load_config  # noqa: E402
+from hild.model.report import table  # noqa: E402
+from hild.model.scenario import load_scenario  # noqa: E402
 
 PARAMS = ("m", "B", "K", "flow_gain", "beta_over_vt", "C_t", "valve_tau")
 COLUMNS = (

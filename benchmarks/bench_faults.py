@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hild.plant import LoadProfile
-from hild.scenario import FaultSpec, load_scenario
+from hild.model.plant import LoadProfile
+from hild.model.scenario import FaultSpec, load_scenario
 from tests.daemon_support import run_sim, sim_config
 
 AT = 1.0

@@ -2,7 +2,7 @@
 
 The process first imports what the daemon carries (numpy, scipy, python-can, cantools, zenoh, rerun where
 installed, and hild itself), so the heap is the daemon's. The loop then runs ``sleep+spin`` with a 200 µs
-margin at ``--rate`` under three policies (:class:`hild.gcpolicy.GcPolicy`): ``default`` (collector on, heap
+margin at ``--rate`` under three policies (:class:`hild.host.gcpolicy.GcPolicy`): ``default`` (collector on, heap
 not frozen), ``freeze`` (start-up heap frozen, collector on) and ``freeze+disable``; each under the normal
 policy and SCHED_FIFO where permitted, interleaved in chunks. Each cycle does ``--work-us`` of float
 arithmetic and allocates a little, as any Python loop does: a telemetry-like tuple appended to a batch that is
@@ -43,11 +43,11 @@ from typing import Any
 
 from _loopbench import LoopSpec, burn, calibrate, environment, fmt, run_repeated, write_json
 
-from hild.gcpolicy import GcPolicy
-from hild.rt import RtRequest, apply_realtime, default_syscalls, set_sched_fifo, set_sched_other
-from hild.timing import Tick, WaitStrategy
+from hild.daemon.timing import Tick, WaitStrategy
+from hild.host.gcpolicy import GcPolicy
+from hild.host.rt import RtRequest, apply_realtime, default_syscalls, set_sched_fifo, set_sched_other
 
-HEAVY = ("numpy", "scipy.signal", "scipy.linalg", "can", "cantools", "zenoh", "rerun", "hild.controllers")
+HEAVY = ("numpy", "scipy.signal", "scipy.linalg", "can", "cantools", "zenoh", "rerun", "hild.model.controllers")
 
 
 def import_heavy() -> list[str]:

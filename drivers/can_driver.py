@@ -73,7 +73,11 @@ class CanDriver(IODriver):
     ) -> None:
         super().__init__()
         self.config = config if config is not None else CanConfig()
-        self.protocol = protocol if protocol is not None else Protocol.load(self.config.dbc)
+        if protocol is None:
+            if self.config.dbc is None:
+                raise ProtocolError("the CAN driver needs a protocol: give CanConfig.dbc or a Protocol")
+            protocol = Protocol.load(self.config.dbc)
+        self.protocol = protocol
         cmd, hb = _codec(self.protocol, "VALVE_COMMAND"), _codec(self.protocol, "HILD_HEARTBEAT")
         lost = self.config.max_lost_frames
         self._pos = Input(_codec(self.protocol, "SENSOR_POSITION"), lost)

@@ -181,9 +181,9 @@ class Protocol(Mapping[str, MessageCodec]):
             self._by_id[codec.frame_id] = codec
 
     @classmethod
-    def load(cls, path: str | Path | None = None) -> Protocol:
-        """Load and check a DBC (default: the shipped ``hild.dbc``); :class:`ProtocolError` if unusable."""
-        dbc = Path(path) if path is not None else default_dbc_path()
+    def load(cls, path: str | Path) -> Protocol:
+        """Load and check a DBC; :class:`ProtocolError` if unusable."""
+        dbc = Path(path)
         try:
             database = cantools.database.load_file(str(dbc), database_format="dbc", strict=True)
         except (OSError, cantools.database.Error, ValueError) as err:
@@ -222,15 +222,3 @@ class Protocol(Mapping[str, MessageCodec]):
         if codec is None:
             return FrameStatus.UNKNOWN_ID, -1, ()
         return codec.unpack(data)
-
-
-def default_dbc_path() -> Path:
-    """The shipped DBC: ``hild.dbc`` in the configuration folder (:func:`hild.paths.config_dir`)."""
-    from hild.paths import config_dir
-
-    try:
-        return config_dir() / DBC_NAME
-    except ImportError as err:
-        raise ProtocolError(
-            f"the shipped {DBC_NAME} cannot be located ({err}); give the DBC path or set HILD_CONFIG_DIR"
-        ) from err

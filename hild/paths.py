@@ -25,6 +25,11 @@ def config_dir() -> Path:
     return Path(hild.configs.__file__).resolve().parent
 
 
+def shipped_dbc() -> Path:
+    """The shipped DBC: ``hild.dbc`` in the configuration folder (:func:`config_dir`)."""
+    return config_dir() / "hild.dbc"
+
+
 def resolve(name_or_path: str, kind: str, suffix: str = ".toml", what: str = "") -> Path:
     """Resolve ``name_or_path``: an existing file path, or the name of a shipped file under ``configs/<kind>``.
 

@@ -31,7 +31,8 @@ from typing import Any
 import can
 
 from drivers.codec import Protocol
-from hild.scenario import FaultSpec, Scenario
+from hild.model.scenario import FaultSpec, Scenario
+from hild.paths import shipped_dbc
 from sim_target.amplifier import AmpState, ValveAmplifier
 from sim_target.errors import SimConfigError
 from sim_target.injection import FREEZE, SILENT, VALUE, FaultPlan, MessageFaults
@@ -90,7 +91,7 @@ class Emulator:
         _check_range("sensor_phase", sensor_phase, 0.0, 1.0, hi_open=True)
         self.scenario = scenario
         self.spec = spec
-        self.protocol = protocol if protocol is not None else Protocol.load()
+        self.protocol = protocol if protocol is not None else Protocol.load(shipped_dbc())
         cmd = message_codec(self.protocol, "VALVE_COMMAND")
         self.seed = scenario.seeds[0] if seed is None else int(seed)
         self._bus = bus

@@ -1,6 +1,6 @@
 """Fault specifications of the emulator: what each kind means, which fields it takes, and the ``--fault`` syntax.
 
-A fault is a :class:`hild.scenario.FaultSpec` (a ``[[faults]]`` table of a scenario file, or a ``--fault``
+A fault is a :class:`hild.model.scenario.FaultSpec` (a ``[[faults]]`` table of a scenario file, or a ``--fault``
 argument of ``hild-sim``). It is active from ``at`` [s after the emulator's first step] for ``duration`` [s]
 (0: until the end). The kinds:
 
@@ -25,7 +25,7 @@ spike          position, pressure         adds ``value`` to one sample at ``at``
                                           > 0
 =============  =========================  ======================================================================
 
-``--fault`` syntax: ``KIND[:TARGET][:KEY=VALUE]...`` with the keys of :data:`hild.scenario.FAULT_SPEC`, e.g.
+``--fault`` syntax: ``KIND[:TARGET][:KEY=VALUE]...`` with the keys of :data:`hild.model.scenario.FAULT_SPEC`, e.g.
 ``drop:position:at=2:duration=0.1:probability=0.5`` or ``bus_off:at=1:duration=0.05``.
 """
 
@@ -35,7 +35,7 @@ import dataclasses
 import math
 
 from hild.errors import ConfigError
-from hild.scenario import FAULT_KINDS, FAULT_SPEC, FAULT_TARGETS, FaultSpec
+from hild.model.scenario import FAULT_KINDS, FAULT_SPEC, FAULT_TARGETS, FaultSpec
 from hild.schema import validate
 from sim_target.errors import FaultSpecError
 

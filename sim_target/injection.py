@@ -29,7 +29,7 @@ from drivers.errorframes import (
     CAN_ERR_PROT,
     CAN_ERR_RESTARTED,
 )
-from hild.scenario import FaultSpec
+from hild.model.scenario import FaultSpec
 from sim_target.faults import BUS_KINDS, FRAME_TARGETS, check_fault, describe
 
 #: A time later than any run (ns).

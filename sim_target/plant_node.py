@@ -1,6 +1,6 @@
 """The true plant of the emulator on its fixed integration grid, and the truth it exposes.
 
-The plant (:class:`hild.plant.Plant` with the scenario's true parameters, valve lag included) advances in
+The plant (:class:`hild.model.plant.Plant` with the scenario's true parameters, valve lag included) advances in
 steps of ``h = 1 / integration_rate``: grid instant ``n`` is ``round(n * 1e9 / integration_rate)`` ns after the
 emulator's start. Over each step the spool drive, plus input noise while the amplifier drives, and the load
 ``F_L`` at the step's start are held (a zero-order hold, as in the offline simulation), and RK4 integrates one
@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import random
 
-from hild.plant import Plant
-from hild.scenario import Scenario
+from hild.model.plant import Plant
+from hild.model.scenario import Scenario
 
 
 class Truth:

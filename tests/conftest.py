@@ -23,21 +23,21 @@ def protocol() -> Any:
 
 @pytest.fixture(scope="session")
 def realistic() -> Any:
-    from hild.scenario import load_scenario
+    from hild.model.scenario import load_scenario
 
     return load_scenario("realistic")
 
 
 @pytest.fixture(scope="session")
 def paper() -> Any:
-    from hild.scenario import load_scenario
+    from hild.model.scenario import load_scenario
 
     return load_scenario("paper")
 
 
 @pytest.fixture(scope="session")
 def tuned() -> Any:
-    from hild.gains import load_gains
+    from hild.model.gains import load_gains
 
     return load_gains("tuned")
 
@@ -54,7 +54,7 @@ def realistic_recording() -> Any:
 
 @pytest.fixture(scope="session")
 def realistic_identified(realistic_recording: Any) -> Any:
-    from hild.ident.identify import identify
+    from hild.commission.identify import identify
 
     sc, rec = realistic_recording
     return identify(rec, sc.nominal)
@@ -62,7 +62,7 @@ def realistic_identified(realistic_recording: Any) -> Any:
 
 @pytest.fixture(scope="session")
 def flow2_identified() -> Any:
-    from hild.ident.identify import identify
+    from hild.commission.identify import identify
     from tests.ident_support import record
 
     sc, rec = record("flow2")

@@ -12,9 +12,9 @@ import numpy as np
 
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
-from hild.config import DaemonConfig, load_config
-from hild.daemon import Daemon, RunReport
-from hild.scenario import FaultSpec, Scenario, load_scenario
+from hild.daemon.config import DaemonConfig, load_config
+from hild.daemon.loop import Daemon, RunReport
+from hild.model.scenario import FaultSpec, Scenario, load_scenario
 from hild.telemetry.schema import rows_to_array
 from sim_target.emulator import Emulator
 from tests.fakeclock import FakeClock

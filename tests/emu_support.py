@@ -15,7 +15,7 @@ from drivers.base import Measurement
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
-from hild.scenario import FaultSpec, Noise, Scenario
+from hild.model.scenario import FaultSpec, Noise, Scenario
 from sim_target.emulator import Emulator
 from tests.conftest import DBC_PATH
 

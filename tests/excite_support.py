@@ -7,10 +7,10 @@ import itertools
 from pathlib import Path
 from typing import Any
 
-from hild.config import DaemonConfig, load_config
-from hild.ident.config import config_from_dict
-from hild.ident.run import DaemonExcitation, ExciteResult, excite_in_loop, plan_for_daemon
-from hild.scenario import Scenario, load_scenario
+from hild.app.excite import DaemonExcitation, ExciteResult, excite_in_loop, plan_for_daemon
+from hild.commission.config import config_from_dict
+from hild.daemon.config import DaemonConfig, load_config
+from hild.model.scenario import Scenario, load_scenario
 from tests.fakeclock import FakeClock
 
 _channels = itertools.count()

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hild.ident.config import config_from_dict
-from hild.ident.experiment import safe_controller, simulate_excitation
-from hild.ident.recording import Recording
-from hild.scenario import Noise, Scenario, load_scenario
+from hild.commission.config import config_from_dict
+from hild.commission.experiment import safe_controller, simulate_excitation
+from hild.commission.recording import Recording
+from hild.model.scenario import Noise, Scenario, load_scenario
 
 #: Plants the hand-tuned gains were not made for (flow gain x2, bulk modulus x0.6), next to the benchmarks.
 BENCH_SCENARIOS = Path(__file__).resolve().parent.parent / "benchmarks" / "scenarios"

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from hild.cli import main
-from hild.config import load_config
+from hild.daemon.config import load_config
 from hild.errors import ConfigError
 from hild.paths import config_dir
 

@@ -9,14 +9,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hild import controllers
-from hild.controllers.backstepping import BacksteppingLaw
-from hild.controllers.observer import design
-from hild.gains import GainSet
-from hild.ops import ARRAY, FLOAT
-from hild.params import PlantParams
-from hild.scenario import Scenario
-from hild.simulate import build_controller, closed_loop
+from hild.model import controllers
+from hild.model.controllers.backstepping import BacksteppingLaw
+from hild.model.controllers.observer import design
+from hild.model.gains import GainSet
+from hild.model.ops import ARRAY, FLOAT
+from hild.model.params import PlantParams
+from hild.model.scenario import Scenario
+from hild.model.simulate import build_controller, closed_loop
 
 NOMINAL = PlantParams()
 
@@ -75,7 +75,7 @@ def test_eso_estimates_converge_to_the_true_lumped_disturbances(realistic: Scena
 
 def test_eso_estimates_a_constant_load_exactly() -> None:
     # Exact model, constant 300 N load from t = 0: d2 = -F/m, d3 = 0 once settled.
-    from hild.plant import Plant
+    from hild.model.plant import Plant
 
     ts = 1e-3
     c = controllers.EsoBsmc(controllers.EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, ts)
@@ -168,7 +168,7 @@ def test_skip_keeps_the_estimates_on_time(name: str, tuned: GainSet) -> None:
     # A plant coasting under a held command, sampled every period by one controller and with a 15-period gap
     # by another that is told of the gap: their estimates agree after the gap, within what one correction
     # removes; without skip() the second one's velocity estimate would be off by the whole gap.
-    from hild.plant import Plant
+    from hild.model.plant import Plant
 
     ts = 1e-3
     a = controllers.make(name, tuned.for_controller(name), NOMINAL, ts)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hild.scenario import FaultSpec
-from hild.supervisor import Fault, State
+from hild.daemon.supervisor import Fault, State
+from hild.model.scenario import FaultSpec
 from tests.daemon_support import SimRun, run_sim, sim_config
 
 RATE = 1000.0
@@ -63,7 +63,7 @@ def test_each_fault_reaches_the_safe_state_in_bounded_cycles_and_latches(
 def test_a_load_the_cylinder_cannot_hold_trips_on_following_error(realistic) -> None:
     # 5 kN against a piston whose force at 10 MPa is 3.1 kN: the rod is pushed away whatever the valve does.
     # (The pressure trip, which would come first, is set out of the way.)
-    from hild.plant import LoadProfile
+    from hild.model.plant import LoadProfile
 
     overload = realistic.with_overrides(load=LoadProfile(0.0, 0.0, ((FAULT_AT, 5000.0),)))
     cfg = sim_config(loop={"duration": 1.6}, safety={"following_error": 0.002, "pressure_max": 20e6})
@@ -188,7 +188,7 @@ def test_overrun_streak_trips(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_a_stalled_loop_resumes_without_a_kick(stall_ms: int, realistic) -> None:
     # The host stops the process for a while (the loop skips those cycles): the observers are advanced over
     # the gap, so the next correction does not read the whole gap as a disturbance and kick the valve.
-    from hild.embedded import embedded_scenario
+    from hild.app.embedded import embedded_scenario
 
     done: dict[str, bool] = {}
 

@@ -18,7 +18,7 @@ from drivers.base import NO_SAMPLE_AGE_NS, BusState
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus, Protocol
-from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, EncodeError
+from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, EncodeError, ProtocolError
 from tests.conftest import DBC_PATH
 
 PROTOCOL = Protocol.load(DBC_PATH)
@@ -480,4 +480,11 @@ def test_config_names_the_dbc(channel: str, rig: FakeRig) -> None:
 
 def test_default_dbc_is_found_through_the_config_dir(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("HILD_CONFIG_DIR", str(DBC_PATH.parent))
-    assert set(Protocol.load()) == set(PROTOCOL)
+    from hild.paths import shipped_dbc
+
+    assert set(Protocol.load(shipped_dbc())) == set(PROTOCOL)
+
+
+def test_driver_without_a_protocol_or_dbc_is_refused() -> None:
+    with pytest.raises(ProtocolError, match="needs a protocol"):
+        CanDriver(CanConfig(channel=new_channel()))

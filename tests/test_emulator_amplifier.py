@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from drivers import crc
 from drivers.codec import FrameStatus
 from drivers.errorframes import CAN_ERR_RESTARTED
-from hild.scenario import Noise, Scenario
+from hild.model.scenario import Noise, Scenario
 from sim_target.amplifier import AmpState, ValveAmplifier
 from tests.emu_support import MS, PROTOCOL, LockStep, sent_bus, variant
 

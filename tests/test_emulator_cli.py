@@ -13,7 +13,7 @@ import pytest
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus
-from sim_target.cli import main
+from hild.cli.emulator import main
 from tests.emu_support import PROTOCOL, new_channel
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,7 +54,7 @@ def test_short_run_feeds_a_driver_and_prints_the_summary(capsys: pytest.CaptureF
 def test_sigterm_stops_cleanly_with_a_summary(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_target.cli", "--config", SIM_CONFIG, "--wait", "sleep", "--log-level", "info"],
+        [sys.executable, "-m", "hild.cli.emulator", "--config", SIM_CONFIG, "--wait", "sleep", "--log-level", "info"],
         cwd=tmp_path,
         env=env,
         stdout=subprocess.PIPE,

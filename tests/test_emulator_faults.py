@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from drivers.base import NO_SAMPLE_AGE_NS, BusState
 from drivers.codec import FrameStatus
-from hild.scenario import FaultSpec, Noise, Scenario, load_scenario
+from hild.model.scenario import FaultSpec, Noise, Scenario, load_scenario
 from sim_target.amplifier import AmpState
 from sim_target.errors import FaultSpecError
 from sim_target.faults import describe, parse_fault

@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from hild.plant import Plant
-from hild.scenario import Noise, Scenario
+from hild.model.plant import Plant
+from hild.model.scenario import Noise, Scenario
 from sim_target.plant_node import PlantNode
 from tests.emu_support import MS, PROTOCOL, LockStep, variant
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from hild.scenario import Scenario
+from hild.model.scenario import Scenario
 from sim_target.emulator import Emulator
 from sim_target.errors import SimConfigError, SimOperationError
 from sim_target.runner import EmulatorThread, make_ticker, run_paced

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from drivers.codec import FrameStatus
 from drivers.e2e import E2EReceiver
-from hild.scenario import Noise, Scenario
+from hild.model.scenario import Noise, Scenario
 from sim_target.errors import SimConfigError
 from sim_target.sensors import Schedule
 from tests.emu_support import MS, PROTOCOL, US, LockStep, decode, variant
@@ -135,7 +135,8 @@ def test_bad_emulator_arguments_name_the_argument(realistic: Scenario, key: str,
 
 
 def test_the_emulator_refuses_a_protocol_without_its_messages(tmp_path: Path) -> None:
-    from drivers.codec import Protocol, default_dbc_path
+    from drivers.codec import Protocol
+    from hild.paths import shipped_dbc as default_dbc_path
     from sim_target.sensors import message_codec
 
     shipped = default_dbc_path().read_text()

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import pytest
 
 from hild.errors import ConfigError
-from hild.gcpolicy import GcPolicy, LoopGc
+from hild.host.gcpolicy import GcPolicy, LoopGc
 
 
 @pytest.fixture(autouse=True)

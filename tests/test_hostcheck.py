@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from hild.hostcheck import format_host_report, parse_cpu_list, probe_host
+from hild.host.hostcheck import format_host_report, parse_cpu_list, probe_host
 
 UNLIMITED = -1
 

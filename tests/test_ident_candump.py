@@ -12,11 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.codec import Protocol
+from hild.commission.candump import cycles_of
+from hild.commission.grid import MAX_FILL
+from hild.commission.recording import Recording, read_recording
 from hild.errors import RecordingError
-from hild.ident.candump import cycles_of
-from hild.ident.grid import MAX_FILL
-from hild.ident.recording import Recording, read_recording
-from hild.scenario import Scenario
+from hild.model.scenario import Scenario
 from tests.conftest import DBC_PATH
 
 PROTOCOL = Protocol.load(DBC_PATH)
@@ -173,6 +173,6 @@ def test_long_holes_stay_holes(rec: Recording, tmp_path: Path) -> None:
     back = read_recording(path)
     assert np.isnan(back.u[1000 : 1001 + MAX_FILL]).all() and back.meta["cycles_filled"] == "0"
     with pytest.raises(RecordingError, match="NaN or infinite sample"):
-        from hild.ident.checks import check_recording
+        from hild.commission.checks import check_recording
 
         check_recording(back)

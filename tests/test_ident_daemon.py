@@ -18,15 +18,15 @@ import can
 import numpy as np
 import pytest
 
+from hild.app.excite import ExciteResult
 from hild.cli import main
+from hild.commission.estimate import lumped_of
+from hild.commission.identify import Identification, IdentifyOptions, identify
+from hild.commission.openloop import OpenLoopController
+from hild.commission.recording import read_recording
+from hild.daemon.supervisor import Fault
 from hild.errors import ExcitationError, RecordingError
-from hild.ident.estimate import lumped_of
-from hild.ident.identify import Identification, IdentifyOptions, identify
-from hild.ident.openloop import OpenLoopController
-from hild.ident.recording import read_recording
-from hild.ident.run import ExciteResult
-from hild.scenario import load_scenario
-from hild.supervisor import Fault
+from hild.model.scenario import load_scenario
 from tests.excite_support import daemon_config, excite, plan
 from tests.test_ident_identify import BIAS, TOLERANCE
 
@@ -192,9 +192,9 @@ def test_the_daemon_limits_name_their_keys() -> None:
 def test_candump_log_of_hild_sim_gives_its_recording(tmp_path: Path) -> None:
     """A plain `hild sim` run (ESO-BSMC on the sine, the scenario's load acting) with --can-log and
     --recording: the log read through the codec gives the samples of the recording."""
-    from hild.embedded import simulate_in_loop
-    from hild.ident.recording import Recording
-    from hild.runmetrics import control_window
+    from hild.app.embedded import simulate_in_loop
+    from hild.commission.recording import Recording
+    from hild.daemon.runmetrics import control_window
     from tests.fakeclock import FakeClock
 
     cfg = daemon_config(loop={"duration": 2.0})

@@ -10,13 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hild.cli import main
+from hild.commission import jets
+from hild.commission.config import config_from_dict
+from hild.commission.excitation import ExcitationProfile, Multisine, OpenLoopCommand, Sweep
+from hild.commission.limits import Limits, check, predict_closed_loop, predict_open_loop
+from hild.commission.plan import plan_excitation
 from hild.errors import ConfigError, ExcitationError
-from hild.ident import jets
-from hild.ident.config import config_from_dict
-from hild.ident.excitation import ExcitationProfile, Multisine, OpenLoopCommand, Sweep
-from hild.ident.limits import Limits, check, predict_closed_loop, predict_open_loop
-from hild.ident.plan import plan_excitation
-from hild.params import PlantParams
+from hild.model.params import PlantParams
 
 PROFILES = {
     "multisine": ExcitationProfile(Multisine(0.2, 20.0, 10.0, 40, 1.0), 0.005, 20.0, 1.0, 0.001),

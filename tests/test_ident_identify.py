@@ -17,13 +17,13 @@ from pathlib import Path
 import pytest
 
 from hild.cli import main
+from hild.commission.equation_error import equation_error
+from hild.commission.estimate import lumped_of
+from hild.commission.identify import Identification, IdentifyOptions, identify
+from hild.commission.model import load_model, model_toml
+from hild.commission.recording import Recording
 from hild.errors import ConfigError, ScenarioError
-from hild.ident.equation_error import equation_error
-from hild.ident.estimate import lumped_of
-from hild.ident.identify import Identification, IdentifyOptions, identify
-from hild.ident.model import load_model, model_toml
-from hild.ident.recording import Recording
-from hild.scenario import Noise, Scenario, load_scenario, scenario_from_dict
+from hild.model.scenario import Noise, Scenario, load_scenario, scenario_from_dict
 from tests.ident_support import record
 
 BIAS = 0.003
@@ -195,9 +195,9 @@ def test_cli_identify_names_a_missing_recording(tmp_path: Path, capsys: pytest.C
 
 def test_an_unmeasured_changing_load_is_refused_not_identified() -> None:
     """The realistic scenario's load (50 N sine + 200 N step) acting during the run: no model explains it."""
+    from hild.commission.config import config_from_dict
+    from hild.commission.experiment import safe_controller, simulate_excitation
     from hild.errors import RecordingError
-    from hild.ident.config import config_from_dict
-    from hild.ident.experiment import safe_controller, simulate_excitation
 
     sc = load_scenario("realistic")
     ctrl = safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate)

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hild.commission.checks import check_recording, resample_uniform
+from hild.commission.recording import Recording, read_recording
 from hild.errors import RecordingError
-from hild.ident.checks import check_recording, resample_uniform
-from hild.ident.recording import Recording, read_recording
-from hild.scenario import Scenario
+from hild.model.scenario import Scenario
 
 
 @pytest.fixture(scope="module")
@@ -184,8 +184,8 @@ def test_rrd_with_the_telemetry_layout(
 
 def test_position_in_mm_within_the_range_is_caught_by_the_mass(rec: Recording) -> None:
     """A position 1000x too large that still fits 0.5 m passes the range check, not the motion equation."""
-    from hild.ident.identify import identify
-    from hild.params import PlantParams
+    from hild.commission.identify import identify
+    from hild.model.params import PlantParams
 
     small = _copy(rec, y=rec.y * 1e3 * 0.05)  # a 0.25 mm-scale run written in mm, labelled m
     with pytest.raises(RecordingError, match=r"moving mass of .* x the nominal 300 kg: check the units of y"):

@@ -1,5 +1,5 @@
 """What ``hild identify`` reads from an .rrd is what the daemon's telemetry writes: ``hild sim --record`` rows read
-back by :func:`hild.ident.recording.read_recording` match the run's own recording of the controlled part."""
+back by :func:`hild.commission.recording.read_recording` match the run's own recording of the controlled part."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hild.commission.recording import read_recording
+from hild.commission.rrd import rigs_in
 from hild.errors import RecordingError
-from hild.ident.recording import read_recording
-from hild.ident.rrd import rigs_in
 from hild.telemetry.ingest import write_rrd
 from hild.telemetry.schema import ROW_SIZE, encode_batch, rows_to_array
 from tests.daemon_telemetry_support import ROOT

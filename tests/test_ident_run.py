@@ -15,20 +15,20 @@ import pytest
 
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
+from hild.app.excite import excite_on_bus, recording_from_rows
 from hild.cli import main
-from hild.daemon import RunReport
+from hild.commission.excitation import Multisine, OpenLoopCommand
+from hild.commission.grid import MAX_FILL
+from hild.commission.limits import Limits
+from hild.commission.openloop import LeadIn, OpenLoopController
+from hild.commission.recording import read_recording
+from hild.commission.safety import daemon_limits
+from hild.daemon.loop import RunReport
 from hild.errors import ConfigError, RecordingError
-from hild.ident.excitation import Multisine, OpenLoopCommand
-from hild.ident.grid import MAX_FILL
-from hild.ident.limits import Limits
-from hild.ident.openloop import LeadIn, OpenLoopController
-from hild.ident.recording import read_recording
-from hild.ident.run import excite_on_bus, recording_from_rows
-from hild.ident.safety import daemon_limits
-from hild.params import PlantParams
-from hild.scenario import load_scenario
+from hild.model.params import PlantParams
+from hild.model.scenario import load_scenario
+from hild.model.trajectories import Sine
 from hild.telemetry.schema import DTYPE
-from hild.trajectories import Sine
 from sim_target.emulator import Emulator
 from tests.excite_support import daemon_config, plan
 from tests.fakeclock import FakeClock

@@ -16,17 +16,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hild import controllers
 from hild.cli import main
-from hild.gains import load_gains
-from hild.ident.identify import Identification
-from hild.ident.model import load_model, model_toml
-from hild.ident.tune import Tuner, TuneSpec, get_gain, set_gains, tuning_plants
-from hild.ident.tune_check import Variant, check, monte_carlo_plants, tuning_scenario
-from hild.ops import ARRAY
-from hild.params import PlantParams
-from hild.scenario import Scenario, load_scenario
-from hild.simulate import batch, closed_loop
+from hild.commission.identify import Identification
+from hild.commission.model import load_model, model_toml
+from hild.commission.tune import Tuner, TuneSpec, get_gain, set_gains, tuning_plants
+from hild.commission.tune_check import Variant, check, monte_carlo_plants, tuning_scenario
+from hild.model import controllers
+from hild.model.gains import load_gains
+from hild.model.ops import ARRAY
+from hild.model.params import PlantParams
+from hild.model.scenario import Scenario, load_scenario
+from hild.model.simulate import batch, closed_loop
 
 
 def test_plants_spread_within_the_wider_of_spread_and_interval() -> None:

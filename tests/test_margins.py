@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import cont2discrete
 
-from hild.gains import GainSet
-from hild.params import PlantParams
+from hild.model.gains import GainSet
+from hild.model.params import PlantParams
 
 
 def test_tuned_pid_has_6_db_gain_and_40_degrees_phase_margin(tuned: GainSet) -> None:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hild.metrics import compute, metric_arrays
+from hild.model.metrics import compute, metric_arrays
 
 T = np.arange(10001) * 1e-3
 

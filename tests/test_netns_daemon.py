@@ -45,7 +45,7 @@ def test_daemon_and_emulator_in_two_processes_over_udp_multicast(tmp_path: Path)
             [
                 sys.executable,
                 "-m",
-                "sim_target.cli",
+                "hild.cli.emulator",
                 "--config",
                 str(cfg),
                 "--scenario",

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from hild.ops import ARRAY
-from hild.params import PlantParams
-from hild.plant import LoadProfile, Plant
+from hild.model.ops import ARRAY
+from hild.model.params import PlantParams
+from hild.model.plant import LoadProfile, Plant
 
 
 def test_natural_frequency_is_about_100_rad_s() -> None:

@@ -11,7 +11,7 @@ from typing import TypeVar
 import pytest
 
 from hild.errors import ConfigError
-from hild.rt import (
+from hild.host.rt import (
     MCL_CURRENT,
     MCL_FUTURE,
     LinuxSyscalls,

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 
 from hild.errors import GainsError, ScenarioError
-from hild.gains import gains_to_toml, load_gains
-from hild.scenario import load_scenario, scenario_from_dict
-from hild.trajectories import FilteredSteps, MultiSine
+from hild.model.gains import gains_to_toml, load_gains
+from hild.model.scenario import load_scenario, scenario_from_dict
+from hild.model.trajectories import FilteredSteps, MultiSine
 
 
 def test_shipped_scenarios() -> None:
@@ -46,7 +46,7 @@ def test_out_of_range_names_the_limit(tmp_path: Path) -> None:
     f = _write(tmp_path, '[scenario]\nname = "x"\n[truth]\nscale = { B = -1.0 }\n')
     with pytest.raises(ScenarioError, match=r"truth.scale.B = -1.0: out of range, expected number in \(0, inf\]"):
         load_scenario(str(f))
-    # the emulator's RK4 step is at most 1 ms, as the offline plant's (hild.scenario.MAX_INTEGRATION_STEP)
+    # the emulator's RK4 step is at most 1 ms, as the offline plant's (hild.model.scenario.MAX_INTEGRATION_STEP)
     f = _write(tmp_path, '[scenario]\nname = "x"\n[emulator]\nintegration_rate = 500.0\n')
     with pytest.raises(ScenarioError, match=r"emulator.integration_rate = 500.0: out of range, .* \[1000, 20000\]"):
         load_scenario(str(f))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from hild.sdnotify import Notifier, watchdog_interval
+from hild.host.sdnotify import Notifier, watchdog_interval
 
 
 @pytest.fixture

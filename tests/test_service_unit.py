@@ -30,7 +30,7 @@ def test_the_unit_asks_for_what_the_daemon_does() -> None:
     # a crash restarts into the latched fault (the state directory keeps it), a bad config does not restart
     assert service["Restart"] == "on-failure" and service["StateDirectory"] == "hild"
     assert service["RestartPreventExitStatus"] == "2"
-    # real time the daemon asks for itself (hild.rt): allowed here
+    # real time the daemon asks for itself (hild.host.rt): allowed here
     assert service["CPUSchedulingPolicy"] == "fifo" and int(service["CPUSchedulingPriority"]) <= 95
     assert int(service["LimitRTPRIO"]) >= int(service["CPUSchedulingPriority"])
     assert service["LimitMEMLOCK"] == "infinity"

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from hild.cli import main
-from hild.gains import GainSet
-from hild.metrics import PAPER_TABLE1
-from hild.scenario import Noise, Scenario
-from hild.simulate import batch, build_controller, closed_loop, spread_plants, summarize_batch
+from hild.model.gains import GainSet
+from hild.model.metrics import PAPER_TABLE1
+from hild.model.scenario import Noise, Scenario
+from hild.model.simulate import batch, build_controller, closed_loop, spread_plants, summarize_batch
 
 ORDER = ("pid", "backstepping", "eso-bsmc")
 

@@ -7,9 +7,9 @@ from dataclasses import replace
 
 import pytest
 
-from hild.config import CONFIG_SPEC, SafetyConfig
+from hild.daemon.config import CONFIG_SPEC, SafetyConfig
+from hild.daemon.supervisor import AmpState, BusState, Fault, State, Supervisor
 from hild.schema import validate
-from hild.supervisor import AmpState, BusState, Fault, State, Supervisor
 
 PERIOD = 1e-3
 NS = 1_000_000  # one cycle in ns

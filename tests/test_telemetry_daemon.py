@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from hild.cli import main as hild_main
-from hild.ident.recording import read_recording
+from hild.commission.recording import read_recording
 from hild.telemetry.rerun_log import ENTITIES
 from hild.telemetry.schema import SCHEMA_ID, SCHEMA_VERSION
 from tests.daemon_telemetry_support import (
@@ -262,7 +262,7 @@ def test_options_become_the_telemetry_config() -> None:
 
 
 def test_wait_for_subscriber_gives_up_after_its_timeout() -> None:
-    from hild.cli.sim_telemetry import wait_for_subscriber
+    from hild.app.runtime import wait_for_subscriber
 
     class Pub:
         def __init__(self, after: int) -> None:

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hild.daemon import Daemon
-from hild.scenario import FaultSpec
+from hild.daemon.loop import Daemon
+from hild.model.scenario import FaultSpec
 from hild.telemetry.config import zenoh_config
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.schema import FIELD_NAMES

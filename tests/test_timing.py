@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hild.daemon.loopstats import CycleRecorder
+from hild.daemon.timing import DEFAULT_MARGIN_NS, Ticker, WaitStrategy
 from hild.errors import ConfigError
-from hild.loopstats import CycleRecorder
-from hild.timing import DEFAULT_MARGIN_NS, Ticker, WaitStrategy
 from tests.fakeclock import FakeClock
 
 P = 1_000_000  # 1 kHz

@@ -27,7 +27,7 @@ VCAN_MARKS = [
 def start_hild_sim(args: list[str], scenario_name: str) -> subprocess.Popen[str]:
     """``hild-sim ARGS --log-level info`` on this checkout; returns once it says it emulates ``scenario_name`` on
     socketcan:vcan0 (asserting that within :data:`START_TIMEOUT_S`). The caller ends it by its handle."""
-    argv = [sys.executable, "-m", "sim_target.cli", *args, "--log-level", "info"]
+    argv = [sys.executable, "-m", "hild.cli.emulator", *args, "--log-level", "info"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

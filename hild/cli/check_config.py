@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from hild.config import load_config
+from hild.daemon.config import load_config
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -9,7 +9,7 @@ import time
 from typing import TYPE_CHECKING, TextIO
 
 if TYPE_CHECKING:
-    from hild.daemon import RunReport
+    from hild.daemon.loop import RunReport
 
 #: Exit status of a daemon run (``hild run``, ``hild sim``) that ended with a fault latched.
 EXIT_FAULT = 3

@@ -11,12 +11,12 @@ from typing import Any
 import numpy as np
 
 from hild.cli.common import Progress, nonneg_int, positive_float
+from hild.commission.config import ExciteConfig, load_config
+from hild.commission.experiment import simulate_excitation
+from hild.commission.grid import MAX_FILL
+from hild.commission.plan import ExcitationPlan, plan_excitation
 from hild.errors import ConfigError, RecordingError
-from hild.ident.config import ExciteConfig, load_config
-from hild.ident.experiment import simulate_excitation
-from hild.ident.grid import MAX_FILL
-from hild.ident.plan import ExcitationPlan, plan_excitation
-from hild.scenario import load_scenario
+from hild.model.scenario import load_scenario
 
 MODES = ("check", "simulate", "sim", "run")
 
@@ -160,7 +160,7 @@ def _print_plan(plan: ExcitationPlan, model: str) -> None:
 
 
 def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
-    from hild.config import load_config as load_daemon_config
+    from hild.daemon.config import load_config as load_daemon_config
 
     name = args.config or ("rig" if mode == "run" else "sim")
     if mode == "run":
@@ -180,7 +180,7 @@ def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
 
 
 def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -> int:
-    from hild.ident.run import SimulatedClock, excite_in_loop, excite_on_bus, plan_for_daemon
+    from hild.app.excite import SimulatedClock, excite_in_loop, excite_on_bus, plan_for_daemon
 
     cfg = _daemon_config(args, mode)  # all-or-nothing: nothing is opened before the plan has passed
     scenario = load_scenario(cfg.sim.scenario) if mode == "sim" else None

@@ -8,14 +8,14 @@ import sys
 from pathlib import Path
 
 from hild.cli.common import Progress, positive_float
+from hild.commission.identify import METHODS, IdentifyOptions, identify
+from hild.commission.model import model_toml
+from hild.commission.plot import plot_identification
+from hild.commission.recording import read_recording
+from hild.commission.report import estimate_rows, estimate_table, fit_table, summary
 from hild.errors import ConfigError
-from hild.ident.identify import METHODS, IdentifyOptions, identify
-from hild.ident.model import model_toml
-from hild.ident.plot import plot_identification
-from hild.ident.recording import read_recording
-from hild.ident.report import estimate_rows, estimate_table, fit_table, summary
-from hild.params import PlantParams
-from hild.scenario import load_nominal_file, load_scenario
+from hild.model.params import PlantParams
+from hild.model.scenario import load_nominal_file, load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -9,12 +9,11 @@ import sys
 from pathlib import Path
 
 from drivers.errors import DriverError
-from hild import runtime
+from hild.app import runtime
 from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
-from hild.config import load_config
-from hild.daemon import Daemon
+from hild.daemon.config import load_config
+from hild.daemon.loop import Daemon
 from hild.errors import HildError
-from hild.rt import off_loop_cpus
 
 log = logging.getLogger(__name__)
 
@@ -52,13 +51,13 @@ def run(args: argparse.Namespace) -> int:
         setup = runtime.realtime(cfg)
         daemon = Daemon(cfg, driver, wait=runtime.wait_strategy(cfg, setup))
         if cfg.telemetry.enabled:
-            telemetry = open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup), setup)
+            telemetry = runtime.open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup), setup)
             daemon.telemetry = telemetry
         report = daemon.run()
     finally:
         if daemon is None:
             driver.close()  # sends the null command before letting go
-    from hild.runmetrics import daemon_rows, run_metrics
+    from hild.daemon.runmetrics import daemon_rows, run_metrics
 
     out = {
         "report": _report_dict(report),
@@ -70,22 +69,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(json.dumps(out, indent=2), file=sys.stderr)
     return daemon_exit_code(report)
-
-
-def open_telemetry(cfg, daemon, info, setup):
-    """The Zenoh publisher on the daemon's ring, or None (logged) when the session cannot be opened. The
-    session's runtime threads start off the loop's CPUs (``setup``: the loop thread's real-time set-up)."""
-    from hild.telemetry.errors import TelemetryError
-    from hild.telemetry.publisher import TelemetryPublisher
-
-    try:
-        with off_loop_cpus(setup):  # zenoh's threads inherit the calling thread's CPUs
-            pub = TelemetryPublisher(cfg.telemetry, ring=daemon.ring)
-    except TelemetryError as err:
-        log.error("telemetry disabled: %s", err)
-        return None
-    pub.set_info(info)
-    return pub
 
 
 def _report_dict(report) -> dict:

@@ -1,5 +1,5 @@
 """``hild sim``: the daemon with the plant emulator embedded on the in-process virtual CAN bus
-(:mod:`hild.embedded`); no root, no kernel CAN, no network."""
+(:mod:`hild.app.embedded`); no root, no kernel CAN, no network."""
 
 from __future__ import annotations
 
@@ -11,14 +11,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hild.app.embedded import simulate_in_loop
 from hild.cli import sim_telemetry
 from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
-from hild.config import DaemonConfig, load_config
-from hild.controllers import NAMES
-from hild.embedded import simulate_in_loop
+from hild.daemon.config import DaemonConfig, load_config
+from hild.daemon.runmetrics import control_window
 from hild.errors import ConfigError
-from hild.runmetrics import control_window
-from hild.scenario import load_scenario
+from hild.model.controllers import NAMES
+from hild.model.scenario import load_scenario
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         write_rrd(args.record, rows, rig=cfg.rig.name)
         print(f"wrote {args.record}", file=sys.stderr)
     if args.recording is not None:
-        from hild.ident.recording import Recording
+        from hild.commission.recording import Recording
 
         win = control_window(rows, report, cfg.loop.rate, cfg.loop.duration)
         Recording.from_rows(win, source=f"hild sim {cfg.sim.scenario}", meta={"rig": cfg.rig.name}).write(
@@ -164,7 +164,7 @@ def _faults(specs: list[str]) -> list[Any]:
 
 
 def _offline(cfg: DaemonConfig, scenario: Any, seed: int | None) -> dict[str, Any]:
-    from hild.simulate import build_controller, closed_loop
+    from hild.model.simulate import build_controller, closed_loop
 
     ctrl = build_controller(cfg.control.controller, cfg.gains, scenario, cfg.loop.rate)
     r = closed_loop(

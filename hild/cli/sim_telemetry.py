@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import time
-from collections.abc import Callable
 from typing import Any
 
 from hild.errors import ConfigError
@@ -115,27 +113,6 @@ def overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
             log.warning("telemetry listens on %s: reachable beyond this machine", ep)
     out["telemetry"] = tel
     return out
-
-
-def wait_for_subscriber(
-    publisher: Any,
-    timeout_s: float,
-    clock: Callable[[], float] = time.monotonic,
-    sleep: Callable[[float], None] = time.sleep,
-) -> bool:
-    """Before the loop starts: wait until a subscriber matches the telemetry key, at most ``timeout_s``.
-
-    Returns whether one did; without one the run goes ahead (rows published before a subscriber arrives are
-    not seen by it).
-    """
-    t_end = clock() + timeout_s
-    while True:
-        if publisher.has_subscribers():
-            return True
-        if clock() >= t_end:
-            log.warning("no telemetry subscriber within %.1f s: starting anyway", timeout_s)
-            return False
-        sleep(0.02)
 
 
 def stats_line(stats: dict[str, Any], rig: str) -> str:

@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Any
 
 from hild.cli.common import Progress, fraction, nonneg_int, positive_float, positive_int
-from hild.controllers import NAMES
 from hild.errors import ConfigError
-from hild.gains import GainSet, load_gains
-from hild.report import paper_note, plot, table
-from hild.scenario import Scenario, load_nominal_file, load_scenario
-from hild.simulate import RunResult, batch, build_controller, closed_loop, spread_plants, summarize_batch
+from hild.model.controllers import NAMES
+from hild.model.gains import GainSet, load_gains
+from hild.model.report import paper_note, plot, table
+from hild.model.scenario import Scenario, load_nominal_file, load_scenario
+from hild.model.simulate import RunResult, batch, build_controller, closed_loop, spread_plants, summarize_batch
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -11,14 +11,14 @@ from pathlib import Path
 from typing import Any
 
 from hild.cli.common import Progress, fraction, nonneg_int, positive_float, positive_int
-from hild.controllers import NAMES
+from hild.commission.model import load_model
+from hild.commission.tune import SEARCH, Tuner, TuneSpec, get_gain
+from hild.commission.tune_check import COLUMNS, Variant, check, monte_carlo_plants, tuning_scenario
 from hild.errors import ConfigError
-from hild.gains import GainSet, gains_to_toml, load_gains
-from hild.ident.model import load_model
-from hild.ident.tune import SEARCH, Tuner, TuneSpec, get_gain
-from hild.ident.tune_check import COLUMNS, Variant, check, monte_carlo_plants, tuning_scenario
-from hild.report import table
-from hild.scenario import load_scenario
+from hild.model.controllers import NAMES
+from hild.model.gains import GainSet, gains_to_toml, load_gains
+from hild.model.report import table
+from hild.model.scenario import load_scenario
 
 
 def _names(text: str) -> tuple[str, ...]:

@@ -68,16 +68,16 @@ def synthetic_row(cycle: int, t: float, lateness_us: float = 0.0, compute_us: fl
 class PlantRig:
     """A closed loop on the plant model: the ESO-BSMC law tracks a 10 mm, 0.5 Hz filtered square wave.
 
-    The plant (:class:`hild.plant.Plant`, nominal parameters) is stepped in lock step, one period after each
+    The plant (:class:`hild.model.plant.Plant`, nominal parameters) is stepped in lock step, one period after each
     command; the position sensor has 0.04 mm of Gaussian noise. ``gains`` are ESO-BSMC's k1, k2, k3 [1/s],
     omega_o1, omega_o2 [rad/s].
     """
 
     def __init__(self, ts: float, gains: tuple[float, ...] = (80.0, 80.0, 80.0, 100.0, 600.0), seed: int = 1):
-        from hild.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
-        from hild.params import PlantParams
-        from hild.plant import Plant
-        from hild.trajectories import Square
+        from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
+        from hild.model.params import PlantParams
+        from hild.model.plant import Plant
+        from hild.model.trajectories import Square
 
         p = PlantParams()
         self.plant = Plant(p)

@@ -1,0 +1,1 @@
+"""Composition: the start-up path, the embedded hild sim run, commissioning runs through the daemon."""

@@ -1,0 +1,198 @@
+"""A recording from a candump log of the control bus, decoded by the project's codec with its E2E checks.
+
+python-can's :class:`can.LogReader` reads the candump ``.log`` (``(timestamp) iface ID#DATA``). Every frame
+of the three messages a recording needs goes through the codec generated from the DBC
+(:class:`drivers.codec.Protocol`) and one :class:`drivers.e2e.E2EReceiver` per message, exactly as the daemon's
+driver receives them: a frame with a wrong DLC, a bad CRC, a repeated alive counter (a frozen sender), a counter
+jump beyond the DBC's ``E2EMaxLostFrames`` or a value out of range is dropped, and so is a sensor frame whose
+status reports a sensor fault; the drops are counted by kind (``meta["candump_dropped"]``) and logged.
+
+One sample per accepted valve-command frame: the loop sends the command right after it has read the sensors,
+so the latest accepted position and pressure frames before a command are the measurement it was computed from
+(the daemon's own sample order; a rejected sensor frame leaves the previous sample, as the driver does). The
+samples are those of the longest run of consecutive command frames with ``VALVE_Enable = 1``: the controlled
+part of one run (the daemon sends enable off in INIT and READY, while re-arming, and on every way out).
+
+Bus timestamps scatter (software timestamps of the logging host, and a loop on a busy host sends late now
+and then), while the loop runs on absolute deadlines: samples are put on the grid ``t0 + k T`` by
+:func:`cycles_of` (T fitted to the frames' times) and short holes filled (:mod:`hild.commission.grid`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.codec import FrameStatus, MessageCodec, Protocol
+from drivers.e2e import E2EReceiver
+from drivers.errors import ProtocolError
+from hild.commission.grid import on_grid
+from hild.commission.recording import UNITS, Recording
+from hild.errors import RecordingError
+from hild.paths import shipped_dbc
+
+TWO_PI = 2.0 * math.pi
+
+log = logging.getLogger(__name__)
+
+#: Message -> its signals in the codec's order (the layout the daemon's driver maps).
+MESSAGES: dict[str, tuple[str, ...]] = {
+    "VALVE_COMMAND": ("VALVE_Command", "VALVE_Enable", "VALVE_Rearm"),
+    "SENSOR_POSITION": ("POS_Position", "POS_Status"),
+    "SENSOR_PRESSURE": ("PRES_P1", "PRES_P2", "PRES_Status"),
+}
+#: Recording signal -> (message, index of its signal, SI unit).
+SIGNALS: dict[str, tuple[str, int, str]] = {
+    "u": ("VALVE_COMMAND", 0, "V"),
+    "y": ("SENSOR_POSITION", 0, "m"),
+    "p1": ("SENSOR_PRESSURE", 0, "Pa"),
+    "p2": ("SENSOR_PRESSURE", 1, "Pa"),
+}
+_DROPS = ("wrong_dlc", "bad_crc", "repeated", "jumps", "out_of_range")
+
+
+def _protocol(dbc: str | Path | None) -> Protocol:
+    try:
+        return Protocol.load(dbc if dbc is not None else shipped_dbc())
+    except ProtocolError as err:
+        raise RecordingError(f"a candump log needs the project's DBC: {err}") from err
+
+
+def _codecs(proto: Protocol, source: str) -> tuple[dict[str, MessageCodec], dict[str, float]]:
+    """The codecs of :data:`MESSAGES`, checked against the layout, and each recording signal's factor to SI."""
+    codecs: dict[str, MessageCodec] = {}
+    for name, expected in MESSAGES.items():
+        try:
+            codecs[name] = proto.require(name, expected, "a recording")
+        except ProtocolError as err:
+            raise RecordingError(f"{source}: {err}") from err
+    factors: dict[str, float] = {}
+    for sig, (name, i, si) in SIGNALS.items():
+        codec = codecs[name]
+        unit = codec.units[i].strip()
+        if unit not in UNITS[si]:
+            raise RecordingError(
+                f"{source}: {name}.{codec.signal_names[i]} is in {unit!r}; {sig} needs one of {', '.join(UNITS[si])}"
+            )
+        factors[sig] = UNITS[si][unit]
+    return codecs, factors
+
+
+def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
+    """Read a candump ``.log`` into a :class:`Recording` (see the module docstring); ``dbc``: default the
+    shipped one."""
+    import can
+
+    source = str(path)
+    codecs, f = _codecs(_protocol(dbc), source)
+    rx = {c.frame_id: E2EReceiver(c) for c in codecs.values()}
+    pos_id, pres_id = codecs["SENSOR_POSITION"].frame_id, codecs["SENSOR_PRESSURE"].frame_id
+    y = p1 = p2 = math.nan
+    sensor_faults = 0
+    rows: list[tuple[float, float, float, float, float, bool]] = []
+    try:
+        for msg in can.LogReader(str(path)):
+            r = rx.get(msg.arbitration_id)
+            if r is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                continue
+            if r.receive(bytes(msg.data)) is not FrameStatus.OK:
+                continue
+            v = r.values
+            if msg.arbitration_id == pos_id:
+                if v[1]:
+                    sensor_faults += 1
+                else:
+                    y = v[0] * f["y"]
+            elif msg.arbitration_id == pres_id:
+                if v[2]:
+                    sensor_faults += 1
+                else:
+                    p1, p2 = v[0] * f["p1"], v[1] * f["p2"]
+            elif not (math.isnan(y) or math.isnan(p1)):  # a command, after the first sensor samples
+                rows.append((msg.timestamp, v[0] * f["u"], y, p1, p2, bool(v[1])))
+    except (OSError, ValueError) as err:
+        raise RecordingError(f"{source}: not a readable candump log: {err}") from err
+    dropped = {k: sum(getattr(r, k) for r in rx.values()) for k in _DROPS}
+    dropped["sensor_fault"] = sensor_faults
+    if any(dropped.values()):
+        log.warning(
+            "%s: dropped %s", source, ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in dropped.items() if n)
+        )
+    data = _longest_enabled(np.array(rows, dtype=float).reshape(-1, 6))
+    if data.shape[0] < 2:
+        raise RecordingError(
+            f"{source}: {data.shape[0]} accepted valve-command frame(s) with VALVE_Enable = 1 after the first "
+            f"sensor frames; a recording needs the loop's VALVE_COMMAND, SENSOR_POSITION and SENSOR_PRESSURE frames"
+        )
+    meta = {"candump_dropped": ", ".join(f"{k} {n}" for k, n in dropped.items())}
+    return _on_grid(data[:, :5], source, meta)
+
+
+def _longest_enabled(data: np.ndarray) -> np.ndarray:
+    """The longest run of consecutive rows whose enable column (5) is set."""
+    on = np.concatenate([[0], data[:, 5] > 0, [0]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(on))
+    if edges.size == 0:
+        return data[:0]
+    starts, stops = edges[0::2], edges[1::2]
+    i = int(np.argmax(stops - starts))
+    return data[starts[i] : stops[i]]
+
+
+def cycles_of(t: np.ndarray, source: str = "") -> tuple[np.ndarray, float]:
+    """Cycle index of each command frame from its timestamp [s] (from 0), and the loop period [s].
+
+    The loop sends on absolute deadlines and each frame leaves *after* its deadline, late by the wake-up and
+    the cycle's work: usually a fraction of a period, now and then several (a stalled host), while skipped
+    cycles leave gaps. The period is the one that lines the frames up best in their cycles (the largest
+    ``|mean(exp(2 pi i t / T))|``, searched around the median step over a window of frames that doubles until
+    it holds them all, so it does not drift over a long log); each frame then goes to the last cycle that
+    started at or before it, the cycle taken to start 0.4 period before the typical frame (frames up to 0.6
+    period later than the typical one land right), and a frame that lands in the same cycle as the next one
+    is moved back (it was the late one: the loop sends one command per cycle).
+
+    A frame so late that the loop skipped the next cycle cannot be told by its timestamp from the next
+    cycle's frame: it lands one cycle late (one sample off, its own cycle a filled hole).
+    """
+    x = t - t[0]
+    n = x.size
+    period = float(np.median(np.diff(x))) if n > 1 else 0.0
+    if not period > 0:
+        raise RecordingError(f"{source}: command frames do not advance in time")
+    m = min(n, 32)
+    while True:
+        span = 2.0 / m
+        trial = period * (1.0 + np.linspace(-span, span, 41))
+        lined_up = np.abs(np.mean(np.exp(1j * TWO_PI * x[:m, None] / trial[None, :]), axis=0))
+        period = float(trial[int(np.argmax(lined_up))])
+        if m == n:
+            break
+        m = min(n, 2 * m)
+    ramp = np.arange(n)
+    for _ in range(2):
+        phase = period / TWO_PI * float(np.angle(np.mean(np.exp(1j * TWO_PI / period * x))))
+        start = phase - 0.4 * period
+        k = np.floor((x - start) / period).astype(np.int64)
+        k = np.minimum.accumulate((k - ramp)[::-1])[::-1] + ramp  # one frame per cycle: the late one moves back
+        late = x - (start + k * period)
+        typical = (late >= 0.1 * period) & (late < 0.7 * period)
+        if np.count_nonzero(typical) >= 2:
+            period = float(np.polyfit(k[typical], x[typical], 1)[0])
+    return k - k[0], period
+
+
+def _on_grid(rows: np.ndarray, source: str, meta: dict[str, Any]) -> Recording:
+    k, period = cycles_of(rows[:, 0], source)
+    grid, filled = on_grid(k, rows[:, 1:])
+    meta = {
+        **meta,
+        "candump_period_s": f"{period:.9g}",
+        "candump_frames": str(rows.shape[0]),
+        "cycles_filled": str(filled),
+    }
+    tt = np.arange(grid.shape[0]) * period
+    return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], None, source, meta)

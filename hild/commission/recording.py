@@ -1,0 +1,250 @@
+"""Recordings that identification reads: time, valve command, position and the two chamber pressures.
+
+A :class:`Recording` holds SI arrays sampled at (nearly) uniform times, plus metadata (rate, source, free
+key/values). Two file formats carry it losslessly, both with the units in the column names:
+
+* CSV: ``# key = value`` metadata lines, then the header ``t_s,u_V,y_m,p1_Pa,p2_Pa[,yd_m]`` and one row per
+sample; * Parquet: the same column names, metadata in the schema's key/value metadata.
+
+Column names are ``<signal>_<unit>``; any unit of :data:`UNITS` is accepted and converted (``y_mm`` is read as
+millimetres), so a file labelled in mm is fine, while values that do not fit the labelled unit are caught by
+:func:`hild.commission.checks.check_recording`. Readers for a candump log with a DBC (:mod:`hild.commission.candump`)
+and for a Rerun ``.rrd`` (:mod:`hild.commission.rrd`) return the same object; :func:`read_recording` dispatches on
+the suffix.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hild.errors import RecordingError
+
+log = logging.getLogger(__name__)
+
+#: Signals of a recording and their SI unit; ``yd`` (the reference) is optional.
+SIGNALS: dict[str, str] = {"t": "s", "u": "V", "y": "m", "p1": "Pa", "p2": "Pa", "yd": "m"}
+REQUIRED = ("t", "u", "y", "p1", "p2")
+#: Accepted units per SI unit, with their factor to SI.
+UNITS: dict[str, dict[str, float]] = {
+    "s": {"s": 1.0, "ms": 1e-3, "us": 1e-6},
+    "V": {"V": 1.0, "mV": 1e-3},
+    "m": {"m": 1.0, "mm": 1e-3, "um": 1e-6},
+    "Pa": {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5},
+}
+FORMAT_TAG = "hild-recording 1"
+
+
+@dataclass
+class Recording:
+    """One identification run, SI units: ``t`` [s], ``u`` [V] (the command sent), ``y`` [m] (measured),
+    ``p1``, ``p2`` [Pa] (measured chamber pressures), optionally ``yd`` [m] (the reference)."""
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    yd: np.ndarray | None = None
+    source: str = ""
+    meta: dict[str, str] = field(default_factory=dict)
+    units: dict[str, str] = field(default_factory=lambda: {k: v for k, v in SIGNALS.items()})
+
+    @property
+    def n(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def rate(self) -> float:
+        """Sample rate [Hz] from the median period."""
+        return 1.0 / float(np.median(np.diff(self.t))) if self.n > 1 else float("nan")
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] - self.t[0]) if self.n else 0.0
+
+    @property
+    def p_l(self) -> np.ndarray:
+        """Load pressure P_1 - P_2 [Pa]."""
+        return self.p1 - self.p2
+
+    def columns(self) -> dict[str, np.ndarray]:
+        cols = {"t": self.t, "u": self.u, "y": self.y, "p1": self.p1, "p2": self.p2}
+        if self.yd is not None:
+            cols["yd"] = self.yd
+        return cols
+
+    def slice(self, start: int, stop: int) -> Recording:
+        yd = self.yd[start:stop] if self.yd is not None else None
+        return Recording(
+            self.t[start:stop],
+            self.u[start:stop],
+            self.y[start:stop],
+            self.p1[start:stop],
+            self.p2[start:stop],
+            yd,
+            self.source,
+            dict(self.meta),
+            dict(self.units),
+        )
+
+    @classmethod
+    def from_rows(cls, rows: Any, source: str = "", meta: dict[str, str] | None = None) -> Recording:
+        """From per-cycle rows with fields ``t``, ``u``, ``y``, ``p1``, ``p2`` (SI) and optionally ``yd``: a
+        numpy structured array (e.g. the daemon's telemetry rows) or a mapping of column arrays."""
+        names = rows.dtype.names if hasattr(rows, "dtype") and rows.dtype.names else tuple(rows)
+        missing = [k for k in REQUIRED if k not in names]
+        if missing:
+            raise RecordingError(f"{source or 'rows'}: no field(s) {', '.join(missing)} (have {', '.join(names)})")
+
+        def col(k: str) -> np.ndarray:
+            return np.asarray(rows[k], dtype=float).copy()
+
+        yd = col("yd") if "yd" in names else None
+        return cls(col("t"), col("u"), col("y"), col("p1"), col("p2"), yd, source, dict(meta or {}))
+
+    # -- files --------------------------------------------------------------------------------------------
+    def metadata(self) -> dict[str, str]:
+        return {"format": FORMAT_TAG, "rate_Hz": f"{self.rate:.6g}", "source": self.source, **self.meta}
+
+    def write_csv(self, path: str | Path) -> None:
+        cols = self.columns()
+        header = ",".join(f"{k}_{SIGNALS[k]}" for k in cols)
+        lines = [f"# {k} = {v}" for k, v in self.metadata().items()]
+        buf = io.StringIO()
+        np.savetxt(buf, np.column_stack(list(cols.values())), fmt="%.10g", delimiter=",")
+        Path(path).write_text("\n".join([*lines, header]) + "\n" + buf.getvalue())
+
+    def write_parquet(self, path: str | Path) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        cols = self.columns()
+        table = pa.table({f"{k}_{SIGNALS[k]}": v for k, v in cols.items()})
+        table = table.replace_schema_metadata({k.encode(): str(v).encode() for k, v in self.metadata().items()})
+        pq.write_table(table, str(path))
+
+    def write(self, path: str | Path) -> None:
+        """Write by suffix: ``.csv`` or ``.parquet``."""
+        suffix = Path(path).suffix.lower()
+        if suffix == ".csv":
+            self.write_csv(path)
+        elif suffix in (".parquet", ".pq"):
+            self.write_parquet(path)
+        else:
+            raise RecordingError(f"{path}: cannot write a recording as {suffix or 'no suffix'!r}; use .csv or .parquet")
+
+
+def split_column(name: str, source: str) -> tuple[str, str, float]:
+    """``'y_mm'`` -> ``('y', 'm', 1e-3)``: the signal, its SI unit and the factor to SI."""
+    signal, sep, unit = name.strip().rpartition("_")
+    if not sep or signal not in SIGNALS:
+        raise RecordingError(
+            f"{source}: column {name!r} is not <signal>_<unit> with a signal of {', '.join(SIGNALS)} (e.g. y_m, p1_Pa)"
+        )
+    si = SIGNALS[signal]
+    if unit not in UNITS[si]:
+        raise RecordingError(
+            f"{source}: column {name!r}: unit {unit!r} is not a unit of {signal} "
+            f"(expected one of {', '.join(UNITS[si])})"
+        )
+    return signal, si, UNITS[si][unit]
+
+
+def from_columns(named: dict[str, np.ndarray], source: str, meta: dict[str, str]) -> Recording:
+    """A recording from ``{column name with unit: values}``, in SI; names what is missing."""
+    cols: dict[str, np.ndarray] = {}
+    units: dict[str, str] = {}
+    for name, values in named.items():
+        signal, _, factor = split_column(name, source)
+        if signal in cols:
+            raise RecordingError(f"{source}: signal {signal!r} appears twice (column {name!r})")
+        cols[signal] = np.asarray(values, dtype=float) * factor
+        units[signal] = name.rpartition("_")[2]
+    missing = [s for s in REQUIRED if s not in cols]
+    if missing:
+        raise RecordingError(
+            f"{source}: missing column(s) for {', '.join(missing)} "
+            f"(a recording needs t_s, u_V, y_m, p1_Pa, p2_Pa; units may vary)"
+        )
+    return Recording(
+        cols["t"],
+        cols["u"],
+        cols["y"],
+        cols["p1"],
+        cols["p2"],
+        cols.get("yd"),
+        meta.pop("source", "") or source,
+        meta,
+        units,
+    )
+
+
+def read_csv(path: str | Path) -> Recording:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as err:
+        raise RecordingError(f"{p}: cannot be read: {err.strerror or err}") from err
+    meta: dict[str, str] = {}
+    lines = text.splitlines()
+    i = 0
+    while i < len(lines) and lines[i].startswith("#"):
+        key, sep, value = lines[i][1:].partition("=")
+        if sep:
+            meta[key.strip()] = value.strip()
+        i += 1
+    if i >= len(lines):
+        raise RecordingError(f"{p}: no header line (expected e.g. t_s,u_V,y_m,p1_Pa,p2_Pa)")
+    names = [c.strip() for c in lines[i].split(",")]
+    try:
+        data = np.loadtxt(io.StringIO("\n".join(lines[i + 1 :])), delimiter=",", ndmin=2)
+    except ValueError as err:
+        raise RecordingError(f"{p}: a row is not {len(names)} comma-separated numbers: {err}") from err
+    if data.size == 0:
+        raise RecordingError(f"{p}: the header is there but no samples follow")
+    if data.shape[1] != len(names):
+        raise RecordingError(f"{p}: {data.shape[1]} values per row but {len(names)} column names")
+    meta.pop("format", None)
+    meta.pop("rate_Hz", None)
+    return from_columns(dict(zip(names, data.T, strict=True)), str(p), meta)
+
+
+def read_parquet(path: str | Path) -> Recording:
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    try:
+        table = pq.read_table(str(p))
+    except (OSError, ValueError) as err:
+        raise RecordingError(f"{p}: not a readable Parquet file: {err}") from err
+    md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")}
+    md.pop("format", None)
+    md.pop("rate_Hz", None)
+    return from_columns({n: table.column(n).to_numpy() for n in table.column_names}, str(p), md)
+
+
+def read_recording(path: str | Path, **options: Any) -> Recording:
+    """Read a recording by suffix: ``.csv``, ``.parquet``, ``.log`` (candump; ``dbc=`` optional), ``.rrd``."""
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"recording {str(p)!r} does not exist")
+    suffix = p.suffix.lower()
+    if suffix == ".csv":
+        return read_csv(p)
+    if suffix in (".parquet", ".pq"):
+        return read_parquet(p)
+    if suffix == ".log":
+        from hild.commission.candump import read_candump
+
+        return read_candump(p, **options)
+    if suffix == ".rrd":
+        from hild.commission.rrd import read_rrd
+
+        return read_rrd(p, **options)
+    raise RecordingError(f"{p}: unknown recording format {suffix!r} (expected .csv, .parquet, .log or .rrd)")

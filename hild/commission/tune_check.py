@@ -1,0 +1,107 @@
+"""The tuning scenario, and the full check that compares gain sets after tuning.
+
+:func:`tuning_scenario` turns a scenario and an identified model into what the tuner optimises on: the model
+is both the controllers' nominal model and the plant; the scenario gives the trajectories, the load, the rate
+and the Monte Carlo spread; the model's identified noise replaces the scenario's. :func:`check` then runs, per
+variant (a gain set on a nominal model) and trajectory: the scalar closed loop on an evaluation plant (mean of
+seeds: mu, max after 1 s, chatter) and a full-length Monte Carlo around the model at the nominal delay and
+with the required extra delay (p95 of mu over stable runs, unstable and saturated counts).
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from hild.commission.model import Model
+from hild.commission.tune import tuning_plants
+from hild.model import controllers
+from hild.model.ops import ARRAY
+from hild.model.params import PlantParams
+from hild.model.scenario import Noise, Scenario
+from hild.model.simulate import batch, closed_loop, summarize_batch
+
+#: Plant parameters the Monte Carlo spreads (the valve lag joins them when the plant has one).
+SPREAD = ("m", "K", "B", "C_t", "C_d", "beta_e")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A gain set on a nominal model, as it would be run."""
+
+    label: str
+    controller: str
+    gains: Any
+    nominal: PlantParams
+
+
+def tuning_scenario(sc: Scenario, model: Model | None) -> Scenario:
+    """The scenario the tuner works on: the model as nominal and as plant, with its noise (see module doc)."""
+    if model is None:
+        return sc
+    nz = model.noise
+    noise = Noise(position=nz.get("position", 0.0), input=nz.get("input", 0.0), pressure=nz.get("pressure", 0.0))
+    return sc.with_overrides(nominal=model.nominal, truth=model.nominal, noise=noise)
+
+
+def spread_names(p: PlantParams) -> tuple[str, ...]:
+    return (*SPREAD, "valve_tau") if float(p.valve_tau) > 0 else SPREAD
+
+
+def monte_carlo_plants(sc: Scenario, model: Model | None, n: int, spread: float, seed: int) -> PlantParams:
+    """Plants around the model (without one: around the scenario's nominal, its truth's other fields)."""
+    if model is not None:
+        return tuning_plants(model.nominal, model.uncertainty, spread, spread_names(model.nominal), n, seed)
+    base = sc.truth.replace(**{k: getattr(sc.nominal, k) for k in SPREAD})
+    return tuning_plants(base, {}, spread, spread_names(base), n, seed)
+
+
+def check(
+    variants: list[Variant],
+    sc_eval: Scenario,
+    sc_mc: Scenario,
+    plants: PlantParams,
+    trajectories: tuple[str, ...],
+    *,
+    seeds: tuple[int, ...] = (1, 2, 3),
+    delay: int = 2,
+    mc_seed: int = 5,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """One row per variant x trajectory; see the module docstring."""
+    rows = []
+    for v in variants:
+        for traj in trajectories:
+            if progress is not None:
+                progress(f"{v.label} {traj}")
+            runs = []
+            for seed in seeds:
+                c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_eval.rate)
+                runs.append(closed_loop(sc_eval, traj, c, seed=seed).metrics)
+            row: dict[str, Any] = {"variant": v.label, "controller": v.controller, "trajectory": traj}
+            for key in ("mu_mm", "max_ss_mm", "chatter", "hf_mm"):
+                row[key] = statistics.fmean(getattr(m, key) for m in runs)
+            for d, tag in ((0, ""), (delay, "_delayed")):
+                c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_mc.rate, ARRAY)
+                s = summarize_batch(batch(sc_mc, traj, c, plants, seed=mc_seed, delay=d))
+                row["mc_p95" + tag] = s["mu_p95_mm"]
+                row["mc_unstable" + tag] = s["unstable"]
+                row["mc_saturated" + tag] = s["saturated"]
+            row["mc_n"] = s["n"]
+            rows.append(row)
+    return rows
+
+
+COLUMNS = (
+    ("variant", "gains / model", "{}"),
+    ("trajectory", "trajectory", "{}"),
+    ("mu_mm", "mu mm", "{:.4f}"),
+    ("max_ss_mm", "max>=1s mm", "{:.3f}"),
+    ("chatter", "chatter V", "{:.4f}"),
+    ("mc_p95", "MC p95 mu", "{:.4f}"),
+    ("mc_unstable", "MC unstable", "{}"),
+    ("mc_unstable_delayed", "unstable +delay", "{}"),
+    ("mc_saturated", "MC saturated", "{}"),
+)

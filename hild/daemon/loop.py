@@ -1,0 +1,446 @@
+"""The control loop: read, supervise, control, command, one telemetry row, on absolute deadlines.
+
+One cycle, as data::
+
+    driver.read(now) -> Measurement -> Supervisor.check -> controller.step(y, P_L, reference(t))
+      -> Supervisor.shape (limits) -> driver.write(u, enable, rearm) -> heartbeat -> telemetry row
+      -> (events, telemetry publishing, watchdog) -> Ticker.wait (sleep, then spin to the next deadline)
+
+Hot-path rules (measured in ``benchmarks/bench_daemon.py``): no logging, no growing container and no
+formatting in a normal cycle; the garbage collector is frozen and disabled around the loop (``[realtime] gc``);
+supervisor events (rare: state changes and trips) are handled after the cycle's command is on the bus. Every way
+out of :meth:`Daemon.run` (stop, fault, exception, fatal signal) commands the valve to null with enable off first.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import time
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from drivers.base import IODriver
+from hild.daemon.config import DaemonConfig
+from hild.daemon.loopstats import CycleRecorder, percentiles
+from hild.daemon.supervisor import Event, Fault, State, Supervisor
+from hild.daemon.timing import Ticker
+from hild.host.faultfile import FaultFile
+from hild.host.gcpolicy import LoopGc
+from hild.host.sdnotify import Notifier
+from hild.host.signals import FatalSignal, SignalFlags
+from hild.model import controllers
+from hild.model.trajectories import SoftStart, Trajectory
+from hild.telemetry.ring import TelemetryRing
+
+log = logging.getLogger(__name__)
+
+NAN = math.nan
+#: Cycles that send the re-arm request (enable off) when control starts, before the valve is enabled.
+REARM_CYCLES = 2
+#: Null commands sent back to back on the way out (one may be lost; the amplifier applies the last).
+SAFE_STOP_FRAMES = 3
+
+
+class Truth(Protocol):
+    @property
+    def y(self) -> float: ...
+
+
+class LockstepPlant(Protocol):
+    """An emulated rig stepped by the loop itself (``hild sim``): advance to ``now_ns``, send the sensor frames;
+    ``truth.y`` is its true position at that instant."""
+
+    @property
+    def truth(self) -> Truth: ...
+
+    def step(self, now_ns: int) -> None: ...
+
+
+class TelemetrySink(Protocol):
+    def service(self, until_ns: int = 0) -> None: ...
+    def status(self, status: dict[str, Any]) -> None: ...
+    def event(self, kind: str, reason: str, **fields: Any) -> None: ...
+    def close(self) -> None: ...
+
+
+@dataclass
+class RunReport:
+    """What a run did: loop timing, supervisor history, bus figures (filled by :meth:`Daemon.run`)."""
+
+    cycles: int = 0
+    overruns: int = 0
+    skipped: int = 0
+    max_overrun_streak: int = 0
+    lateness_us: dict[str, float] = field(default_factory=dict)
+    compute_us: dict[str, float] = field(default_factory=dict)
+    plant_step_us: dict[str, float] = field(default_factory=dict)
+    final_state: str = ""
+    fault: str = "NONE"
+    reason: str = ""
+    events: list[dict[str, Any]] = field(default_factory=list)
+    active_from_cycle: int = -1
+    stop_cause: str = ""
+    watchdog_pets: int = 0
+    realtime: str = ""
+    exit_code: int = 0
+
+
+class Daemon:
+    """The daemon's loop around an opened :class:`~drivers.base.IODriver`.
+
+    Parameters
+    ----------
+    cfg : the validated config.
+    driver : the IO driver (opened by the caller, closed by :meth:`run` on the way out).
+    plant : an emulated rig stepped by the loop (lock-step ``hild sim``), or None on a rig.
+    ring : the telemetry ring rows go into; a private one sized to the run by default.
+    telemetry : publisher serviced from the loop (Zenoh), or None.
+    notifier : systemd notifier (silent when NOTIFY_SOCKET is unset).
+    clock : the loop's monotonic clock [ns]; tests inject a fake one together with ``sleep``.
+    wait : the resolved wait strategy (``hild.app.runtime.wait_strategy``); ``auto`` means sleep+spin here.
+    controller, reference : replace the config's controller and trajectory (e.g. an identification run's safe
+        controller and excitation); the controller must be built for the loop's period.
+    """
+
+    def __init__(
+        self,
+        cfg: DaemonConfig,
+        driver: IODriver,
+        *,
+        plant: LockstepPlant | None = None,
+        ring: TelemetryRing | None = None,
+        telemetry: TelemetrySink | None = None,
+        notifier: Notifier | None = None,
+        clock: Callable[[], int] = time.perf_counter_ns,
+        sleep: Callable[[float], None] = time.sleep,
+        install_signals: bool = True,
+        wait: str | None = None,
+        controller: controllers.Controller | None = None,
+        reference: Trajectory | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.driver = driver
+        self.plant = plant
+        self.telemetry = telemetry
+        self.notifier = notifier if notifier is not None else Notifier()
+        self.clock = clock
+        self.period_ns = cfg.loop.period_ns
+        self.period_s = self.period_ns * 1e-9
+        lc = cfg.loop
+        self.max_cycles = round(lc.duration * lc.rate) if lc.duration > 0 else 0
+        capacity = self.max_cycles + 12 * int(lc.rate) + 16 if self.max_cycles else 65536
+        self.recorder = CycleRecorder(capacity)
+        strategy = wait or lc.wait
+        self.wait_strategy = "sleep+spin" if strategy == "auto" else strategy
+        self.ticker = Ticker(
+            self.period_ns,
+            strategy=self.wait_strategy,
+            margin_ns=round(lc.spin_margin * 1e9),
+            clock=clock,
+            sleep=sleep,
+            recorder=self.recorder,
+        )
+        self.ring = ring if ring is not None else TelemetryRing(max(capacity, cfg.telemetry.ring_cycles))
+        self._compute = array("q", bytes(8 * capacity))
+        self._plant_ns = array("q", bytes(8 * capacity))
+        if controller is None:
+            controller = controllers.make(
+                cfg.control.controller,
+                cfg.gains.for_controller(cfg.control.controller),
+                cfg.model.nominal,
+                self.period_s,
+            )
+        elif abs(controller.ts - self.period_s) > 1e-12:
+            raise ValueError(f"controller built for ts = {controller.ts} s, the loop's period is {self.period_s} s")
+        self.controller = controller
+        self.supervisor = Supervisor(cfg.safety, self.period_s, lc.overrun_streak_trip)
+        self.base_reference: Trajectory = (
+            reference if reference is not None else cfg.trajectories.trajectory_named(cfg.reference.trajectory)
+        )
+        self.reference: Trajectory = self.base_reference
+        self.fault_file = FaultFile(cfg.safety.fault_file)
+        self.signals = SignalFlags()
+        self._install_signals = install_signals
+        self.report = RunReport()
+        self.events: list[Event] = []
+        self._status_every = max(1, round(lc.rate / cfg.telemetry.status_rate))
+
+    # -- the run ---------------------------------------------------------------------------------------------
+    def run(self) -> RunReport:
+        """Run until stopped (signal, ``loop.duration``, or :meth:`request_stop`); returns the report."""
+        if self._install_signals:
+            self.signals.install()
+        latched = self.fault_file.read()
+        if latched is not None:
+            self.supervisor.latch_from_previous_run(latched, self.clock())
+        try:
+            with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
+                self.notifier.ready(f"rig {self.cfg.rig.name}: control loop at {self.cfg.loop.rate:g} Hz")
+                self._loop()
+        except FatalSignal as err:
+            self.report.stop_cause = str(err)
+            self.report.exit_code = 128 + err.signum
+            raise
+        except BaseException as err:
+            self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
+            self.report.stop_cause = f"exception: {type(err).__name__}: {err}"
+            self.report.exit_code = 1
+            raise
+        finally:
+            self._safe_stop()
+            if self._install_signals:
+                self.signals.restore()
+        return self.report
+
+    def request_stop(self) -> None:
+        self.signals.stop = True
+
+    def _loop(self) -> None:
+        drv = self.driver
+        sup = self.supervisor
+        ctrl = self.controller
+        ticker = self.ticker
+        clock = self.clock
+        ring = self.ring
+        plant = self.plant
+        tel = self.telemetry
+        flags = self.signals
+        notifier = self.notifier
+        compute = self._compute
+        plant_ns = self._plant_ns
+        cap = len(compute)
+        max_cycles = self.max_cycles
+        status_every = self._status_every
+        period = self.period_ns
+        rearm_left = 0
+        controlling = False
+        t0_ns = 0
+        ref = self.reference.eval
+        e2e_total = 0
+        stale_total = 0
+        stale_ns = sup.stale_ns
+        n = 0
+        active_start = -1
+        ticker.start()
+        while True:
+            tick = ticker.wait()
+            now = tick.scheduled_ns
+            if flags.stop and not sup.stop_requested:
+                cause = f"signal {signal.Signals(flags.stop_signal).name}" if flags.stop_signal else "stop requested"
+                self.report.stop_cause = cause
+                sup.request_stop(cause)
+            if flags.reset:
+                flags.reset = False
+                sup.request_reset()
+            p0 = clock()
+            if plant is not None:
+                plant.step(now)
+            c0 = clock()
+            m = drv.read(c0)
+            y = m.position
+            p1 = m.p1
+            p2 = m.p2
+            bad = m.position_bad + m.pressure_bad + m.amp_bad
+            e2e_total += bad
+            if m.position_age_ns > stale_ns or m.pressure_age_ns > stale_ns:
+                stale_total += 1
+            allowed = sup.check(
+                c0,
+                y,
+                p1,
+                p2,
+                m.position_age_ns,
+                m.pressure_age_ns,
+                m.position_sensor != 0 or m.pressure_sensor != 0,
+                bad,
+                m.bus_state,
+                m.amp_state,
+                m.amp_age_ns,
+                ticker.overrun_streak,
+            )
+            u = 0.0
+            enable = False
+            rearm = False
+            yd = yd1 = NAN
+            if allowed:
+                if sup.just_activated:
+                    rearm_left = REARM_CYCLES
+                    controlling = False
+                if rearm_left:
+                    rearm_left -= 1
+                    rearm = True
+                else:
+                    p_l = p1 - p2
+                    if not controlling:
+                        controlling = True
+                        ctrl.reset(y, p_l)
+                        self.reference = (
+                            SoftStart(self.base_reference, y, self.cfg.reference.soft_start)
+                            if self.cfg.reference.soft_start > 0
+                            else self.base_reference
+                        )
+                        ref = self.reference.eval
+                        t0_ns = now
+                        if active_start < 0:
+                            active_start = n
+                    elif tick.skipped:
+                        ctrl.skip(tick.skipped)  # rare: the last cycle overran; keep the observers on time
+                    yd, yd1, yd2, yd3 = ref((now - t0_ns) * 1e-9)
+                    u_req = ctrl.step(y, p_l, yd, yd1, yd2, yd3)
+                    u = sup.shape(u_req, y, yd, c0)
+                    if u != u_req:
+                        ctrl.applied(u)
+                    enable = sup.state is State.ACTIVE
+            else:
+                controlling = False
+            sup.sent(drv.write(u, enable, rearm, now_ns=c0), c0)
+            state = sup.state
+            drv.heartbeat(int(state), int(sup.fault), 0.0, c0)
+            c1 = clock()
+            truth = plant.truth.y if plant is not None else NAN
+            ring.write(
+                n,
+                (now - ticker.origin_ns) * 1e-9,
+                yd,
+                yd1,
+                y,
+                ctrl.y_hat,
+                ctrl.v_hat,
+                p1,
+                p2,
+                u,
+                enable,
+                ctrl.s1,
+                ctrl.s2,
+                ctrl.s3,
+                ctrl.d2_hat,
+                ctrl.d3_hat,
+                ctrl.p_term,
+                ctrl.i_term,
+                ctrl.d_term,
+                tick.lateness_ns * 1e-3,
+                (c1 - c0) * 1e-3,
+                int(state),
+                int(sup.fault),
+                ticker.overruns,
+                e2e_total,
+                stale_total,
+                truth,
+            )
+            i = n if n < cap else n % cap
+            compute[i] = c1 - c0
+            plant_ns[i] = c0 - p0
+            n += 1
+            if sup.events:
+                self._handle_events()
+            if tel is not None:
+                if n % status_every == 0:
+                    tel.status(self.status())
+                tel.service(ticker.next_deadline_ns)
+            if tick.lateness_ns < period and notifier.watchdog_if_due(c0):
+                self.report.watchdog_pets += 1
+            if state is State.STOPPED:
+                break
+            if max_cycles and active_start >= 0 and n - active_start >= max_cycles:
+                self.report.stop_cause = f"duration {self.cfg.loop.duration:g} s reached"
+                sup.request_stop(self.report.stop_cause)
+            elif max_cycles and n >= max_cycles + 10 * int(self.cfg.loop.rate) and active_start < 0:
+                self.report.stop_cause = "duration reached without ever becoming ACTIVE"
+                sup.request_stop(self.report.stop_cause)
+        self.report.active_from_cycle = active_start
+        self.cycles_run = n
+
+    # -- rare paths ------------------------------------------------------------------------------------------
+    def _handle_events(self) -> None:
+        for ev in self.supervisor.take_events():
+            self.events.append(ev)
+            if ev.state is State.FAULT:
+                log.error("FAULT %s: %s", ev.fault.name, ev.reason)
+                if ev.fault is not Fault.LATCHED_BEFORE_START:
+                    self.fault_file.write(f"{ev.fault.name}: {ev.reason}")
+            else:
+                log.info("%s -> %s: %s", ev.previous.name, ev.state.name, ev.reason)
+            if ev.previous is State.FAULT and ev.state is State.INIT:
+                self.fault_file.clear()
+            self.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
+            if ev.state is State.READY and self.cfg.reference.autostart:
+                self.supervisor.request_start()
+            if self.telemetry is not None:
+                self.telemetry.event(
+                    "fault" if ev.state is State.FAULT else "state",
+                    ev.reason,
+                    state=ev.state.name,
+                    previous=ev.previous.name,
+                    fault=ev.fault.name,
+                )
+
+    def status(self) -> dict[str, Any]:
+        """The daemon's state for status messages and queries."""
+        sup = self.supervisor
+        return {
+            "rig": self.cfg.rig.name,
+            "state": sup.state.name,
+            "fault": sup.fault.name,
+            "reason": sup.reason,
+            "cycles": self.ticker.cycles,
+            "overruns": self.ticker.overruns,
+            "max_lateness_us": self.recorder.max_lateness_ns / 1e3,
+            "bus": self.driver.stats.as_dict() if hasattr(self.driver.stats, "as_dict") else {},
+        }
+
+    def _safe_stop(self) -> None:
+        """Null command with enable off, heartbeat STOPPED, then close: on every way out."""
+        sup = self.supervisor
+        now = self.clock()
+        try:
+            for _ in range(SAFE_STOP_FRAMES):
+                self.driver.write(0.0, False, False, now_ns=now)
+        except Exception:
+            log.exception("null command on the way out failed")
+        sup.stop(self.report.stop_cause or "stopped", now)
+        try:
+            self.driver.heartbeat(int(sup.state), int(sup.fault), 0.0, now)
+        except Exception:
+            log.exception("last heartbeat failed")
+        self.ticker.stop()
+        self.driver.close()  # sends the null command once more, last
+        self.notifier.stopping(f"stopped: {sup.state.name} {sup.fault.name} {sup.reason}".strip())
+        if self.supervisor.events:
+            self._handle_events()
+        self._fill_report()
+        if self.telemetry is not None:
+            try:
+                self.telemetry.close()
+            except Exception:
+                log.exception("closing telemetry failed")
+
+    def _fill_report(self) -> None:
+        r = self.report
+        t = self.ticker
+        sup = self.supervisor
+        r.cycles = t.cycles
+        r.overruns = t.overruns
+        r.skipped = t.skipped
+        r.max_overrun_streak = t.max_overrun_streak
+        n = min(getattr(self, "cycles_run", t.cycles), len(self._compute))
+        r.lateness_us = percentiles(self.recorder.lateness()).scaled(1e-3)
+        r.compute_us = percentiles(list(self._compute[:n])).scaled(1e-3) if n else {}
+        if self.plant is not None and n:
+            r.plant_step_us = percentiles(list(self._plant_ns[:n])).scaled(1e-3)
+        r.final_state = sup.state.name
+        r.fault = sup.fault.name
+        r.reason = sup.reason
+        r.events = [
+            {
+                "t_s": (e.time_ns - t.origin_ns) * 1e-9,
+                "from": e.previous.name,
+                "to": e.state.name,
+                "fault": e.fault.name,
+                "reason": e.reason,
+            }
+            for e in self.events
+        ]

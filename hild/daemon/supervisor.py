@@ -1,0 +1,356 @@
+"""The safety supervisor: lifecycle states, trips, command limits. Pure: time and inputs are passed in.
+
+States (explicit transitions, each with a reason)::
+
+    INIT --(bus up, sensors fresh and valid for ready_cycles, amplifier status seen)--> READY
+    READY --(start requested / autostart)--> ACTIVE        (controller reset, soft start from the measured y)
+    any --(trip)--> FAULT (latched: valve null, enable off) --(explicit reset)--> INIT
+    any --(stop)--> STOPPED                                (a latched fault keeps its code and reason)
+
+Trips: stale or invalid sensor samples beyond ``stale_cycles``; E2E errors beyond ``e2e_errors`` within
+``e2e_window`` cycles; position and pressure limits; a command that stays at its limit; following error; a
+non-finite controller output; bus-off or error-passive; an overrun streak; the valve amplifier reporting its own
+watchdog or a fault, or its status going stale; failed command sends. Outside ACTIVE the command is always null
+with enable off. Nothing here reads a clock, logs or does IO: transitions are queued as :class:`Event` for the
+loop to publish after it has sent the cycle's command.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+from hild.daemon.config import SafetyConfig
+
+
+class State(IntEnum):
+    INIT = 0
+    READY = 1
+    ACTIVE = 2
+    FAULT = 3
+    STOPPED = 4
+
+
+class Fault(IntEnum):
+    """Fault codes (sent in the heartbeat frame and the telemetry rows)."""
+
+    NONE = 0
+    POSITION_STALE = 1
+    PRESSURE_STALE = 2
+    SENSOR_FAULT = 3
+    E2E_ERRORS = 4
+    POSITION_LIMIT = 5
+    PRESSURE_LIMIT = 6
+    COMMAND_SATURATED = 7
+    FOLLOWING_ERROR = 8
+    NONFINITE_OUTPUT = 9
+    BUS_OFF = 10
+    BUS_ERROR_PASSIVE = 11
+    OVERRUN_STREAK = 12
+    AMP_WATCHDOG = 13
+    AMP_FAULT = 14
+    AMP_STATUS_STALE = 15
+    SEND_FAILURES = 16
+    AMP_NOT_ENABLED = 17
+    EXCEPTION = 18
+    LATCHED_BEFORE_START = 19
+
+
+class BusState(IntEnum):
+    ACTIVE = 0
+    ERROR_PASSIVE = 1
+    BUS_OFF = 2
+
+
+class AmpState(IntEnum):
+    DISABLED = 0
+    ENABLED = 1
+    WATCHDOG_LATCHED = 2
+    FAULT = 3
+    UNKNOWN = 15
+
+
+@dataclass(frozen=True)
+class Event:
+    """A state change or a fault, with why and when (the loop's clock, ns)."""
+
+    time_ns: int
+    state: State
+    previous: State
+    fault: Fault
+    reason: str
+
+
+#: Cycles after entering ACTIVE during which the amplifier may still report its old latched watchdog (the
+#: re-arm request travels out and its status comes back at the status rate).
+ARM_WINDOW_S = 0.05
+
+
+class Supervisor:
+    """One instance per run. Call :meth:`check` once per cycle before control, :meth:`shape` on the command."""
+
+    def __init__(self, limits: SafetyConfig, period_s: float, overrun_streak_trip: int) -> None:
+        self.limits = limits
+        self.period_s = period_s
+        self.period_ns = round(period_s * 1e9)
+        self.stale_ns = limits.stale_cycles * self.period_ns
+        self.amp_timeout_ns = int(limits.amp_status_timeout * 1e9)
+        self.overrun_streak_trip = overrun_streak_trip
+        self.arm_cycles = max(1, math.ceil(ARM_WINDOW_S / period_s))
+        self._e2e_ring = [0] * limits.e2e_window
+        self.events: list[Event] = []
+        self.reset_counters()
+        self.state = State.INIT
+        self.fault = Fault.NONE
+        self.reason = ""
+        self.start_requested = False
+        self.stop_requested = False
+        self.stop_reason = ""
+        self.reset_requested = False
+
+    def reset_counters(self) -> None:
+        self._ready = 0
+        self._e2e_sum = 0
+        self._e2e_i = 0
+        for i in range(len(self._e2e_ring)):
+            self._e2e_ring[i] = 0
+        self._follow = 0
+        self._sat = 0
+        self._send_fail = 0
+        self._u_prev = 0.0
+        self.active_cycles = 0
+        self.just_activated = False
+
+    # -- requests (from signal flags, never from telemetry) ----------------------------------------------------
+    def request_start(self) -> None:
+        self.start_requested = True
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        if not self.stop_requested:
+            self.stop_requested = True
+            self.stop_reason = reason
+
+    def request_reset(self) -> None:
+        self.reset_requested = True
+
+    # -- transitions -------------------------------------------------------------------------------------------
+    def _go(self, state: State, now_ns: int, reason: str, fault: Fault = Fault.NONE) -> None:
+        prev = self.state
+        self.state = state
+        if state is State.FAULT:
+            self.fault = fault
+            self.reason = reason
+        self.events.append(Event(now_ns, state, prev, fault, reason))
+
+    def trip(self, fault: Fault, reason: str, now_ns: int) -> None:
+        """Latch ``fault``. A trip while already in FAULT or STOPPED keeps the first reason."""
+        if self.state in (State.FAULT, State.STOPPED):
+            return
+        self._go(State.FAULT, now_ns, reason, fault)
+
+    def stop(self, reason: str, now_ns: int) -> None:
+        """End the run: STOPPED from any state; a latched fault keeps its code and reason."""
+        if self.state is not State.STOPPED:
+            self._go(State.STOPPED, now_ns, reason)
+
+    def latch_from_previous_run(self, reason: str, now_ns: int) -> None:
+        self.trip(Fault.LATCHED_BEFORE_START, f"fault latched by a previous run: {reason}", now_ns)
+
+    # -- per cycle -----------------------------------------------------------------------------------------
+    def check(
+        self,
+        now_ns: int,
+        position: float,
+        p1: float,
+        p2: float,
+        position_age_ns: int,
+        pressure_age_ns: int,
+        sensor_fault: bool,
+        bad_frames: int,
+        bus_state: int,
+        amp_state: int,
+        amp_age_ns: int,
+        overrun_streak: int,
+    ) -> bool:
+        """Run the checks of one cycle; returns True when the controller may command the valve (ACTIVE).
+
+        Ages are of the newest *valid* sample (ns, on the loop's clock; a huge value when none was ever seen);
+        ``bad_frames`` counts frames rejected (CRC, counter, DLC, range) since the last cycle.
+        """
+        lim = self.limits
+        if self.stop_requested and self.state is not State.STOPPED:
+            self._go(State.STOPPED, now_ns, self.stop_reason)
+        st = self.state
+        if st is State.STOPPED:
+            return False
+        if st is State.FAULT:
+            if self.reset_requested:
+                self.reset_requested = False
+                self.fault = Fault.NONE
+                self.reason = ""
+                self.reset_counters()
+                self._go(State.INIT, now_ns, "fault reset requested")
+            return False
+        # E2E errors in a sliding window of cycles.
+        ring = self._e2e_ring
+        i = self._e2e_i
+        self._e2e_sum += bad_frames - ring[i]
+        ring[i] = bad_frames
+        self._e2e_i = i + 1 if i + 1 < len(ring) else 0
+        if self._e2e_sum > lim.e2e_errors:
+            self.trip(
+                Fault.E2E_ERRORS,
+                f"{self._e2e_sum} bad frames in the last {len(ring)} cycles (limit {lim.e2e_errors})",
+                now_ns,
+            )
+            return False
+        if bus_state == BusState.BUS_OFF:
+            self.trip(Fault.BUS_OFF, "CAN controller is bus-off", now_ns)
+            return False
+        if bus_state == BusState.ERROR_PASSIVE:
+            self.trip(Fault.BUS_ERROR_PASSIVE, "CAN controller is error-passive", now_ns)
+            return False
+        pos_fresh = position_age_ns <= self.stale_ns
+        pres_fresh = pressure_age_ns <= self.stale_ns
+        if st is State.INIT:
+            ok = pos_fresh and pres_fresh and not sensor_fault and amp_age_ns <= self.amp_timeout_ns
+            ok = ok and amp_state != AmpState.FAULT
+            self._ready = self._ready + 1 if ok else 0
+            if self._ready >= lim.ready_cycles:
+                self._go(State.READY, now_ns, f"bus up, sensors fresh for {self._ready} cycles")
+                st = State.READY
+            else:
+                return False
+        # READY and ACTIVE: everything must hold.
+        if not pos_fresh:
+            self.trip(
+                Fault.POSITION_STALE,
+                f"no valid position sample for {position_age_ns / 1e6:.1f} ms "
+                f"(limit {lim.stale_cycles} cycles = {self.stale_ns / 1e6:.1f} ms)",
+                now_ns,
+            )
+            return False
+        if not pres_fresh:
+            self.trip(
+                Fault.PRESSURE_STALE,
+                f"no valid pressure sample for {pressure_age_ns / 1e6:.1f} ms "
+                f"(limit {lim.stale_cycles} cycles = {self.stale_ns / 1e6:.1f} ms)",
+                now_ns,
+            )
+            return False
+        if sensor_fault:
+            self.trip(Fault.SENSOR_FAULT, "a sensor reports its own fault status", now_ns)
+            return False
+        if not lim.position_min <= position <= lim.position_max:
+            self.trip(
+                Fault.POSITION_LIMIT,
+                f"position {position * 1e3:+.3f} mm outside "
+                f"[{lim.position_min * 1e3:+.3f}, {lim.position_max * 1e3:+.3f}] mm",
+                now_ns,
+            )
+            return False
+        pl = p1 - p2
+        pmax = lim.pressure_max
+        if p1 > pmax or p2 > pmax or abs(pl) > pmax:
+            self.trip(
+                Fault.PRESSURE_LIMIT,
+                f"pressure P1 {p1 / 1e6:.2f} / P2 {p2 / 1e6:.2f} / P_L {pl / 1e6:.2f} MPa beyond {pmax / 1e6:.2f} MPa",
+                now_ns,
+            )
+            return False
+        if amp_age_ns > self.amp_timeout_ns:
+            self.trip(
+                Fault.AMP_STATUS_STALE,
+                f"no valve amplifier status for {amp_age_ns / 1e6:.1f} ms (limit {self.amp_timeout_ns / 1e6:.1f} ms)",
+                now_ns,
+            )
+            return False
+        if amp_state == AmpState.FAULT:
+            self.trip(Fault.AMP_FAULT, "valve amplifier reports a fault", now_ns)
+            return False
+        if overrun_streak >= self.overrun_streak_trip:
+            self.trip(
+                Fault.OVERRUN_STREAK, f"{overrun_streak} overruns in a row (limit {self.overrun_streak_trip})", now_ns
+            )
+            return False
+        if st is State.READY:
+            if not self.start_requested:
+                return False
+            self.start_requested = False
+            self._go(State.ACTIVE, now_ns, "start requested")
+            self.just_activated = True
+            self.active_cycles = 0
+            self._u_prev = 0.0
+            return True
+        # ACTIVE
+        self.just_activated = False
+        self.active_cycles += 1
+        armed = self.active_cycles > self.arm_cycles
+        if amp_state == AmpState.WATCHDOG_LATCHED and armed:
+            self.trip(Fault.AMP_WATCHDOG, "valve amplifier latched its command watchdog", now_ns)
+            return False
+        if armed and amp_state != AmpState.ENABLED:
+            self.trip(
+                Fault.AMP_NOT_ENABLED,
+                f"valve amplifier not enabled {ARM_WINDOW_S * 1e3:.0f} ms after arming (state {amp_state})",
+                now_ns,
+            )
+            return False
+        return True
+
+    @property
+    def arming(self) -> bool:
+        """True in the first cycles of ACTIVE, while the amplifier is asked to re-arm."""
+        return self.state is State.ACTIVE and self.active_cycles <= self.arm_cycles
+
+    def shape(self, u: float, y: float, yd: float, now_ns: int) -> float:
+        """The command to send for the controller's ``u`` in ACTIVE (after :meth:`check` returned True):
+        checks following error, saturation and finiteness, clamps magnitude and slew. Returns 0.0 on a trip."""
+        lim = self.limits
+        if not math.isfinite(u):
+            self.trip(Fault.NONFINITE_OUTPUT, f"controller output {u!r}", now_ns)
+            return 0.0
+        if abs(y - yd) > lim.following_error:
+            self._follow += 1
+            if self._follow >= lim.following_error_cycles:
+                self.trip(
+                    Fault.FOLLOWING_ERROR,
+                    f"following error {abs(y - yd) * 1e3:.3f} mm above "
+                    f"{lim.following_error * 1e3:.3f} mm for {self._follow} cycles",
+                    now_ns,
+                )
+                return 0.0
+        else:
+            self._follow = 0
+        c = lim.command_limit
+        if abs(u) >= c:
+            self._sat += 1
+            if self._sat >= lim.saturation_cycles:
+                self.trip(Fault.COMMAND_SATURATED, f"command at its {c:.2f} V limit for {self._sat} cycles", now_ns)
+                return 0.0
+            u = c if u > 0 else -c
+        else:
+            self._sat = 0
+        step = lim.command_rate_limit * self.period_s
+        du = u - self._u_prev
+        if du > step:
+            u = self._u_prev + step
+        elif du < -step:
+            u = self._u_prev - step
+        self._u_prev = u
+        return u
+
+    def sent(self, ok: bool, now_ns: int) -> None:
+        """Report whether this cycle's command frame was queued; trips after ``send_failures`` in a row."""
+        if ok:
+            self._send_fail = 0
+            return
+        self._send_fail += 1
+        if self._send_fail >= self.limits.send_failures and self.state is State.ACTIVE:
+            self.trip(Fault.SEND_FAILURES, f"{self._send_fail} command frames in a row could not be sent", now_ns)
+
+    def take_events(self) -> list[Event]:
+        ev = self.events
+        self.events = []
+        return ev

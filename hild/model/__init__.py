@@ -1,0 +1,1 @@
+"""The model: parameters, plant, control laws, trajectories, metrics, scenarios, the offline simulation."""

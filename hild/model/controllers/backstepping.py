@@ -1,0 +1,215 @@
+"""Backstepping control of the valve-controlled cylinder, and the classical (observer-less) controller.
+
+:class:`BacksteppingLaw` is the law of the paper's Section 3.2 made consistent (see ``docs`` in the README):
+
+.. math::
+
+    s_1 = x_1 - y_d,\\quad \\alpha_1 = \\dot y_d - k_1 s_1,\\quad s_2 = x_2 - \\alpha_1
+
+    \\alpha_2 = -k_2 s_2 - s_1 - \\bar f_2 - \\hat d_2 + \\dot\\alpha_1 - \\rho_2\\,\\mathrm{sat}(s_2/\\varepsilon_2)
+
+    s_3 = x_3 - \\alpha_2,\\quad
+    \\bar g_3 u = -k_3 s_3 - s_2 - \\bar f_3 - \\hat d_3 + \\dot\\alpha_2 - \\rho_3\\,\\mathrm{sat}(s_3/\\varepsilon_3)
+
+with ``sat(s) = s / sqrt(s^2 + eps^2)`` (continuous: no chattering), ``rho = mu * delta`` (mu > 1 times a bound
+delta on the residual estimation error, where the paper wrongly puts the unknown disturbance itself),
+``alpha1_dot`` and ``alpha2_dot`` from analytic partials (eq. 22/28 with the reference terms indexed right,
+including ``dalpha2/dd2 * d2_dot``), and ``g3`` evaluated with ``sign(u) = sign(numerator)`` (g3 > 0) and the
+radicand floored at ``g3_floor * P_s``. The classical controller is the same law with no disturbance estimates
+and a model-based velocity observer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from hild.model.controllers.base import NAN, Controller
+from hild.model.controllers.observer import design
+from hild.model.ops import FLOAT, Ops
+from hild.model.params import PlantParams
+from hild.schema import Field
+
+
+def _robust_fields() -> dict[str, Field]:
+    return {
+        "mu2": Field(float, default=1.5, min=1.0, unit="-"),
+        "eps2": Field(float, default=0.6, min=0.0, min_exclusive=True, unit="m/s"),
+        "delta2": Field(float, default=0.0, min=0.0, unit="m/s^2"),
+        "mu3": Field(float, default=1.5, min=1.0, unit="-"),
+        "eps3": Field(float, default=1.0, min=0.0, min_exclusive=True, unit="m/s^2"),
+        "delta3": Field(float, default=0.0, min=0.0, unit="m/s^3"),
+        "g3_floor": Field(float, default=0.05, min=0.0, max=1.0, min_exclusive=True, unit="x P_s"),
+        "u_max": Field(float, default=10.0, min=0.0, min_exclusive=True, unit="V"),
+    }
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobustGains:
+    """The robust terms, the g3 floor and the output limit, shared by both backstepping laws (keyword only)."""
+
+    mu2: float = 1.5  # -
+    eps2: float = 0.6  # m/s
+    delta2: float = 0.0  # m/s^2
+    mu3: float = 1.5  # -
+    eps3: float = 1.0  # m/s^2
+    delta3: float = 0.0  # m/s^3
+    g3_floor: float = 0.05  # x P_s
+    u_max: float = 10.0  # V
+
+
+@dataclass(frozen=True)
+class BacksteppingGains(RobustGains):
+    k1: float  # 1/s
+    k2: float  # 1/s
+    k3: float  # 1/s
+    observer_bandwidth: float = 200.0  # rad/s, velocity observer
+
+    SPEC: ClassVar[dict[str, Field]] = {
+        "k1": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
+        "k2": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
+        "k3": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
+        "observer_bandwidth": Field(float, default=200.0, min=0.0, min_exclusive=True, unit="rad/s"),
+        **_robust_fields(),
+    }
+
+
+class BacksteppingLaw:
+    """The backstepping law with precomputed nominal coefficients; shared by both backstepping controllers."""
+
+    def __init__(self, nominal: PlantParams, g: Any, ops: Ops) -> None:
+        p = nominal
+        self.ops = ops
+        self.k1, self.k2, self.k3 = g.k1, g.k2, g.k3
+        self.rho2 = g.mu2 * g.delta2
+        self.rho3 = g.mu3 * g.delta3
+        self.e2sq = g.eps2 * g.eps2
+        self.e3sq = g.eps3 * g.eps3
+        self.b = p.B / p.m
+        self.c = p.K / p.m
+        self.am = p.A / p.m  # x3 = am * P_L
+        self.e = 4.0 * p.beta_e * p.A * p.A / (p.m * p.V_t)
+        self.a = 4.0 * p.beta_e * p.C_t / p.V_t
+        self.g = 4.0 * p.beta_e * p.A * p.flow_gain / (p.m * p.V_t)
+        self.ps = p.P_s
+        self.floor = g.g3_floor * p.P_s
+        self.u_max = g.u_max
+        self.s1 = self.s2 = self.s3 = NAN
+        self.g3 = NAN
+
+    def alpha2_terms(
+        self, x1: Any, x2: Any, d2: Any, yd: Any, yd1: Any, yd2: Any
+    ) -> tuple[Any, Any, Any, Any, Any, Any, Any, Any]:
+        """(s1, s2, f2, alpha2, d alpha2/d x1, d/d x2, d/d yd, d/d yd') with the analytic partials.
+
+        alpha2 also depends on yd'' (partial 1) and d2_hat (partial -1).
+        """
+        k1, k2 = self.k1, self.k2
+        s1 = x1 - yd
+        s2 = x2 - yd1 + k1 * s1
+        sq = s2 * s2 + self.e2sq
+        rt = self.ops.sqrt(sq)
+        rho_d = self.rho2 * self.e2sq / (sq * rt)  # rho2 * d sat(s2) / d s2
+        f2 = -self.b * x2 - self.c * x1
+        alpha2 = -k2 * s2 - s1 - f2 - d2 + yd2 - k1 * (x2 - yd1) - self.rho2 * s2 / rt
+        return (
+            s1,
+            s2,
+            f2,
+            alpha2,
+            self.c - k1 * (k2 + rho_d) - 1.0,
+            self.b - k1 - k2 - rho_d,
+            k1 * (k2 + rho_d) + 1.0,
+            k1 + k2 + rho_d,
+        )
+
+    def __call__(
+        self,
+        x1: Any,
+        x2: Any,
+        x3: Any,
+        p_l: Any,
+        d2: Any,
+        d3: Any,
+        d2dot: Any,
+        yd: Any,
+        yd1: Any,
+        yd2: Any,
+        yd3: Any,
+    ) -> Any:
+        """The command [V] from the state estimates, disturbance estimates and the reference."""
+        o = self.ops
+        s1, s2, f2, alpha2, da_x1, da_x2, da_yd, da_yd1 = self.alpha2_terms(x1, x2, d2, yd, yd1, yd2)
+        s3 = x3 - alpha2
+        alpha2_dot = da_x1 * x2 + da_x2 * (x3 + f2 + d2) + da_yd * yd1 + da_yd1 * yd2 + yd3 - d2dot
+        f3 = -self.e * x2 - self.a * x3
+        num = -self.k3 * s3 - s2 - f3 - d3 + alpha2_dot - self.rho3 * s3 / o.sqrt(s3 * s3 + self.e3sq)
+        ps = self.ps
+        g3 = self.g * o.sqrt(o.maximum(o.where(num >= 0.0, ps - p_l, ps + p_l), self.floor))
+        self.s1, self.s2, self.s3, self.g3 = s1, s2, s3, g3
+        return o.clip(num / g3, -self.u_max, self.u_max)
+
+    def g3_for(self, u: Any, p_l: Any) -> Any:
+        """g3 for a given command sign at load pressure ``p_l`` (for observers fed the applied command)."""
+        o = self.ops
+        ps = self.ps
+        return self.g * o.sqrt(o.maximum(o.where(u >= 0.0, ps - p_l, ps + p_l), self.floor))
+
+
+class Backstepping(Controller):
+    """Classical backstepping: the law with no disturbance estimates, on a model-based velocity observer.
+
+    The observer is a current estimator of (y, v) on the nominal ``v' = x3 - (B/m) v - (K/m) y`` with the
+    measured x3 = A P_L / m as input; it has no integral action, so a load step leaves an offset.
+    """
+
+    name = "backstepping"
+
+    def __init__(self, gains: BacksteppingGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
+        super().__init__(nominal, ts, gains.u_max, ops)
+        self.gains = gains
+        self.law = BacksteppingLaw(nominal, gains, ops)
+        b, c = self.law.b, self.law.c
+        obs = design(np.array([[0.0, 1.0], [-c, -b]]), np.array([0.0, 1.0]), ts, gains.observer_bandwidth)
+        (self._f11, self._f12), (self._f21, self._f22) = obs.phi
+        self._g1, self._g2 = obs.gamma
+        self._l1, self._l2 = obs.gain
+        self.reset()
+
+    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
+        z = 0.0 * (y0 + p_l0)
+        self._z1 = y0 + z
+        self._z2 = z
+        self._x3_prev = self.law.am * p_l0 + z
+        self.v_hat = z
+        self.y_hat = y0 + z
+        self.s1 = self.s2 = self.s3 = z
+
+    def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
+        law = self.law
+        w = self._x3_prev
+        z1, z2 = self._z1, self._z2
+        p1 = self._f11 * z1 + self._f12 * z2 + self._g1 * w
+        p2 = self._f21 * z1 + self._f22 * z2 + self._g2 * w
+        r = y - p1
+        z1 = p1 + self._l1 * r
+        z2 = p2 + self._l2 * r
+        self._z1, self._z2 = z1, z2
+        x3 = law.am * p_l
+        self._x3_prev = x3
+        u = law(z1, z2, x3, p_l, 0.0, 0.0, 0.0, yd, yd1, yd2, yd3)
+        self.y_hat, self.v_hat = z1, z2
+        self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
+        return u
+
+    def skip(self, n: int) -> None:
+        w = self._x3_prev
+        z1, z2 = self._z1, self._z2
+        for _ in range(n):
+            z1, z2 = (
+                self._f11 * z1 + self._f12 * z2 + self._g1 * w,
+                self._f21 * z1 + self._f22 * z2 + self._g2 * w,
+            )
+        self._z1, self._z2 = z1, z2

@@ -1,0 +1,89 @@
+"""PID position control in SI units.
+
+Derivative on measurement through a first-order filter (no derivative kick on reference steps), conditional
+integration as anti-windup (the integrator holds while the output is saturated and the error would drive it
+further), output limits, and bumpless reset from the measured position.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from hild.model.controllers.base import NAN, Controller
+from hild.model.ops import FLOAT, Ops
+from hild.model.params import PlantParams
+from hild.schema import Field
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    kp: float  # V/m
+    ki: float  # V/(m s)
+    kd: float  # V s/m
+    derivative_tau: float = 1e-3  # s, derivative filter time constant
+    u_max: float = 10.0  # V
+
+    SPEC: ClassVar[dict[str, Field]] = {
+        "kp": Field(float, min=0.0, unit="V/m"),
+        "ki": Field(float, min=0.0, unit="V/(m s)"),
+        "kd": Field(float, min=0.0, unit="V s/m"),
+        "derivative_tau": Field(float, default=1e-3, min=0.0, min_exclusive=True, unit="s"),
+        "u_max": Field(float, default=10.0, min=0.0, min_exclusive=True, unit="V"),
+    }
+
+
+class PID(Controller):
+    """u = kp e + ki integral(e) - kd d(y)/dt, e = yd - y, clipped to +-u_max."""
+
+    name = "pid"
+
+    def __init__(self, gains: PIDGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
+        super().__init__(nominal, ts, gains.u_max, ops)
+        self.gains = gains
+        self._a = math.exp(-ts / gains.derivative_tau)
+        self.reset()
+
+    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
+        z = 0.0 * y0
+        self._y_prev = y0 + z
+        self._periods = 1  # sample periods since the last step (more after skipped ones)
+        self._vf = z
+        self._integral = z
+        self._u = z
+        self.v_hat = z
+        self.p_term = z
+        self.i_term = z
+        self.d_term = z
+        self.s1 = NAN
+
+    def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
+        o = self.ops
+        g = self.gains
+        e = yd - y
+        a = self._a
+        self._vf = a * self._vf + (1.0 - a) * (y - self._y_prev) / (self.ts * self._periods)
+        self._y_prev = y
+        self._periods = 1
+        p_term = g.kp * e
+        d_term = -g.kd * self._vf
+        # Conditional integration: integrate unless the last output was saturated in the direction of e.
+        umax = self.u_max
+        pushing = o.where(self._u >= umax, e > 0.0, o.where(self._u <= -umax, e < 0.0, False))
+        integral = o.where(pushing, self._integral, self._integral + g.ki * e * self.ts)
+        self._integral = o.clip(integral, -umax, umax)
+        u = o.clip(p_term + self._integral + d_term, -umax, umax)
+        self._u = u
+        self.v_hat = self._vf
+        self.p_term = p_term
+        self.i_term = self._integral
+        self.d_term = d_term
+        return u
+
+    def skip(self, n: int) -> None:
+        # The next derivative spans n + 1 periods of motion.
+        self._periods += n
+
+    def applied(self, u: Any) -> None:
+        self._u = u

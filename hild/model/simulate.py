@@ -1,0 +1,305 @@
+"""Offline closed-loop simulation: one plant on plain floats, or hundreds at once on numpy arrays.
+
+The sample order matches the real-time loop: at t_k the sensors are sampled (noise added), the controller
+computes u_k from them and the reference at t_k, and u_k (plus input noise) is held on the plant over
+[t_k, t_k+1) while RK4 integrates it (``substeps`` steps per period, more at low rates:
+:meth:`~hild.model.scenario.Scenario.substeps_at`). ``delay`` extra samples of loop delay can
+be added (for robustness margins). The error is measured on the *true* position.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hild.model import controllers
+from hild.model.controllers.base import Controller
+from hild.model.gains import GainSet
+from hild.model.metrics import Metrics, compute, hf_cutoff, metric_arrays
+from hild.model.ops import ARRAY, FLOAT
+from hild.model.params import PlantParams
+from hild.model.plant import Plant
+from hild.model.scenario import Scenario
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class Traces:
+    """Per-sample signals of one run (arrays of length n)."""
+
+    t: np.ndarray
+    yd: np.ndarray
+    y: np.ndarray  # true position, m
+    y_meas: np.ndarray
+    v: np.ndarray
+    p_l: np.ndarray
+    u: np.ndarray  # commanded, V
+    u_valve: np.ndarray  # the valve's effective input (lagged, with input noise), V
+    f_load: np.ndarray
+    v_hat: np.ndarray
+    d2_hat: np.ndarray
+    d3_hat: np.ndarray
+    d2_true: np.ndarray = field(default_factory=lambda: np.empty(0))
+    d3_true: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+
+@dataclass
+class RunResult:
+    scenario: str
+    trajectory: str
+    controller: str
+    gains: str
+    seed: int
+    rate: float
+    duration: float
+    metrics: Metrics
+    traces: Traces | None = None
+    wall_s: float = 0.0
+
+
+def build_controller(name: str, gains: GainSet, scenario: Scenario, rate: float, vector: bool = False) -> Controller:
+    """Controller ``name`` with its gains from ``gains`` on the scenario's nominal model."""
+    return controllers.make(name, gains.for_controller(name), scenario.nominal, 1.0 / rate, ARRAY if vector else FLOAT)
+
+
+def closed_loop(
+    scenario: Scenario,
+    trajectory: str,
+    controller: Controller,
+    *,
+    seed: int,
+    rate: float | None = None,
+    duration: float | None = None,
+    truth: PlantParams | None = None,
+    delay: int = 0,
+    record: bool = False,
+    gains_name: str = "",
+) -> RunResult:
+    """Simulate one closed-loop run on plain floats; ``controller`` must be built for the same rate."""
+    rate = scenario.rate if rate is None else rate
+    duration = scenario.duration if duration is None else duration
+    ts = 1.0 / rate
+    if abs(controller.ts - ts) > 1e-12:
+        raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
+    traj = scenario.trajectory_named(trajectory)
+    n = round(duration * rate) + 1
+    rng = np.random.default_rng(seed)
+    nz = scenario.noise
+    pos_noise = (rng.standard_normal(n) * nz.position).tolist()
+    in_noise = (rng.standard_normal(n) * nz.input).tolist()
+    p1_noise = rng.standard_normal(n) * nz.pressure
+    pl_noise = (p1_noise - rng.standard_normal(n) * nz.pressure).tolist()
+    plant = Plant(truth if truth is not None else scenario.truth)
+    plant.reset(scenario.initial_position)
+    controller.reset(plant.y, plant.p_l)
+    load = scenario.load.force if not scenario.load.is_zero else None
+    sub = scenario.substeps_at(rate)
+    e = [0.0] * n
+    us = [0.0] * n
+    rec = _Recorder(n) if record else None
+    pending = [0.0] * delay
+    step = controller.step
+    pstep = plant.step
+    t0 = time.perf_counter()
+    for k in range(n):
+        t = k * ts
+        yd, yd1, yd2, yd3 = traj.eval(t)
+        y_true = plant.y
+        y_meas = y_true + pos_noise[k]
+        u = step(y_meas, plant.p_l + pl_noise[k], yd, yd1, yd2, yd3)
+        e[k] = y_true - yd
+        us[k] = u
+        if delay:
+            pending.append(u)
+            u = pending.pop(0)
+        f = load(t) if load is not None else 0.0
+        if rec is not None:
+            rec.sample(k, t, yd, plant, y_meas, us[k], f, controller)
+        pstep(u + in_noise[k], f, ts, sub)
+    wall = time.perf_counter() - t0
+    tt = np.arange(n) * ts
+    metrics = compute(tt, np.array(e), np.array(us), controller.u_max, hf_cutoff(traj.top_frequency))
+    traces = rec.finish(scenario, u_valve_noise=np.array(in_noise)) if rec is not None else None
+    return RunResult(
+        scenario.name, trajectory, controller.name, gains_name, seed, rate, duration, metrics, traces, wall
+    )
+
+
+class _Recorder:
+    """Collects per-sample signals (off the fast path: only when a run is recorded)."""
+
+    def __init__(self, n: int) -> None:
+        self.cols = {k: np.zeros(n) for k in Traces.__dataclass_fields__ if k not in ("d2_true", "d3_true")}
+
+    def sample(
+        self, k: int, t: float, yd: float, plant: Plant, y_meas: float, u: float, f: float, c: Controller
+    ) -> None:
+        c_ = self.cols
+        c_["t"][k] = t
+        c_["yd"][k] = yd
+        c_["y"][k] = plant.y
+        c_["y_meas"][k] = y_meas
+        c_["v"][k] = plant.v
+        c_["p_l"][k] = plant.p_l
+        c_["u"][k] = u
+        c_["u_valve"][k] = plant.u_v if plant.has_lag else math.nan
+        c_["f_load"][k] = f
+        c_["v_hat"][k] = c.v_hat
+        c_["d2_hat"][k] = c.d2_hat
+        c_["d3_hat"][k] = c.d3_hat
+
+    def finish(self, scenario: Scenario, u_valve_noise: np.ndarray) -> Traces:
+        tr = Traces(**self.cols)
+        if not np.isfinite(tr.u_valve).any():
+            tr.u_valve = tr.u + u_valve_noise
+        tr.d2_true, tr.d3_true = true_disturbances(scenario.nominal, scenario.truth, tr)
+        return tr
+
+
+def true_disturbances(nominal: PlantParams, truth: PlantParams, tr: Traces) -> tuple[np.ndarray, np.ndarray]:
+    """The lumped disturbances the ESOs estimate, from the true state (paper eq. 6 in the nominal x3 = A P_L/m).
+
+    d2 = y'' - (x3 + f2_nominal(y, v)); d3 = x3' - (g3_nominal(P_L, u) u + f3_nominal(v, x3)).
+    """
+    p = nominal
+    true_plant = Plant(truth, ARRAY)
+    _, dv, dp, _ = true_plant.derivatives(tr.y, tr.v, tr.p_l, tr.u_valve, tr.u, tr.f_load)
+    am = p.A / p.m
+    x3 = am * tr.p_l
+    d2 = dv - (x3 - p.B / p.m * tr.v - p.K / p.m * tr.y)
+    rad = np.where(tr.u >= 0.0, p.P_s - tr.p_l, p.P_s + tr.p_l)
+    g3 = 4.0 * p.beta_e * p.A * p.flow_gain / (p.m * p.V_t) * np.sqrt(np.maximum(rad, 0.05 * p.P_s))
+    f3 = -4.0 * p.beta_e * p.A**2 / (p.m * p.V_t) * tr.v - 4.0 * p.beta_e * p.C_t / p.V_t * x3
+    d3 = am * dp - (g3 * tr.u + f3)
+    return d2, d3
+
+
+# -- vectorised runs ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class BatchResult:
+    """Metric arrays (one entry per plant) of a vectorised run."""
+
+    metrics: dict[str, np.ndarray]
+    plants: PlantParams
+    unstable: np.ndarray  # bool per plant
+    saturated: np.ndarray  # bool per plant
+    wall_s: float
+
+    @property
+    def n(self) -> int:
+        return int(self.unstable.shape[0])
+
+
+#: A run counts as saturated when the command sits at its limit for more than this fraction of samples.
+SATURATED_FRACTION = 0.01
+#: A run counts as unstable when its error above the trajectory's band exceeds this rms [mm] and half its mean
+#: error (the error is a limit cycle, not tracking lag or harmonics of a fast reference) ...
+LIMIT_CYCLE_MM = 0.1
+#: ... or when its error after the first second exceeds this many times the trajectory's peak (divergence).
+DIVERGED_PEAKS = 2.0
+
+
+def classify_unstable(mets: dict[str, np.ndarray], peak_m: float) -> np.ndarray:
+    """True per run that diverged, went non-finite, or fell into a limit cycle."""
+    finite = np.isfinite(mets["mu_mm"]) & np.isfinite(mets["max_ss_mm"]) & np.isfinite(mets["hf_mm"])
+    with np.errstate(invalid="ignore"):
+        cycle = (mets["hf_mm"] > LIMIT_CYCLE_MM) & (mets["hf_mm"] > 0.5 * mets["mu_mm"])
+        bad = (mets["max_ss_mm"] > DIVERGED_PEAKS * peak_m * 1e3) | cycle
+    return ~finite | bad
+
+
+def batch(
+    scenario: Scenario,
+    trajectory: str,
+    controller: Controller,
+    plants: PlantParams,
+    *,
+    seed: int,
+    rate: float | None = None,
+    duration: float | None = None,
+    delay: int = 0,
+    progress: Progress | None = None,
+) -> BatchResult:
+    """Simulate every plant of a vectorised :class:`PlantParams` against one controller built with ``ARRAY``."""
+    rate = scenario.rate if rate is None else rate
+    duration = scenario.duration if duration is None else duration
+    ts = 1.0 / rate
+    traj = scenario.trajectory_named(trajectory)
+    n = round(duration * rate) + 1
+    m = int(np.asarray(plants.m).shape[0])
+    rng = np.random.default_rng(seed)
+    nz = scenario.noise
+    plant = Plant(plants, ARRAY)
+    plant.reset(np.full(m, scenario.initial_position))
+    controller.reset(plant.y.copy(), plant.p_l.copy())
+    load = scenario.load
+    e = np.empty((m, n))
+    us = np.empty((m, n))
+    pending = [np.zeros(m)] * delay
+    sub = scenario.substeps_at(rate)
+    every = max(1, n // 100)
+    t0 = time.perf_counter()
+    with np.errstate(all="ignore"):
+        for k in range(n):
+            t = k * ts
+            yd, yd1, yd2, yd3 = traj.eval(t)
+            y_true = plant.y
+            y_meas = y_true + rng.standard_normal(m) * nz.position if nz.position else y_true
+            p_l = (
+                plant.p_l + (rng.standard_normal(m) - rng.standard_normal(m)) * nz.pressure
+                if nz.pressure
+                else plant.p_l
+            )
+            u = controller.step(y_meas, p_l, yd, yd1, yd2, yd3)
+            e[:, k] = y_true - yd
+            us[:, k] = u
+            if delay:
+                pending.append(u)
+                u = pending.pop(0)
+            if nz.input:
+                u = u + rng.standard_normal(m) * nz.input
+            plant.step(u, load.force(t), ts, sub)
+            if progress is not None and k % every == 0:
+                progress(k, n)
+        tt = np.arange(n) * ts
+        mets = metric_arrays(tt, e, us, controller.u_max, hf_cutoff(traj.top_frequency))
+    unstable = classify_unstable(mets, traj.peak)
+    saturated = mets["saturation"] > SATURATED_FRACTION
+    if progress is not None:
+        progress(n, n)
+    return BatchResult(mets, plants, unstable, saturated, time.perf_counter() - t0)
+
+
+def spread_plants(scenario: Scenario, n: int, spread: float | None = None, seed: int | None = None) -> PlantParams:
+    """``n`` plants drawn uniformly within +-spread of the nominal value of each Monte Carlo parameter; every other
+    field (valve lag, supply pressure, ...) is the scenario's truth."""
+    mc = scenario.monte_carlo
+    spread = mc.spread if spread is None else spread
+    rng = np.random.default_rng(mc.seed if seed is None else seed)
+    base = scenario.truth.replace(**{k: getattr(scenario.nominal, k) for k in mc.parameters})
+    return base.spread(rng, n, spread, mc.parameters)
+
+
+def summarize_batch(res: BatchResult) -> dict[str, Any]:
+    """p50/p95/max of mu over the stable runs, and the counts of unstable and saturated runs."""
+    mu = res.metrics["mu_mm"]
+    ok = ~res.unstable
+    vals = mu[ok] if ok.any() else np.array([math.nan])
+    return {
+        "n": res.n,
+        "mu_p50_mm": float(np.percentile(vals, 50)),
+        "mu_p95_mm": float(np.percentile(vals, 95)),
+        "mu_max_mm": float(np.max(vals)),
+        "unstable": int(res.unstable.sum()),
+        "saturated": int(res.saturated.sum()),
+        "wall_s": res.wall_s,
+        "plant_runs_per_s": res.n / res.wall_s if res.wall_s > 0 else math.inf,
+    }
