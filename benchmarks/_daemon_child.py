@@ -144,15 +144,15 @@ def run_main(a: argparse.Namespace) -> int:
     args = build_parser().parse_args(argv)
     cfg = config_from_args(args)
     probe = LoopProbe(int(a.connect.rsplit(":", 1)[1]) if a.rig else None)
-    report, out = simulate_in_loop(
+    sim = simulate_in_loop(
         cfg, load_scenario(cfg.sim.scenario), seed=args.seed, telemetry=args.telemetry,
         wait_subscriber_s=args.wait_subscriber,
     )  # fmt: skip
+    report, out = sim.report, sim.summary
     d = probe.daemon
-    n = min(d.cycles_run, len(d._compute))
     service = probe.service_calls()
-    np.savez(a.out, lateness_ns=np.asarray(d.recorder.lateness(), dtype=np.int64),
-             compute_ns=np.frombuffer(d._compute, dtype=np.int64)[:n].copy(),
+    np.savez(a.out, lateness_ns=np.asarray(sim.lateness_ns, dtype=np.int64),
+             compute_ns=np.asarray(sim.compute_ns, dtype=np.int64),
              service_ns=service if service is not None else np.zeros(0, dtype=np.int64))  # fmt: skip
     wall = probe.end["wall"] - probe.start["wall"]
     result = {

@@ -60,10 +60,11 @@ def daemon_chunk(cfg: Any, seconds: float, k: int) -> dict[str, Any]:
     c = load_config(
         cfg.source, {"loop": {"duration": seconds, "rate": cfg.loop.rate}, "can": {"channel": f"bench-daemon-{k}"}}
     )
-    report, out = simulate_in_loop(c, load_scenario(c.sim.scenario))
+    sim = simulate_in_loop(c, load_scenario(c.sim.scenario))
+    report, out = sim.report, sim.summary
     return {
-        "lateness": out["_lateness_ns"],
-        "compute": out["_compute_ns"],
+        "lateness": sim.lateness_ns,
+        "compute": sim.compute_ns,
         "overruns": report.overruns,
         "cycles": report.cycles,
         "fault": report.fault,

@@ -45,11 +45,11 @@ def in_process(mode: str, seconds: float, k: int) -> dict[str, Any]:
         "sim",
         {"loop": {"duration": seconds}, "sim": {"emulator": mode}, "can": {"channel": f"bench-embedded-{mode}-{k}"}},
     )
-    report, out = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario))
-    rows = out["_rows"]
+    sim = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario))
+    report, rows = sim.report, sim.rows
     win = rows[(rows["cycle"] >= report.active_from_cycle) & np.isfinite(rows["yd"])]
-    lat = percentiles(out["_lateness_ns"])
-    comp = percentiles(out["_compute_ns"])
+    lat = percentiles(sim.lateness_ns)
+    comp = percentiles(sim.compute_ns)
     return {
         "p50": lat.p50 / 1e3,
         "p90": lat.p90 / 1e3,

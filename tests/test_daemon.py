@@ -188,7 +188,7 @@ def test_overrun_streak_trips(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_a_stalled_loop_resumes_without_a_kick(stall_ms: int, realistic) -> None:
     # The host stops the process for a while (the loop skips those cycles): the observers are advanced over
     # the gap, so the next correction does not read the whole gap as a disturbance and kick the valve.
-    from hild.app.embedded import embedded_scenario
+    from hild.app.rig import embedded_scenario
 
     done: dict[str, bool] = {}
 

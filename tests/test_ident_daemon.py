@@ -200,9 +200,10 @@ def test_candump_log_of_hild_sim_gives_its_recording(tmp_path: Path) -> None:
     cfg = daemon_config(loop={"duration": 2.0})
     clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
     log = tmp_path / "sim.log"
-    report, out = simulate_in_loop(cfg, load_scenario("realistic"), seed=2, can_log=log, clock=clock, sleep=clock.sleep)
-    assert out["bus"]["frames_logged"] > 3 * 2000  # position, pressure, command each cycle, and more
-    rec = Recording.from_rows(control_window(out["_rows"], report, 1000.0, 2.0))
+    sim = simulate_in_loop(cfg, load_scenario("realistic"), seed=2, can_log=log, clock=clock, sleep=clock.sleep)
+    assert sim.summary["bus"]["frames_logged"] == sim.frames_logged > 3 * 2000  # position, pressure, command...
+    report = sim.report
+    rec = Recording.from_rows(control_window(sim.rows, report, 1000.0, 2.0))
     bus = read_recording(log)
     assert bus.n == rec.n == 2000
     assert np.max(np.abs(bus.u - rec.u)) <= 0.5e-3 + 1e-9

@@ -37,8 +37,8 @@ from hild.commission.safety import (
     open_loop_excursion,
 )
 from hild.daemon.config import DaemonConfig
-from hild.daemon.loop import Daemon, RunReport
-from hild.errors import HildError, RecordingError
+from hild.daemon.loop import RunReport
+from hild.errors import RecordingError
 from hild.model.controllers.base import Controller
 from hild.model.plant import LoadProfile
 from hild.model.scenario import Scenario
@@ -223,7 +223,7 @@ def excite_in_loop(
 
     sc = scenario if with_load else scenario.with_overrides(load=LoadProfile(0.0, 0.0, ()))
     ctrl = run.controller()
-    report, out = simulate_in_loop(
+    sim = simulate_in_loop(
         run.cfg,
         sc,
         seed=seed,
@@ -234,9 +234,8 @@ def excite_in_loop(
         clock=clock,
         sleep=sleep,
     )
-    rows = out.pop("_rows")
     meta = _meta(run, scenario=scenario.name, seed=str(seed), load="scenario" if with_load else "none")
-    return ExciteResult(run, report, rows, out, meta)
+    return ExciteResult(run, sim.report, sim.rows, sim.summary, meta)
 
 
 def excite_on_bus(
@@ -251,36 +250,19 @@ def excite_on_bus(
     """Play ``run`` through the daemon on the configured bus, as ``hild run`` does (real-time set-up, telemetry
     if the config enables it). ``driver``: an opened driver (default: the config's, opened here); ``plant``: an
     emulated rig stepped by the loop (lock-step tests), None on a rig."""
-    from drivers.errors import DriverError
-    from hild.app import runtime
-    from hild.telemetry.schema import rows_to_array
+    from hild.app.startup import open_daemon
 
     cfg = run.cfg
-    if driver is None:
-        try:
-            driver = runtime.open_driver(cfg)
-        except DriverError as err:
-            raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
-    daemon = None
-    try:
-        setup = runtime.realtime(cfg)
-        ctrl = run.controller()
-        daemon = Daemon(
-            cfg,
-            driver,
-            plant=plant,
-            wait=runtime.wait_strategy(cfg, setup),
-            controller=ctrl,
-            reference=run.reference(ctrl),
-            clock=clock,
-            sleep=sleep,
-            install_signals=install_signals,
-        )
-        if cfg.telemetry.enabled:
-            daemon.telemetry = runtime.open_telemetry(cfg, daemon, runtime.summary(cfg, None, setup), setup)
-        report = daemon.run()
-    finally:
-        if daemon is None:
-            driver.close()  # sends the null command before letting go
-    _, data, _ = daemon.ring.reader(from_start=True).take()
-    return ExciteResult(run, report, rows_to_array(data), {}, _meta(run, bus=f"{cfg.can.interface}:{cfg.can.channel}"))
+    ctrl = run.controller()
+    with open_daemon(
+        cfg,
+        driver=driver,
+        plant=plant,
+        controller=ctrl,
+        reference=run.reference(ctrl),
+        clock=clock,
+        sleep=sleep,
+        install_signals=install_signals,
+    ) as session:
+        result = session.run()
+    return ExciteResult(run, result.report, result.rows, {}, _meta(run, bus=f"{cfg.can.interface}:{cfg.can.channel}"))

@@ -8,12 +8,10 @@ import logging
 import sys
 from pathlib import Path
 
-from drivers.errors import DriverError
-from hild.app import runtime
+from hild.app.startup import open_daemon
 from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
 from hild.daemon.config import load_config
-from hild.daemon.loop import Daemon
-from hild.errors import HildError
+from hild.daemon.runmetrics import run_metrics
 
 log = logging.getLogger(__name__)
 
@@ -40,35 +38,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 def run(args: argparse.Namespace) -> int:
     overrides = {"loop": {"duration": args.duration}} if args.duration is not None else None
     cfg = load_config(args.config, overrides)  # all-or-nothing: nothing is opened before this passes
-    host = runtime.host_report()
-    try:
-        driver = runtime.open_driver(cfg)
-    except DriverError as err:
-        raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
-    telemetry = None
-    daemon = None
-    try:
-        setup = runtime.realtime(cfg)
-        daemon = Daemon(cfg, driver, wait=runtime.wait_strategy(cfg, setup))
-        if cfg.telemetry.enabled:
-            telemetry = runtime.open_telemetry(cfg, daemon, runtime.summary(cfg, host, setup), setup)
-            daemon.telemetry = telemetry
-        report = daemon.run()
-    finally:
-        if daemon is None:
-            driver.close()  # sends the null command before letting go
-    from hild.daemon.runmetrics import daemon_rows, run_metrics
-
+    with open_daemon(cfg) as session:
+        result = session.run()
     out = {
-        "report": _report_dict(report),
-        "metrics": run_metrics(cfg, daemon_rows(daemon), report),
-        "bus": driver.stats.as_dict(),
+        "report": _report_dict(result.report),
+        "metrics": run_metrics(cfg, result.rows, result.report),
+        "bus": result.bus,
     }
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
     else:
         print(json.dumps(out, indent=2), file=sys.stderr)
-    return daemon_exit_code(report)
+    return daemon_exit_code(result.report)
 
 
 def _report_dict(report) -> dict:

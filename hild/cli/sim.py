@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     scenario = load_scenario(cfg.sim.scenario)
     faults = _faults(args.fault)
-    report, out = simulate_in_loop(
+    sim = simulate_in_loop(
         cfg,
         scenario,
         faults=faults,
@@ -100,9 +100,7 @@ def run(args: argparse.Namespace) -> int:
         telemetry=args.telemetry,
         wait_subscriber_s=args.wait_subscriber,
     )
-    rows = out.pop("_rows")
-    for key in [k for k in out if k.startswith("_")]:
-        del out[key]
+    report, rows, out = sim.report, sim.rows, sim.summary
     if args.compare:
         out["offline"] = _offline(cfg, scenario, args.seed)
     _print(out)

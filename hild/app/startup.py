@@ -1,0 +1,186 @@
+"""One start-up path: a daemon config in, a running daemon out, and everything it opened undone on the way out.
+
+``hild run``, ``hild sim`` and ``hild excite`` all start the daemon here, as python-can's ``can.Bus()`` is the one
+place that turns a config into a bus::
+
+    with open_daemon(cfg) as session:                      # hild run: the configured bus
+        result = session.run()
+    with open_daemon(cfg, rig=EmbeddedRig(scenario)) as s:  # hild sim: the emulator on the virtual bus
+        result = s.run()
+
+In order: the bus (and in ``hild sim`` the emulator on the other end of the in-process virtual bus), the host
+report, the loop thread's real-time set-up, the daemon, telemetry (its threads off the loop's CPUs), the
+emulator thread where the config asks for one. On the way out, in reverse: the emulator stops, the real-time
+set-up of the calling thread is undone, the virtual bus is shut down, and a driver whose daemon never ran is
+closed (it sends the null command first). The daemon itself nulls the valve on every way out of its run.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from drivers.base import IODriver
+from drivers.errors import DriverError
+from hild.app import runtime
+from hild.app.rig import EmbeddedRig, FrameTap, open_embedded
+from hild.daemon.config import DaemonConfig
+from hild.daemon.loop import Daemon, RunReport
+from hild.daemon.runmetrics import daemon_rows
+from hild.errors import HildError
+from hild.host.hostcheck import HostReport
+from hild.host.rt import RtSetup, off_loop_cpus
+
+if TYPE_CHECKING:
+    import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a daemon run leaves: its report, every telemetry row of the run, loop timings, the bus counters."""
+
+    report: RunReport
+    rows: np.ndarray
+    lateness_ns: list[int]
+    compute_ns: list[int]
+    bus: dict[str, Any]
+    telemetry: dict[str, Any] | None = None
+    emulator: dict[str, Any] | None = None
+    frames_logged: int = 0
+    lockstep: bool = False
+    wait: str = ""
+
+
+@dataclass
+class Session:
+    """An opened daemon with what it runs on; :meth:`run` runs it once."""
+
+    cfg: DaemonConfig
+    daemon: Daemon
+    driver: IODriver
+    setup: RtSetup | None
+    host: HostReport | None
+    publisher: Any = None
+    emulator: Any = None
+    tap: FrameTap | None = None
+    can_log: Path | None = None
+    ran: bool = field(default=False, init=False)
+
+    def run(self) -> RunResult:
+        """Run the daemon until it stops (duration, signal, fault); the valve is null when this returns."""
+        if self.ran:
+            raise HildError("a daemon session runs once")
+        self.ran = True
+        report = self.daemon.run()
+        frames = self.tap.write(self.can_log, self.cfg.can.channel) if self.tap and self.can_log else 0
+        d = self.daemon
+        return RunResult(
+            report=report,
+            rows=daemon_rows(d),
+            lateness_ns=d.recorder.lateness(),
+            compute_ns=list(d._compute[: min(d.cycles_run, len(d._compute))]),
+            bus=self.driver.stats.as_dict(),
+            telemetry={"rig": self.cfg.rig.name, **self.publisher.stats()} if self.publisher is not None else None,
+            emulator=self.emulator.summary() if self.emulator is not None else None,
+            frames_logged=frames,
+            lockstep=self.emulator is not None and self.cfg.sim.emulator == "lockstep",
+            wait=d.wait_strategy,
+        )
+
+
+@contextmanager
+def open_daemon(
+    cfg: DaemonConfig,
+    *,
+    rig: EmbeddedRig | None = None,
+    driver: IODriver | None = None,
+    plant: Any = None,
+    controller: Any = None,
+    reference: Any = None,
+    telemetry: bool | None = None,
+    wait_subscriber_s: float = 0.0,
+    clock: Callable[[], int] | None = None,
+    sleep: Callable[[float], None] | None = None,
+    install_signals: bool = True,
+) -> Iterator[Session]:
+    """Open everything a daemon run needs, yield the :class:`Session`, undo it all on the way out.
+
+    ``rig``: run against the embedded emulator on the virtual bus (``hild sim``); otherwise the config's bus, or
+    ``driver`` (opened by the caller) with ``plant`` stepped by the loop (lock-step tests). ``controller`` and
+    ``reference`` replace the config's. ``telemetry``: publish (default: the config's ``[telemetry] enabled``);
+    asked for explicitly, a session that cannot be opened is a ``HildError``, from the config it is logged and
+    the run goes on without. ``clock`` and ``sleep`` replace the loop's (a fake clock runs a lock-step loop as
+    fast as it computes).
+    """
+    emu_bus = None
+    emulator = None
+    tap = None
+    thread = None
+    setup = None
+    session: Session | None = None
+    if rig is not None:
+        driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
+    elif driver is None:
+        try:
+            driver = runtime.open_driver(cfg)
+        except DriverError as err:
+            raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
+    try:
+        host = runtime.host_report()
+        setup = runtime.realtime(cfg)
+        lockstep = emulator is not None and cfg.sim.emulator == "lockstep"
+        daemon = Daemon(
+            cfg,
+            driver,
+            plant=emulator if lockstep else plant,
+            wait=runtime.wait_strategy(cfg, setup),
+            controller=controller,
+            reference=reference,
+            clock=clock or time.perf_counter_ns,
+            sleep=sleep or time.sleep,
+            install_signals=install_signals,
+        )
+        session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
+        if telemetry or (telemetry is None and cfg.telemetry.enabled):
+            session.publisher = _publisher(session, required=bool(telemetry), wait_s=wait_subscriber_s)
+        if emulator is not None and not lockstep:
+            from sim_target.runner import EmulatorThread
+
+            with off_loop_cpus(setup):  # the emulator thread inherits the CPUs: not the loop's
+                thread = EmulatorThread(emulator)
+                thread.start()
+        yield session
+    finally:
+        if thread is not None:
+            thread.stop()
+        runtime.undo_realtime(setup)
+        if session is None or not session.ran:
+            driver.close()  # sends the null command before letting go
+        if emu_bus is not None:
+            emu_bus.shutdown()
+
+
+def _publisher(session: Session, *, required: bool, wait_s: float) -> Any:
+    """The daemon's telemetry publisher, after waiting up to ``wait_s`` for a subscriber."""
+    cfg, daemon = session.cfg, session.daemon
+    info = runtime.summary(cfg, session.host, session.setup)
+    publisher = runtime.open_telemetry(cfg, daemon, info, session.setup)
+    if publisher is None:
+        if not required:
+            return None
+        raise HildError(
+            f"--telemetry: no Zenoh session for rig {cfg.rig.name!r} on listen {list(cfg.telemetry.listen)} "
+            f"connect {list(cfg.telemetry.connect)} (see the error above; another rig on the same port? "
+            "give each its own --zenoh-listen)"
+        )
+    if wait_s > 0:
+        runtime.wait_for_subscriber(publisher, wait_s)
+    daemon.telemetry = publisher
+    return publisher
