@@ -251,10 +251,11 @@ class IODriver(ABC):
         """
 
     @abstractmethod
-    def heartbeat(self, state: int, fault: int, bus_load: float, now_ns: int) -> bool:
+    def heartbeat(self, state: int, fault: int, bus_load: float | None, now_ns: int) -> bool:
         """Send the controller's heartbeat when its cycle is due; False if a due one could not be queued.
 
-        ``bus_load`` is in percent of the bitrate.
+        ``bus_load`` is in percent of the bitrate; None: the load this driver measured since its last heartbeat
+        (:meth:`bus_load`).
         """
 
     @abstractmethod

@@ -243,11 +243,12 @@ class CanDriver(IODriver):
         self._cmd_counter = counter
         return self._send(self._cmd_msg, data)
 
-    def heartbeat(self, state: int, fault: int, bus_load: float, now_ns: int) -> bool:
+    def heartbeat(self, state: int, fault: int, bus_load: float | None, now_ns: int) -> bool:
         """Send HILD_HEARTBEAT if its cycle is due (first call: at once); False if a due one failed.
 
-        ``bus_load`` [%] is rounded and saturated to [0, 100] (NaN reads as 100). Missed cycles are not
-        caught up: after a gap the next one is due one cycle from now.
+        ``bus_load`` [%] is rounded and saturated to [0, 100] (NaN reads as 100); None sends the nominal load
+        this node put on and took off the bus since the previous heartbeat (:meth:`bus_load`, computed only when
+        one is due). Missed cycles are not caught up: after a gap the next one is due one cycle from now.
         """
         self._require_bus()
         due = self._hb_due_ns
@@ -255,6 +256,8 @@ class CanDriver(IODriver):
             return True
         due = now_ns if due is None else due + self._hb_period_ns
         self._hb_due_ns = due if due > now_ns else now_ns + self._hb_period_ns
+        if bus_load is None:
+            bus_load = self.bus_load(now_ns).nominal * 100.0
         load = 100 if not bus_load <= 100 else max(0, round(bus_load))
         counter = (self._hb_counter + 1) & 15
         data = self._pack_hb(counter, fault, load, state)

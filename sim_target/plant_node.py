@@ -78,6 +78,10 @@ class PlantNode:
         Grid time of the state and of the next instant [ns since the start].
     u_applied : float
         Plant input over the last step [V].
+    pressurised : bool
+        Whether the hydraulics are on: a rig's pump and its pilot pressure come on with the amplifier's first
+        enable, so until then the cylinder holds where it stands (no drift under the load with the valve at
+        null); from then on the plant is integrated whatever the amplifier does.
     """
 
     __slots__ = (
@@ -91,6 +95,7 @@ class PlantNode:
         "_sigma",
         "n",
         "plant",
+        "pressurised",
         "steps",
         "t_next_ns",
         "t_ns",
@@ -113,6 +118,7 @@ class PlantNode:
         self.t_next_ns = round(self._h_ns)
         self.u_applied = 0.0
         self.steps = 0
+        self.pressurised = False
 
     @property
     def step_ns(self) -> float:
@@ -135,8 +141,11 @@ class PlantNode:
             u = u_amp + self._noise
         else:
             u = u_amp
-        load = self._load
-        self.plant.step(u, load(n * h) if load is not None else 0.0, h, 1)
+        if driving:
+            self.pressurised = True
+        if self.pressurised:
+            load = self._load
+            self.plant.step(u, load(n * h) if load is not None else 0.0, h, 1)
         self.u_applied = u
         n += 1
         self.n = n

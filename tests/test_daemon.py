@@ -205,3 +205,18 @@ def test_a_stalled_loop_resumes_without_a_kick(stall_ms: int, realistic) -> None
     assert np.abs(r["u"][after]).max() < 2.5  # V; without the catch-up: 8 V at 20 ms, saturated at 60 ms
     assert r["p1"][after].max() < 7e6  # Pa; without it 9.2 MPa at 20 ms and 9.8 (the trip) at 60 ms
     assert np.nanmax(np.abs(r["truth_y"][after] - r["yd"][after])) < 0.6e-3  # m; the reference ran on
+
+
+def test_a_stray_reset_before_a_trip_does_not_unlatch_it(tmp_path) -> None:
+    """SIGUSR1 while ACTIVE (nothing latched) is ignored and said so; the spike's trip later stays latched."""
+    cfg = sim_config(loop={"duration": 2.0}, safety={"fault_file": str(tmp_path / "rig.fault")})
+
+    def stray(daemon, now_ns):
+        t = (now_ns - daemon.ticker.origin_ns) * 1e-9
+        if 0.5 <= t < 0.501:
+            daemon.signals.reset = True  # what SIGUSR1 does
+
+    run = run_sim(cfg, faults=(FaultSpec("spike", "position", at=1.0, value=0.08),), on_cycle=stray)
+    assert [e["to"] for e in run.report.events] == ["READY", "ACTIVE", "FAULT", "STOPPED"]
+    assert run.report.fault == "POSITION_LIMIT"
+    assert (tmp_path / "rig.fault").exists()

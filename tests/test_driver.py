@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from drivers import crc
 from drivers.base import NO_SAMPLE_AGE_NS, BusState
+from drivers.busload import frame_bits
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus, Protocol
@@ -488,3 +489,20 @@ def test_default_dbc_is_found_through_the_config_dir(monkeypatch: pytest.MonkeyP
 def test_driver_without_a_protocol_or_dbc_is_refused() -> None:
     with pytest.raises(ProtocolError, match="needs a protocol"):
         CanDriver(CanConfig(channel=new_channel()))
+
+
+def test_heartbeat_sends_the_measured_bus_load_when_none_is_given(driver: CanDriver, rig: FakeRig) -> None:
+    """HB_BusLoad carries what this node sent and received since the previous heartbeat (it was always 0)."""
+    driver.read(0)
+    assert driver.heartbeat(2, 0, None, now_ns=0)  # the first one at once: an empty window, 0 %
+    for cycle in range(1, 11):
+        send_all(rig)
+        driver.read(cycle * MS)
+        driver.write(0.0, False, now_ns=cycle * MS)
+    assert driver.heartbeat(2, 0, None, now_ns=10 * MS)
+    hb = [m for m in rig.received() if m.arbitration_id == 0x130]
+    first, second = (PROTOCOL.database.decode_message(0x130, m.data)["HB_BusLoad"] for m in hb)
+    hb_bits = frame_bits(PROTOCOL["HILD_HEARTBEAT"].dlc)
+    per_cycle = 87 + 95 + 87 + 79  # position, pressure, status in, command out
+    assert first == 0
+    assert second == round((10 * per_cycle + hb_bits) / 0.010 / 1e6 * 100) == 36  # 35.6 %

@@ -45,7 +45,7 @@ def test_short_run_feeds_a_driver_and_prints_the_summary(capsys: pytest.CaptureF
     assert driver.stats.rx_bad[FrameStatus.WRONG_DLC] == 0
     assert f"on virtual:{channel}, seed 4" in out
     assert f"SENSOR_POSITION  0x110  {received[0x110]:>8}" in out  # what it says it sent is what arrived
-    assert "amplifier: WATCHDOG_LATCHED" in out
+    assert "amplifier: WATCHDOG_LATCHED, watchdog 250 ms" in out  # sim.toml's [sim] amp_watchdog, not the scenario's
     assert "corrupt_crc:pressure:at=0.1:duration=0.05" in out
     assert "steps at 1000 Hz (sleep+spin)" in out and "wake late p50" in out and "step p50" in out
     assert "CPU:" in out and "% of" in out

@@ -187,3 +187,23 @@ def test_a_long_run_does_not_grow_memory(realistic: Scenario) -> None:
         gc.collect()
         growth = sys.getallocatedblocks() - blocks
     assert growth < 200, f"{growth} memory blocks more after 20 000 cycles"
+
+
+def test_the_hydraulics_are_off_until_the_amplifier_is_first_enabled(realistic: Scenario) -> None:
+    """A rig's cylinder does not drift under its load before anyone enabled the valve (it drifted 47 mm in 10 s
+    with the valve at null, so a daemon started after the emulator latched POSITION_LIMIT); once enabled, the
+    plant is integrated whatever the amplifier does."""
+    scenario = variant(realistic, noise=Noise())
+    assert not scenario.load.is_zero
+    with LockStep(scenario, start_latched=False) as rig:
+        for _ in range(3000):
+            m = rig.cycle()  # no command: the amplifier stays disabled
+        assert rig.emulator.truth.y == scenario.initial_position
+        assert m.position == pytest.approx(scenario.initial_position, abs=1e-7)
+        for _ in range(500):
+            rig.cycle(0.0, enable=True)  # valve at null, enabled: the load now moves it
+        moved = abs(rig.emulator.truth.y - scenario.initial_position)
+        for _ in range(200):
+            rig.cycle(0.0, enable=False)  # disabled again: the hydraulics stay on
+        assert moved > 1e-5
+        assert abs(rig.emulator.truth.y - scenario.initial_position) > moved

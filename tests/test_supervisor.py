@@ -235,3 +235,32 @@ def test_a_fault_latched_by_a_previous_run_holds_until_reset() -> None:
     for _ in range(50):
         assert not r.cycle()
     assert r.sup.fault is Fault.LATCHED_BEFORE_START and "position limit" in r.sup.reason
+
+
+def test_a_reset_before_a_trip_is_not_remembered() -> None:
+    """A stray SIGUSR1 while nothing is latched must not clear the next trip a cycle later."""
+    r = Rig()
+    r.to_active()
+    assert r.sup.request_reset() is False  # nothing latched: not taken
+    r.cycle(sensor_fault=True)
+    assert r.sup.state is State.FAULT
+    for _ in range(50):
+        assert not r.cycle()
+    assert r.sup.state is State.FAULT and r.sup.fault is Fault.SENSOR_FAULT
+    assert r.sup.request_reset() is True  # latched: taken, once
+    r.cycle()
+    assert r.sup.state is State.INIT
+
+
+@pytest.mark.parametrize("timeout_s", [0.05, 0.2])
+def test_the_arm_window_is_the_amplifier_status_timeout(timeout_s: float) -> None:
+    """The enable round trip may take amp_status_timeout (the status rate and the bus): not a fixed 50 ms."""
+    r = Rig(replace(LIMITS, amp_status_timeout=timeout_s))
+    assert r.sup.arm_cycles == round(timeout_s / PERIOD)
+    r.to_active()
+    r.inputs["amp_state"] = AmpState.DISABLED
+    for _ in range(r.sup.arm_cycles):
+        assert r.cycle()  # still arming
+    r.cycle()
+    assert r.sup.fault is Fault.AMP_NOT_ENABLED
+    assert f"{timeout_s * 1e3:.0f} ms" in r.sup.reason and "amp_status_timeout" in r.sup.reason

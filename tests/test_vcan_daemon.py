@@ -93,4 +93,4 @@ def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(tmp_
     # tracked: the 10 mm sine untracked would give mu ~6.4 mm; PID at 100 Hz offline gives 0.58 mm
     assert metrics["rows"] == RATE_HZ * DURATION_S and metrics["mu_mm"] < 1.5
     # the daemon's last commands were 0 V with enable off: the amplifier ended disabled, not latched
-    assert "amplifier: DISABLED, watchdog trips 0" in sim_out
+    assert re.search(r"amplifier: DISABLED, watchdog [0-9.]+ ms, trips 0", sim_out), sim_out

@@ -49,9 +49,16 @@ def embedded_scenario(cfg: DaemonConfig, scenario: Scenario) -> Scenario:
             pressure_rate=max(em.pressure_rate, cfg.loop.rate),
             integration_rate=max(em.integration_rate, 2 * cfg.loop.rate),
         )
-    if cfg.sim.amp_watchdog > 0:
-        em = dataclasses.replace(em, watchdog=cfg.sim.amp_watchdog)
-    return scenario.with_overrides(emulator=em) if em is not scenario.emulator else scenario
+    scenario = scenario.with_overrides(emulator=em) if em is not scenario.emulator else scenario
+    return with_amp_watchdog(scenario, cfg.sim.amp_watchdog)
+
+
+def with_amp_watchdog(scenario: Scenario, seconds: float) -> Scenario:
+    """The scenario with the emulated amplifier's command watchdog of ``[sim] amp_watchdog`` (0: the scenario's
+    own), for the embedded emulator and ``hild-sim`` alike."""
+    if seconds <= 0 or seconds == scenario.emulator.watchdog:
+        return scenario
+    return scenario.with_overrides(emulator=dataclasses.replace(scenario.emulator, watchdog=seconds))
 
 
 def open_embedded(cfg: DaemonConfig, rig: EmbeddedRig, clock: Callable[[], int] | None) -> tuple[Any, Any, Any, Any]:

@@ -36,6 +36,7 @@ import can
 from drivers.codec import Protocol
 from drivers.errors import ProtocolError
 from hild import paths
+from hild.app.rig import with_amp_watchdog
 from hild.cli.common import nonneg_int, positive_float
 from hild.daemon.config import CONFIG_SPEC
 from hild.daemon.loopstats import CycleRecorder
@@ -160,7 +161,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(args: argparse.Namespace, stop: _StopFlag) -> int:
     try:
         can_cfg, sim_cfg, source = read_config(args.config)
-        scenario = load_scenario(args.scenario or sim_cfg["scenario"])
+        scenario = with_amp_watchdog(load_scenario(args.scenario or sim_cfg["scenario"]), sim_cfg["amp_watchdog"])
         protocol = Protocol.load(can_cfg["dbc"] or paths.shipped_dbc())
     except (ConfigError, ProtocolError) as err:
         print(f"hild-sim: error: {err}", file=sys.stderr)
@@ -246,8 +247,8 @@ def format_summary(emulator: Emulator, result: dict[str, Any], where: str) -> st
         f"{st['ignored']} other frames ignored, {st['commands_in_bus_off']} dropped while bus-off"
     )
     lines.append(
-        f"amplifier: {amp['state']}, watchdog trips {amp['watchdog_trips']}, re-arms {amp['rearms']}, "
-        f"AMP_RxErrors {amp['rx_errors']}"
+        f"amplifier: {amp['state']}, watchdog {emulator.spec.watchdog * 1e3:g} ms, trips {amp['watchdog_trips']}, "
+        f"re-arms {amp['rearms']}, AMP_RxErrors {amp['rx_errors']}"
     )
     lines.append("faults injected:" + ("" if s["faults"] else " none"))
     for f in s["faults"]:

@@ -225,6 +225,7 @@ class Daemon:
         stale_ns = sup.stale_ns
         n = 0
         active_start = -1
+        reset_ignored = False
         ticker.start()
         while True:
             tick = ticker.wait()
@@ -235,7 +236,8 @@ class Daemon:
                 sup.request_stop(cause)
             if flags.reset:
                 flags.reset = False
-                sup.request_reset()
+                if not sup.request_reset():
+                    reset_ignored = True
             p0 = clock()
             if plant is not None:
                 plant.step(now)
@@ -299,7 +301,7 @@ class Daemon:
                 controlling = False
             sup.sent(drv.write(u, enable, rearm, now_ns=c0), c0)
             state = sup.state
-            drv.heartbeat(int(state), int(sup.fault), 0.0, c0)
+            drv.heartbeat(int(state), int(sup.fault), None, c0)
             c1 = clock()
             truth = plant.truth.y if plant is not None else NAN
             ring.write(
@@ -337,6 +339,9 @@ class Daemon:
             n += 1
             if sup.events:
                 self._handle_events()
+            if reset_ignored:  # rare path, after the command is on the bus
+                reset_ignored = False
+                self._reset_ignored(sup.state.name)
             if tel is not None:
                 if n % status_every == 0:
                     tel.status(self.status())
@@ -378,6 +383,14 @@ class Daemon:
                     fault=ev.fault.name,
                 )
 
+    def _reset_ignored(self, state: str) -> None:
+        """A fault reset that arrived while nothing was latched: ignored, said so, never remembered."""
+        reason = f"fault reset ignored: nothing is latched (state {state})"
+        log.warning("%s", reason)
+        self.notifier.status(reason)
+        if self.telemetry is not None:
+            self.telemetry.event("reset_ignored", reason, state=state)
+
     def status(self) -> dict[str, Any]:
         """The daemon's state for status messages and queries."""
         sup = self.supervisor
@@ -403,7 +416,7 @@ class Daemon:
             log.exception("null command on the way out failed")
         sup.stop(self.report.stop_cause or "stopped", now)
         try:
-            self.driver.heartbeat(int(sup.state), int(sup.fault), 0.0, now)
+            self.driver.heartbeat(int(sup.state), int(sup.fault), None, now)
         except Exception:
             log.exception("last heartbeat failed")
         self.ticker.stop()

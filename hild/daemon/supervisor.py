@@ -82,11 +82,6 @@ class Event:
     reason: str
 
 
-#: Cycles after entering ACTIVE during which the amplifier may still report its old latched watchdog (the
-#: re-arm request travels out and its status comes back at the status rate).
-ARM_WINDOW_S = 0.05
-
-
 class Supervisor:
     """One instance per run. Call :meth:`check` once per cycle before control, :meth:`shape` on the command."""
 
@@ -97,7 +92,10 @@ class Supervisor:
         self.stale_ns = limits.stale_cycles * self.period_ns
         self.amp_timeout_ns = int(limits.amp_status_timeout * 1e9)
         self.overrun_streak_trip = overrun_streak_trip
-        self.arm_cycles = max(1, math.ceil(ARM_WINDOW_S / period_s))
+        # Cycles after entering ACTIVE during which the amplifier may still report its old state: the re-arm
+        # request travels out and its status comes back at the status rate, within amp_status_timeout.
+        self.arm_window_s = limits.amp_status_timeout
+        self.arm_cycles = max(1, math.ceil(self.arm_window_s / period_s - 1e-9))
         self._e2e_ring = [0] * limits.e2e_window
         self.events: list[Event] = []
         self.reset_counters()
@@ -131,8 +129,13 @@ class Supervisor:
             self.stop_requested = True
             self.stop_reason = reason
 
-    def request_reset(self) -> None:
+    def request_reset(self) -> bool:
+        """Ask to clear a latched fault; only a reset that arrives while one is latched counts (a stray one
+        before a trip must not clear the trip a cycle later). Returns whether it was taken."""
+        if self.state is not State.FAULT:
+            return False
         self.reset_requested = True
+        return True
 
     # -- transitions -------------------------------------------------------------------------------------------
     def _go(self, state: State, now_ns: int, reason: str, fault: Fault = Fault.NONE) -> None:
@@ -293,7 +296,8 @@ class Supervisor:
         if armed and amp_state != AmpState.ENABLED:
             self.trip(
                 Fault.AMP_NOT_ENABLED,
-                f"valve amplifier not enabled {ARM_WINDOW_S * 1e3:.0f} ms after arming (state {amp_state})",
+                f"valve amplifier not enabled {self.arm_window_s * 1e3:.0f} ms after arming "
+                f"(safety.amp_status_timeout; state {amp_state})",
                 now_ns,
             )
             return False
