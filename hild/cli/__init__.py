@@ -21,6 +21,7 @@ COMMANDS = {
     "excite": "hild.cli.excite",
     "identify": "hild.cli.identify",
     "tune": "hild.cli.tune",
+    "ctl": "hild.cli.ctl",
 }
 
 

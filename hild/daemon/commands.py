@@ -1,0 +1,186 @@
+"""Operator commands as data: the command x state table, and the mailbox between the control plane and the loop.
+
+A command arrives on a thread that is not the loop (the local socket, or Zenoh when remote control is on); it is
+parsed and validated there (a program is loaded and checked against the envelope before it is submitted), then
+put in the :class:`Mailbox`. The loop takes at most one per cycle on its rare path, after the cycle's command is
+on the bus; :func:`decide` says whether the state allows it; the answer goes back through the same request. No
+command changes a limit of the running config, and none moves the cylinder without a person having asked:
+``reset`` leads to INIT and READY, never further.
+
+The table (``A`` accepted, otherwise the reason it is refused)::
+
+               INIT      READY     RUNNING   HELD      STOPPING  FAULT     STOPPED
+    start      not-rdy   A         running   held      stopping  latched   exiting
+    hold       idle      idle      A         held      stopping  latched   exiting
+    resume     idle      idle      not-held  A         stopping  latched   exiting
+    stop       idle      idle      A         A         stopping  latched   exiting
+    abort      A         A         A         A         A         latched   exiting
+    reset      nothing   nothing   nothing   nothing   nothing   A         exiting
+    load       not-rdy   A         running   held      stopping  latched   exiting
+    status     A         A         A         A         A         A         A
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+
+class Command(StrEnum):
+    """What an operator can ask of the daemon."""
+
+    START = "start"
+    HOLD = "hold"
+    RESUME = "resume"
+    STOP = "stop"
+    ABORT = "abort"
+    RESET = "reset"
+    LOAD = "load"
+    STATUS = "status"
+
+
+class OpState(StrEnum):
+    """The daemon as an operator sees it: the supervisor's state, and within ACTIVE what the program does."""
+
+    INIT = "INIT"
+    READY = "READY"
+    RUNNING = "RUNNING"
+    HELD = "HELD"
+    STOPPING = "STOPPING"
+    FAULT = "FAULT"
+    STOPPED = "STOPPED"
+
+
+_REFUSALS: dict[str, str] = {
+    "not-rdy": "not ready yet (sensors, bus or amplifier not yet good for ready_cycles)",
+    "running": "a program is running: stop or hold it first",
+    "held": "the program is held: resume or stop it first",
+    "stopping": "stopping to home: wait for READY",
+    "latched": "a fault is latched: reset it first (reset leads to READY, never into motion)",
+    "exiting": "the daemon is stopping",
+    "idle": "nothing is moving",
+    "not-held": "the program is not held",
+    "nothing": "nothing is latched",
+}
+
+_COLUMNS = tuple(OpState)
+_TABLE_TEXT = {
+    Command.START: "not-rdy A running held stopping latched exiting",
+    Command.HOLD: "idle idle A held stopping latched exiting",
+    Command.RESUME: "idle idle not-held A stopping latched exiting",
+    Command.STOP: "idle idle A A stopping latched exiting",
+    Command.ABORT: "A A A A A latched exiting",
+    Command.RESET: "nothing nothing nothing nothing nothing A exiting",
+    Command.LOAD: "not-rdy A running held stopping latched exiting",
+    Command.STATUS: "A A A A A A A",
+}
+
+#: (command, state) -> None (accepted) or the reason it is refused; every cell is spelled out above.
+TABLE: dict[tuple[Command, OpState], str | None] = {
+    (cmd, state): (None if cell == "A" else _REFUSALS[cell])
+    for cmd, row in _TABLE_TEXT.items()
+    for state, cell in zip(_COLUMNS, row.split(), strict=True)
+}
+
+
+def decide(command: Command, state: OpState) -> str | None:
+    """None if ``command`` is accepted in ``state``, else why it is refused."""
+    return TABLE[command, state]
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The daemon's answer to one request."""
+
+    accepted: bool
+    reason: str
+    state: str
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"accepted": self.accepted, "reason": self.reason, "state": self.state, **self.detail}
+
+
+@dataclass
+class Request:
+    """One command on its way to the loop; ``argument`` is already validated (e.g. a checked program)."""
+
+    command: Command
+    who: str
+    argument: Any = None
+    text: str = ""
+    reply: Reply | None = None
+    _done: threading.Event = field(default_factory=threading.Event, repr=False)
+    _claim: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _taken: bool = False
+    _cancelled: bool = False
+
+    def claim(self) -> bool:
+        """The loop's side: take the request unless its sender gave up waiting (then it must not act)."""
+        with self._claim:
+            if self._cancelled:
+                return False
+            self._taken = True
+            return True
+
+    def cancel(self) -> bool:
+        """The sender's side: give up unless the loop already took it (then its answer will come)."""
+        with self._claim:
+            if self._taken:
+                return False
+            self._cancelled = True
+            return True
+
+    def answer(self, reply: Reply) -> None:
+        self.reply = reply
+        self._done.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        return self._done.wait(timeout_s)
+
+
+class Mailbox:
+    """A small bounded queue of requests from control-plane threads to the loop.
+
+    ``submit`` (any thread) waits for the loop's answer up to ``timeout_s``; the loop calls :meth:`poll` once a
+    cycle (a length check and, rarely, a ``popleft``: no allocation, no lock on the loop's side but the
+    request's own claim) and answers with :meth:`Request.answer`. A full mailbox refuses at once.
+    """
+
+    def __init__(self, capacity: int = 8) -> None:
+        if not 1 <= capacity <= 1024:
+            raise ValueError(f"mailbox capacity {capacity} is not in [1, 1024]")
+        self.capacity = capacity
+        self._q: deque[Request] = deque()
+        self._put = threading.Lock()
+        self.submitted = 0
+        self.refused_full = 0
+        self.timed_out = 0
+
+    def submit(self, request: Request, timeout_s: float, state: str = "") -> Reply:
+        with self._put:
+            if len(self._q) >= self.capacity:
+                self.refused_full += 1
+                return Reply(False, f"busy: {self.capacity} commands are already waiting for the loop", state)
+            self._q.append(request)
+            self.submitted += 1
+        if request.wait(timeout_s):
+            assert request.reply is not None
+            return request.reply
+        if request.cancel():
+            self.timed_out += 1
+            return Reply(False, f"the control loop did not take the command within {timeout_s:g} s", state)
+        request.wait(1.0)  # taken just now: its answer is on its way
+        return request.reply or Reply(False, "the control loop took the command but did not answer", state)
+
+    def poll(self) -> Request | None:
+        """The loop's side: the next request it may act on, or None."""
+        q = self._q
+        while q:
+            request = q.popleft()
+            if request.claim():
+                return request
+        return None

@@ -1,0 +1,202 @@
+"""Operator commands as data: the documented table is the one the code uses, the mailbox between threads, the
+local control socket (parsing, limits, peer identity, a dead or stalled daemon)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import threading
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hild.daemon import commands
+from hild.daemon.commands import TABLE, Command, Mailbox, OpState, Reply, Request, decide
+from hild.daemon.ctlsocket import MAX_LINE, ControlSocket, parse_request, request
+from hild.errors import ConfigError
+
+
+def test_the_docstring_table_is_the_table() -> None:
+    """The table in the module's docstring (and docs/operating.md) is parsed back and compared cell by cell."""
+    names = "|".join(c.value for c in Command)
+    lines = [ln for ln in commands.__doc__.splitlines() if re.match(rf"^\s{{4}}({names})\s", ln)]
+    header = next(ln for ln in commands.__doc__.splitlines() if "INIT" in ln and "STOPPED" in ln and "READY" in ln)
+    states = [OpState(s) for s in header.split()]
+    assert len(lines) == len(Command)
+    for ln in lines:
+        name, *cells = ln.split()
+        for state, cell in zip(states, cells, strict=True):
+            got = decide(Command(name), state)
+            assert (cell == "A") == (got is None), (name, state, cell, got)
+
+
+def test_operating_doc_has_the_same_table() -> None:
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "operating.md").read_text()
+    for cmd in Command:
+        row = next(ln for ln in doc.splitlines() if ln.startswith(f"| `{cmd.value}`"))
+        cells = [c.strip() for c in row.strip("|").split("|")][1:]
+        for state, cell in zip(OpState, cells, strict=True):
+            assert (cell == "accepted") == (decide(cmd, state) is None), (cmd, state, cell)
+
+
+def test_every_cell_is_decided_and_the_safety_cells_hold() -> None:
+    assert len(TABLE) == len(Command) * len(OpState)
+    # nothing but reset leaves FAULT (and status reads it); reset is accepted only there
+    for cmd in Command:
+        if cmd not in (Command.RESET, Command.STATUS):
+            assert decide(cmd, OpState.FAULT) is not None
+        if cmd is not Command.STATUS:
+            assert decide(cmd, OpState.STOPPED) is not None
+    assert [s for s in OpState if decide(Command.RESET, s) is None] == [OpState.FAULT]
+    # motion starts only from READY; abort is taken wherever the valve could be live
+    assert [s for s in OpState if decide(Command.START, s) is None] == [OpState.READY]
+    assert all(decide(Command.ABORT, s) is None for s in OpState if s not in (OpState.FAULT, OpState.STOPPED))
+
+
+def test_mailbox_hands_a_request_to_the_loop_and_its_answer_back() -> None:
+    box = Mailbox(capacity=2)
+    assert box.poll() is None
+
+    def loop() -> None:
+        while (req := box.poll()) is None:
+            pass
+        req.answer(Reply(True, f"did {req.command.value}", "RUNNING"))
+
+    t = threading.Thread(target=loop)
+    t.start()
+    reply = box.submit(Request(Command.START, "test"), timeout_s=5.0, state="READY")
+    t.join()
+    assert reply == Reply(True, "did start", "RUNNING")
+
+
+def test_a_request_the_loop_did_not_take_in_time_is_withdrawn_and_never_acted_on() -> None:
+    box = Mailbox()
+    reply = box.submit(Request(Command.START, "test"), timeout_s=0.01, state="READY")
+    assert not reply.accepted and "did not take the command within 0.01 s" in reply.reason
+    assert box.poll() is None  # the late loop must not start what the operator was told failed
+    assert box.timed_out == 1
+
+
+def test_a_full_mailbox_refuses_at_once() -> None:
+    box = Mailbox(capacity=1)
+    box._q.append(Request(Command.HOLD, "other"))
+    reply = box.submit(Request(Command.START, "test"), timeout_s=5.0)
+    assert not reply.accepted and reply.reason.startswith("busy") and box.refused_full == 1
+
+
+@given(st.binary(max_size=300))
+def test_any_bytes_parse_to_a_request_or_a_clear_error(line: bytes) -> None:
+    try:
+        doc = parse_request(line)
+    except ValueError as err:
+        assert str(err)
+    else:
+        assert doc["command"] in [c.value for c in Command] + ["watch"]
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        (b"x" * (MAX_LINE + 1), "longer than"),
+        (b"[" * 100000 + b"]" * 100000, "not JSON|longer than"),
+        (b'{"command": "start", "x": ' + b"[" * 20 + b"]" * 20 + b"}", "nests deeper"),
+        (b'"start"', "JSON object"),
+        (b'{"command": "fly"}', "is not one of"),
+        (b"\xff\xfe", "not JSON"),
+    ],
+)
+def test_bad_requests_are_named(line: bytes, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse_request(line)
+
+
+@pytest.fixture
+def served(tmp_path: Path):
+    box = Mailbox()
+    refused: list[tuple[str, str, str]] = []
+
+    def validate(cmd: Command, doc: dict) -> object:
+        if cmd is Command.LOAD and doc.get("program") != "good":
+            raise ConfigError(f"program {doc.get('program')!r}: no such program")
+        return doc.get("program")
+
+    ctl = ControlSocket(
+        tmp_path / "rig.sock",
+        box,
+        validate,
+        status=lambda: {"cycles": 7},
+        state=lambda: "READY",
+        on_refused=lambda *a: refused.append(a),
+    ).start()
+    stop = threading.Event()
+
+    def loop() -> None:  # a loop that answers every request from the table
+        while not stop.is_set():
+            req = box.poll()
+            if req is not None:
+                why = decide(req.command, OpState.READY)
+                req.answer(Reply(why is None, why or f"{req.text} accepted", "READY", {"argument": req.argument}))
+            stop.wait(0.001)
+
+    t = threading.Thread(target=loop)
+    t.start()
+    yield ctl, refused
+    stop.set()
+    t.join()
+    ctl.close()
+
+
+def test_the_socket_serves_commands_with_the_peers_identity(served) -> None:
+    ctl, refused = served
+    assert (os.stat(ctl.path).st_mode & 0o777) == 0o660
+    who = f"uid {os.getuid()} "
+    r = request(ctl.path, {"command": "load", "program": "good"})
+    assert r["accepted"] and r["argument"] == "good" and r["who"].startswith(who) and f"pid {os.getpid()}" in r["who"]
+    r = request(ctl.path, {"command": "hold"})
+    assert not r["accepted"] and r["reason"] == "nothing is moving"
+    r = request(ctl.path, {"command": "load", "program": "../etc/passwd"})
+    assert not r["accepted"] and "no such program" in r["reason"]
+    assert refused == [(r["who"], "load", "program '../etc/passwd': no such program")]
+    r = request(ctl.path, {"command": "status"})
+    assert r["accepted"] and r["status"] == {"cycles": 7} and r["state"] == "READY"
+
+
+def test_watch_follows_events(served) -> None:
+    ctl, _ = served
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5.0)
+        s.connect(str(ctl.path))
+        s.sendall(b'{"command": "watch"}\n')
+        f = s.makefile("rb")
+        assert json.loads(f.readline())["watching"] is True
+        ctl.publish({"event": "state", "to": "ACTIVE"})
+        assert json.loads(f.readline()) == {"event": "state", "to": "ACTIVE"}
+
+
+def test_no_daemon_and_a_stalled_daemon_are_clear_errors_within_a_second(tmp_path: Path) -> None:
+    with pytest.raises(ConnectionError, match="does not exist"):
+        request(tmp_path / "none.sock", {"command": "status"})
+    stale = tmp_path / "stale.sock"
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.bind(str(stale))
+    s.close()  # a socket file nobody listens on: a crashed daemon
+    with pytest.raises(ConnectionError, match="no daemon listens"):
+        request(stale, {"command": "status"})
+    stalled = tmp_path / "stalled.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as srv:
+        srv.bind(str(stalled))
+        srv.listen(1)  # accepts (in the kernel) but never answers
+        with pytest.raises(TimeoutError, match=r"did not answer within 0\.2 s"):
+            request(stalled, {"command": "status"}, timeout_s=0.2)
+
+
+def test_a_socket_path_that_is_not_a_socket_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "x.sock").write_text("data")
+    with pytest.raises(ConfigError, match="exists and is not a socket"):
+        ControlSocket(tmp_path / "x.sock", Mailbox(), lambda c, d: None, dict, lambda: "INIT")
+    with pytest.raises(ConfigError, match="does not exist"):
+        ControlSocket(tmp_path / "no" / "x.sock", Mailbox(), lambda c, d: None, dict, lambda: "INIT")
