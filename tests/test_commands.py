@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from hild.daemon import commands
 from hild.daemon.commands import TABLE, Command, Mailbox, OpState, Reply, Request, decide
-from hild.daemon.ctlsocket import MAX_LINE, ControlSocket, parse_request, request
+from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, ControlSocket, parse_request, request
 from hild.errors import ConfigError
 
 
@@ -124,14 +124,10 @@ def served(tmp_path: Path):
             raise ConfigError(f"program {doc.get('program')!r}: no such program")
         return doc.get("program")
 
-    ctl = ControlSocket(
-        tmp_path / "rig.sock",
-        box,
-        validate,
-        status=lambda: {"cycles": 7},
-        state=lambda: "READY",
-        on_refused=lambda *a: refused.append(a),
-    ).start()
+    plane = ControlPlane(
+        box, validate, status=lambda: {"cycles": 7}, state=lambda: "READY", on_refused=lambda *a: refused.append(a)
+    )
+    ctl = ControlSocket(tmp_path / "rig.sock", plane).start()
     stop = threading.Event()
 
     def loop() -> None:  # a loop that answers every request from the table
@@ -197,6 +193,6 @@ def test_no_daemon_and_a_stalled_daemon_are_clear_errors_within_a_second(tmp_pat
 def test_a_socket_path_that_is_not_a_socket_is_refused(tmp_path: Path) -> None:
     (tmp_path / "x.sock").write_text("data")
     with pytest.raises(ConfigError, match="exists and is not a socket"):
-        ControlSocket(tmp_path / "x.sock", Mailbox(), lambda c, d: None, dict, lambda: "INIT")
+        ControlSocket(tmp_path / "x.sock", ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "INIT"))
     with pytest.raises(ConfigError, match="does not exist"):
-        ControlSocket(tmp_path / "no" / "x.sock", Mailbox(), lambda c, d: None, dict, lambda: "INIT")
+        ControlSocket(tmp_path / "no" / "x.sock", ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "INIT"))

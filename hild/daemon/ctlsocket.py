@@ -92,25 +92,53 @@ def parse_request(line: bytes) -> dict[str, Any]:
     return doc
 
 
-class ControlSocket:
-    """Serves the control socket on its own threads; :meth:`close` stops them and removes the socket file."""
+class ControlPlane:
+    """The transport-independent half of the control plane: a parsed request and who sent it in, a reply out.
+
+    ``validate(command, request)`` loads and checks the command's argument (a program) off the loop and returns
+    it, or raises ``ConfigError``/``ValueError`` naming what is wrong; ``on_refused(who, command, reason)``
+    records a request refused before it reached the loop (the loop records the ones it decides)."""
 
     def __init__(
         self,
-        path: Path,
         mailbox: Mailbox,
         validate: Validate,
         status: Callable[[], dict[str, Any]],
         state: Callable[[], str],
         on_refused: Callable[[str, str, str], None] | None = None,
-        group: str = "hild",
     ) -> None:
-        self.path = Path(path)
         self.mailbox = mailbox
         self._validate = validate
         self._status = status
-        self._state = state
+        self.state = state
         self._on_refused = on_refused
+
+    def handle(self, doc: dict[str, Any], who: str) -> dict[str, Any]:
+        """Answer one request (already through :func:`parse_request`; not ``watch``)."""
+        state = self.state()
+        command = Command(doc["command"])
+        if command is Command.STATUS:
+            return Reply(True, "", state, {"who": who, "status": self._status()}).as_dict()
+        try:
+            argument = self._validate(command, doc)
+        except (ConfigError, ValueError) as err:
+            self.refused(who, command.value, str(err))
+            return Reply(False, str(err), state, {"who": who}).as_dict()
+        text = command.value + (f" {doc['program']}" if isinstance(doc.get("program"), str) else "")
+        reply = self.mailbox.submit(Request(command, who, argument, text), LOOP_TIMEOUT_S, state)
+        return {**reply.as_dict(), "who": who}
+
+    def refused(self, who: str, command: str, reason: str) -> None:
+        if self._on_refused is not None:
+            self._on_refused(who, command, reason)
+
+
+class ControlSocket:
+    """Serves the control socket on its own threads; :meth:`close` stops them and removes the socket file."""
+
+    def __init__(self, path: Path, plane: ControlPlane, group: str = "hild") -> None:
+        self.path = Path(path)
+        self.plane = plane
         self._watchers: list[queue.Queue[dict[str, Any] | None]] = []
         self._lock = threading.Lock()
         self._clients = threading.BoundedSemaphore(MAX_CLIENTS)
@@ -204,38 +232,22 @@ class ControlSocket:
             self._clients.release()
 
     def _handle(self, line: bytes, who: str, conn: socket.socket) -> dict[str, Any] | None:
-        state = self._state()
         try:
             doc = parse_request(line)
         except ValueError as err:
-            self._refused(who, "?", str(err))
-            return Reply(False, str(err), state, {"who": who}).as_dict()
+            self.plane.refused(who, "?", str(err))
+            return Reply(False, str(err), self.plane.state(), {"who": who}).as_dict()
         if doc["command"] == "watch":
             self._watch(conn)
             return None
-        command = Command(doc["command"])
-        if command is Command.STATUS:
-            return Reply(True, "", state, {"who": who, "status": self._status()}).as_dict()
-        try:
-            argument = self._validate(command, doc)
-        except (ConfigError, ValueError) as err:
-            self._refused(who, command.value, str(err))
-            return Reply(False, str(err), state, {"who": who}).as_dict()
-        text = command.value + (f" {doc['program']}" if isinstance(doc.get("program"), str) else "")
-        request = Request(command, who, argument, text)
-        reply = self.mailbox.submit(request, LOOP_TIMEOUT_S, state)
-        return {**reply.as_dict(), "who": who}
-
-    def _refused(self, who: str, command: str, reason: str) -> None:
-        if self._on_refused is not None:
-            self._on_refused(who, command, reason)
+        return self.plane.handle(doc, who)
 
     def _watch(self, conn: socket.socket) -> None:
         q: queue.Queue[dict[str, Any] | None] = queue.Queue(_EVENTS_PER_WATCHER)
         with self._lock:
             self._watchers.append(q)
         try:
-            conn.sendall(json.dumps({"watching": True, "state": self._state()}).encode() + b"\n")
+            conn.sendall(json.dumps({"watching": True, "state": self.plane.state()}).encode() + b"\n")
             while not self._closing.is_set():
                 try:
                     ev = q.get(timeout=1.0)

@@ -4,6 +4,7 @@ States (explicit transitions, each with a reason)::
 
     INIT --(bus up, sensors fresh and valid for ready_cycles, amplifier status seen)--> READY
     READY --(start requested / autostart)--> ACTIVE        (controller reset, soft start from the measured y)
+    ACTIVE --(back to standby: a program stopped at home)--> READY    (valve null, enable off)
     any --(trip)--> FAULT (latched: valve null, enable off) --(explicit reset)--> INIT
     any --(stop)--> STOPPED                                (a latched fault keeps its code and reason)
 
@@ -55,6 +56,8 @@ class Fault(IntEnum):
     AMP_NOT_ENABLED = 17
     EXCEPTION = 18
     LATCHED_BEFORE_START = 19
+    OPERATOR_ABORT = 20
+    UNCLEAN_EXIT = 21
 
 
 class BusState(IntEnum):
@@ -106,6 +109,7 @@ class Supervisor:
         self.stop_requested = False
         self.stop_reason = ""
         self.reset_requested = False
+        self.standby_requested = ""
 
     def reset_counters(self) -> None:
         self._ready = 0
@@ -128,6 +132,11 @@ class Supervisor:
         if not self.stop_requested:
             self.stop_requested = True
             self.stop_reason = reason
+
+    def request_standby(self, reason: str) -> None:
+        """ACTIVE -> READY at the next check (the valve null, enable off): a program that ended or stopped at
+        its home. Ignored outside ACTIVE."""
+        self.standby_requested = reason
 
     def request_reset(self) -> bool:
         """Ask to clear a latched fault; only a reset that arrives while one is latched counts (a stray one
@@ -157,8 +166,10 @@ class Supervisor:
         if self.state is not State.STOPPED:
             self._go(State.STOPPED, now_ns, reason)
 
-    def latch_from_previous_run(self, reason: str, now_ns: int) -> None:
-        self.trip(Fault.LATCHED_BEFORE_START, f"fault latched by a previous run: {reason}", now_ns)
+    def latch_from_previous_run(self, reason: str, now_ns: int, fault: Fault = Fault.LATCHED_BEFORE_START) -> None:
+        """Come up latched: a fault a previous run latched, or (``UNCLEAN_EXIT``) a run that never stopped cleanly."""
+        prefix = "fault latched by a previous run: " if fault is Fault.LATCHED_BEFORE_START else ""
+        self.trip(fault, prefix + reason, now_ns)
 
     # -- per cycle -----------------------------------------------------------------------------------------
     def check(
@@ -187,6 +198,11 @@ class Supervisor:
         st = self.state
         if st is State.STOPPED:
             return False
+        if self.standby_requested:
+            reason, self.standby_requested = self.standby_requested, ""
+            if st is State.ACTIVE:
+                self._go(State.READY, now_ns, reason)
+                return False
         if st is State.FAULT:
             if self.reset_requested:
                 self.reset_requested = False
