@@ -1,8 +1,9 @@
-"""The CAN codec of hild: one :class:`MessageCodec` per DBC message, with a fast path generated from the DBC.
+"""The CAN codec of hild: one :class:`MessageCodec` per DBC message, with a fast path built from the DBC's numbers.
 
 cantools loads and checks the DBC and stays the reference; the hot path never calls it. At load time
-each message's layout (:mod:`drivers.layout`) is turned into Python source (:mod:`drivers.codegen`) that
-is compiled once. The tests hold the fast path to cantools on every message.
+each message's layout (:mod:`drivers.layout`) is checked and its numbers are bound into two closures
+(:mod:`drivers.fastpath`); nothing read from the file is ever compiled or executed, and its text (names,
+units, comments) is data only. The tests hold the fast path to cantools on every message.
 
 Hot-path use, three frames a cycle::
 
@@ -13,8 +14,8 @@ Hot-path use, three frames a cycle::
     buf = pos.new_buffer()
     status = pos.decode_into(data, buf)                      # FrameStatus; never raises for a bad frame
 
-``pack`` and ``decode_into`` are plain functions stored on the codec (no bound-method or ``*args`` tuple per
-call). For counter checking across frames, see :class:`drivers.e2e.E2EReceiver`.
+``pack`` and ``decode_into`` are plain functions stored on the codec (no bound-method call). For counter
+checking across frames, see :class:`drivers.e2e.E2EReceiver`.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import Any
 
 import cantools
 
-from drivers import codegen, crc
+from drivers import fastpath
 from drivers.errors import EncodeError, ProtocolError
 from drivers.layout import COUNTER_BITS, MessageLayout, message_layout
 
@@ -65,9 +66,9 @@ class MessageCodec:
         The payload signals in start-bit order (the order of ``pack`` arguments and of decoded values),
         without the counter and CRC; and their units.
     layout : MessageLayout
-        What the fast path was generated from.
-    source : str
-        The generated source (for inspection).
+        What the fast path was built from.
+    fast_path : drivers.fastpath.FastPath
+        The numbers the fast path closes over (for inspection).
     pack : Callable[..., bytes]
         ``pack(counter, v0, v1, ...)`` with physical values in ``signal_names`` order; raises
         :class:`EncodeError` for a value outside its range (or NaN/inf) and for a counter outside 0..15.
@@ -81,13 +82,13 @@ class MessageCodec:
         "cycle_time_ms",
         "decode_into",
         "dlc",
+        "fast_path",
         "frame_id",
         "layout",
         "max_lost_frames",
         "name",
         "pack",
         "signal_names",
-        "source",
         "units",
     )
 
@@ -100,14 +101,16 @@ class MessageCodec:
         self.max_lost_frames = layout.max_lost_frames
         self.signal_names = tuple(s.name for s in layout.signals)
         self.units = tuple(s.unit for s in layout.signals)
-        self.source = codegen.generate_source(layout)
-        namespace = self._namespace()
-        exec(compile(self.source, f"<{DBC_NAME}:{layout.name}>", "exec"), namespace)
-        self.pack: Callable[..., bytes] = namespace["pack"]
-        self.decode_into: Callable[[bytes | bytearray, list[Any]], FrameStatus] = namespace["decode_into"]
+        self.fast_path = fastpath.fast_path(layout)
+        statuses = (FrameStatus.OK, FrameStatus.WRONG_DLC, FrameStatus.BAD_CRC, FrameStatus.OUT_OF_RANGE)
+        pack, decode_into = fastpath.build(self.fast_path, statuses, *self._error_factories(layout))
+        self.pack: Callable[..., bytes] = pack
+        self.decode_into: Callable[[bytes | bytearray, list[Any]], FrameStatus] = decode_into
 
-    def _namespace(self) -> dict[str, Any]:
-        layout = self.layout
+    @staticmethod
+    def _error_factories(
+        layout: MessageLayout,
+    ) -> tuple[Callable[[int, Any], EncodeError], Callable[[object], EncodeError]]:
 
         def range_error(index: int, value: Any) -> EncodeError:
             sig = layout.signals[index]
@@ -126,17 +129,7 @@ class MessageCodec:
                 f"is not an integer in [0, {(1 << COUNTER_BITS) - 1}]"
             )
 
-        return {
-            "__builtins__": {"round": round, "int": int, "len": len},
-            "T": crc.TABLE,
-            "C0": crc.data_id_register(layout.frame_id),
-            "OK": FrameStatus.OK,
-            "WRONG_DLC": FrameStatus.WRONG_DLC,
-            "BAD_CRC": FrameStatus.BAD_CRC,
-            "OUT_OF_RANGE": FrameStatus.OUT_OF_RANGE,
-            "_range_error": range_error,
-            "_counter_error": counter_error,
-        }
+        return range_error, counter_error
 
     def new_buffer(self) -> list[Any]:
         """A list with room for the decoded values and the counter (``n + 1`` slots, NaN / -1)."""
@@ -155,6 +148,23 @@ class MessageCodec:
 
     def __repr__(self) -> str:
         return f"MessageCodec({self.name}, id={self.frame_id:#x}, dlc={self.dlc}, {self.signal_names})"
+
+
+def _syntax_error(err: BaseException) -> str | None:
+    """``"syntax error at line L, column C"`` if ``err`` comes from the DBC parser, else None."""
+    cause: BaseException | None = err
+    while cause is not None:
+        line, column = getattr(cause, "line", None), getattr(cause, "column", None)
+        if isinstance(line, int) and isinstance(column, int):
+            return f"syntax error at line {line}, column {column}"
+        cause = cause.__cause__ or cause.__context__
+    return None
+
+
+def _printable(text: str, limit: int = 200) -> str:
+    """``text`` with control characters escaped, cut to ``limit`` characters."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 class Protocol(Mapping[str, MessageCodec]):
@@ -187,7 +197,14 @@ class Protocol(Mapping[str, MessageCodec]):
         try:
             database = cantools.database.load_file(str(dbc), database_format="dbc", strict=True)
         except (OSError, cantools.database.Error, ValueError) as err:
-            raise ProtocolError(f"DBC {str(dbc)!r} cannot be loaded: {err}") from err
+            syntax = _syntax_error(err)
+            if syntax is not None:
+                # The parser's message and its exception quote the offending line of the file: neither is
+                # passed on (``from None``), only where it is.
+                raise ProtocolError(f"DBC {str(dbc)!r} cannot be loaded: {syntax}") from None
+            raise ProtocolError(f"DBC {str(dbc)!r} cannot be loaded: {_printable(str(err))}") from err
+        if not database.messages:
+            raise ProtocolError(f"DBC {str(dbc)!r} has no messages")
         return cls(database)
 
     def __getitem__(self, name: str) -> MessageCodec:

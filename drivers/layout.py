@@ -1,14 +1,19 @@
 """The layout of each message, read from the cantools database and checked against the protocol's rules.
 
-The fast path of the codec is generated from these layouts (:mod:`drivers.codegen`), so everything it needs
+The fast path of the codec is built from these layouts (:mod:`drivers.fastpath`), so everything it needs
 comes from here: start bit, length, signedness, factor, offset, range, and which signal is the alive counter
 and which the CRC (the DBC signal attribute ``E2ESignal``). Whatever the fast path cannot do, or the protocol
 forbids, is refused at load time with a :class:`~drivers.errors.ProtocolError` naming the message and signal.
+
+Text from the file is data. Message and signal names must be ASCII identifiers (cantools lets a
+``SystemSignalLongSymbol`` attribute replace a name with any string); units must be short and printable.
+A name or unit that breaks the rule is not repeated in the error, which names its position instead.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,6 +28,11 @@ CRC_BITS = 8
 #: Tolerance of the strict range check, in signal steps (the same as cantools' strict encoding), so that a
 #: decoded value, which may differ from the limit by float rounding, encodes again.
 RANGE_TOLERANCE_STEPS = 1e-6
+#: What a message or signal name must be: an ASCII identifier of at most 64 characters.
+NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,63}")
+#: Longest unit string accepted [characters].
+UNIT_MAX_CHARS = 32
+_NAME_RULE = "is not an ASCII identifier of at most 64 characters"
 
 
 @dataclass(frozen=True)
@@ -103,6 +113,16 @@ def _attribute(obj: Any, name: str, definitions: dict[str, Any]) -> Any:
     return value
 
 
+def _check_unit(msg: str, sig: str, unit: str) -> str:
+    if len(unit) > UNIT_MAX_CHARS or not unit.isprintable():
+        raise _fail(msg, sig, f"unit is not printable text of at most {UNIT_MAX_CHARS} characters")
+    return unit
+
+
+def _check_name(name: object) -> bool:
+    return isinstance(name, str) and NAME_RE.fullmatch(name) is not None
+
+
 def _raw_bounds(msg: str, sig: Any) -> tuple[int, int]:
     """Raw values the strict encoder produces at its limits (the same expression as the encoder)."""
     if sig.minimum is None or sig.maximum is None:
@@ -134,7 +154,7 @@ def signal_layout(msg: str, sig: Any) -> SignalLayout:
         offset=float(sig.offset),
         minimum=float(sig.minimum),
         maximum=float(sig.maximum),
-        unit=sig.unit or "",
+        unit=_check_unit(msg, sig.name, sig.unit or ""),
         raw_min=raw_min,
         raw_max=raw_max,
     )
@@ -161,6 +181,11 @@ def _e2e_field(msg: str, sig: Any, role: str, bits: int, start: int | None) -> N
 def message_layout(message: Any, db: Any) -> MessageLayout:
     """Check one cantools message against the protocol's rules and turn it into a :class:`MessageLayout`."""
     name = message.name
+    if not _check_name(name):
+        raise ProtocolError(f"the message with ID {message.frame_id:#x}: name {_NAME_RULE}")
+    for i, sig in enumerate(message.signals):
+        if not _check_name(sig.name):
+            raise _fail(name, None, f"signal {i + 1} (start bit {sig.start}): name {_NAME_RULE}")
     defs = db.dbc.attribute_definitions if db.dbc is not None else {}
     if message.is_extended_frame or not 0 <= message.frame_id <= 0x7FF:
         raise _fail(name, None, f"ID {message.frame_id:#x} is not an 11-bit (base format) identifier")

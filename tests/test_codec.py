@@ -1,4 +1,4 @@
-"""The generated fast path: round trips, agreement with cantools, bad frames, strict encoding."""
+"""The fast path: round trips, agreement with cantools, bad frames, strict encoding."""
 
 from __future__ import annotations
 
@@ -212,8 +212,13 @@ def test_worked_example_frame() -> None:
     assert PROTOCOL["VALVE_COMMAND"].pack(5, 1.234, 1, 0) == bytes.fromhex("D20451D8")
 
 
-def test_generated_source_is_built_from_the_layout() -> None:
+def test_fast_path_is_built_from_the_layout() -> None:
     codec = PROTOCOL["SENSOR_POSITION"]
-    assert "1e-07" in codec.source and "5000000" in codec.source
+    position = codec.fast_path.fields[0]
+    assert position.factor == 1e-07 and position.raw_min == -5000000 and position.raw_max == 5000000
+    assert position.sign == 1 << 23 and position.mask == (1 << 24) - 1 and position.checked
+    status = codec.fast_path.fields[1]
+    assert status.factor == 1 and type(status.factor) is int and status.sign == 0  # identity: decodes to int
+    assert codec.fast_path.crc_start_register == crc.data_id_register(0x110)
     assert codec.signal_names == ("POS_Position", "POS_Status")
     assert codec.cycle_time_ms == 1 and codec.max_lost_frames == 2
