@@ -181,8 +181,7 @@ def run(rounds: int, calls: int, baseline_tree: Path | None = None) -> dict[str,
 def print_table(results: dict[str, Any]) -> None:
     print(f"timer overhead subtracted: {results['timer_overhead_ns']:.0f} ns per call")
     print(
-        f"{'message':<16} {'operation':<20} {'median µs':>10} {'p99 µs':>8} {'cantools/this':>14} "
-        f"{'baseline/this':>14}"
+        f"{'message':<16} {'operation':<20} {'median µs':>10} {'p99 µs':>8} {'cantools/this':>14} {'baseline/this':>14}"
     )
     for message, stats in results["messages"].items():
         for name, s in stats.items():

@@ -205,7 +205,10 @@ class Protocol(Mapping[str, MessageCodec]):
             raise ProtocolError(f"DBC {str(dbc)!r} cannot be loaded: {_printable(str(err))}") from err
         if not database.messages:
             raise ProtocolError(f"DBC {str(dbc)!r} has no messages")
-        return cls(database)
+        try:
+            return cls(database)
+        except ProtocolError as err:
+            raise ProtocolError(f"DBC {str(dbc)!r}: {err}") from err
 
     def __getitem__(self, name: str) -> MessageCodec:
         try:
