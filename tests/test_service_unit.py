@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import configparser
+import re
 import shutil
 import subprocess
 import sys
@@ -37,6 +38,58 @@ def test_the_unit_asks_for_what_the_daemon_does() -> None:
     assert service["StandardOutput"] == service["StandardError"] == "journal"
     assert service["KillSignal"] == "SIGTERM"
     assert service["ExecStart"].split()[1:3] == ["run", "--config"]
+
+
+#: The sandbox of the unit: what a CAN daemon at SCHED_FIFO with locked memory can live with.
+SANDBOX = {
+    "NoNewPrivileges": "yes",
+    "ProtectSystem": "strict",
+    "ProtectHome": "yes",
+    "PrivateTmp": "yes",
+    "PrivateDevices": "yes",
+    "PrivateMounts": "yes",
+    "ProtectKernelTunables": "yes",
+    "ProtectKernelModules": "yes",
+    "ProtectKernelLogs": "yes",
+    "ProtectControlGroups": "yes",
+    "ProtectClock": "yes",
+    "ProtectHostname": "yes",
+    "RestrictNamespaces": "yes",
+    "RestrictSUIDSGID": "yes",
+    "LockPersonality": "yes",
+    "SystemCallArchitectures": "native",
+    "UMask": "0077",
+    "IPAddressDeny": "any",
+    "IPAddressAllow": "localhost",
+}
+
+
+def test_the_unit_is_sandboxed_but_keeps_what_the_daemon_needs() -> None:
+    service = unit()["Service"]
+    for key, value in SANDBOX.items():
+        assert service.get(key) == value, key
+    assert set(service["RestrictAddressFamilies"].split()) == {"AF_CAN", "AF_NETLINK", "AF_UNIX", "AF_INET", "AF_INET6"}
+    assert service["SystemCallFilter"] == "@system-service"
+    assert service["SystemCallErrorNumber"] == "EPERM"  # a refused call is an error the daemon handles safely
+    # SCHED_FIFO and mlockall: exactly these two capabilities, and nothing that forbids real time
+    assert service["AmbientCapabilities"].split() == service["CapabilityBoundingSet"].split()
+    assert set(service["CapabilityBoundingSet"].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}
+    assert "RestrictRealtime" not in service and "PrivateUsers" not in service and "ProcSubset" not in service
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_the_units_exposure_is_at_most_2_5() -> None:
+    """``systemd-analyze security`` of the unit file as it ships (6.2 MEDIUM before the sandbox)."""
+    done = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes", "--threshold=25", "--no-pager", str(UNIT)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    found = re.search(r"Overall exposure level for hild\.service: (\d+\.\d)", done.stdout)
+    assert found is not None, done.stdout + done.stderr
+    assert float(found.group(1)) <= 2.5
+    assert done.returncode == 0, done.stdout[-2000:]
 
 
 def test_a_bad_config_exits_with_the_status_the_unit_does_not_restart_on(tmp_path: Path) -> None:
