@@ -10,6 +10,7 @@ from collections.abc import Sequence
 
 from hild import __version__
 from hild.errors import ConfigError, HildError
+from hild.host.logsetup import configure_logging
 
 #: subcommand -> module (imported lazily, so ``hild simulate`` does not import zenoh or rerun)
 COMMANDS = {
@@ -39,10 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging((logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)])
     try:
         return int(args.func(args) or 0)
     except ConfigError as err:

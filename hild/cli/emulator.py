@@ -41,6 +41,7 @@ from hild.daemon.config import CONFIG_SPEC
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import Ticker
 from hild.errors import ConfigError
+from hild.host.logsetup import configure_logging
 from hild.model.scenario import FaultSpec, load_scenario
 from hild.schema import load_toml, validate
 from sim_target.emulator import Emulator
@@ -148,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:  # argparse has printed the message naming the argument
         return int(exit_.code or 0)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level.upper())
     stop = _StopFlag()
     stop.install()  # from here on SIGTERM/SIGINT end the run through the summary, even during start-up
     try:
