@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import cantools
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -17,6 +18,39 @@ from tests.conftest import DBC_PATH
 
 PROTOCOL = Protocol.load(DBC_PATH)
 NAMES = list(PROTOCOL)
+
+#: Messages of 1 and 5 payload signals (the shipped ones have 2 and 3, which get unrolled functions): the fast
+#: path's general loop, held to cantools by the same tests. Offsets, a 20-bit signed field, a full-range field.
+OTHER_ARITIES = """VERSION ""
+BU_: HILD RIG
+BO_ 400 ONE_SIGNAL: 3 RIG
+ SG_ ONE_Value : 0|12@1- (0.5,-3) [-1000|1000] "u" HILD
+ SG_ ONE_Counter : 12|4@1+ (1,0) [0|15] "" HILD
+ SG_ ONE_CRC : 16|8@1+ (1,0) [0|255] "" HILD
+BO_ 401 FIVE_SIGNALS: 8 RIG
+ SG_ F_A : 0|1@1+ (1,0) [0|1] "" HILD
+ SG_ F_B : 1|7@1- (1,0) [-50|50] "" HILD
+ SG_ F_C : 8|16@1+ (0.01,100) [100|700] "bar" HILD
+ SG_ F_D : 24|20@1- (1E-005,0) [-5|5] "m" HILD
+ SG_ F_E : 44|8@1+ (1,0) [0|255] "" HILD
+ SG_ F_Counter : 52|4@1+ (1,0) [0|15] "" HILD
+ SG_ F_CRC : 56|8@1+ (1,0) [0|255] "" HILD
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_ BO_ "E2EMaxLostFrames" INT 0 14;
+BA_DEF_ SG_ "E2ESignal" ENUM "None","Counter","CRC";
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_DEF_DEF_ "E2EMaxLostFrames" 2;
+BA_DEF_DEF_ "E2ESignal" "None";
+BA_ "GenMsgCycleTime" BO_ 400 10;
+BA_ "GenMsgCycleTime" BO_ 401 10;
+BA_ "E2ESignal" SG_ 400 ONE_Counter 1;
+BA_ "E2ESignal" SG_ 400 ONE_CRC 2;
+BA_ "E2ESignal" SG_ 401 F_Counter 1;
+BA_ "E2ESignal" SG_ 401 F_CRC 2;
+"""
+OTHER = Protocol(cantools.database.load_string(OTHER_ARITIES, database_format="dbc", strict=True))
+CODECS = [*PROTOCOL.values(), *OTHER.values()]
+DATABASE = {id(codec): proto.database for proto in (PROTOCOL, OTHER) for codec in proto.values()}
 
 
 def physical(sig: SignalLayout) -> st.SearchStrategy[float | int]:
@@ -32,20 +66,20 @@ def values_of(codec: MessageCodec) -> st.SearchStrategy[tuple[Any, ...]]:
 
 @st.composite
 def message_and_values(draw: st.DrawFn) -> tuple[MessageCodec, int, tuple[Any, ...]]:
-    codec = PROTOCOL[draw(st.sampled_from(NAMES))]
+    codec = draw(st.sampled_from(CODECS))
     return codec, draw(st.integers(0, 15)), draw(values_of(codec))
 
 
 @st.composite
 def authentic_frame(draw: st.DrawFn) -> tuple[MessageCodec, bytes]:
     """Any payload bits with the right CRC: what a correct sender could put on the bus, in range or not."""
-    codec = PROTOCOL[draw(st.sampled_from(NAMES))]
+    codec = draw(st.sampled_from(CODECS))
     payload = draw(st.binary(min_size=codec.dlc - 1, max_size=codec.dlc - 1))
     return codec, payload + bytes([crc.e2e_crc(codec.frame_id, payload)])
 
 
 def cantools_encode(codec: MessageCodec, counter: int, values: tuple[Any, ...], crc_value: int) -> bytes:
-    message = PROTOCOL.database.get_message_by_name(codec.name)
+    message = DATABASE[id(codec)].get_message_by_name(codec.name)
     data = dict(zip(codec.signal_names, values, strict=True))
     data[codec.layout.counter_name] = counter
     data[codec.layout.crc_name] = crc_value
@@ -81,7 +115,7 @@ def test_pack_agrees_with_cantools_strict_encode(case: tuple[MessageCodec, int, 
 @given(authentic_frame())
 def test_decode_agrees_with_cantools_decode(case: tuple[MessageCodec, bytes]) -> None:
     codec, frame = case
-    reference = PROTOCOL.database.decode_message(codec.frame_id, frame, decode_choices=False)
+    reference = DATABASE[id(codec)].decode_message(codec.frame_id, frame, decode_choices=False)
     status, counter, values = codec.unpack(frame)
     assert counter == reference[codec.layout.counter_name]
     in_range = all(sig.encode_min <= reference[sig.name] <= sig.encode_max for sig in codec.layout.signals)
@@ -210,6 +244,27 @@ def test_encode_error_is_a_driver_error_and_a_value_error() -> None:
 
 def test_worked_example_frame() -> None:
     assert PROTOCOL["VALVE_COMMAND"].pack(5, 1.234, 1, 0) == bytes.fromhex("D20451D8")
+
+
+def test_other_arities_have_their_signals_and_a_worked_frame() -> None:
+    one, five = OTHER["ONE_SIGNAL"], OTHER["FIVE_SIGNALS"]
+    assert len(one.signal_names) == 1 and len(five.signal_names) == 5
+    frame = five.pack(7, 1, -50, 700.0, -5.0, 255)
+    assert frame == bytes(
+        DATABASE[id(five)]
+        .get_message_by_name("FIVE_SIGNALS")
+        .encode(
+            {"F_A": 1, "F_B": -50, "F_C": 700.0, "F_D": -5.0, "F_E": 255, "F_Counter": 7, "F_CRC": frame[-1]},
+            strict=True,
+        )
+    )
+    assert five.unpack(frame) == (FrameStatus.OK, 7, (1, -50, 700.0, -5.0, 255))
+    with pytest.raises(EncodeError, match="F_D"):
+        five.pack(0, 0, 0, 100.0, 5.1, 0)
+    with pytest.raises(TypeError, match="5 values"):
+        five.pack(0, 0, 0, 100.0)
+    with pytest.raises(EncodeError, match="ONE_Counter"):
+        one.pack(16, 0.0)
 
 
 def test_fast_path_is_built_from_the_layout() -> None:
