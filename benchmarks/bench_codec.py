@@ -52,7 +52,7 @@ def import_baseline(tree: Path) -> tuple[Any, Any]:
         for k in [k for k in sys.modules if k == "drivers" or k.startswith("drivers.")]:
             del sys.modules[k]
         sys.modules.update(ours)
-    if Path(codec.__file__).resolve().parents[1] != tree.resolve():
+    if codec.__file__ is None or Path(codec.__file__).resolve().parents[1] != tree.resolve():
         raise RuntimeError(f"--baseline {tree}: imported {codec.__file__} instead")
     return codec, e2e
 

@@ -195,7 +195,7 @@ class Protocol(Mapping[str, MessageCodec]):
         """Load and check a DBC; :class:`ProtocolError` if unusable."""
         dbc = Path(path)
         try:
-            database = cantools.database.load_file(str(dbc), database_format="dbc", strict=True)
+            database: Any = cantools.database.load_file(str(dbc), database_format="dbc", strict=True)
         except (OSError, cantools.database.Error, ValueError) as err:
             syntax = _syntax_error(err)
             if syntax is not None:
