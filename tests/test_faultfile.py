@@ -57,7 +57,7 @@ def test_a_temp_path_that_cannot_be_replaced_is_logged_not_raised(
     (tmp_path / "rig.fault.tmp").mkdir()  # unlink() of a directory fails: the write gives up, loudly
     FaultFile(str(path)).write("A: b")
     assert not path.exists()
-    assert "cannot latch the fault" in caplog.text
+    assert "cannot write the fault file" in caplog.text
 
 
 def test_write_fsyncs_the_file_and_the_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

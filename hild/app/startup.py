@@ -18,6 +18,7 @@ closed (it sends the null command first). The daemon itself nulls the valve on e
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -32,9 +33,11 @@ from hild.app.rig import EmbeddedRig, FrameTap, open_embedded
 from hild.daemon.config import DaemonConfig
 from hild.daemon.loop import Daemon, RunReport
 from hild.daemon.runmetrics import daemon_rows
-from hild.errors import HildError
+from hild.errors import ConfigError, HildError
 from hild.host.hostcheck import HostReport
+from hild.host.instance import InstanceLock
 from hild.host.rt import RtSetup, off_loop_cpus
+from hild.host.runstate import lock_file_of
 
 if TYPE_CHECKING:
     import numpy as np
@@ -125,13 +128,18 @@ def open_daemon(
     thread = None
     setup = None
     session: Session | None = None
-    if rig is not None:
-        driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
-    elif driver is None:
-        try:
+    lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig, a latch that can be written
+    try:
+        if rig is not None:
+            driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
+        elif driver is None:
             driver = runtime.open_driver(cfg)
-        except DriverError as err:
+    except BaseException as err:
+        if lock is not None:
+            lock.release()
+        if isinstance(err, DriverError):
             raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
+        raise
     try:
         host = runtime.host_report()
         setup = runtime.realtime(cfg)
@@ -165,6 +173,44 @@ def open_daemon(
             driver.close()  # sends the null command before letting go
         if emu_bus is not None:
             emu_bus.shutdown()
+        if lock is not None:
+            lock.release()
+
+
+def claim_rig(cfg: DaemonConfig) -> InstanceLock | None:
+    """Refuse to start (``ConfigError``, exit 2, nothing touched) where a fault could not be latched or another
+    daemon controls the rig: a rig (socketcan) needs ``safety.fault_file``, its directory must take a file
+    now (not a read-only directory or a full disk found at the first trip), and the instance lock beside it
+    must be free. Returns the lock, held until the session ends."""
+    fault_file = cfg.safety.fault_file
+    if not fault_file:
+        if cfg.can.interface == "socketcan":
+            raise ConfigError(
+                "safety.fault_file is empty: a rig (can.interface = socketcan) must keep its faults latched across "
+                "restarts, e.g. /var/lib/hild/<rig>.fault in the unit's StateDirectory"
+            )
+        return None
+    lock_path = lock_file_of(fault_file)
+    assert lock_path is not None
+    _probe_writable(Path(fault_file))
+    return InstanceLock(lock_path, cfg.rig.name).acquire()
+
+
+def _probe_writable(fault_file: Path) -> None:
+    probe = fault_file.with_name(f".{fault_file.name}.probe-{os.getpid()}")
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        try:
+            os.write(fd, b"probe\n")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            probe.unlink()
+    except OSError as err:
+        raise ConfigError(
+            f"safety.fault_file = {str(fault_file)!r}: a fault could not be latched there ({err.strerror}); "
+            "refusing to start"
+        ) from err
 
 
 def _publisher(session: Session, *, required: bool, wait_s: float) -> Any:

@@ -30,6 +30,7 @@ from hild.daemon.supervisor import Event, Fault, State, Supervisor
 from hild.daemon.timing import Ticker
 from hild.host.faultfile import FaultFile
 from hild.host.gcpolicy import LoopGc
+from hild.host.runstate import RunState, run_file_of
 from hild.host.sdnotify import Notifier
 from hild.host.signals import FatalSignal, SignalFlags
 from hild.model import controllers
@@ -163,6 +164,7 @@ class Daemon:
         )
         self.reference: Trajectory = self.base_reference
         self.fault_file = FaultFile(cfg.safety.fault_file)
+        self.run_state = RunState(run_file_of(cfg.safety.fault_file))
         self.signals = SignalFlags()
         self._install_signals = install_signals
         self.report = RunReport()
@@ -175,12 +177,20 @@ class Daemon:
         if self._install_signals:
             self.signals.install()
         latched = self.fault_file.read()
+        unclean = self.run_state.previous()
         if latched is not None:
             self.supervisor.latch_from_previous_run(latched, self.clock())
+        elif unclean is not None:
+            self.supervisor.latch_from_previous_run(
+                f"the previous run did not stop cleanly ({unclean})", self.clock(), Fault.UNCLEAN_EXIT
+            )
+        self.run_state.running()
+        clean = False
         try:
             with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
                 self.notifier.ready(f"rig {self.cfg.rig.name}: control loop at {self.cfg.loop.rate:g} Hz")
                 self._loop()
+            clean = True
         except FatalSignal as err:
             self.report.stop_cause = str(err)
             self.report.exit_code = 128 + err.signum
@@ -192,6 +202,8 @@ class Daemon:
             raise
         finally:
             self._safe_stop()
+            if clean:  # a stop, SIGTERM/SIGINT, the duration: not a crash, a kill or the watchdog's abort
+                self.run_state.clean_stop(self.supervisor.state.name)
             if self._install_signals:
                 self.signals.restore()
         return self.report
@@ -363,6 +375,7 @@ class Daemon:
     def _handle_events(self) -> None:
         for ev in self.supervisor.take_events():
             self.events.append(ev)
+            self.run_state.state(ev.state.name)
             if ev.state is State.FAULT:
                 log.error("FAULT %s: %s", ev.fault.name, ev.reason)
                 if ev.fault is not Fault.LATCHED_BEFORE_START:

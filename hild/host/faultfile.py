@@ -33,8 +33,11 @@ def _printable(text: str) -> str:
 
 
 class FaultFile:
-    def __init__(self, path: str) -> None:
+    """A one-line durable note at ``path`` (none when ``path`` is empty); ``what`` names it in messages."""
+
+    def __init__(self, path: str | Path, what: str = "fault file") -> None:
         self.path = Path(path) if path else None
+        self.what = what
 
     def read(self) -> str | None:
         """The latched reason, or None when there is none (or no file is configured).
@@ -48,32 +51,34 @@ class FaultFile:
             return None
         except OSError as err:
             problem = "it is a symlink" if err.errno == errno.ELOOP else err.strerror
-            return f"{UNREADABLE}{self.path}: {problem}"
+            return f"{self.what} unreadable: {self.path}: {problem}"
         try:
             data = os.read(fd, MAX_BYTES + 1)
         except OSError as err:  # a directory (EISDIR), an I/O error
-            return f"{UNREADABLE}{self.path}: {err.strerror}"
+            return f"{self.what} unreadable: {self.path}: {err.strerror}"
         finally:
             os.close(fd)
         return self._reason(data)
 
     def _reason(self, data: bytes) -> str:
+        bad = f"{self.what} unreadable: {self.path}"
         if len(data) > MAX_BYTES:
-            return f"{UNREADABLE}{self.path}: longer than {MAX_BYTES} bytes"
+            return f"{bad}: longer than {MAX_BYTES} bytes"
         if not data:
-            return f"{UNREADABLE}{self.path}: empty (cut short before its reason was written)"
+            return f"{bad}: empty (cut short before its reason was written)"
         try:
             text = data.decode("utf-8")
         except UnicodeDecodeError as err:
-            return f"{UNREADABLE}{self.path}: not UTF-8 text (byte {err.start})"
+            return f"{bad}: not UTF-8 text (byte {err.start})"
         if not text.endswith("\n"):
-            return f"{UNREADABLE}{self.path}: cut short (no final newline): {_printable(text)}"
-        return _printable(text.strip()) or f"{UNREADABLE}{self.path}: no reason in it"
+            return f"{bad}: cut short (no final newline): {_printable(text)}"
+        return _printable(text.strip()) or f"{bad}: no reason in it"
 
-    def write(self, reason: str) -> None:
-        """Latch ``reason`` (atomically, durably, without following links). Never raises."""
+    def write(self, reason: str, durable: bool = True) -> bool:
+        """Latch ``reason`` (atomically, without following links; ``durable``: fsynced, file and directory).
+        Never raises; False (logged) when it could not be written."""
         if self.path is None:
-            return
+            return True
         tmp = self.path.with_name(self.path.name + ".tmp")
         data = (_printable(reason) + "\n").encode("utf-8")
         try:
@@ -83,13 +88,17 @@ class FaultFile:
                 view = memoryview(data)
                 while view:
                     view = view[os.write(fd, view) :]
-                os.fsync(fd)
+                if durable:
+                    os.fsync(fd)
             finally:
                 os.close(fd)
             os.replace(tmp, self.path)
-            self._sync_dir()
+            if durable:
+                self._sync_dir()
         except OSError as err:
-            log.error("cannot latch the fault in %s: %s", self.path, err)
+            log.error("cannot write the %s %s: %s", self.what, self.path, err)
+            return False
+        return True
 
     @staticmethod
     def _create(tmp: Path) -> int:

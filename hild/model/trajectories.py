@@ -280,3 +280,102 @@ class Hold(Trajectory):
 
     def eval(self, t: float) -> Ref:
         return self.position, 0.0, 0.0, 0.0
+
+
+#: max |w'| and max |w''| of the 7th-order smoothstep on [0, 1] (at x = 1/2 and x = 0.2763)
+_W1_PEAK = 35.0 / 16.0
+_W2_PEAK = 7.5132
+
+
+class Shifted(Trajectory):
+    """``inner`` evaluated ``offset`` seconds later: ``eval(t) = inner.eval(t + offset)`` (a resumed program)."""
+
+    name = "shifted"
+
+    def __init__(self, inner: Trajectory, offset: float) -> None:
+        self.inner = inner
+        self.offset = offset
+        self.peak = inner.peak
+        self.top_frequency = inner.top_frequency
+
+    def eval(self, t: float) -> Ref:
+        return self.inner.eval(t + self.offset)
+
+
+class ComeToRest(Trajectory):
+    """From position ``y0`` moving at ``v0``, come to rest smoothly with deceleration at most ``a_max``, then hold
+    (the operator's hold, and the first part of a stop).
+
+    ``y' = v0 (1 - w(t/T))``, so ``y`` and ``y'`` are continuous with the reference left behind and ``y''`` starts
+    and ends at 0; ``T = |v0| max|w'| / a_max``; it comes to rest at ``y0 + v0 T / 2``.
+    """
+
+    name = "come-to-rest"
+
+    def __init__(self, y0: float, v0: float, a_max: float) -> None:
+        if not (math.isfinite(y0) and math.isfinite(v0) and a_max > 0):
+            raise ValueError(f"come to rest from y {y0!r} m at v {v0!r} m/s with a_max {a_max!r} m/s^2")
+        self.y0, self.v0 = y0, v0
+        self.duration = abs(v0) * _W1_PEAK / a_max
+        if self.duration < 1e-6:  # already at rest (to a micron per second)
+            self.duration, self.v0 = 0.0, 0.0
+        self.rest = y0 + 0.5 * v0 * self.duration
+        self.peak = max(abs(y0), abs(self.rest))
+
+    def eval(self, t: float) -> Ref:
+        T = self.duration
+        if t >= T or T <= 0.0:
+            return self.rest, 0.0, 0.0, 0.0
+        if t <= 0.0:
+            return self.y0, self.v0, 0.0, 0.0
+        x = t / T
+        w, w1, w2, _ = _smoothstep7(x)
+        x4 = x * x * x * x
+        integral = x4 * x * (7.0 - 14.0 * x + 10.0 * x * x - 2.5 * x * x * x)  # the integral of w over [0, x]
+        v0 = self.v0
+        return self.y0 + v0 * (t - T * integral), v0 * (1.0 - w), -v0 * w1 / T, -v0 * w2 / (T * T)
+
+
+class MoveTo(Trajectory):
+    """From rest at ``y0`` to rest at ``y1`` with velocity at most ``v_max`` and acceleration at most ``a_max``:
+    ``y = y0 + (y1 - y0) w(t/T)``, all derivatives 0 at both ends."""
+
+    name = "move-to"
+
+    def __init__(self, y0: float, y1: float, v_max: float, a_max: float) -> None:
+        if not (math.isfinite(y0) and math.isfinite(y1) and v_max > 0 and a_max > 0):
+            raise ValueError(f"move from {y0!r} m to {y1!r} m at v_max {v_max!r} m/s, a_max {a_max!r} m/s^2")
+        d = abs(y1 - y0)
+        self.y0, self.y1 = y0, y1
+        self.duration = max(d * _W1_PEAK / v_max, math.sqrt(d * _W2_PEAK / a_max))
+        if self.duration < 1e-6:
+            self.duration, self.y0 = 0.0, y1
+        self.peak = max(abs(y0), abs(y1))
+
+    def eval(self, t: float) -> Ref:
+        T = self.duration
+        if t >= T or T <= 0.0:
+            return self.y1, 0.0, 0.0, 0.0
+        inv = 1.0 / T
+        w, w1, w2, w3 = _smoothstep7(t * inv)
+        d = self.y1 - self.y0
+        return self.y0 + d * w, d * w1 * inv, d * w2 * inv * inv, d * w3 * inv * inv * inv
+
+
+class GoHome(Trajectory):
+    """The operator's stop: come to rest from ``(y0, v0)``, then move to ``home`` at ``v_max``; ``duration`` is
+    when it is there."""
+
+    name = "go-home"
+
+    def __init__(self, y0: float, v0: float, home: float, v_max: float, a_max: float) -> None:
+        self.rest = ComeToRest(y0, v0, a_max)
+        self.move = MoveTo(self.rest.rest, home, v_max, a_max)
+        self.t_move = self.rest.duration
+        self.duration = self.t_move + self.move.duration
+        self.peak = max(self.rest.peak, self.move.peak)
+
+    def eval(self, t: float) -> Ref:
+        if t < self.t_move:
+            return self.rest.eval(t)
+        return self.move.eval(t - self.t_move)
