@@ -12,6 +12,7 @@ import numpy as np
 
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
+from hild.daemon.commands import Command, Mailbox, Request
 from hild.daemon.config import DaemonConfig, load_config
 from hild.daemon.loop import Daemon, RunReport
 from hild.model.scenario import FaultSpec, Scenario, load_scenario
@@ -54,6 +55,8 @@ def run_sim(
     on_cycle: Callable[[Daemon, int], None] | None = None,
     seed: int = 1,
     telemetry: Callable[[Daemon, FakeClock], Any] | None = None,
+    mailbox: Mailbox | None = None,
+    stop_when_done: bool = False,
 ) -> SimRun:
     """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus.
 
@@ -70,7 +73,16 @@ def run_sim(
     emulator = Emulator(sc, emu_bus, protocol, seed=seed)
     driver = CanDriver(cfg.can, protocol)
     driver.open()
-    daemon = Daemon(cfg, driver, plant=emulator, clock=clock, sleep=clock.sleep, install_signals=False)
+    daemon = Daemon(
+        cfg,
+        driver,
+        plant=emulator,
+        clock=clock,
+        sleep=clock.sleep,
+        install_signals=False,
+        mailbox=mailbox,
+        stop_when_done=stop_when_done,
+    )
     if telemetry is not None:
         daemon.telemetry = telemetry(daemon, clock)
     if on_cycle is not None:
@@ -95,3 +107,12 @@ def run_sim(
     spy.shutdown()
     _, data, _ = daemon.ring.reader(from_start=True).take()
     return SimRun(cfg, daemon, report, rows_to_array(data), commands, emulator)
+
+
+def operator_says(daemon: Daemon, command: Command, argument: Any = None, who: str = "test operator") -> Request:
+    """Put a command in the daemon's mailbox from inside the loop's thread (an on_cycle hook): the loop takes
+    it on this cycle's rare path; its answer is in the returned request's ``reply`` afterwards."""
+    assert daemon.mailbox is not None
+    req = Request(command, who, argument, command.value)
+    daemon.mailbox._q.append(req)
+    return req

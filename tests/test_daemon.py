@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from hild.daemon.commands import Command, Mailbox
 from hild.daemon.supervisor import Fault, State
 from hild.model.scenario import FaultSpec
-from tests.daemon_support import SimRun, run_sim, sim_config
+from tests.daemon_support import SimRun, operator_says, run_sim, sim_config
 
 RATE = 1000.0
 FAULT_AT = 1.0  # s after the emulator's first step, which is the loop's first cycle
@@ -136,13 +137,24 @@ def test_reset_restarts_bumplessly_from_the_measured_position(tmp_path) -> None:
             seen["file"] = fault_file.read_text()
         if 2.0 <= t < 2.001:
             daemon.signals.reset = True  # what SIGUSR1 does
+        if 2.5 <= t < 2.501:
+            seen["ready"] = daemon.supervisor.state  # the reset led to READY, and nothing more
+            seen["start"] = operator_says(daemon, Command.START)  # a person starts again
 
-    run = run_sim(cfg, faults=(FaultSpec("silent", "position", at=FAULT_AT, duration=0.3),), on_cycle=operator)
+    run = run_sim(
+        cfg,
+        faults=(FaultSpec("silent", "position", at=FAULT_AT, duration=0.3),),
+        on_cycle=operator,
+        mailbox=Mailbox(),
+    )
     assert "POSITION_STALE" in seen["file"]  # latched on disk while in FAULT
     assert not fault_file.exists()  # cleared by the reset
+    assert seen["ready"] is State.READY and seen["start"].reply.accepted
     assert [e["to"] for e in run.report.events] == ["READY", "ACTIVE", "FAULT", "INIT", "READY", "ACTIVE", "STOPPED"]
     rows = run.rows
-    restart = int(np.flatnonzero((rows["t"] > 2.0) & np.isfinite(rows["yd"]))[0])
+    enabled = rows["enable"] > 0
+    assert not enabled[(rows["t"] > 2.0) & (rows["t"] < 2.5)].any()  # no enabled command between reset and start
+    restart = int(np.flatnonzero((rows["t"] > 2.5) & np.isfinite(rows["yd"]))[0])
     # The reference restarts at the measured position, with zero velocity: no jump in yd.
     assert rows["yd"][restart] == pytest.approx(rows["y"][restart], abs=1e-7)
     assert abs(rows["yd1"][restart]) < 1e-9

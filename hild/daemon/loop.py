@@ -19,13 +19,16 @@ import math
 import signal
 import time
 from array import array
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from drivers.base import IODriver
+from hild.daemon.commands import Command, Mailbox, OpState, Reply, Request, decide
 from hild.daemon.config import DaemonConfig
 from hild.daemon.loopstats import CycleRecorder, percentiles
+from hild.daemon.operation import Operation, Phase, ProgramRun
 from hild.daemon.supervisor import Event, Fault, State, Supervisor
 from hild.daemon.timing import Ticker
 from hild.host.faultfile import FaultFile
@@ -105,6 +108,9 @@ class Daemon:
     wait : the resolved wait strategy (``hild.app.runtime.wait_strategy``); ``auto`` means sleep+spin here.
     controller, reference : replace the config's controller and trajectory (e.g. an identification run's safe
         controller and excitation); the controller must be built for the loop's period.
+    mailbox : operator commands (:mod:`hild.daemon.commands`), taken one per cycle after the command is sent.
+    stop_when_done : end the run when a program has gone home and the daemon is back in READY (``hild sim
+        --program``).
     """
 
     def __init__(
@@ -122,6 +128,8 @@ class Daemon:
         wait: str | None = None,
         controller: controllers.Controller | None = None,
         reference: Trajectory | None = None,
+        mailbox: Mailbox | None = None,
+        stop_when_done: bool = False,
     ) -> None:
         self.cfg = cfg
         self.driver = driver
@@ -163,6 +171,7 @@ class Daemon:
             reference if reference is not None else cfg.trajectories.trajectory_named(cfg.reference.trajectory)
         )
         self.reference: Trajectory = self.base_reference
+        self._config_reference = self.base_reference
         self.fault_file = FaultFile(cfg.safety.fault_file)
         self.run_state = RunState(run_file_of(cfg.safety.fault_file))
         self.signals = SignalFlags()
@@ -170,6 +179,17 @@ class Daemon:
         self.report = RunReport()
         self.events: list[Event] = []
         self._status_every = max(1, round(lc.rate / cfg.telemetry.status_rate))
+        self.mailbox = mailbox
+        self.operation = Operation(cfg.reference.soft_start)
+        self.stop_when_done = stop_when_done
+        #: commands refused before they reached the mailbox (control-plane threads append, the loop publishes)
+        self.audits: deque[dict[str, Any]] = deque(maxlen=256)
+        #: listeners of every event (the control socket's watch clients); called on the rare path
+        self.listeners: list[Callable[[dict[str, Any]], None]] = []
+        self.last_status: dict[str, Any] = {}
+        self._started_once = False
+        self._ref_t = 0.0
+        self._ref_end = math.inf
 
     # -- the run ---------------------------------------------------------------------------------------------
     def run(self) -> RunReport:
@@ -232,6 +252,11 @@ class Daemon:
         controlling = False
         t0_ns = 0
         ref = self.reference.eval
+        ref_end = math.inf
+        ref_done = False
+        mailbox = self.mailbox
+        audits = self.audits
+        op = self.operation
         e2e_total = 0
         stale_total = 0
         stale_ns = sup.stale_ns
@@ -298,12 +323,17 @@ class Daemon:
                             else self.base_reference
                         )
                         ref = self.reference.eval
+                        ref_end = op.entered(y)
+                        ref_done = False
                         t0_ns = now
                         if active_start < 0:
                             active_start = n
                     elif tick.skipped:
                         ctrl.skip(tick.skipped)  # rare: the last cycle overran; keep the observers on time
-                    yd, yd1, yd2, yd3 = ref((now - t0_ns) * 1e-9)
+                    t_ref = (now - t0_ns) * 1e-9
+                    yd, yd1, yd2, yd3 = ref(t_ref)
+                    if t_ref >= ref_end:
+                        ref_done = True
                     u_req = ctrl.step(y, p_l, yd, yd1, yd2, yd3)
                     u = sup.shape(u_req, y, yd, c0)
                     if u != u_req:
@@ -354,14 +384,29 @@ class Daemon:
             if reset_ignored:  # rare path, after the command is on the bus
                 reset_ignored = False
                 self._reset_ignored(sup.state.name)
+            if ref_done or audits or (mailbox is not None and mailbox._q):  # rare: operator commands
+                t_next = (now + period - t0_ns) * 1e-9
+                swap = self._operate(ref_done, controlling, self.reference, t_next, ref_end)
+                ref_done = False
+                if swap is not None:
+                    self.reference, ref_end = swap
+                    ref = self.reference.eval
+                    t0_ns = now + period
+                self._ref_end = ref_end
+            if n % status_every == 0 and (tel is not None or mailbox is not None):
+                self._ref_t = (now - t0_ns) * 1e-9
+                self.last_status = self.status()
+                if tel is not None:
+                    tel.status(self.last_status)
             if tel is not None:
-                if n % status_every == 0:
-                    tel.status(self.status())
                 tel.service(ticker.next_deadline_ns)
             if tick.lateness_ns < period and notifier.watchdog_if_due(c0):
                 self.report.watchdog_pets += 1
             if state is State.STOPPED:
                 break
+            if self.stop_when_done and op.completed and state is State.READY and not sup.stop_requested:
+                self.report.stop_cause = "program done"
+                sup.request_stop(self.report.stop_cause)
             if max_cycles and active_start >= 0 and n - active_start >= max_cycles:
                 self.report.stop_cause = f"duration {self.cfg.loop.duration:g} s reached"
                 sup.request_stop(self.report.stop_cause)
@@ -385,24 +430,132 @@ class Daemon:
             if ev.previous is State.FAULT and ev.state is State.INIT:
                 self.fault_file.clear()
             self.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
-            if ev.state is State.READY and self.cfg.reference.autostart:
-                self.supervisor.request_start()
-            if self.telemetry is not None:
-                self.telemetry.event(
-                    "fault" if ev.state is State.FAULT else "state",
-                    ev.reason,
-                    state=ev.state.name,
-                    previous=ev.previous.name,
-                    fault=ev.fault.name,
-                )
+            if ev.state is not State.ACTIVE:  # out of ACTIVE the program is over (a fault drops it)
+                self.operation.phase, self.operation.program = Phase.IDLE, None
+            if ev.state is State.READY and ev.previous is State.INIT:
+                self._ready_from_init()
+            self._event(
+                "fault" if ev.state is State.FAULT else "state",
+                ev.reason,
+                state=ev.state.name,
+                previous=ev.previous.name,
+                fault=ev.fault.name,
+            )
+
+    def _ready_from_init(self) -> None:
+        """READY from INIT: autostart (``[reference] autostart``) only at the first READY of a run that never
+        faulted; a reset leads to READY and stays there until an operator starts a program."""
+        if self.cfg.reference.autostart and not self._started_once and not any(
+            e.state is State.FAULT for e in self.events
+        ):
+            self._started_once = True
+            self.operation.start(self._default_program())
+            self.supervisor.request_start()
+
+    def _default_program(self) -> ProgramRun:
+        """What ``start`` without a program (and autostart) runs: the config's reference, until stopped."""
+        ref = self._config_reference
+        return ProgramRun(getattr(ref, "name", "reference"), ref, source="config")
+
+    def _event(self, kind: str, reason: str, **fields: Any) -> None:
+        """One event to telemetry and to every listener (rare path)."""
+        if self.telemetry is not None:
+            self.telemetry.event(kind, reason, **fields)
+        if self.listeners:
+            doc = {"event": kind, "reason": reason, "t_s": (self.clock() - self.ticker.origin_ns) * 1e-9, **fields}
+            for listen in self.listeners:
+                listen(doc)
+
+    def op_state(self) -> OpState:
+        return self.operation.op_state(self.supervisor.state)
+
+    def _operate(
+        self, ref_done: bool, controlling: bool, reference: Trajectory, t_next: float, end: float
+    ) -> tuple[Trajectory, float] | None:
+        """The rare path of operation: a reference that ended, audits of refused commands, one command."""
+        op, sup = self.operation, self.supervisor
+        swap = None
+        if ref_done and sup.state is State.ACTIVE and controlling:
+            if op.phase is Phase.HOME:
+                op.at_home()
+                sup.request_standby("at home: program done" if op.completed else "at home")
+                self._event("program", "at home", state="READY")
+            elif op.phase is Phase.RUN:
+                self._event("program", f"{op.program.name if op.program else 'program'} done: going home")
+                swap = op.go_home(reference.eval(t_next))
+        while self.audits:
+            audit = self.audits.popleft()
+            log.warning("command %s from %s refused: %s", audit["command"], audit["who"], audit["reason"])
+            self._event("command", audit["reason"], **audit, accepted=False)
+        if self.mailbox is None:
+            return swap
+        req = self.mailbox.poll()
+        if req is None:
+            return swap
+        state = self.op_state()
+        why = decide(req.command, state)
+        detail: dict[str, Any] = {}
+        if why is None:
+            why, change = self._accept(req, state, reference, t_next, controlling)
+            swap = change or swap
+            accepted = True
+        else:
+            accepted = False
+        new_state = self.op_state().value
+        if req.command is Command.STATUS:
+            detail["status"] = self.status()
+        req.answer(Reply(accepted, why, new_state, detail))
+        what = req.text or req.command.value
+        verdict = "accepted" if accepted else "refused"
+        (log.info if accepted else log.warning)("command %s from %s %s: %s", what, req.who, verdict, why)
+        self._event("command", why, command=what, who=req.who, accepted=accepted, state=new_state)
+        return swap
+
+    def _accept(
+        self, req: Request, state: OpState, reference: Trajectory, t_next: float, controlling: bool
+    ) -> tuple[str, tuple[Trajectory, float] | None]:
+        """Carry out an accepted command; returns what to say and a new reference, if any."""
+        op, sup, cmd = self.operation, self.supervisor, req.command
+        if cmd is Command.START:
+            program = req.argument or op.armed or self._default_program()
+            self.base_reference = op.start(program)
+            sup.request_start()
+            return f"starting {program.name}", None
+        if cmd is Command.LOAD:
+            op.armed = req.argument
+            return f"loaded {req.argument.name}", None
+        if cmd is Command.ABORT:
+            sup.trip(Fault.OPERATOR_ABORT, f"abort by {req.who}", self.clock())
+            return "aborted: valve null, OPERATOR_ABORT latched", None
+        if cmd is Command.RESET:
+            sup.request_reset()
+            return "fault reset: INIT, then READY (a program must be started again)", None
+        if cmd is Command.STATUS:
+            return "", None
+        now = reference.eval(t_next) if controlling else (NAN, 0.0, 0.0, 0.0)
+        if not controlling:  # still re-arming the amplifier: nothing moves yet; the program simply waits
+            return f"{cmd.value}: the amplifier is still arming, try again", None
+        if cmd is Command.HOLD:
+            return "held", op.hold(now, t_next)
+        if cmd is Command.RESUME:
+            return "resumed", op.resume(now)
+        return "stopping: going home", op.go_home(now)  # STOP
+
+    def _answer_waiting(self) -> None:
+        """Commands still in the mailbox when the loop ends get the STOPPED cell of the table, not a time-out."""
+        if self.mailbox is None:
+            return
+        while (req := self.mailbox.poll()) is not None:
+            why = decide(req.command, OpState.STOPPED)
+            detail = {"status": self.status()} if req.command is Command.STATUS else {}
+            req.answer(Reply(why is None, why or "", OpState.STOPPED.value, detail))
 
     def _reset_ignored(self, state: str) -> None:
         """A fault reset that arrived while nothing was latched: ignored, said so, never remembered."""
         reason = f"fault reset ignored: nothing is latched (state {state})"
         log.warning("%s", reason)
         self.notifier.status(reason)
-        if self.telemetry is not None:
-            self.telemetry.event("reset_ignored", reason, state=state)
+        self._event("reset_ignored", reason, state=state)
 
     def status(self) -> dict[str, Any]:
         """The daemon's state for status messages and queries."""
@@ -415,6 +568,8 @@ class Daemon:
             "cycles": self.ticker.cycles,
             "overruns": self.ticker.overruns,
             "max_lateness_us": self.recorder.max_lateness_ns / 1e3,
+            "op_state": self.op_state().value,
+            "program": self.operation.progress(self._ref_t, self._ref_end),
             "bus": self.driver.stats.as_dict() if hasattr(self.driver.stats, "as_dict") else {},
         }
 
@@ -437,6 +592,7 @@ class Daemon:
         self.notifier.stopping(f"stopped: {sup.state.name} {sup.fault.name} {sup.reason}".strip())
         if self.supervisor.events:
             self._handle_events()
+        self._answer_waiting()
         self._fill_report()
         if self.telemetry is not None:
             try:

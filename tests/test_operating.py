@@ -1,0 +1,197 @@
+"""Operating a rig through the daemon's mailbox, on the simulated clock: every cell of the command x state table
+(hild.daemon.commands) sent to a running daemon in that state, accepted or refused as the table says, with its
+effect; standby after start-up and after a reset; hold, resume and stop bumpless; stop ends at home in READY."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hild.daemon.commands import Command, Mailbox, OpState, Request, decide
+from hild.daemon.loop import Daemon
+from hild.daemon.operation import ProgramRun
+from hild.model.trajectories import Sine
+from tests.daemon_support import operator_says, run_sim, sim_config
+
+PROGRAM = ProgramRun("sine-5mm", Sine(0.005, 1.0), duration=math.inf, home=0.0, stop_velocity=0.02)
+SHORT = ProgramRun("sine-short", Sine(0.005, 1.0), duration=1.0, home=0.0, stop_velocity=0.02)
+
+
+@dataclass
+class Step:
+    """When the daemon has been in ``state`` for ``settle`` cycles, send ``commands`` (one per cycle)."""
+
+    state: OpState
+    commands: list[Command]
+    settle: int = 5
+    argument: object = None
+    sent: list[tuple[OpState, Request]] = field(default_factory=list)
+
+
+def refused_in(state: OpState) -> list[Command]:
+    return [c for c in Command if decide(c, state) is not None]
+
+
+class Script:
+    def __init__(self, steps: list[Step]) -> None:
+        self.steps = steps
+        self.i = 0
+        self.in_state = 0
+        self.last: OpState | None = None
+        self.pending: list[Command] = []
+        self.done_at = -1
+
+    def __call__(self, daemon: Daemon, now_ns: int) -> None:
+        st = daemon.op_state()
+        self.in_state = self.in_state + 1 if st is self.last else 0
+        self.last = st
+        if self.i >= len(self.steps):
+            if self.done_at < 0:
+                self.done_at = 0
+                daemon.request_stop()
+            return
+        step = self.steps[self.i]
+        if self.pending:
+            cmd = self.pending.pop(0)
+            arg = step.argument if cmd in (Command.LOAD, Command.START) else None
+            step.sent.append((st, operator_says(daemon, cmd, arg)))
+            if not self.pending:
+                self.i += 1
+            return
+        if st is step.state and self.in_state >= step.settle:
+            self.pending = list(step.commands)
+
+
+def _run(steps: list[Step], **cfg: dict) -> tuple:
+    config = sim_config(loop={"duration": 0.0}, reference={"autostart": False, "soft_start": 0.3}, **cfg)
+    script = Script(steps)
+    run = run_sim(config, on_cycle=script, mailbox=Mailbox())
+    assert script.i == len(steps), f"stuck before step {script.i}: {steps[script.i].state} (last {script.last})"
+    return run, steps
+
+
+def _check(steps: list[Step]) -> list[tuple[str, str, bool]]:
+    cells = []
+    for step in steps:
+        for state, req in step.sent:
+            assert req.reply is not None, (state, req.command)
+            expected = decide(req.command, state)
+            assert req.reply.accepted == (expected is None), (req.command, state, req.reply)
+            if expected is not None:
+                assert req.reply.reason == expected
+            cells.append((req.command.value, state.value, req.reply.accepted))
+    return cells
+
+
+def test_every_cell_of_the_table_through_the_daemon() -> None:
+    """Two scripted runs visit every state and send every command in it; together they cover the table."""
+    a = [
+        Step(OpState.INIT, [*refused_in(OpState.INIT), Command.STATUS], settle=1),
+        Step(
+            OpState.READY, [*refused_in(OpState.READY), Command.STATUS, Command.LOAD, Command.START], argument=PROGRAM
+        ),
+        Step(OpState.RUNNING, [*refused_in(OpState.RUNNING), Command.STATUS, Command.HOLD], settle=400),
+        Step(OpState.HELD, [*refused_in(OpState.HELD), Command.STATUS, Command.RESUME], settle=300),
+        Step(OpState.RUNNING, [Command.STOP], settle=300),
+        Step(OpState.STOPPING, [*refused_in(OpState.STOPPING), Command.STATUS, Command.ABORT], settle=2),
+        Step(OpState.FAULT, [*refused_in(OpState.FAULT), Command.STATUS, Command.RESET]),
+        Step(OpState.READY, [Command.STATUS]),
+    ]
+    run_a, _ = _run(a)
+    b = [
+        Step(OpState.INIT, [Command.ABORT], settle=1),
+        Step(OpState.FAULT, [Command.RESET]),
+        Step(OpState.READY, [Command.ABORT]),
+        Step(OpState.FAULT, [Command.RESET]),
+        Step(OpState.READY, [Command.START], argument=PROGRAM),
+        Step(OpState.RUNNING, [Command.ABORT], settle=400),
+        Step(OpState.FAULT, [Command.RESET]),
+        Step(OpState.READY, [Command.START], argument=PROGRAM),
+        Step(OpState.RUNNING, [Command.HOLD], settle=400),
+        Step(OpState.HELD, [Command.STOP], settle=100),
+        Step(OpState.READY, [Command.START], argument=PROGRAM, settle=20),  # back at home: start after stop
+        Step(OpState.RUNNING, [Command.HOLD], settle=400),
+        Step(OpState.HELD, [Command.ABORT], settle=100),
+    ]
+    run_b, _ = _run(b)
+    cells = set(_check(a) + _check(b))
+    covered = {(c, s) for c, s, _ in cells}
+    missing = {(c.value, s.value) for c in Command for s in OpState} - covered
+    # STOPPED: the daemon is exiting; its cell is answered on the way out (test below)
+    assert missing == {(c.value, "STOPPED") for c in Command}, missing
+    for run in (run_a, run_b):
+        assert run.commands[-1] == (0.0, 0, 0)  # the last command is null, enable off
+    # abort latches OPERATOR_ABORT, a reset never leads into motion
+    faults = [e for e in run_b.report.events if e["to"] == "FAULT"]
+    assert {e["fault"] for e in faults} == {"OPERATOR_ABORT"} and len(faults) == 4
+    _no_motion_between_reset_and_start(run_b)
+
+
+def _no_motion_between_reset_and_start(run) -> None:
+    rows = run.rows
+    ev = run.report.events
+    t_reset = [e["t_s"] for e in ev if e["from"] == "FAULT" and e["to"] == "INIT"]
+    t_start = [e["t_s"] for e in ev if e["from"] == "READY" and e["to"] == "ACTIVE"]
+    for tr in t_reset:
+        nxt = min([ts for ts in t_start if ts > tr], default=math.inf)
+        window = (rows["t"] > tr) & (rows["t"] < nxt)
+        assert window.any() and not (rows["enable"][window] > 0).any()
+
+
+def test_the_daemon_comes_up_in_standby_without_autostart() -> None:
+    """A rig config (autostart false): READY with the valve null, and nothing moves until a start."""
+    steps = [Step(OpState.READY, [Command.STATUS], settle=2000)]
+    run, _ = _run(steps)
+    assert [e["to"] for e in run.report.events] == ["READY", "STOPPED"]
+    assert not any(enable for _, enable, _ in run.commands)
+    assert steps[0].sent[0][1].reply.detail["status"]["op_state"] == "READY"
+
+
+def test_commands_waiting_when_the_daemon_stops_are_answered_stopped() -> None:
+    box = Mailbox()
+    cfg = sim_config(loop={"duration": 0.2}, reference={"autostart": True})
+    late: list[Request] = []
+
+    def at_the_end(daemon: Daemon, now_ns: int) -> None:
+        if daemon.supervisor.stop_requested and not late:
+            late.extend(Request(c, "late operator", None, c.value) for c in Command)
+            for r in late:
+                daemon.mailbox._q.append(r)
+
+    run_sim(cfg, on_cycle=at_the_end, mailbox=box)
+    assert late and all(r.reply is not None for r in late)
+    for r in late:
+        assert r.reply.accepted == (r.command is Command.STATUS)
+        if r.command is not Command.STATUS:
+            assert r.reply.reason == decide(r.command, OpState.STOPPED) and r.reply.state == "STOPPED"
+
+
+def test_hold_resume_and_stop_are_bumpless_and_stop_ends_at_home() -> None:
+    steps = [
+        Step(OpState.READY, [Command.START], argument=PROGRAM),
+        Step(OpState.RUNNING, [Command.HOLD], settle=700),  # mid-stroke, moving
+        Step(OpState.HELD, [Command.RESUME], settle=500),
+        Step(OpState.RUNNING, [Command.STOP], settle=450),
+        Step(OpState.READY, [Command.STATUS], settle=50),
+    ]
+    run, _ = _run(steps)
+    rows = run.rows
+    active = np.isfinite(rows["yd"])
+    yd, yd1 = rows["yd"][active], rows["yd1"][active]
+    assert np.abs(np.diff(yd)).max() < 1e-4  # < 0.1 mm per ms anywhere: no step in position
+    assert np.abs(np.diff(yd1)).max() < 2e-3  # velocity continuous (the sine's own change per ms is ~0.2 mm/s)
+    end = rows[active][-1]
+    assert abs(end["yd"] - PROGRAM.home) < 1e-9 and abs(end["y"] - PROGRAM.home) < 1e-4  # home within 0.1 mm
+    assert [e["to"] for e in run.report.events][-2:] == ["READY", "STOPPED"]
+    assert run.report.events[-2]["reason"].startswith("at home")
+
+
+def test_a_program_with_an_end_goes_home_and_back_to_standby() -> None:
+    steps = [Step(OpState.READY, [Command.START], argument=SHORT), Step(OpState.READY, [Command.STATUS], settle=10)]
+    run, _ = _run(steps)
+    assert [e["to"] for e in run.report.events] == ["READY", "ACTIVE", "READY", "STOPPED"]
+    t_active = next(e["t_s"] for e in run.report.events if e["to"] == "ACTIVE")
+    t_home = [e["t_s"] for e in run.report.events if e["to"] == "READY"][1]
+    assert t_home - t_active > SHORT.duration
