@@ -26,6 +26,7 @@ from drivers.busload import BusLoad, frame_bits
 from drivers.can_config import CanConfig
 from drivers.can_inputs import Input
 from drivers.codec import FrameStatus, MessageCodec, Protocol
+from drivers.e2e import E2ESender
 from drivers.errorframes import record_error_frame
 from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, ProtocolError
 
@@ -88,7 +89,7 @@ class CanDriver(IODriver):
         self._pack_cmd, self._pack_hb = cmd.pack, hb.pack
         self._cmd_msg = can.Message(arbitration_id=cmd.frame_id, is_extended_id=False, data=bytes(cmd.dlc))
         self._hb_msg = can.Message(arbitration_id=hb.frame_id, is_extended_id=False, data=bytes(hb.dlc))
-        self._cmd_counter = self._hb_counter = 15  # the first frame of each carries 0
+        self._cmd_alive, self._hb_alive = E2ESender(), E2ESender()
         self._hb_period_ns = hb.cycle_time_ms * 1_000_000
         self._hb_due_ns: int | None = None
         self._bus_factory = bus_factory
@@ -238,9 +239,7 @@ class CanDriver(IODriver):
         Raises :class:`~drivers.errors.EncodeError` if ``command_v`` is outside [-10, 10] V or not finite.
         """
         self._require_bus()
-        counter = (self._cmd_counter + 1) & 15
-        data = self._pack_cmd(counter, command_v, 1 if enable else 0, 1 if rearm else 0)
-        self._cmd_counter = counter
+        data = self._pack_cmd(self._cmd_alive.next(), command_v, 1 if enable else 0, 1 if rearm else 0)
         return self._send(self._cmd_msg, data)
 
     def heartbeat(self, state: int, fault: int, bus_load: float, now_ns: int) -> bool:
@@ -256,9 +255,7 @@ class CanDriver(IODriver):
         due = now_ns if due is None else due + self._hb_period_ns
         self._hb_due_ns = due if due > now_ns else now_ns + self._hb_period_ns
         load = 100 if not bus_load <= 100 else max(0, round(bus_load))
-        counter = (self._hb_counter + 1) & 15
-        data = self._pack_hb(counter, fault, load, state)
-        self._hb_counter = counter
+        data = self._pack_hb(self._hb_alive.next(), fault, load, state)
         return self._send(self._hb_msg, data)
 
     def _send(self, msg: can.Message, data: bytes) -> bool:

@@ -1,5 +1,8 @@
 """E2E state of one message: the sender's alive counter and the receiver's counter check and tallies.
 
+The one implementation of both: the CAN driver, the emulator and the tests send with :class:`E2ESender`
+and check with :class:`E2EReceiver`; the CRC is :mod:`drivers.crc`'s, applied by the codec.
+
 The receiver follows AUTOSAR E2E profile 1's counter rule: with ``delta = (counter - previous) mod 16``,
 a delta of 1 is OK, 2 .. ``1 + max_lost`` is OK with ``delta - 1`` frames counted as lost, 0 means the
 sender is frozen (REPEATED_COUNTER) and anything larger is a COUNTER_JUMP (the receiver resynchronises on
@@ -27,7 +30,13 @@ _JUMP = FrameStatus.COUNTER_JUMP
 
 
 class E2ESender:
-    """The alive counter of one sent message: :meth:`next` gives 0, 1, ..., 15, 0, ..."""
+    """The alive counter of one sent message: :meth:`next` gives 0, 1, ..., 15, 0, ...
+
+    Attributes
+    ----------
+    counter : int
+        The counter of the last frame (15 before the first, so that the first carries 0).
+    """
 
     __slots__ = ("counter",)
 
@@ -36,8 +45,8 @@ class E2ESender:
 
     def next(self) -> int:
         """Advance and return the counter for the frame about to be sent."""
-        self.counter = (self.counter + 1) & _MOD_MASK
-        return self.counter
+        c = self.counter = (self.counter + 1) & _MOD_MASK
+        return c
 
 
 class E2EReceiver:

@@ -250,7 +250,7 @@ class Emulator:
         if not lo <= y <= hi:  # out of the measuring range, or NaN: clamped and flagged
             status = 1
             y = hi if y > hi else (lo if y < lo else 0.0)
-        data = tx.last = tx.pack(tx.next_counter(), y, status)
+        data = tx.last = tx.pack(tx.alive.next(), y, status)
         self.outbox.out(tx, data, flags, t + self._latency_ns, faults, self._node.t_ns)
 
     def _pressure(self, t: int) -> None:
@@ -275,7 +275,7 @@ class Emulator:
             status = 1
         p1 = 0.0 if not p1 > 0.0 else (hi if p1 > hi else p1)
         p2 = 0.0 if not p2 > 0.0 else (hi if p2 > hi else p2)
-        data = tx.last = tx.pack(tx.next_counter(), p1, p2, status)
+        data = tx.last = tx.pack(tx.alive.next(), p1, p2, status)
         self.outbox.out(tx, data, flags, t + self._latency_ns, faults, self._node.t_ns)
 
     def _amp_status(self, t: int) -> None:
@@ -288,7 +288,7 @@ class Emulator:
         amp = self.amplifier
         u, hi = amp.output, self._amp_hi
         u = hi if u > hi else (-hi if u < -hi else u)
-        data = tx.last = tx.pack(tx.next_counter(), u, amp.rx_errors, amp.state)
+        data = tx.last = tx.pack(tx.alive.next(), u, amp.rx_errors, amp.state)
         self.outbox.out(tx, data, flags, t, faults, self._node.t_ns)
 
     def _repeat(self, tx: MessageTx, flags: int, send_at: int, faults: MessageFaults | None) -> None:

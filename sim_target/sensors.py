@@ -14,6 +14,7 @@ import can
 
 from drivers.can_driver import EXPECTED_SIGNALS
 from drivers.codec import MessageCodec, Protocol
+from drivers.e2e import E2ESender
 from drivers.errors import ProtocolError
 from sim_target.errors import SimConfigError
 
@@ -71,8 +72,8 @@ class MessageTx:
     msg : can.Message
         Reused for every send (python-can copies or serialises it inside ``send``).
     schedule : Schedule
-    counter : int
-        Alive counter of the last frame packed (15 before the first, so the first carries 0).
+    alive : E2ESender
+        The message's alive counter: ``alive.next()`` for each frame packed (the first carries 0).
     last : bytes or None
         The last clean frame packed (what a freeze repeats).
     sent, failed : int
@@ -83,8 +84,8 @@ class MessageTx:
     """
 
     __slots__ = (
+        "alive",
         "codec",
-        "counter",
         "dropped",
         "failed",
         "frame_id",
@@ -106,15 +107,9 @@ class MessageTx:
         self.pack = codec.pack
         self.msg = can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=bytes(codec.dlc))
         self.schedule = Schedule(rate_hz, phase_ns)
-        self.counter = 15
+        self.alive = E2ESender()
         self.last: bytes | None = None
         self.sent = self.failed = self.dropped = self.suppressed = self.frozen = self.missed = 0
-
-    def next_counter(self) -> int:
-        """Advance the alive counter and return it (0, 1, ..., 15, 0, ...)."""
-        c = (self.counter + 1) & 15
-        self.counter = c
-        return c
 
     def counts(self) -> dict[str, Any]:
         """The counts as a dict (allocates; for summaries)."""

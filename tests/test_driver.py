@@ -18,6 +18,7 @@ from drivers.base import NO_SAMPLE_AGE_NS, BusState
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus, Protocol
+from drivers.e2e import E2ESender
 from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, EncodeError, ProtocolError
 from tests.conftest import DBC_PATH
 
@@ -35,11 +36,11 @@ class FakeRig:
 
     def __init__(self, channel: str, rx_queue_size: int = 0) -> None:
         self.bus = VirtualBus(channel=channel, rx_queue_size=rx_queue_size)
-        self.counters = dict.fromkeys(PROTOCOL, 15)
+        self.alive = {name: E2ESender() for name in PROTOCOL}
 
     def frame(self, name: str, *values: Any, counter: int | None = None) -> bytes:
         if counter is None:
-            counter = self.counters[name] = (self.counters[name] + 1) & 15
+            counter = self.alive[name].next()
         return PROTOCOL[name].pack(counter, *values)
 
     def send(self, name: str, *values: Any, counter: int | None = None) -> None:

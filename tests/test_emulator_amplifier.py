@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from drivers import crc
 from drivers.codec import FrameStatus
+from drivers.e2e import E2ESender
 from drivers.errorframes import CAN_ERR_RESTARTED
 from hild.model.scenario import Noise, Scenario
 from sim_target.amplifier import AmpState, ValveAmplifier
@@ -23,11 +24,10 @@ class Controller:
 
     def __init__(self, amp: ValveAmplifier) -> None:
         self.amp = amp
-        self.counter = 15
+        self.alive = E2ESender()
 
     def send(self, u: float, enable: int, rearm: int = 0, t: int = 0) -> FrameStatus:
-        self.counter = (self.counter + 1) & 15
-        return self.amp.receive(CMD.pack(self.counter, u, enable, rearm), t)
+        return self.amp.receive(CMD.pack(self.alive.next(), u, enable, rearm), t)
 
 
 def test_state_machine_table() -> None:

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.codec import Protocol
+from drivers.e2e import E2ESender
 from hild.commission.candump import cycles_of
 from hild.commission.grid import MAX_FILL
 from hild.commission.recording import Recording, read_recording
@@ -53,13 +54,12 @@ def write_log(
     rng = np.random.default_rng(2)
     late = late or {}
     writer = can.CanutilsLogWriter(str(path))
-    counters = {POS.frame_id: 0, PRES.frame_id: 0, CMD.frame_id: 0}
+    alive = {POS.frame_id: E2ESender(), PRES.frame_id: E2ESender(), CMD.frame_id: E2ESender()}
 
     def send(t: float, codec: object, *values: float, data: bytes | None = None) -> None:
         fid = codec.frame_id  # type: ignore[attr-defined]
         if data is None:
-            data = codec.pack(counters[fid] % 16, *values)  # type: ignore[attr-defined]
-            counters[fid] += 1
+            data = codec.pack(alive[fid].next(), *values)  # type: ignore[attr-defined]
         writer.on_message_received(can.Message(timestamp=t, arbitration_id=fid, data=data, is_extended_id=False))
 
     n = rec.n + 2 * idle
@@ -68,11 +68,11 @@ def write_log(
         enabled = enable and idle <= c < idle + rec.n
         t = T0 + c * 1e-3 + rng.uniform(0.0, jitter)
         y = rec.y[k] + (0.003 if c - idle in bad_crc else 0.0)  # a broken frame carries a wrong value
-        pos = POS.pack(counters[POS.frame_id] % 16, y, 0)
-        counters[POS.frame_id] += 1
+        pos_counter = alive[POS.frame_id].next()
+        pos = POS.pack(pos_counter, y, 0)
         send(t, POS, data=_corrupt(pos) if c - idle in bad_crc else pos)
         if c - idle in repeat:
-            send(t + 1e-5, POS, data=POS.pack((counters[POS.frame_id] - 1) % 16, y + 0.003, 0))
+            send(t + 1e-5, POS, data=POS.pack(pos_counter, y + 0.003, 0))
         send(t + 2e-5, PRES, rec.p1[k], rec.p2[k], 0)
         if enabled and c - idle in drop:
             continue
