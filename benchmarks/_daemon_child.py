@@ -149,10 +149,9 @@ def run_main(a: argparse.Namespace) -> int:
         wait_subscriber_s=args.wait_subscriber,
     )  # fmt: skip
     d = probe.daemon
-    n = min(d.cycles_run, len(d._compute))
     service = probe.service_calls()
     np.savez(a.out, lateness_ns=np.asarray(d.recorder.lateness(), dtype=np.int64),
-             compute_ns=np.frombuffer(d._compute, dtype=np.int64)[:n].copy(),
+             compute_ns=np.asarray(d.recorder.work(), dtype=np.int64),
              service_ns=service if service is not None else np.zeros(0, dtype=np.int64))  # fmt: skip
     wall = probe.end["wall"] - probe.start["wall"]
     result = {

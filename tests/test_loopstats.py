@@ -51,6 +51,22 @@ def test_ring_keeps_the_most_recent_window_in_order() -> None:
     assert rec.compute() == [107, 108, 109, 555]  # cycles 6..9, aligned with lateness() again
 
 
+def test_work_spans_share_the_cycle_slot_and_window() -> None:
+    rec = CycleRecorder(4)
+    rec.record_work(7, 7)  # before any cycle: nowhere to put it
+    assert rec.work_count == 0 and rec.work() == []
+    for i in range(6):
+        rec.record(lateness_ns=i, period_ns=1000, previous_compute_ns=0)
+        if i != 4:  # cycle 4 ends before its work is recorded: its slot keeps the older value
+            rec.record_work(work_ns=10 * i + 1, plant_ns=i)
+    assert rec.work_count == 6
+    assert rec.work() == [21, 31, 1, 51]  # cycles 2..5 (4 still holds cycle 0's), aligned with lateness()
+    assert rec.lateness() == [2, 3, 4, 5]
+    assert rec.plant() == [2, 3, 0, 5]
+    rec.reset()
+    assert rec.work() == [] and rec.plant() == []
+
+
 def test_ring_compute_after_stop_covers_every_cycle() -> None:
     rec = CycleRecorder(8)
     for i in range(5):

@@ -126,7 +126,7 @@ def simulate_in_loop(
         out["telemetry"] = {"rig": cfg.rig.name, **publisher.stats()}
     out["_rows"] = rows
     out["_lateness_ns"] = daemon.recorder.lateness()
-    out["_compute_ns"] = list(daemon._compute[: min(daemon.cycles_run, len(daemon._compute))])
+    out["_compute_ns"] = daemon.recorder.work()
     return report, out
 
 

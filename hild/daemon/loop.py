@@ -18,7 +18,6 @@ import logging
 import math
 import signal
 import time
-from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -145,8 +144,6 @@ class Daemon:
             recorder=self.recorder,
         )
         self.ring = ring if ring is not None else TelemetryRing(max(capacity, cfg.telemetry.ring_cycles))
-        self._compute = array("q", bytes(8 * capacity))
-        self._plant_ns = array("q", bytes(8 * capacity))
         if controller is None:
             controller = controllers.make(
                 cfg.control.controller,
@@ -210,9 +207,7 @@ class Daemon:
         tel = self.telemetry
         flags = self.signals
         notifier = self.notifier
-        compute = self._compute
-        plant_ns = self._plant_ns
-        cap = len(compute)
+        record_work = self.recorder.record_work
         max_cycles = self.max_cycles
         status_every = self._status_every
         period = self.period_ns
@@ -331,9 +326,7 @@ class Daemon:
                 stale_total,
                 truth,
             )
-            i = n if n < cap else n % cap
-            compute[i] = c1 - c0
-            plant_ns[i] = c0 - p0
+            record_work(c1 - c0, c0 - p0)
             n += 1
             if sup.events:
                 self._handle_events()
@@ -426,11 +419,11 @@ class Daemon:
         r.overruns = t.overruns
         r.skipped = t.skipped
         r.max_overrun_streak = t.max_overrun_streak
-        n = min(getattr(self, "cycles_run", t.cycles), len(self._compute))
-        r.lateness_us = percentiles(self.recorder.lateness()).scaled(1e-3)
-        r.compute_us = percentiles(list(self._compute[:n])).scaled(1e-3) if n else {}
-        if self.plant is not None and n:
-            r.plant_step_us = percentiles(list(self._plant_ns[:n])).scaled(1e-3)
+        rec = self.recorder
+        r.lateness_us = percentiles(rec.lateness()).scaled(1e-3)
+        r.compute_us = percentiles(rec.work()).scaled(1e-3) if rec.work_count else {}
+        if self.plant is not None and rec.work_count:
+            r.plant_step_us = percentiles(rec.plant()).scaled(1e-3)
         r.final_state = sup.state.name
         r.fault = sup.fault.name
         r.reason = sup.reason

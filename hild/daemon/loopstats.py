@@ -1,7 +1,9 @@
 """Per-cycle timing statistics of the control loop, recorded without allocation.
 
-:class:`CycleRecorder` holds three preallocated ``array.array('q')`` rings (lateness, measured period, compute
-time, all integer nanoseconds) written by index from the loop; nothing grows while the loop runs. Percentiles
+:class:`CycleRecorder` holds preallocated ``array.array('q')`` rings (all integer nanoseconds) written by
+index from the loop; nothing grows while the loop runs. The :class:`~hild.daemon.timing.Ticker` records
+each cycle's lateness, measured period and compute time (wake-up to the next wait); the daemon adds the
+cycle's work span (sensors read to command sent, the telemetry row's ``compute_us``) and its plant step. Percentiles
 are computed afterwards (or from a status request, off the hot path) by :meth:`CycleRecorder.summary`.
 
 Percentiles use the nearest-rank definition: the p-quantile of ``n`` sorted samples is the sample of rank
@@ -103,7 +105,10 @@ class CycleRecorder:
         self._lateness = array("q", zeros)
         self._period = array("q", zeros)
         self._compute = array("q", zeros)
+        self._work = array("q", zeros)
+        self._plant = array("q", zeros)
         self.count = 0  # cycles recorded
+        self.work_count = 0  # work spans recorded (the daemon's cycles that got as far)
         self.compute_count = 0  # compute times recorded (one behind while a cycle runs)
         self.max_lateness_ns = 0
         self.max_compute_ns = 0
@@ -134,9 +139,22 @@ class CycleRecorder:
             self.compute_count = self.count
             self.max_compute_ns = max(self.max_compute_ns, compute_ns)
 
+    def record_work(self, work_ns: int, plant_ns: int) -> None:
+        """Record the current cycle's work span (sensors read to command sent) and plant step [ns].
+
+        Call after the cycle's :meth:`record` (the ticker's wait), at most once per cycle.
+        """
+        n = self.count
+        if n:
+            i = (n - 1) % self.capacity
+            self._work[i] = work_ns
+            self._plant[i] = plant_ns
+            self.work_count = n
+
     def reset(self) -> None:
         """Forget every sample (the arrays are kept)."""
         self.count = self.compute_count = self.max_lateness_ns = self.max_compute_ns = self.late_count = 0
+        self.work_count = 0
 
     def _window(self, data: array, n: int) -> list[int]:
         """The last ``min(n, capacity)`` samples of ``data`` in chronological order."""
@@ -157,6 +175,14 @@ class CycleRecorder:
     def compute(self) -> list[int]:
         """Compute times of the cycles in the window whose cycle has ended, oldest first [ns]."""
         return self._window(self._compute, self.compute_count)
+
+    def work(self) -> list[int]:
+        """Work spans (sensors read to command sent) of the cycles in the window, oldest first [ns]."""
+        return self._window(self._work, self.work_count)
+
+    def plant(self) -> list[int]:
+        """Plant step times of the cycles in the window, oldest first [ns] (0 when no plant runs)."""
+        return self._window(self._plant, self.work_count)
 
     def summary(self, late_threshold_ns: int | None = None) -> LoopSummary:
         """Percentiles of the window and the rate of cycles later than ``late_threshold_ns`` per 10k.
