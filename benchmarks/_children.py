@@ -1,8 +1,9 @@
-"""Child processes of the telemetry benchmarks: the synthetic loop, the relay and a counting subscriber.
+"""Child processes of the telemetry benchmarks: the synthetic loop and a counting subscriber.
 
-    python benchmarks/_children.py loop --mode off|inloop|process --port P     (then commands on stdin)
+    python benchmarks/_children.py loop --mode off|inloop --port P             (then commands on stdin)
     python benchmarks/_children.py sub --port P [--key 'hild/*/telemetry']    (SIGTERM ends it)
-    python benchmarks/_children.py relay --ring NAME --port P                 (SIGTERM ends it)
+
+The loop is paced on the daemon's Ticker (:func:`benchmarks.harness.paced`).
 
 The loop child prints ``READY`` once set up, then obeys ``RUN <seconds>`` (one timed slice, answered by one
 JSON line) and ``END`` (answered by a JSON line with every slice's samples pooled). The others print one JSON
@@ -13,24 +14,23 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import gc
 import json
 import signal
-import subprocess
 import sys
 import time
-from array import array
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.harness import paced, quantiles_us
+from hild.host.gcpolicy import LoopGc
+from hild.host.rt import default_syscalls, set_timer_slack
 from hild.telemetry.config import TelemetryConfig, zenoh_config
-from hild.telemetry.pacing import paced_loop, quantiles_us, set_timer_slack_ns, spin_work
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import decode_header
-from hild.telemetry.synthetic import synthetic_row
+from hild.telemetry.synthetic import spin_work, synthetic_row
 
 _STOP = False
 _DRAIN = True
@@ -70,7 +70,7 @@ def loop_main(a: argparse.Namespace) -> int:
     cfg = _cfg(a)
     n_work = a.n_work
     tail = synthetic_row(0, 0.0)[2:]
-    relay = pub = ring = None
+    pub = ring = None
     if a.mode == "inloop":
         ring = TelemetryRing(cfg.ring_cycles)
         pub = TelemetryPublisher(cfg, ring)
@@ -82,91 +82,39 @@ def loop_main(a: argparse.Namespace) -> int:
             write(cycle, t, *tail)
             service()
 
-    elif a.mode == "process":
-        ring = TelemetryRing.create_shared(cfg.ring_cycles)
-        relay = subprocess.Popen(
-            [
-                sys.executable,
-                __file__,
-                "relay",
-                "--ring",
-                str(ring.name),
-                "--port",
-                str(a.port),
-                "--batch",
-                str(a.batch),
-                "--congestion",
-                a.congestion,
-                "--rig",
-                a.rig,
-            ],
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        assert relay.stdout is not None
-        if relay.stdout.readline().strip() != "READY":
-            raise RuntimeError("relay did not become ready")
-        write = ring.write
-
-        def body(cycle: int, t: float, late: float) -> None:
-            spin_work(n_work)
-            write(cycle, t, *tail)
-
     else:
 
         def body(cycle: int, t: float, late: float) -> None:
             spin_work(n_work)
 
-    try:
-        return _serve_commands(a, body, ring, pub, relay, n_work)
-    finally:
-        if relay is not None and relay.poll() is None:
-            relay.kill()
-            relay.wait()
-        if ring is not None and ring.name is not None:
-            ring.close()
-            ring.unlink()
+    return _serve_commands(body, ring, pub, n_work)
 
 
-def _serve_commands(a: argparse.Namespace, body: Any, ring: Any, pub: Any, relay: Any, n_work: int) -> int:
-    set_timer_slack_ns(1)
-    gc.collect()
-    gc.freeze()
-    gc.disable()
-    late_all, comp_all = array("d"), array("d")
+def _serve_commands(body: Any, ring: Any, pub: Any, n_work: int) -> int:
+    set_timer_slack(1, default_syscalls())
+    late_all: list[int] = []
+    comp_all: list[int] = []
     cycles = overruns = 0
     cpu = wall = 0.0
-    print("READY", flush=True)
-    for line in sys.stdin:
-        cmd = line.split()
-        if not cmd:
-            continue
-        if cmd[0] == "RUN":
-            st = paced_loop(float(cmd[1]), body)
-            if pub is not None:
-                pub.flush()
-            late_all.extend(st.lateness_us)
-            comp_all.extend(st.compute_us)
-            cycles += st.cycles
-            overruns += st.overruns
-            cpu += st.cpu_s
-            wall += st.wall_s
-            print(
-                json.dumps(
-                    {
-                        "cycles": st.cycles,
-                        "overruns": st.overruns,
-                        "cpu_s": st.cpu_s,
-                        "wall_s": st.wall_s,
-                        "lateness": quantiles_us(st.lateness_us),
-                        "compute": quantiles_us(st.compute_us),
-                    }
-                ),
-                flush=True,
-            )
-        elif cmd[0] == "END":
-            break
-    gc.enable()
+    with LoopGc("freeze+disable"):
+        print("READY", flush=True)
+        for line in sys.stdin:
+            cmd = line.split()
+            if not cmd:
+                continue
+            if cmd[0] == "RUN":
+                st = paced(float(cmd[1]), body)
+                if pub is not None:
+                    pub.flush()
+                late_all += st.lateness_ns
+                comp_all += st.compute_ns
+                cycles += st.cycles
+                overruns += st.overruns
+                cpu += st.cpu_s
+                wall += st.wall_s
+                print(json.dumps(st.figures()), flush=True)
+            elif cmd[0] == "END":
+                break
     result: dict[str, Any] = {
         "cycles": cycles,
         "overruns": overruns,
@@ -181,33 +129,7 @@ def _serve_commands(a: argparse.Namespace, body: Any, ring: Any, pub: Any, relay
         t0 = time.perf_counter()
         result["closed"] = pub.close()
         result.update(pub=pub.stats(), close_s=time.perf_counter() - t0)
-    if relay is not None:
-        time.sleep(0.2)
-        relay.send_signal(signal.SIGTERM)
-        out, _ = relay.communicate(timeout=30)
-        rel = json.loads(out.strip().splitlines()[-1])
-        result.update(pub=rel["pub"], relay_cpu_s=rel["cpu_s"])
     print(json.dumps(result), flush=True)
-    return 0
-
-
-def relay_main(a: argparse.Namespace) -> int:
-    signal.signal(signal.SIGTERM, _on_term)
-    reader = TelemetryRing.attach(a.ring)
-    pub = TelemetryPublisher(_cfg(a), reader=reader)
-    wait_matching(pub)
-    cpu0 = time.process_time()
-    print("READY", flush=True)
-    period = a.batch / 1000.0
-    while not _STOP:
-        time.sleep(period)
-        pub.flush()
-    pub.flush()
-    cpu = time.process_time() - cpu0
-    pub.close()
-    stats = pub.stats()
-    reader.close()
-    print(json.dumps({"pub": stats, "cpu_s": cpu}), flush=True)
     return 0
 
 
@@ -258,20 +180,17 @@ def main() -> int:
     p = argparse.ArgumentParser()
     sp = p.add_subparsers(dest="role", required=True)
     lp = sp.add_parser("loop")
-    lp.add_argument("--mode", choices=("off", "inloop", "process"), required=True)
+    lp.add_argument("--mode", choices=("off", "inloop"), required=True)
     lp.add_argument("--n-work", type=int, required=True, help="iterations of spin_work per cycle")
-    rp = sp.add_parser("relay")
-    rp.add_argument("--ring", required=True)
-    for q in (lp, rp):
-        q.add_argument("--port", type=int, required=True)
-        q.add_argument("--batch", type=int, default=50)
-        q.add_argument("--congestion", choices=("drop", "block"), default="drop")
-        q.add_argument("--rig", default="bench")
+    lp.add_argument("--port", type=int, required=True)
+    lp.add_argument("--batch", type=int, default=50)
+    lp.add_argument("--congestion", choices=("drop", "block"), default="drop")
+    lp.add_argument("--rig", default="bench")
     sb = sp.add_parser("sub")
     sb.add_argument("--port", type=int, required=True)
     sb.add_argument("--key", default="hild/*/telemetry")
     a = p.parse_args()
-    return int({"loop": loop_main, "relay": relay_main, "sub": sub_main}[a.role](a))
+    return int({"loop": loop_main, "sub": sub_main}[a.role](a))
 
 
 if __name__ == "__main__":

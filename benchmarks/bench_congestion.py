@@ -12,7 +12,6 @@ A reference row puts with a draining subscriber.
 
 from __future__ import annotations
 
-import argparse
 import signal
 import subprocess
 import sys
@@ -21,8 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.harness import parser, quantiles_us, write_json
 from hild.telemetry.config import zenoh_config
-from hild.telemetry.pacing import quantiles_us
 
 CHILD = str(Path(__file__).resolve().parent / "_children.py")
 
@@ -42,18 +41,18 @@ def run(cc: str, drop_wait_us: int, stalled: bool, seconds: float, port: int) ->
             sub.send_signal(signal.SIGUSR1)
             time.sleep(0.2)
         payload = bytes(5437)
-        durations = []
+        durations: list[int] = []
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < seconds:
             a = time.perf_counter_ns()
             pub.put(payload)
-            durations.append((time.perf_counter_ns() - a) / 1e3)
+            durations.append(time.perf_counter_ns() - a)
             time.sleep(0.001)
-        q = quantiles_us(durations)  # type: ignore[arg-type]
+        q = quantiles_us(durations)
         return {
             "puts": len(durations),
-            "max_us": max(durations),
-            "over_1ms": sum(d > 1000 for d in durations),
+            "max_us": q["max"],
+            "over_1ms": sum(d > 1_000_000 for d in durations),
             "MB": len(durations) * len(payload) / 1e6,
             **q,
         }
@@ -69,25 +68,29 @@ def run(cc: str, drop_wait_us: int, stalled: bool, seconds: float, port: int) ->
         print(f"  ({cc}: session closed in {time.perf_counter() - t:.2f} s)", file=sys.stderr)
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    p = parser(__doc__)
     p.add_argument("--seconds", type=float, default=8.0, help="putting time per case (default 8)")
     p.add_argument("--port", type=int, default=17800)
-    a = p.parse_args()
+    a = p.parse_args(argv)
     cases = [("drop", 100, False), ("drop", 100, True), ("drop", 1000, True), ("block", 100, True)]
     print(f"{a.seconds:g} s of puts per case\n")
     print(
         "| congestion | wait_before_drop (us) | subscriber | puts | MB put | put p50 | p99 | p99.9 "
         "| max (us) | puts > 1 ms |\n|---|---|---|---|---|---|---|---|---|---|"
     )
+    results = []
     for i, (cc, wait, stalled) in enumerate(cases):
         r = run(cc, wait, stalled, a.seconds, a.port + i)
+        results.append({"congestion": cc, "wait_before_drop_us": wait, "stalled": stalled, **r})
         print(
             f"| {cc.upper()} | {wait} | {'stalled' if stalled else 'draining'} | {r['puts']} "
-            f"| {r['MB']:.1f} | {r['p50']:.1f} | {r['p99']:.1f} | {r['p99.9']:.0f} | {r['max_us']:.0f} "
+            f"| {r['MB']:.1f} | {r['p50']:.1f} | {r['p99']:.1f} | {r['p999']:.0f} | {r['max_us']:.0f} "
             f"| {r['over_1ms']} |",
             flush=True,
         )
+    if a.json:
+        write_json(a.json, results)
     return 0
 
 

@@ -1,16 +1,17 @@
-"""Where to publish telemetry from: the loop itself, or a separate process reading a shared-memory ring.
+"""What publishing telemetry from the loop costs the loop: telemetry off against in the loop.
 
-A synthetic 1 kHz loop (sleep to deadline - 200 us, then spin on perf_counter_ns; ~30 us of float work; one
-row per cycle) runs in one child process per mode; all children live for the whole run and take turns, one
-timed slice at a time, in an order rotated every round, so the machine's stolen time falls on all modes:
+A synthetic 1 kHz loop (the daemon's Ticker: sleep to deadline - 200 us, then spin on perf_counter_ns; ~30 us
+of float work; one row per cycle) runs in one child process per mode; all children live for the whole run and
+take turns, one timed slice at a time, in an order rotated every round, so the machine's stolen time falls on
+all modes:
 
-``off``      no telemetry at all (the reference)
-``inloop``   row into a private ring, ``TelemetryPublisher.service()`` every cycle (a batch every 50 cycles)
-``process``  row into a shared-memory ring; a relay process takes and publishes a batch every 50 ms
+``off``           no telemetry at all (the reference)
+``inloop``        row into the ring, ``TelemetryPublisher.service()`` every cycle (a batch every 50 cycles)
+``inloop-block``  the same with congestion control BLOCK (with ``--stall``)
 
 Each publishing mode has a subscriber process (loopback TCP, multicast scouting off) counting every row.
 Reported per mode: wake-up lateness p50/p90/p99/p99.9 over all slices pooled, deadlines skipped (overruns),
-the cycle's own time, CPU of the loop and relay processes, rows received / rows produced, payload and
+the cycle's own time, CPU of the loop process, rows received / rows produced, payload and
 loopback bytes per second, and the ratio of the p99 to the ``off`` p99: pooled, and the median over rounds
 of the ratio within a round.
 
@@ -34,7 +35,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hild.telemetry.pacing import calibrate_work
+from benchmarks.harness import parser, rotated, write_json
+from hild.telemetry.synthetic import calibrate_work
 
 CHILD = str(Path(__file__).resolve().parent / "_children.py")
 
@@ -94,7 +96,7 @@ class Mode:
         lo0, t0 = lo_bytes(), time.monotonic()
         self.loop.stdin.write(f"RUN {seconds}\n")
         self.loop.stdin.flush()
-        r = json.loads(self.loop.stdout.readline())
+        r = json.loads(self.loop.stdout.readline())  # one slice's figures
         self.lo_bytes += lo_bytes() - lo0
         self.lo_time += time.monotonic() - t0
         self.slices.append(r)
@@ -129,10 +131,10 @@ def table(modes: list[Mode], rounds: int) -> str:
     ref = modes[0]
     head = (
         f"| mode | lateness p50 | p90 | p99 | p99.9 (us) | overruns | cycle p50 / p99 (us) | loop CPU | "
-        f"relay CPU | rows recv / produced | payload B/s | loopback B/s | p99 / {ref.name} p99 pooled | "
+        f"rows recv / produced | payload B/s | loopback B/s | p99 / {ref.name} p99 pooled | "
         f"per-round median (min-max) |"
     )
-    lines = [head, "|" + "---|" * 14]
+    lines = [head, "|" + "---|" * 13]
     for m in modes:
         f, lat = m.final, m.final["lateness"]
         ratios = [
@@ -142,9 +144,9 @@ def table(modes: list[Mode], rounds: int) -> str:
         delivery = f"{sub['rows'] / max(f['rows_written'], 1):.4f} ({sub['rows']}/{f['rows_written']})" if sub else "-"
         payload = f"{sub['bytes'] / f['wall_s']:.0f}" if sub else "-"
         lines.append(
-            f"| {m.name} | {lat['p50']:.1f} | {lat['p90']:.1f} | {lat['p99']:.0f} | {lat['p99.9']:.0f} "
+            f"| {m.name} | {lat['p50']:.1f} | {lat['p90']:.1f} | {lat['p99']:.0f} | {lat['p999']:.0f} "
             f"| {f['overruns']} | {f['compute']['p50']:.1f} / {f['compute']['p99']:.0f} "
-            f"| {f['cpu_s'] / f['wall_s']:.1%} | {f.get('relay_cpu_s', 0.0) / f['wall_s']:.1%} | {delivery} "
+            f"| {f['cpu_s'] / f['wall_s']:.1%} | {delivery} "
             f"| {payload} | {m.lo_bytes / max(m.lo_time, 1e-9):.0f} "
             f"| {lat['p99'] / max(ref.final['lateness']['p99'], 1e-3):.2f} "
             f"| {statistics.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f}) |"
@@ -159,7 +161,7 @@ def plot(modes: list[Mode], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    qs = ["p50", "p90", "p99", "p99.9"]
+    qs = ["p50", "p90", "p99", "p999"]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     width = 0.8 / len(modes)
     for i, m in enumerate(modes):
@@ -173,18 +175,18 @@ def plot(modes: list[Mode], path: Path) -> None:
     ax.set_xticks([k + 0.4 - width / 2 for k in range(len(qs))], qs)
     ax.set_yscale("log")
     ax.set_ylabel("wake-up lateness [us]")
-    ax.set_title("1 kHz loop: telemetry off / in the loop / in a separate process (pooled slices)")
+    ax.set_title("1 kHz loop: telemetry off / in the loop (pooled slices)")
     ax.legend()
     ax.grid(True, axis="y", which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    p = parser(__doc__, json_help="also write every slice's raw result here")
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--slice", type=float, default=3.0, help="seconds per timed slice (default 3)")
-    p.add_argument("--modes", default=None, help="comma list of off,inloop,process,inloop-block,... ")
+    p.add_argument("--modes", default=None, help="comma list of off,inloop,inloop-block (default off,inloop)")
     p.add_argument(
         "--stall",
         choices=("sigstop", "nodrain"),
@@ -194,13 +196,12 @@ def main() -> int:
     p.add_argument("--work-us", type=float, default=30.0)
     p.add_argument("--batch", type=int, default=50, help="rows per message (default 50)")
     p.add_argument("--port", type=int, default=17600, help="first loopback port (one per mode)")
-    p.add_argument("--json", type=Path, help="also write every slice's raw result here")
     p.add_argument("--plot", type=Path, help="also draw the pooled quantiles to this PNG")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     names = (
         args.modes.split(",")
         if args.modes
-        else (["off", "inloop", "inloop-block", "process"] if args.stall else ["off", "inloop", "process"])
+        else (["off", "inloop", "inloop-block"] if args.stall else ["off", "inloop"])
     )
     args.n_work = statistics.median(calibrate_work(args.work_us) for _ in range(15))
     modes = [Mode(n, args.port + i, args) for i, n in enumerate(names)]
@@ -212,8 +213,7 @@ def main() -> int:
                 for m in modes:
                     if m.sub is not None:
                         m.sub.send_signal(signal.SIGSTOP if args.stall == "sigstop" else signal.SIGUSR1)
-            k = rnd % len(modes)
-            for m in modes[k:] + modes[:k]:
+            for m in rotated(modes, rnd):
                 r = m.run_slice(args.slice)
                 print(
                     f"round {rnd} {m.name}: p99 {r['lateness']['p99']:.0f} us, overruns {r['overruns']}",
@@ -233,7 +233,7 @@ def main() -> int:
     if args.plot:
         plot(modes, args.plot)
     if args.json:
-        args.json.write_text(json.dumps({m.name: {"slices": m.slices, "final": m.final} for m in modes}, indent=1))
+        write_json(args.json, {m.name: {"slices": m.slices, "final": m.final} for m in modes})
     return 0
 
 

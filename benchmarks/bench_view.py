@@ -1,6 +1,6 @@
 """Does ``hild view`` keep up? Rows ingested per second and its CPU, with 1 and with 4 rigs at 1 kHz.
 
-Each rig is a synthetic producer process (``python -m hild.telemetry.synthetic``: the paced 1 kHz loop and the
+Each rig is a synthetic producer process (``python -m hild.app.synthetic``: the paced 1 kHz loop and the
 real publisher) on its own loopback port; the viewer (``hild.telemetry.view.serve``, in this process) connects
 to all of them and records to an .rrd file (the same Rerun encoding path as a live viewer or a gRPC server,
 without a window). Reported: rows produced, rows ingested, their ratio (1.000 = kept up), rows/s, and the
@@ -36,7 +36,7 @@ def run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, float]:
     ports = [free_port() for _ in range(n_rigs)]
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "hild.telemetry.synthetic", "--rig", f"rig{i}", "--duration", str(seconds),
+            [sys.executable, "-m", "hild.app.synthetic", "--rig", f"rig{i}", "--duration", str(seconds),
              "--listen", f"tcp/127.0.0.1:{p}", "--wait-subscriber", "30"],
             stdout=subprocess.PIPE, text=True, cwd=str(Path(__file__).resolve().parent.parent),
         )

@@ -13,7 +13,6 @@ of its own.
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import threading
 import time
@@ -22,23 +21,19 @@ from collections.abc import Callable
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import Clock, Sleep, Ticker
 from hild.errors import ConfigError
+from hild.host import rt
 from sim_target.emulator import Emulator
 from sim_target.errors import SimConfigError, SimOperationError
 
 log = logging.getLogger(__name__)
 
-PR_SET_TIMERSLACK = 29
 #: Wait strategies a runner accepts (those of :class:`hild.daemon.timing.WaitStrategy` that sleep).
 WAITS = ("sleep+spin", "sleep")
 
 
 def set_timer_slack(ns: int = 1) -> bool:
-    """Set the calling thread's timer slack [ns] (Linux ``prctl``); False where that is not possible."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return int(libc.prctl(PR_SET_TIMERSLACK, ns, 0, 0, 0)) == 0
-    except (OSError, AttributeError):
-        return False
+    """Set the calling thread's timer slack [ns] with :func:`hild.host.rt.set_timer_slack`; False if refused."""
+    return rt.set_timer_slack(ns, rt.default_syscalls()).applied
 
 
 def make_ticker(

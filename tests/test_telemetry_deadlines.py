@@ -16,26 +16,26 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
+from benchmarks.harness import PacedSlice, paced, quantiles_us
 from hild.telemetry.config import TelemetryConfig
-from hild.telemetry.pacing import LoopStats, calibrate_work, paced_loop, quantiles_us, spin_work
 from hild.telemetry.publisher import TelemetryPublisher
-from hild.telemetry.synthetic import synthetic_row
+from hild.telemetry.synthetic import calibrate_work, spin_work, synthetic_row
 from tests.telemetry_support import free_port
 
 SUPPORT = "tests.telemetry_support"
 
 
-def _timed(seconds: float, body: Callable[[int, float, float], None]) -> LoopStats:
+def _timed(seconds: float, body: Callable[[int, float, float], None]) -> PacedSlice:
     gc.collect()
     gc.disable()
     try:
-        return paced_loop(seconds, body)
+        return paced(seconds, body)
     finally:
         gc.enable()
 
 
-def _assert_kept_deadlines(off: LoopStats, on: LoopStats) -> None:
-    qo, qn = quantiles_us(off.lateness_us), quantiles_us(on.lateness_us)
+def _assert_kept_deadlines(off: PacedSlice, on: PacedSlice) -> None:
+    qo, qn = quantiles_us(off.lateness_ns), quantiles_us(on.lateness_ns)
     assert qn["p50"] <= qo["p50"] + 50.0, (qo, qn)
     assert qn["p90"] <= 3.0 * qo["p90"] + 300.0, (qo, qn)
     assert on.overruns <= 3 * off.overruns + 150, (off.overruns, on.overruns)

@@ -12,8 +12,8 @@ from typing import Any
 import pytest
 import zenoh
 
+from benchmarks.harness import paced
 from hild.telemetry.config import TelemetryConfig, zenoh_config
-from hild.telemetry.pacing import paced_loop
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import SCHEMA_VERSION, decode_batch
@@ -57,7 +57,7 @@ def test_every_row_of_a_paced_1khz_run_arrives_in_order(link: tuple[TelemetryPub
         written.append(cycle)
         service(0)
 
-    stats = paced_loop(4.0, body)
+    stats = paced(4.0, body)
     pub.flush()
     got: list[int] = []
     seqs: list[tuple[int, int]] = []
@@ -189,62 +189,3 @@ def test_close_waits_a_bounded_time_for_a_session_that_hangs() -> None:
     finally:
         release.set()
         real.close()
-
-
-def test_a_relay_publishes_a_shared_ring_written_by_another_process() -> None:
-    """The alternative path: the loop writes a shared-memory ring, another process publishes it."""
-    import subprocess
-    import sys
-    import textwrap
-
-    ring = TelemetryRing.create_shared(4096)  # 4 s of rows: a stalled relay on a loaded host loses none
-    reader = TelemetryRing.attach(str(ring.name))
-    port = free_port()
-    pub = TelemetryPublisher(TelemetryConfig(rig="relay", listen=(f"tcp/127.0.0.1:{port}",)), reader=reader)
-    peer = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
-    sub = peer.declare_subscriber("hild/relay/telemetry", zenoh.handlers.FifoChannel(1024))
-    got: list[int] = []
-
-    def drain() -> None:
-        while (sample := sub.try_recv()) is not None:
-            got.extend(decode_batch(sample.payload.to_bytes())[1]["cycle"].tolist())
-
-    code = textwrap.dedent(f"""
-        import time
-        from multiprocessing import resource_tracker, shared_memory
-        from hild.telemetry.ring import TelemetryRing
-        from hild.telemetry.synthetic import synthetic_row
-        shm = shared_memory.SharedMemory(name={ring.name!r})
-        resource_tracker.unregister(shm._name, "shared_memory")
-        ring = TelemetryRing(4096, shm.buf)
-        t0 = time.perf_counter()
-        for c in range(2000):
-            while time.perf_counter() < t0 + c * 1e-3:
-                pass
-            ring.write(*synthetic_row(c, c * 1e-3))
-        del ring
-        shm.close()
-    """)
-    writer = None
-    try:
-        assert _wait(pub.has_subscribers)
-        writer = subprocess.Popen([sys.executable, "-c", code])
-        while writer.poll() is None:
-            time.sleep(0.05)  # the relay's pace: one batch per 50 ms
-            pub.flush()
-            drain()
-        pub.flush()
-        assert _wait(lambda: len(got) >= 2000, poll=drain)
-        assert writer.returncode == 0 and pub.ring is None
-        assert got == list(range(2000))  # nothing lost, all in order
-        assert pub.stats()["rows_lost"] == 0 and pub.stats()["rows_written"] == 2000
-    finally:
-        if writer is not None and writer.poll() is None:
-            writer.kill()
-        if writer is not None:
-            writer.wait()
-        pub.close()
-        peer.close()
-        reader.close()
-        ring.close()
-        ring.unlink()

@@ -1,13 +1,9 @@
-"""The ring: rows in order, wrap, loss counting, clamping, and a reader in another process."""
+"""The ring: rows in order, wrap, loss counting, clamping."""
 
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
-import textwrap
 
-import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -91,54 +87,9 @@ def test_values_that_do_not_fit_are_clamped_not_raised() -> None:
         ring.write(1, 2, 3)
 
 
-def test_capacity_and_buffer_are_checked() -> None:
+def test_capacity_is_checked() -> None:
     with pytest.raises(TelemetryError, match="capacity"):
         TelemetryRing(1)
-    with pytest.raises(TelemetryError, match="need"):
-        TelemetryRing(10, bytearray(100))
-
-
-def test_a_reader_in_another_process_gets_every_row_of_a_shared_ring() -> None:
-    ring = TelemetryRing.create_shared(64)
-    try:
-        reader = TelemetryRing.attach(str(ring.name))
-        code = textwrap.dedent(f"""
-            import sys, time
-            from multiprocessing import shared_memory, resource_tracker
-            from hild.telemetry.ring import TelemetryRing, buffer_size
-            from hild.telemetry.synthetic import synthetic_row
-            shm = shared_memory.SharedMemory(name={ring.name!r})
-            resource_tracker.unregister(shm._name, "shared_memory")
-            ring = TelemetryRing(64, shm.buf)
-            for c in range(3000):
-                ring.write(*synthetic_row(c, c * 1e-3))
-                if c % 16 == 0:
-                    time.sleep(0.0005)
-            del ring
-            shm.close()
-        """)  # fmt: skip
-        writer = subprocess.Popen([sys.executable, "-c", code])
-        seen: list[int] = []
-        try:
-            while writer.poll() is None:
-                seen += _cycles(reader.take()[1])
-            seen += _cycles(reader.take()[1])
-        finally:
-            if writer.poll() is None:
-                writer.kill()
-            writer.wait()
-        assert writer.returncode == 0
-        assert np.all(np.diff(seen) > 0)  # never a torn or repeated row, always in order
-        assert len(seen) + reader.lost == 3000 and seen[-1] == 2999
-        reader.close()
-    finally:
-        ring.close()
-        ring.unlink()
-
-
-def test_attach_refuses_a_missing_segment() -> None:
-    with pytest.raises(TelemetryError, match="does not exist"):
-        TelemetryRing.attach("hild-no-such-ring")
 
 
 def test_row_field_count_matches_the_schema() -> None:

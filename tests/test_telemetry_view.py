@@ -52,7 +52,7 @@ def producers() -> Iterator[list[subprocess.Popen[str]]]:
 
 
 def _producer(rig: str, port: int, seconds: float) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "hild.telemetry.synthetic", "--rig", rig, "--duration", str(seconds),
+    cmd = [sys.executable, "-m", "hild.app.synthetic", "--rig", rig, "--duration", str(seconds),
            "--listen", f"tcp/127.0.0.1:{port}", "--wait-subscriber", "30"]  # fmt: skip
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
 

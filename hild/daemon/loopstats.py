@@ -21,8 +21,11 @@ import math
 from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 from hild.errors import ConfigError
+
+T = TypeVar("T", int, float)
 
 #: The quantiles every summary reports.
 QUANTILES = (0.50, 0.90, 0.99, 0.999)
@@ -53,13 +56,18 @@ class Percentiles:
         }
 
 
+def quantile(ordered: Sequence[T], q: float) -> T:
+    """The nearest-rank ``q``-quantile (0 < q <= 1) of the non-empty, sorted ``ordered``: rank ``ceil(q * n)``."""
+    return ordered[min(len(ordered), max(1, math.ceil(q * len(ordered)))) - 1]
+
+
 def percentiles(values: Sequence[int]) -> Percentiles:
     """p50/p90/p99/p99.9/max/mean of ``values`` (nearest rank); allocates a sorted copy."""
     n = len(values)
     if n == 0:
         return Percentiles(0, 0, 0, 0, 0, 0, 0.0)
     ordered = sorted(values)
-    p50, p90, p99, p999 = (ordered[max(0, math.ceil(q * n) - 1)] for q in QUANTILES)
+    p50, p90, p99, p999 = (quantile(ordered, q) for q in QUANTILES)
     return Percentiles(n, p50, p90, p99, p999, ordered[-1], math.fsum(ordered) / n)
 
 

@@ -27,7 +27,7 @@ from typing import Any
 
 from hild.telemetry.config import TelemetryConfig, zenoh_config_for
 from hild.telemetry.errors import TransportError
-from hild.telemetry.ring import RingReader, TelemetryRing
+from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, describe, encode_batch
 
 log = logging.getLogger(__name__)
@@ -53,8 +53,6 @@ class TelemetryPublisher:
     ----------
     cfg : telemetry settings (rig name, endpoints, batch size, congestion control, close timeout).
     ring : the ring the loop writes into; a new private ring of ``cfg.ring_cycles`` rows by default.
-    reader : instead of a ring, a reader attached to a ring another process writes (a relay process);
-        :attr:`ring` is then None.
     clock : monotonic clock in ns (injected in tests), used for event and status stamps.
     clock_ns : the loop's clock in ns, against which ``service(until_ns)`` is read (``perf_counter_ns``).
     """
@@ -64,18 +62,13 @@ class TelemetryPublisher:
         cfg: TelemetryConfig,
         ring: TelemetryRing | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
-        reader: RingReader | None = None,
         clock_ns: Callable[[], int] = time.perf_counter_ns,
     ) -> None:
         import zenoh
 
         self.cfg = cfg
-        self.ring: TelemetryRing | None
-        if reader is not None:
-            self.ring, self._reader = None, reader
-        else:
-            self.ring = ring if ring is not None else TelemetryRing(cfg.ring_cycles)
-            self._reader = self.ring.reader(from_start=True)
+        self.ring = ring if ring is not None else TelemetryRing(cfg.ring_cycles)
+        self._reader = self.ring.reader(from_start=True)
         self._clock = clock
         self.clock_ns = clock_ns
         self._batch = cfg.batch_cycles
@@ -151,7 +144,7 @@ class TelemetryPublisher:
         """
         if len(self._events) == EVENT_QUEUE:
             self.events_dropped += 1
-        last = self.ring.last() if self.ring is not None else None
+        last = self.ring.last()
         where = {"cycle": last[0], "t": last[1]} if last is not None else {}
         self._events.append({"kind": kind, "reason": reason, "mono_ns": self._clock(), **where, **fields})
 
@@ -220,7 +213,7 @@ class TelemetryPublisher:
             "rows_sent": self.rows_sent,
             "rows_lost": self._reader.lost,
             "rows_failed": self.rows_failed,
-            "rows_clamped": self.ring.bad_rows if self.ring is not None else 0,
+            "rows_clamped": self.ring.bad_rows,
             "batches_sent": self.batches_sent,
             "bytes_sent": self.bytes_sent,
             "put_errors": self.put_errors,

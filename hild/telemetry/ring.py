@@ -1,4 +1,4 @@
-"""A preallocated ring of telemetry rows, in process memory or in shared memory.
+"""A preallocated ring of telemetry rows in the loop's own memory.
 
 The loop calls :meth:`TelemetryRing.write` once per cycle with the row's fields positionally; the row is
 packed in place with :data:`~hild.telemetry.schema.ROW` (``struct.pack_into``), so nothing is allocated per
@@ -6,7 +6,7 @@ row beyond the argument tuple. A :class:`RingReader` takes every row written sin
 contiguous ``bytes`` (handling the wrap) and counts the rows it lost when it fell more than the capacity
 behind.
 
-Layout of the buffer (the same in a ``bytearray`` and in a ``multiprocessing.shared_memory`` segment)::
+Layout of the buffer (a ``bytearray``)::
 
     offset 0   4s  magic b"HILR"
     offset 4   u16 schema version of the rows
@@ -15,20 +15,14 @@ Layout of the buffer (the same in a ``bytearray`` and in a ``multiprocessing.sha
     offset 16  u64 rows written so far (native byte order, 8-byte aligned: one store per update)
     offset 32  capacity * row size bytes of rows; row ``seq`` lives in slot ``seq % capacity``
 
-A reader in another process (:meth:`TelemetryRing.attach`) runs concurrently with the writer: it re-reads the
-counter after copying and discards any row the writer may have been overwriting meanwhile (counted as lost).
-The writer stores a row before the counter that announces it; Python issues no memory barrier, so this relies
-on the CPU keeping stores in order, as x86-64 does. On a weakly ordered CPU (aarch64) a concurrent reader could
-in principle see the counter before the row: there, publish from the loop's own process (the default path,
-where writer and reader are the same thread).
+Writer and reader are the loop's own thread (the publisher is serviced from the loop), so a take never races
+a write.
 """
 
 from __future__ import annotations
 
 import math
 import struct
-import sys
-from multiprocessing import resource_tracker, shared_memory
 
 from hild.telemetry.errors import TelemetryError
 from hild.telemetry.schema import FIELDS, ROW, ROW_SIZE, SCHEMA_VERSION
@@ -39,7 +33,6 @@ _COUNTER = struct.Struct("Q")  # native, aligned: written with a single 8-byte s
 _COUNTER_OFFSET = 16
 _CYCLE_T = struct.Struct("<Qd")  # the first two fields of a row
 DATA_OFFSET = 32
-_CREATED_HERE: set[str] = set()  # segments this process created (and whose tracker registration it owns)
 
 _FLOAT_CODES = frozenset("fd")
 _INT_LIMITS = {"B": 0xFF, "H": 0xFFFF, "I": 0xFFFF_FFFF, "Q": 0xFFFF_FFFF_FFFF_FFFF}
@@ -72,17 +65,13 @@ class TelemetryRing:
     Parameters
     ----------
     capacity : rows held (e.g. 4096 = 4 s at 1 kHz); a reader that falls further behind loses rows.
-    buffer : optional writable buffer of at least :func:`buffer_size` bytes (e.g. a shared memory segment's
-        ``buf``); a private ``bytearray`` by default.
     """
 
-    def __init__(self, capacity: int = 4096, buffer: memoryview | bytearray | None = None) -> None:
+    def __init__(self, capacity: int = 4096) -> None:
         if not isinstance(capacity, int) or not 2 <= capacity <= 0xFFFF_FFFF:
             raise TelemetryError(f"ring capacity {capacity!r}: expected an integer in [2, 2**32-1] rows")
         size = buffer_size(capacity)
-        self._buf = memoryview(bytearray(size) if buffer is None else buffer)
-        if len(self._buf) < size:
-            raise TelemetryError(f"ring buffer of {len(self._buf)} bytes: {capacity} rows need {size}")
+        self._buf = memoryview(bytearray(size))
         _CONTROL.pack_into(self._buf, 0, _MAGIC, SCHEMA_VERSION, ROW_SIZE, capacity)
         _COUNTER.pack_into(self._buf, _COUNTER_OFFSET, 0)
         self.capacity = capacity
@@ -90,40 +79,6 @@ class TelemetryRing:
         self._written = 0
         self._offset = DATA_OFFSET
         self._end = DATA_OFFSET + capacity * ROW_SIZE
-        self._shm: shared_memory.SharedMemory | None = None
-
-    @classmethod
-    def create_shared(cls, capacity: int = 4096, name: str | None = None) -> TelemetryRing:
-        """A ring in a new shared memory segment (``ring.name`` names it for :meth:`attach`)."""
-        shm = shared_memory.SharedMemory(name=name, create=True, size=buffer_size(capacity))
-        _CREATED_HERE.add(shm.name)
-        assert shm.buf is not None
-        ring = cls(capacity, shm.buf)
-        ring._shm = shm
-        return ring
-
-    @staticmethod
-    def attach(name: str) -> RingReader:
-        """Attach to a shared ring made by another process and return a reader at its current end."""
-        try:
-            shm = _attach_untracked(name)
-        except FileNotFoundError as err:
-            raise TelemetryError(f"shared telemetry ring {name!r} does not exist") from err
-        buf = shm.buf
-        assert buf is not None  # an open segment always has its mapping
-        magic, version, row_size, capacity = _CONTROL.unpack_from(buf, 0)
-        if magic != _MAGIC or version != SCHEMA_VERSION or row_size != ROW_SIZE:
-            shm.close()
-            raise TelemetryError(
-                f"shared ring {name!r}: magic {magic!r} version {version} row size {row_size}, "
-                f"expected {_MAGIC!r} version {SCHEMA_VERSION} row size {ROW_SIZE}"
-            )
-        return RingReader(buf, capacity, concurrent=True, shm=shm)
-
-    @property
-    def name(self) -> str | None:
-        """Name of the shared memory segment, or None for a private ring."""
-        return self._shm.name if self._shm is not None else None
 
     @property
     def written(self) -> int:
@@ -158,35 +113,9 @@ class TelemetryRing:
     def reader(self, from_start: bool = False) -> RingReader:
         """A reader in this process; it starts at the current end, or with ``from_start`` at the oldest row the
         ring still holds."""
-        r = RingReader(self._buf, self.capacity, concurrent=False)
+        r = RingReader(self._buf, self.capacity)
         r.seq = max(0, self._written - self.capacity) if from_start else self._written
         return r
-
-    def close(self) -> None:
-        """Release the shared memory mapping (the segment stays until :meth:`unlink`)."""
-        if self._shm is not None:
-            self._buf.release()
-            self._shm.close()
-
-    def unlink(self) -> None:
-        """Remove the shared memory segment (owner only); call after :meth:`close`."""
-        if self._shm is not None:
-            self._shm.unlink()
-            self._shm = None
-
-
-def _attach_untracked(name: str) -> shared_memory.SharedMemory:
-    """Open an existing segment without letting this process's resource tracker unlink it at exit.
-
-    Before Python 3.13 attaching registers the segment with the tracker, which removes it when the
-    attaching process ends, under the creator's feet; undo that registration.
-    """
-    if sys.version_info >= (3, 13):
-        return shared_memory.SharedMemory(name=name, create=False, track=False)  # type: ignore[call-arg]
-    shm = shared_memory.SharedMemory(name=name, create=False)
-    if name not in _CREATED_HERE:  # the creator's own registration is the one that must stay
-        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    return shm
 
 
 def buffer_size(capacity: int) -> int:
@@ -197,18 +126,9 @@ def buffer_size(capacity: int) -> int:
 class RingReader:
     """A cursor over a ring: :meth:`take` returns every row written since the last take."""
 
-    def __init__(
-        self,
-        buf: memoryview,
-        capacity: int,
-        *,
-        concurrent: bool,
-        shm: shared_memory.SharedMemory | None = None,
-    ) -> None:
+    def __init__(self, buf: memoryview, capacity: int) -> None:
         self._buf = buf
         self.capacity = capacity
-        self._concurrent = concurrent
-        self._shm = shm
         self.seq = _COUNTER.unpack_from(buf, _COUNTER_OFFSET)[0]
         self.lost = 0  # cumulative rows lost (overwritten before they were taken)
 
@@ -238,14 +158,6 @@ class RingReader:
         if max_rows is not None and end - start > max_rows:
             end = start + max_rows
         rows = self._copy(start, end)
-        if self._concurrent and end > start:
-            # The writer may have been writing row w2 (slot of w2 - cap) or later while we copied.
-            safe_from = self.written() - cap + 1
-            if safe_from > start:
-                cut = min(safe_from, end) - start
-                rows = rows[cut * ROW_SIZE :]
-                lost += cut
-                start += cut
         self.seq = end
         self.lost += lost
         return start, rows, lost
@@ -262,10 +174,3 @@ class RingReader:
         return bytes(self._buf[a : a + first * ROW_SIZE]) + bytes(
             self._buf[DATA_OFFSET : DATA_OFFSET + (n - first) * ROW_SIZE]
         )
-
-    def close(self) -> None:
-        """Release an attached shared memory mapping."""
-        if self._shm is not None:
-            self._buf.release()
-            self._shm.close()
-            self._shm = None

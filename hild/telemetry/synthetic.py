@@ -1,25 +1,36 @@
-"""A synthetic telemetry producer: a paced loop that writes plausible rows, for demos, tests and benchmarks.
+"""Synthetic telemetry rows and stand-in work, for the demo producer, tests and benchmarks.
 
-It paces like the daemon (absolute deadlines, sleep to ``deadline - margin`` then spin on
-``perf_counter_ns``, skip missed deadlines, never catch up) and publishes through the real
-:class:`~hild.telemetry.publisher.TelemetryPublisher`, so ``hild view`` can be tried without a rig::
-
-    python -m hild.telemetry.synthetic --rig demo --duration 30 [--plant]
-    hild view --rig demo      # or: python -m hild.telemetry.view --rig demo
+:func:`synthetic_row` is a plausible row computed from the time alone; :class:`PlantRig` closes a loop on the
+plant model instead; :func:`spin_work` stands in for a control law's CPU time. The paced producer that
+publishes them (on the daemon's :class:`~hild.daemon.timing.Ticker`) is :mod:`hild.app.synthetic`.
 """
 
 from __future__ import annotations
 
-import argparse
-import gc
 import math
 import random
 import time
 
-from hild.telemetry.pacing import calibrate_work, paced_loop, quantiles_us, set_timer_slack_ns, spin_work
 from hild.telemetry.schema import LoopState
 
 NAN = math.nan
+
+
+def spin_work(n: int) -> float:
+    """About ``n`` iterations of scalar float work (stands in for the control law)."""
+    x = 0.1
+    for _ in range(n):
+        x = math.sin(x * 1.0001 + 0.3) * 0.9 + 0.05
+    return x
+
+
+def calibrate_work(target_us: float) -> int:
+    """Iterations of :func:`spin_work` that take about ``target_us`` back to back on this machine."""
+    n = 1000
+    t0 = time.perf_counter_ns()
+    spin_work(n)
+    per = (time.perf_counter_ns() - t0) / n / 1e3
+    return max(1, round(target_us / per))
 
 
 def synthetic_row(cycle: int, t: float, lateness_us: float = 0.0, compute_us: float = 0.0) -> tuple[float, ...]:
@@ -104,66 +115,3 @@ class PlantRig:
             ctrl.d2_hat, ctrl.d3_hat, NAN, NAN, NAN, lateness_us, compute_us, int(LoopState.ACTIVE), 0,
             self.overruns, 0, 0, truth,
         )  # fmt: skip
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run a synthetic rig publishing over Zenoh (``python -m hild.telemetry.synthetic --help``)."""
-    from hild.telemetry.config import DEFAULT_LISTEN, TelemetryConfig
-    from hild.telemetry.publisher import TelemetryPublisher
-    from hild.telemetry.ring import TelemetryRing
-
-    p = argparse.ArgumentParser(prog="python -m hild.telemetry.synthetic", description=main.__doc__)
-    p.add_argument("--rig", default="demo")
-    p.add_argument("--duration", type=float, default=10.0, help="seconds (default 10)")
-    p.add_argument("--rate", type=float, default=1000.0, help="cycles per second (default 1000)")
-    p.add_argument("--listen", action="append", help=f"Zenoh listen endpoint (default {DEFAULT_LISTEN[0]})")
-    p.add_argument("--connect", action="append", default=[], help="Zenoh connect endpoint (repeatable)")
-    p.add_argument("--work-us", type=float, default=30.0, help="float work per cycle (default 30 us)")
-    p.add_argument("--plant", action="store_true", help="close the loop on the plant model (ESO-BSMC law)")
-    p.add_argument(
-        "--wait-subscriber",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="wait up to S seconds for a subscriber before starting (default: start at once)",
-    )
-    a = p.parse_args(argv)
-    if not (a.duration > 0 and 1.0 <= a.rate <= 10_000.0):
-        p.error(f"--duration {a.duration} must be > 0 and --rate {a.rate} in [1, 10000] Hz")
-    cfg = TelemetryConfig(rig=a.rig, listen=tuple(a.listen or DEFAULT_LISTEN), connect=tuple(a.connect))
-    ring = TelemetryRing(cfg.ring_cycles)
-    pub = TelemetryPublisher(cfg, ring)
-    pub.set_info({"producer": "synthetic", "plant": bool(a.plant), "rate_hz": a.rate})
-    rig = PlantRig(1.0 / a.rate) if a.plant else None
-    n_work = 0 if rig else calibrate_work(a.work_us)
-    make_row = rig.row if rig else synthetic_row
-    write, service, clock = ring.write, pub.service, time.perf_counter_ns
-    status_every = max(1, round(a.rate / cfg.status_rate))
-    t_wait = time.monotonic() + a.wait_subscriber
-    while time.monotonic() < t_wait and not pub.has_subscribers():
-        time.sleep(0.02)
-    pub.event("state", "synthetic producer started", state="ACTIVE", previous="READY")
-
-    def body(cycle: int, t: float, late_us: float) -> None:
-        c0 = clock()
-        spin_work(n_work)
-        write(*make_row(cycle, t, late_us, (clock() - c0) * 1e-3))
-        if cycle % status_every == 0:
-            pub.status({"state": "ACTIVE", "fault": "NONE", "cycles": cycle})
-        service()
-
-    set_timer_slack_ns(1)
-    gc.collect()
-    gc.freeze()
-    gc.disable()
-    stats = paced_loop(a.duration, body, period_ns=round(1e9 / a.rate))
-    gc.enable()
-    pub.event("state", f"synthetic producer done after {stats.cycles} cycles", state="STOPPED", previous="ACTIVE")
-    pub.close()
-    q = quantiles_us(stats.lateness_us)
-    print(f"{a.rig}: {stats.cycles} cycles, {stats.overruns} overruns, lateness {q} us, sent {pub.stats()}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
