@@ -15,38 +15,17 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
 import sys
-import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+from benchmarks.harness import add_ratios, cost_stats, interleave, parser, time_calls, timer_overhead_ns, write_json
 from drivers.codec import MessageCodec, Protocol
-from drivers.e2e import E2EReceiver
+from drivers.e2e import E2EReceiver, E2ESender
 
 DBC = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
-
-
-def timer_overhead_ns(samples: int = 20_000) -> float:
-    clock = time.perf_counter_ns
-    costs = []
-    for _ in range(samples):
-        t0 = clock()
-        t1 = clock()
-        costs.append(t1 - t0)
-    return statistics.median(costs)
-
-
-def time_calls(fn: Callable[[], Any], calls: int, out: list[int]) -> None:
-    clock = time.perf_counter_ns
-    for _ in range(calls):
-        t0 = clock()
-        fn()
-        t1 = clock()
-        out.append(t1 - t0)
 
 
 def mid_values(codec: MessageCodec) -> tuple[float | int, ...]:
@@ -67,11 +46,10 @@ def variants(proto: Protocol, codec: MessageCodec) -> dict[str, Callable[[], Any
     buf = codec.new_buffer()
     decode_into = codec.decode_into
     rx = E2EReceiver(codec)
-    state = [0]
+    alive = E2ESender()
 
     def receive() -> Any:
-        state[0] = i = (state[0] + 1) & 15
-        return rx.receive(frames[i])
+        return rx.receive(frames[alive.next()])
 
     signals = dict(zip(codec.signal_names, values, strict=True))
     signals[codec.layout.counter_name] = 3
@@ -94,27 +72,11 @@ def run(rounds: int, calls: int) -> dict[str, Any]:
     results["messages"] = {}
     for codec in proto.values():
         fns = variants(proto, codec)
-        samples: dict[str, list[int]] = {name: [] for name in fns}
-        names = list(fns)
-        for name in names:  # warm up, untimed
-            time_calls(fns[name], calls, [])
-        for r in range(rounds):
-            order = names[r % len(names) :] + names[: r % len(names)]
-            for name in order:
-                time_calls(fns[name], calls, samples[name])
-        stats = {}
-        for name, raw in samples.items():
-            costs = sorted(max(0.0, s - overhead) / 1000.0 for s in raw)
-            stats[name] = {
-                "median_us": statistics.median(costs),
-                "p99_us": costs[int(0.99 * (len(costs) - 1))],
-                "samples": len(costs),
-            }
+        samples = interleave({name: partial(time_calls, fn, calls) for name, fn in fns.items()}, rounds)
+        stats = {name: cost_stats(raw, overhead) for name, raw in samples.items()}
         for op in ("encode", "decode"):
-            ref = stats[f"{op}/cantools"]["median_us"]
-            for name in stats:
-                if name.startswith(op + "/"):
-                    stats[name]["cantools_over_this"] = ref / stats[name]["median_us"]
+            of_op = {name: s for name, s in stats.items() if name.startswith(op + "/")}
+            add_ratios(of_op, f"{op}/cantools", "median_us", "cantools_over_this", invert=True)
         results["messages"][codec.name] = stats
     return results
 
@@ -131,15 +93,14 @@ def print_table(results: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rounds", type=int, default=100, help="interleaved rounds (default 100)")
-    parser.add_argument("--calls", type=int, default=250, help="timed calls per variant and round")
-    parser.add_argument("--json", type=Path, help="also write the results as JSON to this path")
-    args = parser.parse_args(argv)
+    p = parser(__doc__)
+    p.add_argument("--rounds", type=int, default=100, help="interleaved rounds (default 100)")
+    p.add_argument("--calls", type=int, default=250, help="timed calls per variant and round")
+    args = p.parse_args(argv)
     results = run(args.rounds, args.calls)
     print_table(results)
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        write_json(args.json, results)
     return 0
 
 

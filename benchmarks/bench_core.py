@@ -14,18 +14,18 @@ ratios, not absolute times.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.harness import parser, quantile, time_calls, write_json
 from hild.model import controllers
 from hild.model.gains import load_gains
 from hild.model.ops import ARRAY
@@ -33,19 +33,11 @@ from hild.model.scenario import load_scenario
 from hild.model.simulate import batch, build_controller, closed_loop, spread_plants
 
 
-def percentile(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(q / 100.0 * len(s)))]
-
-
-def time_calls(fn, n: int) -> list[float]:
-    out = []
-    clock = time.perf_counter_ns
-    for _ in range(n):
-        t0 = clock()
-        fn()
-        out.append((clock() - t0) / 1e3)
-    return out
+def timed_us(fn: Callable[[], object], n: int) -> list[float]:
+    """``n`` calls of ``fn``, each timed [µs] (the harness's timer, nothing subtracted, as before)."""
+    out: list[int] = []
+    time_calls(fn, n, out)
+    return [ns / 1e3 for ns in out]
 
 
 def yardstick() -> float:
@@ -57,16 +49,15 @@ def yardstick() -> float:
         y = (x * x - a) / (b + 1.0) + math.sqrt(c * c + 1.0)
         return (x * y - a * c) / (1.0 + y * y) + (a - b) * (c - x) * 0.5 + y / (x + 1.0) - c * 0.25
 
-    return statistics.median(time_calls(work, 20000))
+    return statistics.median(timed_us(work, 20000))
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path)
+def main(argv: list[str] | None = None) -> int:
+    ap = parser(__doc__)
     ap.add_argument("--plants", type=int, default=256)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--duration", type=float, default=10.0)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     sc = load_scenario("realistic")
     gains = load_gains("tuned")
     ts = 1.0 / sc.rate
@@ -90,8 +81,8 @@ def main() -> int:
         def step_array(cv=cv, ya=ya, pa=pa) -> None:
             cv.step(ya, pa, 0.005, 0.03, 0.1, 1.0)
 
-        fl = time_calls(step_float, 50000)
-        ar = time_calls(step_array, 5000)
+        fl = timed_us(step_float, 50000)
+        ar = timed_us(step_array, 5000)
         walls = []
         for r in range(args.repeat):
             ctrl = build_controller(name, gains, sc, sc.rate)
@@ -108,7 +99,7 @@ def main() -> int:
         mc_rps = args.plants / mc_wall
         result["controllers"][name] = {
             "step_float_median_us": statistics.median(fl),
-            "step_float_p99_us": percentile(fl, 99),
+            "step_float_p99_us": quantile(sorted(fl), 0.99),
             "step_numpy1_median_us": statistics.median(ar),
             "numpy1_over_float": statistics.median(ar) / statistics.median(fl),
             "closed_loop_10s_median_s": statistics.median(walls),
@@ -133,7 +124,7 @@ def main() -> int:
             f"{r['closed_loop_10s_max_s']:>6.3f} {r['mc_plant_runs_per_s']:>9.1f} {r['mc_over_scalar']:>8.1f}x"
         )
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     return 0
 
 

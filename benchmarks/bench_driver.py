@@ -17,35 +17,31 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
 import sys
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import can
 from can.interfaces.virtual import VirtualBus
 
-from benchmarks.bench_codec import timer_overhead_ns
+from benchmarks.harness import (
+    add_ratios,
+    cost_stats,
+    interleave,
+    parser,
+    time_with_setup,
+    timer_overhead_ns,
+    write_json,
+)
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
+from drivers.e2e import E2ESender
 
 DBC = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
 MS = 1_000_000
-
-
-def timed_with_setup(setup: Callable[[], Any], fn: Callable[[], Any], calls: int, out: list[int]) -> None:
-    from time import perf_counter_ns as clock
-
-    for _ in range(calls):
-        setup()
-        t0 = clock()
-        fn()
-        t1 = clock()
-        out.append(t1 - t0)
 
 
 class Rig:
@@ -53,7 +49,7 @@ class Rig:
 
     def __init__(self, proto: Protocol, channel: str) -> None:
         self.bus = VirtualBus(channel=channel)
-        self.cycle = 0
+        self.alive = E2ESender()
         self.frames = [
             [
                 can.Message(arbitration_id=proto[name].frame_id, is_extended_id=False, data=data)
@@ -67,7 +63,7 @@ class Rig:
         ]
 
     def send_cycle(self) -> None:
-        i = self.cycle = (self.cycle + 1) & 15
+        i = self.alive.next()
         for per_message in self.frames:
             self.bus.send(per_message[i])
 
@@ -114,25 +110,15 @@ def run(rounds: int, calls: int) -> dict[str, Any]:
         "write/python-can": (raw_rig.drain, raw_send),
         "write/python-can new Message": (raw_rig.drain, new_message_send),
     }
-    samples: dict[str, list[int]] = {name: [] for name in variants}
-    names = list(variants)
-    for name in names:
-        timed_with_setup(*variants[name], calls, [])  # warm up
-    for r in range(rounds):
-        for name in names[r % len(names) :] + names[: r % len(names)]:
-            timed_with_setup(*variants[name], calls, samples[name])
+    samples = interleave({name: partial(time_with_setup, *fns, calls) for name, fns in variants.items()}, rounds)
     bad = sum(drv.stats.rx_bad.values())
     drv.close()
     for bus in (rig.bus, raw_rx, raw_rig.bus):
         bus.shutdown()
-    stats: dict[str, Any] = {}
-    for name, raw in samples.items():
-        costs = sorted(max(0.0, s - overhead) / 1000.0 for s in raw)
-        stats[name] = {"median_us": statistics.median(costs), "p99_us": costs[int(0.99 * (len(costs) - 1))]}
-    for op, ref in (("read", "read/python-can"), ("write", "write/python-can")):
-        for name in stats:
-            if name.startswith(op + "/"):
-                stats[name]["over_python_can"] = stats[name]["median_us"] / stats[ref]["median_us"]
+    stats = {name: cost_stats(raw, overhead) for name, raw in samples.items()}
+    for op in ("read", "write"):
+        of_op = {name: s for name, s in stats.items() if name.startswith(op + "/")}
+        add_ratios(of_op, f"{op}/python-can", "median_us", "over_python_can")
     results: dict[str, Any] = {"timer_overhead_ns": overhead, "rounds": rounds, "calls": calls}
     results.update(bad_frames=bad, stats=stats)
     return results
@@ -147,15 +133,14 @@ def print_table(results: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rounds", type=int, default=60, help="interleaved rounds (default 60)")
-    parser.add_argument("--calls", type=int, default=200, help="timed calls per variant and round")
-    parser.add_argument("--json", type=Path, help="also write the results as JSON to this path")
-    args = parser.parse_args(argv)
+    p = parser(__doc__)
+    p.add_argument("--rounds", type=int, default=60, help="interleaved rounds (default 60)")
+    p.add_argument("--calls", type=int, default=200, help="timed calls per variant and round")
+    args = p.parse_args(argv)
     results = run(args.rounds, args.calls)
     print_table(results)
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        write_json(args.json, results)
     return 0
 
 

@@ -27,21 +27,20 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import gc
 import itertools
-import json
 import multiprocessing as mp
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import can
 from can.interfaces.virtual import VirtualBus
 
-from benchmarks.bench_codec import timer_overhead_ns
+from benchmarks.harness import interleave, parser, quantile, timer_overhead_ns, write_json
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
@@ -98,10 +97,9 @@ class RecordingBus:
 
 
 def percentiles(values: list[float], *ps: float) -> list[float]:
+    """The nearest-rank ``p``-th percentiles of ``values`` (NaN when there are none)."""
     s = sorted(values)
-    if not s:
-        return [float("nan")] * len(ps)
-    return [s[min(len(s) - 1, int(p / 100.0 * (len(s) - 1)))] for p in ps]
+    return [quantile(s, p / 100.0) for p in ps] if s else [float("nan")] * len(ps)
 
 
 def period_stats(times: list[int], n: int, wall_s: float) -> dict[str, float]:
@@ -136,9 +134,6 @@ def lockstep(scenario: Scenario, proto: Protocol, cycles: int) -> dict[str, Any]
     plant._kq = float(plant._kq)  # as the emulator runs it (sim_target.plant_node._float_plant)
     plant.derivatives = plant._make_derivatives()
     null_emu = Emulator(scenario, NullBus(), proto, start_latched=False)  # type: ignore[arg-type]
-    samples: dict[str, list[int]] = {
-        name: [] for name in ("step()", "step() on a null bus", "python-can traffic", "2 RK4 steps")
-    }
     state = {"now": 0, "k": 0, "null_now": 0}
 
     def emulator_cycle() -> int:
@@ -185,16 +180,12 @@ def lockstep(scenario: Scenario, proto: Protocol, cycles: int) -> dict[str, Any]
         "python-can traffic": traffic_cycle,
         "2 RK4 steps": plant_cycle,
     }
-    names = list(variants)
     chunk = 200
-    for fn in variants.values():  # warm up
-        for _ in range(chunk):
-            fn()
-    for r in range(max(1, cycles // chunk)):
-        for name in names[r % len(names) :] + names[: r % len(names)]:
-            fn, out = variants[name], samples[name]
-            for _ in range(chunk):
-                out.append(fn())
+
+    def chunk_of(fn: Callable[[], int]) -> Callable[[list[int]], None]:
+        return lambda out: out.extend(fn() for _ in range(chunk))
+
+    samples = interleave({name: chunk_of(fn) for name, fn in variants.items()}, max(1, cycles // chunk))
     drv.close()
     for bus in (emu_bus, raw_rx, raw_peer):
         bus.shutdown()
@@ -356,11 +347,10 @@ def print_tables(results: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seconds", type=float, default=10.0, help="length of each real-time run (default 10)")
-    parser.add_argument("--cycles", type=int, default=20_000, help="timed lock-step cycles per variant")
-    parser.add_argument("--json", type=Path, help="also write the results as JSON to this path")
-    args = parser.parse_args(argv)
+    ap = parser(__doc__)
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of each real-time run (default 10)")
+    ap.add_argument("--cycles", type=int, default=20_000, help="timed lock-step cycles per variant")
+    args = ap.parse_args(argv)
     proto = Protocol.load(DBC)
     scenario = load_scenario("realistic")
     gc.collect()
@@ -375,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     results["process/emulator 1 kHz"] = in_process(args.seconds, with_emulator=True, rate=1000.0)
     print_tables(results)
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        write_json(args.json, results)
     return 0
 
 
