@@ -9,7 +9,6 @@ run, because absolute times move with the host.
 from __future__ import annotations
 
 import gc
-import json
 import math
 import platform
 import statistics
@@ -17,9 +16,9 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
+from benchmarks.harness import rotated
 from hild.daemon.loopstats import CycleRecorder, count_above, percentiles
 from hild.daemon.timing import Tick, Ticker, WaitStrategy
 from hild.host.gcpolicy import GcPolicy, LoopGc
@@ -77,9 +76,7 @@ class Pooled:
             "lateness_us": late.scaled(1e-3),
             "compute_us": comp.scaled(1e-3),
             "compute_p50_vs_back_to_back": (comp.p50 / work_ns) if work_ns else math.nan,
-            "late_over_100us_per_10k": 1e4 * count_above(self.lateness, LATE_NS) / self.cycles
-            if self.cycles
-            else 0,
+            "late_over_100us_per_10k": 1e4 * count_above(self.lateness, LATE_NS) / self.cycles if self.cycles else 0,
             "overruns": self.overruns,
             "overruns_per_10k": 1e4 * self.overruns / deadlines if deadlines else 0.0,
             "skipped": self.skipped,
@@ -189,9 +186,7 @@ def run_chunk(
         if spec.fifo:
             set_sched_other(calls)
         set_timer_slack(1, calls)
-    pooled.gc_collections = [
-        a + b - c for a, b, c in zip(pooled.gc_collections, gc_after, gc_before, strict=True)
-    ]
+    pooled.gc_collections = [a + b - c for a, b, c in zip(pooled.gc_collections, gc_after, gc_before, strict=True)]
     pooled.gc_pause_max_ns = [max(a, b) for a, b in zip(pooled.gc_pause_max_ns, watch.max_ns, strict=True)]
     pooled.garbage_left += policy.garbage_found or 0
     pooled.lateness += rec.lateness()
@@ -218,9 +213,9 @@ def run_interleaved(
     rounds = max(1, math.ceil(seconds / chunk_s))
     chunk = seconds / rounds
     for r in range(rounds):
-        for i in range(len(pooled)):
+        for p in rotated(pooled, r):
             between()
-            run_chunk(pooled[(i + r) % len(pooled)], period_ns, chunk, work, calls)
+            run_chunk(p, period_ns, chunk, work, calls)
     return pooled
 
 
@@ -287,11 +282,6 @@ def environment(setup_text: str) -> dict[str, Any]:
         "setup": setup_text,
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-
-
-def write_json(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, indent=2, default=str) + "\n")
 
 
 def fmt(value: float, width: int = 8, digits: int = 1) -> str:

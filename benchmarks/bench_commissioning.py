@@ -22,7 +22,6 @@ plants, and what the tuned gains do against the hand-tuned ones on plants those 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
@@ -38,6 +37,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.harness import parser, write_json  # noqa: E402
 from hild.cli import main as hild  # noqa: E402
 from hild.commission.config import config_from_dict  # noqa: E402
 from hild.commission.estimate import lumped_of  # noqa: E402
@@ -126,9 +126,7 @@ def section_identify(work: Path, repeat: int, seeds: int) -> dict[str, Any]:
     ]
     t_id, _ = timed(lambda: run_cli(args), repeat)
     rows = json.loads(js.read_text())["rows"]
-    print(
-        "\n== 1. identification of the realistic true plant, 20 s excitation, the scenario's noise (seed 1)"
-    )
+    print("\n== 1. identification of the realistic true plant, 20 s excitation, the scenario's noise (seed 1)")
     cols = (
         ("name", "parameter", "{}"),
         ("truth", "true", "{:.5g}"),
@@ -291,14 +289,13 @@ def section_plants(work: Path, quick: bool) -> dict[str, Any]:
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path)
+def main(argv: list[str] | None = None) -> int:
+    ap = parser(__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sections", default="0,1,2,3", help="which sections to run (2 needs 1)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     sections = {int(x) for x in args.sections.split(",")}
     result: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -312,7 +309,7 @@ def main() -> int:
         if 3 in sections:
             result["plants"] = section_plants(work, args.quick)
     if args.json is not None:
-        args.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        write_json(args.json, result)
     return 0
 
 

@@ -16,15 +16,13 @@ lock-step step is measured apart, since on a rig it is not in the loop). Runs un
 
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import statistics
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
+from benchmarks.harness import parser, write_json
 from hild.app import runtime
 from hild.daemon.config import load_config
 from hild.daemon.loopstats import CycleRecorder, count_above, percentiles
@@ -87,12 +85,11 @@ def stats(lat: list[int], overruns: int, cycles: int) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = parser(__doc__)
     ap.add_argument("--seconds", type=float, default=60.0, help="total per configuration")
     ap.add_argument("--chunk", type=float, default=5.0, help="seconds per interleaved chunk")
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--config", default="sim")
-    ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     cfg = load_config(args.config, {"loop": {"rate": args.rate}})
@@ -169,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"daemon runs: mu {', '.join(f'{m:.4f}' for m in mus if m is not None)} mm; faults {set(faults)}")
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     return 0
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import statistics
@@ -38,29 +37,19 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import harness  # noqa: E402
+from benchmarks.harness import free_port, parser, write_json  # noqa: E402
 from hild.telemetry.publisher import WORK_BUDGET_NS  # noqa: E402
 
 CHILD = str(Path(__file__).resolve().parent / "_daemon_child.py")
-QUANTILES = (("p50", 0.50), ("p90", 0.90), ("p99", 0.99), ("p99.9", 0.999))
 #: Lateness thresholds [µs] whose exceedances per 10k cycles are reported (a tail measure that, unlike a p99 of a
 #: few µs, does not turn µs of noise into large ratios).
 LATE_US = (50, 100, 500)
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def quantiles_us(ns: np.ndarray) -> dict[str, float]:
-    """Nearest-rank quantiles of integer ns samples, in µs (as hild.daemon.loopstats computes them)."""
-    if ns.size == 0:
-        return {k: math.nan for k, _ in QUANTILES}
-    s = np.sort(ns)
-    return {k: float(s[max(0, math.ceil(q * s.size) - 1)]) / 1e3 for k, q in QUANTILES}
+    """The harness's nearest-rank quantiles [µs] of integer ns samples."""
+    return harness.quantiles_us(ns.tolist())
 
 
 def run_slice(mode: str, seconds: float, out_dir: Path, k: int, sub_ep: str, config: str) -> dict[str, Any]:
@@ -149,7 +138,7 @@ def summarize(slices: dict[str, list[dict[str, Any]]], received: dict[str, Any])
         "publisher_cpu_in_loop": in_loop,
         "publisher_cpu_zenoh_threads": on["cpu"]["zenoh"],
         "publisher_cpu": in_loop + on["cpu"]["zenoh"],
-        "service_us": quantiles_us(service) | {"max": float(service.max()) / 1e3 if service.size else math.nan},
+        "service_us": quantiles_us(service),
         # calls longer than the publisher's work budget: the only ones that can push the next wake-up late
         "service_over_budget": int((service > WORK_BUDGET_NS).sum()),
         "p99_ratio_pooled": on["lateness_us"]["p99"] / max(off["lateness_us"]["p99"], 1e-3),
@@ -172,7 +161,7 @@ def daemon_table(res: dict[str, Any]) -> str:
         late = " / ".join(f"{v:.1f}" for v in m["late_per_10k"].values())
         ratio = lat["p99"] / max(res["off"]["lateness_us"]["p99"], 1e-3)
         cells = [mode, m["cycles"], f"{lat['p50']:.1f}", f"{lat['p90']:.1f}", f"{lat['p99']:.0f}",
-                 f"{lat['p99.9']:.0f}", m["overruns"], m["skipped"], m["max_overrun_streak"], late,
+                 f"{lat['p999']:.0f}", m["overruns"], m["skipped"], m["max_overrun_streak"], late,
                  f"{c['p50']:.1f} / {c['p99']:.0f}", f"{cpu['loop']:.1%}", f"{cpu['zenoh']:.2%}",
                  f"{cpu['other']:.1%}", " ".join(m["faults"]) or "0", f"{ratio:.2f}"]  # fmt: skip
         lines.append("| " + " | ".join(map(str, cells)) + " |")
@@ -185,7 +174,7 @@ def daemon_table(res: dict[str, Any]) -> str:
         f"({min(per_round):.2f}-{max(per_round):.2f})",
         " / ".join(f"{v:.2f}" for v in t["late_ratio"].values()),
         f"{t['publisher_cpu']:.2%} = {t['publisher_cpu_in_loop']:.2%} + {t['publisher_cpu_zenoh_threads']:.2%}",
-        f"{sv['p50']:.1f} / {sv['p99']:.0f} / {sv['p99.9']:.0f} / {sv['max']:.0f}",
+        f"{sv['p50']:.1f} / {sv['p99']:.0f} / {sv['p999']:.0f} / {sv['max']:.0f}",
         t["service_over_budget"],
         f"{t['payload_bytes_per_s']:.0f}",
         f"{t['tcp_bytes_per_s']:.0f} / {t['tcp_bytes_back_per_s']:.0f}",
@@ -209,10 +198,10 @@ def view_run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, Any]:
                           "--json", str(j)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         for i, (p, j) in enumerate(zip(ports, jsons, strict=True))
     ]  # fmt: skip
-    parser = argparse.ArgumentParser()
-    view.add_parser(parser.add_subparsers(dest="command"))
+    cli = argparse.ArgumentParser()
+    view.add_parser(cli.add_subparsers(dest="command"))
     argv = ["view", "--save", str(out_dir / f"view{n_rigs}.rrd"), "--duration", str(seconds + 120)]
-    args = parser.parse_args(argv + [f"--zenoh-connect=tcp/127.0.0.1:{p}" for p in ports])
+    args = cli.parse_args(argv + [f"--zenoh-connect=tcp/127.0.0.1:{p}" for p in ports])
     ended: list[float] = []
 
     def stop() -> bool:
@@ -253,13 +242,12 @@ def view_table(rows: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = parser(__doc__, json_help="write every figure here")
     p.add_argument("--seconds", type=float, default=60.0, help="seconds of loop per mode (default 60)")
     p.add_argument("--rounds", type=int, default=6, help="rounds: each mode runs seconds/rounds per round")
     p.add_argument("--view-seconds", type=float, default=20.0, help="length of each view run (default 20)")
     p.add_argument("--view-rigs", default="1,4", help="rig counts of the view runs (default 1,4)")
     p.add_argument("--sections", default="daemon,view", help="daemon, view or both (default)")
-    p.add_argument("--json", type=Path, help="write every figure here")
     p.add_argument("--config", default="sim", help="daemon config of the daemon section (default: the shipped sim)")
     a = p.parse_args(argv)
     os.environ.setdefault("HOME", tempfile.mkdtemp(prefix="bench-home-"))  # Rerun's files, not the user's
@@ -277,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nhild view with hild sim --telemetry rigs, {a.view_seconds:g} s each\n")
             print(view_table(rows), flush=True)
     if a.json:
-        a.json.write_text(json.dumps(result, indent=1, default=float) + "\n")
+        write_json(a.json, result)
     return 0
 
 

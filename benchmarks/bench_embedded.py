@@ -16,7 +16,6 @@ have; it includes the sensor's 0.04 mm rms noise).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -29,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.harness import parser, write_json
 from hild.daemon.config import load_config
 from hild.model.scenario import load_scenario
 from hild.paths import config_dir
@@ -119,10 +119,9 @@ def two_processes(seconds: float, workdir: Path) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = parser(__doc__)
     ap.add_argument("--seconds", type=float, default=30.0, help="total per mode")
     ap.add_argument("--chunk", type=float, default=5.0)
-    ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     from tests.netns import unavailable_reason
@@ -169,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['compute_p99']:>8.1f}{mu:>12}  {','.join(r['faults'])}"
         )
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     return 0
 
 

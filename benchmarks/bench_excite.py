@@ -17,7 +17,6 @@ the embedded emulator (`hild excite --sim`), and what it costs.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
@@ -32,6 +31,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.harness import parser, write_json  # noqa: E402
 from hild.app.excite import SimulatedClock, excite_in_loop, plan_for_daemon  # noqa: E402
 from hild.cli import main as hild  # noqa: E402
 from hild.commission.config import config_from_dict  # noqa: E402
@@ -153,8 +153,7 @@ def section_seeds(seeds: int) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path)
+    ap = parser(__doc__)
     ap.add_argument("--duration", type=float, default=20.0, help="excitation of section 1 [s]")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=6)
@@ -169,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         if 2 in sections:
             result["seeds"] = section_seeds(args.seeds)
     if args.json is not None:
-        args.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        write_json(args.json, result)
     return 0
 
 

@@ -8,14 +8,12 @@ on the realistic sine) on a simulated clock, so the figures are exact cycle coun
 
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import sys
-from pathlib import Path
 
 import numpy as np
 
+from benchmarks.harness import parser, write_json
 from hild.model.plant import LoadProfile
 from hild.model.scenario import FaultSpec, load_scenario
 from tests.daemon_support import run_sim, sim_config
@@ -55,8 +53,7 @@ def cut_commands(daemon, now_ns):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path)
+    ap = parser(__doc__)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.CRITICAL)
     base = load_scenario("realistic")
@@ -78,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['fault']:<{w}}  {r['trip']:<18} {r['cycles_to_null']!s:>6}  {r['reason']}")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        write_json(args.json, rows)
     return 0
 
 

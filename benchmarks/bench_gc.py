@@ -29,7 +29,6 @@ that any reference cycle the loop makes is never freed (1 per cycle: 10k objects
 
 from __future__ import annotations
 
-import argparse
 import gc
 import importlib
 import logging
@@ -41,8 +40,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from _loopbench import LoopSpec, burn, calibrate, environment, fmt, run_repeated, write_json
-
+from benchmarks._loopbench import LoopSpec, burn, calibrate, environment, fmt, run_repeated
+from benchmarks.harness import parser, write_json
 from hild.daemon.timing import Tick, WaitStrategy
 from hild.host.gcpolicy import GcPolicy
 from hild.host.rt import RtRequest, apply_realtime, default_syscalls, set_sched_fifo, set_sched_other
@@ -126,7 +125,7 @@ def specs(fifo: bool) -> list[LoopSpec]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser(__doc__, json_help="write every figure to this JSON file")
     ap.add_argument("--rate", type=float, default=1000.0, help="loop rate [Hz] (default 1000)")
     ap.add_argument("--seconds", type=float, default=10.0, help="run time per configuration [s] (default 10)")
     ap.add_argument("--chunk", type=float, default=2.0, help="interleaving chunk [s] (default 2)")
@@ -135,7 +134,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--garbage", type=int, default=1, help="reference cycles made per cycle (default 1)")
     ap.add_argument("--no-heavy", action="store_true", help="do not import the daemon's dependencies")
     ap.add_argument("--no-fifo", action="store_true", help="skip the SCHED_FIFO configurations")
-    ap.add_argument("--json", type=Path, help="write every figure to this JSON file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("hild").setLevel(logging.ERROR)  # every figure is in the table
@@ -162,9 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     full_ms, frozen_ms = full_collection_ms(make_live)
     period_ns = round(1e9 / args.rate)
 
-    rows, runs = run_repeated(
-        specs(fifo), period_ns, args.seconds, args.chunk, work, calls, args.repeat, work_ns
-    )
+    rows, runs = run_repeated(specs(fifo), period_ns, args.seconds, args.chunk, work, calls, args.repeat, work_ns)
     bests = [run[0]["best_of_run"] for run in runs]
     print(f"imported: {', '.join(imported) or 'nothing'}; heap {objects} GC-tracked objects")
     print(

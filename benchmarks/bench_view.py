@@ -23,6 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.harness import parser
 from hild.telemetry import view
 
 
@@ -42,12 +43,12 @@ def run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, float]:
         )
         for i, p in enumerate(ports)
     ]  # fmt: skip
-    parser = argparse.ArgumentParser()
-    view.add_parser(parser.add_subparsers(dest="command"))
+    cli = argparse.ArgumentParser()
+    view.add_parser(cli.add_subparsers(dest="command"))
     argv = ["view", "--save", str(out_dir / f"view{n_rigs}.rrd"), "--duration", str(seconds + 60)]
     for p in ports:
         argv += ["--zenoh-connect", f"tcp/127.0.0.1:{p}"]
-    args = parser.parse_args(argv)
+    args = cli.parse_args(argv)
     ended: list[float] = []
 
     def stop() -> bool:
@@ -74,11 +75,11 @@ def run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, float]:
             "cpu_per_row_us": stats["cpu_s"] / max(ingested, 1) * 1e6, "wall_s": stats["wall_s"]}  # fmt: skip
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    p = parser(__doc__)
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--rigs", default="1,4")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     print("| rigs | rows produced | rows ingested | ingested / produced | rows/s | viewer CPU (one core) "
           "| viewer CPU per row |\n|---|---|---|---|---|---|---|")  # fmt: skip

@@ -32,14 +32,13 @@ with SCHED_FIFO.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 from pathlib import Path
 from typing import Any
 
-from _loopbench import BEYOND_US, LoopSpec, burn, calibrate, environment, fmt, run_repeated, write_json
-
+from benchmarks._loopbench import BEYOND_US, LoopSpec, burn, calibrate, environment, fmt, run_repeated
+from benchmarks.harness import parser, write_json
 from hild.daemon.timing import Tick, WaitStrategy
 from hild.host.rt import RtRequest, apply_realtime, default_syscalls, set_sched_fifo, set_sched_other
 
@@ -50,15 +49,12 @@ def specs(margins_us: list[int], fifo: bool, default_slack: bool) -> list[LoopSp
         tag = " FIFO" if rt else ""
         out.append(LoopSpec(f"sleep{tag}", WaitStrategy.SLEEP, fifo=rt))
         out += [
-            LoopSpec(f"sleep+spin {m}{tag}", WaitStrategy.SLEEP_SPIN, margin_ns=m * 1000, fifo=rt)
-            for m in margins_us
+            LoopSpec(f"sleep+spin {m}{tag}", WaitStrategy.SLEEP_SPIN, margin_ns=m * 1000, fifo=rt) for m in margins_us
         ]
         out.append(LoopSpec(f"spin{tag}", WaitStrategy.SPIN, fifo=rt))
     if default_slack:
         out.append(LoopSpec("sleep slack50", WaitStrategy.SLEEP, timer_slack_ns=50_000))
-        out.append(
-            LoopSpec("sleep+spin 200 slack50", WaitStrategy.SLEEP_SPIN, 200_000, timer_slack_ns=50_000)
-        )
+        out.append(LoopSpec("sleep+spin 200 slack50", WaitStrategy.SLEEP_SPIN, 200_000, timer_slack_ns=50_000))
     return out
 
 
@@ -92,21 +88,16 @@ def print_table(rate: float, rows: list[dict[str, Any]], bests: list[str], work_
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser(__doc__, json_help="write every figure to this JSON file")
     ap.add_argument("--rate", type=float, nargs="+", default=[1000.0], help="loop rates [Hz] (default 1000)")
     ap.add_argument("--seconds", type=float, default=10.0, help="run time per configuration [s] (default 10)")
     ap.add_argument("--chunk", type=float, default=2.0, help="interleaving chunk [s] (default 2)")
     ap.add_argument("--repeat", type=int, default=1, help="whole runs; the table shows medians (default 1)")
-    ap.add_argument(
-        "--work-us", type=float, default=20.0, help="work per cycle, back to back [µs] (default 20)"
-    )
-    ap.add_argument(
-        "--margins", type=int, nargs="+", default=[100, 200, 300, 500], help="sleep+spin margins [µs]"
-    )
+    ap.add_argument("--work-us", type=float, default=20.0, help="work per cycle, back to back [µs] (default 20)")
+    ap.add_argument("--margins", type=int, nargs="+", default=[100, 200, 300, 500], help="sleep+spin margins [µs]")
     ap.add_argument("--no-fifo", action="store_true", help="skip the SCHED_FIFO configurations")
     ap.add_argument("--default-slack", action="store_true", help="also run sleeps with 50 µs timer slack")
     ap.add_argument("--cpu", type=int, nargs="+", help="pin the loop thread to these CPUs")
-    ap.add_argument("--json", type=Path, help="write every figure to this JSON file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("hild").setLevel(logging.ERROR)  # every figure is in the table
@@ -140,9 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         period_ns = round(1e9 / rate)
         margins = [m for m in args.margins if m * 1000 < period_ns]
         todo = specs(margins, fifo, args.default_slack)
-        rows, runs = run_repeated(
-            todo, period_ns, args.seconds, args.chunk, work, calls, args.repeat, work_ns
-        )
+        rows, runs = run_repeated(todo, period_ns, args.seconds, args.chunk, work, calls, args.repeat, work_ns)
         bests = [run[0]["best_of_run"] for run in runs]
         print_table(rate, rows, bests, work_ns / 1e3)
         results["rates"][f"{rate:g}"] = {

@@ -13,7 +13,6 @@ same rows (collected here over Zenoh) are drawn with matplotlib instead and the 
 
 from __future__ import annotations
 
-import argparse
 import shlex
 import signal
 import socket
@@ -26,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.harness import parser  # noqa: E402
 from hild.telemetry.config import zenoh_config  # noqa: E402
 from hild.telemetry.schema import decode_batch  # noqa: E402
 
@@ -94,13 +94,13 @@ def matplotlib_figure(rows: object, out: Path) -> None:
     fig.savefig(out, dpi=100)
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    ap = parser(__doc__)
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "rerun-view.png")
     ap.add_argument("--seconds", type=float, default=14.0, help="length of the live run (default 14)")
     ap.add_argument("--size", default="1920x1080")
-    ap.add_argument("--sim-args", default="", help="more hild sim options, e.g. \"--trajectory step\"")
-    a = ap.parse_args()
+    ap.add_argument("--sim-args", default="", help='more hild sim options, e.g. "--trajectory step"')
+    a = ap.parse_args(argv)
     import zenoh
 
     out = a.out.resolve()
