@@ -1,0 +1,83 @@
+"""Every benchmark answers ``--help`` as ``python -m benchmarks.NAME`` would run it; the quick ones run tiny.
+
+The longer runs of bench_codec, bench_driver, bench_emulator and bench_daemon_telemetry are in
+``tests/test_benchmarks.py``. No timing is asserted: the figures' presence and shape are.
+"""
+
+from __future__ import annotations
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks import bench_core, bench_telemetry, bench_wakeup, harness
+
+SCRIPTS = sorted(
+    p.stem for p in (Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py") if not p.stem.startswith("_")
+)
+
+
+def test_every_script_is_listed() -> None:
+    assert len(SCRIPTS) == 18 and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+
+
+@pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")  # the test module imported some
+@pytest.mark.parametrize("name", [s for s in SCRIPTS if s != "harness"])
+def test_help_as_a_module(name: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr(sys, "argv", [f"benchmarks.{name}", "--help"])
+    with pytest.raises(SystemExit) as end:
+        runpy.run_module(f"benchmarks.{name}", run_name="__main__", alter_sys=False)
+    assert end.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage:") and "--help" in out
+
+
+def test_harness_quantiles_interleaving_and_ratios() -> None:
+    assert harness.rotated([1, 2, 3], 4) == [2, 3, 1]
+    order: list[str] = []
+    samples = harness.interleave({n: (lambda out, n=n: (order.append(n), out.append(1))) for n in "abc"}, 3)
+    assert order == [*"abc", *"abc", *"bca", *"cab"]  # warm-up, then rounds rotated
+    assert {n: len(s) for n, s in samples.items()} == {"a": 3, "b": 3, "c": 3}
+    q = harness.quantiles_us(list(range(1000, 0, -1)))
+    assert (q["p50"], q["p99"], q["p999"], q["max"]) == (0.5, 0.99, 0.999, 1.0)
+    stats = {"ref": {"m": 2.0}, "x": {"m": 3.0}}
+    harness.add_ratios(stats, "ref", "m", "r")
+    assert (stats["ref"]["r"], stats["x"]["r"]) == (1.0, 1.5)
+    cost = harness.cost_stats([1100, 1200, 50], overhead_ns=100)
+    assert cost == {"median_us": 1.0, "p99_us": 1.1, "samples": 3}
+
+
+def test_paced_runs_on_the_ticker_and_reports_every_cycle() -> None:
+    seen: list[int] = []
+    run = harness.paced(0.05, lambda c, t, late: seen.append(c), period_ns=5_000_000)
+    assert run.cycles == len(seen) == len(run.lateness_ns) == len(run.compute_ns) > 0
+    assert seen[-1] < 10 and run.cycles + run.overruns <= 10 and run.wall_s >= 0.04
+
+
+def test_bench_core_tiny(tmp_path: Path) -> None:
+    out = tmp_path / "core.json"
+    assert bench_core.main(["--plants", "2", "--repeat", "1", "--duration", "0.05", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["yardstick_us"] > 0 and set(r["controllers"]) >= {"pid", "eso-bsmc"}
+    for c in r["controllers"].values():
+        assert 0 < c["step_float_median_us"] <= c["step_float_p99_us"] and c["mc_plants"] == 2
+
+
+def test_bench_telemetry_tiny_off_only(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "tel.json"
+    argv = ["--modes", "off", "--rounds", "1", "--slice", "0.3", "--port", str(harness.free_port()), "--json", str(out)]
+    assert bench_telemetry.main(argv) == 0
+    r = json.loads(out.read_text())["off"]
+    (slice_,) = r["slices"]
+    assert slice_["cycles"] + slice_["overruns"] >= 250 and slice_["lateness"]["count"] == slice_["cycles"]
+    assert r["final"]["cycles"] == slice_["cycles"] and "| off |" in capsys.readouterr().out
+
+
+def test_bench_wakeup_tiny(tmp_path: Path) -> None:
+    out = tmp_path / "wake.json"
+    argv = ["--seconds", "0.2", "--chunk", "0.1", "--no-fifo", "--margins", "200", "--json", str(out)]
+    assert bench_wakeup.main(argv) == 0
+    assert json.loads(out.read_text())
