@@ -22,8 +22,6 @@ plants, and what the tuned gains do against the hand-tuned ones on plants those 
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import statistics
 import sys
@@ -37,8 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.harness import parser, write_json  # noqa: E402
-from hild.cli import main as hild  # noqa: E402
+from benchmarks.harness import parser, quiet_cli, timed, write_json  # noqa: E402
 from hild.commission.config import config_from_dict  # noqa: E402
 from hild.commission.estimate import lumped_of  # noqa: E402
 from hild.commission.experiment import safe_controller, simulate_excitation  # noqa: E402
@@ -64,24 +61,6 @@ def scenario(name: str) -> tuple[Scenario, str]:
 def record(sc: Scenario, seed: int) -> Any:
     ctrl = safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate)
     return simulate_excitation(sc, config_from_dict({}).profile(), ctrl, seed=seed)
-
-
-def run_cli(args: list[str]) -> int:
-    """``hild ARGS`` in this process, its output swallowed (the figures come from its --json)."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        code = hild(args)
-    if code != 0:
-        raise SystemExit(f"hild {' '.join(args)} failed with {code}")
-    return code
-
-
-def timed(fn: Any, repeat: int) -> tuple[float, Any]:
-    out, times = None, []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def section_profile() -> dict[str, float]:
@@ -124,7 +103,7 @@ def section_identify(work: Path, repeat: int, seeds: int) -> dict[str, Any]:
         str(js),
         "--quiet",
     ]
-    t_id, _ = timed(lambda: run_cli(args), repeat)
+    t_id, _ = timed(lambda: quiet_cli(args), repeat)
     rows = json.loads(js.read_text())["rows"]
     print("\n== 1. identification of the realistic true plant, 20 s excitation, the scenario's noise (seed 1)")
     cols = (
@@ -209,7 +188,7 @@ def section_tune(work: Path, quick: bool) -> dict[str, Any]:
         "--quiet",
     ]
     t0 = time.perf_counter()
-    run_cli(args)
+    quiet_cli(args)
     t_all = time.perf_counter() - t0
     res = json.loads(js.read_text())
     t_opt = res["tuning"]["eso-bsmc"]["wall_s"]
@@ -242,9 +221,9 @@ def section_plants(work: Path, quick: bool) -> dict[str, Any]:
         rec_path = work / f"{name}.csv"
         rec.write(rec_path)
         model = work / f"{name}-model.toml"
-        run_cli(["identify", str(rec_path), "--out", str(model), "--quiet"])
+        quiet_cli(["identify", str(rec_path), "--out", str(model), "--quiet"])
         js = work / f"{name}-tune.json"
-        run_cli(
+        quiet_cli(
             [
                 "tune",
                 "--scenario",

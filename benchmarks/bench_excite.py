@@ -17,8 +17,6 @@ the embedded emulator (`hild excite --sim`), and what it costs.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import statistics
 import subprocess
@@ -31,9 +29,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.harness import parser, write_json  # noqa: E402
+from benchmarks.harness import parser, quiet_cli, timed, write_json  # noqa: E402
 from hild.app.excite import SimulatedClock, excite_in_loop, plan_for_daemon  # noqa: E402
-from hild.cli import main as hild  # noqa: E402
 from hild.commission.config import config_from_dict  # noqa: E402
 from hild.commission.estimate import lumped_of  # noqa: E402
 from hild.commission.experiment import safe_controller, simulate_excitation  # noqa: E402
@@ -54,23 +51,6 @@ COLUMNS = (
 )
 
 
-def quiet_cli(args: list[str]) -> None:
-    err = io.StringIO()
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
-        code = hild(args)
-    if code != 0:
-        raise SystemExit(f"hild {' '.join(args)} failed with {code}:\n{err.getvalue()}")
-
-
-def timed(fn: Any, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def section_through_daemon(work: Path, duration: float, repeat: int, fast: bool) -> dict[str, Any]:
     rec, log = work / "rec.parquet", work / "run.log"
     cmd = [sys.executable, "-m", "hild.cli", "excite", "--sim", "--duration", f"{duration:g}"]
@@ -89,12 +69,12 @@ def section_through_daemon(work: Path, duration: float, repeat: int, fast: bool)
     def offline() -> None:
         simulate_excitation(sc, excitation, safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate), seed=1)
 
-    t_sim = timed(offline, repeat)
+    t_sim, _ = timed(offline, repeat)
     out: dict[str, Any] = {"excite_wall_s": t_excite, "daemon": daemon_line, "simulate_s": t_sim}
     for name, path in (("daemon rows", rec), ("candump log", log)):
         js = work / f"{path.stem}.json"
         args = ["identify", str(path), "--truth", "realistic", "--json", str(js), "--quiet"]
-        t_id = timed(lambda a=args: quiet_cli(a), repeat)
+        t_id, _ = timed(lambda a=args: quiet_cli(a), repeat)
         rows = json.loads(js.read_text())["rows"]
         print(f"\n{name} ({path.name}): true vs identified, 95% intervals")
         print(table([r for r in rows if "truth" in r], COLUMNS))

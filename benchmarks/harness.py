@@ -13,12 +13,15 @@ reports the ratio; absolute times are printed beside it only for context. The pi
 * :func:`add_ratios`: each variant's figure over the reference's;
 * :func:`paced`: a body run at absolute deadlines on the daemon's :class:`~hild.daemon.timing.Ticker` with a
   :class:`~hild.daemon.loopstats.CycleRecorder`;
-* :func:`write_json` and :func:`free_port`.
+* :func:`timed` (median wall time of whole runs), :func:`quiet_cli` (``hild ...`` in-process, silenced),
+  :func:`write_json` and :func:`free_port`.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import socket
 import statistics
@@ -43,9 +46,11 @@ __all__ = [
     "percentiles",
     "quantile",
     "quantiles_us",
+    "quiet_cli",
     "rotated",
     "time_calls",
     "time_with_setup",
+    "timed",
     "timer_overhead_ns",
     "write_json",
 ]
@@ -174,6 +179,28 @@ def paced(seconds: float, body: Callable[[int, float, float], object], period_ns
         body(tick.index, tick.index * period_ns * 1e-9, tick.lateness_ns * 1e-3)
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - w0
     return PacedSlice(ticker.cycles - 1, ticker.skipped, rec.lateness()[:-1], rec.compute(), cpu, wall)
+
+
+def timed(fn: Callable[[], T], repeat: int) -> tuple[float, T]:
+    """Median wall time [s] of ``repeat`` calls of ``fn`` (at least one), and the last call's result."""
+    times = []
+    out = None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out  # type: ignore[return-value]
+
+
+def quiet_cli(args: list[str]) -> None:
+    """``hild ARGS`` in this process, its output swallowed (figures come from its files); raise if it fails."""
+    from hild.cli import main as hild
+
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        code = hild(args)
+    if code != 0:
+        raise SystemExit(f"hild {' '.join(args)} failed with {code}:\n{err.getvalue()}")
 
 
 def free_port() -> int:
