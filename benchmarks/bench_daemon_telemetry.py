@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks import harness  # noqa: E402
-from benchmarks.harness import free_port, parser, write_json  # noqa: E402
+from benchmarks.harness import free_port, parser, view_rigs, write_json  # noqa: E402
 from hild.telemetry.publisher import WORK_BUDGET_NS  # noqa: E402
 
 CHILD = str(Path(__file__).resolve().parent / "_daemon_child.py")
@@ -188,8 +188,6 @@ def daemon_table(res: dict[str, Any]) -> str:
 
 
 def view_run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, Any]:
-    from hild.telemetry import view
-
     ports = [free_port() for _ in range(n_rigs)]
     jsons = [out_dir / f"view{n_rigs}-{i}.json" for i in range(n_rigs)]
     sims = [
@@ -198,19 +196,8 @@ def view_run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, Any]:
                           "--json", str(j)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         for i, (p, j) in enumerate(zip(ports, jsons, strict=True))
     ]  # fmt: skip
-    cli = argparse.ArgumentParser()
-    view.add_parser(cli.add_subparsers(dest="command"))
-    argv = ["view", "--save", str(out_dir / f"view{n_rigs}.rrd"), "--duration", str(seconds + 120)]
-    args = cli.parse_args(argv + [f"--zenoh-connect=tcp/127.0.0.1:{p}" for p in ports])
-    ended: list[float] = []
-
-    def stop() -> bool:
-        if not ended and all(p.poll() is not None for p in sims):
-            ended.append(time.monotonic())
-        return bool(ended) and time.monotonic() - ended[0] > 1.0
-
     try:
-        stats = view.serve(args, stop)
+        stats = view_rigs(sims, ports, out_dir / f"view{n_rigs}.rrd", seconds + 120)
         for p in sims:
             _, err = p.communicate(timeout=60)
             if p.returncode != 0:

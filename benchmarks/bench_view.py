@@ -11,26 +11,16 @@ viewer's CPU as a share of one core over the run.
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.harness import parser
-from hild.telemetry import view
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from benchmarks.harness import free_port, parser, view_rigs
 
 
 def run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, float]:
@@ -43,21 +33,8 @@ def run(n_rigs: int, seconds: float, out_dir: Path) -> dict[str, float]:
         )
         for i, p in enumerate(ports)
     ]  # fmt: skip
-    cli = argparse.ArgumentParser()
-    view.add_parser(cli.add_subparsers(dest="command"))
-    argv = ["view", "--save", str(out_dir / f"view{n_rigs}.rrd"), "--duration", str(seconds + 60)]
-    for p in ports:
-        argv += ["--zenoh-connect", f"tcp/127.0.0.1:{p}"]
-    args = cli.parse_args(argv)
-    ended: list[float] = []
-
-    def stop() -> bool:
-        if not ended and all(p.poll() is not None for p in procs):
-            ended.append(time.monotonic())
-        return bool(ended) and time.monotonic() - ended[0] > 1.0
-
     try:
-        stats = view.serve(args, stop)
+        stats = view_rigs(procs, ports, out_dir / f"view{n_rigs}.rrd", seconds + 60)
         produced = 0
         for p in procs:
             out, _ = p.communicate(timeout=30)

@@ -14,7 +14,7 @@ reports the ratio; absolute times are printed beside it only for context. The pi
 * :func:`paced`: a body run at absolute deadlines on the daemon's :class:`~hild.daemon.timing.Ticker` with a
   :class:`~hild.daemon.loopstats.CycleRecorder`;
 * :func:`timed` (median wall time of whole runs), :func:`quiet_cli` (``hild ...`` in-process, silenced),
-  :func:`write_json` and :func:`free_port`.
+  :func:`view_rigs` (``hild view`` on live rigs), :func:`write_json` and :func:`free_port`.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import io
 import json
 import socket
 import statistics
+import subprocess
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -52,6 +53,7 @@ __all__ = [
     "time_with_setup",
     "timed",
     "timer_overhead_ns",
+    "view_rigs",
     "write_json",
 ]
 
@@ -201,6 +203,25 @@ def quiet_cli(args: list[str]) -> None:
         code = hild(args)
     if code != 0:
         raise SystemExit(f"hild {' '.join(args)} failed with {code}:\n{err.getvalue()}")
+
+
+def view_rigs(procs: Sequence[subprocess.Popen[str]], ports: Sequence[int], save: Path, duration_s: float) -> Any:
+    """Run ``hild view --save SAVE`` on the rigs at ``ports`` until a second after every process in ``procs``
+    has ended; return the viewer's statistics. The processes stay the caller's to end."""
+    from hild.telemetry import view
+
+    cli = argparse.ArgumentParser()
+    view.add_parser(cli.add_subparsers(dest="command"))
+    argv = ["view", "--save", str(save), "--duration", str(duration_s)]
+    args = cli.parse_args(argv + [f"--zenoh-connect=tcp/127.0.0.1:{p}" for p in ports])
+    ended: list[float] = []
+
+    def stop() -> bool:
+        if not ended and all(p.poll() is not None for p in procs):
+            ended.append(time.monotonic())
+        return bool(ended) and time.monotonic() - ended[0] > 1.0
+
+    return view.serve(args, stop)
 
 
 def free_port() -> int:

@@ -73,10 +73,11 @@ def main(argv: list[str] | None = None) -> int:
                 pub.status({"state": "ACTIVE", "fault": "NONE", "cycles": cycle})
             service()
         ticker.stop()
-    pub.event("state", f"synthetic producer done after {ticker.cycles} cycles", state="STOPPED", previous="ACTIVE")
+    cycles = ring.written  # the last wait only found the run over: no row after it
+    pub.event("state", f"synthetic producer done after {cycles} cycles", state="STOPPED", previous="ACTIVE")
     pub.close()
-    q = percentiles(recorder.lateness()).scaled(1e-3)
-    print(f"{a.rig}: {ticker.cycles} cycles, {ticker.skipped} overruns, lateness {q} us, sent {pub.stats()}")
+    q = percentiles(recorder.lateness()[:-1]).scaled(1e-3)
+    print(f"{a.rig}: {cycles} cycles, {ticker.skipped} overruns, lateness {q} us, sent {pub.stats()}")
     return 0
 
 
