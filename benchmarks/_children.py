@@ -23,13 +23,12 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.harness import paced, quantiles_us
+from benchmarks.harness import BatchTally, paced, quantiles_us
 from hild.host.gcpolicy import LoopGc
 from hild.host.rt import default_syscalls, set_timer_slack
 from hild.telemetry.config import TelemetryConfig, zenoh_config
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.ring import TelemetryRing
-from hild.telemetry.schema import decode_header
 from hild.telemetry.synthetic import spin_work, synthetic_row
 
 _STOP = False
@@ -142,34 +141,15 @@ def sub_main(a: argparse.Namespace) -> int:
     zenoh.init_log_from_env_or("error")
     session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{a.port}"]))
     sub = session.declare_subscriber(a.key, zenoh.handlers.FifoChannel(64))
-    rows = batches = nbytes = gaps = errors = 0
-    next_seq: dict[str, int] = {}
+    tally = BatchTally()
     cpu0 = time.process_time()
     while not _STOP:
         sample = sub.try_recv() if _DRAIN else None
         if sample is None:
             time.sleep(0.002)
             continue
-        buf = sample.payload.to_bytes()
-        try:
-            h = decode_header(buf)
-        except ValueError:
-            errors += 1
-            continue
-        if h.rig in next_seq and h.first_seq != next_seq[h.rig]:
-            gaps += 1
-        next_seq[h.rig] = h.first_seq + h.count
-        rows += h.count
-        batches += 1
-        nbytes += len(buf)
-    result = {
-        "rows": rows,
-        "batches": batches,
-        "bytes": nbytes,
-        "gaps": gaps,
-        "errors": errors,
-        "cpu_s": time.process_time() - cpu0,
-    }
+        tally.add(sample.payload.to_bytes())
+    result = {**tally.totals(), "cpu_s": time.process_time() - cpu0}
     with contextlib.suppress(zenoh.ZError):  # a stalled session's close times out inside Zenoh
         session.close()
     print(json.dumps(result), flush=True)

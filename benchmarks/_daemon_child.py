@@ -176,9 +176,8 @@ def run_main(a: argparse.Namespace) -> int:
 def sub_main(a: argparse.Namespace) -> int:
     import zenoh
 
+    from benchmarks.harness import BatchTally
     from hild.telemetry.config import zenoh_config
-    from hild.telemetry.errors import SchemaError
-    from hild.telemetry.schema import decode_header
 
     stop: list[int] = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
@@ -186,27 +185,15 @@ def sub_main(a: argparse.Namespace) -> int:
     session = zenoh.open(zenoh_config("peer", [a.listen], []))
     sub = session.declare_subscriber(a.key, zenoh.handlers.FifoChannel(4096))
     print("READY", flush=True)
-    rigs: dict[str, dict[str, int]] = {}
+    tally = BatchTally()
     cpu0 = time.process_time()
     while not stop:
         sample = sub.try_recv()
         if sample is None:
             time.sleep(0.002)
             continue
-        buf = sample.payload.to_bytes()
-        try:
-            h = decode_header(buf)
-        except SchemaError:
-            continue
-        r = rigs.setdefault(h.rig, {"rows": 0, "batches": 0, "bytes": 0, "gaps": 0, "first_seq": h.first_seq,
-                                    "next_seq": h.first_seq})  # fmt: skip
-        if h.first_seq != r["next_seq"]:
-            r["gaps"] += 1
-        r["next_seq"] = h.first_seq + h.count
-        r["rows"] += h.count
-        r["batches"] += 1
-        r["bytes"] += len(buf)
-    print(json.dumps({"rigs": rigs, "cpu_s": time.process_time() - cpu0}), flush=True)
+        tally.add(sample.payload.to_bytes())
+    print(json.dumps({"rigs": tally.rigs, "cpu_s": time.process_time() - cpu0}), flush=True)
     session.close()
     return 0
 

@@ -13,6 +13,7 @@ reports the ratio; absolute times are printed beside it only for context. The pi
 * :func:`add_ratios`: each variant's figure over the reference's;
 * :func:`paced`: a body run at absolute deadlines on the daemon's :class:`~hild.daemon.timing.Ticker` with a
   :class:`~hild.daemon.loopstats.CycleRecorder`;
+* :class:`BatchTally`: what a subscriber received of telemetry batches;
 * :func:`timed` (median wall time of whole runs), :func:`quiet_cli` (``hild ...`` in-process, silenced),
   :func:`view_rigs` (``hild view`` on live rigs), :func:`write_json` and :func:`free_port`.
 """
@@ -36,6 +37,7 @@ from hild.daemon.loopstats import CycleRecorder, count_above, percentiles, quant
 from hild.daemon.timing import Ticker
 
 __all__ = [
+    "BatchTally",
     "PacedSlice",
     "add_ratios",
     "cost_stats",
@@ -222,6 +224,39 @@ def view_rigs(procs: Sequence[subprocess.Popen[str]], ports: Sequence[int], save
         return bool(ended) and time.monotonic() - ended[0] > 1.0
 
     return view.serve(args, stop)
+
+
+class BatchTally:
+    """What a subscriber received of telemetry batches, per rig: rows, batches, bytes, sequence gaps."""
+
+    def __init__(self) -> None:
+        self.rigs: dict[str, dict[str, int]] = {}
+        self.errors = 0  # payloads that were not a hild batch
+
+    def add(self, buf: bytes) -> None:
+        """Count one received payload."""
+        from hild.telemetry.errors import SchemaError
+        from hild.telemetry.schema import decode_header
+
+        try:
+            h = decode_header(buf)
+        except SchemaError:
+            self.errors += 1
+            return
+        r = self.rigs.setdefault(
+            h.rig, {"rows": 0, "batches": 0, "bytes": 0, "gaps": 0, "first_seq": h.first_seq, "next_seq": h.first_seq}
+        )
+        if h.first_seq != r["next_seq"]:
+            r["gaps"] += 1
+        r["next_seq"] = h.first_seq + h.count
+        r["rows"] += h.count
+        r["batches"] += 1
+        r["bytes"] += len(buf)
+
+    def totals(self) -> dict[str, int]:
+        """Rows, batches, bytes and gaps over every rig, and the undecodable payloads."""
+        keys = ("rows", "batches", "bytes", "gaps")
+        return {k: sum(r[k] for r in self.rigs.values()) for k in keys} | {"errors": self.errors}
 
 
 def free_port() -> int:
