@@ -7,8 +7,10 @@ The longer runs of bench_codec, bench_driver, bench_emulator and bench_daemon_te
 from __future__ import annotations
 
 import json
+import logging
 import runpy
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -18,6 +20,19 @@ from benchmarks import bench_core, bench_telemetry, bench_wakeup, harness
 SCRIPTS = sorted(
     p.stem for p in (Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py") if not p.stem.startswith("_")
 )
+
+
+@pytest.fixture(autouse=True)
+def logging_restored() -> Iterator[None]:
+    """Benchmarks configure logging for a whole run (basicConfig, quiet 'hild'); undo it for the next tests."""
+    root, hild = logging.getLogger(), logging.getLogger("hild")
+    saved = (root.level, list(root.handlers), hild.level)
+    yield
+    for h in root.handlers[:]:
+        if h not in saved[1]:
+            root.removeHandler(h)
+    root.setLevel(saved[0])
+    hild.setLevel(saved[2])
 
 
 def test_every_script_is_listed() -> None:
