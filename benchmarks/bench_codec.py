@@ -25,13 +25,13 @@ import importlib
 import json
 import statistics
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from benchmarks.harness import time_calls, timer_overhead_ns
 from drivers.codec import MessageCodec, Protocol
-from drivers.e2e import E2EReceiver
+from drivers.e2e import E2EReceiver, E2ESender
 
 DBC = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
 
@@ -57,25 +57,6 @@ def import_baseline(tree: Path) -> tuple[Any, Any]:
     return codec, e2e
 
 
-def timer_overhead_ns(samples: int = 20_000) -> float:
-    clock = time.perf_counter_ns
-    costs = []
-    for _ in range(samples):
-        t0 = clock()
-        t1 = clock()
-        costs.append(t1 - t0)
-    return statistics.median(costs)
-
-
-def time_calls(fn: Callable[[], Any], calls: int, out: list[int]) -> None:
-    clock = time.perf_counter_ns
-    for _ in range(calls):
-        t0 = clock()
-        fn()
-        t1 = clock()
-        out.append(t1 - t0)
-
-
 def mid_values(codec: MessageCodec) -> tuple[float | int, ...]:
     """Values a little off the middle of each range, so that every field has set bits."""
     values: list[float | int] = []
@@ -93,11 +74,10 @@ def fast_variants(codec: Any, receiver: Any, values: tuple[float | int, ...], ta
     buf = codec.new_buffer()
     decode_into = codec.decode_into
     rx = receiver(codec)
-    state = [0]
+    alive = E2ESender()
 
     def receive() -> Any:
-        state[0] = i = (state[0] + 1) & 15
-        return rx.receive(frames[i])
+        return rx.receive(frames[alive.next()])
 
     return {
         f"encode/{tag}": lambda: pack(3, *values),

@@ -22,9 +22,6 @@ plants, and what the tuned gains do against the hand-tuned ones on plants those 
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import io
 import json
 import statistics
 import sys
@@ -38,7 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from hild.cli import main as hild  # noqa: E402
+from benchmarks.harness import parser, quiet_cli, timed, write_json  # noqa: E402
 from hild.commission.config import config_from_dict  # noqa: E402
 from hild.commission.estimate import lumped_of  # noqa: E402
 from hild.commission.experiment import safe_controller, simulate_excitation  # noqa: E402
@@ -64,24 +61,6 @@ def scenario(name: str) -> tuple[Scenario, str]:
 def record(sc: Scenario, seed: int) -> Any:
     ctrl = safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate)
     return simulate_excitation(sc, config_from_dict({}).profile(), ctrl, seed=seed)
-
-
-def run_cli(args: list[str]) -> int:
-    """``hild ARGS`` in this process, its output swallowed (the figures come from its --json)."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        code = hild(args)
-    if code != 0:
-        raise SystemExit(f"hild {' '.join(args)} failed with {code}")
-    return code
-
-
-def timed(fn: Any, repeat: int) -> tuple[float, Any]:
-    out, times = None, []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def section_profile() -> dict[str, float]:
@@ -124,11 +103,9 @@ def section_identify(work: Path, repeat: int, seeds: int) -> dict[str, Any]:
         str(js),
         "--quiet",
     ]
-    t_id, _ = timed(lambda: run_cli(args), repeat)
+    t_id, _ = timed(lambda: quiet_cli(args), repeat)
     rows = json.loads(js.read_text())["rows"]
-    print(
-        "\n== 1. identification of the realistic true plant, 20 s excitation, the scenario's noise (seed 1)"
-    )
+    print("\n== 1. identification of the realistic true plant, 20 s excitation, the scenario's noise (seed 1)")
     cols = (
         ("name", "parameter", "{}"),
         ("truth", "true", "{:.5g}"),
@@ -211,7 +188,7 @@ def section_tune(work: Path, quick: bool) -> dict[str, Any]:
         "--quiet",
     ]
     t0 = time.perf_counter()
-    run_cli(args)
+    quiet_cli(args)
     t_all = time.perf_counter() - t0
     res = json.loads(js.read_text())
     t_opt = res["tuning"]["eso-bsmc"]["wall_s"]
@@ -244,9 +221,9 @@ def section_plants(work: Path, quick: bool) -> dict[str, Any]:
         rec_path = work / f"{name}.csv"
         rec.write(rec_path)
         model = work / f"{name}-model.toml"
-        run_cli(["identify", str(rec_path), "--out", str(model), "--quiet"])
+        quiet_cli(["identify", str(rec_path), "--out", str(model), "--quiet"])
         js = work / f"{name}-tune.json"
-        run_cli(
+        quiet_cli(
             [
                 "tune",
                 "--scenario",
@@ -291,14 +268,13 @@ def section_plants(work: Path, quick: bool) -> dict[str, Any]:
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path)
+def main(argv: list[str] | None = None) -> int:
+    ap = parser(__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sections", default="0,1,2,3", help="which sections to run (2 needs 1)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     sections = {int(x) for x in args.sections.split(",")}
     result: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -312,7 +288,7 @@ def main() -> int:
         if 3 in sections:
             result["plants"] = section_plants(work, args.quick)
     if args.json is not None:
-        args.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        write_json(args.json, result)
     return 0
 
 

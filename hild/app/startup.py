@@ -88,7 +88,7 @@ class Session:
             report=report,
             rows=daemon_rows(d),
             lateness_ns=d.recorder.lateness(),
-            compute_ns=list(d._compute[: min(d.cycles_run, len(d._compute))]),
+            compute_ns=d.recorder.work(),
             bus=self.driver.stats.as_dict(),
             telemetry={"rig": self.cfg.rig.name, **self.publisher.stats()} if self.publisher is not None else None,
             emulator=self.emulator.summary() if self.emulator is not None else None,
