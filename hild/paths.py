@@ -25,6 +25,21 @@ def config_dir() -> Path:
     return Path(hild.configs.__file__).resolve().parent
 
 
+def runtime_dir() -> Path:
+    """Where a daemon's control socket lives: ``/run/hild`` (the unit's RuntimeDirectory) when this user can
+    write it, else ``$XDG_RUNTIME_DIR/hild``, else ``/tmp/hild-<uid>`` (made 0700), so that ``hild sim --ctl``
+    and ``hild ctl`` of one user find each other without root."""
+    run = Path("/run/hild")
+    if run.is_dir() and os.access(run, os.W_OK | os.X_OK):
+        return run
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    base = Path(xdg) / "hild" if xdg and Path(xdg).is_dir() else Path(f"/tmp/hild-{os.getuid()}")
+    base.mkdir(mode=0o700, exist_ok=True)
+    if base.is_symlink() or base.stat().st_uid != os.getuid():
+        raise ConfigError(f"runtime directory {str(base)!r} is not this user's own directory")
+    return base
+
+
 def shipped_dbc() -> Path:
     """The shipped DBC: ``hild.dbc`` in the configuration folder (:func:`config_dir`)."""
     return config_dir() / "hild.dbc"

@@ -190,6 +190,25 @@ def test_no_daemon_and_a_stalled_daemon_are_clear_errors_within_a_second(tmp_pat
             request(stalled, {"command": "status"}, timeout_s=0.2)
 
 
+def test_a_second_daemon_on_the_same_socket_is_refused_and_a_stale_one_replaced(served, tmp_path: Path) -> None:
+    ctl, _ = served
+    plane = ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "INIT")
+    with pytest.raises(ConfigError, match="another daemon is serving it"):
+        ControlSocket(ctl.path, plane)
+    stale = tmp_path / "stale.sock"
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.bind(str(stale))
+    s.close()
+    second = ControlSocket(stale, plane).start()
+    first_inode = os.stat(stale).st_ino
+    stale.unlink()
+    third = ControlSocket(stale, plane).start()  # bound after the second's file was replaced
+    second.close()  # must not remove the third's socket
+    assert stale.exists() and os.stat(stale).st_ino != first_inode
+    third.close()
+    assert not stale.exists()
+
+
 def test_a_socket_path_that_is_not_a_socket_is_refused(tmp_path: Path) -> None:
     (tmp_path / "x.sock").write_text("data")
     with pytest.raises(ConfigError, match="exists and is not a socket"):

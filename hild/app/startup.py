@@ -18,6 +18,7 @@ closed (it sends the null command first). The daemon itself nulls the valve on e
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -30,7 +31,9 @@ from drivers.base import IODriver
 from drivers.errors import DriverError
 from hild.app import runtime
 from hild.app.rig import EmbeddedRig, FrameTap, open_embedded
+from hild.daemon.commands import Command, Mailbox
 from hild.daemon.config import DaemonConfig
+from hild.daemon.ctlsocket import ControlPlane, ControlSocket
 from hild.daemon.loop import Daemon, RunReport
 from hild.daemon.runmetrics import daemon_rows
 from hild.errors import ConfigError, HildError
@@ -112,6 +115,9 @@ def open_daemon(
     clock: Callable[[], int] | None = None,
     sleep: Callable[[float], None] | None = None,
     install_signals: bool = True,
+    ctl_socket: Path | None = None,
+    stop_when_done: bool = False,
+    program: Any = None,
 ) -> Iterator[Session]:
     """Open everything a daemon run needs, yield the :class:`Session`, undo it all on the way out.
 
@@ -120,7 +126,9 @@ def open_daemon(
     ``reference`` replace the config's. ``telemetry``: publish (default: the config's ``[telemetry] enabled``);
     asked for explicitly, a session that cannot be opened is a ``HildError``, from the config it is logged and
     the run goes on without. ``clock`` and ``sleep`` replace the loop's (a fake clock runs a lock-step loop as
-    fast as it computes).
+    fast as it computes). ``ctl_socket``: serve operator commands there (``hild ctl``); ``program``: a checked
+    program that runs at the first READY (``hild sim --program``), ``stop_when_done`` ending the run when it is
+    back home.
     """
     emu_bus = None
     emulator = None
@@ -128,6 +136,7 @@ def open_daemon(
     thread = None
     setup = None
     session: Session | None = None
+    control = None
     lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig, a latch that can be written
     try:
         if rig is not None:
@@ -154,7 +163,13 @@ def open_daemon(
             clock=clock or time.perf_counter_ns,
             sleep=sleep or time.sleep,
             install_signals=install_signals,
+            mailbox=Mailbox() if ctl_socket is not None or program is not None else None,
+            stop_when_done=stop_when_done,
         )
+        if program is not None:
+            daemon.operation.armed = program
+        if ctl_socket is not None:
+            control = open_control(daemon, ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
         if telemetry or (telemetry is None and cfg.telemetry.enabled):
             session.publisher = _publisher(session, required=bool(telemetry), wait_s=wait_subscriber_s)
@@ -166,6 +181,8 @@ def open_daemon(
                 thread.start()
         yield session
     finally:
+        if control is not None:
+            control.close()
         if thread is not None:
             thread.stop()
         runtime.undo_realtime(setup)
@@ -175,6 +192,44 @@ def open_daemon(
             emu_bus.shutdown()
         if lock is not None:
             lock.release()
+
+
+def open_control(daemon: Daemon, path: Path) -> ControlSocket:
+    """The local control socket of ``daemon``: requests validated on its threads, decided by the loop."""
+    def refused(who: str, command: str, reason: str) -> None:
+        daemon.audits.append({"who": who, "command": command, "reason": reason})
+
+    plane = ControlPlane(
+        daemon.mailbox,
+        lambda command, doc: validate_command(daemon, command, doc),
+        status=lambda: dict(daemon.last_status),
+        state=lambda: daemon.op_state().value,
+        on_refused=refused,
+    )
+    sock = ControlSocket(path, plane).start()
+    daemon.listeners.append(sock.publish)
+    log.info("operator commands on %s", path)
+    return sock
+
+
+def validate_command(daemon: Daemon, command: Command, doc: dict[str, Any]) -> Any:
+    """A command's argument, loaded and checked off the loop: ``start``/``load`` with a program get the checked
+    program (``ConfigError`` naming the segment and the limit otherwise); the others take none."""
+    name = doc.get("program")
+    if command not in (Command.START, Command.LOAD):
+        if name is not None:
+            raise ValueError(f"{command.value} takes no program")
+        return None
+    if name is None:
+        if command is Command.LOAD:
+            raise ValueError("load: name the program to load")
+        return None
+    if not isinstance(name, str) or not 0 < len(name) <= 4096:
+        raise ValueError("program: a name or a path of at most 4096 characters")
+    from hild.app.programs import checked_program
+
+    y = daemon.last_status.get("position", math.nan)
+    return checked_program(daemon.cfg, name, start=y)
 
 
 def claim_rig(cfg: DaemonConfig) -> InstanceLock | None:

@@ -1,6 +1,7 @@
 """``hild ctl``: operate a running daemon (start a test program, hold, resume, stop, abort, reset, status, watch).
 
-Locally over the daemon's control socket (``/run/hild/<rig>.sock``, group ``hild``), as ``systemctl`` does::
+Locally over the daemon's control socket (``<rig>.sock`` in the runtime directory: ``/run/hild`` for the
+service, group ``hild``; see :func:`hild.paths.runtime_dir`), as ``systemctl`` does::
 
     hild ctl status
     hild ctl --rig rig2 start demo
@@ -18,7 +19,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-RUNTIME_DIR = Path("/run/hild")
 COMMANDS = ("start", "hold", "resume", "stop", "abort", "reset", "load", "status", "watch")
 EXIT_REFUSED = 1
 EXIT_NO_DAEMON = 3
@@ -32,7 +32,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "accepted, 1 refused (the reason is printed), 2 a bad argument, 3 no daemon or no answer.",
     )
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--rig", default="rig1", metavar="NAME", help="the rig: its socket is /run/hild/NAME.sock")
+    where.add_argument(
+        "--rig",
+        default="rig1",
+        metavar="NAME",
+        help="the rig: its socket is NAME.sock in the runtime directory (/run/hild for the service)",
+    )
     where.add_argument("--socket", type=Path, default=None, metavar="PATH", help="the daemon's control socket")
     p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="seconds to wait for an answer")
     p.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
@@ -44,10 +49,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 def socket_path(args: argparse.Namespace) -> Path:
     if args.socket is not None:
         return Path(args.socket)
+    from hild.paths import runtime_dir
     from hild.telemetry.schema import check_rig_name
 
     check_rig_name(args.rig)
-    return RUNTIME_DIR / f"{args.rig}.sock"
+    return runtime_dir() / f"{args.rig}.sock"
 
 
 def request_doc(args: argparse.Namespace) -> dict[str, Any]:
@@ -99,10 +105,15 @@ def format_status(reply: dict[str, Any]) -> str:
         lines[0] += f"  fault {st['fault']}: {st.get('reason', '')}"
     prog = st.get("program") or {}
     if prog.get("name"):
+        left = prog.get("left_s")
+        where = (
+            f"segment {prog['segment'] + 1} of {prog.get('segments', 0)} ({prog.get('label', '')}), "
+            if isinstance(prog.get("segment"), int)
+            else ""
+        )
         lines.append(
-            f"  program   {prog['name']}: segment {prog.get('segment', 0) + 1} of {prog.get('segments', 0)} "
-            f"({prog.get('segment_name', '')}), {prog.get('elapsed_s', 0.0):.1f} s done, "
-            f"{prog.get('left_s', 0.0):.1f} s left"
+            f"  program   {prog['name']} ({prog.get('phase', '')}): {where}{prog.get('elapsed_s') or 0.0:.1f} s done"
+            + (f", {left:.1f} s left" if isinstance(left, int | float) else ", until stopped")
         )
     elif prog.get("armed"):
         lines.append(f"  program   {prog['armed']} loaded")

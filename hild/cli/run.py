@@ -20,7 +20,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p = sub.add_parser(
         "run",
         help="run the control daemon on the configured CAN bus",
-        description="Run the control daemon: real-time set-up, CAN driver, supervisor and loop. "
+        description="Run the control daemon: real-time set-up, CAN driver, supervisor and loop. It comes up in "
+        "READY (valve null) and moves only when an operator starts a program (`hild ctl start`). "
         "Stops on SIGTERM/SIGINT (valve null, enable off); SIGUSR1 resets a latched fault. " + EXIT_STATUS_HELP,
     )
     p.add_argument("--config", default="rig", metavar="PATH", help="daemon config (default: the shipped rig.toml)")
@@ -38,7 +39,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 def run(args: argparse.Namespace) -> int:
     overrides = {"loop": {"duration": args.duration}} if args.duration is not None else None
     cfg = load_config(args.config, overrides)  # all-or-nothing: nothing is opened before this passes
-    with open_daemon(cfg) as session:
+    from hild.paths import runtime_dir
+
+    with open_daemon(cfg, ctl_socket=runtime_dir() / f"{cfg.rig.name}.sock") as session:
         result = session.run()
     out = {
         "report": _report_dict(result.report),

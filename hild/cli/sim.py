@@ -79,6 +79,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="write time, command, position, P1, P2 of the controlled part of the run: a recording "
         "`hild identify` reads",
     )
+    p.add_argument(
+        "--program",
+        default=None,
+        metavar="NAME|PATH",
+        help="run a test program (configs/programs/NAME.toml or a path) from the first READY, then stop at home",
+    )
+    p.add_argument(
+        "--ctl",
+        action="store_true",
+        help="take operator commands from `hild ctl` during the run (socket <rig>.sock in the runtime directory)",
+    )
     p.add_argument("--telemetry", action="store_true", help="publish telemetry to Zenoh (loopback) while running")
     sim_telemetry.add_options(p)
     p.add_argument(
@@ -91,6 +102,17 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     scenario = load_scenario(cfg.sim.scenario)
     faults = _faults(args.fault)
+    program = None
+    if args.program is not None:
+        from hild.app.programs import checked_program
+
+        program = checked_program(cfg, args.program, start=scenario.initial_position)
+    ctl = None
+    if args.ctl:
+        from hild.paths import runtime_dir
+
+        ctl = runtime_dir() / f"{cfg.rig.name}.sock"
+        print(f"hild sim: operator commands on {ctl} (hild ctl --socket {ctl} status)", file=sys.stderr)
     sim = simulate_in_loop(
         cfg,
         scenario,
@@ -99,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
         can_log=args.can_log,
         telemetry=args.telemetry,
         wait_subscriber_s=args.wait_subscriber,
+        program=program,
+        ctl_socket=ctl,
     )
     report, rows, out = sim.report, sim.rows, sim.summary
     if args.compare:
@@ -136,6 +160,8 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     }
     if args.duration is not None:
         overrides["loop"] = {"duration": args.duration}
+    elif args.program is not None or args.ctl:
+        overrides["loop"] = {"duration": 0.0}  # until the program is home, or until stopped
     if args.rate is not None:
         overrides.setdefault("loop", {})["rate"] = args.rate
     if args.emulator is not None:
@@ -144,8 +170,8 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     for section, values in sim_telemetry.overrides(args).items():
         overrides.setdefault(section, {}).update(values)
     cfg = load_config(args.config, overrides)
-    if cfg.loop.duration <= 0:
-        raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration)")
+    if cfg.loop.duration <= 0 and args.program is None and not args.ctl:
+        raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration, --program, --ctl)")
     return cfg
 
 

@@ -73,6 +73,17 @@ def _depth(value: Any) -> int:
     return deepest
 
 
+def _listening(path: Path) -> bool:
+    """Whether a process accepts connections on the socket at ``path``."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(0.5)
+        try:
+            s.connect(str(path))
+        except OSError:
+            return False
+        return True
+
+
 def parse_request(line: bytes) -> dict[str, Any]:
     """A request line as a dict with a known ``command``; ``ValueError`` naming what is wrong."""
     if len(line) > MAX_LINE:
@@ -155,7 +166,9 @@ class ControlSocket:
         if p.is_symlink() or p.exists():
             if p.is_symlink() or not p.is_socket():
                 raise ConfigError(f"control.socket = {str(p)!r}: exists and is not a socket")
-            p.unlink()  # a stale socket of a previous run (the instance lock says no daemon holds it)
+            if _listening(p):
+                raise ConfigError(f"control.socket = {str(p)!r}: another daemon is serving it (one daemon per rig)")
+            p.unlink()  # a stale socket of a run that ended without removing it
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         old = os.umask(0o117)  # 0660 from the start: no window in which the socket is wider
         try:
@@ -169,6 +182,7 @@ class ControlSocket:
         with contextlib.suppress(KeyError, PermissionError):
             os.chown(p, -1, grp.getgrnam(group).gr_gid)
         sock.listen(MAX_CLIENTS)
+        self._inode = os.stat(p).st_ino
         return sock
 
     def start(self) -> ControlSocket:
@@ -187,7 +201,8 @@ class ControlSocket:
         if self._thread.is_alive():
             self._thread.join(2.0)
         with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+            if os.stat(self.path).st_ino == self._inode:  # ours still: not one a later daemon bound there
+                self.path.unlink()
 
     def publish(self, event: dict[str, Any]) -> None:
         """Hand an event to every ``watch`` client (dropped for a client that does not keep up)."""

@@ -187,6 +187,7 @@ class Daemon:
         self._started_once = False
         self._ref_t = 0.0
         self._ref_end = math.inf
+        self._status_y = math.nan
 
     # -- the run ---------------------------------------------------------------------------------------------
     def run(self) -> RunReport:
@@ -388,6 +389,7 @@ class Daemon:
                 self._ref_end = ref_end
             if n % status_every == 0 and (tel is not None or mailbox is not None):
                 self._ref_t = (now - t0_ns) * 1e-9
+                self._status_y = y
                 self.last_status = self.status()
                 if tel is not None:
                     tel.status(self.last_status)
@@ -442,7 +444,7 @@ class Daemon:
             e.state is State.FAULT for e in self.events
         ):
             self._started_once = True
-            self.operation.start(self._default_program())
+            self.base_reference = self.operation.start(self.operation.armed or self._default_program())
             self.supervisor.request_start()
 
     def _default_program(self) -> ProgramRun:
@@ -562,6 +564,7 @@ class Daemon:
             "overruns": self.ticker.overruns,
             "max_lateness_us": self.recorder.max_lateness_ns / 1e3,
             "op_state": self.op_state().value,
+            "position": self._status_y,
             "program": self.operation.progress(self._ref_t, self._ref_end),
             "bus": self.driver.stats.as_dict() if hasattr(self.driver.stats, "as_dict") else {},
         }
