@@ -9,13 +9,14 @@ rejected: a typo must never fall back silently to a default.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from hild.errors import ConfigError
+from hild.tables import load_toml
+
+__all__ = ["REQUIRED", "Field", "load_toml", "positive", "validate"]
 
 REQUIRED: Any = object()
 
@@ -150,17 +151,3 @@ def _validate(table: Mapping[str, Any], spec: Spec, path: str, problems: list[st
 
 def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
-
-
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error becomes a :class:`ConfigError` naming it."""
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError as err:
-        raise ConfigError(f"{p}: no such file") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from err
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot be read: {err.strerror}") from err

@@ -48,7 +48,7 @@ def test_daemon_limits_take_the_tighter_and_name_its_key() -> None:
     assert loose.pressure_max == pytest.approx(9e6) and "per chamber" in loose.label("pressure_max")
     assert lim.command_rate_max == 2000.0 and lim.label("command_rate_max") == "safety.command_rate_limit of rig.toml"
     assert lim.velocity_max == Limits().velocity_max and lim.margin == Limits().margin
-    low = dataclasses.replace(safety, pressure_max=4.9e6)
+    low = safety.model_copy(update={"pressure_max": 4.9e6})
     with pytest.raises(ConfigError, match=r"safety.pressure_max = 4.9e\+06 Pa: .* no excitation fits"):
         daemon_limits(low, P, Limits())
 

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import pytest
 
-from hild.daemon.config import CONFIG_SPEC, SafetyConfig
+from hild.daemon.config import SafetyConfig
 from hild.daemon.supervisor import AmpState, BusState, Fault, State, Supervisor
-from hild.schema import validate
 
 PERIOD = 1e-3
 NS = 1_000_000  # one cycle in ns
-LIMITS = SafetyConfig.of(validate({}, CONFIG_SPEC["safety"], "defaults"))
+LIMITS = SafetyConfig()
 
 
 class Rig:
@@ -131,7 +129,7 @@ def test_an_amplifier_that_never_enables_trips() -> None:
 
 
 def test_e2e_errors_count_within_a_sliding_window() -> None:
-    lim = replace(LIMITS, e2e_errors=3, e2e_window=10)
+    lim = SafetyConfig(e2e_errors=3, e2e_window=10)
     r = Rig(lim)
     r.to_active()
     for _ in range(5):  # 3 bad frames every 10 cycles stays at the limit, never above
@@ -174,7 +172,7 @@ def test_stop_wins_from_any_state() -> None:
 
 
 def _active_rig(**limits: object) -> Rig:
-    r = Rig(replace(LIMITS, **limits))
+    r = Rig(SafetyConfig(**limits))
     r.to_active()
     return r
 
@@ -190,7 +188,7 @@ def test_shape_clamps_magnitude_and_slew() -> None:
 
 
 def test_sustained_saturation_trips() -> None:
-    r = _active_rig(saturation_cycles=10, command_rate_limit=1e9)
+    r = _active_rig(saturation_cycles=10, command_rate_limit=1e6)
     for _ in range(9):
         assert r.sup.shape(-20.0, 0.0, 0.0, r.now) == -10.0
     assert r.sup.shape(-20.0, 0.0, 0.0, r.now) == 0.0

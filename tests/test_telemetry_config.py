@@ -39,7 +39,7 @@ def test_the_daemon_table_of_the_rig_config_is_accepted() -> None:
 
 @pytest.mark.parametrize(
     ("table", "match"),
-    [({"listen": ["127.0.0.1:7447"]}, "telemetry.listen: endpoint '127.0.0.1:7447'"),
+    [({"listen": ["127.0.0.1:7447"]}, r"telemetry.listen = \['127.0.0.1:7447'\]: endpoint '127.0.0.1:7447'"),
      ({"connect": ["tcp/host:99999"]}, "telemetry.connect"),
      ({"rig": "a/b"}, "telemetry.rig"),
      ({"prefix": "hild/"}, "telemetry.prefix"),

@@ -125,8 +125,8 @@ def plan_for_daemon(
     lead = cfg.reference.soft_start if plan.closed_loop else 0.0
     armed = dataclasses.replace(
         cfg,
-        loop=dataclasses.replace(cfg.loop, duration=lead + plan.duration),
-        reference=dataclasses.replace(cfg.reference, autostart=True),
+        loop=cfg.loop.model_copy(update={"duration": lead + plan.duration}),
+        reference=cfg.reference.model_copy(update={"autostart": True}),
     )
     return DaemonExcitation(plan, armed, lead, peak, y0)
 

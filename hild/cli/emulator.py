@@ -33,16 +33,18 @@ from typing import Any
 
 import can
 
+from drivers.can_config import CanConfig
 from drivers.codec import Protocol
+from drivers.config_model import Section
 from drivers.errors import ProtocolError
 from hild import paths
 from hild.cli.common import nonneg_int, positive_float
-from hild.daemon.config import CONFIG_SPEC
+from hild.daemon.config import SimConfig
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import Ticker
 from hild.errors import ConfigError
 from hild.model.scenario import FaultSpec, load_scenario
-from hild.schema import load_toml, validate
+from hild.tables import check, load_toml
 from sim_target.emulator import Emulator
 from sim_target.errors import SimBusError, SimConfigError
 from sim_target.faults import parse_fault
@@ -93,13 +95,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def read_config(name_or_path: str) -> tuple[dict[str, Any], dict[str, Any], str]:
-    """The ``[can]`` and ``[sim]`` sections of a daemon config, validated with the daemon's own spec."""
+class _EmulatorSections(Section):
+    """The two sections of a daemon config the emulator reads, with the daemon's own models."""
+
+    can: CanConfig = CanConfig()
+    sim: SimConfig = SimConfig()
+
+
+def read_config(name_or_path: str) -> tuple[CanConfig, SimConfig, str]:
+    """The ``[can]`` and ``[sim]`` sections of a daemon config, validated with the daemon's own models."""
     p = Path(name_or_path) if Path(name_or_path).is_file() else paths.resolve(name_or_path, "", what="config")
     raw = load_toml(p)
-    sections = {key: raw.get(key, {}) for key in ("can", "sim")}
-    v = validate(sections, {key: CONFIG_SPEC[key] for key in ("can", "sim")}, str(p))
-    return v["can"], v["sim"], str(p)
+    sections = check(_EmulatorSections, {key: raw.get(key, {}) for key in ("can", "sim")}, str(p))
+    return sections.can, sections.sim, str(p)
 
 
 def open_bus(interface: str, channel: str, bitrate: int, rx_queue_size: int, command_id: int) -> can.BusABC:
@@ -160,15 +168,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(args: argparse.Namespace, stop: _StopFlag) -> int:
     try:
         can_cfg, sim_cfg, source = read_config(args.config)
-        scenario = load_scenario(args.scenario or sim_cfg["scenario"])
-        protocol = Protocol.load(can_cfg["dbc"] or paths.shipped_dbc())
+        scenario = load_scenario(args.scenario or sim_cfg.scenario)
+        protocol = Protocol.load(can_cfg.dbc or paths.shipped_dbc())
     except (ConfigError, ProtocolError) as err:
         print(f"hild-sim: error: {err}", file=sys.stderr)
         return 2
-    interface = args.interface or can_cfg["interface"]
-    channel = args.channel or can_cfg["channel"]
+    interface = args.interface or can_cfg.interface
+    channel = args.channel or can_cfg.channel
     try:
-        bus = open_bus(interface, channel, can_cfg["bitrate"], can_cfg["rx_queue_size"], 0x100)
+        bus = open_bus(interface, channel, can_cfg.bitrate, can_cfg.rx_queue_size, 0x100)
     except SimBusError as err:
         print(f"hild-sim: error: {err}", file=sys.stderr)
         return 1

@@ -5,179 +5,189 @@ Shipped: ``configs/rig.toml`` (a real rig on can0), ``configs/vcan.toml`` (daemo
 Loading is all-or-nothing: a :class:`~hild.errors.ConfigError` lists every problem, naming the key, the value and
 the expected type or range, and the daemon touches nothing (no bus is opened) before a config has passed.
 No environment variable changes a loaded config (``HILD_CONFIG_DIR`` only moves where shipped names resolve).
+
+Each key is declared once, in the section models below (type, bound, default, unit, meaning); the ``[can]``
+section is the driver's own :class:`drivers.can_config.CanConfig` and ``[telemetry]`` is
+:class:`hild.telemetry.config.TelemetrySection`. Every float is finite. Safety on every path:
+
+* an empty config runs on the in-process ``virtual`` bus (the driver's default interface): nothing reaches a
+  real bus unless the config names it, and a config that does (``interface = "socketcan"``) must name the rig's
+  own limits, :data:`RIG_LIMITS` of ``[safety]`` (no default envelope on a real cylinder);
+* every count of cycles is at most :data:`MAX_CYCLES` (10 minutes at 10 kHz: a longer trip or window is a
+  check switched off), ``stale_cycles`` at most 1000, ``overrun_streak_trip`` and ``send_failures`` at most
+  100,000, ``e2e_window`` at most 1,000,000 (it is a ring of that many entries) and ``e2e_errors`` at most
+  ``e2e_window`` (more could never trip).
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, Self
+
+from pydantic import Field, ValidationError, model_validator
 
 from drivers.can_config import CanConfig
-from drivers.errors import DriverConfigError
+from drivers.config_model import field_table, problems, unit
 from hild import paths
 from hild.errors import ConfigError
 from hild.model import controllers
 from hild.model.gains import GainSet, load_gains
 from hild.model.scenario import Scenario, load_scenario
-from hild.schema import Field, load_toml, positive, validate
-from hild.telemetry.config import TELEMETRY_SPEC, TelemetryConfig
+from hild.tables import Section, fail, load_toml
+from hild.telemetry.config import TelemetryConfig, TelemetrySection
 
 #: "auto": sleep, then spin the last ``spin_margin`` under SCHED_FIFO; plain sleep when FIFO was refused (a
 #: spinning thread under the normal policy uses up its share and is preempted: more overruns, not fewer).
 WAIT_STRATEGIES = ("auto", "sleep", "sleep+spin", "spin")
 EMULATOR_MODES = ("lockstep", "thread")
+#: Limits a config on a real bus (``[can] interface = "socketcan"``) must name itself: no default envelope
+#: for a cylinder with 10 MPa behind it.
+RIG_LIMITS = ("position_min", "position_max", "pressure_max", "command_limit", "command_rate_limit", "following_error")
+
+#: Upper bound of every count of cycles: 10 minutes at the highest loop rate (10 kHz), 100 minutes at 1 kHz. A
+#: trip or a window longer than that switches the check off in all but name.
+MAX_CYCLES = 6_000_000
 
 
-CONFIG_SPEC: dict[str, Any] = {
-    "rig": {
-        "name": Field(str, default="rig"),
-        "description": Field(str, default=""),
-    },
-    "loop": {
-        "rate": Field(float, default=1000.0, min=100.0, max=10000.0, unit="Hz"),
-        "wait": Field(str, default="auto", choices=WAIT_STRATEGIES),
-        "spin_margin": Field(float, default=200e-6, min=0.0, max=0.01, unit="s"),
-        "overrun_streak_trip": Field(int, default=20, min=1, max=100000, unit="cycles"),
-        "duration": Field(float, default=0.0, min=0.0, unit="s (0: until stopped)"),
-    },
-    "realtime": {
-        "sched_fifo": Field(bool, default=True),
-        "priority": Field(int, default=80, min=1, max=99),
-        "cpus": Field(list, default=[], item=int, min=0),
-        "mlockall": Field(bool, default=True),
-        "gc": Field(str, default="freeze", choices=("freeze", "default")),
-    },
-    "can": {
-        "interface": Field(str, default="socketcan"),
-        "channel": Field(str, default="can0"),
-        "bitrate": Field(int, default=1_000_000, min=10_000, max=1_000_000, unit="bit/s"),
-        "dbc": Field(str, default="", unit="path; empty: the shipped configs/hild.dbc"),
-        "bus_options": Field(dict, default={}, unit="extra keyword arguments for can.Bus"),
-        "rx_queue_size": Field(int, default=4096, min=16, max=1_000_000, unit="frames (virtual bus)"),
-        "max_frames_per_read": Field(int, default=256, min=4, max=100_000),
-        "max_lost_frames": Field(
-            int, default=None, min=0, max=14, unit="lost frames in a row still OK (absent: the DBC's)"
-        ),
-    },
-    "control": {
-        "controller": Field(str, default="eso-bsmc", choices=controllers.NAMES),
-        "gains": Field(str, default="tuned", unit="name or path"),
-        "model": Field(str, default="realistic", unit="scenario name or path whose [nominal] is the model"),
-    },
-    "reference": {
-        "scenario": Field(str, default="realistic", unit="scenario name or path defining the trajectories"),
-        "trajectory": Field(str, default="sine"),
-        "soft_start": Field(float, default=1.0, min=0.0, max=60.0, unit="s"),
-        "autostart": Field(bool, default=True),
-        "offset": Field(float, default=0.0, min=-0.5, max=0.5, unit="m, added to the trajectory"),
-    },
-    "safety": {
-        "position_min": Field(float, default=-0.05, min=-0.5, max=0.5, unit="m"),
-        "position_max": Field(float, default=0.05, min=-0.5, max=0.5, unit="m"),
-        "pressure_max": positive(float, 9.8e6, max=40e6, unit="Pa (each chamber and |P_L|)"),
-        "command_limit": positive(float, 10.0, max=10.0, unit="V"),
-        "command_rate_limit": positive(float, 5000.0, unit="V/s"),
-        "saturation_cycles": Field(int, default=500, min=1, unit="cycles at the limit that trip"),
-        "following_error": positive(float, 0.005, max=0.5, unit="m"),
-        "following_error_cycles": Field(int, default=20, min=1, unit="cycles"),
-        "stale_cycles": Field(int, default=5, min=1, max=1000, unit="cycles without a fresh valid sample"),
-        "e2e_errors": Field(int, default=10, min=1, unit="bad frames within e2e_window that trip"),
-        "e2e_window": Field(int, default=1000, min=1, unit="cycles"),
-        "amp_status_timeout": positive(float, 0.05, max=10.0, unit="s"),
-        "ready_cycles": Field(int, default=20, min=1, unit="fresh valid cycles before READY"),
-        "send_failures": Field(int, default=10, min=1, unit="consecutive failed command sends that trip"),
-        "fault_file": Field(str, default="", unit="path that keeps a fault latched across restarts"),
-    },
-    "telemetry": {k: f for k, f in TELEMETRY_SPEC.items() if k != "rig"},  # the rig is [rig].name
-    "sim": {
-        "scenario": Field(str, default="realistic", unit="scenario name or path of the emulated plant"),
-        "emulator": Field(str, default="lockstep", choices=EMULATOR_MODES),
-        "amp_watchdog": Field(
-            float, default=0.0, min=0.0, max=1.0, unit="s; > 0 replaces the scenario's [emulator] watchdog"
-        ),
-    },
-}
+def _cycles(default: int, description: str, le: int = MAX_CYCLES) -> Any:
+    return Field(default, ge=1, le=le, description=description, json_schema_extra=unit("cycles"))
 
 
-@dataclass(frozen=True)
-class Section:
-    """Base of the typed sections: built from a validated table."""
-
-    @classmethod
-    def of(cls, table: dict[str, Any]) -> Any:
-        return cls(**{f.name: table[f.name] for f in fields(cls)})
-
-
-@dataclass(frozen=True)
 class RigConfig(Section):
-    name: str
-    description: str
+    """``[rig]``."""
+
+    name: str = Field("rig", description="the rig's name: [A-Za-z0-9_-], the <rig> of every telemetry key")
+    description: str = Field("", description="free text")
 
 
-@dataclass(frozen=True)
 class LoopConfig(Section):
-    rate: float
-    wait: str
-    spin_margin: float
-    overrun_streak_trip: int
-    duration: float
+    """``[loop]``."""
+
+    rate: float = Field(1000.0, ge=100.0, le=10000.0, description="control rate", json_schema_extra=unit("Hz"))
+    wait: Literal[WAIT_STRATEGIES] = Field("auto", description="how a deadline is awaited")
+    spin_margin: float = Field(
+        200e-6, ge=0.0, le=0.01, description="last part of a wait spun, not slept", json_schema_extra=unit("s")
+    )
+    overrun_streak_trip: int = _cycles(20, "overruns in a row that trip", le=100_000)
+    duration: float = Field(
+        0.0, ge=0.0, le=366 * 86400.0, description="run time; 0: until stopped (at most a year: finite)",
+        json_schema_extra=unit("s"),
+    )  # fmt: skip
 
     @property
     def period_ns(self) -> int:
         return round(1e9 / self.rate)
 
 
-@dataclass(frozen=True)
 class RealtimeConfig(Section):
-    sched_fifo: bool
-    priority: int
-    cpus: list[int]
-    mlockall: bool
-    gc: str
+    """``[realtime]``."""
+
+    sched_fifo: bool = Field(True, description="run the loop under SCHED_FIFO")
+    priority: int = Field(80, ge=1, le=99, description="its FIFO priority")
+    cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field(
+        default_factory=list, max_length=4096, description="CPUs the loop thread is pinned to ([]: not pinned)"
+    )
+    mlockall: bool = Field(True, description="lock the process's memory")
+    gc: Literal["freeze", "default"] = Field("freeze", description="garbage collector policy")
 
 
-@dataclass(frozen=True)
 class ControlConfig(Section):
-    controller: str
-    gains: str
-    model: str
+    """``[control]``."""
+
+    controller: Literal[controllers.NAMES] = Field("eso-bsmc", description="the control law")
+    gains: str = Field("tuned", description="gain set: shipped name or path")
+    model: str = Field("realistic", description="scenario (name or path) whose [nominal] is the model")
 
 
-@dataclass(frozen=True)
 class ReferenceConfig(Section):
-    scenario: str
-    trajectory: str
-    soft_start: float
-    autostart: bool
-    offset: float
+    """``[reference]``."""
+
+    scenario: str = Field("realistic", description="scenario (name or path) defining the trajectories")
+    trajectory: str = Field("sine", description="trajectory of that scenario")
+    soft_start: float = Field(1.0, ge=0.0, le=60.0, description="ramp-in time", json_schema_extra=unit("s"))
+    autostart: bool = Field(True, description="go ACTIVE when READY, without a start command")
+    offset: float = Field(0.0, ge=-0.5, le=0.5, description="added to the trajectory", json_schema_extra=unit("m"))
 
 
-@dataclass(frozen=True)
 class SafetyConfig(Section):
-    position_min: float
-    position_max: float
-    pressure_max: float
-    command_limit: float
-    command_rate_limit: float
-    saturation_cycles: int
-    following_error: float
-    following_error_cycles: int
-    stale_cycles: int
-    e2e_errors: int
-    e2e_window: int
-    amp_status_timeout: float
-    ready_cycles: int
-    send_failures: int
-    fault_file: str
+    """``[safety]``: the supervisor's limits. A config on a real bus names :data:`RIG_LIMITS` itself."""
+
+    position_min: float = Field(-0.05, ge=-0.5, le=0.5, description="lowest position", json_schema_extra=unit("m"))
+    position_max: float = Field(0.05, ge=-0.5, le=0.5, description="highest position", json_schema_extra=unit("m"))
+    pressure_max: float = Field(
+        9.8e6, gt=0.0, le=40e6, description="each chamber and |P_L|", json_schema_extra=unit("Pa")
+    )
+    command_limit: float = Field(10.0, gt=0.0, le=10.0, description="|command|", json_schema_extra=unit("V"))
+    command_rate_limit: float = Field(
+        5000.0, gt=0.0, le=1e6, description="command slew limit (1e6: one full step per 20 us)",
+        json_schema_extra=unit("V/s"),
+    )  # fmt: skip
+    saturation_cycles: int = _cycles(500, "cycles at the command limit that trip")
+    following_error: float = Field(
+        0.005, gt=0.0, le=0.5, description="|reference - position| that counts", json_schema_extra=unit("m")
+    )
+    following_error_cycles: int = _cycles(20, "cycles over following_error in a row that trip")
+    stale_cycles: int = _cycles(5, "cycles without a fresh valid sample that trip", le=1000)
+    e2e_errors: int = _cycles(10, "bad frames within e2e_window that trip")
+    e2e_window: int = Field(
+        1000, ge=1, le=1_000_000, description="cycles the bad frames are counted over (the window is a ring "
+        "of this many entries: 1,000,000 is 1 MB and 17 min at 1 kHz)", json_schema_extra=unit("cycles"),
+    )  # fmt: skip
+    amp_status_timeout: float = Field(
+        0.05, gt=0.0, le=10.0, description="longest wait for an amplifier status", json_schema_extra=unit("s")
+    )
+    ready_cycles: int = _cycles(20, "fresh valid cycles before READY")
+    send_failures: int = _cycles(10, "consecutive failed command sends that trip", le=100_000)
+    fault_file: str = Field("", description="path that keeps a fault latched across restarts (empty: none)")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if self.position_min >= self.position_max:
+            raise ValueError(
+                f"safety.position_min = {self.position_min!r} must be below safety.position_max = {self.position_max!r}"
+            )
+        if self.e2e_errors > self.e2e_window:
+            raise ValueError(
+                f"safety.e2e_errors = {self.e2e_errors!r} can never trip within safety.e2e_window = {self.e2e_window!r}"
+            )
+        return self
 
 
-@dataclass(frozen=True)
 class SimConfig(Section):
-    scenario: str
-    emulator: str
-    amp_watchdog: float
+    """``[sim]``: the emulated plant of ``hild sim`` and ``hild-sim``."""
+
+    scenario: str = Field("realistic", description="scenario (name or path) of the emulated plant")
+    emulator: Literal[EMULATOR_MODES] = Field("lockstep", description="how the embedded emulator runs")
+    amp_watchdog: float = Field(
+        0.0, ge=0.0, le=1.0, description="> 0 replaces the scenario's [emulator] watchdog", json_schema_extra=unit("s")
+    )
+
+
+class ConfigFile(Section):
+    """A daemon config file, every section optional."""
+
+    rig: RigConfig = RigConfig()
+    loop: LoopConfig = LoopConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
+    can: CanConfig = CanConfig()
+    control: ControlConfig = ControlConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    safety: SafetyConfig = SafetyConfig()
+    telemetry: TelemetrySection = TelemetrySection()
+    sim: SimConfig = SimConfig()
+
+    @model_validator(mode="after")
+    def _rig_names_its_limits(self) -> Self:
+        if self.can.interface == "socketcan":
+            missing = [k for k in RIG_LIMITS if k not in self.safety.model_fields_set]
+            if missing:
+                raise ValueError(
+                    f"can.interface = 'socketcan' (a real bus) needs the rig's own limits: "
+                    f"missing {', '.join('safety.' + k for k in missing)}"
+                )
+        return self
 
 
 @dataclass(frozen=True)
@@ -231,84 +241,101 @@ def load_config(path: str | os.PathLike[str], overrides: dict[str, dict[str, Any
     return config_from_dict(raw, str(p))
 
 
+def read_file(raw: Any, source: str = "<config>") -> ConfigFile:
+    """The sections of a daemon config table, checked (nothing it names is loaded); ConfigError lists all."""
+    if not isinstance(raw, dict):
+        raise fail(source, [f"a daemon config must be a table, got {type(raw).__name__}"])
+    try:
+        return ConfigFile.model_validate(raw)
+    except ValidationError as err:
+        raise fail(source, problems(err, ConfigFile)) from err
+
+
 def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonConfig:
-    v = validate(raw, CONFIG_SPEC, source)
-    problems: list[str] = []
-    s = v["safety"]
-    if s["position_min"] >= s["position_max"]:
-        problems.append(
-            f"safety.position_min = {s['position_min']!r} must be below safety.position_max = {s['position_max']!r}"
-        )
-    can_table = {k: val for k, val in v["can"].items() if val is not None and val != ""}
-    can_cfg = None
-    if "dbc" not in can_table:
-        can_table["dbc"] = str(paths.config_dir() / "hild.dbc")
-    if not Path(can_table["dbc"]).is_file():
-        problems.append(f"can.dbc = {can_table['dbc']!r}: no such file")
-    else:
-        try:
-            can_cfg = CanConfig(**can_table)
-        except DriverConfigError as err:
-            problems.append(str(err).replace("CAN config ", "can."))
+    problems_: list[str] = []
+    try:
+        f = ConfigFile.model_validate(raw)
+    except ValidationError as err:
+        raise fail(source, problems(err, ConfigFile)) from err
+    s, r = f.safety, f.reference
+    can_cfg = f.can
+    if can_cfg.dbc is None:
+        can_cfg = can_cfg.model_copy(update={"dbc": paths.config_dir() / "hild.dbc"})
+    if can_cfg.dbc is None or not can_cfg.dbc.is_file():
+        problems_.append(f"can.dbc = {str(can_cfg.dbc)!r}: no such file")
     ncpu = os.cpu_count() or 1
-    for cpu in v["realtime"]["cpus"]:
+    for cpu in f.realtime.cpus:
         if cpu >= ncpu:
-            problems.append(f"realtime.cpus: CPU {cpu} does not exist (this host has {ncpu})")
+            problems_.append(f"realtime.cpus: CPU {cpu} does not exist (this host has {ncpu})")
     gains: GainSet | None = None
     model: Scenario | None = None
     traj: Scenario | None = None
     try:
-        gains = load_gains(v["control"]["gains"])
+        gains = load_gains(f.control.gains)
     except ConfigError as err:
-        problems.append(f"control.gains = {v['control']['gains']!r}: {err}")
+        problems_.append(f"control.gains = {f.control.gains!r}: {err}")
     try:
-        model = load_scenario(v["control"]["model"])
+        model = load_scenario(f.control.model)
     except ConfigError as err:
-        problems.append(f"control.model = {v['control']['model']!r}: {err}")
+        problems_.append(f"control.model = {f.control.model!r}: {err}")
     try:
-        traj = load_scenario(v["reference"]["scenario"])
+        traj = load_scenario(r.scenario)
     except ConfigError as err:
-        problems.append(f"reference.scenario = {v['reference']['scenario']!r}: {err}")
+        problems_.append(f"reference.scenario = {r.scenario!r}: {err}")
     if traj is not None:
-        r = v["reference"]
-        if r["trajectory"] not in traj.trajectories:
-            problems.append(
-                f"reference.trajectory = {r['trajectory']!r}: not defined in scenario {traj.name!r} "
+        if r.trajectory not in traj.trajectories:
+            problems_.append(
+                f"reference.trajectory = {r.trajectory!r}: not defined in scenario {traj.name!r} "
                 f"(defined: {', '.join(traj.trajectories)})"
             )
         else:
-            lo, hi = s["position_min"], s["position_max"]
-            peak = traj.trajectories[r["trajectory"]].peak
-            if r["offset"] - peak < lo or r["offset"] + peak > hi:
-                problems.append(
-                    f"reference.trajectory = {r['trajectory']!r} spans "
-                    f"{r['offset'] - peak:+.4f}..{r['offset'] + peak:+.4f} m,"
+            lo, hi = s.position_min, s.position_max
+            peak = traj.trajectories[r.trajectory].peak
+            if r.offset - peak < lo or r.offset + peak > hi:
+                problems_.append(
+                    f"reference.trajectory = {r.trajectory!r} spans "
+                    f"{r.offset - peak:+.4f}..{r.offset + peak:+.4f} m,"
                     f" outside safety.position_min/max = {lo}..{hi} m"
                 )
     tel_cfg = None
     try:
-        tv = dict(v["telemetry"])
-        tel_cfg = TelemetryConfig(
-            rig=v["rig"]["name"], **{**tv, "listen": tuple(tv["listen"]), "connect": tuple(tv["connect"])}
+        tel_cfg = TelemetryConfig.model_validate({**f.telemetry.model_dump(), "rig": f.rig.name})
+    except ValidationError as err:
+        problems_.extend(
+            line.replace("telemetry.rig", "rig.name") for line in problems(err, TelemetryConfig, "telemetry")
         )
-    except ConfigError as err:
-        problems.append(str(err).replace("telemetry.rig", "rig.name"))
-    if problems:
-        raise ConfigError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
+    if problems_:
+        raise fail(source, problems_)
     assert tel_cfg is not None
-    assert gains is not None and model is not None and traj is not None and can_cfg is not None
+    assert gains is not None and model is not None and traj is not None
     return DaemonConfig(
-        rig=RigConfig.of(v["rig"]),
-        loop=LoopConfig.of(v["loop"]),
-        realtime=RealtimeConfig.of(v["realtime"]),
+        rig=f.rig,
+        loop=f.loop,
+        realtime=f.realtime,
         can=can_cfg,
-        control=ControlConfig.of(v["control"]),
-        reference=ReferenceConfig.of(v["reference"]),
-        safety=SafetyConfig.of(v["safety"]),
+        control=f.control,
+        reference=r,
+        safety=s,
         telemetry=tel_cfg,
-        sim=SimConfig.of(v["sim"]),
+        sim=f.sim,
         gains=gains,
         model=model,
         trajectories=traj,
         source=source,
     )
+
+
+def _doc() -> str:
+    tables = []
+    for name, fld in ConfigFile.model_fields.items():
+        section = fld.annotation
+        assert isinstance(section, type)
+        tables.append(field_table(section, f"[{name}]"))
+    return "\n\n".join(tables)
+
+
+__doc__ = (
+    (__doc__ or "")
+    + "\nThe keys of each section (generated from the models)::\n\n"
+    + "\n".join("    " + line for line in _doc().splitlines())
+)

@@ -1,23 +1,14 @@
 """Telemetry configuration: the ``[telemetry]`` table of a daemon config, and the Zenoh config built from it.
 
-Keys (all optional; see ``docs/telemetry.md``):
+Each key is declared once, in :class:`TelemetrySection` (the daemon's ``[telemetry]``; see ``docs/telemetry.md``)
+and :class:`TelemetryConfig` (that plus the rig name, which a daemon config takes from ``[rig].name``). Nothing
+listens beyond loopback unless an endpoint names another address. The bounds: ``batch_cycles`` at most 10,000
+(10 s of rows in one message at 1 kHz), ``ring_cycles`` at most 10,000,000 (a few GB is the most a ring should
+ever hold), ``drop_wait_us`` at most 1 s, ``close_timeout_s`` at most 60 s, ``status_rate`` at most 100 Hz.
 
-``rig``                rig name, the ``<rig>`` of every key expression (``[A-Za-z0-9_-]``, default ``"rig"``)
-``prefix``             first chunk(s) of every key expression (default ``"hild"``: ``hild/<rig>/...``)
-``enabled``            publish at all (default true)
-``mode``               Zenoh mode, ``"peer"`` (default) or ``"client"`` (client needs ``connect``)
-``listen``             endpoints to listen on (default ``["tcp/127.0.0.1:7447"]``; ``[]`` listens nowhere)
-``connect``            endpoints to connect to, e.g. a router (default none)
-``multicast_scouting`` enable Zenoh multicast scouting (default false: it sends to 224.0.0.224 on every NIC)
-``gossip``             enable Zenoh gossip scouting (default false)
-``batch_cycles``       rows per telemetry message (default 50: 50 ms at 1 kHz)
-``ring_cycles``        rows the ring holds before the oldest are lost (default 4096)
-``congestion``         ``"drop"`` (default) or ``"block"`` for the telemetry publisher
-``drop_wait_us``       how long a put may wait for a full queue before dropping (default 100 us)
-``close_timeout_s``    bounded wait for the Zenoh session to close (default 2 s)
-``status_rate``        how often the daemon hands over a status, Hz (default 5; read by the daemon)
+The keys (generated from the models)::
 
-Nothing listens beyond loopback unless an endpoint names another address.
+{table}
 """
 
 from __future__ import annotations
@@ -26,48 +17,36 @@ import ipaddress
 import json
 import re
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Literal, Self
 
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from drivers.config_model import Section, field_table, problems, unit
 from hild.errors import ConfigError
-from hild.schema import Field, validate
+from hild.tables import fail
 from hild.telemetry.errors import SchemaError
 from hild.telemetry.schema import check_rig_name
 
 DEFAULT_PORT = 7447
 DEFAULT_LISTEN = (f"tcp/127.0.0.1:{DEFAULT_PORT}",)
 
-#: Spec of the ``[telemetry]`` table, for :func:`hild.schema.validate`.
-TELEMETRY_SPEC: dict[str, Field] = {
-    "rig": Field(str, default="rig"),
-    "prefix": Field(str, default="hild"),
-    "enabled": Field(bool, default=True),
-    "mode": Field(str, default="peer", choices=("peer", "client")),
-    "listen": Field(list, default=list(DEFAULT_LISTEN), item=str),
-    "connect": Field(list, default=[], item=str),
-    "multicast_scouting": Field(bool, default=False),
-    "gossip": Field(bool, default=False),
-    "batch_cycles": Field(int, default=50, min=1, max=10_000, unit="cycles"),
-    "ring_cycles": Field(int, default=4096, min=2, max=10_000_000, unit="cycles"),
-    "congestion": Field(str, default="drop", choices=("drop", "block")),
-    "drop_wait_us": Field(int, default=100, min=0, max=1_000_000, unit="us"),
-    "close_timeout_s": Field(float, default=2.0, min=0.0, max=60.0, unit="s"),
-    "status_rate": Field(float, default=5.0, min=0.0, min_exclusive=True, max=100.0, unit="Hz"),
-}
-
 _PREFIX_RE = re.compile(r"[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*")
 
 _ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic)/(\[[0-9A-Fa-f:.]+\]|[^/\[\]:]+):(\d{1,5})")
 
 
+ENDPOINT_FORM = "proto/host:port (proto tcp, udp, tls or quic; e.g. 'tcp/127.0.0.1:7447')"
+
+
+def _endpoint_ok(endpoint: object) -> bool:
+    m = _ENDPOINT_RE.fullmatch(endpoint) if isinstance(endpoint, str) else None
+    return m is not None and int(m.group(3)) <= 65535
+
+
 def check_endpoint(endpoint: str, key: str) -> str:
     """Return ``endpoint`` if it reads ``proto/host:port`` (tcp, udp, tls, quic), else raise ConfigError."""
-    m = _ENDPOINT_RE.fullmatch(endpoint) if isinstance(endpoint, str) else None
-    if m is None or int(m.group(3)) > 65535:
-        raise ConfigError(
-            f"telemetry.{key}: endpoint {endpoint!r} is not of the form proto/host:port "
-            "(proto tcp, udp, tls or quic; e.g. 'tcp/127.0.0.1:7447')"
-        )
+    if not _endpoint_ok(endpoint):
+        raise ConfigError(f"telemetry.{key}: endpoint {endpoint!r} is not of the form {ENDPOINT_FORM}")
     return endpoint
 
 
@@ -92,62 +71,102 @@ def is_loopback(endpoint: str) -> bool:
         return False
 
 
-@dataclass(frozen=True)
-class TelemetryConfig:
-    """Validated telemetry settings (units in the key names); see the module docstring for each key."""
+class TelemetrySection(Section):
+    """The ``[telemetry]`` table of a daemon config (units in the key names)."""
 
-    rig: str = "rig"
-    prefix: str = "hild"
-    enabled: bool = True
-    mode: str = "peer"
-    listen: tuple[str, ...] = DEFAULT_LISTEN
-    connect: tuple[str, ...] = ()
-    multicast_scouting: bool = False
-    gossip: bool = False
-    batch_cycles: int = 50
-    ring_cycles: int = 4096
-    congestion: str = "drop"
-    drop_wait_us: int = 100
-    close_timeout_s: float = 2.0
-    status_rate: float = 5.0
-    extra: Mapping[str, str] = field(default_factory=dict)  # raw Zenoh "key": json5 overrides (tests, tools)
+    prefix: str = Field("hild", description="first chunk(s) of every key expression: hild/<rig>/...")
+    enabled: bool = Field(True, description="publish at all")
+    mode: Literal["peer", "client"] = Field("peer", description="Zenoh mode (client needs connect, listen = [])")
+    listen: tuple[str, ...] = Field(
+        DEFAULT_LISTEN, strict=False, description="endpoints to listen on ([] listens nowhere)"
+    )
+    connect: tuple[str, ...] = Field((), strict=False, description="endpoints to connect to, e.g. a router")
+    multicast_scouting: bool = Field(False, description="Zenoh multicast scouting (sends to 224.0.0.224 on every NIC)")
+    gossip: bool = Field(False, description="Zenoh gossip scouting")
+    batch_cycles: int = Field(
+        50, ge=1, le=10_000, description="rows per telemetry message", json_schema_extra=unit("cycles")
+    )
+    ring_cycles: int = Field(
+        4096, ge=2, le=10_000_000, description="rows the ring holds before the oldest are lost",
+        json_schema_extra=unit("cycles"),
+    )  # fmt: skip
+    congestion: Literal["drop", "block"] = Field("drop", description="congestion control of the publisher")
+    drop_wait_us: int = Field(
+        100, ge=0, le=1_000_000, description="how long a put may wait for a full queue before dropping",
+        json_schema_extra=unit("us"),
+    )  # fmt: skip
+    close_timeout_s: float = Field(
+        2.0, ge=0.0, le=60.0, description="bounded wait for the Zenoh session to close", json_schema_extra=unit("s")
+    )
+    status_rate: float = Field(
+        5.0, gt=0.0, le=100.0, description="how often the daemon hands over a status", json_schema_extra=unit("Hz")
+    )
 
-    def __post_init__(self) -> None:
-        try:
-            check_rig_name(self.rig)
-        except SchemaError as err:
-            raise ConfigError(f"telemetry.rig: {err}") from err
-        check_prefix(self.prefix, "telemetry.prefix")
-        for ep in self.listen:
-            check_endpoint(ep, "listen")
-        for ep in self.connect:
-            check_endpoint(ep, "connect")
+    @field_validator("prefix")
+    @classmethod
+    def _prefix(cls, value: str) -> str:
+        if not _PREFIX_RE.fullmatch(value):
+            raise ValueError("expected chunks of A-Z a-z 0-9 _ - separated by '/'")
+        return value
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        for ep in value:
+            if not _endpoint_ok(ep):
+                raise ValueError(f"endpoint {ep!r} is not of the form {ENDPOINT_FORM}")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
         if self.mode == "client" and (self.listen or not self.connect):
-            raise ConfigError(
+            raise ValueError(
                 f"telemetry.mode = 'client' needs listen = [] and at least one connect endpoint, "
                 f"got listen = {list(self.listen)} and connect = {list(self.connect)}"
             )
-        if self.mode not in ("peer", "client"):
-            raise ConfigError(f"telemetry.mode = {self.mode!r}: expected 'peer' or 'client'")
         if self.ring_cycles < 2 * self.batch_cycles:
-            raise ConfigError(
+            raise ValueError(
                 f"telemetry.ring_cycles = {self.ring_cycles}: must be at least twice "
                 f"telemetry.batch_cycles = {self.batch_cycles}"
             )
+        return self
+
+
+class TelemetryConfig(TelemetrySection):
+    """Validated telemetry settings: a ``[telemetry]`` table and the rig name. Made directly (tools, tests) or
+    from a table; a wrong value raises :class:`~hild.errors.ConfigError` naming ``telemetry.<key>``."""
+
+    rig: str = Field("rig", description="rig name, the <rig> of every key expression ([A-Za-z0-9_-])")
+    #: Raw Zenoh ``"key": json5`` overrides (tests, tools); never read from a config file.
+    extra: dict[str, str] = Field(default_factory=dict, exclude=True)
+
+    @classmethod
+    def refused(cls, err: ValidationError) -> Exception:
+        return ConfigError("; ".join(problems(err, TelemetryConfig, "telemetry")))
+
+    @field_validator("rig")
+    @classmethod
+    def _rig(cls, value: str) -> str:
+        try:
+            check_rig_name(value)
+        except SchemaError as err:
+            raise ValueError(str(err)) from err
+        return value
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], source: str = "[telemetry]") -> TelemetryConfig:
         """Validate a ``[telemetry]`` table (from TOML) and build the config; ConfigError names the key."""
-        v = validate(table, TELEMETRY_SPEC, source, path="telemetry")
-        v["listen"] = tuple(v["listen"])
-        v["connect"] = tuple(v["connect"])
-        return cls(**v)
+        if "extra" in table:
+            raise ConfigError(f"{source}: unknown key 'telemetry.extra'")
+        try:
+            return cls.model_validate(dict(table))
+        except ValidationError as err:
+            raise fail(source, problems(err, TelemetryConfig, "telemetry")) from err
 
     def summary(self) -> dict[str, Any]:
         """Plain-data summary (answered by the query key)."""
-        d = asdict(self)
+        d = self.model_dump(exclude={"extra"})
         d["listen"], d["connect"] = list(self.listen), list(self.connect)
-        d.pop("extra")
         return d
 
 
@@ -194,3 +213,6 @@ def zenoh_config_for(cfg: TelemetryConfig) -> Any:
         drop_wait_us=cfg.drop_wait_us,
         extra=cfg.extra,
     )
+
+
+__doc__ = (__doc__ or "").format(table="\n".join("    " + line for line in field_table(TelemetryConfig).splitlines()))

@@ -1,0 +1,233 @@
+"""Config tables declared once, as pydantic v2 models, and their errors in the project's words.
+
+A section of a TOML file is a :class:`Section`: frozen, unknown keys refused, every float finite, strict types
+(``1`` is not ``true``, ``"5"`` is not a number; an integer is accepted for a float). Each key is declared
+exactly once, with its type, bound, default, unit and doc::
+
+    rate: float = Field(1000.0, ge=100.0, le=10000.0, description="loop rate", json_schema_extra={"unit": "Hz"})
+
+:func:`problems` turns a :class:`pydantic.ValidationError` into one line per problem, each naming the dotted key
+path, the value given and what was expected (type, choices, range and unit, read back from the model), in
+the form the project's messages have always had::
+
+    loop.rate = 50.0: out of range, expected number in [100, 10000] [Hz]
+    unknown key 'loop.rat' (known keys here: duration, overrun_streak_trip, rate, spin_margin, wait)
+    missing key 'scenario.name': expected string
+
+Why pydantic: it reports every error of a table at once, each with its location, from one declaration that
+is also the default, the bound and the doc; the alternatives weighed (msgspec: fast, but stops at the first
+error; attrs+cattrs: two libraries and hand-written bound validators; voluptuous/cerberus: a second schema
+beside the dataclass, which is what is being removed) do not. Its own message lines (and documentation URLs)
+are never shown. This module lives in ``drivers`` because the ``[can]`` section does; ``hild`` reuses it.
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import annotated_types
+from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic.fields import FieldInfo
+
+__all__ = ["SECTION_CONFIG", "Section", "describe", "field_table", "problems", "unit"]
+
+#: The model config of every section: frozen, unknown keys refused, no NaN or infinity, strict types.
+SECTION_CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=True, validate_default=False)
+
+
+class Section(BaseModel):
+    """Base of every config table: see the module docstring.
+
+    Made directly (``CanConfig(channel="x")``), a wrong value raises what :meth:`refused` makes of the
+    :class:`~pydantic.ValidationError` (a section overrides it to raise its package's config error). Nested in
+    another model, the outer model's validation reports it with its full key path instead.
+    """
+
+    model_config = SECTION_CONFIG
+
+    def __init__(self, /, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as err:
+            exc = self.refused(err)
+            if exc is err:
+                raise
+            raise exc from err
+
+    # Validation of a nested section, or model_validate, must not run this __init__ (pydantic's own flag, as
+    # RootModel sets it): it only translates the error of a direct construction.
+    __init__.__pydantic_base_init__ = True  # type: ignore[attr-defined]
+
+    @classmethod
+    def refused(cls, err: ValidationError) -> Exception:
+        """The error a direct construction raises for ``err`` (default: ``err`` itself)."""
+        return err
+
+
+def unit(name: str) -> dict[str, str]:
+    """``json_schema_extra`` of a field with a unit: ``Field(..., json_schema_extra=unit("Hz"))``."""
+    return {"unit": name}
+
+
+_TYPE_NAMES = {float: "number", int: "integer", str: "string", bool: "boolean", list: "array", dict: "table",
+               tuple: "array", Path: "path"}  # fmt: skip
+
+
+def _num(x: float) -> str:
+    """A bound as written in a config: ``1000000``, ``0.0002``, ``4e+07``."""
+    if isinstance(x, int) or (float(x).is_integer() and abs(x) < 1e7):
+        return str(int(x))
+    return f"{x:g}"
+
+
+def _type_text(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        return _type_text(typing.get_args(tp)[0])
+    if origin is Literal:
+        return "string one of " + ", ".join(repr(c) for c in typing.get_args(tp))
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_text(a) for a in typing.get_args(tp) if a is not type(None))
+    if origin in (list, tuple):
+        args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+        return "array" + (f" of {_type_text(args[0])}" if args else "")
+    if origin is dict:
+        return "table"
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return "table"
+    return _TYPE_NAMES.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+def _bounds(metadata: list[Any]) -> str:
+    lo = hi = None
+    lo_open = hi_open = False
+    for m in metadata:
+        if isinstance(m, annotated_types.Ge):
+            lo = m.ge
+        elif isinstance(m, annotated_types.Gt):
+            lo, lo_open = m.gt, True
+        elif isinstance(m, annotated_types.Le):
+            hi = m.le
+        elif isinstance(m, annotated_types.Lt):
+            hi, hi_open = m.lt, True
+    if lo is None and hi is None:
+        return ""
+    lo_t = "-inf" if lo is None else _num(lo)
+    hi_t = "inf" if hi is None else _num(hi)
+    return f" in {'(' if lo_open else '['}{lo_t}, {hi_t}{')' if hi_open else ']'}"
+
+
+def _item_metadata(tp: Any) -> list[Any]:
+    """Bounds of the items of ``list[Annotated[int, Field(ge=0)]]``."""
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) in (list, tuple) and args and typing.get_origin(args[0]) is typing.Annotated:
+        return [m for a in typing.get_args(args[0])[1:] for m in getattr(a, "metadata", [a])]
+    return []
+
+
+def describe(fld: FieldInfo) -> str:
+    """What a field expects: ``number in [100, 10000] [Hz]``."""
+    text = _type_text(fld.annotation) + _bounds(list(fld.metadata) or _item_metadata(fld.annotation))
+    if any(isinstance(m, annotated_types.MinLen) and m.min_length > 0 for m in fld.metadata):
+        text = "non-empty " + text
+    extra = fld.json_schema_extra
+    if isinstance(extra, dict) and extra.get("unit"):
+        text += f" [{extra['unit']}]"
+    return text
+
+
+def field_table(model: type[BaseModel], title: str = "") -> str:
+    """A reST table of a section's keys (key, expected, default, doc), generated from the model."""
+    rows = [("key", "expected", "default", "meaning")]
+    for name, fld in model.model_fields.items():
+        default = "(required)" if fld.is_required() else repr(fld.get_default(call_default_factory=True))
+        rows.append((name, describe(fld), default, fld.description or ""))
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    rule = "  ".join("=" * w for w in widths)
+    lines = [title] if title else []
+    lines.append(rule)
+    for i, r in enumerate(rows):
+        lines.append("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+        if i == 0:
+            lines.append(rule)
+    lines.append(rule)
+    return "\n".join(lines)
+
+
+def _model_of(tp: Any) -> type[BaseModel] | None:
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return tp
+    for a in typing.get_args(tp):
+        m = _model_of(a)
+        if m is not None:
+            return m
+    return None
+
+
+def _walk(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[type[BaseModel] | None, FieldInfo | None]:
+    """The model holding the key ``loc`` ends at, and its field: None when that key is not a field (unknown).
+
+    A list index or a dict key (``faults[0]``, ``trajectories.NAME``) keeps the field of its container."""
+    current: type[BaseModel] | None = model
+    holder: type[BaseModel] | None = model
+    fld: FieldInfo | None = None
+    for i, part in enumerate(loc):
+        last = i == len(loc) - 1
+        if current is not None and isinstance(part, str) and part in current.model_fields:
+            holder, fld = current, current.model_fields[part]
+            current = _model_of(fld.annotation)
+        elif last and isinstance(part, str) and current is not None:
+            return current, None
+    return holder, fld
+
+
+def _path(prefix: str, loc: tuple[Any, ...]) -> str:
+    text = prefix
+    for part in loc:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text = f"{text}.{part}" if text else str(part)
+    return text
+
+
+_RANGE_TYPES = {"greater_than", "greater_than_equal", "less_than", "less_than_equal", "finite_number"}
+
+
+def problems(err: ValidationError, model: type[BaseModel], prefix: str = "") -> list[str]:
+    """One line per error of ``err`` (raised validating ``model``), each naming the key path under ``prefix``."""
+    return list(_lines(err, model, prefix))
+
+
+def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterator[str]:
+    seen: set[str] = set()
+    for e in err.errors(include_url=False):
+        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and ("[" in p or p.startswith("function-"))))
+        where = _path(prefix, loc)
+        parent, fld = _walk(model, loc)
+        kind = e["type"]
+        value = e.get("input")
+        if kind == "extra_forbidden":
+            known = ", ".join(sorted(parent.model_fields)) if parent is not None and fld is None else ""
+            line = f"unknown key {where!r} (known keys here: {known or 'none'})"
+        elif kind == "missing":
+            line = f"missing key {where!r}" + (f": expected {describe(fld)}" if fld is not None else "")
+        elif kind == "value_error":
+            msg = e["msg"].removeprefix("Value error, ")
+            line = f"{where} = {value!r}: {msg}" if fld is not None else f"{where}: {msg}" if where else msg
+        elif kind == "assertion_error":
+            line = f"{where}: {e['msg'].removeprefix('Assertion failed, ')}"
+        elif fld is not None:
+            range_word = "out of range, " if kind in _RANGE_TYPES else ""
+            line = f"{where} = {value!r}: {range_word}expected {describe(fld)}"
+        elif kind == "model_type" or kind == "dict_type":
+            line = f"[{where}] must be a table, got {type(value).__name__}"
+        else:
+            line = f"{where} = {value!r}: {e['msg'].lower()}"
+        if line not in seen:
+            seen.add(line)
+            yield line
