@@ -40,7 +40,9 @@ class CanConfig(Section):
     channel: str = Field("hild", min_length=1, description="channel: 'can0', 'vcan0', or a virtual bus name")
     bitrate: int = Field(
         1_000_000,
-        description="nominal bitrate, passed to python-can (SocketCAN takes it from `ip link`) and the "
+        ge=10_000,
+        le=1_000_000,
+        description="nominal bitrate, one of the classical CAN bitrates (10 kbit/s .. 1 Mbit/s), passed to python-can (SocketCAN takes it from `ip link`) and the "
         "reference of the reported bus load",
         json_schema_extra=unit("bit/s"),
     )

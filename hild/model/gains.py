@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from hild import paths
 from hild.errors import ConfigError, GainsError
 from hild.model.controllers import REGISTRY
@@ -64,16 +66,16 @@ def load_gains(name_or_path: str) -> GainSet:
 
 
 def gains_to_toml(gs: GainSet, description: str = "") -> str:
-    """Render a gain set as TOML that :func:`load_gains` reads back."""
-    lines = []
+    """Render a gain set as TOML that :func:`load_gains` reads back (written by tomli_w: any description,
+    quotes and backslashes included, is quoted correctly). Units are SI, as each gains class declares them."""
+    doc: dict[str, Any] = {}
     if description:
-        lines.append(f"description = {description!r}".replace("'", '"'))
-        lines.append("")
+        doc["description"] = description
     for cname, (_, gains_cls, section) in REGISTRY.items():
         g = gs.gains[cname]
-        lines.append(f"[{section}]")
-        for name, fld in gains_cls.SPEC.items():  # type: ignore[attr-defined]  # the gains first, as in the files
-            unit = fld.unit
-            lines.append(f"{name} = {float(getattr(g, name))!r}" + (f"   # {unit}" if unit else ""))
-        lines.append("")
-    return "\n".join(lines)
+        doc[section] = {name: float(getattr(g, name)) for name in gains_cls.SPEC}  # type: ignore[attr-defined]
+    units = "; ".join(
+        f"[{section}] " + ", ".join(f"{n} {f.unit}" for n, f in cls.SPEC.items() if f.unit)  # type: ignore[attr-defined]
+        for _, cls, section in REGISTRY.values()
+    )
+    return f"# A gain set of hild (SI units: {units})\n" + tomli_w.dumps(doc)

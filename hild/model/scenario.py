@@ -308,6 +308,11 @@ def _lines(err: ConfigError, source: str) -> list[str]:
     return [line.strip() for line in text.splitlines() if line.strip()]
 
 
+def _finite_number(x: object) -> bool:
+    """A TOML number that is finite (NaN and inf are TOML numbers too)."""
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
 def _semantic_checks(v: dict[str, Any], trajectories: dict[str, Trajectory]) -> list[str]:
     problems = []
     s = v["scenario"]
@@ -319,8 +324,8 @@ def _semantic_checks(v: dict[str, Any], trajectories: dict[str, Trajectory]) -> 
     if not s["seeds"]:
         problems.append("scenario.seeds = []: expected at least one seed")
     for i, step in enumerate(v["load"]["steps"]):
-        if len(step) != 2 or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in step):
-            problems.append(f"load.steps[{i}] = {step!r}: expected [time s, force N]")
+        if len(step) != 2 or not all(_finite_number(x) for x in step):
+            problems.append(f"load.steps[{i}] = {step!r}: expected finite numbers [time s, force N]")
         elif step[0] < 0:
             problems.append(f"load.steps[{i}] = {step!r}: time must be >= 0 s")
     names = {f.name for f in dataclasses.fields(PlantParams)}
@@ -355,8 +360,9 @@ def _trajectory(name: str, table: Any, source: str) -> Trajectory:
     key = "components" if kind == "multisine" else "points"
     checked = []
     for i, pair in enumerate(pairs):
-        if len(pair) != 2 or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in pair):
+        if len(pair) != 2 or not all(_finite_number(x) for x in pair):
             what = "[amplitude m, frequency Hz]" if kind == "multisine" else "[time s, position m]"
+            what = "finite numbers " + what
             raise ConfigError(f"{source}: {where}.{key}[{i}] = {pair!r}: expected {what}")
         checked.append((float(pair[0]), float(pair[1])))
     if not checked:
