@@ -42,8 +42,8 @@ class CanConfig(Section):
         1_000_000,
         ge=10_000,
         le=1_000_000,
-        description="nominal bitrate, one of the classical CAN bitrates (10 kbit/s .. 1 Mbit/s), passed to python-can (SocketCAN takes it from `ip link`) and the "
-        "reference of the reported bus load",
+        description="nominal bitrate, a classical CAN one (10 kbit/s .. 1 Mbit/s): passed to python-can "
+        "(SocketCAN takes it from `ip link`) and the reference of the reported bus load",
         json_schema_extra=unit("bit/s"),
     )
     dbc: Path | None = Field(

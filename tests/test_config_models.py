@@ -121,7 +121,7 @@ def test_an_empty_config_stays_off_real_buses_and_a_rig_config_names_its_limits(
     assert load_config(f).can.interface == "virtual"
     rig = tmp_path / "rig.toml"
     rig.write_text("[can]\ninterface = 'socketcan'\nchannel = 'can0'\n[safety]\nposition_min = -0.04\n")
-    with pytest.raises(ConfigError, match="needs the rig's own limits: missing safety.position_max") as exc:
+    with pytest.raises(ConfigError, match=r"needs the rig's own limits: missing safety\.position_max") as exc:
         load_config(rig)
     assert all(f"safety.{k}" in str(exc.value) for k in RIG_LIMITS if k != "position_min")
 
