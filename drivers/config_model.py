@@ -30,8 +30,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import annotated_types
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
 from pydantic.fields import FieldInfo
+
+JsonDict = dict[str, JsonValue]
 
 __all__ = ["SECTION_CONFIG", "Section", "describe", "field_table", "problems", "unit"]
 
@@ -68,7 +70,7 @@ class Section(BaseModel):
         return err
 
 
-def unit(name: str) -> dict[str, str]:
+def unit(name: str) -> JsonDict:
     """``json_schema_extra`` of a field with a unit: ``Field(..., json_schema_extra=unit("Hz"))``."""
     return {"unit": name}
 
@@ -103,7 +105,8 @@ def _type_text(tp: Any) -> str:
 
 
 def _bounds(metadata: list[Any]) -> str:
-    lo = hi = None
+    lo: Any = None
+    hi: Any = None
     lo_open = hi_open = False
     for m in metadata:
         if isinstance(m, annotated_types.Ge):

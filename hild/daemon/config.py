@@ -66,7 +66,9 @@ class LoopConfig(Section):
     """``[loop]``."""
 
     rate: float = Field(1000.0, ge=100.0, le=10000.0, description="control rate", json_schema_extra=unit("Hz"))
-    wait: Literal[WAIT_STRATEGIES] = Field("auto", description="how a deadline is awaited")
+    wait: Literal[WAIT_STRATEGIES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        "auto", description="how a deadline is awaited"
+    )
     spin_margin: float = Field(
         200e-6, ge=0.0, le=0.01, description="last part of a wait spun, not slept", json_schema_extra=unit("s")
     )
@@ -96,7 +98,9 @@ class RealtimeConfig(Section):
 class ControlConfig(Section):
     """``[control]``."""
 
-    controller: Literal[controllers.NAMES] = Field("eso-bsmc", description="the control law")
+    controller: Literal[controllers.NAMES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        "eso-bsmc", description="the control law"
+    )
     gains: str = Field("tuned", description="gain set: shipped name or path")
     model: str = Field("realistic", description="scenario (name or path) whose [nominal] is the model")
 
@@ -159,7 +163,9 @@ class SimConfig(Section):
     """``[sim]``: the emulated plant of ``hild sim`` and ``hild-sim``."""
 
     scenario: str = Field("realistic", description="scenario (name or path) of the emulated plant")
-    emulator: Literal[EMULATOR_MODES] = Field("lockstep", description="how the embedded emulator runs")
+    emulator: Literal[EMULATOR_MODES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        "lockstep", description="how the embedded emulator runs"
+    )
     amp_watchdog: float = Field(
         0.0, ge=0.0, le=1.0, description="> 0 replaces the scenario's [emulator] watchdog", json_schema_extra=unit("s")
     )
