@@ -27,7 +27,7 @@ import types
 import typing
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal, Self
 
 import annotated_types
 from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
@@ -35,7 +35,7 @@ from pydantic.fields import FieldInfo
 
 JsonDict = dict[str, JsonValue]
 
-__all__ = ["SECTION_CONFIG", "Section", "describe", "field_table", "problems", "unit"]
+__all__ = ["SECTION_CONFIG", "Section", "describe", "field_table", "problems", "unit", "unit_of"]
 
 #: The model config of every section: frozen, unknown keys refused, no NaN or infinity, strict types.
 SECTION_CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=True, validate_default=False)
@@ -50,8 +50,19 @@ class Section(BaseModel):
     """
 
     model_config = SECTION_CONFIG
+    #: Keys that may also be given by position, in this order (``FaultSpec("drop", "position", at=1.0)``).
+    positional: ClassVar[tuple[str, ...]] = ()
 
-    def __init__(self, /, **data: Any) -> None:
+    def __init__(self, /, *args: Any, **data: Any) -> None:
+        if len(args) > len(self.positional):
+            raise TypeError(
+                f"{type(self).__name__} takes at most {len(self.positional)} positional arguments "
+                f"({', '.join(self.positional) or 'none'}), got {len(args)}"
+            )
+        for name, value in zip(self.positional, args, strict=False):
+            if name in data:
+                raise TypeError(f"{type(self).__name__} got {name!r} by position and by keyword")
+            data[name] = value
         try:
             super().__init__(**data)
         except ValidationError as err:
@@ -68,6 +79,10 @@ class Section(BaseModel):
     def refused(cls, err: ValidationError) -> Exception:
         """The error a direct construction raises for ``err`` (default: ``err`` itself)."""
         return err
+
+    def replace(self, **changes: Any) -> Self:
+        """A copy with ``changes``, validated like any other (``model_copy`` would not check them)."""
+        return type(self)(**{**{k: getattr(self, k) for k in type(self).model_fields}, **changes})
 
 
 def unit(name: str) -> JsonDict:
@@ -132,15 +147,23 @@ def _item_metadata(tp: Any) -> list[Any]:
     return []
 
 
+def unit_of(fld: FieldInfo) -> str:
+    """The unit a field declares (``json_schema_extra=unit(...)``), or ``""``."""
+    extra = fld.json_schema_extra
+    value = extra.get("unit") if isinstance(extra, dict) else None
+    return value if isinstance(value, str) else ""
+
+
 def describe(fld: FieldInfo) -> str:
     """What a field expects: ``number in [100, 10000] [Hz]``."""
     text = _type_text(fld.annotation) + _bounds(list(fld.metadata) or _item_metadata(fld.annotation))
-    if any(isinstance(m, annotated_types.MinLen) and m.min_length > 0 for m in fld.metadata):
+    lo = next((m.min_length for m in fld.metadata if isinstance(m, annotated_types.MinLen)), 0)
+    hi = next((m.max_length for m in fld.metadata if isinstance(m, annotated_types.MaxLen)), None)
+    if text.startswith("string") and lo > 0:
         text = "non-empty " + text
-    extra = fld.json_schema_extra
-    if isinstance(extra, dict) and extra.get("unit"):
-        text += f" [{extra['unit']}]"
-    return text
+    elif text.startswith("array") and (lo > 0 or hi is not None):
+        text += f" of {lo}..{hi} items" if hi is not None else f" of at least {lo} items"
+    return text + (f" [{unit_of(fld)}]" if unit_of(fld) else "")
 
 
 def field_table(model: type[BaseModel], title: str = "") -> str:
@@ -224,6 +247,10 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
             line = f"{where} = {value!r}: {msg}" if fld is not None else f"{where}: {msg}" if where else msg
         elif kind == "assertion_error":
             line = f"{where}: {e['msg'].removeprefix('Assertion failed, ')}"
+        elif fld is not None and isinstance(loc[-1], int) and fld.description:
+            # an item of an array: what an item is, from the field's doc ("[time s, position m] waypoints")
+            range_word = "out of range, " if kind in _RANGE_TYPES else ""
+            line = f"{where} = {value!r}: {range_word}expected {fld.description}"
         elif fld is not None:
             range_word = "out of range, " if kind in _RANGE_TYPES else ""
             line = f"{where} = {value!r}: {range_word}expected {describe(fld)}"

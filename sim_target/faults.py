@@ -25,18 +25,18 @@ spike          position, pressure         adds ``value`` to one sample at ``at``
                                           > 0
 =============  =========================  ======================================================================
 
-``--fault`` syntax: ``KIND[:TARGET][:KEY=VALUE]...`` with the keys of :data:`hild.model.scenario.FAULT_SPEC`, e.g.
+``--fault`` syntax: ``KIND[:TARGET][:KEY=VALUE]...`` with the keys of :class:`hild.model.scenario.FaultSpec`, e.g.
 ``drop:position:at=2:duration=0.1:probability=0.5`` or ``bus_off:at=1:duration=0.05``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
-from hild.errors import ConfigError
-from hild.model.scenario import FAULT_KINDS, FAULT_SPEC, FAULT_TARGETS, FaultSpec
-from hild.schema import validate
+from pydantic import ValidationError
+
+from drivers.config_model import problems
+from hild.model.scenario import FAULT_KINDS, FAULT_TARGETS, FaultSpec
 from sim_target.errors import FaultSpecError
 
 #: Kinds that act frame by frame and draw against ``probability``.
@@ -50,7 +50,7 @@ PERIODIC_KINDS = ("spike", "error_frames")
 #: The targets that are one message each, in the order the emulator indexes them.
 FRAME_TARGETS = ("position", "pressure", "valve_status")
 
-_DEFAULTS = {f.name: f.default for f in dataclasses.fields(FaultSpec) if f.name != "kind"}
+_DEFAULTS = {name: f.default for name, f in FaultSpec.model_fields.items() if name != "kind"}
 
 
 def check_fault(spec: FaultSpec, where: str = "fault") -> FaultSpec:
@@ -122,9 +122,9 @@ def parse_fault(text: str) -> FaultSpec:
             raise FaultSpecError(f"{where}: {key} is given twice")
         table[key] = value.strip() if key == "target" else _number(where, key, value)
     try:
-        spec = FaultSpec(**validate(table, FAULT_SPEC, where))
-    except ConfigError as err:
-        raise FaultSpecError(str(err)) from err
+        spec = FaultSpec.model_validate(table)
+    except ValidationError as err:
+        raise FaultSpecError(f"{where}: " + "; ".join(problems(err, FaultSpec))) from err
     return check_fault(spec, where)
 
 

@@ -3,7 +3,6 @@ stepped in lock-step on a fake clock (the emulator first, then the driver reads 
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 from collections.abc import Iterable
 from typing import Any
@@ -36,7 +35,7 @@ def variant(
     return base.with_overrides(
         noise=base.noise if noise is None else noise,
         faults=tuple(faults),
-        emulator=dataclasses.replace(base.emulator, **emulator),
+        emulator=base.emulator.replace(**emulator),
     )
 
 

@@ -10,7 +10,6 @@ benchmarks/bench_commissioning.py.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +69,7 @@ def test_tuning_from_poor_gains_on_an_identified_plant(
     model = load_model(path)
     tsc = tuning_scenario(sc, model)
     hand = load_gains("tuned").for_controller("eso-bsmc")
-    poor = dataclasses.replace(hand, k1=20.0, k2=20.0, k3=20.0, omega_o1=25.0, omega_o2=150.0)
+    poor = hand.replace(k1=20.0, k2=20.0, k3=20.0, omega_o1=25.0, omega_o2=150.0)
     spec = TuneSpec("eso-bsmc", ("sine",), plants=8, duration=2.0, delay=2, evaluations=16)
     tuner = Tuner(tsc, poor, spec, monte_carlo_plants(sc, model, 8, 0.3, spec.seed))
     best = tuner.run()
@@ -134,9 +133,7 @@ def test_cli_tune_writes_a_gain_set_that_loads(tmp_path: Path, capsys: pytest.Ca
     )
     assert code == 0
     g = load_gains(str(out))
-    assert g.for_controller("eso-bsmc") == load_gains("tuned").for_controller(
-        "eso-bsmc"
-    )  # untouched sections
+    assert g.for_controller("eso-bsmc") == load_gains("tuned").for_controller("eso-bsmc")  # untouched sections
     text = report.read_text()
     assert "pid: cost" in text and "pid tuned / nominal" in text and "MC p95 mu" in text
     assert capsys.readouterr().out.strip().startswith("pid: cost")

@@ -8,7 +8,6 @@ loop and costs it its deadlines: ``benchmarks/bench_embedded.py``), or in a thre
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -42,14 +41,13 @@ def embedded_scenario(cfg: DaemonConfig, scenario: Scenario) -> Scenario:
     em = scenario.emulator
     if min(em.position_rate, em.pressure_rate) < cfg.loop.rate:
         log.info("emulated sensors raised to the loop's %g Hz", cfg.loop.rate)
-        em = dataclasses.replace(
-            em,
+        em = em.replace(
             position_rate=max(em.position_rate, cfg.loop.rate),
             pressure_rate=max(em.pressure_rate, cfg.loop.rate),
             integration_rate=max(em.integration_rate, 2 * cfg.loop.rate),
         )
     if cfg.sim.amp_watchdog > 0:
-        em = dataclasses.replace(em, watchdog=cfg.sim.amp_watchdog)
+        em = em.replace(watchdog=cfg.sim.amp_watchdog)
     return scenario.with_overrides(emulator=em) if em is not scenario.emulator else scenario
 
 

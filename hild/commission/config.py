@@ -1,5 +1,5 @@
-"""The excitation config: an ``[excite]`` table (and ``[limits]``) in a TOML file, validated by
-:mod:`hild.schema`.
+"""The excitation config: an ``[excite]`` table (and ``[limits]``) in a TOML file, each key declared once in
+:class:`ExciteSection` and :class:`~hild.commission.limits.LimitsTable`.
 
 Shipped default: ``configs/excite.toml``. Layout (SI)::
 
@@ -27,36 +27,48 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+from pydantic import Field
+
+from drivers.config_model import unit
 from hild import paths
 from hild.commission.excitation import ExcitationProfile, Multisine, OpenLoopCommand, Shape, Sweep
-from hild.commission.limits import LIMITS_SPEC, Limits
+from hild.commission.limits import Limits, LimitsTable
 from hild.errors import ConfigError
 from hild.model.controllers import NAMES
-from hild.schema import Field, load_toml, validate
+from hild.tables import Section, check, fail, load_toml
 
-_POS: dict[str, Any] = {"min": 0.0, "min_exclusive": True}
 
-EXCITE_SPEC: dict[str, Any] = {
-    "kind": Field(str, default="multisine", choices=("multisine", "chirp")),
-    "amplitude": Field(float, default=0.005, **_POS, max=0.5, unit="m"),
-    "amplitude_v": Field(float, default=0.2, **_POS, max=10.0, unit="V"),
-    "offset": Field(float, default=0.0, min=-0.5, max=0.5, unit="m"),
-    "f_lo": Field(float, default=0.2, **_POS, max=1000.0, unit="Hz"),
-    "f_hi": Field(float, default=20.0, **_POS, max=1000.0, unit="Hz"),
-    "duration": Field(float, default=20.0, **_POS, max=3600.0, unit="s"),
-    "ramp": Field(float, default=1.0, min=0.0, max=60.0, unit="s"),
-    "slope": Field(float, default=None, min=0.0, max=2.0, unit="-"),
-    "period": Field(float, default=10.0, **_POS, max=600.0, unit="s"),
-    "components": Field(int, default=40, min=1, max=2000),
-    "sweep": Field(str, default="log", choices=("log", "linear")),
-    "controller": Field(str, default="pid", choices=NAMES),
-    "gains": Field(str, default="tuned"),
-    "gain_scale": Field(float, default=0.5, **_POS, max=1.0, unit="x"),
-}
+def _f(default: Any, unit_: str = "", desc: str = "", **bounds: Any) -> Any:
+    return Field(default, description=desc, json_schema_extra=unit(unit_), **bounds)
 
-FILE_SPEC: dict[str, Any] = {"excite": EXCITE_SPEC, "limits": LIMITS_SPEC}
+
+class ExciteSection(Section):
+    """``[excite]``: the profile and the safe controller that tracks it."""
+
+    kind: Literal["multisine", "chirp"] = _f("multisine")
+    amplitude: float = _f(0.005, "m", "peak position excursion about offset (closed loop)", gt=0.0, le=0.5)
+    amplitude_v: float = _f(0.2, "V", "peak command (open loop only)", gt=0.0, le=10.0)
+    offset: float = _f(0.0, "m", ge=-0.5, le=0.5)
+    f_lo: float = _f(0.2, "Hz", gt=0.0, le=1000.0)
+    f_hi: float = _f(20.0, "Hz", gt=0.0, le=1000.0)
+    duration: float = _f(20.0, "s", gt=0.0, le=3600.0)
+    ramp: float = _f(1.0, "s", "raised-cosine soft start and stop", ge=0.0, le=60.0)
+    slope: float | None = _f(None, "-", "amplitude ~ f^-slope (absent: 1 closed loop, 0 open loop)", ge=0.0, le=2.0)
+    period: float = _f(10.0, "s", "multisine period (frequency resolution 1/period)", gt=0.0, le=600.0)
+    components: int = _f(40, "", "multisine lines, log-spaced", ge=1, le=2000)
+    sweep: Literal["log", "linear"] = _f("log", "", "chirp law")
+    controller: Literal[NAMES] = _f("pid", "", "the safe controller tracking the profile")  # type: ignore[valid-type]
+    gains: str = _f("tuned", "", "its gain set (name or path)")
+    gain_scale: float = _f(0.5, "x", "its gains times this (conservative)", gt=0.0, le=1.0)
+
+
+class ExciteFile(Section):
+    """An excitation config file."""
+
+    excite: ExciteSection = ExciteSection()
+    limits: LimitsTable = LimitsTable()
 
 
 @dataclass(frozen=True)
@@ -93,8 +105,8 @@ def config_from_dict(
     raw = dict(raw)
     if overrides:
         raw["excite"] = {**raw.get("excite", {}), **{k: v for k, v in overrides.items() if v is not None}}
-    v = validate(raw, FILE_SPEC, source)
-    e = v["excite"]
+    v = check(ExciteFile, raw, source)
+    e = v.excite.model_dump()
     problems = []
     if e["f_hi"] <= e["f_lo"]:
         problems.append(f"excite.f_hi = {e['f_hi']!r}: must be above excite.f_lo = {e['f_lo']!r} [Hz]")
@@ -108,12 +120,12 @@ def config_from_dict(
         if e["period"] > e["duration"]:
             problems.append(f"excite.period = {e['period']!r}: longer than excite.duration = {e['duration']!r} [s]")
     try:
-        limits = Limits.from_table(v["limits"])
+        limits = Limits.from_table(v.limits)
     except ConfigError as err:
         problems.append(str(err))
         limits = Limits()
     if problems:
-        raise ConfigError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
+        raise fail(source, problems)
     return ExciteConfig(e, limits, source)
 
 

@@ -9,7 +9,6 @@ noisy sensors; the input noise and the true state stay unknown to identification
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Callable
 
@@ -35,9 +34,9 @@ def safe_controller(name: str, gains: str, gain_scale: float, nominal: PlantPara
     observers keep their bandwidths)."""
     g = load_gains(gains).for_controller(name)
     if name == "pid":
-        g = dataclasses.replace(g, kp=g.kp * gain_scale, ki=g.ki * gain_scale, kd=g.kd * gain_scale)
+        g = g.replace(kp=g.kp * gain_scale, ki=g.ki * gain_scale, kd=g.kd * gain_scale)
     else:
-        g = dataclasses.replace(g, k1=g.k1 * gain_scale, k2=g.k2 * gain_scale, k3=g.k3 * gain_scale)
+        g = g.replace(k1=g.k1 * gain_scale, k2=g.k2 * gain_scale, k3=g.k3 * gain_scale)
     return controllers.make(name, g, nominal, 1.0 / rate)
 
 

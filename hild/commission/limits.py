@@ -19,51 +19,55 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
+from pydantic import Field, field_validator
 
+from drivers.config_model import unit
 from hild.commission.excitation import ExcitationProfile, OpenLoopCommand
 from hild.errors import ConfigError, ExcitationError
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
-from hild.schema import Field
-
-LIMITS_SPEC: dict[str, Field] = {
-    "position_min": Field(float, default=-0.05, min=-0.5, max=0.5, unit="m"),
-    "position_max": Field(float, default=0.05, min=-0.5, max=0.5, unit="m"),
-    "pressure_max": Field(float, default=6.0e6, min=0.0, min_exclusive=True, unit="Pa, |P_L|"),
-    "command_max": Field(float, default=10.0, min=0.0, min_exclusive=True, unit="V"),
-    "velocity_max": Field(float, default=0.5, min=0.0, min_exclusive=True, unit="m/s"),
-    "margin": Field(float, default=1.5, min=1.0, max=10.0, unit="x"),
-    "position_allowance": Field(float, default=0.002, min=0.0, max=0.1, unit="m"),
-}
+from hild.tables import Section
 
 
-@dataclass(frozen=True)
-class Limits:
-    """The envelope an excitation must stay in: the supervisor's limits, SI."""
+class LimitsTable(Section):
+    """``[limits]`` of an excitation config: the envelope an excitation must stay in, SI."""
 
-    position_min: float = -0.05
-    position_max: float = 0.05
-    pressure_max: float = 6.0e6  # |P_L|
-    command_max: float = 10.0
-    velocity_max: float = 0.5
-    margin: float = 1.5
-    position_allowance: float = 0.002
+    position_min: float = Field(-0.05, ge=-0.5, le=0.5, json_schema_extra=unit("m"))
+    position_max: float = Field(0.05, ge=-0.5, le=0.5, json_schema_extra=unit("m"))
+    pressure_max: float = Field(6.0e6, gt=0.0, le=40e6, json_schema_extra=unit("Pa, |P_L|"))
+    command_max: float = Field(10.0, gt=0.0, le=10.0, json_schema_extra=unit("V"))
+    velocity_max: float = Field(0.5, gt=0.0, le=10.0, json_schema_extra=unit("m/s"))
+    margin: float = Field(1.5, ge=1.0, le=10.0, description="peaks are multiplied by this", json_schema_extra=unit("x"))
+    position_allowance: float = Field(
+        0.002, ge=0.0, le=0.1, description="added to the position peaks on each side", json_schema_extra=unit("m")
+    )
+
+
+class Limits(LimitsTable):
+    """The envelope an excitation must stay in: ``[limits]``, or the supervisor's (``daemon_limits``), SI."""
+
     #: Steepest command the supervisor passes unchanged [V/s] (its slew limit; none in an excitation config).
-    command_rate_max: float = math.inf
+    command_rate_max: float = Field(math.inf, gt=0.0, allow_inf_nan=True, json_schema_extra=unit("V/s"))
     #: Where each limit came from, for the messages: ``(("position_min", "safety.position_min of rig.toml"),)``;
     #: a limit not listed is named ``limits.<name>``.
     labels: tuple[tuple[str, str], ...] = ()
+
+    @field_validator("command_rate_max")
+    @classmethod
+    def _not_nan(cls, value: float) -> float:
+        if math.isnan(value):
+            raise ValueError("must be a number > 0 (inf: no slew limit)")
+        return value
 
     def label(self, name: str) -> str:
         """The config key limit ``name`` came from."""
         return dict(self.labels).get(name, f"limits.{name}")
 
     @classmethod
-    def from_table(cls, table: dict[str, Any]) -> Limits:
-        lim = cls(**table)
+    def from_table(cls, table: LimitsTable) -> Limits:
+        lim = cls(**table.model_dump())
         if lim.position_max - lim.position_min <= 2.0 * lim.position_allowance:
             raise ConfigError(
                 f"limits.position_min = {lim.position_min!r}, limits.position_max = {lim.position_max!r}: "

@@ -20,10 +20,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+from pydantic import Field, create_model
+
+from drivers.config_model import unit
 from hild.commission.estimate import LUMPED, Estimate
 from hild.errors import ConfigError
-from hild.model.params import PlantParams, params_from_table, params_spec
-from hild.schema import Field, load_toml, validate
+from hild.model.params import ParamsTable, PlantParams, params_from_table
+from hild.model.scenario import Noise
+from hild.tables import Section, check, load_toml
 
 #: [nominal] field -> the lumped estimate its uncertainty comes from.
 UNCERTAINTY_OF = {
@@ -40,29 +45,53 @@ NOISE_KEYS = ("position", "input", "pressure")
 NOISE_UNITS = {"position": "m rms", "input": "V rms", "pressure": "Pa rms per chamber"}
 MAX_REL = 10.0
 
-_EST = {
-    "value": Field(float, default=None),
-    "low": Field(float, default=None),
-    "high": Field(float, default=None),
-    "unit": Field(str, default=""),
-    "interval": Field(str, default=""),
-}
 
-MODEL_SPEC: dict[str, Any] = {
-    "model": {
-        "source": Field(str, default=""),
-        "method": Field(str, default=""),
-        "description": Field(str, default=""),
-        "samples": Field(int, default=0, min=0),
-        "rate_Hz": Field(float, default=0.0, min=0.0),
-        "nrmse_position": Field(float, default=None, min=0.0),
-        "nrmse_load_pressure": Field(float, default=None, min=0.0),
-    },
-    "nominal": params_spec(),
-    "uncertainty": {k: Field(float, default=None, min=0.0, max=MAX_REL, unit="relative") for k in UNCERTAINTY_OF},
-    "noise": {k: Field(float, default=0.0, min=0.0, unit=u) for k, u in NOISE_UNITS.items()},
-    "estimates": {k: dict(_EST) for k in (*LUMPED, *(f"noise_{n}" for n in NOISE_KEYS))},
-}
+class ModelInfo(Section):
+    """``[model]``: where the model came from and how well it fits."""
+
+    source: str = Field("", description="the recording")
+    method: str = Field("", description="the identification method")
+    description: str = Field("", description="free text")
+    samples: int = Field(0, ge=0, le=10**12, description="samples used")
+    rate_Hz: float = Field(0.0, ge=0.0, le=1e6, description="their rate", json_schema_extra=unit("Hz"))
+    nrmse_position: float | None = Field(None, ge=0.0, le=1e6, description="normalised RMS error of the fit")
+    nrmse_load_pressure: float | None = Field(None, ge=0.0, le=1e6, description="normalised RMS error of the fit")
+
+
+class EstimateTable(Section):
+    """``[estimates.NAME]``: one estimate and its 95% interval."""
+
+    value: float | None = Field(None, description="the estimate")
+    low: float | None = Field(None, description="95% low")
+    high: float | None = Field(None, description="95% high")
+    unit: str = Field("", description="its unit")
+    interval: str = Field("", description="how the interval was found")
+
+
+#: ``[uncertainty]``: relative 95% half-widths of [nominal] fields, each at most MAX_REL.
+Uncertainty: type[Section] = create_model(  # type: ignore[call-overload]
+    "Uncertainty",
+    __base__=Section,
+    **{k: (float | None, Field(None, ge=0.0, le=MAX_REL, json_schema_extra=unit("relative"))) for k in UNCERTAINTY_OF},
+)
+
+#: ``[estimates]``: one table per lumped estimate and noise level.
+Estimates: type[Section] = create_model(  # type: ignore[call-overload]
+    "Estimates",
+    __base__=Section,
+    **{k: (EstimateTable, EstimateTable()) for k in (*LUMPED, *(f"noise_{n}" for n in NOISE_KEYS))},
+)
+
+
+class ModelFile(Section):
+    """A model file; its ``[nominal]`` is a scenario's (:data:`hild.model.params.ParamsTable`), its ``[noise]``
+    a scenario's :class:`~hild.model.scenario.Noise`."""
+
+    model: ModelInfo = ModelInfo()
+    nominal: ParamsTable = Field(default_factory=ParamsTable)  # type: ignore[valid-type]
+    uncertainty: Uncertainty = Field(default_factory=Uncertainty)  # type: ignore[valid-type]
+    noise: Noise = Noise()
+    estimates: Estimates = Field(default_factory=Estimates)  # type: ignore[valid-type]
 
 
 @dataclass(frozen=True)
@@ -77,72 +106,58 @@ class Model:
     source: str = ""
 
 
-def _num(x: float) -> str:
-    return repr(float(x))
-
-
 def model_toml(ident: Any, description: str = "") -> str:
-    """Render an :class:`~hild.commission.identify.Identification` as a model file."""
+    """Render an :class:`~hild.commission.identify.Identification` as a model file (written by tomli_w)."""
     fit = ident.fit.get(ident.method, {})
-    lines = [
-        "# The plant identified by `hild identify`; a scenario's [nominal] model (see hild.commission.model).",
-        "",
-        "[model]",
-        f"source = {_quote(ident.source)}",
-        f"method = {_quote(ident.method)}",
-        f"description = {_quote(description)}",
-        f"samples = {int(ident.samples)}",
-        f"rate_Hz = {_num(round(ident.rate, 6))}",
-    ]
+    info: dict[str, Any] = {
+        "source": str(ident.source),
+        "method": str(ident.method),
+        "description": description,
+        "samples": int(ident.samples),
+        "rate_Hz": float(round(ident.rate, 6)),
+    }
     for key, name in (("nrmse_y", "nrmse_position"), ("nrmse_p_l", "nrmse_load_pressure")):
         if key in fit and math.isfinite(fit[key]):
-            lines.append(f"{name} = {_num(fit[key])}")
-    lines += ["", "[nominal]"]
-    for f in dataclasses.fields(PlantParams):
-        lines.append(f"{f.name} = {_num(getattr(ident.params, f.name))}")
-    lines += ["", "[uncertainty]   # relative 95% half-widths"]
+            info[name] = float(fit[key])
+    nominal = {f.name: float(getattr(ident.params, f.name)) for f in dataclasses.fields(PlantParams)}
+    uncertainty: dict[str, float] = {}
     for field_name, est_name in UNCERTAINTY_OF.items():
         e = ident.estimates.get(est_name)
         if e is not None and e.interval not in ("given", "fixed"):
             rel = e.rel_halfwidth
-            lines.append(f"{field_name} = {_num(min(rel, MAX_REL) if math.isfinite(rel) else MAX_REL)}")
-    lines += ["", "[noise]"]
-    for k in NOISE_KEYS:
-        v = ident.noise[k].value
-        lines.append(f"{k} = {_num(v if math.isfinite(v) else 0.0)}   # {NOISE_UNITS[k]}")
+            uncertainty[field_name] = float(min(rel, MAX_REL) if math.isfinite(rel) else MAX_REL)
+    noise = {k: float(v) if math.isfinite(v := ident.noise[k].value) else 0.0 for k in NOISE_KEYS}
     entries = [(k, e, LUMPED[k][0]) for k, e in ident.estimates.items()]
     entries += [(f"noise_{k}", e, NOISE_UNITS[k]) for k, e in ident.noise.items()]
-    for name, e, unit in entries:
-        lines += ["", f"[estimates.{name}]"]
-        for key in ("value", "low", "high"):
-            x = getattr(e, key)
-            if math.isfinite(x):
-                lines.append(f"{key} = {_num(x)}")
-        lines += [f"unit = {_quote(unit)}", f"interval = {_quote(e.interval)}"]
-    return "\n".join(lines) + "\n"
-
-
-def _quote(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    estimates: dict[str, dict[str, Any]] = {}
+    for name, e, unit_name in entries:
+        table: dict[str, Any] = {k: float(x) for k in ("value", "low", "high") if math.isfinite(x := getattr(e, k))}
+        estimates[name] = {**table, "unit": unit_name, "interval": str(e.interval)}
+    doc = {"model": info, "nominal": nominal, "uncertainty": uncertainty, "noise": noise, "estimates": estimates}
+    header = (
+        "# The plant identified by `hild identify`; a scenario's [nominal] model (see hild.commission.model).\n"
+        "# [uncertainty]: relative 95% half-widths; [noise]: "
+        + ", ".join(f"{k} [{u}]" for k, u in NOISE_UNITS.items())
+        + "\n"
+    )
+    return header + tomli_w.dumps(doc)
 
 
 def model_from_dict(raw: dict[str, Any], source: str = "<model>") -> Model:
-    v = validate(raw, MODEL_SPEC, source)
-    if not any(x is not None for x in v["nominal"].values() if not isinstance(x, dict)):
+    v = check(ModelFile, raw, source)
+    nom = v.nominal
+    if all(getattr(nom, f.name) is None for f in dataclasses.fields(PlantParams)):
         raise ConfigError(f"{source}: [nominal] is empty: not a model file")
-    nominal = params_from_table(v["nominal"], PlantParams())
-    estimates = {
-        k: Estimate(
-            e["value"],
-            e["low"] if e["low"] is not None else e["value"],
-            e["high"] if e["high"] is not None else e["value"],
-            e["interval"],
-        )
-        for k, e in v["estimates"].items()
-        if e["value"] is not None
-    }
-    unc = {k: x for k, x in v["uncertainty"].items() if x is not None}
-    return Model(nominal, unc, dict(v["noise"]), dict(v["model"]), estimates, source)
+    nominal = params_from_table(nom, PlantParams())
+    estimates = {}
+    for k in Estimates.model_fields:
+        e = getattr(v.estimates, k)
+        if e.value is not None:
+            low = e.low if e.low is not None else e.value
+            high = e.high if e.high is not None else e.value
+            estimates[k] = Estimate(e.value, low, high, e.interval)
+    unc = {k: x for k in Uncertainty.model_fields if (x := getattr(v.uncertainty, k)) is not None}
+    return Model(nominal, unc, v.noise.model_dump(), v.model.model_dump(), estimates, source)
 
 
 def load_model(path: str | Path) -> Model:

@@ -99,7 +99,7 @@ def set_gains(g: Any, values: dict[str, float]) -> Any:
             changes.update(k1=v, k2=v, k3=v)
         else:
             changes[name] = v
-    return dataclasses.replace(g, **changes)
+    return g.replace(**changes)
 
 
 def tuning_plants(

@@ -89,7 +89,9 @@ class RealtimeConfig(Section):
     sched_fifo: bool = Field(True, description="run the loop under SCHED_FIFO")
     priority: int = Field(80, ge=1, le=99, description="its FIFO priority")
     cpus: list[Annotated[int, Field(ge=0, le=4095)]] = Field(
-        default_factory=list, max_length=4096, description="CPUs the loop thread is pinned to ([]: not pinned)"
+        default_factory=list,
+        max_length=4096,
+        description="CPU numbers (0..4095) the loop thread is pinned to ([]: not pinned)",
     )
     mlockall: bool = Field(True, description="lock the process's memory")
     gc: Literal["freeze", "default"] = Field("freeze", description="garbage collector policy")

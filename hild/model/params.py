@@ -13,8 +13,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from pydantic import Field, create_model
 
-from hild.schema import Field
+from drivers.config_model import unit
+from hild.tables import Section
 
 Scalar = Any  # float, or a numpy array for vectorised use
 
@@ -123,21 +125,37 @@ _UNITS = {
 }
 
 
-def params_spec() -> dict[str, Any]:
-    """Schema of a ``[nominal]``/``[truth]`` table: every field optional and positive, with its unit; a ``scale``
-    sub-table multiplies fields after the explicit values are applied."""
-    spec: dict[str, Any] = {}
-    for f in dataclasses.fields(PlantParams):
-        spec[f.name] = Field(float, default=None, min=0.0, min_exclusive=f.name != "valve_tau", unit=_UNITS[f.name])
-    spec["scale"] = {
-        f.name: Field(float, default=None, min=0.0, min_exclusive=True, unit="x")
+def _param(name: str) -> Any:
+    bound = {"ge": 0.0} if name == "valve_tau" else {"gt": 0.0}
+    return (float | None, Field(None, **bound, description=f"PlantParams.{name}", json_schema_extra=unit(_UNITS[name])))
+
+
+#: A ``scale`` sub-table: factors (> 0) that multiply parameters after the explicit values are applied.
+ParamScale: type[Section] = create_model(  # type: ignore[call-overload]
+    "ParamScale",
+    __base__=Section,
+    __doc__="Factors (> 0) that multiply plant parameters.",
+    **{
+        f.name: (float | None, Field(None, gt=0.0, description=f"x PlantParams.{f.name}", json_schema_extra=unit("x")))
         for f in dataclasses.fields(PlantParams)
-    }
-    return spec
+    },
+)
+
+#: A ``[nominal]``/``[truth]`` table: every :class:`PlantParams` field optional, positive (``valve_tau`` >= 0) and
+#: finite, with its unit; ``scale`` multiplies. The keys are the dataclass's fields: declared there once.
+ParamsTable: type[Section] = create_model(  # type: ignore[call-overload]
+    "ParamsTable",
+    __base__=Section,
+    __doc__="Plant parameters overriding a base set, then scaled.",
+    scale=(ParamScale, Field(default_factory=ParamScale, description="factors applied after the values")),
+    **{f.name: _param(f.name) for f in dataclasses.fields(PlantParams)},
+)
 
 
-def params_from_table(table: dict[str, Any], base: PlantParams) -> PlantParams:
-    """Apply a table validated against :func:`params_spec`: explicit values override ``base``, then ``scale``."""
-    values = {k: v for k, v in table.items() if k != "scale" and v is not None}
-    factors = {k: v for k, v in table.get("scale", {}).items() if v is not None}
-    return base.replace(**values).scaled(**factors)
+def params_from_table(table: Any, base: PlantParams) -> PlantParams:
+    """Apply a validated :data:`ParamsTable`: explicit values override ``base``, then ``scale`` multiplies."""
+    values = {f.name: getattr(table, f.name) for f in dataclasses.fields(PlantParams)}
+    factors = {f.name: getattr(table.scale, f.name) for f in dataclasses.fields(PlantParams)}
+    return base.replace(**{k: v for k, v in values.items() if v is not None}).scaled(
+        **{k: v for k, v in factors.items() if v is not None}
+    )

@@ -25,14 +25,17 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal
 
+from pydantic import Field, ValidationError, field_validator
+
+from drivers.config_model import problems, unit
 from hild import paths
 from hild.errors import ConfigError, ScenarioError
-from hild.model.params import UNCERTAIN, PlantParams, params_from_table, params_spec
+from hild.model.params import UNCERTAIN, ParamsTable, PlantParams, params_from_table
 from hild.model.plant import LoadProfile
 from hild.model.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
-from hild.schema import Field, load_toml, positive, validate
+from hild.tables import Section, check, fail, load_toml
 
 #: The longest RK4 step of the offline plant [s]: the realistic scenario's at 1 kHz (substeps = 1).
 MAX_INTEGRATION_STEP = 1e-3
@@ -52,75 +55,156 @@ FAULT_KINDS = (
 FAULT_TARGETS = ("position", "pressure", "valve_status", "all")
 
 
-SCENARIO_SPEC: dict[str, Any] = {
-    "scenario": {
-        "name": Field(str),
-        "description": Field(str, default=""),
-        "duration": positive(float, 10.0, max=3600.0, unit="s"),
-        "rate": Field(float, default=1000.0, min=50.0, max=20000.0, unit="Hz"),
-        "substeps": Field(int, default=2, min=1, max=64),
-        "seeds": Field(list, default=[1, 2, 3], item=int, min=0),
-        "trajectory": Field(str, default="sine"),
-        "initial_position": Field(float, default=0.0, min=-0.5, max=0.5, unit="m"),
-        "nominal_file": Field(str, default=""),
-    },
-    "nominal": params_spec(),
-    "truth": params_spec(),
-    "noise": {
-        "position": Field(float, default=0.0, min=0.0, max=0.01, unit="m rms"),
-        "input": Field(float, default=0.0, min=0.0, max=5.0, unit="V rms"),
-        "pressure": Field(float, default=0.0, min=0.0, max=5e6, unit="Pa rms"),
-    },
-    "load": {
-        "sine_amplitude": Field(float, default=0.0, min=-1e6, max=1e6, unit="N"),
-        "sine_frequency": Field(float, default=0.0, min=0.0, max=1000.0, unit="Hz"),
-        "steps": Field(list, default=[], item=list),
-    },
-    "monte_carlo": {
-        "spread": Field(float, default=0.3, min=0.0, max=0.9, unit="relative"),
-        "parameters": Field(list, default=list(UNCERTAIN), item=str),
-        "seed": Field(int, default=7, min=0),
-    },
-    "emulator": {
-        "position_rate": Field(float, default=1000.0, min=1.0, max=10000.0, unit="Hz"),
-        "pressure_rate": Field(float, default=1000.0, min=1.0, max=10000.0, unit="Hz"),
-        "status_rate": Field(float, default=100.0, min=1.0, max=1000.0, unit="Hz"),
-        "watchdog": Field(float, default=0.005, min=0.0005, max=1.0, unit="s"),
-        "integration_rate": Field(float, default=2000.0, min=1.0 / MAX_INTEGRATION_STEP, max=20000.0, unit="Hz"),
-        "sensor_latency": Field(float, default=0.0, min=0.0, max=0.1, unit="s"),
-    },
-}
+def _f(default: Any = ..., desc: str = "", unit_: str = "", **bounds: Any) -> Any:
+    return Field(default, description=desc, json_schema_extra=unit(unit_), **bounds)
 
-_TRAJ_SPECS: dict[str, dict[str, Field]] = {
-    "sine": {
-        "amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"),
-        "frequency": positive(float, 1.0, unit="Hz"),
-        "offset": Field(float, default=0.0, unit="m"),
-    },
-    "square": {
-        "amplitude": Field(float, default=0.01, min=-0.5, max=0.5, unit="m"),
-        "frequency": positive(float, 0.5, unit="Hz"),
-        "prefilter": positive(float, 20.0, unit="rad/s"),
-    },
-    "multisine": {"components": Field(list, default=[[0.005, 0.5], [0.003, 1.0], [0.002, 2.0]], item=list)},
-    "chirp": {
-        "amplitude": Field(float, default=0.005, min=-0.5, max=0.5, unit="m"),
-        "f0": positive(float, 0.1, unit="Hz"),
-        "f1": positive(float, 5.0, unit="Hz"),
-        "sweep": positive(float, 10.0, unit="s"),
-    },
-    "waypoints": {"points": Field(list, item=list), "prefilter": positive(float, 20.0, unit="rad/s")},
-}
 
-FAULT_SPEC: dict[str, Field] = {
-    "kind": Field(str, choices=FAULT_KINDS),
-    "target": Field(str, default="all", choices=FAULT_TARGETS),
-    "at": Field(float, default=0.0, min=0.0, unit="s"),
-    "duration": Field(float, default=0.0, min=0.0, unit="s (0: until the end)"),
-    "probability": Field(float, default=1.0, min=0.0, max=1.0),
-    "delay": Field(float, default=0.0, min=0.0, max=1.0, unit="s"),
-    "value": Field(float, default=0.0, unit="m or Pa"),
-    "period": Field(float, default=0.0, min=0.0, unit="s"),
+#: The most seeds, load steps, waypoints or multisine lines a scenario may hold (each is a loop or an array).
+MAX_ITEMS = 100_000
+
+Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
+class ScenarioSection(Section):
+    """``[scenario]``."""
+
+    name: str = _f(desc="the scenario's name")
+    description: str = _f("", "free text")
+    duration: float = _f(10.0, "simulated time", "s", gt=0.0, le=3600.0)
+    rate: float = _f(1000.0, "control rate", "Hz", ge=50.0, le=20000.0)
+    substeps: int = _f(2, "RK4 steps per control period", ge=1, le=64)
+    seeds: list[Annotated[int, Field(ge=0, le=2**63 - 1)]] = _f(
+        [1, 2, 3], "noise seeds (integers >= 0), one run each", min_length=1, max_length=1000
+    )
+    trajectory: str = _f("sine", "the default trajectory")
+    initial_position: float = _f(0.0, "", "m", ge=-0.5, le=0.5)
+    nominal_file: str = _f("", "a model file whose [nominal] is the base (relative to this file)")
+
+
+class Noise(Section):
+    """``[noise]``: sensor and input noise."""
+
+    position: float = _f(0.0, "", "m rms", ge=0.0, le=0.01)
+    input: float = _f(0.0, "", "V rms", ge=0.0, le=5.0)
+    pressure: float = _f(0.0, "each chamber", "Pa rms", ge=0.0, le=5e6)
+
+
+class LoadSection(Section):
+    """``[load]``: external force, a sine plus cumulative steps."""
+
+    sine_amplitude: float = _f(0.0, "", "N", ge=-1e6, le=1e6)
+    sine_frequency: float = _f(0.0, "", "Hz", ge=0.0, le=1000.0)
+    steps: list[Pair] = _f([], "[time s, force N] pairs, cumulative", max_length=MAX_ITEMS)
+
+    @field_validator("steps")
+    @classmethod
+    def _times(cls, steps: list[list[float]]) -> list[list[float]]:
+        for i, (t, f) in enumerate(steps):
+            if t < 0.0 or abs(f) > 1e7:
+                raise ValueError(f"step {i} = {[t, f]!r}: time must be >= 0 s and |force| <= 1e7 N")
+        return steps
+
+
+class MonteCarloSpec(Section):
+    """``[monte_carlo]``."""
+
+    positional: ClassVar[tuple[str, ...]] = ("spread", "parameters", "seed")
+
+    spread: float = _f(0.3, "relative spread, +-", "relative", ge=0.0, le=0.9)
+    parameters: tuple[str, ...] = Field(UNCERTAIN, strict=False, max_length=64, description="PlantParams fields spread")
+    seed: int = _f(7, "", ge=0, le=2**63 - 1)
+
+    @field_validator("parameters")
+    @classmethod
+    def _names(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        known = {f.name for f in dataclasses.fields(PlantParams)}
+        for p in names:
+            if p not in known:
+                raise ValueError(f"{p!r} is not a plant parameter (one of {', '.join(sorted(known))})")
+        return names
+
+
+class EmulatorSpec(Section):
+    """``[emulator]``: what the CAN plant emulator sends and how it integrates."""
+
+    position_rate: float = _f(1000.0, "position frames", "Hz", ge=1.0, le=10000.0)
+    pressure_rate: float = _f(1000.0, "pressure frames", "Hz", ge=1.0, le=10000.0)
+    status_rate: float = _f(100.0, "valve status frames", "Hz", ge=1.0, le=1000.0)
+    watchdog: float = _f(0.005, "amplifier command watchdog", "s", ge=0.0005, le=1.0)
+    integration_rate: float = _f(2000.0, "RK4 steps per second", "Hz", ge=1.0 / MAX_INTEGRATION_STEP, le=20000.0)
+    sensor_latency: float = _f(0.0, "", "s", ge=0.0, le=0.1)
+
+
+class FaultSpec(Section):
+    """A ``[[faults]]`` table: one scripted fault of the emulator (see :mod:`sim_target.faults`)."""
+
+    positional: ClassVar[tuple[str, ...]] = ("kind", "target")
+
+    kind: Literal[FAULT_KINDS] = _f(desc="what goes wrong")  # type: ignore[valid-type]
+    target: Literal[FAULT_TARGETS] = _f("all", "which message(s)")  # type: ignore[valid-type]
+    at: float = _f(0.0, "start, after the emulator's first step", "s", ge=0.0, le=1e6)
+    duration: float = _f(0.0, "0: until the end", "s", ge=0.0, le=1e6)
+    probability: float = _f(1.0, "per frame", ge=0.0, le=1.0)
+    delay: float = _f(0.0, "", "s", ge=0.0, le=1.0)
+    value: float = _f(0.0, "offset or spike", "m or Pa", ge=-1e9, le=1e9)
+    period: float = _f(0.0, "repeat period (0: once)", "s", ge=0.0, le=1e6)
+
+
+class ScenarioFile(Section):
+    """A scenario file but its ``[trajectories.NAME]`` tables (dispatched on their ``type``)."""
+
+    scenario: ScenarioSection
+    nominal: ParamsTable = Field(default_factory=ParamsTable)  # type: ignore[valid-type]
+    truth: ParamsTable = Field(default_factory=ParamsTable)  # type: ignore[valid-type]
+    noise: Noise = Noise()
+    load: LoadSection = LoadSection()
+    monte_carlo: MonteCarloSpec = MonteCarloSpec()
+    emulator: EmulatorSpec = EmulatorSpec()
+    faults: list[FaultSpec] = Field([], max_length=1000, description="scripted faults")
+
+
+class SineTable(Section):
+    type: Literal["sine"]
+    amplitude: float = _f(0.01, "", "m", ge=-0.5, le=0.5)
+    frequency: float = _f(1.0, "", "Hz", gt=0.0, le=1000.0)
+    offset: float = _f(0.0, "", "m", ge=-0.5, le=0.5)
+
+
+class SquareTable(Section):
+    type: Literal["square"]
+    amplitude: float = _f(0.01, "", "m", ge=-0.5, le=0.5)
+    frequency: float = _f(0.5, "", "Hz", gt=0.0, le=1000.0)
+    prefilter: float = _f(20.0, "", "rad/s", gt=0.0, le=1e5)
+
+
+class MultisineTable(Section):
+    type: Literal["multisine"]
+    components: list[Pair] = _f(
+        [[0.005, 0.5], [0.003, 1.0], [0.002, 2.0]], "[amplitude m, frequency Hz] lines", min_length=1,
+        max_length=MAX_ITEMS,
+    )  # fmt: skip
+
+
+class ChirpTable(Section):
+    type: Literal["chirp"]
+    amplitude: float = _f(0.005, "", "m", ge=-0.5, le=0.5)
+    f0: float = _f(0.1, "", "Hz", gt=0.0, le=1000.0)
+    f1: float = _f(5.0, "", "Hz", gt=0.0, le=1000.0)
+    sweep: float = _f(10.0, "", "s", gt=0.0, le=3600.0)
+
+
+class WaypointsTable(Section):
+    type: Literal["waypoints"]
+    points: list[Pair] = _f(desc="[time s, position m] waypoints", min_length=1, max_length=MAX_ITEMS)
+    prefilter: float = _f(20.0, "", "rad/s", gt=0.0, le=1e5)
+
+
+_TRAJ_MODELS: dict[str, type[Section]] = {
+    "sine": SineTable,
+    "square": SquareTable,
+    "multisine": MultisineTable,
+    "chirp": ChirpTable,
+    "waypoints": WaypointsTable,
 }
 
 DEFAULT_TRAJECTORIES: dict[str, Trajectory] = {
@@ -129,42 +213,6 @@ DEFAULT_TRAJECTORIES: dict[str, Trajectory] = {
     "multisine": MultiSine(),
     "chirp": Chirp(),
 }
-
-
-@dataclass(frozen=True)
-class Noise:
-    position: float = 0.0  # m rms
-    input: float = 0.0  # V rms
-    pressure: float = 0.0  # Pa rms, each chamber
-
-
-@dataclass(frozen=True)
-class MonteCarloSpec:
-    spread: float = 0.3
-    parameters: tuple[str, ...] = UNCERTAIN
-    seed: int = 7
-
-
-@dataclass(frozen=True)
-class EmulatorSpec:
-    position_rate: float = 1000.0
-    pressure_rate: float = 1000.0
-    status_rate: float = 100.0
-    watchdog: float = 0.005
-    integration_rate: float = 2000.0
-    sensor_latency: float = 0.0
-
-
-@dataclass(frozen=True)
-class FaultSpec:
-    kind: str
-    target: str = "all"
-    at: float = 0.0
-    duration: float = 0.0
-    probability: float = 1.0
-    delay: float = 0.0
-    value: float = 0.0
-    period: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -221,66 +269,52 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
     """Validate a scenario table (as read from TOML) and build the :class:`Scenario`; all-or-nothing."""
     raw = dict(raw)
     trajectories_raw = raw.pop("trajectories", {})
-    faults_raw = raw.pop("faults", [])
-    problems: list[str] = []
+    problems_: list[str] = []
+    v: ScenarioFile | None = None
     try:
-        v = validate(raw, SCENARIO_SPEC, source)
-    except ConfigError as err:
-        problems.extend(_lines(err, source))
-        v = None
+        v = ScenarioFile.model_validate(raw)
+    except ValidationError as err:
+        problems_.extend(problems(err, ScenarioFile))
     trajectories = dict(DEFAULT_TRAJECTORIES)
     if not isinstance(trajectories_raw, dict):
-        problems.append("[trajectories] must be a table of [trajectories.NAME] tables")
+        problems_.append("[trajectories] must be a table of [trajectories.NAME] tables")
         trajectories_raw = {}
     for tname, table in trajectories_raw.items():
         try:
-            trajectories[tname] = _trajectory(tname, table, source)
-        except ConfigError as err:
-            problems.extend(_lines(err, source))
-    faults: list[FaultSpec] = []
-    if not isinstance(faults_raw, list):
-        problems.append("faults must be an array of tables ([[faults]])")
-        faults_raw = []
-    for i, table in enumerate(faults_raw):
-        try:
-            faults.append(FaultSpec(**validate(table, FAULT_SPEC, source, f"faults[{i}]")))
-        except ConfigError as err:
-            problems.extend(_lines(err, source))
+            trajectories[tname] = _trajectory(tname, table)
+        except ValueError as err:
+            problems_.extend(str(err).splitlines())
     nominal_base = PlantParams()
     if v is not None:
-        problems.extend(_semantic_checks(v, trajectories))
-        if v["scenario"]["nominal_file"]:
+        problems_.extend(_semantic_checks(v, trajectories))
+        if v.scenario.nominal_file:
             try:
-                nominal_base = load_nominal_file(_beside(v["scenario"]["nominal_file"], source))
+                nominal_base = load_nominal_file(_beside(v.scenario.nominal_file, source))
             except ConfigError as err:
-                problems.append(f"scenario.nominal_file: {err}")
-    if problems:
-        raise ScenarioError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
+                problems_.append(f"scenario.nominal_file: {err}")
+    if problems_:
+        raise fail(source, problems_, ScenarioError)
     assert v is not None
-    s = v["scenario"]
-    nominal = params_from_table(v["nominal"], nominal_base)
-    truth = params_from_table(v["truth"], nominal)
-    load = v["load"]
-    mc = v["monte_carlo"]
+    s = v.scenario
+    nominal = params_from_table(v.nominal, nominal_base)
+    truth = params_from_table(v.truth, nominal)
     return Scenario(
-        name=s["name"],
-        description=s["description"],
+        name=s.name,
+        description=s.description,
         nominal=nominal,
         truth=truth,
-        noise=Noise(**v["noise"]),
-        load=LoadProfile(
-            load["sine_amplitude"], load["sine_frequency"], tuple((float(a), float(b)) for a, b in load["steps"])
-        ),
+        noise=v.noise,
+        load=LoadProfile(v.load.sine_amplitude, v.load.sine_frequency, tuple((a, b) for a, b in v.load.steps)),
         trajectories=trajectories,
-        trajectory=s["trajectory"],
-        duration=s["duration"],
-        rate=s["rate"],
-        substeps=s["substeps"],
-        seeds=tuple(s["seeds"]),
-        initial_position=s["initial_position"],
-        monte_carlo=MonteCarloSpec(mc["spread"], tuple(mc["parameters"]), mc["seed"]),
-        emulator=EmulatorSpec(**v["emulator"]),
-        faults=tuple(faults),
+        trajectory=s.trajectory,
+        duration=s.duration,
+        rate=s.rate,
+        substeps=s.substeps,
+        seeds=tuple(s.seeds),
+        initial_position=s.initial_position,
+        monte_carlo=v.monte_carlo,
+        emulator=v.emulator,
+        faults=tuple(v.faults),
         source=source,
     )
 
@@ -291,7 +325,7 @@ def load_nominal_file(path: str | Path) -> PlantParams:
     raw = load_toml(path)
     if "nominal" not in raw:
         raise ConfigError(f"{path}: no [nominal] table")
-    return params_from_table(validate(raw["nominal"], params_spec(), str(path), "nominal"), PlantParams())
+    return params_from_table(check(ParamsTable, raw["nominal"], str(path), "nominal"), PlantParams())
 
 
 def _beside(name: str, source: str) -> Path:
@@ -301,75 +335,43 @@ def _beside(name: str, source: str) -> Path:
     return Path(source).parent / p
 
 
-def _lines(err: ConfigError, source: str) -> list[str]:
-    text = str(err)
-    if text.startswith(source + ": "):
-        text = text[len(source) + 2 :]
-    return [line.strip() for line in text.splitlines() if line.strip()]
-
-
-def _finite_number(x: object) -> bool:
-    """A TOML number that is finite (NaN and inf are TOML numbers too)."""
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def _semantic_checks(v: dict[str, Any], trajectories: dict[str, Trajectory]) -> list[str]:
-    problems = []
-    s = v["scenario"]
-    if s["trajectory"] not in trajectories:
-        problems.append(
-            f"scenario.trajectory = {s['trajectory']!r}: not a trajectory of this scenario "
+def _semantic_checks(v: ScenarioFile, trajectories: dict[str, Trajectory]) -> list[str]:
+    problems_ = []
+    if v.scenario.trajectory not in trajectories:
+        problems_.append(
+            f"scenario.trajectory = {v.scenario.trajectory!r}: not a trajectory of this scenario "
             f"(defined: {', '.join(trajectories)})"
         )
-    if not s["seeds"]:
-        problems.append("scenario.seeds = []: expected at least one seed")
-    for i, step in enumerate(v["load"]["steps"]):
-        if len(step) != 2 or not all(_finite_number(x) for x in step):
-            problems.append(f"load.steps[{i}] = {step!r}: expected finite numbers [time s, force N]")
-        elif step[0] < 0:
-            problems.append(f"load.steps[{i}] = {step!r}: time must be >= 0 s")
-    names = {f.name for f in dataclasses.fields(PlantParams)}
-    for p in v["monte_carlo"]["parameters"]:
-        if p not in names:
-            problems.append(
-                f"monte_carlo.parameters: {p!r} is not a plant parameter (one of {', '.join(sorted(names))})"
-            )
     for section in ("nominal", "truth"):
-        tau = v[section].get("valve_tau")
+        tau = getattr(v, section).valve_tau
         if tau is not None and tau > 0.05:
-            problems.append(f"{section}.valve_tau = {tau!r}: out of range, expected number in [0, 0.05] [s]")
-    return problems
+            problems_.append(f"{section}.valve_tau = {tau!r}: out of range, expected number in [0, 0.05] [s]")
+    return problems_
 
 
-def _trajectory(name: str, table: Any, source: str) -> Trajectory:
+def _trajectory(name: str, table: Any) -> Trajectory:
+    """A trajectory from its table, checked by the model of its ``type``; ValueError lists the problems."""
     where = f"trajectories.{name}"
     if not isinstance(table, dict):
-        raise ConfigError(f"{source}: [{where}] must be a table")
+        raise ValueError(f"[{where}] must be a table")
     kind = table.get("type")
-    if kind not in TRAJECTORY_TYPES:
-        raise ConfigError(f"{source}: {where}.type = {kind!r}: expected one of {', '.join(TRAJECTORY_TYPES)}")
-    spec = {"type": Field(str), **_TRAJ_SPECS[kind]}
-    v = validate(table, spec, source, where)
-    if kind == "sine":
-        return Sine(v["amplitude"], v["frequency"], v["offset"])
-    if kind == "square":
-        return Square(v["amplitude"], v["frequency"], v["prefilter"])
-    if kind == "chirp":
-        return Chirp(v["amplitude"], v["f0"], v["f1"], v["sweep"])
-    pairs = v["components"] if kind == "multisine" else v["points"]
-    key = "components" if kind == "multisine" else "points"
-    checked = []
-    for i, pair in enumerate(pairs):
-        if len(pair) != 2 or not all(_finite_number(x) for x in pair):
-            what = "[amplitude m, frequency Hz]" if kind == "multisine" else "[time s, position m]"
-            what = "finite numbers " + what
-            raise ConfigError(f"{source}: {where}.{key}[{i}] = {pair!r}: expected {what}")
-        checked.append((float(pair[0]), float(pair[1])))
-    if not checked:
-        raise ConfigError(f"{source}: {where}.{key} is empty")
-    if kind == "multisine":
-        return MultiSine(tuple(checked))
-    return filtered_waypoints(checked, v["prefilter"])
+    if kind not in _TRAJ_MODELS:
+        raise ValueError(f"{where}.type = {kind!r}: expected one of {', '.join(TRAJECTORY_TYPES)}")
+    model = _TRAJ_MODELS[kind]
+    try:
+        t = model.model_validate(table)
+    except ValidationError as err:
+        raise ValueError("\n".join(problems(err, model, where))) from err
+    if isinstance(t, SineTable):
+        return Sine(t.amplitude, t.frequency, t.offset)
+    if isinstance(t, SquareTable):
+        return Square(t.amplitude, t.frequency, t.prefilter)
+    if isinstance(t, ChirpTable):
+        return Chirp(t.amplitude, t.f0, t.f1, t.sweep)
+    if isinstance(t, MultisineTable):
+        return MultiSine(tuple((a, f) for a, f in t.components))
+    assert isinstance(t, WaypointsTable)
+    return filtered_waypoints([(a, b) for a, b in t.points], t.prefilter)
 
 
 def scenario_path_names() -> list[str]:

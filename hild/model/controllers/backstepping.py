@@ -21,59 +21,46 @@ and a model-based velocity observer.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+from pydantic import Field
 
+from drivers.config_model import unit
 from hild.model.controllers.base import NAN, Controller
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
-from hild.schema import Field
+from hild.tables import Section
 
 
-def _robust_fields() -> dict[str, Field]:
-    return {
-        "mu2": Field(float, default=1.5, min=1.0, unit="-"),
-        "eps2": Field(float, default=0.6, min=0.0, min_exclusive=True, unit="m/s"),
-        "delta2": Field(float, default=0.0, min=0.0, unit="m/s^2"),
-        "mu3": Field(float, default=1.5, min=1.0, unit="-"),
-        "eps3": Field(float, default=1.0, min=0.0, min_exclusive=True, unit="m/s^2"),
-        "delta3": Field(float, default=0.0, min=0.0, unit="m/s^3"),
-        "g3_floor": Field(float, default=0.05, min=0.0, max=1.0, min_exclusive=True, unit="x P_s"),
-        "u_max": Field(float, default=10.0, min=0.0, min_exclusive=True, unit="V"),
-    }
+def _gain(default: Any = ..., *, gt: float | None = 0.0, ge: float | None = None, le: float | None = None,
+          unit_: str = "", doc: str = "") -> Any:  # fmt: skip
+    """One gain: positive unless said otherwise, finite, with its unit."""
+    bounds = {"ge": ge} if ge is not None else {"gt": gt}
+    return Field(default, **bounds, le=le, description=doc, json_schema_extra=unit(unit_))
 
 
-@dataclass(frozen=True, kw_only=True)
-class RobustGains:
+class RobustGains(Section):
     """The robust terms, the g3 floor and the output limit, shared by both backstepping laws (keyword only)."""
 
-    mu2: float = 1.5  # -
-    eps2: float = 0.6  # m/s
-    delta2: float = 0.0  # m/s^2
-    mu3: float = 1.5  # -
-    eps3: float = 1.0  # m/s^2
-    delta3: float = 0.0  # m/s^3
-    g3_floor: float = 0.05  # x P_s
-    u_max: float = 10.0  # V
+    mu2: float = _gain(1.5, ge=1.0, unit_="-")
+    eps2: float = _gain(0.6, unit_="m/s")
+    delta2: float = _gain(0.0, ge=0.0, unit_="m/s^2")
+    mu3: float = _gain(1.5, ge=1.0, unit_="-")
+    eps3: float = _gain(1.0, unit_="m/s^2")
+    delta3: float = _gain(0.0, ge=0.0, unit_="m/s^3")
+    g3_floor: float = _gain(0.05, le=1.0, unit_="x P_s")
+    u_max: float = _gain(10.0, unit_="V")
 
 
-@dataclass(frozen=True)
 class BacksteppingGains(RobustGains):
-    k1: float  # 1/s
-    k2: float  # 1/s
-    k3: float  # 1/s
-    observer_bandwidth: float = 200.0  # rad/s, velocity observer
+    positional: ClassVar[tuple[str, ...]] = ("k1", "k2", "k3", "observer_bandwidth")
 
-    SPEC: ClassVar[dict[str, Field]] = {
-        "k1": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
-        "k2": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
-        "k3": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
-        "observer_bandwidth": Field(float, default=200.0, min=0.0, min_exclusive=True, unit="rad/s"),
-        **_robust_fields(),
-    }
+    k1: float = _gain(unit_="1/s")
+    k2: float = _gain(unit_="1/s")
+    k3: float = _gain(unit_="1/s")
+    observer_bandwidth: float = _gain(200.0, unit_="rad/s", doc="velocity observer")
 
 
 class BacksteppingLaw:

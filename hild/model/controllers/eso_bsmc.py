@@ -17,37 +17,26 @@ d3_hat in u, and the derivative of d2_hat, low-passed with ``d2dot_tau``, in alp
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
-from hild.model.controllers.backstepping import BacksteppingLaw, RobustGains, _robust_fields
+from hild.model.controllers.backstepping import BacksteppingLaw, RobustGains, _gain
 from hild.model.controllers.base import Controller
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
-from hild.schema import Field
 
 
-@dataclass(frozen=True)
 class EsoBsmcGains(RobustGains):
-    k1: float  # 1/s
-    k2: float  # 1/s
-    k3: float  # 1/s
-    omega_o1: float  # rad/s, position ESO bandwidth
-    omega_o2: float  # rad/s, pressure ESO bandwidth
-    d2dot_tau: float = 0.01  # s
+    positional: ClassVar[tuple[str, ...]] = ("k1", "k2", "k3", "omega_o1", "omega_o2", "d2dot_tau")
 
-    SPEC: ClassVar[dict[str, Field]] = {
-        "k1": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
-        "k2": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
-        "k3": Field(float, min=0.0, min_exclusive=True, unit="1/s"),
-        "omega_o1": Field(float, min=0.0, min_exclusive=True, unit="rad/s"),
-        "omega_o2": Field(float, min=0.0, min_exclusive=True, unit="rad/s"),
-        "d2dot_tau": Field(float, default=0.01, min=0.0, min_exclusive=True, unit="s"),
-        **_robust_fields(),
-    }
+    k1: float = _gain(unit_="1/s")
+    k2: float = _gain(unit_="1/s")
+    k3: float = _gain(unit_="1/s")
+    omega_o1: float = _gain(unit_="rad/s", doc="position ESO bandwidth")
+    omega_o2: float = _gain(unit_="rad/s", doc="pressure ESO bandwidth")
+    d2dot_tau: float = _gain(0.01, unit_="s")
 
 
 class EsoBsmc(Controller):

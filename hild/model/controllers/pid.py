@@ -8,30 +8,27 @@ further), output limits, and bumpless reset from the measured position.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, ClassVar
 
+from pydantic import Field
+
+from drivers.config_model import unit
 from hild.model.controllers.base import NAN, Controller
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
-from hild.schema import Field
+from hild.tables import Section
 
 
-@dataclass(frozen=True)
-class PIDGains:
-    kp: float  # V/m
-    ki: float  # V/(m s)
-    kd: float  # V s/m
-    derivative_tau: float = 1e-3  # s, derivative filter time constant
-    u_max: float = 10.0  # V
+class PIDGains(Section):
+    positional: ClassVar[tuple[str, ...]] = ("kp", "ki", "kd", "derivative_tau", "u_max")
 
-    SPEC: ClassVar[dict[str, Field]] = {
-        "kp": Field(float, min=0.0, unit="V/m"),
-        "ki": Field(float, min=0.0, unit="V/(m s)"),
-        "kd": Field(float, min=0.0, unit="V s/m"),
-        "derivative_tau": Field(float, default=1e-3, min=0.0, min_exclusive=True, unit="s"),
-        "u_max": Field(float, default=10.0, min=0.0, min_exclusive=True, unit="V"),
-    }
+    kp: float = Field(ge=0.0, json_schema_extra=unit("V/m"))
+    ki: float = Field(ge=0.0, json_schema_extra=unit("V/(m s)"))
+    kd: float = Field(ge=0.0, json_schema_extra=unit("V s/m"))
+    derivative_tau: float = Field(
+        1e-3, gt=0.0, description="derivative filter time constant", json_schema_extra=unit("s")
+    )
+    u_max: float = Field(10.0, gt=0.0, json_schema_extra=unit("V"))
 
 
 class PID(Controller):
