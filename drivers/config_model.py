@@ -23,6 +23,7 @@ are never shown. This module lives in ``drivers`` because the ``[can]`` section 
 
 from __future__ import annotations
 
+import dataclasses
 import types
 import typing
 from collections.abc import Iterator
@@ -39,6 +40,9 @@ __all__ = ["SECTION_CONFIG", "Section", "describe", "field_table", "problems", "
 
 #: The model config of every section: frozen, unknown keys refused, no NaN or infinity, strict types.
 SECTION_CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=True, validate_default=False)
+
+
+_PLAIN: dict[type, Any] = {}
 
 
 class Section(BaseModel):
@@ -79,6 +83,20 @@ class Section(BaseModel):
     def refused(cls, err: ValidationError) -> Exception:
         """The error a direct construction raises for ``err`` (default: ``err`` itself)."""
         return err
+
+    def plain(self) -> Any:
+        """The same values as a frozen, slotted dataclass instance, for a hot path (a supervisor or a control
+        law reading its limits or gains every cycle). ``BaseModel`` defines ``__getattr__``, which keeps the
+        interpreter from specialising attribute reads: a field read of a model costs ~4-6x one of a slotted
+        dataclass (measured: ``benchmarks/bench_config.py --reads``). The dataclass is generated from the model
+        (its fields, in order), so nothing is declared twice."""
+        cls = type(self)
+        view = _PLAIN.get(cls)
+        if view is None:
+            view = _PLAIN[cls] = dataclasses.make_dataclass(
+                f"{cls.__name__}Values", [(k, Any) for k in cls.model_fields], frozen=True, slots=True
+            )
+        return view(**{k: getattr(self, k) for k in cls.model_fields})
 
     def replace(self, **changes: Any) -> Self:
         """A copy with ``changes``, validated like any other (``model_copy`` would not check them)."""

@@ -38,7 +38,7 @@ class PID(Controller):
 
     def __init__(self, gains: PIDGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
         super().__init__(nominal, ts, gains.u_max, ops)
-        self.gains = gains
+        self.gains = gains.plain()  # read every step: a slotted copy (drivers.config_model.Section.plain)
         self._a = math.exp(-ts / gains.derivative_tau)
         self.reset()
 
