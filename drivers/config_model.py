@@ -180,7 +180,10 @@ def describe(fld: FieldInfo) -> str:
     if text.startswith("string") and lo > 0:
         text = "non-empty " + text
     elif text.startswith("array") and (lo > 0 or hi is not None):
-        text += f" of {lo}..{hi} items" if hi is not None else f" of at least {lo} items"
+        if hi is None:
+            text += f" (at least {lo} items)"
+        else:
+            text += f" (at most {hi} items)" if lo == 0 else f" ({lo}..{hi} items)"
     return text + (f" [{unit_of(fld)}]" if unit_of(fld) else "")
 
 
@@ -262,7 +265,10 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
             line = f"missing key {where!r}" + (f": expected {describe(fld)}" if fld is not None else "")
         elif kind == "value_error":
             msg = e["msg"].removeprefix("Value error, ")
-            line = f"{where} = {value!r}: {msg}" if fld is not None else f"{where}: {msg}" if where else msg
+            if fld is None or isinstance(value, dict):  # a check of a whole table: its message names the keys
+                line = msg
+            else:
+                line = f"{where} = {value!r}: {msg}"
         elif kind == "assertion_error":
             line = f"{where}: {e['msg'].removeprefix('Assertion failed, ')}"
         elif fld is not None and isinstance(loc[-1], int) and fld.description:

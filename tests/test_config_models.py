@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -19,8 +20,9 @@ from drivers.errors import DriverConfigError
 from hild.cli import main
 from hild.daemon.config import MAX_CYCLES, RIG_LIMITS, ConfigFile, load_config, read_file
 from hild.errors import ConfigError, ScenarioError
+from hild.model.controllers import REGISTRY
 from hild.model.gains import gains_from_dict, gains_to_toml, load_gains
-from hild.model.scenario import load_scenario
+from hild.model.scenario import load_scenario, scenario_from_dict
 from hild.tables import load_toml
 
 SECTIONS: dict[str, type[BaseModel]] = {
@@ -151,3 +153,41 @@ def test_gains_are_written_by_a_toml_library_whatever_the_name() -> None:
     assert raw["description"] == name
     back = gains_from_dict(raw, "back")
     assert back.gains == gs.gains
+
+
+GAINS_FIELDS = [
+    (section, key, fld) for _, gains_cls, section in REGISTRY.values() for key, fld in gains_cls.model_fields.items()
+]
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(GAINS_FIELDS), st.sampled_from([math.nan, math.inf, -1.0, "fast", True]))
+def test_every_invalid_gain_is_refused_naming_its_section_and_key(case: tuple[str, str, FieldInfo], bad: Any) -> None:
+    section, key, fld = case
+    raw = tomllib.loads(gains_to_toml(load_gains("tuned")))
+    lo, _ = _bounds(fld)
+    if bad == -1.0 and lo is not None and lo < -1.0:
+        return  # -1 is allowed for this key
+    raw[section][key] = bad
+    with pytest.raises(ConfigError, match=rf"{section}\.{key} = {re.escape(repr(bad))}: "):
+        gains_from_dict(raw, "g")
+
+
+SCENARIO_CASES = [
+    ({"nominal": {"m": math.inf}}, "nominal.m = inf: out of range"),
+    ({"truth": {"scale": {"B": math.nan}}}, "truth.scale.B = nan: out of range"),
+    ({"trajectories": {"w": {"type": "waypoints", "points": [[0.0, 0.0], [1.0, math.nan]]}}},
+     r"trajectories.w.points[1][1] = nan: out of range, expected [time s, position m]"),
+    ({"trajectories": {"c": {"type": "chirp", "f1": math.inf}}}, "trajectories.c.f1 = inf: out of range"),
+    ({"load": {"steps": [[0.5, math.nan]]}}, "load.steps[0][1] = nan: out of range"),
+    ({"scenario": {"name": "x", "seeds": list(range(2000))}}, "scenario.seeds = [0, 1,"),
+    ({"faults": [{"kind": "offset", "target": "position", "value": math.inf}]}, "faults[0].value = inf: out of range"),
+    ({"emulator": {"watchdog": math.nan}}, "emulator.watchdog = nan: out of range"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("extra", "named"), SCENARIO_CASES)
+def test_scenario_files_are_checked_whole_at_load(extra: dict[str, Any], named: str) -> None:
+    raw: dict[str, Any] = {"scenario": {"name": "x"}, **extra}
+    with pytest.raises(ScenarioError, match=re.escape(named)):
+        scenario_from_dict(raw, "s.toml")

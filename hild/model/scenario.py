@@ -1,7 +1,9 @@
 """Scenarios: what plant is simulated or emulated, against which nominal model, with what noise, load and
 trajectories. A scenario is a TOML file; the shipped ones live in ``configs/scenarios/`` (``paper``,
-``realistic``) and a user may write their own. Loading validates every key, type and range and rejects unknown
-keys; a bad file raises :class:`~hild.errors.ScenarioError` listing every problem, and nothing runs.
+``realistic``) and a user may write their own. Loading checks the whole file against the models below (each key
+declared once, with its type, bound, default and unit; every number finite, every list bounded by
+:data:`MAX_ITEMS` or less) and rejects unknown keys; a bad file raises :class:`~hild.errors.ScenarioError`
+listing every problem, and nothing runs: a NaN waypoint or ``m = inf`` fails at load, not at the first cycle.
 
 File layout (all SI; every section optional except ``[scenario]``)::
 
