@@ -265,10 +265,8 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
             line = f"missing key {where!r}" + (f": expected {describe(fld)}" if fld is not None else "")
         elif kind == "value_error":
             msg = e["msg"].removeprefix("Value error, ")
-            if fld is None or isinstance(value, dict):  # a check of a whole table: its message names the keys
-                line = msg
-            else:
-                line = f"{where} = {value!r}: {msg}"
+            # a check of a whole table names its keys in its message; one of a key gets the key and value first
+            line = msg if fld is None or isinstance(value, dict) else f"{where} = {value!r}: {msg}"
         elif kind == "assertion_error":
             line = f"{where}: {e['msg'].removeprefix('Assertion failed, ')}"
         elif fld is not None and isinstance(loc[-1], int) and fld.description:

@@ -126,8 +126,9 @@ _UNITS = {
 
 
 def _param(name: str) -> Any:
-    bound = {"ge": 0.0} if name == "valve_tau" else {"gt": 0.0}
-    return (float | None, Field(None, **bound, description=f"PlantParams.{name}", json_schema_extra=unit(_UNITS[name])))
+    ge, gt = (0.0, None) if name == "valve_tau" else (None, 0.0)
+    doc = f"PlantParams.{name}"
+    return (float | None, Field(None, ge=ge, gt=gt, description=doc, json_schema_extra=unit(_UNITS[name])))
 
 
 #: A ``scale`` sub-table: factors (> 0) that multiply parameters after the explicit values are applied.

@@ -10,9 +10,10 @@ from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
 from hild.model.controllers.pid import PID, PIDGains
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
+from hild.tables import Section
 
 #: name -> (controller class, gains dataclass, section name in a gains file)
-REGISTRY: dict[str, tuple[type[Controller], type, str]] = {
+REGISTRY: dict[str, tuple[type[Controller], type[Section], str]] = {
     "pid": (PID, PIDGains, "pid"),
     "backstepping": (Backstepping, BacksteppingGains, "backstepping"),
     "eso-bsmc": (EsoBsmc, EsoBsmcGains, "eso_bsmc"),
