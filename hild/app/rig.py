@@ -7,7 +7,6 @@ loop and costs it its deadlines: ``benchmarks/bench_embedded.py``), or in a thre
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -43,8 +42,7 @@ def embedded_scenario(cfg: DaemonConfig, scenario: Scenario) -> Scenario:
     em = scenario.emulator
     if min(em.position_rate, em.pressure_rate) < cfg.loop.rate:
         log.info("emulated sensors raised to the loop's %g Hz", cfg.loop.rate)
-        em = dataclasses.replace(
-            em,
+        em = em.replace(
             position_rate=max(em.position_rate, cfg.loop.rate),
             pressure_rate=max(em.pressure_rate, cfg.loop.rate),
             integration_rate=max(em.integration_rate, 2 * cfg.loop.rate),
@@ -58,7 +56,7 @@ def with_amp_watchdog(scenario: Scenario, seconds: float) -> Scenario:
     own), for the embedded emulator and ``hild-sim`` alike."""
     if seconds <= 0 or seconds == scenario.emulator.watchdog:
         return scenario
-    return scenario.with_overrides(emulator=dataclasses.replace(scenario.emulator, watchdog=seconds))
+    return scenario.with_overrides(emulator=scenario.emulator.replace(watchdog=seconds))
 
 
 def open_embedded(cfg: DaemonConfig, rig: EmbeddedRig, clock: Callable[[], int] | None) -> tuple[Any, Any, Any, Any]:
