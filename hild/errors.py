@@ -41,3 +41,7 @@ class RecordingError(HildError, ValueError):
 class ExcitationError(HildError, ValueError):
     """An excitation profile would leave the supervisor's limits (position, velocity, pressure or command) on
     the nominal model; nothing has moved when this is raised."""
+
+
+class MissingExtraError(HildError, ImportError):
+    """An optional dependency is not installed: the message names the extra of hild that installs it."""

@@ -1,43 +1,117 @@
-"""The ``hild`` command line: one subcommand per module, each with ``add_parser`` and ``run``."""
+"""The ``hild`` command line: one subcommand per module, each with ``add_parser`` and ``run``.
+
+The registry below names each subcommand's module and its one-line help, so ``hild --help`` lists them all
+without importing any: only the subcommand that runs (or whose ``--help`` is asked for) is imported, with its
+dependencies (numpy, scipy, python-can, Zenoh, Rerun...). A subcommand whose extra is not installed is listed
+all the same; asking for it names the extra to install.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import logging
+import signal
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 
-from hild import __version__
-from hild.errors import ConfigError, HildError
+from hild import __version__, extras
+from hild.errors import ConfigError, HildError, MissingExtraError
+from hild.host.signals import FatalSignal
 
-#: subcommand -> module (imported lazily, so ``hild simulate`` does not import zenoh or rerun)
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: the module with its ``add_parser``, its help line, the extra it cannot run without."""
+
+    module: str
+    help: str
+    extra: str | None = None
+
+
 COMMANDS = {
-    "simulate": "hild.cli.simulate",
-    "check-config": "hild.cli.check_config",
-    "run": "hild.cli.run",
-    "sim": "hild.cli.sim",
-    "view": "hild.telemetry.view",
-    "excite": "hild.cli.excite",
-    "identify": "hild.cli.identify",
-    "tune": "hild.cli.tune",
+    "simulate": Command(
+        "hild.cli.simulate", "offline closed-loop simulation: compare controllers, Monte Carlo over plants"
+    ),
+    "check-config": Command("hild.cli.check_config", "validate a daemon config file"),
+    "run": Command("hild.cli.run", "run the control daemon on the configured CAN bus"),
+    "sim": Command("hild.cli.sim", "the daemon against the embedded plant emulator (no hardware)"),
+    "view": Command("hild.telemetry.view", "plot rigs' telemetry live in Rerun", extra="view"),
+    "excite": Command(
+        "hild.cli.excite", "identification run: a chirp or multisine excitation, checked against the limits, recorded"
+    ),
+    "identify": Command(
+        "hild.cli.identify",
+        "estimate the plant (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise) from a recording",
+    ),
+    "tune": Command(
+        "hild.cli.tune",
+        "tune the controllers' gains on the identified model by Monte Carlo; report against the current",
+    ),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand an argument list names: its first word that is not an option (the top-level options take
+    no value), if it is one of :data:`COMMANDS`."""
+    for word in argv:
+        if word == "--":
+            continue
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
+
+
+def _missing(name: str) -> list[str]:
+    extra = COMMANDS[name].extra
+    return extras.missing(extra) if extra is not None else []
+
+
+def _unavailable_parser(sub: argparse._SubParsersAction, name: str, absent: list[str]) -> None:  # type: ignore[type-arg]
+    cmd = COMMANDS[name]
+    assert cmd.extra is not None
+    message = f"hild {name} needs {', '.join(absent)} (not installed): {extras.install_hint(cmd.extra)}"
+    p = sub.add_parser(name, help=cmd.help, description=f"{cmd.help}. Not available here: {message}.")
+    p.add_argument("arguments", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    def refuse(args: argparse.Namespace) -> int:
+        raise MissingExtraError(message)
+
+    p.set_defaults(func=refuse)
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of ``hild``, with the full sub-parser of ``command`` only (the others list their help line):
+    building it imports nothing but ``command``'s module."""
     parser = argparse.ArgumentParser(
         prog="hild", description="Hardware-in-the-loop controller for electro-hydraulic servo axes (ESO-BSMC over CAN)"
     )
     parser.add_argument("--version", action="version", version=f"hild {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for _name, module in COMMANDS.items():
-        importlib.import_module(module).add_parser(sub)
+    for name, cmd in COMMANDS.items():
+        if name != command:
+            sub.add_parser(name, help=cmd.help)
+        elif absent := _missing(name):
+            _unavailable_parser(sub, name, absent)
+        else:
+            importlib.import_module(cmd.module).add_parser(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = command_of(argv)
+    if command is not None and _missing(command) and not {"-h", "--help"} & set(argv):
+        absent, extra = _missing(command), COMMANDS[command].extra
+        assert extra is not None
+        print(
+            f"hild {command}: error: needs {', '.join(absent)} (not installed): {extras.install_hint(extra)}",
+            file=sys.stderr,
+        )
+        return 1
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
@@ -54,6 +128,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hild {args.command}: interrupted", file=sys.stderr)
         return 130
+    except FatalSignal as err:  # the daemon has nulled the valve (enable off) on its way out
+        name = signal.Signals(err.signum).name
+        print(f"hild {args.command}: stopped by {name} (valve null, enable off)", file=sys.stderr)
+        return 128 + err.signum
 
 
 if __name__ == "__main__":
