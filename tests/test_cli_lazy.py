@@ -35,7 +35,7 @@ def test_hild_help_imports_no_heavy_dependency() -> None:
 
 def test_a_subcommand_parser_imports_that_subcommand_only() -> None:
     """``hild simulate`` is offline: its parser brings numpy and scipy, not the bus, Zenoh or Rerun."""
-    assert _loaded_after("import hild.cli\nhild.cli.build_parser('simulate')") == ["numpy", "scipy"]
+    assert _loaded_after("import hild.cli\nhild.cli.build_parser(load='simulate')") == ["numpy", "scipy"]
 
 
 @pytest.mark.parametrize("name", list(COMMANDS))
@@ -46,7 +46,13 @@ def test_the_registry_help_line_is_the_subcommand_own(name: str) -> None:
         sub = next(a for a in parser._actions if a.dest == "command")  # type: ignore[attr-defined]
         return next(a.help for a in sub._choices_actions if a.dest == command)
 
-    assert listed(build_parser(name), name) == COMMANDS[name].help == listed(build_parser(), name)
+    assert listed(build_parser(load=name), name) == COMMANDS[name].help == listed(build_parser(), name)
+
+
+def test_the_parser_built_before_a_command_is_known_parses_that_command_in_full() -> None:
+    args = build_parser().parse_args(["sim", "--duration", "2", "--controller", "pid"])
+    assert (args.command, args.duration, args.controller) == ("sim", 2.0, "pid")
+    assert callable(args.func)
 
 
 @pytest.mark.parametrize(

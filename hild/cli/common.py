@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
+
+from hild.errors import ConfigError
 
 if TYPE_CHECKING:
     from hild.daemon.loop import RunReport
@@ -17,6 +22,16 @@ EXIT_STATUS_HELP = (
     "Exit status: 0 stopped with no fault latched, 1 an error, 2 a bad config or argument, 3 stopped with a "
     "fault latched, 128+N a fatal signal N."
 )
+
+
+#: Largest seed accepted on the command line (numpy's generators take any; 32 bits keep them printable and portable).
+MAX_SEED = 2**32 - 1
+#: Most cycles of a timed daemon run (``hild run --duration``, ``hild sim``): the daemon preallocates a row of
+#: telemetry (108 B) and of timing (40 B) for every cycle of it, and the run's metrics copy the rows once more;
+#: 1.8 million cycles (30 min at 1 kHz) is about 0.5 GB. Longer runs: ``duration = 0``, until stopped.
+MAX_TIMED_CYCLES = 1_800_000
+#: Longest run or simulation a command line asks for [s] (the cycle bound above applies too).
+MAX_DURATION_S = 3600.0
 
 
 def daemon_exit_code(report: RunReport) -> int:
@@ -34,6 +49,92 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive, finite number")
     return v
+
+
+def bounded_float(lo: float, hi: float, unit: str, lo_open: bool = True) -> Callable[[str], float]:
+    """argparse type: a finite number in ``(lo, hi]`` (``[lo, hi]`` with ``lo_open=False``)."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from err
+        low_ok = v > lo if lo_open else v >= lo
+        if not (math.isfinite(v) and low_ok and v <= hi):
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is outside {'(' if lo_open else '['}{lo:g}, {hi:g}] {unit}".rstrip()
+            )
+        return v
+
+    return parse
+
+
+def bounded_int(lo: int, hi: int, what: str = "") -> Callable[[str], int]:
+    """argparse type: an integer in ``[lo, hi]``."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from err
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{text!r} is outside [{lo}, {hi}]{' ' + what if what else ''}")
+        return v
+
+    return parse
+
+
+seed = bounded_int(0, MAX_SEED)
+
+
+def check_timed_cycles(duration: float, rate: float, where: str) -> None:
+    """Raise :class:`ConfigError` if a timed run of ``duration`` s at ``rate`` Hz would keep too many cycles."""
+    cycles = duration * rate
+    if cycles > MAX_TIMED_CYCLES:
+        raise ConfigError(
+            f"{where}: {duration:g} s at {rate:g} Hz is {cycles:.3g} cycles; a timed run keeps every cycle's row "
+            f"in memory: at most {MAX_TIMED_CYCLES} cycles ({MAX_TIMED_CYCLES / 60_000:g} min at 1 kHz); "
+            f"duration 0 runs until stopped"
+        )
+
+
+def check_dbc(dbc: str, source: str, emulator: bool = False) -> None:
+    """Raise :class:`ConfigError` unless the DBC ``dbc`` loads and has every message and signal the CAN driver
+    (and, with ``emulator``, the plant emulator) uses: a bad DBC is a bad config, refused before any bus opens."""
+    from drivers.can_driver import EXPECTED_SIGNALS as DRIVER_SIGNALS
+    from drivers.codec import Protocol
+    from drivers.errors import ProtocolError
+
+    users = [("the CAN driver", DRIVER_SIGNALS)]
+    if emulator:
+        from sim_target.sensors import EXPECTED_SIGNALS as EMULATOR_SIGNALS
+
+        users.append(("the emulator", EMULATOR_SIGNALS))
+    try:
+        protocol = Protocol.load(dbc)
+        for user, expected in users:
+            for name, signals in expected.items():
+                protocol.require(name, signals, user)
+    except ProtocolError as err:
+        raise ConfigError(f"{source}: can.dbc {dbc}: {err}") from err
+
+
+def check_output(option: str, path: Path | None, suffixes: tuple[str, ...] = ()) -> None:
+    """Raise :class:`ConfigError` unless ``path`` (an output file) can be written, before anything runs: its
+    directory exists and is writable, it is not a directory, and it ends in one of ``suffixes`` if given."""
+    if path is None:
+        return
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise ConfigError(f"{option} {path}: expected a {' or '.join(suffixes)} path")
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a directory, expected a file path")
+    if not parent.is_dir():
+        raise ConfigError(f"{option} {path}: directory {parent} does not exist")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ConfigError(f"{option} {path}: the file is not writable")
+    if not path.exists() and not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option} {path}: directory {parent} is not writable")
 
 
 def positive_int(text: str) -> int:

@@ -101,9 +101,7 @@ def _check_options(args: argparse.Namespace, mode: str) -> None:
     if args.out is not None and args.out.suffix.lower() not in (".csv", ".parquet"):
         raise ConfigError(f"--out {args.out}: expected a .csv or .parquet path")
     if args.can_log is not None and (mode != "sim" or args.can_log.suffix != ".log"):
-        raise ConfigError(
-            f"--can-log {args.can_log}: a .log path, with --sim only (on a bus, log it with candump -L)"
-        )
+        raise ConfigError(f"--can-log {args.can_log}: a .log path, with --sim only (on a bus, log it with candump -L)")
     if mode == "run" and args.scenario is not None:
         raise ConfigError("--scenario is not for --run: a rig's nominal model is the daemon config's control.model")
     if args.fast and mode != "sim":
@@ -241,4 +239,3 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
 def _where(cfg: Any, mode: str) -> str:
     bus = f"{cfg.can.interface}:{cfg.can.channel}"
     return f"the embedded emulator ({bus}, lock-step)" if mode == "sim" else bus
-

@@ -10,7 +10,15 @@ from pathlib import Path
 
 from drivers.errors import DriverError
 from hild.app import runtime
-from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
+from hild.cli.common import (
+    EXIT_STATUS_HELP,
+    MAX_DURATION_S,
+    bounded_float,
+    check_dbc,
+    check_output,
+    check_timed_cycles,
+    daemon_exit_code,
+)
 from hild.daemon.config import load_config
 from hild.daemon.loop import Daemon
 from hild.errors import HildError
@@ -28,18 +36,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--config", default="rig", metavar="PATH", help="daemon config (default: the shipped rig.toml)")
     p.add_argument(
         "--duration",
-        type=positive_float,
+        type=bounded_float(0.0, MAX_DURATION_S, "s"),
         default=None,
         metavar="S",
-        help="stop after S seconds of control (default: the config's, 0 = until stopped)",
+        help=f"stop after S seconds of control, at most {MAX_DURATION_S:g} (default: the config's, 0 = until stopped)",
     )
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the run report as JSON")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output("--json", args.json)
     overrides = {"loop": {"duration": args.duration}} if args.duration is not None else None
     cfg = load_config(args.config, overrides)  # all-or-nothing: nothing is opened before this passes
+    where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"
+    check_timed_cycles(cfg.loop.duration, cfg.loop.rate, where)
+    check_dbc(cfg.can.dbc, cfg.source)
     host = runtime.host_report()
     try:
         driver = runtime.open_driver(cfg)

@@ -11,9 +11,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hild import extras
 from hild.app.embedded import simulate_in_loop
 from hild.cli import sim_telemetry
-from hild.cli.common import EXIT_STATUS_HELP, daemon_exit_code, positive_float
+from hild.cli.common import (
+    EXIT_STATUS_HELP,
+    MAX_DURATION_S,
+    bounded_float,
+    check_dbc,
+    check_output,
+    check_timed_cycles,
+    daemon_exit_code,
+    seed,
+)
 from hild.daemon.config import DaemonConfig, load_config
 from hild.daemon.runmetrics import control_window
 from hild.errors import ConfigError
@@ -33,15 +43,34 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--config", default="sim", metavar="PATH", help="daemon config (default: the shipped sim.toml)")
     p.add_argument(
         "--scenario",
-        default="realistic",
+        default=None,
         metavar="NAME|PATH",
-        help="scenario: the emulated plant, the controller's nominal model and the trajectories",
+        help="scenario: the emulated plant, the controller's nominal model and the trajectories (default: the "
+        "config's: [sim] scenario, [control] model and [reference] scenario; the shipped sim.toml's: realistic)",
     )
-    p.add_argument("--trajectory", default="sine", metavar="NAME")
-    p.add_argument("--controller", default="eso-bsmc", choices=NAMES)
-    p.add_argument("--gains", default="tuned", metavar="tuned|paper|PATH")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds of control")
-    p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="loop rate")
+    p.add_argument(
+        "--trajectory", default=None, metavar="NAME", help="default: the config's [reference] trajectory (sine)"
+    )
+    p.add_argument(
+        "--controller", default=None, choices=NAMES, help="default: the config's [control] controller (eso-bsmc)"
+    )
+    p.add_argument(
+        "--gains", default=None, metavar="tuned|paper|PATH", help="default: the config's [control] gains (tuned)"
+    )
+    p.add_argument(
+        "--duration",
+        type=bounded_float(0.0, MAX_DURATION_S, "s"),
+        default=None,
+        metavar="S",
+        help=f"seconds of control, at most {MAX_DURATION_S:g} (default: the config's)",
+    )
+    p.add_argument(
+        "--rate",
+        type=bounded_float(100.0, 10_000.0, "Hz", lo_open=False),
+        default=None,
+        metavar="HZ",
+        help="loop rate, 100-10000 (default: the config's)",
+    )
     p.add_argument(
         "--emulator",
         choices=("lockstep", "thread"),
@@ -55,7 +84,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="KIND[:TARGET][:KEY=VALUE]...",
         help="inject a fault into the emulator, e.g. silent:position:at=3 (repeatable)",
     )
-    p.add_argument("--seed", type=int, default=None, help="noise seed of the emulator")
+    p.add_argument("--seed", type=seed, default=None, help="noise seed of the emulator (0 to 2**32-1)")
     p.add_argument(
         "--can-log",
         type=Path,
@@ -91,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     scenario = load_scenario(cfg.sim.scenario)
     faults = _faults(args.fault)
+    check_dbc(cfg.can.dbc, cfg.source, emulator=True)
     report, out = simulate_in_loop(
         cfg,
         scenario,
@@ -125,17 +155,35 @@ def run(args: argparse.Namespace) -> int:
 
 
 def config_from_args(args: argparse.Namespace) -> DaemonConfig:
-    """The daemon config of a ``hild sim`` run: the config file with the options applied, all checked first."""
+    """The daemon config of a ``hild sim`` run: the config file with the options applied, all checked first.
+    Only the options given replace the config's values (``--scenario`` is the emulated plant, the controller's
+    model and the reference's scenario at once), so ``--config X`` rehearses X's own control and reference."""
     if args.can_log is not None and args.can_log.suffix not in (".log", ".asc", ".blf", ".csv", ".trc"):
         raise ConfigError(f"--can-log {args.can_log}: use a .log path (candump format)")
-    if args.record is not None and args.record.suffix != ".rrd":
-        raise ConfigError(f"--record {args.record}: expected a .rrd path")
+    check_output("--can-log", args.can_log)
+    check_output("--json", args.json)
+    check_output("--record", args.record, (".rrd",))
+    if args.record is not None:
+        extras.require("--record", "view", ("rerun",))
+    check_output("--recording", args.recording, (".csv", ".parquet"))
+    if args.recording is not None and args.recording.suffix.lower() == ".parquet":
+        extras.require("--recording FILE.parquet", "commission", ("pyarrow",))
     overrides: dict[str, dict[str, Any]] = {
-        "control": {"controller": args.controller, "gains": args.gains, "model": args.scenario},
-        "reference": {"scenario": args.scenario, "trajectory": args.trajectory},
-        "sim": {"scenario": args.scenario},
+        "control": {},
+        "reference": {},
+        "sim": {},
         "can": {"interface": "virtual", "channel": f"hild-sim-{os.getpid()}"},
     }
+    if args.scenario is not None:
+        overrides["control"]["model"] = args.scenario
+        overrides["reference"]["scenario"] = args.scenario
+        overrides["sim"]["scenario"] = args.scenario
+    if args.controller is not None:
+        overrides["control"]["controller"] = args.controller
+    if args.gains is not None:
+        overrides["control"]["gains"] = args.gains
+    if args.trajectory is not None:
+        overrides["reference"]["trajectory"] = args.trajectory
     if args.duration is not None:
         overrides["loop"] = {"duration": args.duration}
     if args.rate is not None:
@@ -145,9 +193,11 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     sim_telemetry.check_options(args)
     for section, values in sim_telemetry.overrides(args).items():
         overrides.setdefault(section, {}).update(values)
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, {k: v for k, v in overrides.items() if v})
     if cfg.loop.duration <= 0:
         raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration)")
+    where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"
+    check_timed_cycles(cfg.loop.duration, cfg.loop.rate, where)
     return cfg
 
 
