@@ -32,6 +32,35 @@ MAX_SEED = 2**32 - 1
 MAX_TIMED_CYCLES = 1_800_000
 #: Longest run or simulation a command line asks for [s] (the cycle bound above applies too).
 MAX_DURATION_S = 3600.0
+#: Most steps of one offline run (``hild simulate``): it keeps ~200 B of Python floats per step (5e5: 0.1 GB)
+#: and computes ~20-50 us per step (5e5: 10-25 s per run).
+MAX_RUN_STEPS = 500_000
+#: Most plants x steps of one vectorised batch (Monte Carlo, tuning): two float64 arrays of that size (0.8 GB).
+MAX_BATCH_SAMPLES = 50_000_000
+#: Most plants of one batch, most seeds, most loop-delay samples a command line asks for.
+MAX_PLANTS = 10_000
+MAX_SEEDS = 1000
+MAX_DELAY = 1000
+
+
+def check_run_steps(duration: float, rate: float, where: str) -> None:
+    """Raise :class:`ConfigError` if one offline run of ``duration`` s at ``rate`` Hz is too many steps."""
+    steps = duration * rate
+    if steps > MAX_RUN_STEPS:
+        raise ConfigError(
+            f"{where}: {duration:g} s at {rate:g} Hz is {steps:.3g} steps per run: at most {MAX_RUN_STEPS} "
+            f"(memory and time grow with it; lower --duration or --rate)"
+        )
+
+
+def check_batch(plants: int, duration: float, rate: float, where: str) -> None:
+    """Raise :class:`ConfigError` if a batch of ``plants`` runs of ``duration`` s at ``rate`` Hz is too large."""
+    samples = plants * (duration * rate + 1)
+    if samples > MAX_BATCH_SAMPLES:
+        raise ConfigError(
+            f"{where}: {plants} plants x {duration:g} s at {rate:g} Hz is {samples:.3g} samples per batch: at most "
+            f"{MAX_BATCH_SAMPLES:.3g} ({MAX_BATCH_SAMPLES * 16 / 1e9:g} GB of arrays); fewer plants or a shorter run"
+        )
 
 
 def daemon_exit_code(report: RunReport) -> int:

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from hild.cli.common import Progress, nonneg_int, positive_float
+from hild import extras
+from hild.cli.common import Progress, check_output, check_timed_cycles, positive_float, seed
 from hild.commission.config import ExciteConfig, load_config
 from hild.commission.experiment import simulate_excitation
 from hild.commission.grid import MAX_FILL
@@ -79,7 +80,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="--sim: the lock-step loop on a simulated clock, as fast as it computes (repeatable, no stalls of "
         "the host; the candump log's timestamps are that clock's)",
     )
-    p.add_argument("--seed", type=nonneg_int, default=1, help="noise seed of the simulation (default: 1)")
+    p.add_argument("--seed", type=seed, default=1, help="noise seed of the simulation, 0 to 2**32-1 (default: 1)")
     p.add_argument(
         "--with-load",
         action="store_true",
@@ -98,10 +99,12 @@ def _check_options(args: argparse.Namespace, mode: str) -> None:
         raise ConfigError("--amplitude-v is the open-loop command amplitude: give --open-loop with it")
     if mode != "check" and args.out is None:
         raise ConfigError(f"--{mode} needs --out REC.csv or REC.parquet")
-    if args.out is not None and args.out.suffix.lower() not in (".csv", ".parquet"):
-        raise ConfigError(f"--out {args.out}: expected a .csv or .parquet path")
+    check_output("--out", args.out, (".csv", ".parquet"))
+    if args.out is not None and args.out.suffix.lower() == ".parquet":
+        extras.require("--out REC.parquet", "commission", ("pyarrow",))
     if args.can_log is not None and (mode != "sim" or args.can_log.suffix != ".log"):
         raise ConfigError(f"--can-log {args.can_log}: a .log path, with --sim only (on a bus, log it with candump -L)")
+    check_output("--can-log", args.can_log)
     if mode == "run" and args.scenario is not None:
         raise ConfigError("--scenario is not for --run: a rig's nominal model is the daemon config's control.model")
     if args.fast and mode != "sim":
@@ -193,6 +196,7 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     )
     if mode == "check":
         return 0
+    check_timed_cycles(drun.plan.duration + drun.lead, cfg.loop.rate, f"{excite.source}: excite.duration")
     lead = f" after a {drun.lead:g} s lead-in (the soft start)" if drun.lead else ""
     print(f"playing {drun.plan.duration:g} s{lead} through the daemon on {_where(cfg, mode)}", file=sys.stderr)
     if mode == "sim":

@@ -7,7 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from hild.cli.common import Progress, positive_float
+from hild import extras
+from hild.cli.common import Progress, bounded_float, check_output
 from hild.commission.identify import METHODS, IdentifyOptions, identify
 from hild.commission.model import model_toml
 from hild.commission.plot import plot_identification
@@ -37,13 +38,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="where A, V_t, rho, w, k_sv and u_max come from: a scenario's nominal model or a file with "
         "a [nominal] table (default: the project's parameter set)",
     )
-    p.add_argument("--mass", type=positive_float, default=None, metavar="KG", help="the moving mass, if known")
+    p.add_argument(
+        "--mass",
+        type=bounded_float(0.0, 1e5, "kg"),
+        default=None,
+        metavar="KG",
+        help="the moving mass, if known (at most 1e5)",
+    )
     p.add_argument(
         "--supply-pressure",
-        type=positive_float,
+        type=bounded_float(0.0, 1e8, "Pa"),
         default=None,
         metavar="PA",
-        help="the supply pressure, if known (default: the median of p1 + p2)",
+        help="the supply pressure, if known, at most 1e8 (default: the median of p1 + p2)",
     )
     p.add_argument(
         "--method",
@@ -53,10 +60,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--segment",
-        type=positive_float,
+        type=bounded_float(0.0, 600.0, "s"),
         default=1.0,
         metavar="S",
-        help="segment length of the simulated response [s] (default: 1)",
+        help="segment length of the simulated response [s], at most 600 (default: 1)",
     )
     p.add_argument(
         "--accept-poor-fit",
@@ -91,9 +98,12 @@ def _base(spec: str | None) -> PlantParams:
 
 def run(args: argparse.Namespace) -> int:
     for opt, suffix in (("out", ".toml"), ("plot", ".png"), ("json", ".json")):
-        value = getattr(args, opt)
-        if value is not None and value.suffix.lower() != suffix:
-            raise ConfigError(f"--{opt} {value}: expected a {suffix} path")
+        check_output(f"--{opt}", getattr(args, opt), (suffix,))
+    if args.plot is not None:
+        extras.require("--plot", "commission", ("matplotlib",))
+    kind = args.recording.suffix.lower()
+    if kind in (".parquet", ".rrd"):
+        extras.require(f"a {kind} recording", "commission", ("pyarrow",) if kind == ".parquet" else ("rerun",))
     options: dict[str, object] = {"dbc": args.dbc} if args.dbc is not None else {}
     if args.rig is not None:
         if args.recording.suffix.lower() != ".rrd":

@@ -11,8 +11,21 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from hild.cli.common import Progress, fraction, nonneg_int, positive_float, positive_int
-from hild.errors import ConfigError
+from hild import extras
+from hild.cli.common import (
+    MAX_DELAY,
+    MAX_DURATION_S,
+    MAX_PLANTS,
+    MAX_RUN_STEPS,
+    MAX_SEEDS,
+    Progress,
+    bounded_float,
+    bounded_int,
+    check_batch,
+    check_output,
+    check_run_steps,
+    fraction,
+)
 from hild.model.controllers import NAMES
 from hild.model.gains import GainSet, load_gains
 from hild.model.report import paper_note, plot, table
@@ -51,14 +64,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--seeds",
-        type=positive_int,
+        type=bounded_int(1, MAX_SEEDS),
         default=None,
         metavar="N",
-        help="number of noise seeds to average (default: the scenario's list)",
+        help=f"number of noise seeds to average, at most {MAX_SEEDS} (default: the scenario's list)",
     )
-    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds per run")
-    p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate")
-    p.add_argument("--delay", type=nonneg_int, default=0, metavar="SAMPLES", help="extra loop delay in samples")
+    p.add_argument(
+        "--duration",
+        type=bounded_float(0.0, MAX_DURATION_S, "s"),
+        default=None,
+        metavar="S",
+        help=f"seconds per run, at most {MAX_DURATION_S:g} (and {MAX_RUN_STEPS:g} steps per run)",
+    )
+    p.add_argument(
+        "--rate", type=bounded_float(10.0, 100_000.0, "Hz", lo_open=False), default=None, metavar="HZ",
+        help="control rate, 10-100000",
+    )  # fmt: skip
+    p.add_argument(
+        "--delay",
+        type=bounded_int(0, MAX_DELAY),
+        default=0,
+        metavar="SAMPLES",
+        help=f"extra loop delay in samples, at most {MAX_DELAY}",
+    )
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the rows as JSON")
     p.add_argument(
         "--plot",
@@ -69,10 +97,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--monte-carlo",
-        type=positive_int,
+        type=bounded_int(1, MAX_PLANTS),
         default=None,
         metavar="N",
-        help="also run N plants spread around the nominal model, vectorised",
+        help=f"also run N plants spread around the nominal model, vectorised; at most {MAX_PLANTS}",
     )
     p.add_argument(
         "--spread",
@@ -104,17 +132,23 @@ def _trajectories(scenario: Scenario, name: str | None) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output("--json", args.json)
+    check_output("--plot", args.plot, (".png",))
+    if args.plot is not None:
+        extras.require("--plot", "commission", ("matplotlib",))
     scenarios = [load_scenario(s) for s in (args.scenario or ["realistic"])]
     if args.nominal is not None:
         nominal = load_nominal_file(args.nominal)
         scenarios = [sc.with_overrides(nominal=nominal) for sc in scenarios]
     gains = load_gains(args.gains)
     ctrl_names = list(NAMES) if args.controller == "all" else [args.controller]
-    if args.plot is not None and args.plot.suffix.lower() != ".png":
-        raise ConfigError(f"--plot {args.plot}: expected a .png path")
     plan = []
     for sc in scenarios:
         rate = args.rate or sc.rate
+        duration = args.duration or sc.duration
+        check_run_steps(duration, rate, f"scenario {sc.name}")
+        if args.monte_carlo:
+            check_batch(args.monte_carlo, duration, rate, f"--monte-carlo, scenario {sc.name}")
         for tname in _trajectories(sc, args.trajectory):
             for cname in ctrl_names:
                 plan.append((sc, tname, cname, rate, _seeds(sc, args.seeds)))

@@ -10,15 +10,27 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hild.cli.common import Progress, fraction, nonneg_int, positive_float, positive_int
+from hild.cli.common import (
+    MAX_DELAY,
+    MAX_DURATION_S,
+    MAX_PLANTS,
+    Progress,
+    bounded_float,
+    bounded_int,
+    check_batch,
+    check_output,
+    fraction,
+)
 from hild.commission.model import load_model
 from hild.commission.tune import SEARCH, Tuner, TuneSpec, get_gain
 from hild.commission.tune_check import COLUMNS, Variant, check, monte_carlo_plants, tuning_scenario
-from hild.errors import ConfigError
 from hild.model.controllers import NAMES
 from hild.model.gains import GainSet, gains_to_toml, load_gains
 from hild.model.report import table
 from hild.model.scenario import load_scenario
+
+#: Most cost evaluations per controller (each runs --plants plants on every trajectory of the cost).
+MAX_EVALUATIONS = 2000
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -59,9 +71,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="A,B",
         help="trajectories of the cost (default: sine,square)",
     )
-    p.add_argument("--plants", type=positive_int, default=48, help="Monte Carlo plants inside the optimiser")
-    p.add_argument("--duration", type=positive_float, default=5.0, metavar="S", help="seconds per optimiser run")
-    p.add_argument("--evaluations", type=positive_int, default=40, help="cost evaluations per controller")
+    p.add_argument(
+        "--plants",
+        type=bounded_int(1, MAX_PLANTS),
+        default=48,
+        help=f"Monte Carlo plants inside the optimiser, at most {MAX_PLANTS}",
+    )
+    p.add_argument(
+        "--duration",
+        type=bounded_float(0.0, MAX_DURATION_S, "s"),
+        default=5.0,
+        metavar="S",
+        help=f"seconds per optimiser run, at most {MAX_DURATION_S:g}",
+    )
+    p.add_argument(
+        "--evaluations",
+        type=bounded_int(1, MAX_EVALUATIONS),
+        default=40,
+        help=f"cost evaluations per controller, at most {MAX_EVALUATIONS}",
+    )
     p.add_argument(
         "--spread",
         type=fraction,
@@ -69,8 +97,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="REL",
         help="parameter spread, +-REL (default: the scenario's); widened to the identified intervals",
     )
-    p.add_argument("--delay", type=nonneg_int, default=2, metavar="SAMPLES", help="required delay margin")
-    p.add_argument("--check-plants", type=positive_int, default=128, help="plants of the final Monte Carlo check")
+    p.add_argument(
+        "--delay",
+        type=bounded_int(0, MAX_DELAY),
+        default=2,
+        metavar="SAMPLES",
+        help=f"required delay margin, at most {MAX_DELAY}",
+    )
+    p.add_argument(
+        "--check-plants",
+        type=bounded_int(1, MAX_PLANTS),
+        default=128,
+        help=f"plants of the final Monte Carlo check, at most {MAX_PLANTS}",
+    )
     p.add_argument(
         "--check-trajectories",
         type=_names,
@@ -80,7 +119,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--check-duration",
-        type=positive_float,
+        type=bounded_float(0.0, MAX_DURATION_S, "s"),
         default=None,
         metavar="S",
         help="seconds per run of the final check (default: the scenario's)",
@@ -94,11 +133,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.out is not None and args.out.suffix.lower() != ".toml":
-        raise ConfigError(f"--out {args.out}: expected a .toml path")
+    check_output("--out", args.out, (".toml",))
+    check_output("--report", args.report)
+    check_output("--json", args.json)
     sc = load_scenario(args.scenario)
     if args.check_duration is not None:
         sc = sc.with_overrides(duration=args.check_duration)
+    check_batch(args.plants, args.duration, sc.rate, "--plants")
+    if not args.no_check:
+        check_batch(args.check_plants, sc.duration, sc.rate, "--check-plants")
     for name in (*args.trajectory, *(args.check_trajectories or ())):
         sc.trajectory_named(name)
     model = load_model(args.model) if args.model is not None else None
