@@ -116,14 +116,14 @@ def bounded_int(lo: int, hi: int, what: str = "") -> Callable[[str], int]:
 seed = bounded_int(0, MAX_SEED)
 
 
-def check_timed_cycles(duration: float, rate: float, where: str) -> None:
+def check_timed_cycles(duration: float, rate: float, where: str, until_stopped: bool = True) -> None:
     """Raise :class:`ConfigError` if a timed run of ``duration`` s at ``rate`` Hz would keep too many cycles."""
     cycles = duration * rate
     if cycles > MAX_TIMED_CYCLES:
         raise ConfigError(
             f"{where}: {duration:g} s at {rate:g} Hz is {cycles:.3g} cycles; a timed run keeps every cycle's row "
-            f"in memory: at most {MAX_TIMED_CYCLES} cycles ({MAX_TIMED_CYCLES / 60_000:g} min at 1 kHz); "
-            f"duration 0 runs until stopped"
+            f"in memory: at most {MAX_TIMED_CYCLES} cycles ({MAX_TIMED_CYCLES / 60_000:g} min at 1 kHz)"
+            + ("; duration 0 runs until stopped" if until_stopped else "")
         )
 
 

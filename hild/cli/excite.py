@@ -130,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     if args.config is not None:
         raise ConfigError("--config (a daemon config) is for --check, --sim and --run; --simulate runs no daemon")
     sc = load_scenario(args.scenario or "realistic")
+    check_timed_cycles(excite.values["duration"], sc.rate, _duration_source(args, excite), until_stopped=False)
     plan = plan_excitation(excite, sc.nominal, sc.rate, open_loop=args.open_loop, y0=sc.initial_position)
     _print_plan(plan, f"the nominal model of {sc.name}")
     if mode == "check":
@@ -151,6 +152,10 @@ def run(args: argparse.Namespace) -> int:
     rec.write(args.out)
     print(f"wrote {args.out}: {rec.n} samples at {rec.rate:g} Hz", file=sys.stderr)
     return 0
+
+
+def _duration_source(args: argparse.Namespace, excite: ExciteConfig) -> str:
+    return "--duration" if args.duration is not None else f"{excite.source}: excite.duration"
 
 
 def _print_plan(plan: ExcitationPlan, model: str) -> None:
@@ -184,6 +189,7 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     from hild.app.excite import SimulatedClock, excite_in_loop, excite_on_bus, plan_for_daemon
 
     cfg = _daemon_config(args, mode)  # all-or-nothing: nothing is opened before the plan has passed
+    check_timed_cycles(excite.values["duration"], cfg.loop.rate, _duration_source(args, excite), until_stopped=False)
     scenario = load_scenario(cfg.sim.scenario) if mode == "sim" else None
     start = scenario.initial_position if scenario is not None else None
     drun = plan_for_daemon(excite, cfg, open_loop=args.open_loop, amplitude_v=args.amplitude_v, start_position=start)
@@ -196,7 +202,8 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     )
     if mode == "check":
         return 0
-    check_timed_cycles(drun.plan.duration + drun.lead, cfg.loop.rate, f"{excite.source}: excite.duration")
+    total = drun.plan.duration + drun.lead
+    check_timed_cycles(total, cfg.loop.rate, f"{excite.source}: excite.duration + lead-in", until_stopped=False)
     lead = f" after a {drun.lead:g} s lead-in (the soft start)" if drun.lead else ""
     print(f"playing {drun.plan.duration:g} s{lead} through the daemon on {_where(cfg, mode)}", file=sys.stderr)
     if mode == "sim":
