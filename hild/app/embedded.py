@@ -118,7 +118,8 @@ def simulate_in_loop(
         if thread is not None:
             thread.stop()
         emu_bus.shutdown()
-    frames_logged = tap.write(can_log, cfg.can.channel) if tap is not None and can_log is not None else 0
+        # Written on every way out (a fatal signal included): the frames up to the null command are the record.
+        frames_logged = tap.write(can_log, cfg.can.channel) if tap is not None and can_log is not None else 0
     rows = daemon_rows(daemon)
     out = summary(cfg, daemon, report, rows, emulator, protocol, lockstep)
     out["bus"]["frames_logged"] = frames_logged

@@ -19,7 +19,7 @@ from typing import Any
 
 from hild import __version__, extras
 from hild.errors import ConfigError, HildError, MissingExtraError
-from hild.host.signals import FatalSignal
+from hild.host.signals import CommandGuard, FatalSignal
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,8 @@ class Command:
     module: str
     help: str
     extra: str | None = None
+    #: runs the daemon: stop and fatal signals are guarded around it (:class:`hild.host.signals.CommandGuard`)
+    daemon: bool = False
 
 
 COMMANDS = {
@@ -36,8 +38,8 @@ COMMANDS = {
         "hild.cli.simulate", "offline closed-loop simulation: compare controllers, Monte Carlo over plants"
     ),
     "check-config": Command("hild.cli.check_config", "validate a daemon config file"),
-    "run": Command("hild.cli.run", "run the control daemon on the configured CAN bus"),
-    "sim": Command("hild.cli.sim", "the daemon against the embedded plant emulator (no hardware)"),
+    "run": Command("hild.cli.run", "run the control daemon on the configured CAN bus", daemon=True),
+    "sim": Command("hild.cli.sim", "the daemon against the embedded plant emulator (no hardware)", daemon=True),
     "view": Command("hild.telemetry.view", "plot rigs' telemetry live in Rerun", extra="view"),
     "excite": Command(
         "hild.cli.excite", "identification run: a chirp or multisine excitation, checked against the limits, recorded"
@@ -142,8 +144,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    guard = CommandGuard().install() if COMMANDS[args.command].daemon else None
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
     except ConfigError as err:
         print(f"hild {args.command}: error: {err}", file=sys.stderr)
         return 2
@@ -154,9 +157,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"hild {args.command}: interrupted", file=sys.stderr)
         return 130
     except FatalSignal as err:  # the daemon has nulled the valve (enable off) on its way out
-        name = signal.Signals(err.signum).name
+        code = 128 + err.signum
+    finally:
+        if guard is not None:
+            guard.restore()
+    if guard is not None and guard.pending and code <= 128:  # it came after the daemon had stopped
+        code = 128 + guard.pending
+    if code > 128 and code - 128 in signal.valid_signals():  # a daemon run ended by a fatal signal
+        name = signal.Signals(code - 128).name
         print(f"hild {args.command}: stopped by {name} (valve null, enable off)", file=sys.stderr)
-        return 128 + err.signum
+    return code
 
 
 if __name__ == "__main__":

@@ -194,6 +194,8 @@ class Daemon:
             self._safe_stop()
             if self._install_signals:
                 self.signals.restore()
+        if self.signals.pending and not self.report.exit_code:  # it came during the safe stop, which went on
+            self.report.exit_code = 128 + self.signals.pending
         return self.report
 
     def request_stop(self) -> None:
@@ -394,6 +396,7 @@ class Daemon:
 
     def _safe_stop(self) -> None:
         """Null command with enable off, heartbeat STOPPED, then close: on every way out."""
+        self.signals.hold()  # a signal from here on must not cut this short
         sup = self.supervisor
         now = self.clock()
         try:

@@ -4,7 +4,14 @@
   and exits). A second one while stopping raises :class:`StopNow` at once.
 * SIGUSR1: reset a latched fault (the daemon goes back through INIT and READY; nothing else changes).
 * SIGABRT (systemd's watchdog), SIGQUIT: raise :class:`FatalSignal` in the loop's thread at once, so the
-  ``finally`` of the loop sends the null command before the process ends.
+  ``finally`` of the loop sends the null command before the process ends; the command line exits 128+N.
+* Once the safe stop has begun (:meth:`SignalFlags.hold`), a fatal or second stop signal is only recorded in
+  :attr:`SignalFlags.pending`: raising then would cut the null command short.
+
+Around a daemon run, the command line installs a :class:`CommandGuard`: before the daemon's handlers take over,
+a stop or fatal signal raises :class:`FatalSignal` (start-up unwinds, the driver's close sends the null command);
+once a daemon has begun its safe stop, one is only recorded, so the run's outputs are still written and the
+command exits 128+N.
 
 Handlers run in the main thread between bytecodes; the loop runs there too.
 """
@@ -12,6 +19,7 @@ Handlers run in the main thread between bytecodes; the loop runs there too.
 from __future__ import annotations
 
 import signal
+import threading
 from types import FrameType
 from typing import Any
 
@@ -31,6 +39,9 @@ class StopNow(FatalSignal):
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 FATAL_SIGNALS = (signal.SIGABRT, signal.SIGQUIT)
 
+#: Whether a daemon of this process has begun its safe stop since the last :meth:`CommandGuard.install`.
+_safe_stop_begun = [False]
+
 
 class SignalFlags:
     """Installs the handlers on :meth:`install`, restores the previous ones on :meth:`restore`."""
@@ -39,10 +50,20 @@ class SignalFlags:
         self.stop = False
         self.stop_signal = 0
         self.reset = False
+        self.holding = False
+        self.pending = 0
         self._previous: dict[int, Any] = {}
+
+    def hold(self) -> None:
+        """From now on (the safe stop), fatal and second stop signals are recorded in ``pending``, not raised."""
+        self.holding = True
+        _safe_stop_begun[0] = True
 
     def _on_stop(self, signum: int, frame: FrameType | None) -> None:
         if self.stop:
+            if self.holding:
+                self.pending = self.pending or signum
+                return
             raise StopNow(signum)
         self.stop = True
         self.stop_signal = signum
@@ -51,6 +72,9 @@ class SignalFlags:
         self.reset = True
 
     def _on_fatal(self, signum: int, frame: FrameType | None) -> None:
+        if self.holding:
+            self.pending = self.pending or signum
+            return
         raise FatalSignal(signum)
 
     def install(self) -> SignalFlags:
@@ -71,3 +95,29 @@ class SignalFlags:
             self.reset = False
             return True
         return False
+
+
+class CommandGuard:
+    """The command line's handlers for the stop and fatal signals, outside a daemon's own (see the module)."""
+
+    def __init__(self) -> None:
+        self.pending = 0
+        self._previous: dict[int, Any] = {}
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        if _safe_stop_begun[0]:
+            self.pending = self.pending or signum
+            return
+        raise FatalSignal(signum)
+
+    def install(self) -> CommandGuard:
+        if threading.current_thread() is threading.main_thread():
+            _safe_stop_begun[0] = False
+            for sig in (*STOP_SIGNALS, *FATAL_SIGNALS):
+                self._previous[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()

@@ -1,0 +1,105 @@
+"""Fatal signals end a daemon process with the valve null first and the documented 128+N, never a traceback.
+
+``hild sim`` runs as a process (the daemon with the embedded emulator on the virtual bus); the test plays
+systemd: it waits on the daemon's notifications (no fixed sleeps), signals it while ACTIVE, and reads the
+candump log the run writes on its way out.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import pytest
+
+from drivers.codec import Protocol
+from hild.host.signals import CommandGuard, FatalSignal, SignalFlags, StopNow
+from tests.conftest import DBC_PATH
+from tests.test_daemon_process import NotifyListener, _env
+
+
+def _last_frame_is_the_null_command(log: Path) -> None:
+    proto = Protocol.load(DBC_PATH)
+    frames = list(can.LogReader(str(log)))
+    command_id = proto["VALVE_COMMAND"].frame_id
+    assert frames[-1].arbitration_id == command_id
+    status, _, values = proto["VALVE_COMMAND"].unpack(bytes(frames[-1].data))
+    assert status == 0 and values[0] == 0.0 and values[1] == 0  # command 0 V, enable off
+    enabled = [f for f in frames if f.arbitration_id == command_id and f.data[2] & 1]
+    assert len(enabled) > 50  # it was controlling when the signal came
+
+
+@pytest.mark.parametrize(
+    ("signals", "expected"),
+    [
+        ((signal.SIGABRT,), (128 + signal.SIGABRT,)),
+        ((signal.SIGQUIT,), (128 + signal.SIGQUIT,)),
+        # The second SIGTERM raises while the loop stops, is held while the valve is nulled, or (after the
+        # daemon has let go) is held by the command line's guard until the run's outputs are written.
+        ((signal.SIGTERM, signal.SIGTERM), (128 + signal.SIGTERM,)),
+    ],
+    ids=["SIGABRT", "SIGQUIT", "second-SIGTERM"],
+)
+def test_a_fatal_signal_nulls_the_valve_and_exits_128_plus_n(
+    tmp_path: Path, signals: tuple[signal.Signals, ...], expected: tuple[int, ...]
+) -> None:
+    notify = NotifyListener(tmp_path / "notify.sock")
+    log = tmp_path / "run.log"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hild", "sim", "--duration", "60", "--can-log", str(log)],
+        env=_env(NOTIFY_SOCKET=str(notify.path), WATCHDOG_USEC="200000"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        notify.wait_for("READY=1", 60)
+        active = notify.wait_for("STATUS=ACTIVE", 30)
+        notify.wait_for("WATCHDOG=1", 10, after=notify.wait_for("WATCHDOG=1", 10, after=active + 1) + 1)
+        proc.send_signal(signals[0])
+        if len(signals) > 1:
+            notify.wait_for("STATUS=STOPPED", 30, after=active + 1)  # the first one is being acted on
+            proc.send_signal(signals[1])
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        notify.close()
+    assert proc.returncode in expected, err
+    assert "Traceback" not in err + out
+    name = signal.Signals(proc.returncode - 128).name
+    assert err.splitlines()[-1] == f"hild sim: stopped by {name} (valve null, enable off)"
+    _last_frame_is_the_null_command(log)
+
+
+def test_while_the_safe_stop_runs_fatal_and_second_stop_signals_are_held_not_raised() -> None:
+    flags = SignalFlags()
+    flags._on_stop(signal.SIGTERM, None)
+    assert flags.stop and flags.stop_signal == signal.SIGTERM
+    with pytest.raises(StopNow):
+        flags._on_stop(signal.SIGTERM, None)
+    with pytest.raises(FatalSignal) as exc:
+        flags._on_fatal(signal.SIGABRT, None)
+    assert exc.value.signum == signal.SIGABRT
+    flags.hold()
+    flags._on_fatal(signal.SIGQUIT, None)
+    flags._on_stop(signal.SIGTERM, None)
+    flags._on_fatal(signal.SIGABRT, None)
+    assert flags.pending == signal.SIGQUIT  # the first one held names the exit code
+
+
+def test_the_command_guard_raises_before_a_daemon_stops_and_holds_after() -> None:
+    guard = CommandGuard().install()
+    try:
+        with pytest.raises(FatalSignal):
+            guard._on_signal(signal.SIGTERM, None)  # start-up unwinds: the driver's close nulls the valve
+        SignalFlags().hold()  # a daemon of this process begins its safe stop
+        guard._on_signal(signal.SIGTERM, None)
+        assert guard.pending == signal.SIGTERM
+    finally:
+        guard.restore()
+    assert signal.getsignal(signal.SIGTERM) != guard._on_signal
