@@ -36,7 +36,7 @@ import can
 from drivers.codec import Protocol
 from drivers.errors import ProtocolError
 from hild import paths
-from hild.cli.common import nonneg_int, positive_float
+from hild.cli.common import positive_float, seed
 from hild.daemon.config import CONFIG_SPEC
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import Ticker
@@ -85,7 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--wait", default="sleep+spin", choices=WAITS, help="how each deadline is awaited (default: sleep+spin)"
     )
-    parser.add_argument("--seed", type=nonneg_int, help="noise and fault seed (default: the scenario's first seed)")
+    parser.add_argument(
+        "--seed", type=seed, help="noise and fault seed, 0 to 2**32-1 (default: the scenario's first seed)"
+    )
     parser.add_argument(
         "--start-disabled", action="store_true", help="amplifier powers up DISABLED instead of WATCHDOG_LATCHED"
     )

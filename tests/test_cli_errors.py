@@ -1,0 +1,166 @@
+"""Bad command lines are refused before any work, with the documented exit code and a message naming the option,
+the value and the limit: never a traceback, never unbounded work or memory.
+
+Those refused by the argument checks run in this process; those refused after a config, scenario or DBC is
+loaded each run as a process of their own with a timeout and an address-space limit (2 GB, far below what the
+unbounded versions asked for: 19 GB, 746 GiB), four at a time.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hild.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+MEMORY_LIMIT = 2 << 30
+TIMEOUT_S = 120
+
+NO_DIR = "/nonexistent-hild-dir"
+
+#: Refused by the argument parser or the first checks, before anything is loaded or run: run in this process.
+#: (id, argv, exit code, a fragment of the error line); ``{tmp}`` is a scratch directory.
+ARGUMENTS: list[tuple[str, list[str], int, str]] = [
+    ("unknown-command", ["nonsense"], 2, "invalid choice: 'nonsense'"),
+    ("sim-duration", ["sim", "--duration", "1e9"], 2, "argument --duration: '1e9' is outside (0, 3600] s"),
+    ("sim-duration-nan", ["sim", "--duration", "nan"], 2, "argument --duration: 'nan' is outside"),
+    ("sim-rate", ["sim", "--rate", "1e9"], 2, "argument --rate: '1e9' is outside [100, 10000] Hz"),
+    ("sim-seed", ["sim", "--seed", "-1"], 2, "argument --seed: '-1' is outside [0, 4294967295]"),
+    ("sim-json-dir", ["sim", "--json", f"{NO_DIR}/x.json"], 2, f"directory {NO_DIR} does not exist"),
+    ("sim-can-log-dir", ["sim", "--can-log", f"{NO_DIR}/x.log"], 2, f"directory {NO_DIR} does not exist"),
+    ("sim-record-suffix", ["sim", "--record", "{tmp}/x.txt"], 2, "--record {tmp}/x.txt: expected a .rrd"),
+    ("sim-recording-dir", ["sim", "--recording", f"{NO_DIR}/r.csv"], 2, f"directory {NO_DIR} does not"),
+    ("sim-json-is-dir", ["sim", "--json", "{tmp}"], 2, "is a directory, expected a file path"),
+    ("run-duration", ["run", "--duration", "1e9"], 2, "argument --duration: '1e9' is outside (0, 3600] s"),
+    ("simulate-rate", ["simulate", "--rate", "1e9"], 2, "argument --rate: '1e9' is outside [10, 100000] Hz"),
+    ("simulate-mc-huge", ["simulate", "--monte-carlo", "100000000"], 2, "is outside [1, 10000]"),
+    ("simulate-seeds", ["simulate", "--seeds", "100000"], 2, "argument --seeds: '100000' is outside"),
+    ("simulate-delay", ["simulate", "--delay", "1000000"], 2, "argument --delay: '1000000' is outside"),
+    ("simulate-plot-suffix", ["simulate", "--plot", "{tmp}/x.jpg"], 2, "expected a .png path"),
+    ("simulate-json-dir", ["simulate", "--json", f"{NO_DIR}/x"], 2, f"directory {NO_DIR} does not exist"),
+    ("tune-plants-huge", ["tune", "--plants", "1000000000"], 2, "argument --plants: '1000000000' is outside"),
+    ("tune-check-plants", ["tune", "--check-plants", "100000"], 2, "argument --check-plants"),
+    ("tune-evaluations", ["tune", "--evaluations", "100000"], 2, "argument --evaluations"),
+    ("tune-out-dir", ["tune", "--out", f"{NO_DIR}/g.toml"], 2, f"directory {NO_DIR} does not exist"),
+    ("identify-mass", ["identify", "x.csv", "--mass", "1e9"], 2, "argument --mass: '1e9' is outside"),
+    ("identify-out-dir", ["identify", "x.csv", "--out", f"{NO_DIR}/m.toml"], 2, f"directory {NO_DIR}"),
+    ("excite-out-dir", ["excite", "--simulate", "--out", f"{NO_DIR}/r.csv"], 2, f"directory {NO_DIR}"),
+    ("excite-seed", ["excite", "--check", "--seed", "-1"], 2, "argument --seed: '-1' is outside"),
+]
+
+#: Refused after a config, scenario or DBC is loaded, where the unchecked versions ran the daemon, hung,
+#: allocated without bound or raised a traceback: each in a process of its own, time- and memory-bounded.
+#: (id, argv after ``python -m``, exit code, a fragment of the error line)
+PROCESSES: list[tuple[str, list[str], int, str]] = [
+    ("sim-dbc-empty", ["hild", "sim", "--config", "{tmp}/empty-dbc.toml"], 2, "the DBC has no message"),
+    ("sim-dbc-garbage", ["hild", "sim", "--config", "{tmp}/garbage-dbc.toml"], 2, "can.dbc {tmp}/garbage.dbc"),
+    ("sim-config-cycles", ["hild", "sim", "--config", "{tmp}/long.toml"], 2, "is 3.6e+06 cycles"),
+    ("run-json-dir", ["hild", "run", "--config", "vcan", "--json", f"{NO_DIR}/x"], 2, f"directory {NO_DIR} does"),
+    ("run-cycles", ["hild", "run", "--config", "vcan", "--duration", "3600"], 2, "at most 1800000 cycles"),
+    ("run-dbc-empty", ["hild", "run", "--config", "{tmp}/empty-dbc.toml"], 2, "the DBC has no message"),
+    ("simulate-steps", ["hild", "simulate", "--rate", "100000", "--duration", "600"], 2, "steps per run: at most"),
+    ("simulate-mc-batch", ["hild", "simulate", "--monte-carlo", "10000"], 2, "samples per batch: at most"),
+    ("tune-plants-batch", ["hild", "tune", "--plants", "10000", "--duration", "60"], 2, "samples per batch"),
+    ("excite-duration", ["hild", "excite", "--check", "--duration", "3000"], 2, "is 3e+06 cycles"),
+    ("hild-sim-rate", ["hild.cli.emulator", "--config", "sim", "--rate", "1e9"], 2, "1e+09 Hz is outside"),
+]
+
+
+def _scratch(tmp: Path) -> Path:
+    (tmp / "empty.dbc").write_text('VERSION ""\n')
+    (tmp / "garbage.dbc").write_bytes(bytes(range(256)) * 4)
+    loop = "[loop]\nduration = 1.0\n"
+    (tmp / "empty-dbc.toml").write_text(f'[can]\ninterface = "virtual"\ndbc = "{tmp}/empty.dbc"\n{loop}')
+    (tmp / "garbage-dbc.toml").write_text(f'[can]\ninterface = "virtual"\ndbc = "{tmp}/garbage.dbc"\n{loop}')
+    (tmp / "long.toml").write_text('[can]\ninterface = "virtual"\n[loop]\nduration = 3600.0\n')
+    return tmp
+
+
+def _error_line(stderr: str) -> str:
+    errors = [line for line in stderr.splitlines() if ": error: " in line]
+    assert errors, stderr
+    return errors[0]
+
+
+@pytest.mark.parametrize(("name", "argv", "code", "message"), ARGUMENTS, ids=[c[0] for c in ARGUMENTS])
+def test_a_bad_argument_is_refused_by_name_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, argv: list[str], code: int, message: str
+) -> None:
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    try:
+        got = main(argv)
+    except SystemExit as exit_:  # argparse's refusal
+        got = exit_.code
+    out = capsys.readouterr()
+    assert "Traceback" not in out.err + out.out
+    assert message.replace("{tmp}", str(tmp_path)) in _error_line(out.err)
+    assert got == code, out.err
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def _limit_memory() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
+
+
+def _run(argv: list[str], tmp: Path) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+    env["PYTHONPATH"] = str(ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", *(a.replace("{tmp}", str(tmp)) for a in argv)],
+        env=env,
+        cwd=tmp,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+        preexec_fn=_limit_memory,
+    )
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Every case run once, four at a time."""
+    tmp = _scratch(tmp_path_factory.mktemp("cli-errors"))
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        futures = {name: pool.submit(_run, argv, tmp) for name, argv, _, _ in PROCESSES}
+        return {"tmp": tmp, **{name: f.result() for name, f in futures.items()}}
+
+
+@pytest.mark.parametrize(("name", "argv", "code", "message"), PROCESSES, ids=[c[0] for c in PROCESSES])
+def test_a_bad_command_line_is_refused_by_name_in_bounded_time_and_memory(
+    results: dict[str, Any], name: str, argv: list[str], code: int, message: str
+) -> None:
+    proc = results[name]
+    message = message.replace("{tmp}", str(results["tmp"]))
+    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
+    assert message in _error_line(proc.stderr)
+    assert proc.returncode == code, proc.stderr
+
+
+def test_hild_sim_rehearses_the_config_own_control_and_reference_unless_an_option_names_them(tmp_path: Path) -> None:
+    from hild.cli import build_parser
+    from hild.cli.sim import config_from_args
+
+    cfg_file = tmp_path / "rig-like.toml"
+    cfg_file.write_text(
+        '[can]\ninterface = "virtual"\n[loop]\nduration = 1.0\n'
+        '[control]\ncontroller = "pid"\ngains = "paper"\nmodel = "paper"\n'
+        '[reference]\nscenario = "paper"\ntrajectory = "square"\n'
+    )
+
+    def cfg(*argv: str) -> Any:
+        return config_from_args(build_parser().parse_args(["sim", "--config", str(cfg_file), *argv]))
+
+    c = cfg()
+    assert (c.control.controller, c.control.gains, c.control.model) == ("pid", "paper", "paper")
+    assert (c.reference.scenario, c.reference.trajectory, c.sim.scenario) == ("paper", "square", "realistic")
+    c = cfg("--controller", "eso-bsmc", "--gains", "tuned", "--scenario", "realistic", "--trajectory", "sine")
+    assert (c.control.controller, c.control.gains, c.control.model) == ("eso-bsmc", "tuned", "realistic")
+    assert (c.reference.scenario, c.reference.trajectory, c.sim.scenario) == ("realistic", "sine", "realistic")
