@@ -127,13 +127,16 @@ def check_timed_cycles(duration: float, rate: float, where: str, until_stopped: 
         )
 
 
-def check_dbc(dbc: str, source: str, emulator: bool = False) -> None:
+def check_dbc(dbc: str | Path | None, source: str, emulator: bool = False) -> None:
     """Raise :class:`ConfigError` unless the DBC ``dbc`` loads and has every message and signal the CAN driver
     (and, with ``emulator``, the plant emulator) uses: a bad DBC is a bad config, refused before any bus opens."""
     from drivers.can_driver import EXPECTED_SIGNALS as DRIVER_SIGNALS
     from drivers.codec import Protocol
     from drivers.errors import ProtocolError
+    from hild import paths
 
+    if dbc is None:
+        dbc = paths.shipped_dbc()
     users = [("the CAN driver", DRIVER_SIGNALS)]
     if emulator:
         from sim_target.sensors import EXPECTED_SIGNALS as EMULATOR_SIGNALS
