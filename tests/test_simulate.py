@@ -147,7 +147,7 @@ def test_simulate_cli_monte_carlo_reports_percentiles(tmp_path: Path, capsys: py
         (["--scenario", "nope"], "no scenario named 'nope'"),
         (["--gains", "nope"], "no gain named 'nope'"),
         (["--trajectory", "zigzag"], "no trajectory 'zigzag'"),
-        (["--rate", "-5"], "must be a positive"),
+        (["--rate", "-5"], "argument --rate: '-5' is outside [10, 100000] Hz"),
         (["--controller", "lqr"], "invalid choice"),
     ],
 )
