@@ -8,8 +8,12 @@ Run::
 
     PYTHONPATH=. python -m benchmarks.bench_cli --repeat 15
 
-What it showed on a 2-vCPU VM shared with other work (15 runs each): see the report of the change that added
-it; ``hild --help`` imports argparse, logging, signal and hild's error tree only, no numpy.
+What it showed on a 2-vCPU VM under heavy load from other work (load average 13; 15 runs each): ``hild --help``
+x2.0 of ``python -c pass`` (median 606 ms against 300 ms; on a quiet machine the bare interpreter takes ~20 ms),
+``hild check-config --help`` x11.5 and ``hild simulate --help`` x10.7 (they import numpy and scipy). Before the
+lazy registry every command imported every subcommand: ``hild --help`` was x47 of the bare interpreter in one
+interleaved run of 12 against the previous tree. ``hild --help`` imports argparse, logging, signal and hild's
+error tree, no numpy.
 """
 
 from __future__ import annotations
