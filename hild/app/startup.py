@@ -84,8 +84,10 @@ class Session:
         if self.ran:
             raise HildError("a daemon session runs once")
         self.ran = True
-        report = self.daemon.run()
-        frames = self.tap.write(self.can_log, self.cfg.can.channel) if self.tap and self.can_log else 0
+        try:
+            report = self.daemon.run()
+        finally:  # the frames up to the null command are the record, on every way out (a fatal signal too)
+            frames = self.tap.write(self.can_log, self.cfg.can.channel) if self.tap and self.can_log else 0
         d = self.daemon
         return RunResult(
             report=report,

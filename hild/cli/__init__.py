@@ -1,49 +1,151 @@
-"""The ``hild`` command line: one subcommand per module, each with ``add_parser`` and ``run``."""
+"""The ``hild`` command line: one subcommand per module, each with ``add_parser`` and ``run``.
+
+The registry below names each subcommand's module and its one-line help, so ``hild --help`` lists them all
+without importing any: only the subcommand that runs (or whose ``--help`` is asked for) is imported, with its
+dependencies (numpy, scipy, python-can, Zenoh, Rerun...). A subcommand whose extra is not installed is listed
+all the same; asking for it names the extra to install.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import logging
+import signal
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
-from hild import __version__
-from hild.errors import ConfigError, HildError
+from hild import __version__, extras
+from hild.errors import ConfigError, HildError, MissingExtraError
 from hild.host.logsetup import configure_logging
+from hild.host.signals import CommandGuard, FatalSignal
 
-#: subcommand -> module (imported lazily, so ``hild simulate`` does not import zenoh or rerun)
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: the module with its ``add_parser``, its help line, the extra it cannot run without."""
+
+    module: str
+    help: str
+    extra: str | None = None
+    #: runs the daemon: stop and fatal signals are guarded around it (:class:`hild.host.signals.CommandGuard`)
+    daemon: bool = False
+
+
 COMMANDS = {
-    "simulate": "hild.cli.simulate",
-    "check-config": "hild.cli.check_config",
-    "run": "hild.cli.run",
-    "sim": "hild.cli.sim",
-    "view": "hild.telemetry.view",
-    "excite": "hild.cli.excite",
-    "identify": "hild.cli.identify",
-    "tune": "hild.cli.tune",
-    "ctl": "hild.cli.ctl",
+    "simulate": Command(
+        "hild.cli.simulate", "offline closed-loop simulation: compare controllers, Monte Carlo over plants"
+    ),
+    "check-config": Command("hild.cli.check_config", "validate a daemon config file"),
+    "run": Command("hild.cli.run", "run the control daemon on the configured CAN bus", daemon=True),
+    "sim": Command("hild.cli.sim", "the daemon against the embedded plant emulator (no hardware)", daemon=True),
+    "view": Command("hild.telemetry.view", "plot rigs' telemetry live in Rerun", extra="view"),
+    "excite": Command(
+        "hild.cli.excite", "identification run: a chirp or multisine excitation, checked against the limits, recorded"
+    ),
+    "identify": Command(
+        "hild.cli.identify",
+        "estimate the plant (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise) from a recording",
+    ),
+    "tune": Command(
+        "hild.cli.tune",
+        "tune the controllers' gains on the identified model by Monte Carlo; report against the current",
+    ),
+    "ctl": Command("hild.cli.ctl", "operate a running daemon: start, hold, resume, stop, abort, reset, status, watch"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand an argument list names: its first word that is not an option (the top-level options take
+    no value), if it is one of :data:`COMMANDS`."""
+    for word in argv:
+        if word == "--":
+            continue
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
+
+
+def _missing(name: str) -> list[str]:
+    extra = COMMANDS[name].extra
+    return extras.missing(extra) if extra is not None else []
+
+
+def _unavailable_parser(sub: argparse._SubParsersAction, name: str, absent: list[str]) -> None:  # type: ignore[type-arg]
+    cmd = COMMANDS[name]
+    assert cmd.extra is not None
+    message = f"hild {name} needs {', '.join(absent)} (not installed): {extras.install_hint(cmd.extra)}"
+    p = sub.add_parser(name, help=cmd.help, description=f"{cmd.help}. Not available here: {message}.")
+    p.add_argument("arguments", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    def refuse(args: argparse.Namespace) -> int:
+        raise MissingExtraError(message)
+
+    p.set_defaults(func=refuse)
+
+
+class _LazySubParsers(argparse._SubParsersAction):  # type: ignore[type-arg]
+    """Sub-parsers that start as help lines and become the subcommand's own parser (its module imported) when
+    that subcommand is parsed."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._loaded: set[str] = set()
+
+    def load(self, name: str) -> None:
+        if name not in COMMANDS or name in self._loaded:
+            return
+        self._loaded.add(name)
+        order = [a.dest for a in self._choices_actions]
+        del self._name_parser_map[name]
+        self._choices_actions = [a for a in self._choices_actions if a.dest != name]
+        if absent := _missing(name):
+            _unavailable_parser(self, name, absent)
+        else:
+            importlib.import_module(COMMANDS[name].module).add_parser(self)
+        self._choices_actions.sort(key=lambda a: order.index(a.dest))
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, *rest: Any) -> None:
+        self.load(values[0])
+        super().__call__(parser, namespace, values, *rest)
+
+
+def build_parser(load: str | None = None) -> argparse.ArgumentParser:
+    """The parser of ``hild``. Building it imports no subcommand: each is imported when it is parsed (or now,
+    for ``load``)."""
     parser = argparse.ArgumentParser(
         prog="hild", description="Hardware-in-the-loop controller for electro-hydraulic servo axes (ESO-BSMC over CAN)"
     )
     parser.add_argument("--version", action="version", version=f"hild {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for _name, module in COMMANDS.items():
-        importlib.import_module(module).add_parser(sub)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", action=_LazySubParsers)
+    assert isinstance(sub, _LazySubParsers)
+    for name, cmd in COMMANDS.items():
+        sub.add_parser(name, help=cmd.help)
+    if load is not None:
+        sub.load(load)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = command_of(argv)
+    if command is not None and _missing(command) and not {"-h", "--help"} & set(argv):
+        absent, extra = _missing(command), COMMANDS[command].extra
+        assert extra is not None
+        print(
+            f"hild {command}: error: needs {', '.join(absent)} (not installed): {extras.install_hint(extra)}",
+            file=sys.stderr,
+        )
+        return 1
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging((logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)])
+    guard = CommandGuard().install() if COMMANDS[args.command].daemon else None
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
     except ConfigError as err:
         print(f"hild {args.command}: error: {err}", file=sys.stderr)
         return 2
@@ -53,6 +155,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hild {args.command}: interrupted", file=sys.stderr)
         return 130
+    except FatalSignal as err:  # the daemon has nulled the valve (enable off) on its way out
+        code = 128 + err.signum
+    finally:
+        if guard is not None:
+            guard.restore()
+    if guard is not None and guard.pending and code <= 128:  # it came after the daemon had stopped
+        code = 128 + guard.pending
+    if code > 128 and code - 128 in signal.valid_signals():  # a daemon run ended by a fatal signal
+        name = signal.Signals(code - 128).name
+        print(f"hild {args.command}: stopped by {name} (valve null, enable off)", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

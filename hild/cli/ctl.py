@@ -27,7 +27,7 @@ EXIT_NO_DAEMON = 3
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "ctl",
-        help="operate a running daemon: start, hold, resume, stop, abort, reset, load, status, watch",
+        help="operate a running daemon: start, hold, resume, stop, abort, reset, status, watch",
         description="Send an operator command to a running daemon over its control socket. Exit status: 0 "
         "accepted, 1 refused (the reason is printed), 2 a bad argument, 3 no daemon or no answer.",
     )

@@ -39,7 +39,7 @@ from drivers.config_model import Section
 from drivers.errors import ProtocolError
 from hild import paths
 from hild.app.rig import with_amp_watchdog
-from hild.cli.common import nonneg_int, positive_float
+from hild.cli.common import positive_float, seed
 from hild.daemon.config import SimConfig
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import Ticker
@@ -89,7 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--wait", default="sleep+spin", choices=WAITS, help="how each deadline is awaited (default: sleep+spin)"
     )
-    parser.add_argument("--seed", type=nonneg_int, help="noise and fault seed (default: the scenario's first seed)")
+    parser.add_argument(
+        "--seed", type=seed, help="noise and fault seed, 0 to 2**32-1 (default: the scenario's first seed)"
+    )
     parser.add_argument(
         "--start-disabled", action="store_true", help="amplifier powers up DISABLED instead of WATCHDOG_LATCHED"
     )

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from hild.cli.common import Progress, nonneg_int, positive_float
+from hild import extras
+from hild.cli.common import Progress, check_output, check_timed_cycles, positive_float, seed
 from hild.commission.config import ExciteConfig, load_config
 from hild.commission.experiment import simulate_excitation
 from hild.commission.grid import MAX_FILL
@@ -79,7 +80,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="--sim: the lock-step loop on a simulated clock, as fast as it computes (repeatable, no stalls of "
         "the host; the candump log's timestamps are that clock's)",
     )
-    p.add_argument("--seed", type=nonneg_int, default=1, help="noise seed of the simulation (default: 1)")
+    p.add_argument("--seed", type=seed, default=1, help="noise seed of the simulation, 0 to 2**32-1 (default: 1)")
     p.add_argument(
         "--with-load",
         action="store_true",
@@ -98,12 +99,12 @@ def _check_options(args: argparse.Namespace, mode: str) -> None:
         raise ConfigError("--amplitude-v is the open-loop command amplitude: give --open-loop with it")
     if mode != "check" and args.out is None:
         raise ConfigError(f"--{mode} needs --out REC.csv or REC.parquet")
-    if args.out is not None and args.out.suffix.lower() not in (".csv", ".parquet"):
-        raise ConfigError(f"--out {args.out}: expected a .csv or .parquet path")
+    check_output("--out", args.out, (".csv", ".parquet"))
+    if args.out is not None and args.out.suffix.lower() == ".parquet":
+        extras.require("--out REC.parquet", "commission", ("pyarrow",))
     if args.can_log is not None and (mode != "sim" or args.can_log.suffix != ".log"):
-        raise ConfigError(
-            f"--can-log {args.can_log}: a .log path, with --sim only (on a bus, log it with candump -L)"
-        )
+        raise ConfigError(f"--can-log {args.can_log}: a .log path, with --sim only (on a bus, log it with candump -L)")
+    check_output("--can-log", args.can_log)
     if mode == "run" and args.scenario is not None:
         raise ConfigError("--scenario is not for --run: a rig's nominal model is the daemon config's control.model")
     if args.fast and mode != "sim":
@@ -129,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     if args.config is not None:
         raise ConfigError("--config (a daemon config) is for --check, --sim and --run; --simulate runs no daemon")
     sc = load_scenario(args.scenario or "realistic")
+    check_timed_cycles(excite.values["duration"], sc.rate, _duration_source(args, excite), until_stopped=False)
     plan = plan_excitation(excite, sc.nominal, sc.rate, open_loop=args.open_loop, y0=sc.initial_position)
     _print_plan(plan, f"the nominal model of {sc.name}")
     if mode == "check":
@@ -150,6 +152,10 @@ def run(args: argparse.Namespace) -> int:
     rec.write(args.out)
     print(f"wrote {args.out}: {rec.n} samples at {rec.rate:g} Hz", file=sys.stderr)
     return 0
+
+
+def _duration_source(args: argparse.Namespace, excite: ExciteConfig) -> str:
+    return "--duration" if args.duration is not None else f"{excite.source}: excite.duration"
 
 
 def _print_plan(plan: ExcitationPlan, model: str) -> None:
@@ -183,6 +189,7 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     from hild.app.excite import SimulatedClock, excite_in_loop, excite_on_bus, plan_for_daemon
 
     cfg = _daemon_config(args, mode)  # all-or-nothing: nothing is opened before the plan has passed
+    check_timed_cycles(excite.values["duration"], cfg.loop.rate, _duration_source(args, excite), until_stopped=False)
     scenario = load_scenario(cfg.sim.scenario) if mode == "sim" else None
     start = scenario.initial_position if scenario is not None else None
     drun = plan_for_daemon(excite, cfg, open_loop=args.open_loop, amplitude_v=args.amplitude_v, start_position=start)
@@ -195,6 +202,8 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     )
     if mode == "check":
         return 0
+    total = drun.plan.duration + drun.lead
+    check_timed_cycles(total, cfg.loop.rate, f"{excite.source}: excite.duration + lead-in", until_stopped=False)
     lead = f" after a {drun.lead:g} s lead-in (the soft start)" if drun.lead else ""
     print(f"playing {drun.plan.duration:g} s{lead} through the daemon on {_where(cfg, mode)}", file=sys.stderr)
     if mode == "sim":
@@ -241,4 +250,3 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
 def _where(cfg: Any, mode: str) -> str:
     bus = f"{cfg.can.interface}:{cfg.can.channel}"
     return f"the embedded emulator ({bus}, lock-step)" if mode == "sim" else bus
-
