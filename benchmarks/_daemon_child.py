@@ -185,6 +185,8 @@ def sub_main(a: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     zenoh.init_log_from_env_or("error")
     session = zenoh.open(zenoh_config("peer", [a.listen], []))
+    # the daemon's --wait-subscriber waits for the events key too; a ring channel of its own keeps the last few
+    events = session.declare_subscriber(a.key.rsplit("/", 1)[0] + "/events", zenoh.handlers.RingChannel(16))
     sub = session.declare_subscriber(a.key, zenoh.handlers.FifoChannel(4096))
     print("READY", flush=True)
     rigs: dict[str, dict[str, int]] = {}
@@ -208,6 +210,7 @@ def sub_main(a: argparse.Namespace) -> int:
         r["batches"] += 1
         r["bytes"] += len(buf)
     print(json.dumps({"rigs": rigs, "cpu_s": time.process_time() - cpu0}), flush=True)
+    events.undeclare()
     session.close()
     return 0
 

@@ -268,7 +268,7 @@ def test_wait_for_subscriber_gives_up_after_its_timeout() -> None:
         def __init__(self, after: int) -> None:
             self.calls, self.after = 0, after
 
-        def has_subscribers(self) -> bool:
+        def subscribers_ready(self) -> bool:
             self.calls += 1
             return self.calls > self.after
 

@@ -111,16 +111,17 @@ def wait_for_subscriber(
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
 ) -> bool:
-    """Before the loop starts: wait until a subscriber matches the telemetry key, at most ``timeout_s``.
+    """Before the loop starts: wait until subscribers match the events and the telemetry keys, at most
+    ``timeout_s`` (both, so that a viewer sees INIT -> READY -> ACTIVE as well as every row).
 
-    Returns whether one did; without one the run goes ahead (rows published before a subscriber arrives are
-    not seen by it).
+    Returns whether they did; without them the run goes ahead (rows and events published before a subscriber
+    arrives are not seen by it).
     """
     t_end = clock() + timeout_s
     while True:
-        if publisher.has_subscribers():
+        if publisher.subscribers_ready():
             return True
         if clock() >= t_end:
-            log.warning("no telemetry subscriber within %.1f s: starting anyway", timeout_s)
+            log.warning("no subscriber to both the telemetry and the events keys within %.1f s: starting anyway", timeout_s)
             return False
         sleep(0.02)

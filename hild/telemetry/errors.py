@@ -22,3 +22,15 @@ class TransportError(TelemetryError, ConnectionError):
 
 class ViewerError(TelemetryError, RuntimeError):
     """Rerun could not be set up (sink, viewer, file) or a recording could not be written."""
+
+
+class MessageError(TelemetryError, ValueError):
+    """A message received over Zenoh (batch, event, status, query reply) fails a check and is dropped.
+
+    ``cause`` is one of the fixed kinds of :class:`hild.telemetry.guard.Cause`; the message names the field,
+    the value found (clipped) and the limit.
+    """
+
+    def __init__(self, cause: str, message: str) -> None:
+        super().__init__(message)
+        self.cause = cause

@@ -4,11 +4,13 @@
 rows to a recording in blocks (at most every ``flush_s`` seconds of wall time per rig, or when
 ``max_rows`` are buffered), since one ``send_columns`` call per entity costs the same for 50 rows as for
 2000. It is used by ``hild view`` (live) and by :func:`write_rrd` (after a run).
+
+Every message is checked whole by :mod:`hild.telemetry.guard` before anything is logged from it; one that
+fails is dropped and counted by cause (:attr:`Ingest.rejects`), and the next is taken as if it had not come.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable, Iterable
@@ -19,9 +21,20 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from hild.telemetry.errors import SchemaError, ViewerError
+from hild.telemetry import guard
+from hild.telemetry.errors import MessageError, SchemaError, ViewerError
+from hild.telemetry.guard import MAX_RIGS, Cause, RejectLog
 from hild.telemetry.rerun_log import RigLog, blueprint
-from hild.telemetry.schema import DTYPE, SCHEMA_VERSION, check_rig_name, decode_batch, rows_to_array
+from hild.telemetry.schema import (
+    DTYPE,
+    HEADER_SIZE,
+    MAX_BATCH_ROWS,
+    ROW_SIZE,
+    SCHEMA_VERSION,
+    check_rig_name,
+    decode_batch,
+    rows_to_array,
+)
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +66,9 @@ class Ingest:
     max_rows : rows buffered per rig that force a send.
     clock : monotonic clock in seconds (injected in tests).
     send_blueprint : send the layout when a rig is first seen (one tab per rig).
+    window_s : seconds the scrolling plots show.
+    max_rigs : rigs kept; a message naming one more is rejected (``too many rigs``).
+    summary_s : how often the rejections since the last summary are logged (the first of each cause at once).
     """
 
     def __init__(
@@ -63,6 +79,8 @@ class Ingest:
         clock: Callable[[], float] = time.monotonic,
         send_blueprint: bool = True,
         window_s: float | None = 10.0,
+        max_rigs: int = MAX_RIGS,
+        summary_s: float = 10.0,
     ) -> None:
         self.rec = rec
         self.flush_s, self.max_rows = flush_s, max_rows
@@ -70,12 +88,19 @@ class Ingest:
         self._send_bp = send_blueprint
         self._window_s = window_s
         self.rigs: dict[str, RigState] = {}
-        self.rejected = 0
-        self._warned: set[tuple[str, str]] = set()
+        self.max_rigs = max_rigs
+        self.rejects = RejectLog(clock, summary_s)
+
+    @property
+    def rejected(self) -> int:
+        """Messages rejected so far, every cause."""
+        return self.rejects.total
 
     def _rig(self, rig: str) -> RigState:
         st = self.rigs.get(rig)
         if st is None:
+            if len(self.rigs) >= self.max_rigs:
+                raise MessageError(Cause.TOO_MANY_RIGS, f"rig {guard.clip(rig)}: already {len(self.rigs)} rigs")
             st = self.rigs[rig] = RigState(RigLog(self.rec, rig), last_flush=self._clock())
             if self._send_bp:
                 self.rec.send_blueprint(blueprint(self.rigs, self._window_s), make_active=True, make_default=True)
@@ -83,24 +108,22 @@ class Ingest:
         return st
 
     def feed_batch(self, payload: bytes, key_rig: str | None = None) -> int:
-        """Decode one telemetry message; return the rows taken (0 if rejected: warned once per cause)."""
+        """Check and decode one telemetry message; return the rows taken (0 if rejected: counted by cause)."""
         try:
-            header, rows = decode_batch(payload)
-            if key_rig is not None and header.rig != key_rig:
-                raise SchemaError(f"batch names rig {header.rig!r} but came on the key of rig {key_rig!r}")
-        except SchemaError as err:
-            self.rejected += 1
-            cause = (key_rig or "?", str(err).split(":")[0])
-            if cause not in self._warned:
-                self._warned.add(cause)
-                log.warning(
-                    "rig %s: telemetry rejected, this viewer reads schema version %d: %s",
-                    key_rig or "?",
-                    SCHEMA_VERSION,
-                    err,
+            if len(payload) > _MAX_BATCH_BYTES:
+                raise MessageError(
+                    Cause.BATCH_TOO_LARGE, f"batch of {len(payload)} bytes: more than {MAX_BATCH_ROWS} rows can take"
                 )
+            try:
+                header, rows = decode_batch(payload)
+            except SchemaError as err:
+                raise MessageError(guard.batch_cause(err), str(err)) from err
+            guard.check_rig(header.rig, key_rig)
+            guard.check_rows(header.first_seq, header.first_cycle, rows)
+            st = self._rig(header.rig)
+        except MessageError as err:
+            self.rejects.note(err, key_rig, "telemetry")
             return 0
-        st = self._rig(header.rig)
         if st.next_seq is not None and header.first_seq != st.next_seq:
             if header.first_seq < st.next_seq:
                 st.restarts += 1
@@ -118,20 +141,33 @@ class Ingest:
             self._flush_rig(st)
         return header.count
 
-    def feed_event(self, payload: bytes, rig: str) -> None:
-        """Log one event message of ``rig`` (JSON object)."""
-        doc = _json(payload)
-        if doc is not None:
-            self._rig(rig).log.log_event(doc)
+    def feed_event(self, payload: bytes, rig: str) -> bool:
+        """Check and log one event message of ``rig`` (JSON object); return whether it was taken."""
+        try:
+            guard.check_rig(rig)
+            doc = guard.check_event(guard.parse_json(payload, "event"), rig)
+            st = self._rig(rig)
+        except MessageError as err:
+            self.rejects.note(err, rig, "event")
+            return False
+        st.log.log_event(doc)
+        return True
 
-    def feed_status(self, payload: bytes, rig: str) -> None:
-        """Log one status message of ``rig`` (JSON object)."""
-        doc = _json(payload)
-        if doc is not None:
-            self._rig(rig).log.log_status(doc)
+    def feed_status(self, payload: bytes, rig: str) -> bool:
+        """Check and log one status message of ``rig`` (JSON object); return whether it was taken."""
+        try:
+            guard.check_rig(rig)
+            doc = guard.check_status(guard.parse_json(payload, "status"), rig)
+            st = self._rig(rig)
+        except MessageError as err:
+            self.rejects.note(err, rig, "status")
+            return False
+        st.log.log_status(doc)
+        return True
 
     def tick(self) -> None:
-        """Send the rows of every rig whose oldest buffered rows waited ``flush_s``."""
+        """Send the rows of every rig whose oldest buffered rows waited ``flush_s``; summarise rejections."""
+        self.rejects.tick()
         now = self._clock()
         for st in self.rigs.values():
             if st.pending_rows and now - st.last_flush >= self.flush_s:
@@ -151,7 +187,7 @@ class Ingest:
         st.log.log_link(float(rows["t"][-1]), st.last_cycle, st.producer_lost, st.missing)
 
     def stats(self) -> dict[str, Any]:
-        """Per-rig counters: rows, batches, missing, producer_lost, restarts; and rejected messages."""
+        """Per-rig counters: rows, batches, missing, producer_lost, restarts; rejected messages, by cause."""
         per = {
             r: {
                 "rows": s.rows,
@@ -163,15 +199,11 @@ class Ingest:
             }
             for r, s in self.rigs.items()
         }
-        return {"rigs": per, "rejected": self.rejected}
+        return {"rigs": per, "rejected": self.rejected, "rejected_by_cause": self.rejects.by_cause()}
 
 
-def _json(payload: bytes) -> dict[str, Any] | None:
-    try:
-        doc = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
-        return None
-    return doc if isinstance(doc, dict) else None
+#: The longest batch message (a 64-character rig name and MAX_BATCH_ROWS rows); longer ones are not decoded.
+_MAX_BATCH_BYTES = HEADER_SIZE + 64 + MAX_BATCH_ROWS * ROW_SIZE
 
 
 def write_rrd(
@@ -204,6 +236,10 @@ def write_rrd(
         st = ing._rig(rig)
         for i in range(0, len(source), chunk_rows):
             part = source[i : i + chunk_rows]
+            try:
+                guard.check_rows(0, 0, part)
+            except MessageError as err:
+                raise SchemaError(f"rows {i}..{i + len(part) - 1}: {err}") from err
             st.pending.append(part)
             st.pending_rows += len(part)
             st.rows += len(part)

@@ -28,7 +28,7 @@ from typing import Any
 from hild.telemetry.config import TelemetryConfig, zenoh_config_for
 from hild.telemetry.errors import TransportError
 from hild.telemetry.ring import RingReader, TelemetryRing
-from hild.telemetry.schema import ROW_SIZE, describe, encode_batch
+from hild.telemetry.schema import MAX_BATCH_ROWS, ROW_SIZE, describe, encode_batch
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +161,7 @@ class TelemetryPublisher:
 
     # ----- the pieces of work -----------------------------------------------------------------------------
     def _send_rows(self) -> None:
-        first_seq, rows, _lost = self._reader.take()
+        first_seq, rows, _lost = self._reader.take(MAX_BATCH_ROWS)
         if not rows:
             return
         payload = encode_batch(self.cfg.rig, first_seq, rows, self._reader.lost)
@@ -209,8 +209,12 @@ class TelemetryPublisher:
 
     def has_subscribers(self) -> bool:
         """Whether a subscriber matches the telemetry key now (a Zenoh call: for set-up and status only)."""
-        st = self._pub.matching_status
-        return bool(getattr(st, "matching", st))
+        return _matching(self._pub)
+
+    def subscribers_ready(self) -> bool:
+        """Whether subscribers match both the events and the telemetry key now (set-up only): what
+        ``--wait-subscriber`` waits for, so that a viewer sees the first state changes as well as every row."""
+        return _matching(self._event_pub) and _matching(self._pub)
 
     # ----- documents --------------------------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
@@ -287,3 +291,8 @@ class TelemetryPublisher:
             log.warning("telemetry session did not close within %.1f s; leaving it to the process exit", timeout)
             return False
         return True
+
+
+def _matching(publisher: Any) -> bool:
+    st = publisher.matching_status
+    return bool(getattr(st, "matching", st))

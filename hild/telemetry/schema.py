@@ -102,6 +102,8 @@ SCHEMA_ID = zlib.crc32(f"v{SCHEMA_VERSION};{ROW_FORMAT};{','.join(FIELD_NAMES)}"
 #: cumulative rows lost by the producer, rig name length; then the rig name and the rows.
 HEADER = struct.Struct("<4sHHIQQIIB")
 HEADER_SIZE = HEADER.size
+#: Most rows one batch may hold (a decoder refuses more; the publisher never puts more in one message).
+MAX_BATCH_ROWS = 16_384
 
 _RIG_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
@@ -158,6 +160,8 @@ def decode_header(buf: bytes | bytearray | memoryview) -> BatchHeader:
         raise SchemaError(f"batch schema id {schema_id:#010x}: expected {SCHEMA_ID:#010x} for version {version}")
     if row_size != ROW_SIZE:
         raise SchemaError(f"batch row size {row_size}: expected {ROW_SIZE}")
+    if count > MAX_BATCH_ROWS:
+        raise SchemaError(f"batch count {count} rows: more than the {MAX_BATCH_ROWS} a batch may hold")
     rows_offset = HEADER_SIZE + n
     expected = rows_offset + count * ROW_SIZE
     if len(buf) != expected:
@@ -193,6 +197,7 @@ def describe() -> dict[str, Any]:
         "row_size": ROW_SIZE,
         "header_format": HEADER.format,
         "header_size": HEADER_SIZE,
+        "max_batch_rows": MAX_BATCH_ROWS,
         "fields": [{"name": n, "code": c, "offset": FIELD_OFFSETS[n], "unit": u, "doc": d} for n, c, u, d in FIELDS],
         "states": {s.name: int(s) for s in LoopState},
     }

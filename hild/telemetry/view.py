@@ -179,7 +179,8 @@ def run(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> int
         print(f"hild view: rig {rig}: {s['rows']} rows in {s['batches']} batches, {s['missing']} missing, "
               f"{s['producer_lost']} lost by the producer", file=sys.stderr)  # fmt: skip
     if stats["rejected"]:
-        print(f"hild view: {stats['rejected']} messages rejected (another schema version?)", file=sys.stderr)
+        causes = ", ".join(f"{cause}: {n}" for cause, n in stats["rejected_by_cause"].items())
+        print(f"hild view: {stats['rejected']} messages rejected ({causes})", file=sys.stderr)
     return 0
 
 
@@ -204,8 +205,9 @@ def serve(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> d
         raise
     ingest = Ingest(rec, flush_s=args.flush_ms / 1e3, window_s=args.window)
     fifo = zenoh.handlers.FifoChannel
+    # events and status first: a daemon waiting for subscribers (--wait-subscriber) sees the telemetry one last
     subs = {leaf: session.declare_subscriber(f"{args.prefix}/{args.rig}/{leaf}", fifo(1024))
-            for leaf in ("telemetry", "events", "status")}  # fmt: skip
+            for leaf in ("events", "status", "telemetry")}  # fmt: skip
     skip = len(args.prefix) + 1
     stopped = threading.Event()
     restore = _install_sigterm(stopped)
