@@ -122,6 +122,6 @@ def wait_for_subscriber(
         if publisher.subscribers_ready():
             return True
         if clock() >= t_end:
-            log.warning("no subscriber to both the telemetry and the events keys within %.1f s: starting anyway", timeout_s)
+            log.warning("no subscriber to the telemetry and events keys within %.1f s: starting anyway", timeout_s)
             return False
         sleep(0.02)

@@ -91,20 +91,21 @@ def json_depth(payload: bytes) -> int:
     depth a parser reaches before the first error, so a document it passes cannot make the parser recurse
     deeper than it says.
     """
-    n_open = payload.count(b"[") + payload.count(b"{")
-    if n_open <= 1:
-        return n_open
+    if not (b"[" in payload or b"{" in payload):
+        return 0
     b = np.frombuffer(payload, dtype=np.uint8)
-    idx = np.arange(len(b))
-    is_bs = b == 0x5C
-    last_plain = np.maximum.accumulate(np.where(is_bs, -1, idx))  # last non-backslash at or before i
-    run = np.zeros(len(b), dtype=np.int64)
-    run[1:] = idx[:-1] - last_plain[:-1]  # backslashes just before i
+    it = np.int32 if len(b) < 2**31 else np.int64
+    idx = np.arange(len(b), dtype=it)
+    last_plain = np.maximum.accumulate(np.where(b == 0x5C, it(-1), idx))  # last non-backslash at or before i
+    run = np.zeros(len(b), dtype=it)
+    np.subtract(idx[:-1], last_plain[:-1], out=run[1:])  # backslashes just before i
+    del idx, last_plain
     quote = (b == 0x22) & ((run & 1) == 0)
-    outside = (np.cumsum(quote) & 1) == 0
-    step = (((b == 0x5B) | (b == 0x7B)) & outside).astype(np.int32)
-    step -= (((b == 0x5D) | (b == 0x7D)) & outside).astype(np.int32)
-    return int(np.cumsum(step).max())
+    del run
+    outside = (np.cumsum(quote, dtype=it) & 1) == 0
+    step = (((b == 0x5B) | (b == 0x7B)) & outside).astype(np.int8)
+    step -= (((b == 0x5D) | (b == 0x7D)) & outside).astype(np.int8)
+    return int(np.cumsum(step, dtype=it).max())
 
 
 def _parse_float(s: str) -> float:
@@ -131,8 +132,8 @@ def parse_json(payload: bytes, what: str = "message") -> dict[str, Any]:
     """Parse a JSON object from outside within every bound of this module; :class:`MessageError` otherwise."""
     if len(payload) > MAX_JSON_BYTES:
         raise MessageError(Cause.JSON_TOO_LARGE, f"{what}: {len(payload)} bytes, more than {MAX_JSON_BYTES}")
-    depth = json_depth(payload)
-    if depth > MAX_JSON_DEPTH:
+    n_open = payload.count(b"[") + payload.count(b"{")  # a bound on the depth, at C speed: scan only beyond it
+    if n_open > MAX_JSON_DEPTH and (depth := json_depth(payload)) > MAX_JSON_DEPTH:
         raise MessageError(Cause.JSON_TOO_DEEP, f"{what}: nested {depth} deep, more than {MAX_JSON_DEPTH}")
     try:
         text = payload.decode()
@@ -334,10 +335,10 @@ class RejectLog:
         self.counts[cause] += 1
         self._since[cause] += 1
         if self.counts[cause] == 1:
+            theirs = f", this viewer reads schema version {SCHEMA_VERSION}" if cause is Cause.OTHER_SCHEMA else ""
             log.warning(
-                "rig %s: %s rejected (%s), this viewer reads telemetry schema version %d: %s "
-                "[further ones of this cause are counted, summarised every %g s]",
-                clip(rig or "?", 70), kind, cause.value, SCHEMA_VERSION, err, self.summary_s,
+                "rig %s: %s rejected (%s%s): %s [further ones of this cause are counted, summarised every %g s]",
+                clip(rig or "?", 70), kind, cause.value, theirs, err, self.summary_s,
             )  # fmt: skip
 
     def tick(self) -> None:
