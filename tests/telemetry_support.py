@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import socket
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,9 +59,43 @@ def rrd_index(path: Path, entity: str, timeline: str) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
 
+def live_view(monkeypatch: Any, home: Path) -> tuple[list[Any], Callable[..., dict[str, Any]]]:
+    """``hild view``'s ``serve()`` saving to ``home/live.rrd``, and a list that receives its Ingest once made
+    (the class is wrapped to keep the instance, and every event it takes, in ``events``)."""
+    import argparse
+
+    import hild.telemetry.ingest as ingest_mod
+    from hild.telemetry import view
+
+    home.mkdir(parents=True, exist_ok=True)
+    monkeypatch.setenv("HOME", str(home))
+    made: list[Any] = []
+
+    class Kept(ingest_mod.Ingest):
+        def __init__(self, *a: Any, **kw: Any) -> None:
+            super().__init__(*a, **kw)
+            self.events: list[dict[str, Any]] = []
+            made.append(self)
+
+        def feed_event(self, payload: bytes, rig: str) -> bool:
+            taken = super().feed_event(payload, rig)
+            if taken:
+                self.events.append(json.loads(payload))
+            return taken
+
+    monkeypatch.setattr(ingest_mod, "Ingest", Kept)
+
+    def serve(*argv: str, stop: Callable[[], bool]) -> dict[str, Any]:
+        parser = argparse.ArgumentParser()
+        view.add_parser(parser.add_subparsers(dest="command"))
+        args = parser.parse_args(["view", "--save", str(home / "live.rrd"), "--duration", "120", *argv])
+        return dict(view.serve(args, stop))
+
+    return made, serve
+
+
 def _subscriber(port: int, key: str, mode: str = "peer") -> int:
     """Count rows until SIGTERM (SIGSTOP/SIGCONT stall it), then print one JSON line."""
-    import json
     import signal
     import time
 

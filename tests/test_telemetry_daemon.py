@@ -296,3 +296,33 @@ def test_a_second_rig_on_a_taken_port_is_an_error(procs: Procs, work: Path) -> N
         _, err = p.communicate(timeout=60)
     assert p.returncode == 1 and "--telemetry: no Zenoh session for rig 'sim'" in err
     assert not (work / "taken.json").exists()
+
+
+def test_wait_subscriber_lets_hild_view_see_every_state_change(
+    procs: Procs, work: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``hild sim --wait-subscriber`` starts its loop only once ``hild view``'s events subscriber matched as well
+    as its telemetry one: the viewer's ingest takes READY, ACTIVE and STOPPED, and every row."""
+    from tests.telemetry_support import live_view
+
+    port = free_port()
+    t0 = time.monotonic()
+    sim_p = procs.start(sim_argv(work / "wait.json", 1.5, "--telemetry", "--rig", "wait1",
+                                 "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--wait-subscriber", "30"),
+                        stderr=subprocess.PIPE)  # fmt: skip
+    made, serve = live_view(monkeypatch, work / "home-wait")
+    ended: list[float] = []
+
+    def stop() -> bool:  # one second after the daemon has ended
+        if not ended and sim_p.poll() is not None:
+            ended.append(time.monotonic())
+        return bool(ended) and time.monotonic() - ended[0] > 1.0
+
+    stats = serve(f"--zenoh-connect=tcp/127.0.0.1:{port}", stop=stop)
+    sim = finish_sim(sim_p, work / "wait.json", t0)
+    events = made[0].events
+    want = [(e["from"], e["to"], e["reason"]) for e in sim.sup["events"]]
+    assert [(e["previous"], e["state"], e["reason"]) for e in events] == want
+    assert [w[:2] for w in want] == [("INIT", "READY"), ("READY", "ACTIVE"), ("ACTIVE", "STOPPED")]
+    rig = stats["rigs"]["wait1"]
+    assert rig["rows"] == sim.out["telemetry"]["rows_written"] and rig["missing"] == 0 and stats["rejected"] == 0

@@ -14,7 +14,7 @@ import math
 import struct
 import time
 import tracemalloc
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -349,32 +349,6 @@ def test_any_bytes_are_taken_or_rejected_with_a_cause(payload: bytes) -> None:
 
 
 # ----- over a loopback Zenoh session, to a live viewer ingest ---------------------------------------------------
-def _live_view(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> tuple[list[Ingest], Callable[..., Any]]:
-    """``hild view``'s serve(), with a handle on its Ingest (the class is wrapped to keep the instance)."""
-    import argparse
-
-    import hild.telemetry.ingest as ingest_mod
-    from hild.telemetry import view
-
-    monkeypatch.setenv("HOME", str(tmp_path))
-    made: list[Ingest] = []
-
-    class Kept(ingest_mod.Ingest):
-        def __init__(self, *a: Any, **kw: Any) -> None:
-            super().__init__(*a, **kw)
-            made.append(self)
-
-    monkeypatch.setattr(ingest_mod, "Ingest", Kept)
-
-    def serve(*argv: str, stop: Callable[[], bool]) -> Any:
-        parser = argparse.ArgumentParser()
-        view.add_parser(parser.add_subparsers(dest="command"))
-        args = parser.parse_args(["view", "--save", str(tmp_path / "live.rrd"), "--duration", "60", *argv])
-        return view.serve(args, stop)
-
-    return made, serve
-
-
 def test_a_live_viewer_survives_hostile_puts_and_takes_the_good_ones(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
@@ -383,10 +357,10 @@ def test_a_live_viewer_survives_hostile_puts_and_takes_the_good_ones(
     import zenoh
 
     from hild.telemetry.config import zenoh_config
-    from tests.telemetry_support import free_port
+    from tests.telemetry_support import free_port, live_view
 
     port = free_port()
-    made, serve = _live_view(monkeypatch, tmp_path)
+    made, serve = live_view(monkeypatch, tmp_path)
     hostile = [(k, p, c) for n, k, p, c in CORPUS if n in ("cycle 2^64-1", "t 1e400", "nested 10^5 deep",
                "nested 10^4 deep", "t NaN", "10 MB", "unknown schema id", "truncated by a byte")]  # fmt: skip
     good = [("telemetry", valid("telemetry", 0)), ("events", event()), ("status", status())]

@@ -248,3 +248,64 @@ def test_a_relay_publishes_a_shared_ring_written_by_another_process() -> None:
         reader.close()
         ring.close()
         ring.unlink()
+
+
+def test_subscribers_ready_needs_the_events_subscriber_as_well_as_the_telemetry_one(
+    link: tuple[TelemetryPublisher, Any],
+) -> None:
+    """What --wait-subscriber waits for: a viewer whose events subscriber has not matched yet would lose the
+    first state changes (INIT -> READY -> ACTIVE) though every row reached it."""
+    pub, peer = link
+    assert not pub.subscribers_ready()
+    tel = peer.declare_subscriber("hild/t1/telemetry", zenoh.handlers.RingChannel(4))
+    assert _wait(pub.has_subscribers)
+    assert not pub.subscribers_ready()
+    events = peer.declare_subscriber("hild/t1/events", zenoh.handlers.RingChannel(4))
+    assert _wait(pub.subscribers_ready)
+    events.undeclare()
+    tel.undeclare()
+
+
+class _BigReader:
+    """A reader with ``n`` rows pending (cycle = sequence number), as after a long stall of the publisher."""
+
+    def __init__(self, n: int) -> None:
+        from tests.test_telemetry_hostile import row
+
+        self.n, self.seq, self.lost, self._row = n, 0, 0, row
+
+    def pending(self) -> int:
+        return self.n - self.seq
+
+    def written(self) -> int:
+        return self.n
+
+    def take(self, max_rows: int | None = None) -> tuple[int, bytes, int]:
+        k = self.pending() if max_rows is None else min(self.pending(), max_rows)
+        first, self.seq = self.seq, self.seq + k
+        return first, b"".join(self._row(c, c * 1e-3) for c in range(first, first + k)), 0
+
+
+def test_a_batch_never_holds_more_than_max_batch_rows() -> None:
+    from hild.telemetry.schema import MAX_BATCH_ROWS
+
+    port = free_port()
+    cfg = TelemetryConfig(rig="big", listen=(f"tcp/127.0.0.1:{port}",), close_timeout_s=2.0)
+    pub = TelemetryPublisher(cfg, reader=_BigReader(MAX_BATCH_ROWS + 100))  # type: ignore[arg-type]
+    peer = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
+    try:
+        sub = peer.declare_subscriber("hild/big/telemetry", zenoh.handlers.FifoChannel(16))
+        assert _wait(pub.has_subscribers)
+        pub.flush()
+        got: list[tuple[int, int]] = []
+
+        def drain() -> None:
+            while (s := sub.try_recv()) is not None:
+                h, _ = decode_batch(s.payload.to_bytes())
+                got.append((h.first_seq, h.count))
+
+        assert _wait(lambda: len(got) == 2, poll=drain)
+        assert got == [(0, MAX_BATCH_ROWS), (MAX_BATCH_ROWS, 100)]
+    finally:
+        pub.close()
+        peer.close()
