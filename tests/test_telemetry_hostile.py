@@ -381,7 +381,7 @@ def test_a_live_viewer_survives_hostile_puts_and_takes_the_good_ones(
     try:
         pubs = {k: session.declare_publisher(f"hild/{RIG}/{k}") for k in ("telemetry", "events", "status")}
         t_end = time.monotonic() + 30
-        while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < t_end:
+        while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < t_end:  # type: ignore[attr-defined]
             time.sleep(0.02)
         for kind, payload, _ in hostile:
             pubs[kind].put(payload)

@@ -94,15 +94,16 @@ def json_depth(payload: bytes) -> int:
     if not (b"[" in payload or b"{" in payload):
         return 0
     b = np.frombuffer(payload, dtype=np.uint8)
-    it = np.int32 if len(b) < 2**31 else np.int64
+    it: Any = np.int32 if len(b) < 2**31 else np.int64
     idx = np.arange(len(b), dtype=it)
     last_plain = np.maximum.accumulate(np.where(b == 0x5C, it(-1), idx))  # last non-backslash at or before i
-    run = np.zeros(len(b), dtype=it)
+    run: np.ndarray = np.zeros(len(b), dtype=it)
     np.subtract(idx[:-1], last_plain[:-1], out=run[1:])  # backslashes just before i
     del idx, last_plain
     quote = (b == 0x22) & ((run & 1) == 0)
     del run
-    outside = (np.cumsum(quote, dtype=it) & 1) == 0
+    counted: np.ndarray = np.cumsum(quote, dtype=it)
+    outside = (counted & 1) == 0
     step = (((b == 0x5B) | (b == 0x7B)) & outside).astype(np.int8)
     step -= (((b == 0x5D) | (b == 0x7D)) & outside).astype(np.int8)
     return int(np.cumsum(step, dtype=it).max())
@@ -264,8 +265,8 @@ def check_query_reply(payload: bytes, key_rig: str | None = None) -> dict[str, A
     rig = check_rig(doc["rig"], key_rig)
     check_status(doc["status"], rig)
     schema = doc["schema"]
-    for key, typ in SCHEMA_KEYS.items():
-        _field(schema, key, typ, "query reply schema", required=True)
+    for key, types in SCHEMA_KEYS.items():
+        _field(schema, key, types, "query reply schema", required=True)
     fields = schema["fields"]
     if len(fields) > 4 * len(FIELD_NAMES) + 64:
         raise MessageError(Cause.BAD_FIELD, f"query reply schema: {len(fields)} fields")
