@@ -9,6 +9,7 @@ from outside reaches the loop. Probes and routers are processes of their own (mu
 from __future__ import annotations
 
 import itertools
+import json
 import signal
 import subprocess
 import time
@@ -21,8 +22,9 @@ import pytest
 
 from hild.cli import main as hild_main
 from hild.commission.recording import read_recording
+from hild.telemetry import guard
 from hild.telemetry.rerun_log import ENTITIES
-from hild.telemetry.schema import SCHEMA_ID, SCHEMA_VERSION
+from hild.telemetry.schema import SCHEMA_ID, SCHEMA_VERSION, describe
 from tests.daemon_telemetry_support import (
     Procs,
     SimResult,
@@ -124,6 +126,9 @@ def test_the_query_answers_with_status_and_config(live: dict[str, Any]) -> None:
     assert (info["rig"], info["controller"], info["rate_hz"]) == ("live1", "eso-bsmc", 1000.0)
     assert (reply["schema"]["version"], reply["schema"]["schema_id"]) == (SCHEMA_VERSION, SCHEMA_ID)
     assert live["sim"].out["telemetry"]["queries_answered"] == 1
+    payload = json.dumps(reply).encode()  # the reply of a real hild sim passes a client's checks, well within bounds
+    assert guard.check_query_reply(payload, "live1")["schema"] == describe()
+    assert len(payload) * 4 < guard.MAX_JSON_BYTES
 
 
 def test_puts_from_outside_do_not_reach_the_loop(live: dict[str, Any]) -> None:

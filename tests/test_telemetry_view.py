@@ -117,6 +117,7 @@ def test_a_batch_of_another_schema_version_is_refused_and_said(
     assert sum("schema version 2" in r.getMessage() for r in caplog.records) == 1  # said once
     assert ing.feed_batch(good, "other") == 0  # a batch naming another rig than its key is refused too
     assert ing.feed_batch(good, "r") == 1 and "r" in ing.rigs
+    assert ing.stats()["rejected_by_cause"] == {"another schema": 2, "bad rig name": 1}
     rec.disconnect()
 
 

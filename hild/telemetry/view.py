@@ -3,9 +3,11 @@
 A process of its own, never the control loop's. It subscribes to ``hild/<rig>/telemetry`` (or
 ``hild/*/telemetry``), ``.../events`` and ``.../status``, decodes batches with numpy and sends them to Rerun
 as columns, with a blueprint of one tab per rig. Every message is checked before use and a bad one is dropped
-and counted by cause (:mod:`hild.telemetry.guard`): nothing anyone puts on the keys stops the viewer. Sinks: a spawned local viewer (default), ``--save FILE.rrd``,
-``--serve`` (a gRPC server on 127.0.0.1 unless ``--bind`` names an address) and ``--connect URL`` (a viewer
-elsewhere); ``--save`` can go with any of the others.
+and counted by cause (:mod:`hild.telemetry.guard`): nothing anyone puts on the keys stops the viewer.
+
+Sinks: a spawned local viewer (default), ``--save FILE.rrd``, ``--serve`` (a gRPC server on 127.0.0.1 unless
+``--bind`` names an address) and ``--connect URL`` (a viewer elsewhere); ``--save`` can go with any of the
+others.
 """
 
 from __future__ import annotations
