@@ -33,7 +33,7 @@ from hild.telemetry.schema import FIELD_NAMES, SCHEMA_VERSION, check_rig_name
 
 log = logging.getLogger(__name__)
 
-#: Largest JSON document accepted (a daemon's status is ~1.5 kB, a query reply ~6 kB).
+#: Largest JSON document accepted (a daemon's status is ~1 kB; a query reply ~4 kB plus the run summary).
 MAX_JSON_BYTES = 64 * 1024
 #: Deepest nesting of arrays and objects accepted (a query reply nests 4 deep).
 MAX_JSON_DEPTH = 16
@@ -317,8 +317,9 @@ def check_rows(first_seq: int, first_cycle: int, rows: np.ndarray) -> None:
 class RejectLog:
     """Counts rejections by :class:`Cause`; logs the first of each cause with its example, then a summary.
 
-    Memory is one counter per cause (and one example line per cause) whatever arrives. ``tick(now)`` logs,
-    at most every ``summary_s``, the rejections since the last summary (nothing if none).
+    Memory is two counters per cause (in all, and since the last summary) whatever arrives; nothing of a
+    rejected message is kept. ``tick()`` logs, at most every ``summary_s`` of ``clock``, the rejections since
+    the last summary (nothing if none).
     """
 
     def __init__(self, clock: Callable[[], float], summary_s: float = 10.0) -> None:
