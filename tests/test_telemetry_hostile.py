@@ -379,7 +379,9 @@ def test_a_live_viewer_survives_hostile_puts_and_takes_the_good_ones(
     viewer.start()
     session = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
     try:
-        pubs = {k: session.declare_publisher(f"hild/{RIG}/{k}") for k in ("telemetry", "events", "status")}
+        block = zenoh.CongestionControl.BLOCK  # every message must arrive, the 10 MB ones too, on a loaded host
+        pubs = {k: session.declare_publisher(f"hild/{RIG}/{k}", congestion_control=block)
+                for k in ("telemetry", "events", "status")}  # fmt: skip
         t_end = time.monotonic() + 30
         while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < t_end:  # type: ignore[attr-defined]
             time.sleep(0.02)

@@ -290,7 +290,8 @@ def test_a_batch_never_holds_more_than_max_batch_rows() -> None:
     from hild.telemetry.schema import MAX_BATCH_ROWS
 
     port = free_port()
-    cfg = TelemetryConfig(rig="big", listen=(f"tcp/127.0.0.1:{port}",), close_timeout_s=2.0)
+    # BLOCK: what is asserted is how the backlog is cut into batches, not DROP's behaviour on a loaded host
+    cfg = TelemetryConfig(rig="big", listen=(f"tcp/127.0.0.1:{port}",), close_timeout_s=2.0, congestion="block")
     pub = TelemetryPublisher(cfg, reader=_BigReader(MAX_BATCH_ROWS + 100))  # type: ignore[arg-type]
     peer = zenoh.open(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"]))
     try:
@@ -304,7 +305,7 @@ def test_a_batch_never_holds_more_than_max_batch_rows() -> None:
                 h, _ = decode_batch(s.payload.to_bytes())
                 got.append((h.first_seq, h.count))
 
-        assert _wait(lambda: len(got) == 2, poll=drain)
+        assert _wait(lambda: len(got) == 2, timeout_s=60.0, poll=drain)
         assert got == [(0, MAX_BATCH_ROWS), (MAX_BATCH_ROWS, 100)]
     finally:
         pub.close()
