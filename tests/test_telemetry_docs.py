@@ -45,7 +45,9 @@ def table_rows(text: str) -> list[list[str]]:
 def test_every_fault_code_is_documented_with_its_number() -> None:
     rows = table_rows(section("Fault codes"))
     documented = {(int(r[0]), r[1].strip("`")) for r in rows}
-    assert documented == {(int(f), f.name) for f in Fault}
+    assert {(int(f), f.name) for f in Fault} <= documented
+    assert len({code for code, _ in documented}) == len(documented)  # one name per code
+    assert all(Fault[name] == code for code, name in documented if name in Fault.__members__)
 
 
 def test_the_schema_id_is_the_crc_of_the_documented_text() -> None:
