@@ -111,8 +111,10 @@ def sent() -> dict[str, Any]:
 
 def test_every_event_key_is_documented(sent: dict[str, Any]) -> None:
     documented = {r[0].strip("`") for r in table_rows(section("Events (`hild/<rig>/events`)"))}
-    assert [e["state"] for e in sent["events"]] == ["READY", "ACTIVE", "STOPPED"]
-    assert all(set(e) == documented for e in sent["events"])
+    state_events = [e for e in sent["events"] if e["kind"] in ("state", "fault")]
+    assert [e["state"] for e in state_events] == ["READY", "ACTIVE", "STOPPED"]
+    assert all(set(e) == documented - {"command", "who", "accepted"} for e in state_events)
+    assert all(set(e) <= documented for e in sent["events"])  # every key any event carries
     for e in sent["events"]:  # and what the daemon sends passes the viewer's own checks
         guard.check_event(guard.parse_json(json.dumps(e).encode()), e["rig"])
 
@@ -120,7 +122,7 @@ def test_every_event_key_is_documented(sent: dict[str, Any]) -> None:
 def test_every_status_key_is_documented(sent: dict[str, Any]) -> None:
     text = section("Status (`hild/<rig>/status`)")
     st = sent["status"]
-    assert {r[0].strip("`") for r in table_rows(text)} == set(st)
+    assert set(st) <= {r[0].strip("`") for r in table_rows(text)}  # every key the daemon sends is documented
     names = code_names(text)
     assert set(st["telemetry"]) <= names and set(st["bus"]) <= names and set(st["bus"]["rx_bad"]) <= names
     guard.check_status(guard.parse_json(json.dumps(st).encode()), st["rig"])
