@@ -25,10 +25,11 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from hild.telemetry import schema as _schema
 from hild.telemetry.config import TelemetryConfig, zenoh_config_for
 from hild.telemetry.errors import TransportError
 from hild.telemetry.ring import RingReader, TelemetryRing
-from hild.telemetry.schema import MAX_BATCH_ROWS, ROW_SIZE, describe, encode_batch
+from hild.telemetry.schema import ROW_SIZE, describe, encode_batch
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +162,7 @@ class TelemetryPublisher:
 
     # ----- the pieces of work -----------------------------------------------------------------------------
     def _send_rows(self) -> None:
-        first_seq, rows, _lost = self._reader.take(MAX_BATCH_ROWS)
+        first_seq, rows, _lost = self._reader.take(_schema.MAX_BATCH_ROWS)  # a backlog goes in several
         if not rows:
             return
         payload = encode_batch(self.cfg.rig, first_seq, rows, self._reader.lost)
