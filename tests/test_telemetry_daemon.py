@@ -9,6 +9,7 @@ from outside reaches the loop. Probes and routers are processes of their own (mu
 from __future__ import annotations
 
 import itertools
+import json
 import signal
 import subprocess
 import time
@@ -21,8 +22,9 @@ import pytest
 
 from hild.cli import main as hild_main
 from hild.commission.recording import read_recording
+from hild.telemetry import guard
 from hild.telemetry.rerun_log import ENTITIES
-from hild.telemetry.schema import SCHEMA_ID, SCHEMA_VERSION
+from hild.telemetry.schema import SCHEMA_ID, SCHEMA_VERSION, describe
 from tests.daemon_telemetry_support import (
     Procs,
     SimResult,
@@ -124,6 +126,9 @@ def test_the_query_answers_with_status_and_config(live: dict[str, Any]) -> None:
     assert (info["rig"], info["controller"], info["rate_hz"]) == ("live1", "eso-bsmc", 1000.0)
     assert (reply["schema"]["version"], reply["schema"]["schema_id"]) == (SCHEMA_VERSION, SCHEMA_ID)
     assert live["sim"].out["telemetry"]["queries_answered"] == 1
+    payload = json.dumps(reply).encode()  # the reply of a real hild sim passes a client's checks, well within bounds
+    assert guard.check_query_reply(payload, "live1")["schema"] == describe()
+    assert len(payload) * 4 < guard.MAX_JSON_BYTES
 
 
 def test_puts_from_outside_do_not_reach_the_loop(live: dict[str, Any]) -> None:
@@ -268,7 +273,7 @@ def test_wait_for_subscriber_gives_up_after_its_timeout() -> None:
         def __init__(self, after: int) -> None:
             self.calls, self.after = 0, after
 
-        def has_subscribers(self) -> bool:
+        def subscribers_ready(self) -> bool:
             self.calls += 1
             return self.calls > self.after
 
@@ -296,3 +301,33 @@ def test_a_second_rig_on_a_taken_port_is_an_error(procs: Procs, work: Path) -> N
         _, err = p.communicate(timeout=60)
     assert p.returncode == 1 and "--telemetry: no Zenoh session for rig 'sim'" in err
     assert not (work / "taken.json").exists()
+
+
+def test_wait_subscriber_lets_hild_view_see_every_state_change(
+    procs: Procs, work: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``hild sim --wait-subscriber`` starts its loop only once ``hild view``'s events subscriber matched as well
+    as its telemetry one: the viewer's ingest takes READY, ACTIVE and STOPPED, and every row."""
+    from tests.telemetry_support import live_view
+
+    port = free_port()
+    t0 = time.monotonic()
+    sim_p = procs.start(sim_argv(work / "wait.json", 1.5, "--telemetry", "--rig", "wait1",
+                                 "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--wait-subscriber", "30"),
+                        stderr=subprocess.PIPE)  # fmt: skip
+    made, serve = live_view(monkeypatch, work / "home-wait")
+    ended: list[float] = []
+
+    def stop() -> bool:  # one second after the daemon has ended
+        if not ended and sim_p.poll() is not None:
+            ended.append(time.monotonic())
+        return bool(ended) and time.monotonic() - ended[0] > 1.0
+
+    stats = serve(f"--zenoh-connect=tcp/127.0.0.1:{port}", stop=stop)
+    sim = finish_sim(sim_p, work / "wait.json", t0)
+    events = made[0].events
+    want = [(e["from"], e["to"], e["reason"]) for e in sim.sup["events"]]
+    assert [(e["previous"], e["state"], e["reason"]) for e in events] == want
+    assert [w[:2] for w in want] == [("INIT", "READY"), ("READY", "ACTIVE"), ("ACTIVE", "STOPPED")]
+    rig = stats["rigs"]["wait1"]
+    assert rig["rows"] == sim.out["telemetry"]["rows_written"] and rig["missing"] == 0 and stats["rejected"] == 0

@@ -2,9 +2,12 @@
 
 A process of its own, never the control loop's. It subscribes to ``hild/<rig>/telemetry`` (or
 ``hild/*/telemetry``), ``.../events`` and ``.../status``, decodes batches with numpy and sends them to Rerun
-as columns, with a blueprint of one tab per rig. Sinks: a spawned local viewer (default), ``--save FILE.rrd``,
-``--serve`` (a gRPC server on 127.0.0.1 unless ``--bind`` names an address) and ``--connect URL`` (a viewer
-elsewhere); ``--save`` can go with any of the others.
+as columns, with a blueprint of one tab per rig. Every message is checked before use and a bad one is dropped
+and counted by cause (:mod:`hild.telemetry.guard`): nothing anyone puts on the keys stops the viewer.
+
+Sinks: a spawned local viewer (default), ``--save FILE.rrd``, ``--serve`` (a gRPC server on 127.0.0.1 unless
+``--bind`` names an address) and ``--connect URL`` (a viewer elsewhere); ``--save`` can go with any of the
+others.
 """
 
 from __future__ import annotations
@@ -179,7 +182,8 @@ def run(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> int
         print(f"hild view: rig {rig}: {s['rows']} rows in {s['batches']} batches, {s['missing']} missing, "
               f"{s['producer_lost']} lost by the producer", file=sys.stderr)  # fmt: skip
     if stats["rejected"]:
-        print(f"hild view: {stats['rejected']} messages rejected (another schema version?)", file=sys.stderr)
+        causes = ", ".join(f"{cause}: {n}" for cause, n in stats["rejected_by_cause"].items())
+        print(f"hild view: {stats['rejected']} messages rejected ({causes})", file=sys.stderr)
     return 0
 
 
@@ -204,8 +208,9 @@ def serve(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> d
         raise
     ingest = Ingest(rec, flush_s=args.flush_ms / 1e3, window_s=args.window)
     fifo = zenoh.handlers.FifoChannel
+    # events and status first: a daemon waiting for subscribers (--wait-subscriber) sees the telemetry one last
     subs = {leaf: session.declare_subscriber(f"{args.prefix}/{args.rig}/{leaf}", fifo(1024))
-            for leaf in ("telemetry", "events", "status")}  # fmt: skip
+            for leaf in ("events", "status", "telemetry")}  # fmt: skip
     skip = len(args.prefix) + 1
     stopped = threading.Event()
     restore = _install_sigterm(stopped)
