@@ -13,21 +13,30 @@ Open loop, the nominal plant is simulated with the command. Peak pressure and co
 the
 quantity, its predicted peak, the time it occurs and the limit (by the key it came from: ``limits.*`` of an
 excitation config, or ``safety.*`` of a daemon config when :func:`hild.commission.safety.daemon_limits` built them).
+
+The envelope, the exact-tracking prediction and the check are pure and live in :mod:`hild.model.envelope` (test
+programs use them too); they are re-exported here.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 
 from hild.commission.excitation import ExcitationProfile, OpenLoopCommand
-from hild.errors import ConfigError, ExcitationError
+from hild.model.envelope import Limits, Prediction, check, limit_problems, predict_tracking, slew
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
 from hild.schema import Field
+
+__all__ = [
+    "LIMITS_SPEC",
+    "Limits",
+    "Prediction",
+    "check",
+    "limit_problems",
+    "predict_closed_loop",
+    "predict_open_loop",
+]
 
 LIMITS_SPEC: dict[str, Field] = {
     "position_min": Field(float, default=-0.05, min=-0.5, max=0.5, unit="m"),
@@ -40,89 +49,10 @@ LIMITS_SPEC: dict[str, Field] = {
 }
 
 
-@dataclass(frozen=True)
-class Limits:
-    """The envelope an excitation must stay in: the supervisor's limits, SI."""
-
-    position_min: float = -0.05
-    position_max: float = 0.05
-    pressure_max: float = 6.0e6  # |P_L|
-    command_max: float = 10.0
-    velocity_max: float = 0.5
-    margin: float = 1.5
-    position_allowance: float = 0.002
-    #: Steepest command the supervisor passes unchanged [V/s] (its slew limit; none in an excitation config).
-    command_rate_max: float = math.inf
-    #: Where each limit came from, for the messages: ``(("position_min", "safety.position_min of rig.toml"),)``;
-    #: a limit not listed is named ``limits.<name>``.
-    labels: tuple[tuple[str, str], ...] = ()
-
-    def label(self, name: str) -> str:
-        """The config key limit ``name`` came from."""
-        return dict(self.labels).get(name, f"limits.{name}")
-
-    @classmethod
-    def from_table(cls, table: dict[str, Any]) -> Limits:
-        lim = cls(**table)
-        if lim.position_max - lim.position_min <= 2.0 * lim.position_allowance:
-            raise ConfigError(
-                f"limits.position_min = {lim.position_min!r}, limits.position_max = {lim.position_max!r}: "
-                f"the range "
-                f"must exceed twice limits.position_allowance = {lim.position_allowance!r} [m]"
-            )
-        return lim
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """Peaks the nominal model predicts for an excitation (before margins), each with the time it occurs."""
-
-    position: tuple[float, float]  # (min, max) m
-    velocity: float  # m/s
-    pressure: float  # |P_L| Pa
-    command: float  # |u| V
-    t_pressure: float
-    t_command: float
-    slew: float = 0.0  # max |du/dt| V/s
-    t_slew: float = 0.0
-
-    def lines(self) -> list[str]:
-        return [
-            f"position {self.position[0] * 1e3:+.2f} .. {self.position[1] * 1e3:+.2f} mm",
-            f"velocity {self.velocity * 1e3:.1f} mm/s",
-            f"load pressure {self.pressure / 1e6:.3f} MPa (at {self.t_pressure:.2f} s)",
-            f"command {self.command:.3f} V (at {self.t_command:.2f} s), slew {self.slew:.3g} V/s",
-        ]
-
-
 def predict_closed_loop(profile: ExcitationProfile, p: PlantParams, rate: float) -> Prediction:
     """What tracking ``profile`` exactly takes from the nominal plant ``p`` (sampled at ``rate``)."""
     t, ref = profile.sample(rate)
-    y, y1, y2, y3 = ref.T
-    p_l = (p.m * y2 + p.B * y1 + p.K * y) / p.A
-    p_l1 = (p.m * y3 + p.B * y2 + p.K * y1) / p.A
-    q = p.A * y1 + p.C_t * p_l + p.V_t / (4.0 * p.beta_e) * p_l1
-    rad = np.maximum(np.where(q >= 0.0, p.P_s - p_l, p.P_s + p_l), 1e-3 * p.P_s)
-    u = q / (p.flow_gain * np.sqrt(rad))
-    ip, iu = int(np.argmax(np.abs(p_l))), int(np.argmax(np.abs(u)))
-    return Prediction(
-        (float(y.min()), float(y.max())),
-        float(np.max(np.abs(y1))),
-        float(abs(p_l[ip])),
-        float(abs(u[iu])),
-        float(t[ip]),
-        float(t[iu]),
-        *_slew(u, t, rate),
-    )
-
-
-def _slew(u: np.ndarray, t: np.ndarray, rate: float) -> tuple[float, float]:
-    """Steepest step of the command per second [V/s] and when it occurs [s]."""
-    if u.size < 2:
-        return 0.0, 0.0
-    du = np.abs(np.diff(u)) * rate
-    i = int(np.argmax(du))
-    return float(du[i]), float(t[i])
+    return predict_tracking(t, ref, p, rate)
 
 
 def predict_open_loop(command: OpenLoopCommand, p: PlantParams, rate: float, y0: float = 0.0) -> Prediction:
@@ -143,48 +73,5 @@ def predict_open_loop(command: OpenLoopCommand, p: PlantParams, rate: float, y0:
         float(abs(u[iu])),
         float(t[ip]),
         float(t[iu]),
-        *_slew(u, t, rate),
+        *slew(u, t, rate),
     )
-
-
-def check(pred: Prediction, limits: Limits, p: PlantParams, what: str = "excitation") -> None:
-    """Raise :class:`ExcitationError` listing every limit the prediction (with margins) breaks."""
-    m, a = limits.margin, limits.position_allowance
-    problems = []
-    lo, hi = pred.position
-    if lo - a < limits.position_min:
-        problems.append(
-            f"position {lo * 1e3:+.2f} mm - allowance {a * 1e3:.1f} mm is below {limits.label('position_min')} "
-            f"= {limits.position_min * 1e3:+.2f} mm"
-        )
-    if hi + a > limits.position_max:
-        problems.append(
-            f"position {hi * 1e3:+.2f} mm + allowance {a * 1e3:.1f} mm is above {limits.label('position_max')} "
-            f"= {limits.position_max * 1e3:+.2f} mm"
-        )
-    if pred.velocity * m > limits.velocity_max:
-        problems.append(
-            f"velocity {pred.velocity:.3f} m/s x margin {m:g} exceeds {limits.label('velocity_max')} = "
-            f"{limits.velocity_max:g} m/s"
-        )
-    p_cap = min(limits.pressure_max, float(p.P_s))
-    if pred.pressure * m > p_cap:
-        problems.append(
-            f"load pressure {pred.pressure / 1e6:.3f} MPa at t = {pred.t_pressure:.2f} s x margin {m:g} "
-            f"exceeds {p_cap / 1e6:.3f} MPa ({limits.label('pressure_max')}, capped at the supply pressure)"
-        )
-    u_cap = min(limits.command_max, float(p.u_max))
-    if pred.command * m > u_cap:
-        problems.append(
-            f"command {pred.command:.3f} V at t = {pred.t_command:.2f} s x margin {m:g} exceeds "
-            f"{u_cap:g} V ({limits.label('command_max')}, capped at the amplifier range)"
-        )
-    if pred.slew * m > limits.command_rate_max:
-        problems.append(
-            f"command slew {pred.slew:.4g} V/s at t = {pred.t_slew:.2f} s x margin {m:g} exceeds "
-            f"{limits.label('command_rate_max')} = {limits.command_rate_max:g} V/s"
-        )
-    if not all(math.isfinite(x) for x in (lo, hi, pred.velocity, pred.pressure, pred.command, pred.slew)):
-        problems.append("the nominal model's prediction is not finite")
-    if problems:
-        raise ExcitationError(f"{what} leaves the limits on the nominal model:\n  " + "\n  ".join(problems))

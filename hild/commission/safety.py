@@ -33,65 +33,18 @@ import numpy as np
 from hild.commission.excitation import ExcitationProfile
 from hild.commission.limits import Limits, Prediction
 from hild.daemon.config import SafetyConfig
-from hild.errors import ConfigError, ExcitationError
+from hild.errors import ExcitationError
 from hild.model.controllers.base import Controller
+from hild.model.envelope import supervisor_limits
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
 
 
 def daemon_limits(safety: SafetyConfig, nominal: PlantParams, base: Limits, source: str = "") -> Limits:
     """The envelope of an excitation run by a daemon with ``safety``: the tighter of ``base`` (the excitation
-    config's ``[limits]``) and the supervisor's limits, each labelled with the key it came from."""
-    where = f" of {source}" if source else ""
-    p_s = float(nominal.P_s)
-    chamber = 2.0 * safety.pressure_max - p_s
-    if chamber <= 0.0:
-        raise ConfigError(
-            f"safety.pressure_max{where} = {safety.pressure_max:g} Pa: at the nominal supply pressure "
-            f"P_s = {p_s:g} Pa both chambers are at {p_s / 2:g} Pa at rest and one of them reaches it at "
-            f"|P_L| = {chamber:g} Pa: no excitation fits"
-        )
-    pl_cap = min(safety.pressure_max, chamber)
-    labels: dict[str, str] = dict(base.labels)
-    values: dict[str, float] = {}
-
-    def tighter(name: str, ours: float, key: str, lower_is_tighter: bool = True) -> None:
-        theirs = getattr(base, name)
-        if (ours < theirs) if lower_is_tighter else (ours > theirs):
-            values[name] = ours
-            labels[name] = f"{key}{where}"
-
-    tighter("position_min", safety.position_min, "safety.position_min", lower_is_tighter=False)
-    tighter("position_max", safety.position_max, "safety.position_max")
-    pressure_key = "safety.pressure_max"
-    if chamber < safety.pressure_max:
-        pressure_key += f" (per chamber: reached at |P_L| = {chamber / 1e6:.3g} MPa with P_s = {p_s / 1e6:g} MPa)"
-    tighter("pressure_max", pl_cap, pressure_key)
-    tighter("command_max", safety.command_limit, "safety.command_limit")
-    tighter("command_rate_max", safety.command_rate_limit, "safety.command_rate_limit")
-    lim = Limits(
-        **{
-            f: values.get(f, getattr(base, f))
-            for f in (
-                "position_min",
-                "position_max",
-                "pressure_max",
-                "command_max",
-                "velocity_max",
-                "margin",
-                "position_allowance",
-                "command_rate_max",
-            )
-        },
-        labels=tuple(sorted(labels.items())),
-    )
-    if lim.position_max - lim.position_min <= 2.0 * lim.position_allowance:
-        raise ConfigError(
-            f"{lim.label('position_min')} = {lim.position_min:g} m and {lim.label('position_max')} = "
-            f"{lim.position_max:g} m leave no room for the excitation's position allowance "
-            f"{lim.position_allowance:g} m on each side"
-        )
-    return lim
+    config's ``[limits]``) and the supervisor's limits, each labelled with the key it came from
+    (:func:`hild.model.envelope.supervisor_limits`)."""
+    return supervisor_limits(safety, nominal, base, source)
 
 
 def closed_loop_following_error(
