@@ -41,3 +41,13 @@ class RecordingError(HildError, ValueError):
 class ExcitationError(HildError, ValueError):
     """An excitation profile would leave the supervisor's limits (position, velocity, pressure or command) on
     the nominal model; nothing has moved when this is raised."""
+
+
+class ProgramError(ConfigError):
+    """A test program (its TOML file or a drive file it names) is wrong: the segment, the key, the value and
+    the bound are named."""
+
+
+class ProgramLimitError(ExcitationError):
+    """A test program would leave the supervisor's envelope or the plant's capability on the nominal model;
+    it is refused before it is armed, naming the segment and the limit."""

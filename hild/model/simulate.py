@@ -25,6 +25,7 @@ from hild.model.ops import ARRAY, FLOAT
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
 from hild.model.scenario import Scenario
+from hild.model.trajectories import Trajectory
 
 Progress = Callable[[int, int], None]
 
@@ -70,7 +71,7 @@ def build_controller(name: str, gains: GainSet, scenario: Scenario, rate: float,
 
 def closed_loop(
     scenario: Scenario,
-    trajectory: str,
+    trajectory: str | Trajectory,
     controller: Controller,
     *,
     seed: int,
@@ -81,13 +82,16 @@ def closed_loop(
     record: bool = False,
     gains_name: str = "",
 ) -> RunResult:
-    """Simulate one closed-loop run on plain floats; ``controller`` must be built for the same rate."""
+    """Simulate one closed-loop run on plain floats; ``controller`` must be built for the same rate.
+
+    ``trajectory`` names one of the scenario's, or is a :class:`Trajectory` itself (a test program's
+    :class:`~hild.model.program.ProgramReference`, say)."""
     rate = scenario.rate if rate is None else rate
     duration = scenario.duration if duration is None else duration
     ts = 1.0 / rate
     if abs(controller.ts - ts) > 1e-12:
         raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
-    traj = scenario.trajectory_named(trajectory)
+    traj = trajectory if isinstance(trajectory, Trajectory) else scenario.trajectory_named(trajectory)
     n = round(duration * rate) + 1
     rng = np.random.default_rng(seed)
     nz = scenario.noise
@@ -127,7 +131,16 @@ def closed_loop(
     metrics = compute(tt, np.array(e), np.array(us), controller.u_max, hf_cutoff(traj.top_frequency))
     traces = rec.finish(scenario, u_valve_noise=np.array(in_noise)) if rec is not None else None
     return RunResult(
-        scenario.name, trajectory, controller.name, gains_name, seed, rate, duration, metrics, traces, wall
+        scenario.name,
+        traj.name if isinstance(trajectory, Trajectory) else trajectory,
+        controller.name,
+        gains_name,
+        seed,
+        rate,
+        duration,
+        metrics,
+        traces,
+        wall,
     )
 
 
