@@ -84,9 +84,11 @@ from hild import paths
 from hild.errors import ConfigError, ProgramError, ProgramLimitError
 from hild.model.envelope import (
     Limits,
+    SafetyLimits,
     acceleration_capability,
     limit_problems,
     predict_tracking,
+    supervisor_limits,
     velocity_capability,
 )
 from hild.model.params import PlantParams
@@ -118,6 +120,7 @@ SEGMENT_TYPES = ("hold", "ramp", "home", "sine", "square", "multisine", "chirp",
 
 _S7_PEAK_RATE = 2.1875  # max of the 7th-order smoothstep's slope (at x = 1/2): 140 / 64
 _H0_PEAK_RATE = 1.875  # max |H0'| of the quintic Hermite basis (at x = 1/2): 30 / 16
+_H2_PEAK_SLOPE = 0.067  # max |H2'| of the quintic Hermite basis (near x = 0.14)
 
 # -- the file, declared once ----------------------------------------------------------------------------------
 
@@ -230,7 +233,7 @@ class DriveSegment(_Segment):
 class RepeatSegment(_Segment):
     type: Literal["repeat"]
     count: int = _key(unit="times", doc="how many times the block is played", ge=1, le=MAX_REPEAT)
-    segments: list[Segment] = _key(unit="segments", doc="the block", min_length=1, max_length=MAX_SEGMENTS)
+    segments: list[Segment] = _key(doc="the block", min_length=1, max_length=MAX_SEGMENTS)
 
 
 Segment = Annotated[
@@ -258,7 +261,7 @@ class ProgramHeader(_Segment):
 
 class ProgramFile(_Segment):
     program: ProgramHeader
-    segments: list[Segment] = _key(unit="segments", doc="what is played", min_length=1, max_length=MAX_SEGMENTS)
+    segments: list[Segment] = _key(doc="what is played", min_length=1, max_length=MAX_SEGMENTS)
 
 
 _MODELS: dict[str, type[BaseModel]] = {
@@ -312,13 +315,13 @@ def _problem(e: Any) -> str:
                 key += "." + ".".join(str(p) for p in loc[i + 1 :])
             break
         i += 1
-    head = ".".join(where) if where else "file"
+    head = ".".join(where)
     kind = e["type"]
     if kind == "extra_forbidden":
         known = ", ".join(sorted(model.model_fields)) if model is not None else ""
-        return f"{head}: unknown key {key!r} (known keys here: {known})"
+        return f"{head or 'file'}: unknown key {key!r} (known keys here: {known})"
     if kind == "missing":
-        return f"{head}: missing key {key!r}{_unit(model, key.split('[')[0])}"
+        return f"{head or 'file'}: missing key {key!r}{_unit(model, key.split('[')[0])}"
     if kind == "union_tag_not_found":
         return f"{head}: missing key 'type' (one of {', '.join(SEGMENT_TYPES)})"
     if kind == "union_tag_invalid":
@@ -328,7 +331,8 @@ def _problem(e: Any) -> str:
     value = "" if kind in ("value_error",) else f" = {e['input']!r}"
     if not key:
         return f"{head}: {msg}"
-    return f"{head}: {key}{value}: {msg}{_unit(model, key.split('[')[0])}"
+    text = f"{key}{value}: {msg}{_unit(model, key.split('[')[0])}"
+    return f"{head}: {text}" if head else text
 
 
 # -- drive files -----------------------------------------------------------------------------------------------
@@ -573,8 +577,13 @@ class _Brake(_Piece):
 
     def __init__(self, state: Ref, acceleration: float) -> None:
         y0, v0, a0, j0 = state
+        # |y''| <= |a0| + 1.875 |v0| / T + 0.067 |j0| T (the Hermite basis' peaks): give the velocity term half
+        # the room the acceleration bound leaves; a jerk term that would then take more than the other half
+        # gets the T that minimises the sum instead
         room = max(acceleration - abs(a0), 0.25 * acceleration)
-        t = max(MIN_BRAKE, _H0_PEAK_RATE * abs(v0) / room, math.sqrt(abs(j0) / room) if j0 else 0.0)
+        t = max(MIN_BRAKE, _H0_PEAK_RATE * abs(v0) / (0.5 * room))
+        if _H2_PEAK_SLOPE * abs(j0) * t > 0.5 * room and v0 != 0.0:
+            t = max(MIN_BRAKE, math.sqrt(_H0_PEAK_RATE * abs(v0) / (_H2_PEAK_SLOPE * abs(j0))))
         self.y0, self.v0, self.a0t, self.j0t2, self.t = y0, v0, a0 * t, j0 * t * t, t
         self.duration = t
         yf = y0 + t * (0.5 * v0 + 0.1 * a0 * t + j0 * t * t / 120.0)
@@ -602,6 +611,23 @@ class _Brake(_Piece):
         h2 = v0 * (-60.0 * x + 180.0 * x2 - 120.0 * x3) + a * (-36.0 * x + 96.0 * x2 - 60.0 * x3)
         h2 += j * (2.0 - 18.0 * x + 36.0 * x2 - 20.0 * x3) * 0.5
         return self.y0 + t * g, h, h1 / t, h2 / (t * t)
+
+
+class _Follow(_Piece):
+    """Another reference from ``t0`` for ``duration`` seconds (a program braking along its own path)."""
+
+    def __init__(self, ref: Trajectory, t0: float, duration: float) -> None:
+        self.ref, self.t0, self.duration = ref, t0, duration
+        end = ref.eval(t0 + duration)
+        self.end = (end[0], 0.0, 0.0, 0.0)
+        start = ref.eval(t0)
+        self.velocity_bound = abs(start[1])
+        self.low, self.high = min(start[0], end[0]), max(start[0], end[0])
+
+    def eval(self, tau: float) -> Ref:
+        if tau >= self.duration:
+            return self.end
+        return self.ref.eval(self.t0 + tau)
 
 
 class _Shaped(_Piece):
@@ -813,11 +839,21 @@ class ProgramReference(Trajectory):
         return self._with(warps=(*self.warps, warp))
 
     def stop_to_home(self, t_now: float, state: Ref | None = None) -> ProgramReference:
-        """The rest of a stop from ``t_now``: brake from ``state`` (default: this reference at ``t_now``) to rest
-        with a quintic Hermite of the velocity, then ramp to ``home`` at ``stop_velocity``, then rest there."""
+        """The rest of a stop from ``t_now``: brake to rest, then ramp to ``home`` at ``stop_velocity``, then rest.
+
+        Without ``state`` the brake is this program's own hold (on the checked path: program time slows to a
+        stop); with ``state`` (the position and its first three derivatives of a reference from elsewhere) it is a
+        quintic Hermite of the velocity from there (:func:`stop_reference`)."""
+        if state is None:
+            held = self.hold_at(t_now)
+            t_rest = max(t_now, held.warps[-1].end)
+            brake = _Follow(held, t_now, t_rest - t_now)
+            return _stop_pieces(
+                t_now, brake, self.home, self.stop_velocity, self.acceleration, self.program, self.count
+            )
         return stop_reference(
             t_now,
-            self.eval(t_now) if state is None else state,
+            state,
             home=self.home,
             stop_velocity=self.stop_velocity,
             acceleration=self.acceleration,
@@ -908,9 +944,13 @@ def stop_reference(
     jerk), then ramp to ``home`` at ``stop_velocity`` with ``acceleration``, then rest at home."""
     if not all(math.isfinite(x) for x in state):
         raise ValueError(f"stop from a reference state that is not finite: {state!r}")
-    pieces: list[_Piece] = []
-    brake = _Brake(state, acceleration)
-    pieces.append(brake)
+    return _stop_pieces(t_now, _Brake(state, acceleration), home, stop_velocity, acceleration, program, count)
+
+
+def _stop_pieces(
+    t_now: float, brake: _Piece, home: float, stop_velocity: float, acceleration: float, program: str, count: int
+) -> ProgramReference:
+    pieces: list[_Piece] = [brake]
     y = brake.end[0]
     if abs(home - y) > 1e-12:
         pieces.append(_Ramp(y, home, stop_velocity, acceleration))
@@ -1116,7 +1156,8 @@ class _Compiler:
         p = _Shaped(table.eval, add, y, table.end + add, s.blend, table.duration)
         swing = max(abs(table.high + add - y), abs(table.low + add - y), abs(table.high - table.low))
         p.velocity_bound = table.velocity_peak + _S7_PEAK_RATE * swing / s.blend
-        p.low, p.high = min(y, table.low + add), max(y, table.high + add)
+        slack = 0.01 * (table.high - table.low) + 1e-9  # the spline between loop-rate samples
+        p.low, p.high = min(y, table.low + add) - slack, max(y, table.high + add) + slack
         p.top_frequency = s.cutoff
         return p
 
@@ -1191,6 +1232,24 @@ def load_program(name_or_path: str) -> Program:
 # -- the check before it is armed ------------------------------------------------------------------------------
 
 
+def program_limits(
+    safety: SafetyLimits, nominal: PlantParams, source: str = "", margin: float = 1.5, position_allowance: float = 0.002
+) -> Limits:
+    """The envelope a program is checked against: the supervisor's ``[safety]`` limits alone (each labelled
+    ``safety.<key> of <source>``), with ``margin`` on the predicted peaks and ``position_allowance`` [m] on each
+    side of the position limits; velocity is bounded by what the plant can do (:func:`check_program`)."""
+    base = Limits(
+        position_min=-math.inf,
+        position_max=math.inf,
+        pressure_max=math.inf,
+        command_max=math.inf,
+        velocity_max=math.inf,
+        margin=margin,
+        position_allowance=position_allowance,
+    )
+    return supervisor_limits(safety, nominal, base, source)
+
+
 @dataclass(frozen=True)
 class SegmentCheck:
     """What a segment takes on the nominal model: its label, program time span and predicted peaks."""
@@ -1250,13 +1309,14 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
             found = (pred.velocity, acc, pred.pressure, pred.command, lines)
             seen[id(piece)] = found
             for line in lines:
-                problems.append(f"{piece.label} (from t = {t0:.3f} s, times within it): {line}")
+                problems.append(f"{piece.label} (starts at t = {t0:.3f} s; times are from its start): {line}")
         out.append(SegmentCheck(piece.label, t0, t0 + piece.duration, *found[:4]))
     h_v, h_a = ref.stop_velocity, ref.acceleration
     if h_v * m > min(v_cap, limits.velocity_max):
+        why = v_why if v_cap <= limits.velocity_max else limits.label("velocity_max")
         problems.append(
             f"program.stop_velocity = {h_v:g} m/s x margin {m:g} exceeds {min(v_cap, limits.velocity_max):.4g} m/s "
-            f"({limits.label('velocity_max')} or {v_why})"
+            f"({why})"
         )
     if h_a * m > a_cap:
         problems.append(f"program.acceleration = {h_a:g} m/s^2 x margin {m:g} exceeds {a_cap:.4g} m/s^2 ({a_why})")
