@@ -77,3 +77,15 @@ def test_bench_daemon_telemetry_runs_both_sections(tmp_path: Path) -> None:
     assert tel["service_us"]["p50"] <= tel["service_us"]["p99"] <= tel["service_us"]["max"]
     (view,) = results["view"]
     assert view["rigs"] == 1 and view["ingested"] == view["produced"] >= 1500
+
+
+def test_bench_program_reports_boundaries_segments_home_and_the_cost_ratio(tmp_path: Path) -> None:
+    from benchmarks import bench_program
+
+    out = tmp_path / "program.json"
+    assert bench_program.main(["--rounds", "4", "--calls", "20", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert len(data["segments"]) >= 5 and all(s["max_mm"] < 0.5 for s in data["segments"])
+    assert max(max(b["dy_m"], b["dy1_m_s"]) for b in data["boundaries"]) < 1e-12
+    assert abs(data["end_at_home"]["last_mm"]) < 0.1
+    assert data["eval_cost"]["ratio"] > 0.0 and data["eval_cost"]["sine_ns"] > 0.0
