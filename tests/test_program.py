@@ -296,7 +296,7 @@ def test_drive_resampling_reproduces_a_smooth_signal_and_its_derivatives() -> No
                       -0.004 * w**3 * np.cos(w * tau)], axis=1)  # fmt: skip
     scale = 0.004 * w ** np.arange(4)
     err = np.max(np.abs(got - exact), axis=0) / scale
-    assert err[0] < 2e-3 and err[1] < 5e-3 and err[2] < 2e-2 and err[3] < 5e-2, err
+    assert np.all(err < 1e-3), err  # 1.2e-4 each: the linear resample of a 100 Hz file
     # continuous across the loop-rate pieces: either side of a knot
     k = np.arange(100, 9000, 37) / RATE
     left = np.array([table.eval(x - 1e-9) for x in k])

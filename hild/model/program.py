@@ -1205,7 +1205,7 @@ def program_from_dict(raw: Any, source: str = "<program>", drives: dict[str, Dri
             problems.append(f"drive file {name!r}: {err}")
     if problems:
         raise ProgramError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
-    return Program(model.program, model.segments, tuple(sorted(have.items())), source)
+    return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source)
 
 
 def _nesting(segments: Sequence[Any], prefix: str, depth: int) -> list[str]:
