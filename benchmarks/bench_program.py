@@ -8,7 +8,8 @@ the offline simulation, and prints:
 * the tracking error per top-level segment: mean |e| (the project's mu) and max |e| [mm];
 * the end error at home [mm]: the last sample, and the mean of the last 0.2 s;
 * the cost of ``ProgramReference.eval`` per call, as a ratio to ``Sine.eval`` measured in the same run
-  (interleaved rounds, medians; the machine is noisy, so only the ratio is meant to be compared).
+  (interleaved rounds, medians; the machine is noisy, so only the ratio is meant to be compared), over the
+  whole program and inside each kind of segment.
 
 Usage::
 
@@ -84,6 +85,34 @@ def cost_ratio(ref: ProgramReference, rounds: int, calls: int, rate: float) -> d
     }
 
 
+def cost_by_kind(ref: ProgramReference, rounds: int, calls: int, rate: float) -> dict[str, dict[str, float]]:
+    """The median per-call cost inside each kind of segment (the last word of its label: hold, ramp, sine,
+    drive, ...) as a ratio to Sine.eval, interleaved batch by batch as in :func:`cost_ratio`."""
+    sine = Sine(0.005, 1.0, 0.0)
+    kinds: dict[str, list[tuple[float, float]]] = {}
+    for piece, t0 in zip(ref.pieces, ref.starts, strict=True):
+        kind = piece.label.rsplit("(", 1)[-1].rstrip(")")
+        kinds.setdefault(kind, []).append((t0, piece.duration))
+    out: dict[str, dict[str, float]] = {}
+    for kind, spans in kinds.items():
+        prog_ns: list[float] = []
+        sine_ns: list[float] = []
+        for k in range(rounds):
+            t0, dur = spans[k % len(spans)]
+            n = max(1, min(calls, int(dur * rate)))
+            times = [t0 + i * dur / (n + 1) for i in range(1, n + 1)]
+            ref.eval(times[0])
+            if k % 2:
+                prog_ns.append(eval_cost_ns(ref, times))
+                sine_ns.append(eval_cost_ns(sine, times))
+            else:
+                sine_ns.append(eval_cost_ns(sine, times))
+                prog_ns.append(eval_cost_ns(ref, times))
+        p, q = statistics.median(prog_ns), statistics.median(sine_ns)
+        out[kind] = {"program_ns": p, "sine_ns": q, "ratio": p / q}
+    return out
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     scenario = load_scenario(args.scenario)
     gains = load_gains(args.gains)
@@ -119,6 +148,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "segments": segments,
         "end_at_home": end,
         "eval_cost": cost_ratio(ref, args.rounds, args.calls, rate),
+        "eval_cost_by_kind": cost_by_kind(ref, max(2, args.rounds // 4), args.calls, rate),
     }
 
 
@@ -155,6 +185,11 @@ def report(out: dict[str, Any]) -> str:
         f"{c['sine_ns']:.0f} ns = ratio {c['ratio']:.2f}; fastest batch {c['program_min_ns']:.0f} / "
         f"{c['sine_min_ns']:.0f} ns = ratio {c['ratio_min']:.2f}"
     )
+    for kind, k in out["eval_cost_by_kind"].items():
+        lines.append(
+            f"  inside {kind:<9} program {k['program_ns']:6.0f} ns / Sine {k['sine_ns']:4.0f} ns = "
+            f"ratio {k['ratio']:.2f}"
+        )
     return "\n".join(lines)
 
 
