@@ -519,6 +519,7 @@ def test_a_program_outside_the_envelope_is_refused_naming_segment_and_limit(real
     text = str(err.value)
     assert "program 'big' leaves the limits" in text
     assert "segments[1] (sine)" in text and "is above safety.position_max of" in text
+    assert "(safety.command_limit of" in text and "safety.command_rate_limit of" in text
     assert "segments[2] (ramp)" in text and "exceeds what the plant can do" in text and "m/s^2" in text
     plant = r"exceeds what the plant can do, 0\.614 m/s \(the no-load flow at P_s = 10 MPa"
     assert re.search(r"segments\[2\] \(ramp\).*: velocity 0\.9\d+ m/s x margin 1.5 " + plant, text)

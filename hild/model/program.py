@@ -1238,14 +1238,27 @@ def program_limits(
     """The envelope a program is checked against: the supervisor's ``[safety]`` limits alone (each labelled
     ``safety.<key> of <source>``), with ``margin`` on the predicted peaks and ``position_allowance`` [m] on each
     side of the position limits; velocity is bounded by what the plant can do (:func:`check_program`)."""
+    # The base is the widest each [safety] key may be, labelled with that key, so every limit carries the
+    # key it came from whether or not the rig's value is tighter than the bound.
+    where = f" of {source}" if source else ""
     base = Limits(
-        position_min=-math.inf,
-        position_max=math.inf,
-        pressure_max=math.inf,
-        command_max=math.inf,
-        velocity_max=math.inf,
+        position_min=-POSITION_BOUND,
+        position_max=POSITION_BOUND,
+        pressure_max=40e6,
+        command_max=10.0,
+        velocity_max=10.0,
         margin=margin,
         position_allowance=position_allowance,
+        labels=tuple(
+            (name, f"safety.{key}{where}")
+            for name, key in (
+                ("command_max", "command_limit"),
+                ("command_rate_max", "command_rate_limit"),
+                ("position_max", "position_max"),
+                ("position_min", "position_min"),
+                ("pressure_max", "pressure_max"),
+            )
+        ),
     )
     return supervisor_limits(safety, nominal, base, source)
 
