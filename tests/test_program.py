@@ -282,6 +282,16 @@ def test_the_demo_program_loads_with_its_drive_file() -> None:
         load_program("nonesuch")
 
 
+def test_a_program_file_that_is_not_toml_or_not_utf8_is_refused_naming_it(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[program\nname = 1\n")
+    with pytest.raises(ProgramError, match=r"bad\.toml: not valid TOML"):
+        load_program(str(bad))
+    bad.write_bytes(b"[program]\nname = '\xff'\n")
+    with pytest.raises(ProgramError, match=r"bad\.toml: not UTF-8 text"):
+        load_program(str(bad))
+
+
 # -- drive files ----------------------------------------------------------------------------------------------
 
 

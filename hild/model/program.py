@@ -71,6 +71,7 @@ import bisect
 import csv
 import io
 import math
+import tomllib
 from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -93,7 +94,6 @@ from hild.model.envelope import (
 )
 from hild.model.params import PlantParams
 from hild.model.trajectories import Chirp, MultiSine, Ref, Sine, Square, Trajectory, _smoothstep7
-from hild.schema import load_toml
 
 #: Segments in one list (the program's, or a repeat block's).
 MAX_SEGMENTS = 64
@@ -111,6 +111,8 @@ MAX_DRIVE_ROWS = 1_000_000
 MAX_DRIVE_BYTES = 64 * 1024 * 1024
 MAX_DRIVE_S = 600.0
 MIN_DRIVE_ROWS = 8
+#: A program file [bytes].
+MAX_PROGRAM_BYTES = 1024 * 1024
 #: Shortest fade of a cyclic or drive segment [s], and shortest brake of a hold or a stop [s].
 MIN_BLEND = 0.01
 MIN_BRAKE = 0.05
@@ -1226,7 +1228,23 @@ def load_program(name_or_path: str) -> Program:
         path = paths.resolve(name_or_path, "programs", what="program")
     except ConfigError as err:
         raise ProgramError(str(err)) from err
-    return program_from_dict(load_toml(path), str(path))
+    return program_from_dict(_read_toml(path), str(path))
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    """A program file's table; a missing, unreadable, non-UTF-8 or malformed file is a :class:`ProgramError`."""
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise ProgramError(f"{path}: cannot be read: {err.strerror or err}") from err
+    if len(data) > MAX_PROGRAM_BYTES:
+        raise ProgramError(f"{path}: {len(data)} bytes, above the program file bound {MAX_PROGRAM_BYTES} bytes")
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise ProgramError(f"{path}: not UTF-8 text (byte {err.start}); TOML files are UTF-8") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ProgramError(f"{path}: not valid TOML: {err}") from err
 
 
 # -- the check before it is armed ------------------------------------------------------------------------------
