@@ -45,3 +45,13 @@ class ExcitationError(HildError, ValueError):
 
 class MissingExtraError(HildError, ImportError):
     """An optional dependency is not installed: the message names the extra of hild that installs it."""
+
+
+class ProgramError(ConfigError):
+    """A test program (its TOML file or a drive file it names) is wrong: the segment, the key, the value and
+    the bound are named."""
+
+
+class ProgramLimitError(ExcitationError):
+    """A test program would leave the supervisor's envelope or the plant's capability on the nominal model;
+    it is refused before it is armed, naming the segment and the limit."""
