@@ -14,23 +14,15 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from enum import IntEnum
 from types import TracebackType
 
 from drivers.busload import BusLoad
 from drivers.codec import FrameStatus
 from drivers.errors import DriverOperationError
+from drivers.states import BusState
 
 #: Age reported for a sensor that has never delivered a valid sample: larger than any freshness limit.
 NO_SAMPLE_AGE_NS = (1 << 63) - 1
-
-
-class BusState(IntEnum):
-    """Controller state of the CAN interface, as the error frames report it."""
-
-    ACTIVE = 0
-    ERROR_PASSIVE = 1
-    BUS_OFF = 2
 
 
 class Measurement:

@@ -22,22 +22,12 @@ The FAULT state of the protocol is never entered by the emulation. Bad frames ar
 
 from __future__ import annotations
 
-from enum import IntEnum
-
 from drivers.codec import FrameStatus, MessageCodec
 from drivers.e2e import E2EReceiver
+from drivers.states import AmpState
 
 _OK = FrameStatus.OK
 RX_ERRORS_MAX = 255
-
-
-class AmpState(IntEnum):
-    """``AMP_State`` values of the DBC."""
-
-    DISABLED = 0
-    ENABLED = 1
-    WATCHDOG_LATCHED = 2
-    FAULT = 3
 
 
 _DISABLED = int(AmpState.DISABLED)

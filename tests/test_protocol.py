@@ -11,6 +11,7 @@ import pytest
 from drivers.busload import cyclic_load, cyclic_rates, frame_bits, load_of
 from drivers.codec import Protocol
 from drivers.errors import ProtocolError
+from drivers.states import DBC_TABLES, AmpState, HildState, SensorStatus
 from tests.conftest import DBC_PATH
 
 EXPECTED = {
@@ -20,12 +21,8 @@ EXPECTED = {
     "VALVE_STATUS": (0x120, 5, "VALVE_AMP", 10),
     "HILD_HEARTBEAT": (0x130, 4, "HILD", 10),
 }
-ENUMS = {
-    "POS_Status": {0: "OK", 1: "SENSOR_FAULT"},
-    "PRES_Status": {0: "OK", 1: "SENSOR_FAULT"},
-    "AMP_State": {0: "DISABLED", 1: "ENABLED", 2: "WATCHDOG_LATCHED", 3: "FAULT"},
-    "HB_State": {0: "INIT", 1: "READY", 2: "ACTIVE", 3: "FAULT", 4: "STOPPED"},
-}
+#: The enumerated signals and their tables, from the code's one definition of each (drivers.states).
+ENUMS = {sig: {int(m): m.name for m in enum} for enum, sigs in DBC_TABLES.items() for sig in sigs}
 
 
 def test_messages_ids_lengths_senders_and_cycle_times(protocol: Protocol) -> None:
@@ -60,6 +57,23 @@ def test_enums_have_value_tables(protocol: Protocol) -> None:
         for sig in message.signals:
             if sig.name in ENUMS:
                 assert {int(k): str(v) for k, v in sig.choices.items()} == ENUMS[sig.name]
+
+
+def test_each_enum_is_the_dbc_value_table_of_its_signals(protocol: Protocol) -> None:
+    by_name = {s.name: s for m in protocol.database.messages for s in m.signals}
+    assert ENUMS["AMP_State"] == {0: "DISABLED", 1: "ENABLED", 2: "WATCHDOG_LATCHED", 3: "FAULT"}
+    assert ENUMS["HB_State"] == {0: "INIT", 1: "READY", 2: "ACTIVE", 3: "FAULT", 4: "STOPPED"}
+    assert ENUMS["POS_Status"] == ENUMS["PRES_Status"] == {0: "OK", 1: "SENSOR_FAULT"}
+    for enum, sigs in DBC_TABLES.items():
+        for name in sigs:
+            choices = {int(k): str(v) for k, v in by_name[name].choices.items()}
+            assert choices == {int(m): m.name for m in enum}, (enum.__name__, name)
+            # The signal's range is exactly the table's: no value the code could not name.
+            assert (by_name[name].minimum, by_name[name].maximum) == (min(enum), max(enum)), name
+    # Every enumerated state/status signal of the DBC has its enum (the flags are plain 0/1).
+    enumerated = {s for s, sig in by_name.items() if sig.choices and not s.endswith(("_Enable", "_Rearm"))}
+    assert enumerated == set(ENUMS)
+    assert (AmpState.FAULT, HildState.STOPPED, SensorStatus.SENSOR_FAULT) == (3, 4, 1)
 
 
 def test_resolutions_are_those_of_the_specification(protocol: Protocol) -> None:

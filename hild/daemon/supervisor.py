@@ -21,15 +21,11 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum
 
+from drivers.states import AmpState, BusState
+from drivers.states import HildState as State
 from hild.daemon.config import SafetyConfig
 
-
-class State(IntEnum):
-    INIT = 0
-    READY = 1
-    ACTIVE = 2
-    FAULT = 3
-    STOPPED = 4
+__all__ = ["ARM_WINDOW_S", "AmpState", "BusState", "Event", "Fault", "State", "Supervisor"]
 
 
 class Fault(IntEnum):
@@ -55,20 +51,6 @@ class Fault(IntEnum):
     AMP_NOT_ENABLED = 17
     EXCEPTION = 18
     LATCHED_BEFORE_START = 19
-
-
-class BusState(IntEnum):
-    ACTIVE = 0
-    ERROR_PASSIVE = 1
-    BUS_OFF = 2
-
-
-class AmpState(IntEnum):
-    DISABLED = 0
-    ENABLED = 1
-    WATCHDOG_LATCHED = 2
-    FAULT = 3
-    UNKNOWN = 15
 
 
 @dataclass(frozen=True)

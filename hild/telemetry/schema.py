@@ -15,11 +15,11 @@ import re
 import struct
 import zlib
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
+from drivers.states import HildState
 from hild.telemetry.errors import SchemaError
 
 #: Version of the row and header layout; bumped on any change to :data:`FIELDS` or :data:`HEADER`.
@@ -28,14 +28,8 @@ SCHEMA_VERSION = 1
 MAGIC = b"HILT"
 
 
-class LoopState(IntEnum):
-    """Lifecycle state carried in the ``state`` field."""
-
-    INIT = 0
-    READY = 1
-    ACTIVE = 2
-    FAULT = 3
-    STOPPED = 4
+#: Lifecycle state carried in the ``state`` field: the heartbeat's ``HB_State``, defined once in drivers.
+LoopState = HildState
 
 
 #: (name, struct code, unit, meaning) of every row field, in row order.

@@ -1,0 +1,54 @@
+"""The protocol's enumerations, defined once: what the DBC's value tables say, plus the CAN controller's state.
+
+:class:`AmpState` is ``AMP_State`` of VALVE_STATUS, :class:`HildState` is ``HB_State`` of HILD_HEARTBEAT (the
+daemon's lifecycle: the supervisor's ``State`` and the telemetry's ``LoopState`` are this class),
+:class:`SensorStatus` is ``POS_Status`` / ``PRES_Status``. ``tests/test_protocol.py`` checks each against the
+DBC's ``VAL_`` tables (cantools ``signal.choices``). :class:`BusState` is not on the bus: it is the state of
+this node's own CAN controller, as error frames report it.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class AmpState(IntEnum):
+    """Valve amplifier state (``AMP_State``)."""
+
+    DISABLED = 0
+    ENABLED = 1
+    WATCHDOG_LATCHED = 2
+    FAULT = 3
+
+
+class HildState(IntEnum):
+    """The controller's lifecycle state (``HB_State``; the ``state`` field of telemetry rows)."""
+
+    INIT = 0
+    READY = 1
+    ACTIVE = 2
+    FAULT = 3
+    STOPPED = 4
+
+
+class SensorStatus(IntEnum):
+    """A sensor's own self-check (``POS_Status``, ``PRES_Status``)."""
+
+    OK = 0
+    SENSOR_FAULT = 1
+
+
+class BusState(IntEnum):
+    """Controller state of the CAN interface, as the error frames report it."""
+
+    ACTIVE = 0
+    ERROR_PASSIVE = 1
+    BUS_OFF = 2
+
+
+#: Each enum with the DBC signals whose value table it is.
+DBC_TABLES: dict[type[IntEnum], tuple[str, ...]] = {
+    AmpState: ("AMP_State",),
+    HildState: ("HB_State",),
+    SensorStatus: ("POS_Status", "PRES_Status"),
+}
