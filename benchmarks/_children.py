@@ -75,7 +75,7 @@ def loop_main(a: argparse.Namespace) -> int:
         ring = TelemetryRing(cfg.ring_cycles)
         pub = TelemetryPublisher(cfg, ring)
         wait_matching(pub)
-        write, service = ring.write, pub.service
+        write, service = ring.write_values, pub.service
 
         def body(cycle: int, t: float, late: float) -> None:
             spin_work(n_work)
@@ -106,7 +106,7 @@ def loop_main(a: argparse.Namespace) -> int:
         assert relay.stdout is not None
         if relay.stdout.readline().strip() != "READY":
             raise RuntimeError("relay did not become ready")
-        write = ring.write
+        write = ring.write_values
 
         def body(cycle: int, t: float, late: float) -> None:
             spin_work(n_work)

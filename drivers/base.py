@@ -6,8 +6,12 @@ preallocated :class:`Measurement` in place and returns it; ``write`` and ``heart
 could not be queued by returning False and counting it, never by raising into the loop. Bad input frames are
 never exceptions: they show up as statuses and counts.
 
-Like python-can's ``BusABC``, the base class does the shared work: idempotent :meth:`IODriver.close`, the
-context manager, and the open/closed state.
+Like python-can's ``BusABC`` (whose ``recv`` owns the filtering and timeouts and calls the interface's
+``_recv_internal``), the base class owns the policy and subclasses only do IO: :meth:`IODriver.read` is a template
+method that resets the per-read counts, calls the subclass's :meth:`IODriver._read_frames` (drain and decode, each
+frame reported to :meth:`IODriver._arrived`), then sets every sample's age and validity and the loss and overwrite
+counts. The base class also does idempotent :meth:`IODriver.close`, the context manager, and the open/closed
+state.
 """
 
 from __future__ import annotations
@@ -19,101 +23,153 @@ from types import TracebackType
 from drivers.busload import BusLoad
 from drivers.codec import FrameStatus
 from drivers.errors import DriverOperationError
-from drivers.states import BusState
+from drivers.states import BusState, SensorStatus
+
+_OK = FrameStatus.OK
 
 #: Age reported for a sensor that has never delivered a valid sample: larger than any freshness limit.
 NO_SAMPLE_AGE_NS = (1 << 63) - 1
 
 
-class Measurement:
-    """The newest sample of every input, updated in place by :meth:`IODriver.read`.
+class Sample:
+    """The newest sample of one input, and what the latest read saw of that input; updated in place.
 
-    Per input (``position``, ``pressure``, ``amp``):
-
-    - the values of the newest accepted frame (NaN / 0 before the first);
-    - ``*_age_ns``: ``now_ns`` of this read minus ``now_ns`` of the read that took that sample
-      (:data:`NO_SAMPLE_AGE_NS` if none yet); resolution is one read;
-    - ``*_status``: :class:`FrameStatus` of the last frame of that message seen (OK if none was bad);
-    - ``*_valid``: a sample exists, the last frame seen was OK, and the sensor reports no fault;
-    - ``*_bad``: frames of that message that were not OK during this read; ``*_lost``: frames inferred lost
-      from the alive counter during this read.
+    The driver subclass only decodes: it writes the values of an accepted frame into the sample's own fields and
+    reports every frame to :meth:`IODriver._arrived`. The base class keeps the policy: ages, validity, bad and
+    lost counts, overwritten samples.
 
     Attributes
     ----------
-    position : float
-        Rod position [m]. ``position_sensor`` is the sensor's own status (0 OK, 1 SENSOR_FAULT).
-    p1, p2 : float
-        Chamber pressures [Pa]. ``pressure_sensor`` as above.
-    amp_state : int
-        Valve amplifier state (0 DISABLED, 1 ENABLED, 2 WATCHDOG_LATCHED, 3 FAULT; -1 before the first).
-    amp_applied : float
-        Command the spool got [V]. ``amp_rx_errors``: bad command frames the amplifier counted.
+    age_ns : int
+        ``now_ns`` of this read minus ``now_ns`` of the read that took the sample (:data:`NO_SAMPLE_AGE_NS` if
+        none yet); resolution is one read.
+    status : FrameStatus
+        Status of the last frame of that message seen (OK if none was bad).
+    valid : bool
+        A sample exists, the last frame seen was OK, and the sensor reports no fault.
+    sensor : int
+        The sensor's own status (:class:`~drivers.states.SensorStatus`; OK for inputs without a self-check).
+    bad, lost, overwritten : int
+        This read: frames that were not OK, frames inferred lost from the alive counter, and accepted samples
+        replaced by a newer one.
+    has_sample : bool
+        A frame has been accepted since the driver was made.
+    sample_ns : int
+        ``now_ns`` of the read that accepted the newest sample.
+    """
+
+    __slots__ = (
+        "age_ns",
+        "bad",
+        "fresh",
+        "has_sample",
+        "lost",
+        "overwritten",
+        "sample_ns",
+        "sensor",
+        "status",
+        "valid",
+    )
+
+    def __init__(self) -> None:
+        self.age_ns = NO_SAMPLE_AGE_NS
+        self.status = FrameStatus.OK
+        self.valid = False
+        self.sensor = int(SensorStatus.OK)
+        self.bad = self.lost = self.overwritten = 0
+        self.fresh = False  # accepted a frame during this read
+        self.has_sample = False
+        self.sample_ns = 0
+
+
+class PositionSample(Sample):
+    """``y``: rod position [m] (NaN before the first sample)."""
+
+    __slots__ = ("y",)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.y = math.nan
+
+    def __repr__(self) -> str:
+        return f"PositionSample(y={self.y!r} m, valid={self.valid}, age={self.age_ns} ns, {self.status.name})"
+
+
+class PressureSample(Sample):
+    """``p1``, ``p2``: chamber pressures [Pa] (NaN before the first sample)."""
+
+    __slots__ = ("p1", "p2")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.p1 = self.p2 = math.nan
+
+    def __repr__(self) -> str:
+        return (
+            f"PressureSample(p1={self.p1!r} p2={self.p2!r} Pa, valid={self.valid}, age={self.age_ns} ns, "
+            f"{self.status.name})"
+        )
+
+
+class AmpSample(Sample):
+    """``state``: :class:`~drivers.states.AmpState` value (-1 before the first); ``applied``: command the spool
+    got [V]; ``rx_errors``: bad command frames the amplifier counted."""
+
+    __slots__ = ("applied", "rx_errors", "state")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.state = -1
+        self.applied = math.nan
+        self.rx_errors = 0
+
+    def __repr__(self) -> str:
+        return f"AmpSample(state={self.state}, applied={self.applied!r} V, valid={self.valid}, age={self.age_ns} ns)"
+
+
+class Measurement:
+    """The newest sample of every input, updated in place by :meth:`IODriver.read` (nothing allocated per read).
+
+    Attributes
+    ----------
+    position : PositionSample
+    pressure : PressureSample
+    amp : AmpSample
+        The valve amplifier's status.
     bus_state : BusState
         From error frames; BUS_OFF and ERROR_PASSIVE stay until the controller reports it is active again.
-    frames, overwritten : int
-        Frames taken off the receive queue by this read, and valid samples replaced by a newer one of the
-        same message within this read.
+    frames, overwritten, bad : int
+        Frames taken off the receive queue by this read, valid samples replaced by a newer one of the same
+        message within this read, and frames of the inputs that were not OK in this read.
     truncated : bool
         This read stopped at the driver's frames-per-read bound; frames remain queued.
     read_ns : int
         ``now_ns`` of this read.
     """
 
-    __slots__ = (
-        "amp_age_ns",
-        "amp_applied",
-        "amp_bad",
-        "amp_lost",
-        "amp_rx_errors",
-        "amp_state",
-        "amp_status",
-        "amp_valid",
-        "bus_state",
-        "frames",
-        "overwritten",
-        "p1",
-        "p2",
-        "position",
-        "position_age_ns",
-        "position_bad",
-        "position_lost",
-        "position_sensor",
-        "position_status",
-        "position_valid",
-        "pressure_age_ns",
-        "pressure_bad",
-        "pressure_lost",
-        "pressure_sensor",
-        "pressure_status",
-        "pressure_valid",
-        "read_ns",
-        "truncated",
-    )
+    __slots__ = ("amp", "bad", "bus_state", "frames", "overwritten", "position", "pressure", "read_ns", "truncated")
 
     def __init__(self) -> None:
-        self.position = math.nan
-        self.position_sensor = 0
-        self.p1 = self.p2 = math.nan
-        self.pressure_sensor = 0
-        self.amp_state = -1
-        self.amp_applied = math.nan
-        self.amp_rx_errors = 0
-        self.position_age_ns = self.pressure_age_ns = self.amp_age_ns = NO_SAMPLE_AGE_NS
-        self.position_status = self.pressure_status = self.amp_status = FrameStatus.OK
-        self.position_valid = self.pressure_valid = self.amp_valid = False
-        self.position_bad = self.pressure_bad = self.amp_bad = 0
-        self.position_lost = self.pressure_lost = self.amp_lost = 0
+        self.position = PositionSample()
+        self.pressure = PressureSample()
+        self.amp = AmpSample()
         self.bus_state = BusState.ACTIVE
-        self.frames = self.overwritten = 0
+        self.frames = self.overwritten = self.bad = 0
         self.truncated = False
         self.read_ns = 0
 
+    @property
+    def samples(self) -> tuple[Sample, Sample, Sample]:
+        """The three inputs (position, pressure, amplifier)."""
+        return (self.position, self.pressure, self.amp)
+
+    @property
+    def sensor_fault(self) -> bool:
+        """A sensor reports its own fault in its newest sample."""
+        return self.position.sensor != 0 or self.pressure.sensor != 0
+
     def __repr__(self) -> str:
-        return (
-            f"Measurement(position={self.position!r} m valid={self.position_valid} "
-            f"age={self.position_age_ns} ns, p1={self.p1!r} p2={self.p2!r} Pa valid={self.pressure_valid}, "
-            f"amp_state={self.amp_state} applied={self.amp_applied!r} V, bus={self.bus_state.name})"
-        )
+        return f"Measurement({self.position!r}, {self.pressure!r}, {self.amp!r}, bus={self.bus_state.name})"
 
 
 class DriverStats:
@@ -182,8 +238,8 @@ class DriverStats:
 class IODriver(ABC):
     """Abstract IO driver: sensors in, valve command out, on the loop's clock.
 
-    Subclasses implement :meth:`_open`, :meth:`_close`, :meth:`read`, :meth:`write`, :meth:`heartbeat` and
-    :meth:`bus_load`. :meth:`open` and :meth:`close` are idempotent; the context manager opens and closes.
+    Subclasses implement :meth:`_open`, :meth:`_close`, :meth:`_read_frames`, :meth:`write`, :meth:`heartbeat`
+    and :meth:`bus_load`. :meth:`open` and :meth:`close` are idempotent; the context manager opens and closes.
     """
 
     def __init__(self) -> None:
@@ -191,6 +247,8 @@ class IODriver(ABC):
         self._closed = False
         self.measurement = Measurement()
         self.stats = DriverStats()
+        m = self.measurement
+        self._samples = (m.position, m.pressure, m.amp)
 
     @property
     def is_open(self) -> bool:
@@ -230,9 +288,59 @@ class IODriver(ABC):
     def _close(self) -> None:
         """Send the safe command if possible, then release the interface (called once by :meth:`close`)."""
 
-    @abstractmethod
     def read(self, now_ns: int) -> Measurement:
-        """Take everything that arrived since the last read, without blocking; return :attr:`measurement`."""
+        """Take everything that arrived since the last read, without blocking; return :attr:`measurement`.
+
+        The policy of every driver: the subclass's :meth:`_read_frames` does the IO, this sets the ages (on the
+        loop's clock), validity, bad / lost / overwritten counts and the bus state.
+        """
+        pos, pres, amp = self._samples
+        pos.bad = pos.lost = pos.overwritten = pres.bad = pres.lost = pres.overwritten = 0
+        amp.bad = amp.lost = amp.overwritten = 0
+        pos.fresh = pres.fresh = amp.fresh = False
+        frames, truncated = self._read_frames(now_ns)
+        m, stats = self.measurement, self.stats
+        m.read_ns, m.frames, m.truncated = now_ns, frames, truncated
+        if truncated:
+            stats.truncated_reads += 1
+        m.bus_state = stats.bus_state
+        # Unrolled over the three inputs: this runs every cycle.
+        if pos.has_sample:
+            pos.age_ns = now_ns - pos.sample_ns
+            pos.valid = pos.status is _OK and pos.sensor == 0
+        if pres.has_sample:
+            pres.age_ns = now_ns - pres.sample_ns
+            pres.valid = pres.status is _OK and pres.sensor == 0
+        if amp.has_sample:
+            amp.age_ns = now_ns - amp.sample_ns
+            amp.valid = amp.status is _OK and amp.sensor == 0
+        m.overwritten = over = pos.overwritten + pres.overwritten + amp.overwritten
+        m.bad = pos.bad + pres.bad + amp.bad
+        stats.overwritten += over
+        stats.lost_frames += pos.lost + pres.lost + amp.lost
+        return m
+
+    def _arrived(self, sample: Sample, status: FrameStatus, lost: int, now_ns: int) -> None:
+        """Account one frame of ``sample``'s message (called by :meth:`_read_frames`, after it wrote the values of
+        an OK frame into ``sample``); ``lost`` frames before it were inferred lost from its alive counter."""
+        sample.status = status
+        if lost:
+            sample.lost += lost
+        if status is _OK:
+            if sample.fresh:
+                sample.overwritten += 1
+            sample.fresh = True
+            sample.has_sample = True
+            sample.sample_ns = now_ns
+        else:
+            sample.bad += 1
+            self.stats.rx_bad[status] += 1
+
+    @abstractmethod
+    def _read_frames(self, now_ns: int) -> tuple[int, bool]:
+        """The IO hook of :meth:`read`: take what arrived, without blocking, decode it into the samples of
+        :attr:`measurement` and report each input frame to :meth:`_arrived`. Returns ``(frames, truncated)``:
+        frames taken off the queue, and whether a bound stopped the drain with frames still queued."""
 
     @abstractmethod
     def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:

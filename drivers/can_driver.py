@@ -1,10 +1,10 @@
 """The python-can implementation of :class:`~drivers.base.IODriver`: any python-can interface, by config.
 
-Receive: :meth:`CanDriver.read` drains the receive queue without blocking (``recv(timeout=0)`` until it is
-empty, at most ``max_frames_per_read`` frames), runs each sensor frame through its E2E receiver, keeps the
-newest valid sample per message and counts the ones it overwrote. Error frames update the bus state. On
-SocketCAN the kernel filters everything but the three receive IDs (error frames pass separately, python-can
-enables them); on other interfaces foreign frames are counted and dropped here.
+Receive: :meth:`CanDriver._read_frames` (the IO hook of the base class's ``read``, which owns ages, validity and
+counts) drains the receive queue without blocking (``recv(timeout=0)`` until it is empty, at most
+``max_frames_per_read`` frames) and runs each sensor frame through its E2E receiver into its sample. Error frames
+update the bus state. On SocketCAN the kernel filters everything but the three receive IDs (error frames pass
+separately, python-can enables them); on other interfaces foreign frames are counted and dropped here.
 
 Send: :meth:`CanDriver.write` packs the valve command with the next alive counter and sends it with timeout
 0; ENOBUFS (SocketCAN's default ``txqueuelen`` is 10: raise it with ``ip link set can0 txqueuelen 1000``) and
@@ -21,10 +21,10 @@ from typing import Any
 
 import can
 
-from drivers.base import NO_SAMPLE_AGE_NS, IODriver, Measurement
+from drivers.base import IODriver
 from drivers.busload import BusLoad, frame_bits
 from drivers.can_config import CanConfig
-from drivers.can_inputs import Input
+from drivers.can_inputs import Input, put_amp, put_position, put_pressure
 from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.errorframes import record_error_frame
 from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, ProtocolError
@@ -41,7 +41,6 @@ EXPECTED_SIGNALS = {
 }
 _BITS = tuple(frame_bits(n) for n in range(9))
 _BITS_WORST = tuple(frame_bits(n, worst_case=True) for n in range(9))
-_OK = FrameStatus.OK
 _UNKNOWN = FrameStatus.UNKNOWN_ID
 
 
@@ -80,10 +79,15 @@ class CanDriver(IODriver):
         self.protocol = protocol
         cmd, hb = _codec(self.protocol, "VALVE_COMMAND"), _codec(self.protocol, "HILD_HEARTBEAT")
         lost = self.config.max_lost_frames
-        self._pos = Input(_codec(self.protocol, "SENSOR_POSITION"), lost)
-        self._pres = Input(_codec(self.protocol, "SENSOR_PRESSURE"), lost)
-        self._amp = Input(_codec(self.protocol, "VALVE_STATUS"), lost)
-        self._inputs = {inp.frame_id: inp for inp in (self._pos, self._pres, self._amp)}
+        m = self.measurement
+        self._inputs = {
+            inp.frame_id: inp
+            for inp in (
+                Input(_codec(self.protocol, "SENSOR_POSITION"), lost, m.position, put_position),
+                Input(_codec(self.protocol, "SENSOR_PRESSURE"), lost, m.pressure, put_pressure),
+                Input(_codec(self.protocol, "VALVE_STATUS"), lost, m.amp, put_amp),
+            )
+        }
         self._foreign = frozenset(c.frame_id for c in self.protocol.values()) - set(self._inputs)
         self._pack_cmd, self._pack_hb = cmd.pack, hb.pack
         self._cmd_msg = can.Message(arbitration_id=cmd.frame_id, is_extended_id=False, data=bytes(cmd.dlc))
@@ -125,9 +129,7 @@ class CanDriver(IODriver):
             raise DriverInitError(
                 f"cannot open python-can interface {cfg.interface!r} channel {cfg.channel!r}: {err}"
             ) from err
-        log.info(
-            "CAN %s %s open, receiving %s", cfg.interface, cfg.channel, [hex(i) for i in self.receive_ids]
-        )
+        log.info("CAN %s %s open, receiving %s", cfg.interface, cfg.channel, [hex(i) for i in self.receive_ids])
 
     def _close(self) -> None:
         bus = self._bus
@@ -150,17 +152,13 @@ class CanDriver(IODriver):
 
     # -- hot path ----------------------------------------------------------------------------------------
 
-    def read(self, now_ns: int) -> Measurement:
-        """Drain the receive queue (bounded), keep the newest valid sample per message; never blocks."""
+    def _read_frames(self, now_ns: int) -> tuple[int, bool]:
+        """Drain the receive queue (bounded) and decode each frame; never blocks."""
         recv = self._require_bus().recv
         if self._load_since_ns is None:
             self._load_since_ns = now_ns  # the bus-load window starts at the first read
         stats = self.stats
-        rx_frames, rx_bad, inputs = stats.rx_frames, stats.rx_bad, self._inputs
-        pos, pres, amp = self._pos, self._pres, self._amp
-        pos.begin_read()
-        pres.begin_read()
-        amp.begin_read()
+        rx_frames, rx_bad, inputs, arrived = stats.rx_frames, stats.rx_bad, self._inputs, self._arrived
         frames = bits = worst = 0
         truncated = False
         try:
@@ -187,50 +185,14 @@ class CanDriver(IODriver):
                     else:
                         rx_bad[_UNKNOWN] += 1
                     continue
-                status = inp.accept(msg.data, now_ns)
-                if status is not _OK:
-                    rx_bad[status] += 1
+                status = inp.decode(msg.data)
+                arrived(inp.sample, status, inp.lost, now_ns)
         except (can.CanError, OSError) as err:
             stats.rx_errors += 1
             log.debug("CAN receive failed: %s", err)
         self._bits += bits
         self._bits_worst += worst
-        if truncated:
-            stats.truncated_reads += 1
-        return self._fill(now_ns, frames, truncated)
-
-    def _fill(self, now_ns: int, frames: int, truncated: bool) -> Measurement:
-        m, stats = self.measurement, self.stats
-        pos, pres, amp = self._pos, self._pres, self._amp
-        m.read_ns, m.frames, m.truncated = now_ns, frames, truncated
-        m.overwritten = pos.overwritten + pres.overwritten + amp.overwritten
-        stats.overwritten += m.overwritten
-        m.bus_state = stats.bus_state
-
-        v = pos.values
-        m.position, m.position_sensor = v[0], v[1]
-        m.position_status, m.position_bad, m.position_lost = pos.status, pos.bad, pos.lost_since_last_read()
-        m.position_age_ns = now_ns - pos.sample_ns if pos.has_sample else NO_SAMPLE_AGE_NS
-        m.position_valid = pos.has_sample and pos.status is _OK and v[1] == 0
-
-        v = pres.values
-        m.p1, m.p2, m.pressure_sensor = v[0], v[1], v[2]
-        m.pressure_status, m.pressure_bad, m.pressure_lost = (
-            pres.status,
-            pres.bad,
-            pres.lost_since_last_read(),
-        )
-        m.pressure_age_ns = now_ns - pres.sample_ns if pres.has_sample else NO_SAMPLE_AGE_NS
-        m.pressure_valid = pres.has_sample and pres.status is _OK and v[2] == 0
-
-        v = amp.values
-        m.amp_applied, m.amp_rx_errors, m.amp_state = v[0], v[1], (v[2] if amp.has_sample else -1)
-        m.amp_status, m.amp_bad, m.amp_lost = amp.status, amp.bad, amp.lost_since_last_read()
-        m.amp_age_ns = now_ns - amp.sample_ns if amp.has_sample else NO_SAMPLE_AGE_NS
-        m.amp_valid = amp.has_sample and amp.status is _OK
-
-        stats.lost_frames += m.position_lost + m.pressure_lost + m.amp_lost
-        return m
+        return frames, truncated
 
     def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:
         """Send VALVE_COMMAND; False (and counted) if it could not be queued.

@@ -3,6 +3,7 @@ stepped in lock-step on a fake clock (the emulator first, then the driver reads 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 from collections.abc import Iterable
@@ -11,7 +12,7 @@ from typing import Any
 import can
 from can.interfaces.virtual import VirtualBus
 
-from drivers.base import Measurement
+from drivers.base import Measurement, Sample
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
@@ -45,7 +46,8 @@ class Snapshot:
 
     def __init__(self, m: Measurement) -> None:
         for name in Measurement.__slots__:
-            setattr(self, name, getattr(m, name))
+            value = getattr(m, name)
+            setattr(self, name, copy.copy(value) if isinstance(value, Sample) else value)
 
     def __getattr__(self, name: str) -> Any:  # for the type checker: attributes are set in __init__
         raise AttributeError(name)

@@ -95,11 +95,11 @@ def send_all(rig: FakeRig, position: float = 0.0123, p1: float = 12.5e6, p2: flo
 def test_round_trip_with_a_fake_sensor_node(driver: CanDriver, rig: FakeRig) -> None:
     send_all(rig)
     m = driver.read(5 * MS)
-    assert m.position == pytest.approx(0.0123, abs=0.5e-7)
-    assert (m.p1, m.p2) == (12.5e6, 3.25e6)
-    assert (m.amp_state, m.amp_applied, m.amp_rx_errors) == (1, pytest.approx(-1.5), 0)
-    assert m.position_valid and m.pressure_valid and m.amp_valid
-    assert m.position_age_ns == m.pressure_age_ns == m.amp_age_ns == 0
+    assert m.position.y == pytest.approx(0.0123, abs=0.5e-7)
+    assert (m.pressure.p1, m.pressure.p2) == (12.5e6, 3.25e6)
+    assert (m.amp.state, m.amp.applied, m.amp.rx_errors) == (1, pytest.approx(-1.5), 0)
+    assert m.position.valid and m.pressure.valid and m.amp.valid
+    assert m.position.age_ns == m.pressure.age_ns == m.amp.age_ns == 0
     assert m.frames == 3 and m.overwritten == 0 and not m.truncated
     assert driver.stats.rx_frames == {0x110: 1, 0x111: 1, 0x120: 1}
 
@@ -117,16 +117,16 @@ def test_round_trip_with_a_fake_sensor_node(driver: CanDriver, rig: FakeRig) -> 
 
 def test_before_any_frame_nothing_is_valid(driver: CanDriver) -> None:
     m = driver.read(0)
-    assert not (m.position_valid or m.pressure_valid or m.amp_valid)
-    assert m.position_age_ns == m.pressure_age_ns == m.amp_age_ns == NO_SAMPLE_AGE_NS
-    assert m.amp_state == -1 and m.frames == 0
+    assert not (m.position.valid or m.pressure.valid or m.amp.valid)
+    assert m.position.age_ns == m.pressure.age_ns == m.amp.age_ns == NO_SAMPLE_AGE_NS
+    assert m.amp.state == -1 and m.frames == 0
 
 
 def test_newest_sample_is_kept_and_overwritten_ones_counted(driver: CanDriver, rig: FakeRig) -> None:
     for position in (0.1, 0.2, 0.3):
         rig.send("SENSOR_POSITION", position, 0)
     m = driver.read(1 * MS)
-    assert m.position == pytest.approx(0.3)
+    assert m.position.y == pytest.approx(0.3)
     assert m.overwritten == 2 and driver.stats.overwritten == 2
     rig.send("SENSOR_POSITION", 0.4, 0)
     assert driver.read(2 * MS).overwritten == 0
@@ -136,8 +136,8 @@ def test_age_grows_on_the_loop_clock_when_nothing_arrives(driver: CanDriver, rig
     send_all(rig)
     driver.read(10 * MS)
     m = driver.read(17 * MS)
-    assert m.position_age_ns == m.pressure_age_ns == m.amp_age_ns == 7 * MS
-    assert m.position == pytest.approx(0.0123, abs=1e-7)  # the sample stays, its age tells it is stale
+    assert m.position.age_ns == m.pressure.age_ns == m.amp.age_ns == 7 * MS
+    assert m.position.y == pytest.approx(0.0123, abs=1e-7)  # the sample stays, its age tells it is stale
     assert m.frames == 0
 
 
@@ -167,7 +167,7 @@ def test_bad_position_frame_is_an_invalid_measurement(
     driver: CanDriver, rig: FakeRig, kind: str, expected: FrameStatus
 ) -> None:
     rig.send("SENSOR_POSITION", 0.05, 0)  # counter 0
-    assert driver.read(1 * MS).position_valid
+    assert driver.read(1 * MS).position.valid
     bad = {
         "wrong_dlc": lambda: rig.frame("SENSOR_POSITION", 0.06, 0)[:4],
         "bad_crc": lambda: corrupted(rig.frame("SENSOR_POSITION", 0.06, 0)),
@@ -177,13 +177,13 @@ def test_bad_position_frame_is_an_invalid_measurement(
     }[kind]()
     rig.raw(0x110, bad)
     m = driver.read(2 * MS)
-    assert m.position_status is expected
-    assert not m.position_valid
-    assert m.position_bad == 1
-    assert m.position == pytest.approx(0.05)  # the last good sample is not replaced
-    assert m.position_age_ns == 1 * MS
+    assert m.position.status is expected
+    assert not m.position.valid
+    assert m.position.bad == 1
+    assert m.position.y == pytest.approx(0.05)  # the last good sample is not replaced
+    assert m.position.age_ns == 1 * MS
     assert driver.stats.rx_bad[expected] == 1
-    assert m.pressure_status is FrameStatus.OK  # other inputs unaffected
+    assert m.pressure.status is FrameStatus.OK  # other inputs unaffected
 
 
 def test_frames_outside_the_protocol_are_unknown_and_harmless(driver: CanDriver, rig: FakeRig) -> None:
@@ -192,7 +192,7 @@ def test_frames_outside_the_protocol_are_unknown_and_harmless(driver: CanDriver,
     rig.raw(0x110, b"", is_remote_frame=True)
     rig.send("VALVE_COMMAND", 1.0, 1, 0)  # another node commanding the valve
     m = driver.read(1 * MS)
-    assert m.frames == 4 and not m.position_valid
+    assert m.frames == 4 and not m.position.valid
     assert driver.stats.rx_bad[FrameStatus.UNKNOWN_ID] == 3
     assert driver.stats.foreign_frames == 1
 
@@ -201,17 +201,17 @@ def test_lost_frames_within_the_bound_are_ok_but_counted(driver: CanDriver, rig:
     rig.send("SENSOR_POSITION", 0.1, 0, counter=4)
     rig.send("SENSOR_POSITION", 0.2, 0, counter=7)  # 5 and 6 lost: E2EMaxLostFrames = 2
     m = driver.read(1 * MS)
-    assert m.position_valid and m.position == pytest.approx(0.2)
-    assert m.position_lost == 2 and driver.stats.lost_frames == 2
-    assert driver.read(2 * MS).position_lost == 0
+    assert m.position.valid and m.position.y == pytest.approx(0.2)
+    assert m.position.lost == 2 and driver.stats.lost_frames == 2
+    assert driver.read(2 * MS).position.lost == 0
 
 
 def test_sensor_fault_makes_the_sample_invalid(driver: CanDriver, rig: FakeRig) -> None:
     rig.send("SENSOR_POSITION", 0.1, 1)
     rig.send("SENSOR_PRESSURE", 1e6, 1e6, 1)
     m = driver.read(1 * MS)
-    assert m.position_status is FrameStatus.OK and m.position_sensor == 1 and not m.position_valid
-    assert m.pressure_sensor == 1 and not m.pressure_valid
+    assert m.position.status is FrameStatus.OK and m.position.sensor == 1 and not m.position.valid
+    assert m.pressure.sensor == 1 and not m.pressure.valid
 
 
 @pytest.mark.parametrize(
@@ -328,10 +328,10 @@ def test_read_is_bounded_per_call(channel: str, rig: FakeRig) -> None:
         for i in range(25):
             rig.send("SENSOR_POSITION", i * 1e-3, 0)
         first = drv.read(1 * MS)
-        assert first.frames == 10 and first.truncated and first.position == pytest.approx(9e-3)
+        assert first.frames == 10 and first.truncated and first.position.y == pytest.approx(9e-3)
         assert (drv.read(2 * MS).frames, drv.read(3 * MS).frames) == (10, 5)
         assert drv.stats.truncated_reads == 2
-        assert drv.read(4 * MS).position == pytest.approx(24e-3)
+        assert drv.read(4 * MS).position.y == pytest.approx(24e-3)
 
 
 def test_bus_load_counts_bits_of_frames_sent_and_received(driver: CanDriver, rig: FakeRig) -> None:
@@ -457,12 +457,12 @@ def test_any_frame_sequence_never_raises_and_valid_means_ok(frames: list[tuple[i
             assert m.frames == len(frames)
             assert sum(drv.stats.rx_frames.values()) == len(frames)
             for valid, status in (
-                (m.position_valid, m.position_status),
-                (m.pressure_valid, m.pressure_status),
-                (m.amp_valid, m.amp_status),
+                (m.position.valid, m.position.status),
+                (m.pressure.valid, m.pressure.status),
+                (m.amp.valid, m.amp.status),
             ):
                 assert not valid or status is FrameStatus.OK
-            accepted = m.position_bad + m.pressure_bad + m.amp_bad + m.overwritten
+            accepted = m.position.bad + m.pressure.bad + m.amp.bad + m.overwritten
             assert accepted <= len(frames)
     finally:
         rig.bus.shutdown()
@@ -473,7 +473,7 @@ def test_config_names_the_dbc(channel: str, rig: FakeRig) -> None:
     with CanDriver(config) as drv:
         rig.send("SENSOR_POSITION", 0.1, 0, counter=1)
         rig.send("SENSOR_POSITION", 0.1, 0, counter=3)  # one lost: a jump with max_lost_frames = 0
-        assert drv.read(0).position_status is FrameStatus.COUNTER_JUMP
+        assert drv.read(0).position.status is FrameStatus.COUNTER_JUMP
     with pytest.raises(DriverConfigError, match="dbc"):
         CanConfig(dbc=3)  # type: ignore[arg-type]
 

@@ -95,13 +95,13 @@ def test_watchdog_sequence_over_the_bus(realistic: Scenario) -> None:
         emu = rig.emulator
         for _ in range(5):
             m = rig.cycle(1.0)  # enable without re-arm
-        assert m.amp_state == LAT and m.amp_applied == 0.0 and emu.truth.u_amp == 0.0
+        assert m.amp.state == LAT and m.amp.applied == 0.0 and emu.truth.u_amp == 0.0
         rig.rearm()
         m = rig.cycle()
-        assert m.amp_state == DIS
+        assert m.amp.state == DIS
         for _ in range(20):
             m = rig.cycle(1.5)
-        assert m.amp_state == ENA and m.amp_applied == 1.5 and emu.truth.u_amp == 1.5
+        assert m.amp.state == ENA and m.amp.applied == 1.5 and emu.truth.u_amp == 1.5
         assert emu.truth.u_valve == pytest.approx(1.5, rel=1e-3)  # the spool followed through its 2 ms lag
         last_command_ns = rig.now - MS  # the last cycle's command, which takes effect at its cycle's instant
         while emu.amplifier.state == ENA:
@@ -110,20 +110,20 @@ def test_watchdog_sequence_over_the_bus(realistic: Scenario) -> None:
         # so within the watchdog plus one integration step)
         assert emu.amplifier.trip_ns - last_command_ns == 5 * MS
         assert emu.truth.u_amp == 0.0 and emu.amplifier.trips == 1
-        assert m.amp_state == LAT  # the status frame of this cycle already says so
+        assert m.amp.state == LAT  # the status frame of this cycle already says so
         for _ in range(3):
             m = rig.cycle()
-        assert m.amp_state == LAT and m.amp_applied == 0.0
+        assert m.amp.state == LAT and m.amp.applied == 0.0
         for _ in range(10):
             m = rig.cycle(1.5)  # commands resume with enable: still latched
-        assert m.amp_state == LAT and emu.truth.u_amp == 0.0
+        assert m.amp.state == LAT and emu.truth.u_amp == 0.0
         y_latched = emu.truth.y
         rig.rearm()
         m = rig.cycle()
-        assert m.amp_state == DIS
+        assert m.amp.state == DIS
         for _ in range(30):
             m = rig.cycle(2.0)
-        assert m.amp_state == ENA and m.amp_applied == 2.0 and emu.truth.u_amp == 2.0
+        assert m.amp.state == ENA and m.amp.applied == 2.0 and emu.truth.u_amp == 2.0
         assert emu.truth.y > y_latched  # and they move the plant again
         assert emu.summary()["amplifier"] == {"state": "ENABLED", "watchdog_trips": 1, "rearms": 2, "rx_errors": 0}
 
@@ -134,7 +134,7 @@ def test_disable_frames_null_the_valve(realistic: Scenario) -> None:
             rig.cycle(2.0)
         for _ in range(20):
             m = rig.cycle(2.0, enable=False)
-        assert m.amp_state == DIS and rig.emulator.truth.u_amp == 0.0
+        assert m.amp.state == DIS and rig.emulator.truth.u_amp == 0.0
         assert abs(rig.emulator.truth.u_valve) < 2.0 * 0.01  # the spool decayed through its lag
         assert rig.emulator.amplifier.trips == 0  # disabled: no watchdog
 
@@ -148,8 +148,8 @@ def test_bad_command_frames_show_in_the_status_frame(realistic: Scenario) -> Non
         rig.cycle()
         m = rig.cycle()
         raw.shutdown()
-        assert m.amp_rx_errors == 2
-        assert m.amp_state == ENA  # the good frame was applied
+        assert m.amp.rx_errors == 2
+        assert m.amp.state == ENA  # the good frame was applied
 
 
 def test_frames_not_addressed_to_the_rig_are_ignored(realistic: Scenario) -> None:

@@ -38,7 +38,7 @@ def test_short_run_feeds_a_driver_and_prints_the_summary(capsys: pytest.CaptureF
         driver.close()
     out = capsys.readouterr().out
     assert code == 0
-    assert m.position_valid and m.amp_state == 2  # the amplifier powered up latched; nobody re-armed it
+    assert m.position.valid and m.amp.state == 2  # the amplifier powered up latched; nobody re-armed it
     received = driver.stats.rx_frames
     assert received[0x110] > 50 and received[0x120] > 5  # ~300 and ~30 over 0.3 s; the VM may stall the run
     assert driver.stats.rx_bad[FrameStatus.BAD_CRC] > 0  # the fault reached the driver

@@ -48,11 +48,11 @@ def run(
 
 def test_drop_makes_the_position_stale_then_a_counter_jump(realistic: Scenario) -> None:
     ms, _, rig = run(realistic, [fault("drop", "position", at=0.05, duration=0.02)])
-    assert all(m.position_age_ns == 0 and m.position_valid for m in ms[:50])
-    assert [ms[k].position_age_ns for k in (50, 60, 69)] == [1 * MS, 11 * MS, 20 * MS]
-    assert all(m.pressure_age_ns == 0 for m in ms)
-    assert ms[70].position_status is JUMP and not ms[70].position_valid  # 20 frames lost > E2EMaxLostFrames
-    assert ms[71].position_valid
+    assert all(m.position.age_ns == 0 and m.position.valid for m in ms[:50])
+    assert [ms[k].position.age_ns for k in (50, 60, 69)] == [1 * MS, 11 * MS, 20 * MS]
+    assert all(m.pressure.age_ns == 0 for m in ms)
+    assert ms[70].position.status is JUMP and not ms[70].position.valid  # 20 frames lost > E2EMaxLostFrames
+    assert ms[71].position.valid
     assert rig.emulator.transmitters[0].dropped == 20 and rig.emulator.faults.faults[0].hits == 20
 
 
@@ -60,46 +60,46 @@ def test_drop_with_probability_loses_about_that_share(realistic: Scenario) -> No
     ms, _, rig = run(realistic, [fault("drop", "position", at=0.0, probability=0.5)], cycles=2000)
     dropped = rig.emulator.transmitters[0].dropped
     assert 850 < dropped < 1150
-    assert sum(m.position_lost for m in ms) > 200  # the driver infers the losses from the counter
-    assert max(m.position_age_ns for m in ms) >= 2 * MS
+    assert sum(m.position.lost for m in ms) > 200  # the driver infers the losses from the counter
+    assert max(m.position.age_ns for m in ms) >= 2 * MS
 
 
 def test_delay_holds_frames_back_the_daemon_sees_the_gap(realistic: Scenario) -> None:
     ms, truths, rig = run(realistic, [fault("delay", "position", at=0.05, duration=0.1, delay=0.01)], cycles=130)
-    assert [ms[k].position_age_ns for k in (50, 59)] == [1 * MS, 10 * MS]  # nothing new for 10 ms
-    assert ms[60].position_age_ns == 0  # then the frame sampled at 50 ms arrives
-    assert ms[60].position == pytest.approx(truths[50]["y"], abs=0.5e-7)
-    assert ms[60].position != pytest.approx(truths[60]["y"], abs=1e-6)
+    assert [ms[k].position.age_ns for k in (50, 59)] == [1 * MS, 10 * MS]  # nothing new for 10 ms
+    assert ms[60].position.age_ns == 0  # then the frame sampled at 50 ms arrives
+    assert ms[60].position.y == pytest.approx(truths[50]["y"], abs=0.5e-7)
+    assert ms[60].position.y != pytest.approx(truths[60]["y"], abs=1e-6)
     assert rig.emulator.outbox.held_peak == 10
 
 
 def test_freeze_repeats_payload_and_counter(realistic: Scenario) -> None:
     ms, _, rig = run(realistic, [fault("freeze", "position", at=0.05, duration=0.02)])
-    frozen_value = ms[49].position
+    frozen_value = ms[49].position.y
     for m in ms[50:70]:
-        assert m.position_status is REPEATED and not m.position_valid
-        assert m.position == frozen_value
-    assert ms[70].position_status is OK and ms[70].position_valid  # resumes in sequence
+        assert m.position.status is REPEATED and not m.position.valid
+        assert m.position.y == frozen_value
+    assert ms[70].position.status is OK and ms[70].position.valid  # resumes in sequence
     assert rig.emulator.transmitters[0].frozen == 20
 
 
 @pytest.mark.parametrize(("kind", "status"), [("corrupt_crc", BAD_CRC), ("wrong_dlc", WRONG_DLC)])
 def test_corrupted_frames_show_their_status(realistic: Scenario, kind: str, status: FrameStatus) -> None:
     ms, _, rig = run(realistic, [fault(kind, "pressure", at=0.05, duration=0.01)])
-    assert all(m.pressure_status is status and not m.pressure_valid for m in ms[50:60])
-    assert all(m.position_valid for m in ms)
+    assert all(m.pressure.status is status and not m.pressure.valid for m in ms[50:60])
+    assert all(m.position.valid for m in ms)
     assert rig.driver.stats.rx_bad[status] == 10
 
 
 def test_silent_node_goes_stale_and_resumes_in_sequence(realistic: Scenario) -> None:
     ms, _, _ = run(realistic, [fault("silent", "position", at=0.05, duration=0.03)])
-    assert ms[79].position_age_ns == 30 * MS
-    assert ms[80].position_status is OK and ms[80].position_valid and ms[80].position_lost == 0
+    assert ms[79].position.age_ns == 30 * MS
+    assert ms[80].position.status is OK and ms[80].position.valid and ms[80].position.lost == 0
 
 
 def test_silent_from_the_start_never_gives_a_sample(realistic: Scenario) -> None:
     ms, _, _ = run(realistic, [fault("silent", "valve_status")], cycles=20)
-    assert all(m.amp_age_ns == NO_SAMPLE_AGE_NS and m.amp_state == -1 for m in ms)
+    assert all(m.amp.age_ns == NO_SAMPLE_AGE_NS and m.amp.state == -1 for m in ms)
 
 
 def test_error_frames_put_the_daemon_error_passive(realistic: Scenario) -> None:
@@ -110,18 +110,18 @@ def test_error_frames_put_the_daemon_error_passive(realistic: Scenario) -> None:
     stats = rig.driver.stats
     assert stats.error_passive_events == 1
     assert stats.error_frames == 2 + 4 + 1  # warning + passive, bus errors at 60/70/80/90 ms, back to active
-    assert all(m.position_valid for m in ms)  # error passive still communicates
+    assert all(m.position.valid for m in ms)  # error passive still communicates
 
 
 def test_bus_off_reports_bus_off_silences_the_bus_and_the_amplifier_latches(realistic: Scenario) -> None:
     ms, truths, rig = run(realistic, [fault("bus_off", at=0.05, duration=0.02)])
     assert all(m.bus_state is BusState.BUS_OFF for m in ms[50:70])
     assert all(m.bus_state is BusState.ACTIVE for m in ms[70:])
-    assert ms[69].position_age_ns == ms[69].pressure_age_ns == 20 * MS  # nothing arrives while bus-off
+    assert ms[69].position.age_ns == ms[69].pressure.age_ns == 20 * MS  # nothing arrives while bus-off
     assert rig.driver.stats.bus_off_events == 1
     # the commands sent meanwhile never reached the amplifier: its watchdog latched
     assert rig.emulator.amplifier.trips == 1 and truths[60]["u_amp"] == 0.0
-    assert ms[80].amp_state == AmpState.WATCHDOG_LATCHED
+    assert ms[80].amp.state == AmpState.WATCHDOG_LATCHED
     assert rig.emulator.stats.commands_in_bus_off == 20
 
 
@@ -130,25 +130,25 @@ def test_offsets_shift_the_readings(realistic: Scenario) -> None:
     faults.append(fault("offset", "pressure", at=0.05, duration=0.02, value=2e5))
     ms, truths, _ = run(realistic, faults)
     for k in (40, 49, 70, 90):
-        assert ms[k].position == pytest.approx(truths[k]["y"], abs=1e-7)
+        assert ms[k].position.y == pytest.approx(truths[k]["y"], abs=1e-7)
     for k in range(50, 70):
-        assert ms[k].position - truths[k]["y"] == pytest.approx(1e-3, abs=1e-7)
-        assert ms[k].p1 - truths[k]["p1"] == pytest.approx(2e5, abs=600.0)  # P1 only, 1 kPa resolution
-        assert ms[k].p2 == pytest.approx(truths[k]["p2"], abs=600.0)
+        assert ms[k].position.y - truths[k]["y"] == pytest.approx(1e-3, abs=1e-7)
+        assert ms[k].pressure.p1 - truths[k]["p1"] == pytest.approx(2e5, abs=600.0)  # P1 only, 1 kPa resolution
+        assert ms[k].pressure.p2 == pytest.approx(truths[k]["p2"], abs=600.0)
 
 
 @pytest.mark.parametrize(("period", "spiked"), [(0.0, [50]), (0.01, [50, 60, 70, 80])])
 def test_spikes_hit_one_sample_each(realistic: Scenario, period: float, spiked: list[int]) -> None:
     ms, truths, _ = run(realistic, [fault("spike", "position", at=0.05, duration=0.035, value=5e-3, period=period)])
-    hits = [k for k, m in enumerate(ms) if abs(m.position - truths[k]["y"]) > 1e-3]
+    hits = [k for k, m in enumerate(ms) if abs(m.position.y - truths[k]["y"]) > 1e-3]
     assert hits == spiked
-    assert all(ms[k].position_valid for k in spiked)  # a spike is a plausible frame: only its value tells
+    assert all(ms[k].position.valid for k in spiked)  # a spike is a plausible frame: only its value tells
 
 
 def test_target_all_acts_on_every_message(realistic: Scenario) -> None:
     ms, _, _ = run(realistic, [fault("freeze", at=0.05, duration=0.01)])
     for m in ms[50:60]:
-        assert m.position_status is m.pressure_status is m.amp_status is REPEATED
+        assert m.position.status is m.pressure.status is m.amp.status is REPEATED
 
 
 def test_faults_of_the_shipped_fault_scenario_all_show(realistic: Scenario) -> None:
@@ -159,7 +159,7 @@ def test_faults_of_the_shipped_fault_scenario_all_show(realistic: Scenario) -> N
         for _ in range(12_000):
             m = rig.cycle(0.2)
             states[m.bus_state] += 1
-            if m.amp_state == AmpState.WATCHDOG_LATCHED:
+            if m.amp.state == AmpState.WATCHDOG_LATCHED:
                 rig.rearm()
         emu, stats = rig.emulator, rig.driver.stats
     assert all(f["frames"] + f["error_frames"] > 0 for f in emu.faults.summary()), emu.faults.summary()
@@ -260,6 +260,6 @@ def test_readings_beyond_the_encodable_range_are_clamped_and_flagged(realistic: 
     faults.append(fault("offset", "pressure", at=0.02, duration=0.01, value=50e6))
     ms, _, _ = run(realistic, faults, cycles=40)
     for m in ms[20:30]:
-        assert m.position == 0.5 and m.position_sensor == 1 and not m.position_valid
-        assert m.p1 == 40e6 and m.pressure_sensor == 1 and not m.pressure_valid
-    assert ms[30].position_valid and ms[30].pressure_valid
+        assert m.position.y == 0.5 and m.position.sensor == 1 and not m.position.valid
+        assert m.pressure.p1 == 40e6 and m.pressure.sensor == 1 and not m.pressure.valid
+    assert ms[30].position.valid and ms[30].pressure.valid

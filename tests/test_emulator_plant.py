@@ -60,8 +60,8 @@ def test_noise_free_emulator_follows_the_offline_plant(realistic: Scenario, inte
             m = rig.cycle(u)
             assert rig.emulator.truth.t_ns == k * MS
             worst_truth = max(worst_truth, abs(rig.emulator.truth.y - expected[k]))
-            worst_frame = max(worst_frame, abs(m.position - expected[k]))
-            assert m.position_valid
+            worst_frame = max(worst_frame, abs(m.position.y - expected[k]))
+            assert m.position.valid
         assert rig.emulator.amplifier.trips == 0
     assert worst_truth == 0.0  # the same arithmetic, step for step
     assert worst_frame <= 0.5e-7 + 1e-12  # the frame adds only the 0.1 um quantisation (< 0.1 um asked)
@@ -85,9 +85,9 @@ def test_frames_decode_to_truth_plus_noise_of_the_configured_rms(realistic: Scen
             if rig.now < 20 * MS:
                 continue
             # after the step at t, the frames read at t were sampled at t: compare with the truth at t
-            errors["y"].append(m.position - truth.y)
-            errors["p1"].append(m.p1 - truth.p1)
-            errors["p2"].append(m.p2 - truth.p2)
+            errors["y"].append(m.position.y - truth.y)
+            errors["p1"].append(m.pressure.p1 - truth.p1)
+            errors["p2"].append(m.pressure.p2 - truth.p2)
             inputs.append(truth.u_applied - truth.u_amp)
     n = len(errors["y"])
     for key, sigma in (("y", noise.position), ("p1", noise.pressure), ("p2", noise.pressure)):
@@ -124,7 +124,7 @@ def test_input_noise_is_one_draw_per_control_period_whatever_the_grid(
 def test_same_seed_same_frames_other_seed_other_noise(realistic: Scenario) -> None:
     def run(seed: int) -> list[float]:
         with LockStep(variant(realistic, noise=Noise(position=1e-5)), seed=seed) as rig:
-            return [rig.cycle().position for _ in range(50)]
+            return [rig.cycle().position.y for _ in range(50)]
 
     assert run(5) == run(5)
     assert run(5) != run(6)

@@ -154,7 +154,7 @@ def test_thread_on_the_real_clock_feeds_the_daemon_driver(realistic: Scenario) -
             received += m.frames
         runner.stop()
         assert runner.error is None and not runner.running
-    assert received >= 200 and m.position_valid and m.pressure_valid
+    assert received >= 200 and m.position.valid and m.pressure.valid
 
 
 class StampingBus:

@@ -64,9 +64,9 @@ def test_the_daemon_sees_one_fresh_sample_per_cycle_at_equal_rates(realistic: Sc
         rig.rearm()
         for _ in range(200):
             m = rig.cycle(0.5)
-            assert m.position_valid and m.pressure_valid
-            assert m.position_age_ns == m.pressure_age_ns == 0
-            assert m.overwritten == 0 and m.position_lost == 0
+            assert m.position.valid and m.pressure.valid
+            assert m.position.age_ns == m.pressure.age_ns == 0
+            assert m.overwritten == 0 and m.position.lost == 0
         assert rig.driver.stats.rx_bad == dict.fromkeys(rig.driver.stats.rx_bad, 0)
 
 

@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import pytest
 
+from drivers.base import Measurement
 from hild.daemon.config import CONFIG_SPEC, SafetyConfig
 from hild.daemon.supervisor import AmpState, BusState, Fault, State, Supervisor
 from hild.schema import validate
@@ -17,10 +18,12 @@ LIMITS = SafetyConfig.of(validate({}, CONFIG_SPEC["safety"], "defaults"))
 
 
 class Rig:
-    """Good inputs, one cycle at a time; tests spoil one input and watch the supervisor."""
+    """Good inputs, one cycle at a time, in one Measurement reused as the driver does; tests spoil one input and
+    watch the supervisor."""
 
     def __init__(self, limits: SafetyConfig = LIMITS) -> None:
         self.sup = Supervisor(limits, PERIOD, overrun_streak_trip=5)
+        self.measurement = Measurement()
         self.now = 0
         self.inputs = dict(
             position=0.0,
@@ -39,7 +42,15 @@ class Rig:
     def cycle(self, **changes: object) -> bool:
         self.now += NS
         args = {**self.inputs, **changes}
-        return self.sup.check(self.now, **args)  # type: ignore[arg-type]
+        m = self.measurement
+        m.position.y, m.pressure.p1, m.pressure.p2 = args["position"], args["p1"], args["p2"]  # type: ignore[assignment]
+        m.position.age_ns, m.pressure.age_ns = args["position_age_ns"], args["pressure_age_ns"]  # type: ignore[assignment]
+        m.position.sensor = int(bool(args["sensor_fault"]))
+        m.pressure.sensor = 0
+        m.bad = args["bad_frames"]  # type: ignore[assignment]
+        m.bus_state = args["bus_state"]  # type: ignore[assignment]
+        m.amp.state, m.amp.age_ns = args["amp_state"], args["amp_age_ns"]  # type: ignore[assignment]
+        return self.sup.check(self.now, m, args["overrun_streak"])  # type: ignore[arg-type]
 
     def to_active(self) -> None:
         for _ in range(LIMITS.ready_cycles):

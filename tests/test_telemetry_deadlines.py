@@ -91,7 +91,7 @@ def test_deadlines_hold_while_the_subscriber_is_stalled(n_work: int, procs: list
 
         def body(c: int, t: float, late: float) -> None:
             spin_work(n_work)
-            ring.write(*synthetic_row(c, t, late))
+            ring.write_values(*synthetic_row(c, t, late))
             pub.service(0)
 
         on = _timed(3.0, body)
@@ -129,7 +129,7 @@ def test_deadlines_hold_when_the_router_disappears(n_work: int, procs: list[subp
 
         def body(c: int, t: float, late: float) -> None:
             spin_work(n_work)
-            ring.write(*synthetic_row(c, t, late))
+            ring.write_values(*synthetic_row(c, t, late))
             pub.service(0)
             if c == kill_at:
                 router.kill()  # the router vanishes mid-run (the test's own handle)

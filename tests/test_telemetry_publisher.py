@@ -49,7 +49,7 @@ def test_every_row_of_a_paced_1khz_run_arrives_in_order(link: tuple[TelemetryPub
     sub = peer.declare_subscriber("hild/*/telemetry", zenoh.handlers.FifoChannel(1024))
     assert _wait(pub.has_subscribers)
     assert pub.ring is not None
-    write, service = pub.ring.write, pub.service
+    write, service = pub.ring.write_values, pub.service
     written: list[int] = []
 
     def body(cycle: int, t: float, late: float) -> None:
@@ -105,7 +105,7 @@ def test_events_and_status_are_published_as_json(link: tuple[TelemetryPublisher,
     status = peer.declare_subscriber("hild/t1/status", zenoh.handlers.FifoChannel(64))
     assert _wait(lambda: pub._event_pub.matching_status.matching and pub._status_pub.matching_status.matching)
     assert pub.ring is not None
-    pub.ring.write(*synthetic_row(41, 0.041))
+    pub.ring.write_values(*synthetic_row(41, 0.041))
     pub.event("fault", "position 0.21 m beyond the limit 0.2 m", state="FAULT", previous="ACTIVE")
     pub.event("state", "operator stop", state="STOPPED", previous="FAULT")
     pub.status({"state": "STOPPED", "fault": "POSITION_LIMIT"})
@@ -146,7 +146,7 @@ def test_a_failed_put_is_counted_never_raised() -> None:
     assert pub.ring is not None
     pub._session.close()  # the session is gone under the publisher
     for c in range(20):
-        pub.ring.write(*synthetic_row(c, c * 1e-3))
+        pub.ring.write_values(*synthetic_row(c, c * 1e-3))
         pub.service()
     pub.event("fault", "x")
     pub.flush()
@@ -161,7 +161,7 @@ def test_service_does_nothing_when_the_cycle_has_no_time_left() -> None:
     assert pub.ring is not None
     try:
         for c in range(10):
-            pub.ring.write(*synthetic_row(c, c * 1e-3))
+            pub.ring.write_values(*synthetic_row(c, c * 1e-3))
         pub.service(until_ns=now[0] + 100_000)  # 100 us left: below the budget
         assert pub.batches_sent == 0
         pub.service(until_ns=now[0] + 900_000)
@@ -221,7 +221,7 @@ def test_a_relay_publishes_a_shared_ring_written_by_another_process() -> None:
         for c in range(2000):
             while time.perf_counter() < t0 + c * 1e-3:
                 pass
-            ring.write(*synthetic_row(c, c * 1e-3))
+            ring.write_values(*synthetic_row(c, c * 1e-3))
         del ring
         shm.close()
     """)

@@ -13,14 +13,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hild.telemetry.errors import TelemetryError
-from hild.telemetry.ring import TelemetryRing
-from hild.telemetry.schema import N_FIELDS, ROW_SIZE, rows_to_array
+from hild.telemetry.ring import TelemetryRing, TelemetryRow
+from hild.telemetry.schema import CONTROLLER_COLUMNS, FIELD_NAMES, N_FIELDS, ROW_SIZE, rows_to_array
 from hild.telemetry.synthetic import synthetic_row
 
 
 def _write(ring: TelemetryRing, start: int, n: int) -> None:
     for c in range(start, start + n):
-        ring.write(*synthetic_row(c, c * 1e-3))
+        ring.write_values(*synthetic_row(c, c * 1e-3))
 
 
 def _cycles(rows: bytes) -> list[int]:
@@ -83,12 +83,12 @@ def test_values_that_do_not_fit_are_clamped_not_raised() -> None:
     r = ring.reader()
     row = list(synthetic_row(1, 0.0))
     row[2], row[21], row[25] = 1e300, 999, -3  # yd beyond float32, state beyond u8, stale negative
-    ring.write(*row)
+    ring.write_values(*row)
     arr = rows_to_array(r.take()[1])
     assert ring.bad_rows == 1
     assert math.isinf(arr["yd"][0]) and arr["state"][0] == 255 and arr["stale"][0] == 0
     with pytest.raises(TelemetryError, match="has 3 fields, expected 27"):
-        ring.write(1, 2, 3)
+        ring.write_values(1, 2, 3)
 
 
 def test_capacity_and_buffer_are_checked() -> None:
@@ -111,7 +111,7 @@ def test_a_reader_in_another_process_gets_every_row_of_a_shared_ring() -> None:
             resource_tracker.unregister(shm._name, "shared_memory")
             ring = TelemetryRing(64, shm.buf)
             for c in range(3000):
-                ring.write(*synthetic_row(c, c * 1e-3))
+                ring.write_values(*synthetic_row(c, c * 1e-3))
                 if c % 16 == 0:
                     time.sleep(0.0005)
             del ring
@@ -151,11 +151,49 @@ def test_a_reader_from_the_start_sees_the_rows_already_written() -> None:
 
     ring = TelemetryRing(8)
     for i in range(5):
-        ring.write(i, *([0.0] * (N_FIELDS - 1)))
+        ring.write_values(i, *([0.0] * (N_FIELDS - 1)))
     _, rows, lost = ring.reader(from_start=True).take()
     assert list(rows_to_array(rows)["cycle"]) == [0, 1, 2, 3, 4] and lost == 0
     for i in range(5, 12):
-        ring.write(i, *([0.0] * (N_FIELDS - 1)))
+        ring.write_values(i, *([0.0] * (N_FIELDS - 1)))
     _, rows, _ = ring.reader(from_start=True).take()
     assert list(rows_to_array(rows)["cycle"]) == list(range(4, 12))  # the 8 the ring still holds
     assert ring.reader().pending() == 0
+
+
+def test_a_typed_row_packs_every_field_in_schema_order() -> None:
+    ring = TelemetryRing(4)
+    r = ring.reader()
+    row = TelemetryRow()
+    # A distinct value in every field, so that a field packed in the wrong place shows.
+    ctrl = tuple(float(10 + i) for i in range(len(CONTROLLER_COLUMNS)))
+    plain = [n for n in FIELD_NAMES if n not in CONTROLLER_COLUMNS]
+    for i, name in enumerate(plain):
+        setattr(row, name, i + 1 if name in ("cycle", "state", "fault", "overruns", "e2e_errors", "stale") else i + 0.5)
+    row.enable = True
+    row.controller = ctrl
+    assert set(TelemetryRow.__slots__) == {*plain, "controller"}
+    ring.write(row)
+    ring.write_values(*row.values())
+    a = rows_to_array(r.take()[1])
+    assert a[0].tobytes() == a[1].tobytes()
+    for name, value in zip(CONTROLLER_COLUMNS, ctrl, strict=True):
+        assert a[name][0] == value
+    assert a["enable"][0] == 1 and a["cycle"][0] == 1 and a["truth_y"][0] == plain.index("truth_y") + 0.5
+    assert ring.bad_rows == 0
+
+
+def test_a_typed_row_that_does_not_fit_is_clamped_and_a_short_controller_tuple_refused() -> None:
+    ring = TelemetryRing(4)
+    r = ring.reader()
+    row = TelemetryRow()
+    row.yd, row.state, row.stale = 1e300, 999, -3
+    ring.write(row)
+    a = rows_to_array(r.take()[1])
+    assert ring.bad_rows == 1
+    assert math.isinf(a["yd"][0]) and a["state"][0] == 255 and a["stale"][0] == 0
+    assert np.isnan(a["y_hat"][0])  # no controller: its columns are NaN
+    row = TelemetryRow()
+    row.controller = (1.0, 2.0)
+    with pytest.raises(TelemetryError, match="2 controller values, expected 10"):
+        ring.write(row)

@@ -52,10 +52,10 @@ def test_hild_sim_on_vcan0_serves_the_driver_and_its_bus_off_reaches_it(tmp_path
         raise
     try:
         # the amplifier powered up latched: it says so, and the sensors are valid
-        assert wait_for(driver, lambda m: m.amp_state == AMP_LATCHED and m.position_valid, PHASE_TIMEOUT_S,
+        assert wait_for(driver, lambda m: m.amp.state == AMP_LATCHED and m.position.valid, PHASE_TIMEOUT_S,
                         (0.0, False, False))  # fmt: skip
-        assert wait_for(driver, lambda m: m.amp_state != AMP_LATCHED, PHASE_TIMEOUT_S, (0.0, False, True))
-        assert wait_for(driver, lambda m: m.amp_state == AMP_ENABLED and m.amp_applied == 0.5, PHASE_TIMEOUT_S,
+        assert wait_for(driver, lambda m: m.amp.state != AMP_LATCHED, PHASE_TIMEOUT_S, (0.0, False, True))
+        assert wait_for(driver, lambda m: m.amp.state == AMP_ENABLED and m.amp.applied == 0.5, PHASE_TIMEOUT_S,
                         (0.5, True, False))  # fmt: skip
         # 20 s after its start the emulator reports bus-off through error frames, then the restart
         assert wait_for(driver, lambda m: m.bus_state is BusState.BUS_OFF, PHASE_TIMEOUT_S, (0.5, True, False))

@@ -2,8 +2,9 @@
 
 One cycle, as data::
 
-    driver.read(now) -> Measurement -> Supervisor.check -> controller.step(y, P_L, reference(t))
-      -> Supervisor.shape (limits) -> driver.write(u, enable, rearm) -> heartbeat -> telemetry row
+    driver.read(now) -> Measurement (per-sensor samples) -> Supervisor.check(now, measurement)
+      -> controller.step(y, P_L, reference(t)) -> Supervisor.shape (limits) -> driver.write(u, enable, rearm)
+      -> heartbeat -> TelemetryRow (the controller's declared signals in its columns) -> ring
       -> (events, telemetry publishing, watchdog) -> Ticker.wait (sleep, then spin to the next deadline)
 
 Hot-path rules (measured in ``benchmarks/bench_daemon.py``): no logging, no growing container and no
@@ -34,7 +35,8 @@ from hild.host.sdnotify import Notifier
 from hild.host.signals import FatalSignal, SignalFlags
 from hild.model import controllers
 from hild.model.trajectories import SoftStart, Trajectory
-from hild.telemetry.ring import TelemetryRing
+from hild.telemetry.ring import TelemetryRing, TelemetryRow
+from hild.telemetry.schema import controller_columns
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +159,9 @@ class Daemon:
         elif abs(controller.ts - self.period_s) > 1e-12:
             raise ValueError(f"controller built for ts = {controller.ts} s, the loop's period is {self.period_s} s")
         self.controller = controller
+        self._ctrl_columns, unmapped = controller_columns(controller)
+        if unmapped:
+            log.info("controller %s: signals %s have no telemetry column", controller.name, ", ".join(unmapped))
         self.supervisor = Supervisor(cfg.safety, self.period_s, lc.overrun_streak_trip)
         self.base_reference: Trajectory = (
             reference if reference is not None else cfg.trajectories.trajectory_named(cfg.reference.trajectory)
@@ -220,6 +225,10 @@ class Daemon:
         controlling = False
         t0_ns = 0
         ref = self.reference.eval
+        pos = drv.measurement.position  # the driver updates these samples in place on every read
+        pres = drv.measurement.pressure
+        row = TelemetryRow()
+        ctrl_columns = self._ctrl_columns
         e2e_total = 0
         stale_total = 0
         stale_ns = sup.stale_ns
@@ -241,27 +250,13 @@ class Daemon:
                 plant.step(now)
             c0 = clock()
             m = drv.read(c0)
-            y = m.position
-            p1 = m.p1
-            p2 = m.p2
-            bad = m.position_bad + m.pressure_bad + m.amp_bad
-            e2e_total += bad
-            if m.position_age_ns > stale_ns or m.pressure_age_ns > stale_ns:
+            y = pos.y
+            p1 = pres.p1
+            p2 = pres.p2
+            e2e_total += m.bad
+            if pos.age_ns > stale_ns or pres.age_ns > stale_ns:
                 stale_total += 1
-            allowed = sup.check(
-                c0,
-                y,
-                p1,
-                p2,
-                m.position_age_ns,
-                m.pressure_age_ns,
-                m.position_sensor != 0 or m.pressure_sensor != 0,
-                bad,
-                m.bus_state,
-                m.amp_state,
-                m.amp_age_ns,
-                ticker.overrun_streak,
-            )
+            allowed = sup.check(c0, m, ticker.overrun_streak)
             u = 0.0
             enable = False
             rearm = False
@@ -301,36 +296,25 @@ class Daemon:
             state = sup.state
             drv.heartbeat(int(state), int(sup.fault), 0.0, c0)
             c1 = clock()
-            truth = plant.truth.y if plant is not None else NAN
-            ring.write(
-                n,
-                (now - ticker.origin_ns) * 1e-9,
-                yd,
-                yd1,
-                y,
-                ctrl.y_hat,
-                ctrl.v_hat,
-                p1,
-                p2,
-                u,
-                enable,
-                ctrl.s1,
-                ctrl.s2,
-                ctrl.s3,
-                ctrl.d2_hat,
-                ctrl.d3_hat,
-                ctrl.p_term,
-                ctrl.i_term,
-                ctrl.d_term,
-                tick.lateness_ns * 1e-3,
-                (c1 - c0) * 1e-3,
-                int(state),
-                int(sup.fault),
-                ticker.overruns,
-                e2e_total,
-                stale_total,
-                truth,
-            )
+            row.cycle = n
+            row.t = (now - ticker.origin_ns) * 1e-9
+            row.yd = yd
+            row.yd1 = yd1
+            row.y = y
+            row.p1 = p1
+            row.p2 = p2
+            row.u = u
+            row.enable = enable
+            row.controller = ctrl_columns()
+            row.lateness_us = tick.lateness_ns * 1e-3
+            row.compute_us = (c1 - c0) * 1e-3
+            row.state = state
+            row.fault = sup.fault
+            row.overruns = ticker.overruns
+            row.e2e_errors = e2e_total
+            row.stale = stale_total
+            row.truth_y = plant.truth.y if plant is not None else NAN
+            ring.write(row)
             i = n if n < cap else n % cap
             compute[i] = c1 - c0
             plant_ns[i] = c0 - p0

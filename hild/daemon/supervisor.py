@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum
 
+from drivers.base import Measurement
 from drivers.states import AmpState, BusState
 from drivers.states import HildState as State
 from hild.daemon.config import SafetyConfig
@@ -140,27 +141,15 @@ class Supervisor:
         self.trip(Fault.LATCHED_BEFORE_START, f"fault latched by a previous run: {reason}", now_ns)
 
     # -- per cycle -----------------------------------------------------------------------------------------
-    def check(
-        self,
-        now_ns: int,
-        position: float,
-        p1: float,
-        p2: float,
-        position_age_ns: int,
-        pressure_age_ns: int,
-        sensor_fault: bool,
-        bad_frames: int,
-        bus_state: int,
-        amp_state: int,
-        amp_age_ns: int,
-        overrun_streak: int,
-    ) -> bool:
-        """Run the checks of one cycle; returns True when the controller may command the valve (ACTIVE).
+    def check(self, now_ns: int, m: Measurement, overrun_streak: int) -> bool:
+        """Run the checks of one cycle on the driver's measurement; returns True when the controller may command
+        the valve (ACTIVE).
 
         Ages are of the newest *valid* sample (ns, on the loop's clock; a huge value when none was ever seen);
-        ``bad_frames`` counts frames rejected (CRC, counter, DLC, range) since the last cycle.
+        ``m.bad`` counts frames rejected (CRC, counter, DLC, range) by this cycle's read.
         """
         lim = self.limits
+        pos, pres, amp = m.position, m.pressure, m.amp
         if self.stop_requested and self.state is not State.STOPPED:
             self._go(State.STOPPED, now_ns, self.stop_reason)
         st = self.state
@@ -177,6 +166,7 @@ class Supervisor:
         # E2E errors in a sliding window of cycles.
         ring = self._e2e_ring
         i = self._e2e_i
+        bad_frames = m.bad
         self._e2e_sum += bad_frames - ring[i]
         ring[i] = bad_frames
         self._e2e_i = i + 1 if i + 1 < len(ring) else 0
@@ -187,12 +177,18 @@ class Supervisor:
                 now_ns,
             )
             return False
+        bus_state = m.bus_state
         if bus_state == BusState.BUS_OFF:
             self.trip(Fault.BUS_OFF, "CAN controller is bus-off", now_ns)
             return False
         if bus_state == BusState.ERROR_PASSIVE:
             self.trip(Fault.BUS_ERROR_PASSIVE, "CAN controller is error-passive", now_ns)
             return False
+        position_age_ns = pos.age_ns
+        pressure_age_ns = pres.age_ns
+        amp_age_ns = amp.age_ns
+        amp_state = amp.state
+        sensor_fault = pos.sensor != 0 or pres.sensor != 0
         pos_fresh = position_age_ns <= self.stale_ns
         pres_fresh = pressure_age_ns <= self.stale_ns
         if st is State.INIT:
@@ -224,6 +220,7 @@ class Supervisor:
         if sensor_fault:
             self.trip(Fault.SENSOR_FAULT, "a sensor reports its own fault status", now_ns)
             return False
+        position = pos.y
         if not lim.position_min <= position <= lim.position_max:
             self.trip(
                 Fault.POSITION_LIMIT,
@@ -232,6 +229,8 @@ class Supervisor:
                 now_ns,
             )
             return False
+        p1 = pres.p1
+        p2 = pres.p2
         pl = p1 - p2
         pmax = lim.pressure_max
         if p1 > pmax or p2 > pmax or abs(pl) > pmax:

@@ -150,9 +150,9 @@ class _Recorder:
         c_["u"][k] = u
         c_["u_valve"][k] = plant.u_v if plant.has_lag else math.nan
         c_["f_load"][k] = f
-        c_["v_hat"][k] = c.v_hat
-        c_["d2_hat"][k] = c.d2_hat
-        c_["d3_hat"][k] = c.d3_hat
+        c_["v_hat"][k] = c.signal("v_hat")
+        c_["d2_hat"][k] = c.signal("d2_hat")
+        c_["d3_hat"][k] = c.signal("d3_hat")
 
     def finish(self, scenario: Scenario, u_valve_noise: np.ndarray) -> Traces:
         tr = Traces(**self.cols)

@@ -1,10 +1,11 @@
 """A preallocated ring of telemetry rows, in process memory or in shared memory.
 
-The loop calls :meth:`TelemetryRing.write` once per cycle with the row's fields positionally; the row is
-packed in place with :data:`~hild.telemetry.schema.ROW` (``struct.pack_into``), so nothing is allocated per
-row beyond the argument tuple. A :class:`RingReader` takes every row written since its last take as one
-contiguous ``bytes`` (handling the wrap) and counts the rows it lost when it fell more than the capacity
-behind.
+The loop fills one preallocated :class:`TelemetryRow` per cycle (named fields, the controller's columns as one
+tuple from :func:`~hild.telemetry.schema.controller_columns`) and calls :meth:`TelemetryRing.write` with it; the
+row is packed in place with :data:`~hild.telemetry.schema.ROW` (``struct.pack_into``), so nothing is allocated
+per row beyond the controller tuple. :meth:`TelemetryRing.write_values` writes a row given as raw values. A
+:class:`RingReader` takes every row written since its last take as one contiguous ``bytes`` (handling the wrap)
+and counts the rows it lost when it fell more than the capacity behind.
 
 Layout of the buffer (the same in a ``bytearray`` and in a ``multiprocessing.shared_memory`` segment)::
 
@@ -31,7 +32,7 @@ import sys
 from multiprocessing import resource_tracker, shared_memory
 
 from hild.telemetry.errors import TelemetryError
-from hild.telemetry.schema import FIELDS, ROW, ROW_SIZE, SCHEMA_VERSION
+from hild.telemetry.schema import CONTROLLER_COLUMNS, FIELD_NAMES, FIELDS, ROW, ROW_SIZE, SCHEMA_VERSION
 
 _MAGIC = b"HILR"
 _CONTROL = struct.Struct("<4sHHI")
@@ -64,6 +65,53 @@ def _sanitize(values: tuple[float | int, ...]) -> tuple[float | int, ...]:
                 i = 0
             out.append(min(max(i, 0), _INT_LIMITS[code]))
     return tuple(out)
+
+
+_NAN = math.nan
+_NO_CONTROLLER = (_NAN,) * len(CONTROLLER_COLUMNS)
+
+
+class TelemetryRow:
+    """One cycle's telemetry, by name: the fields of :data:`~hild.telemetry.schema.FIELDS` except the
+    controller's, which ``controller`` holds as a tuple in :data:`~hild.telemetry.schema.CONTROLLER_COLUMNS`
+    order. Preallocate one and reuse it every cycle (the loop does). Units are those of the schema."""
+
+    __slots__ = (
+        "compute_us",
+        "controller",
+        "cycle",
+        "e2e_errors",
+        "enable",
+        "fault",
+        "lateness_us",
+        "overruns",
+        "p1",
+        "p2",
+        "stale",
+        "state",
+        "t",
+        "truth_y",
+        "u",
+        "y",
+        "yd",
+        "yd1",
+    )
+
+    def __init__(self) -> None:
+        self.cycle = 0
+        self.t = 0.0
+        self.yd = self.yd1 = self.y = self.p1 = self.p2 = _NAN
+        self.controller: tuple[float, ...] = _NO_CONTROLLER
+        self.u = 0.0
+        self.enable = False
+        self.lateness_us = self.compute_us = 0.0
+        self.state = self.fault = self.overruns = self.e2e_errors = self.stale = 0
+        self.truth_y = _NAN
+
+    def values(self) -> tuple[float | int, ...]:
+        """The row's values in :data:`~hild.telemetry.schema.FIELD_NAMES` order (allocates; not for the loop)."""
+        ctrl = dict(zip(CONTROLLER_COLUMNS, self.controller, strict=True))
+        return tuple(ctrl[n] if n in ctrl else getattr(self, n) for n in FIELD_NAMES)
 
 
 class TelemetryRing:
@@ -130,8 +178,57 @@ class TelemetryRing:
         """Rows written since creation."""
         return self._written
 
-    def write(self, *values: float | int) -> None:
-        """Append one row, fields positionally in :data:`~hild.telemetry.schema.FIELD_NAMES` order.
+    def write(self, row: TelemetryRow) -> None:
+        """Append ``row``. Never raises for out-of-range values: they are clamped (and counted in
+        :attr:`bad_rows`); a ``controller`` tuple of the wrong length is a :class:`TelemetryError`."""
+        off = self._offset
+        c = row.controller
+        try:
+            ROW.pack_into(
+                self._buf,
+                off,
+                row.cycle,
+                row.t,
+                row.yd,
+                row.yd1,
+                row.y,
+                c[0],
+                c[1],
+                row.p1,
+                row.p2,
+                row.u,
+                row.enable,
+                c[2],
+                c[3],
+                c[4],
+                c[5],
+                c[6],
+                c[7],
+                c[8],
+                c[9],
+                row.lateness_us,
+                row.compute_us,
+                row.state,
+                row.fault,
+                row.overruns,
+                row.e2e_errors,
+                row.stale,
+                row.truth_y,
+            )
+        except (struct.error, OverflowError, TypeError, IndexError):
+            if len(c) != len(CONTROLLER_COLUMNS):
+                raise TelemetryError(
+                    f"telemetry row: {len(c)} controller values, expected {len(CONTROLLER_COLUMNS)}"
+                ) from None
+            ROW.pack_into(self._buf, off, *_sanitize(row.values()))
+            self.bad_rows += 1
+        off += ROW_SIZE  # as _advance, inlined: this runs every cycle
+        self._offset = DATA_OFFSET if off >= self._end else off
+        self._written += 1
+        _COUNTER.pack_into(self._buf, _COUNTER_OFFSET, self._written)
+
+    def write_values(self, *values: float | int) -> None:
+        """Append one row given as raw values in :data:`~hild.telemetry.schema.FIELD_NAMES` order.
 
         Never raises for out-of-range values: they are clamped (and counted in :attr:`bad_rows`).
         """
@@ -143,7 +240,10 @@ class TelemetryRing:
                 raise TelemetryError(f"telemetry row has {len(values)} fields, expected {len(FIELDS)}") from None
             ROW.pack_into(self._buf, off, *_sanitize(values))
             self.bad_rows += 1
-        off += ROW_SIZE
+        self._advance()
+
+    def _advance(self) -> None:
+        off = self._offset + ROW_SIZE
         self._offset = DATA_OFFSET if off >= self._end else off
         self._written += 1
         _COUNTER.pack_into(self._buf, _COUNTER_OFFSET, self._written)

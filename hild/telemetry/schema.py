@@ -11,10 +11,14 @@ with a :class:`~hild.telemetry.errors.SchemaError` naming what differs, instead 
 
 from __future__ import annotations
 
+import math
 import re
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -64,6 +68,20 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
 )
 
 FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)
+#: The row's controller columns, in row order: a control law's declared signals (``Controller.SIGNALS``) of
+#: these names (and units) fill them, the others are NaN (:func:`controller_columns`).
+CONTROLLER_COLUMNS: tuple[str, ...] = (
+    "y_hat",
+    "v_hat",
+    "s1",
+    "s2",
+    "s3",
+    "d2_hat",
+    "d3_hat",
+    "p_term",
+    "i_term",
+    "d_term",
+)
 FIELD_UNITS: dict[str, str] = {f[0]: f[2] for f in FIELDS}
 ROW_FORMAT = "<" + "".join(f[1] for f in FIELDS)
 #: The row struct: ``ROW.pack_into(buf, offset, *values)``, values in :data:`FIELD_NAMES` order.
@@ -98,6 +116,41 @@ HEADER = struct.Struct("<4sHHIQQIIB")
 HEADER_SIZE = HEADER.size
 
 _RIG_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+class _SignalSource:
+    """What :func:`controller_columns`' getter reads from: the controller, and NaN for undeclared columns."""
+
+    __slots__ = ("c",)
+    nan = math.nan
+
+    def __init__(self, controller: object) -> None:
+        self.c = controller
+
+
+def controller_columns(controller: Any) -> tuple[Callable[[], tuple[float, ...]], tuple[str, ...]]:
+    """Map a control law's declared signals into the row's :data:`CONTROLLER_COLUMNS`.
+
+    Returns ``(get, unmapped)``: ``get()`` gives the values of the ten columns in row order in one C-level call
+    (``operator.attrgetter`` on the controller; NaN for a column the law does not declare), and ``unmapped``
+    names the declared signals the row has no column for (not published). A declared signal whose unit differs
+    from its column's raises :class:`SchemaError` naming both.
+    """
+    declared = {sig.name: sig for sig in controller.SIGNALS}
+    for name, sig in declared.items():
+        if name in CONTROLLER_COLUMNS and sig.unit != FIELD_UNITS[name]:
+            raise SchemaError(
+                f"controller {controller.name!r}: signal {name!r} in {sig.unit!r}, "
+                f"the telemetry column is in {FIELD_UNITS[name]!r}"
+            )
+    getter = attrgetter(*(f"c.{n}" if n in declared else "nan" for n in CONTROLLER_COLUMNS))
+    source = _SignalSource(controller)
+    try:
+        getter(source)
+    except AttributeError as err:
+        raise SchemaError(f"controller {controller.name!r} declares a signal it does not set: {err}") from err
+
+    return partial(getter, source), tuple(n for n in declared if n not in CONTROLLER_COLUMNS)
 
 
 def check_rig_name(rig: str) -> str:

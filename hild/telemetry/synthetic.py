@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     rig = PlantRig(1.0 / a.rate) if a.plant else None
     n_work = 0 if rig else calibrate_work(a.work_us)
     make_row = rig.row if rig else synthetic_row
-    write, service, clock = ring.write, pub.service, time.perf_counter_ns
+    write, service, clock = ring.write_values, pub.service, time.perf_counter_ns
     status_every = max(1, round(a.rate / cfg.status_rate))
     t_wait = time.monotonic() + a.wait_subscriber
     while time.monotonic() < t_wait and not pub.has_subscribers():

@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from hild.model.controllers.base import NAN, Controller
+from hild.model.controllers.base import NAN, S1, S2, S3, V_HAT, Y_HAT, Controller, Signal
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
@@ -166,6 +166,9 @@ class Backstepping(Controller):
     """
 
     name = "backstepping"
+    Gains = BacksteppingGains
+    gains_section = "backstepping"
+    SIGNALS: ClassVar[tuple[Signal, ...]] = (Y_HAT, V_HAT, S1, S2, S3)
 
     def __init__(self, gains: BacksteppingGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
         super().__init__(nominal, ts, gains.u_max, ops)

@@ -4,14 +4,17 @@ A controller is pure: state and measurement in, command out, with no clock, IO o
 through the sample period ``ts`` given at construction. The same object runs on plain floats in the real-time
 loop and, built with ``ops=ARRAY``, on numpy arrays (one entry per plant) in the Monte Carlo.
 
-Signals for telemetry are plain attributes, NaN where a law has no such signal: ``y_hat`` (position estimate,
-m), ``v_hat`` (velocity estimate, m/s), ``d2_hat`` (m/s^2), ``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s),
-``s3`` (m/s^2), ``p_term``, ``i_term``, ``d_term`` (V).
+Each law declares its own internal signals (like python-control's named outputs) in :attr:`Controller.SIGNALS`:
+name, unit and meaning of every attribute it sets on each step (and on reset). The base class carries none. The
+telemetry row maps a law's declared signals into its controller columns by name (``hild.telemetry.schema``); the
+shipped laws use ``y_hat`` (position estimate, m), ``v_hat`` (velocity estimate, m/s), ``d2_hat`` (m/s^2),
+``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s), ``s3`` (m/s^2), ``p_term``, ``i_term``, ``d_term`` (V).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from hild.model.ops import FLOAT, Ops
@@ -19,25 +22,43 @@ from hild.model.params import PlantParams
 
 NAN = math.nan
 
-#: Names of the internal signals every controller exposes, in telemetry order.
-SIGNALS = ("y_hat", "v_hat", "d2_hat", "d3_hat", "s1", "s2", "s3", "p_term", "i_term", "d_term")
+
+@dataclass(frozen=True)
+class Signal:
+    """One internal signal of a control law: the attribute ``name`` it sets, its ``unit`` and what it is."""
+
+    name: str
+    unit: str
+    doc: str
+
+
+#: The signals the shipped laws share, by name (a law lists those it has in its ``SIGNALS``).
+Y_HAT = Signal("y_hat", "m", "estimated position")
+V_HAT = Signal("v_hat", "m/s", "estimated velocity")
+S1 = Signal("s1", "m", "backstepping error 1")
+S2 = Signal("s2", "m/s", "backstepping error 2")
+S3 = Signal("s3", "m/s^2", "backstepping error 3")
+D2_HAT = Signal("d2_hat", "m/s^2", "ESO disturbance estimate d2")
+D3_HAT = Signal("d3_hat", "m/s^3", "ESO disturbance estimate d3")
+P_TERM = Signal("p_term", "V", "PID proportional term")
+I_TERM = Signal("i_term", "V", "PID integral term")
+D_TERM = Signal("d_term", "V", "PID derivative term")
 
 
 class Controller:
-    """Base class: holds the nominal model, the sample period, the output limit and the signal attributes."""
+    """Base class: holds the nominal model, the sample period and the output limit.
+
+    Subclasses set :attr:`name`, :attr:`Gains` (their gains dataclass), :attr:`gains_section` (their section of
+    a gains file) and :attr:`SIGNALS`.
+    """
 
     name: ClassVar[str] = ""
-
-    y_hat: Any = NAN
-    v_hat: Any = NAN
-    d2_hat: Any = NAN
-    d3_hat: Any = NAN
-    s1: Any = NAN
-    s2: Any = NAN
-    s3: Any = NAN
-    p_term: Any = NAN
-    i_term: Any = NAN
-    d_term: Any = NAN
+    #: The gains dataclass the law is built from.
+    Gains: ClassVar[type]
+    #: Section of a gains file that holds this law's gains.
+    gains_section: ClassVar[str] = ""
+    #: The internal signals the law exposes as attributes (set by ``reset`` and every ``step``).
+    SIGNALS: ClassVar[tuple[Signal, ...]] = ()
 
     def __init__(self, nominal: PlantParams, ts: float, u_max: float, ops: Ops = FLOAT) -> None:
         if not ts > 0:
@@ -70,5 +91,9 @@ class Controller:
         a time-consistent state rather than a jump of ``n`` periods in one. The default does nothing."""
 
     def signals(self) -> dict[str, Any]:
-        """The internal signals by name (not for the hot path)."""
-        return {k: getattr(self, k) for k in SIGNALS}
+        """The declared internal signals by name (not for the hot path)."""
+        return {s.name: getattr(self, s.name) for s in self.SIGNALS}
+
+    def signal(self, name: str) -> Any:
+        """The value of signal ``name``; NaN if this law does not declare it (not for the hot path)."""
+        return getattr(self, name) if any(s.name == name for s in self.SIGNALS) else NAN

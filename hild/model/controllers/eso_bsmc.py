@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from hild.model.controllers.backstepping import BacksteppingLaw, RobustGains, _robust_fields
-from hild.model.controllers.base import Controller
+from hild.model.controllers.base import D2_HAT, D3_HAT, S1, S2, S3, V_HAT, Y_HAT, Controller, Signal
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
@@ -54,6 +54,9 @@ class EsoBsmc(Controller):
     """ESO-based backstepping sliding-mode controller."""
 
     name = "eso-bsmc"
+    Gains = EsoBsmcGains
+    gains_section = "eso_bsmc"
+    SIGNALS: ClassVar[tuple[Signal, ...]] = (Y_HAT, V_HAT, D2_HAT, D3_HAT, S1, S2, S3)
 
     def __init__(self, gains: EsoBsmcGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
         super().__init__(nominal, ts, gains.u_max, ops)

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from hild.model.controllers.base import NAN, Controller
+from hild.model.controllers.base import D_TERM, I_TERM, P_TERM, V_HAT, Controller, Signal
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
 from hild.schema import Field
@@ -38,6 +38,14 @@ class PID(Controller):
     """u = kp e + ki integral(e) - kd d(y)/dt, e = yd - y, clipped to +-u_max."""
 
     name = "pid"
+    Gains = PIDGains
+    gains_section = "pid"
+    SIGNALS: ClassVar[tuple[Signal, ...]] = (
+        Signal("v_hat", V_HAT.unit, "filtered velocity of the derivative term"),
+        P_TERM,
+        I_TERM,
+        D_TERM,
+    )
 
     def __init__(self, gains: PIDGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
         super().__init__(nominal, ts, gains.u_max, ops)
@@ -56,7 +64,6 @@ class PID(Controller):
         self.p_term = z
         self.i_term = z
         self.d_term = z
-        self.s1 = NAN
 
     def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
         o = self.ops
