@@ -1,6 +1,7 @@
 """The daemon's loop against a bare reference loop, side by side in one run.
 
     python -m benchmarks.bench_daemon [--seconds 60] [--chunk 5] [--rate 1000] [--json PATH]
+    python -m benchmarks.bench_daemon --compare OTHER_TREE [--seconds 60] [--chunk 5] [--json PATH]
 
 Both run on the same Ticker with the same wake-up strategy, real-time set-up and GC policy, in interleaved
 chunks (bare, daemon, bare, daemon, ...) so that the host's drifting noise hits both alike:
@@ -12,6 +13,12 @@ chunks (bare, daemon, bare, daemon, ...) so that the host's drifting noise hits 
 Reported: wake-up lateness p50/p90/p99/p99.9/max [us], cycles > 100 us late and overruns per 10k cycles, the
 ratios daemon/bare of p90 and p99, and the daemon's cycle compute time (drain to telemetry row; the emulator's
 lock-step step is measured apart, since on a rig it is not in the loop). Runs unchanged on a rig PC.
+
+``--compare OTHER_TREE`` times this source tree against another one of the project (e.g. the tree before a
+change: ``git archive <commit> | tar -x -C /tmp/before``) in one run: the daemon chunk runs in a child process per
+tree (``benchmarks/_daemon_chunk.py`` with ``PYTHONPATH`` set to the tree), the two trees interleaved in
+alternating order round after round, and the result is the ratios this/other of the cycle compute time's p50 and
+p99 and of the wake-up lateness's p50 and p99 (pooled over the rounds, and the median of the per-round ratios).
 """
 
 from __future__ import annotations
@@ -19,8 +26,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -72,6 +82,91 @@ def daemon_chunk(cfg: Any, seconds: float, k: int) -> dict[str, Any]:
     }
 
 
+HERE = Path(__file__).resolve().parent
+THIS_TREE = HERE.parent
+
+
+def tree_chunk(tree: Path, cfg_name: str, seconds: float, rate: float, channel: str) -> dict[str, Any]:
+    """One daemon chunk of ``tree``'s code, in a child process (so that each tree imports its own modules)."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp:
+        out = Path(tmp) / "chunk.json"
+        cmd = [sys.executable, "-P", str(HERE / "_daemon_chunk.py"), "--config", cfg_name, "--seconds", str(seconds)]
+        cmd += ["--rate", str(rate), "--channel", channel, "--out", str(out)]
+        done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, timeout=120 + 10 * seconds)
+        if done.returncode != 0:
+            raise RuntimeError(f"daemon chunk in {tree} failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+        result: dict[str, Any] = json.loads(out.read_text())
+    if Path(result["tree"]).resolve() != tree.resolve():
+        raise RuntimeError(f"the chunk meant for {tree} imported hild from {result['tree']}")
+    return result
+
+
+def compare(args: argparse.Namespace) -> int:
+    """This tree against ``args.compare``, interleaved; prints and returns the after/before ratios."""
+    other = args.compare.resolve()
+    if not (other / "hild" / "__init__.py").is_file():
+        print(f"--compare {other}: not a source tree of the project (no hild/__init__.py)", file=sys.stderr)
+        return 2
+    trees = {"this": THIS_TREE, "other": other}
+    pooled: dict[str, dict[str, list[int]]] = {k: {"compute": [], "lateness": []} for k in trees}
+    per_round: dict[str, list[float]] = {"compute_p50": [], "compute_p99": []}
+    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in trees}
+    rounds = max(1, round(args.seconds / args.chunk))
+    t0 = time.monotonic()
+    for k in range(rounds):
+        order = ("this", "other") if k % 2 == 0 else ("other", "this")
+        got = {}
+        for name in order:
+            r = tree_chunk(trees[name], args.config, args.chunk, args.rate, f"bench-cmp-{name}-{k}")
+            got[name] = r
+            pooled[name]["compute"] += r["compute"]
+            pooled[name]["lateness"] += r["lateness"]
+            runs[name].append({key: r[key] for key in ("overruns", "cycles", "fault", "mu_mm")})
+        a, b = percentiles(got["this"]["compute"]), percentiles(got["other"]["compute"])
+        per_round["compute_p50"].append(a.p50 / b.p50)
+        per_round["compute_p99"].append(a.p99 / b.p99)
+        print(
+            f"round {k + 1}/{rounds}: compute p50 {a.p50 / 1e3:.1f} / {b.p50 / 1e3:.1f} us, "
+            f"p99 {a.p99 / 1e3:.1f} / {b.p99 / 1e3:.1f} us ({time.monotonic() - t0:.0f} s)",
+            file=sys.stderr,
+        )
+    summary: dict[str, Any] = {"rate_hz": args.rate, "seconds_each": rounds * args.chunk, "rounds": rounds}
+    summary["trees"] = {k: str(v) for k, v in trees.items()}
+    for name in trees:
+        c, lat = percentiles(pooled[name]["compute"]), percentiles(pooled[name]["lateness"])
+        summary[name] = {
+            "compute_p50_us": c.p50 / 1e3,
+            "compute_p99_us": c.p99 / 1e3,
+            "lateness_p50_us": lat.p50 / 1e3,
+            "lateness_p99_us": lat.p99 / 1e3,
+            "runs": runs[name],
+        }
+    this, oth = summary["this"], summary["other"]
+    # As for daemon/bare: values below 1 us are taken as 1 us (the clock read itself costs ~0.1 us).
+    summary["ratio"] = {
+        key: max(this[f"{key}_us"], 1.0) / max(oth[f"{key}_us"], 1.0)
+        for key in ("compute_p50", "compute_p99", "lateness_p50", "lateness_p99")
+    }
+    summary["ratio_median_of_rounds"] = {key: statistics.median(v) for key, v in per_round.items()}
+    print(f"{'tree':<7}{'compute p50':>13}{'p99':>8}{'lateness p50':>14}{'p99':>8}  [us]")
+    for name in trees:
+        r = summary[name]
+        print(
+            f"{name:<7}{r['compute_p50_us']:>13.1f}{r['compute_p99_us']:>8.1f}"
+            f"{r['lateness_p50_us']:>14.1f}{r['lateness_p99_us']:>8.1f}"
+        )
+    ratio, med = summary["ratio"], summary["ratio_median_of_rounds"]
+    print(
+        f"this/other ({THIS_TREE} / {other}): compute p50 {ratio['compute_p50']:.3f}, p99 {ratio['compute_p99']:.3f} "
+        f"(median of {rounds} rounds: {med['compute_p50']:.3f}, {med['compute_p99']:.3f}); "
+        f"lateness p50 {ratio['lateness_p50']:.3f}, p99 {ratio['lateness_p99']:.3f}"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
 def stats(lat: list[int], overruns: int, cycles: int) -> dict[str, float]:
     p = percentiles(lat)
     return {
@@ -93,8 +188,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--config", default="sim")
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--compare", type=Path, metavar="TREE", help="time this source tree against another one (after / before)"
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
+    if args.compare is not None:
+        return compare(args)
     cfg = load_config(args.config, {"loop": {"rate": args.rate}})
     rounds = max(1, round(args.seconds / args.chunk))
     bare_lat: list[int] = []

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hild.errors import ConfigError
 from hild.model import controllers
 from hild.model.controllers.backstepping import BacksteppingLaw
 from hild.model.controllers.observer import design
@@ -189,3 +190,60 @@ def test_skip_keeps_the_estimates_on_time(name: str, tuned: GainSet) -> None:
     for ctrl in (a, b, c):
         ctrl.step(p.y, p.p_l, *ref)
     assert abs(b.v_hat - a.v_hat) < 0.2 * abs(c.v_hat - a.v_hat) + 1e-4
+
+
+@pytest.mark.parametrize("name", controllers.NAMES)
+def test_each_law_sets_the_signals_it_declares_and_the_base_carries_none(name: str, tuned: GainSet) -> None:
+    c = controllers.make(name, tuned.for_controller(name), NOMINAL, 1e-3)
+    declared = [sig.name for sig in type(c).SIGNALS]
+    assert declared and len(set(declared)) == len(declared)
+    c.reset(1e-3, 1e5)
+    assert all(math.isfinite(v) for v in c.signals().values())  # reset sets every one
+    c.step(1e-3, 1e5, 2e-3, 0.0, 0.0, 0.0)
+    assert set(c.signals()) == set(declared)
+    for column in ("y_hat", "v_hat", "s1", "s2", "s3", "d2_hat", "d3_hat", "p_term", "i_term", "d_term"):
+        assert not hasattr(controllers.Controller, column)
+        if column not in declared:
+            assert math.isnan(c.signal(column))  # "no such signal", off the hot path only
+    for sig in type(c).SIGNALS:
+        assert sig.unit and sig.doc
+
+
+def test_the_registry_is_lazy_and_names_the_known_laws_for_an_unknown_one() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from hild.model import controllers as c; "
+        "assert 'hild.model.controllers.pid' not in sys.modules; "
+        "assert c.NAMES == ('pid', 'backstepping', 'eso-bsmc'); "
+        "c.REGISTRY['pid']; assert 'hild.model.controllers.pid' in sys.modules; "
+        "assert 'hild.model.controllers.eso_bsmc' not in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    with pytest.raises(ConfigError, match="unknown controller 'lqr': expected one of pid, backstepping, eso-bsmc"):
+        controllers.make("lqr", None, NOMINAL, 1e-3)
+    entry = controllers.REGISTRY["eso-bsmc"]
+    assert (entry.cls, entry.gains, entry.section) == (controllers.EsoBsmc, controllers.EsoBsmcGains, "eso_bsmc")
+
+
+def test_a_law_is_added_by_one_entry_and_bad_entries_are_refused_with_the_name() -> None:
+    reg = controllers.Registry(
+        {
+            **controllers.BACKENDS,
+            "pid2": "hild.model.controllers.pid:PID",
+            "nope": "hild.model.controllers.pid:Nope",
+            "nomodule": "hild.no_such_module:Law",
+            "notalaw": "hild.model.params:PlantParams",
+            "bare": "hild.model.controllers.pid",
+        }
+    )
+    assert reg["pid2"].cls is controllers.PID and "pid2" in reg and len(reg) == 8
+    with pytest.raises(ConfigError, match=r"controller 'nope': cannot load 'hild\.model\.controllers\.pid:Nope'"):
+        reg["nope"]
+    with pytest.raises(ConfigError, match="controller 'nomodule': cannot load"):
+        reg["nomodule"]
+    with pytest.raises(ConfigError, match=r"controller 'notalaw': .* is not a Controller subclass"):
+        reg["notalaw"]
+    with pytest.raises(ConfigError, match=r"controller 'bare': target .* is not 'module:Class'"):
+        reg["bare"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import itertools
+import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -14,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import crc
-from drivers.base import NO_SAMPLE_AGE_NS, BusState
+from drivers.base import NO_SAMPLE_AGE_NS, BusState, IODriver
+from drivers.busload import BusLoad
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus, Protocol
@@ -488,3 +490,87 @@ def test_default_dbc_is_found_through_the_config_dir(monkeypatch: pytest.MonkeyP
 def test_driver_without_a_protocol_or_dbc_is_refused() -> None:
     with pytest.raises(ProtocolError, match="needs a protocol"):
         CanDriver(CanConfig(channel=new_channel()))
+
+
+class ListDriver(IODriver):
+    """A driver that only does IO, as the base class asks: frames from a list, reported to ``_arrived``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.pending: list[tuple[str, FrameStatus, int, float]] = []
+
+    def _open(self) -> None:
+        pass  # no interface to acquire
+
+    def _close(self) -> None:
+        pass  # nothing to release
+
+    def _read_frames(self, now_ns: int) -> tuple[int, bool]:
+        m = self.measurement
+        for which, status, lost, value in self.pending:
+            sample = m.position if which == "pos" else m.pressure
+            if status is FrameStatus.OK:
+                if which == "pos":
+                    m.position.y = value
+                else:
+                    m.pressure.p1 = m.pressure.p2 = value
+            self._arrived(sample, status, lost, now_ns)
+        n = len(self.pending)
+        self.pending = []
+        return n, False
+
+    def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:
+        return True
+
+    def heartbeat(self, state: int, fault: int, bus_load: float, now_ns: int) -> bool:
+        return True
+
+    def bus_load(self, now_ns: int) -> BusLoad:
+        return BusLoad(0.0, 0.0, 500e3)
+
+
+def test_the_base_class_owns_ages_validity_and_counts_for_any_driver() -> None:
+    drv = ListDriver()
+    m = drv.read(0)
+    assert m.position.age_ns == NO_SAMPLE_AGE_NS and not m.position.valid and m.frames == 0
+    ok, crc_bad = FrameStatus.OK, FrameStatus.BAD_CRC
+    drv.pending = [("pos", ok, 0, 0.1), ("pos", ok, 2, 0.2), ("pres", crc_bad, 0, 9.0)]
+    assert drv.read(5 * MS) is m  # one Measurement, updated in place
+    assert (m.position.y, m.position.valid, m.position.age_ns, m.position.lost) == (0.2, True, 0, 2)
+    assert m.position.overwritten == 1 == m.overwritten and m.frames == 3
+    assert (m.pressure.status, m.pressure.valid, m.pressure.bad, m.bad) == (crc_bad, False, 1, 1)
+    assert math.isnan(m.pressure.p1)  # a bad frame's values never land
+    assert drv.stats.rx_bad[crc_bad] == 1 and drv.stats.lost_frames == 2 and drv.stats.overwritten == 1
+    m = drv.read(8 * MS)
+    assert (m.position.age_ns, m.position.valid, m.position.lost, m.position.overwritten) == (3 * MS, True, 0, 0)
+    assert m.bad == 0
+    drv.measurement.position.sensor = 1  # a sensor reporting its own fault is not valid, whatever the frame
+    assert not drv.read(9 * MS).position.valid
+
+
+def test_a_read_allocates_nothing_that_stays(channel: str, rig: FakeRig) -> None:
+    import gc
+    import sys
+
+    with CanDriver(CanConfig(channel=channel), PROTOCOL) as drv:
+        m = drv.measurement
+        samples = (m.position, m.pressure, m.amp)
+        frames = [rig.frame("SENSOR_POSITION", k * 1e-6, 0) for k in range(16)]  # preallocated, one per counter
+        pos_id = PROTOCOL["SENSOR_POSITION"].frame_id
+        for k in range(100):
+            rig.raw(pos_id, frames[k & 15])
+            drv.read(k * MS)
+        gc.disable()
+        try:
+            grown = []
+            for start in (100, 20_100):  # the first window includes python-can's one-time growth (~2000 blocks)
+                before = sys.getallocatedblocks()
+                for k in range(start, start + 20_000):
+                    rig.raw(pos_id, frames[k & 15])
+                    drv.read(k * MS)
+                grown.append(sys.getallocatedblocks() - before)
+        finally:
+            gc.enable()
+        assert grown[1] < 50, f"{grown[1]} blocks more after another 20000 reads"
+        assert m.position.valid and m.position.lost == 0 and drv.stats.rx_frames[pos_id] == 40_100
+        assert drv.read(0) is m and (m.position, m.pressure, m.amp) == samples

@@ -123,3 +123,38 @@ def test_describe_lists_every_field_with_its_offset() -> None:
     assert d["version"] == s.SCHEMA_VERSION and d["row_size"] == s.ROW_SIZE
     assert [f["name"] for f in d["fields"]] == list(s.FIELD_NAMES)
     assert d["fields"][-1]["offset"] == 104 and d["states"]["FAULT"] == 3
+
+
+def test_the_controller_columns_are_the_shipped_laws_declared_signals_in_the_schema_units() -> None:
+    from hild.model import controllers
+
+    declared = {sig.name: sig.unit for n in controllers.NAMES for sig in controllers.REGISTRY[n].cls.SIGNALS}
+    assert set(declared) == set(s.CONTROLLER_COLUMNS)
+    assert all(s.FIELD_UNITS[name] == unit for name, unit in declared.items())
+    assert [n for n in s.FIELD_NAMES if n in s.CONTROLLER_COLUMNS] == list(s.CONTROLLER_COLUMNS)  # row order
+
+
+def test_a_law_maps_its_declared_signals_by_name_and_nan_elsewhere() -> None:
+    from hild.model.controllers.base import Signal
+
+    class Law:
+        name = "lab"
+        SIGNALS = (Signal("v_hat", "m/s", "v"), Signal("p_term", "V", "p"), Signal("e_int", "m s", "not in the row"))
+
+        def __init__(self) -> None:
+            self.v_hat, self.p_term, self.e_int = 0.25, -3.0, 7.0
+
+    law = Law()
+    get, unmapped = s.controller_columns(law)
+    values = dict(zip(s.CONTROLLER_COLUMNS, get(), strict=True))
+    assert (values["v_hat"], values["p_term"]) == (0.25, -3.0) and unmapped == ("e_int",)
+    assert all(math.isnan(v) for k, v in values.items() if k not in ("v_hat", "p_term"))
+    law.v_hat = 0.5  # read live on every call
+    assert get()[s.CONTROLLER_COLUMNS.index("v_hat")] == 0.5
+
+    Law.SIGNALS = (Signal("v_hat", "mm/s", "v"),)
+    with pytest.raises(SchemaError, match="controller 'lab': signal 'v_hat' in 'mm/s', the telemetry column is in"):
+        s.controller_columns(law)
+    Law.SIGNALS = (Signal("s1", "m", "declared but never set"),)
+    with pytest.raises(SchemaError, match="controller 'lab' declares a signal it does not set"):
+        s.controller_columns(law)

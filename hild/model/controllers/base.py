@@ -35,9 +35,9 @@ class Signal:
 #: The signals the shipped laws share, by name (a law lists those it has in its ``SIGNALS``).
 Y_HAT = Signal("y_hat", "m", "estimated position")
 V_HAT = Signal("v_hat", "m/s", "estimated velocity")
-S1 = Signal("s1", "m", "backstepping error 1")
-S2 = Signal("s2", "m/s", "backstepping error 2")
-S3 = Signal("s3", "m/s^2", "backstepping error 3")
+S1 = Signal("s1", "m", "sliding surface 1")
+S2 = Signal("s2", "m/s", "sliding surface 2")
+S3 = Signal("s3", "m/s^2", "sliding surface 3")
 D2_HAT = Signal("d2_hat", "m/s^2", "ESO disturbance estimate d2")
 D3_HAT = Signal("d3_hat", "m/s^3", "ESO disturbance estimate d3")
 P_TERM = Signal("p_term", "V", "PID proportional term")

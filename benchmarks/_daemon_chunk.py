@@ -1,0 +1,52 @@
+"""One ``hild sim`` chunk of ``bench_daemon.py --compare``, in whichever source tree ``PYTHONPATH`` names.
+
+    python -P benchmarks/_daemon_chunk.py --config sim --seconds S --rate R --channel NAME --out FILE.json
+
+Uses only what every tree of the project has had (``load_config``, ``load_scenario``, ``simulate_in_loop``) and
+imports nothing from ``benchmarks`` (``-P`` keeps this script's directory off ``sys.path``), so the same script
+times the current tree and an older one. Writes the loop's raw lateness and compute times [ns] and the run's
+overruns, cycles and fault as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="sim")
+    ap.add_argument("--seconds", type=float, required=True)
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--channel", required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.ERROR)
+    import hild
+    from hild.app.embedded import simulate_in_loop
+    from hild.daemon.config import load_config
+    from hild.model.scenario import load_scenario
+
+    cfg = load_config(
+        args.config, {"loop": {"duration": args.seconds, "rate": args.rate}, "can": {"channel": args.channel}}
+    )
+    report, out = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario))
+    result = {
+        "tree": str(Path(hild.__file__).resolve().parent.parent),
+        "lateness": list(out["_lateness_ns"]),
+        "compute": list(out["_compute_ns"]),
+        "overruns": report.overruns,
+        "cycles": report.cycles,
+        "fault": report.fault,
+        "mu_mm": out["metrics"].get("mu_mm"),
+    }
+    args.out.write_text(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
