@@ -41,6 +41,7 @@ EXPECTED_SIGNALS = {
 }
 _BITS = tuple(frame_bits(n) for n in range(9))
 _BITS_WORST = tuple(frame_bits(n, worst_case=True) for n in range(9))
+_OK = FrameStatus.OK
 _UNKNOWN = FrameStatus.UNKNOWN_ID
 
 
@@ -185,8 +186,12 @@ class CanDriver(IODriver):
                     else:
                         rx_bad[_UNKNOWN] += 1
                     continue
-                status = inp.decode(msg.data)
-                arrived(inp.sample, status, inp.lost, now_ns)
+                rx = inp.rx
+                lost = rx.lost
+                status = rx.receive(msg.data)
+                if status is _OK:
+                    inp.put(inp.sample, inp.values)
+                arrived(inp.sample, status, rx.lost - lost, now_ns)
         except (can.CanError, OSError) as err:
             stats.rx_errors += 1
             log.debug("CAN receive failed: %s", err)

@@ -9,10 +9,8 @@ from collections.abc import Callable
 from typing import Any
 
 from drivers.base import AmpSample, PositionSample, PressureSample, Sample
-from drivers.codec import FrameStatus, MessageCodec
+from drivers.codec import MessageCodec
 from drivers.e2e import E2EReceiver
-
-_OK = FrameStatus.OK
 
 
 def put_position(s: PositionSample, v: list[Any]) -> None:
@@ -36,35 +34,29 @@ def put_amp(s: AmpSample, v: list[Any]) -> None:
 
 
 class Input:
-    """Receive side of one message: :meth:`decode` checks a frame and, if OK, writes its values into ``sample``.
+    """Receive side of one message: its E2E checks, the sample its accepted values go to, and how they go there.
+
+    The driver's receive loop runs ``rx.receive(data)`` and, for an OK frame, ``put(sample, values)``
+    (inlined there: this runs for every frame).
 
     Attributes
     ----------
     frame_id : int
     rx : E2EReceiver
-        DLC, CRC, range and alive-counter checks.
+        DLC, CRC, range and alive-counter checks; ``rx.lost`` counts the frames inferred lost.
+    values : list
+        ``rx.values``: the decoded values of the last frame that passed.
     sample : Sample
         Where accepted values go (a sample of the driver's :class:`~drivers.base.Measurement`).
-    lost : int
-        Frames inferred lost from the counter just before the last decoded frame.
+    put : callable
+        ``put(sample, values)`` writes the values into the sample's fields (:func:`put_position`, ...).
     """
 
-    __slots__ = ("_put", "_values", "frame_id", "lost", "rx", "sample")
+    __slots__ = ("frame_id", "put", "rx", "sample", "values")
 
     def __init__(self, codec: MessageCodec, max_lost: int | None, sample: Sample, put: Callable[..., None]) -> None:
         self.frame_id = codec.frame_id
         self.rx = E2EReceiver(codec, max_lost)
-        self._values = self.rx.values
+        self.values = self.rx.values
         self.sample = sample
-        self._put = put
-        self.lost = 0
-
-    def decode(self, data: bytes | bytearray) -> FrameStatus:
-        """Check one frame; if OK its values become the sample's. Sets :attr:`lost`."""
-        rx = self.rx
-        before = rx.lost
-        status = rx.receive(data)
-        self.lost = rx.lost - before
-        if status is _OK:
-            self._put(self.sample, self._values)
-        return status
+        self.put = put

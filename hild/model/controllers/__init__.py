@@ -115,7 +115,7 @@ def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOA
     cls, gains_cls, _ = REGISTRY[name]
     if not isinstance(gains, gains_cls):
         raise TypeError(f"controller {name!r} needs {gains_cls.__name__}, got {type(gains).__name__}")
-    return cls(gains, nominal, ts, ops)  # type: ignore[call-arg]
+    return cls(gains, nominal, ts, ops)  # type: ignore[call-arg,arg-type]  # each law takes (gains, nominal, ts, ops)
 
 
 def __getattr__(name: str) -> Any:
