@@ -77,3 +77,26 @@ def test_bench_gc_reports_each_policy(tmp_path: Path) -> None:
     assert disabled["gc_collections"] == [0, 0, 0]  # the policy really stops collections in the loop
     assert disabled["garbage_left_by_loop"] >= 0.5 * disabled["cycles"]  # one reference cycle per cycle
     assert result["full_collection_ms"] > 0
+
+
+def test_bench_daemon_compares_two_source_trees_in_one_run(tmp_path: Path) -> None:
+    # This tree against itself: the ratios are of the noise alone; the point is that both children ran, each
+    # on the tree it was given, and that every ratio comes out.
+    argv = ("--compare", str(ROOT), "--seconds", "0.6", "--chunk", "0.3")
+    result = _run("bench_daemon.py", tmp_path / "cmp.json", *argv)
+    assert result["rounds"] == 2 and result["trees"] == {"this": str(ROOT), "other": str(ROOT)}
+    for tree in ("this", "other"):
+        runs = result[tree]["runs"]
+        assert len(runs) == 2 and all(r["fault"] == "NONE" and r["cycles"] >= 250 for r in runs)
+        assert result[tree]["compute_p50_us"] > 0
+    assert set(result["ratio"]) == {"compute_p50", "compute_p99", "lateness_p50", "lateness_p99"}
+    assert all(0.2 < r < 5.0 for r in result["ratio"].values())
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_daemon.py"), "--compare", str(tmp_path)],
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert proc.returncode == 2 and "not a source tree of the project" in proc.stderr
