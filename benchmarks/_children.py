@@ -74,7 +74,7 @@ def loop_main(a: argparse.Namespace) -> int:
         ring = TelemetryRing(cfg.ring_cycles)
         pub = TelemetryPublisher(cfg, ring)
         wait_matching(pub)
-        write, service = ring.write, pub.service
+        write, service = ring.write_values, pub.service
 
         def body(cycle: int, t: float, late: float) -> None:
             spin_work(n_work)

@@ -36,7 +36,7 @@ def logging_restored() -> Iterator[None]:
 
 
 def test_every_script_is_listed() -> None:
-    assert len(SCRIPTS) == 18 and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert len(SCRIPTS) == 21 and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
 
 
 @pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")  # the test module imported some

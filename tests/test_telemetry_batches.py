@@ -61,7 +61,7 @@ def test_a_backlog_goes_in_batches_of_at_most_max_batch_rows() -> None:
         sub = peer.declare_subscriber("hild/big/telemetry", zenoh.handlers.FifoChannel(16))
         assert _wait(pub.has_subscribers)
         for c in range(MAX_BATCH_ROWS + 100):  # a publisher that fell this far behind (a stall)
-            ring.write(*_values(c))
+            ring.write_values(*_values(c))
         pub.flush()
         got: list[tuple[int, int, int]] = []
 
