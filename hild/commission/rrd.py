@@ -13,6 +13,10 @@ FAULT, the last STOPPED cycle (no reference there, the valve off). Identificatio
 by default the recording is the longest stretch of consecutive samples in state ACTIVE with the valve enabled
 and a reference (``rrd_window`` in the metadata says which); ``control_only=False`` keeps every sample. A file
 with two runs of the same rig (its time stamps repeat) is refused: record one run per file.
+
+Time is the run's: the recording's ``t`` is the ``t`` timeline as logged (the cycle's scheduled time since the
+run's start), the origin the CSV of ``hild sim --recording`` of the same run has, so that a time named by the
+checks (a gap, a bad sample) is the same whichever file of the run was read, and is the time the viewer shows.
 """
 
 from __future__ import annotations
@@ -174,7 +178,7 @@ def read_rrd(
         common = common[lo:hi]
         cols = {k: v[lo:hi] for k, v in cols.items()}
     meta["rrd_t0_s"] = f"{common[0]:.9g}"
-    return Recording(common - common[0], cols["u"], cols["y"], cols["p1"], cols["p2"], cols.get("yd"), str(p), meta)
+    return Recording(common, cols["u"], cols["y"], cols["p1"], cols["p2"], cols.get("yd"), str(p), meta)
 
 
 def _controlled(cols: dict[str, np.ndarray]) -> tuple[int, int]:
