@@ -6,12 +6,27 @@ Imports of the project happen inside the fixtures: the kernel-CAN tests run in a
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 DBC_PATH = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Hypothesis without its per-example deadline (200 ms of wall time, which a host that stalls a process for
+    100 ms breaks on a property that holds); ``HYPOTHESIS_PROFILE=ci`` draws fewer examples where a test does
+    not set its own number. Nothing is imported when the plugin is off (the VM runs use ``-p no:hypothesispytest``).
+    """
+    if not config.pluginmanager.has_plugin("hypothesispytest"):
+        return
+    from hypothesis import settings
+
+    settings.register_profile("hild", deadline=None)
+    settings.register_profile("ci", deadline=None, max_examples=30)
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "hild"))
 
 
 @pytest.fixture(scope="session")

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import pytest
+
 
 class FakeClock:
     """Integer-nanosecond clock; :meth:`sleep` advances it, every read costs ``read_cost_ns``.
@@ -45,3 +51,15 @@ class FakeClock:
     def advance(self, ns: int) -> None:
         """The loop's work: time passes without a read."""
         self.now += ns
+
+
+@contextmanager
+def hild_sim_on(clock: FakeClock) -> Iterator[None]:
+    """``hild sim`` (its CLI, called in this process) with the loop on ``clock``: the run is the same on a busy
+    host as on a quiet one, and takes as long as it computes."""
+    import hild.cli.sim as sim_cli
+
+    on_clock = functools.partial(sim_cli.simulate_in_loop, clock=clock, sleep=clock.sleep)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sim_cli, "simulate_in_loop", on_clock)
+        yield

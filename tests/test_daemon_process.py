@@ -1,7 +1,7 @@
 """The daemon as a process: systemd notifications, SIGTERM while ACTIVE, bad configs, and hild sim's figures.
 
-These run in real time (the process is the thing under test); each waits on events, never on a fixed sleep,
-except for the figures test which is a 3 s run by design.
+The process tests run in real time (the process is the thing under test); each waits on events, never on a
+fixed sleep. What a run computes (its faults, its figures) is judged in this process on a simulated clock.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import pytest
 from drivers.codec import Protocol
 from hild.cli import main
 from tests.conftest import DBC_PATH
+from tests.fakeclock import FakeClock, hild_sim_on
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,37 +137,22 @@ def test_a_bad_config_is_refused_by_name_and_nothing_touches_the_bus(
 
 def test_a_run_that_ends_with_a_latched_fault_exits_3(capsys: pytest.CaptureFixture[str]) -> None:
     """A script (or systemd) can tell a run that ended in FAULT from a clean one: 3, not 0."""
-    assert main(["sim", "--duration", "1", "--fault", "silent:position:at=0.3"]) == 3
-    out = capsys.readouterr().out
-    assert "ACTIVE -> FAULT  POSITION_STALE" in out and "FAULT -> STOPPED   duration 1 s reached" in out
-    assert main(["sim", "--duration", "0.3"]) == 0
+    with hild_sim_on(FakeClock(read_cost_ns=2_000, keep_sleeps=False)):
+        assert main(["sim", "--duration", "1", "--fault", "silent:position:at=0.3"]) == 3
+        out = capsys.readouterr().out
+        assert "ACTIVE -> FAULT  POSITION_STALE" in out and "FAULT -> STOPPED   duration 1 s reached" in out
+        assert main(["sim", "--duration", "0.3"]) == 0
     assert "supervisor STOPPED NONE" in capsys.readouterr().out
 
 
 def test_hild_sim_reproduces_the_offline_figures_and_the_ordering(tmp_path: Path) -> None:
+    """The daemon's lock-step run, on a simulated clock, tracks as the offline simulation does."""
     mu = {}
     for controller in ("pid", "backstepping", "eso-bsmc"):
         out = tmp_path / f"{controller}.json"
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "hild",
-                "sim",
-                "--controller",
-                controller,
-                "--duration",
-                "3",
-                "--compare",
-                "--json",
-                str(out),
-            ],
-            env=_env(),
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert proc.returncode == 0, proc.stderr
+        with hild_sim_on(FakeClock(read_cost_ns=2_000, keep_sleeps=False)):
+            code = main(["sim", "--controller", controller, "--duration", "3", "--compare", "--json", str(out)])
+        assert code == 0
         run = json.loads(out.read_text())
         assert run["supervisor"]["fault"] == "NONE", run["supervisor"]
         m, offline = run["metrics"], run["offline"]
