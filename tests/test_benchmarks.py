@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from benchmarks import bench_codec, bench_daemon_telemetry, bench_driver, bench_emulator
 
 
@@ -47,6 +49,7 @@ def test_bench_driver_reports_read_and_write_against_python_can(tmp_path: Path) 
     assert results["stats"]["read/python-can"]["over_python_can"] == 1.0
 
 
+@pytest.mark.realtime  # rates of the paced thread and process over wall time
 def test_bench_emulator_reports_lockstep_thread_and_process(tmp_path: Path) -> None:
     out = tmp_path / "emulator.json"
     assert bench_emulator.main(["--seconds", "0.3", "--cycles", "400", "--json", str(out)]) == 0
@@ -63,6 +66,7 @@ def test_bench_emulator_reports_lockstep_thread_and_process(tmp_path: Path) -> N
     assert results["thread/emulator"]["received_hz"] > 200  # the driver in the main loop got the frames
 
 
+@pytest.mark.realtime  # cycles of paced runs and throughput over wall time
 def test_bench_daemon_telemetry_runs_both_sections(tmp_path: Path) -> None:
     out = tmp_path / "daemon-telemetry.json"
     argv = ["--seconds", "2", "--rounds", "1", "--view-seconds", "1.5", "--view-rigs", "1", "--json", str(out)]

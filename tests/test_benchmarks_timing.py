@@ -28,6 +28,7 @@ def _run(script: str, out: Path, *args: str) -> dict[str, Any]:
     return json.loads(out.read_text())  # type: ignore[no-any-return]
 
 
+@pytest.mark.realtime  # wake-ups of paced loops on the wall clock
 def test_bench_wakeup_reports_every_configuration(tmp_path: Path) -> None:
     result = _run(
         "bench_wakeup.py",

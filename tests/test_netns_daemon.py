@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from hild.paths import config_dir
 from tests.netns import CAN_MULTICAST_GROUP, network_namespace
 
@@ -36,6 +38,7 @@ def _config(tmp_path: Path) -> tuple[Path, Path]:
     return path, sc
 
 
+@pytest.mark.realtime  # two processes racing on the wall clock: a stalled one costs tracking and frames
 def test_daemon_and_emulator_in_two_processes_over_udp_multicast(tmp_path: Path) -> None:
     cfg, scenario = _config(tmp_path)
     report = tmp_path / "run.json"

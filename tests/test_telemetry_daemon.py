@@ -76,7 +76,8 @@ def test_every_row_arrives_once_in_order(live: dict[str, Any]) -> None:
     sim, got = live["sim"], live["probe"]
     tel = sim.out["telemetry"]
     produced = tel["rows_written"]
-    assert produced >= RUN_S * 1000 * 0.8 and tel["rows_lost"] == tel["rows_failed"] == tel["put_errors"] == 0
+    # one row per cycle run (a stalled host skips deadlines: fewer cycles in the run's RUN_S s, none unpublished)
+    assert produced == sim.loop["cycles"] > 0 and tel["rows_lost"] == tel["rows_failed"] == tel["put_errors"] == 0
     assert len(got["cycles"]) / produced == 1.0
     seqs = got["seqs"]
     assert seqs[0][0] == 0 and all(b[0] == a[0] + a[1] for a, b in itertools.pairwise(seqs))
@@ -133,6 +134,7 @@ def test_puts_from_outside_do_not_reach_the_loop(live: dict[str, Any]) -> None:
     assert sim.sup["stop_cause"].startswith("duration") and sim.sup["fault"] == "NONE"
 
 
+@pytest.mark.realtime  # lateness and skipped deadlines against a run without telemetry, on the wall clock
 def test_deadlines_hold_while_the_subscriber_is_stopped(procs: Procs, work: Path, off: SimResult) -> None:
     port = free_port()
     probe = start_probe(procs, work / "stall.json", "stall1", "--listen", f"tcp/127.0.0.1:{port}")
@@ -152,6 +154,7 @@ def test_deadlines_hold_while_the_subscriber_is_stopped(procs: Procs, work: Path
     assert sim.out["telemetry"]["rows_written"] >= SHORT_S * 1000 * 0.8
 
 
+@pytest.mark.realtime  # lateness and skipped deadlines against a run without telemetry, on the wall clock
 @pytest.mark.parametrize("who", ["router", "peer"])
 def test_deadlines_hold_when_the_router_or_peer_is_killed(who: str, procs: Procs, work: Path, off: SimResult) -> None:
     port = free_port()
@@ -219,7 +222,8 @@ def test_several_rigs_at_once_each_on_its_own_endpoint(
         assert stats["rigs"][f"multi{i}"]["rows"] == n and stats["rigs"][f"multi{i}"]["missing"] == 0
         assert rows[f"/rigs/multi{i}/tracking"] == n
         # what hild identify reads from the viewer's file: the controlled part of that rig's run
-        assert read_recording(out, rig=f"multi{i}").n == round(SHORT_S * 1000)
+        # (a skipped deadline is a sample fewer in the run and in its file alike)
+        assert read_recording(out, rig=f"multi{i}").n == r.out["metrics"]["rows"]
 
 
 @pytest.mark.parametrize(

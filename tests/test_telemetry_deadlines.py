@@ -1,4 +1,5 @@
-"""The loop keeps its deadlines when the subscriber stalls or the router disappears.
+"""The loop keeps its deadlines when the subscriber stalls or the router disappears (realtime: judged on the wall
+clock, run by `pytest -m realtime`).
 
 A synthetic 1 kHz loop (sleep-then-spin, ~30 us of work) runs first without telemetry, then with the
 publisher serviced every cycle while the far side misbehaves. The bounds are generous (this machine steals
@@ -21,6 +22,8 @@ from hild.telemetry.pacing import LoopStats, calibrate_work, paced_loop, quantil
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.synthetic import synthetic_row
 from tests.telemetry_support import free_port
+
+pytestmark = pytest.mark.realtime
 
 SUPPORT = "tests.telemetry_support"
 

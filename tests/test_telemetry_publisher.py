@@ -70,7 +70,8 @@ def test_every_row_of_a_paced_1khz_run_arrives_in_order(link: tuple[TelemetryPub
             got.extend(rows["cycle"].tolist())
 
     assert _wait(lambda: len(got) >= len(written), poll=drain)
-    assert stats.cycles == len(written) >= 3500
+    # every deadline of the 4 s was run or skipped (a stalled host skips some; the cycle numbers skip with them)
+    assert stats.cycles == len(written) > 0 and stats.cycles + stats.overruns >= 4000
     assert got == written  # every row, in cycle order, none twice
     assert all(a + n == b for (a, n), (b, _) in itertools.pairwise(seqs))  # contiguous sequence numbers
     assert pub.stats()["rows_sent"] == len(written) and pub.stats()["rows_lost"] == 0

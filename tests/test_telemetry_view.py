@@ -57,11 +57,12 @@ def _producer(rig: str, port: int, seconds: float) -> subprocess.Popen[str]:
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
 
 
-def _cycles(p: subprocess.Popen[str]) -> int:
+def _cycles(p: subprocess.Popen[str]) -> tuple[int, int]:
+    """(cycles run, deadlines skipped) of a synthetic producer, from its last line."""
     out, _ = p.communicate(timeout=30)
-    m = re.search(r": (\d+) cycles,", out)
+    m = re.search(r": (\d+) cycles, (\d+) overruns,", out)
     assert m, out
-    return int(m.group(1))
+    return int(m.group(1)), int(m.group(2))
 
 
 def test_view_save_records_every_row_of_two_live_rigs(
@@ -83,8 +84,8 @@ def test_view_save_records_every_row_of_two_live_rigs(
     assert view.run(args, stop=stop) == 0
     rows = rrd_scalar_rows(out, home)
     for rig, p in zip(("v1", "v2"), producers, strict=True):
-        n = _cycles(p)
-        assert n > 2000
+        n, skipped = _cycles(p)
+        assert n > 0 and n + skipped >= 2500  # every deadline of the 2.5 s run or skipped (a stalled host skips)
         for path in ENTITY_PATHS:
             assert rows.get(f"/rigs/{rig}/{path}") == n, (rig, path, rows)
 
