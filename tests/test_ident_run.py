@@ -159,12 +159,17 @@ def test_cli_check_against_a_daemon_config(capsys: pytest.CaptureFixture[str]) -
         main(["excite", "--sim", "--run", "--out", "x.csv"])
 
 
+@pytest.mark.parametrize(
+    "clock",
+    [pytest.param("real", marks=pytest.mark.realtime), "fast"],  # on the real clock a stalled host skips cycles
+)
 def test_cli_sim_plays_it_in_real_time_and_writes_recording_and_log(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    clock: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """The whole command on the real clock, briefly: a 2 s excitation. The shipped sim config without
-    SCHED_FIFO and mlockall (not for the test process), its stall tolerances widened to 0.5 s (this VM stops
-    processes for up to ~170 ms, which the supervisor rightly trips on)."""
+    """The whole command, briefly: a 2 s excitation, on the real clock (realtime) and with --fast on the
+    simulated one. The shipped sim config without SCHED_FIFO and mlockall (not for the test process), its stall
+    tolerances widened to 0.5 s (this VM stops processes for up to ~170 ms, which the supervisor rightly trips
+    on)."""
     excite = tmp_path / "short.toml"
     excite.write_text(
         "[excite]\nduration = 2.0\nperiod = 1.0\nramp = 0.5\nf_lo = 1.0\nf_hi = 10.0\namplitude = 0.002\n"
@@ -184,7 +189,7 @@ def test_cli_sim_plays_it_in_real_time_and_writes_recording_and_log(
     cfg.write_text(text)
     out, log = tmp_path / "rec.parquet", tmp_path / "run.log"
     args = ["excite", "--sim", "--config", str(cfg), "--excite", str(excite), "--out", str(out), "--can-log", str(log)]
-    code = main([*args, "--quiet"])
+    code = main([*args, *(["--fast"] if clock == "fast" else []), "--quiet"])
     assert code == 0, capsys.readouterr().err
     back, bus = read_recording(out), read_recording(log)
     assert back.n == 2000 and back.meta["mode"] == "closed-loop" and back.meta["scenario"] == "realistic"
