@@ -119,9 +119,11 @@ def test_open_loop_gives_a_first_model_that_the_fit_check_flags() -> None:
     and ``max_nrmse_y=None`` (``--accept-poor-fit``) keeps it."""
     sc = load_scenario("realistic")
     rec = excite(plan(open_loop=True, amplitude_v=0.1)).recording()
-    with pytest.raises(RecordingError, match="does not explain the recording: position nrmse"):
-        identify(rec, sc.nominal)
+    # One identification (the costly part of this test): the default's gate is the same fit compared with
+    # max_nrmse_y, and the refusal it raises is asserted in test_ident_identify.
     ident = identify(rec, sc.nominal, IdentifyOptions(max_nrmse_y=None))
+    default_gate = IdentifyOptions().max_nrmse_y
+    assert default_gate is not None and not ident.fit[ident.method]["nrmse_y"] <= default_gate  # default refuses
     truth = lumped_of(sc.truth)
     for name, tol in OPEN_LOOP_TOLERANCE.items():
         assert ident.estimates[name].value == pytest.approx(truth[name], rel=tol), name
