@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import statistics
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -151,13 +149,17 @@ def test_simulate_cli_monte_carlo_reports_percentiles(tmp_path: Path, capsys: py
         (["--controller", "lqr"], "invalid choice"),
     ],
 )
-def test_bad_arguments_are_refused_by_name(args: list[str], message: str) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "hild", "simulate", *args, "--quiet"], capture_output=True, text=True, timeout=60
-    )
-    assert proc.returncode == 2
-    assert message in proc.stderr
-    assert proc.stdout == ""  # nothing ran
+def test_bad_arguments_are_refused_by_name(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:  # in this process: a second interpreter's start-up is most of what this test would cost
+        code = main(["simulate", *args, "--quiet"])
+    except SystemExit as exit_:  # argparse's own refusals
+        code = exit_.code
+    assert code == 2
+    out, err = capsys.readouterr()
+    assert message in err
+    assert out == ""  # nothing ran
 
 
 def test_delay_margin_of_the_tuned_eso_bsmc(realistic: Scenario, tuned: GainSet) -> None:
