@@ -175,7 +175,7 @@ def test_rrd_with_the_telemetry_layout(
     stream.disconnect()
     back = read_recording(path)
     assert back.meta["rrd_rig"] == "bench" and back.n == short.n
-    np.testing.assert_allclose(back.t, short.t, atol=1e-9)
+    np.testing.assert_allclose(back.t, short.t + 5.0, atol=1e-9)  # the time as logged: the run's, not from 0
     np.testing.assert_allclose(back.y, short.y, rtol=1e-12)
     np.testing.assert_allclose(back.p2, short.p2, rtol=1e-12)
     with pytest.raises(RecordingError, match=r"no entity 'rigs/other/tracking'"):
