@@ -6,6 +6,14 @@ Locally over the daemon's control socket (``/run/hild/<rig>.sock``, group ``hild
     hild ctl --rig rig2 start demo
     hild ctl --socket /tmp/x.sock watch
 
+Remotely over Zenoh with mutual TLS, when the rig serves remote control (``[remote]``, docs/operating.md)::
+
+    hild ctl --zenoh-connect tls/rig1.lab:7447 --ca ca.pem --cert op.pem --key op.key --rig rig1 start demo
+
+The command goes to the operator's own key ``hild/<rig>/ctl/<cn>/<command>``, ``<cn>`` read from ``--cert`` (or
+``--cn``); the rig's access control lets only that certificate query there. ``watch`` subscribes to
+``hild/<rig>/events`` (any certificate of the rig's CA may).
+
 Exit status: 0 accepted, 1 refused by the daemon (the reason is printed), 2 a bad argument, 3 no daemon or no
 answer within the timeout.
 """
@@ -35,6 +43,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     where.add_argument("--rig", default="rig1", metavar="NAME", help="the rig: its socket is /run/hild/NAME.sock")
     where.add_argument("--socket", type=Path, default=None, metavar="PATH", help="the daemon's control socket")
     p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="seconds to wait for an answer")
+    z = p.add_argument_group("remote control over Zenoh (mutual TLS)")
+    z.add_argument("--zenoh-connect", default=None, metavar="tls/HOST:PORT", help="the rig's remote-control endpoint")
+    z.add_argument("--ca", default=None, metavar="PEM", help="the lab CA's certificate")
+    z.add_argument("--cert", default=None, metavar="PEM", help="your certificate (its common name is who you are)")
+    z.add_argument("--key", default=None, metavar="PEM", help="your private key")
+    z.add_argument(
+        "--cn", default=None, metavar="NAME", help="your certificate's common name (default: read from --cert)"
+    )
     p.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
     p.add_argument("command", choices=COMMANDS)
     p.add_argument("program", nargs="?", default=None, help="start/load: a program name or a .toml path")
@@ -69,10 +85,39 @@ def request_doc(args: argparse.Namespace) -> dict[str, Any]:
     return doc
 
 
+def remote_args(args: argparse.Namespace) -> tuple[str, str, str, str, str]:
+    """``(endpoint, ca, cert, key, cn)`` of a remote command, each checked; ConfigError naming the option."""
+    from hild.errors import ConfigError
+    from hild.telemetry.config import check_endpoint
+    from hild.telemetry.remote import check_common_name, common_name
+    from hild.telemetry.schema import check_rig_name
+
+    if args.socket is not None:
+        raise ConfigError("--socket and --zenoh-connect: give one (the local socket or the rig's Zenoh endpoint)")
+    check_rig_name(args.rig)
+    ep = str(args.zenoh_connect)
+    try:
+        check_endpoint(ep, "connect")
+    except ConfigError as err:
+        raise ConfigError(f"--zenoh-connect {ep!r}: expected tls/HOST:PORT") from err
+    if not ep.startswith("tls/"):
+        raise ConfigError(f"--zenoh-connect {ep!r}: remote control is served over mutual TLS only: use tls/HOST:PORT")
+    files = {"--ca": args.ca, "--cert": args.cert, "--key": args.key}
+    for opt, path in files.items():
+        if path is None:
+            raise ConfigError(f"--zenoh-connect needs {opt} (a PEM file)")
+        if not Path(path).is_file():
+            raise ConfigError(f"{opt} {path!r}: no such file")
+    cn = check_common_name(args.cn, "--cn") if args.cn is not None else common_name(args.cert)
+    return ep, str(args.ca), str(args.cert), str(args.key), cn
+
+
 def run(args: argparse.Namespace) -> int:
     from hild.daemon.ctlsocket import request
 
     doc = request_doc(args)
+    if args.zenoh_connect is not None:
+        return _remote(args, doc)
     path = socket_path(args)
     if args.command == "watch":
         return _watch(path, args.timeout)
@@ -81,6 +126,24 @@ def run(args: argparse.Namespace) -> int:
     except (ConnectionError, TimeoutError) as err:
         print(f"hild ctl: {err}", file=sys.stderr)
         return EXIT_NO_DAEMON
+    return _print_reply(args, reply)
+
+
+def _remote(args: argparse.Namespace, doc: dict[str, Any]) -> int:
+    from hild.telemetry import remote
+
+    ep, ca, cert, key, cn = remote_args(args)
+    if args.command == "watch":
+        return _watch_zenoh(args, ep, ca, cert, key)
+    try:
+        reply = remote.request(ep, ca, cert, key, args.rig, cn, doc, timeout_s=args.timeout)
+    except (ConnectionError, TimeoutError) as err:
+        print(f"hild ctl: {err}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    return _print_reply(args, reply)
+
+
+def _print_reply(args: argparse.Namespace, reply: dict[str, Any]) -> int:
     if args.json:
         print(json.dumps(reply, indent=2))
     elif args.command == "status":
@@ -89,6 +152,28 @@ def run(args: argparse.Namespace) -> int:
         verdict = "accepted" if reply.get("accepted") else "refused"
         print(f"{args.command}: {verdict}: {reply.get('reason', '')} (state {reply.get('state', '?')})")
     return 0 if reply.get("accepted") else EXIT_REFUSED
+
+
+def _watch_zenoh(args: argparse.Namespace, ep: str, ca: str, cert: str, key: str) -> int:
+    """Print the rig's events (one JSON object a line) until interrupted."""
+    import zenoh
+
+    from hild.telemetry.remote import open_client
+
+    try:
+        session = open_client(ep, ca, cert, key, args.timeout)
+    except ConnectionError as err:
+        print(f"hild ctl: {err}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    try:
+        sub = session.declare_subscriber(f"hild/{args.rig}/events", zenoh.handlers.FifoChannel(1024))
+        while True:
+            sample = sub.recv()
+            print(sample.payload.to_bytes().decode("utf-8", "replace"), flush=True)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        session.close()
 
 
 def format_status(reply: dict[str, Any]) -> str:

@@ -10,7 +10,7 @@ No environment variable changes a loaded config (``HILD_CONFIG_DIR`` only moves 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,7 @@ from hild.model.gains import GainSet, load_gains
 from hild.model.scenario import Scenario, load_scenario
 from hild.schema import Field, load_toml, positive, validate
 from hild.telemetry.config import TELEMETRY_SPEC, TelemetryConfig
+from hild.telemetry.remote import REMOTE_SPEC, RemoteConfig, with_remote
 
 #: "auto": sleep, then spin the last ``spin_margin`` under SCHED_FIFO; plain sleep when FIFO was refused (a
 #: spinning thread under the normal policy uses up its share and is preempted: more overruns, not fewer).
@@ -91,6 +92,7 @@ CONFIG_SPEC: dict[str, Any] = {
         "fault_file": Field(str, default="", unit="path that keeps a fault latched across restarts"),
     },
     "telemetry": {k: f for k, f in TELEMETRY_SPEC.items() if k != "rig"},  # the rig is [rig].name
+    "remote": REMOTE_SPEC,  # remote control over Zenoh with mutual TLS; off by default
     "sim": {
         "scenario": Field(str, default="realistic", unit="scenario name or path of the emulated plant"),
         "emulator": Field(str, default="lockstep", choices=EMULATOR_MODES),
@@ -197,6 +199,7 @@ class DaemonConfig:
     model: Scenario  # its .nominal is the controller's model
     trajectories: Scenario  # its .trajectories hold the reference
     source: str = ""
+    remote: RemoteConfig = field(default_factory=RemoteConfig)  # hild.telemetry.remote; off by default
 
     def summary(self) -> dict[str, Any]:
         """What the daemon reports about its config (status queries, start-up log)."""
@@ -293,9 +296,16 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         )
     except ConfigError as err:
         problems.append(str(err).replace("telemetry.rig", "rig.name"))
+    remote_cfg = None
+    try:
+        remote_cfg = RemoteConfig.of(v["remote"])
+        if tel_cfg is not None and tel_cfg.enabled:
+            tel_cfg = with_remote(tel_cfg, remote_cfg)  # one session: viewers read telemetry over the same TLS
+    except ConfigError as err:
+        problems.append(str(err))
     if problems:
         raise ConfigError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
-    assert tel_cfg is not None
+    assert tel_cfg is not None and remote_cfg is not None
     assert gains is not None and model is not None and traj is not None and can_cfg is not None
     return DaemonConfig(
         rig=RigConfig.of(v["rig"]),
@@ -311,4 +321,5 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         model=model,
         trajectories=traj,
         source=source,
+        remote=remote_cfg,
     )

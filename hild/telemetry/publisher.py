@@ -119,6 +119,11 @@ class TelemetryPublisher:
         self._closed = False
         log.info("telemetry for rig %r: listen %s connect %s", cfg.rig, list(cfg.listen), list(cfg.connect))
 
+    @property
+    def session(self) -> Any:
+        """The Zenoh session, for what shares it off the loop (the remote-control queryables of ``hild.daemon``)."""
+        return self._session
+
     # ----- called from the loop -------------------------------------------------------------------------
     def service(self, until_ns: int = 0) -> None:
         """Do at most one bounded piece of publishing work; call once per cycle after the command is sent.
