@@ -425,14 +425,14 @@ def test_nobody_answering_is_a_clear_error_within_two_seconds(pki: Pki, capsys: 
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--socket", "/tmp/x.sock"], "--socket and --zenoh-connect: give one"),
-        (["--ca", "/nonexistent/ca.pem"], "--ca '/nonexistent/ca.pem': no such file"),
-        (["--key", None], "--zenoh-connect needs --key"),
-        (["--cn", "*"], "--cn: common name '*' is not"),
+        (("--socket", "x.sock"), "--socket and --zenoh-connect: give one"),
+        (("--ca", "/nonexistent/ca.pem"), "--ca '/nonexistent/ca.pem': no such file"),
+        (("--key", None), "--zenoh-connect needs --key"),
+        (("--cn", "*"), "--cn: common name '*' is not"),
     ],
 )
 def test_bad_client_arguments_are_named(
-    pki: Pki, extra: list[str | None], message: str, capsys: pytest.CaptureFixture[str]
+    pki: Pki, extra: tuple[str, str | None], message: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     args = [
         "ctl",
