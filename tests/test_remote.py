@@ -608,3 +608,45 @@ def test_check_config_exits_2_naming_the_key(pki: Pki, tmp_path: Path, capsys: p
     assert main(["check-config", str(p)]) == 2
     err = capsys.readouterr().err
     assert "remote.tls_cert: remote control needs it" in err and "remote.operators: remote control needs" in err
+
+
+def test_an_operator_in_peer_mode_is_routed_to_its_own_queryable_only(pki: Pki, rig: Rig) -> None:
+    """The rig declares each operator's queryable to that operator alone: a peer (not only a client) finds it."""
+    c = client_zenoh_config(rig.endpoint, str(pki.ca), str(pki.op2.cert), str(pki.op2.key), 2.0)
+    c.insert_json5("mode", '"peer"')
+    s = zenoh.open(c)
+    try:
+        assert _wait(lambda: bool(ask(s, ctl_key(RIG, "op2", "status"), timeout_s=0.5)))
+        assert ask(s, ctl_key(RIG, "op1", "status"), timeout_s=NO_REPLY_S) == []
+    finally:
+        s.close()
+    assert rig.taken == []
+
+
+def test_a_viewer_watches_the_events_with_hild_ctl(pki: Pki, rig: Rig) -> None:
+    import subprocess
+    import sys
+
+    args = ctl(pki, pki.viewer, rig, "watch")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hild", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        os.set_blocking(proc.stdout.fileno(), False)
+        lines: list[str] = []
+
+        def got_one() -> bool:
+            rig.pub.event("probe", "seen by a viewer")
+            lines.extend(ln for ln in (proc.stdout.readline(),) if ln)  # type: ignore[union-attr]
+            return bool(lines)
+
+        assert _wait(got_one, 15.0), proc.stderr.read() if proc.poll() is not None else "no event"  # type: ignore[union-attr]
+        ev = json.loads(lines[0])
+        assert ev["rig"] == RIG and ev["kind"] == "probe" and ev["reason"] == "seen by a viewer"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        for f in (proc.stdout, proc.stderr):
+            if f is not None:
+                f.close()
