@@ -124,7 +124,7 @@ def rig(pki: Pki) -> Iterator[Rig]:
         return doc.get("program")
 
     plane = ControlPlane(box, validate, lambda: {"rig": RIG}, lambda: "READY", lambda *a: refused.append(a))
-    remote = open_remote_control(cfg, RIG, plane, session=pub.session)
+    remote = open_remote_control(cfg, RIG, plane, telemetry=pub)
     assert remote is not None
     stop = threading.Event()
 
@@ -355,7 +355,7 @@ def test_remote_control_off_means_no_ctl_queryable_at_all() -> None:
     pub = TelemetryPublisher(TelemetryConfig(rig=RIG, listen=(f"tcp/127.0.0.1:{port}",)))
     plane = ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "READY")
     try:
-        assert open_remote_control(RemoteConfig(), RIG, plane, session=pub.session) is None
+        assert open_remote_control(RemoteConfig(), RIG, plane, telemetry=pub) is None
         assert with_remote(pub.cfg, RemoteConfig()) == pub.cfg
         peer = zenoh.open(zenoh_config("client", [], [f"tcp/127.0.0.1:{port}"]))
         try:
@@ -366,6 +366,25 @@ def test_remote_control_off_means_no_ctl_queryable_at_all() -> None:
         assert got == [] and plane.mailbox.submitted == 0
     finally:
         pub.close()
+
+
+def test_ctl_queryables_never_go_on_a_session_without_tls_and_access_control(pki: Pki) -> None:
+    port = free_port()
+    cfg = remote_cfg(pki, port)
+    plain = TelemetryPublisher(TelemetryConfig(rig=RIG, listen=(f"tcp/127.0.0.1:{free_port()}",)))
+    plane = ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "READY")
+    try:
+        with pytest.raises(ConfigError, match=r"the telemetry session was not opened with remote\.listen"):
+            open_remote_control(cfg, RIG, plane, telemetry=plain)
+    finally:
+        plain.close()
+    other = remote_cfg(pki, port, operators=("op1",))  # TLS, but another list of operators
+    tls = TelemetryPublisher(with_remote(TelemetryConfig(rig=RIG), other))
+    try:
+        with pytest.raises(ConfigError, match="not opened with"):
+            open_remote_control(cfg, RIG, plane, telemetry=tls)
+    finally:
+        tls.close()
 
 
 def test_a_session_of_its_own_when_telemetry_is_off(pki: Pki) -> None:

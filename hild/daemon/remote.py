@@ -26,8 +26,10 @@ from typing import Any
 
 from hild.daemon.commands import Command, Reply
 from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, parse_request
+from hild.errors import ConfigError
 from hild.telemetry.errors import TransportError
-from hild.telemetry.remote import CTL_LEAF, RemoteConfig, check_common_name, rig_zenoh_config
+from hild.telemetry.publisher import TelemetryPublisher
+from hild.telemetry.remote import CTL_LEAF, RemoteConfig, check_common_name, rig_overrides, rig_zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -169,17 +171,29 @@ class RemoteControl:
 
 
 def open_remote_control(
-    cfg: RemoteConfig, rig: str, plane: ControlPlane, session: Any = None, prefix: str = "hild"
+    cfg: RemoteConfig,
+    rig: str,
+    plane: ControlPlane,
+    telemetry: TelemetryPublisher | None = None,
+    prefix: str = "hild",
 ) -> RemoteControl | None:
     """Serve remote control for ``rig`` when ``cfg.enabled``, else None (no ctl queryable exists at all).
 
-    ``session`` is the rig's telemetry session when it was opened with
-    :func:`hild.telemetry.remote.with_remote` (one session: viewers read telemetry over the same TLS); without
-    one, a session of its own is opened with :func:`hild.telemetry.remote.rig_zenoh_config`."""
+    ``telemetry`` is the rig's publisher when telemetry is on: its session must have been opened with
+    :func:`hild.telemetry.remote.with_remote` of this ``cfg`` (one session: viewers read telemetry over the same
+    TLS), which is checked, so ctl queryables never go on a session without mutual TLS and the access control.
+    Without one, a session of its own is opened with :func:`hild.telemetry.remote.rig_zenoh_config`."""
     if not cfg.enabled:
         return None
-    if session is not None:
-        return RemoteControl(session, rig, cfg.operators, plane, prefix)
+    if telemetry is not None:
+        tel = telemetry.cfg
+        wanted = rig_overrides(cfg, rig, prefix)
+        if tel.listen != cfg.listen or any(tel.extra.get(k) != v for k, v in wanted.items()) or tel.rig != rig:
+            raise ConfigError(
+                f"remote control for rig {rig!r}: the telemetry session was not opened with remote.listen, the "
+                "rig's TLS and the access control (build its config with hild.telemetry.remote.with_remote)"
+            )
+        return RemoteControl(telemetry.session, rig, cfg.operators, plane, prefix)
     import zenoh
 
     try:
