@@ -22,7 +22,7 @@ section is the driver's own :class:`drivers.can_config.CanConfig` and ``[telemet
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
@@ -37,6 +37,7 @@ from hild.model.gains import GainSet, load_gains
 from hild.model.scenario import Scenario, load_scenario
 from hild.tables import Section, fail, load_toml
 from hild.telemetry.config import TelemetryConfig, TelemetrySection
+from hild.telemetry.remote import RemoteConfig, RemoteSection, with_remote
 
 #: "auto": sleep, then spin the last ``spin_margin`` under SCHED_FIFO; plain sleep when FIFO was refused (a
 #: spinning thread under the normal policy uses up its share and is preempted: more overruns, not fewer).
@@ -184,6 +185,7 @@ class ConfigFile(Section):
     reference: ReferenceConfig = ReferenceConfig()
     safety: SafetyConfig = SafetyConfig()
     telemetry: TelemetrySection = TelemetrySection()
+    remote: RemoteSection = RemoteSection()
     sim: SimConfig = SimConfig()
 
     @model_validator(mode="after")
@@ -215,6 +217,7 @@ class DaemonConfig:
     model: Scenario  # its .nominal is the controller's model
     trajectories: Scenario  # its .trajectories hold the reference
     source: str = ""
+    remote: RemoteConfig = field(default_factory=RemoteConfig)  # hild.telemetry.remote; off by default
 
     def summary(self) -> dict[str, Any]:
         """What the daemon reports about its config (status queries, start-up log)."""
@@ -312,9 +315,16 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         problems_.extend(
             line.replace("telemetry.rig", "rig.name") for line in problems(err, TelemetryConfig, "telemetry")
         )
+    remote_cfg = None
+    try:
+        remote_cfg = RemoteConfig.of(f.remote.model_dump())
+        if tel_cfg is not None and tel_cfg.enabled:
+            tel_cfg = with_remote(tel_cfg, remote_cfg)  # one session: viewers read telemetry over the same TLS
+    except ConfigError as err:
+        problems_.append(str(err))
     if problems_:
         raise fail(source, problems_)
-    assert tel_cfg is not None
+    assert tel_cfg is not None and remote_cfg is not None
     assert gains is not None and model is not None and traj is not None
     return DaemonConfig(
         rig=f.rig,
@@ -330,6 +340,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         model=model,
         trajectories=traj,
         source=source,
+        remote=remote_cfg,
     )
 
 
