@@ -152,6 +152,92 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+class SimClock:
+    """The loop's clock on simulated time: a read costs 2 us, a sleep moves it on (no real time involved)."""
+
+    def __init__(self) -> None:
+        self.now = 10**12
+
+    def __call__(self) -> int:
+        self.now += 2_000
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(0, round(seconds * 1e9))
+
+
+def in_loop(args: argparse.Namespace) -> dict[str, Any]:
+    """The same program through the daemon (``hild sim --program``: the embedded emulator, every frame over the
+    virtual bus) on a simulated clock; tracking against the emulator's truth, per segment of the program."""
+    from hild.app.embedded import simulate_in_loop
+    from hild.app.programs import checked_program
+    from hild.daemon.config import load_config
+
+    cfg = load_config(
+        "sim",
+        {
+            "loop": {"duration": 0.0},
+            "realtime": {"sched_fifo": False, "mlockall": False},
+            "control": {"controller": args.controller, "gains": args.gains, "model": args.scenario},
+            "reference": {"scenario": args.scenario},
+            "sim": {"scenario": args.scenario},
+            "can": {"channel": "bench-program"},
+        },
+    )
+    scenario = load_scenario(args.scenario)
+    run = checked_program(cfg, str(args.program), start=scenario.initial_position)
+    clock = SimClock()
+    sim = simulate_in_loop(cfg, scenario, seed=args.seed, program=run, clock=clock, sleep=clock.sleep)
+    rows = sim.rows
+    active = np.flatnonzero(np.isfinite(rows["yd"]))
+    t0 = float(rows["t"][active[0]])
+    tau = rows["t"] - t0
+    err = np.abs(rows["truth_y"] - rows["yd"]) * 1e3
+    segments = []
+    for index, label, a, b in run.reference.segment_spans():
+        m = np.isfinite(rows["yd"]) & (tau >= a) & (tau < b)
+        segments.append(
+            {"segment": index, "name": label, "start_s": a, "end_s": b, "mu_mm": float(np.mean(err[m])),
+             "max_mm": float(np.max(err[m]))}
+        )  # fmt: skip
+    yd = rows["yd"][active]
+    home = run.reference.home
+    last = rows["truth_y"][active[tau[active] >= run.reference.duration]]  # at rest at home, before READY
+    return {
+        "events": [f"{e['t_s']:.3f} s {e['from']} -> {e['to']} {e['reason']}" for e in sim.report.events],
+        "cycles": sim.report.cycles,
+        "largest_step_per_cycle": {
+            "dy_m": float(np.max(np.abs(np.diff(yd)))),
+            "dy1_m_s": float(np.max(np.abs(np.diff(rows["yd1"][active])))),
+        },
+        "segments": segments,
+        "end_at_home": {
+            "last_mm": float((rows["truth_y"][active[-1]] - home) * 1e3),
+            "max_at_rest_mm": float(np.max(np.abs(last - home)) * 1e3) if last.size else float("nan"),
+        },
+        "final": sim.report.final_state,
+        "fault": sim.report.fault,
+    }
+
+
+def report_in_loop(out: dict[str, Any]) -> str:
+    lines = ["", "through the daemon (hild sim --program, embedded emulator, simulated clock):"]
+    lines += [f"  {e}" for e in out["events"]]
+    s = out["largest_step_per_cycle"]
+    lines.append(f"  largest change of the reference in one cycle: y {s['dy_m']:.2e} m, y' {s['dy1_m_s']:.2e} m/s")
+    for g in out["segments"]:
+        lines.append(
+            f"  {g['segment'] + 1:>2}  {g['name']:<24} {g['start_s']:7.2f}-{g['end_s']:6.2f} s  "
+            f"mu {g['mu_mm']:.4f} mm  max {g['max_mm']:.4f} mm"
+        )
+    e = out["end_at_home"]
+    lines.append(
+        f"  end at home: last controlled sample {e['last_mm']:+.4f} mm; largest |y - home| at rest after the program "
+        f"{e['max_at_rest_mm']:.4f} mm"
+    )
+    return "\n".join(lines)
+
+
 def report(out: dict[str, Any]) -> str:
     lines = [
         f"program {out['program']} on {out['scenario']}, {out['controller']} ({out['gains']}), seed {out['seed']}, "
@@ -203,11 +289,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=400)
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--in-loop", action="store_true", help="also play it through the daemon on a simulated clock")
     args = ap.parse_args(argv)
     if args.rounds < 1 or args.calls < 1:
         ap.error("--rounds and --calls must be >= 1")
     out = run(args)
     print(report(out))
+    if args.in_loop:
+        out["in_loop"] = in_loop(args)
+        print(report_in_loop(out["in_loop"]))
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

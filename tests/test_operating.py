@@ -12,11 +12,17 @@ import numpy as np
 from hild.daemon.commands import Command, Mailbox, OpState, Request, decide
 from hild.daemon.loop import Daemon
 from hild.daemon.operation import ProgramRun
+from hild.model.program import follow
 from hild.model.trajectories import Sine
 from tests.daemon_support import operator_says, run_sim, sim_config
 
-PROGRAM = ProgramRun("sine-5mm", Sine(0.005, 1.0), duration=math.inf, home=0.0, stop_velocity=0.02)
-SHORT = ProgramRun("sine-short", Sine(0.005, 1.0), duration=1.0, home=0.0, stop_velocity=0.02)
+PROGRAM = ProgramRun(
+    "sine-5mm", follow(Sine(0.005, 1.0), name="sine-5mm", home=0.0, stop_velocity=0.02, acceleration=0.5)
+)
+SHORT = ProgramRun(
+    "sine-short",
+    follow(Sine(0.005, 1.0), name="sine-short", home=0.0, stop_velocity=0.02, acceleration=0.5, duration=1.0),
+)
 
 
 @dataclass
@@ -183,7 +189,8 @@ def test_hold_resume_and_stop_are_bumpless_and_stop_ends_at_home() -> None:
     assert np.abs(np.diff(yd)).max() < 1e-4  # < 0.1 mm per ms anywhere: no step in position
     assert np.abs(np.diff(yd1)).max() < 2e-3  # velocity continuous (the sine's own change per ms is ~0.2 mm/s)
     end = rows[active][-1]
-    assert abs(end["yd"] - PROGRAM.home) < 1e-9 and abs(end["y"] - PROGRAM.home) < 1e-4  # home within 0.1 mm
+    home = PROGRAM.reference.home
+    assert abs(end["yd"] - home) < 1e-9 and abs(end["y"] - home) < 1e-4  # at home within 0.1 mm
     assert [e["to"] for e in run.report.events][-2:] == ["READY", "STOPPED"]
     assert run.report.events[-2]["reason"].startswith("at home")
 
@@ -194,4 +201,4 @@ def test_a_program_with_an_end_goes_home_and_back_to_standby() -> None:
     assert [e["to"] for e in run.report.events] == ["READY", "ACTIVE", "READY", "STOPPED"]
     t_active = next(e["t_s"] for e in run.report.events if e["to"] == "ACTIVE")
     t_home = [e["t_s"] for e in run.report.events if e["to"] == "READY"][1]
-    assert t_home - t_active > SHORT.duration
+    assert t_home - t_active > SHORT.reference.duration

@@ -22,11 +22,4 @@ def checked_program(cfg: DaemonConfig, name: str, start: float = math.nan) -> Pr
     ref = program.compile(start=start if math.isfinite(start) else None, rate=cfg.loop.rate)
     limits = program_limits(cfg.safety, cfg.model.nominal, source=str(cfg.source))
     check_program(ref, limits, cfg.model.nominal, cfg.loop.rate)
-    return ProgramRun(
-        program.name,
-        ref,
-        duration=ref.duration,
-        home=ref.home,
-        stop_velocity=ref.stop_velocity,
-        source=program.source,
-    )
+    return ProgramRun(program.name, ref, source=program.source)

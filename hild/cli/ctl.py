@@ -198,7 +198,7 @@ def format_status(reply: dict[str, Any]) -> str:
         )
         lines.append(
             f"  program   {prog['name']} ({prog.get('phase', '')}): {where}{prog.get('elapsed_s') or 0.0:.1f} s done"
-            + (f", {left:.1f} s left" if isinstance(left, int | float) else ", until stopped")
+            + (f", {left:.1f} s left" if isinstance(left, int | float) and left < 86_000 else ", until stopped")
         )
     elif prog.get("armed"):
         lines.append(f"  program   {prog['armed']} loaded")

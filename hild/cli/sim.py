@@ -155,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
         ctl_socket=ctl,
     )
     report, rows, out = sim.report, sim.rows, sim.summary
+    if program is not None:
+        out["metrics"]["trajectory"] = f"program {program.name}"
     if args.compare:
         out["offline"] = _offline(cfg, scenario, args.seed)
     _print(out)

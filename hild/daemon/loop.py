@@ -28,7 +28,7 @@ from drivers.base import IODriver
 from hild.daemon.commands import Command, Mailbox, OpState, Reply, Request, decide
 from hild.daemon.config import DaemonConfig
 from hild.daemon.loopstats import CycleRecorder, percentiles
-from hild.daemon.operation import Operation, Phase, ProgramRun
+from hild.daemon.operation import Operation, Phase, ProgramRun, config_program
 from hild.daemon.supervisor import Event, Fault, State, Supervisor
 from hild.daemon.timing import Ticker
 from hild.host.faultfile import FaultFile
@@ -182,7 +182,8 @@ class Daemon:
         self.events: list[Event] = []
         self._status_every = max(1, round(lc.rate / cfg.telemetry.status_rate))
         self.mailbox = mailbox
-        self.operation = Operation(cfg.reference.soft_start)
+        self.operation = Operation()
+        self._entry_y = math.nan
         self.stop_when_done = stop_when_done
         #: commands refused before they reached the mailbox (control-plane threads append, the loop publishes)
         self.audits: deque[dict[str, Any]] = deque(maxlen=256)
@@ -316,7 +317,8 @@ class Daemon:
                             else self.base_reference
                         )
                         ref = self.reference.eval
-                        ref_end = op.entered(y)
+                        self._entry_y = y
+                        ref_end = op.entered()
                         ref_done = False
                         t0_ns = now
                         if active_start < 0:
@@ -366,12 +368,11 @@ class Daemon:
                 self._reset_ignored(sup.state.name)
             if ref_done or audits or (mailbox is not None and mailbox._q):  # rare: operator commands
                 t_next = (now + period - t0_ns) * 1e-9
-                swap = self._operate(ref_done, controlling, self.reference, t_next, ref_end)
+                swap = self._operate(ref_done, controlling, t_next)
                 ref_done = False
-                if swap is not None:
+                if swap is not None:  # on the same time axis: a hold, resume or stop is bumpless by itself
                     self.reference, ref_end = swap
                     ref = self.reference.eval
-                    t0_ns = now + period
                 self._ref_end = ref_end
             if n % status_every == 0 and (tel is not None or mailbox is not None):
                 self._ref_t = (now - t0_ns) * 1e-9
@@ -412,7 +413,7 @@ class Daemon:
                 self.fault_file.clear()
             self.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
             if ev.state is not State.ACTIVE:  # out of ACTIVE the program is over (a fault drops it)
-                self.operation.phase, self.operation.program = Phase.IDLE, None
+                self.operation.dropped()
             if ev.state is State.READY and ev.previous is State.INIT:
                 self._ready_from_init()
             self._event(
@@ -434,9 +435,14 @@ class Daemon:
             self.supervisor.request_start()
 
     def _default_program(self) -> ProgramRun:
-        """What ``start`` without a program (and autostart) runs: the config's reference, until stopped."""
-        ref = self._config_reference
-        return ProgramRun(getattr(ref, "name", "reference"), ref, source="config")
+        """What ``start`` without a program (and autostart) runs: the config's reference, until stopped; its home
+        is the reference's offset."""
+        return config_program(self._config_reference, home=self.cfg.reference.offset)
+
+    def _entered(self, ref: Trajectory) -> Trajectory:
+        """``ref`` as the loop follows it: inside the soft start from where the program was entered."""
+        soft = self.cfg.reference.soft_start
+        return SoftStart(ref, self._entry_y, soft) if soft > 0 and math.isfinite(self._entry_y) else ref
 
     def _event(self, kind: str, reason: str, **fields: Any) -> None:
         """One event to telemetry and to every listener (rare path)."""
@@ -450,20 +456,23 @@ class Daemon:
     def op_state(self) -> OpState:
         return self.operation.op_state(self.supervisor.state)
 
-    def _operate(
-        self, ref_done: bool, controlling: bool, reference: Trajectory, t_next: float, end: float
-    ) -> tuple[Trajectory, float] | None:
-        """The rare path of operation: a reference that ended, audits of refused commands, one command."""
+    def _operate(self, ref_done: bool, controlling: bool, t_next: float) -> tuple[Trajectory, float] | None:
+        """The rare path of operation: a reference that may have ended, audits of refused commands, one command.
+        ``t_next`` is the reference's time at the next cycle; returns the reference to follow from then on."""
         op, sup = self.operation, self.supervisor
         swap = None
         if ref_done and sup.state is State.ACTIVE and controlling:
-            if op.phase is Phase.HOME:
+            again = op.finished(t_next)
+            if again is not None:
+                swap = (self.reference, again)
+            elif op.phase is Phase.HOME:
                 op.at_home()
-                sup.request_standby("at home: program done" if op.completed else "at home")
+                sup.request_standby("at home: program done")
                 self._event("program", "at home", state="READY")
             elif op.phase is Phase.RUN:
                 self._event("program", f"{op.program.name if op.program else 'program'} done: going home")
-                swap = op.go_home(reference.eval(t_next))
+                ref, end = op.go_home(t_next)
+                swap = (self._entered(ref), end)
         while self.audits:
             audit = self.audits.popleft()
             log.warning("command %s from %s refused: %s", audit["command"], audit["who"], audit["reason"])
@@ -477,7 +486,7 @@ class Daemon:
         why = decide(req.command, state)
         detail: dict[str, Any] = {}
         if why is None:
-            why, change = self._accept(req, state, reference, t_next, controlling)
+            why, change = self._accept(req, t_next, controlling)
             swap = change or swap
             accepted = True
         else:
@@ -492,9 +501,7 @@ class Daemon:
         self._event("command", why, command=what, who=req.who, accepted=accepted, state=new_state)
         return swap
 
-    def _accept(
-        self, req: Request, state: OpState, reference: Trajectory, t_next: float, controlling: bool
-    ) -> tuple[str, tuple[Trajectory, float] | None]:
+    def _accept(self, req: Request, t_next: float, controlling: bool) -> tuple[str, tuple[Trajectory, float] | None]:
         """Carry out an accepted command; returns what to say and a new reference, if any."""
         op, sup, cmd = self.operation, self.supervisor, req.command
         if cmd is Command.START:
@@ -513,14 +520,16 @@ class Daemon:
             return "fault reset: INIT, then READY (a program must be started again)", None
         if cmd is Command.STATUS:
             return "", None
-        now = reference.eval(t_next) if controlling else (NAN, 0.0, 0.0, 0.0)
-        if not controlling:  # still re-arming the amplifier: nothing moves yet; the program simply waits
+        if not controlling:  # still re-arming the amplifier: nothing moves yet
             return f"{cmd.value}: the amplifier is still arming, try again", None
         if cmd is Command.HOLD:
-            return "held", op.hold(now, t_next)
+            ref, end = op.hold(t_next)
+            return "held", (self._entered(ref), end)
         if cmd is Command.RESUME:
-            return "resumed", op.resume(now)
-        return "stopping: going home", op.go_home(now)  # STOP
+            ref, end = op.resume(t_next)
+            return "resumed", (self._entered(ref), end)
+        ref, end = op.go_home(t_next)  # STOP
+        return "stopping: going home", (self._entered(ref), end)
 
     def _answer_waiting(self) -> None:
         """Commands still in the mailbox when the loop ends get the STOPPED cell of the table, not a time-out."""
@@ -551,7 +560,7 @@ class Daemon:
             "max_lateness_us": self.recorder.max_lateness_ns / 1e3,
             "op_state": self.op_state().value,
             "position": self._status_y,
-            "program": self.operation.progress(self._ref_t, self._ref_end),
+            "program": self.operation.progress(self._ref_t),
             "bus": self.driver.stats.as_dict() if hasattr(self.driver.stats, "as_dict") else {},
         }
 

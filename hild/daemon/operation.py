@@ -1,13 +1,16 @@
 """What an operator asked of an ACTIVE daemon: which program runs, whether it is held or going home.
 
-Pure: the loop passes the time and the reference's state in and gets the reference to follow back. The
-supervisor still owns safety (every limit holds whatever runs); this only chooses the reference:
+Pure: the loop passes the time in and gets the reference to follow back. The supervisor still owns safety (every
+limit holds whatever runs); this only chooses the reference. Every program, and the config's own ``[reference]``
+trajectory run as a one-segment program, is a :class:`~hild.model.program.ProgramReference` on the loop's time
+axis (t = 0 where the program was entered), so each command is bumpless and keeps the reference on its checked
+path:
 
 * ``start``: the program's reference, entered with the soft start from the measured position;
-* ``hold``: come to rest from where the reference is (velocity to zero at the hold deceleration), and stay;
-* ``resume``: blend from the rest position back into the program where it was held;
-* ``stop``, and the end of a program: come to rest, then move to the program's home at its stop velocity, then
-  READY (valve null, enable off).
+* ``hold``: program time slows to a stop (velocity to zero along the path), the loop keeps controlling;
+* ``resume``: the mirror image, back to full speed where it was frozen;
+* ``stop``, and the end of a program: brake along the path, ramp to the program's home at its stop velocity,
+  then READY (valve null, enable off).
 """
 
 from __future__ import annotations
@@ -15,28 +18,39 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 from hild.daemon.commands import OpState
 from hild.daemon.supervisor import State
-from hild.model.trajectories import ComeToRest, GoHome, Ref, Shifted, SoftStart, Trajectory
+from hild.model.program import ProgramReference, follow
+from hild.model.trajectories import Trajectory
 
-#: Deceleration of a hold and of the first part of a stop [m/s^2] (within what the cylinder does at 10 MPa).
-HOLD_ACCELERATION = 1.0
-#: Velocity of the move home when a program names none [m/s].
+#: Velocity of the move home, and the acceleration bound of a hold and a stop, for the config's own reference
+#: (a program file names its own) [m/s, m/s^2].
 STOP_VELOCITY = 0.01
+ACCELERATION = 0.5
+#: How often the loop looks again whether a held or resumed program has ended [s].
+RECHECK_S = 0.01
 
 
 @dataclass(frozen=True)
 class ProgramRun:
-    """A test program as the loop runs it: a reference from t = 0, how long it runs (inf: until stopped), its
-    home (None: where it started) and the velocity of the move home."""
+    """A test program as the loop runs it: its compiled reference, and where it came from."""
 
     name: str
-    reference: Trajectory
-    duration: float = math.inf
-    home: float | None = None
-    stop_velocity: float = STOP_VELOCITY
+    reference: ProgramReference
     source: str = ""
+
+    @property
+    def duration(self) -> float:
+        return self.reference.duration
+
+
+def config_program(ref: Trajectory, home: float = 0.0) -> ProgramRun:
+    """The config's ``[reference]`` trajectory as a program that runs until stopped, with home at ``home``."""
+    name = getattr(ref, "name", "reference")
+    prog = follow(ref, name=name, home=home, stop_velocity=STOP_VELOCITY, acceleration=ACCELERATION)
+    return ProgramRun(name, prog, source="config")
 
 
 class Phase(Enum):
@@ -47,17 +61,14 @@ class Phase(Enum):
 
 
 class Operation:
-    """The program side of ACTIVE. Each move returns ``(reference, end)``: what to follow from the next cycle on
-    (its t = 0 is the next cycle) and when it ends [s, inf for never]."""
+    """The program side of ACTIVE. The moves return ``(reference, end)``: the reference to follow on the same time
+    axis, and the time [s] at which the loop should ask :meth:`finished` (inf: never by itself)."""
 
-    def __init__(self, soft_start: float, hold_acceleration: float = HOLD_ACCELERATION) -> None:
-        self.soft_start = soft_start
-        self.hold_acceleration = hold_acceleration
+    def __init__(self) -> None:
         self.phase = Phase.IDLE
         self.armed: ProgramRun | None = None
         self.program: ProgramRun | None = None
-        self.offset = 0.0  # program time at t = 0 of the current reference (RUN)
-        self.started_at = math.nan  # measured position where the program started
+        self.ref: ProgramReference | None = None
         self.completed = 0
 
     def op_state(self, state: State) -> OpState:
@@ -65,67 +76,62 @@ class Operation:
             return OpState(state.name)
         return {Phase.HOLD: OpState.HELD, Phase.HOME: OpState.STOPPING}.get(self.phase, OpState.RUNNING)
 
-    def start(self, program: ProgramRun) -> Trajectory:
+    def start(self, program: ProgramRun) -> ProgramReference:
         """The reference ``start`` hands the loop (its soft start from the measured position is the loop's)."""
         self.program = program
+        self.ref = program.reference
         self.phase = Phase.RUN
-        self.offset = 0.0
-        self.started_at = math.nan
-        return program.reference
+        return self.ref
 
-    def entered(self, y: float) -> float:
-        """The loop began following the program at measured ``y``; returns when it ends [s]."""
-        self.started_at = y
-        return self.program.duration if self.program is not None else math.inf
+    def entered(self) -> float:
+        """The loop began following the program: when to ask whether it ended [s]."""
+        return self.ref.duration if self.ref is not None else math.inf
 
-    def program_time(self, t: float) -> float:
-        return self.offset + t if self.phase is Phase.RUN else self.offset
-
-    def hold(self, now: Ref, t: float) -> tuple[Trajectory, float]:
-        """Freeze the reference where it is: ``now`` is its state at the next cycle, ``t`` its time there."""
-        self.offset = self.program_time(t)
+    def hold(self, t: float) -> tuple[ProgramReference, float]:
+        assert self.ref is not None
+        self.ref = self.ref.hold_at(t)
         self.phase = Phase.HOLD
-        return ComeToRest(now[0], now[1], self.hold_acceleration), math.inf
+        return self.ref, math.inf
 
-    def resume(self, now: Ref) -> tuple[Trajectory, float]:
-        assert self.program is not None
+    def resume(self, t: float) -> tuple[ProgramReference, float]:
+        assert self.ref is not None
+        self.ref = self.ref.resume(t)
         self.phase = Phase.RUN
-        inner = Shifted(self.program.reference, self.offset)
-        return SoftStart(inner, now[0], self.soft_start), self.program.duration - self.offset
+        return self.ref, self._next_check(t)
 
-    def go_home(self, now: Ref) -> tuple[Trajectory, float]:
-        """Stop: come to rest, then move home at the program's stop velocity."""
-        prog = self.program
-        home = prog.home if prog is not None and prog.home is not None else self.started_at
-        if not math.isfinite(home):
-            home = now[0]
-        v = prog.stop_velocity if prog is not None else STOP_VELOCITY
+    def go_home(self, t: float) -> tuple[ProgramReference, float]:
+        """Stop: brake along the path, then ramp home at the program's stop velocity."""
+        assert self.ref is not None
+        self.ref = self.ref.stop_to_home(t)
         self.phase = Phase.HOME
-        g = GoHome(now[0], now[1], home, v, self.hold_acceleration)
-        return g, g.duration
+        return self.ref, self.ref.duration
+
+    def finished(self, t: float) -> float | None:
+        """None if the reference has ended at ``t``, else when to ask again."""
+        if self.ref is None or self.ref.done(t):
+            return None
+        return self._next_check(t)
+
+    def _next_check(self, t: float) -> float:
+        assert self.ref is not None
+        return t + max(RECHECK_S, self.ref.duration - self.ref.program_time(t))
 
     def at_home(self) -> None:
         """The move home ended: the loop goes back to READY."""
         self.completed += 1
         self.phase = Phase.IDLE
-        self.program = None
+        self.program = self.ref = None
 
-    def left(self, t: float, end: float) -> float:
-        return max(0.0, end - t) if math.isfinite(end) else math.inf
+    def dropped(self) -> None:
+        """Out of ACTIVE (a fault, a stop): the program is over."""
+        self.phase = Phase.IDLE
+        self.program = self.ref = None
 
-    def progress(self, t: float, end: float) -> dict[str, object]:
+    def progress(self, t: float) -> dict[str, Any]:
         """Program progress for status and events."""
-        prog = self.program
-        out: dict[str, object] = {"phase": self.phase.value, "armed": self.armed.name if self.armed else ""}
-        if prog is not None:
-            elapsed = self.program_time(t)
-            out.update(
-                name=prog.name,
-                elapsed_s=round(elapsed, 3),
-                duration_s=prog.duration if math.isfinite(prog.duration) else None,
-                left_s=round(max(0.0, prog.duration - elapsed), 3) if math.isfinite(prog.duration) else None,
-            )
-            describe = getattr(prog.reference, "progress", None)
-            if callable(describe) and self.phase is not Phase.HOME:
-                out.update(describe(elapsed))
+        out: dict[str, Any] = {"phase": self.phase.value, "armed": self.armed.name if self.armed else ""}
+        if self.program is not None and self.ref is not None:
+            p = self.ref.progress(t).as_dict()
+            p["segment_name"] = p.pop("name")
+            out.update(name=self.program.name, elapsed_s=round(self.ref.program_time(t), 3), **p)
         return out

@@ -949,6 +949,26 @@ def stop_reference(
     return _stop_pieces(t_now, _Brake(state, acceleration), home, stop_velocity, acceleration, program, count)
 
 
+def follow(
+    ref: Trajectory,
+    *,
+    name: str,
+    home: float,
+    stop_velocity: float,
+    acceleration: float,
+    duration: float = MAX_TOTAL_S,
+) -> ProgramReference:
+    """A plain reference (a config's ``[reference]`` trajectory) run as a one-segment program, so that ``hold``,
+    ``resume`` and ``stop`` act on it as on any program: along its own path, bumplessly."""
+    piece = _Follow(ref, 0.0, duration)
+    piece.label = getattr(ref, "name", name)
+    piece.top_frequency = ref.top_frequency
+    piece.low, piece.high = min(piece.low, -ref.peak), max(piece.high, ref.peak)
+    return ProgramReference(
+        [piece], [0.0], program=name, count=1, home=home, stop_velocity=stop_velocity, acceleration=acceleration
+    )
+
+
 def _stop_pieces(
     t_now: float, brake: _Piece, home: float, stop_velocity: float, acceleration: float, program: str, count: int
 ) -> ProgramReference:
