@@ -139,6 +139,7 @@ def open_daemon(
     setup = None
     session: Session | None = None
     control = None
+    remote = None
     lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig, a latch that can be written
     try:
         if rig is not None:
@@ -165,16 +166,23 @@ def open_daemon(
             clock=clock or time.perf_counter_ns,
             sleep=sleep or time.sleep,
             install_signals=install_signals,
-            mailbox=Mailbox() if ctl_socket is not None or program is not None else None,
+            mailbox=Mailbox() if ctl_socket is not None or program is not None or cfg.remote.enabled else None,
             stop_when_done=stop_when_done,
         )
         if program is not None:
             daemon.operation.armed = program
-        if ctl_socket is not None:
-            control = open_control(daemon, ctl_socket)
+        plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
+        if ctl_socket is not None and plane is not None:
+            control = ControlSocket(ctl_socket, plane).start()
+            daemon.listeners.append(control.publish)
+            log.info("operator commands on %s", ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
         if telemetry or (telemetry is None and cfg.telemetry.enabled):
             session.publisher = _publisher(session, required=bool(telemetry), wait_s=wait_subscriber_s)
+        if cfg.remote.enabled and plane is not None:
+            from hild.daemon.remote import open_remote_control
+
+            remote = open_remote_control(cfg.remote, cfg.rig.name, plane, telemetry=session.publisher)
         if emulator is not None and not lockstep:
             from sim_target.runner import EmulatorThread
 
@@ -183,6 +191,8 @@ def open_daemon(
                 thread.start()
         yield session
     finally:
+        if remote is not None:
+            remote.close()
         if control is not None:
             control.close()
         if thread is not None:
@@ -196,22 +206,21 @@ def open_daemon(
             lock.release()
 
 
-def open_control(daemon: Daemon, path: Path) -> ControlSocket:
-    """The local control socket of ``daemon``: requests validated on its threads, decided by the loop."""
+def control_plane(daemon: Daemon) -> ControlPlane:
+    """The control plane of ``daemon`` (local socket and remote control alike): requests validated on the
+    transport's threads, decided by the loop; a request refused before the loop saw it is an audit event."""
+
     def refused(who: str, command: str, reason: str) -> None:
         daemon.audits.append({"who": who, "command": command, "reason": reason})
 
-    plane = ControlPlane(
+    assert daemon.mailbox is not None
+    return ControlPlane(
         daemon.mailbox,
         lambda command, doc: validate_command(daemon, command, doc),
         status=lambda: dict(daemon.last_status),
         state=lambda: daemon.op_state().value,
         on_refused=refused,
     )
-    sock = ControlSocket(path, plane).start()
-    daemon.listeners.append(sock.publish)
-    log.info("operator commands on %s", path)
-    return sock
 
 
 def validate_command(daemon: Daemon, command: Command, doc: dict[str, Any]) -> Any:
