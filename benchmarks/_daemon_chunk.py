@@ -26,10 +26,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
+    import importlib
+
     import hild
-    from hild.app.embedded import simulate_in_loop
-    from hild.daemon.config import load_config
-    from hild.model.scenario import load_scenario
+
+    def first(*names: str) -> object:  # this tree's module, or where a tree before the layered layout had it
+        for name in names:
+            try:
+                return importlib.import_module(name)
+            except ModuleNotFoundError:
+                continue
+        raise ModuleNotFoundError(names[0])
+
+    simulate_in_loop = first("hild.app.embedded", "hild.embedded").simulate_in_loop  # type: ignore[attr-defined]
+    load_config = first("hild.daemon.config", "hild.config").load_config  # type: ignore[attr-defined]
+    load_scenario = first("hild.model.scenario", "hild.scenario").load_scenario  # type: ignore[attr-defined]
 
     cfg = load_config(
         args.config, {"loop": {"duration": args.seconds, "rate": args.rate}, "can": {"channel": args.channel}}

@@ -31,6 +31,9 @@ def test_the_unit_asks_for_what_the_daemon_does() -> None:
     # a crash restarts into the latched fault (the state directory keeps it), a bad config does not restart
     assert service["Restart"] == "on-failure" and service["StateDirectory"] == "hild"
     assert service["RestartPreventExitStatus"] == "2"
+    # the control socket of hild ctl lives in /run/hild, readable by the group hild only
+    assert service["RuntimeDirectory"] == "hild" and service["RuntimeDirectoryMode"] == "0750"
+    assert service["Group"] == "hild"
     # real time the daemon asks for itself (hild.host.rt): allowed here
     assert service["CPUSchedulingPolicy"] == "fifo" and int(service["CPUSchedulingPriority"]) <= 95
     assert int(service["LimitRTPRIO"]) >= int(service["CPUSchedulingPriority"])
