@@ -30,17 +30,18 @@ def main(argv: list[str] | None = None) -> int:
 
     import hild
 
-    def first(*names: str) -> object:  # this tree's module, or where a tree before the layered layout had it
-        for name in names:
-            try:
-                return importlib.import_module(name)
-            except ModuleNotFoundError:
-                continue
-        raise ModuleNotFoundError(names[0])
-
-    simulate_in_loop = first("hild.app.embedded", "hild.embedded").simulate_in_loop  # type: ignore[attr-defined]
-    load_config = first("hild.daemon.config", "hild.config").load_config  # type: ignore[attr-defined]
-    load_scenario = first("hild.model.scenario", "hild.scenario").load_scenario  # type: ignore[attr-defined]
+    # This tree's modules, or where a tree from before the layered layout had them (by the tree's own files: an
+    # installed editable hild would otherwise lend its newer modules to an older tree's package).
+    layered = (Path(hild.__file__).resolve().parent / "app" / "embedded.py").is_file()
+    names = (
+        ("hild.app.embedded", "hild.daemon.config", "hild.model.scenario")
+        if layered
+        else ("hild.embedded", "hild.config", "hild.scenario")
+    )
+    embedded, config, scenario = (importlib.import_module(n) for n in names)
+    simulate_in_loop = embedded.simulate_in_loop
+    load_config = config.load_config
+    load_scenario = scenario.load_scenario
 
     cfg = load_config(
         args.config, {"loop": {"duration": args.seconds, "rate": args.rate}, "can": {"channel": args.channel}}

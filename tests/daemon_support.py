@@ -57,6 +57,7 @@ def run_sim(
     telemetry: Callable[[Daemon, FakeClock], Any] | None = None,
     mailbox: Mailbox | None = None,
     stop_when_done: bool = False,
+    armed: Any = None,
 ) -> SimRun:
     """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus.
 
@@ -83,6 +84,8 @@ def run_sim(
         mailbox=mailbox,
         stop_when_done=stop_when_done,
     )
+    if armed is not None:  # the program autostart runs (hild sim --program)
+        daemon.operation.armed = armed
     if telemetry is not None:
         daemon.telemetry = telemetry(daemon, clock)
     if on_cycle is not None:

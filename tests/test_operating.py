@@ -5,6 +5,7 @@ effect; standby after start-up and after a reset; hold, resume and stop bumpless
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -202,3 +203,28 @@ def test_a_program_with_an_end_goes_home_and_back_to_standby() -> None:
     t_active = next(e["t_s"] for e in run.report.events if e["to"] == "ACTIVE")
     t_home = [e["t_s"] for e in run.report.events if e["to"] == "READY"][1]
     assert t_home - t_active > SHORT.reference.duration
+
+
+def test_the_demo_program_runs_through_the_daemon_with_an_event_per_segment_and_ends_at_home() -> None:
+    """configs/programs/demo.toml (hold, ramp, sine x5, drive file, repeat, home), checked and run as hild sim
+    --program does: one progress event per top-level segment, in order, then home and READY."""
+    from hild.app.programs import checked_program
+
+    cfg = sim_config(loop={"duration": 0.0})
+    events: list[dict] = []
+
+    def listen(daemon: Daemon, now_ns: int) -> None:
+        if not daemon.listeners:
+            daemon.listeners.append(events.append)
+
+    program = checked_program(cfg, "demo", start=0.0)
+    run = run_sim(cfg, on_cycle=listen, mailbox=Mailbox(), stop_when_done=True, armed=program)
+    segs = [e for e in events if e["event"] == "program" and "segments" in e]
+    assert [e["segment"] for e in segs] == list(range(1, 7)) and segs[0]["segments"] == 6
+    kinds = [re.match(r"segments\[\d+\] \((\w+)\)", e["segment_name"]).group(1) for e in segs]  # type: ignore[union-attr]
+    assert kinds == ["hold", "ramp", "sine", "drive", "repeat", "home"]
+
+    assert [e["to"] for e in run.report.events] == ["READY", "ACTIVE", "READY", "STOPPED"]
+    rows = run.rows[np.isfinite(run.rows["yd"])]
+    assert abs(rows["truth_y"][-1] - program.reference.home) < 1e-4  # at home within 0.1 mm
+    assert np.abs(rows["truth_y"] - rows["yd"]).mean() < 0.05e-3  # tracked the whole program (mu < 0.05 mm)

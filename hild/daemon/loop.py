@@ -462,6 +462,11 @@ class Daemon:
         op, sup = self.operation, self.supervisor
         swap = None
         if ref_done and sup.state is State.ACTIVE and controlling:
+            seg = op.new_segment(t_next)
+            if seg is not None and op.program is not None:
+                self._event(
+                    "program", f"{op.program.name}: segment {seg['segment']} of {seg['segments']}", **seg
+                )
             again = op.finished(t_next)
             if again is not None:
                 swap = (self.reference, again)

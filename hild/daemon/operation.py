@@ -70,6 +70,8 @@ class Operation:
         self.program: ProgramRun | None = None
         self.ref: ProgramReference | None = None
         self.completed = 0
+        self._marks: list[float] = []  # program times at which a top-level segment begins
+        self._segment = -1
 
     def op_state(self, state: State) -> OpState:
         if state is not State.ACTIVE:
@@ -81,11 +83,13 @@ class Operation:
         self.program = program
         self.ref = program.reference
         self.phase = Phase.RUN
+        self._marks = sorted({a for _, _, a, _ in self.ref.segment_spans() if a > 0.0})
+        self._segment = -1
         return self.ref
 
     def entered(self) -> float:
-        """The loop began following the program: when to ask whether it ended [s]."""
-        return self.ref.duration if self.ref is not None else math.inf
+        """The loop began following the program: ask at once (the first segment's event), then at each boundary."""
+        return 0.0 if self.ref is not None else math.inf
 
     def hold(self, t: float) -> tuple[ProgramReference, float]:
         assert self.ref is not None
@@ -113,8 +117,26 @@ class Operation:
         return self._next_check(t)
 
     def _next_check(self, t: float) -> float:
+        """When to ask again: at the next segment boundary or the end, in program time from ``t``."""
         assert self.ref is not None
-        return t + max(RECHECK_S, self.ref.duration - self.ref.program_time(t))
+        s = self.ref.program_time(t)
+        nxt = (
+            next((m for m in self._marks if m > s + 1e-9), self.ref.duration)
+            if self.phase is Phase.RUN
+            else (self.ref.duration)
+        )
+        return t + max(RECHECK_S, nxt - s)
+
+    def new_segment(self, t: float) -> dict[str, Any] | None:
+        """The program's progress if a top-level segment began since the last call (for an event), else None."""
+        if self.ref is None or self.phase is not Phase.RUN:
+            return None
+        p = self.ref.progress(t).as_dict()
+        if p["segment"] == self._segment:
+            return None
+        self._segment = p["segment"]
+        p["segment_name"] = p.pop("name")
+        return p
 
     def at_home(self) -> None:
         """The move home ended: the loop goes back to READY."""
