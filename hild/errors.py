@@ -34,8 +34,8 @@ class SimulationError(HildError, RuntimeError):
     """An offline simulation could not run to its end."""
 
 
-class RecordingError(HildError, ValueError):
-    """A recording given to identification is unusable: what is missing or wrong is named."""
+class RecordingError(ConfigError):
+    """A recording given to identification is unusable: what is missing or wrong is named (bad input: exit 2)."""
 
 
 class ExcitationError(HildError, ValueError):

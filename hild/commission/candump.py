@@ -52,6 +52,8 @@ SIGNALS: dict[str, tuple[str, int, str]] = {
     "p1": ("SENSOR_PRESSURE", 0, "Pa"),
     "p2": ("SENSOR_PRESSURE", 1, "Pa"),
 }
+#: Latest timestamp a log line may carry [s since the epoch, or since the log's start]: year 2286.
+MAX_TIMESTAMP_S = 1e10
 _DROPS = ("wrong_dlc", "bad_crc", "repeated", "jumps", "out_of_range")
 
 
@@ -93,11 +95,15 @@ def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
     pos_id, pres_id = codecs["SENSOR_POSITION"].frame_id, codecs["SENSOR_PRESSURE"].frame_id
     y = p1 = p2 = math.nan
     sensor_faults = 0
+    bad_times = 0
     rows: list[tuple[float, float, float, float, float, bool]] = []
     try:
         for msg in can.LogReader(str(path)):
             r = rx.get(msg.arbitration_id)
             if r is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                continue
+            if not 0.0 <= msg.timestamp <= MAX_TIMESTAMP_S:  # NaN, inf, negative: not a time of this run
+                bad_times += 1
                 continue
             if r.receive(bytes(msg.data)) is not FrameStatus.OK:
                 continue
@@ -118,6 +124,7 @@ def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
         raise RecordingError(f"{source}: not a readable candump log: {err}") from err
     dropped = {k: sum(getattr(r, k) for r in rx.values()) for k in _DROPS}
     dropped["sensor_fault"] = sensor_faults
+    dropped["bad_timestamp"] = bad_times
     if any(dropped.values()):
         log.warning(
             "%s: dropped %s", source, ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in dropped.items() if n)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import logging
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -188,9 +189,11 @@ def from_columns(named: dict[str, np.ndarray], source: str, meta: dict[str, str]
 def read_csv(path: str | Path) -> Recording:
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as err:
         raise RecordingError(f"{p}: cannot be read: {err.strerror or err}") from err
+    except UnicodeDecodeError as err:
+        raise RecordingError(f"{p}: not UTF-8 text (byte {err.start}): not a CSV recording") from err
     meta: dict[str, str] = {}
     lines = text.splitlines()
     i = 0
@@ -203,7 +206,9 @@ def read_csv(path: str | Path) -> Recording:
         raise RecordingError(f"{p}: no header line (expected e.g. t_s,u_V,y_m,p1_Pa,p2_Pa)")
     names = [c.strip() for c in lines[i].split(",")]
     try:
-        data = np.loadtxt(io.StringIO("\n".join(lines[i + 1 :])), delimiter=",", ndmin=2)
+        with warnings.catch_warnings():  # no rows is said below, in words
+            warnings.simplefilter("ignore", UserWarning)
+            data = np.loadtxt(io.StringIO("\n".join(lines[i + 1 :])), delimiter=",", ndmin=2)
     except ValueError as err:
         raise RecordingError(f"{p}: a row is not {len(names)} comma-separated numbers: {err}") from err
     if data.size == 0:
