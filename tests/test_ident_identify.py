@@ -187,7 +187,7 @@ def test_cli_identify_writes_model_plot_and_json(
 
 
 def test_cli_identify_names_a_missing_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["identify", str(tmp_path / "nope.csv")]) == 1
+    assert main(["identify", str(tmp_path / "nope.csv")]) == 2  # a bad input, like a bad argument
     assert "nope.csv' does not exist" in capsys.readouterr().err
     assert main(["identify", str(tmp_path / "nope.csv"), "--out", "x.json"]) == 2
     assert "--out x.json: expected a .toml path" in capsys.readouterr().err

@@ -89,7 +89,7 @@ def test_identify_reads_the_rrd_as_it_reads_the_csv(run: dict[str, Path], capsys
     for argv in ([str(run["rrd"]), "--rig", "bench2"], [str(run["csv"])]):
         code = hild_main(["identify", *argv, "--quiet"])
         outs.append((code, capsys.readouterr().err.partition("unusable for identification")[2]))
-    assert outs[0] == outs[1] and outs[0][0] == 1 and "too short" in outs[0][1] and "NaN" not in outs[0][1]
+    assert outs[0] == outs[1] and outs[0][0] == 2 and "too short" in outs[0][1] and "NaN" not in outs[0][1]
 
 
 def test_rigs_are_told_apart_and_two_runs_in_one_file_are_refused(run: dict[str, Path], tmp_path: Path) -> None:
