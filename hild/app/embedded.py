@@ -42,13 +42,15 @@ def simulate_in_loop(
     sleep: Callable[[float], None] | None = None,
     program: Any = None,
     ctl_socket: Path | None = None,
+    runs_dir: Path | None = None,
 ) -> SimRun:
     """Run the daemon against the embedded emulator (:func:`hild.app.startup.open_daemon` with an
     :class:`EmbeddedRig`). ``controller`` and ``reference`` replace the config's. With ``telemetry`` the run
     publishes (``HildError`` if the Zenoh session cannot be opened), after waiting up to ``wait_subscriber_s``
     for a subscriber. ``clock`` and ``sleep`` replace the loop's (a fake clock runs the lock-step loop as fast as
     it computes; the ``can_log`` timestamps then come from that clock too). ``program``: a checked program
-    started at the first READY (the run ends when it is home, unless ``ctl_socket`` serves operator commands)."""
+    started at the first READY (the run ends when it is home, unless ``ctl_socket`` serves operator commands).
+    ``runs_dir``: record every program run there (default: the config's ``[rig] runs_dir``)."""
     rig = EmbeddedRig(scenario, tuple(faults or ()), seed, can_log)
     with open_daemon(
         cfg,
@@ -62,6 +64,7 @@ def simulate_in_loop(
         program=program,
         stop_when_done=program is not None and ctl_socket is None,
         ctl_socket=ctl_socket,
+        runs_dir=runs_dir,
     ) as session:
         result = session.run()
     values = {f.name: getattr(result, f.name) for f in fields(RunResult)}

@@ -10,6 +10,7 @@ segment and the limit named (``ConfigError``), and nothing is armed.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
@@ -22,4 +23,8 @@ def checked_program(cfg: DaemonConfig, name: str, start: float = math.nan) -> Pr
     ref = program.compile(start=start if math.isfinite(start) else None, rate=cfg.loop.rate)
     limits = program_limits(cfg.safety, cfg.model.nominal, source=str(cfg.source))
     check_program(ref, limits, cfg.model.nominal, cfg.loop.rate)
-    return ProgramRun(program.name, ref, source=program.source)
+    try:  # what the run record keeps beside the rows; the digest is of these bytes
+        text = Path(program.source).read_bytes() if not program.source.startswith("<") else b""
+    except OSError:
+        text = b""
+    return ProgramRun(program.name, ref, source=program.source, file=text)

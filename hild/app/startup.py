@@ -31,6 +31,7 @@ from drivers.base import IODriver
 from drivers.errors import DriverError
 from hild.app import runtime
 from hild.app.rig import EmbeddedRig, FrameTap, open_embedded
+from hild.app.runrecord import RunRecorder, checked_runs_dir
 from hild.daemon.commands import Command, Mailbox
 from hild.daemon.config import DaemonConfig
 from hild.daemon.ctlsocket import ControlPlane, ControlSocket
@@ -120,6 +121,7 @@ def open_daemon(
     ctl_socket: Path | None = None,
     stop_when_done: bool = False,
     program: Any = None,
+    runs_dir: Path | str | None = None,
 ) -> Iterator[Session]:
     """Open everything a daemon run needs, yield the :class:`Session`, undo it all on the way out.
 
@@ -130,7 +132,8 @@ def open_daemon(
     the run goes on without. ``clock`` and ``sleep`` replace the loop's (a fake clock runs a lock-step loop as
     fast as it computes). ``ctl_socket``: serve operator commands there (``hild ctl``); ``program``: a checked
     program that runs at the first READY (``hild sim --program``), ``stop_when_done`` ending the run when it is
-    back home.
+    back home. ``runs_dir``: record every program run there (default: the config's ``[rig] runs_dir``; empty:
+    not recorded; :mod:`hild.app.runrecord`).
     """
     emu_bus = None
     emulator = None
@@ -139,6 +142,9 @@ def open_daemon(
     setup = None
     session: Session | None = None
     control = None
+    recorder = None
+    runs = cfg.rig.runs_dir if runs_dir is None else str(runs_dir)
+    runs_path = checked_runs_dir(cfg, runs) if runs else None  # before anything is opened: a ConfigError
     lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig, a latch that can be written
     try:
         if rig is not None:
@@ -170,6 +176,8 @@ def open_daemon(
         )
         if program is not None:
             daemon.operation.armed = program
+        if runs_path is not None:
+            recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path)
         if ctl_socket is not None:
             control = open_control(daemon, ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
@@ -185,6 +193,8 @@ def open_daemon(
     finally:
         if control is not None:
             control.close()
+        if recorder is not None:  # after the loop: the rows of the last run are in the ring still
+            recorder.close()
         if thread is not None:
             thread.stop()
         runtime.undo_realtime(setup)

@@ -119,6 +119,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         action="store_true",
         help="take operator commands from `hild ctl` during the run (socket <rig>.sock in the runtime directory)",
     )
+    p.add_argument(
+        "--runs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record every program run in DIR: <rig>-<program>-<UTC start>.parquet (what `hild identify` reads), "
+        "the program file and a JSON of digests and outcome (default: the config's [rig] runs_dir; sim.toml: off)",
+    )
     p.add_argument("--telemetry", action="store_true", help="publish telemetry to Zenoh (loopback) while running")
     sim_telemetry.add_options(p)
     p.add_argument(
@@ -153,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         wait_subscriber_s=args.wait_subscriber,
         program=program,
         ctl_socket=ctl,
+        runs_dir=args.runs,
     )
     report, rows, out = sim.report, sim.rows, sim.summary
     if program is not None:

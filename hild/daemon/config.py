@@ -21,6 +21,8 @@ section is the driver's own :class:`drivers.can_config.CanConfig` and ``[telemet
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +63,10 @@ class RigConfig(Section):
 
     name: str = Field("rig", description="the rig's name: [A-Za-z0-9_-], the <rig> of every telemetry key")
     description: str = Field("", description="free text")
+    runs_dir: str = Field(
+        "", max_length=4096,
+        description="where every program run is recorded (Parquet, program file, digests); empty: not recorded",
+    )  # fmt: skip
 
 
 class LoopConfig(Section):
@@ -218,6 +224,7 @@ class DaemonConfig:
     trajectories: Scenario  # its .trajectories hold the reference
     source: str = ""
     remote: RemoteConfig = field(default_factory=RemoteConfig)  # hild.telemetry.remote; off by default
+    digest: str = ""  # sha256 of the config file's bytes (before overrides); "" when not read from a file
 
     def summary(self) -> dict[str, Any]:
         """What the daemon reports about its config (status queries, start-up log)."""
@@ -244,12 +251,13 @@ def load_config(path: str | os.PathLike[str], overrides: dict[str, dict[str, Any
     options) are applied to the raw table before validation, so they are checked like the file itself."""
     p = paths.resolve(str(path), "", what="config") if not Path(path).is_file() else Path(path)
     raw = load_toml(p)
+    digest = hashlib.sha256(p.read_bytes()).hexdigest()
     for section, values in (overrides or {}).items():
         raw.setdefault(section, {})
         if not isinstance(raw[section], dict):
             break
         raw[section].update(values)
-    return config_from_dict(raw, str(p))
+    return dataclasses.replace(config_from_dict(raw, str(p)), digest=digest)
 
 
 def read_file(raw: Any, source: str = "<config>") -> ConfigFile:

@@ -65,6 +65,14 @@ class LockstepPlant(Protocol):
     def step(self, now_ns: int) -> None: ...
 
 
+class RunSink(Protocol):
+    """Records each program run (``hild.app.runrecord``): told on the loop's rare path when a program starts
+    and ends, by cycle; it reads the rows from the ring and writes them off the loop's thread."""
+
+    def opened(self, program: ProgramRun, cycle: int) -> None: ...
+    def closed(self, cycle: int, outcome: str, reason: str) -> None: ...
+
+
 class TelemetrySink(Protocol):
     def service(self, until_ns: int = 0) -> None: ...
     def status(self, status: dict[str, Any]) -> None: ...
@@ -194,6 +202,10 @@ class Daemon:
         self._ref_t = 0.0
         self._ref_end = math.inf
         self._status_y = math.nan
+        #: program runs recorded (``[rig] runs_dir``), or None
+        self.runs: RunSink | None = None
+        self._run_open = False
+        self._run_done = False
 
     # -- the run ---------------------------------------------------------------------------------------------
     def run(self) -> RunReport:
@@ -414,6 +426,7 @@ class Daemon:
             self.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
             if ev.state is not State.ACTIVE:  # out of ACTIVE the program is over (a fault drops it)
                 self.operation.dropped()
+                self._run_closed(ev.state, ev.reason)
             if ev.state is State.READY and ev.previous is State.INIT:
                 self._ready_from_init()
             self._event(
@@ -431,8 +444,23 @@ class Daemon:
             e.state is State.FAULT for e in self.events
         ):
             self._started_once = True
-            self.base_reference = self.operation.start(self.operation.armed or self._default_program())
+            program = self.operation.armed or self._default_program()
+            self.base_reference = self.operation.start(program)
             self.supervisor.request_start()
+            self._run_opened(program)
+
+    def _run_opened(self, program: ProgramRun) -> None:
+        """A program was started (rare path): the run record begins at this cycle."""
+        if self.runs is not None:
+            self._run_open, self._run_done = True, False
+            self.runs.opened(program, self.ring.written - 1)
+
+    def _run_closed(self, state: State, reason: str) -> None:
+        """Out of ACTIVE (or a start that never got there): the run record ends at this cycle."""
+        if self.runs is not None and self._run_open:
+            self._run_open = False
+            outcome = "done" if self._run_done and state is State.READY else state.name.lower()
+            self.runs.closed(self.ring.written - 1, outcome, reason)
 
     def _default_program(self) -> ProgramRun:
         """What ``start`` without a program (and autostart) runs: the config's reference, until stopped; its home
@@ -449,7 +477,8 @@ class Daemon:
         if self.telemetry is not None:
             self.telemetry.event(kind, reason, **fields)
         if self.listeners:
-            doc = {"event": kind, "reason": reason, "t_s": (self.clock() - self.ticker.origin_ns) * 1e-9, **fields}
+            t_s = (self.clock() - self.ticker.origin_ns) * 1e-9
+            doc = {"event": kind, "reason": reason, "t_s": t_s, "cycle": self.ring.written - 1, **fields}
             for listen in self.listeners:
                 listen(doc)
 
@@ -467,6 +496,7 @@ class Daemon:
                 swap = (self.reference, again)
             elif op.phase is Phase.HOME:
                 op.at_home()
+                self._run_done = True
                 sup.request_standby("at home: program done")
                 self._event("program", "at home", state="READY")
             elif op.phase is Phase.RUN:
@@ -484,7 +514,7 @@ class Daemon:
             return swap
         state = self.op_state()
         why = decide(req.command, state)
-        detail: dict[str, Any] = {}
+        detail: dict[str, Any] = {"cycle": self.ring.written - 1}  # the cycle whose rare path took it
         if why is None:
             why, change = self._accept(req, t_next, controlling)
             swap = change or swap
@@ -508,6 +538,7 @@ class Daemon:
             program = req.argument or op.armed or self._default_program()
             self.base_reference = op.start(program)
             sup.request_start()
+            self._run_opened(program)
             return f"starting {program.name}", None
         if cmd is Command.LOAD:
             op.armed = req.argument

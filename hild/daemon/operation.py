@@ -16,7 +16,7 @@ path:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
@@ -40,6 +40,8 @@ class ProgramRun:
     name: str
     reference: ProgramReference
     source: str = ""
+    #: the program file's bytes as they were checked (copied beside the run's recording), b"" for the config's
+    file: bytes = field(default=b"", repr=False)
 
     @property
     def duration(self) -> float:

@@ -1,0 +1,217 @@
+"""Every program run recorded: its rows as Parquet in the runs directory, the program file and digests beside.
+
+A run is one program from the cycle the loop started it to the cycle it left ACTIVE (back home in READY, a
+fault, a stop). For each, in ``[rig] runs_dir`` (``hild sim --runs DIR``)::
+
+    <rig>-<program>-<UTC start, YYYYmmddTHHMMSSZ>.parquet       time, command, position, P1, P2, reference of the
+                                                                controlled cycles: what `hild identify` reads
+    <rig>-<program>-<UTC start>.rows.parquet                    every telemetry row of the run (all columns)
+    <rig>-<program>-<UTC start>.toml                            the program file as it was checked (if from a file)
+    <rig>-<program>-<UTC start>.json                            config and program sha256, start/end cycle, outcome
+
+The loop only tells :class:`RunRecorder` when a run opens and closes (one tuple on a queue, on its rare path).
+The recorder's thread copies the run's rows out of the telemetry ring while the run goes on (every
+:data:`DRAIN_S`, so a run longer than the ring is kept whole) and writes the files after the run closed. The
+ring is written by the loop's thread only; a copy here is one ``bytes`` of a slice (taken under the GIL) and is
+checked against the ring's counter afterwards: rows the writer may have lapped meanwhile are dropped and
+counted as ``rows_lost`` in the JSON, never written as if they were good.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import queue
+import re
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hild import extras
+from hild.daemon.config import DaemonConfig
+from hild.daemon.operation import ProgramRun
+from hild.errors import ConfigError
+from hild.telemetry.ring import TelemetryRing
+from hild.telemetry.schema import ROW_SIZE, rows_to_array
+
+log = logging.getLogger(__name__)
+
+#: How often the recorder copies the rows of an open run out of the ring [s] (the ring holds >= 4 s at 1 kHz).
+DRAIN_S = 0.25
+FORMAT = "hild-run 1"
+_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+
+
+def checked_runs_dir(cfg: DaemonConfig, directory: str | Path) -> Path:
+    """The runs directory, made if missing and probed writable now (not at the end of a run):
+    ``ConfigError`` naming the key and the reason otherwise."""
+    p = Path(directory)
+    extras.require("rig.runs_dir (run recording as Parquet)", "commission", ("pyarrow",))
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".probe-{os.getpid()}"
+        probe.write_bytes(b"probe\n")
+        probe.unlink()
+    except OSError as err:
+        raise ConfigError(
+            f"{cfg.source}: rig.runs_dir = {str(p)!r}: runs cannot be recorded there ({err.strerror or err})"
+        ) from err
+    return p
+
+
+def run_name(rig: str, program: str, start_unix_s: float) -> str:
+    """``<rig>-<program>-<UTC start>``, with anything but ``[A-Za-z0-9_-]`` in the program's name as ``_``."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(start_unix_s))
+    return f"{rig}-{_UNSAFE.sub('_', program)[:64] or 'program'}-{stamp}"
+
+
+class _OpenRun:
+    def __init__(self, program: ProgramRun, cycle: int, unix_s: float) -> None:
+        self.program = program
+        self.start_cycle = cycle
+        self.unix_s = unix_s
+        self.next_seq = cycle  # ring sequence = cycle (one row per cycle from cycle 0)
+        self.chunks: list[bytes] = []
+        self.lost = 0
+
+
+class RunRecorder:
+    """Records the program runs of one daemon into ``directory`` on a thread of its own (:meth:`close` ends it
+    after writing what is still open or pending). ``opened``/``closed`` are the loop's calls."""
+
+    def __init__(self, cfg: DaemonConfig, ring: TelemetryRing, directory: Path) -> None:
+        self.cfg = cfg
+        self.ring = ring
+        self.directory = Path(directory)
+        self.written: list[Path] = []
+        self.failures = 0
+        self._q: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
+        self._reader = ring.reader()
+        self._thread = threading.Thread(target=self._serve, name="hild-runs", daemon=True)
+        self._thread.start()
+
+    # -- the loop's side (rare path: one tuple on a queue) --------------------------------------------------
+    def opened(self, program: ProgramRun, cycle: int) -> None:
+        self._q.put(("open", program, cycle, time.time()))
+
+    def closed(self, cycle: int, outcome: str, reason: str) -> None:
+        self._q.put(("close", cycle, outcome, reason, time.time()))
+
+    # -- the recorder's thread ------------------------------------------------------------------------------
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Write what is pending (a run still open is written as ``outcome = "unfinished"``) and stop."""
+        self._q.put(None)
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.error("run recorder: still writing after %g s; its last run may be incomplete", timeout_s)
+
+    def _serve(self) -> None:
+        run: _OpenRun | None = None
+        while True:
+            try:
+                msg = self._q.get(timeout=DRAIN_S)
+            except queue.Empty:
+                if run is not None:
+                    self._drain(run, self.ring.written)
+                continue
+            if msg is None:
+                if run is not None:
+                    self._finish(run, self.ring.written - 1, "unfinished", "the daemon stopped", time.time())
+                return
+            if msg[0] == "open":
+                if run is not None:  # cannot happen (a start needs READY), but never lose the first
+                    self._finish(run, msg[2] - 1, "unfinished", "another program started", msg[3])
+                run = _OpenRun(msg[1], msg[2], msg[3])
+            elif run is not None:
+                self._finish(run, *msg[1:])
+                run = None
+
+    def _drain(self, run: _OpenRun, end: int) -> None:
+        """Copy the rows ``[run.next_seq, end)`` out of the ring, dropping any the loop may have lapped."""
+        r = self._reader
+        r.seq = run.next_seq
+        first, data, lost = r.take(max(0, end - run.next_seq))
+        after = r.written()
+        n = len(data) // ROW_SIZE
+        unsafe = max(0, after - self.ring.capacity - first)  # slots reused while (or before) we copied
+        if unsafe:
+            cut = min(unsafe, n)
+            data = data[cut * ROW_SIZE :]
+            lost += cut
+        run.lost += lost
+        if data:
+            run.chunks.append(data)
+        run.next_seq = first + n
+
+    def _finish(self, run: _OpenRun, end_cycle: int, outcome: str, reason: str, end_unix_s: float) -> None:
+        self._drain(run, end_cycle + 1)
+        try:
+            self._write(run, end_cycle, outcome, reason, end_unix_s)
+        except Exception:  # a full disk must not take the daemon down: said loudly, counted
+            self.failures += 1
+            log.exception("run recorder: the run of %s could not be written to %s", run.program.name, self.directory)
+
+    def _write(self, run: _OpenRun, end_cycle: int, outcome: str, reason: str, end_unix_s: float) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from hild.commission.recording import Recording
+
+        cfg, prog = self.cfg, run.program
+        stem = run_name(cfg.rig.name, prog.name, run.unix_s)
+        base = self.directory / stem
+        for k in range(2, 100):  # two runs started within one second
+            if not base.with_suffix(".json").exists():
+                break
+            base = self.directory / f"{stem}-{k}"
+        rows = rows_to_array(b"".join(run.chunks))
+        controlled = rows[np.isfinite(rows["yd"])] if rows.size else rows
+        meta = {"rig": cfg.rig.name, "program": prog.name, "config_sha256": cfg.digest}
+        rec = Recording.from_rows(controlled, source=f"hild run {cfg.rig.name} {prog.name}", meta=meta)
+        _atomic(base.with_suffix(".parquet"), rec.write_parquet)
+        table = pa.table({name: rows[name] for name in rows.dtype.names or ()})
+        _atomic(base.with_name(base.name + ".rows.parquet"), lambda p: pq.write_table(table, str(p)))
+        files = [base.with_suffix(".parquet"), base.with_name(base.name + ".rows.parquet")]
+        if prog.file:
+            _atomic(base.with_suffix(".toml"), lambda p: p.write_bytes(prog.file))
+            files.append(base.with_suffix(".toml"))
+        doc = {
+            "format": FORMAT,
+            "rig": cfg.rig.name,
+            "program": prog.name,
+            "program_source": prog.source,
+            "program_sha256": hashlib.sha256(prog.file).hexdigest() if prog.file else "",
+            "config": cfg.source,
+            "config_sha256": cfg.digest,
+            "rate_hz": cfg.loop.rate,
+            "start_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(run.unix_s)),
+            "end_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(end_unix_s)),
+            "start_cycle": run.start_cycle,
+            "end_cycle": end_cycle,
+            "rows": int(rows.size),
+            "controlled_rows": int(controlled.size),
+            "rows_lost": run.lost,
+            "outcome": outcome,
+            "reason": reason,
+            "files": [f.name for f in files],
+        }
+        _atomic(base.with_suffix(".json"), lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
+        self.written.append(base.with_suffix(".json"))
+        log.info("run %s recorded: %d rows, %s (%s)", base.name, rows.size, outcome, self.directory)
+
+
+def _atomic(path: Path, write: Any) -> None:
+    """``write(tmp)`` then rename onto ``path``: a reader never sees half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()

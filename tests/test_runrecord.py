@@ -1,0 +1,91 @@
+"""Every program run leaves its record in the runs directory: Parquet that `hild identify` reads, every telemetry
+row, the program file as checked and a JSON of digests, cycles and outcome (on the simulated clock)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from hild.app.embedded import simulate_in_loop
+from hild.app.programs import checked_program
+from hild.app.runrecord import run_name
+from hild.commission.recording import read_recording
+from hild.errors import ConfigError
+from hild.model.scenario import load_scenario
+from tests.daemon_support import sim_config
+from tests.fakeclock import FakeClock
+
+pytest.importorskip("pyarrow")
+
+SHORT = """\
+[program]
+name = "short step"
+home = 0.0
+stop_velocity = 0.02
+acceleration = 0.5
+
+[[segments]]
+type = "hold"
+seconds = 0.2
+
+[[segments]]
+type = "ramp"
+to = 0.002
+velocity = 0.02
+
+[[segments]]
+type = "home"
+"""
+
+
+def _run(tmp_path: Path, runs: Path) -> tuple[object, Path]:
+    prog_file = tmp_path / "short.toml"
+    prog_file.write_text(SHORT)
+    cfg = sim_config(loop={"duration": 0.0})
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    program = checked_program(cfg, str(prog_file))
+    sim = simulate_in_loop(
+        cfg, load_scenario(cfg.sim.scenario), seed=3, clock=clock, sleep=clock.sleep, program=program, runs_dir=runs
+    )
+    return sim, prog_file
+
+
+def test_a_program_run_leaves_parquet_identify_reads_the_program_and_its_digests(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    sim, prog_file = _run(tmp_path, runs)
+    (meta_file,) = runs.glob("*.json")
+    doc = json.loads(meta_file.read_text())
+    stem = meta_file.stem
+    assert stem.startswith("sim-short_step-") and stem.endswith("Z")
+    assert sorted(p.name for p in runs.iterdir()) == sorted(
+        [f"{stem}.json", f"{stem}.parquet", f"{stem}.rows.parquet", f"{stem}.toml"]
+    )
+    assert doc["outcome"] == "done" and doc["rows_lost"] == 0 and doc["program"] == "short step"
+    assert doc["program_sha256"] == hashlib.sha256(prog_file.read_bytes()).hexdigest()
+    assert (runs / f"{stem}.toml").read_bytes() == prog_file.read_bytes()
+    assert doc["config_sha256"] == hashlib.sha256(Path(doc["config"]).read_bytes()).hexdigest()
+    # the run spans the start (READY) to back in READY: the READY->ACTIVE and ACTIVE->READY transitions inside
+    rows = sim.rows
+    span = rows[(rows["cycle"] >= doc["start_cycle"]) & (rows["cycle"] <= doc["end_cycle"])]
+    assert doc["rows"] == span.size and doc["end_cycle"] > doc["start_cycle"]
+    assert span["state"][0] != span["state"][span.size // 2]  # READY at the start, ACTIVE in the middle
+    rec = read_recording(runs / f"{stem}.parquet")
+    assert rec.n == doc["controlled_rows"] > 200 and rec.yd is not None
+    assert abs(rec.rate - 1000.0) < 1.0 and rec.meta["config_sha256"] == doc["config_sha256"]
+    assert float(abs(rec.y[-1] - 0.0)) < 5e-4  # back home
+    import pyarrow.parquet as pq
+
+    full = pq.read_table(str(runs / f"{stem}.rows.parquet"))
+    assert full.num_rows == doc["rows"] and "lateness_us" in full.column_names
+
+
+def test_run_names_are_safe_and_a_runs_dir_that_cannot_be_written_is_refused_first(tmp_path: Path) -> None:
+    assert run_name("rig1", "a/b c", 0.0) == "rig1-a_b_c-19700101T000000Z"
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    cfg = sim_config(loop={"duration": 0.0})
+    with pytest.raises(ConfigError, match=r"rig.runs_dir = .*file/runs"):
+        simulate_in_loop(cfg, load_scenario(cfg.sim.scenario), runs_dir=blocker / "runs")
