@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import bench_core, bench_telemetry, bench_wakeup, harness
+from benchmarks import bench_core, bench_ctl, bench_telemetry, bench_wakeup, harness
 
 SCRIPTS = sorted(
     p.stem for p in (Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py") if not p.stem.startswith("_")
@@ -36,7 +36,7 @@ def logging_restored() -> Iterator[None]:
 
 
 def test_every_script_is_listed() -> None:
-    assert len(SCRIPTS) == 21 and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert len(SCRIPTS) == 23 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
 
 
 @pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")  # the test module imported some
@@ -96,3 +96,16 @@ def test_bench_wakeup_tiny(tmp_path: Path) -> None:
     argv = ["--seconds", "0.2", "--chunk", "0.1", "--no-fifo", "--margins", "200", "--json", str(out)]
     assert bench_wakeup.main(argv) == 0
     assert json.loads(out.read_text())
+
+
+def test_bench_ctl_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ctl.json"
+    argv = ["--rounds", "1", "--round", "0.2", "--starts", "1", "--rate", "200", "--clients", "2", "--json", str(out)]
+    assert bench_ctl.main(argv) == 0
+    r = json.loads(out.read_text())
+    idle, loaded = r["variants"]["idle"], r["variants"]["loaded"]
+    assert idle["cycles"] > 100 and loaded["cycles"] > 100 and idle["p99_ratio"] == 1.0
+    assert loaded["decided_per_s"] > 0 and loaded["errors"] == 0 and idle["commands_per_s"] == 0
+    (start,) = r["starts"]
+    assert start["cycles_to_active"] >= 1 and start["active_cycle"] > start["take_cycle"]
+    assert "| loaded |" in capsys.readouterr().out
