@@ -41,7 +41,7 @@ from benchmarks import harness
 REFUSED = "reset"  # refused while RUNNING: "nothing is latched"
 
 
-def _child(sock: Path, out: Path) -> int:
+def _child(sock: Path, out: Path, switch_s: float) -> int:
     """The daemon, as ``hild sim --ctl`` runs it, until SIGTERM; then its rows to ``out`` (.npz)."""
     import numpy as np
 
@@ -50,6 +50,8 @@ def _child(sock: Path, out: Path) -> int:
     from hild.host.logsetup import configure_logging
     from hild.model.scenario import load_scenario
 
+    if switch_s > 0:
+        sys.setswitchinterval(switch_s)
     configure_logging(logging.WARNING)  # as `hild sim`: every refused command is a warning on the loop's rare path
     cfg = load_config(
         "sim",
@@ -62,7 +64,8 @@ def _child(sock: Path, out: Path) -> int:
     )
     sim = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario), seed=1, ctl_socket=sock)
     r = sim.rows
-    np.savez(out, cycle=r["cycle"], lateness_us=r["lateness_us"], overruns=r["overruns"], state=r["state"])
+    keep = ("cycle", "lateness_us", "compute_us", "overruns", "state")
+    np.savez(out, **{k: r[k] for k in keep})
     return 0
 
 
@@ -151,10 +154,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=1000.0, help="refused commands per second when loaded")
     p.add_argument("--clients", type=int, default=4, help="connections sharing the load (default 4)")
     p.add_argument("--starts", type=int, default=3, help="start -> ACTIVE measurements (default 3)")
+    p.add_argument(
+        "--switch-interval", type=float, default=0.0, metavar="S",
+        help="the daemon process's sys.setswitchinterval (default: Python's, 0.005 s)",
+    )  # fmt: skip
     p.add_argument("--child", nargs=2, metavar=("SOCKET", "OUT"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
-        return _child(Path(a.child[0]), Path(a.child[1]))
+        return _child(Path(a.child[0]), Path(a.child[1]), a.switch_interval)
     if not (a.rounds >= 1 and 0.05 <= a.round <= 60 and 1 <= a.rate <= 20_000 and 1 <= a.clients <= 16):
         p.error("--rounds >= 1, --round 0.05..60 s, --rate 1..20000, --clients 1..16")
     import numpy as np
@@ -164,9 +171,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-ctl-") as tmp:
         sock, out, log = Path(tmp) / "rig.sock", Path(tmp) / "rows.npz", Path(tmp) / "daemon.log"
         env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+        argv_child = [sys.executable, "-m", "benchmarks.bench_ctl", "--child", str(sock), str(out)]
+        argv_child += ["--switch-interval", str(a.switch_interval)]
         log_file = log.open("w")  # a file, not a pipe: the child's log must never block its loop
         child = subprocess.Popen(
-            [sys.executable, "-m", "benchmarks.bench_ctl", "--child", str(sock), str(out)],
+            argv_child,
             cwd=Path(__file__).resolve().parents[1],
             env=env,
             stdout=subprocess.DEVNULL,
@@ -217,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"bench_ctl: the daemon child failed ({child.returncode}):\n{tail}")
         rows = np.load(out)
     cycle, late, over, state = rows["cycle"], rows["lateness_us"], rows["overruns"], rows["state"]
+    rows_compute = rows["compute_us"]
     active = int(State.ACTIVE)
     for s in starts:
         after = np.flatnonzero((cycle >= s["take_cycle"]) & (state == active))
@@ -232,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             idx = np.flatnonzero(inside)
             overruns += int(over[idx[-1]] - over[idx[0] - 1]) if idx.size and idx[0] > 0 else 0
         q = harness.quantiles_us([int(x * 1e3) for x in late[sel]])
+        work = harness.quantiles_us([int(x * 1e3) for x in rows_compute[sel]])
         runs = achieved[name]
         wall = sum(x["wall_s"] for x in runs)
         stats[name] = {
@@ -241,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
             "p50_us": q["p50"],
             "p99_us": q["p99"],
             "p999_us": q["p999"],
+            "compute_us": work,  # read to telemetry row: the loop's own work, without its rare path
             "commands_per_s": sum(x["decided"] + x["busy"] + x["other"] for x in runs) / wall if wall else 0.0,
             "decided_per_s": sum(x["decided"] for x in runs) / wall if wall else 0.0,
             "busy_per_s": sum(x["busy"] for x in runs) / wall if wall else 0.0,
@@ -251,15 +263,16 @@ def main(argv: list[str] | None = None) -> int:
     to_active = [s["cycles_to_active"] for s in starts]
     result = {"rate_hz": 1000.0, "rounds": a.rounds, "round_s": a.round, "target_rate": a.rate, "variants": stats,
               "starts": starts, "cycles_to_active": to_active}  # fmt: skip
-    head = "| variant | cycles | overruns | lateness p50 / p99 / p99.9 / max [us] | p99 / idle | cmds/s (decided, busy)"
+    head = "| variant | cycles | overruns | lateness p50 / p99 / p99.9 / max [us] | p99 / idle "
+    head += "| cmds/s (decided, busy) | compute p50 / p99 [us]"
     print(head + " |")
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for name, s in stats.items():
         q = s["lateness_us"]
         print(
             f"| {name} | {s['cycles']} | {s['overruns']} | {q['p50']:.1f} / {q['p99']:.1f} / {q['p999']:.1f} / "
             f"{q['max']:.0f} | {s['p99_ratio']:.2f} | {s['commands_per_s']:.0f} ({s['decided_per_s']:.0f}, "
-            f"{s['busy_per_s']:.0f}) |"
+            f"{s['busy_per_s']:.0f}) | {s['compute_us']['p50']:.0f} / {s['compute_us']['p99']:.0f} |"
         )
     rtts = ", ".join(f"{s['rtt_ms']:.1f}" for s in starts)
     print(f"start -> ACTIVE: {to_active} cycles after the loop took it; start round trip {rtts} ms")
