@@ -89,3 +89,18 @@ def test_run_names_are_safe_and_a_runs_dir_that_cannot_be_written_is_refused_fir
     cfg = sim_config(loop={"duration": 0.0})
     with pytest.raises(ConfigError, match=r"rig.runs_dir = .*file/runs"):
         simulate_in_loop(cfg, load_scenario(cfg.sim.scenario), runs_dir=blocker / "runs")
+
+
+def test_hild_sim_runs_option_records_the_program_run(tmp_path: Path) -> None:
+    from hild.cli import main as hild
+    from tests.fakeclock import hild_sim_on
+
+    prog_file = tmp_path / "short.toml"
+    prog_file.write_text(SHORT)
+    runs = tmp_path / "runs"
+    with hild_sim_on(FakeClock(read_cost_ns=2_000, keep_sleeps=False)):
+        assert hild(["sim", "--program", str(prog_file), "--runs", str(runs), "--seed", "2"]) == 0
+    (meta_file,) = runs.glob("sim-short_step-*.json")
+    doc = json.loads(meta_file.read_text())
+    assert doc["outcome"] == "done" and doc["config"].endswith("sim.toml")
+    assert read_recording(meta_file.with_suffix(".parquet")).n == doc["controlled_rows"]
