@@ -43,7 +43,7 @@ freq = st.floats(0.2, 3.0)
 
 def _cyclic_len(kind: str) -> st.SearchStrategy[dict[str, Any]]:
     if kind == "chirp":
-        return st.fixed_dictionaries({}, optional={"seconds": st.floats(1.0, 3.0)})
+        return st.fixed_dictionaries({}, optional={"seconds": st.floats(0.5, 1.0)})  # at most the sweep (>= 1 s)
     return st.one_of(
         st.fixed_dictionaries({"cycles": st.integers(1, 3)}), st.fixed_dictionaries({"seconds": st.floats(1.0, 3.0)})
     )
@@ -247,6 +247,7 @@ def test_structure_problems_are_named() -> None:
         [{"type": "sine", "amplitude": 0.001, "frequency": 1.0}]
     )
     assert "segments[0] (chirp): unknown key 'cycles'" in refused([{**VALID["chirp"], "cycles": 2}])
+    assert "longer than the sweep" in refused([{**VALID["chirp"], "seconds": 5.0}])  # acceleration jumps past it
     assert "segments[0] (multisine): components[1] = [0.001, -1.0]" in refused(
         [{"type": "multisine", "components": [[0.001, 1.0], [0.001, -1.0]], "cycles": 1}]
     )

@@ -113,7 +113,9 @@ def test_every_event_key_is_documented(sent: dict[str, Any]) -> None:
     documented = {r[0].strip("`") for r in table_rows(section("Events (`hild/<rig>/events`)"))}
     state_events = [e for e in sent["events"] if e["kind"] in ("state", "fault")]
     assert [e["state"] for e in state_events] == ["READY", "ACTIVE", "STOPPED"]
-    assert all(set(e) == documented - {"command", "who", "accepted"} for e in state_events)
+    operator_only = {"command", "who", "accepted", "segment", "segments", "segment_name", "cycles_done", "cycles"}
+    operator_only |= {"seconds_left", "held", "done"}
+    assert all(set(e) == documented - operator_only for e in state_events)
     assert all(set(e) <= documented for e in sent["events"])  # every key any event carries
     for e in sent["events"]:  # and what the daemon sends passes the viewer's own checks
         guard.check_event(guard.parse_json(json.dumps(e).encode()), e["rig"])

@@ -492,7 +492,7 @@ class Daemon:
         swap = None
         if ref_done and sup.state is State.ACTIVE and controlling:
             seg = op.new_segment(t_next)
-            if seg is not None and op.program is not None:
+            if seg is not None and op.program is not None and op.program.source != "config":
                 self._event(
                     "program", f"{op.program.name}: segment {seg['segment']} of {seg['segments']}", **seg
                 )

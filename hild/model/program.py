@@ -221,6 +221,15 @@ class ChirpSegment(_Segment):
     offset: float | None = _key(None, unit="m", doc="centre (default: where the segment starts)", **_POS)
     blend: float | None = _key(None, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
 
+    @model_validator(mode="after")
+    def _within_the_sweep(self) -> ChirpSegment:
+        # Past its sweep a chirp holds f1: the rate of its frequency drops to 0 there, a jump in acceleration.
+        if self.seconds is not None and self.seconds > self.sweep:
+            raise ValueError(
+                f"seconds = {self.seconds!r} is longer than the sweep = {self.sweep!r} s (at most the sweep)"
+            )
+        return self
+
 
 class DriveSegment(_Segment):
     type: Literal["drive"]
