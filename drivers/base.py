@@ -1,7 +1,9 @@
 """The IO contract between the daemon's loop and the rig: :class:`IODriver`, :class:`Measurement`, stats.
 
 The loop owns time: it passes its own monotonic clock (``now_ns``, e.g. ``time.monotonic_ns()``) into every
-call, and the driver measures sample ages on that clock, never on frame timestamps. ``read`` updates one
+call, and the driver measures sample ages on that clock. A subclass dates each frame on it (``now_ns`` of the
+read, or earlier by the time the frame waited in the receive queue, from its receive timestamp: see
+:class:`~drivers.can_driver.CanDriver`), so a backed-up queue shows as old samples, not fresh ones. ``read`` updates one
 preallocated :class:`Measurement` in place and returns it; ``write`` and ``heartbeat`` report a frame that
 could not be queued by returning False and counting it, never by raising into the loop. Bad input frames are
 never exceptions: they show up as statuses and counts.
@@ -10,8 +12,8 @@ Like python-can's ``BusABC`` (whose ``recv`` owns the filtering and timeouts and
 ``_recv_internal``), the base class owns the policy and subclasses only do IO: :meth:`IODriver.read` is a template
 method that resets the per-read counts, calls the subclass's :meth:`IODriver._read_frames` (drain and decode, each
 frame reported to :meth:`IODriver._arrived`), then sets every sample's age and validity and the loss and overwrite
-counts. The base class also does idempotent :meth:`IODriver.close`, the context manager, and the open/closed
-state.
+counts, and rejects implausible samples (:meth:`IODriver.set_plausibility`). The base class also does
+idempotent :meth:`IODriver.close`, the context manager, and the open/closed state.
 """
 
 from __future__ import annotations
@@ -41,21 +43,21 @@ class Sample:
     Attributes
     ----------
     age_ns : int
-        ``now_ns`` of this read minus ``now_ns`` of the read that took the sample (:data:`NO_SAMPLE_AGE_NS` if
-        none yet); resolution is one read.
+        ``now_ns`` of this read minus :attr:`sample_ns` (:data:`NO_SAMPLE_AGE_NS` if none yet).
     status : FrameStatus
         Status of the last frame of that message seen (OK if none was bad).
     valid : bool
         A sample exists, the last frame seen was OK, and the sensor reports no fault.
     sensor : int
         The sensor's own status (:class:`~drivers.states.SensorStatus`; OK for inputs without a self-check).
-    bad, lost, overwritten : int
-        This read: frames that were not OK, frames inferred lost from the alive counter, and accepted samples
-        replaced by a newer one.
+    bad, lost, overwritten, implausible : int
+        This read: frames that were not OK, frames inferred lost from the alive counter, accepted samples
+        replaced by a newer one, and samples rejected as implausible (the sample keeps its previous values).
     has_sample : bool
         A frame has been accepted since the driver was made.
     sample_ns : int
-        ``now_ns`` of the read that accepted the newest sample.
+        When the newest sample was received, on the loop's clock: ``now_ns`` of the read that took it, less the
+        time it waited in the receive queue where the driver knows it.
     """
 
     __slots__ = (
@@ -63,6 +65,7 @@ class Sample:
         "bad",
         "fresh",
         "has_sample",
+        "implausible",
         "lost",
         "overwritten",
         "sample_ns",
@@ -76,33 +79,35 @@ class Sample:
         self.status = FrameStatus.OK
         self.valid = False
         self.sensor = int(SensorStatus.OK)
-        self.bad = self.lost = self.overwritten = 0
+        self.bad = self.lost = self.overwritten = self.implausible = 0
         self.fresh = False  # accepted a frame during this read
         self.has_sample = False
         self.sample_ns = 0
 
 
 class PositionSample(Sample):
-    """``y``: rod position [m] (NaN before the first sample)."""
+    """``y``: rod position [m] (NaN before the first sample); ``y_rejected``: the value of the sample this read
+    rejected as implausible (valid while ``implausible``), for the limit checks."""
 
-    __slots__ = ("y",)
+    __slots__ = ("y", "y_rejected")
 
     def __init__(self) -> None:
         super().__init__()
-        self.y = math.nan
+        self.y = self.y_rejected = math.nan
 
     def __repr__(self) -> str:
         return f"PositionSample(y={self.y!r} m, valid={self.valid}, age={self.age_ns} ns, {self.status.name})"
 
 
 class PressureSample(Sample):
-    """``p1``, ``p2``: chamber pressures [Pa] (NaN before the first sample)."""
+    """``p1``, ``p2``: chamber pressures [Pa] (NaN before the first sample); ``p1_rejected``, ``p2_rejected``:
+    the values of the sample this read rejected as implausible (valid while ``implausible``)."""
 
-    __slots__ = ("p1", "p2")
+    __slots__ = ("p1", "p1_rejected", "p2", "p2_rejected")
 
     def __init__(self) -> None:
         super().__init__()
-        self.p1 = self.p2 = math.nan
+        self.p1 = self.p2 = self.p1_rejected = self.p2_rejected = math.nan
 
     def __repr__(self) -> str:
         return (
@@ -141,20 +146,33 @@ class Measurement:
     frames, overwritten, bad : int
         Frames taken off the receive queue by this read, valid samples replaced by a newer one of the same
         message within this read, and frames of the inputs that were not OK in this read.
+    implausible : int
+        Position and pressure samples this read rejected as implausible (:meth:`IODriver.set_plausibility`).
     truncated : bool
         This read stopped at the driver's frames-per-read bound; frames remain queued.
     read_ns : int
         ``now_ns`` of this read.
     """
 
-    __slots__ = ("amp", "bad", "bus_state", "frames", "overwritten", "position", "pressure", "read_ns", "truncated")
+    __slots__ = (
+        "amp",
+        "bad",
+        "bus_state",
+        "frames",
+        "implausible",
+        "overwritten",
+        "position",
+        "pressure",
+        "read_ns",
+        "truncated",
+    )
 
     def __init__(self) -> None:
         self.position = PositionSample()
         self.pressure = PressureSample()
         self.amp = AmpSample()
         self.bus_state = BusState.ACTIVE
-        self.frames = self.overwritten = self.bad = 0
+        self.frames = self.overwritten = self.bad = self.implausible = 0
         self.truncated = False
         self.read_ns = 0
 
@@ -194,6 +212,8 @@ class DriverStats:
         out), other send errors, and receive calls that raised.
     truncated_reads : int
         Reads that stopped at the frames-per-read bound.
+    implausible : int
+        Position and pressure samples rejected as implausible.
     """
 
     __slots__ = (
@@ -204,6 +224,7 @@ class DriverStats:
         "error_frames",
         "error_passive_events",
         "foreign_frames",
+        "implausible",
         "lost_frames",
         "overwritten",
         "rx_bad",
@@ -223,7 +244,7 @@ class DriverStats:
         self.error_frames = self.bus_off_events = self.error_passive_events = self.controller_overflows = 0
         self.bus_state = BusState.ACTIVE
         self.enobufs = self.tx_full = self.tx_errors = self.rx_errors = 0
-        self.truncated_reads = 0
+        self.truncated_reads = self.implausible = 0
 
     def as_dict(self) -> dict[str, object]:
         """A plain copy for logs and telemetry (allocates; not for the hot path)."""
@@ -249,6 +270,37 @@ class IODriver(ABC):
         self.stats = DriverStats()
         m = self.measurement
         self._samples = (m.position, m.pressure, m.amp)
+        # Plausibility (set_plausibility): largest change per ns, the shortest interval credited, the last
+        # accepted position and pressures with their receive times (seen: a reference exists), and the last
+        # rejected finite ones (pending: a new level that the next sample may confirm).
+        self._dy_ns = self._dp_ns = math.inf
+        self._dt_min_ns = 1
+        self._y = self._p1 = self._p2 = self._y_rej = self._p1_rej = self._p2_rej = 0.0
+        self._y_ns = self._p_ns = self._y_rej_ns = self._p_rej_ns = 0
+        self._y_from_ns = self._p_from_ns = 0  # receive time of the accepted sample before the reference
+        self._y_seen = self._p_seen = self._y_pending = self._p_pending = False
+
+    def set_plausibility(self, max_velocity: float, max_pressure_rate: float, min_interval_s: float) -> None:
+        """Reject a position or pressure sample whose change from the last accepted one implies a velocity
+        above ``max_velocity`` [m/s] or a pressure rate above ``max_pressure_rate`` [Pa/s] (``inf``: no bound)
+        over their receive times, at least ``min_interval_s`` [s] apart (the loop's period). Non-finite values
+        are rejected always. A rejected sample keeps its previous values and age and counts in ``implausible``;
+        the supervisor trips on a streak of them. A rejected finite sample is kept as a candidate: the next
+        sample that is plausible from it (not from the last accepted one) is accepted, so one outlier is held
+        off, and a real step (a stalled host catching up, a sensor offset) costs one sample, not a trip.
+
+        The interval credited runs from the receive time of the accepted sample *before* the reference: the
+        reference was measured after that one was sent and by its own receive time, and a frame that arrived
+        late (a stalled sender catching up) must not count as newer than it may be. In steady flow that is
+        two sample periods, so at 1 kHz the shipped bounds reject a position jump above ~2.5 mm."""
+        for name, value in (("max_velocity", max_velocity), ("max_pressure_rate", max_pressure_rate)):
+            if not value > 0.0:  # also NaN
+                raise DriverOperationError(f"plausibility {name} = {value!r}: expected a number > 0 (inf: none)")
+        if not 0.0 < min_interval_s <= 1.0:
+            raise DriverOperationError(f"plausibility min_interval_s = {min_interval_s!r}: expected (0, 1] s")
+        self._dy_ns = max_velocity * 1e-9
+        self._dp_ns = max_pressure_rate * 1e-9
+        self._dt_min_ns = max(1, round(min_interval_s * 1e9))
 
     @property
     def is_open(self) -> bool:
@@ -296,6 +348,7 @@ class IODriver(ABC):
         """
         pos, pres, amp = self._samples
         pos.bad = pos.lost = pos.overwritten = pres.bad = pres.lost = pres.overwritten = 0
+        pos.implausible = pres.implausible = 0
         amp.bad = amp.lost = amp.overwritten = 0
         pos.fresh = pres.fresh = amp.fresh = False
         frames, truncated = self._read_frames(now_ns)
@@ -304,6 +357,10 @@ class IODriver(ABC):
         if truncated:
             stats.truncated_reads += 1
         m.bus_state = stats.bus_state
+        if pos.fresh:
+            self._plausible_position(pos)
+        if pres.fresh:
+            self._plausible_pressure(pres)
         # Unrolled over the three inputs: this runs every cycle.
         if pos.has_sample:
             pos.age_ns = now_ns - pos.sample_ns
@@ -317,8 +374,72 @@ class IODriver(ABC):
         m.overwritten = over = pos.overwritten + pres.overwritten + amp.overwritten
         m.bad = pos.bad + pres.bad + amp.bad
         stats.overwritten += over
+        m.implausible = implausible = pos.implausible + pres.implausible
+        if implausible:
+            stats.implausible += implausible
         stats.lost_frames += pos.lost + pres.lost + amp.lost
         return m
+
+    def _plausible_position(self, s: PositionSample) -> None:
+        y, t = s.y, s.sample_ns
+        dt = t - self._y_from_ns
+        if dt < self._dt_min_ns:
+            dt = self._dt_min_ns
+        bound = self._dy_ns * dt
+        dy = y - self._y if self._y_seen else y - y  # NaN for a non-finite value
+        if -bound <= dy <= bound:
+            self._y_from_ns = self._y_ns if self._y_seen else t
+            self._y, self._y_ns, self._y_seen, self._y_pending = y, t, True, False
+            return
+        if self._y_pending:
+            dt = t - self._y_rej_ns
+            if dt < self._dt_min_ns:
+                dt = self._dt_min_ns
+            bound = self._dy_ns * dt
+            if -bound <= y - self._y_rej <= bound:  # confirms the rejected one: a new level
+                self._y_from_ns = self._y_rej_ns
+                self._y, self._y_ns, self._y_seen, self._y_pending = y, t, True, False
+                return
+        self._y_pending = y - y == 0.0  # finite
+        self._y_rej, self._y_rej_ns = y, t
+        s.implausible = 1
+        s.fresh = False
+        s.y_rejected = y
+        s.y, s.sample_ns, s.has_sample = (self._y, self._y_ns, True) if self._y_seen else (math.nan, 0, False)
+
+    def _plausible_pressure(self, s: PressureSample) -> None:
+        p1, p2, t = s.p1, s.p2, s.sample_ns
+        dt = t - self._p_from_ns
+        if dt < self._dt_min_ns:
+            dt = self._dt_min_ns
+        bound = self._dp_ns * dt
+        if self._p_seen:
+            d1, d2 = p1 - self._p1, p2 - self._p2
+        else:
+            d1, d2 = p1 - p1, p2 - p2
+        if -bound <= d1 <= bound and -bound <= d2 <= bound:
+            self._p_from_ns = self._p_ns if self._p_seen else t
+            self._p1, self._p2, self._p_ns, self._p_seen, self._p_pending = p1, p2, t, True, False
+            return
+        if self._p_pending:
+            dt = t - self._p_rej_ns
+            if dt < self._dt_min_ns:
+                dt = self._dt_min_ns
+            bound = self._dp_ns * dt
+            if -bound <= p1 - self._p1_rej <= bound and -bound <= p2 - self._p2_rej <= bound:
+                self._p_from_ns = self._p_rej_ns
+                self._p1, self._p2, self._p_ns, self._p_seen, self._p_pending = p1, p2, t, True, False
+                return
+        self._p_pending = p1 - p1 == 0.0 and p2 - p2 == 0.0
+        self._p1_rej, self._p2_rej, self._p_rej_ns = p1, p2, t
+        s.implausible = 1
+        s.fresh = False
+        s.p1_rejected, s.p2_rejected = p1, p2
+        if self._p_seen:
+            s.p1, s.p2, s.sample_ns = self._p1, self._p2, self._p_ns
+        else:
+            s.p1 = s.p2 = math.nan
+            s.sample_ns, s.has_sample = 0, False
 
     def _arrived(self, sample: Sample, status: FrameStatus, lost: int, now_ns: int) -> None:
         """Account one frame of ``sample``'s message (called by :meth:`_read_frames`, after it wrote the values of

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -64,6 +65,20 @@ class CanDriver(IODriver):
         The loaded DBC (default: loaded from ``config.dbc``, or the shipped one).
     bus_factory : callable, optional
         Makes the bus from keyword arguments; ``can.Bus`` by default, always with ``ignore_config=True``.
+    rx_clock : callable, optional
+        Now on the clock of the receive timestamps (``Message.timestamp``) [s]: ``time.time`` by default, the
+        clock of SocketCAN's kernel timestamps and of python-can's virtual bus. Injected where frames carry
+        another clock (the lock-step emulator on a fake clock stamps them on the loop's own clock).
+    rx_lag_floor : float
+        Queue lag [s] up to which a frame counts as received at its read (default 2 ms).
+
+    Freshness from the frame: each read takes ``rx_clock()`` once; an input frame's lag is that minus its
+    ``Message.timestamp``. A lag above ``rx_lag_floor`` dates the sample ``lag`` before the read on the loop's
+    clock, so a frame that waited in a backed-up queue is as old as it is; a smaller one (the receive path's
+    own latency) leaves the age at the read's resolution. Only the difference of two readings of the receive
+    clock is used, never its absolute value, so it needs no mapping onto the loop's clock: a step of the wall
+    clock between a frame's arrival and its read misjudges that frame once (forward: older, which is safe;
+    backward: clamped to the read). A lag that is not a number reads as 1000 s (stale).
     """
 
     def __init__(
@@ -71,6 +86,8 @@ class CanDriver(IODriver):
         config: CanConfig | None = None,
         protocol: Protocol | None = None,
         bus_factory: Callable[..., can.BusABC] = can.Bus,
+        rx_clock: Callable[[], float] = time.time,
+        rx_lag_floor: float = 2e-3,
     ) -> None:
         super().__init__()
         self.config = config if config is not None else CanConfig()
@@ -100,6 +117,10 @@ class CanDriver(IODriver):
         self._bus_factory = bus_factory
         self._bus: can.BusABC | None = None
         self._max_frames = self.config.max_frames_per_read
+        if not 0.0 <= rx_lag_floor <= 1.0:
+            raise DriverConfigError(f"rx_lag_floor = {rx_lag_floor!r}: expected a number in [0, 1] s")
+        self._rx_clock = rx_clock
+        self._lag_floor = rx_lag_floor
         self._bits = self._bits_worst = 0
         self._load_since_ns: int | None = None
 
@@ -155,7 +176,7 @@ class CanDriver(IODriver):
     # -- hot path ----------------------------------------------------------------------------------------
 
     def _read_frames(self, now_ns: int) -> tuple[int, bool]:
-        """Drain the receive queue (bounded) and decode each frame; never blocks."""
+        """Drain the receive queue (bounded) and decode each frame, dated by its receive timestamp; never blocks."""
         recv = self._require_bus().recv
         if self._load_since_ns is None:
             self._load_since_ns = now_ns  # the bus-load window starts at the first read
@@ -163,6 +184,8 @@ class CanDriver(IODriver):
         rx_frames, rx_bad, inputs, arrived = stats.rx_frames, stats.rx_bad, self._inputs, self._arrived
         frames = bits = worst = 0
         truncated = False
+        rx_now = self._rx_clock()
+        floor = self._lag_floor
         try:
             while True:
                 if frames >= self._max_frames:
@@ -192,7 +215,14 @@ class CanDriver(IODriver):
                 status = rx.receive(msg.data)
                 if status is _OK:
                     inp.put(inp.sample, inp.values)
-                arrived(inp.sample, status, rx.lost - lost, now_ns)
+                lag = rx_now - msg.timestamp
+                if lag <= floor:
+                    stamp = now_ns
+                elif lag < 1e3:
+                    stamp = now_ns - int(lag * 1e9)
+                else:  # also NaN
+                    stamp = now_ns - 1_000_000_000_000
+                arrived(inp.sample, status, rx.lost - lost, stamp)
         except (can.CanError, OSError) as err:
             stats.rx_errors += 1
             log.debug("CAN receive failed: %s", err)

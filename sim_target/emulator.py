@@ -7,7 +7,7 @@
    last one at or before the previous call's ``now_ns``: in lock-step, the cycle in which the loop sent them;
    stepped on a real clock, up to one step period before they arrived); every other frame (heartbeat, error
    frames, foreign IDs, extended, remote or FD frames) is ignored and counted;
-2. send the error frames of bus-wide faults that are due;
+2. send the error frames of bus-wide faults that are due, and a backlog fault's junk frames;
 3. integrate the plant on its grid (:mod:`sim_target.plant_node`) up to the last instant at or before
    ``now_ns``, running the amplifier's watchdog at every instant and, at every instant, sampling and sending
    the messages that are due (:mod:`sim_target.sensors`) with noise, faults and the encoding's quantisation;
@@ -155,16 +155,20 @@ class Emulator:
             stats.clock_backwards += 1
             return
         self._now = now
+        outbox = self.outbox
         node = self._node
         self._drain(node.t_ns)
         bus_faults = self._bus_faults
         if bus_faults is not None and now >= bus_faults.next_ns:
-            bus_faults.run(now, self.outbox.send_error)
+            bus_faults.run(now, outbox.send_error)
+        for f in self.faults.backlog:  # empty unless a backlog fault is planned
+            if f.active(now):
+                outbox.send_junk(int(f.value))
+                f.hits += int(f.value)
         if now - node.t_ns > self._backlog_ns:
             self._after_gap(now)
         amp = self.amplifier
         pos_s, pres_s, st_s = self._pos.schedule, self._pres.schedule, self._status.schedule
-        outbox = self.outbox
         held = outbox.held
         tick, advance = amp.tick, node.advance
         while True:

@@ -23,6 +23,9 @@ bus_off        all                        error frames: warning, passive, then `
 offset         position, pressure         adds ``value`` [m, or Pa to the cap-side chamber P1] to the readings
 spike          position, pressure         adds ``value`` to one sample at ``at``, and again every ``period`` s if
                                           > 0
+backlog        all                        floods the bus: ``value`` junk frames (ID 0x7FF, 8 bytes, no E2E) each
+                                          step, sent before the step's sensor frames, so that a receiver whose
+                                          drain is bounded falls behind and reads ever older samples
 =============  =========================  ======================================================================
 
 ``--fault`` syntax: ``KIND[:TARGET][:KEY=VALUE]...`` with the keys of :class:`hild.model.scenario.FaultSpec`, e.g.
@@ -45,6 +48,10 @@ PER_FRAME_KINDS = ("drop", "delay", "corrupt_crc", "wrong_dlc")
 VALUE_KINDS = ("offset", "spike")
 #: Kinds that act on the whole bus (target all).
 BUS_KINDS = ("error_frames", "bus_off")
+#: Kinds whose target must be all.
+ALL_KINDS = (*BUS_KINDS, "backlog")
+#: Most junk frames per step of a backlog fault.
+MAX_BACKLOG_FRAMES = 10_000
 #: Kinds that repeat with ``period``.
 PERIODIC_KINDS = ("spike", "error_frames")
 #: The targets that are one message each, in the order the emulator indexes them.
@@ -65,7 +72,7 @@ def check_fault(spec: FaultSpec, where: str = "fault") -> FaultSpec:
         raise FaultSpecError(f"{where}: kind = {kind!r}: expected one of {', '.join(FAULT_KINDS)}")
     if target not in FAULT_TARGETS:
         problems.append(f"target = {target!r}: expected one of {', '.join(FAULT_TARGETS)}")
-    elif kind in BUS_KINDS and target != "all":
+    elif kind in ALL_KINDS and target != "all":
         problems.append(f"target = {target!r}: {kind} acts on the whole bus, expected 'all'")
     elif kind in VALUE_KINDS and target not in ("position", "pressure"):
         problems.append(f"target = {target!r}: {kind} changes a sensor value, expected 'position' or 'pressure'")
@@ -86,8 +93,15 @@ def check_fault(spec: FaultSpec, where: str = "fault") -> FaultSpec:
     if kind in VALUE_KINDS:
         if not math.isfinite(spec.value) or spec.value == 0.0:
             problems.append(f"value = {spec.value!r}: {kind} needs a finite, non-zero value (m or Pa)")
+    elif kind == "backlog":
+        if not (spec.value == int(spec.value) and 1 <= spec.value <= MAX_BACKLOG_FRAMES):
+            problems.append(
+                f"value = {spec.value!r}: backlog needs a whole number of frames per step in [1, {MAX_BACKLOG_FRAMES}]"
+            )
     elif spec.value != 0.0:
-        problems.append(f"value = {spec.value!r}: only {' and '.join(VALUE_KINDS)} use it")
+        problems.append(
+            f"value = {spec.value!r}: only {' and '.join(VALUE_KINDS)} use it (and backlog, as frames per step)"
+        )
     if kind in PERIODIC_KINDS:
         if not (math.isfinite(spec.period) and spec.period >= 0.0):
             problems.append(f"period = {spec.period!r}: expected a number >= 0 s")

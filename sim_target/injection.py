@@ -230,6 +230,8 @@ class FaultPlan:
 
     Attributes
     ----------
+    backlog : tuple of ActiveFault
+        The ``backlog`` faults.
     messages : tuple of (MessageFaults or None)
         Per message, in :data:`~sim_target.faults.FRAME_TARGETS` order; None when nothing acts on it.
     bus : BusFaults or None
@@ -250,6 +252,8 @@ class FaultPlan:
         self.messages = tuple(MessageFaults(fs, rng) if fs else None for fs in per)
         bus = [f for f in self.faults if f.kind in BUS_KINDS]
         self.bus = BusFaults(bus) if bus else None
+        #: The backlog faults (junk frames each step while active).
+        self.backlog = tuple(f for f in self.faults if f.kind == "backlog")
 
     def summary(self) -> list[dict[str, Any]]:
         """Per fault: its ``--fault`` label, frames acted on, error frames sent."""

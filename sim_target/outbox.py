@@ -17,6 +17,8 @@ from sim_target.injection import CORRUPT_CRC, DELAY, DROP, SILENT, WRONG_DLC, Me
 from sim_target.sensors import MessageTx
 
 _SKIP = DROP | SILENT
+#: ID of the junk frames of a backlog fault: outside the protocol, the lowest priority of the base format.
+JUNK_ID = 0x7FF
 
 
 class Outbox:
@@ -30,16 +32,31 @@ class Outbox:
         Most frames held at once.
     error_frames_sent, error_frames_failed : int
         Error frames sent, and refused by the bus.
+    junk_sent, junk_failed : int
+        Junk frames of a backlog fault sent, and refused by the bus.
     """
 
-    __slots__ = ("_bus", "_err_msg", "_seq", "error_frames_failed", "error_frames_sent", "held", "held_peak")
+    __slots__ = (
+        "_bus",
+        "_err_msg",
+        "_junk_msg",
+        "_seq",
+        "error_frames_failed",
+        "error_frames_sent",
+        "held",
+        "held_peak",
+        "junk_failed",
+        "junk_sent",
+    )
 
     def __init__(self, bus: can.BusABC) -> None:
         self._bus = bus
         self.held: list[tuple[int, int, MessageTx, bytes]] = []
         self._seq = 0
         self._err_msg = can.Message(arbitration_id=0, is_error_frame=True, is_extended_id=False, data=bytes(8))
+        self._junk_msg = can.Message(arbitration_id=JUNK_ID, is_extended_id=False, data=bytes(8))
         self.held_peak = self.error_frames_sent = self.error_frames_failed = 0
+        self.junk_sent = self.junk_failed = 0
 
     def out(self, tx: MessageTx, data: bytes, flags: int, send_at: int, faults: MessageFaults | None, now: int) -> None:
         """Apply ``flags`` to one frame of ``tx`` and send it, now if ``send_at <= now``, else when it is due."""
@@ -90,3 +107,15 @@ class Outbox:
             self.error_frames_failed += 1
             return
         self.error_frames_sent += 1
+
+    def send_junk(self, n: int) -> None:
+        """Flood: ``n`` frames of :data:`JUNK_ID` (a backlog fault); refusals (a full queue) are counted."""
+        msg = self._junk_msg
+        send = self._bus.send
+        for _ in range(n):
+            try:
+                send(msg, 0.0)
+            except (can.CanError, OSError):
+                self.junk_failed += 1
+                continue
+            self.junk_sent += 1

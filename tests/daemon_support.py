@@ -18,7 +18,7 @@ from hild.daemon.loop import Daemon, RunReport
 from hild.model.scenario import FaultSpec, Scenario, load_scenario
 from hild.telemetry.schema import rows_to_array
 from sim_target.emulator import Emulator
-from tests.fakeclock import FakeClock
+from tests.fakeclock import FakeClock, stamped_bus
 
 _channels = itertools.count()
 
@@ -66,12 +66,14 @@ def run_sim(
     if faults:
         sc = sc.with_overrides(faults=tuple(faults))
     clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
-    emu_bus = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=4096)
+    # Frames are stamped on the fake clock as they are sent (stamped_bus), and the driver reads that clock as
+    # its receive clock: queue lags are measured on the simulated time.
+    emu_bus = stamped_bus(lambda: clock.now, channel=cfg.can.channel, rx_queue_size=4096)
     # No can_filters here: python-can filters in software and recv(timeout=0) gives up at the first frame
     # that does not match, so a filtered virtual bus cannot be drained without blocking.
     spy = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=1_000_000)
     emulator = Emulator(sc, emu_bus, protocol, seed=seed)
-    driver = CanDriver(cfg.can, protocol)
+    driver = CanDriver(cfg.can, protocol, rx_clock=lambda: clock.now * 1e-9)
     driver.open()
     daemon = Daemon(
         cfg,

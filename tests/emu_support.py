@@ -18,6 +18,7 @@ from drivers.codec import Protocol
 from hild.model.scenario import FaultSpec, Noise, Scenario
 from sim_target.emulator import Emulator
 from tests.conftest import DBC_PATH
+from tests.fakeclock import stamped_bus
 
 PROTOCOL = Protocol.load(DBC_PATH)
 MS = 1_000_000
@@ -57,13 +58,14 @@ class LockStep:
 
     def __init__(self, scenario: Scenario, *, monitor: bool = False, **emulator_kwargs: Any) -> None:
         self.channel = new_channel()
-        self.bus = VirtualBus(channel=self.channel, rx_queue_size=8192)
+        # Sends stamped on the lock-step clock, which the driver reads as its receive clock.
+        self.bus = stamped_bus(lambda: self.now, channel=self.channel, rx_queue_size=8192)
         self.emulator = Emulator(scenario, self.bus, PROTOCOL, **emulator_kwargs)
         self.monitor = VirtualBus(channel=self.channel, rx_queue_size=0) if monitor else None
         config = CanConfig(channel=self.channel, rx_queue_size=8192, max_frames_per_read=1024)
-        self.driver = CanDriver(config, PROTOCOL)
-        self.driver.open()
         self.now = 0
+        self.driver = CanDriver(config, PROTOCOL, rx_clock=lambda: self.now * 1e-9)
+        self.driver.open()
         self.seen: list[can.Message] = []
 
     def cycle(

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any
 
+import can
 import pytest
 
 
@@ -51,6 +53,21 @@ class FakeClock:
     def advance(self, ns: int) -> None:
         """The loop's work: time passes without a read."""
         self.now += ns
+
+
+def stamped_bus(now_ns: Callable[[], int], **kwargs: Any) -> can.BusABC:
+    """A ``virtual`` bus (``kwargs`` as for ``can.Bus``) whose sends carry ``now_ns()`` [ns] as their receive
+    timestamp [s], as a kernel stamps frames on arrival: a receiver that reads the same clock (``CanDriver``'s
+    ``rx_clock``) measures queue lags on it, not on the wall clock of the host running the test."""
+    bus = can.Bus(interface="virtual", ignore_config=True, preserve_timestamps=True, **kwargs)
+    send = bus.send
+
+    def stamped(msg: can.Message, timeout: float | None = None) -> None:
+        msg.timestamp = now_ns() * 1e-9
+        send(msg, timeout)
+
+    bus.send = stamped  # type: ignore[method-assign]
+    return bus
 
 
 @contextmanager

@@ -34,11 +34,15 @@ def new_channel() -> str:
 
 
 class FakeRig:
-    """The sensor node and valve amplifier: sends sensor frames with its own alive counters."""
+    """The sensor node and valve amplifier: sends sensor frames with its own alive counters.
+
+    Its frames carry ``stamp`` [s] as their receive timestamp, and ``rx_now`` [s] is the receive clock the
+    ``driver`` fixture reads (both 0 unless a test moves them): queue lags are the test's, not the host's."""
 
     def __init__(self, channel: str, rx_queue_size: int = 0) -> None:
-        self.bus = VirtualBus(channel=channel, rx_queue_size=rx_queue_size)
+        self.bus = VirtualBus(channel=channel, rx_queue_size=rx_queue_size, preserve_timestamps=True)
         self.alive = {name: E2ESender() for name in PROTOCOL}
+        self.stamp = self.rx_now = 0.0
 
     def frame(self, name: str, *values: Any, counter: int | None = None) -> bytes:
         if counter is None:
@@ -50,7 +54,7 @@ class FakeRig:
 
     def raw(self, frame_id: int, data: bytes, **flags: Any) -> None:
         flags.setdefault("is_extended_id", False)
-        self.bus.send(can.Message(arbitration_id=frame_id, data=data, **flags))
+        self.bus.send(can.Message(arbitration_id=frame_id, data=data, timestamp=self.stamp, **flags))
 
     def error_frame(self, error_class: int, data1: int = 0) -> None:
         self.bus.send(
@@ -59,6 +63,7 @@ class FakeRig:
                 is_error_frame=True,
                 is_extended_id=False,
                 data=bytes([0, data1, 0, 0, 0, 0, 0, 0]),
+                timestamp=self.stamp,
             )
         )
 
@@ -83,7 +88,7 @@ def rig(channel: str) -> Iterator[FakeRig]:
 
 @pytest.fixture
 def driver(channel: str, rig: FakeRig) -> Iterator[CanDriver]:
-    drv = CanDriver(CanConfig(channel=channel), PROTOCOL)
+    drv = CanDriver(CanConfig(channel=channel), PROTOCOL, rx_clock=lambda: rig.rx_now)
     drv.open()
     yield drv
     drv.close()

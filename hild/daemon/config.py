@@ -147,6 +147,14 @@ class SafetyConfig(Section):
     )
     ready_cycles: int = _cycles(20, "fresh valid cycles before READY")
     send_failures: int = _cycles(10, "consecutive failed command sends that trip", le=100_000)
+    truncated_cycles: int = _cycles(
+        10, "reads in a row stopped at can.max_frames_per_read (a flooded queue) that trip", le=100_000
+    )
+    implausible_cycles: int = _cycles(5, "cycles in a row with a rejected implausible sample that trip", le=1000)
+    plausibility_margin: float = Field(
+        2.0, ge=1.0, le=100.0, description="multiplies the nominal plant's fastest velocity and pressure rate "
+        "into the bounds a sample's change is checked against", json_schema_extra=unit("x"),
+    )  # fmt: skip
     fault_file: str = Field("", description="path that keeps a fault latched across restarts (empty: none)")
 
     @model_validator(mode="after")
@@ -218,6 +226,20 @@ class DaemonConfig:
     trajectories: Scenario  # its .trajectories hold the reference
     source: str = ""
     remote: RemoteConfig = field(default_factory=RemoteConfig)  # hild.telemetry.remote; off by default
+
+    def plausibility(self) -> tuple[float, float]:
+        """Bounds of a sample's change, from the nominal model (``control.model``) times
+        ``safety.plausibility_margin``: the fastest velocity [m/s] (no-load flow at the largest command over the
+        area, :func:`hild.model.envelope.velocity_capability`) and the fastest pressure rate [Pa/s] (that flow in
+        and the piston's displacement at that velocity, compressing the oil: ``2 beta_e / V_t`` per chamber of
+        half the total volume, so ``4 beta_e Q / V_t``, doubled for the load pressure)."""
+        p = self.model.nominal
+        u_cap = min(self.safety.command_limit, float(p.u_max))
+        q = float(p.no_load_flow(u_cap))
+        v_max = q / float(p.A)
+        p_rate = 8.0 * float(p.beta_e) * q / float(p.V_t)
+        k = self.safety.plausibility_margin
+        return v_max * k, p_rate * k
 
     def summary(self) -> dict[str, Any]:
         """What the daemon reports about its config (status queries, start-up log)."""

@@ -169,6 +169,8 @@ class Daemon:
         if unmapped:
             log.info("controller %s: signals %s have no telemetry column", controller.name, ", ".join(unmapped))
         self.supervisor = Supervisor(cfg.safety, self.period_s, lc.overrun_streak_trip)
+        # Samples the plant cannot produce are rejected in the driver (held, counted; the supervisor trips a streak).
+        driver.set_plausibility(*cfg.plausibility(), self.period_s)
         self.base_reference: Trajectory = (
             reference if reference is not None else cfg.trajectories.trajectory_named(cfg.reference.trajectory)
         )

@@ -11,7 +11,10 @@ States (explicit transitions, each with a reason)::
 Trips: stale or invalid sensor samples beyond ``stale_cycles``; E2E errors beyond ``e2e_errors`` within
 ``e2e_window`` cycles; position and pressure limits; a command that stays at its limit; following error; a
 non-finite controller output; bus-off or error-passive; an overrun streak; the valve amplifier reporting its own
-watchdog or a fault, or its status going stale; failed command sends. Outside ACTIVE the command is always null
+watchdog or a fault, or its status going stale; failed command sends; a receive drain that stops at its bound
+for ``truncated_cycles`` in a row (a flooded queue: the samples behind the flood are old); position or pressure
+samples the driver rejected as implausible (a jump the plant cannot make, or not a number) in
+``implausible_cycles`` cycles in a row; a pressure that is not a number. Outside ACTIVE the command is always null
 with enable off. Nothing here reads a clock, logs or does IO: transitions are queued as :class:`Event` for the
 loop to publish after it has sent the cycle's command.
 """
@@ -55,6 +58,8 @@ class Fault(IntEnum):
     LATCHED_BEFORE_START = 19
     OPERATOR_ABORT = 20
     UNCLEAN_EXIT = 21
+    RX_BACKLOG = 22
+    IMPLAUSIBLE_SAMPLE = 23
 
 
 @dataclass(frozen=True)
@@ -103,6 +108,8 @@ class Supervisor:
         self._follow = 0
         self._sat = 0
         self._send_fail = 0
+        self._truncated = 0
+        self._implausible = 0
         self._u_prev = 0.0
         self.active_cycles = 0
         self.just_activated = False
@@ -203,6 +210,31 @@ class Supervisor:
         if bus_state == BusState.ERROR_PASSIVE:
             self.trip(Fault.BUS_ERROR_PASSIVE, "CAN controller is error-passive", now_ns)
             return False
+        if m.truncated:
+            self._truncated += 1
+            if self._truncated >= lim.truncated_cycles:
+                self.trip(
+                    Fault.RX_BACKLOG,
+                    f"receive drain truncated at its frame bound for {self._truncated} cycles in a row "
+                    f"(limit safety.truncated_cycles = {lim.truncated_cycles}; {m.frames} frames this read)",
+                    now_ns,
+                )
+                return False
+        else:
+            self._truncated = 0
+        if m.implausible:
+            self._implausible += 1
+            if self._implausible >= lim.implausible_cycles:
+                self.trip(
+                    Fault.IMPLAUSIBLE_SAMPLE,
+                    f"implausible position/pressure samples rejected {self._implausible} cycles in a row "
+                    f"(limit safety.implausible_cycles = {lim.implausible_cycles}; last y "
+                    f"{pos.y * 1e3:+.3f} mm, P1 {pres.p1 / 1e6:.2f} MPa, P2 {pres.p2 / 1e6:.2f} MPa as held)",
+                    now_ns,
+                )
+                return False
+        else:
+            self._implausible = 0
         position_age_ns = pos.age_ns
         pressure_age_ns = pres.age_ns
         amp_age_ns = amp.age_ns
@@ -239,7 +271,9 @@ class Supervisor:
         if sensor_fault:
             self.trip(Fault.SENSOR_FAULT, "a sensor reports its own fault status", now_ns)
             return False
-        position = pos.y
+        # A sample rejected as implausible is held in the driver, but its value is still checked against the
+        # limits: a reading beyond them (or not a number) trips at once, whatever else is wrong with it.
+        position = pos.y_rejected if pos.implausible else pos.y
         if not lim.position_min <= position <= lim.position_max:
             self.trip(
                 Fault.POSITION_LIMIT,
@@ -248,11 +282,15 @@ class Supervisor:
                 now_ns,
             )
             return False
-        p1 = pres.p1
-        p2 = pres.p2
+        if pres.implausible:
+            p1 = pres.p1_rejected
+            p2 = pres.p2_rejected
+        else:
+            p1 = pres.p1
+            p2 = pres.p2
         pl = p1 - p2
         pmax = lim.pressure_max
-        if p1 > pmax or p2 > pmax or abs(pl) > pmax:
+        if not (p1 <= pmax and p2 <= pmax and -pmax <= pl <= pmax):  # NaN fails every comparison
             self.trip(
                 Fault.PRESSURE_LIMIT,
                 f"pressure P1 {p1 / 1e6:.2f} / P2 {p2 / 1e6:.2f} / P_L {pl / 1e6:.2f} MPa beyond {pmax / 1e6:.2f} MPa",

@@ -53,6 +53,7 @@ FAULT_KINDS = (
     "bus_off",
     "offset",
     "spike",
+    "backlog",
 )
 FAULT_TARGETS = ("position", "pressure", "valve_status", "all")
 
