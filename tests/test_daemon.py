@@ -232,3 +232,92 @@ def test_a_stray_reset_before_a_trip_does_not_unlatch_it(tmp_path) -> None:
     assert [e["to"] for e in run.report.events] == ["READY", "ACTIVE", "FAULT", "STOPPED"]
     assert run.report.fault == "POSITION_LIMIT"
     assert (tmp_path / "rig.fault").exists()
+
+
+# -- issue 10, items 2 and 3: a flooded receive queue, forged and spiked samples, a driver that gives NaN --------
+
+
+def _trip_and_swing(run: SimRun, fault_cycle: int, window: int = 200) -> tuple[int | None, float]:
+    """(cycles from the fault to the first row with a fault code, or None; the largest |command - the command of
+    the cycle before the fault| from the fault to the trip, or over ``window`` cycles without one) [V]."""
+    r = run.rows
+    cycle = r["cycle"]
+    tripped = np.flatnonzero((cycle >= fault_cycle) & (r["fault"] != 0))
+    trip = int(cycle[tripped[0]]) if tripped.size else None
+    end = trip if trip is not None else fault_cycle + window
+    before = float(r["u"][cycle == fault_cycle - 1][0])
+    during = (cycle >= fault_cycle) & (cycle < end)
+    swing = float(np.max(np.abs(r["u"][during] - before))) if during.any() else 0.0
+    return (None if trip is None else trip - fault_cycle), swing
+
+
+def test_a_flooded_receive_queue_trips_rx_backlog_within_truncated_cycles() -> None:
+    # 258 junk frames per cycle against a 256-frame drain: the queue grows every cycle and the samples read
+    # fall ever further behind. Before: stale_cycles never fired, the loop went unstable, hit 10 V, and only
+    # PRESSURE_LIMIT stopped it ~400 cycles later.
+    cfg = sim_config(loop={"duration": 1.3}, safety={"following_error": 0.002})
+    run = run_sim(cfg, faults=(FaultSpec("backlog", "all", at=FAULT_AT, value=258),))
+    assert run.report.fault == Fault.RX_BACKLOG.name, run.report.reason
+    assert "safety.truncated_cycles = 10" in run.report.reason
+    cycles, swing = _trip_and_swing(run, round(FAULT_AT * RATE))
+    assert cycles is not None and cycles <= cfg.safety.truncated_cycles  # measured: 9
+    assert swing < 1.0  # V; measured 0.48
+    fault_cycle, latency = _after_fault(run)
+    _assert_safe_after(run, fault_cycle + latency)
+    assert run.emulator.outbox.junk_sent > 0 and run.daemon.driver.stats.truncated_reads >= 10
+
+
+def test_samples_behind_a_flood_are_stale_by_their_receive_timestamps() -> None:
+    # The same flood with the truncation trip out of the way: the ages come from the frames' receive
+    # timestamps, so the lagging samples go stale (stale_cycles = 3, as on the rig) before the loop goes
+    # unstable (with ages from the read, this ran ~500 cycles into a 10 V swing and PRESSURE_LIMIT).
+    cfg = sim_config(
+        loop={"duration": 1.4}, safety={"following_error": 0.002, "truncated_cycles": 100_000, "stale_cycles": 3}
+    )
+    run = run_sim(cfg, faults=(FaultSpec("backlog", "all", at=FAULT_AT, value=258),))
+    assert run.report.fault in (Fault.POSITION_STALE.name, Fault.PRESSURE_STALE.name), run.report.reason
+    cycles, swing = _trip_and_swing(run, round(FAULT_AT * RATE))
+    assert cycles is not None and cycles <= 200  # measured: 126 (the lag grows by ~5 frames a cycle)
+    assert swing < 1.5  # V; measured 0.55
+
+
+@pytest.mark.parametrize(("value", "swing_max"), [(0.0399, 1.5), (0.005, 1.5)], ids=["forged+39.9mm", "spike+5mm"])
+def test_one_implausible_position_sample_is_rejected_and_counted_without_a_swing(value: float, swing_max: float) -> None:
+    # One sample the plant cannot have produced (valid CRC, counter in sequence, inside the limits): before, the
+    # +39.9 mm one swung the valve from -10 to +10 V for ~20 cycles before a pressure trip, and +5 mm moved it
+    # 4.4 V. Now the driver holds it off; a single one is counted, not tripped (a streak trips).
+    cfg = sim_config(loop={"duration": 1.3}, safety={"following_error": 0.002})
+    run = run_sim(cfg, faults=(FaultSpec("spike", "position", at=FAULT_AT, value=value),))
+    assert run.report.fault == "NONE", run.report.reason
+    assert run.daemon.driver.stats.implausible == 1
+    cycles, swing = _trip_and_swing(run, round(FAULT_AT * RATE))
+    assert cycles is None
+    assert swing < swing_max  # V; measured 0.83 for both: the normal motion of the sine, no kick
+
+
+def test_a_nan_pressure_from_a_driver_trips_pressure_limit_at_once() -> None:
+    # NaN passed Supervisor.check (every comparison with NaN is False). A driver that hands one up now has it
+    # rejected in IODriver.read, and the limit check, which sees the rejected value, trips on the same cycle.
+    import math
+
+    def nan_pressure(daemon, now_ns):
+        drv = daemon.driver
+        if hasattr(drv, "_real_read_frames"):
+            return
+        drv._real_read_frames = drv._read_frames
+
+        def read_frames(now):
+            out = drv._real_read_frames(now)
+            if now - daemon.ticker.origin_ns >= FAULT_AT * 1e9 and drv.measurement.pressure.fresh:
+                drv.measurement.pressure.p1 = math.nan
+            return out
+
+        drv._read_frames = read_frames
+
+    run = run_sim(sim_config(loop={"duration": 1.2}), on_cycle=nan_pressure)
+    assert run.report.fault == Fault.PRESSURE_LIMIT.name and "nan" in run.report.reason, run.report.reason
+    cycles, swing = _trip_and_swing(run, round(FAULT_AT * RATE))
+    assert cycles == 0 and swing == 0.0
+    assert all(np.isfinite(run.rows["p1"]))  # the held sample is what the loop and its telemetry saw
+    fault_cycle, latency = _after_fault(run)
+    _assert_safe_after(run, fault_cycle + latency)
