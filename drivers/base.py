@@ -29,6 +29,9 @@ from drivers.states import BusState, SensorStatus
 
 _OK = FrameStatus.OK
 
+#: Change per ns that stands for "no bound": finite, so that an infinite value still fails the check.
+_NO_BOUND = 1e290
+
 #: Age reported for a sensor that has never delivered a valid sample: larger than any freshness limit.
 NO_SAMPLE_AGE_NS = (1 << 63) - 1
 
@@ -273,7 +276,7 @@ class IODriver(ABC):
         # Plausibility (set_plausibility): largest change per ns, the shortest interval credited, the last
         # accepted position and pressures with their receive times (seen: a reference exists), and the last
         # rejected finite ones (pending: a new level that the next sample may confirm).
-        self._dy_ns = self._dp_ns = math.inf
+        self._dy_ns = self._dp_ns = _NO_BOUND
         self._dt_min_ns = 1
         self._y = self._p1 = self._p2 = self._y_rej = self._p1_rej = self._p2_rej = 0.0
         self._y_ns = self._p_ns = self._y_rej_ns = self._p_rej_ns = 0
@@ -298,8 +301,8 @@ class IODriver(ABC):
                 raise DriverOperationError(f"plausibility {name} = {value!r}: expected a number > 0 (inf: none)")
         if not 0.0 < min_interval_s <= 1.0:
             raise DriverOperationError(f"plausibility min_interval_s = {min_interval_s!r}: expected (0, 1] s")
-        self._dy_ns = max_velocity * 1e-9
-        self._dp_ns = max_pressure_rate * 1e-9
+        self._dy_ns = min(max_velocity * 1e-9, _NO_BOUND)  # finite: an infinite value never passes
+        self._dp_ns = min(max_pressure_rate * 1e-9, _NO_BOUND)
         self._dt_min_ns = max(1, round(min_interval_s * 1e9))
 
     @property
@@ -357,10 +360,29 @@ class IODriver(ABC):
         if truncated:
             stats.truncated_reads += 1
         m.bus_state = stats.bus_state
+        # Plausibility: the common case (a change within the bound from the last accepted sample) inline, the
+        # rest (first sample, rejection, a confirmed new level) in the methods.
+        dt_min = self._dt_min_ns
         if pos.fresh:
-            self._plausible_position(pos)
+            t = pos.sample_ns
+            dt = t - self._y_from_ns
+            bound = self._dy_ns * (dt if dt > dt_min else dt_min)
+            y = pos.y
+            dy = y - self._y
+            if self._y_seen and -bound <= dy <= bound:
+                self._y_from_ns, self._y, self._y_ns, self._y_pending = self._y_ns, y, t, False
+            else:
+                self._plausible_position(pos)
         if pres.fresh:
-            self._plausible_pressure(pres)
+            t = pres.sample_ns
+            dt = t - self._p_from_ns
+            bound = self._dp_ns * (dt if dt > dt_min else dt_min)
+            p1, p2 = pres.p1, pres.p2
+            d1, d2 = p1 - self._p1, p2 - self._p2
+            if self._p_seen and -bound <= d1 <= bound and -bound <= d2 <= bound:
+                self._p_from_ns, self._p1, self._p2, self._p_ns, self._p_pending = self._p_ns, p1, p2, t, False
+            else:
+                self._plausible_pressure(pres)
         # Unrolled over the three inputs: this runs every cycle.
         if pos.has_sample:
             pos.age_ns = now_ns - pos.sample_ns

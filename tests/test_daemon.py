@@ -282,7 +282,9 @@ def test_samples_behind_a_flood_are_stale_by_their_receive_timestamps() -> None:
 
 
 @pytest.mark.parametrize(("value", "swing_max"), [(0.0399, 1.5), (0.005, 1.5)], ids=["forged+39.9mm", "spike+5mm"])
-def test_one_implausible_position_sample_is_rejected_and_counted_without_a_swing(value: float, swing_max: float) -> None:
+def test_one_implausible_position_sample_is_rejected_and_counted_without_a_swing(
+    value: float, swing_max: float
+) -> None:
     # One sample the plant cannot have produced (valid CRC, counter in sequence, inside the limits): before, the
     # +39.9 mm one swung the valve from -10 to +10 V for ~20 cycles before a pressure trip, and +5 mm moved it
     # 4.4 V. Now the driver holds it off; a single one is counted, not tripped (a streak trips).

@@ -597,3 +597,117 @@ def test_a_read_allocates_nothing_that_stays(channel: str, rig: FakeRig) -> None
         assert grown[1] < 50, f"{grown[1]} blocks more after another 20000 reads"
         assert m.position.valid and m.position.lost == 0 and drv.stats.rx_frames[pos_id] == 40_100
         assert drv.read(0) is m and (m.position, m.pressure, m.amp) == samples
+
+
+# -- freshness from the frame, plausibility (issue 10: 2, 3) ---------------------------------------------------
+
+
+def test_a_frame_that_waited_in_the_queue_is_as_old_as_its_receive_timestamp(driver: CanDriver, rig: FakeRig) -> None:
+    rig.stamp = 100.000  # received at 100 s on the receive clock
+    send_all(rig)
+    rig.rx_now = 100.006  # read 6 ms later: it sat behind a flood
+    m = driver.read(50 * MS)
+    assert m.position.age_ns == m.pressure.age_ns == m.amp.age_ns == 6 * MS
+    assert m.position.valid  # stale is the supervisor's call, on the age
+    rig.stamp = rig.rx_now = 100.010
+    send_all(rig)
+    assert driver.read(54 * MS).position.age_ns == 0
+    # A lag within rx_lag_floor (2 ms: the receive path's own latency) keeps the read's resolution.
+    rig.stamp, rig.rx_now = 100.020, 100.0215
+    send_all(rig)
+    assert driver.read(64 * MS).position.age_ns == 0
+
+
+def test_a_receive_timestamp_that_is_not_a_number_reads_as_stale(driver: CanDriver, rig: FakeRig) -> None:
+    rig.stamp = math.nan
+    send_all(rig)
+    assert driver.read(10 * MS).position.age_ns >= 1000 * 10**9
+
+
+def test_rx_lag_floor_is_checked() -> None:
+    with pytest.raises(DriverConfigError, match="rx_lag_floor"):
+        CanDriver(CanConfig(channel=new_channel()), PROTOCOL, rx_lag_floor=-1.0)
+
+
+def test_an_implausible_position_is_held_counted_and_a_confirmed_step_accepted(driver: CanDriver, rig: FakeRig) -> None:
+    driver.set_plausibility(1.0, 1e10, 1e-3)  # 1 m/s: 2 mm over the two periods credited
+    t = 0
+    for _ in range(3):
+        t += MS
+        send_all(rig, position=0.0)
+        assert driver.read(t).implausible == 0
+    t += MS
+    send_all(rig, position=0.0399)  # a forged sample, inside every limit
+    m = driver.read(t)
+    assert (m.implausible, m.position.implausible, driver.stats.implausible) == (1, 1, 1)
+    assert m.position.y == 0.0 and m.position.y_rejected == pytest.approx(0.0399) and m.position.age_ns == MS
+    t += MS
+    send_all(rig, position=0.0001)  # back where it was: plausible from the last accepted one
+    m = driver.read(t)
+    assert m.implausible == 0 and m.position.y == pytest.approx(0.0001) and m.position.age_ns == 0
+    t += MS
+    send_all(rig, position=0.0051)  # a real step: held once, accepted when the next sample confirms it
+    assert driver.read(t).implausible == 1
+    t += MS
+    send_all(rig, position=0.0052)
+    m = driver.read(t)
+    assert m.implausible == 0 and m.position.y == pytest.approx(0.0052)
+
+
+def test_a_pressure_jump_faster_than_the_oil_allows_is_held(driver: CanDriver, rig: FakeRig) -> None:
+    driver.set_plausibility(1.0, 1e9, 1e-3)  # 1 GPa/s: 2 MPa over two periods
+    send_all(rig, p1=5e6, p2=5e6)
+    driver.read(1 * MS)
+    send_all(rig, p1=5.5e6, p2=4.5e6)
+    assert driver.read(2 * MS).implausible == 0
+    send_all(rig, p1=9.5e6, p2=4.5e6)
+    m = driver.read(3 * MS)
+    assert m.pressure.implausible == 1 and m.pressure.p1 == pytest.approx(5.5e6)
+    assert m.pressure.p1_rejected == pytest.approx(9.5e6)
+
+
+class _NanDriver(IODriver):
+    """Any driver that hands up a non-finite value: the base class's read rejects it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.values = [(0.001, 5e6), (math.nan, 5e6), (0.001, math.nan), (0.001, math.inf)]
+
+    def _open(self) -> None: ...
+    def _close(self) -> None: ...
+
+    def _read_frames(self, now_ns: int) -> tuple[int, bool]:
+        y, p = self.values.pop(0)
+        m = self.measurement
+        m.position.y, m.pressure.p1, m.pressure.p2 = y, p, 5e6
+        self._arrived(m.position, FrameStatus.OK, 0, now_ns)
+        self._arrived(m.pressure, FrameStatus.OK, 0, now_ns)
+        return 2, False
+
+    def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:
+        return True
+
+    def heartbeat(self, state: int, fault: int, bus_load: float | None, now_ns: int) -> bool:
+        return True
+
+    def bus_load(self, now_ns: int) -> BusLoad:
+        return BusLoad(0.0, 0.0, 1.0)
+
+
+def test_non_finite_values_from_any_driver_are_rejected_without_bounds() -> None:
+    drv = _NanDriver()  # no set_plausibility: no rate bound, but NaN and inf never pass
+    assert drv.read(1 * MS).implausible == 0
+    m = drv.read(2 * MS)
+    assert m.position.implausible == 1 and m.position.y == 0.001 and math.isnan(m.position.y_rejected)
+    m = drv.read(3 * MS)
+    assert m.pressure.implausible == 1 and m.pressure.p1 == 5e6 and math.isnan(m.pressure.p1_rejected)
+    m = drv.read(4 * MS)
+    assert m.pressure.implausible == 1 and m.pressure.p1 == 5e6
+    assert drv.stats.implausible == 3
+
+
+def test_set_plausibility_checks_its_bounds() -> None:
+    with pytest.raises(DriverOperationError, match="max_velocity"):
+        _NanDriver().set_plausibility(math.nan, 1.0, 1e-3)
+    with pytest.raises(DriverOperationError, match="min_interval_s"):
+        _NanDriver().set_plausibility(1.0, 1.0, 0.0)

@@ -35,6 +35,11 @@ class Rig:
             amp_state=AmpState.DISABLED,
             amp_age_ns=2 * NS,
             overrun_streak=0,
+            truncated=False,
+            implausible=0,
+            y_rejected=math.nan,
+            pressure_implausible=0,
+            p1_rejected=math.nan,
         )
 
     def cycle(self, **changes: object) -> bool:
@@ -48,6 +53,13 @@ class Rig:
         m.bad = args["bad_frames"]  # type: ignore[assignment]
         m.bus_state = args["bus_state"]  # type: ignore[assignment]
         m.amp.state, m.amp.age_ns = args["amp_state"], args["amp_age_ns"]  # type: ignore[assignment]
+        m.truncated = bool(args["truncated"])
+        # An implausible sample as IODriver.read leaves it: counted, its value in *_rejected, the held one kept.
+        m.implausible = m.position.implausible = int(args["implausible"])  # type: ignore[call-overload]
+        m.position.y_rejected = args["y_rejected"]  # type: ignore[assignment]
+        m.pressure.implausible = int(args["pressure_implausible"])  # type: ignore[call-overload]
+        m.pressure.p1_rejected, m.pressure.p2_rejected = args["p1_rejected"], args["p2"]  # type: ignore[assignment]
+        m.implausible += m.pressure.implausible
         return self.sup.check(self.now, m, args["overrun_streak"])  # type: ignore[arg-type]
 
     def to_active(self) -> None:
@@ -273,3 +285,56 @@ def test_the_arm_window_is_the_amplifier_status_timeout(timeout_s: float) -> Non
     r.cycle()
     assert r.sup.fault is Fault.AMP_NOT_ENABLED
     assert f"{timeout_s * 1e3:.0f} ms" in r.sup.reason and "amp_status_timeout" in r.sup.reason
+
+
+def test_nan_pressure_trips_pressure_limit() -> None:
+    # Every comparison with NaN is False: "p1 > pmax" let it pass; the check is now written so that it fails.
+    r = Rig()
+    r.to_active()
+    assert not r.cycle(p1=math.nan)
+    assert r.sup.fault is Fault.PRESSURE_LIMIT and "nan" in r.sup.reason
+
+
+@pytest.mark.parametrize(
+    ("changes", "fault"),
+    [
+        (dict(implausible=1, y_rejected=LIMITS.position_max + 0.01), Fault.POSITION_LIMIT),
+        (dict(implausible=1, y_rejected=math.nan), Fault.POSITION_LIMIT),
+        (dict(pressure_implausible=1, p1_rejected=math.nan), Fault.PRESSURE_LIMIT),
+        (dict(pressure_implausible=1, p1_rejected=LIMITS.pressure_max + 1.0), Fault.PRESSURE_LIMIT),
+    ],
+)
+def test_a_rejected_sample_beyond_the_limits_trips_at_once(changes: dict, fault: Fault) -> None:
+    # The driver holds the previous value, but a reading beyond the limits (or not a number) is not waited out.
+    r = Rig()
+    r.to_active()
+    assert not r.cycle(**changes)
+    assert r.sup.fault is fault, r.sup.reason
+
+
+def test_a_streak_of_implausible_samples_trips_and_one_does_not() -> None:
+    r = Rig()
+    r.to_active()
+    for _ in range(60):
+        assert r.cycle()
+    for _ in range(3):  # isolated ones, between good cycles, are counted by the driver, not tripped
+        assert r.cycle(implausible=1, y_rejected=0.02)
+        assert r.cycle()
+    for _ in range(LIMITS.implausible_cycles - 1):
+        assert r.cycle(implausible=1, y_rejected=0.02)
+    assert not r.cycle(implausible=1, y_rejected=-0.02)
+    assert r.sup.fault is Fault.IMPLAUSIBLE_SAMPLE
+    assert f"{LIMITS.implausible_cycles} cycles in a row" in r.sup.reason and "implausible_cycles" in r.sup.reason
+
+
+def test_truncated_drains_trip_rx_backlog_after_truncated_cycles_in_a_row() -> None:
+    r = Rig()
+    for _ in range(LIMITS.truncated_cycles - 1):  # also before READY: a flooded queue is no way to start
+        r.cycle(truncated=True)
+    r.cycle()  # one complete drain restarts the count
+    assert r.sup.state is not State.FAULT
+    for _ in range(LIMITS.truncated_cycles - 1):
+        r.cycle(truncated=True)
+    assert r.sup.state is not State.FAULT
+    r.cycle(truncated=True)
+    assert r.sup.fault is Fault.RX_BACKLOG and "safety.truncated_cycles" in r.sup.reason
