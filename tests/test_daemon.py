@@ -270,7 +270,7 @@ def test_a_flooded_receive_queue_trips_rx_backlog_within_truncated_cycles() -> N
 def test_samples_behind_a_flood_are_stale_by_their_receive_timestamps() -> None:
     # The same flood with the truncation trip out of the way: the ages come from the frames' receive
     # timestamps, so the lagging samples go stale (stale_cycles = 3, as on the rig) before the loop goes
-    # unstable (with ages from the read, this ran ~500 cycles into a 10 V swing and PRESSURE_LIMIT).
+    # unstable (issue 10: with ages from the read it ran ~400 cycles into 10 V and PRESSURE_LIMIT).
     cfg = sim_config(
         loop={"duration": 1.4}, safety={"following_error": 0.002, "truncated_cycles": 100_000, "stale_cycles": 3}
     )
