@@ -72,14 +72,43 @@ def open_embedded(cfg: DaemonConfig, rig: EmbeddedRig, clock: Callable[[], int] 
     if rig.faults:
         scenario = scenario.with_overrides(faults=tuple(scenario.faults) + tuple(rig.faults))
     scenario = embedded_scenario(cfg, scenario)
-    emu_bus = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=4096)
+    # Receive timestamps on the emulator's own time: each frame carries the ``now_ns`` of the step that sent it
+    # (the loop's clock), and the driver's receive clock is the latest step's, so a frame's lag is how many
+    # steps it waited in the queue, whatever the host's wall clock did (a --fast run, a busy host).
+    emu_bus = can.Bus(
+        interface="virtual",
+        channel=cfg.can.channel,
+        ignore_config=True,
+        rx_queue_size=4096,
+        preserve_timestamps=True,
+    )
+    step_ns = [0]
+    send = emu_bus.send
+
+    def stamped(msg: can.Message, timeout: float | None = None) -> None:
+        msg.timestamp = step_ns[0] * 1e-9
+        send(msg, timeout)
+
+    emu_bus.send = stamped  # type: ignore[method-assign]
     try:
         tap = None
         if rig.can_log is not None:
             tap = FrameTap(now=time.time if clock is None else lambda: clock() * 1e-9)
             tap.attach(emu_bus, rx=True)
         emulator = Emulator(scenario, emu_bus, protocol, seed=rig.seed)
-        driver = CanDriver(cfg.can, protocol, bus_factory=tap.factory(can.Bus) if tap is not None else can.Bus)
+        emu_step = emulator.step
+
+        def step(now_ns: int) -> None:
+            step_ns[0] = now_ns
+            emu_step(now_ns)
+
+        emulator.step = step  # type: ignore[method-assign]
+        driver = CanDriver(
+            cfg.can,
+            protocol,
+            bus_factory=tap.factory(can.Bus) if tap is not None else can.Bus,
+            rx_clock=lambda: step_ns[0] * 1e-9,
+        )
         driver.open()
     except BaseException:
         emu_bus.shutdown()
