@@ -239,18 +239,24 @@ def claim_rig(cfg: DaemonConfig) -> InstanceLock | None:
     daemon controls the rig: a rig (socketcan) needs ``safety.fault_file``, its directory must take a file
     now (not a read-only directory or a full disk found at the first trip), and the instance lock beside it
     must be free. Returns the lock, held until the session ends."""
+    check_latch_named(cfg)
     fault_file = cfg.safety.fault_file
     if not fault_file:
-        if cfg.can.interface == "socketcan":
-            raise ConfigError(
-                "safety.fault_file is empty: a rig (can.interface = socketcan) must keep its faults latched across "
-                "restarts, e.g. /var/lib/hild/<rig>.fault in the unit's StateDirectory"
-            )
         return None
     lock_path = lock_file_of(fault_file)
     assert lock_path is not None
     _probe_writable(Path(fault_file))
     return InstanceLock(lock_path, cfg.rig.name).acquire()
+
+
+def check_latch_named(cfg: DaemonConfig) -> None:
+    """``ConfigError`` if a rig (socketcan) names no ``safety.fault_file``: what ``hild check-config`` can tell
+    from the file alone (whether its directory takes a file is for the start on the rig itself)."""
+    if not cfg.safety.fault_file and cfg.can.interface == "socketcan":
+        raise ConfigError(
+            f"{cfg.source}: safety.fault_file is empty: a rig (can.interface = socketcan) must keep its faults "
+            "latched across restarts, e.g. /var/lib/hild/<rig>.fault in the unit's StateDirectory"
+        )
 
 
 def _probe_writable(fault_file: Path) -> None:

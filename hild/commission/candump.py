@@ -132,6 +132,39 @@ def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
     return _on_grid(data[:, :5], source, meta)
 
 
+#: Columns of :func:`valve_commands`.
+COMMAND_COLUMNS = ("t", "u", "enable", "e2e_ok")
+
+
+def valve_commands(path: str | Path, dbc: str | Path | None = None) -> np.ndarray:
+    """Every ``VALVE_COMMAND`` frame of a candump ``.log`` with a good DLC and CRC, in bus order: an ``(n, 4)``
+    array of :data:`COMMAND_COLUMNS` (bus time [s], command [V], ``VALVE_Enable``, 1 if the E2E check passed).
+
+    For asking what the bus carried when, e.g. whether any command was enabled between two instants (a daemon
+    restarted after a crash, before an operator's start): a frame whose alive counter repeats or jumps (a
+    second sender, a restarted one) is kept with ``e2e_ok = 0``, not dropped, so no enable bit goes unseen.
+    """
+    import can
+
+    source = str(path)
+    codecs, f = _codecs(_protocol(dbc), source)
+    codec = codecs["VALVE_COMMAND"]
+    rx = E2EReceiver(codec)
+    decoded = (FrameStatus.OK, FrameStatus.REPEATED_COUNTER, FrameStatus.COUNTER_JUMP, FrameStatus.OUT_OF_RANGE)
+    rows: list[tuple[float, float, float, float]] = []
+    try:
+        for msg in can.LogReader(source):
+            if msg.arbitration_id != codec.frame_id or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                continue
+            status = rx.receive(bytes(msg.data))
+            if status in decoded:
+                v = rx.values
+                rows.append((msg.timestamp, v[0] * f["u"], float(v[1]), float(status is FrameStatus.OK)))
+    except (OSError, ValueError) as err:
+        raise RecordingError(f"{source}: not a readable candump log: {err}") from err
+    return np.array(rows, dtype=float).reshape(-1, len(COMMAND_COLUMNS))
+
+
 def _longest_enabled(data: np.ndarray) -> np.ndarray:
     """The longest run of consecutive rows whose enable column (5) is set."""
     on = np.concatenate([[0], data[:, 5] > 0, [0]]).astype(np.int8)
