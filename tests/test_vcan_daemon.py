@@ -4,8 +4,12 @@ Needs a kernel with vcan0 up and HILD_TEST_VCAN=1 (tests/vcan/run-in-qemu.sh giv
 PC see docs/testing.md). Inside the VM (software emulation, no KVM) Python runs 15-50 times slower than on the
 host: the daemon computes a cycle in ~4 ms there, so it runs at 100 Hz with PID (whose gains hold the plant at
 100 Hz: tests/test_simulate.py), with sensors at 200 Hz and no real-time set-up; the emulator misses many of
-its own 1 ms deadlines. What is asserted is what does not depend on that: the lifecycle, every frame valid on
-both sides, the plant tracked, and the valve left at null with enable off.
+its own 1 ms deadlines. What is asserted is what does not depend on that: the lifecycle (the daemon comes up in
+standby, READY with the valve null, and moves only when ``hild ctl start`` is sent), every frame valid on both
+sides, the plant tracked, and the valve left at null with enable off.
+
+``hild ctl`` runs in this test's process (``hild.cli.main``), not as a process of its own: a Python start-up in
+the VM takes seconds, and a daemon with ``loop.duration`` gives up after 10 s in READY without an operator.
 """
 
 from __future__ import annotations
@@ -16,13 +20,21 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
+import pytest
+
+from hild.cli import main
+from hild.paths import runtime_dir
 from tests.vcan_support import ROOT, VCAN_MARKS, start_hild_sim
 
 pytestmark = VCAN_MARKS
 
 RUN_TIMEOUT_S = 300.0
+#: Deadline of the daemon's start-up to READY in the VM (a poll, not a timing figure).
+READY_TIMEOUT_S = 120.0
 RATE_HZ, DURATION_S = 100, 5.0
 
 SCENARIO = """\
@@ -38,7 +50,7 @@ integration_rate = 1000.0
 
 
 def daemon_config(path: Path) -> None:
-    """configs/vcan.toml for the VM: each key set by name, and each must be there exactly once."""
+    """configs/vcan.toml for the VM, its fault latch beside ``path``: each key set by name, each there once."""
     text = (ROOT / "configs" / "vcan.toml").read_text()
     for key, value in (
         ("rate", f"{RATE_HZ:.1f}"),
@@ -50,28 +62,69 @@ def daemon_config(path: Path) -> None:
         ("soft_start", "0.5"),
         ("stale_cycles", "100"),
         ("enabled", "false"),  # telemetry
+        ("fault_file", repr(str(path.with_name("vm.fault")))),
     ):
         text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.MULTILINE)
         assert n == 1, f"configs/vcan.toml sets {key} {n} times, expected once"
     path.write_text(text)
 
 
-def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(tmp_path: Path) -> None:
+def ctl(capsys: pytest.CaptureFixture[str], sock: Path, command: str) -> tuple[int, dict[str, Any]]:
+    """``hild ctl --socket SOCK --json COMMAND`` in this process: its exit status and the daemon's reply."""
+    capsys.readouterr()
+    code = main(["ctl", "--socket", str(sock), "--timeout", "10", "--json", command])
+    out = capsys.readouterr().out
+    return code, json.loads(out) if out.strip() else {}
+
+
+def wait_ready(capsys: pytest.CaptureFixture[str], sock: Path, daemon: subprocess.Popen[str]) -> dict[str, Any]:
+    """Poll ``hild ctl status`` until the daemon is READY; its status then."""
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    last: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        assert daemon.poll() is None, f"hild run exited {daemon.returncode} before READY"
+        code, reply = ctl(capsys, sock, "status")
+        last = reply.get("status", {}) if code == 0 else last
+        if last.get("state") == "READY":
+            return last
+        time.sleep(0.2)
+    raise AssertionError(f"hild run not READY within {READY_TIMEOUT_S:g} s; last status {last}")
+
+
+def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     cfg, scenario, report = tmp_path / "vm.toml", tmp_path / "vm-scenario.toml", tmp_path / "run.json"
     daemon_config(cfg)
     scenario.write_text(SCENARIO)
+    # hild run serves runtime_dir()/vcan.sock: this test's own directory (unless the VM has /run/hild)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    sock = runtime_dir() / "vcan.sock"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    daemon_log = tmp_path / "daemon.log"  # a file, not a pipe nobody reads while the daemon runs
     sim = start_hild_sim(["--config", str(cfg), "--scenario", str(scenario), "--rate", "1000"], "vm")
     try:
-        daemon = subprocess.run(
-            [sys.executable, "-m", "hild", "run", "--config", str(cfg), "--json", str(report)],
-            cwd=ROOT,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=RUN_TIMEOUT_S,
-        )
-        assert daemon.returncode == 0, daemon.stderr
+        with daemon_log.open("w") as log_out:
+            daemon = subprocess.Popen(
+                [sys.executable, "-m", "hild", "run", "--config", str(cfg), "--json", str(report)],
+                cwd=ROOT,
+                env=env,
+                stdout=log_out,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+        try:
+            # standby: READY, nothing latched, no program running, until an operator starts one
+            standby = wait_ready(capsys, sock, daemon)
+            assert standby["fault"] == "NONE" and standby["op_state"] == "READY", standby
+            code, reply = ctl(capsys, sock, "start")
+            assert code == 0 and reply.get("accepted"), reply
+            daemon.wait(timeout=RUN_TIMEOUT_S)
+        finally:
+            if daemon.poll() is None:
+                daemon.kill()
+                daemon.wait()
+        assert daemon.returncode == 0, daemon_log.read_text()
         sim.send_signal(signal.SIGTERM)
         sim_out, _ = sim.communicate(timeout=60)
     finally:
@@ -94,3 +147,5 @@ def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(tmp_
     assert metrics["rows"] == RATE_HZ * DURATION_S and metrics["mu_mm"] < 1.5
     # the daemon's last commands were 0 V with enable off: the amplifier ended disabled, not latched
     assert re.search(r"amplifier: DISABLED, watchdog [0-9.]+ ms, trips 0", sim_out), sim_out
+    # a clean way out: the next start will not come up in UNCLEAN_EXIT
+    assert (tmp_path / "vm.run").read_text().startswith("clean stop")
