@@ -13,7 +13,9 @@ and sends nothing.
 The refused starts that need no bus (a latch directory that cannot be written, an empty ``safety.fault_file`` on
 a rig) are at the end, in-process through ``hild check-config``'s twin, :func:`hild.app.startup.open_daemon`.
 
-Every wait on the wall clock is a poll for a condition with a generous deadline; nothing is judged on timing.
+Every wait on the wall clock is a poll for a condition with a generous deadline; nothing is judged on timing,
+but the ACTIVE phase needs both processes to keep up with the wall clock, so the two-process test is also
+``realtime`` (``sudo python -m pytest -m netns tests/test_netns_restart.py`` runs it).
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ def _config(tmp_path: Path, rig: str) -> Path:
         ('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"'),
         ("duration = 10.0", "duration = 0.0"),  # until stopped
         ("autostart = true", "autostart = false"),
+        ("soft_start = 0.0 ", "soft_start = 1.0 "),  # a gentle first second: no pressure surge at start
         ('name = "sim"', f'name = "{rig}"'),
         ("stale_cycles = 20 ", "stale_cycles = 200 "),
         ("amp_status_timeout = 0.2", "amp_status_timeout = 0.5"),
@@ -92,12 +95,22 @@ class Rig:
 
     def __init__(self, ns: NetNamespace, cfg: Path, rig: str, env: dict[str, str]) -> None:
         self.ns, self.cfg, self.rig, self.env = ns, cfg, rig, env
+        self.logs: dict[int, Path] = {}
 
-    def popen(self, argv: list[str]) -> subprocess.Popen[str]:
-        return self.ns.popen(argv, cwd=ROOT, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def popen(self, argv: list[str], name: str) -> subprocess.Popen[str]:
+        """Start ``argv`` with its output in ``<name>.out`` beside the config (a file: a pipe that nobody reads
+        while the process runs would block it once full)."""
+        out = self.cfg.with_name(f"{name}.out")
+        with out.open("w") as f:
+            proc = self.ns.popen(argv, cwd=ROOT, env=self.env, stdout=f, stderr=subprocess.STDOUT, text=True)
+        self.logs[proc.pid] = out
+        return proc
 
-    def daemon(self) -> subprocess.Popen[str]:
-        return self.popen([sys.executable, "-m", "hild", "run", "--config", str(self.cfg)])
+    def output(self, proc: subprocess.Popen[str]) -> str:
+        return self.logs[proc.pid].read_text(errors="replace")
+
+    def daemon(self, name: str) -> subprocess.Popen[str]:
+        return self.popen([sys.executable, "-m", "hild", "run", "--config", str(self.cfg)], name)
 
     def ctl(self, command: str) -> tuple[int, dict[str, Any]]:
         """``hild ctl --rig RIG --json COMMAND``: its exit status and the daemon's reply ({} without one)."""
@@ -116,7 +129,7 @@ class Rig:
         deadline = time.monotonic() + STATE_TIMEOUT_S
         last: dict[str, Any] = {}
         while time.monotonic() < deadline:
-            assert proc.poll() is None, f"daemon exited {proc.returncode} waiting for {what}: {proc.communicate()}"
+            assert proc.poll() is None, f"daemon exited {proc.returncode} waiting for {what}: {self.output(proc)}"
             code, reply = self.ctl("status")
             if code == 0:
                 last = reply.get("status", {})
@@ -137,6 +150,10 @@ def _in(frames: np.ndarray, t0: float, t1: float) -> np.ndarray:
 
 
 @pytest.mark.netns
+# Two processes racing on the wall clock while ACTIVE: a stalled emulator on a busy host (seen with a VM beside
+# it) winds the controller up into a pressure or following-error trip before the kill, and the restart is then
+# about that latched fault. Nothing here is a timing figure; `-m netns` still selects it (the last -m wins).
+@pytest.mark.realtime
 def test_a_sigkilled_daemon_restarts_latched_and_enables_only_after_reset_and_start(tmp_path: Path) -> None:
     rig_name = f"restart-{secrets.token_hex(3)}"
     cfg = _config(tmp_path, rig_name)
@@ -148,13 +165,15 @@ def test_a_sigkilled_daemon_restarts_latched_and_enables_only_after_reset_and_st
     with network_namespace() as ns:
         rig = Rig(ns, cfg, rig_name, env)
         sniffer = rig.popen(
-            [sys.executable, "-m", "can.logger", "-i", "udp_multicast", "-c", CAN_MULTICAST_GROUP, "-f", str(log_file)]
+            [sys.executable, "-m", "can.logger", "-i", "udp_multicast", "-c", CAN_MULTICAST_GROUP, "-f", str(log_file)],
+            "sniffer",
         )
         sim = rig.popen(
-            [sys.executable, "-m", "hild.cli.emulator", "--config", str(cfg), "--scenario", str(_scenario(tmp_path))]
+            [sys.executable, "-m", "hild.cli.emulator", "--config", str(cfg), "--scenario", str(_scenario(tmp_path))],
+            "hild-sim",
         )
         # -- first run: standby, then an operator's start, then SIGKILL while it moves
-        first = rig.daemon()
+        first = rig.daemon("first")
         ready = rig.wait_status(lambda s: s.get("state") == "READY", "READY after the first start-up", first)
         assert ready["fault"] == "NONE", ready
         marks["first_ready"] = time.time()
@@ -167,12 +186,12 @@ def test_a_sigkilled_daemon_restarts_latched_and_enables_only_after_reset_and_st
         )
         assert moving["fault"] == "NONE", moving
         first.send_signal(signal.SIGKILL)
-        first.communicate(timeout=30)
+        first.wait(timeout=30)
         assert first.returncode == -signal.SIGKILL
         marks["killed"] = time.time()  # the first daemon is reaped: no frame after this is its own
 
         # -- second run: comes up latched, the previous run's last state named
-        second = rig.daemon()
+        second = rig.daemon("second")
         latched = rig.wait_status(lambda s: s.get("state") == "FAULT", "FAULT after the restart", second)
         assert latched["fault"] == "UNCLEAN_EXIT", latched
         assert "did not stop cleanly" in latched["reason"] and "last state ACTIVE" in latched["reason"], latched
@@ -183,8 +202,9 @@ def test_a_sigkilled_daemon_restarts_latched_and_enables_only_after_reset_and_st
 
         # -- a second daemon for the same rig: refused before it touches the bus, naming the holder
         marks["intruder"] = time.time()
-        intruder = rig.daemon()
-        _, intruder_err = intruder.communicate(timeout=STATE_TIMEOUT_S)
+        intruder = rig.daemon("intruder")
+        intruder.wait(timeout=STATE_TIMEOUT_S)
+        intruder_err = rig.output(intruder)
         marks["intruder_done"] = time.time()
         assert intruder.returncode == 2, intruder_err
         assert f"pid {second.pid}" in intruder_err and "already controlled" in intruder_err, intruder_err
@@ -203,11 +223,11 @@ def test_a_sigkilled_daemon_restarts_latched_and_enables_only_after_reset_and_st
         time.sleep(QUIET_S)
         marks["stop"] = time.time()
         second.send_signal(signal.SIGTERM)  # a clean way out: enable off, null command, clean stop written
-        second.communicate(timeout=60)
-        assert second.returncode == 0
+        second.wait(timeout=60)
+        assert second.returncode == 0, rig.output(second)
         for proc in (sim, sniffer):
             proc.send_signal(signal.SIGINT)  # python-can's logger closes its file on SIGINT
-            proc.communicate(timeout=30)
+            proc.wait(timeout=30)
     assert (tmp_path / "latch" / "rig.run").read_text().startswith("clean stop")
 
     frames = valve_commands(log_file)
