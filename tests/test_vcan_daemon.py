@@ -34,7 +34,7 @@ pytestmark = VCAN_MARKS
 
 RUN_TIMEOUT_S = 300.0
 #: Deadline of the daemon's start-up to READY in the VM (a poll, not a timing figure).
-READY_TIMEOUT_S = 120.0
+READY_TIMEOUT_S = 300.0  # hild-sim's own start-up there is allowed 180 s (tests/vcan_support.py)
 RATE_HZ, DURATION_S = 100, 5.0
 
 SCENARIO = """\
@@ -77,18 +77,20 @@ def ctl(capsys: pytest.CaptureFixture[str], sock: Path, command: str) -> tuple[i
     return code, json.loads(out) if out.strip() else {}
 
 
-def wait_ready(capsys: pytest.CaptureFixture[str], sock: Path, daemon: subprocess.Popen[str]) -> dict[str, Any]:
-    """Poll ``hild ctl status`` until the daemon is READY; its status then."""
+def wait_ready(
+    capsys: pytest.CaptureFixture[str], sock: Path, daemon: subprocess.Popen[str], log: Path
+) -> dict[str, Any]:
+    """Poll ``hild ctl status`` until the daemon is READY; its status then (failing with the daemon's log)."""
     deadline = time.monotonic() + READY_TIMEOUT_S
     last: dict[str, Any] = {}
     while time.monotonic() < deadline:
-        assert daemon.poll() is None, f"hild run exited {daemon.returncode} before READY"
+        assert daemon.poll() is None, f"hild run exited {daemon.returncode} before READY: {log.read_text()}"
         code, reply = ctl(capsys, sock, "status")
         last = reply.get("status", {}) if code == 0 else last
         if last.get("state") == "READY":
             return last
         time.sleep(0.2)
-    raise AssertionError(f"hild run not READY within {READY_TIMEOUT_S:g} s; last status {last}")
+    raise AssertionError(f"hild run not READY within {READY_TIMEOUT_S:g} s; last status {last}; {log.read_text()}")
 
 
 def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(
@@ -115,7 +117,7 @@ def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(
             )
         try:
             # standby: READY, nothing latched, no program running, until an operator starts one
-            standby = wait_ready(capsys, sock, daemon)
+            standby = wait_ready(capsys, sock, daemon, daemon_log)
             assert standby["fault"] == "NONE" and standby["op_state"] == "READY", standby
             code, reply = ctl(capsys, sock, "start")
             assert code == 0 and reply.get("accepted"), reply

@@ -15,6 +15,7 @@ from drivers.base import BusState
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus
+from hild.paths import shipped_dbc
 from tests.vcan_support import ROOT, VCAN_MARKS, start_hild_sim
 
 pytestmark = VCAN_MARKS
@@ -43,7 +44,7 @@ def test_hild_sim_on_vcan0_serves_the_driver_and_its_bus_off_reaches_it(tmp_path
     scenario.write_text('[scenario]\nname = "slow"\n[emulator]\nwatchdog = 1.0\n')
     args = ["--config", str(ROOT / "configs" / "vcan.toml"), "--scenario", str(scenario), "--rate", "1000"]
     args += ["--fault", "bus_off:at=20:duration=2"]
-    driver = CanDriver(CanConfig(interface="socketcan", channel="vcan0"))
+    driver = CanDriver(CanConfig(interface="socketcan", channel="vcan0", dbc=shipped_dbc()))  # the daemon's DBC
     driver.open()
     try:
         proc = start_hild_sim(args, "slow")
