@@ -66,6 +66,11 @@ def daemon_config(path: Path) -> None:
     ):
         text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.MULTILINE)
         assert n == 1, f"configs/vcan.toml sets {key} {n} times, expected once"
+    # Standby lasts as long as the test takes to see READY and send start: the emulator, missing its deadlines
+    # in the VM, must not trip the amplifier status's 50 ms default meanwhile (the key is not in vcan.toml).
+    assert "amp_status_timeout" not in text
+    text = text.replace("\nstale_cycles = 100\n", "\nstale_cycles = 100\namp_status_timeout = 1.0\n", 1)
+    assert "amp_status_timeout = 1.0" in text
     path.write_text(text)
 
 
@@ -120,7 +125,7 @@ def test_hild_run_controls_hild_sim_over_vcan0_and_leaves_the_valve_at_null(
             standby = wait_ready(capsys, sock, daemon, daemon_log)
             assert standby["fault"] == "NONE" and standby["op_state"] == "READY", standby
             code, reply = ctl(capsys, sock, "start")
-            assert code == 0 and reply.get("accepted"), reply
+            assert code == 0 and reply.get("accepted"), (reply, ctl(capsys, sock, "status"))
             daemon.wait(timeout=RUN_TIMEOUT_S)
         finally:
             if daemon.poll() is None:
