@@ -58,7 +58,6 @@ def _config(tmp_path: Path, rig: str) -> Path:
         ('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"'),
         ("duration = 10.0", "duration = 0.0"),  # until stopped
         ("autostart = true", "autostart = false"),
-        ("soft_start = 0.0 ", "soft_start = 1.0 "),  # a gentle first second: no pressure surge at start
         ('name = "sim"', f'name = "{rig}"'),
         ("stale_cycles = 20 ", "stale_cycles = 200 "),
         ("amp_status_timeout = 0.2", "amp_status_timeout = 0.5"),
