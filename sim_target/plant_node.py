@@ -79,9 +79,10 @@ class PlantNode:
     u_applied : float
         Plant input over the last step [V].
     pressurised : bool
-        Whether the hydraulics are on: a rig's pump and its pilot pressure come on with the amplifier's first
-        enable, so until then the cylinder holds where it stands (no drift under the load with the valve at
-        null); from then on the plant is integrated whatever the amplifier does.
+        Whether the hydraulics are on. With the scenario's ``[emulator] hydraulics_on_enable`` they come on with
+        the amplifier's first enable (a rig whose pump comes on then), so until then the cylinder holds where it
+        stands (no drift under the load with the valve at null); from then on the plant is integrated whatever
+        the amplifier does. Off by default: the plant is integrated from the start.
     """
 
     __slots__ = (
@@ -118,7 +119,7 @@ class PlantNode:
         self.t_next_ns = round(self._h_ns)
         self.u_applied = 0.0
         self.steps = 0
-        self.pressurised = False
+        self.pressurised = not scenario.emulator.hydraulics_on_enable
 
     @property
     def step_ns(self) -> float:

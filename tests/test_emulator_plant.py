@@ -194,6 +194,7 @@ def test_the_hydraulics_are_off_until_the_amplifier_is_first_enabled(realistic: 
     with the valve at null, so a daemon started after the emulator latched POSITION_LIMIT); once enabled, the
     plant is integrated whatever the amplifier does."""
     scenario = variant(realistic, noise=Noise())
+    scenario = scenario.with_overrides(emulator=scenario.emulator.replace(hydraulics_on_enable=True))
     assert not scenario.load.is_zero
     with LockStep(scenario, start_latched=False) as rig:
         for _ in range(3000):

@@ -136,6 +136,9 @@ class EmulatorSpec(Section):
     watchdog: float = _f(0.005, "amplifier command watchdog", "s", ge=0.0005, le=1.0)
     integration_rate: float = _f(2000.0, "RK4 steps per second", "Hz", ge=1.0 / MAX_INTEGRATION_STEP, le=20000.0)
     sensor_latency: float = _f(0.0, "", "s", ge=0.0, le=0.1)
+    #: true: the cylinder holds at initial_position until the amplifier is first enabled (a rig whose pump comes
+    #: on with the first enable); false (default): the plant is integrated from the start, drifting under its load.
+    hydraulics_on_enable: bool = Field(False, description="hydraulics come on with the amplifier's first enable")
 
 
 class FaultSpec(Section):
