@@ -202,7 +202,6 @@ class Daemon:
         self.last_status: dict[str, Any] = {}
         self._started_once = False
         self._ref_t = 0.0
-        self._ref_end = math.inf
         self._status_y = math.nan
         #: program runs recorded (``[rig] runs_dir``), or None
         self.runs: RunSink | None = None
@@ -273,6 +272,8 @@ class Daemon:
         ref_end = math.inf
         ref_done = False
         mailbox = self.mailbox
+        commands = mailbox._q if mailbox is not None else ()  # the loop only looks whether it is empty
+        stop_when_done = self.stop_when_done
         audits = self.audits
         op = self.operation
         pos = drv.measurement.position  # the driver updates these samples in place on every read
@@ -380,14 +381,13 @@ class Daemon:
             if reset_ignored:  # rare path, after the command is on the bus
                 reset_ignored = False
                 self._reset_ignored(sup.state.name)
-            if ref_done or audits or (mailbox is not None and mailbox._q):  # rare: operator commands
+            if ref_done or audits or commands:  # rare: a reference's end or an operator's command
                 t_next = (now + period - t0_ns) * 1e-9
                 swap = self._operate(ref_done, controlling, t_next)
                 ref_done = False
                 if swap is not None:  # on the same time axis: a hold, resume or stop is bumpless by itself
                     self.reference, ref_end = swap
                     ref = self.reference.eval
-                self._ref_end = ref_end
             if n % status_every == 0 and (tel is not None or mailbox is not None):
                 self._ref_t = (now - t0_ns) * 1e-9
                 self._status_y = y
@@ -400,7 +400,7 @@ class Daemon:
                 self.report.watchdog_pets += 1
             if state is State.STOPPED:
                 break
-            if self.stop_when_done and op.completed and state is State.READY and not sup.stop_requested:
+            if stop_when_done and op.completed and state is State.READY and not sup.stop_requested:
                 self.report.stop_cause = "program done"
                 sup.request_stop(self.report.stop_cause)
             if max_cycles and active_start >= 0 and n - active_start >= max_cycles:
