@@ -13,11 +13,18 @@ a stop or fatal signal raises :class:`FatalSignal` (start-up unwinds, the driver
 once a daemon has begun its safe stop, one is only recorded, so the run's outputs are still written and the
 command exits 128+N.
 
+Before any of that, at the very top of the command line (before its heavy imports), :func:`install_early`
+makes a SIGUSR1 harmless: without a handler its default action ends the process, and a reset sent while the
+daemon starts (``systemctl kill -s USR1`` a moment too early) must not kill a daemon. Such a SIGUSR1 is ignored
+(counted, and said in the log when the daemon's handlers take over), not remembered: nothing is latched in
+memory before the daemon has read its latch, and a reset only ever clears a fault that is latched when it comes.
+
 Handlers run in the main thread between bytecodes; the loop runs there too.
 """
 
 from __future__ import annotations
 
+import logging
 import signal
 import threading
 from types import FrameType
@@ -38,6 +45,23 @@ class StopNow(FatalSignal):
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 FATAL_SIGNALS = (signal.SIGABRT, signal.SIGQUIT)
+
+log = logging.getLogger(__name__)
+
+#: SIGUSR1s that came while no daemon handled them (before its handlers took over, or after it let go)
+early_resets = [0]
+
+
+def _on_early_reset(signum: int, frame: FrameType | None) -> None:
+    early_resets[0] += 1
+
+
+def install_early() -> None:
+    """A SIGUSR1 before a daemon's handlers are in (or after they are restored) is counted and ignored, never
+    fatal. Cheap (no import beyond the standard library's ``signal``): the first thing the command line does."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGUSR1, _on_early_reset)
+
 
 #: Whether a daemon of this process has begun its safe stop since the last :meth:`CommandGuard.install`.
 _safe_stop_begun = [False]
@@ -83,6 +107,13 @@ class SignalFlags:
         self._previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, self._on_reset)
         for sig in FATAL_SIGNALS:
             self._previous[sig] = signal.signal(sig, self._on_fatal)
+        if early_resets[0]:
+            log.warning(
+                "%d SIGUSR1 (fault reset) before the control loop started: ignored (a reset clears only a fault "
+                "latched when it comes; send it again once the daemon runs)",
+                early_resets[0],
+            )
+            early_resets[0] = 0
         return self
 
     def restore(self) -> None:
