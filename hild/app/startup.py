@@ -38,10 +38,11 @@ from hild.daemon.ctlsocket import ControlPlane, ControlSocket
 from hild.daemon.loop import Daemon, RunReport
 from hild.daemon.runmetrics import daemon_rows
 from hild.errors import ConfigError, HildError
+from hild.host.faultfile import errno_name
 from hild.host.hostcheck import HostReport
-from hild.host.instance import InstanceLock
+from hild.host.instance import BusLock, InstanceLock
 from hild.host.rt import RtSetup, off_loop_cpus
-from hild.host.runstate import lock_file_of
+from hild.host.runstate import RigRecords, lock_file_of
 
 if TYPE_CHECKING:
     import numpy as np
@@ -146,15 +147,14 @@ def open_daemon(
     recorder = None
     runs = cfg.rig.runs_dir if runs_dir is None else str(runs_dir)
     runs_path = checked_runs_dir(cfg, runs) if runs else None  # before anything is opened: a ConfigError
-    lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig, a latch that can be written
+    lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig and bus, its records' space reserved
     try:
         if rig is not None:
             driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
         elif driver is None:
             driver = runtime.open_driver(cfg)
     except BaseException as err:
-        if lock is not None:
-            lock.release()
+        lock.release()
         if isinstance(err, DriverError):
             raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
         raise
@@ -174,6 +174,7 @@ def open_daemon(
             install_signals=install_signals,
             mailbox=Mailbox() if ctl_socket is not None or program is not None or cfg.remote.enabled else None,
             stop_when_done=stop_when_done,
+            records=lock.records,
         )
         if program is not None:
             daemon.operation.armed = program
@@ -212,8 +213,7 @@ def open_daemon(
             driver.close()  # sends the null command before letting go
         if emu_bus is not None:
             emu_bus.shutdown()
-        if lock is not None:
-            lock.release()
+        lock.release()
 
 
 def control_plane(daemon: Daemon) -> ControlPlane:
@@ -253,19 +253,55 @@ def validate_command(daemon: Daemon, command: Command, doc: dict[str, Any]) -> A
     return checked_program(daemon.cfg, name, start=y)
 
 
-def claim_rig(cfg: DaemonConfig) -> InstanceLock | None:
-    """Refuse to start (``ConfigError``, exit 2, nothing touched) where a fault could not be latched or another
-    daemon controls the rig: a rig (socketcan) needs ``safety.fault_file``, its directory must take a file
-    now (not a read-only directory or a full disk found at the first trip), and the instance lock beside it
-    must be free. Returns the lock, held until the session ends."""
+@dataclass
+class Claim:
+    """What :func:`claim_rig` holds for a daemon: the bus lock, the latch's lock, the rig's records."""
+
+    bus: BusLock | None = None
+    latch: InstanceLock | None = None
+    records: RigRecords | None = None
+
+    def release(self) -> None:
+        """Let go of both locks (idempotent); the records stay on disk."""
+        if self.latch is not None:
+            self.latch.release()
+        if self.bus is not None:
+            self.bus.release()
+
+
+def claim_rig(cfg: DaemonConfig) -> Claim:
+    """Refuse to start (``ConfigError``, exit 2, no bus touched, no frame sent) where a fault could not be latched
+    or another daemon controls the rig: a rig (socketcan) needs ``safety.fault_file``; a real bus (any interface
+    but ``virtual``, whose bus lives inside one process) is locked by interface and channel, whatever the config's
+    file or fault file (:class:`hild.host.instance.BusLock`); the latch's directory must take a file, its lock
+    must be free, and the latch's and the run file's space is reserved now
+    (:meth:`hild.host.runstate.RigRecords.open`), so that a fault latched later needs no new blocks on a full
+    disk. Returns what is held until the session ends."""
     check_latch_named(cfg)
-    fault_file = cfg.safety.fault_file
-    if not fault_file:
-        return None
-    lock_path = lock_file_of(fault_file)
-    assert lock_path is not None
-    _probe_writable(Path(fault_file))
-    return InstanceLock(lock_path, cfg.rig.name).acquire()
+    claim = Claim()
+    try:
+        if cfg.can.interface != "virtual":
+            claim.bus = BusLock(cfg.can.interface, cfg.can.channel, cfg.rig.name).acquire()
+        fault_file = cfg.safety.fault_file
+        if fault_file:
+            records = RigRecords(fault_file)
+            ran_before = records.ran_before()  # before the lock file is made
+            lock_path = lock_file_of(fault_file)
+            assert lock_path is not None
+            _probe_writable(Path(fault_file))
+            claim.latch = InstanceLock(lock_path, cfg.rig.name).acquire()
+            try:
+                records.open(ran_before)
+            except OSError as err:
+                raise ConfigError(
+                    f"safety.fault_file = {fault_file!r}: cannot reserve the space of the rig's records: "
+                    f"{err.filename}: {errno_name(err)}; refusing to start"
+                ) from err
+            claim.records = records
+    except BaseException:
+        claim.release()
+        raise
+    return claim
 
 
 def check_latch_named(cfg: DaemonConfig) -> None:

@@ -31,9 +31,10 @@ from hild.daemon.loopstats import CycleRecorder, percentiles
 from hild.daemon.operation import Operation, Phase, ProgramRun, config_program
 from hild.daemon.supervisor import Event, Fault, State, Supervisor
 from hild.daemon.timing import Ticker
-from hild.host.faultfile import FaultFile
+from hild.errors import ConfigError
+from hild.host.faultfile import errno_name
 from hild.host.gcpolicy import LoopGc
-from hild.host.runstate import RunState, run_file_of
+from hild.host.runstate import RigRecords
 from hild.host.sdnotify import Notifier
 from hild.host.signals import FatalSignal, SignalFlags
 from hild.model import controllers
@@ -139,6 +140,7 @@ class Daemon:
         reference: Trajectory | None = None,
         mailbox: Mailbox | None = None,
         stop_when_done: bool = False,
+        records: RigRecords | None = None,
     ) -> None:
         self.cfg = cfg
         self.driver = driver
@@ -184,8 +186,13 @@ class Daemon:
         )
         self.reference: Trajectory = self.base_reference
         self._config_reference = self.base_reference
-        self.fault_file = FaultFile(cfg.safety.fault_file)
-        self.run_state = RunState(run_file_of(cfg.safety.fault_file))
+        #: the latch and the run file (opened, their space reserved, before the bus by the start-up, else in run)
+        self.records = records if records is not None else RigRecords(cfg.safety.fault_file)
+        self.fault_file = self.records.latch
+        self.run_state = self.records.run
+        #: a fault latched in memory whose latch file could not be written ("FAULT_NAME: reason"), or None
+        self.unlatched: str | None = None
+        self._marked_running = False  # this run's record is in the run file (a refused start leaves the old one)
         self.signals = SignalFlags()
         self._install_signals = install_signals
         self.report = RunReport()
@@ -213,15 +220,13 @@ class Daemon:
         """Run until stopped (signal, ``loop.duration``, or :meth:`request_stop`); returns the report."""
         if self._install_signals:
             self.signals.install()
-        latched = self.fault_file.read()
-        unclean = self.run_state.previous()
-        if latched is not None:
-            self.supervisor.latch_from_previous_run(latched, self.clock())
-        elif unclean is not None:
-            self.supervisor.latch_from_previous_run(
-                f"the previous run did not stop cleanly ({unclean})", self.clock(), Fault.UNCLEAN_EXIT
-            )
-        self.run_state.running()
+        try:
+            self._begin()
+        except BaseException:  # the start is refused: the valve null all the same, nothing else sent
+            self._safe_stop()
+            if self._install_signals:
+                self.signals.restore()
+            raise
         clean = False
         try:
             with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
@@ -240,7 +245,7 @@ class Daemon:
         finally:
             self._safe_stop()
             if clean:  # a stop, SIGTERM/SIGINT, the duration: not a crash, a kill or the watchdog's abort
-                self.run_state.clean_stop(self.supervisor.state.name)
+                self._record_clean_stop()
             if self._install_signals:
                 self.signals.restore()
         if self.signals.pending and not self.report.exit_code:  # it came during the safe stop, which went on
@@ -249,6 +254,52 @@ class Daemon:
 
     def request_stop(self) -> None:
         self.signals.stop = True
+
+    def _begin(self) -> None:
+        """The previous run's records (read, their space reserved, unless the start-up did it before opening the
+        bus), this run marked running, and the fault they leave latched. ``ConfigError`` naming the file and the
+        errno when a record cannot be written: the daemon does not start."""
+        records = self.records
+        try:
+            if not records.opened:
+                records.open()
+            self.run_state.start()
+            self._marked_running = True
+        except OSError as err:
+            raise ConfigError(
+                f"safety.fault_file = {self.cfg.safety.fault_file!r}: cannot keep the rig's records: "
+                f"{err.filename}: {errno_name(err)}; refusing to start"
+            ) from err
+        if records.latched is not None:
+            self.supervisor.latch_from_previous_run(records.latched, self.clock())
+        elif records.unclean is not None:
+            self.supervisor.latch_from_previous_run(
+                f"the previous run did not stop cleanly ({records.unclean})", self.clock(), Fault.UNCLEAN_EXIT
+            )
+
+    def _record_failed(self, reason: str) -> None:
+        """A write of the latch or the run file failed while running: a fault (the valve null from the next
+        cycle on), unless one is latched already (it stays latched, in memory whatever the disk says)."""
+        log.error("%s", reason)
+        self.supervisor.trip(Fault.RECORD_WRITE_FAILED, reason, self.clock())
+
+    def _record_clean_stop(self) -> None:
+        """``clean stop`` in the run file, unless a fault latched in memory never reached its latch file (tried
+        once more now): then the run file says so, and the next start comes up unclean, latched."""
+        state = self.supervisor.state.name
+        if self.unlatched is not None and self.fault_file.write(self.unlatched):
+            self.unlatched = None
+        try:
+            if self.unlatched is None:
+                self.run_state.clean_stop(state)
+            else:
+                self.run_state.state(f"{state}, a fault not in the latch file: {self.unlatched}", durable=True)
+        except OSError as err:
+            log.error(
+                "cannot write the run file %s: %s (the next start counts this run as unclean)",
+                self.run_state.path,
+                errno_name(err),
+            )
 
     def _loop(self) -> None:
         drv = self.driver
@@ -416,15 +467,22 @@ class Daemon:
     def _handle_events(self) -> None:
         for ev in self.supervisor.take_events():
             self.events.append(ev)
-            self.run_state.state(ev.state.name)
+            try:
+                if self._marked_running:
+                    self.run_state.state(ev.state.name)
+            except OSError as err:
+                self._record_failed(f"cannot write the run file {self.run_state.path}: {errno_name(err)}")
             if ev.state is State.FAULT:
                 log.error("FAULT %s: %s", ev.fault.name, ev.reason)
                 if ev.fault is not Fault.LATCHED_BEFORE_START:
-                    self.fault_file.write(f"{ev.fault.name}: {ev.reason}")
+                    latch = f"{ev.fault.name}: {ev.reason}"
+                    self.unlatched = None if self.fault_file.write(latch) else latch  # latched in memory anyway
             else:
                 log.info("%s -> %s: %s", ev.previous.name, ev.state.name, ev.reason)
             if ev.previous is State.FAULT and ev.state is State.INIT:
-                self.fault_file.clear()
+                self.unlatched = None
+                if not self.fault_file.clear():
+                    self._record_failed(self.fault_file.error)
             self.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
             if ev.state is not State.ACTIVE:  # out of ACTIVE the program is over (a fault drops it)
                 self.operation.dropped()

@@ -60,6 +60,7 @@ class Fault(IntEnum):
     UNCLEAN_EXIT = 21
     RX_BACKLOG = 22
     IMPLAUSIBLE_SAMPLE = 23
+    RECORD_WRITE_FAILED = 24
 
 
 @dataclass(frozen=True)

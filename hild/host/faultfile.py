@@ -10,6 +10,15 @@ Writing is crash-safe and does not follow links: the reason goes to ``<path>.tmp
 never written), is fsynced, renamed over the path, and the directory is fsynced so that the rename survives a
 power cut. A stale temporary file (a crash between create and rename, or a planted link) is unlinked (which
 removes a link, not its target) and the create is tried once more.
+
+A nearly full disk must not lose a latch: :meth:`FaultFile.reserve` (at start-up, before the bus is opened) writes
+``<path>.reserve``, a file of :data:`RESERVE_BYTES` holding a placeholder reason, and fsyncs it. Latching then
+overwrites that file in place (its blocks are already allocated: no new ones are needed) with the reason padded to
+the same size, fsyncs it and renames it over the path; a reset renames the latch back to ``<path>.reserve``, so the
+space stays reserved for the next trip. Should even the overwrite fail, the reserve is renamed over the path with
+its placeholder: the fault is latched all the same, its reason in the log. This holds on file systems that
+overwrite in place (ext4, xfs, tmpfs), not on copy-on-write ones (btrfs, ZFS), which need new blocks for any write.
+Without a reserve (never reserved, or removed by hand) a latch is written through ``<path>.tmp`` as above.
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import stat
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -25,6 +35,54 @@ log = logging.getLogger(__name__)
 MAX_BYTES = 4096
 UNREADABLE = "fault file unreadable: "
 _CREATE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+#: Size of the reserved latch (and of the run file) [bytes]: one block, written whole, a reason padded to it.
+RESERVE_BYTES = MAX_BYTES
+#: What a reserved latch holds until a reason is written into it (a latch in its own right, if renamed as is).
+PLACEHOLDER = "fault latched, its reason could not be written (see the daemon's log)"
+
+
+def errno_name(err: OSError) -> str:
+    """``ENOSPC: No space left on device``: the errno's name and text, for messages."""
+    name = errno.errorcode.get(err.errno or 0, f"errno {err.errno}")
+    return f"{name}: {err.strerror or err}"
+
+
+def padded(text: str, size: int = RESERVE_BYTES) -> bytes:
+    """``text`` as one printable line padded with spaces to ``size`` bytes (cut to fit, at a character), newline
+    last: what a reader strips back to the line."""
+    raw = _printable(text).encode("utf-8")[: size - 1].decode("utf-8", "ignore").encode("utf-8")
+    return raw.ljust(size - 1, b" ") + b"\n"
+
+
+def write_all(fd: int, data: bytes, offset: int = 0) -> None:
+    """``data`` at ``offset`` of ``fd``, every byte (a short write is continued)."""
+    view = memoryview(data)
+    while view:
+        n = os.pwrite(fd, view, offset)
+        view, offset = view[n:], offset + n
+
+
+def sync_dir(path: Path) -> None:
+    """fsync the directory holding ``path`` (a create, rename or unlink in it survives a power cut)."""
+    dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def open_regular(path: Path, flags: int) -> tuple[int, bool]:
+    """``path`` opened without following links (created 0600 with ``O_CREAT`` in ``flags``), and whether it is
+    new; ``OSError`` (EINVAL, naming the path) if it is not a regular file."""
+    existed = flags & os.O_CREAT == 0 or os.path.lexists(path)
+    fd = os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(errno.EINVAL, "not a regular file", str(path))
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, not existed
 
 
 def _printable(text: str) -> str:
@@ -38,6 +96,8 @@ class FaultFile:
     def __init__(self, path: str | Path, what: str = "fault file") -> None:
         self.path = Path(path) if path else None
         self.what = what
+        #: why the last write or clear failed ("" when it did not)
+        self.error = ""
 
     def read(self) -> str | None:
         """The latched reason, or None when there is none (or no file is configured).
@@ -74,11 +134,42 @@ class FaultFile:
             return f"{bad}: cut short (no final newline): {_printable(text)}"
         return _printable(text.strip()) or f"{bad}: no reason in it"
 
+    @property
+    def reserve_path(self) -> Path | None:
+        """The reserved latch ``<path>.reserve`` (see the module)."""
+        return self.path.with_name(self.path.name + ".reserve") if self.path is not None else None
+
+    def reserve(self) -> None:
+        """Make (or re-make) ``<path>.reserve`` at :data:`RESERVE_BYTES`, fsynced, so that latching later needs
+        no new blocks. ``OSError`` (its ``filename`` the reserve) when it cannot: the start must be refused."""
+        if self.path is None:
+            return
+        reserve = self.reserve_path
+        assert reserve is not None
+        fd, created = open_regular(reserve, os.O_WRONLY | os.O_CREAT)
+        try:
+            write_all(fd, padded(PLACEHOLDER))
+            os.ftruncate(fd, RESERVE_BYTES)
+            os.fsync(fd)
+        except OSError as err:
+            err.filename = err.filename or str(reserve)
+            raise
+        finally:
+            os.close(fd)
+        if created:
+            sync_dir(reserve)
+
     def write(self, reason: str, durable: bool = True) -> bool:
-        """Latch ``reason`` (atomically, without following links; ``durable``: fsynced, file and directory).
-        Never raises; False (logged) when it could not be written."""
+        """Latch ``reason`` (into the reserve if there is one, else through ``<path>.tmp``; atomically, without
+        following links; ``durable``: fsynced, file and directory). Never raises; False (logged, the error in
+        :attr:`error`) when it could not be latched on disk."""
+        self.error = ""
         if self.path is None:
             return True
+        reserve = self.reserve_path
+        assert reserve is not None
+        if os.path.lexists(reserve):
+            return self._write_reserved(reserve, reason, durable)
         tmp = self.path.with_name(self.path.name + ".tmp")
         data = (_printable(reason) + "\n").encode("utf-8")
         try:
@@ -96,9 +187,36 @@ class FaultFile:
             if durable:
                 self._sync_dir()
         except OSError as err:
-            log.error("cannot write the %s %s: %s", self.what, self.path, err)
-            return False
+            return self._failed("write", err)
         return True
+
+    def _write_reserved(self, reserve: Path, reason: str, durable: bool) -> bool:
+        assert self.path is not None
+        placeholder = False
+        try:
+            fd, _ = open_regular(reserve, os.O_WRONLY)
+            try:
+                write_all(fd, padded(reason))
+                if durable:
+                    os.fsync(fd)
+            except OSError as err:  # the placeholder (or a torn reason: unreadable, so latched) goes in all the same
+                self._failed("write the reason into", err)
+                placeholder = True
+            finally:
+                os.close(fd)
+            os.replace(reserve, self.path)
+            if durable:
+                self._sync_dir()
+        except OSError as err:
+            return self._failed("write", err)
+        if placeholder:
+            log.error("the %s %s is latched with its placeholder reason; the reason: %s", self.what, self.path, reason)
+        return True
+
+    def _failed(self, action: str, err: OSError) -> bool:
+        self.error = f"cannot {action} the {self.what} {err.filename or self.path}: {errno_name(err)}"
+        log.error("%s", self.error)
+        return False
 
     @staticmethod
     def _create(tmp: Path) -> int:
@@ -112,19 +230,38 @@ class FaultFile:
 
     def _sync_dir(self) -> None:
         assert self.path is not None
-        dfd = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        sync_dir(self.path)
 
-    def clear(self) -> None:
+    def clear(self) -> bool:
+        """Unlatch: the latch goes back to being the reserve (the space stays reserved for the next trip), or is
+        removed when there was no reserve. Never raises; False (logged, the error in :attr:`error`) when the latch
+        is still on disk or the reserve could not be made again."""
+        self.error = ""
         if self.path is None:
-            return
+            return True
+        reserve = self.reserve_path
+        assert reserve is not None
         try:
-            self.path.unlink()
+            size = os.lstat(reserve).st_size
+        except FileNotFoundError:
+            size = -1
+        reuse = 0 <= size < RESERVE_BYTES  # a short reserve: the latch's blocks become the reserve's
+        try:
+            if size < 0:  # the latch was written into the reserve: back it goes
+                os.replace(self.path, reserve)
+                reuse = True
+            elif reuse:
+                os.replace(self.path, reserve)
+            else:  # a full reserve is there already (made at start beside an old latch)
+                self.path.unlink()
             self._sync_dir()
         except FileNotFoundError:
-            pass
+            return True
         except OSError as err:
-            log.error("cannot clear the latched fault %s: %s", self.path, err)
+            return self._failed("clear", err)
+        if reuse:
+            try:
+                self.reserve()
+            except OSError as err:
+                return self._failed("reserve again", err)
+        return True
