@@ -285,13 +285,12 @@ def claim_rig(cfg: DaemonConfig) -> Claim:
         fault_file = cfg.safety.fault_file
         if fault_file:
             records = RigRecords(fault_file)
-            ran_before = records.ran_before()  # before the lock file is made
             lock_path = lock_file_of(fault_file)
             assert lock_path is not None
             _probe_writable(Path(fault_file))
             claim.latch = InstanceLock(lock_path, cfg.rig.name).acquire()
             try:
-                records.open(ran_before)
+                records.open()
             except OSError as err:
                 raise ConfigError(
                     f"safety.fault_file = {fault_file!r}: cannot reserve the space of the rig's records: "

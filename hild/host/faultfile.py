@@ -23,6 +23,7 @@ Without a reserve (never reserved, or removed by hand) a latch is written throug
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
 import os
@@ -153,6 +154,9 @@ class FaultFile:
             os.fsync(fd)
         except OSError as err:
             err.filename = err.filename or str(reserve)
+            if created:  # a reserve cut short would need new blocks when a fault latches: none at all instead
+                with contextlib.suppress(OSError):
+                    os.unlink(reserve)
             raise
         finally:
             os.close(fd)

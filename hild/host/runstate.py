@@ -10,10 +10,11 @@ configured duration) it writes ``clean stop`` (fsynced). A crash, a SIGKILL or t
 ``running``: the next start comes up in FAULT ``UNCLEAN_EXIT`` with the previous run's last state, until a person
 resets it. A run file that cannot be read counts as unclean.
 
-A run file that is missing counts as unclean too, once this rig has run from this directory before (its lock file
-``<rig>.lock``, its latch or the latch's reserve is there): a file deleted while the daemon ran, then a SIGKILL,
-must not make the next start a clean one. Only a directory with none of these files is a first start. A run
-file found missing while the daemon runs is made again at its next write.
+A run file that is missing counts as unclean too, once this rig has run from this directory before (its latch
+``<rig>.fault`` or the latch's reserve ``<rig>.fault.reserve`` is there: both are made after the run file): a file
+deleted while the daemon ran, then a SIGKILL, must not make the next start a clean one. Only a directory with
+neither is a first start (a fresh install). A run file found missing while the daemon runs is made again at its
+next write.
 
 Every write is checked: :class:`OSError` out of :meth:`RunState.start`, :meth:`RunState.state` and
 :meth:`RunState.clean_stop`, for the daemon to refuse the start or to latch a fault.
@@ -125,6 +126,9 @@ class RunState:
                 os.fsync(fd)
         except OSError as err:
             err.filename = err.filename or str(self.path)
+            if created:  # no empty or cut-short file left behind: it would read as an unclean run
+                with contextlib.suppress(OSError):
+                    os.unlink(self.path)
             raise
         finally:
             os.close(fd)
@@ -141,7 +145,6 @@ class RigRecords:
     def __init__(self, fault_file: str) -> None:
         self.latch = FaultFile(fault_file)
         self.run = RunState(run_file_of(fault_file))
-        self.lock_path = lock_file_of(fault_file)
         self.latched: str | None = None
         self.unclean: str | None = None
         self.opened = False
@@ -151,14 +154,16 @@ class RigRecords:
         return self.latch.path is not None
 
     def ran_before(self) -> bool:
-        """Whether this rig ran from this directory before: its lock, latch, reserve or run file is there."""
-        paths = (self.latch.path, self.latch.reserve_path, self.run.path, self.lock_path)
+        """Whether this rig ran from this directory before: its latch or the latch's reserve is there (made at
+        every start after the run file, so never there without one but by a hand that removed it; the lock file
+        does not count: a start refused before its records were made leaves it)."""
+        paths = (self.latch.path, self.latch.reserve_path)
         return any(p is not None and os.path.lexists(p) for p in paths)
 
     def open(self, ran_before: bool | None = None) -> None:
         """Read the previous run's records, then reserve the run file (holding the previous run's record until
         this run writes its own) and the latch. ``OSError`` naming the file and the errno when it cannot.
-        ``ran_before``: :meth:`ran_before`, asked before the caller made any file of its own (the lock)."""
+        ``ran_before``: :meth:`ran_before` (asked now when not given)."""
         if self.enabled:
             if ran_before is None:
                 ran_before = self.ran_before()
