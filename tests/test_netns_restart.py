@@ -340,3 +340,54 @@ def test_an_empty_fault_file_on_a_rig_is_refused_by_check_config_and_start_up(tm
     )
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert "safety.fault_file" in done.stdout + done.stderr
+
+
+@pytest.mark.netns
+def test_a_second_daemon_on_the_same_bus_is_refused_and_sends_no_frame(tmp_path: Path) -> None:
+    """One daemon per bus, whatever the config file: copies of the running daemon's config with another
+    ``fault_file`` (the same rig name, and another one) on the same udp_multicast group exit 2 naming the
+    holder's PID, and put not one frame on the bus (a frame of theirs would break the holder's alive counter)."""
+    rig_name = f"bus-{secrets.token_hex(3)}"
+    (tmp_path / "a").mkdir()
+    cfg = _config(tmp_path / "a", rig_name)
+    copies = []
+    for folder, name in (("b", rig_name), ("c", f"other-{secrets.token_hex(3)}")):
+        (tmp_path / folder).mkdir()
+        copies.append(_config(tmp_path / folder, name))
+    log_file = tmp_path / "bus.log"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "XDG_RUNTIME_DIR": str(tmp_path)}
+    windows = []
+    with network_namespace() as ns:
+        rig = Rig(ns, cfg, rig_name, env)
+        sniffer = rig.popen(
+            [sys.executable, "-m", "can.logger", "-i", "udp_multicast", "-c", CAN_MULTICAST_GROUP, "-f", str(log_file)],
+            "sniffer",
+        )
+        holder = rig.daemon("holder")
+        rig.wait_status(lambda s: s.get("state") in ("INIT", "READY"), "the holder running", holder)
+        for i, copy in enumerate(copies):
+            start = time.time()
+            intruder = rig.popen([sys.executable, "-m", "hild", "run", "--config", str(copy)], f"intruder{i}")
+            try:
+                intruder.wait(timeout=STATE_TIMEOUT_S)
+            finally:
+                if intruder.poll() is None:
+                    intruder.kill()
+                    intruder.wait()
+            out = rig.output(intruder)
+            assert intruder.returncode == 2, out
+            assert f"pid {holder.pid}" in out and "already controlled" in out and "udp_multicast:" in out, out
+            assert "Traceback" not in out
+            assert not list((copy.parent / "latch").iterdir())  # refused before its records were made
+            windows.append((start, time.time()))
+        time.sleep(0.2)  # the holder's frames after the last attempt: a broken counter would show there too
+        holder.send_signal(signal.SIGTERM)
+        holder.wait(timeout=60)
+        assert holder.returncode in (0, 3), rig.output(holder)
+        sniffer.send_signal(signal.SIGINT)
+        sniffer.wait(timeout=30)
+    frames = valve_commands(log_file)
+    for t0, t1 in windows:
+        during = _in(frames, t0, t1 + 0.2)
+        assert during.shape[0] > 0 and during[:, 3].all(), during[~during[:, 3].astype(bool)]
+    assert frames[:, 3].all()  # one sender throughout: every frame passed the E2E check
