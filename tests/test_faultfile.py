@@ -148,11 +148,13 @@ def test_the_daemon_comes_up_in_fault_on_an_unreadable_latch(tmp_path: Path, kin
 class FullDisk:
     """``os`` for the records' modules: once :attr:`full`, a write that needs a block its file does not have yet
     fails with ENOSPC, as on a file system with no free block (an empty file is still made, a file's own blocks
-    are still overwritten in place). :attr:`fail` makes every write and rename of the records fail with EIO."""
+    are still overwritten in place). :attr:`fail` makes every write of the records fail with EIO,
+    :attr:`fail_rename` every rename."""
 
     def __init__(self) -> None:
         self.full = False
         self.fail = False
+        self.fail_rename = False
 
     def __getattr__(self, name: str):
         return getattr(os, name)
@@ -172,7 +174,7 @@ class FullDisk:
         return os.pwrite(fd, data, offset)
 
     def replace(self, src, dst) -> None:
-        if self.fail:
+        if self.fail_rename:
             raise OSError(errno.EIO, os.strerror(errno.EIO), str(src))
         os.replace(src, dst)
 
@@ -232,7 +234,7 @@ def test_a_record_that_cannot_be_written_while_running_is_a_fault(tmp_path: Path
 
     def failing(daemon, now_ns: int) -> None:
         if daemon.supervisor.state.name == "READY":
-            disk.fail = True  # from the note of READY -> ACTIVE on, nothing of the records can be written
+            disk.fail = disk.fail_rename = True  # from the note of READY -> ACTIVE on, no record can be written
 
     run = run_sim(sim_config(loop={"duration": 1.0}, safety={"fault_file": str(latch)}), on_cycle=failing)
     assert run.report.fault == Fault.RECORD_WRITE_FAILED.name
@@ -240,7 +242,7 @@ def test_a_record_that_cannot_be_written_while_running_is_a_fault(tmp_path: Path
     tripped = int(np.flatnonzero(run.rows["fault"] == Fault.RECORD_WRITE_FAILED)[0])
     assert not run.rows["enable"][tripped:].any()  # valve null from the trip on
     assert not latch.exists()  # the latch could not be written either
-    disk.fail = False
+    disk.fail = disk.fail_rename = False
     again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.UNCLEAN_EXIT.name, again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
@@ -322,3 +324,61 @@ def test_a_nearly_full_tmpfs_state_directory_refuses_the_start_and_keeps_a_latch
     run3 = json.loads((out / "3.json").read_text())["supervisor"]
     assert run3["fault"] == "LATCHED_BEFORE_START" and "POSITION_STALE" in run3["reason"], run3
     assert (out / "3.rc").read_text().strip() == "3"
+
+
+def test_the_reserve_keeps_the_space_across_a_reset(tmp_path: Path, disk: FullDisk) -> None:
+    """Latch, reset, latch again, all on a full disk: the latch goes back to being the reserve at a reset."""
+    latch = FaultFile(tmp_path / "rig.fault")
+    latch.reserve()
+    disk.full = True
+    for reason in ("POSITION_STALE: first", "PRESSURE_LIMIT: second"):
+        assert latch.write(reason) and latch.read() == reason
+        assert latch.clear() and latch.read() is None
+        assert (tmp_path / "rig.fault.reserve").stat().st_size == faultfile.RESERVE_BYTES
+    disk.fail = True  # the reason cannot be written: the reserve latches with its placeholder all the same
+    assert latch.write("AMP_FAULT: third") and latch.read() == faultfile.PLACEHOLDER
+    assert not latch.clear() and "reserve again" in latch.error  # unlatched, but its reserve not made again
+    disk.fail = False
+    latch.reserve()
+    disk.fail_rename = True  # nor renamed: not latched on disk, False, the errno in ``error``
+    assert not latch.write("AMP_FAULT: fourth") and "EIO" in latch.error
+    assert latch.read() is None
+
+
+@pytest.mark.parametrize("which", ["rig.run", "rig.fault.reserve"])
+@pytest.mark.parametrize("kind", ["symlink", "hardlink", "directory", "fifo", "huge", "garbage"])
+def test_a_hostile_file_in_place_of_a_record_refuses_the_start_or_is_overwritten(
+    tmp_path: Path, which: str, kind: str
+) -> None:
+    """Whatever is planted where a record goes, the start neither follows it, blocks on it nor writes through
+    it: a ConfigError naming the file and the errno, or (a huge or garbage file of its own) the file rewritten
+    at its size, the previous run counted unclean where the run file was not one hild wrote."""
+    state = tmp_path / "state"
+    state.mkdir()
+    target = tmp_path / "target"
+    target.write_bytes(b"precious\n")
+    path = state / which
+    if kind == "symlink":
+        path.symlink_to(target)
+    elif kind == "hardlink":
+        os.link(target, path)
+    elif kind == "directory":
+        path.mkdir()
+    elif kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "huge":
+        path.write_bytes(b"x" * (10 << 20))
+    else:
+        path.write_bytes(b"\xff\x00" * 3000)
+    cfg = sim_config(safety={"fault_file": str(state / "rig.fault")})
+    if kind in ("huge", "garbage"):
+        claim = claim_rig(cfg)
+        claim.release()
+        assert path.stat().st_size == faultfile.RESERVE_BYTES
+        if which == "rig.run":
+            assert claim.records is not None and (claim.records.unclean or "").startswith("run file unreadable")
+    else:
+        errname = {"symlink": "ELOOP", "hardlink": "EMLINK", "directory": "EISDIR|EINVAL", "fifo": "ENXIO"}[kind]
+        with pytest.raises(ConfigError, match=rf"cannot reserve .*{which}: ({errname})"):
+            claim_rig(cfg)
+    assert target.read_bytes() == b"precious\n"

@@ -73,13 +73,17 @@ def sync_dir(path: Path) -> None:
 
 
 def open_regular(path: Path, flags: int) -> tuple[int, bool]:
-    """``path`` opened without following links (created 0600 with ``O_CREAT`` in ``flags``), and whether it is
-    new; ``OSError`` (EINVAL, naming the path) if it is not a regular file."""
+    """``path`` opened for an in-place write without following links and without blocking (a FIFO without a
+    reader is ENXIO), created 0600 with ``O_CREAT`` in ``flags``, and whether it is new. ``OSError`` naming the
+    path if it is not a regular file (EINVAL) or has other hard links (EMLINK: writing in place would write them)."""
     existed = flags & os.O_CREAT == 0 or os.path.lexists(path)
-    fd = os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    fd = os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK, 0o600)
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
             raise OSError(errno.EINVAL, "not a regular file", str(path))
+        if st.st_nlink > 1:
+            raise OSError(errno.EMLINK, "a file with other hard links", str(path))
     except BaseException:
         os.close(fd)
         raise
