@@ -91,6 +91,10 @@ def test_a_bus_is_locked_by_interface_and_channel_and_a_killed_holder_does_not_b
         proc.wait()
     BusLock("socketcan", channel, "rig1").acquire().release()  # the kernel let go of the killed holder's name
     assert len(bus_lock_name("socketcan", "x" * 500)) <= 107  # a long channel is hashed into the name's limit
+    for odd in ("a\0b", "ünï\udcff", "x" * 100_000, 7, "239.74.163.2"):  # whatever a config gives: a name
+        with BusLock("socketcan", odd, "rig1") as lock, pytest.raises(ConfigError, match="already controlled"):
+            BusLock("socketcan", odd, "rig2").acquire()
+        assert lock._sock is None
 
 
 def _copy_with_fault_file(tmp_path: Path, name: str) -> DaemonConfig:
