@@ -340,8 +340,8 @@ def test_the_reserve_keeps_the_space_across_a_reset(tmp_path: Path, disk: FullDi
     assert not latch.clear() and "reserve again" in latch.error  # unlatched, but its reserve not made again
     disk.fail = False
     latch.reserve()
-    disk.fail_rename = True  # nor renamed: not latched on disk, False, the errno in ``error``
-    assert not latch.write("AMP_FAULT: fourth") and "EIO" in latch.error
+    disk.fail_rename = True  # nor renamed (EIO), nor written through a new temp file on the full disk (ENOSPC):
+    assert not latch.write("AMP_FAULT: fourth") and "ENOSPC" in latch.error  # not latched on disk, False
     assert latch.read() is None
 
 

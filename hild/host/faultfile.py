@@ -168,16 +168,16 @@ class FaultFile:
             sync_dir(reserve)
 
     def write(self, reason: str, durable: bool = True) -> bool:
-        """Latch ``reason`` (into the reserve if there is one, else through ``<path>.tmp``; atomically, without
-        following links; ``durable``: fsynced, file and directory). Never raises; False (logged, the error in
-        :attr:`error`) when it could not be latched on disk."""
+        """Latch ``reason`` (into the reserve if there is one, else, or if that fails, through ``<path>.tmp``;
+        atomically, without following links; ``durable``: fsynced, file and directory). Never raises; False
+        (logged, the error in :attr:`error`) when it could not be latched on disk."""
         self.error = ""
         if self.path is None:
             return True
         reserve = self.reserve_path
         assert reserve is not None
-        if os.path.lexists(reserve):
-            return self._write_reserved(reserve, reason, durable)
+        if os.path.lexists(reserve) and self._write_reserved(reserve, reason, durable):
+            return True
         tmp = self.path.with_name(self.path.name + ".tmp")
         data = (_printable(reason) + "\n").encode("utf-8")
         try:
