@@ -8,8 +8,9 @@ all the same; asking for it names the extra to install.
 
 from __future__ import annotations
 
-# ruff: noqa: E402 (the imports below come after the SIGUSR1 handler on purpose)
-# First, before any other import: a SIGUSR1 (fault reset) while a daemon starts must not end the process.
+# First, before any other import: a SIGUSR1 (fault reset) while a daemon starts must not end the process (the
+# imports below come after the handler on purpose).
+# ruff: noqa: E402
 from hild.host.signals import install_early
 
 install_early()
