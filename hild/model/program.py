@@ -70,8 +70,10 @@ from __future__ import annotations
 import bisect
 import csv
 import io
+import itertools
 import math
-import tomllib
+import os
+import re
 from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -85,6 +87,7 @@ from hild import paths
 from hild.errors import ConfigError, ProgramError, ProgramLimitError
 from hild.model.envelope import (
     Limits,
+    Prediction,
     SafetyLimits,
     acceleration_capability,
     limit_problems,
@@ -94,6 +97,7 @@ from hild.model.envelope import (
 )
 from hild.model.params import PlantParams
 from hild.model.trajectories import Chirp, MultiSine, Ref, Sine, Square, Trajectory, _smoothstep7
+from hild.tomlio import read_bounded, read_toml_bounded
 
 #: Segments in one list (the program's, or a repeat block's).
 MAX_SEGMENTS = 64
@@ -113,6 +117,18 @@ MAX_DRIVE_S = 600.0
 MIN_DRIVE_ROWS = 8
 #: A program file [bytes].
 MAX_PROGRAM_BYTES = 1024 * 1024
+#: Samples the check evaluates, over the distinct segments (a repeat block that ends where it starts is checked
+#: once): 8 million, about 2.2 hours of distinct segments at 1 kHz; at about 1 us a sample in the checking
+#: process, some 10 s of its CPU. The check samples a segment in blocks of CHECK_BLOCK, so its memory does not
+#: grow with the program's length.
+MAX_CHECK_SAMPLES = 8_000_000
+CHECK_BLOCK = 65_536
+#: Loop-rate samples of all the drive tables of one program: each is 6 coefficients of 8 bytes (48 MB at the
+#: bound), the one part of a compiled program whose size grows with its length (the rest is a few numbers a
+#: segment), so the compiled program handed to the daemon stays under 64 MB.
+MAX_TABLE_SAMPLES = 1_000_000
+#: A repeat block must end within this of where it starts [m], or each repeat would walk the reference.
+REPEAT_WALK = 1e-6
 #: Shortest fade of a cyclic or drive segment [s], and shortest brake of a hold or a stop [s].
 MIN_BLEND = 0.01
 MIN_BRAKE = 0.05
@@ -120,6 +136,7 @@ MIN_BRAKE = 0.05
 POSITION_BOUND = 0.5
 SEGMENT_TYPES = ("hold", "ramp", "home", "sine", "square", "multisine", "chirp", "drive", "repeat")
 
+_NUMBER = re.compile(r"[-+]?\d[\d.]*(?:e[-+]?\d+)?")
 _S7_PEAK_RATE = 2.1875  # max of the 7th-order smoothstep's slope (at x = 1/2): 140 / 64
 _H0_PEAK_RATE = 1.875  # max |H0'| of the quintic Hermite basis (at x = 1/2): 30 / 16
 _H2_PEAK_SLOPE = 0.067  # max |H2'| of the quintic Hermite basis (near x = 0.14)
@@ -296,6 +313,19 @@ def _unit(model: type[BaseModel] | None, key: str) -> str:
     return f" [{unit}]" if isinstance(unit, str) else ""
 
 
+def _shown_value(v: Any) -> str:
+    """A value from the file as a message shows it: a number as it is, a string cut to 40 characters, anything
+    else by its type (a table or a long array is not echoed)."""
+    if isinstance(v, bool | int | float | list | dict):
+        text = repr(v)
+        if isinstance(v, list | dict) and len(text) > 40:
+            return f"a {type(v).__name__} of {len(v)}"
+        return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} digits)"
+    if isinstance(v, str):
+        return repr(v) if len(v) <= 40 else f"{v[:40]!r}... ({len(v)} characters)"
+    return f"a {type(v).__name__}"
+
+
 def _problem(e: Any) -> str:
     """One pydantic error as ``segments[3] (sine): frequency = -1.0: must be > 0 [Hz]``."""
     where: list[str] = []
@@ -339,7 +369,7 @@ def _problem(e: Any) -> str:
         tag = (e.get("ctx") or {}).get("tag", e["input"])
         return f"{head}: type = {tag!r}: expected one of {', '.join(SEGMENT_TYPES)}"
     msg = str(e["msg"]).removeprefix("Value error, ").replace("Input should be", "must be")
-    value = "" if kind in ("value_error",) else f" = {e['input']!r}"
+    value = "" if kind in ("value_error",) else f" = {_shown_value(e['input'])}"
     if not key:
         return f"{head}: {msg}"
     text = f"{key}{value}: {msg}{_unit(model, key.split('[')[0])}"
@@ -362,73 +392,77 @@ class DriveSeries:
         return float(self.t[-1] - self.t[0])
 
 
-def read_drive(path: str | Path) -> DriveSeries:
+def read_drive(path: str | Path, shown: str = "") -> DriveSeries:
     """Read and check a drive file: CSV with the header ``t,position`` or Parquet with those columns.
 
-    Raises :class:`ProgramError` naming the file, the row and what is wrong (bounded size and length, finite
-    numbers, strictly increasing time, |position| within :data:`POSITION_BOUND`)."""
+    Raises :class:`ProgramError` naming the file (as ``shown``, default the path), the row and what is wrong
+    (a regular file of bounded size and length, finite numbers, strictly increasing time, |position| within
+    :data:`POSITION_BOUND`); a message never quotes the file's text."""
     p = Path(path)
+    name = shown or str(p)
     try:
-        size = p.stat().st_size
-    except FileNotFoundError as err:
-        raise ProgramError(f"{p}: no such drive file") from err
-    except OSError as err:
-        raise ProgramError(f"{p}: cannot be read: {err.strerror}") from err
-    if size > MAX_DRIVE_BYTES:
-        raise ProgramError(f"{p}: {size} bytes, above the drive file bound {MAX_DRIVE_BYTES} bytes")
+        data = read_bounded(p, MAX_DRIVE_BYTES, what="drive file", shown=name)
+    except ConfigError as err:
+        raise ProgramError(str(err)) from err
     if p.suffix.lower() in (".parquet", ".pq"):
-        t, y = _read_parquet(p)
+        t, y = _read_parquet(data, name)
     else:
-        t, y = _read_csv(p)
-    return check_drive(t, y, str(p))
+        t, y = _read_csv(data, name)
+    return check_drive(t, y, name)
 
 
-def _read_csv(p: Path) -> tuple[np.ndarray, np.ndarray]:
+def _read_csv(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise ProgramError(f"{p}: cannot be read as UTF-8 text: {err}") from err
-    rows = csv.reader(io.StringIO(text))
-    header = [h.strip() for h in next(rows, [])]
-    if header != ["t", "position"]:
-        raise ProgramError(f"{p}: header {','.join(header)!r}: expected 't,position' (s, m)")
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ProgramError(f"{name}: not UTF-8 text (at byte {err.start})") from err
     t: list[float] = []
     y: list[float] = []
-    for n, row in enumerate(rows, start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(t) >= MAX_DRIVE_ROWS:
-            raise ProgramError(f"{p}: more than {MAX_DRIVE_ROWS} rows")
-        if len(row) != 2:
-            raise ProgramError(f"{p}: line {n}: {len(row)} fields, expected 2 (t, position)")
-        try:
-            t.append(float(row[0]))
-            y.append(float(row[1]))
-        except ValueError as err:
-            raise ProgramError(f"{p}: line {n}: {','.join(row)!r} is not two numbers") from err
+    try:
+        rows = csv.reader(io.StringIO(text))
+        header = [h.strip() for h in next(rows, [])]
+        if header != ["t", "position"]:
+            raise ProgramError(
+                f"{name}: line 1 is not the header 't,position' (s, m): {len(header)} field(s), not those names"
+            )
+        for n, row in enumerate(rows, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(t) >= MAX_DRIVE_ROWS:
+                raise ProgramError(f"{name}: more than {MAX_DRIVE_ROWS} rows (the bound)")
+            if len(row) != 2:
+                raise ProgramError(f"{name}: line {n}: {len(row)} fields, expected 2 (t, position)")
+            for k, (col, out) in enumerate((("t", t), ("position", y))):
+                try:
+                    out.append(float(row[k]))
+                except ValueError as err:
+                    raise ProgramError(f"{name}: line {n}: {col} (field {k + 1}) is not a number") from err
+    except csv.Error as err:  # a NUL, an unterminated quote, a field over the csv module's limit
+        raise ProgramError(f"{name}: not CSV at line {rows.line_num}: {err}") from err
     return np.asarray(t, dtype=float), np.asarray(y, dtype=float)
 
 
-def _read_parquet(p: Path) -> tuple[np.ndarray, np.ndarray]:
+def _read_parquet(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:
-        meta = pq.read_metadata(p)
+        source = pa.BufferReader(data)
+        meta = pq.read_metadata(source)
         if meta.num_rows > MAX_DRIVE_ROWS:
-            raise ProgramError(f"{p}: {meta.num_rows} rows, above the bound {MAX_DRIVE_ROWS}")
-        table = pq.read_table(p, columns=["t", "position"])
+            raise ProgramError(f"{name}: {meta.num_rows} rows, above the bound {MAX_DRIVE_ROWS}")
+        table = pq.read_table(pa.BufferReader(data), columns=["t", "position"])
     except ProgramError:
         raise
     except (OSError, KeyError, pa.ArrowException) as err:
-        raise ProgramError(f"{p}: not a Parquet file with columns t and position: {err}") from err
+        raise ProgramError(f"{name}: not a Parquet file with columns t and position ({type(err).__name__})") from err
     try:
         return (
             np.asarray(table.column("t").to_numpy(), dtype=float),
             np.asarray(table.column("position").to_numpy(), dtype=float),
         )
     except (TypeError, ValueError, pa.ArrowException) as err:
-        raise ProgramError(f"{p}: columns t and position must be numbers: {err}") from err
+        raise ProgramError(f"{name}: columns t and position must be numbers ({type(err).__name__})") from err
 
 
 def check_drive(t: np.ndarray, y: np.ndarray, source: str = "<drive>") -> DriveSeries:
@@ -463,7 +497,11 @@ class DriveTable:
     """A drive series resampled to the loop rate: uniform linear resample, a zero-phase 4th-order Butterworth
     low-pass at ``cutoff`` (forward and back: 8th-order magnitude, no phase lag), then a quintic interpolating
     spline whose pieces (one per loop period) are stored as Taylor coefficients, so ``eval`` is one Horner
-    evaluation with exact derivatives (continuous up to the fourth)."""
+    evaluation with exact derivatives (continuous up to the fourth).
+
+    The table starts and ends where the file does (at its first sample and the last one the loop rate reaches):
+    the filter runs over eight periods of its corner of odd extension at each end, and what error is left there
+    (nanometres) is taken out by the straight line through the two end errors."""
 
     def __init__(self, series: DriveSeries, rate: float, cutoff: float) -> None:
         from scipy.interpolate import make_interp_spline
@@ -473,7 +511,12 @@ class DriveTable:
         tu = np.arange(n + 1) / rate
         yu = np.interp(tu + series.t[0], series.t, series.position)
         sos = butter(4, cutoff, fs=rate, output="sos")
-        yf = sosfiltfilt(sos, yu)
+        # scipy's default pad is 15 samples, a small part of the filter's response (a 10 Hz corner at 1 kHz
+        # rings for some 100 samples): the edges then came out 0.2-0.4 mm off. Eight periods of the corner
+        # (odd extension, as the default) bring them within nanometres; the line below makes them exact.
+        pad = min(n, math.ceil(8.0 * rate / cutoff))
+        yf = sosfiltfilt(sos, yu, padlen=pad)
+        yf += (yu[0] - yf[0]) + ((yu[-1] - yf[-1]) - (yu[0] - yf[0])) * (tu / tu[-1])
         spline = make_interp_spline(tu, yf, k=5)
         coeffs = np.empty((n, 6))
         for nu in range(6):
@@ -482,7 +525,8 @@ class DriveTable:
         self.cutoff = cutoff
         self.n = n
         self.duration = n / rate
-        self.coeffs = array("d", coeffs.ravel().tolist())
+        self.coeffs = array("d")
+        self.coeffs.frombytes(coeffs.tobytes())  # native float64 both: no list of Python floats
         self.source = series.source
         self.start = float(yf[0])
         self.end = self.eval(self.duration)[0]
@@ -1060,6 +1104,7 @@ class _Compiler:
         self.tables: dict[tuple[str, float], DriveTable] = {}
         self.drives = dict(program.drives)
         self.too_many = False
+        self.table_samples = 0
 
     def add(self, piece: _Piece, segment: int, label: str) -> None:
         if piece.duration <= 0.0 and self.pieces:
@@ -1089,9 +1134,21 @@ class _Compiler:
                 if depth + 1 > MAX_NESTING:
                     self.problems.append(f"{label}: repeat blocks nested deeper than {MAX_NESTING}")
                     continue
-                for _ in range(s.count):
+                for k in range(s.count):
+                    y_in = y
                     y = self.emit(s.segments, y, f"{label}.", depth + 1, seg=index)
                     if self.too_many or self.problems:
+                        break
+                    # from its second play on, a block starts where it ended: one that does not end there
+                    # again walks the reference by as much each time
+                    if k == 1 and abs(y - y_in) > REPEAT_WALK:
+                        walk = (y - y_in) * 1e3
+                        self.problems.append(
+                            f"{label}: each play of the block ends {walk:+.3f} mm from where it started, so its "
+                            f"{s.count} repeats would walk the reference {walk * (s.count - 1):+.3f} mm; a block "
+                            f"must end within {REPEAT_WALK * 1e3:g} mm of where it starts (a drive file that returns "
+                            "to its first position, an offset, or an absolute ramp at the block's end)"
+                        )
                         break
                 continue
             key = (id(s), y)
@@ -1179,6 +1236,13 @@ class _Compiler:
             )
         table = self.tables.get((path, s.cutoff))
         if table is None:
+            n = math.floor(series.duration * self.rate + 1e-9)
+            self.table_samples += n
+            if self.table_samples > MAX_TABLE_SAMPLES:
+                raise _Refused(
+                    f"file = {s.file!r}: the program's drive tables at {self.rate:g} Hz take {self.table_samples} "
+                    f"samples, above the bound of {MAX_TABLE_SAMPLES} (MAX_TABLE_SAMPLES)"
+                )
             table = DriveTable(series, self.rate, s.cutoff)
             self.tables[(path, s.cutoff)] = table
         if 2.0 * s.blend > table.duration:
@@ -1214,16 +1278,25 @@ def _drive_files(segments: Sequence[Any]) -> list[str]:
     return out
 
 
-def program_from_dict(raw: Any, source: str = "<program>", drives: dict[str, DriveSeries] | None = None) -> Program:
+def program_from_dict(
+    raw: Any,
+    source: str = "<program>",
+    drives: dict[str, DriveSeries] | None = None,
+    *,
+    drive_dir: str | Path | None = None,
+    shown: str = "",
+) -> Program:
     """Validate a program table (as read from TOML); drive files are read beside ``source`` unless ``drives``
-    (resolved path -> series) has them. All-or-nothing: :class:`ProgramError` lists every problem."""
+    (resolved path -> series) has them, and must lie in ``drive_dir`` when given. All-or-nothing:
+    :class:`ProgramError` lists every problem, the program named as ``shown`` (default ``source``)."""
+    shown = shown or source
     if not isinstance(raw, dict):
         raise ProgramError(f"{source}: a program must be a table, got {type(raw).__name__}")
     try:
         model = ProgramFile.model_validate(raw)
     except ValidationError as err:
         lines = [_problem(e) for e in err.errors(include_url=False)]
-        raise ProgramError(f"{source}: " + ("\n  " if len(lines) > 1 else "") + "\n  ".join(lines)) from err
+        raise ProgramError(f"{shown}: " + ("\n  " if len(lines) > 1 else "") + "\n  ".join(lines)) from err
     problems = _nesting(model.segments, "", 0)
     have = dict(drives or {})
     for name in sorted(set(_drive_files(model.segments))):
@@ -1231,11 +1304,13 @@ def program_from_dict(raw: Any, source: str = "<program>", drives: dict[str, Dri
         if path in have:
             continue
         try:
-            have[path] = read_drive(path)
+            if drive_dir is not None:
+                confined(path, drive_dir, what="drive file", shown=name, key="rig.drive_dir")
+            have[path] = read_drive(path, shown=name)
         except ConfigError as err:
-            problems.append(f"drive file {name!r}: {err}")
+            problems.append(f"drive file {name!r}: {str(err).removeprefix(name + ': ')}")
     if problems:
-        raise ProgramError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
+        raise ProgramError(f"{shown}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
     return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source)
 
 
@@ -1251,29 +1326,53 @@ def _nesting(segments: Sequence[Any], prefix: str, depth: int) -> list[str]:
     return out
 
 
-def load_program(name_or_path: str) -> Program:
-    """Load a shipped program by name (``demo``) or a program file by path, with the drive files it names."""
+def load_program(
+    name_or_path: str, programs_dir: str | Path | None = None, drive_dir: str | Path | None = None
+) -> Program:
+    """Load a program by name (``demo``: ``NAME.toml`` in the folder) or by path, with the drive files it names.
+
+    With ``programs_dir`` the program must lie in that folder (a relative path is relative to it) and its drive
+    files in ``drive_dir`` (default: the same folder), their real paths compared, so ``..``, a symbolic link
+    out of the folder or ``/etc/shadow`` are refused; without, a name is one of the shipped programs and a path
+    is read as given (library use). Either way files are read bounded (:mod:`hild.tomlio`): regular files
+    only, their size from the open descriptor. Messages name the program as given, never the file's text."""
+    if not isinstance(name_or_path, str) or not 0 < len(name_or_path) <= 4096 or "\x00" in name_or_path:
+        raise ProgramError("program: a name or a path of 1 to 4096 characters, without NUL")
+    shown = name_or_path
+    if programs_dir is None:
+        try:
+            path = paths.resolve(name_or_path, "programs", what="program")
+        except ConfigError as err:
+            raise ProgramError(str(err)) from err
+    else:
+        folder = Path(programs_dir)
+        given = Path(name_or_path)
+        if given.suffix != ".toml" and os.sep not in name_or_path:
+            given = Path(f"{name_or_path}.toml")
+        path = confined(folder / given, folder, what="program", shown=shown, key="rig.programs_dir")
+        if drive_dir is None:
+            drive_dir = folder
+    raw = _read_toml(path, shown)
+    return program_from_dict(raw, str(path), drive_dir=drive_dir, shown=shown)
+
+
+def confined(path: str | Path, folder: str | Path, *, what: str, shown: str, key: str) -> Path:
+    """The real path of ``path`` if it lies inside the real path of ``folder`` (the configured ``key``);
+    :class:`ProgramError` otherwise, whether or not it exists (no probing of what lies outside)."""
+    real_folder = os.path.realpath(folder)
+    real = os.path.realpath(path)
+    if os.path.commonpath([real_folder, real]) != real_folder or real == real_folder:
+        raise ProgramError(f"{what} {shown!r} is outside the {what} folder ({key} = {str(folder)!r}): refused")
+    return Path(real)
+
+
+def _read_toml(path: Path, shown: str = "") -> dict[str, Any]:
+    """A program file's table, read bounded; a missing, unreadable, non-regular, oversized, non-UTF-8, too
+    deeply nested or malformed file is a :class:`ProgramError`."""
     try:
-        path = paths.resolve(name_or_path, "programs", what="program")
+        return read_toml_bounded(path, MAX_PROGRAM_BYTES, what="program file", shown=shown or str(path))
     except ConfigError as err:
         raise ProgramError(str(err)) from err
-    return program_from_dict(_read_toml(path), str(path))
-
-
-def _read_toml(path: Path) -> dict[str, Any]:
-    """A program file's table; a missing, unreadable, non-UTF-8 or malformed file is a :class:`ProgramError`."""
-    try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise ProgramError(f"{path}: cannot be read: {err.strerror or err}") from err
-    if len(data) > MAX_PROGRAM_BYTES:
-        raise ProgramError(f"{path}: {len(data)} bytes, above the program file bound {MAX_PROGRAM_BYTES} bytes")
-    try:
-        return tomllib.loads(data.decode("utf-8"))
-    except UnicodeDecodeError as err:
-        raise ProgramError(f"{path}: not UTF-8 text (byte {err.start}); TOML files are UTF-8") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ProgramError(f"{path}: not valid TOML: {err}") from err
 
 
 # -- the check before it is armed ------------------------------------------------------------------------------
@@ -1323,12 +1422,55 @@ class SegmentCheck:
     command: float  # peak |u| V
 
 
-def sample_piece(piece: _Piece, rate: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(tau, ref)`` of a piece at ``rate`` [Hz], its end included (ref rows ``(y, y', y'', y''')``)."""
-    n = max(1, math.ceil(piece.duration * rate - 1e-9))
-    tau = np.minimum(np.arange(n + 1) / rate, piece.duration)
-    rows = [piece.eval(x) for x in tau.tolist()]
-    return tau, np.asarray(rows, dtype=float)
+def piece_samples(piece: _Piece, rate: float) -> int:
+    """Samples :func:`sample_piece` takes of ``piece`` at ``rate`` (its end included)."""
+    return max(1, math.ceil(piece.duration * rate - 1e-9)) + 1
+
+
+def sample_piece(
+    piece: _Piece, rate: float, first: int = 0, count: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(tau, ref)`` of a piece at ``rate`` [Hz], its end included (ref rows ``(y, y', y'', y''')``); with
+    ``first``/``count``, those samples only (the check takes a long piece in blocks)."""
+    n = piece_samples(piece, rate)
+    stop = n if count is None else min(n, first + count)
+    tau = np.minimum(np.arange(first, stop) / rate, piece.duration)
+    flat = np.fromiter(itertools.chain.from_iterable(map(piece.eval, tau.tolist())), float, 4 * tau.size)
+    return tau, flat.reshape(-1, 4)
+
+
+def _predict_blocks(piece: _Piece, nominal: PlantParams, rate: float) -> tuple[Prediction, float]:
+    """The prediction of a piece and its peak |acceleration|, block by block (a sample of overlap, so the slew
+    across a block's edge is seen): memory bounded by :data:`CHECK_BLOCK`, not by the piece's length."""
+    n = piece_samples(piece, rate)
+    pred: Prediction | None = None
+    acc = 0.0
+    first = 0
+    while True:
+        tau, rows = sample_piece(piece, rate, first, CHECK_BLOCK)
+        part = predict_tracking(tau, rows, nominal, rate)
+        acc = max(acc, float(np.max(np.abs(rows[:, 2]))))
+        pred = part if pred is None else _worse(pred, part)
+        if first + tau.size >= n:
+            return pred, acc
+        first += tau.size - 1
+
+
+def _worse(a: Prediction, b: Prediction) -> Prediction:
+    """The envelope of two predictions: each peak the larger, with its time."""
+    pressure, t_pressure = max((a.pressure, a.t_pressure), (b.pressure, b.t_pressure), key=lambda x: x[0])
+    command, t_command = max((a.command, a.t_command), (b.command, b.t_command), key=lambda x: x[0])
+    slew, t_slew = max((a.slew, a.t_slew), (b.slew, b.t_slew), key=lambda x: x[0])
+    return Prediction(
+        (min(a.position[0], b.position[0]), max(a.position[1], b.position[1])),
+        max(a.velocity, b.velocity),
+        pressure,
+        command,
+        t_pressure,
+        t_command,
+        slew,
+        t_slew,
+    )
 
 
 def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, rate: float) -> list[SegmentCheck]:
@@ -1349,12 +1491,19 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
     problems: list[str] = []
     out: list[SegmentCheck] = []
     seen: dict[int, tuple[float, float, float, float, list[str]]] = {}
+    distinct = {id(p): p for p in ref.pieces}
+    samples = sum(piece_samples(p, rate) for p in distinct.values())
+    if samples > MAX_CHECK_SAMPLES:
+        raise ProgramError(
+            f"program {ref.program!r}: its {len(distinct)} distinct segment(s) take {samples} samples to check at "
+            f"{rate:g} Hz ({samples / rate:.0f} s), above the bound of {MAX_CHECK_SAMPLES} "
+            f"({MAX_CHECK_SAMPLES / rate:.0f} s at this rate; a repeat block that ends where it starts counts once)"
+        )
+    repeats: dict[tuple[str, str], int] = {}
     for piece, t0 in zip(ref.pieces, ref.starts, strict=True):
         found = seen.get(id(piece))
         if found is None:
-            tau, rows = sample_piece(piece, rate)
-            pred = predict_tracking(tau, rows, nominal, rate)
-            acc = float(np.max(np.abs(rows[:, 2])))
+            pred, acc = _predict_blocks(piece, nominal, rate)
             lines = limit_problems(pred, limits, nominal)
             if pred.velocity * m > v_cap:
                 lines.append(
@@ -1368,7 +1517,12 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
                 )
             found = (pred.velocity, acc, pred.pressure, pred.command, lines)
             seen[id(piece)] = found
-            for line in lines:
+            for line in lines:  # one line per distinct problem of a segment, however often it is repeated
+                key = (piece.label, _NUMBER.sub("#", line))
+                if key in repeats:
+                    repeats[key] += 1
+                    continue
+                repeats[key] = 1
                 problems.append(f"{piece.label} (starts at t = {t0:.3f} s; times are from its start): {line}")
         out.append(SegmentCheck(piece.label, t0, t0 + piece.duration, *found[:4]))
     h_v, h_a = ref.stop_velocity, ref.acceleration
@@ -1387,7 +1541,9 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
             f"{limits.label('position_max')} less the allowance: {lo * 1e3:+.2f} .. {hi * 1e3:+.2f} mm"
         )
     if problems:
+        more = sum(n - 1 for n in repeats.values())
+        tail = f"\n  (and {more} more of the same kind in the repeats of these segments)" if more else ""
         raise ProgramLimitError(
-            f"program {ref.program!r} leaves the limits on the nominal model:\n  " + "\n  ".join(problems)
+            f"program {ref.program!r} leaves the limits on the nominal model:\n  " + "\n  ".join(problems) + tail
         )
     return out
