@@ -52,6 +52,7 @@ class ProgramError(ConfigError):
     the bound are named."""
 
 
-class ProgramLimitError(ExcitationError):
+class ProgramLimitError(ExcitationError, ConfigError):
     """A test program would leave the supervisor's envelope or the plant's capability on the nominal model;
-    it is refused before it is armed, naming the segment and the limit."""
+    it is refused before it is armed, naming the segment and the limit. Bad input, as a format error is (a
+    ``ConfigError`` too: ``hild sim --program`` exits 2)."""

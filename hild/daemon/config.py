@@ -67,6 +67,14 @@ class RigConfig(Section):
         "", max_length=4096,
         description="where every program run is recorded (Parquet, program file, digests); empty: not recorded",
     )  # fmt: skip
+    programs_dir: str = Field(
+        "", max_length=4096,
+        description="the only folder test programs are loaded from; empty: the shipped configs/programs on the "
+        "virtual bus, /etc/hild/programs on a real one",
+    )  # fmt: skip
+    drive_dir: str = Field(
+        "", max_length=4096, description="the only folder drive files are read from; empty: programs_dir"
+    )  # fmt: skip
 
 
 class LoopConfig(Section):

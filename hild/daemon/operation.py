@@ -42,6 +42,8 @@ class ProgramRun:
     source: str = ""
     #: the program file's bytes as they were checked (copied beside the run's recording), b"" for the config's
     file: bytes = field(default=b"", repr=False)
+    #: the drive files it plays, as (real path, sha256 of the bytes checked): the run record copies and hashes them
+    drives: tuple[tuple[str, str], ...] = ()
 
     @property
     def duration(self) -> float:

@@ -69,6 +69,8 @@ from __future__ import annotations
 
 import bisect
 import csv
+import dataclasses
+import hashlib
 import io
 import itertools
 import math
@@ -386,6 +388,7 @@ class DriveSeries:
     t: np.ndarray
     position: np.ndarray
     source: str
+    sha256: str = ""  # of the file's bytes as read (empty for arrays given directly)
 
     @property
     def duration(self) -> float:
@@ -408,7 +411,7 @@ def read_drive(path: str | Path, shown: str = "") -> DriveSeries:
         t, y = _read_parquet(data, name)
     else:
         t, y = _read_csv(data, name)
-    return check_drive(t, y, name)
+    return dataclasses.replace(check_drive(t, y, name), sha256=hashlib.sha256(data).hexdigest())
 
 
 def _read_csv(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
