@@ -13,6 +13,7 @@ from hild.app.embedded import simulate_in_loop
 from hild.app.programs import checked_program
 from hild.app.runrecord import run_name
 from hild.commission.recording import read_recording
+from hild import paths
 from hild.errors import ConfigError
 from hild.model.scenario import load_scenario
 from tests.daemon_support import sim_config
@@ -44,7 +45,7 @@ type = "home"
 def _run(tmp_path: Path, runs: Path) -> tuple[object, Path]:
     prog_file = tmp_path / "short.toml"
     prog_file.write_text(SHORT)
-    cfg = sim_config(loop={"duration": 0.0})
+    cfg = sim_config(loop={"duration": 0.0}, rig={"programs_dir": str(tmp_path)})
     clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
     program = checked_program(cfg, str(prog_file))
     sim = simulate_in_loop(
@@ -98,9 +99,35 @@ def test_hild_sim_runs_option_records_the_program_run(tmp_path: Path) -> None:
     prog_file = tmp_path / "short.toml"
     prog_file.write_text(SHORT)
     runs = tmp_path / "runs"
+    config = tmp_path / "sim.toml"  # the shipped one, with this folder for its programs
+    config.write_text((paths.config_dir() / "sim.toml").read_text().replace("[rig]", f"[rig]\nprograms_dir = {str(tmp_path)!r}", 1))
     with hild_sim_on(FakeClock(read_cost_ns=2_000, keep_sleeps=False)):
-        assert hild(["sim", "--program", str(prog_file), "--runs", str(runs), "--seed", "2"]) == 0
+        args = ["sim", "--config", str(config), "--program", "short", "--runs", str(runs), "--seed", "2"]
+        assert hild(args) == 0
     (meta_file,) = runs.glob("sim-short_step-*.json")
     doc = json.loads(meta_file.read_text())
     assert doc["outcome"] == "done" and doc["config"].endswith("sim.toml")
     assert read_recording(meta_file.with_suffix(".parquet")).n == doc["controlled_rows"]
+
+
+def test_the_drive_files_a_program_plays_are_copied_beside_its_run_with_their_sha256(tmp_path: Path) -> None:
+    t = [k * 0.01 for k in range(101)]
+    drive = tmp_path / "bump.csv"
+    drive.write_text("t,position\n" + "".join(f"{x:.2f},{0.001 * (x * (1.0 - x)) * 4:.7f}\n" for x in t))
+    prog_file = tmp_path / "drv.toml"
+    prog_file.write_text(
+        '[program]\nname = "drv"\n[[segments]]\ntype = "drive"\nfile = "bump.csv"\ncutoff = 5.0\nblend = 0.1\n'
+        '[[segments]]\ntype = "home"\n'
+    )
+    cfg = sim_config(loop={"duration": 0.0}, rig={"programs_dir": str(tmp_path)})
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    program = checked_program(cfg, "drv")
+    runs = tmp_path / "runs"
+    simulate_in_loop(
+        cfg, load_scenario(cfg.sim.scenario), seed=3, clock=clock, sleep=clock.sleep, program=program, runs_dir=runs
+    )
+    (meta_file,) = runs.glob("*.json")
+    doc = json.loads(meta_file.read_text())
+    (entry,) = doc["drive_files"]
+    assert entry["sha256"] == hashlib.sha256(drive.read_bytes()).hexdigest() and entry["not_copied"] == ""
+    assert (runs / entry["file"]).read_bytes() == drive.read_bytes() and entry["file"] in doc["files"]

@@ -7,6 +7,7 @@ fault, a stop). For each, in ``[rig] runs_dir`` (``hild sim --runs DIR``)::
                                                                 controlled cycles: what `hild identify` reads
     <rig>-<program>-<UTC start>.rows.parquet                    every telemetry row of the run (all columns)
     <rig>-<program>-<UTC start>.toml                            the program file as it was checked (if from a file)
+    <rig>-<program>-<UTC start>.drive<k>.csv                    each drive file it plays, if unchanged since checked
     <rig>-<program>-<UTC start>.json                            config and program sha256, start/end cycle, outcome
 
 The loop only tells :class:`RunRecorder` when a run opens and closes (one tuple on a queue, on its rare path).
@@ -37,6 +38,8 @@ from hild import extras
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
+from hild.model.program import MAX_DRIVE_BYTES
+from hild.tomlio import read_bounded
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, rows_to_array
 
@@ -181,12 +184,26 @@ class RunRecorder:
         if prog.file:
             _atomic(base.with_suffix(".toml"), lambda p: p.write_bytes(prog.file))
             files.append(base.with_suffix(".toml"))
+        drives = []
+        for k, (path, digest) in enumerate(prog.drives):  # each drive file beside, if unchanged since checked
+            copy = base.with_name(f"{base.name}.drive{k}{Path(path).suffix}")
+            try:
+                data = read_bounded(path, MAX_DRIVE_BYTES, what="drive file")
+            except ConfigError as err:
+                data, why = b"", str(err)
+            else:
+                why = "" if hashlib.sha256(data).hexdigest() == digest else "changed since it was checked"
+            if data and not why:
+                _atomic(copy, lambda p, data=data: p.write_bytes(data))
+                files.append(copy)
+            drives.append({"source": path, "sha256": digest, "file": "" if why else copy.name, "not_copied": why})
         doc = {
             "format": FORMAT,
             "rig": cfg.rig.name,
             "program": prog.name,
             "program_source": prog.source,
             "program_sha256": hashlib.sha256(prog.file).hexdigest() if prog.file else "",
+            "drive_files": drives,
             "config": cfg.source,
             "config_sha256": cfg.digest,
             "rate_hz": cfg.loop.rate,
