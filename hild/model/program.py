@@ -1308,10 +1308,11 @@ def program_from_dict(
             continue
         try:
             if drive_dir is not None:
-                confined(path, drive_dir, what="drive file", shown=name, key="rig.drive_dir")
+                confined(path, drive_dir, what="drive file", shown=name, key="rig.drive_dir", folder_name="drive folder")
             have[path] = read_drive(path, shown=name)
         except ConfigError as err:
-            problems.append(f"drive file {name!r}: {str(err).removeprefix(name + ': ')}")
+            msg = str(err).removeprefix(f"{name}: ")
+            problems.append(msg if msg.startswith(f"drive file {name!r}") else f"drive file {name!r}: {msg}")
     if problems:
         raise ProgramError(f"{shown}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
     return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source)
@@ -1359,13 +1360,15 @@ def load_program(
     return program_from_dict(raw, str(path), drive_dir=drive_dir, shown=shown)
 
 
-def confined(path: str | Path, folder: str | Path, *, what: str, shown: str, key: str) -> Path:
+def confined(
+    path: str | Path, folder: str | Path, *, what: str, shown: str, key: str, folder_name: str = "program folder"
+) -> Path:
     """The real path of ``path`` if it lies inside the real path of ``folder`` (the configured ``key``);
     :class:`ProgramError` otherwise, whether or not it exists (no probing of what lies outside)."""
     real_folder = os.path.realpath(folder)
     real = os.path.realpath(path)
     if os.path.commonpath([real_folder, real]) != real_folder or real == real_folder:
-        raise ProgramError(f"{what} {shown!r} is outside the {what} folder ({key} = {str(folder)!r}): refused")
+        raise ProgramError(f"{what} {shown!r} is outside the {folder_name} ({key} = {str(folder)!r}): refused")
     return Path(real)
 
 

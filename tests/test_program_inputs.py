@@ -1,0 +1,289 @@
+"""Hostile program inputs: every file a `hild ctl load|start PROGRAM` or `hild sim --program` may name is read
+bounded and confined, and refused with a message that names the problem and the bound, never the file's text;
+the check runs in a bounded process of its own (memory, deadline, any error a refusal)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hild import paths
+from hild.app import programs
+from hild.app.programs import checked_program, program_folders
+from hild.errors import ConfigError, ProgramError, ProgramLimitError
+from hild.model.program import (
+    MAX_CHECK_SAMPLES,
+    DriveTable,
+    check_program,
+    load_program,
+    program_limits,
+    read_drive,
+)
+from hild.tomlio import read_bounded, toml_prescan
+from tests.daemon_support import sim_config
+
+SECRET = "root:*:19000:0:99999:7:::SECRET-TOKEN"
+HEAD = '[program]\nname = "p"\n'
+HOLD = '[[segments]]\ntype = "hold"\nseconds = 0.5\n'
+
+
+def _folder(tmp_path: Path) -> Path:
+    d = tmp_path / "programs"
+    d.mkdir()
+    return d
+
+
+def _refused(folder: Path, name: str) -> str:
+    with pytest.raises(ProgramError) as err:
+        load_program(name, folder)
+    text = str(err.value)
+    assert "SECRET" not in text and "root:" not in text, text
+    return text
+
+
+def test_hostile_program_files_are_refused_naming_the_problem_and_never_their_text(tmp_path: Path) -> None:
+    d = _folder(tmp_path)
+    (d / "garbage.toml").write_bytes(os.urandom(3000).replace(b"\n", b"x") + SECRET.encode())
+    (d / "latin1.toml").write_bytes(HEAD.encode() + b'description = "caf\xe9 ' + SECRET.encode() + b'"\n')
+    (d / "invalid.toml").write_text(f"{SECRET}\n")
+    with open(d / "huge.toml", "wb") as f:  # sparse: 2 MB of size, no disk
+        f.truncate(2 * 1024 * 1024)
+    os.mkfifo(d / "fifo.toml")
+    (d / "adir.toml").mkdir()
+    (tmp_path / "outside.toml").write_text(HEAD + HOLD)
+    (d / "link.toml").symlink_to(tmp_path / "outside.toml")
+    (d / "dev.toml").symlink_to("/dev/zero")
+    (d / "deep.toml").write_text(HEAD + "x = " + "[" * 500 + "]" * 500 + "\n")
+    (d / "dotted.toml").write_text(HEAD + "a" + ".a" * 20_000 + " = 1\n")
+
+    assert "not UTF-8 text" in _refused(d, "garbage")
+    assert "not UTF-8 text (at byte" in _refused(d, "latin1")
+    assert "not valid TOML" in _refused(d, "invalid")
+    assert "2097152 bytes, above the bound of 1048576 bytes" in _refused(d, "huge")
+    assert "is a FIFO: expected a regular file" in _refused(d, "fifo")  # at once: O_NONBLOCK, fstat
+    assert "is a directory: expected a regular file" in _refused(d, "adir")
+    for name in ("link", "dev", "../outside.toml", str(tmp_path / "outside.toml"), "/etc/shadow",
+                 "/proc/self/environ", "../../../../etc/passwd", "/dev/zero"):  # fmt: skip
+        assert "is outside the program folder (rig.programs_dir" in _refused(d, name), name
+    assert "nested deeper than 32" in _refused(d, "deep")
+    assert "more than 32 dotted-key parts on one line" in _refused(d, "dotted")
+    assert "no such program file" in _refused(d, "nonesuch")
+
+
+def test_values_of_the_wrong_kind_are_refused_with_the_key_and_the_bound_and_long_ones_are_cut(tmp_path: Path) -> None:
+    d = _folder(tmp_path)
+    cases = {
+        "nan": ("seconds = nan", "seconds = nan"),
+        "inf": ("seconds = inf", "seconds = inf"),
+        "neg": ("seconds = -1.0", "seconds = -1.0: must be greater than 0"),
+        "str": ('seconds = "1"', "seconds = '1': must be a valid number"),
+        "table": ("seconds = {a = 1}", "seconds = {'a': 1}"),
+        "long": (f'seconds = "{"x" * 5000}{SECRET}"', "(5037 characters)"),
+        "bigint": ("seconds = " + "9" * 300, "(300 digits)"),
+    }
+    for name, (line, expected) in cases.items():
+        (d / f"{name}.toml").write_text(HEAD + f'[[segments]]\ntype = "hold"\n{line}\n')
+        msg = _refused(d, name)
+        assert "segments[0] (hold)" in msg and expected in msg, (name, msg)
+        assert len(msg) < 400, (name, len(msg))
+    (d / "count.toml").write_text(HEAD + '[[segments]]\ntype = "repeat"\ncount = 1000000000000\n' + HOLD.replace(
+        "[[segments]]", "[[segments.segments]]"))  # fmt: skip
+    assert "count = 1000000000000: must be less than or equal to 10000" in _refused(d, "count")
+
+
+def _drive_program(d: Path, file: str, extra: str = "") -> None:
+    (d / "drv.toml").write_text(HEAD + f'[[segments]]\ntype = "drive"\nfile = "{file}"\ncutoff = 5.0\n{extra}')
+
+
+def test_hostile_drive_files_are_refused_naming_the_file_as_given_and_never_their_text(tmp_path: Path) -> None:
+    d = _folder(tmp_path)
+    rows = "".join(f"{k * 0.01:.2f},0.001\n" for k in range(20))
+    cases = {
+        "shadow.csv": (SECRET + "\n" + SECRET + "\n", "line 1 is not the header 't,position'"),
+        "fields.csv": ("t,position\n" + rows + f"0.5,{SECRET}\n", "line 22: position (field 2) is not a number"),
+        "field.csv": ("t,position\n" + rows + '0.5,"' + "1" * 200_000 + '"\n', "not CSV at line 22: field larger"),
+        "bin.csv": (None, "not UTF-8 text"),
+        "nan.csv": ("t,position\n" + rows.replace("0.05,0.001", "0.05,nan"), "not finite, the first at row 5"),
+    }
+    for name, (text, expected) in cases.items():
+        p = d / name
+        if text is None:
+            p.write_bytes(b"\xff\xfe" + os.urandom(200))
+        else:
+            p.write_text(text)
+        _drive_program(d, name)
+        msg = _refused(d, "drv")
+        assert f"drive file {name!r}" in msg and expected in msg, (name, msg)
+    os.mkfifo(d / "fifo.csv")
+    _drive_program(d, "fifo.csv")
+    assert "is a FIFO: expected a regular file" in _refused(d, "drv")
+    with open(d / "huge.csv", "wb") as f:
+        f.truncate(65 * 1024 * 1024)
+    _drive_program(d, "huge.csv")
+    assert "68157440 bytes, above the bound of 67108864 bytes" in _refused(d, "drv")
+    (d / "zero.csv").symlink_to("/dev/zero")
+    for name in ("/etc/shadow", "/proc/self/environ", "/dev/zero", "/dev/urandom", "zero.csv", "../../x.csv"):
+        _drive_program(d, name)
+        assert "is outside the drive folder (rig.drive_dir" in _refused(d, "drv"), name
+
+
+def test_devices_fifos_and_growing_files_are_refused_by_the_bounded_reader_itself(tmp_path: Path) -> None:
+    for dev, kind in (("/dev/zero", "a character device"), ("/dev/urandom", "a character device")):
+        with pytest.raises(ConfigError, match=f"is {kind}: expected a regular file"):
+            read_bounded(dev, 1024)
+    with pytest.raises(ProgramError, match="is a character device"):
+        read_drive("/dev/zero", shown="/dev/zero")  # unconfined (library use): still bounded
+    os.mkfifo(tmp_path / "f")
+    with pytest.raises(ConfigError, match="is a FIFO"):
+        read_bounded(tmp_path / "f", 1024)
+    (tmp_path / "real").write_text("x")
+    (tmp_path / "sym").symlink_to(tmp_path / "real")
+    with pytest.raises(ConfigError, match="cannot be opened"):  # O_NOFOLLOW on the last part
+        read_bounded(tmp_path / "sym", 1024)
+    assert toml_prescan(b'a = "[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[" # ......................................\n') == ""
+    assert toml_prescan(b"x = [1.5, 2.25, 3.125]\n" * 10) == ""
+
+
+def test_the_program_folders_default_to_the_shipped_ones_on_the_virtual_bus_and_a_documented_one_on_a_rig() -> None:
+    cfg = sim_config()
+    assert program_folders(cfg) == (paths.config_dir() / "programs",) * 2
+    rig = dataclasses.replace(cfg, can=cfg.can.model_copy(update={"interface": "socketcan"}))
+    assert program_folders(rig) == (Path("/etc/hild/programs"),) * 2
+    assert load_program("demo", paths.config_dir() / "programs").name == "demo"  # shipped names keep working
+
+
+def test_a_drive_segment_ends_at_its_file_end_point_and_a_walking_repeat_is_refused_with_numbers(tmp_path: Path) -> None:
+    road = read_drive(paths.config_dir() / "programs" / "road.csv")
+    table = DriveTable(road, 1000.0, 8.0)
+    n = table.n
+    y_last = float(np.interp(n / 1000.0 + road.t[0], road.t, road.position))
+    assert abs(table.end - y_last) < 1e-9 and abs(table.start - float(road.position[0])) < 1e-9
+    d = _folder(tmp_path)
+    t = np.arange(0.0, 2.0 + 1e-9, 0.01)
+    (d / "ramp.csv").write_text("t,position\n" + "".join(f"{a:.2f},{0.0002 * a:.7f}\n" for a in t))  # ends +0.4 mm
+    (d / "walk.toml").write_text(
+        HEAD + '[[segments]]\ntype = "repeat"\ncount = 6\n  [[segments.segments]]\n  type = "drive"\n'
+        '  file = "ramp.csv"\n  cutoff = 5.0\n'
+    )
+    with pytest.raises(ProgramError, match=r"each play of the block ends \+0\.400 mm .* 6 repeats would walk the "
+                       r"reference \+2\.000 mm"):  # fmt: skip
+        load_program("walk", d).compile(0.0, 1000.0)
+
+
+def test_a_bad_segment_in_a_long_repeat_is_reported_once(tmp_path: Path) -> None:
+    d = _folder(tmp_path)
+    (d / "rep.toml").write_text(
+        HEAD + '[[segments]]\ntype = "repeat"\ncount = 200\n  [[segments.segments]]\n  type = "sine"\n'
+        "  amplitude = 0.2\n  frequency = 1.0\n  cycles = 1\n  offset = 0.0\n"
+        '  [[segments.segments]]\n  type = "ramp"\n  to = 0.3\n  velocity = 0.01\n'
+    )
+    cfg = sim_config()
+    ref = load_program("rep", d).compile(0.0, cfg.loop.rate)
+    with pytest.raises(ProgramLimitError) as err:
+        check_program(ref, program_limits(cfg.safety, cfg.model.nominal), cfg.model.nominal, cfg.loop.rate)
+    lines = str(err.value).splitlines()
+    assert len(lines) < 20, len(lines)
+    assert "more of the same kind in the repeats" in lines[-1]
+
+
+def test_a_program_too_long_to_check_is_refused_before_it_is_sampled(tmp_path: Path) -> None:
+    d = _folder(tmp_path)
+    segs = "".join(f'[[segments]]\ntype = "sine"\namplitude = 0.001\nfrequency = 0.{k + 1}\nseconds = 3600.0\n'
+                   for k in range(9))  # fmt: skip
+    (d / "long.toml").write_text(HEAD + segs + "".join(
+        f'[[segments]]\ntype = "hold"\nseconds = 3599.{k}\n' for k in range(15)))  # fmt: skip
+    cfg = sim_config()
+    ref = load_program("long", d).compile(0.0, cfg.loop.rate)
+    with pytest.raises(ProgramError, match=f"above the bound of {MAX_CHECK_SAMPLES}"):
+        check_program(ref, program_limits(cfg.safety, cfg.model.nominal), cfg.model.nominal, cfg.loop.rate)
+
+
+# -- the checking process ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture()
+def worker():  # type: ignore[no-untyped-def]
+    yield
+    programs.close_worker()  # the worker this test started, by its own handle
+
+
+def test_a_checked_program_comes_from_the_checking_process_with_its_drive_digests(worker: None) -> None:
+    run = checked_program(sim_config(), "demo", start=0.0)
+    assert run.name == "demo" and run.reference.duration > 10.0
+    ((path, digest),) = run.drives
+    assert path.endswith("road.csv") and len(digest) == 64
+    assert programs._worker is not None and programs._worker.poll() is None  # kept for the next check
+
+
+def test_requests_naming_files_outside_the_folder_are_refused_by_the_check(worker: None) -> None:
+    cfg = sim_config()
+    for name in ("/etc/shadow", "../../etc/shadow", "/proc/self/environ", "/dev/zero"):
+        with pytest.raises(ConfigError, match="outside the program folder"):
+            checked_program(cfg, name)
+
+
+def test_the_check_is_killed_at_its_deadline_and_refused(worker: None) -> None:
+    with pytest.raises(ProgramError, match=r"took longer than 0\.001 s \(the bound\)"):
+        checked_program(sim_config(), "demo", deadline_s=0.001)
+    assert programs._worker is None  # killed with its check; the next check starts another
+    assert checked_program(sim_config(), "demo").name == "demo"
+
+
+def test_a_check_past_its_memory_bound_is_refused(worker: None) -> None:
+    with pytest.raises(ProgramError, match="memory bound of 64 MiB"):
+        checked_program(sim_config(), "demo", memory_bytes=64 << 20)
+
+
+@pytest.mark.parametrize(
+    ("error", "expected"),
+    [
+        (csv.Error("line contains NUL"), r"could not be checked \(Error: line contains NUL\)"),
+        (RecursionError("maximum recursion depth exceeded"), "nested too deeply to check"),
+        (ValueError("x must be strictly increasing"), r"could not be checked \(ValueError: x must be"),
+        (MemoryError(), "needs more than the memory bound"),
+        (ProgramLimitError("leaves the limits"), "leaves the limits"),
+    ],
+)
+def test_any_error_in_the_check_is_a_refusal_with_a_message(
+    monkeypatch: pytest.MonkeyPatch, error: BaseException, expected: str
+) -> None:
+    def fail(job: object) -> None:
+        raise error
+
+    monkeypatch.setattr(programs, "_check", fail)
+    job = programs._Job("p", math.nan, 1000.0, None, None, "", "", 1 << 30, 10)  # type: ignore[arg-type]
+    kind, message = pickle.loads(programs.answer(job))
+    assert kind in ("config", "limit") and isinstance(message, str)
+    with pytest.raises(ConfigError, match=expected):
+        programs._answer_of(programs.answer(job), "p")
+
+
+def test_validate_command_refuses_a_program_outside_the_folder_with_a_config_error(worker: None) -> None:
+    from hild.app.startup import validate_command
+    from hild.daemon.commands import Command
+
+    class Fake:
+        cfg = sim_config()
+        last_status: dict[str, float] = {"position": 0.0}
+
+    for name in ("/etc/shadow", "../../etc/shadow"):
+        with pytest.raises(ConfigError, match="outside the program folder"):
+            validate_command(Fake(), Command.LOAD, {"program": name})  # type: ignore[arg-type]
+
+
+def test_hild_sim_with_a_program_outside_the_limits_exits_2(tmp_path: Path, worker: None, capsys) -> None:  # type: ignore[no-untyped-def]
+    from hild.cli import main as hild
+
+    d = _folder(tmp_path)
+    (d / "big.toml").write_text(HEAD + '[[segments]]\ntype = "sine"\namplitude = 0.2\nfrequency = 1.0\ncycles = 2\n')
+    config = tmp_path / "sim.toml"
+    config.write_text((paths.config_dir() / "sim.toml").read_text().replace("[rig]", f"[rig]\nprograms_dir = {str(d)!r}", 1))
+    assert hild(["sim", "--config", str(config), "--program", "big"]) == 2
+    assert "leaves the limits on the nominal model" in capsys.readouterr().err
