@@ -15,7 +15,13 @@ emulator, 1 kHz, a control socket), alone in its process. This process is the cl
    over its windows, overruns, commands achieved per second (those the loop decided, and those refused as busy
    before reaching it), and loaded/idle ratios of the lateness quantiles (idle is the reference of the run).
 
+With ``--program-cycles N`` the loaded rounds are "checking" rounds instead: one client sends ``load`` of
+``bench.toml`` back to back, a program of N cycles at the loop's rate (a sine) in a programs folder of the run's own, so the
+daemon checks a program the whole round (in its checking process; the socket's thread waits for the answer).
+Reported the same way, with the checks done per second.
+
     python benchmarks/bench_ctl.py --rounds 4 --round 2 --json out/bench_ctl.json
+    python benchmarks/bench_ctl.py --rounds 4 --round 2 --program-cycles 20000 --starts 1
 """
 
 from __future__ import annotations
@@ -41,7 +47,14 @@ from benchmarks import harness
 REFUSED = "reset"  # refused while RUNNING: "nothing is latched"
 
 
-def _child(sock: Path, out: Path, switch_s: float) -> int:
+def _has_folders() -> bool:
+    """The config has ``[rig] programs_dir`` (a tree before it read a program path as given)."""
+    from hild.daemon.config import RigConfig
+
+    return "programs_dir" in RigConfig.model_fields
+
+
+def _child(sock: Path, out: Path, switch_s: float, programs_dir: str = "") -> int:
     """The daemon, as ``hild sim --ctl`` runs it, until SIGTERM; then its rows to ``out`` (.npz)."""
     import numpy as np
 
@@ -60,6 +73,7 @@ def _child(sock: Path, out: Path, switch_s: float) -> int:
             "reference": {"autostart": False},
             "can": {"interface": "virtual", "channel": f"bench-ctl-{os.getpid()}"},
             "telemetry": {"ring_cycles": 1_000_000},  # every row of the run (1000 s at 1 kHz)
+            **({"rig": {"programs_dir": programs_dir}} if programs_dir and _has_folders() else {}),
         },
     )
     sim = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario), seed=1, ctl_socket=sock)
@@ -75,10 +89,10 @@ class Client:
     def __init__(self, sock: Path) -> None:
         self.sock = sock
 
-    def ask(self, command: str, timeout_s: float = 2.0) -> dict[str, Any]:
+    def ask(self, command: str, timeout_s: float = 2.0, **args: Any) -> dict[str, Any]:
         from hild.daemon.ctlsocket import request
 
-        return request(self.sock, {"command": command}, timeout_s)
+        return request(self.sock, {"command": command, **args}, timeout_s)
 
     def wait_state(self, want: str, timeout_s: float = 20.0) -> None:
         end = time.monotonic() + timeout_s
@@ -147,6 +161,29 @@ def load(sock: Path, seconds: float, rate: float, clients: int) -> dict[str, flo
     return {**{k: float(v) for k, v in counts.items()}, "wall_s": wall}
 
 
+def checking(cli: Client, seconds: float, program: str) -> dict[str, float]:
+    """``load PROGRAM`` back to back for ``seconds``, one request at a time; what it achieved."""
+    counts = {"decided": 0, "busy": 0, "other": 0, "errors": 0}
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        try:
+            reply = cli.ask("load", 30.0, program=program)
+        except (OSError, ValueError, TimeoutError):
+            counts["errors"] += 1
+            continue
+        counts["decided" if "cycle" in reply else "other"] += 1
+    return {**{k: float(v) for k, v in counts.items()}, "wall_s": time.perf_counter() - t0}
+
+
+def bench_program(folder: Path, cycles: int, rate: float = 1000.0) -> None:
+    """``bench.toml`` in ``folder``: a sine of ``cycles`` loop cycles (0.5 Hz, 2 mm), in the sim's limits."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "bench.toml").write_text(
+        '[program]\nname = "bench"\n[[segments]]\ntype = "sine"\namplitude = 0.002\nfrequency = 0.5\n'
+        f"seconds = {cycles / rate!r}\n"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = harness.parser(__doc__)
     p.add_argument("--rounds", type=int, default=4, help="pairs of idle and loaded rounds (default 4)")
@@ -158,12 +195,20 @@ def main(argv: list[str] | None = None) -> int:
         "--switch-interval", type=float, default=0.0, metavar="S",
         help="the daemon process's sys.setswitchinterval (default: Python's, 0.005 s)",
     )  # fmt: skip
+    p.add_argument(
+        "--program-cycles", type=int, default=0, metavar="N",
+        help="loaded rounds check a program of N cycles (`load` back to back) instead of refused commands",
+    )  # fmt: skip
+    p.add_argument("--programs-dir", default="", help=argparse.SUPPRESS)
     p.add_argument("--child", nargs=2, metavar=("SOCKET", "OUT"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
-        return _child(Path(a.child[0]), Path(a.child[1]), a.switch_interval)
+        return _child(Path(a.child[0]), Path(a.child[1]), a.switch_interval, a.programs_dir)
     if not (a.rounds >= 1 and 0.05 <= a.round <= 60 and 1 <= a.rate <= 20_000 and 1 <= a.clients <= 16):
         p.error("--rounds >= 1, --round 0.05..60 s, --rate 1..20000, --clients 1..16")
+    if not 0 <= a.program_cycles <= 1_000_000:
+        p.error("--program-cycles 0..1000000")
+    loaded = "checking" if a.program_cycles else "loaded"
     import numpy as np
 
     from hild.daemon.supervisor import State
@@ -173,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
         env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
         argv_child = [sys.executable, "-m", "benchmarks.bench_ctl", "--child", str(sock), str(out)]
         argv_child += ["--switch-interval", str(a.switch_interval)]
+        if a.program_cycles:
+            bench_program(Path(tmp) / "programs", a.program_cycles)
+            argv_child += ["--programs-dir", str(Path(tmp) / "programs")]
         log_file = log.open("w")  # a file, not a pipe: the child's log must never block its loop
         child = subprocess.Popen(
             argv_child,
@@ -183,8 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         cli = Client(sock)
         starts: list[dict[str, Any]] = []
-        windows: dict[str, list[tuple[int, int]]] = {"idle": [], "loaded": []}
-        achieved: dict[str, list[dict[str, float]]] = {"idle": [], "loaded": []}
+        windows: dict[str, list[tuple[int, int]]] = {"idle": [], loaded: []}
+        achieved: dict[str, list[dict[str, float]]] = {"idle": [], loaded: []}
         try:
             end = time.monotonic() + 60
             while not sock.exists() and child.poll() is None and time.monotonic() < end:
@@ -205,9 +253,11 @@ def main(argv: list[str] | None = None) -> int:
                 cli.wait_state("READY")
             time.sleep(0.3)  # past the soft start
             for r in range(a.rounds):
-                for name in harness.rotated(["idle", "loaded"], r):
+                for name in harness.rotated(["idle", loaded], r):
                     c0 = cli.marker()
-                    if name == "loaded":
+                    if name == "checking":
+                        achieved[name].append(checking(cli, a.round, str(Path(tmp) / "programs" / "bench.toml")))
+                    elif name == "loaded":
                         achieved[name].append(load(sock, a.round, a.rate, a.clients))
                     else:
                         time.sleep(a.round)
@@ -236,11 +286,13 @@ def main(argv: list[str] | None = None) -> int:
     for name, spans in windows.items():
         sel = np.zeros(cycle.shape, dtype=bool)
         overruns = 0
+        per_window = []
         for c0, c1 in spans:
             inside = (cycle > c0) & (cycle <= c1)
             sel |= inside
             idx = np.flatnonzero(inside)
-            overruns += int(over[idx[-1]] - over[idx[0] - 1]) if idx.size and idx[0] > 0 else 0
+            per_window.append(int(over[idx[-1]] - over[idx[0] - 1]) if idx.size and idx[0] > 0 else 0)
+            overruns += per_window[-1]
         q = harness.quantiles_us([int(x * 1e3) for x in late[sel]])
         work = harness.quantiles_us([int(x * 1e3) for x in rows_compute[sel]])
         runs = achieved[name]
@@ -248,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         stats[name] = {
             "cycles": int(sel.sum()),
             "overruns": overruns,
+            "overruns_per_round": per_window,
             "lateness_us": q,
             "p50_us": q["p50"],
             "p99_us": q["p99"],
@@ -262,8 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         harness.add_ratios(stats, "idle", key, key.replace("_us", "_ratio"))
     to_active = [s["cycles_to_active"] for s in starts]
     result = {"rate_hz": 1000.0, "rounds": a.rounds, "round_s": a.round, "target_rate": a.rate, "variants": stats,
-              "starts": starts, "cycles_to_active": to_active}  # fmt: skip
-    head = "| variant | cycles | overruns | lateness p50 / p99 / p99.9 / max [us] | p99 / idle "
+              "starts": starts, "cycles_to_active": to_active, "program_cycles": a.program_cycles}  # fmt: skip
+    head = "| variant | cycles | overruns | lateness p50 / p99 / p99.9 / max [us] | p50 / p99 / p99.9 vs idle "
     head += "| cmds/s (decided, busy) | compute p50 / p99 [us]"
     print(head + " |")
     print("|---|---|---|---|---|---|---|")
@@ -271,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         q = s["lateness_us"]
         print(
             f"| {name} | {s['cycles']} | {s['overruns']} | {q['p50']:.1f} / {q['p99']:.1f} / {q['p999']:.1f} / "
-            f"{q['max']:.0f} | {s['p99_ratio']:.2f} | {s['commands_per_s']:.0f} ({s['decided_per_s']:.0f}, "
+            f"{q['max']:.0f} | {s['p50_ratio']:.2f} / {s['p99_ratio']:.2f} / {s['p999_ratio']:.2f} | {s['commands_per_s']:.0f} ({s['decided_per_s']:.0f}, "
             f"{s['busy_per_s']:.0f}) | {s['compute_us']['p50']:.0f} / {s['compute_us']['p99']:.0f} |"
         )
     rtts = ", ".join(f"{s['rtt_ms']:.1f}" for s in starts)
