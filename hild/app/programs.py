@@ -9,7 +9,7 @@ fit is refused with the segment and the limit named (``ConfigError``), and nothi
 The work is done off the daemon's process: a worker (``python -m hild.app.programs``, a fresh interpreter started
 at the first check, not a fork of the daemon, whose 1 kHz loop thread may hold a lock) forks one process per check
 (the worker has no thread: its fork is safe). The checking process runs with a budget: address space
-:data:`CHECK_MEMORY_BYTES` (``RLIMIT_AS``) and CPU time (``RLIMIT_CPU``), at nice 10; after
+:data:`CHECK_MEMORY_BYTES` (``RLIMIT_AS``) and CPU time (``RLIMIT_CPU``), at nice 10, off the loop's CPUs (``[realtime] cpus``); after
 :data:`CHECK_DEADLINE_S` of wall time the worker and its check are killed and the program refused. The daemon's
 thread waits on the pipe in select/read (the GIL released) and unpickles the answer: a compiled program is a few
 numbers a segment and its drive tables (at most ``MAX_TABLE_SAMPLES`` x 48 bytes); an answer over
@@ -89,6 +89,7 @@ class _Job:
     drive_dir: str
     memory_bytes: int
     cpu_s: int
+    loop_cpus: tuple[int, ...] = ()
 
 
 def checked_program(
@@ -115,6 +116,7 @@ def checked_program(
         str(drives),
         int(memory_bytes),
         max(1, math.ceil(deadline_s) + 1),
+        tuple(cfg.realtime.cpus),
     )
     return _run_job(job, deadline_s)
 
@@ -256,6 +258,9 @@ def _serve() -> None:
 def _bound(job: _Job) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (job.memory_bytes, job.memory_bytes))
     resource.setrlimit(resource.RLIMIT_CPU, (job.cpu_s, job.cpu_s + 1))
+    others = os.sched_getaffinity(0) - set(job.loop_cpus)
+    if job.loop_cpus and others:  # off the CPUs the loop is pinned to
+        os.sched_setaffinity(0, others)
 
 
 def answer(job: _Job) -> bytes:
