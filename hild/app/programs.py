@@ -136,6 +136,16 @@ def _start_worker() -> subprocess.Popen[bytes]:
     )
 
 
+def start_worker() -> None:
+    """Start the checking worker now (its imports take a second or two, at nice 10), so that the first ``load``
+    is answered as fast as the next ones; a daemon with a control plane calls it as it opens."""
+    global _worker
+    with _lock:
+        if _worker is None or _worker.poll() is not None:
+            _stop_worker()
+            _worker = _start_worker()
+
+
 def close_worker() -> None:
     """End the checking worker (and a check under way); the next check starts another."""
     global _worker
@@ -224,6 +234,7 @@ def _serve() -> None:
     """The worker: one job at a time from stdin, each checked in a process forked for it (this process has no
     thread: a fork is safe), bounded, its answer relayed to stdout; it ends at the end of stdin."""
     os.nice(10)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C at the terminal is for the daemon; EOF ends this
     inp, out = sys.stdin.buffer, sys.stdout.buffer
     while True:
         head = inp.read(_HEADER)

@@ -144,6 +144,7 @@ def open_daemon(
     control = None
     remote = None
     recorder = None
+    plane = None
     runs = cfg.rig.runs_dir if runs_dir is None else str(runs_dir)
     runs_path = checked_runs_dir(cfg, runs) if runs else None  # before anything is opened: a ConfigError
     lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig, a latch that can be written
@@ -214,6 +215,10 @@ def open_daemon(
             emu_bus.shutdown()
         if lock is not None:
             lock.release()
+        if plane is not None:
+            from hild.app.programs import close_worker
+
+            close_worker()
 
 
 def control_plane(daemon: Daemon) -> ControlPlane:
@@ -223,6 +228,9 @@ def control_plane(daemon: Daemon) -> ControlPlane:
     def refused(who: str, command: str, reason: str) -> None:
         daemon.audits.append({"who": who, "command": command, "reason": reason})
 
+    from hild.app.programs import start_worker
+
+    start_worker()  # programs are checked in its processes: started now, not at the first load
     assert daemon.mailbox is not None
     return ControlPlane(
         daemon.mailbox,
@@ -235,7 +243,9 @@ def control_plane(daemon: Daemon) -> ControlPlane:
 
 def validate_command(daemon: Daemon, command: Command, doc: dict[str, Any]) -> Any:
     """A command's argument, loaded and checked off the loop: ``start``/``load`` with a program get the checked
-    program (``ConfigError`` naming the segment and the limit otherwise); the others take none."""
+    program (``ConfigError`` naming the file, the segment or the limit otherwise), checked in a bounded process of
+    its own (:func:`hild.app.programs.checked_program`: this thread waits, the GIL released); the others take
+    none."""
     name = doc.get("program")
     if command not in (Command.START, Command.LOAD):
         if name is not None:
