@@ -16,8 +16,8 @@ emulator, 1 kHz, a control socket), alone in its process. This process is the cl
    before reaching it), and loaded/idle ratios of the lateness quantiles (idle is the reference of the run).
 
 With ``--program-cycles N`` the loaded rounds are "checking" rounds instead: one client sends ``load`` of
-``bench.toml`` back to back, a program of N cycles at the loop's rate (a sine) in a programs folder of the run's own, so the
-daemon checks a program the whole round (in its checking process; the socket's thread waits for the answer).
+``bench.toml`` back to back, a program of N cycles at the loop's rate (a sine) in a programs folder of the
+run's own, so the daemon checks a program the whole round (in its checking process; the socket's thread waits for the answer).
 Reported the same way, with the checks done per second.
 
     python benchmarks/bench_ctl.py --rounds 4 --round 2 --json out/bench_ctl.json
@@ -324,7 +324,8 @@ def main(argv: list[str] | None = None) -> int:
         q = s["lateness_us"]
         print(
             f"| {name} | {s['cycles']} | {s['overruns']} | {q['p50']:.1f} / {q['p99']:.1f} / {q['p999']:.1f} / "
-            f"{q['max']:.0f} | {s['p50_ratio']:.2f} / {s['p99_ratio']:.2f} / {s['p999_ratio']:.2f} | {s['commands_per_s']:.0f} ({s['decided_per_s']:.0f}, "
+            f"{q['max']:.0f} | {s['p50_ratio']:.2f} / {s['p99_ratio']:.2f} / {s['p999_ratio']:.2f} | "
+            f"{s['commands_per_s']:.0f} ({s['decided_per_s']:.0f}, "
             f"{s['busy_per_s']:.0f}) | {s['compute_us']['p50']:.0f} / {s['compute_us']['p99']:.0f} |"
         )
     rtts = ", ".join(f"{s['rtt_ms']:.1f}" for s in starts)

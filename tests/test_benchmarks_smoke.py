@@ -109,3 +109,15 @@ def test_bench_ctl_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     (start,) = r["starts"]
     assert start["cycles_to_active"] >= 1 and start["active_cycle"] > start["take_cycle"]
     assert "| loaded |" in capsys.readouterr().out
+
+
+def test_bench_ctl_checking_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--program-cycles: the loaded rounds load (check) a program of N cycles back to back."""
+    out = tmp_path / "ctl.json"
+    argv = ["--rounds", "1", "--round", "0.5", "--starts", "1", "--program-cycles", "2000", "--json", str(out)]
+    assert bench_ctl.main(argv) == 0
+    r = json.loads(out.read_text())
+    checking = r["variants"]["checking"]
+    assert r["program_cycles"] == 2000 and checking["cycles"] > 100 and checking["errors"] == 0
+    assert checking["decided_per_s"] > 0  # the checks passed and the loop decided each load
+    assert "| checking |" in capsys.readouterr().out

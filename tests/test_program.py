@@ -341,7 +341,8 @@ def test_drive_files_csv_and_parquet_and_what_is_refused(tmp_path: Path) -> None
     assert "position: 1 value(s) not finite, the first at row 3" in refused(
         "t,position\n" + rows.replace("0.03,0.001", "0.03,nan")
     )
-    assert "line 4: position (field 2) is not a number" in refused("t,position\n" + rows.replace("0.02,0.001", "0.02,abc"))
+    bad = rows.replace("0.02,0.001", "0.02,abc")
+    assert "line 4: position (field 2) is not a number" in refused("t,position\n" + bad)
     assert "(is it in mm?)" in refused("t,position\n" + rows.replace("0.03,0.001", "0.03,3.0"))
     assert "a drive needs at least 8" in refused("t,position\n0,0\n0.1,0\n")
     with pytest.raises(ProgramError, match="no such drive file"):

@@ -147,7 +147,7 @@ def test_devices_fifos_and_growing_files_are_refused_by_the_bounded_reader_itsel
     (tmp_path / "sym").symlink_to(tmp_path / "real")
     with pytest.raises(ConfigError, match="cannot be opened"):  # O_NOFOLLOW on the last part
         read_bounded(tmp_path / "sym", 1024)
-    assert toml_prescan(b'a = "[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[" # ......................................\n') == ""
+    assert toml_prescan(b'a = "' + b"[" * 40 + b'" # ' + b"." * 40 + b"\n") == ""  # in a string, a comment
     assert toml_prescan(b"x = [1.5, 2.25, 3.125]\n" * 10) == ""
 
 
@@ -159,7 +159,7 @@ def test_the_program_folders_default_to_the_shipped_ones_on_the_virtual_bus_and_
     assert load_program("demo", paths.config_dir() / "programs").name == "demo"  # shipped names keep working
 
 
-def test_a_drive_segment_ends_at_its_file_end_point_and_a_walking_repeat_is_refused_with_numbers(tmp_path: Path) -> None:
+def test_a_drive_segment_ends_at_its_file_end_point_and_a_walking_repeat_is_refused(tmp_path: Path) -> None:
     road = read_drive(paths.config_dir() / "programs" / "road.csv")
     table = DriveTable(road, 1000.0, 8.0)
     n = table.n
@@ -278,12 +278,15 @@ def test_validate_command_refuses_a_program_outside_the_folder_with_a_config_err
             validate_command(Fake(), Command.LOAD, {"program": name})  # type: ignore[arg-type]
 
 
-def test_hild_sim_with_a_program_outside_the_limits_exits_2(tmp_path: Path, worker: None, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_hild_sim_with_a_program_outside_the_limits_exits_2(
+    tmp_path: Path, worker: None, capsys: pytest.CaptureFixture[str]
+) -> None:
     from hild.cli import main as hild
 
     d = _folder(tmp_path)
     (d / "big.toml").write_text(HEAD + '[[segments]]\ntype = "sine"\namplitude = 0.2\nfrequency = 1.0\ncycles = 2\n')
     config = tmp_path / "sim.toml"
-    config.write_text((paths.config_dir() / "sim.toml").read_text().replace("[rig]", f"[rig]\nprograms_dir = {str(d)!r}", 1))
+    shipped = (paths.config_dir() / "sim.toml").read_text()
+    config.write_text(shipped.replace("[rig]", f"[rig]\nprograms_dir = {str(d)!r}", 1))
     assert hild(["sim", "--config", str(config), "--program", "big"]) == 2
     assert "leaves the limits on the nominal model" in capsys.readouterr().err

@@ -100,7 +100,8 @@ def test_hild_sim_runs_option_records_the_program_run(tmp_path: Path) -> None:
     prog_file.write_text(SHORT)
     runs = tmp_path / "runs"
     config = tmp_path / "sim.toml"  # the shipped one, with this folder for its programs
-    config.write_text((paths.config_dir() / "sim.toml").read_text().replace("[rig]", f"[rig]\nprograms_dir = {str(tmp_path)!r}", 1))
+    shipped = (paths.config_dir() / "sim.toml").read_text()
+    config.write_text(shipped.replace("[rig]", f"[rig]\nprograms_dir = {str(tmp_path)!r}", 1))
     with hild_sim_on(FakeClock(read_cost_ns=2_000, keep_sleeps=False)):
         args = ["sim", "--config", str(config), "--program", "short", "--runs", str(runs), "--seed", "2"]
         assert hild(args) == 0

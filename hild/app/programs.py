@@ -9,7 +9,8 @@ fit is refused with the segment and the limit named (``ConfigError``), and nothi
 The work is done off the daemon's process: a worker (``python -m hild.app.programs``, a fresh interpreter started
 at the first check, not a fork of the daemon, whose 1 kHz loop thread may hold a lock) forks one process per check
 (the worker has no thread: its fork is safe). The checking process runs with a budget: address space
-:data:`CHECK_MEMORY_BYTES` (``RLIMIT_AS``) and CPU time (``RLIMIT_CPU``), at nice 10, off the loop's CPUs (``[realtime] cpus``); after
+:data:`CHECK_MEMORY_BYTES` (``RLIMIT_AS``) and CPU time (``RLIMIT_CPU``), at nice 10, off the loop's CPUs
+(``[realtime] cpus``); after
 :data:`CHECK_DEADLINE_S` of wall time the worker and its check are killed and the program refused. The daemon's
 thread waits on the pipe in select/read (the GIL released) and unpickles the answer: a compiled program is a few
 numbers a segment and its drive tables (at most ``MAX_TABLE_SAMPLES`` x 48 bytes); an answer over
@@ -44,7 +45,7 @@ from hild.model.params import PlantParams
 from hild.model.program import MAX_PROGRAM_BYTES, check_program, load_program, program_limits
 from hild.tomlio import read_bounded
 
-#: The checking process's address space [bytes]: "no process past 1 GB". The fork server's imports (numpy,
+#: The checking process's address space [bytes]: "no process past 1 GB". The worker's imports (numpy,
 #: scipy, pydantic) take some 300 MB of it; the check samples in blocks and the drive tables are bounded, so a
 #: program within the bounds of :mod:`hild.model.program` fits in the rest.
 CHECK_MEMORY_BYTES = 1 << 30

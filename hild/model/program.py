@@ -1308,7 +1308,9 @@ def program_from_dict(
             continue
         try:
             if drive_dir is not None:
-                confined(path, drive_dir, what="drive file", shown=name, key="rig.drive_dir", folder_name="drive folder")
+                confined(
+                    path, drive_dir, what="drive file", shown=name, key="rig.drive_dir", folder_name="drive folder"
+                )
             have[path] = read_drive(path, shown=name)
         except ConfigError as err:
             msg = str(err).removeprefix(f"{name}: ")
