@@ -189,8 +189,20 @@ def test_a_bad_segment_in_a_long_repeat_is_reported_once(tmp_path: Path) -> None
     with pytest.raises(ProgramLimitError) as err:
         check_program(ref, program_limits(cfg.safety, cfg.model.nominal), cfg.model.nominal, cfg.loop.rate)
     lines = str(err.value).splitlines()
-    assert len(lines) < 20, len(lines)
+    assert len(lines) < 12, len(lines)  # 17 before, one per kind and segment now
     assert "more of the same kind in the repeats" in lines[-1]
+    # the same bad sine beside a drive file that walks: 1477 lines before (each play checked anew), one now
+    t = np.arange(0.0, 2.0 + 1e-9, 0.01)
+    (d / "ramp.csv").write_text("t,position\n" + "".join(f"{a:.2f},{0.0002 * a:.7f}\n" for a in t))
+    (d / "rep2.toml").write_text(
+        HEAD + '[[segments]]\ntype = "repeat"\ncount = 200\n  [[segments.segments]]\n  type = "sine"\n'
+        "  amplitude = 0.2\n  frequency = 1.0\n  cycles = 1\n"
+        '  [[segments.segments]]\n  type = "drive"\n  file = "ramp.csv"\n  cutoff = 5.0\n'
+    )
+    with pytest.raises(ProgramError) as walk:
+        load_program("rep2", d).compile(0.0, cfg.loop.rate)
+    text = str(walk.value)
+    assert len(text.splitlines()) == 1 and "200 repeats would walk the reference +79.600 mm" in text
 
 
 def test_a_program_too_long_to_check_is_refused_before_it_is_sampled(tmp_path: Path) -> None:
