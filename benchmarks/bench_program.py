@@ -182,6 +182,7 @@ def in_loop(args: argparse.Namespace) -> dict[str, Any]:
             "reference": {"scenario": args.scenario},
             "sim": {"scenario": args.scenario},
             "can": {"channel": "bench-program"},
+            "rig": {"programs_dir": str(Path(args.program).resolve().parent)},  # the daemon reads only there
         },
     )
     scenario = load_scenario(args.scenario)
