@@ -13,6 +13,7 @@ file's bytes.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import stat
@@ -67,6 +68,35 @@ def read_bounded(path: str | os.PathLike[str], max_bytes: int, *, what: str = "f
         raise ConfigError(f"{name}: {what} cannot be read: {err.strerror or type(err).__name__}") from err
     finally:
         os.close(fd)
+
+
+def copy_bounded(path: str | os.PathLike[str], dest: str | os.PathLike[str], max_bytes: int) -> str:
+    """Copy the regular file ``path`` (at most ``max_bytes``) to ``dest`` a megabyte at a time, the GIL released
+    in every read, write and hash of a chunk; returns the sha256 of what was copied. :class:`ConfigError` as
+    :func:`read_bounded` otherwise (``dest`` then may hold part of the file: the caller removes it)."""
+    flags = os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NOCTTY", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be opened: {err.strerror or type(err).__name__}") from err
+    digest = hashlib.sha256()
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:
+            raise ConfigError(f"{path}: not a regular file of at most {max_bytes} bytes")
+        got = 0
+        with open(dest, "wb") as out:
+            while chunk := os.read(fd, 1 << 20):
+                got += len(chunk)
+                if got > max_bytes:
+                    raise ConfigError(f"{path}: grew past the bound of {max_bytes} bytes while it was copied")
+                digest.update(chunk)
+                out.write(chunk)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be copied: {err.strerror or type(err).__name__}") from err
+    finally:
+        os.close(fd)
+    return digest.hexdigest()
 
 
 # Strings and comments (skipped), brackets, newlines and dots that are not a decimal point.

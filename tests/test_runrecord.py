@@ -132,3 +132,14 @@ def test_the_drive_files_a_program_plays_are_copied_beside_its_run_with_their_sh
     (entry,) = doc["drive_files"]
     assert entry["sha256"] == hashlib.sha256(drive.read_bytes()).hexdigest() and entry["not_copied"] == ""
     assert (runs / entry["file"]).read_bytes() == drive.read_bytes() and entry["file"] in doc["files"]
+    # a drive file changed between the check and the run's end is not copied as if it were the one played
+    program = checked_program(cfg, "drv")
+    drive.write_text(drive.read_text().replace("0.00,", "0.000,", 1))
+    runs2 = tmp_path / "runs2"
+    simulate_in_loop(
+        cfg, load_scenario(cfg.sim.scenario), seed=3, clock=clock, sleep=clock.sleep, program=program, runs_dir=runs2
+    )
+    (meta2,) = runs2.glob("*.json")
+    (entry2,) = json.loads(meta2.read_text())["drive_files"]
+    assert entry2["not_copied"] == "changed since it was checked" and entry2["file"] == ""
+    assert not list(runs2.glob("*.drive0.csv"))

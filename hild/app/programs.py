@@ -109,7 +109,7 @@ def checked_program(
     programs, drives = program_folders(cfg)
     job = _Job(
         name,
-        float(start),
+        float(start) if isinstance(start, int | float) else math.nan,
         float(cfg.loop.rate),
         program_limits(cfg.safety, cfg.model.nominal, source=str(cfg.source)),
         cfg.model.nominal,
@@ -149,7 +149,6 @@ def start_worker() -> None:
 
 def close_worker() -> None:
     """End the checking worker (and a check under way); the next check starts another."""
-    global _worker
     with _lock:
         _stop_worker()
 

@@ -39,7 +39,7 @@ from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
 from hild.model.program import MAX_DRIVE_BYTES
-from hild.tomlio import read_bounded
+from hild.tomlio import copy_bounded
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, rows_to_array
 
@@ -187,14 +187,16 @@ class RunRecorder:
         drives = []
         for k, (path, digest) in enumerate(prog.drives):  # each drive file beside, if unchanged since checked
             copy = base.with_name(f"{base.name}.drive{k}{Path(path).suffix}")
+            got: list[str] = []
             try:
-                data = read_bounded(path, MAX_DRIVE_BYTES, what="drive file")
+                _atomic(copy, lambda p, path=path, got=got: got.append(copy_bounded(path, p, MAX_DRIVE_BYTES)))
             except ConfigError as err:
-                data, why = b"", str(err)
+                why = str(err)
             else:
-                why = "" if hashlib.sha256(data).hexdigest() == digest else "changed since it was checked"
-            if data and not why:
-                _atomic(copy, lambda p, data=data: p.write_bytes(data))
+                why = "" if got == [digest] else "changed since it was checked"
+            if why:
+                copy.unlink(missing_ok=True)
+            else:
                 files.append(copy)
             drives.append({"source": path, "sha256": digest, "file": "" if why else copy.name, "not_copied": why})
         doc = {
