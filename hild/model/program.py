@@ -1,6 +1,7 @@
 """Test programs: a sequence of segments played as one reference, checked before it is armed.
 
-A program is a TOML file (the shipped ones in ``configs/programs/``, or any path)::
+A program is a TOML file (the shipped ones in ``configs/programs/``; a daemon reads only its ``[rig]
+programs_dir`` and ``drive_dir``, :func:`load_program` with a folder; the file read bounded, :mod:`hild.tomlio`)::
 
     [program]
     name = "demo"
