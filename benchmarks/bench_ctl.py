@@ -18,7 +18,7 @@ emulator, 1 kHz, a control socket), alone in its process. This process is the cl
 With ``--program-cycles N`` the loaded rounds are "checking" rounds instead: one client sends ``load`` of
 ``bench.toml`` back to back, a program of N cycles at the loop's rate (a sine) in a programs folder of the
 run's own, so the daemon checks a program the whole round (in its checking process; the socket's thread waits for the answer).
-Reported the same way, with the checks done per second.
+Reported the same way, with the checks done per second; ``--check-every S`` paces them (one every S seconds).
 
     python benchmarks/bench_ctl.py --rounds 4 --round 2 --json out/bench_ctl.json
     python benchmarks/bench_ctl.py --rounds 4 --round 2 --program-cycles 20000 --starts 1
@@ -161,11 +161,17 @@ def load(sock: Path, seconds: float, rate: float, clients: int) -> dict[str, flo
     return {**{k: float(v) for k, v in counts.items()}, "wall_s": wall}
 
 
-def checking(cli: Client, seconds: float, program: str) -> dict[str, float]:
-    """``load PROGRAM`` back to back for ``seconds``, one request at a time; what it achieved."""
+def checking(cli: Client, seconds: float, program: str, every: float = 0.0) -> dict[str, float]:
+    """``load PROGRAM`` for ``seconds``, one request at a time, back to back or one every ``every`` s at most;
+    what it achieved."""
     counts = {"decided": 0, "busy": 0, "other": 0, "errors": 0}
     t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    nxt = t0
+    while (now := time.perf_counter()) - t0 < seconds:
+        if now < nxt:
+            time.sleep(min(nxt - now, seconds - (now - t0)))
+            continue
+        nxt = now + every
         try:
             reply = cli.ask("load", 30.0, program=program)
         except (OSError, ValueError, TimeoutError):
@@ -198,6 +204,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--program-cycles", type=int, default=0, metavar="N",
         help="loaded rounds check a program of N cycles (`load` back to back) instead of refused commands",
+    )  # fmt: skip
+    p.add_argument(
+        "--check-every", type=float, default=0.0, metavar="S",
+        help="with --program-cycles: one load every S seconds at most (default 0: back to back)",
     )  # fmt: skip
     p.add_argument("--programs-dir", default="", help=argparse.SUPPRESS)
     p.add_argument("--child", nargs=2, metavar=("SOCKET", "OUT"), help=argparse.SUPPRESS)
@@ -256,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
                 for name in harness.rotated(["idle", loaded], r):
                     c0 = cli.marker()
                     if name == "checking":
-                        achieved[name].append(checking(cli, a.round, str(Path(tmp) / "programs" / "bench.toml")))
+                        bench = str(Path(tmp) / "programs" / "bench.toml")
+                        achieved[name].append(checking(cli, a.round, bench, a.check_every))
                     elif name == "loaded":
                         achieved[name].append(load(sock, a.round, a.rate, a.clients))
                     else:
@@ -315,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         harness.add_ratios(stats, "idle", key, key.replace("_us", "_ratio"))
     to_active = [s["cycles_to_active"] for s in starts]
     result = {"rate_hz": 1000.0, "rounds": a.rounds, "round_s": a.round, "target_rate": a.rate, "variants": stats,
-              "starts": starts, "cycles_to_active": to_active, "program_cycles": a.program_cycles}  # fmt: skip
+              "starts": starts, "cycles_to_active": to_active, "program_cycles": a.program_cycles,
+              "check_every_s": a.check_every}  # fmt: skip
     head = "| variant | cycles | overruns | lateness p50 / p99 / p99.9 / max [us] | p50 / p99 / p99.9 vs idle "
     head += "| cmds/s (decided, busy) | compute p50 / p99 [us]"
     print(head + " |")
