@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from hild.errors import ConfigError, ProgramError, ProgramLimitError
@@ -113,7 +113,11 @@ WAVE = {"wave.csv": _wave()}
 
 
 def _compile(raw: dict[str, Any], start: float = 0.0) -> ProgramReference:
-    return program_from_dict(raw, "<test>", drives=WAVE).compile(start, RATE)
+    try:
+        return program_from_dict(raw, "<test>", drives=WAVE).compile(start, RATE)
+    except ProgramError as err:  # a repeat of the wave (which ends off its start) walks: refused, rightly
+        assume("would walk the reference" not in str(err))
+        raise
 
 
 # -- the reference ------------------------------------------------------------------------------------------------

@@ -108,8 +108,9 @@ def test_hostile_drive_files_are_refused_naming_the_file_as_given_and_never_thei
     cases = {
         "shadow.csv": (SECRET + "\n" + SECRET + "\n", "line 1 is not the header 't,position'"),
         "fields.csv": ("t,position\n" + rows + f"0.5,{SECRET}\n", "line 22: position (field 2) is not a number"),
-        "field.csv": ("t,position\n" + rows + '0.5,"' + "1" * 200_000 + '"\n', "not CSV at line 22: field larger"),
+        "field.csv": ("t,position\n" + rows + '0.5,"' + "1\n" * 70_000 + '"\n', "not CSV at line"),
         "bin.csv": (None, "not UTF-8 text"),
+        "commas.csv": ("t,position\n" + rows + "," * 1_000_000 + "\n", "line 22 is longer than 256 bytes"),
         "nan.csv": ("t,position\n" + rows.replace("0.05,0.001", "0.05,nan"), "not finite, the first at row 5"),
     }
     for name, (text, expected) in cases.items():

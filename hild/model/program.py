@@ -118,6 +118,8 @@ MAX_DRIVE_ROWS = 1_000_000
 MAX_DRIVE_BYTES = 64 * 1024 * 1024
 MAX_DRIVE_S = 600.0
 MIN_DRIVE_ROWS = 8
+#: A line of a CSV drive file [bytes]: two numbers and a comma.
+MAX_CSV_LINE = 256
 #: A program file [bytes].
 MAX_PROGRAM_BYTES = 1024 * 1024
 #: Samples the check evaluates, over the distinct segments (a repeat block that ends where it starts is checked
@@ -139,6 +141,7 @@ MIN_BRAKE = 0.05
 POSITION_BOUND = 0.5
 SEGMENT_TYPES = ("hold", "ramp", "home", "sine", "square", "multisine", "chirp", "drive", "repeat")
 
+_LONG_LINE = re.compile(rb"[^\n]{%d}" % (MAX_CSV_LINE + 1))
 _NUMBER = re.compile(r"[-+]?\d[\d.]*(?:e[-+]?\d+)?")
 _S7_PEAK_RATE = 2.1875  # max of the 7th-order smoothstep's slope (at x = 1/2): 140 / 64
 _H0_PEAK_RATE = 1.875  # max |H0'| of the quintic Hermite basis (at x = 1/2): 30 / 16
@@ -416,6 +419,10 @@ def read_drive(path: str | Path, shown: str = "") -> DriveSeries:
 
 
 def _read_csv(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
+    long = _LONG_LINE.search(data)  # before the csv module makes a field of each of 60 million commas
+    if long is not None:
+        line = data.count(b"\n", 0, long.start()) + 1
+        raise ProgramError(f"{name}: line {line} is longer than {MAX_CSV_LINE} bytes (a row is 't,position')")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as err:
