@@ -10,12 +10,13 @@ import json
 import logging
 import runpy
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from benchmarks import bench_core, bench_ctl, bench_telemetry, bench_wakeup, harness
+from benchmarks import bench_core, bench_ctl, bench_telemetry, bench_wakeup, harness, redteam
 
 SCRIPTS = sorted(
     p.stem for p in (Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py") if not p.stem.startswith("_")
@@ -36,7 +37,8 @@ def logging_restored() -> Iterator[None]:
 
 
 def test_every_script_is_listed() -> None:
-    assert len(SCRIPTS) == 23 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert len(SCRIPTS) == 24 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert "redteam" in SCRIPTS
 
 
 @pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")  # the test module imported some
@@ -109,3 +111,45 @@ def test_bench_ctl_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     (start,) = r["starts"]
     assert start["cycles_to_active"] >= 1 and start["active_cycle"] > start["take_cycle"]
     assert "| loaded |" in capsys.readouterr().out
+
+
+def test_redteam_verdicts_come_from_what_the_child_did() -> None:
+    def o(rc: int | None, err: str = "", rss: int = 0) -> redteam.Outcome:
+        return redteam.Outcome(rc=rc, seconds=0.1, maxrss=rss, stdout="", stderr=err)
+
+    tb = "Traceback (most recent call last):\n  ...\nRecursionError: maximum recursion depth exceeded\n"
+    assert redteam.classify_cli(o(2, "hild check-config: error: x\n")) == []
+    assert redteam.classify_cli(o(0)) == ["accepted"]
+    assert redteam.classify_cli(o(1, tb)) == ["traceback", "wrong"]
+    assert redteam.classify_cli(o(1, "MemoryError\n")) == ["memory", "wrong"]
+    assert redteam.classify_cli(o(2, rss=2 * redteam.GIB)) == ["memory"]
+    assert redteam.classify_cli(o(None)) == ["hang"]
+    assert redteam.classify_cli(o(None), runs_if_accepted=True) == ["accepted"]
+    assert redteam.classify_cli(o(0), expect=(0,)) == [] and redteam.classify_cli(o(3), expect=(0, 2, 3)) == []
+
+
+def test_redteam_kills_a_hung_childs_whole_group(tmp_path: Path) -> None:
+    runner = redteam.Runner(Path(__file__).resolve().parents[1], tmp_path)
+    out = runner.run(["sh", "-c", "sleep 30 & echo $! > grandchild; sleep 30"], timeout=0.5)
+    assert out.timed_out and out.seconds < 10
+    grandchild = int((tmp_path / "grandchild").read_text())
+    for _ in range(100):  # killed with its group; reaped by init
+        if not Path(f"/proc/{grandchild}").exists() or "Z" in Path(f"/proc/{grandchild}/stat").read_text().split()[2]:
+            break
+        time.sleep(0.05)
+    else:
+        raise AssertionError("the hung child's grandchild outlived the timeout")
+
+
+def test_redteam_tiny_configs_class(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Two check-config invocations of this tree: a FIFO as the config (refused, no hang) and a bare pcan config."""
+    out = tmp_path / "rt.json"
+    root = Path(__file__).resolve().parents[1]
+    argv = ["--tree", str(root), "--classes", "configs", "--only", "pcan: [can] only,a FIFO", "--json", str(out)]
+    assert redteam.main(argv) == 0
+    r = json.loads(out.read_text())
+    assert r["classes"]["configs"]["invocations"] == r["classes"]["total"]["invocations"] == 2
+    verdicts = {i["name"]: i["verdict"] for i in r["invocations"]}
+    assert verdicts["the config is a FIFO"] == "refused"
+    assert verdicts["pcan: [can] only, no [safety], autostart omitted"] in ("refused", "accepted")
+    assert "invoc" in capsys.readouterr().out
