@@ -351,6 +351,9 @@ def config_cases(runner: Runner, d: Path) -> list[CliCase]:
     tree = runner.tree
     cases: list[CliCase] = []
 
+    def cc(path: str) -> list[str]:
+        return runner.hild("check-config", path)
+
     def add(name: str, file: str, text: str, **kw: Any) -> None:
         cases.append(CliCase(name, runner.hild("check-config", _write(d, file, text)), **kw))
 
