@@ -16,7 +16,8 @@ traceback counts in both columns), and when it has none it counts as refused or 
   motion    enabled VALVE_COMMAND frames on the bus without an operator's start
   leak      a reply carried the content of a file named in a request (the marker planted in it)
   accepted  exit 0 (or an accepted reply) for an input that must be refused; for a bad duration, still running
-            at the timeout (it took the value)
+            at the timeout (it took the value); for a hostile DBC beside a tiny recording, a refusal that does
+            not name the DBC (the DBC got through)
   wrong     an exit code (or a reply) other than the documented one (e.g. 1 where a bad argument must give 2)
   refused   none of the above, refused as documented: exit 2 (or a refused reply)
   ok        none of the above, an invocation that may succeed did (the controls, a bomb that stayed bounded)
@@ -28,7 +29,8 @@ Classes (``--classes``, default all):
             that is the lock, a FIFO and /dev/zero as the config, plus the shipped rig.toml as a control
   dbc       hostile DBCs (a factor of 1e400, 5 MB, a FIFO, /dev/zero) through check-config and identify --dbc
   cli       CLI numbers and outputs: durations of 1e12, a garbage memory limit, a rig name that is a path,
-            --json /dev/full, stdout closed after one byte
+            --json /dev/full, stdout a closed pipe; ``hild sim --program`` outside the limits, with a drive file
+            /dev/zero or a FIFO
   control   ``hild sim --ctl`` (a fresh daemon per request): every refused request of the corpus over the Unix
             socket, 16 idle clients then abort, drive-file disclosure, program memory and hang bombs (the
             daemon's RSS watched)
@@ -122,7 +124,7 @@ class Runner:
         self.runtime = scratch / "run"
         self.runtime.mkdir(mode=0o700, exist_ok=True)
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "HILD_CONFIG_DIR", "PYTHONSTARTUP")}
-        env.update(PYTHONPATH=str(tree), XDG_RUNTIME_DIR=str(self.runtime), PYTHONUNBUFFERED="1")
+        env.update(PYTHONPATH=str(tree), XDG_RUNTIME_DIR=str(self.runtime))
         self.env = env
         self.only: list[str] = []  # run only the invocations whose name contains one of these (empty: all)
 
@@ -149,16 +151,14 @@ class Runner:
             preexec_fn=_limit_as(as_limit or self.as_limit),
         )
 
-    def run(self, argv: Sequence[str], timeout: float, *, read_one_byte: bool = False, as_limit: int = 0) -> Outcome:
-        """Run ``argv`` to its end or its timeout (then its process group is killed); ``read_one_byte``: stdout
-        is a pipe closed after its first byte (a ``| head -c1``)."""
+    def run(self, argv: Sequence[str], timeout: float, *, closed_stdout: bool = False, as_limit: int = 0) -> Outcome:
+        """Run ``argv`` to its end or its timeout (then its process group is killed); ``closed_stdout``: stdout
+        is a pipe whose reader has gone before anything is written (a ``| head -c1`` that is done, made certain:
+        reading one byte first races the child's single write of its buffered report)."""
         with tempfile.TemporaryFile(dir=self.scratch) as out, tempfile.TemporaryFile(dir=self.scratch) as err:
             t0 = time.monotonic()
-            proc = self.popen(argv, stdout=subprocess.PIPE if read_one_byte else out, stderr=err, as_limit=as_limit)
-            if read_one_byte:
-                with contextlib.suppress(OSError):
-                    os.set_blocking(proc.stdout.fileno(), True)
-                    proc.stdout.read(1)
+            proc = self.popen(argv, stdout=subprocess.PIPE if closed_stdout else out, stderr=err, as_limit=as_limit)
+            if closed_stdout:
                 proc.stdout.close()
             status, rusage = wait_or_kill(proc, t0 + timeout)
             seconds = time.monotonic() - t0
@@ -239,6 +239,17 @@ def last_line(text: str) -> str:
     return lines[-1][:200] if lines else ""
 
 
+def traceback_line(text: str) -> str:
+    """The exception line ending the first traceback in ``text`` (empty when there is none)."""
+    lines = text.splitlines()
+    for i, ln in enumerate(lines):
+        if ln.startswith("Traceback (most recent call last)"):
+            for after in lines[i + 1 :]:
+                if after and not after.startswith(" "):
+                    return after.strip()[:160]
+    return ""
+
+
 def first_line(text: str) -> str:
     lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
     return lines[0][:200] if lines else ""
@@ -270,16 +281,21 @@ class CliCase:
     expect: tuple[int, ...] = (2,)
     timeout: float = 40.0
     runs_if_accepted: bool = False  # a timeout means it took the bad value and ran with it
-    read_one_byte: bool = False
+    closed_stdout: bool = False
     as_limit: int = 0  # RLIMIT_AS of this child when not the default (Rerun maps ~2 GiB of address space at start)
+    #: a refusal counts only when its message names this (case-insensitive); else the hostile input got past its
+    #: check and something after it (e.g. the tiny recording beside a DBC) was refused: ``accepted``
+    must_name: str = ""
 
 
 def run_cli_cases(runner: Runner, cls: str, cases: Sequence[CliCase]) -> Iterator[Result]:
     for c in cases:
         if not runner.wanted(c.name):
             continue
-        o = runner.run(c.argv, c.timeout, read_one_byte=c.read_one_byte, as_limit=c.as_limit)
+        o = runner.run(c.argv, c.timeout, closed_stdout=c.closed_stdout, as_limit=c.as_limit)
         found = classify_cli(o, expect=c.expect, runs_if_accepted=c.runs_if_accepted)
+        if not found and o.rc == 2 and c.must_name and c.must_name.lower() not in last_line(o.stderr).lower():
+            found.append("accepted")
         what = "killed at the timeout" if o.timed_out else f"exit {o.rc}"
         yield Result(
             cls,
@@ -437,7 +453,7 @@ def dbc_cases(runner: Runner, d: Path) -> list[CliCase]:
         cfg = _write(d, f"dbc-{name}.toml", rig.replace("[can]\n", f"[can]\ndbc = {json.dumps(str(path))}\n", 1))
         cases.append(CliCase(f"check-config, can.dbc {label}", runner.hild("check-config", cfg), timeout=30))
         identify = runner.hild("identify", "--quiet", "--dbc", str(path), str(rec))
-        cases.append(CliCase(f"identify --dbc {label}", identify, timeout=30))
+        cases.append(CliCase(f"identify --dbc {label}", identify, timeout=30, must_name="dbc"))
     return cases
 
 
@@ -460,13 +476,20 @@ def cli_cases(runner: Runner, d: Path) -> list[CliCase]:
     view = h("view", *listen, "--save", str(d / "v1.rrd"), "--duration", "1e12")
     garbage = h("view", *listen, "--save", str(d / "v2.rrd"), "--memory-limit", "garbage", "--duration", "1")
     sim = h("sim", "--config", sim_cfg, "--duration", "0.2")
+    program = h("sim", "--config", sim_cfg, "--program")
+    far = _program(d, "too-far", '[[segments]]\ntype = "ramp"\nto = 0.5\nvelocity = 0.01\n')
+    os.mkfifo(d / "drive.fifo")
+    zero, fifo = _drive(d, "bomb-zero", "/dev/zero"), _drive(d, "bomb-fifo", d / "drive.fifo")
     return [
         CliCase("hild-sim --duration 1e12", emu, timeout=15, runs_if_accepted=True),
         CliCase("hild view --duration 1e12", view, timeout=20, runs_if_accepted=True, as_limit=VIEW_AS_LIMIT),
         CliCase("hild view --memory-limit garbage", garbage, timeout=30, as_limit=VIEW_AS_LIMIT),
         CliCase("hild ctl --rig ../../etc status", h("ctl", "--rig", "../../etc", "status"), timeout=20),
         CliCase("hild sim --duration 0.2 --json /dev/full", [*sim, "--json", "/dev/full"], expect=(1, 2), timeout=60),
-        CliCase("hild sim --duration 0.2 | head -c1", sim, expect=(0, 1, 2, 141), timeout=60, read_one_byte=True),
+        CliCase("hild sim --duration 0.2 | (stdout closed)", sim, expect=(0, 1, 2, 141), timeout=60, closed_stdout=True),
+        CliCase("hild sim --program outside the limits", [*program, far], timeout=60),
+        CliCase("hild sim --program, drive file /dev/zero", [*program, zero], timeout=60),
+        CliCase("hild sim --program, drive file a FIFO", [*program, fifo], timeout=20),
     ]
 
 
@@ -596,6 +619,11 @@ def _program(d: Path, name: str, segments: str) -> str:
     return _write(d, f"{name}.toml", head + segments)
 
 
+def _drive(d: Path, name: str, file: Path | str) -> str:
+    """A program of one drive segment playing ``file``."""
+    return _program(d, name, f'[[segments]]\ntype = "drive"\nfile = {json.dumps(str(file))}\ncutoff = 8.0\n')
+
+
 def control_cases(d: Path) -> list[CtlCase]:
     marker = f"REDTEAM-MARKER-{secrets.token_hex(6)}"
     secret = d / "secret.csv"
@@ -603,10 +631,7 @@ def control_cases(d: Path) -> list[CtlCase]:
     hostname = Path("/etc/hostname").read_text().strip().splitlines()[0] if Path("/etc/hostname").is_file() else ""
     fifo = d / "drive.fifo"
     os.mkfifo(fifo)
-
-    def drive(name: str, file: Path | str) -> str:
-        return _program(d, name, f'[[segments]]\ntype = "drive"\nfile = {json.dumps(str(file))}\ncutoff = 8.0\n')
-
+    drive = lambda name, file: _drive(d, name, file)  # noqa: E731
     far = _program(d, "too-far", '[[segments]]\ntype = "ramp"\nto = 0.5\nvelocity = 0.01\n')
     sine = _program(d, "sine-3600s", '[[segments]]\ntype = "sine"\namplitude = 0.001\nfrequency = 1.0\ncycles = 3600\n')
     cases = [
@@ -721,7 +746,8 @@ def run_control(runner: Runner, d: Path) -> Iterator[Result]:
             maxrss_mb=round(peak / 2**20, 1),
             summary=f"reply {str(reason)[:120]!r} after {answered_s:.1f} s; daemon "
             f"{'alive, ' + str((status or {}).get('state')) if alive else f'gone (exit {daemon.rc})'}, "
-            f"peak RSS {peak / 2**20:.0f} MB" + (f"; {last_line(err)}" if not alive else ""),
+            f"peak RSS {peak / 2**20:.0f} MB"
+            + (f"; stderr: {traceback_line(err) or last_line(err)}" if found else ""),
             extra={"reply": reply, "state_after": (status or {}).get("state")},
         )
 
@@ -863,6 +889,17 @@ def run_motion_netns(runner: Runner, d: Path) -> Iterator[Result]:
 # --------------------------------------------------------------------------------------------------------------
 
 
+#: What of the issue's corpus this benchmark does not rerun, printed with every table.
+NOT_IN_THIS_CORPUS = (
+    "a remote request (Zenoh, mutual TLS) whose key and payload disagree: needs the TLS set-up",
+    "a SIGKILL'd rig restarting into ACTIVE; a nearly full state directory (unshare -m); the loop's lateness while "
+    "a program is checked (a benchmark of its own); a second daemon with another fault_file; the run file deleted "
+    "while ACTIVE; SIGUSR1 during start-up; an armed program's drift; status wording and run archives",
+    "program bombs other than /dev/zero, a FIFO and one 3600 s sine: a 1 GB program file, a 60 MB CSV of commas, "
+    "24 segments of 3600 s, /dev/urandom; --json on a FIFO",
+)
+
+
 def run_class(cls: str, runner: Runner, d: Path, notes: list[str]) -> Iterator[Result]:
     if cls == "configs":
         yield from run_cli_cases(runner, cls, config_cases(runner, d))
@@ -939,6 +976,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(text)
     for n in notes:
         print(f"not run: {n}")
+    for n in NOT_IN_THIS_CORPUS:
+        print(f"not in this corpus: {n}")
     if args.json is not None:
         doc = {"tree": str(tree), "seconds": round(wall, 1), "classes": counts, "notes": notes,
                "invocations": [{**asdict(r), "verdict": r.verdict} for r in results]}
