@@ -255,6 +255,12 @@ def first_line(text: str) -> str:
     return lines[0][:200] if lines else ""
 
 
+def names(message: str, what: str) -> bool:
+    """Whether ``message`` names ``what`` (case-insensitive) outside the paths it quotes (a scratch path may hold
+    any word)."""
+    return what.lower() in re.sub(r"/\S+", "PATH", message).lower()
+
+
 def classify_cli(
     o: Outcome, *, expect: tuple[int, ...] = (2,), runs_if_accepted: bool = False
 ) -> list[str]:
@@ -294,7 +300,7 @@ def run_cli_cases(runner: Runner, cls: str, cases: Sequence[CliCase]) -> Iterato
             continue
         o = runner.run(c.argv, c.timeout, closed_stdout=c.closed_stdout, as_limit=c.as_limit)
         found = classify_cli(o, expect=c.expect, runs_if_accepted=c.runs_if_accepted)
-        if not found and o.rc == 2 and c.must_name and c.must_name.lower() not in last_line(o.stderr).lower():
+        if not found and o.rc == 2 and c.must_name and not names(last_line(o.stderr), c.must_name):
             found.append("accepted")
         what = "killed at the timeout" if o.timed_out else f"exit {o.rc}"
         yield Result(

@@ -126,6 +126,8 @@ def test_redteam_verdicts_come_from_what_the_child_did() -> None:
     assert redteam.classify_cli(o(None)) == ["hang"]
     assert redteam.classify_cli(o(None), runs_if_accepted=True) == ["accepted"]
     assert redteam.classify_cli(o(0), expect=(0,)) == [] and redteam.classify_cli(o(3), expect=(0, 2, 3)) == []
+    assert redteam.names("hild identify: error: --dbc /tmp/x/a.dbc: not a regular file", "dbc")
+    assert not redteam.names("hild identify: error: /tmp/x/dbc/rec.log: 0 valve-command frames", "dbc")
 
 
 def test_redteam_kills_a_hung_childs_whole_group(tmp_path: Path) -> None:
