@@ -177,25 +177,32 @@ def _exit_code(status: int) -> int:
     return os.waitstatus_to_exitcode(status)
 
 
+def exited(pid: int) -> bool:
+    """Whether the child ``pid`` has ended, without reaping it: its pid (and so its process group's id) stays
+    held until :func:`wait_or_kill` reaps it, so a kill of the group can never reach a stranger."""
+    return os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+
+
 def wait_or_kill(proc: subprocess.Popen[Any], deadline: float) -> tuple[int | None, Any]:
     """Wait for ``proc`` until ``deadline`` (monotonic); past it, SIGKILL its process group. Returns the exit
-    code (None when killed at the deadline) and the child's rusage; its group is killed in every case (nothing
-    it started outlives it)."""
+    code (None when killed at the deadline) and the child's rusage. Its group is killed in every case, before
+    the child is reaped (nothing it started outlives it)."""
     timed_out = False
-    while True:
-        pid, status, rusage = os.wait4(proc.pid, os.WNOHANG)
-        if pid == proc.pid:
-            break
-        if time.monotonic() >= deadline:
-            timed_out = True
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            _, status, rusage = os.wait4(proc.pid, 0)
-            break
-        time.sleep(0.02)
-    proc.returncode = _exit_code(status)  # reaped here: Popen must not wait again
+    try:
+        while not exited(proc.pid):
+            if time.monotonic() >= deadline:
+                timed_out = True
+                break
+            time.sleep(0.02)
+    except BaseException:  # interrupted (Ctrl-C, SIGTERM): the child goes too
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        os.wait4(proc.pid, 0)
+        raise
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, signal.SIGKILL)
+    _, status, rusage = os.wait4(proc.pid, 0)
+    proc.returncode = _exit_code(status)  # reaped here: Popen must not wait again
     return (None if timed_out else proc.returncode), rusage
 
 
@@ -492,7 +499,7 @@ def cli_cases(runner: Runner, d: Path) -> list[CliCase]:
         CliCase("hild view --memory-limit garbage", garbage, timeout=30, as_limit=VIEW_AS_LIMIT),
         CliCase("hild ctl --rig ../../etc status", h("ctl", "--rig", "../../etc", "status"), timeout=20),
         CliCase("hild sim --duration 0.2 --json /dev/full", [*sim, "--json", "/dev/full"], expect=(1, 2), timeout=60),
-        CliCase("hild sim --duration 0.2 | (stdout closed)", sim, expect=(0, 1, 2, 141), timeout=60, closed_stdout=True),
+        CliCase("hild sim --duration 0.2 | (stdout closed)", sim, (0, 1, 2, 141), timeout=60, closed_stdout=True),
         CliCase("hild sim --program outside the limits", [*program, far], timeout=60),
         CliCase("hild sim --program, drive file /dev/zero", [*program, zero], timeout=60),
         CliCase("hild sim --program, drive file a FIFO", [*program, fifo], timeout=20),
@@ -549,27 +556,16 @@ class Daemon:
         return False
 
     def alive_nowait(self) -> bool:
-        """Whether the daemon still runs (reaped here, with its rusage, when it has ended)."""
-        if self.proc.returncode is not None:
-            return False
-        pid, status, rusage = os.wait4(self.proc.pid, os.WNOHANG)
-        if pid == self.proc.pid:
-            self.proc.returncode = self.rc = _exit_code(status)
-            self.maxrss = rusage.ru_maxrss * 1024
-            return False
-        return True
+        """Whether the daemon still runs (not reaped here: :meth:`end` does, with its rusage)."""
+        return self.proc.returncode is None and not exited(self.proc.pid)
 
     def end(self) -> None:
-        """SIGTERM (a clean stop), then SIGKILL of its group after 20 s; reaped; files closed."""
+        """SIGTERM (a clean stop) unless it has ended, then SIGKILL of its group after 20 s; reaped; files closed."""
         if self.proc.returncode is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.proc.send_signal(signal.SIGTERM)
-            rc, rusage = wait_or_kill(self.proc, time.monotonic() + 20.0)
-            self.rc = rc
-            self.maxrss = rusage.ru_maxrss * 1024 if rusage else 0
-        else:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(self.proc.pid, signal.SIGKILL)
+            if not exited(self.proc.pid):
+                os.kill(self.proc.pid, signal.SIGTERM)  # the pid is held: not reaped yet
+            self.rc, rusage = wait_or_kill(self.proc, time.monotonic() + 20.0)
+            self.maxrss = rusage.ru_maxrss * 1024
         self.out.close()
         self.err.close()
 
@@ -883,7 +879,7 @@ def run_motion_netns(runner: Runner, d: Path) -> Iterator[Result]:
                 finally:
                     for p in (emulator, logger):
                         with contextlib.suppress(ProcessLookupError):
-                            p.send_signal(signal.SIGTERM)
+                            os.kill(p.pid, signal.SIGTERM)
                         wait_or_kill(p, time.monotonic() + 15)
                     logger.stdout.close()
         on, total, vmax = enabled_frames(runner.tree, log)
@@ -960,6 +956,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--classes: unknown {', '.join(bad)}; choose from {', '.join(CLASSES)}")
     results: list[Result] = []
     notes: list[str] = []
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))  # scratch removed, children ended
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="hild-redteam-") as tmp:
         scratch = Path(tmp)
