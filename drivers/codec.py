@@ -20,6 +20,7 @@ checking across frames, see :class:`drivers.e2e.E2EReceiver`.
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Callable, Iterator, Mapping
 from enum import IntEnum
@@ -29,11 +30,14 @@ from typing import Any
 import cantools
 
 from drivers import fastpath
-from drivers.errors import EncodeError, ProtocolError
+from drivers.config_model import read_bounded
+from drivers.errors import EncodeError, InputFileError, ProtocolError
 from drivers.layout import COUNTER_BITS, MessageLayout, message_layout
 
 #: File name of the shipped DBC in the configuration folder.
 DBC_NAME = "hild.dbc"
+#: Largest DBC read [bytes]: the shipped one is ~6 KB; cantools takes ~230x a file's size in memory (5 MB: 1.2 GB).
+MAX_DBC_BYTES = 1 << 20
 
 
 class FrameStatus(IntEnum):
@@ -195,8 +199,15 @@ class Protocol(Mapping[str, MessageCodec]):
         """Load and check a DBC; :class:`ProtocolError` if unusable."""
         dbc = Path(path)
         try:
-            database: Any = cantools.database.load_file(str(dbc), database_format="dbc", strict=True)
-        except (OSError, cantools.database.Error, ValueError) as err:
+            data = read_bounded(dbc, max_bytes=MAX_DBC_BYTES, what="DBC")
+        except InputFileError as err:
+            raise ProtocolError(f"DBC {str(dbc)!r} cannot be loaded: {str(err).removeprefix(f'{dbc}: ')}") from err
+        # as cantools' load_file reads it (cp1252, undecodable bytes replaced, universal newlines), from the bytes
+        # read within the bound: a FIFO, a device or a file that grows never reaches the parser
+        text = io.TextIOWrapper(io.BytesIO(data), encoding="cp1252", errors="replace").read()
+        try:
+            database: Any = cantools.database.load_string(text, database_format="dbc", strict=True)
+        except (OSError, cantools.database.Error, ValueError, ArithmeticError) as err:
             syntax = _syntax_error(err)
             if syntax is not None:
                 # The parser's message and its exception quote the offending line of the file: neither is

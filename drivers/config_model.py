@@ -24,6 +24,10 @@ are never shown. This module lives in ``drivers`` because the ``[can]`` section 
 from __future__ import annotations
 
 import dataclasses
+import os
+import re
+import stat
+import tomllib
 import types
 import typing
 from collections.abc import Iterator
@@ -34,9 +38,14 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
 from pydantic.fields import FieldInfo
 
+from drivers.errors import InputFileError
+
 JsonDict = dict[str, JsonValue]
 
-__all__ = ["SECTION_CONFIG", "Section", "describe", "field_table", "problems", "unit", "unit_of"]
+__all__ = [
+    "MAX_FILE_BYTES", "MAX_TOML_DEPTH", "MAX_TOML_KEY_PARTS", "SECTION_CONFIG", "Section", "describe", "field_table",
+    "parse_toml", "prescan_toml", "problems", "read_bounded", "read_toml", "unit", "unit_of",
+]  # fmt: skip
 
 #: The model config of every section: frozen, unknown keys refused, no NaN or infinity, strict types.
 SECTION_CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=True, validate_default=False)
@@ -283,3 +292,203 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
         if line not in seen:
             seen.add(line)
             yield line
+
+
+# --- bounded reading of the files configs are made of ----------------------------------------------------------
+#
+# Every TOML file (daemon, scenario, gains, excitation, emulator configs) and every DBC is read through
+# :func:`read_bounded`: opened without blocking (a FIFO cannot hang the open), checked with ``fstat`` on the
+# open descriptor to be a regular file (no FIFO, socket, /dev/zero or /dev/urandom) no larger than its bound,
+# and read to at most one byte past that bound (a file that grows while read is refused too). A TOML text is
+# then pre-scanned (:func:`prescan_toml`) before ``tomllib`` runs: tomllib recurses once per level of nested
+# arrays and inline tables (500 levels: RecursionError) and takes time and memory that grow faster than
+# linearly with the parts of a dotted key (one key of 20,000 parts in a 40 KB file: 1.6 GB and 12 s).
+
+#: Largest config, scenario, gains or DBC file read [bytes]: the shipped ones are 1-10 KB.
+MAX_FILE_BYTES = 1 << 20
+#: Deepest nesting of arrays and inline tables in a TOML file (a scenario's waypoints use 2).
+MAX_TOML_DEPTH = 32
+#: Most parts of one dotted key or table header (``[trajectories.sine]`` has 2).
+MAX_TOML_KEY_PARTS = 16
+
+_FILE_KINDS = (
+    (stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"),
+)  # fmt: skip
+
+
+def read_bounded(path: str | os.PathLike[str], *, max_bytes: int = MAX_FILE_BYTES, what: str = "file") -> bytes:
+    """The bytes of the regular file ``path``, at most ``max_bytes`` of them; else :class:`InputFileError`
+    naming the file, what it is and the bound. Opened with ``O_NONBLOCK`` (opening a FIFO does not wait for a
+    writer) and checked with ``fstat`` on the open descriptor, so that what is checked is what is read."""
+    p = os.fspath(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    except FileNotFoundError as err:
+        raise InputFileError(f"{p}: no such file") from err
+    except OSError as err:
+        raise InputFileError(f"{p}: cannot be read: {err.strerror}") from err
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = next((name for test, name in _FILE_KINDS if test(st.st_mode)), "not a regular file")
+            raise InputFileError(f"{p}: is {kind}, not a {what} (a {what} must be a regular file)")
+        if st.st_size > max_bytes:
+            raise InputFileError(f"{p}: {st.st_size} bytes, more than the {max_bytes}-byte bound of a {what}")
+        chunks: list[bytes] = []
+        left = max_bytes + 1
+        while left > 0:
+            chunk = os.read(fd, min(left, 1 << 16))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+        if left <= 0:
+            raise InputFileError(f"{p}: grew past the {max_bytes}-byte bound of a {what} while it was read")
+        return b"".join(chunks)
+    except IsADirectoryError as err:
+        raise InputFileError(f"{p}: is a directory, not a {what}") from err
+    except OSError as err:
+        raise InputFileError(f"{p}: cannot be read: {err.strerror}") from err
+    finally:
+        os.close(fd)
+
+
+# a token that changes what the scanner is in: strings, comments, brackets, braces, key separators, lines
+_TOML_TOKEN = re.compile(r"\"\"\"|'''|[\"'#\[\]{}=,.\n]")
+_BASIC_END = re.compile(r'\\.|"|\n', re.S)
+_MULTI_BASIC_END = re.compile(r'\\.|"""', re.S)
+
+
+def _skip_string(text: str, i: int, tok: str) -> int:
+    """The index just past the string starting at ``text[i]`` (opened by ``tok``); ``len(text)`` if unclosed."""
+    n = len(text)
+    if tok == "'":
+        end = text.find("'", i + 1)
+        nl = text.find("\n", i + 1)
+        return n if end < 0 else (nl if 0 <= nl < end else end + 1)  # unclosed on its line: tomllib refuses
+    if tok == "'''":
+        end = text.find("'''", i + 3)
+        if end < 0:
+            return n
+        end, extra = end + 3, 0
+        while end < n and extra < 2 and text[end] == "'":  # up to two more quotes belong to the content
+            end, extra = end + 1, extra + 1
+        return end
+    pattern = _BASIC_END if tok == '"' else _MULTI_BASIC_END
+    pos = i + len(tok)
+    while True:
+        m = pattern.search(text, pos)
+        if m is None:
+            return n
+        if m.group() == "\n":
+            return m.start()
+        if not m.group().startswith("\\"):
+            end = m.end()
+            if tok == '"""':
+                extra = 0
+                while end < n and extra < 2 and text[end] == '"':
+                    end, extra = end + 1, extra + 1
+            return end
+        pos = m.end()
+
+
+def prescan_toml(text: str, *, max_depth: int = MAX_TOML_DEPTH, max_key_parts: int = MAX_TOML_KEY_PARTS) -> str:
+    """What makes ``text`` too costly to hand to ``tomllib``, or ``""``: arrays and inline tables nested deeper
+    than ``max_depth``, or a dotted key (or table header) of more than ``max_key_parts`` parts. One pass over
+    the tokens that matter (strings and comments are skipped as TOML defines them); it checks nothing else,
+    which ``tomllib`` does next."""
+    stack: list[str] = []  # "a" array, "t" inline table
+    in_key, header, line_start = True, False, True
+    parts, line, pos, n = 1, 1, 0, len(text)
+    while pos < n:
+        m = _TOML_TOKEN.search(text, pos)
+        if m is None:
+            return ""
+        tok, i = m.group(), m.start()
+        if line_start and text[pos:i].strip(" \t\r"):
+            line_start = False
+        pos = m.end()
+        if tok == "\n":
+            line += 1
+            if not stack:
+                in_key, header, line_start, parts = True, False, True, 1
+        elif tok == "#":
+            end = text.find("\n", pos)
+            pos = n if end < 0 else end
+        elif tok in ('"', "'", '"""', "'''"):
+            pos = _skip_string(text, i, tok)
+            line += text.count("\n", i, pos)
+            line_start = False
+        elif tok == "[" and line_start and not stack:
+            header, in_key, line_start, parts = True, True, False, 1
+            if text.startswith("[", pos):
+                pos += 1
+        elif tok == ".":
+            if in_key:
+                parts += 1
+                if parts > max_key_parts:
+                    return f"line {line}: a dotted key of more than {max_key_parts} parts (the bound of a key)"
+        elif tok == "=":
+            if in_key and not header:
+                in_key = False
+        elif tok in "[{":
+            line_start = False
+            if not in_key:
+                stack.append("a" if tok == "[" else "t")
+                if len(stack) > max_depth:
+                    return f"line {line}: arrays or inline tables nested more than {max_depth} deep (the bound)"
+                if tok == "{":
+                    in_key, parts = True, 1
+        elif tok == "]":
+            if header:
+                header, in_key = False, False
+            elif stack and stack[-1] == "a":
+                stack.pop()
+        elif tok == "}":
+            if stack and stack[-1] == "t":
+                stack.pop()
+                in_key = False
+        elif tok == "," and stack and stack[-1] == "t":
+            in_key, parts = True, 1
+    return ""
+
+
+def read_toml(
+    path: str | os.PathLike[str],
+    *,
+    max_bytes: int = MAX_FILE_BYTES,
+    what: str = "TOML file",
+    max_depth: int = MAX_TOML_DEPTH,
+    max_key_parts: int = MAX_TOML_KEY_PARTS,
+) -> dict[str, Any]:
+    """The table of the TOML file ``path``, read with :func:`read_bounded` and pre-scanned with
+    :func:`prescan_toml` before ``tomllib`` parses it; :class:`InputFileError` naming the file otherwise (a
+    missing, non-regular, oversized, deeply nested, non-UTF-8 or malformed file). Errors never quote the file."""
+    p = os.fspath(path)
+    return parse_toml(read_bounded(p, max_bytes=max_bytes, what=what), p, max_depth=max_depth,
+                      max_key_parts=max_key_parts)  # fmt: skip
+
+
+def parse_toml(
+    data: bytes, source: str, *, max_depth: int = MAX_TOML_DEPTH, max_key_parts: int = MAX_TOML_KEY_PARTS
+) -> dict[str, Any]:
+    """``data`` (the bytes of the file ``source``, already read within its bound) pre-scanned and parsed as
+    :func:`read_toml` does."""
+    p = source
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[: err.start].count(b"\n") + 1
+        raise InputFileError(
+            f"{p}: not UTF-8 text (byte 0x{data[err.start]:02x} on line {line}); TOML files are UTF-8"
+        ) from err
+    problem = prescan_toml(text, max_depth=max_depth, max_key_parts=max_key_parts)
+    if problem:
+        raise InputFileError(f"{p}: refused before parsing: {problem}")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise InputFileError(f"{p}: not valid TOML: {err}") from err
+    except RecursionError as err:  # not reached within the bounds above; kept so that it can never escape
+        raise InputFileError(f"{p}: nested too deep for the TOML parser") from err

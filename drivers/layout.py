@@ -25,6 +25,13 @@ E2E_SIGNAL_ATTR = "E2ESignal"
 MAX_LOST_ATTR = "E2EMaxLostFrames"
 COUNTER_BITS = 4
 CRC_BITS = 8
+#: Bounds of a signal's numbers: a factor in [1e-12, 1e12] and an offset, minimum and maximum within +-1e12 (the
+#: protocol's values are volts, metres and pascals, the largest ~1e8; a 64-bit raw field spans ~1.8e19 steps).
+#: Within them every raw bound below is a finite number; beyond them (a factor of 1e400 reads as infinity) a
+#: DBC is refused naming the message, the signal and the value.
+MIN_FACTOR = 1e-12
+MAX_FACTOR = 1e12
+MAX_PHYSICAL = 1e12
 #: Tolerance of the strict range check, in signal steps (the same as cantools' strict encoding), so that a
 #: decoded value, which may differ from the limit by float rounding, encodes again.
 RANGE_TOLERANCE_STEPS = 1e-6
@@ -129,8 +136,17 @@ def _raw_bounds(msg: str, sig: Any) -> tuple[int, int]:
         raise _fail(msg, sig.name, "has no [min|max] range; every signal needs one")
     if not (math.isfinite(sig.minimum) and math.isfinite(sig.maximum)) or sig.minimum > sig.maximum:
         raise _fail(msg, sig.name, f"range [{sig.minimum}, {sig.maximum}] is not a finite interval")
+    if max(abs(sig.minimum), abs(sig.maximum)) > MAX_PHYSICAL:
+        lo, hi = float(sig.minimum), float(sig.maximum)
+        raise _fail(msg, sig.name, f"range [{lo:g}, {hi:g}] is beyond +-{MAX_PHYSICAL:g}")
+    if not math.isfinite(sig.scale):
+        raise _fail(msg, sig.name, f"factor {float(sig.scale):g} is not finite")
     if not sig.scale > 0:
         raise _fail(msg, sig.name, f"factor {sig.scale} is not positive (the fast path needs factor > 0)")
+    if not MIN_FACTOR <= sig.scale <= MAX_FACTOR:
+        raise _fail(msg, sig.name, f"factor {float(sig.scale):g} is outside [{MIN_FACTOR:g}, {MAX_FACTOR:g}]")
+    if not math.isfinite(sig.offset) or abs(sig.offset) > MAX_PHYSICAL:
+        raise _fail(msg, sig.name, f"offset {float(sig.offset):g} is not a finite number within +-{MAX_PHYSICAL:g}")
     tol = sig.scale * RANGE_TOLERANCE_STEPS
     lo, hi = sig.minimum - tol, sig.maximum + tol
     return round((lo - sig.offset) / sig.scale), round((hi - sig.offset) / sig.scale)

@@ -54,9 +54,9 @@ def resolve(name_or_path: str, kind: str, suffix: str = ".toml", what: str = "")
     what = what or (kind.rstrip("s") if kind else "config")
     p = Path(name_or_path)
     if p.suffix == suffix or os.sep in name_or_path:
-        if not p.is_file():
+        if not p.exists():
             raise ConfigError(f"{what} file {name_or_path!r} does not exist")
-        return p
+        return p  # a directory, a FIFO or a device is named by the bounded reader that opens it
     folder = config_dir() / kind if kind else config_dir()
     candidate = folder / f"{name_or_path}{suffix}"
     if candidate.is_file():

@@ -9,7 +9,6 @@ expected (type, choices, range, unit). Unknown keys are refused: a typo never fa
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -17,7 +16,8 @@ from typing import Any, TypeVar
 from pydantic import BaseModel, ValidationError
 
 from drivers.config_model import Section as _Section
-from drivers.config_model import problems
+from drivers.config_model import MAX_FILE_BYTES, parse_toml, problems, read_bounded, read_toml
+from drivers.errors import InputFileError
 from hild.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
@@ -46,25 +46,22 @@ def check(model: type[M], table: Any, source: str, prefix: str = "", error: type
         raise fail(source, problems(err, model, prefix), error) from err
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; a missing, unreadable, non-UTF-8 or malformed file is a :class:`ConfigError` naming it."""
-    p = Path(path)
+def load_toml(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES, what: str = "TOML file") -> dict[str, Any]:
+    """Read a TOML file with :func:`drivers.config_model.read_toml`: a missing, non-regular (FIFO, device),
+    oversized (over ``max_bytes``, 1 MiB by default), deeply nested, non-UTF-8 or malformed file is a
+    :class:`ConfigError` naming it, refused before ``tomllib`` runs wherever a bound is broken."""
     try:
-        data = p.read_bytes()
-    except FileNotFoundError as err:
-        raise ConfigError(f"{p}: no such file") from err
-    except IsADirectoryError as err:
-        raise ConfigError(f"{p}: is a directory, not a TOML file") from err
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot be read: {err.strerror}") from err
+        return read_toml(path, max_bytes=max_bytes, what=what)
+    except InputFileError as err:
+        raise ConfigError(str(err)) from err
+
+
+def load_toml_bytes(
+    path: str | Path, *, max_bytes: int = MAX_FILE_BYTES, what: str = "TOML file"
+) -> tuple[dict[str, Any], bytes]:
+    """As :func:`load_toml`, with the bytes that were parsed (read once: a digest of them is of what was used)."""
     try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        line = data[: err.start].count(b"\n") + 1
-        raise ConfigError(
-            f"{p}: not UTF-8 text (byte 0x{data[err.start]:02x} on line {line}); TOML files are UTF-8"
-        ) from err
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from err
+        data = read_bounded(path, max_bytes=max_bytes, what=what)
+        return parse_toml(data, str(path)), data
+    except InputFileError as err:
+        raise ConfigError(str(err)) from err

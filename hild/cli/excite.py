@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from hild import extras
-from hild.cli.common import Progress, check_output, check_timed_cycles, positive_float, seed
+from hild.cli.common import Progress, check_dbc, check_output, check_timed_cycles, positive_float, seed
 from hild.commission.config import ExciteConfig, load_config
 from hild.commission.experiment import simulate_excitation
 from hild.commission.grid import MAX_FILL
@@ -189,6 +189,7 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     from hild.app.excite import SimulatedClock, excite_in_loop, excite_on_bus, plan_for_daemon
 
     cfg = _daemon_config(args, mode)  # all-or-nothing: nothing is opened before the plan has passed
+    check_dbc(cfg.can.dbc, cfg.source, emulator=mode == "sim")  # a bad DBC is a bad config (exit 2), named first
     check_timed_cycles(excite.values["duration"], cfg.loop.rate, _duration_source(args, excite), until_stopped=False)
     scenario = load_scenario(cfg.sim.scenario) if mode == "sim" else None
     start = scenario.initial_position if scenario is not None else None

@@ -37,7 +37,7 @@ from hild.errors import ConfigError
 from hild.model import controllers
 from hild.model.gains import GainSet, load_gains
 from hild.model.scenario import Scenario, load_scenario
-from hild.tables import Section, fail, load_toml
+from hild.tables import Section, fail, load_toml_bytes
 from hild.telemetry.config import TelemetryConfig, TelemetrySection
 from hild.telemetry.remote import RemoteConfig, RemoteSection, with_remote
 
@@ -48,6 +48,12 @@ EMULATOR_MODES = ("lockstep", "thread")
 #: Limits a config on a real bus (``[can] interface = "socketcan"``) must name itself: no default envelope
 #: for a cylinder with 10 MPa behind it.
 RIG_LIMITS = ("position_min", "position_max", "pressure_max", "command_limit", "command_rate_limit", "following_error")
+
+#: Longest name (rig, scenario, gains, trajectory, controller) and free text a config holds [characters].
+MAX_NAME_CHARS = 64
+MAX_TEXT_CHARS = 1024
+#: Longest path a config names [characters] (PATH_MAX).
+MAX_PATH_CHARS = 4096
 
 #: Upper bound of every count of cycles: 10 minutes at the highest loop rate (10 kHz), 100 minutes at 1 kHz. A
 #: trip or a window longer than that switches the check off in all but name.
@@ -61,8 +67,11 @@ def _cycles(default: int, description: str, le: int = MAX_CYCLES) -> Any:
 class RigConfig(Section):
     """``[rig]``."""
 
-    name: str = Field("rig", description="the rig's name: [A-Za-z0-9_-], the <rig> of every telemetry key")
-    description: str = Field("", description="free text")
+    name: str = Field(
+        "rig", max_length=MAX_NAME_CHARS,
+        description="the rig's name: [A-Za-z0-9_-], at most 64 characters, the <rig> of every telemetry key",
+    )  # fmt: skip
+    description: str = Field("", max_length=MAX_TEXT_CHARS, description="free text (at most 1024 characters)")
     runs_dir: str = Field(
         "", max_length=4096,
         description="where every program run is recorded (Parquet, program file, digests); empty: not recorded",
@@ -110,15 +119,19 @@ class ControlConfig(Section):
     controller: Literal[controllers.NAMES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
         "eso-bsmc", description="the control law"
     )
-    gains: str = Field("tuned", description="gain set: shipped name or path")
-    model: str = Field("realistic", description="scenario (name or path) whose [nominal] is the model")
+    gains: str = Field("tuned", max_length=MAX_PATH_CHARS, description="gain set: shipped name or path")
+    model: str = Field(
+        "realistic", max_length=MAX_PATH_CHARS, description="scenario (name or path) whose [nominal] is the model"
+    )
 
 
 class ReferenceConfig(Section):
     """``[reference]``."""
 
-    scenario: str = Field("realistic", description="scenario (name or path) defining the trajectories")
-    trajectory: str = Field("sine", description="trajectory of that scenario")
+    scenario: str = Field(
+        "realistic", max_length=MAX_PATH_CHARS, description="scenario (name or path) defining the trajectories"
+    )
+    trajectory: str = Field("sine", max_length=MAX_NAME_CHARS, description="trajectory of that scenario")
     soft_start: float = Field(1.0, ge=0.0, le=60.0, description="ramp-in time", json_schema_extra=unit("s"))
     autostart: bool = Field(True, description="go ACTIVE when READY, without a start command")
     offset: float = Field(0.0, ge=-0.5, le=0.5, description="added to the trajectory", json_schema_extra=unit("m"))
@@ -161,7 +174,9 @@ class SafetyConfig(Section):
         2.0, ge=1.0, le=100.0, description="multiplies the nominal plant's fastest velocity and pressure rate "
         "into the bounds a sample's change is checked against", json_schema_extra=unit("x"),
     )  # fmt: skip
-    fault_file: str = Field("", description="path that keeps a fault latched across restarts (empty: none)")
+    fault_file: str = Field(
+        "", max_length=MAX_PATH_CHARS, description="path that keeps a fault latched across restarts (empty: none)"
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
@@ -179,7 +194,9 @@ class SafetyConfig(Section):
 class SimConfig(Section):
     """``[sim]``: the emulated plant of ``hild sim`` and ``hild-sim``."""
 
-    scenario: str = Field("realistic", description="scenario (name or path) of the emulated plant")
+    scenario: str = Field(
+        "realistic", max_length=MAX_PATH_CHARS, description="scenario (name or path) of the emulated plant"
+    )
     emulator: Literal[EMULATOR_MODES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
         "lockstep", description="how the embedded emulator runs"
     )
@@ -271,9 +288,9 @@ class DaemonConfig:
 def load_config(path: str | os.PathLike[str], overrides: dict[str, dict[str, Any]] | None = None) -> DaemonConfig:
     """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
     options) are applied to the raw table before validation, so they are checked like the file itself."""
-    p = paths.resolve(str(path), "", what="config") if not Path(path).is_file() else Path(path)
-    raw = load_toml(p)
-    digest = hashlib.sha256(p.read_bytes()).hexdigest()
+    p = paths.resolve(str(path), "", what="config") if not Path(path).exists() else Path(path)
+    raw, data = load_toml_bytes(p, what="daemon config")
+    digest = hashlib.sha256(data).hexdigest()
     for section, values in (overrides or {}).items():
         raw.setdefault(section, {})
         if not isinstance(raw[section], dict):
@@ -302,8 +319,10 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
     can_cfg = f.can
     if can_cfg.dbc is None:
         can_cfg = can_cfg.model_copy(update={"dbc": paths.config_dir() / "hild.dbc"})
-    if can_cfg.dbc is None or not can_cfg.dbc.is_file():
+    if can_cfg.dbc is None or not can_cfg.dbc.exists():
         problems_.append(f"can.dbc = {str(can_cfg.dbc)!r}: no such file")
+    elif not can_cfg.dbc.is_file():
+        problems_.append(f"can.dbc = {str(can_cfg.dbc)!r}: not a regular file (a DBC must be one)")
     ncpu = os.cpu_count() or 1
     for cpu in f.realtime.cpus:
         if cpu >= ncpu:

@@ -145,4 +145,23 @@ def bad_dbcs(system_text_file: Path | None = None) -> dict[str, tuple[str, str]]
         "wrong DLC": (shipped.replace("BO_ 256 VALVE_COMMAND: 4 HILD", "BO_ 256 VALVE_COMMAND: 8 HILD"), "CRC"),
         "renamed signal": (shipped.replace("POS_Position", "POS_Pos"), "'SENSOR_POSITION' has signals"),
         "empty": ("", "syntax error at line 1"),
+        # numbers no signal can have: cantools reads 1e400 as infinity; each is named with its message and signal
+        "factor 1e400": (_signal(shipped, "(1e400,0) [-10|10]"), "signal 'VALVE_Command': factor inf is not finite"),
+        "factor 1e-320": (_signal(shipped, "(1e-320,0) [-10|10]"), "factor 9.99989e-321 is outside"),
+        "factor 1e20": (_signal(shipped, "(1e20,0) [-10|10]"), "signal 'VALVE_Command': factor 1e+20 is outside"),
+        "offset 1e400": (_signal(shipped, "(0.001,1e400) [-10|10]"), "signal 'VALVE_Command': offset inf is not"),
+        "offset -1e300": (_signal(shipped, "(0.001,-1e300) [-10|10]"), "signal 'VALVE_Command': offset -1e+300 is"),
+        "minimum -1e400": (_signal(shipped, "(0.001,0) [-1e400|10]"), "signal 'VALVE_Command': range [-inf, 10"),
+        "maximum 1e300": (_signal(shipped, "(0.001,0) [-10|1e300]"), "signal 'VALVE_Command': range [-10, 1e+300"),
     }
+
+
+#: The command signal's factor, offset and range as the shipped DBC has them.
+_COMMAND_NUMBERS = "(0.001,0) [-10|10]"
+
+
+def _signal(shipped: str, numbers: str) -> str:
+    """The shipped DBC with ``numbers`` (``(factor,offset) [min|max]``) for VALVE_Command."""
+    line = ' SG_ VALVE_Command : 0|16@1- '
+    assert shipped.count(line + _COMMAND_NUMBERS) == 1
+    return shipped.replace(line + _COMMAND_NUMBERS, line + numbers)
