@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import subprocess
 import sys
 from pathlib import Path
@@ -13,23 +14,29 @@ import pytest
 
 from hild.paths import config_dir
 from tests.netns import CAN_MULTICAST_GROUP, network_namespace
+from tests.test_netns_restart import Rig
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _config(tmp_path: Path) -> tuple[Path, Path]:
-    """The sim config on udp_multicast, and a realistic scenario whose amplifier watchdog tolerates this VM."""
+def _config(tmp_path: Path, rig: str) -> tuple[Path, Path]:
+    """The sim config on udp_multicast (a real bus: in standby, with a latch), and a realistic scenario whose
+    amplifier watchdog tolerates this VM."""
     cfg = (config_dir() / "sim.toml").read_text()
-    cfg = cfg.replace('interface = "virtual"', 'interface = "udp_multicast"')
-    cfg = cfg.replace('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"')
-    cfg = cfg.replace("duration = 10.0", "duration = 3.0")
-    # Two processes on a shared VM: either may be stopped for tens of ms; this test is about the wiring.
-    cfg = cfg.replace("stale_cycles = 20 ", "stale_cycles = 200 ").replace(
-        "amp_status_timeout = 0.2", "amp_status_timeout = 0.5"
-    )
-    # A stopped emulator process resumes with a jump of its alive counters, which the E2E check counts.
-    cfg = cfg.replace("[safety]\n", "[safety]\ne2e_errors = 500\n")
-    assert "e2e_errors = 500" in cfg and "stale_cycles = 200" in cfg
+    for old, new in (
+        ('interface = "virtual"', 'interface = "udp_multicast"'),
+        ('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"'),
+        ("duration = 10.0", f"duration = {RUN_S}"),
+        ("autostart = true", "autostart = false"),  # a real bus moves only on an operator's start
+        ('name = "sim"', f'name = "{rig}"'),
+        # Two processes on a shared VM: either may be stopped for tens of ms; this test is about the wiring.
+        ("stale_cycles = 20 ", "stale_cycles = 200 "),
+        ("amp_status_timeout = 0.2", "amp_status_timeout = 0.5"),
+        # A stopped emulator process resumes with a jump of its alive counters, which the E2E check counts.
+        ("[safety]\n", f"[safety]\ne2e_errors = 500\nfault_file = {str(tmp_path / 'rig.fault')!r}\n"),
+    ):
+        assert cfg.count(old) == 1, f"configs/sim.toml: expected {old!r} once"
+        cfg = cfg.replace(old, new)
     path = tmp_path / "netns.toml"
     path.write_text(cfg)
     scenario = (config_dir() / "scenarios" / "realistic.toml").read_text() + "\n[emulator]\nwatchdog = 0.2\n"
@@ -38,11 +45,17 @@ def _config(tmp_path: Path) -> tuple[Path, Path]:
     return path, sc
 
 
+#: Run time of the daemon [s]: its start-up, READY and an operator's start (each ``hild ctl`` a Python start-up
+#: on a busy host) come out of it, the rest is tracking.
+RUN_S = 20.0
+
+
 @pytest.mark.realtime  # two processes racing on the wall clock: a stalled one costs tracking and frames
 def test_daemon_and_emulator_in_two_processes_over_udp_multicast(tmp_path: Path) -> None:
-    cfg, scenario = _config(tmp_path)
+    rig_name = f"netns-{secrets.token_hex(3)}"
+    cfg, scenario = _config(tmp_path, rig_name)
     report = tmp_path / "run.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "XDG_RUNTIME_DIR": str(tmp_path)}
     with network_namespace() as ns:
         emulator = ns.popen(
             [
@@ -61,14 +74,20 @@ def test_daemon_and_emulator_in_two_processes_over_udp_multicast(tmp_path: Path)
             text=True,
             env=env,
         )
+        rig = Rig(ns, cfg, rig_name, env)
+        daemon = rig.popen([sys.executable, "-m", "hild", "run", "--config", str(cfg), "--json", str(report)], "run")
         try:
-            daemon = ns.run(
-                [sys.executable, "-m", "hild", "run", "--config", str(cfg), "--json", str(report)], timeout_s=120
-            )
+            rig.wait_status(lambda s: s.get("state") == "READY", "READY (standby: no autostart on a real bus)", daemon)
+            code, reply = rig.ctl("start")
+            assert code == 0, reply
+            daemon.wait(timeout=120)
         finally:
+            if daemon.poll() is None:
+                daemon.kill()
+                daemon.wait(timeout=30)
             emulator.terminate()
             emu_out, emu_err = emulator.communicate(timeout=30)
-    assert daemon.returncode == 0
+    assert daemon.returncode == 0, rig.output(daemon)
     run = json.loads(report.read_text())
     assert [e["to"] for e in run["report"]["events"]] == ["READY", "ACTIVE", "STOPPED"], run["report"]["events"]
     assert run["report"]["fault"] == "NONE"

@@ -33,7 +33,7 @@ from hild.app import runtime
 from hild.app.rig import EmbeddedRig, FrameTap, open_embedded
 from hild.app.runrecord import RunRecorder, checked_runs_dir
 from hild.daemon.commands import Command, Mailbox
-from hild.daemon.config import DaemonConfig
+from hild.daemon.config import DaemonConfig, is_real_bus
 from hild.daemon.ctlsocket import ControlPlane, ControlSocket
 from hild.daemon.loop import Daemon, RunReport
 from hild.daemon.runmetrics import daemon_rows
@@ -269,12 +269,13 @@ def claim_rig(cfg: DaemonConfig) -> InstanceLock | None:
 
 
 def check_latch_named(cfg: DaemonConfig) -> None:
-    """``ConfigError`` if a rig (socketcan) names no ``safety.fault_file``: what ``hild check-config`` can tell
-    from the file alone (whether its directory takes a file is for the start on the rig itself)."""
-    if not cfg.safety.fault_file and cfg.can.interface == "socketcan":
+    """``ConfigError`` if a rig (a real bus: any interface but virtual) names no ``safety.fault_file``: what
+    ``hild check-config`` can tell from the file alone (whether its directory takes a file is for the start on
+    the rig itself)."""
+    if not cfg.safety.fault_file and is_real_bus(cfg.can.interface):
         raise ConfigError(
-            f"{cfg.source}: safety.fault_file is empty: a rig (can.interface = socketcan) must keep its faults "
-            "latched across restarts, e.g. /var/lib/hild/<rig>.fault in the unit's StateDirectory"
+            f"{cfg.source}: safety.fault_file is empty: a rig (can.interface = {cfg.can.interface}) must keep its "
+            "faults latched across restarts, e.g. /var/lib/hild/<rig>.fault in the unit's StateDirectory"
         )
 
 

@@ -228,7 +228,10 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     sim_telemetry.check_options(args)
     for section, values in sim_telemetry.overrides(args).items():
         overrides.setdefault(section, {}).update(values)
-    cfg = load_config(args.config, {k: v for k, v in overrides.items() if v})
+    # hild sim's own virtual bus starts tracking by itself unless its config says otherwise (the model's
+    # default is off: a rig moves only on an operator's start)
+    given = {k: v for k, v in overrides.items() if v}
+    cfg = load_config(args.config, given, defaults={"reference": {"autostart": True}})
     if cfg.loop.duration <= 0 and args.program is None and not args.ctl:
         raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration, --program, --ctl)")
     where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"

@@ -11,8 +11,11 @@ section is the driver's own :class:`drivers.can_config.CanConfig` and ``[telemet
 :class:`hild.telemetry.config.TelemetrySection`. Every float is finite. Safety on every path:
 
 * an empty config runs on the in-process ``virtual`` bus (the driver's default interface): nothing reaches a
-  real bus unless the config names it, and a config that does (``interface = "socketcan"``) must name the rig's
-  own limits, :data:`RIG_LIMITS` of ``[safety]`` (no default envelope on a real cylinder);
+  real bus unless the config names it, and a config that does (any interface but ``virtual``: socketcan, pcan,
+  kvaser, slcan, gs_usb, vector, serial, socketcand, udp_multicast...) must name the rig's own limits,
+  :data:`RIG_LIMITS` of ``[safety]`` (no default envelope on a real cylinder) and a ``safety.fault_file``
+  (:func:`hild.app.startup.check_latch_named`), and may not set ``reference.autostart = true``;
+* ``reference.autostart`` is off unless a config sets it (``hild sim`` turns it on for its own virtual bus);
 * every count of cycles is at most :data:`MAX_CYCLES` (10 minutes at 10 kHz: a longer trip or window is a
   check switched off), ``stale_cycles`` at most 1000, ``overrun_streak_trip`` and ``send_failures`` at most
   100,000, ``e2e_window`` at most 1,000,000 (it is a ring of that many entries) and ``e2e_errors`` at most
@@ -45,8 +48,11 @@ from hild.telemetry.remote import RemoteConfig, RemoteSection, with_remote
 #: spinning thread under the normal policy uses up its share and is preempted: more overruns, not fewer).
 WAIT_STRATEGIES = ("auto", "sleep", "sleep+spin", "spin")
 EMULATOR_MODES = ("lockstep", "thread")
-#: Limits a config on a real bus (``[can] interface = "socketcan"``) must name itself: no default envelope
-#: for a cylinder with 10 MPa behind it.
+#: The one python-can interface that is not a rig: the in-process bus. Every other (socketcan, pcan, kvaser,
+#: slcan, gs_usb, vector, serial, socketcand, udp_multicast...) reaches frames outside the process.
+VIRTUAL_INTERFACE = "virtual"
+#: Limits a config on a real bus (any ``[can] interface`` but ``virtual``) must name itself: no default
+#: envelope for a cylinder with 10 MPa behind it.
 RIG_LIMITS = ("position_min", "position_max", "pressure_max", "command_limit", "command_rate_limit", "following_error")
 
 #: Longest name (rig, scenario, gains, trajectory, controller) and free text a config holds [characters].
@@ -58,6 +64,11 @@ MAX_PATH_CHARS = 4096
 #: Upper bound of every count of cycles: 10 minutes at the highest loop rate (10 kHz), 100 minutes at 1 kHz. A
 #: trip or a window longer than that switches the check off in all but name.
 MAX_CYCLES = 6_000_000
+
+
+def is_real_bus(interface: str) -> bool:
+    """Whether frames on ``interface`` leave the process: every python-can interface but ``virtual``."""
+    return interface != VIRTUAL_INTERFACE
 
 
 def _cycles(default: int, description: str, le: int = MAX_CYCLES) -> Any:
@@ -133,7 +144,10 @@ class ReferenceConfig(Section):
     )
     trajectory: str = Field("sine", max_length=MAX_NAME_CHARS, description="trajectory of that scenario")
     soft_start: float = Field(1.0, ge=0.0, le=60.0, description="ramp-in time", json_schema_extra=unit("s"))
-    autostart: bool = Field(True, description="go ACTIVE when READY, without a start command")
+    autostart: bool = Field(
+        False, description="go ACTIVE when READY, without a start command (refused on a real bus; hild sim's "
+        "virtual bus has it on unless its config says otherwise)",
+    )  # fmt: skip
     offset: float = Field(0.0, ge=-0.5, le=0.5, description="added to the trajectory", json_schema_extra=unit("m"))
 
 
@@ -221,12 +235,16 @@ class ConfigFile(Section):
 
     @model_validator(mode="after")
     def _rig_names_its_limits(self) -> Self:
-        if self.can.interface == "socketcan":
+        if is_real_bus(self.can.interface):
+            where = f"can.interface = {self.can.interface!r} (a real bus)"
             missing = [k for k in RIG_LIMITS if k not in self.safety.model_fields_set]
             if missing:
+                named = ", ".join("safety." + k for k in missing)
+                raise ValueError(f"{where} needs the rig's own limits: missing {named}")
+            if self.reference.autostart:
                 raise ValueError(
-                    f"can.interface = 'socketcan' (a real bus) needs the rig's own limits: "
-                    f"missing {', '.join('safety.' + k for k in missing)}"
+                    f"reference.autostart = true is refused with {where}: the axis moves only on an operator's "
+                    "start (hild ctl start); set autostart = false"
                 )
         return self
 
@@ -285,12 +303,22 @@ class DaemonConfig:
         }
 
 
-def load_config(path: str | os.PathLike[str], overrides: dict[str, dict[str, Any]] | None = None) -> DaemonConfig:
+def load_config(
+    path: str | os.PathLike[str],
+    overrides: dict[str, dict[str, Any]] | None = None,
+    defaults: dict[str, dict[str, Any]] | None = None,
+) -> DaemonConfig:
     """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
-    options) are applied to the raw table before validation, so they are checked like the file itself."""
+    options) are applied to the raw table before validation, so they are checked like the file itself;
+    ``defaults`` (the same form) only fill keys the file leaves out (``hild sim``'s autostart)."""
     p = paths.resolve(str(path), "", what="config") if not Path(path).exists() else Path(path)
     raw, data = load_toml_bytes(p, what="daemon config")
     digest = hashlib.sha256(data).hexdigest()
+    for section, values in (defaults or {}).items():
+        table = raw.setdefault(section, {})
+        if isinstance(table, dict):
+            for key, value in values.items():
+                table.setdefault(key, value)
     for section, values in (overrides or {}).items():
         raw.setdefault(section, {})
         if not isinstance(raw[section], dict):
