@@ -122,3 +122,22 @@ def test_hild_sim_starts_by_itself_on_its_own_virtual_bus(tmp_path: Path) -> Non
     off = tmp_path / "off.toml"
     off.write_text("[loop]\nduration = 1.0\n[reference]\nautostart = false\n")
     assert config_from_args(_sim_args("--config", str(off))).reference.autostart is False
+
+
+@pytest.mark.parametrize("name", ["rig1.lock", "rig1.run", "sub/x.lock"])
+def test_a_latch_named_like_the_instance_lock_or_the_run_file_is_refused(
+    tmp_path: Path, name: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``rig1.lock`` as the latch is the instance lock itself: held for good (always latched), and a reset
+    would unlink the lock."""
+    path = _rig(tmp_path, "socketcan", latch=False)
+    latch = tmp_path / name
+    path.write_text(path.read_text() + f"fault_file = {str(latch)!r}\n")
+    code, err = _check(path, capsys)
+    assert code == 2
+    assert f"safety.fault_file = {str(latch)!r}: is the name of the daemon's" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_a_latch_named_fault_is_accepted(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert _check(_rig(tmp_path, "socketcan"), capsys)[0] == 0

@@ -31,12 +31,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from drivers.can_config import CanConfig
 from drivers.config_model import field_table, problems, unit
 from hild import paths
 from hild.errors import ConfigError
+from hild.host.runstate import lock_file_of, run_file_of
 from hild.model import controllers
 from hild.model.gains import GainSet, load_gains
 from hild.model.scenario import Scenario, load_scenario
@@ -191,6 +192,25 @@ class SafetyConfig(Section):
     fault_file: str = Field(
         "", max_length=MAX_PATH_CHARS, description="path that keeps a fault latched across restarts (empty: none)"
     )
+
+    @field_validator("fault_file")
+    @classmethod
+    def _not_the_lock_or_run_file(cls, value: str) -> str:
+        """The latch is its own file: named like the instance lock (``*.lock``) or the run file beside it, it
+        would be held locked for good (always latched) and a reset would unlink the lock or the run record."""
+        if not value:
+            return value
+        path = Path(value)
+        for what, other, suffix in (
+            ("instance lock", lock_file_of(value), ".lock"),
+            ("run file", run_file_of(value), ".run"),
+        ):
+            if path.suffix == suffix or path == other:
+                raise ValueError(
+                    f"is the name of the daemon's {what} beside the latch ({other}): a latch of that name would be "
+                    f"that file; name it <rig>.fault"
+                )
+        return value
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
