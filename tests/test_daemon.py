@@ -67,7 +67,11 @@ def test_a_load_the_cylinder_cannot_hold_trips_on_following_error(realistic) -> 
     from hild.model.plant import LoadProfile
 
     overload = realistic.with_overrides(load=LoadProfile(0.0, 0.0, ((FAULT_AT, 5000.0),)))
-    cfg = sim_config(loop={"duration": 1.6}, safety={"following_error": 0.002, "pressure_max": 20e6})
+    # A load that drives a chamber past the supply: the pressure bound lifted on purpose (safety.override).
+    cfg = sim_config(
+        loop={"duration": 1.6},
+        safety={"following_error": 0.002, "pressure_max": 20e6, "override": ["pressure_max"]},
+    )
     run = run_sim(cfg, scenario=overload)
     assert run.report.fault == Fault.FOLLOWING_ERROR.name, run.report.reason
     fault_cycle, latency = _after_fault(run)

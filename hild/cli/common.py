@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, TextIO
 from hild.errors import ConfigError
 
 if TYPE_CHECKING:
+    from hild.daemon.config import DaemonConfig
     from hild.daemon.loop import RunReport
 
 #: Exit status of a daemon run (``hild run``, ``hild sim``) that ended with a fault latched.
@@ -238,3 +239,11 @@ class Progress:
         if not self.quiet and self.tty:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def warn_overrides(cfg: DaemonConfig) -> None:
+    """Log every key of ``safety.override`` (a bound the rig engineer lifted) as a WARNING, at start."""
+    import logging
+
+    for line in cfg.overridden():
+        logging.getLogger("hild.config").warning("%s: %s", cfg.source, line)

@@ -17,6 +17,7 @@ from hild.cli.common import (
     check_output,
     check_timed_cycles,
     daemon_exit_code,
+    warn_overrides,
 )
 from hild.daemon.config import load_config
 from hild.daemon.runmetrics import run_metrics
@@ -51,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"
     check_timed_cycles(cfg.loop.duration, cfg.loop.rate, where)
     check_dbc(cfg.can.dbc, cfg.source)
+    warn_overrides(cfg)
     from hild.paths import runtime_dir
 
     with open_daemon(cfg, ctl_socket=runtime_dir() / f"{cfg.rig.name}.sock") as session:

@@ -22,6 +22,7 @@ from hild.cli.common import (
     check_output,
     check_timed_cycles,
     daemon_exit_code,
+    warn_overrides,
     seed,
 )
 from hild.daemon.config import DaemonConfig, load_config
@@ -140,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(cfg.sim.scenario)
     faults = _faults(args.fault)
     check_dbc(cfg.can.dbc, cfg.source, emulator=True)
+    warn_overrides(cfg)
     program = None
     if args.program is not None:
         from hild.app.programs import checked_program

@@ -62,6 +62,16 @@ MAX_TEXT_CHARS = 1024
 #: Longest path a config names [characters] (PATH_MAX).
 MAX_PATH_CHARS = 4096
 
+#: ``[safety]`` keys with a bound from the plant and the loop (:func:`physics_problems`) that ``safety.override``
+#: may lift: the rig engineer lists a key there to take responsibility for a value past its bound.
+OVERRIDABLE = (
+    "pressure_max", "following_error", "following_error_cycles", "saturation_cycles", "amp_status_timeout",
+    "command_rate_limit",
+)  # fmt: skip
+#: Longest time a confirmation (following error, saturation) or the amplifier's status may take on a rig [s].
+MAX_CONFIRM_S = 1.0
+MAX_STATUS_TIMEOUT_S = 1.0
+
 #: Upper bound of every count of cycles: 10 minutes at the highest loop rate (10 kHz), 100 minutes at 1 kHz. A
 #: trip or a window longer than that switches the check off in all but name.
 MAX_CYCLES = 6_000_000
@@ -193,6 +203,21 @@ class SafetyConfig(Section):
         "", max_length=MAX_PATH_CHARS, description="path that keeps a fault latched across restarts (empty: none)"
     )
 
+    override: list[Literal[OVERRIDABLE]] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        default_factory=list,
+        max_length=len(OVERRIDABLE),
+        description="keys past their physical bound (pressure_max above the supply, following_error above "
+        "half the stroke, the cycles above 1 s, amp_status_timeout above 1 s, command_rate_limit above the full "
+        "range in one cycle) that the rig engineer takes responsibility for; logged at start as a WARNING",
+    )
+
+    @field_validator("override")
+    @classmethod
+    def _unique(cls, value: list[str]) -> list[str]:
+        if len(set(value)) != len(value):
+            raise ValueError("names a key twice")
+        return value
+
     @field_validator("fault_file")
     @classmethod
     def _not_the_lock_or_run_file(cls, value: str) -> str:
@@ -303,9 +328,25 @@ class DaemonConfig:
         k = self.safety.plausibility_margin
         return v_max * k, p_rate * k
 
+    def overridden(self) -> list[str]:
+        """One line per key of ``safety.override``, with its value and the bound it lifts: logged as a WARNING at
+        start and shown by ``hild check-config``."""
+        raw = ConfigFile(can=self.can, loop=self.loop, safety=self.safety, control=self.control)
+        bounds = {k: (v, b, u) for k, v, b, u, _, _ in physical_bounds(raw, float(self.model.nominal.P_s))}
+        lines = []
+        for key in self.safety.override:
+            value, bound, unit_ = bounds[key]
+            past = "past" if value > bound else "within"
+            lines.append(
+                f"safety.override: safety.{key} = {_fmt(value)} {unit_} ({past} its bound {_fmt(bound)} {unit_}) "
+                "on the rig engineer's responsibility"
+            )
+        return lines
+
     def summary(self) -> dict[str, Any]:
         """What the daemon reports about its config (status queries, start-up log)."""
         return {
+            "overrides": self.overridden(),
             "source": self.source,
             "rig": self.rig.name,
             "rate_hz": self.loop.rate,
@@ -321,6 +362,50 @@ class DaemonConfig:
                 "following_error_m": self.safety.following_error,
             },
         }
+
+
+def physical_bounds(f: ConfigFile, p_s: float) -> list[tuple[str, float, float, str, str, bool]]:
+    """The bounds the plant and the loop put on ``[safety]``: (key, value, bound, unit, why, everywhere). A
+    limit past its bound is a check switched off in all but name: it can never trip, or trips only after the
+    axis has gone where the check was to keep it from going. ``everywhere``: physical on any bus, not only on a
+    rig's (the others keep a virtual config's behaviour)."""
+    s, rate = f.safety, f.loop.rate
+    cycles_1s = round(rate * MAX_CONFIRM_S)
+    return [
+        ("pressure_max", s.pressure_max, p_s, "Pa",
+         f"the supply pressure P_s of control.model = {f.control.model!r}: a chamber fed from the supply "
+         "reaches no more (a load that drives one past it is the rig engineer's to allow)", True),
+        ("following_error", s.following_error, (s.position_max - s.position_min) / 2, "m",
+         "half the stroke safety.position_min..position_max: a larger error never trips before the axis "
+         "is at the other half from its reference", False),
+        ("following_error_cycles", s.following_error_cycles, cycles_1s, "cycles",
+         f"{MAX_CONFIRM_S:g} s at loop.rate = {rate:g} Hz: a longer confirmation lets a runaway travel on", False),
+        ("saturation_cycles", s.saturation_cycles, cycles_1s, "cycles",
+         f"{MAX_CONFIRM_S:g} s at loop.rate = {rate:g} Hz: a longer saturation is a lost loop", False),
+        ("amp_status_timeout", s.amp_status_timeout, MAX_STATUS_TIMEOUT_S, "s",
+         "the amplifier reports every few ms: a second without its status is a lost amplifier", False),
+        ("command_rate_limit", s.command_rate_limit, 2.0 * s.command_limit * rate, "V/s",
+         f"the full command range (2 x safety.command_limit) in one cycle at loop.rate = {rate:g} Hz: a larger "
+         "slew limit never limits a step", False),
+    ]  # fmt: skip
+
+
+def _fmt(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+def physics_problems(f: ConfigFile, p_s: float) -> list[str]:
+    """One line per ``[safety]`` key past its :func:`physical_bounds` (on a real bus; ``pressure_max``
+    everywhere), unless ``safety.override`` lists it."""
+    real = is_real_bus(f.can.interface)
+    lines = []
+    for key, value, bound, unit_, why, everywhere in physical_bounds(f, p_s):
+        if value > bound and (real or everywhere) and key not in f.safety.override:
+            lines.append(
+                f"safety.{key} = {_fmt(value)} {unit_}: above its bound {_fmt(bound)} {unit_}, {why}; "
+                "a rig that needs more lists it in safety.override"
+            )
+    return lines
 
 
 def load_config(
@@ -405,6 +490,8 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
                     f"{r.offset - peak:+.4f}..{r.offset + peak:+.4f} m,"
                     f" outside safety.position_min/max = {lo}..{hi} m"
                 )
+    if model is not None:
+        problems_.extend(physics_problems(f, float(model.nominal.P_s)))
     tel_cfg = None
     try:
         tel_cfg = TelemetryConfig.model_validate({**f.telemetry.model_dump(), "rig": f.rig.name})
