@@ -54,6 +54,20 @@ ARGUMENTS: list[tuple[str, list[str], int, str]] = [
     ("identify-out-dir", ["identify", "x.csv", "--out", f"{NO_DIR}/m.toml"], 2, f"directory {NO_DIR}"),
     ("excite-out-dir", ["excite", "--simulate", "--out", f"{NO_DIR}/r.csv"], 2, f"directory {NO_DIR}"),
     ("excite-seed", ["excite", "--check", "--seed", "-1"], 2, "argument --seed: '-1' is outside"),
+    ("ctl-rig-path", ["ctl", "--rig", "../../etc", "status"], 2, "argument --rig: rig name '../../etc': expected"),
+    ("ctl-rig-long", ["ctl", "--rig", "r" * 65, "status"], 2, "argument --rig: rig name"),
+]
+
+#: The viewer's options (``hild view``, the ``view`` extra): refused by the argument parser.
+VIEW_ARGUMENTS: list[tuple[str, list[str], int, str]] = [
+    ("view-duration", ["view", "--duration", "1e12"], 2, "argument --duration: '1e12' is outside (0, 3.16224e+07] s"),
+    ("view-duration-nan", ["view", "--duration", "nan"], 2, "argument --duration: 'nan' is outside"),
+    ("view-memory-garbage", ["view", "--memory-limit", "garbage"], 2, "argument --memory-limit: 'garbage' is not a"),
+    ("view-memory-tiny", ["view", "--memory-limit", "1KB"], 2, "argument --memory-limit: '1KB' is below 64 MiB"),
+    ("view-memory-share", ["view", "--memory-limit", "150%"], 2, "a share of the host's memory is 1% to 100%"),
+    ("view-port", ["view", "--port", "70000"], 2, "argument --port: '70000' is outside [1, 65535]"),
+    ("view-window", ["view", "--window", "1e9"], 2, "argument --window: '1e9' is outside (0, 3600] s"),
+    ("view-flush", ["view", "--flush-ms", "inf"], 2, "argument --flush-ms: 'inf' is outside"),
 ]
 
 #: Refused after a config, scenario or DBC is loaded, where the unchecked versions ran the daemon, hung,
@@ -70,7 +84,9 @@ PROCESSES: list[tuple[str, list[str], int, str]] = [
     ("simulate-mc-batch", ["hild", "simulate", "--monte-carlo", "10000"], 2, "samples per batch: at most"),
     ("tune-plants-batch", ["hild", "tune", "--plants", "10000", "--duration", "60"], 2, "samples per batch"),
     ("excite-duration", ["hild", "excite", "--check", "--duration", "3000"], 2, "is 3e+06 cycles"),
-    ("hild-sim-rate", ["hild.cli.emulator", "--config", "sim", "--rate", "1e9"], 2, "1e+09 Hz is outside"),
+    ("hild-sim-rate", ["hild.cli.emulator", "--config", "sim", "--rate", "1e9"], 2, "'1e9' is outside [10, 100000] Hz"),
+    ("hild-sim-duration", ["hild.cli.emulator", "--duration", "1e12"], 2, "argument --duration: '1e12' is outside"),
+    ("hild-sim-duration-nan", ["hild.cli.emulator", "--duration", "nan"], 2, "argument --duration: 'nan' is"),
 ]
 
 
@@ -104,6 +120,24 @@ def test_a_bad_argument_is_refused_by_name_before_anything_runs(
     assert message.replace("{tmp}", str(tmp_path)) in _error_line(out.err)
     assert got == code, out.err
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+@pytest.mark.parametrize(("name", "argv", "code", "message"), VIEW_ARGUMENTS, ids=[c[0] for c in VIEW_ARGUMENTS])
+def test_a_bad_viewer_option_is_refused_by_name(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, argv: list[str], code: int, message: str
+) -> None:
+    from hild import extras
+
+    if extras.missing("view"):
+        pytest.skip("hild view needs the view extra")
+    test_a_bad_argument_is_refused_by_name_before_anything_runs(tmp_path, capsys, name, argv, code, message)
+
+
+def test_a_good_memory_limit_is_passed_on_as_given() -> None:
+    from hild.telemetry.config import memory_limit
+
+    for text in ("2GiB", "2GB", "512MiB", "75%", "1.5GB", "4096MB"):
+        assert memory_limit(text) == text
 
 
 def _limit_memory() -> None:

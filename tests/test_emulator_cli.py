@@ -78,11 +78,11 @@ def test_sigterm_stops_cleanly_with_a_summary(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("argv", "named"),
     [
-        (["--duration", "-1"], "argument --duration: '-1' must be a positive"),
+        (["--duration", "-1"], "argument --duration: '-1' is outside (0, "),
         (["--duration", "soon"], "argument --duration: 'soon' is not a number"),
         (["--seed", "x"], "argument --seed: 'x' is not an integer"),
-        (["--rate", "0"], "argument --rate: '0' must be a positive"),
-        (["--rate", "5"], "argument --rate: 5 Hz is outside [10, 100000] Hz"),
+        (["--rate", "0"], "argument --rate: '0' is outside [10, 100000] Hz"),
+        (["--rate", "5"], "argument --rate: '5' is outside [10, 100000] Hz"),
         (["--fault", "drop:positon"], "argument --fault: --fault 'drop:positon': target = 'positon'"),
         (["--fault", "spike:position"], "argument --fault: --fault 'spike:position' (spike): value = 0.0"),
         (["--log-level", "loud"], "argument --log-level: invalid choice: 'loud'"),

@@ -138,12 +138,18 @@ def test_gaps_and_producer_losses_are_counted(tmp_path: Path, home: Path) -> Non
 @pytest.mark.parametrize(
     ("argv", "match"),
     [(["--rig", "a/b"], "--rig"), (["--connect", "http://x"], "--connect"),
-     (["--zenoh-connect", "7447"], "endpoint"), (["--duration", "0"], "--duration"),
-     (["--prefix", "/x"], "--prefix")],
+     (["--zenoh-connect", "7447"], "endpoint"), (["--prefix", "/x"], "--prefix")],
 )  # fmt: skip
 def test_bad_options_are_named(argv: list[str], match: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert view.run(_args(*argv)) == 2
     assert match in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["--duration", "0"], ["--duration", "1e12"], ["--memory-limit", "garbage"]])
+def test_bad_numbers_are_refused_by_the_parser(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        _args(*argv)
+    assert exit_.value.code == 2 and f"argument {argv[0]}: '{argv[1]}'" in capsys.readouterr().err
 
 
 def test_connect_to_a_viewer_that_is_not_there_fails_at_once(home: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -117,6 +117,36 @@ def bounded_int(lo: int, hi: int, what: str = "") -> Callable[[str], int]:
 seed = bounded_int(0, MAX_SEED)
 
 
+def model_bounds(model: type, field: str) -> tuple[float, float, bool]:
+    """The ``(lo, hi, lo_open)`` a config model declares for ``field`` (its ``ge``/``gt`` and ``le``), so that
+    an option that replaces the key is bounded as the key is."""
+    import annotated_types
+
+    lo, hi, lo_open = -math.inf, math.inf, False
+    for m in model.model_fields[field].metadata:  # type: ignore[attr-defined]
+        if isinstance(m, annotated_types.Ge):
+            lo, lo_open = float(m.ge), False  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Gt):
+            lo, lo_open = float(m.gt), True  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Le):
+            hi = float(m.le)  # type: ignore[arg-type]
+    return lo, hi, lo_open
+
+
+def rig_name(text: str) -> str:
+    """argparse type of a rig name (``--rig``): 1-64 characters of A-Z a-z 0-9 _ - (it names a socket file and
+    a key expression: ``../../etc`` is refused, exit 2)."""
+    from hild.telemetry.errors import SchemaError
+    from hild.telemetry.schema import check_rig_name
+
+    try:
+        return check_rig_name(text)
+    except SchemaError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+
+
 def check_timed_cycles(duration: float, rate: float, where: str, until_stopped: bool = True) -> None:
     """Raise :class:`ConfigError` if a timed run of ``duration`` s at ``rate`` Hz would keep too many cycles."""
     cycles = duration * rate

@@ -27,6 +27,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hild.cli.common import rig_name
+
 COMMANDS = ("start", "hold", "resume", "stop", "abort", "reset", "load", "status", "watch")
 EXIT_REFUSED = 1
 EXIT_NO_DAEMON = 3
@@ -43,6 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     where.add_argument(
         "--rig",
         default="rig1",
+        type=rig_name,  # a safe pattern (it names a socket file): ../../etc is a bad argument, exit 2
         metavar="NAME",
         help="the rig: its socket is NAME.sock in the runtime directory (/run/hild for the service)",
     )

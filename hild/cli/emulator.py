@@ -39,8 +39,8 @@ from drivers.config_model import Section
 from drivers.errors import ProtocolError
 from hild import paths
 from hild.app.rig import with_amp_watchdog
-from hild.cli.common import positive_float, seed
-from hild.daemon.config import SimConfig
+from hild.cli.common import bounded_float, model_bounds, seed
+from hild.daemon.config import LoopConfig, SimConfig
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import Ticker
 from hild.errors import ConfigError
@@ -56,6 +56,9 @@ log = logging.getLogger(__name__)
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 SPIN_MARGIN_S = 200e-6
+#: Step rates the emulator runs at [Hz] (``--rate``, or the scenario's integration rate).
+MIN_RATE = 10.0
+MAX_RATE = 100_000.0
 
 
 def fault_argument(text: str) -> FaultSpec:
@@ -82,9 +85,18 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SPEC",
         help="inject a fault, KIND[:TARGET][:KEY=VALUE]..., e.g. drop:position:at=2:duration=0.1:probability=0.5",
     )
-    parser.add_argument("--duration", type=positive_float, help="run for S seconds (default: until SIGTERM/SIGINT)")
+    # --duration bounded as the key it stands for, [loop] duration (a year at most: finite)
+    duration_max = model_bounds(LoopConfig, "duration")[1]
+    rate_lo, rate_hi = MIN_RATE, MAX_RATE
     parser.add_argument(
-        "--rate", type=positive_float, help="steps per second [Hz] (default: the scenario's integration rate)"
+        "--duration",
+        type=bounded_float(0.0, duration_max, "s"),
+        help=f"run for S seconds, at most {duration_max:g} (default: until SIGTERM/SIGINT)",
+    )
+    parser.add_argument(
+        "--rate",
+        type=bounded_float(rate_lo, rate_hi, "Hz", lo_open=False),
+        help=f"steps per second, {rate_lo:g}-{rate_hi:g} Hz (default: the scenario's integration rate)",
     )
     parser.add_argument(
         "--wait", default="sleep+spin", choices=WAITS, help="how each deadline is awaited (default: sleep+spin)"
@@ -200,8 +212,8 @@ def _main(args: argparse.Namespace, stop: _StopFlag) -> int:
     log.info("emulating %s on %s:%s (config %s), seed %d", scenario.name, interface, channel, source, emulator.seed)
     rate = args.rate or emulator.spec.integration_rate
     try:
-        if not 10.0 <= rate <= 100_000.0:
-            raise SimConfigError(f"argument --rate: {rate:g} Hz is outside [10, 100000] Hz")
+        if not MIN_RATE <= rate <= MAX_RATE:
+            raise SimConfigError(f"argument --rate: {rate:g} Hz is outside [{MIN_RATE:g}, {MAX_RATE:g}] Hz")
         recorder = CycleRecorder(capacity=1 << 16)
         ticker = make_ticker(rate, time.monotonic_ns, time.sleep, args.wait, SPIN_MARGIN_S, recorder)
     except SimConfigError as err:

@@ -216,3 +216,27 @@ def zenoh_config_for(cfg: TelemetryConfig) -> Any:
 
 
 __doc__ = (__doc__ or "").format(table="\n".join("    " + line for line in field_table(TelemetryConfig).splitlines()))
+
+
+#: Units of a memory size, as Rerun reads them (``2GB``, ``2GiB``, ``512MiB``).
+_MEMORY_UNITS = {
+    "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "TB": 10**12, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30,
+    "TIB": 2**40,
+}  # fmt: skip
+#: Smallest memory limit of a viewer that can hold one rig's window [bytes].
+MIN_MEMORY_LIMIT = 64 * 2**20
+
+
+def memory_limit(text: str) -> str:
+    """A memory limit of the viewer (``hild view --memory-limit``), checked: a size (``2GiB``, ``512MB``; at
+    least 64 MiB) or a share of the host's memory (``25%``, 1-100%); returned as given. ValueError otherwise."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*(%|[KMGT]?i?B)?\s*", text, flags=re.IGNORECASE)
+    if m is None or (m.group(2) or "B").upper() not in (*_MEMORY_UNITS, "%") or len(text) > 32:
+        raise ValueError(f"{text!r} is not a memory size: expected e.g. 2GiB, 512MB or 25%")
+    value, unit_ = float(m.group(1)), (m.group(2) or "B").upper()
+    if unit_ == "%":
+        if not 1.0 <= value <= 100.0:
+            raise ValueError(f"{text!r}: a share of the host's memory is 1% to 100%")
+    elif value * _MEMORY_UNITS[unit_] < MIN_MEMORY_LIMIT:
+        raise ValueError(f"{text!r} is below {MIN_MEMORY_LIMIT // 2**20} MiB, too little for a viewer")
+    return text.strip()

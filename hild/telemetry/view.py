@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import shutil
 import signal
 import socket
@@ -27,14 +28,41 @@ from pathlib import Path
 from typing import Any
 
 from hild.errors import ConfigError
-from hild.telemetry.config import DEFAULT_LISTEN, check_endpoint, check_prefix, zenoh_config
+from hild.telemetry.config import DEFAULT_LISTEN, check_endpoint, check_prefix, memory_limit, zenoh_config
 from hild.telemetry.errors import SchemaError, TransportError, ViewerError
 from hild.telemetry.schema import check_rig_name
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MEMORY_LIMIT = "2GiB"
+#: Bounds of the viewer's numeric options: the plots' window [s], the flush delay [ms], the run [s] (a year).
+MAX_WINDOW_S = 3600.0
+MAX_FLUSH_MS = 10_000.0
+MAX_VIEW_S = 366 * 86400.0
 DEFAULT_GRPC_PORT = 9876
+
+
+def _number(lo: float, hi: float, unit: str, integer: bool = False) -> Callable[[str], float]:
+    """argparse type: a finite number in ``(lo, hi]`` (an integer in ``[lo, hi]``)."""
+
+    def parse(text: str) -> float:
+        try:
+            v = int(text) if integer else float(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if integer else 'a number'}") from err
+        if not (math.isfinite(v) and (lo <= v if integer else lo < v) and v <= hi):
+            where = f"[{lo:g}, {hi:g}]" if integer else f"({lo:g}, {hi:g}]"
+            raise argparse.ArgumentTypeError(f"{text!r} is outside {where} {unit}".rstrip())
+        return v
+
+    return parse
+
+
+def _memory(text: str) -> str:
+    try:
+        return memory_limit(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -65,15 +93,20 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     live.add_argument("--serve", action="store_true", help="serve gRPC for viewers to connect to")
     live.add_argument("--connect", metavar="URL", help="stream to a viewer, e.g. rerun+http://HOST:9876/proxy")
     r.add_argument("--bind", default="127.0.0.1", help="address --serve listens on (default 127.0.0.1)")
-    r.add_argument("--port", type=int, default=DEFAULT_GRPC_PORT, help="gRPC port of --serve/--spawn")
+    r.add_argument("--port", type=_number(1, 65535, "", integer=True), default=DEFAULT_GRPC_PORT,
+                   help="gRPC port of --serve/--spawn (1-65535)")
     r.add_argument(
         "--memory-limit",
+        type=_memory,
         default=DEFAULT_MEMORY_LIMIT,
-        help=f"viewer/server memory limit, e.g. 2GiB or 25%% (default {DEFAULT_MEMORY_LIMIT})",
+        help=f"viewer/server memory limit, e.g. 2GiB or 25%% (at least 64 MiB; default {DEFAULT_MEMORY_LIMIT})",
     )
-    r.add_argument("--window", type=float, default=10.0, help="seconds shown in the scrolling plots")
-    r.add_argument("--flush-ms", type=float, default=100.0, help="longest delay before rows are sent (ms)")
-    p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: Ctrl-C)")
+    r.add_argument("--window", type=_number(0.0, MAX_WINDOW_S, "s"), default=10.0,
+                   help=f"seconds shown in the scrolling plots (at most {MAX_WINDOW_S:g})")
+    r.add_argument("--flush-ms", type=_number(0.0, MAX_FLUSH_MS, "ms"), default=100.0,
+                   help=f"longest delay before rows are sent (ms, at most {MAX_FLUSH_MS:g})")
+    p.add_argument("--duration", type=_number(0.0, MAX_VIEW_S, "s"), default=None,
+                   help=f"stop after S seconds, at most {MAX_VIEW_S:g} (a year; default: Ctrl-C)")
     p.set_defaults(func=run)
     return p  # fmt: skip
 
