@@ -55,3 +55,9 @@ class ProgramError(ConfigError):
 class ProgramLimitError(ExcitationError):
     """A test program would leave the supervisor's envelope or the plant's capability on the nominal model;
     it is refused before it is armed, naming the segment and the limit."""
+
+
+class OutputError(HildError):
+    """An output (a report, a recording, a model file) could not be written after the work was done: a full disk,
+    a failing device. The work itself has ended as it would have (a daemon run with the valve null); the message
+    names the option, the path and the system's reason."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -21,6 +22,10 @@ from hild import __version__, extras
 from hild.errors import ConfigError, HildError, MissingExtraError
 from hild.host.logsetup import configure_logging
 from hild.host.signals import CommandGuard, FatalSignal
+
+
+#: Exit status when the standard output's reader went away: 128 + SIGPIPE, as a process the signal ended.
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE
 
 
 @dataclass(frozen=True)
@@ -129,6 +134,25 @@ def build_parser(load: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _stdout_gone() -> bool:
+    """Whether the standard output's reader went away; if so, stdout now goes to /dev/null, so that Python's
+    own flush at exit finds nothing to complain about."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+        poll = select.poll()
+        poll.register(fd, select.POLLOUT)
+        gone = any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poll.poll(0))  # a pipe with no reader
+    except (OSError, ValueError):
+        return False
+    if gone:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    return gone
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = command_of(argv)
@@ -146,6 +170,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     guard = CommandGuard().install() if COMMANDS[args.command].daemon else None
     try:
         code = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, so that a reader that went away is seen now (below), not at the interpreter's exit
+    except BrokenPipeError:
+        if not _stdout_gone():
+            raise  # another pipe or socket than the standard output: not this case
+        # The standard output's reader went away (``hild sim | head -c1``): nothing more can be said there, and
+        # the work itself has ended (a daemon run with the valve null). Quietly, with the code of a process
+        # ended by SIGPIPE, as a shell pipeline expects.
+        return EXIT_BROKEN_PIPE
     except ConfigError as err:
         print(f"hild {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import contextlib
 import os
+import stat
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from hild.errors import ConfigError
+from hild.errors import ConfigError, OutputError
 
 if TYPE_CHECKING:
     from hild.daemon.config import DaemonConfig
@@ -20,8 +22,9 @@ if TYPE_CHECKING:
 #: Exit status of a daemon run (``hild run``, ``hild sim``) that ended with a fault latched.
 EXIT_FAULT = 3
 EXIT_STATUS_HELP = (
-    "Exit status: 0 stopped with no fault latched, 1 an error, 2 a bad config or argument, 3 stopped with a "
-    "fault latched, 128+N a fatal signal N."
+    "Exit status: 0 stopped with no fault latched, 1 an error (an output that could not be written after the run "
+    "included), 2 a bad config or argument, 3 stopped with a fault latched, 128+N a fatal signal N; 141 "
+    "(128+SIGPIPE), quietly, when the standard output's reader went away."
 )
 
 
@@ -182,16 +185,25 @@ def check_dbc(dbc: str | Path | None, source: str, emulator: bool = False) -> No
         raise ConfigError(f"{source}: can.dbc {dbc}: {err}") from err
 
 
-def check_output(option: str, path: Path | None, suffixes: tuple[str, ...] = ()) -> None:
+def check_output(
+    option: str, path: Path | None, suffixes: tuple[str, ...] = (), *, stdout: bool = False
+) -> None:
     """Raise :class:`ConfigError` unless ``path`` (an output file) can be written, before anything runs: its
-    directory exists and is writable, it is not a directory, and it ends in one of ``suffixes`` if given."""
-    if path is None:
+    directory exists and is writable, it is not a directory, it is a regular file if it exists (a FIFO would
+    hang the command after its run, a device such as /dev/full fail it), and it ends in one of ``suffixes`` if
+    given. ``stdout``: ``-`` names the standard output."""
+    if path is None or (stdout and str(path) == "-"):
         return
     if suffixes and path.suffix.lower() not in suffixes:
         raise ConfigError(f"{option} {path}: expected a {' or '.join(suffixes)} path")
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise ConfigError(f"{option} {path}: is a directory, expected a file path")
+    if path.exists() and not path.is_file():
+        kind = "a FIFO" if stat.S_ISFIFO(path.stat().st_mode) else "not a regular file (a device or a socket)"
+        raise ConfigError(
+            f"{option} {path}: is {kind}; an output is a regular file" + (" or - (standard output)" if stdout else "")
+        )
     if not parent.is_dir():
         raise ConfigError(f"{option} {path}: directory {parent} does not exist")
     if path.exists() and not os.access(path, os.W_OK):
@@ -277,3 +289,26 @@ def warn_overrides(cfg: DaemonConfig) -> None:
 
     for line in cfg.overridden():
         logging.getLogger("hild.config").warning("%s: %s", cfg.source, line)
+
+
+@contextlib.contextmanager
+def writing(option: str, path: Path | str) -> Iterator[None]:
+    """Around the writing of an output after the work is done: an :class:`OSError` (a full disk: ENOSPC, a
+    failing device) becomes :class:`OutputError` naming the option, the path and the reason (one line, exit 1)."""
+    try:
+        yield
+    except OSError as err:
+        if isinstance(err, BrokenPipeError) and str(path) == "-":
+            raise  # the standard output's reader went away: the command ends quietly (hild.cli.main)
+        reason = err.strerror or type(err).__name__
+        raise OutputError(f"{option} {path}: not written ({reason}); the run itself had ended") from err
+
+
+def write_output(option: str, path: Path, text: str) -> None:
+    """Write ``text`` to the output ``path`` (``-``: the standard output) after the work, as :func:`writing`."""
+    with writing(option, path):
+        if str(path) == "-":
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        else:
+            path.write_text(text)

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from hild import extras
-from hild.cli.common import Progress, check_dbc, check_output, check_timed_cycles, positive_float, seed
+from hild.cli.common import Progress, check_dbc, check_output, check_timed_cycles, positive_float, seed, writing
 from hild.commission.config import ExciteConfig, load_config
 from hild.commission.experiment import simulate_excitation
 from hild.commission.grid import MAX_FILL
@@ -149,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
     progress.advance()
     progress.close()
     rec.meta["config"] = excite.source
-    rec.write(args.out)
+    with writing("--out", args.out):
+        rec.write(args.out)
     print(f"wrote {args.out}: {rec.n} samples at {rec.rate:g} Hz", file=sys.stderr)
     return 0
 
@@ -231,7 +232,8 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
         print(f"wrote {args.can_log}", file=sys.stderr)
     rec = result.recording(f"hild excite --{mode} on {cfg.rig.name}")
     rec.meta["excite_config"] = excite.source
-    rec.write(args.out)
+    with writing("--out", args.out):
+        rec.write(args.out)
     err = rec.y - rec.yd if rec.yd is not None else np.zeros(1)
     print(
         f"wrote {args.out}: {rec.n} samples at {rec.rate:g} Hz; peak |y - y_d| {np.nanmax(np.abs(err)) * 1e3:.3f} mm, "

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from hild import extras
-from hild.cli.common import Progress, bounded_float, check_output
+from hild.cli.common import Progress, bounded_float, check_output, write_output
 from hild.commission.identify import METHODS, IdentifyOptions, identify
 from hild.commission.model import model_toml
 from hild.commission.plot import plot_identification
@@ -140,11 +140,11 @@ def run(args: argparse.Namespace) -> int:
     snr = ", ".join(f"{k} {v[0]:.3g} / {v[1]:.3g}" for k, v in ident.snr.items())
     print(f"excitation per band, SNR of position / load pressure: {snr}")
     if args.out is not None:
-        args.out.write_text(model_toml(ident, f"identified from {args.recording.name}"))
+        write_output("--out", args.out, model_toml(ident, f"identified from {args.recording.name}"))
         print(f"wrote {args.out}", file=sys.stderr)
     if args.plot is not None:
         plot_identification(ident, rec, args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)
     if args.json is not None:
-        args.json.write_text(json.dumps(summary(ident) | {"rows": rows}, indent=2, default=float) + "\n")
+        write_output("--json", args.json, json.dumps(summary(ident) | {"rows": rows}, indent=2, default=float) + "\n")
     return 0

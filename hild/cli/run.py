@@ -18,6 +18,7 @@ from hild.cli.common import (
     check_timed_cycles,
     daemon_exit_code,
     warn_overrides,
+    write_output,
 )
 from hild.daemon.config import load_config
 from hild.daemon.runmetrics import run_metrics
@@ -46,7 +47,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output("--json", args.json)
+    check_output("--json", args.json, stdout=True)
     overrides = {"loop": {"duration": args.duration}} if args.duration is not None else None
     cfg = load_config(args.config, overrides)  # all-or-nothing: nothing is opened before this passes
     where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         "bus": result.bus,
     }
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_output("--json", args.json, json.dumps(out, indent=2) + "\n")
     else:
         print(json.dumps(out, indent=2), file=sys.stderr)
     return daemon_exit_code(result.report)

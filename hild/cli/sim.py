@@ -22,8 +22,10 @@ from hild.cli.common import (
     check_output,
     check_timed_cycles,
     daemon_exit_code,
-    warn_overrides,
     seed,
+    warn_overrides,
+    write_output,
+    writing,
 )
 from hild.daemon.config import DaemonConfig, load_config
 from hild.daemon.runmetrics import control_window
@@ -172,19 +174,20 @@ def run(args: argparse.Namespace) -> int:
         out["offline"] = _offline(cfg, scenario, args.seed)
     _print(out)
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_output("--json", args.json, json.dumps(out, indent=2) + "\n")
     if args.record is not None:
         from hild.telemetry.ingest import write_rrd
 
-        write_rrd(args.record, rows, rig=cfg.rig.name)
+        with writing("--record", args.record):
+            write_rrd(args.record, rows, rig=cfg.rig.name)
         print(f"wrote {args.record}", file=sys.stderr)
     if args.recording is not None:
         from hild.commission.recording import Recording
 
         win = control_window(rows, report, cfg.loop.rate, cfg.loop.duration)
-        Recording.from_rows(win, source=f"hild sim {cfg.sim.scenario}", meta={"rig": cfg.rig.name}).write(
-            args.recording
-        )
+        rec = Recording.from_rows(win, source=f"hild sim {cfg.sim.scenario}", meta={"rig": cfg.rig.name})
+        with writing("--recording", args.recording):
+            rec.write(args.recording)
         print(f"wrote {args.recording}", file=sys.stderr)
     return daemon_exit_code(report)
 
@@ -196,7 +199,7 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     if args.can_log is not None and args.can_log.suffix not in (".log", ".asc", ".blf", ".csv", ".trc"):
         raise ConfigError(f"--can-log {args.can_log}: use a .log path (candump format)")
     check_output("--can-log", args.can_log)
-    check_output("--json", args.json)
+    check_output("--json", args.json, stdout=True)
     check_output("--record", args.record, (".rrd",))
     if args.record is not None:
         extras.require("--record", "view", ("rerun",))

@@ -25,6 +25,7 @@ from hild.cli.common import (
     check_output,
     check_run_steps,
     fraction,
+    write_output,
 )
 from hild.model.controllers import NAMES
 from hild.model.gains import GainSet, load_gains
@@ -205,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
         )
         print(table(mc_rows, MC_COLUMNS))
     if args.json is not None:
-        args.json.write_text(json.dumps(rows + mc_rows, indent=2) + "\n")
+        write_output("--json", args.json, json.dumps(rows + mc_rows, indent=2) + "\n")
     if args.plot is not None and plotted:
         plot(plotted, args.plot, title=f"{plotted[0].scenario} / {plotted[0].trajectory} / gains {gains.name}")
         print(f"wrote {args.plot}", file=sys.stderr)

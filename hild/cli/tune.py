@@ -20,6 +20,7 @@ from hild.cli.common import (
     check_batch,
     check_output,
     fraction,
+    write_output,
 )
 from hild.commission.model import load_model
 from hild.commission.tune import SEARCH, Tuner, TuneSpec, get_gain
@@ -186,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     result = GainSet("tuned-" + sc.name, tuned, str(args.out or ""))
     what = f"model {args.model.name}" if args.model is not None else f"the nominal model of {sc.name}"
     if args.out is not None:
-        args.out.write_text(gains_to_toml(result, f"Tuned by hild tune on {what}, scenario {sc.name}"))
+        write_output("--out", args.out, gains_to_toml(result, f"Tuned by hild tune on {what}, scenario {sc.name}"))
         print(f"wrote {args.out}", file=sys.stderr)
     rows: list[dict[str, Any]] = []
     if not args.no_check:
