@@ -97,3 +97,27 @@ def test_check_output_and_write_output(tmp_path: Path) -> None:
         check_output("--out", Path("-"), (".toml",))
     with pytest.raises(OutputError, match=r"--json /dev/full: not written \(No space left on device\)"):
         write_output("--json", Path("/dev/full"), "x" * 10_000)
+
+
+@pytest.mark.parametrize("special", ["fifo", "oversized", "/dev/zero"])
+def test_identify_reads_only_a_bounded_regular_recording(
+    tmp_path: Path, special: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A 1 GB CSV took identify 2.2 GB; a FIFO hung it. An oversized file is refused by its size (sparse here:
+    nothing is read), a FIFO or a device without being opened."""
+    from hild.cli.identify import MAX_RECORDING_BYTES
+
+    if special == "fifo":
+        rec = tmp_path / "r.csv"
+        os.mkfifo(rec)
+        expected = "not a regular file"
+    elif special == "oversized":
+        rec = tmp_path / "big.csv"
+        with rec.open("wb") as f:
+            f.truncate(MAX_RECORDING_BYTES + 1)
+        expected = f"{MAX_RECORDING_BYTES + 1} bytes, more than the 256 MiB bound of a recording"
+    else:
+        rec, expected = Path(special), "not a regular file"
+    assert main(["identify", str(rec)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"recording {rec}: {expected}" in err[0], err

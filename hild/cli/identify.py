@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import stat
 import sys
 from pathlib import Path
 
@@ -96,6 +97,30 @@ def _base(spec: str | None) -> PlantParams:
     return load_scenario(spec).nominal
 
 
+#: Largest recording read [bytes]: reading one takes about twice its size in memory (a 1 GB CSV: 2.2 GB); 256 MiB
+#: is about an hour at 1 kHz as CSV (time, command, position, P1, P2) and ~20 min as a candump log. Longer
+#: recordings: Parquet (compressed), or several shorter ones.
+MAX_RECORDING_BYTES = 256 * 2**20
+
+
+def check_recording_file(path: Path) -> None:
+    """:class:`ConfigError` unless ``path`` is a regular file of at most :data:`MAX_RECORDING_BYTES` (a FIFO or
+    a device is not opened; an oversized file is not read)."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return  # the reader names it ("does not exist")
+    except OSError as err:
+        raise ConfigError(f"recording {path}: cannot be read: {err.strerror}") from err
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"recording {path}: not a regular file (a FIFO, a device or a directory is not read)")
+    if st.st_size > MAX_RECORDING_BYTES:
+        raise ConfigError(
+            f"recording {path}: {st.st_size} bytes, more than the {MAX_RECORDING_BYTES // 2**20} MiB bound of a "
+            "recording (reading one takes about twice its size in memory): record as Parquet, or shorter runs"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     for opt, suffix in (("out", ".toml"), ("plot", ".png"), ("json", ".json")):
         check_output(f"--{opt}", getattr(args, opt), (suffix,))
@@ -109,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         if args.recording.suffix.lower() != ".rrd":
             raise ConfigError(f"--rig {args.rig}: only for an .rrd recording, not {args.recording.name}")
         options["rig"] = args.rig
+    check_recording_file(args.recording)
     rec = read_recording(args.recording, **options)
     base = _base(args.nominal)
     progress = Progress(1, "identify", quiet=args.quiet)
