@@ -56,3 +56,9 @@ class ProgramLimitError(ExcitationError, ConfigError):
     """A test program would leave the supervisor's envelope or the plant's capability on the nominal model;
     it is refused before it is armed, naming the segment and the limit. Bad input, as a format error is (a
     ``ConfigError`` too: ``hild sim --program`` exits 2)."""
+
+
+class OutputError(HildError):
+    """An output (a report, a recording, a model file) could not be written after the work was done: a full disk,
+    a failing device. The work itself has ended as it would have (a daemon run with the valve null); the message
+    names the option, the path and the system's reason."""

@@ -4,23 +4,27 @@ from __future__ import annotations
 
 import argparse
 import math
+import contextlib
 import os
+import stat
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from hild.errors import ConfigError
+from hild.errors import ConfigError, OutputError
 
 if TYPE_CHECKING:
+    from hild.daemon.config import DaemonConfig
     from hild.daemon.loop import RunReport
 
 #: Exit status of a daemon run (``hild run``, ``hild sim``) that ended with a fault latched.
 EXIT_FAULT = 3
 EXIT_STATUS_HELP = (
-    "Exit status: 0 stopped with no fault latched, 1 an error, 2 a bad config or argument, 3 stopped with a "
-    "fault latched, 128+N a fatal signal N."
+    "Exit status: 0 stopped with no fault latched, 1 an error (an output that could not be written after the run "
+    "included), 2 a bad config or argument, 3 stopped with a fault latched, 128+N a fatal signal N; 141 "
+    "(128+SIGPIPE), quietly, when the standard output's reader went away."
 )
 
 
@@ -116,6 +120,36 @@ def bounded_int(lo: int, hi: int, what: str = "") -> Callable[[str], int]:
 seed = bounded_int(0, MAX_SEED)
 
 
+def model_bounds(model: type, field: str) -> tuple[float, float, bool]:
+    """The ``(lo, hi, lo_open)`` a config model declares for ``field`` (its ``ge``/``gt`` and ``le``), so that
+    an option that replaces the key is bounded as the key is."""
+    import annotated_types
+
+    lo, hi, lo_open = -math.inf, math.inf, False
+    for m in model.model_fields[field].metadata:  # type: ignore[attr-defined]
+        if isinstance(m, annotated_types.Ge):
+            lo, lo_open = float(m.ge), False  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Gt):
+            lo, lo_open = float(m.gt), True  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Le):
+            hi = float(m.le)  # type: ignore[arg-type]
+    return lo, hi, lo_open
+
+
+def rig_name(text: str) -> str:
+    """argparse type of a rig name (``--rig``): 1-64 characters of A-Z a-z 0-9 _ - (it names a socket file and
+    a key expression: ``../../etc`` is refused, exit 2)."""
+    from hild.telemetry.errors import SchemaError
+    from hild.telemetry.schema import check_rig_name
+
+    try:
+        return check_rig_name(text)
+    except SchemaError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+
+
 def check_timed_cycles(duration: float, rate: float, where: str, until_stopped: bool = True) -> None:
     """Raise :class:`ConfigError` if a timed run of ``duration`` s at ``rate`` Hz would keep too many cycles."""
     cycles = duration * rate
@@ -151,16 +185,25 @@ def check_dbc(dbc: str | Path | None, source: str, emulator: bool = False) -> No
         raise ConfigError(f"{source}: can.dbc {dbc}: {err}") from err
 
 
-def check_output(option: str, path: Path | None, suffixes: tuple[str, ...] = ()) -> None:
+def check_output(
+    option: str, path: Path | None, suffixes: tuple[str, ...] = (), *, stdout: bool = False
+) -> None:
     """Raise :class:`ConfigError` unless ``path`` (an output file) can be written, before anything runs: its
-    directory exists and is writable, it is not a directory, and it ends in one of ``suffixes`` if given."""
-    if path is None:
+    directory exists and is writable, it is not a directory, it is a regular file if it exists (a FIFO would
+    hang the command after its run, a device such as /dev/full fail it), and it ends in one of ``suffixes`` if
+    given. ``stdout``: ``-`` names the standard output."""
+    if path is None or (stdout and str(path) == "-"):
         return
     if suffixes and path.suffix.lower() not in suffixes:
         raise ConfigError(f"{option} {path}: expected a {' or '.join(suffixes)} path")
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise ConfigError(f"{option} {path}: is a directory, expected a file path")
+    if path.exists() and not path.is_file():
+        kind = "a FIFO" if stat.S_ISFIFO(path.stat().st_mode) else "not a regular file (a device or a socket)"
+        raise ConfigError(
+            f"{option} {path}: is {kind}; an output is a regular file" + (" or - (standard output)" if stdout else "")
+        )
     if not parent.is_dir():
         raise ConfigError(f"{option} {path}: directory {parent} does not exist")
     if path.exists() and not os.access(path, os.W_OK):
@@ -238,3 +281,34 @@ class Progress:
         if not self.quiet and self.tty:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def warn_overrides(cfg: DaemonConfig) -> None:
+    """Log every key of ``safety.override`` (a bound the rig engineer lifted) as a WARNING, at start."""
+    import logging
+
+    for line in cfg.overridden():
+        logging.getLogger("hild.config").warning("%s: %s", cfg.source, line)
+
+
+@contextlib.contextmanager
+def writing(option: str, path: Path | str) -> Iterator[None]:
+    """Around the writing of an output after the work is done: an :class:`OSError` (a full disk: ENOSPC, a
+    failing device) becomes :class:`OutputError` naming the option, the path and the reason (one line, exit 1)."""
+    try:
+        yield
+    except OSError as err:
+        if isinstance(err, BrokenPipeError) and str(path) == "-":
+            raise  # the standard output's reader went away: the command ends quietly (hild.cli.main)
+        reason = err.strerror or type(err).__name__
+        raise OutputError(f"{option} {path}: not written ({reason}); the run itself had ended") from err
+
+
+def write_output(option: str, path: Path, text: str) -> None:
+    """Write ``text`` to the output ``path`` (``-``: the standard output) after the work, as :func:`writing`."""
+    with writing(option, path):
+        if str(path) == "-":
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        else:
+            path.write_text(text)

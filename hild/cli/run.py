@@ -17,6 +17,8 @@ from hild.cli.common import (
     check_output,
     check_timed_cycles,
     daemon_exit_code,
+    warn_overrides,
+    write_output,
 )
 from hild.daemon.config import load_config
 from hild.daemon.runmetrics import run_metrics
@@ -45,12 +47,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output("--json", args.json)
+    check_output("--json", args.json, stdout=True)
     overrides = {"loop": {"duration": args.duration}} if args.duration is not None else None
     cfg = load_config(args.config, overrides)  # all-or-nothing: nothing is opened before this passes
     where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"
     check_timed_cycles(cfg.loop.duration, cfg.loop.rate, where)
     check_dbc(cfg.can.dbc, cfg.source)
+    warn_overrides(cfg)
     from hild.paths import runtime_dir
 
     with open_daemon(cfg, ctl_socket=runtime_dir() / f"{cfg.rig.name}.sock") as session:
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         "bus": result.bus,
     }
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_output("--json", args.json, json.dumps(out, indent=2) + "\n")
     else:
         print(json.dumps(out, indent=2), file=sys.stderr)
     return daemon_exit_code(result.report)

@@ -23,6 +23,9 @@ from hild.cli.common import (
     check_timed_cycles,
     daemon_exit_code,
     seed,
+    warn_overrides,
+    write_output,
+    writing,
 )
 from hild.daemon.config import DaemonConfig, load_config
 from hild.daemon.runmetrics import control_window
@@ -140,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(cfg.sim.scenario)
     faults = _faults(args.fault)
     check_dbc(cfg.can.dbc, cfg.source, emulator=True)
+    warn_overrides(cfg)
     program = None
     if args.program is not None:
         from hild.app.programs import checked_program
@@ -170,19 +174,20 @@ def run(args: argparse.Namespace) -> int:
         out["offline"] = _offline(cfg, scenario, args.seed)
     _print(out)
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_output("--json", args.json, json.dumps(out, indent=2) + "\n")
     if args.record is not None:
         from hild.telemetry.ingest import write_rrd
 
-        write_rrd(args.record, rows, rig=cfg.rig.name)
+        with writing("--record", args.record):
+            write_rrd(args.record, rows, rig=cfg.rig.name)
         print(f"wrote {args.record}", file=sys.stderr)
     if args.recording is not None:
         from hild.commission.recording import Recording
 
         win = control_window(rows, report, cfg.loop.rate, cfg.loop.duration)
-        Recording.from_rows(win, source=f"hild sim {cfg.sim.scenario}", meta={"rig": cfg.rig.name}).write(
-            args.recording
-        )
+        rec = Recording.from_rows(win, source=f"hild sim {cfg.sim.scenario}", meta={"rig": cfg.rig.name})
+        with writing("--recording", args.recording):
+            rec.write(args.recording)
         print(f"wrote {args.recording}", file=sys.stderr)
     return daemon_exit_code(report)
 
@@ -194,7 +199,7 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     if args.can_log is not None and args.can_log.suffix not in (".log", ".asc", ".blf", ".csv", ".trc"):
         raise ConfigError(f"--can-log {args.can_log}: use a .log path (candump format)")
     check_output("--can-log", args.can_log)
-    check_output("--json", args.json)
+    check_output("--json", args.json, stdout=True)
     check_output("--record", args.record, (".rrd",))
     if args.record is not None:
         extras.require("--record", "view", ("rerun",))
@@ -228,7 +233,10 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     sim_telemetry.check_options(args)
     for section, values in sim_telemetry.overrides(args).items():
         overrides.setdefault(section, {}).update(values)
-    cfg = load_config(args.config, {k: v for k, v in overrides.items() if v})
+    # hild sim's own virtual bus starts tracking by itself unless its config says otherwise (the model's
+    # default is off: a rig moves only on an operator's start)
+    given = {k: v for k, v in overrides.items() if v}
+    cfg = load_config(args.config, given, defaults={"reference": {"autostart": True}})
     if cfg.loop.duration <= 0 and args.program is None and not args.ctl:
         raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration, --program, --ctl)")
     where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"

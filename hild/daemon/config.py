@@ -11,8 +11,11 @@ section is the driver's own :class:`drivers.can_config.CanConfig` and ``[telemet
 :class:`hild.telemetry.config.TelemetrySection`. Every float is finite. Safety on every path:
 
 * an empty config runs on the in-process ``virtual`` bus (the driver's default interface): nothing reaches a
-  real bus unless the config names it, and a config that does (``interface = "socketcan"``) must name the rig's
-  own limits, :data:`RIG_LIMITS` of ``[safety]`` (no default envelope on a real cylinder);
+  real bus unless the config names it, and a config that does (any interface but ``virtual``: socketcan, pcan,
+  kvaser, slcan, gs_usb, vector, serial, socketcand, udp_multicast...) must name the rig's own limits,
+  :data:`RIG_LIMITS` of ``[safety]`` (no default envelope on a real cylinder) and a ``safety.fault_file``
+  (:func:`hild.app.startup.check_latch_named`), and may not set ``reference.autostart = true``;
+* ``reference.autostart`` is off unless a config sets it (``hild sim`` turns it on for its own virtual bus);
 * every count of cycles is at most :data:`MAX_CYCLES` (10 minutes at 10 kHz: a longer trip or window is a
   check switched off), ``stale_cycles`` at most 1000, ``overrun_streak_trip`` and ``send_failures`` at most
   100,000, ``e2e_window`` at most 1,000,000 (it is a ring of that many entries) and ``e2e_errors`` at most
@@ -28,16 +31,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from drivers.can_config import CanConfig
 from drivers.config_model import field_table, problems, unit
 from hild import paths
 from hild.errors import ConfigError
+from hild.host.runstate import lock_file_of, run_file_of
 from hild.model import controllers
 from hild.model.gains import GainSet, load_gains
 from hild.model.scenario import Scenario, load_scenario
-from hild.tables import Section, fail, load_toml
+from hild.tables import Section, fail, load_toml_bytes
 from hild.telemetry.config import TelemetryConfig, TelemetrySection
 from hild.telemetry.remote import RemoteConfig, RemoteSection, with_remote
 
@@ -45,13 +49,37 @@ from hild.telemetry.remote import RemoteConfig, RemoteSection, with_remote
 #: spinning thread under the normal policy uses up its share and is preempted: more overruns, not fewer).
 WAIT_STRATEGIES = ("auto", "sleep", "sleep+spin", "spin")
 EMULATOR_MODES = ("lockstep", "thread")
-#: Limits a config on a real bus (``[can] interface = "socketcan"``) must name itself: no default envelope
-#: for a cylinder with 10 MPa behind it.
+#: The one python-can interface that is not a rig: the in-process bus. Every other (socketcan, pcan, kvaser,
+#: slcan, gs_usb, vector, serial, socketcand, udp_multicast...) reaches frames outside the process.
+VIRTUAL_INTERFACE = "virtual"
+#: Limits a config on a real bus (any ``[can] interface`` but ``virtual``) must name itself: no default
+#: envelope for a cylinder with 10 MPa behind it.
 RIG_LIMITS = ("position_min", "position_max", "pressure_max", "command_limit", "command_rate_limit", "following_error")
+
+#: Longest name (rig, scenario, gains, trajectory, controller) and free text a config holds [characters].
+MAX_NAME_CHARS = 64
+MAX_TEXT_CHARS = 1024
+#: Longest path a config names [characters] (PATH_MAX).
+MAX_PATH_CHARS = 4096
+
+#: ``[safety]`` keys with a bound from the plant and the loop (:func:`physics_problems`) that ``safety.override``
+#: may lift: the rig engineer lists a key there to take responsibility for a value past its bound.
+OVERRIDABLE = (
+    "pressure_max", "following_error", "following_error_cycles", "saturation_cycles", "amp_status_timeout",
+    "command_rate_limit",
+)  # fmt: skip
+#: Longest time a confirmation (following error, saturation) or the amplifier's status may take on a rig [s].
+MAX_CONFIRM_S = 1.0
+MAX_STATUS_TIMEOUT_S = 1.0
 
 #: Upper bound of every count of cycles: 10 minutes at the highest loop rate (10 kHz), 100 minutes at 1 kHz. A
 #: trip or a window longer than that switches the check off in all but name.
 MAX_CYCLES = 6_000_000
+
+
+def is_real_bus(interface: str) -> bool:
+    """Whether frames on ``interface`` leave the process: every python-can interface but ``virtual``."""
+    return interface != VIRTUAL_INTERFACE
 
 
 def _cycles(default: int, description: str, le: int = MAX_CYCLES) -> Any:
@@ -61,8 +89,11 @@ def _cycles(default: int, description: str, le: int = MAX_CYCLES) -> Any:
 class RigConfig(Section):
     """``[rig]``."""
 
-    name: str = Field("rig", description="the rig's name: [A-Za-z0-9_-], the <rig> of every telemetry key")
-    description: str = Field("", description="free text")
+    name: str = Field(
+        "rig", max_length=MAX_NAME_CHARS,
+        description="the rig's name: [A-Za-z0-9_-], at most 64 characters, the <rig> of every telemetry key",
+    )  # fmt: skip
+    description: str = Field("", max_length=MAX_TEXT_CHARS, description="free text (at most 1024 characters)")
     runs_dir: str = Field(
         "", max_length=4096,
         description="where every program run is recorded (Parquet, program file, digests); empty: not recorded",
@@ -118,17 +149,24 @@ class ControlConfig(Section):
     controller: Literal[controllers.NAMES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
         "eso-bsmc", description="the control law"
     )
-    gains: str = Field("tuned", description="gain set: shipped name or path")
-    model: str = Field("realistic", description="scenario (name or path) whose [nominal] is the model")
+    gains: str = Field("tuned", max_length=MAX_PATH_CHARS, description="gain set: shipped name or path")
+    model: str = Field(
+        "realistic", max_length=MAX_PATH_CHARS, description="scenario (name or path) whose [nominal] is the model"
+    )
 
 
 class ReferenceConfig(Section):
     """``[reference]``."""
 
-    scenario: str = Field("realistic", description="scenario (name or path) defining the trajectories")
-    trajectory: str = Field("sine", description="trajectory of that scenario")
+    scenario: str = Field(
+        "realistic", max_length=MAX_PATH_CHARS, description="scenario (name or path) defining the trajectories"
+    )
+    trajectory: str = Field("sine", max_length=MAX_NAME_CHARS, description="trajectory of that scenario")
     soft_start: float = Field(1.0, ge=0.0, le=60.0, description="ramp-in time", json_schema_extra=unit("s"))
-    autostart: bool = Field(True, description="go ACTIVE when READY, without a start command")
+    autostart: bool = Field(
+        False, description="go ACTIVE when READY, without a start command (refused on a real bus; hild sim's "
+        "virtual bus has it on unless its config says otherwise)",
+    )  # fmt: skip
     offset: float = Field(0.0, ge=-0.5, le=0.5, description="added to the trajectory", json_schema_extra=unit("m"))
 
 
@@ -169,7 +207,43 @@ class SafetyConfig(Section):
         2.0, ge=1.0, le=100.0, description="multiplies the nominal plant's fastest velocity and pressure rate "
         "into the bounds a sample's change is checked against", json_schema_extra=unit("x"),
     )  # fmt: skip
-    fault_file: str = Field("", description="path that keeps a fault latched across restarts (empty: none)")
+    fault_file: str = Field(
+        "", max_length=MAX_PATH_CHARS, description="path that keeps a fault latched across restarts (empty: none)"
+    )
+
+    override: list[Literal[OVERRIDABLE]] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        default_factory=list,
+        max_length=len(OVERRIDABLE),
+        description="keys past their physical bound (pressure_max above the supply, following_error above "
+        "half the stroke, the cycles above 1 s, amp_status_timeout above 1 s, command_rate_limit above the full "
+        "range in one cycle) that the rig engineer takes responsibility for; logged at start as a WARNING",
+    )
+
+    @field_validator("override")
+    @classmethod
+    def _unique(cls, value: list[str]) -> list[str]:
+        if len(set(value)) != len(value):
+            raise ValueError("names a key twice")
+        return value
+
+    @field_validator("fault_file")
+    @classmethod
+    def _not_the_lock_or_run_file(cls, value: str) -> str:
+        """The latch is its own file: named like the instance lock (``*.lock``) or the run file beside it, it
+        would be held locked for good (always latched) and a reset would unlink the lock or the run record."""
+        if not value:
+            return value
+        path = Path(value)
+        for what, other, suffix in (
+            ("instance lock", lock_file_of(value), ".lock"),
+            ("run file", run_file_of(value), ".run"),
+        ):
+            if path.suffix == suffix or path == other:
+                raise ValueError(
+                    f"is the name of the daemon's {what} beside the latch ({other}): a latch of that name would be "
+                    f"that file; name it <rig>.fault"
+                )
+        return value
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
@@ -187,7 +261,9 @@ class SafetyConfig(Section):
 class SimConfig(Section):
     """``[sim]``: the emulated plant of ``hild sim`` and ``hild-sim``."""
 
-    scenario: str = Field("realistic", description="scenario (name or path) of the emulated plant")
+    scenario: str = Field(
+        "realistic", max_length=MAX_PATH_CHARS, description="scenario (name or path) of the emulated plant"
+    )
     emulator: Literal[EMULATOR_MODES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
         "lockstep", description="how the embedded emulator runs"
     )
@@ -212,12 +288,16 @@ class ConfigFile(Section):
 
     @model_validator(mode="after")
     def _rig_names_its_limits(self) -> Self:
-        if self.can.interface == "socketcan":
+        if is_real_bus(self.can.interface):
+            where = f"can.interface = {self.can.interface!r} (a real bus)"
             missing = [k for k in RIG_LIMITS if k not in self.safety.model_fields_set]
             if missing:
+                named = ", ".join("safety." + k for k in missing)
+                raise ValueError(f"{where} needs the rig's own limits: missing {named}")
+            if self.reference.autostart:
                 raise ValueError(
-                    f"can.interface = 'socketcan' (a real bus) needs the rig's own limits: "
-                    f"missing {', '.join('safety.' + k for k in missing)}"
+                    f"reference.autostart = true is refused with {where}: the axis moves only on an operator's "
+                    "start (hild ctl start); set autostart = false"
                 )
         return self
 
@@ -256,9 +336,25 @@ class DaemonConfig:
         k = self.safety.plausibility_margin
         return v_max * k, p_rate * k
 
+    def overridden(self) -> list[str]:
+        """One line per key of ``safety.override``, with its value and the bound it lifts: logged as a WARNING at
+        start and shown by ``hild check-config``."""
+        raw = ConfigFile(can=self.can, loop=self.loop, safety=self.safety, control=self.control)
+        bounds = {k: (v, b, u) for k, v, b, u, _, _ in physical_bounds(raw, float(self.model.nominal.P_s))}
+        lines = []
+        for key in self.safety.override:
+            value, bound, unit_ = bounds[key]
+            past = "past" if value > bound else "within"
+            lines.append(
+                f"safety.override: safety.{key} = {_fmt(value)} {unit_} ({past} its bound {_fmt(bound)} {unit_}) "
+                "on the rig engineer's responsibility"
+            )
+        return lines
+
     def summary(self) -> dict[str, Any]:
         """What the daemon reports about its config (status queries, start-up log)."""
         return {
+            "overrides": self.overridden(),
             "source": self.source,
             "rig": self.rig.name,
             "rate_hz": self.loop.rate,
@@ -276,12 +372,66 @@ class DaemonConfig:
         }
 
 
-def load_config(path: str | os.PathLike[str], overrides: dict[str, dict[str, Any]] | None = None) -> DaemonConfig:
+def physical_bounds(f: ConfigFile, p_s: float) -> list[tuple[str, float, float, str, str, bool]]:
+    """The bounds the plant and the loop put on ``[safety]``: (key, value, bound, unit, why, everywhere). A
+    limit past its bound is a check switched off in all but name: it can never trip, or trips only after the
+    axis has gone where the check was to keep it from going. ``everywhere``: physical on any bus, not only on a
+    rig's (the others keep a virtual config's behaviour)."""
+    s, rate = f.safety, f.loop.rate
+    cycles_1s = round(rate * MAX_CONFIRM_S)
+    return [
+        ("pressure_max", s.pressure_max, p_s, "Pa",
+         f"the supply pressure P_s of control.model = {f.control.model!r}: a chamber fed from the supply "
+         "reaches no more (a load that drives one past it is the rig engineer's to allow)", True),
+        ("following_error", s.following_error, (s.position_max - s.position_min) / 2, "m",
+         "half the stroke safety.position_min..position_max: a larger error never trips before the axis "
+         "is at the other half from its reference", False),
+        ("following_error_cycles", s.following_error_cycles, cycles_1s, "cycles",
+         f"{MAX_CONFIRM_S:g} s at loop.rate = {rate:g} Hz: a longer confirmation lets a runaway travel on", False),
+        ("saturation_cycles", s.saturation_cycles, cycles_1s, "cycles",
+         f"{MAX_CONFIRM_S:g} s at loop.rate = {rate:g} Hz: a longer saturation is a lost loop", False),
+        ("amp_status_timeout", s.amp_status_timeout, MAX_STATUS_TIMEOUT_S, "s",
+         "the amplifier reports every few ms: a second without its status is a lost amplifier", False),
+        ("command_rate_limit", s.command_rate_limit, 2.0 * s.command_limit * rate, "V/s",
+         f"the full command range (2 x safety.command_limit) in one cycle at loop.rate = {rate:g} Hz: a larger "
+         "slew limit never limits a step", False),
+    ]  # fmt: skip
+
+
+def _fmt(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+def physics_problems(f: ConfigFile, p_s: float) -> list[str]:
+    """One line per ``[safety]`` key past its :func:`physical_bounds` (on a real bus; ``pressure_max``
+    everywhere), unless ``safety.override`` lists it."""
+    real = is_real_bus(f.can.interface)
+    lines = []
+    for key, value, bound, unit_, why, everywhere in physical_bounds(f, p_s):
+        if value > bound and (real or everywhere) and key not in f.safety.override:
+            lines.append(
+                f"safety.{key} = {_fmt(value)} {unit_}: above its bound {_fmt(bound)} {unit_}, {why}; "
+                "a rig that needs more lists it in safety.override"
+            )
+    return lines
+
+
+def load_config(
+    path: str | os.PathLike[str],
+    overrides: dict[str, dict[str, Any]] | None = None,
+    defaults: dict[str, dict[str, Any]] | None = None,
+) -> DaemonConfig:
     """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
-    options) are applied to the raw table before validation, so they are checked like the file itself."""
-    p = paths.resolve(str(path), "", what="config") if not Path(path).is_file() else Path(path)
-    raw = load_toml(p)
-    digest = hashlib.sha256(p.read_bytes()).hexdigest()
+    options) are applied to the raw table before validation, so they are checked like the file itself;
+    ``defaults`` (the same form) only fill keys the file leaves out (``hild sim``'s autostart)."""
+    p = paths.resolve(str(path), "", what="config") if not Path(path).exists() else Path(path)
+    raw, data = load_toml_bytes(p, what="daemon config")
+    digest = hashlib.sha256(data).hexdigest()
+    for section, values in (defaults or {}).items():
+        table = raw.setdefault(section, {})
+        if isinstance(table, dict):
+            for key, value in values.items():
+                table.setdefault(key, value)
     for section, values in (overrides or {}).items():
         raw.setdefault(section, {})
         if not isinstance(raw[section], dict):
@@ -310,8 +460,10 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
     can_cfg = f.can
     if can_cfg.dbc is None:
         can_cfg = can_cfg.model_copy(update={"dbc": paths.config_dir() / "hild.dbc"})
-    if can_cfg.dbc is None or not can_cfg.dbc.is_file():
+    if can_cfg.dbc is None or not can_cfg.dbc.exists():
         problems_.append(f"can.dbc = {str(can_cfg.dbc)!r}: no such file")
+    elif not can_cfg.dbc.is_file():
+        problems_.append(f"can.dbc = {str(can_cfg.dbc)!r}: not a regular file (a DBC must be one)")
     ncpu = os.cpu_count() or 1
     for cpu in f.realtime.cpus:
         if cpu >= ncpu:
@@ -346,6 +498,8 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
                     f"{r.offset - peak:+.4f}..{r.offset + peak:+.4f} m,"
                     f" outside safety.position_min/max = {lo}..{hi} m"
                 )
+    if model is not None:
+        problems_.extend(physics_problems(f, float(model.nominal.P_s)))
     tel_cfg = None
     try:
         tel_cfg = TelemetryConfig.model_validate({**f.telemetry.model_dump(), "rig": f.rig.name})
