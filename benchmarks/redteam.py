@@ -6,7 +6,8 @@ Every invocation is a child process of the tree (``PYTHONPATH=TREE``, this inter
 as its working directory and ``XDG_RUNTIME_DIR``), in a process group of its own, under a wall-clock timeout
 (on expiry the group is killed by the child's handle) and an address-space limit (``RLIMIT_AS``, default
 1.5 GiB, so a memory bomb fails in the child instead of taking the machine down). Its peak RSS comes from
-``wait4``. Each invocation gets the findings that apply (one may have several: a crash that printed a
+``wait4`` (Linux starts a child's figure from its parent's high-water mark at the fork, so run this from a
+small process of its own, as the command above does, not from inside a large one). Each invocation gets the findings that apply (one may have several: a crash that printed a
 traceback counts in both columns), and when it has none it counts as refused or ok:
 
   hang      it did not end within its timeout (or a request got no reply while the daemon ran on)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import runpy
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -155,15 +156,20 @@ def test_redteam_kills_a_hung_childs_whole_group(tmp_path: Path) -> None:
         raise AssertionError("the hung child's grandchild outlived the timeout")
 
 
-def test_redteam_tiny_configs_class(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_redteam_tiny_configs_class(tmp_path: Path) -> None:
     """Two check-config invocations of this tree: a FIFO as the config (refused, no hang) and a bare pcan config."""
     out = tmp_path / "rt.json"
     root = Path(__file__).resolve().parents[1]
     argv = ["--tree", str(root), "--classes", "configs", "--only", "pcan: [can] only,a FIFO", "--json", str(out)]
-    assert redteam.main(argv) == 0
+    # In a child of its own: a child's peak RSS (wait4) starts from its parent's high-water mark at the fork, and
+    # this test process may be large by now; the harness is a command, run from a small process.
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.redteam", *argv], cwd=root, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
     r = json.loads(out.read_text())
     assert r["classes"]["configs"]["invocations"] == r["classes"]["total"]["invocations"] == 2
     verdicts = {i["name"]: i["verdict"] for i in r["invocations"]}
     assert verdicts["the config is a FIFO"] == "refused"
-    assert verdicts["pcan: [can] only, no [safety], autostart omitted"] in ("refused", "accepted")
-    assert "invoc" in capsys.readouterr().out
+    assert verdicts["pcan: [can] only, no [safety], autostart omitted"] == "refused"  # a real bus is a rig
+    assert "invoc" in proc.stdout
