@@ -317,15 +317,25 @@ _FILE_KINDS = (
 )  # fmt: skip
 
 
-def read_bounded(path: str | os.PathLike[str], *, max_bytes: int = MAX_FILE_BYTES, what: str = "file") -> bytes:
+def read_bounded(
+    path: str | os.PathLike[str],
+    *,
+    max_bytes: int = MAX_FILE_BYTES,
+    what: str = "file",
+    shown: str = "",
+    nofollow: bool = False,
+) -> bytes:
     """The bytes of the regular file ``path``, at most ``max_bytes`` of them; else :class:`InputFileError`
     naming the file, what it is and the bound. Opened with ``O_NONBLOCK`` (opening a FIFO does not wait for a
-    writer) and checked with ``fstat`` on the open descriptor, so that what is checked is what is read."""
-    p = os.fspath(path)
+    writer) and checked with ``fstat`` on the open descriptor, so that what is checked is what is read.
+    ``shown``: the name messages give the file (default its path), e.g. as a request named it; ``nofollow``: a
+    symbolic link as the last part of the path is refused (for files confined to a folder by their real path)."""
+    p = shown or os.fspath(path)
+    flags = os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC | (os.O_NOFOLLOW if nofollow else 0)
     try:
-        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+        fd = os.open(path, flags)
     except FileNotFoundError as err:
-        raise InputFileError(f"{p}: no such file") from err
+        raise InputFileError(f"{p}: no such {what}") from err
     except OSError as err:
         raise InputFileError(f"{p}: cannot be read: {err.strerror}") from err
     try:
@@ -461,13 +471,16 @@ def read_toml(
     what: str = "TOML file",
     max_depth: int = MAX_TOML_DEPTH,
     max_key_parts: int = MAX_TOML_KEY_PARTS,
+    shown: str = "",
+    nofollow: bool = False,
 ) -> dict[str, Any]:
-    """The table of the TOML file ``path``, read with :func:`read_bounded` and pre-scanned with
-    :func:`prescan_toml` before ``tomllib`` parses it; :class:`InputFileError` naming the file otherwise (a
-    missing, non-regular, oversized, deeply nested, non-UTF-8 or malformed file). Errors never quote the file."""
-    p = os.fspath(path)
-    return parse_toml(read_bounded(p, max_bytes=max_bytes, what=what), p, max_depth=max_depth,
-                      max_key_parts=max_key_parts)  # fmt: skip
+    """The table of the TOML file ``path``, read with :func:`read_bounded` (``shown``, ``nofollow`` as there) and
+    pre-scanned with :func:`prescan_toml` before ``tomllib`` parses it; :class:`InputFileError` naming the file
+    otherwise (a missing, non-regular, oversized, deeply nested, non-UTF-8 or malformed file). Errors never quote
+    the file."""
+    p = shown or os.fspath(path)
+    data = read_bounded(path, max_bytes=max_bytes, what=what, shown=p, nofollow=nofollow)
+    return parse_toml(data, p, max_depth=max_depth, max_key_parts=max_key_parts)
 
 
 def parse_toml(

@@ -128,7 +128,7 @@ def test_model_file_round_trips_and_scenarios_read_it(
 
 
 def test_scenario_names_a_bad_nominal_file(tmp_path: Path) -> None:
-    with pytest.raises(ScenarioError, match=r"scenario.nominal_file: .*missing.toml: no such file"):
+    with pytest.raises(ScenarioError, match=r"scenario.nominal_file: .*missing.toml: no such .*file"):
         scenario_from_dict({"scenario": {"name": "x", "nominal_file": str(tmp_path / "missing.toml")}})
     bad = tmp_path / "bad.toml"
     bad.write_text("[nominal]\nm = -3.0\n")

@@ -26,7 +26,8 @@ from hild.model.program import (
     program_limits,
     read_drive,
 )
-from hild.tomlio import read_bounded, toml_prescan
+from drivers.config_model import prescan_toml, read_bounded
+from drivers.errors import InputFileError
 from tests.daemon_support import sim_config
 
 SECRET = "root:*:19000:0:99999:7:::SECRET-TOKEN"
@@ -64,16 +65,16 @@ def test_hostile_program_files_are_refused_naming_the_problem_and_never_their_te
     (d / "dotted.toml").write_text(HEAD + "a" + ".a" * 20_000 + " = 1\n")
 
     assert "not UTF-8 text" in _refused(d, "garbage")
-    assert "not UTF-8 text (at byte" in _refused(d, "latin1")
+    assert "not UTF-8 text (byte 0x" in _refused(d, "latin1")
     assert "not valid TOML" in _refused(d, "invalid")
-    assert "2097152 bytes, above the bound of 1048576 bytes" in _refused(d, "huge")
-    assert "is a FIFO: expected a regular file" in _refused(d, "fifo")  # at once: O_NONBLOCK, fstat
-    assert "is a directory: expected a regular file" in _refused(d, "adir")
+    assert "2097152 bytes, more than the 1048576-byte bound of a program file" in _refused(d, "huge")
+    assert "is a FIFO, not a program file" in _refused(d, "fifo")  # at once: O_NONBLOCK, fstat
+    assert "is a directory, not a program file" in _refused(d, "adir")
     for name in ("link", "dev", "../outside.toml", str(tmp_path / "outside.toml"), "/etc/shadow",
                  "/proc/self/environ", "../../../../etc/passwd", "/dev/zero"):  # fmt: skip
         assert "is outside the program folder (rig.programs_dir" in _refused(d, name), name
-    assert "nested deeper than 32" in _refused(d, "deep")
-    assert "more than 32 dotted-key parts on one line" in _refused(d, "dotted")
+    assert "nested more than 32 deep" in _refused(d, "deep")
+    assert "a dotted key of more than 16 parts" in _refused(d, "dotted")
     assert "no such program file" in _refused(d, "nonesuch")
 
 
@@ -124,11 +125,11 @@ def test_hostile_drive_files_are_refused_naming_the_file_as_given_and_never_thei
         assert f"drive file {name!r}" in msg and expected in msg, (name, msg)
     os.mkfifo(d / "fifo.csv")
     _drive_program(d, "fifo.csv")
-    assert "is a FIFO: expected a regular file" in _refused(d, "drv")
+    assert "is a FIFO, not a drive file" in _refused(d, "drv")
     with open(d / "huge.csv", "wb") as f:
         f.truncate(65 * 1024 * 1024)
     _drive_program(d, "huge.csv")
-    assert "68157440 bytes, above the bound of 67108864 bytes" in _refused(d, "drv")
+    assert "68157440 bytes, more than the 67108864-byte bound of a drive file" in _refused(d, "drv")
     (d / "zero.csv").symlink_to("/dev/zero")
     for name in ("/etc/shadow", "/proc/self/environ", "/dev/zero", "/dev/urandom", "zero.csv", "../../x.csv"):
         _drive_program(d, name)
@@ -137,19 +138,20 @@ def test_hostile_drive_files_are_refused_naming_the_file_as_given_and_never_thei
 
 def test_devices_fifos_and_growing_files_are_refused_by_the_bounded_reader_itself(tmp_path: Path) -> None:
     for dev, kind in (("/dev/zero", "a character device"), ("/dev/urandom", "a character device")):
-        with pytest.raises(ConfigError, match=f"is {kind}: expected a regular file"):
-            read_bounded(dev, 1024)
+        with pytest.raises(InputFileError, match=f"is {kind}, not a file"):
+            read_bounded(dev, max_bytes=1024)
     with pytest.raises(ProgramError, match="is a character device"):
         read_drive("/dev/zero", shown="/dev/zero")  # unconfined (library use): still bounded
     os.mkfifo(tmp_path / "f")
-    with pytest.raises(ConfigError, match="is a FIFO"):
-        read_bounded(tmp_path / "f", 1024)
+    with pytest.raises(InputFileError, match="is a FIFO"):
+        read_bounded(tmp_path / "f", max_bytes=1024)
     (tmp_path / "real").write_text("x")
     (tmp_path / "sym").symlink_to(tmp_path / "real")
-    with pytest.raises(ConfigError, match="cannot be opened"):  # O_NOFOLLOW on the last part
-        read_bounded(tmp_path / "sym", 1024)
-    assert toml_prescan(b'a = "' + b"[" * 40 + b'" # ' + b"." * 40 + b"\n") == ""  # in a string, a comment
-    assert toml_prescan(b"x = [1.5, 2.25, 3.125]\n" * 10) == ""
+    assert read_bounded(tmp_path / "sym", max_bytes=1024) == b"x"  # a config may be a link
+    with pytest.raises(InputFileError, match="cannot be read"):  # O_NOFOLLOW on the last part
+        read_bounded(tmp_path / "sym", max_bytes=1024, nofollow=True)
+    assert prescan_toml('a = "' + "[" * 40 + '" # ' + "." * 40 + "\n") == ""  # in a string, a comment
+    assert prescan_toml("x = [1.5, 2.25, 3.125]\n" * 10) == ""
 
 
 def test_the_program_folders_default_to_the_shipped_ones_on_the_virtual_bus_and_a_documented_one_on_a_rig() -> None:

@@ -37,13 +37,14 @@ from pathlib import Path
 from typing import Any
 
 from hild import paths
+from drivers.config_model import read_bounded
+from drivers.errors import InputFileError
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError, ExcitationError, ProgramError, ProgramLimitError
 from hild.model.envelope import Limits
 from hild.model.params import PlantParams
 from hild.model.program import MAX_PROGRAM_BYTES, check_program, load_program, program_limits
-from hild.tomlio import read_bounded
 
 #: The checking process's address space [bytes]: "no process past 1 GB". The worker's imports (numpy,
 #: scipy, pydantic) take some 300 MB of it; the check samples in blocks and the drive tables are bounded, so a
@@ -305,7 +306,12 @@ def _check(job: _Job) -> ProgramRun:
     check_program(ref, job.limits, job.nominal, job.rate)
     text = b""
     if not program.source.startswith("<"):  # what the run record keeps; the digest is of these bytes
-        text = read_bounded(program.source, MAX_PROGRAM_BYTES, what="program file", shown=job.name)
+        try:
+            text = read_bounded(
+                program.source, max_bytes=MAX_PROGRAM_BYTES, what="program file", shown=job.name, nofollow=True
+            )
+        except InputFileError as err:
+            raise ProgramError(str(err)) from err
     return ProgramRun(
         program.name,
         ref,

@@ -27,6 +27,7 @@ import logging
 import os
 import queue
 import re
+import stat
 import threading
 import time
 from pathlib import Path
@@ -39,7 +40,6 @@ from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
 from hild.model.program import MAX_DRIVE_BYTES
-from hild.tomlio import copy_bounded
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, rows_to_array
 
@@ -189,7 +189,7 @@ class RunRecorder:
             copy = base.with_name(f"{base.name}.drive{k}{Path(path).suffix}")
             got: list[str] = []
             try:
-                _atomic(copy, lambda p, path=path, got=got: got.append(copy_bounded(path, p, MAX_DRIVE_BYTES)))
+                _atomic(copy, lambda p, path=path, got=got: got.append(_copy_bounded(path, p, MAX_DRIVE_BYTES)))
             except ConfigError as err:
                 why = str(err)
             else:
@@ -234,3 +234,32 @@ def _atomic(path: Path, write: Any) -> None:
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+
+
+def _copy_bounded(path: str | os.PathLike[str], dest: str | os.PathLike[str], max_bytes: int) -> str:
+    """Copy the regular file ``path`` (at most ``max_bytes``) to ``dest`` a megabyte at a time, the GIL released
+    in every read, write and hash of a chunk; returns the sha256 of what was copied. :class:`ConfigError` as
+    :func:`read_bounded` otherwise (``dest`` then may hold part of the file: the caller removes it)."""
+    flags = os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NOCTTY", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be opened: {err.strerror or type(err).__name__}") from err
+    digest = hashlib.sha256()
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:
+            raise ConfigError(f"{path}: not a regular file of at most {max_bytes} bytes")
+        got = 0
+        with open(dest, "wb") as out:
+            while chunk := os.read(fd, 1 << 20):
+                got += len(chunk)
+                if got > max_bytes:
+                    raise ConfigError(f"{path}: grew past the bound of {max_bytes} bytes while it was copied")
+                digest.update(chunk)
+                out.write(chunk)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be copied: {err.strerror or type(err).__name__}") from err
+    finally:
+        os.close(fd)
+    return digest.hexdigest()

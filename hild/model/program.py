@@ -1,7 +1,7 @@
 """Test programs: a sequence of segments played as one reference, checked before it is armed.
 
 A program is a TOML file (the shipped ones in ``configs/programs/``; a daemon reads only its ``[rig]
-programs_dir`` and ``drive_dir``, :func:`load_program` with a folder; the file read bounded, :mod:`hild.tomlio`)::
+programs_dir`` and ``drive_dir``, :func:`load_program` with a folder; the file read bounded, :func:`drivers.config_model.read_bounded`)::
 
     [program]
     name = "demo"
@@ -86,6 +86,8 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from drivers.config_model import read_bounded, read_toml
+from drivers.errors import InputFileError
 from hild import paths
 from hild.errors import ConfigError, ProgramError, ProgramLimitError
 from hild.model.envelope import (
@@ -100,7 +102,6 @@ from hild.model.envelope import (
 )
 from hild.model.params import PlantParams
 from hild.model.trajectories import Chirp, MultiSine, Ref, Sine, Square, Trajectory, _smoothstep7
-from hild.tomlio import read_bounded, read_toml_bounded
 
 #: Segments in one list (the program's, or a repeat block's).
 MAX_SEGMENTS = 64
@@ -408,8 +409,8 @@ def read_drive(path: str | Path, shown: str = "") -> DriveSeries:
     p = Path(path)
     name = shown or str(p)
     try:
-        data = read_bounded(p, MAX_DRIVE_BYTES, what="drive file", shown=name)
-    except ConfigError as err:
+        data = read_bounded(p, max_bytes=MAX_DRIVE_BYTES, what="drive file", shown=name, nofollow=True)
+    except InputFileError as err:
         raise ProgramError(str(err)) from err
     if p.suffix.lower() in (".parquet", ".pq"):
         t, y = _read_parquet(data, name)
@@ -1348,7 +1349,7 @@ def load_program(
     With ``programs_dir`` the program must lie in that folder (a relative path is relative to it) and its drive
     files in ``drive_dir`` (default: the same folder), their real paths compared, so ``..``, a symbolic link
     out of the folder or ``/etc/shadow`` are refused; without, a name is one of the shipped programs and a path
-    is read as given (library use). Either way files are read bounded (:mod:`hild.tomlio`): regular files
+    is read as given (library use). Either way files are read bounded (:func:`drivers.config_model.read_bounded`): regular files
     only, their size from the open descriptor. Messages name the program as given, never the file's text."""
     if not isinstance(name_or_path, str) or not 0 < len(name_or_path) <= 4096 or "\x00" in name_or_path:
         raise ProgramError("program: a name or a path of 1 to 4096 characters, without NUL")
@@ -1386,8 +1387,8 @@ def _read_toml(path: Path, shown: str = "") -> dict[str, Any]:
     """A program file's table, read bounded; a missing, unreadable, non-regular, oversized, non-UTF-8, too
     deeply nested or malformed file is a :class:`ProgramError`."""
     try:
-        return read_toml_bounded(path, MAX_PROGRAM_BYTES, what="program file", shown=shown or str(path))
-    except ConfigError as err:
+        return read_toml(path, max_bytes=MAX_PROGRAM_BYTES, what="program file", shown=shown, nofollow=True)
+    except InputFileError as err:
         raise ProgramError(str(err)) from err
 
 
