@@ -34,9 +34,9 @@ def test_hild_help_imports_no_heavy_dependency() -> None:
 
 
 def test_a_subcommand_parser_imports_that_subcommand_only() -> None:
-    """``hild simulate`` is offline: its parser brings numpy, scipy and the config models (pydantic), not the bus,
-    Zenoh or Rerun."""
-    assert _loaded_after("import hild.cli\nhild.cli.build_parser(load='simulate')") == ["numpy", "pydantic", "scipy"]
+    """``hild simulate`` is offline: its parser brings numpy and the config models (pydantic), not the bus, Zenoh
+    or Rerun, nor scipy (a law's observer design): the gains models load a law only for its section."""
+    assert _loaded_after("import hild.cli\nhild.cli.build_parser(load='simulate')") == ["numpy", "pydantic"]
 
 
 @pytest.mark.parametrize("name", list(COMMANDS))

@@ -156,7 +156,7 @@ def test_gains_are_written_by_a_toml_library_whatever_the_name() -> None:
 
 
 GAINS_FIELDS = [
-    (section, key, fld) for _, gains_cls, section in REGISTRY.values() for key, fld in gains_cls.model_fields.items()
+    (e.section, key, fld) for e in REGISTRY.values() for key, fld in e.gains.model_fields.items()
 ]
 
 

@@ -12,7 +12,9 @@ from hypothesis import strategies as st
 from hild.errors import ConfigError
 from hild.model import controllers
 from hild.model.controllers.backstepping import BacksteppingLaw
+from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
 from hild.model.controllers.observer import design
+from hild.model.controllers.pid import PID, PIDGains
 from hild.model.gains import GainSet
 from hild.model.ops import ARRAY, FLOAT
 from hild.model.params import PlantParams
@@ -23,7 +25,7 @@ NOMINAL = PlantParams()
 
 
 def _law(rho2: float = 0.8) -> BacksteppingLaw:
-    g = controllers.EsoBsmcGains(k1=80, k2=70, k3=60, omega_o1=100, omega_o2=600, mu2=1.5, eps2=0.05, delta2=rho2 / 1.5)
+    g = EsoBsmcGains(k1=80, k2=70, k3=60, omega_o1=100, omega_o2=600, mu2=1.5, eps2=0.05, delta2=rho2 / 1.5)
     return BacksteppingLaw(NOMINAL, g, FLOAT)
 
 
@@ -79,7 +81,7 @@ def test_eso_estimates_a_constant_load_exactly() -> None:
     from hild.model.plant import Plant
 
     ts = 1e-3
-    c = controllers.EsoBsmc(controllers.EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, ts)
+    c = EsoBsmc(EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, ts)
     p = Plant(NOMINAL)
     for _ in range(3000):
         u = c.step(p.y, p.p_l, 0.0, 0.0, 0.0, 0.0)
@@ -133,8 +135,8 @@ def test_array_controller_runs_the_same_law_as_the_scalar_one(name: str, tuned: 
 
 
 def test_pid_integrator_holds_while_saturated_in_the_direction_of_the_error() -> None:
-    g = controllers.PIDGains(kp=1e4, ki=1e5, kd=0.0)
-    c = controllers.PID(g, NOMINAL, 1e-3)
+    g = PIDGains(kp=1e4, ki=1e5, kd=0.0)
+    c = PID(g, NOMINAL, 1e-3)
     for _ in range(100):
         u = c.step(0.0, 0.0, 0.01, 0.0, 0.0, 0.0)  # 10 mm error: P alone saturates
     assert u == 10.0
@@ -146,15 +148,15 @@ def test_pid_integrator_holds_while_saturated_in_the_direction_of_the_error() ->
 
 
 def test_pid_derivative_acts_on_measurement_not_on_reference_steps() -> None:
-    c = controllers.PID(controllers.PIDGains(kp=0.0, ki=0.0, kd=5.0), NOMINAL, 1e-3)
+    c = PID(PIDGains(kp=0.0, ki=0.0, kd=5.0), NOMINAL, 1e-3)
     c.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     assert c.step(0.0, 0.0, 0.01, 0.0, 0.0, 0.0) == 0.0  # a reference step: no kick
     assert c.step(1e-4, 0.0, 0.01, 0.0, 0.0, 0.0) < 0.0  # moving up: damping pushes down
 
 
 def test_applied_command_feeds_the_pressure_observer() -> None:
-    a = controllers.EsoBsmc(controllers.EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, 1e-3)
-    b = controllers.EsoBsmc(controllers.EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, 1e-3)
+    a = EsoBsmc(EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, 1e-3)
+    b = EsoBsmc(EsoBsmcGains(80, 80, 80, 100, 600), NOMINAL, 1e-3)
     ua = a.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0)
     b.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0)
     b.applied(0.0)  # the supervisor sent null instead
@@ -224,7 +226,7 @@ def test_the_registry_is_lazy_and_names_the_known_laws_for_an_unknown_one() -> N
     with pytest.raises(ConfigError, match="unknown controller 'lqr': expected one of pid, backstepping, eso-bsmc"):
         controllers.make("lqr", None, NOMINAL, 1e-3)
     entry = controllers.REGISTRY["eso-bsmc"]
-    assert (entry.cls, entry.gains, entry.section) == (controllers.EsoBsmc, controllers.EsoBsmcGains, "eso_bsmc")
+    assert (entry.cls, entry.gains, entry.section) == (EsoBsmc, EsoBsmcGains, "eso_bsmc")
 
 
 def test_a_law_is_added_by_one_entry_and_bad_entries_are_refused_with_the_name() -> None:
@@ -238,7 +240,7 @@ def test_a_law_is_added_by_one_entry_and_bad_entries_are_refused_with_the_name()
             "bare": "hild.model.controllers.pid",
         }
     )
-    assert reg["pid2"].cls is controllers.PID and "pid2" in reg and len(reg) == 8
+    assert reg["pid2"].cls is PID and "pid2" in reg and len(reg) == 8
     with pytest.raises(ConfigError, match=r"controller 'nope': cannot load 'hild\.model\.controllers\.pid:Nope'"):
         reg["nope"]
     with pytest.raises(ConfigError, match="controller 'nomodule': cannot load"):

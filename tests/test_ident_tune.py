@@ -38,9 +38,10 @@ def test_plants_spread_within_the_wider_of_spread_and_interval() -> None:
 
 
 def test_k_sets_all_three_backstepping_gains() -> None:
-    g = set_gains(load_gains("tuned").for_controller("eso-bsmc"), {"k": 55.0, "omega_o1": 90.0})
+    space = controllers.REGISTRY["eso-bsmc"].search
+    g = set_gains(load_gains("tuned").for_controller("eso-bsmc"), space, {"k": 55.0, "omega_o1": 90.0})
     assert (g.k1, g.k2, g.k3, g.omega_o1) == (55.0, 55.0, 55.0, 90.0)
-    assert get_gain(g, "k") == 55.0
+    assert get_gain(g, space[0]) == 55.0
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +56,7 @@ def test_cost_is_deterministic_and_penalises_instability(small_tuner: Tuner) -> 
     again = small_tuner.evaluate(g0)
     assert small_tuner._cost(again) == pytest.approx(small_tuner.start_eval.cost, rel=1e-12)
     assert small_tuner.start_eval.unstable == 0 and small_tuner.start_eval.unstable_delayed == 0
-    wild = small_tuner.evaluate(set_gains(g0, {"omega_o1": 800.0}))  # the position ESO on 0.04 mm noise
+    wild = small_tuner.evaluate(set_gains(g0, small_tuner.space, {"omega_o1": 800.0}))  # the position ESO on 0.04 mm noise
     assert wild.unstable + wild.unstable_delayed > 0
     assert small_tuner._cost(wild) > small_tuner.start_eval.cost + 5.0
 

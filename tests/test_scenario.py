@@ -109,6 +109,11 @@ def test_gains_round_trip_and_errors(tmp_path: Path) -> None:
     f.write_text(gains_to_toml(g).replace("k1 = 80.0", "k1 = -80.0"))
     with pytest.raises(GainsError, match=r"eso_bsmc.k1 = -80.0: out of range, expected number in \(0, inf\] \[1/s\]"):
         load_gains(str(f))
-    f.write_text("[pid]\nkp = 1.0\nki = 1.0\nkd = 1.0\n")
-    with pytest.raises(GainsError, match=r"missing section\(s\) \[backstepping\], \[eso_bsmc\]"):
-        load_gains(str(f))
+    f.write_text("[pid]\nkp = 1.0\nki = 1.0\nkd = 1.0\n[esobsmc]\nk1 = 1.0\n")
+    with pytest.raises(GainsError, match=r"\[esobsmc\]: no controller has this section \(expected \[pid\], "):
+        load_gains(str(f))  # a typo never falls back to defaults
+    f.write_text("[pid]\nkp = 1.0\nki = 1.0\nkd = 1.0\n")  # a file holds the sections of the laws it tunes
+    assert load_gains(str(f)).for_controller("pid").kp == 1.0
+    with pytest.raises(GainsError, match=r"no \[eso_bsmc\] section for controller 'eso-bsmc', which declares no "
+                       r"default gains \(it needs k1, k2, k3, omega_o1, omega_o2\)"):  # fmt: skip
+        load_gains(str(f)).for_controller("eso-bsmc")

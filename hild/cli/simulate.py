@@ -52,7 +52,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="NAME|all",
         help="trajectory of the scenario, or 'all' (default: the scenario's own)",
     )
-    p.add_argument("--controller", default="all", choices=(*NAMES, "all"))
+    p.add_argument(
+        "--controller", default="all", choices=(*NAMES, "all"), help="all: every law the gain set has gains for"
+    )
     p.add_argument("--gains", default="tuned", metavar="tuned|paper|PATH", help="gain set (default: tuned)")
     p.add_argument(
         "--nominal",
@@ -141,7 +143,9 @@ def run(args: argparse.Namespace) -> int:
         nominal = load_nominal_file(args.nominal)
         scenarios = [sc.with_overrides(nominal=nominal) for sc in scenarios]
     gains = load_gains(args.gains)
-    ctrl_names = list(NAMES) if args.controller == "all" else [args.controller]
+    ctrl_names = gains.available() if args.controller == "all" else [args.controller]
+    for cname in ctrl_names:
+        gains.for_controller(cname)  # refused now, not after the first runs, if the set has no gains for it
     plan = []
     for sc in scenarios:
         rate = args.rate or sc.rate

@@ -22,9 +22,9 @@ from hild.cli.common import (
     fraction,
 )
 from hild.commission.model import load_model
-from hild.commission.tune import SEARCH, Tuner, TuneSpec, get_gain
+from hild.commission.tune import Tuner, TuneSpec, get_gain
 from hild.commission.tune_check import COLUMNS, Variant, check, monte_carlo_plants, tuning_scenario
-from hild.model.controllers import NAMES
+from hild.model.controllers import NAMES, REGISTRY
 from hild.model.gains import GainSet, gains_to_toml, load_gains
 from hild.model.report import table
 from hild.model.scenario import load_scenario
@@ -62,7 +62,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="MODEL.toml",
         help="model file from hild identify (default: tune on the scenario's nominal model)",
     )
-    p.add_argument("--controller", default="eso-bsmc", choices=(*NAMES, "all"))
+    p.add_argument(
+        "--controller",
+        default="eso-bsmc",
+        choices=(*NAMES, "all"),
+        help="all: every law with a SEARCH and gains in --gains",
+    )
     p.add_argument("--gains", default="tuned", metavar="NAME|PATH", help="starting (current) gains (default: tuned)")
     p.add_argument(
         "--trajectory",
@@ -148,7 +153,9 @@ def run(args: argparse.Namespace) -> int:
     tsc = tuning_scenario(sc, model)
     spread = sc.monte_carlo.spread if args.spread is None else args.spread
     start = load_gains(args.gains)
-    names = list(NAMES) if args.controller == "all" else [args.controller]
+    names = [n for n in start.available() if REGISTRY[n].search] if args.controller == "all" else [args.controller]
+    for cname in names:
+        start.for_controller(cname)  # refused before any tuning if the set has no gains for it
     tuned = dict(start.gains)
     lines: list[str] = []
     summary: dict[str, Any] = {}
@@ -168,8 +175,8 @@ def run(args: argparse.Namespace) -> int:
         wall = time.perf_counter() - t0
         tuned[cname] = best.gains
         gains_txt = ", ".join(
-            f"{n} {get_gain(start.for_controller(cname), n):.4g} -> {get_gain(best.gains, n):.4g}"
-            for n, _, _ in SEARCH[cname]
+            f"{p.name} {get_gain(start.for_controller(cname), p):.4g} -> {get_gain(best.gains, p):.4g}"
+            for p in REGISTRY[cname].search
         )
         lines.append(
             f"{cname}: cost {tuner.start_eval.cost:.3f} -> {best.cost:.3f} after {len(tuner.history)} "

@@ -16,6 +16,7 @@ import numpy as np
 
 from hild.commission.excitation import ExcitationProfile, OpenLoopCommand
 from hild.commission.recording import Recording
+from hild.errors import ConfigError
 from hild.model import controllers
 from hild.model.controllers.base import Controller
 from hild.model.gains import load_gains
@@ -30,13 +31,13 @@ Progress = Callable[[int, int], None]
 
 def safe_controller(name: str, gains: str, gain_scale: float, nominal: PlantParams, rate: float) -> Controller:
     """Controller ``name`` on the ``nominal`` model at ``rate`` [Hz], with the gains of gain set ``gains``
-    (name or path) scaled by ``gain_scale``: kp, ki, kd for the PID, k1, k2, k3 for the backstepping laws (the
-    observers keep their bandwidths)."""
+    (name or path), those the law declares in its ``SCALE`` (its loop gains: kp, ki, kd for the PID, k1, k2, k3
+    for the backstepping laws; the observers keep their bandwidths) multiplied by ``gain_scale``."""
+    scale = controllers.REGISTRY[name].scale
+    if not scale and gain_scale != 1.0:
+        raise ConfigError(f"gain_scale = {gain_scale!r}: controller {name!r} declares no SCALE; use 1")
     g = load_gains(gains).for_controller(name)
-    if name == "pid":
-        g = g.replace(kp=g.kp * gain_scale, ki=g.ki * gain_scale, kd=g.kd * gain_scale)
-    else:
-        g = g.replace(k1=g.k1 * gain_scale, k2=g.k2 * gain_scale, k3=g.k3 * gain_scale)
+    g = g.replace(**{k: getattr(g, k) * gain_scale for k in scale})
     return controllers.make(name, g, nominal, 1.0 / rate)
 
 

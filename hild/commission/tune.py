@@ -32,7 +32,9 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
+from hild.errors import ConfigError
 from hild.model import controllers
+from hild.model.controllers.base import Search
 from hild.model.ops import ARRAY
 from hild.model.params import PlantParams
 from hild.model.scenario import Scenario
@@ -40,12 +42,6 @@ from hild.model.simulate import LIMIT_CYCLE_MM, batch
 
 log = logging.getLogger(__name__)
 
-#: The gains the tuner moves, per controller: (name, lower bound, upper bound). "k" sets k1 = k2 = k3.
-SEARCH: dict[str, tuple[tuple[str, float, float], ...]] = {
-    "pid": (("kp", 20.0, 2e4), ("ki", 10.0, 1e6), ("kd", 1e-3, 100.0)),
-    "backstepping": (("k", 5.0, 1000.0), ("observer_bandwidth", 20.0, 3000.0)),
-    "eso-bsmc": (("k", 5.0, 1000.0), ("omega_o1", 10.0, 1000.0), ("omega_o2", 30.0, 5000.0)),
-}
 UNSTABLE_CAP = 100.0  # x the scale
 #: With the extra delay, oscillation above this fraction of the limit-cycle threshold costs (module doc).
 MARGIN = 0.5
@@ -88,18 +84,15 @@ class Evaluation:
     cost: float = math.nan
 
 
-def get_gain(g: Any, name: str) -> float:
-    return float(g.k1 if name == "k" else getattr(g, name))
+def get_gain(g: Any, p: Search) -> float:
+    """The value of search dimension ``p`` in gains ``g`` (its first gain)."""
+    return float(getattr(g, p.gains[0]))
 
 
-def set_gains(g: Any, values: dict[str, float]) -> Any:
-    changes: dict[str, float] = {}
-    for name, v in values.items():
-        if name == "k":
-            changes.update(k1=v, k2=v, k3=v)
-        else:
-            changes[name] = v
-    return g.replace(**changes)
+def set_gains(g: Any, space: tuple[Search, ...], values: dict[str, float]) -> Any:
+    """``g`` with the dimensions of ``space`` named in ``values`` set (each sets all of its gains)."""
+    by_name = {p.name: p for p in space}
+    return g.replace(**{k: v for name, v in values.items() for k in by_name[name].gains})
 
 
 def tuning_plants(
@@ -135,7 +128,10 @@ class Tuner:
         progress: Callable[[int, float], None] | None = None,
     ) -> None:
         self.sc, self.start, self.spec, self.plants = scenario, start, spec, plants
-        self.space = SEARCH[spec.controller]
+        self.space = controllers.REGISTRY[spec.controller].search
+        if not self.space:
+            raise ConfigError(f"controller {spec.controller!r} declares no SEARCH: nothing to tune")
+        self._log = np.array([p.log for p in self.space])
         self.progress = progress
         self.history: list[Evaluation] = []
         first = self.evaluate(start)
@@ -143,15 +139,19 @@ class Tuner:
         self.start_eval = first
 
     # -- parametrisation -------------------------------------------------------------------------------
+    # Each dimension is searched in log(value), or in the value itself if its Search says log=False.
     def x_of(self, g: Any) -> np.ndarray:
-        return np.log([get_gain(g, n) for n, _, _ in self.space])
+        v = np.array([get_gain(g, p) for p in self.space])
+        return np.where(self._log, np.log(np.where(self._log, v, 1.0)), v)
+
+    def _bound(self, i: int) -> np.ndarray:
+        return np.array([math.log(p[i]) if p.log else p[i] for p in self.space])
 
     def gains_of(self, x: np.ndarray) -> Any:
-        vals = {
-            n: float(np.exp(np.clip(xi, math.log(lo), math.log(hi))))
-            for (n, lo, hi), xi in zip(self.space, x, strict=True)
-        }
-        return set_gains(self.start, vals)
+        lo, hi = self._bound(1), self._bound(2)
+        xs = np.clip(x, lo, hi)
+        vals = {p.name: float(np.exp(xi) if p.log else xi) for p, xi in zip(self.space, xs, strict=True)}
+        return set_gains(self.start, self.space, vals)
 
     # -- evaluation ------------------------------------------------------------------------------------
     def _run(self, g: Any, trajectory: str, delay: int) -> Any:
@@ -209,15 +209,17 @@ class Tuner:
         return ev.cost
 
     def run(self) -> Evaluation:
-        """A coarse search along the uniform scaling of every gain (x2 steps while it improves), then
-        Nelder-Mead from the best point; returns the best evaluation (the start if nothing beat it)."""
+        """A coarse search along the uniform scaling of every log-searched gain (x2 steps while it improves),
+        then Nelder-Mead from the best point (its first simplex x1.6 on a log dimension, a tenth of the range on
+        a linear one); returns the best evaluation (the start if nothing beat it)."""
         x0 = self.x_of(self.start)
-        lo = np.array([math.log(b) for _, b, _ in self.space])
-        hi = np.array([math.log(b) for _, _, b in self.space])
+        lo, hi = self._bound(1), self._bound(2)
+        simplex_step = np.where(self._log, math.log(1.6), 0.1 * (hi - lo))
         best_x, best_c = x0, self.start_eval.cost
         budget = self.spec.evaluations
         for direction in (math.log(2.0), -math.log(2.0)):
             x = x0
+            direction = np.where(self._log, direction, 0.0)
             moved = False
             while len(self.history) < min(budget, max(2, budget // 3)):
                 x = np.clip(x + direction, lo, hi)
@@ -229,7 +231,7 @@ class Tuner:
                 break
         left = budget - len(self.history)
         if left > len(x0) + 1:
-            simplex = np.vstack([best_x] + [best_x + math.log(1.6) * np.eye(len(x0))[i] for i in range(len(x0))])
+            simplex = np.vstack([best_x] + [best_x + simplex_step[i] * np.eye(len(x0))[i] for i in range(len(x0))])
             minimize(
                 self.cost,
                 best_x,

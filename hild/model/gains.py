@@ -1,56 +1,86 @@
-"""Gain sets: one TOML file per set, one section per controller, SI units.
+"""Gain sets: one TOML file per set, one section per controller it tunes, SI units.
 
 Shipped: ``configs/gains/tuned.toml`` (the default, tuned on the realistic scenario) and
 ``configs/gains/paper.toml`` (the paper's Section 4 numbers read in SI). ``--gains NAME|PATH`` selects one.
+
+A file holds the sections of the laws it tunes (``[pid]``, ``[eso_bsmc]``: the law's name with ``-`` as ``_``).
+A law without a section runs on its declared default gains, with a warning naming the file; a law that
+declares none (a required gain: every shipped law, whose gains depend on the rig) is refused, naming the
+section. A section no registered law owns is refused (a typo never falls back to defaults).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import tomli_w
-from pydantic import Field, create_model
+from pydantic import ValidationError
 
-from drivers.config_model import unit_of
+from drivers.config_model import problems, unit_of
 from hild import paths
 from hild.errors import ConfigError, GainsError
-from hild.model.controllers import REGISTRY
-from hild.tables import Section, check, load_toml
+from hild.model.controllers import REGISTRY, section_of
+from hild.tables import fail, load_toml
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class GainSet:
-    """The gains of every controller, as read from one file."""
+    """The gains of the controllers one file tunes."""
 
     name: str
-    gains: dict[str, Any]  # controller name -> gains dataclass
+    gains: dict[str, Any]  # controller name -> its gains model, for the sections the file holds
     source: str = ""
+    _said: set[str] = field(default_factory=set, compare=False, repr=False)  # laws warned of running on defaults
+
+    def available(self) -> list[str]:
+        """The registered laws this set gives gains for: those it has a section for, and those with defaults."""
+        return [n for n in REGISTRY if n in self.gains or REGISTRY[n].defaults is not None]
 
     def for_controller(self, controller: str) -> Any:
-        try:
-            return self.gains[controller]
-        except KeyError as err:
-            raise GainsError(f"{self.source or self.name}: no gains for controller {controller!r}") from err
-
-
-#: A gains file: a description and one required section per controller, each its gains class (declared there).
-GainsFile: type[Section] = create_model(  # type: ignore[call-overload]
-    "GainsFile",
-    __base__=Section,
-    description=(str, Field("", description="free text")),
-    **{section: (gains_cls, ...) for _, gains_cls, section in REGISTRY.values()},
-)
+        """The file's gains for ``controller``, else the law's default gains (a warning), else GainsError."""
+        g = self.gains.get(controller)
+        if g is not None:
+            return g
+        entry = REGISTRY[controller]
+        if entry.defaults is None:
+            raise GainsError(
+                f"{self.source or self.name}: no [{entry.section}] section for controller {controller!r}, which "
+                f"declares no default gains (it needs {', '.join(entry.required)})"
+            )
+        if controller not in self._said:
+            self._said.add(controller)
+            log.warning("%s: no [%s] section: controller %r runs on its default gains", self.source or self.name,
+                        entry.section, controller)  # fmt: skip
+        return entry.defaults
 
 
 def gains_from_dict(raw: dict[str, Any], name: str, source: str = "<gains>") -> GainSet:
-    """Validate a gains table; every controller section is required; unknown keys are rejected."""
-    missing = [section for _, _, section in REGISTRY.values() if section not in raw]
-    if missing:
-        raise GainsError(f"{source}: missing section(s) {', '.join('[' + m + ']' for m in missing)}")
-    v = check(GainsFile, raw, source, error=GainsError)
-    gains = {cname: getattr(v, section) for cname, (_, _, section) in REGISTRY.items()}
+    """Validate a gains table: ``description`` and sections of registered laws, each checked against the law's
+    gains model; every problem of the file is listed together."""
+    laws = {section_of(n): n for n in REGISTRY}
+    lines: list[str] = []
+    gains: dict[str, Any] = {}
+    for key, table in raw.items():
+        if key == "description":
+            if not isinstance(table, str):
+                lines.append(f"description = {table!r}: expected a string")
+        elif key not in laws:
+            lines.append(f"[{key}]: no controller has this section (expected {', '.join('[' + s + ']' for s in laws)})")
+        elif not isinstance(table, dict):
+            lines.append(f"[{key}] must be a table, got {type(table).__name__}")
+        else:
+            model = REGISTRY[laws[key]].gains
+            try:
+                gains[laws[key]] = model.model_validate(table)
+            except ValidationError as err:
+                lines.extend(problems(err, model, key))
+    if lines:
+        raise fail(source, lines, GainsError)
     return GainSet(name=name, gains=gains, source=source)
 
 
@@ -76,9 +106,9 @@ def gains_to_toml(gs: GainSet, description: str = "") -> str:
     if description:
         doc["description"] = description
     header = ["# A gain set of hild, SI units:"]
-    for cname, (_, gains_cls, section) in REGISTRY.items():
-        g = gs.gains[cname]
-        doc[section] = {k: float(getattr(g, k)) for k in _keys(gains_cls)}
-        units = (f"{k} {unit_of(gains_cls.model_fields[k])}" for k in _keys(gains_cls))
-        header.append(f"#   [{section}] " + ", ".join(units))
+    for cname, g in gs.gains.items():
+        entry = REGISTRY[cname]
+        doc[entry.section] = {k: float(getattr(g, k)) for k in _keys(entry.gains)}
+        units = (f"{k} {unit_of(entry.gains.model_fields[k])}" for k in _keys(entry.gains))
+        header.append(f"#   [{entry.section}] " + ", ".join(units))
     return "\n".join(header) + "\n" + tomli_w.dumps(doc)

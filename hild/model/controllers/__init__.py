@@ -7,21 +7,23 @@ here, or, without forking, an entry point of another installed package in the gr
     [project.entry-points."hild.controllers"]
     my-law = "mylab.laws:MyLaw"
 
-The class subclasses :class:`Controller` and sets ``name``, ``Gains`` (its gains model, a ``hild.tables.Section``),
-``gains_section`` (its section of a gains file, which every gains file then needs) and ``SIGNALS``. A shipped
-name cannot be taken by an entry point. Only registered names are ever imported: a config names a law, never a
-module.
+The class subclasses :class:`Controller` and declares there what hild needs of it: ``Gains`` (its gains model,
+whose field defaults are its default gains), ``SEARCH`` (the tuner's space), ``SCALE`` (the gains a
+commissioning experiment scales) and ``SIGNALS``; :class:`Entry` exposes them. Its section in a gains file is its
+name with ``-`` as ``_`` (``[my_law]``), needed only in the files that tune it. A shipped name cannot be taken by
+an entry point. Only registered names are ever imported: a config names a law, never a module.
 """
 
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Iterator, Mapping
 from importlib.metadata import entry_points
 from typing import Any, NamedTuple
 
 from hild.errors import ConfigError
-from hild.model.controllers.base import Controller, Signal
+from hild.model.controllers.base import Controller, Search, Signal
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
 from hild.tables import Section
@@ -37,11 +39,46 @@ ENTRY_POINT_GROUP = "hild.controllers"
 
 
 class Entry(NamedTuple):
-    """A loaded registry entry: the controller class, its gains model, its section in a gains file."""
+    """A loaded registry entry: a law's name and class, and what the class declares."""
 
+    name: str
     cls: type[Controller]
-    gains: type[Section]
-    section: str
+
+    @property
+    def gains(self) -> type[Section]:
+        return self.cls.Gains
+
+    @property
+    def section(self) -> str:
+        """Its section in a gains file."""
+        return section_of(self.name)
+
+    @property
+    def search(self) -> tuple[Search, ...]:
+        return self.cls.SEARCH
+
+    @property
+    def scale(self) -> tuple[str, ...]:
+        return self.cls.SCALE
+
+    @property
+    def signals(self) -> tuple[Signal, ...]:
+        return self.cls.SIGNALS
+
+    @property
+    def required(self) -> tuple[str, ...]:
+        """The gains without a default (a gains file must give them)."""
+        return tuple(k for k, f in self.gains.model_fields.items() if f.is_required())
+
+    @property
+    def defaults(self) -> Any:
+        """The law's default gains (its gains model's defaults), or None if it has a required gain."""
+        return None if self.required else self.gains()
+
+
+def section_of(name: str) -> str:
+    """The section of controller ``name`` in a gains file."""
+    return name.replace("-", "_")
 
 
 def _targets() -> dict[str, str]:
@@ -92,14 +129,21 @@ def _load(name: str, target: str) -> Entry:
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ConfigError(f"controller {name!r}: {target!r} is not a Controller subclass")
     gains = getattr(cls, "Gains", None)
-    if not isinstance(gains, type) or not issubclass(gains, Section) or not cls.gains_section:
-        raise ConfigError(
-            f"controller {name!r}: {target!r} must set Gains (a gains model, hild.tables.Section) and gains_section"
-        )
-    for sig in cls.SIGNALS:
-        if not isinstance(sig, Signal):
-            raise ConfigError(f"controller {name!r}: SIGNALS entry {sig!r} is not a Signal")
-    return Entry(cls, gains, cls.gains_section)
+    if not isinstance(gains, type) or not issubclass(gains, Section):
+        raise ConfigError(f"controller {name!r}: {target!r} must set Gains (a gains model, hild.tables.Section)")
+    problems = [f"SIGNALS entry {s!r} is not a Signal" for s in cls.SIGNALS if not isinstance(s, Signal)]
+    for p in cls.SEARCH:
+        if not isinstance(p, Search):
+            problems.append(f"SEARCH entry {p!r} is not a Search")
+        elif not (math.isfinite(p.low) and math.isfinite(p.high) and (p.low > 0 or not p.log) and p.low < p.high):
+            problems.append(f"SEARCH {p.name!r}: {p.low!r}..{p.high!r} is not a finite range (positive if log)")
+    gains_of = [g for p in cls.SEARCH if isinstance(p, Search) for g in p.gains]
+    for what, names in (("SEARCH", gains_of), ("SCALE", cls.SCALE)):
+        bad = [g for g in names if g not in gains.model_fields]
+        problems.extend(f"{what} names {g!r}, not a gain of {gains.__name__}" for g in bad)
+    if problems:
+        raise ConfigError(f"controller {name!r} ({target}): " + "; ".join(problems))
+    return Entry(name, cls)
 
 
 #: Every known law, shipped and installed, by name; values are loaded on first access.
@@ -109,46 +153,15 @@ NAMES = tuple(REGISTRY)
 
 
 def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> Controller:
-    """Build controller ``name`` with ``gains`` (its gains dataclass) on the ``nominal`` model, period ``ts``.
+    """Build controller ``name`` with ``gains`` (its gains model) on the ``nominal`` model, period ``ts``.
 
     :class:`~hild.errors.ConfigError` (a ValueError) for an unknown name, listing the known ones.
     """
-    cls, gains_cls, _ = REGISTRY[name]
-    if not isinstance(gains, gains_cls):
-        raise TypeError(f"controller {name!r} needs {gains_cls.__name__}, got {type(gains).__name__}")
-    return cls(gains, nominal, ts, ops)  # type: ignore[call-arg,arg-type]  # each law takes (gains, nominal, ts, ops)
+    entry = REGISTRY[name]
+    if not isinstance(gains, entry.gains):
+        raise TypeError(f"controller {name!r} needs {entry.gains.__name__}, got {type(gains).__name__}")
+    return entry.cls(gains, nominal, ts, ops)  # type: ignore[call-arg]  # each law takes (gains, nominal, ts, ops)
 
 
-def __getattr__(name: str) -> Any:
-    """The shipped classes by their names (``controllers.PID``, ``controllers.EsoBsmcGains``), loaded lazily."""
-    lazy = {
-        "PID": ("pid", "PID"),
-        "PIDGains": ("pid", "PIDGains"),
-        "Backstepping": ("backstepping", "Backstepping"),
-        "BacksteppingGains": ("backstepping", "BacksteppingGains"),
-        "EsoBsmc": ("eso_bsmc", "EsoBsmc"),
-        "EsoBsmcGains": ("eso_bsmc", "EsoBsmcGains"),
-    }
-    if name in lazy:
-        module, attr = lazy[name]
-        return getattr(importlib.import_module(f"{__name__}.{module}"), attr)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-__all__ = [
-    "BACKENDS",
-    "ENTRY_POINT_GROUP",
-    "NAMES",
-    "PID",
-    "REGISTRY",
-    "Backstepping",
-    "BacksteppingGains",
-    "Controller",
-    "Entry",
-    "EsoBsmc",
-    "EsoBsmcGains",
-    "PIDGains",
-    "Registry",
-    "Signal",
-    "make",
-]
+__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "NAMES", "REGISTRY", "Controller", "Entry", "Registry", "Search", "Signal",
+           "make", "section_of"]  # fmt: skip

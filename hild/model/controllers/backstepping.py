@@ -27,7 +27,7 @@ import numpy as np
 from pydantic import Field
 
 from drivers.config_model import unit
-from hild.model.controllers.base import NAN, S1, S2, S3, V_HAT, Y_HAT, Controller, Signal
+from hild.model.controllers.base import NAN, S1, S2, S3, V_HAT, Y_HAT, Controller, Search, Signal
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
@@ -61,6 +61,10 @@ class BacksteppingGains(RobustGains):
     k2: float = _gain(unit_="1/s")
     k3: float = _gain(unit_="1/s")
     observer_bandwidth: float = _gain(200.0, unit_="rad/s", doc="velocity observer")
+
+
+#: The three loop gains as one dimension of the tuner's search (both backstepping laws).
+K = Search("k", 5.0, 1000.0, sets=("k1", "k2", "k3"))
 
 
 class BacksteppingLaw:
@@ -154,7 +158,8 @@ class Backstepping(Controller):
 
     name = "backstepping"
     Gains = BacksteppingGains
-    gains_section = "backstepping"
+    SEARCH = (K, Search("observer_bandwidth", 20.0, 3000.0))
+    SCALE = K.sets
     SIGNALS: ClassVar[tuple[Signal, ...]] = (Y_HAT, V_HAT, S1, S2, S3)
 
     def __init__(self, gains: BacksteppingGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:

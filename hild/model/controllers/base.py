@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
@@ -45,18 +45,38 @@ I_TERM = Signal("i_term", "V", "PID integral term")
 D_TERM = Signal("d_term", "V", "PID derivative term")
 
 
+class Search(NamedTuple):
+    """One dimension of the tuner's search space: ``name`` within [``low``, ``high``], searched in log(value) if
+    ``log``. It sets the gains ``sets`` (default: the gain ``name``): ``Search("k", 5, 1000, sets=("k1", "k2",
+    "k3"))`` moves three gains as one."""
+
+    name: str
+    low: float
+    high: float
+    log: bool = True
+    sets: tuple[str, ...] = ()
+
+    @property
+    def gains(self) -> tuple[str, ...]:
+        return self.sets or (self.name,)
+
+
 class Controller:
     """Base class: holds the nominal model, the sample period and the output limit.
 
-    Subclasses set :attr:`name`, :attr:`Gains` (their gains dataclass), :attr:`gains_section` (their section of
-    a gains file) and :attr:`SIGNALS`.
+    A law declares everything the rest of hild needs to know of it here, on its class (the registry reads it):
+    :attr:`name`, :attr:`Gains`, :attr:`SEARCH`, :attr:`SCALE` and :attr:`SIGNALS`.
     """
 
     name: ClassVar[str] = ""
-    #: The gains dataclass the law is built from.
+    #: The gains model the law is built from (a ``hild.tables.Section``). Its field defaults are the law's
+    #: default gains, used when a gains file has no section for the law; a law with a required gain has none,
+    #: and a gains file must then hold its section.
     Gains: ClassVar[type]
-    #: Section of a gains file that holds this law's gains.
-    gains_section: ClassVar[str] = ""
+    #: The tuner's search space (``hild tune``); a law without one is not tuned.
+    SEARCH: ClassVar[tuple[Search, ...]] = ()
+    #: The gains a commissioning experiment multiplies by its ``gain_scale`` (the loop gains, not the observers).
+    SCALE: ClassVar[tuple[str, ...]] = ()
     #: The internal signals the law exposes as attributes (set by ``reset`` and every ``step``).
     SIGNALS: ClassVar[tuple[Signal, ...]] = ()
 

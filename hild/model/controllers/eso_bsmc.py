@@ -21,8 +21,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from hild.model.controllers.backstepping import BacksteppingLaw, RobustGains, _gain
-from hild.model.controllers.base import D2_HAT, D3_HAT, S1, S2, S3, V_HAT, Y_HAT, Controller, Signal
+from hild.model.controllers.backstepping import K, BacksteppingLaw, RobustGains, _gain
+from hild.model.controllers.base import D2_HAT, D3_HAT, S1, S2, S3, V_HAT, Y_HAT, Controller, Search, Signal
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
@@ -44,7 +44,8 @@ class EsoBsmc(Controller):
 
     name = "eso-bsmc"
     Gains = EsoBsmcGains
-    gains_section = "eso_bsmc"
+    SEARCH = (K, Search("omega_o1", 10.0, 1000.0), Search("omega_o2", 30.0, 5000.0))
+    SCALE = K.sets
     SIGNALS: ClassVar[tuple[Signal, ...]] = (Y_HAT, V_HAT, D2_HAT, D3_HAT, S1, S2, S3)
 
     def __init__(self, gains: EsoBsmcGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:

@@ -13,7 +13,7 @@ from typing import Any, ClassVar
 from pydantic import Field
 
 from drivers.config_model import unit
-from hild.model.controllers.base import D_TERM, I_TERM, P_TERM, V_HAT, Controller, Signal
+from hild.model.controllers.base import D_TERM, I_TERM, P_TERM, V_HAT, Controller, Search, Signal
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
 from hild.tables import Section
@@ -36,7 +36,8 @@ class PID(Controller):
 
     name = "pid"
     Gains = PIDGains
-    gains_section = "pid"
+    SEARCH = (Search("kp", 20.0, 2e4), Search("ki", 10.0, 1e6), Search("kd", 1e-3, 100.0))
+    SCALE = ("kp", "ki", "kd")
     SIGNALS: ClassVar[tuple[Signal, ...]] = (
         Signal("v_hat", V_HAT.unit, "filtered velocity of the derivative term"),
         P_TERM,
