@@ -169,6 +169,23 @@ class _NoSearch(_Law):
     pass
 
 
+class _Hostile(_Law):
+    SEARCH: ClassVar[tuple[Search, ...]] = (
+        Search("kp", float("nan"), 10.0),
+        Search("kp", "1", 10.0),  # type: ignore[arg-type]
+        Search("kp", 1.0, float("inf")),
+        Search("kp", 10.0, 1.0),
+        Search("kp", True, 10.0),
+        ("kp", 1.0, 10.0),  # type: ignore[arg-type]
+    )
+    SIGNALS = ("p_term",)  # type: ignore[assignment]
+
+
+class _NotTuples(_Law):
+    SEARCH = [Search("kp", 1.0, 10.0)]  # type: ignore[assignment]
+    SCALE = "kp"  # type: ignore[assignment]
+
+
 def test_a_law_declaring_a_gain_it_does_not_have_is_refused_naming_it() -> None:
     reg = Registry({"s": f"{__name__}:_BadSearch", "c": f"{__name__}:_BadScale"})
     with pytest.raises(ConfigError, match=r"controller 's' .*SEARCH 'kp': 0\.0\.\.10\.0 is not a finite range .*"
@@ -176,6 +193,18 @@ def test_a_law_declaring_a_gain_it_does_not_have_is_refused_naming_it() -> None:
         reg["s"]
     with pytest.raises(ConfigError, match=r"controller 'c' .*SCALE names 'ki', not a gain of _Gains"):
         reg["c"]
+
+
+def test_hostile_declarations_are_refused_each_named() -> None:
+    reg = Registry({"h": f"{__name__}:_Hostile", "t": f"{__name__}:_NotTuples"})
+    with pytest.raises(ConfigError) as err:
+        reg["h"]
+    text = str(err.value)
+    assert "SIGNALS entry 'p_term' is not a Signal" in text and "SEARCH entry ('kp', 1.0, 10.0) is not a Search" in text
+    for bad in ("nan..10.0", "'1'..10.0", "1.0..inf", "10.0..1.0", "True..10.0"):
+        assert f"SEARCH 'kp': {bad} is not a finite range" in text, bad
+    with pytest.raises(ConfigError, match=r"controller 't': .*: SEARCH, SCALE must be a tuple"):
+        reg["t"]
 
 
 def test_a_law_without_a_search_is_not_tuned_and_without_scale_runs_unscaled_only(
@@ -198,6 +227,10 @@ def test_a_law_without_a_search_is_not_tuned_and_without_scale_runs_unscaled_onl
         ({"pid": 5}, r"\[pid\] must be a table, got int"),
         ({"pid": {"kp": 1.0, "ki": 1.0}}, r"pid\.kd"),
         ({"description": ["x"]}, r"description = \['x'\]: expected a string"),
+        ({"description": list(range(10**5))}, r"description = \[0, 1, 2, 3, 4, 5, \.\.\.\]: expected a string$"),
+        ({"x" * 10**5: {}}, r"\[xxxxxxxxxxxx\.\.\.xxxxxxxxxxxxx\]: no controller has this section"),
+        ({"pid": {"kp": {"deep": {"deeper": 1}}, "ki": 1.0, "kd": 1.0}}, r"pid\.kp = \{'deep': .*expected number"),
+        ({"pid": {"kp": float("inf"), "ki": 1.0, "kd": 1.0}}, r"pid\.kp = inf: out of range"),
         ({"eso_bsmc": {"k1": float("nan")}, "backstepping": {"k1": "fast"}}, r"(?s)eso_bsmc\.k1 = nan.*backstepping"),
     ],
 )

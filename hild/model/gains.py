@@ -12,6 +12,7 @@ section. A section no registered law owns is refused (a typo never falls back to
 from __future__ import annotations
 
 import logging
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,9 +69,10 @@ def gains_from_dict(raw: dict[str, Any], name: str, source: str = "<gains>") -> 
     for key, table in raw.items():
         if key == "description":
             if not isinstance(table, str):
-                lines.append(f"description = {table!r}: expected a string")
+                lines.append(f"description = {reprlib.repr(table)}: expected a string")
         elif key not in laws:
-            lines.append(f"[{key}]: no controller has this section (expected {', '.join('[' + s + ']' for s in laws)})")
+            known = ", ".join(f"[{s}]" for s in laws)
+            lines.append(f"[{reprlib.repr(key)[1:-1]}]: no controller has this section (expected {known})")
         elif not isinstance(table, dict):
             lines.append(f"[{key}] must be a table, got {type(table).__name__}")
         else:

@@ -131,11 +131,14 @@ def _load(name: str, target: str) -> Entry:
     gains = getattr(cls, "Gains", None)
     if not isinstance(gains, type) or not issubclass(gains, Section):
         raise ConfigError(f"controller {name!r}: {target!r} must set Gains (a gains model, hild.tables.Section)")
+    wrong = [a for a in ("SEARCH", "SCALE", "SIGNALS") if not isinstance(getattr(cls, a), tuple)]
+    if wrong:
+        raise ConfigError(f"controller {name!r}: {target!r}: {', '.join(wrong)} must be a tuple")
     problems = [f"SIGNALS entry {s!r} is not a Signal" for s in cls.SIGNALS if not isinstance(s, Signal)]
     for p in cls.SEARCH:
         if not isinstance(p, Search):
             problems.append(f"SEARCH entry {p!r} is not a Search")
-        elif not (math.isfinite(p.low) and math.isfinite(p.high) and (p.low > 0 or not p.log) and p.low < p.high):
+        elif not (_number(p.low) and _number(p.high) and (p.low > 0 or not p.log) and p.low < p.high):
             problems.append(f"SEARCH {p.name!r}: {p.low!r}..{p.high!r} is not a finite range (positive if log)")
     gains_of = [g for p in cls.SEARCH if isinstance(p, Search) for g in p.gains]
     for what, names in (("SEARCH", gains_of), ("SCALE", cls.SCALE)):
@@ -144,6 +147,10 @@ def _load(name: str, target: str) -> Entry:
     if problems:
         raise ConfigError(f"controller {name!r} ({target}): " + "; ".join(problems))
     return Entry(name, cls)
+
+
+def _number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
 #: Every known law, shipped and installed, by name; values are loaded on first access.
