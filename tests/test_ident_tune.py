@@ -56,7 +56,8 @@ def test_cost_is_deterministic_and_penalises_instability(small_tuner: Tuner) -> 
     again = small_tuner.evaluate(g0)
     assert small_tuner._cost(again) == pytest.approx(small_tuner.start_eval.cost, rel=1e-12)
     assert small_tuner.start_eval.unstable == 0 and small_tuner.start_eval.unstable_delayed == 0
-    wild = small_tuner.evaluate(set_gains(g0, small_tuner.space, {"omega_o1": 800.0}))  # the position ESO on 0.04 mm noise
+    # The position ESO on 0.04 mm noise:
+    wild = small_tuner.evaluate(set_gains(g0, small_tuner.space, {"omega_o1": 800.0}))
     assert wild.unstable + wild.unstable_delayed > 0
     assert small_tuner._cost(wild) > small_tuner.start_eval.cost + 5.0
 
