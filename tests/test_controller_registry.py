@@ -181,6 +181,14 @@ class _Hostile(_Law):
     SIGNALS = ("p_term",)  # type: ignore[assignment]
 
 
+class _BadDefaultGains(Section):
+    kp: float = Field(float("nan"), gt=0.0)
+
+
+class _BadDefault(_Law):
+    Gains = _BadDefaultGains
+
+
 class _NotTuples(_Law):
     SEARCH = [Search("kp", 1.0, 10.0)]  # type: ignore[assignment]
     SCALE = "kp"  # type: ignore[assignment]
@@ -205,6 +213,8 @@ def test_hostile_declarations_are_refused_each_named() -> None:
         assert f"SEARCH 'kp': {bad} is not a finite range" in text, bad
     with pytest.raises(ConfigError, match=r"controller 't': .*: SEARCH, SCALE must be a tuple"):
         reg["t"]
+    with pytest.raises(ConfigError, match=r"controller 'd' .*: default kp = nan: out of range"):
+        Registry({"d": f"{__name__}:_BadDefault"})["d"]  # its defaults are checked as a file's values would be
 
 
 def test_a_law_without_a_search_is_not_tuned_and_without_scale_runs_unscaled_only(

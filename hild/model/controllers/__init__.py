@@ -22,10 +22,13 @@ from collections.abc import Iterator, Mapping
 from importlib.metadata import entry_points
 from typing import Any, NamedTuple
 
+from pydantic import ValidationError
+
 from hild.errors import ConfigError
 from hild.model.controllers.base import Controller, Search, Signal
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
+from hild import tables
 from hild.tables import Section
 
 #: name -> "module:Class" of the shipped laws.
@@ -39,41 +42,17 @@ ENTRY_POINT_GROUP = "hild.controllers"
 
 
 class Entry(NamedTuple):
-    """A loaded registry entry: a law's name and class, and what the class declares."""
+    """A loaded law: its name, its class and what the class declares (the module doc)."""
 
     name: str
     cls: type[Controller]
-
-    @property
-    def gains(self) -> type[Section]:
-        return self.cls.Gains
-
-    @property
-    def section(self) -> str:
-        """Its section in a gains file."""
-        return section_of(self.name)
-
-    @property
-    def search(self) -> tuple[Search, ...]:
-        return self.cls.SEARCH
-
-    @property
-    def scale(self) -> tuple[str, ...]:
-        return self.cls.SCALE
-
-    @property
-    def signals(self) -> tuple[Signal, ...]:
-        return self.cls.SIGNALS
-
-    @property
-    def required(self) -> tuple[str, ...]:
-        """The gains without a default (a gains file must give them)."""
-        return tuple(k for k, f in self.gains.model_fields.items() if f.is_required())
-
-    @property
-    def defaults(self) -> Any:
-        """The law's default gains (its gains model's defaults), or None if it has a required gain."""
-        return None if self.required else self.gains()
+    gains: type[Section]
+    section: str  # its section in a gains file
+    search: tuple[Search, ...]
+    scale: tuple[str, ...]
+    signals: tuple[Signal, ...]
+    required: tuple[str, ...]  # the gains without a default (a gains file must give them)
+    defaults: Any  # the law's default gains (its gains model's, validated), or None if a gain is required
 
 
 def section_of(name: str) -> str:
@@ -144,9 +123,17 @@ def _load(name: str, target: str) -> Entry:
     for what, names in (("SEARCH", gains_of), ("SCALE", cls.SCALE)):
         bad = [g for g in names if g not in gains.model_fields]
         problems.extend(f"{what} names {g!r}, not a gain of {gains.__name__}" for g in bad)
+    fields = gains.model_fields
+    required = tuple(k for k, f in fields.items() if f.is_required())
+    defaults = None
+    if not required:  # a model's defaults are not validated on construction: check them as a file's values
+        try:
+            defaults = gains.model_validate({k: f.get_default(call_default_factory=True) for k, f in fields.items()})
+        except ValidationError as err:
+            problems.extend(f"default {line}" for line in tables.problems(err, gains))
     if problems:
         raise ConfigError(f"controller {name!r} ({target}): " + "; ".join(problems))
-    return Entry(name, cls)
+    return Entry(name, cls, gains, section_of(name), cls.SEARCH, cls.SCALE, cls.SIGNALS, required, defaults)
 
 
 def _number(x: object) -> bool:
