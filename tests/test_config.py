@@ -62,3 +62,13 @@ def test_can_section_is_checked_by_the_driver_config(tmp_path: Path) -> None:
     cfg = load_config(_cfg(tmp_path, "[can]\ninterface = 'virtual'\nchannel = 'x'\nmax_lost_frames = 1\n"))
     assert cfg.can.interface == "virtual" and cfg.can.max_lost_frames == 1
     assert cfg.can.dbc is not None and cfg.can.dbc.name == "hild.dbc"
+
+
+def test_a_gains_file_without_the_configured_laws_section_is_refused_by_the_config_check(tmp_path: Path) -> None:
+    """check-config says what the daemon's start would: eso-bsmc declares no default gains, so a gains file with
+    only a [pid] section cannot run it."""
+    (tmp_path / "pid-only.toml").write_text("[pid]\nkp = 1000.0\nki = 1e4\nkd = 5.0\n")
+    text = f"[control]\ncontroller = 'eso-bsmc'\ngains = '{tmp_path / 'pid-only.toml'}'\n"
+    with pytest.raises(ConfigError, match=r"control.gains = .*no \[eso_bsmc\] section for controller 'eso-bsmc'"):
+        load_config(_cfg(tmp_path, text))
+    load_config(_cfg(tmp_path, text.replace("eso-bsmc", "pid")))  # the law it tunes runs

@@ -473,6 +473,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
     traj: Scenario | None = None
     try:
         gains = load_gains(f.control.gains)
+        gains.for_controller(f.control.controller)  # the law's section, or its declared defaults
     except ConfigError as err:
         problems_.append(f"control.gains = {f.control.gains!r}: {err}")
     try:
