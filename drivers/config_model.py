@@ -259,6 +259,23 @@ def problems(err: ValidationError, model: type[BaseModel], prefix: str = "") -> 
     return list(_lines(err, model, prefix))
 
 
+#: Longest repr of a wrong value in a message (a 100,000-item list as a gain is named, not echoed).
+MAX_SHOWN = 80
+
+
+class _Shown:
+    """A wrong value as a message shows it: its repr, cut to :data:`MAX_SHOWN` characters."""
+
+    __slots__ = ("value",)
+
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+    def __repr__(self) -> str:
+        text = repr(self.value)
+        return text if len(text) <= MAX_SHOWN else f"{text[: MAX_SHOWN - 20]}... ({len(text)} characters)"
+
+
 def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterator[str]:
     seen: set[str] = set()
     for e in err.errors(include_url=False):
@@ -266,7 +283,7 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
         where = _path(prefix, loc)
         parent, fld = _walk(model, loc)
         kind = e["type"]
-        value = e.get("input")
+        value = _Shown(e.get("input"))
         if kind == "extra_forbidden":
             known = ", ".join(sorted(parent.model_fields)) if parent is not None and fld is None else ""
             line = f"unknown key {where!r} (known keys here: {known or 'none'})"
@@ -275,7 +292,7 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
         elif kind == "value_error":
             msg = e["msg"].removeprefix("Value error, ")
             # a check of a whole table names its keys in its message; one of a key gets the key and value first
-            line = msg if fld is None or isinstance(value, dict) else f"{where} = {value!r}: {msg}"
+            line = msg if fld is None or isinstance(value.value, dict) else f"{where} = {value!r}: {msg}"
         elif kind == "assertion_error":
             line = f"{where}: {e['msg'].removeprefix('Assertion failed, ')}"
         elif fld is not None and isinstance(loc[-1], int) and fld.description:
@@ -286,7 +303,7 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
             range_word = "out of range, " if kind in _RANGE_TYPES else ""
             line = f"{where} = {value!r}: {range_word}expected {describe(fld)}"
         elif kind == "model_type" or kind == "dict_type":
-            line = f"[{where}] must be a table, got {type(value).__name__}"
+            line = f"[{where}] must be a table, got {type(value.value).__name__}"
         else:
             line = f"{where} = {value!r}: {e['msg'].lower()}"
         if line not in seen:

@@ -191,3 +191,13 @@ def test_scenario_files_are_checked_whole_at_load(extra: dict[str, Any], named: 
     raw: dict[str, Any] = {"scenario": {"name": "x"}, **extra}
     with pytest.raises(ScenarioError, match=re.escape(named)):
         scenario_from_dict(raw, "s.toml")
+
+
+def test_a_huge_wrong_value_is_named_not_echoed(tmp_path: Path) -> None:
+    """A 100,000-item list where a number belongs: the message names the key and the value's size, in one short
+    line, instead of repeating half a megabyte of the file."""
+    f = tmp_path / "c.toml"
+    f.write_text("[loop]\nrate = [" + ", ".join(["1000"] * 100_000) + "]\n")
+    with pytest.raises(ConfigError, match=r"loop.rate = \[1000, 1000, .*\.\.\. \(\d+ characters\): expected") as err:
+        load_config(f)
+    assert len(str(err.value)) < 400
