@@ -48,6 +48,8 @@ NAN = math.nan
 REARM_CYCLES = 2
 #: Null commands sent back to back on the way out (one may be lost; the amplifier applies the last).
 SAFE_STOP_FRAMES = 3
+#: Audits of requests refused before the loop (control-plane threads append them) published per cycle at most.
+AUDITS_PER_CYCLE = 4
 
 
 class Truth(Protocol):
@@ -510,10 +512,14 @@ class Daemon:
                 self._event("program", f"{op.program.name if op.program else 'program'} done: going home")
                 ref, end = op.go_home(t_next)
                 swap = (self._entered(ref), end)
-        while self.audits:
+        for _ in range(AUDITS_PER_CYCLE):  # a burst of refusals is spread over cycles, never one long rare path
+            if not self.audits:
+                break
             audit = self.audits.popleft()
-            log.warning("command %s from %s refused: %s", audit["command"], audit["who"], audit["reason"])
-            self._event("command", audit["reason"], **audit, accepted=False)
+            reason = str(audit.get("reason", ""))
+            who, command = str(audit.get("who", "?")), str(audit.get("command", "?"))
+            log.warning("command %s from %s refused: %s", command, who, reason)
+            self._event("command", reason, command=command, who=who, accepted=False, state=self.op_state().value)
         if self.mailbox is None:
             return swap
         req = self.mailbox.poll()
