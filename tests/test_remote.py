@@ -192,13 +192,17 @@ def test_the_operator_certificate_starts_a_program_and_the_audit_names_its_cn(
 
 
 def test_the_cn_is_the_certificates_not_the_requests(pki: Pki, rig: Rig) -> None:
-    """A payload naming someone else changes nothing: who is the CN of the key the certificate may query."""
+    """A payload naming someone else changes nothing (a request carries no ``who``: refused, naming the key):
+    who is the CN of the key the certificate may query."""
     s = client(rig, pki.op1)
     try:
         doc = {"command": "abort", "who": "cert CN op2 (zenoh)"}
-        [reply] = ask(s, ctl_key(RIG, "op1", "abort"), json.dumps(doc).encode())
+        [refused] = ask(s, ctl_key(RIG, "op1", "abort"), json.dumps(doc).encode())
+        [reply] = ask(s, ctl_key(RIG, "op1", "abort"), json.dumps({"command": "abort"}).encode())
     finally:
         s.close()
+    assert not refused["accepted"] and "key 'who' is not one of" in refused["reason"]
+    assert refused["who"] == "cert CN op1 (zenoh)" and rig.refused[-1][0] == "cert CN op1 (zenoh)"
     assert reply["accepted"] and reply["who"] == "cert CN op1 (zenoh)"
     assert rig.taken == [("cert CN op1 (zenoh)", Command.ABORT, None)]
 

@@ -22,8 +22,11 @@ The table (``A`` accepted, otherwise the reason it is refused)::
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
@@ -106,25 +109,35 @@ class Reply:
 
 @dataclass
 class Request:
-    """One command on its way to the loop; ``argument`` is already validated (e.g. a checked program)."""
+    """One command on its way to the loop; ``argument`` is already validated (e.g. a checked program).
+
+    ``deadline`` (on the mailbox's clock) is when its sender stops waiting: a request the loop has not taken by
+    then is withdrawn and never acted on, whoever notices first (the sender giving up, or the loop polling)."""
 
     command: Command
     who: str
     argument: Any = None
     text: str = ""
     reply: Reply | None = None
+    deadline: float = math.inf
     _done: threading.Event = field(default_factory=threading.Event, repr=False)
     _claim: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _taken: bool = False
     _cancelled: bool = False
 
-    def claim(self) -> bool:
-        """The loop's side: take the request unless its sender gave up waiting (then it must not act)."""
+    def claim(self, now: float = -math.inf) -> bool:
+        """The loop's side: take the request unless its sender gave up waiting or its deadline passed at ``now``
+        (then it must not act; an expired one is answered as withdrawn, so its sender need not wait longer)."""
         with self._claim:
             if self._cancelled:
                 return False
-            self._taken = True
-            return True
+            if now > self.deadline:
+                self._cancelled = True
+            else:
+                self._taken = True
+                return True
+        self._done.set()  # no reply: the sender says it was withdrawn
+        return False
 
     def cancel(self) -> bool:
         """The sender's side: give up unless the loop already took it (then its answer will come)."""
@@ -133,6 +146,10 @@ class Request:
                 return False
             self._cancelled = True
             return True
+
+    @property
+    def withdrawn(self) -> bool:
+        return self._cancelled
 
     def answer(self, reply: Reply) -> None:
         self.reply = reply
@@ -146,14 +163,17 @@ class Mailbox:
     """A small bounded queue of requests from control-plane threads to the loop.
 
     ``submit`` (any thread) waits for the loop's answer up to ``timeout_s``; the loop calls :meth:`poll` once a
-    cycle (a length check and, rarely, a ``popleft``: no allocation, no lock on the loop's side but the
-    request's own claim) and answers with :meth:`Request.answer`. A full mailbox refuses at once.
+    cycle when a request waits (a length check and, rarely, a ``popleft`` and a clock read: no allocation, no
+    lock on the loop's side but the request's own claim) and answers with :meth:`Request.answer`. A request the
+    loop did not take by its deadline is withdrawn on both sides: the sender is told so and the loop skips it.
+    A full mailbox refuses at once. ``clock`` [s] is the deadlines' (``time.monotonic``; tests inject one).
     """
 
-    def __init__(self, capacity: int = 8) -> None:
+    def __init__(self, capacity: int = 8, clock: Callable[[], float] = time.monotonic) -> None:
         if not 1 <= capacity <= 1024:
             raise ValueError(f"mailbox capacity {capacity} is not in [1, 1024]")
         self.capacity = capacity
+        self.clock = clock
         self._q: deque[Request] = deque()
         self._put = threading.Lock()
         self.submitted = 0
@@ -161,6 +181,8 @@ class Mailbox:
         self.timed_out = 0
 
     def submit(self, request: Request, timeout_s: float, state: str = "") -> Reply:
+        request.deadline = min(request.deadline, self.clock() + timeout_s)
+        late = Reply(False, f"the control loop did not take the command within {timeout_s:.2g} s: withdrawn", state)
         with self._put:
             if len(self._q) >= self.capacity:
                 self.refused_full += 1
@@ -168,19 +190,21 @@ class Mailbox:
             self._q.append(request)
             self.submitted += 1
         if request.wait(timeout_s):
-            assert request.reply is not None
-            return request.reply
+            if request.reply is not None:
+                return request.reply
+            self.timed_out += 1  # withdrawn by the loop at its deadline
+            return late
         if request.cancel():
             self.timed_out += 1
-            return Reply(False, f"the control loop did not take the command within {timeout_s:g} s", state)
+            return late
         request.wait(1.0)  # taken just now: its answer is on its way
         return request.reply or Reply(False, "the control loop took the command but did not answer", state)
 
     def poll(self) -> Request | None:
-        """The loop's side: the next request it may act on, or None."""
+        """The loop's side: the next request it may act on, or None (expired ones are withdrawn, not returned)."""
         q = self._q
         while q:
             request = q.popleft()
-            if request.claim():
+            if request.claim(self.clock()):
                 return request
         return None

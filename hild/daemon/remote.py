@@ -25,7 +25,7 @@ import threading
 from typing import Any
 
 from hild.daemon.commands import Command, Reply
-from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, parse_request
+from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, describe, parse_request
 from hild.errors import ConfigError
 from hild.telemetry.errors import TransportError
 from hild.telemetry.publisher import TelemetryPublisher
@@ -65,7 +65,7 @@ class RemoteControl:
         self.prefix = prefix
         self._owns = owns_session
         self._close_timeout_s = close_timeout_s
-        self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(QUEUE)
+        self._q: queue.Queue[tuple[str, Any, float] | None] = queue.Queue(QUEUE)
         self.answered = 0
         self.refused = 0
         self._queryables: list[Any] = []
@@ -84,7 +84,7 @@ class RemoteControl:
     def _callback(self, cn: str) -> Any:
         def on_query(query: Any) -> None:  # on a Zenoh thread: hand over, never wait
             try:
-                self._q.put_nowait((cn, query))
+                self._q.put_nowait((cn, query, self.plane.clock()))
             except queue.Full:
                 self._reply(query, self._refuse(cn, "?", f"busy: {QUEUE} remote commands are already waiting"))
 
@@ -92,13 +92,15 @@ class RemoteControl:
 
     def _work(self) -> None:
         while (item := self._q.get()) is not None:
-            cn, query = item
+            cn, query, received = item
             try:
-                self._reply(query, self._answer(cn, query))
-            except Exception as err:  # a malformed query must never end the worker
+                reply = self._answer(cn, query, received)
+            except Exception as err:  # a malformed query must never end the worker, and is answered
                 log.warning("remote ctl query from CN %s failed: %s", cn, err)
+                reply = self._refuse(cn, "?", describe(err))
+            self._reply(query, reply)
 
-    def _answer(self, cn: str, query: Any) -> dict[str, Any]:
+    def _answer(self, cn: str, query: Any, received: float) -> dict[str, Any]:
         who = who_of(cn)
         key = str(query.key_expr)
         own = f"{self.prefix}/{self.rig}/{CTL_LEAF}/{cn}/"
@@ -120,7 +122,7 @@ class RemoteControl:
                 return self._refuse(cn, command, str(err))
             if doc["command"] != command:
                 return self._refuse(cn, command, f"the request says {doc['command']!r} but the key says {command!r}")
-        reply = self.plane.handle(doc, who)
+        reply = self.plane.handle(doc, who, received)
         self.answered += 1
         return reply
 
