@@ -47,7 +47,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="the rig: its socket is NAME.sock in the runtime directory (/run/hild for the service)",
     )
     where.add_argument("--socket", type=Path, default=None, metavar="PATH", help="the daemon's control socket")
-    p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="seconds to wait for an answer")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="seconds to wait for an answer (0.05 to 60, default 5); the daemon is told, and withdraws a request "
+        "it cannot answer within them, so a command reported as not answered is never carried out",
+    )
     z = p.add_argument_group("remote control over Zenoh (mutual TLS)")
     z.add_argument("--zenoh-connect", default=None, metavar="tls/HOST:PORT", help="the rig's remote-control endpoint")
     z.add_argument("--ca", default=None, metavar="PEM", help="the lab CA's certificate")
@@ -80,9 +87,11 @@ def request_doc(args: argparse.Namespace) -> dict[str, Any]:
         raise ConfigError("hild ctl load: name the program to load")
     if args.program is not None and args.ctl_command not in ("start", "load"):
         raise ConfigError(f"hild ctl {args.ctl_command}: takes no program (got {args.program!r})")
-    if not 0.05 <= args.timeout <= 60.0:
+    if not 0.05 <= args.timeout <= 60.0:  # NaN fails too
         raise ConfigError(f"--timeout {args.timeout:g}: expected 0.05 to 60 s")
     doc: dict[str, Any] = {"command": args.ctl_command}
+    if args.ctl_command != "watch":
+        doc["timeout_s"] = args.timeout
     if args.program is not None:
         prog = args.program
         if prog.endswith(".toml") or "/" in prog:
@@ -183,25 +192,31 @@ def _watch_zenoh(args: argparse.Namespace, ep: str, ca: str, cert: str, key: str
 
 
 def format_status(reply: dict[str, Any]) -> str:
-    """The daemon's status at a glance: state, fault, program progress, loop figures."""
-    st = reply.get("status", {})
+    """The daemon's status at a glance: state, fault, program progress, loop figures (from the status document of
+    ``Daemon.status``: its ``program`` is ``Operation.progress``, ``segment`` 1-based of ``segments``)."""
+    st = reply.get("status") or {}
     lines = [f"{st.get('rig', '?')}: {reply.get('state', '?')}"]
     if st.get("fault", "NONE") != "NONE":
         lines[0] += f"  fault {st['fault']}: {st.get('reason', '')}"
     prog = st.get("program") or {}
     if prog.get("name"):
-        left = prog.get("left_s")
-        where = (
-            f"segment {prog['segment'] + 1} of {prog.get('segments', 0)} ({prog.get('label', '')}), "
-            if isinstance(prog.get("segment"), int)
-            else ""
-        )
+        seg, segs = prog.get("segment"), prog.get("segments")
+        where = ""
+        if isinstance(seg, int) and isinstance(segs, int):
+            where = f"segment {seg} of {segs}" if seg <= segs else f"going home after {segs} segments"
+            if prog.get("segment_name") and seg <= segs:
+                where += f" ({prog['segment_name']})"
+            if prog.get("cycles"):
+                where += f", {prog.get('cycles_done', 0)} of {prog['cycles']} cycles"
+            where += ", "
+        left = prog.get("seconds_left")
+        finite = isinstance(left, int | float) and left == left and left < 1e9
         lines.append(
             f"  program   {prog['name']} ({prog.get('phase', '')}): {where}{prog.get('elapsed_s') or 0.0:.1f} s done"
-            + (f", {left:.1f} s left" if isinstance(left, int | float) and left < 86_000 else ", until stopped")
+            + (f", {left:.1f} s left" if finite else ", until stopped")
         )
-    elif prog.get("armed"):
-        lines.append(f"  program   {prog['armed']} loaded")
+    if prog.get("armed"):
+        lines.append(f"  loaded    {prog['armed']}")
     lines.append(
         f"  loop      {st.get('cycles', 0)} cycles, {st.get('overruns', 0)} overruns, max lateness "
         f"{st.get('max_lateness_us', 0.0):.0f} us"
