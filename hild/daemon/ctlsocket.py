@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from hild.daemon.commands import Command, Mailbox, OpState, Reply, Request, decide
-from hild.errors import ConfigError
+from hild.errors import ConfigError, HildError
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +157,8 @@ def parse_request(line: bytes) -> dict[str, Any]:
             raise ValueError(f"program: a name or a path, not {type(program).__name__}")
         if not 0 < len(program) <= MAX_PROGRAM or "\0" in program:
             raise ValueError(f"program: a name or a path of 1 to {MAX_PROGRAM} characters without NUL")
+    elif name == Command.LOAD:
+        raise ValueError("load: name the program to load")
     if "timeout_s" in doc:
         t = doc["timeout_s"]
         lo, hi = TIMEOUT_RANGE_S
@@ -168,7 +170,7 @@ def parse_request(line: bytes) -> dict[str, Any]:
 def describe(err: BaseException) -> str:
     """What a refused request's reply says about an exception of its check: the message of an error that names
     the problem, and the kind of failure for one that does not (a deep nesting, memory, a parser's own error)."""
-    if isinstance(err, ConfigError | ValueError) and str(err):
+    if (isinstance(err, HildError) or type(err) is ValueError) and str(err):  # ours: it names the key and limit
         return str(err)[:2000]
     if isinstance(err, RecursionError):
         return "the request's program nests too deeply to be checked (RecursionError)"
@@ -226,7 +228,7 @@ class ControlPlane:
         if command is Command.STATUS:
             return Reply(True, "", state, {"who": who, "status": self._status()}).as_dict()
         deadline = self.deadline(doc, received)
-        if "program" in doc or command is Command.LOAD:
+        if "program" in doc:
             # refused by the table in this state (a fault latched, a program running): said so, nothing checked
             why = decide(command, OpState(state)) if state in OpState.__members__ else None
             if why is not None:
