@@ -583,6 +583,10 @@ class ControlSocket:
             with contextlib.suppress(KeyError, ValueError):
                 self._sel.unregister(c.conn)
             c.mask = 0
+        with contextlib.suppress(OSError):  # unread input would make the close a reset, losing our last word
+            for _ in range(4):
+                if not c.conn.recv(MAX_LINE + 1):
+                    break
         c.conn.close()
         if c.watch:
             self._watchers -= 1
@@ -629,6 +633,18 @@ class ControlSocket:
             self._wake()
 
 
+def _connect(s: socket.socket, path: Path, deadline: float) -> None:
+    """Connect, trying again while the daemon's backlog is full (a storm of connections) until ``deadline``."""
+    while True:
+        try:
+            s.connect(str(path))
+            return
+        except BlockingIOError as err:
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"the daemon on {path} took no connection: its backlog stayed full") from err
+            time.sleep(0.01)
+
+
 def request(path: Path, doc: dict[str, Any], timeout_s: float = CLIENT_TIMEOUT_S) -> dict[str, Any]:
     """One request to a control socket and its reply (the client side of ``hild ctl``).
 
@@ -640,7 +656,7 @@ def request(path: Path, doc: dict[str, Any], timeout_s: float = CLIENT_TIMEOUT_S
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(timeout_s)
         try:
-            s.connect(str(path))
+            _connect(s, path, time.monotonic() + timeout_s)
         except FileNotFoundError as err:
             raise ConnectionError(f"no daemon: {path} does not exist (is hild running for this rig?)") from err
         except ConnectionRefusedError as err:

@@ -1,0 +1,296 @@
+"""Control slots: idle clients are closed on the (injected) clock, a full socket makes room for a new client, watch
+clients are bounded apart, accepts are rate-bounded, and no number of clients or a slow program check keeps an
+``abort`` or a ``status`` from its answer. Deadlines: a request its client will no longer wait for is withdrawn,
+never carried out later."""
+
+from __future__ import annotations
+
+import json
+import select
+import socket
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hild.daemon.commands import Command, Mailbox, OpState, Reply, Request, decide
+from hild.daemon.ctlsocket import ControlPlane, ControlSocket, request
+
+WALL_S = 20.0
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@dataclass
+class Served:
+    ctl: ControlSocket
+    box: Mailbox
+    clock: Clock
+    release: threading.Event
+    entered: threading.Event
+    taken: list[Command] = field(default_factory=list)
+    state: str = "RUNNING"
+    refused: list[tuple[str, str, str]] = field(default_factory=list)
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[Served]:
+    clock = Clock()
+    box = Mailbox()  # deadlines on the wall clock: the fake loop below answers at once
+    release, entered = threading.Event(), threading.Event()
+    s = Served(None, box, clock, release, entered)  # type: ignore[arg-type]
+
+    def validate(cmd: Command, doc: dict[str, Any]) -> Any:
+        if doc.get("program") == "slow":  # a check that takes as long as the test says
+            entered.set()
+            assert release.wait(WALL_S)
+        return doc.get("program")
+
+    plane = ControlPlane(box, validate, lambda: {"cycles": 1}, lambda: s.state, lambda *a: s.refused.append(a))
+    s.ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=clock, idle_timeout_s=10.0, accepts_per_s=100.0)
+    s.ctl.start()
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.is_set():
+            req = box.poll()
+            if req is not None:
+                s.taken.append(req.command)
+                why = decide(req.command, OpState.RUNNING)
+                req.answer(Reply(why is None, why or f"{req.command.value} done", "RUNNING"))
+            stop.wait(0.001)
+
+    t = threading.Thread(target=loop)
+    t.start()
+    try:
+        yield s
+    finally:
+        release.set()
+        stop.set()
+        t.join()
+        s.ctl.close()
+
+
+def _client(path: Path, data: bytes = b"") -> socket.socket:
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.settimeout(WALL_S)
+    c.connect(str(path))
+    if data:
+        c.sendall(data)
+    return c
+
+
+def _closed_with(c: socket.socket) -> dict[str, Any]:
+    """The last word the daemon sent before closing ``c`` (waits for it)."""
+    f = c.makefile("rb")
+    line = f.readline()
+    assert line, "closed without a word"
+    assert f.readline() == b"", "still open"
+    return json.loads(line)
+
+
+def _still_open(c: socket.socket) -> bool:
+    """Nothing to read on ``c`` now: no word from the daemon and no end of the connection."""
+    readable, _, _ = select.select([c], [], [], 0)
+    return not readable
+
+
+def _round_trip(s: Served) -> None:
+    """One status round trip: the IO thread has looked at its clients (and the clock) since the last change."""
+    assert request(s.ctl.path, {"command": "status"})["accepted"]
+    assert request(s.ctl.path, {"command": "status"})["accepted"]
+
+
+def test_idle_clients_are_closed_on_the_clock_and_watchers_are_not(served: Served) -> None:
+    s = served
+    partial = _client(s.ctl.path, b'{"command": "ab')
+    silent = _client(s.ctl.path)
+    drip = _client(s.ctl.path, b"{")
+    watcher = _client(s.ctl.path, b'{"command": "watch"}\n')
+    assert json.loads(watcher.makefile("rb").readline())["watching"]
+    _round_trip(s)
+    s.clock.now += 6.0
+    drip.sendall(b'"co')  # a byte now and then does not keep a slot: the time is to a complete request
+    _round_trip(s)
+    s.clock.now += 3.9
+    _round_trip(s)
+    assert _still_open(partial) and _still_open(silent) and _still_open(drip)
+    s.clock.now += 0.2  # 10.1 s since each connected
+    assert _closed_with(partial)["reason"] == "closed: a partial request for 10 s"
+    assert _closed_with(silent)["reason"] == "closed: no request for 10 s"
+    assert _closed_with(drip)["reason"] == "closed: a partial request for 10 s"
+    s.clock.now += 1000.0
+    _round_trip(s)
+    assert _still_open(watcher)
+    assert s.ctl.timed_out == 3
+    # a client that keeps sending requests keeps its slot: the time counts from its last answer
+    busy = _client(s.ctl.path)
+    f = busy.makefile("rb")
+    for _ in range(3):
+        s.clock.now += 9.0
+        busy.sendall(b'{"command": "status"}\n')
+        assert json.loads(f.readline())["accepted"]
+    for c in (watcher, busy):
+        c.close()
+
+
+def test_sixteen_idle_clients_and_eight_watchers_do_not_lock_out_abort(served: Served) -> None:
+    s = served
+    idle = [_client(s.ctl.path, b'{"command": "st') for _ in range(16)]
+    watchers = [_client(s.ctl.path, b'{"command": "watch"}\n') for _ in range(8)]
+    for w in watchers:
+        assert json.loads(w.makefile("rb").readline())["watching"]
+    extra = _client(s.ctl.path, b'{"command": "watch"}\n')
+    assert _closed_with(extra)["reason"] == "too many watch clients (8): try again later"
+    r = request(s.ctl.path, {"command": "abort"})
+    assert r["accepted"] and r["reason"] == "abort done" and s.taken == [Command.ABORT]
+    # a new connection with 16 clients open took the place of the one idle the longest, oldest first (a
+    # connection counts as a client until its first line says watch, so how many were pushed out is the timing's)
+    assert request(s.ctl.path, {"command": "status"})["accepted"]
+    n = s.ctl.evicted
+    assert 1 <= n <= 16
+    for c in idle[:n]:
+        assert "this one was idle the longest" in _closed_with(c)["reason"]
+    assert all(_still_open(c) for c in idle[n:]) and all(_still_open(w) for w in watchers)
+    for c in idle + watchers:
+        c.close()
+
+
+def test_a_slow_program_check_does_not_delay_abort_or_status(served: Served) -> None:
+    s = served
+    s.state = "READY"  # a program is checked only where the table allows it
+    slow: list[dict[str, Any]] = []
+    t = threading.Thread(target=lambda: slow.append(request(s.ctl.path, {"command": "load", "program": "slow"}, 15)))
+    t.start()
+    assert s.entered.wait(WALL_S)  # the worker is in the check
+    r = request(s.ctl.path, {"command": "abort"}, timeout_s=5.0)
+    assert r["accepted"] and not slow  # answered while the check still runs
+    assert request(s.ctl.path, {"command": "status"}, timeout_s=5.0)["accepted"]
+    assert not slow
+    s.release.set()
+    t.join(WALL_S)
+    assert slow and slow[0]["accepted"] is False  # the fake loop's table is RUNNING's: load refused there
+    assert s.taken == [Command.ABORT, Command.LOAD]
+
+
+def test_an_accept_storm_is_taken_at_a_bounded_rate_and_never_reaches_the_loop(served: Served) -> None:
+    s = served
+    storm = []
+    for _ in range(200):  # the kernel's backlog holds what the daemon has not taken
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.setblocking(False)
+        try:
+            c.connect(str(s.ctl.path))
+        except (BlockingIOError, ConnectionRefusedError):
+            c.close()
+            continue
+        storm.append(c)
+    c0 = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)  # one more, after the burst is spent
+    c0.settimeout(0.5)
+    assert s.ctl.accepted <= 64 + 1  # the burst, on a clock that did not move
+    ticking = threading.Event()
+
+    def tick() -> None:  # time goes on (0.1 s per 10 ms): tokens again, the backlog is taken at the bounded rate
+        while not ticking.wait(0.01):
+            s.clock.now += 0.1
+
+    t = threading.Thread(target=tick)
+    t.start()
+    try:
+        r = request(s.ctl.path, {"command": "abort"})
+    finally:
+        ticking.set()
+        t.join()
+    assert r["accepted"]
+    assert s.box.submitted == 1 and s.taken == [Command.ABORT]  # the loop saw one request: the abort
+    for c in storm:
+        c.close()
+    c0.close()
+
+
+# ----- deadlines ---------------------------------------------------------------------------------------------------
+def test_a_request_the_loop_did_not_take_by_its_deadline_is_withdrawn_on_both_sides() -> None:
+    clock = Clock()
+    box = Mailbox(clock=clock)
+    out: list[Reply] = []
+    req = Request(Command.START, "op")
+    t = threading.Thread(target=lambda: out.append(box.submit(req, timeout_s=WALL_S, state="READY")))
+    t.start()
+    while not box._q:
+        pass
+    clock.now += WALL_S + 0.001  # the client's time is up before the loop looked
+    assert box.poll() is None  # the loop does not act on it
+    t.join(WALL_S)
+    assert out and not out[0].accepted and "withdrawn" in out[0].reason and box.timed_out == 1
+    assert req.withdrawn and req.reply is None
+    # one the loop takes in time is acted on and answered
+    req2 = Request(Command.STOP, "op")
+    t = threading.Thread(target=lambda: out.append(box.submit(req2, timeout_s=WALL_S)))
+    t.start()
+    while not box._q:
+        pass
+    clock.now += WALL_S - 0.001
+    taken = box.poll()
+    assert taken is req2
+    taken.answer(Reply(True, "stopping", "STOPPING"))
+    t.join(WALL_S)
+    assert out[1].accepted
+
+
+def test_a_check_that_outlasts_the_clients_timeout_is_not_carried_out() -> None:
+    clock = Clock()
+    box = Mailbox(clock=clock)
+    audits: list[tuple[str, str, str]] = []
+
+    def slow_check(cmd: Command, doc: dict[str, Any]) -> Any:
+        clock.now += 2.0  # the check took 2 s
+        return "checked"
+
+    plane = ControlPlane(box, slow_check, dict, lambda: "READY", lambda *a: audits.append(a))
+    r = plane.handle({"command": "start", "program": "demo", "timeout_s": 1.0}, "op", received=clock())
+    assert not r["accepted"] and r["reason"].startswith("withdrawn, nothing done: checking the request took 2.0 s")
+    assert box.submitted == 0 and audits and audits[0][2] == r["reason"]
+    # with time enough, the same request reaches the mailbox with what is left of its deadline
+    plane2 = ControlPlane(box, slow_check, dict, lambda: "READY")
+    done: list[dict[str, Any]] = []
+    t0 = clock()
+    t = threading.Thread(
+        target=lambda: done.append(plane2.handle({"command": "start", "program": "d", "timeout_s": 5}, "op", t0))
+    )
+    t.start()
+    while not box._q:
+        pass
+    req = box._q[0]
+    assert req.deadline == pytest.approx(t0 + 5 - 0.25)  # the client's timeout less the reply's margin
+    assert req.argument == "checked"
+    clock.now = req.deadline + 0.01
+    assert box.poll() is None
+    t.join(WALL_S)
+    assert not done[0]["accepted"] and "withdrawn" in done[0]["reason"]
+
+
+def test_hild_ctl_tells_the_daemon_its_timeout(tmp_path: Path) -> None:
+    """``request`` sends ``timeout_s`` (its own wait) with every request: the daemon's deadline is under it."""
+    seen: list[dict[str, Any]] = []
+    box = Mailbox()
+
+    def validate(cmd: Command, doc: dict[str, Any]) -> Any:
+        seen.append(doc)
+
+    plane = ControlPlane(box, validate, dict, lambda: "READY")
+    ctl = ControlSocket(tmp_path / "x.sock", plane).start()
+    try:
+        r = request(ctl.path, {"command": "hold"}, timeout_s=0.4)  # nobody polls: withdrawn, and said so in time
+    finally:
+        ctl.close()
+    assert seen[0]["timeout_s"] == 0.4
+    assert not r["accepted"] and "withdrawn" in r["reason"] and box.poll() is None
