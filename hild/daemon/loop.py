@@ -28,7 +28,7 @@ from drivers.base import IODriver
 from hild.daemon.commands import Command, Mailbox, OpState, Reply, Request, decide
 from hild.daemon.config import DaemonConfig
 from hild.daemon.loopstats import CycleRecorder, percentiles
-from hild.daemon.operation import Operation, Phase, ProgramRun, config_program
+from hild.daemon.operation import START_TOLERANCE, Operation, Phase, ProgramRun, config_program
 from hild.daemon.supervisor import Event, Fault, State, Supervisor
 from hild.daemon.timing import Ticker
 from hild.host.faultfile import FaultFile
@@ -209,6 +209,7 @@ class Daemon:
         self.runs: RunSink | None = None
         self._run_open = False
         self._run_done = False
+        self._run_stopped = False  # an operator's stop ended the program that runs
 
     # -- the run ---------------------------------------------------------------------------------------------
     def run(self) -> RunReport:
@@ -431,6 +432,8 @@ class Daemon:
             if ev.state is not State.ACTIVE:  # out of ACTIVE the program is over (a fault drops it)
                 self.operation.dropped()
                 self._run_closed(ev.state, ev.reason)
+            if ev.state is State.FAULT:  # and a loaded one is forgotten: after a reset it is loaded again
+                self.operation.armed = None
             if ev.state is State.READY and ev.previous is State.INIT:
                 self._ready_from_init()
             self._event(
@@ -455,6 +458,7 @@ class Daemon:
 
     def _run_opened(self, program: ProgramRun) -> None:
         """A program was started (rare path): the run record begins at this cycle."""
+        self._run_stopped = False
         if self.runs is not None:
             self._run_open, self._run_done = True, False
             self.runs.opened(program, self.ring.written - 1)
@@ -463,8 +467,19 @@ class Daemon:
         """Out of ACTIVE (or a start that never got there): the run record ends at this cycle."""
         if self.runs is not None and self._run_open:
             self._run_open = False
-            outcome = "done" if self._run_done and state is State.READY else state.name.lower()
-            self.runs.closed(self.ring.written - 1, outcome, reason)
+            self.runs.closed(self.ring.written - 1, self._outcome(state), reason)
+
+    def _outcome(self, state: State) -> str:
+        """How a program run ended, for its record: ``done`` (it ended by itself, at home), ``stopped`` (an
+        operator's stop, at home), ``aborted`` (an operator's abort), ``fault`` (a trip), ``interrupted`` (the
+        daemon stopped while it ran: a signal, the duration)."""
+        if state is State.FAULT:
+            return "aborted" if self.supervisor.fault is Fault.OPERATOR_ABORT else "fault"
+        if state is State.STOPPED:
+            return "interrupted"
+        if state is State.READY:
+            return "done" if self._run_done and not self._run_stopped else "stopped"
+        return state.name.lower()
 
     def _default_program(self) -> ProgramRun:
         """What ``start`` without a program (and autostart) runs: the config's reference, until stopped; its home
@@ -529,6 +544,8 @@ class Daemon:
         why = decide(req.command, state)
         detail: dict[str, Any] = {"cycle": self.ring.written - 1}  # the cycle whose rare path took it
         if why is None:
+            why = self._start_refusal(req)
+        if why is None:
             why, change = self._accept(req, t_next, controlling)
             swap = change or swap
             accepted = True
@@ -543,6 +560,25 @@ class Daemon:
         (log.info if accepted else log.warning)("command %s from %s %s: %s", what, req.who, verdict, why)
         self._event("command", why, command=what, who=req.who, accepted=accepted, state=new_state)
         return swap
+
+    def _start_refusal(self, req: Request) -> str | None:
+        """Why a ``start`` of a checked program is refused here: the actuator is no longer where the program was
+        compiled and checked from (it drifted since ``load``), so its first cycles would demand a jump the check
+        never saw. The config's own reference is entered from wherever it is, with the soft start."""
+        if req.command is not Command.START:
+            return None
+        program = req.argument or self.operation.armed
+        y0 = program.checked_from if program is not None else math.nan
+        if not math.isfinite(y0):
+            return None
+        y = self.driver.measurement.position.y
+        moved = abs(y - y0)
+        if moved <= START_TOLERANCE:  # NaN fails too
+            return None
+        return (
+            f"the actuator moved {moved * 1e3:.1f} mm since {program.name} was loaded and checked (from "
+            f"{y0 * 1e3:+.1f} mm, now {y * 1e3:+.1f} mm; at most {START_TOLERANCE * 1e3:g} mm): load it again"
+        )
 
     def _accept(self, req: Request, t_next: float, controlling: bool) -> tuple[str, tuple[Trajectory, float] | None]:
         """Carry out an accepted command; returns what to say and a new reference, if any."""
@@ -573,6 +609,7 @@ class Daemon:
             ref, end = op.resume(t_next)
             return "resumed", (self._entered(ref), end)
         ref, end = op.go_home(t_next)  # STOP
+        self._run_stopped = True
         return "stopping: going home", (self._entered(ref), end)
 
     def _answer_waiting(self) -> None:

@@ -31,6 +31,9 @@ STOP_VELOCITY = 0.01
 ACCELERATION = 0.5
 #: How often the loop looks again whether a held or resumed program has ended [s].
 RECHECK_S = 0.01
+#: How far the actuator may be from where a checked program starts when it is started [m]; farther, ``start``
+#: is refused and the program must be loaded (compiled and checked from the measured position) again.
+START_TOLERANCE = 0.5e-3
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,14 @@ class ProgramRun:
     @property
     def duration(self) -> float:
         return self.reference.duration
+
+    @property
+    def checked_from(self) -> float:
+        """Where the program was compiled and checked from [m]: its reference's start for a program file; NaN for
+        the config's reference or a plain trajectory, which are entered from anywhere with the soft start."""
+        if self.source in ("", "config"):
+            return math.nan
+        return self.reference.eval(0.0)[0]
 
 
 def config_program(ref: Trajectory, home: float = 0.0) -> ProgramRun:

@@ -1,0 +1,48 @@
+"""A loaded (armed) program is started only from where it was checked: after the actuator drifted it is refused
+with the distance named, loaded again from the measured position it starts; a fault forgets it."""
+
+from __future__ import annotations
+
+from hild.app.programs import checked_program
+from hild.daemon.commands import Command, Mailbox
+from hild.daemon.loop import Daemon
+from hild.daemon.operation import START_TOLERANCE
+from tests.daemon_support import operator_says, run_sim, sim_config
+
+
+def test_a_program_loaded_19_6_mm_away_is_refused_at_start_and_runs_once_loaded_again() -> None:
+    cfg = sim_config(loop={"duration": 0.0}, reference={"autostart": False})
+    drifted = checked_program(cfg, "demo", start=0.0196)  # loaded when the piston was at +19.6 mm
+    sent: dict[str, object] = {}
+
+    def script(daemon: Daemon, now_ns: int) -> None:
+        n, st = daemon.ticker.cycles, daemon.op_state().value
+        if n > 20000:  # the script is stuck: fail on the assertions below, not on a hang
+            daemon.request_stop()
+        elif st == "READY" and "load" not in sent:
+            sent["load"] = operator_says(daemon, Command.LOAD, drifted)
+        elif "load" in sent and "start" not in sent:
+            sent["start"] = operator_says(daemon, Command.START)
+        elif "start" in sent and "reload" not in sent:
+            y = daemon.driver.measurement.position.y
+            sent["reload"] = operator_says(daemon, Command.LOAD, checked_program(cfg, "demo", start=y))
+        elif "reload" in sent and "start2" not in sent:
+            sent["start2"] = operator_says(daemon, Command.START)
+        elif "start2" in sent and st == "RUNNING" and "abort" not in sent and n > 2000:
+            sent["abort"] = operator_says(daemon, Command.ABORT)
+        elif "abort" in sent and st == "FAULT" and "armed" not in sent:
+            sent["fault_at"] = sent.get("fault_at", n)
+            if n > sent["fault_at"] + 2:  # the FAULT event handled
+                sent["armed"] = daemon.operation.armed
+                daemon.request_stop()
+
+    run = run_sim(cfg, on_cycle=script, mailbox=Mailbox())
+    load, start = sent["load"].reply, sent["start"].reply  # type: ignore[attr-defined]
+    assert load.accepted and not start.accepted and start.state == "READY"
+    assert start.reason.startswith("the actuator moved 19.6 mm since demo was loaded and checked (from +19.6 mm")
+    assert start.reason.endswith(f"at most {START_TOLERANCE * 1e3:g} mm): load it again")
+    assert sent["reload"].reply.accepted and sent["start2"].reply.accepted  # type: ignore[attr-defined]
+    assert sent["armed"] is None  # the fault forgot the loaded program
+    enabled_before_start2 = [e for e in run.report.events if e["to"] == "ACTIVE"]
+    assert len(enabled_before_start2) == 1  # one start only: the refused one never enabled the valve
+    assert run.report.fault == "OPERATOR_ABORT"
