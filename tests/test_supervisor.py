@@ -338,3 +338,18 @@ def test_truncated_drains_trip_rx_backlog_after_truncated_cycles_in_a_row() -> N
     assert r.sup.state is not State.FAULT
     r.cycle(truncated=True)
     assert r.sup.fault is Fault.RX_BACKLOG and "safety.truncated_cycles" in r.sup.reason
+
+
+@pytest.mark.parametrize("y", [LIMITS.position_max + 1e-3, LIMITS.position_min - 1e-3, math.nan])
+def test_a_reset_outside_the_limits_latches_again_from_init_and_never_reports_ready(y: float) -> None:
+    """After a reset the piston may have drifted beyond the limits: INIT -> FAULT POSITION_LIMIT, not READY."""
+    r = Rig()
+    r.to_active()
+    r.sup.trip(Fault.OPERATOR_ABORT, "abort", r.now)
+    r.sup.take_events()
+    assert r.sup.request_reset()
+    for _ in range(LIMITS.ready_cycles + 5):
+        assert not r.cycle(position=y)
+    events = r.sup.take_events()
+    assert [(e.previous, e.state) for e in events] == [(State.FAULT, State.INIT), (State.INIT, State.FAULT)]
+    assert r.sup.fault is Fault.POSITION_LIMIT and "not ready" in r.sup.reason

@@ -247,6 +247,15 @@ class Supervisor:
             ok = ok and amp_state != AmpState.FAULT
             self._ready = self._ready + 1 if ok else 0
             if self._ready >= lim.ready_cycles:
+                y = pos.y_rejected if pos.implausible else pos.y
+                if not lim.position_min <= y <= lim.position_max:  # never READY outside the limits (a reset
+                    self.trip(  # after the piston drifted): straight from INIT to the latched fault
+                        Fault.POSITION_LIMIT,
+                        f"position {y * 1e3:+.3f} mm outside "
+                        f"[{lim.position_min * 1e3:+.3f}, {lim.position_max * 1e3:+.3f}] mm: not ready",
+                        now_ns,
+                    )
+                    return False
                 self._go(State.READY, now_ns, f"bus up, sensors fresh for {self._ready} cycles")
                 st = State.READY
             else:
