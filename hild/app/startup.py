@@ -8,7 +8,8 @@ place that turns a config into a bus::
     with open_daemon(cfg, rig=EmbeddedRig(scenario)) as s:  # hild sim: the emulator on the virtual bus
         result = s.run()
 
-In order: the bus (and in ``hild sim`` the emulator on the other end of the in-process virtual bus), the host
+In order: the instance lock and the control socket (a live daemon on either refused before any bus is touched),
+the bus (and in ``hild sim`` the emulator on the other end of the in-process virtual bus), the host
 report, the loop thread's real-time set-up, the daemon, telemetry (its threads off the loop's CPUs), the
 emulator thread where the config asks for one. On the way out, in reverse: the emulator stops, the real-time
 set-up of the calling thread is undone, the virtual bus is shut down, and a driver whose daemon never ran is
@@ -141,18 +142,25 @@ def open_daemon(
     thread = None
     setup = None
     session: Session | None = None
-    control = None
     remote = None
     recorder = None
     runs = cfg.rig.runs_dir if runs_dir is None else str(runs_dir)
     runs_path = checked_runs_dir(cfg, runs) if runs else None  # before anything is opened: a ConfigError
     lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig, a latch that can be written
+    try:  # the control socket held before any bus is touched too: a live daemon on it refused (exit 2)
+        control = ControlSocket(ctl_socket) if ctl_socket is not None else None
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
     try:
         if rig is not None:
             driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
         elif driver is None:
             driver = runtime.open_driver(cfg)
     except BaseException as err:
+        if control is not None:
+            control.close()
         if lock is not None:
             lock.release()
         if isinstance(err, DriverError):
@@ -180,8 +188,9 @@ def open_daemon(
         if runs_path is not None:
             recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path)
         plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
-        if ctl_socket is not None and plane is not None:
-            control = ControlSocket(ctl_socket, plane).start()
+        if control is not None and plane is not None:
+            control.plane = plane
+            control.start()
             daemon.listeners.append(control.publish)
             log.info("operator commands on %s", ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
