@@ -173,13 +173,28 @@ def test_a_slow_program_check_does_not_delay_abort_or_status(served: Served) -> 
     t.start()
     assert s.entered.wait(WALL_S)  # the worker is in the check
     r = request(s.ctl.path, {"command": "abort"}, timeout_s=5.0)
-    assert r["accepted"] and not slow  # answered while the check still runs
+    assert r["accepted"] and not slow, r  # answered while the check still runs
     assert request(s.ctl.path, {"command": "status"}, timeout_s=5.0)["accepted"]
     assert not slow
     s.release.set()
     t.join(WALL_S)
     assert slow and slow[0]["accepted"] is False  # the fake loop's table is RUNNING's: load refused there
     assert s.taken == [Command.ABORT, Command.LOAD]
+
+
+def test_sixteen_clients_waiting_for_program_checks_do_not_lock_out_abort(served: Served) -> None:
+    """Every slot held by a client whose request waits (a slow check in READY): those beyond the worker's queue
+    are refused as busy at once, so a slot can always be made for an abort."""
+    s = served
+    s.state = "READY"
+    loads = [_client(s.ctl.path, b'{"command": "load", "program": "slow", "timeout_s": 30}\n') for _ in range(16)]
+    assert s.entered.wait(WALL_S)
+    r = request(s.ctl.path, {"command": "abort"}, timeout_s=5.0)
+    assert r["accepted"] and Command.ABORT in s.taken
+    assert s.ctl.refused_busy >= 16 - 1 - 4 - 1  # one in the check, four queued (one slot may have been made)
+    s.release.set()
+    for c in loads:
+        c.close()
 
 
 def test_an_accept_storm_is_taken_at_a_bounded_rate_and_never_reaches_the_loop(served: Served) -> None:

@@ -69,6 +69,9 @@ TIMEOUT_RANGE_S = (0.05, 60.0)
 CLIENT_TIMEOUT_S = 5.0
 #: Commands answered by the reserved worker: never queued behind a program check.
 RESERVED = frozenset({Command.ABORT, Command.STATUS})
+#: Requests waiting for each worker at most (the rest are refused as busy at once).
+RESERVED_QUEUE = 8
+WORK_QUEUE = 4
 _KEYS = ("command", "program", "timeout_s")
 _WATCH_BUFFER = 1 << 20  # bytes of events a slow watch client may have pending before events are dropped
 _TICK_S = 0.05  # the IO thread looks at idle clients at least this often [s, wall]
@@ -303,8 +306,10 @@ class ControlSocket:
         max_watchers: int = MAX_WATCHERS,
         accepts_per_s: float = ACCEPTS_PER_S,
     ) -> None:
-        if not (idle_timeout_s > 0 and math.isfinite(idle_timeout_s)) or max_clients < 1 or max_watchers < 0:
-            raise ValueError("idle_timeout_s > 0, max_clients >= 1, max_watchers >= 0")
+        if not (idle_timeout_s > 0 and math.isfinite(idle_timeout_s)) or max_watchers < 0:
+            raise ValueError("idle_timeout_s > 0, max_watchers >= 0")
+        if max_clients <= RESERVED_QUEUE + WORK_QUEUE + 2:  # one in each worker besides the queues
+            raise ValueError(f"max_clients {max_clients}: more than {RESERVED_QUEUE + WORK_QUEUE + 2} needed")
         self.path = Path(path)
         self.plane = plane
         self.clock = clock
@@ -328,7 +333,9 @@ class ControlSocket:
         self.sock.setblocking(False)
         self._sel = selectors.DefaultSelector()
         self._listening = False
-        self._queues = {name: queue.Queue[Any](16) for name in ("reserved", "work")}
+        # Bounded well under max_clients: requests beyond are refused at once (their clients idle and may be
+        # closed for a new one), so clients waiting for answers can never hold every slot.
+        self._queues = {"reserved": queue.Queue[Any](RESERVED_QUEUE), "work": queue.Queue[Any](WORK_QUEUE)}
         self._threads = [threading.Thread(target=self._serve, name="hild-ctl", daemon=True)] + [
             threading.Thread(target=self._work, args=(q,), name=f"hild-ctl-{name}", daemon=True)
             for name, q in self._queues.items()
@@ -522,7 +529,7 @@ class ControlSocket:
             return
         lane = "reserved" if Command(doc["command"]) in RESERVED else "work"
         try:
-            self._queues[lane].put_nowait((c, doc, self.clock()))
+            self._queues[lane].put_nowait((c, doc, self.plane.clock()))  # the arrival, on the deadlines' clock
         except queue.Full:
             self.refused_busy += 1
             self._refuse(c, f"busy: {self._queues[lane].maxsize} control requests are already waiting")
