@@ -391,6 +391,7 @@ class ControlSocket:
             for c in list(self._clients.values()):
                 self._drop(c)
         self.sock.close()
+        self._sel.close()
         self._wake_r.close()
         self._wake_w.close()
         with contextlib.suppress(FileNotFoundError):
@@ -633,7 +634,15 @@ class ControlSocket:
     # -- the workers -------------------------------------------------------------------------------------------
     def _work(self, q: queue.Queue[Any]) -> None:
         assert self.plane is not None
-        while (item := q.get()) is not None:
+        while True:
+            try:
+                item = q.get(timeout=0.2)
+            except queue.Empty:
+                if self._closing.is_set():
+                    return
+                continue
+            if item is None:
+                return
             c, doc, received = item
             reply = self.plane.handle(doc, c.who, received)
             self._done.append((c, reply))
