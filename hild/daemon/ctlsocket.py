@@ -60,6 +60,8 @@ IDLE_TIMEOUT_S = 10.0
 #: New connections taken per second at most (and at once), so a storm of them is work bounded in time.
 ACCEPTS_PER_S = 500.0
 ACCEPT_BURST = 64
+#: Connections the kernel holds for the daemon beyond those (``hild ctl`` tries again while it is full).
+BACKLOG = 64
 #: What a request may take from its arrival to the loop taking it, when it does not say (``timeout_s``) [s].
 DEFAULT_TIMEOUT_S = 1.0
 #: The client's ``timeout_s`` less this is the daemon's deadline: the reply reaches it before it gives up [s].
@@ -365,7 +367,7 @@ class ControlSocket:
         os.chmod(p, 0o660)
         with contextlib.suppress(KeyError, PermissionError):
             os.chown(p, -1, grp.getgrnam(group).gr_gid)
-        sock.listen(ACCEPT_BURST)
+        sock.listen(BACKLOG)
         self._inode = os.stat(p).st_ino
         return sock
 
