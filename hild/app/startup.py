@@ -8,7 +8,8 @@ place that turns a config into a bus::
     with open_daemon(cfg, rig=EmbeddedRig(scenario)) as s:  # hild sim: the emulator on the virtual bus
         result = s.run()
 
-In order: the bus (and in ``hild sim`` the emulator on the other end of the in-process virtual bus), the host
+In order: the instance lock and the control socket (a live daemon on either refused before any bus is touched),
+the bus (and in ``hild sim`` the emulator on the other end of the in-process virtual bus), the host
 report, the loop thread's real-time set-up, the daemon, telemetry (its threads off the loop's CPUs), the
 emulator thread where the config asks for one. On the way out, in reverse: the emulator stops, the real-time
 set-up of the calling thread is undone, the virtual bus is shut down, and a driver whose daemon never ran is
@@ -142,19 +143,25 @@ def open_daemon(
     thread = None
     setup = None
     session: Session | None = None
-    control = None
     remote = None
     recorder = None
     plane = None
     runs = cfg.rig.runs_dir if runs_dir is None else str(runs_dir)
     runs_path = checked_runs_dir(cfg, runs) if runs else None  # before anything is opened: a ConfigError
     lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig and bus, its records' space reserved
+    try:  # the control socket held before any bus is touched too: a live daemon on it refused (exit 2)
+        control = ControlSocket(ctl_socket) if ctl_socket is not None else None
+    except BaseException:
+        lock.release()
+        raise
     try:
         if rig is not None:
             driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
         elif driver is None:
             driver = runtime.open_driver(cfg)
     except BaseException as err:
+        if control is not None:
+            control.close()
         lock.release()
         if isinstance(err, DriverError):
             raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
@@ -182,8 +189,9 @@ def open_daemon(
         if runs_path is not None:
             recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path)
         plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
-        if ctl_socket is not None and plane is not None:
-            control = ControlSocket(ctl_socket, plane).start()
+        if control is not None and plane is not None:
+            control.plane = plane
+            control.start()
             daemon.listeners.append(control.publish)
             log.info("operator commands on %s", ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
@@ -247,16 +255,8 @@ def validate_command(daemon: Daemon, command: Command, doc: dict[str, Any]) -> A
     its own (:func:`hild.app.programs.checked_program`: this thread waits, the GIL released); the others take
     none."""
     name = doc.get("program")
-    if command not in (Command.START, Command.LOAD):
-        if name is not None:
-            raise ValueError(f"{command.value} takes no program")
-        return None
-    if name is None:
-        if command is Command.LOAD:
-            raise ValueError("load: name the program to load")
-        return None
-    if not isinstance(name, str) or not 0 < len(name) <= 4096:
-        raise ValueError("program: a name or a path of at most 4096 characters")
+    if name is None or command not in (Command.START, Command.LOAD):
+        return None  # parse_request refuses a program where none belongs, a load without one, a wrong type
     from hild.app.programs import checked_program
 
     y = daemon.last_status.get("position", math.nan)
