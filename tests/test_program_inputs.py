@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import json
 import os
 import pickle
 from pathlib import Path
@@ -305,3 +306,23 @@ def test_hild_sim_with_a_program_outside_the_limits_exits_2(
     config.write_text(shipped.replace("[rig]", f"[rig]\nprograms_dir = {str(d)!r}", 1))
     assert hild(["sim", "--config", str(config), "--program", "big"]) == 2
     assert "leaves the limits on the nominal model" in capsys.readouterr().err
+
+
+def test_hild_sim_plays_a_program_named_by_path_on_its_own_command_line_from_that_folder(
+    tmp_path: Path, worker: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The person at the command line names a file of theirs: its folder is the confinement (a request over the
+    control plane still gets the config's folders), and a drive file beside it is found there."""
+    from hild.cli import main as hild
+
+    d = tmp_path / "mine"
+    d.mkdir()
+    rows = "".join(f"{k / 10},{0.001 * math.sin(math.pi * k / 10) ** 2}\n" for k in range(11))
+    (d / "road.csv").write_text("t,position\n" + rows)
+    (d / "p.toml").write_text(HEAD + HOLD + '[[segments]]\ntype = "drive"\nfile = "road.csv"\ncutoff = 2.0\n')
+    out = tmp_path / "out.json"
+    assert hild(["sim", "--program", str(d / "p.toml"), "--json", str(out)]) == 0, capsys.readouterr().err
+    assert json.loads(out.read_text())["metrics"]["trajectory"] == "program p"
+    (d / "q.toml").write_text(HEAD + '[[segments]]\ntype = "drive"\nfile = "../elsewhere.csv"\n')
+    assert hild(["sim", "--program", str(d / "q.toml")]) == 2
+    assert "outside the drive folder" in capsys.readouterr().err

@@ -101,13 +101,16 @@ def checked_program(
     *,
     deadline_s: float = CHECK_DEADLINE_S,
     memory_bytes: int = CHECK_MEMORY_BYTES,
+    folders: tuple[Path, Path] | None = None,
 ) -> ProgramRun:
     """The program ``name`` compiled from ``start`` [m] (its home when unknown) and checked for ``cfg``, in a
     process of its own within ``memory_bytes`` and ``deadline_s``; :class:`ProgramError` (a ``ConfigError``) or
-    :class:`ProgramLimitError` naming what is wrong otherwise."""
+    :class:`ProgramLimitError` naming what is wrong otherwise. ``folders``: the (programs, drive files) folders
+    it is confined to, default :func:`program_folders` of ``cfg`` (a request's confinement); a person's own
+    command line may name its own."""
     if not isinstance(name, str) or not 0 < len(name) <= 4096:
         raise ProgramError("program: a name or a path of 1 to 4096 characters")
-    programs, drives = program_folders(cfg)
+    programs, drives = folders or program_folders(cfg)
     job = _Job(
         name,
         float(start) if isinstance(start, int | float) else math.nan,

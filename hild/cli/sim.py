@@ -148,7 +148,11 @@ def run(args: argparse.Namespace) -> int:
     if args.program is not None:
         from hild.app.programs import checked_program
 
-        program = checked_program(cfg, args.program, start=scenario.initial_position)
+        folders = None
+        if "/" in args.program or args.program.endswith(".toml"):  # a path on this command line: its folder
+            folder = Path(args.program).resolve().parent
+            folders = (folder, folder)
+        program = checked_program(cfg, args.program, start=scenario.initial_position, folders=folders)
     ctl = None
     if args.ctl:
         from hild.paths import runtime_dir
