@@ -25,172 +25,15 @@ from types import TracebackType
 from drivers.busload import BusLoad
 from drivers.codec import FrameStatus
 from drivers.errors import DriverOperationError
-from drivers.states import BusState, SensorStatus
+from drivers.signals import INPUTS, NO_SAMPLE_AGE_NS, Input, Measurement, MeasurementBase, Sample, measurement_class
+from drivers.states import BusState
+
+__all__ = ["NO_SAMPLE_AGE_NS", "BusState", "DriverStats", "IODriver", "Measurement", "Sample"]
 
 _OK = FrameStatus.OK
 
 #: Change per ns that stands for "no bound": finite, so that an infinite value still fails the check.
 _NO_BOUND = 1e290
-
-#: Age reported for a sensor that has never delivered a valid sample: larger than any freshness limit.
-NO_SAMPLE_AGE_NS = (1 << 63) - 1
-
-
-class Sample:
-    """The newest sample of one input, and what the latest read saw of that input; updated in place.
-
-    The driver subclass only decodes: it writes the values of an accepted frame into the sample's own fields and
-    reports every frame to :meth:`IODriver._arrived`. The base class keeps the policy: ages, validity, bad and
-    lost counts, overwritten samples.
-
-    Attributes
-    ----------
-    age_ns : int
-        ``now_ns`` of this read minus :attr:`sample_ns` (:data:`NO_SAMPLE_AGE_NS` if none yet).
-    status : FrameStatus
-        Status of the last frame of that message seen (OK if none was bad).
-    valid : bool
-        A sample exists, the last frame seen was OK, and the sensor reports no fault.
-    sensor : int
-        The sensor's own status (:class:`~drivers.states.SensorStatus`; OK for inputs without a self-check).
-    bad, lost, overwritten, implausible : int
-        This read: frames that were not OK, frames inferred lost from the alive counter, accepted samples
-        replaced by a newer one, and samples rejected as implausible (the sample keeps its previous values).
-    has_sample : bool
-        A frame has been accepted since the driver was made.
-    sample_ns : int
-        When the newest sample was received, on the loop's clock: ``now_ns`` of the read that took it, less the
-        time it waited in the receive queue where the driver knows it.
-    """
-
-    __slots__ = (
-        "age_ns",
-        "bad",
-        "fresh",
-        "has_sample",
-        "implausible",
-        "lost",
-        "overwritten",
-        "sample_ns",
-        "sensor",
-        "status",
-        "valid",
-    )
-
-    def __init__(self) -> None:
-        self.age_ns = NO_SAMPLE_AGE_NS
-        self.status = FrameStatus.OK
-        self.valid = False
-        self.sensor = int(SensorStatus.OK)
-        self.bad = self.lost = self.overwritten = self.implausible = 0
-        self.fresh = False  # accepted a frame during this read
-        self.has_sample = False
-        self.sample_ns = 0
-
-
-class PositionSample(Sample):
-    """``y``: rod position [m] (NaN before the first sample); ``y_rejected``: the value of the sample this read
-    rejected as implausible (valid while ``implausible``), for the limit checks."""
-
-    __slots__ = ("y", "y_rejected")
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.y = self.y_rejected = math.nan
-
-    def __repr__(self) -> str:
-        return f"PositionSample(y={self.y!r} m, valid={self.valid}, age={self.age_ns} ns, {self.status.name})"
-
-
-class PressureSample(Sample):
-    """``p1``, ``p2``: chamber pressures [Pa] (NaN before the first sample); ``p1_rejected``, ``p2_rejected``:
-    the values of the sample this read rejected as implausible (valid while ``implausible``)."""
-
-    __slots__ = ("p1", "p1_rejected", "p2", "p2_rejected")
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.p1 = self.p2 = self.p1_rejected = self.p2_rejected = math.nan
-
-    def __repr__(self) -> str:
-        return (
-            f"PressureSample(p1={self.p1!r} p2={self.p2!r} Pa, valid={self.valid}, age={self.age_ns} ns, "
-            f"{self.status.name})"
-        )
-
-
-class AmpSample(Sample):
-    """``state``: :class:`~drivers.states.AmpState` value (-1 before the first); ``applied``: command the spool
-    got [V]; ``rx_errors``: bad command frames the amplifier counted."""
-
-    __slots__ = ("applied", "rx_errors", "state")
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.state = -1
-        self.applied = math.nan
-        self.rx_errors = 0
-
-    def __repr__(self) -> str:
-        return f"AmpSample(state={self.state}, applied={self.applied!r} V, valid={self.valid}, age={self.age_ns} ns)"
-
-
-class Measurement:
-    """The newest sample of every input, updated in place by :meth:`IODriver.read` (nothing allocated per read).
-
-    Attributes
-    ----------
-    position : PositionSample
-    pressure : PressureSample
-    amp : AmpSample
-        The valve amplifier's status.
-    bus_state : BusState
-        From error frames; BUS_OFF and ERROR_PASSIVE stay until the controller reports it is active again.
-    frames, overwritten, bad : int
-        Frames taken off the receive queue by this read, valid samples replaced by a newer one of the same
-        message within this read, and frames of the inputs that were not OK in this read.
-    implausible : int
-        Position and pressure samples this read rejected as implausible (:meth:`IODriver.set_plausibility`).
-    truncated : bool
-        This read stopped at the driver's frames-per-read bound; frames remain queued.
-    read_ns : int
-        ``now_ns`` of this read.
-    """
-
-    __slots__ = (
-        "amp",
-        "bad",
-        "bus_state",
-        "frames",
-        "implausible",
-        "overwritten",
-        "position",
-        "pressure",
-        "read_ns",
-        "truncated",
-    )
-
-    def __init__(self) -> None:
-        self.position = PositionSample()
-        self.pressure = PressureSample()
-        self.amp = AmpSample()
-        self.bus_state = BusState.ACTIVE
-        self.frames = self.overwritten = self.bad = self.implausible = 0
-        self.truncated = False
-        self.read_ns = 0
-
-    @property
-    def samples(self) -> tuple[Sample, Sample, Sample]:
-        """The three inputs (position, pressure, amplifier)."""
-        return (self.position, self.pressure, self.amp)
-
-    @property
-    def sensor_fault(self) -> bool:
-        """A sensor reports its own fault in its newest sample."""
-        return self.position.sensor != 0 or self.pressure.sensor != 0
-
-    def __repr__(self) -> str:
-        return f"Measurement({self.position!r}, {self.pressure!r}, {self.amp!r}, bus={self.bus_state.name})"
 
 
 class DriverStats:
@@ -266,44 +109,41 @@ class IODriver(ABC):
     and :meth:`bus_load`. :meth:`open` and :meth:`close` are idempotent; the context manager opens and closes.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, inputs: tuple[Input, ...] = INPUTS) -> None:
         self._is_open = False
         self._closed = False
-        self.measurement = Measurement()
+        self.measurement: MeasurementBase = measurement_class(inputs)()
         self.stats = DriverStats()
-        m = self.measurement
-        self._samples = (m.position, m.pressure, m.amp)
-        # Plausibility (set_plausibility): largest change per ns, the shortest interval credited, the last
-        # accepted position and pressures with their receive times (seen: a reference exists), and the last
-        # rejected finite ones (pending: a new level that the next sample may confirm).
-        self._dy_ns = self._dp_ns = _NO_BOUND
-        self._dt_min_ns = 1
-        self._y = self._p1 = self._p2 = self._y_rej = self._p1_rej = self._p2_rej = 0.0
-        self._y_ns = self._p_ns = self._y_rej_ns = self._p_rej_ns = 0
-        self._y_from_ns = self._p_from_ns = 0  # receive time of the accepted sample before the reference
-        self._y_seen = self._p_seen = self._y_pending = self._p_pending = False
+        self._samples = self.measurement.samples
+        self._rates = tuple(_Rate(s, self.measurement) for s in self._samples if any(g.rate for g in s.spec.signals))
+        self._checked = tuple((r.sample, r) for r in self._rates)
 
     def set_plausibility(self, max_velocity: float, max_pressure_rate: float, min_interval_s: float) -> None:
-        """Reject a position or pressure sample whose change from the last accepted one implies a velocity
-        above ``max_velocity`` [m/s] or a pressure rate above ``max_pressure_rate`` [Pa/s] (``inf``: no bound)
-        over their receive times, at least ``min_interval_s`` [s] apart (the loop's period). Non-finite values
-        are rejected always. A rejected sample keeps its previous values and age and counts in ``implausible``;
-        the supervisor trips on a streak of them. A rejected finite sample is kept as a candidate: the next
-        sample that is plausible from it (not from the last accepted one) is accepted, so one outlier is held
-        off, and a real step (a stalled host catching up, a sensor offset) costs one sample, not a trip.
+        """:meth:`set_rates` of the shipped inputs' bounds: ``max_velocity`` [m/s] of the position,
+        ``max_pressure_rate`` [Pa/s] of the chamber pressures."""
+        self.set_rates({"max_velocity": max_velocity, "max_pressure_rate": max_pressure_rate}, min_interval_s)
+
+    def set_rates(self, bounds: dict[str, float], min_interval_s: float) -> None:
+        """Reject a sample whose change from the last accepted one implies, for any of its rate-checked fields
+        (:class:`~drivers.signals.Signal` ``rate``), a rate above its bound in ``bounds`` [unit/s] (``inf`` or
+        absent: no bound) over their receive times, at least ``min_interval_s`` [s] apart (the loop's period).
+        Non-finite values are rejected always. A rejected sample keeps its previous values and age and counts
+        in ``implausible``; the supervisor trips on a streak of them. A rejected finite sample is kept as a
+        candidate: the next sample that is plausible from it (not from the last accepted one) is accepted, so
+        one outlier is held off, and a real step (a stalled host catching up, a sensor offset) costs one
+        sample, not a trip.
 
         The interval credited runs from the receive time of the accepted sample *before* the reference: the
         reference was measured after that one was sent and by its own receive time, and a frame that arrived
         late (a stalled sender catching up) must not count as newer than it may be. In steady flow that is
         two sample periods, so at 1 kHz the shipped bounds reject a position jump above ~2.5 mm."""
-        for name, value in (("max_velocity", max_velocity), ("max_pressure_rate", max_pressure_rate)):
+        for name, value in bounds.items():
             if not value > 0.0:  # also NaN
                 raise DriverOperationError(f"plausibility {name} = {value!r}: expected a number > 0 (inf: none)")
         if not 0.0 < min_interval_s <= 1.0:
             raise DriverOperationError(f"plausibility min_interval_s = {min_interval_s!r}: expected (0, 1] s")
-        self._dy_ns = min(max_velocity * 1e-9, _NO_BOUND)  # finite: an infinite value never passes
-        self._dp_ns = min(max_pressure_rate * 1e-9, _NO_BOUND)
-        self._dt_min_ns = max(1, round(min_interval_s * 1e9))
+        for rate in self._rates:
+            rate.bound(bounds, max(1, round(min_interval_s * 1e9)))
 
     @property
     def is_open(self) -> bool:
@@ -343,125 +183,34 @@ class IODriver(ABC):
     def _close(self) -> None:
         """Send the safe command if possible, then release the interface (called once by :meth:`close`)."""
 
-    def read(self, now_ns: int) -> Measurement:
+    def read(self, now_ns: int) -> MeasurementBase:
         """Take everything that arrived since the last read, without blocking; return :attr:`measurement`.
 
         The policy of every driver: the subclass's :meth:`_read_frames` does the IO, this sets the ages (on the
-        loop's clock), validity, bad / lost / overwritten counts and the bus state.
+        loop's clock), validity, plausibility, bad / lost / overwritten counts and the bus state, the same for
+        every input of the table.
         """
-        pos, pres, amp = self._samples
-        pos.bad = pos.lost = pos.overwritten = pres.bad = pres.lost = pres.overwritten = 0
-        pos.implausible = pres.implausible = 0
-        amp.bad = amp.lost = amp.overwritten = 0
-        pos.fresh = pres.fresh = amp.fresh = False
-        frames, truncated = self._read_frames(now_ns)
+        samples = self._samples
+        for s in samples:
+            s.bad = s.lost = s.overwritten = s.implausible = 0
+            s.fresh = False
         m, stats = self.measurement, self.stats
+        m.bad = m.overwritten = m.implausible = 0  # the frames' counts add up in _arrived, the rejections in _Rate
+        frames, truncated = self._read_frames(now_ns)
         m.read_ns, m.frames, m.truncated = now_ns, frames, truncated
         if truncated:
             stats.truncated_reads += 1
         m.bus_state = stats.bus_state
-        # Plausibility: the common case (a change within the bound from the last accepted sample) inline, the
-        # rest (first sample, rejection, a confirmed new level) in the methods.
-        dt_min = self._dt_min_ns
-        if pos.fresh:
-            t = pos.sample_ns
-            dt = t - self._y_from_ns
-            bound = self._dy_ns * (dt if dt > dt_min else dt_min)
-            y = pos.y
-            dy = y - self._y
-            if self._y_seen and -bound <= dy <= bound:
-                self._y_from_ns, self._y, self._y_ns, self._y_pending = self._y_ns, y, t, False
-            else:
-                self._plausible_position(pos)
-        if pres.fresh:
-            t = pres.sample_ns
-            dt = t - self._p_from_ns
-            bound = self._dp_ns * (dt if dt > dt_min else dt_min)
-            p1, p2 = pres.p1, pres.p2
-            d1, d2 = p1 - self._p1, p2 - self._p2
-            if self._p_seen and -bound <= d1 <= bound and -bound <= d2 <= bound:
-                self._p_from_ns, self._p1, self._p2, self._p_ns, self._p_pending = self._p_ns, p1, p2, t, False
-            else:
-                self._plausible_pressure(pres)
-        # Unrolled over the three inputs: this runs every cycle.
-        if pos.has_sample:
-            pos.age_ns = now_ns - pos.sample_ns
-            pos.valid = pos.status is _OK and pos.sensor == 0
-        if pres.has_sample:
-            pres.age_ns = now_ns - pres.sample_ns
-            pres.valid = pres.status is _OK and pres.sensor == 0
-        if amp.has_sample:
-            amp.age_ns = now_ns - amp.sample_ns
-            amp.valid = amp.status is _OK and amp.sensor == 0
-        m.overwritten = over = pos.overwritten + pres.overwritten + amp.overwritten
-        m.bad = pos.bad + pres.bad + amp.bad
-        stats.overwritten += over
-        m.implausible = implausible = pos.implausible + pres.implausible
-        if implausible:
-            stats.implausible += implausible
-        stats.lost_frames += pos.lost + pres.lost + amp.lost
+        for s, rate in self._checked:
+            if s.fresh:
+                rate.check(s)
+        for s in samples:
+            if s.has_sample:
+                s.age_ns = now_ns - s.sample_ns
+                s.valid = s.status is _OK and s.sensor == 0
+        if m.implausible:
+            stats.implausible += m.implausible
         return m
-
-    def _plausible_position(self, s: PositionSample) -> None:
-        y, t = s.y, s.sample_ns
-        dt = t - self._y_from_ns
-        if dt < self._dt_min_ns:
-            dt = self._dt_min_ns
-        bound = self._dy_ns * dt
-        dy = y - self._y if self._y_seen else y - y  # NaN for a non-finite value
-        if -bound <= dy <= bound:
-            self._y_from_ns = self._y_ns if self._y_seen else t
-            self._y, self._y_ns, self._y_seen, self._y_pending = y, t, True, False
-            return
-        if self._y_pending:
-            dt = t - self._y_rej_ns
-            if dt < self._dt_min_ns:
-                dt = self._dt_min_ns
-            bound = self._dy_ns * dt
-            if -bound <= y - self._y_rej <= bound:  # confirms the rejected one: a new level
-                self._y_from_ns = self._y_rej_ns
-                self._y, self._y_ns, self._y_seen, self._y_pending = y, t, True, False
-                return
-        self._y_pending = y - y == 0.0  # finite
-        self._y_rej, self._y_rej_ns = y, t
-        s.implausible = 1
-        s.fresh = False
-        s.y_rejected = y
-        s.y, s.sample_ns, s.has_sample = (self._y, self._y_ns, True) if self._y_seen else (math.nan, 0, False)
-
-    def _plausible_pressure(self, s: PressureSample) -> None:
-        p1, p2, t = s.p1, s.p2, s.sample_ns
-        dt = t - self._p_from_ns
-        if dt < self._dt_min_ns:
-            dt = self._dt_min_ns
-        bound = self._dp_ns * dt
-        if self._p_seen:
-            d1, d2 = p1 - self._p1, p2 - self._p2
-        else:
-            d1, d2 = p1 - p1, p2 - p2
-        if -bound <= d1 <= bound and -bound <= d2 <= bound:
-            self._p_from_ns = self._p_ns if self._p_seen else t
-            self._p1, self._p2, self._p_ns, self._p_seen, self._p_pending = p1, p2, t, True, False
-            return
-        if self._p_pending:
-            dt = t - self._p_rej_ns
-            if dt < self._dt_min_ns:
-                dt = self._dt_min_ns
-            bound = self._dp_ns * dt
-            if -bound <= p1 - self._p1_rej <= bound and -bound <= p2 - self._p2_rej <= bound:
-                self._p_from_ns = self._p_rej_ns
-                self._p1, self._p2, self._p_ns, self._p_seen, self._p_pending = p1, p2, t, True, False
-                return
-        self._p_pending = p1 - p1 == 0.0 and p2 - p2 == 0.0
-        self._p1_rej, self._p2_rej, self._p_rej_ns = p1, p2, t
-        s.implausible = 1
-        s.fresh = False
-        s.p1_rejected, s.p2_rejected = p1, p2
-        if self._p_seen:
-            s.p1, s.p2, s.sample_ns = self._p1, self._p2, self._p_ns
-        else:
-            s.p1 = s.p2 = math.nan
-            s.sample_ns, s.has_sample = 0, False
 
     def _arrived(self, sample: Sample, status: FrameStatus, lost: int, now_ns: int) -> None:
         """Account one frame of ``sample``'s message (called by :meth:`_read_frames`, after it wrote the values of
@@ -469,14 +218,18 @@ class IODriver(ABC):
         sample.status = status
         if lost:
             sample.lost += lost
+            self.stats.lost_frames += lost
         if status is _OK:
             if sample.fresh:
                 sample.overwritten += 1
+                self.measurement.overwritten += 1
+                self.stats.overwritten += 1
             sample.fresh = True
             sample.has_sample = True
             sample.sample_ns = now_ns
         else:
             sample.bad += 1
+            self.measurement.bad += 1
             self.stats.rx_bad[status] += 1
 
     @abstractmethod
@@ -504,3 +257,82 @@ class IODriver(ABC):
     @abstractmethod
     def bus_load(self, now_ns: int) -> BusLoad:
         """Load this driver put on and took off the bus since the previous call (or since open)."""
+
+
+class _Rate:
+    """The plausibility state of one input's rate-checked fields: the last accepted values with their receive
+    times (seen: a reference exists), and the last rejected finite ones (pending: a new level that the next
+    sample may confirm). ``fields`` holds ``(field, rejected field, largest change per ns, index)``."""
+
+    __slots__ = ("dt_min", "fields", "from_ns", "m", "new", "pending", "ref", "ref_ns", "rej", "rej_ns", "sample", "seen")
+
+    def __init__(self, sample: Sample, m: MeasurementBase) -> None:
+        self.sample, self.m = sample, m
+        self.dt_min = 1
+        self.bound({}, 1)
+        n = len(self.fields)
+        self.ref, self.new, self.rej = [0.0] * n, [0.0] * n, [0.0] * n
+        self.ref_ns = self.rej_ns = self.from_ns = 0  # from: receive time of the accepted sample before ref
+        self.seen = self.pending = False
+
+    def bound(self, bounds: dict[str, float], dt_min_ns: int) -> None:
+        checked = [s for s in self.sample.spec.signals if s.rate is not None]
+        self.fields = tuple(
+            (s.field, s.field + "_rejected", min(bounds.get(s.rate, math.inf) * 1e-9, _NO_BOUND), i)  # type: ignore[arg-type]
+            for i, s in enumerate(checked)
+        )
+        self.dt_min = dt_min_ns
+
+    def check(self, s: Sample) -> None:
+        """Accept or reject the fresh sample ``s``: the common case (every change within its bound from the last
+        accepted sample) first, the rest (first sample, rejection, a confirmed new level) in :meth:`_rare`."""
+        t = s.sample_ns
+        dt = t - self.from_ns
+        if dt < self.dt_min:
+            dt = self.dt_min
+        if self.seen:
+            ref, new = self.ref, self.new
+            for name, _, rate, i in self.fields:
+                v = new[i] = getattr(s, name)
+                d = v - ref[i]
+                bound = rate * dt
+                if not -bound <= d <= bound:
+                    break
+            else:
+                self.ref, self.new = new, ref
+                self.from_ns, self.ref_ns, self.pending = self.ref_ns, t, False
+                return
+        self._rare(s, t, dt)
+
+    def _rare(self, s: Sample, t: int, dt: int) -> None:
+        values = [getattr(s, f[0]) for f in self.fields]
+        d = [v - r for v, r in zip(values, self.ref)] if self.seen else [v - v for v in values]  # NaN: non-finite
+        if _within(self.fields, d, dt):
+            self.from_ns = self.ref_ns if self.seen else t
+            self._accept(values, t)
+            return
+        if self.pending:
+            dt = max(t - self.rej_ns, self.dt_min)
+            if _within(self.fields, [v - r for v, r in zip(values, self.rej)], dt):  # confirms: a new level
+                self.from_ns = self.rej_ns
+                self._accept(values, t)
+                return
+        self.pending = all(v - v == 0.0 for v in values)  # finite
+        self.rej[:], self.rej_ns = values, t
+        s.implausible = 1
+        self.m.implausible += 1
+        s.fresh = False
+        for (name, rejected, _, i), v in zip(self.fields, values):
+            setattr(s, rejected, v)
+            setattr(s, name, self.ref[i] if self.seen else math.nan)
+        if self.seen:
+            s.sample_ns = self.ref_ns
+        else:
+            s.sample_ns, s.has_sample = 0, False
+
+    def _accept(self, values: list[float], t: int) -> None:
+        self.ref[:], self.ref_ns, self.seen, self.pending = values, t, True, False
+
+
+def _within(fields: tuple[tuple[str, str, float, int], ...], changes: list[float], dt: int) -> bool:
+    return all(-f[2] * dt <= d <= f[2] * dt for f, d in zip(fields, changes))

@@ -25,33 +25,33 @@ import can
 from drivers.base import IODriver
 from drivers.busload import BusLoad, frame_bits
 from drivers.can_config import CanConfig
-from drivers.can_inputs import Input, put_amp, put_position, put_pressure
 from drivers.codec import FrameStatus, MessageCodec, Protocol
-from drivers.e2e import E2ESender
+from drivers.e2e import E2EReceiver, E2ESender
 from drivers.errorframes import record_error_frame
 from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, ProtocolError
+from drivers.signals import INPUTS, Input, ProtocolMap, Sample, expected_signals
 
 log = logging.getLogger(__name__)
 
-#: The signals, in start-bit order, the driver maps by position; checked against the DBC at construction.
-EXPECTED_SIGNALS = {
-    "VALVE_COMMAND": ("VALVE_Command", "VALVE_Enable", "VALVE_Rearm"),
-    "SENSOR_POSITION": ("POS_Position", "POS_Status"),
-    "SENSOR_PRESSURE": ("PRES_P1", "PRES_P2", "PRES_Status"),
-    "VALVE_STATUS": ("AMP_Applied", "AMP_RxErrors", "AMP_State"),
-    "HILD_HEARTBEAT": ("HB_Fault", "HB_BusLoad", "HB_State"),
-}
+#: The signals of each message, in start-bit order, of the shipped declaration (:mod:`drivers.signals`).
+EXPECTED_SIGNALS = expected_signals()
 _BITS = tuple(frame_bits(n) for n in range(9))
 _BITS_WORST = tuple(frame_bits(n, worst_case=True) for n in range(9))
 _OK = FrameStatus.OK
 _UNKNOWN = FrameStatus.UNKNOWN_ID
 
 
-def _codec(protocol: Protocol, name: str) -> MessageCodec:
-    try:
-        return protocol.require(name, EXPECTED_SIGNALS[name], "the CAN driver")
-    except ProtocolError as err:
-        raise DriverConfigError(str(err)) from err
+class _Rx:
+    """Receive side of one input: its E2E checks (``rx.lost`` counts the frames inferred lost), the decoded
+    values of its last good frame, the sample they go to and how: ``(field, index in values)``."""
+
+    __slots__ = ("fields", "rx", "sample", "values")
+
+    def __init__(self, codec: MessageCodec, max_lost: int | None, sample: Sample) -> None:
+        self.rx = E2EReceiver(codec, max_lost)
+        self.values = self.rx.values
+        self.sample = sample
+        self.fields = tuple((s.field, i) for i, s in enumerate(sample.spec.signals))
 
 
 class CanDriver(IODriver):
@@ -62,7 +62,7 @@ class CanDriver(IODriver):
     config : CanConfig, optional
         Interface, channel, bitrate and bounds (default: the ``virtual`` bus ``"hild"``).
     protocol : Protocol, optional
-        The loaded DBC (default: loaded from ``config.dbc``, or the shipped one).
+        The loaded DBC (default: loaded from ``config.dbc``).
     bus_factory : callable, optional
         Makes the bus from keyword arguments; ``can.Bus`` by default, always with ``ignore_config=True``.
     rx_clock : callable, optional
@@ -71,6 +71,8 @@ class CanDriver(IODriver):
         another clock (the lock-step emulator on a fake clock stamps them on the loop's own clock).
     rx_lag_floor : float
         Queue lag [s] up to which a frame counts as received at its read (default 2 ms).
+    inputs : tuple of Input
+        The declaration of the inputs (default the shipped one, :data:`drivers.signals.INPUTS`).
 
     Freshness from the frame: each read takes ``rx_clock()`` once; an input frame's lag is that minus its
     ``Message.timestamp``. A lag above ``rx_lag_floor`` dates the sample ``lag`` before the read on the loop's
@@ -88,24 +90,24 @@ class CanDriver(IODriver):
         bus_factory: Callable[..., can.BusABC] = can.Bus,
         rx_clock: Callable[[], float] = time.time,
         rx_lag_floor: float = 2e-3,
+        inputs: tuple[Input, ...] = INPUTS,
     ) -> None:
-        super().__init__()
+        super().__init__(inputs)
         self.config = config if config is not None else CanConfig()
         if protocol is None:
             if self.config.dbc is None:
                 raise ProtocolError("the CAN driver needs a protocol: give CanConfig.dbc or a Protocol")
             protocol = Protocol.load(self.config.dbc)
         self.protocol = protocol
-        cmd, hb = _codec(self.protocol, "VALVE_COMMAND"), _codec(self.protocol, "HILD_HEARTBEAT")
+        try:
+            self.map = ProtocolMap(protocol, inputs)
+        except ProtocolError as err:
+            raise DriverConfigError(str(err)) from err
+        cmd, hb = self.map.outputs["VALVE_COMMAND"], self.map.outputs["HILD_HEARTBEAT"]
         lost = self.config.max_lost_frames
-        m = self.measurement
+        samples = self.measurement.samples
         self._inputs = {
-            inp.frame_id: inp
-            for inp in (
-                Input(_codec(self.protocol, "SENSOR_POSITION"), lost, m.position, put_position),
-                Input(_codec(self.protocol, "SENSOR_PRESSURE"), lost, m.pressure, put_pressure),
-                Input(_codec(self.protocol, "VALVE_STATUS"), lost, m.amp, put_amp),
-            )
+            codec.frame_id: _Rx(codec, lost, sample) for (_, codec), sample in zip(self.map.inputs, samples, strict=True)
         }
         self._foreign = frozenset(c.frame_id for c in self.protocol.values()) - set(self._inputs)
         self._pack_cmd, self._pack_hb = cmd.pack, hb.pack
@@ -213,8 +215,11 @@ class CanDriver(IODriver):
                 rx = inp.rx
                 lost = rx.lost
                 status = rx.receive(msg.data)
+                sample = inp.sample
                 if status is _OK:
-                    inp.put(inp.sample, inp.values)
+                    values = inp.values
+                    for field, i in inp.fields:
+                        setattr(sample, field, values[i])
                 lag = rx_now - msg.timestamp
                 if lag <= floor:
                     stamp = now_ns
@@ -222,7 +227,7 @@ class CanDriver(IODriver):
                     stamp = now_ns - int(lag * 1e9)
                 else:  # also NaN
                     stamp = now_ns - 1_000_000_000_000
-                arrived(inp.sample, status, rx.lost - lost, stamp)
+                arrived(sample, status, rx.lost - lost, stamp)
         except (can.CanError, OSError) as err:
             stats.rx_errors += 1
             log.debug("CAN receive failed: %s", err)

@@ -96,6 +96,8 @@ class MessageLayout:
     counter_name: str
     counter_start: int
     crc_name: str
+    senders: tuple[str, ...] = ()  #: the DBC nodes that send it
+    receivers: tuple[str, ...] = ()  #: the DBC nodes that receive any of its signals
 
 
 def _fail(message: str, signal: str | None, problem: str) -> ProtocolError:
@@ -224,4 +226,12 @@ def message_layout(message: Any, db: Any) -> MessageLayout:
         counter_name=counter.name,
         counter_start=counter.start,
         crc_name=crc.name,
+        senders=_nodes(name, message.senders),
+        receivers=_nodes(name, {node for sig in message.signals for node in sig.receivers}),
     )
+
+
+def _nodes(msg: str, names: Any) -> tuple[str, ...]:
+    if not all(_check_name(n) for n in names):
+        raise _fail(msg, None, f"a sender or receiver node name {_NAME_RULE}")
+    return tuple(sorted(names))
