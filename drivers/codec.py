@@ -20,6 +20,7 @@ checking across frames, see :class:`drivers.e2e.E2EReceiver`.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable, Iterator, Mapping
 from enum import IntEnum
@@ -167,6 +168,12 @@ def _printable(text: str, limit: int = 200) -> str:
     return text if len(text) <= limit else text[:limit] + "..."
 
 
+#: Protocols loaded, by file identity (:meth:`Protocol.load`); the oldest goes beyond :data:`_LOADED_MAX`.
+_LOADED: dict[tuple[str, bytes] | None, Protocol] = {}
+_LOADED_MAX = 8
+_CACHED_MAX_BYTES = 1 << 20
+
+
 class Protocol(Mapping[str, MessageCodec]):
     """All messages of a DBC, by name (``proto["VALVE_COMMAND"]``) and by frame ID (:meth:`by_id`).
 
@@ -192,8 +199,17 @@ class Protocol(Mapping[str, MessageCodec]):
 
     @classmethod
     def load(cls, path: str | Path) -> Protocol:
-        """Load and check a DBC; :class:`ProtocolError` if unusable."""
+        """Load and check a DBC; :class:`ProtocolError` if unusable. A file loaded before and unchanged since
+        (same file, size and modification time) gives the same :class:`Protocol` again, not a second parse:
+        the driver, the emulator and the checks of one run share one (a protocol is never changed once made)."""
         dbc = Path(path)
+        try:
+            st = dbc.stat()
+            key: tuple[object, ...] | None = (str(dbc.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        except (OSError, RuntimeError):
+            key = None
+        if key in _LOADED:
+            return _LOADED[key]
         try:
             database: Any = cantools.database.load_file(str(dbc), database_format="dbc", strict=True)
         except (OSError, cantools.database.Error, ValueError) as err:
@@ -206,9 +222,14 @@ class Protocol(Mapping[str, MessageCodec]):
         if not database.messages:
             raise ProtocolError(f"DBC {str(dbc)!r} has no messages")
         try:
-            return cls(database)
+            protocol = cls(database)
         except ProtocolError as err:
             raise ProtocolError(f"DBC {str(dbc)!r}: {err}") from err
+        if key is not None and cls is Protocol:
+            if len(_LOADED) >= _LOADED_MAX:
+                del _LOADED[next(iter(_LOADED))]
+            _LOADED[key] = protocol
+        return protocol
 
     def __getitem__(self, name: str) -> MessageCodec:
         try:

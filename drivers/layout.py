@@ -226,12 +226,11 @@ def message_layout(message: Any, db: Any) -> MessageLayout:
         counter_name=counter.name,
         counter_start=counter.start,
         crc_name=crc.name,
-        senders=_nodes(name, message.senders),
-        receivers=_nodes(name, {node for sig in message.signals for node in sig.receivers}),
+        senders=tuple(sorted(message.senders)),
+        receivers=tuple(sorted({node for sig in message.signals for node in sig.receivers})),
     )
 
 
-def _nodes(msg: str, names: Any) -> tuple[str, ...]:
-    if not all(_check_name(n) for n in names):
-        raise _fail(msg, None, f"a sender or receiver node name {_NAME_RULE}")
-    return tuple(sorted(names))
+def node_names(names: tuple[str, ...]) -> str:
+    """Node names for a message: the identifiers as they are, any other name (text from the file) not repeated."""
+    return ", ".join(n if _check_name(n) else "(a name that is not an identifier)" for n in names) or "no node"

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.errors import ProtocolError
+from drivers.layout import node_names
 from drivers.states import BusState, SensorStatus
 
 #: The DBC node this daemon is.
@@ -186,7 +187,8 @@ class MeasurementBase:
         Every input's sample, in declaration order.
     """
 
-    __slots__ = ("bad", "bus_state", "frames", "implausible", "overwritten", "read_ns", "samples", "truncated")
+    __slots__ = ()  # all in the generated class (:func:`measurement_class`), which keeps them in one place
+    SLOTS = ("bad", "bus_state", "frames", "implausible", "overwritten", "read_ns", "samples", "truncated")
     INPUTS: tuple[Input, ...]
 
     def __init__(self) -> None:
@@ -215,7 +217,9 @@ class MeasurementBase:
 @cache
 def measurement_class(inputs: tuple[Input, ...]) -> type[MeasurementBase]:
     """The measurement class of ``inputs``: a slot per input."""
-    return type("Measurement", (MeasurementBase,), {"__slots__": tuple(i.name for i in inputs), "INPUTS": inputs})
+    return type(
+        "Measurement", (MeasurementBase,), {"__slots__": (*MeasurementBase.SLOTS, *(i.name for i in inputs)), "INPUTS": inputs}
+    )
 
 
 #: The measurement of the shipped declaration.
@@ -242,24 +246,30 @@ class ProtocolMap:
         for name, signals in expected.items():
             codecs[name] = protocol.require(name, signals, user)
         for name in OUTPUTS:
-            if codecs[name].layout.senders != (NODE,):
-                raise ProtocolError(f"message {name!r} is sent by {codecs[name].layout.senders}; {user} sends it as {NODE}")
+            layout = codecs[name].layout
+            if layout.senders != (NODE,):
+                raise ProtocolError(f"message {name!r} is sent by {node_names(layout.senders)}, not {NODE} alone")
         for inp in inputs:
             layout = codecs[inp.message].layout
             if NODE not in layout.receivers or NODE in layout.senders:
                 raise ProtocolError(
-                    f"message {inp.message!r} is sent by {layout.senders} to {layout.receivers}; {user} reads it as {NODE}"
+                    f"message {inp.message!r} is sent by {node_names(layout.senders)} to "
+                    f"{node_names(layout.receivers)}; {NODE} receives it from another node"
                 )
         self.inputs = tuple((inp, codecs[inp.message]) for inp in inputs)
         self.outputs = {name: codecs[name] for name in OUTPUTS}
 
     def input(self, name: str) -> MessageCodec:
         """The codec of input ``name`` (``"position"``)."""
+        return self.field(name, None)[0]
+
+    def field(self, name: str, field: str | None) -> tuple[MessageCodec, int]:
+        """The codec of input ``name`` and the index of its ``field`` in the decoded values (-1 for None), or of
+        output ``name`` and the index of its signal ``field``."""
+        if name in self.outputs:
+            codec = self.outputs[name]
+            return codec, codec.signal_names.index(field) if field is not None else -1
         for inp, codec in self.inputs:
             if inp.name == name:
-                return codec
+                return codec, next((i for i, s in enumerate(inp.signals) if s.field == field), -1)
         raise KeyError(f"no input {name!r}; the map has {', '.join(i.name for i in self.declared)}")
-
-    def sent_by(self, node: str) -> tuple[tuple[Input, MessageCodec], ...]:
-        """The inputs whose message ``node`` sends (what an emulation of that node transmits)."""
-        return tuple((inp, codec) for inp, codec in self.inputs if node in codec.layout.senders)

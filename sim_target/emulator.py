@@ -38,7 +38,7 @@ from sim_target.errors import SimConfigError
 from sim_target.injection import FREEZE, SILENT, VALUE, FaultPlan, MessageFaults
 from sim_target.outbox import Outbox
 from sim_target.plant_node import PlantNode, Truth
-from sim_target.sensors import MessageTx, message_codec
+from sim_target.sensors import MessageTx, protocol_map
 from sim_target.stats import EmulatorStats, summarize
 
 _ENABLED = int(AmpState.ENABLED)
@@ -92,7 +92,8 @@ class Emulator:
         self.scenario = scenario
         self.spec = spec
         self.protocol = protocol if protocol is not None else Protocol.load(shipped_dbc())
-        cmd = message_codec(self.protocol, "VALVE_COMMAND")
+        pmap = protocol_map(self.protocol)
+        cmd = pmap.outputs["VALVE_COMMAND"]
         self.seed = scenario.seeds[0] if seed is None else int(seed)
         self._bus = bus
         self._node = PlantNode(scenario, spec.integration_rate, random.Random(f"{self.seed}/input"))
@@ -100,9 +101,9 @@ class Emulator:
         self.amplifier = ValveAmplifier(cmd, spec.watchdog, u_max, start_latched, max_lost)
         self._cmd_id = cmd.frame_id
         phase = round(sensor_phase * 1e9)
-        self._pos = MessageTx(message_codec(self.protocol, "SENSOR_POSITION"), spec.position_rate, phase)
-        self._pres = MessageTx(message_codec(self.protocol, "SENSOR_PRESSURE"), spec.pressure_rate, phase)
-        self._status = MessageTx(message_codec(self.protocol, "VALVE_STATUS"), spec.status_rate)
+        self._pos = MessageTx(pmap.input("position"), spec.position_rate, phase)
+        self._pres = MessageTx(pmap.input("pressure"), spec.pressure_rate, phase)
+        self._status = MessageTx(pmap.input("amp"), spec.status_rate)
         pos_sig = self._pos.codec.layout.signals[0]
         self._pos_lo, self._pos_hi = pos_sig.minimum, pos_sig.maximum
         self._pres_hi = self._pres.codec.layout.signals[0].maximum

@@ -12,11 +12,14 @@ from typing import Any
 
 import can
 
-from drivers.can_driver import EXPECTED_SIGNALS
 from drivers.codec import MessageCodec, Protocol
 from drivers.e2e import E2ESender
 from drivers.errors import ProtocolError
+from drivers.signals import ProtocolMap, expected_signals
 from sim_target.errors import SimConfigError
+
+#: The signals of each message the emulator sends or receives, in start-bit order (the protocol map's).
+EXPECTED_SIGNALS = expected_signals()
 
 
 class Schedule:
@@ -127,6 +130,14 @@ class MessageTx:
 def message_codec(protocol: Protocol, name: str) -> MessageCodec:
     """The codec of message ``name``, checked to carry the signals the emulator maps (in that order)."""
     try:
-        return protocol.require(name, EXPECTED_SIGNALS[name], "the emulator")
+        return protocol.require(name, EXPECTED_SIGNALS.get(name, ()), "the emulator")
+    except ProtocolError as err:
+        raise SimConfigError(str(err)) from err
+
+
+def protocol_map(protocol: Protocol) -> ProtocolMap:
+    """The protocol map of the emulator's side of the bus: the inputs of hild are what it sends."""
+    try:
+        return ProtocolMap(protocol, user="the emulator")
     except ProtocolError as err:
         raise SimConfigError(str(err)) from err

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,7 @@ import numpy as np
 from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.e2e import E2EReceiver
 from drivers.errors import ProtocolError
+from drivers.signals import INPUTS, Input, ProtocolMap
 from hild.commission.grid import on_grid
 from hild.commission.recording import UNITS, Recording
 from hild.errors import RecordingError
@@ -39,90 +41,104 @@ TWO_PI = 2.0 * math.pi
 
 log = logging.getLogger(__name__)
 
-#: Message -> its signals in the codec's order (the layout the daemon's driver maps).
-MESSAGES: dict[str, tuple[str, ...]] = {
-    "VALVE_COMMAND": ("VALVE_Command", "VALVE_Enable", "VALVE_Rearm"),
-    "SENSOR_POSITION": ("POS_Position", "POS_Status"),
-    "SENSOR_PRESSURE": ("PRES_P1", "PRES_P2", "PRES_Status"),
-}
-#: Recording signal -> (message, index of its signal, SI unit).
-SIGNALS: dict[str, tuple[str, int, str]] = {
-    "u": ("VALVE_COMMAND", 0, "V"),
-    "y": ("SENSOR_POSITION", 0, "m"),
-    "p1": ("SENSOR_PRESSURE", 0, "Pa"),
-    "p2": ("SENSOR_PRESSURE", 1, "Pa"),
+#: The valve command, the one output a recording takes (its signals in ``pack`` order).
+COMMAND = "VALVE_COMMAND"
+#: Recording signal -> (input of the protocol map, or the command; field or signal; SI unit).
+SIGNALS: dict[str, tuple[str, str, str]] = {
+    "u": (COMMAND, "VALVE_Command", "V"),
+    "y": ("position", "y", "m"),
+    "p1": ("pressure", "p1", "Pa"),
+    "p2": ("pressure", "p2", "Pa"),
 }
 #: Latest timestamp a log line may carry [s since the epoch, or since the log's start]: year 2286.
 MAX_TIMESTAMP_S = 1e10
 _DROPS = ("wrong_dlc", "bad_crc", "repeated", "jumps", "out_of_range")
 
 
-def _protocol(dbc: str | Path | None) -> Protocol:
+def _protocol_map(dbc: str | Path | None, source: str, inputs: tuple[Input, ...] = INPUTS) -> ProtocolMap:
     try:
-        return Protocol.load(dbc if dbc is not None else shipped_dbc())
+        proto = Protocol.load(dbc if dbc is not None else shipped_dbc())
     except ProtocolError as err:
         raise RecordingError(f"a candump log needs the project's DBC: {err}") from err
+    try:
+        return ProtocolMap(proto, inputs, user="a recording")
+    except ProtocolError as err:
+        raise RecordingError(f"{source}: {err}") from err
 
 
-def _codecs(proto: Protocol, source: str) -> tuple[dict[str, MessageCodec], dict[str, float]]:
-    """The codecs of :data:`MESSAGES`, checked against the layout, and each recording signal's factor to SI."""
-    codecs: dict[str, MessageCodec] = {}
-    for name, expected in MESSAGES.items():
-        try:
-            codecs[name] = proto.require(name, expected, "a recording")
-        except ProtocolError as err:
-            raise RecordingError(f"{source}: {err}") from err
+def _factors(pmap: ProtocolMap, source: str) -> tuple[dict[str, int], dict[str, float]]:
+    """Each recording signal's index in its message and factor to SI, its unit checked."""
+    index: dict[str, int] = {}
     factors: dict[str, float] = {}
-    for sig, (name, i, si) in SIGNALS.items():
-        codec = codecs[name]
+    for sig, (name, field, si) in SIGNALS.items():
+        codec, i = pmap.field(name, field)
         unit = codec.units[i].strip()
         if unit not in UNITS[si]:
             raise RecordingError(
-                f"{source}: {name}.{codec.signal_names[i]} is in {unit!r}; {sig} needs one of {', '.join(UNITS[si])}"
+                f"{source}: {codec.name}.{codec.signal_names[i]} is in {unit!r}; {sig} needs one of {', '.join(UNITS[si])}"
             )
-        factors[sig] = UNITS[si][unit]
-    return codecs, factors
+        index[sig], factors[sig] = i, UNITS[si][unit]
+    return index, factors
 
 
-def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
-    """Read a candump ``.log`` into a :class:`Recording` (see the module docstring); ``dbc``: default the
-    shipped one."""
+def input_frames(
+    path: str | Path, dbc: str | Path | None = None, inputs: tuple[Input, ...] = INPUTS
+) -> Iterator[tuple[float, str, list[Any]]]:
+    """Every frame of a candump ``.log`` that the protocol map's receivers accept, in bus order, as the daemon's
+    driver takes them: ``(bus time [s], input name or the command, values in the message's signal order)``.
+    An input frame whose sensor reports a fault (a ``sensor`` field not 0) is yielded with name ``"sensor_fault"``.
+    The values list is the receiver's own, overwritten by the next frame of that message. Last comes
+    ``(nan, "dropped", [{name: {kind: frames}}])``: the frames each receiver dropped, by kind."""
     import can
 
     source = str(path)
-    codecs, f = _codecs(_protocol(dbc), source)
-    rx = {c.frame_id: E2EReceiver(c) for c in codecs.values()}
-    pos_id, pres_id = codecs["SENSOR_POSITION"].frame_id, codecs["SENSOR_PRESSURE"].frame_id
-    y = p1 = p2 = math.nan
-    sensor_faults = 0
+    pmap = _protocol_map(dbc, source, inputs)
+    rx: dict[int, tuple[str, E2EReceiver, int]] = {}
+    for name in (*(inp.name for inp in inputs), COMMAND):
+        codec, sensor = pmap.field(name, "sensor" if name != COMMAND else None)
+        rx[codec.frame_id] = (name, E2EReceiver(codec), sensor)
     bad_times = 0
-    rows: list[tuple[float, float, float, float, float, bool]] = []
     try:
-        for msg in can.LogReader(str(path)):
+        for msg in can.LogReader(source):
             r = rx.get(msg.arbitration_id)
             if r is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 continue
             if not 0.0 <= msg.timestamp <= MAX_TIMESTAMP_S:  # NaN, inf, negative: not a time of this run
                 bad_times += 1
                 continue
-            if r.receive(bytes(msg.data)) is not FrameStatus.OK:
-                continue
-            v = r.values
-            if msg.arbitration_id == pos_id:
-                if v[1]:
-                    sensor_faults += 1
-                else:
-                    y = v[0] * f["y"]
-            elif msg.arbitration_id == pres_id:
-                if v[2]:
-                    sensor_faults += 1
-                else:
-                    p1, p2 = v[0] * f["p1"], v[1] * f["p2"]
-            elif not (math.isnan(y) or math.isnan(p1)):  # a command, after the first sensor samples
-                rows.append((msg.timestamp, v[0] * f["u"], y, p1, p2, bool(v[1])))
+            name, receiver, sensor = r
+            if receiver.receive(bytes(msg.data)) is FrameStatus.OK:
+                v = receiver.values
+                yield msg.timestamp, ("sensor_fault" if sensor >= 0 and v[sensor] else name), v
     except (OSError, ValueError) as err:
         raise RecordingError(f"{source}: not a readable candump log: {err}") from err
-    dropped = {k: sum(getattr(r, k) for r in rx.values()) for k in _DROPS}
+    drops = {name: {k: getattr(r, k) for k in _DROPS} for name, r, _ in rx.values()}
+    yield math.nan, "dropped", [drops, bad_times]
+
+
+def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
+    """Read a candump ``.log`` into a :class:`Recording` (see the module docstring); ``dbc``: default the
+    shipped one."""
+    source = str(path)
+    i, f = _factors(_protocol_map(dbc, source), source)
+    y = p1 = p2 = math.nan
+    sensor_faults = 0
+    drops: dict[str, dict[str, int]] = {}
+    bad_times = 0
+    rows: list[tuple[float, float, float, float, float, bool]] = []
+    for t, name, v in input_frames(path, dbc):
+        if name == "position":
+            y = v[i["y"]] * f["y"]
+        elif name == "pressure":
+            p1, p2 = v[i["p1"]] * f["p1"], v[i["p2"]] * f["p2"]
+        elif name == COMMAND:
+            if not (math.isnan(y) or math.isnan(p1)):  # a command, after the first sensor samples
+                rows.append((t, v[i["u"]] * f["u"], y, p1, p2, bool(v[1])))
+        elif name == "sensor_fault":
+            sensor_faults += 1
+        elif name == "dropped":
+            drops, bad_times = v
+    dropped = {k: sum(drops[n][k] for n in ("position", "pressure", COMMAND)) for k in _DROPS}
     dropped["sensor_fault"] = sensor_faults
     dropped["bad_timestamp"] = bad_times
     if any(dropped.values()):
@@ -154,8 +170,9 @@ def valve_commands(path: str | Path, dbc: str | Path | None = None) -> np.ndarra
     import can
 
     source = str(path)
-    codecs, f = _codecs(_protocol(dbc), source)
-    codec = codecs["VALVE_COMMAND"]
+    pmap = _protocol_map(dbc, source)
+    _, f = _factors(pmap, source)
+    codec: MessageCodec = pmap.outputs[COMMAND]
     rx = E2EReceiver(codec)
     decoded = (FrameStatus.OK, FrameStatus.REPEATED_COUNTER, FrameStatus.COUNTER_JUMP, FrameStatus.OUT_OF_RANGE)
     rows: list[tuple[float, float, float, float]] = []
