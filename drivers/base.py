@@ -12,7 +12,8 @@ Like python-can's ``BusABC`` (whose ``recv`` owns the filtering and timeouts and
 ``_recv_internal``), the base class owns the policy and subclasses only do IO: :meth:`IODriver.read` is a template
 method that resets the per-read counts, calls the subclass's :meth:`IODriver._read_frames` (drain and decode, each
 frame reported to :meth:`IODriver._arrived`), then sets every sample's age and validity and the loss and overwrite
-counts, and rejects implausible samples (:meth:`IODriver.set_plausibility`). The base class also does
+counts, and rejects implausible samples (:meth:`IODriver.set_rates`), the same for every input of the table
+that :mod:`drivers.signals` declares. The base class also does
 idempotent :meth:`IODriver.close`, the context manager, and the open/closed state.
 """
 
@@ -264,7 +265,20 @@ class _Rate:
     times (seen: a reference exists), and the last rejected finite ones (pending: a new level that the next
     sample may confirm). ``fields`` holds ``(field, rejected field, largest change per ns, index)``."""
 
-    __slots__ = ("dt_min", "fields", "from_ns", "m", "new", "pending", "ref", "ref_ns", "rej", "rej_ns", "sample", "seen")
+    __slots__ = (
+        "dt_min",
+        "fields",
+        "from_ns",
+        "m",
+        "new",
+        "pending",
+        "ref",
+        "ref_ns",
+        "rej",
+        "rej_ns",
+        "sample",
+        "seen",
+    )
 
     def __init__(self, sample: Sample, m: MeasurementBase) -> None:
         self.sample, self.m = sample, m
@@ -276,10 +290,10 @@ class _Rate:
         self.seen = self.pending = False
 
     def bound(self, bounds: dict[str, float], dt_min_ns: int) -> None:
-        checked = [s for s in self.sample.spec.signals if s.rate is not None]
+        checked = [(s.field, s.rate) for s in self.sample.spec.signals if s.rate is not None]
         self.fields = tuple(
-            (s.field, s.field + "_rejected", min(bounds.get(s.rate, math.inf) * 1e-9, _NO_BOUND), i)  # type: ignore[arg-type]
-            for i, s in enumerate(checked)
+            (field, field + "_rejected", min(bounds.get(rate, math.inf) * 1e-9, _NO_BOUND), i)
+            for i, (field, rate) in enumerate(checked)
         )
         self.dt_min = dt_min_ns
 

@@ -107,7 +107,8 @@ class CanDriver(IODriver):
         lost = self.config.max_lost_frames
         samples = self.measurement.samples
         self._inputs = {
-            codec.frame_id: _Rx(codec, lost, sample) for (_, codec), sample in zip(self.map.inputs, samples, strict=True)
+            codec.frame_id: _Rx(codec, lost, sample)
+            for (_, codec), sample in zip(self.map.inputs, samples, strict=True)
         }
         self._foreign = frozenset(c.frame_id for c in self.protocol.values()) - set(self._inputs)
         self._pack_cmd, self._pack_hb = cmd.pack, hb.pack

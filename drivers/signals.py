@@ -72,7 +72,11 @@ INPUTS: tuple[Input, ...] = (
     Input(
         "amp",
         "VALVE_STATUS",
-        (Signal("applied", "AMP_Applied"), Signal("rx_errors", "AMP_RxErrors", initial=0), Signal("state", "AMP_State", initial=-1)),
+        (
+            Signal("applied", "AMP_Applied"),
+            Signal("rx_errors", "AMP_RxErrors", initial=0),
+            Signal("state", "AMP_State", initial=-1),
+        ),
     ),
 )
 #: The messages hild sends: their signals in ``pack`` order.
@@ -218,7 +222,9 @@ class MeasurementBase:
 def measurement_class(inputs: tuple[Input, ...]) -> type[MeasurementBase]:
     """The measurement class of ``inputs``: a slot per input."""
     return type(
-        "Measurement", (MeasurementBase,), {"__slots__": (*MeasurementBase.SLOTS, *(i.name for i in inputs)), "INPUTS": inputs}
+        "Measurement",
+        (MeasurementBase,),
+        {"__slots__": (*MeasurementBase.SLOTS, *(i.name for i in inputs)), "INPUTS": inputs},
     )
 
 

@@ -34,14 +34,17 @@ LOAD_CELL_ATTRS = """BA_ "GenMsgCycleTime" BO_ 274 1;
 BA_ "E2ESignal" SG_ 274 LC_Counter 1;
 BA_ "E2ESignal" SG_ 274 LC_CRC 2;
 """
-LOAD = Input("load", "SENSOR_LOAD", (Signal("force", "LC_Force", "max_force_rate"), Signal("sensor", "LC_Status", initial=0)))
+LOAD = Input(
+    "load", "SENSOR_LOAD", (Signal("force", "LC_Force", "max_force_rate"), Signal("sensor", "LC_Status", initial=0))
+)
 WITH_LOAD = (*INPUTS, LOAD)
 
 
 def _load_cell_dbc(tmp_path: Path) -> Path:
     text = DBC_PATH.read_text()
     text = text.replace("\nBO_ 288 VALVE_STATUS", LOAD_CELL_DBC + "\nBO_ 288 VALVE_STATUS", 1)
-    text = text.replace('BA_ "E2ESignal" SG_ 256 VALVE_Counter 1;', LOAD_CELL_ATTRS + 'BA_ "E2ESignal" SG_ 256 VALVE_Counter 1;')
+    first_e2e = 'BA_ "E2ESignal" SG_ 256 VALVE_Counter 1;'
+    text = text.replace(first_e2e, LOAD_CELL_ATTRS + first_e2e)
     path = tmp_path / "load_cell.dbc"
     path.write_text(text)
     return path
@@ -55,7 +58,8 @@ def test_a_new_sensor_signal_is_a_dbc_entry_and_a_declaration(tmp_path: Path) ->
     alive = E2ESender()
 
     def send(force: float, status: int = 0) -> None:
-        rig.send(can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=codec.pack(alive.next(), force, status)))
+        data = codec.pack(alive.next(), force, status)
+        rig.send(can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=data))
 
     try:
         with CanDriver(CanConfig(channel=channel), proto, inputs=WITH_LOAD) as drv:
@@ -85,8 +89,8 @@ def test_a_new_sensor_signal_is_a_dbc_entry_and_a_declaration(tmp_path: Path) ->
             can.Message(timestamp=100.0 + k * 1e-3, arbitration_id=codec.frame_id, is_extended_id=False, data=data)
         )
     writer.stop()
-    got = [(t, name, list(v[:2])) for t, name, v in input_frames(log, _load_cell_dbc(tmp_path), WITH_LOAD) if name == "load"]
-    assert [(name, v) for _, name, v in got] == [("load", [10, 0]), ("load", [-20, 0]), ("load", [30, 0])]
+    frames = input_frames(log, _load_cell_dbc(tmp_path), WITH_LOAD)
+    assert [list(v[:2]) for _, name, v in frames if name == "load"] == [[10, 0], [-20, 0], [30, 0]]
 
 
 def test_the_shipped_driver_refuses_an_undeclared_change_of_an_input_message(tmp_path: Path) -> None:

@@ -75,7 +75,8 @@ def _factors(pmap: ProtocolMap, source: str) -> tuple[dict[str, int], dict[str, 
         unit = codec.units[i].strip()
         if unit not in UNITS[si]:
             raise RecordingError(
-                f"{source}: {codec.name}.{codec.signal_names[i]} is in {unit!r}; {sig} needs one of {', '.join(UNITS[si])}"
+                f"{source}: {codec.name}.{codec.signal_names[i]} is in {unit!r}; "
+                f"{sig} needs one of {', '.join(UNITS[si])}"
             )
         index[sig], factors[sig] = i, UNITS[si][unit]
     return index, factors
