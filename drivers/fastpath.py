@@ -140,13 +140,8 @@ def _build_any(frame: _Frame, fields: tuple[FieldSpec, ...]) -> tuple[Pack, Deco
     ok, wrong_dlc, bad_crc, out_of_range = frame.ok, frame.wrong_dlc, frame.bad_crc, frame.out_of_range
     range_error, counter_error = frame.range_error, frame.counter_error
     table, c0, residue = crc.TABLE, frame.c0, frame.residue
-    dlc, payload_len, crc_shift, counter_start, n = (
-        frame.dlc,
-        frame.payload_len,
-        frame.crc_shift,
-        frame.counter_start,
-        frame.n,
-    )
+    dlc, payload_len, crc_shift, n = frame.dlc, frame.payload_len, frame.crc_shift, frame.n
+    counter_start = frame.counter_start
     encode = tuple((f.encode_min, f.encode_max, f.offset, f.factor, f.mask, f.start) for f in fields)
     checks = tuple((f.start, f.mask, f.sign, f.raw_min, f.raw_max) for f in fields if f.checked)
     convert = tuple((f.start, f.mask, f.sign, f.factor, f.offset) for f in fields)

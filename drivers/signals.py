@@ -122,7 +122,6 @@ class Sample:
     """
 
     __slots__ = (
-        "spec",
         "age_ns",
         "bad",
         "fresh",
@@ -132,6 +131,7 @@ class Sample:
         "overwritten",
         "sample_ns",
         "sensor",
+        "spec",
         "status",
         "valid",
     )
@@ -151,7 +151,7 @@ class Sample:
             if sig.rate is not None:
                 setattr(self, sig.field + "_rejected", math.nan)
 
-    if TYPE_CHECKING:  # the fields are slots of the generated class of each input
+    if TYPE_CHECKING:  # the fields are slots of the generated class
 
         def __getattr__(self, name: str) -> Any: ...
 
@@ -220,7 +220,13 @@ class MeasurementBase:
 
 @cache
 def measurement_class(inputs: tuple[Input, ...]) -> type[MeasurementBase]:
-    """The measurement class of ``inputs``: a slot per input."""
+    """The measurement class of ``inputs``: a slot per input. The names must be identifiers that clash with
+    nothing (a declaration is code, not data: a bad one is a ``ValueError`` at import)."""
+    names = [i.name for i in inputs] + [s.field for i in inputs for s in i.signals if s.field != "sensor"]
+    reserved = set(MeasurementBase.SLOTS) | set(Sample.__slots__) | {"spec", "sensor_fault"}
+    bad = [n for n in names if not n.isidentifier() or n.startswith("_") or n in reserved or n.endswith("_rejected")]
+    if bad or len({i.name for i in inputs}) != len(inputs):
+        raise ValueError(f"input declaration: names {bad} clash or are not identifiers (or an input is twice)")
     return type(
         "Measurement",
         (MeasurementBase,),
@@ -247,10 +253,7 @@ class ProtocolMap:
     def __init__(self, protocol: Protocol, inputs: tuple[Input, ...] = INPUTS, user: str = "the CAN driver") -> None:
         self.protocol = protocol
         self.declared = inputs
-        expected = expected_signals(inputs)
-        codecs = {}
-        for name, signals in expected.items():
-            codecs[name] = protocol.require(name, signals, user)
+        codecs = {name: protocol.require(name, signals, user) for name, signals in expected_signals(inputs).items()}
         for name in OUTPUTS:
             layout = codecs[name].layout
             if layout.senders != (NODE,):
@@ -264,10 +267,6 @@ class ProtocolMap:
                 )
         self.inputs = tuple((inp, codecs[inp.message]) for inp in inputs)
         self.outputs = {name: codecs[name] for name in OUTPUTS}
-
-    def input(self, name: str) -> MessageCodec:
-        """The codec of input ``name`` (``"position"``)."""
-        return self.field(name, None)[0]
 
     def field(self, name: str, field: str | None) -> tuple[MessageCodec, int]:
         """The codec of input ``name`` and the index of its ``field`` in the decoded values (-1 for None), or of

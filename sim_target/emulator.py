@@ -101,9 +101,9 @@ class Emulator:
         self.amplifier = ValveAmplifier(cmd, spec.watchdog, u_max, start_latched, max_lost)
         self._cmd_id = cmd.frame_id
         phase = round(sensor_phase * 1e9)
-        self._pos = MessageTx(pmap.input("position"), spec.position_rate, phase)
-        self._pres = MessageTx(pmap.input("pressure"), spec.pressure_rate, phase)
-        self._status = MessageTx(pmap.input("amp"), spec.status_rate)
+        self._pos = MessageTx(pmap.field("position", None)[0], spec.position_rate, phase)
+        self._pres = MessageTx(pmap.field("pressure", None)[0], spec.pressure_rate, phase)
+        self._status = MessageTx(pmap.field("amp", None)[0], spec.status_rate)
         pos_sig = self._pos.codec.layout.signals[0]
         self._pos_lo, self._pos_hi = pos_sig.minimum, pos_sig.maximum
         self._pres_hi = self._pres.codec.layout.signals[0].maximum
