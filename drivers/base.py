@@ -117,7 +117,8 @@ class IODriver(ABC):
         self.stats = DriverStats()
         self._samples = self.measurement.samples
         self._rates = tuple(_Rate(s, self.measurement) for s in self._samples if any(g.rate for g in s.spec.signals))
-        self._checked = tuple((r.sample, r) for r in self._rates)
+        rates = {id(r.sample): r for r in self._rates}
+        self._table = tuple((s, rates.get(id(s))) for s in self._samples)  # (sample, its rate check or None)
 
     def set_plausibility(self, max_velocity: float, max_pressure_rate: float, min_interval_s: float) -> None:
         """:meth:`set_rates` of the shipped inputs' bounds: ``max_velocity`` [m/s] of the position,
@@ -202,10 +203,9 @@ class IODriver(ABC):
         if truncated:
             stats.truncated_reads += 1
         m.bus_state = stats.bus_state
-        for s, rate in self._checked:
-            if s.fresh:
+        for s, rate in self._table:
+            if s.fresh and rate is not None:
                 rate.check(s)
-        for s in samples:
             if s.has_sample:
                 s.age_ns = now_ns - s.sample_ns
                 s.valid = s.status is _OK and s.sensor == 0
