@@ -113,3 +113,20 @@ def test_a_dbc_is_parsed_once_while_its_content_is_the_same(tmp_path: Path) -> N
     path.write_text(DBC_PATH.read_text().replace("[-10|10]", "[-9|9]", 1))  # same file, new content
     second = Protocol.load(path)
     assert second is not first and second["VALVE_COMMAND"].layout.signals[0].maximum == 9
+
+
+@pytest.mark.parametrize("command", ["sim", "check-config"])
+def test_a_dbc_with_the_wrong_sender_is_a_bad_config(
+    tmp_path: Path, command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hild.cli import main
+
+    dbc = tmp_path / "rig_sends_the_command.dbc"
+    dbc.write_text(DBC_PATH.read_text().replace("BO_ 256 VALVE_COMMAND: 4 HILD", "BO_ 256 VALVE_COMMAND: 4 RIG"))
+    sim = (DBC_PATH.parent / "sim.toml").read_text()
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text(sim.replace("[can]\n", f"[can]\ndbc = {str(dbc)!r}\n", 1))
+    args = [command, "--config", str(cfg), "--duration", "0.01"] if command == "sim" else [command, str(cfg)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "message 'VALVE_COMMAND' is sent by RIG, not HILD alone" in err

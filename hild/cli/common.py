@@ -133,6 +133,7 @@ def check_dbc(dbc: str | Path | None, source: str, emulator: bool = False) -> No
     from drivers.can_driver import EXPECTED_SIGNALS as DRIVER_SIGNALS
     from drivers.codec import Protocol
     from drivers.errors import ProtocolError
+    from drivers.signals import ProtocolMap
     from hild import paths
 
     if dbc is None:
@@ -147,6 +148,7 @@ def check_dbc(dbc: str | Path | None, source: str, emulator: bool = False) -> No
         for user, expected in users:
             for name, signals in expected.items():
                 protocol.require(name, signals, user)
+        ProtocolMap(protocol)  # and which node sends and receives each message
     except ProtocolError as err:
         raise ConfigError(f"{source}: can.dbc {dbc}: {err}") from err
 
