@@ -14,7 +14,7 @@ from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
 from drivers.codec import Protocol
 from drivers.e2e import E2ESender
-from drivers.errors import DriverConfigError
+from drivers.errors import DriverConfigError, ProtocolError
 from drivers.signals import INPUTS, Input, ProtocolMap, Signal
 from hild.commission.candump import input_frames
 from tests.conftest import DBC_PATH
@@ -130,3 +130,27 @@ def test_a_dbc_with_the_wrong_sender_is_a_bad_config(
     assert main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "message 'VALVE_COMMAND' is sent by RIG, not HILD alone" in err
+
+
+@pytest.mark.parametrize("node", ["RIG", "HILD", "VALVE_AMP"])
+def test_hostile_node_names_are_data_in_the_map_and_never_echoed(tmp_path: Path, node: str) -> None:
+    from tests.hostile import hostile_cases, write
+
+    marker = tmp_path / "code-ran"
+    for case in hostile_cases(marker):
+        if case.field != "node name":
+            continue
+        text = case.text.replace('BU_ RIG "', f'BU_ {node} "')  # the long name of this node is the payload
+        try:
+            proto = Protocol.load(write(tmp_path / "hostile.dbc", text))
+        except ProtocolError:
+            continue  # refused at load: test_hostile_dbc's business
+        try:
+            ProtocolMap(proto)
+        except ProtocolError as err:
+            assert node == "HILD" and "not an identifier" in str(err), case.id
+            pieces = [p.strip() for p in case.payload.splitlines() if len(p.strip()) >= 4]
+            assert not any(p in str(err) for p in pieces), case.id
+        else:
+            assert node != "HILD", case.id  # HILD under another name sends nothing and receives nothing
+        assert not marker.exists()
