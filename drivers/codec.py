@@ -20,6 +20,7 @@ checking across frames, see :class:`drivers.e2e.E2EReceiver`.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import math
 from collections.abc import Callable, Iterator, Mapping
@@ -171,6 +172,12 @@ def _printable(text: str, limit: int = 200) -> str:
     return text if len(text) <= limit else text[:limit] + "..."
 
 
+#: Protocols loaded, by file identity (:meth:`Protocol.load`); the oldest goes beyond :data:`_LOADED_MAX`.
+_LOADED: dict[tuple[str, bytes], Protocol] = {}
+_LOADED_MAX = 8
+_CACHED_MAX_BYTES = 1 << 20
+
+
 class Protocol(Mapping[str, MessageCodec]):
     """All messages of a DBC, by name (``proto["VALVE_COMMAND"]``) and by frame ID (:meth:`by_id`).
 
@@ -196,12 +203,18 @@ class Protocol(Mapping[str, MessageCodec]):
 
     @classmethod
     def load(cls, path: str | Path) -> Protocol:
-        """Load and check a DBC; :class:`ProtocolError` if unusable."""
+        """Load and check a DBC (read within :data:`MAX_DBC_BYTES`); :class:`ProtocolError` if unusable. A file
+        loaded before with the same content (its path and sha256) gives the same :class:`Protocol` again, not a
+        second parse: the driver, the emulator and the checks of one run share one (a protocol is never changed
+        once made)."""
         dbc = Path(path)
         try:
             data = read_bounded(dbc, max_bytes=MAX_DBC_BYTES, what="DBC")
         except InputFileError as err:
             raise ProtocolError(f"DBC {str(dbc)!r} cannot be loaded: {str(err).removeprefix(f'{dbc}: ')}") from err
+        key = (str(dbc.resolve()), hashlib.sha256(data).digest())
+        if cls is Protocol and key in _LOADED:
+            return _LOADED[key]
         # as cantools' load_file reads it (cp1252, undecodable bytes replaced, universal newlines), from the bytes
         # read within the bound: a FIFO, a device or a file that grows never reaches the parser
         text = io.TextIOWrapper(io.BytesIO(data), encoding="cp1252", errors="replace").read()
@@ -217,9 +230,14 @@ class Protocol(Mapping[str, MessageCodec]):
         if not database.messages:
             raise ProtocolError(f"DBC {str(dbc)!r} has no messages")
         try:
-            return cls(database)
+            protocol = cls(database)
         except ProtocolError as err:
             raise ProtocolError(f"DBC {str(dbc)!r}: {err}") from err
+        if cls is Protocol:
+            if len(_LOADED) >= _LOADED_MAX:
+                del _LOADED[next(iter(_LOADED))]
+            _LOADED[key] = protocol
+        return protocol
 
     def __getitem__(self, name: str) -> MessageCodec:
         try:

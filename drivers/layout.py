@@ -103,6 +103,8 @@ class MessageLayout:
     counter_name: str
     counter_start: int
     crc_name: str
+    senders: tuple[str, ...] = ()  #: the DBC nodes that send it
+    receivers: tuple[str, ...] = ()  #: the DBC nodes that receive any of its signals
 
 
 def _fail(message: str, signal: str | None, problem: str) -> ProtocolError:
@@ -240,4 +242,11 @@ def message_layout(message: Any, db: Any) -> MessageLayout:
         counter_name=counter.name,
         counter_start=counter.start,
         crc_name=crc.name,
+        senders=tuple(sorted(message.senders)),
+        receivers=tuple(sorted({node for sig in message.signals for node in sig.receivers})),
     )
+
+
+def node_names(names: tuple[str, ...]) -> str:
+    """Node names for a message: the identifiers as they are, any other name (text from the file) not repeated."""
+    return ", ".join(n if _check_name(n) else "(a name that is not an identifier)" for n in names) or "no node"
