@@ -17,7 +17,9 @@ emulator, 1 kHz, a control socket), alone in its process. This process is the cl
 
 With ``--program-cycles N`` the loaded rounds are "checking" rounds instead: one client sends ``load`` of
 ``bench.toml`` back to back, a program of N cycles at the loop's rate (a sine) in a programs folder of the
-run's own, so the daemon checks a program the whole round (in its checking process; the socket's thread waits for the answer).
+run's own, so the daemon checks a program the whole round (in its checking process; the socket's thread waits for the answer),
+in READY (the command table takes a load there, not while running), on the paper's plant (no external load: at a null
+valve it holds still, where the realistic one drifts to its limit).
 Reported the same way, with the checks done per second; ``--check-every S`` paces them (one every S seconds).
 
     python benchmarks/bench_ctl.py --rounds 4 --round 2 --json out/bench_ctl.json
@@ -74,6 +76,9 @@ def _child(sock: Path, out: Path, switch_s: float, programs_dir: str = "") -> in
             "can": {"interface": "virtual", "channel": f"bench-ctl-{os.getpid()}"},
             "telemetry": {"ring_cycles": 1_000_000},  # every row of the run (1000 s at 1 kHz)
             **({"rig": {"programs_dir": programs_dir}} if programs_dir and _has_folders() else {}),
+            # checking rounds run in READY (a load is checked only where the table takes it): the paper's plant,
+            # with no external load, holds still at a null valve, where the realistic one drifts to its limit
+            **({"sim": {"scenario": "paper"}} if programs_dir else {}),
         },
     )
     sim = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario), seed=1, ctl_socket=sock)
@@ -262,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
                 cli.ask("stop")
                 cli.wait_state("READY")
             time.sleep(0.3)  # past the soft start
+            if a.program_cycles:  # a load is checked in READY (the command table refuses one while running)
+                cli.ask("stop")
+                cli.wait_state("READY")
             for r in range(a.rounds):
                 for name in harness.rotated(["idle", loaded], r):
                     c0 = cli.marker()
