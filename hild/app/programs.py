@@ -22,6 +22,7 @@ failure in the checking process, expected or not (a ``_csv.Error``, a scipy erro
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import os
 import pickle
@@ -30,15 +31,16 @@ import select
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
-from hild import paths
 from drivers.config_model import read_bounded
 from drivers.errors import InputFileError
+from hild import paths
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError, ExcitationError, ProgramError, ProgramLimitError
@@ -58,8 +60,11 @@ MAX_RESULT_BYTES = 64 << 20
 #: Where a rig (any bus but ``virtual``) keeps its programs unless ``[rig] programs_dir`` says otherwise.
 RIG_PROGRAMS_DIR = "/etc/hild/programs"
 
+log = logging.getLogger(__name__)
+
 _lock = threading.Lock()
 _worker: subprocess.Popen[bytes] | None = None
+_worker_err: IO[bytes] | None = None
 _HEADER = 8  # the length of every message on the worker's pipes, big-endian
 
 
@@ -126,6 +131,15 @@ def checked_program(
     return _run_job(job, deadline_s)
 
 
+def _stderr_file() -> int:
+    """A new anonymous file for the worker's standard error, kept in :data:`_worker_err` (the last one closed)."""
+    global _worker_err
+    if _worker_err is not None:
+        _worker_err.close()
+    _worker_err = tempfile.TemporaryFile()
+    return _worker_err.fileno()
+
+
 def _start_worker() -> subprocess.Popen[bytes]:
     root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ)
@@ -134,7 +148,7 @@ def _start_worker() -> subprocess.Popen[bytes]:
         [sys.executable, "-m", "hild.app.programs"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
+        stderr=_stderr_file(),  # what it says if it dies (logged); a file: a pipe nobody reads could fill up
         env=env,
         start_new_session=True,
         close_fds=True,
@@ -188,6 +202,7 @@ def _run_job(job: _Job, deadline_s: float) -> ProgramRun:
             head = _read(w.stdout.fileno(), _HEADER, end)
             size = int.from_bytes(head, "big") if len(head) == _HEADER else -1
             if size < 0:
+                _log_last_words(w)
                 raise ProgramError(f"program {job.name!r}: the checking process ended without an answer: refused")
             if size > MAX_RESULT_BYTES:
                 raise ProgramError(
@@ -206,6 +221,17 @@ def _run_job(job: _Job, deadline_s: float) -> ProgramRun:
             _stop_worker()
             raise
     return _answer_of(data, job.name)
+
+
+def _log_last_words(w: subprocess.Popen[bytes]) -> None:
+    """Log the end of what a worker that died wrote on its standard error (its own messages, not a file's)."""
+    with contextlib.suppress(OSError, ValueError, subprocess.TimeoutExpired):
+        code = w.wait(timeout=1.0)
+        err = _worker_err
+        if err is not None:
+            err.seek(max(0, err.seek(0, os.SEEK_END) - 2000))
+            tail = err.read().decode("utf-8", "replace").strip().splitlines()[-5:]
+            log.error("the checking worker (pid %d) ended with %s: %s", w.pid, code, " | ".join(tail) or "nothing said")
 
 
 def _read(fd: int, n: int, end: float) -> bytes:
