@@ -14,6 +14,10 @@ import pytest
 
 DBC_PATH = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
 
+#: Session fixtures that cost seconds each (a 20 s excitation simulated, then identified). Under pytest-xdist
+#: every worker that runs a test using one sets it up again, so their tests are kept on one worker.
+SHARED_SESSION_FIXTURES = frozenset({"realistic_recording", "realistic_identified", "flow2_identified"})
+
 
 def pytest_configure(config: pytest.Config) -> None:
     """Hypothesis without its per-example deadline (200 ms of wall time, which a host that stalls a process for
@@ -27,6 +31,29 @@ def pytest_configure(config: pytest.Config) -> None:
     settings.register_profile("hild", deadline=None)
     settings.register_profile("ci", deadline=None, max_examples=30)
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "hild"))
+
+
+def _xdist_group(item: pytest.Item) -> str | None:
+    """The worker group of a test: one for the users of :data:`SHARED_SESSION_FIXTURES`; a module's own for a
+    test using a module-scoped fixture (run once for the module, e.g. one daemon run several tests assert on);
+    None (any worker) otherwise."""
+    names = set(getattr(item, "fixturenames", ()))
+    if names & SHARED_SESSION_FIXTURES:
+        return "ident-recordings"
+    info = getattr(item, "_fixtureinfo", None)
+    defs = getattr(info, "name2fixturedefs", {})
+    if any(d and d[-1].scope == "module" for n, d in defs.items() if n in names):
+        return item.nodeid.split("::", 1)[0]
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist (``--dist loadgroup``, pyproject's addopts) an expensive shared set-up runs once: the
+    tests sharing it go to one worker (:func:`_xdist_group`). Without xdist the marker is inert."""
+    for item in items:
+        group = _xdist_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture(scope="session")

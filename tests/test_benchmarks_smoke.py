@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks import bench_core, bench_ctl, bench_telemetry, bench_wakeup, harness
+from tests.worker_support import free_port
 
 SCRIPTS = sorted(
     p.stem for p in (Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py") if not p.stem.startswith("_")
@@ -83,7 +84,7 @@ def test_bench_core_tiny(tmp_path: Path) -> None:
 
 def test_bench_telemetry_tiny_off_only(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "tel.json"
-    argv = ["--modes", "off", "--rounds", "1", "--slice", "0.3", "--port", str(harness.free_port()), "--json", str(out)]
+    argv = ["--modes", "off", "--rounds", "1", "--slice", "0.3", "--port", str(free_port()), "--json", str(out)]
     assert bench_telemetry.main(argv) == 0
     r = json.loads(out.read_text())["off"]
     (slice_,) = r["slices"]
