@@ -18,7 +18,7 @@ import can
 import numpy as np
 import pytest
 
-from hild.app.excite import ExciteResult
+from hild.app.excite import DaemonExcitation, ExciteResult
 from hild.cli import main
 from hild.commission.estimate import lumped_of
 from hild.commission.identify import Identification, IdentifyOptions, identify
@@ -91,10 +91,18 @@ def test_candump_log_of_the_run_gives_the_same_samples(
     assert np.max(np.abs(bus.p1 - rows.p1)) <= 1.0 and np.max(np.abs(bus.p2 - rows.p2)) <= 1.0
 
 
-def test_open_loop_plays_the_planned_command_with_the_limits_armed() -> None:
+@pytest.fixture(scope="module")
+def open_loop() -> tuple[DaemonExcitation, ExciteResult]:
+    """The open-loop excitation (0.1 V) through the daemon, run once for the tests that assert on it."""
     run = plan(open_loop=True, amplitude_v=0.1)
+    return run, excite(run)
+
+
+def test_open_loop_plays_the_planned_command_with_the_limits_armed(
+    open_loop: tuple[DaemonExcitation, ExciteResult],
+) -> None:
+    run, result = open_loop
     assert isinstance(run.controller(), OpenLoopController)
-    result = excite(run)
     assert result.report.fault == "NONE", result.report.reason
     rec = result.recording()
     _, u = run.plan.excitation.sample(1000.0)
@@ -113,12 +121,14 @@ def test_open_loop_plays_the_planned_command_with_the_limits_armed() -> None:
 OPEN_LOOP_TOLERANCE = {"m": 0.03, "B": 0.06, "K": 0.06, "flow_gain": 0.15, "C_t": 0.20, "beta_over_vt": 0.35}
 
 
-def test_open_loop_gives_a_first_model_that_the_fit_check_flags() -> None:
+def test_open_loop_gives_a_first_model_that_the_fit_check_flags(
+    open_loop: tuple[DaemonExcitation, ExciteResult],
+) -> None:
     """Open loop is for a first model: the motion parameters within a few %, the flow gain and leakage within
     15-20%; the simulated response misses the position by more than the 20% gate, so the default refuses it
     and ``max_nrmse_y=None`` (``--accept-poor-fit``) keeps it."""
     sc = load_scenario("realistic")
-    rec = excite(plan(open_loop=True, amplitude_v=0.1)).recording()
+    rec = open_loop[1].recording()
     # One identification (the costly part of this test): the default's gate is the same fit compared with
     # max_nrmse_y, and the refusal it raises is asserted in test_ident_identify.
     ident = identify(rec, sc.nominal, IdentifyOptions(max_nrmse_y=None))
@@ -141,8 +151,9 @@ def test_open_loop_gives_a_first_model_that_the_fit_check_flags() -> None:
 )
 def test_an_open_loop_axis_that_wanders_off_is_stopped(safety: dict[str, Any], fault: Fault) -> None:
     """The scenario's load (a 200 N step at 4 s) acting on an axis nobody holds: the leakage flow under load
-    drives it away at ~8 mm/s; the supervisor stops it and nothing is recorded."""
-    run = plan(cfg=daemon_config(safety=safety), open_loop=True, amplitude_v=0.1)
+    drives it away at ~8 mm/s; the supervisor stops it and nothing is recorded. The excitation is one period
+    (10 s) of the shipped 20 s: the same command up to the stop ramp at 9 s, after the trip."""
+    run = plan({"duration": 10.0}, cfg=daemon_config(safety=safety), open_loop=True, amplitude_v=0.1)
     result = excite(run, with_load=True)
     assert result.report.fault == fault.name, result.report.reason
     rows = result.rows

@@ -76,14 +76,16 @@ def test_fit_quality_is_reported_and_better_than_equation_error(realistic_identi
     assert r.y_sim.shape == r.y.shape and r.y.shape[0] >= 15
 
 
-def test_equation_error_is_exact_without_noise_and_biased_with_it() -> None:
+def test_equation_error_is_exact_without_noise_and_biased_with_it(
+    realistic_recording: tuple[Scenario, Recording],
+) -> None:
     """Why the pressure parameters come from output error: the pressure equation's regressors carry noise."""
     sc, clean = record("realistic", noise=Noise())
     truth = lumped_of(sc.truth)
     est = equation_error(clean, sc.nominal.A, float(sc.truth.P_s)).estimates
     for name in ("m", "B", "K", "flow_gain", "beta_over_vt", "C_t"):
         assert est[name].value == pytest.approx(truth[name], rel=0.01), name
-    sc, noisy = record("realistic")
+    sc, noisy = realistic_recording  # record("realistic"): the scenario's own noise, seed 1
     est = equation_error(noisy, sc.nominal.A, float(sc.truth.P_s)).estimates
     assert est["m"].value == pytest.approx(truth["m"], rel=0.01)  # the motion equation has no process noise
     assert est["beta_over_vt"].value < 0.8 * truth["beta_over_vt"]  # the pressure equation is biased
