@@ -23,6 +23,7 @@ from drivers.codec import FrameStatus, Protocol
 from drivers.e2e import E2ESender
 from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, EncodeError, ProtocolError
 from tests.conftest import DBC_PATH
+from tests.worker_support import hold_other_threads, release_other_threads
 
 PROTOCOL = Protocol.load(DBC_PATH)
 MS = 1_000_000
@@ -583,6 +584,7 @@ def test_a_read_allocates_nothing_that_stays(channel: str, rig: FakeRig) -> None
         for k in range(100):
             rig.raw(pos_id, frames[k & 15])
             drv.read(k * MS)
+        held = hold_other_threads()  # the count is the process's: no other thread's blocks in it
         gc.disable()
         try:
             grown = []
@@ -593,6 +595,7 @@ def test_a_read_allocates_nothing_that_stays(channel: str, rig: FakeRig) -> None
                     drv.read(k * MS)
                 grown.append(sys.getallocatedblocks() - before)
         finally:
+            release_other_threads(held)
             gc.enable()
         assert grown[1] < 50, f"{grown[1]} blocks more after another 20000 reads"
         assert m.position.valid and m.position.lost == 0 and drv.stats.rx_frames[pos_id] == 40_100

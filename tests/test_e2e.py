@@ -14,6 +14,7 @@ from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.e2e import E2EReceiver, E2ESender
 from drivers.errors import DriverConfigError
 from tests.conftest import DBC_PATH
+from tests.worker_support import hold_other_threads, release_other_threads
 
 PROTOCOL = Protocol.load(DBC_PATH)
 POS: MessageCodec = PROTOCOL["SENSOR_POSITION"]
@@ -126,6 +127,7 @@ def test_receive_and_pack_do_not_accumulate_memory() -> None:
             rx.receive(frames[i & 15])
             POS.pack(sender.next(), 0.1, 0)
 
+    held = hold_other_threads()  # the counts are the process's: no other thread's allocations in them
     tracemalloc.start()
     try:
         run(64)  # warm up freelists and tracemalloc's own tables
@@ -133,9 +135,11 @@ def test_receive_and_pack_do_not_accumulate_memory() -> None:
         before, _ = tracemalloc.get_traced_memory()
         run(20_000)
         after, peak = tracemalloc.get_traced_memory()
+        grown_blocks = sys.getallocatedblocks() - blocks
     finally:
         tracemalloc.stop()
+        release_other_threads(held)
     assert after - before <= 64
     assert peak - before <= 1024
-    assert sys.getallocatedblocks() - blocks <= 16
+    assert grown_blocks <= 16
     assert rx.ok == 20_000 + 64

@@ -14,6 +14,7 @@ from hild.model.plant import Plant
 from hild.model.scenario import Noise, Scenario
 from sim_target.plant_node import PlantNode
 from tests.emu_support import MS, PROTOCOL, LockStep, variant
+from tests.worker_support import hold_other_threads, release_other_threads
 
 
 def command_sequence(n: int, seed: int = 3) -> list[float]:
@@ -180,12 +181,16 @@ def test_a_long_run_does_not_grow_memory(realistic: Scenario) -> None:
         rig.rearm()
         for _ in range(2000):
             rig.cycle(0.5)
-        gc.collect()
-        blocks = sys.getallocatedblocks()
-        for _ in range(20000):
-            rig.cycle(0.5)
-        gc.collect()
-        growth = sys.getallocatedblocks() - blocks
+        held = hold_other_threads()  # the count is the process's: no other thread's blocks in it
+        try:
+            gc.collect()
+            blocks = sys.getallocatedblocks()
+            for _ in range(20000):
+                rig.cycle(0.5)
+            gc.collect()
+            growth = sys.getallocatedblocks() - blocks
+        finally:
+            release_other_threads(held)
     assert growth < 200, f"{growth} memory blocks more after 20 000 cycles"
 
 

@@ -13,6 +13,7 @@ from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import DEFAULT_MARGIN_NS, Ticker, WaitStrategy
 from hild.errors import ConfigError
 from tests.fakeclock import FakeClock
+from tests.worker_support import hold_other_threads, release_other_threads
 
 P = 1_000_000  # 1 kHz
 
@@ -248,6 +249,7 @@ def test_the_loop_does_not_grow_the_heap() -> None:
         ticker.wait()
     was_enabled = gc.isenabled()
     gc.disable()
+    held = hold_other_threads()  # the counts are the process's: no other thread's objects in them
     tracemalloc.start()
     try:
         gen0 = gc.get_count()[0]
@@ -259,6 +261,7 @@ def test_the_loop_does_not_grow_the_heap() -> None:
         assert gc.get_count()[0] - gen0 <= 0  # no GC-tracked object survives a cycle
     finally:
         tracemalloc.stop()
+        release_other_threads(held)
         if was_enabled:
             gc.enable()
     assert grown < 1024, f"heap grew by {grown} B over 20k cycles"

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import socket
+import sys
+import threading
+import time
 
 import pytest
 
 from tests import worker_support
-from tests.worker_support import free_port, unique_name, worker
+from tests.worker_support import free_port, hold_other_threads, release_other_threads, unique_name, worker
 
 
 def _as_worker(monkeypatch: pytest.MonkeyPatch, index: int | None, count: int) -> None:
@@ -54,3 +57,32 @@ def test_unique_names_differ_across_workers_and_calls_and_fit_their_limit(monkey
     assert len({a, b, c}) == 3 and a.startswith("rig-gw0-") and c.startswith("rig-gw1-")
     assert all(len(unique_name("vcan-a-long-tag", limit=15)) <= 15 for _ in range(5))
     assert len({unique_name("vcan", limit=15) for _ in range(5)}) == 5
+
+
+def test_held_other_threads_run_no_python_code_until_released() -> None:
+    """What keeps an xdist worker's own thread (execnet's) out of a measured allocation count."""
+    count = [0]
+    stop = threading.Event()
+
+    def other() -> None:  # as execnet's thread: it blocks (on its pipe there, on a sleep here) between steps
+        while not stop.is_set():
+            count[0] += 1
+            time.sleep(0.0005)
+
+    thread = threading.Thread(target=other, daemon=True)
+    thread.start()
+    while count[0] == 0:
+        time.sleep(0.001)
+    previous = sys.getswitchinterval()
+    held = hold_other_threads()
+    try:
+        seen = count[0]
+        t_end = time.perf_counter() + 0.2
+        while time.perf_counter() < t_end:  # busy, never blocking: the GIL stays here
+            pass
+        ran = count[0] - seen
+    finally:
+        release_other_threads(held)
+    stop.set()
+    thread.join(timeout=10)
+    assert ran == 0 and held == previous and sys.getswitchinterval() == previous

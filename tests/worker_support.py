@@ -8,6 +8,9 @@ Each worker is a process of its own, with ``PYTEST_XDIST_WORKER`` (``gw0``, ``gw
   (bind to port 0: free at that moment, and from the ephemeral range, so another run's fixed ports are not
   hit); of the kernel's picks a worker takes only those of its own residue class, so two workers of one run
   never hand out the same port, and no worker hands out one port twice.
+* :func:`hold_other_threads` / :func:`release_other_threads`: a process-wide count (``sys.getallocatedblocks``, ``tracemalloc``, ``gc.get_count``)
+  measured while no other thread runs Python code: an xdist worker has a thread of its own (execnet's, which
+  takes the controller's messages at any moment) and its allocations would be counted as the test's.
 * :func:`unique_name`: a name no other worker or run on this host uses at the same time, for what is shared
   across processes by name: rig names behind a lock or an abstract socket (``BusLock`` names the lock by
   interface and channel), socketcan channels, network namespaces, files outside ``tmp_path``.
@@ -23,6 +26,8 @@ from __future__ import annotations
 import itertools
 import os
 import socket
+import sys
+import time
 
 _handed_out: set[int] = set()
 _counter = itertools.count()
@@ -61,6 +66,26 @@ def free_port(host: str = "127.0.0.1") -> int:
             _handed_out.add(port)
             return port
     raise RuntimeError(f"no free port of worker {index} of {count} in {_TRIES} picks of the kernel's")
+
+
+def hold_other_threads(seconds: float = 60.0) -> float:
+    """Keep the GIL on the calling thread for up to ``seconds`` unless it blocks (another thread waiting for the
+    GIL asks for it only after the switch interval, set here to ``seconds``); returns the interval to give back
+    to :func:`release_other_threads`. Only around code that never waits on another thread while it holds the GIL,
+    and against threads that block now and then (execnet's waits on its pipe); one that never blocks keeps the
+    GIL for ``seconds`` once it has it.
+
+    Two calls, not a ``with`` block: on Python 3.11 the calls inside a ``with`` block allocate 64-90 B that
+    tracemalloc counts (seen in ``test_e2e``'s 64 B bound)."""
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(seconds)
+    time.sleep(0.01)  # a thread already waiting on the old interval runs now, up to its next blocking call
+    return previous
+
+
+def release_other_threads(previous: float) -> None:
+    """Give the switch interval :func:`hold_other_threads` returned back."""
+    sys.setswitchinterval(previous)
 
 
 def unique_name(tag: str, limit: int = 64) -> str:
