@@ -7,6 +7,7 @@ Imports of the project happen inside the fixtures: the kernel-CAN tests run in a
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,25 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         group = _xdist_group(item)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def runtime_dir_of_this_worker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """``XDG_RUNTIME_DIR`` of this worker's own: ``hild run``, ``hild sim --ctl`` and ``hild ctl`` put and look
+    for a rig's control socket in ``$XDG_RUNTIME_DIR/hild/<rig>.sock`` (``hild.paths.runtime_dir``, when
+    ``/run/hild`` is not writable), so two workers (or two runs on one host) each running the ``sim`` rig would
+    otherwise share ``/tmp/hild-<uid>/sim.sock``. Processes the tests start inherit it; a test may set its own."""
+    previous = os.environ.get("XDG_RUNTIME_DIR")
+    path = tmp_path_factory.mktemp("xdg-runtime")
+    path.chmod(0o700)
+    os.environ["XDG_RUNTIME_DIR"] = str(path)
+    try:
+        yield path
+    finally:
+        if previous is None:
+            os.environ.pop("XDG_RUNTIME_DIR", None)
+        else:
+            os.environ["XDG_RUNTIME_DIR"] = previous
 
 
 @pytest.fixture(scope="session")
