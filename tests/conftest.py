@@ -7,12 +7,17 @@ Imports of the project happen inside the fixtures: the kernel-CAN tests run in a
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 DBC_PATH = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
+
+#: Session fixtures that cost seconds each (a 20 s excitation simulated, then identified). Under pytest-xdist
+#: every worker that runs a test using one sets it up again, so their tests are kept on one worker.
+SHARED_SESSION_FIXTURES = frozenset({"realistic_recording", "realistic_identified", "flow2_identified"})
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -27,6 +32,48 @@ def pytest_configure(config: pytest.Config) -> None:
     settings.register_profile("hild", deadline=None)
     settings.register_profile("ci", deadline=None, max_examples=30)
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "hild"))
+
+
+def _xdist_group(item: pytest.Item) -> str | None:
+    """The worker group of a test: one for the users of :data:`SHARED_SESSION_FIXTURES`; a module's own for a
+    test using a module-scoped fixture (run once for the module, e.g. one daemon run several tests assert on);
+    None (any worker) otherwise."""
+    names = set(getattr(item, "fixturenames", ()))
+    if names & SHARED_SESSION_FIXTURES:
+        return "ident-recordings"
+    info = getattr(item, "_fixtureinfo", None)
+    defs = getattr(info, "name2fixturedefs", {})
+    if any(d and d[-1].scope == "module" for n, d in defs.items() if n in names):
+        return item.nodeid.split("::", 1)[0]
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist (``--dist loadgroup``, pyproject's addopts) an expensive shared set-up runs once: the
+    tests sharing it go to one worker (:func:`_xdist_group`). Without xdist the marker is inert."""
+    for item in items:
+        group = _xdist_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def runtime_dir_of_this_worker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """``XDG_RUNTIME_DIR`` of this worker's own: ``hild run``, ``hild sim --ctl`` and ``hild ctl`` put and look
+    for a rig's control socket in ``$XDG_RUNTIME_DIR/hild/<rig>.sock`` (``hild.paths.runtime_dir``, when
+    ``/run/hild`` is not writable), so two workers (or two runs on one host) each running the ``sim`` rig would
+    otherwise share ``/tmp/hild-<uid>/sim.sock``. Processes the tests start inherit it; a test may set its own."""
+    previous = os.environ.get("XDG_RUNTIME_DIR")
+    path = tmp_path_factory.mktemp("xdg-runtime")
+    path.chmod(0o700)
+    os.environ["XDG_RUNTIME_DIR"] = str(path)
+    try:
+        yield path
+    finally:
+        if previous is None:
+            os.environ.pop("XDG_RUNTIME_DIR", None)
+        else:
+            os.environ["XDG_RUNTIME_DIR"] = previous
 
 
 @pytest.fixture(scope="session")
