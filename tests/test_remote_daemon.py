@@ -22,7 +22,10 @@ def _config(tmp_path: Path, port: int) -> tuple[Path, dict[str, Path]]:
     lab = Authority(tmp_path / "lab", "lab-ca")
     rig, op, viewer = lab.issue("localhost", "rig"), lab.issue("op1"), lab.issue("viewer1")
     text = (config_dir() / "sim.toml").read_text().replace("autostart = true", "autostart = false")
-    assert "autostart = false" in text
+    # a rig's soft start: READY leaves the valve null, so the emulated piston drifts under its load for the
+    # seconds the operator takes (the viewer's refused try alone waits 2 s), and a start must ramp in from there
+    text = text.replace("soft_start = 0.0", "soft_start = 1.0")
+    assert "autostart = false" in text and "soft_start = 1.0" in text
     text += (
         f'\n[remote]\nenabled = true\nlisten = ["tls/localhost:{port}"]\ntls_ca = "{lab.path}"\n'
         f'tls_cert = "{rig.cert}"\ntls_key = "{rig.key}"\noperators = ["op1"]\n'

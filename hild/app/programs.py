@@ -157,7 +157,8 @@ def _start_worker() -> subprocess.Popen[bytes]:
 
 def start_worker() -> None:
     """Start the checking worker now (its imports take a second or two, at nice 10), so that the first ``load``
-    is answered as fast as the next ones; a daemon with a control plane calls it as it opens."""
+    is answered as fast as the next ones. A daemon does not: its worker starts at the first check (a daemon that
+    is never asked to check a program, or a slow host starting up, is spared those seconds of CPU)."""
     global _worker
     with _lock:
         if _worker is None or _worker.poll() is not None:
