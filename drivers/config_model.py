@@ -259,8 +259,8 @@ def problems(err: ValidationError, model: type[BaseModel], prefix: str = "") -> 
     return list(_lines(err, model, prefix))
 
 
-#: Longest repr of a wrong value in a message (a 100,000-item list as a gain is named, not echoed).
-MAX_SHOWN = 80
+#: Longest repr of a wrong value in a message (a path is shown whole; a 100,000-item list as a gain is cut).
+MAX_SHOWN = 400
 
 
 class _Shown:

@@ -200,4 +200,4 @@ def test_a_huge_wrong_value_is_named_not_echoed(tmp_path: Path) -> None:
     f.write_text("[loop]\nrate = [" + ", ".join(["1000"] * 100_000) + "]\n")
     with pytest.raises(ConfigError, match=r"loop.rate = \[1000, 1000, .*\.\.\. \(\d+ characters\): expected") as err:
         load_config(f)
-    assert len(str(err.value)) < 400
+    assert len(str(err.value)) < 1000
