@@ -122,6 +122,12 @@ def test_hild_sim_starts_by_itself_on_its_own_virtual_bus(tmp_path: Path) -> Non
     off = tmp_path / "off.toml"
     off.write_text("[loop]\nduration = 1.0\n[reference]\nautostart = false\n")
     assert config_from_args(_sim_args("--config", str(off))).reference.autostart is False
+    for interface in ("socketcan", "udp_multicast", "pcan"):  # a rig's config that omits the key: a rig's standby
+        (tmp_path / interface).mkdir()
+        rig = _rig(tmp_path / interface, interface)
+        assert "autostart" not in rig.read_text()
+        cfg = config_from_args(_sim_args("--config", str(rig), "--duration", "1"))
+        assert cfg.can.interface == "virtual" and cfg.reference.autostart is False
 
 
 @pytest.mark.parametrize("name", ["rig1.lock", "rig1.run", "sub/x.lock"])

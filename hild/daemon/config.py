@@ -423,11 +423,14 @@ def load_config(
 ) -> DaemonConfig:
     """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
     options) are applied to the raw table before validation, so they are checked like the file itself;
-    ``defaults`` (the same form) only fill keys the file leaves out (``hild sim``'s autostart)."""
+    ``defaults`` (the same form) only fill keys the file leaves out, and only in a config on the virtual bus
+    (``hild sim``'s autostart: a rig's config rehearsed in ``hild sim`` keeps the rig's standby)."""
     p = paths.resolve(str(path), "", what="config") if not Path(path).exists() else Path(path)
     raw, data = load_toml_bytes(p, what="daemon config")
     digest = hashlib.sha256(data).hexdigest()
-    for section, values in (defaults or {}).items():
+    can = raw.get("can", {})  # the file's own bus: hild sim's overrides put every config on the virtual one
+    on_virtual = isinstance(can, dict) and can.get("interface", "virtual") == "virtual"
+    for section, values in (defaults or {}).items() if on_virtual else ():
         table = raw.setdefault(section, {})
         if isinstance(table, dict):
             for key, value in values.items():
