@@ -7,10 +7,10 @@ excite`` checks), and handed to the loop as a :class:`~hild.daemon.operation.Pro
 fit is refused with the segment and the limit named (``ConfigError``), and nothing is armed.
 
 The work is done off the daemon's process: a worker (``python -m hild.app.programs``, a fresh interpreter started
-at the first check, not a fork of the daemon, whose 1 kHz loop thread may hold a lock) forks one process per check
-(the worker has no thread: its fork is safe). The checking process runs with a budget: address space
-:data:`CHECK_MEMORY_BYTES` (``RLIMIT_AS``) and CPU time (``RLIMIT_CPU``), at nice 10, off the loop's CPUs
-(``[realtime] cpus``); after
+with the control plane before the loop runs, not a fork of the daemon, whose 1 kHz loop thread may hold a lock)
+forks one process per check (the worker has no thread: its fork is safe). The checking process runs with a
+budget: address space :data:`CHECK_MEMORY_BYTES` (``RLIMIT_AS``) and CPU time (``RLIMIT_CPU``), under SCHED_IDLE
+(the worker at nice 10), off the loop's CPUs (``[realtime] cpus``); after
 :data:`CHECK_DEADLINE_S` of wall time the worker and its check are killed and the program refused. The daemon's
 thread waits on the pipe in select/read (the GIL released) and unpickles the answer: a compiled program is a few
 numbers a segment and its drive tables (at most ``MAX_TABLE_SAMPLES`` x 48 bytes); an answer over
@@ -145,7 +145,8 @@ def _start_worker() -> subprocess.Popen[bytes]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH", "")])])
     return subprocess.Popen(  # a fresh interpreter (no fork of this process), in a session of its own
-        [sys.executable, "-m", "hild.app.programs"],
+        # nice 10 before its imports too (the seconds of them run beside a daemon starting up)
+        [sys.executable, "-c", "import os, runpy; os.nice(10); runpy.run_module('hild.app.programs', run_name='__main__')"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=_stderr_file(),  # what it says if it dies (logged); a file: a pipe nobody reads could fill up
@@ -157,8 +158,10 @@ def _start_worker() -> subprocess.Popen[bytes]:
 
 def start_worker() -> None:
     """Start the checking worker now (its imports take a second or two, at nice 10), so that the first ``load``
-    is answered as fast as the next ones. A daemon does not: its worker starts at the first check (a daemon that
-    is never asked to check a program, or a slow host starting up, is spared those seconds of CPU)."""
+    is answered as fast as the next ones; a daemon with a control plane calls it as it opens, before its loop
+    runs: starting a process is a fork of the daemon, with the GIL held for milliseconds (a first ``load`` that
+    started it cost the loop one 6 ms stall), so it is not done beside the running loop but after a check was
+    killed at its deadline."""
     global _worker
     with _lock:
         if _worker is None or _worker.poll() is not None:
@@ -263,8 +266,8 @@ def _answer_of(data: bytes, name: str) -> ProgramRun:
 
 def _serve() -> None:
     """The worker: one job at a time from stdin, each checked in a process forked for it (this process has no
-    thread: a fork is safe), bounded, its answer relayed to stdout; it ends at the end of stdin."""
-    os.nice(10)
+    thread: a fork is safe), bounded, its answer relayed to stdout; it ends at the end of stdin. Started at nice
+    10 (:func:`_start_worker`); each check runs under SCHED_IDLE."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C at the terminal is for the daemon; EOF ends this
     inp, out = sys.stdin.buffer, sys.stdout.buffer
     while True:
@@ -298,6 +301,8 @@ def _serve() -> None:
 
 
 def _bound(job: _Job) -> None:
+    with contextlib.suppress(OSError, AttributeError):  # the lowest class there is: only a CPU nothing else wants
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     resource.setrlimit(resource.RLIMIT_AS, (job.memory_bytes, job.memory_bytes))
     resource.setrlimit(resource.RLIMIT_CPU, (job.cpu_s, job.cpu_s + 1))
     others = os.sched_getaffinity(0) - set(job.loop_cpus)

@@ -236,6 +236,9 @@ def control_plane(daemon: Daemon) -> ControlPlane:
     def refused(who: str, command: str, reason: str) -> None:
         daemon.audits.append({"who": who, "command": command, "reason": reason})
 
+    from hild.app.programs import start_worker
+
+    start_worker()  # programs are checked in its processes: started before the loop runs, not at the first load
     assert daemon.mailbox is not None
     return ControlPlane(
         daemon.mailbox,
