@@ -71,6 +71,11 @@ def daemon_config(path: Path) -> None:
     assert "amp_status_timeout" not in text
     text = text.replace("\nstale_cycles = 100\n", "\nstale_cycles = 100\namp_status_timeout = 1.0\n", 1)
     assert "amp_status_timeout = 1.0" in text
+    # A rig's bounds follow its loop rate: at the VM's 100 Hz, 1 s of saturation is 100 cycles and the slew limit
+    # at most the full range (20 V) in one cycle; vcan.toml's values are for its own 1 kHz.
+    text, n = re.subn(r"^command_rate_limit = .*$", "command_rate_limit = 2000.0\nsaturation_cycles = 100", text,
+                      flags=re.MULTILINE)  # fmt: skip
+    assert n == 1 and "saturation_cycles" not in (ROOT / "configs" / "vcan.toml").read_text()
     path.write_text(text)
 
 
