@@ -11,9 +11,11 @@ place that turns a config into a bus::
 In order: the instance lock and the control socket (a live daemon on either refused before any bus is touched),
 the bus (and in ``hild sim`` the emulator on the other end of the in-process virtual bus), the host
 report, the loop thread's real-time set-up, the daemon, telemetry (its threads off the loop's CPUs), the
-emulator thread where the config asks for one. On the way out, in reverse: the emulator stops, the real-time
-set-up of the calling thread is undone, the virtual bus is shut down, and a driver whose daemon never ran is
-closed (it sends the null command first). The daemon itself nulls the valve on every way out of its run.
+emulator thread where the config asks for one. On the way out (:class:`contextlib.ExitStack`): remote control
+and the control socket close, the run recorder, the emulator stops, the real-time set-up of the calling thread is
+undone, a driver whose daemon never ran is closed (it sends the null command first), the virtual bus is shut down,
+the program-checking worker ends, and the lock goes last. The daemon itself nulls the valve on every way out of
+its run.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -137,38 +139,40 @@ def open_daemon(
     back home. ``runs_dir``: record every program run there (default: the config's ``[rig] runs_dir``; empty:
     not recorded; :mod:`hild.app.runrecord`).
     """
-    emu_bus = None
-    emulator = None
-    tap = None
-    thread = None
-    setup = None
-    session: Session | None = None
-    remote = None
-    recorder = None
-    plane = None
     runs = cfg.rig.runs_dir if runs_dir is None else str(runs_dir)
     runs_path = checked_runs_dir(cfg, runs) if runs else None  # before anything is opened: a ConfigError
-    lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig and bus, its records' space reserved
-    try:  # the control socket held before any bus is touched too: a live daemon on it refused (exit 2)
+    emulator = emu_bus = tap = None
+    session: Session | None = None
+    # Undone in four stacks, each in reverse, on every way out (an undo step that raises does not skip the rest):
+    # the ways commands come in (remote control, the control socket); the run recorder (after the loop: the rows
+    # of the last run are in the ring still); the emulator thread, the real-time set-up, the driver (null command
+    # first) and the virtual bus; the checking worker and, last, the rig's lock: nothing holds the bus without it.
+    with ExitStack() as claim, ExitStack() as bus, ExitStack() as records, ExitStack() as inputs:
+        lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig and bus, its records' space reserved
+        claim.callback(lock.release)
+        # the control socket held before any bus is touched too: a live daemon on it refused (exit 2)
         control = ControlSocket(ctl_socket) if ctl_socket is not None else None
-    except BaseException:
-        lock.release()
-        raise
-    try:
-        if rig is not None:
-            driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
-        elif driver is None:
-            driver = runtime.open_driver(cfg)
-    except BaseException as err:
         if control is not None:
-            control.close()
-        lock.release()
-        if isinstance(err, DriverError):
+            inputs.callback(control.close)
+        try:
+            if rig is not None:
+                driver, emulator, emu_bus, tap = open_embedded(cfg, rig, clock)
+            elif driver is None:
+                driver = runtime.open_driver(cfg)
+        except DriverError as err:
             raise HildError(f"cannot open CAN {cfg.can.interface}:{cfg.can.channel}: {err}") from err
-        raise
-    try:
+        if emu_bus is not None:
+            bus.callback(emu_bus.shutdown)
+        opened: IODriver = driver
+
+        def release_driver() -> None:
+            if session is None or not session.ran:  # a daemon that ran closed its driver itself
+                opened.close()  # sends the null command before letting go
+
+        bus.callback(release_driver)
         host = runtime.host_report()
         setup = runtime.realtime(cfg)
+        bus.callback(runtime.undo_realtime, setup)
         lockstep = emulator is not None and cfg.sim.emulator == "lockstep"
         daemon = Daemon(
             cfg,
@@ -188,7 +192,12 @@ def open_daemon(
             daemon.operation.armed = program
         if runs_path is not None:
             recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path)
+            records.callback(recorder.close)
         plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
+        if plane is not None:
+            from hild.app.programs import close_worker
+
+            claim.callback(close_worker)
         if control is not None and plane is not None:
             control.plane = plane
             control.start()
@@ -201,32 +210,15 @@ def open_daemon(
             from hild.daemon.remote import open_remote_control
 
             remote = open_remote_control(cfg.remote, cfg.rig.name, plane, telemetry=session.publisher)
+            inputs.callback(remote.close)
         if emulator is not None and not lockstep:
             from sim_target.runner import EmulatorThread
 
             with off_loop_cpus(setup):  # the emulator thread inherits the CPUs: not the loop's
                 thread = EmulatorThread(emulator)
+                bus.callback(thread.stop)
                 thread.start()
         yield session
-    finally:
-        if remote is not None:
-            remote.close()
-        if control is not None:
-            control.close()
-        if recorder is not None:  # after the loop: the rows of the last run are in the ring still
-            recorder.close()
-        if thread is not None:
-            thread.stop()
-        runtime.undo_realtime(setup)
-        if session is None or not session.ran:
-            driver.close()  # sends the null command before letting go
-        if emu_bus is not None:
-            emu_bus.shutdown()
-        if plane is not None:
-            from hild.app.programs import close_worker
-
-            close_worker()
-        lock.release()
 
 
 def control_plane(daemon: Daemon) -> ControlPlane:

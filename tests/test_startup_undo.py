@@ -1,0 +1,191 @@
+"""The order ``open_daemon`` opens things in and undoes them in, on every way out: a failure at each stage, an
+error in the run, a session that ran. The order is a safety property: the valve's null command is sent (the
+driver closed) before the bus goes, nothing holds the bus after the rig's lock is gone, and the ways commands come
+in (remote control, the control socket) are closed first. Every opener is replaced by a fake that records."""
+
+from __future__ import annotations
+
+import sys
+import types
+from contextlib import nullcontext
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+
+from drivers.errors import DriverInitError
+from hild.app import startup
+from hild.errors import HildError
+
+#: What is opened, in order ("bus" opens the driver and the embedded emulator's bus together; "body" is the run).
+OPENING = (
+    "claim", "control", "bus", "host", "realtime", "daemon", "recorder", "plane", "control.start", "telemetry",
+    "remote", "thread", "thread.start", "body",
+)  # fmt: skip
+#: What is undone, in order, and the stage whose success opened it.
+UNDOING = (
+    ("remote", "remote"),
+    ("control", "control"),
+    ("recorder", "recorder"),
+    ("thread", "thread"),
+    ("realtime", "realtime"),
+    ("driver", "bus"),
+    ("emu_bus", "bus"),
+    ("worker", "plane"),
+    ("lock", "claim"),
+)
+
+
+class Boom(Exception):
+    pass
+
+
+class Rig:
+    def __init__(self, monkeypatch: pytest.MonkeyPatch, fail: str | None = None, error: type = Boom) -> None:
+        self.events: list[str] = []
+        self.fail, self.error = fail, error
+        self.broken: set[str] = set()  # undo steps that raise
+        rig = self
+
+        def step(name: str, value: Any = None) -> Any:
+            if name == rig.fail:
+                raise rig.error(name)
+            rig.events.append(name)
+            return value
+
+        def undo(name: str) -> None:
+            rig.events.append(f"undo {name}")
+            if name in rig.broken:
+                raise Boom(f"undo {name}")
+
+        closer = type("Closer", (), {})
+
+        def thing(name: str, **attrs: Any) -> Any:
+            obj = closer()
+            obj.close = obj.release = obj.shutdown = obj.stop = lambda: undo(name)
+            obj.__dict__.update(attrs)
+            return obj
+
+        class Control:
+            def __init__(self, path: Path) -> None:
+                step("control")
+                self.plane = None
+
+            def start(self) -> None:
+                step("control.start")
+
+            def publish(self, *a: Any) -> None:
+                pass
+
+            def close(self) -> None:
+                undo("control")
+
+        class Daemon:
+            def __init__(self, *a: Any, **kw: Any) -> None:
+                step("daemon")
+                self.operation = SimpleNamespace(armed=None)
+                self.listeners: list[Any] = []
+                self.ring = None
+
+        class Thread:
+            def __init__(self, emulator: Any) -> None:
+                step("thread")
+
+            def start(self) -> None:
+                step("thread.start")
+
+            def stop(self) -> None:
+                undo("thread")
+
+        def open_embedded(cfg: Any, r: Any, clock: Any) -> tuple[Any, ...]:
+            step("bus")
+            return thing("driver"), SimpleNamespace(), thing("emu_bus"), None
+
+        def undo_realtime(setup: Any) -> None:
+            if setup is not None:
+                undo("realtime")
+
+        mp = monkeypatch
+        mp.setattr(startup, "checked_runs_dir", lambda cfg, runs: Path(runs))
+        mp.setattr(startup, "claim_rig", lambda cfg: step("claim", thing("lock", records=None)))
+        mp.setattr(startup, "ControlSocket", Control)
+        mp.setattr(startup, "open_embedded", open_embedded)
+        mp.setattr(startup.runtime, "host_report", lambda: step("host", object()))
+        mp.setattr(startup.runtime, "realtime", lambda cfg: step("realtime", object()))
+        mp.setattr(startup.runtime, "undo_realtime", undo_realtime)
+        mp.setattr(startup.runtime, "wait_strategy", lambda cfg, setup: None)
+        mp.setattr(startup, "Daemon", Daemon)
+        mp.setattr(startup, "RunRecorder", lambda cfg, ring, path: step("recorder", thing("recorder")))
+        mp.setattr(startup, "control_plane", lambda daemon: step("plane", object()))
+        mp.setattr(startup, "_publisher", lambda session, **kw: step("telemetry", object()))
+        mp.setattr(startup, "off_loop_cpus", lambda setup: nullcontext())
+        remote = types.ModuleType("hild.daemon.remote")
+        remote.open_remote_control = lambda *a, **kw: step("remote", thing("remote"))  # type: ignore[attr-defined]
+        mp.setitem(sys.modules, "hild.daemon.remote", remote)
+        runner = types.ModuleType("sim_target.runner")
+        runner.EmulatorThread = Thread  # type: ignore[attr-defined]
+        mp.setitem(sys.modules, "sim_target.runner", runner)
+        programs = types.ModuleType("hild.app.programs")
+        programs.close_worker = lambda: undo("worker")  # type: ignore[attr-defined]
+        mp.setitem(sys.modules, "hild.app.programs", programs)
+
+    def open(self, ran: bool = False) -> None:
+        cfg = SimpleNamespace(
+            rig=SimpleNamespace(runs_dir="runs", name="rig1"),
+            sim=SimpleNamespace(emulator="thread"),
+            remote=SimpleNamespace(enabled=True),
+            telemetry=SimpleNamespace(enabled=True),
+            can=SimpleNamespace(interface="virtual", channel="vcan9"),
+        )
+        with startup.open_daemon(
+            cfg,  # type: ignore[arg-type]
+            rig=SimpleNamespace(can_log=None),  # type: ignore[arg-type]
+            telemetry=True,
+            ctl_socket=Path("rig.sock"),
+            install_signals=False,
+        ) as session:
+            if self.fail == "body":
+                raise Boom("body")
+            session.ran = ran
+            self.events.append("body")
+
+
+def test_a_clean_run_opens_in_order_and_undoes_in_order(monkeypatch: pytest.MonkeyPatch) -> None:
+    rig = Rig(monkeypatch)
+    rig.open()
+    assert rig.events == [*OPENING, *(f"undo {name}" for name, _ in UNDOING)]
+
+
+@pytest.mark.parametrize("stage", OPENING)
+def test_a_failure_at_each_stage_undoes_what_was_opened_in_order(stage: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    rig = Rig(monkeypatch, fail=stage)
+    with pytest.raises(Boom, match=stage):
+        rig.open()
+    opened = OPENING[: OPENING.index(stage)]
+    assert rig.events == [*opened, *(f"undo {name}" for name, by in UNDOING if by in opened)]
+
+
+def test_a_driver_whose_daemon_ran_is_left_to_the_daemon(monkeypatch: pytest.MonkeyPatch) -> None:
+    rig = Rig(monkeypatch)
+    rig.open(ran=True)  # the daemon nulled the valve and closed its driver at the end of its run
+    assert rig.events == [*OPENING, *(f"undo {name}" for name, _ in UNDOING if name != "driver")]
+
+
+def test_a_bus_that_cannot_be_opened_is_a_hild_error_after_the_socket_and_lock_are_let_go(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rig = Rig(monkeypatch, fail="bus", error=DriverInitError)
+    with pytest.raises(HildError, match=r"cannot open CAN virtual:vcan9: bus") as err:
+        rig.open()
+    assert isinstance(err.value.__cause__, DriverInitError)
+    assert rig.events == ["claim", "control", "undo control", "undo lock"]
+
+
+@pytest.mark.parametrize("broken", [name for name, _ in UNDOING[:-1]])
+def test_an_undo_step_that_raises_does_not_skip_the_rest(broken: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    rig = Rig(monkeypatch)
+    rig.broken.add(broken)  # the valve is still nulled, the bus shut and the lock let go, in the same order
+    with pytest.raises(Boom, match=f"undo {broken}"):
+        rig.open()
+    assert rig.events == [*OPENING, *(f"undo {name}" for name, _ in UNDOING)]
