@@ -190,7 +190,7 @@ def test_hild_sim_rehearses_the_config_own_control_and_reference_unless_an_optio
     )
 
     def cfg(*argv: str) -> Any:
-        return config_from_args(build_parser().parse_args(["sim", "--config", str(cfg_file), *argv]))
+        return config_from_args(build_parser(load="sim").parse_args(["sim", "--config", str(cfg_file), *argv]))
 
     c = cfg()
     assert (c.control.controller, c.control.gains, c.control.model) == ("pid", "paper", "paper")

@@ -50,10 +50,20 @@ def test_the_registry_help_line_is_the_subcommand_own(name: str) -> None:
     assert listed(build_parser(load=name), name) == COMMANDS[name].help == listed(build_parser(), name)
 
 
-def test_the_parser_built_before_a_command_is_known_parses_that_command_in_full() -> None:
-    args = build_parser().parse_args(["sim", "--duration", "2", "--controller", "pid"])
+def test_the_parser_built_for_the_command_the_arguments_name_parses_it_in_full() -> None:
+    argv = ["-v", "sim", "--duration", "2", "--controller", "pid"]
+    args = build_parser(load=command_of(argv)).parse_args(argv)
     assert (args.command, args.duration, args.controller) == ("sim", 2.0, "pid")
     assert callable(args.func)
+
+
+def test_a_subcommand_help_lists_that_subcommand_own_options(capsys: pytest.CaptureFixture[str]) -> None:
+    from hild.cli import main
+
+    with pytest.raises(SystemExit) as done:
+        main(["sim", "--help"])
+    assert done.value.code == 0
+    assert "--duration" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

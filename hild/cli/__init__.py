@@ -23,7 +23,6 @@ import signal
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 from hild import __version__, extras
 from hild.errors import ConfigError, HildError, MissingExtraError
@@ -85,7 +84,7 @@ def _missing(name: str) -> list[str]:
     return extras.missing(extra) if extra is not None else []
 
 
-def _unavailable_parser(sub: argparse._SubParsersAction, name: str, absent: list[str]) -> None:  # type: ignore[type-arg]
+def _add_unavailable(sub: argparse._SubParsersAction, name: str, absent: list[str]) -> None:  # type: ignore[type-arg]
     cmd = COMMANDS[name]
     assert cmd.extra is not None
     message = f"hild {name} needs {', '.join(absent)} (not installed): {extras.install_hint(cmd.extra)}"
@@ -98,46 +97,22 @@ def _unavailable_parser(sub: argparse._SubParsersAction, name: str, absent: list
     p.set_defaults(func=refuse)
 
 
-class _LazySubParsers(argparse._SubParsersAction):  # type: ignore[type-arg]
-    """Sub-parsers that start as help lines and become the subcommand's own parser (its module imported) when
-    that subcommand is parsed."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._loaded: set[str] = set()
-
-    def load(self, name: str) -> None:
-        if name not in COMMANDS or name in self._loaded:
-            return
-        self._loaded.add(name)
-        order = [a.dest for a in self._choices_actions]
-        del self._name_parser_map[name]
-        self._choices_actions = [a for a in self._choices_actions if a.dest != name]
-        if absent := _missing(name):
-            _unavailable_parser(self, name, absent)
-        else:
-            importlib.import_module(COMMANDS[name].module).add_parser(self)
-        self._choices_actions.sort(key=lambda a: order.index(a.dest))
-
-    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, *rest: Any) -> None:
-        self.load(values[0])
-        super().__call__(parser, namespace, values, *rest)
-
-
 def build_parser(load: str | None = None) -> argparse.ArgumentParser:
-    """The parser of ``hild``. Building it imports no subcommand: each is imported when it is parsed (or now,
-    for ``load``)."""
+    """The parser of ``hild`` for the subcommand ``load`` (:func:`command_of` the arguments): that one is its
+    module's own parser (the module imported); every other is its help line alone, imported by nothing."""
     parser = argparse.ArgumentParser(
         prog="hild", description="Hardware-in-the-loop controller for electro-hydraulic servo axes (ESO-BSMC over CAN)"
     )
     parser.add_argument("--version", action="version", version=f"hild {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", action=_LazySubParsers)
-    assert isinstance(sub, _LazySubParsers)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, cmd in COMMANDS.items():
-        sub.add_parser(name, help=cmd.help)
-    if load is not None:
-        sub.load(load)
+        if name != load:
+            sub.add_parser(name, help=cmd.help)
+        elif absent := _missing(name):
+            _add_unavailable(sub, name, absent)
+        else:
+            importlib.import_module(cmd.module).add_parser(sub)
     return parser
 
 
@@ -171,8 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = build_parser(load=command).parse_args(argv)
     configure_logging((logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)])
     guard = CommandGuard().install() if COMMANDS[args.command].daemon else None
     try:
