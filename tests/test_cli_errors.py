@@ -195,6 +195,10 @@ def test_hild_sim_rehearses_the_config_own_control_and_reference_unless_an_optio
     c = cfg()
     assert (c.control.controller, c.control.gains, c.control.model) == ("pid", "paper", "paper")
     assert (c.reference.scenario, c.reference.trajectory, c.sim.scenario) == ("paper", "square", "realistic")
-    c = cfg("--controller", "eso-bsmc", "--gains", "tuned", "--scenario", "realistic", "--trajectory", "sine")
-    assert (c.control.controller, c.control.gains, c.control.model) == ("eso-bsmc", "tuned", "realistic")
-    assert (c.reference.scenario, c.reference.trajectory, c.sim.scenario) == ("realistic", "sine", "realistic")
+    c = cfg("--controller", "eso-bsmc", "--gains", "tuned", "--trajectory", "sine")
+    assert (c.control.controller, c.control.gains, c.control.model) == ("eso-bsmc", "tuned", "paper")
+    assert (c.reference.scenario, c.reference.trajectory, c.sim.scenario) == ("paper", "sine", "realistic")
+    # --scenario is the emulated plant alone: the controller keeps the config's model, the reference its scenario
+    c = cfg("--scenario", "faults")
+    assert (c.control.model, c.model.name, c.reference.scenario, c.trajectories.name) == ("paper",) * 4
+    assert c.sim.scenario == "faults"

@@ -48,8 +48,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--scenario",
         default=None,
         metavar="NAME|PATH",
-        help="scenario: the emulated plant, the controller's nominal model and the trajectories (default: the "
-        "config's: [sim] scenario, [control] model and [reference] scenario; the shipped sim.toml's: realistic)",
+        help="scenario of the emulated plant (default: the config's [sim] scenario; the shipped sim.toml's: "
+        "realistic); the controller keeps the config's [control] model and the reference its [reference] scenario",
     )
     p.add_argument(
         "--trajectory", default=None, metavar="NAME", help="default: the config's [reference] trajectory (sine)"
@@ -133,7 +133,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--telemetry", action="store_true", help="publish telemetry to Zenoh (loopback) while running")
     sim_telemetry.add_options(p)
     p.add_argument(
-        "--compare", action="store_true", help="also run `hild simulate` on the same scenario and seed and print both"
+        "--compare",
+        action="store_true",
+        help="also run the same controller (model, gains), reference and seed offline (`hild simulate`) on the "
+        "emulated plant's scenario, and print both",
     )
     p.set_defaults(func=run)
 
@@ -198,8 +201,9 @@ def run(args: argparse.Namespace) -> int:
 
 def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     """The daemon config of a ``hild sim`` run: the config file with the options applied, all checked first.
-    Only the options given replace the config's values (``--scenario`` is the emulated plant, the controller's
-    model and the reference's scenario at once), so ``--config X`` rehearses X's own control and reference."""
+    Only the options given replace the config's values (``--scenario`` is the emulated plant alone: the
+    controller keeps ``[control] model``, the reference ``[reference] scenario``), so ``--config X`` rehearses X's
+    own control and reference against the plant it names."""
     if args.can_log is not None and args.can_log.suffix not in (".log", ".asc", ".blf", ".csv", ".trc"):
         raise ConfigError(f"--can-log {args.can_log}: use a .log path (candump format)")
     check_output("--can-log", args.can_log)
@@ -217,8 +221,6 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
         "can": {"interface": "virtual", "channel": f"hild-sim-{os.getpid()}"},
     }
     if args.scenario is not None:
-        overrides["control"]["model"] = args.scenario
-        overrides["reference"]["scenario"] = args.scenario
         overrides["sim"]["scenario"] = args.scenario
     if args.controller is not None:
         overrides["control"]["controller"] = args.controller
@@ -261,12 +263,14 @@ def _faults(specs: list[str]) -> list[Any]:
 
 
 def _offline(cfg: DaemonConfig, scenario: Any, seed: int | None) -> dict[str, Any]:
+    """``--compare``: the daemon run's controller (``[control]`` law, gains and model, not the emulated plant's
+    nominal) and reference, offline on the emulated plant's scenario with the same seed."""
     from hild.model.simulate import build_controller, closed_loop
 
-    ctrl = build_controller(cfg.control.controller, cfg.gains, scenario, cfg.loop.rate)
+    ctrl = build_controller(cfg.control.controller, cfg.gains, cfg.model, cfg.loop.rate)
     r = closed_loop(
         scenario,
-        cfg.reference.trajectory,
+        cfg.trajectories.trajectory_named(cfg.reference.trajectory),
         ctrl,
         seed=scenario.seeds[0] if seed is None else seed,
         rate=cfg.loop.rate,
@@ -292,7 +296,7 @@ def _print(out: dict[str, Any]) -> None:
         o = out["offline"]
         w(
             f"  offline    mu {o['mu_mm']:.4f} mm  sigma {o['sigma_mm']:.4f}  E {o['E_mm']:.4f}  max {o['max_mm']:.3f}"
-            f"  max>=1s {o['max_ss_mm']:.3f} mm  (hild simulate, same scenario and seed)\n"
+            f"  max>=1s {o['max_ss_mm']:.3f} mm  (hild simulate, same controller, reference and seed)\n"
         )
     la, cp = lp["lateness_us"], lp["compute_us"]
     w(
