@@ -45,6 +45,20 @@ def shipped_dbc() -> Path:
     return config_dir() / "hild.dbc"
 
 
+def is_path(name_or_path: str, suffix: str = ".toml") -> bool:
+    """Whether :func:`resolve` reads ``name_or_path`` as a path (it has the ``suffix`` or a ``/``), not as the name
+    of a shipped file."""
+    return Path(name_or_path).suffix == suffix or os.sep in name_or_path
+
+
+def beside(path: str, folder: Path) -> str:
+    """``path`` read from a file in ``folder``: a relative path joined to ``folder``, an absolute or empty one
+    unchanged (so a config means the same file whatever the working directory of the process reading it)."""
+    if not path or Path(path).is_absolute():
+        return path
+    return str(folder / path)
+
+
 def resolve(name_or_path: str, kind: str, suffix: str = ".toml", what: str = "") -> Path:
     """Resolve ``name_or_path``: an existing file path, or the name of a shipped file under ``configs/<kind>``.
 
@@ -53,7 +67,7 @@ def resolve(name_or_path: str, kind: str, suffix: str = ".toml", what: str = "")
     """
     what = what or (kind.rstrip("s") if kind else "config")
     p = Path(name_or_path)
-    if p.suffix == suffix or os.sep in name_or_path:
+    if is_path(name_or_path, suffix):
         if not p.exists():
             raise ConfigError(f"{what} file {name_or_path!r} does not exist")
         return p  # a directory, a FIFO or a device is named by the bounded reader that opens it

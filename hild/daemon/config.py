@@ -5,6 +5,9 @@ Shipped: ``configs/rig.toml`` (a real rig on can0), ``configs/vcan.toml`` (daemo
 Loading is all-or-nothing: a :class:`~hild.errors.ConfigError` lists every problem, naming the key, the value and
 the expected type or range, and the daemon touches nothing (no bus is opened) before a config has passed.
 No environment variable changes a loaded config (``HILD_CONFIG_DIR`` only moves where shipped names resolve).
+A relative path in a config (``control.model = "rig1.toml"``, ``can.dbc``, ``safety.fault_file``...,
+:data:`PATH_KEYS` and :data:`NAME_OR_PATH_KEYS`) is read from the config file's own folder, whatever the working
+directory; a name without ``.toml`` or ``/`` (``realistic``, ``tuned``) is a shipped file.
 
 Each key is declared once, in the section models below (type, bound, default, unit, meaning); the ``[can]``
 section is the driver's own :class:`drivers.can_config.CanConfig` and ``[telemetry]`` is
@@ -416,6 +419,33 @@ def physics_problems(f: ConfigFile, p_s: float) -> list[str]:
     return lines
 
 
+#: Keys that name a file or a folder: a relative one is read from the config file's own folder (not the working
+#: directory, which is ``/`` under systemd).
+PATH_KEYS = (
+    ("can", "dbc"), ("safety", "fault_file"), ("rig", "runs_dir"), ("rig", "programs_dir"), ("rig", "drive_dir"),
+    ("remote", "tls_ca"), ("remote", "tls_cert"), ("remote", "tls_key"),
+)  # fmt: skip
+#: Keys that hold a shipped name or a path (:func:`hild.paths.resolve`): a name (no ``.toml`` suffix, no ``/``)
+#: is a shipped file, anything else a path, read from the config file's own folder when relative.
+NAME_OR_PATH_KEYS = (("control", "model"), ("control", "gains"), ("reference", "scenario"), ("sim", "scenario"))
+
+
+def paths_beside(raw: dict[str, Any], folder: Path) -> None:
+    """Join every relative path of a config table (:data:`PATH_KEYS`, and the paths of :data:`NAME_OR_PATH_KEYS`)
+    to ``folder``, the config file's own, in place. A value that is not a string, or longer than a path may be,
+    is left as it is for the models to refuse by its own value."""
+    for keys, name_or_path in ((PATH_KEYS, False), (NAME_OR_PATH_KEYS, True)):
+        for section, key in keys:
+            table = raw.get(section)
+            value = table.get(key) if isinstance(table, dict) else None
+            if not isinstance(value, str) or len(value) > MAX_PATH_CHARS:
+                continue
+            if name_or_path and not paths.is_path(value):
+                continue
+            assert isinstance(table, dict)
+            table[key] = paths.beside(value, folder)
+
+
 def load_config(
     path: str | os.PathLike[str],
     overrides: dict[str, dict[str, Any]] | None = None,
@@ -424,10 +454,14 @@ def load_config(
     """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
     options) are applied to the raw table before validation, so they are checked like the file itself;
     ``defaults`` (the same form) only fill keys the file leaves out, and only in a config on the virtual bus
-    (``hild sim``'s autostart: a rig's config rehearsed in ``hild sim`` keeps the rig's standby)."""
+    (``hild sim``'s autostart: a rig's config rehearsed in ``hild sim`` keeps the rig's standby). A relative path
+    in the file is read from the file's own folder (:func:`paths_beside`); one in ``overrides`` (a command line's)
+    from the working directory."""
     p = paths.resolve(str(path), "", what="config") if not Path(path).exists() else Path(path)
     raw, data = load_toml_bytes(p, what="daemon config")
     digest = hashlib.sha256(data).hexdigest()
+    if isinstance(raw, dict):
+        paths_beside(raw, p.absolute().parent)
     can = raw.get("can", {})  # the file's own bus: hild sim's overrides put every config on the virtual one
     on_virtual = isinstance(can, dict) and can.get("interface", "virtual") == "virtual"
     for section, values in (defaults or {}).items() if on_virtual else ():
