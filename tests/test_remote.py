@@ -633,6 +633,30 @@ def test_check_config_exits_2_naming_the_key(pki: Pki, tmp_path: Path, capsys: p
     assert "remote.tls_cert: remote control needs it" in err and "remote.operators: remote control needs" in err
 
 
+def test_relative_tls_paths_are_read_from_the_config_folder(
+    pki: Pki, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """As systemd runs the daemon, in ``/``: ``tls_ca = "tls/ca.pem"`` is the file beside the config."""
+    import shutil
+
+    from hild.daemon.config import load_config
+
+    tls = tmp_path / "etc-hild" / "tls"
+    tls.mkdir(parents=True)
+    for src, name in ((pki.ca, "ca.pem"), (pki.rig.cert, "rig.pem"), (pki.rig.key, "rig.key")):
+        shutil.copy(src, tls / name)  # the key keeps its mode
+    cfg_path = tls.parent / "rig.toml"
+    cfg_path.write_text(
+        '[remote]\nenabled = true\nlisten = ["tls/127.0.0.1:7448"]\noperators = ["op1"]\n'
+        'tls_ca = "tls/ca.pem"\ntls_cert = "tls/rig.pem"\ntls_key = "tls/rig.key"\n'
+    )
+    monkeypatch.chdir("/")
+    remote = load_config(cfg_path).remote
+    assert (remote.tls_ca, remote.tls_cert, remote.tls_key) == tuple(
+        str(tls / n) for n in ("ca.pem", "rig.pem", "rig.key")
+    )
+
+
 def test_an_operator_in_peer_mode_is_routed_to_its_own_queryable_only(pki: Pki, rig: Rig) -> None:
     """The rig declares each operator's queryable to that operator alone: a peer (not only a client) finds it."""
     c = client_zenoh_config(rig.endpoint, str(pki.ca), str(pki.op2.cert), str(pki.op2.key), 2.0)
