@@ -108,7 +108,7 @@ def test_a_command_line_path_is_read_from_the_working_directory(rig_folder: Path
     """``hild sim --scenario plant.toml`` names a file where the operator stands, not beside the config."""
     shutil.copy(config_dir() / "scenarios" / "realistic.toml", Path.cwd() / "plant.toml")
     argv = ["sim", "--config", str(rig_folder / "rig.toml"), "--scenario", "plant.toml", "--duration", "1"]
-    cfg = config_from_args(build_parser().parse_args(argv))
+    cfg = config_from_args(build_parser(load="sim").parse_args(argv))
     assert cfg.sim.scenario == "plant.toml"
     assert cfg.control.model == str(rig_folder / "rig1.toml")
 
@@ -123,3 +123,20 @@ def test_check_config_from_the_root_directory(rig_folder: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert f"{rig_folder / 'rig.toml'}: ok" in proc.stdout + proc.stderr
+
+
+def test_hild_sim_the_emulator_reads_its_configs_paths_beside_the_config_too(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``hild-sim --config`` loads ``[can]`` and ``[sim]`` itself: a relative ``sim.scenario`` is the file beside
+    the config, as ``hild run`` reads the same config."""
+    from hild.cli.emulator import read_config
+
+    rig = tmp_path / "rig"
+    rig.mkdir()
+    (rig / "plant.toml").write_text((config_dir() / "scenarios" / "realistic.toml").read_text())
+    (rig / "emu.toml").write_text('[sim]\nscenario = "plant.toml"\n')
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    _can, sim, _source = read_config(str(rig / "emu.toml"))
+    assert sim.scenario == str(rig / "plant.toml")

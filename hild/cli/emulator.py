@@ -40,7 +40,7 @@ from drivers.errors import ProtocolError
 from hild import paths
 from hild.app.rig import with_amp_watchdog
 from hild.cli.common import bounded_float, model_bounds, seed
-from hild.daemon.config import LoopConfig, SimConfig
+from hild.daemon.config import LoopConfig, SimConfig, paths_beside
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.timing import Ticker
 from hild.errors import ConfigError
@@ -122,6 +122,7 @@ def read_config(name_or_path: str) -> tuple[CanConfig, SimConfig, str]:
     """The ``[can]`` and ``[sim]`` sections of a daemon config, validated with the daemon's own models."""
     p = Path(name_or_path) if Path(name_or_path).is_file() else paths.resolve(name_or_path, "", what="config")
     raw = load_toml(p)
+    paths_beside(raw, p.absolute().parent)  # a relative sim.scenario or can.dbc beside the config, as hild run reads it
     sections = check(_EmulatorSections, {key: raw.get(key, {}) for key in ("can", "sim")}, str(p))
     return sections.can, sections.sim, str(p)
 
