@@ -27,7 +27,7 @@ def test_offline_run_uses_the_config_model_gains_and_reference_not_the_plant(
         f'model = "{tmp_path / "identified.toml"}"\n'
         '[reference]\nscenario = "paper"\ntrajectory = "square"\n[sim]\nscenario = "realistic"\n'
     )
-    cfg = sim_cli.config_from_args(build_parser().parse_args(["sim", "--config", str(f), "--compare"]))
+    cfg = sim_cli.config_from_args(build_parser(load="sim").parse_args(["sim", "--config", str(f), "--compare"]))
     plant = load_scenario(cfg.sim.scenario)
     assert cfg.model.nominal.m == 350.0 != plant.nominal.m  # the case the offline run got wrong
     seen: dict[str, Any] = {}

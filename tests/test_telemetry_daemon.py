@@ -255,7 +255,7 @@ def test_options_become_the_telemetry_config() -> None:
     from hild.cli.sim import config_from_args
 
     def cfg(*argv: str) -> Any:
-        return config_from_args(build_parser().parse_args(["sim", *argv])).telemetry
+        return config_from_args(build_parser(load="sim").parse_args(["sim", *argv])).telemetry
 
     default = cfg("--telemetry")
     assert (default.enabled, default.rig, default.listen, default.connect) == (

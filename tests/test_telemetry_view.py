@@ -170,7 +170,7 @@ def test_serve_binds_loopback_unless_told() -> None:
 
 def test_hild_cli_has_the_view_command_without_importing_zenoh_or_rerun() -> None:
     code = (
-        "import sys; from hild.cli import build_parser; a = build_parser().parse_args(['view', '--rig', 'r1']); "
+        "import sys; from hild.cli import build_parser; a = build_parser(load='view').parse_args(['view', '--rig', 'r1']); "
         "print(a.func.__module__, 'zenoh' in sys.modules, 'rerun' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
