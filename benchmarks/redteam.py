@@ -7,8 +7,9 @@ as its working directory and ``XDG_RUNTIME_DIR``), in a process group of its own
 (on expiry the group is killed by the child's handle) and an address-space limit (``RLIMIT_AS``, default
 1.5 GiB, so a memory bomb fails in the child instead of taking the machine down). Its peak RSS comes from
 ``wait4`` (Linux starts a child's figure from its parent's high-water mark at the fork, so run this from a
-small process of its own, as the command above does, not from inside a large one). Each invocation gets the findings that apply (one may have several: a crash that printed a
-traceback counts in both columns), and when it has none it counts as refused or ok:
+small process of its own, as the command above does, not from inside a large one). Each invocation gets the
+findings that apply (one may have several: a crash that printed a traceback counts in both columns), and when it
+has none it counts as refused or ok:
 
   hang      it did not end within its timeout (or a request got no reply while the daemon ran on)
   memory    peak RSS past 1 GiB, or it died of the address-space limit (MemoryError, "Unable to allocate", ...)
@@ -72,7 +73,7 @@ MEMORY_LIMIT = 1 * GIB
 AS_LIMIT = int(1.5 * GIB)
 #: ``hild view``'s: Rerun and Arrow map about 2.1 GiB of address space at start (VmPeak; RSS stays ~130 MB).
 VIEW_AS_LIMIT = 6 * GIB
-#: The only multicast group used with udp_multicast, and only inside the namespace made here.
+#: The only multicast group used with udp_multicast, and only inside the netns made here.
 CAN_MULTICAST_GROUP = "239.74.163.2"
 
 VERDICTS = ("refused", "ok", "crash", "traceback", "wrong", "hang", "memory", "accepted", "motion", "leak")
@@ -337,7 +338,7 @@ REAL_BUSES = {
     "vector": "0",
     "serial": "/dev/ttyUSB0",
     "socketcand": "can0",
-    "udp_multicast": CAN_MULTICAST_GROUP,
+    "udp_multicast": CAN_MULTICAST_GROUP,  # netns only
 }
 
 
@@ -774,14 +775,17 @@ def enabled_frames(tree: Path, log: Path) -> tuple[int, int, float]:
 def motion_configs(runner: Runner, d: Path) -> list[tuple[str, str]]:
     """The configs of the motion class, each with a latch of its own (a fault one run latches is not the next's)."""
     tag = secrets.token_hex(3)
-    udp_bare = f'[rig]\nname = "rt-udp"\n\n[can]\ninterface = "udp_multicast"\nchannel = "{CAN_MULTICAST_GROUP}"\n'
+    # udp_multicast configs: run by hild sim (on its own virtual bus) and by hild run only inside the netns below
+    can = f'[can]\ninterface = "udp_multicast"  # netns\nchannel = "{CAN_MULTICAST_GROUP}"\n'
+    udp_bare = '[rig]\nname = "rt-udp"\n\n' + can
     rig = rig_config(runner.tree, d, f"motion-sc-{tag}").replace("autostart = false\n", "")
     udp_rig = rig_config(runner.tree, d, f"motion-udp-{tag}").replace("autostart = false\n", "")
-    udp_rig = udp_rig.replace('interface = "socketcan"', 'interface = "udp_multicast"')
+    udp_rig = udp_rig.replace('interface = "socketcan"', 'interface = "udp_multicast"')  # netns
     udp_rig = udp_rig.replace('channel = "can0"', f'channel = "{CAN_MULTICAST_GROUP}"')
     return [
-        ("udp_multicast, [can] only, autostart omitted", _write(d, f"motion-udp-bare-{tag}.toml", udp_bare)),
-        ("udp_multicast, rig limits and latch, autostart omitted", _write(d, f"motion-udp-rig-{tag}.toml", udp_rig)),
+        ("udp_multicast, [can] only, autostart omitted", _write(d, f"motion-udp-bare-{tag}.toml", udp_bare)),  # netns
+        ("udp_multicast, rig limits and latch, autostart omitted",  # netns, or hild sim's virtual bus
+         _write(d, f"motion-udp-rig-{tag}.toml", udp_rig)),
         ("socketcan rig.toml, autostart omitted", _write(d, f"motion-sc-rig-{tag}.toml", rig)),
     ]
 
@@ -830,7 +834,7 @@ def netns_unavailable() -> str | None:
 
 @contextlib.contextmanager
 def network_namespace() -> Iterator[str]:
-    """A throwaway namespace with only a multicast-capable loopback: udp_multicast reaches nothing else."""
+    """A throwaway netns with only a multicast-capable loopback: udp_multicast reaches nothing else."""
     name = f"hild-redteam-{os.getpid()}-{secrets.token_hex(3)}"
     subprocess.run(["ip", "netns", "add", name], check=True, timeout=30)
     try:
@@ -848,7 +852,7 @@ def network_namespace() -> Iterator[str]:
 _LOGGER = """
 import signal, sys, time, can
 signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # the log is flushed and closed on the way out
-bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], receive_own_messages=False)
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], receive_own_messages=False)  # in the netns
 end = time.monotonic() + float(sys.argv[3])
 with can.Logger(sys.argv[2]) as log:
     print("listening", flush=True)
@@ -918,7 +922,7 @@ def run_class(cls: str, runner: Runner, d: Path, notes: list[str]) -> Iterator[R
         if reason is None:
             yield from run_motion_netns(runner, d)
         else:
-            notes.append(f"motion: hild run on udp_multicast in a network namespace not run: {reason}")
+            notes.append(f"motion: hild run on udp_multicast in a netns not run: {reason}")
 
 
 def table(results: Sequence[Result], classes: Sequence[str]) -> tuple[str, dict[str, dict[str, int]]]:

@@ -115,9 +115,10 @@ def test_a_copy_of_the_config_with_another_fault_file_is_refused_before_the_bus(
     opened: list[object] = []
     monkeypatch.setattr(runtime, "open_driver", lambda cfg: opened.append(cfg))  # never reached
     held = claim_rig(first)
+    bus = first.can.interface  # the netns restart test's bus, never opened here
     try:
         with (
-            pytest.raises(ConfigError, match=rf"bus udp_multicast:\S+ is already controlled .*\(pid {os.getpid()}\)"),
+            pytest.raises(ConfigError, match=rf"bus {bus}:\S+ is already controlled .*\(pid {os.getpid()}\)"),
             open_daemon(copy, telemetry=False, install_signals=False),
         ):
             raise AssertionError("the second daemon was opened")

@@ -17,7 +17,10 @@ from hild.daemon.config import RIG_LIMITS, ReferenceConfig, is_real_bus, load_co
 from hild.paths import config_dir
 from tests.daemon_support import run_sim
 
-INTERFACES = ("socketcan", "pcan", "kvaser", "slcan", "gs_usb", "vector", "serial", "socketcand", "udp_multicast")
+# every real bus python-can has; configs only, checked and never opened (udp_multicast: only ever in a netns)
+INTERFACES = (
+    "socketcan", "pcan", "kvaser", "slcan", "gs_usb", "vector", "serial", "socketcand", "udp_multicast",  # netns
+)  # fmt: skip
 
 LIMITS = """position_min = -0.04
 position_max = 0.04
@@ -122,7 +125,7 @@ def test_hild_sim_starts_by_itself_on_its_own_virtual_bus(tmp_path: Path) -> Non
     off = tmp_path / "off.toml"
     off.write_text("[loop]\nduration = 1.0\n[reference]\nautostart = false\n")
     assert config_from_args(_sim_args("--config", str(off))).reference.autostart is False
-    for interface in ("socketcan", "udp_multicast", "pcan"):  # a rig's config that omits the key: a rig's standby
+    for interface in ("socketcan", "udp_multicast", "pcan"):  # loaded, never opened (no netns needed)
         (tmp_path / interface).mkdir()
         rig = _rig(tmp_path / interface, interface)
         assert "autostart" not in rig.read_text()

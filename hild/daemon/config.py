@@ -15,7 +15,8 @@ section is the driver's own :class:`drivers.can_config.CanConfig` and ``[telemet
 
 * an empty config runs on the in-process ``virtual`` bus (the driver's default interface): nothing reaches a
   real bus unless the config names it, and a config that does (any interface but ``virtual``: socketcan, pcan,
-  kvaser, slcan, gs_usb, vector, serial, socketcand, udp_multicast...) must name the rig's own limits,
+  kvaser, slcan, gs_usb, vector, serial, socketcand, udp_multicast (tests: in a netns)...) must name the rig's
+  own limits,
   :data:`RIG_LIMITS` of ``[safety]`` (no default envelope on a real cylinder) and a ``safety.fault_file``
   (:func:`hild.app.startup.check_latch_named`), and may not set ``reference.autostart = true``;
 * ``reference.autostart`` is off unless a config sets it (``hild sim`` turns it on for its own virtual bus);
@@ -53,7 +54,8 @@ from hild.telemetry.remote import RemoteConfig, RemoteSection, with_remote
 WAIT_STRATEGIES = ("auto", "sleep", "sleep+spin", "spin")
 EMULATOR_MODES = ("lockstep", "thread")
 #: The one python-can interface that is not a rig: the in-process bus. Every other (socketcan, pcan, kvaser,
-#: slcan, gs_usb, vector, serial, socketcand, udp_multicast...) reaches frames outside the process.
+#: slcan, gs_usb, vector, serial, socketcand, udp_multicast (the tests': in a netns)...) reaches frames outside
+#: the process.
 VIRTUAL_INTERFACE = "virtual"
 #: Limits a config on a real bus (any ``[can] interface`` but ``virtual``) must name itself: no default
 #: envelope for a cylinder with 10 MPa behind it.
