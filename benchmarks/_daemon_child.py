@@ -141,7 +141,7 @@ def run_main(a: argparse.Namespace) -> int:
     argv = ["sim", "--duration", str(a.seconds), "--seed", str(a.seed), "--config", a.config]
     if a.rig:
         argv += ["--telemetry", "--rig", a.rig, "--zenoh-connect", a.connect, "--wait-subscriber", "60"]
-    args = build_parser().parse_args(argv)
+    args = build_parser(load="sim").parse_args(argv)
     cfg = config_from_args(args)
     probe = LoopProbe(int(a.connect.rsplit(":", 1)[1]) if a.rig else None)
     sim = simulate_in_loop(
