@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hild import paths
 from hild.cli.common import rig_name
 
 COMMANDS = ("start", "hold", "resume", "stop", "abort", "reset", "load", "status", "watch")
@@ -97,7 +98,7 @@ def request_doc(args: argparse.Namespace) -> dict[str, Any]:
         doc["timeout_s"] = args.timeout
     if args.program is not None:
         prog = args.program
-        if prog.endswith(".toml") or "/" in prog:
+        if paths.is_path(prog):  # a path is the client's: absolute, as the daemon runs elsewhere
             prog = str(Path(prog).resolve())
         doc["program"] = prog
     return doc

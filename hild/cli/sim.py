@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hild import extras
+from hild import extras, paths
 from hild.app.embedded import simulate_in_loop
 from hild.cli import sim_telemetry
 from hild.cli.common import (
@@ -152,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         from hild.app.programs import checked_program
 
         folders = None
-        if "/" in args.program or args.program.endswith(".toml"):  # a path on this command line: its folder
+        if paths.is_path(args.program):  # a path on this command line: its folder
             folder = Path(args.program).resolve().parent
             folders = (folder, folder)
         program = checked_program(cfg, args.program, start=scenario.initial_position, folders=folders)

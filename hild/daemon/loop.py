@@ -588,9 +588,8 @@ class Daemon:
         for _ in range(AUDITS_PER_CYCLE):  # a burst of refusals is spread over cycles, never one long rare path
             if not self.audits:
                 break
-            audit = self.audits.popleft()
-            reason = str(audit.get("reason", ""))
-            who, command = str(audit.get("who", "?")), str(audit.get("command", "?"))
+            audit = self.audits.popleft()  # made by the control plane: who, command, reason (strings)
+            reason, who, command = audit["reason"], audit["who"], audit["command"]
             log.warning("command %s from %s refused: %s", command, who, reason)
             self._event("command", reason, command=command, who=who, accepted=False, state=self.op_state().value)
         if self.mailbox is None:

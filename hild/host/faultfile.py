@@ -184,9 +184,7 @@ class FaultFile:
             self.path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
             fd = self._create(tmp)
             try:
-                view = memoryview(data)
-                while view:
-                    view = view[os.write(fd, view) :]
+                write_all(fd, data)
                 if durable:
                     os.fsync(fd)
             finally:
