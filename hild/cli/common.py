@@ -136,6 +136,15 @@ def model_bounds(model: type, field: str) -> tuple[float, float, bool]:
     return lo, hi, lo_open
 
 
+def field_type(model: type, field: str) -> Callable[[str], float]:
+    """argparse type of an option that replaces ``model``'s ``field``: bounded and in the unit the field declares,
+    so the option and the key cannot disagree."""
+    from drivers.config_model import unit_of
+
+    lo, hi, lo_open = model_bounds(model, field)
+    return bounded_float(lo, hi, unit_of(model.model_fields[field]), lo_open=lo_open)  # type: ignore[attr-defined]
+
+
 def rig_name(text: str) -> str:
     """argparse type of a rig name (``--rig``): 1-64 characters of A-Z a-z 0-9 _ - (it names a socket file and
     a key expression: ``../../etc`` is refused, exit 2)."""

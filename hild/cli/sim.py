@@ -22,12 +22,14 @@ from hild.cli.common import (
     check_output,
     check_timed_cycles,
     daemon_exit_code,
+    field_type,
+    model_bounds,
     seed,
     warn_overrides,
     write_output,
     writing,
 )
-from hild.daemon.config import DaemonConfig, load_config
+from hild.daemon.config import DaemonConfig, LoopConfig, load_config
 from hild.daemon.runmetrics import control_window
 from hild.errors import ConfigError
 from hild.model.controllers import NAMES
@@ -69,10 +71,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--rate",
-        type=bounded_float(100.0, 10_000.0, "Hz", lo_open=False),
+        type=field_type(LoopConfig, "rate"),
         default=None,
         metavar="HZ",
-        help="loop rate, 100-10000 (default: the config's)",
+        help="loop rate, {:g}-{:g} Hz as [loop] rate (default: the config's)".format(*model_bounds(LoopConfig, "rate")),
     )
     p.add_argument(
         "--emulator",
