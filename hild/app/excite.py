@@ -123,10 +123,12 @@ def plan_for_daemon(
         peak, at, limits.margin, cfg.safety, plan.description, cfg.source, open_loop=not plan.closed_loop
     )
     lead = cfg.reference.soft_start if plan.closed_loop else 0.0
-    armed = dataclasses.replace(
+    # The command is the operator's start (docs/commissioning.md): the run starts itself, on a rig too, and stops
+    # after the profile. Both sections are validated again, not copied past their fields' bounds.
+    armed = dataclasses.replace(  # the excitation's duration is bounded well inside [loop] duration's year
         cfg,
-        loop=cfg.loop.model_copy(update={"duration": lead + plan.duration}),
-        reference=cfg.reference.model_copy(update={"autostart": True}),
+        loop=type(cfg.loop).model_validate({**cfg.loop.model_dump(), "duration": lead + plan.duration}),
+        reference=type(cfg.reference).model_validate({**cfg.reference.model_dump(), "autostart": True}),
     )
     return DaemonExcitation(plan, armed, lead, peak, y0)
 
