@@ -66,7 +66,8 @@ class Emulator:
         Offset of the position and pressure schedules from the start [s], in [0, 1).
     max_frames_per_step, max_gap, max_backlog, max_lost
         Drain bound [frames]; integrated part of a long gap [s]; oldest message instant still sent after a
-        gap [s]; E2E counter tolerance of the command frames (default the DBC's).
+        gap [s]; E2E counter tolerance of the command frames (default the DBC's). ``max_gap`` defaults to the
+        scenario's ``[emulator] max_gap``.
     """
 
     def __init__(
@@ -80,12 +81,13 @@ class Emulator:
         start_latched: bool = True,
         sensor_phase: float = 0.0,
         max_frames_per_step: int = 64,
-        max_gap: float = 1.0,
+        max_gap: float | None = None,
         max_backlog: float = 0.01,
         max_lost: int | None = None,
     ) -> None:
         spec = scenario.emulator
         _check_range("max_frames_per_step", max_frames_per_step, 1, 100_000)
+        max_gap = spec.max_gap if max_gap is None else max_gap
         _check_range("max_gap", max_gap, 0.001, 60.0)
         _check_range("max_backlog", max_backlog, 0.001, 1.0)
         _check_range("sensor_phase", sensor_phase, 0.0, 1.0, hi_open=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import gc
 import math
 import random
@@ -129,6 +131,34 @@ def test_same_seed_same_frames_other_seed_other_noise(realistic: Scenario) -> No
 
     assert run(5) == run(5)
     assert run(5) != run(6)
+
+
+def test_the_scenarios_max_gap_holds_the_plant_over_a_stall_instead_of_running_it_open_loop(
+    realistic: Scenario,
+) -> None:
+    """A host that stalls the emulator 200 ms (a VM): by default the plant runs the whole stall on the held
+    command; with ``[emulator] max_gap = 0.02`` it is held over the older 180 ms and integrated over 20 ms."""
+
+    def moved_over_a_stall(**spec: float) -> tuple[float, dict[str, Any]]:
+        scenario = variant(realistic, noise=Noise(), integration_rate=1000.0, watchdog=1.0, **spec)
+        with LockStep(scenario) as rig:
+            rig.rearm()
+            for _ in range(20):
+                rig.cycle(1.0)  # 1 V held: moving when the stall begins
+            emu = rig.emulator
+            emu.step(rig.now)
+            y0, before = emu.truth.y, emu.summary()["integration_steps"]
+            emu.step(rig.now + 200 * MS)
+            s = emu.summary()
+            s["integration_steps"] -= before
+            return emu.truth.y - y0, s
+
+    full, s_full = moved_over_a_stall()
+    held, s_held = moved_over_a_stall(max_gap=0.02)
+    assert s_full["stats"]["gaps"] == 0 and s_full["integration_steps"] == 200
+    assert s_held["stats"]["gaps"] == 1 and s_held["stats"]["skipped_ns"] == 180 * MS
+    assert s_held["integration_steps"] == 20
+    assert abs(held) < 0.25 * abs(full)
 
 
 def test_a_huge_gap_is_integrated_up_to_the_bound_then_held(realistic: Scenario) -> None:

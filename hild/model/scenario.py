@@ -136,6 +136,10 @@ class EmulatorSpec(Section):
     watchdog: float = _f(0.005, "amplifier command watchdog", "s", ge=0.0005, le=1.0)
     integration_rate: float = _f(2000.0, "RK4 steps per second", "Hz", ge=1.0 / MAX_INTEGRATION_STEP, le=20000.0)
     sensor_latency: float = _f(0.0, "", "s", ge=0.0, le=0.1)
+    #: A host that cannot keep the emulator's real time (a VM stalling it for tens of ms) would otherwise run the
+    #: plant open loop on the held command over the whole stall: over a gap longer than this, the plant is held
+    #: (time stops for it) and only the last ``max_gap`` is integrated.
+    max_gap: float = _f(1.0, "longest gap in the emulator's steps integrated in full", "s", ge=0.001, le=60.0)
     #: true: the cylinder holds at initial_position until the amplifier is first enabled (a rig whose pump comes
     #: on with the first enable); false (default): the plant is integrated from the start, drifting under its load.
     hydraulics_on_enable: bool = Field(False, description="hydraulics come on with the amplifier's first enable")
