@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
@@ -263,6 +264,143 @@ class SafetyConfig(Section):
         return self
 
 
+#: ``[[detectors]]``: the signals a detector may watch (``force`` is refused until a force channel exists), the
+#: actions in rising severity (:class:`hild.daemon.detectors.Action`), the most detectors a config holds.
+DETECTOR_SIGNALS = ("position", "load_pressure", "p1", "p2", "following_error", "velocity", "command", "force")
+DETECTOR_ACTIONS = ("indicate", "hold", "stop", "interlock", "hydraulics_off")
+MAX_DETECTORS = 64
+#: The unit of each signal's bounds and hysteresis (SI, as every other key of a config).
+SIGNAL_UNITS = {
+    "position": "m", "load_pressure": "Pa", "p1": "Pa", "p2": "Pa", "following_error": "m", "velocity": "m/s",
+    "command": "V", "force": "N",
+}  # fmt: skip
+#: Largest magnitude of a detector's bound or hysteresis in any unit; the signal's own range is checked against
+#: ``[safety]`` and the model (:func:`detector_problems`).
+MAX_DETECTOR_BOUND = 1e9
+_DETECTOR_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+class DetectorConfig(Section):
+    """One ``[[detectors]]`` table: a limit on one signal with the action it takes (docs/operating.md)."""
+
+    name: str = Field(
+        max_length=MAX_NAME_CHARS,
+        description="the detector's name: [A-Za-z0-9_-], at most 64 characters, unique in the config",
+    )  # fmt: skip
+    signal: Literal[DETECTOR_SIGNALS] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        description="what it watches (following_error = reference - position; load_pressure = P1 - P2)"
+    )
+    lower: float | None = Field(
+        None, ge=-MAX_DETECTOR_BOUND, le=MAX_DETECTOR_BOUND,
+        description="trips below it (absent: no lower bound); in the signal's unit",
+        json_schema_extra=unit("m, Pa, m/s or V"),
+    )  # fmt: skip
+    upper: float | None = Field(
+        None, ge=-MAX_DETECTOR_BOUND, le=MAX_DETECTOR_BOUND,
+        description="trips above it (absent: no upper bound); in the signal's unit",
+        json_schema_extra=unit("m, Pa, m/s or V"),
+    )  # fmt: skip
+    action: Literal[DETECTOR_ACTIONS] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        description="indicate (an event), hold (the program holds), stop (the program stops to its home), "
+        "interlock (valve null, latched fault), hydraulics_off (interlock and the power unit off)"
+    )
+    latched: bool = Field(True, description="stays tripped until a reset; false: clears once back inside")
+    persistence: int = _cycles(1, "cycles in a row beyond a bound before it trips")
+    hysteresis: float = Field(
+        0.0, ge=0.0, le=MAX_DETECTOR_BOUND,
+        description="an unlatched detector clears only this far back inside its bounds; in the signal's unit",
+        json_schema_extra=unit("m, Pa, m/s or V"),
+    )  # fmt: skip
+
+    @field_validator("name")
+    @classmethod
+    def _a_name(cls, value: str) -> str:
+        if _DETECTOR_NAME.fullmatch(value) is None:
+            raise ValueError("a detector's name is 1..64 of A-Z a-z 0-9 _ - (it names the detector in events)")
+        return value
+
+    @model_validator(mode="after")
+    def _coherent(self) -> Self:
+        where = f"detector {self.name!r}"
+        if self.signal == "force":
+            raise ValueError(
+                f"{where}: signal = 'force' is not measured yet (no force channel on the bus); watch position, "
+                "load_pressure, p1, p2, following_error, velocity or command"
+            )
+        if self.lower is None and self.upper is None:
+            raise ValueError(f"{where}: names neither lower nor upper: a detector needs at least one bound")
+        if self.lower is not None and self.upper is not None and self.lower >= self.upper:
+            raise ValueError(f"{where}: lower = {self.lower!r} must be below upper = {self.upper!r}")
+        if self.hysteresis > 0.0 and self.latched:
+            raise ValueError(
+                f"{where}: hysteresis = {self.hysteresis!r} with latched = true: only an unlatched detector "
+                "clears (a latched one waits for a reset); set latched = false or hysteresis = 0"
+            )
+        if self.lower is not None and self.upper is not None and 2.0 * self.hysteresis >= self.upper - self.lower:
+            raise ValueError(
+                f"{where}: hysteresis = {self.hysteresis!r} {SIGNAL_UNITS[self.signal]} leaves no band to clear "
+                f"in: twice it must be below upper - lower = {self.upper - self.lower!r}"
+            )
+        return self
+
+
+def detector_ranges(f: ConfigFile, v_max: float | None = None) -> dict[str, tuple[float, float, str]]:
+    """Each signal's range a detector's bounds must lie within: (low, high, why). Beyond it the fixed trips of
+    ``[safety]`` act first or the signal can never get there, so a bound past it is a detector that never acts;
+    the fixed trips stay as they are whatever the detectors say (a detector only adds an action). ``v_max``
+    (velocity, the plausible bound of :meth:`DaemonConfig.plausibility`) is known once the model is loaded."""
+    s = f.safety
+    stroke = s.position_max - s.position_min
+    ranges = {
+        "position": (s.position_min, s.position_max, "safety.position_min..position_max: the fixed POSITION_LIMIT "
+                     "trip (interlock) acts there first"),
+        "load_pressure": (-s.pressure_max, s.pressure_max, "+-safety.pressure_max: the fixed PRESSURE_LIMIT trip acts "
+                          "there first"),
+        "p1": (0.0, s.pressure_max, "0..safety.pressure_max: a chamber pressure is not negative, and the fixed "
+               "PRESSURE_LIMIT trip acts above it"),
+        "following_error": (-stroke, stroke, "+-(safety.position_max - position_min), the stroke: no error is larger"),
+        "command": (-s.command_limit, s.command_limit, "+-safety.command_limit: the command is clamped to it"),
+    }  # fmt: skip
+    ranges["p2"] = ranges["p1"]
+    if v_max is not None:
+        ranges["velocity"] = (-v_max, v_max, "+-the fastest plausible velocity (the model's capability times "
+                              "safety.plausibility_margin): the driver rejects a faster change")  # fmt: skip
+    return ranges
+
+
+def detector_problems(f: ConfigFile, v_max: float | None = None) -> list[str]:
+    """One line per ``[[detectors]]`` problem the tables alone cannot show: a name used twice, a bound or a clear
+    level (bound -+ hysteresis) outside its signal's :func:`detector_ranges`. Each names the detector, the key,
+    the value and the limit."""
+    lines: list[str] = []
+    seen: dict[str, int] = {}
+    ranges = detector_ranges(f, v_max)
+    for i, d in enumerate(f.detectors):
+        where = f"detectors[{i}] {d.name!r}"
+        if d.name in seen:
+            lines.append(f"{where}: name = {d.name!r} is taken by detectors[{seen[d.name]}]: names are unique")
+        seen.setdefault(d.name, i)
+        if d.signal not in ranges:
+            continue
+        lo, hi, why = ranges[d.signal]
+        u = SIGNAL_UNITS[d.signal]
+        for key, value, clear in (("lower", d.lower, 1.0), ("upper", d.upper, -1.0)):
+            if value is None:
+                continue
+            if not lo <= value <= hi:
+                lines.append(
+                    f"{where}: {key} = {_fmt(value)} {u}: outside {_fmt(lo)}..{_fmt(hi)} {u} of signal {d.signal!r} "
+                    f"({why}); a detector acts only inside that range"
+                )
+            elif d.hysteresis > 0.0 and not lo <= value + clear * d.hysteresis <= hi:
+                lines.append(
+                    f"{where}: hysteresis = {_fmt(d.hysteresis)} {u}: {key} = {_fmt(value)} {u} would clear only at "
+                    f"{_fmt(value + clear * d.hysteresis)} {u}, outside {_fmt(lo)}..{_fmt(hi)} {u} of signal "
+                    f"{d.signal!r}: it could never clear"
+                )
+    return lines
+
+
 class SimConfig(Section):
     """``[sim]``: the emulated plant of ``hild sim`` and ``hild-sim``."""
 
@@ -290,6 +428,17 @@ class ConfigFile(Section):
     telemetry: TelemetrySection = TelemetrySection()
     remote: RemoteSection = RemoteSection()
     sim: SimConfig = SimConfig()
+    detectors: list[DetectorConfig] = Field(
+        default_factory=list, max_length=MAX_DETECTORS,
+        description="a [[detectors]] table (name, signal, lower/upper, action, latched, persistence, hysteresis)",
+    )  # fmt: skip
+
+    @model_validator(mode="after")
+    def _detectors_within_their_ranges(self) -> Self:
+        lines = detector_problems(self)  # velocity: with the model, in config_from_dict
+        if lines:
+            raise ValueError("\n  ".join(lines))
+        return self
 
     @model_validator(mode="after")
     def _rig_names_its_limits(self) -> Self:
@@ -326,6 +475,7 @@ class DaemonConfig:
     source: str = ""
     remote: RemoteConfig = field(default_factory=RemoteConfig)  # hild.telemetry.remote; off by default
     digest: str = ""  # sha256 of the config file's bytes (before overrides); "" when not read from a file
+    detectors: tuple[DetectorConfig, ...] = ()  # [[detectors]], checked against [safety] and the model
 
     def plausibility(self) -> tuple[float, float]:
         """Bounds of a sample's change, from the nominal model (``control.model``) times
@@ -486,7 +636,7 @@ def read_file(raw: Any, source: str = "<config>") -> ConfigFile:
     try:
         return ConfigFile.model_validate(raw)
     except ValidationError as err:
-        raise fail(source, problems(err, ConfigFile)) from err
+        raise fail(source, _name_detectors(problems(err, ConfigFile), raw)) from err
 
 
 def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonConfig:
@@ -494,7 +644,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
     try:
         f = ConfigFile.model_validate(raw)
     except ValidationError as err:
-        raise fail(source, problems(err, ConfigFile)) from err
+        raise fail(source, _name_detectors(problems(err, ConfigFile), raw)) from err
     s, r = f.safety, f.reference
     can_cfg = f.can
     if can_cfg.dbc is None:
@@ -540,6 +690,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
                 )
     if model is not None:
         problems_.extend(physics_problems(f, float(model.nominal.P_s)))
+        problems_.extend(detector_problems(f, _plausible_velocity(f, model)))  # the rest: in ConfigFile
     tel_cfg = None
     try:
         tel_cfg = TelemetryConfig.model_validate({**f.telemetry.model_dump(), "rig": f.rig.name})
@@ -573,13 +724,52 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         trajectories=traj,
         source=source,
         remote=remote_cfg,
+        detectors=tuple(f.detectors),
     )
+
+
+def _plausible_velocity(f: ConfigFile, model: Scenario) -> float:
+    """The fastest plausible velocity [m/s] (:meth:`DaemonConfig.plausibility`'s first bound) of ``f`` on
+    ``model``'s nominal plant."""
+    p = model.nominal
+    u_cap = min(f.safety.command_limit, float(p.u_max))
+    return float(p.no_load_flow(u_cap)) / float(p.A) * f.safety.plausibility_margin
+
+
+def _name_detectors(lines: list[str], raw: Any) -> list[str]:
+    """Lines about ``detectors[i]`` name the detector too (``detectors[2] 'runaway'.upper = ...``) where its table
+    has a printable name, and a detector's own check (``detector 'runaway': ...``) gets its index."""
+    tables = raw.get("detectors") if isinstance(raw, dict) else None
+    if not isinstance(tables, list):
+        return lines
+    names = [t.get("name") if isinstance(t, dict) else None for t in tables[: MAX_DETECTORS + 1]]
+    names = [n if isinstance(n, str) and len(n) <= MAX_NAME_CHARS and n.isprintable() else None for n in names]
+
+    def tag(m: re.Match[str]) -> str:
+        i = int(m.group(1))
+        return m.group(0) + (f" {names[i]!r}" if i < len(names) and names[i] is not None else "")
+
+    out = []
+    for line in lines:
+        line = _INDEXED.sub(tag, line)
+        own = _OWN.match(line)
+        if own is not None and names.count(own.group(1)) == 1:
+            line = f"detectors[{names.index(own.group(1))}] {line.removeprefix('detector ')}"
+        out.append(line)
+    return out
+
+
+_INDEXED = re.compile(r"\bdetectors\[(\d+)\](?! ')")
+_OWN = re.compile(r"^detector '([A-Za-z0-9_-]+)': ")
 
 
 def _doc() -> str:
     tables = []
     for name, fld in ConfigFile.model_fields.items():
         section = fld.annotation
+        if name == "detectors":
+            tables.append(field_table(DetectorConfig, "[[detectors]]"))
+            continue
         assert isinstance(section, type)
         tables.append(field_table(section, f"[{name}]"))
     return "\n\n".join(tables)
