@@ -18,7 +18,7 @@ from pydantic.fields import FieldInfo
 from drivers.can_config import CanConfig
 from drivers.errors import DriverConfigError
 from hild.cli import main
-from hild.daemon.config import MAX_CYCLES, RIG_LIMITS, ConfigFile, load_config, read_file
+from hild.daemon.config import MAX_CYCLES, RIG_LIMITS, ConfigFile, DetectorConfig, SafetyConfig, load_config, read_file
 from hild.errors import ConfigError, ScenarioError
 from hild.model.controllers import REGISTRY
 from hild.model.gains import gains_from_dict, gains_to_toml, load_gains
@@ -201,3 +201,150 @@ def test_a_huge_wrong_value_is_named_not_echoed(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"loop.rate = \[1000, 1000, .*\.\.\. \(\d+ characters\): expected") as err:
         load_config(f)
     assert len(str(err.value)) < 1000
+
+
+# --- [[detectors]]: the hostile corpus -------------------------------------------------------------------------
+
+GOOD_DETECTOR: dict[str, Any] = {"name": "runaway", "signal": "velocity", "lower": -0.2, "upper": 0.2,
+                                 "action": "interlock", "latched": True, "persistence": 3}  # fmt: skip
+
+
+def _det(**changes: Any) -> dict[str, Any]:
+    d = {**GOOD_DETECTOR, **changes}
+    return {k: v for k, v in d.items() if v is not DROP}
+
+
+DROP = object()
+
+
+@pytest.mark.parametrize(
+    ("detectors", "named"),
+    [
+        # unknown signal, action, key; the force channel that does not exist yet
+        ([_det(signal="speed")], "detectors[0] 'runaway'.signal = 'speed': expected string one of 'position'"),
+        ([_det(action="explode")], "detectors[0] 'runaway'.action = 'explode': expected string one of 'indicate'"),
+        ([_det(upperr=1.0)], "unknown key 'detectors[0] 'runaway'.upperr'"),
+        ([_det(signal="force", lower=-1e3, upper=1e3)], "detectors[0] 'runaway': signal = 'force' is not measured yet"),
+        # bounds: none, crossed, equal, non-finite, wrong types, out of every range
+        ([_det(lower=DROP, upper=DROP)], "detectors[0] 'runaway': names neither lower nor upper"),
+        ([_det(lower=0.1, upper=0.05)], "detectors[0] 'runaway': lower = 0.1 must be below upper = 0.05"),
+        ([_det(lower=0.1, upper=0.1)], "detectors[0] 'runaway': lower = 0.1 must be below upper = 0.1"),
+        ([_det(upper=math.nan)], "detectors[0] 'runaway'.upper = nan: out of range, expected number in [-1e+09, 1e+"),
+        ([_det(lower=-math.inf)], "detectors[0] 'runaway'.lower = -inf: out of range"),
+        ([_det(upper=1e300)], "detectors[0] 'runaway'.upper = 1e+300: out of range"),
+        ([_det(upper="0.2")], "detectors[0] 'runaway'.upper = '0.2': expected number"),
+        ([_det(upper=True)], "detectors[0] 'runaway'.upper = True: expected number"),
+        ([_det(upper=[0.2])], "detectors[0] 'runaway'.upper = [0.2]: expected number"),
+        ([_det(upper={"v": 0.2})], "detectors[0] 'runaway'.upper = {'v': 0.2}: expected number"),
+        ([_det(latched="yes")], "detectors[0] 'runaway'.latched = 'yes': expected boolean"),
+        ([_det(latched=1)], "detectors[0] 'runaway'.latched = 1: expected boolean"),
+        # persistence: 1..MAX_CYCLES, an integer
+        ([_det(persistence=0)], "detectors[0] 'runaway'.persistence = 0: out of range, expected integer in [1, 600000"),
+        ([_det(persistence=10**12)], "detectors[0] 'runaway'.persistence = 1000000000000: out of range"),
+        ([_det(persistence=2.5)], "detectors[0] 'runaway'.persistence = 2.5: expected integer"),
+        # hysteresis: only unlatched, leaving a band, never negative
+        ([_det(hysteresis=0.01)], "detectors[0] 'runaway': hysteresis = 0.01 with latched = true"),
+        ([_det(latched=False, hysteresis=0.2)], "detectors[0] 'runaway': hysteresis = 0.2 m/s leaves no band"),
+        ([_det(latched=False, hysteresis=-0.01)], "detectors[0] 'runaway'.hysteresis = -0.01: out of range"),
+        # names: missing, garbage, too long, twice
+        ([_det(name=DROP)], "missing key 'detectors[0].name'"),
+        ([_det(name="a b")], "detectors[0].name = 'a b': a detector's name is 1..64 of A-Z a-z 0-9 _ -"),
+        ([_det(name="")], "detectors[0].name = '': a detector's name is 1..64"),
+        ([_det(name="x" * 65)], "detectors[0].name = 'xxxxx"),
+        ([_det(name=7)], "detectors[0].name = 7: expected string"),
+        ([_det(name="__import__('os').system('true')")], "detectors[0].name = \"__import__('os').system('true')\""),
+        (
+            [_det(), _det(signal="position", lower=-0.04, upper=0.04)],
+            "detectors[1] 'runaway': name = 'runaway' is taken by detectors[0] 'runaway': names are unique",
+        ),
+        # the list itself: not a list, nested, not tables, too long
+        ("runaway", "detectors = 'runaway': expected array of table (at most 64 items)"),
+        ({"name": "runaway"}, "detectors = {'name': 'runaway'}: expected array of table (at most 64 items)"),
+        ([[_det()]], "detectors[0] = [{'name': 'runaway'"),
+        ([5], "detectors[0] = 5: expected a [[detectors]] table"),
+        ([_det(name=f"d{i}") for i in range(65)], "expected array of table (at most 64 items)"),
+        ([{**_det(), "nested": {"deeper": [[[{}]]]}}], "unknown key 'detectors[0] 'runaway'.nested'"),
+    ],
+)
+def test_detectors_refused_name_the_detector_key_value_and_limit(detectors: Any, named: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        read_file({"detectors": detectors}, "c.toml")
+    text = str(exc.value)
+    assert named in text, text
+    assert "pydantic" not in text and "Traceback" not in text and len(text) < 2000
+
+
+@pytest.mark.parametrize(
+    ("detector", "named"),
+    [
+        ({"signal": "position", "upper": 0.06}, "upper = 0.06 m: outside -0.05..0.05 m of signal 'position' "
+         "(safety.position_min..position_max: the fixed POSITION_LIMIT trip (interlock) acts there first)"),
+        ({"signal": "position", "lower": -0.051}, "lower = -0.051 m: outside -0.05..0.05 m"),
+        ({"signal": "load_pressure", "upper": 9.9e6}, "upper = 9.9e+06 Pa: outside -9.8e+06..9.8e+06 Pa"),
+        ({"signal": "p1", "lower": -1.0}, "lower = -1 Pa: outside 0..9.8e+06 Pa of signal 'p1'"),
+        ({"signal": "p2", "upper": 1e7}, "upper = 1e+07 Pa: outside 0..9.8e+06 Pa of signal 'p2'"),
+        ({"signal": "following_error", "upper": 0.2}, "upper = 0.2 m: outside -0.1..0.1 m of signal 'following_error'"),
+        ({"signal": "command", "lower": -10.5}, "lower = -10.5 V: outside -10..10 V of signal 'command'"),
+        ({"signal": "position", "upper": 0.04, "latched": False, "hysteresis": 0.1},
+         "hysteresis = 0.1 m: upper = 0.04 m would clear only at -0.06 m, outside -0.05..0.05 m"),
+    ],
+)
+def test_a_detector_beyond_its_range_is_refused_and_the_fixed_trips_stay(detector: dict[str, Any], named: str) -> None:
+    """A bound past [safety] (or what the signal can reach) is a detector that never acts: refused, naming the
+    range and why. The fixed trips of [safety] are not keys of a detector: they stay as the last line."""
+    d = {"name": "edge", "action": "indicate", **detector}
+    with pytest.raises(ConfigError, match="detectors\\[0\\] 'edge': " + re.escape(named)):
+        read_file({"detectors": [d]}, "c.toml")
+    bound = {"upper": 0.0} if "upper" in d else {"lower": 0.0}
+    inside = read_file({"detectors": [{**d, "hysteresis": 0.0, **bound}]})
+    assert inside.safety == read_file({}).safety  # a detector changes nothing of [safety]
+    assert not set(DetectorConfig.model_fields) & set(SafetyConfig.model_fields)
+
+
+def test_a_velocity_detector_is_checked_against_the_models_capability(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[[detectors]]\nname = 'fast'\nsignal = 'velocity'\nupper = 50.0\naction = 'stop'\n")
+    with pytest.raises(ConfigError, match=r"detectors\[0\] 'fast': upper = 50 m/s: outside -\S+\.\.\S+ m/s of signal "
+                       r"'velocity' \(\+-the fastest plausible velocity"):  # fmt: skip
+        load_config(cfg)
+    cfg.write_text(
+        "[[detectors]]\nname = 'runaway'\nsignal = 'velocity'\nlower = -0.2\nupper = 0.2\naction = 'interlock'\n"
+        "persistence = 3\n\n[[detectors]]\nname = 'soft-limit'\nsignal = 'position'\nupper = 0.04\naction = 'hold'\n"
+        "latched = false\nhysteresis = 0.002\n"
+    )
+    loaded = load_config(cfg)
+    assert [d.name for d in loaded.detectors] == ["runaway", "soft-limit"]
+    assert loaded.detectors[0].persistence == 3 and loaded.detectors[1].lower is None
+    assert load_config(tmp_path / "c.toml").detectors == loaded.detectors
+
+
+def test_a_refused_detector_exits_2_in_one_message(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[[detectors]]\nname = 'x'\nsignal = 'position'\nupper = nan\naction = 'stop'\n")
+    assert main(["check-config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "detectors[0] 'x'.upper = nan: out of range" in err and "Traceback" not in err
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    key=st.sampled_from(["lower", "upper", "persistence", "hysteresis", "latched", "signal", "action", "name"]),
+    value=st.one_of(
+        st.just(math.nan), st.just(math.inf), st.just(-math.inf), st.floats(min_value=1e10, max_value=1e308),
+        st.integers(min_value=10**10, max_value=10**30), st.text(max_size=8), st.booleans(), st.none(),
+        st.lists(st.integers(), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+    ),
+)
+def test_garbage_in_any_detector_key_is_refused_naming_it(key: str, value: Any) -> None:
+    d = {**GOOD_DETECTOR, "latched": False, key: value}
+    try:
+        f = read_file({"detectors": [d]}, "c.toml")
+    except ConfigError as err:
+        text = str(err)
+        assert "detectors[0]" in text and "pydantic" not in text
+        assert key in text or "runaway" in text or "detector's name" in text
+        return
+    # what passed is a detector a bank can run: a known signal and action, finite bounds in range
+    (got,) = f.detectors
+    assert got.signal != "force" and math.isfinite(got.hysteresis)
+    assert all(b is None or math.isfinite(b) for b in (got.lower, got.upper))

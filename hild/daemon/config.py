@@ -738,12 +738,12 @@ def _plausible_velocity(f: ConfigFile, model: Scenario) -> float:
 
 def _name_detectors(lines: list[str], raw: Any) -> list[str]:
     """Lines about ``detectors[i]`` name the detector too (``detectors[2] 'runaway'.upper = ...``) where its table
-    has a printable name, and a detector's own check (``detector 'runaway': ...``) gets its index."""
+    has a valid name, and a detector's own check (``detector 'runaway': ...``) gets its index."""
     tables = raw.get("detectors") if isinstance(raw, dict) else None
     if not isinstance(tables, list):
         return lines
     names = [t.get("name") if isinstance(t, dict) else None for t in tables[: MAX_DETECTORS + 1]]
-    names = [n if isinstance(n, str) and len(n) <= MAX_NAME_CHARS and n.isprintable() else None for n in names]
+    names = [n if isinstance(n, str) and _DETECTOR_NAME.fullmatch(n) else None for n in names]
 
     def tag(m: re.Match[str]) -> str:
         i = int(m.group(1))
