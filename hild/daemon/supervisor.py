@@ -61,6 +61,8 @@ class Fault(IntEnum):
     RX_BACKLOG = 22
     IMPLAUSIBLE_SAMPLE = 23
     RECORD_WRITE_FAILED = 24
+    DETECTOR_INTERLOCK = 25  # a [[detectors]] entry with action interlock tripped (hild.daemon.detectors)
+    DETECTOR_HYDRAULICS_OFF = 26  # one with action hydraulics_off: the interlock, and the power unit asked off
 
 
 @dataclass(frozen=True)
