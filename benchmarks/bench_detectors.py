@@ -71,11 +71,11 @@ def batch(fn: Callable[..., Action], calls: int) -> Callable[[list[int]], None]:
     return run
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = parser(__doc__)
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--calls", type=int, default=20_000)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     banks = {f"{n} detectors": DetectorBank(detectors(n)) for n in (0, 4, 16)}
     busy = DetectorBank(
         [*detectors(15), DetectorConfig(name="on", signal="position", upper=0.0, action="indicate", latched=False)]
@@ -94,7 +94,8 @@ def main() -> None:
         print(f"  {name:28s} {r['median_ns']:7.0f} ns  x{r['ratio']:.2f}")
     if a.json:
         write_json(a.json, {"rounds": a.rounds, "calls": a.calls, "results": results})
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import bench_core, bench_ctl, bench_telemetry, bench_wakeup, harness, redteam
+from benchmarks import bench_core, bench_ctl, bench_detectors, bench_telemetry, bench_wakeup, harness, redteam
 from tests.worker_support import free_port
 
 SCRIPTS = sorted(
@@ -39,7 +39,7 @@ def logging_restored() -> Iterator[None]:
 
 
 def test_every_script_is_listed() -> None:
-    assert len(SCRIPTS) == 24 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert len(SCRIPTS) == 25 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
     assert "redteam" in SCRIPTS
 
 
@@ -83,6 +83,15 @@ def test_bench_core_tiny(tmp_path: Path) -> None:
     assert r["yardstick_us"] > 0 and set(r["controllers"]) >= {"pid", "eso-bsmc"}
     for c in r["controllers"].values():
         assert 0 < c["step_float_median_us"] <= c["step_float_p99_us"] and c["mc_plants"] == 2
+
+
+def test_bench_detectors_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "det.json"
+    assert bench_detectors.main(["--rounds", "2", "--calls", "50", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())["results"]
+    assert set(r) == {"reference", "0 detectors", "4 detectors", "16 detectors", "16 detectors, one tripped"}
+    assert r["reference"]["ratio"] == 1.0 and all(v["median_ns"] > 0 for v in r.values())
+    assert "x1.00" in capsys.readouterr().out
 
 
 def test_bench_telemetry_tiny_off_only(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
