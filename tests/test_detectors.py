@@ -6,14 +6,20 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 from typing import Any
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hild.daemon.config import DETECTOR_ACTIONS, DetectorConfig
+from hild.app.startup import check_detectors_acted_on, claim_rig
+from hild.cli import main
+from hild.daemon.config import DETECTOR_ACTIONS, DetectorConfig, load_config
 from hild.daemon.detectors import MAX_PENDING, SIGNALS, Action, DetectorBank
+from hild.daemon.loop import Daemon
+from hild.errors import ConfigError
+from hild.paths import config_dir
 
 INSIDE = {"position": 0.0, "load_pressure": 0.0, "p1": 5e6, "p2": 5e6, "following_error": 0.0, "velocity": 0.0,
           "command": 0.0}  # fmt: skip
@@ -269,3 +275,26 @@ def test_the_bank_does_what_a_plain_walk_of_every_detector_does(
         want, which = oracle.check(vals)
         assert (got, bank.worst) == (want, which), (cycle, vals)
         assert bank.tripped() == [d.name for d, t in zip(dets, oracle.tripped, strict=True) if t]
+
+
+# --- a config's detectors are never only checked and then ignored ----------------------------------------------
+
+RUNAWAY = "[[detectors]]\nname = 'runaway'\nsignal = 'velocity'\nlower = -0.2\nupper = 0.2\naction = 'interlock'\n"
+
+
+def test_a_loop_that_does_not_act_on_detectors_refuses_to_start_with_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg_path = tmp_path / "c.toml"
+    cfg_path.write_text(RUNAWAY)
+    cfg = load_config(cfg_path)
+    assert DetectorBank.of(cfg.detectors).name(0) == "runaway"
+    monkeypatch.delattr(Daemon, "ACTS_ON_DETECTORS", raising=False)
+    with pytest.raises(ConfigError, match=r"\[\[detectors\]\] 'runaway': this daemon's loop does not act on limit"):
+        claim_rig(cfg)  # before any bus is opened
+    assert main(["check-config", str(cfg_path)]) == 2
+    assert "does not act on limit detectors" in capsys.readouterr().err
+    claim_rig(load_config(config_dir() / "sim.toml")).release()  # a config without detectors starts as before
+    monkeypatch.setattr(Daemon, "ACTS_ON_DETECTORS", True, raising=False)
+    check_detectors_acted_on(cfg)
+    claim_rig(cfg).release()

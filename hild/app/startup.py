@@ -280,6 +280,7 @@ def claim_rig(cfg: DaemonConfig) -> Claim:
     (:meth:`hild.host.runstate.RigRecords.open`), so that a fault latched later needs no new blocks on a full
     disk. Returns what is held until the session ends."""
     check_latch_named(cfg)
+    check_detectors_acted_on(cfg)
     claim = Claim()
     try:
         if cfg.can.interface != "virtual":
@@ -313,6 +314,18 @@ def check_latch_named(cfg: DaemonConfig) -> None:
         raise ConfigError(
             f"{cfg.source}: safety.fault_file is empty: a rig (can.interface = {cfg.can.interface}) must keep its "
             "faults latched across restarts, e.g. /var/lib/hild/<rig>.fault in the unit's StateDirectory"
+        )
+
+
+def check_detectors_acted_on(cfg: DaemonConfig) -> None:
+    """``ConfigError`` if the config lists ``[[detectors]]`` and the loop does not act on them (its
+    ``Daemon.ACTS_ON_DETECTORS`` is not set): a limit the rig engineer counts on is never only checked in the
+    config and then ignored; the daemon refuses to start instead (exit 2), as ``hild check-config`` says."""
+    if cfg.detectors and not getattr(Daemon, "ACTS_ON_DETECTORS", False):
+        names = ", ".join(repr(d.name) for d in cfg.detectors)
+        raise ConfigError(
+            f"{cfg.source}: [[detectors]] {names}: this daemon's loop does not act on limit detectors; refusing to "
+            "start a rig without the limits its config names (remove the [[detectors]] tables to run without them)"
         )
 
 
