@@ -348,3 +348,17 @@ def test_garbage_in_any_detector_key_is_refused_naming_it(key: str, value: Any) 
     (got,) = f.detectors
     assert got.signal != "force" and math.isfinite(got.hysteresis)
     assert all(b is None or math.isfinite(b) for b in (got.lower, got.upper))
+
+
+def test_the_commented_detectors_of_the_shipped_rig_config_pass_its_checks_and_change_nothing(tmp_path: Path) -> None:
+    shipped = Path(__file__).resolve().parents[1] / "configs" / "rig.toml"
+    text = shipped.read_text()
+    assert load_config(shipped).detectors == ()  # commented: today's behaviour
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("# [[detectors]]"))
+    example = "\n".join(line.removeprefix("# ").removeprefix("#") for line in lines[start:])
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(text.replace(text[text.index("# [[detectors]]") :], example))
+    loaded = load_config(cfg)
+    assert [(d.name, d.action) for d in loaded.detectors] == [("soft-stroke", "stop"), ("runaway", "interlock")]
+    assert loaded.safety == load_config(shipped).safety
