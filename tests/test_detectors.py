@@ -74,6 +74,10 @@ def test_a_detector_trips_on_exactly_the_nth_cycle_in_a_row_beyond(n: int, start
     assert ev.tripped and ev.cycle == first + n - 1 and ev.value == 0.02 and ev.bound == 0.01
     assert ev.name == "d" and ev.signal == "position" and ev.unit == "m" and ev.action is Action.INTERLOCK
     assert "above 0.01 m" in ev.reason
+    assert bank.reason(0) == (
+        f"detector 'd' (interlock): position 0.02 m above 0.01 m for {n} cycle{'s' if n > 1 else ''} "
+        f"(cycle {first + n - 1})"
+    )
 
 
 @pytest.mark.parametrize("signal", SIGNALS)
@@ -168,6 +172,7 @@ def test_a_value_that_is_not_a_number_trips_its_detectors(signal: str) -> None:
     assert run(bank, 0, **{signal: math.nan}) is Action.STOP
     (ev,) = bank.take_events()
     assert math.isnan(ev.value) and math.isnan(ev.bound) and "beyond" in ev.reason
+    assert f"{signal} nan" in bank.reason(0) and "beyond -inf.." in bank.reason(0)
 
 
 def test_no_detectors_never_act() -> None:

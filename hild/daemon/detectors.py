@@ -20,6 +20,7 @@ when nothing is), with the detector that asks for it in :attr:`DetectorBank.wors
 Each trip and each clear leaves a :class:`DetectorEvent` (which detector, the value, the bound, the cycle) in
 :attr:`DetectorBank.events`, made on that rare path only; the loop takes them with :meth:`take_events` after the
 cycle's command is sent. At most :data:`MAX_PENDING` wait; more are counted in :attr:`DetectorBank.dropped`.
+:meth:`DetectorBank.reason` of :attr:`~DetectorBank.worst` is the text of a fault the loop latches for it.
 
 The actions, in rising severity (:class:`Action`): ``INDICATE`` (an event only), ``HOLD`` (the program holds:
 the reference freezes, the loop keeps controlling), ``STOP`` (the program stops to its home), ``INTERLOCK``
@@ -100,7 +101,7 @@ class _Detector:
 
     __slots__ = (
         "action", "clear_hi", "clear_lo", "count", "hi", "index", "latched", "lo", "name", "persistence", "signal",
-        "slot", "tripped",
+        "slot", "trip_bound", "trip_cycle", "trip_value", "tripped",
     )  # fmt: skip
 
     def __init__(self, index: int, d: DetectorConfig) -> None:
@@ -117,6 +118,9 @@ class _Detector:
         self.persistence = d.persistence
         self.count = 0
         self.tripped = False
+        self.trip_cycle = -1  # the last trip: its cycle, value and bound (references only: nothing allocated)
+        self.trip_value = math.nan
+        self.trip_bound = math.nan
 
 
 class DetectorBank:
@@ -205,7 +209,10 @@ class DetectorBank:
                     quiet = False
                     continue
                 d.tripped = True
-                self._event(cycle, d, x, d.hi if x > d.hi else d.lo if x < d.lo else math.nan, True)
+                d.trip_cycle = cycle
+                d.trip_value = x
+                d.trip_bound = d.hi if x > d.hi else d.lo if x < d.lo else math.nan
+                self._event(cycle, d, x, d.trip_bound, True)
             quiet = False
             if d.action > worst:
                 worst = d.action
@@ -243,3 +250,17 @@ class DetectorBank:
 
     def name(self, index: int) -> str:
         return self._dets[index].name
+
+    def reason(self, index: int) -> str:
+        """Why detector ``index`` (:attr:`worst`) tripped last, for a fault's reason or a log (rare path)::
+
+            detector 'runaway' (interlock): velocity 0.25 m/s above 0.2 m/s for 3 cycles (cycle 1234)
+        """
+        d = self._dets[index]
+        x, b = d.trip_value, d.trip_bound
+        side = "above" if x > b else "below" if x < b else "beyond"
+        shown = f"{b:.6g} {SIGNAL_UNITS[d.signal]}" if not math.isnan(b) else f"{d.lo:.6g}..{d.hi:.6g}"
+        return (
+            f"detector {d.name!r} ({d.action.name.lower()}): {d.signal} {x:.6g} {SIGNAL_UNITS[d.signal]} {side} "
+            f"{shown} for {d.persistence} cycle{'s' if d.persistence > 1 else ''} (cycle {d.trip_cycle})"
+        )
