@@ -28,6 +28,22 @@ the reference freezes, the loop keeps controlling), ``STOP`` (the program stops 
 unit asked to go off, ``Fault.DETECTOR_HYDRAULICS_OFF``). Detectors only add actions: the fixed trips of
 ``[safety]`` are checked by the supervisor whatever the detectors say, as the last line.
 
+In the loop (``hild.daemon.loop``): the bank is built once (``DetectorBank.of(cfg.detectors)``) and checked every
+cycle in every state, after the supervisor has shaped the cycle's command and before it is written, on the
+values the supervisor checks (a sample rejected as implausible is checked by its rejected value)::
+
+    act = det.check(n, y, p1 - p2, p1, p2, yd - y if controlling else 0.0, (y - y_prev) * rate, u)
+    if act >= Action.INTERLOCK:  # this cycle: the valve never gets u
+        sup.trip(Fault.DETECTOR_INTERLOCK if act is Action.INTERLOCK else Fault.DETECTOR_HYDRAULICS_OFF,
+                 det.reason(det.worst), c0)
+        u, enable = 0.0, False
+
+``INDICATE`` is its events alone; ``HOLD`` and ``STOP`` act on the rare path after the write as an operator's
+``hold`` and ``stop`` do, and while they stand a ``start`` or ``resume`` is refused naming the detector;
+``HYDRAULICS_OFF`` also asks the power unit to go off. An operator's reset resets the bank with the supervisor.
+``Daemon.ACTS_ON_DETECTORS`` says the loop does all this: without it a config with detectors is refused at start
+(:func:`hild.app.startup.check_detectors_acted_on`).
+
 Cost: while every detector is quiet (none counting or tripped), a check compares each signal once with the
 band inside every detector on it and returns; only a cycle with a value beyond some band, or a detector
 counting or tripped, walks the detectors (``benchmarks/bench_detectors.py``).
