@@ -434,13 +434,6 @@ class ConfigFile(Section):
     )  # fmt: skip
 
     @model_validator(mode="after")
-    def _detectors_within_their_ranges(self) -> Self:
-        lines = detector_problems(self)  # velocity: with the model, in config_from_dict
-        if lines:
-            raise ValueError("\n  ".join(lines))
-        return self
-
-    @model_validator(mode="after")
     def _rig_names_its_limits(self) -> Self:
         if is_real_bus(self.can.interface):
             where = f"can.interface = {self.can.interface!r} (a real bus)"
@@ -453,6 +446,15 @@ class ConfigFile(Section):
                     f"reference.autostart = true is refused with {where}: the axis moves only on an operator's "
                     "start (hild ctl start); set autostart = false"
                 )
+        return self
+
+    @model_validator(mode="after")
+    def _detectors_within_their_ranges(self) -> Self:
+        """After ``[safety]`` is whole (a rig's own limits named): the detectors' ranges are made of it. Every
+        detector's problems at once; the velocity range needs the model (:func:`config_from_dict`)."""
+        lines = detector_problems(self)
+        if lines:
+            raise ValueError("\n  ".join(lines))
         return self
 
 
