@@ -179,6 +179,27 @@ def test_low_control_rates_keep_the_plant_integration_step_within_1_ms(realistic
         assert m.mu_mm < bound_mm, name
 
 
+def test_the_vcan_runs_100_hz_pid_keeps_its_delay_margin(realistic: Scenario, tuned: GainSet) -> None:
+    """The kernel-vcan test runs PID at 100 Hz in a VM where the daemon sees stale positions for 2-3 cycles at
+    times: the shipped PID saturates a chamber with 2 extra samples of delay, the VM's gains hold with 6."""
+    from hild.model.gains import gains_from_dict
+    from tests.vcan_support import MU_BOUND_MM, VM_GAINS, tomllib
+
+    vm = gains_from_dict(tomllib.loads(VM_GAINS), "vm", "")
+    short = realistic.with_overrides(duration=5.0)
+
+    def run(gains: GainSet, delay: int) -> tuple[float, float]:
+        r = closed_loop(short, "sine", build_controller("pid", gains, short, 100.0), seed=1, rate=100.0,
+                        delay=delay, record=True)  # fmt: skip
+        return r.metrics.mu_mm, float(np.max(np.abs(r.traces.p_l)))
+
+    mu, p_l = run(tuned, 2)
+    assert mu > 5.0 and p_l > 9.5e6  # the shipped gains: no margin for the VM
+    for delay in (0, 3, 6):
+        mu, p_l = run(vm, delay)
+        assert mu < MU_BOUND_MM and p_l < 3e6, (delay, mu, p_l)
+
+
 def test_a_diverged_run_is_named_not_compared(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     stiff = tmp_path / "stiff.toml"
     stiff.write_text('[scenario]\nname = "stiff"\nduration = 1.0\n[truth]\nscale = {beta_e = 10000.0}\n')

@@ -6,12 +6,31 @@ import os
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 180.0  # importing numpy, scipy and cantools in the VM
+
+#: PID gains for 100 Hz with a delay margin. The shipped `tuned` PID (kp 1000, ki 10000, kd 5) tracks the sine
+#: to 0.59 mm offline at 100 Hz but has one sample of delay margin: with 2 extra samples (20 ms) it saturates a
+#: chamber (mu 7.2 mm, |P_L| 10 MPa). In the VM the emulator misses deadlines for tens of ms and the sensors
+#: come at 200 Hz, so the daemon sees stale positions for 2-3 cycles at times, and the run tripped
+#: PRESSURE_LIMIT after the start in about half the runs. These gains hold the plant with up to 6 extra samples
+#: offline (`closed_loop(realistic, "sine", pid, rate=100, delay=d)`: mu 2.74 / 3.05 / 3.59 / 18.4 mm and
+#: |P_L| at most 1.9 / 1.7 / 1.9 / 7.2 MPa for d = 0 / 3 / 6 / 8; tests/test_simulate.py checks it).
+VM_GAINS = """\
+[pid]
+kp = 300.0
+ki = 1000.0
+kd = 0.0
+derivative_tau = 0.005
+"""
+#: The tracking bound: untracked, the 10 mm sine gives mu ~6.4 mm; these gains 2.7 mm offline, 3.6 mm with 60 ms
+#: of extra delay.
+MU_BOUND_MM = 4.5
 
 #: ``pytestmark`` of a module that needs a kernel vcan0.
 VCAN_MARKS = [
