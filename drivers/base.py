@@ -255,6 +255,12 @@ class IODriver(ABC):
         (:meth:`bus_load`).
         """
 
+    def request_hydraulics(self, level: int, now_ns: int) -> bool:
+        """Request supply pressure of the power unit (:class:`~drivers.states.HpuLevel`) when its cycle is due or
+        the level changes; False if a due request could not be queued. A driver without a power unit raises
+        :class:`~drivers.errors.DriverOperationError`."""
+        raise DriverOperationError(f"{type(self).__name__} has no power unit to request hydraulics of")
+
     @abstractmethod
     def bus_load(self, now_ns: int) -> BusLoad:
         """Load this driver put on and took off the bus since the previous call (or since open)."""

@@ -2,13 +2,15 @@
 
 Receive: :meth:`CanDriver._read_frames` (the IO hook of the base class's ``read``, which owns ages, validity and
 counts) drains the receive queue without blocking (``recv(timeout=0)`` until it is empty, at most
-``max_frames_per_read`` frames) and runs each sensor frame through its E2E receiver into its sample. Error frames
-update the bus state. On SocketCAN the kernel filters everything but the three receive IDs (error frames pass
-separately, python-can enables them); on other interfaces foreign frames are counted and dropped here.
+``max_frames_per_read`` frames) and runs each input frame (the sensors, the amplifier's status, the rig I/O node,
+the power unit) through its E2E receiver into its sample. Error frames update the bus state. On SocketCAN the
+kernel filters everything but the receive IDs (error frames pass separately, python-can enables them); on other
+interfaces foreign frames are counted and dropped here.
 
 Send: :meth:`CanDriver.write` packs the valve command with the next alive counter and sends it with timeout
 0; ENOBUFS (SocketCAN's default ``txqueuelen`` is 10: raise it with ``ip link set can0 txqueuelen 1000``) and
-any other send refusal are counted and reported as False. One ``can.Message`` per sent ID is reused: every
+any other send refusal are counted and reported as False. :meth:`CanDriver.request_hydraulics` sends the
+power unit's request on its own cycle, and at once when the level changes. One ``can.Message`` per sent ID is reused: every
 python-can interface serialises or copies the message inside ``send``.
 """
 
@@ -28,8 +30,9 @@ from drivers.can_config import CanConfig
 from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.e2e import E2EReceiver, E2ESender
 from drivers.errorframes import record_error_frame
-from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, ProtocolError
+from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, EncodeError, ProtocolError
 from drivers.signals import INPUTS, Input, ProtocolMap, Sample, expected_signals
+from drivers.states import HpuLevel
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +42,8 @@ _BITS = tuple(frame_bits(n) for n in range(9))
 _BITS_WORST = tuple(frame_bits(n, worst_case=True) for n in range(9))
 _OK = FrameStatus.OK
 _UNKNOWN = FrameStatus.UNKNOWN_ID
+_HPU_OFF = int(HpuLevel.OFF)
+_HPU_LEVELS = frozenset(int(x) for x in HpuLevel)
 
 
 class _Rx:
@@ -117,6 +122,13 @@ class CanDriver(IODriver):
         self._cmd_alive, self._hb_alive = E2ESender(), E2ESender()
         self._hb_period_ns = hb.cycle_time_ms * 1_000_000
         self._hb_due_ns: int | None = None
+        hpu = self.map.outputs["HPU_REQUEST"]
+        self._pack_hpu = hpu.pack
+        self._hpu_msg = can.Message(arbitration_id=hpu.frame_id, is_extended_id=False, data=bytes(hpu.dlc))
+        self._hpu_alive = E2ESender()
+        self._hpu_period_ns = hpu.cycle_time_ms * 1_000_000
+        self._hpu_due_ns = 0
+        self._hpu_level: int | None = None  # the level last sent (None: no request yet)
         self._bus_factory = bus_factory
         self._bus: can.BusABC | None = None
         self._max_frames = self.config.max_frames_per_read
@@ -163,6 +175,8 @@ class CanDriver(IODriver):
             return
         if not self.write(0.0, False, now_ns=self.measurement.read_ns):
             log.warning("CAN close: the safe valve command (0 V, disabled) could not be queued")
+        if self._hpu_level and not self.request_hydraulics(_HPU_OFF, self.measurement.read_ns):
+            log.warning("CAN close: the power unit's OFF request could not be queued")
         self._bus = None
         try:
             bus.shutdown()
@@ -263,6 +277,33 @@ class CanDriver(IODriver):
         load = 100 if not bus_load <= 100 else max(0, round(bus_load))
         data = self._pack_hb(self._hb_alive.next(), fault, load, state)
         return self._send(self._hb_msg, data)
+
+    def request_hydraulics(self, level: int, now_ns: int) -> bool:
+        """Send HPU_REQUEST with ``level`` (:class:`~drivers.states.HpuLevel`: 0 OFF, 1 LOW, 2 HIGH) when its
+        cycle is due or the level differs from the last one sent (then at once, and the cycle restarts from
+        ``now_ns``); True if nothing was due or it was queued, False if a due one could not be (counted).
+
+        The power unit takes its pressure down when the requests (or the heartbeat) stop, so a controller that
+        wants pressure calls this every cycle; a call that is not due costs two compares. :meth:`close` sends OFF
+        if the last request was not OFF. Raises :class:`~drivers.errors.EncodeError` for a level that is not 0,
+        1 or 2 (a bool or a float included): the level is the caller's, and a bad one is a bug upstream.
+        """
+        if level != self._hpu_level:
+            if level.__class__ is bool or level not in _HPU_LEVELS:
+                raise EncodeError(
+                    f"message 'HPU_REQUEST', signal 'HPUREQ_Level': level {level!r} is not 0 (OFF), 1 (LOW) or 2 (HIGH)"
+                )
+        elif now_ns < self._hpu_due_ns:
+            return True
+        self._require_bus()
+        self._hpu_level = int(level)
+        self._hpu_due_ns = now_ns + self._hpu_period_ns
+        return self._send(self._hpu_msg, self._pack_hpu(self._hpu_alive.next(), self._hpu_level))
+
+    @property
+    def hydraulics_level(self) -> int | None:
+        """The power-unit level last requested (None: never)."""
+        return self._hpu_level
 
     def _send(self, msg: can.Message, data: bytes) -> bool:
         msg.data = data  # type: ignore[assignment]  # python-can copies/serialises any bytes-like in send

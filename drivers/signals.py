@@ -78,11 +78,39 @@ INPUTS: tuple[Input, ...] = (
             Signal("state", "AMP_State", initial=-1),
         ),
     ),
+    # The rig's I/O node: each contact reads 0 (open) until a frame says otherwise, so a rig that never sent
+    # one reads as its safety chain open.
+    Input(
+        "rig_io",
+        "RIG_IO",
+        (
+            Signal("estop_closed", "IO_EStop", initial=0),
+            Signal("guard_closed", "IO_Guard", initial=0),
+            Signal("hpu_ready", "IO_HpuReady", initial=0),
+            Signal("spare", "IO_Spare", initial=0),
+            Signal("sensor", "IO_Status", initial=0),
+        ),
+    ),
+    # The hydraulic power unit: supply pressure [Pa], state (:class:`~drivers.states.HpuState`, -1 before the
+    # first frame), ready bit, latched fault bits (:class:`~drivers.states.HpuFault`). The supply is bounded by
+    # its DBC range only: a rate bound's rejections would count with the position and pressure ones that the
+    # supervisor trips on.
+    Input(
+        "hpu",
+        "HPU_STATUS",
+        (
+            Signal("supply", "HPU_Supply", initial=0.0),
+            Signal("state", "HPU_State", initial=-1),
+            Signal("ready", "HPU_Ready", initial=0),
+            Signal("fault", "HPU_Fault", initial=0),
+        ),
+    ),
 )
 #: The messages hild sends: their signals in ``pack`` order.
 OUTPUTS: dict[str, tuple[str, ...]] = {
     "VALVE_COMMAND": ("VALVE_Command", "VALVE_Enable", "VALVE_Rearm"),
     "HILD_HEARTBEAT": ("HB_Fault", "HB_BusLoad", "HB_State"),
+    "HPU_REQUEST": ("HPUREQ_Level",),
 }
 
 

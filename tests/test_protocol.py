@@ -20,6 +20,9 @@ EXPECTED = {
     "SENSOR_PRESSURE": (0x111, 6, "RIG", 1),
     "VALVE_STATUS": (0x120, 5, "VALVE_AMP", 10),
     "HILD_HEARTBEAT": (0x130, 4, "HILD", 10),
+    "RIG_IO": (0x128, 3, "RIG_IO", 10),
+    "HPU_REQUEST": (0x140, 2, "HILD", 10),
+    "HPU_STATUS": (0x148, 5, "HPU", 10),
 }
 #: The enumerated signals and their tables, from the code's one definition of each (drivers.states).
 ENUMS = {sig: {int(m): m.name for m in enum} for enum, sigs in DBC_TABLES.items() for sig in sigs}
@@ -37,7 +40,7 @@ def test_messages_ids_lengths_senders_and_cycle_times(protocol: Protocol) -> Non
             cycle,
         )
         assert not message.is_extended_frame and not message.is_fd
-    assert {node.name for node in db.nodes} == {"HILD", "RIG", "VALVE_AMP"}
+    assert {node.name for node in db.nodes} == {"HILD", "RIG", "VALVE_AMP", "HPU", "RIG_IO"}
 
 
 def test_every_message_and_signal_is_documented_with_unit_and_range(protocol: Protocol) -> None:
@@ -162,10 +165,10 @@ def test_frame_bits() -> None:
 @pytest.mark.parametrize(
     ("loop_hz", "bitrate", "nominal", "worst"),
     [
-        (None, 1e6, 0.2776, 0.335),
-        (1000, 500e3, 0.5552, 0.67),
-        (2000, 1e6, 0.5386, 0.65),
-        (2000, 500e3, 1.0772, 1.30),
+        (None, 1e6, 0.2997, 0.3615),
+        (1000, 500e3, 0.5994, 0.723),
+        (2000, 1e6, 0.5607, 0.6765),
+        (2000, 500e3, 1.1214, 1.353),
     ],
 )
 def test_cyclic_load_matches_the_protocol_page(
@@ -184,6 +187,9 @@ def test_rates_follow_the_loop_only_for_the_fastest_messages(protocol: Protocol)
         "SENSOR_PRESSURE": 2000.0,
         "VALVE_STATUS": 100.0,
         "HILD_HEARTBEAT": 100.0,
+        "RIG_IO": 100.0,
+        "HPU_REQUEST": 100.0,
+        "HPU_STATUS": 100.0,
     }
     only_command = cyclic_load(protocol, 1e6, rates={"VALVE_COMMAND": 1000.0})
     assert only_command.bits_per_s == 79_000
