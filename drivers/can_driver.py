@@ -10,7 +10,8 @@ interfaces foreign frames are counted and dropped here.
 Send: :meth:`CanDriver.write` packs the valve command with the next alive counter and sends it with timeout
 0; ENOBUFS (SocketCAN's default ``txqueuelen`` is 10: raise it with ``ip link set can0 txqueuelen 1000``) and
 any other send refusal are counted and reported as False. :meth:`CanDriver.request_hydraulics` sends the
-power unit's request on its own cycle, and at once when the level changes. One ``can.Message`` per sent ID is reused: every
+power unit's request on its own cycle, and at once when the level changes. One ``can.Message`` per sent ID is
+reused: every
 python-can interface serialises or copies the message inside ``send``.
 """
 
@@ -44,6 +45,8 @@ _OK = FrameStatus.OK
 _UNKNOWN = FrameStatus.UNKNOWN_ID
 _HPU_OFF = int(HpuLevel.OFF)
 _HPU_LEVELS = frozenset(int(x) for x in HpuLevel)
+_HPU_PRESSURE = frozenset((int(HpuLevel.LOW), int(HpuLevel.HIGH)))
+_NO_LEVEL = object()
 
 
 class _Rx:
@@ -128,7 +131,7 @@ class CanDriver(IODriver):
         self._hpu_alive = E2ESender()
         self._hpu_period_ns = hpu.cycle_time_ms * 1_000_000
         self._hpu_due_ns = 0
-        self._hpu_level: int | None = None  # the level last sent (None: no request yet)
+        self._hpu_level: object = _NO_LEVEL  # the level last sent (an object no level equals: none yet)
         self._bus_factory = bus_factory
         self._bus: can.BusABC | None = None
         self._max_frames = self.config.max_frames_per_read
@@ -175,7 +178,7 @@ class CanDriver(IODriver):
             return
         if not self.write(0.0, False, now_ns=self.measurement.read_ns):
             log.warning("CAN close: the safe valve command (0 V, disabled) could not be queued")
-        if self._hpu_level and not self.request_hydraulics(_HPU_OFF, self.measurement.read_ns):
+        if self._hpu_level in _HPU_PRESSURE and not self.request_hydraulics(_HPU_OFF, self.measurement.read_ns):
             log.warning("CAN close: the power unit's OFF request could not be queued")
         self._bus = None
         try:
@@ -296,14 +299,15 @@ class CanDriver(IODriver):
         elif now_ns < self._hpu_due_ns:
             return True
         self._require_bus()
-        self._hpu_level = int(level)
+        lv = self._hpu_level = int(level)
         self._hpu_due_ns = now_ns + self._hpu_period_ns
-        return self._send(self._hpu_msg, self._pack_hpu(self._hpu_alive.next(), self._hpu_level))
+        return self._send(self._hpu_msg, self._pack_hpu(self._hpu_alive.next(), lv))
 
     @property
     def hydraulics_level(self) -> int | None:
         """The power-unit level last requested (None: never)."""
-        return self._hpu_level
+        level = self._hpu_level
+        return level if isinstance(level, int) else None
 
     def _send(self, msg: can.Message, data: bytes) -> bool:
         msg.data = data  # type: ignore[assignment]  # python-can copies/serialises any bytes-like in send

@@ -181,6 +181,12 @@ OUT_OF_RANGE_RAW = [
     ("VALVE_STATUS", "AMP_State", 4),
     ("HILD_HEARTBEAT", "HB_BusLoad", 101),
     ("HILD_HEARTBEAT", "HB_State", 5),
+    ("RIG_IO", "IO_Status", 2),
+    ("RIG_IO", "IO_Status", 15),
+    ("HPU_REQUEST", "HPUREQ_Level", 3),
+    ("HPU_REQUEST", "HPUREQ_Level", 15),
+    ("HPU_STATUS", "HPU_Supply", 40001),
+    ("HPU_STATUS", "HPU_State", 6),
 ]
 
 
