@@ -1,16 +1,19 @@
-"""The plant emulator: a CAN node that plays the servo-hydraulic rig (sensor node and valve amplifier).
+"""The plant emulator: a CAN node that plays the servo-hydraulic rig (sensor node and valve amplifier, and with
+``[emulator.hpu]`` / ``[emulator.rig_io]`` the power unit and the rig I/O node).
 
 :meth:`Emulator.step` does one round on the caller's time, on any python-can bus:
 
 1. drain the bus without blocking (at most ``max_frames_per_step`` frames): VALVE_COMMAND frames go to the
    :class:`~sim_target.amplifier.ValveAmplifier` and take effect from the plant's current grid instant (the
    last one at or before the previous call's ``now_ns``: in lock-step, the cycle in which the loop sent them;
-   stepped on a real clock, up to one step period before they arrived); every other frame (heartbeat, error
-   frames, foreign IDs, extended, remote or FD frames) is ignored and counted;
+   stepped on a real clock, up to one step period before they arrived); with a power unit, HPU_REQUEST and
+   HILD_HEARTBEAT frames go to it (:mod:`sim_target.power_unit`) the same way; every other frame (the heartbeat
+   without a power unit, error frames, foreign IDs, extended, remote or FD frames) is ignored and counted;
 2. send the error frames of bus-wide faults that are due, and a backlog fault's junk frames;
 3. integrate the plant on its grid (:mod:`sim_target.plant_node`) up to the last instant at or before
-   ``now_ns``, running the amplifier's watchdog at every instant and, at every instant, sampling and sending
-   the messages that are due (:mod:`sim_target.sensors`) with noise, faults and the encoding's quantisation;
+   ``now_ns``, running the amplifier's watchdog (and the power unit's, its fault input and its pressure, which
+   the plant's supply follows) at every instant and, at every instant, sampling and sending the messages that are
+   due (:mod:`sim_target.sensors`) with noise, faults and the encoding's quantisation;
 4. send the frames held back by latency or a delay fault whose time has come;
 5. update :attr:`Emulator.truth`.
 
@@ -38,6 +41,7 @@ from sim_target.errors import SimConfigError
 from sim_target.injection import FREEZE, SILENT, VALUE, FaultPlan, MessageFaults
 from sim_target.outbox import Outbox
 from sim_target.plant_node import PlantNode, Truth
+from sim_target.power_unit import PowerUnit
 from sim_target.sensors import MessageTx, protocol_map
 from sim_target.stats import EmulatorStats, summarize
 
@@ -104,6 +108,23 @@ class Emulator:
         self._pos = MessageTx(pmap.field("position", None)[0], spec.position_rate, phase)
         self._pres = MessageTx(pmap.field("pressure", None)[0], spec.pressure_rate, phase)
         self._status = MessageTx(pmap.field("amp", None)[0], spec.status_rate)
+        hpu_spec, io_spec = spec.hpu, spec.rig_io
+        #: The power unit (None without ``[emulator.hpu]``: the plant's supply is its P_s always).
+        self.power_unit: PowerUnit | None = None
+        self._hpu_tx: MessageTx | None = None
+        self._io_tx: MessageTx | None = None
+        self._hpu_hi = 0.0
+        if hpu_spec is not None:
+            self.power_unit = PowerUnit(
+                pmap.outputs["HPU_REQUEST"], pmap.outputs["HILD_HEARTBEAT"], scenario.truth.P_s, hpu_spec, max_lost
+            )
+            self._hpu_tx = MessageTx(pmap.field("hpu", None)[0], hpu_spec.status_rate)
+            self._hpu_hi = self._hpu_tx.codec.layout.signals[0].maximum
+        if io_spec is not None:
+            self._io_tx = MessageTx(pmap.field("rig_io", None)[0], io_spec.rate)
+        self._io_spec = io_spec
+        self._hpu_ids = self.power_unit.frame_ids if self.power_unit is not None else ()
+        self._extra = tuple(tx for tx in (self._io_tx, self._hpu_tx) if tx is not None)
         pos_sig = self._pos.codec.layout.signals[0]
         self._pos_lo, self._pos_hi = pos_sig.minimum, pos_sig.maximum
         self._pres_hi = self._pres.codec.layout.signals[0].maximum
@@ -113,7 +134,23 @@ class Emulator:
         self._gauss_pos = random.Random(f"{self.seed}/position").gauss
         self._gauss_pres = random.Random(f"{self.seed}/pressure").gauss
         self.faults = FaultPlan(scenario.faults if faults is None else faults, random.Random(f"{self.seed}/faults"))
-        self._pos_faults, self._pres_faults, self._status_faults = self.faults.messages
+        self._pos_faults, self._pres_faults, self._status_faults = self.faults.messages[:3]
+        self._io_faults, self._hpu_faults = self.faults.messages[3:]
+        missing = sorted(
+            name
+            for name, sent in (("rig_io", io_spec is not None), ("hpu_status", hpu_spec is not None))
+            if not sent and name in self.faults.targets()
+        )
+        if missing:
+            table = {"rig_io": "[emulator.rig_io]", "hpu_status": "[emulator.hpu]"}
+            raise SimConfigError(
+                f"faults act on {', '.join(missing)}, which the scenario does not send: "
+                f"configure {' and '.join(table[m] for m in missing)}"
+            )
+        inputs = self.faults.inputs
+        self._estop_f, self._guard_f = inputs["estop_open"], inputs["guard_open"]
+        self._ready_f, self._iofault_f = inputs["hpu_not_ready"], inputs["io_fault"]
+        self._hpufault_f = inputs["hpu_fault"]
         self._bus_faults = self.faults.bus
         self._latency_ns = round(spec.sensor_latency * 1e9)
         self.outbox = Outbox(bus)
@@ -134,9 +171,10 @@ class Emulator:
         return self._origin
 
     @property
-    def transmitters(self) -> tuple[MessageTx, MessageTx, MessageTx]:
-        """Position, pressure and valve-status transmitters (their counts)."""
-        return self._pos, self._pres, self._status
+    def transmitters(self) -> tuple[MessageTx, ...]:
+        """Position, pressure and valve-status transmitters (their counts), then rig I/O and power-unit status
+        where the scenario sends them."""
+        return (self._pos, self._pres, self._status, *self._extra)
 
     # -- the step ------------------------------------------------------------------------------------------
     def step(self, now_ns: int) -> None:
@@ -172,9 +210,15 @@ class Emulator:
         pos_s, pres_s, st_s = self._pos.schedule, self._pres.schedule, self._status.schedule
         held = outbox.held
         tick, advance = amp.tick, node.advance
+        hpu, extra = self.power_unit, self._extra
         while True:
             t = node.t_ns
             u = tick(t)
+            if hpu is not None:
+                self._p_s = p_s = hpu.tick(t, self._hpufault_f.active(t))
+                node.set_supply(p_s, hpu.pressurised)
+            if extra:
+                self._extra_frames(t)
             if held and held[0][0] <= t:
                 outbox.flush(t)
             while pos_s.due <= t:
@@ -201,6 +245,7 @@ class Emulator:
         stats = self.stats
         cmd_id = self._cmd_id
         receive = self.amplifier.receive
+        hpu_ids = self._hpu_ids
         bus_faults = self._bus_faults
         off = bus_faults is not None and bus_faults.is_off(t)
         n = 0
@@ -213,8 +258,9 @@ class Emulator:
                 if msg is None:
                     break
                 n += 1
+                arb = msg.arbitration_id
                 if (
-                    msg.arbitration_id != cmd_id
+                    (arb != cmd_id and arb not in hpu_ids)
                     or msg.is_error_frame
                     or msg.is_extended_id
                     or msg.is_remote_frame
@@ -223,8 +269,10 @@ class Emulator:
                     stats.ignored += 1
                 elif off:
                     stats.commands_in_bus_off += 1
-                else:
+                elif arb == cmd_id:
                     receive(msg.data, t)
+                else:
+                    self.power_unit.receive(arb, msg.data, t)  # type: ignore[union-attr]  # hpu_ids: it exists
         except (can.CanError, OSError):
             stats.rx_errors += 1
         stats.rx_frames += n
@@ -234,7 +282,7 @@ class Emulator:
             self.stats.skipped_ns += self._node.jump(now - self._max_gap_ns)
             self.stats.gaps += 1
         oldest = now - self._backlog_ns
-        for tx in (self._pos, self._pres, self._status):
+        for tx in self.transmitters:
             tx.missed += tx.schedule.skip_before(oldest)
 
     # -- producing frames ----------------------------------------------------------------------------------
@@ -296,6 +344,49 @@ class Emulator:
         data = tx.last = tx.pack(tx.alive.next(), u, amp.rx_errors, amp.state)
         self.outbox.out(tx, data, flags, t, faults, self._node.t_ns)
 
+    def _extra_frames(self, t: int) -> None:
+        """The rig I/O node's and the power unit's frames due at ``t`` (only when the scenario has them)."""
+        io, hpu = self._io_tx, self._hpu_tx
+        if io is not None:
+            while io.schedule.due <= t:
+                self._rig_io(io, t)
+                io.schedule.advance()
+        if hpu is not None:
+            while hpu.schedule.due <= t:
+                self._hpu_status(hpu, t)
+                hpu.schedule.advance()
+
+    def _rig_io(self, tx: MessageTx, t: int) -> None:
+        faults = self._io_faults
+        flags = faults.decide(t) if faults is not None else 0
+        if flags & (SILENT | FREEZE):
+            self._repeat(tx, flags, t, faults)
+            return
+        spec = self._io_spec
+        assert spec is not None  # a transmitter exists only with its table
+        estop = spec.estop_closed and not self._estop_f.active(t)
+        guard = spec.guard_closed and not self._guard_f.active(t)
+        ready = spec.hpu_ready
+        if ready is None:
+            ready = self.power_unit is None or self.power_unit.ready == 1
+        ready = ready and not self._ready_f.active(t)
+        status = 1 if self._iofault_f.active(t) else 0
+        data = tx.last = tx.pack(tx.alive.next(), int(estop), int(guard), int(ready), spec.spare, status)
+        self.outbox.out(tx, data, flags, t, faults, self._node.t_ns)
+
+    def _hpu_status(self, tx: MessageTx, t: int) -> None:
+        faults = self._hpu_faults
+        flags = faults.decide(t) if faults is not None else 0
+        if flags & (SILENT | FREEZE):
+            self._repeat(tx, flags, t, faults)
+            return
+        unit = self.power_unit
+        assert unit is not None  # a transmitter exists only with its unit
+        p, hi = unit.supply, self._hpu_hi
+        p = 0.0 if not p > 0.0 else (hi if p > hi else p)
+        data = tx.last = tx.pack(tx.alive.next(), p, unit.state, unit.ready, unit.fault)
+        self.outbox.out(tx, data, flags, t, faults, self._node.t_ns)
+
     def _repeat(self, tx: MessageTx, flags: int, send_at: int, faults: MessageFaults | None) -> None:
         if flags & SILENT or tx.last is None:
             tx.suppressed += 1
@@ -316,6 +407,15 @@ class Emulator:
     def summary(self) -> dict[str, Any]:
         """Counts of the run so far (allocates; for the end of a run, not the loop)."""
         return summarize(self)
+
+
+def emulator_receive_ids(protocol: Protocol, scenario: Scenario) -> tuple[int, ...]:
+    """The IDs an emulator of ``scenario`` receives (a SocketCAN filter): VALVE_COMMAND, and with
+    ``[emulator.hpu]`` HILD_HEARTBEAT and HPU_REQUEST (those the DBC has; the emulator refuses a DBC without)."""
+    names: tuple[str, ...] = ("VALVE_COMMAND",)
+    if scenario.emulator.hpu is not None:
+        names += ("HILD_HEARTBEAT", "HPU_REQUEST")
+    return tuple(protocol[name].frame_id for name in names if name in protocol)
 
 
 def _check_range(name: str, value: float, lo: float, hi: float, hi_open: bool = False) -> None:

@@ -8,7 +8,8 @@ argument of ``hild-sim``). It is active from ``at`` [s after the emulator's firs
 kind           target                     effect while active
 =============  =========================  ======================================================================
 drop           position, pressure,        each frame of the target is not sent (with ``probability``); the
-               valve_status, all          sender's alive counter advances (frames lost on the way)
+               valve_status, rig_io,      sender's alive counter advances (frames lost on the way)
+               hpu_status, all
 delay          same                       each frame (with ``probability``) is held back ``delay`` s, then sent
 freeze         same                       the target repeats its last frame from before the fault, payload and
                                           alive counter unchanged (the receiver sees a repeated counter)
@@ -26,7 +27,19 @@ spike          position, pressure         adds ``value`` to one sample at ``at``
 backlog        all                        floods the bus: ``value`` junk frames (ID 0x7FF, 8 bytes, no E2E) each
                                           step, sent before the step's sensor frames, so that a receiver whose
                                           drain is bounded falls behind and reads ever older samples
+estop_open     rig_io (or all)            the rig I/O node reports the e-stop chain open (IO_EStop = 0)
+guard_open     rig_io (or all)            it reports the guard open (IO_Guard = 0)
+hpu_not_ready  rig_io (or all)            it reports the power unit's ready contact open (IO_HpuReady = 0)
+io_fault       rig_io (or all)            it reports its own self-check failed (IO_Status = SENSOR_FAULT)
+hpu_fault      hpu_status (or all)        the power unit's own fault input (motor, oil, filter): it latches
+                                          EXTERNAL, goes to FAULT and takes its pressure down; an OFF request
+                                          clears the latch once the fault has ended
 =============  =========================  ======================================================================
+
+The frame kinds (drop to silent) act on ``rig_io`` and ``hpu_status`` as on the sensor messages: stale or missing
+I/O frames are ``silent`` or ``drop``, a frozen node ``freeze``, a bad CRC ``corrupt_crc``. A fault on a message
+the scenario does not send (``rig_io`` without ``[emulator.rig_io]``, ``hpu_status`` or ``hpu_fault`` without
+``[emulator.hpu]``) is refused when the emulator is made.
 
 ``--fault`` syntax: ``KIND[:TARGET][:KEY=VALUE]...`` with the keys of :class:`hild.model.scenario.FaultSpec`, e.g.
 ``drop:position:at=2:duration=0.1:probability=0.5`` or ``bus_off:at=1:duration=0.05``.
@@ -55,7 +68,15 @@ MAX_BACKLOG_FRAMES = 10_000
 #: Kinds that repeat with ``period``.
 PERIODIC_KINDS = ("spike", "error_frames")
 #: The targets that are one message each, in the order the emulator indexes them.
-FRAME_TARGETS = ("position", "pressure", "valve_status")
+FRAME_TARGETS = ("position", "pressure", "valve_status", "rig_io", "hpu_status")
+#: Kinds that set an input of the rig I/O node or the power unit, each with the message it acts on.
+INPUT_KINDS = {
+    "estop_open": "rig_io",
+    "guard_open": "rig_io",
+    "hpu_not_ready": "rig_io",
+    "io_fault": "rig_io",
+    "hpu_fault": "hpu_status",
+}
 
 _DEFAULTS = {name: f.default for name, f in FaultSpec.model_fields.items() if name != "kind"}
 
@@ -76,6 +97,8 @@ def check_fault(spec: FaultSpec, where: str = "fault") -> FaultSpec:
         problems.append(f"target = {target!r}: {kind} acts on the whole bus, expected 'all'")
     elif kind in VALUE_KINDS and target not in ("position", "pressure"):
         problems.append(f"target = {target!r}: {kind} changes a sensor value, expected 'position' or 'pressure'")
+    elif kind in INPUT_KINDS and target not in (INPUT_KINDS[kind], "all"):
+        problems.append(f"target = {target!r}: {kind} sets an input of {INPUT_KINDS[kind]}, expected that or 'all'")
     for name, lo, hi in (("at", 0.0, math.inf), ("duration", 0.0, math.inf), ("probability", 0.0, 1.0)):
         value = getattr(spec, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):

@@ -15,7 +15,7 @@ automatic restart is ``CAN_ERR_RESTARTED``; a return to error active is ``CAN_ER
 from __future__ import annotations
 
 import random
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from drivers.errorframes import (
@@ -30,7 +30,7 @@ from drivers.errorframes import (
     CAN_ERR_RESTARTED,
 )
 from hild.model.scenario import FaultSpec
-from sim_target.faults import BUS_KINDS, FRAME_TARGETS, check_fault, describe
+from sim_target.faults import BUS_KINDS, FRAME_TARGETS, INPUT_KINDS, check_fault, describe
 
 #: A time later than any run (ns).
 NEVER = 1 << 62
@@ -167,6 +167,24 @@ class MessageFaults:
         return flags
 
 
+class InputFaults:
+    """The faults of one input kind (``estop_open``, ``hpu_fault``, ...): whether one is active at a time."""
+
+    __slots__ = ("faults",)
+
+    def __init__(self, faults: Iterable[ActiveFault]) -> None:
+        self.faults = tuple(faults)
+
+    def active(self, t_ns: int) -> bool:
+        """True while one of them is active at ``t_ns`` (counted on it as a hit: a frame or a step it set)."""
+        hit = False
+        for f in self.faults:
+            if f.start_ns <= t_ns < f.end_ns:
+                f.hits += 1
+                hit = True
+        return hit
+
+
 class BusFaults:
     """The ``error_frames`` and ``bus_off`` faults: their error frames, and whether the bus is off."""
 
@@ -244,7 +262,7 @@ class FaultPlan:
         self.faults = tuple(ActiveFault(check_fault(s, f"faults[{i}]")) for i, s in enumerate(specs))
         per: list[list[ActiveFault]] = [[] for _ in FRAME_TARGETS]
         for f in self.faults:
-            if f.kind == "error_frames":
+            if f.kind == "error_frames" or f.kind in INPUT_KINDS:
                 continue
             for i, target in enumerate(FRAME_TARGETS):
                 if f.spec.target in (target, "all"):
@@ -254,6 +272,13 @@ class FaultPlan:
         self.bus = BusFaults(bus) if bus else None
         #: The backlog faults (junk frames each step while active).
         self.backlog = tuple(f for f in self.faults if f.kind == "backlog")
+        #: Per input kind (:data:`~sim_target.faults.INPUT_KINDS`), its faults (empty if none).
+        self.inputs = {kind: InputFaults(f for f in self.faults if f.kind == kind) for kind in INPUT_KINDS}
+
+    def targets(self) -> set[str]:
+        """The messages the faults act on by name (``all`` left out; an input kind names its message)."""
+        named = {f.spec.target for f in self.faults if f.spec.target != "all"}
+        return named | {INPUT_KINDS[f.kind] for f in self.faults if f.kind in INPUT_KINDS}
 
     def summary(self) -> list[dict[str, Any]]:
         """Per fault: its ``--fault`` label, frames acted on, error frames sent."""

@@ -83,6 +83,10 @@ class PlantNode:
         the amplifier's first enable (a rig whose pump comes on then), so until then the cylinder holds where it
         stands (no drift under the load with the valve at null); from then on the plant is integrated whatever
         the amplifier does. Off by default: the plant is integrated from the start.
+    supplied : bool
+        Whether the power unit delivers pressure (:meth:`set_supply`; always True without a power unit). While it
+        does not, the cylinder holds where it stands (the oil trapped behind a valve at null), as before the
+        hydraulics come on.
     """
 
     __slots__ = (
@@ -98,6 +102,7 @@ class PlantNode:
         "plant",
         "pressurised",
         "steps",
+        "supplied",
         "t_next_ns",
         "t_ns",
         "u_applied",
@@ -120,6 +125,7 @@ class PlantNode:
         self.u_applied = 0.0
         self.steps = 0
         self.pressurised = not scenario.emulator.hydraulics_on_enable
+        self.supplied = True
 
     @property
     def step_ns(self) -> float:
@@ -144,7 +150,7 @@ class PlantNode:
             u = u_amp
         if driving:
             self.pressurised = True
-        if self.pressurised:
+        if self.pressurised and self.supplied:
             load = self._load
             self.plant.step(u, load(n * h) if load is not None else 0.0, h, 1)
         self.u_applied = u
@@ -153,6 +159,13 @@ class PlantNode:
         self.t_ns = self.t_next_ns
         self.t_next_ns = round((n + 1) * self._h_ns)
         self.steps += 1
+
+    def set_supply(self, p_s: float, supplied: bool) -> None:
+        """The power unit's supply pressure [Pa] from the current grid instant on, and whether it is on at all
+        (off: the plant holds, not integrated). A supply equal to the plant's present one changes nothing."""
+        self.supplied = supplied
+        if p_s != self.plant.supply:
+            self.plant.set_supply(p_s)
 
     def jump(self, t_ns: int) -> int:
         """Move the grid to the last instant at or before ``t_ns`` without integrating (the state is held);

@@ -59,7 +59,7 @@ def summarize(emulator: Emulator) -> dict[str, Any]:
         error_frames_failed=outbox.error_frames_failed,
         held_peak=outbox.held_peak,
     )
-    return {
+    out: dict[str, Any] = {
         "time_s": emulator.time_ns * 1e-9,
         "steps": emulator.stats.steps,
         "integration_steps": emulator.integration_steps,
@@ -83,3 +83,6 @@ def summarize(emulator: Emulator) -> dict[str, Any]:
         "faults": emulator.faults.summary(),
         "stats": stats,
     }
+    if emulator.power_unit is not None:
+        out["power_unit"] = emulator.power_unit.counts()
+    return out

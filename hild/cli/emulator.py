@@ -47,7 +47,7 @@ from hild.errors import ConfigError
 from hild.host.logsetup import configure_logging
 from hild.model.scenario import FaultSpec, load_scenario
 from hild.tables import check, load_toml
-from sim_target.emulator import Emulator
+from sim_target.emulator import Emulator, emulator_receive_ids
 from sim_target.errors import SimBusError, SimConfigError
 from sim_target.faults import parse_fault
 from sim_target.runner import WAITS, make_ticker, run_paced, set_timer_slack
@@ -127,13 +127,17 @@ def read_config(name_or_path: str) -> tuple[CanConfig, SimConfig, str]:
     return sections.can, sections.sim, str(p)
 
 
-def open_bus(interface: str, channel: str, bitrate: int, rx_queue_size: int, command_id: int) -> can.BusABC:
-    """The emulator's bus: bounded receive queue on ``virtual``, a kernel filter on the command on SocketCAN."""
+def open_bus(
+    interface: str, channel: str, bitrate: int, rx_queue_size: int, receive_ids: int | tuple[int, ...]
+) -> can.BusABC:
+    """The emulator's bus: bounded receive queue on ``virtual``, a kernel filter on SocketCAN passing only the IDs
+    the emulator receives (the valve command; with a power unit also the heartbeat and the power-unit request)."""
+    ids = (receive_ids,) if isinstance(receive_ids, int) else receive_ids
     kwargs: dict[str, Any] = {"interface": interface, "channel": channel, "bitrate": bitrate, "ignore_config": True}
     if interface == "virtual":
         kwargs["rx_queue_size"] = rx_queue_size
     elif interface == "socketcan":
-        kwargs["can_filters"] = [{"can_id": command_id, "can_mask": 0x7FF, "extended": False}]
+        kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
     try:
         return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as err:
@@ -193,7 +197,8 @@ def _main(args: argparse.Namespace, stop: _StopFlag) -> int:
     interface = args.interface or can_cfg.interface
     channel = args.channel or can_cfg.channel
     try:
-        bus = open_bus(interface, channel, can_cfg.bitrate, can_cfg.rx_queue_size, 0x100)
+        receive_ids = emulator_receive_ids(protocol, scenario)
+        bus = open_bus(interface, channel, can_cfg.bitrate, can_cfg.rx_queue_size, receive_ids)
     except SimBusError as err:
         print(f"hild-sim: error: {err}", file=sys.stderr)
         return 1

@@ -85,6 +85,22 @@ class Plant:
             y, v, p_l, u_v = float(y), float(v), float(p_l), float(u_v)
         self.y, self.v, self.p_l, self.u_v = y, v, p_l, u_v
 
+    @property
+    def supply(self) -> Any:
+        """The supply pressure P_s the plant integrates with [Pa] (its parameters' unless :meth:`set_supply`)."""
+        return self._Ps
+
+    def set_supply(self, p_s: float) -> None:
+        """Integrate from now on with supply pressure ``p_s`` [Pa] instead (a power unit's pressure; a scalar
+        plant only): the relief bound |P_L| <= P_s and the chamber pressures follow it. Rebuilds the derivative
+        closure (about a microsecond), so call it when the supply changes, not every step."""
+        if self.ops is not FLOAT:
+            raise ValueError("set_supply: only a scalar plant's supply pressure can change")
+        if not (isinstance(p_s, int | float) and math.isfinite(p_s) and p_s >= 0.0):
+            raise ValueError(f"set_supply: supply pressure {p_s!r} Pa is not a finite number >= 0")
+        self._Ps = float(p_s)
+        self.derivatives = self._make_derivatives()
+
     # -- model ------------------------------------------------------------------------------------------------
     def flow(self, u_v: Any, p_l: Any) -> Any:
         """Q_L [m^3/s] for valve input ``u_v`` [V] at load pressure ``p_l`` [Pa]."""

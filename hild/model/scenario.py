@@ -17,7 +17,8 @@ File layout (all SI; every section optional except ``[scenario]``)::
     [load]          sine_amplitude [N], sine_frequency [Hz], steps = [[t s, F N], ...] (cumulative)
     [trajectories.NAME]  type = sine | square | multisine | chirp | waypoints, and its parameters
     [monte_carlo]   spread (relative, +-), parameters (names of PlantParams fields), seed
-    [emulator]      sensor frame rates, amplifier watchdog, used by the CAN plant emulator
+    [emulator]      sensor frame rates, amplifier watchdog, used by the CAN plant emulator; [emulator.hpu] a
+                    power unit feeding the plant's supply, [emulator.rig_io] the rig I/O node
     [[faults]]      scripted fault injection for the emulator (kind, target, at, duration, ...)
 """
 
@@ -54,8 +55,15 @@ FAULT_KINDS = (
     "offset",
     "spike",
     "backlog",
+    "estop_open",
+    "guard_open",
+    "hpu_not_ready",
+    "io_fault",
+    "hpu_fault",
 )
-FAULT_TARGETS = ("position", "pressure", "valve_status", "all")
+FAULT_TARGETS = ("position", "pressure", "valve_status", "rig_io", "hpu_status", "all")
+#: The power unit's levels as a scenario names them (``[emulator.hpu] manual``), in HPUREQ_Level order.
+HPU_LEVELS = ("off", "low", "high")
 
 
 def _f(default: Any = ..., desc: str = "", unit_: str = "", **bounds: Any) -> Any:
@@ -127,6 +135,32 @@ class MonteCarloSpec(Section):
         return names
 
 
+class PowerUnitSpec(Section):
+    """``[emulator.hpu]``: the emulated hydraulic power unit, whose supply pressure the plant then gets (without
+    this table the supply is the plant's ``P_s`` always). High pressure is the plant's ``P_s``."""
+
+    low_fraction: float = _f(0.3, "low pressure as a fraction of high", "", gt=0.0, lt=1.0)
+    tau: float = _f(0.5, "first-order time constant of the supply pressure", "s", ge=0.001, le=60.0)
+    watchdog: float = _f(0.05, "heartbeat and request timeout while pressure is requested", "s", ge=0.005, le=10.0)
+    status_rate: float = _f(100.0, "HPU_STATUS frames", "Hz", ge=1.0, le=1000.0)
+    ready_band: float = _f(0.02, "settled (ready) within this fraction of high; off below it", "", gt=0.0, le=0.5)
+    #: a unit switched by hand: it holds this level whatever the controller requests, and watches no heartbeat
+    manual: Literal[HPU_LEVELS] | None = Field(  # type: ignore[valid-type]
+        None, description="level of a unit switched by hand"
+    )
+
+
+class RigIoSpec(Section):
+    """``[emulator.rig_io]``: the emulated rig I/O node (RIG_IO frames; without this table none are sent)."""
+
+    rate: float = _f(100.0, "RIG_IO frames", "Hz", ge=1.0, le=1000.0)
+    estop_closed: bool = Field(True, description="the e-stop chain is closed (all e-stops released)")
+    guard_closed: bool = Field(True, description="the guard switch is closed")
+    #: None: the power unit's ready bit with [emulator.hpu], else ready
+    hpu_ready: bool | None = Field(None, description="the power unit's ready contact (default: the unit's own)")
+    spare: int = Field(0, ge=0, le=15, description="the four spare inputs, bit 0 first")
+
+
 class EmulatorSpec(Section):
     """``[emulator]``: what the CAN plant emulator sends and how it integrates."""
 
@@ -139,6 +173,8 @@ class EmulatorSpec(Section):
     #: true: the cylinder holds at initial_position until the amplifier is first enabled (a rig whose pump comes
     #: on with the first enable); false (default): the plant is integrated from the start, drifting under its load.
     hydraulics_on_enable: bool = Field(False, description="hydraulics come on with the amplifier's first enable")
+    hpu: PowerUnitSpec | None = Field(None, description="the power unit ([emulator.hpu]; none: supply at P_s)")
+    rig_io: RigIoSpec | None = Field(None, description="the rig I/O node ([emulator.rig_io]; none: not sent)")
 
 
 class FaultSpec(Section):
