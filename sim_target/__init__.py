@@ -1,4 +1,5 @@
-"""The hild plant emulator: a CAN node playing the servo-hydraulic rig (sensors and valve amplifier).
+"""The hild plant emulator: a CAN node playing the servo-hydraulic rig (sensors and valve amplifier; with
+``[emulator.hpu]`` and ``[emulator.rig_io]`` also the power unit and the rig I/O node).
 
 Lock-step use, inside a control loop (each cycle, before the loop reads its driver)::
 
@@ -15,6 +16,7 @@ from sim_target.emulator import Emulator
 from sim_target.errors import FaultSpecError, SimBusError, SimConfigError, SimError, SimOperationError
 from sim_target.faults import check_fault, describe, parse_fault
 from sim_target.plant_node import Truth
+from sim_target.power_unit import PowerUnit
 from sim_target.runner import EmulatorThread, make_ticker, run_paced
 from sim_target.stats import EmulatorStats
 
@@ -23,6 +25,7 @@ __all__ = [
     "Emulator",
     "EmulatorStats",
     "EmulatorThread",
+    "PowerUnit",
     "FaultSpecError",
     "SimBusError",
     "SimConfigError",

@@ -7,6 +7,8 @@ import math
 
 import pytest
 from can.interfaces.virtual import VirtualBus
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.codec import FrameStatus
 from drivers.e2e import E2ESender
@@ -348,3 +350,69 @@ def test_faults_on_a_message_the_scenario_does_not_send_are_refused(realistic: S
             Emulator(variant(realistic, faults=(fault("estop_open", "position"),), rig_io=RigIoSpec()), bus, PROTOCOL)
     finally:
         bus.shutdown()
+
+
+@pytest.mark.parametrize(
+    ("snippet", "key"),
+    [
+        ("[emulator]\nhpu = 3\n", "emulator.hpu"),
+        ('[emulator]\nrig_io = "closed"\n', "emulator.rig_io"),
+        ("[emulator.hpu]\ntau = 1e300\n", "emulator.hpu.tau"),
+        ('[emulator.hpu]\ntau = "0.5"\n', "emulator.hpu.tau"),
+        ("[emulator.hpu]\nstatus_rate = inf\n", "emulator.hpu.status_rate"),
+        ("[emulator.hpu]\nready_band = 0.0\n", "emulator.hpu.ready_band"),
+        ("[emulator.hpu.nested]\nx = 1\n", "emulator.hpu.nested"),
+        ("[emulator.hpu]\nmanual = 2\n", "emulator.hpu.manual"),
+        ("[emulator.rig_io]\nrate = 0.0\n", "emulator.rig_io.rate"),
+        ("[emulator.rig_io]\nspare = -1\n", "emulator.rig_io.spare"),
+        ("[emulator.rig_io]\nhpu_ready = [true]\n", "emulator.rig_io.hpu_ready"),
+        ('[emulator.rig_io]\nguard_closed = "yes"\n', "emulator.rig_io.guard_closed"),
+    ],
+)
+def test_hostile_station_tables_are_refused_naming_the_key(tmp_path, snippet: str, key: str) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text('[scenario]\nname = "s"\n' + snippet)
+    with pytest.raises(ScenarioError, match=key.replace(".", r"\.")):
+        load_scenario(str(path))
+
+
+def test_the_input_fault_kinds_in_the_fault_syntax() -> None:
+    from sim_target.faults import describe, parse_fault
+
+    spec = parse_fault("estop_open:rig_io:at=1:duration=0.2")
+    assert (spec.kind, spec.target, spec.at, spec.duration) == ("estop_open", "rig_io", 1.0, 0.2)
+    assert describe(spec) == "estop_open:rig_io:at=1:duration=0.2"
+    assert parse_fault("hpu_fault:at=2").target == "all"
+    for text, problem in (
+        ("estop_open:position", "estop_open sets an input of rig_io"),
+        ("hpu_fault:rig_io", "hpu_fault sets an input of hpu_status"),
+        ("guard_open:rig_io:value=1", "value = 1.0: only offset and spike use it"),
+        ("hpu_not_ready:rig_io:probability=0.5", "does not draw per frame"),
+        ("io_fault:rig_io:at=nan", "not a finite number"),
+    ):
+        with pytest.raises(FaultSpecError, match=problem):
+            parse_fault(text)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.sampled_from([REQ.frame_id, HB.frame_id]), st.binary(max_size=9), st.integers(0, 5 * MS)),
+        max_size=60,
+    ),
+    st.sampled_from([None, "off", "low", "high"]),
+)
+def test_any_frames_in_any_state_never_raise_and_keep_the_unit_sane(
+    frames: list[tuple[int, bytes, int]], manual: str | None
+) -> None:
+    pu, ctl = unit(manual=manual, tau=0.01)
+    ctl.run(HpuLevel.HIGH, 0, 100 * MS)  # pressure up (or the manual level)
+    t = 100 * MS
+    for frame_id, data, dt in frames:
+        t += dt
+        status = pu.receive(frame_id, data, t)
+        assert isinstance(status, FrameStatus)
+        supply = pu.tick(t, external=dt % 7 == 0)
+        assert math.isfinite(supply) and 0.0 <= supply <= HIGH
+        assert pu.state in set(HpuState) and pu.ready in (0, 1) and pu.fault in (0, 1, 2, 3)
+        assert pu.requested in (0, 1, 2)
