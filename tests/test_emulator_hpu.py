@@ -320,6 +320,7 @@ def test_stale_missing_frozen_and_corrupt_frames_of_the_new_messages(realistic: 
         fault("freeze", target, at=0.3, duration=0.05),
         fault("corrupt_crc", target, at=0.4, duration=0.02),
         fault("wrong_dlc", target, at=0.5, duration=0.02),
+        fault("drop", target, at=0.55, duration=0.02),
     )
     ms, _ = run_station(station(realistic, faults), 600)
     samples = [getattr(m, name) for m in ms]
@@ -328,7 +329,8 @@ def test_stale_missing_frozen_and_corrupt_frames_of_the_new_messages(realistic: 
     assert samples[300].status is FrameStatus.REPEATED_COUNTER and not samples[300].valid
     assert samples[400].status is FrameStatus.BAD_CRC and not samples[400].valid
     assert samples[500].status is FrameStatus.WRONG_DLC and not samples[500].valid
-    assert samples[590].valid
+    assert samples[569].age_ns == 29 * MS and samples[569].valid  # 550 and 560 lost on the way: stale, not bad
+    assert samples[570].lost == 2 and samples[570].status is FrameStatus.OK and samples[590].valid
 
 
 def test_hpu_fault_is_seen_as_fault_state_and_bit_and_the_pressure_falls(realistic: Scenario) -> None:
@@ -416,3 +418,25 @@ def test_any_frames_in_any_state_never_raise_and_keep_the_unit_sane(
         assert math.isfinite(supply) and 0.0 <= supply <= HIGH
         assert pu.state in set(HpuState) and pu.ready in (0, 1) and pu.fault in (0, 1, 2, 3)
         assert pu.requested in (0, 1, 2)
+
+
+def test_the_plant_integrates_with_the_supply_it_is_given(realistic: Scenario) -> None:
+    from hild.model.plant import Plant, vector_plant
+
+    a, b = Plant(realistic.truth), Plant(realistic.truth)
+    a.reset(0.01)
+    b.reset(0.01)
+    b.set_supply(realistic.truth.P_s)  # the same supply: the same numbers, to the bit
+    for k in range(200):
+        a.step(1.5, 100.0, 1e-3)
+        b.step(1.5, 100.0, 1e-3)
+    assert (a.y, a.v, a.p_l) == (b.y, b.v, b.p_l)
+    b.set_supply(2e6)
+    b.step(1.5, 100.0, 1e-3)
+    assert abs(b.p_l) <= 2e6 and b.supply == 2e6 and sum(b.chamber_pressures()) == pytest.approx(2e6)
+    for bad in (math.nan, math.inf, -1.0, "1e6", None):
+        with pytest.raises(ValueError, match="supply pressure"):
+            b.set_supply(bad)  # type: ignore[arg-type]
+    assert b.supply == 2e6  # a refused supply changes nothing
+    with pytest.raises(ValueError, match="only a scalar plant"):
+        vector_plant(realistic.truth).set_supply(1e6)
