@@ -27,20 +27,12 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+from drivers.states import HpuLevel
+from drivers.states import HpuState as UnitState
+
 __all__ = ["HYDRAULICS_MODES", "Hyd", "Hydraulics", "UnitState"]
 
 HYDRAULICS_MODES = ("always", "manual", "managed")
-
-
-class UnitState(IntEnum):
-    """The power unit's reported state (``HPU_STATUS.HPU_State``, the DBC's ``HpuState`` table)."""
-
-    OFF = 0
-    STARTING = 1
-    LOW = 2
-    HIGH = 3
-    STOPPING = 4
-    FAULT = 5
 
 
 class Hyd(IntEnum):
@@ -56,8 +48,8 @@ class Hyd(IntEnum):
     FAULT = 7  #: the unit failed, went stale or timed out: the loop trips
 
 
-#: Levels of ``HPU_REQUEST.HPUREQ_Level``; NO_REQUEST: this mode sends none.
-OFF_LEVEL, LOW_LEVEL, HIGH_LEVEL, NO_REQUEST = 0, 1, 2, -1
+#: Levels of ``HPU_REQUEST.HPUREQ_Level`` (:class:`drivers.states.HpuLevel`); NO_REQUEST: this mode sends none.
+OFF_LEVEL, LOW_LEVEL, HIGH_LEVEL, NO_REQUEST = int(HpuLevel.OFF), int(HpuLevel.LOW), int(HpuLevel.HIGH), -1
 _PENDING = (Hyd.CLOSING, Hyd.TO_LOW, Hyd.TO_HIGH, Hyd.TO_OFF)
 
 
