@@ -286,7 +286,7 @@ def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterato
         value = _Shown(e.get("input"))
         if kind == "extra_forbidden":
             known = ", ".join(sorted(parent.model_fields)) if parent is not None and fld is None else ""
-            line = f"unknown key {where!r} (known keys here: {known or 'none'})"
+            line = f"unknown key {_Shown(where)!r} (known keys here: {known or 'none'})"  # a 1 MiB key is cut
         elif kind == "missing":
             line = f"missing key {where!r}" + (f": expected {describe(fld)}" if fld is not None else "")
         elif kind == "value_error":

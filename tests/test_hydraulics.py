@@ -200,3 +200,47 @@ def test_pressure_is_never_asked_for_with_the_loop_open(
         assert h.may_run == (h.state is Hyd.HIGH)
         if mode == "manual":
             assert level == NO_REQUEST
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ({"mode": "pump"}, "hydraulics.mode = 'pump': expected string one of 'always', 'manual', 'managed'"),
+        ({"mode": ["managed"]}, "hydraulics.mode = ['managed']: expected string one of"),
+        ({"low_dwell": float("nan")}, "hydraulics.low_dwell = nan: out of range, expected number in [0, 600] [s]"),
+        ({"low_dwell": float("inf")}, "hydraulics.low_dwell = inf: out of range"),
+        ({"low_dwell": "2"}, "hydraulics.low_dwell = '2': expected number in [0, 600] [s]"),
+        ({"low_dwell": {"a": {"b": 1}}}, "hydraulics.low_dwell = {'a': {'b': 1}}: expected number"),
+        ({"transition_timeout": 1e300}, "hydraulics.transition_timeout = 1e+300: out of range"),
+        ({"transition_timeout": 0}, "hydraulics.transition_timeout = 0: out of range, expected number in [0.01, 600]"),
+        ({"pressure": 1}, "unknown key 'hydraulics.pressure' (known keys here: low_dwell, mode, transition_timeout)"),
+        ({"mode": "managed", "x" * 10_000: 1}, "unknown key 'hydraulics.xxxx"),
+    ],
+)
+def test_a_bad_hydraulics_table_is_refused_naming_the_key(table: dict[str, object], message: str) -> None:
+    from hild.daemon.config import config_from_dict
+    from hild.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        config_from_dict({"hydraulics": table})
+    assert message in str(err.value)
+    assert len(str(err.value)) < 2000
+
+
+def test_hydraulics_in_cycles_and_refused_at_start_until_the_loop_sequences_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from hild.app.startup import check_hydraulics_sequenced
+    from hild.daemon.config import config_from_dict
+    from hild.daemon.loop import Daemon
+    from hild.errors import ConfigError
+
+    cfg = config_from_dict({"hydraulics": {"mode": "managed", "low_dwell": 1.5, "transition_timeout": 0.25}})
+    assert cfg.hydraulics.cycles(1000.0) == (1500, 250)
+    assert config_from_dict({}).hydraulics.mode == "always"
+    check_hydraulics_sequenced(config_from_dict({}))  # always: today's daemon
+    monkeypatch.delattr(Daemon, "SEQUENCES_HYDRAULICS", raising=False)
+    with pytest.raises(ConfigError, match="hydraulics.mode = 'managed': this daemon's loop does not sequence"):
+        check_hydraulics_sequenced(cfg)
+    monkeypatch.setattr(Daemon, "SEQUENCES_HYDRAULICS", True, raising=False)
+    check_hydraulics_sequenced(cfg)

@@ -281,6 +281,7 @@ def claim_rig(cfg: DaemonConfig) -> Claim:
     disk. Returns what is held until the session ends."""
     check_latch_named(cfg)
     check_detectors_acted_on(cfg)
+    check_hydraulics_sequenced(cfg)
     claim = Claim()
     try:
         if cfg.can.interface != "virtual":
@@ -326,6 +327,18 @@ def check_detectors_acted_on(cfg: DaemonConfig) -> None:
         raise ConfigError(
             f"{cfg.source}: [[detectors]] {names}: this daemon's loop does not act on limit detectors; refusing to "
             "start a rig without the limits its config names (remove the [[detectors]] tables to run without them)"
+        )
+
+
+def check_hydraulics_sequenced(cfg: DaemonConfig) -> None:
+    """``ConfigError`` if ``[hydraulics] mode`` asks the daemon to sequence the supply (manual, managed) and the
+    loop does not (its ``Daemon.SEQUENCES_HYDRAULICS`` is not set): a rig whose pressure the engineer expects the
+    daemon to hold closed-loop is refused, not run open loop under pressure."""
+    mode = cfg.hydraulics.mode
+    if mode != "always" and not getattr(Daemon, "SEQUENCES_HYDRAULICS", False):
+        raise ConfigError(
+            f"{cfg.source}: hydraulics.mode = {mode!r}: this daemon's loop does not sequence hydraulic power yet; "
+            "refusing to start (mode = 'always' runs with the supply on and the loop open in standby)"
         )
 
 

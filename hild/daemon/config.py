@@ -41,6 +41,7 @@ from pydantic import Field, ValidationError, field_validator, model_validator
 from drivers.can_config import CanConfig
 from drivers.config_model import field_table, problems, unit
 from hild import paths
+from hild.daemon.hydraulics import HYDRAULICS_MODES
 from hild.errors import ConfigError
 from hild.host.runstate import lock_file_of, run_file_of
 from hild.model import controllers
@@ -415,6 +416,29 @@ class SimConfig(Section):
     )
 
 
+class HydraulicsConfig(Section):
+    """``[hydraulics]``: how the supply pressure is switched (:mod:`hild.daemon.hydraulics`)."""
+
+    mode: Literal[HYDRAULICS_MODES] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        "always",
+        description="always: on whenever the daemon runs; manual: switched by hand, the operator says "
+        "`hydraulics on` once it is up; managed: the daemon sequences the power unit (HPU_REQUEST) off/low/high",
+    )
+    low_dwell: float = Field(
+        2.0, ge=0.0, le=600.0, description="time at low pressure before high (up) and before off (down)",
+        json_schema_extra=unit("s"),
+    )  # fmt: skip
+    transition_timeout: float = Field(
+        10.0, ge=0.01, le=600.0,
+        description="longest a transition may take (the loop closing, the unit reaching a level or off)",
+        json_schema_extra=unit("s"),
+    )  # fmt: skip
+
+    def cycles(self, rate: float) -> tuple[int, int]:
+        """``(low dwell, transition timeout)`` in cycles at ``rate`` [Hz]."""
+        return round(self.low_dwell * rate), max(1, round(self.transition_timeout * rate))
+
+
 class ConfigFile(Section):
     """A daemon config file, every section optional."""
 
@@ -428,6 +452,7 @@ class ConfigFile(Section):
     telemetry: TelemetrySection = TelemetrySection()
     remote: RemoteSection = RemoteSection()
     sim: SimConfig = SimConfig()
+    hydraulics: HydraulicsConfig = HydraulicsConfig()
     detectors: list[DetectorConfig] = Field(
         default_factory=list, max_length=MAX_DETECTORS,
         description="a [[detectors]] table (name, signal, lower/upper, action, latched, persistence, hysteresis)",
@@ -478,6 +503,7 @@ class DaemonConfig:
     remote: RemoteConfig = field(default_factory=RemoteConfig)  # hild.telemetry.remote; off by default
     digest: str = ""  # sha256 of the config file's bytes (before overrides); "" when not read from a file
     detectors: tuple[DetectorConfig, ...] = ()  # [[detectors]], checked against [safety] and the model
+    hydraulics: HydraulicsConfig = field(default_factory=HydraulicsConfig)
 
     def plausibility(self) -> tuple[float, float]:
         """Bounds of a sample's change, from the nominal model (``control.model``) times
@@ -727,6 +753,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         source=source,
         remote=remote_cfg,
         detectors=tuple(f.detectors),
+        hydraulics=f.hydraulics,
     )
 
 
