@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hild.app.startup import check_detectors_acted_on, claim_rig
+from hild.app.startup import check_loop_acts_on, claim_rig
 from hild.cli import main
 from hild.daemon.config import DETECTOR_ACTIONS, DetectorConfig, load_config
 from hild.daemon.detectors import MAX_PENDING, SIGNALS, Action, DetectorBank
@@ -301,5 +301,5 @@ def test_a_loop_that_does_not_act_on_detectors_refuses_to_start_with_them(
     assert "does not act on limit detectors" in capsys.readouterr().err
     claim_rig(load_config(config_dir() / "sim.toml")).release()  # a config without detectors starts as before
     monkeypatch.setattr(Daemon, "ACTS_ON_DETECTORS", True, raising=False)
-    check_detectors_acted_on(cfg)
+    check_loop_acts_on(cfg)
     claim_rig(cfg).release()

@@ -230,7 +230,7 @@ def test_a_bad_hydraulics_table_is_refused_naming_the_key(table: dict[str, objec
 def test_hydraulics_in_cycles_and_refused_at_start_until_the_loop_sequences_them(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from hild.app.startup import check_hydraulics_sequenced
+    from hild.app.startup import check_loop_acts_on
     from hild.daemon.config import config_from_dict
     from hild.daemon.loop import Daemon
     from hild.errors import ConfigError
@@ -238,9 +238,9 @@ def test_hydraulics_in_cycles_and_refused_at_start_until_the_loop_sequences_them
     cfg = config_from_dict({"hydraulics": {"mode": "managed", "low_dwell": 1.5, "transition_timeout": 0.25}})
     assert cfg.hydraulics.cycles(1000.0) == (1500, 250)
     assert config_from_dict({}).hydraulics.mode == "always"
-    check_hydraulics_sequenced(config_from_dict({}))  # always: today's daemon
+    check_loop_acts_on(config_from_dict({}))  # always: today's daemon
     monkeypatch.delattr(Daemon, "SEQUENCES_HYDRAULICS", raising=False)
     with pytest.raises(ConfigError, match="hydraulics.mode = 'managed': this daemon's loop does not sequence"):
-        check_hydraulics_sequenced(cfg)
+        check_loop_acts_on(cfg)
     monkeypatch.setattr(Daemon, "SEQUENCES_HYDRAULICS", True, raising=False)
-    check_hydraulics_sequenced(cfg)
+    check_loop_acts_on(cfg)

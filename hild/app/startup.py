@@ -280,8 +280,7 @@ def claim_rig(cfg: DaemonConfig) -> Claim:
     (:meth:`hild.host.runstate.RigRecords.open`), so that a fault latched later needs no new blocks on a full
     disk. Returns what is held until the session ends."""
     check_latch_named(cfg)
-    check_detectors_acted_on(cfg)
-    check_hydraulics_sequenced(cfg)
+    check_loop_acts_on(cfg)
     claim = Claim()
     try:
         if cfg.can.interface != "virtual":
@@ -318,28 +317,32 @@ def check_latch_named(cfg: DaemonConfig) -> None:
         )
 
 
-def check_detectors_acted_on(cfg: DaemonConfig) -> None:
-    """``ConfigError`` if the config lists ``[[detectors]]`` and the loop does not act on them (its
-    ``Daemon.ACTS_ON_DETECTORS`` is not set): a limit the rig engineer counts on is never only checked in the
-    config and then ignored; the daemon refuses to start instead (exit 2), as ``hild check-config`` says."""
+def check_loop_acts_on(cfg: DaemonConfig) -> None:
+    """``ConfigError`` if the config asks for station behaviour the loop does not have: ``[[detectors]]`` (the
+    loop's ``Daemon.ACTS_ON_DETECTORS``), ``[hydraulics] mode`` other than always (``SEQUENCES_HYDRAULICS``),
+    ``[interlocks]`` inputs (``ACTS_ON_INTERLOCKS``). A limit, a power sequence or an e-stop the rig engineer
+    counts on is never only checked in the config and then ignored: the daemon refuses to start instead (exit 2),
+    as ``hild check-config`` says."""
+    lines = []
     if cfg.detectors and not getattr(Daemon, "ACTS_ON_DETECTORS", False):
         names = ", ".join(repr(d.name) for d in cfg.detectors)
-        raise ConfigError(
-            f"{cfg.source}: [[detectors]] {names}: this daemon's loop does not act on limit detectors; refusing to "
-            "start a rig without the limits its config names (remove the [[detectors]] tables to run without them)"
+        lines.append(
+            f"[[detectors]] {names}: this daemon's loop does not act on limit detectors; refusing to start a rig "
+            "without the limits its config names (remove the [[detectors]] tables to run without them)"
         )
-
-
-def check_hydraulics_sequenced(cfg: DaemonConfig) -> None:
-    """``ConfigError`` if ``[hydraulics] mode`` asks the daemon to sequence the supply (manual, managed) and the
-    loop does not (its ``Daemon.SEQUENCES_HYDRAULICS`` is not set): a rig whose pressure the engineer expects the
-    daemon to hold closed-loop is refused, not run open loop under pressure."""
-    mode = cfg.hydraulics.mode
-    if mode != "always" and not getattr(Daemon, "SEQUENCES_HYDRAULICS", False):
-        raise ConfigError(
-            f"{cfg.source}: hydraulics.mode = {mode!r}: this daemon's loop does not sequence hydraulic power yet; "
+    if cfg.hydraulics.mode != "always" and not getattr(Daemon, "SEQUENCES_HYDRAULICS", False):
+        lines.append(
+            f"hydraulics.mode = {cfg.hydraulics.mode!r}: this daemon's loop does not sequence hydraulic power yet; "
             "refusing to start (mode = 'always' runs with the supply on and the loop open in standby)"
         )
+    il = cfg.interlocks
+    if (il.estop or il.guard != "ignore") and not getattr(Daemon, "ACTS_ON_INTERLOCKS", False):
+        lines.append(
+            f"interlocks.estop = {str(il.estop).lower()}, interlocks.guard = {il.guard!r}: this daemon's loop does "
+            "not act on the rig I/O node's inputs yet; refusing to start a rig whose e-stop it would not see"
+        )
+    if lines:
+        raise ConfigError(f"{cfg.source}: " + "; ".join(lines))
 
 
 def _probe_writable(fault_file: Path) -> None:

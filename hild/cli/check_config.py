@@ -25,11 +25,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.path)
-    from hild.app.startup import check_detectors_acted_on, check_hydraulics_sequenced, check_latch_named
+    from hild.app.startup import check_latch_named, check_loop_acts_on
 
     check_latch_named(cfg)  # a ConfigError: exit 2 with the message, as for any bad key
-    check_detectors_acted_on(cfg)  # what the start-up refuses too
-    check_hydraulics_sequenced(cfg)
+    check_loop_acts_on(cfg)  # what the start-up refuses too
     try:
         CanDriver(cfg.can)  # what the daemon's start-up builds before it opens the bus: loads and checks the DBC
     except (ProtocolError, DriverConfigError) as err:

@@ -42,6 +42,7 @@ from drivers.can_config import CanConfig
 from drivers.config_model import field_table, problems, unit
 from hild import paths
 from hild.daemon.hydraulics import HYDRAULICS_MODES
+from hild.daemon.interlocks import GUARD_ACTIONS
 from hild.errors import ConfigError
 from hild.host.runstate import lock_file_of, run_file_of
 from hild.model import controllers
@@ -439,6 +440,19 @@ class HydraulicsConfig(Section):
         return round(self.low_dwell * rate), max(1, round(self.transition_timeout * rate))
 
 
+class InterlocksConfig(Section):
+    """``[interlocks]``: the rig I/O node's inputs the loop acts on (:mod:`hild.daemon.interlocks`)."""
+
+    estop: bool = Field(False, description="RIG_IO's IO_EStop is the e-stop chain: open, stale or bad trips at once")
+    guard: Literal[GUARD_ACTIONS] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        "ignore", description="an open guard: ignore, refuse_start (start/resume/jog refused), hold (and programs hold)"
+    )
+    io_timeout: float = Field(
+        0.05, ge=0.005, le=1.0, description="oldest RIG_IO frame still taken as the inputs' state (sent every 10 ms)",
+        json_schema_extra=unit("s"),
+    )  # fmt: skip
+
+
 class ConfigFile(Section):
     """A daemon config file, every section optional."""
 
@@ -453,6 +467,7 @@ class ConfigFile(Section):
     remote: RemoteSection = RemoteSection()
     sim: SimConfig = SimConfig()
     hydraulics: HydraulicsConfig = HydraulicsConfig()
+    interlocks: InterlocksConfig = InterlocksConfig()
     detectors: list[DetectorConfig] = Field(
         default_factory=list, max_length=MAX_DETECTORS,
         description="a [[detectors]] table (name, signal, lower/upper, action, latched, persistence, hysteresis)",
@@ -504,6 +519,7 @@ class DaemonConfig:
     digest: str = ""  # sha256 of the config file's bytes (before overrides); "" when not read from a file
     detectors: tuple[DetectorConfig, ...] = ()  # [[detectors]], checked against [safety] and the model
     hydraulics: HydraulicsConfig = field(default_factory=HydraulicsConfig)
+    interlocks: InterlocksConfig = field(default_factory=InterlocksConfig)
 
     def plausibility(self) -> tuple[float, float]:
         """Bounds of a sample's change, from the nominal model (``control.model``) times
@@ -754,6 +770,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         remote=remote_cfg,
         detectors=tuple(f.detectors),
         hydraulics=f.hydraulics,
+        interlocks=f.interlocks,
     )
 
 

@@ -42,7 +42,7 @@ values the supervisor checks (a sample rejected as implausible is checked by its
 ``hold`` and ``stop`` do, and while they stand a ``start`` or ``resume`` is refused naming the detector;
 ``HYDRAULICS_OFF`` also asks the power unit to go off. An operator's reset resets the bank with the supervisor.
 ``Daemon.ACTS_ON_DETECTORS`` says the loop does all this: without it a config with detectors is refused at start
-(:func:`hild.app.startup.check_detectors_acted_on`).
+(:func:`hild.app.startup.check_loop_acts_on`).
 
 Cost: while every detector is quiet (none counting or tripped), a check compares each signal once with the
 band inside every detector on it and returns; only a cycle with a value beyond some band, or a detector

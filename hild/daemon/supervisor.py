@@ -63,6 +63,8 @@ class Fault(IntEnum):
     RECORD_WRITE_FAILED = 24
     DETECTOR_INTERLOCK = 25  # a [[detectors]] entry with action interlock tripped (hild.daemon.detectors)
     DETECTOR_HYDRAULICS_OFF = 26  # one with action hydraulics_off: the interlock, and the power unit asked off
+    ESTOP = 27  # the e-stop chain open, or not known closed ([interlocks] estop: hild.daemon.interlocks)
+    HYDRAULICS = 28  # the power unit failed, went stale, lost pressure or timed out (hild.daemon.hydraulics)
 
 
 @dataclass(frozen=True)

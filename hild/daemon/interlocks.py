@@ -1,0 +1,91 @@
+"""The rig's e-stop chain and guard, read from its I/O node (``RIG_IO``), as the loop acts on them.
+
+``[interlocks] estop = true`` makes the I/O node's ``IO_EStop`` contact the safety chain: a chain reported open,
+a frame that is not valid (bad CRC, frozen or jumping counter, the node's own fault) or one older than
+``io_timeout`` all count as the chain open, and the loop trips at once (valve null with enable off in the same
+cycle, the power unit off, latched: :data:`hild.daemon.supervisor.Fault.ESTOP`). A reset is refused while the
+chain is still open. ``guard`` says what an open guard does: ``ignore``, ``refuse_start`` (start, resume and jog
+refused while it is open) or ``hold`` (a running program holds as well). No clock, no IO: the loop passes the
+sample's fields as plain values.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+__all__ = ["GUARD_ACTIONS", "Interlock", "Interlocks"]
+
+GUARD_ACTIONS = ("ignore", "refuse_start", "hold")
+
+
+class Interlock(IntEnum):
+    """What the inputs ask for this cycle, in rising severity."""
+
+    NONE = 0
+    GUARD_OPEN = 1  #: per ``guard``: start refused, or a running program held as well
+    ESTOP = 2  #: the safety chain open (or not known closed): trip, valve null, hydraulics off, latched
+
+
+class Interlocks:
+    """The e-stop and guard inputs of one daemon run.
+
+    Parameters
+    ----------
+    estop : bool
+        The rig's I/O node carries the e-stop chain.
+    guard : str
+        One of :data:`GUARD_ACTIONS`.
+    timeout_ns : int
+        Oldest I/O frame still taken as the chain's state [ns].
+    """
+
+    __slots__ = ("_estop", "_guard", "_timeout_ns", "guard", "reason")
+
+    def __init__(self, estop: bool, guard: str, timeout_ns: int) -> None:
+        if guard not in GUARD_ACTIONS:
+            raise ValueError(f"interlocks.guard = {guard!r}: expected one of {', '.join(GUARD_ACTIONS)}")
+        if not (isinstance(timeout_ns, int) and timeout_ns > 0):
+            raise ValueError(f"interlocks io timeout = {timeout_ns!r} ns: expected an integer > 0")
+        self._estop = bool(estop)
+        self._guard = guard != "ignore"
+        self.guard = guard
+        self._timeout_ns = timeout_ns
+        self.reason = ""  # why the last check was not NONE (rare path: set only on a change of reason)
+
+    @property
+    def watched(self) -> bool:
+        """Any input is acted on (otherwise :meth:`check` always returns NONE)."""
+        return self._estop or self._guard
+
+    def check(self, valid: bool, age_ns: int, estop_closed: int, guard_closed: int) -> Interlock:
+        """This cycle's interlock from the I/O node's newest sample (its validity, age and contacts)."""
+        known = valid and age_ns <= self._timeout_ns
+        if self._estop and not (known and estop_closed == 1):
+            self._why(_ESTOP_OPEN if known else _ESTOP_UNKNOWN)
+            return Interlock.ESTOP
+        if self._guard and not (known and guard_closed == 1):
+            self._why(_GUARD_OPEN if known else _GUARD_UNKNOWN)
+            return Interlock.GUARD_OPEN
+        return Interlock.NONE
+
+    def refuses_motion(self, level: Interlock) -> str | None:
+        """Why a start, resume or jog is refused at ``level`` (None if it is not)."""
+        if level is Interlock.ESTOP:
+            return f"e-stop: {self.reason}"
+        if level is Interlock.GUARD_OPEN:
+            return f"guard: {self.reason} (interlocks.guard = {self.guard!r})"
+        return None
+
+    def holds(self, level: Interlock) -> bool:
+        """A running program must hold (``guard = "hold"`` and the guard open)."""
+        return level is Interlock.GUARD_OPEN and self.guard == "hold"
+
+    def _why(self, text: str) -> None:
+        if self.reason is not text:
+            self.reason = text
+
+
+_ESTOP_OPEN = "the e-stop chain is open (RIG_IO IO_EStop = 0)"
+_ESTOP_UNKNOWN = "the e-stop chain is not known closed (no valid, fresh RIG_IO frame)"
+_GUARD_OPEN = "the guard is open (RIG_IO IO_Guard = 0)"
+_GUARD_UNKNOWN = "the guard is not known closed (no valid, fresh RIG_IO frame)"
