@@ -20,6 +20,9 @@ def test_bench_codec_reports_every_message_and_variant(tmp_path: Path) -> None:
         "SENSOR_PRESSURE",
         "VALVE_STATUS",
         "HILD_HEARTBEAT",
+        "RIG_IO",
+        "HPU_REQUEST",
+        "HPU_STATUS",
     }
     for stats in results["messages"].values():
         assert set(stats) == {

@@ -315,7 +315,14 @@ def test_every_subject_against_every_key(pki: Pki, rig: Rig) -> None:
                 seen[who.cn, "query @"] = bool(ask(s, f"@/{rig_zid}/**", timeout_s=NO_REPLY_S))
                 for leaf in ("telemetry", "status", "events"):
                     seen[who.cn, f"subscribe {leaf}"] = _receives(s, rig, f"hild/{RIG}/{leaf}")
-                seen[who.cn, "subscribe **"] = _receives(s, rig, f"hild/{RIG}/**")
+                # A session of its own: this one's leaf subscriptions may not be undeclared at the router yet (a
+                # busy host), and a sample routed to the session for one of them reaches every local subscriber
+                # whose key matches, ``**`` included, whatever the ACL said of ``**``.
+                fresh = client(rig, who)
+                try:
+                    seen[who.cn, "subscribe **"] = _receives(fresh, rig, f"hild/{RIG}/**")
+                finally:
+                    fresh.close()
                 for leaf in ("telemetry", "events", f"ctl/{who.cn}/start"):
                     s.put(f"hild/{RIG}/{leaf}", b"injected")
                 s.delete(f"hild/{RIG}/status")
