@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from hild.model.gains import load_gains
-from hild.model.program import ProgramReference, load_program
+from hild.model.program import load_program
+from hild.model.reference import ProgramReference
 from hild.model.scenario import load_scenario
 from hild.model.simulate import build_controller, closed_loop
 from hild.model.trajectories import Sine, Trajectory

@@ -20,7 +20,7 @@ from hild.daemon.commands import Command, OpState, decide
 from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, request
 from hild.daemon.loop import Daemon
 from hild.daemon.operation import ProgramRun
-from hild.model.program import follow
+from hild.model.reference import follow
 from hild.model.trajectories import Sine
 from tests.ctl_support import Rig, send_line, served_daemon
 from tests.daemon_support import sim_config

@@ -13,7 +13,7 @@ import numpy as np
 from hild.daemon.commands import Command, Mailbox, OpState, Request, decide
 from hild.daemon.loop import Daemon
 from hild.daemon.operation import ProgramRun
-from hild.model.program import follow
+from hild.model.reference import follow
 from hild.model.trajectories import Sine
 from tests.daemon_support import operator_says, run_sim, sim_config
 

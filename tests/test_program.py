@@ -16,18 +16,10 @@ from hypothesis import strategies as st
 
 from hild.errors import ConfigError, ProgramError, ProgramLimitError
 from hild.model.envelope import Limits
-from hild.model.program import (
-    MAX_NESTING,
-    DriveTable,
-    ProgramReference,
-    check_drive,
-    check_program,
-    load_program,
-    program_from_dict,
-    program_limits,
-    read_drive,
-    stop_reference,
-)
+from hild.model.program import check_drive, load_program, program_from_dict, read_drive
+from hild.model.program_check import check_program, program_limits
+from hild.model.reference import DriveTable, ProgramReference, stop_reference
+from hild.model.segments import MAX_NESTING
 from hild.model.trajectories import Sine
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

@@ -19,14 +19,9 @@ from hild import paths
 from hild.app import programs
 from hild.app.programs import checked_program, program_folders
 from hild.errors import ConfigError, ProgramError, ProgramLimitError
-from hild.model.program import (
-    MAX_CHECK_SAMPLES,
-    DriveTable,
-    check_program,
-    load_program,
-    program_limits,
-    read_drive,
-)
+from hild.model.program import load_program, read_drive
+from hild.model.program_check import MAX_CHECK_SAMPLES, check_program, program_limits
+from hild.model.reference import DriveTable
 from drivers.config_model import prescan_toml, read_bounded
 from drivers.errors import InputFileError
 from tests.daemon_support import sim_config

@@ -46,7 +46,8 @@ from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError, ExcitationError, ProgramError, ProgramLimitError
 from hild.model.envelope import Limits
 from hild.model.params import PlantParams
-from hild.model.program import MAX_PROGRAM_BYTES, check_program, load_program, program_limits
+from hild.model.program import MAX_PROGRAM_BYTES, load_program
+from hild.model.program_check import check_program, program_limits
 
 #: The checking process's address space [bytes]: "no process past 1 GB". The worker's imports (numpy,
 #: scipy, pydantic) take some 300 MB of it; the check samples in blocks and the drive tables are bounded, so a

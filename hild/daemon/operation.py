@@ -22,7 +22,7 @@ from typing import Any
 
 from hild.daemon.commands import OpState
 from hild.daemon.supervisor import State
-from hild.model.program import ProgramReference, follow
+from hild.model.reference import ProgramReference, follow
 from hild.model.trajectories import Trajectory
 
 #: Velocity of the move home, and the acceleration bound of a hold and a stop, for the config's own reference

@@ -85,7 +85,7 @@ def closed_loop(
     """Simulate one closed-loop run on plain floats; ``controller`` must be built for the same rate.
 
     ``trajectory`` names one of the scenario's, or is a :class:`Trajectory` itself (a test program's
-    :class:`~hild.model.program.ProgramReference`, say)."""
+    :class:`~hild.model.reference.ProgramReference`, say)."""
     rate = scenario.rate if rate is None else rate
     duration = scenario.duration if duration is None else duration
     ts = 1.0 / rate

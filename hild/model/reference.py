@@ -1,0 +1,603 @@
+"""The evaluator: a compiled program as the per-cycle reference the loop follows.
+
+A :class:`ProgramReference` is a :class:`~hild.model.trajectories.Trajectory` made of timed pieces (rest, ramp,
+brake, a cyclic or drive segment shaped by its fade, a plain trajectory followed); on the loop's hot path::
+
+    yd, yd1, yd2, yd3 = ref.eval(t)  # O(1) amortised for increasing t
+    ref = ref.hold_at(t)      # bumpless hold: program time slows to a stop (7th-order), the reference stays put
+    ref = ref.resume(t)       # the mirror image: program time speeds up again to where it was frozen
+    ref = ref.stop_to_home(t) # brake from the reference's state, then ramp home at stop_velocity; then done
+    p = ref.progress(t)       # Progress: segment i of N, its name, cycles done of N, seconds left
+    ref.done(t)               # the program (or the stop) has ended and the reference rests: READY again
+
+Continuity: every segment starts where the previous one ended, at rest, so position, velocity, acceleration and
+jerk are continuous at every boundary: a ramp's velocity rises and falls along a 7th-order smoothstep (bounded
+acceleration); a cyclic or drive segment's excursion from its start fades in and out over ``blend`` seconds
+with the same 7th-order window; a brake (``stop``) is a quintic Hermite of the velocity from the reference's
+(v, a, j) to rest. ``hold``/``resume`` warp program time with the window, so the reference never leaves the
+checked path. Start after a stop is bumpless: compile again from the rest position.
+
+``eval`` keeps a cursor into the segment list (and into the list of holds): not for use from two threads.
+Per call it allocates the returned tuple and, in cyclic and drive segments, the inner trajectory's tuple.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from array import array
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from hild.model.segments import MAX_TOTAL_S
+from hild.model.trajectories import Ref, Trajectory, _smoothstep7
+
+if TYPE_CHECKING:
+    from hild.model.program import DriveSeries
+
+#: Shortest brake of a hold or a stop [s].
+MIN_BRAKE = 0.05
+_S7_PEAK_RATE = 2.1875  # max of the 7th-order smoothstep's slope (at x = 1/2): 140 / 64
+_H0_PEAK_RATE = 1.875  # max |H0'| of the quintic Hermite basis (at x = 1/2): 30 / 16
+_H2_PEAK_SLOPE = 0.067  # max |H2'| of the quintic Hermite basis (near x = 0.14)
+
+# -- drive tables -----------------------------------------------------------------------------------------------
+
+
+class DriveTable:
+    """A drive series resampled to the loop rate: uniform linear resample, a zero-phase 4th-order Butterworth
+    low-pass at ``cutoff`` (forward and back: 8th-order magnitude, no phase lag), then a quintic interpolating
+    spline whose pieces (one per loop period) are stored as Taylor coefficients, so ``eval`` is one Horner
+    evaluation with exact derivatives (continuous up to the fourth).
+
+    The table starts and ends where the file does (at its first sample and the last one the loop rate reaches):
+    the filter runs over eight periods of its corner of odd extension at each end, and what error is left there
+    (nanometres) is taken out by the straight line through the two end errors."""
+
+    def __init__(self, series: DriveSeries, rate: float, cutoff: float) -> None:
+        from scipy.interpolate import make_interp_spline
+        from scipy.signal import butter, sosfiltfilt
+
+        n = math.floor(series.duration * rate + 1e-9)
+        tu = np.arange(n + 1) / rate
+        yu = np.interp(tu + series.t[0], series.t, series.position)
+        sos = butter(4, cutoff, fs=rate, output="sos")
+        # scipy's default pad is 15 samples, a small part of the filter's response (a 10 Hz corner at 1 kHz
+        # rings for some 100 samples): the edges then came out 0.2-0.4 mm off. Eight periods of the corner
+        # (odd extension, as the default) bring them within nanometres; the line below makes them exact.
+        pad = min(n, math.ceil(8.0 * rate / cutoff))
+        yf = sosfiltfilt(sos, yu, padlen=pad)
+        yf += (yu[0] - yf[0]) + ((yu[-1] - yf[-1]) - (yu[0] - yf[0])) * (tu / tu[-1])
+        spline = make_interp_spline(tu, yf, k=5)
+        coeffs = np.empty((n, 6))
+        for nu in range(6):
+            coeffs[:, nu] = spline(tu[:-1], nu) / math.factorial(nu)
+        self.rate = rate
+        self.cutoff = cutoff
+        self.n = n
+        self.duration = n / rate
+        self.coeffs = array("d")
+        self.coeffs.frombytes(coeffs.tobytes())  # native float64 both: no list of Python floats
+        self.source = series.source
+        self.start = float(yf[0])
+        self.end = self.eval(self.duration)[0]
+        self.velocity_peak = float(np.max(np.abs(coeffs[:, 1])))
+        self.low = float(np.min(coeffs[:, 0]))
+        self.high = float(np.max(coeffs[:, 0]))
+
+    def eval(self, tau: float) -> Ref:
+        k = int(tau * self.rate)
+        if k >= self.n:
+            k = self.n - 1
+        elif k < 0:
+            k = 0
+        x = tau - k / self.rate
+        c = self.coeffs
+        j = 6 * k
+        c0, c1, c2, c3, c4, c5 = c[j], c[j + 1], c[j + 2], c[j + 3], c[j + 4], c[j + 5]
+        return (
+            ((((c5 * x + c4) * x + c3) * x + c2) * x + c1) * x + c0,
+            (((5.0 * c5 * x + 4.0 * c4) * x + 3.0 * c3) * x + 2.0 * c2) * x + c1,
+            ((20.0 * c5 * x + 12.0 * c4) * x + 6.0 * c3) * x + 2.0 * c2,
+            (60.0 * c5 * x + 24.0 * c4) * x + 6.0 * c3,
+        )
+
+
+# -- compiled pieces -------------------------------------------------------------------------------------------
+
+
+def _s7_integral(x: float) -> float:
+    """Integral of the 7th-order smoothstep from 0 to x in [0, 1] (= 1/2 at 1)."""
+    return x**5 * (7.0 - 14.0 * x + 10.0 * x * x - 2.5 * x**3)
+
+
+class _Piece:
+    """One timed part of a compiled program: ``eval(tau)`` for tau in [0, duration], local time."""
+
+    duration: float = 0.0
+    segment: int = 0  # top-level segment index
+    label: str = ""
+    cycles: int = 0  # N of a cyclic segment given in cycles (0: not counted)
+    period: float = 0.0
+    velocity_bound: float = 0.0
+    low: float = 0.0
+    high: float = 0.0
+    top_frequency: float = 0.0
+    end: Ref = (0.0, 0.0, 0.0, 0.0)
+
+    def eval(self, tau: float) -> Ref:
+        raise NotImplementedError
+
+
+class _Rest(_Piece):
+    def __init__(self, position: float, duration: float) -> None:
+        self.duration = duration
+        self.state: Ref = (position, 0.0, 0.0, 0.0)
+        self.end = self.state
+        self.low = self.high = position
+
+    def eval(self, tau: float) -> Ref:
+        return self.state
+
+
+class _Ramp(_Piece):
+    """Rest to rest from y0 to y1: the velocity rises to V along the 7th-order smoothstep over ta, cruises for
+    tc, falls over ta; peak acceleration 2.1875 V / ta = the bound given."""
+
+    def __init__(self, y0: float, y1: float, velocity: float, acceleration: float) -> None:
+        d = abs(y1 - y0)
+        v = velocity
+        ta = _S7_PEAK_RATE * v / acceleration
+        if d < v * ta:  # too short to reach V: the largest V that the acceleration bound allows
+            v = math.sqrt(d * acceleration / _S7_PEAK_RATE)
+            ta = _S7_PEAK_RATE * v / acceleration
+        self.y0, self.y1, self.v, self.ta = y0, y1, v, ta
+        self.tc = d / v - ta if v > 0.0 else 0.0
+        self.sign = 1.0 if y1 >= y0 else -1.0
+        self.dist = d
+        self.duration = 2.0 * ta + self.tc
+        self.velocity_bound = v
+        self.low, self.high = min(y0, y1), max(y0, y1)
+        self.end = (y1, 0.0, 0.0, 0.0)
+
+    def eval(self, tau: float) -> Ref:
+        v, ta, sg = self.v, self.ta, self.sign
+        if tau <= 0.0:
+            return self.y0, 0.0, 0.0, 0.0
+        if tau >= self.duration:
+            return self.end
+        if tau < ta:
+            x = tau / ta
+            s, s1, s2, _ = _smoothstep7(x)
+            return self.y0 + sg * v * ta * _s7_integral(x), sg * v * s, sg * v * s1 / ta, sg * v * s2 / (ta * ta)
+        if tau <= ta + self.tc:
+            return self.y0 + sg * (0.5 * v * ta + v * (tau - ta)), sg * v, 0.0, 0.0
+        x = (self.duration - tau) / ta
+        s, s1, s2, _ = _smoothstep7(x)
+        return self.y1 - sg * v * ta * _s7_integral(x), sg * v * s, -sg * v * s1 / ta, sg * v * s2 / (ta * ta)
+
+
+class _Brake(_Piece):
+    """From a moving state (y0, v0, a0, j0) to rest: the velocity a quintic Hermite that matches v, v', v'' at
+    both ends, so position and its first three derivatives are continuous."""
+
+    def __init__(self, state: Ref, acceleration: float) -> None:
+        y0, v0, a0, j0 = state
+        # |y''| <= |a0| + 1.875 |v0| / T + 0.067 |j0| T (the Hermite basis' peaks): give the velocity term half
+        # the room the acceleration bound leaves; a jerk term that would then take more than the other half
+        # gets the T that minimises the sum instead
+        room = max(acceleration - abs(a0), 0.25 * acceleration)
+        t = max(MIN_BRAKE, _H0_PEAK_RATE * abs(v0) / (0.5 * room))
+        if _H2_PEAK_SLOPE * abs(j0) * t > 0.5 * room and v0 != 0.0:
+            t = max(MIN_BRAKE, math.sqrt(_H0_PEAK_RATE * abs(v0) / (_H2_PEAK_SLOPE * abs(j0))))
+        self.y0, self.v0, self.a0t, self.j0t2, self.t = y0, v0, a0 * t, j0 * t * t, t
+        self.duration = t
+        yf = y0 + t * (0.5 * v0 + 0.1 * a0 * t + j0 * t * t / 120.0)
+        self.end = (yf, 0.0, 0.0, 0.0)
+        self.velocity_bound = abs(v0) + abs(a0) * t + abs(j0) * t * t
+        self.low, self.high = min(y0, yf), max(y0, yf)
+
+    def eval(self, tau: float) -> Ref:
+        if tau >= self.t:
+            return self.end
+        t = self.t
+        x = tau / t
+        x2 = x * x
+        x3 = x2 * x
+        x4 = x3 * x
+        x5 = x4 * x
+        x6 = x5 * x
+        v0, a, j = self.v0, self.a0t, self.j0t2
+        g = v0 * (x - 2.5 * x4 + 3.0 * x5 - x6) + a * (0.5 * x2 - 1.5 * x4 + 1.6 * x5 - 0.5 * x6)
+        g += j * (x3 / 3.0 - 0.75 * x4 + 0.6 * x5 - x6 / 6.0) * 0.5
+        h = v0 * (1.0 - 10.0 * x3 + 15.0 * x4 - 6.0 * x5) + a * (x - 6.0 * x3 + 8.0 * x4 - 3.0 * x5)
+        h += j * (x2 - 3.0 * x3 + 3.0 * x4 - x5) * 0.5
+        h1 = v0 * (-30.0 * x2 + 60.0 * x3 - 30.0 * x4) + a * (1.0 - 18.0 * x2 + 32.0 * x3 - 15.0 * x4)
+        h1 += j * (2.0 * x - 9.0 * x2 + 12.0 * x3 - 5.0 * x4) * 0.5
+        h2 = v0 * (-60.0 * x + 180.0 * x2 - 120.0 * x3) + a * (-36.0 * x + 96.0 * x2 - 60.0 * x3)
+        h2 += j * (2.0 - 18.0 * x + 36.0 * x2 - 20.0 * x3) * 0.5
+        return self.y0 + t * g, h, h1 / t, h2 / (t * t)
+
+
+class _Follow(_Piece):
+    """Another reference from ``t0`` for ``duration`` seconds (a program braking along its own path)."""
+
+    def __init__(self, ref: Trajectory, t0: float, duration: float) -> None:
+        self.ref, self.t0, self.duration = ref, t0, duration
+        end = ref.eval(t0 + duration)
+        self.end = (end[0], 0.0, 0.0, 0.0)
+        start = ref.eval(t0)
+        self.velocity_bound = abs(start[1])
+        self.low, self.high = min(start[0], end[0]), max(start[0], end[0])
+
+    def eval(self, tau: float) -> Ref:
+        if tau >= self.duration:
+            return self.end
+        return self.ref.eval(self.t0 + tau)
+
+
+class _Shaped(_Piece):
+    """A cyclic or drive segment: ``y = b + w (r - b)`` with r the inner reference (plus ``add``), b the start
+    position while the 7th-order window w fades in over ``blend`` and the end position while it fades out, so
+    the segment starts and ends at rest with continuous derivatives up to the third."""
+
+    def __init__(
+        self, inner: Callable[[float], Ref], add: float, b_in: float, b_out: float, blend: float, duration: float
+    ) -> None:
+        self.inner, self.add, self.b_in, self.b_out, self.blend = inner, add, b_in, b_out, blend
+        self.duration = duration
+        self.end = (b_out, 0.0, 0.0, 0.0)
+
+    def eval(self, tau: float) -> Ref:
+        r, r1, r2, r3 = self.inner(tau)
+        r += self.add
+        bl = self.blend
+        if bl <= tau <= self.duration - bl:
+            return r, r1, r2, r3
+        if tau <= 0.0:
+            return self.b_in, 0.0, 0.0, 0.0
+        if tau >= self.duration:
+            return self.end
+        inv = 1.0 / bl
+        if tau < bl:
+            b = self.b_in
+            w, w1, w2, w3 = _smoothstep7(tau * inv)
+        else:
+            b = self.b_out
+            w, w1, w2, w3 = _smoothstep7((self.duration - tau) * inv)
+            w1, w3 = -w1, -w3
+        w1 *= inv
+        w2 *= inv * inv
+        w3 *= inv * inv * inv
+        d = r - b
+        return (
+            b + w * d,
+            w1 * d + w * r1,
+            w2 * d + 2.0 * w1 * r1 + w * r2,
+            w3 * d + 3.0 * w2 * r1 + 3.0 * w1 * r2 + w * r3,
+        )
+
+
+# -- progress ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where a program is: segment ``index + 1`` of ``count`` (``index == count`` while stopping)."""
+
+    index: int
+    count: int
+    name: str
+    cycles_done: int
+    cycles: int  # N of a segment given in cycles, else 0
+    seconds_left: float  # of the program (or of the stop), at full speed
+    held: bool = False
+    done: bool = False
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "segment": self.index + 1,
+            "segments": self.count,
+            "name": self.name,
+            "cycles_done": self.cycles_done,
+            "cycles": self.cycles,
+            "seconds_left": self.seconds_left,
+            "held": self.held,
+            "done": self.done,
+        }
+
+
+@dataclass(frozen=True)
+class _Warp:
+    """Program time from ``t0``: a brake (its rate 1 -> 0 over ``length``) or a resume (0 -> 1)."""
+
+    t0: float
+    s0: float
+    resume: bool
+    length: float
+
+    def map(self, t: float) -> tuple[float, float, float, float]:
+        """Program time s and its first three derivatives with respect to t, for t >= t0."""
+        dt = t - self.t0
+        ln = self.length
+        if dt >= ln:
+            if self.resume:
+                return self.s0 + 0.5 * ln + (dt - ln), 1.0, 0.0, 0.0
+            return self.s0 + 0.5 * ln, 0.0, 0.0, 0.0
+        x = dt / ln
+        w, w1, w2, _ = _smoothstep7(x)
+        if self.resume:
+            return self.s0 + ln * _s7_integral(x), w, w1 / ln, w2 / (ln * ln)
+        return self.s0 + ln * (x - _s7_integral(x)), 1.0 - w, -w1 / ln, -w2 / (ln * ln)
+
+    @property
+    def end(self) -> float:
+        return self.t0 + self.length
+
+
+class ProgramReference(Trajectory):
+    """A compiled program as a :class:`~hild.model.trajectories.Trajectory`; see the module docstring."""
+
+    name = "program"
+
+    def __init__(
+        self,
+        pieces: Sequence[_Piece],
+        starts: Sequence[float],
+        *,
+        program: str,
+        count: int,
+        home: float,
+        stop_velocity: float,
+        acceleration: float,
+        warps: tuple[_Warp, ...] = (),
+        stopping: bool = False,
+    ) -> None:
+        if not pieces or len(pieces) != len(starts):
+            raise ValueError("a program reference needs one start time per piece, and at least one piece")
+        self.pieces = tuple(pieces)
+        self.starts = tuple(starts)
+        self.program = program
+        self.count = count
+        self.home = home
+        self.stop_velocity = stop_velocity
+        self.acceleration = acceleration
+        self.warps = warps
+        self.stopping = stopping
+        self.end_s = self.starts[-1] + self.pieces[-1].duration
+        self.final: Ref = self.pieces[-1].end
+        self.peak = max(max(abs(p.low), abs(p.high)) for p in self.pieces)
+        self.top_frequency = max(p.top_frequency for p in self.pieces)
+        self._i = 0
+        self._w = -1
+
+    # -- the loop's call ---------------------------------------------------------------------------------------
+    def eval(self, t: float) -> Ref:
+        if not self.warps:
+            return self._at(t)
+        s, s1, s2, s3 = self._time(t)
+        r, r1, r2, r3 = self._at(s)
+        return r, r1 * s1, r2 * s1 * s1 + r1 * s2, r3 * s1 * s1 * s1 + 3.0 * r2 * s1 * s2 + r1 * s3
+
+    def _at(self, s: float) -> Ref:
+        if s >= self.end_s:
+            return self.final
+        starts = self.starts
+        i = self._i
+        if s < starts[i]:
+            if s <= starts[0]:
+                return self.pieces[0].eval(0.0)
+            i = bisect.bisect_right(starts, s) - 1
+        else:
+            last = len(starts) - 1
+            while i < last and s >= starts[i + 1]:
+                i += 1
+        self._i = i
+        return self.pieces[i].eval(s - starts[i])
+
+    def _time(self, t: float) -> tuple[float, float, float, float]:
+        warps = self.warps
+        w = self._w
+        if w < 0 or t < warps[w].t0:
+            w = bisect.bisect_right([x.t0 for x in warps], t) - 1
+        else:
+            while w + 1 < len(warps) and t >= warps[w + 1].t0:
+                w += 1
+        self._w = w
+        if w < 0:
+            return t, 1.0, 0.0, 0.0
+        return warps[w].map(t)
+
+    def program_time(self, t: float) -> float:
+        """Where in the program (at full speed) time ``t`` is."""
+        return self._time(t)[0] if self.warps else t
+
+    # -- commands (pure: each returns a new reference) ---------------------------------------------------------
+    def _brake_length(self, s: float) -> float:
+        piece = self.pieces[self._piece_at(s)]
+        return max(MIN_BRAKE, _S7_PEAK_RATE * piece.velocity_bound / self.acceleration)
+
+    def _piece_at(self, s: float) -> int:
+        return max(0, min(len(self.starts) - 1, bisect.bisect_right(self.starts, s) - 1))
+
+    def held(self, t: float) -> bool:
+        """A hold is in force at ``t`` (braking or frozen)."""
+        return bool(self.warps) and not self.warps[-1].resume and t >= self.warps[-1].t0
+
+    def hold_at(self, t: float) -> ProgramReference:
+        """Freeze the reference where it is, bumplessly: program time slows from full speed to a stop along the
+        7th-order window (velocity to zero, continuous acceleration and jerk), the reference staying on the
+        checked path. While a resume blend is still under way the brake begins when it ends; held: unchanged."""
+        if self.warps and not self.warps[-1].resume:
+            return self
+        t0 = max(t, self.warps[-1].end) if self.warps else t
+        s0 = self._time(t0)[0] if self.warps else t0
+        warp = _Warp(t0, s0, False, self._brake_length(s0))
+        return self._with(warps=(*self.warps, warp))
+
+    def resume(self, t: float) -> ProgramReference:
+        """Undo a hold bumplessly (the mirror of its brake), from ``t`` or when the brake has ended; unchanged if
+        not held."""
+        if not self.warps or self.warps[-1].resume:
+            return self
+        brake = self.warps[-1]
+        warp = _Warp(max(t, brake.end), brake.s0 + 0.5 * brake.length, True, brake.length)
+        return self._with(warps=(*self.warps, warp))
+
+    def stop_to_home(self, t_now: float, state: Ref | None = None) -> ProgramReference:
+        """The rest of a stop from ``t_now``: brake to rest, then ramp to ``home`` at ``stop_velocity``, then rest.
+
+        Without ``state`` the brake is this program's own hold (on the checked path: program time slows to a
+        stop); with ``state`` (the position and its first three derivatives of a reference from elsewhere) it is a
+        quintic Hermite of the velocity from there (:func:`stop_reference`)."""
+        if state is None:
+            held = self.hold_at(t_now)
+            t_rest = max(t_now, held.warps[-1].end)
+            brake = _Follow(held, t_now, t_rest - t_now)
+            return _stop_pieces(
+                t_now, brake, self.home, self.stop_velocity, self.acceleration, self.program, self.count
+            )
+        return stop_reference(
+            t_now,
+            state,
+            home=self.home,
+            stop_velocity=self.stop_velocity,
+            acceleration=self.acceleration,
+            program=self.program,
+            count=self.count,
+        )
+
+    def _with(self, **changes: Any) -> ProgramReference:
+        kw: dict[str, Any] = {
+            "program": self.program,
+            "count": self.count,
+            "home": self.home,
+            "stop_velocity": self.stop_velocity,
+            "acceleration": self.acceleration,
+            "warps": self.warps,
+            "stopping": self.stopping,
+        }
+        kw.update(changes)
+        return ProgramReference(self.pieces, self.starts, **kw)
+
+    # -- what it is, and where it is ---------------------------------------------------------------------------
+    @property
+    def duration(self) -> float:
+        """Program time at which it ends (at full speed) [s]."""
+        return self.end_s
+
+    def done(self, t: float) -> bool:
+        """The program (or stop) has ended and the reference rests."""
+        return bool(not self.held(t) and self.program_time(t) >= self.end_s)
+
+    def progress(self, t: float) -> Progress:
+        """Segment i of N, its name, cycles done of N, seconds left (at full speed)."""
+        s = self.program_time(t)
+        i = self._piece_at(s)
+        piece = self.pieces[i]
+        tau = min(max(s - self.starts[i], 0.0), piece.duration)
+        done_cycles = min(piece.cycles, math.floor(tau / piece.period + 1e-9)) if piece.cycles else 0
+        if s >= self.end_s:
+            done_cycles = piece.cycles
+        return Progress(
+            self.count if self.stopping else piece.segment,
+            self.count,
+            piece.label,
+            done_cycles,
+            piece.cycles,
+            float(max(0.0, self.end_s - s)),
+            self.held(t),
+            self.done(t),
+        )
+
+    def segment_spans(self) -> list[tuple[int, str, float, float]]:
+        """Top-level segments as (index, label, start s, end s) of program time; a repeat block is one span."""
+        spans: list[tuple[int, str, float, float]] = []
+        for p, t0 in zip(self.pieces, self.starts, strict=True):
+            if spans and spans[-1][0] == p.segment:
+                spans[-1] = (p.segment, spans[-1][1], spans[-1][2], t0 + p.duration)
+            else:
+                head = p.label.split(" #")[0].split(".segments[")[0].removesuffix(" approach")
+                spans.append((p.segment, head, t0, t0 + p.duration))
+        return spans
+
+    def boundaries(self) -> list[float]:
+        """Program times where one piece ends and the next begins."""
+        return list(self.starts[1:])
+
+    def boundary_steps(self) -> list[tuple[float, str, str, Ref]]:
+        """At each boundary: (time, label before, label after, |step| of y, y', y'' and y'''), the step being the
+        next piece's start less the previous piece's end (zero by construction; measured)."""
+        out = []
+        for a, b, t in zip(self.pieces, self.pieces[1:], self.starts[1:], strict=False):
+            left, right = a.eval(a.duration), b.eval(0.0)
+            step = (abs(right[0] - left[0]), abs(right[1] - left[1]), abs(right[2] - left[2]), abs(right[3] - left[3]))
+            out.append((t, a.label, b.label, step))
+        return out
+
+
+def stop_reference(
+    t_now: float,
+    state: Ref,
+    *,
+    home: float,
+    stop_velocity: float,
+    acceleration: float,
+    program: str = "stop",
+    count: int = 0,
+) -> ProgramReference:
+    """From any reference state at ``t_now``: brake to rest (quintic Hermite of the velocity, continuous up to the
+    jerk), then ramp to ``home`` at ``stop_velocity`` with ``acceleration``, then rest at home."""
+    if not all(math.isfinite(x) for x in state):
+        raise ValueError(f"stop from a reference state that is not finite: {state!r}")
+    return _stop_pieces(t_now, _Brake(state, acceleration), home, stop_velocity, acceleration, program, count)
+
+
+def follow(
+    ref: Trajectory,
+    *,
+    name: str,
+    home: float,
+    stop_velocity: float,
+    acceleration: float,
+    duration: float = MAX_TOTAL_S,
+) -> ProgramReference:
+    """A plain reference (a config's ``[reference]`` trajectory) run as a one-segment program, so that ``hold``,
+    ``resume`` and ``stop`` act on it as on any program: along its own path, bumplessly."""
+    piece = _Follow(ref, 0.0, duration)
+    piece.label = getattr(ref, "name", name)
+    piece.top_frequency = ref.top_frequency
+    piece.low, piece.high = min(piece.low, -ref.peak), max(piece.high, ref.peak)
+    return ProgramReference(
+        [piece], [0.0], program=name, count=1, home=home, stop_velocity=stop_velocity, acceleration=acceleration
+    )
+
+
+def _stop_pieces(
+    t_now: float, brake: _Piece, home: float, stop_velocity: float, acceleration: float, program: str, count: int
+) -> ProgramReference:
+    pieces: list[_Piece] = [brake]
+    y = brake.end[0]
+    if abs(home - y) > 1e-12:
+        pieces.append(_Ramp(y, home, stop_velocity, acceleration))
+    pieces.append(_Rest(home, 0.0))
+    starts = []
+    t = t_now
+    for p in pieces:
+        p.segment, p.label = count, "stop to home"
+        starts.append(t)
+        t += p.duration
+    return ProgramReference(
+        pieces,
+        starts,
+        program=program,
+        count=count,
+        home=home,
+        stop_velocity=stop_velocity,
+        acceleration=acceleration,
+        stopping=True,
+    )
+

@@ -1,0 +1,298 @@
+"""The test program's file, declared once: its segments and header as pydantic models, and their errors in the
+program's words (``segments[3] (sine): frequency = -1.0: must be > 0 [Hz]``).
+
+A program is a TOML file (the shipped ones in ``configs/programs/``)::
+
+    [program]
+    name = "demo"
+    home = 0.0              # m: where `stop` and a `home` segment go
+    stop_velocity = 0.01    # m/s: the velocity bound of `stop` and of `home`
+    acceleration = 0.5      # m/s^2: the acceleration bound of ramps, `home` and `stop` (and of a hold's brake)
+
+    [[segments]]            # hold for S seconds where the reference is
+    type = "hold"
+    seconds = 1.0
+    [[segments]]            # to a position at a velocity bound, smooth start and end
+    type = "ramp"
+    to = 0.01               # m
+    velocity = 0.02         # m/s (acceleration = ... overrides the program's)
+    [[segments]]            # sine | square | multisine | chirp: the parameters of hild.model.trajectories
+    type = "sine"
+    amplitude = 0.005
+    frequency = 1.0
+    cycles = 5              # or seconds = S (a chirp: seconds only, default its sweep)
+    # offset = 0.0          # m; default: where the segment starts (a ramp there is put first otherwise)
+    # blend = 0.5           # s the amplitude fades in and out (default: one period, at most a quarter)
+    [[segments]]            # a position time series, CSV `t,position` or Parquet with those columns
+    type = "drive"
+    file = "road.csv"       # relative to the program file
+    cutoff = 8.0            # Hz: the zero-phase low-pass corner of the resampling
+    [[segments]]            # a block played `count` times (nested at most MAX_NESTING deep)
+    type = "repeat"
+    count = 3
+      [[segments.segments]]
+      type = "ramp"
+      ...
+    [[segments]]            # ramp to the program's home at stop_velocity
+    type = "home"
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+#: Segments in one list (the program's, or a repeat block's).
+MAX_SEGMENTS = 64
+#: Times a repeat block may be played.
+MAX_REPEAT = 10_000
+#: Repeat blocks inside repeat blocks (1: a repeat holds no repeat).
+MAX_NESTING = 3
+#: Segments once repeats are unrolled.
+MAX_PIECES = 100_000
+#: Longest program [s] and longest single segment [s].
+MAX_TOTAL_S = 24 * 3600.0
+MAX_SEGMENT_S = 3600.0
+#: A repeat block must end within this of where it starts [m], or each repeat would walk the reference.
+REPEAT_WALK = 1e-6
+#: Shortest fade of a cyclic or drive segment [s].
+MIN_BLEND = 0.01
+#: |position| any program names [m] (the envelope check narrows it to the rig's limits).
+POSITION_BOUND = 0.5
+SEGMENT_TYPES = ("hold", "ramp", "home", "sine", "square", "multisine", "chirp", "drive", "repeat")
+
+# -- the models ----------------------------------------------------------------------------------
+
+_MODEL = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=True)
+
+
+def _key(default: Any = ..., unit: str = "", doc: str = "", **bounds: Any) -> Any:
+    return Field(default, description=doc, json_schema_extra={"unit": unit} if unit else None, **bounds)
+
+
+_POS = {"ge": -POSITION_BOUND, "le": POSITION_BOUND}
+
+
+class _Segment(BaseModel):
+    model_config = _MODEL
+
+
+class HoldSegment(_Segment):
+    type: Literal["hold"]
+    seconds: float = _key(unit="s", doc="how long the reference rests", gt=0.0, le=MAX_SEGMENT_S)
+
+
+class RampSegment(_Segment):
+    type: Literal["ramp"]
+    to: float = _key(unit="m", doc="the position ramped to", **_POS)
+    velocity: float = _key(unit="m/s", doc="velocity bound", gt=0.0, le=2.0)
+    acceleration: float | None = _key(
+        None, unit="m/s^2", doc="acceleration bound (default: the program's)", gt=0.0, le=100.0
+    )
+
+
+class HomeSegment(_Segment):
+    type: Literal["home"]
+    velocity: float | None = _key(
+        None, unit="m/s", doc="velocity bound (default: program.stop_velocity)", gt=0.0, le=2.0
+    )
+
+
+class _Cyclic(_Segment):
+    cycles: int | None = _key(None, unit="cycles", doc="how many periods", ge=1, le=1_000_000)
+    seconds: float | None = _key(None, unit="s", doc="how long", gt=0.0, le=MAX_SEGMENT_S)
+    offset: float | None = _key(None, unit="m", doc="centre (default: where the segment starts)", **_POS)
+    blend: float | None = _key(None, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
+
+    @model_validator(mode="after")
+    def _one_length(self) -> _Cyclic:
+        if (self.cycles is None) == (self.seconds is None):
+            raise ValueError("give cycles or seconds (exactly one)")
+        return self
+
+
+class SineSegment(_Cyclic):
+    type: Literal["sine"]
+    amplitude: float = _key(unit="m", doc="amplitude", **_POS)
+    frequency: float = _key(unit="Hz", doc="frequency", gt=0.0, le=100.0)
+
+
+class SquareSegment(_Cyclic):
+    type: Literal["square"]
+    amplitude: float = _key(unit="m", doc="amplitude", **_POS)
+    frequency: float = _key(unit="Hz", doc="frequency", gt=0.0, le=100.0)
+    prefilter: float = _key(20.0, unit="rad/s", doc="pole of the 4th-order prefilter", gt=0.0, le=2000.0)
+
+
+_Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
+class MultiSineSegment(_Cyclic):
+    type: Literal["multisine"]
+    components: list[_Pair] = _key(
+        unit="[m, Hz] pairs", doc="amplitude and frequency of each sine", min_length=1, max_length=32
+    )
+
+    @model_validator(mode="after")
+    def _pairs(self) -> MultiSineSegment:
+        bad = [
+            f"components[{i}] = {[a, f]!r}"
+            for i, (a, f) in enumerate(self.components)
+            if not (abs(a) <= POSITION_BOUND and 0.0 < f <= 100.0)
+        ]
+        if bad:
+            raise ValueError(
+                ", ".join(bad) + f": expected [amplitude m in [-{POSITION_BOUND:g}, {POSITION_BOUND:g}], "
+                "frequency Hz in (0, 100]]"
+            )
+        return self
+
+
+class ChirpSegment(_Segment):
+    type: Literal["chirp"]
+    amplitude: float = _key(unit="m", doc="amplitude", **_POS)
+    f0: float = _key(unit="Hz", doc="start frequency", gt=0.0, le=100.0)
+    f1: float = _key(unit="Hz", doc="end frequency", gt=0.0, le=100.0)
+    sweep: float = _key(unit="s", doc="sweep time", gt=0.0, le=MAX_SEGMENT_S)
+    seconds: float | None = _key(None, unit="s", doc="how long (default: the sweep)", gt=0.0, le=MAX_SEGMENT_S)
+    offset: float | None = _key(None, unit="m", doc="centre (default: where the segment starts)", **_POS)
+    blend: float | None = _key(None, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
+
+    @model_validator(mode="after")
+    def _within_the_sweep(self) -> ChirpSegment:
+        # Past its sweep a chirp holds f1: the rate of its frequency drops to 0 there, a jump in acceleration.
+        if self.seconds is not None and self.seconds > self.sweep:
+            raise ValueError(
+                f"seconds = {self.seconds!r} is longer than the sweep = {self.sweep!r} s (at most the sweep)"
+            )
+        return self
+
+
+class DriveSegment(_Segment):
+    type: Literal["drive"]
+    file: str = _key(unit="path", doc="CSV (t,position) or Parquet, relative to the program file", min_length=1)
+    cutoff: float = _key(10.0, unit="Hz", doc="zero-phase low-pass corner of the resampling", gt=0.0, le=200.0)
+    offset: float | None = _key(
+        None, unit="m", doc="added to the file's positions (default: the drive starts where the segment does)", **_POS
+    )
+    blend: float = _key(0.25, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
+
+
+class RepeatSegment(_Segment):
+    type: Literal["repeat"]
+    count: int = _key(unit="times", doc="how many times the block is played", ge=1, le=MAX_REPEAT)
+    segments: list[Segment] = _key(doc="the block", min_length=1, max_length=MAX_SEGMENTS)
+
+
+Segment = Annotated[
+    HoldSegment
+    | RampSegment
+    | HomeSegment
+    | SineSegment
+    | SquareSegment
+    | MultiSineSegment
+    | ChirpSegment
+    | DriveSegment
+    | RepeatSegment,
+    Field(discriminator="type"),
+]
+RepeatSegment.model_rebuild()
+
+
+class ProgramHeader(_Segment):
+    name: str = _key(doc="the program's name", min_length=1, max_length=200)
+    description: str = _key("", doc="what it is for", max_length=2000)
+    home: float = _key(0.0, unit="m", doc="where stop and home go", **_POS)
+    stop_velocity: float = _key(0.01, unit="m/s", doc="velocity bound of stop and home", gt=0.0, le=2.0)
+    acceleration: float = _key(0.5, unit="m/s^2", doc="acceleration bound of ramps, home, stop", gt=0.0, le=100.0)
+
+
+class ProgramFile(_Segment):
+    program: ProgramHeader
+    segments: list[Segment] = _key(doc="what is played", min_length=1, max_length=MAX_SEGMENTS)
+
+
+_MODELS: dict[str, type[BaseModel]] = {
+    "hold": HoldSegment,
+    "ramp": RampSegment,
+    "home": HomeSegment,
+    "sine": SineSegment,
+    "square": SquareSegment,
+    "multisine": MultiSineSegment,
+    "chirp": ChirpSegment,
+    "drive": DriveSegment,
+    "repeat": RepeatSegment,
+}
+
+
+def _unit(model: type[BaseModel] | None, key: str) -> str:
+    if model is None or key not in model.model_fields:
+        return ""
+    extra = model.model_fields[key].json_schema_extra
+    unit = extra.get("unit") if isinstance(extra, dict) else None
+    return f" [{unit}]" if isinstance(unit, str) else ""
+
+
+def _shown_value(v: Any) -> str:
+    """A value from the file as a message shows it: a number as it is, a string cut to 40 characters, anything
+    else by its type (a table or a long array is not echoed)."""
+    if isinstance(v, bool | int | float | list | dict):
+        text = repr(v)
+        if isinstance(v, list | dict) and len(text) > 40:
+            return f"a {type(v).__name__} of {len(v)}"
+        return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} digits)"
+    if isinstance(v, str):
+        return repr(v) if len(v) <= 40 else f"{v[:40]!r}... ({len(v)} characters)"
+    return f"a {type(v).__name__}"
+
+
+def _problem(e: Any) -> str:
+    """One pydantic error as ``segments[3] (sine): frequency = -1.0: must be > 0 [Hz]``."""
+    where: list[str] = []
+    model: type[BaseModel] | None = ProgramFile
+    key = ""
+    loc = list(e["loc"])
+    i = 0
+    while i < len(loc):
+        part = loc[i]
+        if isinstance(part, int):
+            where[-1] += f"[{part}]"
+            if i + 1 < len(loc) and loc[i + 1] in _MODELS and where[-1].endswith(f"[{part}]"):
+                model = _MODELS[str(loc[i + 1])]
+                where[-1] += f" ({loc[i + 1]})"
+                i += 1
+            key = ""
+        elif part == "program" and model is ProgramFile:
+            where.append("program")
+            model = ProgramHeader
+        elif model is not None and str(part) in model.model_fields and i + 1 < len(loc):
+            where.append(str(part))
+        else:
+            key = str(part)
+            if i + 1 < len(loc) and isinstance(loc[i + 1], int):
+                key += f"[{loc[i + 1]}]"
+                i += 1
+            if i + 1 < len(loc):
+                key += "." + ".".join(str(p) for p in loc[i + 1 :])
+            break
+        i += 1
+    head = ".".join(where)
+    kind = e["type"]
+    if kind == "extra_forbidden":
+        known = ", ".join(sorted(model.model_fields)) if model is not None else ""
+        return f"{head or 'file'}: unknown key {key!r} (known keys here: {known})"
+    if kind == "missing":
+        return f"{head or 'file'}: missing key {key!r}{_unit(model, key.split('[')[0])}"
+    if kind == "union_tag_not_found":
+        return f"{head}: missing key 'type' (one of {', '.join(SEGMENT_TYPES)})"
+    if kind == "union_tag_invalid":
+        tag = (e.get("ctx") or {}).get("tag", e["input"])
+        return f"{head}: type = {tag!r}: expected one of {', '.join(SEGMENT_TYPES)}"
+    msg = str(e["msg"]).removeprefix("Value error, ").replace("Input should be", "must be")
+    value = "" if kind in ("value_error",) else f" = {_shown_value(e['input'])}"
+    if not key:
+        return f"{head}: {msg}"
+    text = f"{key}{value}: {msg}{_unit(model, key.split('[')[0])}"
+    return f"{head}: {text}" if head else text
+
