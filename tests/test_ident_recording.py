@@ -202,3 +202,27 @@ def test_from_rows_takes_the_daemons_structured_rows(rec: Recording) -> None:
     np.testing.assert_allclose(back.y, rec.y, rtol=1e-6)  # float32 telemetry
     with pytest.raises(RecordingError, match=r"no field\(s\) p2"):
         Recording.from_rows({k: rec.columns()[k] for k in ("t", "u", "y", "p1")})
+
+
+def test_a_recording_is_read_bounded_by_the_one_column_reader_of_drive_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A CSV or Parquet recording goes through hild.model.columns as a program's drive file does: the line and the
+    column of a bad value named, a line, a row count and a file size over their bounds refused before parsing."""
+    from hild.commission import recording
+
+    f = tmp_path / "r.csv"
+    head = "# source = rig\nt_s,u_V,y_m,p1_Pa,p2_Pa\n"
+    f.write_text(head + "0,0,0,1,1\n0.001,abc,0,1,1\n")
+    with pytest.raises(RecordingError, match=r"r\.csv: line 4: u_V \(field 2\) is not a number"):
+        read_recording(f)
+    f.write_text(head + "0,0,0,1,1\n" + "," * 100_000 + "\n")
+    with pytest.raises(RecordingError, match=r"r\.csv: line 4 is longer than 4096 bytes"):
+        read_recording(f)
+    f.write_text(head + "".join(f"{k / 1000},0,0,1,1\n" for k in range(20)))
+    monkeypatch.setattr(recording, "MAX_RECORDING_ROWS", 10)
+    with pytest.raises(RecordingError, match=r"more than 10 rows \(the bound\)"):
+        read_recording(f)
+    monkeypatch.setattr(recording, "MAX_RECORDING_BYTES", 100)
+    with pytest.raises(RecordingError, match=r"more than the 100-byte bound of a recording"):
+        read_recording(f)

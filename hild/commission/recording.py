@@ -10,14 +10,15 @@ Column names are ``<signal>_<unit>``; any unit of :data:`UNITS` is accepted and 
 millimetres), so a file labelled in mm is fine, while values that do not fit the labelled unit are caught by
 :func:`hild.commission.checks.check_recording`. Readers for a candump log with a DBC (:mod:`hild.commission.candump`)
 and for a Rerun ``.rrd`` (:mod:`hild.commission.rrd`) return the same object; :func:`read_recording` dispatches on
-the suffix.
+the suffix. CSV and Parquet are read by :func:`hild.model.columns.read_columns`, the reader of a program's drive
+files: the file bounded (:data:`MAX_RECORDING_BYTES`, :data:`MAX_RECORDING_ROWS`, a CSV line :data:`MAX_LINE`),
+a bad value named by its line and column.
 """
 
 from __future__ import annotations
 
 import io
 import logging
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from hild.errors import RecordingError
+from hild.model.columns import PARQUET_SUFFIXES, read_columns
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +41,11 @@ UNITS: dict[str, dict[str, float]] = {
     "Pa": {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5},
 }
 FORMAT_TAG = "hild-recording 1"
+#: A CSV or Parquet recording: bytes, rows (an hour at 1 kHz is 3.6 million), and a CSV line (six numbers, or a
+#: ``# key = value`` line).
+MAX_RECORDING_BYTES = 1 << 30
+MAX_RECORDING_ROWS = 20_000_000
+MAX_LINE = 4096
 
 
 @dataclass
@@ -186,52 +193,23 @@ def from_columns(named: dict[str, np.ndarray], source: str, meta: dict[str, str]
     )
 
 
-def read_csv(path: str | Path) -> Recording:
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise RecordingError(f"{p}: cannot be read: {err.strerror or err}") from err
-    except UnicodeDecodeError as err:
-        raise RecordingError(f"{p}: not UTF-8 text (byte {err.start}): not a CSV recording") from err
-    meta: dict[str, str] = {}
-    lines = text.splitlines()
-    i = 0
-    while i < len(lines) and lines[i].startswith("#"):
-        key, sep, value = lines[i][1:].partition("=")
-        if sep:
-            meta[key.strip()] = value.strip()
-        i += 1
-    if i >= len(lines):
-        raise RecordingError(f"{p}: no header line (expected e.g. t_s,u_V,y_m,p1_Pa,p2_Pa)")
-    names = [c.strip() for c in lines[i].split(",")]
-    try:
-        with warnings.catch_warnings():  # no rows is said below, in words
-            warnings.simplefilter("ignore", UserWarning)
-            data = np.loadtxt(io.StringIO("\n".join(lines[i + 1 :])), delimiter=",", ndmin=2)
-    except ValueError as err:
-        raise RecordingError(f"{p}: a row is not {len(names)} comma-separated numbers: {err}") from err
-    if data.size == 0:
-        raise RecordingError(f"{p}: the header is there but no samples follow")
-    if data.shape[1] != len(names):
-        raise RecordingError(f"{p}: {data.shape[1]} values per row but {len(names)} column names")
+def read_columns_file(path: str | Path) -> Recording:
+    """A CSV or Parquet recording, read bounded by :func:`hild.model.columns.read_columns`."""
+    cols = read_columns(
+        path,
+        what="recording",
+        error=RecordingError,
+        max_bytes=MAX_RECORDING_BYTES,
+        max_rows=MAX_RECORDING_ROWS,
+        max_line=MAX_LINE,
+        comments=True,
+    )
+    if not cols.values or not cols.values[0].size:
+        raise RecordingError(f"{path}: the header is there but no samples follow")
+    meta = dict(cols.meta)
     meta.pop("format", None)
     meta.pop("rate_Hz", None)
-    return from_columns(dict(zip(names, data.T, strict=True)), str(p), meta)
-
-
-def read_parquet(path: str | Path) -> Recording:
-    import pyarrow.parquet as pq
-
-    p = Path(path)
-    try:
-        table = pq.read_table(str(p))
-    except (OSError, ValueError) as err:
-        raise RecordingError(f"{p}: not a readable Parquet file: {err}") from err
-    md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items() if not k.startswith(b"ARROW")}
-    md.pop("format", None)
-    md.pop("rate_Hz", None)
-    return from_columns({n: table.column(n).to_numpy() for n in table.column_names}, str(p), md)
+    return from_columns(dict(zip(cols.names, cols.values, strict=True)), str(path), meta)
 
 
 def read_recording(path: str | Path, **options: Any) -> Recording:
@@ -240,10 +218,8 @@ def read_recording(path: str | Path, **options: Any) -> Recording:
     if not p.is_file():
         raise RecordingError(f"recording {str(p)!r} does not exist")
     suffix = p.suffix.lower()
-    if suffix == ".csv":
-        return read_csv(p)
-    if suffix in (".parquet", ".pq"):
-        return read_parquet(p)
+    if suffix == ".csv" or suffix in PARQUET_SUFFIXES:
+        return read_columns_file(p)
     if suffix == ".log":
         from hild.commission.candump import read_candump
 

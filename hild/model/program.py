@@ -13,13 +13,9 @@ pure except :func:`load_program`, which reads the program file and its drive fil
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import hashlib
-import io
 import math
 import os
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +24,11 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from drivers.config_model import read_bounded, read_toml
+from drivers.config_model import read_toml
 from drivers.errors import InputFileError
 from hild import paths
 from hild.errors import ConfigError, ProgramError
+from hild.model.columns import read_columns
 from hild.model.reference import _S7_PEAK_RATE, DriveTable, ProgramReference, _Piece, _Ramp, _Rest, _Shaped
 from hild.model.segments import (
     MAX_NESTING,
@@ -54,14 +51,13 @@ MAX_DRIVE_ROWS = 1_000_000
 MAX_DRIVE_BYTES = 64 * 1024 * 1024
 MAX_DRIVE_S = 600.0
 MIN_DRIVE_ROWS = 8
-#: A line of a CSV drive file [bytes]: two numbers and a comma.
+#: A line of a CSV drive file [bytes]: two numbers and a comma (the header is 't,position').
 MAX_CSV_LINE = 256
 #: Loop-rate samples of all the drive tables of one program: each is 6 coefficients of 8 bytes (48 MB at the
 #: bound), the one part of a compiled program whose size grows with its length (the rest is a few numbers a
 #: segment), so the compiled program handed to the daemon stays under 64 MB.
 MAX_TABLE_SAMPLES = 1_000_000
 
-_LONG_LINE = re.compile(rb"[^\n]{%d}" % (MAX_CSV_LINE + 1))
 
 # -- drive files -----------------------------------------------------------------------------------------------
 
@@ -86,75 +82,19 @@ def read_drive(path: str | Path, shown: str = "") -> DriveSeries:
     Raises :class:`ProgramError` naming the file (as ``shown``, default the path), the row and what is wrong
     (a regular file of bounded size and length, finite numbers, strictly increasing time, |position| within
     :data:`POSITION_BOUND`); a message never quotes the file's text."""
-    p = Path(path)
-    name = shown or str(p)
-    try:
-        data = read_bounded(p, max_bytes=MAX_DRIVE_BYTES, what="drive file", shown=name, nofollow=True)
-    except InputFileError as err:
-        raise ProgramError(str(err)) from err
-    if p.suffix.lower() in (".parquet", ".pq"):
-        t, y = _read_parquet(data, name)
-    else:
-        t, y = _read_csv(data, name)
-    return dataclasses.replace(check_drive(t, y, name), sha256=hashlib.sha256(data).hexdigest())
-
-
-def _read_csv(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
-    long = _LONG_LINE.search(data)  # before the csv module makes a field of each of 60 million commas
-    if long is not None:
-        line = data.count(b"\n", 0, long.start()) + 1
-        raise ProgramError(f"{name}: line {line} is longer than {MAX_CSV_LINE} bytes (a row is 't,position')")
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise ProgramError(f"{name}: not UTF-8 text (at byte {err.start})") from err
-    t: list[float] = []
-    y: list[float] = []
-    try:
-        rows = csv.reader(io.StringIO(text))
-        header = [h.strip() for h in next(rows, [])]
-        if header != ["t", "position"]:
-            raise ProgramError(
-                f"{name}: line 1 is not the header 't,position' (s, m): {len(header)} field(s), not those names"
-            )
-        for n, row in enumerate(rows, start=2):
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(t) >= MAX_DRIVE_ROWS:
-                raise ProgramError(f"{name}: more than {MAX_DRIVE_ROWS} rows (the bound)")
-            if len(row) != 2:
-                raise ProgramError(f"{name}: line {n}: {len(row)} fields, expected 2 (t, position)")
-            for k, (col, out) in enumerate((("t", t), ("position", y))):
-                try:
-                    out.append(float(row[k]))
-                except ValueError as err:
-                    raise ProgramError(f"{name}: line {n}: {col} (field {k + 1}) is not a number") from err
-    except csv.Error as err:  # a NUL, an unterminated quote, a field over the csv module's limit
-        raise ProgramError(f"{name}: not CSV at line {rows.line_num}: {err}") from err
-    return np.asarray(t, dtype=float), np.asarray(y, dtype=float)
-
-
-def _read_parquet(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    try:
-        source = pa.BufferReader(data)
-        meta = pq.read_metadata(source)
-        if meta.num_rows > MAX_DRIVE_ROWS:
-            raise ProgramError(f"{name}: {meta.num_rows} rows, above the bound {MAX_DRIVE_ROWS}")
-        table = pq.read_table(pa.BufferReader(data), columns=["t", "position"])
-    except ProgramError:
-        raise
-    except (OSError, KeyError, pa.ArrowException) as err:
-        raise ProgramError(f"{name}: not a Parquet file with columns t and position ({type(err).__name__})") from err
-    try:
-        return (
-            np.asarray(table.column("t").to_numpy(), dtype=float),
-            np.asarray(table.column("position").to_numpy(), dtype=float),
-        )
-    except (TypeError, ValueError, pa.ArrowException) as err:
-        raise ProgramError(f"{name}: columns t and position must be numbers ({type(err).__name__})") from err
+    name = shown or str(path)
+    cols = read_columns(
+        path,
+        what="drive file",
+        error=ProgramError,
+        max_bytes=MAX_DRIVE_BYTES,
+        max_rows=MAX_DRIVE_ROWS,
+        max_line=MAX_CSV_LINE,
+        header=("t", "position"),
+        shown=name,
+        nofollow=True,
+    )
+    return dataclasses.replace(check_drive(*cols.values, name), sha256=cols.sha256)
 
 
 def check_drive(t: np.ndarray, y: np.ndarray, source: str = "<drive>") -> DriveSeries:
