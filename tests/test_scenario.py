@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hild.errors import GainsError, ScenarioError
 from hild.model.gains import gains_to_toml, load_gains
 from hild.model.scenario import load_scenario, scenario_from_dict
-from hild.model.trajectories import FilteredSteps, MultiSine
+from hild.model.reference import ProgramReference, follow
+from hild.model.trajectories import Chirp, FilteredSteps, MultiSine, Sine, Square, Trajectory, filtered_waypoints
 
 
 def test_shipped_scenarios() -> None:
@@ -80,9 +84,79 @@ def test_user_trajectories(tmp_path: Path) -> None:
         '[trajectories.m]\ntype = "multisine"\ncomponents = [[0.001, 3.0]]\n',
     )
     s = load_scenario(str(f))
-    assert isinstance(s.trajectories["w"], FilteredSteps)
-    assert isinstance(s.trajectories["m"], MultiSine)
+    for name, kind in (("w", FilteredSteps), ("m", MultiSine)):  # a one-segment program of the trajectory
+        ref = s.trajectories[name]
+        assert isinstance(ref, ProgramReference) and len(ref.pieces) == 1 and isinstance(ref.pieces[0].ref, kind)
     assert s.trajectories["w"](1.9)[0] == pytest.approx(0.005, abs=1e-6)
+    assert (s.trajectories["w"].name, s.trajectories["m"].name) == ("steps", "multisine")
+
+
+def _bits(r: tuple[float, ...]) -> bytes:
+    return struct.pack("4d", *r)
+
+
+amp = st.floats(-0.5, 0.5)
+freq = st.floats(0.01, 100.0)
+TABLES = {
+    "sine": st.fixed_dictionaries(
+        {"amplitude": amp, "frequency": freq}, optional={"offset": st.floats(-0.4, 0.4)}
+    ).map(lambda d: (d, Sine(d["amplitude"], d["frequency"], d.get("offset", 0.0)))),
+    "square": st.fixed_dictionaries(
+        {"amplitude": amp, "frequency": freq}, optional={"prefilter": st.floats(0.5, 2000.0)}
+    ).map(lambda d: (d, Square(d["amplitude"], d["frequency"], d.get("prefilter", 20.0)))),
+    "multisine": st.lists(st.tuples(st.floats(-0.01, 0.01), freq), min_size=1, max_size=32).map(
+        lambda c: ({"components": [list(x) for x in c]}, MultiSine(tuple(c)))
+    ),
+    "chirp": st.tuples(amp, freq, freq, st.floats(0.1, 3600.0)).map(
+        lambda c: (dict(zip(("amplitude", "f0", "f1", "sweep"), c, strict=True)), Chirp(*c))
+    ),
+    "waypoints": st.lists(st.tuples(st.floats(0.0, 100.0), amp), min_size=1, max_size=20).map(
+        lambda p: ({"points": [list(x) for x in p]}, filtered_waypoints(p, 20.0))
+    ),
+}
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    case=st.sampled_from(sorted(TABLES)).flatmap(lambda k: TABLES[k].map(lambda c: (k, *c))),
+    times=st.lists(st.floats(0.0, 3600.0), min_size=1, max_size=50),
+)
+def test_a_scenario_trajectory_is_a_one_segment_program_bit_for_bit_the_plain_trajectory(
+    case: tuple[str, dict[str, object], Trajectory], times: list[float]
+) -> None:
+    """The same references as the trajectories scenarios built before they were programs: every sample, every
+    derivative, bit for bit (the offline simulation and the paper's figures follow from these)."""
+    kind, table, plain = case
+    s = scenario_from_dict({"scenario": {"name": "x", "trajectory": "t"}, "trajectories": {"t": {"type": kind, **table}}})
+    ref = s.trajectory_named("t")
+    assert isinstance(ref, ProgramReference) and (ref.peak, ref.top_frequency) == (plain.peak, plain.top_frequency)
+    for t in [0.0, *times, *(k / 1000.0 for k in range(200))]:
+        assert _bits(ref.eval(t)) == _bits(plain.eval(t)), (kind, table, t)
+    followed = follow(ref, name=ref.name, home=0.0, stop_velocity=0.01, acceleration=0.5)
+    assert followed.pieces[0].ref is ref.pieces[0].ref  # the daemon's config program: one layer, not two
+
+
+def test_the_built_in_and_shipped_trajectories_are_the_plain_ones_bit_for_bit() -> None:
+    plain = {"sine": Sine(), "square": Square(), "multisine": MultiSine(), "chirp": Chirp()}
+    for scenario in ("paper", "realistic", "faults"):
+        for name, ref in load_scenario(scenario).trajectories.items():
+            for k in range(20_000):
+                assert _bits(ref.eval(k * 1e-3)) == _bits(plain[name].eval(k * 1e-3)), (scenario, name, k)
+
+
+def test_a_trajectory_table_of_the_program_language_is_refused_where_a_scenario_cannot_play_it(tmp_path: Path) -> None:
+    base = '[scenario]\nname = "x"\n[trajectories.t]\n'
+    for extra, named in (
+        ('type = "sine"\namplitude = 0.01\nfrequency = 1.0\ncycles = 5\n', "cycles"),
+        ('type = "chirp"\namplitude = 0.01\nf0 = 1.0\nf1 = 2.0\nsweep = 5.0\nblend = 0.5\n', "blend"),
+        ('type = "square"\namplitude = 0.01\nfrequency = 1.0\noffset = 0.002\n', "offset"),
+    ):
+        with pytest.raises(ScenarioError, match=rf"{named}: a scenario's trajectory plays from t = 0 until the run"):
+            load_scenario(str(_write(tmp_path, base + extra)))
+    with pytest.raises(ScenarioError, match=r"missing key 'trajectories.t.amplitude'(.|\n)*names every parameter"):
+        load_scenario(str(_write(tmp_path, base + 'type = "sine"\nfrequency = 1.0\n')))  # no defaults any more
+    with pytest.raises(ScenarioError, match=r"trajectories.t.frequency = 200.0: out of range"):
+        load_scenario(str(_write(tmp_path, base + 'type = "sine"\namplitude = 0.01\nfrequency = 200.0\n')))
 
 
 def test_syntax_error_and_missing_file(tmp_path: Path) -> None:

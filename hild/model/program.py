@@ -29,7 +29,7 @@ from drivers.errors import InputFileError
 from hild import paths
 from hild.errors import ConfigError, ProgramError
 from hild.model.columns import read_columns
-from hild.model.reference import _S7_PEAK_RATE, DriveTable, ProgramReference, _Piece, _Ramp, _Rest, _Shaped
+from hild.model.reference import _S7_PEAK_RATE, DriveTable, ProgramReference, _Piece, _Ramp, _Rest, _Shaped, follow
 from hild.model.segments import (
     MAX_NESTING,
     MAX_PIECES,
@@ -42,7 +42,7 @@ from hild.model.segments import (
     ProgramHeader,
     _problem,
 )
-from hild.model.trajectories import Chirp, MultiSine, Sine, Square, Trajectory
+from hild.model.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
 
 #: A program file [bytes].
 MAX_PROGRAM_BYTES = 1024 * 1024
@@ -266,23 +266,21 @@ class _Compiler:
         return pieces
 
     def _cyclic(self, s: Any, off: float) -> _Piece:
-        inner: Trajectory
-        add = off
+        inner = trajectory_of(s, off)
+        add = 0.0 if s.type == "sine" else off
         if s.type == "sine":
-            inner, f, amp = Sine(s.amplitude, s.frequency, off), s.frequency, abs(s.amplitude)
-            add = 0.0
+            f, amp = s.frequency, abs(s.amplitude)
             vb, top = amp * 2.0 * math.pi * f, f
         elif s.type == "square":
-            inner, f, amp = Square(s.amplitude, s.frequency, s.prefilter), s.frequency, abs(s.amplitude)
+            f, amp = s.frequency, abs(s.amplitude)
             vb, top = 0.45 * amp * s.prefilter, s.prefilter / (2.0 * math.pi)
         elif s.type == "multisine":
-            inner = MultiSine(tuple((float(a), float(fr)) for a, fr in s.components))
             f = min(fr for _, fr in s.components)
             amp = sum(abs(a) for a, _ in s.components)
             vb = sum(abs(a) * 2.0 * math.pi * fr for a, fr in s.components)
             top = max(fr for _, fr in s.components)
         else:  # chirp
-            inner, f, amp = Chirp(s.amplitude, s.f0, s.f1, s.sweep), s.f0, abs(s.amplitude)
+            f, amp = s.f0, abs(s.amplitude)
             vb, top = amp * 2.0 * math.pi * max(s.f0, s.f1), max(s.f0, s.f1)
         cycles = getattr(s, "cycles", None)
         duration = cycles / f if cycles is not None else (s.seconds if s.seconds is not None else s.sweep)
@@ -332,6 +330,32 @@ class _Compiler:
         p.low, p.high = min(y, table.low + add) - slack, max(y, table.high + add) + slack
         p.top_frequency = s.cutoff
         return p
+
+
+def trajectory_of(s: Any, offset: float = 0.0) -> Trajectory:
+    """The plain trajectory of a sine, square, multisine, chirp or waypoints segment (a sine centred on
+    ``offset``; the others about 0), from t = 0: what a program shapes with its fades, and what a scenario's
+    trajectory plays as it is."""
+    if s.type == "sine":
+        return Sine(s.amplitude, s.frequency, offset)
+    if s.type == "square":
+        return Square(s.amplitude, s.frequency, s.prefilter)
+    if s.type == "multisine":
+        return MultiSine(tuple((float(a), float(fr)) for a, fr in s.components))
+    if s.type == "chirp":
+        return Chirp(s.amplitude, s.f0, s.f1, s.sweep)
+    return filtered_waypoints([(a, b) for a, b in s.points], s.prefilter)
+
+
+def scenario_reference(s: Any) -> ProgramReference:
+    """A scenario's ``[trajectories.NAME]`` table (a segment validated with ``context=OPEN``) as a one-segment
+    program that plays until stopped: its trajectory from t = 0, unfaded (the daemon enters it with its soft
+    start), evaluated bit for bit as the plain trajectory; home at 0, the program defaults' stop."""
+    inner = trajectory_of(s, 0.0 if s.type != "sine" or s.offset is None else s.offset)
+    h = ProgramHeader(name=inner.name)
+    ref = follow(inner, name=h.name, home=h.home, stop_velocity=h.stop_velocity, acceleration=h.acceleration)
+    ref.name = inner.name
+    return ref
 
 
 class _Refused(Exception):

@@ -373,10 +373,17 @@ class ProgramReference(Trajectory):
         self.top_frequency = max(p.top_frequency for p in self.pieces)
         self._i = 0
         self._w = -1
+        # a plain trajectory followed from t = 0 (a scenario's, the config's reference) is evaluated directly,
+        # one call (0.0 + t: what the piece's own time is, -0.0 included)
+        only = self.pieces[0]
+        one = len(self.pieces) == 1 and isinstance(only, _Follow) and only.t0 == 0.0 and self.starts[0] == 0.0
+        self._plain = only.ref if one and not warps else None
 
     # -- the loop's call ---------------------------------------------------------------------------------------
     def eval(self, t: float) -> Ref:
         if not self.warps:
+            if self._plain is not None and 0.0 <= t < self.end_s:
+                return self._plain.eval(0.0 + t)
             return self._at(t)
         s, s1, s2, s3 = self._time(t)
         r, r1, r2, r3 = self._at(s)
@@ -567,6 +574,10 @@ def follow(
 ) -> ProgramReference:
     """A plain reference (a config's ``[reference]`` trajectory) run as a one-segment program, so that ``hold``,
     ``resume`` and ``stop`` act on it as on any program: along its own path, bumplessly."""
+    if isinstance(ref, ProgramReference) and not ref.warps and len(ref.pieces) == 1:
+        only = ref.pieces[0]
+        if isinstance(only, _Follow) and only.t0 == 0.0 and ref.starts == (0.0,):
+            ref = only.ref  # a scenario's trajectory (a program of it): followed itself, not through a second layer
     piece = _Follow(ref, 0.0, duration)
     piece.label = getattr(ref, "name", name)
     piece.top_frequency = ref.top_frequency

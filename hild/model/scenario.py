@@ -15,7 +15,8 @@ File layout (all SI; every section optional except ``[scenario]``)::
     [truth]         the plant: values override the nominal model; scale = {...} multiplies
     [noise]         position [m rms], input [V rms], pressure [Pa rms per chamber]
     [load]          sine_amplitude [N], sine_frequency [Hz], steps = [[t s, F N], ...] (cumulative)
-    [trajectories.NAME]  type = sine | square | multisine | chirp | waypoints, and its parameters
+    [trajectories.NAME]  type = sine | square | multisine | chirp | waypoints, and its parameters: a segment of
+                    a test program (hild.model.segments) that plays from t = 0 until the run ends, unfaded
     [monte_carlo]   spread (relative, +-), parameters (names of PlantParams fields), seed
     [emulator]      sensor frame rates, amplifier watchdog, used by the CAN plant emulator
     [[faults]]      scripted fault injection for the emulator (kind, target, at, duration, ...)
@@ -36,12 +37,13 @@ from hild import paths
 from hild.errors import ConfigError, ScenarioError
 from hild.model.params import UNCERTAIN, ParamsTable, PlantParams, params_from_table
 from hild.model.plant import LoadProfile
-from hild.model.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
+from hild.model.program import _beside, scenario_reference
+from hild.model.segments import OPEN, TRAJECTORY_MODELS, TRAJECTORY_TYPES
+from hild.model.trajectories import Trajectory
 from hild.tables import Section, check, fail, load_toml
 
 #: The longest RK4 step of the offline plant [s]: the realistic scenario's at 1 kHz (substeps = 1).
 MAX_INTEGRATION_STEP = 1e-3
-TRAJECTORY_TYPES = ("sine", "square", "multisine", "chirp", "waypoints")
 FAULT_KINDS = (
     "drop",
     "delay",
@@ -169,55 +171,12 @@ class ScenarioFile(Section):
     faults: list[FaultSpec] = Field([], max_length=1000, description="scripted faults")
 
 
-class SineTable(Section):
-    type: Literal["sine"]
-    amplitude: float = _f(0.01, "", "m", ge=-0.5, le=0.5)
-    frequency: float = _f(1.0, "", "Hz", gt=0.0, le=1000.0)
-    offset: float = _f(0.0, "", "m", ge=-0.5, le=0.5)
-
-
-class SquareTable(Section):
-    type: Literal["square"]
-    amplitude: float = _f(0.01, "", "m", ge=-0.5, le=0.5)
-    frequency: float = _f(0.5, "", "Hz", gt=0.0, le=1000.0)
-    prefilter: float = _f(20.0, "", "rad/s", gt=0.0, le=1e5)
-
-
-class MultisineTable(Section):
-    type: Literal["multisine"]
-    components: list[Pair] = _f(
-        [[0.005, 0.5], [0.003, 1.0], [0.002, 2.0]], "[amplitude m, frequency Hz] lines", min_length=1,
-        max_length=MAX_ITEMS,
-    )  # fmt: skip
-
-
-class ChirpTable(Section):
-    type: Literal["chirp"]
-    amplitude: float = _f(0.005, "", "m", ge=-0.5, le=0.5)
-    f0: float = _f(0.1, "", "Hz", gt=0.0, le=1000.0)
-    f1: float = _f(5.0, "", "Hz", gt=0.0, le=1000.0)
-    sweep: float = _f(10.0, "", "s", gt=0.0, le=3600.0)
-
-
-class WaypointsTable(Section):
-    type: Literal["waypoints"]
-    points: list[Pair] = _f(desc="[time s, position m] waypoints", min_length=1, max_length=MAX_ITEMS)
-    prefilter: float = _f(20.0, "", "rad/s", gt=0.0, le=1e5)
-
-
-_TRAJ_MODELS: dict[str, type[Section]] = {
-    "sine": SineTable,
-    "square": SquareTable,
-    "multisine": MultisineTable,
-    "chirp": ChirpTable,
-    "waypoints": WaypointsTable,
-}
-
-DEFAULT_TRAJECTORIES: dict[str, Trajectory] = {
-    "sine": Sine(),
-    "square": Square(),
-    "multisine": MultiSine(),
-    "chirp": Chirp(),
+#: The trajectories every scenario has (a file's [trajectories.NAME] of the same name replaces one).
+DEFAULT_TRAJECTORIES: dict[str, dict[str, Any]] = {
+    "sine": {"type": "sine", "amplitude": 0.01, "frequency": 1.0},
+    "square": {"type": "square", "amplitude": 0.01, "frequency": 0.5},
+    "multisine": {"type": "multisine", "components": [[0.005, 0.5], [0.003, 1.0], [0.002, 2.0]]},
+    "chirp": {"type": "chirp", "amplitude": 0.005, "f0": 0.1, "f1": 5.0, "sweep": 10.0},
 }
 
 
@@ -281,7 +240,7 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
         v = ScenarioFile.model_validate(raw)
     except ValidationError as err:
         problems_.extend(problems(err, ScenarioFile))
-    trajectories = dict(DEFAULT_TRAJECTORIES)
+    trajectories = {name: _trajectory(name, table) for name, table in DEFAULT_TRAJECTORIES.items()}
     if not isinstance(trajectories_raw, dict):
         problems_.append("[trajectories] must be a table of [trajectories.NAME] tables")
         trajectories_raw = {}
@@ -334,13 +293,6 @@ def load_nominal_file(path: str | Path) -> PlantParams:
     return params_from_table(check(ParamsTable, raw["nominal"], str(path), "nominal"), PlantParams())
 
 
-def _beside(name: str, source: str) -> Path:
-    p = Path(name)
-    if p.is_absolute() or source.startswith("<"):
-        return p
-    return Path(source).parent / p
-
-
 def _semantic_checks(v: ScenarioFile, trajectories: dict[str, Trajectory]) -> list[str]:
     problems_ = []
     if v.scenario.trajectory not in trajectories:
@@ -356,28 +308,22 @@ def _semantic_checks(v: ScenarioFile, trajectories: dict[str, Trajectory]) -> li
 
 
 def _trajectory(name: str, table: Any) -> Trajectory:
-    """A trajectory from its table, checked by the model of its ``type``; ValueError lists the problems."""
+    """A ``[trajectories.NAME]`` table as a one-segment program (:func:`hild.model.program.scenario_reference`),
+    checked by the program's segment model of its ``type``; ValueError lists the problems."""
     where = f"trajectories.{name}"
     if not isinstance(table, dict):
         raise ValueError(f"[{where}] must be a table")
     kind = table.get("type")
-    if kind not in _TRAJ_MODELS:
+    if kind not in TRAJECTORY_MODELS:
         raise ValueError(f"{where}.type = {kind!r}: expected one of {', '.join(TRAJECTORY_TYPES)}")
-    model = _TRAJ_MODELS[kind]
+    model = TRAJECTORY_MODELS[kind]
     try:
-        t = model.model_validate(table)
+        return scenario_reference(model.model_validate(table, context=OPEN))
     except ValidationError as err:
-        raise ValueError("\n".join(problems(err, model, where))) from err
-    if isinstance(t, SineTable):
-        return Sine(t.amplitude, t.frequency, t.offset)
-    if isinstance(t, SquareTable):
-        return Square(t.amplitude, t.frequency, t.prefilter)
-    if isinstance(t, ChirpTable):
-        return Chirp(t.amplitude, t.f0, t.f1, t.sweep)
-    if isinstance(t, MultisineTable):
-        return MultiSine(tuple((a, f) for a, f in t.components))
-    assert isinstance(t, WaypointsTable)
-    return filtered_waypoints([(a, b) for a, b in t.points], t.prefilter)
+        lines = [line if where in line else f"{where}: {line}" for line in problems(err, model, where)]
+        if any(line.startswith("missing key") for line in lines):  # the form before: a default for each key
+            lines.append(f"{where}: a trajectory table names every parameter its segment of a program needs")
+        raise ValueError("\n".join(lines)) from err
 
 
 def scenario_path_names() -> list[str]:

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
 #: Segments in one list (the program's, or a repeat block's).
 MAX_SEGMENTS = 64
@@ -61,6 +61,11 @@ MIN_BLEND = 0.01
 #: |position| any program names [m] (the envelope check narrows it to the rig's limits).
 POSITION_BOUND = 0.5
 SEGMENT_TYPES = ("hold", "ramp", "home", "sine", "square", "multisine", "chirp", "drive", "repeat")
+#: The segments a scenario's ``[trajectories.NAME]`` table may be (validated with ``context=OPEN``), and the most
+#: waypoints one holds.
+TRAJECTORY_TYPES = ("sine", "square", "multisine", "chirp", "waypoints")
+OPEN = {"open": True}
+MAX_WAYPOINTS = 100_000
 
 # -- the models ----------------------------------------------------------------------------------
 
@@ -106,10 +111,27 @@ class _Cyclic(_Segment):
     blend: float | None = _key(None, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
 
     @model_validator(mode="after")
-    def _one_length(self) -> _Cyclic:
+    def _one_length(self, info: ValidationInfo) -> _Cyclic:
+        if _open(self, info):
+            return self
         if (self.cycles is None) == (self.seconds is None):
             raise ValueError("give cycles or seconds (exactly one)")
         return self
+
+
+def _open(s: BaseModel, info: ValidationInfo) -> bool:
+    """Validated as a scenario's trajectory (``context=OPEN``): the segment plays from t = 0 until the run ends,
+    unfaded, so it has no length or fade (and only a sine an offset); ValueError naming what was given."""
+    if not (info.context or {}).get("open"):
+        return False
+    keys = ("cycles", "seconds", "blend") + (() if getattr(s, "type", "") == "sine" else ("offset",))
+    given = [k for k in keys if getattr(s, k, None) is not None]
+    if given:
+        raise ValueError(
+            f"{', '.join(given)}: a scenario's trajectory plays from t = 0 until the run ends, unfaded "
+            "(no cycles, seconds or blend; an offset only for a sine)"
+        )
+    return True
 
 
 class SineSegment(_Cyclic):
@@ -160,13 +182,32 @@ class ChirpSegment(_Segment):
     blend: float | None = _key(None, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
 
     @model_validator(mode="after")
-    def _within_the_sweep(self) -> ChirpSegment:
+    def _within_the_sweep(self, info: ValidationInfo) -> ChirpSegment:
+        _open(self, info)
         # Past its sweep a chirp holds f1: the rate of its frequency drops to 0 there, a jump in acceleration.
         if self.seconds is not None and self.seconds > self.sweep:
             raise ValueError(
                 f"seconds = {self.seconds!r} is longer than the sweep = {self.sweep!r} s (at most the sweep)"
             )
         return self
+
+
+class WaypointsSegment(_Segment):
+    """Each (time, position) waypoint held from its time on, through the prefilter: a scenario's trajectory only."""
+
+    type: Literal["waypoints"]
+    points: list[_Pair] = _key(doc="[time s, position m] waypoints", min_length=1, max_length=MAX_WAYPOINTS)
+    prefilter: float = _key(20.0, unit="rad/s", doc="pole of the 4th-order prefilter", gt=0.0, le=2000.0)
+
+
+#: A scenario's trajectory tables by their type.
+TRAJECTORY_MODELS: dict[str, type[_Segment]] = {
+    "sine": SineSegment,
+    "square": SquareSegment,
+    "multisine": MultiSineSegment,
+    "chirp": ChirpSegment,
+    "waypoints": WaypointsSegment,
+}
 
 
 class DriveSegment(_Segment):
