@@ -321,3 +321,32 @@ def test_hild_sim_plays_a_program_named_by_path_on_its_own_command_line_from_tha
     (d / "q.toml").write_text(HEAD + '[[segments]]\ntype = "drive"\nfile = "../elsewhere.csv"\n')
     assert hild(["sim", "--program", str(d / "q.toml")]) == 2
     assert "outside the drive folder" in capsys.readouterr().err
+
+
+def test_hostile_parquet_drive_files_are_refused_by_the_column_reader(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The Parquet side of the one column reader (hild.model.columns): garbage, a missing column, text values and
+    more rows than the bound are each refused naming the file, the row bound checked from the metadata first."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from hild.model import program
+
+    t = np.arange(20) / 100.0
+    (tmp_path / "garbage.parquet").write_bytes(os.urandom(3000))
+    pq.write_table(pa.table({"t": t}), tmp_path / "one.parquet")
+    pq.write_table(pa.table({"t": t, "position": [SECRET] * 20}), tmp_path / "text.parquet")
+    pq.write_table(pa.table({"t": t, "position": 0.001 * t}), tmp_path / "long.parquet")
+    monkeypatch.setattr(program, "MAX_DRIVE_ROWS", 10)
+    for name, expected in (
+        ("garbage.parquet", "not a readable Parquet file with columns t and position"),
+        ("one.parquet", "20 rows, above the bound 10"),
+        ("text.parquet", "20 rows, above the bound 10"),
+        ("long.parquet", "20 rows, above the bound 10"),
+    ):
+        with pytest.raises(ProgramError) as err:
+            read_drive(tmp_path / name, shown=name)
+        assert str(err.value).startswith(f"{name}: ") and expected in str(err.value) and "SECRET" not in str(err.value)
+    monkeypatch.setattr(program, "MAX_DRIVE_ROWS", 1000)
+    for name, expected in (("one.parquet", "not a readable Parquet file"), ("text.parquet", "must be numbers")):
+        with pytest.raises(ProgramError, match=expected):
+            read_drive(tmp_path / name, shown=name)

@@ -152,12 +152,12 @@ def _parquet(
 
     wanted = f" with columns {' and '.join(header)}" if header else ""
     try:
-        meta = pq.read_metadata(pa.BufferReader(data))
-        if meta.num_rows > max_rows:
-            raise error(f"{name}: {meta.num_rows} rows, above the bound {max_rows}")
-        table = pq.read_table(pa.BufferReader(data), columns=list(header) if header else None)
+        rows = pq.read_metadata(pa.BufferReader(data)).num_rows
+        table = None if rows > max_rows else pq.read_table(pa.BufferReader(data), columns=header and list(header))
     except (OSError, KeyError, ValueError, pa.ArrowException) as err:
         raise error(f"{name}: not a readable Parquet file{wanted} ({type(err).__name__})") from err
+    if table is None:
+        raise error(f"{name}: {rows} rows, above the bound {max_rows}")
     try:
         values = tuple(np.asarray(table.column(c).to_numpy(), dtype=float) for c in table.column_names)
     except (TypeError, ValueError, pa.ArrowException) as err:

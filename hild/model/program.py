@@ -268,20 +268,13 @@ class _Compiler:
     def _cyclic(self, s: Any, off: float) -> _Piece:
         inner = trajectory_of(s, off)
         add = 0.0 if s.type == "sine" else off
-        if s.type == "sine":
-            f, amp = s.frequency, abs(s.amplitude)
-            vb, top = amp * 2.0 * math.pi * f, f
-        elif s.type == "square":
-            f, amp = s.frequency, abs(s.amplitude)
-            vb, top = 0.45 * amp * s.prefilter, s.prefilter / (2.0 * math.pi)
-        elif s.type == "multisine":
+        amp, top = abs(s.amplitude) if s.type == "sine" else inner.peak, inner.top_frequency
+        if s.type == "multisine":
             f = min(fr for _, fr in s.components)
-            amp = sum(abs(a) for a, _ in s.components)
             vb = sum(abs(a) * 2.0 * math.pi * fr for a, fr in s.components)
-            top = max(fr for _, fr in s.components)
-        else:  # chirp
-            f, amp = s.f0, abs(s.amplitude)
-            vb, top = amp * 2.0 * math.pi * max(s.f0, s.f1), max(s.f0, s.f1)
+        else:  # a sine's velocity peak; a square's through the prefilter; a chirp's at its top frequency
+            f = s.f0 if s.type == "chirp" else s.frequency
+            vb = 0.45 * amp * s.prefilter if s.type == "square" else amp * 2.0 * math.pi * top
         cycles = getattr(s, "cycles", None)
         duration = cycles / f if cycles is not None else (s.seconds if s.seconds is not None else s.sweep)
         if duration > MAX_SEGMENT_S:

@@ -10,12 +10,9 @@ brake, a cyclic or drive segment shaped by its fade, a plain trajectory followed
     p = ref.progress(t)       # Progress: segment i of N, its name, cycles done of N, seconds left
     ref.done(t)               # the program (or the stop) has ended and the reference rests: READY again
 
-Continuity: every segment starts where the previous one ended, at rest, so position, velocity, acceleration and
-jerk are continuous at every boundary: a ramp's velocity rises and falls along a 7th-order smoothstep (bounded
-acceleration); a cyclic or drive segment's excursion from its start fades in and out over ``blend`` seconds
-with the same 7th-order window; a brake (``stop``) is a quintic Hermite of the velocity from the reference's
-(v, a, j) to rest. ``hold``/``resume`` warp program time with the window, so the reference never leaves the
-checked path. Start after a stop is bumpless: compile again from the rest position.
+Every piece starts where the previous one ended, at rest, with position and its first three derivatives
+continuous; ``hold``/``resume`` warp program time with the 7th-order window, so the reference never leaves the
+checked path (docs/control.md, "Test programs").
 
 ``eval`` keeps a cursor into the segment list (and into the list of holds): not for use from two threads.
 Per call it allocates the returned tuple and, in cyclic and drive segments, the inner trajectory's tuple.

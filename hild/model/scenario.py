@@ -324,7 +324,3 @@ def _trajectory(name: str, table: Any) -> Trajectory:
         if any(line.startswith("missing key") for line in lines):  # the form before: a default for each key
             lines.append(f"{where}: a trajectory table names every parameter its segment of a program needs")
         raise ValueError("\n".join(lines)) from err
-
-
-def scenario_path_names() -> list[str]:
-    return sorted(p.stem for p in (paths.config_dir() / "scenarios").glob("*.toml"))

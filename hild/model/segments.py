@@ -39,7 +39,7 @@ A program is a TOML file (the shipped ones in ``configs/programs/``)::
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
@@ -60,7 +60,6 @@ REPEAT_WALK = 1e-6
 MIN_BLEND = 0.01
 #: |position| any program names [m] (the envelope check narrows it to the rig's limits).
 POSITION_BOUND = 0.5
-SEGMENT_TYPES = ("hold", "ramp", "home", "sine", "square", "multisine", "chirp", "drive", "repeat")
 #: The segments a scenario's ``[trajectories.NAME]`` table may be (validated with ``context=OPEN``), and the most
 #: waypoints one holds.
 TRAJECTORY_TYPES = ("sine", "square", "multisine", "chirp", "waypoints")
@@ -200,14 +199,6 @@ class WaypointsSegment(_Segment):
     prefilter: float = _key(20.0, unit="rad/s", doc="pole of the 4th-order prefilter", gt=0.0, le=2000.0)
 
 
-#: A scenario's trajectory tables by their type.
-TRAJECTORY_MODELS: dict[str, type[_Segment]] = {
-    "sine": SineSegment,
-    "square": SquareSegment,
-    "multisine": MultiSineSegment,
-    "chirp": ChirpSegment,
-    "waypoints": WaypointsSegment,
-}
 
 
 class DriveSegment(_Segment):
@@ -254,17 +245,13 @@ class ProgramFile(_Segment):
     segments: list[Segment] = _key(doc="what is played", min_length=1, max_length=MAX_SEGMENTS)
 
 
-_MODELS: dict[str, type[BaseModel]] = {
-    "hold": HoldSegment,
-    "ramp": RampSegment,
-    "home": HomeSegment,
-    "sine": SineSegment,
-    "square": SquareSegment,
-    "multisine": MultiSineSegment,
-    "chirp": ChirpSegment,
-    "drive": DriveSegment,
-    "repeat": RepeatSegment,
+#: Each segment model by its ``type`` (from the union), and the types in the union's order.
+_MODELS: dict[str, type[_Segment]] = {
+    get_args(m.model_fields["type"].annotation)[0]: m for m in get_args(get_args(Segment)[0])
 }
+SEGMENT_TYPES = tuple(_MODELS)
+#: A scenario's trajectory tables by their type.
+TRAJECTORY_MODELS = {k: m for k, m in {**_MODELS, "waypoints": WaypointsSegment}.items() if k in TRAJECTORY_TYPES}
 
 
 def _unit(model: type[BaseModel] | None, key: str) -> str:
