@@ -2,7 +2,7 @@
 
 Pure (no IO): used by ``hild excite`` (through :mod:`hild.commission.limits` and
 :mod:`hild.commission.safety`, which re-export and call these) and by test programs
-(:mod:`hild.model.program`) before they are armed.
+(:mod:`hild.model.program_check`) before they are armed.
 
 Closed loop, the reference is assumed tracked exactly and the nominal model gives what that takes (eq. 3-4)::
 

@@ -265,18 +265,3 @@ class SoftStart(Trajectory):
             w2 * d + 2.0 * w1 * r1 + w * r2,
             w3 * d + 3.0 * w2 * r1 + 3.0 * w1 * r2 + w * r3,
         )
-
-
-@dataclass(frozen=True)
-class Hold(Trajectory):
-    """Hold a fixed position (a rig at rest under control)."""
-
-    position: float = 0.0
-    name = "hold"
-
-    @property
-    def peak(self) -> float:  # type: ignore[override]
-        return abs(self.position)
-
-    def eval(self, t: float) -> Ref:
-        return self.position, 0.0, 0.0, 0.0
