@@ -43,6 +43,7 @@ from hild.model.segments import (
     _problem,
 )
 from hild.model.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
+from hild.tables import fail
 
 #: A program file [bytes].
 MAX_PROGRAM_BYTES = 1024 * 1024
@@ -121,7 +122,7 @@ def check_drive(t: np.ndarray, y: np.ndarray, source: str = "<drive>") -> DriveS
             i = int(np.argmax(big))
             problems.append(f"position: {y[i]!r} m at row {i} is beyond +-{POSITION_BOUND:g} m (is it in mm?)")
     if problems:
-        raise ProgramError(f"{source}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
+        raise fail(source, problems, ProgramError)
     return DriveSeries(t.copy(), y.copy(), source)
 
 
@@ -154,7 +155,7 @@ class Program:
         c = _Compiler(self, rate)
         c.emit(self.segments, y0, "", 0, top=True)
         if c.problems:
-            raise ProgramError(f"{self.source}: " + ("\n  " if len(c.problems) > 1 else "") + "\n  ".join(c.problems))
+            raise fail(self.source, c.problems, ProgramError)
         if not c.pieces:
             c.add(_Rest(y0, 0.0), 0, "segments[0]")
         h = self.header
@@ -389,8 +390,7 @@ def program_from_dict(
     try:
         model = ProgramFile.model_validate(raw)
     except ValidationError as err:
-        lines = [_problem(e) for e in err.errors(include_url=False)]
-        raise ProgramError(f"{shown}: " + ("\n  " if len(lines) > 1 else "") + "\n  ".join(lines)) from err
+        raise fail(shown, [_problem(e) for e in err.errors(include_url=False)], ProgramError) from err
     problems = _nesting(model.segments, "", 0)
     have = dict(drives or {})
     for name in sorted(set(_drive_files(model.segments))):
@@ -407,7 +407,7 @@ def program_from_dict(
             msg = str(err).removeprefix(f"{name}: ")
             problems.append(msg if msg.startswith(f"drive file {name!r}") else f"drive file {name!r}: {msg}")
     if problems:
-        raise ProgramError(f"{shown}: " + ("\n  " if len(problems) > 1 else "") + "\n  ".join(problems))
+        raise fail(shown, problems, ProgramError)
     return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source)
 
 

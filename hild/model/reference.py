@@ -21,6 +21,7 @@ Per call it allocates the returned tuple and, in cyclic and drive segments, the 
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from array import array
 from collections.abc import Callable, Sequence
@@ -295,16 +296,8 @@ class Progress:
     done: bool = False
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "segment": self.index + 1,
-            "segments": self.count,
-            "name": self.name,
-            "cycles_done": self.cycles_done,
-            "cycles": self.cycles,
-            "seconds_left": self.seconds_left,
-            "held": self.held,
-            "done": self.done,
-        }
+        rest = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("index", "count")}
+        return {"segment": self.index + 1, "segments": self.count, **rest}
 
 
 @dataclass(frozen=True)
@@ -475,17 +468,8 @@ class ProgramReference(Trajectory):
         )
 
     def _with(self, **changes: Any) -> ProgramReference:
-        kw: dict[str, Any] = {
-            "program": self.program,
-            "count": self.count,
-            "home": self.home,
-            "stop_velocity": self.stop_velocity,
-            "acceleration": self.acceleration,
-            "warps": self.warps,
-            "stopping": self.stopping,
-        }
-        kw.update(changes)
-        return ProgramReference(self.pieces, self.starts, **kw)
+        keys = ("program", "count", "home", "stop_velocity", "acceleration", "warps", "stopping")
+        return ProgramReference(self.pieces, self.starts, **{k: getattr(self, k) for k in keys} | changes)
 
     # -- what it is, and where it is ---------------------------------------------------------------------------
     @property
