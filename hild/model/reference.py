@@ -450,22 +450,12 @@ class ProgramReference(Trajectory):
         Without ``state`` the brake is this program's own hold (on the checked path: program time slows to a
         stop); with ``state`` (the position and its first three derivatives of a reference from elsewhere) it is a
         quintic Hermite of the velocity from there (:func:`stop_reference`)."""
+        kw = {k: getattr(self, k) for k in ("home", "stop_velocity", "acceleration", "program", "count")}
         if state is None:
             held = self.hold_at(t_now)
             t_rest = max(t_now, held.warps[-1].end)
-            brake = _Follow(held, t_now, t_rest - t_now)
-            return _stop_pieces(
-                t_now, brake, self.home, self.stop_velocity, self.acceleration, self.program, self.count
-            )
-        return stop_reference(
-            t_now,
-            state,
-            home=self.home,
-            stop_velocity=self.stop_velocity,
-            acceleration=self.acceleration,
-            program=self.program,
-            count=self.count,
-        )
+            return _stop_pieces(t_now, _Follow(held, t_now, t_rest - t_now), **kw)
+        return stop_reference(t_now, state, **kw)
 
     def _with(self, **changes: Any) -> ProgramReference:
         keys = ("program", "count", "home", "stop_velocity", "acceleration", "warps", "stopping")
