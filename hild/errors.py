@@ -58,6 +58,12 @@ class ProgramLimitError(ExcitationError, ConfigError):
     ``ConfigError`` too: ``hild sim --program`` exits 2)."""
 
 
+class CompensationError(ConfigError):
+    """A peak/valley detector or compensator was configured with something it cannot work with (a non-finite
+    target, an amplitude <= 0, inverted bounds, a gain out of range, a wrong type): the key, the value and the
+    limit are named, and nothing is built."""
+
+
 class OutputError(HildError):
     """An output (a report, a recording, a model file) could not be written after the work was done: a full disk,
     a failing device. The work itself has ended as it would have (a daemon run with the valve null); the message
