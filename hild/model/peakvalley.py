@@ -74,8 +74,8 @@ class _Channel:
     0.01 is ~1e-15)."""
 
     __slots__ = (
-        "band", "h", "n_avg", "size", "buf_y", "buf_t", "acc", "k", "dir", "hi", "hi_i", "lo", "lo_i",
-        "value", "instant",
+        "band", "h", "n_avg", "size", "buf_y", "buf_t", "acc", "k", "dir", "hi", "hi_i", "hi_t", "lo", "lo_i",
+        "lo_t", "value", "instant",
     )  # fmt: skip
 
     def __init__(self, band: float, fit: int) -> None:
@@ -91,7 +91,7 @@ class _Channel:
         self.k = -1
         self.acc = 0.0
         self.dir = 0
-        self.hi = self.lo = math.nan
+        self.hi = self.lo = self.hi_t = self.lo_t = math.nan
         self.hi_i = self.lo_i = 0
         self.value = self.instant = math.nan
 
@@ -102,6 +102,11 @@ class _Channel:
         size = self.size
         self.buf_y[k % size] = y
         self.buf_t[k % size] = t
+        if k == 0:
+            # The start is the reference of the first excursion (not a turning point, and not an average yet).
+            self.hi = self.lo = y
+            self.hi_i = self.lo_i = 0
+            self.hi_t = self.lo_t = t
         if self.h:
             self.acc += y
             n = self.n_avg
@@ -111,49 +116,49 @@ class _Channel:
                 return 0
             y = self.acc / n
             k -= self.h  # the average is centred h samples back
+            t = self.buf_t[k % size]
         d = self.dir
         band = self.band
         if d > 0:
             if y > self.hi:
-                self.hi, self.hi_i = y, k
+                self.hi, self.hi_i, self.hi_t = y, k, t
             elif y <= self.hi - band:
-                self._report(1, self.hi_i)
+                self._report(1, self.hi_i, self.hi, self.hi_t)
                 self.dir = -1
-                self.lo, self.lo_i = y, k
+                self.lo, self.lo_i, self.lo_t = y, k, t
                 return 1
         elif d < 0:
             if y < self.lo:
-                self.lo, self.lo_i = y, k
+                self.lo, self.lo_i, self.lo_t = y, k, t
             elif y >= self.lo + band:
-                self._report(-1, self.lo_i)
+                self._report(-1, self.lo_i, self.lo, self.lo_t)
                 self.dir = 1
-                self.hi, self.hi_i = y, k
+                self.hi, self.hi_i, self.hi_t = y, k, t
                 return -1
-        elif self.hi != self.hi:
-            self.hi = self.lo = y
-            self.hi_i = self.lo_i = k
-        else:
-            # No direction yet: the start is not a turning point; the first excursion of a band sets one.
+        elif k > 0:
+            # No direction yet: the start is not a turning point; the first excursion of a band from it sets one.
             if y > self.hi:
-                self.hi, self.hi_i = y, k
+                self.hi, self.hi_i, self.hi_t = y, k, t
             if y < self.lo:
-                self.lo, self.lo_i = y, k
+                self.lo, self.lo_i, self.lo_t = y, k, t
             if y >= self.lo + band:
                 self.dir = 1
             elif y <= self.hi - band:
                 self.dir = -1
         return 0
 
-    def _report(self, kind: int, i0: int) -> None:
-        """The extreme around sample ``i0``: the raw sample without a fit, else the vertex of the least-squares
-        parabola through the window around it (its value at i0 when it opens the wrong way or puts its vertex
-        outside the window)."""
-        size, by, bt = self.size, self.buf_y, self.buf_t
-        y0 = by[i0 % size]
-        self.value, self.instant = y0, bt[i0 % size]
+    def _report(self, kind: int, i0: int, extreme: float, t0: float) -> None:
+        """The extreme ``extreme`` at sample ``i0``, time ``t0``: as it is without a fit, else the vertex of the
+        least-squares parabola through the raw samples of the window around it (the fit's value at i0 when it
+        opens the wrong way or puts its vertex outside the window; the average itself when the buffer no longer
+        holds sample i0)."""
+        self.value, self.instant = extreme, t0
         h = self.h
-        if not h:
+        size, by, bt = self.size, self.buf_y, self.buf_t
+        if not h or i0 < self.k - size + 1:
             return
+        y0 = by[i0 % size]
+        self.value = y0
         first = max(i0 - h, self.k - size + 1, 0)
         last = min(i0 + h, self.k)
         s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
@@ -389,18 +394,19 @@ class PeakValleyCompensator:
 
 
 class CompensatedSine(Trajectory):
-    """``mean + amplitude sin(2 pi f t)``, with a new mean and amplitude (:meth:`retarget`) blended in over one
-    period by the 7th-order smoothstep from the values the reference has at that instant."""
+    """``mean + amplitude sin(2 pi f t)``, with a new mean and amplitude (:meth:`retarget`) blended in over
+    ``blend`` periods by the 7th-order smoothstep from the values the reference has at that instant (a shorter
+    blend is less delay in the compensation loop, a longer one a gentler change of the reference's derivatives)."""
 
     name = "compensated-sine"
 
-    def __init__(self, amplitude: float, frequency: float, mean: float = 0.0) -> None:
+    def __init__(self, amplitude: float, frequency: float, mean: float = 0.0, blend: float = 0.5) -> None:
         owner = "compensated sine"
         a = _number(owner, "amplitude", amplitude, 0.0, MAX_VALUE, lo_open=True, hi_open=False)
         self.frequency = _number(owner, "frequency", frequency, 0.0, 1e4, lo_open=True, hi_open=False)
         m = _number(owner, "mean", mean, -MAX_VALUE, MAX_VALUE, lo_open=False, hi_open=False)
         self._w = TWO_PI * self.frequency
-        self._period = 1.0 / self.frequency
+        self._period = _number(owner, "blend", blend, 0.0, 10.0, lo_open=True, hi_open=False) / self.frequency
         self._a0 = self._a1 = a
         self._m0 = self._m1 = m
         self._t0 = -math.inf
@@ -412,7 +418,7 @@ class CompensatedSine(Trajectory):
         return _smoothstep7(x)
 
     def retarget(self, t: float, mean: float, amplitude: float) -> None:
-        """From ``t`` on, blend to ``mean`` and ``amplitude`` over one period (from where the blend is at t)."""
+        """From ``t`` on, blend to ``mean`` and ``amplitude`` (from where the blend is at t)."""
         w = self._blend(t)[0]
         self._a0 = self._a0 + w * (self._a1 - self._a0)
         self._m0 = self._m0 + w * (self._m1 - self._m0)
