@@ -134,36 +134,49 @@ def settled_at(errors: Sequence[float], band_pct: float = BAND * 100) -> int | N
     return None
 
 
-def cost_ratio(rounds: int = 200, calls: int = 200) -> dict[str, float]:
-    """ns per sample of ``detector.update`` (+ ``compensator.update`` once per cycle, 100 samples a cycle)
-    against a bare call of a function of the same arity; interleaved rounds, medians."""
+def cost_ratio(rounds: int = 200, calls: int = 200, scenario: Scenario | None = None) -> dict[str, float]:
+    """ns per sample of ``detector.update`` with a reference (+ ``compensator.update`` once per cycle, 100 samples
+    a cycle, fit window 21 samples) against a bare call of a function of the same arity, and, for scale, against
+    one PID step; interleaved rounds (order rotating), medians."""
     det = PeakValleyDetector(1e-4, fit=10)
     comp = PeakValleyCompensator(1e-3, -1e-3, lower=-0.02, upper=0.02)
+    sc = scenario if scenario is not None else load_scenario("realistic")
+    pid = build_controller("pid", load_gains("tuned"), sc, sc.rate)
+    pid.reset(0.0, 0.0)
     ys = [1e-3 * math.sin(2.0 * math.pi * i / 100.0) for i in range(rounds * calls)]
 
     def bare(t: float, y: float, r: float) -> bool:
         return False
 
+    def pvc(chunk: list[float]) -> None:
+        up, cu = det.update, comp.update
+        for i, y in enumerate(chunk):
+            if up(i * 1e-3, y, y):
+                cu(det.peak, det.valley)
+
+    def base(chunk: list[float]) -> None:
+        for i, y in enumerate(chunk):
+            if bare(i * 1e-3, y, y):
+                pass
+
+    def ctl(chunk: list[float]) -> None:
+        step = pid.step
+        for i, y in enumerate(chunk):
+            if step(y, 0.0, y, 0.0, 0.0, i * 0.0):
+                pass
+
     clock = time.perf_counter_ns
-    pv_ns: list[float] = []
-    bare_ns: list[float] = []
+    kinds = (pvc, base, ctl)
+    ns: list[list[float]] = [[], [], []]
     for r in range(rounds):
         chunk = ys[r * calls : (r + 1) * calls]
-        for which in ((0, 1) if r % 2 == 0 else (1, 0)):
+        for j in range(3):
+            which = (r + j) % 3
             t0 = clock()
-            if which == 0:
-                up, cu = det.update, comp.update
-                for i, y in enumerate(chunk):
-                    if up(i * 1e-3, y, y):
-                        cu(det.peak, det.valley)
-                pv_ns.append((clock() - t0) / calls)
-            else:
-                for i, y in enumerate(chunk):
-                    if bare(i * 1e-3, y, y):
-                        pass
-                bare_ns.append((clock() - t0) / calls)
-    pv, b = statistics.median(pv_ns), statistics.median(bare_ns)
-    return {"pvc_ns": pv, "bare_ns": b, "ratio": pv / b}
+            kinds[which](chunk)
+            ns[which].append((clock() - t0) / calls)
+    pv, b, c = (statistics.median(x) for x in ns)
+    return {"pvc_ns": pv, "bare_ns": b, "pid_ns": c, "ratio": pv / b, "ratio_pid": pv / c}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -185,7 +198,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("0.5 %; back: cycles after the step until every later one is; bias / std: mean signed peak error and its")
     print("spread over the cycles after 20 (before the step)")
     print()
-    print("| controller | f Hz | a mm | PVC | " + " | ".join(f"c{c}" for c in shown) + " | settled | back | bias / std |")
+    head = " | ".join(f"c{c}" for c in shown)
+    print(f"| controller | f Hz | a mm | PVC | {head} | settled | back | bias / std |")
     print("|---|---|---|---|" + "---|" * len(shown) + "---|---|---|")
     runs: list[tuple[str, float, float, str, Run]] = []
     for name, f, a, factor in CASES:
@@ -219,11 +233,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             pk, vl = r.peak_err[lo - 1 : hi], r.valley_err[lo - 1 : hi]
             cells.append(f"{statistics.mean(pk):+.2f}/{statistics.mean(vl):+.2f}" if pk else "-")
         print(f"| {name} | {f:g} | {a * 1e3:g} | {pvc} | " + " | ".join(cells) + " |")
-    c = cost_ratio(rounds=args.rounds)
+    c = cost_ratio(rounds=args.rounds, scenario=sc)
     print()
     print(
         f"per sample: detector + compensator {c['pvc_ns']:.0f} ns, bare call {c['bare_ns']:.0f} ns, "
-        f"ratio {c['ratio']:.2f} (median of {args.rounds} interleaved rounds of 200 samples)"
+        f"ratio {c['ratio']:.2f}; against one PID step ({c['pid_ns']:.0f} ns) {c['ratio_pid']:.2f} "
+        f"(medians of {args.rounds} interleaved rounds of 200 samples)"
     )
     return 0
 

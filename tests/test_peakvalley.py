@@ -365,7 +365,9 @@ def noise_free() -> object:
     return dataclasses.replace(load_scenario("realistic"), noise=Noise())
 
 
-@pytest.mark.parametrize(("controller", "f", "a", "factor"), [("pid", 10.0, 1e-3, 2.0), ("eso-bsmc", 20.0, 2.5e-4, 2.0)])
+@pytest.mark.parametrize(
+    ("controller", "f", "a", "factor"), [("pid", 10.0, 1e-3, 2.0), ("eso-bsmc", 20.0, 2.5e-4, 2.0)]
+)
 def test_compensation_brings_the_peaks_within_half_a_percent(
     noise_free: object, controller: str, f: float, a: float, factor: float
 ) -> None:

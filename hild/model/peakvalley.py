@@ -57,7 +57,9 @@ def _number(owner: str, key: str, value: object, lo: float, hi: float, *, lo_ope
 
 def _count(owner: str, key: str, value: object, lo: int, hi: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise CompensationError(f"{owner}: {key} = {value!r} ({type(value).__name__}): expected an integer in [{lo}, {hi}]")
+        raise CompensationError(
+            f"{owner}: {key} = {value!r} ({type(value).__name__}): expected an integer in [{lo}, {hi}]"
+        )
     if not lo <= value <= hi:
         raise CompensationError(f"{owner}: {key} = {value!r}: expected an integer in [{lo}, {hi}]")
     return value
@@ -313,7 +315,9 @@ class PeakValleyCompensator:
         self.mean_bound = _number(owner, "mean_bound", mean_bound, 0.0, MAX_FACTOR, lo_open=False, hi_open=False)
         self.skip = _count(owner, "skip", skip, 0, 1000)
         if not isinstance(enabled, bool):
-            raise CompensationError(f"{owner}: enabled = {enabled!r} ({type(enabled).__name__}): expected true or false")
+            raise CompensationError(
+                f"{owner}: enabled = {enabled!r} ({type(enabled).__name__}): expected true or false"
+            )
         self.target_peak, self.target_valley = p, v
         self.target_mean = 0.5 * (p + v)
         self.target_amplitude = 0.5 * (p - v)
@@ -333,7 +337,9 @@ class PeakValleyCompensator:
 
     def set_enabled(self, on: bool) -> None:
         if not isinstance(on, bool):
-            raise CompensationError(f"peak/valley compensator: enabled = {on!r} ({type(on).__name__}): expected true or false")
+            raise CompensationError(
+                f"peak/valley compensator: enabled = {on!r} ({type(on).__name__}): expected true or false"
+            )
         self.enabled = on
 
     @property
