@@ -56,6 +56,8 @@ class Run:
     valley_err: list[float]
     amplitude_cmd: list[float]  # the compensator's amplitude after each cycle [m]
     limited: int  # cycles on which a bound (not the step) held
+    measured_err: list[float] = dataclasses.field(default_factory=list)  # the detector's peak error [%]
+    mean_cmd: list[float] = dataclasses.field(default_factory=list)  # the compensator's mean after each cycle [m]
 
 
 def run(
@@ -69,6 +71,7 @@ def run(
     seed: int = 1,
     max_factor: float = 2.0,
     gain: float = 0.5,
+    mean_gain: float | None = None,
     max_step: float = 0.5,
     limit: float = 0.02,
     fit_fraction: float = 0.1,
@@ -95,9 +98,16 @@ def run(
     sigma = nz.position / math.sqrt(2 * fit + 1)
     band = max(8.0 * sigma, 0.05 * amplitude)
     det = PeakValleyDetector(band, fit=fit)
-    truth = PeakValleyDetector(0.05 * amplitude)
+    truth = PeakValleyDetector(0.05 * amplitude, fit=2)  # the vertex: a raw sample misses a crest by <= 0.2 %
     comp = PeakValleyCompensator(
-        amplitude, -amplitude, lower=-limit, upper=limit, gain=gain, max_step=max_step, max_factor=max_factor,
+        amplitude,
+        -amplitude,
+        lower=-limit,
+        upper=limit,
+        gain=gain,
+        mean_gain=mean_gain,
+        max_step=max_step,
+        max_factor=max_factor,
         enabled=compensate,
     )
     ref = CompensatedSine(amplitude, frequency, 0.0)
@@ -113,6 +123,8 @@ def run(
             comp.update(det.peak, det.valley)
             out.limited += comp.limited
             out.amplitude_cmd.append(comp.amplitude)
+            out.measured_err.append((det.peak - amplitude) / amplitude * 100.0)
+            out.mean_cmd.append(comp.mean)
             ref.retarget(t, comp.mean, comp.amplitude)
         if tupdate(t, y_true):
             out.peak_err.append((truth.peak - amplitude) / amplitude * 100.0)

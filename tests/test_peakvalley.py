@@ -264,9 +264,14 @@ GOOD = {"peak": 1e-3, "valley": -1e-3, "lower": -0.01, "upper": 0.01}
 BAD_NUMBERS = [math.nan, math.inf, -math.inf, "1", None, True, [1.0], {"a": 1}, 1e300, complex(1, 0)]
 
 
-@pytest.mark.parametrize("key", ["peak", "valley", "lower", "upper", "gain", "max_step", "max_factor", "mean_bound"])
+@pytest.mark.parametrize(
+    "key", ["peak", "valley", "lower", "upper", "gain", "mean_gain", "max_step", "max_factor", "mean_bound"]
+)
 @pytest.mark.parametrize("value", BAD_NUMBERS)
 def test_a_bad_number_is_refused_naming_the_key_and_value(key: str, value: object) -> None:
+    if key == "mean_gain" and value is None:  # None is its default: the amplitude's gain
+        assert PeakValleyCompensator(**GOOD, gain=0.3, mean_gain=None).mean_gain == 0.3
+        return
     with pytest.raises(CompensationError) as err:
         PeakValleyCompensator(**{**GOOD, key: value})  # type: ignore[arg-type]
     msg = str(err.value)
@@ -284,6 +289,7 @@ def test_a_bad_number_is_refused_naming_the_key_and_value(key: str, value: objec
         ({"lower": -5e-4}, ["valley = -0.001", "lower = -0.0005", "envelope"]),
         ({"gain": 0.0}, ["gain = 0.0", "(0, 1]"]),
         ({"gain": 1.5}, ["gain = 1.5", "(0, 1]"]),
+        ({"mean_gain": 0.0}, ["mean_gain = 0.0", "(0, 1]"]),
         ({"max_step": -0.1}, ["max_step = -0.1", "(0, 1]"]),
         ({"max_factor": 0.5}, ["max_factor = 0.5", "[1, 10]"]),
         ({"max_factor": 11}, ["max_factor = 11", "[1, 10]"]),

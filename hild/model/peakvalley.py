@@ -6,10 +6,10 @@ container built per sample):
 * :class:`PeakValleyDetector` finds the turning points of the feedback (and of the reference, if given) with a
   hysteresis band: a peak is confirmed when the signal has fallen ``hysteresis`` below its running maximum, a
   valley when it has risen ``hysteresis`` above its running minimum, so noise smaller than the band makes no
-  turning point. With ``fit = h > 0`` each extreme is refined by a least-squares parabola through the 2h + 1
-  samples around the raw extreme (the report waits h samples for the right half of the window): the raw maximum
-  of noisy samples is biased by about two noise sigmas, the parabola's vertex is not, and averages the noise over
-  the window. A cycle is a peak followed by a valley; :meth:`PeakValleyDetector.update` returns True on the sample
+  turning point. With ``fit = h > 0`` the band acts on the centred moving average of 2h + 1 samples and each
+  extreme is the vertex of a least-squares parabola through the raw samples around the average's extreme: the raw
+  maximum of noisy samples is biased by one to two noise sigmas, the parabola's vertex is not, and averages the
+  noise over the window. A cycle is a peak followed by a valley; :meth:`PeakValleyDetector.update` returns True on the sample
   that completes one, and the cycle's peak, valley, their instants and the reference's are then attributes.
 * :class:`PeakValleyCompensator` adapts a cyclic command's mean and amplitude once per cycle so that the measured
   peak and valley converge to their targets: a normalised integral update (the amplitude's error divided by the
@@ -262,7 +262,7 @@ class PeakValleyCompensator:
     Per cycle, with the measured amplitude a = (P - V)/2 and mean m = (P + V)/2 against the targets a*, m*::
 
         amplitude += clip(gain (a* - a) amplitude / a, +-max_step a*)   (normalised by the loop's gain a/amplitude)
-        mean      += clip(gain (m* - m), +-max_step a*)
+        mean      += clip(mean_gain (m* - m), +-max_step a*)                (mean_gain: gain by default)
         amplitude in [a*/max_factor, max_factor a*], mean in [m* -+ mean_bound a*]
         then mean in [lower, upper] and amplitude <= min(upper - mean, mean - lower)   (the envelope wins)
 
@@ -273,9 +273,9 @@ class PeakValleyCompensator:
     """
 
     __slots__ = (
-        "target_peak", "target_valley", "target_mean", "target_amplitude", "lower", "upper", "gain", "max_step",
-        "max_factor", "mean_bound", "skip", "cycles", "enabled", "_amp", "_mean", "updates", "skipped", "limited",
-        "error_peak", "error_valley",
+        "target_peak", "target_valley", "target_mean", "target_amplitude", "lower", "upper", "gain", "mean_gain",
+        "max_step", "max_factor", "mean_bound", "skip", "cycles", "enabled", "_amp", "_mean", "updates", "skipped",
+        "limited", "error_peak", "error_valley",
     )  # fmt: skip
 
     def __init__(
@@ -286,6 +286,7 @@ class PeakValleyCompensator:
         lower: float,
         upper: float,
         gain: float = 0.5,
+        mean_gain: float | None = None,
         max_step: float = 0.25,
         max_factor: float = 2.0,
         mean_bound: float = 0.5,
@@ -310,6 +311,9 @@ class PeakValleyCompensator:
         if v < lo:
             raise CompensationError(f"{owner}: valley = {v:g}: expected >= lower = {lo:g} (the envelope)")
         self.gain = _number(owner, "gain", gain, 0.0, 1.0, lo_open=True, hi_open=False)
+        self.mean_gain = self.gain if mean_gain is None else _number(
+            owner, "mean_gain", mean_gain, 0.0, 1.0, lo_open=True, hi_open=False
+        )
         self.max_step = _number(owner, "max_step", max_step, 0.0, 1.0, lo_open=True, hi_open=False)
         self.max_factor = _number(owner, "max_factor", max_factor, 1.0, MAX_FACTOR, lo_open=False, hi_open=False)
         self.mean_bound = _number(owner, "mean_bound", mean_bound, 0.0, MAX_FACTOR, lo_open=False, hi_open=False)
@@ -378,7 +382,7 @@ class PeakValleyCompensator:
             amp, limited = top, True
         elif amp < bottom:
             amp, limited = bottom, True
-        dm = self.gain * (self.target_mean - 0.5 * (peak + valley))
+        dm = self.mean_gain * (self.target_mean - 0.5 * (peak + valley))
         dm = bound if dm > bound else -bound if dm < -bound else dm
         mean = self._mean + dm
         mb = self.mean_bound * a_t
