@@ -128,6 +128,26 @@ def test_noise_below_the_band_makes_no_turning_point(
     assert det.cycles == 0
 
 
+@settings(max_examples=60)
+@given(
+    sine_cases,
+    st.lists(st.tuples(st.integers(0, 10**6), st.sampled_from([math.nan, math.inf, -math.inf, 1e300])), max_size=20),
+)
+def test_non_finite_samples_are_rejected_and_change_nothing(c: dict, bad: list[tuple[int, float]]) -> None:
+    """A NaN, an infinity or an absurd value among the samples is counted and skipped: the cycles, peaks and
+    valleys are those of the stream without it (the moving sum stays clean)."""
+    a, band, eps, fit, series = _case(c)
+    dirty = list(series)
+    for pos, v in bad:
+        i = pos % (len(dirty) + 1)
+        dirty.insert(i, (dirty[i - 1][0] if i else 0.0, v))
+    d0, d1 = PeakValleyDetector(band, fit=fit), PeakValleyDetector(band, fit=fit)
+    out0 = [(d0.peak, d0.valley) for t, y in series if d0.update(t, y)]
+    out1 = [(d1.peak, d1.valley) for t, y in dirty if d1.update(t, y, y)]
+    assert out1 == out0
+    assert d1.rejected == len(bad) and d0.rejected == 0
+
+
 def test_the_parabola_removes_the_noise_bias_of_the_raw_extreme() -> None:
     """Gaussian noise of 4 % of the amplitude, 100 samples a period: the raw maximum sits over 1 sigma high; the fitted
     vertex is within 0.5 % on average and its own error is below the noise sigma per cycle."""

@@ -9,8 +9,9 @@ container built per sample):
   turning point. With ``fit = h > 0`` the band acts on the centred moving average of 2h + 1 samples and each
   extreme is the vertex of a least-squares parabola through the raw samples around the average's extreme: the raw
   maximum of noisy samples is biased by one to two noise sigmas, the parabola's vertex is not, and averages the
-  noise over the window. A cycle is a peak followed by a valley; :meth:`PeakValleyDetector.update` returns True on the sample
-  that completes one, and the cycle's peak, valley, their instants and the reference's are then attributes.
+  noise over the window. A cycle is a peak followed by a valley; :meth:`PeakValleyDetector.update` returns True on
+  the sample that completes one, and the cycle's peak, valley, their instants and the reference's are then
+  attributes. A non-finite sample is not used (``rejected`` counts them): one NaN would poison the moving sum.
 * :class:`PeakValleyCompensator` adapts a cyclic command's mean and amplitude once per cycle so that the measured
   peak and valley converge to their targets: a normalised integral update (the amplitude's error divided by the
   gain the loop showed over the cycle, times ``gain``), each step bounded by ``max_step`` times the target
@@ -196,7 +197,8 @@ class _Channel:
 class PeakValleyDetector:
     """Per-cycle peak and valley of the feedback (and of the reference), with a hysteresis band against noise.
 
-    ``update(t, y, r)`` once per sample (``r`` optional: NaN or omitted skips the reference); it returns True
+    ``update(t, y, r)`` once per sample (``r`` optional: NaN or omitted skips the reference; a non-finite ``y`` is
+    counted in ``rejected`` and not used); it returns True
     on the sample that completes a cycle (a peak, then a valley), and then ``cycles``, ``peak``, ``valley``,
     ``t_peak``, ``t_valley``, ``ref_peak`` and ``ref_valley`` describe that cycle. ``turn`` is +1 on a sample that
     reports a peak, -1 on one that reports a valley, 0 otherwise. ``hysteresis`` must exceed the noise's
@@ -205,7 +207,7 @@ class PeakValleyDetector:
     """
 
     __slots__ = (
-        "_fb", "_ref", "_p", "_tp", "_have_peak", "_rp", "_rv",
+        "_fb", "_ref", "_p", "_tp", "_have_peak", "_rp", "_rv", "rejected",
         "cycles", "peak", "valley", "t_peak", "t_valley", "ref_peak", "ref_valley", "turn",
     )  # fmt: skip
 
@@ -228,13 +230,18 @@ class PeakValleyDetector:
         self._have_peak = False
         self._rp = self._rv = math.nan
         self.cycles = 0
+        self.rejected = 0
         self.peak = self.valley = self.t_peak = self.t_valley = math.nan
         self.ref_peak = self.ref_valley = math.nan
         self.turn = 0
 
     def update(self, t: float, y: float, r: float = math.nan) -> bool:
         """One sample of the feedback ``y`` (and of the reference ``r``) at time ``t``; True when a cycle ends."""
-        if r == r:
+        if not -MAX_VALUE <= y <= MAX_VALUE:  # NaN, +-inf: not a sample
+            self.rejected += 1
+            self.turn = 0
+            return False
+        if -MAX_VALUE <= r <= MAX_VALUE:
             rt = self._ref.push(t, r)
             if rt > 0:
                 self._rp = self._ref.value
