@@ -102,15 +102,15 @@ class _Channel:
         """One sample; +1 when a peak is reported on it, -1 for a valley, else 0 (then ``value``, ``instant``)."""
         k = self.k + 1
         self.k = k
-        size = self.size
-        self.buf_y[k % size] = y
-        self.buf_t[k % size] = t
         if k == 0:
             # The start is the reference of the first excursion (not a turning point, and not an average yet).
             self.hi = self.lo = y
             self.hi_i = self.lo_i = 0
             self.hi_t = self.lo_t = t
         if self.h:
+            size = self.size
+            self.buf_y[k % size] = y
+            self.buf_t[k % size] = t
             self.acc += y
             n = self.n_avg
             if k >= n:
