@@ -392,20 +392,26 @@ def noise_free() -> object:
 
 
 @pytest.mark.parametrize(
-    ("controller", "f", "a", "factor"), [("pid", 10.0, 1e-3, 2.0), ("eso-bsmc", 20.0, 2.5e-4, 2.0)]
+    ("controller", "f", "a", "factor", "bound"),
+    [
+        ("pid", 10.0, 1e-3, 2.0, 0.5),
+        ("eso-bsmc", 20.0, 2.5e-4, 2.0, 0.5),
+        # The mean PID needs at 20 Hz follows the 0.25 Hz load like a ramp: an integral's lag (docs/control.md).
+        ("pid", 20.0, 2.5e-4, 6.0, 0.8),
+    ],
 )
 def test_compensation_brings_the_peaks_within_half_a_percent(
-    noise_free: object, controller: str, f: float, a: float, factor: float
+    noise_free: object, controller: str, f: float, a: float, factor: float, bound: float
 ) -> None:
     """The realistic plant (mismatch, valve lag, load) without noise: uncompensated the peaks miss by > 5 %;
-    compensated every cycle from the 20th to the load step at 4 s is within 0.5 %."""
+    compensated every cycle from the 20th to the load step at 4 s is within 0.5 % (PID at 20 Hz: 0.8 %)."""
     from benchmarks.pvc_offline import run, worst
 
     cycles = int(4.0 * f) - 1
     off = run(noise_free, controller, f, a, cycles, compensate=False, max_factor=factor)  # type: ignore[arg-type]
     on = run(noise_free, controller, f, a, cycles, compensate=True, max_factor=factor)  # type: ignore[arg-type]
     assert min(worst(off)[5:cycles]) > 5.0
-    assert max(worst(on)[19:cycles]) < 0.5
+    assert max(worst(on)[19:cycles]) < bound
 
 
 def test_the_benchmark_prints_its_tables_and_the_cost_ratio(capsys: pytest.CaptureFixture[str]) -> None:
