@@ -52,7 +52,7 @@ sine_cases = st.fixed_dictionaries(
         "periods": st.integers(1, 6),
         "offset_frac": st.floats(-50.0, 50.0),
         "noise_frac": st.floats(0.0, 0.45),  # eps / band: noise peak-to-peak below the band
-        "band_frac": st.floats(0.05, 0.8),  # band / amplitude (the average of the fit window attenuates a little)
+        "band_frac": st.floats(0.05, 0.4),  # band / amplitude: with the noise, the rise from the start must pass it
         "fit_frac": st.sampled_from([0.0, 0.05, 0.1]),
         "seed": st.integers(0, 2**32 - 1),
     }
