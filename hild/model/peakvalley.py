@@ -198,8 +198,8 @@ class PeakValleyDetector:
     """Per-cycle peak and valley of the feedback (and of the reference), with a hysteresis band against noise.
 
     ``update(t, y, r)`` once per sample (``r`` optional: NaN or omitted skips the reference; a non-finite ``y`` is
-    counted in ``rejected`` and not used); it returns True
-    on the sample that completes a cycle (a peak, then a valley), and then ``cycles``, ``peak``, ``valley``,
+    counted in ``rejected`` and not used); it returns True on the sample that completes a cycle (a peak, then a
+    valley), and then ``cycles``, ``peak``, ``valley``,
     ``t_peak``, ``t_valley``, ``ref_peak`` and ``ref_valley`` describe that cycle. ``turn`` is +1 on a sample that
     reports a peak, -1 on one that reports a valley, 0 otherwise. ``hysteresis`` must exceed the noise's
     peak-to-peak and stay below the signal's; ``fit`` (samples) refines each extreme by a parabola through
