@@ -87,7 +87,7 @@ def run_sim(
         stop_when_done=stop_when_done,
     )
     if armed is not None:  # the program autostart runs (hild sim --program)
-        daemon.operation.armed = armed
+        daemon.motion.armed = armed
     if telemetry is not None:
         daemon.telemetry = telemetry(daemon, clock)
     if on_cycle is not None:

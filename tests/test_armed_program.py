@@ -33,7 +33,7 @@ def test_a_program_loaded_19_6_mm_away_is_refused_at_start_and_runs_once_loaded_
         elif "abort" in sent and st == "FAULT" and "armed" not in sent:
             sent["fault_at"] = sent.get("fault_at", n)
             if n > sent["fault_at"] + 2:  # the FAULT event handled
-                sent["armed"] = daemon.operation.armed
+                sent["armed"] = daemon.motion.armed
                 daemon.request_stop()
 
     run = run_sim(cfg, on_cycle=script, mailbox=Mailbox())

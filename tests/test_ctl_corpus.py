@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hild.app.startup import control_plane, validate_command
+from hild.app.programs import RigPrograms
+from hild.app.startup import control_plane
 from hild.daemon.commands import Command, OpState, decide
 from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, request
 from hild.daemon.loop import Daemon
@@ -125,12 +126,13 @@ def corpus(bad_program: Path) -> list[tuple[str, bytes, str]]:
 def _plane(daemon: Daemon) -> ControlPlane:
     """The daemon's own control plane, with a check that raises what a parser would for the boom-* names."""
     plane = control_plane(daemon)
+    daemon.operator.checker = RigPrograms(daemon.cfg)  # the checker the start-up gives a rig's daemon
 
     def validate(command: Command, doc: dict[str, Any]) -> Any:
         err = BOOMS.get(doc.get("program", ""))
         if err is not None:
             raise err
-        return validate_command(daemon, command, doc)
+        return daemon.operator.validate(command, doc)
 
     plane._validate = validate
     return plane
@@ -203,7 +205,7 @@ def test_every_refused_request_in_every_state_is_answered_audited_and_the_loop_r
         rig.gate.wait_held()
         _send_corpus(rig, items, tally)
 
-        d.operation.armed = PROGRAM
+        d.motion.armed = PROGRAM
         assert _command(rig, OpState.RUNNING, {"command": "start"})["accepted"]
         rig.gate.cycles(300)
         _send_corpus(rig, items, tally)

@@ -281,17 +281,13 @@ def test_any_error_in_the_check_is_a_refusal_with_a_message(
         programs._answer_of(programs.answer(job), "p")
 
 
-def test_validate_command_refuses_a_program_outside_the_folder_with_a_config_error(worker: None) -> None:
-    from hild.app.startup import validate_command
-    from hild.daemon.commands import Command
+def test_a_requests_checker_refuses_a_program_outside_the_folder_with_a_config_error(worker: None) -> None:
+    from hild.app.programs import RigPrograms
 
-    class Fake:
-        cfg = sim_config()
-        last_status: dict[str, float] = {"position": 0.0}
-
+    check = RigPrograms(sim_config())  # what the start-up gives the daemon's operator to check requests with
     for name in ("/etc/shadow", "../../etc/shadow"):
         with pytest.raises(ConfigError, match="outside the program folder"):
-            validate_command(Fake(), Command.LOAD, {"program": name})  # type: ignore[arg-type]
+            check(name, 0.0)
 
 
 def test_hild_sim_with_a_program_outside_the_limits_exits_2(

@@ -131,6 +131,17 @@ def checked_program(
     return _run_job(job, deadline_s)
 
 
+class RigPrograms:
+    """The daemon's :class:`~hild.daemon.operator.ProgramChecker` for ``cfg``: :func:`checked_program`, confined
+    to the config's program folders (a request's confinement)."""
+
+    def __init__(self, cfg: DaemonConfig) -> None:
+        self.cfg = cfg
+
+    def __call__(self, name: str, start: float) -> ProgramRun:
+        return checked_program(self.cfg, name, start=start)
+
+
 def _stderr_file() -> int:
     """A new anonymous file for the worker's standard error, kept in :data:`_worker_err` (the last one closed)."""
     global _worker_err

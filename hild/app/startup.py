@@ -21,7 +21,6 @@ its run.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -33,9 +32,10 @@ from typing import TYPE_CHECKING, Any
 from drivers.base import IODriver
 from drivers.errors import DriverError
 from hild.app import runtime
+from hild.app.programs import RigPrograms
 from hild.app.rig import EmbeddedRig, FrameTap, open_embedded
 from hild.app.runrecord import RunRecorder, checked_runs_dir
-from hild.daemon.commands import Command, Mailbox
+from hild.daemon.commands import Mailbox
 from hild.daemon.config import DaemonConfig, is_real_bus
 from hild.daemon.ctlsocket import ControlPlane, ControlSocket
 from hild.daemon.loop import Daemon, RunReport
@@ -187,9 +187,9 @@ def open_daemon(
             mailbox=Mailbox() if ctl_socket is not None or program is not None or cfg.remote.enabled else None,
             stop_when_done=stop_when_done,
             records=lock.records,
+            checker=RigPrograms(cfg),
+            armed=program,
         )
-        if program is not None:
-            daemon.operation.armed = program
         if runs_path is not None:
             recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path)
             records.callback(recorder.close)
@@ -222,37 +222,12 @@ def open_daemon(
 
 
 def control_plane(daemon: Daemon) -> ControlPlane:
-    """The control plane of ``daemon`` (local socket and remote control alike): requests validated on the
-    transport's threads, decided by the loop; a request refused before the loop saw it is an audit event."""
-
-    def refused(who: str, command: str, reason: str) -> None:
-        daemon.audits.append({"who": who, "command": command, "reason": reason})
-
+    """The control plane of ``daemon`` (local socket and remote control alike), with the worker its program checks
+    run in started before the loop runs, not at the first load."""
     from hild.app.programs import start_worker
 
-    start_worker()  # programs are checked in its processes: started before the loop runs, not at the first load
-    assert daemon.mailbox is not None
-    return ControlPlane(
-        daemon.mailbox,
-        lambda command, doc: validate_command(daemon, command, doc),
-        status=lambda: dict(daemon.last_status),
-        state=lambda: daemon.op_state().value,
-        on_refused=refused,
-    )
-
-
-def validate_command(daemon: Daemon, command: Command, doc: dict[str, Any]) -> Any:
-    """A command's argument, loaded and checked off the loop: ``start``/``load`` with a program get the checked
-    program (``ConfigError`` naming the file, the segment or the limit otherwise), checked in a bounded process of
-    its own (:func:`hild.app.programs.checked_program`: this thread waits, the GIL released); the others take
-    none."""
-    name = doc.get("program")
-    if name is None or command not in (Command.START, Command.LOAD):
-        return None  # parse_request refuses a program where none belongs, a load without one, a wrong type
-    from hild.app.programs import checked_program
-
-    y = daemon.last_status.get("position", math.nan)
-    return checked_program(daemon.cfg, name, start=y)
+    start_worker()
+    return daemon.operator.plane()
 
 
 @dataclass

@@ -69,24 +69,79 @@ _REFUSALS: dict[str, str] = {
     "nothing": "nothing is latched",
 }
 
-_COLUMNS = tuple(OpState)
-_TABLE_TEXT = {
-    Command.START: "not-rdy A running held stopping latched exiting",
-    Command.HOLD: "idle idle A held stopping latched exiting",
-    Command.RESUME: "idle idle not-held A stopping latched exiting",
-    Command.STOP: "idle idle A A stopping latched exiting",
-    Command.ABORT: "A A A A A latched exiting",
-    Command.RESET: "nothing nothing nothing nothing nothing A exiting",
-    Command.LOAD: "not-rdy A running held stopping latched exiting",
-    Command.STATUS: "A A A A A A A",
+#: A program argument's text at most (a name, or a path the daemon reads) [characters].
+MAX_PROGRAM = 4096
+
+
+def _program(value: Any) -> str:
+    """A program argument as a request carries it: a name or a path (what it names is checked off the loop)."""
+    if not isinstance(value, str):
+        raise ValueError(f"program: a name or a path, not {type(value).__name__}")
+    if not 0 < len(value) <= MAX_PROGRAM or "\0" in value:
+        raise ValueError(f"program: a name or a path of 1 to {MAX_PROGRAM} characters without NUL")
+    return value
+
+
+def _program_of_cli(text: str) -> str:
+    """A program named on a command line: a path is the client's, sent absolute (the daemon runs elsewhere)."""
+    from pathlib import Path
+
+    from hild import paths
+
+    return str(Path(text).resolve()) if paths.is_path(text) else text
+
+
+@dataclass(frozen=True)
+class Argument:
+    """What a command takes besides its name: the request's ``key``, ``check`` (its type and size, on the
+    transport's thread: returns the value or raises ``ValueError`` naming the key), and ``of_cli`` (the value a
+    command line's word stands for). ``checked``: the operator loads and checks it off the loop before the
+    request reaches the loop (a program, against the envelope), refused in a state the table refuses first."""
+
+    key: str
+    check: Callable[[Any], Any]
+    of_cli: Callable[[str], Any] = str
+    checked: bool = False
+
+
+PROGRAM = Argument("program", _program, _program_of_cli, checked=True)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One command: its row of the table (a cell per :class:`OpState`, ``A`` accepted), its ``argument`` (and
+    whether it is ``required``), whether :class:`~hild.daemon.motion.Motion` carries it out (``moves``: a method
+    named as the command, only once the amplifier is armed; otherwise the operator's ``_<name>``), and whether
+    the control socket's reserved worker answers it (``reserved``: never queued behind a program check)."""
+
+    row: str
+    help: str
+    argument: Argument | None = None
+    required: bool = False
+    moves: bool = False
+    reserved: bool = False
+
+
+#: Every command: the one place a command is declared (the table above, the socket, ``hild ctl`` read it).
+SPECS: dict[Command, Spec] = {
+    Command.START: Spec("not-rdy A running held stopping latched exiting", "start a program or the loaded", PROGRAM),
+    Command.HOLD: Spec("idle idle A held stopping latched exiting", "hold the program where it is", moves=True),
+    Command.RESUME: Spec("idle idle not-held A stopping latched exiting", "resume a held program", moves=True),
+    Command.STOP: Spec("idle idle A A stopping latched exiting", "stop the program: go home, READY", moves=True),
+    Command.ABORT: Spec("A A A A A latched exiting", "valve null at once, a fault latched", reserved=True),
+    Command.RESET: Spec("nothing nothing nothing nothing nothing A exiting", "clear a latched fault: INIT, READY"),
+    Command.LOAD: Spec("not-rdy A running held stopping latched exiting", "load and check a program", PROGRAM, True),
+    Command.STATUS: Spec("A A A A A A A", "the daemon's state", reserved=True),
 }
 
 #: (command, state) -> None (accepted) or the reason it is refused; every cell is spelled out above.
 TABLE: dict[tuple[Command, OpState], str | None] = {
     (cmd, state): (None if cell == "A" else _REFUSALS[cell])
-    for cmd, row in _TABLE_TEXT.items()
-    for state, cell in zip(_COLUMNS, row.split(), strict=True)
+    for cmd, spec in SPECS.items()
+    for state, cell in zip(tuple(OpState), spec.row.split(), strict=True)
 }
+#: The keys of the commands' arguments, in order (a request carries at most its command's).
+ARGUMENT_KEYS = tuple(dict.fromkeys(s.argument.key for s in SPECS.values() if s.argument is not None))
 
 
 def decide(command: Command, state: OpState) -> str | None:
@@ -175,6 +230,8 @@ class Mailbox:
         self.capacity = capacity
         self.clock = clock
         self._q: deque[Request] = deque()
+        #: the requests waiting: the loop looks only whether it is empty, and takes them with :meth:`poll`
+        self.waiting: deque[Request] = self._q
         self._put = threading.Lock()
         self.submitted = 0
         self.refused_full = 0

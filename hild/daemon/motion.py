@@ -1,0 +1,264 @@
+"""Motion: whether the actuator moves and along which reference, from the first ACTIVE cycle to the program's home.
+
+One object holds all of it: the re-arming of the amplifier when ACTIVE begins, the soft start from the measured
+position, the program's phase (run, hold, home), the reference the loop follows and its time origin ``t0``, and
+the reference swaps a command or a program's end make. The loop asks it once a cycle (:meth:`Motion.follow`) for
+the reference's value; everything else happens on the rare path.
+
+The supervisor still owns safety (every limit holds whatever runs); this only chooses the reference. Every
+program, and the config's own ``[reference]`` trajectory run as a one-segment program, is a
+:class:`~hild.model.program.ProgramReference` on the loop's time axis (t = 0 where the program was entered), so
+each command is bumpless and keeps the reference on its checked path:
+
+* ``start``: the program's reference, entered with the soft start from the measured position;
+* ``hold``: program time slows to a stop (velocity to zero along the path), the loop keeps controlling;
+* ``resume``: the mirror image, back to full speed where it was frozen;
+* ``stop``, and the end of a program: brake along the path, ramp to the program's home at its stop velocity,
+  then READY (valve null, enable off).
+
+A command that moves the actuator is a method of :class:`Motion` named as the command (``hold``, ``resume``,
+``stop``), called on the rare path with the command's argument and the reference time of the next cycle; it
+returns what the reply says.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from enum import Enum
+from typing import Any
+
+from hild.daemon.commands import OpState
+from hild.daemon.operation import ProgramRun
+from hild.daemon.supervisor import State, Supervisor
+from hild.model import controllers
+from hild.model.program import ProgramReference
+from hild.model.trajectories import SoftStart, Trajectory
+
+#: Cycles that send the re-arm request (enable off) when control starts, before the valve is enabled.
+REARM_CYCLES = 2
+#: How often the loop looks again whether a held or resumed program has ended [s].
+RECHECK_S = 0.01
+
+
+class Phase(Enum):
+    IDLE = "idle"
+    RUN = "run"
+    HOLD = "hold"
+    HOME = "home"
+
+
+class Motion:
+    """The reference side of ACTIVE, for a loop of period ``period_ns``.
+
+    ``reference`` is what the first entry follows (the config's, until a program is started); ``soft`` [s] the
+    entry's soft start; ``event(kind, reason, **fields)`` tells listeners of a program's progress (rare path)."""
+
+    def __init__(
+        self,
+        controller: controllers.Controller,
+        supervisor: Supervisor,
+        reference: Trajectory,
+        *,
+        period_ns: int,
+        soft: float,
+        event: Callable[..., None] | None = None,
+    ) -> None:
+        self.ctrl = controller
+        self.sup = supervisor
+        self.period_ns = period_ns
+        self.soft_start = soft
+        self.event: Callable[..., None] = event or _nothing
+        self.base: Trajectory = reference  # what the next entry follows
+        self.reference: Trajectory = reference  # what the loop follows now
+        self._eval = reference.eval
+        self.end = math.inf  # reference time [s] at which the rare path looks at the reference again
+        self.due = False  # that time has come: the rare path looks (a flag the loop tests)
+        self.engaged = False  # the last cycle was ACTIVE
+        self.controlling = False  # re-arming is over: the controller commands the valve
+        self._rearm_left = 0
+        self.t0_ns = 0
+        self.entry_y = math.nan
+        self.active_from = -1  # the cycle of the first entry, -1 before
+        self.phase = Phase.IDLE
+        self.armed: ProgramRun | None = None  # loaded, started by a ``start`` without a program
+        self.program: ProgramRun | None = None
+        self.ref: ProgramReference | None = None
+        self.completed = 0
+        self.done = False  # the program ran to its end and went home by itself
+        self.stopped = False  # an operator's stop ended it
+        self._marks: list[float] = []  # program times at which a top-level segment begins
+        self._segment = -1
+
+    # -- per cycle (hot) ----------------------------------------------------------------------------------------
+    def follow(self, cycle: int, now_ns: int, y: float, p_l: float, skipped: int) -> tuple[float, ...] | None:
+        """An ACTIVE cycle: the reference ``(yd, yd1, yd2, yd3)`` at ``now_ns``, or None while the amplifier is
+        asked to re-arm (the first :data:`REARM_CYCLES` cycles of each ACTIVE). The first controlled cycle
+        resets the controller bumplessly at ``(y, p_l)`` and enters the reference there (``t0``)."""
+        if not self.engaged:
+            self.engaged = True
+            self.controlling = False
+            self._rearm_left = REARM_CYCLES
+        if self._rearm_left:
+            self._rearm_left -= 1
+            return None
+        if not self.controlling:
+            self._enter(cycle, now_ns, y, p_l)
+        elif skipped:
+            self.ctrl.skip(skipped)  # rare: the last cycle overran; keep the observers on time
+        t = (now_ns - self.t0_ns) * 1e-9
+        if t >= self.end:
+            self.due = True
+        return self._eval(t)
+
+    def release(self) -> None:
+        """A cycle outside ACTIVE: nothing is controlled; the next ACTIVE re-arms first."""
+        self.engaged = False
+        self.controlling = False
+
+    def _enter(self, cycle: int, now_ns: int, y: float, p_l: float) -> None:
+        self.controlling = True
+        self.ctrl.reset(y, p_l)
+        self._swap(SoftStart(self.base, y, self.soft_start) if self.soft_start > 0 else self.base, self.entered())
+        self.entry_y = y
+        self.due = False
+        self.t0_ns = now_ns
+        if self.active_from < 0:
+            self.active_from = cycle
+
+    # -- rare path ------------------------------------------------------------------------------------------
+    def t_next(self, now_ns: int) -> float:
+        """The reference's time at the cycle after ``now_ns`` [s]."""
+        return (now_ns + self.period_ns - self.t0_ns) * 1e-9
+
+    def t_ref(self, now_ns: int) -> float:
+        return (now_ns - self.t0_ns) * 1e-9
+
+    def _swap(self, reference: Trajectory, end: float) -> None:
+        """Follow ``reference`` from the next cycle on (same time axis: bumpless by itself); look again at ``end``."""
+        self.reference = reference
+        self._eval = reference.eval
+        self.end = end
+
+    def _entered(self, ref: Trajectory) -> Trajectory:
+        """``ref`` as the loop follows it: inside the soft start from where the program was entered."""
+        soft = self.soft_start
+        return SoftStart(ref, self.entry_y, soft) if soft > 0 and math.isfinite(self.entry_y) else ref
+
+    def reached_end(self, now_ns: int) -> None:
+        """The reference reached the time :meth:`follow` was told to look at (``due``): a segment began, or the
+        program ended (then home), or the move home ended (then READY)."""
+        self.due = False
+        if self.sup.state is not State.ACTIVE or not self.controlling:
+            return
+        t = self.t_next(now_ns)
+        seg = self.new_segment(t)
+        if seg is not None and self.program is not None and self.program.source != "config":
+            self.event("program", f"{self.program.name}: segment {seg['segment']} of {seg['segments']}", **seg)
+        again = self.finished(t)
+        if again is not None:
+            self.end = again
+        elif self.phase is Phase.HOME:
+            self.completed += 1
+            self.done = True
+            self._idle()
+            self.sup.request_standby("at home: program done")
+            self.event("program", "at home", state="READY")
+        elif self.phase is Phase.RUN:
+            self.event("program", f"{self.program.name if self.program else 'program'} done: going home")
+            self._home(t)
+
+    def op_state(self, state: State) -> OpState:
+        if state is not State.ACTIVE:
+            return OpState(state.name)
+        return {Phase.HOLD: OpState.HELD, Phase.HOME: OpState.STOPPING}.get(self.phase, OpState.RUNNING)
+
+    def start(self, program: ProgramRun) -> None:
+        """The program the next entry follows (its soft start from the measured position is :meth:`follow`'s)."""
+        self.program = program
+        self.ref = self.base = program.reference
+        self.phase = Phase.RUN
+        self._marks = sorted({a for _, _, a, _ in self.ref.segment_spans() if a > 0.0})
+        self._segment = -1
+        self.done = self.stopped = False
+
+    def entered(self) -> float:
+        """The loop began following the program: ask at once (the first segment's event), then at each boundary."""
+        return 0.0 if self.ref is not None else math.inf
+
+    # -- the commands that move (called with the command's argument and the next cycle's reference time) ------
+    def hold(self, _argument: Any, t: float) -> str:
+        assert self.ref is not None
+        self.ref = self.ref.hold_at(t)
+        self.phase = Phase.HOLD
+        self._swap(self._entered(self.ref), math.inf)
+        return "held"
+
+    def resume(self, _argument: Any, t: float) -> str:
+        assert self.ref is not None
+        self.ref = self.ref.resume(t)
+        self.phase = Phase.RUN
+        self._swap(self._entered(self.ref), self._next_check(t))
+        return "resumed"
+
+    def stop(self, _argument: Any, t: float) -> str:
+        self._home(t)
+        self.stopped = True
+        return "stopping: going home"
+
+    def _home(self, t: float) -> None:
+        """Brake along the path, then ramp home at the program's stop velocity."""
+        assert self.ref is not None
+        self.ref = self.ref.stop_to_home(t)
+        self.phase = Phase.HOME
+        self._swap(self._entered(self.ref), self.ref.duration)
+
+    # -- the program's progress ---------------------------------------------------------------------------------
+    def finished(self, t: float) -> float | None:
+        """None if the reference has ended at ``t``, else when to ask again."""
+        if self.ref is None or self.ref.done(t):
+            return None
+        return self._next_check(t)
+
+    def _next_check(self, t: float) -> float:
+        """When to ask again: at the next segment boundary or the end, in program time from ``t``."""
+        assert self.ref is not None
+        s = self.ref.program_time(t)
+        nxt = (
+            next((m for m in self._marks if m > s + 1e-9), self.ref.duration)
+            if self.phase is Phase.RUN
+            else (self.ref.duration)
+        )
+        return t + max(RECHECK_S, nxt - s)
+
+    def new_segment(self, t: float) -> dict[str, Any] | None:
+        """The program's progress if a top-level segment began since the last call (for an event), else None."""
+        if self.ref is None or self.phase is not Phase.RUN:
+            return None
+        p = self.ref.progress(t).as_dict()
+        if p["segment"] == self._segment:
+            return None
+        self._segment = p["segment"]
+        p["segment_name"] = p.pop("name")
+        return p
+
+    def _idle(self) -> None:
+        self.phase = Phase.IDLE
+        self.program = self.ref = None
+
+    def dropped(self) -> None:
+        """Out of ACTIVE (a fault, a stop): the program is over."""
+        self._idle()
+
+    def progress(self, t: float) -> dict[str, Any]:
+        """Program progress for status and events."""
+        out: dict[str, Any] = {"phase": self.phase.value, "armed": self.armed.name if self.armed else ""}
+        if self.program is not None and self.ref is not None:
+            p = self.ref.progress(t).as_dict()
+            p["segment_name"] = p.pop("name")
+            out.update(name=self.program.name, elapsed_s=round(self.ref.program_time(t), 3), **p)
+        return out
+
+
+def _nothing(*_args: Any, **_fields: Any) -> None:
+    """No one is told (a motion without listeners)."""

@@ -1,0 +1,345 @@
+"""The operator's side of the daemon: its requests, the loop's events, and the records of each program run.
+
+Everything here is the loop's rare path, taken in one call (:meth:`Operator.service`) after the cycle's command
+is on the bus, and only when something waits: the supervisor's events (state changes and trips: the run file,
+the fault latch, listeners), a fault reset that arrived with nothing latched, the reference reaching a segment
+boundary or its end (:meth:`~hild.daemon.motion.Motion.reached_end`), audits of requests the control plane
+refused, one operator request from the :class:`~hild.daemon.commands.Mailbox`, and the periodic status.
+
+A request is decided by the command table (:data:`~hild.daemon.commands.SPECS`); an accepted command that moves
+the actuator is carried out by :class:`~hild.daemon.motion.Motion` (its method of the command's name), the
+others here (``_<name>``). The control plane (:meth:`Operator.plane`) validates a request's argument on its own
+thread before it is submitted: a program is loaded and checked by the :class:`ProgramChecker` the daemon was
+given (in a bounded process of its own: the thread waits, the GIL released), never on the loop's thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+from collections import deque
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol
+
+from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Reply, Request, decide
+from hild.daemon.ctlsocket import ControlPlane
+from hild.daemon.operation import START_TOLERANCE, ProgramRun, config_program
+from hild.daemon.supervisor import Fault, State
+from hild.host.faultfile import errno_name
+
+if TYPE_CHECKING:
+    from hild.daemon.loop import Daemon
+
+log = logging.getLogger(__name__)
+
+#: Audits of requests refused before the loop (control-plane threads append them) published per cycle at most.
+AUDITS_PER_CYCLE = 4
+
+
+class ProgramChecker(Protocol):
+    """Loads the program ``name`` (a name or a path), compiles it from ``start`` [m] (NaN: its home) and checks
+    it against the daemon's config, off the loop; raises an error naming the file, the segment or the limit."""
+
+    def __call__(self, name: str, start: float) -> ProgramRun: ...
+
+
+class Operator:
+    """The rare path of ``daemon``: its operator requests (``mailbox``, answered by the table), its events and
+    run records; ``checker`` checks the programs requests name (None: a request naming one is refused)."""
+
+    def __init__(self, daemon: Daemon, mailbox: Mailbox | None, checker: ProgramChecker | None = None) -> None:
+        self.d = daemon
+        self.motion = daemon.motion
+        self.mailbox = mailbox
+        self.waiting: deque[Request] | tuple[()] = mailbox.waiting if mailbox is not None else ()
+        self.checker = checker
+        #: commands refused before they reached the mailbox (control-plane threads append, the loop publishes)
+        self.audits: deque[dict[str, Any]] = deque(maxlen=256)
+        #: listeners of every event (the control socket's watch clients); called on the rare path
+        self.listeners: list[Callable[[dict[str, Any]], None]] = []
+        self.events = daemon.events
+        self.last_status: dict[str, Any] = {}
+        self.reset_ignored = False  # a fault reset came with nothing latched: said so on the rare path
+        #: a fault latched in memory whose latch file could not be written ("FAULT_NAME: reason"), or None
+        self.unlatched: str | None = None
+        self._status_every = max(1, round(daemon.cfg.loop.rate / daemon.cfg.telemetry.status_rate))
+        self._started_once = False
+        self._run_open = False
+        self._ref_t = 0.0
+        self._status_y = math.nan
+
+    # -- the rare path, one call a cycle when something waits ------------------------------------------------
+    def service(self, n: int, now_ns: int, y: float) -> None:
+        d, motion = self.d, self.motion
+        if d.supervisor.events:
+            self.take_events()
+        if self.reset_ignored:
+            self.reset_ignored = False
+            self._reset_ignored(d.supervisor.state.name)
+        if motion.due:
+            motion.reached_end(now_ns)
+        if self.audits:
+            self._audits()
+        if self.waiting:
+            self._request(now_ns)
+        if n % self._status_every == 0 and (d.telemetry is not None or self.mailbox is not None):
+            self._ref_t = motion.t_ref(now_ns)
+            self._status_y = y
+            self.last_status = self.status()
+            if d.telemetry is not None:
+                d.telemetry.status(self.last_status)
+
+    def signalled(self) -> None:
+        """A stop (SIGTERM, SIGINT, :meth:`Daemon.request_stop`) or a fault reset (SIGHUP) flagged by a signal."""
+        d, sup, flags = self.d, self.d.supervisor, self.d.signals
+        if flags.stop and not sup.stop_requested:
+            cause = f"signal {signal.Signals(flags.stop_signal).name}" if flags.stop_signal else "stop requested"
+            d.report.stop_cause = cause
+            sup.request_stop(cause)
+        if flags.reset:
+            flags.reset = False
+            if not sup.request_reset():
+                self.reset_ignored = True
+
+    def take_events(self) -> None:
+        """The supervisor's events: the run file, the latch, the program dropped or autostarted, listeners."""
+        d = self.d
+        for ev in d.supervisor.take_events():
+            self.events.append(ev)
+            try:
+                if d.marked_running:
+                    d.run_state.state(ev.state.name)
+            except OSError as err:
+                self._record_failed(f"cannot write the run file {d.run_state.path}: {errno_name(err)}")
+            if ev.state is State.FAULT:
+                log.error("FAULT %s: %s", ev.fault.name, ev.reason)
+                if ev.fault is not Fault.LATCHED_BEFORE_START:
+                    latch = f"{ev.fault.name}: {ev.reason}"
+                    self.unlatched = None if d.fault_file.write(latch) else latch  # latched in memory anyway
+            else:
+                log.info("%s -> %s: %s", ev.previous.name, ev.state.name, ev.reason)
+            if ev.previous is State.FAULT and ev.state is State.INIT:
+                self.unlatched = None
+                if not d.fault_file.clear():
+                    self._record_failed(d.fault_file.error)
+            d.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
+            if ev.state is not State.ACTIVE:  # out of ACTIVE the program is over (a fault drops it)
+                self.motion.dropped()
+                self._run_closed(ev.state, ev.reason)
+            if ev.state is State.FAULT:  # and a loaded one is forgotten: after a reset it is loaded again
+                self.motion.armed = None
+            if ev.state is State.READY and ev.previous is State.INIT:
+                self._ready_from_init()
+            self.event(
+                "fault" if ev.state is State.FAULT else "state",
+                ev.reason,
+                state=ev.state.name,
+                previous=ev.previous.name,
+                fault=ev.fault.name,
+            )
+
+    def _record_failed(self, reason: str) -> None:
+        """A write of the latch or the run file failed while running: a fault (the valve null from the next
+        cycle on), unless one is latched already (it stays latched, in memory whatever the disk says)."""
+        log.error("%s", reason)
+        self.d.supervisor.trip(Fault.RECORD_WRITE_FAILED, reason, self.d.clock())
+
+    def _ready_from_init(self) -> None:
+        """READY from INIT: autostart (``[reference] autostart``) only at the first READY of a run that never
+        faulted; a reset leads to READY and stays there until an operator starts a program."""
+        if self.d.cfg.reference.autostart and not self._started_once and not any(
+            e.state is State.FAULT for e in self.events
+        ):
+            self._started_once = True
+            self._begin_program(self.motion.armed or self.default_program())
+
+    def _begin_program(self, program: ProgramRun) -> None:
+        """Start ``program``: the next ACTIVE follows it, and its run record begins at this cycle."""
+        self.motion.start(program)
+        self.d.supervisor.request_start()
+        if self.d.runs is not None:
+            self._run_open = True
+            self.d.runs.opened(program, self.d.ring.written - 1)
+
+    def _run_closed(self, state: State, reason: str) -> None:
+        """Out of ACTIVE (or a start that never got there): the run record ends at this cycle."""
+        if self.d.runs is not None and self._run_open:
+            self._run_open = False
+            self.d.runs.closed(self.d.ring.written - 1, self._outcome(state), reason)
+
+    def _outcome(self, state: State) -> str:
+        """How a program run ended, for its record: ``done`` (it ended by itself, at home), ``stopped`` (an
+        operator's stop, at home), ``aborted`` (an operator's abort), ``fault`` (a trip), ``interrupted`` (the
+        daemon stopped while it ran: a signal, the duration)."""
+        if state is State.FAULT:
+            return "aborted" if self.d.supervisor.fault is Fault.OPERATOR_ABORT else "fault"
+        if state is State.STOPPED:
+            return "interrupted"
+        if state is State.READY:
+            return "done" if self.motion.done and not self.motion.stopped else "stopped"
+        return state.name.lower()
+
+    def default_program(self) -> ProgramRun:
+        """What ``start`` without a program (and autostart) runs: the config's reference, until stopped; its home
+        is the reference's offset."""
+        return config_program(self.d.config_reference, home=self.d.cfg.reference.offset)
+
+    def event(self, kind: str, reason: str, **fields: Any) -> None:
+        """One event to telemetry and to every listener (rare path)."""
+        d = self.d
+        if d.telemetry is not None:
+            d.telemetry.event(kind, reason, **fields)
+        if self.listeners:
+            t_s = (d.clock() - d.ticker.origin_ns) * 1e-9
+            doc = {"event": kind, "reason": reason, "t_s": t_s, "cycle": d.ring.written - 1, **fields}
+            for listen in self.listeners:
+                listen(doc)
+
+    def op_state(self) -> OpState:
+        return self.motion.op_state(self.d.supervisor.state)
+
+    # -- requests --------------------------------------------------------------------------------------------
+    def _audits(self) -> None:
+        for _ in range(AUDITS_PER_CYCLE):  # a burst of refusals is spread over cycles, never one long rare path
+            if not self.audits:
+                break
+            audit = self.audits.popleft()  # made by the control plane: who, command, reason (strings)
+            reason, who, command = audit["reason"], audit["who"], audit["command"]
+            log.warning("command %s from %s refused: %s", command, who, reason)
+            self.event("command", reason, command=command, who=who, accepted=False, state=self.op_state().value)
+
+    def _request(self, now_ns: int) -> None:
+        """One request from the mailbox, decided by the table and carried out, answered, recorded."""
+        assert self.mailbox is not None
+        req = self.mailbox.poll()
+        if req is None:
+            return
+        why = decide(req.command, self.op_state())
+        detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
+        accepted = why is None
+        if accepted:
+            spec = SPECS[req.command]
+            if not spec.moves:
+                why = getattr(self, "_" + req.command.value)(req)
+            elif not self.motion.controlling:  # still re-arming the amplifier: nothing moves yet
+                why = f"{req.command.value}: the amplifier is still arming, try again"
+            else:
+                why = getattr(self.motion, req.command.value)(req.argument, self.motion.t_next(now_ns))
+            accepted = not isinstance(why, Refused)
+        new_state = self.op_state().value
+        if req.command is Command.STATUS:
+            detail["status"] = self.status()
+        req.answer(Reply(accepted, str(why), new_state, detail))
+        what = req.text or req.command.value
+        verdict = "accepted" if accepted else "refused"
+        (log.info if accepted else log.warning)("command %s from %s %s: %s", what, req.who, verdict, why)
+        self.event("command", str(why), command=what, who=req.who, accepted=accepted, state=new_state)
+
+    def _start(self, req: Request) -> str:
+        program = req.argument or self.motion.armed
+        refused = self._drifted(program)
+        if refused is not None:
+            return refused
+        program = program or self.default_program()
+        self._begin_program(program)
+        return f"starting {program.name}"
+
+    def _drifted(self, program: ProgramRun | None) -> Refused | None:
+        """Why a ``start`` of a checked program is refused here: the actuator is no longer where the program was
+        compiled and checked from (it drifted since ``load``), so its first cycles would demand a jump the check
+        never saw. The config's own reference is entered from wherever it is, with the soft start."""
+        y0 = program.checked_from if program is not None else math.nan
+        if program is None or not math.isfinite(y0):
+            return None
+        y = self.d.driver.measurement.position.y
+        moved = abs(y - y0)
+        if moved <= START_TOLERANCE:  # NaN fails too
+            return None
+        return Refused(
+            f"the actuator moved {moved * 1e3:.1f} mm since {program.name} was loaded and checked (from "
+            f"{y0 * 1e3:+.1f} mm, now {y * 1e3:+.1f} mm; at most {START_TOLERANCE * 1e3:g} mm): load it again"
+        )
+
+    def _load(self, req: Request) -> str:
+        self.motion.armed = req.argument
+        return f"loaded {req.argument.name}"
+
+    def _abort(self, req: Request) -> str:
+        self.d.supervisor.trip(Fault.OPERATOR_ABORT, f"abort by {req.who}", self.d.clock())
+        return "aborted: valve null, OPERATOR_ABORT latched"
+
+    def _reset(self, _req: Request) -> str:
+        self.d.supervisor.request_reset()
+        return "fault reset: INIT, then READY (a program must be started again)"
+
+    def _status(self, _req: Request) -> str:
+        return ""
+
+    def answer_waiting(self) -> None:
+        """Commands still in the mailbox when the loop ends get the STOPPED cell of the table, not a time-out."""
+        if self.mailbox is None:
+            return
+        while (req := self.mailbox.poll()) is not None:
+            why = decide(req.command, OpState.STOPPED)
+            detail = {"status": self.status()} if req.command is Command.STATUS else {}
+            req.answer(Reply(why is None, why or "", OpState.STOPPED.value, detail))
+
+    def _reset_ignored(self, state: str) -> None:
+        """A fault reset that arrived while nothing was latched: ignored, said so, never remembered."""
+        reason = f"fault reset ignored: nothing is latched (state {state})"
+        log.warning("%s", reason)
+        self.d.notifier.status(reason)
+        self.event("reset_ignored", reason, state=state)
+
+    def status(self) -> dict[str, Any]:
+        """The daemon's state for status messages and queries."""
+        d = self.d
+        sup = d.supervisor
+        return {
+            "rig": d.cfg.rig.name,
+            "state": sup.state.name,
+            "fault": sup.fault.name,
+            "reason": sup.reason,
+            "cycles": d.ticker.cycles,
+            "overruns": d.ticker.overruns,
+            "max_lateness_us": d.recorder.max_lateness_ns / 1e3,
+            "op_state": self.op_state().value,
+            "position": self._status_y,
+            "program": self.motion.progress(self._ref_t),
+            "bus": d.driver.stats.as_dict() if hasattr(d.driver.stats, "as_dict") else {},
+        }
+
+    # -- the control plane's side (its threads, never the loop's) --------------------------------------------
+    def validate(self, command: Command, doc: dict[str, Any]) -> Any:
+        """A request's argument, checked off the loop: a program named by ``start``/``load`` is loaded and
+        checked by the checker, from the position of the last status (``ConfigError`` naming the file, the
+        segment or the limit otherwise); an argument the command's spec does not check is passed as it is."""
+        arg = SPECS[command].argument
+        if arg is None or arg.key not in doc:
+            return None  # parse_request refuses an argument where none belongs, a missing one, a wrong type
+        if not arg.checked:
+            return doc[arg.key]
+        if self.checker is None:
+            raise ValueError(f"{command.value}: this daemon checks no {arg.key}s")
+        return self.checker(doc[arg.key], self.last_status.get("position", math.nan))
+
+    def refused(self, who: str, command: str, reason: str) -> None:
+        """A request refused before the loop saw it: an audit event, published by the loop."""
+        self.audits.append({"who": who, "command": command, "reason": reason})
+
+    def plane(self) -> ControlPlane:
+        """The control plane (local socket and remote control alike): requests validated on the transport's
+        threads, decided by the loop; a request refused before the loop saw it is an audit event."""
+        assert self.mailbox is not None
+        return ControlPlane(
+            self.mailbox,
+            self.validate,
+            status=lambda: dict(self.last_status),
+            state=lambda: self.op_state().value,
+            on_refused=self.refused,
+        )
+
+
+class Refused(str):
+    """The reason an accepted-by-the-table command is refused all the same (a handler's answer)."""

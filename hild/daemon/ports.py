@@ -1,0 +1,60 @@
+"""What the loop is given and gives back: the lock-step plant, the run and telemetry sinks, the run's report."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from hild.daemon.operation import ProgramRun
+
+
+class Truth(Protocol):
+    @property
+    def y(self) -> float: ...
+
+
+class LockstepPlant(Protocol):
+    """An emulated rig stepped by the loop itself (``hild sim``): advance to ``now_ns``, send the sensor frames;
+    ``truth.y`` is its true position at that instant."""
+
+    @property
+    def truth(self) -> Truth: ...
+
+    def step(self, now_ns: int) -> None: ...
+
+
+class RunSink(Protocol):
+    """Records each program run (``hild.app.runrecord``): told on the loop's rare path when a program starts
+    and ends, by cycle; it reads the rows from the ring and writes them off the loop's thread."""
+
+    def opened(self, program: ProgramRun, cycle: int) -> None: ...
+    def closed(self, cycle: int, outcome: str, reason: str) -> None: ...
+
+
+class TelemetrySink(Protocol):
+    def service(self, until_ns: int = 0) -> None: ...
+    def status(self, status: dict[str, Any]) -> None: ...
+    def event(self, kind: str, reason: str, **fields: Any) -> None: ...
+    def close(self) -> None: ...
+
+
+@dataclass
+class RunReport:
+    """What a run did: loop timing, supervisor history, bus figures (filled by :meth:`Daemon.run`)."""
+
+    cycles: int = 0
+    overruns: int = 0
+    skipped: int = 0
+    max_overrun_streak: int = 0
+    lateness_us: dict[str, float] = field(default_factory=dict)
+    compute_us: dict[str, float] = field(default_factory=dict)
+    plant_step_us: dict[str, float] = field(default_factory=dict)
+    final_state: str = ""
+    fault: str = "NONE"
+    reason: str = ""
+    events: list[dict[str, Any]] = field(default_factory=list)
+    active_from_cycle: int = -1
+    stop_cause: str = ""
+    watchdog_pets: int = 0
+    realtime: str = ""
+    exit_code: int = 0
