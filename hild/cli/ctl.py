@@ -27,10 +27,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hild import paths
 from hild.cli.common import rig_name
+from hild.daemon.commands import SPECS, Command
 
-COMMANDS = ("start", "hold", "resume", "stop", "abort", "reset", "load", "status", "watch")
+#: The daemon's commands (its table, :data:`hild.daemon.commands.SPECS`), and ``watch`` (the events, served by
+#: the socket itself).
+COMMANDS = (*(c.value for c in SPECS), "watch")
 EXIT_REFUSED = 1
 EXIT_NO_DAEMON = 3
 
@@ -68,8 +70,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "--cn", default=None, metavar="NAME", help="your certificate's common name (default: read from --cert)"
     )
     p.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
-    p.add_argument("ctl_command", choices=COMMANDS, metavar="COMMAND", help=", ".join(COMMANDS))
-    p.add_argument("program", nargs="?", default=None, help="start/load: a program name or a .toml path")
+    p.add_argument(
+        "ctl_command",
+        choices=COMMANDS,
+        metavar="COMMAND",
+        help="; ".join(f"{c.value}: {spec.help}" for c, spec in SPECS.items()) + "; watch: print the events",
+    )
+    takes = "/".join(c.value for c, spec in SPECS.items() if spec.argument is not None)
+    p.add_argument("program", nargs="?", default=None, help=f"{takes}: its argument (a program: a name or a path)")
     p.set_defaults(func=run)
 
 
@@ -87,20 +95,20 @@ def request_doc(args: argparse.Namespace) -> dict[str, Any]:
     """The request line of the command line; a program path is sent absolute (the daemon reads it)."""
     from hild.errors import ConfigError
 
-    if args.ctl_command == "load" and args.program is None:
-        raise ConfigError("hild ctl load: name the program to load")
-    if args.program is not None and args.ctl_command not in ("start", "load"):
-        raise ConfigError(f"hild ctl {args.ctl_command}: takes no program (got {args.program!r})")
+    name = args.ctl_command
+    spec = SPECS[Command(name)] if name != "watch" else None
+    arg = spec.argument if spec is not None else None
+    if arg is None and args.program is not None:
+        raise ConfigError(f"hild ctl {name}: takes no program (got {args.program!r})")
+    if spec is not None and spec.required and args.program is None:
+        raise ConfigError(f"hild ctl {name}: name the {arg.key if arg else 'argument'} to {name}")
     if not 0.05 <= args.timeout <= 60.0:  # NaN fails too
         raise ConfigError(f"--timeout {args.timeout:g}: expected 0.05 to 60 s")
     doc: dict[str, Any] = {"command": args.ctl_command}
     if args.ctl_command != "watch":
         doc["timeout_s"] = args.timeout
-    if args.program is not None:
-        prog = args.program
-        if paths.is_path(prog):  # a path is the client's: absolute, as the daemon runs elsewhere
-            prog = str(Path(prog).resolve())
-        doc["program"] = prog
+    if arg is not None and args.program is not None:
+        doc[arg.key] = arg.of_cli(args.program)  # a path is the client's: sent absolute (the daemon checks it)
     return doc
 
 

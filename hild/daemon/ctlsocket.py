@@ -45,7 +45,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from hild.daemon.commands import Command, Mailbox, OpState, Reply, Request, decide
+from hild.daemon.commands import ARGUMENT_KEYS, MAX_PROGRAM, SPECS, Command, Mailbox, OpState, Reply, Request, decide
 from hild.errors import ConfigError, HildError
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,6 @@ MAX_LINE = 64 * 1024
 MAX_CLIENTS = 16
 MAX_WATCHERS = 8
 MAX_DEPTH = 8
-MAX_PROGRAM = 4096
 #: A client that sends no complete request for this long is closed (``watch`` clients excepted) [s].
 IDLE_TIMEOUT_S = 10.0
 #: New connections taken per second at most (and at once), so a storm of them is work bounded in time.
@@ -70,11 +69,11 @@ TIMEOUT_RANGE_S = (0.05, 60.0)
 #: What ``hild ctl`` waits for an answer by default: a program check included [s].
 CLIENT_TIMEOUT_S = 5.0
 #: Commands answered by the reserved worker: never queued behind a program check.
-RESERVED = frozenset({Command.ABORT, Command.STATUS})
+RESERVED = frozenset(c for c, spec in SPECS.items() if spec.reserved)
 #: Requests waiting for each worker at most (the rest are refused as busy at once).
 RESERVED_QUEUE = 8
 WORK_QUEUE = 4
-_KEYS = ("command", "program", "timeout_s")
+_KEYS = ("command", *ARGUMENT_KEYS, "timeout_s")
 _WATCH_BUFFER = 1 << 20  # bytes of events a slow watch client may have pending before events are dropped
 _TICK_S = 0.05  # the IO thread looks at idle clients at least this often [s, wall]
 
@@ -154,16 +153,15 @@ def parse_request(line: bytes) -> dict[str, Any]:
     if not isinstance(name, str) or name not in known:
         shown = repr(name[:40]) if isinstance(name, str) else f"of type {type(name).__name__}"
         raise ValueError(f"command {shown} is not one of {', '.join(known)}")
-    if "program" in doc:
-        program = doc["program"]
-        if name not in (Command.START, Command.LOAD):
-            raise ValueError(f"{name} takes no program")
-        if not isinstance(program, str):
-            raise ValueError(f"program: a name or a path, not {type(program).__name__}")
-        if not 0 < len(program) <= MAX_PROGRAM or "\0" in program:
-            raise ValueError(f"program: a name or a path of 1 to {MAX_PROGRAM} characters without NUL")
-    elif name == Command.LOAD:
-        raise ValueError("load: name the program to load")
+    spec = SPECS.get(Command(name)) if name != "watch" else None
+    arg = spec.argument if spec is not None else None
+    for key in ARGUMENT_KEYS:
+        if key in doc and (arg is None or arg.key != key):
+            raise ValueError(f"{name} takes no {key}")
+    if arg is not None and arg.key in doc:
+        arg.check(doc[arg.key])
+    elif spec is not None and spec.required:
+        raise ValueError(f"{name}: name the {arg.key if arg else 'argument'} to {name}")
     if "timeout_s" in doc:
         t = doc["timeout_s"]
         lo, hi = TIMEOUT_RANGE_S
@@ -233,7 +231,8 @@ class ControlPlane:
         if command is Command.STATUS:
             return Reply(True, "", state, {"who": who, "status": self._status()}).as_dict()
         deadline = self.deadline(doc, received)
-        if "program" in doc:
+        arg = SPECS[command].argument
+        if arg is not None and arg.checked and arg.key in doc:
             # refused by the table in this state (a fault latched, a program running): said so, nothing checked
             why = decide(command, OpState(state)) if state in OpState.__members__ else None
             if why is not None:
@@ -251,7 +250,8 @@ class ControlPlane:
                 f"(timeout_s {doc.get('timeout_s', DEFAULT_TIMEOUT_S):g})",
                 state,
             )
-        text = command.value + (f" {doc['program']}" if isinstance(doc.get("program"), str) else "")
+        shown = doc.get(arg.key) if arg is not None else None
+        text = command.value + (f" {shown}" if isinstance(shown, str | int | float) else "")
         wait = max(0.0, deadline - self.clock())
         reply = self.mailbox.submit(Request(command, who, argument, text), wait, state)
         return {**reply.as_dict(), "who": who}
