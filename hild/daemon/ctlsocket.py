@@ -45,7 +45,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from hild.daemon.commands import ARGUMENT_KEYS, MAX_PROGRAM, SPECS, Command, Mailbox, OpState, Reply, Request, decide
+from hild.daemon.commands import ARGUMENT_KEYS, SPECS, Command, Mailbox, OpState, Reply, Request, decide
 from hild.errors import ConfigError, HildError
 
 log = logging.getLogger(__name__)

@@ -26,15 +26,13 @@ from typing import Any
 from drivers.base import IODriver
 from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
-from hild.daemon.loopstats import CycleRecorder, percentiles
+from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
 from hild.daemon.operation import ProgramRun
 from hild.daemon.operator import AUDITS_PER_CYCLE, Operator, ProgramChecker
 from hild.daemon.ports import LockstepPlant, RunReport, RunSink, TelemetrySink
 from hild.daemon.supervisor import Fault, State, Supervisor
 from hild.daemon.timing import Ticker
-from hild.errors import ConfigError
-from hild.host.faultfile import errno_name
 from hild.host.gcpolicy import LoopGc
 from hild.host.runstate import RigRecords
 from hild.host.sdnotify import Notifier
@@ -51,6 +49,16 @@ log = logging.getLogger(__name__)
 NAN = math.nan
 #: Null commands sent back to back on the way out (one may be lost; the amplifier applies the last).
 SAFE_STOP_FRAMES = 3
+
+
+def loop_controller(cfg: DaemonConfig, given: controllers.Controller | None, ts: float) -> controllers.Controller:
+    """The config's controller for a loop of period ``ts`` [s], or ``given`` (which must be built for it)."""
+    if given is None:
+        law = cfg.control.controller
+        return controllers.make(law, cfg.gains.for_controller(law), cfg.model.nominal, ts)
+    if abs(given.ts - ts) > 1e-12:
+        raise ValueError(f"controller built for ts = {given.ts} s, the loop's period is {ts} s")
+    return given
 
 
 class Daemon:
@@ -110,39 +118,20 @@ class Daemon:
         self.recorder = CycleRecorder(capacity)
         strategy = wait or lc.wait
         self.wait_strategy = "sleep+spin" if strategy == "auto" else strategy
+        margin, rec = round(lc.spin_margin * 1e9), self.recorder
         self.ticker = Ticker(
-            self.period_ns,
-            strategy=self.wait_strategy,
-            margin_ns=round(lc.spin_margin * 1e9),
-            clock=clock,
-            sleep=sleep,
-            recorder=self.recorder,
+            self.period_ns, strategy=self.wait_strategy, margin_ns=margin, clock=clock, sleep=sleep, recorder=rec
         )
         self.ring = ring if ring is not None else TelemetryRing(max(capacity, cfg.telemetry.ring_cycles))
-        if controller is None:
-            controller = controllers.make(
-                cfg.control.controller,
-                cfg.gains.for_controller(cfg.control.controller),
-                cfg.model.nominal,
-                self.period_s,
-            )
-        elif abs(controller.ts - self.period_s) > 1e-12:
-            raise ValueError(f"controller built for ts = {controller.ts} s, the loop's period is {self.period_s} s")
-        self.controller = controller
+        self.controller = controller = loop_controller(cfg, controller, self.period_s)
         self._ctrl_columns, unmapped = controller_columns(controller)
         if unmapped:
             log.info("controller %s: signals %s have no telemetry column", controller.name, ", ".join(unmapped))
         self.supervisor = Supervisor(cfg.safety, self.period_s, lc.overrun_streak_trip)
         # Samples the plant cannot produce are rejected in the driver (held, counted; the supervisor trips a streak).
         driver.set_plausibility(*cfg.plausibility(), self.period_s)
-        self.config_reference: Trajectory = (
-            reference if reference is not None else cfg.trajectories.trajectory_named(cfg.reference.trajectory)
-        )
-        #: the latch and the run file (opened, their space reserved, before the bus by the start-up, else in run)
-        self.records = records if records is not None else RigRecords(cfg.safety.fault_file)
-        self.fault_file = self.records.latch
-        self.run_state = self.records.run
-        self.marked_running = False  # this run's record is in the run file (a refused start leaves the old one)
+        named = cfg.trajectories.trajectory_named
+        self.config_reference: Trajectory = reference if reference is not None else named(cfg.reference.trajectory)
         self.signals = SignalFlags()
         self._install_signals = install_signals
         self.report = RunReport()
@@ -152,7 +141,7 @@ class Daemon:
         self.runs: RunSink | None = None
         soft = cfg.reference.soft_start
         self.motion = Motion(controller, self.supervisor, self.config_reference, period_ns=self.period_ns, soft=soft)
-        self.operator = Operator(self, mailbox, checker)
+        self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         self.motion.armed = armed
         self.mailbox = mailbox
@@ -167,16 +156,13 @@ class Daemon:
     def op_state(self) -> OpState:
         return self.operator.op_state()
 
-    def status(self) -> dict[str, Any]:
-        return self.operator.status()
-
     # -- the run ---------------------------------------------------------------------------------------------
     def run(self) -> RunReport:
         """Run until stopped (signal, ``loop.duration``, or :meth:`request_stop`); returns the report."""
         if self._install_signals:
             self.signals.install()
         try:
-            self._begin()
+            self.operator.open_records()
         except BaseException:  # the start is refused: the valve null all the same, nothing else sent
             self._safe_stop()
             if self._install_signals:
@@ -200,7 +186,7 @@ class Daemon:
         finally:
             self._safe_stop()
             if clean:  # a stop, SIGTERM/SIGINT, the duration: not a crash, a kill or the watchdog's abort
-                self._record_clean_stop()
+                self.operator.clean_stop()
             if self._install_signals:
                 self.signals.restore()
         if self.signals.pending and not self.report.exit_code:  # it came during the safe stop, which went on
@@ -209,46 +195,6 @@ class Daemon:
 
     def request_stop(self) -> None:
         self.signals.stop = True
-
-    def _begin(self) -> None:
-        """The previous run's records (read, their space reserved, unless the start-up did it before opening the
-        bus), this run marked running, and the fault they leave latched. ``ConfigError`` naming the file and the
-        errno when a record cannot be written: the daemon does not start."""
-        records = self.records
-        try:
-            if not records.opened:
-                records.open()
-            self.run_state.start()
-            self.marked_running = True
-        except OSError as err:
-            raise ConfigError(
-                f"safety.fault_file = {self.cfg.safety.fault_file!r}: cannot keep the rig's records: "
-                f"{err.filename}: {errno_name(err)}; refusing to start"
-            ) from err
-        if records.latched is not None:
-            self.supervisor.latch_from_previous_run(records.latched, self.clock())
-        elif records.unclean is not None:
-            self.supervisor.latch_from_previous_run(
-                f"the previous run did not stop cleanly ({records.unclean})", self.clock(), Fault.UNCLEAN_EXIT
-            )
-
-    def _record_clean_stop(self) -> None:
-        """``clean stop`` in the run file, unless a fault latched in memory never reached its latch file (tried
-        once more now): then the run file says so, and the next start comes up unclean, latched."""
-        state, op = self.supervisor.state.name, self.operator
-        if op.unlatched is not None and self.fault_file.write(op.unlatched):
-            op.unlatched = None
-        try:
-            if op.unlatched is None:
-                self.run_state.clean_stop(state)
-            else:
-                self.run_state.state(f"{state}, a fault not in the latch file: {op.unlatched}", durable=True)
-        except OSError as err:
-            log.error(
-                "cannot write the run file %s: %s (the next start counts this run as unclean)",
-                self.run_state.path,
-                errno_name(err),
-            )
 
     def _loop(self) -> None:
         drv, sup, ctrl, ticker, clock, ring, plant = (
@@ -332,22 +278,9 @@ class Daemon:
             if state is State.STOPPED:
                 break
             if bounded:
-                self._bounds(n)
+                op.bounds(n)
         self.report.active_from_cycle = motion.active_from
         self.cycles_run = n
-
-    def _bounds(self, n: int) -> None:
-        """The run's own end: a program done (``stop_when_done``), or ``loop.duration`` of ACTIVE reached."""
-        sup, start, max_cycles = self.supervisor, self.motion.active_from, self.max_cycles
-        if self.stop_when_done and self.motion.completed and sup.state is State.READY and not sup.stop_requested:
-            self.report.stop_cause = "program done"
-            sup.request_stop(self.report.stop_cause)
-        if max_cycles and start >= 0 and n - start >= max_cycles:
-            self.report.stop_cause = f"duration {self.cfg.loop.duration:g} s reached"
-            sup.request_stop(self.report.stop_cause)
-        elif max_cycles and n >= max_cycles + 10 * int(self.cfg.loop.rate) and start < 0:
-            self.report.stop_cause = "duration reached without ever becoming ACTIVE"
-            sup.request_stop(self.report.stop_cause)
 
     def _safe_stop(self) -> None:
         """Null command with enable off, heartbeat STOPPED, then close: on every way out."""
@@ -370,36 +303,9 @@ class Daemon:
         if self.supervisor.events:
             self.operator.take_events()
         self.operator.answer_waiting()
-        self._fill_report()
+        self.report.fill(self.ticker, self.recorder, sup, self.events, self.plant is not None)
         if self.telemetry is not None:
             try:
                 self.telemetry.close()
             except Exception:
                 log.exception("closing telemetry failed")
-
-    def _fill_report(self) -> None:
-        r = self.report
-        t = self.ticker
-        sup = self.supervisor
-        r.cycles = t.cycles
-        r.overruns = t.overruns
-        r.skipped = t.skipped
-        r.max_overrun_streak = t.max_overrun_streak
-        rec = self.recorder
-        r.lateness_us = percentiles(rec.lateness()).scaled(1e-3)
-        r.compute_us = percentiles(rec.work()).scaled(1e-3) if rec.work_count else {}
-        if self.plant is not None and rec.work_count:
-            r.plant_step_us = percentiles(rec.plant()).scaled(1e-3)
-        r.final_state = sup.state.name
-        r.fault = sup.fault.name
-        r.reason = sup.reason
-        r.events = [
-            {
-                "t_s": (e.time_ns - t.origin_ns) * 1e-9,
-                "from": e.previous.name,
-                "to": e.state.name,
-                "fault": e.fault.name,
-                "reason": e.reason,
-            }
-            for e in self.events
-        ]

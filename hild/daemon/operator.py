@@ -26,7 +26,9 @@ from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Reply, Reques
 from hild.daemon.ctlsocket import ControlPlane
 from hild.daemon.operation import START_TOLERANCE, ProgramRun, config_program
 from hild.daemon.supervisor import Fault, State
+from hild.errors import ConfigError
 from hild.host.faultfile import errno_name
+from hild.host.runstate import RigRecords
 
 if TYPE_CHECKING:
     from hild.daemon.loop import Daemon
@@ -48,7 +50,13 @@ class Operator:
     """The rare path of ``daemon``: its operator requests (``mailbox``, answered by the table), its events and
     run records; ``checker`` checks the programs requests name (None: a request naming one is refused)."""
 
-    def __init__(self, daemon: Daemon, mailbox: Mailbox | None, checker: ProgramChecker | None = None) -> None:
+    def __init__(
+        self,
+        daemon: Daemon,
+        mailbox: Mailbox | None,
+        checker: ProgramChecker | None = None,
+        records: RigRecords | None = None,
+    ) -> None:
         self.d = daemon
         self.motion = daemon.motion
         self.mailbox = mailbox
@@ -61,6 +69,11 @@ class Operator:
         self.events = daemon.events
         self.last_status: dict[str, Any] = {}
         self.reset_ignored = False  # a fault reset came with nothing latched: said so on the rare path
+        #: the latch and the run file (opened, their space reserved, before the bus by the start-up, else in run)
+        self.records = records if records is not None else RigRecords(daemon.cfg.safety.fault_file)
+        self.fault_file = self.records.latch
+        self.run_state = self.records.run
+        self.marked_running = False  # this run's record is in the run file (a refused start leaves the old one)
         #: a fault latched in memory whose latch file could not be written ("FAULT_NAME: reason"), or None
         self.unlatched: str | None = None
         self._status_every = max(1, round(daemon.cfg.loop.rate / daemon.cfg.telemetry.status_rate))
@@ -108,21 +121,21 @@ class Operator:
         for ev in d.supervisor.take_events():
             self.events.append(ev)
             try:
-                if d.marked_running:
-                    d.run_state.state(ev.state.name)
+                if self.marked_running:
+                    self.run_state.state(ev.state.name)
             except OSError as err:
-                self._record_failed(f"cannot write the run file {d.run_state.path}: {errno_name(err)}")
+                self._record_failed(f"cannot write the run file {self.run_state.path}: {errno_name(err)}")
             if ev.state is State.FAULT:
                 log.error("FAULT %s: %s", ev.fault.name, ev.reason)
                 if ev.fault is not Fault.LATCHED_BEFORE_START:
                     latch = f"{ev.fault.name}: {ev.reason}"
-                    self.unlatched = None if d.fault_file.write(latch) else latch  # latched in memory anyway
+                    self.unlatched = None if self.fault_file.write(latch) else latch  # latched in memory anyway
             else:
                 log.info("%s -> %s: %s", ev.previous.name, ev.state.name, ev.reason)
             if ev.previous is State.FAULT and ev.state is State.INIT:
                 self.unlatched = None
-                if not d.fault_file.clear():
-                    self._record_failed(d.fault_file.error)
+                if not self.fault_file.clear():
+                    self._record_failed(self.fault_file.error)
             d.notifier.status(f"{ev.state.name}: {ev.fault.name + ': ' if ev.fault else ''}{ev.reason}")
             if ev.state is not State.ACTIVE:  # out of ACTIVE the program is over (a fault drops it)
                 self.motion.dropped()
@@ -138,6 +151,60 @@ class Operator:
                 previous=ev.previous.name,
                 fault=ev.fault.name,
             )
+
+    # -- the run's records and its own end ------------------------------------------------------------------
+    def open_records(self) -> None:
+        """The previous run's records (read, their space reserved, unless the start-up did it before opening the
+        bus), this run marked running, and the fault they leave latched. ``ConfigError`` naming the file and the
+        errno when a record cannot be written: the daemon does not start."""
+        records, sup, clock = self.records, self.d.supervisor, self.d.clock
+        try:
+            if not records.opened:
+                records.open()
+            self.run_state.start()
+            self.marked_running = True
+        except OSError as err:
+            raise ConfigError(
+                f"safety.fault_file = {self.d.cfg.safety.fault_file!r}: cannot keep the rig's records: "
+                f"{err.filename}: {errno_name(err)}; refusing to start"
+            ) from err
+        if records.latched is not None:
+            sup.latch_from_previous_run(records.latched, clock())
+        elif records.unclean is not None:
+            sup.latch_from_previous_run(
+                f"the previous run did not stop cleanly ({records.unclean})", clock(), Fault.UNCLEAN_EXIT
+            )
+
+    def clean_stop(self) -> None:
+        """``clean stop`` in the run file, unless a fault latched in memory never reached its latch file (tried
+        once more now): then the run file says so, and the next start comes up unclean, latched."""
+        state = self.d.supervisor.state.name
+        if self.unlatched is not None and self.fault_file.write(self.unlatched):
+            self.unlatched = None
+        try:
+            if self.unlatched is None:
+                self.run_state.clean_stop(state)
+            else:
+                self.run_state.state(f"{state}, a fault not in the latch file: {self.unlatched}", durable=True)
+        except OSError as err:
+            log.error(
+                "cannot write the run file %s: %s (the next start counts this run as unclean)",
+                self.run_state.path,
+                errno_name(err),
+            )
+
+    def bounds(self, n: int) -> None:
+        """The run's own end: a program done (``stop_when_done``), or ``loop.duration`` of ACTIVE reached."""
+        d, sup, start, max_cycles = self.d, self.d.supervisor, self.motion.active_from, self.d.max_cycles
+        if d.stop_when_done and self.motion.completed and sup.state is State.READY and not sup.stop_requested:
+            d.report.stop_cause = "program done"
+            sup.request_stop(d.report.stop_cause)
+        if max_cycles and start >= 0 and n - start >= max_cycles:
+            d.report.stop_cause = f"duration {d.cfg.loop.duration:g} s reached"
+            sup.request_stop(d.report.stop_cause)
+        elif max_cycles and n >= max_cycles + 10 * int(d.cfg.loop.rate) and start < 0:
+            d.report.stop_cause = "duration reached without ever becoming ACTIVE"
+            sup.request_stop(d.report.stop_cause)
 
     def _record_failed(self, reason: str) -> None:
         """A write of the latch or the run file failed while running: a fault (the valve null from the next

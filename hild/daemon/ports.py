@@ -5,7 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from hild.daemon.loopstats import CycleRecorder, percentiles
 from hild.daemon.operation import ProgramRun
+from hild.daemon.supervisor import Event, Supervisor
+from hild.daemon.timing import Ticker
 
 
 class Truth(Protocol):
@@ -58,3 +61,29 @@ class RunReport:
     watchdog_pets: int = 0
     realtime: str = ""
     exit_code: int = 0
+
+    def fill(self, t: Ticker, rec: CycleRecorder, sup: Supervisor, events: list[Event], plant: bool) -> None:
+        """The run's figures at its end: the ticker's counts, the recorder's percentiles [us], the supervisor's
+        state, and every event of the run on the loop's time axis."""
+        r = self
+        r.cycles = t.cycles
+        r.overruns = t.overruns
+        r.skipped = t.skipped
+        r.max_overrun_streak = t.max_overrun_streak
+        r.lateness_us = percentiles(rec.lateness()).scaled(1e-3)
+        r.compute_us = percentiles(rec.work()).scaled(1e-3) if rec.work_count else {}
+        if plant and rec.work_count:
+            r.plant_step_us = percentiles(rec.plant()).scaled(1e-3)
+        r.final_state = sup.state.name
+        r.fault = sup.fault.name
+        r.reason = sup.reason
+        r.events = [
+            {
+                "t_s": (e.time_ns - t.origin_ns) * 1e-9,
+                "from": e.previous.name,
+                "to": e.state.name,
+                "fault": e.fault.name,
+                "reason": e.reason,
+            }
+            for e in events
+        ]
