@@ -95,17 +95,17 @@ class Motion:
         """An ACTIVE cycle: the reference ``(yd, yd1, yd2, yd3)`` at ``now_ns``, or None while the amplifier is
         asked to re-arm (the first :data:`REARM_CYCLES` cycles of each ACTIVE). The first controlled cycle
         resets the controller bumplessly at ``(y, p_l)`` and enters the reference there (``t0``)."""
-        if not self.engaged:
-            self.engaged = True
-            self.controlling = False
-            self._rearm_left = REARM_CYCLES
-        if self._rearm_left:
-            self._rearm_left -= 1
-            return None
-        if not self.controlling:
+        if self.controlling:  # the common path first: controlling (hence engaged), re-arming over
+            if skipped:
+                self.ctrl.skip(skipped)  # rare: the last cycle overran; keep the observers on time
+        else:
+            if not self.engaged:
+                self.engaged = True
+                self._rearm_left = REARM_CYCLES
+            if self._rearm_left:
+                self._rearm_left -= 1
+                return None
             self._enter(cycle, now_ns, y, p_l)
-        elif skipped:
-            self.ctrl.skip(skipped)  # rare: the last cycle overran; keep the observers on time
         t = (now_ns - self.t0_ns) * 1e-9
         if t >= self.end:
             self.due = True
