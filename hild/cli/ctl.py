@@ -108,7 +108,10 @@ def request_doc(args: argparse.Namespace) -> dict[str, Any]:
     if args.ctl_command != "watch":
         doc["timeout_s"] = args.timeout
     if arg is not None and args.program is not None:
-        doc[arg.key] = arg.of_cli(args.program)  # a path is the client's: sent absolute (the daemon checks it)
+        try:
+            doc[arg.key] = arg.of_cli(args.program)  # a path is the client's: sent absolute (the daemon checks it)
+        except ValueError as err:
+            raise ConfigError(f"hild ctl {name} {args.program[:80]!r}: {err}") from err
     return doc
 
 
@@ -205,7 +208,7 @@ def _watch_zenoh(args: argparse.Namespace, ep: str, ca: str, cert: str, key: str
 
 def format_status(reply: dict[str, Any]) -> str:
     """The daemon's status at a glance: state, fault, program progress, loop figures (from the status document of
-    ``Daemon.status``: its ``program`` is ``Operation.progress``, ``segment`` 1-based of ``segments``)."""
+    ``Operator.status``: its ``program`` is ``Motion.progress``, ``segment`` 1-based of ``segments``)."""
     st = reply.get("status") or {}
     lines = [f"{st.get('rig', '?')}: {reply.get('state', '?')}"]
     if st.get("fault", "NONE") != "NONE":

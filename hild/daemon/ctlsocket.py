@@ -9,10 +9,11 @@ One request per line, one reply per line::
     -> {"command": "watch"}
     <- {"event": ...}   one line per event until the client closes
 
-Requests are parsed and validated here (size, JSON depth, known keys and command, the argument's type; a program
-is loaded and checked by the daemon's ``validate`` callback) and only then submitted to the loop's
-:class:`Mailbox`. Every request refused on the way (whatever the reason, an exception of the check included)
-gets its reply and an audit event; nothing a client sends ends the daemon. The peer's identity comes from the
+Requests are parsed and validated here (size, JSON depth, known keys and command, the argument's type, all from
+the command table :data:`~hild.daemon.commands.SPECS`; a program is loaded and checked by the operator's
+``validate``, with the :class:`~hild.daemon.operator.ProgramChecker` the daemon was given) and only then submitted
+to the loop's :class:`Mailbox`. Every request refused on the way (whatever the reason, an exception of the check
+included) gets its reply and an audit event; nothing a client sends ends the daemon. The peer's identity comes from the
 kernel (``SO_PEERCRED``), not from the request. The socket file is created with mode 0660 (group ``hild`` when
 that group exists) in the runtime directory.
 
