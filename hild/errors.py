@@ -62,3 +62,8 @@ class OutputError(HildError):
     """An output (a report, a recording, a model file) could not be written after the work was done: a full disk,
     a failing device. The work itself has ended as it would have (a daemon run with the valve null); the message
     names the option, the path and the system's reason."""
+
+
+class RunRecordError(ConfigError):
+    """A recorded run given to ``hild report`` is unusable: a file missing, truncated, replaced or outside the
+    run's directory, a key of the wrong type or range, a value that no run records. Bad input: exit 2."""

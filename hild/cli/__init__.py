@@ -64,6 +64,9 @@ COMMANDS = {
         "hild.cli.tune",
         "tune the controllers' gains on the identified model by Monte Carlo; report against the current",
     ),
+    "report": Command(
+        "hild.cli.report", "a self-contained HTML report (or PDF) of a recorded program run, or of one test's runs"
+    ),
     "ctl": Command("hild.cli.ctl", "operate a running daemon: start, hold, resume, stop, abort, reset, status, watch"),
 }
 

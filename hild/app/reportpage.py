@@ -1,0 +1,389 @@
+"""The report of a run as one self-contained HTML page (``hild report``), and its PDF through headless Chromium.
+
+The page needs nothing but itself: its style is inline, its plots are PNG images in ``data:`` URLs, and its
+Content-Security-Policy lets it load nothing else and run no script. Every string that came from a run's files
+(the program's name and text, the reason, a path) is HTML-escaped where it is put in.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import html
+import io
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hild import __version__
+from hild.app.runreport import Cycles, Report
+from hild.errors import OutputError
+
+#: Cycles listed in the peak/valley table in full; a longer test lists its first and last half of these.
+TABLE_CYCLES = 200
+#: Longest a Chromium rendering of the page to PDF may take [s].
+PDF_TIMEOUT_S = 120.0
+
+_CSS = """
+body { font-family: DejaVu Sans, Helvetica, Arial, sans-serif; margin: 24px 32px; color: #111; max-width: 1200px; }
+h1 { font-size: 22px; border-bottom: 2px solid #333; padding-bottom: 4px; }
+h2 { font-size: 17px; margin-top: 28px; border-bottom: 1px solid #aaa; }
+table { border-collapse: collapse; font-size: 13px; margin: 6px 0; }
+th, td { border: 1px solid #bbb; padding: 2px 8px; text-align: left; vertical-align: top; }
+td.n { text-align: right; font-variant-numeric: tabular-nums; }
+th { background: #eee; }
+.outcome-done { color: #064; font-weight: bold; }
+.outcome-bad { color: #a00; font-weight: bold; }
+.note { color: #555; font-size: 12px; }
+pre { background: #f6f6f6; border: 1px solid #ddd; padding: 6px; font-size: 12px; white-space: pre-wrap; }
+img { max-width: 100%; }
+code { font-size: 12px; }
+@media print { h2 { break-after: avoid; } img { break-inside: avoid; } }
+"""
+_CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
+
+
+def _e(x: Any) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _num(v: float, fmt: str = ".4f") -> str:
+    return format(v, fmt) if math.isfinite(v) else "–"
+
+
+def _table(head: list[str] | None, rows: list[list[Any]], numeric: set[int] = frozenset()) -> str:  # type: ignore[assignment]
+    out = ["<table>"]
+    if head:
+        out += ["<tr>", *(f"<th>{_e(h)}</th>" for h in head), "</tr>"]
+    for row in rows:
+        out.append("<tr>")
+        out.extend(f"<td class='n'>{_e(c)}</td>" if i in numeric else f"<td>{_e(c)}</td>" for i, c in enumerate(row))
+        out.append("</tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
+def _png(fig: Any) -> str:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return f"<img alt='plot' src='data:image/png;base64,{base64.b64encode(buf.getvalue()).decode('ascii')}'>"
+
+
+def _figure(rows: int = 1, height: float = 3.0) -> tuple[Any, Any]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(rows, 1, figsize=(12, height * rows), sharex=True, squeeze=False)
+    return fig, axes[:, 0]
+
+
+def _marks(ax: Any, rep: Report) -> None:
+    for b in rep.boundaries:
+        ax.axvline(b, color="0.3", ls="--", lw=0.8)
+    for ev in rep.events:
+        if "fault " in ev.what and "cleared" not in ev.what:
+            ax.axvline(ev.t, color="tab:red", lw=0.8, alpha=0.7)
+
+
+def _signal(ax: Any, rep: Report, key: str, **style: Any) -> None:
+    xs, ys = rep.signals[key].polyline()
+    ax.plot(xs, ys, **style)
+
+
+def _time_plots(rep: Report) -> str:
+    fig, (a0, a1, a2, a3) = _figure(4, 2.6)
+    _signal(a0, rep, "y", color="tab:blue", lw=1.6, label="position (feedback)")
+    _signal(a0, rep, "yd", color="black", lw=0.7, ls="--", label="reference")
+    a0.set_ylabel("position [mm]")
+    a0.legend(loc="upper right", fontsize=8)
+    _signal(a1, rep, "e", color="tab:purple", lw=0.7)
+    a1.set_ylabel("tracking error [mm]")
+    _signal(a2, rep, "u", color="tab:green", lw=0.7)
+    a2.set_ylabel("command [V]")
+    _signal(a3, rep, "p1", color="tab:red", lw=0.7, label="P1")
+    _signal(a3, rep, "p2", color="tab:orange", lw=0.7, label="P2")
+    a3.set_ylabel("pressure [MPa]")
+    a3.legend(loc="upper right", fontsize=8)
+    a3.set_xlabel("test time [s]")
+    for ax in (a0, a1, a2, a3):
+        ax.grid(True, alpha=0.3)
+        _marks(ax, rep)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _cycle_plots(c: Cycles) -> str:
+    fig, (a0, a1) = _figure(2, 2.8)
+    n = np.arange(1, c.n + 1)
+    style = {"ms": 3 if c.n < 2000 else 1, "lw": 0}
+    a0.plot(n, c.ref_peak * 1e3, "v", color="0.5", label="reference peak", **style)
+    a0.plot(n, c.fb_peak * 1e3, "o", color="tab:blue", label="feedback peak", mfc="none", **style)
+    a0.plot(n, c.ref_valley * 1e3, "^", color="0.5", label="reference valley", **style)
+    a0.plot(n, c.fb_valley * 1e3, "o", color="tab:red", label="feedback valley", mfc="none", **style)
+    a0.set_ylabel("turning point [mm]")
+    a0.legend(loc="upper right", fontsize=8, ncol=2)
+    a1.plot(n, (c.fb_peak - c.ref_peak) * 1e3, ".", color="tab:blue", label="peak error", **style)
+    a1.plot(n, (c.fb_valley - c.ref_valley) * 1e3, ".", color="tab:red", label="valley error", **style)
+    a1.axhline(0.0, color="0.3", lw=0.6)
+    a1.set_ylabel("feedback - reference [mm]")
+    a1.set_xlabel("cycle")
+    a1.legend(loc="upper right", fontsize=8)
+    for ax in (a0, a1):
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _cycle_table(c: Cycles) -> str:
+    idx = list(range(c.n))
+    note = ""
+    if c.n > TABLE_CYCLES:
+        half = TABLE_CYCLES // 2
+        idx = idx[:half] + idx[-half:]
+        note = f"<p class='note'>{c.n} cycles: the first and last {half} are listed; the plot above shows every one.</p>"
+    rows = []
+    for i in idx:
+        rng_ref = c.ref_peak[i] - c.ref_valley[i]
+        rng_fb = c.fb_peak[i] - c.fb_valley[i]
+        ratio = 100.0 * rng_fb / rng_ref if math.isfinite(rng_ref) and rng_ref > 0 else math.nan
+        rows.append(
+            [
+                i + 1,
+                _num(c.t[i], ".3f"),
+                _num(c.ref_peak[i] * 1e3),
+                _num(c.fb_peak[i] * 1e3),
+                _num((c.fb_peak[i] - c.ref_peak[i]) * 1e3),
+                _num(c.ref_valley[i] * 1e3),
+                _num(c.fb_valley[i] * 1e3),
+                _num((c.fb_valley[i] - c.ref_valley[i]) * 1e3),
+                _num(ratio, ".2f"),
+            ]
+        )
+    head = [
+        "cycle", "t [s]", "ref peak [mm]", "fb peak [mm]", "peak err [mm]", "ref valley [mm]", "fb valley [mm]",
+        "valley err [mm]", "fb range / ref range [%]",
+    ]  # fmt: skip
+    if len(idx) < c.n:
+        half = len(idx) // 2
+        rows.insert(half, ["…"] * len(head))
+    return _table(head, rows, numeric=set(range(9))) + note
+
+
+def _segment_rows(segments: Any, prefix: str = "") -> list[list[str]]:
+    rows: list[list[str]] = []
+    if not isinstance(segments, list):
+        return [[prefix or "-", "?", f"not a list of segments: {type(segments).__name__}"]]
+    for i, s in enumerate(segments[:1000], 1):
+        label = f"{prefix}{i}"
+        if not isinstance(s, dict):
+            rows.append([label, "?", type(s).__name__])
+            continue
+        keys = ", ".join(f"{k} = {_short(v)}" for k, v in s.items() if k not in ("type", "segments"))
+        rows.append([label, _short(s.get("type", "?")), keys])
+        if "segments" in s:
+            rows.extend(_segment_rows(s["segments"], label + "."))
+    return rows
+
+
+def _short(v: Any) -> str:
+    text = repr(v) if not isinstance(v, str) else v
+    return text if len(text) <= 200 else text[:200] + "…"
+
+
+def _program(rep: Report) -> str:
+    out = []
+    for k, (stem, table, text) in enumerate(rep.programs):
+        if k and text == rep.programs[0][2]:
+            continue  # the same program file in every run of the test: shown once
+        run = rep.runs[k]
+        if table is None:
+            out.append(
+                f"<p>Program <b>{_e(run.doc['program'])}</b>: its file was not recorded with the run "
+                f"({_e(stem)}): the config's own reference, or a program not read from a file.</p>"
+            )
+            continue
+        head = table.get("program", {})
+        meta = [[k2, _short(v)] for k2, v in head.items()] if isinstance(head, dict) else []
+        out.append(f"<p>Program file of {_e(stem)}:</p>")
+        if meta:
+            out.append(_table(["key", "value"], meta))
+        out.append(_table(["segment", "type", "keys"], _segment_rows(table.get("segments", []))))
+        out.append(f"<details><summary>the program file as recorded</summary><pre>{_e(text)}</pre></details>")
+    return "".join(out)
+
+
+def _digests(rep: Report) -> str:
+    rows = []
+    drives = []
+    for r in rep.runs:
+        d = r.doc
+        rows.append([r.stem, "config", d["config"], d["config_sha256"] or "none"])
+        rows.append([r.stem, "program", d["program_source"], d["program_sha256"] or "none (not read from a file)"])
+        for f in d["drive_files"]:
+            drives.append([r.stem, f.get("source", ""), f.get("sha256", ""), f.get("file", "") or f.get("not_copied", "")])
+    out = [_table(["run", "what", "file", "sha256"], rows)]
+    if drives:
+        out.append("<p>Drive files:</p>" + _table(["run", "source", "sha256", "copy (or why not copied)"], drives))
+    cal = [(r.stem, c) for r in rep.runs for c in r.calibrations]
+    out.append("<h3>Transducer calibrations</h3>")
+    if cal:
+        keys = sorted({k for _, c in cal for k in c})
+        out.append(_table(["run", *keys], [[s, *(c.get(k, "") for k in keys)] for s, c in cal]))
+    else:
+        out.append("<p>none recorded.</p>")
+    return "".join(out)
+
+
+def _events(rep: Report) -> str:
+    if not rep.events_recorded:
+        return "<p>No telemetry rows recorded with the run: no events.</p>"
+    rows = [[_num(ev.t, ".3f"), ev.cycle, rep.runs[ev.run].stem, ev.what] for ev in rep.events]
+    note = f"<p class='note'>{rep.events_dropped} more events not listed.</p>" if rep.events_dropped else ""
+    return _table(["test time [s]", "loop cycle", "run", "event"], rows, numeric={0, 1}) + note
+
+
+def render(rep: Report) -> str:
+    """The page."""
+    first, last = rep.runs[0].doc, rep.runs[-1].doc
+    n = max(rep.rows, 1)
+    title = f"hild run report: {first['rig']} / {first['program']} / {first['start_utc']}"
+    outcome = last["outcome"]
+    cls = "outcome-done" if outcome == "done" else "outcome-bad"
+    summary = [
+        ["rig", first["rig"]],
+        ["program", first["program"]],
+        ["runs", ", ".join(r.stem for r in rep.runs)],
+        ["start / end (UTC)", f"{first['start_utc']} / {last['end_utc']}"],
+        ["controlled time", f"{rep.duration_s:.3f} s"],
+        ["controlled rows", f"{rep.rows}"],
+        ["rows lost", f"{sum(r.doc['rows_lost'] for r in rep.runs)}"],
+        ["cycles (reference)", f"{rep.cycles.n}"],
+    ]
+    per_run = [
+        [r.stem, r.doc["outcome"], r.doc["reason"], r.doc["start_cycle"], r.doc["end_cycle"], r.doc["rows"],
+         r.doc["rows_lost"]]
+        for r in rep.runs
+    ]  # fmt: skip
+    err = [
+        ["mean |e| [mm]", _num(rep.error_abs_sum / n * 1e3)],
+        ["max |e| [mm]", _num(rep.error_max * 1e3)],
+        ["RMS e [mm]", _num(math.sqrt(rep.error_sq_sum / n) * 1e3)],
+    ]
+    err_runs = [
+        [r.stem, pr["rows"], _num(pr["mean"] * 1e3), _num(pr["max"] * 1e3), _num(pr["rms"] * 1e3)]
+        for r, pr in zip(rep.runs, rep.per_run, strict=True)
+    ]
+    b = rep.signals["y"].buckets
+    decimation = (
+        f"{rep.rows} rows drawn as the minimum and maximum of each of {b} buckets of about {rep.rows / b:.0f} "
+        "consecutive rows (every peak kept)."
+        if rep.decimated
+        else f"all {rep.rows} rows drawn."
+    )
+    marks = " Grey dashed lines: the boundaries between runs." if rep.boundaries else ""
+    if any("fault " in ev.what and "cleared" not in ev.what for ev in rep.events):
+        marks += " Red lines: a fault latched."
+    cycles = rep.cycles
+    pv = (
+        f"<p>Turning points of the reference and of the feedback (position) with a hysteresis of "
+        f"{rep.hysteresis * 1e3:.4g} mm; a cycle is a reference peak and the valley after it, each matched with "
+        "the feedback's turning point of the same kind nearest in time within the reference's half-cycles "
+        "around it (– where the feedback had none). No peak/valley table was recorded with the run: these are "
+        "computed from its position and reference.</p>"
+    )
+    if rep.turning_dropped:
+        pv += f"<p class='note'>{rep.turning_dropped} turning points past the bound were not kept.</p>"
+    pv += (_cycle_plots(cycles) + _cycle_table(cycles)) if cycles.n else "<p>No complete cycle in the run.</p>"
+    parts = [
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+        f"<meta http-equiv='Content-Security-Policy' content=\"{_CSP}\">",
+        f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>{_e(title)}</h1>",
+        _table(None, summary),
+        "<h2>Outcome</h2>",
+        f"<p class='{cls}'>{_e(outcome)}: {_e(last['reason'])}</p>",
+        _table(["run", "outcome", "reason", "start cycle", "end cycle", "rows", "rows lost"], per_run, {3, 4, 5, 6}),
+        "<h2>Tracking error</h2>",
+        _table(["over the test", ""], err, {1}),
+        _table(["run", "rows", "mean |e| [mm]", "max |e| [mm]", "RMS [mm]"], err_runs, {1, 2, 3, 4})
+        if len(rep.runs) > 1
+        else "",
+        "<h2>Position, reference, error, command, pressures</h2>",
+        f"<p class='note'>{_e(decimation)}{_e(marks)}</p>",
+        _time_plots(rep),
+        "<h2>Peaks and valleys per cycle</h2>",
+        pv,
+        "<h2>Events</h2>",
+        _events(rep),
+        "<h2>Program</h2>",
+        _program(rep),
+        "<h2>Digests</h2>",
+        _digests(rep),
+        f"<p class='note'>hild {_e(__version__)}, report made {_e(time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()))}.</p>",
+        "</body></html>\n",
+    ]
+    return "".join(parts)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """``data`` to a temporary file beside ``path``, then renamed onto it: never half a report."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent or Path(".")))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        umask = os.umask(0o022)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # as a file the command opened itself would be, not mkstemp's 0600
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def chromium() -> str | None:
+    """The headless Chromium a PDF is printed with, if installed."""
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def print_pdf(page: str, out: Path, timeout_s: float = PDF_TIMEOUT_S) -> None:
+    """Print ``page`` to the PDF ``out`` with headless Chromium (its own profile in a temporary directory, ended
+    by its handle on a timeout); :class:`OutputError` if it fails."""
+    exe = chromium()
+    if exe is None:
+        raise OutputError(f"--pdf {out}: needs Chromium (Debian's chromium package); not found on PATH")
+    with tempfile.TemporaryDirectory(prefix="hild-report-") as tmp:
+        src = Path(tmp) / "report.html"
+        src.write_text(page, encoding="utf-8")
+        pdf = Path(tmp) / "report.pdf"
+        argv = [exe, "--headless", "--disable-gpu", f"--user-data-dir={tmp}/profile", "--no-pdf-header-footer",
+                f"--print-to-pdf={pdf}", src.as_uri()]  # fmt: skip
+        if os.geteuid() == 0:
+            argv.insert(2, "--no-sandbox")  # Chromium's sandbox refuses to run as root
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        try:
+            _, err = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            raise OutputError(f"--pdf {out}: Chromium did not print the page within {timeout_s:g} s") from None
+        data = pdf.read_bytes() if pdf.is_file() else b""
+        if proc.returncode != 0 or not data.startswith(b"%PDF"):
+            last = (err or b"").decode("utf-8", "replace").strip().splitlines()[-1:] or [""]
+            raise OutputError(f"--pdf {out}: Chromium failed (exit {proc.returncode}): {last[0][:200]}")
+        write_atomic(out, data)
