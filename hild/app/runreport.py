@@ -422,7 +422,9 @@ class _Parquet:
         self.path, self.what, self.columns = path, what, columns
         self._file = _open_regular(path, what)
         try:
-            self.pf = pq.ParquetFile(self._file)
+            # pre_buffer off: with it pyarrow 26 keeps every row group's bytes read so far until the file is closed
+            # (memory grew with the run, 50 MB per 4 million rows of two columns)
+            self.pf = pq.ParquetFile(self._file, pre_buffer=False)
             meta = self.pf.metadata
             names = set(self.pf.schema_arrow.names)
             missing = [c for c in columns if c not in names]
@@ -471,7 +473,7 @@ def _checked(path: Path, cols: dict[str, np.ndarray], first_row: int) -> dict[st
         if bad.size:
             k = int(bad[0])
             raise RunRecordError(
-                f"{path}: column {name}, row {first_row + k}: {v[k]!r} is not a finite value within "
+                f"{path}: column {name}, row {first_row + k}: {float(v[k])!r} is not a finite value within "
                 f"+-{PLAUSIBLE[name]:g} (a recorded run holds none such)"
             )
         out[name] = v
