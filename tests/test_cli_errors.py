@@ -54,6 +54,10 @@ ARGUMENTS: list[tuple[str, list[str], int, str]] = [
     ("identify-out-dir", ["identify", "x.csv", "--out", f"{NO_DIR}/m.toml"], 2, f"directory {NO_DIR}"),
     ("excite-out-dir", ["excite", "--simulate", "--out", f"{NO_DIR}/r.csv"], 2, f"directory {NO_DIR}"),
     ("excite-seed", ["excite", "--check", "--seed", "-1"], 2, "argument --seed: '-1' is outside"),
+    ("report-out-suffix", ["report", "{tmp}/r.json", "--out", "{tmp}/r.txt"], 2, "--out {tmp}/r.txt: expected a .html"),
+    ("report-pdf-dir", ["report", "{tmp}/r.json", "--pdf", f"{NO_DIR}/r.pdf"], 2, f"directory {NO_DIR} does not"),
+    ("report-missing", ["report", f"{NO_DIR}/r.json", "--out", "{tmp}/r.html"], 2, f"{NO_DIR}/r.json: no such run"),
+    ("report-hysteresis", ["report", "r.json", "--hysteresis", "nan"], 2, "argument --hysteresis: 'nan' is outside"),
     ("ctl-rig-path", ["ctl", "--rig", "../../etc", "status"], 2, "argument --rig: rig name '../../etc': expected"),
     ("ctl-rig-long", ["ctl", "--rig", "r" * 65, "status"], 2, "argument --rig: rig name"),
 ]
