@@ -108,7 +108,9 @@ def test_a_resumed_test_is_one_report_over_its_runs_in_order(tmp_path: Path, cap
     assert rep.rows == 4000 and len(rep.boundaries) == 1
     assert rep.boundaries[0] == pytest.approx(2.0)  # the second run's time follows the first's on the test's axis
     assert rep.cycles.n == 20
-    assert any("fault POSITION_LIMIT" in ev.what and ev.run == 0 for ev in rep.events)
+    latched = [ev for ev in rep.events if ev.fault]  # marked red on the plots: the latch, not the run's end
+    assert len(latched) == 1 and "fault POSITION_LIMIT" in latched[0].what and latched[0].run == 0
+    assert latched[0].t == pytest.approx(1.5)
     out = tmp_path / "t.html"
     assert _report(capsys, str(a), str(b.with_suffix("")), "--out", str(out))[0] == 0
     page = out.read_text()

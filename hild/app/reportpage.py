@@ -93,7 +93,7 @@ def _marks(ax: Any, rep: Report) -> None:
     for b in rep.boundaries:
         ax.axvline(b, color="0.3", ls="--", lw=0.8)
     for ev in rep.events:
-        if "fault " in ev.what and "cleared" not in ev.what:
+        if ev.fault:
             ax.axvline(ev.t, color="tab:red", lw=0.8, alpha=0.7)
 
 
@@ -104,8 +104,12 @@ def _signal(ax: Any, rep: Report, key: str, **style: Any) -> None:
 
 def _time_plots(rep: Report) -> str:
     fig, (a0, a1, a2, a3) = _figure(4, 2.6)
-    _signal(a0, rep, "y", color="tab:blue", lw=1.6, label="position (feedback)")
-    _signal(a0, rep, "yd", color="black", lw=0.7, ls="--", label="reference")
+    if rep.decimated:  # bands: the reference's behind, the feedback's over it
+        _signal(a0, rep, "yd", color="0.45", lw=0.8, label="reference")
+        _signal(a0, rep, "y", color="tab:blue", lw=0.6, alpha=0.85, label="position (feedback)")
+    else:  # lines: the reference dashed over the feedback
+        _signal(a0, rep, "y", color="tab:blue", lw=1.6, label="position (feedback)")
+        _signal(a0, rep, "yd", color="black", lw=0.7, ls="--", label="reference")
     a0.set_ylabel("position [mm]")
     a0.legend(loc="upper right", fontsize=8)
     _signal(a1, rep, "e", color="tab:purple", lw=0.7)
@@ -293,7 +297,7 @@ def render(rep: Report) -> str:
         else f"all {rep.rows} rows drawn."
     )
     marks = " Grey dashed lines: the boundaries between runs." if rep.boundaries else ""
-    if any("fault " in ev.what and "cleared" not in ev.what for ev in rep.events):
+    if any(ev.fault for ev in rep.events):
         marks += " Red lines: a fault latched."
     cycles = rep.cycles
     pv = (

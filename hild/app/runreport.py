@@ -215,6 +215,8 @@ class Event:
     cycle: int
     run: int
     what: str
+    #: a fault latched at this event
+    fault: bool = False
 
 
 @dataclass
@@ -681,7 +683,8 @@ def _events(
                     continue
                 x = off + (float(t[i]) - t0) if not math.isnan(t0) else float(t[i])
                 if len(events) < MAX_EVENTS:
-                    events.append(Event(x, int(cyc[i]), k, "; ".join(parts)))
+                    latched = int(fa[i]) != 0 and int(fa[i]) != before_fa
+                    events.append(Event(x, int(cyc[i]), k, "; ".join(parts), latched))
                 else:
                     dropped += 1
             if st.size:
