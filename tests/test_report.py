@@ -86,22 +86,24 @@ def test_a_program_name_with_markup_is_escaped_everywhere(tmp_path: Path, capsys
 
 
 def test_stats_and_cycles_of_a_known_run_match_what_was_recorded(tmp_path: Path) -> None:
-    # 5 Hz sine of 4 mm for 2 s, the feedback at 90 % of it: 10 cycles, peaks 3.6 against 4 mm
-    run = write_run(tmp_path, n=2000, gain=0.9, lag_s=0.0)
+    # 5 Hz sine of 4 mm for 2 s, the feedback at 90 % of it 10 ms later: 10 cycles, peaks 3.6 against 4 mm
+    run = write_run(tmp_path, n=2000, gain=0.9, lag_s=0.01)
     rep = analyse(load_runs([str(run)]))
     t = np.arange(2000) / 1000.0
-    e = (0.9 - 1.0) * 0.004 * np.sin(2 * np.pi * 5 * t)
+    e = 0.9 * 0.004 * np.sin(2 * np.pi * 5 * (t - 0.01)) - 0.004 * np.sin(2 * np.pi * 5 * t)
     assert rep.error_abs_sum / rep.rows == pytest.approx(np.mean(np.abs(e)))
     assert rep.error_max == pytest.approx(np.max(np.abs(e)))
     assert math.sqrt(rep.error_sq_sum / rep.rows) == pytest.approx(np.sqrt(np.mean(e**2)))
     c = rep.cycles
     assert c.n == 10
     assert np.allclose(c.ref_peak, 0.004, rtol=1e-3) and np.allclose(c.fb_peak, 0.0036, rtol=1e-3)
-    assert np.allclose(c.ref_valley[:-1], -0.004, rtol=1e-3) and np.allclose(c.fb_valley[:-1], -0.0036, rtol=1e-3)
+    assert np.allclose(c.ref_valley, -0.004, rtol=1e-3) and np.allclose(c.fb_valley, -0.0036, rtol=1e-3)
     assert not rep.decimated
 
 
-def test_a_resumed_test_is_one_report_over_its_runs_in_order(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_resumed_test_is_one_report_over_its_runs_in_order(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     a = write_run(tmp_path, "sim-t-20260101T000000Z", n=2000, faults=((1500, 5),), program="t")
     b = write_run(tmp_path, "sim-t-20260101T001000Z", n=2000, t0=3.0, program="t", start_utc="2026-01-01T00:10:00Z")
     rep = analyse(load_runs([str(a), str(b)]))

@@ -58,7 +58,7 @@ def _num(v: float, fmt: str = ".4f") -> str:
     return format(v, fmt) if math.isfinite(v) else "–"
 
 
-def _table(head: list[str] | None, rows: list[list[Any]], numeric: set[int] = frozenset()) -> str:  # type: ignore[assignment]
+def _table(head: list[str] | None, rows: list[list[Any]], numeric: frozenset[int] | set[int] = frozenset()) -> str:
     out = ["<table>"]
     if head:
         out += ["<tr>", *(f"<th>{_e(h)}</th>" for h in head), "</tr>"]
@@ -104,7 +104,7 @@ def _signal(ax: Any, rep: Report, key: str, **style: Any) -> None:
 
 def _time_plots(rep: Report) -> str:
     fig, (a0, a1, a2, a3) = _figure(4, 2.6)
-    if rep.decimated:  # bands: the reference's behind, the feedback's over it
+    if rep.rows > 10 * rep.signals["y"].buckets:  # dense: bands, the reference's behind, the feedback's over it
         _signal(a0, rep, "yd", color="0.45", lw=0.8, label="reference")
         _signal(a0, rep, "y", color="tab:blue", lw=0.6, alpha=0.85, label="position (feedback)")
     else:  # lines: the reference dashed over the feedback
@@ -156,7 +156,7 @@ def _cycle_table(c: Cycles) -> str:
     if c.n > TABLE_CYCLES:
         half = TABLE_CYCLES // 2
         idx = idx[:half] + idx[-half:]
-        note = f"<p class='note'>{c.n} cycles: the first and last {half} are listed; the plot above shows every one.</p>"
+        note = f"<p class='note'>{c.n} cycles: the first and last {half} are listed; the plot above shows every one."
     rows = []
     for i in idx:
         rng_ref = c.ref_peak[i] - c.ref_valley[i]
@@ -182,7 +182,7 @@ def _cycle_table(c: Cycles) -> str:
     if len(idx) < c.n:
         half = len(idx) // 2
         rows.insert(half, ["…"] * len(head))
-    return _table(head, rows, numeric=set(range(9))) + note
+    return _table(head, rows, numeric=set(range(9))) + (note + "</p>" if note else "")
 
 
 def _segment_rows(segments: Any, prefix: str = "") -> list[list[str]]:
@@ -236,7 +236,8 @@ def _digests(rep: Report) -> str:
         rows.append([r.stem, "config", d["config"], d["config_sha256"] or "none"])
         rows.append([r.stem, "program", d["program_source"], d["program_sha256"] or "none (not read from a file)"])
         for f in d["drive_files"]:
-            drives.append([r.stem, f.get("source", ""), f.get("sha256", ""), f.get("file", "") or f.get("not_copied", "")])
+            copy = f.get("file", "") or f.get("not_copied", "")
+            drives.append([r.stem, f.get("source", ""), f.get("sha256", ""), copy])
     out = [_table(["run", "what", "file", "sha256"], rows)]
     if drives:
         out.append("<p>Drive files:</p>" + _table(["run", "source", "sha256", "copy (or why not copied)"], drives))
@@ -310,6 +311,7 @@ def render(rep: Report) -> str:
     if rep.turning_dropped:
         pv += f"<p class='note'>{rep.turning_dropped} turning points past the bound were not kept.</p>"
     pv += (_cycle_plots(cycles) + _cycle_table(cycles)) if cycles.n else "<p>No complete cycle in the run.</p>"
+    made = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     parts = [
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
         f"<meta http-equiv='Content-Security-Policy' content=\"{_CSP}\">",
@@ -335,7 +337,7 @@ def render(rep: Report) -> str:
         _program(rep),
         "<h2>Digests</h2>",
         _digests(rep),
-        f"<p class='note'>hild {_e(__version__)}, report made {_e(time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()))}.</p>",
+        f"<p class='note'>hild {_e(__version__)}, report made {_e(made)}.</p>",
         "</body></html>\n",
     ]
     return "".join(parts)

@@ -288,7 +288,8 @@ def _table_of_strings(v: Any, key: str, where: str) -> list[dict[str, str]]:
             raise RunRecordError(f"{where}: {key}[{i}]: expected a table, got {type(item).__name__}")
         row: dict[str, str] = {}
         for k, x in item.items():
-            if isinstance(x, bool) or not isinstance(x, str | int | float) or (isinstance(x, float) and not math.isfinite(x)):
+            number = isinstance(x, int | float) and not isinstance(x, bool)
+            if not (isinstance(x, str) or number) or (isinstance(x, float) and not math.isfinite(x)):
                 raise RunRecordError(f"{where}: {key}[{i}].{k}: expected a string or a finite number")
             s = str(x) if not isinstance(x, int) or abs(x) < 10**18 else f"{float(x):.6g}"
             if len(k) > 200 or len(s) > MAX_TEXT:
@@ -445,7 +446,8 @@ class _Parquet:
             raise
         except (OSError, ValueError, pa.ArrowException) as err:
             self._file.close()
-            raise RunRecordError(f"{path}: the run's {what} is not a readable Parquet file ({type(err).__name__})") from err
+            why = type(err).__name__
+            raise RunRecordError(f"{path}: the run's {what} is not a readable Parquet file ({why})") from err
         if self.rows != expected_rows:
             self._file.close()
             raise RunRecordError(
@@ -459,7 +461,8 @@ class _Parquet:
             for batch in self.pf.iter_batches(batch_size=BATCH_ROWS, columns=list(self.columns)):
                 yield {c: batch.column(c).to_numpy(zero_copy_only=False) for c in self.columns}
         except (OSError, ValueError, pa.ArrowException) as err:
-            raise RunRecordError(f"{self.path}: the run's {self.what} cannot be read to its end ({type(err).__name__})") from err
+            why = type(err).__name__
+            raise RunRecordError(f"{self.path}: the run's {self.what} cannot be read to its end ({why})") from err
         finally:
             self._file.close()
 
@@ -491,15 +494,13 @@ def _match(t_ref: np.ndarray, t_fb: np.ndarray, v_fb: np.ndarray, t_other: np.nd
     out = np.full(len(t_ref), np.nan)
     if not len(t_fb) or not len(t_ref):
         return out
+    around = np.concatenate(([-np.inf], t_other, [np.inf]))
     j = np.searchsorted(t_other, t_ref)
-    lo = np.where(j > 0, t_other[np.maximum(j - 1, 0)], -np.inf) if len(t_other) else np.full(len(t_ref), -np.inf)
-    hi = np.where(j < len(t_other), t_other[np.minimum(j, len(t_other) - 1)], np.inf) if len(t_other) else np.full(len(t_ref), np.inf)
-    k = np.clip(np.searchsorted(t_fb, t_ref), 1, len(t_fb) - 1) if len(t_fb) > 1 else np.zeros(len(t_ref), dtype=int)
-    if len(t_fb) > 1:
-        nearer = np.abs(t_fb[k - 1] - t_ref) <= np.abs(t_fb[k] - t_ref)
-        k = np.where(nearer, k - 1, k)
-    tk = t_fb[k]
-    ok = (tk > lo) & (tk < hi)
+    lo, hi = around[j], around[j + 1]  # the other kind's turning points before and after each reference one
+    k = np.searchsorted(t_fb, t_ref)
+    left, right = np.clip(k - 1, 0, len(t_fb) - 1), np.clip(k, 0, len(t_fb) - 1)
+    k = np.where(np.abs(t_fb[left] - t_ref) <= np.abs(t_fb[right] - t_ref), left, right)
+    ok = (t_fb[k] > lo) & (t_fb[k] < hi)
     out[ok] = v_fb[k[ok]]
     return out
 
@@ -674,9 +675,8 @@ def _events(
                 before_fa = int(prev_fa[i])
                 parts = []
                 if int(st[i]) != before_st:
-                    parts.append(
-                        f"{_state_name(before_st)} -> {_state_name(int(st[i]))}" if before_st >= 0 else f"run starts in {_state_name(int(st[i]))}"
-                    )
+                    now = _state_name(int(st[i]))
+                    parts.append(f"{_state_name(before_st)} -> {now}" if before_st >= 0 else f"run starts in {now}")
                 if int(fa[i]) != before_fa and (before_fa >= 0 or int(fa[i]) != 0):
                     parts.append(f"fault {_fault_name(int(fa[i]))}" if int(fa[i]) else "fault cleared")
                 if not parts:
