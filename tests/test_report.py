@@ -306,6 +306,15 @@ def _corrupt(name: str, run: Path, tmp: Path) -> list[str]:
         else:
             t = t.set_column(i, col, pa.array(v))
         pq.write_table(t, str(rec))
+    elif name == "program-garbage":
+        run.with_name(stem + ".toml").write_bytes(b"\xff\xfe[[[" + os.urandom(200))
+    elif name == "program-deep":
+        run.with_name(stem + ".toml").write_text("x = " + "[" * 200 + "]" * 200 + "\n")
+    elif name == "program-symlink":
+        prog = run.with_name(stem + ".toml")
+        (tmp / "elsewhere.toml").write_text(prog.read_text())
+        prog.unlink()
+        prog.symlink_to(tmp / "elsewhere.toml")
     elif name == "run-is-directory":
         (tmp / "d.json").mkdir()
         return [str(tmp / "d.json")]
@@ -353,6 +362,9 @@ HOSTILE = [
     ("time-back", "column t_s goes back in time"),
     ("wrong-column-type", "column u_V is string, expected numbers"),
     ("column-missing", "has no column u_V"),
+    ("program-garbage", "not UTF-8 text"),
+    ("program-deep", "refused before parsing"),
+    ("program-symlink", "the run's program file is a symbolic link: refused"),
     ("run-is-directory", "is a directory"),
 ]
 
@@ -362,7 +374,7 @@ def test_a_hostile_run_record_is_refused_in_one_line_exit_2_nothing_written(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, message: str
 ) -> None:
     runs = tmp_path / "runs"
-    run = write_run(runs, n=3000)
+    run = write_run(runs, n=3000, program_toml='[program]\nname = "p"\n')
     argv = _corrupt(name, run, tmp_path)
     out_dir = tmp_path / "out"
     out_dir.mkdir()
@@ -372,6 +384,38 @@ def test_a_hostile_run_record_is_refused_in_one_line_exit_2_nothing_written(
     assert len(lines) == 1 and lines[0].startswith("hild report: error: "), err
     assert message in lines[0]
     assert list(out_dir.iterdir()) == []  # nothing written, not even a temporary file
+
+
+def test_a_program_file_of_an_odd_shape_is_shown_as_data_not_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    odd = 'program = 3\nsegments = "<b>not a list</b>"\n'
+    run = write_run(tmp_path, program_toml=odd)
+    out = tmp_path / "r.html"
+    assert _report(capsys, str(run), "--out", str(out))[0] == 0
+    page = out.read_text()
+    assert "not a list of segments: str" in page and "&lt;b&gt;not a list&lt;/b&gt;" in page and "<b>not" not in page
+
+
+def test_calibrations_a_run_records_are_listed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cal = [{"transducer": "load cell", "serial": "LC-<1>", "due": "2027-01-01", "scale": 2.5e-3}]
+    run = write_run(tmp_path, doc={"calibrations": cal})
+    out = tmp_path / "r.html"
+    assert _report(capsys, str(run), "--out", str(out))[0] == 0
+    page = out.read_text()
+    assert "none recorded" not in page and "LC-&lt;1&gt;" in page and "0.0025" in page
+
+
+def test_a_pdf_without_chromium_is_refused_before_anything_is_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hild.app.reportpage as page
+
+    monkeypatch.setattr(page, "chromium", lambda: None)
+    run = write_run(tmp_path)
+    code, err = _report(capsys, str(run), "--out", str(tmp_path / "r.html"), "--pdf", str(tmp_path / "r.pdf"))
+    assert code == 2 and "--pdf " in err and "needs Chromium" in err
+    assert not (tmp_path / "r.html").exists() and not (tmp_path / "r.pdf").exists()
 
 
 def test_a_refused_output_is_said_before_any_run_is_read(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
