@@ -10,6 +10,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import tracemalloc
 from pathlib import Path
@@ -450,12 +451,12 @@ def test_chromium_renders_the_report_with_its_plots_and_prints_it_to_pdf(
             f"--screenshot={shot}", "--window-size=1280,2000", page.as_uri()]  # fmt: skip
     if os.geteuid() == 0:
         argv.insert(2, "--no-sandbox")
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)  # its own process group: Chromium and its children
             proc.wait()
     img = np.asarray(Image.open(shot).convert("RGB"))
     assert img.shape == (2000, 1280, 3)

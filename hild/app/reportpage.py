@@ -14,6 +14,7 @@ import io
 import math
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -381,11 +382,15 @@ def print_pdf(page: str, out: Path, timeout_s: float = PDF_TIMEOUT_S) -> None:
                 f"--print-to-pdf={pdf}", src.as_uri()]  # fmt: skip
         if os.geteuid() == 0:
             argv.insert(2, "--no-sandbox")  # Chromium's sandbox refuses to run as root
-        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        # a session of its own: on a timeout its renderer and GPU processes end with it (its process group)
+        proc = subprocess.Popen(
+            argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, start_new_session=True
+        )
         try:
             _, err = proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
             raise OutputError(f"--pdf {out}: Chromium did not print the page within {timeout_s:g} s") from None
         data = pdf.read_bytes() if pdf.is_file() else b""
