@@ -45,15 +45,17 @@ def test_operating_doc_has_the_same_table() -> None:
 
 def test_every_cell_is_decided_and_the_safety_cells_hold() -> None:
     assert len(TABLE) == len(Command) * len(OpState)
-    # nothing but reset leaves FAULT (and status reads it); reset is accepted only there
+    # nothing but reset leaves FAULT (status reads it; hydraulics is taken there only to go off: its handler)
     for cmd in Command:
-        if cmd not in (Command.RESET, Command.STATUS):
+        if cmd not in (Command.RESET, Command.STATUS, Command.HYDRAULICS):
             assert decide(cmd, OpState.FAULT) is not None
         if cmd is not Command.STATUS:
             assert decide(cmd, OpState.STOPPED) is not None
     assert [s for s in OpState if decide(Command.RESET, s) is None] == [OpState.FAULT]
-    # motion starts only from READY; abort is taken wherever the valve could be live
-    assert [s for s in OpState if decide(Command.START, s) is None] == [OpState.READY]
+    # motion starts only from READY or HOLDING (the loop closed at a setpoint); abort is taken wherever the valve
+    # could be live; a jog only moves a holding setpoint
+    assert [s for s in OpState if decide(Command.START, s) is None] == [OpState.READY, OpState.HOLDING]
+    assert [s for s in OpState if decide(Command.JOG, s) is None] == [OpState.HOLDING]
     assert all(decide(Command.ABORT, s) is None for s in OpState if s not in (OpState.FAULT, OpState.STOPPED))
 
 

@@ -136,6 +136,7 @@ def test_manual_mode_holds_closed_loop_from_the_operators_word_and_requests_noth
 def test_always_mode_is_on_from_the_start_and_refuses_the_commands() -> None:
     h = Hydraulics("always", DWELL, TIMEOUT)
     assert h.state is Hyd.HIGH and h.may_run and h.level == NO_REQUEST
+    assert not h.closed_loop  # the loop is not forced closed: READY stays open-loop with the valve null
     for cmd in (h.on, h.off, h.low):
         assert cmd(0) == "hydraulics.mode = 'always': the supply is not switched by this daemon"
     h.trip(0, "e-stop")
@@ -213,7 +214,7 @@ def test_pressure_is_never_asked_for_with_the_loop_open(
         ({"low_dwell": {"a": {"b": 1}}}, "hydraulics.low_dwell = {'a': {'b': 1}}: expected number"),
         ({"transition_timeout": 1e300}, "hydraulics.transition_timeout = 1e+300: out of range"),
         ({"transition_timeout": 0}, "hydraulics.transition_timeout = 0: out of range, expected number in [0.01, 600]"),
-        ({"pressure": 1}, "unknown key 'hydraulics.pressure' (known keys here: low_dwell, mode, transition_timeout)"),
+        ({"pressure": 1}, "unknown key 'hydraulics.pressure' (known keys here: low_dwell, mode, status_timeout, transition_timeout)"),
         ({"mode": "managed", "x" * 10_000: 1}, "unknown key 'hydraulics.xxxx"),
     ],
 )

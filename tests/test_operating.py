@@ -34,6 +34,7 @@ class Step:
     commands: list[Command]
     settle: int = 5
     argument: object = None
+    arguments: dict[Command, object] = field(default_factory=dict)  # of the other commands that take one
     sent: list[tuple[OpState, Request]] = field(default_factory=list)
 
 
@@ -62,7 +63,7 @@ class Script:
         step = self.steps[self.i]
         if self.pending:
             cmd = self.pending.pop(0)
-            arg = step.argument if cmd in (Command.LOAD, Command.START) else None
+            arg = step.arguments.get(cmd, step.argument if cmd in (Command.LOAD, Command.START) else None)
             step.sent.append((st, operator_says(daemon, cmd, arg)))
             if not self.pending:
                 self.i += 1
@@ -123,12 +124,29 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         Step(OpState.HELD, [Command.ABORT], settle=100),
     ]
     run_b, _ = _run(b)
-    cells = set(_check(a) + _check(b))
+    on, off, jog = {Command.HYDRAULICS: "on"}, {Command.HYDRAULICS: "off"}, {Command.JOG: 0.001}
+    c = [  # the hydraulics switched by hand: HOLDING, and the commands that need it
+        Step(OpState.INIT, [Command.STATUS], settle=1),
+        Step(OpState.READY, [Command.HYDRAULICS], arguments=on),
+        Step(
+            OpState.HOLDING,
+            [*refused_in(OpState.HOLDING), Command.STATUS, Command.JOG, Command.LOAD, Command.START],
+            argument=PROGRAM, arguments=jog, settle=50,
+        ),  # fmt: skip
+        Step(OpState.RUNNING, [Command.STOP], settle=300),
+        Step(OpState.HOLDING, [Command.ABORT], settle=50),
+        Step(OpState.FAULT, [Command.HYDRAULICS, Command.RESET], arguments=off),
+        Step(OpState.READY, [Command.HYDRAULICS], arguments=on),
+        Step(OpState.HOLDING, [Command.HYDRAULICS], arguments=off, settle=20),
+        Step(OpState.READY, [Command.STATUS]),
+    ]
+    run_c, _ = _run(c, hydraulics={"mode": "manual"})
+    cells = set(_check(a) + _check(b) + _check(c))
     covered = {(c, s) for c, s, _ in cells}
     missing = {(c.value, s.value) for c in Command for s in OpState} - covered
     # STOPPED: the daemon is exiting; its cell is answered on the way out (test below)
     assert missing == {(c.value, "STOPPED") for c in Command}, missing
-    for run in (run_a, run_b):
+    for run in (run_a, run_b, run_c):
         assert run.commands[-1] == (0.0, 0, 0)  # the last command is null, enable off
     # abort latches OPERATOR_ABORT, a reset never leads into motion
     faults = [e for e in run_b.report.events if e["to"] == "FAULT"]

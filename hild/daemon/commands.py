@@ -7,17 +7,21 @@ on the bus; :func:`decide` says whether the state allows it; the answer goes bac
 command changes a limit of the running config, and none moves the cylinder without a person having asked:
 ``reset`` leads to INIT and READY, never further.
 
-The table (``A`` accepted, otherwise the reason it is refused)::
+The table (``A`` accepted, otherwise the reason it is refused). HOLDING is ACTIVE with no program: the loop holds
+closed at a setpoint with the hydraulics on (:mod:`hild.daemon.hydraulics`); a program started there begins
+from the setpoint and its end, or a stop, comes back to HOLDING, not READY, until the hydraulics go off::
 
-               INIT      READY     RUNNING   HELD      STOPPING  FAULT     STOPPED
-    start      not-rdy   A         running   held      stopping  latched   exiting
-    hold       idle      idle      A         held      stopping  latched   exiting
-    resume     idle      idle      not-held  A         stopping  latched   exiting
-    stop       idle      idle      A         A         stopping  latched   exiting
-    abort      A         A         A         A         A         latched   exiting
-    reset      nothing   nothing   nothing   nothing   nothing   A         exiting
-    load       not-rdy   A         running   held      stopping  latched   exiting
-    status     A         A         A         A         A         A         A
+               INIT      READY     HOLDING   RUNNING   HELD      STOPPING  FAULT     STOPPED
+    start      not-rdy   A         A         running   held      stopping  latched   exiting
+    hold       idle      idle      idle      A         held      stopping  latched   exiting
+    resume     idle      idle      idle      not-held  A         stopping  latched   exiting
+    stop       idle      idle      idle      A         A         stopping  latched   exiting
+    abort      A         A         A         A         A         A         latched   exiting
+    reset      nothing   nothing   nothing   nothing   nothing   nothing   A         exiting
+    load       not-rdy   A         A         running   held      stopping  latched   exiting
+    status     A         A         A         A         A         A         A         A
+    jog        not-rdy   no-hold   A         running   held      stopping  latched   exiting
+    hydraulics not-rdy   A         A         running   held      stopping  A         exiting
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ class Command(StrEnum):
     RESET = "reset"
     LOAD = "load"
     STATUS = "status"
+    JOG = "jog"
+    HYDRAULICS = "hydraulics"
 
 
 class OpState(StrEnum):
@@ -50,6 +56,7 @@ class OpState(StrEnum):
 
     INIT = "INIT"
     READY = "READY"
+    HOLDING = "HOLDING"
     RUNNING = "RUNNING"
     HELD = "HELD"
     STOPPING = "STOPPING"
@@ -67,6 +74,7 @@ _REFUSALS: dict[str, str] = {
     "idle": "nothing is moving",
     "not-held": "the program is not held",
     "nothing": "nothing is latched",
+    "no-hold": "the loop is not holding: switch the hydraulics on first (hild ctl hydraulics on)",
 }
 
 #: A program argument's text at most (a name, or a path the daemon reads) [characters].
@@ -91,6 +99,37 @@ def _program_of_cli(text: str) -> str:
     return str(Path(text).resolve()) if paths.is_path(text) else text
 
 
+#: Longest single jog [m] (the envelope of [safety] bounds it further when it is carried out).
+MAX_JOG_M = 1.0
+HYDRAULICS_LEVELS = ("on", "off", "low", "high")
+
+
+def _jog(value: Any) -> float:
+    """A jog's step [m] as a request carries it: a finite number, not zero, at most :data:`MAX_JOG_M`."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"step: a number of metres, not {type(value).__name__}")
+    v = float(value)
+    if not (math.isfinite(v) and 0.0 < abs(v) <= MAX_JOG_M):
+        raise ValueError(f"step = {value!r} m: expected a finite step, not 0, of at most {MAX_JOG_M:g} m")
+    return v
+
+
+def _jog_of_cli(text: str) -> float:
+    """A jog on a command line is in millimetres (``hild ctl jog -2.5``)."""
+    try:
+        mm = float(text)
+    except ValueError as err:
+        raise ValueError(f"jog {text!r}: expected a step in mm, e.g. 2.5 or -0.5") from err
+    return mm * 1e-3
+
+
+def _level(value: Any) -> str:
+    if not isinstance(value, str) or value not in HYDRAULICS_LEVELS:
+        shown = repr(value)[:40]
+        raise ValueError(f"level = {shown}: expected one of {', '.join(HYDRAULICS_LEVELS)}")
+    return value
+
+
 @dataclass(frozen=True)
 class Argument:
     """What a command takes besides its name: the request's ``key``, ``check`` (its type and size, on the
@@ -105,6 +144,8 @@ class Argument:
 
 
 PROGRAM = Argument("program", _program, _program_of_cli, checked=True)
+STEP = Argument("step", _jog, _jog_of_cli)
+LEVEL = Argument("level", _level, _level)
 
 
 @dataclass(frozen=True)
@@ -124,14 +165,23 @@ class Spec:
 
 #: Every command: the one place a command is declared (the table above, the socket, ``hild ctl`` read it).
 SPECS: dict[Command, Spec] = {
-    Command.START: Spec("not-rdy A running held stopping latched exiting", "start a program or the loaded", PROGRAM),
-    Command.HOLD: Spec("idle idle A held stopping latched exiting", "hold the program where it is", moves=True),
-    Command.RESUME: Spec("idle idle not-held A stopping latched exiting", "resume a held program", moves=True),
-    Command.STOP: Spec("idle idle A A stopping latched exiting", "stop the program: go home, READY", moves=True),
-    Command.ABORT: Spec("A A A A A latched exiting", "valve null at once, a fault latched", reserved=True),
-    Command.RESET: Spec("nothing nothing nothing nothing nothing A exiting", "clear a latched fault: INIT, READY"),
-    Command.LOAD: Spec("not-rdy A running held stopping latched exiting", "load and check a program", PROGRAM, True),
-    Command.STATUS: Spec("A A A A A A A", "the daemon's state", reserved=True),
+    Command.START: Spec("not-rdy A A running held stopping latched exiting", "start a program or the loaded", PROGRAM),
+    Command.HOLD: Spec("idle idle idle A held stopping latched exiting", "hold the program where it is", moves=True),
+    Command.RESUME: Spec("idle idle idle not-held A stopping latched exiting", "resume a held program", moves=True),
+    Command.STOP: Spec(
+        "idle idle idle A A stopping latched exiting", "stop the program: go home, then HOLDING or READY", moves=True
+    ),
+    Command.ABORT: Spec("A A A A A A latched exiting", "valve null at once, a fault latched", reserved=True),
+    Command.RESET: Spec("nothing nothing nothing nothing nothing nothing A exiting", "clear a latched fault: INIT, READY"),
+    Command.LOAD: Spec("not-rdy A A running held stopping latched exiting", "load and check a program", PROGRAM, True),
+    Command.STATUS: Spec("A A A A A A A A", "the daemon's state", reserved=True),
+    Command.JOG: Spec(
+        "not-rdy no-hold A running held stopping latched exiting", "move the holding setpoint by STEP mm", STEP, True,
+        moves=True,
+    ),  # fmt: skip
+    Command.HYDRAULICS: Spec(
+        "not-rdy A A running held stopping A exiting", "hydraulic power on, off, low or high", LEVEL, True
+    ),
 }
 
 #: (command, state) -> None (accepted) or the reason it is refused; every cell is spelled out above.
@@ -147,6 +197,10 @@ ARGUMENT_KEYS = tuple(dict.fromkeys(s.argument.key for s in SPECS.values() if s.
 def decide(command: Command, state: OpState) -> str | None:
     """None if ``command`` is accepted in ``state``, else why it is refused."""
     return TABLE[command, state]
+
+
+class Refused(str):
+    """The reason a command the table accepts is refused all the same (a handler's answer: accepted = false)."""
 
 
 @dataclass(frozen=True)

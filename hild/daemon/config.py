@@ -435,6 +435,11 @@ class HydraulicsConfig(Section):
         json_schema_extra=unit("s"),
     )  # fmt: skip
 
+    status_timeout: float = Field(
+        0.05, ge=0.005, le=1.0, description="oldest HPU_STATUS frame still taken as the unit's state (sent every "
+        "10 ms; older: the unit is stale, a FAULT)", json_schema_extra=unit("s"),
+    )  # fmt: skip
+
     def cycles(self, rate: float) -> tuple[int, int]:
         """``(low dwell, transition timeout)`` in cycles at ``rate`` [Hz]."""
         return round(self.low_dwell * rate), max(1, round(self.transition_timeout * rate))

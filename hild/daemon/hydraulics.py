@@ -98,8 +98,9 @@ class Hydraulics:
     # -- what the loop asks ----------------------------------------------------------------------------------
     @property
     def closed_loop(self) -> bool:
-        """The loop must hold closed (every state with pressure on, or on its way)."""
-        return self.state not in (Hyd.OFF, Hyd.FAULT)
+        """The loop must hold closed (every state with pressure on, or on its way). Never in ``always``: there
+        the supply is not the daemon's, and READY keeps the valve null with the loop open, as it always did."""
+        return self.mode != "always" and self.state not in (Hyd.OFF, Hyd.FAULT)
 
     @property
     def may_jog(self) -> bool:

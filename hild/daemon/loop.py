@@ -26,6 +26,8 @@ from typing import Any
 from drivers.base import IODriver
 from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
+from hild.daemon.hydraulics import Hydraulics
+from hild.daemon.interlocks import Interlock, Interlocks
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
 from hild.daemon.operation import ProgramRun
@@ -64,6 +66,9 @@ def loop_controller(cfg: DaemonConfig, given: controllers.Controller | None, ts:
 class Daemon:
     """The daemon's loop around an opened :class:`~drivers.base.IODriver`.
 
+    The loop sequences hydraulic power (``[hydraulics]``) and acts on the rig's e-stop chain and guard
+    (``[interlocks]``): the start-up's gate (:func:`hild.app.startup.check_loop_acts_on`) reads these flags.
+
     Parameters
     ----------
     cfg : the validated config.
@@ -82,6 +87,9 @@ class Daemon:
     stop_when_done : end the run when a program has gone home and the daemon is back in READY (``hild sim
         --program``).
     """
+
+    SEQUENCES_HYDRAULICS = True
+    ACTS_ON_INTERLOCKS = True
 
     def __init__(
         self,
@@ -139,6 +147,11 @@ class Daemon:
         self.stop_when_done = stop_when_done
         #: program runs recorded (``[rig] runs_dir``), or None
         self.runs: RunSink | None = None
+        hc, ic = cfg.hydraulics, cfg.interlocks
+        self.hydraulics = Hydraulics(hc.mode, *hc.cycles(lc.rate))
+        self.interlocks = Interlocks(ic.estop, ic.guard, round(ic.io_timeout * 1e9))
+        self.interlock_level = Interlock.NONE  # this cycle's (the rare path reads it)
+        self.station_changed = False  # the hydraulics' state or the interlock level changed: the rare path acts
         soft = cfg.reference.soft_start
         self.motion = Motion(controller, self.supervisor, self.config_reference, period_ns=self.period_ns, soft=soft)
         self.operator = Operator(self, mailbox, checker, records)
@@ -206,6 +219,11 @@ class Daemon:
         waiting, audits, status_every = op.waiting, op.audits, op._status_every
         pos = drv.measurement.position  # the driver updates these samples in place on every read
         pres = drv.measurement.pressure
+        io, hpu = drv.measurement.rig_io, drv.measurement.hpu
+        hyd, interlocks = self.hydraulics, self.interlocks
+        watched, sequenced = interlocks.watched, hyd.mode != "always"
+        hpu_timeout_ns = round(self.cfg.hydraulics.status_timeout * 1e9)
+        hyd_state, estop = hyd.state, Interlock.ESTOP
         row = TelemetryRow()
         ctrl_columns = self._ctrl_columns
         e2e_total = stale_total = n = 0
@@ -227,6 +245,14 @@ class Daemon:
             e2e_total += m.bad
             if pos.age_ns > stale_ns or pres.age_ns > stale_ns:
                 stale_total += 1
+            if watched:  # the e-stop chain acts in this cycle: the trip below nulls the valve before the write
+                il = interlocks.check(io.valid, io.age_ns, io.estop_closed, io.guard_closed)
+                if il is not self.interlock_level:
+                    self.interlock_level = il
+                    self.station_changed = True
+                if il is estop:
+                    sup.trip(Fault.ESTOP, interlocks.reason, c0)
+                    hyd.trip(n, interlocks.reason)
             u = 0.0
             enable = rearm = False
             yd = yd1 = NAN
@@ -245,6 +271,13 @@ class Daemon:
             else:
                 release()
             sup.sent(drv.write(u, enable, rearm, now_ns=c0), c0)  # write
+            if sequenced:  # the power unit's sequence, on the loop closed or not this cycle
+                level = hyd.step(n, hpu.state, hpu.valid and hpu.age_ns <= hpu_timeout_ns, motion.controlling)
+                if level >= 0:
+                    drv.request_hydraulics(level, c0)
+                if hyd.state is not hyd_state:
+                    hyd_state = hyd.state
+                    self.station_changed = True
             state = sup.state
             drv.heartbeat(int(state), int(sup.fault), None, c0)
             c1 = clock()
@@ -269,7 +302,10 @@ class Daemon:
             ring.write(row)
             record_work(c1 - c0, c0 - p0)
             n += 1
-            if sup.events or motion.due or op.reset_ignored or waiting or audits or n % status_every == 0:
+            if (
+                sup.events or motion.due or op.reset_ignored or waiting or audits or self.station_changed
+                or n % status_every == 0
+            ):  # fmt: skip
                 service(n, now, y)  # the rare path, after the command is on the bus
             if tel is not None:
                 tel.service(ticker.next_deadline_ns)

@@ -14,7 +14,10 @@ each command is bumpless and keeps the reference on its checked path:
 * ``hold``: program time slows to a stop (velocity to zero along the path), the loop keeps controlling;
 * ``resume``: the mirror image, back to full speed where it was frozen;
 * ``stop``, and the end of a program: brake along the path, ramp to the program's home at its stop velocity,
-  then READY (valve null, enable off).
+  then READY (valve null, enable off), or HOLDING there when the hydraulics are on (``keep_holding``);
+* HOLDING: ACTIVE with no program, the loop closed at a setpoint (entered where the actuator is, without a
+  soft start); ``jog`` moves the setpoint by a step at :data:`~hild.daemon.operation.STOP_VELOCITY`, and a
+  ``start`` there enters the program from the setpoint (its soft start blends from rest there).
 
 A command that moves the actuator is a method of :class:`Motion` named as the command (``hold``, ``resume``,
 ``stop``), called on the rare path with the command's argument and the reference time of the next cycle; it
@@ -28,11 +31,11 @@ from collections.abc import Callable
 from enum import Enum
 from typing import Any
 
-from hild.daemon.commands import OpState
-from hild.daemon.operation import ProgramRun
+from hild.daemon.commands import OpState, Refused
+from hild.daemon.operation import ACCELERATION, STOP_VELOCITY, ProgramRun
 from hild.daemon.supervisor import State, Supervisor
 from hild.model import controllers
-from hild.model.reference import ProgramReference
+from hild.model.reference import ProgramReference, stop_reference
 from hild.model.trajectories import SoftStart, Trajectory
 
 #: Cycles that send the re-arm request (enable off) when control starts, before the valve is enabled.
@@ -46,6 +49,7 @@ class Phase(Enum):
     RUN = "run"
     HOLD = "hold"
     HOME = "home"
+    HOLDING = "holding"
 
 
 class Motion:
@@ -89,6 +93,11 @@ class Motion:
         self.stopped = False  # an operator's stop ended it
         self._marks: list[float] = []  # program times at which a top-level segment begins
         self._segment = -1
+        #: the hydraulics are on: the loop holds closed after a program instead of going READY
+        self.keep_holding = False
+        self.setpoint = math.nan  # HOLDING: where the loop holds [m]
+        #: told when a program's run ends in HOLDING (the operator closes its record); no argument
+        self.on_program_end: Callable[[], None] = _nothing
 
     # -- per cycle (hot) ----------------------------------------------------------------------------------------
     def follow(self, cycle: int, now_ns: int, y: float, p_l: float, skipped: int) -> tuple[float, ...] | None:
@@ -119,7 +128,10 @@ class Motion:
     def _enter(self, cycle: int, now_ns: int, y: float, p_l: float) -> None:
         self.controlling = True
         self.ctrl.reset(y, p_l)
-        self._swap(SoftStart(self.base, y, self.soft_start) if self.soft_start > 0 else self.base, self.entered())
+        if self.phase is Phase.HOLDING:  # hold where the actuator is: no move, no soft start
+            self._hold_at(0.0, y)
+        else:
+            self._swap(SoftStart(self.base, y, self.soft_start) if self.soft_start > 0 else self.base, self.entered())
         self.entry_y = y
         self.due = False
         self.t0_ns = now_ns
@@ -161,6 +173,12 @@ class Motion:
         elif self.phase is Phase.HOME:
             self.completed += 1
             self.done = True
+            if self.keep_holding:  # the hydraulics are on: the loop holds at home
+                assert self.ref is not None
+                self._hold_at(t, self.ref.final[0])
+                self.on_program_end()
+                self.event("program", "at home: holding", state="HOLDING")
+                return
             self._idle()
             self.sup.request_standby("at home: program done")
             self.event("program", "at home", state="READY")
@@ -171,7 +189,7 @@ class Motion:
     def op_state(self, state: State) -> OpState:
         if state is not State.ACTIVE:
             return OpState(state.name)
-        return {Phase.HOLD: OpState.HELD, Phase.HOME: OpState.STOPPING}.get(self.phase, OpState.RUNNING)
+        return _OP_STATES.get(self.phase, OpState.RUNNING)
 
     def start(self, program: ProgramRun) -> None:
         """The program the next entry follows (its soft start from the measured position is :meth:`follow`'s)."""
@@ -181,6 +199,30 @@ class Motion:
         self._marks = sorted({a for _, _, a, _ in self.ref.segment_spans() if a > 0.0})
         self._segment = -1
         self.done = self.stopped = False
+
+    def start_from_holding(self, program: ProgramRun, now_ns: int) -> None:
+        """``start`` while HOLDING (ACTIVE, controlling): the program is entered at the next cycle from the
+        setpoint at rest, through its soft start; the controller keeps its state (bumpless in the command)."""
+        self.start(program)
+        self.t0_ns = now_ns + self.period_ns
+        self.entry_y = self.setpoint
+        self._swap(self._entered(program.reference), self.entered())
+        self.due = False
+
+    def holding(self) -> None:
+        """The next ACTIVE holds where the actuator is (the hydraulics came on, or a reset with them on)."""
+        self.keep_holding = True
+        self.phase = Phase.HOLDING
+        self.program = self.ref = None
+        self.done = self.stopped = False
+
+    def _hold_at(self, t: float, y: float) -> None:
+        """Hold at ``y`` from reference time ``t`` on (rest there: the state a program's home ends in)."""
+        self.phase = Phase.HOLDING
+        self.program = None
+        self.setpoint = y
+        self.ref = stop_reference(t, (y, 0.0, 0.0, 0.0), home=y, stop_velocity=STOP_VELOCITY, acceleration=ACCELERATION)
+        self._swap(self.ref, math.inf)
 
     def entered(self) -> float:
         """The loop began following the program: ask at once (the first segment's event), then at each boundary."""
@@ -205,6 +247,22 @@ class Motion:
         self._home(t)
         self.stopped = True
         return "stopping: going home"
+
+    def jog(self, step: float, t: float) -> str:
+        """HOLDING: move the setpoint by ``step`` [m] at :data:`STOP_VELOCITY`, from the reference's state now
+        (a jog during a jog starts from where that one is), inside ``[safety]``'s position limits."""
+        lim = self.sup.limits
+        state = self.reference.eval(t)
+        target = self.setpoint + step
+        if not lim.position_min < target < lim.position_max:
+            return Refused(
+                f"jog to {target * 1e3:+.3f} mm: outside the position limits "
+                f"[{lim.position_min * 1e3:+.3f}, {lim.position_max * 1e3:+.3f}] mm"
+            )
+        self.setpoint = target
+        self.ref = stop_reference(t, state, home=target, stop_velocity=STOP_VELOCITY, acceleration=ACCELERATION)
+        self._swap(self.ref, math.inf)
+        return f"jogging to {target * 1e3:+.3f} mm at {STOP_VELOCITY * 1e3:g} mm/s"
 
     def _home(self, t: float) -> None:
         """Brake along the path, then ramp home at the program's stop velocity."""
@@ -258,6 +316,9 @@ class Motion:
             p["segment_name"] = p.pop("name")
             out.update(name=self.program.name, elapsed_s=round(self.ref.program_time(t), 3), **p)
         return out
+
+
+_OP_STATES = {Phase.HOLD: OpState.HELD, Phase.HOME: OpState.STOPPING, Phase.HOLDING: OpState.HOLDING}
 
 
 def _nothing(*_args: Any, **_fields: Any) -> None:

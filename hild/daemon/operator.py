@@ -22,8 +22,10 @@ from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
-from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Reply, Request, decide
+from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Refused, Reply, Request, decide
 from hild.daemon.ctlsocket import ControlPlane
+from hild.daemon.hydraulics import Hyd
+from hild.daemon.interlocks import Interlock
 from hild.daemon.operation import START_TOLERANCE, ProgramRun, config_program
 from hild.daemon.supervisor import Fault, State
 from hild.errors import ConfigError
@@ -81,15 +83,23 @@ class Operator:
         self._run_open = False
         self._ref_t = 0.0
         self._status_y = math.nan
+        self._now_ns = 0  # the deadline of the cycle whose rare path runs (a handler's time)
+        self._n = 0  # that cycle's index (the hydraulics' clock)
+        self._hyd_seen = daemon.hydraulics.state
+        self._interlock_seen = Interlock.NONE
+        self.motion.on_program_end = self._program_home
 
     # -- the rare path, one call a cycle when something waits ------------------------------------------------
     def service(self, n: int, now_ns: int, y: float) -> None:
         d, motion = self.d, self.motion
+        self._n = n
         if d.supervisor.events:
             self.take_events()
         if self.reset_ignored:
             self.reset_ignored = False
             self._reset_ignored(d.supervisor.state.name)
+        if d.station_changed:
+            self._station(n)
         if motion.due:
             motion.reached_end(now_ns)
         if self.audits:
@@ -142,6 +152,9 @@ class Operator:
                 self._run_closed(ev.state, ev.reason)
             if ev.state is State.FAULT:  # and a loaded one is forgotten: after a reset it is loaded again
                 self.motion.armed = None
+            if ev.state is State.FAULT and ev.fault in _PRESSURE_OFF:
+                d.hydraulics.trip(self._n, ev.reason)  # the power unit off at once, no order
+                self.motion.keep_holding = False
             if ev.state is State.READY and ev.previous is State.INIT:
                 self._ready_from_init()
             self.event(
@@ -213,8 +226,13 @@ class Operator:
         self.d.supervisor.trip(Fault.RECORD_WRITE_FAILED, reason, self.d.clock())
 
     def _ready_from_init(self) -> None:
-        """READY from INIT: autostart (``[reference] autostart``) only at the first READY of a run that never
+        """READY from INIT: with the hydraulics on (a reset after a trip that left them on), HOLDING where the
+        actuator is; otherwise autostart (``[reference] autostart``) only at the first READY of a run that never
         faulted; a reset leads to READY and stays there until an operator starts a program."""
+        if self.d.hydraulics.closed_loop:
+            self.motion.holding()
+            self.d.supervisor.request_start()
+            return
         if self.d.cfg.reference.autostart and not self._started_once and not any(
             e.state is State.FAULT for e in self.events
         ):
@@ -222,12 +240,20 @@ class Operator:
             self._begin_program(self.motion.armed or self.default_program())
 
     def _begin_program(self, program: ProgramRun) -> None:
-        """Start ``program``: the next ACTIVE follows it, and its run record begins at this cycle."""
-        self.motion.start(program)
-        self.d.supervisor.request_start()
+        """Start ``program``: the next ACTIVE follows it (from HOLDING: the next cycle, from the setpoint), and
+        its run record begins at this cycle."""
+        if self.op_state() is OpState.HOLDING:
+            self.motion.start_from_holding(program, self._now_ns)
+        else:
+            self.motion.start(program)
+            self.d.supervisor.request_start()
         if self.d.runs is not None:
             self._run_open = True
             self.d.runs.opened(program, self.d.ring.written - 1)
+
+    def _program_home(self) -> None:
+        """A program's run ended at home in HOLDING (the hydraulics on): its record ends here."""
+        self._run_closed(State.ACTIVE, "at home: holding")
 
     def _run_closed(self, state: State, reason: str) -> None:
         """Out of ACTIVE (or a start that never got there): the run record ends at this cycle."""
@@ -243,7 +269,7 @@ class Operator:
             return "aborted" if self.d.supervisor.fault is Fault.OPERATOR_ABORT else "fault"
         if state is State.STOPPED:
             return "interrupted"
-        if state is State.READY:
+        if state in (State.READY, State.ACTIVE):  # ACTIVE: back home, HOLDING
             return "done" if self.motion.done and not self.motion.stopped else "stopped"
         return state.name.lower()
 
@@ -284,6 +310,10 @@ class Operator:
             return
         why = decide(req.command, self.op_state())
         detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
+        self._now_ns = now_ns
+        if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
+            why = self.d.interlocks.refuses_motion(self.d.interlock_level)
+            why = None if why is None else Refused(why)
         accepted = why is None
         if accepted:
             spec = SPECS[req.command]
@@ -294,6 +324,8 @@ class Operator:
             else:
                 why = getattr(self.motion, req.command.value)(req.argument, self.motion.t_next(now_ns))
             accepted = not isinstance(why, Refused)
+        else:
+            accepted = False
         new_state = self.op_state().value
         if req.command is Command.STATUS:
             detail["status"] = self.status()
@@ -343,6 +375,44 @@ class Operator:
     def _status(self, _req: Request) -> str:
         return ""
 
+    def _hydraulics(self, req: Request) -> str:
+        """``hydraulics on|off|low|high``: the power unit's sequence (:mod:`hild.daemon.hydraulics`). Up from off
+        the loop closes first: HOLDING where the actuator is, then pressure. In FAULT only ``off``."""
+        d, level, n = self.d, req.argument, self._n
+        hyd = d.hydraulics
+        if level != "off" and d.supervisor.state is State.FAULT:
+            return Refused(_LATCHED)
+        was_off = not hyd.closed_loop
+        why = getattr(hyd, level)(n)
+        if why is not None:
+            return Refused(why)
+        if was_off and hyd.closed_loop:  # OFF -> CLOSING: hold where it is, then the unit is asked
+            self.motion.holding()
+            d.supervisor.request_start()
+        d.station_changed = True
+        return f"hydraulics {level}: {hyd.state.name}"
+
+    def _station(self, n: int) -> None:
+        """The hydraulics' sequence or the interlocks changed (rare path): act, and tell."""
+        d = self.d
+        d.station_changed = False
+        hyd, sup = d.hydraulics, d.supervisor
+        if hyd.state is not self._hyd_seen:
+            self._hyd_seen = hyd.state
+            if hyd.state is Hyd.FAULT:
+                sup.trip(Fault.HYDRAULICS, hyd.fault_reason, d.clock())
+            elif not hyd.closed_loop and self.motion.keep_holding:  # the unit is off: the loop opens
+                self.motion.keep_holding = False
+                if sup.state is State.ACTIVE:
+                    sup.request_standby("hydraulics off")
+            self.event("hydraulics", hyd.state.name, **hyd.status())
+        level = d.interlock_level
+        if level is not self._interlock_seen:
+            self._interlock_seen = level
+            if d.interlocks.holds(level) and self.op_state() is OpState.RUNNING:
+                self.motion.hold(None, self.motion.t_next(self._now_ns))
+            self.event("interlock", d.interlocks.reason if level else "inputs closed", level=level.name)
+
     def answer_waiting(self) -> None:
         """Commands still in the mailbox when the loop ends get the STOPPED cell of the table, not a time-out."""
         if self.mailbox is None:
@@ -374,6 +444,8 @@ class Operator:
             "op_state": self.op_state().value,
             "position": self._status_y,
             "program": self.motion.progress(self._ref_t),
+            "hydraulics": d.hydraulics.status(),
+            "interlock": {"level": d.interlock_level.name, "reason": d.interlocks.reason if d.interlock_level else ""},
             "bus": d.driver.stats.as_dict() if hasattr(d.driver.stats, "as_dict") else {},
         }
 
@@ -408,5 +480,8 @@ class Operator:
         )
 
 
-class Refused(str):
-    """The reason an accepted-by-the-table command is refused all the same (a handler's answer)."""
+#: Faults after which the power unit goes off at once: the e-stop, the unit's own failure, a detector that says so.
+_PRESSURE_OFF = (Fault.ESTOP, Fault.HYDRAULICS, Fault.DETECTOR_HYDRAULICS_OFF)
+#: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
+_INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
+_LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
