@@ -18,8 +18,6 @@ from hild.cli import main
 from hild.daemon.config import DETECTOR_ACTIONS, DetectorConfig, load_config
 from hild.daemon.detectors import MAX_PENDING, SIGNALS, Action, DetectorBank
 from hild.daemon.loop import Daemon
-from hild.errors import ConfigError
-from hild.paths import config_dir
 
 INSIDE = {"position": 0.0, "load_pressure": 0.0, "p1": 5e6, "p2": 5e6, "following_error": 0.0, "velocity": 0.0,
           "command": 0.0}  # fmt: skip
@@ -287,19 +285,17 @@ def test_the_bank_does_what_a_plain_walk_of_every_detector_does(
 RUNAWAY = "[[detectors]]\nname = 'runaway'\nsignal = 'velocity'\nlower = -0.2\nupper = 0.2\naction = 'interlock'\n"
 
 
-def test_a_loop_that_does_not_act_on_detectors_refuses_to_start_with_them(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+def test_the_loop_acts_on_detectors_so_a_config_with_them_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """The loop acts on ``[[detectors]]`` (tests/test_detector_actions.py): the start-up gate lets them through,
+    and ``hild check-config`` no longer refuses them."""
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(RUNAWAY)
     cfg = load_config(cfg_path)
     assert DetectorBank.of(cfg.detectors).name(0) == "runaway"
-    monkeypatch.delattr(Daemon, "ACTS_ON_DETECTORS", raising=False)
-    with pytest.raises(ConfigError, match=r"\[\[detectors\]\] 'runaway': this daemon's loop does not act on limit"):
-        claim_rig(cfg)  # before any bus is opened
-    assert main(["check-config", str(cfg_path)]) == 2
-    assert "does not act on limit detectors" in capsys.readouterr().err
-    claim_rig(load_config(config_dir() / "sim.toml")).release()  # a config without detectors starts as before
-    monkeypatch.setattr(Daemon, "ACTS_ON_DETECTORS", True, raising=False)
+    assert Daemon.ACTS_ON_DETECTORS is True
     check_loop_acts_on(cfg)
-    claim_rig(cfg).release()
+    claim_rig(cfg).release()  # before any bus is opened: nothing refuses it
+    assert main(["check-config", str(cfg_path)]) == 0
+    assert "does not act on limit detectors" not in capsys.readouterr().err

@@ -115,6 +115,7 @@ def test_every_event_key_is_documented(sent: dict[str, Any]) -> None:
     assert [e["state"] for e in state_events] == ["READY", "ACTIVE", "STOPPED"]
     operator_only = {"command", "who", "accepted", "segment", "segments", "segment_name", "cycles_done", "cycles"}
     operator_only |= {"seconds_left", "held", "done"}
+    operator_only |= {"detector", "signal", "unit", "value", "bound", "action", "tripped"}  # detector events
     assert all(set(e) == documented - operator_only for e in state_events)
     assert all(set(e) <= documented for e in sent["events"])  # every key any event carries
     for e in sent["events"]:  # and what the daemon sends passes the viewer's own checks

@@ -293,18 +293,12 @@ def check_latch_named(cfg: DaemonConfig) -> None:
 
 
 def check_loop_acts_on(cfg: DaemonConfig) -> None:
-    """``ConfigError`` if the config asks for station behaviour the loop does not have: ``[[detectors]]`` (the
-    loop's ``Daemon.ACTS_ON_DETECTORS``), ``[hydraulics] mode`` other than always (``SEQUENCES_HYDRAULICS``),
-    ``[interlocks]`` inputs (``ACTS_ON_INTERLOCKS``). A limit, a power sequence or an e-stop the rig engineer
-    counts on is never only checked in the config and then ignored: the daemon refuses to start instead (exit 2),
-    as ``hild check-config`` says."""
+    """``ConfigError`` if the config asks for station behaviour the loop does not have: ``[hydraulics] mode``
+    other than always (the loop's ``Daemon.SEQUENCES_HYDRAULICS``), ``[interlocks]`` inputs
+    (``ACTS_ON_INTERLOCKS``). A power sequence or an e-stop the rig engineer counts on is never only checked in
+    the config and then ignored: the daemon refuses to start instead (exit 2), as ``hild check-config`` says.
+    (``[[detectors]]`` are acted on by the loop: ``Daemon.ACTS_ON_DETECTORS``.)"""
     lines = []
-    if cfg.detectors and not getattr(Daemon, "ACTS_ON_DETECTORS", False):
-        names = ", ".join(repr(d.name) for d in cfg.detectors)
-        lines.append(
-            f"[[detectors]] {names}: this daemon's loop does not act on limit detectors; refusing to start a rig "
-            "without the limits its config names (remove the [[detectors]] tables to run without them)"
-        )
     if cfg.hydraulics.mode != "always" and not getattr(Daemon, "SEQUENCES_HYDRAULICS", False):
         lines.append(
             f"hydraulics.mode = {cfg.hydraulics.mode!r}: this daemon's loop does not sequence hydraulic power yet; "

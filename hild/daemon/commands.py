@@ -18,6 +18,10 @@ The table (``A`` accepted, otherwise the reason it is refused)::
     reset      nothing   nothing   nothing   nothing   nothing   A         exiting
     load       not-rdy   A         running   held      stopping  latched   exiting
     status     A         A         A         A         A         A         A
+
+While a limit detector is tripped (``[[detectors]]``, :func:`decide`'s ``standing`` and ``tripped``), ``start``
+and ``resume`` are refused where the table takes them if the detector's action is ``hold`` or more severe
+(naming it), and ``reset`` is taken in every state but STOPPED: it resets the detectors (and a latched fault).
 """
 
 from __future__ import annotations
@@ -144,9 +148,23 @@ TABLE: dict[tuple[Command, OpState], str | None] = {
 ARGUMENT_KEYS = tuple(dict.fromkeys(s.argument.key for s in SPECS.values() if s.argument is not None))
 
 
-def decide(command: Command, state: OpState) -> str | None:
-    """None if ``command`` is accepted in ``state``, else why it is refused."""
-    return TABLE[command, state]
+#: Where a tripped detector changes the table: ``start`` and ``resume``, where the table accepts them, are refused
+#: while one of action ``hold`` or more severe stands; ``reset`` is taken in every state but STOPPED while any is
+#: tripped (it resets the detectors, and the fault in FAULT; it never moves anything).
+DETECTOR_GATED = (Command.START, Command.RESUME)
+
+
+def decide(command: Command, state: OpState, standing: str = "", tripped: bool = False) -> str | None:
+    """None if ``command`` is accepted in ``state``, else why it is refused. ``standing``: the tripped detector
+    of ``hold`` or worse that refuses a ``start`` or ``resume`` (``'name' (action)``; "" none); ``tripped``:
+    some detector is tripped (a ``reset`` clears it)."""
+    why = TABLE[command, state]
+    if why is None:
+        if standing and command in DETECTOR_GATED:
+            return f"detector {standing} is tripped: reset it first (reset never moves anything)"
+    elif tripped and command is Command.RESET and state is not OpState.STOPPED:
+        return None
+    return why
 
 
 @dataclass(frozen=True)

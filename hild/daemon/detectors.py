@@ -264,6 +264,12 @@ class DetectorBank:
         """Names of the tripped detectors, in config order (status; not for the hot path)."""
         return [d.name for d in self._dets if d.tripped]
 
+    def tripped_at_least(self, action: Action) -> list[tuple[str, str]]:
+        """(name, action) of the tripped detectors of ``action`` or more severe, most severe first (then config
+        order): what refuses a ``start`` or ``resume`` (rare path)."""
+        found = sorted((d for d in self._dets if d.tripped and d.action >= action), key=lambda d: -d.action)
+        return [(d.name, d.action.name.lower()) for d in found]
+
     def name(self, index: int) -> str:
         return self._dets[index].name
 

@@ -26,6 +26,7 @@ from typing import Any
 from drivers.base import IODriver
 from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
+from hild.daemon.detector_actions import DetectorActions
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
 from hild.daemon.operation import ProgramRun
@@ -82,6 +83,9 @@ class Daemon:
     stop_when_done : end the run when a program has gone home and the daemon is back in READY (``hild sim
         --program``).
     """
+
+    #: The loop checks ``[[detectors]]`` every cycle and acts on them (the start-up refuses them otherwise).
+    ACTS_ON_DETECTORS = True
 
     def __init__(
         self,
@@ -144,6 +148,8 @@ class Daemon:
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         self.motion.armed = armed
+        #: the ``[[detectors]]`` checked each cycle, or None (then the loop tests this attribute and nothing else)
+        self.detectors: DetectorActions | None = DetectorActions(self) if cfg.detectors else None
         self.mailbox = mailbox
         self.audits = self.operator.audits  # the control plane's refusals, published by the loop
         self.listeners = self.operator.listeners  # the control socket's watch clients
@@ -196,6 +202,12 @@ class Daemon:
     def request_stop(self) -> None:
         self.signals.stop = True
 
+    def on_hydraulics_off(self, n: int, reason: str) -> None:
+        """A detector of action ``hydraulics_off`` tripped at cycle ``n`` (its fault, ``DETECTOR_HYDRAULICS_OFF``,
+        is latched and the valve null in that cycle): the hook where the power unit is asked to go off. A no-op
+        while the loop does not sequence hydraulic power (``[hydraulics] mode = "always"``: the supply is not the
+        daemon's to switch); with the sequence in the loop it is ``Hydraulics.trip(n, reason)``."""
+
     def _loop(self) -> None:
         drv, sup, ctrl, ticker, clock, ring, plant = (
             self.driver, self.supervisor, self.controller, self.ticker, self.clock, self.ring, self.plant
@@ -244,6 +256,10 @@ class Daemon:
                     enable = sup.state is State.ACTIVE
             else:
                 release()
+            det = self.detectors  # [[detectors]] (hild.daemon.detector_actions): shaped, not yet written, any state
+            if det is not None and det.cycle(n, y, p1, p2, yd, u, c0):  # an interlock: the valve null this cycle
+                u = 0.0
+                enable = rearm = False
             sup.sent(drv.write(u, enable, rearm, now_ns=c0), c0)  # write
             state = sup.state
             drv.heartbeat(int(state), int(sup.fault), None, c0)

@@ -90,8 +90,11 @@ class Operator:
         if self.reset_ignored:
             self.reset_ignored = False
             self._reset_ignored(d.supervisor.state.name)
-        if motion.due:
-            motion.reached_end(now_ns)
+        if motion.due:  # the reference reached a boundary, or a detector has something (it wakes the rare path)
+            det = d.detectors
+            if det is not None and det.pending:
+                det.service(now_ns)
+            motion.reached_end(now_ns)  # looks again when next to look (a call before that time changes nothing)
         if self.audits:
             self._audits()
         if self.waiting:
@@ -112,8 +115,11 @@ class Operator:
             sup.request_stop(cause)
         if flags.reset:
             flags.reset = False
-            if not sup.request_reset():
+            cleared = d.detectors.reset() if d.detectors is not None else []
+            if not sup.request_reset() and not cleared:
                 self.reset_ignored = True
+            elif cleared:
+                log.info("detectors reset by a signal: %s", ", ".join(cleared))
 
     def take_events(self) -> None:
         """The supervisor's events: the run file, the latch, the program dropped or autostarted, listeners."""
@@ -282,7 +288,8 @@ class Operator:
         req = self.mailbox.poll()
         if req is None:
             return
-        why = decide(req.command, self.op_state())
+        det = self.d.detectors
+        why = decide(req.command, self.op_state()) if det is None else det.decide(req.command, self.op_state())
         detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
         accepted = why is None
         if accepted:
@@ -337,8 +344,16 @@ class Operator:
         return "aborted: valve null, OPERATOR_ABORT latched"
 
     def _reset(self, _req: Request) -> str:
-        self.d.supervisor.request_reset()
-        return "fault reset: INIT, then READY (a program must be started again)"
+        """A latched fault (INIT, then READY) and the tripped detectors reset; the table takes a reset outside
+        FAULT only while a detector is tripped. Nothing moves."""
+        det = self.d.detectors
+        cleared = det.reset() if det is not None else []
+        said = f"detectors reset: {', '.join(repr(c) for c in cleared)}" if cleared else ""
+        if self.d.supervisor.request_reset():
+            return "fault reset: INIT, then READY (a program must be started again)" + (f"; {said}" if said else "")
+        if not said:  # the table takes a reset outside FAULT only while a detector is tripped
+            return Refused("nothing is latched")
+        return f"{said} (nothing moves)"
 
     def _status(self, _req: Request) -> str:
         return ""
@@ -375,6 +390,7 @@ class Operator:
             "position": self._status_y,
             "program": self.motion.progress(self._ref_t),
             "bus": d.driver.stats.as_dict() if hasattr(d.driver.stats, "as_dict") else {},
+            "detectors": d.detectors.status() if d.detectors is not None else [],
         }
 
     # -- the control plane's side (its threads, never the loop's) --------------------------------------------
