@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hild.cli.ctl import format_status
 from hild.daemon.commands import Command, Mailbox, OpState, decide
 from hild.daemon.config import DaemonConfig, config_from_dict, paths_beside
 from hild.daemon.detectors import SIGNALS
@@ -259,9 +260,36 @@ def test_a_stop_detector_takes_the_program_home_and_refuses_start_until_reset(ba
     assert s1 is OpState.READY and not start.reply.accepted
     assert start.reply.reason.startswith("detector 'far' (stop) is tripped: reset it first")
     assert status.reply.detail["status"]["detectors"] == ["far"]  # status shows what is tripped
+    assert "  detectors far tripped (reset clears them)" in format_status(status.reply.as_dict())
     assert reset.reply.accepted and reset.reply.reason == "detectors reset: 'far' (nothing moves)"
     assert start2.reply.accepted
     _table_row("position", "stop", 2, first, trip, trip, r, w, "ACTIVE, STOPPING -> READY at home")
+
+
+def test_a_reset_signal_resets_the_detectors_too(baseline: tuple[SimRun, Watch]) -> None:
+    """SIGUSR1 (the signal flag) while a hold detector holds the program: the bank is reset (not ignored as a
+    reset with nothing latched), nothing moves; the operator then resumes."""
+    upper = bound_past(baseline, "following_error")
+    d = {"name": "lag", "signal": "following_error", "upper": upper, "action": "hold", "persistence": 4}
+    flagged: list[int] = []
+
+    def hook(daemon: Daemon, now_ns: int) -> None:
+        w(daemon, now_ns)
+        n = len(w.states) - 1
+        if w.states[-1] is OpState.HELD and w.in_state == 200 and not flagged:
+            flagged.append(n)
+            daemon.signals.reset = True  # what SIGUSR1's handler sets; taken at the top of this cycle
+        if flagged and n == flagged[0] + 30:
+            w.sent.append((n, w.states[-1], operator_says(daemon, Command.RESUME)))
+        if flagged and n == flagged[0] + 300:
+            daemon.request_stop()
+
+    w = Watch()
+    run_sim(det_config([d], 0.0), on_cycle=hook, mailbox=Mailbox())
+    assert flagged and not any(e["event"] == "reset_ignored" for e in w.events)
+    assert all(s is OpState.HELD for s in w.states[flagged[0] : flagged[0] + 30])
+    (_, _, resume), = w.sent
+    assert resume.reply.accepted and resume.reply.reason == "resumed"
 
 
 # --- indicate: an event, nothing else ----------------------------------------------------------------------

@@ -232,6 +232,9 @@ def format_status(reply: dict[str, Any]) -> str:
         )
     if prog.get("armed"):
         lines.append(f"  loaded    {prog['armed']}")
+    tripped = st.get("detectors")
+    if isinstance(tripped, list) and tripped:
+        lines.append(f"  detectors {', '.join(str(t) for t in tripped[:64])} tripped (reset clears them)")
     lines.append(
         f"  loop      {st.get('cycles', 0)} cycles, {st.get('overruns', 0)} overruns, max lateness "
         f"{st.get('max_lateness_us', 0.0):.0f} us"

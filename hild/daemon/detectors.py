@@ -41,8 +41,8 @@ values the supervisor checks (a sample rejected as implausible is checked by its
 ``INDICATE`` is its events alone; ``HOLD`` and ``STOP`` act on the rare path after the write as an operator's
 ``hold`` and ``stop`` do, and while they stand a ``start`` or ``resume`` is refused naming the detector;
 ``HYDRAULICS_OFF`` also asks the power unit to go off. An operator's reset resets the bank with the supervisor.
-``Daemon.ACTS_ON_DETECTORS`` says the loop does all this: without it a config with detectors is refused at start
-(:func:`hild.app.startup.check_loop_acts_on`).
+The loop does all this through :class:`hild.daemon.detector_actions.DetectorActions` (``Daemon.ACTS_ON_DETECTORS``
+says so; a loop without it would have a config with detectors refused at start).
 
 Cost: while every detector is quiet (none counting or tripped), a check compares each signal once with the
 band inside every detector on it and returns; only a cycle with a value beyond some band, or a detector

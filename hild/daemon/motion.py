@@ -73,7 +73,7 @@ class Motion:
         self.reference: Trajectory = reference  # what the loop follows now
         self._eval = reference.eval
         self.end = math.inf  # reference time [s] at which the rare path looks at the reference again
-        self.due = False  # that time has come: the rare path looks (a flag the loop tests)
+        self.due = False  # that time has come, or a detector asks (detector_actions): the rare path looks
         self.engaged = False  # the last cycle was ACTIVE
         self.controlling = False  # re-arming is over: the controller commands the valve
         self._rearm_left = 0
