@@ -292,6 +292,26 @@ def test_a_reset_signal_resets_the_detectors_too(baseline: tuple[SimRun, Watch])
     assert resume.reply.accepted and resume.reply.reason == "resumed"
 
 
+def test_a_detector_standing_at_the_first_ready_refuses_the_autostart() -> None:
+    """A stop detector beyond from the first sample (the piston at 0 below its lower bound): checked from INIT
+    on, so the autostart is refused as an operator's start would be, and nothing moves."""
+    d = {"name": "low", "signal": "position", "lower": 0.001, "action": "stop"}
+    w = Watch()
+
+    def hook(daemon: Daemon, now_ns: int) -> None:
+        w(daemon, now_ns)
+        if len(w.states) == 300:
+            daemon.request_stop()
+
+    r = run_sim(det_config([d], 0.0), on_cycle=hook, mailbox=Mailbox())
+    first = min(w.seen)  # the first cycle both sensors had a sample: tripped there (persistence 1)
+    assert _trip_event(w, "low")["cycle"] == first and w.states[first + 1] is OpState.INIT
+    refused = [e for e in w.events if e["event"] == "command" and e.get("who") == "autostart"]
+    assert len(refused) == 1 and refused[0]["reason"].startswith("detector 'low' (stop) is tripped")
+    assert [e["to"] for e in r.report.events] == ["READY", "STOPPED"]
+    assert not r.rows["enable"].any() and not any(en for _, en, _ in r.commands)
+
+
 # --- indicate: an event, nothing else ----------------------------------------------------------------------
 
 

@@ -220,11 +220,18 @@ class Operator:
 
     def _ready_from_init(self) -> None:
         """READY from INIT: autostart (``[reference] autostart``) only at the first READY of a run that never
-        faulted; a reset leads to READY and stays there until an operator starts a program."""
+        faulted; a reset leads to READY and stays there until an operator starts a program. A tripped detector
+        that would refuse an operator's ``start`` refuses the autostart too (said, and the daemon stays READY)."""
         if self.d.cfg.reference.autostart and not self._started_once and not any(
             e.state is State.FAULT for e in self.events
         ):
             self._started_once = True
+            det = self.d.detectors
+            why = det.decide(Command.START, OpState.READY) if det is not None else None
+            if why is not None:
+                log.warning("autostart refused: %s", why)
+                self.event("command", why, command="start", who="autostart", accepted=False, state="READY")
+                return
             self._begin_program(self.motion.armed or self.default_program())
 
     def _begin_program(self, program: ProgramRun) -> None:
