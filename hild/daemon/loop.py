@@ -84,7 +84,7 @@ class Daemon:
         --program``).
     """
 
-    #: The loop checks ``[[detectors]]`` every cycle and acts on them (the start-up refuses them otherwise).
+    #: The loop checks ``[[detectors]]`` every cycle and acts on them (hild.daemon.detector_actions).
     ACTS_ON_DETECTORS = True
 
     def __init__(
