@@ -28,6 +28,7 @@ from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
 from hild.daemon.hydraulics import Hydraulics
 from hild.daemon.interlocks import Interlock, Interlocks
+from hild.daemon.detector_actions import DetectorActions
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
 from hild.daemon.operation import ProgramRun
@@ -90,6 +91,8 @@ class Daemon:
 
     SEQUENCES_HYDRAULICS = True
     ACTS_ON_INTERLOCKS = True
+    #: The loop checks ``[[detectors]]`` every cycle and acts on them (hild.daemon.detector_actions).
+    ACTS_ON_DETECTORS = True
 
     def __init__(
         self,
@@ -157,6 +160,8 @@ class Daemon:
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         self.motion.armed = armed
+        #: the ``[[detectors]]`` checked each cycle, or None (then the loop tests this attribute and nothing else)
+        self.detectors: DetectorActions | None = DetectorActions(self) if cfg.detectors else None
         self.mailbox = mailbox
         self.audits = self.operator.audits  # the control plane's refusals, published by the loop
         self.listeners = self.operator.listeners  # the control socket's watch clients
@@ -208,6 +213,13 @@ class Daemon:
 
     def request_stop(self) -> None:
         self.signals.stop = True
+
+    def on_hydraulics_off(self, n: int, reason: str) -> None:
+        """A detector of action ``hydraulics_off`` tripped at cycle ``n`` (its fault, ``DETECTOR_HYDRAULICS_OFF``,
+        is latched and the valve null in that cycle): the power unit is asked to go off in the same cycle (its
+        request follows the write). With ``[hydraulics] mode = "always"`` the supply is not the daemon's to switch:
+        nothing more happens."""
+        self.hydraulics.trip(n, reason)
 
     def _loop(self) -> None:
         drv, sup, ctrl, ticker, clock, ring, plant = (
@@ -270,6 +282,10 @@ class Daemon:
                     enable = sup.state is State.ACTIVE
             else:
                 release()
+            det = self.detectors  # [[detectors]] (hild.daemon.detector_actions): shaped, not yet written, any state
+            if det is not None and det.cycle(n, y, p1, p2, yd, u, c0):  # an interlock: the valve null this cycle
+                u = 0.0
+                enable = rearm = False
             sup.sent(drv.write(u, enable, rearm, now_ns=c0), c0)  # write
             if sequenced:  # the power unit's sequence, on the loop closed or not this cycle
                 level = hyd.step(n, hpu.state, hpu.valid and hpu.age_ns <= hpu_timeout_ns, motion.controlling)

@@ -100,8 +100,11 @@ class Operator:
             self._reset_ignored(d.supervisor.state.name)
         if d.station_changed:
             self._station(n)
-        if motion.due:
-            motion.reached_end(now_ns)
+        if motion.due:  # the reference reached a boundary, or a detector has something (it wakes the rare path)
+            det = d.detectors
+            if det is not None and det.pending:
+                det.service(now_ns)
+            motion.reached_end(now_ns)  # looks again when next to look (a call before that time changes nothing)
         if self.audits:
             self._audits()
         if self.waiting:
@@ -122,8 +125,11 @@ class Operator:
             sup.request_stop(cause)
         if flags.reset:
             flags.reset = False
-            if not sup.request_reset():
+            cleared = d.detectors.reset() if d.detectors is not None else []
+            if not sup.request_reset() and not cleared:
                 self.reset_ignored = True
+            elif cleared:
+                log.info("detectors reset by a signal: %s", ", ".join(cleared))
 
     def take_events(self) -> None:
         """The supervisor's events: the run file, the latch, the program dropped or autostarted, listeners."""
@@ -228,7 +234,8 @@ class Operator:
     def _ready_from_init(self) -> None:
         """READY from INIT: with the hydraulics on (a reset after a trip that left them on), HOLDING where the
         actuator is; otherwise autostart (``[reference] autostart``) only at the first READY of a run that never
-        faulted; a reset leads to READY and stays there until an operator starts a program."""
+        faulted; a reset leads to READY and stays there until an operator starts a program. A tripped detector
+        that would refuse an operator's ``start`` refuses the autostart too (said, and the daemon stays READY)."""
         if self.d.hydraulics.closed_loop:
             self.motion.holding()
             self.d.supervisor.request_start()
@@ -237,6 +244,12 @@ class Operator:
             e.state is State.FAULT for e in self.events
         ):
             self._started_once = True
+            det = self.d.detectors
+            why = det.decide(Command.START, OpState.READY) if det is not None else None
+            if why is not None:
+                log.warning("autostart refused: %s", why)
+                self.event("command", why, command="start", who="autostart", accepted=False, state="READY")
+                return
             self._begin_program(self.motion.armed or self.default_program())
 
     def _begin_program(self, program: ProgramRun) -> None:
@@ -308,7 +321,8 @@ class Operator:
         req = self.mailbox.poll()
         if req is None:
             return
-        why = decide(req.command, self.op_state())
+        det = self.d.detectors
+        why = decide(req.command, self.op_state()) if det is None else det.decide(req.command, self.op_state())
         detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
         self._now_ns = now_ns
         if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
@@ -369,8 +383,16 @@ class Operator:
         return "aborted: valve null, OPERATOR_ABORT latched"
 
     def _reset(self, _req: Request) -> str:
-        self.d.supervisor.request_reset()
-        return "fault reset: INIT, then READY (a program must be started again)"
+        """A latched fault (INIT, then READY) and the tripped detectors reset; the table takes a reset outside
+        FAULT only while a detector is tripped. Nothing moves."""
+        det = self.d.detectors
+        cleared = det.reset() if det is not None else []
+        said = f"detectors reset: {', '.join(repr(c) for c in cleared)}" if cleared else ""
+        if self.d.supervisor.request_reset():
+            return "fault reset: INIT, then READY (a program must be started again)" + (f"; {said}" if said else "")
+        if not said:  # the table takes a reset outside FAULT only while a detector is tripped
+            return Refused("nothing is latched")
+        return f"{said} (nothing moves)"
 
     def _status(self, _req: Request) -> str:
         return ""
@@ -447,6 +469,7 @@ class Operator:
             "hydraulics": d.hydraulics.status(),
             "interlock": {"level": d.interlock_level.name, "reason": d.interlocks.reason if d.interlock_level else ""},
             "bus": d.driver.stats.as_dict() if hasattr(d.driver.stats, "as_dict") else {},
+            "detectors": d.detectors.status() if d.detectors is not None else [],
         }
 
     # -- the control plane's side (its threads, never the loop's) --------------------------------------------
