@@ -120,10 +120,16 @@ class IODriver(ABC):
         rates = {id(r.sample): r for r in self._rates}
         self._table = tuple((s, rates.get(id(s))) for s in self._samples)  # (sample, its rate check or None)
 
-    def set_plausibility(self, max_velocity: float, max_pressure_rate: float, min_interval_s: float) -> None:
+    def set_plausibility(
+        self, max_velocity: float, max_pressure_rate: float, min_interval_s: float, max_force_rate: float = math.inf
+    ) -> None:
         """:meth:`set_rates` of the shipped inputs' bounds: ``max_velocity`` [m/s] of the position,
-        ``max_pressure_rate`` [Pa/s] of the chamber pressures."""
-        self.set_rates({"max_velocity": max_velocity, "max_pressure_rate": max_pressure_rate}, min_interval_s)
+        ``max_pressure_rate`` [Pa/s] of the chamber pressures, ``max_force_rate`` [N/s] of the load cell (``inf``:
+        none, non-finite values only)."""
+        self.set_rates(
+            {"max_velocity": max_velocity, "max_pressure_rate": max_pressure_rate, "max_force_rate": max_force_rate},
+            min_interval_s,
+        )
 
     def set_rates(self, bounds: dict[str, float], min_interval_s: float) -> None:
         """Reject a sample whose change from the last accepted one implies, for any of its rate-checked fields

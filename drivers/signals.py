@@ -69,6 +69,13 @@ INPUTS: tuple[Input, ...] = (
             Signal("sensor", "PRES_Status", initial=0),
         ),
     ),
+    # The load cell in series with the specimen: force [N], rate-checked like the position and the pressures
+    # (its bound in :meth:`~drivers.base.IODriver.set_rates`; none until one is set: non-finite values only).
+    Input(
+        "force",
+        "SENSOR_FORCE",
+        (Signal("f", "FORCE_Force", "max_force_rate"), Signal("sensor", "FORCE_Status", initial=0)),
+    ),
     Input(
         "amp",
         "VALVE_STATUS",
@@ -200,7 +207,7 @@ def sample_class(inputs: tuple[Input, ...]) -> type[Sample]:
 
 class MeasurementBase:
     """The newest sample of every input, updated in place by :meth:`~drivers.base.IODriver.read` (nothing
-    allocated per read); one slot per input of the declaration (``m.position``, ``m.pressure``, ``m.amp``).
+    allocated per read); one slot per input of the declaration (``m.position``, ``m.pressure``, ``m.force``, ``m.amp``, ...).
 
     Attributes
     ----------

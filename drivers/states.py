@@ -86,7 +86,7 @@ class BusState(IntEnum):
 DBC_TABLES: dict[type[IntEnum], tuple[str, ...]] = {
     AmpState: ("AMP_State",),
     HildState: ("HB_State",),
-    SensorStatus: ("POS_Status", "PRES_Status", "IO_Status"),
+    SensorStatus: ("POS_Status", "PRES_Status", "FORCE_Status", "IO_Status"),
     HpuLevel: ("HPUREQ_Level",),
     HpuState: ("HPU_State",),
     ContactState: ("IO_EStop", "IO_Guard"),

@@ -18,6 +18,7 @@ def test_bench_codec_reports_every_message_and_variant(tmp_path: Path) -> None:
         "VALVE_COMMAND",
         "SENSOR_POSITION",
         "SENSOR_PRESSURE",
+        "SENSOR_FORCE",
         "VALVE_STATUS",
         "HILD_HEARTBEAT",
         "RIG_IO",

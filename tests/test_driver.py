@@ -406,7 +406,7 @@ def test_socketcan_gets_kernel_filters_for_exactly_the_receive_ids(channel: str)
         pass
     assert seen["ignore_config"] is True and seen["interface"] == "socketcan" and seen["channel"] == "can0"
     assert seen["can_filters"] == [
-        {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (0x110, 0x111, 0x120, 0x128, 0x148)
+        {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (0x110, 0x111, 0x112, 0x120, 0x128, 0x148)
     ]
     assert "rx_queue_size" not in seen and "ignore_rx_error_frames" not in seen
 

@@ -18,6 +18,7 @@ EXPECTED = {
     "VALVE_COMMAND": (0x100, 4, "HILD", 1),
     "SENSOR_POSITION": (0x110, 5, "RIG", 1),
     "SENSOR_PRESSURE": (0x111, 6, "RIG", 1),
+    "SENSOR_FORCE": (0x112, 5, "RIG", 1),
     "VALVE_STATUS": (0x120, 5, "VALVE_AMP", 10),
     "HILD_HEARTBEAT": (0x130, 4, "HILD", 10),
     "RIG_IO": (0x128, 3, "RIG_IO", 10),
@@ -165,10 +166,10 @@ def test_frame_bits() -> None:
 @pytest.mark.parametrize(
     ("loop_hz", "bitrate", "nominal", "worst"),
     [
-        (None, 1e6, 0.2997, 0.3615),
-        (1000, 500e3, 0.5994, 0.723),
-        (2000, 1e6, 0.5607, 0.6765),
-        (2000, 500e3, 1.1214, 1.353),
+        (None, 1e6, 0.3867, 0.4665),
+        (1000, 500e3, 0.7734, 0.933),
+        (2000, 1e6, 0.7347, 0.8865),
+        (2000, 500e3, 1.4694, 1.773),
     ],
 )
 def test_cyclic_load_matches_the_protocol_page(
@@ -185,12 +186,15 @@ def test_rates_follow_the_loop_only_for_the_fastest_messages(protocol: Protocol)
         "VALVE_COMMAND": 2000.0,
         "SENSOR_POSITION": 2000.0,
         "SENSOR_PRESSURE": 2000.0,
+        "SENSOR_FORCE": 2000.0,
         "VALVE_STATUS": 100.0,
         "HILD_HEARTBEAT": 100.0,
         "RIG_IO": 100.0,
         "HPU_REQUEST": 100.0,
         "HPU_STATUS": 100.0,
     }
+    # the documented budget: at most 50 % of 1 Mbit/s at a 1 kHz loop, worst-case stuffing included
+    assert cyclic_load(protocol, 1e6, 1000).worst <= 0.5
     only_command = cyclic_load(protocol, 1e6, rates={"VALVE_COMMAND": 1000.0})
     assert only_command.bits_per_s == 79_000
     with pytest.raises(KeyError, match="NOPE"):

@@ -22,17 +22,18 @@ from tests.conftest import DBC_PATH
 MS = 1_000_000
 _channels = itertools.count()
 
-#: A load cell on the rig's sensor node: one DBC message, nothing else but its declaration below.
+#: A second load cell on the rig's sensor node (a hypothetical one beside SENSOR_FORCE): one DBC message, nothing
+#: else but its declaration below.
 LOAD_CELL_DBC = """
-BO_ 274 SENSOR_LOAD: 4 RIG
+BO_ 275 SENSOR_LOAD: 4 RIG
  SG_ LC_Force : 0|16@1- (1,0) [-30000|30000] "N" HILD
  SG_ LC_Status : 16|4@1+ (1,0) [0|1] "-" HILD
  SG_ LC_Counter : 20|4@1+ (1,0) [0|15] "count" HILD
  SG_ LC_CRC : 24|8@1+ (1,0) [0|255] "-" HILD
 """
-LOAD_CELL_ATTRS = """BA_ "GenMsgCycleTime" BO_ 274 1;
-BA_ "E2ESignal" SG_ 274 LC_Counter 1;
-BA_ "E2ESignal" SG_ 274 LC_CRC 2;
+LOAD_CELL_ATTRS = """BA_ "GenMsgCycleTime" BO_ 275 1;
+BA_ "E2ESignal" SG_ 275 LC_Counter 1;
+BA_ "E2ESignal" SG_ 275 LC_CRC 2;
 """
 LOAD = Input(
     "load", "SENSOR_LOAD", (Signal("force", "LC_Force", "max_force_rate"), Signal("sensor", "LC_Status", initial=0))
