@@ -110,6 +110,15 @@ class Emulator:
         self._pos = MessageTx(pmap.field("position", None)[0], spec.position_rate, phase)
         self._pres = MessageTx(pmap.field("pressure", None)[0], spec.pressure_rate, phase)
         self._status = MessageTx(pmap.field("amp", None)[0], spec.status_rate)
+        #: The load cell in series with the specimen: SENSOR_FORCE at the position's rate and phase, only with a
+        #: ``[specimen]`` (a rig without one has no load cell on the bus).
+        self._force_tx: MessageTx | None = None
+        if scenario.specimen is not None:
+            self._force_tx = MessageTx(pmap.field("force", None)[0], spec.position_rate, phase)
+            force_sig = self._force_tx.codec.layout.signals[0]
+            self._force_lo, self._force_hi = force_sig.minimum, force_sig.maximum
+        self._sigma_force = scenario.noise.force
+        self._gauss_force = random.Random(f"{self.seed}/force").gauss
         hpu_spec, io_spec = spec.hpu, spec.rig_io
         #: The power unit (None without ``[emulator.hpu]``: the plant's supply is its P_s always).
         self.power_unit: PowerUnit | None = None
@@ -174,9 +183,10 @@ class Emulator:
 
     @property
     def transmitters(self) -> tuple[MessageTx, ...]:
-        """Position, pressure and valve-status transmitters (their counts), then rig I/O and power-unit status
-        where the scenario sends them."""
-        return (self._pos, self._pres, self._status, *self._extra)
+        """Position, pressure and valve-status transmitters (their counts), then the load cell, rig I/O and
+        power-unit status where the scenario sends them."""
+        force = () if self._force_tx is None else (self._force_tx,)
+        return (self._pos, self._pres, self._status, *force, *self._extra)
 
     # -- the step ------------------------------------------------------------------------------------------
     def step(self, now_ns: int) -> None:
@@ -213,6 +223,7 @@ class Emulator:
         held = outbox.held
         tick, advance = amp.tick, node.advance
         hpu, extra = self.power_unit, self._extra
+        force = self._force_tx
         while True:
             t = node.t_ns
             u = tick(t)
@@ -229,6 +240,10 @@ class Emulator:
             while pres_s.due <= t:
                 self._pressure(t)
                 pres_s.advance()
+            if force is not None:
+                while force.schedule.due <= t:
+                    self._force(force, t)
+                    force.schedule.advance()
             while st_s.due <= t:
                 self._amp_status(t)
                 st_s.advance()
@@ -332,6 +347,18 @@ class Emulator:
         p2 = 0.0 if not p2 > 0.0 else (hi if p2 > hi else p2)
         data = tx.last = tx.pack(tx.alive.next(), p1, p2, status)
         self.outbox.out(tx, data, flags, t + self._latency_ns, faults, self._node.t_ns)
+
+    def _force(self, tx: MessageTx, t: int) -> None:
+        f = self._node.plant.specimen_force()
+        if self._sigma_force:
+            f += self._gauss_force(0.0, self._sigma_force)
+        status = 0
+        lo, hi = self._force_lo, self._force_hi
+        if not lo <= f <= hi:  # beyond the cell's range (overload), or NaN: clamped and flagged
+            status = 1
+            f = hi if f > hi else (lo if f < lo else 0.0)
+        data = tx.last = tx.pack(tx.alive.next(), f, status)
+        self.outbox.out(tx, data, 0, t + self._latency_ns, None, self._node.t_ns)
 
     def _amp_status(self, t: int) -> None:
         tx = self._status

@@ -39,16 +39,32 @@ class Truth:
         The valve's effective input after its lag [V] (``u_applied`` without lag).
     f_load : float
         External load force at ``t`` [N].
+    f_specimen : float
+        The specimen's force at ``t`` [N], what the load cell feels (0 without a ``[specimen]``).
     amp_state : int
         The amplifier's state (:class:`~sim_target.amplifier.AmpState`).
     """
 
-    __slots__ = ("amp_state", "f_load", "p1", "p2", "p_l", "t", "t_ns", "u_amp", "u_applied", "u_valve", "v", "y")
+    __slots__ = (
+        "amp_state",
+        "f_load",
+        "f_specimen",
+        "p1",
+        "p2",
+        "p_l",
+        "t",
+        "t_ns",
+        "u_amp",
+        "u_applied",
+        "u_valve",
+        "v",
+        "y",
+    )
 
     def __init__(self) -> None:
         self.t_ns = 0
         self.t = self.y = self.v = self.p_l = self.p1 = self.p2 = 0.0
-        self.u_amp = self.u_applied = self.u_valve = self.f_load = 0.0
+        self.u_amp = self.u_applied = self.u_valve = self.f_load = self.f_specimen = 0.0
         self.amp_state = 0
 
     def as_dict(self) -> dict[str, float]:
@@ -62,7 +78,7 @@ class PlantNode:
     Parameters
     ----------
     scenario : Scenario
-        Its ``truth`` parameters, ``initial_position``, ``load`` and ``noise.input`` are used.
+        Its ``truth`` parameters, ``specimen``, ``initial_position``, ``load`` and ``noise.input`` are used.
     integration_rate : float
         Grid rate [Hz].
     rng : random.Random
@@ -109,7 +125,7 @@ class PlantNode:
     )
 
     def __init__(self, scenario: Scenario, integration_rate: float, rng: random.Random) -> None:
-        self.plant = Plant(scenario.truth)
+        self.plant = Plant(scenario.truth, specimen=scenario.specimen)
         self.plant.reset(scenario.initial_position)
         self._h = 1.0 / integration_rate
         self._h_ns = 1e9 / integration_rate
@@ -191,3 +207,4 @@ class PlantNode:
         truth.u_applied = self.u_applied
         truth.u_valve = p.u_v if p.has_lag else self.u_applied
         truth.f_load = self.load(t)
+        truth.f_specimen = p.specimen_force()

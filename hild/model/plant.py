@@ -4,11 +4,13 @@ States: position y [m], velocity v [m/s], load pressure P_L = P_1 - P_2 [Pa] and
 valve's effective input u_v [V] (x_v = k_sv u_v)::
 
     y'   = v
-    v'   = (A P_L - B v - K y - F_L) / m                       (eq. 4 with the external load F_L)
+    v'   = (A P_L - B v - K y - F_L - F_s) / m                 (eq. 4 with the external load F_L and a specimen's F_s)
     P_L' = 4 beta_e / V_t (Q_L - A v - C_t P_L)                (eq. 3)
     Q_L  = C_d w k_sv u_v sqrt(max(P_s - sign(u_v) P_L, 0) / rho)   (eq. 2, radicand clamped)
     u_v' = (u - u_v) / tau_v                                    (first-order valve lag; u_v = u if tau_v = 0)
 
+F_s is a specimen's force (:mod:`hild.model.specimen`: a spring and damper to a reaction frame, softening,
+damage, failure; 0 without one, and then the plant is the same code as before to the last bit).
 |P_L| <= P_s after every step (the relief valve). The integrator is fixed-step RK4 with the command and the load
 held over the step (a zero-order hold, as a digital controller applies them). One implementation serves the
 emulator (true parameters), the offline simulation, the Monte Carlo (arrays of plants) and identification.
@@ -24,6 +26,7 @@ import numpy as np
 
 from hild.model.ops import ARRAY, FLOAT, Ops
 from hild.model.params import PlantParams
+from hild.model.specimen import SpecimenParams, SpecimenState
 
 
 @dataclass(frozen=True)
@@ -52,11 +55,15 @@ class Plant:
     """Integrates the plant of :mod:`hild.model.plant` in place.
 
     With ``ops=ARRAY`` every state is an array with one entry per plant of a vectorised :class:`PlantParams`.
+    With a ``specimen`` its force enters the motion equation and :attr:`specimen_state` counts its cycles (each
+    plant's own with arrays); :meth:`specimen_force` is what a load cell in series reads.
     """
 
-    def __init__(self, p: PlantParams, ops: Ops = FLOAT) -> None:
+    def __init__(self, p: PlantParams, ops: Ops = FLOAT, specimen: SpecimenParams | None = None) -> None:
         self.params = p
         self.ops = ops
+        self.specimen = specimen
+        self.specimen_state: SpecimenState | None = None
         self._kq = p.flow_gain
         self._ch = 4.0 * p.beta_e / p.V_t
         self._A = p.A
@@ -77,6 +84,8 @@ class Plant:
         """Rest at ``y``: by default with P_L balancing the spring, so nothing moves."""
         if p_l is None:
             p_l = self._K * y / self._A
+            if self.specimen is not None:
+                p_l = p_l + self.specimen.force(y, 0.0) / self._A
         if self.ops is ARRAY:
             n = np.broadcast(np.asarray(self._m), np.asarray(y)).shape
             z = np.zeros(n)
@@ -84,6 +93,9 @@ class Plant:
         else:
             y, v, p_l, u_v = float(y), float(v), float(p_l), float(u_v)
         self.y, self.v, self.p_l, self.u_v = y, v, p_l, u_v
+        if self.specimen is not None:
+            self.specimen_state = SpecimenState(self.specimen, y, self.ops is ARRAY)
+            self.derivatives = self._make_derivatives()
 
     @property
     def supply(self) -> Any:
@@ -114,6 +126,8 @@ class Plant:
         kq, ch, area, m, b, k, ct, ps = self._kq, self._ch, self._A, self._m, self._B, self._K, self._Ct, self._Ps
         inv_tau = self._inv_tau
         where, maximum, sqrt = self.ops.where, self.ops.maximum, self.ops.sqrt
+        if self.specimen is not None:
+            return self._specimen_derivatives()
 
         def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
             """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
@@ -121,6 +135,40 @@ class Plant:
             return v, (area * p_l - b * v - k * y - f_load) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
 
         return derivatives
+
+    def _specimen_derivatives(self) -> Any:
+        """The derivatives with the specimen's force at its present health (rebuilt when the health changes)."""
+        kq, ch, area, m, b, k, ct, ps = self._kq, self._ch, self._A, self._m, self._B, self._K, self._Ct, self._Ps
+        inv_tau = self._inv_tau
+        where, maximum, sqrt, clip, abs_ = self.ops.where, self.ops.maximum, self.ops.sqrt, self.ops.clip, self.ops.abs
+        sp = self.specimen
+        assert sp is not None
+        health = self.specimen_state.health if self.specimen_state is not None else 1.0
+        hk, hc, y0, a, xc = health * sp.k, health * sp.c, sp.y0, sp.a, sp.x_c
+
+        if a:
+
+            def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+                q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
+                x = clip(y - y0, -xc, xc)
+                f = f_load + hk * x * (1.0 - a * abs_(x)) + hc * v
+                return v, (area * p_l - b * v - k * y - f) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
+
+        else:
+
+            def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+                q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
+                f = f_load + hk * (y - y0) + hc * v
+                return v, (area * p_l - b * v - k * y - f) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
+
+        return derivatives
+
+    def specimen_force(self) -> Any:
+        """F_s [N] at the present state: what a load cell in series with the specimen reads (0 without one)."""
+        st = self.specimen_state
+        if st is None:
+            return 0.0
+        return st.params.force(self.y, self.v, st.health)
 
     def step(self, u: Any, f_load: Any, dt: float, substeps: int = 1) -> None:
         """Advance by ``dt`` [s] with ``u`` and ``f_load`` held; RK4 in ``substeps`` equal steps."""
@@ -149,6 +197,9 @@ class Plant:
             v = v + h6 * (k1v + 2.0 * (k2v + k3v) + k4v)
             pl = clip(pl + h6 * (k1p + 2.0 * (k2p + k3p) + k4p), -ps, ps)
         self.y, self.v, self.p_l, self.u_v = y, v, pl, uv
+        st = self.specimen_state
+        if st is not None and st.after_step(y, v):
+            self.derivatives = self._make_derivatives()
 
     # -- sensors ----------------------------------------------------------------------------------------------
     def chamber_pressures(self) -> tuple[Any, Any]:

@@ -13,7 +13,10 @@ File layout (all SI; every section optional except ``[scenario]``)::
                     table of the file scenario.nominal_file names, e.g. a model ``hild identify`` wrote; a
                     relative path is relative to the scenario file); scale = {B = 1.1}
     [truth]         the plant: values override the nominal model; scale = {...} multiplies
-    [noise]         position [m rms], input [V rms], pressure [Pa rms per chamber]
+    [noise]         position [m rms], input [V rms], pressure [Pa rms per chamber], force [N rms, load cell]
+    [specimen]      a specimen between the rod and a reaction frame (hild.model.specimen): k [N/m], c [N s/m],
+                    y0 [m], softening, x_ref [m], damage, damage_cycles, hysteresis [m], failure_force [N],
+                    failure_cycles, residual; without it, no specimen (the plant as before, to the last bit)
     [load]          sine_amplitude [N], sine_frequency [Hz], steps = [[t s, F N], ...] (cumulative)
     [trajectories.NAME]  type = sine | square | multisine | chirp | waypoints, and its parameters: a segment of
                     a test program (hild.model.segments) that plays from t = 0 until the run ends, unfaded
@@ -40,6 +43,7 @@ from hild.model.params import UNCERTAIN, ParamsTable, PlantParams, params_from_t
 from hild.model.plant import LoadProfile
 from hild.model.program import _beside, scenario_reference
 from hild.model.segments import OPEN, TRAJECTORY_MODELS, TRAJECTORY_TYPES
+from hild.model.specimen import SpecimenParams
 from hild.model.trajectories import Trajectory
 from hild.tables import Section, check, fail, load_toml
 
@@ -100,6 +104,45 @@ class Noise(Section):
     position: float = _f(0.0, "", "m rms", ge=0.0, le=0.01)
     input: float = _f(0.0, "", "V rms", ge=0.0, le=5.0)
     pressure: float = _f(0.0, "each chamber", "Pa rms", ge=0.0, le=5e6)
+    force: float = _f(0.0, "load cell (read only with a [specimen])", "N rms", ge=0.0, le=1e4)
+
+
+#: The largest sqrt(k_s / m) h and c_s h / m of a specimen on an integration step h: RK4 at 1 ms stays within
+#: ~0.1 % of a 64x finer step on the spring's own mode below these (its stability limit is 2.8).
+MAX_SPECIMEN_OMEGA_H = 0.5
+
+
+class SpecimenSection(Section):
+    """``[specimen]``: a spring and damper between the rod and a reaction frame (:mod:`hild.model.specimen`)."""
+
+    k: float = _f(desc="initial stiffness k_s0", unit_="N/m", gt=0.0, le=1e10)
+    c: float = _f(0.0, "damping c_s", "N s/m", ge=0.0, le=1e7)
+    y0: float | None = _f(
+        None, "rod position where it is mounted unloaded (default scenario.initial_position)", "m", ge=-0.5, le=0.5
+    )
+    softening: float = _f(0.0, "alpha in F = k x (1 - alpha |x| / x_ref), flat beyond its peak", "", ge=0.0, le=1.0)
+    x_ref: float = _f(0.01, "displacement the softening refers to", "m", gt=0.0, le=1.0)
+    damage: float = _f(0.0, "stiffness fraction lost over damage_cycles", "", ge=0.0, le=1.0)
+    damage_cycles: float = _f(1e6, "cycles over which damage is lost (N_ref)", "cycles", ge=1.0, le=1e12)
+    hysteresis: float = _f(1e-5, "a reversal is a move back by more than this", "m", gt=0.0, le=0.01)
+    failure_force: float | None = _f(None, "|F_s| at which it fails (none: never)", "N", gt=0.0, le=1e7)
+    failure_cycles: float | None = _f(None, "cycles at which it fails (none: never)", "cycles", ge=0.5, le=1e12)
+    residual: float = _f(0.0, "fraction of k_s and c_s left after failure", "", ge=0.0, le=1.0)
+
+    def params(self, initial_position: float) -> SpecimenParams:
+        return SpecimenParams(
+            k=self.k,
+            c=self.c,
+            y0=initial_position if self.y0 is None else self.y0,
+            softening=self.softening,
+            x_ref=self.x_ref,
+            damage=self.damage,
+            damage_cycles=self.damage_cycles,
+            hysteresis=self.hysteresis,
+            failure_force=math.inf if self.failure_force is None else self.failure_force,
+            failure_cycles=math.inf if self.failure_cycles is None else self.failure_cycles,
+            residual=self.residual,
+        )
 
 
 class LoadSection(Section):
@@ -205,6 +248,7 @@ class ScenarioFile(Section):
     nominal: ParamsTable = Field(default_factory=ParamsTable)  # type: ignore[valid-type]
     truth: ParamsTable = Field(default_factory=ParamsTable)  # type: ignore[valid-type]
     noise: Noise = Noise()
+    specimen: SpecimenSection | None = None
     load: LoadSection = LoadSection()
     monte_carlo: MonteCarloSpec = MonteCarloSpec()
     emulator: EmulatorSpec = EmulatorSpec()
@@ -241,6 +285,7 @@ class Scenario:
     emulator: EmulatorSpec = field(default_factory=EmulatorSpec)
     faults: tuple[FaultSpec, ...] = ()
     source: str = ""
+    specimen: SpecimenParams | None = None
 
     def substeps_at(self, rate: float) -> int:
         """RK4 steps per control period at ``rate`` [Hz]: ``substeps``, or more where the period would make a
@@ -321,6 +366,7 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
         emulator=v.emulator,
         faults=tuple(v.faults),
         source=source,
+        specimen=v.specimen.params(s.initial_position) if v.specimen is not None else None,
     )
 
 
@@ -344,7 +390,33 @@ def _semantic_checks(v: ScenarioFile, trajectories: dict[str, Trajectory]) -> li
         tau = getattr(v, section).valve_tau
         if tau is not None and tau > 0.05:
             problems_.append(f"{section}.valve_tau = {tau!r}: out of range, expected number in [0, 0.05] [s]")
+    if v.specimen is not None and not problems_:
+        problems_.extend(_specimen_checks(v))
     return problems_
+
+
+def _specimen_checks(v: ScenarioFile) -> list[str]:
+    """The specimen's own mode resolved by the offline and the emulator's integration steps."""
+    sp = v.specimen
+    assert sp is not None
+    truth = params_from_table(v.truth, params_from_table(v.nominal, PlantParams()))
+    m = float(truth.m)
+    sub = max(v.scenario.substeps, math.ceil(1.0 / (v.scenario.rate * MAX_INTEGRATION_STEP) - 1e-9))
+    h = max(1.0 / (v.scenario.rate * sub), 1.0 / v.emulator.integration_rate)
+    lim = MAX_SPECIMEN_OMEGA_H
+    out = []
+    k_max, c_max = m * (lim / h) ** 2, lim * m / h
+    if sp.k > k_max:
+        out.append(
+            f"specimen.k = {sp.k!r}: too stiff for an integration step of {h:g} s on m = {m:g} kg, expected "
+            f"<= {k_max:.4g} N/m (sqrt(k/m) h <= {lim}); raise scenario.rate or substeps and emulator.integration_rate"
+        )
+    if sp.c > c_max:
+        out.append(
+            f"specimen.c = {sp.c!r}: too much damping for an integration step of {h:g} s on m = {m:g} kg, expected "
+            f"<= {c_max:.4g} N s/m (c h / m <= {lim})"
+        )
+    return out
 
 
 def _trajectory(name: str, table: Any) -> Trajectory:

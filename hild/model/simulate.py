@@ -48,6 +48,9 @@ class Traces:
     d3_hat: np.ndarray
     d2_true: np.ndarray = field(default_factory=lambda: np.empty(0))
     d3_true: np.ndarray = field(default_factory=lambda: np.empty(0))
+    #: with a specimen: its force F_s [N] (what the load cell feels) and the load cell's reading (noise added)
+    force: np.ndarray = field(default_factory=lambda: np.empty(0))
+    force_meas: np.ndarray = field(default_factory=lambda: np.empty(0))
 
 
 @dataclass
@@ -99,14 +102,17 @@ def closed_loop(
     in_noise = (rng.standard_normal(n) * nz.input).tolist()
     p1_noise = rng.standard_normal(n) * nz.pressure
     pl_noise = (p1_noise - rng.standard_normal(n) * nz.pressure).tolist()
-    plant = Plant(truth if truth is not None else scenario.truth)
+    spec = scenario.specimen
+    # drawn after the others, and only with a specimen: a scenario without one draws what it always drew
+    f_noise = rng.standard_normal(n) * nz.force if spec is not None else None
+    plant = Plant(truth if truth is not None else scenario.truth, specimen=spec)
     plant.reset(scenario.initial_position)
     controller.reset(plant.y, plant.p_l)
     load = scenario.load.force if not scenario.load.is_zero else None
     sub = scenario.substeps_at(rate)
     e = [0.0] * n
     us = [0.0] * n
-    rec = _Recorder(n) if record else None
+    rec = _Recorder(n, spec is not None) if record else None
     pending = [0.0] * delay
     step = controller.step
     pstep = plant.step
@@ -129,7 +135,7 @@ def closed_loop(
     wall = time.perf_counter() - t0
     tt = np.arange(n) * ts
     metrics = compute(tt, np.array(e), np.array(us), controller.u_max, hf_cutoff(traj.top_frequency))
-    traces = rec.finish(scenario, u_valve_noise=np.array(in_noise)) if rec is not None else None
+    traces = rec.finish(scenario, u_valve_noise=np.array(in_noise), force_noise=f_noise) if rec is not None else None
     return RunResult(
         scenario.name,
         traj.name if isinstance(trajectory, Trajectory) else trajectory,
@@ -147,8 +153,9 @@ def closed_loop(
 class _Recorder:
     """Collects per-sample signals (off the fast path: only when a run is recorded)."""
 
-    def __init__(self, n: int) -> None:
-        self.cols = {k: np.zeros(n) for k in Traces.__dataclass_fields__ if k not in ("d2_true", "d3_true")}
+    def __init__(self, n: int, specimen: bool = False) -> None:
+        skip = ("d2_true", "d3_true") if specimen else ("d2_true", "d3_true", "force")
+        self.cols = {k: np.zeros(n) for k in Traces.__dataclass_fields__ if k not in (*skip, "force_meas")}
 
     def sample(
         self, k: int, t: float, yd: float, plant: Plant, y_meas: float, u: float, f: float, c: Controller
@@ -166,9 +173,13 @@ class _Recorder:
         c_["v_hat"][k] = c.signal("v_hat")
         c_["d2_hat"][k] = c.signal("d2_hat")
         c_["d3_hat"][k] = c.signal("d3_hat")
+        if "force" in c_:
+            c_["force"][k] = plant.specimen_force()
 
-    def finish(self, scenario: Scenario, u_valve_noise: np.ndarray) -> Traces:
+    def finish(self, scenario: Scenario, u_valve_noise: np.ndarray, force_noise: np.ndarray | None = None) -> Traces:
         tr = Traces(**self.cols)
+        if force_noise is not None:
+            tr.force_meas = tr.force + force_noise
         if not np.isfinite(tr.u_valve).any():
             tr.u_valve = tr.u + u_valve_noise
         tr.d2_true, tr.d3_true = true_disturbances(scenario.nominal, scenario.truth, tr)
@@ -182,7 +193,8 @@ def true_disturbances(nominal: PlantParams, truth: PlantParams, tr: Traces) -> t
     """
     p = nominal
     true_plant = Plant(truth, ARRAY)
-    _, dv, dp, _ = true_plant.derivatives(tr.y, tr.v, tr.p_l, tr.u_valve, tr.u, tr.f_load)
+    f_load = tr.f_load + tr.force if tr.force.size else tr.f_load  # a specimen's force is a load to the position
+    _, dv, dp, _ = true_plant.derivatives(tr.y, tr.v, tr.p_l, tr.u_valve, tr.u, f_load)
     am = p.A / p.m
     x3 = am * tr.p_l
     d2 = dv - (x3 - p.B / p.m * tr.v - p.K / p.m * tr.y)
@@ -250,7 +262,7 @@ def batch(
     m = int(np.asarray(plants.m).shape[0])
     rng = np.random.default_rng(seed)
     nz = scenario.noise
-    plant = Plant(plants, ARRAY)
+    plant = Plant(plants, ARRAY, specimen=scenario.specimen)
     plant.reset(np.full(m, scenario.initial_position))
     controller.reset(plant.y.copy(), plant.p_l.copy())
     load = scenario.load
