@@ -39,7 +39,7 @@ def logging_restored() -> Iterator[None]:
 
 
 def test_every_script_is_listed() -> None:
-    assert len(SCRIPTS) == 26 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert len(SCRIPTS) == 27 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
     assert "pvc_offline" in SCRIPTS and "bench_detectors" in SCRIPTS
     assert "redteam" in SCRIPTS
 

@@ -146,7 +146,16 @@ class Plant:
         health = self.specimen_state.health if self.specimen_state is not None else 1.0
         hk, hc, y0, a, xc = health * sp.k, health * sp.c, sp.y0, sp.a, sp.x_c
 
-        if a:
+        if a and self.ops is FLOAT:  # the clip written out: a call per RK4 stage is a third of the specimen's cost
+
+            def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+                q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
+                x = y - y0
+                x = -xc if x < -xc else (xc if x > xc else x)
+                f = f_load + hk * x * (1.0 - a * abs(x)) + hc * v
+                return v, (area * p_l - b * v - k * y - f) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
+
+        elif a:
 
             def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
                 q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))

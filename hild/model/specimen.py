@@ -77,11 +77,15 @@ class SpecimenState:
         The factor h on k_s and c_s now.
     """
 
-    __slots__ = ("_array", "direction", "extreme", "failed", "health", "params", "reversals")
+    __slots__ = ("_array", "_consts", "direction", "extreme", "failed", "health", "params", "reversals")
 
     def __init__(self, params: SpecimenParams, y: Any, array: bool) -> None:
         self.params = params
         self._array = array
+        # the scalar step's constants, looked up once: y0, hysteresis, k, c, alpha/x_ref, x_c, failure force, and
+        # whether there is one
+        f_fail = params.failure_force
+        self._consts = (params.y0, params.hysteresis, params.k, params.c, params.a, params.x_c, f_fail, f_fail < math.inf)
         x = y - params.y0
         if array:
             x = np.asarray(x, dtype=float)
@@ -106,11 +110,10 @@ class SpecimenState:
         return self._array_step(y, v) if self._array else self._float_step(y, v)
 
     def _float_step(self, y: float, v: float) -> bool:
-        p = self.params
-        x = y - p.y0
+        y0, hyst, k, c, a, xc, f_fail, by_force = self._consts
+        x = y - y0
         d = self.direction
         ext = self.extreme
-        hyst = p.hysteresis
         counted = False
         if d > 0:
             if x > ext:
@@ -128,12 +131,22 @@ class SpecimenState:
             self.direction, self.extreme = (1 if x > ext else -1), x
         if self.failed:
             return False
+        if by_force:
+            xs = -xc if x < -xc else (xc if x > xc else x)
+            f = self.health * (k * xs * (1.0 - a * abs(xs)) + c * v)
+            if f >= f_fail or -f >= f_fail:
+                self.failed = True
+                self.health = self.params.residual
+                return True
+        if not counted:
+            return False
+        p = self.params
         n = self.reversals * 0.5
-        if n >= p.failure_cycles or abs(p.force(y, v, self.health)) >= p.failure_force:
+        if n >= p.failure_cycles:
             self.failed = True
             self.health = p.residual
             return True
-        if counted and p.damage:
+        if p.damage:
             self.health = 1.0 - p.damage * min(n / p.damage_cycles, 1.0)
             return True
         return False
