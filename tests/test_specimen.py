@@ -287,3 +287,41 @@ def test_a_hostile_specimen_in_a_file_is_refused_and_nothing_runs(tmp_path: Any)
         load_scenario(str(f))
     text = str(err.value)
     assert "specimen.k = nan" in text and "specimen.c = -1" in text and "specimen.inner" in text
+
+
+# -- hild-sim and hild sim run the same model --------------------------------------------------------------
+
+
+def test_hild_sim_sends_the_load_cell_for_the_specimen_scenario(capsys: pytest.CaptureFixture[str]) -> None:
+    from drivers.can_config import CanConfig
+    from drivers.can_driver import CanDriver
+    from hild.cli.emulator import main
+    from tests.emu_support import PROTOCOL, new_channel
+    from tests.test_emulator_cli import SIM_CONFIG
+
+    channel = new_channel("cli")
+    driver = CanDriver(CanConfig(channel=channel, rx_queue_size=100_000, max_frames_per_read=10_000), PROTOCOL)
+    driver.open()
+    try:
+        argv = ["--config", SIM_CONFIG, "--scenario", "specimen", "--interface", "virtual", "--channel", channel]
+        code = main([*argv, "--duration", "0.3", "--seed", "4", "--rate", "1000"])
+        m = driver.read(1)
+        while driver.read(2).frames:
+            pass
+    finally:
+        driver.close()
+    out = capsys.readouterr().out
+    assert code == 0 and m.force.valid and math.isfinite(m.force.f)
+    received = driver.stats.rx_frames
+    assert received[0x112] > 50 and f"SENSOR_FORCE     0x112  {received[0x112]:>8}" in out
+
+
+def test_hild_sim_runs_the_daemon_against_the_specimen(tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:
+    from hild.cli import main
+
+    log = tmp_path / "bus.log"
+    code = main(["sim", "--scenario", "specimen", "--duration", "0.5", "--emulator", "lockstep", "--can-log", str(log)])
+    out = capsys.readouterr().out
+    assert code == 0 and "specimen / sine" in out and "load 38.7% (worst 46.7%) of 1 Mbit/s" in out
+    lines = log.read_text().splitlines()
+    assert sum(" 112#" in line for line in lines) == sum(" 110#" in line for line in lines) > 400
