@@ -207,7 +207,8 @@ def sample_class(inputs: tuple[Input, ...]) -> type[Sample]:
 
 class MeasurementBase:
     """The newest sample of every input, updated in place by :meth:`~drivers.base.IODriver.read` (nothing
-    allocated per read); one slot per input of the declaration (``m.position``, ``m.pressure``, ``m.force``, ``m.amp``, ...).
+    allocated per read); one slot per input of the declaration (``m.position``, ``m.pressure``, ``m.force``,
+    ``m.amp``, ...).
 
     Attributes
     ----------

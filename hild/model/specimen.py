@@ -85,7 +85,8 @@ class SpecimenState:
         # the scalar step's constants, looked up once: y0, hysteresis, k, c, alpha/x_ref, x_c, failure force, and
         # whether there is one
         f_fail = params.failure_force
-        self._consts = (params.y0, params.hysteresis, params.k, params.c, params.a, params.x_c, f_fail, f_fail < math.inf)
+        p = params
+        self._consts = (p.y0, p.hysteresis, p.k, p.c, p.a, p.x_c, f_fail, f_fail < math.inf)
         x = y - params.y0
         if array:
             x = np.asarray(x, dtype=float)
