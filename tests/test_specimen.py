@@ -325,3 +325,17 @@ def test_hild_sim_runs_the_daemon_against_the_specimen(tmp_path: Any, capsys: py
     assert code == 0 and "specimen / sine" in out and "load 38.7% (worst 46.7%) of 1 Mbit/s" in out
     lines = log.read_text().splitlines()
     assert sum(" 112#" in line for line in lines) == sum(" 110#" in line for line in lines) > 400
+
+
+def test_a_run_at_a_rate_whose_step_cannot_resolve_the_specimen_is_refused() -> None:
+    sc = scenario_from_dict(
+        {"scenario": {"name": "stiff", "rate": 4000.0, "substeps": 1}, "emulator": {"integration_rate": 4000.0},
+         "specimen": {"k": 1.5e8}}
+    )  # fmt: skip
+    g = load_gains("tuned")
+    with pytest.raises(ScenarioError, match=r"at this rate: specimen.k = 150000000.0: too stiff .* 0.001 s"):
+        closed_loop(sc, "sine", build_controller("pid", g, sc, 1000.0), seed=0, rate=1000.0, duration=0.01)
+    plants = spread_plants(sc, 2, seed=0)
+    with pytest.raises(ScenarioError, match=r"too stiff"):
+        batch(sc, "sine", build_controller("pid", g, sc, 1000.0, vector=True), plants, seed=0, rate=1000.0)
+    assert closed_loop(sc, "sine", build_controller("pid", g, sc, 4000.0), seed=0, duration=0.01).metrics

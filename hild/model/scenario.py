@@ -43,7 +43,7 @@ from hild.model.params import UNCERTAIN, ParamsTable, PlantParams, params_from_t
 from hild.model.plant import LoadProfile
 from hild.model.program import _beside, scenario_reference
 from hild.model.segments import OPEN, TRAJECTORY_MODELS, TRAJECTORY_TYPES
-from hild.model.specimen import SpecimenParams
+from hild.model.specimen import SpecimenParams, step_problems
 from hild.model.trajectories import Trajectory
 from hild.tables import Section, check, fail, load_toml
 
@@ -105,11 +105,6 @@ class Noise(Section):
     input: float = _f(0.0, "", "V rms", ge=0.0, le=5.0)
     pressure: float = _f(0.0, "each chamber", "Pa rms", ge=0.0, le=5e6)
     force: float = _f(0.0, "load cell (read only with a [specimen])", "N rms", ge=0.0, le=1e4)
-
-
-#: The largest sqrt(k_s / m) h and c_s h / m of a specimen on an integration step h: RK4 at 1 ms stays within
-#: ~0.1 % of a 64x finer step on the spring's own mode below these (its stability limit is 2.8).
-MAX_SPECIMEN_OMEGA_H = 0.5
 
 
 class SpecimenSection(Section):
@@ -403,20 +398,7 @@ def _specimen_checks(v: ScenarioFile) -> list[str]:
     m = float(truth.m)
     sub = max(v.scenario.substeps, math.ceil(1.0 / (v.scenario.rate * MAX_INTEGRATION_STEP) - 1e-9))
     h = max(1.0 / (v.scenario.rate * sub), 1.0 / v.emulator.integration_rate)
-    lim = MAX_SPECIMEN_OMEGA_H
-    out = []
-    k_max, c_max = m * (lim / h) ** 2, lim * m / h
-    if sp.k > k_max:
-        out.append(
-            f"specimen.k = {sp.k!r}: too stiff for an integration step of {h:g} s on m = {m:g} kg, expected "
-            f"<= {k_max:.4g} N/m (sqrt(k/m) h <= {lim}); raise scenario.rate or substeps and emulator.integration_rate"
-        )
-    if sp.c > c_max:
-        out.append(
-            f"specimen.c = {sp.c!r}: too much damping for an integration step of {h:g} s on m = {m:g} kg, expected "
-            f"<= {c_max:.4g} N s/m (c h / m <= {lim})"
-        )
-    return out
+    return step_problems(sp.k, sp.c, m, h)
 
 
 def _trajectory(name: str, table: Any) -> Trajectory:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from hild.errors import ScenarioError
 from hild.model import controllers
 from hild.model.controllers.base import Controller
 from hild.model.gains import GainSet
@@ -25,6 +26,7 @@ from hild.model.ops import ARRAY, FLOAT
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
 from hild.model.scenario import Scenario
+from hild.model.specimen import step_problems
 from hild.model.trajectories import Trajectory
 
 Progress = Callable[[int, int], None]
@@ -110,6 +112,7 @@ def closed_loop(
     controller.reset(plant.y, plant.p_l)
     load = scenario.load.force if not scenario.load.is_zero else None
     sub = scenario.substeps_at(rate)
+    _check_specimen_step(scenario, plant.params, ts / sub)
     e = [0.0] * n
     us = [0.0] * n
     rec = _Recorder(n, spec is not None) if record else None
@@ -148,6 +151,15 @@ def closed_loop(
         traces,
         wall,
     )
+
+
+def _check_specimen_step(scenario: Scenario, plants: PlantParams, h: float) -> None:
+    """A scenario's specimen checked again at the step of this run (a rate other than the scenario's)."""
+    sp = scenario.specimen
+    if sp is not None:
+        bad = step_problems(sp.k, sp.c, float(np.min(plants.m)), h)
+        if bad:
+            raise ScenarioError(f"scenario {scenario.name!r} at this rate: " + "; ".join(bad))
 
 
 class _Recorder:
@@ -270,6 +282,7 @@ def batch(
     us = np.empty((m, n))
     pending = [np.zeros(m)] * delay
     sub = scenario.substeps_at(rate)
+    _check_specimen_step(scenario, plants, ts / sub)
     every = max(1, n // 100)
     t0 = time.perf_counter()
     with np.errstate(all="ignore"):

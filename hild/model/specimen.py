@@ -28,6 +28,29 @@ from typing import Any
 import numpy as np
 
 
+#: The largest sqrt(k_s / m) h and c_s h / m of a specimen on an integration step h: at 0.5 an RK4 step is within
+#: 0.05 % of a 64x finer one on the specimen's force (a 5 Hz drive; its stability limit is 2.8).
+MAX_OMEGA_H = 0.5
+
+
+def step_problems(k: float, c: float, m: float, h: float) -> list[str]:
+    """Why a specimen of stiffness ``k`` [N/m] and damping ``c`` [N s/m] on a mass ``m`` [kg] is not resolved by
+    an integration step ``h`` [s] (empty if it is), naming the key, the value and the limit."""
+    out = []
+    k_max, c_max = m * (MAX_OMEGA_H / h) ** 2, MAX_OMEGA_H * m / h
+    if k > k_max:
+        out.append(
+            f"specimen.k = {k!r}: too stiff for an integration step of {h:g} s on m = {m:g} kg, expected "
+            f"<= {k_max:.4g} N/m (sqrt(k/m) h <= {MAX_OMEGA_H}); raise the rate, substeps or integration_rate"
+        )
+    if c > c_max:
+        out.append(
+            f"specimen.c = {c!r}: too much damping for an integration step of {h:g} s on m = {m:g} kg, expected "
+            f"<= {c_max:.4g} N s/m (c h / m <= {MAX_OMEGA_H})"
+        )
+    return out
+
+
 @dataclass(frozen=True)
 class SpecimenParams:
     """The specimen's parameters (SI); see the module docstring for the law."""
