@@ -6,13 +6,14 @@ for the same traffic: draining three frames with ``recv(timeout=0)`` until None,
 prepared message. The ratio ``driver / python-can`` is the driver's own overhead (decode, E2E, bookkeeping;
 encode, CRC). A fifth variant shows why ``write`` reuses one ``can.Message`` (with ``bytes`` data, which the
 virtual bus's deep copy shares instead of copying): send with a new ``can.Message`` per call.
+With ``--with-force`` the rig also sends the load cell's SENSOR_FORCE every cycle (four frames per read).
 
 The rig's frames are queued before each timed call (untimed); each call is timed on its own with
 ``time.perf_counter_ns``, minus the median cost of an empty timed call; variants interleave round by round.
 
 Usage::
 
-    python -m benchmarks.bench_driver [--rounds 60] [--calls 200] [--json PATH]   # from the repository root
+    python -m benchmarks.bench_driver [--rounds 60] [--calls 200] [--with-force] [--json PATH]  # from the repo root
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ MS = 1_000_000
 class Rig:
     """Sends the three cyclic input frames with successive counters; drains what the driver sends."""
 
-    def __init__(self, proto: Protocol, channel: str) -> None:
+    def __init__(self, proto: Protocol, channel: str, force: bool = False) -> None:
         self.bus = VirtualBus(channel=channel)
         self.alive = E2ESender()
         self.frames = [
@@ -59,6 +60,7 @@ class Rig:
                 ("SENSOR_POSITION", (0.0123, 0)),
                 ("SENSOR_PRESSURE", (12.5e6, 3.2e6, 0)),
                 ("VALVE_STATUS", (1.25, 0, 1)),
+                *((("SENSOR_FORCE", (1234.5, 0)),) if force else ()),
             )
         ]
 
@@ -72,14 +74,14 @@ class Rig:
             pass
 
 
-def run(rounds: int, calls: int) -> dict[str, Any]:
+def run(rounds: int, calls: int, force: bool = False) -> dict[str, Any]:
     proto = Protocol.load(DBC)
     overhead = timer_overhead_ns()
     drv = CanDriver(CanConfig(channel="bench-driver", rx_queue_size=4096), proto)
     drv.open()
-    rig = Rig(proto, "bench-driver")
+    rig = Rig(proto, "bench-driver", force)
     raw_rx = VirtualBus(channel="bench-raw", rx_queue_size=4096)
-    raw_rig = Rig(proto, "bench-raw")
+    raw_rig = Rig(proto, "bench-raw", force)
     command = proto["VALVE_COMMAND"].pack(0, 1.0, 1, 0)
     prepared = can.Message(arbitration_id=0x100, is_extended_id=False, data=command)
     prepared.data = command  # type: ignore[assignment]  # bytes, as the driver sets it
@@ -119,7 +121,7 @@ def run(rounds: int, calls: int) -> dict[str, Any]:
     for op in ("read", "write"):
         of_op = {name: s for name, s in stats.items() if name.startswith(op + "/")}
         add_ratios(of_op, f"{op}/python-can", "median_us", "over_python_can")
-    results: dict[str, Any] = {"timer_overhead_ns": overhead, "rounds": rounds, "calls": calls}
+    results: dict[str, Any] = {"timer_overhead_ns": overhead, "rounds": rounds, "calls": calls, "force": force}
     results.update(bad_frames=bad, stats=stats)
     return results
 
@@ -136,8 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__)
     p.add_argument("--rounds", type=int, default=60, help="interleaved rounds (default 60)")
     p.add_argument("--calls", type=int, default=200, help="timed calls per variant and round")
+    p.add_argument("--with-force", action="store_true", help="a SENSOR_FORCE frame too (a rig with a load cell)")
     args = p.parse_args(argv)
-    results = run(args.rounds, args.calls)
+    results = run(args.rounds, args.calls, args.with_force)
     print_table(results)
     if args.json:
         write_json(args.json, results)
