@@ -178,3 +178,12 @@ def test_the_candump_reader_takes_the_force_through_the_map(tmp_path: Path) -> N
     assert [f for _, f in forces] == pytest.approx([10.0, -20.5, 30.0, 99_999.9], abs=1e-6)
     dropped = frames[-1][2][0]
     assert dropped["force"]["bad_crc"] == 1
+
+
+def test_the_config_gives_a_force_rate_bound_from_the_pressure_bound() -> None:
+    from hild.daemon.config import load_config
+
+    cfg = load_config(str(DBC_PATH.parent / "sim.toml"))
+    bound = cfg.force_rate_bound()
+    assert bound == pytest.approx(float(cfg.model.nominal.A) * cfg.plausibility()[1])
+    assert 1e6 < bound < 1e9  # N/s: a few kN per millisecond on the shipped model

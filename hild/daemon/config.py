@@ -535,6 +535,12 @@ class DaemonConfig:
         k = self.safety.plausibility_margin
         return v_max * k, p_rate * k
 
+    def force_rate_bound(self) -> float:
+        """Bound of a load-cell sample's change [N/s] (``IODriver.set_plausibility``'s ``max_force_rate``): the
+        piston's area times the load-pressure bound of :meth:`plausibility`. The force the rod passes to a
+        specimen is the piston's less the mass's, the spring's and the damping's, which change no faster."""
+        return float(self.model.nominal.A) * self.plausibility()[1]
+
     def overridden(self) -> list[str]:
         """One line per key of ``safety.override``, with its value and the bound it lifts: logged as a WARNING at
         start and shown by ``hild check-config``."""
