@@ -1,0 +1,211 @@
+"""The station end to end on the simulated clock: the daemon sequences the emulated power unit with the loop
+closed (HOLDING where the cylinder is), a program from HOLDING and back, the way down in order, the e-stop chain
+and the guard (configs/station.toml's [hydraulics] and [interlocks] on configs/scenarios/station.toml)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+
+from drivers.states import HpuState
+from hild.daemon.commands import Command, Mailbox, OpState
+from hild.daemon.hydraulics import Hyd
+from hild.daemon.loop import Daemon
+from hild.daemon.operation import ProgramRun
+from hild.model.reference import follow
+from hild.model.scenario import FaultSpec
+from hild.model.trajectories import Sine
+from tests.daemon_support import operator_says, run_sim, sim_config
+
+pytestmark = pytest.mark.xdist_group("station")
+
+SHORT = ProgramRun(
+    "sine-short",
+    follow(Sine(0.005, 1.0), name="sine-short", home=0.0, stop_velocity=0.02, acceleration=0.5, duration=2.0),
+)
+
+
+def station(**sections: dict[str, Any]) -> Any:
+    base: dict[str, dict[str, Any]] = {
+        "loop": {"duration": 0.0},
+        "reference": {"autostart": False, "soft_start": 0.3},
+        "hydraulics": {"mode": "managed", "low_dwell": 0.2, "transition_timeout": 3.0},
+        "interlocks": {"estop": True, "guard": "hold"},
+        "sim": {"scenario": "station"},
+    }
+    for k, v in sections.items():
+        base.setdefault(k, {}).update(v)
+    return sim_config(**base)
+
+
+@dataclass
+class Log:
+    """Per cycle, from the hook before each cycle: what the last cycle read and sent."""
+
+    op: list[str] = field(default_factory=list)
+    hyd: list[Hyd] = field(default_factory=list)
+    level: list[int] = field(default_factory=list)
+    estop: list[int] = field(default_factory=list)
+    io_age_ns: list[int] = field(default_factory=list)
+    replies: dict[str, Any] = field(default_factory=dict)
+
+    def see(self, d: Daemon) -> int:
+        n = d.ring.written  # the cycle about to run; the lists hold the cycles before it
+        if n:
+            self.op.append(d.op_state().value)
+            self.hyd.append(d.hydraulics.state)
+            level = d.driver.hydraulics_level
+            self.level.append(-1 if level is None else int(level))
+            self.estop.append(int(d.driver.measurement.rig_io.estop_closed))
+            self.io_age_ns.append(int(d.driver.measurement.rig_io.age_ns))
+        return n
+
+
+class Plan:
+    """Commands by condition: each (name, when(daemon, log) -> bool, command, argument) fires once, in order."""
+
+    def __init__(self, steps: list[tuple[str, Any, Command, Any]], log: Log) -> None:
+        self.steps, self.log, self.i, self.mark = steps, log, 0, 0
+
+    def __call__(self, d: Daemon, _now: int) -> None:
+        n = self.log.see(d)
+        if self.i >= len(self.steps):
+            d.request_stop()
+            return
+        name, when, cmd, arg = self.steps[self.i]
+        if when(d, self.log, n - self.mark):
+            self.log.replies[name] = operator_says(d, cmd, arg)
+            self.i += 1
+            self.mark = n
+
+
+def state_for(op: OpState, cycles: int) -> Any:
+    return lambda d, log, since: d.op_state() is op and since >= cycles and log.op[-cycles:] == [op.value] * cycles
+
+
+def test_hydraulics_on_holds_closed_first_then_low_then_high_and_a_program_comes_back_to_holding() -> None:
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("start", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 800, Command.START, SHORT),
+            ("off", lambda d, lg, s: d.op_state() is OpState.HOLDING and s > 3500, Command.HYDRAULICS, "off"),
+            ("end", state_for(OpState.READY, 100), Command.STATUS, None),
+        ],
+        log,
+    )
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 4, (plan.i, log.op[-1], log.hyd[-1])
+    assert all(r.reply is not None and r.reply.accepted for r in log.replies.values()), log.replies
+    rows, level = run.rows, np.array(log.level)
+    enabled = np.flatnonzero(rows["enable"][: len(level)] > 0)
+    asked = np.flatnonzero(level > 0)
+    # no pressure before the loop holds: the first request above off goes out with the first controlled cycle,
+    # after its enabled command is on the bus (the hydraulics step follows the write), never before
+    assert enabled.size and asked.size and asked[0] >= enabled[0]
+    low, high = np.flatnonzero(level == 1)[0], np.flatnonzero(level == 2)[0]
+    hyd = log.hyd
+    low_reached = hyd.index(Hyd.LOW)
+    assert low < low_reached < high and high - low_reached >= 200  # the 0.2 s dwell at low, reported low
+    # one READY -> ACTIVE for the whole day: the program's end came back to HOLDING, not READY
+    tos = [(e["from"], e["to"]) for e in run.report.events]
+    assert tos[:3] == [("INIT", "READY"), ("READY", "ACTIVE"), ("ACTIVE", "READY")], tos
+    assert run.report.events[2]["reason"] == "hydraulics off"
+    ops = log.op
+    first_run = ops.index("RUNNING")
+    back = ops.index("HOLDING", first_run)
+    assert "READY" not in ops[first_run:back] and "STOPPING" in ops[first_run:back]
+    # bumpless: the command's largest step at the start within twice its largest step while holding
+    u = rows["u"]
+    hold_steps = np.abs(np.diff(u[first_run - 600 : first_run - 1]))
+    start_steps = np.abs(np.diff(u[first_run - 1 : first_run + 50]))
+    assert start_steps.max() <= 2.0 * hold_steps.max(), (start_steps.max(), hold_steps.max())
+    # down in order: high -> low (the dwell) -> off, the loop closed until the unit said off; then READY, null
+    off_at = ops.index("READY", back)
+    assert list(dict.fromkeys(level[back:off_at + 1])) == [2, 1, 0]
+    unit_off = hyd.index(Hyd.OFF, back)
+    assert hyd[unit_off - 1] is Hyd.TO_OFF and unit_off < off_at and set(ops[back:unit_off]) == {"HOLDING"}
+    assert run.commands[-1] == (0.0, 0, 0) and run.emulator.power_unit.state == HpuState.OFF
+
+
+def test_holding_under_load_drifts_less_than_50_um_in_60_s() -> None:
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("end", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 64_500, Command.STATUS, None),
+        ],
+        log,
+    )
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    rows = run.rows
+    high = log.hyd.index(Hyd.HIGH)
+    start, end = high + 1000, high + 61_000  # 60 s, once the supply settled at high
+    y = rows["y"]  # measured, 40 um rms noise: a 1 s mean is good to about 1.3 um
+    drift = abs(y[end - 1000 : end].mean() - y[start : start + 1000].mean())
+    assert drift < 50e-6, drift
+    assert set(log.op[high:]) == {"HOLDING"}  # the 200 N load step at 4 s included
+
+
+def test_the_estop_trips_in_the_cycle_it_is_read_with_the_valve_null_and_the_power_unit_off() -> None:
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("start", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 300, Command.START, SHORT),
+            ("end", lambda d, lg, s: d.op_state() is OpState.FAULT and s > 100, Command.STATUS, None),
+        ],
+        log,
+    )
+    cfg = station()
+    run = run_sim(cfg, faults=(FaultSpec(kind="estop_open", target="rig_io", at=4.0),), on_cycle=plan, mailbox=Mailbox())
+    rows = run.rows
+    seen = log.estop.index(0)  # the first cycle whose read saw the chain open
+    assert rows["state"][seen - 1] == 2 and rows["enable"][seen - 1] == 1  # ACTIVE and enabled the cycle before
+    assert rows["state"][seen] == 3 and rows["enable"][seen] == 0 and rows["u"][seen] == 0.0  # FAULT, null: that cycle
+    assert log.level[seen - 1] == 2 and log.level[seen] == 0  # the power unit asked off in that cycle too
+    fault = next(e for e in run.report.events if e["to"] == "FAULT")
+    assert fault["fault"] == "ESTOP" and "e-stop chain is open" in fault["reason"]
+    # the chain still open: a reset is taken (the table), but the trip comes back at once
+    assert log.hyd[-1] is Hyd.FAULT
+
+
+def test_a_stale_io_node_counts_as_the_chain_open() -> None:
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("end", lambda d, lg, s: d.op_state() is OpState.FAULT and s > 50, Command.STATUS, None),
+        ],
+        log,
+    )
+    run = run_sim(station(), faults=(FaultSpec(kind="silent", target="rig_io", at=3.0),), on_cycle=plan,
+                  mailbox=Mailbox())  # fmt: skip
+    fault = next(e for e in run.report.events if e["to"] == "FAULT")
+    assert fault["fault"] == "ESTOP" and "not known closed" in fault["reason"]
+    # in the cycle whose read first finds the newest RIG_IO frame older than io_timeout (50 ms), not later
+    stale = next(i for i, age in enumerate(log.io_age_ns) if age > 50_000_000)
+    assert run.rows["state"][stale - 1] == 2 and run.rows["state"][stale] == 3 and run.rows["enable"][stale] == 0
+
+
+def test_an_open_guard_holds_the_program_and_refuses_a_start() -> None:
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("start", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 300, Command.START, SHORT),
+            ("resume", lambda d, lg, s: d.op_state() is OpState.HELD and s > 50, Command.RESUME, None),
+            ("end", lambda d, lg, s: s > 20, Command.STATUS, None),
+        ],
+        log,
+    )
+    guard = FaultSpec(kind="guard_open", target="rig_io", at=3.2)
+    run = run_sim(station(), faults=(guard,), on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 4
+    resume = log.replies["resume"].reply
+    assert not resume.accepted and resume.reason.startswith("guard: the guard is open (RIG_IO IO_Guard = 0)")
+    held = log.op.index("HELD")
+    assert "RUNNING" in log.op[:held] and run.report.fault == "NONE"
