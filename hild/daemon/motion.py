@@ -254,7 +254,14 @@ class Motion:
         lim = self.sup.limits
         state = self.reference.eval(t)
         target = self.setpoint + step
-        if not lim.position_min < target < lim.position_max:
+        if self.sup.recovering:  # outside the limits after a reset: only back toward them
+            out = _outside(lim.position_min, lim.position_max, self.setpoint)
+            if _outside(lim.position_min, lim.position_max, target) >= out:
+                return Refused(
+                    f"jog to {target * 1e3:+.3f} mm: limit recovery takes only a jog back toward the position "
+                    f"limits [{lim.position_min * 1e3:+.3f}, {lim.position_max * 1e3:+.3f}] mm"
+                )
+        elif not lim.position_min < target < lim.position_max:
             return Refused(
                 f"jog to {target * 1e3:+.3f} mm: outside the position limits "
                 f"[{lim.position_min * 1e3:+.3f}, {lim.position_max * 1e3:+.3f}] mm"
@@ -316,6 +323,11 @@ class Motion:
             p["segment_name"] = p.pop("name")
             out.update(name=self.program.name, elapsed_s=round(self.ref.program_time(t), 3), **p)
         return out
+
+
+def _outside(lo: float, hi: float, y: float) -> float:
+    """How far ``y`` is outside ``[lo, hi]`` (0 inside)."""
+    return max(lo - y, y - hi, 0.0)
 
 
 _OP_STATES = {Phase.HOLD: OpState.HELD, Phase.HOME: OpState.STOPPING, Phase.HOLDING: OpState.HOLDING}

@@ -126,7 +126,7 @@ class Operator:
         if flags.reset:
             flags.reset = False
             cleared = d.detectors.reset() if d.detectors is not None else []
-            if not sup.request_reset() and not cleared:
+            if not sup.request_reset(recover=d.hydraulics.closed_loop) and not cleared:
                 self.reset_ignored = True
             elif cleared:
                 log.info("detectors reset by a signal: %s", ", ".join(cleared))
@@ -350,6 +350,8 @@ class Operator:
         self.event("command", str(why), command=what, who=req.who, accepted=accepted, state=new_state)
 
     def _start(self, req: Request) -> str:
+        if self.d.supervisor.recovering:
+            return Refused(_RECOVERING)
         program = req.argument or self.motion.armed
         refused = self._drifted(program)
         if refused is not None:
@@ -388,7 +390,7 @@ class Operator:
         det = self.d.detectors
         cleared = det.reset() if det is not None else []
         said = f"detectors reset: {', '.join(repr(c) for c in cleared)}" if cleared else ""
-        if self.d.supervisor.request_reset():
+        if self.d.supervisor.request_reset(recover=self.d.hydraulics.closed_loop):
             return "fault reset: INIT, then READY (a program must be started again)" + (f"; {said}" if said else "")
         if not said:  # the table takes a reset outside FAULT only while a detector is tripped
             return Refused("nothing is latched")
@@ -508,3 +510,4 @@ _PRESSURE_OFF = (Fault.ESTOP, Fault.HYDRAULICS, Fault.DETECTOR_HYDRAULICS_OFF)
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
 _INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
 _LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
+_RECOVERING = "limit recovery: the actuator is outside the position limits; jog it back inside first"

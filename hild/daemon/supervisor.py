@@ -33,6 +33,11 @@ from hild.daemon.config import SafetyConfig
 __all__ = ["AmpState", "BusState", "Event", "Fault", "State", "Supervisor"]
 
 
+#: How far past the actuator's position (outward) the bound of a limit recovery lies [m]: noise and a load
+#: step's transient while holding stay inside it; a move outward beyond it trips again.
+RECOVERY_MARGIN = 1e-3
+
+
 class Fault(IntEnum):
     """Fault codes (sent in the heartbeat frame and the telemetry rows)."""
 
@@ -103,6 +108,13 @@ class Supervisor:
         self.stop_reason = ""
         self.reset_requested = False
         self.standby_requested = ""
+        #: limit recovery (LinuxCNC's limit override): after a reset that asked for it, READY and ACTIVE may be
+        #: outside the position limits, the bound ratcheting in behind the actuator as it comes back, until it is
+        #: inside them again; the position check reads these bounds (the limits themselves otherwise)
+        self.recovering = False
+        self._recover_next = False
+        self.pos_lo = self.limits.position_min
+        self.pos_hi = self.limits.position_max
 
     def reset_counters(self) -> None:
         self._ready = 0
@@ -133,13 +145,36 @@ class Supervisor:
         its home. Ignored outside ACTIVE."""
         self.standby_requested = reason
 
-    def request_reset(self) -> bool:
+    def request_reset(self, recover: bool = False) -> bool:
         """Ask to clear a latched fault; only a reset that arrives while one is latched counts (a stray one
-        before a trip must not clear the trip a cycle later). Returns whether it was taken."""
+        before a trip must not clear the trip a cycle later). Returns whether it was taken. ``recover``: the loop
+        can hold where the actuator is (the hydraulics on), so a position outside the limits after the reset is
+        a limit recovery (:attr:`recovering`), not a new trip."""
         if self.state is not State.FAULT:
             return False
         self.reset_requested = True
+        self._recover_next = recover
         return True
+
+    def _recover_from(self, y: float) -> None:
+        """Recovery from ``y`` outside the limits: the bounds are the limits widened to ``y`` and a margin."""
+        lim = self.limits
+        self.recovering = True
+        self.pos_lo = min(lim.position_min, y - RECOVERY_MARGIN)
+        self.pos_hi = max(lim.position_max, y + RECOVERY_MARGIN)
+
+    def _ratchet(self, y: float) -> None:
+        """In recovery: the bound follows the actuator in (never out, never inside the limit itself), and
+        recovery ends once it is inside the limits by :data:`RECOVERY_MARGIN` (a hysteresis: noise or a load's
+        transient at the limit does not trip it again the moment it came back)."""
+        lo, hi, m = self.limits.position_min, self.limits.position_max, RECOVERY_MARGIN
+        if lo + m <= y <= hi - m:
+            self.recovering = False
+            self.pos_lo, self.pos_hi = lo, hi
+        elif y > hi - m:
+            self.pos_hi = min(self.pos_hi, max(hi, y + m))
+        elif y < lo + m:
+            self.pos_lo = max(self.pos_lo, min(lo, y - m))
 
     # -- transitions -------------------------------------------------------------------------------------------
     def _go(self, state: State, now_ns: int, reason: str, fault: Fault = Fault.NONE) -> None:
@@ -192,6 +227,8 @@ class Supervisor:
                 self.fault = Fault.NONE
                 self.reason = ""
                 self.reset_counters()
+                self.recovering = False
+                self.pos_lo, self.pos_hi = lim.position_min, lim.position_max
                 self._go(State.INIT, now_ns, "fault reset requested")
             return False
         # E2E errors in a sliding window of cycles.
@@ -253,7 +290,10 @@ class Supervisor:
             self._ready = self._ready + 1 if ok else 0
             if self._ready >= lim.ready_cycles:
                 y = pos.y_rejected if pos.implausible else pos.y
-                if not lim.position_min <= y <= lim.position_max:  # never READY outside the limits (a reset
+                recover, self._recover_next = self._recover_next, False
+                if recover and math.isfinite(y) and not lim.position_min <= y <= lim.position_max:
+                    self._recover_from(y)  # the operator brings it back inside: only that way is allowed
+                elif not lim.position_min <= y <= lim.position_max:  # never READY outside the limits (a reset
                     self.trip(  # after the piston drifted): straight from INIT to the latched fault
                         Fault.POSITION_LIMIT,
                         f"position {y * 1e3:+.3f} mm outside "
@@ -288,11 +328,14 @@ class Supervisor:
         # A sample rejected as implausible is held in the driver, but its value is still checked against the
         # limits: a reading beyond them (or not a number) trips at once, whatever else is wrong with it.
         position = pos.y_rejected if pos.implausible else pos.y
-        if not lim.position_min <= position <= lim.position_max:
+        if self.recovering:
+            self._ratchet(position)
+        if not self.pos_lo <= position <= self.pos_hi:
             self.trip(
                 Fault.POSITION_LIMIT,
                 f"position {position * 1e3:+.3f} mm outside "
-                f"[{lim.position_min * 1e3:+.3f}, {lim.position_max * 1e3:+.3f}] mm",
+                f"[{self.pos_lo * 1e3:+.3f}, {self.pos_hi * 1e3:+.3f}] mm"
+                + (" (limit recovery: only back toward the limits)" if self.recovering else ""),
                 now_ns,
             )
             return False
