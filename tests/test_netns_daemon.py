@@ -39,7 +39,9 @@ def _config(tmp_path: Path, rig: str) -> tuple[Path, Path]:
         cfg = cfg.replace(old, new)
     path = tmp_path / "netns.toml"
     path.write_text(cfg)
-    scenario = (config_dir() / "scenarios" / "realistic.toml").read_text() + "\n[emulator]\nwatchdog = 0.2\n"
+    # max_gap: a stalled hild-sim holds its plant over the stall (docs/emulator.md), not open loop on the command
+    scenario = (config_dir() / "scenarios" / "realistic.toml").read_text()
+    scenario += "\n[emulator]\nwatchdog = 0.2\nmax_gap = 0.02\n"
     sc = tmp_path / "realistic-vm.toml"
     sc.write_text(scenario)
     return path, sc

@@ -85,7 +85,9 @@ def _scenario(tmp_path: Path) -> Path:
         assert text.count(old) == 1, f"configs/scenarios/realistic.toml: expected {old!r} once"
         text = text.replace(old, new)
     path = tmp_path / "unloaded.toml"
-    path.write_text(text + "\n[emulator]\nwatchdog = 0.2\n")
+    # max_gap: a stall of hild-sim on a busy host holds the plant instead of running it open loop on the held
+    # command (docs/emulator.md), which wound the controller up into a following-error trip after the restart
+    path.write_text(text + "\n[emulator]\nwatchdog = 0.2\nmax_gap = 0.02\n")
     return path
 
 

@@ -161,7 +161,8 @@ def test_the_estop_trips_in_the_cycle_it_is_read_with_the_valve_null_and_the_pow
         log,
     )
     cfg = station()
-    run = run_sim(cfg, faults=(FaultSpec(kind="estop_open", target="rig_io", at=4.0),), on_cycle=plan, mailbox=Mailbox())
+    estop = FaultSpec(kind="estop_open", target="rig_io", at=4.0)
+    run = run_sim(cfg, faults=(estop,), on_cycle=plan, mailbox=Mailbox())
     rows = run.rows
     seen = log.estop.index(0)  # the first cycle whose read saw the chain open
     assert rows["state"][seen - 1] == 2 and rows["enable"][seen - 1] == 1  # ACTIVE and enabled the cycle before

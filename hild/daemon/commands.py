@@ -176,7 +176,9 @@ SPECS: dict[Command, Spec] = {
         "idle idle idle A A stopping latched exiting", "stop the program: go home, then HOLDING or READY", moves=True
     ),
     Command.ABORT: Spec("A A A A A A latched exiting", "valve null at once, a fault latched", reserved=True),
-    Command.RESET: Spec("nothing nothing nothing nothing nothing nothing A exiting", "clear a latched fault: INIT, READY"),
+    Command.RESET: Spec(
+        "nothing nothing nothing nothing nothing nothing A exiting", "clear a latched fault: INIT, then READY or HOLDING"
+    ),
     Command.LOAD: Spec("not-rdy A A running held stopping latched exiting", "load and check a program", PROGRAM, True),
     Command.STATUS: Spec("A A A A A A A A", "the daemon's state", reserved=True),
     Command.JOG: Spec(

@@ -211,7 +211,8 @@ class Hydraulics:
                 self._go(Hyd.OFF, n, OFF_LEVEL)
                 return self.level
         if self.state in _PENDING and n - self._since >= self._timeout:
-            self._fault(n, f"{self.state.name} took longer than {self._timeout} cycles (the unit reports {_name(unit)})")
+            took = f"{self.state.name} took longer than {self._timeout} cycles"
+            self._fault(n, f"{took} (the unit reports {_name(unit)})")
         return self.level
 
     def status(self) -> dict[str, object]:
