@@ -6,7 +6,6 @@ through the same map."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,30 +22,10 @@ from drivers.errors import EncodeError
 from drivers.signals import INPUTS
 from hild.commission.candump import input_frames
 from tests.conftest import DBC_PATH
-from tests.test_driver import MS, PROTOCOL, FakeRig, new_channel
+from tests.test_driver import MS, PROTOCOL, FakeRig, channel, driver, new_channel, rig  # noqa: F401
 from tests.test_driver_station import HOSTILE, _with_crc
 
 CODEC = PROTOCOL["SENSOR_FORCE"]
-
-
-@pytest.fixture
-def channel() -> str:
-    return new_channel()
-
-
-@pytest.fixture
-def rig(channel: str) -> Iterator[FakeRig]:
-    node = FakeRig(channel)
-    yield node
-    node.bus.shutdown()
-
-
-@pytest.fixture
-def driver(channel: str, rig: FakeRig) -> Iterator[CanDriver]:
-    drv = CanDriver(CanConfig(channel=channel), PROTOCOL, rx_clock=lambda: rig.rx_now)
-    drv.open()
-    yield drv
-    drv.close()
 
 
 def test_the_message_is_a_100_kN_class_load_cell_sent_by_the_rig_every_millisecond() -> None:

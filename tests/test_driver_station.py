@@ -5,7 +5,6 @@ messages refused with their reason while the sample keeps its last good values."
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from typing import Any
 
 import can
@@ -20,30 +19,10 @@ from drivers.codec import FrameStatus, MessageCodec
 from drivers.errors import DriverOperationError, EncodeError
 from drivers.signals import INPUTS
 from drivers.states import ContactState, HpuFault, HpuLevel, HpuState
-from tests.test_driver import MS, PROTOCOL, FakeRig, ListDriver, new_channel
+from tests.test_driver import MS, PROTOCOL, FakeRig, ListDriver, channel, driver, new_channel, rig  # noqa: F401
 
 NEW = ("RIG_IO", "HPU_REQUEST", "HPU_STATUS")
 CODECS = [PROTOCOL[name] for name in NEW]
-
-
-@pytest.fixture
-def channel() -> str:
-    return new_channel()
-
-
-@pytest.fixture
-def rig(channel: str) -> Iterator[FakeRig]:
-    node = FakeRig(channel)
-    yield node
-    node.bus.shutdown()
-
-
-@pytest.fixture
-def driver(channel: str, rig: FakeRig) -> Iterator[CanDriver]:
-    drv = CanDriver(CanConfig(channel=channel), PROTOCOL, rx_clock=lambda: rig.rx_now)
-    drv.open()
-    yield drv
-    drv.close()
 
 
 def test_the_inputs_table_declares_the_station_inputs() -> None:
