@@ -210,3 +210,22 @@ def test_an_open_guard_holds_the_program_and_refuses_a_start() -> None:
     assert not resume.accepted and resume.reason.startswith("guard: the guard is open (RIG_IO IO_Guard = 0)")
     held = log.op.index("HELD")
     assert "RUNNING" in log.op[:held] and run.report.fault == "NONE"
+
+
+def test_hild_ctl_status_shows_the_hydraulics_and_an_open_interlock() -> None:
+    from hild.cli.ctl import format_status
+
+    reply = {
+        "state": "HOLDING",
+        "status": {
+            "rig": "station",
+            "hydraulics": {"mode": "managed", "state": "HIGH", "level": 2, "fault": ""},
+            "interlock": {"level": "GUARD_OPEN", "reason": "the guard is open (RIG_IO IO_Guard = 0)"},
+        },
+    }
+    text = format_status(reply)
+    assert "  hydraulics HIGH (managed)" in text
+    assert "  interlock GUARD_OPEN: the guard is open (RIG_IO IO_Guard = 0)" in text
+    reply["status"]["hydraulics"] = {"mode": "always", "state": "HIGH"}
+    reply["status"]["interlock"] = {"level": "NONE", "reason": ""}
+    assert "hydraulics" not in format_status(reply) and "interlock" not in format_status(reply)

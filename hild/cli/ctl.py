@@ -232,6 +232,13 @@ def format_status(reply: dict[str, Any]) -> str:
         )
     if prog.get("armed"):
         lines.append(f"  loaded    {prog['armed']}")
+    hyd = st.get("hydraulics")
+    if isinstance(hyd, dict) and hyd.get("mode") not in (None, "always"):
+        fault = f", {str(hyd.get('fault'))[:200]}" if hyd.get("fault") else ""
+        lines.append(f"  hydraulics {str(hyd.get('state', '?'))[:16]} ({str(hyd.get('mode'))[:16]}){fault}")
+    lock = st.get("interlock")
+    if isinstance(lock, dict) and lock.get("level") not in (None, "NONE"):
+        lines.append(f"  interlock {str(lock.get('level'))[:16]}: {str(lock.get('reason', ''))[:200]}")
     tripped = st.get("detectors")
     if isinstance(tripped, list) and tripped:
         lines.append(f"  detectors {', '.join(str(t) for t in tripped[:64])} tripped (reset clears them)")
