@@ -5,7 +5,7 @@ inside a program starts again."""
 from __future__ import annotations
 
 import json
-import time
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +14,8 @@ import pytest
 from hild.app.programs import RigPrograms
 from hild.app.startup import control_plane
 from hild.cli import main
+from hild.daemon.commands import OpState
+from hild.daemon.hydraulics import Hyd
 from hild.paths import config_dir
 from tests.ctl_support import served_daemon
 from tests.daemon_support import sim_config
@@ -29,23 +31,18 @@ STAY = '[program]\nname = "stay"\nhome = 0.045\nstop_velocity = 0.01\naccelerati
     '[[segments]]\ntype = "hold"\nseconds = 1.0\n'
 
 
-def ctl(capsys: pytest.CaptureFixture[str], sock: Path, *words: str) -> tuple[int, dict[str, Any]]:
+def ctl(capsys: pytest.CaptureFixture[str], rig: Any, *words: str) -> tuple[int, dict[str, Any]]:
+    """``hild ctl --json WORDS`` in this process, the loop granted cycles until the reply came (the loop takes
+    a request on its rare path): what the operator's command line gives, on the simulated clock."""
     capsys.readouterr()
-    code = main(["ctl", "--socket", str(sock), "--timeout", "20", "--json", *words])
-    out = capsys.readouterr().out
-    return code, json.loads(out) if out.strip() else {}
-
-
-def status_until(capsys: pytest.CaptureFixture[str], sock: Path, pred: Any, wall_s: float = 120.0) -> dict[str, Any]:
-    """Poll ``hild ctl status`` until ``pred`` (a bound on a busy machine's wall time, not a timing figure)."""
-    last: dict[str, Any] = {}
-    deadline = time.monotonic() + wall_s
-    while time.monotonic() < deadline:
-        code, reply = ctl(capsys, sock, "status")
-        last = reply.get("status", last)
-        if code == 0 and pred(last):
-            return last
-    raise AssertionError(f"not reached; last status {last}")
+    out: list[int] = []
+    th = threading.Thread(target=lambda: out.append(main(["ctl", "--socket", str(rig.path), "--json", *words])))
+    th.start()
+    while th.is_alive():
+        rig.gate.cycles(2)
+        th.join(0.005)
+    text = capsys.readouterr().out
+    return out[0], json.loads(text) if text.strip() else {}
 
 
 def test_a_position_limit_trip_is_recovered_by_reset_jog_back_and_start(
@@ -68,31 +65,34 @@ def test_a_position_limit_trip_is_recovered_by_reset_jog_back_and_start(
         return control_plane(daemon)
 
     with served_daemon(cfg, sock, plane) as rig:
-        rig.gate.run_free()
-        status_until(capsys, sock, lambda s: s.get("op_state") == "READY")
-        code, reply = ctl(capsys, sock, "hydraulics", "on")
+        d, until = rig.daemon, rig.gate.until
+        until(lambda d: d.op_state() is OpState.READY)
+        code, reply = ctl(capsys, rig, "hydraulics", "on")
         assert code == 0 and reply["accepted"], reply
-        st = status_until(capsys, sock, lambda s: s.get("op_state") == "FAULT")  # the reading jumps to +60 mm
-        assert st["fault"] == "POSITION_LIMIT" and st["hydraulics"]["state"] in ("TO_HIGH", "HIGH")  # pressure kept
-        code, reply = ctl(capsys, sock, "start")
+        until(lambda d: d.op_state() is OpState.FAULT)  # the reading jumps to +60 mm at 2 s
+        assert d.supervisor.fault.name == "POSITION_LIMIT" and d.hydraulics.closed_loop  # the pressure kept
+        until(lambda d: d.hydraulics.state is Hyd.HIGH)
+        code, reply = ctl(capsys, rig, "start")
         assert code != 0 and not reply["accepted"]  # latched
-        code, reply = ctl(capsys, sock, "reset")
+        code, reply = ctl(capsys, rig, "reset")
         assert code == 0 and reply["accepted"], reply
-        st = status_until(capsys, sock, lambda s: s.get("op_state") == "HOLDING")  # outside, held where it is
-        assert st["position"] > 0.05 and rig.daemon.supervisor.recovering
-        code, reply = ctl(capsys, sock, "start")
+        until(lambda d: d.op_state() is OpState.HOLDING)  # outside the limits, held where it is
+        assert d.driver.measurement.position.y > 0.05 and d.supervisor.recovering
+        code, reply = ctl(capsys, rig, "start")
         assert not reply["accepted"] and reply["reason"].startswith("limit recovery: the actuator is outside")
-        code, reply = ctl(capsys, sock, "jog", "5")  # away from the limits: refused
+        code, reply = ctl(capsys, rig, "jog", "5")  # away from the limits: refused
         assert not reply["accepted"] and "only a jog back toward the position limits" in reply["reason"]
-        code, reply = ctl(capsys, sock, "jog", "-15")  # back inside
-        assert code == 0 and reply["accepted"], (reply, ctl(capsys, sock, "status")[1]["status"])
-        status_until(capsys, sock, lambda s: s.get("position", 1.0) < 0.0485)
-        assert not rig.daemon.supervisor.recovering  # 1 mm inside: the limits are the limits again
-        status_until(capsys, sock, lambda s: abs(s.get("position", 1.0) - 0.045) < 2e-4)  # the jog is done
-        code, reply = ctl(capsys, sock, "start", str(tmp_path / "programs" / "stay.toml"))
-        assert code == 0 and reply["accepted"], (reply, ctl(capsys, sock, "status")[1]["status"]["reason"])
-        st = status_until(capsys, sock, lambda s: s.get("op_state") == "HOLDING" and s["program"]["phase"] == "holding")
-        assert st["fault"] == "NONE"
+        code, reply = ctl(capsys, rig, "jog", "-15")  # back inside
+        assert code == 0 and reply["accepted"], reply
+        until(lambda d: not d.supervisor.recovering)  # 1 mm inside: the limits are the limits again
+        until(lambda d: abs(d.driver.measurement.position.y - 0.045) < 2e-4)  # the jog is done
+        rig.gate.cycles(400)  # a program is checked from the status's position, refreshed at 5 Hz
+        code, reply = ctl(capsys, rig, "start", str(tmp_path / "programs" / "stay.toml"))
+        assert code == 0 and reply["accepted"], reply
+        until(lambda d: d.op_state() is OpState.HOLDING and d.motion.completed == 1)  # its end: HOLDING again
+        rig.gate.cycles(400)  # status is answered from the last one the loop published (5 Hz)
+        code, reply = ctl(capsys, rig, "status")
+        assert reply["status"]["fault"] == "NONE" and reply["status"]["op_state"] == "HOLDING"
     run = rig.result[0]
     faults = [e for e in run.report.events if e["to"] == "FAULT"]
     assert [e["fault"] for e in faults] == ["POSITION_LIMIT"]  # one trip, recovered without a restart

@@ -229,3 +229,39 @@ def test_hild_ctl_status_shows_the_hydraulics_and_an_open_interlock() -> None:
     reply["status"]["hydraulics"] = {"mode": "always", "state": "HIGH"}
     reply["status"]["interlock"] = {"level": "NONE", "reason": ""}
     assert "hydraulics" not in format_status(reply) and "interlock" not in format_status(reply)
+
+
+def test_a_stop_with_the_pressure_up_takes_it_down_in_order_first_and_a_second_stop_stops_at_once() -> None:
+    log = Log()
+    stops: list[int] = []
+
+    def plan(d: Daemon, now: int) -> None:
+        n = log.see(d)
+        if n == 50:
+            operator_says(d, Command.HYDRAULICS, "on")
+        if d.hydraulics.state is Hyd.HIGH and not stops:
+            stops.append(n)
+            d.request_stop()  # SIGTERM: the pressure first
+
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    level = log.level[stops[0]:]
+    assert list(dict.fromkeys(level)) == [2, 1, 0]  # high -> low (the dwell) -> off, in order
+    enabled = run.rows["enable"][stops[0] : stops[0] + len(level)]
+    assert enabled[: level.index(0)].all()  # the loop held closed while the pressure went down
+    assert [e["to"] for e in run.report.events][-1] == "STOPPED" and run.commands[-1] == (0.0, 0, 0)
+    assert run.report.stop_cause == "stop requested" and run.emulator.power_unit.state == HpuState.OFF
+
+    twice: list[int] = []
+
+    def impatient(d: Daemon, now: int) -> None:
+        n = log.see(d)
+        if n == 50:
+            operator_says(d, Command.HYDRAULICS, "on")
+        if (not twice and d.hydraulics.state is Hyd.HIGH) or (len(twice) == 1 and n == twice[0] + 5):
+            twice.append(n)
+            d.request_stop()
+
+    log = Log()
+    run = run_sim(station(), on_cycle=impatient, mailbox=Mailbox())
+    assert len(twice) == 2 and len(log.level) < twice[1] + 10  # the second stop ended the run at once
+    assert run.commands[-1] == (0.0, 0, 0)

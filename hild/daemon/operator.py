@@ -85,6 +85,7 @@ class Operator:
         self._status_y = math.nan
         self._now_ns = 0  # the deadline of the cycle whose rare path runs (a handler's time)
         self._n = 0  # that cycle's index (the hydraulics' clock)
+        self._winding: str | None = None  # a stop waiting for the pressure to go down in order (its cause)
         self._hyd_seen = daemon.hydraulics.state
         self._interlock_seen = Interlock.NONE
         self.motion.on_program_end = self._program_home
@@ -122,7 +123,19 @@ class Operator:
         if flags.stop and not sup.stop_requested:
             cause = f"signal {signal.Signals(flags.stop_signal).name}" if flags.stop_signal else "stop requested"
             d.report.stop_cause = cause
-            sup.request_stop(cause)
+            hyd = d.hydraulics
+            if self._winding is None and hyd.mode == "managed" and hyd.closed_loop and sup.state is State.ACTIVE:
+                # pressure down in order with the loop closed first (a running program holds where it is); the
+                # stop follows when the unit reports off. A second stop while that goes on stops at once.
+                flags.stop = False
+                self._winding = cause
+                if self.op_state() is OpState.RUNNING:
+                    self.motion.hold(None, self.motion.t_next(self._now_ns))
+                hyd.off(self._n)
+                d.station_changed = True
+                self.event("hydraulics", f"{cause}: the pressure down in order first", **hyd.status())
+            else:
+                sup.request_stop(cause)
         if flags.reset:
             flags.reset = False
             cleared = d.detectors.reset() if d.detectors is not None else []
@@ -423,6 +436,8 @@ class Operator:
         hyd, sup = d.hydraulics, d.supervisor
         if hyd.state is not self._hyd_seen:
             self._hyd_seen = hyd.state
+            if self._winding is not None and hyd.state in (Hyd.OFF, Hyd.FAULT):  # down: now the stop
+                sup.request_stop(self._winding)
             if hyd.state is Hyd.FAULT:
                 sup.trip(Fault.HYDRAULICS, hyd.fault_reason, d.clock())
             elif not hyd.closed_loop and self.motion.keep_holding:  # the unit is off: the loop opens
