@@ -22,6 +22,9 @@ from tests.daemon_support import operator_says, run_sim, sim_config
 
 pytestmark = pytest.mark.xdist_group("station")
 
+#: A plan that waits longer than this on the simulated clock is stuck: the run stops and the test says where
+MAX_CYCLES = 200_000
+
 SHORT = ProgramRun(
     "sine-short",
     follow(Sine(0.005, 1.0), name="sine-short", home=0.0, stop_velocity=0.02, acceleration=0.5, duration=2.0),
@@ -72,7 +75,7 @@ class Plan:
 
     def __call__(self, d: Daemon, _now: int) -> None:
         n = self.log.see(d)
-        if self.i >= len(self.steps):
+        if self.i >= len(self.steps) or n > MAX_CYCLES:  # done, or stuck: the test's asserts say which
             d.request_stop()
             return
         name, when, cmd, arg = self.steps[self.i]
@@ -265,3 +268,28 @@ def test_a_stop_with_the_pressure_up_takes_it_down_in_order_first_and_a_second_s
     run = run_sim(station(), on_cycle=impatient, mailbox=Mailbox())
     assert len(twice) == 2 and len(log.level) < twice[1] + 10  # the second stop ended the run at once
     assert run.commands[-1] == (0.0, 0, 0)
+
+
+def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come_on_again() -> None:
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("refused", lambda d, lg, s: d.op_state() is OpState.FAULT and s > 10, Command.HYDRAULICS, "on"),
+            ("reset", lambda d, lg, s: d.driver.measurement.rig_io.estop_closed == 1 and s > 10, Command.RESET, None),
+            ("again", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("end", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 10, Command.STATUS, None),
+        ],
+        log,
+    )
+    estop = FaultSpec(kind="estop_open", target="rig_io", at=2.5, duration=0.5)  # released again at 3 s
+    run = run_sim(station(), faults=(estop,), on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 5, (plan.i, log.op[-1], log.hyd[-1])
+    refused = log.replies["refused"].reply
+    assert not refused.accepted and refused.reason.startswith("a fault is latched: only hydraulics off")
+    assert log.replies["reset"].reply.accepted and log.replies["again"].reply.accepted
+    assert [e["fault"] for e in run.report.events if e["to"] == "FAULT"] == ["ESTOP"]
+    fault_at = log.hyd.index(Hyd.FAULT)
+    after = log.hyd[fault_at:]
+    assert Hyd.LOW in after and Hyd.HIGH in after  # up again, through low, after the reset
+    assert run.emulator.power_unit.state in (HpuState.STOPPING, HpuState.OFF)  # and off on the way out

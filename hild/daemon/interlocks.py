@@ -50,7 +50,7 @@ class Interlocks:
         self._guard = guard != "ignore"
         self.guard = guard
         self._timeout_ns = timeout_ns
-        self.reason = ""  # why the last check was not NONE (rare path: set only on a change of reason)
+        self.reason = ""  # why the last check was not NONE (a constant string: assigning it allocates nothing)
 
     @property
     def watched(self) -> bool:
@@ -61,10 +61,10 @@ class Interlocks:
         """This cycle's interlock from the I/O node's newest sample (its validity, age and contacts)."""
         known = valid and age_ns <= self._timeout_ns
         if self._estop and not (known and estop_closed == 1):
-            self._why(_ESTOP_OPEN if known else _ESTOP_UNKNOWN)
+            self.reason = _ESTOP_OPEN if known else _ESTOP_UNKNOWN
             return Interlock.ESTOP
         if self._guard and not (known and guard_closed == 1):
-            self._why(_GUARD_OPEN if known else _GUARD_UNKNOWN)
+            self.reason = _GUARD_OPEN if known else _GUARD_UNKNOWN
             return Interlock.GUARD_OPEN
         return Interlock.NONE
 
@@ -79,11 +79,6 @@ class Interlocks:
     def holds(self, level: Interlock) -> bool:
         """A running program must hold (``guard = "hold"`` and the guard open)."""
         return level is Interlock.GUARD_OPEN and self.guard == "hold"
-
-    def _why(self, text: str) -> None:
-        if self.reason is not text:
-            self.reason = text
-
 
 _ESTOP_OPEN = "the e-stop chain is open (RIG_IO IO_EStop = 0)"
 _ESTOP_UNKNOWN = "the e-stop chain is not known closed (no valid, fresh RIG_IO frame)"

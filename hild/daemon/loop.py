@@ -160,6 +160,7 @@ class Daemon:
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         self.motion.armed = armed
+        self.motion.hydraulics = self.hydraulics
         #: the ``[[detectors]]`` checked each cycle, or None (then the loop tests this attribute and nothing else)
         self.detectors: DetectorActions | None = DetectorActions(self) if cfg.detectors else None
         self.mailbox = mailbox

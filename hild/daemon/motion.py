@@ -14,7 +14,7 @@ each command is bumpless and keeps the reference on its checked path:
 * ``hold``: program time slows to a stop (velocity to zero along the path), the loop keeps controlling;
 * ``resume``: the mirror image, back to full speed where it was frozen;
 * ``stop``, and the end of a program: brake along the path, ramp to the program's home at its stop velocity,
-  then READY (valve null, enable off), or HOLDING there when the hydraulics are on (``keep_holding``);
+  then READY (valve null, enable off), or HOLDING there when the hydraulics hold the loop closed;
 * HOLDING: ACTIVE with no program, the loop closed at a setpoint (entered where the actuator is, without a
   soft start); ``jog`` moves the setpoint by a step at :data:`~hild.daemon.operation.STOP_VELOCITY`, and a
   ``start`` there enters the program from the setpoint (its soft start blends from rest there).
@@ -32,6 +32,7 @@ from enum import Enum
 from typing import Any
 
 from hild.daemon.commands import OpState, Refused
+from hild.daemon.hydraulics import Hydraulics
 from hild.daemon.operation import ACCELERATION, STOP_VELOCITY, ProgramRun
 from hild.daemon.supervisor import State, Supervisor
 from hild.model import controllers
@@ -93,8 +94,8 @@ class Motion:
         self.stopped = False  # an operator's stop ended it
         self._marks: list[float] = []  # program times at which a top-level segment begins
         self._segment = -1
-        #: the hydraulics are on: the loop holds closed after a program instead of going READY
-        self.keep_holding = False
+        #: the power unit's sequence: while it holds the loop closed, a program's end comes back to HOLDING
+        self.hydraulics: Hydraulics | None = None
         self.setpoint = math.nan  # HOLDING: where the loop holds [m]
         #: told when a program's run ends in HOLDING (the operator closes its record); no argument
         self.on_program_end: Callable[[], None] = _nothing
@@ -173,7 +174,7 @@ class Motion:
         elif self.phase is Phase.HOME:
             self.completed += 1
             self.done = True
-            if self.keep_holding:  # the hydraulics are on: the loop holds at home
+            if self.hydraulics is not None and self.hydraulics.closed_loop:  # the loop holds at home
                 assert self.ref is not None
                 self._hold_at(t, self.ref.final[0])
                 self.on_program_end()
@@ -211,7 +212,6 @@ class Motion:
 
     def holding(self) -> None:
         """The next ACTIVE holds where the actuator is (the hydraulics came on, or a reset with them on)."""
-        self.keep_holding = True
         self.phase = Phase.HOLDING
         self.program = self.ref = None
         self.done = self.stopped = False

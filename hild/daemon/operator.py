@@ -139,7 +139,7 @@ class Operator:
         if flags.reset:
             flags.reset = False
             cleared = d.detectors.reset() if d.detectors is not None else []
-            if not sup.request_reset(recover=d.hydraulics.closed_loop) and not cleared:
+            if not self._reset_latched() and not cleared:
                 self.reset_ignored = True
             elif cleared:
                 log.info("detectors reset by a signal: %s", ", ".join(cleared))
@@ -171,9 +171,6 @@ class Operator:
                 self._run_closed(ev.state, ev.reason)
             if ev.state is State.FAULT:  # and a loaded one is forgotten: after a reset it is loaded again
                 self.motion.armed = None
-            if ev.state is State.FAULT and ev.fault in _PRESSURE_OFF:
-                d.hydraulics.trip(self._n, ev.reason)  # the power unit off at once, no order
-                self.motion.keep_holding = False
             if ev.state is State.READY and ev.previous is State.INIT:
                 self._ready_from_init()
             self.event(
@@ -403,11 +400,21 @@ class Operator:
         det = self.d.detectors
         cleared = det.reset() if det is not None else []
         said = f"detectors reset: {', '.join(repr(c) for c in cleared)}" if cleared else ""
-        if self.d.supervisor.request_reset(recover=self.d.hydraulics.closed_loop):
+        if self._reset_latched():
             return "fault reset: INIT, then READY (a program must be started again)" + (f"; {said}" if said else "")
         if not said:  # the table takes a reset outside FAULT only while a detector is tripped
             return Refused("nothing is latched")
         return f"{said} (nothing moves)"
+
+    def _reset_latched(self) -> bool:
+        """A reset of the latched fault (a command or SIGUSR1): the supervisor's, a limit recovery if the loop can
+        hold where the actuator is, and a faulted power-unit sequence back to off with it (its pressure stays off
+        until ``hydraulics on``). Whether the supervisor took it."""
+        hyd = self.d.hydraulics
+        if not self.d.supervisor.request_reset(recover=hyd.closed_loop):
+            return False
+        hyd.reset(self._n)
+        return True
 
     def _status(self, _req: Request) -> str:
         return ""
@@ -440,10 +447,8 @@ class Operator:
                 sup.request_stop(self._winding)
             if hyd.state is Hyd.FAULT:
                 sup.trip(Fault.HYDRAULICS, hyd.fault_reason, d.clock())
-            elif not hyd.closed_loop and self.motion.keep_holding:  # the unit is off: the loop opens
-                self.motion.keep_holding = False
-                if sup.state is State.ACTIVE:
-                    sup.request_standby("hydraulics off")
+            elif hyd.state is Hyd.OFF and sup.state is State.ACTIVE:  # the unit is off: the loop opens
+                sup.request_standby("hydraulics off")
             self.event("hydraulics", hyd.state.name, **hyd.status())
         level = d.interlock_level
         if level is not self._interlock_seen:
@@ -519,9 +524,6 @@ class Operator:
             on_refused=self.refused,
         )
 
-
-#: Faults after which the power unit goes off at once: the e-stop, the unit's own failure, a detector that says so.
-_PRESSURE_OFF = (Fault.ESTOP, Fault.HYDRAULICS, Fault.DETECTOR_HYDRAULICS_OFF)
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
 _INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
 _LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
