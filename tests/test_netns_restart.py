@@ -58,6 +58,9 @@ def _config(tmp_path: Path, rig: str) -> Path:
         ('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"'),
         ("duration = 10.0", "duration = 0.0"),  # until stopped
         ("autostart = true", "autostart = false"),
+        # a rig's soft start: the piston creeps on the nulled valve's leakage while the daemon is down, and the
+        # second start must enter from where it is (without one, that start is refused as a jump)
+        ("soft_start = 0.0 ", "soft_start = 1.0 "),
         ('name = "sim"', f'name = "{rig}"'),
         ("stale_cycles = 20 ", "stale_cycles = 200 "),
         ("amp_status_timeout = 0.2", "amp_status_timeout = 0.5"),

@@ -256,6 +256,8 @@ class Operator:
             self._started_once = True
             det = self.d.detectors
             why = det.decide(Command.START, OpState.READY) if det is not None else None
+            if why is None:
+                why = self._drifted(self.motion.armed)
             if why is not None:
                 log.warning("autostart refused: %s", why)
                 self.event("command", why, command="start", who="autostart", accepted=False, state="READY")
@@ -371,13 +373,27 @@ class Operator:
         return f"starting {program.name}"
 
     def _drifted(self, program: ProgramRun | None) -> Refused | None:
-        """Why a ``start`` of a checked program is refused here: the actuator is no longer where the program was
-        compiled and checked from (it drifted since ``load``), so its first cycles would demand a jump the check
-        never saw. The config's own reference is entered from wherever it is, with the soft start."""
-        y0 = program.checked_from if program is not None else math.nan
-        if program is None or not math.isfinite(y0):
-            return None
+        """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: a loaded
+        program whose actuator is no longer where it was compiled and checked from (it drifted since ``load``),
+        or the config's own reference without a soft start (``[reference] soft_start = 0``) when the actuator
+        is not where that reference begins. With a soft start the config's reference is entered from wherever
+        the actuator is."""
         y = self.d.driver.measurement.position.y
+        if program is None:
+            if self.motion.soft_start > 0.0:
+                return None
+            y0 = self.d.config_reference.eval(0.0)[0]
+            moved = abs(y - y0)
+            if moved <= START_TOLERANCE:  # NaN fails too
+                return None
+            return Refused(
+                f"the reference begins at {y0 * 1e3:+.1f} mm and the actuator is at {y * 1e3:+.1f} mm, "
+                f"{moved * 1e3:.1f} mm away (at most {START_TOLERANCE * 1e3:g} mm with reference.soft_start = 0): "
+                "set reference.soft_start, jog there, or load a program from here"
+            )
+        y0 = program.checked_from
+        if not math.isfinite(y0):
+            return None
         moved = abs(y - y0)
         if moved <= START_TOLERANCE:  # NaN fails too
             return None
