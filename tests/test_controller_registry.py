@@ -142,7 +142,8 @@ def test_the_tuner_tunes_it_in_its_declared_space(installed: dict[str, Any]) -> 
     assert evaluations == 6 and best <= start
     assert 50.0 <= kp <= 5000.0 and 0.0 <= kv <= 50.0
     assert installed["cli_tune"] == 0
-    assert installed["written"] == ["pid", "backstepping", "eso-bsmc", "p-law"]  # its section beside the others
+    # its section beside the others, the force laws' of the shipped file too
+    assert installed["written"] == ["pid", "backstepping", "eso-bsmc", "pid-force", "eso-force", "p-law"]
     assert installed["scaled_kp"] == 250.0  # SCALE: kp times the experiment's gain_scale
 
 

@@ -6,7 +6,9 @@ Shipped: ``configs/gains/tuned.toml`` (the default, tuned on the realistic scena
 A file holds the sections of the laws it tunes (``[pid]``, ``[eso_bsmc]``: the law's name with ``-`` as ``_``).
 A law without a section runs on its declared default gains, with a warning naming the file; a law that
 declares none (a required gain: every shipped law, whose gains depend on the rig) is refused, naming the
-section. A section no registered law owns is refused (a typo never falls back to defaults).
+section. A section no registered law owns is refused (a typo never falls back to defaults). The force laws
+(``[pid_force]``, ``[eso_force]``) declare defaults: a file without their sections loads as before and they run on
+their defaults, said once.
 """
 
 from __future__ import annotations
@@ -38,9 +40,10 @@ class GainSet:
     source: str = ""
     _said: set[str] = field(default_factory=set, compare=False, repr=False)  # laws warned of running on defaults
 
-    def available(self) -> list[str]:
-        """The registered laws this set gives gains for: those it has a section for, and those with defaults."""
-        return [n for n in REGISTRY if n in self.gains or REGISTRY[n].defaults is not None]
+    def available(self, mode: str = "position") -> list[str]:
+        """The registered laws of ``mode`` (``"position"`` or ``"force"``) this set gives gains for: those it has a
+        section for, and those with defaults."""
+        return [n for n in REGISTRY.names(mode) if n in self.gains or REGISTRY[n].defaults is not None]
 
     def for_controller(self, controller: str) -> Any:
         """The file's gains for ``controller``, else the law's default gains (a warning), else GainsError."""

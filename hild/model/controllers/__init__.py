@@ -12,6 +12,13 @@ whose field defaults are its default gains), ``SEARCH`` (the tuner's space), ``S
 commissioning experiment scales) and ``SIGNALS``; :class:`Entry` exposes them. Its section in a gains file is its
 name with ``-`` as ``_`` (``[my_law]``), needed only in the files that tune it. A shipped name cannot be taken by
 an entry point. Only registered names are ever imported: a config names a law, never a module.
+
+A law controls a position or a force (its class's ``mode``). The position laws are :data:`BACKENDS` and the
+group :data:`ENTRY_POINT_GROUP`, listed in :data:`NAMES` (what the daemon, ``hild sim``, ``hild tune`` and
+commissioning run); the force laws are :data:`FORCE_BACKENDS` and the group :data:`FORCE_ENTRY_POINT_GROUP`,
+listed in :data:`FORCE_NAMES` (a :class:`~hild.model.controllers.base.ForceController`, run offline by
+``hild simulate`` on a scenario with a specimen). Both are in :data:`REGISTRY`, whose gains sections one file
+holds; a class whose ``mode`` is not the one its name is registered under is refused.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ from typing import Any, NamedTuple
 from pydantic import ValidationError
 
 from hild.errors import ConfigError
-from hild.model.controllers.base import Controller, Search, Signal
+from hild.model.controllers.base import Controller, ForceController, Search, Signal
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
 from hild import tables
@@ -37,8 +44,16 @@ BACKENDS: dict[str, str] = {
     "backstepping": "hild.model.controllers.backstepping:Backstepping",
     "eso-bsmc": "hild.model.controllers.eso_bsmc:EsoBsmc",
 }
-#: Entry-point group through which other packages add laws (name = "module:Class").
+#: name -> "module:Class" of the shipped force laws.
+FORCE_BACKENDS: dict[str, str] = {
+    "pid-force": "hild.model.controllers.force:PIDForce",
+    "eso-force": "hild.model.controllers.force:EsoForce",
+}
+#: Entry-point group through which other packages add position laws (name = "module:Class").
 ENTRY_POINT_GROUP = "hild.controllers"
+#: ... and force laws.
+FORCE_ENTRY_POINT_GROUP = "hild.force_controllers"
+MODES = ("position", "force")
 
 
 class Entry(NamedTuple):
@@ -53,6 +68,7 @@ class Entry(NamedTuple):
     signals: tuple[Signal, ...]
     required: tuple[str, ...]  # the gains without a default (a gains file must give them)
     defaults: Any  # the law's default gains (its gains model's, validated), or None if a gain is required
+    mode: str = "position"  # "position" or "force": what it controls
 
 
 def section_of(name: str) -> str:
@@ -60,17 +76,34 @@ def section_of(name: str) -> str:
     return name.replace("-", "_")
 
 
-def _targets() -> dict[str, str]:
-    targets = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name not in BACKENDS}
-    return {**BACKENDS, **targets}
+def _targets() -> tuple[dict[str, str], frozenset[str]]:
+    """Every law's target, and the names of the force laws among them."""
+    shipped = {**BACKENDS, **FORCE_BACKENDS}
+    position = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name not in shipped}
+    force = {
+        ep.name: ep.value
+        for ep in entry_points(group=FORCE_ENTRY_POINT_GROUP)
+        if ep.name not in shipped and ep.name not in position
+    }
+    return {**BACKENDS, **position, **FORCE_BACKENDS, **force}, frozenset((*FORCE_BACKENDS, *force))
 
 
 class Registry(Mapping[str, Entry]):
-    """name -> :class:`Entry`, importing a law's module on first use."""
+    """name -> :class:`Entry`, importing a law's module on first use; ``force`` names the force laws (known
+    without importing them)."""
 
-    def __init__(self, targets: Mapping[str, str]) -> None:
+    def __init__(self, targets: Mapping[str, str], force: frozenset[str] | set[str] = frozenset()) -> None:
         self._targets = dict(targets)
+        self._force = frozenset(force)
         self._loaded: dict[str, Entry] = {}
+
+    def mode_of(self, name: str) -> str:
+        """``"force"`` or ``"position"``: what law ``name`` is registered to control (nothing imported)."""
+        return "force" if name in self._force else "position"
+
+    def names(self, mode: str) -> tuple[str, ...]:
+        """The registered laws of ``mode``, in registry order (nothing imported)."""
+        return tuple(n for n in self._targets if self.mode_of(n) == mode)
 
     @property
     def targets(self) -> dict[str, str]:
@@ -84,7 +117,7 @@ class Registry(Mapping[str, Entry]):
                 target = self._targets[name]
             except KeyError as err:
                 raise ConfigError(f"unknown controller {name!r}: expected one of {', '.join(self._targets)}") from err
-            entry = self._loaded[name] = _load(name, target)
+            entry = self._loaded[name] = _load(name, target, self.mode_of(name))
         return entry
 
     def __iter__(self) -> Iterator[str]:
@@ -97,7 +130,7 @@ class Registry(Mapping[str, Entry]):
         return name in self._targets
 
 
-def _load(name: str, target: str) -> Entry:
+def _load(name: str, target: str, mode: str = "position") -> Entry:
     module, sep, attr = target.partition(":")
     if not sep or not module or not attr:
         raise ConfigError(f"controller {name!r}: target {target!r} is not 'module:Class'")
@@ -107,6 +140,11 @@ def _load(name: str, target: str) -> Entry:
         raise ConfigError(f"controller {name!r}: cannot load {target!r}: {err}") from err
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ConfigError(f"controller {name!r}: {target!r} is not a Controller subclass")
+    if getattr(cls, "mode", None) != mode or (mode == "force") != issubclass(cls, ForceController):
+        raise ConfigError(
+            f"controller {name!r}: {target!r} controls {getattr(cls, 'mode', None)!r}, registered as a {mode} law "
+            f"(a force law subclasses ForceController, mode 'force'; a position law is mode 'position')"
+        )
     gains = getattr(cls, "Gains", None)
     if not isinstance(gains, type) or not issubclass(gains, Section):
         raise ConfigError(f"controller {name!r}: {target!r} must set Gains (a gains model, hild.tables.Section)")
@@ -133,21 +171,25 @@ def _load(name: str, target: str) -> Entry:
             problems.extend(f"default {line}" for line in tables.problems(err, gains))
     if problems:
         raise ConfigError(f"controller {name!r} ({target}): " + "; ".join(problems))
-    return Entry(name, cls, gains, section_of(name), cls.SEARCH, cls.SCALE, cls.SIGNALS, required, defaults)
+    return Entry(name, cls, gains, section_of(name), cls.SEARCH, cls.SCALE, cls.SIGNALS, required, defaults, mode)
 
 
 def _number(x: object) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
-#: Every known law, shipped and installed, by name; values are loaded on first access.
-REGISTRY = Registry(_targets())
+#: Every known law, shipped and installed, position and force, by name; values are loaded on first access.
+REGISTRY = Registry(*_targets())
 
-NAMES = tuple(REGISTRY)
+#: The position laws (what the daemon and the position tools run).
+NAMES = REGISTRY.names("position")
+#: The force laws.
+FORCE_NAMES = REGISTRY.names("force")
 
 
 def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> Controller:
-    """Build controller ``name`` with ``gains`` (its gains model) on the ``nominal`` model, period ``ts``.
+    """Build controller ``name`` (a position or a force law) with ``gains`` (its gains model) on the ``nominal``
+    model, period ``ts``.
 
     :class:`~hild.errors.ConfigError` (a ValueError) for an unknown name, listing the known ones.
     """
@@ -157,5 +199,6 @@ def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOA
     return entry.cls(gains, nominal, ts, ops)  # type: ignore[call-arg]  # each law takes (gains, nominal, ts, ops)
 
 
-__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "NAMES", "REGISTRY", "Controller", "Entry", "Registry", "Search", "Signal",
-           "make", "section_of"]  # fmt: skip
+__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "FORCE_BACKENDS", "FORCE_ENTRY_POINT_GROUP", "FORCE_NAMES", "MODES", "NAMES",
+           "REGISTRY", "Controller", "Entry", "ForceController", "Registry", "Search", "Signal", "make",
+           "section_of"]  # fmt: skip

@@ -8,7 +8,12 @@ Each law declares its own internal signals (like python-control's named outputs)
 name, unit and meaning of every attribute it sets on each step (and on reset). The base class carries none. The
 telemetry row maps a law's declared signals into its controller columns by name (``hild.telemetry.schema``); the
 shipped laws use ``y_hat`` (position estimate, m), ``v_hat`` (velocity estimate, m/s), ``d2_hat`` (m/s^2),
-``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s), ``s3`` (m/s^2), ``p_term``, ``i_term``, ``d_term`` (V).
+``d3_hat`` (m/s^3), ``s1`` (m), ``s2`` (m/s), ``s3`` (m/s^2), ``p_term``, ``i_term``, ``d_term`` (V); the force
+laws also ``f_hat`` (force estimate, N) and ``fdot_hat`` (its rate, N/s).
+
+A law controls a position or a force: its class says which in :attr:`Controller.mode`. A force law
+(:class:`ForceController`) takes the same arguments as a position law with the measured force inserted after
+them: ``step(y, p_l, f, fd, fd1, fd2, fd3)`` and ``reset(y0, p_l0, f0, u0)``.
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ S2 = Signal("s2", "m/s", "sliding surface 2")
 S3 = Signal("s3", "m/s^2", "sliding surface 3")
 D2_HAT = Signal("d2_hat", "m/s^2", "ESO disturbance estimate d2")
 D3_HAT = Signal("d3_hat", "m/s^3", "ESO disturbance estimate d3")
+F_HAT = Signal("f_hat", "N", "estimated force (load cell)")
+FDOT_HAT = Signal("fdot_hat", "N/s", "filtered rate of the measured force")
 P_TERM = Signal("p_term", "V", "PID proportional term")
 I_TERM = Signal("i_term", "V", "PID integral term")
 D_TERM = Signal("d_term", "V", "PID derivative term")
@@ -69,6 +76,9 @@ class Controller:
     """
 
     name: ClassVar[str] = ""
+    #: What the law controls: ``"position"`` (``step(y, p_l, yd, yd1, yd2, yd3)``, the reference in m) or
+    #: ``"force"`` (:class:`ForceController`: ``step(y, p_l, f, fd, fd1, fd2, fd3)``, the reference in N).
+    mode: ClassVar[str] = "position"
     #: The gains model the law is built from (a ``hild.tables.Section``). Its field defaults are the law's
     #: default gains, used when a gains file has no section for the law; a law with a required gain has none,
     #: and a gains file must then hold its section.
@@ -117,3 +127,57 @@ class Controller:
     def signal(self, name: str) -> Any:
         """The value of signal ``name``; NaN if this law does not declare it (not for the hot path)."""
         return getattr(self, name) if any(s.name == name for s in self.SIGNALS) else NAN
+
+
+#: What a force law accepts of a sample (:meth:`ForceController.step`): bounds on |value|, beyond which (or
+#: non-finite) the sample is refused. Far beyond any rig (a 100 kN load cell, a 10 MPa supply): they are there to
+#: keep garbage out of the law's state, not to check a plausible reading (the supervisor does that).
+FORCE_BOUND = 1e7  # N, measured force and reference
+POSITION_BOUND = 10.0  # m
+PRESSURE_BOUND = 1e9  # Pa
+RATE_BOUNDS = (1e10, 1e13, 1e16)  # N/s, N/s^2, N/s^3: the reference's derivatives
+
+
+class ForceController(Controller):
+    """Base class of the force laws: the measured force ``f`` [N] is the controlled quantity, the reference
+    ``fd`` [N] comes with its first three derivatives.
+
+    Hostile samples: a sample with any argument of :meth:`step` not finite or beyond its bound (the module's
+    ``*_BOUND`` constants) is *refused*: the law returns 0 V (valve null) and keeps its state as if the period
+    had been skipped (:meth:`skip`) with that null command applied (:meth:`applied`), so the next good sample
+    continues from a time-consistent state. :attr:`refused` counts such samples (since the last reset). A law
+    built on arrays (``ops=ARRAY``, offline only) checks nothing and returns 0 V wherever its output is not
+    finite.
+    """
+
+    mode = "force"
+
+    def __init__(self, nominal: PlantParams, ts: float, u_max: float, ops: Ops = FLOAT) -> None:
+        super().__init__(nominal, ts, u_max, ops)
+        self.refused = 0
+
+    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0, f0: Any = 0.0, u0: Any = 0.0) -> None:
+        """Forget all state; start at rest at position ``y0`` [m], load pressure ``p_l0`` [Pa] and measured force
+        ``f0`` [N], the valve last commanded ``u0`` [V] (bumpless: a step with ``fd = f0`` and the same
+        measurements returns ``u0``, up to the model's rounding)."""
+        raise NotImplementedError
+
+    def step(self, y: Any, p_l: Any, f: Any, fd: Any, fd1: Any, fd2: Any, fd3: Any) -> Any:  # type: ignore[override]
+        """One sample: measured position ``y`` [m], load pressure ``p_l`` [Pa] and force ``f`` [N], the force
+        reference ``fd`` [N] and its first three derivatives; returns the command [V], finite, within
+        +-``u_max``."""
+        raise NotImplementedError
+
+    @staticmethod
+    def sane(y: float, p_l: float, f: float, fd: float, fd1: float, fd2: float, fd3: float) -> bool:
+        """True if every argument of a step is finite and within its bound (NaN fails every comparison)."""
+        b1, b2, b3 = RATE_BOUNDS
+        return (
+            -FORCE_BOUND <= f <= FORCE_BOUND
+            and -FORCE_BOUND <= fd <= FORCE_BOUND
+            and -POSITION_BOUND <= y <= POSITION_BOUND
+            and -PRESSURE_BOUND <= p_l <= PRESSURE_BOUND
+            and -b1 <= fd1 <= b1
+            and -b2 <= fd2 <= b2
+            and -b3 <= fd3 <= b3
+        )
