@@ -20,6 +20,8 @@ File layout (all SI; every section optional except ``[scenario]``)::
     [load]          sine_amplitude [N], sine_frequency [Hz], steps = [[t s, F N], ...] (cumulative)
     [trajectories.NAME]  type = sine | square | multisine | chirp | waypoints, and its parameters: a segment of
                     a test program (hild.model.segments) that plays from t = 0 until the run ends, unfaded
+    [force_trajectories.NAME]  a force reference for the force laws (only with a [specimen]): type = "sine",
+                    mean [N], amplitude [N], frequency [Hz], rise [s] (hild.model.force_reference)
     [monte_carlo]   spread (relative, +-), parameters (names of PlantParams fields), seed
     [emulator]      sensor frame rates, amplifier watchdog, used by the CAN plant emulator; [emulator.hpu] a
                     power unit feeding the plant's supply, [emulator.rig_io] the rig I/O node
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
@@ -39,6 +42,7 @@ from pydantic import Field, ValidationError, field_validator
 from drivers.config_model import problems, unit
 from hild import paths
 from hild.errors import ConfigError, ScenarioError
+from hild.model.force_reference import ForceSine, ForceSineSection
 from hild.model.params import UNCERTAIN, ParamsTable, PlantParams, params_from_table
 from hild.model.plant import LoadProfile
 from hild.model.program import _beside, scenario_reference
@@ -281,6 +285,8 @@ class Scenario:
     faults: tuple[FaultSpec, ...] = ()
     source: str = ""
     specimen: SpecimenParams | None = None
+    #: the force references of the force laws, by name (a scenario with a specimen may have them)
+    force_trajectories: dict[str, ForceSine] = field(default_factory=dict)
 
     def substeps_at(self, rate: float) -> int:
         """RK4 steps per control period at ``rate`` [Hz]: ``substeps``, or more where the period would make a
@@ -295,6 +301,13 @@ class Scenario:
             raise ScenarioError(
                 f"scenario {self.name!r}: no trajectory {name!r}; it has {', '.join(self.trajectories)}"
             ) from err
+
+    def force_trajectory_named(self, name: str) -> ForceSine:
+        try:
+            return self.force_trajectories[name]
+        except KeyError as err:
+            have = ", ".join(self.force_trajectories) or "none"
+            raise ScenarioError(f"scenario {self.name!r}: no force trajectory {name!r}; it has {have}") from err
 
     def with_overrides(self, **values: Any) -> Scenario:
         return dataclasses.replace(self, **values)
@@ -314,6 +327,7 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
     """Validate a scenario table (as read from TOML) and build the :class:`Scenario`; all-or-nothing."""
     raw = dict(raw)
     trajectories_raw = raw.pop("trajectories", {})
+    force_raw = raw.pop("force_trajectories", None)
     problems_: list[str] = []
     v: ScenarioFile | None = None
     try:
@@ -329,6 +343,9 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
             trajectories[tname] = _trajectory(tname, table)
         except ValueError as err:
             problems_.extend(str(err).splitlines())
+    force_trajectories = _force_trajectories(force_raw, problems_)
+    if force_trajectories and v is not None and v.specimen is None:
+        problems_.append("[force_trajectories]: a force reference needs a [specimen] for the load cell to read")
     nominal_base = PlantParams()
     if v is not None:
         problems_.extend(_semantic_checks(v, trajectories))
@@ -362,7 +379,35 @@ def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scena
         faults=tuple(v.faults),
         source=source,
         specimen=v.specimen.params(s.initial_position) if v.specimen is not None else None,
+        force_trajectories=force_trajectories,
     )
+
+
+#: The most force references one scenario holds.
+MAX_FORCE_TRAJECTORIES = 64
+
+
+def _force_trajectories(raw: Any, problems_: list[str]) -> dict[str, ForceSine]:
+    """The ``[force_trajectories.NAME]`` tables, each checked; problems appended naming the key."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        problems_.append(f"[force_trajectories] must be a table of tables, got {type(raw).__name__}")
+        return {}
+    if len(raw) > MAX_FORCE_TRAJECTORIES:
+        problems_.append(f"[force_trajectories]: {len(raw)} tables, at most {MAX_FORCE_TRAJECTORIES}")
+        return {}
+    out = {}
+    for name, table in raw.items():
+        where = f"force_trajectories.{reprlib.repr(name)[1:-1]}"
+        if not isinstance(table, dict):
+            problems_.append(f"[{where}] must be a table, got {type(table).__name__}")
+            continue
+        try:
+            out[name] = ForceSineSection.model_validate(table).trajectory(name)
+        except ValidationError as err:
+            problems_.extend(problems(err, ForceSineSection, where))
+    return out
 
 
 def load_nominal_file(path: str | Path) -> PlantParams:
