@@ -1,4 +1,9 @@
-"""``hild simulate``: offline closed-loop comparison of the controllers, and the Monte Carlo."""
+"""``hild simulate``: offline closed-loop comparison of the controllers, and the Monte Carlo.
+
+Position laws run on a scenario's position trajectories; on a scenario with a ``[specimen]`` and
+``[force_trajectories]`` the force laws run on those force references too (``--mode``), their rows saying
+``"mode": "force"`` and giving the errors in newtons (``mu_N``, ``max_N``, ...; a position row's are in mm).
+"""
 
 from __future__ import annotations
 
@@ -27,11 +32,20 @@ from hild.cli.common import (
     fraction,
     write_output,
 )
-from hild.model.controllers import NAMES
+from hild.errors import ConfigError
+from hild.model.controllers import FORCE_NAMES, NAMES
 from hild.model.gains import GainSet, load_gains
-from hild.model.report import paper_note, plot, table
+from hild.model.report import FORCE_COLUMNS, paper_note, plot, table
 from hild.model.scenario import Scenario, load_nominal_file, load_scenario
-from hild.model.simulate import RunResult, batch, build_controller, closed_loop, spread_plants, summarize_batch
+from hild.model.simulate import (
+    RunResult,
+    batch,
+    build_controller,
+    closed_loop,
+    force_loop,
+    spread_plants,
+    summarize_batch,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -54,7 +68,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="trajectory of the scenario, or 'all' (default: the scenario's own)",
     )
     p.add_argument(
-        "--controller", default="all", choices=(*NAMES, "all"), help="all: every law the gain set has gains for"
+        "--controller",
+        default="all",
+        choices=(*NAMES, *FORCE_NAMES, "all"),
+        help="all: every law of the --mode the gain set has gains for (a force law: --mode force is implied)",
+    )
+    p.add_argument(
+        "--mode",
+        default=None,
+        choices=("position", "force", "all"),
+        help="position: the position laws on the position trajectories; force: the force laws on the scenario's "
+        "[force_trajectories] (a scenario with a [specimen]); all: both, force only where a scenario has force "
+        "trajectories (default: all, or the mode of --controller)",
+    )
+    p.add_argument(
+        "--force-trajectory",
+        default="all",
+        metavar="NAME|all",
+        help="force trajectory of the scenario, or 'all' (default: all of them)",
     )
     p.add_argument("--gains", default="tuned", metavar="tuned|paper|PATH", help="gain set (default: tuned)")
     p.add_argument(
@@ -134,6 +165,24 @@ def _trajectories(scenario: Scenario, name: str | None) -> list[str]:
     return [name]
 
 
+def _modes(args: argparse.Namespace) -> tuple[bool, bool]:
+    """(run position laws, run force laws) from --mode and --controller; ConfigError if they disagree."""
+    if args.controller == "all":
+        mode = args.mode or "all"
+        return mode in ("position", "all"), mode in ("force", "all")
+    own = "force" if args.controller in FORCE_NAMES else "position"
+    if args.mode not in (None, own):
+        raise ConfigError(f"--controller {args.controller} is a {own} law; --mode {args.mode} does not run it")
+    return own == "position", own == "force"
+
+
+def _force_trajectories(scenario: Scenario, name: str) -> list[str]:
+    if name == "all":
+        return list(scenario.force_trajectories)
+    scenario.force_trajectory_named(name)
+    return [name]
+
+
 def run(args: argparse.Namespace) -> int:
     check_output("--json", args.json)
     check_output("--plot", args.plot, (".png",))
@@ -144,20 +193,36 @@ def run(args: argparse.Namespace) -> int:
         nominal = load_nominal_file(args.nominal)
         scenarios = [sc.with_overrides(nominal=nominal) for sc in scenarios]
     gains = load_gains(args.gains)
-    ctrl_names = gains.available() if args.controller == "all" else [args.controller]
-    for cname in ctrl_names:
+    position, force = _modes(args)
+    ctrl_names = (gains.available() if args.controller == "all" else [args.controller]) if position else []
+    force_names = (gains.available("force") if args.controller == "all" else [args.controller]) if force else []
+    for cname in (*ctrl_names, *force_names):
         gains.for_controller(cname)  # refused now, not after the first runs, if the set has no gains for it
+    explicit = args.controller != "all" or args.mode == "force"
+    if force:
+        for sc in scenarios:
+            if explicit and not sc.force_trajectories:
+                raise ConfigError(
+                    f"scenario {sc.name!r} has no [force_trajectories]"
+                    f"{'' if sc.specimen is not None else ' (nor a [specimen])'}: no force reference for the force laws"
+                )
     plan = []
+    force_plan = []
     for sc in scenarios:
         rate = args.rate or sc.rate
         duration = args.duration or sc.duration
         check_run_steps(duration, rate, f"scenario {sc.name}")
-        if args.monte_carlo:
+        if args.monte_carlo and ctrl_names:
             check_batch(args.monte_carlo, duration, rate, f"--monte-carlo, scenario {sc.name}")
-        for tname in _trajectories(sc, args.trajectory):
-            for cname in ctrl_names:
-                plan.append((sc, tname, cname, rate, _seeds(sc, args.seeds)))
-    total = sum(len(p[4]) for p in plan)
+        if ctrl_names:
+            for tname in _trajectories(sc, args.trajectory):
+                for cname in ctrl_names:
+                    plan.append((sc, tname, cname, rate, _seeds(sc, args.seeds)))
+        if force_names and sc.force_trajectories:
+            for fname in _force_trajectories(sc, args.force_trajectory):
+                for cname in force_names:
+                    force_plan.append((sc, fname, cname, rate, _seeds(sc, args.seeds)))
+    total = sum(len(p[4]) for p in (*plan, *force_plan))
     progress = Progress(total, "simulate", quiet=args.quiet)
     rows: list[dict[str, Any]] = []
     plotted: list[RunResult] = []
@@ -182,11 +247,33 @@ def run(args: argparse.Namespace) -> int:
                 plotted.append(r)
             progress.advance(f"{sc.name} {tname} {cname} seed {seed}")
         rows.append(_row(results, sc, gains))
+    force_rows: list[dict[str, Any]] = []
+    for sc, fname, cname, rate, seeds in force_plan:
+        results = []
+        for seed in seeds:
+            ctrl = build_controller(cname, gains, sc, rate)
+            r = force_loop(
+                sc, fname, ctrl, seed=seed, rate=rate, duration=args.duration, delay=args.delay,  # type: ignore[arg-type]
+                gains_name=gains.name,
+            )  # fmt: skip
+            results.append(r)
+            progress.advance(f"{sc.name} {fname} {cname} seed {seed}")
+        force_rows.append(_row(results, sc, gains))
     progress.close()
     mc_rows = []
-    if args.monte_carlo:
+    if args.monte_carlo and ctrl_names:
         mc_rows = _monte_carlo(args, scenarios, ctrl_names, gains)
-    print(table(rows))
+    if rows:
+        print(table(rows))
+    if force_rows:
+        if rows:
+            print()
+        print("Force control (errors in N, on the true specimen force):")
+        print(table(force_rows, FORCE_COLUMNS))
+        broke = [r for r in force_rows if r["specimen_failed"]]
+        for r in broke:
+            print(f"  specimen failed: {r['scenario']} / {r['trajectory']} / {r['controller']} in "
+                  f"{r['specimen_failed']} of {len(r['seeds'])} seeds")  # fmt: skip
     by_name = {sc.name: sc for sc in scenarios}
     diverged = [row for row in rows if not math.isfinite(row["mu_mm"])]
     if diverged:
@@ -209,8 +296,14 @@ def run(args: argparse.Namespace) -> int:
             f"{', '.join(mc_rows[0]['parameters'])} (mu over stable runs)"
         )
         print(table(mc_rows, MC_COLUMNS))
+    diverged_f = [row for row in force_rows if not math.isfinite(row["mu_N"])]
+    for d in diverged_f:
+        print(f"diverged: {d['scenario']} / {d['trajectory']} / {d['controller']} (gains {d['gains']}): the "
+              "simulated state became non-finite")  # fmt: skip
     if args.json is not None:
-        write_output("--json", args.json, json.dumps(rows + mc_rows, indent=2) + "\n")
+        write_output("--json", args.json, json.dumps(rows + force_rows + mc_rows, indent=2) + "\n")
+    if args.plot is not None and not plotted:
+        print("--plot: not written: it shows position runs, and none ran", file=sys.stderr)
     if args.plot is not None and plotted:
         plot(plotted, args.plot, title=f"{plotted[0].scenario} / {plotted[0].trajectory} / gains {gains.name}")
         print(f"wrote {args.plot}", file=sys.stderr)
@@ -221,6 +314,7 @@ def _row(results: list[RunResult], sc: Scenario, gains: GainSet) -> dict[str, An
     r0 = results[0]
     row: dict[str, Any] = {
         "kind": "run",
+        "mode": r0.mode,
         "scenario": sc.name,
         "trajectory": r0.trajectory,
         "controller": r0.controller,
@@ -236,6 +330,8 @@ def _row(results: list[RunResult], sc: Scenario, gains: GainSet) -> dict[str, An
         if len(vals) > 1:
             row[k + "_std"] = statistics.stdev(vals)
     row["wall_s"] = statistics.fmean(r.wall_s for r in results)
+    if r0.mode == "force":
+        row["specimen_failed"] = sum(r.specimen_failed for r in results)
     return row
 
 

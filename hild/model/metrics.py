@@ -11,7 +11,8 @@ With e the tracking error in mm sampled at times t:
 * ``hf``    rms of the error content above ``hf_cutoff`` (5 Hz, or twice the trajectory's top frequency if that is
   higher) for t >= 1 s [mm]: a limit cycle that mu alone hides
 
-Every function takes arrays whose last axis is time, so one call handles one run or a batch of plants.
+Every function takes arrays whose last axis is time, so one call handles one run or a batch of plants. A force
+law's run has the same metrics on its force error in newtons (:class:`ForceMetrics`: ``mu_N``, ``max_N``, ...).
 """
 
 from __future__ import annotations
@@ -39,6 +40,32 @@ class Metrics:
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class ForceMetrics:
+    """The metrics of a force law's run, on its force error [N] (the command's in V, as for position)."""
+
+    mu_N: float
+    sigma_N: float
+    E_N: float
+    max_N: float
+    max_ss_N: float
+    u_rms: float
+    chatter: float
+    hf_N: float
+    saturation: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+def force_compute(
+    t: np.ndarray, e_n: np.ndarray, u: np.ndarray, u_max: float = 10.0, cutoff: float = HF_CUTOFF
+) -> ForceMetrics:
+    """Metrics of one force run, ``e_n`` the force error in newtons (the position metrics with N for mm)."""
+    mets = metric_arrays(t, np.asarray(e_n, dtype=float) * 1e-3, u, u_max, cutoff)  # "mm" of e_n / 1000 are N
+    return ForceMetrics(**{k.replace("_mm", "_N"): float(v) for k, v in mets.items()})
 
 
 def hf_cutoff(top_frequency: float) -> float:

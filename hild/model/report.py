@@ -26,6 +26,23 @@ COLUMNS = (
 )
 
 
+#: The columns of a force law's rows (errors in N).
+FORCE_COLUMNS = (
+    ("scenario", "scenario", "{}"),
+    ("trajectory", "trajectory", "{}"),
+    ("controller", "controller", "{}"),
+    ("gains", "gains", "{}"),
+    ("mu_N", "mu N", "{:.2f}"),
+    ("sigma_N", "sigma N", "{:.2f}"),
+    ("E_N", "E N", "{:.2f}"),
+    ("max_N", "max N", "{:.1f}"),
+    ("max_ss_N", "max>=1s N", "{:.1f}"),
+    ("u_rms", "u rms V", "{:.3f}"),
+    ("chatter", "chatter V", "{:.4f}"),
+    ("hf_N", "e hf N", "{:.2f}"),
+)
+
+
 def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]] = COLUMNS) -> str:
     """Align ``rows`` (dicts) under ``columns`` (key, header, format)."""
     cells = [[h for _, h, _ in columns]]

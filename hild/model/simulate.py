@@ -5,6 +5,10 @@ computes u_k from them and the reference at t_k, and u_k (plus input noise) is h
 [t_k, t_k+1) while RK4 integrates it (``substeps`` steps per period, more at low rates:
 :meth:`~hild.model.scenario.Scenario.substeps_at`). ``delay`` extra samples of loop delay can
 be added (for robustness margins). The error is measured on the *true* position.
+
+:func:`force_loop` runs a force law (a :class:`~hild.model.controllers.base.ForceController`) the same way on a
+scenario with a specimen: the load cell reads the specimen's force with the scenario's force noise, the law
+tracks a force reference, and the error is the *true* specimen force's, in newtons.
 """
 
 from __future__ import annotations
@@ -19,9 +23,10 @@ import numpy as np
 
 from hild.errors import ScenarioError
 from hild.model import controllers
-from hild.model.controllers.base import Controller
+from hild.model.controllers.base import Controller, ForceController
 from hild.model.gains import GainSet
-from hild.model.metrics import Metrics, compute, hf_cutoff, metric_arrays
+from hild.model.force_reference import ForceSine
+from hild.model.metrics import ForceMetrics, Metrics, compute, force_compute, hf_cutoff, metric_arrays
 from hild.model.ops import ARRAY, FLOAT
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
@@ -64,9 +69,11 @@ class RunResult:
     seed: int
     rate: float
     duration: float
-    metrics: Metrics
+    metrics: Metrics | ForceMetrics
     traces: Traces | None = None
     wall_s: float = 0.0
+    mode: str = "position"  # "force": metrics in N (ForceMetrics)
+    specimen_failed: bool = False  # the specimen failed during the run
 
 
 def build_controller(name: str, gains: GainSet, scenario: Scenario, rate: float, vector: bool = False) -> Controller:
@@ -151,6 +158,74 @@ def closed_loop(
         traces,
         wall,
     )
+
+
+def force_loop(
+    scenario: Scenario,
+    trajectory: str | ForceSine,
+    controller: ForceController,
+    *,
+    seed: int,
+    rate: float | None = None,
+    duration: float | None = None,
+    truth: PlantParams | None = None,
+    delay: int = 0,
+    gains_name: str = "",
+) -> RunResult:
+    """Simulate one closed-loop force run on plain floats: a force law on a scenario with a specimen, tracking
+    the force reference ``trajectory`` (a name of the scenario's ``[force_trajectories]`` or a
+    :class:`ForceSine`). The sample order, the noise draws and the plant are :func:`closed_loop`'s; the load
+    cell reads the specimen's force plus the scenario's ``noise.force``. Metrics in newtons."""
+    spec = scenario.specimen
+    if spec is None:
+        raise ScenarioError(f"scenario {scenario.name!r} has no [specimen]: nothing for a force law to load")
+    if not isinstance(controller, ForceController):
+        raise TypeError(f"force_loop needs a force law, got {type(controller).__name__} ({controller.mode})")
+    rate = scenario.rate if rate is None else rate
+    duration = scenario.duration if duration is None else duration
+    ts = 1.0 / rate
+    if abs(controller.ts - ts) > 1e-12:
+        raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
+    traj = trajectory if isinstance(trajectory, ForceSine) else scenario.force_trajectory_named(trajectory)
+    n = round(duration * rate) + 1
+    rng = np.random.default_rng(seed)
+    nz = scenario.noise
+    pos_noise = (rng.standard_normal(n) * nz.position).tolist()
+    in_noise = (rng.standard_normal(n) * nz.input).tolist()
+    p1_noise = rng.standard_normal(n) * nz.pressure
+    pl_noise = (p1_noise - rng.standard_normal(n) * nz.pressure).tolist()
+    f_noise = (rng.standard_normal(n) * nz.force).tolist()
+    plant = Plant(truth if truth is not None else scenario.truth, specimen=spec)
+    plant.reset(scenario.initial_position)
+    controller.reset(plant.y, plant.p_l, plant.specimen_force(), 0.0)
+    load = scenario.load.force if not scenario.load.is_zero else None
+    sub = scenario.substeps_at(rate)
+    _check_specimen_step(scenario, plant.params, ts / sub)
+    e = [0.0] * n
+    us = [0.0] * n
+    pending = [0.0] * delay
+    step = controller.step
+    pstep = plant.step
+    force = plant.specimen_force
+    t0 = time.perf_counter()
+    for k in range(n):
+        t = k * ts
+        fd, fd1, fd2, fd3 = traj.eval(t)
+        f_true = force()
+        u = step(plant.y + pos_noise[k], plant.p_l + pl_noise[k], f_true + f_noise[k], fd, fd1, fd2, fd3)
+        e[k] = f_true - fd
+        us[k] = u
+        if delay:
+            pending.append(u)
+            u = pending.pop(0)
+        pstep(u + in_noise[k], load(t) if load is not None else 0.0, ts, sub)
+    wall = time.perf_counter() - t0
+    tt = np.arange(n) * ts
+    metrics = force_compute(tt, np.array(e), np.array(us), controller.u_max, hf_cutoff(traj.top_frequency))
+    st = plant.specimen_state
+    failed = bool(st is not None and st.failed)
+    return RunResult(scenario.name, traj.name, controller.name, gains_name, seed, rate, duration, metrics, None, wall,
+                     "force", failed)  # fmt: skip
 
 
 def _check_specimen_step(scenario: Scenario, plants: PlantParams, h: float) -> None:
