@@ -199,6 +199,6 @@ def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOA
     return entry.cls(gains, nominal, ts, ops)  # type: ignore[call-arg]  # each law takes (gains, nominal, ts, ops)
 
 
-__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "FORCE_BACKENDS", "FORCE_ENTRY_POINT_GROUP", "FORCE_NAMES", "MODES", "NAMES",
-           "REGISTRY", "Controller", "Entry", "ForceController", "Registry", "Search", "Signal", "make",
+__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "FORCE_BACKENDS", "FORCE_ENTRY_POINT_GROUP", "FORCE_NAMES", "MODES",
+           "NAMES", "REGISTRY", "Controller", "Entry", "ForceController", "Registry", "Search", "Signal", "make",
            "section_of"]  # fmt: skip

@@ -12,7 +12,8 @@ that treats ``A P_L - F`` as a disturbance cancels its own input gain. :class:`E
 three steps in the force's own coordinate: with ``k_s`` the specimen stiffness the law assumes, q = F / k_s (the
 specimen's deflection as the load cell sees it, in m) obeys
 
-    q'' = x3 - ((B + c_s) / m) q' - ((K + k_s) / m) q + d2,     x3' = g3(P_L, u) u - (4 beta_e A^2/(m V_t)) q' - ... + d3
+    q''  = x3 - ((B + c_s) / m) q' - ((K + k_s) / m) q + d2
+    x3'  = g3(P_L, u) u - (4 beta_e A^2 / (m V_t)) q' - (4 beta_e C_t / V_t) x3 + d3
 
 which is the position model of :mod:`hild.model.controllers.eso_bsmc` with K + k_s for K and B + c_s for B: the
 velocity step carries the specimen's force (its ``F/m``), the load-pressure dynamics are the inner step, and the
@@ -165,6 +166,14 @@ class EsoForceGains(RobustGains):
         1e6, le=MAX_STIFFNESS, unit_="N/m", doc="the specimen stiffness k_s the law assumes (its model, not a gain)"
     )
     specimen_damping: float = _gain(0.0, gt=None, ge=0.0, le=MAX_DAMPING, unit_="N s/m", doc="c_s the law assumes")
+    # the shared robust terms, bounded here (a force law's file is a new surface: nothing absurd gets in)
+    mu2: float = _gain(1.5, ge=1.0, le=100.0, unit_="-")
+    eps2: float = _gain(0.6, le=1e3, unit_="m/s")
+    delta2: float = _gain(0.0, ge=0.0, le=1e6, unit_="m/s^2")
+    mu3: float = _gain(1.5, ge=1.0, le=100.0, unit_="-")
+    eps3: float = _gain(1.0, le=1e6, unit_="m/s^2")
+    delta3: float = _gain(0.0, ge=0.0, le=1e9, unit_="m/s^3")
+    u_max: float = _gain(10.0, le=10.0, unit_="V")
 
 
 class _Deflection(EsoBsmc):
