@@ -8,6 +8,8 @@ Reports, for each controller:
   * a 10 s closed-loop run at 1 kHz on the realistic scenario (scalar path): median wall time [s];
   * the Monte Carlo: N plants x 10 s vectorised: plant-runs per second, and the ratio to the scalar loop's
     plant-runs per second measured in the same run.
+and, for each force law, one ``step`` on plain floats with its ratio to ESO-BSMC's step measured in the same run,
+and a 10 s force run at 1 kHz on the specimen scenario (its 1 Hz force sine, 1 kN +- 0.5 kN).
 A fixed pure-Python float workload is timed first as the machine's yardstick: on a noisy shared machine, compare
 ratios, not absolute times.
 """
@@ -27,10 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.harness import parser, quantile, time_calls, write_json
 from hild.model import controllers
+from hild.model.force_reference import ForceSine
 from hild.model.gains import load_gains
 from hild.model.ops import ARRAY
 from hild.model.scenario import load_scenario
-from hild.model.simulate import batch, build_controller, closed_loop, spread_plants
+from hild.model.simulate import batch, build_controller, closed_loop, force_loop, spread_plants
 
 
 def timed_us(fn: Callable[[], object], n: int) -> list[float]:
@@ -110,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             "scalar_plant_runs_per_s": scalar_rps,
             "mc_over_scalar": mc_rps / scalar_rps,
         }
+    result["force_controllers"] = _force_laws(args, gains, rng, result["controllers"].get("eso-bsmc"))
     print(f"yardstick (fixed float expression): {result['yardstick_us']:.3f} us")
     hdr = (
         f"{'controller':<13} {'step us p50':>11} {'p99':>7} {'numpy1/float':>12} {'10 s run s':>10} "
@@ -123,9 +127,47 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['numpy1_over_float']:>11.1f}x {r['closed_loop_10s_median_s']:>10.3f} "
             f"{r['closed_loop_10s_max_s']:>6.3f} {r['mc_plant_runs_per_s']:>9.1f} {r['mc_over_scalar']:>8.1f}x"
         )
+    print(f"\n{'force law':<13} {'step us p50':>11} {'p99':>7} {'/eso-bsmc':>9} {'10 s run s':>10}")
+    for name, r in result["force_controllers"].items():
+        print(
+            f"{name:<13} {r['step_float_median_us']:>11.2f} {r['step_float_p99_us']:>7.2f} "
+            f"{r['over_eso_bsmc']:>8.2f}x {r['force_loop_10s_median_s']:>10.3f}"
+        )
     if args.json:
         write_json(args.json, result)
     return 0
+
+
+def _force_laws(args: object, gains: object, rng: np.random.Generator, eso: dict | None) -> dict:
+    """The force laws' step on floats (against ESO-BSMC's of the same run) and a 10 s force run each."""
+    sc = load_scenario("specimen")
+    ts = 1.0 / sc.rate
+    out = {}
+    for name in controllers.FORCE_NAMES:
+        c = controllers.make(name, gains.for_controller(name), sc.nominal, ts)  # type: ignore[attr-defined]
+        fs = (1000.0 + 100.0 * rng.standard_normal(64)).tolist()
+        pls = (3e6 + 1e5 * rng.standard_normal(64)).tolist()
+        i = [0]
+
+        def step_float(c=c, fs=fs, pls=pls, i=i) -> None:
+            k = i[0] = (i[0] + 1) & 63
+            c.step(0.001, pls[k], fs[k], 1000.0, 3000.0, 1e4, 1e5)
+
+        fl = timed_us(step_float, 50000)
+        walls = []
+        for r in range(args.repeat):  # type: ignore[attr-defined]
+            law = build_controller(name, gains, sc, sc.rate)  # type: ignore[arg-type]
+            t0 = time.perf_counter()
+            force_loop(sc, ForceSine(1000.0, 500.0, 1.0), law, seed=r + 1, duration=args.duration)  # type: ignore[arg-type, attr-defined]
+            walls.append(time.perf_counter() - t0)
+        med = statistics.median(fl)
+        out[name] = {
+            "step_float_median_us": med,
+            "step_float_p99_us": quantile(sorted(fl), 0.99),
+            "over_eso_bsmc": med / eso["step_float_median_us"] if eso else math.nan,
+            "force_loop_10s_median_s": statistics.median(walls),
+        }
+    return out
 
 
 if __name__ == "__main__":

@@ -84,6 +84,9 @@ def test_bench_core_tiny(tmp_path: Path) -> None:
     assert r["yardstick_us"] > 0 and set(r["controllers"]) >= {"pid", "eso-bsmc"}
     for c in r["controllers"].values():
         assert 0 < c["step_float_median_us"] <= c["step_float_p99_us"] and c["mc_plants"] == 2
+    assert set(r["force_controllers"]) == {"pid-force", "eso-force"}
+    for c in r["force_controllers"].values():
+        assert 0 < c["step_float_median_us"] <= c["step_float_p99_us"] and c["over_eso_bsmc"] > 0
 
 
 def test_bench_detectors_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
