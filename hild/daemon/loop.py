@@ -41,7 +41,7 @@ from hild.host.runstate import RigRecords
 from hild.host.sdnotify import Notifier
 from hild.host.signals import FatalSignal, SignalFlags
 from hild.model import controllers
-from hild.model.trajectories import Trajectory
+from hild.model.trajectories import Offset, Trajectory
 from hild.telemetry.ring import TelemetryRing, TelemetryRow
 from hild.telemetry.schema import controller_columns
 
@@ -142,7 +142,11 @@ class Daemon:
         # Samples the plant cannot produce are rejected in the driver (held, counted; the supervisor trips a streak).
         driver.set_plausibility(*cfg.plausibility(), self.period_s)
         named = cfg.trajectories.trajectory_named
-        self.config_reference: Trajectory = reference if reference is not None else named(cfg.reference.trajectory)
+        if reference is None:  # the config's: its trajectory about [reference] offset
+            reference = named(cfg.reference.trajectory)
+            if cfg.reference.offset != 0.0:
+                reference = Offset(reference, cfg.reference.offset)
+        self.config_reference: Trajectory = reference
         self.signals = SignalFlags()
         self._install_signals = install_signals
         self.report = RunReport()

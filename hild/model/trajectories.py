@@ -234,6 +234,23 @@ def _smoothstep7(x: float) -> tuple[float, float, float, float]:
     return w, w1, w2, w3
 
 
+class Offset(Trajectory):
+    """``inner`` shifted by ``offset`` [m] (``[reference] offset``): the derivatives are the inner's."""
+
+    name = "offset"
+
+    def __init__(self, inner: Trajectory, offset: float) -> None:
+        self.inner = inner
+        self.offset = offset
+        self.name = inner.name
+        self.peak = abs(offset) + inner.peak
+        self.top_frequency = inner.top_frequency
+
+    def eval(self, t: float) -> Ref:
+        r, r1, r2, r3 = self.inner.eval(t)
+        return r + self.offset, r1, r2, r3
+
+
 class SoftStart(Trajectory):
     """Blend from a held position ``y0`` into ``inner`` over ``duration`` seconds (bumpless start).
 
