@@ -293,3 +293,35 @@ def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come
     after = log.hyd[fault_at:]
     assert Hyd.LOW in after and Hyd.HIGH in after  # up again, through low, after the reset
     assert run.emulator.power_unit.state in (HpuState.STOPPING, HpuState.OFF)  # and off on the way out
+
+
+def test_a_managed_autostart_switches_the_hydraulics_on_holding_and_starts_its_program_at_high_pressure() -> None:
+    """``[reference] autostart`` with the daemon's own power unit (``hild sim --config station`` with autostart):
+    at the first READY the hydraulics come on through low with the loop holding, and the program starts once
+    the pressure is high, from HOLDING, without a step in the command; no operator command at all."""
+    log = Log()
+    plan = Plan([("end", lambda d, lg, s: "RUNNING" in lg.op[:-3000], Command.STATUS, None)], log)
+    run = run_sim(station(reference={"autostart": True}), on_cycle=plan, mailbox=Mailbox(), armed=SHORT)
+    assert plan.i == 1, (log.op[-1:], log.hyd[-1:])
+    ops, hyd = log.op, log.hyd
+    first_run = ops.index("RUNNING")
+    assert hyd[first_run] is Hyd.HIGH and "HOLDING" in ops[:first_run] and "READY" in ops[:first_run]
+    assert hyd.index(Hyd.LOW) < hyd.index(Hyd.HIGH) <= first_run  # through low, then high, then the program
+    assert set(hyd[first_run : first_run + 2500]) == {Hyd.HIGH}  # the 2 s program and its way home
+    assert run.report.fault == "NONE", run.report.reason
+    u = run.rows["u"]
+    hold_steps = np.abs(np.diff(u[first_run - 300 : first_run - 1]))
+    start_steps = np.abs(np.diff(u[first_run - 1 : first_run + 50]))
+    assert start_steps.max() <= 2.0 * hold_steps.max(), (start_steps.max(), hold_steps.max())
+
+
+def test_a_managed_autostart_that_would_jump_is_refused_and_leaves_the_hydraulics_off() -> None:
+    """The autostart is refused as an operator's start would be (the config's reference, 8 mm from the piston,
+    without a soft start would demand the jump): nothing is asked of the power unit, the daemon stays READY."""
+    log = Log()
+    plan = Plan([("end", state_for(OpState.READY, 2000), Command.STATUS, None)], log)
+    cfg = station(reference={"autostart": True, "soft_start": 0.0, "offset": 0.008})
+    run = run_sim(cfg, on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 1
+    assert set(log.hyd) == {Hyd.OFF} and set(log.level) <= {0, -1}
+    assert not any(en for _, en, _ in run.commands)

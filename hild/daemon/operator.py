@@ -80,6 +80,7 @@ class Operator:
         self.unlatched: str | None = None
         self._status_every = max(1, round(daemon.cfg.loop.rate / daemon.cfg.telemetry.status_rate))
         self._started_once = False
+        self._autostart_at_high = False  # a managed autostart: the program starts when the pressure is high
         self._run_open = False
         self._ref_t = 0.0
         self._status_y = math.nan
@@ -254,15 +255,44 @@ class Operator:
             e.state is State.FAULT for e in self.events
         ):
             self._started_once = True
-            det = self.d.detectors
-            why = det.decide(Command.START, OpState.READY) if det is not None else None
-            if why is None:
-                why = self._drifted(self.motion.armed)
+            hyd = self.d.hydraulics
+            if hyd.mode == "managed":  # the daemon's own power unit: on first (holding), the program once high
+                why = self._refused_autostart(OpState.READY)
+                if why is None:
+                    why = self._up("on")
+                if why is not None:
+                    self._say_autostart_refused(why, "READY")
+                    return
+                self._autostart_at_high = True
+                self.event("command", "autostart: hydraulics on, then the program", command="hydraulics on",
+                           who="autostart", accepted=True, state=self.op_state().value)
+                return
+            why = self._refused_autostart(OpState.READY)
             if why is not None:
-                log.warning("autostart refused: %s", why)
-                self.event("command", why, command="start", who="autostart", accepted=False, state="READY")
+                self._say_autostart_refused(why, "READY")
                 return
             self._begin_program(self.motion.armed or self.default_program())
+
+    def _refused_autostart(self, state: OpState) -> str | None:
+        """Why the autostart's program may not start in ``state``: a tripped detector that would refuse an
+        operator's ``start``, or a start that would jump (:meth:`_drifted`); None if it may."""
+        det = self.d.detectors
+        why = det.decide(Command.START, state) if det is not None else None
+        return why if why is not None else self._drifted(self.motion.armed)
+
+    def _say_autostart_refused(self, why: str, state: str) -> None:
+        log.warning("autostart refused: %s", why)
+        self.event("command", why, command="start", who="autostart", accepted=False, state=state)
+
+    def _autostart_program(self) -> None:
+        """The autostart's hydraulics reached high pressure, holding: its program starts from there (rare path)."""
+        why = self._refused_autostart(OpState.HOLDING)
+        if why is None and not self.d.hydraulics.may_run:
+            why = f"hydraulics {self.d.hydraulics.state.name}: not at high pressure"
+        if why is not None:
+            self._say_autostart_refused(why, OpState.HOLDING.value)
+            return
+        self._begin_program(self.motion.armed or self.default_program())
 
     def _begin_program(self, program: ProgramRun) -> None:
         """Start ``program``: the next ACTIVE follows it (from HOLDING: the next cycle, from the setpoint), and
@@ -383,6 +413,8 @@ class Operator:
             if self.motion.soft_start > 0.0:
                 return None
             y0 = self.d.config_reference.eval(0.0)[0]
+            if not math.isfinite(y0):  # no position to begin at (an open-loop excitation's reference)
+                return None
             moved = abs(y - y0)
             if moved <= START_TOLERANCE:  # NaN fails too
                 return None
@@ -442,15 +474,25 @@ class Operator:
         hyd = d.hydraulics
         if level != "off" and d.supervisor.state is State.FAULT:
             return Refused(_LATCHED)
-        was_off = not hyd.closed_loop
-        why = getattr(hyd, level)(n)
+        why = self._up(level)
         if why is not None:
             return Refused(why)
+        return f"hydraulics {level}: {hyd.state.name}"
+
+    def _up(self, level: str) -> str | None:
+        """The power unit's sequence to ``level`` (on, off, low, high); up from off the loop closes first,
+        HOLDING where the actuator is, then pressure. Why not, or None."""
+        d = self.d
+        hyd = d.hydraulics
+        was_off = not hyd.closed_loop
+        why = getattr(hyd, level)(self._n)
+        if why is not None:
+            return why
         if was_off and hyd.closed_loop:  # OFF -> CLOSING: hold where it is, then the unit is asked
             self.motion.holding()
             d.supervisor.request_start()
         d.station_changed = True
-        return f"hydraulics {level}: {hyd.state.name}"
+        return None
 
     def _station(self, n: int) -> None:
         """The hydraulics' sequence or the interlocks changed (rare path): act, and tell."""
@@ -459,6 +501,10 @@ class Operator:
         hyd, sup = d.hydraulics, d.supervisor
         if hyd.state is not self._hyd_seen:
             self._hyd_seen = hyd.state
+            if self._autostart_at_high and hyd.state not in _ON_THE_WAY_UP:  # high, or off / a fault: no program
+                if hyd.state is Hyd.HIGH and self.op_state() is OpState.HOLDING:
+                    self._autostart_program()
+                self._autostart_at_high = False
             if self._winding is not None and hyd.state in (Hyd.OFF, Hyd.FAULT):  # down: now the stop
                 sup.request_stop(self._winding)
             if hyd.state is Hyd.FAULT:
@@ -544,3 +590,5 @@ class Operator:
 _INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
 _LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
 _RECOVERING = "limit recovery: the actuator is outside the position limits; jog it back inside first"
+#: The power unit's states on its way up to high pressure (a managed autostart waits through them)
+_ON_THE_WAY_UP = frozenset((Hyd.CLOSING, Hyd.TO_LOW, Hyd.LOW, Hyd.TO_HIGH))
