@@ -28,7 +28,7 @@ _runs = iter(range(10**6))
 MAX_CYCLES = 6000
 
 
-def det_config(detectors: list[dict[str, Any]], duration: float = 1.5) -> DaemonConfig:
+def det_config(detectors: list[dict[str, Any]], duration: float = 1.5, autostart: bool = True) -> DaemonConfig:
     """configs/sim.toml (the realistic plant, the 10 mm 1 Hz sine autostarted) with ``detectors``."""
     path = config_dir() / "sim.toml"
     raw = tomllib.loads(path.read_text())
@@ -37,6 +37,7 @@ def det_config(detectors: list[dict[str, Any]], duration: float = 1.5) -> Daemon
     raw["realtime"].update(sched_fifo=False, mlockall=False)
     raw["loop"]["duration"] = duration
     raw["detectors"] = detectors
+    raw["reference"]["autostart"] = autostart
     return config_from_dict(raw, str(path))
 
 
@@ -167,8 +168,8 @@ INTERLOCKS = [
 def test_an_interlock_nulls_the_valve_in_the_cycle_it_trips(
     baseline: tuple[SimRun, Watch], signal: str, action: str, persistence: int, fault: Fault
 ) -> None:
-    # velocity is the position's difference per cycle: on this plant's sensor noise (std ~58 mm/s at 1 kHz) a
-    # bound below the sine's 63 mm/s peak needs a persistence to see the motion rather than the noise
+    # velocity is the position's difference per cycle through [safety] velocity_filter (3 ms): this plant's
+    # sensor noise (std ~58 mm/s raw at 1 kHz, ~16 mm/s filtered) beside the sine's 63 mm/s peak
     upper = VELOCITY_BOUND if signal == "velocity" else bound_past(baseline, signal)
     name = f"{signal}-{action}"
     d = {"name": name, "signal": signal, "upper": upper, "action": action, "persistence": persistence}
@@ -360,3 +361,24 @@ def test_the_table_of_actions(
     with capsys.disabled():
         print("\n" + "\n".join(lines))
     assert math.isfinite(sum(t["u"] for t in TABLE))
+
+
+def test_the_velocity_detectors_see_the_motion_through_the_filter_not_the_sensor_noise() -> None:
+    """At standstill in READY the raw position difference on this plant's sensor noise (40 um rms) reaches past
+    150 mm/s in seconds; through ``[safety] velocity_filter`` (3 ms) an 80 mm/s detector stays quiet, and a
+    NaN sample is still beyond every bound (checked as NaN that cycle; the filter starts again at rest)."""
+    d = {"name": "creep", "signal": "velocity", "upper": 0.08, "lower": -0.08, "action": "indicate"}
+    w = Watch()
+    r = run_sim(det_config([d], 1.0, autostart=False), on_cycle=w, mailbox=Mailbox())
+    _, v = w.signal("velocity")
+    assert np.isfinite(v).all() and np.abs(v).max() < 0.08 and not w.detector_events()
+    _, y = w.signal("position")
+    raw = np.diff(y) * 1000.0
+    assert np.abs(raw).max() > 0.15  # what an unfiltered detector would have seen (and tripped on)
+    assert r.cfg.safety.velocity_filter == 0.003 and set(w.states) == {OpState.INIT, OpState.READY}
+    actions = r.daemon.detectors
+    assert actions is not None
+    actions.v = 0.0
+    nan_first = actions.cycle(10**6, math.nan, 1e6, 1e6, math.nan, 0.0, 0)  # NaN position: beyond, fails safe
+    assert actions.v == 0.0 and not nan_first  # indicate: no valve action, the filter back at rest
+    assert actions.bank.tripped() == ["creep"]

@@ -215,6 +215,11 @@ class SafetyConfig(Section):
         2.0, ge=1.0, le=100.0, description="multiplies the nominal plant's fastest velocity and pressure rate "
         "into the bounds a sample's change is checked against", json_schema_extra=unit("x"),
     )  # fmt: skip
+    velocity_filter: float = Field(
+        0.003, ge=0.0, le=1.0, description="time constant of the first-order low-pass on the velocity the "
+        "[[detectors]] watch (the position's change per cycle, which carries the sensor's noise times the rate "
+        "times sqrt 2); 0: unfiltered", json_schema_extra=unit("s"),
+    )  # fmt: skip
     fault_file: str = Field(
         "", max_length=MAX_PATH_CHARS, description="path that keeps a fault latched across restarts (empty: none)"
     )

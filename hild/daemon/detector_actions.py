@@ -4,7 +4,7 @@
 attribute a cycle and nothing else runs). Per cycle (:meth:`DetectorActions.cycle`, after the supervisor has
 shaped the command and before it is written, in every state) it checks the bank (:mod:`hild.daemon.detectors`)
 on the values the supervisor checks: a sample rejected as implausible by its rejected value, the velocity from
-the last cycle's position, the following error while the controller follows a reference (0 otherwise), the
+the last cycle's position through a first-order low-pass (``[safety] velocity_filter``), the following error while the controller follows a reference (0 otherwise), the
 command about to be written. From the first cycle both sensors have given a sample: before that there is no
 measured value to check (the supervisor is in INIT, the valve null).
 
@@ -56,8 +56,12 @@ class DetectorActions:
         self._pos = m.position
         self._pres = m.pressure
         self.rate = 1.0 / daemon.period_s
+        tau = daemon.cfg.safety.velocity_filter
+        #: the velocity's low-pass gain per cycle (1: unfiltered), exact for a first order lag of ``tau``
+        self.alpha = -math.expm1(-daemon.period_s / tau) if tau > 0.0 else 1.0
         self.live = False  # both sensors gave a sample: from then on every cycle is checked
         self.y_prev = math.nan
+        self.v = 0.0  # the filtered velocity [m/s]
         self.act = Action.NONE  # the last cycle's action
         self.pending = False  # the rare path has events to tell or an action to take
 
@@ -76,7 +80,8 @@ class DetectorActions:
         if pres.implausible:
             p1 = pres.p1_rejected
             p2 = pres.p2_rejected
-        v = (y - self.y_prev) * self.rate
+        v = self.v + ((y - self.y_prev) * self.rate - self.v) * self.alpha
+        self.v = v if v == v else 0.0  # a NaN is checked this cycle (fails safe); the filter starts again at rest
         self.y_prev = y
         act = self._check(n, y, p1 - p2, p1, p2, yd - y if yd == yd else 0.0, v, u)
         self.act = act
