@@ -238,3 +238,13 @@ def test_a_socket_path_that_is_not_a_socket_is_refused(tmp_path: Path) -> None:
         ControlSocket(tmp_path / "x.sock", ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "INIT"))
     with pytest.raises(ConfigError, match="does not exist"):
         ControlSocket(tmp_path / "no" / "x.sock", ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "INIT"))
+
+
+def test_a_standing_detector_refuses_start_and_resume_but_not_the_jog_off_its_bound() -> None:
+    standing = "'over' (hold)"
+    assert decide(Command.START, OpState.READY, standing, True) == (
+        f"detector {standing} is tripped: reset it first (reset never moves anything)"
+    )
+    assert decide(Command.RESUME, OpState.HELD, standing, True) is not None
+    assert decide(Command.JOG, OpState.HOLDING, standing, True) is None  # the way back off the bound
+    assert decide(Command.JOG, OpState.FAULT, standing, True) == decide(Command.JOG, OpState.FAULT)
