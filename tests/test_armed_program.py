@@ -71,7 +71,10 @@ def test_the_config_reference_without_a_soft_start_is_refused_away_from_its_star
         outcomes[soft] = (sent["start"].reply, run)  # type: ignore[attr-defined]
     refused, run0 = outcomes[0.0]
     assert not refused.accepted and refused.state == "READY"
-    assert refused.reason.startswith("the reference begins at +0.0 mm and the actuator is at -8.0 mm, 8.0 mm away")
+    assert refused.reason.startswith(
+        "the reference begins 8.0 mm from the actuator (from +0.0 mm, now -8.0 mm; at most 0.5 mm with "
+        "reference.soft_start = 0)"
+    )
     assert "reference.soft_start" in refused.reason
     assert not any(e["to"] == "ACTIVE" for e in run0.report.events)
     assert not any(en for _, en, _ in run0.commands)  # nothing was enabled

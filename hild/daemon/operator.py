@@ -407,32 +407,22 @@ class Operator:
         program whose actuator is no longer where it was compiled and checked from (it drifted since ``load``),
         or the config's own reference without a soft start (``[reference] soft_start = 0``) when the actuator
         is not where that reference begins. With a soft start the config's reference is entered from wherever
-        the actuator is."""
+        the actuator is; a reference with no position to begin at (an open-loop excitation's) is not checked."""
+        if program is None and self.motion.soft_start > 0.0:
+            return None
         y = self.d.driver.measurement.position.y
+        y0 = self.d.config_reference.eval(0.0)[0] if program is None else program.checked_from
+        moved = abs(y - y0)
+        if not math.isfinite(y0) or moved <= START_TOLERANCE:  # a NaN y fails the comparison: refused
+            return None
+        at = f"(from {y0 * 1e3:+.1f} mm, now {y * 1e3:+.1f} mm; at most {START_TOLERANCE * 1e3:g} mm"
         if program is None:
-            if self.motion.soft_start > 0.0:
-                return None
-            y0 = self.d.config_reference.eval(0.0)[0]
-            if not math.isfinite(y0):  # no position to begin at (an open-loop excitation's reference)
-                return None
-            moved = abs(y - y0)
-            if moved <= START_TOLERANCE:  # NaN fails too
-                return None
             return Refused(
-                f"the reference begins at {y0 * 1e3:+.1f} mm and the actuator is at {y * 1e3:+.1f} mm, "
-                f"{moved * 1e3:.1f} mm away (at most {START_TOLERANCE * 1e3:g} mm with reference.soft_start = 0): "
+                f"the reference begins {moved * 1e3:.1f} mm from the actuator {at} with reference.soft_start = 0): "
                 "set reference.soft_start, jog there, or load a program from here"
             )
-        y0 = program.checked_from
-        if not math.isfinite(y0):
-            return None
-        moved = abs(y - y0)
-        if moved <= START_TOLERANCE:  # NaN fails too
-            return None
-        return Refused(
-            f"the actuator moved {moved * 1e3:.1f} mm since {program.name} was loaded and checked (from "
-            f"{y0 * 1e3:+.1f} mm, now {y * 1e3:+.1f} mm; at most {START_TOLERANCE * 1e3:g} mm): load it again"
-        )
+        return Refused(f"the actuator moved {moved * 1e3:.1f} mm since {program.name} was loaded and checked {at}): "
+                       "load it again")
 
     def _load(self, req: Request) -> str:
         self.motion.armed = req.argument
