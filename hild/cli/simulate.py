@@ -134,7 +134,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         type=bounded_int(1, MAX_PLANTS),
         default=None,
         metavar="N",
-        help=f"also run N plants spread around the nominal model, vectorised; at most {MAX_PLANTS}",
+        help=f"also run N plants spread around the nominal model, vectorised (position laws); at most {MAX_PLANTS}",
     )
     p.add_argument(
         "--spread",
