@@ -136,7 +136,7 @@ def test_commands_are_finite_and_bounded_and_a_hostile_sample_nulls_the_valve_ke
         if bad is not None:
             args[bad[0]] = bad[1]
         u = law.step(*args)
-        assert isinstance(u, float) and math.isfinite(u) and abs(u) <= law.u_max
+        assert type(u) is float and math.isfinite(u) and abs(u) <= law.u_max  # a plain float: no numpy scalar
         if bad is not None:
             refused += 1
             assert u == 0.0
@@ -286,6 +286,24 @@ def test_a_hostile_force_trajectory_is_refused_naming_its_key(table: Any, named:
     raw = {"scenario": {"name": "x"}, "specimen": {"k": 1e5}, "force_trajectories": {"f": table}}
     with pytest.raises(ScenarioError, match=re.escape(named)):
         scenario_from_dict(raw, "s.toml")
+
+
+def test_the_force_laws_module_reads_no_clock_and_writes_nothing() -> None:
+    import ast
+
+    import hild.model.controllers.force as mod
+
+    tree = ast.parse(Path(mod.__file__).read_text())
+    imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    imported |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert not imported & {"time", "logging", "os", "socket", "numpy", "threading", "datetime"}, imported
+
+
+def test_a_huge_force_trajectory_name_is_named_short() -> None:
+    raw = {"scenario": {"name": "x"}, "specimen": {"k": 1e5}, "force_trajectories": {"n" * 100_000: {"type": "x"}}}
+    with pytest.raises(ScenarioError) as err:
+        scenario_from_dict(raw, "s.toml")
+    assert "force_trajectories.nnnn" in str(err.value) and len(str(err.value)) < 500
 
 
 def test_force_trajectories_need_a_specimen_and_a_table_of_tables() -> None:
