@@ -108,6 +108,17 @@ def corpus(bad_program: Path) -> list[tuple[str, bytes, str]]:
         ("hydraulics 1", _j({"command": "hydraulics", "level": 1}), r"level = 1: expected one of"),
         ("hydraulics nested", _j({"command": "hydraulics", "level": {"a": ["on"]}}), r"level = \{'a'"),
         ("hydraulics huge", _j({"command": "hydraulics", "level": "o" * 60000}), r"level = 'ooo"),
+        ("mode without one", _j({"command": "mode"}), r"name the mode"),
+        ("mode speed", _j({"command": "mode", "mode": "speed"}), r"mode = 'speed': expected position, force"),
+        ("mode of a number", _j({"command": "mode", "mode": 1}), r"mode: position, force or force:N"),
+        ("mode nested", _j({"command": "mode", "mode": {"force": [1]}}), r"not dict"),
+        ("mode huge", _j({"command": "mode", "mode": "force:" + "9" * 60000}), r"expected position, force"),
+        ("mode force of NaN", _j({"command": "mode", "mode": "force:nan"}), r"the force must be finite"),
+        ("mode force of inf", _j({"command": "mode", "mode": "force:inf"}), r"the force must be finite"),
+        ("mode force of 1e300", _j({"command": "mode", "mode": "force:1e300"}), r"at most 1e\+07 N"),
+        ("mode force of words", _j({"command": "mode", "mode": "force:lots"}), r"'lots' is not a number of newtons"),
+        ("mode position with a force", _j({"command": "mode", "mode": "position:5"}), r"expected position, force"),
+        ("mode with a program", _j({"command": "mode", "mode": "force", "program": "demo"}), r"mode takes no program"),
     ]
     for field, values in {
         "command": [1, 2.5, True, None, [], {}, ["start"]],

@@ -22,6 +22,7 @@ from the setpoint and its end, or a stop, comes back to HOLDING, not READY, unti
     status     A         A         A         A         A         A         A         A
     jog        not-rdy   no-hold   A         running   held      stopping  latched   exiting
     hydraulics not-rdy   A         A         running   held      stopping  A         exiting
+    mode       not-rdy   no-hold   A         running   held      stopping  latched   exiting
 
 While a limit detector is tripped (``[[detectors]]``, :func:`decide`'s ``standing`` and ``tripped``), ``start``
 and ``resume`` are refused where the table takes them if the detector's action is ``hold`` or more severe
@@ -53,6 +54,7 @@ class Command(StrEnum):
     STATUS = "status"
     JOG = "jog"
     HYDRAULICS = "hydraulics"
+    MODE = "mode"
 
 
 class OpState(StrEnum):
@@ -134,6 +136,35 @@ def _level(value: Any) -> str:
     return value
 
 
+#: What the loop controls: ``position``, or ``force`` holding the measured force, or ``force:N`` ramping to N.
+CONTROL_MODES = ("position", "force")
+#: Largest |force| a ``mode force:N`` may name [N] (``[safety] force_max`` bounds it further when carried out).
+MAX_FORCE_N = 1e7
+
+
+def _mode(value: Any) -> str:
+    """A control mode as a request carries it: ``position``, ``force`` or ``force:N`` (N finite, in newtons)."""
+    if not isinstance(value, str):
+        raise ValueError(f"mode: position, force or force:N (newtons), not {type(value).__name__}")
+    name, _, target = value.partition(":")
+    if name not in CONTROL_MODES or (target and name != "force") or len(value) > 64:
+        raise ValueError(f"mode = {value[:40]!r}: expected position, force or force:N (a force in newtons)")
+    if target:
+        try:
+            n = float(target)
+        except ValueError as err:
+            raise ValueError(f"mode = {value[:40]!r}: {target[:40]!r} is not a number of newtons") from err
+        if not (math.isfinite(n) and abs(n) <= MAX_FORCE_N):
+            raise ValueError(f"mode = {value[:40]!r}: the force must be finite, at most {MAX_FORCE_N:g} N")
+    return value
+
+
+def mode_target(value: str) -> tuple[bool, float]:
+    """A checked mode: (force control?, the force to ramp to [N], NaN to hold the measured one)."""
+    name, _, target = value.partition(":")
+    return name == "force", float(target) if target else math.nan
+
+
 @dataclass(frozen=True)
 class Argument:
     """What a command takes besides its name: the request's ``key``, ``check`` (its type and size, on the
@@ -150,6 +181,7 @@ class Argument:
 PROGRAM = Argument("program", _program, _program_of_cli, checked=True)
 STEP = Argument("step", _jog, _jog_of_cli)
 LEVEL = Argument("level", _level, _level)
+MODE = Argument("mode", _mode, _mode)
 
 
 @dataclass(frozen=True)
@@ -188,6 +220,10 @@ SPECS: dict[Command, Spec] = {
     Command.HYDRAULICS: Spec(
         "not-rdy A A running held stopping A exiting", "hydraulic power on, off, low or high", LEVEL, True
     ),
+    Command.MODE: Spec(
+        "not-rdy no-hold A running held stopping latched exiting",
+        "control the position, or the force (force: hold it; force:N: ramp to N newtons)", MODE, True,
+    ),  # fmt: skip
 }
 
 #: (command, state) -> None (accepted) or the reason it is refused; every cell is spelled out above.

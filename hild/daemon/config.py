@@ -161,6 +161,10 @@ class ControlConfig(Section):
     model: str = Field(
         "realistic", max_length=MAX_PATH_CHARS, description="scenario (name or path) whose [nominal] is the model"
     )
+    force_controller: Literal[("", *controllers.FORCE_NAMES)] = Field(  # type: ignore[valid-type]
+        "", description="the force law `hild ctl mode force` switches to (its gains from the same gain set; "
+        "empty: no force control, the mode command is refused)",
+    )  # fmt: skip
 
 
 class ReferenceConfig(Section):
@@ -214,6 +218,15 @@ class SafetyConfig(Section):
     plausibility_margin: float = Field(
         2.0, ge=1.0, le=100.0, description="multiplies the nominal plant's fastest velocity and pressure rate "
         "into the bounds a sample's change is checked against", json_schema_extra=unit("x"),
+    )  # fmt: skip
+    force_max: float = Field(
+        1e6, gt=0.0, le=1e7, description="largest |force| the load cell may read, in every state once it reads "
+        "(FORCE_LIMIT); the default is beyond any cell: a rig with a load cell sets its own",
+        json_schema_extra=unit("N"),
+    )  # fmt: skip
+    force_following_error: float = Field(
+        500.0, gt=0.0, le=1e7, description="largest |force reference - force| in force control for "
+        "following_error_cycles (FOLLOWING_ERROR)", json_schema_extra=unit("N"),
     )  # fmt: skip
     velocity_filter: float = Field(
         0.003, ge=0.0, le=1.0, description="time constant of the first-order low-pass on the velocity the "

@@ -64,6 +64,16 @@ def loop_controller(cfg: DaemonConfig, given: controllers.Controller | None, ts:
     return given
 
 
+def loop_force_controller(cfg: DaemonConfig, ts: float) -> controllers.ForceController | None:
+    """The config's force law (``[control] force_controller``) for a loop of period ``ts`` [s], or None."""
+    law = cfg.control.force_controller
+    if not law:
+        return None
+    ctrl = controllers.make(law, cfg.gains.for_controller(law), cfg.model.nominal, ts)
+    assert isinstance(ctrl, controllers.ForceController)
+    return ctrl
+
+
 class Daemon:
     """The daemon's loop around an opened :class:`~drivers.base.IODriver`.
 
@@ -160,7 +170,10 @@ class Daemon:
         self.interlock_level = Interlock.NONE  # this cycle's (the rare path reads it)
         self.station_changed = False  # the hydraulics' state or the interlock level changed: the rare path acts
         soft = cfg.reference.soft_start
-        self.motion = Motion(controller, self.supervisor, self.config_reference, period_ns=self.period_ns, soft=soft)
+        self.force_controller = force_law = loop_force_controller(cfg, self.period_s)
+        self.motion = Motion(
+            controller, self.supervisor, self.config_reference, period_ns=self.period_ns, soft=soft, force_law=force_law
+        )
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         self.motion.armed = armed
@@ -236,6 +249,8 @@ class Daemon:
         waiting, audits, status_every = op.waiting, op.audits, op._status_every
         pos = drv.measurement.position  # the driver updates these samples in place on every read
         pres = drv.measurement.pressure
+        frc = drv.measurement.force
+        flaw = self.force_controller
         io, hpu = drv.measurement.rig_io, drv.measurement.hpu
         hyd, interlocks = self.hydraulics, self.interlocks
         watched, sequenced = interlocks.watched, hyd.mode != "always"
@@ -278,6 +293,14 @@ class Daemon:
                 r = follow(n, now, y, p_l, tick.skipped)  # motion
                 if r is None:
                     rearm = True
+                elif motion.force:  # force control (rare): the reference in N, the load cell the feedback
+                    fd, fd1, fd2, fd3 = r
+                    f = frc.f
+                    u_req = flaw.step(y, p_l, f, fd, fd1, fd2, fd3)  # type: ignore[union-attr]  # control
+                    u = sup.shape(u_req, f, fd, c0)  # shape (the following error in N)
+                    if u != u_req:
+                        flaw.applied(u)  # type: ignore[union-attr]
+                    enable = sup.state is State.ACTIVE
                 else:
                     yd, yd1, yd2, yd3 = r
                     u_req = ctrl.step(y, p_l, yd, yd1, yd2, yd3)  # control

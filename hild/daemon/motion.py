@@ -17,7 +17,12 @@ each command is bumpless and keeps the reference on its checked path:
   then READY (valve null, enable off), or HOLDING there when the hydraulics hold the loop closed;
 * HOLDING: ACTIVE with no program, the loop closed at a setpoint (entered where the actuator is, without a
   soft start); ``jog`` moves the setpoint by a step at :data:`~hild.daemon.operation.STOP_VELOCITY`, and a
-  ``start`` there enters the program from the setpoint (its soft start blends from rest there).
+  ``start`` there enters the program from the setpoint (its soft start blends from rest there);
+* ``mode force`` (HOLDING, with a ``[control] force_controller``): the force law takes over bumplessly (reset
+  at the measured position, pressure and force, and the position law's last command) and holds the measured
+  force, or ramps to a given one at :data:`FORCE_RATE`; ``mode position`` hands back the same way to the
+  position law (:meth:`~hild.model.controllers.base.Controller.take_over`), holding the measured position. In
+  force control the reference is in newtons, programs and jogs are refused, and leaving ACTIVE ends it.
 
 A command that moves the actuator is a method of :class:`Motion` named as the command (``hold``, ``resume``,
 ``stop``), called on the rare path with the command's argument and the reference time of the next cycle; it
@@ -43,6 +48,9 @@ from hild.model.trajectories import SoftStart, Trajectory
 REARM_CYCLES = 2
 #: How often the loop looks again whether a held or resumed program has ended [s].
 RECHECK_S = 0.01
+#: A force setpoint's ramp: rate [N/s] and its acceleration [N/s^2] (``mode force N``).
+FORCE_RATE = 1000.0
+FORCE_ACCELERATION = 5000.0
 
 
 class Phase(Enum):
@@ -68,8 +76,11 @@ class Motion:
         period_ns: int,
         soft: float,
         event: Callable[..., None] | None = None,
+        force_law: controllers.ForceController | None = None,
     ) -> None:
         self.ctrl = controller
+        self.force_law = force_law  # the law ``mode force`` switches to (None: no force control)
+        self.force = False  # the loop controls the force: the reference is in N (:meth:`switch`)
         self.sup = supervisor
         self.period_ns = period_ns
         self.soft_start = soft
@@ -106,8 +117,8 @@ class Motion:
         asked to re-arm (the first :data:`REARM_CYCLES` cycles of each ACTIVE). The first controlled cycle
         resets the controller bumplessly at ``(y, p_l)`` and enters the reference there (``t0``)."""
         if self.controlling:  # the common path first: controlling (hence engaged), re-arming over
-            if skipped:
-                self.ctrl.skip(skipped)  # rare: the last cycle overran; keep the observers on time
+            if skipped:  # rare: the last cycle overran; keep the observers on time
+                (self.force_law if self.force else self.ctrl).skip(skipped)  # type: ignore[union-attr]
         else:
             if not self.engaged:
                 self.engaged = True
@@ -122,9 +133,12 @@ class Motion:
         return self._eval(t)
 
     def release(self) -> None:
-        """A cycle outside ACTIVE: nothing is controlled; the next ACTIVE re-arms first."""
+        """A cycle outside ACTIVE: nothing is controlled; the next ACTIVE re-arms first, in position control."""
         self.engaged = False
         self.controlling = False
+        if self.force:
+            self.force = False
+            self.sup.force_control(False)
 
     def _enter(self, cycle: int, now_ns: int, y: float, p_l: float) -> None:
         self.controlling = True
@@ -248,9 +262,44 @@ class Motion:
         self.stopped = True
         return "stopping: going home"
 
+    def switch(self, to_force: bool, target: float, t: float, y: float, p_l: float, f: float, u0: float) -> str:
+        """HOLDING: hand the loop to the force law (``to_force``) or back to the position law from the next cycle,
+        at reference time ``t``, bumpless: the new law starts from the measured ``y``, ``p_l``, ``f`` and the
+        last command ``u0``, and holds the measured value (the force: or ramps to ``target`` N at
+        :data:`FORCE_RATE`; NaN: hold)."""
+        if to_force:
+            assert self.force_law is not None
+            self.force_law.reset(y, p_l, f, u0)
+            self.force = True
+            self.sup.force_control(True)
+            self._force_ramp(t, (f, 0.0, 0.0, 0.0), f if math.isnan(target) else target)
+            if math.isnan(target):
+                return f"force control: holding {f:+.1f} N"
+            return f"force control: from {f:+.1f} N to {target:+.1f} N at {FORCE_RATE:g} N/s"
+        self.ctrl.take_over(y, p_l, u0)
+        self.force = False
+        self.sup.force_control(False)
+        self._hold_at(t, y)
+        return f"position control: holding {y * 1e3:+.3f} mm"
+
+    def force_to(self, target: float, t: float) -> str:
+        """In force control: a new setpoint ``target`` [N], ramped at :data:`FORCE_RATE` from the reference's
+        state at ``t`` (NaN: hold where the reference is)."""
+        state = self.reference.eval(t)
+        home = state[0] if math.isnan(target) else target
+        self._force_ramp(t, state, home)
+        return f"force control: to {home:+.1f} N at {FORCE_RATE:g} N/s"
+
+    def _force_ramp(self, t: float, state: tuple[float, ...], target: float) -> None:
+        self.setpoint = target
+        self.ref = stop_reference(t, state, home=target, stop_velocity=FORCE_RATE, acceleration=FORCE_ACCELERATION)
+        self._swap(self.ref, math.inf)
+
     def jog(self, step: float, t: float) -> str:
         """HOLDING: move the setpoint by ``step`` [m] at :data:`STOP_VELOCITY`, from the reference's state now
         (a jog during a jog starts from where that one is), inside ``[safety]``'s position limits."""
+        if self.force:
+            return Refused("jog: the loop is in force control; hild ctl mode position first")
         lim = self.sup.limits
         state = self.reference.eval(t)
         target = self.setpoint + step

@@ -22,7 +22,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
-from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Refused, Reply, Request, decide
+from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Refused, Reply, Request, decide, mode_target
 from hild.daemon.ctlsocket import ControlPlane
 from hild.daemon.hydraulics import Hyd
 from hild.daemon.interlocks import Interlock
@@ -394,6 +394,8 @@ class Operator:
     def _start(self, req: Request) -> str:
         if self.d.supervisor.recovering:
             return Refused(_RECOVERING)
+        if self.motion.force:
+            return Refused("programs run in position control: hild ctl mode position first")
         program = req.argument or self.motion.armed
         refused = self._drifted(program)
         if refused is not None:
@@ -456,6 +458,30 @@ class Operator:
 
     def _status(self, _req: Request) -> str:
         return ""
+
+    def _mode(self, req: Request) -> str:
+        """``mode position|force|force:N`` in HOLDING: the other law takes over from the next cycle, bumpless
+        (:meth:`Motion.switch`); the force law only with a ``[control] force_controller`` and a load cell read."""
+        d, motion = self.d, self.motion
+        to_force, target = mode_target(req.argument)
+        if not motion.controlling:
+            return Refused("mode: the amplifier is still arming, try again")
+        if to_force == motion.force and (not to_force or math.isnan(target)):
+            return Refused(f"already in {'force' if to_force else 'position'} control")
+        m = d.driver.measurement
+        frc, pos, pres = m.force, m.position, m.pressure
+        if to_force:
+            if motion.force_law is None:
+                return Refused("no force law: set [control] force_controller (eso-force or pid-force)")
+            if not (frc.has_sample and frc.age_ns <= d.supervisor.stale_ns and frc.sensor == 0):
+                return Refused("no valid load-cell sample (SENSOR_FORCE): force control needs the load cell")
+            fmax = d.cfg.safety.force_max
+            if not math.isnan(target) and abs(target) > fmax:
+                return Refused(f"force {target:+.1f} N beyond +-{fmax:.1f} N (safety.force_max)")
+        t = motion.t_next(self._now_ns)
+        if to_force and motion.force:  # a new force setpoint: a ramp from where the reference is
+            return motion.force_to(target, t)
+        return motion.switch(to_force, target, t, pos.y, pres.p1 - pres.p2, frc.f, d.supervisor.last_u)
 
     def _hydraulics(self, req: Request) -> str:
         """``hydraulics on|off|low|high``: the power unit's sequence (:mod:`hild.daemon.hydraulics`). Up from off
@@ -541,6 +567,7 @@ class Operator:
             "position": self._status_y,
             "program": self.motion.progress(self._ref_t),
             "hydraulics": d.hydraulics.status(),
+            "control": "force" if self.motion.force else "position",
             "interlock": {"level": d.interlock_level.name, "reason": d.interlocks.reason if d.interlock_level else ""},
             "bus": d.driver.stats.as_dict() if hasattr(d.driver.stats, "as_dict") else {},
             "detectors": d.detectors.status() if d.detectors is not None else [],

@@ -70,6 +70,8 @@ class Fault(IntEnum):
     DETECTOR_HYDRAULICS_OFF = 26  # one with action hydraulics_off: the interlock, and the power unit asked off
     ESTOP = 27  # the e-stop chain open, or not known closed ([interlocks] estop: hild.daemon.interlocks)
     HYDRAULICS = 28  # the power unit failed, went stale, lost pressure or timed out (hild.daemon.hydraulics)
+    FORCE_LIMIT = 29  # the load cell read beyond [safety] force_max (any state, once it has read)
+    FORCE_STALE = 30  # force control without a fresh valid load-cell sample
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,10 @@ class Supervisor:
         self._recover_next = False
         self.pos_lo = self.limits.position_min
         self.pos_hi = self.limits.position_max
+        #: the loop controls the force (:meth:`force_control`): the following error is on the force, in N, and
+        #: a stale load cell trips; the position limits and every other check hold in both modes
+        self.force_mode = False
+        self._fe_bound = self.limits.following_error
 
     def reset_counters(self) -> None:
         self._ready = 0
@@ -175,6 +181,13 @@ class Supervisor:
             self.pos_hi = min(self.pos_hi, max(hi, y + m))
         elif y < lo + m:
             self.pos_lo = max(self.pos_lo, min(lo, y - m))
+
+    def force_control(self, on: bool) -> None:
+        """Supervise force control (``on``) or position control from the next cycle: which quantity the
+        following error is of, and its bound (``force_following_error`` N or ``following_error`` m)."""
+        self.force_mode = on
+        self._fe_bound = self.limits.force_following_error if on else self.limits.following_error
+        self._follow = 0
 
     # -- transitions -------------------------------------------------------------------------------------------
     def _go(self, state: State, now_ns: int, reason: str, fault: Fault = Fault.NONE) -> None:
@@ -354,6 +367,21 @@ class Supervisor:
                 now_ns,
             )
             return False
+        frc = m.force
+        if frc.has_sample:  # a load cell on the bus: its reading is limited in every state
+            f = frc.f_rejected if frc.implausible else frc.f
+            fmax = lim.force_max
+            if not -fmax <= f <= fmax:  # NaN fails too
+                self.trip(Fault.FORCE_LIMIT, f"force {f:+.1f} N beyond +-{fmax:.1f} N (safety.force_max)", now_ns)
+                return False
+        if self.force_mode and not (frc.age_ns <= self.stale_ns and frc.sensor == 0):
+            self.trip(
+                Fault.FORCE_STALE,
+                f"force control without a valid load-cell sample for {frc.age_ns / 1e6:.1f} ms (limit "
+                f"{lim.stale_cycles} cycles = {self.stale_ns / 1e6:.1f} ms; sensor status {frc.sensor})",
+                now_ns,
+            )
+            return False
         if amp_age_ns > self.amp_timeout_ns:
             self.trip(
                 Fault.AMP_STATUS_STALE,
@@ -396,6 +424,11 @@ class Supervisor:
         return True
 
     @property
+    def last_u(self) -> float:
+        """The last command :meth:`shape` let through [V] (0 outside ACTIVE's control)."""
+        return self._u_prev
+
+    @property
     def arming(self) -> bool:
         """True in the first cycles of ACTIVE, while the amplifier is asked to re-arm."""
         return self.state is State.ACTIVE and self.active_cycles <= self.arm_cycles
@@ -407,13 +440,15 @@ class Supervisor:
         if not math.isfinite(u):
             self.trip(Fault.NONFINITE_OUTPUT, f"controller output {u!r}", now_ns)
             return 0.0
-        if abs(y - yd) > lim.following_error:
+        if abs(y - yd) > self._fe_bound:  # y, yd: the controlled quantity (the force in force control)
             self._follow += 1
             if self._follow >= lim.following_error_cycles:
+                e, b = abs(y - yd), self._fe_bound
                 self.trip(
                     Fault.FOLLOWING_ERROR,
-                    f"following error {abs(y - yd) * 1e3:.3f} mm above "
-                    f"{lim.following_error * 1e3:.3f} mm for {self._follow} cycles",
+                    f"force following error {e:.1f} N above {b:.1f} N for {self._follow} cycles"
+                    if self.force_mode
+                    else f"following error {e * 1e3:.3f} mm above {b * 1e3:.3f} mm for {self._follow} cycles",
                     now_ns,
                 )
                 return 0.0

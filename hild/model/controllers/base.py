@@ -104,6 +104,12 @@ class Controller:
         """Forget all state; start at rest at position ``y0`` [m] with load pressure ``p_l0`` [Pa]."""
         raise NotImplementedError
 
+    def take_over(self, y0: Any, p_l0: Any, u0: Any) -> None:
+        """Start controlling from another loop's last command ``u0`` [V] at the measured ``y0``, ``p_l0`` (a
+        switch of control mode): :meth:`reset` there, and a law that can balance its state so that holding
+        ``y0`` gives ``u0`` does so (bumpless in the command). The default only resets."""
+        self.reset(y0, p_l0)
+
     def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
         """One sample: measured position ``y`` [m] and load pressure ``p_l`` [Pa], the reference and its first
         three derivatives; returns the command [V], finite and within +-``u_max``."""

@@ -120,6 +120,22 @@ class EsoBsmc(Controller):
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u
 
+    def take_over(self, y0: Any, p_l0: Any, u0: Any) -> None:
+        """Reset at the measured state, the disturbance estimates balanced so that the model is at rest there
+        with ``u0`` applied (:meth:`balance`): the first step holding ``y0`` returns about ``u0``."""
+        self.reset(y0, p_l0)
+        self.balance(self.ops.clip(u0 + 0.0 * y0, -self.u_max, self.u_max), p_l0)
+
+    def balance(self, u0: Any, p_l0: Any) -> None:
+        """Set d2_hat and d3_hat so that the model is at rest at the present estimates with ``u0`` applied."""
+        law = self.law
+        x3 = self._w1
+        self._z3 = law.c * self._z1 - x3  # y'' = 0 at v = 0
+        g3u = law.g3_for(u0, p_l0) * u0
+        self._w2 = law.a * x3 - g3u  # x3' = 0
+        self._q_prev = g3u
+        self.d2_hat, self.d3_hat = self._z3, self._w2
+
     def skip(self, n: int) -> None:
         # Predictions only, with the inputs held: x3 as last measured, g3(P_L, u) u as last applied.
         e = self.law.e

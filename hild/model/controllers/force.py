@@ -177,17 +177,7 @@ class EsoForceGains(RobustGains):
 
 
 class _Deflection(EsoBsmc):
-    """ESO-BSMC on q = F / k_s, whose reset also balances the disturbance estimates at the measured state."""
-
-    def balance(self, u0: Any, p_l0: Any) -> None:
-        """Set d2_hat and d3_hat so that the model is at rest at the present estimates with ``u0`` applied."""
-        law = self.law
-        x3 = self._w1
-        self._z3 = law.c * self._z1 - x3  # q'' = 0 at q' = 0
-        g3u = law.g3_for(u0, p_l0) * u0
-        self._w2 = law.a * x3 - g3u  # x3' = 0
-        self._q_prev = g3u
-        self.d2_hat, self.d3_hat = self._z3, self._w2
+    """ESO-BSMC on q = F / k_s (its :meth:`~EsoBsmc.balance` sets the disturbance estimates at the reset)."""
 
 
 class EsoForce(ForceController):

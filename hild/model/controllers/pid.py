@@ -86,6 +86,11 @@ class PID(Controller):
         self.d_term = d_term
         return u
 
+    def take_over(self, y0: Any, p_l0: Any, u0: Any) -> None:
+        """Reset at ``y0`` with the integrator holding ``u0``: zero error gives the last command again."""
+        self.reset(y0, p_l0)
+        self._integral = self._u = self.i_term = self.ops.clip(u0 + 0.0 * y0, -self.u_max, self.u_max)
+
     def skip(self, n: int) -> None:
         # The next derivative spans n + 1 periods of motion.
         self._periods += n
