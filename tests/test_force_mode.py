@@ -237,3 +237,25 @@ def test_without_a_detector_the_force_following_error_catches_a_failed_specimen(
     overshoot = float(np.nanmax(y[script.failed_at :]) - y[script.failed_at])
     assert tripped - script.failed_at <= run.cfg.safety.following_error_cycles + 10
     _note("failure-no-detector", cycles_to_action=tripped - script.failed_at, overshoot_mm=overshoot * 1e3)
+
+
+@pytest.mark.parametrize("trajectory", ["sine1hz", "sine10hz"])
+def test_the_config_force_reference_through_the_daemon_eso_at_least_5x_below_pid(trajectory: str) -> None:
+    """``[reference] mode = "force"``: the daemon enters the force sine from the measured force with the force law
+    (the way ``hild sim`` runs it, lock-step with the emulator over the virtual bus); the ESO force law's mean
+    |error| on the true specimen force is at least 5x below the PID's (benchmarks/force_daemon.py: 3 seeds)."""
+    from benchmarks.force_daemon import force_run
+
+    eso = force_run("eso-force", trajectory, seed=1, seconds=4.0)
+    pid = force_run("pid-force", trajectory, seed=1, seconds=4.0)
+    assert pid["mu_true"] >= 5.0 * eso["mu_true"], (pid, eso)
+
+
+def test_a_force_reference_needs_a_force_law_and_a_force_trajectory() -> None:
+    from hild.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"reference.mode = 'force' needs a force law: set control.force_controller"):
+        force_rig(reference={"mode": "force", "trajectory": "sine1hz", "scenario": "specimen"},
+                  control={"force_controller": ""})  # fmt: skip
+    with pytest.raises(ConfigError, match=r"reference.trajectory = 'sine' with reference.mode = 'force': not a force"):
+        force_rig(reference={"mode": "force", "trajectory": "sine", "scenario": "specimen"})

@@ -180,6 +180,10 @@ class ReferenceConfig(Section):
         "virtual bus has it on unless its config says otherwise)",
     )  # fmt: skip
     offset: float = Field(0.0, ge=-0.5, le=0.5, description="added to the trajectory", json_schema_extra=unit("m"))
+    mode: Literal["position", "force"] = Field(
+        "position", description="what the trajectory is: a position (the scenario's [trajectories]), or a force "
+        "([force_trajectories], run by [control] force_controller on the load cell)",
+    )  # fmt: skip
 
 
 class SafetyConfig(Section):
@@ -746,7 +750,18 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         traj = load_scenario(r.scenario)
     except ConfigError as err:
         problems_.append(f"reference.scenario = {r.scenario!r}: {err}")
-    if traj is not None:
+    if traj is not None and r.mode == "force":
+        if r.trajectory not in traj.force_trajectories:
+            have = ", ".join(traj.force_trajectories) or "none"
+            problems_.append(
+                f"reference.trajectory = {r.trajectory!r} with reference.mode = 'force': not a force trajectory of "
+                f"scenario {traj.name!r} (defined: {have})"
+            )
+        if not f.control.force_controller:
+            problems_.append("reference.mode = 'force' needs a force law: set control.force_controller")
+        if r.offset != 0.0:
+            problems_.append(f"reference.offset = {r.offset!r} m with reference.mode = 'force': a force has none")
+    elif traj is not None:
         if r.trajectory not in traj.trajectories:
             problems_.append(
                 f"reference.trajectory = {r.trajectory!r}: not defined in scenario {traj.name!r} "

@@ -152,7 +152,9 @@ class Daemon:
         # Samples the plant cannot produce are rejected in the driver (held, counted; the supervisor trips a streak).
         driver.set_plausibility(*cfg.plausibility(), self.period_s)
         named = cfg.trajectories.trajectory_named
-        if reference is None:  # the config's: its trajectory about [reference] offset
+        if reference is None and cfg.reference.mode == "force":  # the config's force reference [N]
+            reference = cfg.trajectories.force_trajectory_named(cfg.reference.trajectory)
+        elif reference is None:  # the config's: its trajectory about [reference] offset
             reference = named(cfg.reference.trajectory)
             if cfg.reference.offset != 0.0:
                 reference = Offset(reference, cfg.reference.offset)
@@ -174,6 +176,7 @@ class Daemon:
         self.motion = Motion(
             controller, self.supervisor, self.config_reference, period_ns=self.period_ns, soft=soft, force_law=force_law
         )
+        self.motion.load_cell = driver.measurement.force
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         self.motion.armed = armed

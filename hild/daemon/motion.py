@@ -38,7 +38,7 @@ from typing import Any
 
 from hild.daemon.commands import OpState, Refused
 from hild.daemon.hydraulics import Hydraulics
-from hild.daemon.operation import ACCELERATION, STOP_VELOCITY, ProgramRun
+from hild.daemon.operation import ACCELERATION, FORCE_ACCELERATION, FORCE_RATE, STOP_VELOCITY, ProgramRun
 from hild.daemon.supervisor import State, Supervisor
 from hild.model import controllers
 from hild.model.reference import ProgramReference, stop_reference
@@ -48,9 +48,6 @@ from hild.model.trajectories import SoftStart, Trajectory
 REARM_CYCLES = 2
 #: How often the loop looks again whether a held or resumed program has ended [s].
 RECHECK_S = 0.01
-#: A force setpoint's ramp: rate [N/s] and its acceleration [N/s^2] (``mode force N``).
-FORCE_RATE = 1000.0
-FORCE_ACCELERATION = 5000.0
 
 
 class Phase(Enum):
@@ -81,6 +78,7 @@ class Motion:
         self.ctrl = controller
         self.force_law = force_law  # the law ``mode force`` switches to (None: no force control)
         self.force = False  # the loop controls the force: the reference is in N (:meth:`switch`)
+        self.load_cell: Any = None  # the driver's force sample (``.f``), read when a force reference is entered
         self.sup = supervisor
         self.period_ns = period_ns
         self.soft_start = soft
@@ -145,6 +143,14 @@ class Motion:
         self.ctrl.reset(y, p_l)
         if self.phase is Phase.HOLDING:  # hold where the actuator is: no move, no soft start
             self._hold_at(0.0, y)
+        elif self.program is not None and self.program.mode == "force":  # a force reference: the force law
+            assert self.force_law is not None and self.load_cell is not None
+            f = self.load_cell.f
+            self.force_law.reset(y, p_l, f, 0.0)
+            y = f  # entered (and its soft start blended) from the measured force
+            self.force = True
+            self.sup.force_control(True)
+            self._swap(SoftStart(self.base, y, self.soft_start) if self.soft_start > 0 else self.base, self.entered())
         else:
             self._swap(SoftStart(self.base, y, self.soft_start) if self.soft_start > 0 else self.base, self.entered())
         self.entry_y = y

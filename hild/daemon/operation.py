@@ -32,6 +32,8 @@ class ProgramRun:
     file: bytes = field(default=b"", repr=False)
     #: the drive files it plays, as (real path, sha256 of the bytes checked): the run record copies and hashes them
     drives: tuple[tuple[str, str], ...] = ()
+    #: what its reference is: a position [m], or a force [N] (the config's force reference, ``[reference] mode``)
+    mode: str = "position"
 
     @property
     def duration(self) -> float:
@@ -46,8 +48,17 @@ class ProgramRun:
         return self.reference.eval(0.0)[0]
 
 
-def config_program(ref: Trajectory, home: float = 0.0) -> ProgramRun:
-    """The config's ``[reference]`` trajectory as a program that runs until stopped, with home at ``home``."""
+#: A force reference's way home (to 0 N) after a stop: its rate [N/s] and acceleration [N/s^2].
+FORCE_RATE = 1000.0
+FORCE_ACCELERATION = 5000.0
+
+
+def config_program(ref: Trajectory, home: float = 0.0, mode: str = "position") -> ProgramRun:
+    """The config's ``[reference]`` trajectory as a program that runs until stopped, with home at ``home`` (a
+    force reference: 0 N, reached at :data:`FORCE_RATE`)."""
     name = getattr(ref, "name", "reference")
-    prog = follow(ref, name=name, home=home, stop_velocity=STOP_VELOCITY, acceleration=ACCELERATION)
-    return ProgramRun(name, prog, source="config")
+    if mode == "force":
+        prog = follow(ref, name=name, home=0.0, stop_velocity=FORCE_RATE, acceleration=FORCE_ACCELERATION)
+    else:
+        prog = follow(ref, name=name, home=home, stop_velocity=STOP_VELOCITY, acceleration=ACCELERATION)
+    return ProgramRun(name, prog, source="config", mode=mode)

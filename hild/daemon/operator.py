@@ -331,7 +331,8 @@ class Operator:
     def default_program(self) -> ProgramRun:
         """What ``start`` without a program (and autostart) runs: the config's reference, until stopped; its home
         is the reference's offset."""
-        return config_program(self.d.config_reference, home=self.d.cfg.reference.offset)
+        r = self.d.cfg.reference
+        return config_program(self.d.config_reference, home=r.offset, mode=r.mode)
 
     def event(self, kind: str, reason: str, **fields: Any) -> None:
         """One event to telemetry and to every listener (rare path)."""
@@ -396,6 +397,9 @@ class Operator:
             return Refused(_RECOVERING)
         if self.motion.force:
             return Refused("programs run in position control: hild ctl mode position first")
+        force_ref = req.argument is None and self.motion.armed is None and self.d.cfg.reference.mode == "force"
+        if force_ref and self.op_state() is OpState.HOLDING:
+            return Refused("the config's force reference starts from READY (enters force control as it starts)")
         program = req.argument or self.motion.armed
         refused = self._drifted(program)
         if refused is not None:
@@ -410,8 +414,8 @@ class Operator:
         or the config's own reference without a soft start (``[reference] soft_start = 0``) when the actuator
         is not where that reference begins. With a soft start the config's reference is entered from wherever
         the actuator is; a reference with no position to begin at (an open-loop excitation's) is not checked."""
-        if program is None and self.motion.soft_start > 0.0:
-            return None
+        if program is None and (self.motion.soft_start > 0.0 or self.d.cfg.reference.mode == "force"):
+            return None  # a force reference rises from rest by itself, from the measured force
         y = self.d.driver.measurement.position.y
         y0 = self.d.config_reference.eval(0.0)[0] if program is None else program.checked_from
         moved = abs(y - y0)
