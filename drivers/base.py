@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from types import TracebackType
 
 from drivers.busload import BusLoad
@@ -152,6 +153,20 @@ class IODriver(ABC):
             raise DriverOperationError(f"plausibility min_interval_s = {min_interval_s!r}: expected (0, 1] s")
         for rate in self._rates:
             rate.bound(bounds, max(1, round(min_interval_s * 1e9)))
+
+    def calibrate(self, name: str, field: str, scale: float, offset: float) -> None:
+        """Apply ``value = scale * decoded + offset`` to field ``field`` of input ``name`` from the next frame on
+        (a transducer's calibration); a driver that decodes no frames itself raises
+        :class:`~drivers.errors.DriverOperationError`."""
+        raise DriverOperationError(f"{type(self).__name__} applies no calibration ({name}.{field})")
+
+    def _recalibrated(self, sample: Sample, field: str, to_new: Callable[[float], float]) -> None:
+        """A calibration of ``sample``'s ``field`` changed: its current value and its plausibility reference
+        (and a pending rejected level) are mapped onto the new one, so the change is not a step of the signal."""
+        setattr(sample, field, to_new(getattr(sample, field)))
+        for rate in self._rates:
+            if rate.sample is sample:
+                rate.recalibrated(field, to_new)
 
     @property
     def is_open(self) -> bool:
@@ -355,6 +370,13 @@ class _Rate:
             s.sample_ns = self.ref_ns
         else:
             s.sample_ns, s.has_sample = 0, False
+
+    def recalibrated(self, field: str, to_new: Callable[[float], float]) -> None:
+        """The engineering value of ``field`` changed its calibration: the references follow (no step)."""
+        for name, _, _, i in self.fields:
+            if name == field:
+                self.ref[i] = to_new(self.ref[i])
+                self.rej[i] = to_new(self.rej[i])
 
     def _accept(self, values: list[float], t: int) -> None:
         self.ref[:], self.ref_ns, self.seen, self.pending = values, t, True, False

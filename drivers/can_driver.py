@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -51,15 +52,18 @@ _NO_LEVEL = object()
 
 class _Rx:
     """Receive side of one input: its E2E checks (``rx.lost`` counts the frames inferred lost), the decoded
-    values of its last good frame, the sample they go to and how: ``(field, index in values)``."""
+    values of its last good frame, the sample they go to and how: ``(field, index in values)`` as decoded, and
+    ``[field, index, scale, offset]`` for a calibrated field (:meth:`CanDriver.calibrate`: one multiply-add;
+    the list is changed in place, so a new zero allocates nothing on the read)."""
 
-    __slots__ = ("fields", "rx", "sample", "values")
+    __slots__ = ("cal", "fields", "rx", "sample", "values")
 
     def __init__(self, codec: MessageCodec, max_lost: int | None, sample: Sample) -> None:
         self.rx = E2EReceiver(codec, max_lost)
         self.values = self.rx.values
         self.sample = sample
         self.fields = tuple((s.field, i) for i, s in enumerate(sample.spec.signals))
+        self.cal: tuple[list[Any], ...] = ()
 
 
 class CanDriver(IODriver):
@@ -146,6 +150,39 @@ class CanDriver(IODriver):
     def receive_ids(self) -> tuple[int, ...]:
         """The IDs this node receives (the kernel filter on SocketCAN)."""
         return tuple(sorted(self._inputs))
+
+    def calibrate(self, name: str, field: str, scale: float, offset: float) -> None:
+        """Apply ``value = scale * decoded + offset`` to the field ``field`` of input ``name`` (``"force"``,
+        ``"f"``) from the next frame on; its current value and plausibility reference are mapped onto the new
+        calibration (a new zero is not a step that the rate check rejects). Not for the sensor's status field.
+        :class:`~drivers.errors.DriverConfigError` naming the input, the field and the value otherwise."""
+        where = f"calibration of {name}.{field}"
+        if scale.__class__ is bool or not (isinstance(scale, float | int) and math.isfinite(scale) and scale != 0.0):
+            raise DriverConfigError(f"{where}: scale = {scale!r}: expected a finite number, not 0")
+        if offset.__class__ is bool or not (isinstance(offset, float | int) and math.isfinite(offset)):
+            raise DriverConfigError(f"{where}: offset = {offset!r}: expected a finite number")
+        inp = next((r for r in self._inputs.values() if r.sample.spec.name == name), None)
+        sig = None if inp is None else next((s for s in inp.sample.spec.signals if s.field == field), None)
+        if inp is None or sig is None or field == "sensor" or sig.rate is None:
+            raise DriverConfigError(f"{where}: no such measured value (a rate-checked field of an input)")
+        entry = next((c for c in inp.cal if c[0] == field), None)
+        if entry is None:
+            index = next(i for f, i in inp.fields if f == field)
+            entry = [field, index, 1.0, 0.0]
+            inp.fields = tuple(f for f in inp.fields if f[0] != field)
+            inp.cal = (*inp.cal, entry)
+        a0, b0, a1, b1 = entry[2], entry[3], float(scale), float(offset)
+        entry[2], entry[3] = a1, b1
+        self._recalibrated(inp.sample, field, lambda v: (v - b0) / a0 * a1 + b1)
+
+    def calibration(self, name: str, field: str) -> tuple[float, float]:
+        """``(scale, offset)`` applied to ``name.field`` (``(1.0, 0.0)``: as decoded)."""
+        for inp in self._inputs.values():
+            if inp.sample.spec.name == name:
+                for c in inp.cal:
+                    if c[0] == field:
+                        return c[2], c[3]
+        return 1.0, 0.0
 
     # -- lifecycle ---------------------------------------------------------------------------------------
 
@@ -238,6 +275,8 @@ class CanDriver(IODriver):
                     values = inp.values
                     for field, i in inp.fields:
                         setattr(sample, field, values[i])
+                    for field, i, scale, offset in inp.cal:  # calibrated fields: () for the others
+                        setattr(sample, field, values[i] * scale + offset)
                 lag = rx_now - msg.timestamp
                 if lag <= floor:
                     stamp = now_ns
