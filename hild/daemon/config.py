@@ -33,6 +33,7 @@ import hashlib
 import os
 import re
 from dataclasses import dataclass, field
+from datetime import date, datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
@@ -458,6 +459,99 @@ class InterlocksConfig(Section):
     )  # fmt: skip
 
 
+#: ``[calibration.<channel>]``: the measured values a transducer calibration applies to, as (input, field) of
+#: the driver's input table (:data:`drivers.signals.INPUTS`), and the largest full scale of each [its unit].
+CALIBRATED = {
+    "position": ("position", "y"), "p1": ("pressure", "p1"), "p2": ("pressure", "p2"), "force": ("force", "f"),
+}  # fmt: skip
+FULL_SCALE_MAX = {"position": (1.0, "m"), "p1": (100e6, "Pa"), "p2": (100e6, "Pa"), "force": (10e6, "N")}
+PAST_DUE_ACTIONS = ("refuse", "warn")
+_SERIAL = re.compile(r"[A-Za-z0-9][A-Za-z0-9 ._/-]{0,63}")
+
+
+class ChannelCalibration(Section):
+    """One ``[calibration.<channel>]`` table: a transducer's certificate. The driver applies
+    ``value = scale * decoded + offset (+ the run's zero)`` to the decoded engineering value."""
+
+    serial: str = Field(
+        max_length=MAX_NAME_CHARS, description="the transducer's serial number: 1..64 of A-Z a-z 0-9 space . _ / -"
+    )
+    calibrated: date = Field(description="the calibration's date (a TOML date, unquoted: 2026-06-30)")
+    due: date = Field(description="when the next calibration is due (a TOML date, after calibrated)")
+    full_scale: float = Field(
+        gt=0.0, le=1e9, description="the transducer's range, +-full_scale (the zero's limit is a fraction of it)",
+        json_schema_extra=unit("m, Pa or N"),
+    )  # fmt: skip
+    scale: float = Field(
+        1.0, ge=0.5, le=2.0, description="sensitivity correction of the decoded value (the certificate's factor; "
+        "beyond 0.5..2 it is the wrong transducer or DBC, not a calibration)",
+    )  # fmt: skip
+    offset: float = Field(0.0, ge=-1e9, le=1e9, description="added after the scale, at most full_scale in magnitude",
+                          json_schema_extra=unit("m, Pa or N"))  # fmt: skip
+
+    @field_validator("serial")
+    @classmethod
+    def _a_serial(cls, value: str) -> str:
+        if _SERIAL.fullmatch(value) is None:
+            raise ValueError("a serial is 1..64 of A-Z a-z 0-9 space . _ / - (starting with a letter or digit)")
+        return value
+
+    @field_validator("calibrated", "due", mode="before")
+    @classmethod
+    def _a_date(cls, value: Any) -> Any:
+        if isinstance(value, datetime):  # a TOML date-time is a date too in Python: a certificate gives a day
+            raise ValueError("a date, not a date and time: write the day alone (2026-06-30)")
+        if isinstance(value, str):
+            raise ValueError("a TOML date is written unquoted (due = 2027-06-30), not as a string")
+        return value
+
+
+class CalibrationConfig(Section):
+    """``[calibration]``: the transducers' calibrations (one table per channel, :data:`CALIBRATED`), what a start
+    does when one is past due, and the auto-zero (``hild ctl zero force``; docs/commissioning.md)."""
+
+    past_due: Literal[PAST_DUE_ACTIONS] = Field(  # type: ignore[valid-type]  # the tuple is the one list
+        "refuse", description="a start (hild ctl start, autostart) with a calibration past its due date: refuse "
+        "(said, naming the channel, serial and date) or warn (an event and a WARNING, the start goes on)",
+    )  # fmt: skip
+    zero_window: float = Field(
+        0.1, ge=0.01, le=2.0, description="the zero averages the reading over this window (its reply waits for it)",
+        json_schema_extra=unit("s"),
+    )  # fmt: skip
+    zero_limit: float = Field(
+        0.05, gt=0.0, le=0.2, description="the largest zero (the offset it leaves) as a fraction of full_scale; "
+        "a larger reading is a loaded specimen or a damaged transducer: refused",
+    )  # fmt: skip
+    position: ChannelCalibration | None = Field(None, description="the position transducer (m)")
+    p1: ChannelCalibration | None = Field(None, description="chamber 1's pressure transducer (Pa)")
+    p2: ChannelCalibration | None = Field(None, description="chamber 2's pressure transducer (Pa)")
+    force: ChannelCalibration | None = Field(None, description="the load cell (N)")
+
+    @model_validator(mode="after")
+    def _coherent(self) -> Self:
+        lines = []
+        for name, cal in self.channels().items():
+            bound, u, where = *FULL_SCALE_MAX[name], f"calibration.{name}"
+            if cal.full_scale > bound:
+                lines.append(
+                    f"{where}.full_scale = {cal.full_scale!r} {u}: above {bound:g} {u}, the largest {name} transducer "
+                    "a rig of this kind carries"
+                )
+            if cal.due <= cal.calibrated:
+                lines.append(f"{where}.due = {cal.due}: must be after {where}.calibrated = {cal.calibrated}")
+            if abs(cal.offset) > cal.full_scale:
+                lines.append(
+                    f"{where}.offset = {cal.offset!r} {u}: beyond +-{where}.full_scale = {cal.full_scale!r} {u}"
+                )
+        if lines:
+            raise ValueError("\n  ".join(lines))
+        return self
+
+    def channels(self) -> dict[str, ChannelCalibration]:
+        """The calibrated channels, by name."""
+        return {k: c for k in CALIBRATED if (c := getattr(self, k)) is not None}
+
+
 class ConfigFile(Section):
     """A daemon config file, every section optional."""
 
@@ -473,6 +567,7 @@ class ConfigFile(Section):
     sim: SimConfig = SimConfig()
     hydraulics: HydraulicsConfig = HydraulicsConfig()
     interlocks: InterlocksConfig = InterlocksConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
     detectors: list[DetectorConfig] = Field(
         default_factory=list, max_length=MAX_DETECTORS,
         description="a [[detectors]] table (name, signal, lower/upper, action, latched, persistence, hysteresis)",
@@ -525,6 +620,7 @@ class DaemonConfig:
     detectors: tuple[DetectorConfig, ...] = ()  # [[detectors]], checked against [safety] and the model
     hydraulics: HydraulicsConfig = field(default_factory=HydraulicsConfig)
     interlocks: InterlocksConfig = field(default_factory=InterlocksConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
     def plausibility(self) -> tuple[float, float]:
         """Bounds of a sample's change, from the nominal model (``control.model``) times
@@ -782,6 +878,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
         detectors=tuple(f.detectors),
         hydraulics=f.hydraulics,
         interlocks=f.interlocks,
+        calibration=f.calibration,
     )
 
 
@@ -829,6 +926,8 @@ def _doc() -> str:
             continue
         assert isinstance(section, type)
         tables.append(field_table(section, f"[{name}]"))
+        if name == "calibration":
+            tables.append(field_table(ChannelCalibration, "[calibration.<position|p1|p2|force>]"))
     return "\n\n".join(tables)
 
 
