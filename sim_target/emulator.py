@@ -118,6 +118,7 @@ class Emulator:
             force_sig = self._force_tx.codec.layout.signals[0]
             self._force_lo, self._force_hi = force_sig.minimum, force_sig.maximum
         self._sigma_force = scenario.noise.force
+        self._force_offset = scenario.noise.force_offset
         self._gauss_force = random.Random(f"{self.seed}/force").gauss
         hpu_spec, io_spec = spec.hpu, spec.rig_io
         #: The power unit (None without ``[emulator.hpu]``: the plant's supply is its P_s always).
@@ -349,7 +350,7 @@ class Emulator:
         self.outbox.out(tx, data, flags, t + self._latency_ns, faults, self._node.t_ns)
 
     def _force(self, tx: MessageTx, t: int) -> None:
-        f = self._node.plant.specimen_force()
+        f = self._node.plant.specimen_force() + self._force_offset
         if self._sigma_force:
             f += self._gauss_force(0.0, self._sigma_force)
         status = 0

@@ -36,7 +36,8 @@ def _write(tmp_path: Path, text: str) -> Path:
 
 def test_unknown_key_is_named(tmp_path: Path) -> None:
     f = _write(tmp_path, '[scenario]\nname = "x"\n[noise]\npostion = 1e-5\n')
-    with pytest.raises(ScenarioError, match=r"unknown key 'noise.postion'.*known keys here: force, input, position"):
+    known = "force, force_offset, input, position"
+    with pytest.raises(ScenarioError, match=rf"unknown key 'noise.postion'.*known keys here: {known}"):
         load_scenario(str(f))
 
 

@@ -13,7 +13,8 @@ File layout (all SI; every section optional except ``[scenario]``)::
                     table of the file scenario.nominal_file names, e.g. a model ``hild identify`` wrote; a
                     relative path is relative to the scenario file); scale = {B = 1.1}
     [truth]         the plant: values override the nominal model; scale = {...} multiplies
-    [noise]         position [m rms], input [V rms], pressure [Pa rms per chamber], force [N rms, load cell]
+    [noise]         position [m rms], input [V rms], pressure [Pa rms per chamber], force [N rms, load cell],
+                    force_offset [N, the load cell's zero offset]
     [specimen]      a specimen between the rod and a reaction frame (hild.model.specimen): k [N/m], c [N s/m],
                     y0 [m], softening, x_ref [m], damage, damage_cycles, hysteresis [m], failure_force [N],
                     failure_cycles, residual; without it, no specimen (the plant as before, to the last bit)
@@ -105,6 +106,8 @@ class Noise(Section):
     input: float = _f(0.0, "", "V rms", ge=0.0, le=5.0)
     pressure: float = _f(0.0, "each chamber", "Pa rms", ge=0.0, le=5e6)
     force: float = _f(0.0, "load cell (read only with a [specimen])", "N rms", ge=0.0, le=1e4)
+    force_offset: float = _f(0.0, "load cell's zero offset (bridge imbalance): what `hild ctl zero force` removes",
+                             "N", ge=-1e6, le=1e6)  # fmt: skip
 
 
 class SpecimenSection(Section):
