@@ -58,6 +58,7 @@ def run_sim(
     mailbox: Mailbox | None = None,
     stop_when_done: bool = False,
     armed: Any = None,
+    today: Callable[[], Any] | None = None,
 ) -> SimRun:
     """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus.
 
@@ -85,6 +86,7 @@ def run_sim(
         install_signals=False,
         mailbox=mailbox,
         stop_when_done=stop_when_done,
+        today=today,
     )
     if armed is not None:  # the program autostart runs (hild sim --program)
         daemon.motion.armed = armed

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
+from datetime import date
 
 import numpy as np
 
@@ -141,12 +142,26 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         Step(OpState.READY, [Command.STATUS]),
     ]
     run_c, _ = _run(c, hydraulics={"mode": "manual"})
-    cells = set(_check(a) + _check(b) + _check(c))
+    zero = {Command.ZERO: "force"}
+    d = [  # a load cell with its calibration: zero where the table takes it (its answer comes after its window)
+        Step(OpState.INIT, [Command.STATUS], settle=1),
+        Step(OpState.READY, [Command.ZERO], arguments=zero, settle=50),
+        Step(OpState.READY, [Command.HYDRAULICS], arguments=on, settle=200),
+        Step(OpState.HOLDING, [Command.ZERO], arguments=zero, settle=50),
+        Step(OpState.HOLDING, [Command.HYDRAULICS], arguments=off, settle=200),
+        Step(OpState.READY, [Command.STATUS]),
+    ]
+    force = {"serial": "LC-1", "calibrated": date(2026, 1, 1), "due": date(9999, 1, 1), "full_scale": 1e5}
+    run_d, _ = _run(
+        d, hydraulics={"mode": "manual"}, calibration={"force": force}, sim={"scenario": "specimen"},
+        control={"model": "specimen"},
+    )  # fmt: skip
+    cells = set(_check(a) + _check(b) + _check(c) + _check(d))
     covered = {(c, s) for c, s, _ in cells}
     missing = {(c.value, s.value) for c in Command for s in OpState} - covered
     # STOPPED: the daemon is exiting; its cell is answered on the way out (test below)
     assert missing == {(c.value, "STOPPED") for c in Command}, missing
-    for run in (run_a, run_b, run_c):
+    for run in (run_a, run_b, run_c, run_d):
         assert run.commands[-1] == (0.0, 0, 0)  # the last command is null, enable off
     # abort latches OPERATOR_ABORT, a reset never leads into motion
     faults = [e for e in run_b.report.events if e["to"] == "FAULT"]

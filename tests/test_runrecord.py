@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from datetime import date
 from pathlib import Path
 
 import pytest
@@ -45,7 +46,10 @@ type = "home"
 def _run(tmp_path: Path, runs: Path) -> tuple[object, Path]:
     prog_file = tmp_path / "short.toml"
     prog_file.write_text(SHORT)
-    cfg = sim_config(loop={"duration": 0.0}, rig={"programs_dir": str(tmp_path)})
+    lvdt = {"serial": "LVDT 7", "calibrated": date(2026, 6, 1), "due": date(9999, 1, 1), "full_scale": 0.1}
+    cfg = sim_config(
+        loop={"duration": 0.0}, rig={"programs_dir": str(tmp_path)}, calibration={"position": {**lvdt, "scale": 1.001}}
+    )
     clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
     program = checked_program(cfg, str(prog_file))
     sim = simulate_in_loop(
@@ -65,6 +69,10 @@ def test_a_program_run_leaves_parquet_identify_reads_the_program_and_its_digests
         [f"{stem}.json", f"{stem}.parquet", f"{stem}.rows.parquet", f"{stem}.toml"]
     )
     assert doc["outcome"] == "done" and doc["rows_lost"] == 0 and doc["program"] == "short step"
+    assert doc["calibrations"] == [
+        {"channel": "position", "serial": "LVDT 7", "calibrated": "2026-06-01", "due": "9999-01-01", "full_scale": 0.1,
+         "unit": "m", "scale": 1.001, "offset": 0.0, "zero": 0.0, "zeroed_utc": ""}
+    ]  # fmt: skip
     assert doc["program_sha256"] == hashlib.sha256(prog_file.read_bytes()).hexdigest()
     assert (runs / f"{stem}.toml").read_bytes() == prog_file.read_bytes()
     assert doc["config_sha256"] == hashlib.sha256(Path(doc["config"]).read_bytes()).hexdigest()

@@ -8,7 +8,9 @@ fault, a stop). For each, in ``[rig] runs_dir`` (``hild sim --runs DIR``)::
     <rig>-<program>-<UTC start>.rows.parquet                    every telemetry row of the run (all columns)
     <rig>-<program>-<UTC start>.toml                            the program file as it was checked (if from a file)
     <rig>-<program>-<UTC start>.drive<k>.csv                    each drive file it plays, if unchanged since checked
-    <rig>-<program>-<UTC start>.json                            config and program sha256, start/end cycle, outcome
+    <rig>-<program>-<UTC start>.json                            config and program sha256, start/end cycle, outcome,
+                                                                the calibrations it ran with (serial, dates, scale,
+                                                                offset, the run's zero)
 
 The loop only tells :class:`RunRecorder` when a run opens and closes (one tuple on a queue, on its rare path).
 The recorder's thread copies the run's rows out of the telemetry ring while the run goes on (every
@@ -30,6 +32,7 @@ import re
 import stat
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -75,8 +78,11 @@ def run_name(rig: str, program: str, start_unix_s: float) -> str:
 
 
 class _OpenRun:
-    def __init__(self, program: ProgramRun, cycle: int, unix_s: float) -> None:
+    def __init__(
+        self, program: ProgramRun, cycle: int, unix_s: float, calibrations: tuple[dict[str, Any], ...] = ()
+    ) -> None:
         self.program = program
+        self.calibrations = calibrations
         self.start_cycle = cycle
         self.unix_s = unix_s
         self.next_seq = cycle  # ring sequence = cycle (one row per cycle from cycle 0)
@@ -86,10 +92,19 @@ class _OpenRun:
 
 class RunRecorder:
     """Records the program runs of one daemon into ``directory`` on a thread of its own (:meth:`close` ends it
-    after writing what is still open or pending). ``opened``/``closed`` are the loop's calls."""
+    after writing what is still open or pending). ``opened``/``closed`` are the loop's calls. ``calibrations``
+    gives the transducers' calibrations in force (:attr:`hild.daemon.transducers.Transducers.record`: an object
+    replaced whole when a zero changes, so the reference taken at a run's start is what it ran with)."""
 
-    def __init__(self, cfg: DaemonConfig, ring: TelemetryRing, directory: Path) -> None:
+    def __init__(
+        self,
+        cfg: DaemonConfig,
+        ring: TelemetryRing,
+        directory: Path,
+        calibrations: Callable[[], tuple[dict[str, Any], ...]] = tuple,
+    ) -> None:
         self.cfg = cfg
+        self._calibrations = calibrations
         self.ring = ring
         self.directory = Path(directory)
         self.written: list[Path] = []
@@ -101,7 +116,7 @@ class RunRecorder:
 
     # -- the loop's side (rare path: one tuple on a queue) --------------------------------------------------
     def opened(self, program: ProgramRun, cycle: int) -> None:
-        self._q.put(("open", program, cycle, time.time()))
+        self._q.put(("open", program, cycle, time.time(), self._calibrations()))
 
     def closed(self, cycle: int, outcome: str, reason: str) -> None:
         self._q.put(("close", cycle, outcome, reason, time.time()))
@@ -130,7 +145,7 @@ class RunRecorder:
             if msg[0] == "open":
                 if run is not None:  # cannot happen (a start needs READY), but never lose the first
                     self._finish(run, msg[2] - 1, "unfinished", "another program started", msg[3])
-                run = _OpenRun(msg[1], msg[2], msg[3])
+                run = _OpenRun(*msg[1:])
             elif run is not None:
                 self._finish(run, *msg[1:])
                 run = None
@@ -219,6 +234,7 @@ class RunRecorder:
             "outcome": outcome,
             "reason": reason,
             "files": [f.name for f in files],
+            "calibrations": [dict(c) for c in run.calibrations],
         }
         _atomic(base.with_suffix(".json"), lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
         self.written.append(base.with_suffix(".json"))

@@ -191,7 +191,7 @@ def open_daemon(
             armed=program,
         )
         if runs_path is not None:
-            recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path)
+            recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path, lambda: daemon.transducers.record)
             records.callback(recorder.close)
         plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
         if plane is not None:

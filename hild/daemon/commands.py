@@ -22,6 +22,7 @@ from the setpoint and its end, or a stop, comes back to HOLDING, not READY, unti
     status     A         A         A         A         A         A         A         A
     jog        not-rdy   no-hold   A         running   held      stopping  latched   exiting
     hydraulics not-rdy   A         A         running   held      stopping  A         exiting
+    zero       not-rdy   A         A         running   held      stopping  latched   exiting
 
 While a limit detector is tripped (``[[detectors]]``, :func:`decide`'s ``standing`` and ``tripped``), ``start``
 and ``resume`` are refused where the table takes them if the detector's action is ``hold`` or more severe
@@ -53,6 +54,7 @@ class Command(StrEnum):
     STATUS = "status"
     JOG = "jog"
     HYDRAULICS = "hydraulics"
+    ZERO = "zero"
 
 
 class OpState(StrEnum):
@@ -134,6 +136,21 @@ def _level(value: Any) -> str:
     return value
 
 
+#: The channels ``zero`` takes: the load cell alone. A zero of the position would move the actuator (the loop
+#: closes on it, and the limits are in its frame); the pressures' offsets are their calibrations'.
+ZERO_CHANNELS = ("force",)
+
+
+def _channel(value: Any) -> str:
+    if not isinstance(value, str) or value not in ZERO_CHANNELS:
+        shown = repr(value)[:40]
+        raise ValueError(
+            f"channel = {shown}: expected {' or '.join(ZERO_CHANNELS)} (position and pressures are not zeroed: "
+            "their offsets are their calibrations')"
+        )
+    return value
+
+
 @dataclass(frozen=True)
 class Argument:
     """What a command takes besides its name: the request's ``key``, ``check`` (its type and size, on the
@@ -150,6 +167,7 @@ class Argument:
 PROGRAM = Argument("program", _program, _program_of_cli, checked=True)
 STEP = Argument("step", _jog, _jog_of_cli)
 LEVEL = Argument("level", _level, _level)
+CHANNEL = Argument("channel", _channel, _channel)
 
 
 @dataclass(frozen=True)
@@ -188,6 +206,10 @@ SPECS: dict[Command, Spec] = {
     Command.HYDRAULICS: Spec(
         "not-rdy A A running held stopping A exiting", "hydraulic power on, off, low or high", LEVEL, True
     ),
+    Command.ZERO: Spec(
+        "not-rdy A A running held stopping latched exiting", "zero a channel (force: the unloaded load cell)",
+        CHANNEL, True,
+    ),  # fmt: skip
 }
 
 #: (command, state) -> None (accepted) or the reason it is refused; every cell is spelled out above.

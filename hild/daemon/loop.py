@@ -17,6 +17,7 @@ valve to null with enable off first.
 
 from __future__ import annotations
 
+import datetime
 import logging
 import math
 import time
@@ -36,6 +37,7 @@ from hild.daemon.operator import AUDITS_PER_CYCLE, Operator, ProgramChecker
 from hild.daemon.ports import LockstepPlant, RunReport, RunSink, TelemetrySink
 from hild.daemon.supervisor import Fault, State, Supervisor
 from hild.daemon.timing import Ticker
+from hild.daemon.transducers import Transducers
 from hild.host.gcpolicy import LoopGc
 from hild.host.runstate import RigRecords
 from hild.host.sdnotify import Notifier
@@ -87,6 +89,7 @@ class Daemon:
     armed : a program loaded at the start (``hild sim --program``): what ``start`` and autostart run.
     stop_when_done : end the run when a program has gone home and the daemon is back in READY (``hild sim
         --program``).
+    today : the calendar the calibrations' due dates are read on (``datetime.date.today``; tests inject one).
     """
 
     SEQUENCES_HYDRAULICS = True
@@ -114,6 +117,7 @@ class Daemon:
         records: RigRecords | None = None,
         checker: ProgramChecker | None = None,
         armed: ProgramRun | None = None,
+        today: Callable[[], datetime.date] | None = None,
     ) -> None:
         self.cfg = cfg
         self.driver = driver
@@ -141,6 +145,8 @@ class Daemon:
         self.supervisor = Supervisor(cfg.safety, self.period_s, lc.overrun_streak_trip)
         # Samples the plant cannot produce are rejected in the driver (held, counted; the supervisor trips a streak).
         driver.set_plausibility(*cfg.plausibility(), self.period_s)
+        #: the transducers' calibrations applied in the driver, their due dates, the load cell's zero
+        self.transducers = Transducers(cfg.calibration, driver, lc.rate, today or datetime.date.today)
         named = cfg.trajectories.trajectory_named
         self.config_reference: Trajectory = reference if reference is not None else named(cfg.reference.trajectory)
         self.signals = SignalFlags()
@@ -229,7 +235,7 @@ class Daemon:
         tel, flags, notifier, motion, op = self.telemetry, self.signals, self.notifier, self.motion, self.operator
         record_work, period, bounded = self.recorder.record_work, self.period_ns, self.max_cycles or self.stop_when_done
         follow, release, service = motion.follow, motion.release, op.service
-        waiting, audits, status_every = op.waiting, op.audits, op._status_every
+        waiting, audits, status_every, cal = op.waiting, op.audits, op._status_every, self.transducers
         pos = drv.measurement.position  # the driver updates these samples in place on every read
         pres = drv.measurement.pressure
         io, hpu = drv.measurement.rig_io, drv.measurement.hpu
@@ -321,7 +327,7 @@ class Daemon:
             n += 1
             if (
                 sup.events or motion.due or op.reset_ignored or waiting or audits or self.station_changed
-                or n % status_every == 0
+                or cal.zeroing or n % status_every == 0
             ):  # fmt: skip
                 service(n, now, y)  # the rare path, after the command is on the bus
             if tel is not None:

@@ -101,6 +101,8 @@ class Operator:
             self._reset_ignored(d.supervisor.state.name)
         if d.station_changed:
             self._station(n)
+        if d.transducers.zeroing:  # a zero averaging (it keeps the rare path awake): this cycle's reading
+            d.transducers.step(self.op_state())
         if motion.due:  # the reference reached a boundary, or a detector has something (it wakes the rare path)
             det = d.detectors
             if det is not None and det.pending:
@@ -257,7 +259,7 @@ class Operator:
             det = self.d.detectors
             why = det.decide(Command.START, OpState.READY) if det is not None else None
             if why is None:
-                why = self._drifted(self.motion.armed)
+                why = self._drifted(self.motion.armed) or self._past_due()
             if why is not None:
                 log.warning("autostart refused: %s", why)
                 self.event("command", why, command="start", who="autostart", accepted=False, state="READY")
@@ -340,6 +342,8 @@ class Operator:
         if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
             why = self.d.interlocks.refuses_motion(self.d.interlock_level)
             why = None if why is None else Refused(why)
+        if why is None and req.command in _NOT_WHILE_ZEROING and self.d.transducers.zeroing:
+            why = Refused("a zero is averaging the load cell: wait for its answer")
         accepted = why is None
         if accepted:
             spec = SPECS[req.command]
@@ -349,9 +353,14 @@ class Operator:
                 why = f"{req.command.value}: the amplifier is still arming, try again"
             else:
                 why = getattr(self.motion, req.command.value)(req.argument, self.motion.t_next(now_ns))
+            if why is _DEFERRED:  # answered when it ends (a zero's window)
+                return
             accepted = not isinstance(why, Refused)
         else:
             accepted = False
+        self._answered(req, accepted, why, detail)
+
+    def _answered(self, req: Request, accepted: bool, why: Any, detail: dict[str, Any]) -> None:
         new_state = self.op_state().value
         if req.command is Command.STATUS:
             detail["status"] = self.status()
@@ -365,12 +374,30 @@ class Operator:
         if self.d.supervisor.recovering:
             return Refused(_RECOVERING)
         program = req.argument or self.motion.armed
-        refused = self._drifted(program)
+        refused = self._drifted(program) or self._past_due()
         if refused is not None:
             return refused
         program = program or self.default_program()
         self._begin_program(program)
-        return f"starting {program.name}"
+        past = self.d.transducers.past_due()  # past_due = "warn": said in the answer too
+        return f"starting {program.name}" + (f" (warning: {'; '.join(past)})" if past else "")
+
+    def _past_due(self) -> Refused | None:
+        """A start refused for a calibration past its due date (``[calibration] past_due``)."""
+        why = self.d.transducers.start_refused()
+        return None if why is None else Refused(why)
+
+    def _zero(self, req: Request) -> str:
+        """``zero force``: the load cell's reading averaged over ``[calibration] zero_window`` and taken off
+        (:mod:`hild.daemon.transducers`); answered when the window ends. Nothing moves."""
+        cycle = self.d.ring.written - 1
+
+        def done(accepted: bool, reason: str) -> None:
+            self.event("zero", reason, channel=req.argument, accepted=accepted, calibration=self.d.transducers.record)
+            self._answered(req, accepted, reason if accepted else Refused(reason), {"cycle": cycle})
+
+        why = self.d.transducers.begin_zero(req.argument, self.op_state(), done)
+        return _DEFERRED if why is None else Refused(why)
 
     def _drifted(self, program: ProgramRun | None) -> Refused | None:
         """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: a loaded
@@ -475,6 +502,7 @@ class Operator:
 
     def answer_waiting(self) -> None:
         """Commands still in the mailbox when the loop ends get the STOPPED cell of the table, not a time-out."""
+        self.d.transducers.cancel("the daemon is stopping")
         if self.mailbox is None:
             return
         while (req := self.mailbox.poll()) is not None:
@@ -508,6 +536,7 @@ class Operator:
             "interlock": {"level": d.interlock_level.name, "reason": d.interlocks.reason if d.interlock_level else ""},
             "bus": d.driver.stats.as_dict() if hasattr(d.driver.stats, "as_dict") else {},
             "detectors": d.detectors.status() if d.detectors is not None else [],
+            "calibration": d.transducers.record,
         }
 
     # -- the control plane's side (its threads, never the loop's) --------------------------------------------
@@ -542,5 +571,8 @@ class Operator:
 
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
 _INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
+#: Commands refused while a zero averages (the load must not change under it).
+_NOT_WHILE_ZEROING = (Command.START, Command.RESUME, Command.JOG, Command.HYDRAULICS, Command.ZERO)
+_DEFERRED = Refused("answered when it ends")
 _LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
 _RECOVERING = "limit recovery: the actuator is outside the position limits; jog it back inside first"

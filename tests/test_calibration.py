@@ -1,0 +1,247 @@
+"""Transducer calibration and the load cell's auto-zero (hild.daemon.transducers), on the simulated clock:
+the driver applies ``scale * decoded + offset + zero``; ``zero force`` removes a 2 % of range offset the
+emulated cell carries; it is refused, with nothing applied, where it cannot be trusted; a start is refused (or
+warned) when a calibration is past due, on an injected calendar; run archives name the calibrations."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from drivers.can_driver import CanDriver
+from drivers.errors import DriverConfigError, DriverOperationError
+from hild.app.runrecord import RunRecorder
+from hild.daemon.commands import Command, Mailbox, OpState
+from hild.daemon.loop import Daemon
+from hild.model.scenario import Scenario, load_scenario
+from tests.daemon_support import operator_says, run_sim, sim_config
+from tests.test_driver import MS, FakeRig, channel, driver, new_channel, rig  # noqa: F401
+from tests.test_operating import PROGRAM
+
+FS = 100e3  # N: a 100 kN load cell
+OFFSET = 0.02 * FS  # the emulated cell's zero offset: 2 % of its range
+TODAY = datetime.date(2026, 12, 1)
+FORCE = {"serial": "LC-100k-0042", "calibrated": datetime.date(2026, 6, 1), "due": datetime.date(2027, 6, 1),
+         "full_scale": FS}  # fmt: skip
+
+
+def _scenario(offset: float = OFFSET) -> Scenario:
+    sc = load_scenario("specimen")
+    return sc.with_overrides(noise=sc.noise.replace(force_offset=offset))
+
+
+def _cfg(calibration: dict[str, Any] | None = None, **sections: dict[str, Any]) -> Any:
+    cal = {"force": FORCE} if calibration is None else calibration
+    base = {"loop": {"duration": 0.0}, "reference": {"autostart": False, "soft_start": 0.3}, "calibration": cal,
+            "sim": {"scenario": "specimen"}, "control": {"model": "specimen"}}  # fmt: skip
+    return sim_config(**(base | sections))
+
+
+class Script:
+    """Sends ``(cycle, command, argument)`` on those cycles, records the load cell's reading and state every
+    cycle, stops at ``end``."""
+
+    def __init__(self, sends: list[tuple[int, Command, Any]], end: int) -> None:
+        self.sends, self.end = sends, end
+        self.f: list[float] = []
+        self.states: list[OpState] = []
+        self.sent: list[Any] = []
+
+    def __call__(self, d: Daemon, _now: int) -> None:
+        n = len(self.f)
+        s = d.driver.measurement.force
+        self.f.append(s.f if s.valid else math.nan)
+        self.states.append(d.op_state())
+        for at, cmd, arg in self.sends:
+            if at == n:
+                self.sent.append(operator_says(d, cmd, arg))
+        if n == self.end:
+            d.request_stop()
+
+
+def _run(script: Script, cfg: Any = None, scenario: Scenario | None = None, today: datetime.date = TODAY) -> Any:
+    return run_sim(
+        cfg if cfg is not None else _cfg(), scenario=scenario or _scenario(), on_cycle=script, mailbox=Mailbox(),
+        today=lambda: today,
+    )  # fmt: skip
+
+
+def test_zero_removes_a_2_percent_of_range_offset_of_the_unloaded_load_cell() -> None:
+    script = Script([(300, Command.ZERO, "force")], end=700)
+    run = _run(script)
+    f = np.array(script.f)
+    (req,) = script.sent
+    assert script.states[300] is OpState.READY
+    assert abs(f[200:300].mean() - OFFSET) < 5.0  # the cell reads its offset, the specimen unloaded
+    assert req.reply is not None and req.reply.accepted, req.reply
+    assert "force zeroed" in req.reply.reason and "LC-100k-0042" in req.reply.reason
+    after = f[500:700]
+    assert abs(after.mean()) < 2.0 and after.std() < 10.0  # zero within the cell's 5 N rms noise
+    zero = run.daemon.transducers.zero["force"]
+    assert abs(zero + OFFSET) < 3.0
+    assert run.daemon.driver.calibration("force", "f") == (1.0, zero)  # applied in the driver, nowhere else
+    assert run.daemon.driver.stats.implausible == 0  # the new zero is not a step the rate check rejects
+    (rec,) = run.daemon.transducers.record
+    assert rec["serial"] == "LC-100k-0042" and rec["zero"] == zero and rec["zeroed_utc"].endswith("Z")
+
+
+def test_zero_is_taken_while_holding_in_position_and_nothing_moves() -> None:
+    script = Script([(300, Command.HYDRAULICS, "on"), (700, Command.ZERO, "force")], end=1100)
+    run = _run(script, _cfg(hydraulics={"mode": "manual"}))
+    assert script.states[700] is OpState.HOLDING
+    zero = script.sent[1]
+    assert zero.reply is not None and zero.reply.accepted, zero.reply
+    rows = run.rows
+    cycle = rows["cycle"]
+    before, after = rows[(cycle >= 600) & (cycle < 700)], rows[(cycle >= 700) & (cycle < 1090)]
+    assert np.ptp(np.concatenate([before["yd"], after["yd"]])) == 0.0  # the setpoint held
+    assert abs(after["y"].mean() - before["y"].mean()) < 3e-5  # and the zero moved nothing (40 um rms noise)
+
+
+def test_calibration_scale_and_offset_are_applied_to_the_decoded_value(driver: CanDriver, rig: FakeRig) -> None:
+    driver.set_plausibility(1.0, 1e12, 1e-3, max_force_rate=1e6)
+    rig.send("SENSOR_FORCE", 1000.0, 0)
+    assert driver.read(MS).force.f == 1000.0
+    driver.calibrate("force", "f", 1.01, -20.0)
+    assert driver.measurement.force.f == pytest.approx(990.0)  # the held value follows the calibration
+    rig.send("SENSOR_FORCE", 1000.0, 0)
+    m = driver.read(2 * MS)
+    assert m.force.f == pytest.approx(990.0) and m.implausible == 0
+    driver.calibrate("force", "f", 1.01, -2020.0)  # a zero of 2 kN: not a step the rate check rejects
+    rig.send("SENSOR_FORCE", 1000.0, 0)
+    m = driver.read(3 * MS)
+    assert m.force.f == pytest.approx(-1010.0) and m.implausible == 0 and m.force.valid
+    driver.calibrate("pressure", "p1", 2.0, 0.0)
+    rig.send("SENSOR_PRESSURE", 1e6, 2e6, 0)
+    m = driver.read(4 * MS)
+    assert (m.pressure.p1, m.pressure.p2) == (pytest.approx(2e6), pytest.approx(2e6))
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (("force", "f", math.nan, 0.0), "scale = nan"),
+        (("force", "f", 0.0, 0.0), "scale = 0.0"),
+        (("force", "f", math.inf, 0.0), "scale = inf"),
+        (("force", "f", True, 0.0), "scale = True"),
+        (("force", "f", "1", 0.0), "scale = '1'"),
+        (("force", "f", 1.0, -math.inf), "offset = -inf"),
+        (("force", "f", 1.0, [0.0]), r"offset = \[0.0\]"),
+        (("force", "sensor", 1.0, 0.0), "force.sensor: no such measured value"),
+        (("hpu", "supply", 1.0, 0.0), "hpu.supply: no such measured value"),
+        (("nope", "f", 1.0, 0.0), "nope.f: no such"),
+    ],
+)
+def test_a_bad_calibration_is_refused_naming_it(driver: CanDriver, args: tuple, match: str) -> None:
+    with pytest.raises(DriverConfigError, match=match):
+        driver.calibrate(*args)
+    assert driver.calibration("force", "f") == (1.0, 0.0)
+
+
+def test_a_driver_that_decodes_nothing_refuses_a_calibration() -> None:
+    from tests.test_driver import ListDriver
+
+    with pytest.raises(DriverOperationError, match="applies no calibration"):
+        ListDriver().calibrate("force", "f", 1.0, 0.0)
+
+
+def _refused(reply: Any, pattern: str) -> None:
+    assert reply is not None and not reply.accepted and pattern in reply.reason, reply
+
+
+def test_zero_refuses_a_loaded_reading_beyond_the_limit_and_applies_nothing() -> None:
+    script = Script([(300, Command.ZERO, "force")], end=400)
+    run = _run(script, scenario=_scenario(0.08 * FS))  # 8 kN: beyond zero_limit 0.05 of 100 kN
+    _refused(script.sent[0].reply, "beyond calibration.zero_limit = 0.05 of full_scale 100000 N")
+    assert run.daemon.transducers.zero["force"] == 0.0 and run.daemon.driver.calibration("force", "f") == (1.0, 0.0)
+    assert abs(np.nanmean(script.f[350:400]) - 0.08 * FS) < 5.0
+
+
+def test_zero_without_a_calibration_table_or_a_load_cell_is_refused() -> None:
+    script = Script([(300, Command.ZERO, "force")], end=350)
+    _run(script, _cfg(calibration={}))
+    _refused(script.sent[0].reply, "no [calibration.force] table")
+    script = Script([(300, Command.ZERO, "force")], end=350)
+    cfg = _cfg(sim={"scenario": "realistic"}, control={"model": "realistic"})  # no specimen: no load cell
+    _run(script, cfg, scenario=load_scenario("realistic"))
+    _refused(script.sent[0].reply, "gives no valid reading")
+
+
+def test_a_state_change_during_the_window_abandons_the_zero_and_motion_waits_for_it() -> None:
+    sends = [(300, Command.ZERO, "force"), (301, Command.START, PROGRAM), (302, Command.ZERO, "force"),
+             (303, Command.ABORT, None)]  # fmt: skip
+    script = Script(sends, end=500)
+    run = _run(script)
+    zero, start, again, abort = script.sent
+    _refused(start.reply, "a zero is averaging the load cell")
+    _refused(again.reply, "a zero is averaging the load cell")
+    assert abort.reply is not None and abort.reply.accepted
+    _refused(zero.reply, "abandoned: the state changed to FAULT; nothing applied")
+    assert run.daemon.transducers.zero["force"] == 0.0 and not run.daemon.transducers.zeroing
+
+
+def test_a_past_due_calibration_refuses_a_start_and_names_it() -> None:
+    late = datetime.date(2027, 6, 2)
+    script = Script([(300, Command.START, PROGRAM), (310, Command.STATUS, None)], end=400)
+    run = _run(script, today=late)
+    _refused(script.sent[0].reply, "calibration.force: serial 'LC-100k-0042' was due 2027-06-01")
+    assert "today is 2027-06-02" in script.sent[0].reply.reason
+    assert set(script.states[300:]) == {OpState.READY} and not (run.rows["enable"] > 0).any()
+    # on its due day it is not past due
+    script = Script([(300, Command.START, PROGRAM)], end=400)
+    _run(script, today=datetime.date(2027, 6, 1))
+    assert script.sent[0].reply.accepted
+
+
+def test_a_past_due_calibration_only_warns_when_configured_so() -> None:
+    script = Script([(300, Command.START, PROGRAM)], end=500)
+    cfg = _cfg({"force": FORCE, "past_due": "warn"})
+    _run(script, cfg, today=datetime.date(2028, 1, 1))
+    reply = script.sent[0].reply
+    assert reply.accepted and "warning: calibration.force: serial 'LC-100k-0042' was due 2027-06-01" in reply.reason
+    assert OpState.RUNNING in script.states[300:]
+
+
+def test_a_past_due_calibration_refuses_the_autostart_too() -> None:
+    script = Script([], end=600)
+    cfg = sim_config(calibration={"force": FORCE}, loop={"duration": 0.0}, reference={"autostart": True})
+    run = run_sim(cfg, on_cycle=script, today=lambda: datetime.date(2030, 1, 1))
+    assert OpState.RUNNING not in script.states and not (run.rows["enable"] > 0).any()
+
+
+def test_status_names_the_calibrations() -> None:
+    script = Script([(300, Command.STATUS, None)], end=350)
+    _run(script, _cfg({"force": FORCE, "position": {**FORCE, "serial": "LVDT 7", "full_scale": 0.1}}))
+    cal = script.sent[0].reply.detail["status"]["calibration"]
+    assert [(c["channel"], c["serial"], c["due"]) for c in cal] == [
+        ("position", "LVDT 7", "2027-06-01"), ("force", "LC-100k-0042", "2027-06-01")
+    ]
+
+
+def test_a_run_archive_names_the_calibrations_it_started_with(tmp_path: Path) -> None:
+    """The recorder takes the calibrations in force when a run opens (the zero included); a zero after that
+    start is not what that run ran with."""
+    pytest.importorskip("pyarrow")
+    script = Script([(300, Command.ZERO, "force"), (450, Command.START, PROGRAM)], end=1500)
+    cfg = _cfg()
+    holder: dict[str, Any] = {}
+
+    def hook(d: Daemon, now: int) -> None:
+        if "rec" not in holder:
+            holder["rec"] = d.runs = RunRecorder(cfg, d.ring, tmp_path, lambda: d.transducers.record)
+        script(d, now)
+
+    run = _run(hook, cfg)  # type: ignore[arg-type]
+    holder["rec"].close()
+    (meta,) = tmp_path.glob("*.json")
+    doc = json.loads(meta.read_text())
+    (cal,) = doc["calibrations"]
+    assert cal["serial"] == "LC-100k-0042" and cal["due"] == "2027-06-01" and cal["calibrated"] == "2026-06-01"
+    assert cal["zero"] == run.daemon.transducers.zero["force"] and abs(cal["zero"] + OFFSET) < 3.0
+    assert (cal["scale"], cal["offset"], cal["full_scale"], cal["unit"]) == (1.0, 0.0, FS, "N")
