@@ -245,3 +245,108 @@ def test_a_run_archive_names_the_calibrations_it_started_with(tmp_path: Path) ->
     assert cal["serial"] == "LC-100k-0042" and cal["due"] == "2027-06-01" and cal["calibrated"] == "2026-06-01"
     assert cal["zero"] == run.daemon.transducers.zero["force"] and abs(cal["zero"] + OFFSET) < 3.0
     assert (cal["scale"], cal["offset"], cal["full_scale"], cal["unit"]) == (1.0, 0.0, FS, "N")
+
+
+# -- the hostile corpus of [calibration] ----------------------------------------------------------------------
+GOOD = 'serial = "LC-1"\ncalibrated = 2026-06-01\ndue = 2027-06-01\nfull_scale = 100000.0\n'
+HOSTILE_TOML: list[tuple[str, str, str]] = [
+    ("a string date", GOOD.replace("due = 2027-06-01", 'due = "2027-06-01"'),
+     "calibration.force.due = '2027-06-01': a TOML date is written unquoted"),
+    ("a date-time", GOOD.replace("due = 2027-06-01", "due = 2027-06-01T10:00:00"),
+     "calibration.force.due = datetime.datetime(2027, 6, 1, 10, 0): a date, not a date and time"),
+    ("a local time", GOOD.replace("due = 2027-06-01", "due = 10:00:00"), "calibration.force.due = datetime.time"),
+    ("an integer date", GOOD.replace("due = 2027-06-01", "due = 20270601"), "calibration.force.due = 20270601"),
+    ("due before calibrated", GOOD.replace("due = 2027-06-01", "due = 2025-06-01"),
+     "calibration.force.due = 2025-06-01: must be after calibration.force.calibrated = 2026-06-01"),
+    ("due on the calibration day", GOOD.replace("due = 2027-06-01", "due = 2026-06-01"), "must be after"),
+    ("scale nan", GOOD + "scale = nan\n", "calibration.force.scale = nan: out of range, expected number in [0.5, 2]"),
+    ("scale inf", GOOD + "scale = inf\n", "calibration.force.scale = inf"),
+    ("scale 0", GOOD + "scale = 0.0\n", "calibration.force.scale = 0.0: out of range"),
+    ("scale negative", GOOD + "scale = -1.0\n", "calibration.force.scale = -1.0: out of range"),
+    ("scale huge", GOOD + "scale = 1e308\n", "calibration.force.scale = 1e+308: out of range"),
+    ("scale a string", GOOD + 'scale = "1.0"\n', "calibration.force.scale = '1.0': expected number"),
+    ("scale a bool", GOOD + "scale = true\n", "calibration.force.scale = True: expected number"),
+    ("scale a list", GOOD + "scale = [1.0, 1.0]\n", "calibration.force.scale = [1.0, 1.0]: expected number"),
+    ("scale a table", GOOD + "scale = {a = 1}\n", "calibration.force.scale = {'a': 1}: expected number"),
+    ("offset -inf", GOOD + "offset = -inf\n", "calibration.force.offset = -inf: out of range"),
+    ("offset past full scale", GOOD + "offset = 100001.0\n",
+     "calibration.force.offset = 100001.0 N: beyond +-calibration.force.full_scale = 100000.0 N"),
+    ("full scale nan", GOOD.replace("100000.0", "nan"), "calibration.force.full_scale = nan: out of range"),
+    ("full scale 0", GOOD.replace("100000.0", "0.0"), "calibration.force.full_scale = 0.0: out of range"),
+    ("full scale of a 100 MN cell", GOOD.replace("100000.0", "1e8"),
+     "calibration.force.full_scale = 100000000.0 N: above 1e+07 N"),
+    ("serial empty", GOOD.replace('"LC-1"', '""'), "calibration.force.serial = '': a serial is 1..64 of"),
+    ("serial huge", GOOD.replace('"LC-1"', '"' + "S" * 100000 + '"'), "calibration.force.serial = 'SSSS"),
+    ("serial with a newline", GOOD.replace('"LC-1"', '"LC\\n1"'), "calibration.force.serial = 'LC\\n1': a serial"),
+    ("serial a number", GOOD.replace('"LC-1"', "42"), "calibration.force.serial = 42: expected string"),
+    ("serial nested", GOOD.replace('"LC-1"', '[["a"]]'), "calibration.force.serial = [['a']]: expected string"),
+    ("a missing key", GOOD.replace("full_scale = 100000.0\n", ""), "missing key 'calibration.force.full_scale'"),
+    ("an unknown key", GOOD + "shunt = 1.0\n", "unknown key 'calibration.force.shunt'"),
+]
+HOSTILE_SECTION: list[tuple[str, str, str]] = [
+    ("an unknown channel", "[calibration.strain]\n" + GOOD, "unknown key 'calibration.strain'"),
+    ("the channel not a table", "[calibration]\nforce = 1\n", "calibration.force = 1: expected table"),
+    ("the section not a table", "calibration = [1, 2]\n", "calibration = [1, 2]: expected table"),
+    ("past_due maybe", "[calibration]\npast_due = \"maybe\"\n",
+     "calibration.past_due = 'maybe': expected string one of 'refuse', 'warn'"),
+    ("past_due a bool", "[calibration]\npast_due = false\n", "calibration.past_due = False"),
+    ("zero_window nan", "[calibration]\nzero_window = nan\n", "calibration.zero_window = nan: out of range"),
+    ("zero_window huge", "[calibration]\nzero_window = 1e300\n", "calibration.zero_window = 1e+300: out of range"),
+    ("zero_window 0", "[calibration]\nzero_window = 0\n", "calibration.zero_window = 0: out of range"),
+    ("zero_limit 1", "[calibration]\nzero_limit = 1.0\n", "calibration.zero_limit = 1.0: out of range"),
+    ("zero_limit a string", "[calibration]\nzero_limit = \"5 %\"\n", "calibration.zero_limit = '5 %': expected number"),
+    ("nested 40 deep", "[calibration]\nzero_limit = " + "[" * 40 + "]" * 40 + "\n", "calibration"),
+]
+CORPUS = [(w, "[calibration.force]\n" + t, m) for w, t, m in HOSTILE_TOML] + HOSTILE_SECTION
+
+
+@pytest.mark.parametrize(("what", "text", "message"), CORPUS, ids=[c[0] for c in CORPUS])
+def test_a_hostile_calibration_section_is_refused_naming_key_value_and_limit(
+    tmp_path: Path, what: str, text: str, message: str
+) -> None:
+    from hild.daemon.config import load_config
+    from hild.errors import ConfigError
+
+    path = tmp_path / "cal.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert message in str(err.value), (what, str(err.value)[:600])
+    assert str(path) in str(err.value)
+
+
+def test_check_config_refuses_a_hostile_calibration_with_exit_2_and_no_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hild.cli import main
+
+    path = tmp_path / "cal.toml"
+    path.write_text("[calibration.force]\n" + GOOD + "scale = nan\n")
+    try:
+        code = main(["check-config", str(path)])
+    except SystemExit as exit_:
+        code = exit_.code
+    assert code == 2
+    out = capsys.readouterr()
+    assert "Traceback" not in out.err + out.out and "calibration.force.scale = nan" in out.err
+
+
+def test_a_past_due_calibration_refuses_a_start_on_the_shipped_rig_config(tmp_path: Path) -> None:
+    """configs/rig.toml (a real bus: its limits, standby, soft start) with a load cell past due, put on the
+    in-process bus for the test: the start is refused, naming the cell; nothing moves."""
+    import dataclasses
+
+    from hild.daemon.config import load_config
+
+    cfg = load_config("rig", {
+        "calibration": {"force": FORCE}, "safety": {"fault_file": str(tmp_path / "rig1.fault")},
+        "rig": {"runs_dir": ""}, "telemetry": {"enabled": False},
+        "realtime": {"sched_fifo": False, "mlockall": False, "cpus": []},
+    })  # fmt: skip
+    assert cfg.can.interface == "socketcan" and cfg.calibration.past_due == "refuse"  # the default on a rig
+    cfg = dataclasses.replace(cfg, can=cfg.can.model_copy(update={"interface": "virtual", "channel": "rig-cal"}))
+    script = Script([(300, Command.START, PROGRAM)], end=400)
+    run = run_sim(cfg, on_cycle=script, mailbox=Mailbox(), today=lambda: datetime.date(2027, 6, 2))
+    assert script.states[300] is OpState.READY
+    _refused(script.sent[0].reply, "calibration.force: serial 'LC-100k-0042' was due 2027-06-01")
+    assert not (run.rows["enable"] > 0).any()
