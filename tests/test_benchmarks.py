@@ -53,6 +53,16 @@ def test_bench_driver_reports_read_and_write_against_python_can(tmp_path: Path) 
     assert results["stats"]["read/python-can"]["over_python_can"] == 1.0
 
 
+def test_bench_driver_calibrated_reads_the_same_traffic_beside_and_gives_its_ratio(tmp_path: Path) -> None:
+    out = tmp_path / "driver.json"
+    assert bench_driver.main(["--rounds", "2", "--calls", "5", "--with-force", "--calibrated", "--json", str(out)]) == 0
+    results = json.loads(out.read_text())
+    cal = results["stats"]["read/driver calibrated"]
+    assert results["bad_frames"] == 0 and results["calibrated"] and cal["samples"] == 10
+    assert cal["over_uncalibrated"] > 0 and cal["mean_over_uncalibrated"] > 0
+    assert results["stats"]["read/driver"]["over_uncalibrated"] == 1.0
+
+
 @pytest.mark.realtime  # rates of the paced thread and process over wall time
 def test_bench_emulator_reports_lockstep_thread_and_process(tmp_path: Path) -> None:
     out = tmp_path / "emulator.json"
