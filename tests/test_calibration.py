@@ -186,6 +186,18 @@ def test_a_state_change_during_the_window_abandons_the_zero_and_motion_waits_for
     assert run.daemon.transducers.zero["force"] == 0.0 and not run.daemon.transducers.zeroing
 
 
+def test_hydraulics_off_is_never_held_up_by_a_zero_which_it_abandons() -> None:
+    sends = [(300, Command.HYDRAULICS, "on"), (700, Command.ZERO, "force"), (701, Command.JOG, 0.001),
+             (702, Command.HYDRAULICS, "off")]  # fmt: skip
+    script = Script(sends, end=900)
+    run = _run(script, _cfg(hydraulics={"mode": "manual"}))
+    _, zero, jog, off = script.sent
+    _refused(jog.reply, "a zero is averaging the load cell")
+    assert off.reply is not None and off.reply.accepted, off.reply
+    _refused(zero.reply, "abandoned: the state changed to READY; nothing applied")
+    assert run.daemon.transducers.zero["force"] == 0.0
+
+
 def test_a_past_due_calibration_refuses_a_start_and_names_it() -> None:
     late = datetime.date(2027, 6, 2)
     script = Script([(300, Command.START, PROGRAM), (310, Command.STATUS, None)], end=400)
@@ -350,3 +362,28 @@ def test_a_past_due_calibration_refuses_a_start_on_the_shipped_rig_config(tmp_pa
     assert script.states[300] is OpState.READY
     _refused(script.sent[0].reply, "calibration.force: serial 'LC-100k-0042' was due 2027-06-01")
     assert not (run.rows["enable"] > 0).any()
+
+
+def test_zero_force_through_the_control_socket_answers_when_its_window_ends(tmp_path: Path) -> None:
+    """``hild ctl zero force``'s request over the real socket: its reply comes after the window, accepted, and a
+    ``watch`` client sees the zero event with the calibration it left."""
+    from hild.app.startup import control_plane
+    from hild.daemon.ctlsocket import request
+    from hild import paths
+    from tests.ctl_support import served_daemon
+
+    text = (paths.config_dir() / "scenarios" / "specimen.toml").read_text()
+    scenario = tmp_path / "offset.toml"
+    scenario.write_text(text.replace("force = 5.0 ", f"force_offset = {OFFSET}\nforce = 5.0 ", 1))
+    cfg = _cfg(sim={"scenario": str(scenario)})
+    with served_daemon(cfg, tmp_path / "rig.sock", control_plane) as rig:
+        rig.gate.run_free(hold_when=lambda d: d.op_state() is OpState.READY and d.ticker.cycles > 200)
+        rig.gate.wait_held()
+        rig.gate.run_free()
+        reply = request(rig.path, {"command": "zero", "channel": "force"}, timeout_s=10.0)
+        assert reply["accepted"] and "force zeroed: it read" in reply["reason"], reply
+        ev = rig.watcher.events.get(timeout=30.0)
+        while ev.get("event") != "zero":
+            ev = rig.watcher.events.get(timeout=30.0)
+        assert ev["accepted"] and ev["calibration"][0]["serial"] == "LC-100k-0042"
+        assert abs(ev["calibration"][0]["zero"] + OFFSET) < 3.0

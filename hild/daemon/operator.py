@@ -342,8 +342,8 @@ class Operator:
         if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
             why = self.d.interlocks.refuses_motion(self.d.interlock_level)
             why = None if why is None else Refused(why)
-        if why is None and req.command in _NOT_WHILE_ZEROING and self.d.transducers.zeroing:
-            why = Refused("a zero is averaging the load cell: wait for its answer")
+        if why is None and req.command in _NOT_WHILE_ZEROING and self.d.transducers.zeroing and req.argument != "off":
+            why = Refused("a zero is averaging the load cell: wait for its answer")  # hydraulics off is never held up
         accepted = why is None
         if accepted:
             spec = SPECS[req.command]
@@ -571,7 +571,8 @@ class Operator:
 
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
 _INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
-#: Commands refused while a zero averages (the load must not change under it).
+#: Commands refused while a zero averages (the load must not change under it; ``hydraulics off`` is taken, and
+#: the zero is abandoned as the state changes).
 _NOT_WHILE_ZEROING = (Command.START, Command.RESUME, Command.JOG, Command.HYDRAULICS, Command.ZERO)
 _DEFERRED = Refused("answered when it ends")
 _LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
