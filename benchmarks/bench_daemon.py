@@ -2,6 +2,7 @@
 
     python -m benchmarks.bench_daemon [--seconds 60] [--chunk 5] [--rate 1000] [--json PATH]
     python -m benchmarks.bench_daemon --compare OTHER_TREE [--seconds 60] [--chunk 5] [--json PATH]
+    python -m benchmarks.bench_daemon --calibrated [--seconds 60] [--chunk 5] [--json PATH]
 
 Both run on the same Ticker with the same wake-up strategy, real-time set-up and GC policy, in interleaved
 chunks (bare, daemon, bare, daemon, ...) so that the host's drifting noise hits both alike:
@@ -19,6 +20,9 @@ change: ``git archive <commit> | tar -x -C /tmp/before``) in one run: the daemon
 tree (``benchmarks/_daemon_chunk.py`` with ``PYTHONPATH`` set to the tree), the two trees interleaved in
 alternating order round after round, and the result is the ratios this/other of the cycle compute time's p50 and
 p99 and of the wake-up lateness's p50 and p99 (pooled over the rounds, and the median of the per-round ratios).
+``--calibrated`` is the same comparison of this tree against itself: "this" runs the config with a
+``[calibration]`` of the position and both pressures (:data:`CALIBRATION`: the driver's multiply-add on every
+sample), "other" the config as it is.
 """
 
 from __future__ import annotations
@@ -86,6 +90,32 @@ def daemon_chunk(cfg: Any, seconds: float, k: int) -> dict[str, Any]:
 
 HERE = Path(__file__).resolve().parent
 THIS_TREE = HERE.parent
+#: What ``--calibrated`` appends to the config: every measured value of the shipped sim calibrated.
+CALIBRATION = """
+[calibration.position]
+serial = "bench-lvdt"
+calibrated = 2026-01-01
+due = 9999-01-01
+full_scale = 0.1
+scale = 1.0002
+offset = -1e-6
+
+[calibration.p1]
+serial = "bench-p1"
+calibrated = 2026-01-01
+due = 9999-01-01
+full_scale = 2.5e7
+scale = 0.9998
+offset = 1000.0
+
+[calibration.p2]
+serial = "bench-p2"
+calibrated = 2026-01-01
+due = 9999-01-01
+full_scale = 2.5e7
+scale = 1.0001
+offset = -500.0
+"""
 
 
 def tree_chunk(tree: Path, cfg_name: str, seconds: float, rate: float, channel: str) -> dict[str, Any]:
@@ -105,8 +135,19 @@ def tree_chunk(tree: Path, cfg_name: str, seconds: float, rate: float, channel: 
 
 
 def compare(args: argparse.Namespace) -> int:
-    """This tree against ``args.compare``, interleaved; prints and returns the after/before ratios."""
-    other = args.compare.resolve()
+    """This tree against ``args.compare`` (or, ``--calibrated``, against itself without the calibration),
+    interleaved; prints and returns the after/before ratios."""
+    if args.calibrated:
+        with tempfile.TemporaryDirectory(prefix="bench-daemon-cal-") as tmp:
+            source = Path(load_config(args.config).source)
+            calibrated = Path(tmp) / source.name
+            calibrated.write_text(source.read_text() + CALIBRATION)
+            return _compare(args, THIS_TREE, {"this": str(calibrated), "other": args.config})
+    return _compare(args, args.compare, {"this": args.config, "other": args.config})
+
+
+def _compare(args: argparse.Namespace, other_tree: Path, configs: dict[str, str]) -> int:
+    other = other_tree.resolve()
     if not (other / "hild" / "__init__.py").is_file():
         print(f"--compare {other}: not a source tree of the project (no hild/__init__.py)", file=sys.stderr)
         return 2
@@ -120,7 +161,7 @@ def compare(args: argparse.Namespace) -> int:
         order = ("this", "other") if k % 2 == 0 else ("other", "this")
         got = {}
         for name in order:
-            r = tree_chunk(trees[name], args.config, args.chunk, args.rate, f"bench-cmp-{name}-{k}")
+            r = tree_chunk(trees[name], configs[name], args.chunk, args.rate, f"bench-cmp-{name}-{k}")
             got[name] = r
             pooled[name]["compute"] += r["compute"]
             pooled[name]["lateness"] += r["lateness"]
@@ -135,6 +176,8 @@ def compare(args: argparse.Namespace) -> int:
         )
     summary: dict[str, Any] = {"rate_hz": args.rate, "seconds_each": rounds * args.chunk, "rounds": rounds}
     summary["trees"] = {k: str(v) for k, v in trees.items()}
+    summary["configs"] = {k: Path(v).name for k, v in configs.items()}
+    summary["calibrated"] = bool(getattr(args, "calibrated", False))
     for name in trees:
         c, lat = percentiles(pooled[name]["compute"]), percentiles(pooled[name]["lateness"])
         summary[name] = {
@@ -158,9 +201,10 @@ def compare(args: argparse.Namespace) -> int:
             f"{name:<7}{r['compute_p50_us']:>13.1f}{r['compute_p99_us']:>8.1f}"
             f"{r['lateness_p50_us']:>14.1f}{r['lateness_p99_us']:>8.1f}"
         )
-    ratio, med = summary["ratio"], summary["ratio_median_of_rounds"]
+    ratio, med, cfgs = summary["ratio"], summary["ratio_median_of_rounds"], summary["configs"]
     print(
-        f"this/other ({THIS_TREE} / {other}): compute p50 {ratio['compute_p50']:.3f}, p99 {ratio['compute_p99']:.3f} "
+        f"this/other ({THIS_TREE} {cfgs['this']} / {other} {cfgs['other']}): "
+        f"compute p50 {ratio['compute_p50']:.3f}, p99 {ratio['compute_p99']:.3f} "
         f"(median of {rounds} rounds: {med['compute_p50']:.3f}, {med['compute_p99']:.3f}); "
         f"lateness p50 {ratio['lateness_p50']:.3f}, p99 {ratio['lateness_p99']:.3f}"
     )
@@ -192,9 +236,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--compare", type=Path, metavar="TREE", help="time this source tree against another one (after / before)"
     )
+    ap.add_argument(
+        "--calibrated", action="store_true",
+        help="time this tree with every measured value calibrated against itself without (calibrated / plain)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
-    if args.compare is not None:
+    if args.compare is not None or args.calibrated:
         return compare(args)
     cfg = load_config(args.config, {"loop": {"rate": args.rate}})
     rounds = max(1, round(args.seconds / args.chunk))

@@ -102,3 +102,12 @@ def test_bench_daemon_compares_two_source_trees_in_one_run(tmp_path: Path) -> No
         check=False,
     )
     assert proc.returncode == 2 and "not a source tree of the project" in proc.stderr
+
+
+def test_bench_daemon_calibrated_times_this_tree_with_and_without_a_calibration(tmp_path: Path) -> None:
+    result = _run("bench_daemon.py", tmp_path / "cal.json", "--calibrated", "--seconds", "0.6", "--chunk", "0.3")
+    assert result["calibrated"] and result["trees"] == {"this": str(ROOT), "other": str(ROOT)}
+    assert result["configs"] == {"this": "sim.toml", "other": "sim"}
+    for tree in ("this", "other"):
+        assert all(r["fault"] == "NONE" and r["cycles"] >= 250 for r in result[tree]["runs"])
+    assert all(math.isfinite(r) and r > 0 for r in result["ratio"].values())
