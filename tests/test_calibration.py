@@ -387,3 +387,18 @@ def test_zero_force_through_the_control_socket_answers_when_its_window_ends(tmp_
             ev = rig.watcher.events.get(timeout=30.0)
         assert ev["accepted"] and ev["calibration"][0]["serial"] == "LC-100k-0042"
         assert abs(ev["calibration"][0]["zero"] + OFFSET) < 3.0
+
+
+def test_zero_is_refused_while_the_loop_controls_the_force() -> None:
+    """In force control the loop closes on the load cell: a new zero would move the actuator by it."""
+    sends = [(300, Command.HYDRAULICS, "on"), (700, Command.MODE, "force"), (900, Command.ZERO, "force"),
+             (1000, Command.MODE, "position"), (1100, Command.ZERO, "force")]  # fmt: skip
+    script = Script(sends, end=1400)
+    cfg = _cfg(hydraulics={"mode": "manual"}, control={"model": "specimen", "force_controller": "eso-force"},
+               safety={"force_max": 3500.0})  # fmt: skip
+    run = _run(script, cfg)
+    on, force, zero, position, again = script.sent
+    assert force.reply.accepted and position.reply.accepted, (force.reply, position.reply)
+    _refused(zero.reply, "the loop controls the force: a zero would move the actuator")
+    assert again.reply.accepted, again.reply  # back in position control it is taken
+    assert abs(run.daemon.transducers.zero["force"] + OFFSET) < 50.0

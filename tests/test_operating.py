@@ -142,19 +142,21 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         Step(OpState.READY, [Command.STATUS]),
     ]
     run_c, _ = _run(c, hydraulics={"mode": "manual"})
-    zero = {Command.ZERO: "force"}
-    d = [  # a load cell with its calibration: zero where the table takes it (its answer comes after its window)
+    zero, to_force, to_position = {Command.ZERO: "force"}, {Command.MODE: "force"}, {Command.MODE: "position"}
+    d = [  # a load cell with its calibration and a force law: zero and mode where the table takes them
         Step(OpState.INIT, [Command.STATUS], settle=1),
-        Step(OpState.READY, [Command.ZERO], arguments=zero, settle=50),
+        Step(OpState.READY, [Command.ZERO], arguments=zero, settle=50),  # answered after its window
         Step(OpState.READY, [Command.HYDRAULICS], arguments=on, settle=200),
         Step(OpState.HOLDING, [Command.ZERO], arguments=zero, settle=50),
-        Step(OpState.HOLDING, [Command.HYDRAULICS], arguments=off, settle=200),
+        Step(OpState.HOLDING, [Command.MODE], arguments=to_force, settle=200),
+        Step(OpState.HOLDING, [Command.MODE], arguments=to_position, settle=400),
+        Step(OpState.HOLDING, [Command.HYDRAULICS], arguments=off, settle=600),
         Step(OpState.READY, [Command.STATUS]),
     ]
     force = {"serial": "LC-1", "calibrated": date(2026, 1, 1), "due": date(9999, 1, 1), "full_scale": 1e5}
     run_d, _ = _run(
         d, hydraulics={"mode": "manual"}, calibration={"force": force}, sim={"scenario": "specimen"},
-        control={"model": "specimen"},
+        control={"model": "specimen", "force_controller": "eso-force"}, safety={"force_max": 3500.0},
     )  # fmt: skip
     cells = set(_check(a) + _check(b) + _check(c) + _check(d))
     covered = {(c, s) for c, s, _ in cells}
