@@ -23,6 +23,7 @@ from the setpoint and its end, or a stop, comes back to HOLDING, not READY, unti
     jog        not-rdy   no-hold   A         running   held      stopping  latched   exiting
     hydraulics not-rdy   A         A         running   held      stopping  A         exiting
     mode       not-rdy   no-hold   A         running   held      stopping  latched   exiting
+    zero       not-rdy   A         A         running   held      stopping  latched   exiting
 
 While a limit detector is tripped (``[[detectors]]``, :func:`decide`'s ``standing`` and ``tripped``), ``start``
 and ``resume`` are refused where the table takes them if the detector's action is ``hold`` or more severe
@@ -55,6 +56,7 @@ class Command(StrEnum):
     JOG = "jog"
     HYDRAULICS = "hydraulics"
     MODE = "mode"
+    ZERO = "zero"
 
 
 class OpState(StrEnum):
@@ -165,6 +167,21 @@ def mode_target(value: str) -> tuple[bool, float]:
     return name == "force", float(target) if target else math.nan
 
 
+#: The channels ``zero`` takes: the load cell alone. A zero of the position would move the actuator (the loop
+#: closes on it, and the limits are in its frame); the pressures' offsets are their calibrations'.
+ZERO_CHANNELS = ("force",)
+
+
+def _channel(value: Any) -> str:
+    if not isinstance(value, str) or value not in ZERO_CHANNELS:
+        shown = repr(value)[:40]
+        raise ValueError(
+            f"channel = {shown}: expected {' or '.join(ZERO_CHANNELS)} (position and pressures are not zeroed: "
+            "their offsets are their calibrations')"
+        )
+    return value
+
+
 @dataclass(frozen=True)
 class Argument:
     """What a command takes besides its name: the request's ``key``, ``check`` (its type and size, on the
@@ -182,6 +199,7 @@ PROGRAM = Argument("program", _program, _program_of_cli, checked=True)
 STEP = Argument("step", _jog, _jog_of_cli)
 LEVEL = Argument("level", _level, _level)
 MODE = Argument("mode", _mode, _mode)
+CHANNEL = Argument("channel", _channel, _channel)
 
 
 @dataclass(frozen=True)
@@ -223,6 +241,10 @@ SPECS: dict[Command, Spec] = {
     Command.MODE: Spec(
         "not-rdy no-hold A running held stopping latched exiting",
         "control the position, or the force (force: hold it; force:N: ramp to N newtons)", MODE, True,
+    ),  # fmt: skip
+    Command.ZERO: Spec(
+        "not-rdy A A running held stopping latched exiting", "zero a channel (force: the unloaded load cell)",
+        CHANNEL, True,
     ),  # fmt: skip
 }
 
