@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import struct
 from pathlib import Path
 
@@ -130,7 +132,10 @@ def test_a_scenario_trajectory_is_a_one_segment_program_bit_for_bit_the_plain_tr
     kind, table, plain = case
     s = scenario_from_dict({"scenario": {"name": "x", "trajectory": "t"}, "trajectories": {"t": {"type": kind, **table}}})
     ref = s.trajectory_named("t")
-    assert isinstance(ref, ProgramReference) and (ref.peak, ref.top_frequency) == (plain.peak, plain.top_frequency)
+    assert isinstance(ref, ProgramReference) and ref.top_frequency == plain.top_frequency
+    # the peak is a bound, not a sample: the program's is taken from the evaluated ends, which a filtered
+    # waypoint's quintic can put an ulp past the level it declares (0.37500000000000006 for 0.375)
+    assert ref.peak >= plain.peak and math.isclose(ref.peak, plain.peak, rel_tol=1e-12, abs_tol=1e-15)
     for t in [0.0, *times, *(k / 1000.0 for k in range(200))]:
         assert _bits(ref.eval(t)) == _bits(plain.eval(t)), (kind, table, t)
     followed = follow(ref, name=ref.name, home=0.0, stop_velocity=0.01, acceleration=0.5)
