@@ -18,6 +18,7 @@ import pytest
 from hild.cli import main
 from hild.commission.identify import Identification
 from hild.commission.model import load_model, model_toml
+from hild.commission.stack import stack
 from hild.commission.tune import Tuner, TuneSpec, get_gain, set_gains, tuning_plants
 from hild.commission.tune_check import Variant, check, monte_carlo_plants, tuning_scenario
 from hild.model import controllers
@@ -25,7 +26,7 @@ from hild.model.gains import load_gains
 from hild.model.ops import ARRAY
 from hild.model.params import PlantParams
 from hild.model.scenario import Scenario, load_scenario
-from hild.model.simulate import batch, closed_loop
+from hild.model.simulate import Group, batch, batch_groups, closed_loop
 
 
 def test_plants_spread_within_the_wider_of_spread_and_interval() -> None:
@@ -145,3 +146,34 @@ def test_cli_tune_names_bad_arguments(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["tune", "--trajectory", "zigzag", "--no-check"]) == 2
     assert "no trajectory 'zigzag'" in capsys.readouterr().err
     assert main(["tune", "--out", "g.json", "--no-check"]) == 2
+
+
+@pytest.mark.parametrize("name", [n for n, e in controllers.REGISTRY.items() if e.search])
+def test_candidates_side_by_side_are_each_run_alone(realistic: Scenario, name: str) -> None:
+    """The tuner evaluates gain vectors in one vectorised simulation (stacked controllers, grouped runs): every
+    candidate's every run is bit for bit what a batch of its own gives (a law keeping a per-gain number where
+    the stacking does not see it fails here)."""
+    g0 = load_gains("tuned").for_controller(name)
+    space = controllers.REGISTRY[name].search
+    g1 = set_gains(g0, space, {p.name: get_gain(g0, p) * 1.3 for p in space})
+    plants = monte_carlo_plants(realistic, None, 5, 0.3, 3)
+    groups = [Group("sine", 0), Group("square", 2)]
+    ctrl = stack([controllers.make(name, g, realistic.nominal, 1e-3, ARRAY) for g in (g0, g1)], 10)
+    side = batch_groups(realistic, groups * 2, ctrl, plants, seed=4, duration=0.6)
+    for res, (g, grp) in zip(side, [(g, grp) for g in (g0, g1) for grp in groups], strict=True):
+        c = controllers.make(name, g, realistic.nominal, 1e-3, ARRAY)
+        alone = batch(realistic, str(grp.trajectory), c, plants, seed=4, duration=0.6, delay=grp.delay)
+        for key, v in alone.metrics.items():
+            np.testing.assert_array_equal(res.metrics[key], v, err_msg=f"{name} {grp} {key}")
+
+
+def test_the_cost_covers_the_band_with_a_chirp(realistic: Scenario) -> None:
+    """The default cost has a chirp beside the sine and the square, its sweep fitted into the tuning runs: the
+    whole 0.1-5 Hz band is in the cost however short they are."""
+    spec = TuneSpec("pid", plants=2, duration=2.0, delay=0, evaluations=1)
+    assert "chirp" in spec.trajectories
+    tuner = Tuner(realistic, load_gains("tuned").for_controller("pid"), spec, monte_carlo_plants(realistic, None, 2, 0.3, 1))
+    chirp = tuner.trajectory("chirp")
+    assert (chirp.f0, chirp.f1, chirp.sweep) == (0.1, 5.0, 2.0)
+    assert set(tuner.start_eval.per_trajectory) == {"sine", "square", "chirp"}
+    assert tuner.start_eval.per_trajectory["chirp"]["mu_p95"] > 0

@@ -45,8 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p = sub.add_parser(
         "tune",
         help="tune the controllers' gains on the identified model by Monte Carlo; report against the current",
-        description="Optimise each controller's gains (a scaling search, then Nelder-Mead, in log-gains) on "
-        "a Monte Carlo cost: p95 of mu, max error and command chatter over plants spread around the model, "
+        description="Optimise each controller's gains (a scaling search, then a compass search, in log-gains, "
+        "candidates evaluated side by side) on a Monte Carlo cost: p95 of mu, max error and command chatter on "
+        "a sine, a square and a chirp across the band over plants spread around the model, "
         "saturation and instability penalties, stability required with extra loop delay. Writes the gains "
         "file and a report against the starting gains.",
     )
@@ -73,9 +74,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument(
         "--trajectory",
         type=_names,
-        default=("sine", "square"),
+        default=TuneSpec.trajectories,
         metavar="A,B",
-        help="trajectories of the cost (default: sine,square)",
+        help="trajectories of the cost (default: sine,square,chirp; a chirp's sweep is fitted into --duration)",
     )
     p.add_argument(
         "--plants",

@@ -1,5 +1,5 @@
-"""Tune a controller's gains on an (identified) model: a scaling search, then Nelder-Mead, in log-gains, over
-a Monte Carlo cost.
+"""Tune a controller's gains on an (identified) model: a scaling search, then a compass search, in log-gains,
+over a Monte Carlo cost, each evaluating its points side by side in one vectorised simulation.
 
 The cost of a gain vector, on ``n`` plants drawn around the model (every uncertain parameter uniform within
 +-max(spread, its identified 95% half-width)), the same plants and noise seeds at every evaluation (common
@@ -30,21 +30,25 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
+from hild.commission.stack import stack
 from hild.errors import ConfigError
 from hild.model import controllers
 from hild.model.controllers.base import Search
 from hild.model.ops import ARRAY
 from hild.model.params import PlantParams
 from hild.model.scenario import Scenario
-from hild.model.simulate import LIMIT_CYCLE_MM, batch
+from hild.model.simulate import LIMIT_CYCLE_MM, BatchResult, Group, batch_groups
+from hild.model.trajectories import Chirp, Trajectory
 
 log = logging.getLogger(__name__)
 
 UNSTABLE_CAP = 100.0  # x the scale
 #: With the extra delay, oscillation above this fraction of the limit-cycle threshold costs (module doc).
 MARGIN = 0.5
+#: Most runs (plants x trajectories x gain vectors) in one vectorised simulation: a step's numpy calls cost
+#: about the same up to a few hundred entries, so wider is cheaper per run, until the arrays leave the cache.
+MAX_WIDTH = 1536
 
 
 @dataclass(frozen=True)
@@ -61,7 +65,7 @@ class Weights:
 @dataclass(frozen=True)
 class TuneSpec:
     controller: str
-    trajectories: tuple[str, ...] = ("sine", "square")
+    trajectories: tuple[str, ...] = ("sine", "square", "chirp")
     plants: int = 48
     duration: float = 5.0  # s
     delay: int = 2  # samples of extra loop delay the gains must survive
@@ -154,25 +158,53 @@ class Tuner:
         return set_gains(self.start, self.space, vals)
 
     # -- evaluation ------------------------------------------------------------------------------------
-    def _run(self, g: Any, trajectory: str, delay: int) -> Any:
-        ctrl = controllers.make(self.spec.controller, g, self.sc.nominal, 1.0 / self.sc.rate, ARRAY)
-        return batch(
-            self.sc,
-            trajectory,
-            ctrl,
-            self.plants,
-            seed=self.spec.seed,
-            duration=self.spec.duration,
-            delay=delay,
-        )
+    def trajectory(self, name: str) -> Trajectory:
+        """A trajectory of the cost: the scenario's, a chirp's sweep shortened to the tuning runs' duration so
+        that the whole band is in the cost."""
+        traj = self.sc.trajectory_named(name)
+        # A scenario's trajectory is a one-piece program playing the plain trajectory (hild.model.program).
+        pieces = getattr(traj, "pieces", ())
+        inner = getattr(pieces[0], "ref", None) if len(pieces) == 1 else traj
+        if isinstance(inner, Chirp) and inner.sweep > self.spec.duration:
+            return dataclasses.replace(inner, sweep=self.spec.duration)
+        return traj
+
+    def _groups(self) -> list[Group]:
+        groups = [Group(self.trajectory(t), 0) for t in self.spec.trajectories]
+        if self.spec.delay:
+            groups.append(Group(self.trajectory(self.spec.trajectories[0]), self.spec.delay))
+        return groups
 
     def evaluate(self, g: Any) -> Evaluation:
+        return self.evaluate_many([g])[0]
+
+    def evaluate_many(self, gains: list[Any]) -> list[Evaluation]:
+        """What each gain vector does on the tuning Monte Carlo; the runs of several vectors (every trajectory
+        and the delayed run of each) in one vectorised simulation (:func:`batch_groups`), at most
+        :data:`MAX_WIDTH` runs wide."""
+        groups = self._groups()
+        m = int(np.asarray(self.plants.m).shape[0])
+        per_batch = max(1, MAX_WIDTH // (m * len(groups)))
+        out: list[Evaluation] = []
+        for i in range(0, len(gains), per_batch):
+            chunk = gains[i : i + per_batch]
+            ctrl = stack(
+                [controllers.make(self.spec.controller, g, self.sc.nominal, 1.0 / self.sc.rate, ARRAY) for g in chunk],
+                m * len(groups),
+            )
+            res = batch_groups(
+                self.sc, groups * len(chunk), ctrl, self.plants, seed=self.spec.seed, duration=self.spec.duration
+            )
+            for j, g in enumerate(chunk):
+                out.append(self._evaluation(g, res[j * len(groups) : (j + 1) * len(groups)]))
+        return out
+
+    def _evaluation(self, g: Any, runs: list[BatchResult]) -> Evaluation:
         per: dict[str, dict[str, float]] = {}
         unstable = 0
-        for traj in self.spec.trajectories:
-            res = self._run(g, traj, 0)
+        w = self.spec.weights
+        for traj, res in zip(self.spec.trajectories, runs, strict=False):
             m = res.metrics
-            w = self.spec.weights
             per[traj] = {
                 "mu_p95": _p95(m["mu_mm"], res.unstable, UNSTABLE_CAP * w.mu_mm),
                 "max_p95": _p95(m["max_ss_mm"], res.unstable, UNSTABLE_CAP * w.max_mm),
@@ -183,7 +215,7 @@ class Tuner:
             unstable += int(res.unstable.sum())
         if not self.spec.delay:
             return Evaluation(g, per, unstable, 0)
-        delayed = self._run(g, self.spec.trajectories[0], self.spec.delay)
+        delayed = runs[-1]
         hf = np.where(delayed.unstable, 0.0, np.nan_to_num(delayed.metrics["hf_mm"], nan=0.0))
         return Evaluation(g, per, unstable, int(delayed.unstable.sum()), float(np.max(hf)) / LIMIT_CYCLE_MM)
 
@@ -200,50 +232,74 @@ class Tuner:
         return perf / n + w.saturation * sat / n + w.unstable * (ev.unstable + ev.unstable_delayed) + margin
 
     def cost(self, x: np.ndarray) -> float:
-        ev = self.evaluate(self.gains_of(x))
-        ev.cost = self._cost(ev)
-        self.history.append(ev)
-        if self.progress is not None:
-            self.progress(len(self.history), ev.cost)
-        log.debug("evaluation %d: cost %.4f", len(self.history), ev.cost)
-        return ev.cost
+        return self.costs([x])[0]
+
+    def costs(self, xs: list[np.ndarray]) -> list[float]:
+        """The costs of several points, evaluated side by side (:meth:`evaluate_many`)."""
+        evs = self.evaluate_many([self.gains_of(x) for x in xs])
+        for ev in evs:
+            ev.cost = self._cost(ev)
+            self.history.append(ev)
+            if self.progress is not None:
+                self.progress(len(self.history), ev.cost)
+            log.debug("evaluation %d: cost %.4f", len(self.history), ev.cost)
+        return [ev.cost for ev in evs]
 
     def run(self) -> Evaluation:
-        """A coarse search along the uniform scaling of every log-searched gain (x2 steps while it improves),
-        then Nelder-Mead from the best point (its first simplex x1.6 on a log dimension, a tenth of the range on
-        a linear one); returns the best evaluation (the start if nothing beat it)."""
+        """A coarse search along the uniform scaling of every log-searched gain, then a compass search from the
+        best point; returns the best evaluation (the start if nothing beat it).
+
+        Both search in batches of points evaluated side by side (one vectorised simulation: the cost of a batch
+        is little more than that of one point). The scaling search tries x1/4, x1/2, x2, x4 at once and goes on
+        by two more factors of 2 while the best is the last one, within a third of the budget. The compass
+        search tries +-step along each dimension (x1.6 on a log dimension, a tenth of the range on a linear one)
+        and the last successful move once more; it moves to the best point that improves, and halves the step
+        when none does, until the step is below 1% (log) or the budget is spent.
+        """
         x0 = self.x_of(self.start)
         lo, hi = self._bound(1), self._bound(2)
-        simplex_step = np.where(self._log, math.log(1.6), 0.1 * (hi - lo))
         best_x, best_c = x0, self.start_eval.cost
         budget = self.spec.evaluations
-        for direction in (math.log(2.0), -math.log(2.0)):
-            x = x0
-            direction = np.where(self._log, direction, 0.0)
-            moved = False
-            while len(self.history) < min(budget, max(2, budget // 3)):
-                x = np.clip(x + direction, lo, hi)
-                c = self.cost(x)
-                if c >= best_c:
+        direction = np.where(self._log, math.log(2.0), 0.0)
+        if direction.any():
+            factors = [-2, -1, 1, 2]
+            while factors and len(self.history) < min(budget, max(2, budget // 3)):
+                factors = factors[: min(budget, max(2, budget // 3)) - len(self.history)]
+                xs = [np.clip(x0 + f * direction, lo, hi) for f in factors]
+                cs = self.costs(xs)
+                i = int(np.argmin(cs))
+                if cs[i] >= best_c:
                     break
-                best_x, best_c, moved = x, c, True
-            if moved:
+                best_x, best_c = xs[i], cs[i]
+                edge = factors[i] in (min(factors), max(factors)) and abs(factors[i]) == max(abs(f) for f in factors)
+                if not edge:
+                    break
+                sign = 1 if factors[i] > 0 else -1
+                factors = [factors[i] + sign, factors[i] + 2 * sign]
+        step = np.where(self._log, math.log(1.6), 0.1 * (hi - lo))
+        floor = np.where(self._log, 0.01, 0.001 * (hi - lo))
+        moved: np.ndarray | None = None
+        while len(self.history) < budget and np.any(step > floor):
+            xs = []
+            for i in range(len(x0)):
+                for sgn in (1.0, -1.0):
+                    x = best_x.copy()
+                    x[i] += sgn * step[i]
+                    xs.append(np.clip(x, lo, hi))
+            if moved is not None:
+                xs.insert(0, np.clip(best_x + moved, lo, hi))
+            xs = [x for x in xs if not np.allclose(x, best_x)]
+            xs = xs[: budget - len(self.history)]
+            if not xs:
                 break
-        left = budget - len(self.history)
-        if left > len(x0) + 1:
-            simplex = np.vstack([best_x] + [best_x + simplex_step[i] * np.eye(len(x0))[i] for i in range(len(x0))])
-            minimize(
-                self.cost,
-                best_x,
-                method="Nelder-Mead",
-                bounds=list(zip(lo, hi, strict=True)),
-                options={
-                    "maxfev": left,
-                    "initial_simplex": np.clip(simplex, lo, hi),
-                    "xatol": 0.01,
-                    "fatol": 1e-3,
-                },
-            )
+            cs = self.costs(xs)
+            i = int(np.argmin(cs))
+            if cs[i] < best_c:
+                moved = xs[i] - best_x
+                best_x, best_c = xs[i], cs[i]
+            else:
+                moved = None
+                step = 0.5 * step
         best = min(self.history, key=lambda e: e.cost, default=self.start_eval)
         return best if best.cost < self.start_eval.cost else self.start_eval
 

@@ -9,6 +9,7 @@ be added (for robustness margins). The error is measured on the *true* position.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -314,6 +315,105 @@ def batch(
     if progress is not None:
         progress(n, n)
     return BatchResult(mets, plants, unstable, saturated, time.perf_counter() - t0)
+
+
+@dataclass(frozen=True)
+class Group:
+    """One slice of a grouped batch (:func:`batch_groups`): every plant run on ``trajectory`` with ``delay`` extra
+    samples of loop delay."""
+
+    trajectory: str | Trajectory
+    delay: int = 0
+
+
+def tile_plants(plants: PlantParams, count: int) -> PlantParams:
+    """``plants`` repeated ``count`` times end to end (the layout of :func:`batch_groups`)."""
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(plants):
+        v = np.asarray(getattr(plants, f.name))
+        values[f.name] = np.tile(v, count) if v.ndim else v
+    return PlantParams(**values)
+
+
+def batch_groups(
+    scenario: Scenario,
+    groups: list[Group],
+    controller: Controller,
+    plants: PlantParams,
+    *,
+    seed: int,
+    rate: float | None = None,
+    duration: float | None = None,
+) -> list[BatchResult]:
+    """Several batches as one: the ``m`` plants of ``plants`` run once per group, all groups side by side in one
+    vectorised simulation of ``len(groups) * m`` runs; ``controller`` (built with ``ARRAY``) covers them all, in
+    that order (group 0's m runs, then group 1's, ...). Returns one :class:`BatchResult` per group, equal to
+    what :func:`batch` gives for that group alone with the same seed: every group sees the noise :func:`batch`
+    draws for ``m`` plants.
+
+    Its purpose is speed: a vectorised step costs mostly its numpy calls, nearly independent of the width up to
+    a few hundred entries, so G groups at once cost little more than one."""
+    rate = scenario.rate if rate is None else rate
+    duration = scenario.duration if duration is None else duration
+    ts = 1.0 / rate
+    trajs = [g.trajectory if isinstance(g.trajectory, Trajectory) else scenario.trajectory_named(g.trajectory) for g in groups]
+    distinct: list[Trajectory] = list({id(t): t for t in trajs}.values())
+    index = np.array([next(i for i, d in enumerate(distinct) if d is t) for t in trajs])
+    n = round(duration * rate) + 1
+    m = int(np.asarray(plants.m).shape[0])
+    width = m * len(groups)
+    rng = np.random.default_rng(seed)
+    nz = scenario.noise
+    plant = Plant(tile_plants(plants, len(groups)), ARRAY, specimen=scenario.specimen)
+    plant.reset(np.full(width, scenario.initial_position))
+    controller.reset(plant.y.copy(), plant.p_l.copy())
+    load = scenario.load
+    # sample-major: a step writes one contiguous row (a column of a (width, n) array is a cache line per run)
+    e = np.empty((n, width))
+    us = np.empty((n, width))
+    delays = np.repeat(np.array([g.delay for g in groups], dtype=int), m)
+    steps = sorted({int(d) for d in delays if d > 0})
+    masks = {d: delays == d for d in steps}
+    history = [np.zeros(width)] * (steps[-1] if steps else 0)
+    sub = scenario.substeps_at(rate)
+    _check_specimen_step(scenario, plants, ts / sub)
+    count = len(groups)
+    refs = np.empty((4, len(distinct)))
+    t0 = time.perf_counter()
+    with np.errstate(all="ignore"):
+        for k in range(n):
+            t = k * ts
+            for j, tr in enumerate(distinct):
+                refs[:, j] = tr.eval(t)
+            yd, yd1, yd2, yd3 = np.repeat(refs[:, index], m, axis=1)
+            y_true = plant.y
+            y_meas = y_true + np.tile(rng.standard_normal(m), count) * nz.position if nz.position else y_true
+            p_l = (
+                plant.p_l + np.tile(rng.standard_normal(m) - rng.standard_normal(m), count) * nz.pressure
+                if nz.pressure
+                else plant.p_l
+            )
+            u = controller.step(y_meas, p_l, yd, yd1, yd2, yd3)
+            np.subtract(y_true, yd, out=e[k])
+            us[k] = u
+            if history:
+                applied = u.copy()
+                for d in steps:
+                    np.copyto(applied, history[-d], where=masks[d])
+                history.append(u)
+                history.pop(0)
+                u = applied
+            if nz.input:
+                u = u + np.tile(rng.standard_normal(m), count) * nz.input
+            plant.step(u, load.force(t), ts, sub)
+        tt = np.arange(n) * ts
+        out = []
+        wall = time.perf_counter() - t0
+        for i, tr in enumerate(trajs):
+            sl = slice(i * m, (i + 1) * m)
+            mets = metric_arrays(tt, np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T), controller.u_max, hf_cutoff(tr.top_frequency))
+            out.append(BatchResult(mets, plants, classify_unstable(mets, tr.peak), mets["saturation"] > SATURATED_FRACTION, wall))
+    return out
 
 
 def spread_plants(scenario: Scenario, n: int, spread: float | None = None, seed: int | None = None) -> PlantParams:
