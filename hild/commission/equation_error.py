@@ -13,7 +13,9 @@ a constant null-offset flow q_0)::
 
 linear in (c k_q, c, c C_t, a_0) for a given valve lag tau (u_v = the lagged command), which is found by a
 bounded
-scalar search on the residual (separable least squares). Covariances: cluster-robust sandwich over blocks.
+scalar search on the residual (separable least squares). Covariances: cluster-robust (jackknife, CR3) over blocks.
+The motion equation's derivatives are corrected to second order in the sample period (the bilinear transform
+alone reads y'' 0.26% high at 20 Hz; on the realistic recording that put the mass 0.02% low).
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ def motion(
     f = StateVariableFilter(cutoff, rec.rate)
     y0, pl0 = float(rec.y[0]), float(rec.p_l[0])
     y, pl = rec.y - y0, rec.p_l - pl0
-    y2, y1, yf, plf = f.apply(y, 2), f.apply(y, 1), f.apply(y), f.apply(pl)
+    y2, y1, yf, plf = f.derivative(y, 2), f.derivative(y, 1), f.apply(y), f.apply(pl)
     one = f.apply(np.ones(rec.n))
     sel = slice(skip, None)
     if mass is None:

@@ -4,7 +4,7 @@ The parameters minimise the normalised misfit between the measured position and 
 response to the recorded command, over segments started from the measured state (:mod:`hild.commission.segments`).
 Positive parameters are fitted in log scale (scale-free steps, positivity for free); the constant load and the
 valve null offset linearly. The Jacobian comes from one vectorised simulation of every forward-difference
-variant at once. Covariance: cluster-robust sandwich with one cluster per segment (the residuals of one
+variant at once. Covariance: cluster-robust (jackknife, CR3) with one cluster per segment (the residuals of one
 segment are one correlated drift, segments are nearly independent), mapped to intervals in log scale.
 """
 
