@@ -6,8 +6,9 @@ them at construction (observer matrices unpacked into floats, ``k1``, ``rho2``, 
 array holding each controller's value repeated ``width`` times (its slice of the batch), recursively through
 the objects the controller holds (its law, its gains, a dataclass copy of them). The numbers the step reads
 are then per-run: one vectorised step computes every candidate on its own runs, exactly what each would
-compute alone (checked for every registered law by ``tests/test_ident_tune.py``). A law that keeps a per-gain value somewhere this cannot
-see (a closure, a dict) would break that test, not silently mix candidates.
+compute alone (checked for every registered law by ``tests/test_ident_tune.py``). A law that keeps a
+per-gain value somewhere this cannot see (a closure, a dict) would break that test, not silently mix
+candidates.
 """
 
 from __future__ import annotations
