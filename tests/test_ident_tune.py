@@ -172,8 +172,27 @@ def test_the_cost_covers_the_band_with_a_chirp(realistic: Scenario) -> None:
     whole 0.1-5 Hz band is in the cost however short they are."""
     spec = TuneSpec("pid", plants=2, duration=2.0, delay=0, evaluations=1)
     assert "chirp" in spec.trajectories
-    tuner = Tuner(realistic, load_gains("tuned").for_controller("pid"), spec, monte_carlo_plants(realistic, None, 2, 0.3, 1))
+    plants = monte_carlo_plants(realistic, None, 2, 0.3, 1)
+    tuner = Tuner(realistic, load_gains("tuned").for_controller("pid"), spec, plants)
     chirp = tuner.trajectory("chirp")
     assert (chirp.f0, chirp.f1, chirp.sweep) == (0.1, 5.0, 2.0)
     assert set(tuner.start_eval.per_trajectory) == {"sine", "square", "chirp"}
     assert tuner.start_eval.per_trajectory["chirp"]["mu_p95"] > 0
+
+
+def test_tracking_is_not_traded_for_chatter_or_margin(small_tuner: Tuner) -> None:
+    """A pressure observer 4x slower chatters less and keeps more delay margin, and tracks worse: the cost
+    charges 5 per % that its median or p95 error is above the starting gains' (keep_tracking, the default)."""
+    assert small_tuner.spec.keep_tracking
+    slow = small_tuner.evaluate(set_gains(small_tuner.start, small_tuner.space, {"omega_o2": 150.0}))
+    ref = small_tuner.start_eval.per_trajectory["sine"]
+    worse = sum(slow.per_trajectory["sine"][k] / ref[k] - 1.0 for k in ("mu_p50", "mu_p95"))
+    assert worse > 0.05
+    charged = small_tuner._cost(slow)
+    small_tuner._reference = None
+    try:
+        free = small_tuner._cost(slow)
+    finally:
+        small_tuner._reference = small_tuner.start_eval.per_trajectory
+    assert charged == pytest.approx(free + 5.0 * 100.0 * worse, rel=1e-9)
+    assert charged > small_tuner.start_eval.cost

@@ -131,6 +131,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="S",
         help="seconds per run of the final check (default: the scenario's)",
     )
+    p.add_argument(
+        "--trade-tracking",
+        action="store_true",
+        help="let the cost buy chatter and delay margin with tracking error (by default a gain vector whose "
+        "median or p95 mean error on any trajectory is above the starting gains' pays for every %% above)",
+    )
     p.add_argument("--no-check", action="store_true", help="skip the final check")
     p.add_argument("--out", type=Path, default=None, metavar="GAINS.toml", help="write the tuned gain set")
     p.add_argument("--report", type=Path, default=None, metavar="REPORT.txt", help="write the report")
@@ -162,7 +168,15 @@ def run(args: argparse.Namespace) -> int:
     lines: list[str] = []
     summary: dict[str, Any] = {}
     for cname in names:
-        spec = TuneSpec(cname, args.trajectory, args.plants, args.duration, args.delay, args.evaluations)
+        spec = TuneSpec(
+            cname,
+            args.trajectory,
+            args.plants,
+            args.duration,
+            args.delay,
+            args.evaluations,
+            keep_tracking=not args.trade_tracking,
+        )
         plants = monte_carlo_plants(sc, model, args.plants, spread, spec.seed)
         progress = Progress(args.evaluations + 1, f"tune {cname}", quiet=args.quiet)
         t0 = time.perf_counter()

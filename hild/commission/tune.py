@@ -1,6 +1,11 @@
 """Tune a controller's gains on an (identified) model: a scaling search, then a compass search, in log-gains,
 over a Monte Carlo cost, each evaluating its points side by side in one vectorised simulation.
 
+The trajectories of the cost are by default a sine, a square and a chirp across the band the rig runs (the
+scenario's, 0.1 -> 5 Hz, its sweep fitted into the tuning runs' duration): gains scored on a sine and a square
+alone traded the rest of the band for them (tuned ESO-BSMC gains tracked the 0.1-5 Hz chirp 21% worse than
+the shipped ones).
+
 The cost of a gain vector, on ``n`` plants drawn around the model (every uncertain parameter uniform within
 +-max(spread, its identified 95% half-width)), the same plants and noise seeds at every evaluation (common
 random numbers: the cost is a deterministic function of the gains)::
@@ -8,6 +13,7 @@ random numbers: the cost is a deterministic function of the gains)::
     J = mean over trajectories of  [ p95(mu) / 10 um  +  p95(max_ss) / 100 um  +  p95(chatter) / 50 mV ]
         + 1 per % of samples saturated  +  5 per unstable run (nominal delay, and ``delay`` extra samples)
         + 10 x (worst oscillation with ``delay`` / limit-cycle threshold - 0.5), when positive
+        + 5 per % that the median or the p95 of mu on a trajectory is above the starting gains' (keep_tracking)
 
 The scales are the exchange rates a servo engineer signs: 10 um of mean error weighs as much as 100 um of peak
 error after the start or 50 mV of command chatter (std of the command's increments, what wears the valve and
@@ -60,6 +66,8 @@ class Weights:
     chatter_v: float = 0.05
     saturation: float = 1.0  # per % of samples saturated
     unstable: float = 5.0  # per unstable run
+    #: per % that the median or p95 of mu on a trajectory is above the starting gains' (see TuneSpec.keep_tracking)
+    regression: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -72,6 +80,11 @@ class TuneSpec:
     evaluations: int = 40
     seed: int = 11
     weights: Weights = field(default_factory=Weights)
+    #: Tracking may not be traded away: a gain vector whose median or p95 mean error on any trajectory of the
+    #: cost is above the starting gains' pays ``weights.regression`` per % above (an unstable run's worth per
+    #: %). Without it the cost buys chatter and delay margin with tracking: on the realistic model it lowered
+    #: the pressure observer's bandwidth 600 -> 185 rad/s for a 42% worse p95 error on the sine.
+    keep_tracking: bool = True
 
 
 @dataclass
@@ -141,6 +154,7 @@ class Tuner:
         first = self.evaluate(start)
         first.cost = self._cost(first)
         self.start_eval = first
+        self._reference = first.per_trajectory if spec.keep_tracking else None
 
     # -- parametrisation -------------------------------------------------------------------------------
     # Each dimension is searched in log(value), or in the value itself if its Search says log=False.
@@ -207,6 +221,7 @@ class Tuner:
             m = res.metrics
             per[traj] = {
                 "mu_p95": _p95(m["mu_mm"], res.unstable, UNSTABLE_CAP * w.mu_mm),
+                "mu_p50": _p95(m["mu_mm"], res.unstable, UNSTABLE_CAP * w.mu_mm, 50),
                 "max_p95": _p95(m["max_ss_mm"], res.unstable, UNSTABLE_CAP * w.max_mm),
                 "chatter_p95": _p95(m["chatter"], res.unstable, UNSTABLE_CAP * w.chatter_v),
                 "saturation_pct": float(np.nanmean(np.nan_to_num(m["saturation"], nan=1.0)) * 100.0),
@@ -229,7 +244,19 @@ class Tuner:
         n = len(ev.per_trajectory)
         # One unstable run's worth at the threshold.
         margin = w.unstable * 2.0 * max(0.0, ev.oscillation - MARGIN)
-        return perf / n + w.saturation * sat / n + w.unstable * (ev.unstable + ev.unstable_delayed) + margin
+        regression = 0.0
+        ref = getattr(self, "_reference", None)  # None while the start itself is evaluated
+        if ref is not None:
+            for traj, v in ev.per_trajectory.items():
+                for key in ("mu_p50", "mu_p95"):
+                    regression += max(0.0, v[key] / ref[traj][key] - 1.0) * 100.0 if ref[traj][key] > 0 else 0.0
+        return (
+            perf / n
+            + w.saturation * sat / n
+            + w.unstable * (ev.unstable + ev.unstable_delayed)
+            + margin
+            + w.regression * regression
+        )
 
     def cost(self, x: np.ndarray) -> float:
         return self.costs([x])[0]
@@ -304,8 +331,9 @@ class Tuner:
         return best if best.cost < self.start_eval.cost else self.start_eval
 
 
-def _p95(x: np.ndarray, unstable: np.ndarray, cap: float) -> float:
-    """p95 over plants, with unstable or non-finite runs (and anything above it) counted as ``cap``."""
+def _p95(x: np.ndarray, unstable: np.ndarray, cap: float, q: float = 95) -> float:
+    """p95 (or the ``q`` percentile) over plants, with unstable or non-finite runs (and anything above it)
+    counted as ``cap``."""
     x = np.asarray(x, dtype=float)
     ok = np.isfinite(x) & ~unstable
-    return float(np.percentile(np.where(ok, np.minimum(x, cap), cap), 95))
+    return float(np.percentile(np.where(ok, np.minimum(x, cap), cap), q))
