@@ -39,9 +39,10 @@ def logging_restored() -> Iterator[None]:
 
 
 def test_every_script_is_listed() -> None:
-    assert len(SCRIPTS) == 27 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert len(SCRIPTS) == 31 and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
     assert "pvc_offline" in SCRIPTS and "bench_detectors" in SCRIPTS
     assert "redteam" in SCRIPTS
+    assert {"bench_coverage", "bench_tune_chirp", "bench_tune_speed", "bench_commission_unseen"} <= set(SCRIPTS)
 
 
 @pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")  # the test module imported some
