@@ -7,7 +7,7 @@ References: one 48-plant x 5 s Monte Carlo batch of the sine (what a cost evalua
 before the tuner ran its candidates side by side), and with ``--reference TREE`` the same tuning by another
 source tree of hild (e.g. ``git archive`` of an earlier commit unpacked), each tuning in a child process of its
 own, in an order rotated every round so drift of the machine falls on both alike. Each tree tunes with its own
-defaults (its cost's trajectories, its search).
+defaults (its cost's trajectories, its search) and its own configs/ (``HILD_CONFIG_DIR``).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ print(json.dumps({"tune_s": wall, "batch_s": t_batch, "evaluations": len(tuner.h
 
 
 def child(tree: Path, name: str) -> dict[str, Any]:
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    env = dict(os.environ, PYTHONPATH=str(tree), HILD_CONFIG_DIR=str(tree / "configs"))  # each tree its configs
     out = subprocess.run(
         [sys.executable, "-c", CHILD, name], env=env, cwd=tree, capture_output=True, text=True, check=True
     )
