@@ -106,10 +106,11 @@ def sandwich(jac: np.ndarray, resid: np.ndarray, groups: list[np.ndarray] | list
     cluster jackknife (CR3), ``(G-1)/G sum_g (d_g - mean d)(d_g - mean d)'`` with ``d_g = (J'J - J_g'J_g)^-1
     J_g' r_g`` the estimate's change when cluster g is left out (one Gauss-Newton step).
 
-    With a few tens of clusters the plain sandwich ``(J'J)^-1 (sum_g J_g' r_g r_g' J_g) (J'J)^-1`` (CR1) is
-    biased low: each cluster's residual is shrunk by its own pull on the fit (leverage ~ parameters/clusters),
-    and on simulated recordings its 95% intervals held the truth in ~80% of them. The jackknife undoes that
-    shrinkage (MacKinnon, Nielsen & Webb 2023, "Cluster-robust inference: a guide to empirical practice")."""
+    The plain sandwich ``(J'J)^-1 (sum_g J_g' r_g r_g' J_g) (J'J)^-1`` (CR1) is biased low where a few
+    clusters carry much of a parameter's information: each cluster's residual is shrunk by its own pull on the
+    fit. The jackknife undoes that shrinkage (MacKinnon, Nielsen & Webb 2023, "Cluster-robust inference: a
+    guide to empirical practice"); with clusters of equal weight (a recording's blocks under a stationary
+    excitation) both agree within a few per cent."""
     scale = np.sqrt(np.mean(jac * jac, axis=0))
     scale[scale == 0] = 1.0
     jac = jac / scale  # columns of unit rms: the leave-one-out systems are solved well conditioned
