@@ -6,8 +6,8 @@ each parameter's interval contains it.
 
 Each seed records the default excitation (multisine 5 mm, 0.2-20 Hz, 20 s, a half-gain PID tracking it) on
 the scenario's true plant with its noise, identifies it, and checks each identified lumped parameter against
-the truth. A 95% interval should miss in about 1 seed of 20 (binomial: 0-3 misses of 20 is consistent with 95%,
-5 or more is not, p < 0.02).
+the truth. A 95% interval should miss in about 1 seed of 20 (binomial: 4 or more misses of 20, p < 0.02, say
+the interval is too narrow).
 """
 
 from __future__ import annotations
