@@ -356,7 +356,10 @@ def batch_groups(
     rate = scenario.rate if rate is None else rate
     duration = scenario.duration if duration is None else duration
     ts = 1.0 / rate
-    trajs = [g.trajectory if isinstance(g.trajectory, Trajectory) else scenario.trajectory_named(g.trajectory) for g in groups]
+    trajs = [
+        g.trajectory if isinstance(g.trajectory, Trajectory) else scenario.trajectory_named(g.trajectory)
+        for g in groups
+    ]
     distinct: list[Trajectory] = list({id(t): t for t in trajs}.values())
     index = np.array([next(i for i, d in enumerate(distinct) if d is t) for t in trajs])
     n = round(duration * rate) + 1
@@ -411,8 +414,11 @@ def batch_groups(
         wall = time.perf_counter() - t0
         for i, tr in enumerate(trajs):
             sl = slice(i * m, (i + 1) * m)
-            mets = metric_arrays(tt, np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T), controller.u_max, hf_cutoff(tr.top_frequency))
-            out.append(BatchResult(mets, plants, classify_unstable(mets, tr.peak), mets["saturation"] > SATURATED_FRACTION, wall))
+            # contiguous per run, as batch() has them: the sums then add in the same order, bit for bit
+            e_g, u_g = np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T)
+            mets = metric_arrays(tt, e_g, u_g, controller.u_max, hf_cutoff(tr.top_frequency))
+            unstable = classify_unstable(mets, tr.peak)
+            out.append(BatchResult(mets, plants, unstable, mets["saturation"] > SATURATED_FRACTION, wall))
     return out
 
 
