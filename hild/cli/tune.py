@@ -45,8 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p = sub.add_parser(
         "tune",
         help="tune the controllers' gains on the identified model by Monte Carlo; report against the current",
-        description="Optimise each controller's gains (a scaling search, then Nelder-Mead, in log-gains) on "
-        "a Monte Carlo cost: p95 of mu, max error and command chatter over plants spread around the model, "
+        description="Optimise each controller's gains (a scaling search, then a compass search, in log-gains, "
+        "candidates evaluated side by side) on a Monte Carlo cost: p95 of mu, max error and command chatter on "
+        "a sine, a square and a chirp across the band over plants spread around the model, "
         "saturation and instability penalties, stability required with extra loop delay. Writes the gains "
         "file and a report against the starting gains.",
     )
@@ -73,9 +74,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument(
         "--trajectory",
         type=_names,
-        default=("sine", "square"),
+        default=TuneSpec.trajectories,
         metavar="A,B",
-        help="trajectories of the cost (default: sine,square)",
+        help="trajectories of the cost (default: sine,square,chirp; a chirp's sweep is fitted into --duration)",
     )
     p.add_argument(
         "--plants",
@@ -130,6 +131,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="S",
         help="seconds per run of the final check (default: the scenario's)",
     )
+    p.add_argument(
+        "--trade-tracking",
+        action="store_true",
+        help="let the cost buy chatter and delay margin with tracking error (by default a gain vector whose "
+        "median or p95 mean error on any trajectory is above the starting gains' pays for every %% above)",
+    )
     p.add_argument("--no-check", action="store_true", help="skip the final check")
     p.add_argument("--out", type=Path, default=None, metavar="GAINS.toml", help="write the tuned gain set")
     p.add_argument("--report", type=Path, default=None, metavar="REPORT.txt", help="write the report")
@@ -161,7 +168,15 @@ def run(args: argparse.Namespace) -> int:
     lines: list[str] = []
     summary: dict[str, Any] = {}
     for cname in names:
-        spec = TuneSpec(cname, args.trajectory, args.plants, args.duration, args.delay, args.evaluations)
+        spec = TuneSpec(
+            cname,
+            args.trajectory,
+            args.plants,
+            args.duration,
+            args.delay,
+            args.evaluations,
+            keep_tracking=not args.trade_tracking,
+        )
         plants = monte_carlo_plants(sc, model, args.plants, spread, spec.seed)
         progress = Progress(args.evaluations + 1, f"tune {cname}", quiet=args.quiet)
         t0 = time.perf_counter()
