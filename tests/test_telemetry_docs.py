@@ -51,7 +51,7 @@ def test_every_fault_code_is_documented_with_its_number() -> None:
 
 
 def test_the_schema_id_is_the_crc_of_the_documented_text() -> None:
-    text = section("The row, schema version 1")
+    text = section("The row, schema version 2")
     canonical = re.search(r"```\n(v\d+;[^\n]+)\n```", text)
     assert canonical, "the canonical schema text is not in the doc"
     line = canonical.group(1)

@@ -84,7 +84,7 @@ def test_values_that_do_not_fit_are_clamped_not_raised() -> None:
     arr = rows_to_array(r.take()[1])
     assert ring.bad_rows == 1
     assert math.isinf(arr["yd"][0]) and arr["state"][0] == 255 and arr["stale"][0] == 0
-    with pytest.raises(TelemetryError, match="has 3 fields, expected 27"):
+    with pytest.raises(TelemetryError, match="has 3 fields, expected 30"):
         ring.write_values(1, 2, 3)
 
 
@@ -94,7 +94,7 @@ def test_capacity_is_checked() -> None:
 
 
 def test_row_field_count_matches_the_schema() -> None:
-    assert len(synthetic_row(0, 0.0)) == N_FIELDS and ROW_SIZE == 108
+    assert len(synthetic_row(0, 0.0)) == N_FIELDS and ROW_SIZE == 122
 
 
 def test_a_reader_from_the_start_sees_the_rows_already_written() -> None:
@@ -121,7 +121,7 @@ def test_a_typed_row_packs_every_field_in_schema_order() -> None:
     ctrl = tuple(float(10 + i) for i in range(len(CONTROLLER_COLUMNS)))
     plain = [n for n in FIELD_NAMES if n not in CONTROLLER_COLUMNS]
     for i, name in enumerate(plain):
-        setattr(row, name, i + 1 if name in ("cycle", "state", "fault", "overruns", "e2e_errors", "stale") else i + 0.5)
+        setattr(row, name, i + 1 if name in ("cycle", "state", "fault", "overruns", "e2e_errors", "stale", "segment", "cycle_count") else i + 0.5)
     row.enable = True
     row.controller = ctrl
     assert set(TelemetryRow.__slots__) == {*plain, "controller"}

@@ -233,6 +233,7 @@ class Daemon:
         pos = drv.measurement.position  # the driver updates these samples in place on every read
         pres = drv.measurement.pressure
         io, hpu = drv.measurement.rig_io, drv.measurement.hpu
+        frc = drv.measurement.force  # the load cell (NaN until its first frame)
         hyd, interlocks = self.hydraulics, self.interlocks
         watched, sequenced = interlocks.watched, hyd.mode != "always"
         hpu_timeout_ns = round(self.cfg.hydraulics.status_timeout * 1e9)
@@ -316,6 +317,9 @@ class Daemon:
             row.e2e_errors = e2e_total
             row.stale = stale_total
             row.truth_y = plant.truth.y if plant is not None else NAN
+            row.force = frc.f
+            row.segment = motion.segment  # the test's counters, as Motion.follow counted them
+            row.cycle_count = motion.cycle_count
             ring.write(row)
             record_work(c1 - c0, c0 - p0)
             n += 1

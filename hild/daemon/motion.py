@@ -99,6 +99,13 @@ class Motion:
         self.setpoint = math.nan  # HOLDING: where the loop holds [m]
         #: told when a program's run ends in HOLDING (the operator closes its record); no argument
         self.on_program_end: Callable[[], None] = _nothing
+        # the test's cycle counters (hild.model.counts): the loop counts on ``counted`` (None: nothing counts);
+        # ``segment`` and ``cycle_count`` go into the row; a stop freezes them, the program's end zeroes them
+        self.counted: ProgramReference | None = None
+        self.segment = 0
+        self.cycle_count = 0
+        self._counting: ProgramReference | None = None  # the last counted reference, until the program is over
+        self._final: dict[str, Any] = {}  # the counters the last program run ended with
 
     # -- per cycle (hot) ----------------------------------------------------------------------------------------
     def follow(self, cycle: int, now_ns: int, y: float, p_l: float, skipped: int) -> tuple[float, ...] | None:
@@ -119,7 +126,20 @@ class Motion:
         t = (now_ns - self.t0_ns) * 1e-9
         if t >= self.end:
             self.due = True
-        return self._eval(t)
+        r = self._eval(t)
+        c = self.counted
+        if c is not None:  # the test's count: the cursor and program time eval left, a few lookups, one int()
+            i = c._i
+            k = c.n_before[i]
+            rate = c.n_rate[i]
+            if rate:
+                done = int((c._s - c.starts[i]) * rate + 1e-9)
+                if done > 0:
+                    n = c.n_cycles[i]
+                    k += done if done < n else n
+            self.cycle_count = k
+            self.segment = c.n_seg[i]
+        return r
 
     def release(self) -> None:
         """A cycle outside ACTIVE: nothing is controlled; the next ACTIVE re-arms first."""
@@ -166,6 +186,8 @@ class Motion:
             return
         t = self.t_next(now_ns)
         seg = self.new_segment(t)
+        if seg is not None and self.ref is not None:
+            seg.update(self.ref.count_at(t))
         if seg is not None and self.program is not None and self.program.source != "config":
             self.event("program", f"{self.program.name}: segment {seg['segment']} of {seg['segments']}", **seg)
         again = self.finished(t)
@@ -184,7 +206,8 @@ class Motion:
             self.sup.request_standby("at home: program done")
             self.event("program", "at home", state="READY")
         elif self.phase is Phase.RUN:
-            self.event("program", f"{self.program.name if self.program else 'program'} done: going home")
+            counted = self.ref.count_at(t) if self.ref is not None else {}
+            self.event("program", f"{self.program.name if self.program else 'program'} done: going home", **counted)
             self._home(t)
 
     def op_state(self, state: State) -> OpState:
@@ -200,6 +223,7 @@ class Motion:
         self._marks = sorted({a for _, _, a, _ in self.ref.segment_spans() if a > 0.0})
         self._segment = -1
         self.done = self.stopped = False
+        self._count(self.ref)
 
     def start_from_holding(self, program: ProgramRun, now_ns: int) -> None:
         """``start`` while HOLDING (ACTIVE, controlling): the program is entered at the next cycle from the
@@ -212,12 +236,14 @@ class Motion:
 
     def holding(self) -> None:
         """The next ACTIVE holds where the actuator is (the hydraulics came on, or a reset with them on)."""
+        self._count(None)
         self.phase = Phase.HOLDING
         self.program = self.ref = None
         self.done = self.stopped = False
 
     def _hold_at(self, t: float, y: float) -> None:
         """Hold at ``y`` from reference time ``t`` on (rest there: the state a program's home ends in)."""
+        self._count(None)
         self.phase = Phase.HOLDING
         self.program = None
         self.setpoint = y
@@ -234,6 +260,7 @@ class Motion:
         self.ref = self.ref.hold_at(t)
         self.phase = Phase.HOLD
         self._swap(self._entered(self.ref), math.inf)
+        self._count(self.ref)
         return "held"
 
     def resume(self, _argument: Any, t: float) -> str:
@@ -241,6 +268,7 @@ class Motion:
         self.ref = self.ref.resume(t)
         self.phase = Phase.RUN
         self._swap(self._entered(self.ref), self._next_check(t))
+        self._count(self.ref)
         return "resumed"
 
     def stop(self, _argument: Any, t: float) -> str:
@@ -274,6 +302,7 @@ class Motion:
     def _home(self, t: float) -> None:
         """Brake along the path, then ramp home at the program's stop velocity."""
         assert self.ref is not None
+        self.counted = None  # the count stops where the program does: a cycle the brake cuts short is not done
         self.ref = self.ref.stop_to_home(t)
         self.phase = Phase.HOME
         self._swap(self._entered(self.ref), self.ref.duration)
@@ -308,6 +337,7 @@ class Motion:
         return p
 
     def _idle(self) -> None:
+        self._count(None)
         self.phase = Phase.IDLE
         self.program = self.ref = None
 
@@ -322,6 +352,35 @@ class Motion:
             p = self.ref.progress(t).as_dict()
             p["segment_name"] = p.pop("name")
             out.update(name=self.program.name, elapsed_s=round(self.ref.program_time(t), 3), **p)
+        out["counters"] = self.counters()
+        return out
+
+    # -- the test's counters (rare path; the loop's share is in follow) ----------------------------------------
+    def _count(self, ref: ProgramReference | None) -> None:
+        """Count on ``ref`` from the next cycle on (None: the program is over; its counters are kept)."""
+        if ref is None and self._counting is not None:
+            self._final = self.counters()
+            self._counting = None
+            self.segment = self.cycle_count = 0
+        elif ref is not None and self._counting is None:  # a program begins: its count until its first cycle
+            self._final = {}
+            first = ref.counts
+            self.cycle_count, self.segment = first.before[0], first.seg[0]
+        self.counted = ref
+        if ref is not None:
+            self._counting = ref
+
+    def counters(self) -> dict[str, Any]:
+        """The test's counters: total cycles (over its resumed runs), programmed, per segment and per block
+        play; while a program runs, at the last cycle; after, as its run ended (empty before any)."""
+        c = self._counting
+        if c is None:
+            return dict(self._final)
+        out = c.counts.summary(c._i, self.cycle_count)
+        out["per_segment"] = c.counts.per_segment(self.cycle_count)
+        test = self.program.test if self.program is not None else None
+        if test is not None:
+            out.update(test_id=test.test_id, run=test.run)
         return out
 
 

@@ -22,6 +22,20 @@ START_TOLERANCE = 0.5e-3
 
 
 @dataclass(frozen=True)
+class TestLink:
+    """The test a run belongs to: a test stopped by a fault or an operator is resumed at its count in a run of
+    its own (``hild ctl resume-test RUN``); the run records of one test share its ``test_id``."""
+
+    test_id: str
+    #: this run's number in the test, from 1
+    run: int = 1
+    #: the run record this run resumes ("" for the first)
+    resumed_from: str = ""
+    #: where the whole program was compiled and checked from [m] (a resumed run compiles it from there again)
+    start_m: float = math.nan
+
+
+@dataclass(frozen=True)
 class ProgramRun:
     """A test program as the loop runs it: its compiled reference, and where it came from."""
 
@@ -32,6 +46,8 @@ class ProgramRun:
     file: bytes = field(default=b"", repr=False)
     #: the drive files it plays, as (real path, sha256 of the bytes checked): the run record copies and hashes them
     drives: tuple[tuple[str, str], ...] = ()
+    #: the test this run continues (a resumed test), or None: the run begins a test of its own
+    test: TestLink | None = None
 
     @property
     def duration(self) -> float:

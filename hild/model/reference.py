@@ -8,6 +8,8 @@ brake, a cyclic or drive segment shaped by its fade, a plain trajectory followed
     ref = ref.resume(t)       # the mirror image: program time speeds up again to where it was frozen
     ref = ref.stop_to_home(t) # brake from the reference's state, then ramp home at stop_velocity; then done
     p = ref.progress(t)       # Progress: segment i of N, its name, cycles done of N, seconds left
+    ref.count_at(t)           # the test's counters (hild.model.counts): total, per segment, per block play
+    rest = ref.resumed(piece, count, y)  # the rest of the test from its count, entered from y
     ref.done(t)               # the program (or the stop) has ended and the reference rests: READY again
 
 Every piece starts where the previous one ended, at rest, with position and its first three derivatives
@@ -30,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hild.model.counts import Counts
 from hild.model.segments import MAX_TOTAL_S
 from hild.model.trajectories import Ref, Trajectory, _smoothstep7
 
@@ -345,6 +348,7 @@ class ProgramReference(Trajectory):
         acceleration: float,
         warps: tuple[_Warp, ...] = (),
         stopping: bool = False,
+        counts: Counts | None = None,
     ) -> None:
         if not pieces or len(pieces) != len(starts):
             raise ValueError("a program reference needs one start time per piece, and at least one piece")
@@ -363,6 +367,12 @@ class ProgramReference(Trajectory):
         self.top_frequency = max(p.top_frequency for p in self.pieces)
         self._i = 0
         self._w = -1
+        #: the cycle counters per piece; the loop reads ``n_*`` with the cursor ``_i`` and the last program time
+        #: ``_s`` that :meth:`eval` left (hild.daemon.motion)
+        self.counts = counts if counts is not None else Counts.of(self.pieces)
+        c = self.counts
+        self.n_cycles, self.n_rate, self.n_before, self.n_seg = c.cycles, c.rate, c.before, c.seg
+        self._s = 0.0
         # a plain trajectory followed from t = 0 (a scenario's, the config's reference) is evaluated directly,
         # one call (0.0 + t: what the piece's own time is, -0.0 included)
         only = self.pieces[0]
@@ -380,6 +390,7 @@ class ProgramReference(Trajectory):
         return r, r1 * s1, r2 * s1 * s1 + r1 * s2, r3 * s1 * s1 * s1 + 3.0 * r2 * s1 * s2 + r1 * s3
 
     def _at(self, s: float) -> Ref:
+        self._s = s
         if s >= self.end_s:
             return self.final
         starts = self.starts
@@ -458,7 +469,7 @@ class ProgramReference(Trajectory):
         return stop_reference(t_now, state, **kw)
 
     def _with(self, **changes: Any) -> ProgramReference:
-        keys = ("program", "count", "home", "stop_velocity", "acceleration", "warps", "stopping")
+        keys = ("program", "count", "home", "stop_velocity", "acceleration", "warps", "stopping", "counts")
         return ProgramReference(self.pieces, self.starts, **{k: getattr(self, k) for k in keys} | changes)
 
     # -- what it is, and where it is ---------------------------------------------------------------------------
@@ -491,6 +502,48 @@ class ProgramReference(Trajectory):
             self.done(t),
         )
 
+    def count_at(self, t: float) -> dict[str, Any]:
+        """The test's counters at ``t`` (rare path): total, programmed, per segment and per block play."""
+        s = self.program_time(t)
+        i = self._piece_at(s)
+        return self.counts.summary(i, self.counts.at(i, s, self.starts[i]))
+
+    def resumed(self, piece: int, count: int, y: float) -> ProgramReference:
+        """The rest of this (whole, compiled) program for a test interrupted at its ``count`` in ``piece``,
+        entered from rest at ``y`` [m]: a ramp at ``stop_velocity`` to where that piece begins, then the piece
+        (a counted cyclic one with the cycles left, faded in again as at its start) and every piece after it.
+        The counters keep the whole program's numbering. ``ValueError`` if the point is not in this program."""
+        c = self.counts
+        if not (0 <= piece < len(self.pieces)) or c.origin != tuple(range(len(self.pieces))):
+            raise ValueError(f"piece {piece}: not a piece of this program (it has {len(self.pieces)})")
+        done = count - c.before[piece]
+        if not 0 <= done <= c.cycles[piece]:
+            raise ValueError(f"count {count}: not within piece {piece} (cycles {c.before[piece]} to "
+                             f"{c.before[piece] + c.cycles[piece]})")
+        if not math.isfinite(y):
+            raise ValueError(f"resume from y = {y!r} m: not finite")
+        if c.cycles[piece] and done == c.cycles[piece] and piece + 1 < len(self.pieces):
+            piece, done = piece + 1, 0  # that piece's cycles are all done: on from the next one
+        first = self.pieces[piece]
+        if done and isinstance(first, _Shaped):
+            first = _fewer_cycles(first, c.cycles[piece] - done)
+        rest = [first, *self.pieces[piece + 1 :]]
+        y0 = first.eval(0.0)[0]
+        prefix: list[_Piece] = []
+        if abs(y0 - y) > 1e-12:
+            ramp = _Ramp(y, y0, self.stop_velocity, self.acceleration)
+            ramp.segment, ramp.label = first.segment, f"{first.label} (resume approach)"
+            prefix.append(ramp)
+        pieces = prefix + rest
+        starts, t = [], 0.0
+        for p in pieces:
+            starts.append(t)
+            t += p.duration
+        keys = ("program", "count", "home", "stop_velocity", "acceleration")
+        return ProgramReference(
+            pieces, starts, **{k: getattr(self, k) for k in keys}, counts=c.rest(piece, done, len(prefix))
+        )
+
     def segment_spans(self) -> list[tuple[int, str, float, float]]:
         """Top-level segments as (index, label, start s, end s) of program time; a repeat block is one span."""
         spans: list[tuple[int, str, float, float]] = []
@@ -515,6 +568,20 @@ class ProgramReference(Trajectory):
             step = (abs(right[0] - left[0]), abs(right[1] - left[1]), abs(right[2] - left[2]), abs(right[3] - left[3]))
             out.append((t, a.label, b.label, step))
         return out
+
+
+def _fewer_cycles(p: _Shaped, cycles: int) -> _Shaped:
+    """A cyclic piece with ``cycles`` of its periods left: the same inner reference from its phase 0 (a cycle's
+    start), faded in and out as the piece was (over at most a quarter of what is left)."""
+    duration = cycles * p.period
+    blend = min(p.blend, 0.25 * duration)
+    q = _Shaped(p.inner, p.add, p.b_in, p.b_out, blend, duration)
+    for k in ("segment", "label", "period", "low", "high", "top_frequency"):
+        setattr(q, k, getattr(p, k))
+    q.cycles = cycles
+    amp = 0.5 * (p.high - p.low)  # a shorter fade is steeper: its share of the velocity bound grows as 1 / blend
+    q.velocity_bound = p.velocity_bound + _S7_PEAK_RATE * amp * (1.0 / blend - 1.0 / p.blend)
+    return q
 
 
 def stop_reference(

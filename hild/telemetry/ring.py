@@ -73,13 +73,16 @@ class TelemetryRow:
         "compute_us",
         "controller",
         "cycle",
+        "cycle_count",
         "e2e_errors",
         "enable",
         "fault",
+        "force",
         "lateness_us",
         "overruns",
         "p1",
         "p2",
+        "segment",
         "stale",
         "state",
         "t",
@@ -99,7 +102,8 @@ class TelemetryRow:
         self.enable = False
         self.lateness_us = self.compute_us = 0.0
         self.state = self.fault = self.overruns = self.e2e_errors = self.stale = 0
-        self.truth_y = _NAN
+        self.truth_y = self.force = _NAN
+        self.segment = self.cycle_count = 0
 
     def values(self) -> tuple[float | int, ...]:
         """The row's values in :data:`~hild.telemetry.schema.FIELD_NAMES` order (allocates; not for the loop)."""
@@ -169,6 +173,9 @@ class TelemetryRing:
                 row.e2e_errors,
                 row.stale,
                 row.truth_y,
+                row.force,
+                row.segment,
+                row.cycle_count,
             )
         except (struct.error, OverflowError, TypeError, IndexError):
             if len(c) != len(CONTROLLER_COLUMNS):

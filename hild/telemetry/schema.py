@@ -1,4 +1,4 @@
-"""The telemetry row and batch formats, version 1: one fixed row per control cycle, rows sent in batches.
+"""The telemetry row and batch formats, version 2: one fixed row per control cycle, rows sent in batches.
 
 A row is a little-endian, unpadded C struct (:data:`ROW`, :data:`ROW_SIZE` bytes). A batch is a header
 (:data:`HEADER` followed by the UTF-8 rig name) and then ``count`` rows back to back. The byte layout is
@@ -7,6 +7,10 @@ of a row and is what every decoder in this package uses.
 
 A decoder built for one schema rejects a batch of another (magic, version, schema id or row size differ)
 with a :class:`~hild.telemetry.errors.SchemaError` naming what differs, instead of decoding garbage.
+
+Version 2 appended ``force``, ``segment`` and ``cycle_count`` to version 1's fields (whose offsets are unchanged);
+a version-1 batch is refused naming both versions. Archived rows (Parquet) are read by column name, so an archive
+of version 1 reads as before, without those three columns (:data:`SINCE`).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from drivers.states import HildState
 from hild.telemetry.errors import SchemaError
 
 #: Version of the row and header layout; bumped on any change to :data:`FIELDS` or :data:`HEADER`.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: First four bytes of every batch.
 MAGIC = b"HILT"
 
@@ -65,7 +69,13 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("e2e_errors", "I", "", "cumulative E2E check failures"),
     ("stale", "I", "", "cumulative stale-sensor cycles"),
     ("truth_y", "f", "m", "emulator's true position (NaN on a real rig)"),
+    ("force", "f", "N", "load cell's measured force (NaN before its first frame, or without one)"),
+    ("segment", "H", "", "the program's top-level segment, from 1 (0: no program runs)"),
+    ("cycle_count", "Q", "", "cycles of the test done, cumulative over its resumed runs (0: no program runs)"),
 )
+#: The schema version each field first appeared in (fields absent here are of version 1): an archive written
+#: before has no such column.
+SINCE: dict[str, int] = {"force": 2, "segment": 2, "cycle_count": 2}
 
 FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)
 #: The row's controller columns, in row order: a control law's declared signals (``Controller.SIGNALS``) of
