@@ -47,15 +47,15 @@ def test_operating_doc_has_the_rows_a_tripped_detector_changes() -> None:
     """docs/operating.md's second table (a detector tripped), cell by cell, with its text, against decide()."""
     doc = (Path(__file__).resolve().parents[1] / "docs" / "operating.md").read_text()
     start = doc.index("| command (a detector tripped) |")
-    rows = [ln for ln in doc[start:].splitlines()[2:] if ln.startswith("| `")][:3]
-    assert [r.split("`")[1] for r in rows] == ["start", "resume", "reset"]
+    rows = [ln for ln in doc[start:].splitlines()[2:] if ln.startswith("| `")][:4]
+    assert [r.split("`")[1] for r in rows] == ["start", "resume", "resume-test", "reset"]
     for row in rows:
         cmd = Command(row.split("`")[1])
         cells = [c.strip() for c in row.strip("|").split("|")][1:]
         for state, cell in zip(OpState, cells, strict=True):
             got = decide(cmd, state, standing="'NAME' (ACTION)", tripped=True)
             assert (cell == "accepted") == (got is None) and (got is None or cell == got), (cmd, state, cell, got)
-    for cmd in set(Command) - {Command.START, Command.RESUME, Command.RESET}:  # the other rows do not change
+    for cmd in set(Command) - {Command.START, Command.RESUME, Command.RESUME_TEST, Command.RESET}:  # the other rows do not change
         for state in OpState:
             assert decide(cmd, state, standing="'x' (hold)", tripped=True) == decide(cmd, state)
     # a tripped detector of indicate alone (nothing standing) refuses nothing, and reset still never leaves STOPPED

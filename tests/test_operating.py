@@ -12,7 +12,7 @@ import numpy as np
 
 from hild.daemon.commands import Command, Mailbox, OpState, Request, decide
 from hild.daemon.loop import Daemon
-from hild.daemon.operation import ProgramRun
+from hild.daemon.operation import ProgramRun, TestLink
 from hild.model.reference import follow
 from hild.model.trajectories import Sine
 from tests.daemon_support import operator_says, run_sim, sim_config
@@ -24,6 +24,9 @@ SHORT = ProgramRun(
     "sine-short",
     follow(Sine(0.005, 1.0), name="sine-short", home=0.0, stop_velocity=0.02, acceleration=0.5, duration=1.0),
 )
+
+#: a test's rest as resume-test carries it (checked off the loop: hild.app.resume), here of the same sine
+RESUMED = ProgramRun("sine-5mm", PROGRAM.reference, test=TestLink("0" * 32, run=2, resumed_from="rig-sine-5mm"))
 
 
 @dataclass
@@ -113,6 +116,9 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         Step(OpState.FAULT, [Command.RESET]),
         Step(OpState.READY, [Command.ABORT]),
         Step(OpState.FAULT, [Command.RESET]),
+        Step(OpState.READY, [Command.RESUME_TEST], arguments={Command.RESUME_TEST: RESUMED}),
+        Step(OpState.RUNNING, [Command.ABORT], settle=100),
+        Step(OpState.FAULT, [Command.RESET]),
         Step(OpState.READY, [Command.START], argument=PROGRAM),
         Step(OpState.RUNNING, [Command.ABORT], settle=400),
         Step(OpState.FAULT, [Command.RESET]),
@@ -134,6 +140,8 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
             argument=PROGRAM, arguments=jog, settle=50,
         ),  # fmt: skip
         Step(OpState.RUNNING, [Command.STOP], settle=300),
+        Step(OpState.HOLDING, [Command.RESUME_TEST], arguments={Command.RESUME_TEST: RESUMED}, settle=50),
+        Step(OpState.RUNNING, [Command.STOP], settle=300),
         Step(OpState.HOLDING, [Command.ABORT], settle=50),
         Step(OpState.FAULT, [Command.HYDRAULICS, Command.RESET], arguments=off),
         Step(OpState.READY, [Command.HYDRAULICS], arguments=on),
@@ -150,7 +158,7 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         assert run.commands[-1] == (0.0, 0, 0)  # the last command is null, enable off
     # abort latches OPERATOR_ABORT, a reset never leads into motion
     faults = [e for e in run_b.report.events if e["to"] == "FAULT"]
-    assert {e["fault"] for e in faults} == {"OPERATOR_ABORT"} and len(faults) == 4
+    assert {e["fault"] for e in faults} == {"OPERATOR_ABORT"} and len(faults) == 5
     _no_motion_between_reset_and_start(run_b)
 
 

@@ -260,6 +260,13 @@ def _events(rep: Report) -> str:
     return _table(["test time [s]", "loop cycle", "run", "event"], rows, numeric={0, 1}) + note
 
 
+def _counted(counters: dict[str, int]) -> str:
+    """A run's share of its test's count: ``from -> to`` (– for a record without counters)."""
+    if "total_cycles" not in counters:
+        return "–"
+    return f"{counters.get('cycles_start', 0)} → {counters['total_cycles']}"
+
+
 def render(rep: Report) -> str:
     """The page."""
     first, last = rep.runs[0].doc, rep.runs[-1].doc
@@ -277,9 +284,12 @@ def render(rep: Report) -> str:
         ["rows lost", f"{sum(r.doc['rows_lost'] for r in rep.runs)}"],
         ["cycles (reference)", f"{rep.cycles.n}"],
     ]
+    if rep.test_id:  # the test's own count, over its resumed runs (the records' counters)
+        summary.insert(2, ["test", f"{rep.test_id} ({len(rep.runs)} run(s))"])
+        summary.append(["cycles counted (test)", f"{rep.test_cycles} of {rep.programmed_cycles} programmed"])
     per_run = [
         [r.stem, r.doc["outcome"], r.doc["reason"], r.doc["start_cycle"], r.doc["end_cycle"], r.doc["rows"],
-         r.doc["rows_lost"]]
+         r.doc["rows_lost"], _counted(r.doc["counters"])]
         for r in rep.runs
     ]  # fmt: skip
     err = [
@@ -321,7 +331,11 @@ def render(rep: Report) -> str:
         _table(None, summary),
         "<h2>Outcome</h2>",
         f"<p class='{cls}'>{_e(outcome)}: {_e(last['reason'])}</p>",
-        _table(["run", "outcome", "reason", "start cycle", "end cycle", "rows", "rows lost"], per_run, {3, 4, 5, 6}),
+        _table(
+            ["run", "outcome", "reason", "start cycle", "end cycle", "rows", "rows lost", "test cycles"],
+            per_run,
+            {3, 4, 5, 6},
+        ),
         "<h2>Tracking error</h2>",
         _table(["over the test", ""], err, {1}),
         _table(["run", "rows", "mean |e| [mm]", "max |e| [mm]", "RMS [mm]"], err_runs, {1, 2, 3, 4})

@@ -8,7 +8,8 @@ fault, a stop). For each, in ``[rig] runs_dir`` (``hild sim --runs DIR``)::
     <rig>-<program>-<UTC start>.rows.parquet                    every telemetry row of the run (all columns)
     <rig>-<program>-<UTC start>.toml                            the program file as it was checked (if from a file)
     <rig>-<program>-<UTC start>.drive<k>.csv                    each drive file it plays, if unchanged since checked
-    <rig>-<program>-<UTC start>.json                            config and program sha256, start/end cycle, outcome
+    <rig>-<program>-<UTC start>.json                            config and program sha256, start/end cycle, outcome,
+                                                                the test it belongs to and its cycle counters
 
 The loop only tells :class:`RunRecorder` when a run opens and closes (one tuple on a queue, on its rare path).
 The recorder's thread copies the run's rows out of the telemetry ring while the run goes on (every
@@ -16,6 +17,12 @@ The recorder's thread copies the run's rows out of the telemetry ring while the 
 ring is written by the loop's thread only; a copy here is one ``bytes`` of a slice (taken under the GIL) and is
 checked against the ring's counter afterwards: rows the writer may have lapped meanwhile are dropped and
 counted as ``rows_lost`` in the JSON, never written as if they were good.
+
+Every run belongs to a test (``test``: its id, this run's number in it, the run it resumes, where the program
+was compiled from): a program started afresh begins a test of its own; ``hild ctl resume-test RUN`` runs the rest
+of RUN's test at its count (hild.app.resume), and its record carries the same test id. ``counters`` holds the
+test's cycle counts at the run's start and end (total, programmed, per segment, the segment, block play and piece
+the run ended in): what a resume goes on from and what ``hild report`` adds up.
 """
 
 from __future__ import annotations
@@ -24,12 +31,14 @@ import contextlib
 import hashlib
 import json
 import logging
+import math
 import os
 import queue
 import re
 import stat
 import threading
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +50,7 @@ from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
 from hild.model.program import MAX_DRIVE_BYTES
 from hild.telemetry.ring import TelemetryRing
-from hild.telemetry.schema import ROW_SIZE, rows_to_array
+from hild.telemetry.schema import ROW_SIZE, SCHEMA_VERSION, rows_to_array
 
 log = logging.getLogger(__name__)
 
@@ -103,8 +112,8 @@ class RunRecorder:
     def opened(self, program: ProgramRun, cycle: int) -> None:
         self._q.put(("open", program, cycle, time.time()))
 
-    def closed(self, cycle: int, outcome: str, reason: str) -> None:
-        self._q.put(("close", cycle, outcome, reason, time.time()))
+    def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, Any] | None = None) -> None:
+        self._q.put(("close", cycle, outcome, reason, time.time(), dict(counters or {})))
 
     # -- the recorder's thread ------------------------------------------------------------------------------
     def close(self, timeout_s: float = 30.0) -> None:
@@ -125,11 +134,11 @@ class RunRecorder:
                 continue
             if msg is None:
                 if run is not None:
-                    self._finish(run, self.ring.written - 1, "unfinished", "the daemon stopped", time.time())
+                    self._finish(run, self.ring.written - 1, "unfinished", "the daemon stopped", time.time(), {})
                 return
             if msg[0] == "open":
                 if run is not None:  # cannot happen (a start needs READY), but never lose the first
-                    self._finish(run, msg[2] - 1, "unfinished", "another program started", msg[3])
+                    self._finish(run, msg[2] - 1, "unfinished", "another program started", msg[3], {})
                 run = _OpenRun(msg[1], msg[2], msg[3])
             elif run is not None:
                 self._finish(run, *msg[1:])
@@ -152,15 +161,19 @@ class RunRecorder:
             run.chunks.append(data)
         run.next_seq = first + n
 
-    def _finish(self, run: _OpenRun, end_cycle: int, outcome: str, reason: str, end_unix_s: float) -> None:
+    def _finish(
+        self, run: _OpenRun, end_cycle: int, outcome: str, reason: str, end_unix_s: float, counters: dict[str, Any]
+    ) -> None:
         self._drain(run, end_cycle + 1)
         try:
-            self._write(run, end_cycle, outcome, reason, end_unix_s)
+            self._write(run, end_cycle, outcome, reason, end_unix_s, counters)
         except Exception:  # a full disk must not take the daemon down: said loudly, counted
             self.failures += 1
             log.exception("run recorder: the run of %s could not be written to %s", run.program.name, self.directory)
 
-    def _write(self, run: _OpenRun, end_cycle: int, outcome: str, reason: str, end_unix_s: float) -> None:
+    def _write(
+        self, run: _OpenRun, end_cycle: int, outcome: str, reason: str, end_unix_s: float, counters: dict[str, Any]
+    ) -> None:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -219,10 +232,37 @@ class RunRecorder:
             "outcome": outcome,
             "reason": reason,
             "files": [f.name for f in files],
+            "row_schema": SCHEMA_VERSION,
+            "test": _test_of(prog),
+            "counters": _counters_of(prog, counters, rows),
         }
         _atomic(base.with_suffix(".json"), lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
         self.written.append(base.with_suffix(".json"))
         log.info("run %s recorded: %d rows, %s (%s)", base.name, rows.size, outcome, self.directory)
+
+
+def _test_of(prog: ProgramRun) -> dict[str, Any]:
+    """The test the run belongs to: the one it resumes, or a new one it begins."""
+    link = prog.test
+    start = link.start_m if link is not None else prog.checked_from
+    return {
+        "id": link.test_id if link is not None else uuid.uuid4().hex,
+        "run": link.run if link is not None else 1,
+        "resumed_from": link.resumed_from if link is not None else "",
+        "start_m": start if math.isfinite(start) else None,
+    }
+
+
+def _counters_of(prog: ProgramRun, counters: dict[str, Any], rows: np.ndarray) -> dict[str, Any]:
+    """The test's counts at the run's start and end (the loop's, as the run closed; else the last row's)."""
+    c = prog.reference.counts
+    out: dict[str, Any] = {"cycles_start": c.before[0], "programmed_cycles": c.total}
+    if counters:
+        out.update({k: v for k, v in counters.items() if k not in ("test_id", "run")})
+    elif rows.size:  # closed without the loop's word (the daemon stopped): the rows say where it got to
+        out["total_cycles"] = int(rows["cycle_count"][-1])
+    out.setdefault("total_cycles", c.before[0])
+    return out
 
 
 def _atomic(path: Path, write: Any) -> None:

@@ -239,6 +239,13 @@ class Report:
     events_dropped: int
     events_recorded: bool
     programs: list[tuple[str, dict[str, Any] | None, str]] = field(default_factory=list)
+    #: the test the runs are (its id; "" for records written before tests were counted)
+    test_id: str = ""
+    #: the test's cycles done by its last run, and its program's; -1 where the records do not say
+    test_cycles: int = -1
+    programmed_cycles: int = -1
+    #: per run: the test's count at its start and its end (-1 unknown)
+    run_cycles: list[tuple[int, int]] = field(default_factory=list)
 
     @property
     def decimated(self) -> bool:
@@ -355,6 +362,7 @@ def load_run(given: str) -> Run:
         raise RunRecordError(f"{where}: key 'rate_hz': expected a number in [1, 1e6] Hz, got {rate!r:.40}")
     if doc["end_cycle"] + 1 < doc["start_cycle"]:
         raise RunRecordError(f"{where}: end_cycle {doc['end_cycle']} before start_cycle {doc['start_cycle']}")
+    doc["test"], doc["counters"] = _test_and_counters(doc, where)
     doc["drive_files"] = _table_of_strings(doc.get("drive_files", []), "drive_files", where)
     calibrations = _table_of_strings(doc.get("calibrations", []), "calibrations", where)
     files = doc.get("files")
@@ -372,6 +380,27 @@ def load_run(given: str) -> Run:
     )
 
 
+def _test_and_counters(doc: dict[str, Any], where: str) -> tuple[dict[str, Any], dict[str, int]]:
+    """The record's test (id, run) and cycle counts, checked; both empty for a record of before they were kept."""
+    test, counters = doc.get("test"), doc.get("counters")
+    if test is None and counters is None:
+        return {}, {}
+    if not isinstance(test, dict) or not isinstance(counters, dict):
+        raise RunRecordError(f"{where}: keys 'test' and 'counters': expected two tables")
+    tid = test.get("id")
+    if not isinstance(tid, str) or not re.fullmatch(r"[0-9a-f]{32}", tid):
+        raise RunRecordError(f"{where}: key 'test.id': expected 32 hexadecimal digits")
+    out_test = {"id": tid, "run": _count(test, "run", where + " test"), "start_m": test.get("start_m")}
+    start = out_test["start_m"]
+    if start is not None and (isinstance(start, bool) or not isinstance(start, int | float) or abs(start) > 10.0):
+        raise RunRecordError(f"{where}: key 'test.start_m': a position in [-10, 10] m or null")
+    out_counts = {}
+    for key in ("cycles_start", "total_cycles", "programmed_cycles", "piece", "segment"):
+        if key in counters:
+            out_counts[key] = _count(counters, key, where + " counters")
+    return out_test, out_counts
+
+
 def load_runs(given: list[str]) -> list[Run]:
     """The runs of one test, in the order given: one rig, one program, each started after the one before."""
     if not given:
@@ -387,6 +416,12 @@ def load_runs(given: list[str]) -> list[Run]:
                     f"{r.json_path}: {key} {r.doc[key][:80]!r} is not the first run's {first.doc[key][:80]!r}: "
                     "the runs of one report are one test (one rig, one program)"
                 )
+    ids = {r.doc["test"].get("id", "") for r in runs}
+    if len(ids) > 1:
+        raise RunRecordError(
+            f"run: the runs are of {len(ids)} tests ({', '.join(sorted(i[:8] for i in ids if i))}...): the runs of "
+            "one report are one test (its record's test.id)"
+        )
     for a, b in zip(runs, runs[1:], strict=False):
         if b.doc["start_utc"] < a.doc["start_utc"]:
             raise RunRecordError(f"{b.json_path}: started before {a.json_path}: give the runs in the order they ran")
@@ -646,7 +681,19 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
         events_dropped=dropped,
         events_recorded=recorded,
         programs=programs,
+        **_test_counts(runs),
     )
+
+
+def _test_counts(runs: list[Run]) -> dict[str, Any]:
+    """The test's id and counts from its runs' records (the last run's end is the test's count)."""
+    counts = [r.doc["counters"] for r in runs]
+    return {
+        "test_id": runs[0].doc["test"].get("id", ""),
+        "test_cycles": max((c.get("total_cycles", -1) for c in counts), default=-1),
+        "programmed_cycles": counts[-1].get("programmed_cycles", -1),
+        "run_cycles": [(c.get("cycles_start", -1), c.get("total_cycles", -1)) for c in counts],
+    }
 
 
 def _events(

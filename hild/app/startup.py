@@ -34,6 +34,7 @@ from drivers.errors import DriverError
 from hild.app import runtime
 from hild.app.programs import RigPrograms
 from hild.app.rig import EmbeddedRig, FrameTap, open_embedded
+from hild.app.resume import Resumer
 from hild.app.runrecord import RunRecorder, checked_runs_dir
 from hild.daemon.commands import Mailbox
 from hild.daemon.config import DaemonConfig, is_real_bus
@@ -193,6 +194,7 @@ def open_daemon(
         if runs_path is not None:
             recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path)
             records.callback(recorder.close)
+            daemon.operator.resumer = Resumer(runs_path, daemon.operator.checker or RigPrograms(cfg))
         plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
         if plane is not None:
             from hild.app.programs import close_worker

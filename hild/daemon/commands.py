@@ -22,6 +22,11 @@ from the setpoint and its end, or a stop, comes back to HOLDING, not READY, unti
     status     A         A         A         A         A         A         A         A
     jog        not-rdy   no-hold   A         running   held      stopping  latched   exiting
     hydraulics not-rdy   A         A         running   held      stopping  A         exiting
+    resume-test not-rdy  A         A         running   held      stopping  latched   exiting
+
+``resume-test RUN`` resumes a test a fault or an operator stopped, at its count: RUN names the test's last run
+record in the runs directory; the rest of its program is compiled and checked off the loop, then started as
+``start`` starts a program (hild.app.resume).
 
 While a limit detector is tripped (``[[detectors]]``, :func:`decide`'s ``standing`` and ``tripped``), ``start``
 and ``resume`` are refused where the table takes them if the detector's action is ``hold`` or more severe
@@ -53,6 +58,7 @@ class Command(StrEnum):
     STATUS = "status"
     JOG = "jog"
     HYDRAULICS = "hydraulics"
+    RESUME_TEST = "resume-test"
 
 
 class OpState(StrEnum):
@@ -134,6 +140,26 @@ def _level(value: Any) -> str:
     return value
 
 
+#: A run record's name at most [characters] (``<rig>-<program>-<UTC start>``: 64 + 64 + 20 and a suffix).
+MAX_RUN = 200
+_RUN_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
+
+
+def _run(value: Any) -> str:
+    """A run record's name as a request carries it: the name of its JSON in the daemon's runs directory, with or
+    without ``.json``; never a path (what it names is read off the loop, in that directory only)."""
+    if not isinstance(value, str):
+        raise ValueError(f"run: the name of a run record, not {type(value).__name__}")
+    name = value.removesuffix(".json")
+    if not 0 < len(name) <= MAX_RUN or not _RUN_CHARS.issuperset(name):
+        shown = repr(value[:40]) + ("..." if len(value) > 40 else "")
+        raise ValueError(
+            f"run = {shown}: the name of a run record in the runs directory (1 to {MAX_RUN} of A-Z a-z 0-9 _ -, "
+            "e.g. rig-program-20260101T120000Z), not a path"
+        )
+    return name
+
+
 @dataclass(frozen=True)
 class Argument:
     """What a command takes besides its name: the request's ``key``, ``check`` (its type and size, on the
@@ -150,6 +176,7 @@ class Argument:
 PROGRAM = Argument("program", _program, _program_of_cli, checked=True)
 STEP = Argument("step", _jog, _jog_of_cli)
 LEVEL = Argument("level", _level, _level)
+RUN = Argument("run", _run, _run, checked=True)
 
 
 @dataclass(frozen=True)
@@ -188,6 +215,10 @@ SPECS: dict[Command, Spec] = {
     Command.HYDRAULICS: Spec(
         "not-rdy A A running held stopping A exiting", "hydraulic power on, off, low or high", LEVEL, True
     ),
+    Command.RESUME_TEST: Spec(
+        "not-rdy A A running held stopping latched exiting", "resume a stopped test at its count from its run RUN",
+        RUN, True,
+    ),  # fmt: skip
 }
 
 #: (command, state) -> None (accepted) or the reason it is refused; every cell is spelled out above.
@@ -203,7 +234,7 @@ ARGUMENT_KEYS = tuple(dict.fromkeys(s.argument.key for s in SPECS.values() if s.
 #: Where a tripped detector changes the table: ``start`` and ``resume``, where the table accepts them, are refused
 #: while one of action ``hold`` or more severe stands; ``reset`` is taken in every state but STOPPED while any is
 #: tripped (it resets the detectors, and the fault in FAULT; it never moves anything).
-DETECTOR_GATED = (Command.START, Command.RESUME)
+DETECTOR_GATED = (Command.START, Command.RESUME, Command.RESUME_TEST)
 
 
 def decide(command: Command, state: OpState, standing: str = "", tripped: bool = False) -> str | None:

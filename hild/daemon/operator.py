@@ -48,6 +48,14 @@ class ProgramChecker(Protocol):
     def __call__(self, name: str, start: float) -> ProgramRun: ...
 
 
+class Resumer(Protocol):
+    """The rest of the test whose last run record is ``run`` (a name in the runs directory), at its count,
+    entered from ``position`` [m], compiled and checked off the loop (hild.app.resume); raises naming what is
+    wrong (a run that is no test's, a test already done, a program changed since)."""
+
+    def __call__(self, run: str, position: float) -> ProgramRun: ...
+
+
 class Operator:
     """The rare path of ``daemon``: its operator requests (``mailbox``, answered by the table), its events and
     run records; ``checker`` checks the programs requests name (None: a request naming one is refused)."""
@@ -64,6 +72,8 @@ class Operator:
         self.mailbox = mailbox
         self.waiting: deque[Request] | tuple[()] = mailbox.waiting if mailbox is not None else ()
         self.checker = checker
+        #: resumes the tests ``resume-test`` names (the start-up sets it where runs are recorded), or None
+        self.resumer: Resumer | None = None
         #: commands refused before they reached the mailbox (control-plane threads append, the loop publishes)
         self.audits: deque[dict[str, Any]] = deque(maxlen=256)
         #: listeners of every event (the control socket's watch clients); called on the rare path
@@ -284,7 +294,7 @@ class Operator:
         """Out of ACTIVE (or a start that never got there): the run record ends at this cycle."""
         if self.d.runs is not None and self._run_open:
             self._run_open = False
-            self.d.runs.closed(self.d.ring.written - 1, self._outcome(state), reason)
+            self.d.runs.closed(self.d.ring.written - 1, self._outcome(state), reason, self.motion.counters())
 
     def _outcome(self, state: State) -> str:
         """How a program run ended, for its record: ``done`` (it ended by itself, at home), ``stopped`` (an
@@ -344,7 +354,7 @@ class Operator:
         if accepted:
             spec = SPECS[req.command]
             if not spec.moves:
-                why = getattr(self, "_" + req.command.value)(req)
+                why = getattr(self, "_" + req.command.value.replace("-", "_"))(req)
             elif not self.motion.controlling:  # still re-arming the amplifier: nothing moves yet
                 why = f"{req.command.value}: the amplifier is still arming, try again"
             else:
@@ -371,6 +381,20 @@ class Operator:
         program = program or self.default_program()
         self._begin_program(program)
         return f"starting {program.name}"
+
+    def _resume_test(self, req: Request) -> str:
+        """The rest of a test (checked off the loop: a :class:`ProgramRun` whose reference begins where the
+        actuator was and whose counters go on from the test's count), started as ``start`` starts a program."""
+        program: ProgramRun = req.argument
+        if self.d.supervisor.recovering:
+            return Refused(_RECOVERING)
+        refused = self._drifted(program)
+        if refused is not None:
+            return refused
+        self._begin_program(program)
+        c = program.reference.counts
+        test = program.test.test_id if program.test is not None else "?"
+        return f"resuming test {test} of {program.name} at cycle {c.before[0]} of {c.total}"
 
     def _drifted(self, program: ProgramRun | None) -> Refused | None:
         """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: a loaded
@@ -520,6 +544,10 @@ class Operator:
             return None  # parse_request refuses an argument where none belongs, a missing one, a wrong type
         if not arg.checked:
             return doc[arg.key]
+        if command is Command.RESUME_TEST:
+            if self.resumer is None:
+                raise ValueError(f"{command.value}: this daemon records no runs ([rig] runs_dir), so it resumes no test")
+            return self.resumer(doc[arg.key], self.last_status.get("position", math.nan))
         if self.checker is None:
             raise ValueError(f"{command.value}: this daemon checks no {arg.key}s")
         return self.checker(doc[arg.key], self.last_status.get("position", math.nan))
@@ -541,6 +569,6 @@ class Operator:
         )
 
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
-_INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
+_INTO_MOTION = (Command.START, Command.RESUME, Command.JOG, Command.RESUME_TEST)
 _LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
 _RECOVERING = "limit recovery: the actuator is outside the position limits; jog it back inside first"

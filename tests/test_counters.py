@@ -1,0 +1,292 @@
+"""A test's cycle counters and its resumption at its count, on the simulated clock.
+
+A program with cyclic segments (one in a repeat block) runs through the daemon; an injected fault (the position
+sensor silent) trips it mid-segment; after a reset, ``resume-test`` with the interrupted run's record runs the
+rest of the test from its count. The rows, the status, the events and the two run records carry the counters; the
+two runs share one test id; one report over both ends with the programmed total."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hild.app.resume import Resumer
+from hild.app.runrecord import RunRecorder
+from hild.daemon.commands import Command, Mailbox, OpState
+from hild.daemon.loop import Daemon
+from hild.daemon.operation import ProgramRun
+from hild.errors import RunRecordError
+from hild.model.counts import Counts
+from hild.model.program import load_program, program_from_dict
+from hild.model.scenario import FaultSpec
+from tests.daemon_support import operator_says, run_sim, sim_config
+
+pytest.importorskip("pyarrow")
+
+RATE = 1000.0
+FATIGUE = """\
+[program]
+name = "fatigue"
+home = 0.0
+stop_velocity = 0.01
+acceleration = 0.5
+
+[[segments]]
+type = "ramp"
+to = 0.002
+velocity = 0.01
+
+[[segments]]
+type = "sine"
+amplitude = 0.002
+frequency = 2.0
+cycles = 20
+
+[[segments]]
+type = "repeat"
+count = 2
+
+  [[segments.segments]]
+  type = "sine"
+  amplitude = 0.001
+  frequency = 4.0
+  cycles = 4
+
+  [[segments.segments]]
+  type = "hold"
+  seconds = 0.1
+
+[[segments]]
+type = "home"
+"""
+PROGRAMMED = 20 + 2 * 4
+
+
+def _checker(name: str, start: float) -> ProgramRun:
+    """The program compiled from ``start`` in this process (the daemon's checker also checks the envelope)."""
+    prog = load_program(name)
+    ref = prog.compile(start, RATE)
+    return ProgramRun(prog.name, ref, source=name, file=Path(name).read_bytes())
+
+
+def test_counts_total_per_segment_and_per_block_play() -> None:
+    ref = program_from_dict(_raw(), "<fatigue>").compile(0.0, RATE)
+    c = ref.counts
+    assert c.total == PROGRAMMED and c.segments[1] == (0, 20) and c.segments[2] == (20, 8)
+    in_block = [i for i, s in enumerate(c.seg) if s == 3]
+    assert [c.play[i] for i in in_block] == [1, 1, 2, 2] and {c.plays[i] for i in in_block} == {2}
+    # the count from the pieces' own times, against the one the loop sums
+    sine = next(i for i, p in enumerate(ref.pieces) if p.cycles == 20)
+    t0 = ref.starts[sine]
+    for k in (0, 1, 7, 19, 20):
+        assert ref.count_at(t0 + k * 0.5 + 1e-6)["total_cycles"] == k
+    second = ref.count_at(ref.starts[in_block[2]] + 0.25 * 2 + 1e-6)
+    assert second | {"piece": 0} == second | {
+        "total_cycles": 26, "segment": 3, "segment_cycles": 6, "segment_programmed": 8, "block_play": 2,
+        "block_plays": 2, "block_cycles": 2, "piece": 0,
+    }  # fmt: skip
+    assert ref.count_at(ref.duration)["total_cycles"] == PROGRAMMED
+
+
+def test_the_rest_of_a_test_counts_on_from_its_count_and_ends_with_the_programmed_total() -> None:
+    ref = program_from_dict(_raw(), "<fatigue>").compile(0.0, RATE)
+    sine = next(i for i, p in enumerate(ref.pieces) if p.cycles == 20)
+    rest = ref.resumed(sine, 9, y=0.0035)
+    assert rest.eval(0.0) == (0.0035, 0.0, 0.0, 0.0)  # from where the actuator is, at rest
+    assert rest.count_at(0.0)["total_cycles"] == 9 and rest.count_at(rest.duration)["total_cycles"] == PROGRAMMED
+    shaped = rest.pieces[1]
+    assert shaped.cycles == 11 and math.isclose(shaped.duration, 11 * 0.5)
+    # the position and its derivatives are continuous at every boundary of the rest too
+    assert max(max(step) for *_, step in rest.boundary_steps()) < 1e-9
+    for bad in ((sine, 21), (sine, -1), (len(ref.pieces), 0), (0, 5)):
+        with pytest.raises(ValueError, match="not"):
+            ref.resumed(*bad, y=0.0)
+    assert isinstance(Counts.of(ref.pieces).per_segment(9), list)
+
+
+def _raw() -> dict[str, Any]:
+    import tomllib
+
+    return tomllib.loads(FATIGUE)
+
+
+class _Script:
+    """The operator: start, (the fault trips), reset, then resume-test with the interrupted run's record."""
+
+    def __init__(self, tmp: Path, program: ProgramRun) -> None:
+        self.tmp, self.program = tmp, program
+        self.runs = tmp / "runs"
+        self.runs.mkdir()
+        self.step = "start"
+        self.faulted_at = -1
+        self.replies: dict[str, Any] = {}
+        self.status: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        self.first_record: Path | None = None
+
+    def __call__(self, d: Daemon, now_ns: int) -> None:
+        n = d.ticker.cycles
+        if self.step == "start" and d.op_state() is OpState.READY:
+            d.runs = RunRecorder(d.cfg, d.ring, self.runs)
+            d.operator.listeners.append(self.events.append)
+            self.replies["start"] = operator_says(d, Command.START, self.program)
+            self.step = "running"
+        elif self.step == "running" and d.op_state() is OpState.RUNNING and n % 500 == 0:
+            self.status.append(d.operator.status())
+        elif self.step == "running" and d.op_state() is OpState.FAULT:
+            self.step, self.faulted_at = "faulted", n
+        elif self.step == "faulted" and n == self.faulted_at + 500:  # the sensor is back: reset
+            self.replies["reset"] = operator_says(d, Command.RESET)
+            self.step = "reset"
+        elif self.step == "reset" and d.op_state() is OpState.READY and d.operator.last_status:
+            assert d.runs is not None
+            d.runs.close()  # the interrupted run's record written (a join, not a sleep)
+            [self.first_record] = d.runs.written
+            d.runs = RunRecorder(d.cfg, d.ring, self.runs)
+            resumer = Resumer(self.runs, _checker)
+            rest = resumer(self.first_record.stem, d.driver.measurement.position.y)
+            self.replies["resume-test"] = operator_says(d, Command.RESUME_TEST, rest)
+            self.step = "resumed"
+        elif self.step == "resumed" and d.op_state() is OpState.RUNNING and n % 500 == 0:
+            self.status.append(d.operator.status())
+
+
+def test_a_test_interrupted_by_a_fault_and_resumed_after_reset_ends_with_its_programmed_count(tmp_path: Path) -> None:
+    path = tmp_path / "fatigue.toml"
+    path.write_text(FATIGUE)
+    cfg = sim_config(loop={"duration": 0.0}, reference={"autostart": False})
+    script = _Script(tmp_path, _checker(str(path), 0.0))
+    fault = FaultSpec("silent", "position", at=6.0, duration=0.2)  # in the 20-cycle sine (1.1 s to 11.1 s)
+    sim = run_sim(cfg, faults=(fault,), on_cycle=script, mailbox=Mailbox(), stop_when_done=True)
+    assert sim.daemon.runs is not None
+    sim.daemon.runs.close()
+    assert all(r.reply is not None and r.reply.accepted for r in script.replies.values()), script.replies
+    assert "resuming test" in script.replies["resume-test"].reply.reason
+    assert script.first_record is not None
+    first = json.loads(script.first_record.read_text())
+    [second_path] = [p for p in sim.daemon.runs.written]
+    second = json.loads(second_path.read_text())
+
+    # the records: one test over two runs, its count where the fault stopped it, then the programmed total
+    assert first["outcome"] == "fault" and second["outcome"] == "done", (first["reason"], second["reason"])
+    assert first["test"]["id"] == second["test"]["id"] and (first["test"]["run"], second["test"]["run"]) == (1, 2)
+    assert second["test"]["resumed_from"] == script.first_record.stem and first["row_schema"] == 2
+    k = first["counters"]["total_cycles"]
+    assert 5 <= k <= 15 and first["counters"]["segment"] == 2 and first["counters"]["segment_cycles"] == k
+    assert second["counters"]["cycles_start"] == k and second["counters"]["total_cycles"] == PROGRAMMED
+    assert second["counters"]["per_segment"] == [
+        {"segment": 2, "cycles": 20, "programmed": 20}, {"segment": 3, "cycles": 8, "programmed": 8},
+    ]  # fmt: skip
+
+    # the rows: the count never goes back, it goes on from k in the second run, and ends at the total
+    rows = sim.rows
+    counted = rows["cycle_count"][rows["segment"] > 0]
+    assert np.all(np.diff(counted.astype(np.int64)) >= 0) or _two_runs_monotone(rows)
+    assert int(counted.max()) == PROGRAMMED
+    faulted = np.flatnonzero(rows["state"] == 3)
+    assert int(rows["cycle_count"][faulted[0] - 1]) == k and int(rows["segment"][faulted[0] - 1]) == 2
+    assert np.all(np.isnan(rows["force"])) or np.all(np.isfinite(rows["force"][-100:]))
+
+    # status and events carry the counters
+    totals = [s["program"]["counters"]["total_cycles"] for s in script.status if s["program"]["counters"]]
+    assert totals and totals == sorted(totals) and totals[-1] > k
+    seg_events = [e for e in script.events if e.get("event") == "program" and "total_cycles" in e]
+    assert seg_events and seg_events[-1]["total_cycles"] == PROGRAMMED
+    assert any(e.get("segment") == 3 and e.get("block_plays") == 2 for e in seg_events)
+
+    # one report over both runs: the test's total count
+    from hild.app.runreport import analyse, load_runs
+
+    report = analyse(load_runs([str(script.first_record), str(second_path)]))
+    assert report.test_cycles == PROGRAMMED and report.programmed_cycles == PROGRAMMED
+    assert report.test_id == first["test"]["id"]
+
+
+def _two_runs_monotone(rows: np.ndarray) -> bool:
+    """Within each program run (rows between segment 0 and the next), the count never goes back."""
+    seg, cnt = rows["segment"].astype(np.int64), rows["cycle_count"].astype(np.int64)
+    runs = np.split(cnt, np.flatnonzero(np.diff((seg > 0).astype(int)) != 0) + 1)
+    return all(np.all(np.diff(r) >= 0) for r in runs)
+
+
+def _record(runs: Path, stem: str, **changes: Any) -> Path:
+    """A run record as the recorder writes one (files not needed to resume), with ``changes``."""
+    doc: dict[str, Any] = {
+        "format": "hild-run 1", "rig": "sim", "program": "fatigue", "program_source": "/nonexistent/fatigue.toml",
+        "program_sha256": hashlib.sha256(FATIGUE.encode()).hexdigest(), "drive_files": [], "config": "sim.toml",
+        "config_sha256": "", "rate_hz": 1000.0, "start_utc": "2026-01-01T00:00:00Z", "end_utc": "2026-01-01T00:01:00Z",
+        "start_cycle": 0, "end_cycle": 10, "rows": 11, "controlled_rows": 11, "rows_lost": 0, "outcome": "fault",
+        "reason": "x", "files": [f"{stem}.parquet"], "row_schema": 2,
+        "test": {"id": "0" * 32, "run": 1, "resumed_from": "", "start_m": 0.0},
+        "counters": {"total_cycles": 9, "programmed_cycles": PROGRAMMED, "piece": 1},
+    }  # fmt: skip
+    for k, v in changes.items():
+        if "." in k:
+            outer, inner = k.split(".")
+            doc[outer] = {**doc[outer], inner: v}
+        else:
+            doc[k] = v
+    p = runs / f"{stem}.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+#: (stem, changes, what the refusal names)
+BAD_RECORDS: list[tuple[str, dict[str, Any], str]] = [
+    ("done", {"outcome": "done"}, r"the test is over"),
+    ("old", {"test": None, "counters": None}, r"no 'test' and 'counters'"),
+    ("half", {"test": None}, r"'test' and 'counters': expected two tables"),
+    ("test-list", {"test": [1, 2]}, r"'test' and 'counters': expected two tables"),
+    ("bad-id", {"test.id": "../../etc/passwd"}, r"test\.id"),
+    ("id-type", {"test.id": 5}, r"test\.id"),
+    ("huge-count", {"counters.total_cycles": 10**30}, r"total_cycles"),
+    ("neg-count", {"counters.total_cycles": -1}, r"total_cycles"),
+    ("str-count", {"counters.total_cycles": "9"}, r"total_cycles"),
+    ("bool-count", {"counters.total_cycles": True}, r"total_cycles"),
+    ("above", {"counters.total_cycles": PROGRAMMED + 1}, r"above programmed_cycles"),
+    ("piece-huge", {"counters.piece": 10**9}, r"piece"),
+    ("nested", {"counters": {"total_cycles": [[[[9]]]], "programmed_cycles": 1, "piece": 1}}, r"total_cycles"),
+    ("start-str", {"test.start_m": "0"}, r"start_m"),
+    ("start-null", {"test.start_m": None}, r"start_m"),
+    ("run-huge", {"test.run": 10**12}, r"'run'"),
+    ("config-ref", {"program_sha256": ""}, r"config's own reference"),
+    ("not-a-record", {"format": "something else"}, r"format"),
+    ("changed", {"program_sha256": "ab" * 32}, r"changed since the test ran"),
+]
+
+
+@pytest.mark.parametrize(("stem", "changes", "pattern"), BAD_RECORDS, ids=[b[0] for b in BAD_RECORDS])
+def test_a_record_that_cannot_be_resumed_is_refused_naming_what_is_wrong(
+    tmp_path: Path, stem: str, changes: dict[str, Any], pattern: str
+) -> None:
+    prog = tmp_path / "fatigue.toml"
+    prog.write_text(FATIGUE)
+    _record(tmp_path, stem, program_source=str(prog), **changes)
+    with pytest.raises(RunRecordError, match=pattern):
+        Resumer(tmp_path, _checker)(stem, 0.0)
+
+
+def test_a_resumable_record_gives_the_rest_of_its_test_and_junk_around_it_is_refused(tmp_path: Path) -> None:
+    prog = tmp_path / "fatigue.toml"
+    prog.write_text(FATIGUE)
+    _record(tmp_path, "good", program_source=str(prog))
+    resume = Resumer(tmp_path, _checker)
+    rest = resume("good", 0.001)
+    assert rest.test is not None and rest.test.run == 2 and rest.test.resumed_from == "good"
+    assert rest.reference.counts.before[0] == 9 and rest.checked_from == 0.001
+    with pytest.raises(RunRecordError, match="position is not known"):
+        resume("good", math.nan)
+    with pytest.raises(RunRecordError, match="no such run record"):
+        resume("nonesuch", 0.0)
+    (tmp_path / "link.json").symlink_to(tmp_path / "good.json")
+    with pytest.raises(RunRecordError, match="symbolic link"):
+        resume("link", 0.0)
+    (tmp_path / "garbage.json").write_bytes(b"\xff\x00" * 100)
+    with pytest.raises(RunRecordError, match="not UTF-8|not a run record"):
+        resume("garbage", 0.0)
