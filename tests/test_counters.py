@@ -290,3 +290,13 @@ def test_a_resumable_record_gives_the_rest_of_its_test_and_junk_around_it_is_ref
     (tmp_path / "garbage.json").write_bytes(b"\xff\x00" * 100)
     with pytest.raises(RunRecordError, match="not UTF-8|not a run record"):
         resume("garbage", 0.0)
+
+
+def test_hild_ctl_status_shows_the_test_s_counters() -> None:
+    from hild.cli.ctl import format_status
+
+    counters = {"total_cycles": 12, "programmed_cycles": 28, "segment": 2, "segment_cycles": 12,
+                "segment_programmed": 20, "block_play": 0, "test_id": "ab" * 16, "run": 2}  # fmt: skip
+    text = format_status({"state": "RUNNING", "status": {"rig": "r", "program": {"counters": counters}}})
+    assert "cycles    12 of 28 (test abababab, run 2); segment 2: 12 of 20" in text
+    assert "  cycles " not in format_status({"state": "READY", "status": {"program": {"counters": {}}}})

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from hild.app.programs import RigPrograms
+from hild.app.resume import Resumer
 from hild.app.startup import control_plane
-from hild.daemon.commands import Command, OpState, decide
+from hild.daemon.commands import RUN, Command, OpState, decide
 from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, request
 from hild.daemon.loop import Daemon
 from hild.daemon.operation import ProgramRun
@@ -56,6 +57,50 @@ BOOMS: dict[str, BaseException] = {
 
 def _j(doc: Any) -> bytes:
     return json.dumps(doc).encode()
+
+
+def run_records(runs: Path) -> list[tuple[str, bytes, str]]:
+    """Run records a ``resume-test`` may name, each unusable in its own way, and names that are no record's."""
+    base: dict[str, Any] = {
+        "format": "hild-run 1", "rig": "sim", "program": "demo", "program_source": "demo",
+        "program_sha256": "ab" * 32, "drive_files": [], "config": "sim.toml", "config_sha256": "", "rate_hz": 1000.0,
+        "start_utc": "2026-01-01T00:00:00Z", "end_utc": "2026-01-01T00:01:00Z", "start_cycle": 0, "end_cycle": 10,
+        "rows": 11, "controlled_rows": 11, "rows_lost": 0, "outcome": "fault", "reason": "x", "row_schema": 2,
+        "test": {"id": "0" * 32, "run": 1, "resumed_from": "", "start_m": 0.0},
+        "counters": {"total_cycles": 2, "programmed_cycles": 5, "piece": 2},
+    }  # fmt: skip
+    records = {
+        "changed": ({}, r"changed since the test ran"),
+        "done": ({"outcome": "done"}, r"the test is over"),
+        "old": ({"test": None, "counters": None}, r"no 'test' and 'counters'"),
+        "bad-id": ({"test": {"id": "../../etc", "run": 1}}, r"test\.id"),
+        "huge-count": ({"counters": {"total_cycles": 10**30, "programmed_cycles": 5, "piece": 2}}, r"total_cycles"),
+        "nan-start": ({"test": {"id": "0" * 32, "run": 1, "start_m": "NaN"}}, r"start_m"),
+        "not-json": (None, r"not a run record"),
+    }
+    items = []
+    for stem, (changes, pattern) in records.items():
+        path = runs / f"{stem}.json"
+        if changes is None:
+            path.write_bytes(b"\xff{" * 1000)
+        else:
+            path.write_text(json.dumps(base | {"files": [f"{stem}.parquet"]} | changes))
+        items.append((f"resume-test of a record: {stem}", _j({"command": "resume-test", "run": stem}), pattern))
+    (runs / "link.json").symlink_to(runs / "done.json")
+    items += [
+        ("resume-test of a symbolic link", _j({"command": "resume-test", "run": "link"}), r"symbolic link"),
+        ("resume-test of no record", _j({"command": "resume-test", "run": "nonesuch"}), r"no such run record"),
+        ("resume-test without a run", _j({"command": "resume-test"}), r"name the run"),
+        ("resume-test with a program", _j({"command": "resume-test", "run": "x", "program": "demo"}), r"takes no program"),
+        ("start with a run", _j({"command": "start", "run": "done"}), r"start takes no run"),
+    ]
+    for v in ["../../etc/passwd", "/etc/passwd", "runs/done", "..", ".json", "", "r" * 5000, "done\u0000", "d one",
+              "dönë"]:  # fmt: skip
+        items.append((f"resume-test run = {v[:20]!r}", _j({"command": "resume-test", "run": v}), r"not a path"))
+    for v in [5, 2.5, True, None, [], ["done"] * 5000, {"a": ["done"]}]:
+        items.append((f"resume-test run = {str(v)[:20]}", _j({"command": "resume-test", "run": v}),
+                      rf"run: the name of a run record, not {type(v).__name__}"))  # fmt: skip
+    return items
 
 
 def corpus(bad_program: Path) -> list[tuple[str, bytes, str]]:
@@ -136,10 +181,15 @@ def corpus(bad_program: Path) -> list[tuple[str, bytes, str]]:
     return items
 
 
+#: the runs directory of the corpus' daemon (its records are made by the test)
+RUNS: list[Path] = [Path("/nonexistent")]
+
+
 def _plane(daemon: Daemon) -> ControlPlane:
     """The daemon's own control plane, with a check that raises what a parser would for the boom-* names."""
     plane = control_plane(daemon)
     daemon.operator.checker = RigPrograms(daemon.cfg)  # the checker the start-up gives a rig's daemon
+    daemon.operator.resumer = Resumer(RUNS[0], daemon.operator.checker)  # and its resumer, where runs are recorded
 
     def validate(command: Command, doc: dict[str, Any]) -> Any:
         err = BOOMS.get(doc.get("program", ""))
@@ -157,11 +207,16 @@ def _table_refusal(line: bytes, state: OpState) -> str | None:
         doc = json.loads(line)
     except (ValueError, RecursionError):
         return None
-    if not isinstance(doc, dict) or doc.get("command") not in ("start", "load"):
+    if not isinstance(doc, dict) or doc.get("command") not in ("start", "load", "resume-test"):
         return None
-    if not isinstance(doc.get("program"), str) or not 0 < len(doc["program"]) <= 4096 or "\0" in doc["program"]:
+    key = "run" if doc["command"] == "resume-test" else "program"
+    try:
+        RUN.check(doc.get(key)) if key == "run" else None
+    except ValueError:
         return None
-    if set(doc) - {"command", "program", "timeout_s"} or isinstance(doc.get("timeout_s"), bool):
+    if not isinstance(doc.get(key), str) or not 0 < len(doc[key]) <= 4096 or "\0" in doc[key]:
+        return None
+    if set(doc) - {"command", key, "timeout_s"} or isinstance(doc.get("timeout_s"), bool):
         return None
     t = doc.get("timeout_s", 1)
     if not isinstance(t, int | float) or not 0.05 <= t <= 60:
@@ -202,7 +257,9 @@ def _command(rig: Rig, hold_at: OpState, doc: dict[str, Any]) -> dict[str, Any]:
 def test_every_refused_request_in_every_state_is_answered_audited_and_the_loop_runs_on(tmp_path: Path) -> None:
     bad = tmp_path / "too-far.toml"
     bad.write_text(TOO_FAR)
-    items = corpus(bad)
+    RUNS[:] = [tmp_path / "runs"]
+    RUNS[0].mkdir()
+    items = corpus(bad) + run_records(RUNS[0])
     cfg = sim_config(
         loop={"duration": 0.0},
         reference={"autostart": False, "soft_start": 0.3},

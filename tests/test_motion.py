@@ -80,7 +80,7 @@ def test_a_started_program_is_entered_with_the_soft_start_and_its_end_is_flagged
 
 def test_every_command_of_the_table_is_carried_out_by_the_object_its_spec_names() -> None:
     for command, spec in SPECS.items():
-        owner, name = (Motion, command.value) if spec.moves else (Operator, "_" + command.value)
+        owner, name = (Motion, command.attr) if spec.moves else (Operator, "_" + command.attr)
         assert callable(getattr(owner, name, None)), f"{command.value}: no {owner.__name__}.{name}"
     assert set(SPECS) == set(Command)
 

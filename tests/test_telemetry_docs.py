@@ -116,6 +116,8 @@ def test_every_event_key_is_documented(sent: dict[str, Any]) -> None:
     operator_only = {"command", "who", "accepted", "segment", "segments", "segment_name", "cycles_done", "cycles"}
     operator_only |= {"seconds_left", "held", "done"}
     operator_only |= {"detector", "signal", "unit", "value", "bound", "action", "tripped"}  # detector events
+    operator_only |= {"total_cycles", "programmed_cycles", "segment_cycles", "segment_programmed", "block_play",
+                      "block_plays", "block_cycles", "piece"}  # the test's counters, in program events  # fmt: skip
     assert all(set(e) == documented - operator_only for e in state_events)
     assert all(set(e) <= documented for e in sent["events"])  # every key any event carries
     for e in sent["events"]:  # and what the daemon sends passes the viewer's own checks

@@ -206,6 +206,19 @@ def _watch_zenoh(args: argparse.Namespace, ep: str, ca: str, cert: str, key: str
         session.close()
 
 
+def _counters_line(c: Any) -> list[str]:
+    """The test's counters (``program.counters``), one line; none for a daemon that has run no counted test."""
+    if not isinstance(c, dict) or not isinstance(c.get("total_cycles"), int) or not c.get("programmed_cycles"):
+        return []
+    text = f"  cycles    {c['total_cycles']} of {c['programmed_cycles']} (test"
+    text += f" {str(c['test_id'])[:8]}, run {c.get('run')})" if c.get("test_id") else ")"
+    if isinstance(c.get("segment"), int) and c.get("segment_programmed"):
+        text += f"; segment {c['segment']}: {c.get('segment_cycles')} of {c['segment_programmed']}"
+    if c.get("block_play"):
+        text += f"; block play {c['block_play']} of {c.get('block_plays')}: {c.get('block_cycles')} cycles"
+    return [text]
+
+
 def format_status(reply: dict[str, Any]) -> str:
     """The daemon's status at a glance: state, fault, program progress, loop figures (from the status document of
     ``Operator.status``: its ``program`` is ``Motion.progress``, ``segment`` 1-based of ``segments``)."""
@@ -232,6 +245,7 @@ def format_status(reply: dict[str, Any]) -> str:
         )
     if prog.get("armed"):
         lines.append(f"  loaded    {prog['armed']}")
+    lines += _counters_line(prog.get("counters"))
     hyd = st.get("hydraulics")
     if isinstance(hyd, dict) and hyd.get("mode") not in (None, "always"):
         fault = f", {str(hyd.get('fault'))[:200]}" if hyd.get("fault") else ""

@@ -60,6 +60,11 @@ class Command(StrEnum):
     HYDRAULICS = "hydraulics"
     RESUME_TEST = "resume-test"
 
+    @property
+    def attr(self) -> str:
+        """The command as a Python name: its handler is ``Operator._<attr>`` or ``Motion.<attr>``."""
+        return self.value.replace("-", "_")
+
 
 class OpState(StrEnum):
     """The daemon as an operator sees it: the supervisor's state, and within ACTIVE what the program does."""

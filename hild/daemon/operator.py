@@ -15,9 +15,11 @@ given (in a bounded process of its own: the thread waits, the GIL released), nev
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import signal
+import uuid
 from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
@@ -26,7 +28,7 @@ from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Refused, Repl
 from hild.daemon.ctlsocket import ControlPlane
 from hild.daemon.hydraulics import Hyd
 from hild.daemon.interlocks import Interlock
-from hild.daemon.operation import START_TOLERANCE, ProgramRun, config_program
+from hild.daemon.operation import START_TOLERANCE, ProgramRun, TestLink, config_program
 from hild.daemon.supervisor import Fault, State
 from hild.errors import ConfigError
 from hild.host.faultfile import errno_name
@@ -276,7 +278,9 @@ class Operator:
 
     def _begin_program(self, program: ProgramRun) -> None:
         """Start ``program``: the next ACTIVE follows it (from HOLDING: the next cycle, from the setpoint), and
-        its run record begins at this cycle."""
+        its run record begins at this cycle. A program that resumes no test begins a test of its own (its id)."""
+        if program.test is None:
+            program = dataclasses.replace(program, test=TestLink(uuid.uuid4().hex, start_m=program.checked_from))
         if self.op_state() is OpState.HOLDING:
             self.motion.start_from_holding(program, self._now_ns)
         else:
@@ -354,11 +358,11 @@ class Operator:
         if accepted:
             spec = SPECS[req.command]
             if not spec.moves:
-                why = getattr(self, "_" + req.command.value.replace("-", "_"))(req)
+                why = getattr(self, "_" + req.command.attr)(req)
             elif not self.motion.controlling:  # still re-arming the amplifier: nothing moves yet
                 why = f"{req.command.value}: the amplifier is still arming, try again"
             else:
-                why = getattr(self.motion, req.command.value)(req.argument, self.motion.t_next(now_ns))
+                why = getattr(self.motion, req.command.attr)(req.argument, self.motion.t_next(now_ns))
             accepted = not isinstance(why, Refused)
         else:
             accepted = False
