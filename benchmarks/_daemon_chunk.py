@@ -1,11 +1,13 @@
 """One ``hild sim`` chunk of ``bench_daemon.py --compare``, in whichever source tree ``PYTHONPATH`` names.
 
     python -P benchmarks/_daemon_chunk.py --config sim --seconds S --rate R --channel NAME --out FILE.json
+        [--program FILE.toml]
 
 Uses only what every tree of the project has had (``load_config``, ``load_scenario``, ``simulate_in_loop``) and
 imports nothing from ``benchmarks`` (``-P`` keeps this script's directory off ``sys.path``), so the same script
 times the current tree and an older one. Writes the loop's raw lateness and compute times [ns] and the run's
-overruns, cycles and fault as JSON.
+overruns, cycles and fault as JSON. ``--program`` runs a program file (checked by the tree's
+``hild.app.programs.checked_program``, from its folder) instead of the config's reference.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--channel", required=True)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--program", type=Path, default=None)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     import importlib
@@ -43,10 +46,14 @@ def main(argv: list[str] | None = None) -> int:
     load_config = config.load_config
     load_scenario = scenario.load_scenario
 
-    cfg = load_config(
-        args.config, {"loop": {"duration": args.seconds, "rate": args.rate}, "can": {"channel": args.channel}}
-    )
-    run = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario))
+    over = {"loop": {"duration": args.seconds, "rate": args.rate}, "can": {"channel": args.channel}}
+    if args.program is not None:
+        over["rig"] = {"programs_dir": str(args.program.resolve().parent)}
+    cfg = load_config(args.config, over)
+    program = None
+    if args.program is not None:
+        program = importlib.import_module("hild.app.programs").checked_program(cfg, str(args.program.resolve()))
+    run = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario), **({"program": program} if program else {}))
     if isinstance(run, tuple):  # a tree from before the one start-up path: (report, summary with _ keys)
         report, out = run
         lateness, compute = out["_lateness_ns"], out["_compute_ns"]

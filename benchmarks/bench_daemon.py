@@ -2,6 +2,7 @@
 
     python -m benchmarks.bench_daemon [--seconds 60] [--chunk 5] [--rate 1000] [--json PATH]
     python -m benchmarks.bench_daemon --compare OTHER_TREE [--seconds 60] [--chunk 5] [--json PATH]
+        [--program FILE.toml]
 
 Both run on the same Ticker with the same wake-up strategy, real-time set-up and GC policy, in interleaved
 chunks (bare, daemon, bare, daemon, ...) so that the host's drifting noise hits both alike:
@@ -88,13 +89,16 @@ HERE = Path(__file__).resolve().parent
 THIS_TREE = HERE.parent
 
 
-def tree_chunk(tree: Path, cfg_name: str, seconds: float, rate: float, channel: str) -> dict[str, Any]:
+def tree_chunk(
+    tree: Path, cfg_name: str, seconds: float, rate: float, channel: str, program: Path | None = None
+) -> dict[str, Any]:
     """One daemon chunk of ``tree``'s code, in a child process (so that each tree imports its own modules)."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp:
         out = Path(tmp) / "chunk.json"
         cmd = [sys.executable, "-P", str(HERE / "_daemon_chunk.py"), "--config", cfg_name, "--seconds", str(seconds)]
         cmd += ["--rate", str(rate), "--channel", channel, "--out", str(out)]
+        cmd += ["--program", str(program.resolve())] if program is not None else []
         done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, timeout=120 + 10 * seconds)
         if done.returncode != 0:
             raise RuntimeError(f"daemon chunk in {tree} failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
@@ -120,7 +124,7 @@ def compare(args: argparse.Namespace) -> int:
         order = ("this", "other") if k % 2 == 0 else ("other", "this")
         got = {}
         for name in order:
-            r = tree_chunk(trees[name], args.config, args.chunk, args.rate, f"bench-cmp-{name}-{k}")
+            r = tree_chunk(trees[name], args.config, args.chunk, args.rate, f"bench-cmp-{name}-{k}", args.program)
             got[name] = r
             pooled[name]["compute"] += r["compute"]
             pooled[name]["lateness"] += r["lateness"]
@@ -189,6 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chunk", type=float, default=5.0, help="seconds per interleaved chunk")
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--config", default="sim")
+    ap.add_argument(
+        "--program", type=Path, metavar="FILE.toml", default=None,
+        help="with --compare: run this program file instead of the config's reference (e.g. a counted fatigue block)",
+    )  # fmt: skip
     ap.add_argument(
         "--compare", type=Path, metavar="TREE", help="time this source tree against another one (after / before)"
     )

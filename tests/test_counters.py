@@ -300,3 +300,16 @@ def test_hild_ctl_status_shows_the_test_s_counters() -> None:
     text = format_status({"state": "RUNNING", "status": {"rig": "r", "program": {"counters": counters}}})
     assert "cycles    12 of 28 (test abababab, run 2); segment 2: 12 of 20" in text
     assert "  cycles " not in format_status({"state": "READY", "status": {"program": {"counters": {}}}})
+
+
+@pytest.mark.parametrize("bad", ["../../etc/passwd", "/var/lib/hild/runs/x.json", "x" * 201, "a b"])
+def test_hild_ctl_resume_test_with_a_path_or_junk_is_a_bad_argument(bad: str) -> None:
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "hild", "ctl", "--socket", "/nonexistent/hild.sock", "resume-test", bad],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "not a path" in done.stderr, done.stderr

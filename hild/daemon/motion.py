@@ -43,6 +43,8 @@ from hild.model.trajectories import SoftStart, Trajectory
 REARM_CYCLES = 2
 #: How often the loop looks again whether a held or resumed program has ended [s].
 RECHECK_S = 0.01
+#: Counted segments the counters list (status, events, the run record: the first ones; a status stays small).
+PER_SEGMENT_SHOWN = 16
 
 
 class Phase(Enum):
@@ -377,7 +379,7 @@ class Motion:
         if c is None:
             return dict(self._final)
         out = c.counts.summary(c._i, self.cycle_count)
-        out["per_segment"] = c.counts.per_segment(self.cycle_count)
+        out["per_segment"] = c.counts.per_segment(self.cycle_count)[:PER_SEGMENT_SHOWN]
         test = self.program.test if self.program is not None else None
         if test is not None:
             out.update(test_id=test.test_id, run=test.run)
