@@ -55,7 +55,8 @@ def test_operating_doc_has_the_rows_a_tripped_detector_changes() -> None:
         for state, cell in zip(OpState, cells, strict=True):
             got = decide(cmd, state, standing="'NAME' (ACTION)", tripped=True)
             assert (cell == "accepted") == (got is None) and (got is None or cell == got), (cmd, state, cell, got)
-    for cmd in set(Command) - {Command.START, Command.RESUME, Command.RESUME_TEST, Command.RESET}:  # the other rows do not change
+    gated = {Command.START, Command.RESUME, Command.RESUME_TEST, Command.RESET}
+    for cmd in set(Command) - gated:  # the other rows do not change
         for state in OpState:
             assert decide(cmd, state, standing="'x' (hold)", tripped=True) == decide(cmd, state)
     # a tripped detector of indicate alone (nothing standing) refuses nothing, and reset still never leaves STOPPED

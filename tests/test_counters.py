@@ -206,6 +206,10 @@ def test_a_test_interrupted_by_a_fault_and_resumed_after_reset_ends_with_its_pro
     report = analyse(load_runs([str(script.first_record), str(second_path)]))
     assert report.test_cycles == PROGRAMMED and report.programmed_cycles == PROGRAMMED
     assert report.test_id == first["test"]["id"]
+    from hild.app.reportpage import render
+
+    page = render(report)
+    assert f"{PROGRAMMED} of {PROGRAMMED} programmed" in page and f"0 → {k}" in page and f"{k} → {PROGRAMMED}" in page
 
 
 def _two_runs_monotone(rows: np.ndarray) -> bool:

@@ -91,7 +91,7 @@ def run_records(runs: Path) -> list[tuple[str, bytes, str]]:
         ("resume-test of a symbolic link", _j({"command": "resume-test", "run": "link"}), r"symbolic link"),
         ("resume-test of no record", _j({"command": "resume-test", "run": "nonesuch"}), r"no such run record"),
         ("resume-test without a run", _j({"command": "resume-test"}), r"name the run"),
-        ("resume-test with a program", _j({"command": "resume-test", "run": "x", "program": "demo"}), r"takes no program"),
+        ("resume-test with a program", _j({"command": "resume-test", "run": "x", "program": "d"}), r"takes no program"),
         ("start with a run", _j({"command": "start", "run": "done"}), r"start takes no run"),
     ]
     for v in ["../../etc/passwd", "/etc/passwd", "runs/done", "..", ".json", "", "r" * 5000, "done\u0000", "d one",

@@ -120,8 +120,9 @@ def test_a_typed_row_packs_every_field_in_schema_order() -> None:
     # A distinct value in every field, so that a field packed in the wrong place shows.
     ctrl = tuple(float(10 + i) for i in range(len(CONTROLLER_COLUMNS)))
     plain = [n for n in FIELD_NAMES if n not in CONTROLLER_COLUMNS]
+    ints = ("cycle", "state", "fault", "overruns", "e2e_errors", "stale", "segment", "cycle_count")
     for i, name in enumerate(plain):
-        setattr(row, name, i + 1 if name in ("cycle", "state", "fault", "overruns", "e2e_errors", "stale", "segment", "cycle_count") else i + 0.5)
+        setattr(row, name, i + 1 if name in ints else i + 0.5)
     row.enable = True
     row.controller = ctrl
     assert set(TelemetryRow.__slots__) == {*plain, "controller"}

@@ -54,7 +54,9 @@ class Resumer:
         where, doc = str(r.json_path), r.doc
         test, counters = doc.get("test"), doc.get("counters")
         if not test or not counters or not isinstance(test, dict) or not isinstance(counters, dict):
-            raise RunRecordError(f"{where}: no 'test' and 'counters' (recorded before tests were counted): no test to resume")
+            raise RunRecordError(
+                f"{where}: no 'test' and 'counters' (recorded before tests were counted): no test to resume"
+            )
         test_id = test.get("id")
         if not isinstance(test_id, str) or not _TEST_ID.fullmatch(test_id):
             raise RunRecordError(f"{where}: key 'test.id': expected 32 hexadecimal digits")
@@ -73,7 +75,9 @@ class Resumer:
         if isinstance(start, bool) or not isinstance(start, int | float) or not math.isfinite(start):
             raise RunRecordError(f"{where}: key 'test.start_m': a finite position [m]")
         if not doc["program_sha256"]:
-            raise RunRecordError(f"{where}: a run of the config's own reference, not of a program file: no count to resume")
+            raise RunRecordError(
+                f"{where}: a run of the config's own reference, not of a program file: no count to resume"
+            )
         if not (isinstance(position, int | float) and math.isfinite(position)):
             raise RunRecordError("resume-test: the actuator's position is not known yet (no status): try again")
         whole = self.checker(doc["program_source"], float(start))

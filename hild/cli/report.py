@@ -73,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
         print_pdf(page, args.pdf)
     with writing("--out", out):
         write_atomic(out, page.encode("utf-8"))
-    print(f"{out}: report of {len(runs)} run(s), {report.rows} rows, {report.cycles.n} cycles", file=sys.stderr)
+    counted = f", test {report.test_cycles} of {report.programmed_cycles} cycles" if report.test_id else ""
+    print(f"{out}: report of {len(runs)} run(s), {report.rows} rows, {report.cycles.n} cycles{counted}", file=sys.stderr)
     if args.pdf is not None:
         print(f"{args.pdf}: the same as PDF", file=sys.stderr)
     return 0

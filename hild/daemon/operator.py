@@ -550,7 +550,9 @@ class Operator:
             return doc[arg.key]
         if command is Command.RESUME_TEST:
             if self.resumer is None:
-                raise ValueError(f"{command.value}: this daemon records no runs ([rig] runs_dir), so it resumes no test")
+                raise ValueError(
+                    f"{command.value}: this daemon records no runs ([rig] runs_dir), so it resumes no test"
+                )
             return self.resumer(doc[arg.key], self.last_status.get("position", math.nan))
         if self.checker is None:
             raise ValueError(f"{command.value}: this daemon checks no {arg.key}s")
