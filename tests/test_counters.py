@@ -317,3 +317,42 @@ def test_hild_ctl_resume_test_with_a_path_or_junk_is_a_bad_argument(bad: str) ->
     )  # fmt: skip
     assert done.returncode == 2, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1 and "not a path" in done.stderr, done.stderr
+
+
+def _sines(spec: list[tuple[int, float]], block: int) -> dict[str, Any]:
+    """A program of sine segments (cycles, frequency), the last ``block`` of them in a repeat block of 2."""
+    segs = [{"type": "sine", "amplitude": 0.001, "frequency": f, "cycles": n} for n, f in spec]
+    top, inner = segs[: len(segs) - block], segs[len(segs) - block :]
+    body = top + ([{"type": "repeat", "count": 2, "segments": inner}] if inner else [])
+    return {"program": {"name": "p", "home": 0.0}, "segments": [{"type": "hold", "seconds": 0.05}, *body]}
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    spec=st.lists(st.tuples(st.integers(1, 6), st.sampled_from([2.0, 5.0, 10.0])), min_size=1, max_size=4),
+    block=st.integers(0, 2),
+    cut=st.floats(0.0, 1.0),
+)
+def test_the_count_rises_to_the_programmed_total_and_a_resume_anywhere_ends_there_too(
+    spec: list[tuple[int, float]], block: int, cut: float
+) -> None:
+    ref = program_from_dict(_sines(spec, min(block, len(spec))), "<p>").compile(0.0, RATE)
+    total = sum(n for n, _ in spec) + sum(n for n, _ in spec[len(spec) - min(block, len(spec)) :])
+    assert ref.counts.total == total
+    ts = np.linspace(0.0, ref.duration, 200)
+    counts = [ref.count_at(float(t))["total_cycles"] for t in ts]
+    assert counts == sorted(counts) and counts[-1] == total
+    at = ref.count_at(cut * ref.duration)  # interrupted there: the rest, and the rest of the rest, end at the total
+    rest = ref.resumed(at["piece"], at["total_cycles"], 0.0005)
+    assert rest.count_at(0.0)["total_cycles"] == at["total_cycles"]
+    assert rest.count_at(rest.duration)["total_cycles"] == total
+    end = ref.count_at(ref.duration)  # interrupted after its last cycle: only the way to its end is left
+    assert ref.resumed(end["piece"], end["total_cycles"], 0.0).count_at(0.0)["total_cycles"] == total
+    again = rest.count_at(0.5 * rest.duration)
+    rest2 = ref.resumed(again["piece"], again["total_cycles"], 0.0)
+    assert rest2.count_at(rest2.duration)["total_cycles"] == total
+    assert max(max(step) for *_, step in rest.boundary_steps()) < 1e-9 if len(rest.pieces) > 1 else True

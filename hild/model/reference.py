@@ -522,9 +522,15 @@ class ProgramReference(Trajectory):
                              f"{c.before[piece] + c.cycles[piece]})")
         if not math.isfinite(y):
             raise ValueError(f"resume from y = {y!r} m: not finite")
-        if c.cycles[piece] and done == c.cycles[piece] and piece + 1 < len(self.pieces):
-            piece, done = piece + 1, 0  # that piece's cycles are all done: on from the next one
         first = self.pieces[piece]
+        if c.cycles[piece] and done == c.cycles[piece]:  # that piece's cycles are all done: on from the next one
+            if piece + 1 < len(self.pieces):
+                piece, done = piece + 1, 0
+                first = self.pieces[piece]
+            else:  # it was the last: only the way to where it ends is left
+                end = _Rest(first.end[0], 0.0)
+                end.segment, end.label = first.segment, first.label
+                first = end
         if done and isinstance(first, _Shaped):
             first = _fewer_cycles(first, c.cycles[piece] - done)
         rest = [first, *self.pieces[piece + 1 :]]
