@@ -110,12 +110,13 @@ def test_a_batch_of_another_schema_version_is_refused_and_said(
     ing = Ingest(rec)
     good = encode_batch("r", 0, ROW.pack(*synthetic_row(0, 0.0)))
     bad = bytearray(good)
-    struct.pack_into("<H", bad, 4, 2)
+    struct.pack_into("<H", bad, 4, 1)  # a producer of schema version 1 (before force, segment, cycle_count)
     with caplog.at_level(logging.WARNING):
         assert ing.feed_batch(bytes(bad), "r") == 0
         assert ing.feed_batch(bytes(bad), "r") == 0
     assert ing.rejected == 2 and not ing.rigs
-    assert sum("schema version 2" in r.getMessage() for r in caplog.records) == 1  # said once
+    said = [r.getMessage() for r in caplog.records if "schema version 1" in r.getMessage()]
+    assert len(said) == 1 and "reads schema version 2" in said[0]  # said once, with the version it needs
     assert ing.feed_batch(good, "other") == 0  # a batch naming another rig than its key is refused too
     assert ing.feed_batch(good, "r") == 1 and "r" in ing.rigs
     assert ing.stats()["rejected_by_cause"] == {"another schema": 2, "bad rig name": 1}

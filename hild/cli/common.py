@@ -31,8 +31,8 @@ EXIT_STATUS_HELP = (
 #: Largest seed accepted on the command line (numpy's generators take any; 32 bits keep them printable and portable).
 MAX_SEED = 2**32 - 1
 #: Most cycles of a timed daemon run (``hild run --duration``, ``hild sim``): the daemon preallocates a row of
-#: telemetry (108 B) and of timing (40 B) for every cycle of it, and the run's metrics copy the rows once more;
-#: 1.8 million cycles (30 min at 1 kHz) is about 0.5 GB. Longer runs: ``duration = 0``, until stopped.
+#: telemetry (122 B) and of timing (40 B) for every cycle of it, and the run's metrics copy the rows once more;
+#: 1.8 million cycles (30 min at 1 kHz) is about 0.6 GB. Longer runs: ``duration = 0``, until stopped.
 MAX_TIMED_CYCLES = 1_800_000
 #: Longest run or simulation a command line asks for [s] (the cycle bound above applies too).
 MAX_DURATION_S = 3600.0
