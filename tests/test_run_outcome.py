@@ -18,7 +18,7 @@ class Sink:
     def opened(self, program: Any, cycle: int) -> None:
         pass
 
-    def closed(self, cycle: int, outcome: str, reason: str) -> None:
+    def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, Any] | None = None) -> None:
         self.closed_runs.append((outcome, reason))
 
 
