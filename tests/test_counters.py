@@ -356,3 +356,42 @@ def test_the_count_rises_to_the_programmed_total_and_a_resume_anywhere_ends_ther
     rest2 = ref.resumed(again["piece"], again["total_cycles"], 0.0)
     assert rest2.count_at(rest2.duration)["total_cycles"] == total
     assert max(max(step) for *_, step in rest.boundary_steps()) < 1e-9 if len(rest.pieces) > 1 else True
+
+
+def test_the_loop_s_count_holds_through_a_hold_and_resume_and_freezes_at_a_stop() -> None:
+    """Motion.follow's per-cycle count, cycle by cycle, against the reference's own count at the same time."""
+    from hild.daemon.motion import REARM_CYCLES
+    from tests.test_motion import PERIOD_NS, _motion
+
+    motion, _, _ = _motion()
+    ref = program_from_dict(_raw(), "<fatigue>").compile(0.0, RATE)
+    motion.start(ProgramRun("fatigue", ref, source="file"))
+    n = 0
+
+    def cycles(k: int) -> list[int]:
+        nonlocal n
+        got = []
+        for _ in range(k):
+            motion.follow(n, n * PERIOD_NS, 0.0, 0.0, 0)
+            n += 1
+            got.append(motion.cycle_count)
+        return got
+
+    cycles(REARM_CYCLES)
+    run = cycles(4000)  # 4 s: the ramp (~1 s), then some 6 periods of the 2 Hz sine
+    t = motion.t_ref((n - 1) * PERIOD_NS)
+    assert run == sorted(run) and run[-1] == ref.count_at(t)["total_cycles"] >= 5 and motion.segment == 2
+    assert motion.hold(None, motion.t_next(n * PERIOD_NS)) == "held"
+    now = motion.counters()  # the status between the command and the next cycle: where the count is
+    assert (now["total_cycles"], now["segment"], now["segment_cycles"]) == (run[-1], 2, run[-1])
+    held = cycles(3000)
+    assert held[0] == run[-1] and held == sorted(held) and held[-1] - held[0] <= 1  # the brake ends the cycle at most
+    assert motion.resume(None, motion.t_next(n * PERIOD_NS)) == "resumed"
+    resumed = cycles(3000)
+    assert resumed[0] == held[-1] and resumed[-1] > held[-1]
+    assert motion.stop(None, motion.t_next(n * PERIOD_NS)).startswith("stopping")
+    stopping = cycles(500)
+    assert set(stopping) == {resumed[-1]}  # a stop freezes the count: the cycle it cuts short is not done
+    assert motion.counters()["total_cycles"] == resumed[-1] and motion.counters()["segment"] == 2
+    motion.dropped()  # out of ACTIVE: the row's counters are zero, the run's are kept for its record
+    assert (motion.segment, motion.cycle_count) == (0, 0) and motion.counters()["total_cycles"] == resumed[-1]

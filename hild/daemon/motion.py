@@ -368,6 +368,8 @@ class Motion:
             self._final = {}
             first = ref.counts
             self.cycle_count, self.segment = first.before[0], first.seg[0]
+        elif ref is not None and self._counting is not None and ref.pieces is self._counting.pieces:
+            ref._i, ref._s = self._counting._i, self._counting._s  # a hold or resume: where the count is, until eval
         self.counted = ref
         if ref is not None:
             self._counting = ref
