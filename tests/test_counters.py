@@ -191,7 +191,6 @@ def test_a_test_interrupted_by_a_fault_and_resumed_after_reset_ends_with_its_pro
     assert int(counted.max()) == PROGRAMMED
     faulted = np.flatnonzero(rows["state"] == 3)
     assert int(rows["cycle_count"][faulted[0] - 1]) == k and int(rows["segment"][faulted[0] - 1]) == 2
-    assert np.all(np.isnan(rows["force"])) or np.all(np.isfinite(rows["force"][-100:]))
 
     # status and events carry the counters
     totals = [s["program"]["counters"]["total_cycles"] for s in script.status if s["program"]["counters"]]
@@ -395,3 +394,14 @@ def test_the_loop_s_count_holds_through_a_hold_and_resume_and_freezes_at_a_stop(
     assert motion.counters()["total_cycles"] == resumed[-1] and motion.counters()["segment"] == 2
     motion.dropped()  # out of ACTIVE: the row's counters are zero, the run's are kept for its record
     assert (motion.segment, motion.cycle_count) == (0, 0) and motion.counters()["total_cycles"] == resumed[-1]
+
+
+def test_the_row_carries_the_load_cell_s_force() -> None:
+    """With a specimen in the emulated rig its load cell sends SENSOR_FORCE: the row's force is what was read."""
+    from hild.model.scenario import load_scenario
+
+    cfg = sim_config(loop={"duration": 0.3})
+    sim = run_sim(cfg, scenario=load_scenario("specimen"))
+    force = sim.rows["force"].astype(float)
+    assert np.isfinite(force[-200:]).all() and np.ptp(force[-200:]) > 0.0  # read every cycle, not a constant
+    assert force[-1] == np.float32(sim.daemon.driver.measurement.force.f)
