@@ -51,7 +51,7 @@ def test_every_fault_code_is_documented_with_its_number() -> None:
 
 
 def test_the_schema_id_is_the_crc_of_the_documented_text() -> None:
-    text = section("The row, schema version 1")
+    text = section("The row, schema version 2")
     canonical = re.search(r"```\n(v\d+;[^\n]+)\n```", text)
     assert canonical, "the canonical schema text is not in the doc"
     line = canonical.group(1)
@@ -117,6 +117,8 @@ def test_every_event_key_is_documented(sent: dict[str, Any]) -> None:
     operator_only |= {"seconds_left", "held", "done"}
     operator_only |= {"detector", "signal", "unit", "value", "bound", "action", "tripped"}  # detector events
     operator_only |= {"channel", "calibration"}  # zero events
+    operator_only |= {"total_cycles", "programmed_cycles", "segment_cycles", "segment_programmed", "block_play",
+                      "block_plays", "block_cycles", "piece"}  # the test's counters, in program events  # fmt: skip
     assert all(set(e) == documented - operator_only for e in state_events)
     assert all(set(e) <= documented for e in sent["events"])  # every key any event carries
     for e in sent["events"]:  # and what the daemon sends passes the viewer's own checks

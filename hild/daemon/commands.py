@@ -24,6 +24,11 @@ from the setpoint and its end, or a stop, comes back to HOLDING, not READY, unti
     hydraulics not-rdy   A         A         running   held      stopping  A         exiting
     mode       not-rdy   no-hold   A         running   held      stopping  latched   exiting
     zero       not-rdy   A         A         running   held      stopping  latched   exiting
+    resume-test not-rdy  A         A         running   held      stopping  latched   exiting
+
+``resume-test RUN`` resumes a test a fault or an operator stopped, at its count: RUN names the test's last run
+record in the runs directory; the rest of its program is compiled and checked off the loop, then started as
+``start`` starts a program (hild.app.resume).
 
 While a limit detector is tripped (``[[detectors]]``, :func:`decide`'s ``standing`` and ``tripped``), ``start``
 and ``resume`` are refused where the table takes them if the detector's action is ``hold`` or more severe
@@ -57,6 +62,12 @@ class Command(StrEnum):
     HYDRAULICS = "hydraulics"
     MODE = "mode"
     ZERO = "zero"
+    RESUME_TEST = "resume-test"
+
+    @property
+    def attr(self) -> str:
+        """The command as a Python name: its handler is ``Operator._<attr>`` or ``Motion.<attr>``."""
+        return self.value.replace("-", "_")
 
 
 class OpState(StrEnum):
@@ -180,6 +191,24 @@ def _channel(value: Any) -> str:
             "their offsets are their calibrations')"
         )
     return value
+#: A run record's name at most [characters] (``<rig>-<program>-<UTC start>``: 64 + 64 + 20 and a suffix).
+MAX_RUN = 200
+_RUN_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
+
+
+def _run(value: Any) -> str:
+    """A run record's name as a request carries it: the name of its JSON in the daemon's runs directory, with or
+    without ``.json``; never a path (what it names is read off the loop, in that directory only)."""
+    if not isinstance(value, str):
+        raise ValueError(f"run: the name of a run record, not {type(value).__name__}")
+    name = value.removesuffix(".json")
+    if not 0 < len(name) <= MAX_RUN or not _RUN_CHARS.issuperset(name):
+        shown = repr(value[:40]) + ("..." if len(value) > 40 else "")
+        raise ValueError(
+            f"run = {shown}: the name of a run record in the runs directory (1 to {MAX_RUN} of A-Z a-z 0-9 _ -, "
+            "e.g. rig-program-20260101T120000Z), not a path"
+        )
+    return name
 
 
 @dataclass(frozen=True)
@@ -200,6 +229,7 @@ STEP = Argument("step", _jog, _jog_of_cli)
 LEVEL = Argument("level", _level, _level)
 MODE = Argument("mode", _mode, _mode)
 CHANNEL = Argument("channel", _channel, _channel)
+RUN = Argument("run", _run, _run, checked=True)
 
 
 @dataclass(frozen=True)
@@ -246,6 +276,10 @@ SPECS: dict[Command, Spec] = {
         "not-rdy A A running held stopping latched exiting", "zero a channel (force: the unloaded load cell)",
         CHANNEL, True,
     ),  # fmt: skip
+    Command.RESUME_TEST: Spec(
+        "not-rdy A A running held stopping latched exiting", "resume a stopped test at its count from its run RUN",
+        RUN, True,
+    ),  # fmt: skip
 }
 
 #: (command, state) -> None (accepted) or the reason it is refused; every cell is spelled out above.
@@ -261,7 +295,7 @@ ARGUMENT_KEYS = tuple(dict.fromkeys(s.argument.key for s in SPECS.values() if s.
 #: Where a tripped detector changes the table: ``start`` and ``resume``, where the table accepts them, are refused
 #: while one of action ``hold`` or more severe stands; ``reset`` is taken in every state but STOPPED while any is
 #: tripped (it resets the detectors, and the fault in FAULT; it never moves anything).
-DETECTOR_GATED = (Command.START, Command.RESUME)
+DETECTOR_GATED = (Command.START, Command.RESUME, Command.RESUME_TEST)
 
 
 def decide(command: Command, state: OpState, standing: str = "", tripped: bool = False) -> str | None:

@@ -4,8 +4,8 @@
 a frame that is not valid (bad CRC, frozen or jumping counter, the node's own fault) or one older than
 ``io_timeout`` all count as the chain open, and the loop trips at once (valve null with enable off in the same
 cycle, the power unit off, latched: :data:`hild.daemon.supervisor.Fault.ESTOP`). A reset is refused while the
-chain is still open. ``guard`` says what an open guard does: ``ignore``, ``refuse_start`` (start, resume and jog
-refused while it is open) or ``hold`` (a running program holds as well). No clock, no IO: the loop passes the
+chain is still open. ``guard`` says what an open guard does: ``ignore``, ``refuse_start`` (start, resume,
+resume-test, jog and mode refused while it is open) or ``hold`` (a running program holds as well). No clock, no IO: the loop passes the
 sample's fields as plain values.
 """
 

@@ -15,9 +15,11 @@ given (in a bounded process of its own: the thread waits, the GIL released), nev
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import signal
+import uuid
 from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
@@ -26,7 +28,7 @@ from hild.daemon.commands import SPECS, Command, Mailbox, OpState, Refused, Repl
 from hild.daemon.ctlsocket import ControlPlane
 from hild.daemon.hydraulics import Hyd
 from hild.daemon.interlocks import Interlock
-from hild.daemon.operation import START_TOLERANCE, ProgramRun, config_program
+from hild.daemon.operation import START_TOLERANCE, ProgramRun, TestLink, config_program
 from hild.daemon.supervisor import Fault, State
 from hild.errors import ConfigError
 from hild.host.faultfile import errno_name
@@ -48,6 +50,14 @@ class ProgramChecker(Protocol):
     def __call__(self, name: str, start: float) -> ProgramRun: ...
 
 
+class Resumer(Protocol):
+    """The rest of the test whose last run record is ``run`` (a name in the runs directory), at its count,
+    entered from ``position`` [m], compiled and checked off the loop (hild.app.resume); raises naming what is
+    wrong (a run that is no test's, a test already done, a program changed since)."""
+
+    def __call__(self, run: str, position: float) -> ProgramRun: ...
+
+
 class Operator:
     """The rare path of ``daemon``: its operator requests (``mailbox``, answered by the table), its events and
     run records; ``checker`` checks the programs requests name (None: a request naming one is refused)."""
@@ -64,6 +74,8 @@ class Operator:
         self.mailbox = mailbox
         self.waiting: deque[Request] | tuple[()] = mailbox.waiting if mailbox is not None else ()
         self.checker = checker
+        #: resumes the tests ``resume-test`` names (the start-up sets it where runs are recorded), or None
+        self.resumer: Resumer | None = None
         #: commands refused before they reached the mailbox (control-plane threads append, the loop publishes)
         self.audits: deque[dict[str, Any]] = deque(maxlen=256)
         #: listeners of every event (the control socket's watch clients); called on the rare path
@@ -299,7 +311,9 @@ class Operator:
 
     def _begin_program(self, program: ProgramRun) -> None:
         """Start ``program``: the next ACTIVE follows it (from HOLDING: the next cycle, from the setpoint), and
-        its run record begins at this cycle."""
+        its run record begins at this cycle. A program that resumes no test begins a test of its own (its id)."""
+        if program.test is None:
+            program = dataclasses.replace(program, test=TestLink(uuid.uuid4().hex, start_m=program.checked_from))
         if self.op_state() is OpState.HOLDING:
             self.motion.start_from_holding(program, self._now_ns)
         else:
@@ -317,7 +331,7 @@ class Operator:
         """Out of ACTIVE (or a start that never got there): the run record ends at this cycle."""
         if self.d.runs is not None and self._run_open:
             self._run_open = False
-            self.d.runs.closed(self.d.ring.written - 1, self._outcome(state), reason)
+            self.d.runs.closed(self.d.ring.written - 1, self._outcome(state), reason, self.motion.counters())
 
     def _outcome(self, state: State) -> str:
         """How a program run ended, for its record: ``done`` (it ended by itself, at home), ``stopped`` (an
@@ -380,11 +394,11 @@ class Operator:
         if accepted:
             spec = SPECS[req.command]
             if not spec.moves:
-                why = getattr(self, "_" + req.command.value)(req)
+                why = getattr(self, "_" + req.command.attr)(req)
             elif not self.motion.controlling:  # still re-arming the amplifier: nothing moves yet
                 why = f"{req.command.value}: the amplifier is still arming, try again"
             else:
-                why = getattr(self.motion, req.command.value)(req.argument, self.motion.t_next(now_ns))
+                why = getattr(self.motion, req.command.attr)(req.argument, self.motion.t_next(now_ns))
             if why is _DEFERRED:  # answered when it ends (a zero's window)
                 return
             accepted = not isinstance(why, Refused)
@@ -437,6 +451,20 @@ class Operator:
 
         why = self.d.transducers.begin_zero(req.argument, self.op_state(), done)
         return _DEFERRED if why is None else Refused(why)
+
+    def _resume_test(self, req: Request) -> str:
+        """The rest of a test (checked off the loop: a :class:`ProgramRun` whose reference begins where the
+        actuator was and whose counters go on from the test's count), started as ``start`` starts a program."""
+        program: ProgramRun = req.argument
+        if self.d.supervisor.recovering:
+            return Refused(_RECOVERING)
+        refused = self._drifted(program)
+        if refused is not None:
+            return refused
+        self._begin_program(program)
+        c = program.reference.counts
+        test = program.test.test_id if program.test is not None else "?"
+        return f"resuming test {test} of {program.name} at cycle {c.before[0]} of {c.total}"
 
     def _drifted(self, program: ProgramRun | None) -> Refused | None:
         """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: a loaded
@@ -619,6 +647,12 @@ class Operator:
             return None  # parse_request refuses an argument where none belongs, a missing one, a wrong type
         if not arg.checked:
             return doc[arg.key]
+        if command is Command.RESUME_TEST:
+            if self.resumer is None:
+                raise ValueError(
+                    f"{command.value}: this daemon records no runs ([rig] runs_dir), so it resumes no test"
+                )
+            return self.resumer(doc[arg.key], self.last_status.get("position", math.nan))
         if self.checker is None:
             raise ValueError(f"{command.value}: this daemon checks no {arg.key}s")
         return self.checker(doc[arg.key], self.last_status.get("position", math.nan))
@@ -640,10 +674,12 @@ class Operator:
         )
 
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
-_INTO_MOTION = (Command.START, Command.RESUME, Command.JOG)
+_INTO_MOTION = (Command.START, Command.RESUME, Command.JOG, Command.RESUME_TEST, Command.MODE)
 #: Commands refused while a zero averages (the load must not change under it; ``hydraulics off`` is taken, and
 #: the zero is abandoned as the state changes).
-_NOT_WHILE_ZEROING = (Command.START, Command.RESUME, Command.JOG, Command.HYDRAULICS, Command.MODE, Command.ZERO)
+_NOT_WHILE_ZEROING = (
+    Command.START, Command.RESUME, Command.JOG, Command.HYDRAULICS, Command.MODE, Command.ZERO, Command.RESUME_TEST
+)
 _DEFERRED = Refused("answered when it ends")
 _LATCHED = "a fault is latched: only hydraulics off is taken; reset it first"
 _RECOVERING = "limit recovery: the actuator is outside the position limits; jog it back inside first"
