@@ -259,3 +259,19 @@ def test_a_force_reference_needs_a_force_law_and_a_force_trajectory() -> None:
                   control={"force_controller": ""})  # fmt: skip
     with pytest.raises(ConfigError, match=r"reference.trajectory = 'sine' with reference.mode = 'force': not a force"):
         force_rig(reference={"mode": "force", "trajectory": "sine", "scenario": "specimen"})
+
+
+def test_hild_sims_summary_of_a_force_reference_is_in_newtons() -> None:
+    from hild.daemon.runmetrics import run_metrics
+
+    cfg = force_rig(
+        loop={"duration": 2.0},
+        reference={"mode": "force", "trajectory": "sine1hz", "scenario": "specimen", "autostart": True},
+    )
+    run = run_sim(cfg)
+    assert run.report.fault == "NONE", run.report.reason
+    m = run_metrics(cfg, run.rows, run.report)
+    assert m["mode"] == "force" and m["controller"] == "eso-force" and "mu_mm" not in m
+    assert 0.0 < m["mu_N"] < 12.0 and m["error_from"].startswith("measured force")
+    active = run.rows[np.isfinite(run.rows["fd"])]
+    assert active.size > 1500 and np.isnan(active["yd"]).all()  # the force reference in fd, yd NaN

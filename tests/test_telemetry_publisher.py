@@ -96,7 +96,7 @@ def test_a_query_gets_status_config_and_schema(link: tuple[TelemetryPublisher, A
     assert doc, "no reply to the query"
     assert doc["rig"] == "t1" and doc["status"]["state"] == "ACTIVE" and doc["status"]["cycles"] == 12
     assert doc["config"]["listen"] == list(pub.cfg.listen) and doc["info"]["controller"] == "eso-bsmc"
-    assert doc["schema"]["version"] == SCHEMA_VERSION and len(doc["schema"]["fields"]) == 30
+    assert doc["schema"]["version"] == SCHEMA_VERSION and len(doc["schema"]["fields"]) == 31
     assert pub.queries_answered == 1
 
 

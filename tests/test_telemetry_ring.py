@@ -84,7 +84,7 @@ def test_values_that_do_not_fit_are_clamped_not_raised() -> None:
     arr = rows_to_array(r.take()[1])
     assert ring.bad_rows == 1
     assert math.isinf(arr["yd"][0]) and arr["state"][0] == 255 and arr["stale"][0] == 0
-    with pytest.raises(TelemetryError, match="has 3 fields, expected 30"):
+    with pytest.raises(TelemetryError, match="has 3 fields, expected 31"):
         ring.write_values(1, 2, 3)
 
 
@@ -94,7 +94,7 @@ def test_capacity_is_checked() -> None:
 
 
 def test_row_field_count_matches_the_schema() -> None:
-    assert len(synthetic_row(0, 0.0)) == N_FIELDS and ROW_SIZE == 122
+    assert len(synthetic_row(0, 0.0)) == N_FIELDS and ROW_SIZE == 126
 
 
 def test_a_reader_from_the_start_sees_the_rows_already_written() -> None:

@@ -34,7 +34,7 @@ def _same(a: float | int, b: float | int) -> bool:
 
 def test_layout_is_packed_little_endian_and_matches_the_dtype() -> None:
     assert s.ROW_FORMAT.startswith("<")
-    assert s.ROW_SIZE == struct.calcsize(s.ROW_FORMAT) == s.DTYPE.itemsize == 122
+    assert s.ROW_SIZE == struct.calcsize(s.ROW_FORMAT) == s.DTYPE.itemsize == 126
     assert s.FIELD_NAMES[:2] == ("cycle", "t") and s.FIELD_NAMES[-1] == "cycle_count"
     for name in s.FIELD_NAMES:
         assert s.DTYPE.fields[name][1] == s.FIELD_OFFSETS[name]
@@ -77,7 +77,7 @@ def test_another_schema_version_is_rejected_by_name(version: int) -> None:
 @pytest.mark.parametrize(
     ("offset", "fmt", "value", "match"),
     [(0, "<4s", b"XXXX", "magic"), (6, "<H", 100, "row size 100"), (8, "<I", 123, "schema id 0x0000007b"),
-     (28, "<I", 2, "expected 282 for 2 rows")],
+     (28, "<I", 2, "expected 290 for 2 rows")],
 )  # fmt: skip
 def test_bad_headers_are_rejected(offset: int, fmt: str, value: int | bytes, match: str) -> None:
     msg = s.encode_batch("r", 0, s.ROW.pack(*([0] * s.N_FIELDS)))
@@ -103,11 +103,11 @@ def test_rig_names_that_cannot_stand_in_a_key_are_refused(bad: str) -> None:
 
 def test_documented_numpy_decoding_works_on_a_raw_message() -> None:
     """The recipe of docs/telemetry.md, written out without the package's own decoder."""
-    rows = b"".join(s.ROW.pack(i, i * 1e-3, *([0.5] * 8), 1, *([0.25] * 10), 2, 0, 0, 0, 0, math.nan, math.nan, 3, 7)
+    rows = b"".join(s.ROW.pack(i, i * 1e-3, *([0.5] * 8), 1, *([0.25] * 10), 2, 0, 0, 0, 0, math.nan, math.nan, math.nan, 3, 7)
                     for i in range(3))  # fmt: skip
     msg = s.encode_batch("demo", 7, rows)
     magic, version, row_size, _sid, first_seq, first_cycle, count, lost, n = struct.unpack_from("<4sHHIQQIIB", msg)
-    assert (magic, version, row_size, first_seq, first_cycle, count, lost) == (b"HILT", 2, 122, 7, 0, 3, 0)
+    assert (magic, version, row_size, first_seq, first_cycle, count, lost) == (b"HILT", 2, 126, 7, 0, 3, 0)
     names = list(s.FIELD_NAMES)
     formats = [s.DTYPE.fields[f][0] for f in names]
     offsets = [s.FIELD_OFFSETS[f] for f in names]
@@ -123,7 +123,7 @@ def test_describe_lists_every_field_with_its_offset() -> None:
     d = s.describe()
     assert d["version"] == s.SCHEMA_VERSION and d["row_size"] == s.ROW_SIZE
     assert [f["name"] for f in d["fields"]] == list(s.FIELD_NAMES)
-    assert d["fields"][-1]["offset"] == 114 and d["states"]["FAULT"] == 3
+    assert d["fields"][-1]["offset"] == 118 and d["states"]["FAULT"] == 3
 
 
 def test_the_controller_columns_are_the_shipped_laws_declared_signals_in_the_schema_units() -> None:

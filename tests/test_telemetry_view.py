@@ -110,7 +110,7 @@ def test_a_batch_of_another_schema_version_is_refused_and_said(
     ing = Ingest(rec)
     good = encode_batch("r", 0, ROW.pack(*synthetic_row(0, 0.0)))
     bad = bytearray(good)
-    struct.pack_into("<H", bad, 4, 1)  # a producer of schema version 1 (before force, segment, cycle_count)
+    struct.pack_into("<H", bad, 4, 1)  # a producer of schema version 1 (before force, fd, segment, cycle_count)
     with caplog.at_level(logging.WARNING):
         assert ing.feed_batch(bytes(bad), "r") == 0
         assert ing.feed_batch(bytes(bad), "r") == 0

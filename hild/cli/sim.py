@@ -289,6 +289,11 @@ def _print(out: dict[str, Any]) -> None:
         f"hild sim: {m['scenario']} / {m['trajectory']} / {m['controller']} / gains {m['gains']}, "
         f"{m['rate']:g} Hz, {m['duration']:g} s\n"
     )
+    if "mu_N" in m:
+        w(
+            f"  tracking   mu {m['mu_N']:.2f} N  sigma {m['sigma_N']:.2f}  max {m['max_N']:.1f}"
+            f"  max>=1s {m['max_ss_N']:.1f} N  ({m['error_from']})\n"
+        )
     if "mu_mm" in m:
         w(
             f"  tracking   mu {m['mu_mm']:.4f} mm  sigma {m['sigma_mm']:.4f}  E {m['E_mm']:.4f}  max {m['max_mm']:.3f}"

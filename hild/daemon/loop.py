@@ -297,7 +297,7 @@ class Daemon:
                     hyd.trip(n, interlocks.reason)
             u = 0.0
             enable = rearm = False
-            yd = yd1 = NAN
+            yd = yd1 = fd_row = NAN
             if sup.check(c0, m, ticker.overrun_streak):  # supervise
                 p_l = p1 - p2
                 r = follow(n, now, y, p_l, tick.skipped)  # motion
@@ -305,6 +305,7 @@ class Daemon:
                     rearm = True
                 elif motion.force:  # force control (rare): the reference in N, the load cell the feedback
                     fd, fd1, fd2, fd3 = r
+                    fd_row = fd
                     f = frc.f
                     u_req = flaw.step(y, p_l, f, fd, fd1, fd2, fd3)  # type: ignore[union-attr]  # control
                     u = sup.shape(u_req, f, fd, c0)  # shape (the following error in N)
@@ -354,6 +355,7 @@ class Daemon:
             row.stale = stale_total
             row.truth_y = plant.truth.y if plant is not None else NAN
             row.force = frc.f
+            row.fd = fd_row
             row.segment = motion.segment  # the test's counters, as Motion.follow counted them
             row.cycle_count = motion.cycle_count
             ring.write(row)

@@ -11,12 +11,14 @@ from hild.daemon.loop import Daemon, RunReport
 from hild.model.metrics import compute, hf_cutoff
 
 
-def control_window(rows: np.ndarray, report: RunReport, rate: float, duration: float) -> np.ndarray:
-    """The rows of the controlled part of a run: from the first cycle with a reference, ``duration`` long
-    (the whole controlled part when ``duration`` is 0)."""
+def control_window(
+    rows: np.ndarray, report: RunReport, rate: float, duration: float, reference: str = "yd"
+) -> np.ndarray:
+    """The rows of the controlled part of a run: from the first cycle with a ``reference`` (``yd``, or ``fd``
+    in force control), ``duration`` long (the whole controlled part when ``duration`` is 0)."""
     if report.active_from_cycle < 0:
         return rows[:0]
-    sel = rows[(rows["cycle"] >= report.active_from_cycle) & np.isfinite(rows["yd"])]
+    sel = rows[(rows["cycle"] >= report.active_from_cycle) & np.isfinite(rows[reference])]
     return sel[: round(duration * rate) + 1] if duration > 0 else sel
 
 
@@ -35,17 +37,27 @@ def _span(win: np.ndarray) -> float:
 def run_metrics(cfg: DaemonConfig, rows: np.ndarray, report: RunReport, scenario: str = "") -> dict[str, Any]:
     """Metrics of the controlled window against the emulator's truth when the rows carry it, else against the
     measured position (which then includes the sensor's noise)."""
-    win = control_window(rows, report, cfg.loop.rate, cfg.loop.duration)
+    force = cfg.reference.mode == "force"
+    win = control_window(rows, report, cfg.loop.rate, cfg.loop.duration, "fd" if force else "yd")
     out: dict[str, Any] = {
         "scenario": scenario or cfg.reference.scenario,
         "trajectory": cfg.reference.trajectory,
-        "controller": cfg.control.controller,
+        "mode": cfg.reference.mode,
+        "controller": cfg.control.force_controller if force else cfg.control.controller,
         "gains": cfg.gains.name,
         "rate": cfg.loop.rate,
         "duration": cfg.loop.duration if cfg.loop.duration > 0 else _span(win),
         "rows": int(win.size),
     }
     if win.size <= 10:
+        return out
+    if force:  # against the load cell (the rows carry no true force): its noise is in the error
+        e = win["fd"].astype(float) - win["force"].astype(float)
+        a = np.abs(e)
+        t = win["t"] - win["t"][0]
+        steady = a[t >= 1.0] if (t >= 1.0).any() else a
+        out.update(mu_N=float(a.mean()), sigma_N=float(e.std()), max_N=float(a.max()), max_ss_N=float(steady.max()))
+        out["error_from"] = "measured force (includes the load cell's noise)"
         return out
     truth = win["truth_y"].astype(float)
     use_truth = bool(np.isfinite(truth).all())

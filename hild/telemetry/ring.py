@@ -77,6 +77,7 @@ class TelemetryRow:
         "e2e_errors",
         "enable",
         "fault",
+        "fd",
         "force",
         "lateness_us",
         "overruns",
@@ -102,7 +103,7 @@ class TelemetryRow:
         self.enable = False
         self.lateness_us = self.compute_us = 0.0
         self.state = self.fault = self.overruns = self.e2e_errors = self.stale = 0
-        self.truth_y = self.force = _NAN
+        self.truth_y = self.force = self.fd = _NAN
         self.segment = self.cycle_count = 0
 
     def values(self) -> tuple[float | int, ...]:
@@ -174,6 +175,7 @@ class TelemetryRing:
                 row.stale,
                 row.truth_y,
                 row.force,
+                row.fd,
                 row.segment,
                 row.cycle_count,
             )

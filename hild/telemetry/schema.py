@@ -8,7 +8,7 @@ of a row and is what every decoder in this package uses.
 A decoder built for one schema rejects a batch of another (magic, version, schema id or row size differ)
 with a :class:`~hild.telemetry.errors.SchemaError` naming what differs, instead of decoding garbage.
 
-Version 2 appended ``force``, ``segment`` and ``cycle_count`` to version 1's fields (whose offsets are unchanged);
+Version 2 appended ``force``, ``fd``, ``segment`` and ``cycle_count`` to version 1's fields (whose offsets are unchanged);
 a version-1 batch is refused naming both versions. Archived rows (Parquet) are read by column name, so an archive
 of version 1 reads as before, without those three columns (:data:`SINCE`).
 """
@@ -70,12 +70,13 @@ FIELDS: tuple[tuple[str, str, str, str], ...] = (
     ("stale", "I", "", "cumulative stale-sensor cycles"),
     ("truth_y", "f", "m", "emulator's true position (NaN on a real rig)"),
     ("force", "f", "N", "load cell's measured force (NaN before its first frame, or without one)"),
+    ("fd", "f", "N", "reference force in force control (NaN in position control, where yd is the reference)"),
     ("segment", "H", "", "the program's top-level segment, from 1 (0: no program runs)"),
     ("cycle_count", "Q", "", "cycles of the test done, cumulative over its resumed runs (0: no program runs)"),
 )
 #: The schema version each field first appeared in (fields absent here are of version 1): an archive written
 #: before has no such column.
-SINCE: dict[str, int] = {"force": 2, "segment": 2, "cycle_count": 2}
+SINCE: dict[str, int] = {"force": 2, "fd": 2, "segment": 2, "cycle_count": 2}
 
 FIELD_NAMES: tuple[str, ...] = tuple(f[0] for f in FIELDS)
 #: The row's controller columns, in row order: a control law's declared signals (``Controller.SIGNALS``) of

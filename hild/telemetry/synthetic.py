@@ -74,6 +74,7 @@ def synthetic_row(cycle: int, t: float, lateness_us: float = 0.0, compute_us: fl
         0,
         truth,
         math.nan,
+        math.nan,
         0,
         0,
     )
@@ -116,5 +117,5 @@ class PlantRig:
         return (
             cycle, t, yd, yd1, y, NAN, ctrl.v_hat, p1, p2, sent, 1, ctrl.s1, ctrl.s2, ctrl.s3,
             ctrl.d2_hat, ctrl.d3_hat, NAN, NAN, NAN, lateness_us, compute_us, int(LoopState.ACTIVE), 0,
-            self.overruns, 0, 0, truth, NAN, 0, 0,
+            self.overruns, 0, 0, truth, NAN, NAN, 0, 0,
         )  # fmt: skip
