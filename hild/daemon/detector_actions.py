@@ -52,6 +52,7 @@ class DetectorActions:
         self._check = self.bank.check
         self.sup = daemon.supervisor
         self.motion = daemon.motion
+        self.motion.cyclic.tripped = self.bank.tripped  # a program's `detector` events
         m = daemon.driver.measurement
         self._pos = m.position
         self._pres = m.pressure

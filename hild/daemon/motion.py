@@ -32,10 +32,12 @@ from enum import Enum
 from typing import Any
 
 from hild.daemon.commands import OpState, Refused
+from hild.daemon.cyclic import CyclicWatch
 from hild.daemon.hydraulics import Hydraulics
 from hild.daemon.operation import ACCELERATION, STOP_VELOCITY, ProgramRun
 from hild.daemon.supervisor import State, Supervisor
 from hild.model import controllers
+from hild.model.peakvalley import PeakValleyDetector
 from hild.model.reference import ProgramReference, stop_reference
 from hild.model.trajectories import SoftStart, Trajectory
 
@@ -92,8 +94,10 @@ class Motion:
         self.completed = 0
         self.done = False  # the program ran to its end and went home by itself
         self.stopped = False  # an operator's stop ended it
-        self._marks: list[float] = []  # program times at which a top-level segment begins
         self._segment = -1
+        #: the peak/valley detector of the sine segment watched per cycle (fed each cycle), or None
+        self.watch: PeakValleyDetector | None = None
+        self.cyclic = CyclicWatch(self)  # its rare path: compensation and the program's events
         #: the power unit's sequence: while it holds the loop closed, a program's end comes back to HOLDING
         self.hydraulics: Hydraulics | None = None
         self.setpoint = math.nan  # HOLDING: where the loop holds [m]
@@ -118,6 +122,9 @@ class Motion:
             self._enter(cycle, now_ns, y, p_l)
         t = (now_ns - self.t0_ns) * 1e-9
         if t >= self.end:
+            self.due = True
+        w = self.watch
+        if w is not None and w.feed(t, y):  # a turning point of a watched sine: the rare path takes it
             self.due = True
         return self._eval(t)
 
@@ -165,6 +172,7 @@ class Motion:
         if self.sup.state is not State.ACTIVE or not self.controlling:
             return
         t = self.t_next(now_ns)
+        self.cyclic.service(t)  # a watched sine's turning point: compensation, events (which may move the program)
         seg = self.new_segment(t)
         if seg is not None and self.program is not None and self.program.source != "config":
             self.event("program", f"{self.program.name}: segment {seg['segment']} of {seg['segments']}", **seg)
@@ -197,8 +205,8 @@ class Motion:
         self.program = program
         self.ref = self.base = program.reference
         self.phase = Phase.RUN
-        self._marks = sorted({a for _, _, a, _ in self.ref.segment_spans() if a > 0.0})
         self._segment = -1
+        self.cyclic.begin()
         self.done = self.stopped = False
 
     def start_from_holding(self, program: ProgramRun, now_ns: int) -> None:
@@ -242,6 +250,26 @@ class Motion:
         self.phase = Phase.RUN
         self._swap(self._entered(self.ref), self._next_check(t))
         return "resumed"
+
+    def jump(self, to: int, t: float) -> str:
+        """A program's event: go on with top-level segment ``to`` (1: the first), braking along the path and
+        ramping to where it begins (:meth:`ProgramReference.jump`)."""
+        assert self.ref is not None
+        self.ref = self.ref.jump(t, to - 1)
+        self.phase = Phase.RUN
+        self._swap(self._entered(self.ref), self._next_check(t))
+        return f"jumping to segment {to}"
+
+    def end_program(self, t: float) -> None:
+        """A program's event: the program ends here as if played to its end (home, then done)."""
+        self._home(t)
+
+    def running(self) -> bool:
+        """A program plays (not held, not going home)."""
+        return self.phase is Phase.RUN and self.ref is not None
+
+    def running_program(self) -> bool:
+        return self.phase in (Phase.RUN, Phase.HOLD) and self.ref is not None
 
     def stop(self, _argument: Any, t: float) -> str:
         self._home(t)
@@ -289,11 +317,7 @@ class Motion:
         """When to ask again: at the next segment boundary or the end, in program time from ``t``."""
         assert self.ref is not None
         s = self.ref.program_time(t)
-        nxt = (
-            next((m for m in self._marks if m > s + 1e-9), self.ref.duration)
-            if self.phase is Phase.RUN
-            else (self.ref.duration)
-        )
+        nxt = self.ref.next_mark(s) if self.phase is Phase.RUN else self.ref.duration
         return t + max(RECHECK_S, nxt - s)
 
     def new_segment(self, t: float) -> dict[str, Any] | None:
@@ -310,6 +334,7 @@ class Motion:
     def _idle(self) -> None:
         self.phase = Phase.IDLE
         self.program = self.ref = None
+        self.watch = None
 
     def dropped(self) -> None:
         """Out of ACTIVE (a fault, a stop): the program is over."""
@@ -322,6 +347,9 @@ class Motion:
             p = self.ref.progress(t).as_dict()
             p["segment_name"] = p.pop("name")
             out.update(name=self.program.name, elapsed_s=round(self.ref.program_time(t), 3), **p)
+            watched = self.cyclic.status()
+            if watched is not None:
+                out["cyclic"] = watched
         return out
 
 

@@ -78,10 +78,12 @@ class _Channel:
 
     __slots__ = (
         "band", "h", "n_avg", "size", "buf_y", "buf_t", "acc", "k", "dir", "hi", "hi_i", "hi_t", "lo", "lo_i",
-        "lo_t", "value", "instant",
+        "lo_t", "value", "instant", "lazy", "_pending",
     )  # fmt: skip
 
-    def __init__(self, band: float, fit: int) -> None:
+    def __init__(self, band: float, fit: int, lazy: bool = False) -> None:
+        self.lazy = lazy
+        self._pending = (0, 0, math.nan, math.nan)
         self.band = band
         self.h = fit
         self.n_avg = 2 * fit + 1
@@ -150,7 +152,22 @@ class _Channel:
                 self.dir = -1
         return 0
 
+    def refine(self) -> None:
+        """Lazy: the parabola fit of the turning point just reported (``value``, ``instant`` were the raw
+        extreme's); to be called before :data:`size` - 2 h more samples are pushed, i.e. in the same cycle."""
+        kind, i0, extreme, t0 = self._pending
+        if kind:
+            self._pending = (0, 0, math.nan, math.nan)
+            self._fit(kind, i0, extreme, t0)
+
     def _report(self, kind: int, i0: int, extreme: float, t0: float) -> None:
+        if self.lazy:
+            self.value, self.instant = extreme, t0
+            self._pending = (kind, i0, extreme, t0)
+        else:
+            self._fit(kind, i0, extreme, t0)
+
+    def _fit(self, kind: int, i0: int, extreme: float, t0: float) -> None:
         """The extreme ``extreme`` at sample ``i0``, time ``t0``: as it is without a fit, else the vertex of the
         least-squares parabola through the raw samples of the window around it (the fit's value at i0 when it
         opens the wrong way or puts its vertex outside the window; the average itself when the buffer no longer
@@ -211,14 +228,16 @@ class PeakValleyDetector:
         "cycles", "peak", "valley", "t_peak", "t_valley", "ref_peak", "ref_valley", "turn",
     )  # fmt: skip
 
-    def __init__(self, hysteresis: float, *, fit: int = 0, ref_hysteresis: float | None = None) -> None:
+    def __init__(
+        self, hysteresis: float, *, fit: int = 0, ref_hysteresis: float | None = None, lazy: bool = False
+    ) -> None:
         owner = "peak/valley detector"
         band = _number(owner, "hysteresis", hysteresis, 0.0, MAX_VALUE, lo_open=True, hi_open=False)
         h = _count(owner, "fit", fit, 0, MAX_FIT)
         rband = band if ref_hysteresis is None else _number(
             owner, "ref_hysteresis", ref_hysteresis, 0.0, MAX_VALUE, lo_open=True, hi_open=False
         )
-        self._fb = _Channel(band, h)
+        self._fb = _Channel(band, h, lazy)
         self._ref = _Channel(rband, 0)
         self.reset()
 
@@ -234,6 +253,38 @@ class PeakValleyDetector:
         self.peak = self.valley = self.t_peak = self.t_valley = math.nan
         self.ref_peak = self.ref_valley = math.nan
         self.turn = 0
+
+    def feed(self, t: float, y: float) -> bool:
+        """One feedback sample (no reference), for a loop's hot path: True when it reports a turning point (a peak
+        or a valley; ``turn`` says which). Built ``lazy``, the extreme's parabola fit is left to :meth:`refine`,
+        which the caller runs in the same cycle, off the timed part; the cycle it completes, if any, is
+        complete once refined (``cycles`` counts it from then)."""
+        if not -MAX_VALUE <= y <= MAX_VALUE:
+            self.rejected += 1
+            self.turn = 0
+            return False
+        turn = self._fb.push(t, y)
+        self.turn = turn
+        return turn != 0
+
+    def refine(self) -> bool:
+        """After :meth:`feed` reported a turning point: its extreme refined (lazy) and taken; True when it is the
+        valley that completes a cycle (then ``peak``, ``valley``, ``t_peak``, ``t_valley``, ``cycles`` as after
+        :meth:`update`)."""
+        fb = self._fb
+        fb.refine()
+        turn = self.turn
+        self.turn = 0
+        if turn > 0:
+            self._p, self._tp = fb.value, fb.instant
+            self._have_peak = True
+        elif turn < 0 and self._have_peak:
+            self._have_peak = False
+            self.peak, self.t_peak = self._p, self._tp
+            self.valley, self.t_valley = fb.value, fb.instant
+            self.cycles += 1
+            return True
+        return False
 
     def update(self, t: float, y: float, r: float = math.nan) -> bool:
         """One sample of the feedback ``y`` (and of the reference ``r``) at time ``t``; True when a cycle ends."""
@@ -433,6 +484,13 @@ class CompensatedSine(Trajectory):
     def _blend(self, t: float) -> tuple[float, float, float, float]:
         x = (t - self._t0) / self._period
         return _smoothstep7(x)
+
+    def restart(self, mean: float, amplitude: float) -> None:
+        """Play ``mean`` and ``amplitude`` as they are, no blend (a segment beginning, still at rest in its fade)."""
+        self._a0 = self._a1 = amplitude
+        self._m0 = self._m1 = mean
+        self._t0 = -math.inf
+        self.peak = max(self.peak, abs(mean) + amplitude)
 
     def retarget(self, t: float, mean: float, amplitude: float) -> None:
         """From ``t`` on, blend to ``mean`` and ``amplitude`` (from where the blend is at t)."""

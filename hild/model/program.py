@@ -29,7 +29,20 @@ from drivers.errors import InputFileError
 from hild import paths
 from hild.errors import ConfigError, ProgramError
 from hild.model.columns import read_columns
-from hild.model.reference import _S7_PEAK_RATE, DriveTable, ProgramReference, _Piece, _Ramp, _Rest, _Shaped, follow
+from hild.model.peakvalley import MAX_FIT, CompensatedSine
+from hild.model.reference import (
+    _S7_PEAK_RATE,
+    COMPENSATION_BLEND,
+    CyclicSpec,
+    DriveTable,
+    ProgramReference,
+    _Piece,
+    _Ramp,
+    _Rest,
+    _S7_SECOND_PEAK,
+    _Shaped,
+    follow,
+)
 from hild.model.segments import (
     MAX_NESTING,
     MAX_PIECES,
@@ -40,8 +53,8 @@ from hild.model.segments import (
     REPEAT_WALK,
     ProgramFile,
     ProgramHeader,
-    _problem,
 )
+from hild.model.segments import problems as problems_of
 from hild.model.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
 from hild.tables import fail
 
@@ -283,13 +296,50 @@ class _Compiler:
         blend = s.blend if s.blend is not None else max(MIN_BLEND, min(1.0 / f, 0.25 * duration, 2.0))
         if 2.0 * blend > duration:
             raise _Refused(f"blend = {blend!r}: fading in and out takes more than the segment's {duration:g} s")
-        p = _Shaped(inner.eval, add, off, off, blend, duration)
+        comp = s.compensation if s.type == "sine" else None
+        sine = CompensatedSine(amp, f, off) if comp is not None else None
+        p = _Shaped(sine.eval if sine is not None else inner.eval, add, off, off, blend, duration)
         p.cycles = cycles or 0
         p.period = 1.0 / f
         p.velocity_bound = vb + _S7_PEAK_RATE * amp / blend
         p.low, p.high = off - amp, off + amp
         p.top_frequency = top
+        if s.type == "sine" and (comp is not None or s.events):
+            p.cyclic = self._watched(s, comp, sine, p, off, amp, f, blend, duration)
         return p
+
+    def _watched(
+        self, s: Any, comp: Any, sine: CompensatedSine | None, p: _Piece, off: float, amp: float, f: float,
+        blend: float, duration: float,
+    ) -> CyclicSpec:
+        """The spec of a sine watched per cycle; compensated, the piece's envelope is checked in its stead:
+        the command's worst case, its amplitude at ``max_factor`` times the target's plus what the per-cycle
+        changes (blended over half a period) add to velocity and acceleration, its mean at either bound."""
+        band = (comp.hysteresis if comp is not None else 0.05) * amp
+        fit = max(2, min(MAX_FIT, round(0.1 * self.rate / f)))
+        lower, upper = off - amp, off + amp
+        if comp is not None:
+            a_max, shift = comp.max_factor * amp, comp.mean_bound * amp
+            w, tb, step = 2.0 * math.pi * f, COMPENSATION_BLEND / f, comp.max_step * amp
+            k_v = 2.0 * step * _S7_PEAK_RATE / tb / (a_max * w)
+            k_a = (2.0 * step * _S7_SECOND_PEAK / tb**2 + 2.0 * step * _S7_PEAK_RATE / tb * w) / (a_max * w * w)
+            a_chk = a_max * (1.0 + max(k_v, k_a))
+            lower, upper = off - shift - a_max, off + shift + a_max
+            length = min(duration, 2.0 * blend + 2.0 / f)
+            checked = []
+            for centre in (off + shift, off - shift) if shift > 0.0 else (off,):
+                q = _Shaped(Sine(a_chk, f, centre).eval, 0.0, off, off, blend, length)
+                q.velocity_bound = a_chk * w + _S7_PEAK_RATE * (a_chk + shift) / blend
+                q.low, q.high = centre - a_chk, centre + a_chk
+                q.top_frequency = f
+                checked.append(q)
+            p.checked = tuple(checked)
+            p.velocity_bound = max(p.velocity_bound, *(q.velocity_bound for q in checked))
+            p.low, p.high = lower, upper
+        return CyclicSpec(
+            amplitude=amp, frequency=f, offset=off, blend=blend, band=band, fit=fit, lower=lower, upper=upper,
+            compensation=comp, events=tuple(s.events), sine=sine,
+        )
 
     def _drive(self, s: Any, y: float) -> _Piece:
         path = str(_beside(s.file, self.program.source))
@@ -390,8 +440,8 @@ def program_from_dict(
     try:
         model = ProgramFile.model_validate(raw)
     except ValidationError as err:
-        raise fail(shown, [_problem(e) for e in err.errors(include_url=False)], ProgramError) from err
-    problems = _nesting(model.segments, "", 0)
+        raise fail(shown, problems_of(err.errors(include_url=False)), ProgramError) from err
+    problems = _nesting(model.segments, "", 0) + _jumps(model.segments)
     have = dict(drives or {})
     for name in sorted(set(_drive_files(model.segments))):
         path = str(_beside(name, source))
@@ -409,6 +459,35 @@ def program_from_dict(
     if problems:
         raise fail(shown, problems, ProgramError)
     return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source)
+
+
+def _jumps(segments: Sequence[Any]) -> list[str]:
+    """A jump's target must be a segment of the program after the one it jumps from (top-level numbers, 1 the
+    first, as status shows them): forward only, so no loop of jumps can keep a program from its end."""
+    out: list[str] = []
+    count = len(segments)
+
+    def walk(items: Sequence[Any], prefix: str, top: int | None) -> None:
+        for i, s in enumerate(items):
+            label = f"{prefix}segments[{i}] ({s.type})"
+            number = i + 1 if top is None else top
+            if s.type == "repeat":
+                walk(s.segments, label + ".", number)
+                continue
+            for j, ev in enumerate(getattr(s, "events", ())):
+                if ev.to is None:
+                    continue
+                where = f"{label}.events[{j}]: to = {ev.to!r}"
+                if ev.to > count:
+                    out.append(f"{where}: there is no segment {ev.to} (the program has {count}) [segment]")
+                elif ev.to <= number:
+                    out.append(
+                        f"{where}: a jump goes forward only, to a segment after this one (segment {number}); a "
+                        "jump back could loop for ever (a repeat block plays a block a number of times) [segment]"
+                    )
+
+    walk(segments, "", None)
+    return out
 
 
 def _nesting(segments: Sequence[Any], prefix: str, depth: int) -> list[str]:

@@ -157,7 +157,7 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
     out: list[SegmentCheck] = []
     seen: dict[int, tuple[float, float, float, float, list[str]]] = {}
     distinct = {id(p): p for p in ref.pieces}
-    samples = sum(piece_samples(p, rate) for p in distinct.values())
+    samples = sum(piece_samples(q, rate) for p in distinct.values() for q in (p.checked or (p,)))
     if samples > MAX_CHECK_SAMPLES:
         raise ProgramError(
             f"program {ref.program!r}: its {len(distinct)} distinct segment(s) take {samples} samples to check at "
@@ -168,7 +168,11 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
     for piece, t0 in zip(ref.pieces, ref.starts, strict=True):
         found = seen.get(id(piece))
         if found is None:
-            pred, acc = _predict_blocks(piece, nominal, rate)
+            # a compensated sine: its worst case (the compensator's bounds) in its stead
+            pred, acc = _predict_blocks(piece.checked[0] if piece.checked else piece, nominal, rate)
+            for worst in piece.checked[1:]:
+                more, acc_more = _predict_blocks(worst, nominal, rate)
+                pred, acc = _worse(pred, more), max(acc, acc_more)
             lines = limit_problems(pred, limits, nominal)
             if pred.velocity * m > v_cap:
                 lines.append(

@@ -39,6 +39,9 @@ if TYPE_CHECKING:
 #: Shortest brake of a hold or a stop [s].
 MIN_BRAKE = 0.05
 _S7_PEAK_RATE = 2.1875  # max of the 7th-order smoothstep's slope (at x = 1/2): 140 / 64
+_S7_SECOND_PEAK = 7.5132  # max |w''| of the 7th-order smoothstep (sampled at 1e-5)
+#: The periods over which a compensated sine blends in each new amplitude and mean.
+COMPENSATION_BLEND = 0.5
 _H0_PEAK_RATE = 1.875  # max |H0'| of the quintic Hermite basis (at x = 1/2): 30 / 16
 _H2_PEAK_SLOPE = 0.067  # max |H2'| of the quintic Hermite basis (near x = 0.14)
 
@@ -112,8 +115,32 @@ def _s7_integral(x: float) -> float:
     return x**5 * (7.0 - 14.0 * x + 10.0 * x * x - 2.5 * x**3)
 
 
+@dataclass(frozen=True, eq=False)
+class CyclicSpec:
+    """A sine segment watched per measured cycle (compensated, or with events): what the daemon's rare path needs.
+
+    ``band`` [m] and ``fit`` [samples] are the peak/valley detector's; ``lower``/``upper`` [m] the envelope the
+    compensator keeps the command in (the one checked at load); ``sine`` the compensated reference the piece
+    plays (None: not compensated); ``compensation`` and ``events`` the segment's tables."""
+
+    amplitude: float
+    frequency: float
+    offset: float
+    blend: float
+    band: float
+    fit: int
+    lower: float
+    upper: float
+    compensation: Any = None
+    events: tuple[Any, ...] = ()
+    sine: Any = None
+
+
 class _Piece:
     """One timed part of a compiled program: ``eval(tau)`` for tau in [0, duration], local time."""
+
+    cyclic: CyclicSpec | None = None  # a sine watched per cycle
+    checked: tuple[_Piece, ...] = ()  # checked at load in the piece's stead (its worst case), if any
 
     duration: float = 0.0
     segment: int = 0  # top-level segment index
@@ -235,6 +262,11 @@ class _Follow(_Piece):
         if tau >= self.duration:
             return self.end
         return self.ref.eval(self.t0 + tau)
+
+
+class _Tail(_Follow):
+    """The rest of a program from program time ``t0`` on (the pieces after a jump): its progress, brake and
+    segment marks are the program's own."""
 
 
 class _Shaped(_Piece):
@@ -363,6 +395,7 @@ class ProgramReference(Trajectory):
         self.top_frequency = max(p.top_frequency for p in self.pieces)
         self._i = 0
         self._w = -1
+        self._marks: tuple[float, ...] | None = None
         # a plain trajectory followed from t = 0 (a scenario's, the config's reference) is evaluated directly,
         # one call (0.0 + t: what the piece's own time is, -0.0 included)
         only = self.pieces[0]
@@ -414,8 +447,92 @@ class ProgramReference(Trajectory):
 
     # -- commands (pure: each returns a new reference) ---------------------------------------------------------
     def _brake_length(self, s: float) -> float:
-        piece = self.pieces[self._piece_at(s)]
+        i = self._piece_at(s)
+        piece = self.pieces[i]
+        if isinstance(piece, _Tail):
+            return piece.ref._brake_length(piece.t0 + s - self.starts[i])  # type: ignore[attr-defined]
         return max(MIN_BRAKE, _S7_PEAK_RATE * piece.velocity_bound / self.acceleration)
+
+    def locate(self, s: float) -> tuple[int, _Piece, float]:
+        """At program time ``s``: the piece played, as ``(index, piece, local time)``, the index that of the
+        program as compiled (after a jump, of the program jumped in; the brake and the ramp of the jump itself
+        are -1 and -2)."""
+        i = self._piece_at(s)
+        piece = self.pieces[i]
+        tau = s - self.starts[i]
+        if isinstance(piece, _Tail):
+            return piece.ref.locate(piece.t0 + min(tau, piece.duration))  # type: ignore[attr-defined]
+        return (i if not self.stopping and not self._jumped else -1 - i), piece, tau
+
+    @property
+    def _jumped(self) -> bool:
+        return isinstance(self.pieces[-1], _Tail)
+
+    def marks(self) -> tuple[float, ...]:
+        """Program times at which the loop looks again: where a top-level segment begins, and where a piece
+        watched per cycle begins or ends (computed once per compiled program)."""
+        if self._marks is None:
+            out: set[float] = set()
+            prev = -1
+            watched = False
+            for p, t0 in zip(self.pieces, self.starts, strict=True):
+                if p.segment != prev or p.cyclic is not None or watched:
+                    out.add(t0)
+                prev, watched = p.segment, p.cyclic is not None
+            out.add(self.end_s)
+            self._marks = tuple(sorted(m for m in out if m > 0.0))
+        return self._marks
+
+    def next_mark(self, s: float) -> float:
+        """The first mark after program time ``s`` (:meth:`marks`), or the end."""
+        last = self.pieces[-1]
+        if isinstance(last, _Tail):
+            t_tail = self.starts[-1]
+            if s + 1e-9 < t_tail:
+                return t_tail
+            base = last.ref  # type: ignore[attr-defined]
+            return t_tail + base.next_mark(last.t0 + s - t_tail) - last.t0
+        marks = self.marks()
+        k = bisect.bisect_right(marks, s + 1e-9)
+        return marks[k] if k < len(marks) else self.end_s
+
+    def segment_start(self, segment: int) -> float:
+        """Program time at which top-level segment ``segment`` (0: the first) begins, as compiled."""
+        for p, t0 in zip(self.pieces, self.starts, strict=True):
+            if p.segment >= segment:
+                return t0
+        return self.end_s
+
+    def jump(self, t: float, segment: int) -> ProgramReference:
+        """Go on with top-level segment ``segment`` (0: the first) from ``t``: brake along the path as a hold
+        does, ramp at ``stop_velocity`` to where that segment begins, then the program from there as compiled.
+        A jump from a program that jumped before plays the compiled program's rest (one level, however many
+        jumps)."""
+        root = self.pieces[-1].ref if self._jumped else self  # type: ignore[attr-defined]
+        held = self.hold_at(t)
+        t_rest = max(t, held.warps[-1].end)
+        brake = _Follow(held, t, t_rest - t)
+        brake.segment, brake.label = self.progress(t).index, "jump: brake"
+        pieces: list[_Piece] = [brake]
+        s_k = root.segment_start(segment)
+        y = brake.end[0]
+        y_k = root._at(s_k)[0]
+        if abs(y_k - y) > 1e-12:
+            ramp = _Ramp(y, y_k, self.stop_velocity, self.acceleration)
+            ramp.segment, ramp.label = segment, "jump: to the segment's start"
+            pieces.append(ramp)
+        tail = _Tail(root, s_k, root.end_s - s_k)
+        tail.segment, tail.label = segment, "jump"
+        pieces.append(tail)
+        starts = []
+        at = t
+        for p in pieces:
+            starts.append(at)
+            at += p.duration
+        return ProgramReference(
+            pieces, starts, program=self.program, count=self.count, home=self.home,
+            stop_velocity=self.stop_velocity, acceleration=self.acceleration,
+        )
 
     def _piece_at(self, s: float) -> int:
         return max(0, min(len(self.starts) - 1, bisect.bisect_right(self.starts, s) - 1))
@@ -459,7 +576,9 @@ class ProgramReference(Trajectory):
 
     def _with(self, **changes: Any) -> ProgramReference:
         keys = ("program", "count", "home", "stop_velocity", "acceleration", "warps", "stopping")
-        return ProgramReference(self.pieces, self.starts, **{k: getattr(self, k) for k in keys} | changes)
+        out = ProgramReference(self.pieces, self.starts, **{k: getattr(self, k) for k in keys} | changes)
+        out._marks = self._marks  # the same pieces: the same marks (computed once, not at each hold)
+        return out
 
     # -- what it is, and where it is ---------------------------------------------------------------------------
     @property
@@ -477,6 +596,9 @@ class ProgramReference(Trajectory):
         i = self._piece_at(s)
         piece = self.pieces[i]
         tau = min(max(s - self.starts[i], 0.0), piece.duration)
+        if isinstance(piece, _Tail) and not self.stopping:  # after a jump: where the program is, as compiled
+            p = piece.ref.progress(piece.t0 + tau)  # type: ignore[attr-defined]
+            return dataclasses.replace(p, held=self.held(t), done=self.done(t))
         done_cycles = min(piece.cycles, math.floor(tau / piece.period + 1e-9)) if piece.cycles else 0
         if s >= self.end_s:
             done_cycles = piece.cycles

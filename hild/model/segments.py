@@ -43,6 +43,8 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
+from hild.model.peakvalley import MAX_FACTOR
+
 #: Segments in one list (the program's, or a repeat block's).
 MAX_SEGMENTS = 64
 #: Times a repeat block may be played.
@@ -133,10 +135,99 @@ def _open(s: BaseModel, info: ValidationInfo) -> bool:
     return True
 
 
+class Compensation(_Segment):
+    """Peak/valley compensation of a sine segment (``compensate = true`` takes every default): the command's
+    amplitude and mean adapted once per measured cycle (:class:`hild.model.peakvalley.PeakValleyCompensator`)."""
+
+    enabled: bool = _key(True, doc="compensate (false: the table kept, the segment played as written)")
+    gain: float = _key(0.5, doc="fraction of the amplitude's error corrected per cycle", gt=0.0, le=1.0)
+    mean_gain: float | None = _key(
+        None, doc="fraction of the mean's error corrected per cycle (default: gain)", gt=0.0, le=1.0
+    )
+    max_factor: float = _key(
+        2.0, unit="x amplitude", doc="the command's amplitude stays within [1/f, f] times the target's", ge=1.0,
+        le=MAX_FACTOR,
+    )
+    mean_bound: float = _key(
+        0.5, unit="x amplitude", doc="the command's mean stays within this of the target's", ge=0.0, le=MAX_FACTOR
+    )
+    max_step: float = _key(
+        0.25, unit="x amplitude", doc="largest change of amplitude or mean per cycle", gt=0.0, le=1.0
+    )
+    skip: int = _key(1, unit="cycles", doc="cycles after the fade-in not adapted on", ge=0, le=1000)
+    hysteresis: float = _key(
+        0.05, unit="x amplitude", doc="the detector's band: a turning point is a reversal by this much", gt=0.0,
+        lt=1.0,
+    )
+
+
+#: The actions an event takes, and the conditions it watches (exactly one a event).
+EVENT_ACTIONS = ("mark", "hold", "stop", "end", "jump")
+EVENT_CONDITIONS = ("peak_drift", "valley_drift", "cycles", "seconds", "detector")
+#: Events of one segment.
+MAX_EVENTS = 16
+
+
+class Event(_Segment):
+    """A condition checked once per measured cycle of the segment, and the action taken the first time it holds
+    (once per play of the segment)."""
+
+    name: str = _key("", doc="named in the event and the archive", max_length=64)
+    peak_drift: float | None = _key(
+        None, unit="% of amplitude", doc="the peak moved this much from its value at cycle `after`", gt=0.0,
+        le=1000.0,
+    )
+    valley_drift: float | None = _key(
+        None, unit="% of amplitude", doc="the valley moved this much from its value at cycle `after`", gt=0.0,
+        le=1000.0,
+    )
+    cycles: int | None = _key(None, unit="cycles", doc="the segment has played this many cycles", ge=1, le=1_000_000)
+    seconds: float | None = _key(None, unit="s", doc="the segment has played this long", gt=0.0, le=MAX_SEGMENT_S)
+    detector: str | None = _key(None, doc="this [[detectors]] entry is tripped", min_length=1, max_length=64)
+    after: int = _key(20, unit="cycles", doc="the cycle a drift is measured from", ge=1, le=1_000_000)
+    action: Literal["mark", "hold", "stop", "end", "jump"] = _key(doc="what happens: " + ", ".join(EVENT_ACTIONS))
+    to: int | None = _key(None, unit="segment", doc="the segment a jump goes to (1: the first)", ge=1, le=MAX_SEGMENTS)
+
+    @model_validator(mode="after")
+    def _one_condition(self) -> Event:
+        given = [k for k in EVENT_CONDITIONS if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                f"give exactly one condition of {', '.join(EVENT_CONDITIONS)} (given: {', '.join(given) or 'none'})"
+            )
+        if (self.action == "jump") != (self.to is not None):
+            raise ValueError("action = 'jump' takes `to` (the segment jumped to), and only a jump does")
+        return self
+
+    @property
+    def condition(self) -> str:
+        return next(k for k in EVENT_CONDITIONS if getattr(self, k) is not None)
+
+
 class SineSegment(_Cyclic):
     type: Literal["sine"]
     amplitude: float = _key(unit="m", doc="amplitude", **_POS)
     frequency: float = _key(unit="Hz", doc="frequency", gt=0.0, le=100.0)
+    compensate: bool | Compensation = _key(False, doc="peak/valley compensation: true, false or a table")
+    events: list[Event] = _key([], doc="conditions checked once per cycle, and their actions", max_length=MAX_EVENTS)
+
+    @model_validator(mode="after")
+    def _compensable(self, info: ValidationInfo) -> SineSegment:
+        if (info.context or {}).get("open") and (self.compensate is not False or self.events):
+            raise ValueError("compensate, events: a scenario's trajectory is not a program's segment")
+        if self.compensation is not None and not self.amplitude > 0.0:
+            raise ValueError(f"compensate: amplitude = {self.amplitude!r} must be > 0 to compensate [m]")
+        return self
+
+    @property
+    def compensation(self) -> Compensation | None:
+        """The compensation in force (None: off)."""
+        c = self.compensate
+        if c is True:
+            return Compensation()
+        if isinstance(c, Compensation) and c.enabled:
+            return c
+        return None
 
 
 class SquareSegment(_Cyclic):
@@ -275,6 +366,31 @@ def _shown_value(v: Any) -> str:
     return f"a {type(v).__name__}"
 
 
+#: Keys whose value is a table (or a list of tables) of its own model: its keys named with that model's.
+_SUBTABLES: dict[str, type[BaseModel]] = {"compensate": Compensation, "events": Event}
+
+
+def problems(errors: list[Any]) -> list[str]:
+    """pydantic's errors in the program's words (:func:`_problem`), the ``compensate`` union's two readings of one
+    value folded into one: a table's own errors, or "true, false or a table"."""
+    out: list[str] = []
+    for e in errors:
+        loc = list(e["loc"])
+        if "compensate" in loc:
+            i = loc.index("compensate")
+            member = loc[i + 1] if i + 1 < len(loc) else None
+            if member == "bool":
+                if isinstance(e["input"], dict):
+                    continue  # a table: its own errors say what is wrong
+                e = {**e, "loc": tuple(loc[: i + 1]), "type": "custom", "msg": "must be true, false or a table"}
+            elif member == "Compensation":
+                if len(loc) == i + 2:
+                    continue  # not a table: said once above
+                e = {**e, "loc": tuple(loc[: i + 1] + loc[i + 2 :])}
+        out.append(_problem(e))
+    return out
+
+
 def _problem(e: Any) -> str:
     """One pydantic error as ``segments[3] (sine): frequency = -1.0: must be > 0 [Hz]``."""
     where: list[str] = []
@@ -296,6 +412,7 @@ def _problem(e: Any) -> str:
             model = ProgramHeader
         elif model is not None and str(part) in model.model_fields and i + 1 < len(loc):
             where.append(str(part))
+            model = _SUBTABLES.get(str(part), model)
         else:
             key = str(part)
             if i + 1 < len(loc) and isinstance(loc[i + 1], int):

@@ -1,0 +1,211 @@
+"""Sine segments watched per cycle: peak/valley compensation and a program's events, on the loop's rare path.
+
+A sine segment with ``compensate`` or ``events`` (:class:`hild.model.segments.SineSegment`) is compiled with a
+:class:`~hild.model.reference.CyclicSpec`. While such a segment plays, the loop's hot path feeds the measured
+position to a :class:`~hild.model.peakvalley.PeakValleyDetector` (:meth:`PeakValleyDetector.feed`: a few float
+operations on preallocated buffers, no container built) from :meth:`hild.daemon.motion.Motion.follow`, which wakes
+the rare path (``Motion.due``) on the sample that reports a turning point. There, in the same cycle, after the
+command is on the bus, :meth:`CyclicWatch.service`:
+
+* refines the turning point (the parabola fit through the samples around it, left off the timed part);
+* on a completed cycle (a peak, then a valley) after the segment's fade-in: updates the compensator (amplitude
+  and mean, bounded by the segment's table and by the envelope the program was checked against at load) and
+  blends the compensated sine to its new amplitude and mean over half a period;
+* checks the segment's events in order, each at most once per play of the segment, and takes the first action
+  that holds (``hold``, ``stop``, ``end``, ``jump``; ``mark`` only tells, and the next event is checked too).
+
+A compensator is kept per segment for the run, so a repeat block's next play starts from what the last one
+learnt; a new program starts from the targets.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from hild.model.peakvalley import PeakValleyCompensator, PeakValleyDetector
+from hild.model.reference import CyclicSpec, _Piece
+
+if TYPE_CHECKING:
+    from hild.daemon.motion import Motion
+
+
+_DRIFTS = ("peak_drift", "valley_drift")
+
+
+def _no_detectors() -> list[str]:
+    return []
+
+
+class CyclicWatch:
+    """The rare path's side of the watched sine segments of ``motion``'s program."""
+
+    def __init__(self, motion: Motion) -> None:
+        self.motion = motion
+        #: the names of the tripped [[detectors]] (a ``detector`` event's condition); set by the daemon
+        self.tripped: Callable[[], list[str]] = _no_detectors
+        self.learnt: dict[int, PeakValleyCompensator] = {}
+        self.index = -1  # the compiled piece watched, -1: none
+        self.piece: _Piece | None = None
+        self.spec: CyclicSpec | None = None
+        self.det: PeakValleyDetector | None = None
+        self.comp: PeakValleyCompensator | None = None
+        self.fired: list[bool] = []
+        self.counted = 0  # cycles completed after the fade-in
+        self.base: list[tuple[float, float]] = []  # per event: the peak and valley a drift is measured from
+
+    def begin(self) -> None:
+        """A program starts: nothing learnt, nothing watched."""
+        self.learnt.clear()
+        self.leave()
+
+    def leave(self) -> None:
+        self.motion.watch = None
+        self.index = -1
+        self.piece = self.spec = self.det = self.comp = None
+
+    # -- rare path ---------------------------------------------------------------------------------------------
+    def service(self, t: float) -> None:
+        """The rare path at the next cycle's reference time ``t``: the piece played now, and the turning point the
+        detector has just reported, if any."""
+        m = self.motion
+        ref = m.ref
+        if ref is None or not m.running_program():
+            if self.index >= 0:
+                self.leave()
+            return
+        i, piece, tau = ref.locate(ref.program_time(t))
+        spec = piece.cyclic
+        if spec is None or i < 0:
+            if self.index >= 0:
+                self.leave()
+            return
+        if i != self.index:
+            self._enter(i, piece, spec, tau)
+        det = self.det
+        assert det is not None
+        if det.turn and det.refine():
+            self._cycle(t, piece, spec, tau)
+
+    def _enter(self, i: int, piece: _Piece, spec: CyclicSpec, tau: float) -> None:
+        self.index, self.piece, self.spec = i, piece, spec
+        self.det = PeakValleyDetector(spec.band, fit=spec.fit, lazy=True)
+        self.comp = None
+        c = spec.compensation
+        if c is not None:
+            comp = self.learnt.get(id(spec))
+            if comp is None:
+                a, off = spec.amplitude, spec.offset
+                comp = PeakValleyCompensator(
+                    off + a, off - a, lower=spec.lower, upper=spec.upper, gain=c.gain, mean_gain=c.mean_gain, max_step=c.max_step,
+                    max_factor=c.max_factor, mean_bound=c.mean_bound, skip=c.skip,
+                )
+                self.learnt[id(spec)] = comp
+            comp.cycles = 0  # the first cycles of each play are skipped again
+            self.comp = comp
+            spec.sine.restart(comp.mean, comp.amplitude)  # still at rest in the fade-in: no step
+        self.fired = [False] * len(spec.events)
+        self.counted = 0
+        self.base = [(math.nan, math.nan)] * len(spec.events)
+        self.motion.watch = self.det  # the hot path feeds it from the next cycle
+
+    def _cycle(self, t: float, piece: _Piece, spec: CyclicSpec, tau: float) -> None:
+        det = self.det
+        assert det is not None
+        tau_peak = tau - (t - det.t_peak)  # in the piece's time (exact while no hold warps it)
+        if tau_peak < spec.blend or tau > piece.duration - spec.blend:
+            return  # in a fade: not the segment's steady cycle
+        self.counted += 1
+        comp = self.comp
+        if comp is not None and self.motion.running():
+            comp.update(det.peak, det.valley)
+            spec.sine.retarget(tau, comp.mean, comp.amplitude)
+        for k, ev in enumerate(spec.events):
+            if ev.condition in _DRIFTS and self.counted == ev.after:
+                self.base[k] = (det.peak, det.valley)  # the drift's reference: the peak and valley of cycle `after`
+            if self.fired[k]:
+                continue
+            why = self._holds(k, ev, spec, piece, tau)
+            if why is None:
+                continue
+            self.fired[k] = True
+            if self._act(ev, why, t):
+                return
+
+    def _holds(self, k: int, ev: Any, spec: CyclicSpec, piece: _Piece, tau: float) -> str | None:
+        """Why ``ev``'s condition holds now (the event's reason), or None."""
+        det = self.det
+        assert det is not None
+        c = ev.condition
+        a = spec.amplitude
+        if c in _DRIFTS:
+            if self.counted <= ev.after:
+                return None
+            base_peak, base_valley = self.base[k]
+            now, base = (det.peak, base_peak) if c == "peak_drift" else (det.valley, base_valley)
+            drift = (now - base) / a * 100.0
+            limit = ev.peak_drift if c == "peak_drift" else ev.valley_drift
+            if not abs(drift) > limit:
+                return None
+            which = c.split("_")[0]
+            return (
+                f"{which} {now * 1e3:+.4f} mm drifted {drift:+.2f} % of the amplitude from cycle {ev.after}'s "
+                f"{base * 1e3:+.4f} mm (limit {limit:g} %) at cycle {self.counted}"
+            )
+        if c == "cycles":
+            done = math.floor(tau / piece.period + 1e-9) if piece.period > 0 else 0
+            return f"{done} cycles played (event at {ev.cycles})" if done >= ev.cycles else None
+        if c == "seconds":
+            return f"{tau:.3f} s played (event at {ev.seconds:g} s)" if tau >= ev.seconds else None
+        if c == "detector":
+            return f"detector {ev.detector!r} tripped" if ev.detector in self.tripped() else None
+        return None
+
+    def _act(self, ev: Any, why: str, t: float) -> bool:
+        """Take ``ev``'s action; True when it changed what the program plays (then nothing more this cycle)."""
+        m = self.motion
+        name = f"event {ev.name!r}" if ev.name else f"event {ev.condition}"
+        fields: dict[str, Any] = {
+            "event_name": ev.name, "condition": ev.condition, "action": ev.action, "segment_cycle": self.counted,
+        }
+        if ev.action == "mark":
+            m.event("mark", f"{name}: {why}", **fields)
+            return False
+        if not m.running():
+            return False
+        if ev.action == "hold":
+            m.hold(None, t)
+            m.event("program", f"{name} (hold): {why}: program held", state="HELD", **fields)
+        elif ev.action == "stop":
+            m.stop(None, t)
+            m.event("program", f"{name} (stop): {why}: stopping, going home", state="STOPPING", **fields)
+        elif ev.action == "end":
+            m.end_program(t)
+            m.event("program", f"{name} (end): {why}: program done, going home", state="STOPPING", **fields)
+        else:
+            m.jump(ev.to, t)
+            m.event("program", f"{name} (jump): {why}: on with segment {ev.to}", to=ev.to, **fields)
+        if ev.action != "hold":
+            self.leave()
+        return True
+
+    def status(self) -> dict[str, Any] | None:
+        """The watched segment's last cycle, for status (None: none watched)."""
+        det, spec = self.det, self.spec
+        if det is None or spec is None:
+            return None
+        a, off = spec.amplitude, spec.offset
+        out: dict[str, Any] = {"cycles": self.counted}
+        if det.cycles:
+            out.update(
+                peak_mm=round(det.peak * 1e3, 5), valley_mm=round(det.valley * 1e3, 5),
+                peak_error_pct=round((det.peak - off - a) / a * 100.0, 3),
+                valley_error_pct=round((det.valley - off + a) / a * 100.0, 3),
+            )
+        if self.comp is not None:
+            out.update(
+                amplitude_mm=round(self.comp.amplitude * 1e3, 5), mean_mm=round(self.comp.mean * 1e3, 5),
+                limited=self.comp.limited,
+            )
+        return out
