@@ -44,6 +44,7 @@ from hild.model.reference import (
     follow,
 )
 from hild.model.segments import (
+    DEFAULT_HYSTERESIS,
     MAX_NESTING,
     MAX_PIECES,
     MAX_SEGMENT_S,
@@ -315,7 +316,7 @@ class _Compiler:
         """The spec of a sine watched per cycle; compensated, the piece's envelope is checked in its stead:
         the command's worst case, its amplitude at ``max_factor`` times the target's plus what the per-cycle
         changes (blended over half a period) add to velocity and acceleration, its mean at either bound."""
-        band = (comp.hysteresis if comp is not None else 0.05) * amp
+        band = (comp.hysteresis if comp is not None else DEFAULT_HYSTERESIS) * amp
         fit = max(2, min(MAX_FIT, round(0.1 * self.rate / f)))
         lower, upper = off - amp, off + amp
         if comp is not None:

@@ -135,6 +135,11 @@ def _open(s: BaseModel, info: ValidationInfo) -> bool:
     return True
 
 
+#: The peak/valley detector's default band, in amplitudes: well above the measured position's noise after the
+#: moving average (0.04 mm rms over 21 samples is 0.009 mm), well below a sine's swing.
+DEFAULT_HYSTERESIS = 0.2
+
+
 class Compensation(_Segment):
     """Peak/valley compensation of a sine segment (``compensate = true`` takes every default): the command's
     amplitude and mean adapted once per measured cycle (:class:`hild.model.peakvalley.PeakValleyCompensator`)."""
@@ -156,7 +161,7 @@ class Compensation(_Segment):
     )
     skip: int = _key(1, unit="cycles", doc="cycles after the fade-in not adapted on", ge=0, le=1000)
     hysteresis: float = _key(
-        0.05, unit="x amplitude", doc="the detector's band: a turning point is a reversal by this much", gt=0.0,
+        DEFAULT_HYSTERESIS, unit="x amplitude", doc="the detector's band: a turning point is a reversal by this much", gt=0.0,
         lt=1.0,
     )
 
