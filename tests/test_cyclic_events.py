@@ -357,3 +357,36 @@ def test_garbage_in_every_new_key_is_a_program_error_naming_the_segment() -> Non
                 program_from_dict(raw)
             except ProgramError as err:
                 assert "segments[1] (sine).events[0]" in str(err)
+
+
+def test_status_shows_the_watched_segments_last_cycle_and_the_compensated_command() -> None:
+    seen: list[dict[str, Any]] = []
+
+    def look(daemon: Daemon, now_ns: int) -> None:
+        prog = daemon.last_status.get("program", {}) if daemon.last_status else {}
+        if "cyclic" in prog:
+            seen.append(prog["cyclic"])
+
+    _play(_program({"cycles": 30, "compensate": TABLE}), on_cycle=look)
+    assert seen, "no status showed the watched segment"
+    last = seen[-1]
+    assert last["cycles"] >= 20 and abs(last["peak_error_pct"]) < 2.0 and abs(last["valley_error_pct"]) < 2.0
+    assert 0.3 < last["amplitude_mm"] < 0.45 and last["limited"] is False
+
+
+def test_a_request_naming_a_program_with_a_loop_of_jumps_is_refused_by_the_check_process(tmp_path: Any) -> None:
+    """What a `hild ctl load|start` names is checked in the checking process: a jump back is refused there with
+    the segment and key named (the loop never sees it)."""
+    from hild.app import programs
+    from hild.app.programs import checked_program
+
+    (tmp_path / "loop.toml").write_text(
+        '[program]\nname = "loop"\n[[segments]]\ntype = "hold"\nseconds = 0.2\n'
+        '[[segments]]\ntype = "sine"\namplitude = 0.0005\nfrequency = 10.0\ncycles = 5\ncompensate = true\n'
+        '  [[segments.events]]\n  cycles = 2\n  action = "jump"\n  to = 1\n'
+    )
+    try:
+        with pytest.raises(ProgramError, match=r"segments\[1\] \(sine\)\.events\[0\]: to = 1: a jump goes forward"):
+            checked_program(sim_config(), "loop", start=0.0, folders=(tmp_path, tmp_path))
+    finally:
+        programs.close_worker()
