@@ -64,14 +64,18 @@ def play(args: Any, compensate: bool) -> dict[str, Any]:
     def hook(daemon: Any, now_ns: int) -> None:
         if not daemon.listeners:
             daemon.listeners.append(events.append)
+        if daemon.supervisor.state.name == "FAULT":  # a fault ends the run (reported below), not the wait
+            daemon.request_stop()
         m = daemon.motion
         if not entry and m.controlling:
             entry.append(m.t0_ns * 1e-9)
         if det.update(now_ns * 1e-9, daemon.plant.truth.y):
             cycles.append((det.t_peak, (det.peak - a) / a * 100.0, (det.valley + a) / a * 100.0))
 
-    run_sim(cfg, scenario=sc, on_cycle=hook, mailbox=Mailbox(), stop_when_done=True, seed=args.seed,
-            armed=ProgramRun("pvc", ref, source="bench"))  # fmt: skip
+    run = run_sim(cfg, scenario=sc, on_cycle=hook, mailbox=Mailbox(), stop_when_done=True, seed=args.seed,
+                  armed=ProgramRun("pvc", ref, source="bench"), spy=False)  # fmt: skip
+    if run.report.fault != "NONE":
+        raise SystemExit(f"the run faulted: {run.report.fault} {run.report.reason}")
     blend = 1.0 / f
     t0 = entry[0] + HOLD_S
     kept = [(p, v) for tp, p, v in cycles if t0 + blend <= tp <= t0 + args.cycles / f - blend]

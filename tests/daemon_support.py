@@ -58,10 +58,13 @@ def run_sim(
     mailbox: Mailbox | None = None,
     stop_when_done: bool = False,
     armed: Any = None,
+    spy: bool = True,
 ) -> SimRun:
     """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus.
 
-    ``telemetry(daemon, clock)`` makes the publisher the loop services (on the fake clock), if given."""
+    ``telemetry(daemon, clock)`` makes the publisher the loop services (on the fake clock), if given. Without
+    ``spy`` no command frame is captured (``commands`` is empty): the spy's queue holds a million frames, some
+    250 s of the bus, and a longer run would fill it and fail the daemon's sends."""
     protocol = Protocol.load(cfg.can.dbc)
     sc = scenario if scenario is not None else load_scenario(cfg.sim.scenario)
     if faults:
@@ -72,7 +75,11 @@ def run_sim(
     emu_bus = stamped_bus(lambda: clock.now, channel=cfg.can.channel, rx_queue_size=4096)
     # No can_filters here: python-can filters in software and recv(timeout=0) gives up at the first frame
     # that does not match, so a filtered virtual bus cannot be drained without blocking.
-    spy = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=1_000_000)
+    spy_bus = (
+        can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=1_000_000)
+        if spy
+        else None
+    )
     emulator = Emulator(sc, emu_bus, protocol, seed=seed)
     driver = CanDriver(cfg.can, protocol, rx_clock=lambda: clock.now * 1e-9)
     driver.open()
@@ -104,12 +111,13 @@ def run_sim(
         emu_bus.shutdown()
     codec = protocol["VALVE_COMMAND"]
     commands = []
-    while (msg := spy.recv(timeout=0)) is not None:
+    while spy_bus is not None and (msg := spy_bus.recv(timeout=0)) is not None:
         if msg.is_error_frame or msg.arbitration_id != codec.frame_id:  # CAN_ERR_RESTARTED is 0x100 too
             continue
         _, _, values = codec.unpack(bytes(msg.data))
         commands.append((float(values[0]), int(values[1]), int(values[2])))
-    spy.shutdown()
+    if spy_bus is not None:
+        spy_bus.shutdown()
     _, data, _ = daemon.ring.reader(from_start=True).take()
     return SimRun(cfg, daemon, report, rows_to_array(data), commands, emulator)
 

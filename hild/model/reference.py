@@ -7,6 +7,8 @@ brake, a cyclic or drive segment shaped by its fade, a plain trajectory followed
     ref = ref.hold_at(t)      # bumpless hold: program time slows to a stop (7th-order), the reference stays put
     ref = ref.resume(t)       # the mirror image: program time speeds up again to where it was frozen
     ref = ref.stop_to_home(t) # brake from the reference's state, then ramp home at stop_velocity; then done
+    ref = ref.jump(t, k)      # brake along the path, ramp to where top-level segment k begins, play on from there
+    i, piece, tau = ref.locate(s)  # the compiled piece played at program time s (a watched sine's CyclicSpec)
     p = ref.progress(t)       # Progress: segment i of N, its name, cycles done of N, seconds left
     ref.done(t)               # the program (or the stop) has ended and the reference rests: READY again
 
