@@ -274,12 +274,15 @@ BAD_SINE: list[tuple[dict[str, Any], str]] = [
     ({"events": [{"seconds": math.inf, "action": "mark"}]}, r"seconds = inf: must be a finite number"),
     ({"events": [{"detector": "", "action": "mark"}]}, r"detector = '': .*at least 1 character"),
     ({"events": [{"detector": "x" * 10_000, "action": "mark"}]}, r"detector = 'xxxx.*\(10000 characters\)"),
-    ({"events": [{"cycles": 3, "action": "mark", "bogus": 1}]}, r"events\[0\]: unknown key 'bogus' \(known keys here: action, after"),
+    ({"events": [{"cycles": 3, "action": "mark", "bogus": 1}]},
+     r"events\[0\]: unknown key 'bogus' \(known keys here: action, after"),
     ({"events": [{"cycles": 3, "action": "mark"}] * 17}, r"events = a list of 17: .*at most 16"),
-    ({"events": [{"cycles": 3, "action": "jump", "to": 9}]}, r"events\[0\]: to = 9: there is no segment 9 \(the program has 3\)"),
+    ({"events": [{"cycles": 3, "action": "jump", "to": 9}]},
+     r"events\[0\]: to = 9: there is no segment 9 \(the program has 3\)"),
     ({"events": [{"cycles": 3, "action": "jump", "to": 2}]}, r"events\[0\]: to = 2: a jump goes forward only"),
     ({"events": [{"cycles": 3, "action": "jump", "to": 1}]}, r"events\[0\]: to = 1: a jump goes forward only"),
-    ({"events": [{"cycles": 3, "action": "jump", "to": 0}]}, r"events\[0\]: to = 0: must be greater than or equal to 1"),
+    ({"events": [{"cycles": 3, "action": "jump", "to": 0}]},
+     r"events\[0\]: to = 0: must be greater than or equal to 1"),
 ]
 
 
@@ -302,7 +305,11 @@ def test_a_jump_inside_a_repeat_block_counts_from_the_block_and_loops_of_jumps_a
         "program": {"name": "loop"},
         "segments": [
             {"type": "hold", "seconds": 0.1},
-            {"type": "repeat", "count": 3, "segments": [{**sine, "events": [{"cycles": 2, "action": "jump", "to": 2}]}]},
+            {
+                "type": "repeat",
+                "count": 3,
+                "segments": [{**sine, "events": [{"cycles": 2, "action": "jump", "to": 2}]}],
+            },
             {**sine, "events": [{"cycles": 2, "action": "jump", "to": 2}]},
             {"type": "hold", "seconds": 0.1},
         ],

@@ -98,8 +98,8 @@ class CyclicWatch:
             if comp is None:
                 a, off = spec.amplitude, spec.offset
                 comp = PeakValleyCompensator(
-                    off + a, off - a, lower=spec.lower, upper=spec.upper, gain=c.gain, mean_gain=c.mean_gain, max_step=c.max_step,
-                    max_factor=c.max_factor, mean_bound=c.mean_bound, skip=c.skip,
+                    off + a, off - a, lower=spec.lower, upper=spec.upper, gain=c.gain, mean_gain=c.mean_gain,
+                    max_step=c.max_step, max_factor=c.max_factor, mean_bound=c.mean_bound, skip=c.skip,
                 )
                 self.learnt[id(spec)] = comp
             comp.cycles = 0  # the first cycles of each play are skipped again
@@ -124,8 +124,8 @@ class CyclicWatch:
         for k, ev in enumerate(spec.events):
             if ev.condition in _DRIFTS and self.counted == ev.after:
                 self.base[k] = (det.peak, det.valley)  # the drift's reference: the peak and valley of cycle `after`
-            if self.fired[k]:
-                continue
+            if self.fired[k] or ev.action != "mark" and not self.motion.running():
+                continue  # taken already; or held: an action waits for the program to play again
             why = self._holds(k, ev, spec, piece, tau)
             if why is None:
                 continue
@@ -171,8 +171,6 @@ class CyclicWatch:
         }
         if ev.action == "mark":
             m.event("mark", f"{name}: {why}", **fields)
-            return False
-        if not m.running():
             return False
         if ev.action == "hold":
             m.hold(None, t)

@@ -161,8 +161,8 @@ class Compensation(_Segment):
     )
     skip: int = _key(1, unit="cycles", doc="cycles after the fade-in not adapted on", ge=0, le=1000)
     hysteresis: float = _key(
-        DEFAULT_HYSTERESIS, unit="x amplitude", doc="the detector's band: a turning point is a reversal by this much", gt=0.0,
-        lt=1.0,
+        DEFAULT_HYSTERESIS, unit="x amplitude", doc="the detector's band: a turning point is a reversal by this much",
+        gt=0.0, lt=1.0,
     )
 
 
