@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hild.daemon.commands import Command, Mailbox
 from hild.daemon.loop import Daemon
@@ -397,3 +399,26 @@ def test_a_request_naming_a_program_with_a_loop_of_jumps_is_refused_by_the_check
             checked_program(sim_config(), "loop", start=0.0, folders=(tmp_path, tmp_path))
     finally:
         programs.close_worker()
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=50),
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=12), inner, max_size=5),
+    max_leaves=20,
+)
+_KEYS = st.sampled_from(
+    ["compensate", "events", "gain", "to", "action", "cycles", "peak_drift", "after", "detector", "max_factor"]
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    compensate=_JSON | st.dictionaries(_KEYS, _JSON, max_size=4),
+    events=_JSON | st.lists(st.dictionaries(_KEYS, _JSON, max_size=5), max_size=4),
+)
+def test_any_value_of_the_new_keys_is_a_program_or_a_program_error(compensate: Any, events: Any) -> None:
+    raw = _program({"cycles": 10, "compensate": compensate, "events": events}, {"type": "hold", "seconds": 0.1})
+    try:
+        program_from_dict(raw)
+    except ProgramError as err:
+        assert str(err).startswith("<program>:") and "Traceback" not in str(err)
