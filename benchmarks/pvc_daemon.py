@@ -69,6 +69,7 @@ def play(args: Any, compensate: bool) -> dict[str, Any]:
         m = daemon.motion
         if not entry and m.controlling:
             entry.append(m.t0_ns * 1e-9)
+            entry.append((m.t0_ns - daemon.ticker.origin_ns) * 1e-9)  # on the run's time axis (events' t_s)
         if det.update(now_ns * 1e-9, daemon.plant.truth.y):
             cycles.append((det.t_peak, (det.peak - a) / a * 100.0, (det.valley + a) / a * 100.0))
 
@@ -80,7 +81,7 @@ def play(args: Any, compensate: bool) -> dict[str, Any]:
     t0 = entry[0] + HOLD_S
     kept = [(p, v) for tp, p, v in cycles if t0 + blend <= tp <= t0 + args.cycles / f - blend]
     stop = next((e for e in events if e["event"] == "program" and e.get("action") == "stop"), None)
-    return {"cycles": kept, "stop": stop, "t_sine": t0}
+    return {"cycles": kept, "stop": stop, "t_sine": entry[1] + HOLD_S}
 
 
 def settled(worst: Sequence[float], band: float = 0.5) -> int | None:
@@ -116,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     edges = [1, 11, 21, 101, 1001, 5001, 9001, n + 1]
     blocks = [(lo, min(hi - 1, n)) for lo, hi in zip(edges, edges[1:], strict=False) if lo <= n]
     print()
-    print("mean peak / valley error [%] (and the worse one's max) per block of cycles")
+    print("mean peak / valley error [%] (and the worse one's largest |error|) per block of cycles")
     print("| PVC | " + " | ".join(f"c{lo}-{hi}" for lo, hi in blocks) + " |")
     print("|---|" + "---|" * len(blocks))
     for name, r in runs.items():
@@ -125,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             part = r["cycles"][lo - 1 : hi]
             pk, vl = [p for p, _ in part], [v for _, v in part]
             w = max(max(abs(p), abs(v)) for p, v in part)
-            cells.append(f"{statistics.mean(pk):+.2f}/{statistics.mean(vl):+.2f} ({w:.2f})")
+            cells.append(f"{statistics.mean(pk):+.2f}/{statistics.mean(vl):+.2f} ({w:.3f})")
         print(f"| {name} | " + " | ".join(cells) + " |")
     stop = runs["on"]["stop"] if "on" in runs else None
     if stop is not None:
