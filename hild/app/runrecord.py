@@ -202,7 +202,8 @@ class RunRecorder:
                 break
             base = self.directory / f"{stem}-{k}"
         rows = rows_to_array(b"".join(run.chunks))
-        controlled = rows[np.isfinite(rows["yd"])] if rows.size else rows
+        # the controlled rows: a position reference, or a force one (force control: yd is NaN, fd is the reference)
+        controlled = rows[np.isfinite(rows["yd"]) | np.isfinite(rows["fd"])] if rows.size else rows
         meta = {"rig": cfg.rig.name, "program": prog.name, "config_sha256": cfg.digest}
         rec = Recording.from_rows(controlled, source=f"hild run {cfg.rig.name} {prog.name}", meta=meta)
         _atomic(base.with_suffix(".parquet"), rec.write_parquet)
