@@ -85,6 +85,8 @@ class Rig:
             def __init__(self, *a: Any, **kw: Any) -> None:
                 step("daemon")
                 self.operation = SimpleNamespace(armed=None)
+                self.operator = SimpleNamespace(checker=object(), resumer=None)
+                self.transducers = SimpleNamespace(record=[])
                 self.listeners: list[Any] = []
                 self.ring = None
 
@@ -116,7 +118,7 @@ class Rig:
         mp.setattr(startup.runtime, "undo_realtime", undo_realtime)
         mp.setattr(startup.runtime, "wait_strategy", lambda cfg, setup: None)
         mp.setattr(startup, "Daemon", Daemon)
-        mp.setattr(startup, "RunRecorder", lambda cfg, ring, path: step("recorder", thing("recorder")))
+        mp.setattr(startup, "RunRecorder", lambda cfg, ring, path, calibrations: step("recorder", thing("recorder")))
         mp.setattr(startup, "control_plane", lambda daemon: step("plane", object()))
         mp.setattr(startup, "_publisher", lambda session, **kw: step("telemetry", object()))
         mp.setattr(startup, "off_loop_cpus", lambda setup: nullcontext())
