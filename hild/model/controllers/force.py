@@ -35,7 +35,6 @@ gains file needs their sections only to change them.
 
 from __future__ import annotations
 
-import math
 from typing import Any, ClassVar
 
 from pydantic import Field
@@ -54,6 +53,7 @@ from hild.model.controllers.base import (
     Signal,
 )
 from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
+from hild.model.controllers.pid import PID, PIDGains
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
 from hild.tables import Section
@@ -81,7 +81,9 @@ class PIDForceGains(Section):
 
 
 class PIDForce(ForceController):
-    """u = kp e + ki integral(e) - kd d(f)/dt, e = fd - f [N], clipped to +-u_max."""
+    """u = kp e + ki integral(e) - kd d(f)/dt, e = fd - f [N], clipped to +-u_max: the position law's PID
+    (:class:`~hild.model.controllers.pid.PID`: filtered derivative on the measurement, conditional integration)
+    run on the measured force."""
 
     name = "pid-force"
     Gains = PIDForceGains
@@ -90,49 +92,31 @@ class PIDForce(ForceController):
     def __init__(self, gains: PIDForceGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
         super().__init__(nominal, ts, gains.u_max, ops)
         self.gains = gains.plain()
-        self._a = math.exp(-ts / gains.derivative_tau)
+        self.inner = PID(PIDGains.model_validate(gains.model_dump()), nominal, ts, ops)
         self._scalar = ops is FLOAT
         self.reset()
 
     def reset(self, y0: Any = 0.0, p_l0: Any = 0.0, f0: Any = 0.0, u0: Any = 0.0) -> None:
-        z = 0.0 * (y0 + p_l0 + f0)
         self.refused = 0
-        self._f_prev = f0 + z
-        self._periods = 1
-        self._vf = z
+        z = 0.0 * (y0 + p_l0 + f0)
         # bumpless: the integrator holds the last command, so that zero error gives it again
-        self._integral = self.ops.clip(u0 + z, -self.u_max, self.u_max)
-        self._u = self._integral
-        self.fdot_hat = z
-        self.p_term = z
-        self.i_term = self._integral
-        self.d_term = z
+        self.inner.take_over(f0 + z, p_l0 + z, u0 + z)
+        self._publish()
 
     def step(self, y: Any, p_l: Any, f: Any, fd: Any, fd1: Any, fd2: Any, fd3: Any) -> Any:  # type: ignore[override]
         if self._scalar and not self.sane(y, p_l, f, fd, fd1, fd2, fd3):
             return self._refuse()
-        o = self.ops
-        g = self.gains
-        e = fd - f
-        a = self._a
-        self._vf = a * self._vf + (1.0 - a) * (f - self._f_prev) / (self.ts * self._periods)
-        self._f_prev = f
-        self._periods = 1
-        p_term = g.kp * e
-        d_term = -g.kd * self._vf
-        umax = self.u_max
-        pushing = o.where(self._u >= umax, e > 0.0, o.where(self._u <= -umax, e < 0.0, False))
-        integral = o.where(pushing, self._integral, self._integral + g.ki * e * self.ts)
-        self._integral = o.clip(integral, -umax, umax)
-        u = o.clip(p_term + self._integral + d_term, -umax, umax)
+        u = self.inner.step(f, p_l, fd, fd1, fd2, fd3)
         if not self._scalar:
+            o = self.ops
             u = o.where(o.isfinite(u), u, 0.0)
-        self._u = u
-        self.fdot_hat = self._vf
-        self.p_term = p_term
-        self.i_term = self._integral
-        self.d_term = d_term
+            self.inner.applied(u)
+        self._publish()
         return u
+
+    def _publish(self) -> None:
+        i = self.inner
+        self.fdot_hat, self.p_term, self.i_term, self.d_term = i.v_hat, i.p_term, i.i_term, i.d_term
 
     def _refuse(self) -> float:
         self.refused += 1
@@ -141,10 +125,10 @@ class PIDForce(ForceController):
         return 0.0
 
     def skip(self, n: int) -> None:
-        self._periods += n
+        self.inner.skip(n)
 
     def applied(self, u: Any) -> None:
-        self._u = u
+        self.inner.applied(u)
 
 
 # -- ESO-based law --------------------------------------------------------------------------------------------
