@@ -82,6 +82,26 @@ def build_controller(name: str, gains: GainSet, scenario: Scenario, rate: float,
     return controllers.make(name, gains.for_controller(name), scenario.nominal, 1.0 / rate, ARRAY if vector else FLOAT)
 
 
+def _draws(
+    scenario: Scenario, controller: Any, rate: float | None, duration: float | None, seed: int
+) -> tuple[float, float, int, np.random.Generator, list[float], list[float], list[float]]:
+    """A run's rate, period, samples and its noise draws in their order (position, input, load pressure), and
+    the generator for any drawn after them; the controller must be built for the rate."""
+    rate = scenario.rate if rate is None else rate
+    duration = scenario.duration if duration is None else duration
+    ts = 1.0 / rate
+    if abs(controller.ts - ts) > 1e-12:
+        raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
+    n = round(duration * rate) + 1
+    rng = np.random.default_rng(seed)
+    nz = scenario.noise
+    pos_noise = (rng.standard_normal(n) * nz.position).tolist()
+    in_noise = (rng.standard_normal(n) * nz.input).tolist()
+    p1_noise = rng.standard_normal(n) * nz.pressure
+    pl_noise = (p1_noise - rng.standard_normal(n) * nz.pressure).tolist()
+    return rate, ts, n, rng, pos_noise, in_noise, pl_noise
+
+
 def closed_loop(
     scenario: Scenario,
     trajectory: str | Trajectory,
@@ -99,19 +119,9 @@ def closed_loop(
 
     ``trajectory`` names one of the scenario's, or is a :class:`Trajectory` itself (a test program's
     :class:`~hild.model.reference.ProgramReference`, say)."""
-    rate = scenario.rate if rate is None else rate
-    duration = scenario.duration if duration is None else duration
-    ts = 1.0 / rate
-    if abs(controller.ts - ts) > 1e-12:
-        raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
     traj = trajectory if isinstance(trajectory, Trajectory) else scenario.trajectory_named(trajectory)
-    n = round(duration * rate) + 1
-    rng = np.random.default_rng(seed)
+    rate, ts, n, rng, pos_noise, in_noise, pl_noise = _draws(scenario, controller, rate, duration, seed)
     nz = scenario.noise
-    pos_noise = (rng.standard_normal(n) * nz.position).tolist()
-    in_noise = (rng.standard_normal(n) * nz.input).tolist()
-    p1_noise = rng.standard_normal(n) * nz.pressure
-    pl_noise = (p1_noise - rng.standard_normal(n) * nz.pressure).tolist()
     spec = scenario.specimen
     # drawn after the others, and only with a specimen: a scenario without one draws what it always drew
     f_noise = rng.standard_normal(n) * nz.force if spec is not None else None
@@ -182,19 +192,9 @@ def force_loop(
         raise ScenarioError(f"scenario {scenario.name!r} has no [specimen]: nothing for a force law to load")
     if not isinstance(controller, ForceController):
         raise TypeError(f"force_loop needs a force law, got {type(controller).__name__} ({controller.mode})")
-    rate = scenario.rate if rate is None else rate
-    duration = scenario.duration if duration is None else duration
-    ts = 1.0 / rate
-    if abs(controller.ts - ts) > 1e-12:
-        raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
     traj = trajectory if isinstance(trajectory, ForceSine) else scenario.force_trajectory_named(trajectory)
-    n = round(duration * rate) + 1
-    rng = np.random.default_rng(seed)
+    rate, ts, n, rng, pos_noise, in_noise, pl_noise = _draws(scenario, controller, rate, duration, seed)
     nz = scenario.noise
-    pos_noise = (rng.standard_normal(n) * nz.position).tolist()
-    in_noise = (rng.standard_normal(n) * nz.input).tolist()
-    p1_noise = rng.standard_normal(n) * nz.pressure
-    pl_noise = (p1_noise - rng.standard_normal(n) * nz.pressure).tolist()
     f_noise = (rng.standard_normal(n) * nz.force).tolist()
     plant = Plant(truth if truth is not None else scenario.truth, specimen=spec)
     plant.reset(scenario.initial_position)
