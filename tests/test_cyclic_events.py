@@ -245,6 +245,77 @@ def test_a_detector_event_jumps_when_the_detector_trips() -> None:
     assert [e["segment"] for e in events if e["event"] == "program" and "segments" in e] == [1, 2, 4]
 
 
+def _degrading() -> Scenario:
+    """The specimen scenario (the realistic plant against the 1e6 N/m softening specimen), noise off, its damage
+    fast (half its stiffness lost over 500 cycles, linear in cycles) and no failure by force."""
+    sc = load_scenario("specimen")
+    assert sc.specimen is not None
+    spec = dataclasses.replace(sc.specimen, damage=0.5, damage_cycles=500.0, failure_force=math.inf)
+    return dataclasses.replace(sc, noise=Noise(position=0.0, input=0.0, pressure=0.0, force=0.0), specimen=spec)
+
+
+def test_a_stiffness_drop_event_stops_the_test_on_a_degrading_specimen_at_the_cycle_the_model_says() -> None:
+    """Position control, 0.5 mm at 10 Hz on a specimen losing 0.1 % of its stiffness a cycle: a
+    ``stiffness_drop = 10`` event (reference: the mean of cycles 5-14) stops the test within 2 cycles of the
+    first cycle whose stiffness by the specimen's law, h(N) = 1 - d N / N_ref at the specimen's own cycle count
+    N when the segment's cycle completes, is 10 % below the same mean of h."""
+    sc = _degrading()
+    assert sc.specimen is not None
+    d, n_ref = sc.specimen.damage, sc.specimen.damage_cycles
+    at: dict[int, float] = {}  # the segment's cycle -> the specimen's cycles when it completed
+
+    def count(daemon: Daemon, _now: int) -> None:
+        j = daemon.motion.cyclic.counted
+        if j not in at:
+            at[j] = daemon.plant._node.plant.specimen_state.cycles  # type: ignore[union-attr]
+
+    after = 5
+    raw = _program({"cycles": 300, "events": [{"stiffness_drop": 10.0, "after": after, "action": "stop"}]},
+                   {"type": "hold", "seconds": 0.3})
+    run, events = _play(raw, scenario=sc, on_cycle=count)
+    stops = [e for e in events if e["event"] == "program" and e.get("action") == "stop"]
+    assert len(stops) == 1, _reasons(events, "program")
+    assert stops[0]["condition"] == "stiffness_drop" and "of cycles 5-14 (limit 10 %)" in stops[0]["reason"]
+    fired = stops[0]["segment_cycle"]
+    # the specimen counts one cycle a segment's cycle (N_j = N_0 + j, the fade-in's cycles in N_0), and a cycle's
+    # force range spans the two half cycles before its end, at N_j - 1/2 on average
+    n0 = {n - j for j, n in at.items() if j >= 1}
+    assert len(n0) == 1, n0
+    (start,) = n0
+
+    def h(j: int) -> float:
+        return 1.0 - d * (start + j - 0.5) / n_ref
+
+    ref = sum(h(j) for j in range(after, after + 10)) / 10.0
+    expected = next(j for j in range(after + 10, 10_000) if h(j) < 0.9 * ref)
+    print(f"stiffness_drop = 10: expected cycle {expected} (N_0 = {start}), fired at cycle {fired}")
+    assert abs(fired - expected) <= 2, (fired, expected)
+    assert run.daemon.motion.stopped and run.daemon.motion.done
+    sine_s = float(np.count_nonzero(np.isfinite(run.rows["yd"]))) / 1000.0
+    assert sine_s < HOLD_S + (fired + 5) / F  # stopped there, not played to its 300 cycles
+
+
+def test_a_stiffness_drop_event_on_a_sound_specimen_never_fires_and_status_shows_the_stiffness() -> None:
+    """The same block on the shipped specimen (0.2 % lost over 1000 cycles: 20 % over 1e5): the event does not
+    fire over 40 cycles (the per-cycle stiffness is steady to far better than 10 %), and the watched segment's
+    status carries the last cycle's stiffness, about the specimen's 1e6 N/m (1000 N/mm)."""
+    sc = _degrading()
+    assert sc.specimen is not None
+    sound = dataclasses.replace(sc, specimen=dataclasses.replace(sc.specimen, damage=0.2, damage_cycles=1e5))
+    seen: list[dict[str, Any]] = []
+
+    def look(daemon: Daemon, _now: int) -> None:
+        st = daemon.motion.cyclic.status()
+        if st is not None and "stiffness_n_per_mm" in st:
+            seen.append(st)
+
+    raw = _program({"cycles": 40, "events": [{"stiffness_drop": 10.0, "after": 5, "action": "stop"}]})
+    run, events = _play(raw, scenario=sound, on_cycle=look)
+    assert not [e for e in events if e.get("action") == "stop"], _reasons(events, "program")
+    assert run.daemon.motion.done and not run.daemon.motion.stopped
+    assert seen and all(900.0 < s["stiffness_n_per_mm"] < 1100.0 for s in seen), seen[-1]
+
+
 # -- the schema's hostile corpus ----------------------------------------------------------------------------------
 
 BAD_SINE: list[tuple[dict[str, Any], str]] = [
@@ -274,6 +345,24 @@ BAD_SINE: list[tuple[dict[str, Any], str]] = [
     ({"events": [{"peak_drift": math.nan, "action": "mark"}]}, r"peak_drift = nan: must be a finite number"),
     ({"events": [{"peak_drift": -1.0, "action": "mark"}]}, r"peak_drift = -1.0: must be greater than 0"),
     ({"events": [{"seconds": math.inf, "action": "mark"}]}, r"seconds = inf: must be a finite number"),
+    ({"events": [{"stiffness_drop": math.nan, "action": "stop"}]},
+     r"events\[0\]: stiffness_drop = nan: must be a finite number"),
+    ({"events": [{"stiffness_drop": -math.inf, "action": "stop"}]}, r"stiffness_drop = -inf: must be a finite"),
+    ({"events": [{"stiffness_drop": -5.0, "action": "stop"}]}, r"stiffness_drop = -5.0: must be greater than 0"),
+    ({"events": [{"stiffness_drop": 0.0, "action": "stop"}]}, r"stiffness_drop = 0.0: must be greater than 0"),
+    ({"events": [{"stiffness_drop": 100.0, "action": "stop"}]}, r"stiffness_drop = 100.0: must be less than 100"),
+    ({"events": [{"stiffness_drop": 150.0, "action": "stop"}]}, r"stiffness_drop = 150.0: must be less than 100"),
+    ({"events": [{"stiffness_drop": 1e300, "action": "stop"}]}, r"stiffness_drop = 1e\+300: must be less than 100"),
+    ({"events": [{"stiffness_drop": 10**400, "action": "stop"}]},
+     r"stiffness_drop = 1000.*\(401 digits\): must be a valid number"),
+    ({"events": [{"stiffness_drop": "10", "action": "stop"}]}, r"stiffness_drop = '10': must be a valid number"),
+    ({"events": [{"stiffness_drop": True, "action": "stop"}]}, r"stiffness_drop = True: must be a valid number"),
+    ({"events": [{"stiffness_drop": [10.0], "action": "stop"}]}, r"stiffness_drop = \[10.0\]: must be a valid"),
+    ({"events": [{"stiffness_drop": {"a": {"b": 1}}, "action": "stop"}]}, r"stiffness_drop = \{'a': \{'b': 1\}\}"),
+    ({"events": [{"stiffness_drop": 10.0, "peak_drift": 2.0, "action": "stop"}]},
+     r"give exactly one condition .*given: peak_drift, stiffness_drop"),
+    ({"events": [{"stiffness_drop": 10.0, "after": 0, "action": "stop"}]},
+     r"after = 0: must be greater than or equal to 1"),
     ({"events": [{"detector": "", "action": "mark"}]}, r"detector = '': .*at least 1 character"),
     ({"events": [{"detector": "x" * 10_000, "action": "mark"}]}, r"detector = 'xxxx.*\(10000 characters\)"),
     ({"events": [{"cycles": 3, "action": "mark", "bogus": 1}]},
@@ -358,7 +447,8 @@ def test_garbage_in_every_new_key_is_a_program_error_naming_the_segment() -> Non
                 program_from_dict(raw)
             except ProgramError as err:
                 assert f"compensate: {key}" in str(err) or "compensate" in str(err)
-    for key in ("cycles", "seconds", "peak_drift", "valley_drift", "detector", "after", "action", "to", "name"):
+    for key in ("cycles", "seconds", "peak_drift", "valley_drift", "stiffness_drop", "detector", "after", "action",
+                "to", "name"):
         for value in garbage:
             raw = copy.deepcopy(good)
             raw["segments"][1]["events"] = [{**sine["events"][0], key: value}]
@@ -407,7 +497,8 @@ _JSON = st.recursive(
     max_leaves=20,
 )
 _KEYS = st.sampled_from(
-    ["compensate", "events", "gain", "to", "action", "cycles", "peak_drift", "after", "detector", "max_factor"]
+    ["compensate", "events", "gain", "to", "action", "cycles", "peak_drift", "stiffness_drop", "after", "detector",
+     "max_factor"]
 )
 
 

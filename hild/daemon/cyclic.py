@@ -11,6 +11,9 @@ command is on the bus, :meth:`CyclicWatch.service`:
 * on a completed cycle (a peak, then a valley) after the segment's fade-in: updates the compensator (amplitude
   and mean, bounded by the segment's table and by the envelope the program was checked against at load) and
   blends the compensated sine to its new amplitude and mean over half a period;
+* takes the load cell's extremes over the cycle when a ``stiffness_drop`` event watches it (kept on the hot path
+  by two float compares a sample, :attr:`Motion.f_hi` and :attr:`Motion.f_lo`, from one completed cycle to the
+  next) and makes the cycle's stiffness of them: (force max - force min) / (peak - valley), N/m;
 * checks the segment's events in order, each at most once per play of the segment, and takes the first action
   that holds (``hold``, ``stop``, ``end``, ``jump``; ``mark`` only tells, and the next event is checked too).
 
@@ -26,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from hild.model.peakvalley import PeakValleyCompensator, PeakValleyDetector
 from hild.model.reference import CyclicSpec, _Piece
+from hild.model.segments import STIFFNESS_BASELINE
 
 if TYPE_CHECKING:
     from hild.daemon.motion import Motion
@@ -54,6 +58,9 @@ class CyclicWatch:
         self.fired: list[bool] = []
         self.counted = 0  # cycles completed after the fade-in
         self.base: list[tuple[float, float]] = []  # per event: the peak and valley a drift is measured from
+        self.stiffness = math.nan  # the last completed cycle's force range over position range [N/m]
+        self.ref_sum: list[float] = []  # per event: the sum of the stiffness over its reference cycles
+        self.ref_n: list[int] = []  # ... and how many of them were finite
 
     def begin(self) -> None:
         """A program starts: nothing learnt, nothing watched."""
@@ -62,6 +69,7 @@ class CyclicWatch:
 
     def leave(self) -> None:
         self.motion.watch = None
+        self.motion.track_force = False
         self.index = -1
         self.piece = self.spec = self.det = self.comp = None
 
@@ -108,11 +116,23 @@ class CyclicWatch:
         self.fired = [False] * len(spec.events)
         self.counted = 0
         self.base = [(math.nan, math.nan)] * len(spec.events)
-        self.motion.watch = self.det  # the hot path feeds it from the next cycle
+        self.stiffness = math.nan
+        self.ref_sum = [0.0] * len(spec.events)
+        self.ref_n = [0] * len(spec.events)
+        m = self.motion
+        m.f_hi, m.f_lo = -math.inf, math.inf
+        m.track_force = m.load_cell is not None and any(ev.condition == "stiffness_drop" for ev in spec.events)
+        m.watch = self.det  # the hot path feeds it from the next cycle
 
     def _cycle(self, t: float, piece: _Piece, spec: CyclicSpec, tau: float) -> None:
         det = self.det
         assert det is not None
+        m = self.motion
+        if m.track_force:  # this cycle's stiffness, and the force's extremes start again for the next
+            span = det.peak - det.valley
+            k = (m.f_hi - m.f_lo) / span if span > 0.0 else math.nan
+            self.stiffness = k if math.isfinite(k) else math.nan
+            m.f_hi, m.f_lo = -math.inf, math.inf
         tau_peak = tau - (t - det.t_peak)  # in the piece's time (exact while no hold warps it)
         if tau_peak < spec.blend or tau > piece.duration - spec.blend:
             return  # in a fade: not the segment's steady cycle
@@ -124,6 +144,10 @@ class CyclicWatch:
         for k, ev in enumerate(spec.events):
             if ev.condition in _DRIFTS and self.counted == ev.after:
                 self.base[k] = (det.peak, det.valley)  # the drift's reference: the peak and valley of cycle `after`
+            elif ev.condition == "stiffness_drop" and ev.after <= self.counted < ev.after + STIFFNESS_BASELINE:
+                if not math.isnan(self.stiffness):  # the reference: the mean over cycles after .. after + 9
+                    self.ref_sum[k] += self.stiffness
+                    self.ref_n[k] += 1
             if self.fired[k] or ev.action != "mark" and not self.motion.running():
                 continue  # taken already; or held: an action waits for the program to play again
             why = self._holds(k, ev, spec, piece, tau)
@@ -152,6 +176,20 @@ class CyclicWatch:
             return (
                 f"{which} {now * 1e3:+.4f} mm drifted {drift:+.2f} % of the amplitude from cycle {ev.after}'s "
                 f"{base * 1e3:+.4f} mm (limit {limit:g} %) at cycle {self.counted}"
+            )
+        if c == "stiffness_drop":
+            n = self.ref_n[k]
+            now = self.stiffness
+            if self.counted < ev.after + STIFFNESS_BASELINE or not n or math.isnan(now):
+                return None
+            ref = self.ref_sum[k] / n
+            drop = (ref - now) / ref * 100.0 if ref > 0.0 else math.nan
+            if not drop > ev.stiffness_drop:
+                return None
+            return (
+                f"stiffness {now * 1e-3:.2f} N/mm fell {drop:.2f} % below the mean {ref * 1e-3:.2f} N/mm of cycles "
+                f"{ev.after}-{ev.after + STIFFNESS_BASELINE - 1} (limit {ev.stiffness_drop:g} %) at cycle "
+                f"{self.counted}"
             )
         if c == "cycles":
             done = math.floor(tau / piece.period + 1e-9) if piece.period > 0 else 0
@@ -201,6 +239,8 @@ class CyclicWatch:
                 peak_error_pct=round((det.peak - off - a) / a * 100.0, 3),
                 valley_error_pct=round((det.valley - off + a) / a * 100.0, 3),
             )
+        if not math.isnan(self.stiffness):
+            out["stiffness_n_per_mm"] = round(self.stiffness * 1e-3, 3)
         if self.comp is not None:
             out.update(
                 amplitude_mm=round(self.comp.amplitude * 1e3, 5), mean_mm=round(self.comp.mean * 1e3, 5),

@@ -108,6 +108,11 @@ class Motion:
         self._segment = -1
         #: the peak/valley detector of the sine segment watched per cycle (fed each cycle), or None
         self.watch: PeakValleyDetector | None = None
+        #: a stiffness event is watched: the hot path keeps the load cell's highest and lowest force since the
+        #: rare path last took them (a NaN sample compares false and is left out)
+        self.track_force = False
+        self.f_hi = -math.inf
+        self.f_lo = math.inf
         self.cyclic = CyclicWatch(self)  # its rare path: compensation and the program's events
         #: the power unit's sequence: while it holds the loop closed, a program's end comes back to HOLDING
         self.hydraulics: Hydraulics | None = None
@@ -142,8 +147,15 @@ class Motion:
         if t >= self.end:
             self.due = True
         w = self.watch
-        if w is not None and w.feed(t, y):  # a turning point of a watched sine: the rare path takes it
-            self.due = True
+        if w is not None:
+            if w.feed(t, y):  # a turning point of a watched sine: the rare path takes it
+                self.due = True
+            if self.track_force:  # a stiffness event: the load cell's extremes this cycle (two float compares)
+                f = self.load_cell.f
+                if f > self.f_hi:
+                    self.f_hi = f
+                if f < self.f_lo:
+                    self.f_lo = f
         r = self._eval(t)
         c = self.counted
         if c is not None:  # the test's count: the cursor and program time eval left, a few lookups, one int()

@@ -168,7 +168,9 @@ class Compensation(_Segment):
 
 #: The actions an event takes, and the conditions it watches (exactly one a event).
 EVENT_ACTIONS = ("mark", "hold", "stop", "end", "jump")
-EVENT_CONDITIONS = ("peak_drift", "valley_drift", "cycles", "seconds", "detector")
+EVENT_CONDITIONS = ("peak_drift", "valley_drift", "stiffness_drop", "cycles", "seconds", "detector")
+#: The cycles a ``stiffness_drop`` event's reference stiffness is the mean of (cycles ``after`` to ``after`` + 9).
+STIFFNESS_BASELINE = 10
 #: Events of one segment.
 MAX_EVENTS = 16
 
@@ -186,10 +188,14 @@ class Event(_Segment):
         None, unit="% of amplitude", doc="the valley moved this much from its value at cycle `after`", gt=0.0,
         le=1000.0,
     )
+    stiffness_drop: float | None = _key(
+        None, unit="% of the reference", doc="the cycle's stiffness (force range over position range) fell this much "
+        f"below its mean over cycles `after` to `after` + {STIFFNESS_BASELINE - 1}", gt=0.0, lt=100.0,
+    )
     cycles: int | None = _key(None, unit="cycles", doc="the segment has played this many cycles", ge=1, le=1_000_000)
     seconds: float | None = _key(None, unit="s", doc="the segment has played this long", gt=0.0, le=MAX_SEGMENT_S)
     detector: str | None = _key(None, doc="this [[detectors]] entry is tripped", min_length=1, max_length=64)
-    after: int = _key(20, unit="cycles", doc="the cycle a drift is measured from", ge=1, le=1_000_000)
+    after: int = _key(20, unit="cycles", doc="the cycle a drift or a stiffness drop is measured from", ge=1, le=1_000_000)
     action: Literal["mark", "hold", "stop", "end", "jump"] = _key(doc="what happens: " + ", ".join(EVENT_ACTIONS))
     to: int | None = _key(None, unit="segment", doc="the segment a jump goes to (1: the first)", ge=1, le=MAX_SEGMENTS)
 
