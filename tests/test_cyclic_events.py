@@ -316,6 +316,50 @@ def test_a_stiffness_drop_event_on_a_sound_specimen_never_fires_and_status_shows
     assert seen and all(900.0 < s["stiffness_n_per_mm"] < 1100.0 for s in seen), seen[-1]
 
 
+class _Garbled:
+    """The load cell's sample as the loop reads it (``.f``), with non-finite values in: every one (``every = 1``),
+    or every ``every``-th and an infinite spike at the read ``spike``."""
+
+    def __init__(self, cell: Any, every: int, spike: int = -1) -> None:
+        self.cell, self.every, self.spike, self.n = cell, every, spike, 0
+
+    @property
+    def f(self) -> float:
+        self.n += 1
+        if self.n == self.spike:
+            return math.inf
+        return math.nan if self.n % self.every == 0 else float(self.cell.f)
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_non_finite_force_samples_are_left_out_of_the_stiffness_and_never_fire_it(every: int) -> None:
+    """A load cell that reads NaN every sample: no cycle has a stiffness, the event never holds, the program plays
+    to its end without a fault. NaN every third sample and one +inf: the NaNs are left out of the extremes (the
+    stiffness still about 1000 N/mm), the cycle of the inf has none, and nothing fires."""
+    sc = _degrading()
+    assert sc.specimen is not None
+    sound = dataclasses.replace(sc, specimen=dataclasses.replace(sc.specimen, damage=0.0))
+    seen: list[float] = []
+
+    def garble(daemon: Daemon, _now: int) -> None:
+        m = daemon.motion
+        if not isinstance(m.load_cell, _Garbled):
+            m.load_cell = _Garbled(m.load_cell, every, spike=2500 if every > 1 else -1)
+        st = m.cyclic.status()
+        if st is not None and "stiffness_n_per_mm" in st:
+            seen.append(st["stiffness_n_per_mm"])
+
+    raw = _program({"cycles": 30, "events": [{"stiffness_drop": 1.0, "after": 2, "action": "stop"}]})
+    run, events = _play(raw, scenario=sound, on_cycle=garble)
+    assert run.report.fault == "NONE", run.report.reason
+    assert not [e for e in events if e.get("action") == "stop"], _reasons(events, "program")
+    assert run.daemon.motion.done and not run.daemon.motion.stopped
+    if every == 1:
+        assert not seen
+    else:
+        assert seen and all(900.0 < k < 1100.0 for k in seen), sorted(set(seen))
+
+
 # -- the schema's hostile corpus ----------------------------------------------------------------------------------
 
 BAD_SINE: list[tuple[dict[str, Any], str]] = [
