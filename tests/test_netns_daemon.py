@@ -28,6 +28,9 @@ def _config(tmp_path: Path, rig: str) -> tuple[Path, Path]:
         ('channel = "hild-sim"', f'channel = "{CAN_MULTICAST_GROUP}"'),
         ("duration = 10.0", f"duration = {RUN_S}"),
         ("autostart = true", "autostart = false"),  # a real bus moves only on an operator's start
+        # a rig's soft start: READY leaves the valve null and the piston drifts under its load (2.5 mm here) until
+        # the operator's start, which must ramp in from there (without one the start is refused as a jump)
+        ("soft_start = 0.0 ", "soft_start = 1.0 "),
         ('name = "sim"', f'name = "{rig}"'),
         # Two processes on a shared VM: either may be stopped for tens of ms; this test is about the wiring.
         ("stale_cycles = 20 ", "stale_cycles = 200 "),
