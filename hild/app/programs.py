@@ -365,6 +365,7 @@ def _check(job: _Job) -> ProgramRun:
         source=program.source,
         file=text,
         drives=tuple((path, series.sha256) for path, series in program.drives),
+        acquisition=program.acquisition,
     )
 
 

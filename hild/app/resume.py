@@ -96,4 +96,7 @@ class Resumer:
         except ValueError as err:
             raise RunRecordError(f"{where}: counters: {err}") from err
         link = TestLink(test_id, number + 1, r.stem, float(start))
-        return ProgramRun(whole.name, rest, source=whole.source, file=whole.file, drives=whole.drives, test=link)
+        return ProgramRun(
+            whole.name, rest, source=whole.source, file=whole.file, drives=whole.drives, test=link,
+            acquisition=whole.acquisition,
+        )

@@ -12,6 +12,9 @@ fault, a stop). For each, in ``[rig] runs_dir`` (``hild sim --runs DIR``)::
                                                                 the calibrations it ran with (serial, dates, scale,
                                                                 offset, the run's zero), the test it belongs to
                                                                 and its cycle counters
+    <rig>-<program>-<UTC start>.<table>.parquet                 what the program's [acquisition] asks for:
+                                                                peaks, crossings, decimated, captures
+                                                                (hild.app.acquisition), computed here at the end
 
 The loop only tells :class:`RunRecorder` when a run opens and closes (one tuple on a queue, on its rare path).
 The recorder's thread copies the run's rows out of the telemetry ring while the run goes on (every
@@ -48,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from hild import extras
+from hild.app.acquisition import tables as acquisition_tables
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
@@ -210,6 +214,15 @@ class RunRecorder:
         table = pa.table({name: rows[name] for name in rows.dtype.names or ()})
         _atomic(base.with_name(base.name + ".rows.parquet"), lambda p: pq.write_table(table, str(p)))
         files = [base.with_suffix(".parquet"), base.with_name(base.name + ".rows.parquet")]
+        acquired: dict[str, int] = {}
+        if prog.acquisition is not None:  # the program's [acquisition]: its tables, from the rows, here
+            for name, cols in acquisition_tables(rows, prog.acquisition, prog.mode).items():
+                meta_t = {"format": "hild-acquisition 1", "table": name, "run": base.name, "mode": prog.mode}
+                t_acq = pa.table(cols, metadata=meta_t)
+                path = base.with_name(f"{base.name}.{name}.parquet")
+                _atomic(path, lambda p, t_acq=t_acq: pq.write_table(t_acq, str(p)))
+                files.append(path)
+                acquired[name] = t_acq.num_rows
         if prog.file:
             _atomic(base.with_suffix(".toml"), lambda p: p.write_bytes(prog.file))
             files.append(base.with_suffix(".toml"))
@@ -253,6 +266,8 @@ class RunRecorder:
             "test": _test_of(prog),
             "counters": _counters_of(prog, counters, rows),
         }
+        if prog.acquisition is not None:
+            doc["acquisition"] = {"settings": prog.acquisition.model_dump(mode="json"), "rows": acquired}
         _atomic(base.with_suffix(".json"), lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
         self.written.append(base.with_suffix(".json"))
         log.info("run %s recorded: %d rows, %s (%s)", base.name, rows.size, outcome, self.directory)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from hild.model.reference import ProgramReference, follow
 from hild.model.trajectories import Trajectory
@@ -50,6 +51,8 @@ class ProgramRun:
     mode: str = "position"
     #: the test this run continues (a resumed test), or None: the run begins a test of its own
     test: TestLink | None = None
+    #: what the run record stores besides every row (the program's ``[acquisition]``; None: nothing more)
+    acquisition: Any = None
 
     @property
     def duration(self) -> float:

@@ -51,6 +51,7 @@ from hild.model.segments import (
     MAX_TOTAL_S,
     MIN_BLEND,
     POSITION_BOUND,
+    Acquisition,
     REPEAT_WALK,
     ProgramFile,
     ProgramHeader,
@@ -151,6 +152,8 @@ class Program:
     segments: tuple[Any, ...]
     drives: tuple[tuple[str, DriveSeries], ...] = ()
     source: str = "<program>"
+    #: what a run of it stores besides every row (``[acquisition]``)
+    acquisition: Acquisition = Acquisition()
 
     @property
     def name(self) -> str:
@@ -459,7 +462,7 @@ def program_from_dict(
             problems.append(msg if msg.startswith(f"drive file {name!r}") else f"drive file {name!r}: {msg}")
     if problems:
         raise fail(shown, problems, ProgramError)
-    return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source)
+    return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source, model.acquisition)
 
 
 def _jumps(segments: Sequence[Any]) -> list[str]:

@@ -336,9 +336,43 @@ class ProgramHeader(_Segment):
     acceleration: float = _key(0.5, unit="m/s^2", doc="acceleration bound of ramps, home, stop", gt=0.0, le=100.0)
 
 
+#: Levels of one ``level_crossings`` list; captured windows of one run; the longest pre- or post-trigger [s].
+MAX_LEVELS = 64
+MAX_CAPTURES = 1000
+MAX_CAPTURE_S = 60.0
+
+
+class Captures(_Segment):
+    """Rows kept in a window around each trigger: the fault, or each program event the recorder sees (the cycles
+    where the program's segment changes: events and marks go to the event stream, not to the run's rows)."""
+
+    on: Literal["event", "fault"] = _key(doc="what triggers a capture: event (each change of segment) or fault")
+    pre: float = _key(0.5, unit="s", doc="rows kept before the trigger", ge=0.0, le=MAX_CAPTURE_S)
+    post: float = _key(0.5, unit="s", doc="rows kept after the trigger", ge=0.0, le=MAX_CAPTURE_S)
+
+
+class Acquisition(_Segment):
+    """What a run stores besides every row (``[acquisition]``), computed from the run's rows after it ended."""
+
+    peak_valley: bool = _key(False, doc="a table of each cycle's peak and valley of the controlled quantity")
+    hysteresis: float = _key(
+        DEFAULT_HYSTERESIS, unit="x amplitude", doc="the peak/valley detector's band, in the segment's half-range",
+        gt=0.0, lt=1.0,
+    )
+    level_crossings: list[Annotated[float, Field(**_POS)]] = _key(
+        [], unit="m", doc="positions whose crossings are tabled", max_length=MAX_LEVELS
+    )
+    crossing_hysteresis: float = _key(
+        1e-5, unit="m", doc="a crossing counts once the position went this far past the level", gt=0.0, le=0.01
+    )
+    decimate: int | None = _key(None, unit="rows", doc="keep every N-th row", ge=2, le=1_000_000)
+    captures: Captures | None = _key(None, doc="rows in a window around each trigger")
+
+
 class ProgramFile(_Segment):
     program: ProgramHeader
     segments: list[Segment] = _key(doc="what is played", min_length=1, max_length=MAX_SEGMENTS)
+    acquisition: Acquisition = _key(Acquisition(), doc="what the run stores besides every row")
 
 
 #: Each segment model by its ``type`` (from the union), and the types in the union's order.
@@ -372,7 +406,12 @@ def _shown_value(v: Any) -> str:
 
 
 #: Keys whose value is a table (or a list of tables) of its own model: its keys named with that model's.
-_SUBTABLES: dict[str, type[BaseModel]] = {"compensate": Compensation, "events": Event}
+_SUBTABLES: dict[str, type[BaseModel]] = {
+    "compensate": Compensation,
+    "events": Event,
+    "acquisition": Acquisition,
+    "captures": Captures,
+}
 
 
 def problems(errors: list[Any]) -> list[str]:
@@ -407,6 +446,9 @@ def _problem(e: Any) -> str:
         part = loc[i]
         if isinstance(part, int):
             where[-1] += f"[{part}]"
+            if i + 1 == len(loc) and model is Acquisition:  # a list's item: named as a key, with its value
+                key = where.pop()
+                break
             if i + 1 < len(loc) and loc[i + 1] in _MODELS and where[-1].endswith(f"[{part}]"):
                 model = _MODELS[str(loc[i + 1])]
                 where[-1] += f" ({loc[i + 1]})"
@@ -431,7 +473,8 @@ def _problem(e: Any) -> str:
     kind = e["type"]
     if kind == "extra_forbidden":
         known = ", ".join(sorted(model.model_fields)) if model is not None else ""
-        return f"{head or 'file'}: unknown key {key!r} (known keys here: {known})"
+        shown = repr(key) if len(key) <= 40 else f"{key[:40]!r}... ({len(key)} characters)"
+        return f"{head or 'file'}: unknown key {shown} (known keys here: {known})"
     if kind == "missing":
         return f"{head or 'file'}: missing key {key!r}{_unit(model, key.split('[')[0])}"
     if kind == "union_tag_not_found":

@@ -1,0 +1,178 @@
+"""A program's [acquisition]: its schema against hostile values, and the tables a recorded run gets beside it
+(peaks, crossings, decimated, captures), computed by the run recorder from the run's rows."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hild.app.acquisition import tables
+from hild.errors import ProgramError
+from hild.model.program import program_from_dict
+from hild.model.segments import Acquisition, Captures
+from hild.telemetry.schema import DTYPE
+from tests.report_support import SINE_PROGRAM
+
+_BASE: dict[str, Any] = {"program": {"name": "x"}, "segments": [{"type": "hold", "seconds": 1.0}]}
+
+
+@pytest.mark.parametrize(
+    ("acq", "says"),
+    [
+        ({"peak_valley": "yes"}, "acquisition: peak_valley = 'yes': must be a valid boolean"),
+        ({"peak_valley": 1}, "acquisition: peak_valley = 1: must be a valid boolean"),
+        ({"level_crossings": [0.001, math.nan]}, "acquisition: level_crossings[1] = nan: must be a finite number [m]"),
+        ({"level_crossings": [math.inf]}, "acquisition: level_crossings[0] = inf: must be a finite number [m]"),
+        ({"level_crossings": [0.001, 3.0]}, "level_crossings[1] = 3.0: must be less than or equal to 0.5 [m]"),
+        ({"level_crossings": "a"}, "acquisition: level_crossings = 'a': must be a valid list [m]"),
+        ({"level_crossings": [[0.1]]}, "acquisition: level_crossings[0] = [0.1]: must be a valid number [m]"),
+        ({"level_crossings": [0.0] * 100}, "acquisition: level_crossings = a list of 100: List should have at most 64"),
+        ({"decimate": 0}, "acquisition: decimate = 0: must be greater than or equal to 2 [rows]"),
+        ({"decimate": 1.5}, "acquisition: decimate = 1.5: must be a valid integer [rows]"),
+        ({"decimate": 10**30}, "decimate = 1000000000000000000000000000000: must be less than or equal to 1000000"),
+        ({"decimate": "10"}, "acquisition: decimate = '10': must be a valid integer [rows]"),
+        ({"hysteresis": 0.0}, "acquisition: hysteresis = 0.0: must be greater than 0 [x amplitude]"),
+        ({"crossing_hysteresis": -1.0}, "acquisition: crossing_hysteresis = -1.0: must be greater than 0 [m]"),
+        ({"captures": {"on": "x"}}, "acquisition.captures: on = 'x': must be 'event' or 'fault'"),
+        ({"captures": {"pre": 0.1}}, "acquisition.captures: missing key 'on'"),
+        ({"captures": {"on": "fault", "pre": math.inf}}, "acquisition.captures: pre = inf: must be a finite number"),
+        ({"captures": {"on": "fault", "post": 1e9}}, "post = 1000000000.0: must be less than or equal to 60 [s]"),
+        ({"captures": {"on": "fault", "pre": -1}}, "acquisition.captures: pre = -1: must be greater than or equal"),
+        ({"captures": {"on": "fault", "pre": {"a": {"b": [1]}}}}, "pre = {'a': {'b': [1]}}: must be a valid number"),
+        ({"captures": {"on": "fault", "bogus": 1}}, "acquisition.captures: unknown key 'bogus' (known keys here: on"),
+        ({"captures": [1]}, "acquisition: captures = [1]: must be a valid dictionary"),
+        ({"bogus": 1}, "acquisition: unknown key 'bogus' (known keys here: captures, crossing_hysteresis, decimate"),
+        (5, "acquisition = 5: must be a valid dictionary"),
+        ("x" * 10_000, "acquisition = 'xxxxxxxx"),
+        ({"x" * 100_000: 1}, "acquisition: unknown key"),
+    ],
+)
+def test_a_bad_acquisition_table_is_refused_naming_the_key(acq: Any, says: str) -> None:
+    with pytest.raises(ProgramError) as err:
+        program_from_dict({**_BASE, "acquisition": acq})
+    assert says in str(err.value)
+    assert len(str(err.value)) < 600  # a huge value is not echoed whole
+
+
+def test_a_good_acquisition_table_is_kept_and_none_stores_nothing_more() -> None:
+    acq = {"peak_valley": True, "level_crossings": [0.001], "decimate": 5, "captures": {"on": "event"}}
+    p = program_from_dict({**_BASE, "acquisition": acq})
+    assert p.acquisition == Acquisition(
+        peak_valley=True, level_crossings=[0.001], decimate=5, captures=Captures(on="event", pre=0.5, post=0.5)
+    )
+    assert tables(np.zeros(10, DTYPE), program_from_dict(_BASE).acquisition) == {}
+
+
+def _read_both(path: Path) -> dict[str, list[Any]]:
+    """The table by pyarrow and, if installed, by pandas: the same columns and values."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(str(path))
+    cols = {k: table.column(k).to_pylist() for k in table.column_names}
+    try:
+        import pandas as pd
+    except ImportError:
+        return cols
+    frame = pd.read_parquet(path)
+    assert list(frame.columns) == table.column_names and len(frame) == table.num_rows
+    return cols
+
+
+_ACQ = """
+[acquisition]
+peak_valley = true
+level_crossings = [0.002]
+decimate = 10
+captures = { on = "event", pre = 0.1, post = 0.2 }
+"""
+
+
+def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_beside_it(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from hild.app.embedded import simulate_in_loop
+    from hild.app.programs import checked_program
+    from hild.model.scenario import load_scenario
+    from tests.daemon_support import sim_config
+    from tests.fakeclock import FakeClock
+
+    prog_file = tmp_path / "block.toml"
+    prog_file.write_text(SINE_PROGRAM.format(name="acq") + _ACQ)
+    runs = tmp_path / "runs"
+    cfg = sim_config(loop={"duration": 0.0}, rig={"programs_dir": str(tmp_path)})
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    program = checked_program(cfg, str(prog_file))
+    simulate_in_loop(
+        cfg, load_scenario(cfg.sim.scenario), seed=3, clock=clock, sleep=clock.sleep, program=program, runs_dir=runs
+    )
+    (path,) = runs.glob("*.json")
+    doc = json.loads(path.read_text())
+    stem = path.name.removesuffix(".json")
+    rows = pq.read_table(str(runs / f"{stem}.rows.parquet")).to_pydict()
+    for name in ("peaks", "crossings", "decimated", "captures"):
+        assert f"{stem}.{name}.parquet" in doc["files"]
+    assert doc["acquisition"]["settings"]["decimate"] == 10
+
+    peaks = _read_both(runs / f"{stem}.peaks.parquet")
+    assert set(peaks) == {"cycle", "segment", "peak", "t_peak", "valley", "t_valley"}
+    assert set(peaks["segment"]) == {2} and 4 <= len(peaks["peak"]) <= 6  # 6 cycles, faded in and out
+    for k in range(len(peaks["peak"])):  # the sine about 2 mm, 2 mm amplitude: peaks at 4 mm, valleys at 0, within 0.1 mm
+        assert peaks["peak"][k] == pytest.approx(0.004, abs=1e-4)
+        assert peaks["valley"][k] == pytest.approx(0.0, abs=1e-4)
+        assert peaks["t_valley"][k] > peaks["t_peak"][k]
+    assert peaks["cycle"] == sorted(peaks["cycle"]) and peaks["cycle"][-1] <= doc["counters"]["total_cycles"]
+    assert doc["acquisition"]["rows"]["peaks"] == len(peaks["peak"])
+
+    cross = _read_both(runs / f"{stem}.crossings.parquet")
+    assert set(cross) == {"t", "cycle", "segment", "level", "direction"}
+    sine = [d for d, s in zip(cross["direction"], cross["segment"], strict=True) if s == 2]
+    assert len(sine) >= 10 and all(a != b for a, b in zip(sine, sine[1:], strict=False))  # up, down, up...
+    assert set(cross["level"]) == {0.002}
+    assert cross["t"] == sorted(cross["t"])
+
+    dec = _read_both(runs / f"{stem}.decimated.parquet")
+    assert dec["cycle"] == rows["cycle"][::10] and "segment" in dec and "cycle_count" in dec
+
+    cap = _read_both(runs / f"{stem}.captures.parquet")
+    assert {"capture", "trigger", "trigger_cycle", "segment", "cycle_count", "y", "t"} <= set(cap)
+    names = list(dict.fromkeys(cap["trigger"]))
+    assert names == ["segment 1", "segment 2", "segment 3", "end"]  # each segment's start, the program's end
+    for k in set(cap["capture"]):
+        t = [ti for ti, c in zip(cap["t"], cap["capture"], strict=True) if c == k]
+        assert t[-1] - t[0] <= 0.3 + 1e-6 and len(t) >= 100  # 0.1 s before, 0.2 s after (fewer at the run's end)
+
+
+def _rows(n: int = 2000) -> np.ndarray:
+    rows = np.zeros(n, DTYPE)
+    rows["cycle"] = np.arange(n) + 50
+    rows["t"] = rows["cycle"] / 1000.0
+    rows["y"] = 0.001 * np.sin(2 * np.pi * 5.0 * rows["t"])
+    rows["yd"] = rows["y"]
+    rows["segment"] = 1
+    return rows
+
+
+def test_a_fault_capture_is_the_window_around_the_first_faulted_row() -> None:
+    rows = _rows()
+    rows["fault"][1200:] = 7
+    got = tables(rows, Acquisition(captures=Captures(on="fault", pre=0.1, post=0.05)))["captures"]
+    assert set(got["trigger"].tolist()) == {"fault"} and set(got["trigger_cycle"].tolist()) == {1250}
+    assert got["cycle"][0] == 1150 and got["cycle"][-1] == 1300
+    none = tables(_rows(), Acquisition(captures=Captures(on="fault")))["captures"]
+    assert none["capture"].size == 0 and "cycle_count" in none
+
+
+def test_noise_about_a_level_is_one_crossing_and_a_flat_reference_has_no_cycles() -> None:
+    rows = _rows()
+    rows["y"][:] = 0.0005 + 2e-6 * np.sin(np.arange(rows.size))  # jitter about the level
+    rows["y"][1000:] = 0.002
+    rows["yd"][:] = 0.0005
+    got = tables(rows, Acquisition(peak_valley=True, level_crossings=[0.0005, 0.001]))
+    assert got["crossings"]["direction"].tolist() == ["up"]
+    assert got["crossings"]["level"].tolist() == [0.001]
+    assert got["peaks"]["peak"].size == 0
