@@ -105,16 +105,17 @@ def _signal(ax: Any, rep: Report, key: str, **style: Any) -> None:
 
 def _time_plots(rep: Report) -> str:
     fig, (a0, a1, a2, a3) = _figure(4, 2.6)
+    q, unit = rep.quantity, rep.unit
     if rep.rows > 10 * rep.signals["y"].buckets:  # dense: bands, the reference's behind, the feedback's over it
         _signal(a0, rep, "yd", color="0.45", lw=0.8, label="reference")
-        _signal(a0, rep, "y", color="tab:blue", lw=0.6, alpha=0.85, label="position (feedback)")
+        _signal(a0, rep, "y", color="tab:blue", lw=0.6, alpha=0.85, label=f"{q} (feedback)")
     else:  # lines: the reference dashed over the feedback
-        _signal(a0, rep, "y", color="tab:blue", lw=1.6, label="position (feedback)")
+        _signal(a0, rep, "y", color="tab:blue", lw=1.6, label=f"{q} (feedback)")
         _signal(a0, rep, "yd", color="black", lw=0.7, ls="--", label="reference")
-    a0.set_ylabel("position [mm]")
+    a0.set_ylabel(f"{q} [{unit}]")
     a0.legend(loc="upper right", fontsize=8)
     _signal(a1, rep, "e", color="tab:purple", lw=0.7)
-    a1.set_ylabel("tracking error [mm]")
+    a1.set_ylabel(f"tracking error [{unit}]")
     _signal(a2, rep, "u", color="tab:green", lw=0.7)
     a2.set_ylabel("command [V]")
     _signal(a3, rep, "p1", color="tab:red", lw=0.7, label="P1")
@@ -129,20 +130,20 @@ def _time_plots(rep: Report) -> str:
     return _png(fig)
 
 
-def _cycle_plots(c: Cycles) -> str:
+def _cycle_plots(c: Cycles, scale: float = 1e3, unit: str = "mm") -> str:
     fig, (a0, a1) = _figure(2, 2.8)
     n = np.arange(1, c.n + 1)
     style = {"ms": 3 if c.n < 2000 else 1, "lw": 0}
-    a0.plot(n, c.ref_peak * 1e3, "v", color="0.5", label="reference peak", **style)
-    a0.plot(n, c.fb_peak * 1e3, "o", color="tab:blue", label="feedback peak", mfc="none", **style)
-    a0.plot(n, c.ref_valley * 1e3, "^", color="0.5", label="reference valley", **style)
-    a0.plot(n, c.fb_valley * 1e3, "o", color="tab:red", label="feedback valley", mfc="none", **style)
-    a0.set_ylabel("turning point [mm]")
+    a0.plot(n, c.ref_peak * scale, "v", color="0.5", label="reference peak", **style)
+    a0.plot(n, c.fb_peak * scale, "o", color="tab:blue", label="feedback peak", mfc="none", **style)
+    a0.plot(n, c.ref_valley * scale, "^", color="0.5", label="reference valley", **style)
+    a0.plot(n, c.fb_valley * scale, "o", color="tab:red", label="feedback valley", mfc="none", **style)
+    a0.set_ylabel(f"turning point [{unit}]")
     a0.legend(loc="upper right", fontsize=8, ncol=2)
-    a1.plot(n, (c.fb_peak - c.ref_peak) * 1e3, ".", color="tab:blue", label="peak error", **style)
-    a1.plot(n, (c.fb_valley - c.ref_valley) * 1e3, ".", color="tab:red", label="valley error", **style)
+    a1.plot(n, (c.fb_peak - c.ref_peak) * scale, ".", color="tab:blue", label="peak error", **style)
+    a1.plot(n, (c.fb_valley - c.ref_valley) * scale, ".", color="tab:red", label="valley error", **style)
     a1.axhline(0.0, color="0.3", lw=0.6)
-    a1.set_ylabel("feedback - reference [mm]")
+    a1.set_ylabel(f"feedback - reference [{unit}]")
     a1.set_xlabel("cycle")
     a1.legend(loc="upper right", fontsize=8)
     for ax in (a0, a1):
@@ -151,7 +152,7 @@ def _cycle_plots(c: Cycles) -> str:
     return _png(fig)
 
 
-def _cycle_table(c: Cycles) -> str:
+def _cycle_table(c: Cycles, scale: float = 1e3, unit: str = "mm") -> str:
     idx = list(range(c.n))
     note = ""
     if c.n > TABLE_CYCLES:
@@ -167,18 +168,18 @@ def _cycle_table(c: Cycles) -> str:
             [
                 i + 1,
                 _num(c.t[i], ".3f"),
-                _num(c.ref_peak[i] * 1e3),
-                _num(c.fb_peak[i] * 1e3),
-                _num((c.fb_peak[i] - c.ref_peak[i]) * 1e3),
-                _num(c.ref_valley[i] * 1e3),
-                _num(c.fb_valley[i] * 1e3),
-                _num((c.fb_valley[i] - c.ref_valley[i]) * 1e3),
+                _num(c.ref_peak[i] * scale),
+                _num(c.fb_peak[i] * scale),
+                _num((c.fb_peak[i] - c.ref_peak[i]) * scale),
+                _num(c.ref_valley[i] * scale),
+                _num(c.fb_valley[i] * scale),
+                _num((c.fb_valley[i] - c.ref_valley[i]) * scale),
                 _num(ratio, ".2f"),
             ]
         )
     head = [
-        "cycle", "t [s]", "ref peak [mm]", "fb peak [mm]", "peak err [mm]", "ref valley [mm]", "fb valley [mm]",
-        "valley err [mm]", "fb range / ref range [%]",
+        "cycle", "t [s]", f"ref peak [{unit}]", f"fb peak [{unit}]", f"peak err [{unit}]", f"ref valley [{unit}]",
+        f"fb valley [{unit}]", f"valley err [{unit}]", "fb range / ref range [%]",
     ]  # fmt: skip
     if len(idx) < c.n:
         half = len(idx) // 2
@@ -281,6 +282,7 @@ def render(rep: Report) -> str:
         ["start / end (UTC)", f"{first['start_utc']} / {last['end_utc']}"],
         ["controlled time", f"{rep.duration_s:.3f} s"],
         ["controlled rows", f"{rep.rows}"],
+        ["controlled quantity", f"{rep.quantity} [{rep.unit}]"],
         ["rows lost", f"{sum(r.doc['rows_lost'] for r in rep.runs)}"],
         ["cycles (reference)", f"{rep.cycles.n}"],
     ]
@@ -292,13 +294,14 @@ def render(rep: Report) -> str:
          r.doc["rows_lost"], _counted(r.doc["counters"])]
         for r in rep.runs
     ]  # fmt: skip
+    sc, unit = rep.scale, rep.unit
     err = [
-        ["mean |e| [mm]", _num(rep.error_abs_sum / n * 1e3)],
-        ["max |e| [mm]", _num(rep.error_max * 1e3)],
-        ["RMS e [mm]", _num(math.sqrt(rep.error_sq_sum / n) * 1e3)],
+        [f"mean |e| [{unit}]", _num(rep.error_abs_sum / n * sc)],
+        [f"max |e| [{unit}]", _num(rep.error_max * sc)],
+        [f"RMS e [{unit}]", _num(math.sqrt(rep.error_sq_sum / n) * sc)],
     ]
     err_runs = [
-        [r.stem, pr["rows"], _num(pr["mean"] * 1e3), _num(pr["max"] * 1e3), _num(pr["rms"] * 1e3)]
+        [r.stem, pr["rows"], _num(pr["mean"] * sc), _num(pr["max"] * sc), _num(pr["rms"] * sc)]
         for r, pr in zip(rep.runs, rep.per_run, strict=True)
     ]
     b = rep.signals["y"].buckets
@@ -313,15 +316,15 @@ def render(rep: Report) -> str:
         marks += " Red lines: a fault latched."
     cycles = rep.cycles
     pv = (
-        f"<p>Turning points of the reference and of the feedback (position) with a hysteresis of "
-        f"{rep.hysteresis * 1e3:.4g} mm; a cycle is a reference peak and the valley after it, each matched with "
+        f"<p>Turning points of the reference and of the feedback ({rep.quantity}) with a hysteresis of "
+        f"{rep.hysteresis * sc:.4g} {unit}; a cycle is a reference peak and the valley after it, each matched with "
         "the feedback's turning point of the same kind nearest in time within the reference's half-cycles "
         "around it (– where the feedback had none). No peak/valley table was recorded with the run: these are "
-        "computed from its position and reference.</p>"
+        f"computed from its {rep.quantity} and reference.</p>"
     )
     if rep.turning_dropped:
         pv += f"<p class='note'>{rep.turning_dropped} turning points past the bound were not kept.</p>"
-    pv += (_cycle_plots(cycles) + _cycle_table(cycles)) if cycles.n else "<p>No complete cycle in the run.</p>"
+    pv += (_cycle_plots(cycles, sc, unit) + _cycle_table(cycles, sc, unit)) if cycles.n else "<p>No complete cycle in the run.</p>"
     made = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     parts = [
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
@@ -338,10 +341,10 @@ def render(rep: Report) -> str:
         ),
         "<h2>Tracking error</h2>",
         _table(["over the test", ""], err, {1}),
-        _table(["run", "rows", "mean |e| [mm]", "max |e| [mm]", "RMS [mm]"], err_runs, {1, 2, 3, 4})
+        _table(["run", "rows", f"mean |e| [{unit}]", f"max |e| [{unit}]", f"RMS [{unit}]"], err_runs, {1, 2, 3, 4})
         if len(rep.runs) > 1
         else "",
-        "<h2>Position, reference, error, command, pressures</h2>",
+        f"<h2>{rep.quantity.capitalize()}, reference, error, command, pressures</h2>",
         f"<p class='note'>{_e(decimation)}{_e(marks)}</p>",
         _time_plots(rep),
         "<h2>Peaks and valleys per cycle</h2>",

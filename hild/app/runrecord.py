@@ -257,6 +257,7 @@ class RunRecorder:
             "end_cycle": end_cycle,
             "rows": int(rows.size),
             "controlled_rows": int(controlled.size),
+            "mode": prog.mode,
             "rows_lost": run.lost,
             "outcome": outcome,
             "reason": reason,

@@ -67,6 +67,17 @@ HYSTERESIS_SHARE = 0.05
 #: The controlled recording's columns (``<stem>.parquet``) and the bound of each one's magnitude: no recorded run
 #: holds more (a time past 10^7 s, a command of 100 V, a position of 10 m, a pressure of 1 GPa is a broken file).
 PLAUSIBLE: dict[str, float] = {"t_s": 1e7, "u_V": 100.0, "y_m": 10.0, "p1_Pa": 1e9, "p2_Pa": 1e9, "yd_m": 10.0}
+#: A run in force control: its controlled rows are the telemetry rows whose ``fd`` is set (``yd`` is NaN there), read
+#: from ``<stem>.rows.parquet`` as (row column, the recording's name it stands for, its bound): the measured force
+#: is the feedback, ``fd`` the reference [N] (a load of 10 MN is a broken file).
+FORCE_COLUMNS: tuple[tuple[str, str, float], ...] = (
+    ("t", "t_s", 1e7), ("u", "u_V", 100.0), ("force", "y_m", 1e7), ("p1", "p1_Pa", 1e9), ("p2", "p2_Pa", 1e9),
+    ("fd", "yd_m", 1e7),
+)  # fmt: skip
+#: The controlled quantity of each mode: its name, the unit a report shows it in and that unit's scale.
+QUANTITY: dict[str, tuple[str, str, float]] = {"position": ("position", "mm", 1e3), "force": ("force", "N", 1.0)}
+#: Smallest hysteresis of the turning points of a force [N] (the load cell's noise is a few newtons).
+MIN_FORCE_HYSTERESIS = 1.0
 #: The telemetry rows' columns the events are read from (``<stem>.rows.parquet``).
 EVENT_COLUMNS = ("cycle", "t", "state", "fault")
 
@@ -246,6 +257,22 @@ class Report:
     programmed_cycles: int = -1
     #: per run: the test's count at its start and its end (-1 unknown)
     run_cycles: list[tuple[int, int]] = field(default_factory=list)
+    #: what the runs controlled: "position" (y against yd, in m) or "force" (force against fd, in N)
+    mode: str = "position"
+
+    @property
+    def quantity(self) -> str:
+        return QUANTITY[self.mode][0]
+
+    @property
+    def unit(self) -> str:
+        """The unit the report shows the controlled quantity in (the signals are in it)."""
+        return QUANTITY[self.mode][1]
+
+    @property
+    def scale(self) -> float:
+        """The controlled quantity's SI value times this is it in :attr:`unit`."""
+        return QUANTITY[self.mode][2]
 
     @property
     def decimated(self) -> bool:
@@ -360,6 +387,10 @@ def load_run(given: str) -> Run:
     rate = doc.get("rate_hz")
     if isinstance(rate, bool) or not isinstance(rate, int | float) or not 1.0 <= rate <= 1e6:
         raise RunRecordError(f"{where}: key 'rate_hz': expected a number in [1, 1e6] Hz, got {rate!r:.40}")
+    mode = doc.setdefault("mode", "position")  # a record written before force control is a position run
+    if not isinstance(mode, str) or mode not in QUANTITY:
+        shown = repr(mode[:40]) if isinstance(mode, str) else f"a {type(mode).__name__}"
+        raise RunRecordError(f"{where}: key 'mode' = {shown}: expected one of {', '.join(QUANTITY)}")
     if doc["end_cycle"] + 1 < doc["start_cycle"]:
         raise RunRecordError(f"{where}: end_cycle {doc['end_cycle']} before start_cycle {doc['start_cycle']}")
     doc["test"], doc["counters"] = _test_and_counters(doc, where)
@@ -505,11 +536,13 @@ class _Parquet:
         self._file.close()
 
 
-def _checked(path: Path, cols: dict[str, np.ndarray], first_row: int) -> dict[str, np.ndarray]:
+def _checked(
+    path: Path, cols: dict[str, np.ndarray], first_row: int, bounds: dict[str, float] = PLAUSIBLE
+) -> dict[str, np.ndarray]:
     out = {}
     for name, values in cols.items():
         v = np.asarray(values, dtype=float)
-        bad = np.flatnonzero(~(np.abs(v) <= PLAUSIBLE[name]))
+        bad = np.flatnonzero(~(np.abs(v) <= bounds[name]))
         if bad.size:
             k = int(bad[0])
             raise RunRecordError(
@@ -521,6 +554,63 @@ def _checked(path: Path, cols: dict[str, np.ndarray], first_row: int) -> dict[st
 
 
 # -- the analysis --------------------------------------------------------------------------------------------------
+
+
+def _mode_of(runs: list[Run]) -> str:
+    modes = {r.doc["mode"] for r in runs}
+    if len(modes) > 1:
+        raise RunRecordError(f"{runs[0].json_path}: the runs are of both {' and '.join(sorted(modes))} control: one "
+                             "report is of one controlled quantity")  # fmt: skip
+    return modes.pop()
+
+
+def _source(r: Run, mode: str) -> _Parquet:
+    """The run's controlled rows: the recording (position), or the telemetry rows (force)."""
+    if mode == "force":
+        if r.rows is None:
+            raise RunRecordError(f"{r.json_path}: a force run's report reads its telemetry rows: none recorded")
+        return _Parquet(r.rows, "telemetry rows", tuple(c for c, _, _ in FORCE_COLUMNS), r.doc["rows"])
+    return _Parquet(r.recording, "recording", tuple(PLAUSIBLE), r.doc["controlled_rows"])
+
+
+def _controlled(r: Run, mode: str) -> Any:
+    """The run's controlled rows in batches, checked, by the recording's names (``y_m``/``yd_m`` the feedback and
+    reference: in a force run the force and fd [N]); a count that is not the JSON's is a replaced file."""
+    if mode != "force":
+        n = 0
+        path = r.recording
+        for raw in _source(r, mode).batches():
+            yield _checked(path, raw, n)
+            n += len(raw["t_s"])
+        return
+    path = r.rows
+    assert path is not None
+    bounds = {name: bound for _, name, bound in FORCE_COLUMNS}
+    n = kept = 0
+    for raw in _source(r, mode).batches():
+        fd = np.asarray(raw["fd"], dtype=float)
+        on = np.isfinite(fd)
+        rows_on = np.flatnonzero(on)
+        cols = {name: np.asarray(raw[c], dtype=float)[on] for c, name, _ in FORCE_COLUMNS}
+        try:
+            out = _checked(path, cols, 0, bounds)
+        except RunRecordError:  # the row's number in the file, not in the selection
+            for c, name, bound in FORCE_COLUMNS:
+                bad = np.flatnonzero(~(np.abs(cols[name]) <= bound))
+                if bad.size:
+                    k = int(bad[0])
+                    raise RunRecordError(
+                        f"{path}: column {c}, row {n + int(rows_on[k])}: {float(cols[name][k])!r} is not a finite "
+                        f"value within +-{bound:g} (a controlled row of a force run holds none such)"
+                    ) from None
+            raise
+        n += fd.size
+        kept += int(on.sum())
+        yield out
+    if kept != r.doc["controlled_rows"]:
+        raise RunRecordError(
+            f"{path}: {kept} rows in force control, but the run's JSON says {r.doc['controlled_rows']}: a replaced file"
+        )
 
 
 def _match(t_ref: np.ndarray, t_fb: np.ndarray, v_fb: np.ndarray, t_other: np.ndarray) -> np.ndarray:
@@ -586,18 +676,21 @@ def read_program(run: Run) -> tuple[dict[str, Any] | None, str]:
 
 def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUCKETS) -> Report:
     """Stream the runs' recordings once for the plots, the error and the range, once more for the turning points
-    (their hysteresis is ``hysteresis`` [m], default :data:`HYSTERESIS_SHARE` of the reference's range), and their
-    telemetry rows for the events."""
+    (their hysteresis is ``hysteresis`` [m, or N in force control], default :data:`HYSTERESIS_SHARE` of the
+    reference's range), and their telemetry rows for the events. A run in force control (its JSON's ``mode``) is
+    read from its telemetry rows, the force against fd; one of position control from its recording."""
     programs = [(r.stem, *read_program(r)) for r in runs]
+    mode = _mode_of(runs)
+    scale = QUANTITY[mode][2]
     opened = []
     try:
         for r in runs:
-            opened.append(_Parquet(r.recording, "recording", tuple(PLAUSIBLE), r.doc["controlled_rows"]))
+            opened.append(_source(r, mode))
     except RunRecordError:
         for p in opened:
             p.close()
         raise
-    total = sum(p.rows for p in opened)
+    total = sum(p.rows for p in opened) if mode != "force" else sum(r.doc["controlled_rows"] for r in runs)
     for p in opened:
         p.close()
     if total == 0:
@@ -614,13 +707,13 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
     index = 0
     offset = 0.0
     for r in runs:
-        pq_ = _Parquet(r.recording, "recording", tuple(PLAUSIBLE), r.doc["controlled_rows"])
         t0 = t_last = math.nan
         r_abs = r_sq = r_max = 0.0
         n = 0
-        for raw in pq_.batches():
-            c = _checked(r.recording, raw, n)
+        for c in _controlled(r, mode):
             t = c["t_s"]
+            if index + t.size > total:
+                raise RunRecordError(f"{r.json_path}: more controlled rows than its JSON says: a replaced file")
             if not t.size:
                 continue
             if math.isnan(t0):
@@ -631,11 +724,12 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
             x = offset + (t - t0)
             e = c["y_m"] - c["yd_m"]
             idx = np.arange(index, index + t.size)
-            for key, col, scale in (
-                ("y", "y_m", 1e3), ("yd", "yd_m", 1e3), ("u", "u_V", 1.0), ("p1", "p1_Pa", 1e-6), ("p2", "p2_Pa", 1e-6),
+            for key, col, f in (
+                ("y", "y_m", scale), ("yd", "yd_m", scale), ("u", "u_V", 1.0), ("p1", "p1_Pa", 1e-6),
+                ("p2", "p2_Pa", 1e-6),
             ):  # fmt: skip
-                signals[key].add(idx, x, c[col] * scale, total)
-            signals["e"].add(idx, x, e * 1e3, total)
+                signals[key].add(idx, x, c[col] * f, total)
+            signals["e"].add(idx, x, e * scale, total)
             ae = np.abs(e)
             r_abs += float(ae.sum())
             r_sq += float(np.dot(e, e))
@@ -654,12 +748,13 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
             dt = 1.0 / float(r.doc["rate_hz"])
             offset += (t_last - t0) + dt
         boundaries.append(offset)
-    h = hysteresis if hysteresis is not None else max(MIN_HYSTERESIS, HYSTERESIS_SHARE * (ref_hi - ref_lo))
+    least = MIN_FORCE_HYSTERESIS if mode == "force" else MIN_HYSTERESIS
+    h = hysteresis if hysteresis is not None else max(least, HYSTERESIS_SHARE * (ref_hi - ref_lo))
     ref, fb = Turning(h), Turning(h)
     for r, (t0, off) in zip(runs, offsets, strict=True):
         ref.restart()
         fb.restart()
-        for raw in _Parquet(r.recording, "recording", ("t_s", "y_m", "yd_m"), r.doc["controlled_rows"]).batches():
+        for raw in _controlled(r, mode):
             x = (off + (np.asarray(raw["t_s"], dtype=float) - t0)).tolist()
             ref.feed(x, np.asarray(raw["yd_m"], dtype=float).tolist())
             fb.feed(x, np.asarray(raw["y_m"], dtype=float).tolist())
@@ -681,6 +776,7 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
         events_dropped=dropped,
         events_recorded=recorded,
         programs=programs,
+        mode=mode,
         **_test_counts(runs),
     )
 

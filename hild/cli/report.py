@@ -39,11 +39,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--pdf", type=Path, default=None, metavar="FILE.pdf", help="also print it to PDF (needs chromium)")
     p.add_argument(
         "--hysteresis",
-        type=bounded_float(0.0, 1000.0, "mm"),
+        type=bounded_float(0.0, 1000.0, "mm (N for a force run)"),
         default=None,
         metavar="MM",
-        help="hysteresis of the turning points, at most 1000 mm (default: 5%% of the reference's range, "
-        "at least 0.01 mm)",
+        help="hysteresis of the turning points, at most 1000 mm, or N for a run in force control (default: 5%% "
+        "of the reference's range, at least 0.01 mm or 1 N)",
     )
     p.set_defaults(func=run)
 
@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     from hild.app.runreport import analyse, load_runs
 
     runs = load_runs(args.runs)
-    report = analyse(runs, None if args.hysteresis is None else args.hysteresis * 1e-3)
+    unit = 1.0 if runs[0].doc["mode"] == "force" else 1e-3  # the option's mm, or N: the analysis's m, or N
+    report = analyse(runs, None if args.hysteresis is None else args.hysteresis * unit)
     page = render(report)
     if args.pdf is not None:
         print_pdf(page, args.pdf)
