@@ -142,6 +142,10 @@ def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_besi
     assert {"capture", "trigger", "trigger_cycle", "segment", "cycle_count", "y", "t"} <= set(cap)
     names = list(dict.fromkeys(cap["trigger"]))
     assert names == ["segment 1", "segment 2", "segment 3", "end"]  # each segment's start, the program's end
+
+    from hild.cli import main  # the record with its acquisition files is still one `hild report` reads
+
+    assert main(["report", str(path), "--out", str(tmp_path / "r.html")]) == 0
     for k in set(cap["capture"]):
         t = [ti for ti, c in zip(cap["t"], cap["capture"], strict=True) if c == k]
         assert t[-1] - t[0] <= 0.3 + 1e-6 and len(t) >= 100  # 0.1 s before, 0.2 s after (fewer at the run's end)
