@@ -180,3 +180,13 @@ def test_noise_about_a_level_is_one_crossing_and_a_flat_reference_has_no_cycles(
     assert got["crossings"]["direction"].tolist() == ["up"]
     assert got["crossings"]["level"].tolist() == [0.001]
     assert got["peaks"]["peak"].size == 0
+
+
+def test_the_acquisition_table_in_the_operating_doc_is_a_valid_one() -> None:
+    import re
+    import tomllib
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "operating.md").read_text()
+    (block,) = [b for b in re.findall(r"```toml\n(.*?)```", doc, re.S) if b.startswith("[acquisition]")]
+    p = program_from_dict({**_BASE, **tomllib.loads(block)})
+    assert p.acquisition.peak_valley and p.acquisition.decimate == 10 and p.acquisition.captures is not None
