@@ -92,8 +92,15 @@ captures = { on = "event", pre = 0.1, post = 0.2 }
 """
 
 
-def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_beside_it(tmp_path: Path) -> None:
+def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_beside_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import pyarrow.parquet as pq
+
+    def in_the_daemon(*_: Any) -> None:
+        raise AssertionError("the acquisition tables were computed in the daemon's process")
+
+    monkeypatch.setattr("hild.app.acquisition.tables", in_the_daemon)  # a process of their own computes them
 
     from hild.app.embedded import simulate_in_loop
     from hild.app.programs import checked_program
@@ -190,3 +197,15 @@ def test_the_acquisition_table_in_the_operating_doc_is_a_valid_one() -> None:
     (block,) = [b for b in re.findall(r"```toml\n(.*?)```", doc, re.S) if b.startswith("[acquisition]")]
     p = program_from_dict({**_BASE, **tomllib.loads(block)})
     assert p.acquisition.peak_valley and p.acquisition.decimate == 10 and p.acquisition.captures is not None
+
+
+def test_acquisition_tables_that_cannot_be_made_leave_the_run_s_other_files_and_say_why(tmp_path: Path) -> None:
+    from hild.app.runrecord import _acquire
+    from hild.model.reference import follow
+    from hild.daemon.operation import ProgramRun
+    from hild.model.trajectories import Sine
+
+    ref = follow(Sine(0.001, 1.0), name="p", home=0.0, stop_velocity=0.01, acceleration=0.5)
+    prog = ProgramRun("p", ref, acquisition=Acquisition(peak_valley=True))
+    got = _acquire(tmp_path / "no-such-run", prog)
+    assert set(got) == {"error"} and "exit 1" in got["error"] and "no-such-run.rows.parquet" in got["error"]

@@ -1,5 +1,7 @@
 """A run's acquisition: the tables a program's ``[acquisition]`` asks for, computed from the run's rows after
-the run ended (on the run recorder's thread, never on the loop's).
+the run ended, in a process of its own (``python -m hild.app.acquisition ROWS SETTINGS MODE BASE``, which the run
+recorder's thread starts and waits for): never on the loop's thread, and never holding the daemon's GIL (a pass of
+Python per sample beside the loop would keep it from the loop for milliseconds at a time).
 
 Each is a dict of equal-length numpy columns (:func:`tables`), written by :mod:`hild.app.runrecord` beside the
 run as ``<stem>.<name>.parquet``:
@@ -22,16 +24,26 @@ run as ``<stem>.<name>.parquet``:
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import sys
+import time
 from typing import Any
 
 import numpy as np
 
 from hild.model.peakvalley import PeakValleyDetector
 from hild.model.segments import MAX_CAPTURES, Acquisition
+from hild.telemetry.schema import DTYPE
 
 #: A parabola through 2 FIT + 1 samples refines each turning point (noise on the extreme).
 FIT = 10
+#: The peak/valley pass is Python per sample (about 1 us each): it goes a chunk of this many samples at a time and
+#: sleeps YIELD_S between chunks, so the loop's thread beside it gets the GIL within a chunk's time rather than
+#: waiting out the interpreter's switch interval (5 ms) behind it.
+YIELD_EVERY = 500
+YIELD_S = 2e-5
 #: A reference that moves less than this in a segment has no cycles there [m, or N in force control].
 MIN_SWING = 1e-9
 
@@ -51,7 +63,11 @@ def tables(rows: np.ndarray, acq: Acquisition, mode: str = "position") -> dict[s
 
 
 def _columns(rows: np.ndarray) -> dict[str, np.ndarray]:
-    return {name: np.ascontiguousarray(rows[name]) for name in rows.dtype.names or ()}
+    out = {}
+    for name in rows.dtype.names or ():
+        out[name] = np.ascontiguousarray(rows[name])
+        time.sleep(YIELD_S)  # a column at a time, the GIL let go between
+    return out
 
 
 def _blocks(segment: np.ndarray) -> list[tuple[int, int]]:
@@ -76,18 +92,22 @@ def peaks(rows: np.ndarray, hysteresis: float, mode: str = "position") -> dict[s
         if not half > MIN_SWING:
             continue
         det = PeakValleyDetector(hysteresis * half, fit=FIT)
-        t = rows["t"][a:b].tolist()
-        x = rows[measured][a:b].astype(np.float64).tolist()
-        count = rows["cycle_count"][a:b].tolist()
         seg = int(rows["segment"][a])
-        for i, (ti, xi) in enumerate(zip(t, x, strict=True)):
-            if det.update(ti, xi if math.isfinite(xi) else math.nan):
-                cols["cycle"].append(count[i])
-                cols["segment"].append(seg)
-                cols["peak"].append(det.peak)
-                cols["t_peak"].append(det.t_peak)
-                cols["valley"].append(det.valley)
-                cols["t_valley"].append(det.t_valley)
+        for c in range(a, b, YIELD_EVERY):  # a chunk at a time, the GIL let go between (YIELD_EVERY)
+            if c > a:
+                time.sleep(YIELD_S)
+            d = min(b, c + YIELD_EVERY)
+            t = rows["t"][c:d].tolist()
+            x = rows[measured][c:d].astype(np.float64)  # NaN, +-inf: not a sample (the detector skips them)
+            count = rows["cycle_count"][c:d].tolist()
+            for i, (ti, xi) in enumerate(zip(t, x.tolist(), strict=True)):
+                if det.update(ti, xi):
+                    cols["cycle"].append(count[i])
+                    cols["segment"].append(seg)
+                    cols["peak"].append(det.peak)
+                    cols["t_peak"].append(det.t_peak)
+                    cols["valley"].append(det.valley)
+                    cols["t_valley"].append(det.t_valley)
     return {
         "cycle": np.asarray(cols["cycle"], dtype=np.uint64),
         "segment": np.asarray(cols["segment"], dtype=np.uint16),
@@ -108,7 +128,9 @@ def crossings(rows: np.ndarray, levels: list[float], band: float) -> dict[str, n
         if known.size < 2:
             continue
         turns = np.flatnonzero(np.diff(side[known])) + 1  # where the side changes, among the samples known
-        for k in turns.tolist():
+        for m, k in enumerate(turns.tolist()):
+            if m and not m % 50:  # some 20 us a crossing
+                time.sleep(YIELD_S)
             i0, i1 = int(known[k - 1]), int(known[k])
             up = side[i1] > 0
             seg = y[i0 : i1 + 1] - level
@@ -146,21 +168,71 @@ def triggers(rows: np.ndarray, on: str) -> list[tuple[int, str]]:
 
 def captures(rows: np.ndarray, on: str, pre: float, post: float) -> dict[str, np.ndarray]:
     """The rows within ``[-pre, +post]`` s of each trigger (at most :data:`MAX_CAPTURES`), every column."""
-    t = rows["t"]
-    parts, number, at, names = [], [], [], []
-    for k, (i, name) in enumerate(triggers(rows, on)[:MAX_CAPTURES]):
-        a = int(np.searchsorted(t, t[i] - pre - 1e-9, side="left"))
-        b = int(np.searchsorted(t, t[i] + post + 1e-9, side="right"))
-        parts.append(rows[a:b])
-        number.append(np.full(b - a, k, dtype=np.uint32))
-        at.append(np.full(b - a, rows["cycle"][i], dtype=np.uint64))
-        names.append(np.full(b - a, name, dtype=object))
-    if not parts:
-        return {"capture": np.zeros(0, np.uint32), "trigger_cycle": np.zeros(0, np.uint64),
-                "trigger": np.asarray([], str), **_columns(rows[:0])}  # fmt: skip
-    return {
-        "capture": np.concatenate(number),
-        "trigger_cycle": np.concatenate(at),
-        "trigger": np.concatenate(names),
-        **_columns(np.concatenate(parts)),
+    t = np.ascontiguousarray(rows["t"])  # a field's view would be copied by each search
+    found = triggers(rows, on)[:MAX_CAPTURES]
+    at_i = np.asarray([i for i, _ in found], dtype=np.int64)
+    lo = np.searchsorted(t, t[at_i] - pre - 1e-9, side="left")
+    hi = np.searchsorted(t, t[at_i] + post + 1e-9, side="right")
+    spans = list(zip(lo.tolist(), hi.tolist(), at_i.tolist(), strict=True))
+    names = [name for _, name in found]
+    take = np.concatenate([np.arange(a, b) for a, b, _ in spans]) if spans else np.zeros(0, np.int64)
+    sizes = [b - a for a, b, _ in spans]
+    out = {
+        "capture": np.repeat(np.arange(len(spans), dtype=np.uint32), sizes),
+        "trigger_cycle": np.repeat(np.asarray([rows["cycle"][i] for _, _, i in spans], dtype=np.uint64), sizes),
+        "trigger": np.repeat(np.asarray(names, dtype=str), sizes),
     }
+    for name in rows.dtype.names or ():  # a column at a time, the GIL let go between
+        out[name] = rows[name][take]
+        time.sleep(YIELD_S)
+    return out
+
+
+def asks(acq: Acquisition | None) -> bool:
+    """Whether ``acq`` asks for any table."""
+    return acq is not None and bool(
+        acq.peak_valley or acq.level_crossings or acq.decimate is not None or acq.captures is not None
+    )
+
+
+def write_tables(rows_path: str, acq: Acquisition, mode: str, base: str) -> dict[str, int]:
+    """Read the run's rows (``<stem>.rows.parquet``), write each table as ``<base>.<name>.parquet`` (renamed into
+    place whole), and return each one's rows by name."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(rows_path)
+    rows = np.zeros(table.num_rows, DTYPE)
+    for name in DTYPE.names or ():
+        if name in table.column_names:
+            rows[name] = table.column(name).to_numpy(zero_copy_only=False)
+    counts: dict[str, int] = {}
+    for name, cols in tables(rows, acq, mode).items():
+        meta = {"format": "hild-acquisition 1", "table": name, "run": os.path.basename(base), "mode": mode}
+        out = pa.table(cols, metadata=meta)
+        path = f"{base}.{name}.parquet"
+        tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.tmp")
+        try:
+            pq.write_table(out, tmp)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        counts[name] = out.num_rows
+    return counts
+
+
+def main(argv: list[str]) -> int:
+    """``ROWS SETTINGS MODE BASE``: the tables written, their rows as JSON on stdout."""
+    rows_path, settings, mode, base = argv
+    try:
+        os.nice(10)  # after the loop and the rest of the daemon in the CPU's queue
+    except OSError:
+        pass
+    acq = Acquisition.model_validate_json(settings)
+    print(json.dumps(write_tables(rows_path, acq, mode, base)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

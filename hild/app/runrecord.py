@@ -14,7 +14,8 @@ fault, a stop). For each, in ``[rig] runs_dir`` (``hild sim --runs DIR``)::
                                                                 and its cycle counters
     <rig>-<program>-<UTC start>.<table>.parquet                 what the program's [acquisition] asks for:
                                                                 peaks, crossings, decimated, captures
-                                                                (hild.app.acquisition), computed here at the end
+                                                                (hild.app.acquisition), computed at the end in a
+                                                                process of its own
 
 The loop only tells :class:`RunRecorder` when a run opens and closes (one tuple on a queue, on its rare path).
 The recorder's thread copies the run's rows out of the telemetry ring while the run goes on (every
@@ -41,6 +42,8 @@ import os
 import queue
 import re
 import stat
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -51,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from hild import extras
-from hild.app.acquisition import tables as acquisition_tables
+from hild.app.acquisition import asks
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
@@ -64,6 +67,8 @@ log = logging.getLogger(__name__)
 #: How often the recorder copies the rows of an open run out of the ring [s] (the ring holds >= 4 s at 1 kHz).
 DRAIN_S = 0.25
 FORMAT = "hild-run 1"
+#: The longest the acquisition tables of one run may take to compute and write [s] (some 2 us a row).
+ACQUISITION_TIMEOUT_S = 1800.0
 _UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
 
 
@@ -214,15 +219,10 @@ class RunRecorder:
         table = pa.table({name: rows[name] for name in rows.dtype.names or ()})
         _atomic(base.with_name(base.name + ".rows.parquet"), lambda p: pq.write_table(table, str(p)))
         files = [base.with_suffix(".parquet"), base.with_name(base.name + ".rows.parquet")]
-        acquired: dict[str, int] = {}
-        if prog.acquisition is not None:  # the program's [acquisition]: its tables, from the rows, here
-            for name, cols in acquisition_tables(rows, prog.acquisition, prog.mode).items():
-                meta_t = {"format": "hild-acquisition 1", "table": name, "run": base.name, "mode": prog.mode}
-                t_acq = pa.table(cols, metadata=meta_t)
-                path = base.with_name(f"{base.name}.{name}.parquet")
-                _atomic(path, lambda p, t_acq=t_acq: pq.write_table(t_acq, str(p)))
-                files.append(path)
-                acquired[name] = t_acq.num_rows
+        acquired: dict[str, Any] = {}
+        if asks(prog.acquisition):  # the program's [acquisition]: its tables, from the rows just written
+            acquired = _acquire(base, prog)
+            files.extend(base.with_name(f"{base.name}.{name}.parquet") for name in acquired.get("rows", {}))
         if prog.file:
             _atomic(base.with_suffix(".toml"), lambda p: p.write_bytes(prog.file))
             files.append(base.with_suffix(".toml"))
@@ -267,8 +267,8 @@ class RunRecorder:
             "test": _test_of(prog),
             "counters": _counters_of(prog, counters, rows),
         }
-        if prog.acquisition is not None:
-            doc["acquisition"] = {"settings": prog.acquisition.model_dump(mode="json"), "rows": acquired}
+        if acquired:
+            doc["acquisition"] = {"settings": prog.acquisition.model_dump(mode="json"), **acquired}
         _atomic(base.with_suffix(".json"), lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
         self.written.append(base.with_suffix(".json"))
         log.info("run %s recorded: %d rows, %s (%s)", base.name, rows.size, outcome, self.directory)
@@ -296,6 +296,28 @@ def _counters_of(prog: ProgramRun, counters: dict[str, Any], rows: np.ndarray) -
         out["total_cycles"] = int(rows["cycle_count"][-1])
     out.setdefault("total_cycles", c.before[0])
     return out
+
+
+def _acquire(base: Path, prog: ProgramRun) -> dict[str, Any]:
+    """The program's acquisition tables written beside the run by a process of its own (:mod:`hild.app.acquisition`:
+    Python per sample there, not beside the loop under this process's GIL); ``{"rows": {table: rows}}``, or
+    ``{"error": why}`` if it failed (said loudly; the run's other files stand)."""
+    rows = base.with_name(base.name + ".rows.parquet")
+    argv = [sys.executable, "-m", "hild.app.acquisition", str(rows), prog.acquisition.model_dump_json(), prog.mode,
+            str(base)]  # fmt: skip
+    try:
+        proc = subprocess.run(argv, capture_output=True, timeout=ACQUISITION_TIMEOUT_S, check=False)
+        if proc.returncode == 0:
+            counts = json.loads(proc.stdout.decode("utf-8", "replace").strip().splitlines()[-1])
+            return {"rows": {str(k): int(v) for k, v in counts.items()}}
+        lines = proc.stderr.decode("utf-8", "replace").strip().splitlines()
+        why = f"exit {proc.returncode}: {lines[-1][:300] if lines else ''}"
+    except subprocess.TimeoutExpired:
+        why = f"not done within {ACQUISITION_TIMEOUT_S:g} s"
+    except (OSError, ValueError, IndexError) as err:
+        why = f"{type(err).__name__}: {str(err)[:200]}"
+    log.error("run recorder: the acquisition tables of %s were not written (%s)", base.name, why)
+    return {"error": why}
 
 
 def _atomic(path: Path, write: Any) -> None:
