@@ -209,3 +209,15 @@ def test_acquisition_tables_that_cannot_be_made_leave_the_run_s_other_files_and_
     prog = ProgramRun("p", ref, acquisition=Acquisition(peak_valley=True))
     got = _acquire(tmp_path / "no-such-run", prog)
     assert set(got) == {"error"} and "exit 1" in got["error"] and "no-such-run.rows.parquet" in got["error"]
+
+
+def test_in_force_control_the_peaks_are_the_measured_force_s() -> None:
+    rows = _rows()
+    rows["yd"] = np.nan
+    rows["fd"] = 1000.0 + 500.0 * np.sin(2 * np.pi * 5.0 * rows["t"])
+    rows["force"] = rows["fd"] * 0.98 + 3.0 * np.sin(7.7 * np.arange(rows.size))  # short by 2 %, a little noise
+    rows["cycle_count"] = np.arange(rows.size) // 200
+    got = tables(rows, Acquisition(peak_valley=True), "force")["peaks"]
+    assert got["peak"].size >= 8
+    assert np.allclose(got["peak"], 1470.0, atol=5.0) and np.allclose(got["valley"], 490.0, atol=5.0)
+    assert (np.diff(got["cycle"].astype(np.int64)) >= 0).all() and set(got["segment"].tolist()) == {1}
