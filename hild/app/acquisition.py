@@ -28,7 +28,6 @@ import json
 import math
 import os
 import sys
-import time
 from typing import Any
 
 import numpy as np
@@ -39,11 +38,9 @@ from hild.telemetry.schema import DTYPE
 
 #: A parabola through 2 FIT + 1 samples refines each turning point (noise on the extreme).
 FIT = 10
-#: The peak/valley pass is Python per sample (about 1 us each): it goes a chunk of this many samples at a time and
-#: sleeps YIELD_S between chunks, so the loop's thread beside it gets the GIL within a chunk's time rather than
-#: waiting out the interpreter's switch interval (5 ms) behind it.
-YIELD_EVERY = 500
-YIELD_S = 2e-5
+#: The peak/valley pass is Python per sample (about 1 us each), a chunk of this many samples at a time (a long run's
+#: rows are never one Python list).
+CHUNK = 500
 #: A reference that moves less than this in a segment has no cycles there [m, or N in force control].
 MIN_SWING = 1e-9
 
@@ -63,11 +60,7 @@ def tables(rows: np.ndarray, acq: Acquisition, mode: str = "position") -> dict[s
 
 
 def _columns(rows: np.ndarray) -> dict[str, np.ndarray]:
-    out = {}
-    for name in rows.dtype.names or ():
-        out[name] = np.ascontiguousarray(rows[name])
-        time.sleep(YIELD_S)  # a column at a time, the GIL let go between
-    return out
+    return {name: np.ascontiguousarray(rows[name]) for name in rows.dtype.names or ()}
 
 
 def _blocks(segment: np.ndarray) -> list[tuple[int, int]]:
@@ -93,10 +86,8 @@ def peaks(rows: np.ndarray, hysteresis: float, mode: str = "position") -> dict[s
             continue
         det = PeakValleyDetector(hysteresis * half, fit=FIT)
         seg = int(rows["segment"][a])
-        for c in range(a, b, YIELD_EVERY):  # a chunk at a time, the GIL let go between (YIELD_EVERY)
-            if c > a:
-                time.sleep(YIELD_S)
-            d = min(b, c + YIELD_EVERY)
+        for c in range(a, b, CHUNK):
+            d = min(b, c + CHUNK)
             t = rows["t"][c:d].tolist()
             x = rows[measured][c:d].astype(np.float64)  # NaN, +-inf: not a sample (the detector skips them)
             count = rows["cycle_count"][c:d].tolist()
@@ -128,9 +119,7 @@ def crossings(rows: np.ndarray, levels: list[float], band: float) -> dict[str, n
         if known.size < 2:
             continue
         turns = np.flatnonzero(np.diff(side[known])) + 1  # where the side changes, among the samples known
-        for m, k in enumerate(turns.tolist()):
-            if m and not m % 50:  # some 20 us a crossing
-                time.sleep(YIELD_S)
+        for k in turns.tolist():
             i0, i1 = int(known[k - 1]), int(known[k])
             up = side[i1] > 0
             seg = y[i0 : i1 + 1] - level
@@ -182,9 +171,8 @@ def captures(rows: np.ndarray, on: str, pre: float, post: float) -> dict[str, np
         "trigger_cycle": np.repeat(np.asarray([rows["cycle"][i] for _, _, i in spans], dtype=np.uint64), sizes),
         "trigger": np.repeat(np.asarray(names, dtype=str), sizes),
     }
-    for name in rows.dtype.names or ():  # a column at a time, the GIL let go between
+    for name in rows.dtype.names or ():
         out[name] = rows[name][take]
-        time.sleep(YIELD_S)
     return out
 
 
