@@ -134,11 +134,15 @@ def test_random_programs_are_finite_continuous_bounded_and_their_derivatives_mat
     hi_env = max(p.high for p in ref.pieces) + 1e-9
     times = data.draw(st.lists(st.floats(0.0, ref.duration), min_size=20, max_size=60))
     h = 1e-6
+    # central differences need the piece to be long against the step: a ramp of a nanometre lasts 0.1 ms and
+    # its derivatives change within a 1 us step by more than the tolerance (the step's error, not the
+    # reference's); so the check skips pieces under 1 ms and the step's width either side of a boundary
+    spans = [(s0, s0 + p.duration) for s0, p in zip(ref.starts, ref.pieces, strict=True) if p.duration >= 1e-3]
     for t in sorted(times):
         r = ref.eval(t)
         assert all(math.isfinite(x) for x in r)
         assert lo_env <= r[0] <= hi_env
-        if h < t < ref.duration - h:
+        if any(a + 2 * h < t < b - 2 * h for a, b in spans):
             m, p = ref.eval(t - h), ref.eval(t + h)
             for k in range(3):
                 fd = (p[k] - m[k]) / (2 * h)
