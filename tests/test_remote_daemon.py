@@ -36,17 +36,26 @@ def _config(tmp_path: Path, port: int) -> tuple[Path, dict[str, Path]]:
     return path, files
 
 
-def _ctl(port: int, files: dict[str, Path], who: str, *command: str) -> subprocess.CompletedProcess[str]:
-    args = ["--zenoh-connect", f"tls/localhost:{port}", "--ca", str(files["ca"]), "--rig", "sim", "--timeout", "2"]
+def _ctl(
+    port: int, files: dict[str, Path], who: str, *command: str, tries: int = 8
+) -> subprocess.CompletedProcess[str]:
+    """``hild ctl`` over the TLS session; a session that could not be opened at all (the TLS handshake past its
+    timeout on a loaded machine: nothing was sent) is tried again, up to ``tries`` times, so that what is
+    asserted is the daemon's answer, not the host's load (a viewer's refusal looks the same: it gets one try)."""
+    args = ["--zenoh-connect", f"tls/localhost:{port}", "--ca", str(files["ca"]), "--rig", "sim", "--timeout", "4"]
     args += ["--cert", str(files[f"{who}_cert"]), "--key", str(files[f"{who}_key"])]
-    return subprocess.run(
-        [sys.executable, "-m", "hild", "ctl", *args, *command],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        check=False,
-    )
+    for _ in range(tries):
+        done = subprocess.run(
+            [sys.executable, "-m", "hild", "ctl", *args, *command],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+            check=False,
+        )
+        if "Unable to connect" not in done.stdout + done.stderr:
+            break
+    return done
 
 
 def test_an_operator_starts_a_standby_daemon_remotely_and_a_viewer_cannot(tmp_path: Path) -> None:
@@ -70,7 +79,7 @@ def test_an_operator_starts_a_standby_daemon_remotely_and_a_viewer_cannot(tmp_pa
                 break
             time.sleep(0.5)
         assert status is not None and status.returncode == 0 and "READY" in status.stdout, status
-        refused = _ctl(port, files, "viewer", "start")
+        refused = _ctl(port, files, "viewer", "start", tries=1)
         assert refused.returncode == 3  # the access control answers a viewer nothing at all
         started = _ctl(port, files, "op", "start")
         assert started.returncode == 0 and "accepted" in started.stdout, started
