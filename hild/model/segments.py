@@ -35,13 +35,18 @@ A program is a TOML file (the shipped ones in ``configs/programs/``)::
       ...
     [[segments]]            # ramp to the program's home at stop_velocity
     type = "home"
+
+Every segment but ``home``, ``drive`` and ``repeat`` takes ``mode = "position"`` (the default) or ``"force"``: a
+force segment's values are newtons (``to``, ``amplitude``, ``offset``: N; a ramp's ``velocity``: N/s and
+``acceleration``: N/s^2) and the force law plays it (docs/control.md, "Programs in force and position"). The
+program's ``force_rate`` and ``force_acceleration`` are the force's ``stop_velocity`` and ``acceleration``.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, model_validator
 
 from hild.model.peakvalley import MAX_FACTOR
 
@@ -62,6 +67,14 @@ REPEAT_WALK = 1e-6
 MIN_BLEND = 0.01
 #: |position| any program names [m] (the envelope check narrows it to the rig's limits).
 POSITION_BOUND = 0.5
+#: |force| any program names [N] (the check narrows it to the rig's ``[safety] force_max``, itself at most this),
+#: the steepest force rate [N/s] and force acceleration [N/s^2] a segment may ask for.
+FORCE_BOUND = 1e7
+FORCE_RATE_MAX = 1e7
+FORCE_ACCELERATION_MAX = 1e9
+#: What a segment controls, and the segment types that may control the force.
+MODES = ("position", "force")
+FORCE_TYPES = ("hold", "ramp", "sine", "square", "multisine", "chirp")
 #: The segments a scenario's ``[trajectories.NAME]`` table may be (validated with ``context=OPEN``), and the most
 #: waypoints one holds.
 TRAJECTORY_TYPES = ("sine", "square", "multisine", "chirp", "waypoints")
@@ -78,6 +91,16 @@ def _key(default: Any = ..., unit: str = "", doc: str = "", **bounds: Any) -> An
 
 
 _POS = {"ge": -POSITION_BOUND, "le": POSITION_BOUND}
+_FORCE = {"ge": -FORCE_BOUND, "le": FORCE_BOUND}
+_MODE_DOC = "what the segment controls: position (its values in m) or force (in N)"
+
+
+def _mode_key() -> Any:
+    return _key("position", doc=_MODE_DOC)
+
+
+def _position_only(why: str) -> Any:
+    return _key("position", doc=f"position only: {why}")
 
 
 class _Segment(BaseModel):
@@ -86,11 +109,13 @@ class _Segment(BaseModel):
 
 class HoldSegment(_Segment):
     type: Literal["hold"]
+    mode: Literal["position", "force"] = _mode_key()
     seconds: float = _key(unit="s", doc="how long the reference rests", gt=0.0, le=MAX_SEGMENT_S)
 
 
 class RampSegment(_Segment):
     type: Literal["ramp"]
+    mode: Literal["position", "force"] = _mode_key()
     to: float = _key(unit="m", doc="the position ramped to", **_POS)
     velocity: float = _key(unit="m/s", doc="velocity bound", gt=0.0, le=2.0)
     acceleration: float | None = _key(
@@ -100,12 +125,14 @@ class RampSegment(_Segment):
 
 class HomeSegment(_Segment):
     type: Literal["home"]
+    mode: Literal["position"] = _position_only("home is the program's home position, reached in position control")
     velocity: float | None = _key(
         None, unit="m/s", doc="velocity bound (default: program.stop_velocity)", gt=0.0, le=2.0
     )
 
 
 class _Cyclic(_Segment):
+    mode: Literal["position", "force"] = _mode_key()
     cycles: int | None = _key(None, unit="cycles", doc="how many periods", ge=1, le=1_000_000)
     seconds: float | None = _key(None, unit="s", doc="how long", gt=0.0, le=MAX_SEGMENT_S)
     offset: float | None = _key(None, unit="m", doc="centre (default: where the segment starts)", **_POS)
@@ -127,6 +154,8 @@ def _open(s: BaseModel, info: ValidationInfo) -> bool:
         return False
     keys = ("cycles", "seconds", "blend") + (() if getattr(s, "type", "") == "sine" else ("offset",))
     given = [k for k in keys if getattr(s, k, None) is not None]
+    if getattr(s, "mode", "position") != "position":
+        raise ValueError("mode: a scenario's trajectory is a position (its force trajectories are [force_trajectories])")
     if given:
         raise ValueError(
             f"{', '.join(given)}: a scenario's trajectory plays from t = 0 until the run ends, unfaded "
@@ -227,7 +256,8 @@ class SineSegment(_Cyclic):
         if (info.context or {}).get("open") and (self.compensate is not False or self.events):
             raise ValueError("compensate, events: a scenario's trajectory is not a program's segment")
         if self.compensation is not None and not self.amplitude > 0.0:
-            raise ValueError(f"compensate: amplitude = {self.amplitude!r} must be > 0 to compensate [m]")
+            unit = "N" if self.mode == "force" else "m"
+            raise ValueError(f"compensate: amplitude = {self.amplitude!r} must be > 0 to compensate [{unit}]")
         return self
 
     @property
@@ -259,14 +289,15 @@ class MultiSineSegment(_Cyclic):
 
     @model_validator(mode="after")
     def _pairs(self) -> MultiSineSegment:
+        bound, unit = (FORCE_BOUND, "N") if self.mode == "force" else (POSITION_BOUND, "m")
         bad = [
             f"components[{i}] = {[a, f]!r}"
             for i, (a, f) in enumerate(self.components)
-            if not (abs(a) <= POSITION_BOUND and 0.0 < f <= 100.0)
+            if not (abs(a) <= bound and 0.0 < f <= 100.0)
         ]
         if bad:
             raise ValueError(
-                ", ".join(bad) + f": expected [amplitude m in [-{POSITION_BOUND:g}, {POSITION_BOUND:g}], "
+                ", ".join(bad) + f": expected [amplitude {unit} in [-{bound:g}, {bound:g}], "
                 "frequency Hz in (0, 100]]"
             )
         return self
@@ -274,6 +305,7 @@ class MultiSineSegment(_Cyclic):
 
 class ChirpSegment(_Segment):
     type: Literal["chirp"]
+    mode: Literal["position", "force"] = _mode_key()
     amplitude: float = _key(unit="m", doc="amplitude", **_POS)
     f0: float = _key(unit="Hz", doc="start frequency", gt=0.0, le=100.0)
     f1: float = _key(unit="Hz", doc="end frequency", gt=0.0, le=100.0)
@@ -305,6 +337,7 @@ class WaypointsSegment(_Segment):
 
 class DriveSegment(_Segment):
     type: Literal["drive"]
+    mode: Literal["position"] = _position_only("a drive file is a position series (t,position)")
     file: str = _key(unit="path", doc="CSV (t,position) or Parquet, relative to the program file", min_length=1)
     cutoff: float = _key(10.0, unit="Hz", doc="zero-phase low-pass corner of the resampling", gt=0.0, le=200.0)
     offset: float | None = _key(
@@ -319,17 +352,88 @@ class RepeatSegment(_Segment):
     segments: list[Segment] = _key(doc="the block", min_length=1, max_length=MAX_SEGMENTS)
 
 
+# -- force segments: the same segments with their values in newtons ------------------------------------------
+
+
+class ForceHoldSegment(HoldSegment):
+    mode: Literal["force"] = _key(doc=_MODE_DOC)
+
+
+class ForceRampSegment(RampSegment):
+    mode: Literal["force"] = _key(doc=_MODE_DOC)
+    to: float = _key(unit="N", doc="the force ramped to", **_FORCE)
+    velocity: float = _key(unit="N/s", doc="force rate bound", gt=0.0, le=FORCE_RATE_MAX)
+    acceleration: float | None = _key(
+        None, unit="N/s^2", doc="bound of the force rate's rate (default: the program's force_acceleration)", gt=0.0,
+        le=FORCE_ACCELERATION_MAX,
+    )
+
+
+_F_OFFSET = _key(None, unit="N", doc="mean force (default: where the segment starts)", **_FORCE)
+
+
+class ForceSineSegment(SineSegment):
+    mode: Literal["force"] = _key(doc=_MODE_DOC)
+    amplitude: float = _key(unit="N", doc="amplitude", **_FORCE)
+    offset: float | None = _F_OFFSET
+
+
+class ForceSquareSegment(SquareSegment):
+    mode: Literal["force"] = _key(doc=_MODE_DOC)
+    amplitude: float = _key(unit="N", doc="amplitude", **_FORCE)
+    offset: float | None = _F_OFFSET
+
+
+class ForceMultiSineSegment(MultiSineSegment):
+    mode: Literal["force"] = _key(doc=_MODE_DOC)
+    components: list[_Pair] = _key(
+        unit="[N, Hz] pairs", doc="amplitude and frequency of each sine", min_length=1, max_length=32
+    )
+    offset: float | None = _F_OFFSET
+
+
+class ForceChirpSegment(ChirpSegment):
+    mode: Literal["force"] = _key(doc=_MODE_DOC)
+    amplitude: float = _key(unit="N", doc="amplitude", **_FORCE)
+    offset: float | None = _F_OFFSET
+
+
+#: The union's tag of a force segment: its type and this (a type never has a colon, so no file names one).
+_FORCE_TAG = ":force"
+
+
+def _segment_tag(v: Any) -> str | None:
+    """The model a segment table is validated by: its ``type``, and for a force segment (``mode = "force"`` on a
+    type that may control the force) its force twin; None without a type (pydantic: missing key 'type')."""
+    if isinstance(v, dict):
+        kind, mode = v.get("type"), v.get("mode")
+    else:
+        kind, mode = getattr(v, "type", None), getattr(v, "mode", None)
+    if kind is None:
+        return None
+    kind = str(kind)
+    if ":" in kind:
+        return "?"  # no tag: its type is said wrong (union_tag_invalid), as any other unknown type
+    return kind + _FORCE_TAG if mode == "force" and kind in FORCE_TYPES else kind
+
+
 Segment = Annotated[
-    HoldSegment
-    | RampSegment
-    | HomeSegment
-    | SineSegment
-    | SquareSegment
-    | MultiSineSegment
-    | ChirpSegment
-    | DriveSegment
-    | RepeatSegment,
-    Field(discriminator="type"),
+    Annotated[HoldSegment, Tag("hold")]
+    | Annotated[RampSegment, Tag("ramp")]
+    | Annotated[HomeSegment, Tag("home")]
+    | Annotated[SineSegment, Tag("sine")]
+    | Annotated[SquareSegment, Tag("square")]
+    | Annotated[MultiSineSegment, Tag("multisine")]
+    | Annotated[ChirpSegment, Tag("chirp")]
+    | Annotated[DriveSegment, Tag("drive")]
+    | Annotated[RepeatSegment, Tag("repeat")]
+    | Annotated[ForceHoldSegment, Tag("hold" + _FORCE_TAG)]
+    | Annotated[ForceRampSegment, Tag("ramp" + _FORCE_TAG)]
+    | Annotated[ForceSineSegment, Tag("sine" + _FORCE_TAG)]
+    | Annotated[ForceSquareSegment, Tag("square" + _FORCE_TAG)]
+    | Annotated[ForceMultiSineSegment, Tag("multisine" + _FORCE_TAG)]
+    | Annotated[ForceChirpSegment, Tag("chirp" + _FORCE_TAG)],
+    Discriminator(_segment_tag),
 ]
 RepeatSegment.model_rebuild()
 
@@ -340,6 +444,14 @@ class ProgramHeader(_Segment):
     home: float = _key(0.0, unit="m", doc="where stop and home go", **_POS)
     stop_velocity: float = _key(0.01, unit="m/s", doc="velocity bound of stop and home", gt=0.0, le=2.0)
     acceleration: float = _key(0.5, unit="m/s^2", doc="acceleration bound of ramps, home, stop", gt=0.0, le=100.0)
+    force_rate: float = _key(
+        1000.0, unit="N/s", doc="force rate of the way into a force segment (from the measured force)", gt=0.0,
+        le=FORCE_RATE_MAX,
+    )
+    force_acceleration: float = _key(
+        5000.0, unit="N/s^2", doc="bound of the force rate's rate: force ramps, the way in, a hold's brake", gt=0.0,
+        le=FORCE_ACCELERATION_MAX,
+    )
 
 
 #: Levels of one ``level_crossings`` list; captured windows of one run; the longest pre- or post-trigger [s].
@@ -381,13 +493,19 @@ class ProgramFile(_Segment):
     acquisition: Acquisition = _key(Acquisition(), doc="what the run stores besides every row")
 
 
-#: Each segment model by its ``type`` (from the union), and the types in the union's order.
+#: Each segment model by its union tag (its ``type``; a force segment's: ``sine:force``), and the types in the
+#: union's order.
 _MODELS: dict[str, type[_Segment]] = {
-    get_args(m.model_fields["type"].annotation)[0]: m for m in get_args(get_args(Segment)[0])
+    get_args(a)[1].tag: get_args(a)[0] for a in get_args(get_args(Segment)[0])
 }
-SEGMENT_TYPES = tuple(_MODELS)
+SEGMENT_TYPES = tuple(k for k in _MODELS if _FORCE_TAG not in k)
 #: A scenario's trajectory tables by their type.
 TRAJECTORY_MODELS = {k: m for k, m in {**_MODELS, "waypoints": WaypointsSegment}.items() if k in TRAJECTORY_TYPES}
+
+
+def shown_type(tag: str) -> str:
+    """A union tag as a message names the segment: ``sine``, or ``sine, force`` for a force segment."""
+    return tag.replace(_FORCE_TAG, ", force")
 
 
 def _unit(model: type[BaseModel] | None, key: str) -> str:
@@ -457,7 +575,7 @@ def _problem(e: Any) -> str:
                 break
             if i + 1 < len(loc) and loc[i + 1] in _MODELS and where[-1].endswith(f"[{part}]"):
                 model = _MODELS[str(loc[i + 1])]
-                where[-1] += f" ({loc[i + 1]})"
+                where[-1] += f" ({shown_type(str(loc[i + 1]))})"
                 i += 1
             key = ""
         elif part == "program" and model is ProgramFile:
@@ -477,6 +595,10 @@ def _problem(e: Any) -> str:
         i += 1
     head = ".".join(where)
     kind = e["type"]
+    if key == "mode" and model is not None and "mode" in model.model_fields and kind == "literal_error":
+        doc = model.model_fields["mode"].description or ""
+        if doc.startswith("position only: "):  # home, drive: why it is a position move
+            return f"{head}: mode = {_shown_value(e['input'])}: must be 'position' ({doc.removeprefix('position only: ')})"
     if kind == "extra_forbidden":
         known = ", ".join(sorted(model.model_fields)) if model is not None else ""
         shown = repr(key) if len(key) <= 40 else f"{key[:40]!r}... ({len(key)} characters)"
@@ -486,7 +608,8 @@ def _problem(e: Any) -> str:
     if kind == "union_tag_not_found":
         return f"{head}: missing key 'type' (one of {', '.join(SEGMENT_TYPES)})"
     if kind == "union_tag_invalid":
-        tag = (e.get("ctx") or {}).get("tag", e["input"])
+        given = e["input"].get("type") if isinstance(e["input"], dict) else None
+        tag = str(given) if given is not None else (e.get("ctx") or {}).get("tag", e["input"])
         return f"{head}: type = {tag!r}: expected one of {', '.join(SEGMENT_TYPES)}"
     msg = str(e["msg"]).removeprefix("Value error, ").replace("Input should be", "must be")
     value = "" if kind in ("value_error",) else f" = {_shown_value(e['input'])}"
