@@ -33,8 +33,10 @@ from hild.model.peakvalley import MAX_FIT, CompensatedSine
 from hild.model.reference import (
     _S7_PEAK_RATE,
     COMPENSATION_BLEND,
+    ENTRY_S,
     CyclicSpec,
     DriveTable,
+    Entry,
     ProgramReference,
     _Piece,
     _Ramp,
@@ -170,6 +172,7 @@ class Program:
         if not (math.isfinite(y0) and abs(y0) <= POSITION_BOUND):
             raise ProgramError(f"{self.source}: start = {y0!r} m: expected a number in [-0.5, 0.5]")
         c = _Compiler(self, rate)
+        c.levels["position"] = y0
         c.emit(self.segments, y0, "", 0, top=True)
         if c.problems:
             raise fail(self.source, c.problems, ProgramError)
@@ -184,6 +187,9 @@ class Program:
             home=h.home,
             stop_velocity=h.stop_velocity,
             acceleration=h.acceleration,
+            entries=c.entries,
+            force_rate=h.force_rate,
+            force_acceleration=h.force_acceleration,
         )
 
 
@@ -200,6 +206,11 @@ class _Compiler:
         self.drives = dict(program.drives)
         self.too_many = False
         self.table_samples = 0
+        #: what the segments emitted last control, the last level of each mode's reference, and at the first
+        #: piece of each run of segments entered by a change of mode, that run's entry (ProgramReference.entries)
+        self.mode = "position"
+        self.levels: dict[str, float] = {"position": 0.0, "force": 0.0}
+        self.entries: dict[int, Entry] = {}
 
     def add(self, piece: _Piece, segment: int, label: str) -> None:
         if piece.duration <= 0.0 and self.pieces:
@@ -230,54 +241,116 @@ class _Compiler:
                     self.problems.append(f"{label}: repeat blocks nested deeper than {MAX_NESTING}")
                     continue
                 for k in range(s.count):
-                    y_in = y
+                    y_in, mode_in = y, self.mode
                     y = self.emit(s.segments, y, f"{label}.", depth + 1, seg=index)
                     if self.too_many or self.problems:
                         break
                     # from its second play on, a block starts where it ended: one that does not end there
-                    # again walks the reference by as much each time
-                    if k == 1 and abs(y - y_in) > REPEAT_WALK:
-                        walk = (y - y_in) * 1e3
+                    # again walks the reference by as much each time (one that ends in another mode than it
+                    # starts in is entered again from the measured value each play: it cannot walk)
+                    if k == 1 and self.mode == mode_in and abs(y - y_in) > REPEAT_WALK * _unit_of(self.mode):
+                        u = "N" if self.mode == "force" else "mm"
+                        walk = (y - y_in) * (1.0 if self.mode == "force" else 1e3)
                         self.problems.append(
-                            f"{label}: each play of the block ends {walk:+.3f} mm from where it started, so its "
-                            f"{s.count} repeats would walk the reference {walk * (s.count - 1):+.3f} mm; a block "
-                            f"must end within {REPEAT_WALK * 1e3:g} mm of where it starts (a drive file that returns "
+                            f"{label}: each play of the block ends {walk:+.3f} {u} from where it started, so its "
+                            f"{s.count} repeats would walk the reference {walk * (s.count - 1):+.3f} {u}; a block "
+                            f"must end within {REPEAT_WALK * 1e3:g} {u} of where it starts (a drive file that returns "
                             "to its first position, an offset, or an absolute ramp at the block's end)"
                         )
                         break
                 continue
+            mode = s.mode
+            entry: Entry | None = None
+            if mode != self.mode:  # a change of mode: the run from here is compiled from where its entry goes
+                entry = self._entry(segments, i, prefix, mode)
+                self.levels[self.mode] = y
+                self.mode = mode
+                if entry is None:  # said: the rest of the run is compiled for its other problems only
+                    y = self.levels[mode]
+                else:
+                    y = entry.level if math.isfinite(entry.level) else self.levels[mode]
+                    self.entries[len(self.pieces)] = entry
             key = (id(s), y)
             cached = self.cache.get(key)
             if cached is None:
                 cached = self.build(s, y, label)
                 self.cache[key] = cached
+            if entry is not None and not cached:  # an entry ramp that is all the way in: a piece of the new mode
+                mark = _Rest(y, ENTRY_S)
+                mark.mode = mode
+                cached = [mark]
             for p in cached:
                 self.add(p, index, label)
             if cached:
                 y = cached[-1].end[0]
         return y
 
+    def _entry(self, segments: Sequence[Any], i: int, prefix: str, mode: str) -> Entry | None:
+        """The entry of the run of ``mode`` segments that ``segments[i]`` begins: its holds hold the measured value
+        at the change, and the first segment after them that names its level (a ramp's ``to``, a cyclic segment's
+        ``offset``, home) is reached from it by a ramp; None (a problem said) when that segment names none."""
+        h = self.program.header
+        v, a = (h.force_rate, h.force_acceleration) if mode == "force" else (h.stop_velocity, h.acceleration)
+        first = f"{prefix}segments[{i}] ({segments[i].type})"
+        quantity = "force" if mode == "force" else "position"
+        for j in range(i, len(segments)):
+            s = segments[j]
+            label = f"{prefix}segments[{j}] ({s.type})"
+            if s.type == "repeat":
+                self.problems.append(
+                    f"{label}: a repeat block right after the change to {mode} control at {first}: begin the "
+                    f"{mode} segments with a ramp (or a segment with an offset) before the block"
+                )
+                return None
+            if s.mode != mode:
+                break
+            if s.type == "hold":
+                continue
+            if s.type == "ramp":
+                acc = s.acceleration or (h.force_acceleration if mode == "force" else h.acceleration)
+                return Entry(s.to, s.velocity, acc, mode)
+            if s.type == "home":
+                return Entry(h.home, s.velocity or h.stop_velocity, h.acceleration, mode)
+            if s.type == "drive" or s.offset is None:
+                key = "" if s.type == "drive" else "offset: "
+                self.problems.append(
+                    f"{label}: {key}a {s.type} right after the change to {mode} control at {first} starts where "
+                    f"the {quantity} is measured at the change, which the check cannot know: "
+                    + ("put a ramp before it" if s.type == "drive" else
+                       f"give its offset (its mean, {'N' if mode == 'force' else 'm'}) or put a ramp before it")
+                )
+                return None
+            return Entry(s.offset, v, a, mode)
+        return Entry(math.nan, v, a, mode)  # holds only: they hold the measured value
+
     def build(self, s: Any, y: float, label: str) -> list[_Piece]:
         h = self.program.header
         try:
-            return self._build(s, y, h)
+            pieces = self._build(s, y, h)
         except _Refused as err:
             self.problems.append(f"{label}: {err}")
             return []
+        for p in pieces:
+            p.mode = s.mode
+        return pieces
 
     def _build(self, s: Any, y: float, h: ProgramHeader) -> list[_Piece]:
+        force = s.mode == "force"
+        acc = h.force_acceleration if force else h.acceleration
         if s.type == "hold":
-            return [_Rest(y, s.seconds)]
+            rest = _Rest(y, s.seconds)
+            rest.hold = True
+            return [rest]
         if s.type == "ramp":
-            return [_Ramp(y, s.to, s.velocity, s.acceleration or h.acceleration)] if s.to != y else []
+            return [_Ramp(y, s.to, s.velocity, s.acceleration or acc)] if s.to != y else []
         if s.type == "home":
             return [_Ramp(y, h.home, s.velocity or h.stop_velocity, h.acceleration)] if h.home != y else []
         if s.type == "drive":
             return [self._drive(s, y)]
         pieces: list[_Piece] = []
         off = y if s.offset is None else s.offset
-        if abs(off - y) > 1e-12:
-            approach = _Ramp(y, off, h.stop_velocity, h.acceleration)
+        if abs(off - y) > 1e-12 * _unit_of(s.mode):
+            approach = _Ramp(y, off, h.force_rate if force else h.stop_velocity, acc)
             approach.label = ""
             pieces.append(approach)
         pieces.append(self._cyclic(s, off))
@@ -404,6 +477,12 @@ def scenario_reference(s: Any) -> ProgramReference:
     ref = follow(inner, name=h.name, home=h.home, stop_velocity=h.stop_velocity, acceleration=h.acceleration)
     ref.name = inner.name
     return ref
+
+
+def _unit_of(mode: str) -> float:
+    """How many of a mode's units make the tolerances stated in metres: 1 (m), 1e3 for a force (a micrometre is
+    a millinewton)."""
+    return 1e3 if mode == "force" else 1.0
 
 
 class _Refused(Exception):

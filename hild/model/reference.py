@@ -13,6 +13,8 @@ brake, a cyclic or drive segment shaped by its fade, a plain trajectory followed
     ref.count_at(t)           # the test's counters (hild.model.counts): total, per segment, per block play
     rest = ref.resumed(piece, count, y)  # the rest of the test from its count, entered from y
     ref.done(t)               # the program (or the stop) has ended and the reference rests: READY again
+    ref.next_mode_mark(s)     # program time of the next change of mode (position <-> force) after s, or inf
+    new, root = ref.enter_mode(t, m)  # at a change of mode: the new mode's reference from its measured value m
 
 Every piece starts where the previous one ended, at rest, with position and its first three derivatives
 continuous; ``hold``/``resume`` warp program time with the 7th-order window, so the reference never leaves the
@@ -114,6 +116,23 @@ class DriveTable:
 
 # -- compiled pieces -------------------------------------------------------------------------------------------
 
+#: The rest a run of segments entered by a change of mode is given when its entry ramp is all of it (a ramp to
+#: where the run was compiled from), so that the run has a piece of its mode to change to [s].
+ENTRY_S = 0.001
+
+
+@dataclass(frozen=True)
+class Entry:
+    """How a run of segments entered by a change of mode begins (:meth:`ProgramReference.enter_mode`): its
+    holds hold the value measured at the change, then a ramp at ``velocity`` and ``acceleration`` (the mode's
+    units: m/s or N/s, and per second again) takes the reference from there to ``level``, where the run was
+    compiled from (NaN: the run is holds only)."""
+
+    level: float
+    velocity: float
+    acceleration: float
+    mode: str
+
 
 def _s7_integral(x: float) -> float:
     """Integral of the 7th-order smoothstep from 0 to x in [0, 1] (= 1/2 at 1)."""
@@ -145,6 +164,8 @@ class _Piece:
     """One timed part of a compiled program: ``eval(tau)`` for tau in [0, duration], local time."""
 
     cyclic: CyclicSpec | None = None  # a sine watched per cycle
+    mode: str = "position"  # what it controls: "position" (its values in m) or "force" (in N)
+    hold: bool = False  # a hold segment's rest (entered by a change of mode, it holds the measured value)
     checked: tuple[_Piece, ...] = ()  # checked at load in the piece's stead (its worst case), if any
 
     duration: float = 0.0
@@ -331,6 +352,7 @@ class Progress:
     seconds_left: float  # of the program (or of the stop), at full speed
     held: bool = False
     done: bool = False
+    mode: str = "position"  # what the segment played controls
 
     def as_dict(self) -> dict[str, Any]:
         rest = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("index", "count")}
@@ -383,6 +405,9 @@ class ProgramReference(Trajectory):
         warps: tuple[_Warp, ...] = (),
         stopping: bool = False,
         counts: Counts | None = None,
+        entries: dict[int, Entry] | None = None,
+        force_rate: float = 1000.0,
+        force_acceleration: float = 5000.0,
     ) -> None:
         if not pieces or len(pieces) != len(starts):
             raise ValueError("a program reference needs one start time per piece, and at least one piece")
@@ -395,6 +420,11 @@ class ProgramReference(Trajectory):
         self.acceleration = acceleration
         self.warps = warps
         self.stopping = stopping
+        #: per piece index that a change of mode enters, how (program.py's compiler makes them)
+        self.entries: dict[int, Entry] = dict(entries or {})
+        self.force_rate = force_rate
+        self.force_acceleration = force_acceleration
+        self._mode_marks: tuple[float, ...] | None = None
         self.end_s = self.starts[-1] + self.pieces[-1].duration
         self.final: Ref = self.pieces[-1].end
         self.peak = max(max(abs(p.low), abs(p.high)) for p in self.pieces)
@@ -464,7 +494,8 @@ class ProgramReference(Trajectory):
         piece = self.pieces[i]
         if isinstance(piece, _Tail):
             return piece.ref._brake_length(piece.t0 + s - self.starts[i])  # type: ignore[attr-defined]
-        return max(MIN_BRAKE, _S7_PEAK_RATE * piece.velocity_bound / self.acceleration)
+        acc = self.force_acceleration if piece.mode == "force" else self.acceleration
+        return max(MIN_BRAKE, _S7_PEAK_RATE * piece.velocity_bound / acc)
 
     def locate(self, s: float) -> tuple[int, _Piece, float]:
         """At program time ``s``: the piece played, as ``(index, piece, local time)``, the index that of the
@@ -485,7 +516,7 @@ class ProgramReference(Trajectory):
         """Program times at which the loop looks again: where a top-level segment begins, and where a piece
         watched per cycle begins or ends (computed once per compiled program)."""
         if self._marks is None:
-            out: set[float] = set()
+            out: set[float] = set(self.mode_marks())
             prev = -1
             watched = False
             for p, t0 in zip(self.pieces, self.starts, strict=True):
@@ -509,6 +540,98 @@ class ProgramReference(Trajectory):
         k = bisect.bisect_right(marks, s + 1e-9)
         return marks[k] if k < len(marks) else self.end_s
 
+    def mode_marks(self) -> tuple[float, ...]:
+        """Program times at which a piece of another mode than the one before begins (the first piece counts when
+        it is a force piece: a program is entered in position control); computed once."""
+        if self._mode_marks is None:
+            out, prev = [], "position"
+            for p, t0 in zip(self.pieces, self.starts, strict=True):
+                mode = p.ref.mode_at(p.t0) if isinstance(p, _Tail) else p.mode  # type: ignore[attr-defined]
+                if mode != prev:
+                    out.append(t0)
+                prev = mode
+            self._mode_marks = tuple(out)
+        return self._mode_marks
+
+    def next_mode_mark(self, s: float) -> float:
+        """The first change of mode at or after program time ``s`` (the piece that begins there is of another
+        mode than the one before it), or inf."""
+        last = self.pieces[-1]
+        if isinstance(last, _Tail):
+            t_tail = self.starts[-1]
+            own = self.mode_marks()
+            k = bisect.bisect_left(own, s - 1e-12)
+            if k < len(own) and own[k] <= t_tail:
+                return own[k]
+            base = last.ref  # type: ignore[attr-defined]
+            at = base.next_mode_mark(last.t0 + max(0.0, s - t_tail))
+            return t_tail + at - last.t0 if math.isfinite(at) else math.inf
+        marks = self.mode_marks()
+        k = bisect.bisect_left(marks, s - 1e-12)
+        return marks[k] if k < len(marks) else math.inf
+
+    def mode_at(self, s: float) -> str:
+        """What the piece played at program time ``s`` controls."""
+        return self.locate(s)[1].mode
+
+    def _root(self) -> ProgramReference:
+        """The program as compiled that this reference plays (after a jump or a change of mode, the one its last
+        piece follows), without holds: program time is its own time."""
+        root = self.pieces[-1].ref if isinstance(self.pieces[-1], _Tail) else self  # type: ignore[attr-defined]
+        return root._with(warps=()) if root.warps else root
+
+    def enter_mode(self, t: float, value: float) -> tuple[ProgramReference, ProgramReference]:
+        """At a change of mode, from ``t``: the new mode's reference from ``value``, the measured force [N] or
+        position [m] there (bumpless: the new loop starts from it). The run's holds hold ``value``; then a ramp
+        takes it, at the run's entry rates, to where the run was compiled from (:class:`Entry`); then the
+        program as compiled from there on. Returns ``(reference, the compiled program it follows)``; the
+        compiled program's counters count on (its cursor is the tail's)."""
+        if not math.isfinite(value):
+            raise ValueError(f"a change of mode from a measured value that is not finite: {value!r}")
+        s = self.program_time(t)
+        i, piece, tau = self.locate(s)
+        root = self._root()
+        if i < 0:  # in a jump's own brake or ramp: on from where that piece's segment begins
+            i = root._piece_at(root.segment_start(piece.segment))
+            tau = 0.0
+        mode, n = root.pieces[i].mode, len(root.pieces)
+        entry = root.entries.get(i)
+        pieces: list[_Piece] = []
+        j = i
+        if entry is None:  # not compiled as an entry (a jump across modes): the way in at the mode's own rates
+            v, a = (root.force_rate, root.force_acceleration) if mode == "force" else (
+                root.stop_velocity, root.acceleration)
+            entry = Entry(root.pieces[i].eval(0.0)[0], v, a, mode)
+        else:
+            while j < n and root.pieces[j].hold and root.pieces[j].mode == mode:
+                q = root.pieces[j]
+                rest = _Rest(value, max(0.0, q.duration - (tau if j == i else 0.0)))
+                rest.segment, rest.label, rest.mode, rest.hold = q.segment, q.label, mode, True
+                pieces.append(rest)
+                j += 1
+        level = entry.level
+        tol = 1e-9 if mode == "force" else 1e-12
+        if math.isfinite(level) and abs(level - value) > tol:
+            ramp = _Ramp(value, level, entry.velocity, entry.acceleration)
+            q = root.pieces[min(j, n - 1)]
+            ramp.segment, ramp.label, ramp.mode = q.segment, f"{q.label} (entry from the measured {mode})", mode
+            pieces.append(ramp)
+        if j < n:
+            tail = _Tail(root, root.starts[j], root.end_s - root.starts[j])
+            tail.segment, tail.label, tail.mode = root.pieces[j].segment, root.pieces[j].label, root.pieces[j].mode
+            pieces.append(tail)
+        elif not pieces:
+            end = _Rest(value, 0.0)
+            end.segment, end.label, end.mode = root.pieces[-1].segment, root.pieces[-1].label, mode
+            pieces.append(end)
+        starts, at = [], t
+        for p in pieces:
+            starts.append(at)
+            at += p.duration
+        keys = ("program", "count", "home", "stop_velocity", "acceleration", "force_rate", "force_acceleration")
+        out = ProgramReference(pieces, starts, **{k: getattr(root, k) for k in keys}, counts=root.counts)
+        return out, root
+
     def segment_start(self, segment: int) -> float:
         """Program time at which top-level segment ``segment`` (0: the first) begins, as compiled."""
         for p, t0 in zip(self.pieces, self.starts, strict=True):
@@ -530,9 +653,13 @@ class ProgramReference(Trajectory):
         s_k = root.segment_start(segment)
         y = brake.end[0]
         y_k = root._at(s_k)[0]
-        if abs(y_k - y) > 1e-12:
-            ramp = _Ramp(y, y_k, self.stop_velocity, self.acceleration)
-            ramp.segment, ramp.label = segment, "jump: to the segment's start"
+        mode, mode_k = self.mode_at(self.program_time(t)), root.mode_at(s_k)
+        brake.mode = mode
+        if abs(y_k - y) > 1e-12 and mode == mode_k:  # into another mode: that change of mode's own way in
+            v, a = (self.force_rate, self.force_acceleration) if mode == "force" else (
+                self.stop_velocity, self.acceleration)
+            ramp = _Ramp(y, y_k, v, a)
+            ramp.segment, ramp.label, ramp.mode = segment, "jump: to the segment's start", mode
             pieces.append(ramp)
         tail = _Tail(root, s_k, root.end_s - s_k)
         tail.segment, tail.label = segment, "jump"
@@ -544,7 +671,8 @@ class ProgramReference(Trajectory):
             at += p.duration
         return ProgramReference(
             pieces, starts, program=self.program, count=self.count, home=self.home,
-            stop_velocity=self.stop_velocity, acceleration=self.acceleration,
+            stop_velocity=self.stop_velocity, acceleration=self.acceleration, force_rate=self.force_rate,
+            force_acceleration=self.force_acceleration,
         )
 
     def _piece_at(self, s: float) -> int:
@@ -588,9 +716,11 @@ class ProgramReference(Trajectory):
         return stop_reference(t_now, state, **kw)
 
     def _with(self, **changes: Any) -> ProgramReference:
-        keys = ("program", "count", "home", "stop_velocity", "acceleration", "warps", "stopping", "counts")
+        keys = ("program", "count", "home", "stop_velocity", "acceleration", "warps", "stopping", "counts", "entries",
+                "force_rate", "force_acceleration")  # fmt: skip
         out = ProgramReference(self.pieces, self.starts, **{k: getattr(self, k) for k in keys} | changes)
         out._marks = self._marks  # the same pieces: the same marks (computed once, not at each hold)
+        out._mode_marks = self._mode_marks
         return out
 
     # -- what it is, and where it is ---------------------------------------------------------------------------
@@ -624,6 +754,7 @@ class ProgramReference(Trajectory):
             float(max(0.0, self.end_s - s)),
             self.held(t),
             self.done(t),
+            "position" if self.stopping else piece.mode,
         )
 
     def count_at(self, t: float) -> dict[str, Any]:
@@ -669,9 +800,12 @@ class ProgramReference(Trajectory):
         for p in pieces:
             starts.append(t)
             t += p.duration
-        keys = ("program", "count", "home", "stop_velocity", "acceleration")
+        keys = ("program", "count", "home", "stop_velocity", "acceleration", "force_rate", "force_acceleration")
+        shift = len(prefix) - piece
+        entries = {k + shift: e for k, e in self.entries.items() if k > piece}
         return ProgramReference(
-            pieces, starts, **{k: getattr(self, k) for k in keys}, counts=c.rest(piece, done, len(prefix))
+            pieces, starts, **{k: getattr(self, k) for k in keys}, counts=c.rest(piece, done, len(prefix)),
+            entries=entries,
         )
 
     def segment_spans(self) -> list[tuple[int, str, float, float]]:
