@@ -64,7 +64,12 @@ class ProgramRun:
         the config's reference or a plain trajectory, which are entered from anywhere with the soft start."""
         if self.source in ("", "config"):
             return math.nan
-        return self.reference.eval(0.0)[0]
+        ref = self.reference
+        y0 = getattr(ref, "start_position", math.nan)
+        if math.isfinite(y0):
+            return float(y0)
+        # a program that begins in force control: its first value is a force (NaN: where it starts is not known)
+        return math.nan if getattr(ref.pieces[0], "mode", "position") == "force" else ref.eval(0.0)[0]
 
 
 #: A force reference's way home (to 0 N) after a stop: its rate [N/s] and acceleration [N/s^2].

@@ -179,7 +179,7 @@ class Program:
         if not c.pieces:
             c.add(_Rest(y0, 0.0), 0, "segments[0]")
         h = self.header
-        return ProgramReference(
+        ref = ProgramReference(
             c.pieces,
             c.starts,
             program=h.name,
@@ -191,6 +191,8 @@ class Program:
             force_rate=h.force_rate,
             force_acceleration=h.force_acceleration,
         )
+        ref.start_position = y0
+        return ref
 
 
 class _Compiler:
@@ -211,6 +213,8 @@ class _Compiler:
         self.mode = "position"
         self.levels: dict[str, float] = {"position": 0.0, "force": 0.0}
         self.entries: dict[int, Entry] = {}
+        #: the run of segments a change of mode entered has not reached the segment its entry ramps to yet
+        self.entering = False
 
     def add(self, piece: _Piece, segment: int, label: str) -> None:
         if piece.duration <= 0.0 and self.pieces:
@@ -270,15 +274,18 @@ class _Compiler:
                 else:
                     y = entry.level if math.isfinite(entry.level) else self.levels[mode]
                     self.entries[len(self.pieces)] = entry
+                self.entering = entry is not None
             key = (id(s), y)
             cached = self.cache.get(key)
             if cached is None:
                 cached = self.build(s, y, label)
                 self.cache[key] = cached
-            if entry is not None and not cached:  # an entry ramp that is all the way in: a piece of the new mode
-                mark = _Rest(y, ENTRY_S)
-                mark.mode = mode
-                cached = [mark]
+            if self.entering and s.type != "hold":  # the segment the entry ramps to: the holds before it are
+                self.entering = False  # the entry's (ProgramReference.enter_mode), those after it are not
+                if not cached:  # an entry ramp that is all the way in: a piece of the new mode that ends them
+                    mark = _Rest(y, ENTRY_S)
+                    mark.mode = mode
+                    cached = [mark]
             for p in cached:
                 self.add(p, index, label)
             if cached:

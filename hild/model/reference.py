@@ -425,6 +425,9 @@ class ProgramReference(Trajectory):
         self.force_rate = force_rate
         self.force_acceleration = force_acceleration
         self._mode_marks: tuple[float, ...] | None = None
+        #: the position [m] a program file was compiled (and checked) from: where a program that begins in force
+        #: control starts too (its first piece is a force); NaN when not known (a jump's, a stop's reference)
+        self.start_position = math.nan
         self.end_s = self.starts[-1] + self.pieces[-1].duration
         self.final: Ref = self.pieces[-1].end
         self.peak = max(max(abs(p.low), abs(p.high)) for p in self.pieces)
@@ -629,8 +632,7 @@ class ProgramReference(Trajectory):
             starts.append(at)
             at += p.duration
         keys = ("program", "count", "home", "stop_velocity", "acceleration", "force_rate", "force_acceleration")
-        out = ProgramReference(pieces, starts, **{k: getattr(root, k) for k in keys}, counts=root.counts)
-        return out, root
+        return ProgramReference(pieces, starts, **{k: getattr(root, k) for k in keys}), root
 
     def segment_start(self, segment: int) -> float:
         """Program time at which top-level segment ``segment`` (0: the first) begins, as compiled."""
