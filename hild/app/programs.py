@@ -22,6 +22,7 @@ failure in the checking process, expected or not (a ``_csv.Error``, a scipy erro
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import os
@@ -47,7 +48,8 @@ from hild.errors import ConfigError, ExcitationError, ProgramError, ProgramLimit
 from hild.model.envelope import Limits
 from hild.model.params import PlantParams
 from hild.model.program import MAX_PROGRAM_BYTES, load_program
-from hild.model.program_check import check_program, program_limits
+from hild.model.program_check import ForceLimits, check_program, program_limits
+from hild.model.reference import ProgramReference
 
 #: The checking process's address space [bytes]: "no process past 1 GB". The worker's imports (numpy,
 #: scipy, pydantic) take some 300 MB of it; the check samples in blocks and the drive tables are bounded, so a
@@ -98,6 +100,12 @@ class _Job:
     memory_bytes: int
     cpu_s: int
     loop_cpus: tuple[int, ...] = ()
+    #: what force segments are checked against (the rig's force law and [safety] force_max)
+    force: ForceLimits = ForceLimits()
+    #: on the virtual bus, the emulated plant's scenario (``[sim] scenario``, its key named in ``sim_key``): a
+    #: force segment needs its ``[specimen]``, the only thing a load cell there reads ("": a rig's own cell)
+    sim_scenario: str = ""
+    sim_key: str = ""
 
 
 def checked_program(
@@ -128,8 +136,47 @@ def checked_program(
         int(memory_bytes),
         max(1, math.ceil(deadline_s) + 1),
         tuple(cfg.realtime.cpus),
+        force_limits(cfg),
+        *_emulated(cfg),
     )
     return _run_job(job, deadline_s)
+
+
+def _emulated(cfg: DaemonConfig) -> tuple[str, str]:
+    """``(scenario, its key)`` of the plant a config on the virtual bus runs against, else ``("", "")``."""
+    if cfg.can.interface != "virtual":
+        return "", ""
+    where = f" of {cfg.source}" if cfg.source else ""
+    return str(cfg.sim.scenario), f"sim.scenario{where}"
+
+
+def force_limits(cfg: DaemonConfig) -> ForceLimits:
+    """What ``cfg``'s rig checks a program's force segments against: its ``[safety] force_max``, and a refusal
+    when it has no force law (``[control] force_controller``) to play them with."""
+    where = f" of {cfg.source}" if cfg.source else ""
+    refused = "" if cfg.control.force_controller else (
+        f"this rig has no force law to play it (control.force_controller{where} is not set)")
+    return ForceLimits(float(cfg.safety.force_max), f"safety.force_max{where}", refused)
+
+
+def _with_load_cell(job: _Job, ref: ProgramReference) -> ForceLimits:
+    """``job.force`` for ``ref``, refusing its force segments when the emulated plant has no specimen (no load
+    cell reads a force there)."""
+    force = job.force
+    if job.sim_scenario and not force.refused and any(p.mode == "force" for p in ref.pieces):
+        from hild.model.scenario import load_scenario  # the checking process's: a scenario file, parsed here
+
+        try:
+            scenario = load_scenario(job.sim_scenario)
+        except ConfigError as err:
+            raise ProgramError(f"{job.sim_key} = {job.sim_scenario!r}: {err}") from err
+        if scenario.specimen is None:
+            return dataclasses.replace(
+                force,
+                refused=f"the emulated plant ({job.sim_key} = {job.sim_scenario!r}) has no [specimen]: no load cell "
+                "reads a force there",
+            )
+    return force
 
 
 class RigPrograms:
@@ -350,7 +397,7 @@ def answer(job: _Job) -> bytes:
 def _check(job: _Job) -> ProgramRun:
     program = load_program(job.name, job.programs_dir, job.drive_dir)
     ref = program.compile(start=job.start if math.isfinite(job.start) else None, rate=job.rate)
-    check_program(ref, job.limits, job.nominal, job.rate)
+    check_program(ref, job.limits, job.nominal, job.rate, _with_load_cell(job, ref))
     text = b""
     if not program.source.startswith("<"):  # what the run record keeps; the digest is of these bytes
         try:

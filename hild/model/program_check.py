@@ -138,14 +138,37 @@ def _worse(a: Prediction, b: Prediction) -> Prediction:
     )
 
 
-def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, rate: float) -> list[SegmentCheck]:
+#: The share of ``[safety] force_max`` a force segment's reference keeps clear of it on each side: the measured
+#: force follows the reference within the law's error and the cell's noise, and the cell's reading beyond
+#: force_max latches FORCE_LIMIT (the force's counterpart of the position allowance).
+FORCE_ALLOWANCE = 0.02
+
+
+@dataclass(frozen=True)
+class ForceLimits:
+    """What a program's force segments are checked against: ``[safety] force_max`` [N] (its label names the
+    key), and why the rig cannot play them at all (``""``: it can; else the reason, e.g. no force law)."""
+
+    force_max: float = math.inf
+    label: str = "safety.force_max"
+    refused: str = "this rig has no force law ([control] force_controller is not set)"
+
+
+def check_program(
+    ref: ProgramReference, limits: Limits, nominal: PlantParams, rate: float, force: ForceLimits | None = None
+) -> list[SegmentCheck]:
     """Refuse a program that leaves ``limits`` or the plant's capability on the nominal model.
 
     Each distinct segment is sampled at ``rate`` and checked like an ``hild excite`` profile (exact tracking:
     position with allowance, velocity, load pressure, command and slew, with the margin), and against what the
     plant can do at all (velocity from the flow at supply pressure, acceleration from the force); so are the
-    program's stop (``stop_velocity``, ``acceleration``) and its home. Raises :class:`ProgramLimitError` listing
-    every problem with the segment named; returns the per-segment peaks when it fits."""
+    program's stop (``stop_velocity``, ``acceleration``) and its home. A force segment (``mode = "force"``) is
+    refused on a rig whose ``force`` says it cannot play one (default: none can), and its reference must stay
+    within ``force_max`` less :data:`FORCE_ALLOWANCE` of it; the way into each run of segments after a change
+    of mode (its level, and for a position run its ramp's velocity and acceleration) is checked as a stop is.
+    Raises :class:`ProgramLimitError` listing every problem with the segment named; returns the per-segment
+    peaks when it fits."""
+    force = force if force is not None else ForceLimits()
     m = limits.margin
     v_cap = velocity_capability(nominal, limits)
     a_cap = acceleration_capability(nominal, limits)
@@ -165,8 +188,34 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
             f"({MAX_CHECK_SAMPLES / rate:.0f} s at this rate; a repeat block that ends where it starts counts once)"
         )
     repeats: dict[tuple[str, str], int] = {}
+    f_lim = force.force_max * (1.0 - FORCE_ALLOWANCE)
+    said_refused: set[str] = set()
     for piece, t0 in zip(ref.pieces, ref.starts, strict=True):
         found = seen.get(id(piece))
+        if found is None and piece.mode == "force":  # in newtons: the force envelope, not the position model's
+            lines = []
+            head = piece.label.split(" (entry")[0]
+            if force.refused:
+                if head not in said_refused:
+                    said_refused.add(head)
+                    problems.append(f"{head}: mode = 'force': {force.refused}")
+            else:
+                low = min([piece.low] + [q.low for q in piece.checked])
+                high = max([piece.high] + [q.high for q in piece.checked])
+                if high > f_lim or low < -f_lim:
+                    lines.append(
+                        f"force {low:+.1f} .. {high:+.1f} N leaves {force.label} = {force.force_max:g} N less "
+                        f"{FORCE_ALLOWANCE * 100:g} %: {-f_lim:+.1f} .. {f_lim:+.1f} N"
+                    )
+            found = (piece.velocity_bound, 0.0, 0.0, 0.0, lines)
+            seen[id(piece)] = found
+            for line in lines:
+                key = (piece.label, _NUMBER.sub("#", line))
+                if key in repeats:
+                    repeats[key] += 1
+                    continue
+                repeats[key] = 1
+                problems.append(f"{piece.label} (starts at t = {t0:.3f} s; times are from its start): {line}")
         if found is None:
             # a compensated sine: its worst case (the compensator's bounds) in its stead
             pred, acc = _predict_blocks(piece.checked[0] if piece.checked else piece, nominal, rate)
@@ -194,6 +243,26 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
                 repeats[key] = 1
                 problems.append(f"{piece.label} (starts at t = {t0:.3f} s; times are from its start): {line}")
         out.append(SegmentCheck(piece.label, t0, t0 + piece.duration, *found[:4]))
+    lo, hi = limits.position_min + limits.position_allowance, limits.position_max - limits.position_allowance
+    for k, entry in sorted(ref.entries.items()):
+        label = ref.pieces[k].label if k < len(ref.pieces) else "the end"
+        where = f"{label}: the way in after the change to {entry.mode} control"
+        if entry.mode == "force":
+            if not force.refused and math.isfinite(entry.level) and abs(entry.level) > f_lim:
+                problems.append(f"{where} goes to {entry.level:+.1f} N, beyond {force.label} = "
+                                f"{force.force_max:g} N less {FORCE_ALLOWANCE * 100:g} %")  # fmt: skip
+            continue
+        if math.isfinite(entry.level) and not lo <= entry.level <= hi:
+            problems.append(
+                f"{where} goes to {entry.level * 1e3:+.2f} mm, outside {limits.label('position_min')} .. "
+                f"{limits.label('position_max')} less the allowance: {lo * 1e3:+.2f} .. {hi * 1e3:+.2f} mm"
+            )
+        if entry.velocity * m > min(v_cap, limits.velocity_max):
+            problems.append(f"{where}: velocity {entry.velocity:g} m/s x margin {m:g} exceeds "
+                            f"{min(v_cap, limits.velocity_max):.4g} m/s")  # fmt: skip
+        if entry.acceleration * m > a_cap:
+            problems.append(f"{where}: acceleration {entry.acceleration:g} m/s^2 x margin {m:g} exceeds "
+                            f"{a_cap:.4g} m/s^2 ({a_why})")  # fmt: skip
     h_v, h_a = ref.stop_velocity, ref.acceleration
     if h_v * m > min(v_cap, limits.velocity_max):
         why = v_why if v_cap <= limits.velocity_max else limits.label("velocity_max")
@@ -203,7 +272,6 @@ def check_program(ref: ProgramReference, limits: Limits, nominal: PlantParams, r
         )
     if h_a * m > a_cap:
         problems.append(f"program.acceleration = {h_a:g} m/s^2 x margin {m:g} exceeds {a_cap:.4g} m/s^2 ({a_why})")
-    lo, hi = limits.position_min + limits.position_allowance, limits.position_max - limits.position_allowance
     if not lo <= ref.home <= hi:
         problems.append(
             f"program.home = {ref.home * 1e3:+.2f} mm is outside {limits.label('position_min')} .. "
