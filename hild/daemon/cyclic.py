@@ -14,6 +14,9 @@ command is on the bus, :meth:`CyclicWatch.service`:
 * takes the load cell's extremes over the cycle when a ``stiffness_drop`` event watches it (kept on the hot path
   by two float compares a sample, :attr:`Motion.f_hi` and :attr:`Motion.f_lo`, from one completed cycle to the
   next) and makes the cycle's stiffness of them: (force max - force min) / (peak - valley), N/m;
+* a force sine (``mode = "force"``) is watched the same way on the measured force: its peaks, valleys,
+  compensation and drifts are in newtons, and a stiffness event's extremes are the position's (the stiffness
+  is then (peak - valley) / (position max - position min));
 * checks the segment's events in order, each at most once per play of the segment, and takes the first action
   that holds (``hold``, ``stop``, ``end``, ``jump``; ``mark`` only tells, and the next event is checked too).
 
@@ -61,6 +64,7 @@ class CyclicWatch:
         self.stiffness = math.nan  # the last completed cycle's force range over position range [N/m]
         self.ref_sum: list[float] = []  # per event: the sum of the stiffness over its reference cycles
         self.ref_n: list[int] = []  # ... and how many of them were finite
+        self.unit, self.scale = "mm", 1e3  # the watched sine's quantity, as its messages give it
 
     def begin(self) -> None:
         """A program starts: nothing learnt, nothing watched."""
@@ -70,6 +74,7 @@ class CyclicWatch:
     def leave(self) -> None:
         self.motion.watch = None
         self.motion.track_force = False
+        self.motion.watch_force = False
         self.index = -1
         self.piece = self.spec = self.det = self.comp = None
 
@@ -122,6 +127,8 @@ class CyclicWatch:
         m = self.motion
         m.f_hi, m.f_lo = -math.inf, math.inf
         m.track_force = m.load_cell is not None and any(ev.condition == "stiffness_drop" for ev in spec.events)
+        m.watch_force = piece.mode == "force"
+        self.unit, self.scale = ("N", 1.0) if m.watch_force else ("mm", 1e3)
         m.watch = self.det  # the hot path feeds it from the next cycle
 
     def _cycle(self, t: float, piece: _Piece, spec: CyclicSpec, tau: float) -> None:
@@ -130,7 +137,11 @@ class CyclicWatch:
         m = self.motion
         if m.track_force:  # this cycle's stiffness, and the force's extremes start again for the next
             span = det.peak - det.valley
-            k = (m.f_hi - m.f_lo) / span if span > 0.0 else math.nan
+            if m.watch_force:  # a force sine: the force's range over the position's
+                span, other = m.f_hi - m.f_lo, span
+            else:
+                other = m.f_hi - m.f_lo
+            k = other / span if span > 0.0 else math.nan
             self.stiffness = k if math.isfinite(k) else math.nan
             m.f_hi, m.f_lo = -math.inf, math.inf
         tau_peak = tau - (t - det.t_peak)  # in the piece's time (exact while no hold warps it)
@@ -173,9 +184,10 @@ class CyclicWatch:
             if not abs(drift) > limit:
                 return None
             which = c.split("_")[0]
+            u, k = self.unit, self.scale
             return (
-                f"{which} {now * 1e3:+.4f} mm drifted {drift:+.2f} % of the amplitude from cycle {ev.after}'s "
-                f"{base * 1e3:+.4f} mm (limit {limit:g} %) at cycle {self.counted}"
+                f"{which} {now * k:+.4f} {u} drifted {drift:+.2f} % of the amplitude from cycle {ev.after}'s "
+                f"{base * k:+.4f} {u} (limit {limit:g} %) at cycle {self.counted}"
             )
         if c == "stiffness_drop":
             n = self.ref_n[k]
@@ -232,18 +244,19 @@ class CyclicWatch:
         if det is None or spec is None:
             return None
         a, off = spec.amplitude, spec.offset
-        out: dict[str, Any] = {"cycles": self.counted}
+        u, k = ("N", 1.0) if self.motion.watch_force else ("mm", 1e3)
+        out: dict[str, Any] = {"cycles": self.counted, "mode": "force" if u == "N" else "position"}
         if det.cycles:
-            out.update(
-                peak_mm=round(det.peak * 1e3, 5), valley_mm=round(det.valley * 1e3, 5),
-                peak_error_pct=round((det.peak - off - a) / a * 100.0, 3),
-                valley_error_pct=round((det.valley - off + a) / a * 100.0, 3),
-            )
+            out.update({
+                f"peak_{u}": round(det.peak * k, 5), f"valley_{u}": round(det.valley * k, 5),
+                "peak_error_pct": round((det.peak - off - a) / a * 100.0, 3),
+                "valley_error_pct": round((det.valley - off + a) / a * 100.0, 3),
+            })  # fmt: skip
         if not math.isnan(self.stiffness):
             out["stiffness_n_per_mm"] = round(self.stiffness * 1e-3, 3)
         if self.comp is not None:
-            out.update(
-                amplitude_mm=round(self.comp.amplitude * 1e3, 5), mean_mm=round(self.comp.mean * 1e3, 5),
-                limited=self.comp.limited,
-            )
+            out.update({
+                f"amplitude_{u}": round(self.comp.amplitude * k, 5), f"mean_{u}": round(self.comp.mean * k, 5),
+                "limited": self.comp.limited,
+            })  # fmt: skip
         return out

@@ -183,6 +183,8 @@ class Daemon:
             controller, self.supervisor, self.config_reference, period_ns=self.period_ns, soft=soft, force_law=force_law
         )
         self.motion.load_cell = driver.measurement.force
+        self.motion.position = driver.measurement.position
+        self.motion.pressure = driver.measurement.pressure
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         self.motion.armed = armed

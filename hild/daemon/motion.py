@@ -23,6 +23,11 @@ each command is bumpless and keeps the reference on its checked path:
   force, or ramps to a given one at :data:`FORCE_RATE`; ``mode position`` hands back the same way to the
   position law (:meth:`~hild.model.controllers.base.Controller.take_over`), holding the measured position. In
   force control the reference is in newtons, programs and jogs are refused, and leaving ACTIVE ends it.
+* a program's segments of ``mode = "force"``: at each change of mode the rare path hands the loop to the other
+  law before the cycle that plays the new mode's first sample, the same way (:meth:`Motion.change_mode`), and
+  the new mode's reference begins at the measured value (:meth:`ProgramReference.enter_mode`); a stop, or the
+  program's end, in a force segment hands back to the position law holding the measured position, then goes
+  home. A watched force sine's detector is fed the measured force.
 
 A command that moves the actuator is a method of :class:`Motion` named as the command (``hold``, ``resume``,
 ``stop``), called on the rare path with the command's argument and the reference time of the next cycle; it
@@ -43,7 +48,7 @@ from hild.daemon.operation import ACCELERATION, FORCE_ACCELERATION, FORCE_RATE, 
 from hild.daemon.supervisor import State, Supervisor
 from hild.model import controllers
 from hild.model.peakvalley import PeakValleyDetector
-from hild.model.reference import ProgramReference, stop_reference
+from hild.model.reference import ProgramReference, _Tail, stop_reference
 from hild.model.trajectories import SoftStart, Trajectory
 
 #: Cycles that send the re-arm request (enable off) when control starts, before the valve is enabled.
@@ -83,6 +88,16 @@ class Motion:
         self.force_law = force_law  # the law ``mode force`` switches to (None: no force control)
         self.force = False  # the loop controls the force: the reference is in N (:meth:`switch`)
         self.load_cell: Any = None  # the driver's force sample (``.f``), read when a force reference is entered
+        #: the driver's position and pressure samples (``.y``; ``.p1``, ``.p2``), read at a program's change of mode
+        self.position: Any = None
+        self.pressure: Any = None
+        #: the program has segments of both modes: the rare path looks for a change of mode at each look
+        self.modal = False
+        #: the watched sine is a force sine: its detector is fed the measured force, and a stiffness event's
+        #: extremes (f_hi, f_lo) are the position's
+        self.watch_force = False
+        #: what a change of mode on the entry cycle (the hot path) has to say: told on the rare path after it
+        self._deferred: list[tuple[str, str, dict[str, Any]]] = []
         self.sup = supervisor
         self.period_ns = period_ns
         self.soft_start = soft
@@ -148,14 +163,24 @@ class Motion:
             self.due = True
         w = self.watch
         if w is not None:
-            if w.feed(t, y):  # a turning point of a watched sine: the rare path takes it
-                self.due = True
-            if self.track_force:  # a stiffness event: the load cell's extremes this cycle (two float compares)
+            if self.watch_force:  # a force sine: the detector on the force, a stiffness event's extremes on y
                 f = self.load_cell.f
-                if f > self.f_hi:
-                    self.f_hi = f
-                if f < self.f_lo:
-                    self.f_lo = f
+                if w.feed(t, f):
+                    self.due = True
+                if self.track_force:
+                    if y > self.f_hi:
+                        self.f_hi = y
+                    if y < self.f_lo:
+                        self.f_lo = y
+            else:
+                if w.feed(t, y):  # a turning point of a watched sine: the rare path takes it
+                    self.due = True
+                if self.track_force:  # a stiffness event: the load cell's extremes this cycle (two float compares)
+                    f = self.load_cell.f
+                    if f > self.f_hi:
+                        self.f_hi = f
+                    if f < self.f_lo:
+                        self.f_lo = f
         r = self._eval(t)
         c = self.counted
         if c is not None:  # the test's count: the cursor and program time eval left, a few lookups, one int()
@@ -199,6 +224,8 @@ class Motion:
         self.t0_ns = now_ns
         if self.active_from < 0:
             self.active_from = cycle
+        if self.modal and self.phase is Phase.RUN:  # a program that begins with a force segment: from this cycle
+            self.change_mode(0.0, u0=0.0, defer=True)
 
     # -- rare path ------------------------------------------------------------------------------------------
     def t_next(self, now_ns: int) -> float:
@@ -223,9 +250,14 @@ class Motion:
         """The reference reached the time :meth:`follow` was told to look at (``due``): a segment began, or the
         program ended (then home), or the move home ended (then READY)."""
         self.due = False
+        while self._deferred:  # what the entry cycle's change of mode said
+            kind, reason, fields = self._deferred.pop(0)
+            self.event(kind, reason, **fields)
         if self.sup.state is not State.ACTIVE or not self.controlling:
             return
         t = self.t_next(now_ns)
+        if self.modal:
+            self.change_mode(t)
         self.cyclic.service(t)  # a watched sine's turning point: compensation, events (which may move the program)
         seg = self.new_segment(t)
         if seg is not None and self.ref is not None:
@@ -261,6 +293,7 @@ class Motion:
         """The program the next entry follows (its soft start from the measured position is :meth:`follow`'s)."""
         self.program = program
         self.ref = self.base = program.reference
+        self.modal = program.mode == "position" and bool(program.reference.mode_marks())
         self.phase = Phase.RUN
         self._segment = -1
         self.cyclic.begin()
@@ -275,10 +308,13 @@ class Motion:
         self.entry_y = self.setpoint
         self._swap(self._entered(program.reference), self.entered())
         self.due = False
+        if self.modal:  # one that begins with a force segment: from the next cycle
+            self.change_mode(0.0)
 
     def holding(self) -> None:
         """The next ACTIVE holds where the actuator is (the hydraulics came on, or a reset with them on)."""
         self._count(None)
+        self.modal = False
         self.phase = Phase.HOLDING
         self.program = self.ref = None
         self.done = self.stopped = False
@@ -286,6 +322,7 @@ class Motion:
     def _hold_at(self, t: float, y: float) -> None:
         """Hold at ``y`` from reference time ``t`` on (rest there: the state a program's home ends in)."""
         self._count(None)
+        self.modal = False  # no program: no change of mode
         self.phase = Phase.HOLDING
         self.program = None
         self.setpoint = y
@@ -301,8 +338,9 @@ class Motion:
         assert self.ref is not None
         self.ref = self.ref.hold_at(t)
         self.phase = Phase.HOLD
-        self._swap(self._entered(self.ref), math.inf)
-        self._count(self.ref)
+        # a brake that runs into a change of mode: the rare path looks before the cycle that crosses it
+        self._swap(self._entered(self.ref), self._mode_deadline(t) if self.modal else math.inf)
+        self._count(_counted(self.ref))
         return "held"
 
     def resume(self, _argument: Any, t: float) -> str:
@@ -310,7 +348,7 @@ class Motion:
         self.ref = self.ref.resume(t)
         self.phase = Phase.RUN
         self._swap(self._entered(self.ref), self._next_check(t))
-        self._count(self.ref)
+        self._count(_counted(self.ref))
         return "resumed"
 
     def jump(self, to: int, t: float) -> str:
@@ -397,12 +435,107 @@ class Motion:
         return f"jogging to {target * 1e3:+.3f} mm at {STOP_VELOCITY * 1e3:g} mm/s"
 
     def _home(self, t: float) -> None:
-        """Brake along the path, then ramp home at the program's stop velocity."""
+        """Brake along the path, then ramp home at the program's stop velocity. In a program's force segment the
+        position law takes over first (bumpless, holding the measured position) and goes home from there."""
         assert self.ref is not None
         self.counted = None  # the count stops where the program does: a cycle the brake cuts short is not done
-        self.ref = self.ref.stop_to_home(t)
+        if self.force and self.modal:
+            y = self._to_position()
+            self.ref = self.ref.stop_to_home(t, (y, 0.0, 0.0, 0.0))
+            self.entry_y = math.nan
+            self.event("mode", f"position control: holding {y * 1e3:+.3f} mm, then home", mode="position")
+        else:
+            self.ref = self.ref.stop_to_home(t)
         self.phase = Phase.HOME
         self._swap(self._entered(self.ref), self.ref.duration)
+
+    # -- a program's changes of mode (rare path) ----------------------------------------------------------------
+    def change_mode(self, t: float, u0: float | None = None, defer: bool = False) -> None:
+        """If the piece the program plays at ``t`` (the next cycle's reference time) controls the other quantity
+        than the loop does: the other law takes over from that cycle, bumpless (reset at the measured position,
+        pressure and force and the last command ``u0``, default the supervisor's last), and the reference is
+        the new mode's from the measured value (:meth:`ProgramReference.enter_mode`). A force segment without a
+        force law or a valid load-cell sample stops the program instead (home, in position control). ``defer``:
+        called on the hot path (the entry cycle), its events are told on the next rare path."""
+        tell = self._defer if defer else self.event
+        ref = self.ref
+        if ref is None or self.phase not in (Phase.RUN, Phase.HOLD):
+            return
+        s = ref.program_time(t)
+        to_force = ref.mode_at(s + 1e-9) == "force"  # at the change (a rounding before it counts as at it)
+        if to_force == self.force:
+            return
+        p = ref.progress(t)
+        where = f"segment {p.index + 1} of {p.count} ({p.name})"
+        if to_force:
+            cell = self.load_cell
+            if self.force_law is None or cell is None or not (cell.has_sample and cell.age_ns <= self.sup.stale_ns
+                                                               and cell.sensor == 0):  # fmt: skip
+                why = "no force law" if self.force_law is None else "no valid load-cell sample (SENSOR_FORCE)"
+                tell("program", f"{where} is a force segment and there is {why}: stopping, going home",
+                     state="STOPPING")  # fmt: skip
+                self._home(t)
+                self.stopped = True
+                return
+            y, p_l, f = self.position.y, self.pressure.p1 - self.pressure.p2, cell.f
+            self.force_law.reset(y, p_l, f, self.sup.last_u if u0 is None else u0)
+            self.force = True
+            self.sup.force_control(True)
+            value = f
+            said = f"force control from the measured {f:+.1f} N"
+        else:
+            value = self._to_position(u0)
+            said = f"position control from the measured {value * 1e3:+.3f} mm"
+        new, root = ref.enter_mode(t, value)
+        if self.phase is Phase.HOLD:
+            new = new.hold_at(t)
+        self.entry_y = math.nan  # the change is bumpless by itself: no soft start from here on
+        self.ref = new
+        self._count(root)  # the compiled program counts on: the new reference's tail plays it
+        self._swap(new, self._next_check(t) if self.phase is Phase.RUN else self._mode_deadline(t))
+        tell("mode", f"{where}: {said}", mode="force" if to_force else "position", segment=p.index + 1,
+             measured=value)  # fmt: skip
+
+    def _defer(self, kind: str, reason: str, **fields: Any) -> None:
+        """An event said on the hot path: kept, and the rare path asked for at once to tell it."""
+        self._deferred.append((kind, reason, fields))
+        self.due = True
+
+    def _to_position(self, u0: float | None = None) -> float:
+        """The position law takes over from the force law at the measured position (bumpless); that position."""
+        y, p_l = self.position.y, self.pressure.p1 - self.pressure.p2
+        self.ctrl.take_over(y, p_l, self.sup.last_u if u0 is None else u0)
+        self.force = False
+        self.sup.force_control(False)
+        return float(y)
+
+    def _mode_deadline(self, t: float) -> float:
+        """The reference time of the cycle before the one whose reference is past the next change of mode after
+        ``t`` (program time runs at most at full speed: it reaches the change no sooner than that), or inf."""
+        ref = self.ref
+        if ref is None:
+            return math.inf
+        s = ref.program_time(t)
+        mark = ref.next_mode_mark(s + 1e-9)
+        if not math.isfinite(mark):
+            return math.inf
+        lo = t + (mark - s)
+        if ref.program_time(lo) < mark - 1e-12:  # held, or braking or resuming: find when it gets there
+            hi = lo
+            for _ in range(64):
+                hi = t + 2.0 * (hi - t) + 1.0
+                if ref.program_time(hi) >= mark - 1e-12:
+                    break
+            else:
+                return math.inf  # frozen: it never gets there (a resume looks again)
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                if ref.program_time(mid) >= mark - 1e-12:
+                    hi = mid
+                else:
+                    lo = mid
+            lo = hi
+        return lo - self.period_ns * 1e-9
 
     # -- the program's progress ---------------------------------------------------------------------------------
     def finished(self, t: float) -> float | None:
@@ -416,7 +549,8 @@ class Motion:
         assert self.ref is not None
         s = self.ref.program_time(t)
         nxt = self.ref.next_mark(s) if self.phase is Phase.RUN else self.ref.duration
-        return t + max(RECHECK_S, nxt - s)
+        later = t + max(RECHECK_S, nxt - s)
+        return min(later, self._mode_deadline(t)) if self.modal else later
 
     def new_segment(self, t: float) -> dict[str, Any] | None:
         """The program's progress if a top-level segment began since the last call (for an event), else None."""
@@ -430,6 +564,7 @@ class Motion:
         return p
 
     def _idle(self) -> None:
+        self.modal = False
         self._count(None)
         self.phase = Phase.IDLE
         self.program = self.ref = None
@@ -481,6 +616,13 @@ class Motion:
         if test is not None:
             out.update(test_id=test.test_id, run=test.run)
         return out
+
+
+def _counted(ref: ProgramReference) -> ProgramReference:
+    """What counts the test's cycles while ``ref`` plays: the program it plays on from, after a change of mode
+    (its tail evaluates that program, whose cursor the loop reads), else ``ref`` itself."""
+    last = ref.pieces[-1]
+    return last.ref if isinstance(last, _Tail) else ref  # type: ignore[attr-defined]
 
 
 def _outside(lo: float, hi: float, y: float) -> float:
