@@ -444,6 +444,9 @@ class Motion:
             self.ref = self.ref.stop_to_home(t, (y, 0.0, 0.0, 0.0))
             self.entry_y = math.nan
             self.event("mode", f"position control: holding {y * 1e3:+.3f} mm, then home", mode="position")
+        elif self.modal:  # braking along the path could run on into a force segment: brake from the state instead
+            self.ref = self.ref.stop_to_home(t, self._position_state(t))
+            self.entry_y = math.nan  # the state is the one followed (inside its soft start, if any)
         else:
             self.ref = self.ref.stop_to_home(t)
         self.phase = Phase.HOME
@@ -500,6 +503,14 @@ class Motion:
         """An event said on the hot path: kept, and the rare path asked for at once to tell it."""
         self._deferred.append((kind, reason, fields))
         self.due = True
+
+    def _position_state(self, t: float) -> tuple[float, ...]:
+        """The position reference's state the loop follows at ``t`` (the next cycle's time), or at the cycle before
+        when ``t`` is already in a force segment (a change to it refused: the position run ended there at rest)."""
+        assert self.ref is not None
+        if self.ref.mode_at(self.ref.program_time(t) + 1e-9) == "force":
+            t -= self.period_ns * 1e-9
+        return tuple(self.reference.eval(t))
 
     def _to_position(self, u0: float | None = None) -> float:
         """The position law takes over from the force law at the measured position (bumpless); that position."""
