@@ -44,7 +44,17 @@ _BASE: dict[str, Any] = {"program": {"name": "x"}, "segments": [{"type": "hold",
         ({"captures": {"on": "fault", "post": 1e9}}, "post = 1000000000.0: must be less than or equal to 60 [s]"),
         ({"captures": {"on": "fault", "pre": -1}}, "acquisition.captures: pre = -1: must be greater than or equal"),
         ({"captures": {"on": "fault", "pre": {"a": {"b": [1]}}}}, "pre = {'a': {'b': [1]}}: must be a valid number"),
-        ({"captures": {"on": "fault", "bogus": 1}}, "acquisition.captures: unknown key 'bogus' (known keys here: on"),
+        ({"captures": {"on": "fault", "bogus": 1}},
+         "acquisition.captures: unknown key 'bogus' (known keys here: event, on"),
+        ({"captures": {"on": "event", "event": ""}}, "acquisition.captures: event = '': String should have at least 1"),
+        ({"captures": {"on": "event", "event": "x" * 10_000}}, "captures: event = 'xxxxxxxx"),
+        ({"captures": {"on": "event", "event": 5}}, "acquisition.captures: event = 5: must be a valid string"),
+        ({"captures": {"on": "event", "event": ["a"]}}, "acquisition.captures: event = ['a']: must be a valid string"),
+        ({"captures": {"on": "event", "event": {"a": {"b": [1]}}}}, "captures: event = {'a': {'b': [1]}}: must be a"),
+        ({"captures": {"on": "event", "event": math.nan}}, "acquisition.captures: event = nan: must be a valid string"),
+        ({"captures": {"on": "fault", "event": "ten"}}, "acquisition: captures: event = 'ten' takes on = 'event'"),
+        ({"captures": {"on": "event", "event": "nine"}},
+         "acquisition.captures: event = 'nine': no event of the program has this name or condition (its events: none)"),
         ({"captures": [1]}, "acquisition: captures = [1]: must be a valid dictionary"),
         ({"bogus": 1}, "acquisition: unknown key 'bogus' (known keys here: captures, crossing_hysteresis, decimate"),
         (5, "acquisition = 5: must be a valid dictionary"),
@@ -126,7 +136,9 @@ def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_besi
     assert doc["acquisition"]["settings"]["decimate"] == 10
 
     peaks = _read_both(runs / f"{stem}.peaks.parquet")
-    assert set(peaks) == {"cycle", "segment", "peak", "t_peak", "valley", "t_valley"}
+    assert set(peaks) == {"cycle", "segment", "peak", "t_peak", "valley", "t_valley", "target_peak", "target_valley"}
+    assert peaks["target_peak"] == pytest.approx([0.004] * len(peaks["peak"]), abs=1e-12)  # the sine's, as programmed
+    assert peaks["target_valley"] == pytest.approx([0.0] * len(peaks["peak"]), abs=1e-12)
     assert set(peaks["segment"]) == {2} and 4 <= len(peaks["peak"]) <= 6  # 6 cycles, faded in and out
     for k in range(len(peaks["peak"])):  # the sine about 2 mm, 2 mm amplitude: peaks at 4 mm, valleys at 0, within 0.1 mm
         assert peaks["peak"][k] == pytest.approx(0.004, abs=1e-4)

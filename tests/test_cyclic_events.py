@@ -542,7 +542,7 @@ _JSON = st.recursive(
 )
 _KEYS = st.sampled_from(
     ["compensate", "events", "gain", "to", "action", "cycles", "peak_drift", "stiffness_drop", "after", "detector",
-     "max_factor"]
+     "max_factor", "input", "state", "edge"]
 )
 
 

@@ -21,6 +21,9 @@ class Sink:
     def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, Any] | None = None) -> None:
         self.closed_runs.append((outcome, reason))
 
+    def event(self, record: tuple[Any, ...]) -> None:
+        pass
+
 
 def test_stop_abort_end_and_daemon_stop_are_recorded_as_what_they_were() -> None:
     cfg = sim_config(loop={"duration": 0.0}, reference={"autostart": False, "soft_start": 0.3})

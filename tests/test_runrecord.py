@@ -66,8 +66,9 @@ def test_a_program_run_leaves_parquet_identify_reads_the_program_and_its_digests
     stem = meta_file.stem
     assert stem.startswith("sim-short_step-") and stem.endswith("Z")
     assert sorted(p.name for p in runs.iterdir()) == sorted(
-        [f"{stem}.json", f"{stem}.parquet", f"{stem}.rows.parquet", f"{stem}.toml"]
+        [f"{stem}.json", f"{stem}.parquet", f"{stem}.rows.parquet", f"{stem}.toml", f"{stem}.events.parquet"]
     )
+    assert doc["events"] == {"rows": 0, "dropped": 0}  # a program without events: its table is there, empty
     assert doc["outcome"] == "done" and doc["rows_lost"] == 0 and doc["program"] == "short step"
     assert doc["calibrations"] == [
         {"channel": "position", "serial": "LVDT 7", "calibrated": "2026-06-01", "due": "9999-01-01", "full_scale": 0.1,

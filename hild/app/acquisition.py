@@ -1,5 +1,6 @@
 """A run's acquisition: the tables a program's ``[acquisition]`` asks for, computed from the run's rows after
-the run ended, in a process of its own (``python -m hild.app.acquisition ROWS SETTINGS MODE BASE``, which the run
+the run ended, in a process of its own (``python -m hild.app.acquisition ROWS SETTINGS MODE BASE [EXTRA]``, EXTRA a
+JSON object of the run's events table's path and each segment's targets, which the run
 recorder's thread starts and waits for): never on the loop's thread, and never holding the daemon's GIL (a pass of
 Python per sample beside the loop would keep it from the loop for milliseconds at a time).
 
@@ -10,16 +11,19 @@ run as ``<stem>.<name>.parquet``:
                 [N] in force control), by :class:`hild.model.peakvalley.PeakValleyDetector` per segment, its band
                 ``hysteresis`` times the half-range of the segment's reference (a segment whose reference does not
                 move has no cycles): ``cycle`` (the test's ``cycle_count`` at the valley), ``segment``, ``peak``,
-                ``t_peak``, ``valley``, ``t_valley``
+                ``t_peak``, ``valley``, ``t_valley``, and the segment's ``target_peak`` and ``target_valley``
+                (the program's: a sine's offset plus and minus its amplitude; NaN where the segment has none)
 ``crossings``   each crossing of each level by the measured position, counted once the position went
                 ``crossing_hysteresis`` past the level (noise around it is one crossing): ``t`` (interpolated),
                 ``cycle``, ``segment``, ``level``, ``direction`` (``up`` | ``down``)
 ``decimated``   every ``decimate``-th row, every column
 ``captures``    the rows within ``[-pre, +post]`` s of each trigger, every column, with ``capture`` (its number),
-                ``trigger_cycle`` (the loop cycle of the trigger) and ``trigger`` (``fault``, ``segment N`` or ``end``). The
-                trigger ``fault`` is the first row whose ``fault`` is set; ``event`` is each row where the
-                program's ``segment`` changes: events and marks go to the event stream, not into the run's rows,
-                so a segment's start (a jump, an end, a segment's natural end) is what the record can see.
+                ``trigger_cycle`` (the loop cycle of the trigger) and ``trigger`` (``fault``, ``segment N``, ``end``
+                or ``event NAME``). The trigger ``fault`` is the first row whose ``fault`` is set; ``on = "event"``
+                without ``event`` is each row where the program's ``segment`` changes (a jump, an end, a
+                segment's natural end); with ``event = "NAME"`` it is the row of each of the run's program
+                events (the run's events table, :data:`hild.app.runrecord.EVENT_COLUMNS`) whose name or
+                condition is NAME, at the loop cycle whose rare path took it.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import json
 import math
 import os
 import sys
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -43,19 +48,30 @@ FIT = 10
 CHUNK = 500
 #: A reference that moves less than this in a segment has no cycles there [m, or N in force control].
 MIN_SWING = 1e-9
+#: Segments' targets taken (a program has at most MAX_SEGMENTS top-level segments).
+MAX_TARGETS = 1000
 
 
-def tables(rows: np.ndarray, acq: Acquisition, mode: str = "position") -> dict[str, dict[str, np.ndarray]]:
-    """The tables ``acq`` asks for, by name, from the run's ``rows`` (:data:`hild.telemetry.schema.DTYPE`)."""
+def tables(
+    rows: np.ndarray,
+    acq: Acquisition,
+    mode: str = "position",
+    events: list[tuple[int, str, str]] | None = None,
+    targets: dict[int, tuple[float, float]] | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """The tables ``acq`` asks for, by name, from the run's ``rows`` (:data:`hild.telemetry.schema.DTYPE`);
+    ``events``: the run's program events as (loop cycle, name, condition); ``targets``: each segment's (peak,
+    valley) targets."""
     out: dict[str, dict[str, np.ndarray]] = {}
     if acq.peak_valley:
-        out["peaks"] = peaks(rows, acq.hysteresis, mode)
+        out["peaks"] = peaks(rows, acq.hysteresis, mode, targets)
     if acq.level_crossings:
         out["crossings"] = crossings(rows, acq.level_crossings, acq.crossing_hysteresis)
     if acq.decimate is not None:
         out["decimated"] = _columns(rows[:: acq.decimate])
     if acq.captures is not None:
-        out["captures"] = captures(rows, acq.captures.on, acq.captures.pre, acq.captures.post)
+        c = acq.captures
+        out["captures"] = captures(rows, c.on, c.pre, c.post, c.event, events or [])
     return out
 
 
@@ -72,8 +88,10 @@ def _blocks(segment: np.ndarray) -> list[tuple[int, int]]:
     return [(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True) if segment[a] != 0]
 
 
-def peaks(rows: np.ndarray, hysteresis: float, mode: str = "position") -> dict[str, np.ndarray]:
-    """Each cycle's peak and valley of the controlled quantity, segment by segment."""
+def peaks(
+    rows: np.ndarray, hysteresis: float, mode: str = "position", targets: dict[int, tuple[float, float]] | None = None
+) -> dict[str, np.ndarray]:
+    """Each cycle's peak and valley of the controlled quantity, segment by segment, with its segment's targets."""
     measured, reference = ("force", "fd") if mode == "force" else ("y", "yd")
     cols: dict[str, list[float]] = {k: [] for k in ("cycle", "segment", "peak", "t_peak", "valley", "t_valley")}
     for a, b in _blocks(rows["segment"]):
@@ -99,10 +117,15 @@ def peaks(rows: np.ndarray, hysteresis: float, mode: str = "position") -> dict[s
                     cols["t_peak"].append(det.t_peak)
                     cols["valley"].append(det.valley)
                     cols["t_valley"].append(det.t_valley)
+    segment = np.asarray(cols["segment"], dtype=np.uint16)
+    aims = targets or {}
+    nan = (math.nan, math.nan)
     return {
         "cycle": np.asarray(cols["cycle"], dtype=np.uint64),
-        "segment": np.asarray(cols["segment"], dtype=np.uint16),
+        "segment": segment,
         **{k: np.asarray(cols[k], dtype=np.float64) for k in ("peak", "t_peak", "valley", "t_valley")},
+        "target_peak": np.asarray([aims.get(int(s), nan)[0] for s in segment.tolist()], dtype=np.float64),
+        "target_valley": np.asarray([aims.get(int(s), nan)[1] for s in segment.tolist()], dtype=np.float64),
     }
 
 
@@ -142,10 +165,23 @@ def crossings(rows: np.ndarray, levels: list[float], band: float) -> dict[str, n
     }
 
 
-def triggers(rows: np.ndarray, on: str) -> list[tuple[int, str]]:
-    """The row index and name of each trigger: the first faulted row, or each change of segment."""
+def triggers(
+    rows: np.ndarray, on: str, event: str | None = None, events: Sequence[tuple[int, str, str]] = ()
+) -> list[tuple[int, str]]:
+    """The row index and name of each trigger: the first faulted row, each change of segment, or the row of each
+    of ``events`` (loop cycle, name, condition) whose name or condition is ``event``."""
     if rows.size == 0:
         return []
+    if on == "event" and event is not None:
+        cycles = np.ascontiguousarray(rows["cycle"]).astype(np.int64)
+        out = []
+        for cycle, name, condition in events:
+            if event not in (name, condition):
+                continue
+            i = int(np.searchsorted(cycles, cycle, side="left"))
+            if i < cycles.size and cycles[i] == cycle:  # a row the run kept (not one lost to the ring)
+                out.append((i, f"event {name or condition}"))
+        return out
     if on == "fault":
         hit = np.flatnonzero(rows["fault"] != 0)
         return [(int(hit[0]), "fault")] if hit.size else []
@@ -155,10 +191,17 @@ def triggers(rows: np.ndarray, on: str) -> list[tuple[int, str]]:
     ]
 
 
-def captures(rows: np.ndarray, on: str, pre: float, post: float) -> dict[str, np.ndarray]:
+def captures(
+    rows: np.ndarray,
+    on: str,
+    pre: float,
+    post: float,
+    event: str | None = None,
+    events: Sequence[tuple[int, str, str]] = (),
+) -> dict[str, np.ndarray]:
     """The rows within ``[-pre, +post]`` s of each trigger (at most :data:`MAX_CAPTURES`), every column."""
     t = np.ascontiguousarray(rows["t"])  # a field's view would be copied by each search
-    found = triggers(rows, on)[:MAX_CAPTURES]
+    found = triggers(rows, on, event, events)[:MAX_CAPTURES]
     at_i = np.asarray([i for i, _ in found], dtype=np.int64)
     lo = np.searchsorted(t, t[at_i] - pre - 1e-9, side="left")
     hi = np.searchsorted(t, t[at_i] + post + 1e-9, side="right")
@@ -183,9 +226,39 @@ def asks(acq: Acquisition | None) -> bool:
     )
 
 
-def write_tables(rows_path: str, acq: Acquisition, mode: str, base: str) -> dict[str, int]:
+def read_events(path: str) -> list[tuple[int, str, str]]:
+    """The program events of a run's events table: (loop cycle, name, condition) each ("": none)."""
+    import pyarrow.parquet as pq
+
+    if not path:
+        return []
+    table = pq.read_table(path, columns=["loop_cycle", "source", "name", "condition"])
+    cols = {k: table.column(k).to_pylist() for k in table.column_names}
+    return [
+        (int(c), str(n), str(k))
+        for c, s, n, k in zip(cols["loop_cycle"], cols["source"], cols["name"], cols["condition"], strict=True)
+        if s == "program"
+    ]
+
+
+def _targets(raw: object) -> dict[int, tuple[float, float]]:
+    """``{"2": [peak, valley]}`` (the recorder's) as segment -> targets, anything else left out."""
+    out: dict[int, tuple[float, float]] = {}
+    if not isinstance(raw, dict):
+        return out
+    for k, v in list(raw.items())[:MAX_TARGETS]:
+        if isinstance(k, str) and k.isdigit() and isinstance(v, list) and len(v) == 2:
+            if all(isinstance(x, int | float) and math.isfinite(x) for x in v):
+                out[int(k)] = (float(v[0]), float(v[1]))
+    return out
+
+
+def write_tables(
+    rows_path: str, acq: Acquisition, mode: str, base: str, extra: dict[str, Any] | None = None
+) -> dict[str, int]:
     """Read the run's rows (``<stem>.rows.parquet``), write each table as ``<base>.<name>.parquet`` (renamed into
-    place whole), and return each one's rows by name."""
+    place whole), and return each one's rows by name. ``extra``: ``events`` (the run's events table's path) and
+    ``targets`` (each segment's, :func:`hild.app.runrecord.targets_of`)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -195,7 +268,9 @@ def write_tables(rows_path: str, acq: Acquisition, mode: str, base: str) -> dict
         if name in table.column_names:
             rows[name] = table.column(name).to_numpy(zero_copy_only=False)
     counts: dict[str, int] = {}
-    for name, cols in tables(rows, acq, mode).items():
+    extra = extra or {}
+    events = read_events(str(extra.get("events") or ""))
+    for name, cols in tables(rows, acq, mode, events, _targets(extra.get("targets"))).items():
         meta = {"format": "hild-acquisition 1", "table": name, "run": os.path.basename(base), "mode": mode}
         out = pa.table(cols, metadata=meta)
         path = f"{base}.{name}.parquet"
@@ -211,14 +286,15 @@ def write_tables(rows_path: str, acq: Acquisition, mode: str, base: str) -> dict
 
 
 def main(argv: list[str]) -> int:
-    """``ROWS SETTINGS MODE BASE``: the tables written, their rows as JSON on stdout."""
-    rows_path, settings, mode, base = argv
+    """``ROWS SETTINGS MODE BASE [EXTRA]``: the tables written, their rows as JSON on stdout."""
+    rows_path, settings, mode, base = argv[:4]
+    extra = json.loads(argv[4]) if len(argv) > 4 else {}
     try:
         os.nice(10)  # after the loop and the rest of the daemon in the CPU's queue
     except OSError:
         pass
     acq = Acquisition.model_validate_json(settings)
-    print(json.dumps(write_tables(rows_path, acq, mode, base)))
+    print(json.dumps(write_tables(rows_path, acq, mode, base, extra if isinstance(extra, dict) else {})))
     return 0
 
 

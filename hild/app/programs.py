@@ -46,7 +46,7 @@ from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError, ExcitationError, ProgramError, ProgramLimitError
 from hild.model.envelope import Limits
 from hild.model.params import PlantParams
-from hild.model.program import MAX_PROGRAM_BYTES, load_program
+from hild.model.program import MAX_PROGRAM_BYTES, load_program, program_events
 from hild.model.program_check import check_program, program_limits
 
 #: The checking process's address space [bytes]: "no process past 1 GB". The worker's imports (numpy,
@@ -98,6 +98,7 @@ class _Job:
     memory_bytes: int
     cpu_s: int
     loop_cpus: tuple[int, ...] = ()
+    rig_io: bool = False  # the config reads the rig I/O node: a program's ``input`` events may watch it
 
 
 def checked_program(
@@ -128,6 +129,7 @@ def checked_program(
         int(memory_bytes),
         max(1, math.ceil(deadline_s) + 1),
         tuple(cfg.realtime.cpus),
+        cfg.interlocks.reads_rig_io,
     )
     return _run_job(job, deadline_s)
 
@@ -347,8 +349,21 @@ def answer(job: _Job) -> bytes:
     return pickle.dumps(out)
 
 
+def input_events_refused(program: Any, rig_io: bool, shown: str) -> None:
+    """:class:`ProgramError` naming each ``input`` event of ``program`` if the config reads no rig I/O node."""
+    if rig_io:
+        return
+    where = [f"{at}: input = {ev.input!r}" for at, ev in program_events(program.segments) if ev.input is not None]
+    if where:
+        raise ProgramError(
+            f"{shown}: {'; '.join(where)}: this config reads no rig I/O node ([interlocks] estop = false and guard = "
+            "'ignore'): an input event would never see its input; refused"
+        )
+
+
 def _check(job: _Job) -> ProgramRun:
     program = load_program(job.name, job.programs_dir, job.drive_dir)
+    input_events_refused(program, job.rig_io, job.name)
     ref = program.compile(start=job.start if math.isfinite(job.start) else None, rate=job.rate)
     check_program(ref, job.limits, job.nominal, job.rate)
     text = b""

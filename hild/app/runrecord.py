@@ -12,12 +12,19 @@ fault, a stop). For each, in ``[rig] runs_dir`` (``hild sim --runs DIR``)::
                                                                 the calibrations it ran with (serial, dates, scale,
                                                                 offset, the run's zero), the test it belongs to
                                                                 and its cycle counters
+    <rig>-<program>-<UTC start>.events.parquet                  the run's events: each program event that fired
+                                                                (its mark, hold, stop, end or jump), each
+                                                                [[detectors]] trip and clear (:data:`EVENT_COLUMNS`)
     <rig>-<program>-<UTC start>.<table>.parquet                 what the program's [acquisition] asks for:
                                                                 peaks, crossings, decimated, captures
                                                                 (hild.app.acquisition), computed at the end in a
                                                                 process of its own
 
-The loop only tells :class:`RunRecorder` when a run opens and closes (one tuple on a queue, on its rare path).
+The loop only tells :class:`RunRecorder` when a run opens and closes, and each event of the run (one tuple on a
+queue each, on its rare path: :meth:`RunRecorder.event`; the queue's ``put`` never blocks). The events of a run are
+kept on the recorder's thread (at most :data:`MAX_RUN_EVENTS`; more are counted as ``events.dropped`` in the JSON)
+and written at its end as ``<stem>.events.parquet`` (always, with no row when nothing fired), before the
+acquisition tables, whose captures may be triggered by them.
 The recorder's thread copies the run's rows out of the telemetry ring while the run goes on (every
 :data:`DRAIN_S`, so a run longer than the ring is kept whole) and writes the files after the run closed. The
 ring is written by the loop's thread only; a copy here is one ``bytes`` of a slice (taken under the GIL) and is
@@ -70,6 +77,18 @@ FORMAT = "hild-run 1"
 #: The longest the acquisition tables of one run may take to compute and write [s] (some 2 us a row).
 ACQUISITION_TIMEOUT_S = 1800.0
 _UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+#: Most events kept per run (a mark per cycle of a 10,000-cycle block fits); more are counted, not kept.
+MAX_RUN_EVENTS = 100_000
+#: Longest event string kept (a reason is some 150 characters) [characters].
+MAX_EVENT_TEXT = 500
+#: The events table's columns: ``t`` [s] and ``loop_cycle`` as the rows' ``t`` and ``cycle`` (the cycle whose
+#: rare path took it), ``cycle`` the test's count (``cycle_count``), ``segment`` the program's top-level segment
+#: (1 the first, 0 none), ``segment_cycle`` the watched segment's cycles counted (0 for a detector), ``source``
+#: ``program`` or ``detector``, ``name`` (the event's or the detector's), ``condition`` (``peak_drift``...
+#: ``input``; for a detector ``tripped`` or ``cleared``), ``action`` and ``reason``.
+EVENT_COLUMNS = (
+    "t", "loop_cycle", "cycle", "segment", "segment_cycle", "source", "name", "condition", "action", "reason",
+)  # fmt: skip
 
 
 def checked_runs_dir(cfg: DaemonConfig, directory: str | Path) -> Path:
@@ -106,6 +125,8 @@ class _OpenRun:
         self.next_seq = cycle  # ring sequence = cycle (one row per cycle from cycle 0)
         self.chunks: list[bytes] = []
         self.lost = 0
+        self.events: list[tuple[Any, ...]] = []
+        self.events_dropped = 0
 
 
 class RunRecorder:
@@ -139,6 +160,10 @@ class RunRecorder:
     def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, Any] | None = None) -> None:
         self._q.put(("close", cycle, outcome, reason, time.time(), dict(counters or {})))
 
+    def event(self, record: tuple[Any, ...]) -> None:
+        """One event of the open run, as :data:`EVENT_COLUMNS` (made on the rare path; kept on this thread)."""
+        self._q.put(("event", record))
+
     # -- the recorder's thread ------------------------------------------------------------------------------
     def close(self, timeout_s: float = 30.0) -> None:
         """Write what is pending (a run still open is written as ``outcome = "unfinished"``) and stop."""
@@ -160,7 +185,13 @@ class RunRecorder:
                 if run is not None:
                     self._finish(run, self.ring.written - 1, "unfinished", "the daemon stopped", time.time(), {})
                 return
-            if msg[0] == "open":
+            if msg[0] == "event":
+                if run is not None:
+                    if len(run.events) < MAX_RUN_EVENTS:
+                        run.events.append(msg[1])
+                    else:
+                        run.events_dropped += 1
+            elif msg[0] == "open":
                 if run is not None:  # cannot happen (a start needs READY), but never lose the first
                     self._finish(run, msg[2] - 1, "unfinished", "another program started", msg[3], {})
                 run = _OpenRun(*msg[1:])
@@ -219,9 +250,13 @@ class RunRecorder:
         table = pa.table({name: rows[name] for name in rows.dtype.names or ()})
         _atomic(base.with_name(base.name + ".rows.parquet"), lambda p: pq.write_table(table, str(p)))
         files = [base.with_suffix(".parquet"), base.with_name(base.name + ".rows.parquet")]
+        events_path = base.with_name(base.name + ".events.parquet")
+        events = events_table(run.events)
+        _atomic(events_path, lambda p: pq.write_table(events, str(p)))
+        files.append(events_path)
         acquired: dict[str, Any] = {}
-        if asks(prog.acquisition):  # the program's [acquisition]: its tables, from the rows just written
-            acquired = _acquire(base, prog)
+        if asks(prog.acquisition):  # the program's [acquisition]: its tables, from the rows (and events) just written
+            acquired = _acquire(base, prog, events_path)
             files.extend(base.with_name(f"{base.name}.{name}.parquet") for name in acquired.get("rows", {}))
         if prog.file:
             _atomic(base.with_suffix(".toml"), lambda p: p.write_bytes(prog.file))
@@ -266,12 +301,27 @@ class RunRecorder:
             "row_schema": SCHEMA_VERSION,
             "test": _test_of(prog),
             "counters": _counters_of(prog, counters, rows),
+            "events": {"rows": events.num_rows, "dropped": run.events_dropped},
         }
         if acquired:
             doc["acquisition"] = {"settings": prog.acquisition.model_dump(mode="json"), **acquired}
         _atomic(base.with_suffix(".json"), lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
         self.written.append(base.with_suffix(".json"))
         log.info("run %s recorded: %d rows, %s (%s)", base.name, rows.size, outcome, self.directory)
+
+
+def events_table(records: list[tuple[Any, ...]]) -> Any:
+    """The run's events as a pyarrow table of :data:`EVENT_COLUMNS` (strings cut to :data:`MAX_EVENT_TEXT`)."""
+    import pyarrow as pa
+
+    cols = list(zip(*records, strict=True)) if records else [()] * len(EVENT_COLUMNS)
+    types = (pa.float64(), pa.int64(), pa.int64(), pa.int32(), pa.int64()) + (pa.string(),) * 5
+    arrays = {}
+    for name, values, kind in zip(EVENT_COLUMNS, cols, types, strict=True):
+        if kind == pa.string():
+            values = [str(v)[:MAX_EVENT_TEXT] for v in values]
+        arrays[name] = pa.array(list(values), type=kind)
+    return pa.table(arrays, metadata={"format": "hild-events 1"})
 
 
 def _test_of(prog: ProgramRun) -> dict[str, Any]:
@@ -298,13 +348,33 @@ def _counters_of(prog: ProgramRun, counters: dict[str, Any], rows: np.ndarray) -
     return out
 
 
-def _acquire(base: Path, prog: ProgramRun) -> dict[str, Any]:
+def targets_of(prog: ProgramRun) -> dict[str, list[float]]:
+    """Each top-level segment's peak and valley targets (1 the first), where its sines have one pair: a watched
+    sine's offset plus and minus its amplitude, a plain sine's extremes as compiled (a repeat block of sines of
+    different targets, and a segment with no sine, have none)."""
+    found: dict[int, set[tuple[float, float]]] = {}
+    for p in getattr(prog.reference, "pieces", ()):
+        spec = getattr(p, "cyclic", None)
+        if spec is not None:
+            pair = (spec.offset + spec.amplitude, spec.offset - spec.amplitude)
+        elif str(getattr(p, "label", "")).endswith("(sine)") and getattr(p, "period", 0.0) > 0.0:  # not its approach
+            pair = (float(p.high), float(p.low))
+        else:
+            continue
+        if all(math.isfinite(v) for v in pair):
+            found.setdefault(int(p.segment) + 1, set()).add(pair)
+    return {str(seg): list(next(iter(pairs))) for seg, pairs in found.items() if len(pairs) == 1}
+
+
+def _acquire(base: Path, prog: ProgramRun, events: Path | None = None) -> dict[str, Any]:
     """The program's acquisition tables written beside the run by a process of its own (:mod:`hild.app.acquisition`:
-    Python per sample there, not beside the loop under this process's GIL); ``{"rows": {table: rows}}``, or
-    ``{"error": why}`` if it failed (said loudly; the run's other files stand)."""
+    Python per sample there, not beside the loop under this process's GIL), with the run's ``events`` table (what
+    captures on a program event are triggered by) and the segments' targets (:func:`targets_of`);
+    ``{"rows": {table: rows}}``, or ``{"error": why}`` if it failed (said loudly; the run's other files stand)."""
     rows = base.with_name(base.name + ".rows.parquet")
+    extra = json.dumps({"events": str(events) if events is not None else "", "targets": targets_of(prog)})
     argv = [sys.executable, "-m", "hild.app.acquisition", str(rows), prog.acquisition.model_dump_json(), prog.mode,
-            str(base)]  # fmt: skip
+            str(base), extra]  # fmt: skip
     try:
         proc = subprocess.run(argv, capture_output=True, timeout=ACQUISITION_TIMEOUT_S, check=False)
         if proc.returncode == 0:

@@ -83,7 +83,7 @@ EVENT_COLUMNS = ("cycle", "t", "state", "fault")
 
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _FILE_OF_RUN = re.compile(
-    r"\.(parquet|rows\.parquet|toml|drive\d{1,3}\.(csv|parquet)|(peaks|crossings|decimated|captures)\.parquet)"
+    r"\.(parquet|rows\.parquet|toml|drive\d{1,3}\.(csv|parquet)|(peaks|crossings|decimated|captures|events)\.parquet)"
 )
 _STRINGS = (
     "rig", "program", "program_source", "program_sha256", "config", "config_sha256", "start_utc", "end_utc",

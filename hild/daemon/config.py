@@ -480,6 +480,12 @@ class InterlocksConfig(Section):
         json_schema_extra=unit("s"),
     )  # fmt: skip
 
+    @property
+    def reads_rig_io(self) -> bool:
+        """The config reads the rig I/O node (its e-stop chain or its guard): a program's ``input`` events may
+        watch its inputs."""
+        return self.estop or self.guard != "ignore"
+
 
 #: ``[calibration.<channel>]``: the measured values a transducer calibration applies to, as (input, field) of
 #: the driver's input table (:data:`drivers.signals.INPUTS`), and the largest full scale of each [its unit].

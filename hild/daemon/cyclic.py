@@ -14,8 +14,10 @@ command is on the bus, :meth:`CyclicWatch.service`:
 * takes the load cell's extremes over the cycle when a ``stiffness_drop`` event watches it (kept on the hot path
   by two float compares a sample, :attr:`Motion.f_hi` and :attr:`Motion.f_lo`, from one completed cycle to the
   next) and makes the cycle's stiffness of them: (force max - force min) / (peak - valley), N/m;
-* checks the segment's events in order, each at most once per play of the segment, and takes the first action
-  that holds (``hold``, ``stop``, ``end``, ``jump``; ``mark`` only tells, and the next event is checked too).
+* checks the segment's events in order, each at most once per play of the segment (an ``input`` event reads the
+  rig I/O node's newest sample here, once per measured cycle: a pulse between two cycles' checks is not seen),
+  and takes the first action that holds (``hold``, ``stop``, ``end``, ``jump``; ``mark`` only tells, and the
+  next event is checked too).
 
 A compensator is kept per segment for the run, so a repeat block's next play starts from what the last one
 learnt; a new program starts from the targets.
@@ -29,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 from hild.model.peakvalley import PeakValleyCompensator, PeakValleyDetector
 from hild.model.reference import CyclicSpec, _Piece
-from hild.model.segments import STIFFNESS_BASELINE
+from hild.model.segments import INPUT_STATES, STIFFNESS_BASELINE
 
 if TYPE_CHECKING:
     from hild.daemon.motion import Motion
@@ -42,6 +44,10 @@ def _no_detectors() -> list[str]:
     return []
 
 
+def _no_inputs(name: str) -> int:
+    return -1
+
+
 class CyclicWatch:
     """The rare path's side of the watched sine segments of ``motion``'s program."""
 
@@ -49,6 +55,10 @@ class CyclicWatch:
         self.motion = motion
         #: the names of the tripped [[detectors]] (a ``detector`` event's condition); set by the daemon
         self.tripped: Callable[[], list[str]] = _no_detectors
+        #: the state of a rig I/O node's input by name (an ``input`` event's condition): 1 closed, 0 open, -1 not
+        #: known (:func:`hild.daemon.interlocks.station_input`); set by the daemon
+        self.inputs: Callable[[str], int] = _no_inputs
+        self.last_in: list[int] = []  # per event: its input's state when last looked at (an edge's)
         self.learnt: dict[int, PeakValleyCompensator] = {}
         self.index = -1  # the compiled piece watched, -1: none
         self.piece: _Piece | None = None
@@ -119,6 +129,7 @@ class CyclicWatch:
         self.stiffness = math.nan
         self.ref_sum = [0.0] * len(spec.events)
         self.ref_n = [0] * len(spec.events)
+        self.last_in = [self.inputs(ev.input) if ev.input is not None else -1 for ev in spec.events]
         m = self.motion
         m.f_hi, m.f_lo = -math.inf, math.inf
         m.track_force = m.load_cell is not None and any(ev.condition == "stiffness_drop" for ev in spec.events)
@@ -198,14 +209,24 @@ class CyclicWatch:
             return f"{tau:.3f} s played (event at {ev.seconds:g} s)" if tau >= ev.seconds else None
         if c == "detector":
             return f"detector {ev.detector!r} tripped" if ev.detector in self.tripped() else None
+        if c == "input":
+            now = self.inputs(ev.input)
+            want = 1 if ev.state == "closed" else 0
+            before, self.last_in[k] = self.last_in[k], now
+            if now != want or (ev.edge and before != 1 - want):  # not known, not in the state, or no change into it
+                return None
+            was = f" (from {INPUT_STATES[before]})" if ev.edge else ""
+            return f"input {ev.input} {ev.state}{was} at cycle {self.counted}"
         return None
 
     def _act(self, ev: Any, why: str, t: float) -> bool:
         """Take ``ev``'s action; True when it changed what the program plays (then nothing more this cycle)."""
         m = self.motion
         name = f"event {ev.name!r}" if ev.name else f"event {ev.condition}"
+        seg = self.piece.segment + 1 if self.piece is not None else 0  # top-level, 1 the first (as status)
         fields: dict[str, Any] = {
             "event_name": ev.name, "condition": ev.condition, "action": ev.action, "segment_cycle": self.counted,
+            "segment": seg,
         }
         if ev.action == "mark":
             m.event("mark", f"{name}: {why}", **fields)

@@ -11,9 +11,10 @@ sample's fields as plain values.
 
 from __future__ import annotations
 
+import math
 from enum import IntEnum
 
-__all__ = ["GUARD_ACTIONS", "Interlock", "Interlocks"]
+__all__ = ["GUARD_ACTIONS", "Interlock", "Interlocks", "station_input"]
 
 GUARD_ACTIONS = ("ignore", "refuse_start", "hold")
 
@@ -84,3 +85,27 @@ _ESTOP_OPEN = "the e-stop chain is open (RIG_IO IO_EStop = 0)"
 _ESTOP_UNKNOWN = "the e-stop chain is not known closed (no valid, fresh RIG_IO frame)"
 _GUARD_OPEN = "the guard is open (RIG_IO IO_Guard = 0)"
 _GUARD_UNKNOWN = "the guard is not known closed (no valid, fresh RIG_IO frame)"
+
+
+#: Each input a program's ``input`` event watches (:data:`hild.model.segments.STATION_INPUTS`): the I/O node's
+#: sample field it is read from, and the bit of it (-1: the field is the contact itself).
+_INPUT_FIELDS = {
+    "estop": ("estop_closed", -1), "guard": ("guard_closed", -1), "hpu_ready": ("hpu_ready", -1),
+    "spare0": ("spare", 0), "spare1": ("spare", 1), "spare2": ("spare", 2), "spare3": ("spare", 3),
+}  # fmt: skip
+
+
+def station_input(name: str, io: object, timeout_ns: int) -> int:
+    """The state of the rig I/O node's input ``name`` in its newest sample ``io`` (the driver's ``rig_io``):
+    1 closed, 0 open, -1 not known (no valid frame, one older than ``timeout_ns``, the node's own fault, or a
+    name that is not an input). Rare path only (a program's ``input`` event, once per measured cycle)."""
+    field = _INPUT_FIELDS.get(name)
+    if field is None or not getattr(io, "valid", False) or not getattr(io, "age_ns", timeout_ns + 1) <= timeout_ns:
+        return -1
+    if getattr(io, "sensor", 0) != 0:  # IO_Status SENSOR_FAULT: the inputs are not usable
+        return -1
+    value = getattr(io, field[0], None)
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        return -1
+    v = int(value)
+    return (v >> field[1]) & 1 if field[1] >= 0 else int(v == 1)

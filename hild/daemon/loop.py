@@ -28,7 +28,7 @@ from drivers.base import IODriver
 from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
 from hild.daemon.hydraulics import Hydraulics
-from hild.daemon.interlocks import Interlock, Interlocks
+from hild.daemon.interlocks import Interlock, Interlocks, station_input
 from hild.daemon.detector_actions import DetectorActions
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
@@ -185,6 +185,9 @@ class Daemon:
         self.motion.load_cell = driver.measurement.force
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
+        io_timeout_ns = round(ic.io_timeout * 1e9)
+        rig_io = driver.measurement.rig_io
+        self.motion.cyclic.inputs = lambda name: station_input(name, rig_io, io_timeout_ns)  # `input` events
         self.motion.armed = armed
         self.motion.hydraulics = self.hydraulics
         #: the ``[[detectors]]`` checked each cycle, or None (then the loop tests this attribute and nothing else)

@@ -352,15 +352,34 @@ class Operator:
         return config_program(self.d.config_reference, home=r.offset, mode=r.mode)
 
     def event(self, kind: str, reason: str, **fields: Any) -> None:
-        """One event to telemetry and to every listener (rare path)."""
+        """One event to telemetry, to every listener, and (a program's event or a detector's, while a run is
+        recorded) to the run's record (rare path)."""
         d = self.d
         if d.telemetry is not None:
             d.telemetry.event(kind, reason, **fields)
+        if d.runs is not None and self._run_open and (kind == "detector" or "condition" in fields):
+            self._record_event(kind, reason, fields)
         if self.listeners:
             t_s = (d.clock() - d.ticker.origin_ns) * 1e-9
             doc = {"event": kind, "reason": reason, "t_s": t_s, "cycle": d.ring.written - 1, **fields}
             for listen in self.listeners:
                 listen(doc)
+
+    def _record_event(self, kind: str, reason: str, fields: dict[str, Any]) -> None:
+        """One row of the run's events table (:data:`hild.app.runrecord.EVENT_COLUMNS`), handed to the recorder
+        (a tuple on its queue: never blocks, no file work here)."""
+        d, m = self.d, self.motion
+        t_s = (d.ticker.tick.scheduled_ns - d.ticker.origin_ns) * 1e-9  # the row's ``t`` of this cycle
+        loop_cycle = d.ring.written - 1
+        if kind == "detector":
+            record = (t_s, loop_cycle, m.cycle_count, m.segment, 0, "detector", str(fields.get("detector", "")),
+                      "tripped" if fields.get("tripped") else "cleared", str(fields.get("action", "")), reason)
+        else:
+            record = (t_s, loop_cycle, m.cycle_count, int(fields.get("segment", m.segment)),
+                      int(fields.get("segment_cycle", 0)), "program", str(fields.get("event_name", "")),
+                      str(fields["condition"]), str(fields.get("action", "")), reason)  # fmt: skip
+        assert d.runs is not None
+        d.runs.event(record)
 
     def op_state(self) -> OpState:
         return self.motion.op_state(self.d.supervisor.state)

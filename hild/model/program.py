@@ -445,7 +445,7 @@ def program_from_dict(
         model = ProgramFile.model_validate(raw)
     except ValidationError as err:
         raise fail(shown, problems_of(err.errors(include_url=False)), ProgramError) from err
-    problems = _nesting(model.segments, "", 0) + _jumps(model.segments)
+    problems = _nesting(model.segments, "", 0) + _jumps(model.segments) + _capture_event(model)
     have = dict(drives or {})
     for name in sorted(set(_drive_files(model.segments))):
         path = str(_beside(name, source))
@@ -463,6 +463,33 @@ def program_from_dict(
     if problems:
         raise fail(shown, problems, ProgramError)
     return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source, model.acquisition)
+
+
+def program_events(segments: Sequence[Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """Every event of the program's segments, with where it is (``segments[1] (sine).events[0]``), in order."""
+    out: list[tuple[str, Any]] = []
+    for i, s in enumerate(segments):
+        label = f"{prefix}segments[{i}] ({s.type})"
+        if s.type == "repeat":
+            out.extend(program_events(s.segments, label + "."))
+        for j, ev in enumerate(getattr(s, "events", ())):
+            out.append((f"{label}.events[{j}]", ev))
+    return out
+
+
+def _capture_event(model: ProgramFile) -> list[str]:
+    """``[acquisition] captures.event`` must name an event of the program, by its name or its condition."""
+    caps = model.acquisition.captures
+    if caps is None or caps.event is None:
+        return []
+    events = [ev for _, ev in program_events(model.segments)]
+    if any(caps.event in (ev.name, ev.condition) for ev in events):
+        return []
+    known = sorted({ev.name for ev in events if ev.name} | {ev.condition for ev in events})
+    return [
+        f"acquisition.captures: event = {caps.event!r}: no event of the program has this name or condition "
+        f"(its events: {', '.join(known) or 'none'})"
+    ]
 
 
 def _jumps(segments: Sequence[Any]) -> list[str]:

@@ -168,7 +168,12 @@ class Compensation(_Segment):
 
 #: The actions an event takes, and the conditions it watches (exactly one a event).
 EVENT_ACTIONS = ("mark", "hold", "stop", "end", "jump")
-EVENT_CONDITIONS = ("peak_drift", "valley_drift", "stiffness_drop", "cycles", "seconds", "detector")
+EVENT_CONDITIONS = ("peak_drift", "valley_drift", "stiffness_drop", "cycles", "seconds", "detector", "input")
+#: The rig I/O node's inputs (``RIG_IO``) an ``input`` event watches, as the interlocks read them: the e-stop
+#: chain (``IO_EStop``), the guard (``IO_Guard``), the power unit's ready contact (``IO_HpuReady``) and the four
+#: spare inputs (``IO_Spare`` bits 0-3); each is a contact, ``closed`` (1) or ``open`` (0).
+STATION_INPUTS = ("estop", "guard", "hpu_ready", "spare0", "spare1", "spare2", "spare3")
+INPUT_STATES = ("open", "closed")
 #: The cycles a ``stiffness_drop`` event's reference stiffness is the mean of (cycles ``after`` to ``after`` + 9).
 STIFFNESS_BASELINE = 10
 #: Events of one segment.
@@ -195,6 +200,13 @@ class Event(_Segment):
     cycles: int | None = _key(None, unit="cycles", doc="the segment has played this many cycles", ge=1, le=1_000_000)
     seconds: float | None = _key(None, unit="s", doc="the segment has played this long", gt=0.0, le=MAX_SEGMENT_S)
     detector: str | None = _key(None, doc="this [[detectors]] entry is tripped", min_length=1, max_length=64)
+    input: Literal[STATION_INPUTS] | None = _key(  # type: ignore[valid-type]  # the tuple is the one list
+        None, doc="this input of the rig I/O node is in `state`: " + ", ".join(STATION_INPUTS)
+    )
+    state: Literal[INPUT_STATES] | None = _key(  # type: ignore[valid-type]
+        None, doc="the state an input event waits for: open (0) or closed (1)"
+    )
+    edge: bool = _key(False, doc="an input event fires on a change into `state` only, not while already in it")
     after: int = _key(20, unit="cycles", doc="the cycle a drift or a stiffness drop is measured from", ge=1, le=1_000_000)
     action: Literal["mark", "hold", "stop", "end", "jump"] = _key(doc="what happens: " + ", ".join(EVENT_ACTIONS))
     to: int | None = _key(None, unit="segment", doc="the segment a jump goes to (1: the first)", ge=1, le=MAX_SEGMENTS)
@@ -206,6 +218,10 @@ class Event(_Segment):
             raise ValueError(
                 f"give exactly one condition of {', '.join(EVENT_CONDITIONS)} (given: {', '.join(given) or 'none'})"
             )
+        if (self.input is None) != (self.state is None):
+            raise ValueError("an input event takes `input` and `state` (open or closed), and only an input event does")
+        if self.edge and self.input is None:
+            raise ValueError("edge = true is an input event's (a change of its input into `state`)")
         if (self.action == "jump") != (self.to is not None):
             raise ValueError("action = 'jump' takes `to` (the segment jumped to), and only a jump does")
         return self
@@ -349,12 +365,24 @@ MAX_CAPTURE_S = 60.0
 
 
 class Captures(_Segment):
-    """Rows kept in a window around each trigger: the fault, or each program event the recorder sees (the cycles
-    where the program's segment changes: events and marks go to the event stream, not to the run's rows)."""
+    """Rows kept in a window around each trigger: the fault, each change of the program's segment, or each of the
+    program's events of a name or condition (``event``)."""
 
-    on: Literal["event", "fault"] = _key(doc="what triggers a capture: event (each change of segment) or fault")
+    on: Literal["event", "fault"] = _key(
+        doc="what triggers a capture: event (each change of segment, or the events `event` names) or fault"
+    )
+    event: str | None = _key(
+        None, doc="with on = 'event': each firing of the program's events of this name or condition",
+        min_length=1, max_length=64,
+    )
     pre: float = _key(0.5, unit="s", doc="rows kept before the trigger", ge=0.0, le=MAX_CAPTURE_S)
     post: float = _key(0.5, unit="s", doc="rows kept after the trigger", ge=0.0, le=MAX_CAPTURE_S)
+
+    @model_validator(mode="after")
+    def _event_on_event(self) -> Captures:
+        if self.event is not None and self.on != "event":
+            raise ValueError(f"event = {self.event[:64]!r} takes on = 'event' (a fault capture has one trigger)")
+        return self
 
 
 class Acquisition(_Segment):
