@@ -24,11 +24,13 @@ from typing import Any
 import numpy as np
 
 from hild import __version__
-from hild.app.runreport import Cycles, Report
+from hild.app.runreport import AcquiredPeaks, Cycles, Report
 from hild.errors import OutputError
 
 #: Cycles listed in the peak/valley table in full; a longer test lists its first and last half of these.
 TABLE_CYCLES = 200
+#: The colour of a program event's line in the plots (matplotlib's olive, 188 189 34).
+EVENT_COLOUR = "tab:olive"
 #: Longest a Chromium rendering of the page to PDF may take [s].
 PDF_TIMEOUT_S = 120.0
 
@@ -45,6 +47,8 @@ th { background: #eee; }
 .note { color: #555; font-size: 12px; }
 pre { background: #f6f6f6; border: 1px solid #ddd; padding: 6px; font-size: 12px; white-space: pre-wrap; }
 img { max-width: 100%; }
+tr.ev-program td:first-child { border-left: 8px solid #bcbd22; }
+tr.ev-detector td:first-child { border-left: 8px solid #d62728; }
 code { font-size: 12px; }
 @media print { h2 { break-after: avoid; } img { break-inside: avoid; } }
 """
@@ -59,12 +63,18 @@ def _num(v: float, fmt: str = ".4f") -> str:
     return format(v, fmt) if math.isfinite(v) else "–"
 
 
-def _table(head: list[str] | None, rows: list[list[Any]], numeric: frozenset[int] | set[int] = frozenset()) -> str:
+def _table(
+    head: list[str] | None,
+    rows: list[list[Any]],
+    numeric: frozenset[int] | set[int] = frozenset(),
+    classes: list[str] | None = None,
+) -> str:
+    """A table; ``classes``: each row's CSS class ("" none), one of the page's own (never text from a file)."""
     out = ["<table>"]
     if head:
         out += ["<tr>", *(f"<th>{_e(h)}</th>" for h in head), "</tr>"]
-    for row in rows:
-        out.append("<tr>")
+    for k, row in enumerate(rows):
+        out.append(f"<tr class='{_e(classes[k])}'>" if classes and classes[k] else "<tr>")
         out.extend(f"<td class='n'>{_e(c)}</td>" if i in numeric else f"<td>{_e(c)}</td>" for i, c in enumerate(row))
         out.append("</tr>")
     out.append("</table>")
@@ -96,6 +106,9 @@ def _marks(ax: Any, rep: Report) -> None:
     for ev in rep.events:
         if ev.fault:
             ax.axvline(ev.t, color="tab:red", lw=0.8, alpha=0.7)
+    for pe in rep.program_events:
+        if pe.source == "program":
+            ax.axvline(pe.t, color=EVENT_COLOUR, lw=1.6)
 
 
 def _signal(ax: Any, rep: Report, key: str, **style: Any) -> None:
@@ -185,6 +198,95 @@ def _cycle_table(c: Cycles, scale: float = 1e3, unit: str = "mm") -> str:
         half = len(idx) // 2
         rows.insert(half, ["…"] * len(head))
     return _table(head, rows, numeric=set(range(9))) + (note + "</p>" if note else "")
+
+
+def _acquired_plots(acq: AcquiredPeaks, rep: Report) -> str:
+    """The acquisition's peaks and valleys against the test's cycle with their targets, and their errors in % of
+    the target's half-range; a program event's cycle marked."""
+    fig, (a0, a1) = _figure(2, 2.8)
+    sc, unit = rep.scale, rep.unit
+    n = acq.cycle
+    style = {"ms": 3 if acq.n < 2000 else 1, "lw": 0}
+    a0.plot(n, acq.target_peak * sc, "-", color="black", lw=1.0, label="target peak")
+    a0.plot(n, acq.target_valley * sc, "--", color="black", lw=1.0, label="target valley")
+    a0.plot(n, acq.peak * sc, "o", color="tab:blue", label="feedback peak", **style)
+    a0.plot(n, acq.valley * sc, "o", color="tab:red", label="feedback valley", **style)
+    a0.set_ylabel(f"{rep.quantity} [{unit}]")
+    a0.legend(loc="upper right", fontsize=8, ncol=2)
+    pe, ve = acq.errors_pct()
+    a1.plot(n, pe, ".", color="tab:blue", label="peak error", **style)
+    a1.plot(n, ve, ".", color="tab:red", label="valley error", **style)
+    a1.axhline(0.0, color="0.3", lw=0.6)
+    a1.set_ylabel("feedback - target [% of amplitude]")
+    a1.set_xlabel("cycle (the test's count)")
+    a1.legend(loc="upper right", fontsize=8)
+    for ax in (a0, a1):
+        ax.grid(True, alpha=0.3)
+        for ev in rep.program_events:
+            if ev.source == "program":
+                ax.axvline(ev.cycle, color=EVENT_COLOUR, lw=1.6)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _acquired_table(acq: AcquiredPeaks, rep: Report) -> str:
+    idx = list(range(acq.n))
+    note = ""
+    if acq.n > TABLE_CYCLES:
+        half = TABLE_CYCLES // 2
+        idx = idx[:half] + idx[-half:]
+        note = f"<p class='note'>{acq.n} cycles: the first and last {half} are listed; the plot above shows every one."
+    sc, unit = rep.scale, rep.unit
+    pe, ve = acq.errors_pct()
+    rows = [
+        [int(acq.cycle[i]), int(acq.segment[i]), _num(acq.target_peak[i] * sc), _num(acq.peak[i] * sc),
+         _num(pe[i], ".3f"), _num(acq.target_valley[i] * sc), _num(acq.valley[i] * sc), _num(ve[i], ".3f")]
+        for i in idx
+    ]  # fmt: skip
+    head = [
+        "cycle", "segment", f"target peak [{unit}]", f"peak [{unit}]", "peak err [%]", f"target valley [{unit}]",
+        f"valley [{unit}]", "valley err [%]",
+    ]  # fmt: skip
+    if len(idx) < acq.n:
+        rows.insert(len(idx) // 2, ["…"] * len(head))
+    return _table(head, rows, numeric=set(range(8))) + (note + "</p>" if note else "")
+
+
+def _acquired(rep: Report) -> str:
+    acq = rep.acquired
+    if acq is None:
+        return ""
+    head = (
+        "<h3>The run's peak/valley table (acquisition)</h3><p>Each measured cycle's peak and valley of the "
+        f"{rep.quantity} as the run's acquisition tabled them, against their segment's targets (the program's: "
+        "a sine's offset plus and minus its amplitude); errors in % of the amplitude. "
+        "<span style='color:#bcbd22'>Olive lines</span>: a program event's cycle.</p>"
+    )
+    if not acq.n:
+        return head + "<p>No cycle measured.</p>"
+    return head + _acquired_plots(acq, rep) + _acquired_table(acq, rep)
+
+
+def _program_events(rep: Report) -> str:
+    if not rep.program_events_recorded:
+        return "<p>No events table recorded with the run (a record of before events were archived).</p>"
+    if not rep.program_events:
+        return "<p>No program event fired and no detector tripped in the run.</p>"
+    rows = [
+        [_num(ev.t, ".3f"), ev.cycle, ev.segment or "–", ev.segment_cycle if ev.source == "program" else "–",
+         rep.runs[ev.run].stem, ev.source, ev.name or "–", ev.condition, ev.action, ev.reason]
+        for ev in rep.program_events
+    ]  # fmt: skip
+    more = rep.program_events_dropped
+    note = f"<p class='note'>{more} more events not listed.</p>" if more else ""
+    head = ["test time [s]", "cycle (test)", "segment", "segment cycles measured", "run", "source", "name",
+            "condition", "action", "reason"]  # fmt: skip
+    classes = ["ev-program" if ev.source == "program" else "ev-detector" for ev in rep.program_events]
+    key = (
+        "<p class='note'>Each program event that fired (olive, as its line in the plots) and each [[detectors]] "
+        "trip and clear (red), from the runs' events tables; the cycle is the test's count when it fired.</p>"
+    )
+    return key + _table(head, rows, numeric={0, 1, 2, 3}, classes=classes) + note
 
 
 def _segment_rows(segments: Any, prefix: str = "") -> list[list[str]]:
@@ -314,13 +416,17 @@ def render(rep: Report) -> str:
     marks = " Grey dashed lines: the boundaries between runs." if rep.boundaries else ""
     if any(ev.fault for ev in rep.events):
         marks += " Red lines: a fault latched."
+    if any(ev.source == "program" for ev in rep.program_events):
+        marks += " Olive lines: a program event (its mark, hold, stop, end or jump)."
     cycles = rep.cycles
     pv = (
         f"<p>Turning points of the reference and of the feedback ({rep.quantity}) with a hysteresis of "
         f"{rep.hysteresis * sc:.4g} {unit}; a cycle is a reference peak and the valley after it, each matched with "
         "the feedback's turning point of the same kind nearest in time within the reference's half-cycles "
-        "around it (– where the feedback had none). No peak/valley table was recorded with the run: these are "
-        f"computed from its {rep.quantity} and reference.</p>"
+        "around it (– where the feedback had none). "
+        + ("These are computed here" if rep.acquired is not None else "No peak/valley table was recorded with the "
+           "run: these are computed")
+        + f" from its {rep.quantity} and reference.</p>"
     )
     if rep.turning_dropped:
         pv += f"<p class='note'>{rep.turning_dropped} turning points past the bound were not kept.</p>"
@@ -348,7 +454,11 @@ def render(rep: Report) -> str:
         f"<p class='note'>{_e(decimation)}{_e(marks)}</p>",
         _time_plots(rep),
         "<h2>Peaks and valleys per cycle</h2>",
+        _acquired(rep),
+        "<h3>Reference against feedback</h3>" if rep.acquired is not None else "",
         pv,
+        "<h2>Program events and marks</h2>",
+        _program_events(rep),
         "<h2>Events</h2>",
         _events(rep),
         "<h2>Program</h2>",

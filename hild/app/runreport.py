@@ -10,7 +10,11 @@ boundaries marked. Everything is read as data and checked before use:
   ``<stem>.drive<k>.<ext>``) beside it: a name with a directory part, ``..`` or another stem is refused, and each
   file is opened without following a symbolic link and read as the regular file that was opened;
 * the recordings are streamed in batches of :data:`BATCH_ROWS` rows, every value checked finite and within
-  :data:`PLAUSIBLE`, their row counts checked against the JSON's.
+  :data:`PLAUSIBLE`, their row counts checked against the JSON's;
+* a run's events table (``<stem>.events.parquet``: its program events and detector trips) and its acquisition's
+  peak/valley table (``<stem>.peaks.parquet``, with the segments' targets) are read the same way where the JSON
+  lists them: their rows numbering what the JSON says (``events.rows``, ``acquisition.rows.peaks``), every number
+  finite and in range, every string bounded and without NUL.
 
 Memory is bounded whatever the length of the run: the plots get each signal's minimum and maximum per one of
 :data:`BUCKETS` buckets of consecutive rows (so a peak is never lost to the decimation), the statistics are sums,
@@ -103,6 +107,9 @@ class Run:
     rows: Path | None
     program: Path | None
     calibrations: list[dict[str, str]]
+    #: the run's events table and its acquisition's peak/valley table, where it has them
+    events: Path | None = None
+    peaks: Path | None = None
 
     @property
     def name(self) -> str:
@@ -233,6 +240,49 @@ class Event:
 
 
 @dataclass
+class ProgramEvent:
+    """One row of a run's events table (a program's event that fired, or a detector's trip or clear), its time
+    on the test's axis."""
+
+    t: float
+    cycle: int
+    segment: int
+    segment_cycle: int
+    run: int
+    source: str
+    name: str
+    condition: str
+    action: str
+    reason: str
+
+
+@dataclass
+class AcquiredPeaks:
+    """The acquisition's peak/valley table over the test's runs: per measured cycle, the test's count, the segment,
+    the feedback's peak and valley and the segment's targets (NaN: none) [m, or N in force control]."""
+
+    cycle: np.ndarray
+    segment: np.ndarray
+    peak: np.ndarray
+    valley: np.ndarray
+    target_peak: np.ndarray
+    target_valley: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.cycle)
+
+    def errors_pct(self) -> tuple[np.ndarray, np.ndarray]:
+        """Peak and valley errors in % of the target's half-range (NaN without targets)."""
+        half = 0.5 * (self.target_peak - self.target_valley)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ok = half > 0
+            pe = np.where(ok, (self.peak - self.target_peak) / np.where(ok, half, 1.0) * 100.0, np.nan)
+            ve = np.where(ok, (self.valley - self.target_valley) / np.where(ok, half, 1.0) * 100.0, np.nan)
+        return pe, ve
+
+
+@dataclass
 class Report:
     """What a report shows, computed from one test's runs."""
 
@@ -261,6 +311,12 @@ class Report:
     run_cycles: list[tuple[int, int]] = field(default_factory=list)
     #: what the runs controlled: "position" (y against yd, in m) or "force" (force against fd, in N)
     mode: str = "position"
+    #: the runs' events tables (at most MAX_EVENTS rows kept; more counted), and whether any run has one
+    program_events: list[ProgramEvent] = field(default_factory=list)
+    program_events_dropped: int = 0
+    program_events_recorded: bool = False
+    #: the acquisition's peak/valley table over the runs that have one (None: no run has one)
+    acquired: AcquiredPeaks | None = None
 
     @property
     def quantity(self) -> str:
@@ -408,9 +464,34 @@ def load_run(given: str) -> Run:
     recording = by_name.get(f"{stem}.parquet")
     if recording is None:
         raise RunRecordError(f"{where}: key 'files' does not list the run's recording {stem}.parquet")
+    events = by_name.get(f"{stem}.events.parquet")
+    peaks = by_name.get(f"{stem}.peaks.parquet")
+    doc["events"] = _events_counts(doc, where) if events is not None else {"rows": 0, "dropped": 0}
+    doc["acquisition_peaks"] = _acquired_peaks(doc, where) if peaks is not None else 0
     return Run(
-        path, stem, doc, recording, by_name.get(f"{stem}.rows.parquet"), by_name.get(f"{stem}.toml"), calibrations
+        path, stem, doc, recording, by_name.get(f"{stem}.rows.parquet"), by_name.get(f"{stem}.toml"), calibrations,
+        events, peaks,
     )
+
+
+def _events_counts(doc: dict[str, Any], where: str) -> dict[str, int]:
+    """The record's ``events`` (its events table's rows, and those not kept), checked."""
+    ev = doc.get("events")
+    if not isinstance(ev, dict):
+        raise RunRecordError(f"{where}: key 'events': expected a table of rows and dropped (the events file is listed)")
+    return {"rows": _count(ev, "rows", where + " events"), "dropped": _count(ev, "dropped", where + " events")}
+
+
+def _acquired_peaks(doc: dict[str, Any], where: str) -> int:
+    """The rows of the acquisition's peak/valley table the record says it wrote."""
+    acq = doc.get("acquisition")
+    rows = acq.get("rows") if isinstance(acq, dict) else None
+    if not isinstance(rows, dict):
+        raise RunRecordError(f"{where}: key 'acquisition.rows': expected a table (the peaks file is listed)")
+    n = _count(rows, "peaks", where + " acquisition.rows")
+    if n > MAX_TURNING:
+        raise RunRecordError(f"{where}: key 'acquisition.rows.peaks' = {n}: above the bound of {MAX_TURNING} cycles")
+    return n
 
 
 def _test_and_counters(doc: dict[str, Any], where: str) -> tuple[dict[str, Any], dict[str, int]]:
@@ -761,6 +842,7 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
             ref.feed(x, np.asarray(raw["yd_m"], dtype=float).tolist())
             fb.feed(x, np.asarray(raw["y_m"], dtype=float).tolist())
     events, dropped, recorded = _events(runs, offsets, [pr["duration"] for pr in per_run])
+    program_events, program_dropped = _program_events(runs, offsets)
     return Report(
         runs=runs,
         rows=total,
@@ -779,6 +861,10 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
         events_recorded=recorded,
         programs=programs,
         mode=mode,
+        program_events=program_events,
+        program_events_dropped=program_dropped,
+        program_events_recorded=any(r.events is not None for r in runs),
+        acquired=_acquired(runs, mode),
         **_test_counts(runs),
     )
 
@@ -841,3 +927,157 @@ def _events(
             dropped += 1
     return events, dropped, recorded
 
+
+#: The events table's columns a report reads: numbers, then strings (:data:`hild.app.runrecord.EVENT_COLUMNS`).
+EVENT_NUMBERS = ("t", "cycle", "segment", "segment_cycle")
+EVENT_STRINGS = ("source", "name", "condition", "action", "reason")
+#: The peak/valley table's columns a report reads; the targets are left NaN in a table written before them.
+PEAK_COLUMNS = ("cycle", "segment", "peak", "valley")
+TARGET_COLUMNS = ("target_peak", "target_valley")
+
+
+def _open_table(path: Path, what: str, expected_rows: int) -> tuple[Any, Any]:
+    """``(file, ParquetFile)`` of a run's table, its row groups and rows checked (the caller closes the file)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = _open_regular(path, what)
+    try:
+        pf = pq.ParquetFile(f, pre_buffer=False)
+        meta = pf.metadata
+        big = max((meta.row_group(i).num_rows for i in range(meta.num_row_groups)), default=0)
+        if big > MAX_GROUP_ROWS:
+            raise RunRecordError(f"{path}: a row group of {big} rows, above the bound {MAX_GROUP_ROWS}")
+        if meta.num_rows != expected_rows:
+            raise RunRecordError(
+                f"{path}: {meta.num_rows} rows, but the run's JSON says {expected_rows}: a truncated or replaced file"
+            )
+    except RunRecordError:
+        f.close()
+        raise
+    except (OSError, ValueError, pa.ArrowException) as err:
+        f.close()
+        raise RunRecordError(f"{path}: the run's {what} is not a readable Parquet file ({type(err).__name__})") from err
+    return f, pf
+
+
+def _column_kinds(pf: Any, path: Path, numbers: tuple[str, ...], strings: tuple[str, ...] = ()) -> None:
+    import pyarrow as pa
+
+    schema = pf.schema_arrow
+    for c in (*numbers, *strings):
+        if c not in schema.names:
+            raise RunRecordError(f"{path}: no column {c}")
+        t = schema.field(c).type
+        ok = pa.types.is_string(t) or pa.types.is_large_string(t) if c in strings else (
+            pa.types.is_floating(t) or pa.types.is_integer(t)
+        )
+        if not ok:
+            raise RunRecordError(f"{path}: column {c} is {t}, expected {'text' if c in strings else 'numbers'}")
+
+
+def _program_events(runs: list[Run], offsets: list[tuple[float, float]]) -> tuple[list[ProgramEvent], int]:
+    """The rows of the runs' events tables (at most :data:`MAX_EVENTS` kept), each value checked, on the test's
+    time axis."""
+    import pyarrow as pa
+
+    out: list[ProgramEvent] = []
+    dropped = 0
+    for k, (r, (t0, off)) in enumerate(zip(runs, offsets, strict=True)):
+        dropped += r.doc["events"]["dropped"]
+        if r.events is None:
+            continue
+        path = r.events
+        f, pf = _open_table(path, "events table", r.doc["events"]["rows"])
+        n = 0
+        try:
+            _column_kinds(pf, path, EVENT_NUMBERS, EVENT_STRINGS)
+            for batch in pf.iter_batches(batch_size=BATCH_ROWS, columns=[*EVENT_NUMBERS, *EVENT_STRINGS]):
+                nums = {c: batch.column(c).to_numpy(zero_copy_only=False).astype(float) for c in EVENT_NUMBERS}
+                for c, v in nums.items():
+                    bound = PLAUSIBLE["t_s"] if c == "t" else 2.0**63
+                    bad = np.flatnonzero(~(np.abs(v) <= bound) | ((v < 0) if c != "t" else False))
+                    if bad.size:
+                        raise RunRecordError(f"{path}: column {c}, row {n + int(bad[0])}: not a finite value in range")
+                texts = {c: batch.column(c).to_pylist() for c in EVENT_STRINGS}
+                for c, v in texts.items():
+                    for i, x in enumerate(v):
+                        if not isinstance(x, str) or len(x) > MAX_TEXT or "\x00" in x:
+                            raise RunRecordError(
+                                f"{path}: column {c}, row {n + i}: a string of at most {MAX_TEXT} characters "
+                                "without NUL expected"
+                            )
+                for i in range(batch.num_rows):
+                    if len(out) >= MAX_EVENTS:
+                        dropped += batch.num_rows - i
+                        break
+                    t = float(nums["t"][i])
+                    out.append(ProgramEvent(
+                        off + (t - t0) if not math.isnan(t0) else t, int(nums["cycle"][i]), int(nums["segment"][i]),
+                        int(nums["segment_cycle"][i]), k, *(texts[c][i] for c in EVENT_STRINGS),
+                    ))  # fmt: skip
+                n += batch.num_rows
+        except RunRecordError:
+            raise  # a ValueError too: said as it is
+        except (OSError, ValueError, pa.ArrowException) as err:
+            raise RunRecordError(f"{path}: the run's events table cannot be read ({type(err).__name__})") from err
+        finally:
+            f.close()
+    return out, dropped
+
+
+def _acquired(runs: list[Run], mode: str) -> AcquiredPeaks | None:
+    """The acquisition's peak/valley tables of the runs that have one, joined in run order; every value checked
+    (a peak and a valley finite within the plausible range of the controlled quantity, a target that or NaN)."""
+    import pyarrow as pa
+
+    bound = 1e7 if mode == "force" else PLAUSIBLE["y_m"]
+    parts: dict[str, list[np.ndarray]] = {c: [] for c in (*PEAK_COLUMNS, *TARGET_COLUMNS)}
+    have = False
+    for r in runs:
+        if r.peaks is None:
+            continue
+        have = True
+        path = r.peaks
+        f, pf = _open_table(path, "peak/valley table", r.doc["acquisition_peaks"])
+        try:
+            _column_kinds(pf, path, PEAK_COLUMNS)
+            targets = all(c in pf.schema_arrow.names for c in TARGET_COLUMNS)
+            if targets:
+                _column_kinds(pf, path, TARGET_COLUMNS)
+            cols = [*PEAK_COLUMNS, *(TARGET_COLUMNS if targets else ())]
+            n = 0
+            for batch in pf.iter_batches(batch_size=BATCH_ROWS, columns=cols):
+                got = {c: batch.column(c).to_numpy(zero_copy_only=False).astype(float) for c in cols}
+                for c in cols:
+                    v = got[c]
+                    limit = 2.0**63 if c in ("cycle", "segment") else bound
+                    ok = np.abs(v) <= limit
+                    if c in TARGET_COLUMNS:
+                        ok |= np.isnan(v)
+                    if c in ("cycle", "segment"):
+                        ok &= v >= 0
+                    bad = np.flatnonzero(~ok)
+                    if bad.size:
+                        raise RunRecordError(
+                            f"{path}: column {c}, row {n + int(bad[0])}: {float(v[bad[0]])!r} is not a finite value "
+                            f"within +-{limit:g}"
+                        )
+                    parts[c].append(v)
+                if not targets:
+                    for c in TARGET_COLUMNS:
+                        parts[c].append(np.full(batch.num_rows, np.nan))
+                n += batch.num_rows
+        except RunRecordError:
+            raise  # a ValueError too: said as it is
+        except (OSError, ValueError, pa.ArrowException) as err:
+            raise RunRecordError(f"{path}: the run's peak/valley table cannot be read ({type(err).__name__})") from err
+        finally:
+            f.close()
+    if not have:
+        return None
+    joined = {c: np.concatenate(v) if v else np.zeros(0) for c, v in parts.items()}
+    return AcquiredPeaks(
+        joined["cycle"].astype(np.int64), joined["segment"].astype(np.int64), joined["peak"], joined["valley"],
+        joined["target_peak"], joined["target_valley"],
+    )
