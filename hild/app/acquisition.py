@@ -241,14 +241,24 @@ def read_events(path: str) -> list[tuple[int, str, str]]:
     ]
 
 
+def _finite(x: object) -> bool:
+    """A number (not a bool) that is a finite float (an integer of 400 digits is not)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
 def _targets(raw: object) -> dict[int, tuple[float, float]]:
     """``{"2": [peak, valley]}`` (the recorder's) as segment -> targets, anything else left out."""
     out: dict[int, tuple[float, float]] = {}
     if not isinstance(raw, dict):
         return out
     for k, v in list(raw.items())[:MAX_TARGETS]:
-        if isinstance(k, str) and k.isdigit() and isinstance(v, list) and len(v) == 2:
-            if all(isinstance(x, int | float) and math.isfinite(x) for x in v):
+        if isinstance(k, str) and k.isascii() and k.isdigit() and len(k) <= 6 and isinstance(v, list) and len(v) == 2:
+            if all(_finite(x) for x in v):
                 out[int(k)] = (float(v[0]), float(v[1]))
     return out
 
