@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hild.app.runrecord import EVENT_COLUMNS, RunRecorder
 from hild.daemon.commands import Mailbox
@@ -331,3 +333,140 @@ def test_the_events_table_of_many_records_keeps_its_bound_and_cuts_long_text() -
     assert empty.num_rows == 0 and tuple(empty.column_names) == EVENT_COLUMNS
     assert str(empty.schema.field("t").type) == "double" and str(empty.schema.field("reason").type) == "string"
     assert np.asarray(table.column("loop_cycle")).dtype == np.int64
+
+
+# -- more of the committed keys' hostile corpus, and the tables' readers -------------------------------------------
+
+BAD_CAPTURE: list[tuple[dict[str, Any], str]] = [
+    ({"pre": math.nan}, r"acquisition\.captures: pre = nan: must be a finite number"),
+    ({"post": -math.inf}, r"acquisition\.captures: post = -inf: must be a finite number"),
+    ({"pre": math.inf, "post": math.inf}, r"captures: pre = inf: must be a finite number"),
+    ({"pre": 1e308}, r"captures: pre = 1e\+308: must be less than or equal to 60 \[s\]"),
+    ({"post": 10**400}, r"captures: post = 1000000000.*: must be"),
+    ({"post": 60.000001}, r"captures: post = 60\.000001: must be less than or equal to 60 \[s\]"),
+    ({"pre": -1e-9}, r"captures: pre = -1e-09: must be greater than or equal to 0"),
+    ({"pre": "0.1"}, r"captures: pre = '0\.1': must be a valid number"),
+    ({"post": [0.1]}, r"captures: post = \[0\.1\]: must be a valid number"),
+    ({"post": {"s": 0.1}}, r"captures: post = \{'s': 0\.1\}: must be a valid number"),
+    ({"event": "TEN"}, r"captures: event = 'TEN': no event of the program has this name or condition \(its events: "
+                       r"cycles, ten\)"),
+    ({"event": "ten "}, r"captures: event = 'ten ': no event of the program"),
+    ({"event": "input"}, r"captures: event = 'input': no event of the program"),  # a condition it does not watch
+    ({"event": "e" * 65}, r"captures: event = 'eeee.*String should have at most 64 characters"),
+    ({"event": None, "on": "fault", "pre": math.nan}, r"captures: pre = nan: must be a finite number"),
+    ({"event": True}, r"captures: event = True: must be a valid string"),
+    ({"event": 1.5}, r"captures: event = 1\.5: must be a valid string"),
+    ({"on": ["event"]}, r"captures: on = \['event'\]: must be 'event' or 'fault'"),
+    ({"on": None}, r"captures: on = a NoneType: must be 'event' or 'fault'"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), BAD_CAPTURE, ids=[str(i) for i in range(len(BAD_CAPTURE))])
+def test_hostile_capture_windows_and_event_names_are_refused_naming_the_key(
+    change: dict[str, Any], message: str
+) -> None:
+    import re
+
+    captures = {"on": "event", "event": "ten", "pre": 0.1, "post": 0.2, **change}
+    captures = {k: v for k, v in captures.items() if v is not None or k == "on"}
+    raw = _program([{"cycles": 3, "action": "mark", "name": "ten"}], {"captures": captures})
+    with pytest.raises(ProgramError) as err:
+        program_from_dict(raw)
+    text = str(err.value)
+    assert re.search(message, text), text
+    assert len(text) < 1000 and "Traceback" not in text
+
+
+def test_a_capture_names_an_event_of_a_repeat_block_s_sine_by_its_name_or_condition() -> None:
+    sine = {"type": "sine", "amplitude": A, "frequency": F, "cycles": 5,
+            "events": [{"peak_drift": 2.0, "action": "stop", "name": "crack"}]}  # fmt: skip
+    raw = {"program": {"name": "nested"}, "segments": [{"type": "repeat", "count": 2, "segments": [sine]}]}
+    for name in ("crack", "peak_drift"):
+        raw["acquisition"] = {"captures": {"on": "event", "event": name}}
+        assert program_from_dict(raw).acquisition.captures.event == name  # type: ignore[union-attr]
+    raw["acquisition"] = {"captures": {"on": "event", "event": "cycles"}}
+    with pytest.raises(ProgramError, match=r"event = 'cycles': no event .*\(its events: crack, peak_drift\)"):
+        program_from_dict(raw)
+
+
+_ANY = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=70),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(captures=_ANY | st.dictionaries(st.sampled_from(["on", "event", "pre", "post", "x"]), _ANY, max_size=5))
+def test_any_captures_table_is_a_program_with_a_checked_window_or_a_program_error(captures: Any) -> None:
+    raw = _program([{"cycles": 3, "action": "mark", "name": "ten"}], {"captures": captures})
+    try:
+        program = program_from_dict(raw)
+    except ProgramError as err:
+        assert str(err).startswith("<program>:") and len(str(err)) < 2000
+        return
+    c = program.acquisition.captures
+    if c is None:  # `captures` absent or null: no captures
+        assert captures is None
+        return
+    assert c.on in ("event", "fault")
+    assert all(isinstance(v, float) and math.isfinite(v) and 0.0 <= v <= 60.0 for v in (c.pre, c.post))
+    assert c.event is None or (c.on == "event" and c.event in ("ten", "cycles"))
+
+
+def test_an_input_event_anywhere_in_the_program_is_refused_without_an_io_node_naming_where_it_is() -> None:
+    from hild.app.programs import input_events_refused
+
+    events = [{"cycles": 2, "action": "mark"}, {"input": "spare3", "state": "closed", "action": "end"}]
+    sine = {"type": "sine", "amplitude": A, "frequency": F, "cycles": 5, "events": events}
+    segments = [{"type": "hold", "seconds": 0.1}, {"type": "repeat", "count": 2, "segments": [sine]}]
+    raw = {"program": {"name": "nested"}, "segments": segments}
+    program = program_from_dict(raw)
+    with pytest.raises(ProgramError) as err:
+        input_events_refused(program, False, "nested.toml")
+    assert str(err.value).startswith(
+        "nested.toml: segments[1] (repeat).segments[0] (sine).events[1]: input = 'spare3': this config reads no rig "
+        "I/O node"
+    )
+    input_events_refused(program, True, "nested.toml")  # a config that reads it: loaded
+    no_input = program_from_dict(_program([{"cycles": 2, "action": "mark"}]))
+    input_events_refused(no_input, False, "p")  # no input event: nothing to refuse
+    for interlocks, reads in (({}, False), ({"estop": True}, True), ({"guard": "hold"}, True),
+                              ({"guard": "refuse_start"}, True), ({"guard": "ignore"}, False)):  # fmt: skip
+        assert sim_config(interlocks=interlocks).interlocks.reads_rig_io is reads
+
+
+def test_the_events_table_s_segment_and_cycle_columns_are_integers_to_any_parquet_reader(tmp_path: Path) -> None:
+    import pyarrow.dataset as ds
+    import pyarrow.parquet as pq
+
+    from hild.app.runrecord import events_table
+
+    path = tmp_path / "x.events.parquet"
+    records = [
+        (1.25, 1250, 7, 2, 6, "program", "ten", "cycles", "mark", "r"),
+        (2.5, 2500, 19, 3, 0, "detector", "d", "tripped", "hold", "r"),
+    ]
+    pq.write_table(events_table(records), str(path))
+    table = ds.dataset(str(path), format="parquet").to_table(columns=["segment", "cycle", "loop_cycle", "name"])
+    assert table.column("segment").to_pylist() == [2, 3] and table.column("cycle").to_pylist() == [7, 19]
+    assert str(table.schema.field("segment").type) == "int32" and str(table.schema.field("cycle").type) == "int64"
+    assert pq.read_metadata(str(path)).metadata[b"format"] == b"hild-events 1"
+    got = _table(path)  # by pyarrow, and by pandas where installed: the same
+    assert got["segment"] == [2, 3] and got["name"] == ["ten", "d"]
+
+
+def test_the_acquisition_process_leaves_out_any_target_that_is_not_a_pair_of_finite_numbers() -> None:
+    from hild.app.acquisition import MAX_TARGETS, _targets
+
+    good = {"2": [0.004, 0.0], "10": [1, -1]}
+    assert _targets(good) == {2: (0.004, 0.0), 10: (1.0, -1.0)}
+    bad_ones: list[Any] = [
+        None, [], "x", {"-1": [1, 2]}, {"a": [1, 2]}, {"2": [math.nan, 0]}, {"2": [math.inf, 0]}, {"2": [1]},
+        {"2": [1, 2, 3]}, {"2": ["1", 2]}, {"2": {"a": 1}}, {"2": [[1], 2]}, {"２": [1, 2]}, {"²": [1, 2]},
+        {"2": [True, 0]}, {"9" * 5000: [1, 2]}, {"2": [10**400, 0]},
+    ]  # fmt: skip
+    for bad in bad_ones:
+        assert _targets(bad) == {}, bad
+    many = {str(k): [1.0, -1.0] for k in range(MAX_TARGETS + 50)}
+    assert len(_targets(many)) == MAX_TARGETS
