@@ -430,3 +430,83 @@ def test_chromium_shows_the_event_lines_on_the_plots_and_the_events_rows(
     assert len(inner) == 2 - 1, (top, bottom, borders.tolist())  # two events: one border between their rows
     # the rows' text is drawn beside the mark (dark ink to its right)
     assert _ink(img[top : bottom + 1, x0 : x0 + 800], (17, 17, 17), tol=90).sum() > 200
+
+
+# -- a real test, interrupted by a fault and resumed: one report over both runs --------------------------------
+
+EVENTS_FATIGUE_EXTRA = """
+[acquisition]
+peak_valley = true
+"""
+
+
+def test_a_real_test_resumed_after_a_fault_is_one_report_with_the_events_and_peaks_of_both_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The counters' fatigue test (tests.test_counters) with a mark at 3 cycles of its 20-cycle sine and one at
+    2 cycles of its repeat block's sine, its peak/valley table acquired; the position sensor silenced at 6 s trips
+    it, a reset and ``resume-test`` play the rest: the report over both runs lists each run's events as its events
+    table has them, on the test's count, and the peaks of both against their targets."""
+    from hild.daemon.operation import ProgramRun
+    from hild.model.program import load_program
+    from hild.model.scenario import FaultSpec
+    from tests import test_counters as tc
+    from tests.daemon_support import run_sim, sim_config
+
+    text = tc.FATIGUE.replace(
+        "frequency = 2.0\ncycles = 20\n",
+        'frequency = 2.0\ncycles = 20\n  [[segments.events]]\n  cycles = 3\n  action = "mark"\n  name = "three"\n',
+    ).replace(
+        "  frequency = 4.0\n  cycles = 4\n",
+        '  frequency = 4.0\n  cycles = 4\n    [[segments.segments.events]]\n    cycles = 2\n    action = "mark"\n'
+        '    name = "block two"\n',
+    ) + EVENTS_FATIGUE_EXTRA
+    assert text.count("[[segments") > tc.FATIGUE.count("[[segments")
+    path = tmp_path / "fatigue.toml"
+    path.write_text(text)
+
+    def checker(name: str, start: float) -> ProgramRun:
+        prog = load_program(name)
+        ref = prog.compile(start, tc.RATE)
+        return ProgramRun(prog.name, ref, source=name, file=Path(name).read_bytes(), acquisition=prog.acquisition)
+
+    monkeypatch.setattr(tc, "_checker", checker)  # the script's resumer compiles the rest with it too
+    script = tc._Script(tmp_path, checker(str(path), 0.0))
+    fault = FaultSpec("silent", "position", at=6.0, duration=0.2)
+    sim = run_sim(sim_config(loop={"duration": 0.0}, reference={"autostart": False}), faults=(fault,),
+                  on_cycle=script, mailbox=tc.Mailbox(), stop_when_done=True)  # fmt: skip
+    assert sim.daemon.runs is not None
+    sim.daemon.runs.close()
+    assert script.first_record is not None
+    [second] = sim.daemon.runs.written
+    first = script.first_record
+    docs = [json.loads(p.read_text()) for p in (first, second)]
+    assert [d["outcome"] for d in docs] == ["fault", "done"] and docs[0]["test"]["id"] == docs[1]["test"]["id"]
+    archived = [_read(p.with_name(p.name[: -len(".json")] + ".events.parquet")) for p in (first, second)]
+    assert "three" in archived[0]["name"] and "block two" in archived[1]["name"]
+
+    out = tmp_path / "t.html"
+    code, err = _report(capsys, str(first), str(second), "--out", str(out))
+    assert code == 0, err
+    page = out.read_text()
+    rows = _event_rows(page)
+    expected = [
+        (str(c), str(s), p.name[: -len(".json")], n or "–", a)
+        for p, ev in zip((first, second), archived, strict=True)
+        for c, s, n, a, src in zip(ev["cycle"], ev["segment"], ev["name"], ev["action"], ev["source"], strict=True)
+        if src in ("program", "detector")
+    ]
+    assert [(c[1], c[2], c[4], c[6], c[8]) for _, c in rows] == expected
+    times = [float(c[0]) for _, c in rows]
+    assert times == sorted(times)  # one time axis over both runs
+    cycles = [int(c[1]) for _, c in rows]
+    assert cycles == sorted(cycles) and cycles[-1] > docs[0]["counters"]["total_cycles"]  # after the resume
+    three = next(c for _, c in rows if c[6] == "three")
+    assert int(three[1]) == 3 and three[2] == "2"
+    # the peaks of both runs, on the test's count, against the sines' targets (4 mm and 0; 3 mm and 1 mm)
+    peaks = _peak_rows(page)
+    counts = [int(c[0]) for c in peaks]
+    assert counts == sorted(counts) and counts[-1] >= tc.PROGRAMMED - 1
+    assert {(c[1], c[2], c[5]) for c in peaks} <= {("2", "4.0000", "0.0000"), ("3", "3.0000", "1.0000")}
+    assert {c[1] for c in peaks} == {"2", "3"}
+    assert "Grey dashed lines: the boundaries between runs." in page
