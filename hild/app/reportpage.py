@@ -212,7 +212,7 @@ def _acquired_plots(acq: AcquiredPeaks, rep: Report) -> str:
     a0.plot(n, acq.peak * sc, "o", color="tab:blue", label="feedback peak", **style)
     a0.plot(n, acq.valley * sc, "o", color="tab:red", label="feedback valley", **style)
     a0.set_ylabel(f"{rep.quantity} [{unit}]")
-    a0.legend(loc="upper right", fontsize=8, ncol=2)
+    a0.legend(loc="center right", fontsize=8, ncol=2)  # between the peaks and the valleys
     pe, ve = acq.errors_pct()
     a1.plot(n, pe, ".", color="tab:blue", label="peak error", **style)
     a1.plot(n, ve, ".", color="tab:red", label="valley error", **style)
