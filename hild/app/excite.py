@@ -181,7 +181,12 @@ def recording_from_rows(
             f"({report.stop_cause or report.reason or 'stopped'})"
         )
     sel = k >= first
-    cols = np.column_stack([rows[c][sel].astype(float) for c in ("u", "y", "p1", "p2", "yd")])
+    names = ["u", "y", "p1", "p2", "yd"]
+    # the load cell's force, on a rig that has one (NaN throughout without one: then no force column)
+    with_force = "force" in (rows.dtype.names or ()) and bool(np.isfinite(rows["force"][sel]).any())
+    if with_force:
+        names.append("force")
+    cols = np.column_stack([rows[c][sel].astype(float) for c in names])
     grid, filled = on_grid(k[sel] - first, cols, last - first)
     info = {
         "rate_loop_Hz": f"{rate:g}",
@@ -192,7 +197,8 @@ def recording_from_rows(
         **(meta or {}),
     }
     tt = np.arange(grid.shape[0]) / rate
-    return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], grid[:, 4], source, info)
+    force = grid[:, 5] if with_force else None
+    return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], grid[:, 4], source, info, f=force)
 
 
 def _meta(run: DaemonExcitation, **extra: str) -> dict[str, str]:

@@ -4,7 +4,10 @@ The sample order is the real-time loop's (see :mod:`hild.model.simulate`): at t_
 noise (position, and each chamber pressure separately), the command u_k is computed (the safe controller
 tracking the profile, or the open-loop command) and recorded, then held on the plant over [t_k, t_k+1) with
 the input noise added, through the valve lag. The recording holds what a rig gives: the command sent and the
-noisy sensors; the input noise and the true state stay unknown to identification.
+noisy sensors; the input noise and the true state stay unknown to identification. On a scenario with a
+``[specimen]`` the plant pushes it and the recording carries the load cell's force (the specimen's, with the
+scenario's ``noise.force`` and ``force_offset``), drawn after the other noises (a scenario without a specimen
+records what it always did).
 """
 
 from __future__ import annotations
@@ -73,8 +76,10 @@ def simulate_excitation(
     n_u = (rng.standard_normal(n) * nz.input).tolist()
     n_p1 = (rng.standard_normal(n) * nz.pressure).tolist()
     n_p2 = (rng.standard_normal(n) * nz.pressure).tolist()
+    spec = scenario.specimen
+    n_f = (rng.standard_normal(n) * nz.force + nz.force_offset).tolist() if spec is not None else None
     truth = scenario.truth
-    plant = Plant(truth)
+    plant = Plant(truth, specimen=spec)
     profile = excitation if isinstance(excitation, ExcitationProfile) else None
     command = excitation if isinstance(excitation, OpenLoopCommand) else None
     y0 = profile.offset if profile is not None else scenario.initial_position
@@ -85,6 +90,7 @@ def simulate_excitation(
     u_max = float(truth.u_max)
     ps = float(truth.P_s)
     cols = np.empty((6, n))
+    forces = np.empty(n) if n_f is not None else None
     every = max(1, n // 50)
     for k in range(n):
         t = k * ts
@@ -99,6 +105,8 @@ def simulate_excitation(
             u = min(max(command.command(t), -u_max), u_max)
             yd = float("nan")
         cols[:, k] = (t, u, y, p1, p2, yd)
+        if forces is not None and n_f is not None:
+            forces[k] = plant.specimen_force() + n_f[k]
         plant.step(u + n_u[k], load(t) if load is not None else 0.0, ts, scenario.substeps)
         if progress is not None and k % every == 0:
             progress(k, n)
@@ -111,4 +119,6 @@ def simulate_excitation(
         "excitation": type(excitation.shape).__name__.lower(),
     }
     yd_col = cols[5] if closed else None
-    return Recording(cols[0], cols[1], cols[2], cols[3], cols[4], yd_col, f"simulation of {scenario.name}", meta)
+    return Recording(
+        cols[0], cols[1], cols[2], cols[3], cols[4], yd_col, f"simulation of {scenario.name}", meta, f=forces
+    )

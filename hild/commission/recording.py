@@ -3,7 +3,7 @@
 A :class:`Recording` holds SI arrays sampled at (nearly) uniform times, plus metadata (rate, source, free
 key/values). Two file formats carry it losslessly, both with the units in the column names:
 
-* CSV: ``# key = value`` metadata lines, then the header ``t_s,u_V,y_m,p1_Pa,p2_Pa[,yd_m]`` and one row per
+* CSV: ``# key = value`` metadata lines, then the header ``t_s,u_V,y_m,p1_Pa,p2_Pa[,yd_m][,f_N]`` and one row per
 sample; * Parquet: the same column names, metadata in the schema's key/value metadata.
 
 Column names are ``<signal>_<unit>``; any unit of :data:`UNITS` is accepted and converted (``y_mm`` is read as
@@ -30,8 +30,9 @@ from hild.model.columns import PARQUET_SUFFIXES, read_columns
 
 log = logging.getLogger(__name__)
 
-#: Signals of a recording and their SI unit; ``yd`` (the reference) is optional.
-SIGNALS: dict[str, str] = {"t": "s", "u": "V", "y": "m", "p1": "Pa", "p2": "Pa", "yd": "m"}
+#: Signals of a recording and their SI unit; ``yd`` (the reference) and ``f`` (the load cell's force, on a rig
+#: with a specimen) are optional.
+SIGNALS: dict[str, str] = {"t": "s", "u": "V", "y": "m", "p1": "Pa", "p2": "Pa", "yd": "m", "f": "N"}
 REQUIRED = ("t", "u", "y", "p1", "p2")
 #: Accepted units per SI unit, with their factor to SI.
 UNITS: dict[str, dict[str, float]] = {
@@ -39,6 +40,7 @@ UNITS: dict[str, dict[str, float]] = {
     "V": {"V": 1.0, "mV": 1e-3},
     "m": {"m": 1.0, "mm": 1e-3, "um": 1e-6},
     "Pa": {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5},
+    "N": {"N": 1.0, "kN": 1e3},
 }
 FORMAT_TAG = "hild-recording 1"
 #: A CSV or Parquet recording: bytes, rows (an hour at 1 kHz is 3.6 million), and a CSV line (six numbers, or a
@@ -51,7 +53,8 @@ MAX_LINE = 4096
 @dataclass
 class Recording:
     """One identification run, SI units: ``t`` [s], ``u`` [V] (the command sent), ``y`` [m] (measured),
-    ``p1``, ``p2`` [Pa] (measured chamber pressures), optionally ``yd`` [m] (the reference)."""
+    ``p1``, ``p2`` [Pa] (measured chamber pressures), optionally ``yd`` [m] (the reference) and ``f`` [N] (the
+    load cell's measured force, on a rig with a specimen: :mod:`hild.commission.specimen_fit` identifies it)."""
 
     t: np.ndarray
     u: np.ndarray
@@ -62,6 +65,7 @@ class Recording:
     source: str = ""
     meta: dict[str, str] = field(default_factory=dict)
     units: dict[str, str] = field(default_factory=lambda: {k: v for k, v in SIGNALS.items()})
+    f: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -85,6 +89,8 @@ class Recording:
         cols = {"t": self.t, "u": self.u, "y": self.y, "p1": self.p1, "p2": self.p2}
         if self.yd is not None:
             cols["yd"] = self.yd
+        if self.f is not None:
+            cols["f"] = self.f
         return cols
 
     def slice(self, start: int, stop: int) -> Recording:
@@ -99,12 +105,13 @@ class Recording:
             self.source,
             dict(self.meta),
             dict(self.units),
+            self.f[start:stop] if self.f is not None else None,
         )
 
     @classmethod
     def from_rows(cls, rows: Any, source: str = "", meta: dict[str, str] | None = None) -> Recording:
-        """From per-cycle rows with fields ``t``, ``u``, ``y``, ``p1``, ``p2`` (SI) and optionally ``yd``: a
-        numpy structured array (e.g. the daemon's telemetry rows) or a mapping of column arrays."""
+        """From per-cycle rows with fields ``t``, ``u``, ``y``, ``p1``, ``p2`` (SI) and optionally ``yd`` and ``f``:
+        a numpy structured array or a mapping of column arrays."""
         names = rows.dtype.names if hasattr(rows, "dtype") and rows.dtype.names else tuple(rows)
         missing = [k for k in REQUIRED if k not in names]
         if missing:
@@ -114,7 +121,8 @@ class Recording:
             return np.asarray(rows[k], dtype=float).copy()
 
         yd = col("yd") if "yd" in names else None
-        return cls(col("t"), col("u"), col("y"), col("p1"), col("p2"), yd, source, dict(meta or {}))
+        f = col("f") if "f" in names else None
+        return cls(col("t"), col("u"), col("y"), col("p1"), col("p2"), yd, source, dict(meta or {}), f=f)
 
     # -- files --------------------------------------------------------------------------------------------
     def metadata(self) -> dict[str, str]:
@@ -190,6 +198,7 @@ def from_columns(named: dict[str, np.ndarray], source: str, meta: dict[str, str]
         meta.pop("source", "") or source,
         meta,
         units,
+        cols.get("f"),
     )
 
 
