@@ -56,13 +56,17 @@ class Plant:
 
     With ``ops=ARRAY`` every state is an array with one entry per plant of a vectorised :class:`PlantParams`.
     With a ``specimen`` its force enters the motion equation and :attr:`specimen_state` counts its cycles (each
-    plant's own with arrays); :meth:`specimen_force` is what a load cell in series reads.
+    plant's own with arrays; ``count_cycles=False``: none on arrays of a specimen that can neither damage nor
+    fail, for a batch that reads no cycles); :meth:`specimen_force` is what a load cell in series reads.
     """
 
-    def __init__(self, p: PlantParams, ops: Ops = FLOAT, specimen: SpecimenParams | None = None) -> None:
+    def __init__(
+        self, p: PlantParams, ops: Ops = FLOAT, specimen: SpecimenParams | None = None, count_cycles: bool = True
+    ) -> None:
         self.params = p
         self.ops = ops
         self.specimen = specimen
+        self._count = count_cycles
         self.specimen_state: SpecimenState | None = None
         self._kq = p.flow_gain
         self._ch = 4.0 * p.beta_e / p.V_t
@@ -94,7 +98,7 @@ class Plant:
             y, v, p_l, u_v = float(y), float(v), float(p_l), float(u_v)
         self.y, self.v, self.p_l, self.u_v = y, v, p_l, u_v
         if self.specimen is not None:
-            self.specimen_state = SpecimenState(self.specimen, y, self.ops is ARRAY)
+            self.specimen_state = SpecimenState(self.specimen, y, self.ops is ARRAY, self._count)
             self.derivatives = self._make_derivatives()
 
     @property

@@ -100,11 +100,14 @@ class SpecimenState:
         The factor h on k_s and c_s now.
     """
 
-    __slots__ = ("_array", "_consts", "direction", "extreme", "failed", "health", "params", "reversals")
+    __slots__ = ("_array", "_consts", "_static", "direction", "extreme", "failed", "health", "params", "reversals")
 
-    def __init__(self, params: SpecimenParams, y: Any, array: bool) -> None:
+    def __init__(self, params: SpecimenParams, y: Any, array: bool, count: bool = True) -> None:
         self.params = params
         self._array = array
+        # count=False: a batch that reads no cycles (a tuning batch on an identified specimen, which can neither
+        # damage nor fail) skips the count, 14% of its step
+        self._static = not count and params.damage == 0.0 and params.failure_force == math.inf and params.failure_cycles == math.inf
         # the scalar step's constants, looked up once: y0, hysteresis, k, c, alpha/x_ref, x_c, failure force, and
         # whether there is one
         f_fail = params.failure_force
@@ -130,8 +133,13 @@ class SpecimenState:
         return self.reversals / 2.0
 
     def after_step(self, y: Any, v: Any) -> bool:
-        """Count a reversal, damage and failure at the new state; True if the health changed."""
-        return self._array_step(y, v) if self._array else self._float_step(y, v)
+        """Count a reversal, damage and failure at the new state; True if the health changed.
+
+        On arrays made with ``count=False``, a specimen that can neither damage nor fail counts nothing: its
+        health cannot change, and the batch that made it reads no cycles."""
+        if self._array:
+            return False if self._static else self._array_step(y, v)
+        return self._float_step(y, v)
 
     def _float_step(self, y: float, v: float) -> bool:
         y0, hyst, k, c, a, xc, f_fail, by_force = self._consts
