@@ -23,12 +23,13 @@ from hild.model.scenario import load_nominal_file, load_scenario
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "identify",
-        help="estimate the plant (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise) from a recording",
+        help="estimate the plant (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise, and a specimen's "
+        "stiffness when the recording has the load cell's force) from a recording",
         description="Identify the plant from a recording (.csv, .parquet, candump .log with --dbc, .rrd): "
         "checks "
         "it, fits the motion equation by equation error and the pressure parameters by output error on the "
-        "simulated response, estimates the noise, and writes a model file whose [nominal] table scenarios "
-        "and "
+        "simulated response, estimates the noise (and, with a force column f_N, the specimen's stiffness, "
+        "damping and softening), and writes a model file whose [nominal] table (and [specimen]) scenarios and "
         "controllers read.",
     )
     p.add_argument("recording", type=Path, metavar="RECORDING")
@@ -152,12 +153,12 @@ def run(args: argparse.Namespace) -> int:
     )
     progress.advance("done")
     progress.close()
-    truth = noise = None
+    truth = noise = truth_specimen = None
     if args.truth is not None:
         sc = load_scenario(args.truth)
-        truth = sc.truth
+        truth, truth_specimen = sc.truth, sc.specimen
         noise = {"position": sc.noise.position, "input": sc.noise.input, "pressure": sc.noise.pressure}
-    rows = estimate_rows(ident, truth, noise)
+    rows = estimate_rows(ident, truth, noise, truth_specimen)
     print(f"{ident.source}: {ident.samples} samples at {ident.rate:g} Hz, method {ident.method}, {ident.wall_s:.1f} s")
     print(estimate_table(rows))
     print()
@@ -165,6 +166,14 @@ def run(args: argparse.Namespace) -> int:
     print(fit_table(ident))
     snr = ", ".join(f"{k} {v[0]:.3g} / {v[1]:.3g}" for k, v in ident.snr.items())
     print(f"excitation per band, SNR of position / load pressure: {snr}")
+    if ident.specimen is not None:
+        fs = ident.specimen
+        kept = [n for n, key in (("damping", "specimen_c"), ("softening", "specimen_softening")) if fs.resolved(key)]
+        print(
+            f"specimen from the load cell's force: k_s {fs.k:.6g} N/m, residual {fs.nrmse_force:.3g} of the force "
+            f"rms; in the model: stiffness{''.join(', ' + n for n in kept)} (a term whose interval holds 0 is "
+            "left out)"
+        )
     if args.out is not None:
         write_output("--out", args.out, model_toml(ident, f"identified from {args.recording.name}"))
         print(f"wrote {args.out}", file=sys.stderr)

@@ -5,6 +5,8 @@ Motion (eq. 4 with a constant load F_0), y and P_L measured, A known::
 
     F[y''] = (1/m) A F[P_L] - (B/m) F[y'] - (K/m) F[y] + b F[1]          -> m, B, K (and F_0 from b)
 
+(with a load cell's force F in the recording, a specimen's, ``A P_L - F`` takes the place of ``A P_L``)
+
 (with ``mass`` given, ``A/m`` is fixed and only B/m, K/m, b are fitted). Pressure (eq. 2-3 with the valve lag
 and
 a constant null-offset flow q_0)::
@@ -61,6 +63,10 @@ def motion(
     y0, pl0 = float(rec.y[0]), float(rec.p_l[0])
     y, pl = rec.y - y0, rec.p_l - pl0
     y2, y1, yf, plf = f.derivative(y, 2), f.derivative(y, 1), f.apply(y), f.apply(pl)
+    # a specimen's force (the load cell's) is a measured load: A P_L - F drives the mass (F_0 keeps its zero)
+    f0 = float(rec.f[0]) if rec.f is not None else 0.0
+    if rec.f is not None:
+        plf = plf - f.apply(rec.f - f0) / area
     one = f.apply(np.ones(rec.n))
     sel = slice(skip, None)
     if mass is None:
@@ -70,14 +76,14 @@ def motion(
         def phys(c: np.ndarray) -> np.ndarray:
             m = 1.0 / c[0]
             k = c[2] * m
-            return np.array([m, c[1] * m, k, area * pl0 - k * y0 - c[3] * m])
+            return np.array([m, c[1] * m, k, area * pl0 - f0 - k * y0 - c[3] * m])
     else:
         x = np.column_stack([-y1, -yf, one])[sel]
         coef, r = _lstsq(x, y2[sel] - area / mass * plf[sel])
 
         def phys(c: np.ndarray) -> np.ndarray:
             k = c[1] * mass
-            return np.array([mass, c[0] * mass, k, area * pl0 - k * y0 - c[2] * mass])
+            return np.array([mass, c[0] * mass, k, area * pl0 - f0 - k * y0 - c[2] * mass])
 
     groups = blocks(len(r), block)
     cov = sandwich(x, r, groups)

@@ -44,8 +44,10 @@ from hild.commission.noise import sensor_noise
 from hild.commission.output_error import output_error
 from hild.commission.recording import Recording
 from hild.commission.segments import TAU_MIN, Response, SegmentSimulator, values_vector
+from hild.commission.specimen_fit import SpecimenFit, fit_specimen
 from hild.errors import RecordingError
 from hild.model.params import PlantParams
+from hild.model.specimen import SpecimenParams, step_problems
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +86,8 @@ class Identification:
     rate: float
     wall_s: float = 0.0
     ee: dict[str, Estimate] = field(default_factory=dict)  # the equation-error estimates, for comparison
+    #: the specimen, when the recording has a force column
+    specimen: SpecimenFit | None = None
 
     def values(self) -> dict[str, float]:
         return {k: e.value for k, e in self.estimates.items()}
@@ -124,7 +128,27 @@ def identify(
     ).estimates
     _plausible(ee, base, rec.source)
     ee_values = {k: e.value for k, e in ee.items()}
-    sim = SegmentSimulator(rec, base, p_s.value, options.segment_s)
+    spec_fit = None
+    spec_params = None
+    if rec.f is not None:
+        say("specimen")
+        spec_fit = fit_specimen(rec)
+        spec_params = specimen_params(spec_fit)
+        bad = step_problems(spec_params.k, spec_params.c, ee_values["m"], 1.0 / (rec.rate * SUBSTEPS))
+        if bad:
+            raise RecordingError(
+                f"{rec.source or 'recording'}: the identified specimen is stiffer than a model at the recording's "
+                f"{rec.rate:g} Hz resolves: " + "; ".join(bad)
+            )
+    sim = SegmentSimulator(
+        rec,
+        base,
+        p_s.value,
+        options.segment_s,
+        substeps=SUBSTEPS,
+        specimen=spec_params,
+        force_offset=spec_fit.estimates["force_offset"].value if spec_fit is not None else 0.0,
+    )
     fit = {"ee": _quality(sim, ee_values)}
     estimates = dict(ee)
     if options.method != "ee":
@@ -178,8 +202,17 @@ def identify(
         rec.rate,
         time.perf_counter() - t0,
         ee,
+        spec_fit,
     )
 
+
+def specimen_params(fit: SpecimenFit) -> SpecimenParams:
+    """The identified specimen as the model's (what the model file's [specimen] holds)."""
+    return SpecimenParams(k=fit.k, c=fit.c, y0=fit.y0, softening=fit.softening, x_ref=max(fit.x_ref, 1e-6))
+
+
+#: Integration steps per sample of the simulated response (the segment simulator's default).
+SUBSTEPS = 2
 
 #: An identified mass this far from the nominal one is a unit or area error, not a plant.
 IMPLAUSIBLE = 30.0

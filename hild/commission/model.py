@@ -6,6 +6,8 @@ what the tuner needs (uncertainties, noise) and the estimates with their interva
     [uncertainty]  relative 95% half-widths of [nominal] fields (m, B, K, C_d, beta_e, C_t, valve_tau, P_s)
     [noise]        position [m rms], input [V rms], pressure [Pa rms per chamber]: a scenario's [noise]
     [estimates.NAME]  value, low, high (95%), unit, interval: the lumped estimates and noise levels
+    [specimen]     k, c, y0, softening, x_ref: a scenario's [specimen] (only when the recording had the load
+                   cell's force); its stiffness's relative half-width is [uncertainty] specimen_k
 
 A scenario uses it with ``nominal_file = "model.toml"`` under ``[scenario]`` (its own ``[nominal]`` values and
 scales then apply on top); ``hild simulate --nominal model.toml`` swaps the controllers' model of any scenario
@@ -25,9 +27,11 @@ from pydantic import Field, create_model
 
 from drivers.config_model import unit
 from hild.commission.estimate import LUMPED, Estimate
+from hild.commission.specimen_fit import SPECIMEN_LUMPED
 from hild.errors import ConfigError
 from hild.model.params import ParamsTable, PlantParams, params_from_table
-from hild.model.scenario import Noise
+from hild.model.scenario import Noise, SpecimenSection
+from hild.model.specimen import SpecimenParams
 from hild.tables import Section, check, load_toml
 
 #: [nominal] field -> the lumped estimate its uncertainty comes from.
@@ -41,6 +45,8 @@ UNCERTAINTY_OF = {
     "valve_tau": "valve_tau",
     "P_s": "P_s",
 }
+#: [uncertainty] keys of the specimen -> its estimate.
+SPECIMEN_UNCERTAINTY_OF = {"specimen_k": "specimen_k"}
 NOISE_KEYS = ("position", "input", "pressure")
 NOISE_UNITS = {"position": "m rms", "input": "V rms", "pressure": "Pa rms per chamber"}
 MAX_REL = 10.0
@@ -72,14 +78,17 @@ class EstimateTable(Section):
 Uncertainty: type[Section] = create_model(  # type: ignore[call-overload]
     "Uncertainty",
     __base__=Section,
-    **{k: (float | None, Field(None, ge=0.0, le=MAX_REL, json_schema_extra=unit("relative"))) for k in UNCERTAINTY_OF},
+    **{
+        k: (float | None, Field(None, ge=0.0, le=MAX_REL, json_schema_extra=unit("relative")))
+        for k in (*UNCERTAINTY_OF, *SPECIMEN_UNCERTAINTY_OF)
+    },
 )
 
 #: ``[estimates]``: one table per lumped estimate and noise level.
 Estimates: type[Section] = create_model(  # type: ignore[call-overload]
     "Estimates",
     __base__=Section,
-    **{k: (EstimateTable, EstimateTable()) for k in (*LUMPED, *(f"noise_{n}" for n in NOISE_KEYS))},
+    **{k: (EstimateTable, EstimateTable()) for k in (*LUMPED, *SPECIMEN_LUMPED, *(f"noise_{n}" for n in NOISE_KEYS))},
 )
 
 
@@ -92,6 +101,7 @@ class ModelFile(Section):
     uncertainty: Uncertainty = Field(default_factory=Uncertainty)  # type: ignore[valid-type]
     noise: Noise = Noise()
     estimates: Estimates = Field(default_factory=Estimates)  # type: ignore[valid-type]
+    specimen: SpecimenSection | None = None
 
 
 @dataclass(frozen=True)
@@ -104,6 +114,8 @@ class Model:
     info: dict[str, Any]
     estimates: dict[str, Estimate]
     source: str = ""
+    #: the identified specimen (a model file's [specimen]); None: the recording had no force
+    specimen: SpecimenParams | None = None
 
 
 def model_toml(ident: Any, description: str = "") -> str:
@@ -128,12 +140,34 @@ def model_toml(ident: Any, description: str = "") -> str:
             uncertainty[field_name] = float(min(rel, MAX_REL) if math.isfinite(rel) else MAX_REL)
     noise = {k: float(v) if math.isfinite(v := ident.noise[k].value) else 0.0 for k in NOISE_KEYS}
     entries = [(k, e, LUMPED[k][0]) for k, e in ident.estimates.items()]
+    fit_s = getattr(ident, "specimen", None)
+    specimen: dict[str, float] = {}
+    if fit_s is not None:
+        entries += [(k, e, SPECIMEN_LUMPED[k][0]) for k, e in fit_s.estimates.items()]
+        for key, est_name in SPECIMEN_UNCERTAINTY_OF.items():
+            rel = fit_s.estimates[est_name].rel_halfwidth
+            uncertainty[key] = float(min(rel, MAX_REL) if math.isfinite(rel) else MAX_REL)
+        specimen = {
+            "k": float(fit_s.k),
+            "c": float(fit_s.c),
+            "y0": float(fit_s.y0),
+            "softening": float(fit_s.softening),
+            "x_ref": float(max(fit_s.x_ref, 1e-6)),
+        }
     entries += [(f"noise_{k}", e, NOISE_UNITS[k]) for k, e in ident.noise.items()]
     estimates: dict[str, dict[str, Any]] = {}
     for name, e, unit_name in entries:
         table: dict[str, Any] = {k: float(x) for k in ("value", "low", "high") if math.isfinite(x := getattr(e, k))}
         estimates[name] = {**table, "unit": unit_name, "interval": str(e.interval)}
-    doc = {"model": info, "nominal": nominal, "uncertainty": uncertainty, "noise": noise, "estimates": estimates}
+    doc: dict[str, Any] = {
+        "model": info,
+        "nominal": nominal,
+        "uncertainty": uncertainty,
+        "noise": noise,
+        "estimates": estimates,
+    }
+    if specimen:
+        doc["specimen"] = specimen
     header = (
         "# The plant identified by `hild identify`; a scenario's [nominal] model (see hild.commission.model).\n"
         "# [uncertainty]: relative 95% half-widths; [noise]: "
@@ -157,7 +191,8 @@ def model_from_dict(raw: dict[str, Any], source: str = "<model>") -> Model:
             high = e.high if e.high is not None else e.value
             estimates[k] = Estimate(e.value, low, high, e.interval)
     unc = {k: x for k in Uncertainty.model_fields if (x := getattr(v.uncertainty, k)) is not None}
-    return Model(nominal, unc, v.noise.model_dump(), v.model.model_dump(), estimates, source)
+    spec = v.specimen.params(0.0) if v.specimen is not None else None
+    return Model(nominal, unc, v.noise.model_dump(), v.model.model_dump(), estimates, source, spec)
 
 
 def load_model(path: str | Path) -> Model:

@@ -9,17 +9,32 @@ from typing import Any
 from hild.commission.estimate import LUMPED, lumped_of
 from hild.commission.identify import Identification
 from hild.commission.model import NOISE_UNITS
+from hild.commission.specimen_fit import SPECIMEN_LUMPED
 from hild.model.params import PlantParams
 from hild.model.report import table
+from hild.model.specimen import SpecimenParams
+
+
+def specimen_truth(spec: SpecimenParams | None) -> dict[str, float]:
+    """A scenario's specimen as the specimen estimates (its load cell's zero is not one: it has none here)."""
+    if spec is None:
+        return {}
+    return {"specimen_k": float(spec.k), "specimen_c": float(spec.c), "specimen_softening": float(spec.a)}
 
 
 def estimate_rows(
-    ident: Identification, truth: PlantParams | None = None, truth_noise: dict[str, float] | None = None
+    ident: Identification,
+    truth: PlantParams | None = None,
+    truth_noise: dict[str, float] | None = None,
+    truth_specimen: SpecimenParams | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per estimate (lumped parameters, then noise levels)."""
+    """One row per estimate (lumped parameters, the specimen's when there is one, then noise levels)."""
     true = lumped_of(truth) if truth is not None else {}
+    true.update(specimen_truth(truth_specimen))
     rows = []
     items = [(k, e, LUMPED[k][0]) for k, e in ident.estimates.items()]
+    if ident.specimen is not None:
+        items += [(k, e, SPECIMEN_LUMPED[k][0]) for k, e in ident.specimen.estimates.items()]
     items += [(f"noise {k}", e, NOISE_UNITS[k]) for k, e in ident.noise.items()]
     for name, e, unit in items:
         row: dict[str, Any] = {
@@ -88,4 +103,13 @@ def summary(ident: Identification) -> dict[str, Any]:
         "equation_error": {k: vars(e) for k, e in ident.ee.items()},
         "noise": {k: vars(e) | {"unit": NOISE_UNITS[k]} for k, e in ident.noise.items()},
         "nominal": ident.params.as_dict(),
+        "specimen": None
+        if ident.specimen is None
+        else {
+            "estimates": {k: vars(e) | {"unit": SPECIMEN_LUMPED[k][0]} for k, e in ident.specimen.estimates.items()},
+            "model": {"k": ident.specimen.k, "c": ident.specimen.c, "softening": ident.specimen.softening,
+                      "y0": ident.specimen.y0, "x_ref": ident.specimen.x_ref},
+            "resolved": {k: ident.specimen.resolved(k) for k in ("specimen_c", "specimen_softening")},
+            "nrmse_force": ident.specimen.nrmse_force,
+        },
     }

@@ -23,6 +23,7 @@ from hild.commission.recording import Recording
 from hild.model.ops import ARRAY
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
+from hild.model.specimen import SpecimenParams
 
 #: Lumped parameters a simulation takes, in this order.
 SIM_PARAMS = ("m", "B", "K", "flow_gain", "beta_over_vt", "C_t", "valve_tau", "load_offset", "valve_offset")
@@ -59,8 +60,13 @@ class SegmentSimulator:
         segment_s: float = 1.0,
         skip_s: float = 0.5,
         substeps: int = 2,
+        specimen: SpecimenParams | None = None,
+        force_offset: float = 0.0,
     ) -> None:
         self.rec, self.base, self.p_s, self.substeps = rec, base, p_s, substeps
+        # an identified specimen pushes back in the simulation; the load cell's reading at its mount (zero error
+        # and preload) is a constant load beside the identified load_offset
+        self.specimen, self.force_offset = specimen, force_offset
         self.rate = rec.rate
         length = max(round(segment_s * self.rate), 10)
         skip = round(skip_s * self.rate)
@@ -106,12 +112,12 @@ class SegmentSimulator:
         """Simulated (y, P_L) of shape (variants, segments, samples)."""
         values = np.atleast_2d(np.asarray(values, dtype=float))
         nv = values.shape[0]
-        plant = Plant(self.params(values), ARRAY)
+        plant = Plant(self.params(values), ARRAY, specimen=self.specimen, count_cycles=False)
         uv0 = np.concatenate([valve_lag(self.rec.u, max(v[6], TAU_MIN), self.rate)[self.starts] for v in values])
         tile = (nv, 1)
         plant.reset(np.tile(self.y0, nv), np.tile(self.v0, nv), np.tile(self.pl0, nv), uv0)
         u = np.tile(self.u, tile) + np.repeat(values[:, 8], self.count)[:, None]
-        f_load = np.repeat(values[:, 7], self.count)
+        f_load = np.repeat(values[:, 7], self.count) + self.force_offset
         ys = np.empty((nv * self.count, self.length))
         pls = np.empty_like(ys)
         ts = 1.0 / self.rate
