@@ -1,5 +1,6 @@
 """``hild tune``: tune the controllers' gains on the identified model, then check them against the current
-ones."""
+ones. A force law (``--controller eso-force`` or ``pid-force``) is tuned on the model's specimen, on the force
+references of the scenario (default ``specimen``); a model without a ``[specimen]`` is refused for it."""
 
 from __future__ import annotations
 
@@ -23,15 +24,29 @@ from hild.cli.common import (
     write_output,
 )
 from hild.commission.model import load_model
-from hild.commission.tune import Tuner, TuneSpec, get_gain
-from hild.commission.tune_check import COLUMNS, Variant, check, monte_carlo_plants, tuning_scenario
-from hild.model.controllers import NAMES, REGISTRY
+from hild.commission.tune import FORCE_WEIGHTS, Tuner, TuneSpec, force_trajectories, get_gain, spread_specimen
+from hild.commission.tune_check import (
+    COLUMNS,
+    FORCE_COLUMNS,
+    Variant,
+    check,
+    force_check,
+    monte_carlo_plants,
+    tuning_scenario,
+)
+from hild.errors import ConfigError
+from hild.model.controllers import FORCE_NAMES, NAMES, REGISTRY
 from hild.model.gains import GainSet, gains_to_toml, load_gains
 from hild.model.report import table
 from hild.model.scenario import load_scenario
 
 #: Most cost evaluations per controller (each runs --plants plants on every trajectory of the cost).
 MAX_EVALUATIONS = 2000
+#: A force law's defaults: its runs cost 1.6x a position law's (the specimen, the load cell), so fewer plants
+#: and shorter runs keep a tuning with the defaults near a position law's time.
+FORCE_PLANTS = 32
+FORCE_DURATION_S = 3.0
+FORCE_SCENARIO = "specimen"
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -53,9 +68,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument(
         "--scenario",
-        default="realistic",
+        default=None,
         metavar="NAME|PATH",
-        help="trajectories, load, rate and spread; its true plant is the evaluation plant of the check",
+        help="trajectories, load, rate and spread; its true plant is the evaluation plant of the check "
+        f"(default: realistic; {FORCE_SCENARIO} for a force law)",
     )
     p.add_argument(
         "--model",
@@ -67,29 +83,33 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument(
         "--controller",
         default="eso-bsmc",
-        choices=(*NAMES, "all"),
-        help="all: every law with a SEARCH and gains in --gains",
+        choices=(*NAMES, *FORCE_NAMES, "all"),
+        help="all: every position law with a SEARCH and gains in --gains; a force law (eso-force, pid-force) "
+        "is tuned on the model's [specimen] and the scenario's force references",
     )
     p.add_argument("--gains", default="tuned", metavar="NAME|PATH", help="starting (current) gains (default: tuned)")
     p.add_argument(
         "--trajectory",
         type=_names,
-        default=TuneSpec.trajectories,
+        default=None,
         metavar="A,B",
-        help="trajectories of the cost (default: sine,square,chirp; a chirp's sweep is fitted into --duration)",
+        help="trajectories of the cost (default: sine,square,chirp; a chirp's sweep is fitted into --duration; "
+        "a force law: the scenario's [force_trajectories] and band-mid, a sine at their geometric mean)",
     )
     p.add_argument(
         "--plants",
         type=bounded_int(1, MAX_PLANTS),
-        default=48,
-        help=f"Monte Carlo plants inside the optimiser, at most {MAX_PLANTS}",
+        default=None,
+        help=f"Monte Carlo plants inside the optimiser, at most {MAX_PLANTS} (default 48; {FORCE_PLANTS} for a "
+        "force law)",
     )
     p.add_argument(
         "--duration",
         type=bounded_float(0.0, MAX_DURATION_S, "s"),
-        default=5.0,
+        default=None,
         metavar="S",
-        help=f"seconds per optimiser run, at most {MAX_DURATION_S:g}",
+        help=f"seconds per optimiser run, at most {MAX_DURATION_S:g} (default 5; {FORCE_DURATION_S:g} for a "
+        "force law)",
     )
     p.add_argument(
         "--evaluations",
@@ -149,6 +169,13 @@ def run(args: argparse.Namespace) -> int:
     check_output("--out", args.out, (".toml",))
     check_output("--report", args.report)
     check_output("--json", args.json)
+    force = args.controller in FORCE_NAMES
+    if force:
+        return run_force(args)
+    args.scenario = args.scenario or "realistic"
+    args.trajectory = args.trajectory or TuneSpec.trajectories
+    args.plants = args.plants or 48
+    args.duration = 5.0 if args.duration is None else args.duration
     sc = load_scenario(args.scenario)
     if args.check_duration is not None:
         sc = sc.with_overrides(duration=args.check_duration)
@@ -161,7 +188,11 @@ def run(args: argparse.Namespace) -> int:
     tsc = tuning_scenario(sc, model)
     spread = sc.monte_carlo.spread if args.spread is None else args.spread
     start = load_gains(args.gains)
-    names = [n for n in start.available() if REGISTRY[n].search] if args.controller == "all" else [args.controller]
+    names = (
+        [n for n in start.available() if REGISTRY.mode_of(n) == "position" and REGISTRY[n].search]
+        if args.controller == "all"
+        else [args.controller]
+    )
     for cname in names:
         start.for_controller(cname)  # refused before any tuning if the set has no gains for it
     tuned = dict(start.gains)
@@ -263,3 +294,117 @@ def _check(
     rows = check(variants, sc, tsc, plants, trajectories, delay=args.delay, progress=lambda w: progress.advance(w))
     progress.close()
     return rows
+
+
+def run_force(args: argparse.Namespace) -> int:
+    """``hild tune --controller eso-force|pid-force``: the force law on the model's specimen."""
+    cname = args.controller
+    model = load_model(args.model) if args.model is not None else None
+    if model is not None and model.specimen is None:
+        raise ConfigError(
+            f"--model {args.model}: no [specimen]: a force law is tuned on a model identified from a recording "
+            f"with the load cell's force (a column f_N: hild excite on a rig with a specimen, then hild identify); "
+            f"this model has only the hydraulics"
+        )
+    sc = load_scenario(args.scenario or FORCE_SCENARIO)
+    if sc.specimen is None and model is None:
+        raise ConfigError(
+            f"--scenario {sc.name}: no [specimen] and no --model with one: nothing for force law {cname!r} to load"
+        )
+    if args.check_duration is not None:
+        sc = sc.with_overrides(duration=args.check_duration)
+    trajectories = args.trajectory or force_trajectories(sc)
+    for name in (*trajectories, *(args.check_trajectories or ())):
+        if name != "band-mid":
+            sc.force_trajectory_named(name)
+    plants_n = args.plants or FORCE_PLANTS
+    duration = FORCE_DURATION_S if args.duration is None else args.duration
+    check_batch(plants_n, duration, sc.rate, "--plants")
+    if not args.no_check:
+        check_batch(args.check_plants, sc.duration, sc.rate, "--check-plants")
+    tsc = tuning_scenario(sc, model)
+    spread = sc.monte_carlo.spread if args.spread is None else args.spread
+    start_set = load_gains(args.gains)
+    current = start_set.for_controller(cname)
+    spec_m = tsc.specimen
+    assert spec_m is not None
+    start = current
+    if "specimen_stiffness" in type(current).model_fields:
+        # the law's model of the specimen is the identified one (a model, not a gain: not searched)
+        start = current.replace(specimen_stiffness=float(spec_m.k), specimen_damping=float(spec_m.c))
+    spec = TuneSpec(
+        cname,
+        tuple(trajectories),
+        plants_n,
+        duration,
+        args.delay,
+        args.evaluations,
+        weights=FORCE_WEIGHTS,
+        keep_tracking=not args.trade_tracking,
+    )
+    plants = monte_carlo_plants(sc, model, plants_n, spread, spec.seed)
+    k_rel = max(spread, model.uncertainty.get("specimen_k", 0.0) if model is not None else 0.0)
+    tune_sc = spread_specimen(tsc, k_rel, plants_n, spec.seed)
+    progress = Progress(args.evaluations + 1, f"tune {cname}", quiet=args.quiet)
+    t0 = time.perf_counter()
+    tuner = Tuner(tune_sc, start, spec, plants, progress=lambda i, c: progress.advance(f"evaluation {i}, cost {c:.3f}"))
+    progress.advance(f"start cost {tuner.start_eval.cost:.3f}")
+    best = tuner.run()
+    progress.close()
+    wall = time.perf_counter() - t0
+    gains_txt = ", ".join(
+        f"{p.name} {get_gain(current, p):.4g} -> {get_gain(best.gains, p):.4g}" for p in REGISTRY[cname].search
+    )
+    what = f"model {args.model.name}" if args.model is not None else f"the nominal model of {sc.name}"
+    lines = [
+        f"{cname}: cost {tuner.start_eval.cost:.3f} -> {best.cost:.3f} after {len(tuner.history)} evaluations in "
+        f"{wall:.0f} s on {what} with specimen k_s {float(spec_m.k):.6g} N/m (plants' k_s +-{k_rel:.0%}); "
+        f"{gains_txt}"
+    ]
+    tuned = dict(start_set.gains)
+    tuned[cname] = best.gains
+    result = GainSet("tuned-" + sc.name, tuned, str(args.out or ""))
+    if args.out is not None:
+        write_output("--out", args.out, gains_to_toml(result, f"Tuned by hild tune on {what}, scenario {sc.name}"))
+        print(f"wrote {args.out}", file=sys.stderr)
+    rows: list[dict[str, Any]] = []
+    if not args.no_check:
+        nominal = model.nominal if model is not None else sc.nominal
+        variants = [
+            Variant(f"{cname} current / nominal", cname, current, sc.nominal),
+            *([Variant(f"{cname} current / identified", cname, start, nominal)] if model is not None else []),
+            Variant(f"{cname} tuned / " + ("identified" if model else "nominal"), cname, best.gains, nominal),
+        ]
+        check_plants = monte_carlo_plants(sc, model, args.check_plants, spread, seed=23)
+        check_sc = spread_specimen(tsc, k_rel, args.check_plants, 23)
+        trajs = tuple(args.check_trajectories or trajectories)
+        bar = Progress(len(variants) * len(trajs), "check", quiet=args.quiet)
+        rows = force_check(
+            variants, sc, check_sc, check_plants, trajs, delay=args.delay, progress=lambda w: bar.advance(w)
+        )
+        bar.close()
+    text = "\n".join(lines)
+    if rows:
+        text += (
+            f"\n\nCheck. 'current': the gains of {start_set.source or start_set.name}; 'tuned': these. mu, max, "
+            f"chatter: on the true plant and specimen of {sc.name}, mean of 3 seeds, {sc.duration:g} s, errors in N. "
+            f"MC: {args.check_plants} plants around the {'identified' if model else 'nominal'} model and its "
+            f"specimen (+-{spread:.0%}, k_s +-{k_rel:.0%}), p95 of mu over stable runs; '+delay': with {args.delay} "
+            f"extra samples of loop delay.\n" + table(rows, FORCE_COLUMNS)
+        )
+    print(text)
+    if args.report is not None:
+        args.report.write_text(text + "\n")
+    if args.json is not None:
+        summary = {
+            cname: {
+                "start_cost": tuner.start_eval.cost,
+                "cost": best.cost,
+                "evaluations": len(tuner.history),
+                "wall_s": wall,
+                "start": tuner.start_eval.per_trajectory,
+                "tuned": best.per_trajectory,
+            }
+        }
+        args.json.write_text(json.dumps({"tuning": summary, "check": rows}, indent=2, default=str) + "\n")
+    return 0

@@ -24,6 +24,13 @@ the edge: their error content above the band (what classify_unstable calls a lim
 reach half the threshold before it costs, and costs one unstable run at the threshold, so the optimiser does
 not park the gains on the stability boundary, where a wider Monte Carlo finds the plant that crosses it.
 Unstable runs enter the percentiles at 100x the scales.
+
+A **force law** (``eso-force``, ``pid-force``) is tuned the same way on force references tracked on the model's
+specimen (:func:`hild.model.simulate.force_batch_groups`): the scenario's ``[force_trajectories]`` (the band the
+rig runs: 1 and 10 Hz on the shipped specimen scenario) and a sine at their geometric mean (``band-mid``), each
+plant's specimen stiffness spread like the hydraulic parameters; mu and max in N with scales
+:data:`FORCE_WEIGHTS` (5 N of mean error, the load cell's noise, weighs as 50 N of peak error or 50 mV of
+chatter), the limit cycle at :data:`~hild.model.simulate.LIMIT_CYCLE_N`.
 """
 
 from __future__ import annotations
@@ -44,7 +51,15 @@ from hild.model.controllers.base import Search
 from hild.model.ops import ARRAY
 from hild.model.params import PlantParams
 from hild.model.scenario import Scenario
-from hild.model.simulate import LIMIT_CYCLE_MM, BatchResult, Group, batch_groups
+from hild.model.force_reference import ForceSine
+from hild.model.simulate import (
+    LIMIT_CYCLE_MM,
+    LIMIT_CYCLE_N,
+    BatchResult,
+    Group,
+    batch_groups,
+    force_batch_groups,
+)
 from hild.model.trajectories import Chirp, Trajectory
 
 log = logging.getLogger(__name__)
@@ -68,6 +83,43 @@ class Weights:
     unstable: float = 5.0  # per unstable run
     #: per % that the median or p95 of mu on a trajectory is above the starting gains' (see TuneSpec.keep_tracking)
     regression: float = 5.0
+
+
+#: A force law's scales: mu 5 N, max 50 N (mu_mm and max_mm hold newtons for a force law).
+FORCE_WEIGHTS = Weights(mu_mm=5.0, max_mm=50.0)
+#: The generated mid-band force sine of a force law's default cost.
+BAND_MID = "band-mid"
+
+
+def force_trajectories(scenario: Scenario) -> tuple[str, ...]:
+    """A force law's default cost: every ``[force_trajectories]`` of the scenario, and :data:`BAND_MID` when
+    they span more than a factor of 2 in frequency."""
+    names = tuple(scenario.force_trajectories)
+    if not names:
+        raise ConfigError(
+            f"scenario {scenario.name!r} has no [force_trajectories]: a force law is tuned on force references "
+            "(use --scenario specimen, or a scenario with a [specimen] and [force_trajectories])"
+        )
+    freqs = [scenario.force_trajectories[n].frequency for n in names]
+    return (*names, BAND_MID) if max(freqs) > 2.0 * min(freqs) else names
+
+
+def band_mid(scenario: Scenario) -> ForceSine:
+    """The force sine at the geometric mean of the scenario's force references' frequencies (the first one's
+    mean, amplitude and rise)."""
+    refs = list(scenario.force_trajectories.values())
+    lo, hi = min(r.frequency for r in refs), max(r.frequency for r in refs)
+    return dataclasses.replace(refs[0], frequency=round(math.sqrt(lo * hi), 3), name=BAND_MID)
+
+
+def spread_specimen(scenario: Scenario, rel: float, n: int, seed: int) -> Scenario:
+    """``scenario`` whose specimen has ``n`` stiffnesses uniform within +-``rel`` (at most 0.9) of its own."""
+    spec = scenario.specimen
+    if spec is None:
+        raise ConfigError(f"scenario {scenario.name!r} has no [specimen] to spread")
+    rng = np.random.default_rng(seed + 1)
+    r = min(max(rel, 0.0), 0.9)
+    return scenario.with_overrides(specimen=dataclasses.replace(spec, k=spec.k * rng.uniform(1.0 - r, 1.0 + r, n)))
 
 
 @dataclass(frozen=True)
@@ -145,6 +197,13 @@ class Tuner:
         progress: Callable[[int, float], None] | None = None,
     ) -> None:
         self.sc, self.start, self.spec, self.plants = scenario, start, spec, plants
+        self.force = controllers.REGISTRY.mode_of(spec.controller) == "force"
+        if self.force and scenario.specimen is None:
+            raise ConfigError(
+                f"controller {spec.controller!r} is a force law: the model it is tuned on needs a [specimen] "
+                f"(scenario {scenario.name!r} has none)"
+            )
+        self._unit = "_N" if self.force else "_mm"
         self.space = controllers.REGISTRY[spec.controller].search
         if not self.space:
             raise ConfigError(f"controller {spec.controller!r} declares no SEARCH: nothing to tune")
@@ -174,7 +233,9 @@ class Tuner:
     # -- evaluation ------------------------------------------------------------------------------------
     def trajectory(self, name: str) -> Trajectory:
         """A trajectory of the cost: the scenario's, a chirp's sweep shortened to the tuning runs' duration so
-        that the whole band is in the cost."""
+        that the whole band is in the cost; for a force law a force reference (or :data:`BAND_MID`)."""
+        if self.force:
+            return band_mid(self.sc) if name == BAND_MID else self.sc.force_trajectory_named(name)
         traj = self.sc.trajectory_named(name)
         # A scenario's trajectory is a one-piece program playing the plain trajectory (hild.model.program).
         pieces = getattr(traj, "pieces", ())
@@ -206,8 +267,14 @@ class Tuner:
                 [controllers.make(self.spec.controller, g, self.sc.nominal, 1.0 / self.sc.rate, ARRAY) for g in chunk],
                 m * len(groups),
             )
-            res = batch_groups(
-                self.sc, groups * len(chunk), ctrl, self.plants, seed=self.spec.seed, duration=self.spec.duration
+            run = force_batch_groups if self.force else batch_groups
+            res = run(
+                self.sc,
+                groups * len(chunk),
+                ctrl,  # type: ignore[arg-type]
+                self.plants,
+                seed=self.spec.seed,
+                duration=self.spec.duration,
             )
             for j, g in enumerate(chunk):
                 out.append(self._evaluation(g, res[j * len(groups) : (j + 1) * len(groups)]))
@@ -217,12 +284,13 @@ class Tuner:
         per: dict[str, dict[str, float]] = {}
         unstable = 0
         w = self.spec.weights
+        u = self._unit
         for traj, res in zip(self.spec.trajectories, runs, strict=False):
             m = res.metrics
             per[traj] = {
-                "mu_p95": _p95(m["mu_mm"], res.unstable, UNSTABLE_CAP * w.mu_mm),
-                "mu_p50": _p95(m["mu_mm"], res.unstable, UNSTABLE_CAP * w.mu_mm, 50),
-                "max_p95": _p95(m["max_ss_mm"], res.unstable, UNSTABLE_CAP * w.max_mm),
+                "mu_p95": _p95(m["mu" + u], res.unstable, UNSTABLE_CAP * w.mu_mm),
+                "mu_p50": _p95(m["mu" + u], res.unstable, UNSTABLE_CAP * w.mu_mm, 50),
+                "max_p95": _p95(m["max_ss" + u], res.unstable, UNSTABLE_CAP * w.max_mm),
                 "chatter_p95": _p95(m["chatter"], res.unstable, UNSTABLE_CAP * w.chatter_v),
                 "saturation_pct": float(np.nanmean(np.nan_to_num(m["saturation"], nan=1.0)) * 100.0),
                 "unstable": int(res.unstable.sum()),
@@ -231,8 +299,9 @@ class Tuner:
         if not self.spec.delay:
             return Evaluation(g, per, unstable, 0)
         delayed = runs[-1]
-        hf = np.where(delayed.unstable, 0.0, np.nan_to_num(delayed.metrics["hf_mm"], nan=0.0))
-        return Evaluation(g, per, unstable, int(delayed.unstable.sum()), float(np.max(hf)) / LIMIT_CYCLE_MM)
+        hf = np.where(delayed.unstable, 0.0, np.nan_to_num(delayed.metrics["hf" + u], nan=0.0))
+        limit = LIMIT_CYCLE_N if self.force else LIMIT_CYCLE_MM
+        return Evaluation(g, per, unstable, int(delayed.unstable.sum()), float(np.max(hf)) / limit)
 
     def _cost(self, ev: Evaluation) -> float:
         w = self.spec.weights

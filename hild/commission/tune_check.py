@@ -6,6 +6,9 @@ and the Monte Carlo spread; the model's identified noise replaces the scenario's
 variant (a gain set on a nominal model) and trajectory: the scalar closed loop on an evaluation plant (mean of
 seeds: mu, max after 1 s, chatter) and a full-length Monte Carlo around the model at the nominal delay and
 with the required extra delay (p95 of mu over stable runs, unstable and saturated counts).
+
+A force law's check (:func:`force_check`) is the same on the force references, in N: the scalar force loop on
+the scenario's true plant and specimen, and the Monte Carlo on the tuning specimen.
 """
 
 from __future__ import annotations
@@ -15,13 +18,22 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from hild.commission.model import Model
-from hild.commission.tune import tuning_plants
+from hild.commission.tune import BAND_MID, band_mid, tuning_plants
 from hild.model import controllers
 from hild.model.ops import ARRAY
 from hild.model.params import PlantParams
 from hild.model.scenario import Noise, Scenario
-from hild.model.simulate import batch, closed_loop, summarize_batch
+from hild.model.simulate import (
+    Group,
+    batch,
+    closed_loop,
+    force_batch_groups,
+    force_loop,
+    summarize_batch,
+)
 
 #: Plant parameters the Monte Carlo spreads (the valve lag joins them when the plant has one).
 SPREAD = ("m", "K", "B", "C_t", "C_d", "beta_e")
@@ -38,12 +50,21 @@ class Variant:
 
 
 def tuning_scenario(sc: Scenario, model: Model | None) -> Scenario:
-    """The scenario the tuner works on: the model as nominal and as plant, with its noise (see module doc)."""
+    """The scenario the tuner works on: the model as nominal and as plant, with its noise and its specimen if it
+    has one (see module doc)."""
     if model is None:
         return sc
     nz = model.noise
-    noise = Noise(position=nz.get("position", 0.0), input=nz.get("input", 0.0), pressure=nz.get("pressure", 0.0))
-    return sc.with_overrides(nominal=model.nominal, truth=model.nominal, noise=noise)
+    noise = Noise(
+        position=nz.get("position", 0.0),
+        input=nz.get("input", 0.0),
+        pressure=nz.get("pressure", 0.0),
+        force=sc.noise.force,  # the load cell's noise is not identified: the scenario's
+    )
+    over: dict[str, Any] = {"nominal": model.nominal, "truth": model.nominal, "noise": noise}
+    if model.specimen is not None:
+        over["specimen"] = model.specimen
+    return sc.with_overrides(**over)
 
 
 def spread_names(p: PlantParams) -> tuple[str, ...]:
@@ -101,6 +122,66 @@ COLUMNS = (
     ("max_ss_mm", "max>=1s mm", "{:.3f}"),
     ("chatter", "chatter V", "{:.4f}"),
     ("mc_p95", "MC p95 mu", "{:.4f}"),
+    ("mc_unstable", "MC unstable", "{}"),
+    ("mc_unstable_delayed", "unstable +delay", "{}"),
+    ("mc_saturated", "MC saturated", "{}"),
+)
+
+
+def _force_ref(sc: Scenario, name: str) -> Any:
+    return band_mid(sc) if name == BAND_MID else sc.force_trajectory_named(name)
+
+
+def force_check(
+    variants: list[Variant],
+    sc_eval: Scenario,
+    sc_mc: Scenario,
+    plants: PlantParams,
+    trajectories: tuple[str, ...],
+    *,
+    seeds: tuple[int, ...] = (1, 2, 3),
+    delay: int = 2,
+    mc_seed: int = 5,
+    duration: float | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """:func:`check` for force laws: one row per variant x force reference, errors in N (``mu_N``, ...)."""
+    rows = []
+    for v in variants:
+        for traj in trajectories:
+            if progress is not None:
+                progress(f"{v.label} {traj}")
+            ref = _force_ref(sc_eval, traj)
+            runs = []
+            for seed in seeds:
+                c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_eval.rate)
+                runs.append(force_loop(sc_eval, ref, c, seed=seed, duration=duration).metrics)  # type: ignore[arg-type]
+            row: dict[str, Any] = {"variant": v.label, "controller": v.controller, "trajectory": traj}
+            for key in ("mu_N", "max_ss_N", "chatter", "hf_N"):
+                row[key] = statistics.fmean(getattr(m, key) for m in runs)
+            c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_mc.rate, ARRAY)
+            mc_ref = _force_ref(sc_mc, traj)
+            res = force_batch_groups(
+                sc_mc, [Group(mc_ref), Group(mc_ref, delay)], c, plants, seed=mc_seed, duration=duration  # type: ignore[arg-type]
+            )
+            for r, tag in zip(res, ("", "_delayed"), strict=True):
+                ok = ~r.unstable
+                mu = r.metrics["mu_N"][ok]
+                row["mc_p95" + tag] = float(np.percentile(mu, 95)) if mu.size else float("nan")
+                row["mc_unstable" + tag] = int(r.unstable.sum())
+                row["mc_saturated" + tag] = int(r.saturated.sum())
+            row["mc_n"] = res[0].n
+            rows.append(row)
+    return rows
+
+
+FORCE_COLUMNS = (
+    ("variant", "gains / model", "{}"),
+    ("trajectory", "force reference", "{}"),
+    ("mu_N", "mu N", "{:.2f}"),
+    ("max_ss_N", "max>=1s N", "{:.1f}"),
+    ("chatter", "chatter V", "{:.4f}"),
+    ("mc_p95", "MC p95 mu N", "{:.2f}"),
     ("mc_unstable", "MC unstable", "{}"),
     ("mc_unstable_delayed", "unstable +delay", "{}"),
     ("mc_saturated", "MC saturated", "{}"),

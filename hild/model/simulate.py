@@ -233,7 +233,8 @@ def _check_specimen_step(scenario: Scenario, plants: PlantParams, h: float) -> N
     """A scenario's specimen checked again at the step of this run (a rate other than the scenario's)."""
     sp = scenario.specimen
     if sp is not None:
-        bad = step_problems(sp.k, sp.c, float(np.min(plants.m)), h)
+        # a batch's specimens may differ in stiffness (arrays): the stiffest must be resolved
+        bad = step_problems(float(np.max(sp.k)), float(np.max(sp.c)), float(np.min(plants.m)), h)
         if bad:
             raise ScenarioError(f"scenario {scenario.name!r} at this rate: " + "; ".join(bad))
 
@@ -493,6 +494,112 @@ def batch_groups(
             e_g, u_g = np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T)
             mets = metric_arrays(tt, e_g, u_g, controller.u_max, hf_cutoff(tr.top_frequency))
             unstable = classify_unstable(mets, tr.peak)
+            out.append(BatchResult(mets, plants, unstable, mets["saturation"] > SATURATED_FRACTION, wall))
+    return out
+
+
+#: A force run counts as unstable when its error above the reference's band exceeds this rms [N] and half its
+#: mean error (four times a 100 kN class load cell's noise: the loop's own oscillation, not the cell's) ...
+LIMIT_CYCLE_N = 20.0
+
+
+def classify_unstable_force(mets: dict[str, np.ndarray], peak_n: float) -> np.ndarray:
+    """:func:`classify_unstable` for force runs (metrics in N): divergence past twice the reference's peak, a
+    limit cycle above :data:`LIMIT_CYCLE_N`, or non-finite."""
+    finite = np.isfinite(mets["mu_N"]) & np.isfinite(mets["max_ss_N"]) & np.isfinite(mets["hf_N"])
+    with np.errstate(invalid="ignore"):
+        cycle = (mets["hf_N"] > LIMIT_CYCLE_N) & (mets["hf_N"] > 0.5 * mets["mu_N"])
+        bad = (mets["max_ss_N"] > DIVERGED_PEAKS * peak_n) | cycle
+    return ~finite | bad
+
+
+def force_batch_groups(
+    scenario: Scenario,
+    groups: list[Group],
+    controller: ForceController,
+    plants: PlantParams,
+    *,
+    seed: int,
+    rate: float | None = None,
+    duration: float | None = None,
+) -> list[BatchResult]:
+    """:func:`batch_groups` for a force law (built with ``ARRAY``): every group's force reference (a
+    :class:`ForceSine` or a name of the scenario's ``[force_trajectories]``) tracked on the scenario's specimen
+    (whose ``k`` may be an array of one stiffness per plant), the load cell reading its force with the
+    scenario's ``noise.force``; the error is the true specimen force's. Metrics in N (``mu_N``, ``max_ss_N``,
+    ``hf_N``, ...; chatter and saturation as for position runs)."""
+    spec = scenario.specimen
+    if spec is None:
+        raise ScenarioError(f"scenario {scenario.name!r} has no [specimen]: nothing for a force law to load")
+    rate = scenario.rate if rate is None else rate
+    duration = scenario.duration if duration is None else duration
+    ts = 1.0 / rate
+    trajs = [
+        g.trajectory if isinstance(g.trajectory, ForceSine) else scenario.force_trajectory_named(str(g.trajectory))
+        for g in groups
+    ]
+    distinct: list[Any] = list({id(t): t for t in trajs}.values())
+    index = np.array([next(i for i, d in enumerate(distinct) if d is t) for t in trajs])
+    n = round(duration * rate) + 1
+    m = int(np.asarray(plants.m).shape[0])
+    count = len(groups)
+    width = m * count
+    if np.ndim(spec.k):
+        spec = dataclasses.replace(spec, k=np.tile(np.asarray(spec.k, dtype=float), count))
+    rng = np.random.default_rng(seed)
+    nz = scenario.noise
+    plant = Plant(tile_plants(plants, count), ARRAY, specimen=spec, count_cycles=False)
+    plant.reset(np.full(width, scenario.initial_position))
+    controller.reset(plant.y.copy(), plant.p_l.copy(), plant.specimen_force(), 0.0)
+    load = scenario.load
+    e = np.empty((n, width))
+    us = np.empty((n, width))
+    delays = np.repeat(np.array([g.delay for g in groups], dtype=int), m)
+    steps = sorted({int(d) for d in delays if d > 0})
+    masks = {d: delays == d for d in steps}
+    history = [np.zeros(width)] * (steps[-1] if steps else 0)
+    sub = scenario.substeps_at(rate)
+    _check_specimen_step(dataclasses.replace(scenario, specimen=spec), plants, ts / sub)
+    refs = np.empty((4, len(distinct)))
+    t0 = time.perf_counter()
+    with np.errstate(all="ignore"):
+        for k in range(n):
+            t = k * ts
+            for j, tr in enumerate(distinct):
+                refs[:, j] = tr.eval(t)
+            fd, fd1, fd2, fd3 = np.repeat(refs[:, index], m, axis=1)
+            y_true = plant.y
+            y_meas = y_true + np.tile(rng.standard_normal(m), count) * nz.position if nz.position else y_true
+            p_l = (
+                plant.p_l + np.tile(rng.standard_normal(m) - rng.standard_normal(m), count) * nz.pressure
+                if nz.pressure
+                else plant.p_l
+            )
+            f_true = plant.specimen_force()
+            f_meas = f_true + np.tile(rng.standard_normal(m), count) * nz.force if nz.force else f_true
+            u = controller.step(y_meas, p_l, f_meas, fd, fd1, fd2, fd3)
+            np.subtract(f_true, fd, out=e[k])
+            us[k] = u
+            if history:
+                applied = u.copy()
+                for d in steps:
+                    np.copyto(applied, history[-d], where=masks[d])
+                history.append(u)
+                history.pop(0)
+                u = applied
+            if nz.input:
+                u = u + np.tile(rng.standard_normal(m), count) * nz.input
+            plant.step(u, load.force(t), ts, sub)
+        tt = np.arange(n) * ts
+        out = []
+        wall = time.perf_counter() - t0
+        for i, tr in enumerate(trajs):
+            sl = slice(i * m, (i + 1) * m)
+            e_g, u_g = np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T)
+            # metric_arrays reads metres and gives mm: the force in kN gives N
+            raw = metric_arrays(tt, e_g * 1e-3, u_g, controller.u_max, hf_cutoff(tr.top_frequency))
+            mets = {k.replace("_mm", "_N"): v for k, v in raw.items()}
+            unstable = classify_unstable_force(mets, tr.peak)
             out.append(BatchResult(mets, plants, unstable, mets["saturation"] > SATURATED_FRACTION, wall))
     return out
 

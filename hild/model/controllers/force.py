@@ -40,7 +40,7 @@ from typing import Any, ClassVar
 from pydantic import Field
 
 from drivers.config_model import unit
-from hild.model.controllers.backstepping import RobustGains, _gain
+from hild.model.controllers.backstepping import K, RobustGains, _gain
 from hild.model.controllers.base import (
     D2_HAT,
     D3_HAT,
@@ -50,6 +50,7 @@ from hild.model.controllers.base import (
     I_TERM,
     P_TERM,
     ForceController,
+    Search,
     Signal,
 )
 from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
@@ -87,6 +88,8 @@ class PIDForce(ForceController):
 
     name = "pid-force"
     Gains = PIDForceGains
+    #: The tuner's space (hild tune --controller pid-force), in V/N: the defaults sit 2-3 decades inside each.
+    SEARCH = (Search("kp", 1e-5, 0.1), Search("ki", 1e-3, 100.0), Search("kd", 1e-8, 1e-2))
     SIGNALS: ClassVar[tuple[Signal, ...]] = (FDOT_HAT, P_TERM, I_TERM, D_TERM)
 
     def __init__(self, gains: PIDForceGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
@@ -169,6 +172,9 @@ class EsoForce(ForceController):
 
     name = "eso-force"
     Gains = EsoForceGains
+    #: The tuner's space: the position law's (the three loop gains as one, the two observers); the specimen the
+    #: law assumes is the model's, not a gain (hild tune sets it from the identified model's [specimen]).
+    SEARCH = (K, Search("omega_o1", 10.0, 5000.0), Search("omega_o2", 30.0, 5000.0))
     SIGNALS: ClassVar[tuple[Signal, ...]] = (
         F_HAT,
         FDOT_HAT,
