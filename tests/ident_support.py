@@ -27,3 +27,16 @@ def record(name: str, seed: int = 1, noise: Noise | None = None) -> tuple[Scenar
     profile = config_from_dict({}).profile()
     controller = safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate)
     return sc, simulate_excitation(sc, profile, controller, seed=seed)
+
+
+#: A specimen's excitation: 1 mm on the 1e6 N/m specimen is 1 kN, a third of what the supply pushes and clear of
+#: its 2.8 kN failure (the default 5 mm would break it).
+SPECIMEN_AMPLITUDE = 0.001
+
+
+def record_specimen(seed: int = 1, name: str = "specimen") -> tuple[Scenario, Recording]:
+    """The default excitation at :data:`SPECIMEN_AMPLITUDE` on a scenario with a specimen, the load cell recorded."""
+    sc = scenario(name)
+    profile = config_from_dict({"excite": {"amplitude": SPECIMEN_AMPLITUDE}}).profile()
+    controller = safe_controller("pid", "tuned", 0.5, sc.nominal, sc.rate)
+    return sc, simulate_excitation(sc, profile, controller, seed=seed)
