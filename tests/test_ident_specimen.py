@@ -2,8 +2,8 @@
 file, and what `hild tune` tunes a force law on (a model without one is refused for it).
 
 On the shipped specimen scenario (1e6 N/m, softening 0.1 at 3 mm, 200 N s/m, load cell 5 N rms) a 20 s, 1 mm
-excitation gives the stiffness within 0.5% and a +-0.5% interval (three seeds); the damping's interval holds 0
-(0.6% of critical is not resolved by 20 s), so the model leaves it out.
+excitation gives the stiffness within 0.5% and an interval of at most +-0.54% that holds it (three seeds); the
+damping's interval holds 0 (0.6% of critical is not resolved by 20 s), so the model leaves it out.
 """
 
 from __future__ import annotations
@@ -25,15 +25,28 @@ from hild.commission.identify import Identification, identify
 from hild.commission.model import load_model, model_from_dict, model_toml
 from hild.commission.recording import Recording, read_recording
 from hild.commission.specimen_fit import fit_specimen
-from hild.commission.tune import FORCE_WEIGHTS, Tuner, TuneSpec
+from hild.commission.stack import stack
+from hild.commission.tune import (
+    FORCE_WEIGHTS,
+    Tuner,
+    TuneSpec,
+    band_mid,
+    force_trajectories,
+    get_gain,
+    set_gains,
+    spread_specimen,
+)
 from hild.commission.tune_check import monte_carlo_plants, tuning_scenario
 from hild.errors import ConfigError, RecordingError
+from hild.model import controllers
 from hild.model.gains import load_gains
+from hild.model.ops import ARRAY
 from hild.model.scenario import Scenario, load_scenario
+from hild.model.simulate import Group, force_batch_groups
 from tests.ident_support import record_specimen
 
 SEEDS = (1, 2, 3)
-#: The stiffness's tolerance on one 20 s run (the worst of the three seeds is 0.1%).
+#: The stiffness's tolerance on one 20 s run (the worst of the three seeds is -0.48%).
 K_TOL = 0.02
 
 
@@ -196,6 +209,41 @@ def test_a_model_without_a_specimen_refuses_force_tuning(
     spec = TuneSpec("pid-force", ("sine1hz",), 2, 1.0, 2, 1, weights=FORCE_WEIGHTS)
     with pytest.raises(ConfigError, match=r"'pid-force' is a force law: .*needs a \[specimen\]"):
         Tuner(sc, load_gains("tuned").for_controller("pid-force"), spec, monte_carlo_plants(sc, None, 2, 0.3, 1))
+
+
+@pytest.mark.parametrize("law", ["eso-force", "pid-force"])
+def test_force_candidates_side_by_side_are_each_run_alone(law: str) -> None:
+    """The tuner runs a force law's gain vectors in one vectorised simulation too (stacked controllers, grouped
+    force references, one specimen stiffness per plant): every candidate's every run is bit for bit what a batch
+    of its own gives."""
+    sc = load_scenario("specimen")
+    g0 = load_gains("tuned").for_controller(law)
+    space = controllers.REGISTRY[law].search
+    g1 = set_gains(g0, space, {p.name: get_gain(g0, p) * 1.3 for p in space})
+    plants = monte_carlo_plants(sc, None, 4, 0.3, 3)
+    ssc = spread_specimen(sc, 0.3, 4, 3)
+    groups = [Group("sine1hz", 0), Group("sine10hz", 2)]
+    ctrl = stack([controllers.make(law, g, sc.nominal, 1e-3, ARRAY) for g in (g0, g1)], 8)
+    side = force_batch_groups(ssc, groups * 2, ctrl, plants, seed=4, duration=0.6)  # type: ignore[arg-type]
+    for res, (g, grp) in zip(side, [(g, grp) for g in (g0, g1) for grp in groups], strict=True):
+        c = controllers.make(law, g, sc.nominal, 1e-3, ARRAY)
+        alone = force_batch_groups(ssc, [grp], c, plants, seed=4, duration=0.6)[0]  # type: ignore[arg-type]
+        for key, v in alone.metrics.items():
+            np.testing.assert_array_equal(res.metrics[key], v, err_msg=f"{law} {grp} {key}")
+        assert np.all(np.isfinite(res.metrics["mu_N"]))
+
+
+def test_force_tuning_cost_is_in_newtons_on_the_force_references() -> None:
+    sc = spread_specimen(load_scenario("specimen"), 0.3, 3, 1)
+    assert force_trajectories(sc) == ("sine1hz", "sine10hz", "band-mid")  # 1 and 10 Hz: a decade, the mid added
+    assert band_mid(sc).frequency == pytest.approx(math.sqrt(10.0), abs=1e-3)
+    spec = TuneSpec("eso-force", force_trajectories(sc), 3, 1.0, 2, 1, weights=FORCE_WEIGHTS)
+    tuner = Tuner(sc, load_gains("tuned").for_controller("eso-force"), spec, monte_carlo_plants(sc, None, 3, 0.3, 1))
+    per = tuner.start_eval.per_trajectory
+    assert set(per) == {"sine1hz", "sine10hz", "band-mid"}
+    assert all(0.5 < per[t]["mu_p50"] < 500.0 and per[t]["unstable"] == 0 for t in per)  # N, not mm
+    with pytest.raises(ConfigError, match="no \\[force_trajectories\\]"):
+        force_trajectories(load_scenario("realistic"))
 
 
 @pytest.mark.parametrize("law", ["eso-force", "pid-force"])

@@ -148,7 +148,9 @@ def test_cli_tune_names_bad_arguments(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["tune", "--out", "g.json", "--no-check"]) == 2
 
 
-@pytest.mark.parametrize("name", [n for n, e in controllers.REGISTRY.items() if e.search])
+@pytest.mark.parametrize(
+    "name", [n for n, e in controllers.REGISTRY.items() if e.search and controllers.REGISTRY.mode_of(n) == "position"]
+)
 def test_candidates_side_by_side_are_each_run_alone(realistic: Scenario, name: str) -> None:
     """The tuner evaluates gain vectors in one vectorised simulation (stacked controllers, grouped runs): every
     candidate's every run is bit for bit what a batch of its own gives (a law keeping a per-gain number where
