@@ -21,8 +21,10 @@ import tomli_w
 
 from hild.cli import main
 from hild.commission.checks import basic_problems
+from hild.commission.config import config_from_dict
 from hild.commission.identify import Identification, identify
 from hild.commission.model import load_model, model_from_dict, model_toml
+from hild.commission.plan import plan_excitation
 from hild.commission.recording import Recording, read_recording
 from hild.commission.specimen_fit import fit_specimen
 from hild.commission.stack import stack
@@ -37,13 +39,13 @@ from hild.commission.tune import (
     spread_specimen,
 )
 from hild.commission.tune_check import monte_carlo_plants, tuning_scenario
-from hild.errors import ConfigError, RecordingError
+from hild.errors import ConfigError, ExcitationError, RecordingError
 from hild.model import controllers
 from hild.model.gains import load_gains
 from hild.model.ops import ARRAY
 from hild.model.scenario import Scenario, load_scenario
 from hild.model.simulate import Group, force_batch_groups
-from tests.ident_support import record_specimen
+from tests.ident_support import SPECIMEN_AMPLITUDE, record_specimen
 
 SEEDS = (1, 2, 3)
 #: The stiffness's tolerance on one 20 s run (the worst of the three seeds is -0.48%).
@@ -268,3 +270,21 @@ def test_cli_tunes_a_force_law_on_the_identified_specimen(
     result = json.loads(js.read_text())
     assert result["tuning"][law]["cost"] <= result["tuning"][law]["start_cost"]
     assert all(math.isfinite(r["mu_N"]) for r in result["check"])
+
+
+def test_the_excitation_check_pushes_the_specimen() -> None:
+    """The default 5 mm excitation is 5 kN on the specimen, more than the supply pushes: the check, which
+    predicts on the nominal model and the specimen, refuses it; at 1 mm it passes, its pressure carrying the
+    specimen's force."""
+    sc = load_scenario("specimen")
+    assert sc.specimen is not None
+    with pytest.raises(ExcitationError, match=r"load pressure .* exceeds .*limits.pressure_max"):
+        plan_excitation(config_from_dict({}), sc.nominal, sc.rate, specimen=sc.specimen)
+    plain = plan_excitation(config_from_dict({}), sc.nominal, sc.rate)  # the hydraulics alone: it would pass
+    assert plain.prediction.pressure < 3e6
+    cfg = config_from_dict({"excite": {"amplitude": SPECIMEN_AMPLITUDE}})
+    plan = plan_excitation(cfg, sc.nominal, sc.rate, specimen=sc.specimen)
+    free = plan_excitation(cfg, sc.nominal, sc.rate)
+    assert plan.prediction.pressure > free.prediction.pressure + 0.8 * sc.specimen.k * SPECIMEN_AMPLITUDE / sc.nominal.A
+    opened = plan_excitation(cfg, sc.nominal, sc.rate, open_loop=True, specimen=sc.specimen)
+    assert math.isfinite(opened.prediction.pressure)

@@ -113,7 +113,17 @@ def plan_for_daemon(
     nominal, rate = cfg.model.nominal, cfg.loop.rate
     limits = daemon_limits(cfg.safety, nominal, excite.limits, cfg.source)
     y0 = float(excite.values["offset"] if start_position is None else start_position)
-    plan = plan_excitation(excite, nominal, rate, limits=limits, open_loop=open_loop, amplitude_v=amplitude_v, y0=y0)
+    # the config's model scenario's specimen, if it has one: its force is in the predicted pressure and command
+    plan = plan_excitation(
+        excite,
+        nominal,
+        rate,
+        limits=limits,
+        open_loop=open_loop,
+        amplitude_v=amplitude_v,
+        y0=y0,
+        specimen=cfg.model.specimen,
+    )
     if isinstance(plan.excitation, ExcitationProfile):
         peak, t_peak = closed_loop_following_error(plan.excitation, plan.controller(nominal, rate), nominal, rate)
         at = f"at t = {t_peak:.2f} s "

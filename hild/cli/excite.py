@@ -131,8 +131,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--config (a daemon config) is for --check, --sim and --run; --simulate runs no daemon")
     sc = load_scenario(args.scenario or "realistic")
     check_timed_cycles(excite.values["duration"], sc.rate, _duration_source(args, excite), until_stopped=False)
-    plan = plan_excitation(excite, sc.nominal, sc.rate, open_loop=args.open_loop, y0=sc.initial_position)
-    _print_plan(plan, f"the nominal model of {sc.name}")
+    plan = plan_excitation(
+        excite, sc.nominal, sc.rate, open_loop=args.open_loop, y0=sc.initial_position, specimen=sc.specimen
+    )
+    _print_plan(plan, f"the nominal model {'and the specimen ' if sc.specimen is not None else ''}of {sc.name}")
     if mode == "check":
         return 0
     controller = plan.controller(sc.nominal, sc.rate) if plan.closed_loop else None

@@ -26,6 +26,7 @@ from hild.commission.excitation import ExcitationProfile, OpenLoopCommand
 from hild.model.envelope import Limits, LimitsTable, Prediction, check, limit_problems, predict_tracking, slew
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
+from hild.model.specimen import SpecimenParams
 
 __all__ = [
     "Limits",
@@ -37,16 +38,22 @@ __all__ = [
     "predict_open_loop",
 ]
 
-def predict_closed_loop(profile: ExcitationProfile, p: PlantParams, rate: float) -> Prediction:
-    """What tracking ``profile`` exactly takes from the nominal plant ``p`` (sampled at ``rate``)."""
+def predict_closed_loop(
+    profile: ExcitationProfile, p: PlantParams, rate: float, specimen: SpecimenParams | None = None
+) -> Prediction:
+    """What tracking ``profile`` exactly takes from the nominal plant ``p`` (sampled at ``rate``), pushing
+    ``specimen`` if there is one."""
     t, ref = profile.sample(rate)
-    return predict_tracking(t, ref, p, rate)
+    return predict_tracking(t, ref, p, rate, specimen)
 
 
-def predict_open_loop(command: OpenLoopCommand, p: PlantParams, rate: float, y0: float = 0.0) -> Prediction:
-    """Simulate the nominal plant ``p`` driven by ``command`` from rest at ``y0``."""
+def predict_open_loop(
+    command: OpenLoopCommand, p: PlantParams, rate: float, y0: float = 0.0, specimen: SpecimenParams | None = None
+) -> Prediction:
+    """Simulate the nominal plant ``p`` (and ``specimen``, if there is one) driven by ``command`` from rest at
+    ``y0``."""
     t, u = command.sample(rate)
-    plant = Plant(p)
+    plant = Plant(p, specimen=specimen)
     plant.reset(y0)
     n = len(t)
     ys, vs, pls = np.empty(n), np.empty(n), np.empty(n)

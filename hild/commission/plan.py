@@ -25,6 +25,7 @@ from hild.commission.limits import Limits, Prediction, check, predict_closed_loo
 from hild.errors import ConfigError
 from hild.model.controllers.base import Controller
 from hild.model.params import PlantParams
+from hild.model.specimen import SpecimenParams
 
 
 @dataclass(frozen=True)
@@ -68,8 +69,10 @@ def plan_excitation(
     open_loop: bool = False,
     amplitude_v: float | None = None,
     y0: float = 0.0,
+    specimen: SpecimenParams | None = None,
 ) -> ExcitationPlan:
-    """Build the excitation of ``cfg`` and check it on ``nominal`` against ``limits`` (default: the config's).
+    """Build the excitation of ``cfg`` and check it on ``nominal`` against ``limits`` (default: the config's);
+    with a ``specimen`` the prediction pushes it (the pressure and the command carry its force).
 
     Raises :class:`~hild.errors.ConfigError` for a band the rate cannot carry and
     :class:`~hild.errors.ExcitationError` naming every limit the prediction breaks; nothing is returned then.
@@ -81,14 +84,14 @@ def plan_excitation(
     band = f"{v['f_lo']:g}-{v['f_hi']:g} Hz over {v['duration']:g} s"
     if open_loop:
         command = cfg.open_loop(amplitude_v)
-        pred = predict_open_loop(command, nominal, rate, y0)
+        pred = predict_open_loop(command, nominal, rate, y0, specimen)
         what = f"open-loop {v['kind']} of {command.amplitude_v:g} V, {band}"
         check(pred, lim, nominal, what)
         return ExcitationPlan(command, pred, what, lim)
     if amplitude_v is not None:
         raise ConfigError("amplitude_v is the open-loop command amplitude: it needs open_loop")
     profile = cfg.profile()
-    pred = predict_closed_loop(profile, nominal, rate)
+    pred = predict_closed_loop(profile, nominal, rate, specimen)
     what = f"closed-loop {v['kind']} of {v['amplitude'] * 1e3:g} mm, {band}"
     check(pred, lim, nominal, what)
     return ExcitationPlan(profile, pred, what, lim, v["controller"], v["gains"], v["gain_scale"])

@@ -27,6 +27,7 @@ from pydantic import Field, field_validator
 from drivers.config_model import unit
 from hild.errors import ConfigError, ExcitationError
 from hild.model.params import PlantParams
+from hild.model.specimen import SpecimenParams
 from hild.tables import Section
 
 
@@ -171,12 +172,20 @@ class Prediction:
         ]
 
 
-def predict_tracking(t: np.ndarray, ref: np.ndarray, p: PlantParams, rate: float) -> Prediction:
+def predict_tracking(
+    t: np.ndarray, ref: np.ndarray, p: PlantParams, rate: float, specimen: SpecimenParams | None = None
+) -> Prediction:
     """What tracking the sampled reference ``ref`` (rows ``(y, y', y'', y''')`` at times ``t``, uniform at
-    ``rate``) exactly takes from the nominal plant ``p``."""
+    ``rate``) exactly takes from the nominal plant ``p``, pushing ``specimen`` if there is one (its force is a
+    load the pressure carries: 5 mm on a 1e6 N/m specimen is 16 MPa on a 3.14 cm^2 piston)."""
     y, y1, y2, y3 = ref.T
     p_l = (p.m * y2 + p.B * y1 + p.K * y) / p.A
     p_l1 = (p.m * y3 + p.B * y2 + p.K * y1) / p.A
+    if specimen is not None:
+        f_s = np.asarray(specimen.force(y, y1), dtype=float)
+        p_l = p_l + f_s / p.A
+        if f_s.size > 1:
+            p_l1 = p_l1 + np.gradient(f_s, 1.0 / rate) / p.A
     q = p.A * y1 + p.C_t * p_l + p.V_t / (4.0 * p.beta_e) * p_l1
     rad = np.maximum(np.where(q >= 0.0, p.P_s - p_l, p.P_s + p_l), 1e-3 * p.P_s)
     u = q / (p.flow_gain * np.sqrt(rad))
