@@ -207,6 +207,10 @@ def test_a_model_without_a_specimen_refuses_force_tuning(
         assert main(["tune", "--controller", law, "--model", str(path), "--no-check", "--quiet"]) == 2
         err = capsys.readouterr().err
         assert "no [specimen]" in err and "force law" in err and "f_N" in err
+    assert main(["tune", "--controller", "eso-force", "--scenario", "realistic", "--no-check", "--quiet"]) == 2
+    assert "no [specimen] and no --model with one" in capsys.readouterr().err
+    assert main(["tune", "--controller", "pid-force", "--trajectory", "sine", "--no-check", "--quiet"]) == 2
+    assert "no force trajectory 'sine'; it has sine1hz, sine10hz" in capsys.readouterr().err
     sc = load_scenario("realistic")  # no specimen either
     spec = TuneSpec("pid-force", ("sine1hz",), 2, 1.0, 2, 1, weights=FORCE_WEIGHTS)
     with pytest.raises(ConfigError, match=r"'pid-force' is a force law: .*needs a \[specimen\]"):
