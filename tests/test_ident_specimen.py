@@ -292,3 +292,22 @@ def test_the_excitation_check_pushes_the_specimen() -> None:
     assert plan.prediction.pressure > free.prediction.pressure + 0.8 * sc.specimen.k * SPECIMEN_AMPLITUDE / sc.nominal.A
     opened = plan_excitation(cfg, sc.nominal, sc.rate, open_loop=True, specimen=sc.specimen)
     assert math.isfinite(opened.prediction.pressure)
+
+
+def test_through_the_daemon_the_recording_has_the_load_cell_and_gives_the_stiffness() -> None:
+    """`hild excite --sim` on the specimen scenario: the daemon's rows carry the load cell's force, the recording
+    its f column, and the stiffness comes out as offline; the plan (checked with the model's specimen) refuses
+    the default 5 mm there."""
+    from tests.excite_support import daemon_config, excite, plan
+
+    cfg = daemon_config(control={"model": "specimen"}, sim={"scenario": "specimen"})
+    assert cfg.model.specimen is not None
+    with pytest.raises(ExcitationError, match="load pressure"):
+        plan(None, cfg)
+    sc = load_scenario("specimen")
+    assert sc.specimen is not None
+    result = excite(plan({"amplitude": SPECIMEN_AMPLITUDE}, cfg), sc)
+    rec = result.recording()
+    assert rec.f is not None and np.all(np.isfinite(rec.f)) and rec.f.shape == rec.y.shape
+    k = fit_specimen(rec).estimates["specimen_k"]
+    assert k.value == pytest.approx(sc.specimen.k, rel=K_TOL) and k.contains(sc.specimen.k)
