@@ -311,3 +311,20 @@ def test_through_the_daemon_the_recording_has_the_load_cell_and_gives_the_stiffn
     assert rec.f is not None and np.all(np.isfinite(rec.f)) and rec.f.shape == rec.y.shape
     k = fit_specimen(rec).estimates["specimen_k"]
     assert k.value == pytest.approx(sc.specimen.k, rel=K_TOL) and k.contains(sc.specimen.k)
+
+
+@pytest.mark.parametrize(
+    ("header", "value", "match"),
+    [
+        ("f_lbf", "1.0", "unit 'lbf' is not a unit of f"),
+        ("f_N", "abc", r"line 2: f_N \(field 6\) is not a number"),
+        ("f_N", "[1.0]", r"line 2: f_N \(field 6\) is not a number"),
+        ("f_N,f_kN", "1.0,1.0", "signal 'f' appears twice"),
+    ],
+)
+def test_hostile_force_columns_are_refused(tmp_path: Path, header: str, value: str, match: str) -> None:
+    rows = [f"{k * 1e-3},0.0,0.0,5e6,5e6,{value}" for k in range(10)]
+    path = tmp_path / "rec.csv"
+    path.write_text("\n".join([f"t_s,u_V,y_m,p1_Pa,p2_Pa,{header}", *rows]) + "\n")
+    with pytest.raises(RecordingError, match=match):
+        read_recording(path)
