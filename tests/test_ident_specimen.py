@@ -143,7 +143,8 @@ def test_a_force_that_does_not_follow_the_position_is_refused(
     bad = rec.f.copy()
     bad[100] = math.nan
     bad[200] = math.inf
-    assert basic_problems(_with_force(rec, bad), 10.0) == ["f: 2 NaN or infinite sample(s), first at sample 100 (t = 0.1 s)"]
+    problems = basic_problems(_with_force(rec, bad), 10.0)
+    assert problems == ["f: 2 NaN or infinite sample(s), first at sample 100 (t = 0.1 s)"]
     assert "different lengths" in basic_problems(_with_force(rec, rec.f[:-5]), 10.0)[0]
 
 

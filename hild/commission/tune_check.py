@@ -161,9 +161,9 @@ def force_check(
                 row[key] = statistics.fmean(getattr(m, key) for m in runs)
             c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_mc.rate, ARRAY)
             mc_ref = _force_ref(sc_mc, traj)
-            res = force_batch_groups(
-                sc_mc, [Group(mc_ref), Group(mc_ref, delay)], c, plants, seed=mc_seed, duration=duration  # type: ignore[arg-type]
-            )
+            groups = [Group(mc_ref), Group(mc_ref, delay)]
+            fc: Any = c  # a force law (built from a force law's name)
+            res = force_batch_groups(sc_mc, groups, fc, plants, seed=mc_seed, duration=duration)
             for r, tag in zip(res, ("", "_delayed"), strict=True):
                 ok = ~r.unstable
                 mu = r.metrics["mu_N"][ok]

@@ -107,7 +107,12 @@ class SpecimenState:
         self._array = array
         # count=False: a batch that reads no cycles (a tuning batch on an identified specimen, which can neither
         # damage nor fail) skips the count, 14% of its step
-        self._static = not count and params.damage == 0.0 and params.failure_force == math.inf and params.failure_cycles == math.inf
+        self._static = (
+            not count
+            and params.damage == 0.0
+            and params.failure_force == math.inf
+            and params.failure_cycles == math.inf
+        )
         # the scalar step's constants, looked up once: y0, hysteresis, k, c, alpha/x_ref, x_c, failure force, and
         # whether there is one
         f_fail = params.failure_force
