@@ -113,7 +113,17 @@ def plan_for_daemon(
     nominal, rate = cfg.model.nominal, cfg.loop.rate
     limits = daemon_limits(cfg.safety, nominal, excite.limits, cfg.source)
     y0 = float(excite.values["offset"] if start_position is None else start_position)
-    plan = plan_excitation(excite, nominal, rate, limits=limits, open_loop=open_loop, amplitude_v=amplitude_v, y0=y0)
+    # the config's model scenario's specimen, if it has one: its force is in the predicted pressure and command
+    plan = plan_excitation(
+        excite,
+        nominal,
+        rate,
+        limits=limits,
+        open_loop=open_loop,
+        amplitude_v=amplitude_v,
+        y0=y0,
+        specimen=cfg.model.specimen,
+    )
     if isinstance(plan.excitation, ExcitationProfile):
         peak, t_peak = closed_loop_following_error(plan.excitation, plan.controller(nominal, rate), nominal, rate)
         at = f"at t = {t_peak:.2f} s "
@@ -181,7 +191,12 @@ def recording_from_rows(
             f"({report.stop_cause or report.reason or 'stopped'})"
         )
     sel = k >= first
-    cols = np.column_stack([rows[c][sel].astype(float) for c in ("u", "y", "p1", "p2", "yd")])
+    names = ["u", "y", "p1", "p2", "yd"]
+    # the load cell's force, on a rig that has one (NaN throughout without one: then no force column)
+    with_force = "force" in (rows.dtype.names or ()) and bool(np.isfinite(rows["force"][sel]).any())
+    if with_force:
+        names.append("force")
+    cols = np.column_stack([rows[c][sel].astype(float) for c in names])
     grid, filled = on_grid(k[sel] - first, cols, last - first)
     info = {
         "rate_loop_Hz": f"{rate:g}",
@@ -192,7 +207,8 @@ def recording_from_rows(
         **(meta or {}),
     }
     tt = np.arange(grid.shape[0]) / rate
-    return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], grid[:, 4], source, info)
+    force = grid[:, 5] if with_force else None
+    return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], grid[:, 4], source, info, f=force)
 
 
 def _meta(run: DaemonExcitation, **extra: str) -> dict[str, str]:
