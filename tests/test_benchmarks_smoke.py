@@ -39,10 +39,10 @@ def logging_restored() -> Iterator[None]:
 
 
 def test_every_script_is_listed() -> None:
-    assert len(SCRIPTS) == 35 and "bench_acquisition" in SCRIPTS and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
+    assert len(SCRIPTS) == 36 and "bench_acquisition" in SCRIPTS and "bench_ctl" in SCRIPTS and "harness" in SCRIPTS and "bench_telemetry" in SCRIPTS
     assert "pvc_offline" in SCRIPTS and "bench_detectors" in SCRIPTS
     assert "redteam" in SCRIPTS and "force_daemon" in SCRIPTS and {"bench_cyclic", "pvc_daemon"} <= set(SCRIPTS)
-    assert {"bench_coverage", "bench_tune_chirp", "bench_tune_speed", "bench_commission_unseen"} <= set(SCRIPTS)
+    assert {"bench_coverage", "bench_tune_chirp", "bench_tune_speed", "bench_commission_unseen", "bench_force_commissioning"} <= set(SCRIPTS)
 
 
 @pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")  # the test module imported some
