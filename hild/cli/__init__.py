@@ -58,7 +58,8 @@ COMMANDS = {
     ),
     "identify": Command(
         "hild.cli.identify",
-        "estimate the plant (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise) from a recording",
+        "estimate the plant (m, B, K, flow gain, beta_e/V_t, C_t, valve lag, noise, and a specimen's stiffness when "
+        "the recording has the load cell's force) from a recording",
     ),
     "tune": Command(
         "hild.cli.tune",
