@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -82,14 +82,19 @@ def build_controller(name: str, gains: GainSet, scenario: Scenario, rate: float,
     return controllers.make(name, gains.for_controller(name), scenario.nominal, 1.0 / rate, ARRAY if vector else FLOAT)
 
 
+def _timing(scenario: Scenario, rate: float | None, duration: float | None) -> tuple[float, float, float]:
+    """A run's rate, duration (the scenario's where not given) and period."""
+    rate = scenario.rate if rate is None else rate
+    duration = scenario.duration if duration is None else duration
+    return rate, duration, 1.0 / rate
+
+
 def _draws(
     scenario: Scenario, controller: Any, rate: float | None, duration: float | None, seed: int
 ) -> tuple[float, float, int, np.random.Generator, list[float], list[float], list[float]]:
     """A run's rate, period, samples and its noise draws in their order (position, input, load pressure), and
     the generator for any drawn after them; the controller must be built for the rate."""
-    rate = scenario.rate if rate is None else rate
-    duration = scenario.duration if duration is None else duration
-    ts = 1.0 / rate
+    rate, duration, ts = _timing(scenario, rate, duration)
     if abs(controller.ts - ts) > 1e-12:
         raise ValueError(f"controller built for ts = {controller.ts} s, run at {ts} s")
     n = round(duration * rate) + 1
@@ -343,9 +348,7 @@ def batch(
     progress: Progress | None = None,
 ) -> BatchResult:
     """Simulate every plant of a vectorised :class:`PlantParams` against one controller built with ``ARRAY``."""
-    rate = scenario.rate if rate is None else rate
-    duration = scenario.duration if duration is None else duration
-    ts = 1.0 / rate
+    rate, duration, ts = _timing(scenario, rate, duration)
     traj = scenario.trajectory_named(trajectory)
     n = round(duration * rate) + 1
     m = int(np.asarray(plants.m).shape[0])
@@ -429,20 +432,14 @@ def batch_groups(
 
     Its purpose is speed: a vectorised step costs mostly its numpy calls, nearly independent of the width up to
     a few hundred entries, so G groups at once cost little more than one."""
-    rate = scenario.rate if rate is None else rate
-    duration = scenario.duration if duration is None else duration
-    ts = 1.0 / rate
+    rate, duration, ts = _timing(scenario, rate, duration)
     trajs = [
         g.trajectory if isinstance(g.trajectory, Trajectory) else scenario.trajectory_named(g.trajectory)
         for g in groups
     ]
-    distinct: list[Trajectory] = list({id(t): t for t in trajs}.values())
-    index = np.array([next(i for i, d in enumerate(distinct) if d is t) for t in trajs])
     n = round(duration * rate) + 1
     m = int(np.asarray(plants.m).shape[0])
     width = m * len(groups)
-    rng = np.random.default_rng(seed)
-    nz = scenario.noise
     plant = Plant(tile_plants(plants, len(groups)), ARRAY, specimen=scenario.specimen)
     plant.reset(np.full(width, scenario.initial_position))
     controller.reset(plant.y.copy(), plant.p_l.copy())
@@ -450,52 +447,92 @@ def batch_groups(
     # sample-major: a step writes one contiguous row (a column of a (width, n) array is a cache line per run)
     e = np.empty((n, width))
     us = np.empty((n, width))
-    delays = np.repeat(np.array([g.delay for g in groups], dtype=int), m)
-    steps = sorted({int(d) for d in delays if d > 0})
-    masks = {d: delays == d for d in steps}
-    history = [np.zeros(width)] * (steps[-1] if steps else 0)
+    run = _GroupedRun(groups, trajs, m, seed, scenario.noise)
     sub = scenario.substeps_at(rate)
     _check_specimen_step(scenario, plants, ts / sub)
-    count = len(groups)
-    refs = np.empty((4, len(distinct)))
     t0 = time.perf_counter()
     with np.errstate(all="ignore"):
         for k in range(n):
             t = k * ts
-            for j, tr in enumerate(distinct):
-                refs[:, j] = tr.eval(t)
-            yd, yd1, yd2, yd3 = np.repeat(refs[:, index], m, axis=1)
+            yd, yd1, yd2, yd3 = run.references(t)
             y_true = plant.y
-            y_meas = y_true + np.tile(rng.standard_normal(m), count) * nz.position if nz.position else y_true
-            p_l = (
-                plant.p_l + np.tile(rng.standard_normal(m) - rng.standard_normal(m), count) * nz.pressure
-                if nz.pressure
-                else plant.p_l
-            )
+            y_meas, p_l = run.sensors(plant)
             u = controller.step(y_meas, p_l, yd, yd1, yd2, yd3)
             np.subtract(y_true, yd, out=e[k])
             us[k] = u
-            if history:
-                applied = u.copy()
-                for d in steps:
-                    np.copyto(applied, history[-d], where=masks[d])
-                history.append(u)
-                history.pop(0)
-                u = applied
-            if nz.input:
-                u = u + np.tile(rng.standard_normal(m), count) * nz.input
-            plant.step(u, load.force(t), ts, sub)
+            plant.step(run.applied(u), load.force(t), ts, sub)
         tt = np.arange(n) * ts
         out = []
         wall = time.perf_counter() - t0
-        for i, tr in enumerate(trajs):
-            sl = slice(i * m, (i + 1) * m)
-            # contiguous per run, as batch() has them: the sums then add in the same order, bit for bit
-            e_g, u_g = np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T)
+        for tr, e_g, u_g in run.per_group(e, us):
             mets = metric_arrays(tt, e_g, u_g, controller.u_max, hf_cutoff(tr.top_frequency))
             unstable = classify_unstable(mets, tr.peak)
             out.append(BatchResult(mets, plants, unstable, mets["saturation"] > SATURATED_FRACTION, wall))
     return out
+
+
+class _GroupedRun:
+    """What :func:`batch_groups` and :func:`force_batch_groups` share, per sample: the groups' references (each
+    distinct one evaluated once), the sensor and input noise (drawn for the ``m`` plants as :func:`batch` draws
+    it, the same for every group) and each group's loop delay."""
+
+    def __init__(self, groups: list[Group], trajs: list[Any], m: int, seed: int, noise: Any) -> None:
+        self.trajs = trajs
+        self.distinct: list[Any] = list({id(t): t for t in trajs}.values())
+        self.index = np.array([next(i for i, d in enumerate(self.distinct) if d is t) for t in trajs])
+        self.refs = np.empty((4, len(self.distinct)))
+        self.m = m
+        self.count = len(groups)
+        self.rng = np.random.default_rng(seed)
+        self.nz = noise
+        delays = np.repeat(np.array([g.delay for g in groups], dtype=int), m)
+        self.steps = sorted({int(d) for d in delays if d > 0})
+        self.masks = {d: delays == d for d in self.steps}
+        self.history = [np.zeros(m * self.count)] * (self.steps[-1] if self.steps else 0)
+
+    def references(self, t: float) -> np.ndarray:
+        """The reference and its three derivatives at ``t``, one column per run (4 rows)."""
+        refs = self.refs
+        for j, tr in enumerate(self.distinct):
+            refs[:, j] = tr.eval(t)
+        return np.repeat(refs[:, self.index], self.m, axis=1)
+
+    def tiled(self, scale: float) -> np.ndarray:
+        """One draw for the ``m`` plants, the same for every group, times ``scale``."""
+        return np.tile(self.rng.standard_normal(self.m), self.count) * scale
+
+    def sensors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray]:
+        """The position and load pressure as measured (noise added where the scenario has it)."""
+        nz, rng, m = self.nz, self.rng, self.m
+        y_meas = plant.y + self.tiled(nz.position) if nz.position else plant.y
+        p_l = (
+            plant.p_l + np.tile(rng.standard_normal(m) - rng.standard_normal(m), self.count) * nz.pressure
+            if nz.pressure
+            else plant.p_l
+        )
+        return y_meas, p_l
+
+    def applied(self, u: np.ndarray) -> np.ndarray:
+        """The command the valves get this sample: each group's delayed by its ``delay``, input noise added."""
+        history = self.history
+        if history:
+            applied = u.copy()
+            for d in self.steps:
+                np.copyto(applied, history[-d], where=self.masks[d])
+            history.append(u)
+            history.pop(0)
+            u = applied
+        if self.nz.input:
+            u = u + self.tiled(self.nz.input)
+        return u
+
+    def per_group(self, e: np.ndarray, us: np.ndarray) -> Iterator[tuple[Any, np.ndarray, np.ndarray]]:
+        """Each group's reference with its error and command, one row per run."""
+        m = self.m
+        for i, tr in enumerate(self.trajs):
+            sl = slice(i * m, (i + 1) * m)
+            # contiguous per run, as batch() has them: the sums then add in the same order, bit for bit
+            yield tr, np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T)
 
 
 #: A force run counts as unstable when its error above the reference's band exceeds this rms [N] and half its
@@ -531,22 +568,17 @@ def force_batch_groups(
     spec = scenario.specimen
     if spec is None:
         raise ScenarioError(f"scenario {scenario.name!r} has no [specimen]: nothing for a force law to load")
-    rate = scenario.rate if rate is None else rate
-    duration = scenario.duration if duration is None else duration
-    ts = 1.0 / rate
+    rate, duration, ts = _timing(scenario, rate, duration)
     trajs = [
         g.trajectory if isinstance(g.trajectory, ForceSine) else scenario.force_trajectory_named(str(g.trajectory))
         for g in groups
     ]
-    distinct: list[Any] = list({id(t): t for t in trajs}.values())
-    index = np.array([next(i for i, d in enumerate(distinct) if d is t) for t in trajs])
     n = round(duration * rate) + 1
     m = int(np.asarray(plants.m).shape[0])
     count = len(groups)
     width = m * count
     if np.ndim(spec.k):
         spec = dataclasses.replace(spec, k=np.tile(np.asarray(spec.k, dtype=float), count))
-    rng = np.random.default_rng(seed)
     nz = scenario.noise
     plant = Plant(tile_plants(plants, count), ARRAY, specimen=spec, count_cycles=False)
     plant.reset(np.full(width, scenario.initial_position))
@@ -554,48 +586,25 @@ def force_batch_groups(
     load = scenario.load
     e = np.empty((n, width))
     us = np.empty((n, width))
-    delays = np.repeat(np.array([g.delay for g in groups], dtype=int), m)
-    steps = sorted({int(d) for d in delays if d > 0})
-    masks = {d: delays == d for d in steps}
-    history = [np.zeros(width)] * (steps[-1] if steps else 0)
+    run = _GroupedRun(groups, trajs, m, seed, nz)
     sub = scenario.substeps_at(rate)
     _check_specimen_step(dataclasses.replace(scenario, specimen=spec), plants, ts / sub)
-    refs = np.empty((4, len(distinct)))
     t0 = time.perf_counter()
     with np.errstate(all="ignore"):
         for k in range(n):
             t = k * ts
-            for j, tr in enumerate(distinct):
-                refs[:, j] = tr.eval(t)
-            fd, fd1, fd2, fd3 = np.repeat(refs[:, index], m, axis=1)
-            y_true = plant.y
-            y_meas = y_true + np.tile(rng.standard_normal(m), count) * nz.position if nz.position else y_true
-            p_l = (
-                plant.p_l + np.tile(rng.standard_normal(m) - rng.standard_normal(m), count) * nz.pressure
-                if nz.pressure
-                else plant.p_l
-            )
+            fd, fd1, fd2, fd3 = run.references(t)
+            y_meas, p_l = run.sensors(plant)
             f_true = plant.specimen_force()
-            f_meas = f_true + np.tile(rng.standard_normal(m), count) * nz.force if nz.force else f_true
+            f_meas = f_true + run.tiled(nz.force) if nz.force else f_true
             u = controller.step(y_meas, p_l, f_meas, fd, fd1, fd2, fd3)
             np.subtract(f_true, fd, out=e[k])
             us[k] = u
-            if history:
-                applied = u.copy()
-                for d in steps:
-                    np.copyto(applied, history[-d], where=masks[d])
-                history.append(u)
-                history.pop(0)
-                u = applied
-            if nz.input:
-                u = u + np.tile(rng.standard_normal(m), count) * nz.input
-            plant.step(u, load.force(t), ts, sub)
+            plant.step(run.applied(u), load.force(t), ts, sub)
         tt = np.arange(n) * ts
         out = []
         wall = time.perf_counter() - t0
-        for i, tr in enumerate(trajs):
-            sl = slice(i * m, (i + 1) * m)
-            e_g, u_g = np.ascontiguousarray(e[:, sl].T), np.ascontiguousarray(us[:, sl].T)
+        for tr, e_g, u_g in run.per_group(e, us):
             # metric_arrays reads metres and gives mm: the force in kN gives N
             raw = metric_arrays(tt, e_g * 1e-3, u_g, controller.u_max, hf_cutoff(tr.top_frequency))
             mets = {k.replace("_mm", "_N"): v for k, v in raw.items()}
