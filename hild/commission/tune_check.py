@@ -13,8 +13,9 @@ the scenario's true plant and specimen, and the Monte Carlo on the tuning specim
 
 from __future__ import annotations
 
+import functools
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -93,26 +94,43 @@ def check(
 ) -> list[dict[str, Any]]:
     """One row per variant x trajectory; see the module docstring."""
     rows = []
+    for v, traj in _each(variants, trajectories, progress):
+        row = _seed_means(v, traj, sc_eval, traj, seeds, ("mu_mm", "max_ss_mm", "chatter", "hf_mm"), closed_loop)
+        for d, tag in ((0, ""), (delay, "_delayed")):
+            c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_mc.rate, ARRAY)
+            s = summarize_batch(batch(sc_mc, traj, c, plants, seed=mc_seed, delay=d))
+            row["mc_p95" + tag] = s["mu_p95_mm"]
+            row["mc_unstable" + tag] = s["unstable"]
+            row["mc_saturated" + tag] = s["saturated"]
+        row["mc_n"] = s["n"]
+        rows.append(row)
+    return rows
+
+
+def _each(
+    variants: list[Variant], trajectories: tuple[str, ...], progress: Callable[[str], None] | None
+) -> Iterator[tuple[Variant, str]]:
+    """Every variant with every trajectory, in the rows' order, each told to ``progress`` as it starts."""
     for v in variants:
         for traj in trajectories:
             if progress is not None:
                 progress(f"{v.label} {traj}")
-            runs = []
-            for seed in seeds:
-                c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_eval.rate)
-                runs.append(closed_loop(sc_eval, traj, c, seed=seed).metrics)
-            row: dict[str, Any] = {"variant": v.label, "controller": v.controller, "trajectory": traj}
-            for key in ("mu_mm", "max_ss_mm", "chatter", "hf_mm"):
-                row[key] = statistics.fmean(getattr(m, key) for m in runs)
-            for d, tag in ((0, ""), (delay, "_delayed")):
-                c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_mc.rate, ARRAY)
-                s = summarize_batch(batch(sc_mc, traj, c, plants, seed=mc_seed, delay=d))
-                row["mc_p95" + tag] = s["mu_p95_mm"]
-                row["mc_unstable" + tag] = s["unstable"]
-                row["mc_saturated" + tag] = s["saturated"]
-            row["mc_n"] = s["n"]
-            rows.append(row)
-    return rows
+            yield v, traj
+
+
+def _seed_means(
+    v: Variant, traj: str, sc_eval: Scenario, ref: Any, seeds: tuple[int, ...], keys: tuple[str, ...], run: Any
+) -> dict[str, Any]:
+    """A row's scalar columns: the mean over ``seeds`` of each metric in ``keys`` of ``run`` (:func:`closed_loop`
+    or :func:`force_loop`) of the variant's law, built anew per seed, on ``sc_eval`` tracking ``ref``."""
+    runs = []
+    for seed in seeds:
+        c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_eval.rate)
+        runs.append(run(sc_eval, ref, c, seed=seed).metrics)
+    row: dict[str, Any] = {"variant": v.label, "controller": v.controller, "trajectory": traj}
+    for key in keys:
+        row[key] = statistics.fmean(getattr(m, key) for m in runs)
+    return row
 
 
 COLUMNS = (
@@ -147,31 +165,23 @@ def force_check(
 ) -> list[dict[str, Any]]:
     """:func:`check` for force laws: one row per variant x force reference, errors in N (``mu_N``, ...)."""
     rows = []
-    for v in variants:
-        for traj in trajectories:
-            if progress is not None:
-                progress(f"{v.label} {traj}")
-            ref = _force_ref(sc_eval, traj)
-            runs = []
-            for seed in seeds:
-                c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_eval.rate)
-                runs.append(force_loop(sc_eval, ref, c, seed=seed, duration=duration).metrics)  # type: ignore[arg-type]
-            row: dict[str, Any] = {"variant": v.label, "controller": v.controller, "trajectory": traj}
-            for key in ("mu_N", "max_ss_N", "chatter", "hf_N"):
-                row[key] = statistics.fmean(getattr(m, key) for m in runs)
-            c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_mc.rate, ARRAY)
-            mc_ref = _force_ref(sc_mc, traj)
-            groups = [Group(mc_ref), Group(mc_ref, delay)]
-            fc: Any = c  # a force law (built from a force law's name)
-            res = force_batch_groups(sc_mc, groups, fc, plants, seed=mc_seed, duration=duration)
-            for r, tag in zip(res, ("", "_delayed"), strict=True):
-                ok = ~r.unstable
-                mu = r.metrics["mu_N"][ok]
-                row["mc_p95" + tag] = float(np.percentile(mu, 95)) if mu.size else float("nan")
-                row["mc_unstable" + tag] = int(r.unstable.sum())
-                row["mc_saturated" + tag] = int(r.saturated.sum())
-            row["mc_n"] = res[0].n
-            rows.append(row)
+    scalar = functools.partial(force_loop, duration=duration)
+    for v, traj in _each(variants, trajectories, progress):
+        ref = _force_ref(sc_eval, traj)
+        row = _seed_means(v, traj, sc_eval, ref, seeds, ("mu_N", "max_ss_N", "chatter", "hf_N"), scalar)
+        c = controllers.make(v.controller, v.gains, v.nominal, 1.0 / sc_mc.rate, ARRAY)
+        mc_ref = _force_ref(sc_mc, traj)
+        groups = [Group(mc_ref), Group(mc_ref, delay)]
+        fc: Any = c  # a force law (built from a force law's name)
+        res = force_batch_groups(sc_mc, groups, fc, plants, seed=mc_seed, duration=duration)
+        for r, tag in zip(res, ("", "_delayed"), strict=True):
+            ok = ~r.unstable
+            mu = r.metrics["mu_N"][ok]
+            row["mc_p95" + tag] = float(np.percentile(mu, 95)) if mu.size else float("nan")
+            row["mc_unstable" + tag] = int(r.unstable.sum())
+            row["mc_saturated" + tag] = int(r.saturated.sum())
+        row["mc_n"] = res[0].n
+        rows.append(row)
     return rows
 
 
