@@ -10,17 +10,15 @@ mount without a jump in the force or in any derivative the laws use. ``eval(t)``
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 from pydantic import Field, model_validator
 
 from drivers.config_model import unit
-from hild.model.trajectories import Ref, Trajectory
+from hild.model.trajectories import Ref, Sine, Trajectory
 from hild.tables import Section
 
-TWO_PI = 2.0 * math.pi
 #: The largest |mean| + |amplitude| a force reference may name [N] (ten times a 100 kN load cell).
 MAX_FORCE = 1e6
 #: The highest force-sine frequency [Hz].
@@ -52,21 +50,23 @@ class ForceSine(Trajectory):
     frequency: float = 1.0  # Hz
     rise: float = 0.5  # s
     name: str = "force sine"  # type: ignore[misc]
+    #: the sine about the mean before the rise (a position sine's formula, in N)
+    _sine: Sine = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_sine", Sine(self.amplitude, self.frequency, self.mean))
 
     @property
     def peak(self) -> float:  # type: ignore[override]
         """The largest |F_d| [N]."""
-        return abs(self.mean) + abs(self.amplitude)
+        return self._sine.peak
 
     @property
     def top_frequency(self) -> float:  # type: ignore[override]
         return self.frequency
 
     def eval(self, t: float) -> Ref:
-        w = TWO_PI * self.frequency
-        a = self.amplitude
-        s, c = math.sin(w * t), math.cos(w * t)
-        g0, g1, g2, g3 = self.mean + a * s, a * w * c, -a * w * w * s, -a * w * w * w * c
+        g0, g1, g2, g3 = self._sine.eval(t)
         b0, b1, b2, b3 = smooth_step(t, self.rise)
         if b0 == 1.0 and b1 == 0.0:
             return g0, g1, g2, g3
