@@ -209,39 +209,15 @@ def run(args: argparse.Namespace) -> int:
             keep_tracking=not args.trade_tracking,
         )
         plants = monte_carlo_plants(sc, model, args.plants, spread, spec.seed)
-        progress = Progress(args.evaluations + 1, f"tune {cname}", quiet=args.quiet)
-        t0 = time.perf_counter()
-
-        def report(i: int, cost: float, p: Progress = progress) -> None:
-            p.advance(f"evaluation {i}, cost {cost:.3f}")
-
-        tuner = Tuner(tsc, start.for_controller(cname), spec, plants, progress=report)
-        progress.advance(f"start cost {tuner.start_eval.cost:.3f}")
-        best = tuner.run()
-        progress.close()
-        wall = time.perf_counter() - t0
+        tuner, best, wall = _tune(args, tsc, start.for_controller(cname), spec, plants)
         tuned[cname] = best.gains
-        gains_txt = ", ".join(
-            f"{p.name} {get_gain(start.for_controller(cname), p):.4g} -> {get_gain(best.gains, p):.4g}"
-            for p in REGISTRY[cname].search
-        )
+        gains_txt = _gains_change(cname, start.for_controller(cname), best.gains)
         lines.append(
             f"{cname}: cost {tuner.start_eval.cost:.3f} -> {best.cost:.3f} after {len(tuner.history)} "
             f"evaluations in {wall:.0f} s; {gains_txt}"
         )
-        summary[cname] = {
-            "start_cost": tuner.start_eval.cost,
-            "cost": best.cost,
-            "evaluations": len(tuner.history),
-            "wall_s": wall,
-            "start": tuner.start_eval.per_trajectory,
-            "tuned": best.per_trajectory,
-        }
-    result = GainSet("tuned-" + sc.name, tuned, str(args.out or ""))
-    what = f"model {args.model.name}" if args.model is not None else f"the nominal model of {sc.name}"
-    if args.out is not None:
-        write_output("--out", args.out, gains_to_toml(result, f"Tuned by hild tune on {what}, scenario {sc.name}"))
-        print(f"wrote {args.out}", file=sys.stderr)
+        summary[cname] = _summary(tuner, best, wall)
+    result = _write_gains(args, sc, tuned)
     rows: list[dict[str, Any]] = []
     if not args.no_check:
         rows = _check(args, sc, tsc, model, start, result, names, spread)
@@ -256,12 +232,77 @@ def run(args: argparse.Namespace) -> int:
             f"p95 of mu over "
             f"stable runs; '+delay': with {args.delay} extra samples of loop delay.\n" + table(rows, COLUMNS)
         )
+    return _emit(args, text, summary, rows)
+
+
+def _tune(args: argparse.Namespace, sc: Any, start: Any, spec: TuneSpec, plants: Any) -> tuple[Tuner, Any, float]:
+    """One law tuned from the gains ``start`` behind a progress bar: the tuner, its best evaluation and the wall
+    time [s]."""
+    progress = Progress(args.evaluations + 1, f"tune {spec.controller}", quiet=args.quiet)
+    t0 = time.perf_counter()
+
+    def report(i: int, cost: float) -> None:
+        progress.advance(f"evaluation {i}, cost {cost:.3f}")
+
+    tuner = Tuner(sc, start, spec, plants, progress=report)
+    progress.advance(f"start cost {tuner.start_eval.cost:.3f}")
+    best = tuner.run()
+    progress.close()
+    return tuner, best, time.perf_counter() - t0
+
+
+def _gains_change(cname: str, before: Any, after: Any) -> str:
+    """Each searched gain of ``cname`` before -> after, as the report's line gives them."""
+    return ", ".join(f"{p.name} {get_gain(before, p):.4g} -> {get_gain(after, p):.4g}" for p in REGISTRY[cname].search)
+
+
+def _summary(tuner: Tuner, best: Any, wall: float) -> dict[str, Any]:
+    """One law's tuning as the JSON report's ``tuning`` gives it."""
+    return {
+        "start_cost": tuner.start_eval.cost,
+        "cost": best.cost,
+        "evaluations": len(tuner.history),
+        "wall_s": wall,
+        "start": tuner.start_eval.per_trajectory,
+        "tuned": best.per_trajectory,
+    }
+
+
+def _what(args: argparse.Namespace, sc: Any) -> str:
+    """What the gains were tuned on, for the report and the gains file."""
+    return f"model {args.model.name}" if args.model is not None else f"the nominal model of {sc.name}"
+
+
+def _write_gains(args: argparse.Namespace, sc: Any, tuned: dict[str, Any]) -> GainSet:
+    """The tuned gain set, written to ``--out`` if given."""
+    result = GainSet("tuned-" + sc.name, tuned, str(args.out or ""))
+    if args.out is not None:
+        what = _what(args, sc)
+        write_output("--out", args.out, gains_to_toml(result, f"Tuned by hild tune on {what}, scenario {sc.name}"))
+        print(f"wrote {args.out}", file=sys.stderr)
+    return result
+
+
+def _emit(args: argparse.Namespace, text: str, summary: dict[str, Any], rows: list[dict[str, Any]]) -> int:
+    """The report printed, and written to ``--report`` and (with the tuning) ``--json`` where given."""
     print(text)
     if args.report is not None:
         args.report.write_text(text + "\n")
     if args.json is not None:
         args.json.write_text(json.dumps({"tuning": summary, "check": rows}, indent=2, default=str) + "\n")
     return 0
+
+
+def _variants(cname: str, current: Any, identified: Any, tuned: Any, sc: Any, model: Any) -> list[Variant]:
+    """The check's variants of one law: the current gains on the nominal model and (with a model, as
+    ``identified``, the current gains as run on it) on the identified one, and the tuned gains on the model they
+    were tuned on."""
+    nominal = model.nominal if model is not None else sc.nominal
+    return [
+        Variant(f"{cname} current / nominal", cname, current, sc.nominal),
+        *([Variant(f"{cname} current / identified", cname, identified, nominal)] if model is not None else []),
+        Variant(f"{cname} tuned / " + ("identified" if model is not None else "nominal"), cname, tuned, nominal),
+    ]
 
 
 def _check(
@@ -278,17 +319,7 @@ def _check(
     variants = []
     for cname in names:
         current = start.for_controller(cname)
-        variants.append(Variant(f"{cname} current / nominal", cname, current, sc.nominal))
-        if model is not None:
-            variants.append(Variant(f"{cname} current / identified", cname, current, model.nominal))
-        variants.append(
-            Variant(
-                f"{cname} tuned / " + ("identified" if model is not None else "nominal"),
-                cname,
-                result.for_controller(cname),
-                model.nominal if model is not None else sc.nominal,
-            )
-        )
+        variants += _variants(cname, current, current, result.for_controller(cname), sc, model)
     plants = monte_carlo_plants(sc, model, args.check_plants, spread, seed=23)
     progress = Progress(len(variants) * len(trajectories), "check", quiet=args.quiet)
     rows = check(variants, sc, tsc, plants, trajectories, delay=args.delay, progress=lambda w: progress.advance(w))
@@ -345,36 +376,19 @@ def run_force(args: argparse.Namespace) -> int:
     plants = monte_carlo_plants(sc, model, plants_n, spread, spec.seed)
     k_rel = max(spread, model.uncertainty.get("specimen_k", 0.0) if model is not None else 0.0)
     tune_sc = spread_specimen(tsc, k_rel, plants_n, spec.seed)
-    progress = Progress(args.evaluations + 1, f"tune {cname}", quiet=args.quiet)
-    t0 = time.perf_counter()
-    tuner = Tuner(tune_sc, start, spec, plants, progress=lambda i, c: progress.advance(f"evaluation {i}, cost {c:.3f}"))
-    progress.advance(f"start cost {tuner.start_eval.cost:.3f}")
-    best = tuner.run()
-    progress.close()
-    wall = time.perf_counter() - t0
-    gains_txt = ", ".join(
-        f"{p.name} {get_gain(current, p):.4g} -> {get_gain(best.gains, p):.4g}" for p in REGISTRY[cname].search
-    )
-    what = f"model {args.model.name}" if args.model is not None else f"the nominal model of {sc.name}"
+    tuner, best, wall = _tune(args, tune_sc, start, spec, plants)
+    gains_txt = _gains_change(cname, current, best.gains)
     lines = [
         f"{cname}: cost {tuner.start_eval.cost:.3f} -> {best.cost:.3f} after {len(tuner.history)} evaluations in "
-        f"{wall:.0f} s on {what} with specimen k_s {float(spec_m.k):.6g} N/m (plants' k_s +-{k_rel:.0%}); "
-        f"{gains_txt}"
+        f"{wall:.0f} s on {_what(args, sc)} with specimen k_s {float(spec_m.k):.6g} N/m (plants' k_s "
+        f"+-{k_rel:.0%}); {gains_txt}"
     ]
     tuned = dict(start_set.gains)
     tuned[cname] = best.gains
-    result = GainSet("tuned-" + sc.name, tuned, str(args.out or ""))
-    if args.out is not None:
-        write_output("--out", args.out, gains_to_toml(result, f"Tuned by hild tune on {what}, scenario {sc.name}"))
-        print(f"wrote {args.out}", file=sys.stderr)
+    _write_gains(args, sc, tuned)
     rows: list[dict[str, Any]] = []
     if not args.no_check:
-        nominal = model.nominal if model is not None else sc.nominal
-        variants = [
-            Variant(f"{cname} current / nominal", cname, current, sc.nominal),
-            *([Variant(f"{cname} current / identified", cname, start, nominal)] if model is not None else []),
-            Variant(f"{cname} tuned / " + ("identified" if model else "nominal"), cname, best.gains, nominal),
-        ]
+        variants = _variants(cname, current, start, best.gains, sc, model)
         check_plants = monte_carlo_plants(sc, model, args.check_plants, spread, seed=23)
         check_sc = spread_specimen(tsc, k_rel, args.check_plants, 23)
         trajs = tuple(args.check_trajectories or trajectories)
@@ -392,19 +406,4 @@ def run_force(args: argparse.Namespace) -> int:
             f"specimen (+-{spread:.0%}, k_s +-{k_rel:.0%}), p95 of mu over stable runs; '+delay': with {args.delay} "
             f"extra samples of loop delay.\n" + table(rows, FORCE_COLUMNS)
         )
-    print(text)
-    if args.report is not None:
-        args.report.write_text(text + "\n")
-    if args.json is not None:
-        summary = {
-            cname: {
-                "start_cost": tuner.start_eval.cost,
-                "cost": best.cost,
-                "evaluations": len(tuner.history),
-                "wall_s": wall,
-                "start": tuner.start_eval.per_trajectory,
-                "tuned": best.per_trajectory,
-            }
-        }
-        args.json.write_text(json.dumps({"tuning": summary, "check": rows}, indent=2, default=str) + "\n")
-    return 0
+    return _emit(args, text, {cname: _summary(tuner, best, wall)}, rows)
