@@ -18,6 +18,7 @@ import signal
 import subprocess
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -165,39 +166,43 @@ def _cycle_plots(c: Cycles, scale: float = 1e3, unit: str = "mm") -> str:
     return _png(fig)
 
 
-def _cycle_table(c: Cycles, scale: float = 1e3, unit: str = "mm") -> str:
-    idx = list(range(c.n))
+def _cycles_table(n: int, head: list[str], row: Callable[[int], list[Any]]) -> str:
+    """A table of ``n`` cycles, ``row(i)`` the i-th's cells (every column numeric): over :data:`TABLE_CYCLES`,
+    the first and last half of them with a row of ellipses between and a note saying so."""
+    idx = list(range(n))
     note = ""
-    if c.n > TABLE_CYCLES:
+    if n > TABLE_CYCLES:
         half = TABLE_CYCLES // 2
         idx = idx[:half] + idx[-half:]
-        note = f"<p class='note'>{c.n} cycles: the first and last {half} are listed; the plot above shows every one."
-    rows = []
-    for i in idx:
+        note = f"<p class='note'>{n} cycles: the first and last {half} are listed; the plot above shows every one."
+    rows = [row(i) for i in idx]
+    if len(idx) < n:
+        rows.insert(len(idx) // 2, ["…"] * len(head))
+    return _table(head, rows, numeric=set(range(len(head)))) + (note + "</p>" if note else "")
+
+
+def _cycle_table(c: Cycles, scale: float = 1e3, unit: str = "mm") -> str:
+    def row(i: int) -> list[Any]:
         rng_ref = c.ref_peak[i] - c.ref_valley[i]
         rng_fb = c.fb_peak[i] - c.fb_valley[i]
         ratio = 100.0 * rng_fb / rng_ref if math.isfinite(rng_ref) and rng_ref > 0 else math.nan
-        rows.append(
-            [
-                i + 1,
-                _num(c.t[i], ".3f"),
-                _num(c.ref_peak[i] * scale),
-                _num(c.fb_peak[i] * scale),
-                _num((c.fb_peak[i] - c.ref_peak[i]) * scale),
-                _num(c.ref_valley[i] * scale),
-                _num(c.fb_valley[i] * scale),
-                _num((c.fb_valley[i] - c.ref_valley[i]) * scale),
-                _num(ratio, ".2f"),
-            ]
-        )
+        return [
+            i + 1,
+            _num(c.t[i], ".3f"),
+            _num(c.ref_peak[i] * scale),
+            _num(c.fb_peak[i] * scale),
+            _num((c.fb_peak[i] - c.ref_peak[i]) * scale),
+            _num(c.ref_valley[i] * scale),
+            _num(c.fb_valley[i] * scale),
+            _num((c.fb_valley[i] - c.ref_valley[i]) * scale),
+            _num(ratio, ".2f"),
+        ]
+
     head = [
         "cycle", "t [s]", f"ref peak [{unit}]", f"fb peak [{unit}]", f"peak err [{unit}]", f"ref valley [{unit}]",
         f"fb valley [{unit}]", f"valley err [{unit}]", "fb range / ref range [%]",
     ]  # fmt: skip
-    if len(idx) < c.n:
-        half = len(idx) // 2
-        rows.insert(half, ["…"] * len(head))
-    return _table(head, rows, numeric=set(range(9))) + (note + "</p>" if note else "")
+    return _cycles_table(c.n, head, row)
 
 
 def _acquired_plots(acq: AcquiredPeaks, rep: Report) -> str:
@@ -230,26 +235,20 @@ def _acquired_plots(acq: AcquiredPeaks, rep: Report) -> str:
 
 
 def _acquired_table(acq: AcquiredPeaks, rep: Report) -> str:
-    idx = list(range(acq.n))
-    note = ""
-    if acq.n > TABLE_CYCLES:
-        half = TABLE_CYCLES // 2
-        idx = idx[:half] + idx[-half:]
-        note = f"<p class='note'>{acq.n} cycles: the first and last {half} are listed; the plot above shows every one."
     sc, unit = rep.scale, rep.unit
     pe, ve = acq.errors_pct()
-    rows = [
-        [int(acq.cycle[i]), int(acq.segment[i]), _num(acq.target_peak[i] * sc), _num(acq.peak[i] * sc),
-         _num(pe[i], ".3f"), _num(acq.target_valley[i] * sc), _num(acq.valley[i] * sc), _num(ve[i], ".3f")]
-        for i in idx
-    ]  # fmt: skip
+
+    def row(i: int) -> list[Any]:
+        return [
+            int(acq.cycle[i]), int(acq.segment[i]), _num(acq.target_peak[i] * sc), _num(acq.peak[i] * sc),
+            _num(pe[i], ".3f"), _num(acq.target_valley[i] * sc), _num(acq.valley[i] * sc), _num(ve[i], ".3f"),
+        ]  # fmt: skip
+
     head = [
         "cycle", "segment", f"target peak [{unit}]", f"peak [{unit}]", "peak err [%]", f"target valley [{unit}]",
         f"valley [{unit}]", "valley err [%]",
     ]  # fmt: skip
-    if len(idx) < acq.n:
-        rows.insert(len(idx) // 2, ["…"] * len(head))
-    return _table(head, rows, numeric=set(range(8))) + (note + "</p>" if note else "")
+    return _cycles_table(acq.n, head, row)
 
 
 def _acquired(rep: Report) -> str:
