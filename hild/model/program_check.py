@@ -138,6 +138,20 @@ def _worse(a: Prediction, b: Prediction) -> Prediction:
     )
 
 
+def _say_once(
+    problems: list[str], repeats: dict[tuple[str, str], int], label: str, t0: float, lines: list[str]
+) -> None:
+    """A segment's problem ``lines`` added to ``problems``, each once per distinct problem however often the
+    segment is repeated (its numbers aside): the repeats are counted in ``repeats``."""
+    for line in lines:
+        key = (label, _NUMBER.sub("#", line))
+        if key in repeats:
+            repeats[key] += 1
+            continue
+        repeats[key] = 1
+        problems.append(f"{label} (starts at t = {t0:.3f} s; times are from its start): {line}")
+
+
 #: The share of ``[safety] force_max`` a force segment's reference keeps clear of it on each side: the measured
 #: force follows the reference within the law's error and the cell's noise, and the cell's reading beyond
 #: force_max latches FORCE_LIMIT (the force's counterpart of the position allowance).
@@ -209,13 +223,7 @@ def check_program(
                     )
             found = (piece.velocity_bound, 0.0, 0.0, 0.0, lines)
             seen[id(piece)] = found
-            for line in lines:
-                key = (piece.label, _NUMBER.sub("#", line))
-                if key in repeats:
-                    repeats[key] += 1
-                    continue
-                repeats[key] = 1
-                problems.append(f"{piece.label} (starts at t = {t0:.3f} s; times are from its start): {line}")
+            _say_once(problems, repeats, piece.label, t0, lines)
         if found is None:
             # a compensated sine: its worst case (the compensator's bounds) in its stead
             pred, acc = _predict_blocks(piece.checked[0] if piece.checked else piece, nominal, rate)
@@ -235,13 +243,7 @@ def check_program(
                 )
             found = (pred.velocity, acc, pred.pressure, pred.command, lines)
             seen[id(piece)] = found
-            for line in lines:  # one line per distinct problem of a segment, however often it is repeated
-                key = (piece.label, _NUMBER.sub("#", line))
-                if key in repeats:
-                    repeats[key] += 1
-                    continue
-                repeats[key] = 1
-                problems.append(f"{piece.label} (starts at t = {t0:.3f} s; times are from its start): {line}")
+            _say_once(problems, repeats, piece.label, t0, lines)
         out.append(SegmentCheck(piece.label, t0, t0 + piece.duration, *found[:4]))
     lo, hi = limits.position_min + limits.position_allowance, limits.position_max - limits.position_allowance
     for k, entry in sorted(ref.entries.items()):
