@@ -4,10 +4,15 @@ program run of the daemon on the simulated clock."""
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import signal
+import subprocess
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 SINE_PROGRAM = """\
 [program]
@@ -108,9 +113,9 @@ def write_run(
     return path
 
 
-def program_run(tmp_path: Path, name: str = "sine block") -> Path:
-    """A real run of :data:`SINE_PROGRAM` by the daemon's loop against the emulator (simulated clock), recorded;
-    returns its JSON."""
+def program_run(tmp_path: Path, name: str = "sine block", more: str = "") -> Path:
+    """A real run of :data:`SINE_PROGRAM` (``more`` TOML after it: an ``[acquisition]``, say) by the daemon's
+    loop against the emulator (simulated clock), recorded in ``tmp_path / "runs"``; returns its JSON."""
     from hild.app.embedded import simulate_in_loop
     from hild.app.programs import checked_program
     from hild.model.scenario import load_scenario
@@ -118,7 +123,7 @@ def program_run(tmp_path: Path, name: str = "sine block") -> Path:
     from tests.fakeclock import FakeClock
 
     prog_file = tmp_path / "block.toml"
-    prog_file.write_text(SINE_PROGRAM.format(name=name))
+    prog_file.write_text(SINE_PROGRAM.format(name=name) + more)
     runs = tmp_path / "runs"
     cfg = sim_config(loop={"duration": 0.0}, rig={"programs_dir": str(tmp_path)})
     clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
@@ -128,3 +133,54 @@ def program_run(tmp_path: Path, name: str = "sine block") -> Path:
     )
     (path,) = runs.glob("*.json")
     return path
+
+
+def read_both(path: Path) -> dict[str, list[Any]]:
+    """A Parquet table by pyarrow and, where installed, by pandas (asserted to agree: the same columns and
+    rows); its columns as lists."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(str(path))
+    cols = {k: table.column(k).to_pylist() for k in table.column_names}
+    try:
+        import pandas as pd
+    except ImportError:
+        return cols
+    frame = pd.read_parquet(path)
+    assert list(frame.columns) == table.column_names and len(frame) == table.num_rows
+    return cols
+
+
+def report_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
+    """``hild report ARGV``: its exit code and its stderr (no traceback on either stream)."""
+    from hild.cli import main
+
+    code = main(["report", *argv])
+    out = capsys.readouterr()
+    assert "Traceback" not in out.err + out.out
+    return code, out.err
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def screenshot(tmp_path: Path, page: Path, width: int, height: int, *flags: str) -> np.ndarray:
+    """Headless Chromium's screenshot of ``page`` (its profile and the PNG in ``tmp_path``) at width x height, as
+    an RGB array (height x width x 3); Chromium runs in a process group of its own, killed by its handle if it
+    outlives its two minutes."""
+    from PIL import Image
+
+    assert CHROMIUM is not None
+    shot = tmp_path / "shot.png"
+    argv = [CHROMIUM, "--headless", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}", *flags,
+            f"--screenshot={shot}", f"--window-size={width},{height}", page.as_uri()]  # fmt: skip
+    if os.geteuid() == 0:
+        argv.insert(2, "--no-sandbox")
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # its own process group: Chromium and its children
+            proc.wait()
+    return np.asarray(Image.open(shot).convert("RGB"))

@@ -16,7 +16,7 @@ from hild.errors import ProgramError
 from hild.model.program import program_from_dict
 from hild.model.segments import Acquisition, Captures
 from hild.telemetry.schema import DTYPE
-from tests.report_support import SINE_PROGRAM
+from tests.report_support import program_run, read_both
 
 _BASE: dict[str, Any] = {"program": {"name": "x"}, "segments": [{"type": "hold", "seconds": 1.0}]}
 
@@ -78,21 +78,6 @@ def test_a_good_acquisition_table_is_kept_and_none_stores_nothing_more() -> None
     assert tables(np.zeros(10, DTYPE), program_from_dict(_BASE).acquisition) == {}
 
 
-def _read_both(path: Path) -> dict[str, list[Any]]:
-    """The table by pyarrow and, if installed, by pandas: the same columns and values."""
-    import pyarrow.parquet as pq
-
-    table = pq.read_table(str(path))
-    cols = {k: table.column(k).to_pylist() for k in table.column_names}
-    try:
-        import pandas as pd
-    except ImportError:
-        return cols
-    frame = pd.read_parquet(path)
-    assert list(frame.columns) == table.column_names and len(frame) == table.num_rows
-    return cols
-
-
 _ACQ = """
 [acquisition]
 peak_valley = true
@@ -112,22 +97,8 @@ def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_besi
 
     monkeypatch.setattr("hild.app.acquisition.tables", in_the_daemon)  # a process of their own computes them
 
-    from hild.app.embedded import simulate_in_loop
-    from hild.app.programs import checked_program
-    from hild.model.scenario import load_scenario
-    from tests.daemon_support import sim_config
-    from tests.fakeclock import FakeClock
-
-    prog_file = tmp_path / "block.toml"
-    prog_file.write_text(SINE_PROGRAM.format(name="acq") + _ACQ)
-    runs = tmp_path / "runs"
-    cfg = sim_config(loop={"duration": 0.0}, rig={"programs_dir": str(tmp_path)})
-    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
-    program = checked_program(cfg, str(prog_file))
-    simulate_in_loop(
-        cfg, load_scenario(cfg.sim.scenario), seed=3, clock=clock, sleep=clock.sleep, program=program, runs_dir=runs
-    )
-    (path,) = runs.glob("*.json")
+    path = program_run(tmp_path, "acq", _ACQ)
+    runs = path.parent
     doc = json.loads(path.read_text())
     stem = path.name.removesuffix(".json")
     rows = pq.read_table(str(runs / f"{stem}.rows.parquet")).to_pydict()
@@ -135,7 +106,7 @@ def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_besi
         assert f"{stem}.{name}.parquet" in doc["files"]
     assert doc["acquisition"]["settings"]["decimate"] == 10
 
-    peaks = _read_both(runs / f"{stem}.peaks.parquet")
+    peaks = read_both(runs / f"{stem}.peaks.parquet")
     assert set(peaks) == {"cycle", "segment", "peak", "t_peak", "valley", "t_valley", "target_peak", "target_valley"}
     assert peaks["target_peak"] == pytest.approx([0.004] * len(peaks["peak"]), abs=1e-12)  # the sine's, as programmed
     assert peaks["target_valley"] == pytest.approx([0.0] * len(peaks["peak"]), abs=1e-12)
@@ -147,17 +118,17 @@ def test_a_recorded_run_has_its_peaks_crossings_decimated_rows_and_captures_besi
     assert peaks["cycle"] == sorted(peaks["cycle"]) and peaks["cycle"][-1] <= doc["counters"]["total_cycles"]
     assert doc["acquisition"]["rows"]["peaks"] == len(peaks["peak"])
 
-    cross = _read_both(runs / f"{stem}.crossings.parquet")
+    cross = read_both(runs / f"{stem}.crossings.parquet")
     assert set(cross) == {"t", "cycle", "segment", "level", "direction"}
     sine = [d for d, s in zip(cross["direction"], cross["segment"], strict=True) if s == 2]
     assert len(sine) >= 10 and all(a != b for a, b in zip(sine, sine[1:], strict=False))  # up, down, up...
     assert set(cross["level"]) == {0.002}
     assert cross["t"] == sorted(cross["t"])
 
-    dec = _read_both(runs / f"{stem}.decimated.parquet")
+    dec = read_both(runs / f"{stem}.decimated.parquet")
     assert dec["cycle"] == rows["cycle"][::10] and "segment" in dec and "cycle_count" in dec
 
-    cap = _read_both(runs / f"{stem}.captures.parquet")
+    cap = read_both(runs / f"{stem}.captures.parquet")
     assert {"capture", "trigger", "trigger_cycle", "segment", "cycle_count", "y", "t"} <= set(cap)
     names = list(dict.fromkeys(cap["trigger"]))
     assert names == ["segment 1", "segment 2", "segment 3", "end"]  # each segment's start, the program's end

@@ -9,9 +9,6 @@ import json
 import math
 import os
 import re
-import shutil
-import signal
-import subprocess
 import tracemalloc
 from pathlib import Path
 
@@ -21,18 +18,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hild.app.runreport import BUCKETS, Turning, analyse, load_runs
-from hild.cli import main
-from tests.report_support import program_run, write_run
+from tests.report_support import CHROMIUM, program_run, screenshot, write_run
+from tests.report_support import report_cli as _report
 
 pytest.importorskip("pyarrow")
 pytest.importorskip("matplotlib")
-
-
-def _report(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
-    code = main(["report", *argv])
-    out = capsys.readouterr()
-    assert "Traceback" not in out.err + out.out
-    return code, out.err
 
 
 # -- what the report shows ------------------------------------------------------------------------------------------
@@ -428,9 +418,6 @@ def test_a_refused_output_is_said_before_any_run_is_read(tmp_path: Path, capsys:
 
 # -- rendered by Chromium -------------------------------------------------------------------------------------------
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
-
 def _ink(img: np.ndarray, color: tuple[int, int, int], tol: int = 40) -> int:
     """Pixels of ``img`` (H x W x 3) within ``tol`` of ``color``."""
     return int(np.sum(np.all(np.abs(img.astype(int) - np.array(color)) <= tol, axis=2)))
@@ -440,25 +427,11 @@ def _ink(img: np.ndarray, color: tuple[int, int, int], tol: int = 40) -> int:
 def test_chromium_renders_the_report_with_its_plots_and_prints_it_to_pdf(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from PIL import Image
-
     run = program_run(tmp_path)
     page, pdf = tmp_path / "r.html", tmp_path / "r.pdf"
     code, err = _report(capsys, str(run), "--out", str(page), "--pdf", str(pdf))
     assert code == 0, err
-    shot = tmp_path / "shot.png"
-    argv = [CHROMIUM, "--headless", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
-            f"--screenshot={shot}", "--window-size=1280,2000", page.as_uri()]  # fmt: skip
-    if os.geteuid() == 0:
-        argv.insert(2, "--no-sandbox")
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        proc.wait(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)  # its own process group: Chromium and its children
-            proc.wait()
-    img = np.asarray(Image.open(shot).convert("RGB"))
+    img = screenshot(tmp_path, page, 1280, 2000)
     assert img.shape == (2000, 1280, 3)
     # the title: dark ink in the top band
     assert _ink(img[:60], (17, 17, 17), tol=80) > 500

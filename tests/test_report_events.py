@@ -9,11 +9,7 @@ from __future__ import annotations
 import html
 import json
 import math
-import os
 import re
-import shutil
-import signal
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -21,21 +17,14 @@ import numpy as np
 import pytest
 
 from hild.app.runreport import MAX_EVENTS, analyse, load_runs
-from hild.cli import main
-from tests.report_support import write_run
+from tests.report_support import CHROMIUM, screenshot, write_run
+from tests.report_support import report_cli as _report
 
 pytest.importorskip("pyarrow")
 pytest.importorskip("matplotlib")
 
 A = 0.0005  # m: the sine's amplitude of the recorded program run (tests.test_run_events)
 OLIVE = (188, 189, 34)  # matplotlib's tab:olive, a program event's line and its row's mark
-
-
-def _report(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
-    code = main(["report", *argv])
-    out = capsys.readouterr()
-    assert "Traceback" not in out.err + out.out
-    return code, out.err
 
 
 def _cells(row: str) -> list[str]:
@@ -375,7 +364,6 @@ def test_a_hostile_events_or_peaks_table_is_refused_in_one_line_exit_2_nothing_w
 
 # -- rendered by Chromium ----------------------------------------------------------------------------------------
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 WIDTH, HEIGHT = 1280, 9000
 
 
@@ -390,23 +378,9 @@ def test_chromium_shows_the_event_lines_on_the_plots_and_the_events_rows(
 ) -> None:
     """The screenshot of the whole page: olive vertical lines in the plots (one per program event, in the time
     plots and in the peak/valley plots) and an olive mark at the left edge of each event's row."""
-    from PIL import Image
-
     page = tmp_path / "r.html"
     assert _report(capsys, str(recorded), "--out", str(page))[0] == 0
-    shot = tmp_path / "shot.png"
-    argv = [CHROMIUM, "--headless", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
-            "--hide-scrollbars", f"--screenshot={shot}", f"--window-size={WIDTH},{HEIGHT}", page.as_uri()]  # fmt: skip
-    if os.geteuid() == 0:
-        argv.insert(2, "--no-sandbox")
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        proc.wait(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)  # its own process group: Chromium and its children
-            proc.wait()
-    img = np.asarray(Image.open(shot).convert("RGB"))
+    img = screenshot(tmp_path, page, WIDTH, HEIGHT, "--hide-scrollbars")
     assert img.shape == (HEIGHT, WIDTH, 3)
     olive = _ink(img, OLIVE)
     # the plots: columns holding a tall run of olive pixels are the events' vertical lines, right of the margin

@@ -26,6 +26,7 @@ from hild.model.program_check import check_program, program_limits
 from hild.model.scenario import FaultSpec, Noise, RigIoSpec, Scenario, load_scenario
 from tests.daemon_support import run_sim, sim_config
 from tests.emu_support import variant
+from tests.report_support import read_both
 
 pytest.importorskip("pyarrow")
 
@@ -87,21 +88,6 @@ def _record(
     return json.loads(path.read_text()), path.with_suffix(""), heard
 
 
-def _table(path: Path) -> dict[str, list[Any]]:
-    """A table by pyarrow, and by pandas where installed: the same columns and rows."""
-    import pyarrow.parquet as pq
-
-    table = pq.read_table(str(path))
-    cols = {k: table.column(k).to_pylist() for k in table.column_names}
-    try:
-        import pandas as pd
-    except ImportError:
-        return cols
-    frame = pd.read_parquet(path)
-    assert list(frame.columns) == table.column_names and len(frame) == table.num_rows
-    return cols
-
-
 def test_the_run_archive_has_each_event_that_fired_and_each_detector_trip_and_captures_around_a_named_one(
     tmp_path: Path,
 ) -> None:
@@ -117,7 +103,7 @@ def test_the_run_archive_has_each_event_that_fired_and_each_detector_trip_and_ca
     doc, stem, heard = _record(tmp_path, _program(events, acq), scenario=_station_scenario(), detectors=det)
     name = stem.name
     assert f"{name}.events.parquet" in doc["files"] and doc["events"]["dropped"] == 0
-    got = _table(stem.with_name(f"{name}.events.parquet"))
+    got = read_both(stem.with_name(f"{name}.events.parquet"))
     assert tuple(got) == EVENT_COLUMNS and doc["events"]["rows"] == len(got["t"])
     rows = list(zip(*(got[k] for k in EVENT_COLUMNS), strict=True))
     program = [dict(zip(EVENT_COLUMNS, r, strict=True)) for r in rows if r[5] == "program"]
@@ -141,7 +127,7 @@ def test_the_run_archive_has_each_event_that_fired_and_each_detector_trip_and_ca
     assert [e["condition"] for e in trips] == ["tripped"]  # latched: tripped once, until a reset
     assert got["t"] == sorted(got["t"]) and got["loop_cycle"] == sorted(got["loop_cycle"])
     # the capture: around the mark's loop cycle, named after it
-    cap = _table(stem.with_name(f"{name}.captures.parquet"))
+    cap = read_both(stem.with_name(f"{name}.captures.parquet"))
     assert set(cap["trigger"]) == {"event ten"} and set(cap["trigger_cycle"]) == {ten["loop_cycle"]}
     t_at = cap["t"][cap["cycle"].index(ten["loop_cycle"])]
     assert cap["t"][0] == pytest.approx(t_at - 0.05, abs=1.5e-3)
@@ -159,9 +145,9 @@ def test_a_capture_on_a_condition_takes_every_event_of_it_and_none_without_an_ev
     ]
     acq = {"captures": {"on": "event", "event": "cycles", "pre": 0.0, "post": 0.01}}
     doc, stem, _ = _record(tmp_path, _program(events, acq), scenario=_station_scenario())
-    cap = _table(stem.with_name(f"{stem.name}.captures.parquet"))
+    cap = read_both(stem.with_name(f"{stem.name}.captures.parquet"))
     assert list(dict.fromkeys(cap["trigger"])) == ["event five", "event cycles", "event over"]
-    got = _table(stem.with_name(f"{stem.name}.events.parquet"))
+    got = read_both(stem.with_name(f"{stem.name}.events.parquet"))
     assert got["name"] == ["five", "", "over"] and got["action"] == ["mark", "mark", "end"]
     assert doc["outcome"] == "done"
 
@@ -180,7 +166,7 @@ def test_input_events_fire_on_the_guard_opening_and_on_its_change_back_and_go_to
     ]
     doc, stem, heard = _record(tmp_path, _program(events), scenario=_station_scenario((guard,)),
                                interlocks={"guard": "refuse_start"})  # fmt: skip
-    got = _table(stem.with_name(f"{stem.name}.events.parquet"))
+    got = read_both(stem.with_name(f"{stem.name}.events.parquet"))
     by = {n: (t, c, r) for n, t, c, r in zip(got["name"], got["t"], got["condition"], got["reason"], strict=True)}
     assert set(by) == {"door", "door shut", "chain"} and {c for _, c, _ in by.values()} == {"input"}
     t_open, t_shut, t_chain = by["door"][0], by["door shut"][0], by["chain"][0]
@@ -202,7 +188,7 @@ def test_without_a_valid_fresh_frame_an_input_is_not_known_and_no_input_event_fi
     ]
     plain = variant(load_scenario("realistic"), noise=Noise(position=0.0, input=0.0, pressure=0.0))
     doc, stem, _ = _record(tmp_path, _program(events), scenario=plain)  # the loop's own check is left out here
-    got = _table(stem.with_name(f"{stem.name}.events.parquet"))
+    got = read_both(stem.with_name(f"{stem.name}.events.parquet"))
     assert got["name"] == [] and doc["events"]["rows"] == 0 and doc["outcome"] == "done"
 
 
@@ -452,7 +438,7 @@ def test_the_events_table_s_segment_and_cycle_columns_are_integers_to_any_parque
     assert table.column("segment").to_pylist() == [2, 3] and table.column("cycle").to_pylist() == [7, 19]
     assert str(table.schema.field("segment").type) == "int32" and str(table.schema.field("cycle").type) == "int64"
     assert pq.read_metadata(str(path)).metadata[b"format"] == b"hild-events 1"
-    got = _table(path)  # by pyarrow, and by pandas where installed: the same
+    got = read_both(path)  # by pyarrow, and by pandas where installed: the same
     assert got["segment"] == [2, 3] and got["name"] == ["ten", "d"]
 
 
