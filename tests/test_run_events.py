@@ -152,6 +152,15 @@ def test_a_capture_on_a_condition_takes_every_event_of_it_and_none_without_an_ev
     assert doc["outcome"] == "done"
 
 
+def test_a_run_stopped_by_an_event_names_the_event_in_its_record_s_reason(tmp_path: Path) -> None:
+    """The outcome "stopped" and the reason: which event stopped it, and why, before how the run ended."""
+    doc, _, _ = _record(tmp_path, _program([{"cycles": 6, "action": "stop", "name": "enough"}]),
+                        scenario=_station_scenario())  # fmt: skip
+    assert doc["outcome"] == "stopped"
+    assert doc["reason"].startswith("event 'enough': 6 cycles played (event at 6); "), doc["reason"]
+    assert doc["reason"].endswith("program done"), doc["reason"]  # then how it ended: at home
+
+
 def test_input_events_fire_on_the_guard_opening_and_on_its_change_back_and_go_to_the_archive(tmp_path: Path) -> None:
     """The emulated I/O node opens the guard at 2 s for 0.5 s ([interlocks] guard = refuse_start: the config
     reads the node, a running program is not held): ``state = "open"`` fires at the first measured cycle after

@@ -247,7 +247,7 @@ class CyclicWatch:
             m.hold(None, t)
             m.event("program", f"{name} (hold): {why}: program held", state="HELD", **fields)
         elif ev.action == "stop":
-            m.stop(None, t)
+            m.stop(None, t, f"{name}: {why}")
             m.event("program", f"{name} (stop): {why}: stopping, going home", state="STOPPING", **fields)
         elif ev.action == "end":
             m.end_program(t)

@@ -137,7 +137,7 @@ class DetectorActions:
         t = motion.t_next(now_ns)
         name = self.bank.name(self.bank.worst)
         if act is _STOP and motion.phase in (_RUN, _HELD):
-            motion.stop(None, t)
+            motion.stop(None, t, f"detector {name!r}")
             op.event("program", f"detector {name!r} (stop): stopping, going home", detector=name, state="STOPPING")
         elif act is _HOLD and motion.phase is _RUN:
             motion.hold(None, t)

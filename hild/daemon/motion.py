@@ -120,6 +120,7 @@ class Motion:
         self.completed = 0
         self.done = False  # the program ran to its end and went home by itself
         self.stopped = False  # an operator's stop ended it
+        self.stop_why = ""  # who stopped it (an operator, an event, a detector): its run record's reason says so
         self._segment = -1
         #: the peak/valley detector of the sine segment watched per cycle (fed each cycle), or None
         self.watch: PeakValleyDetector | None = None
@@ -298,6 +299,7 @@ class Motion:
         self._segment = -1
         self.cyclic.begin()
         self.done = self.stopped = False
+        self.stop_why = ""
         self._count(self.ref)
 
     def start_from_holding(self, program: ProgramRun, now_ns: int) -> None:
@@ -318,6 +320,7 @@ class Motion:
         self.phase = Phase.HOLDING
         self.program = self.ref = None
         self.done = self.stopped = False
+        self.stop_why = ""
 
     def _hold_at(self, t: float, y: float) -> None:
         """Hold at ``y`` from reference time ``t`` on (rest there: the state a program's home ends in)."""
@@ -371,9 +374,9 @@ class Motion:
     def running_program(self) -> bool:
         return self.phase in (Phase.RUN, Phase.HOLD) and self.ref is not None
 
-    def stop(self, _argument: Any, t: float) -> str:
+    def stop(self, _argument: Any, t: float, why: str = "an operator's stop") -> str:
         self._home(t)
-        self.stopped = True
+        self.stopped, self.stop_why = True, why
         return "stopping: going home"
 
     def switch(self, to_force: bool, target: float, t: float, y: float, p_l: float, f: float, u0: float) -> str:
@@ -478,7 +481,7 @@ class Motion:
                 tell("program", f"{where} is a force segment and there is {why}: stopping, going home",
                      state="STOPPING")  # fmt: skip
                 self._home(t)
-                self.stopped = True
+                self.stopped, self.stop_why = True, f"{where}: {why}"
                 return
             y, p_l, f = self.position.y, self.pressure.p1 - self.pressure.p2, cell.f
             self.force_law.reset(y, p_l, f, self.sup.last_u if u0 is None else u0)

@@ -331,7 +331,10 @@ class Operator:
         """Out of ACTIVE (or a start that never got there): the run record ends at this cycle."""
         if self.d.runs is not None and self._run_open:
             self._run_open = False
-            self.d.runs.closed(self.d.ring.written - 1, self._outcome(state), reason, self.motion.counters())
+            outcome = self._outcome(state)
+            if outcome == "stopped" and self.motion.stop_why:  # who stopped it, then how it ended
+                reason = f"{self.motion.stop_why}; {reason}"
+            self.d.runs.closed(self.d.ring.written - 1, outcome, reason, self.motion.counters())
 
     def _outcome(self, state: State) -> str:
         """How a program run ended, for its record: ``done`` (it ended by itself, at home), ``stopped`` (an
