@@ -21,7 +21,8 @@ from hild.model.scenario import Scenario
 from tests.conftest import DBC_PATH
 
 PROTOCOL = Protocol.load(DBC_PATH)
-POS, PRES, CMD = (PROTOCOL[n] for n in ("SENSOR_POSITION", "SENSOR_PRESSURE", "VALVE_COMMAND"))
+MESSAGES = ("SENSOR_POSITION", "SENSOR_PRESSURE", "VALVE_COMMAND", "SENSOR_FORCE")
+POS, PRES, CMD, FORCE = (PROTOCOL[n] for n in MESSAGES)
 T0 = 1.7e9
 
 
@@ -45,16 +46,20 @@ def write_log(
     jitter: float = 3e-4,
     idle: int = 20,
     enable: bool = True,
+    force: np.ndarray | None = None,
+    force_from: int = 0,
+    force_bad_crc: tuple[int, ...] = (),
 ) -> None:
     """The frames a loop at 1 kHz puts on the bus for ``rec``: per cycle position, pressure, command (alive
     counters and CRCs as the DBC says). ``idle`` cycles with enable off before and after, the safe stop's
     burst of null commands at the end; cycles in ``drop`` send no command, ``bad_crc`` gets a position frame
     with a broken CRC, ``repeat`` a position frame sent twice (a frozen counter), ``late`` delays a cycle's
-    command by that many periods."""
+    command by that many periods. ``force`` (per sample of ``rec``): a load cell's frame each cycle from
+    cycle ``force_from`` of the enabled part on (``force_bad_crc``: those with a broken CRC)."""
     rng = np.random.default_rng(2)
     late = late or {}
     writer = can.CanutilsLogWriter(str(path))
-    alive = {POS.frame_id: E2ESender(), PRES.frame_id: E2ESender(), CMD.frame_id: E2ESender()}
+    alive = {c.frame_id: E2ESender() for c in (POS, PRES, CMD, FORCE)}
 
     def send(t: float, codec: object, *values: float, data: bytes | None = None) -> None:
         fid = codec.frame_id  # type: ignore[attr-defined]
@@ -74,6 +79,10 @@ def write_log(
         if c - idle in repeat:
             send(t + 1e-5, POS, data=POS.pack(pos_counter, y + 0.003, 0))
         send(t + 2e-5, PRES, rec.p1[k], rec.p2[k], 0)
+        if force is not None and c - idle >= force_from:
+            broken = c - idle in force_bad_crc
+            frame = FORCE.pack(alive[FORCE.frame_id].next(), force[k] + (50.0 if broken else 0.0), 0)
+            send(t + 3e-5, FORCE, data=_corrupt(frame) if broken else frame)
         if enabled and c - idle in drop:
             continue
         send(t + 5e-5 + late.get(c - idle, 0.0) * 1e-3, CMD, rec.u[k] if enabled else 0.0, int(enabled), 0)
@@ -176,3 +185,24 @@ def test_long_holes_stay_holes(rec: Recording, tmp_path: Path) -> None:
         from hild.commission.checks import check_recording
 
         check_recording(back)
+
+
+def test_the_load_cell_s_force_is_in_the_recording_where_the_log_has_its_frames(rec: Recording, tmp_path: Path) -> None:
+    """A log with SENSOR_FORCE frames gives the recording's ``f`` (0.1 N resolution), from the first enabled
+    command after the first force frame; a broken force frame is dropped (the previous force held) and counted;
+    a log without them gives no ``f`` (a rig without a load cell)."""
+    force = 1.0e6 * rec.y + 250.0  # a 1000 N/mm specimen, preloaded
+    path = tmp_path / "loaded.log"
+    write_log(rec, path, force=force, force_from=100, force_bad_crc=(500,))
+    back = read_recording(path)
+    assert back.f is not None and back.n == rec.n - 100
+    got, want = back.f, force[100:]
+    ok = np.ones(back.n, dtype=bool)
+    ok[400] = False
+    assert np.max(np.abs(got - want)[ok]) <= 0.05 + 1e-9
+    assert got[400] == pytest.approx(want[399], abs=0.05)  # the broken frame: the previous force held
+    assert np.max(np.abs(back.y - rec.y[100:])) <= 0.5e-7 + 1e-12  # the other signals from the same cycle
+    assert "bad_crc 1" in back.meta["candump_dropped"]
+    bare = tmp_path / "bare.log"
+    write_log(rec, bare)
+    assert read_recording(bare).f is None

@@ -1,7 +1,8 @@
 """A recording from a candump log of the control bus, decoded by the project's codec with its E2E checks.
 
 python-can's :class:`can.LogReader` reads the candump ``.log`` (``(timestamp) iface ID#DATA``). Every frame
-of the three messages a recording needs goes through the codec generated from the DBC
+of the messages a recording takes (position, pressures, the command, and the load cell's force where the log
+has it) goes through the codec generated from the DBC
 (:class:`drivers.codec.Protocol`) and one :class:`drivers.e2e.E2EReceiver` per message, exactly as the daemon's
 driver receives them: a frame with a wrong DLC, a bad CRC, a repeated alive counter (a frozen sender), a counter
 jump beyond the DBC's ``E2EMaxLostFrames`` or a value out of range is dropped, and so is a sensor frame whose
@@ -49,6 +50,7 @@ SIGNALS: dict[str, tuple[str, str, str]] = {
     "y": ("position", "y", "m"),
     "p1": ("pressure", "p1", "Pa"),
     "p2": ("pressure", "p2", "Pa"),
+    "f": ("force", "f", "N"),
 }
 #: Latest timestamp a log line may carry [s since the epoch, or since the log's start]: year 2286.
 MAX_TIMESTAMP_S = 1e10
@@ -122,38 +124,44 @@ def read_candump(path: str | Path, dbc: str | Path | None = None) -> Recording:
     shipped one."""
     source = str(path)
     i, f = _factors(_protocol_map(dbc, source), source)
-    y = p1 = p2 = math.nan
+    y = p1 = p2 = force = math.nan
     sensor_faults = 0
     drops: dict[str, dict[str, int]] = {}
     bad_times = 0
-    rows: list[tuple[float, float, float, float, float, bool]] = []
+    rows: list[tuple[float, float, float, float, float, bool, float]] = []
     for t, name, v in input_frames(path, dbc):
         if name == "position":
             y = v[i["y"]] * f["y"]
         elif name == "pressure":
             p1, p2 = v[i["p1"]] * f["p1"], v[i["p2"]] * f["p2"]
+        elif name == "force":
+            force = v[i["f"]] * f["f"]
         elif name == COMMAND:
             if not (math.isnan(y) or math.isnan(p1)):  # a command, after the first sensor samples
-                rows.append((t, v[i["u"]] * f["u"], y, p1, p2, bool(v[1])))
+                rows.append((t, v[i["u"]] * f["u"], y, p1, p2, bool(v[1]), force))
         elif name == "sensor_fault":
             sensor_faults += 1
         elif name == "dropped":
             drops, bad_times = v
-    dropped = {k: sum(drops[n][k] for n in ("position", "pressure", COMMAND)) for k in _DROPS}
+    dropped = {k: sum(drops[n][k] for n in ("position", "pressure", "force", COMMAND)) for k in _DROPS}
     dropped["sensor_fault"] = sensor_faults
     dropped["bad_timestamp"] = bad_times
     if any(dropped.values()):
         log.warning(
             "%s: dropped %s", source, ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in dropped.items() if n)
         )
-    data = _longest_enabled(np.array(rows, dtype=float).reshape(-1, 6))
+    data = _longest_enabled(np.array(rows, dtype=float).reshape(-1, 7))
+    # the load cell's force, where the log has its frames: from the first enabled command after the first of them
+    loaded = np.flatnonzero(np.isfinite(data[:, 6]))
+    if loaded.size:
+        data = data[loaded[0] :]
     if data.shape[0] < 2:
         raise RecordingError(
             f"{source}: {data.shape[0]} accepted valve-command frame(s) with VALVE_Enable = 1 after the first "
             f"sensor frames; a recording needs the loop's VALVE_COMMAND, SENSOR_POSITION and SENSOR_PRESSURE frames"
         )
     meta = {"candump_dropped": ", ".join(f"{k} {n}" for k, n in dropped.items())}
-    return _on_grid(data[:, :5], source, meta)
+    return _on_grid(data[:, [0, 1, 2, 3, 4, 6]] if loaded.size else data[:, :5], source, meta)
 
 
 #: Columns of :func:`valve_commands`.
@@ -253,4 +261,5 @@ def _on_grid(rows: np.ndarray, source: str, meta: dict[str, Any]) -> Recording:
         "cycles_filled": str(filled),
     }
     tt = np.arange(grid.shape[0]) * period
-    return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], None, source, meta)
+    force = grid[:, 4] if grid.shape[1] > 4 else None
+    return Recording(tt, grid[:, 0], grid[:, 1], grid[:, 2], grid[:, 3], None, source, meta, f=force)
