@@ -110,6 +110,33 @@ def test_the_rest_of_a_test_counts_on_from_its_count_and_ends_with_the_programme
     assert isinstance(Counts.of(ref.pieces).per_segment(9), list)
 
 
+def test_the_rest_of_a_compensated_sine_with_events_is_still_watched_and_a_force_sine_s_rest_is_in_force() -> None:
+    """The shortened piece keeps what the whole one had besides its cycles: its mode, its per-cycle watch (the
+    compensation table and the events, faded in over the shorter piece's own blend), its start position."""
+    raw = _raw()
+    raw["segments"][1]["compensate"] = True
+    raw["segments"][1]["events"] = [{"cycles": 15, "action": "mark", "name": "fifteen"}]
+    ref = program_from_dict(raw, "<fatigue>").compile(0.0, RATE)
+    sine = next(i for i, p in enumerate(ref.pieces) if p.cycles == 20)
+    rest = ref.resumed(sine, 19, y=0.0035)
+    whole, shaped = ref.pieces[sine], rest.pieces[1]
+    assert shaped.cycles == 1 and whole.cyclic is not None and shaped.cyclic is not None
+    assert shaped.cyclic.compensation == whole.cyclic.compensation and shaped.cyclic.events == whole.cyclic.events
+    assert shaped.cyclic.blend == pytest.approx(0.25 * 0.5) and whole.cyclic.blend > shaped.cyclic.blend
+    assert rest.start_position == 0.0035
+
+    forced = {"program": {"name": "f"}, "segments": [
+        {"type": "ramp", "to": 0.0015, "velocity": 0.005},
+        {"type": "sine", "amplitude": 300.0, "frequency": 2.0, "cycles": 20, "offset": 1500.0, "mode": "force"},
+        {"type": "ramp", "to": 0.0, "velocity": 0.005},
+    ]}  # fmt: skip
+    ref = program_from_dict(forced, "<force>").compile(0.0, RATE)
+    sine = next(i for i, p in enumerate(ref.pieces) if p.cycles == 20)
+    rest = ref.resumed(sine, 7, y=0.0012)
+    assert rest.pieces[0].mode == "force" and rest.pieces[0].cycles == 13  # no position ramp toward 1500 "m"
+    assert rest.mode_marks()[0] == 0.0 and rest.start_position == 0.0012  # entered in force from 1.2 mm
+
+
 def _raw() -> dict[str, Any]:
     import tomllib
 

@@ -477,3 +477,164 @@ def test_a_hold_just_before_a_force_segment_changes_mode_where_its_brake_crosses
     modes = [(e["mode"], e["segment"]) for e in log.events if e["event"] == "mode"]
     assert modes == [("force", 3), ("position", 6)], modes
     assert run.daemon.motion.done and np.nanmax(np.abs(run.rows["yd"])) < 0.003
+
+
+# -- a test interrupted in a force segment and resumed there ----------------------------------------------------
+
+RESUME_FORCE = """\
+[program]
+name = "force fatigue"
+home = 0.0
+stop_velocity = 0.005
+acceleration = 0.05
+
+[[segments]]
+type = "ramp"
+to = 0.0015
+velocity = 0.005
+
+[[segments]]
+type = "hold"
+seconds = 0.3
+mode = "force"
+
+[[segments]]
+type = "ramp"
+to = 1500.0
+velocity = 1000.0
+mode = "force"
+
+[[segments]]
+type = "sine"
+amplitude = 300.0
+frequency = 2.0
+cycles = 20
+offset = 1500.0
+mode = "force"
+
+  [[segments.events]]
+  cycles = 3
+  action = "mark"
+  name = "three"
+
+  [[segments.events]]
+  cycles = 12
+  action = "mark"
+  name = "twelve"
+
+[[segments]]
+type = "hold"
+seconds = 0.3
+
+[[segments]]
+type = "ramp"
+to = 0.0
+velocity = 0.005
+"""
+
+
+class _ResumeInForce:
+    """The operator: start at the first READY, (the fault trips it), reset once the sensor is back, then
+    ``resume-test`` with the interrupted run's record from where the actuator is; the rows' mode per cycle."""
+
+    def __init__(self, tmp: Path, checker: Any) -> None:
+        self.runs = tmp / "runs"
+        self.runs.mkdir()
+        self.checker, self.step, self.faulted_at = checker, "start", -1
+        self.replies: dict[str, Any] = {}
+        self.first_record: Path | None = None
+        self.force: list[bool] = []
+        self.resumed_at = -1
+
+    def __call__(self, d: Daemon, _now: int) -> None:
+        from hild.app.resume import Resumer
+        from hild.app.runrecord import RunRecorder
+
+        n = d.ticker.cycles
+        self.force.append(d.motion.force)
+        op = d.op_state()
+        if self.step == "start" and op is OpState.READY:
+            d.runs = RunRecorder(d.cfg, d.ring, self.runs)
+            self.replies["start"] = operator_says(d, Command.START, self.checker(self.path, 0.0))
+            self.step = "running"
+        elif self.step == "running" and op is OpState.FAULT:
+            self.step, self.faulted_at = "faulted", n
+        elif self.step == "faulted" and n == self.faulted_at + 500:
+            self.replies["reset"] = operator_says(d, Command.RESET)
+            self.step = "reset"
+        elif self.step == "reset" and op in (OpState.READY, OpState.HOLDING) and d.last_status:
+            assert d.runs is not None
+            d.runs.close()
+            [self.first_record] = d.runs.written
+            d.runs = RunRecorder(d.cfg, d.ring, self.runs)
+            rest = Resumer(self.runs, self.checker)(self.first_record.stem, d.driver.measurement.position.y)
+            self.replies["resume-test"] = operator_says(d, Command.RESUME_TEST, rest)
+            self.step, self.resumed_at = "resumed", len(self.force)
+        if d.ring.written > 40_000:
+            d.request_stop()
+
+
+def test_a_test_interrupted_in_a_force_sine_resumes_in_force_control_and_ends_with_its_programmed_count(
+    tmp_path: Path,
+) -> None:
+    """The position sensor goes silent in the 20-cycle force sine: POSITION_STALE trips it; after a reset,
+    ``resume-test`` plays the cycles left in force control, entered from the measured force at the program's
+    force rate (no position ramp toward a value in newtons), then the rest in position control and home. One test
+    over two runs, the programmed total at the end, the force tracked in the resumed cycles; the sine's count
+    events on the segment's count: "three" in the first run only, "twelve" in the second, at cycle 12."""
+    import json
+
+    from hild.model.program import load_program
+    from hild.model.scenario import FaultSpec, load_scenario
+
+    path = tmp_path / "force-fatigue.toml"
+    path.write_text(RESUME_FORCE)
+    cfg = force_rig(hydraulics={"mode": "always"}, reference={"autostart": False})
+
+    def checker(name: str, start: float) -> ProgramRun:
+        prog = load_program(name)
+        ref = prog.compile(start, cfg.loop.rate)
+        check_program(ref, program_limits(cfg.safety, cfg.model.nominal), cfg.model.nominal, cfg.loop.rate,
+                      force_limits(cfg))  # fmt: skip
+        return ProgramRun(prog.name, ref, source=name, file=Path(name).read_bytes())
+
+    script = _ResumeInForce(tmp_path, checker)
+    script.path = str(path)  # type: ignore[attr-defined]
+    fault = FaultSpec("silent", "position", at=5.0, duration=0.2)  # in the sine (about 2.5 s to 12.5 s)
+    scenario = load_scenario(cfg.sim.scenario).with_overrides(faults=(fault,))
+    run = run_sim(cfg, scenario=scenario, on_cycle=script, mailbox=Mailbox(), stop_when_done=True)
+    assert run.daemon.runs is not None
+    run.daemon.runs.close()
+    assert all(r.reply is not None and r.reply.accepted for r in script.replies.values()), {
+        k: r.reply for k, r in script.replies.items()}
+    assert script.first_record is not None
+    [second_path] = run.daemon.runs.written
+    first, second = (json.loads(p.read_text()) for p in (script.first_record, second_path))
+    assert first["outcome"] == "fault" and "position sample" in first["reason"]
+    assert second["outcome"] == "done", second["reason"]
+    assert first["test"]["id"] == second["test"]["id"]
+    k = first["counters"]["total_cycles"]
+    assert 1 <= k < 20 and second["counters"]["cycles_start"] == k and second["counters"]["total_cycles"] == 20
+    rows = run.rows
+    after = rows[script.resumed_at :]
+    sine = after[after["segment"] == 4]
+    assert sine.size > 0.9 * (20 - k) * 500  # the cycles left, at 2 Hz and 1 kHz
+    # in force control (the row's yd NaN, its fd the reference) from the resume's next cycle all through the
+    # resumed sine, and back in position control after it
+    in_force = np.isnan(after["yd"]) & np.isfinite(after["fd"])
+    assert in_force[after["segment"] == 4][2:].all() and not in_force[-1]
+    assert any(script.force[script.resumed_at :]) and not script.force[-1]
+    # the position never ran toward a force value: it stays near the specimen's 1.5 mm (1000 N/mm)
+    assert float(np.nanmax(np.abs(after["y"]))) < 0.004
+    settled = sine[sine["cycle_count"] >= k + 2]
+    err = np.abs(settled["force"] - settled["fd"])
+    assert float(np.mean(err)) < 0.1 * 300.0, float(np.mean(err))  # tracked: mean |e| under 10 % of the amplitude
+    from tests.report_support import read_both
+
+    marks = [read_both(p.with_name(p.name[: -len(".json")] + ".events.parquet")) for p in (script.first_record,
+                                                                                          second_path)]  # fmt: skip
+    assert [[n for n in m["name"] if n] for m in marks] == [["three"], ["twelve"]]
+    twelve = marks[1]["cycle"][marks[1]["name"].index("twelve")]
+    assert twelve == 12, twelve  # the test's count when it fired
+    _note("resume in a force sine", count_at_fault=k, mean_abs_e_N=float(np.mean(err)),
+          max_abs_y_mm=float(np.nanmax(np.abs(after["y"]))) * 1e3)

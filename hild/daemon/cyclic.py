@@ -214,11 +214,14 @@ class CyclicWatch:
                 f"{ev.after}-{ev.after + STIFFNESS_BASELINE - 1} (limit {ev.stiffness_drop:g} %) at cycle "
                 f"{self.counted}"
             )
-        if c == "cycles":
-            done = math.floor(tau / piece.period + 1e-9) if piece.period > 0 else 0
-            return f"{done} cycles played (event at {ev.cycles})" if done >= ev.cycles else None
+        if c == "cycles":  # on the segment's count: a resumed test's cycles played before it count
+            before = piece.played
+            done = before + (math.floor(tau / piece.period + 1e-9) if piece.period > 0 else 0)
+            return f"{done} cycles played (event at {ev.cycles})" if done >= ev.cycles > before else None
         if c == "seconds":
-            return f"{tau:.3f} s played (event at {ev.seconds:g} s)" if tau >= ev.seconds else None
+            before_s = piece.played * piece.period
+            tau_s = before_s + tau
+            return f"{tau_s:.3f} s played (event at {ev.seconds:g} s)" if tau_s >= ev.seconds > before_s else None
         if c == "detector":
             return f"detector {ev.detector!r} tripped" if ev.detector in self.tripped() else None
         if c == "input":

@@ -172,6 +172,7 @@ class _Piece:
     segment: int = 0  # top-level segment index
     label: str = ""
     cycles: int = 0  # N of a cyclic segment given in cycles (0: not counted)
+    played: int = 0  # of a resumed test's first piece: its segment's cycles played before the interruption
     period: float = 0.0
     velocity_bound: float = 0.0
     low: float = 0.0
@@ -769,6 +770,8 @@ class ProgramReference(Trajectory):
         """The rest of this (whole, compiled) program for a test interrupted at its ``count`` in ``piece``,
         entered from rest at ``y`` [m]: a ramp at ``stop_velocity`` to where that piece begins, then the piece
         (a counted cyclic one with the cycles left, faded in again as at its start) and every piece after it.
+        A force piece has no position ramp: the rest begins with a change to force control at ``y`` (its values
+        are newtons), entered from the measured force at the program's force rate, as any change of mode is.
         The counters keep the whole program's numbering. ``ValueError`` if the point is not in this program."""
         c = self.counts
         if not (0 <= piece < len(self.pieces)) or c.origin != tuple(range(len(self.pieces))):
@@ -786,14 +789,14 @@ class ProgramReference(Trajectory):
                 first = self.pieces[piece]
             else:  # it was the last: only the way to where it ends is left
                 end = _Rest(first.end[0], 0.0)
-                end.segment, end.label = first.segment, first.label
+                end.segment, end.label, end.mode = first.segment, first.label, first.mode
                 first = end
         if done and isinstance(first, _Shaped):
-            first = _fewer_cycles(first, c.cycles[piece] - done)
+            first = _fewer_cycles(first, c.cycles[piece] - done, done)
         rest = [first, *self.pieces[piece + 1 :]]
         y0 = first.eval(0.0)[0]
         prefix: list[_Piece] = []
-        if abs(y0 - y) > 1e-12:
+        if first.mode == "position" and abs(y0 - y) > 1e-12:
             ramp = _Ramp(y, y0, self.stop_velocity, self.acceleration)
             ramp.segment, ramp.label = first.segment, f"{first.label} (resume approach)"
             prefix.append(ramp)
@@ -805,10 +808,12 @@ class ProgramReference(Trajectory):
         keys = ("program", "count", "home", "stop_velocity", "acceleration", "force_rate", "force_acceleration")
         shift = len(prefix) - piece
         entries = {k + shift: e for k, e in self.entries.items() if k > piece}
-        return ProgramReference(
+        out = ProgramReference(
             pieces, starts, **{k: getattr(self, k) for k in keys}, counts=c.rest(piece, done, len(prefix)),
             entries=entries,
         )
+        out.start_position = y  # entered from here (in force control too): where a start checks the actuator is
+        return out
 
     def segment_spans(self) -> list[tuple[int, str, float, float]]:
         """Top-level segments as (index, label, start s, end s) of program time; a repeat block is one span."""
@@ -836,15 +841,18 @@ class ProgramReference(Trajectory):
         return out
 
 
-def _fewer_cycles(p: _Shaped, cycles: int) -> _Shaped:
-    """A cyclic piece with ``cycles`` of its periods left: the same inner reference from its phase 0 (a cycle's
-    start), faded in and out as the piece was (over at most a quarter of what is left)."""
+def _fewer_cycles(p: _Shaped, cycles: int, played: int) -> _Shaped:
+    """A cyclic piece with ``cycles`` of its periods left after ``played``: the same inner reference from its
+    phase 0 (a cycle's start), faded in and out as the piece was (over at most a quarter of what is left), in its
+    mode, watched per cycle as it was."""
     duration = cycles * p.period
     blend = min(p.blend, 0.25 * duration)
     q = _Shaped(p.inner, p.add, p.b_in, p.b_out, blend, duration)
-    for k in ("segment", "label", "period", "low", "high", "top_frequency"):
+    for k in ("segment", "label", "period", "low", "high", "top_frequency", "mode", "hold"):
         setattr(q, k, getattr(p, k))
-    q.cycles = cycles
+    q.cycles, q.played = cycles, played
+    if p.cyclic is not None:  # still watched per cycle (compensated, its events), over its own fade-in
+        q.cyclic = dataclasses.replace(p.cyclic, blend=blend)
     amp = 0.5 * (p.high - p.low)  # a shorter fade is steeper: its share of the velocity bound grows as 1 / blend
     q.velocity_bound = p.velocity_bound + _S7_PEAK_RATE * amp * (1.0 / blend - 1.0 / p.blend)
     return q
