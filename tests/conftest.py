@@ -7,6 +7,7 @@ Imports of the project happen inside the fixtures: the kernel-CAN tests run in a
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,12 @@ from typing import Any
 import pytest
 
 DBC_PATH = Path(__file__).resolve().parents[1] / "configs" / "hild.dbc"
+
+# A shell without job control starts a background command with SIGINT ignored, and an ignored signal stays
+# ignored across exec: the children the tests stop with SIGINT (python-can's logger, which closes its file on
+# it) would then never stop. The tests' processes start with SIGINT at Python's own handler, as from a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 #: Session fixtures that cost seconds each (a 20 s excitation simulated, then identified). Under pytest-xdist
 #: every worker that runs a test using one sets it up again, so their tests are kept on one worker.
