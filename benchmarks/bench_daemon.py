@@ -122,8 +122,12 @@ offset = -500.0
 def tree_chunk(
     tree: Path, cfg_name: str, seconds: float, rate: float, channel: str, program: Path | None = None
 ) -> dict[str, Any]:
-    """One daemon chunk of ``tree``'s code, in a child process (so that each tree imports its own modules)."""
+    """One daemon chunk of ``tree``'s code, in a child process (so that each tree imports its own modules and
+    resolves a shipped config's name, and the gains and scenarios it names, in its own ``configs``: an installed
+    editable hild would lend its own)."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
+    if (tree / "configs").is_dir():
+        env["HILD_CONFIG_DIR"] = str(tree.resolve() / "configs")
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp:
         out = Path(tmp) / "chunk.json"
         cmd = [sys.executable, "-P", str(HERE / "_daemon_chunk.py"), "--config", cfg_name, "--seconds", str(seconds)]
