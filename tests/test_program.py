@@ -136,13 +136,16 @@ def test_random_programs_are_finite_continuous_bounded_and_their_derivatives_mat
     h = 1e-6
     # central differences need the piece to be long against the step: a ramp of a nanometre lasts 0.1 ms and
     # its derivatives change within a 1 us step by more than the tolerance (the step's error, not the
-    # reference's); so the check skips pieces under 1 ms and the step's width either side of a boundary
+    # reference's); so the check skips pieces under 1 ms. Near a piece's end its derivatives fall to 0 as a power
+    # of the distance d to it (the jerk as d^4): the step errs by about (h / d)^2 of the value, so the check
+    # also keeps 50 steps from either end (a 1 um ramp's jerk 5 us before its end: 1.1 % off with h = 1 us,
+    # exact to 1e-4 with h = 0.1 us)
     spans = [(s0, s0 + p.duration) for s0, p in zip(ref.starts, ref.pieces, strict=True) if p.duration >= 1e-3]
     for t in sorted(times):
         r = ref.eval(t)
         assert all(math.isfinite(x) for x in r)
         assert lo_env <= r[0] <= hi_env
-        if any(a + 2 * h < t < b - 2 * h for a, b in spans):
+        if any(a + 50 * h < t < b - 50 * h for a, b in spans):
             m, p = ref.eval(t - h), ref.eval(t + h)
             for k in range(3):
                 fd = (p[k] - m[k]) / (2 * h)
