@@ -138,3 +138,30 @@ def test_both_readers_name_a_gap_at_the_same_time(tmp_path: Path) -> None:
     assert longest >= STALL_S  # the skipped deadlines, and the cycle itself
     i = int(np.argmax(np.diff(csv.t)))
     assert at == pytest.approx(csv.t[i], abs=1e-5) and csv.t[i] > csv.t[0]  # the run's time, not from 0
+
+
+def test_the_rrd_of_a_run_with_a_load_cell_gives_its_force_as_the_run_s_recording_does(tmp_path: Path) -> None:
+    """On the specimen scenario the viewer logs ``force`` = [fd, force]; the .rrd read back has the recording's
+    ``f``, sample for sample the same as the CSV of ``hild sim --recording`` (which a specimen is identified
+    from); on the plain scenario (no load cell: NaN) it has none."""
+    import hild.cli.sim as sim_cli
+    from hild.paths import config_dir
+
+    clock = StallingClock()
+    files = {"rrd": tmp_path / "run.rrd", "csv": tmp_path / "run.csv"}
+    specimen = config_dir() / "scenarios" / "specimen.toml"
+    argv = ["sim", "--duration", "1.5", "--rig", "bench3", "--scenario", str(specimen), "--record", str(files["rrd"]),
+            "--recording", str(files["csv"])]  # fmt: skip
+    on_clock = functools.partial(sim_cli.simulate_in_loop, clock=clock, sleep=clock.sleep)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sim_cli, "simulate_in_loop", on_clock)
+        assert hild_main(argv) == 0
+    rrd, csv = read_recording(files["rrd"], rig="bench3"), read_recording(files["csv"])
+    assert csv.f is not None and rrd.f is not None and rrd.n == csv.n
+    np.testing.assert_allclose(rrd.f, csv.f, rtol=1e-9, atol=1e-9)
+    assert float(np.ptp(rrd.f)) > 100.0  # the specimen loaded by the sine: a force that moves
+
+
+def test_the_rrd_of_a_run_without_a_load_cell_has_no_force(run: dict[str, Path]) -> None:
+    rrd = read_recording(run["rrd"], rig="bench2")
+    assert rrd.f is None and rrd.meta["rrd_force"].startswith("not used: ")

@@ -110,8 +110,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         type=Path,
         default=None,
         metavar="FILE.csv|FILE.parquet",
-        help="write time, command, position, P1, P2 of the controlled part of the run: a recording "
-        "`hild identify` reads",
+        help="write time, command, position, P1, P2 (and the load cell's force, where the rig has one) of the "
+        "controlled part of the run: a recording `hild identify` reads",
     )
     p.add_argument(
         "--program",
@@ -191,10 +191,15 @@ def run(args: argparse.Namespace) -> int:
             write_rrd(args.record, rows, rig=cfg.rig.name)
         print(f"wrote {args.record}", file=sys.stderr)
     if args.recording is not None:
+        import numpy as np
+
         from hild.commission.recording import Recording
 
         win = control_window(rows, report, cfg.loop.rate, cfg.loop.duration)
-        rec = Recording.from_rows(win, source=f"hild sim {cfg.sim.scenario}", meta={"rig": cfg.rig.name})
+        cols = {k: win[k] for k in ("t", "u", "y", "p1", "p2", "yd")}
+        if "force" in (win.dtype.names or ()) and win.size and np.isfinite(win["force"]).all():
+            cols["f"] = win["force"]  # the load cell's force, on a rig with one (NaN without one: no column)
+        rec = Recording.from_rows(cols, source=f"hild sim {cfg.sim.scenario}", meta={"rig": cfg.rig.name})
         with writing("--recording", args.recording):
             rec.write(args.recording)
         print(f"wrote {args.recording}", file=sys.stderr)

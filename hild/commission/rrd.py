@@ -4,9 +4,10 @@ The reader is driven by a *layout*: for each recording signal, the entity path, 
 that entity's ``Scalars`` and the unit it is logged in. :data:`TELEMETRY_LAYOUT` is what
 :mod:`hild.telemetry.rerun_log` writes for every rig under ``rigs/<rig>/``, on the ``t`` duration timeline (the
 cycle's scheduled time): ``tracking`` = [yd, y, truth y] in mm, ``command`` = [u] in V, ``pressure`` =
-[p1, p2, p1 - p2] in MPa, ``state`` = [state, enable]; another layout can be passed. Chunks are read with
-:class:`rerun.chunk.RrdReader`, every signal is sorted by time, and the samples common to all signals (same
-time stamp) make the recording.
+[p1, p2, p1 - p2] in MPa, ``force`` = [fd, force] in N (the load cell's force, optional: a recording
+has ``f`` when every sample of it is finite), ``state`` = [state, enable]; another layout can be passed.
+Chunks are read with :class:`rerun.chunk.RrdReader`, every signal is sorted by time, and the samples common to
+all signals (same time stamp) make the recording.
 
 A daemon run records every cycle, also those without control: INIT and READY before it, the re-arm cycles, a
 FAULT, the last STOPPED cycle (no reference there, the valve off). Identification needs the controlled part, so
@@ -50,6 +51,7 @@ TELEMETRY_LAYOUT: dict[str, Series] = {
     "u": Series("rigs/{rig}/command", 0, "V"),
     "p1": Series("rigs/{rig}/pressure", 0, "MPa"),
     "p2": Series("rigs/{rig}/pressure", 1, "MPa"),
+    "f": Series("rigs/{rig}/force", 1, "N"),
 }
 #: The loop's state and the valve enable sent (``rigs/<rig>/state`` = [state, enable]), to find the controlled part.
 STATE = Series("rigs/{rig}/state", 0, "")
@@ -178,7 +180,11 @@ def read_rrd(
         common = common[lo:hi]
         cols = {k: v[lo:hi] for k, v in cols.items()}
     meta["rrd_t0_s"] = f"{common[0]:.9g}"
-    return Recording(common, cols["u"], cols["y"], cols["p1"], cols["p2"], cols.get("yd"), str(p), meta)
+    force = cols.get("f")
+    if force is not None and not np.isfinite(force).all():  # a rig without a load cell logs NaN: no force
+        meta["rrd_force"] = f"not used: {int(np.count_nonzero(~np.isfinite(force)))} samples not finite"
+        force = None
+    return Recording(common, cols["u"], cols["y"], cols["p1"], cols["p2"], cols.get("yd"), str(p), meta, f=force)
 
 
 def _controlled(cols: dict[str, np.ndarray]) -> tuple[int, int]:

@@ -83,6 +83,7 @@ ENTITIES: tuple[Entity, ...] = (
         lambda r: [_f(r, "p1", _MPA), _f(r, "p2", _MPA), (_f(r, "p1") - _f(r, "p2")) * _MPA],
         (BLUE, ORANGE, GREY),
     ),
+    Entity("force", ("fd [N]", "force [N]"), lambda r: [_f(r, "fd"), _f(r, "force")], (GREY, BLUE)),
     Entity("disturbance/d2_hat", ("d2_hat [m/s²]",), lambda r: [_f(r, "d2_hat")], (RED,)),
     Entity("disturbance/d3_hat", ("d3_hat [m/s³]",), lambda r: [_f(r, "d3_hat")], (PURPLE,)),
     Entity("sliding/s1", ("s1 [m]",), lambda r: [_f(r, "s1")], (BLUE,)),
@@ -207,6 +208,7 @@ def rig_layout(rig: str, window_s: float | None = 10.0) -> rrb.Container:
         ),
         rrb.Vertical(
             ts("Pressures [MPa]", "pressure"),
+            ts("Force: reference and load cell [N]", "force"),
             rrb.Horizontal(ts("d2_hat [m/s²]", "disturbance/d2_hat"), ts("d3_hat [m/s³]", "disturbance/d3_hat")),
             rrb.Horizontal(ts("s1 [m]", "sliding/s1"), ts("s2 [m/s]", "sliding/s2"), ts("s3 [m/s²]", "sliding/s3")),
         ),
