@@ -263,7 +263,6 @@ class Daemon:
         waiting, audits, status_every, cal = op.waiting, op.audits, op._status_every, self.transducers
         pos = drv.measurement.position  # the driver updates these samples in place on every read
         pres = drv.measurement.pressure
-        frc = drv.measurement.force
         flaw = self.force_controller
         io, hpu = drv.measurement.rig_io, drv.measurement.hpu
         frc = drv.measurement.force  # the load cell (NaN until its first frame)

@@ -211,12 +211,10 @@ class Motion:
         if self.phase is Phase.HOLDING:  # hold where the actuator is: no move, no soft start
             self._hold_at(0.0, y)
         elif self.program is not None and self.program.mode == "force":  # a force reference: the force law
-            assert self.force_law is not None and self.load_cell is not None
+            assert self.load_cell is not None
             f = self.load_cell.f
-            self.force_law.reset(y, p_l, f, 0.0)
+            self._to_force(y, p_l, f, 0.0)
             y = f  # entered (and its soft start blended) from the measured force
-            self.force = True
-            self.sup.force_control(True)
             self._swap(SoftStart(self.base, y, self.soft_start) if self.soft_start > 0 else self.base, self.entered())
         else:
             self._swap(SoftStart(self.base, y, self.soft_start) if self.soft_start > 0 else self.base, self.entered())
@@ -385,17 +383,12 @@ class Motion:
         last command ``u0``, and holds the measured value (the force: or ramps to ``target`` N at
         :data:`FORCE_RATE`; NaN: hold)."""
         if to_force:
-            assert self.force_law is not None
-            self.force_law.reset(y, p_l, f, u0)
-            self.force = True
-            self.sup.force_control(True)
+            self._to_force(y, p_l, f, u0)
             self._force_ramp(t, (f, 0.0, 0.0, 0.0), f if math.isnan(target) else target)
             if math.isnan(target):
                 return f"force control: holding {f:+.1f} N"
             return f"force control: from {f:+.1f} N to {target:+.1f} N at {FORCE_RATE:g} N/s"
-        self.ctrl.take_over(y, p_l, u0)
-        self.force = False
-        self.sup.force_control(False)
+        self._hand_to_position(y, p_l, u0)
         self._hold_at(t, y)
         return f"position control: holding {y * 1e3:+.3f} mm"
 
@@ -480,14 +473,11 @@ class Motion:
                 why = "no force law" if self.force_law is None else "no valid load-cell sample (SENSOR_FORCE)"
                 tell("program", f"{where} is a force segment and there is {why}: stopping, going home",
                      state="STOPPING")  # fmt: skip
-                self._home(t)
-                self.stopped, self.stop_why = True, f"{where}: {why}"
+                self.stop(None, t, f"{where}: {why}")
                 return
-            y, p_l, f = self.position.y, self.pressure.p1 - self.pressure.p2, cell.f
-            self.force_law.reset(y, p_l, f, self.sup.last_u if u0 is None else u0)
-            self.force = True
-            self.sup.force_control(True)
-            value = f
+            value = f = cell.f
+            y, p_l = self.position.y, self.pressure.p1 - self.pressure.p2
+            self._to_force(y, p_l, f, self.sup.last_u if u0 is None else u0)
             said = f"force control from the measured {f:+.1f} N"
         else:
             value = self._to_position(u0)
@@ -517,11 +507,22 @@ class Motion:
 
     def _to_position(self, u0: float | None = None) -> float:
         """The position law takes over from the force law at the measured position (bumpless); that position."""
-        y, p_l = self.position.y, self.pressure.p1 - self.pressure.p2
-        self.ctrl.take_over(y, p_l, self.sup.last_u if u0 is None else u0)
+        y = self.position.y
+        self._hand_to_position(y, self.pressure.p1 - self.pressure.p2, self.sup.last_u if u0 is None else u0)
+        return float(y)
+
+    def _to_force(self, y: float, p_l: float, f: float, u0: float) -> None:
+        """The force law takes the loop from the next cycle, reset at ``y``, ``p_l``, ``f`` and the last command."""
+        assert self.force_law is not None
+        self.force_law.reset(y, p_l, f, u0)
+        self.force = True
+        self.sup.force_control(True)
+
+    def _hand_to_position(self, y: float, p_l: float, u0: float) -> None:
+        """The position law takes the loop back from the next cycle (:meth:`Controller.take_over`)."""
+        self.ctrl.take_over(y, p_l, u0)
         self.force = False
         self.sup.force_control(False)
-        return float(y)
 
     def _mode_deadline(self, t: float) -> float:
         """The reference time of the cycle before the one whose reference is past the next change of mode after
