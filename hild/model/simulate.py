@@ -130,12 +130,8 @@ def closed_loop(
     spec = scenario.specimen
     # drawn after the others, and only with a specimen: a scenario without one draws what it always drew
     f_noise = rng.standard_normal(n) * nz.force if spec is not None else None
-    plant = Plant(truth if truth is not None else scenario.truth, specimen=spec)
-    plant.reset(scenario.initial_position)
+    plant, load, sub = _plant_of(scenario, truth, rate, ts)
     controller.reset(plant.y, plant.p_l)
-    load = scenario.load.force if not scenario.load.is_zero else None
-    sub = scenario.substeps_at(rate)
-    _check_specimen_step(scenario, plant.params, ts / sub)
     e = [0.0] * n
     us = [0.0] * n
     rec = _Recorder(n, spec is not None) if record else None
@@ -201,12 +197,8 @@ def force_loop(
     rate, ts, n, rng, pos_noise, in_noise, pl_noise = _draws(scenario, controller, rate, duration, seed)
     nz = scenario.noise
     f_noise = (rng.standard_normal(n) * nz.force).tolist()
-    plant = Plant(truth if truth is not None else scenario.truth, specimen=spec)
-    plant.reset(scenario.initial_position)
+    plant, load, sub = _plant_of(scenario, truth, rate, ts)
     controller.reset(plant.y, plant.p_l, plant.specimen_force(), 0.0)
-    load = scenario.load.force if not scenario.load.is_zero else None
-    sub = scenario.substeps_at(rate)
-    _check_specimen_step(scenario, plant.params, ts / sub)
     e = [0.0] * n
     us = [0.0] * n
     pending = [0.0] * delay
@@ -232,6 +224,19 @@ def force_loop(
     failed = bool(st is not None and st.failed)
     return RunResult(scenario.name, traj.name, controller.name, gains_name, seed, rate, duration, metrics, None, wall,
                      "force", failed)  # fmt: skip
+
+
+def _plant_of(
+    scenario: Scenario, truth: PlantParams | None, rate: float, ts: float
+) -> tuple[Plant, Callable[[float], float] | None, int]:
+    """One run's plant (``truth``, default the scenario's, with its specimen) at rest at the initial position,
+    the load force of time (None: no load) and the substeps per sample; the specimen checked at that step."""
+    plant = Plant(truth if truth is not None else scenario.truth, specimen=scenario.specimen)
+    plant.reset(scenario.initial_position)
+    load = scenario.load.force if not scenario.load.is_zero else None
+    sub = scenario.substeps_at(rate)
+    _check_specimen_step(scenario, plant.params, ts / sub)
+    return plant, load, sub
 
 
 def _check_specimen_step(scenario: Scenario, plants: PlantParams, h: float) -> None:
