@@ -537,10 +537,10 @@ class _ResumeInForce:
     """The operator: start at the first READY, (the fault trips it), reset once the sensor is back, then
     ``resume-test`` with the interrupted run's record from where the actuator is; the rows' mode per cycle."""
 
-    def __init__(self, tmp: Path, checker: Any) -> None:
+    def __init__(self, tmp: Path, checker: Any, path: str) -> None:
         self.runs = tmp / "runs"
         self.runs.mkdir()
-        self.checker, self.step, self.faulted_at = checker, "start", -1
+        self.checker, self.path, self.step, self.faulted_at = checker, path, "start", -1
         self.replies: dict[str, Any] = {}
         self.first_record: Path | None = None
         self.force: list[bool] = []
@@ -598,8 +598,7 @@ def test_a_test_interrupted_in_a_force_sine_resumes_in_force_control_and_ends_wi
                       force_limits(cfg))  # fmt: skip
         return ProgramRun(prog.name, ref, source=name, file=Path(name).read_bytes())
 
-    script = _ResumeInForce(tmp_path, checker)
-    script.path = str(path)  # type: ignore[attr-defined]
+    script = _ResumeInForce(tmp_path, checker, str(path))
     fault = FaultSpec("silent", "position", at=5.0, duration=0.2)  # in the sine (about 2.5 s to 12.5 s)
     scenario = load_scenario(cfg.sim.scenario).with_overrides(faults=(fault,))
     run = run_sim(cfg, scenario=scenario, on_cycle=script, mailbox=Mailbox(), stop_when_done=True)
