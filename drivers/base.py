@@ -121,17 +121,6 @@ class IODriver(ABC):
         rates = {id(r.sample): r for r in self._rates}
         self._table = tuple((s, rates.get(id(s))) for s in self._samples)  # (sample, its rate check or None)
 
-    def set_plausibility(
-        self, max_velocity: float, max_pressure_rate: float, min_interval_s: float, max_force_rate: float = math.inf
-    ) -> None:
-        """:meth:`set_rates` of the shipped inputs' bounds: ``max_velocity`` [m/s] of the position,
-        ``max_pressure_rate`` [Pa/s] of the chamber pressures, ``max_force_rate`` [N/s] of the load cell (``inf``:
-        none, non-finite values only)."""
-        self.set_rates(
-            {"max_velocity": max_velocity, "max_pressure_rate": max_pressure_rate, "max_force_rate": max_force_rate},
-            min_interval_s,
-        )
-
     def set_rates(self, bounds: dict[str, float], min_interval_s: float) -> None:
         """Reject a sample whose change from the last accepted one implies, for any of its rate-checked fields
         (:class:`~drivers.signals.Signal` ``rate``), a rate above its bound in ``bounds`` [unit/s] (``inf`` or
@@ -146,7 +135,12 @@ class IODriver(ABC):
         reference was measured after that one was sent and by its own receive time, and a frame that arrived
         late (a stalled sender catching up) must not count as newer than it may be. In steady flow that is
         two sample periods, so at 1 kHz the shipped bounds reject a position jump above ~2.5 mm."""
+        known = {s.rate for rate in self._rates for s in rate.sample.spec.signals if s.rate is not None}
         for name, value in bounds.items():
+            if name not in known:
+                raise DriverOperationError(
+                    f"plausibility {name}: no input signal is checked by that bound (known: {', '.join(sorted(known))})"
+                )
             if not value > 0.0:  # also NaN
                 raise DriverOperationError(f"plausibility {name} = {value!r}: expected a number > 0 (inf: none)")
         if not 0.0 < min_interval_s <= 1.0:

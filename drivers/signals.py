@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 from functools import cache
 from typing import TYPE_CHECKING, Any
 
 from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.errors import ProtocolError
 from drivers.layout import node_names
-from drivers.states import BusState, SensorStatus
+from drivers.states import DBC_TABLES, BusState, SensorStatus
 
 #: The DBC node this daemon is.
 NODE = "HILD"
@@ -124,6 +125,13 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
 def expected_signals(inputs: tuple[Input, ...] = INPUTS) -> dict[str, tuple[str, ...]]:
     """Message -> its declared signals, outputs and inputs (what :meth:`Protocol.require` checks)."""
     return {**OUTPUTS, **{i.message: tuple(s.dbc for s in i.signals) for i in inputs}}
+
+
+def dbc_tables(inputs: tuple[Input, ...] = INPUTS) -> dict[type[IntEnum], tuple[str, ...]]:
+    """Each enum with the DBC signals whose value table it is: :data:`drivers.states.DBC_TABLES` and, for
+    :class:`SensorStatus`, every input's self-check (its ``sensor`` field)."""
+    sensors = tuple(s.dbc for i in inputs for s in i.signals if s.field == "sensor")
+    return {**DBC_TABLES, SensorStatus: sensors}
 
 
 class Sample:

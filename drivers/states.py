@@ -82,11 +82,11 @@ class BusState(IntEnum):
     BUS_OFF = 2
 
 
-#: Each enum with the DBC signals whose value table it is.
+#: Each enum with the DBC signals whose value table it is (the sensors' self-checks, whose table is
+#: :class:`SensorStatus`, are the ``sensor`` fields of the protocol map: :func:`drivers.signals.dbc_tables`).
 DBC_TABLES: dict[type[IntEnum], tuple[str, ...]] = {
     AmpState: ("AMP_State",),
     HildState: ("HB_State",),
-    SensorStatus: ("POS_Status", "PRES_Status", "FORCE_Status", "IO_Status"),
     HpuLevel: ("HPUREQ_Level",),
     HpuState: ("HPU_State",),
     ContactState: ("IO_EStop", "IO_Guard"),

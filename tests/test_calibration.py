@@ -105,7 +105,7 @@ def test_zero_is_taken_while_holding_in_position_and_nothing_moves() -> None:
 
 
 def test_calibration_scale_and_offset_are_applied_to_the_decoded_value(driver: CanDriver, rig: FakeRig) -> None:
-    driver.set_plausibility(1.0, 1e12, 1e-3, max_force_rate=1e6)
+    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e12, "max_force_rate": 1e6}, 1e-3)
     rig.send("SENSOR_FORCE", 1000.0, 0)
     assert driver.read(MS).force.f == 1000.0
     driver.calibrate("force", "f", 1.01, -20.0)

@@ -633,7 +633,7 @@ def test_rx_lag_floor_is_checked() -> None:
 
 
 def test_an_implausible_position_is_held_counted_and_a_confirmed_step_accepted(driver: CanDriver, rig: FakeRig) -> None:
-    driver.set_plausibility(1.0, 1e10, 1e-3)  # 1 m/s: 2 mm over the two periods credited
+    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e10}, 1e-3)  # 1 m/s: 2 mm over the two periods credited
     t = 0
     for _ in range(3):
         t += MS
@@ -658,7 +658,7 @@ def test_an_implausible_position_is_held_counted_and_a_confirmed_step_accepted(d
 
 
 def test_a_pressure_jump_faster_than_the_oil_allows_is_held(driver: CanDriver, rig: FakeRig) -> None:
-    driver.set_plausibility(1.0, 1e9, 1e-3)  # 1 GPa/s: 2 MPa over two periods
+    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e9}, 1e-3)  # 1 GPa/s: 2 MPa over two periods
     send_all(rig, p1=5e6, p2=5e6)
     driver.read(1 * MS)
     send_all(rig, p1=5.5e6, p2=4.5e6)
@@ -698,7 +698,7 @@ class _NanDriver(IODriver):
 
 
 def test_non_finite_values_from_any_driver_are_rejected_without_bounds() -> None:
-    drv = _NanDriver()  # no set_plausibility: no rate bound, but NaN and inf never pass
+    drv = _NanDriver()  # no set_rates: no rate bound, but NaN and inf never pass
     assert drv.read(1 * MS).implausible == 0
     m = drv.read(2 * MS)
     assert m.position.implausible == 1 and m.position.y == 0.001 and math.isnan(m.position.y_rejected)
@@ -709,8 +709,8 @@ def test_non_finite_values_from_any_driver_are_rejected_without_bounds() -> None
     assert drv.stats.implausible == 3
 
 
-def test_set_plausibility_checks_its_bounds() -> None:
+def test_set_rates_checks_its_bounds() -> None:
     with pytest.raises(DriverOperationError, match="max_velocity"):
-        _NanDriver().set_plausibility(math.nan, 1.0, 1e-3)
+        _NanDriver().set_rates({"max_velocity": math.nan}, 1e-3)
     with pytest.raises(DriverOperationError, match="min_interval_s"):
-        _NanDriver().set_plausibility(1.0, 1.0, 0.0)
+        _NanDriver().set_rates({"max_velocity": 1.0}, 0.0)

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
+from drivers.errors import DriverOperationError
 from drivers.codec import FrameStatus
 from drivers.e2e import E2ESender
 from drivers.errors import EncodeError
@@ -69,7 +70,7 @@ def test_the_driver_reads_the_force_generically(driver: CanDriver, rig: FakeRig)
 
 
 def test_the_force_rate_bound_holds_off_a_jump(driver: CanDriver, rig: FakeRig) -> None:
-    driver.set_plausibility(1.0, 1e12, 1e-3, max_force_rate=1e6)  # 1 MN/s: 2 kN over the two periods credited
+    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e12, "max_force_rate": 1e6}, 1e-3)  # 1 MN/s: 2 kN over the two periods credited
     rig.send("SENSOR_FORCE", 1000.0, 0)
     driver.read(MS)
     rig.send("SENSOR_FORCE", 1500.0, 0)
@@ -159,10 +160,25 @@ def test_the_candump_reader_takes_the_force_through_the_map(tmp_path: Path) -> N
     assert dropped["force"]["bad_crc"] == 1
 
 
-def test_the_config_gives_a_force_rate_bound_from_the_pressure_bound() -> None:
+def test_the_config_bounds_every_rate_checked_signal_and_the_loop_applies_them() -> None:
+    from types import SimpleNamespace
+
+    from drivers.signals import INPUTS
     from hild.daemon.config import load_config
+    from hild.daemon.loop import Daemon
 
     cfg = load_config(str(DBC_PATH.parent / "sim.toml"))
-    bound = cfg.force_rate_bound()
-    assert bound == pytest.approx(float(cfg.model.nominal.A) * cfg.plausibility()[1])
-    assert 1e6 < bound < 1e9  # N/s: a few kN per millisecond on the shipped model
+    bounds = cfg.rate_bounds()
+    assert set(bounds) == {s.rate for i in INPUTS for s in i.signals if s.rate is not None}
+    assert bounds["max_force_rate"] == pytest.approx(float(cfg.model.nominal.A) * bounds["max_pressure_rate"])
+    assert 1e6 < bounds["max_force_rate"] < 1e9  # N/s: a few kN per millisecond on the shipped model
+    applied: list[tuple[dict[str, float], float]] = []
+    m = SimpleNamespace(force=None, position=None, pressure=None, rig_io=None)
+    driver = SimpleNamespace(set_rates=lambda b, dt: applied.append((b, dt)), measurement=m)
+    Daemon(cfg, driver, install_signals=False)  # type: ignore[arg-type]
+    assert applied == [(bounds, pytest.approx(1.0 / cfg.loop.rate))]
+
+
+def test_a_bound_no_signal_declares_is_refused(driver: CanDriver) -> None:
+    with pytest.raises(DriverOperationError, match="max_forse_rate"):
+        driver.set_rates({"max_forse_rate": 1e6}, 1e-3)

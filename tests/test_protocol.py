@@ -11,7 +11,8 @@ import pytest
 from drivers.busload import cyclic_load, cyclic_rates, frame_bits, load_of
 from drivers.codec import Protocol
 from drivers.errors import ProtocolError
-from drivers.states import DBC_TABLES, AmpState, HildState, SensorStatus
+from drivers.signals import dbc_tables
+from drivers.states import AmpState, HildState, SensorStatus
 from tests.conftest import DBC_PATH
 
 EXPECTED = {
@@ -26,7 +27,7 @@ EXPECTED = {
     "HPU_STATUS": (0x148, 5, "HPU", 10),
 }
 #: The enumerated signals and their tables, from the code's one definition of each (drivers.states).
-ENUMS = {sig: {int(m): m.name for m in enum} for enum, sigs in DBC_TABLES.items() for sig in sigs}
+ENUMS = {sig: {int(m): m.name for m in enum} for enum, sigs in dbc_tables().items() for sig in sigs}
 
 
 def test_messages_ids_lengths_senders_and_cycle_times(protocol: Protocol) -> None:
@@ -68,7 +69,7 @@ def test_each_enum_is_the_dbc_value_table_of_its_signals(protocol: Protocol) -> 
     assert ENUMS["AMP_State"] == {0: "DISABLED", 1: "ENABLED", 2: "WATCHDOG_LATCHED", 3: "FAULT"}
     assert ENUMS["HB_State"] == {0: "INIT", 1: "READY", 2: "ACTIVE", 3: "FAULT", 4: "STOPPED"}
     assert ENUMS["POS_Status"] == ENUMS["PRES_Status"] == {0: "OK", 1: "SENSOR_FAULT"}
-    for enum, sigs in DBC_TABLES.items():
+    for enum, sigs in dbc_tables().items():
         for name in sigs:
             choices = {int(k): str(v) for k, v in by_name[name].choices.items()}
             assert choices == {int(m): m.name for m in enum}, (enum.__name__, name)

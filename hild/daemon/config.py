@@ -373,7 +373,7 @@ def detector_ranges(f: ConfigFile, v_max: float | None = None) -> dict[str, tupl
     """Each signal's range a detector's bounds must lie within: (low, high, why). Beyond it the fixed trips of
     ``[safety]`` act first or the signal can never get there, so a bound past it is a detector that never acts;
     the fixed trips stay as they are whatever the detectors say (a detector only adds an action). ``v_max``
-    (velocity, the plausible bound of :meth:`DaemonConfig.plausibility`) is known once the model is loaded."""
+    (velocity, the plausible bound of :meth:`DaemonConfig.rate_bounds`) is known once the model is loaded."""
     s = f.safety
     stroke = s.position_max - s.position_min
     ranges = {
@@ -650,25 +650,26 @@ class DaemonConfig:
     interlocks: InterlocksConfig = field(default_factory=InterlocksConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
-    def plausibility(self) -> tuple[float, float]:
-        """Bounds of a sample's change, from the nominal model (``control.model``) times
-        ``safety.plausibility_margin``: the fastest velocity [m/s] (no-load flow at the largest command over the
-        area, :func:`hild.model.envelope.velocity_capability`) and the fastest pressure rate [Pa/s] (that flow in
-        and the piston's displacement at that velocity, compressing the oil: ``2 beta_e / V_t`` per chamber of
-        half the total volume, so ``4 beta_e Q / V_t``, doubled for the load pressure)."""
+    def rate_bounds(self) -> dict[str, float]:
+        """The bound of each rate-checked signal's change (:class:`drivers.signals.Signal` ``rate`` ->
+        :meth:`IODriver.set_rates <drivers.base.IODriver.set_rates>`), from the nominal model (``control.model``)
+        times ``safety.plausibility_margin``:
+
+        * ``max_velocity`` [m/s]: no-load flow at the largest command over the area
+          (:func:`hild.model.envelope.velocity_capability`);
+        * ``max_pressure_rate`` [Pa/s]: that flow in and the piston's displacement at that velocity, compressing
+          the oil: ``2 beta_e / V_t`` per chamber of half the total volume, so ``4 beta_e Q / V_t``, doubled for
+          the load pressure;
+        * ``max_force_rate`` [N/s], the load cell: the piston's area times the load-pressure bound. The force the
+          rod passes to a specimen is the piston's less the mass's, the spring's and the damping's, which change
+          no faster.
+        """
         p = self.model.nominal
         u_cap = min(self.safety.command_limit, float(p.u_max))
         q = float(p.no_load_flow(u_cap))
-        v_max = q / float(p.A)
-        p_rate = 8.0 * float(p.beta_e) * q / float(p.V_t)
         k = self.safety.plausibility_margin
-        return v_max * k, p_rate * k
-
-    def force_rate_bound(self) -> float:
-        """Bound of a load-cell sample's change [N/s] (``IODriver.set_plausibility``'s ``max_force_rate``): the
-        piston's area times the load-pressure bound of :meth:`plausibility`. The force the rod passes to a
-        specimen is the piston's less the mass's, the spring's and the damping's, which change no faster."""
-        return float(self.model.nominal.A) * self.plausibility()[1]
+        p_rate = 8.0 * float(p.beta_e) * q / float(p.V_t) * k
+        return {"max_velocity": q / float(p.A) * k, "max_pressure_rate": p_rate, "max_force_rate": float(p.A) * p_rate}
 
     def overridden(self) -> list[str]:
         """One line per key of ``safety.override``, with its value and the bound it lifts: logged as a WARNING at
@@ -922,7 +923,7 @@ def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonCon
 
 
 def _plausible_velocity(f: ConfigFile, model: Scenario) -> float:
-    """The fastest plausible velocity [m/s] (:meth:`DaemonConfig.plausibility`'s first bound) of ``f`` on
+    """The fastest plausible velocity [m/s] (:meth:`DaemonConfig.rate_bounds`' ``max_velocity``) of ``f`` on
     ``model``'s nominal plant."""
     p = model.nominal
     u_cap = min(f.safety.command_limit, float(p.u_max))

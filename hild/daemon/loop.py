@@ -154,7 +154,7 @@ class Daemon:
             log.info("controller %s: signals %s have no telemetry column", controller.name, ", ".join(unmapped))
         self.supervisor = Supervisor(cfg.safety, self.period_s, lc.overrun_streak_trip)
         # Samples the plant cannot produce are rejected in the driver (held, counted; the supervisor trips a streak).
-        driver.set_plausibility(*cfg.plausibility(), self.period_s)
+        driver.set_rates(cfg.rate_bounds(), self.period_s)
         #: the transducers' calibrations applied in the driver, their due dates, the load cell's zero
         self.transducers = Transducers(cfg.calibration, driver, lc.rate, today or datetime.date.today)
         named = cfg.trajectories.trajectory_named
