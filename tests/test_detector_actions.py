@@ -59,8 +59,8 @@ class Watch:
     def __call__(self, daemon: Daemon, now_ns: int) -> None:
         if not daemon.listeners:
             daemon.listeners.append(self.events.append)
-            daemon.on_hydraulics_off = lambda n, reason: self.hydraulics_off.append((n, reason))  # type: ignore
             if daemon.detectors is not None:
+                daemon.detectors.hydraulics_off = lambda n, reason: self.hydraulics_off.append((n, reason))
                 check = daemon.detectors._check
 
                 def seen(n: int, *values: float) -> Any:

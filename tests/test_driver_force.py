@@ -173,7 +173,7 @@ def test_the_config_bounds_every_rate_checked_signal_and_the_loop_applies_them()
     assert bounds["max_force_rate"] == pytest.approx(float(cfg.model.nominal.A) * bounds["max_pressure_rate"])
     assert 1e6 < bounds["max_force_rate"] < 1e9  # N/s: a few kN per millisecond on the shipped model
     applied: list[tuple[dict[str, float], float]] = []
-    m = SimpleNamespace(force=None, position=None, pressure=None, rig_io=None)
+    m = SimpleNamespace(force=None, position=None, pressure=None, rig_io=None, hpu=None)
     driver = SimpleNamespace(set_rates=lambda b, dt: applied.append((b, dt)), measurement=m)
     Daemon(cfg, driver, install_signals=False)  # type: ignore[arg-type]
     assert applied == [(bounds, pytest.approx(1.0 / cfg.loop.rate))]

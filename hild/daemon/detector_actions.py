@@ -10,7 +10,7 @@ measured value to check (the supervisor is in INIT, the valve null).
 
 * ``interlock`` / ``hydraulics_off``: the supervisor trips in that cycle (``DETECTOR_INTERLOCK`` /
   ``DETECTOR_HYDRAULICS_OFF``, the detector's reason latched) and the loop writes the valve null with enable off
-  in that very cycle; ``hydraulics_off`` also calls the daemon's :meth:`~hild.daemon.loop.Daemon.on_hydraulics_off`.
+  in that very cycle; ``hydraulics_off`` also asks the power unit off (:meth:`hild.daemon.hydraulics.Hydraulics.trip`).
 * ``hold`` / ``stop``: the rare path (after the write) holds the program (:meth:`Motion.hold`) or stops it to its
   home (:meth:`Motion.stop`) as the operator's commands do, once the amplifier is armed; a program already going
   home goes on (stopping is the more severe action), a held one stops on a ``stop`` detector.
@@ -51,6 +51,9 @@ class DetectorActions:
         self.bank = DetectorBank.of(daemon.cfg.detectors)
         self._check = self.bank.check
         self.sup = daemon.supervisor
+        #: asks the power unit off (``hydraulics_off``; its request follows this cycle's write; nothing with
+        #: ``[hydraulics] mode = "always"``)
+        self.hydraulics_off = daemon.hydraulics.trip
         self.motion = daemon.motion
         self.motion.cyclic.tripped = self.bank.tripped  # a program's `detector` events
         m = daemon.driver.measurement
@@ -100,7 +103,7 @@ class DetectorActions:
                     sup.trip(Fault.DETECTOR_INTERLOCK, reason, now_ns)
                 else:
                     sup.trip(Fault.DETECTOR_HYDRAULICS_OFF, reason, now_ns)
-                    self.d.on_hydraulics_off(n, reason)
+                    self.hydraulics_off(n, reason)
             return True
         phase = self.motion.phase
         if phase is _RUN or (phase is _HELD and act is _STOP):  # not yet done: the rare path does it

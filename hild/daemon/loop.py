@@ -27,14 +27,13 @@ from typing import Any
 from drivers.base import IODriver
 from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
-from hild.daemon.hydraulics import Hydraulics
-from hild.daemon.interlocks import Interlock, Interlocks, station_input
 from hild.daemon.detector_actions import DetectorActions
 from hild.daemon.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
 from hild.daemon.operation import ProgramRun
 from hild.daemon.operator import AUDITS_PER_CYCLE, Operator, ProgramChecker
 from hild.daemon.ports import LockstepPlant, RunReport, RunSink, TelemetrySink
+from hild.daemon.station import Station
 from hild.daemon.supervisor import Fault, State, Supervisor
 from hild.daemon.timing import Ticker
 from hild.daemon.transducers import Transducers
@@ -76,30 +75,27 @@ def loop_force_controller(cfg: DaemonConfig, ts: float) -> controllers.ForceCont
     return ctrl
 
 
+def config_reference(cfg: DaemonConfig) -> Trajectory:
+    """The config's reference: its force trajectory [N] (``[reference] mode = "force"``), or its position
+    trajectory about ``[reference] offset``."""
+    if cfg.reference.mode == "force":
+        return cfg.trajectories.force_trajectory_named(cfg.reference.trajectory)
+    reference = cfg.trajectories.trajectory_named(cfg.reference.trajectory)
+    return Offset(reference, cfg.reference.offset) if cfg.reference.offset != 0.0 else reference
+
+
 class Daemon:
-    """The daemon's loop around an opened :class:`~drivers.base.IODriver`.
+    """The daemon's loop around an opened :class:`~drivers.base.IODriver` (``driver``; :meth:`run` closes it).
 
-    The loop sequences hydraulic power (``[hydraulics]``) and acts on the rig's e-stop chain and guard
-    (``[interlocks]``): the start-up's gate (:func:`hild.app.startup.check_loop_acts_on`) reads these flags.
-
-    Parameters
-    ----------
-    cfg : the validated config.
-    driver : the IO driver (opened by the caller, closed by :meth:`run` on the way out).
-    plant : an emulated rig stepped by the loop (lock-step ``hild sim``), or None on a rig.
-    ring : the telemetry ring rows go into; a private one sized to the run by default.
-    telemetry : publisher serviced from the loop (Zenoh), or None.
-    notifier : systemd notifier (silent when NOTIFY_SOCKET is unset).
-    clock : the loop's monotonic clock [ns]; tests inject a fake one together with ``sleep``.
-    wait : the resolved wait strategy (``hild.app.runtime.wait_strategy``); ``auto`` means sleep+spin here.
-    controller, reference : replace the config's controller and trajectory (e.g. an identification run's safe
-        controller and excitation); the controller must be built for the loop's period.
-    mailbox : operator commands (:mod:`hild.daemon.commands`), taken one per cycle after the command is sent.
-    checker : loads and checks the programs operator requests name, off the loop (:class:`ProgramChecker`).
-    armed : a program loaded at the start (``hild sim --program``): what ``start`` and autostart run.
-    stop_when_done : end the run when a program has gone home and the daemon is back in READY (``hild sim
-        --program``).
-    today : the calendar the calibrations' due dates are read on (``datetime.date.today``; tests inject one).
+    It sequences hydraulic power and acts on the e-stop chain and guard (the start-up's gate,
+    :func:`hild.app.startup.check_loop_acts_on`, reads the flags below). ``plant``: an emulated rig stepped in
+    lock-step (``hild sim``), None on a rig; ``ring``: where rows go (a private one sized to the run by default);
+    ``telemetry``: the Zenoh publisher, or None; ``clock`` [ns] and ``sleep``: injected by tests; ``wait``: the
+    resolved wait strategy (``auto``: sleep+spin); ``controller``, ``reference``: replace the config's (an
+    identification's safe controller and excitation; built for the loop's period); ``mailbox``: operator commands,
+    one a cycle after the write; ``checker``: loads and checks programs off the loop (:class:`ProgramChecker`);
+    ``armed``: a program loaded at the start (what ``start`` runs); ``stop_when_done``: end the run when a
+    program has gone home (``hild sim --program``); ``today``: the calendar calibrations are due on.
     """
 
     SEQUENCES_HYDRAULICS = True
@@ -129,20 +125,15 @@ class Daemon:
         armed: ProgramRun | None = None,
         today: Callable[[], datetime.date] | None = None,
     ) -> None:
-        self.cfg = cfg
-        self.driver = driver
-        self.plant = plant
-        self.telemetry = telemetry
+        self.cfg, self.driver, self.plant, self.telemetry, self.clock = cfg, driver, plant, telemetry, clock
         self.notifier = notifier if notifier is not None else Notifier()
-        self.clock = clock
-        self.period_ns = cfg.loop.period_ns
-        self.period_s = self.period_ns * 1e-9
         lc = cfg.loop
+        self.period_ns = lc.period_ns
+        self.period_s = self.period_ns * 1e-9
         self.max_cycles = round(lc.duration * lc.rate) if lc.duration > 0 else 0
         capacity = self.max_cycles + 12 * int(lc.rate) + 16 if self.max_cycles else 65536
         self.recorder = CycleRecorder(capacity)
-        strategy = wait or lc.wait
-        self.wait_strategy = "sleep+spin" if strategy == "auto" else strategy
+        self.wait_strategy = "sleep+spin" if (wait or lc.wait) == "auto" else (wait or lc.wait)
         margin, rec = round(lc.spin_margin * 1e9), self.recorder
         self.ticker = Ticker(
             self.period_ns, strategy=self.wait_strategy, margin_ns=margin, clock=clock, sleep=sleep, recorder=rec
@@ -157,41 +148,23 @@ class Daemon:
         driver.set_rates(cfg.rate_bounds(), self.period_s)
         #: the transducers' calibrations applied in the driver, their due dates, the load cell's zero
         self.transducers = Transducers(cfg.calibration, driver, lc.rate, today or datetime.date.today)
-        named = cfg.trajectories.trajectory_named
-        if reference is None and cfg.reference.mode == "force":  # the config's force reference [N]
-            reference = cfg.trajectories.force_trajectory_named(cfg.reference.trajectory)
-        elif reference is None:  # the config's: its trajectory about [reference] offset
-            reference = named(cfg.reference.trajectory)
-            if cfg.reference.offset != 0.0:
-                reference = Offset(reference, cfg.reference.offset)
-        self.config_reference: Trajectory = reference
-        self.signals = SignalFlags()
-        self._install_signals = install_signals
-        self.report = RunReport()
+        self.config_reference: Trajectory = reference if reference is not None else config_reference(cfg)
+        self.signals, self._install_signals, self.report = SignalFlags(), install_signals, RunReport()
         self.events: list[Any] = []  # the supervisor's events of the run, in order
         self.stop_when_done = stop_when_done
         #: program runs recorded (``[rig] runs_dir``), or None
         self.runs: RunSink | None = None
-        hc, ic = cfg.hydraulics, cfg.interlocks
-        self.hydraulics = Hydraulics(hc.mode, *hc.cycles(lc.rate))
-        self.interlocks = Interlocks(ic.estop, ic.guard, round(ic.io_timeout * 1e9))
-        self.interlock_level = Interlock.NONE  # this cycle's (the rare path reads it)
-        self.station_changed = False  # the hydraulics' state or the interlock level changed: the rare path acts
-        soft = cfg.reference.soft_start
+        #: the e-stop chain, guard and power unit (``[interlocks]``, ``[hydraulics]``)
+        self.station = Station(cfg.hydraulics, cfg.interlocks, lc.rate, driver, self.supervisor)
+        self.hydraulics = self.station.hydraulics
         self.force_controller = force_law = loop_force_controller(cfg, self.period_s)
         self.motion = Motion(
-            controller, self.supervisor, self.config_reference, period_ns=self.period_ns, soft=soft, force_law=force_law
-        )
-        self.motion.load_cell = driver.measurement.force
-        self.motion.position = driver.measurement.position
-        self.motion.pressure = driver.measurement.pressure
+            controller, self.supervisor, self.config_reference, period_ns=self.period_ns,
+            soft=cfg.reference.soft_start, force_law=force_law, measurement=driver.measurement, armed=armed,
+            hydraulics=self.hydraulics, inputs=self.station.input,
+        )  # fmt: skip
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
-        io_timeout_ns = round(ic.io_timeout * 1e9)
-        rig_io = driver.measurement.rig_io
-        self.motion.cyclic.inputs = lambda name: station_input(name, rig_io, io_timeout_ns)  # `input` events
-        self.motion.armed = armed
-        self.motion.hydraulics = self.hydraulics
         #: the ``[[detectors]]`` checked each cycle, or None (then the loop tests this attribute and nothing else)
         self.detectors: DetectorActions | None = DetectorActions(self) if cfg.detectors else None
         self.mailbox = mailbox
@@ -246,13 +219,6 @@ class Daemon:
     def request_stop(self) -> None:
         self.signals.stop = True
 
-    def on_hydraulics_off(self, n: int, reason: str) -> None:
-        """A detector of action ``hydraulics_off`` tripped at cycle ``n`` (its fault, ``DETECTOR_HYDRAULICS_OFF``,
-        is latched and the valve null in that cycle): the power unit is asked to go off in the same cycle (its
-        request follows the write). With ``[hydraulics] mode = "always"`` the supply is not the daemon's to switch:
-        nothing more happens."""
-        self.hydraulics.trip(n, reason)
-
     def _loop(self) -> None:
         drv, sup, ctrl, ticker, clock, ring, plant = (
             self.driver, self.supervisor, self.controller, self.ticker, self.clock, self.ring, self.plant
@@ -263,13 +229,9 @@ class Daemon:
         waiting, audits, status_every, cal = op.waiting, op.audits, op._status_every, self.transducers
         pos = drv.measurement.position  # the driver updates these samples in place on every read
         pres = drv.measurement.pressure
-        flaw = self.force_controller
-        io, hpu = drv.measurement.rig_io, drv.measurement.hpu
         frc = drv.measurement.force  # the load cell (NaN until its first frame)
-        hyd, interlocks = self.hydraulics, self.interlocks
-        watched, sequenced = interlocks.watched, hyd.mode != "always"
-        hpu_timeout_ns = round(self.cfg.hydraulics.status_timeout * 1e9)
-        hyd_state, estop = hyd.state, Interlock.ESTOP
+        station = self.station
+        watched, sequenced = station.watched, station.sequenced
         row = TelemetryRow()
         ctrl_columns = self._ctrl_columns
         e2e_total = stale_total = n = 0
@@ -291,14 +253,8 @@ class Daemon:
             e2e_total += m.bad
             if pos.age_ns > stale_ns or pres.age_ns > stale_ns:
                 stale_total += 1
-            if watched:  # the e-stop chain acts in this cycle: the trip below nulls the valve before the write
-                il = interlocks.check(io.valid, io.age_ns, io.estop_closed, io.guard_closed)
-                if il is not self.interlock_level:
-                    self.interlock_level = il
-                    self.station_changed = True
-                if il is estop:
-                    sup.trip(Fault.ESTOP, interlocks.reason, c0)
-                    hyd.trip(n, interlocks.reason)
+            if watched:  # the e-stop chain acts in this cycle: a trip nulls the valve before the write
+                station.check(n, c0)
             u = 0.0
             enable = rearm = False
             yd = yd1 = fd_row = NAN
@@ -307,14 +263,9 @@ class Daemon:
                 r = follow(n, now, y, p_l, tick.skipped)  # motion
                 if r is None:
                     rearm = True
-                elif motion.force:  # force control (rare): the reference in N, the load cell the feedback
-                    fd, fd1, fd2, fd3 = r
-                    fd_row = fd
-                    f = frc.f
-                    u_req = flaw.step(y, p_l, f, fd, fd1, fd2, fd3)  # type: ignore[union-attr]  # control
-                    u = sup.shape(u_req, f, fd, c0)  # shape (the following error in N)
-                    if u != u_req:
-                        flaw.applied(u)  # type: ignore[union-attr]
+                elif motion.force:  # force control: the reference in N, the load cell the feedback
+                    fd_row = r[0]
+                    u = motion.force_command(y, p_l, r, c0)  # control, shape
                     enable = sup.state is State.ACTIVE
                 else:
                     yd, yd1, yd2, yd3 = r
@@ -331,12 +282,7 @@ class Daemon:
                 enable = rearm = False
             sup.sent(drv.write(u, enable, rearm, now_ns=c0), c0)  # write
             if sequenced:  # the power unit's sequence, on the loop closed or not this cycle
-                level = hyd.step(n, hpu.state, hpu.valid and hpu.age_ns <= hpu_timeout_ns, motion.controlling)
-                if level >= 0:
-                    drv.request_hydraulics(level, c0)
-                if hyd.state is not hyd_state:
-                    hyd_state = hyd.state
-                    self.station_changed = True
+                station.sequence(n, c0, motion.controlling)
             state = sup.state
             drv.heartbeat(int(state), int(sup.fault), None, c0)
             c1 = clock()
@@ -366,7 +312,7 @@ class Daemon:
             record_work(c1 - c0, c0 - p0)
             n += 1
             if (
-                sup.events or motion.due or op.reset_ignored or waiting or audits or self.station_changed
+                sup.events or motion.due or op.reset_ignored or waiting or audits or station.changed
                 or cal.zeroing or n % status_every == 0
             ):  # fmt: skip
                 service(n, now, y)  # the rare path, after the command is on the bus

@@ -83,14 +83,19 @@ class Motion:
         soft: float,
         event: Callable[..., None] | None = None,
         force_law: controllers.ForceController | None = None,
+        measurement: Any = None,
+        armed: ProgramRun | None = None,
+        hydraulics: Hydraulics | None = None,
+        inputs: Callable[[str], int] | None = None,
     ) -> None:
         self.ctrl = controller
         self.force_law = force_law  # the law ``mode force`` switches to (None: no force control)
         self.force = False  # the loop controls the force: the reference is in N (:meth:`switch`)
-        self.load_cell: Any = None  # the driver's force sample (``.f``), read when a force reference is entered
-        #: the driver's position and pressure samples (``.y``; ``.p1``, ``.p2``), read at a program's change of mode
-        self.position: Any = None
-        self.pressure: Any = None
+        #: the driver's force sample (``.f``), read when a force reference is entered, and its position and
+        #: pressure samples (``.y``; ``.p1``, ``.p2``), read at a program's change of mode (None: no driver)
+        self.load_cell: Any = getattr(measurement, "force", None)
+        self.position: Any = getattr(measurement, "position", None)
+        self.pressure: Any = getattr(measurement, "pressure", None)
         #: the program has segments of both modes: the rare path looks for a change of mode at each look
         self.modal = False
         #: the watched sine is a force sine: its detector is fed the measured force, and a stiffness event's
@@ -114,7 +119,7 @@ class Motion:
         self.entry_y = math.nan
         self.active_from = -1  # the cycle of the first entry, -1 before
         self.phase = Phase.IDLE
-        self.armed: ProgramRun | None = None  # loaded, started by a ``start`` without a program
+        self.armed: ProgramRun | None = armed  # loaded, started by a ``start`` without a program
         self.program: ProgramRun | None = None
         self.ref: ProgramReference | None = None
         self.completed = 0
@@ -130,8 +135,10 @@ class Motion:
         self.f_hi = -math.inf
         self.f_lo = math.inf
         self.cyclic = CyclicWatch(self)  # its rare path: compensation and the program's events
+        if inputs is not None:  # the station's inputs a program's ``input`` event watches
+            self.cyclic.inputs = inputs
         #: the power unit's sequence: while it holds the loop closed, a program's end comes back to HOLDING
-        self.hydraulics: Hydraulics | None = None
+        self.hydraulics: Hydraulics | None = hydraulics
         self.setpoint = math.nan  # HOLDING: where the loop holds [m]
         #: told when a program's run ends in HOLDING (the operator closes its record); no argument
         self.on_program_end: Callable[[], None] = _nothing
@@ -144,6 +151,18 @@ class Motion:
         self._final: dict[str, Any] = {}  # the counters the last program run ended with
 
     # -- per cycle (hot) ----------------------------------------------------------------------------------------
+    def force_command(self, y: float, p_l: float, r: tuple[float, ...], now_ns: int) -> float:
+        """Force control's command this cycle for :meth:`follow`'s force reference ``r`` [N and its derivatives]:
+        the force law on the load cell's sample, shaped by the supervisor (its following error in N)."""
+        law = self.force_law
+        f = self.load_cell.f
+        fd, fd1, fd2, fd3 = r
+        u_req = law.step(y, p_l, f, fd, fd1, fd2, fd3)  # type: ignore[union-attr]
+        u = self.sup.shape(u_req, f, fd, now_ns)
+        if u != u_req:
+            law.applied(u)  # type: ignore[union-attr]
+        return u
+
     def follow(self, cycle: int, now_ns: int, y: float, p_l: float, skipped: int) -> tuple[float, ...] | None:
         """An ACTIVE cycle: the reference ``(yd, yd1, yd2, yd3)`` at ``now_ns``, or None while the amplifier is
         asked to re-arm (the first :data:`REARM_CYCLES` cycles of each ACTIVE). The first controlled cycle

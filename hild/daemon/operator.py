@@ -112,7 +112,7 @@ class Operator:
         if self.reset_ignored:
             self.reset_ignored = False
             self._reset_ignored(d.supervisor.state.name)
-        if d.station_changed:
+        if d.station.changed:
             self._station(n)
         if d.transducers.zeroing:  # a zero averaging (it keeps the rare path awake): this cycle's reading
             d.transducers.step(self.op_state())
@@ -147,7 +147,7 @@ class Operator:
                 if self.op_state() is OpState.RUNNING:
                     self.motion.hold(None, self.motion.t_next(self._now_ns))
                 hyd.off(self._n)
-                d.station_changed = True
+                d.station.changed = True
                 self.event("hydraulics", f"{cause}: the pressure down in order first", **hyd.status())
             else:
                 sup.request_stop(cause)
@@ -408,7 +408,7 @@ class Operator:
         detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
         self._now_ns = now_ns
         if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
-            why = self.d.interlocks.refuses_motion(self.d.interlock_level)
+            why = self.d.station.interlocks.refuses_motion(self.d.station.level)
             why = None if why is None else Refused(why)
         if why is None and req.command in _NOT_WHILE_ZEROING and self.d.transducers.zeroing and req.argument != "off":
             why = Refused("a zero is averaging the load cell: wait for its answer")  # hydraulics off is never held up
@@ -591,13 +591,13 @@ class Operator:
         if was_off and hyd.closed_loop:  # OFF -> CLOSING: hold where it is, then the unit is asked
             self.motion.holding()
             d.supervisor.request_start()
-        d.station_changed = True
+        d.station.changed = True
         return None
 
     def _station(self, n: int) -> None:
         """The hydraulics' sequence or the interlocks changed (rare path): act, and tell."""
         d = self.d
-        d.station_changed = False
+        d.station.changed = False
         hyd, sup = d.hydraulics, d.supervisor
         if hyd.state is not self._hyd_seen:
             self._hyd_seen = hyd.state
@@ -612,12 +612,12 @@ class Operator:
             elif hyd.state is Hyd.OFF and sup.state is State.ACTIVE:  # the unit is off: the loop opens
                 sup.request_standby("hydraulics off")
             self.event("hydraulics", hyd.state.name, **hyd.status())
-        level = d.interlock_level
+        level = d.station.level
         if level is not self._interlock_seen:
             self._interlock_seen = level
-            if d.interlocks.holds(level) and self.op_state() is OpState.RUNNING:
+            if d.station.interlocks.holds(level) and self.op_state() is OpState.RUNNING:
                 self.motion.hold(None, self.motion.t_next(self._now_ns))
-            self.event("interlock", d.interlocks.reason if level else "inputs closed", level=level.name)
+            self.event("interlock", d.station.interlocks.reason if level else "inputs closed", level=level.name)
 
     def answer_waiting(self) -> None:
         """Commands still in the mailbox when the loop ends get the STOPPED cell of the table, not a time-out."""
@@ -639,7 +639,7 @@ class Operator:
     def status(self) -> dict[str, Any]:
         """The daemon's state for status messages and queries."""
         d = self.d
-        sup = d.supervisor
+        sup, st = d.supervisor, d.station
         return {
             "rig": d.cfg.rig.name,
             "state": sup.state.name,
@@ -653,7 +653,7 @@ class Operator:
             "program": self.motion.progress(self._ref_t),
             "hydraulics": d.hydraulics.status(),
             "control": "force" if self.motion.force else "position",
-            "interlock": {"level": d.interlock_level.name, "reason": d.interlocks.reason if d.interlock_level else ""},
+            "interlock": {"level": st.level.name, "reason": st.interlocks.reason if st.level else ""},
             "bus": d.driver.stats.as_dict() if hasattr(d.driver.stats, "as_dict") else {},
             "detectors": d.detectors.status() if d.detectors is not None else [],
             "calibration": d.transducers.record,
