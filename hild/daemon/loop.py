@@ -2,9 +2,11 @@
 
 One cycle, as plain calls on the objects that own their state::
 
-    driver.read(now) -> Measurement (per-sensor samples) -> Supervisor.check(now, measurement)
-      -> Motion.follow (re-arming, entry, the reference at t) -> controller.step(y, P_L, reference)
-      -> Supervisor.shape (limits) -> driver.write(u, enable, rearm) -> heartbeat -> TelemetryRow -> ring
+    driver.read(now) -> Measurement (per-sensor samples) -> Station.check (the e-stop chain and guard)
+      -> Supervisor.check(now, measurement) -> Motion.follow (re-arming, entry, the reference at t)
+      -> controller.step(y, P_L, reference) (or Motion.force_command) -> Supervisor.shape (limits)
+      -> the limit detectors -> driver.write(u, enable, rearm) -> Station.sequence (the power unit's request)
+      -> heartbeat -> TelemetryRow -> ring
       -> Operator.service when something waits (events, requests, a program's segments, status)
       -> telemetry publishing, watchdog -> Ticker.wait (sleep, then spin to the next deadline)
 
