@@ -6,7 +6,7 @@ interleaved round by round, is ``tomllib`` parsing those same files, so the rati
 validation and building the typed objects add.
 
 ``--reads`` measures instead what a hot path pays to read a config value: ten field reads of the ``[safety]``
-model (pydantic) against the same ten reads of its :meth:`~drivers.config_model.Section.plain` copy (a slotted
+model (pydantic) against the same ten reads of its :meth:`~hild.configcore.Section.plain` copy (a slotted
 dataclass), interleaved in the same run; the ratio is why the supervisor and PID read the copy.
 
 Usage::

@@ -39,7 +39,7 @@ GROUP = "239.74.163.2"  # IPv4 multicast group on the namespace's own loopback (
 
 def in_process(mode: str, seconds: float, k: int) -> dict[str, Any]:
     from hild.app.embedded import simulate_in_loop
-    from hild.daemon.loopstats import percentiles
+    from hild.host.loopstats import percentiles
 
     cfg = load_config(
         "sim",

@@ -18,7 +18,7 @@ Run from a checkout (or anywhere once ``hild`` is installed)::
 On a rig PC with PREEMPT_RT the same command gives that host's tails; ``--cpu N`` pins the loop to an isolated
 CPU, ``--default-slack`` adds the two sleeping strategies with the kernel's default 50 µs timer slack.
 
-How the default margin (200 µs, :data:`hild.daemon.timing.DEFAULT_MARGIN_NS`) was chosen, on a 2-vCPU VM (not
+How the default margin (200 µs, :data:`hild.host.timing.DEFAULT_MARGIN_NS`) was chosen, on a 2-vCPU VM (not
 PREEMPT_RT, other processes keeping the load at 2.4-2.8), 1 kHz, SCHED_FIFO, median of 3 runs of 10 s: the
 sleep's own wake-up is later than 100 µs in 8.6 % of cycles, than 200 µs in 0.76 %, than 300 µs in 0.16 %.
 With a 100 µs margin p99 is 88 µs and 77 cycles per 10k are > 100 µs late (12 % CPU); with 200 µs, 19.5 µs
@@ -39,7 +39,7 @@ from typing import Any
 
 from benchmarks._loopbench import BEYOND_US, LoopSpec, burn, calibrate, environment, fmt, run_repeated
 from benchmarks.harness import parser, write_json
-from hild.daemon.timing import Tick, WaitStrategy
+from hild.host.timing import Tick, WaitStrategy
 from hild.host.rt import RtRequest, apply_realtime, default_syscalls, set_sched_fifo, set_sched_other
 
 

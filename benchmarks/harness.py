@@ -9,10 +9,10 @@ reports the ratio; absolute times are printed beside it only for context. The pi
 * :func:`rotated` and :func:`interleave`: variants run round by round in an order rotated every round, so
   drift of the machine falls on all of them alike;
 * :func:`cost_stats`, :func:`quantiles_us`, :func:`quantile`: quantiles, all nearest rank through
-  :mod:`hild.daemon.loopstats` (the daemon's own definition);
+  :mod:`hild.host.loopstats` (the daemon's own definition);
 * :func:`add_ratios`: each variant's figure over the reference's;
-* :func:`paced`: a body run at absolute deadlines on the daemon's :class:`~hild.daemon.timing.Ticker` with a
-  :class:`~hild.daemon.loopstats.CycleRecorder`;
+* :func:`paced`: a body run at absolute deadlines on the daemon's :class:`~hild.host.timing.Ticker` with a
+  :class:`~hild.host.loopstats.CycleRecorder`;
 * :class:`BatchTally`: what a subscriber received of telemetry batches;
 * :func:`timed` (median wall time of whole runs), :func:`quiet_cli` (``hild ...`` in-process, silenced),
   :func:`view_rigs` (``hild view`` on live rigs), :func:`write_json` and :func:`free_port`.
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from hild.daemon.loopstats import CycleRecorder, count_above, percentiles, quantile
-from hild.daemon.timing import Ticker
+from hild.host.loopstats import CycleRecorder, count_above, percentiles, quantile
+from hild.host.timing import Ticker
 
 __all__ = [
     "BatchTally",
@@ -172,7 +172,7 @@ def paced(seconds: float, body: Callable[[int, float, float], object], period_ns
 
     ``cycle`` is the ticker's index (skipped deadlines advance it, as after an overrun), ``t_s`` its scheduled
     time from the first deadline. Lateness and compute (wake-up to the next wait) come from a
-    :class:`~hild.daemon.loopstats.CycleRecorder`; the last wait, which only finds the run over, is left out.
+    :class:`~hild.host.loopstats.CycleRecorder`; the last wait, which only finds the run over, is left out.
     """
     deadlines = int(seconds * 1e9 / period_ns)
     rec = CycleRecorder(deadlines + 1)

@@ -7,7 +7,7 @@ value and the limit, before anything opens. The bounds: ``rx_queue_size`` at mos
 queued messages, minutes of the rig's traffic), ``max_frames_per_read`` at most 10,000 (a flood stalls one read
 for ~10 ms at most), ``max_lost_frames`` 0..14 (the E2E alive counter counts 0..14).
 
-The keys (generated from the model, :func:`drivers.config_model.field_table`)::
+The keys (generated from the model, :func:`hild.configcore.field_table`)::
 
 {table}
 """
@@ -19,7 +19,7 @@ from typing import Any
 
 from pydantic import Field, ValidationError, field_validator
 
-from drivers.config_model import Section, field_table, problems, unit
+from hild.configcore import Section, field_table, problems, unit
 from drivers.errors import DriverConfigError
 
 #: Bitrates of classical CAN controllers [bit/s].

@@ -31,8 +31,9 @@ from typing import Any
 import cantools
 
 from drivers import fastpath
-from drivers.config_model import read_bounded
-from drivers.errors import EncodeError, InputFileError, ProtocolError
+from hild.configcore import read_bounded
+from drivers.errors import EncodeError, ProtocolError
+from hild.configcore import InputFileError
 from drivers.layout import COUNTER_BITS, MessageLayout, message_layout
 
 #: File name of the shipped DBC in the configuration folder.

@@ -41,8 +41,3 @@ class EncodeError(CodecError, ValueError):
     The message names the message, the signal, the value and the limit.
     """
 
-
-class InputFileError(DriverError, ValueError):
-    """A file could not be read as what it must be: missing, not a regular file (a FIFO, a device), larger than
-    its bound, nested deeper than a parser is given, not UTF-8, not TOML. The file is refused before a parser
-    sees it whenever a bound is broken. The message names the file, the value and the limit, never its text."""

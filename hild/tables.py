@@ -2,7 +2,7 @@
 
 Every config, scenario, gains and model file is read with :func:`load_toml` (a missing file, a file that is not
 UTF-8 or not TOML becomes a :class:`~hild.errors.ConfigError` naming the file and what is wrong) and checked
-with :func:`check` against a :class:`drivers.config_model.Section` model: all problems of a file are raised
+with :func:`check` against a :class:`hild.configcore.Section` model: all problems of a file are raised
 together as one ``ConfigError`` whose lines name the file, the dotted key path, the value and what was
 expected (type, choices, range, unit). Unknown keys are refused: a typo never falls back to a default.
 """
@@ -15,9 +15,9 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from drivers.config_model import Section as _Section
-from drivers.config_model import MAX_FILE_BYTES, parse_toml, problems, read_bounded, read_toml
-from drivers.errors import InputFileError
+from hild.configcore import Section as _Section
+from hild.configcore import MAX_FILE_BYTES, parse_toml, problems, read_bounded, read_toml
+from hild.configcore import InputFileError
 from hild.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
@@ -47,7 +47,7 @@ def check(model: type[M], table: Any, source: str, prefix: str = "", error: type
 
 
 def load_toml(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES, what: str = "TOML file") -> dict[str, Any]:
-    """Read a TOML file with :func:`drivers.config_model.read_toml`: a missing, non-regular (FIFO, device),
+    """Read a TOML file with :func:`hild.configcore.read_toml`: a missing, non-regular (FIFO, device),
     oversized (over ``max_bytes``, 1 MiB by default), deeply nested, non-UTF-8 or malformed file is a
     :class:`ConfigError` naming it, refused before ``tomllib`` runs wherever a bound is broken."""
     try:

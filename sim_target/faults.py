@@ -51,7 +51,7 @@ import math
 
 from pydantic import ValidationError
 
-from drivers.config_model import problems
+from hild.configcore import problems
 from hild.model.scenario import FAULT_KINDS, FAULT_TARGETS, FaultSpec
 from sim_target.errors import FaultSpecError
 

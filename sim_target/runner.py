@@ -1,4 +1,4 @@
-"""Running an emulator on a real clock: the loop's :class:`hild.daemon.timing.Ticker` (absolute deadlines, sleep until
+"""Running an emulator on a real clock: the loop's :class:`hild.host.timing.Ticker` (absolute deadlines, sleep until
 ~200 us before each, then spin; missed deadlines skipped, never caught up in a burst; no ``time.sleep(0)``),
 calling :meth:`Emulator.step` with each cycle's deadline (its scheduled time, not the wake time: with wake
 times, the message instants, which start at the first one, would fall just after a later wake that came closer
@@ -18,8 +18,8 @@ import threading
 import time
 from collections.abc import Callable
 
-from hild.daemon.loopstats import CycleRecorder
-from hild.daemon.timing import Clock, Sleep, Ticker
+from hild.host.loopstats import CycleRecorder
+from hild.host.timing import Clock, Sleep, Ticker
 from hild.errors import ConfigError
 from hild.host import rt
 from sim_target.emulator import Emulator
@@ -27,7 +27,7 @@ from sim_target.errors import SimConfigError, SimOperationError
 
 log = logging.getLogger(__name__)
 
-#: Wait strategies a runner accepts (those of :class:`hild.daemon.timing.WaitStrategy` that sleep).
+#: Wait strategies a runner accepts (those of :class:`hild.host.timing.WaitStrategy` that sleep).
 WAITS = ("sleep+spin", "sleep")
 
 

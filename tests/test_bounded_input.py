@@ -16,8 +16,9 @@ from pathlib import Path
 import pytest
 
 from drivers.codec import MAX_DBC_BYTES, Protocol
-from drivers.config_model import MAX_FILE_BYTES, MAX_TOML_DEPTH, MAX_TOML_KEY_PARTS, prescan_toml, read_bounded
-from drivers.errors import InputFileError, ProtocolError
+from hild.configcore import MAX_FILE_BYTES, MAX_TOML_DEPTH, MAX_TOML_KEY_PARTS, prescan_toml, read_bounded
+from drivers.errors import ProtocolError
+from hild.configcore import InputFileError
 from hild.cli import main
 from hild.daemon.config import load_config
 from hild.errors import ConfigError

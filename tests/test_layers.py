@@ -24,3 +24,5 @@ def test_the_import_contracts_hold() -> None:
     )
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
     assert "0 broken" in run.stdout
+    # the forbidden imports too: the laws no driver, the emulator no daemon machinery, telemetry no plant
+    assert "4 kept" in run.stdout, run.stdout[-4000:]

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hild.daemon.loopstats import CycleRecorder, count_above, percentiles
+from hild.host.loopstats import CycleRecorder, count_above, percentiles
 from hild.errors import ConfigError
 
 

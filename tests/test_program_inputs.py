@@ -22,8 +22,8 @@ from hild.errors import ConfigError, ProgramError, ProgramLimitError
 from hild.model.program import load_program, read_drive
 from hild.model.program_check import MAX_CHECK_SAMPLES, check_program, program_limits
 from hild.model.reference import DriveTable
-from drivers.config_model import prescan_toml, read_bounded
-from drivers.errors import InputFileError
+from hild.configcore import prescan_toml, read_bounded
+from hild.configcore import InputFileError
 from tests.daemon_support import sim_config
 
 SECRET = "root:*:19000:0:99999:7:::SECRET-TOKEN"

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hild.daemon.loopstats import CycleRecorder
-from hild.daemon.timing import DEFAULT_MARGIN_NS, Ticker, WaitStrategy
+from hild.host.loopstats import CycleRecorder
+from hild.host.timing import DEFAULT_MARGIN_NS, Ticker, WaitStrategy
 from hild.errors import ConfigError
 from tests.fakeclock import FakeClock
 from tests.worker_support import hold_other_threads, release_other_threads

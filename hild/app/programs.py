@@ -39,8 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from drivers.config_model import read_bounded
-from drivers.errors import InputFileError
+from hild.configcore import read_bounded
+from hild.configcore import InputFileError
 from hild import paths
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun

@@ -36,8 +36,8 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from drivers.config_model import parse_toml, read_bounded
-from drivers.errors import InputFileError
+from hild.configcore import parse_toml, read_bounded
+from hild.configcore import InputFileError
 from drivers.states import HildState
 from hild.app.runrecord import FORMAT
 from hild.daemon.supervisor import Fault

@@ -1,8 +1,8 @@
 """A synthetic rig: the daemon's paced loop writing plausible rows and publishing them, to try ``hild view``.
 
-It paces on the daemon's own :class:`~hild.daemon.timing.Ticker` (absolute deadlines, sleep to
+It paces on the daemon's own :class:`~hild.host.timing.Ticker` (absolute deadlines, sleep to
 ``deadline - margin`` then spin, skip missed deadlines, never catch up) with a
-:class:`~hild.daemon.loopstats.CycleRecorder`, and publishes through the real
+:class:`~hild.host.loopstats.CycleRecorder`, and publishes through the real
 :class:`~hild.telemetry.publisher.TelemetryPublisher`, so ``hild view`` can be tried without a rig::
 
     python -m hild.app.synthetic --rig demo --duration 30 [--plant]
@@ -12,16 +12,58 @@ It paces on the daemon's own :class:`~hild.daemon.timing.Ticker` (absolute deadl
 from __future__ import annotations
 
 import argparse
+import random
 import time
 
-from hild.daemon.loopstats import CycleRecorder, percentiles
-from hild.daemon.timing import Ticker
+from hild.host.loopstats import CycleRecorder, percentiles
+from hild.host.timing import Ticker
 from hild.host.gcpolicy import LoopGc
 from hild.host.rt import default_syscalls, set_timer_slack
 from hild.telemetry.config import DEFAULT_LISTEN, TelemetryConfig
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.ring import TelemetryRing
-from hild.telemetry.synthetic import PlantRig, calibrate_work, spin_work, synthetic_row
+from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
+from hild.model.params import PlantParams
+from hild.model.plant import Plant
+from hild.model.trajectories import Square
+from hild.telemetry.schema import LoopState
+from hild.telemetry.synthetic import NAN, calibrate_work, spin_work, synthetic_row
+
+
+class PlantRig:
+    """A closed loop on the plant model: the ESO-BSMC law tracks a 10 mm, 0.5 Hz filtered square wave.
+
+    The plant (:class:`hild.model.plant.Plant`, nominal parameters) is stepped in lock step, one period after each
+    command; the position sensor has 0.04 mm of Gaussian noise. ``gains`` are ESO-BSMC's k1, k2, k3 [1/s],
+    omega_o1, omega_o2 [rad/s].
+    """
+
+    def __init__(self, ts: float, gains: tuple[float, ...] = (80.0, 80.0, 80.0, 100.0, 600.0), seed: int = 1):
+        p = PlantParams()
+        self.plant = Plant(p)
+        self.ctrl = EsoBsmc(EsoBsmcGains(*gains), p, ts)
+        self.ref = Square(amplitude=0.01, frequency=0.5, prefilter=20.0).eval
+        self.ts, self.u_max = ts, float(p.u_max)
+        self.rng = random.Random(seed)
+        self.overruns = 0
+
+    def row(self, cycle: int, t: float, lateness_us: float, compute_us: float) -> tuple[float, ...]:
+        """Measure, control, step the plant one period; return the cycle's row."""
+        plant, ctrl = self.plant, self.ctrl
+        y = plant.y + self.rng.gauss(0.0, 4e-5)
+        p1, p2 = plant.chamber_pressures()
+        yd, yd1, yd2, yd3 = self.ref(t)
+        u = ctrl.step(y, p1 - p2, yd, yd1, yd2, yd3)
+        sent = min(self.u_max, max(-self.u_max, u))
+        if sent != u:
+            ctrl.applied(sent)
+        truth = plant.y
+        plant.step(sent, 0.0, self.ts, 2)
+        return (
+            cycle, t, yd, yd1, y, NAN, ctrl.v_hat, p1, p2, sent, 1, ctrl.s1, ctrl.s2, ctrl.s3,
+            ctrl.d2_hat, ctrl.d3_hat, NAN, NAN, NAN, lateness_us, compute_us, int(LoopState.ACTIVE), 0,
+            self.overruns, 0, 0, truth, NAN, NAN, 0, 0,
+        )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -139,7 +139,7 @@ def model_bounds(model: type, field: str) -> tuple[float, float, bool]:
 def field_type(model: type, field: str) -> Callable[[str], float]:
     """argparse type of an option that replaces ``model``'s ``field``: bounded and in the unit the field declares,
     so the option and the key cannot disagree."""
-    from drivers.config_model import unit_of
+    from hild.configcore import unit_of
 
     lo, hi, lo_open = model_bounds(model, field)
     return bounded_float(lo, hi, unit_of(model.model_fields[field]), lo_open=lo_open)  # type: ignore[attr-defined]

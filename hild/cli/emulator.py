@@ -9,7 +9,7 @@
 The config's ``[can]`` section (interface, channel, bitrate, dbc, rx_queue_size) says where the bus is and its
 ``[sim]`` section which scenario to emulate; the other sections are the daemon's and are not read here. The
 emulator runs in the main thread (no other Python thread competes for the GIL), stepping at ``--rate`` (default
-the scenario's ``[emulator] integration_rate``) on the absolute deadlines of a :class:`hild.daemon.timing.Ticker`
+the scenario's ``[emulator] integration_rate``) on the absolute deadlines of a :class:`hild.host.timing.Ticker`
 (sleep, then spin the last 200 us; ``--wait sleep`` only sleeps). The spin is most of its CPU: a lower rate
 halves it, and commands then take effect up to one step period early (:mod:`sim_target.emulator`). SIGTERM and
 SIGINT stop it cleanly: the bus is shut down and a summary is printed (frames sent per message, commands
@@ -35,14 +35,14 @@ import can
 
 from drivers.can_config import CanConfig
 from drivers.codec import Protocol
-from drivers.config_model import Section
+from hild.configcore import Section
 from drivers.errors import ProtocolError
 from hild import paths
 from hild.app.rig import with_amp_watchdog
 from hild.cli.common import bounded_float, model_bounds, seed
 from hild.daemon.config import LoopConfig, SimConfig, paths_beside
-from hild.daemon.loopstats import CycleRecorder
-from hild.daemon.timing import Ticker
+from hild.host.loopstats import CycleRecorder
+from hild.host.timing import Ticker
 from hild.errors import ConfigError
 from hild.host.logsetup import configure_logging
 from hild.model.scenario import FaultSpec, load_scenario

@@ -31,7 +31,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild import paths
 from hild.commission.excitation import ExcitationProfile, Multisine, OpenLoopCommand, Shape, Sweep
 from hild.commission.limits import Limits, LimitsTable

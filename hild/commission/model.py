@@ -25,7 +25,7 @@ from typing import Any
 import tomli_w
 from pydantic import Field, create_model
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.commission.estimate import LUMPED, Estimate
 from hild.commission.specimen_fit import SPECIMEN_LUMPED
 from hild.errors import ConfigError

@@ -40,7 +40,7 @@ from typing import Annotated, Any, Literal, Self
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from drivers.can_config import CanConfig
-from drivers.config_model import field_table, problems, unit
+from hild.configcore import field_table, problems, unit
 from hild import paths
 from hild.daemon.hydraulics import HYDRAULICS_MODES
 from hild.daemon.interlocks import GUARD_ACTIONS

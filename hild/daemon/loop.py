@@ -30,14 +30,14 @@ from drivers.base import IODriver
 from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
 from hild.daemon.detector_actions import DetectorActions
-from hild.daemon.loopstats import CycleRecorder
+from hild.host.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
 from hild.daemon.operation import ProgramRun
 from hild.daemon.operator import AUDITS_PER_CYCLE, Operator, ProgramChecker
 from hild.daemon.ports import LockstepPlant, RunReport, RunSink, TelemetrySink
 from hild.daemon.station import Station
 from hild.daemon.supervisor import Fault, State, Supervisor
-from hild.daemon.timing import Ticker
+from hild.host.timing import Ticker
 from hild.daemon.transducers import Transducers
 from hild.host.gcpolicy import LoopGc
 from hild.host.runstate import RigRecords

@@ -5,10 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from hild.daemon.loopstats import CycleRecorder, percentiles
+from hild.host.loopstats import CycleRecorder, percentiles
 from hild.daemon.operation import ProgramRun
 from hild.daemon.supervisor import Event, Supervisor
-from hild.daemon.timing import Ticker
+from hild.host.timing import Ticker
 
 
 class Truth(Protocol):

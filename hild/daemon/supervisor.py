@@ -89,7 +89,7 @@ class Supervisor:
     """One instance per run. Call :meth:`check` once per cycle before control, :meth:`shape` on the command."""
 
     def __init__(self, limits: SafetyConfig, period_s: float, overrun_streak_trip: int) -> None:
-        self.limits = limits.plain()  # read every cycle: a slotted copy (drivers.config_model.Section.plain)
+        self.limits = limits.plain()  # read every cycle: a slotted copy (hild.configcore.Section.plain)
         self.period_s = period_s
         self.period_ns = round(period_s * 1e9)
         self.stale_ns = limits.stale_cycles * self.period_ns

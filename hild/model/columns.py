@@ -3,7 +3,7 @@ and of the recordings identification reads (:mod:`hild.commission.recording`).
 
 A CSV file is a header line of column names (after ``# key = value`` lines where the caller allows them) and one
 row of numbers per line; a Parquet file holds the same columns, its metadata in the schema's key/value metadata.
-The file is read once with :func:`drivers.config_model.read_bounded` (a regular file, its size from the open
+The file is read once with :func:`hild.configcore.read_bounded` (a regular file, its size from the open
 descriptor), every line is bounded before the ``csv`` module sees it, rows are counted against a bound, and
 every problem is raised as the caller's error class naming the file (as ``shown``) and the line: never the
 file's text, but for a column name the header gave.
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.config_model import read_bounded
-from drivers.errors import InputFileError
+from hild.configcore import read_bounded
+from hild.configcore import InputFileError
 
 PARQUET_SUFFIXES = (".parquet", ".pq")
 

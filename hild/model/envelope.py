@@ -24,7 +24,7 @@ from typing import Protocol
 import numpy as np
 from pydantic import Field, field_validator
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.errors import ConfigError, ExcitationError
 from hild.model.params import PlantParams
 from hild.model.specimen import SpecimenParams

@@ -15,7 +15,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.model.trajectories import Ref, Sine, Trajectory
 from hild.tables import Section
 

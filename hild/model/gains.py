@@ -22,7 +22,7 @@ from typing import Any
 import tomli_w
 from pydantic import ValidationError
 
-from drivers.config_model import problems, unit_of
+from hild.configcore import problems, unit_of
 from hild import paths
 from hild.errors import ConfigError, GainsError
 from hild.model.controllers import REGISTRY, section_of

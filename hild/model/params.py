@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field, create_model
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.tables import Section
 
 Scalar = Any  # float, or a numpy array for vectorised use

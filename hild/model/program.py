@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from drivers.config_model import read_toml
-from drivers.errors import InputFileError
+from hild.configcore import read_toml
+from hild.configcore import InputFileError
 from hild import paths
 from hild.errors import ConfigError, ProgramError
 from hild.model.columns import read_columns
@@ -627,7 +627,7 @@ def load_program(
     With ``programs_dir`` the program must lie in that folder (a relative path is relative to it) and its drive
     files in ``drive_dir`` (default: the same folder), their real paths compared, so ``..``, a symbolic link
     out of the folder or ``/etc/shadow`` are refused; without, a name is one of the shipped programs and a path
-    is read as given (library use). Either way files are read bounded (:func:`drivers.config_model.read_bounded`): regular files
+    is read as given (library use). Either way files are read bounded (:func:`hild.configcore.read_bounded`): regular files
     only, their size from the open descriptor. Messages name the program as given, never the file's text."""
     if not isinstance(name_or_path, str) or not 0 < len(name_or_path) <= 4096 or "\x00" in name_or_path:
         raise ProgramError("program: a name or a path of 1 to 4096 characters, without NUL")

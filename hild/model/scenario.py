@@ -40,7 +40,7 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field, ValidationError, field_validator
 
-from drivers.config_model import problems, unit
+from hild.configcore import problems, unit
 from hild import paths
 from hild.errors import ConfigError, ScenarioError
 from hild.model.force_reference import ForceSine, ForceSineSection

@@ -21,7 +21,7 @@ from typing import Any, Literal, Self
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from drivers.config_model import Section, field_table, problems, unit
+from hild.configcore import Section, field_table, problems, unit
 from hild.errors import ConfigError
 from hild.tables import fail
 from hild.telemetry.errors import SchemaError

@@ -43,7 +43,7 @@ from typing import Any
 
 from pydantic import Field
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.errors import ConfigError
 from hild.tables import Section, check
 from hild.telemetry.config import TelemetryConfig, check_endpoint, zenoh_config

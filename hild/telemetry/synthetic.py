@@ -1,14 +1,13 @@
 """Synthetic telemetry rows and stand-in work, for the demo producer, tests and benchmarks.
 
-:func:`synthetic_row` is a plausible row computed from the time alone; :class:`PlantRig` closes a loop on the
-plant model instead; :func:`spin_work` stands in for a control law's CPU time. The paced producer that
-publishes them (on the daemon's :class:`~hild.daemon.timing.Ticker`) is :mod:`hild.app.synthetic`.
+:func:`synthetic_row` is a plausible row computed from the time alone (a loop closed on the plant model is the
+demo producer's, :class:`hild.app.synthetic.PlantRig`); :func:`spin_work` stands in for a control law's CPU time. The paced producer that
+publishes them (on the daemon's :class:`~hild.host.timing.Ticker`) is :mod:`hild.app.synthetic`.
 """
 
 from __future__ import annotations
 
 import math
-import random
 import time
 
 from hild.telemetry.schema import LoopState
@@ -78,44 +77,3 @@ def synthetic_row(cycle: int, t: float, lateness_us: float = 0.0, compute_us: fl
         0,
         0,
     )
-
-
-class PlantRig:
-    """A closed loop on the plant model: the ESO-BSMC law tracks a 10 mm, 0.5 Hz filtered square wave.
-
-    The plant (:class:`hild.model.plant.Plant`, nominal parameters) is stepped in lock step, one period after each
-    command; the position sensor has 0.04 mm of Gaussian noise. ``gains`` are ESO-BSMC's k1, k2, k3 [1/s],
-    omega_o1, omega_o2 [rad/s].
-    """
-
-    def __init__(self, ts: float, gains: tuple[float, ...] = (80.0, 80.0, 80.0, 100.0, 600.0), seed: int = 1):
-        from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
-        from hild.model.params import PlantParams
-        from hild.model.plant import Plant
-        from hild.model.trajectories import Square
-
-        p = PlantParams()
-        self.plant = Plant(p)
-        self.ctrl = EsoBsmc(EsoBsmcGains(*gains), p, ts)
-        self.ref = Square(amplitude=0.01, frequency=0.5, prefilter=20.0).eval
-        self.ts, self.u_max = ts, float(p.u_max)
-        self.rng = random.Random(seed)
-        self.overruns = 0
-
-    def row(self, cycle: int, t: float, lateness_us: float, compute_us: float) -> tuple[float, ...]:
-        """Measure, control, step the plant one period; return the cycle's row."""
-        plant, ctrl = self.plant, self.ctrl
-        y = plant.y + self.rng.gauss(0.0, 4e-5)
-        p1, p2 = plant.chamber_pressures()
-        yd, yd1, yd2, yd3 = self.ref(t)
-        u = ctrl.step(y, p1 - p2, yd, yd1, yd2, yd3)
-        sent = min(self.u_max, max(-self.u_max, u))
-        if sent != u:
-            ctrl.applied(sent)
-        truth = plant.y
-        plant.step(sent, 0.0, self.ts, 2)
-        return (
-            cycle, t, yd, yd1, y, NAN, ctrl.v_hat, p1, p2, sent, 1, ctrl.s1, ctrl.s2, ctrl.s3,
-            ctrl.d2_hat, ctrl.d3_hat, NAN, NAN, NAN, lateness_us, compute_us, int(LoopState.ACTIVE), 0,
-            self.overruns, 0, 0, truth, NAN, NAN, 0, 0,
-        )  # fmt: skip

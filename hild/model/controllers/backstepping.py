@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import Field
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.model.controllers.base import NAN, S1, S2, S3, V_HAT, Y_HAT, Controller, Search, Signal
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops

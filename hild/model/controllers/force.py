@@ -39,7 +39,7 @@ from typing import Any, ClassVar
 
 from pydantic import Field
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.model.controllers.backstepping import K, RobustGains, _gain
 from hild.model.controllers.base import (
     D2_HAT,

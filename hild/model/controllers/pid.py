@@ -12,7 +12,7 @@ from typing import Any, ClassVar
 
 from pydantic import Field
 
-from drivers.config_model import unit
+from hild.configcore import unit
 from hild.model.controllers.base import D_TERM, I_TERM, P_TERM, V_HAT, Controller, Search, Signal
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
@@ -47,7 +47,7 @@ class PID(Controller):
 
     def __init__(self, gains: PIDGains, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> None:
         super().__init__(nominal, ts, gains.u_max, ops)
-        self.gains = gains.plain()  # read every step: a slotted copy (drivers.config_model.Section.plain)
+        self.gains = gains.plain()  # read every step: a slotted copy (hild.configcore.Section.plain)
         self._a = math.exp(-ts / gains.derivative_tau)
         self.reset()
 

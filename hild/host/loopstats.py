@@ -1,7 +1,7 @@
 """Per-cycle timing statistics of the control loop, recorded without allocation.
 
 :class:`CycleRecorder` holds preallocated ``array.array('q')`` rings (all integer nanoseconds) written by
-index from the loop; nothing grows while the loop runs. The :class:`~hild.daemon.timing.Ticker` records
+index from the loop; nothing grows while the loop runs. The :class:`~hild.host.timing.Ticker` records
 each cycle's lateness, measured period and compute time (wake-up to the next wait); the daemon adds the
 cycle's work span (sensors read to command sent, the telemetry row's ``compute_us``) and its plant step. Percentiles
 are computed afterwards (or from a status request, off the hot path) by :meth:`CycleRecorder.summary`.

@@ -18,7 +18,9 @@ Why pydantic: it reports every error of a table at once, each with its location,
 is also the default, the bound and the doc; the alternatives weighed (msgspec: fast, but stops at the first
 error; attrs+cattrs: two libraries and hand-written bound validators; voluptuous/cerberus: a second schema
 beside the dataclass, which is what is being removed) do not. Its own message lines (and documentation URLs)
-are never shown. This module lives in ``drivers`` because the ``[can]`` section does; ``hild`` reuses it.
+are never shown. The bounded file reader (:func:`read_bounded`) is the one reader of configs, DBCs, programs and
+drive files. This module is the bottom layer (the import contract in pyproject.toml): ``drivers`` declares its
+``[can]`` section with it, ``hild.model`` the parameters, gains and laws' tables; it imports neither.
 """
 
 from __future__ import annotations
@@ -38,14 +40,19 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
 from pydantic.fields import FieldInfo
 
-from drivers.errors import InputFileError
-
 JsonDict = dict[str, JsonValue]
 
 __all__ = [
-    "MAX_FILE_BYTES", "MAX_TOML_DEPTH", "MAX_TOML_KEY_PARTS", "SECTION_CONFIG", "Section", "describe", "field_table",
-    "parse_toml", "prescan_toml", "problems", "read_bounded", "read_toml", "unit", "unit_of",
+    "MAX_FILE_BYTES", "MAX_TOML_DEPTH", "MAX_TOML_KEY_PARTS", "SECTION_CONFIG", "InputFileError", "Section",
+    "describe", "field_table", "parse_toml", "prescan_toml", "problems", "read_bounded", "read_toml", "unit", "unit_of",
 ]  # fmt: skip
+
+
+class InputFileError(ValueError):
+    """A file could not be read as what it must be: missing, not a regular file (a FIFO, a device), larger than
+    its bound, nested deeper than a parser is given, not UTF-8, not TOML. The file is refused before a parser
+    sees it whenever a bound is broken. The message names the file, the value and the limit, never its text."""
+
 
 #: The model config of every section: frozen, unknown keys refused, no NaN or infinity, strict types.
 SECTION_CONFIG = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=True, validate_default=False)

@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable, Iterator
 from enum import StrEnum
 
-from hild.daemon.loopstats import CycleRecorder
+from hild.host.loopstats import CycleRecorder
 from hild.errors import ConfigError
 
 #: Default sleep-then-spin margin [ns]; chosen with ``benchmarks/bench_wakeup.py`` (see its docstring).
