@@ -41,6 +41,21 @@ def pytest_configure(config: pytest.Config) -> None:
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "hild"))
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Where ``PYTHONDONTWRITEBYTECODE`` is set, no interpreter writes the bytecode of the project's modules, so
+    every child a test starts (a ``hild sim``, a ``hild ctl``, an emulator: several hundred in a run) compiles
+    them from source again, 0.1 s of CPU each. They are compiled once here, before the workers start, into the
+    tree's own ``__pycache__`` folders (ignored by git); the setting stops writing, not reading. Once per run:
+    on the controller of an xdist run, or the one process of a run without it."""
+    if not os.environ.get("PYTHONDONTWRITEBYTECODE") or hasattr(session.config, "workerinput"):
+        return
+    import compileall
+
+    root = DBC_PATH.parents[1]
+    for package in ("hild", "drivers", "sim_target"):
+        compileall.compile_dir(root / package, quiet=1)
+
+
 def _xdist_group(item: pytest.Item) -> str | None:
     """The worker group of a test: one for the users of :data:`SHARED_SESSION_FIXTURES`; a module's own for a
     test using a module-scoped fixture (run once for the module, e.g. one daemon run several tests assert on);
