@@ -20,6 +20,7 @@ but the ACTIVE phase needs both processes to keep up with the wall clock, so the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -42,6 +43,7 @@ from hild.daemon.config import load_config
 from hild.errors import ConfigError
 from hild.paths import config_dir
 from tests.netns import CAN_MULTICAST_GROUP, NetNamespace, network_namespace
+from tests.test_daemon_process import NotifyListener
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Deadline of each wait for a state (start-up of a Python process on a busy shared host included).
@@ -101,12 +103,12 @@ class Rig:
         self.ns, self.cfg, self.rig, self.env = ns, cfg, rig, env
         self.logs: dict[int, Path] = {}
 
-    def popen(self, argv: list[str], name: str) -> subprocess.Popen[str]:
+    def popen(self, argv: list[str], name: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
         """Start ``argv`` with its output in ``<name>.out`` beside the config (a file: a pipe that nobody reads
-        while the process runs would block it once full)."""
+        while the process runs would block it once full); ``env`` replaces the rig's environment."""
         out = self.cfg.with_name(f"{name}.out")
         with out.open("w") as f:
-            proc = self.ns.popen(argv, cwd=ROOT, env=self.env, stdout=f, stderr=subprocess.STDOUT, text=True)
+            proc = self.ns.popen(argv, cwd=ROOT, env=env or self.env, stdout=f, stderr=subprocess.STDOUT, text=True)
         self.logs[proc.pid] = out
         return proc
 
@@ -368,11 +370,29 @@ def test_a_second_daemon_on_the_same_bus_is_refused_and_sends_no_frame(tmp_path:
             [sys.executable, "-m", "can.logger", "-i", "udp_multicast", "-c", CAN_MULTICAST_GROUP, "-f", str(log_file)],
             "sniffer",
         )
-        holder = rig.daemon("holder")
-        rig.wait_status(lambda s: s.get("state") in ("INIT", "READY"), "the holder running", holder)
+        # The holder's READY=1 (systemd's notify protocol, a path socket: it crosses the namespace) comes once
+        # its bus lock is held and its loop sends: no `hild ctl status` polled while it starts.
+        notify = NotifyListener(tmp_path / "notify.sock")
+        try:
+            holder = rig.popen(
+                [sys.executable, "-m", "hild", "run", "--config", str(cfg)],
+                "holder",
+                env={**env, "NOTIFY_SOCKET": str(notify.path)},
+            )
+            deadline = time.monotonic() + STATE_TIMEOUT_S
+            while not any("READY=1" in m for m in notify.messages):
+                assert holder.poll() is None, f"the holder exited {holder.returncode}: {rig.output(holder)}"
+                assert time.monotonic() < deadline, f"no READY=1 from the holder within {STATE_TIMEOUT_S:g} s"
+                with contextlib.suppress(AssertionError):
+                    notify.wait_for("READY=1", 0.5)
+        finally:
+            notify.close()
+        # Both copies at once, each its own process: each is refused on its own, in a window of its own.
+        intruders = []
         for i, copy in enumerate(copies):
-            start = time.time()
-            intruder = rig.popen([sys.executable, "-m", "hild", "run", "--config", str(copy)], f"intruder{i}")
+            argv = [sys.executable, "-m", "hild", "run", "--config", str(copy)]
+            intruders.append((copy, time.time(), rig.popen(argv, f"intruder{i}")))
+        for copy, start, intruder in intruders:
             try:
                 intruder.wait(timeout=STATE_TIMEOUT_S)
             finally:
