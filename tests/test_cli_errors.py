@@ -3,16 +3,16 @@ the value and the limit: never a traceback, never unbounded work or memory.
 
 Those refused by the argument checks run in this process; those refused after a config, scenario or DBC is
 loaded each run as a process of their own with a timeout and an address-space limit (2 GB, far below what the
-unbounded versions asked for: 19 GB, 746 GiB), four at a time.
+unbounded versions asked for: 19 GB, 746 GiB), four at a time, forked from one runner that made the imports they
+share (``tests.fork_runner``; the limit covers the inherited address space too).
 """
 
 from __future__ import annotations
 
+import json
 import os
-import resource
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -144,31 +144,50 @@ def test_a_good_memory_limit_is_passed_on_as_given() -> None:
         assert memory_limit(text) == text
 
 
-def _limit_memory() -> None:
-    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
-
-
-def _run(argv: list[str], tmp: Path) -> subprocess.CompletedProcess[str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-    env["PYTHONPATH"] = str(ROOT)
-    return subprocess.run(
-        [sys.executable, "-m", *(a.replace("{tmp}", str(tmp)) for a in argv)],
-        env=env,
-        cwd=tmp,
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT_S,
-        preexec_fn=_limit_memory,
-    )
+#: What the command lines of :data:`PROCESSES` import before their checks, loaded once by the runner that forks
+#: each of them (``tests.fork_runner``); a module run as ``__main__`` itself (``hild.cli.emulator``) is not.
+PRELOAD = ("hild.cli", "hild.cli.sim", "hild.cli.run", "hild.cli.simulate", "hild.cli.tune", "hild.cli.excite",
+           "hild.app.rig", "sim_target.runner", "sim_target.emulator")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Every case run once, four at a time."""
+    """Every case run once, four at a time, each a process of its own forked by one runner that did the imports
+    they share (``tests.fork_runner``: ``python -m`` semantics, the address-space limit set in the child)."""
     tmp = _scratch(tmp_path_factory.mktemp("cli-errors"))
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        futures = {name: pool.submit(_run, argv, tmp) for name, argv, _, _ in PROCESSES}
-        return {"tmp": tmp, **{name: f.result() for name, f in futures.items()}}
+    logs = tmp_path_factory.mktemp("cli-errors-out")
+    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+    env["PYTHONPATH"] = str(ROOT)
+    requests = [
+        {"id": name, "argv": [a.replace("{tmp}", str(tmp)) for a in argv], "memory": MEMORY_LIMIT,
+         "timeout": TIMEOUT_S, "stdout": str(logs / f"{name}.out"), "stderr": str(logs / f"{name}.err")}
+        for name, argv, _, _ in PROCESSES
+    ]  # fmt: skip
+    runner = subprocess.Popen(
+        [sys.executable, "-m", "tests.fork_runner", "--jobs", "4", "--preload", *PRELOAD],
+        env=env,
+        cwd=tmp,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        answers, err = runner.communicate("".join(json.dumps(r) + "\n" for r in requests), timeout=4 * TIMEOUT_S)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+            runner.wait()
+    assert runner.returncode == 0, err
+    done = {a["id"]: a for a in map(json.loads, answers.splitlines())}
+    assert set(done) == {r["id"] for r in requests}, answers
+    out: dict[str, Any] = {"tmp": tmp}
+    for r in requests:
+        a = done[r["id"]]
+        assert not a["timed_out"], f"{r['argv']}: still running after {TIMEOUT_S} s"
+        stdout, stderr = Path(r["stdout"]).read_text(), Path(r["stderr"]).read_text()
+        out[r["id"]] = subprocess.CompletedProcess(r["argv"], a["returncode"], stdout, stderr)
+    return out
 
 
 @pytest.mark.parametrize(("name", "argv", "code", "message"), PROCESSES, ids=[c[0] for c in PROCESSES])
