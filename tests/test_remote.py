@@ -279,16 +279,22 @@ def test_bad_queries_of_an_operator_are_refused_with_the_reason_and_recorded(pki
 
 # ----- every subject against every key ----------------------------------------------------------------------------
 def _receives(session: Any, rig: Rig, key: str) -> bool:
-    """Whether a subscriber of ``session`` on ``key`` gets the rig's puts (an event, a status, a telemetry row)."""
+    """Whether a subscriber of ``session`` on ``key`` gets the rig's puts (an event, a status, a telemetry row).
+
+    The rig puts all three every 50 ms until one arrives, for 1.8 s at most (the declaration's way to the rig,
+    0.3 s, and 1.5 s more): an allowed subscription answers as soon as it is declared, a refused one is put to
+    through the whole window."""
     sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
     try:
-        time.sleep(0.3)  # the declaration reaches the rig
-        for _ in range(3):
+        t_end = time.monotonic() + 0.3 + 1.5
+        while time.monotonic() < t_end:
             rig.pub.event("probe", "hello")
             rig.pub.status({"state": "READY"})
             assert rig.pub.ring is not None
             rig.pub.ring.write_values(*synthetic_row(1, 1e-3))
-        return _wait(lambda: sub.try_recv() is not None, 1.5)
+            if _wait(lambda: sub.try_recv() is not None, 0.05):
+                return True
+        return False
     finally:
         sub.undeclare()
 
