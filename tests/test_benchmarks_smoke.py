@@ -132,7 +132,7 @@ def test_bench_ctl_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
 def test_bench_ctl_checking_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """--program-cycles: the loaded rounds load (check) a program of N cycles back to back."""
     out = tmp_path / "ctl.json"
-    argv = ["--rounds", "1", "--round", "0.5", "--starts", "1", "--program-cycles", "2000", "--json", str(out)]
+    argv = ["--rounds", "1", "--round", "0.2", "--starts", "1", "--program-cycles", "2000", "--json", str(out)]
     assert bench_ctl.main(argv) == 0
     r = json.loads(out.read_text())
     checking = r["variants"]["checking"]
