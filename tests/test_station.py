@@ -143,7 +143,10 @@ def test_holding_under_load_drifts_less_than_50_um_in_60_s() -> None:
         ],
         log,
     )
-    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    # 65 000 cycles, all of them simulated: nothing here is judged on the command frames (no spy copying every
+    # frame off the bus) nor on the wake-ups (a plain sleep lands on the fake clock's deadline; sleep+spin's last
+    # 200 us is some 100 reads of it per cycle). The plant, the load and the 60 s are the same.
+    run = run_sim(station(loop={"wait": "sleep"}), on_cycle=plan, mailbox=Mailbox(), spy=False)
     rows = run.rows
     high = log.hyd.index(Hyd.HIGH)
     start, end = high + 1000, high + 61_000  # 60 s, once the supply settled at high
