@@ -77,7 +77,10 @@ class Script:
 
 
 def _run(steps: list[Step], **cfg: dict) -> tuple:
-    config = sim_config(loop={"duration": 0.0}, reference={"autostart": False, "soft_start": 0.3}, **cfg)
+    # wait "sleep": these runs judge no wake-up, and on the fake clock a plain sleep lands on the deadline where
+    # sleep+spin reads it some 100 times a cycle
+    loop = {"duration": 0.0, "wait": "sleep"}
+    config = sim_config(loop=loop, reference={"autostart": False, "soft_start": 0.3}, **cfg)
     script = Script(steps)
     run = run_sim(config, on_cycle=script, mailbox=Mailbox())
     assert script.i == len(steps), f"stuck before step {script.i}: {steps[script.i].state} (last {script.last})"
@@ -253,7 +256,9 @@ def test_the_demo_program_runs_through_the_daemon_with_an_event_per_segment_and_
     --program does: one progress event per top-level segment, in order, then home and READY."""
     from hild.app.programs import checked_program
 
-    cfg = sim_config(loop={"duration": 0.0})
+    # Nothing here is judged on the command frames or the wake-ups: no spy bus copying every frame, and a plain
+    # sleep onto the fake clock's deadline for sleep+spin's some 100 reads of it per cycle. The program is whole.
+    cfg = sim_config(loop={"duration": 0.0, "wait": "sleep"})
     events: list[dict] = []
 
     def listen(daemon: Daemon, now_ns: int) -> None:
@@ -261,7 +266,7 @@ def test_the_demo_program_runs_through_the_daemon_with_an_event_per_segment_and_
             daemon.listeners.append(events.append)
 
     program = checked_program(cfg, "demo", start=0.0)
-    run = run_sim(cfg, on_cycle=listen, mailbox=Mailbox(), stop_when_done=True, armed=program)
+    run = run_sim(cfg, on_cycle=listen, mailbox=Mailbox(), stop_when_done=True, armed=program, spy=False)
     segs = [e for e in events if e["event"] == "program" and "segments" in e]
     assert [e["segment"] for e in segs] == list(range(1, 7)) and segs[0]["segments"] == 6
     kinds = [re.match(r"segments\[\d+\] \((\w+)\)", e["segment_name"]).group(1) for e in segs]  # type: ignore[union-attr]
