@@ -30,6 +30,7 @@ import os
 import re
 import stat
 from array import array
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -179,7 +180,7 @@ class Turning:
         self.v.append(v)
         self.peak.append(peak)
 
-    def feed(self, ts: list[float], vs: list[float]) -> None:
+    def feed(self, ts: Iterable[float], vs: Iterable[float]) -> None:
         h = self.h
         d, hi, lo, hi_t, lo_t = self._dir, self._hi, self._lo, self._hi_t, self._lo_t
         for t, v in zip(ts, vs, strict=True):
@@ -713,6 +714,13 @@ def _match(t_ref: np.ndarray, t_fb: np.ndarray, v_fb: np.ndarray, t_other: np.nd
     return out
 
 
+def _floats(values: np.ndarray) -> memoryview:
+    """A batch's column as Python floats made one at a time as :meth:`Turning.feed` reaches them (a view of the
+    array, iterated), not a list of the batch's floats all at once: the same values, without a batch's worth of
+    float objects allocated and freed per column."""
+    return memoryview(np.ascontiguousarray(values, dtype=np.float64)).cast("B").cast("d")
+
+
 def cycles_of(ref: Turning, fb: Turning) -> Cycles:
     """The per-cycle table: each reference peak with the reference valley after it, and the feedback's."""
     rp_t, rp_v = ref.arrays(True)
@@ -838,9 +846,9 @@ def analyse(runs: list[Run], hysteresis: float | None = None, buckets: int = BUC
         ref.restart()
         fb.restart()
         for raw in _controlled(r, mode):
-            x = (off + (np.asarray(raw["t_s"], dtype=float) - t0)).tolist()
-            ref.feed(x, np.asarray(raw["yd_m"], dtype=float).tolist())
-            fb.feed(x, np.asarray(raw["y_m"], dtype=float).tolist())
+            x = _floats(off + (np.asarray(raw["t_s"], dtype=float) - t0))
+            ref.feed(x, _floats(raw["yd_m"]))
+            fb.feed(x, _floats(raw["y_m"]))
     events, dropped, recorded = _events(runs, offsets, [pr["duration"] for pr in per_run])
     program_events, program_dropped = _program_events(runs, offsets)
     return Report(
