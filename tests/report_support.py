@@ -52,12 +52,13 @@ def write_run(
     program_toml: str | None = None,
     row_group: int | None = None,
     faults: tuple[tuple[int, int], ...] = (),
+    spike: tuple[int, float] | None = None,
     doc: dict[str, Any] | None = None,
     start_utc: str = "2026-01-01T00:00:00Z",
 ) -> Path:
     """A run of ``n`` controlled rows: reference a sine of ``amplitude`` at ``frequency``, feedback the same at
-    ``gain`` and ``lag_s`` later; ``faults``: (row, code) where the fault column turns to ``code``. Returns the
-    JSON's path."""
+    ``gain`` and ``lag_s`` later; ``faults``: (row, code) where the fault column turns to ``code``; ``spike``: (row,
+    dy) added to the feedback of that one row. Returns the JSON's path."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -67,6 +68,8 @@ def write_run(
     t = t0 + np.arange(n) / rate
     yd = amplitude * np.sin(2 * np.pi * frequency * (t - t0))
     y = gain * amplitude * np.sin(2 * np.pi * frequency * (t - t0 - lag_s))
+    if spike is not None:
+        y[spike[0]] += spike[1]
     table = pa.table(
         {"t_s": t, "u_V": 0.5 * np.cos(2 * np.pi * frequency * t), "y_m": y, "p1_Pa": 5e6 + 1e6 * np.sin(t),
          "p2_Pa": 5e6 - 1e6 * np.sin(t), "yd_m": yd},

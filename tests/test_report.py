@@ -161,16 +161,13 @@ def test_turning_points_alternate_clear_the_hysteresis_and_do_not_depend_on_the_
 
 def test_a_million_row_run_is_streamed_in_bounded_memory_and_its_decimation_keeps_every_peak(tmp_path: Path) -> None:
     n = 1_000_000
-    run = write_run(tmp_path, n=n, frequency=10.0, row_group=1 << 17)
+    # one spike of 2 mm on the feedback, a single row: the decimated plot must still show it
+    run = write_run(tmp_path, n=n, frequency=10.0, row_group=1 << 17, spike=(n // 3, 0.002))
     import pyarrow.parquet as pq
 
-    # one spike of 2 mm on the feedback, a single row: the decimated plot must still show it
-    rec = run.with_suffix(".parquet")
-    table = pq.read_table(str(rec))
-    y = table.column("y_m").to_numpy().copy()
-    y[n // 3] += 0.002
-    table = table.set_column(table.schema.get_field_index("y_m"), "y_m", __import__("pyarrow").array(y))
-    pq.write_table(table, str(rec), row_group_size=1 << 17)
+    table = pq.read_table(str(run.with_suffix(".parquet")), columns=["y_m", "yd_m"])
+    y = table.column("y_m").to_numpy()
+    assert np.count_nonzero(y > 0.9 * 0.004 + 0.001) == 1  # the spike, in the recording as written
     whole = 6 * 8 * n  # the six columns as float64: 48 MB
     tracemalloc.start()
     try:
