@@ -3,6 +3,8 @@ program run of the daemon on the simulated clock."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import shutil
@@ -162,6 +164,18 @@ def report_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str
     out = capsys.readouterr()
     assert "Traceback" not in out.err + out.out
     return code, out.err
+
+
+def report_once(*argv: str) -> tuple[int, str]:
+    """``hild report ARGV`` outside a test's capsys (a page a module renders once for the tests that only read
+    it): its exit code and its stderr (no traceback on either stream)."""
+    from hild.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["report", *argv])
+    assert "Traceback" not in err.getvalue() + out.getvalue()
+    return code, err.getvalue()
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from hild.app.runreport import MAX_EVENTS, analyse, load_runs
-from tests.report_support import CHROMIUM, screenshot, write_run
+from tests.report_support import CHROMIUM, report_once, screenshot, write_run
 from tests.report_support import report_cli as _report
 
 pytest.importorskip("pyarrow")
@@ -69,13 +69,20 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return stem
 
 
-def test_the_report_lists_each_program_event_as_the_archive_has_it_and_marks_it(
-    recorded: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    out = tmp_path / "r.html"
-    code, err = _report(capsys, str(recorded), "--out", str(out))
+@pytest.fixture(scope="module")
+def recorded_page(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``hild report`` of :func:`recorded`, rendered once for the tests that only read the page (its text, its
+    screenshot); the page's path."""
+    out = tmp_path_factory.mktemp("page") / "r.html"
+    code, err = report_once(str(recorded), "--out", str(out))
     assert code == 0, err
-    page = out.read_text()
+    return out
+
+
+def test_the_report_lists_each_program_event_as_the_archive_has_it_and_marks_it(
+    recorded: Path, recorded_page: Path
+) -> None:
+    page = recorded_page.read_text()
     archived = _read(recorded.with_name(recorded.name + ".events.parquet"))
     t0 = _read(recorded.with_name(recorded.name + ".parquet"))["t_s"][0]  # the test's time axis starts there
     rows = _event_rows(page)
@@ -99,11 +106,9 @@ def test_the_report_lists_each_program_event_as_the_archive_has_it_and_marks_it(
 
 
 def test_the_report_shows_each_cycle_s_peak_and_valley_against_its_segment_s_targets(
-    recorded: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    recorded: Path, recorded_page: Path
 ) -> None:
-    out = tmp_path / "r.html"
-    assert _report(capsys, str(recorded), "--out", str(out))[0] == 0
-    page = out.read_text()
+    page = recorded_page.read_text()
     peaks = _read(recorded.with_name(recorded.name + ".peaks.parquet"))
     rows = _peak_rows(page)
     assert len(rows) == len(peaks["cycle"]) >= 20
@@ -373,14 +378,10 @@ def _ink(img: np.ndarray, color: tuple[int, int, int], tol: int = 30) -> np.ndar
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed (Debian: apt-get install chromium)")
-def test_chromium_shows_the_event_lines_on_the_plots_and_the_events_rows(
-    recorded: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_chromium_shows_the_event_lines_on_the_plots_and_the_events_rows(recorded_page: Path, tmp_path: Path) -> None:
     """The screenshot of the whole page: olive vertical lines in the plots (one per program event, in the time
     plots and in the peak/valley plots) and an olive mark at the left edge of each event's row."""
-    page = tmp_path / "r.html"
-    assert _report(capsys, str(recorded), "--out", str(page))[0] == 0
-    img = screenshot(tmp_path, page, WIDTH, HEIGHT, "--hide-scrollbars")
+    img = screenshot(tmp_path, recorded_page, WIDTH, HEIGHT, "--hide-scrollbars")
     assert img.shape == (HEIGHT, WIDTH, 3)
     olive = _ink(img, OLIVE)
     # the plots: columns holding a tall run of olive pixels are the events' vertical lines, right of the margin
