@@ -28,10 +28,16 @@ pytest.importorskip("matplotlib")
 # -- what the report shows ------------------------------------------------------------------------------------------
 
 
+@pytest.fixture(scope="module")
+def sine_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real run of the sine block program (:func:`program_run`), for the tests that only report it; its JSON."""
+    return program_run(tmp_path_factory.mktemp("sine"))
+
+
 def test_the_report_of_a_real_program_run_shows_outcome_error_cycles_events_program_and_digests(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    sine_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    run = program_run(tmp_path)
+    run = sine_run
     out = tmp_path / "r.html"
     code, err = _report(capsys, str(run), "--out", str(out))
     assert code == 0, err
@@ -422,9 +428,9 @@ def _ink(img: np.ndarray, color: tuple[int, int, int], tol: int = 40) -> int:
 
 @pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed (Debian: apt-get install chromium)")
 def test_chromium_renders_the_report_with_its_plots_and_prints_it_to_pdf(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    sine_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    run = program_run(tmp_path)
+    run = sine_run
     page, pdf = tmp_path / "r.html", tmp_path / "r.pdf"
     code, err = _report(capsys, str(run), "--out", str(page), "--pdf", str(pdf))
     assert code == 0, err
