@@ -448,8 +448,9 @@ def test_a_real_test_resumed_after_a_fault_is_one_report_with_the_events_and_pea
     monkeypatch.setattr(tc, "_checker", checker)  # the script's resumer compiles the rest with it too
     script = tc._Script(tmp_path, checker(str(path), 0.0))
     fault = FaultSpec("silent", "position", at=6.0, duration=0.2)
+    # spy=False: no copy kept of each valve command frame, none is looked at here (the run's records are)
     sim = run_sim(sim_config(loop={"duration": 0.0}, reference={"autostart": False}), faults=(fault,),
-                  on_cycle=script, mailbox=tc.Mailbox(), stop_when_done=True)  # fmt: skip
+                  on_cycle=script, mailbox=tc.Mailbox(), stop_when_done=True, spy=False)  # fmt: skip
     assert sim.daemon.runs is not None
     sim.daemon.runs.close()
     assert script.first_record is not None

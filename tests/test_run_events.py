@@ -80,7 +80,8 @@ def _record(
             daemon.runs = RunRecorder(daemon.cfg, daemon.ring, runs)
             daemon.listeners.append(heard.append)
 
-    run = run_sim(cfg, scenario=scenario, on_cycle=hook, mailbox=Mailbox(), stop_when_done=True,
+    # spy=False: no copy kept of each valve command frame, none is looked at (the record and the listeners are)
+    run = run_sim(cfg, scenario=scenario, on_cycle=hook, mailbox=Mailbox(), stop_when_done=True, spy=False,
                   armed=ProgramRun("events", ref, source="test", acquisition=program.acquisition))  # fmt: skip
     assert run.daemon.runs is not None
     run.daemon.runs.close()  # the record written (a join)
