@@ -28,10 +28,16 @@ pytest.importorskip("matplotlib")
 # -- what the report shows ------------------------------------------------------------------------------------------
 
 
+@pytest.fixture(scope="module")
+def sine_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real run of the sine block program (:func:`program_run`), for the tests that only report it; its JSON."""
+    return program_run(tmp_path_factory.mktemp("sine"))
+
+
 def test_the_report_of_a_real_program_run_shows_outcome_error_cycles_events_program_and_digests(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    sine_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    run = program_run(tmp_path)
+    run = sine_run
     out = tmp_path / "r.html"
     code, err = _report(capsys, str(run), "--out", str(out))
     assert code == 0, err
@@ -161,16 +167,13 @@ def test_turning_points_alternate_clear_the_hysteresis_and_do_not_depend_on_the_
 
 def test_a_million_row_run_is_streamed_in_bounded_memory_and_its_decimation_keeps_every_peak(tmp_path: Path) -> None:
     n = 1_000_000
-    run = write_run(tmp_path, n=n, frequency=10.0, row_group=1 << 17)
+    # one spike of 2 mm on the feedback, a single row: the decimated plot must still show it
+    run = write_run(tmp_path, n=n, frequency=10.0, row_group=1 << 17, spike=(n // 3, 0.002))
     import pyarrow.parquet as pq
 
-    # one spike of 2 mm on the feedback, a single row: the decimated plot must still show it
-    rec = run.with_suffix(".parquet")
-    table = pq.read_table(str(rec))
-    y = table.column("y_m").to_numpy().copy()
-    y[n // 3] += 0.002
-    table = table.set_column(table.schema.get_field_index("y_m"), "y_m", __import__("pyarrow").array(y))
-    pq.write_table(table, str(rec), row_group_size=1 << 17)
+    table = pq.read_table(str(run.with_suffix(".parquet")), columns=["y_m", "yd_m"])
+    y = table.column("y_m").to_numpy()
+    assert np.count_nonzero(y > 0.9 * 0.004 + 0.001) == 1  # the spike, in the recording as written
     whole = 6 * 8 * n  # the six columns as float64: 48 MB
     tracemalloc.start()
     try:
@@ -425,9 +428,9 @@ def _ink(img: np.ndarray, color: tuple[int, int, int], tol: int = 40) -> int:
 
 @pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed (Debian: apt-get install chromium)")
 def test_chromium_renders_the_report_with_its_plots_and_prints_it_to_pdf(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    sine_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    run = program_run(tmp_path)
+    run = sine_run
     page, pdf = tmp_path / "r.html", tmp_path / "r.pdf"
     code, err = _report(capsys, str(run), "--out", str(page), "--pdf", str(pdf))
     assert code == 0, err
