@@ -60,12 +60,15 @@ def run_sim(
     armed: Any = None,
     today: Callable[[], Any] | None = None,
     spy: bool = True,
+    wait: str | None = "sleep",
 ) -> SimRun:
     """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus.
 
     ``telemetry(daemon, clock)`` makes the publisher the loop services (on the fake clock), if given. Without
     ``spy`` no command frame is captured (``commands`` is empty): the spy's queue holds a million frames, some
-    250 s of the bus, and a longer run would fill it and fail the daemon's sends."""
+    250 s of the bus, and a longer run would fill it and fail the daemon's sends. ``wait``: the loop's wake-up
+    strategy; a plain sleep lands on the fake clock's deadline, where sleep+spin (the config's ``auto``, ``None``
+    here) reads the fake clock some 100 times a cycle for its last 200 us, a fifth of a simulated cycle's CPU."""
     protocol = Protocol.load(cfg.can.dbc)
     sc = scenario if scenario is not None else load_scenario(cfg.sim.scenario)
     if faults:
@@ -94,6 +97,7 @@ def run_sim(
         mailbox=mailbox,
         stop_when_done=stop_when_done,
         today=today,
+        wait=wait,
     )
     if armed is not None:  # the program autostart runs (hild sim --program)
         daemon.motion.armed = armed
