@@ -19,11 +19,11 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from benchmarks.harness import rotated
-from hild.host.loopstats import CycleRecorder, count_above, percentiles
-from hild.host.timing import Tick, Ticker, WaitStrategy
 from hild.host.gcpolicy import GcPolicy, LoopGc
 from hild.host.hostcheck import probe_host
+from hild.host.loopstats import CycleRecorder, count_above, percentiles
 from hild.host.rt import Syscalls, set_sched_fifo, set_sched_other, set_timer_slack
+from hild.host.timing import Tick, Ticker, WaitStrategy
 
 LATE_NS = 100_000
 #: Wake-up lateness thresholds [µs] whose exceedance fractions every row reports (for choosing a margin).

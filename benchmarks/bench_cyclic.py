@@ -31,8 +31,8 @@ from typing import Any
 from benchmarks.harness import parser, write_json
 from hild.app.embedded import simulate_in_loop
 from hild.daemon.config import load_config
-from hild.host.loopstats import percentiles
 from hild.daemon.operation import ProgramRun
+from hild.host.loopstats import percentiles
 from hild.model.program import program_from_dict
 from hild.model.program_check import check_program, program_limits
 from hild.model.scenario import load_scenario

@@ -43,9 +43,9 @@ from typing import Any
 from benchmarks.harness import parser, write_json
 from hild.app import runtime
 from hild.daemon.config import load_config
+from hild.host.gcpolicy import LoopGc
 from hild.host.loopstats import CycleRecorder, count_above, percentiles
 from hild.host.timing import Ticker
-from hild.host.gcpolicy import LoopGc
 from hild.model.scenario import load_scenario
 
 

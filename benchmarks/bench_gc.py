@@ -42,9 +42,9 @@ from typing import Any
 
 from benchmarks._loopbench import LoopSpec, burn, calibrate, environment, fmt, run_repeated
 from benchmarks.harness import parser, write_json
-from hild.host.timing import Tick, WaitStrategy
 from hild.host.gcpolicy import GcPolicy
 from hild.host.rt import RtRequest, apply_realtime, default_syscalls, set_sched_fifo, set_sched_other
+from hild.host.timing import Tick, WaitStrategy
 
 HEAVY = ("numpy", "scipy.signal", "scipy.linalg", "can", "cantools", "zenoh", "rerun", "hild.model.controllers")
 

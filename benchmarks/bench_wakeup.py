@@ -39,8 +39,8 @@ from typing import Any
 
 from benchmarks._loopbench import BEYOND_US, LoopSpec, burn, calibrate, environment, fmt, run_repeated
 from benchmarks.harness import parser, write_json
-from hild.host.timing import Tick, WaitStrategy
 from hild.host.rt import RtRequest, apply_realtime, default_syscalls, set_sched_fifo, set_sched_other
+from hild.host.timing import Tick, WaitStrategy
 
 
 def specs(margins_us: list[int], fifo: bool, default_slack: bool) -> list[LoopSpec]:

@@ -19,8 +19,8 @@ from typing import Any
 
 from pydantic import Field, ValidationError, field_validator
 
-from hild.configcore import Section, field_table, problems, unit
 from drivers.errors import DriverConfigError
+from hild.configcore import Section, field_table, problems, unit
 
 #: Bitrates of classical CAN controllers [bit/s].
 STANDARD_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)

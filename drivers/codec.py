@@ -31,10 +31,10 @@ from typing import Any
 import cantools
 
 from drivers import fastpath
-from hild.configcore import read_bounded
 from drivers.errors import EncodeError, ProtocolError
-from hild.configcore import InputFileError
 from drivers.layout import COUNTER_BITS, MessageLayout, message_layout
+from hild.configcore import read_bounded
+from hild.configcore import InputFileError
 
 #: File name of the shipped DBC in the configuration folder.
 DBC_NAME = "hild.dbc"

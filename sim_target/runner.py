@@ -18,10 +18,10 @@ import threading
 import time
 from collections.abc import Callable
 
-from hild.host.loopstats import CycleRecorder
-from hild.host.timing import Clock, Sleep, Ticker
 from hild.errors import ConfigError
 from hild.host import rt
+from hild.host.loopstats import CycleRecorder
+from hild.host.timing import Clock, Sleep, Ticker
 from sim_target.emulator import Emulator
 from sim_target.errors import SimConfigError, SimOperationError
 

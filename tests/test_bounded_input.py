@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 
 from drivers.codec import MAX_DBC_BYTES, Protocol
-from hild.configcore import MAX_FILE_BYTES, MAX_TOML_DEPTH, MAX_TOML_KEY_PARTS, prescan_toml, read_bounded
 from drivers.errors import ProtocolError
-from hild.configcore import InputFileError
 from hild.cli import main
+from hild.configcore import MAX_FILE_BYTES, MAX_TOML_DEPTH, MAX_TOML_KEY_PARTS, prescan_toml, read_bounded
+from hild.configcore import InputFileError
 from hild.daemon.config import load_config
 from hild.errors import ConfigError
 from hild.tables import load_toml

@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 
 from drivers.can_config import CanConfig
 from drivers.can_driver import CanDriver
-from drivers.errors import DriverOperationError
 from drivers.codec import FrameStatus
 from drivers.e2e import E2ESender
+from drivers.errors import DriverOperationError
 from drivers.errors import EncodeError
 from drivers.signals import INPUTS
 from hild.commission.candump import input_frames

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hild.host.loopstats import CycleRecorder, count_above, percentiles
 from hild.errors import ConfigError
+from hild.host.loopstats import CycleRecorder, count_above, percentiles
 
 
 def test_percentiles_of_1_to_1000() -> None:

@@ -18,12 +18,12 @@ import pytest
 from hild import paths
 from hild.app import programs
 from hild.app.programs import checked_program, program_folders
+from hild.configcore import prescan_toml, read_bounded
+from hild.configcore import InputFileError
 from hild.errors import ConfigError, ProgramError, ProgramLimitError
 from hild.model.program import load_program, read_drive
 from hild.model.program_check import MAX_CHECK_SAMPLES, check_program, program_limits
 from hild.model.reference import DriveTable
-from hild.configcore import prescan_toml, read_bounded
-from hild.configcore import InputFileError
 from tests.daemon_support import sim_config
 
 SECRET = "root:*:19000:0:99999:7:::SECRET-TOKEN"

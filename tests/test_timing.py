@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hild.errors import ConfigError
 from hild.host.loopstats import CycleRecorder
 from hild.host.timing import DEFAULT_MARGIN_NS, Ticker, WaitStrategy
-from hild.errors import ConfigError
 from tests.fakeclock import FakeClock
 from tests.worker_support import hold_other_threads, release_other_threads
 

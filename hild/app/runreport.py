@@ -37,10 +37,10 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from hild.configcore import parse_toml, read_bounded
-from hild.configcore import InputFileError
 from drivers.states import HildState
 from hild.app.runrecord import FORMAT
+from hild.configcore import parse_toml, read_bounded
+from hild.configcore import InputFileError
 from hild.daemon.supervisor import Fault
 from hild.errors import RunRecordError
 from hild.model.program import MAX_PROGRAM_BYTES

@@ -15,17 +15,17 @@ import argparse
 import random
 import time
 
-from hild.host.loopstats import CycleRecorder, percentiles
-from hild.host.timing import Ticker
 from hild.host.gcpolicy import LoopGc
+from hild.host.loopstats import CycleRecorder, percentiles
 from hild.host.rt import default_syscalls, set_timer_slack
-from hild.telemetry.config import DEFAULT_LISTEN, TelemetryConfig
-from hild.telemetry.publisher import TelemetryPublisher
-from hild.telemetry.ring import TelemetryRing
+from hild.host.timing import Ticker
 from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
 from hild.model.params import PlantParams
 from hild.model.plant import Plant
 from hild.model.trajectories import Square
+from hild.telemetry.config import DEFAULT_LISTEN, TelemetryConfig
+from hild.telemetry.publisher import TelemetryPublisher
+from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import LoopState
 from hild.telemetry.synthetic import NAN, calibrate_work, spin_work, synthetic_row
 

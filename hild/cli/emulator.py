@@ -35,16 +35,16 @@ import can
 
 from drivers.can_config import CanConfig
 from drivers.codec import Protocol
-from hild.configcore import Section
 from drivers.errors import ProtocolError
 from hild import paths
 from hild.app.rig import with_amp_watchdog
 from hild.cli.common import bounded_float, model_bounds, seed
+from hild.configcore import Section
 from hild.daemon.config import LoopConfig, SimConfig, paths_beside
-from hild.host.loopstats import CycleRecorder
-from hild.host.timing import Ticker
 from hild.errors import ConfigError
 from hild.host.logsetup import configure_logging
+from hild.host.loopstats import CycleRecorder
+from hild.host.timing import Ticker
 from hild.model.scenario import FaultSpec, load_scenario
 from hild.tables import check, load_toml
 from sim_target.emulator import Emulator, emulator_receive_ids

@@ -31,10 +31,10 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from hild.configcore import unit
 from hild import paths
 from hild.commission.excitation import ExcitationProfile, Multisine, OpenLoopCommand, Shape, Sweep
 from hild.commission.limits import Limits, LimitsTable
+from hild.configcore import unit
 from hild.errors import ConfigError
 from hild.model.controllers import NAMES
 from hild.tables import Section, check, fail, load_toml

@@ -25,9 +25,9 @@ from typing import Any
 import tomli_w
 from pydantic import Field, create_model
 
-from hild.configcore import unit
 from hild.commission.estimate import LUMPED, Estimate
 from hild.commission.specimen_fit import SPECIMEN_LUMPED
+from hild.configcore import unit
 from hild.errors import ConfigError
 from hild.model.params import ParamsTable, PlantParams, params_from_table
 from hild.model.scenario import Noise, SpecimenSection

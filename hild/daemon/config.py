@@ -40,8 +40,8 @@ from typing import Annotated, Any, Literal, Self
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from drivers.can_config import CanConfig
-from hild.configcore import field_table, problems, unit
 from hild import paths
+from hild.configcore import field_table, problems, unit
 from hild.daemon.hydraulics import HYDRAULICS_MODES
 from hild.daemon.interlocks import GUARD_ACTIONS
 from hild.errors import ConfigError

@@ -30,19 +30,19 @@ from drivers.base import IODriver
 from hild.daemon.commands import Mailbox, OpState
 from hild.daemon.config import DaemonConfig
 from hild.daemon.detector_actions import DetectorActions
-from hild.host.loopstats import CycleRecorder
 from hild.daemon.motion import Motion
 from hild.daemon.operation import ProgramRun
 from hild.daemon.operator import AUDITS_PER_CYCLE, Operator, ProgramChecker
 from hild.daemon.ports import LockstepPlant, RunReport, RunSink, TelemetrySink
 from hild.daemon.station import Station
 from hild.daemon.supervisor import Fault, State, Supervisor
-from hild.host.timing import Ticker
 from hild.daemon.transducers import Transducers
 from hild.host.gcpolicy import LoopGc
+from hild.host.loopstats import CycleRecorder
 from hild.host.runstate import RigRecords
 from hild.host.sdnotify import Notifier
 from hild.host.signals import FatalSignal, SignalFlags
+from hild.host.timing import Ticker
 from hild.model import controllers
 from hild.model.trajectories import Offset, Trajectory
 from hild.telemetry.ring import TelemetryRing, TelemetryRow
@@ -199,14 +199,10 @@ class Daemon:
                 self.notifier.ready(f"rig {self.cfg.rig.name}: control loop at {self.cfg.loop.rate:g} Hz")
                 self._loop()
             clean = True
-        except FatalSignal as err:
-            self.report.stop_cause = str(err)
-            self.report.exit_code = 128 + err.signum
-            raise
-        except BaseException as err:
-            self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
-            self.report.stop_cause = f"exception: {type(err).__name__}: {err}"
-            self.report.exit_code = 1
+        except BaseException as err:  # a fatal signal, or an exception (latched as a fault)
+            if not isinstance(err, FatalSignal):
+                self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
+            self.report.ended_by(err)
             raise
         finally:
             self._safe_stop()
@@ -229,15 +225,11 @@ class Daemon:
         record_work, period, bounded = self.recorder.record_work, self.period_ns, self.max_cycles or self.stop_when_done
         follow, release, service = motion.follow, motion.release, op.service
         waiting, audits, status_every, cal = op.waiting, op.audits, op._status_every, self.transducers
-        pos = drv.measurement.position  # the driver updates these samples in place on every read
-        pres = drv.measurement.pressure
-        frc = drv.measurement.force  # the load cell (NaN until its first frame)
-        station = self.station
+        # the driver updates these samples in place on every read (the load cell's NaN until its first frame)
+        pos, pres, frc = drv.measurement.position, drv.measurement.pressure, drv.measurement.force
+        station, row, ctrl_columns, stale_ns = self.station, TelemetryRow(), self._ctrl_columns, sup.stale_ns
         watched, sequenced = station.watched, station.sequenced
-        row = TelemetryRow()
-        ctrl_columns = self._ctrl_columns
         e2e_total = stale_total = n = 0
-        stale_ns = sup.stale_ns
         ticker.start()
         while True:
             tick = ticker.wait()

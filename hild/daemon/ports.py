@@ -5,9 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from hild.host.loopstats import CycleRecorder, percentiles
 from hild.daemon.operation import ProgramRun
 from hild.daemon.supervisor import Event, Supervisor
+from hild.host.loopstats import CycleRecorder, percentiles
+from hild.host.signals import FatalSignal
 from hild.host.timing import Ticker
 
 
@@ -62,6 +63,13 @@ class RunReport:
     watchdog_pets: int = 0
     realtime: str = ""
     exit_code: int = 0
+
+    def ended_by(self, err: BaseException) -> None:
+        """The run ended by ``err``: a fatal signal (exit 128 + its number) or an exception (exit 1)."""
+        if isinstance(err, FatalSignal):
+            self.stop_cause, self.exit_code = str(err), 128 + err.signum
+        else:
+            self.stop_cause, self.exit_code = f"exception: {type(err).__name__}: {err}", 1
 
     def fill(self, t: Ticker, rec: CycleRecorder, sup: Supervisor, events: list[Event], plant: bool) -> None:
         """The run's figures at its end: the ticker's counts, the recorder's percentiles [us], the supervisor's

@@ -33,8 +33,8 @@ import time
 from collections.abc import Callable, Iterator
 from enum import StrEnum
 
-from hild.host.loopstats import CycleRecorder
 from hild.errors import ConfigError
+from hild.host.loopstats import CycleRecorder
 
 #: Default sleep-then-spin margin [ns]; chosen with ``benchmarks/bench_wakeup.py`` (see its docstring).
 DEFAULT_MARGIN_NS = 200_000

@@ -22,8 +22,8 @@ from typing import Any
 import tomli_w
 from pydantic import ValidationError
 
-from hild.configcore import problems, unit_of
 from hild import paths
+from hild.configcore import problems, unit_of
 from hild.errors import ConfigError, GainsError
 from hild.model.controllers import REGISTRY, section_of
 from hild.tables import fail, load_toml

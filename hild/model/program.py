@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from hild import paths
 from hild.configcore import read_toml
 from hild.configcore import InputFileError
-from hild import paths
 from hild.errors import ConfigError, ProgramError
 from hild.model.columns import read_columns
 from hild.model.peakvalley import MAX_FIT, CompensatedSine

@@ -40,8 +40,8 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field, ValidationError, field_validator
 
-from hild.configcore import problems, unit
 from hild import paths
+from hild.configcore import problems, unit
 from hild.errors import ConfigError, ScenarioError
 from hild.model.force_reference import ForceSine, ForceSineSection
 from hild.model.params import UNCERTAIN, ParamsTable, PlantParams, params_from_table
