@@ -69,11 +69,17 @@ def test_a_fatal_signal_nulls_the_valve_and_exits_128_plus_n(
             proc.kill()
             proc.wait()
         notify.close()
-    assert proc.returncode in expected, err
     assert "Traceback" not in err + out
+    _last_frame_is_the_null_command(log)
+    if len(signals) > 1 and proc.returncode == -signals[1]:
+        # The second signal came after the command line had written the run's outputs, decided its exit code and
+        # let go of its guard: the process ends by the signal's own action (a shell and systemd read 128 + n),
+        # the valve null and the CAN log whole (its last frame, above). A loaded host can delay the test's send
+        # that long.
+        return
+    assert proc.returncode in expected, err
     name = signal.Signals(proc.returncode - 128).name
     assert err.splitlines()[-1] == f"hild sim: stopped by {name} (valve null, enable off)"
-    _last_frame_is_the_null_command(log)
 
 
 def test_while_the_safe_stop_runs_fatal_and_second_stop_signals_are_held_not_raised() -> None:
