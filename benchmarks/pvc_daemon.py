@@ -62,8 +62,8 @@ def play(args: Any, compensate: bool) -> dict[str, Any]:
     events: list[dict[str, Any]] = []
 
     def hook(daemon: Any, now_ns: int) -> None:
-        if not daemon.listeners:
-            daemon.listeners.append(events.append)
+        if not daemon.operator.listeners:
+            daemon.operator.listeners.append(events.append)
         if daemon.supervisor.state.name == "FAULT":  # a fault ends the run (reported below), not the wait
             daemon.request_stop()
         m = daemon.motion

@@ -162,7 +162,7 @@ def served_daemon(
     daemon = gate.daemon
     assert daemon is not None
     ctl = ControlSocket(path, plane_of(daemon), **socket_args).start()
-    daemon.listeners.append(ctl.publish)
+    daemon.operator.listeners.append(ctl.publish)
     watcher = Watcher(path)
     rig = Rig(daemon, gate, ctl, watcher, path, out)
     try:

@@ -131,7 +131,7 @@ def run_sim(
 def operator_says(daemon: Daemon, command: Command, argument: Any = None, who: str = "test operator") -> Request:
     """Put a command in the daemon's mailbox from inside the loop's thread (an on_cycle hook): the loop takes
     it on this cycle's rare path; its answer is in the returned request's ``reply`` afterwards."""
-    assert daemon.mailbox is not None
+    assert daemon.operator.mailbox is not None
     req = Request(command, who, argument, command.value)
-    daemon.mailbox._q.append(req)
+    daemon.operator.mailbox._q.append(req)
     return req

@@ -13,11 +13,11 @@ def test_audits_of_refused_requests_are_events_and_the_loop_goes_on() -> None:
     burst = 3 * AUDITS_PER_CYCLE + 1
 
     def refuse(daemon: Daemon, now_ns: int) -> None:
-        if not daemon.listeners:
-            daemon.listeners.append(events.append)
+        if not daemon.operator.listeners:
+            daemon.operator.listeners.append(events.append)
         if daemon.ticker.cycles == 50:
             for k in range(burst):
-                daemon.audits.append({"who": "uid 0 (x) pid 1", "command": "load", "reason": f"no such program {k}"})
+                daemon.operator.audits.append({"who": "uid 0 (x) pid 1", "command": "load", "reason": f"no such program {k}"})
 
     run = run_sim(cfg, on_cycle=refuse, mailbox=Mailbox())
     assert run.report.fault == "NONE" and run.report.exit_code == 0

@@ -62,8 +62,8 @@ def _play(
     events: list[dict[str, Any]] = []
 
     def hook(daemon: Daemon, now_ns: int) -> None:
-        if not daemon.listeners:
-            daemon.listeners.append(events.append)
+        if not daemon.operator.listeners:
+            daemon.operator.listeners.append(events.append)
         if on_cycle is not None:
             on_cycle(daemon, now_ns)
 
@@ -506,7 +506,7 @@ def test_status_shows_the_watched_segments_last_cycle_and_the_compensated_comman
     seen: list[dict[str, Any]] = []
 
     def look(daemon: Daemon, now_ns: int) -> None:
-        prog = daemon.last_status.get("program", {}) if daemon.last_status else {}
+        prog = daemon.operator.last_status.get("program", {}) if daemon.operator.last_status else {}
         if "cyclic" in prog:
             seen.append(prog["cyclic"])
 

@@ -57,8 +57,8 @@ class Watch:
     in_state: int = 0
 
     def __call__(self, daemon: Daemon, now_ns: int) -> None:
-        if not daemon.listeners:
-            daemon.listeners.append(self.events.append)
+        if not daemon.operator.listeners:
+            daemon.operator.listeners.append(self.events.append)
             if daemon.detectors is not None:
                 daemon.detectors.hydraulics_off = lambda n, reason: self.hydraulics_off.append((n, reason))
                 check = daemon.detectors._check

@@ -211,7 +211,7 @@ def test_commands_waiting_when_the_daemon_stops_are_answered_stopped() -> None:
         if daemon.supervisor.stop_requested and not late:
             late.extend(Request(c, "late operator", None, c.value) for c in Command)
             for r in late:
-                daemon.mailbox._q.append(r)
+                daemon.operator.mailbox._q.append(r)
 
     run_sim(cfg, on_cycle=at_the_end, mailbox=box)
     assert late and all(r.reply is not None for r in late)
@@ -262,8 +262,8 @@ def test_the_demo_program_runs_through_the_daemon_with_an_event_per_segment_and_
     events: list[dict] = []
 
     def listen(daemon: Daemon, now_ns: int) -> None:
-        if not daemon.listeners:
-            daemon.listeners.append(events.append)
+        if not daemon.operator.listeners:
+            daemon.operator.listeners.append(events.append)
 
     program = checked_program(cfg, "demo", start=0.0)
     run = run_sim(cfg, on_cycle=listen, mailbox=Mailbox(), stop_when_done=True, armed=program, spy=False)

@@ -82,14 +82,14 @@ class Log:
         self.sent: Any = None
 
     def __call__(self, d: Daemon, _now: int) -> None:
-        if not d.listeners:
-            d.listeners.append(self.events.append)
+        if not d.operator.listeners:
+            d.operator.listeners.append(self.events.append)
         m = d.driver.measurement
         self.f.append(m.force.f)
         self.y.append(m.position.y)
         self.force.append(d.motion.force)
         self.op.append(d.op_state().value)
-        st_ = d.last_status or {}
+        st_ = d.operator.last_status or {}
         self.status.append((str(st_.get("program", {}).get("mode", "")), str(st_.get("control", ""))))
         if self.then is not None and self.sent is None and self.then[0](self):
             self.sent = operator_says(d, self.then[1])
@@ -396,8 +396,8 @@ def test_from_holding_a_program_changes_mode_and_comes_back_to_holding_in_positi
     events: list[dict[str, Any]] = []
 
     def started(d: Daemon, since: int) -> bool:
-        if not d.listeners:
-            d.listeners.append(events.append)
+        if not d.operator.listeners:
+            d.operator.listeners.append(events.append)
         return d.op_state() is OpState.HOLDING and since >= 300
 
     script = Script(
@@ -562,7 +562,7 @@ class _ResumeInForce:
         elif self.step == "faulted" and n == self.faulted_at + 500:
             self.replies["reset"] = operator_says(d, Command.RESET)
             self.step = "reset"
-        elif self.step == "reset" and op in (OpState.READY, OpState.HOLDING) and d.last_status:
+        elif self.step == "reset" and op in (OpState.READY, OpState.HOLDING) and d.operator.last_status:
             assert d.runs is not None
             d.runs.close()
             [self.first_record] = d.runs.written

@@ -78,7 +78,7 @@ def _record(
     def hook(daemon: Daemon, now_ns: int) -> None:
         if daemon.runs is None:
             daemon.runs = RunRecorder(daemon.cfg, daemon.ring, runs)
-            daemon.listeners.append(heard.append)
+            daemon.operator.listeners.append(heard.append)
 
     # spy=False: no copy kept of each valve command frame, none is looked at (the record and the listeners are)
     run = run_sim(cfg, scenario=scenario, on_cycle=hook, mailbox=Mailbox(), stop_when_done=True, spy=False,

@@ -85,9 +85,8 @@ class Rig:
             def __init__(self, *a: Any, **kw: Any) -> None:
                 step("daemon")
                 self.operation = SimpleNamespace(armed=None)
-                self.operator = SimpleNamespace(checker=object(), resumer=None)
+                self.operator = SimpleNamespace(checker=object(), resumer=None, listeners=[])
                 self.transducers = SimpleNamespace(record=[])
-                self.listeners: list[Any] = []
                 self.ring = None
 
         class Thread:

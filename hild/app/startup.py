@@ -203,7 +203,7 @@ def open_daemon(
         if control is not None and plane is not None:
             control.plane = plane
             control.start()
-            daemon.listeners.append(control.publish)
+            daemon.operator.listeners.append(control.publish)
             log.info("operator commands on %s", ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
         if telemetry or (telemetry is None and cfg.telemetry.enabled):

@@ -130,8 +130,7 @@ class Daemon:
         self.cfg, self.driver, self.plant, self.telemetry, self.clock = cfg, driver, plant, telemetry, clock
         self.notifier = notifier if notifier is not None else Notifier()
         lc = cfg.loop
-        self.period_ns = lc.period_ns
-        self.period_s = self.period_ns * 1e-9
+        self.period_ns, self.period_s = lc.period_ns, lc.period_ns * 1e-9
         self.max_cycles = round(lc.duration * lc.rate) if lc.duration > 0 else 0
         capacity = self.max_cycles + 12 * int(lc.rate) + 16 if self.max_cycles else 65536
         self.recorder = CycleRecorder(capacity)
@@ -169,14 +168,6 @@ class Daemon:
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
         #: the ``[[detectors]]`` checked each cycle, or None (then the loop tests this attribute and nothing else)
         self.detectors: DetectorActions | None = DetectorActions(self) if cfg.detectors else None
-        self.mailbox = mailbox
-        self.audits = self.operator.audits  # the control plane's refusals, published by the loop
-        self.listeners = self.operator.listeners  # the control socket's watch clients
-
-    @property
-    def last_status(self) -> dict[str, Any]:
-        """The status of the last status cycle (replaced whole, never changed in place: other threads copy it)."""
-        return self.operator.last_status
 
     def op_state(self) -> OpState:
         return self.operator.op_state()
@@ -186,23 +177,19 @@ class Daemon:
         """Run until stopped (signal, ``loop.duration``, or :meth:`request_stop`); returns the report."""
         if self._install_signals:
             self.signals.install()
+        opened = clean = False
         try:
-            self.operator.open_records()
-        except BaseException:  # the start is refused: the valve null all the same, nothing else sent
-            self._safe_stop()
-            if self._install_signals:
-                self.signals.restore()
-            raise
-        clean = False
-        try:
+            self.operator.open_records()  # refused (it raises): the valve null all the same, nothing else sent
+            opened = True
             with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
                 self.notifier.ready(f"rig {self.cfg.rig.name}: control loop at {self.cfg.loop.rate:g} Hz")
                 self._loop()
             clean = True
-        except BaseException as err:  # a fatal signal, or an exception (latched as a fault)
-            if not isinstance(err, FatalSignal):
+        except BaseException as err:  # a fatal signal, or an exception (latched as a fault), once running
+            if opened and not isinstance(err, FatalSignal):
                 self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
-            self.report.ended_by(err)
+            if opened:
+                self.report.ended_by(err)
             raise
         finally:
             self._safe_stop()
