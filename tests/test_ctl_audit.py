@@ -17,7 +17,8 @@ def test_audits_of_refused_requests_are_events_and_the_loop_goes_on() -> None:
             daemon.operator.listeners.append(events.append)
         if daemon.ticker.cycles == 50:
             for k in range(burst):
-                daemon.operator.audits.append({"who": "uid 0 (x) pid 1", "command": "load", "reason": f"no such program {k}"})
+                refusal = {"who": "uid 0 (x) pid 1", "command": "load", "reason": f"no such program {k}"}
+                daemon.operator.audits.append(refusal)
 
     run = run_sim(cfg, on_cycle=refuse, mailbox=Mailbox())
     assert run.report.fault == "NONE" and run.report.exit_code == 0

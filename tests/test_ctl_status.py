@@ -19,7 +19,8 @@ def test_status_of_a_running_demo_is_rendered_from_what_the_daemon_sends() -> No
 
     def take(daemon: Daemon, now_ns: int) -> None:
         if daemon.ticker.cycles in (600, 4000) and daemon.operator.last_status:
-            docs.append({"accepted": True, "state": daemon.op_state().value, "status": dict(daemon.operator.last_status)})
+            status = dict(daemon.operator.last_status)
+            docs.append({"accepted": True, "state": daemon.op_state().value, "status": status})
         if daemon.ticker.cycles > 4000:
             daemon.request_stop()
 

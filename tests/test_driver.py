@@ -633,7 +633,8 @@ def test_rx_lag_floor_is_checked() -> None:
 
 
 def test_an_implausible_position_is_held_counted_and_a_confirmed_step_accepted(driver: CanDriver, rig: FakeRig) -> None:
-    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e10}, 1e-3)  # 1 m/s: 2 mm over the two periods credited
+    # 1 m/s: 2 mm over the two periods credited
+    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e10}, 1e-3)
     t = 0
     for _ in range(3):
         t += MS

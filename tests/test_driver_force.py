@@ -70,7 +70,8 @@ def test_the_driver_reads_the_force_generically(driver: CanDriver, rig: FakeRig)
 
 
 def test_the_force_rate_bound_holds_off_a_jump(driver: CanDriver, rig: FakeRig) -> None:
-    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e12, "max_force_rate": 1e6}, 1e-3)  # 1 MN/s: 2 kN over the two periods credited
+    # 1 MN/s: 2 kN over the two periods credited
+    driver.set_rates({"max_velocity": 1.0, "max_pressure_rate": 1e12, "max_force_rate": 1e6}, 1e-3)
     rig.send("SENSOR_FORCE", 1000.0, 0)
     driver.read(MS)
     rig.send("SENSOR_FORCE", 1500.0, 0)

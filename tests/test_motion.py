@@ -92,7 +92,8 @@ def test_hild_ctl_offers_the_commands_of_the_daemons_table() -> None:
 
 
 def _daemon(checker: Any = None) -> Daemon:
-    driver = SimpleNamespace(set_rates=lambda *a: None, measurement=SimpleNamespace(force=None, position=None, pressure=None, rig_io=None, hpu=None))
+    m = SimpleNamespace(force=None, position=None, pressure=None, rig_io=None, hpu=None)
+    driver = SimpleNamespace(set_rates=lambda *a: None, measurement=m)
     return Daemon(sim_config(), driver, install_signals=False, checker=checker, mailbox=None)  # type: ignore[arg-type]
 
 

@@ -134,7 +134,8 @@ class Daemon:
         self.max_cycles = round(lc.duration * lc.rate) if lc.duration > 0 else 0
         capacity = self.max_cycles + 12 * int(lc.rate) + 16 if self.max_cycles else 65536
         self.recorder = CycleRecorder(capacity)
-        self.wait_strategy = "sleep+spin" if (wait or lc.wait) == "auto" else (wait or lc.wait)
+        strategy = wait or lc.wait
+        self.wait_strategy = "sleep+spin" if strategy == "auto" else strategy
         margin, rec = round(lc.spin_margin * 1e9), self.recorder
         self.ticker = Ticker(
             self.period_ns, strategy=self.wait_strategy, margin_ns=margin, clock=clock, sleep=sleep, recorder=rec
@@ -158,11 +159,10 @@ class Daemon:
         #: the e-stop chain, guard and power unit (``[interlocks]``, ``[hydraulics]``)
         self.station = Station(cfg.hydraulics, cfg.interlocks, lc.rate, driver, self.supervisor)
         self.hydraulics = self.station.hydraulics
-        self.force_controller = force_law = loop_force_controller(cfg, self.period_s)
         self.motion = Motion(
             controller, self.supervisor, self.config_reference, period_ns=self.period_ns,
-            soft=cfg.reference.soft_start, force_law=force_law, measurement=driver.measurement, armed=armed,
-            hydraulics=self.hydraulics, inputs=self.station.input,
+            soft=cfg.reference.soft_start, force_law=loop_force_controller(cfg, self.period_s),
+            measurement=driver.measurement, armed=armed, hydraulics=self.hydraulics, inputs=self.station.input,
         )  # fmt: skip
         self.operator = Operator(self, mailbox, checker, records)
         self.motion.event = self.operator.event  # a program's progress is told where every event goes
@@ -186,9 +186,9 @@ class Daemon:
                 self._loop()
             clean = True
         except BaseException as err:  # a fatal signal, or an exception (latched as a fault), once running
-            if opened and not isinstance(err, FatalSignal):
-                self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
             if opened:
+                if not isinstance(err, FatalSignal):
+                    self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
                 self.report.ended_by(err)
             raise
         finally:

@@ -27,8 +27,8 @@ class Station:
     """The e-stop, guard and power unit of one daemon run, on the driver's ``rig_io`` and ``hpu`` samples."""
 
     __slots__ = (
-        "_drv", "_hpu", "_hpu_timeout_ns", "_hyd_state", "_io", "_io_timeout_ns", "_sup", "changed", "hydraulics", "interlocks",
-        "level", "sequenced", "watched",
+        "_drv", "_hpu", "_hpu_timeout_ns", "_hyd_state", "_io", "_io_timeout_ns", "_sup", "changed", "hydraulics",
+        "interlocks", "level", "sequenced", "watched",
     )  # fmt: skip
 
     def __init__(

@@ -627,8 +627,9 @@ def load_program(
     With ``programs_dir`` the program must lie in that folder (a relative path is relative to it) and its drive
     files in ``drive_dir`` (default: the same folder), their real paths compared, so ``..``, a symbolic link
     out of the folder or ``/etc/shadow`` are refused; without, a name is one of the shipped programs and a path
-    is read as given (library use). Either way files are read bounded (:func:`hild.configcore.read_bounded`): regular files
-    only, their size from the open descriptor. Messages name the program as given, never the file's text."""
+    is read as given (library use). Either way files are read bounded (:func:`hild.configcore.read_bounded`):
+    regular files only, their size from the open descriptor. Messages name the program as given, never the file's
+    text."""
     if not isinstance(name_or_path, str) or not 0 < len(name_or_path) <= 4096 or "\x00" in name_or_path:
         raise ProgramError("program: a name or a path of 1 to 4096 characters, without NUL")
     shown = name_or_path

@@ -1,8 +1,8 @@
 """Synthetic telemetry rows and stand-in work, for the demo producer, tests and benchmarks.
 
 :func:`synthetic_row` is a plausible row computed from the time alone (a loop closed on the plant model is the
-demo producer's, :class:`hild.app.synthetic.PlantRig`); :func:`spin_work` stands in for a control law's CPU time. The paced producer that
-publishes them (on the daemon's :class:`~hild.host.timing.Ticker`) is :mod:`hild.app.synthetic`.
+demo producer's, :class:`hild.app.synthetic.PlantRig`); :func:`spin_work` stands in for a control law's CPU time.
+The paced producer that publishes them (on the daemon's :class:`~hild.host.timing.Ticker`) is :mod:`hild.app.synthetic`.
 """
 
 from __future__ import annotations
