@@ -9,6 +9,7 @@ import json
 import select
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -309,3 +310,63 @@ def test_hild_ctl_tells_the_daemon_its_timeout(tmp_path: Path) -> None:
         ctl.close()
     assert seen[0]["timeout_s"] == 0.4
     assert not r["accepted"] and "withdrawn" in r["reason"] and box.poll() is None
+
+
+def test_a_reply_for_a_client_that_reset_does_not_take_the_slot_of_the_next_one_on_its_descriptor(
+    served: Served,
+) -> None:
+    """A client resets its connection while its request is in a check; the next connection is given the same
+    descriptor number; the late reply is for the client that is gone, and must not close or orphan the new one."""
+    s = served
+    s.state = "READY"
+    gone = _client(s.ctl.path, b'{"command": "status"}\n{"command": "load", "program": "slow", "timeout_s": 30}\n')
+    assert s.entered.wait(WALL_S)  # the load is in the check; the status's reply waits unread in `gone`
+    (fd,) = s.ctl._clients
+    gone.close()  # unread data: the daemon's side reads ECONNRESET and drops the client, its request in the worker
+    deadline = time.monotonic() + WALL_S
+    while len(s.ctl._clients) and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert not s.ctl._clients, "the reset client was not dropped"
+    fresh = _client(s.ctl.path)
+    while not s.ctl._clients and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert list(s.ctl._clients) == [fd]  # the kernel gives the lowest free descriptor: the one of `gone`
+    s.release.set()  # the check ends: its reply is for the client that reset
+    while Command.LOAD not in s.taken and time.monotonic() < deadline:
+        time.sleep(0.005)
+    _round_trip(s)  # the IO thread has delivered (or dropped) the late reply
+    fresh.sendall(b'{"command": "status"}\n')
+    f = fresh.makefile("rb")
+    assert json.loads(f.readline())["accepted"]
+    assert list(s.ctl._clients) == [fd]
+    fresh.close()
+
+
+def test_an_event_for_a_client_evicted_earlier_in_the_same_batch_does_not_drop_the_one_given_its_number(
+    tmp_path: Path,
+) -> None:
+    """One pass of the IO thread: the accept evicts the idle client whose input is also in the batch, and the new
+    connection is given its descriptor number. The evicted client's event is then stale: it must not drop or
+    orphan the new client (which would never get its answer). Driven by hand, one step at a time, no thread."""
+    box = Mailbox()
+    plane = ControlPlane(box, lambda cmd, doc: None, lambda: {}, lambda: "RUNNING", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock(), max_clients=15)
+    try:
+        idle = [_client(ctl.path, b'{"command": "st') for _ in range(15)]
+        ctl._accept()
+        first = next(iter(ctl._clients.values()))
+        watchers = [_client(ctl.path, b'{"command": "watch"}\n') for _ in range(2)]
+        # the first watcher evicts the client idle the longest; the second is given its number
+        ctl._accept()
+        assert ctl.evicted == 2 and ctl._clients[first.fd] is not first
+        new = ctl._clients[first.fd]
+        ctl._read(first)  # the evicted client's input event, from the same select batch
+        assert ctl._clients.get(first.fd) is new
+        for c in list(ctl._clients.values()):
+            ctl._read(c)
+        for w in watchers:
+            assert json.loads(w.makefile("rb").readline())["watching"]
+        for c in idle + watchers:
+            c.close()
+    finally:
+        ctl.close()

@@ -426,10 +426,10 @@ class ControlSocket:
                     elif key.data == "listen":
                         self._accept()
                     else:
-                        c = key.data
-                        if mask & selectors.EVENT_READ:
+                        c = key.data  # a client dropped earlier in this batch is skipped (its number may be reused)
+                        if mask & selectors.EVENT_READ and self._live(c):
                             self._read(c)
-                        if mask & selectors.EVENT_WRITE and c.fd in self._clients:
+                        if mask & selectors.EVENT_WRITE and self._live(c):
                             self._flush(c)
                 self._deliver()
                 self._expire()
@@ -501,7 +501,7 @@ class ControlSocket:
 
     def _lines(self, c: _Client) -> None:
         """Take the client's next complete request, if it has none waiting for an answer."""
-        while not c.busy and not c.watch and c.fd in self._clients:
+        while not c.busy and not c.watch and self._live(c):
             nl = c.inbuf.find(b"\n", 0, MAX_LINE + 1)
             if nl < 0:
                 if len(c.inbuf) > MAX_LINE:  # the rest of an oversized line is not a request
@@ -574,7 +574,7 @@ class ControlSocket:
 
     def _interest(self, c: _Client) -> None:
         """Watch the client for what it can do next: read (unless it ended) and write (when a reply is pending)."""
-        if c.fd not in self._clients:
+        if not self._live(c):
             return
         mask = (0 if c.eof else selectors.EVENT_READ) | (selectors.EVENT_WRITE if c.outbuf else 0)
         if mask == c.mask:
@@ -587,9 +587,15 @@ class ControlSocket:
             self._sel.unregister(c.conn)
         c.mask = mask
 
+    def _live(self, c: _Client) -> bool:
+        """``c`` is still served: the client its descriptor number names, not one closed before whose number a
+        later connection was given (a reply of a worker may come for a client dropped meanwhile)."""
+        return self._clients.get(c.fd) is c
+
     def _drop(self, c: _Client) -> None:
-        if self._clients.pop(c.fd, None) is None:
+        if not self._live(c):
             return
+        del self._clients[c.fd]
         if c.mask:
             with contextlib.suppress(KeyError, ValueError):
                 self._sel.unregister(c.conn)
@@ -607,7 +613,7 @@ class ControlSocket:
         while self._done:
             c, reply = self._done.popleft()
             c.busy = False
-            if c.fd not in self._clients:
+            if not self._live(c):
                 continue
             self._say_doc(c, reply)
             self._lines(c)  # a request sent behind this one
