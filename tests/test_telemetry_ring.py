@@ -88,6 +88,24 @@ def test_values_that_do_not_fit_are_clamped_not_raised() -> None:
         ring.write_values(1, 2, 3)
 
 
+def test_an_integer_no_float_holds_is_clamped_to_inf_not_raised() -> None:
+    """10**400 in a float field: the packer fails part way through the slot; the row must still be clamped
+    (+-inf, counted), never raised into the loop with the oldest row of the ring left half overwritten."""
+    ring = TelemetryRing(2)
+    r = ring.reader()
+    _write(ring, 0, 1)
+    row = list(synthetic_row(1, 1e-3))
+    row[4] = 10**400  # y
+    ring.write_values(*row)
+    typed = TelemetryRow()
+    typed.cycle, typed.t, typed.yd = 2, 2e-3, -(10**400)
+    ring.write(typed)
+    first, rows, lost = r.take()
+    a = rows_to_array(rows)
+    assert (first, a["cycle"].tolist(), lost, ring.bad_rows) == (1, [1, 2], 1, 2)
+    assert a["y"][0] == math.inf and a["yd"][1] == -math.inf and a["t"][1] == 2e-3
+
+
 def test_capacity_is_checked() -> None:
     with pytest.raises(TelemetryError, match="capacity"):
         TelemetryRing(1)

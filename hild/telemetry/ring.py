@@ -46,6 +46,8 @@ def _sanitize(values: tuple[float | int, ...]) -> tuple[float | int, ...]:
         if code in _FLOAT_CODES:
             try:
                 f = float(v)
+            except OverflowError:  # an integer beyond any float (10**400)
+                f = math.inf if v > 0 else -math.inf
             except (TypeError, ValueError):
                 f = math.nan
             if code == "f" and math.isfinite(f) and abs(f) > 3.4028234e38:
