@@ -155,6 +155,33 @@ def test_a_failed_put_is_counted_never_raised() -> None:
     assert pub.close() is True
 
 
+def test_a_producer_that_lost_more_rows_than_the_header_holds_still_publishes() -> None:
+    """The header's ``lost`` is a u32; the reader's count is not bounded. Past 2^32 - 1 rows lost (weeks of a
+    long test whose cycles left no time to publish) the count saturates in the header instead of raising
+    ``struct.error`` out of service() into the loop."""
+    cfg = TelemetryConfig(rig="t5", listen=(f"tcp/127.0.0.1:{free_port()}",), batch_cycles=5)
+    pub = TelemetryPublisher(cfg, TelemetryRing(8))
+    sent: list[bytes] = []
+
+    class Recording:
+        def put(self, payload: bytes) -> None:
+            sent.append(payload)
+
+    real = pub._pub
+    pub._pub = Recording()  # type: ignore[assignment]
+    try:
+        pub._reader.lost = 2**32 - 1  # as after a run that lost that many rows
+        for c in range(20):  # the reader is lapped once more: 12 rows more lost
+            pub.ring.write_values(*synthetic_row(c, c * 1e-3))
+        pub.service()
+        h, rows = decode_batch(sent[0])
+        assert (h.first_seq, h.count, h.lost) == (12, 8, 2**32 - 1) and rows["cycle"].tolist() == list(range(12, 20))
+        assert pub.stats()["rows_lost"] == 2**32 - 1 + 12 and pub.rows_sent == 8
+    finally:
+        pub._pub = real
+        pub.close()
+
+
 def test_service_does_nothing_when_the_cycle_has_no_time_left() -> None:
     now = [1_000_000_000]
     cfg = TelemetryConfig(rig="t3", listen=(f"tcp/127.0.0.1:{free_port()}",), batch_cycles=5)

@@ -40,6 +40,8 @@ QUERY_POLL_CYCLES = 10
 WORK_BUDGET_NS = 300_000
 #: Events kept while waiting to be sent; older ones are dropped (and counted) beyond this.
 EVENT_QUEUE = 256
+#: Largest ``lost`` a batch header holds (u32); a producer that lost more says this much (stats() has the count).
+MAX_HEADER_LOST = 0xFFFF_FFFF
 
 
 def key(rig: str, leaf: str, prefix: str = "hild") -> str:
@@ -163,7 +165,7 @@ class TelemetryPublisher:
         first_seq, rows, _lost = self._reader.take(_schema.MAX_BATCH_ROWS)  # a backlog goes in several
         if not rows:
             return
-        payload = encode_batch(self.cfg.rig, first_seq, rows, self._reader.lost)
+        payload = encode_batch(self.cfg.rig, first_seq, rows, min(self._reader.lost, MAX_HEADER_LOST))
         try:
             self._pub.put(payload)
         except Exception as err:  # a telemetry failure must never reach the loop
