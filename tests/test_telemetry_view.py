@@ -136,6 +136,24 @@ def test_gaps_and_producer_losses_are_counted(tmp_path: Path, home: Path) -> Non
     rec.disconnect()
 
 
+def test_the_rows_a_producer_lost_before_it_restarted_stay_counted(tmp_path: Path, home: Path) -> None:
+    """A restarted producer counts its losses from 0 again: the viewer's count is of the whole session."""
+    rec = rr.RecordingStream("hild-test", make_default=False)
+    rec.save(str(tmp_path / "r.rrd"))
+    ing = Ingest(rec)
+    rows = b"".join(ROW.pack(*synthetic_row(c, c * 1e-3)) for c in range(10))
+    ing.feed_batch(encode_batch("g", 0, rows[: 5 * ROW_SIZE]))
+    ing.feed_batch(encode_batch("g", 8, rows[5 * ROW_SIZE :], lost=3))  # its ring lost rows 5..7
+    ing.feed_batch(encode_batch("g", 0, rows[: 4 * ROW_SIZE]))  # the producer restarted: seq 0, lost 0
+    ing.feed_batch(encode_batch("g", 4, rows[4 * ROW_SIZE : 6 * ROW_SIZE], lost=0))
+    ing.flush()
+    s = ing.stats()["rigs"]["g"]
+    assert (s["rows"], s["restarts"], s["missing"], s["producer_lost"]) == (16, 1, 3, 3)
+    ing.feed_batch(encode_batch("g", 9, rows[6 * ROW_SIZE :], lost=3))  # and the new run lost 3 of its own
+    assert ing.stats()["rigs"]["g"]["producer_lost"] == 6
+    rec.disconnect()
+
+
 @pytest.mark.parametrize(
     ("argv", "match"),
     [(["--rig", "a/b"], "--rig"), (["--connect", "http://x"], "--connect"),

@@ -50,7 +50,8 @@ class RigState:
     rows: int = 0
     batches: int = 0
     missing: int = 0  # rows the viewer never received (sequence gaps)
-    producer_lost: int = 0  # rows the producer's ring lost (from the batch header)
+    producer_lost: int = 0  # rows the producer's ring lost (from the batch header), summed over its restarts
+    lost_before: int = 0  # of which before the producer's last restart (its header counts from 0 again)
     restarts: int = 0
     last_flush: float = 0.0
     last_cycle: int = 0
@@ -127,10 +128,11 @@ class Ingest:
         if st.next_seq is not None and header.first_seq != st.next_seq:
             if header.first_seq < st.next_seq:
                 st.restarts += 1
+                st.lost_before = st.producer_lost
             else:
                 st.missing += header.first_seq - st.next_seq
         st.next_seq = header.first_seq + header.count
-        st.producer_lost = header.lost
+        st.producer_lost = st.lost_before + header.lost
         if header.count:
             st.pending.append(rows)
             st.pending_rows += header.count
