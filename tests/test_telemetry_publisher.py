@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import threading
 import time
 from collections.abc import Iterator
@@ -13,6 +14,7 @@ import pytest
 import zenoh
 
 from benchmarks.harness import paced
+from hild.telemetry import guard
 from hild.telemetry.config import TelemetryConfig, zenoh_config
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.ring import TelemetryRing
@@ -179,6 +181,37 @@ def test_a_producer_that_lost_more_rows_than_the_header_holds_still_publishes() 
         assert pub.stats()["rows_lost"] == 2**32 - 1 + 12 and pub.rows_sent == 8
     finally:
         pub._pub = real
+        pub.close()
+
+
+def test_a_status_or_event_with_nan_is_sent_as_json_the_viewer_takes() -> None:
+    """A daemon whose position transducer has not sent a frame yet has ``position`` NaN in its status (a
+    detector's value may be inf): what goes out must be JSON (null), not the ``NaN`` that every viewer's check
+    (and any strict parser) refuses as a hostile message, losing each status while the sensor is silent."""
+    cfg = TelemetryConfig(rig="t6", listen=(f"tcp/127.0.0.1:{free_port()}",), batch_cycles=5)
+    pub = TelemetryPublisher(cfg, TelemetryRing(16))
+    sent: dict[str, list[bytes]] = {"status": [], "events": []}
+
+    class Recording:
+        def __init__(self, leaf: str) -> None:
+            self.leaf = leaf
+
+        def put(self, payload: str) -> None:
+            sent[self.leaf].append(payload.encode())
+
+    real = pub._status_pub, pub._event_pub
+    pub._status_pub, pub._event_pub = Recording("status"), Recording("events")  # type: ignore[assignment]
+    try:
+        pub.status({"state": "INIT", "fault": "NONE", "position": math.nan, "program": {"left_s": math.inf}})
+        pub.event("detector", "p1 beyond its bound", value=-math.inf, bound=2e7, state="RUNNING")
+        pub.service()
+        pub.service()
+        status = guard.check_status(guard.parse_json(sent["status"][0], "status"), "t6")
+        event = guard.check_event(guard.parse_json(sent["events"][0], "event"), "t6")
+        assert status["position"] is None and status["program"] == {"left_s": None} and status["state"] == "INIT"
+        assert event["value"] is None and event["bound"] == 2e7
+    finally:
+        pub._status_pub, pub._event_pub = real
         pub.close()
 
 

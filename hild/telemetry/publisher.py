@@ -20,6 +20,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -178,7 +179,7 @@ class TelemetryPublisher:
 
     def _send_event(self, ev: dict[str, Any]) -> None:
         try:
-            self._event_pub.put(json.dumps({"rig": self.cfg.rig, **ev}, default=str))
+            self._event_pub.put(_json({"rig": self.cfg.rig, **ev}))
             self.events_sent += 1
         except Exception as err:
             self._failed(err)
@@ -186,7 +187,7 @@ class TelemetryPublisher:
     def _send_status(self) -> None:
         self._status_due = False
         try:
-            self._status_pub.put(json.dumps(self._status_doc(), default=str))
+            self._status_pub.put(_json(self._status_doc()))
         except Exception as err:
             self._failed(err)
 
@@ -197,7 +198,7 @@ class TelemetryPublisher:
             if query is None:
                 return False
             with query:
-                query.reply(self._query_key, json.dumps(self.query_doc(), default=str))
+                query.reply(self._query_key, _json(self.query_doc()))
         except Exception as err:
             self._failed(err)
             return False
@@ -292,6 +293,25 @@ class TelemetryPublisher:
             log.warning("telemetry session did not close within %.1f s; leaving it to the process exit", timeout)
             return False
         return True
+
+
+def _json(doc: Mapping[str, Any]) -> str:
+    """``doc`` as JSON; a NaN or an infinity (a sensor that has not sent yet) goes as null, since JSON has no
+    such number and every receiver's check (:mod:`hild.telemetry.guard`) refuses the ``NaN`` json writes."""
+    try:
+        return json.dumps(doc, default=str, allow_nan=False)
+    except ValueError:
+        return json.dumps(_finite(doc), default=str)
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, Mapping):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    return v
 
 
 def _matching(publisher: Any) -> bool:
