@@ -623,6 +623,19 @@ def test_files_that_do_not_parse_or_do_not_belong_together_are_refused(pki: Pki,
         assert message in str(exc.value), (change, str(exc.value))
 
 
+@pytest.mark.parametrize("name", ["tls_ca", "tls_cert", "tls_key"])
+def test_a_tls_file_every_user_may_write_is_refused(pki: Pki, tmp_path: Path, name: str) -> None:
+    """Who may command the rig is whoever holds a certificate of ``tls_ca``: a CA file any local user may write
+    lets anyone add a CA of their own and issue themselves an operator's certificate."""
+    src = {"tls_ca": pki.ca, "tls_cert": pki.rig.cert, "tls_key": pki.rig.key}[name]
+    p = tmp_path / f"writable-{name}.pem"
+    p.write_bytes(src.read_bytes())
+    os.chmod(p, 0o602 if name == "tls_key" else 0o646)
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict(_raw(pki, **{name: str(p)}))
+    assert f"remote.{name} = {str(p)!r}: writable by every user (mode 0" in str(exc.value)
+
+
 def test_an_expired_rig_certificate_is_refused(pki: Pki) -> None:
     old = pki.lab.issue("localhost", "old-rig", valid_from=dt.datetime.now(dt.UTC) - dt.timedelta(days=3), days=1)
     with pytest.raises(ConfigError, match=r"valid only from .* UTC, not now"):

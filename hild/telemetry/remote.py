@@ -9,6 +9,7 @@ allowed below. Keys (see ``docs/operating.md``, "Remote control"):
 ``tls_ca``     PEM file of the lab's CA: the only issuer whose certificates are let in
 ``tls_cert``   PEM file of the rig's certificate (issued by ``tls_ca``; its SAN names the rig's host or IP)
 ``tls_key``    PEM file of the rig's private key (unencrypted, not readable by every user)
+               (none of the three files may be writable by every user)
 ``operators``  certificate common names allowed to command the rig (letters, digits, ``-_.@``, 1-64 chars)
 
 What the access control allows whom (``<p>`` is the prefix, ``hild`` by default):
@@ -176,8 +177,12 @@ def _check_files(ca: str, cert: str, key: str) -> list[str]:
             continue
         try:
             datas[name] = Path(path).read_bytes()
+            mode = os.stat(path).st_mode & 0o777
         except OSError as err:
             problems.append(f"remote.{name} = {path!r}: cannot be read: {err.strerror}")
+            continue
+        if mode & 0o002:  # anyone could put their own CA (or certificate and key) in: chmod o-w
+            problems.append(f"remote.{name} = {path!r}: writable by every user (mode {mode:04o}): chmod o-w")
     if "tls_key" in datas:
         mode = os.stat(key).st_mode & 0o777
         if mode & 0o004:
