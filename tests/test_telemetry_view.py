@@ -154,6 +154,52 @@ def test_the_rows_a_producer_lost_before_it_restarted_stay_counted(tmp_path: Pat
     rec.disconnect()
 
 
+def test_a_flood_on_a_key_does_not_keep_the_viewer_from_its_duration(
+    tmp_path: Path, home: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Anyone may put on the keys, faster than the viewer takes messages: it must still stop at --duration (and
+    SIGTERM, and flush its rows on time) instead of draining one channel for as long as the flood lasts."""
+    import threading
+
+    import zenoh
+
+    flooding = threading.Event()
+    flooding.set()
+
+    class Sample:
+        key_expr = "hild/r1/status"
+        payload = type("Payload", (), {"to_bytes": staticmethod(lambda: b"not json")})()
+
+    class Sub:
+        def __init__(self, key: str) -> None:
+            self.flood = key.endswith("/status")
+
+        def try_recv(self) -> Sample | None:
+            return Sample() if self.flood and flooding.is_set() else None
+
+        def undeclare(self) -> None:
+            pass
+
+    class Session:
+        def declare_subscriber(self, key: str, handler: object) -> Sub:
+            return Sub(key)
+
+        def close(self) -> None:
+            pass
+
+    monkeypatch.setattr(zenoh, "open", lambda _cfg: Session())
+    result: dict[str, object] = {}
+    args = _args("--save", str(tmp_path / "flood.rrd"), "--duration", "0.3")
+    viewer = threading.Thread(target=lambda: result.update(view.serve(args)), daemon=True)
+    viewer.start()
+    viewer.join(timeout=15.0)
+    ended = not viewer.is_alive()
+    flooding.clear()  # the flood ends: a viewer still draining returns now
+    viewer.join(timeout=15.0)
+    assert ended, "the viewer ran on past --duration while one key was flooded"
+    assert result["rejected_by_cause"] == {"not a JSON object": result["rejected"]}
+
+
 @pytest.mark.parametrize(
     ("argv", "match"),
     [(["--rig", "a/b"], "--rig"), (["--connect", "http://x"], "--connect"),

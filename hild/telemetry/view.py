@@ -40,6 +40,8 @@ MAX_WINDOW_S = 3600.0
 MAX_FLUSH_MS = 10_000.0
 MAX_VIEW_S = 366 * 86400.0
 DEFAULT_GRPC_PORT = 9876
+#: Messages each key's channel holds, and the most taken from one key before the others, the stop and the flush.
+CHANNEL = 1024
 
 
 def _number(lo: float, hi: float, unit: str, integer: bool = False) -> Callable[[str], float]:
@@ -242,7 +244,7 @@ def serve(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> d
     ingest = Ingest(rec, flush_s=args.flush_ms / 1e3, window_s=args.window)
     fifo = zenoh.handlers.FifoChannel
     # events and status first: a daemon waiting for subscribers (--wait-subscriber) sees the telemetry one last
-    subs = {leaf: session.declare_subscriber(f"{args.prefix}/{args.rig}/{leaf}", fifo(1024))
+    subs = {leaf: session.declare_subscriber(f"{args.prefix}/{args.rig}/{leaf}", fifo(CHANNEL))
             for leaf in ("events", "status", "telemetry")}  # fmt: skip
     skip = len(args.prefix) + 1
     stopped = threading.Event()
@@ -253,7 +255,9 @@ def serve(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> d
         while not stopped.is_set() and time.monotonic() < t_end and not (stop and stop()):
             got = 0
             for leaf, sub in subs.items():
-                while (sample := sub.try_recv()) is not None:
+                for _ in range(CHANNEL):  # a key flooded faster than this takes it must not hold the loop
+                    if (sample := sub.try_recv()) is None:
+                        break
                     got += 1
                     rig = str(sample.key_expr)[skip:].split("/", 1)[0]
                     payload = sample.payload.to_bytes()
