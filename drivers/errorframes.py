@@ -8,9 +8,11 @@ python-can on SocketCAN always reports ``bus.state`` as ACTIVE; the truth arrive
 - ``CAN_ERR_BUSOFF`` in the ID → BUS_OFF (the controller stopped sending; the kernel's ``restart-ms`` may
   recover it, announced with ``CAN_ERR_RESTARTED``);
 - ``CAN_ERR_CRTL`` with RX/TX passive in ``data[1]`` → ERROR_PASSIVE;
-- ``CAN_ERR_RESTARTED``, or ``CAN_ERR_CRTL`` with ``CAN_ERR_CRTL_ACTIVE`` → ACTIVE again.
+- ``CAN_ERR_RESTARTED``, or ``CAN_ERR_CRTL`` with ``CAN_ERR_CRTL_ACTIVE`` → ACTIVE again;
+- ``CAN_ERR_CRTL`` with RX/TX warning and neither passive → ACTIVE: error-warning (counters above 96) is
+  error-active, and the kernel's ``can_change_state`` reports the way down from passive with the new state only.
 
-Warnings (error counters above 96) and protocol errors leave the state as it is.
+Protocol errors leave the state as it is.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ CAN_ERR_CRTL_TX_PASSIVE = 0x20
 CAN_ERR_CRTL_ACTIVE = 0x40
 
 _PASSIVE = CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE
+_ACTIVE = CAN_ERR_CRTL_ACTIVE | CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING
 _OVERFLOW = CAN_ERR_CRTL_RX_OVERFLOW | CAN_ERR_CRTL_TX_OVERFLOW
 
 
@@ -53,7 +56,7 @@ def next_bus_state(state: BusState, error_class: int, data: bytes | bytearray) -
         status = data[1]
         if status & _PASSIVE:
             return BusState.ERROR_PASSIVE
-        if status & CAN_ERR_CRTL_ACTIVE:
+        if status & _ACTIVE:
             return BusState.ACTIVE
     return state
 

@@ -231,6 +231,10 @@ def test_sensor_fault_makes_the_sample_invalid(driver: CanDriver, rig: FakeRig) 
         ([(0x040, 0)], BusState.BUS_OFF),
         ([(0x040, 0), (0x100, 0)], BusState.ACTIVE),  # bus-off, then restarted
         ([(0x004, 0x20), (0x004, 0x40)], BusState.ACTIVE),  # passive, then back to active
+        # passive, then down to warning: error-active again (the kernel's frame names the new state only)
+        ([(0x004, 0x20), (0x004, 0x08)], BusState.ACTIVE),
+        ([(0x004, 0x10), (0x004, 0x04)], BusState.ACTIVE),
+        ([(0x004, 0x10), (0x004, 0x24)], BusState.ERROR_PASSIVE),  # RX warning, TX still passive
         ([(0x004, 0x08)], BusState.ACTIVE),  # TX warning only
         ([(0x008, 0)], BusState.ACTIVE),  # protocol error only
     ],
