@@ -316,7 +316,7 @@ class CanDriver(IODriver):
         self._hb_due_ns = due if due > now_ns else now_ns + self._hb_period_ns
         if bus_load is None:
             bus_load = self.bus_load(now_ns).nominal * 100.0
-        load = 100 if not bus_load <= 100 else max(0, round(bus_load))
+        load = 100 if not bus_load <= 100 else (round(bus_load) if bus_load > 0 else 0)  # -inf: 0, not OverflowError
         data = self._pack_hb(self._hb_alive.next(), fault, load, state)
         return self._send(self._hb_msg, data)
 

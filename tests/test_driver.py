@@ -329,7 +329,9 @@ def test_heartbeat_at_its_cycle_without_catching_up(driver: CanDriver, rig: Fake
     }
 
 
-@pytest.mark.parametrize(("load", "sent"), [(-3.0, 0), (100.4, 100), (250.0, 100), (float("nan"), 100)])
+@pytest.mark.parametrize(
+    ("load", "sent"), [(-3.0, 0), (100.4, 100), (250.0, 100), (float("nan"), 100), (math.inf, 100), (-math.inf, 0)]
+)
 def test_heartbeat_bus_load_saturates(driver: CanDriver, rig: FakeRig, load: float, sent: int) -> None:
     driver.heartbeat(1, 0, load, now_ns=0)
     (msg,) = rig.received()
