@@ -112,12 +112,16 @@ def _fail(message: str, signal: str | None, problem: str) -> ProtocolError:
     return ProtocolError(f"{where}: {problem}")
 
 
-def _attribute(obj: Any, name: str, definitions: dict[str, Any]) -> Any:
-    """An attribute value of a cantools message or signal, or the DBC default; enum values as their string."""
+def _attribute(obj: Any, name: str, definitions: dict[str, Any], msg: str, sig: str | None = None) -> Any:
+    """An attribute value of a cantools message or signal (of message ``msg``), or the DBC default; enum values
+    as their string. An enum index outside the value table (cantools keeps it as given) is refused."""
     definition = definitions.get(name)
     attrs = obj.dbc.attributes if obj.dbc is not None else {}
     value = attrs[name].value if name in attrs else (definition.default_value if definition else None)
     if definition is not None and definition.type_name == "ENUM" and isinstance(value, int):
+        n = len(definition.choices)
+        if not 0 <= value < n:
+            raise _fail(msg, sig, f"{name} = {value} is outside its value table (0..{n - 1})")
         value = definition.choices[value]
     return value
 
@@ -211,13 +215,13 @@ def message_layout(message: Any, db: Any) -> MessageLayout:
         raise _fail(name, None, f"DLC {message.length} is not classical CAN with room for counter and CRC")
     if not message.cycle_time or message.cycle_time <= 0:
         raise _fail(name, None, "has no GenMsgCycleTime (ms); every message is cyclic")
-    max_lost = _attribute(message, MAX_LOST_ATTR, defs)
+    max_lost = _attribute(message, MAX_LOST_ATTR, defs, name)
     if not isinstance(max_lost, int) or not 0 <= max_lost <= 14:
         raise _fail(name, None, f"{MAX_LOST_ATTR} = {max_lost!r} is not an integer in [0, 14]")
     payload: list[SignalLayout] = []
     counter = crc = None
     for sig in message.signals:
-        role = _attribute(sig, E2E_SIGNAL_ATTR, defs) or "None"
+        role = _attribute(sig, E2E_SIGNAL_ATTR, defs, name, sig.name) or "None"
         if role == "Counter":
             if counter is not None:
                 raise _fail(name, sig.name, f"second alive counter (first is {counter.name!r})")

@@ -136,6 +136,17 @@ def _mutated(tmp_path: Path, old: str, new: str) -> Path:
         ),
         ('BA_DEF_DEF_  "E2EMaxLostFrames" 2;', 'BA_DEF_DEF_  "E2EMaxLostFrames" 15;', "E2EMaxLostFrames"),
         ("SG_ PRES_P1 : 0|16@1+ (1000,0)", "SG_ PRES_P1 : 0|16@1+ (-1000,0)", "'PRES_P1'.*factor"),
+        # an E2E role outside the attribute's value table: refused, not an IndexError nor read from its end
+        (
+            'BA_ "E2ESignal" SG_ 256 VALVE_Counter 1;',
+            'BA_ "E2ESignal" SG_ 256 VALVE_Counter 7;',
+            r"'VALVE_COMMAND', signal 'VALVE_Counter'.*E2ESignal = 7 is outside its value table \(0\.\.2\)",
+        ),
+        (
+            'BA_ "E2ESignal" SG_ 256 VALVE_CRC 2;',
+            'BA_ "E2ESignal" SG_ 256 VALVE_CRC -1;',
+            "'VALVE_CRC'.*E2ESignal = -1",
+        ),
     ],
 )
 def test_dbc_breaking_a_rule_is_refused_with_the_name(
