@@ -213,8 +213,12 @@ def message_layout(message: Any, db: Any) -> MessageLayout:
         raise _fail(name, None, f"ID {message.frame_id:#x} is not an 11-bit (base format) identifier")
     if message.is_fd or not 2 <= message.length <= 8:
         raise _fail(name, None, f"DLC {message.length} is not classical CAN with room for counter and CRC")
-    if not message.cycle_time or message.cycle_time <= 0:
+    cycle = message.cycle_time
+    if not cycle:
         raise _fail(name, None, "has no GenMsgCycleTime (ms); every message is cyclic")
+    if not (isinstance(cycle, int | float) and math.isfinite(cycle) and cycle >= 1 and cycle == int(cycle)):
+        shown = f" = {float(cycle):g}" if isinstance(cycle, int | float) else ""  # a number; text stays unsaid
+        raise _fail(name, None, f"GenMsgCycleTime{shown} is not a whole number of ms >= 1")
     max_lost = _attribute(message, MAX_LOST_ATTR, defs, name)
     if not isinstance(max_lost, int) or not 0 <= max_lost <= 14:
         raise _fail(name, None, f"{MAX_LOST_ATTR} = {max_lost!r} is not an integer in [0, 14]")

@@ -157,6 +157,28 @@ def test_dbc_breaking_a_rule_is_refused_with_the_name(
         Protocol.load(path)
 
 
+@pytest.mark.parametrize(
+    ("kind", "value", "expected"),
+    [
+        ("FLOAT 0 1e999", "0.5", "= 0.5 is not a whole number"),  # was read as 0 ms: the check for none bypassed
+        ("FLOAT 0 1e999", "10.5", "= 10.5 is not a whole number"),  # was read as 10 ms
+        ("FLOAT 0 1e999", "1e400", "= inf is not a whole number"),  # was an OverflowError
+        ("STRING", '"1"', "is not a whole number"),  # was a TypeError
+    ],
+)
+def test_a_cycle_time_that_is_not_a_whole_number_of_ms_is_refused(
+    tmp_path: Path, kind: str, value: str, expected: str
+) -> None:
+    text = DBC_PATH.read_text().replace('"GenMsgCycleTime" INT 0 65535;', f'"GenMsgCycleTime" {kind};')
+    path = tmp_path / "cycle.dbc"
+    path.write_text(text.replace('BA_ "GenMsgCycleTime" BO_ 256 1;', f'BA_ "GenMsgCycleTime" BO_ 256 {value};'))
+    with pytest.raises(ProtocolError, match=f"'VALVE_COMMAND': GenMsgCycleTime {expected} of ms >= 1"):
+        Protocol.load(path)
+    if kind.startswith("FLOAT"):
+        path.write_text(text.replace('BA_ "GenMsgCycleTime" BO_ 256 1;', 'BA_ "GenMsgCycleTime" BO_ 256 10.0;'))
+        assert Protocol.load(path)["VALVE_COMMAND"].cycle_time_ms == 10  # a whole number written as a float
+
+
 def test_missing_or_broken_dbc_is_a_protocol_error(tmp_path: Path) -> None:
     with pytest.raises(ProtocolError, match="cannot be loaded"):
         Protocol.load(tmp_path / "absent.dbc")
