@@ -112,12 +112,16 @@ def _fail(message: str, signal: str | None, problem: str) -> ProtocolError:
     return ProtocolError(f"{where}: {problem}")
 
 
-def _attribute(obj: Any, name: str, definitions: dict[str, Any]) -> Any:
-    """An attribute value of a cantools message or signal, or the DBC default; enum values as their string."""
+def _attribute(obj: Any, name: str, definitions: dict[str, Any], msg: str, sig: str | None = None) -> Any:
+    """An attribute value of a cantools message or signal (of message ``msg``), or the DBC default; enum values
+    as their string. An enum index outside the value table (cantools keeps it as given) is refused."""
     definition = definitions.get(name)
     attrs = obj.dbc.attributes if obj.dbc is not None else {}
     value = attrs[name].value if name in attrs else (definition.default_value if definition else None)
     if definition is not None and definition.type_name == "ENUM" and isinstance(value, int):
+        n = len(definition.choices)
+        if not 0 <= value < n:
+            raise _fail(msg, sig, f"{name} = {value} is outside its value table (0..{n - 1})")
         value = definition.choices[value]
     return value
 
@@ -209,15 +213,19 @@ def message_layout(message: Any, db: Any) -> MessageLayout:
         raise _fail(name, None, f"ID {message.frame_id:#x} is not an 11-bit (base format) identifier")
     if message.is_fd or not 2 <= message.length <= 8:
         raise _fail(name, None, f"DLC {message.length} is not classical CAN with room for counter and CRC")
-    if not message.cycle_time or message.cycle_time <= 0:
+    cycle = message.cycle_time
+    if not cycle:
         raise _fail(name, None, "has no GenMsgCycleTime (ms); every message is cyclic")
-    max_lost = _attribute(message, MAX_LOST_ATTR, defs)
+    if not (isinstance(cycle, int | float) and math.isfinite(cycle) and cycle >= 1 and cycle == int(cycle)):
+        shown = f" = {float(cycle):g}" if isinstance(cycle, int | float) else ""  # a number; text stays unsaid
+        raise _fail(name, None, f"GenMsgCycleTime{shown} is not a whole number of ms >= 1")
+    max_lost = _attribute(message, MAX_LOST_ATTR, defs, name)
     if not isinstance(max_lost, int) or not 0 <= max_lost <= 14:
         raise _fail(name, None, f"{MAX_LOST_ATTR} = {max_lost!r} is not an integer in [0, 14]")
     payload: list[SignalLayout] = []
     counter = crc = None
     for sig in message.signals:
-        role = _attribute(sig, E2E_SIGNAL_ATTR, defs) or "None"
+        role = _attribute(sig, E2E_SIGNAL_ATTR, defs, name, sig.name) or "None"
         if role == "Counter":
             if counter is not None:
                 raise _fail(name, sig.name, f"second alive counter (first is {counter.name!r})")

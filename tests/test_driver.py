@@ -231,6 +231,10 @@ def test_sensor_fault_makes_the_sample_invalid(driver: CanDriver, rig: FakeRig) 
         ([(0x040, 0)], BusState.BUS_OFF),
         ([(0x040, 0), (0x100, 0)], BusState.ACTIVE),  # bus-off, then restarted
         ([(0x004, 0x20), (0x004, 0x40)], BusState.ACTIVE),  # passive, then back to active
+        # passive, then down to warning: error-active again (the kernel's frame names the new state only)
+        ([(0x004, 0x20), (0x004, 0x08)], BusState.ACTIVE),
+        ([(0x004, 0x10), (0x004, 0x04)], BusState.ACTIVE),
+        ([(0x004, 0x10), (0x004, 0x24)], BusState.ERROR_PASSIVE),  # RX warning, TX still passive
         ([(0x004, 0x08)], BusState.ACTIVE),  # TX warning only
         ([(0x008, 0)], BusState.ACTIVE),  # protocol error only
     ],
@@ -325,7 +329,9 @@ def test_heartbeat_at_its_cycle_without_catching_up(driver: CanDriver, rig: Fake
     }
 
 
-@pytest.mark.parametrize(("load", "sent"), [(-3.0, 0), (100.4, 100), (250.0, 100), (float("nan"), 100)])
+@pytest.mark.parametrize(
+    ("load", "sent"), [(-3.0, 0), (100.4, 100), (250.0, 100), (float("nan"), 100), (math.inf, 100), (-math.inf, 0)]
+)
 def test_heartbeat_bus_load_saturates(driver: CanDriver, rig: FakeRig, load: float, sent: int) -> None:
     driver.heartbeat(1, 0, load, now_ns=0)
     (msg,) = rig.received()

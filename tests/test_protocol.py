@@ -136,6 +136,17 @@ def _mutated(tmp_path: Path, old: str, new: str) -> Path:
         ),
         ('BA_DEF_DEF_  "E2EMaxLostFrames" 2;', 'BA_DEF_DEF_  "E2EMaxLostFrames" 15;', "E2EMaxLostFrames"),
         ("SG_ PRES_P1 : 0|16@1+ (1000,0)", "SG_ PRES_P1 : 0|16@1+ (-1000,0)", "'PRES_P1'.*factor"),
+        # an E2E role outside the attribute's value table: refused, not an IndexError nor read from its end
+        (
+            'BA_ "E2ESignal" SG_ 256 VALVE_Counter 1;',
+            'BA_ "E2ESignal" SG_ 256 VALVE_Counter 7;',
+            r"'VALVE_COMMAND', signal 'VALVE_Counter'.*E2ESignal = 7 is outside its value table \(0\.\.2\)",
+        ),
+        (
+            'BA_ "E2ESignal" SG_ 256 VALVE_CRC 2;',
+            'BA_ "E2ESignal" SG_ 256 VALVE_CRC -1;',
+            "'VALVE_CRC'.*E2ESignal = -1",
+        ),
     ],
 )
 def test_dbc_breaking_a_rule_is_refused_with_the_name(
@@ -144,6 +155,28 @@ def test_dbc_breaking_a_rule_is_refused_with_the_name(
     path = _mutated(tmp_path, old, new)
     with pytest.raises(ProtocolError, match=expected):
         Protocol.load(path)
+
+
+@pytest.mark.parametrize(
+    ("kind", "value", "expected"),
+    [
+        ("FLOAT 0 1e999", "0.5", "= 0.5 is not a whole number"),  # was read as 0 ms: the check for none bypassed
+        ("FLOAT 0 1e999", "10.5", "= 10.5 is not a whole number"),  # was read as 10 ms
+        ("FLOAT 0 1e999", "1e400", "= inf is not a whole number"),  # was an OverflowError
+        ("STRING", '"1"', "is not a whole number"),  # was a TypeError
+    ],
+)
+def test_a_cycle_time_that_is_not_a_whole_number_of_ms_is_refused(
+    tmp_path: Path, kind: str, value: str, expected: str
+) -> None:
+    text = DBC_PATH.read_text().replace('"GenMsgCycleTime" INT 0 65535;', f'"GenMsgCycleTime" {kind};')
+    path = tmp_path / "cycle.dbc"
+    path.write_text(text.replace('BA_ "GenMsgCycleTime" BO_ 256 1;', f'BA_ "GenMsgCycleTime" BO_ 256 {value};'))
+    with pytest.raises(ProtocolError, match=f"'VALVE_COMMAND': GenMsgCycleTime {expected} of ms >= 1"):
+        Protocol.load(path)
+    if kind.startswith("FLOAT"):
+        path.write_text(text.replace('BA_ "GenMsgCycleTime" BO_ 256 1;', 'BA_ "GenMsgCycleTime" BO_ 256 10.0;'))
+        assert Protocol.load(path)["VALVE_COMMAND"].cycle_time_ms == 10  # a whole number written as a float
 
 
 def test_missing_or_broken_dbc_is_a_protocol_error(tmp_path: Path) -> None:
