@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -109,3 +110,55 @@ def test_the_command_guard_raises_before_a_daemon_stops_and_holds_after() -> Non
     finally:
         guard.restore()
     assert signal.getsignal(signal.SIGTERM) != guard._on_signal
+
+
+def test_a_fatal_signal_while_the_daemons_handlers_go_in_still_nulls_the_valve_and_restores_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A SIGQUIT that lands between two of the daemon's ``signal.signal`` calls (its SIGABRT handler in, the
+    command line's guard still on SIGQUIT) raises in the daemon's run before the loop: the safe stop runs all the
+    same (null command with enable off, the driver closed: the start-up leaves a driver whose daemon ran to it) and
+    the handlers in before the run are back."""
+    from drivers.can_driver import CanDriver
+    from hild.daemon.loop import Daemon
+    from hild.host import signals as host_signals
+    from tests.daemon_support import sim_config
+    from tests.fakeclock import FakeClock
+
+    cfg = sim_config(loop={"duration": 0.2})
+    proto = Protocol.load(cfg.can.dbc)
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    spy = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True)
+    driver = CanDriver(cfg.can, proto, rx_clock=lambda: clock.now * 1e-9)
+    driver.open()
+    daemon = Daemon(cfg, driver, clock=clock, sleep=clock.sleep, install_signals=True, wait="sleep")
+    guard = CommandGuard().install()  # as the command line runs a daemon
+    before = signal.getsignal(signal.SIGTERM)
+    real = signal.signal
+
+    def landing(sig: int, handler: Any) -> Any:
+        previous = real(sig, handler)
+        if sig == signal.SIGABRT:
+            signal.getsignal(signal.SIGQUIT)(signal.SIGQUIT, None)  # what the SIGQUIT's handler does when it lands
+        return previous
+
+    monkeypatch.setattr(host_signals.signal, "signal", landing)
+    try:
+        with pytest.raises(FatalSignal, match="SIGQUIT"):
+            daemon.run()
+    finally:
+        monkeypatch.undo()
+        after = signal.getsignal(signal.SIGTERM)
+        closed = not driver.is_open
+        guard.restore()
+        frames = []
+        while (msg := spy.recv(timeout=0)) is not None:
+            frames.append(msg)
+        spy.shutdown()
+        if driver.is_open:
+            driver.close()
+    assert closed  # closed by the daemon's safe stop (its close sends the null command once more)
+    command_id = proto["VALVE_COMMAND"].frame_id
+    commands = [proto["VALVE_COMMAND"].unpack(bytes(f.data))[2] for f in frames if f.arbitration_id == command_id]
+    assert commands and all(v[0] == 0.0 and v[1] == 0 for v in commands)  # only null commands, enable off
+    assert after == before

@@ -175,10 +175,10 @@ class Daemon:
     # -- the run ---------------------------------------------------------------------------------------------
     def run(self) -> RunReport:
         """Run until stopped (signal, ``loop.duration``, or :meth:`request_stop`); returns the report."""
-        if self._install_signals:
-            self.signals.install()
         opened = clean = False
         try:
+            if self._install_signals:  # in the try: a fatal signal that lands while they go in gets the safe stop
+                self.signals.install()
             self.operator.open_records()  # refused (it raises): the valve null all the same, nothing else sent
             opened = True
             with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
