@@ -162,3 +162,85 @@ def test_a_fatal_signal_while_the_daemons_handlers_go_in_still_nulls_the_valve_a
     commands = [proto["VALVE_COMMAND"].unpack(bytes(f.data))[2] for f in frames if f.arbitration_id == command_id]
     assert commands and all(v[0] == 0.0 and v[1] == 0 for v in commands)  # only null commands, enable off
     assert after == before
+
+
+
+@pytest.mark.parametrize(
+    ("first", "expected"),
+    [
+        (signal.SIGTERM, StopNow),  # the loop stops at the end of its cycle; the second one raises
+        (signal.SIGABRT, FatalSignal),  # raised in the loop, the valve enabled
+        (None, RuntimeError),  # the loop fails (an exception, latched as a fault)
+    ],
+    ids=["after-SIGTERM", "after-SIGABRT", "after-an-exception"],
+)
+def test_a_signal_landing_as_the_hold_is_taken_still_gets_the_safe_stop(
+    first: signal.Signals | None, expected: type[BaseException]
+) -> None:
+    """One more signal (a SIGTERM after a SIGTERM, a SIGQUIT otherwise) lands at the very start of taking the
+    hold, before ``holding`` is set (a Python function's entry is where a pending signal's handler runs): the
+    safe stop runs all the same (the null command with enable off last, the driver closed)."""
+    from drivers.can_driver import CanDriver
+    from hild.daemon.loop import Daemon
+    from hild.daemon.supervisor import State
+    from hild.model.scenario import load_scenario
+    from sim_target.emulator import Emulator
+    from tests.daemon_support import sim_config
+    from tests.fakeclock import FakeClock, stamped_bus
+
+    cfg = sim_config(loop={"duration": 5.0})
+    proto = Protocol.load(cfg.can.dbc)
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    emu_bus = stamped_bus(lambda: clock.now, channel=cfg.can.channel, rx_queue_size=4096)
+    spy = can.Bus(interface="virtual", channel=cfg.can.channel, ignore_config=True, rx_queue_size=1_000_000)
+    emulator = Emulator(load_scenario(cfg.sim.scenario), emu_bus, proto, seed=1)
+    driver = CanDriver(cfg.can, proto, rx_clock=lambda: clock.now * 1e-9)
+    driver.open()
+    daemon = Daemon(cfg, driver, plant=emulator, clock=clock, sleep=clock.sleep, install_signals=False, wait="sleep")
+    flags, take_hold = daemon.signals, daemon.signals.hold
+    landed: list[int] = []
+    active = [0]
+
+    def landing() -> None:
+        if not landed:  # one signal, at the first hold taken
+            landed.append(1)
+            if first == signal.SIGTERM:
+                flags._on_stop(signal.SIGTERM, None)
+            else:
+                flags._on_fatal(signal.SIGQUIT, None)
+        take_hold()
+
+    flags.hold = landing  # type: ignore[method-assign]
+    step = emulator.step
+
+    def stepped(now_ns: int) -> None:
+        if daemon.supervisor.state is State.ACTIVE:
+            active[0] += 1
+            if active[0] == 200:
+                if first == signal.SIGTERM:
+                    flags._on_stop(signal.SIGTERM, None)  # stop at the end of this cycle
+                elif first is not None:
+                    flags._on_fatal(first, None)
+                else:
+                    raise RuntimeError("a bug in the loop")
+        step(now_ns)
+
+    emulator.step = stepped  # type: ignore[method-assign]
+    try:
+        with pytest.raises((expected, FatalSignal)):
+            daemon.run()
+    finally:
+        closed = not driver.is_open
+        emu_bus.shutdown()
+        frames = []
+        while (msg := spy.recv(timeout=0)) is not None:
+            frames.append(msg)
+        spy.shutdown()
+        if driver.is_open:
+            driver.close()
+    assert landed
+    command_id = proto["VALVE_COMMAND"].frame_id
+    commands = [proto["VALVE_COMMAND"].unpack(bytes(f.data))[2] for f in frames if f.arbitration_id == command_id]
+    assert sum(1 for v in commands if v[1]) > 50  # it was controlling when the signals came
+    assert commands[-1][0] == 0.0 and commands[-1][1] == 0  # the last command: 0 V, enable off
+    assert closed  # the driver closed by the safe stop (its close sends the null command once more)

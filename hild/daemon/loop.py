@@ -184,8 +184,12 @@ class Daemon:
             with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
                 self.notifier.ready(f"rig {self.cfg.rig.name}: control loop at {self.cfg.loop.rate:g} Hz")
                 self._loop()
+            # Held before the try is left (and first in the except): a signal that lands as the hold is taken
+            # raises here, where the finally's safe stop still runs, never at the start of the safe stop itself.
+            self.signals.hold()
             clean = True
         except BaseException as err:  # a fatal signal, or an exception (latched as a fault), once running
+            self.signals.hold()
             if opened:
                 if not isinstance(err, FatalSignal):
                     self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
