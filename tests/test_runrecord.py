@@ -7,6 +7,7 @@ import hashlib
 import json
 from datetime import date
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -152,3 +153,39 @@ def test_the_drive_files_a_program_plays_are_copied_beside_its_run_with_their_sh
     (entry2,) = json.loads(meta2.read_text())["drive_files"]
     assert entry2["not_copied"] == "changed since it was checked" and entry2["file"] == ""
     assert not list(runs2.glob("*.drive0.csv"))
+
+
+def test_every_file_of_a_run_record_is_fsynced_before_its_rename_and_the_directory_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A power cut after the record was renamed into place must not leave an empty JSON (the test's count a resume
+    goes on from, lost) or a JSON naming empty or missing files: each file is fsynced before it is renamed into
+    place, and the runs directory after the JSON's rename."""
+    import os
+    import stat
+
+    from hild.app import runrecord
+
+    order: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        path = os.readlink(f"/proc/self/fd/{fd}")
+        order.append(("dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "fsync", os.path.basename(path)))
+        real_fsync(fd)
+
+    def replace(src: Any, dst: Any) -> None:
+        real_replace(src, dst)
+        order.append(("rename", os.path.basename(dst)))
+
+    runs = tmp_path / "runs"
+    monkeypatch.setattr(runrecord.os, "fsync", fsync)
+    monkeypatch.setattr(runrecord.os, "replace", replace)
+    _run(tmp_path, runs)
+    monkeypatch.undo()
+    (meta_file,) = runs.glob("*.json")
+    doc = json.loads(meta_file.read_text())
+    for name in [*doc["files"], meta_file.name]:
+        renamed = order.index(("rename", name))
+        assert ("fsync", f".{name}.tmp") in order[:renamed], name
+    assert ("dir", "runs") in order[order.index(("rename", meta_file.name)) :]

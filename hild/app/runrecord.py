@@ -65,6 +65,7 @@ from hild.app.acquisition import asks
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
+from hild.host.faultfile import sync_dir
 from hild.model.program import MAX_DRIVE_BYTES
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, SCHEMA_VERSION, rows_to_array
@@ -391,14 +392,21 @@ def _acquire(base: Path, prog: ProgramRun, events: Path | None = None) -> dict[s
 
 
 def _atomic(path: Path, write: Any) -> None:
-    """``write(tmp)`` then rename onto ``path``: a reader never sees half a file."""
+    """``write(tmp)``, fsynced, then renamed onto ``path`` and the directory fsynced: a reader never sees half a
+    file, and a power cut leaves the whole file or none (never an empty record, or one naming empty files)."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         write(tmp)
+        fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+    sync_dir(path)
 
 
 def _copy_bounded(path: str | os.PathLike[str], dest: str | os.PathLike[str], max_bytes: int) -> str:
