@@ -204,3 +204,42 @@ def test_in_force_control_the_peaks_are_the_measured_force_s() -> None:
     assert got["peak"].size >= 8
     assert np.allclose(got["peak"], 1470.0, atol=5.0) and np.allclose(got["valley"], 490.0, atol=5.0)
     assert (np.diff(got["cycle"].astype(np.int64)) >= 0).all() and set(got["segment"].tolist()) == {1}
+
+
+def test_each_acquisition_table_is_fsynced_before_its_rename_and_the_directory_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The run's JSON, written after them, names these tables: a power cut must not leave it naming empty ones."""
+    import os
+    import stat
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from hild.app import acquisition
+
+    rows = _rows()
+    rows_path = tmp_path / "run.rows.parquet"
+    pq.write_table(pa.table({name: rows[name] for name in rows.dtype.names or ()}), str(rows_path))
+    order: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        kind = "dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "fsync"
+        order.append((kind, os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))))
+        real_fsync(fd)
+
+    def replace(src: Any, dst: Any) -> None:
+        real_replace(src, dst)
+        order.append(("rename", os.path.basename(dst)))
+
+    monkeypatch.setattr(acquisition.os, "fsync", fsync)
+    monkeypatch.setattr(acquisition.os, "replace", replace)
+    counts = acquisition.write_tables(str(rows_path), Acquisition(peak_valley=True, decimate=10), "position",
+                                      str(tmp_path / "run"))  # fmt: skip
+    monkeypatch.undo()
+    assert set(counts) == {"peaks", "decimated"}
+    for name in (f"run.{table}.parquet" for table in counts):
+        renamed = order.index(("rename", name))
+        assert ("fsync", f".{name}.tmp") in order[:renamed], name
+        assert ("dir", tmp_path.name) in order[renamed:], name
