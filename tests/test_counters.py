@@ -322,6 +322,26 @@ def test_a_resumable_record_gives_the_rest_of_its_test_and_junk_around_it_is_ref
         resume("garbage", 0.0)
 
 
+
+def test_a_run_the_test_already_went_on_from_is_not_resumed_again(tmp_path: Path) -> None:
+    """Only the test's last run is resumed: an earlier one would run again the cycles a later run has done (the
+    specimen's count above the test's), and a test a later run finished would start over."""
+    prog = tmp_path / "fatigue.toml"
+    prog.write_text(FATIGUE)
+    first, second = "sim-fatigue-20260101T000000Z", "sim-fatigue-20260101T000200Z"
+    _record(tmp_path, first, program_source=str(prog))
+    _record(tmp_path, second, program_source=str(prog), start_utc="2026-01-01T00:02:00Z",
+            **{"test.run": 2, "test.resumed_from": first, "counters.total_cycles": 15})  # fmt: skip
+    _record(tmp_path, "sim-fatigue-20260101T000300Z", program_source=str(prog),
+            **{"test.id": "1" * 32, "test.run": 7})  # another test's run beside: not this one's  # fmt: skip
+    (tmp_path / "sim-fatigue-20260101T000400Z.json").write_bytes(b"\xff")  # an unreadable one: not this test's
+    resume = Resumer(tmp_path, _checker)
+    with pytest.raises(RunRecordError, match=f"{first}.json: the test went on in its run 2, {second}: resume-test"):
+        resume(first, 0.0)
+    rest = resume(second, 0.0)  # its last run
+    assert rest.test is not None and rest.test.run == 3 and rest.reference.counts.before[0] == 15
+
+
 def test_hild_ctl_status_shows_the_test_s_counters() -> None:
     from hild.cli.ctl import format_status
 

@@ -16,6 +16,7 @@ reads one (bounded, no symbolic link, every key checked).
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import math
 import re
@@ -28,6 +29,8 @@ from hild.daemon.operator import ProgramChecker
 from hild.errors import RunRecordError
 
 _TEST_ID = re.compile(r"[0-9a-f]{32}")
+#: A run's name as the recorder makes it: ``<rig>-<program>-<UTC start>`` (``-k`` for a second in one second).
+_STAMPED = re.compile(r"(.+)-\d{8}T\d{6}Z(?:-\d{1,2})?")
 #: Outcomes of a run a test can be resumed from (``done``: the test is over).
 RESUMABLE = ("fault", "aborted", "stopped", "interrupted", "unfinished")
 
@@ -66,6 +69,12 @@ class Resumer:
                 f"{where}: outcome {doc['outcome'][:40]!r}: the test is over (only a run that ended "
                 f"{', '.join(RESUMABLE)} is resumed)"
             )
+        later = self._later_run(r.stem, test_id, number)
+        if later is not None:
+            raise RunRecordError(
+                f"{where}: the test went on in its run {later[0]}, {later[1]}: resume-test its last run record (an "
+                "earlier one would run again the cycles the later runs did)"
+            )
         count = _int(counters, "total_cycles", where)
         programmed = _int(counters, "programmed_cycles", where)
         piece = _int(counters, "piece", where, 10**6)
@@ -100,3 +109,20 @@ class Resumer:
             whole.name, rest, source=whole.source, file=whole.file, drives=whole.drives, test=link,
             acquisition=whole.acquisition,
         )
+
+    def _later_run(self, stem: str, test_id: str, number: int) -> tuple[int, str] | None:
+        """The test's latest run after run ``number`` in the runs directory, as (its run, its name), or None. The
+        runs of a test share the rig and program of its name; a record that cannot be read is not counted."""
+        m = _STAMPED.fullmatch(stem)
+        later: tuple[int, str] | None = None
+        for path in self.runs_dir.glob(f"{glob.escape(m.group(1))}-*.json" if m else "*.json"):
+            if path.name == f"{stem}.json":
+                continue
+            try:
+                test = load_run(str(path)).doc["test"]
+            except RunRecordError:
+                continue
+            run = test.get("run", 0)
+            if test.get("id") == test_id and run > number and (later is None or run > later[0]):
+                later = (run, path.name[: -len(".json")])
+        return later
