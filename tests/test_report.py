@@ -125,6 +125,34 @@ def test_a_resumed_test_is_one_report_over_its_runs_in_order(
     assert not (tmp_path / "x.html").exists()
 
 
+
+def test_the_events_of_a_run_that_controlled_no_row_are_at_its_place_on_the_test_s_axis(tmp_path: Path) -> None:
+    """A run of a test that faulted before its first controlled row (its telemetry rows only) takes no time on
+    the test's axis: its events are where it lies between the runs around it, not at the daemon's clock."""
+    import pyarrow.parquet as pq
+
+    a = write_run(tmp_path, "sim-t-20260101T000000Z", n=2000, faults=((1500, 5),), program="t")
+    b = write_run(tmp_path, "sim-t-20260101T001000Z", n=50, t0=600.0, faults=((10, 5),), program="t",
+                  start_utc="2026-01-01T00:10:00Z")  # fmt: skip
+    recording = b.with_suffix(".parquet")
+    pq.write_table(pq.read_table(str(recording)).slice(0, 0), str(recording))
+    from hild.app.runrecord import events_table
+
+    pq.write_table(events_table([(600.005, 105, 0, 1, 0, "program", "e", "cycles", "stop", "r")]),
+                   str(tmp_path / "sim-t-20260101T001000Z.events.parquet"))  # fmt: skip
+    doc = json.loads(b.read_text())
+    b.write_text(json.dumps({**doc, "controlled_rows": 0, "events": {"rows": 1, "dropped": 0},
+                             "files": [*doc["files"], "sim-t-20260101T001000Z.events.parquet"]}))  # fmt: skip
+    c = write_run(tmp_path, "sim-t-20260101T002000Z", n=2000, t0=900.0, program="t", start_utc="2026-01-01T00:20:00Z")
+    rep = analyse(load_runs([str(a), str(b), str(c)]))
+    assert rep.boundaries == pytest.approx([2.0, 2.0]) and rep.duration_s == pytest.approx(4.0)
+    of_b = [ev for ev in rep.events if ev.run == 1]
+    assert len(of_b) == 3 and any(ev.fault for ev in of_b)  # its start, its fault, its end
+    assert all(ev.t == pytest.approx(2.0) for ev in of_b), [(ev.t, ev.what) for ev in of_b]
+    (fired,) = rep.program_events
+    assert fired.run == 1 and fired.t == pytest.approx(2.0)
+
+
 # -- turning points ---------------------------------------------------------------------------------------------------
 
 

@@ -920,7 +920,7 @@ def _events(
                     parts.append(f"fault {_fault_name(int(fa[i]))}" if int(fa[i]) else "fault cleared")
                 if not parts:
                     continue
-                x = off + (float(t[i]) - t0) if not math.isnan(t0) else float(t[i])
+                x = off + (float(t[i]) - t0) if not math.isnan(t0) else off  # a run of no controlled row: no time
                 if len(events) < MAX_EVENTS:
                     latched = int(fa[i]) != 0 and int(fa[i]) != before_fa
                     events.append(Event(x, int(cyc[i]), k, "; ".join(parts), latched))
@@ -1021,7 +1021,7 @@ def _program_events(runs: list[Run], offsets: list[tuple[float, float]]) -> tupl
                         break
                     t = float(nums["t"][i])
                     out.append(ProgramEvent(
-                        off + (t - t0) if not math.isnan(t0) else t, int(nums["cycle"][i]), int(nums["segment"][i]),
+                        off + (t - t0) if not math.isnan(t0) else off, int(nums["cycle"][i]), int(nums["segment"][i]),
                         int(nums["segment_cycle"][i]), k, *(texts[c][i] for c in EVENT_STRINGS),
                     ))  # fmt: skip
                 n += batch.num_rows
