@@ -342,6 +342,18 @@ def test_a_run_the_test_already_went_on_from_is_not_resumed_again(tmp_path: Path
     assert rest.test is not None and rest.test.run == 3 and rest.reference.counts.before[0] == 15
 
 
+
+def test_a_run_of_another_rig_is_not_resumed_on_this_one(tmp_path: Path) -> None:
+    """Rigs may share a runs directory (the shipped rig config's): another rig's test is its specimen's count."""
+    prog = tmp_path / "fatigue.toml"
+    prog.write_text(FATIGUE)
+    _record(tmp_path, "rig2-fatigue-20260101T000000Z", program_source=str(prog), rig="rig2")
+    with pytest.raises(RunRecordError, match="a run of rig 'rig2', not of this daemon's rig 'sim'"):
+        Resumer(tmp_path, _checker, rig="sim")("rig2-fatigue-20260101T000000Z", 0.0)
+    rest = Resumer(tmp_path, _checker, rig="rig2")("rig2-fatigue-20260101T000000Z", 0.0)
+    assert rest.test is not None and rest.test.run == 2
+
+
 def test_hild_ctl_status_shows_the_test_s_counters() -> None:
     from hild.cli.ctl import format_status
 

@@ -44,11 +44,13 @@ def _int(doc: dict[str, Any], key: str, where: str, hi: int = 2**63 - 1) -> int:
 
 class Resumer:
     """The daemon's :class:`~hild.daemon.operator.Resumer`: runs recorded in ``runs_dir``, programs
-    checked by ``checker`` (:class:`~hild.app.programs.RigPrograms`: the config's program folders)."""
+    checked by ``checker`` (:class:`~hild.app.programs.RigPrograms`: the config's program folders); ``rig``: the
+    daemon's rig, the only one whose tests it resumes (rigs may share a runs directory)."""
 
-    def __init__(self, runs_dir: Path, checker: ProgramChecker) -> None:
+    def __init__(self, runs_dir: Path, checker: ProgramChecker, rig: str = "") -> None:
         self.runs_dir = Path(runs_dir)
         self.checker = checker
+        self.rig = rig
 
     def __call__(self, run: str, position: float) -> ProgramRun:
         if not isinstance(run, str) or "/" in run or run in ("", ".", ".."):
@@ -59,6 +61,11 @@ class Resumer:
         if not test or not counters or not isinstance(test, dict) or not isinstance(counters, dict):
             raise RunRecordError(
                 f"{where}: no 'test' and 'counters' (recorded before tests were counted): no test to resume"
+            )
+        if self.rig and doc["rig"] != self.rig:
+            raise RunRecordError(
+                f"{where}: a run of rig {doc['rig'][:80]!r}, not of this daemon's rig {self.rig!r}: its test is "
+                "another specimen's"
             )
         test_id = test.get("id")
         if not isinstance(test_id, str) or not _TEST_ID.fullmatch(test_id):

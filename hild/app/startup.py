@@ -194,7 +194,7 @@ def open_daemon(
         if runs_path is not None:
             recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path, lambda: daemon.transducers.record)
             records.callback(recorder.close)
-            daemon.operator.resumer = Resumer(runs_path, daemon.operator.checker or RigPrograms(cfg))
+            daemon.operator.resumer = Resumer(runs_path, daemon.operator.checker or RigPrograms(cfg), cfg.rig.name)
         plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
         if plane is not None:
             from hild.app.programs import close_worker
