@@ -189,3 +189,25 @@ def test_every_file_of_a_run_record_is_fsynced_before_its_rename_and_the_directo
         renamed = order.index(("rename", name))
         assert ("fsync", f".{name}.tmp") in order[:renamed], name
     assert ("dir", "runs") in order[order.index(("rename", meta_file.name)) :]
+
+
+def test_a_runs_dir_refused_for_a_full_disk_is_left_without_its_probe(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On a full disk the probe file is made (an inode is free) but its bytes cannot be written: the start is
+    refused naming why, and no probe is left behind in the runs directory at each refused start."""
+    import errno
+
+    from hild.app.runrecord import checked_runs_dir
+
+    def full(self: Path, data: bytes) -> int:
+        with open(self, "wb"):
+            pass
+        raise OSError(errno.ENOSPC, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    runs = tmp_path / "runs"
+    with pytest.raises(ConfigError, match=r"runs cannot be recorded there \(No space left on device\)"):
+        checked_runs_dir(sim_config(loop={"duration": 0.0}), runs)
+    monkeypatch.undo()
+    assert list(runs.iterdir()) == []

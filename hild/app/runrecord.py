@@ -97,11 +97,14 @@ def checked_runs_dir(cfg: DaemonConfig, directory: str | Path) -> Path:
     ``ConfigError`` naming the key and the reason otherwise."""
     p = Path(directory)
     extras.require("rig.runs_dir (run recording as Parquet)", "commission", ("pyarrow",))
+    probe = p / f".probe-{os.getpid()}"
     try:
         p.mkdir(parents=True, exist_ok=True)
-        probe = p / f".probe-{os.getpid()}"
-        probe.write_bytes(b"probe\n")
-        probe.unlink()
+        try:
+            probe.write_bytes(b"probe\n")
+        finally:  # made but not written (a full disk): not left behind at each refused start
+            with contextlib.suppress(FileNotFoundError):
+                probe.unlink()
     except OSError as err:
         raise ConfigError(
             f"{cfg.source}: rig.runs_dir = {str(p)!r}: runs cannot be recorded there ({err.strerror or err})"
