@@ -7,6 +7,7 @@ import errno
 import json
 import os
 import shutil
+import signal
 import stat
 import subprocess
 import sys
@@ -265,6 +266,34 @@ def test_a_latch_whose_write_fails_at_the_trip_is_written_at_the_stop(tmp_path: 
     del disk.replace
     again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.UNCLEAN_EXIT.name and "POSITION_STALE" in again.report.reason
+    assert all(en == 0 for _, en, _ in again.commands)
+
+
+
+def test_a_latch_write_cut_short_by_a_fatal_signal_is_written_on_the_way_out(tmp_path: Path, disk: FullDisk) -> None:
+    """The watchdog's SIGABRT lands in the latch's write (a slow fsync stalled the loop past the watchdog): the
+    rename is cut short and the process ends by the signal. The fault is latched in memory all the same, and
+    written on the way out, after the safe stop (the signals held there): the next start comes up latched with
+    the fault's own reason, not only as an unclean exit."""
+    from hild.host.signals import FatalSignal
+
+    latch = tmp_path / "rig.fault"
+    landed: list[str] = []
+
+    def replace(src, dst) -> None:
+        if not landed and str(dst) == str(latch):
+            landed.append(str(src))
+            raise FatalSignal(signal.SIGABRT)  # its handler, run as the rename was about to be made
+        os.replace(src, dst)
+
+    disk.replace = replace  # type: ignore[method-assign]
+    with pytest.raises(FatalSignal, match="SIGABRT"):
+        run_sim(sim_config(loop={"duration": 2.0}, safety={"fault_file": str(latch)}), _stale())
+    assert landed
+    assert (FaultFile(latch).read() or "").startswith("POSITION_STALE: no valid position sample")
+    del disk.replace
+    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    assert again.report.fault == Fault.LATCHED_BEFORE_START.name and "POSITION_STALE" in again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
 
 

@@ -184,9 +184,7 @@ class Daemon:
             with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
                 self.notifier.ready(f"rig {self.cfg.rig.name}: control loop at {self.cfg.loop.rate:g} Hz")
                 self._loop()
-            # Held before the try is left (and first in the except): a signal that lands as the hold is taken
-            # raises here, where the finally's safe stop still runs, never at the start of the safe stop itself.
-            self.signals.hold()
+            self.signals.hold()  # in the try (and the except): a signal landing as it is taken still gets the safe stop
             clean = True
         except BaseException as err:  # a fatal signal, or an exception (latched as a fault), once running
             self.signals.hold()
@@ -197,8 +195,7 @@ class Daemon:
             raise
         finally:
             self._safe_stop()
-            if clean:  # a stop, SIGTERM/SIGINT, the duration: not a crash, a kill or the watchdog's abort
-                self.operator.clean_stop()
+            self.operator.end_records(clean)  # clean: a stop, SIGTERM/SIGINT, the duration (not the watchdog's abort)
             if self._install_signals:
                 self.signals.restore()
         if self.signals.pending and not self.report.exit_code:  # it came during the safe stop, which went on

@@ -172,8 +172,10 @@ class Operator:
             if ev.state is State.FAULT:
                 log.error("FAULT %s: %s", ev.fault.name, ev.reason)
                 if ev.fault is not Fault.LATCHED_BEFORE_START:
-                    latch = f"{ev.fault.name}: {ev.reason}"
-                    self.unlatched = None if self.fault_file.write(latch) else latch  # latched in memory anyway
+                    # latched in memory anyway; unlatched until it is on disk (a fatal signal may cut the write short)
+                    self.unlatched = f"{ev.fault.name}: {ev.reason}"
+                    if self.fault_file.write(self.unlatched):
+                        self.unlatched = None
             else:
                 log.info("%s -> %s: %s", ev.previous.name, ev.state.name, ev.reason)
             if ev.previous is State.FAULT and ev.state is State.INIT:
@@ -219,12 +221,20 @@ class Operator:
                 f"the previous run did not stop cleanly ({records.unclean})", clock(), Fault.UNCLEAN_EXIT
             )
 
-    def clean_stop(self) -> None:
-        """``clean stop`` in the run file, unless a fault latched in memory never reached its latch file (tried
-        once more now): then the run file says so, and the next start comes up unclean, latched."""
-        state = self.d.supervisor.state.name
+    def end_records(self, clean: bool) -> None:
+        """The run's end in its records, after the safe stop (the signals held): a fault latched in memory whose
+        latch file was not written (its write failed, or a fatal signal cut it short) is tried once more, on every
+        way out; then, on a clean one (``clean``: not a fatal signal or an exception), :meth:`clean_stop`."""
         if self.unlatched is not None and self.fault_file.write(self.unlatched):
             self.unlatched = None
+        if clean:
+            self.clean_stop()
+
+    def clean_stop(self) -> None:
+        """``clean stop`` in the run file, unless a fault latched in memory never reached its latch file (tried
+        once more by :meth:`end_records`): then the run file says so, and the next start comes up unclean,
+        latched."""
+        state = self.d.supervisor.state.name
         try:
             if self.unlatched is None:
                 self.run_state.clean_stop(state)
