@@ -16,6 +16,7 @@ reads one (bounded, no symbolic link, every key checked).
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import math
 import re
@@ -28,6 +29,8 @@ from hild.daemon.operator import ProgramChecker
 from hild.errors import RunRecordError
 
 _TEST_ID = re.compile(r"[0-9a-f]{32}")
+#: A run's name as the recorder makes it: ``<rig>-<program>-<UTC start>`` (``-k`` for a second in one second).
+_STAMPED = re.compile(r"(.+)-\d{8}T\d{6}Z(?:-\d{1,2})?")
 #: Outcomes of a run a test can be resumed from (``done``: the test is over).
 RESUMABLE = ("fault", "aborted", "stopped", "interrupted", "unfinished")
 
@@ -41,11 +44,13 @@ def _int(doc: dict[str, Any], key: str, where: str, hi: int = 2**63 - 1) -> int:
 
 class Resumer:
     """The daemon's :class:`~hild.daemon.operator.Resumer`: runs recorded in ``runs_dir``, programs
-    checked by ``checker`` (:class:`~hild.app.programs.RigPrograms`: the config's program folders)."""
+    checked by ``checker`` (:class:`~hild.app.programs.RigPrograms`: the config's program folders); ``rig``: the
+    daemon's rig, the only one whose tests it resumes (rigs may share a runs directory)."""
 
-    def __init__(self, runs_dir: Path, checker: ProgramChecker) -> None:
+    def __init__(self, runs_dir: Path, checker: ProgramChecker, rig: str = "") -> None:
         self.runs_dir = Path(runs_dir)
         self.checker = checker
+        self.rig = rig
 
     def __call__(self, run: str, position: float) -> ProgramRun:
         if not isinstance(run, str) or "/" in run or run in ("", ".", ".."):
@@ -57,6 +62,11 @@ class Resumer:
             raise RunRecordError(
                 f"{where}: no 'test' and 'counters' (recorded before tests were counted): no test to resume"
             )
+        if self.rig and doc["rig"] != self.rig:
+            raise RunRecordError(
+                f"{where}: a run of rig {doc['rig'][:80]!r}, not of this daemon's rig {self.rig!r}: its test is "
+                "another specimen's"
+            )
         test_id = test.get("id")
         if not isinstance(test_id, str) or not _TEST_ID.fullmatch(test_id):
             raise RunRecordError(f"{where}: key 'test.id': expected 32 hexadecimal digits")
@@ -65,6 +75,12 @@ class Resumer:
             raise RunRecordError(
                 f"{where}: outcome {doc['outcome'][:40]!r}: the test is over (only a run that ended "
                 f"{', '.join(RESUMABLE)} is resumed)"
+            )
+        later = self._later_run(r.stem, test_id, number)
+        if later is not None:
+            raise RunRecordError(
+                f"{where}: the test went on in its run {later[0]}, {later[1]}: resume-test its last run record (an "
+                "earlier one would run again the cycles the later runs did)"
             )
         count = _int(counters, "total_cycles", where)
         programmed = _int(counters, "programmed_cycles", where)
@@ -100,3 +116,20 @@ class Resumer:
             whole.name, rest, source=whole.source, file=whole.file, drives=whole.drives, test=link,
             acquisition=whole.acquisition,
         )
+
+    def _later_run(self, stem: str, test_id: str, number: int) -> tuple[int, str] | None:
+        """The test's latest run after run ``number`` in the runs directory, as (its run, its name), or None. The
+        runs of a test share the rig and program of its name; a record that cannot be read is not counted."""
+        m = _STAMPED.fullmatch(stem)
+        later: tuple[int, str] | None = None
+        for path in self.runs_dir.glob(f"{glob.escape(m.group(1))}-*.json" if m else "*.json"):
+            if path.name == f"{stem}.json":
+                continue
+            try:
+                test = load_run(str(path)).doc["test"]
+            except RunRecordError:
+                continue
+            run = test.get("run", 0)
+            if test.get("id") == test_id and run > number and (later is None or run > later[0]):
+                later = (run, path.name[: -len(".json")])
+        return later

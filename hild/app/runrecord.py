@@ -65,6 +65,7 @@ from hild.app.acquisition import asks
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
+from hild.host.faultfile import sync_dir
 from hild.model.program import MAX_DRIVE_BYTES
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, SCHEMA_VERSION, rows_to_array
@@ -96,11 +97,14 @@ def checked_runs_dir(cfg: DaemonConfig, directory: str | Path) -> Path:
     ``ConfigError`` naming the key and the reason otherwise."""
     p = Path(directory)
     extras.require("rig.runs_dir (run recording as Parquet)", "commission", ("pyarrow",))
+    probe = p / f".probe-{os.getpid()}"
     try:
         p.mkdir(parents=True, exist_ok=True)
-        probe = p / f".probe-{os.getpid()}"
-        probe.write_bytes(b"probe\n")
-        probe.unlink()
+        try:
+            probe.write_bytes(b"probe\n")
+        finally:  # made but not written (a full disk): not left behind at each refused start
+            with contextlib.suppress(FileNotFoundError):
+                probe.unlink()
     except OSError as err:
         raise ConfigError(
             f"{cfg.source}: rig.runs_dir = {str(p)!r}: runs cannot be recorded there ({err.strerror or err})"
@@ -391,14 +395,21 @@ def _acquire(base: Path, prog: ProgramRun, events: Path | None = None) -> dict[s
 
 
 def _atomic(path: Path, write: Any) -> None:
-    """``write(tmp)`` then rename onto ``path``: a reader never sees half a file."""
+    """``write(tmp)``, fsynced, then renamed onto ``path`` and the directory fsynced: a reader never sees half a
+    file, and a power cut leaves the whole file or none (never an empty record, or one naming empty files)."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         write(tmp)
+        fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+    sync_dir(path)
 
 
 def _copy_bounded(path: str | os.PathLike[str], dest: str | os.PathLike[str], max_bytes: int) -> str:

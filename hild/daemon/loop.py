@@ -175,17 +175,19 @@ class Daemon:
     # -- the run ---------------------------------------------------------------------------------------------
     def run(self) -> RunReport:
         """Run until stopped (signal, ``loop.duration``, or :meth:`request_stop`); returns the report."""
-        if self._install_signals:
-            self.signals.install()
         opened = clean = False
         try:
+            if self._install_signals:  # in the try: a fatal signal that lands while they go in gets the safe stop
+                self.signals.install()
             self.operator.open_records()  # refused (it raises): the valve null all the same, nothing else sent
             opened = True
             with LoopGc(self.cfg.realtime.gc if self.cfg.realtime.gc != "freeze" else "freeze+disable"):
                 self.notifier.ready(f"rig {self.cfg.rig.name}: control loop at {self.cfg.loop.rate:g} Hz")
                 self._loop()
+            self.signals.hold()  # in the try (and the except): a signal landing as it is taken still gets the safe stop
             clean = True
         except BaseException as err:  # a fatal signal, or an exception (latched as a fault), once running
+            self.signals.hold()
             if opened:
                 if not isinstance(err, FatalSignal):
                     self.supervisor.trip(Fault.EXCEPTION, f"{type(err).__name__}: {err}", self.clock())
@@ -193,8 +195,7 @@ class Daemon:
             raise
         finally:
             self._safe_stop()
-            if clean:  # a stop, SIGTERM/SIGINT, the duration: not a crash, a kill or the watchdog's abort
-                self.operator.clean_stop()
+            self.operator.end_records(clean)  # clean: a stop, SIGTERM/SIGINT, the duration (not the watchdog's abort)
             if self._install_signals:
                 self.signals.restore()
         if self.signals.pending and not self.report.exit_code:  # it came during the safe stop, which went on
