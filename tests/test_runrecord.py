@@ -211,3 +211,32 @@ def test_a_runs_dir_refused_for_a_full_disk_is_left_without_its_probe(
         checked_runs_dir(sim_config(loop={"duration": 0.0}), runs)
     monkeypatch.undo()
     assert list(runs.iterdir()) == []
+
+
+def test_a_row_the_loop_is_writing_over_is_not_recorded_under_the_old_rows_number(tmp_path: Path) -> None:
+    """The recorder copies on its own thread. Caught between the loop's pack of row 4 into the slot of row 0 (a
+    ring of 4) and its store of the counter, the copy has row 4's values in row 0's place: that row is lost
+    (counted), never recorded as row 0 (which would record cycle 4 twice and lose row 0 uncounted)."""
+    from hild.app.runrecord import RunRecorder, _OpenRun
+    from hild.telemetry import ring as ringmod
+    from hild.telemetry.schema import FIELD_NAMES, rows_to_array
+
+    ring = ringmod.TelemetryRing(4)
+    cycle = FIELD_NAMES.index("cycle")
+
+    def row(n: int) -> list[float | int]:
+        v: list[float | int] = [0] * len(FIELD_NAMES)
+        v[cycle] = n
+        return v
+
+    for n in range(5):
+        ring.write_values(*row(n))
+    ringmod._COUNTER.pack_into(ring._buf, ringmod._COUNTER_OFFSET, 4)  # row 4 packed, not yet counted
+    rec = RunRecorder(sim_config(), ring, tmp_path)
+    try:
+        run = _OpenRun(None, 0, 0.0)  # type: ignore[arg-type]
+        rec._drain(run, 4)
+    finally:
+        rec.close()
+    assert list(rows_to_array(b"".join(run.chunks))["cycle"]) == [1, 2, 3]
+    assert run.lost == 1 and run.next_seq == 4

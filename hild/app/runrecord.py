@@ -210,7 +210,9 @@ class RunRecorder:
         first, data, lost = r.take(max(0, end - run.next_seq))
         after = r.written()
         n = len(data) // ROW_SIZE
-        unsafe = max(0, after - self.ring.capacity - first)  # slots reused while (or before) we copied
+        # slots reused while (or before) we copied, and the one the loop may be writing now: it packs row
+        # ``after`` into the slot of ``after - capacity`` before it counts it
+        unsafe = max(0, after + 1 - self.ring.capacity - first)
         if unsafe:
             cut = min(unsafe, n)
             data = data[cut * ROW_SIZE :]

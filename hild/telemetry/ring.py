@@ -16,8 +16,10 @@ Layout of the buffer (a ``bytearray``)::
     offset 16  u64 rows written so far (native byte order, 8-byte aligned: one store per update)
     offset 32  capacity * row size bytes of rows; row ``seq`` lives in slot ``seq % capacity``
 
-Writer and reader are the loop's own thread (the publisher is serviced from the loop), so a take never races
-a write.
+The publisher's reader is serviced from the loop, so its take never races a write. A reader on another thread
+(the run recorder's) can: the writer packs row ``n`` into the slot of row ``n - capacity`` before it stores the
+counter ``n + 1``, so such a reader treats the rows up to ``written() - capacity`` (one more than a lap) as
+possibly overwritten.
 """
 
 from __future__ import annotations
