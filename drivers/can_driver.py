@@ -129,6 +129,7 @@ class CanDriver(IODriver):
         self._cmd_alive, self._hb_alive = E2ESender(), E2ESender()
         self._hb_period_ns = hb.cycle_time_ms * 1_000_000
         self._hb_due_ns: int | None = None
+        self._hb_state = self._hb_fault = -1  # what the last heartbeat said (none yet)
         hpu = self.map.outputs["HPU_REQUEST"]
         self._pack_hpu = hpu.pack
         self._hpu_msg = can.Message(arbitration_id=hpu.frame_id, is_extended_id=False, data=bytes(hpu.dlc))
@@ -302,7 +303,9 @@ class CanDriver(IODriver):
         return self._send(self._cmd_msg, data)
 
     def heartbeat(self, state: int, fault: int, bus_load: float | None, now_ns: int) -> bool:
-        """Send HILD_HEARTBEAT if its cycle is due (first call: at once); False if a due one failed.
+        """Send HILD_HEARTBEAT if its cycle is due (first call: at once) or ``state`` or ``fault`` differ from the
+        last one sent (then at once, and the cycle restarts from ``now_ns``: a trip or the STOPPED of the way out
+        is told when it happens, not up to a cycle later); False if a due one failed.
 
         ``bus_load`` [%] is rounded and saturated to [0, 100] (NaN reads as 100); None sends the nominal load
         this node put on and took off the bus since the previous heartbeat (:meth:`bus_load`, computed only when
@@ -310,9 +313,13 @@ class CanDriver(IODriver):
         """
         self._require_bus()
         due = self._hb_due_ns
-        if due is not None and now_ns < due:
-            return True
-        due = now_ns if due is None else due + self._hb_period_ns
+        if state == self._hb_state and fault == self._hb_fault:
+            if due is not None and now_ns < due:
+                return True
+            due = now_ns if due is None else due + self._hb_period_ns
+        else:
+            due = now_ns
+        self._hb_state, self._hb_fault = state, fault
         self._hb_due_ns = due if due > now_ns else now_ns + self._hb_period_ns
         if bus_load is None:
             bus_load = self.bus_load(now_ns).nominal * 100.0

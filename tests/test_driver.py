@@ -329,6 +329,16 @@ def test_heartbeat_at_its_cycle_without_catching_up(driver: CanDriver, rig: Fake
     }
 
 
+def test_a_change_of_state_or_fault_is_sent_at_once_and_restarts_the_cycle(driver: CanDriver, rig: FakeRig) -> None:
+    """A trip, or the STOPPED of the way out, is told when it happens, not up to a heartbeat cycle later."""
+    calls = [(0, 2, 0), (3, 4, 0), (10, 4, 0), (13, 4, 0), (14, 4, 9), (20, 4, 9), (24, 4, 9), (25, 1, 9)]
+    for t, state, fault in calls:
+        assert driver.heartbeat(state, fault, 0.0, now_ns=t * MS)
+    decoded = [PROTOCOL.database.decode_message(m.arbitration_id, m.data, decode_choices=False) for m in rig.received()]
+    assert [(d["HB_State"], d["HB_Fault"]) for d in decoded] == [(2, 0), (4, 0), (4, 0), (4, 9), (4, 9), (1, 9)]
+    assert [d["HB_Counter"] for d in decoded] == [0, 1, 2, 3, 4, 5]  # at 0, 3, 13, 14, 24, 25
+
+
 @pytest.mark.parametrize(
     ("load", "sent"), [(-3.0, 0), (100.4, 100), (250.0, 100), (float("nan"), 100), (math.inf, 100), (-math.inf, 0)]
 )
