@@ -385,3 +385,29 @@ def test_whatever_a_check_raises_is_a_refusal_naming_it(name: str) -> None:
     plane = ControlPlane(Mailbox(), validate, dict, lambda: "READY", lambda *a: audits.append(a))
     reply = plane.handle({"command": "load", "program": name}, "uid 1 (x) pid 2")
     assert not reply["accepted"] and reply["reason"] and audits == [("uid 1 (x) pid 2", "load", reply["reason"])]
+
+
+def test_a_remote_query_without_a_payload_for_a_command_that_needs_its_argument_is_refused_naming_it() -> None:
+    """An empty payload stands for ``{"command": <the key's command>}``, and must be refused as the socket refuses
+    that line: ``hydraulics`` without its level reached the loop with None, whose handler raised there (the
+    daemon ended on an EXCEPTION fault)."""
+    from hild.daemon.commands import Mailbox
+    from hild.daemon.remote import RemoteControl
+
+    class Query:
+        def __init__(self, key: str) -> None:
+            self.key_expr, self.payload = key, None
+
+    audits: list[tuple[str, str, str]] = []
+    box = Mailbox()
+    plane = ControlPlane(box, lambda c, d: None, dict, lambda: "READY", lambda *a: audits.append(a))
+    rc = RemoteControl.__new__(RemoteControl)
+    rc.plane, rc.rig, rc.prefix, rc.refused, rc.answered = plane, "rig1", "hild", 0, 0
+    for command, key in [("hydraulics", "level"), ("jog", "step"), ("mode", "mode"), ("zero", "channel")]:
+        r = rc._answer("op1", Query(f"hild/rig1/ctl/op1/{command}"), plane.clock())
+        assert not r["accepted"] and r["reason"] == f"{command}: name the {key} to {command}", r
+        assert audits[-1] == ("cert CN op1 (zenoh)", command, r["reason"])
+    assert box.submitted == 0 and box.poll() is None
+    # a command that needs none is still the key's command: submitted (nobody polls here, so withdrawn at once)
+    r = rc._answer("op1", Query("hild/rig1/ctl/op1/abort"), plane.clock() - 0.74)
+    assert box.submitted == 1 and "did not take the command" in r["reason"]

@@ -113,15 +113,13 @@ class RemoteControl:
         size = 0 if payload is None else len(payload)
         if size > MAX_LINE:  # refused before it is copied out of Zenoh
             return self._refuse(cn, command, f"request of {size} bytes is longer than {MAX_LINE}")
-        if size == 0:
-            doc: dict[str, Any] = {"command": command}
-        else:
-            try:
-                doc = parse_request(payload.to_bytes())
-            except ValueError as err:
-                return self._refuse(cn, command, str(err))
-            if doc["command"] != command:
-                return self._refuse(cn, command, f"the request says {doc['command']!r} but the key says {command!r}")
+        line = payload.to_bytes() if size else json.dumps({"command": command}).encode()
+        try:  # an empty payload is the key's command alone, checked as such (one that needs an argument refused)
+            doc = parse_request(line)
+        except ValueError as err:
+            return self._refuse(cn, command, str(err))
+        if doc["command"] != command:
+            return self._refuse(cn, command, f"the request says {doc['command']!r} but the key says {command!r}")
         reply = self.plane.handle(doc, who, received)
         self.answered += 1
         return reply
