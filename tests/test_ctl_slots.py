@@ -370,3 +370,33 @@ def test_an_event_for_a_client_evicted_earlier_in_the_same_batch_does_not_drop_t
             c.close()
     finally:
         ctl.close()
+
+
+def test_requests_sent_together_before_the_client_half_closes_are_all_answered(tmp_path: Path) -> None:
+    """``printf 'status\\nabort\\n' | socat - UNIX:...``: both lines, then the end of the client's input, before the
+    first is answered. The first reply must not close the connection with the second request unread: it was
+    never carried out nor answered (an abort, say). Driven by hand, one step at a time, no thread."""
+    box = Mailbox()
+    plane = ControlPlane(box, lambda cmd, doc: None, lambda: {}, lambda: "RUNNING", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    lane = ctl._queues["reserved"]
+    try:
+        c = _client(ctl.path, b'{"command": "status"}\n{"command": "status", "timeout_s": 2}\n')
+        c.shutdown(socket.SHUT_WR)
+        ctl._accept()
+        (sc,) = ctl._clients.values()
+        ctl._read(sc)  # both lines: the first is taken, the second waits behind it
+        ctl._read(sc)  # the end of the client's input
+        answered = []
+        while not lane.empty():
+            client, doc, received = lane.get_nowait()
+            answered.append(doc)
+            ctl._done.append((client, plane.handle(doc, client.who, received)))
+            ctl._deliver()
+        assert answered == [{"command": "status"}, {"command": "status", "timeout_s": 2}]
+        f = c.makefile("rb")
+        assert json.loads(f.readline())["accepted"] and json.loads(f.readline())["accepted"]
+        assert f.readline() == b"" and not ctl._clients  # then closed, nothing left behind
+        c.close()
+    finally:
+        ctl.close()

@@ -567,7 +567,7 @@ class ControlSocket:
                 self._drop(c)
                 return
             del c.outbuf[:sent]
-        if c.eof and not c.busy and not c.outbuf:
+        if c.eof and not c.busy and not c.outbuf and not c.inbuf:  # requests it sent before its end: answered first
             self._drop(c)
         else:
             self._interest(c)
