@@ -400,3 +400,21 @@ def test_requests_sent_together_before_the_client_half_closes_are_all_answered(t
         c.close()
     finally:
         ctl.close()
+
+
+def test_hild_ctl_watch_refused_by_the_daemon_exits_1_and_says_why(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The daemon's first line to a watch is ``watching`` or a refusal (too many watch clients); a refusal is
+    exit 1 with its reason, as for any other command, not exit 0 without a word."""
+    from hild.cli import main
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "READY", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, max_watchers=0).start()
+    try:
+        code = main(["ctl", "--socket", str(ctl.path), "--timeout", "5", "watch"])
+    finally:
+        ctl.close()
+    out = capsys.readouterr()
+    assert code == 1, (code, out)
+    assert "too many watch clients (0): try again later" in out.out + out.err

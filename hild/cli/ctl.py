@@ -275,6 +275,14 @@ def _watch(path: Path, timeout_s: float) -> int:
             first = f.readline()
             if not first:
                 raise ConnectionError(f"the daemon on {path} closed the connection")
+            try:
+                said = json.loads(first)
+            except ValueError as err:
+                raise ConnectionError(f"the daemon on {path} answered with something that is not JSON") from err
+            if not (isinstance(said, dict) and said.get("watching") is True):  # refused (too many watch clients)
+                said = said if isinstance(said, dict) else {}
+                print(f"watch: refused: {said.get('reason', '')} (state {said.get('state', '?')})")
+                return EXIT_REFUSED
             s.settimeout(None)
             for line in f:
                 print(line.decode("utf-8", "replace").rstrip(), flush=True)
