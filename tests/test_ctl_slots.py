@@ -418,3 +418,29 @@ def test_hild_ctl_watch_refused_by_the_daemon_exits_1_and_says_why(
     out = capsys.readouterr()
     assert code == 1, (code, out)
     assert "too many watch clients (0): try again later" in out.out + out.err
+
+
+def test_a_flood_of_bad_lines_in_one_read_is_not_answered_line_by_line_on_the_io_thread(tmp_path: Path) -> None:
+    """64 KiB of newlines is 65536 requests refused at once, each with its reply and audit: seconds of the one IO
+    thread's time (every other client, an abort's included, waits behind it), and megabytes of replies for a
+    client that reads none. Bad lines refused in a row are bounded; then the client is told why and closed."""
+    from hild.daemon.ctlsocket import MAX_LINE, MAX_REFUSED_IN_A_ROW
+
+    audits: list[tuple[str, str, str]] = []
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "RUNNING", lambda *a: audits.append(a))
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    try:
+        c = _client(ctl.path, b"\n" * MAX_LINE)
+        ctl._accept()
+        (sc,) = ctl._clients.values()
+        ctl._read(sc)
+        assert len(audits) == MAX_REFUSED_IN_A_ROW + 1, len(audits)
+        lines = c.makefile("rb").read().splitlines()
+        assert len(lines) == MAX_REFUSED_IN_A_ROW + 1 and not ctl._clients
+        assert all("not JSON" in json.loads(line)["reason"] for line in lines[:-1])
+        assert json.loads(lines[-1])["reason"] == (
+            f"closed: {MAX_REFUSED_IN_A_ROW} requests in a row refused at once; the rest is not read"
+        )
+        c.close()
+    finally:
+        ctl.close()

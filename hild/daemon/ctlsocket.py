@@ -55,6 +55,8 @@ MAX_LINE = 64 * 1024
 MAX_CLIENTS = 16
 MAX_WATCHERS = 8
 MAX_DEPTH = 8
+#: Requests of one client refused at once in a row (bad lines) before it is closed: one read is bounded work.
+MAX_REFUSED_IN_A_ROW = 16
 #: A client that sends no complete request for this long is closed (``watch`` clients excepted) [s].
 IDLE_TIMEOUT_S = 10.0
 #: New connections taken per second at most (and at once), so a storm of them is work bounded in time.
@@ -501,6 +503,7 @@ class ControlSocket:
 
     def _lines(self, c: _Client) -> None:
         """Take the client's next complete request, if it has none waiting for an answer."""
+        refused = 0
         while not c.busy and not c.watch and self._live(c):
             nl = c.inbuf.find(b"\n", 0, MAX_LINE + 1)
             if nl < 0:
@@ -509,9 +512,14 @@ class ControlSocket:
                 elif c.eof and c.inbuf:
                     self._refuse(c, "request is not JSON: no end of line before the client closed", close=True)
                 return
+            if refused >= MAX_REFUSED_IN_A_ROW:  # a flood of bad lines: never one reply each on this thread
+                why = f"closed: {MAX_REFUSED_IN_A_ROW} requests in a row refused at once; the rest is not read"
+                self._refuse(c, why, close=True)
+                return
             line = bytes(c.inbuf[:nl])
             del c.inbuf[: nl + 1]
             self._request(c, line)
+            refused += not (c.busy or c.watch)
 
     def _request(self, c: _Client, line: bytes) -> None:
         assert self.plane is not None
