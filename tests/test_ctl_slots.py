@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import select
+import selectors
 import socket
 import threading
 import time
@@ -444,3 +445,114 @@ def test_a_flood_of_bad_lines_in_one_read_is_not_answered_line_by_line_on_the_io
         c.close()
     finally:
         ctl.close()
+
+
+def _io_pass(ctl: ControlSocket) -> None:
+    """One pass of the IO thread's loop (``ControlSocket._serve``), by hand: what the selector reports, then the
+    workers' replies and the clock's work."""
+    for key, mask in ctl._sel.select(0):
+        if key.data == "listen":
+            ctl._accept()
+        elif key.data != "wake":
+            if mask & selectors.EVENT_READ and ctl._live(key.data):
+                ctl._read(key.data)
+            if mask & selectors.EVENT_WRITE and ctl._live(key.data):
+                ctl._flush(key.data)
+    ctl._deliver()
+    ctl._expire()
+
+
+def _push(c: socket.socket, data: bytes) -> int:
+    """Send what ``c`` takes of ``data`` without blocking; the bytes sent."""
+    try:
+        return c.send(data)
+    except BlockingIOError:
+        return 0
+
+
+def test_a_client_sending_while_its_request_is_answered_is_not_read_without_bound(tmp_path: Path) -> None:
+    """While a request is answered (a program check, a wait for the loop: up to a minute) the client's further
+    input is kept for after it; a client that streams meanwhile must be held back by the kernel's buffers, not
+    grow the daemon's memory without bound. Driven by hand: the passes of the IO thread are the test's."""
+    from hild.daemon.ctlsocket import MAX_LINE
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "RUNNING", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path, b'{"command": "load", "program": "p"}\n')
+        c.setblocking(False)
+        _io_pass(ctl)
+        _io_pass(ctl)
+        (sc,) = ctl._clients.values()
+        assert sc.busy  # its load waits for the worker
+        for _ in range(100):
+            _push(c, b"x" * (1 << 16))
+            _io_pass(ctl)
+        assert len(sc.inbuf) <= 2 * (MAX_LINE + 1), len(sc.inbuf)
+        client, doc, received = ctl._queues["work"].get_nowait()  # the load is answered: then the rest is read
+        ctl._done.append((client, plane.handle(doc, client.who, received)))
+        for _ in range(100):
+            _io_pass(ctl)
+        c.setblocking(True)
+        first, last = c.makefile("rb").read().splitlines()
+        assert json.loads(first)["reason"] == "a program is running: stop or hold it first"
+        assert json.loads(last)["reason"] == f"request of more than {MAX_LINE} bytes is longer than {MAX_LINE}"
+        assert not ctl._clients
+        c.close()
+    finally:
+        ctl.close()
+
+
+def test_a_client_that_reads_no_replies_is_not_answered_without_bound(tmp_path: Path) -> None:
+    """A client streaming requests and reading none of the replies: they wait in the kernel, then in the daemon;
+    past a bound the daemon takes no more of its requests until it reads, and then answers every one."""
+    from hild.daemon.ctlsocket import MAX_LINE
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, lambda: {"pad": "x" * 4000}, lambda: "READY")
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    lane = ctl._queues["reserved"]
+
+    def worker() -> None:
+        while not lane.empty():
+            client, doc, received = lane.get_nowait()
+            ctl._done.append((client, plane.handle(doc, client.who, received)))
+
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path)
+        c.setblocking(False)
+        line = b'{"command": "status"}\n'
+        pending, sent = line * 2000, 0
+        for _ in range(400):
+            n = _push(c, pending)
+            sent, pending = sent + n, pending[n:]
+            _io_pass(ctl)
+            worker()
+            _io_pass(ctl)
+        (sc,) = ctl._clients.values()
+        assert len(sc.outbuf) <= 2 * MAX_LINE, len(sc.outbuf)
+        # the client reads now (and sends the rest of its requests): every one is answered, its end not waited for
+        got, replies = bytearray(), 0
+        for _ in range(100000):
+            n = _push(c, pending) if pending else 0
+            sent, pending = sent + n, pending[n:]
+            try:
+                data = c.recv(1 << 20)
+            except BlockingIOError:
+                data = b""
+            got += data
+            replies += data.count(b"\n")
+            if replies == 2000:
+                break
+            _io_pass(ctl)
+            worker()
+        assert sent == 2000 * len(line) and got.count(b"\n") == 2000
+        c.shutdown(socket.SHUT_WR)
+        for _ in range(100):
+            _io_pass(ctl)
+        assert all(json.loads(x)["accepted"] for x in got.splitlines()) and not ctl._clients
+        c.close()
+    finally:
+        ctl.close()
+

@@ -278,7 +278,7 @@ class ControlPlane:
 
 
 class _Client:
-    __slots__ = ("busy", "conn", "dropped", "eof", "fd", "inbuf", "mask", "outbuf", "since", "watch", "who")
+    __slots__ = ("busy", "conn", "dropped", "eof", "fd", "held", "inbuf", "mask", "outbuf", "since", "watch", "who")
 
     def __init__(self, conn: socket.socket, now: float) -> None:
         self.conn = conn
@@ -288,6 +288,7 @@ class _Client:
         self.outbuf = bytearray()
         self.since = now  # the start of the current idle time: the accept, or the last reply
         self.busy = False  # a request of it is being answered
+        self.held = False  # its next requests wait until it reads the replies it has pending
         self.watch = False
         self.eof = False
         self.who = ""
@@ -500,11 +501,15 @@ class ControlSocket:
             return  # a watch client's further input is not read as requests
         c.inbuf += data
         self._lines(c)
+        self._interest(c)  # not read further while a request's worth waits or its replies are not read
 
     def _lines(self, c: _Client) -> None:
         """Take the client's next complete request, if it has none waiting for an answer."""
         refused = 0
         while not c.busy and not c.watch and self._live(c):
+            if len(c.outbuf) > MAX_LINE:  # it reads no replies: none more until it does (the IO pass resumes it)
+                c.held = True
+                return
             nl = c.inbuf.find(b"\n", 0, MAX_LINE + 1)
             if nl < 0:
                 if len(c.inbuf) > MAX_LINE:  # the rest of an oversized line is not a request
@@ -584,14 +589,15 @@ class ControlSocket:
         """Watch the client for what it can do next: read (unless it ended) and write (when a reply is pending)."""
         if not self._live(c):
             return
-        mask = (0 if c.eof else selectors.EVENT_READ) | (selectors.EVENT_WRITE if c.outbuf else 0)
+        reading = not c.eof and (c.watch or (len(c.inbuf) <= MAX_LINE and len(c.outbuf) <= MAX_LINE))
+        mask = (selectors.EVENT_READ if reading else 0) | (selectors.EVENT_WRITE if c.outbuf else 0)
         if mask == c.mask:
             return
         if c.mask and mask:
             self._sel.modify(c.conn, mask, c)
         elif mask:
             self._sel.register(c.conn, mask, c)
-        else:  # it ended and waits for its answer: nothing to watch until the answer comes
+        else:  # it ended, or a request's worth waits behind the one answered: nothing to watch until the answer
             self._sel.unregister(c.conn)
         c.mask = mask
 
@@ -625,6 +631,7 @@ class ControlSocket:
                 continue
             self._say_doc(c, reply)
             self._lines(c)  # a request sent behind this one
+            self._interest(c)
         if self._events:
             lines = []
             while self._events:
@@ -643,6 +650,12 @@ class ControlSocket:
         if not self._listening and self._tokens + (now - self._refilled) * self._rate >= 1.0:
             self._listen(True)
         for c in list(self._clients.values()):
+            if c.held and len(c.outbuf) <= MAX_LINE:  # held back while its replies were not read: they are now
+                c.held = False
+                self._lines(c)
+                self._interest(c)
+            if not self._live(c):
+                continue
             if not c.watch and not c.busy and not c.eof and now - c.since > self.idle_timeout_s:
                 self.timed_out += 1
                 what = "a partial request" if c.inbuf else "no request"
