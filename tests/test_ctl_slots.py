@@ -556,3 +556,35 @@ def test_a_client_that_reads_no_replies_is_not_answered_without_bound(tmp_path: 
     finally:
         ctl.close()
 
+
+def test_a_client_closed_whose_last_words_are_never_read_is_let_go(tmp_path: Path) -> None:
+    """A client that reads nothing is closed when idle, but its last word cannot be sent (its buffers are full):
+    it must not stay a client for ever (a descriptor and a slot each; enough of them and the daemon can open
+    no connection at all). Given the idle time once more to read, it is dropped."""
+    clock = Clock()
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, lambda: {"pad": "x" * 4000}, lambda: "READY")
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=clock, idle_timeout_s=10.0)
+    lane = ctl._queues["reserved"]
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path)
+        c.setblocking(False)
+        pending = b'{"command": "status"}\n' * 2000
+        for _ in range(400):
+            pending = pending[_push(c, pending) :]
+            _io_pass(ctl)
+            while not lane.empty():
+                client, doc, received = lane.get_nowait()
+                ctl._done.append((client, plane.handle(doc, client.who, received)))
+            _io_pass(ctl)
+        (sc,) = ctl._clients.values()
+        assert sc.outbuf and not sc.busy  # what it does not read waits in the daemon
+        clock.now += 10.5
+        _io_pass(ctl)
+        assert ctl.timed_out == 1 and sc.eof and sc.outbuf  # closed, its last word not sent: it reads nothing
+        clock.now += 10.5
+        _io_pass(ctl)
+        assert not ctl._clients and sc.conn.fileno() == -1
+        c.close()
+    finally:
+        ctl.close()

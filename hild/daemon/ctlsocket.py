@@ -660,6 +660,8 @@ class ControlSocket:
                 self.timed_out += 1
                 what = "a partial request" if c.inbuf else "no request"
                 self._say(c, f"closed: {what} for {self.idle_timeout_s:g} s", close=True)
+            elif not c.watch and not c.busy and c.eof and now - c.since > self.idle_timeout_s:
+                self._drop(c)  # closing, and its last words not read for as long: never a client for ever
 
     # -- the workers -------------------------------------------------------------------------------------------
     def _work(self, q: queue.Queue[Any]) -> None:
