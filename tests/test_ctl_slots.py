@@ -588,3 +588,42 @@ def test_a_client_closed_whose_last_words_are_never_read_is_let_go(tmp_path: Pat
         c.close()
     finally:
         ctl.close()
+
+
+def test_an_accept_that_fails_for_want_of_descriptors_is_not_tried_again_in_a_busy_loop(tmp_path: Path) -> None:
+    """When the daemon is out of descriptors (EMFILE) the listening socket stays readable and every accept fails:
+    the IO thread must not spin on it (a core, and the GIL the control loop needs) but try again at the accept
+    rate. The clock stands still here: one try, however many passes."""
+    import errno
+
+    class Listener:  # the real listening socket, whose accept fails as when no descriptor is left
+        def __init__(self, sock: socket.socket) -> None:
+            self.sock, self.tries = sock, 0
+
+        def fileno(self) -> int:
+            return self.sock.fileno()
+
+        def accept(self) -> Any:
+            self.tries += 1
+            raise OSError(errno.EMFILE, "Too many open files")
+
+        def close(self) -> None:
+            self.sock.close()
+
+    clock = Clock()
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "READY")
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=clock)
+    listener = ctl.sock = Listener(ctl.sock)  # type: ignore[assignment]
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path)  # in the backlog: the listening socket is readable
+        for _ in range(50):
+            _io_pass(ctl)
+        assert listener.tries == 1, listener.tries
+        clock.now += 1.0  # the accept rate's time: tried again
+        for _ in range(5):
+            _io_pass(ctl)
+        assert listener.tries == 2, listener.tries
+        c.close()
+    finally:
+        ctl.close()

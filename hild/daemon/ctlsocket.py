@@ -455,8 +455,9 @@ class ControlSocket:
                 conn, _ = self.sock.accept()
             except (BlockingIOError, InterruptedError):
                 return
-            except OSError:
-                return
+            except OSError:  # no descriptor left (EMFILE, ENFILE), no memory: tried again at the accept rate
+                self._tokens = 0.0
+                break
             self._tokens -= 1.0
             self.accepted += 1
             conn.setblocking(False)
