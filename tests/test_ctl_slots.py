@@ -627,3 +627,39 @@ def test_an_accept_that_fails_for_want_of_descriptors_is_not_tried_again_in_a_bu
         c.close()
     finally:
         ctl.close()
+
+
+def test_hild_ctl_watch_says_why_it_could_not_connect(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """As for every other command: a daemon whose backlog stays full (an accept storm) and a socket the user may
+    not open (not in group hild) are exit 3 with the reason, not a traceback."""
+    from hild.cli import main
+
+    path = tmp_path / "full.sock"
+    full = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    full.bind(str(path))
+    full.listen(0)  # nobody accepts: the backlog fills
+    queued = []
+    try:
+        while True:
+            q = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            q.setblocking(False)
+            queued.append(q)
+            q.connect(str(path))
+    except BlockingIOError:
+        pass
+    try:
+        assert main(["ctl", "--socket", str(path), "--timeout", "0.3", "watch"]) == 3
+        assert "took no connection: its backlog stayed full" in capsys.readouterr().err
+    finally:
+        for q in queued:
+            q.close()
+        full.close()
+
+    def denied(self: socket.socket, address: Any) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(socket.socket, "connect", denied)
+    assert main(["ctl", "--socket", str(path), "watch"]) == 3
+    assert "permission denied (are you in group hild?)" in capsys.readouterr().err

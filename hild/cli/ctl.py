@@ -265,11 +265,14 @@ def format_status(reply: dict[str, Any]) -> str:
 
 def _watch(path: Path, timeout_s: float) -> int:
     import socket
+    import time
+
+    from hild.daemon.ctlsocket import _connect
 
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
             s.settimeout(timeout_s)
-            s.connect(str(path))
+            _connect(s, path, time.monotonic() + timeout_s)  # tried again while the daemon's backlog is full
             s.sendall(b'{"command": "watch"}\n')
             f = s.makefile("rb")
             first = f.readline()
@@ -288,6 +291,9 @@ def _watch(path: Path, timeout_s: float) -> int:
                 print(line.decode("utf-8", "replace").rstrip(), flush=True)
     except (FileNotFoundError, ConnectionRefusedError) as err:
         print(f"hild ctl: no daemon listens on {path}: {err.strerror}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    except PermissionError:
+        print(f"hild ctl: {path}: permission denied (are you in group hild?)", file=sys.stderr)
         return EXIT_NO_DAEMON
     except (ConnectionError, TimeoutError) as err:
         print(f"hild ctl: {err}", file=sys.stderr)
