@@ -276,3 +276,36 @@ def test_the_demo_program_runs_through_the_daemon_with_an_event_per_segment_and_
     rows = run.rows[np.isfinite(run.rows["yd"])]
     assert abs(rows["truth_y"][-1] - program.reference.home) < 1e-4  # at home within 0.1 mm
     assert np.abs(rows["truth_y"] - rows["yd"]).mean() < 0.05e-3  # tracked the whole program (mu < 0.05 mm)
+
+
+def test_a_zero_whose_window_outlasts_the_wait_of_its_request_is_refused_and_one_that_can_wait_is_taken() -> None:
+    """A zero is answered when its window ends. A request whose client stops waiting before that (its timeout_s
+    shorter than ``[calibration] zero_window``) was taken all the same: the client told it was not answered
+    (``hild ctl``: so never carried out), and the zero applied after it had given up. It is refused at once,
+    naming both, and nothing is applied; a request that can wait for the window is taken."""
+    box = Mailbox(clock=lambda: 0.0)  # the deadlines' clock stands still: the requests' waits are exact
+    force = {"serial": "LC-1", "calibrated": date(2026, 6, 1), "due": date(2027, 6, 1), "full_scale": 100e3}
+    cfg = sim_config(
+        loop={"duration": 0.0}, reference={"autostart": False, "soft_start": 0.3},
+        calibration={"force": force, "zero_window": 1.0}, sim={"scenario": "specimen"}, control={"model": "specimen"},
+    )  # fmt: skip
+    sent: list[Request] = []
+    cycles = [0]
+
+    def script(d: Daemon, _now: int) -> None:
+        cycles[0] += 1
+        if cycles[0] in (300, 400):  # a client waiting 0.9 s, then one waiting 1.1 s, for a window of 1 s
+            req = Request(Command.ZERO, "test operator", "force", "zero force", deadline=0.9 if not sent else 1.1)
+            assert d.operator.mailbox is not None
+            d.operator.mailbox._q.append(req)
+            sent.append(req)
+        if cycles[0] == 1600:
+            d.request_stop()
+
+    run = run_sim(cfg, on_cycle=script, mailbox=box, today=lambda: date(2026, 12, 1))
+    short, long = sent
+    assert short.reply is not None and not short.reply.accepted, short.reply
+    assert "calibration.zero_window = 1 s" in short.reply.reason and "0.9 s" in short.reply.reason
+    assert long.reply is not None and long.reply.accepted and "force zeroed" in long.reply.reason, long.reply
+    (rec,) = run.daemon.transducers.record
+    assert rec["zero"] == run.daemon.transducers.zero["force"] != 0.0

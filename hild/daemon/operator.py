@@ -466,6 +466,13 @@ class Operator:
         cycle = self.d.ring.written - 1
         if self.motion.force:  # the loop closes on this reading: a new zero would move the actuator by it
             return Refused("the loop controls the force: a zero would move the actuator; hild ctl mode position first")
+        assert self.mailbox is not None
+        window, left = self.d.cfg.calibration.zero_window, req.deadline - self.mailbox.clock()
+        if window > left:  # answered when the window ends: its client would have stopped waiting, the zero applied
+            return Refused(
+                f"zero: its window (calibration.zero_window = {window:g} s) is longer than the request may wait "
+                f"({left:.2g} s): ask with a longer timeout (hild ctl --timeout)"
+            )
 
         def done(accepted: bool, reason: str) -> None:
             self.event("zero", reason, channel=req.argument, accepted=accepted, calibration=self.d.transducers.record)
