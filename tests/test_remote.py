@@ -710,3 +710,75 @@ def test_a_viewer_watches_the_events_with_hild_ctl(pki: Pki, rig: Rig) -> None:
         for f in (proc.stdout, proc.stderr):
             if f is not None:
                 f.close()
+
+
+def test_a_remote_abort_is_not_held_up_behind_another_operators_program_check() -> None:
+    """The socket answers abort and status on a worker of their own, so that no program check delays them; the
+    remote queries must too. Behind one worker, an abort waited for the check of another operator's load, and
+    past its own deadline was withdrawn, never carried out. Queries handed over as Zenoh's callback hands them,
+    on a fake session (no network)."""
+    from hild.daemon.remote import RemoteControl
+
+    class Query:
+        def __init__(self, key: str) -> None:
+            self.key_expr, self.payload, self.replies = key, None, []
+            self.done = threading.Event()
+
+        def __enter__(self) -> Query:
+            return self
+
+        def __exit__(self, *exc: Any) -> None:
+            self.done.set()
+
+        def reply(self, key: str, payload: str) -> None:
+            self.replies.append(json.loads(payload))
+
+    class Session:
+        def __init__(self) -> None:
+            self.callbacks: dict[str, Any] = {}
+
+        def declare_queryable(self, key: str, callback: Any) -> Any:
+            self.callbacks[key] = callback
+            return type("Queryable", (), {"undeclare": lambda self: None})()
+
+    release, checking = threading.Event(), threading.Event()
+
+    def validate(cmd: Command, doc: dict[str, Any]) -> Any:
+        if cmd is Command.LOAD:
+            checking.set()
+            assert release.wait(10.0)
+        return None
+
+    box = Mailbox()
+    plane = ControlPlane(box, validate, dict, lambda: "READY")
+    session = Session()
+    rc = RemoteControl(session, RIG, OPERATORS, plane)
+    try:
+        load = Query(f"hild/{RIG}/ctl/op2/load")
+        load.payload = _Bytes(b'{"command": "load", "program": "slow", "timeout_s": 30}')
+        session.callbacks[f"hild/{RIG}/ctl/op2/*"](load)
+        assert checking.wait(20.0)  # op2's load is in its check
+        abort = Query(f"hild/{RIG}/ctl/op1/abort")
+        session.callbacks[f"hild/{RIG}/ctl/op1/*"](abort)
+        req = None
+        t_end = time.monotonic() + 20.0
+        while req is None and time.monotonic() < t_end:  # the loop's side: the abort reaches the mailbox
+            req = box.poll()
+            time.sleep(0.001)
+        assert req is not None and req.command is Command.ABORT, "the abort waited behind the check"
+        req.answer(Reply(True, "aborted", "FAULT"))
+        assert abort.done.wait(20.0) and abort.replies[0]["accepted"] and not load.done.is_set()
+    finally:
+        release.set()
+        rc.close()
+
+
+class _Bytes:
+    def __init__(self, b: bytes) -> None:
+        self.b = b
+
+    def __len__(self) -> int:
+        return len(self.b)
+
+    def to_bytes(self) -> bytes:
+        return self.b

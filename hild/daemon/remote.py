@@ -7,9 +7,10 @@ the key of each query is checked against it again.
 
 A query's payload is a request as the socket takes it (``{"command": "start", "program": "demo"}``, JSON, same
 limits; empty means ``{"command": <the key's command>}``), and its command must be the key's. Zenoh's callback
-only hands the query to a small bounded queue; one worker thread (never the loop) parses it, calls
+only hands the query to a small bounded queue; a worker thread (never the loop) parses it, calls
 :meth:`ControlPlane.handle` (which submits to the loop's mailbox and waits for the answer) and replies with the
-same JSON the socket would send. ``watch`` is not a query: viewers subscribe to ``<p>/<rig>/events``.
+same JSON the socket would send. As on the socket, ``abort`` and ``status`` have a queue and a worker of their
+own: never behind a program check. ``watch`` is not a query: viewers subscribe to ``<p>/<rig>/events``.
 
 This module lives in :mod:`hild.daemon` because it needs the control plane (``hild.daemon.ctlsocket``); the
 Zenoh configs it uses come from :mod:`hild.telemetry.remote`, below it.
@@ -22,10 +23,11 @@ import json
 import logging
 import queue
 import threading
+import time
 from typing import Any
 
 from hild.daemon.commands import Command, Reply
-from hild.daemon.ctlsocket import MAX_LINE, ControlPlane, describe, parse_request
+from hild.daemon.ctlsocket import MAX_LINE, RESERVED, ControlPlane, describe, parse_request
 from hild.errors import ConfigError
 from hild.telemetry.errors import TransportError
 from hild.telemetry.publisher import TelemetryPublisher
@@ -33,9 +35,10 @@ from hild.telemetry.remote import CTL_LEAF, RemoteConfig, check_common_name, rig
 
 log = logging.getLogger(__name__)
 
-#: Queries waiting for the worker beyond this are answered "busy" at once (the mailbox holds 8).
+#: Queries waiting for each worker beyond this are answered "busy" at once (the mailbox holds 8).
 QUEUE = 16
 _COMMANDS = frozenset(c.value for c in Command)
+_RESERVED = frozenset(c.value for c in RESERVED)
 
 
 def who_of(cn: str) -> str:
@@ -44,7 +47,7 @@ def who_of(cn: str) -> str:
 
 
 class RemoteControl:
-    """The ctl queryables of one rig and the thread that answers them; :meth:`close` undeclares them.
+    """The ctl queryables of one rig and the threads that answer them; :meth:`close` undeclares them.
 
     ``session`` is the rig's Zenoh session (opened with :func:`hild.telemetry.remote.with_remote` or
     :func:`~hild.telemetry.remote.rig_zenoh_config`); with ``owns_session`` :meth:`close` closes it too."""
@@ -66,11 +69,16 @@ class RemoteControl:
         self._owns = owns_session
         self._close_timeout_s = close_timeout_s
         self._q: queue.Queue[tuple[str, Any, float] | None] = queue.Queue(QUEUE)
+        self._reserved: queue.Queue[tuple[str, Any, float] | None] = queue.Queue(QUEUE)  # abort, status
         self.answered = 0
         self.refused = 0
         self._queryables: list[Any] = []
-        self._thread = threading.Thread(target=self._work, name="hild-remote-ctl", daemon=True)
-        self._thread.start()
+        self._threads = [
+            threading.Thread(target=self._work, args=(q,), name=f"hild-remote-ctl{name}", daemon=True)
+            for q, name in ((self._q, ""), (self._reserved, "-reserved"))
+        ]
+        for t in self._threads:
+            t.start()
         try:
             for cn in operators:
                 check_common_name(cn)
@@ -83,15 +91,16 @@ class RemoteControl:
 
     def _callback(self, cn: str) -> Any:
         def on_query(query: Any) -> None:  # on a Zenoh thread: hand over, never wait
+            lane = self._reserved if str(query.key_expr).rpartition("/")[2] in _RESERVED else self._q
             try:
-                self._q.put_nowait((cn, query, self.plane.clock()))
+                lane.put_nowait((cn, query, self.plane.clock()))
             except queue.Full:
                 self._reply(query, self._refuse(cn, "?", f"busy: {QUEUE} remote commands are already waiting"))
 
         return on_query
 
-    def _work(self) -> None:
-        while (item := self._q.get()) is not None:
+    def _work(self, q: queue.Queue[tuple[str, Any, float] | None]) -> None:
+        while (item := q.get()) is not None:
             cn, query, received = item
             try:
                 reply = self._answer(cn, query, received)
@@ -144,18 +153,21 @@ class RemoteControl:
             with contextlib.suppress(Exception):
                 q.undeclare()
         self._queryables.clear()
-        while True:  # drop what waits; the worker finishes the one it has
-            try:
-                item = self._q.get_nowait()
-            except queue.Empty:
-                break
-            if item is not None:
-                with contextlib.suppress(Exception):
-                    item[1].drop()
-        with contextlib.suppress(queue.Full):
-            self._q.put_nowait(None)
-        if self._thread.is_alive():
-            self._thread.join(self._close_timeout_s)
+        for q in (self._q, self._reserved):
+            while True:  # drop what waits; the workers finish the ones they have
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not None:
+                    with contextlib.suppress(Exception):
+                        item[1].drop()
+            with contextlib.suppress(queue.Full):
+                q.put_nowait(None)
+        t_end = time.monotonic() + self._close_timeout_s  # both workers within it, as the one was
+        for t in self._threads:
+            if t.is_alive():
+                t.join(max(0.0, t_end - time.monotonic()))
         if self._owns:
             done = threading.Event()
 
