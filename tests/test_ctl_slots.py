@@ -663,3 +663,25 @@ def test_hild_ctl_watch_says_why_it_could_not_connect(
     monkeypatch.setattr(socket.socket, "connect", denied)
     assert main(["ctl", "--socket", str(path), "watch"]) == 3
     assert "permission denied (are you in group hild?)" in capsys.readouterr().err
+
+
+def test_hild_ctl_status_refused_prints_the_reason_not_an_empty_status(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A status the daemon refuses (busy, withdrawn, a status that could not be read) carries no status document:
+    hild ctl must say why, not render an empty one ('0 cycles, 0 overruns') as if the daemon had said so."""
+    from hild.cli import main
+
+    def status() -> dict[str, Any]:
+        raise RuntimeError("no status yet")
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, status, lambda: "INIT", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane).start()
+    try:
+        code = main(["ctl", "--socket", str(ctl.path), "status"])
+    finally:
+        ctl.close()
+    out = capsys.readouterr().out
+    assert code == 1
+    assert "status: refused: the request could not be checked: RuntimeError: no status yet (state INIT)" in out
+    assert "0 cycles" not in out

@@ -176,7 +176,7 @@ def _remote(args: argparse.Namespace, doc: dict[str, Any]) -> int:
 def _print_reply(args: argparse.Namespace, reply: dict[str, Any]) -> int:
     if args.json:
         print(json.dumps(reply, indent=2))
-    elif args.ctl_command == "status":
+    elif args.ctl_command == "status" and reply.get("accepted"):  # a refusal has no status: its reason is said
         print(format_status(reply))
     else:
         verdict = "accepted" if reply.get("accepted") else "refused"
