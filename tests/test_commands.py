@@ -249,3 +249,18 @@ def test_a_standing_detector_refuses_start_and_resume_but_not_the_jog_off_its_bo
     assert decide(Command.RESUME, OpState.HELD, standing, True) is not None
     assert decide(Command.JOG, OpState.HOLDING, standing, True) is None  # the way back off the bound
     assert decide(Command.JOG, OpState.FAULT, standing, True) == decide(Command.JOG, OpState.FAULT)
+
+
+def test_a_run_named_with_its_json_suffix_is_looked_up_as_the_record_it_names(tmp_path: Path) -> None:
+    """``run`` is a run record's name "with or without .json" (its check takes both); the argument the resumer
+    was given was the request's text, not the check's name, so ``NAME.json`` was looked up as ``NAME.json.json``:
+    'no such run record' for a record that is there."""
+    from hild.app.resume import Resumer
+    from hild.errors import RunRecordError
+
+    (tmp_path / "rig1-demo-20260101T120000Z.json").write_bytes(b"\xff{" * 1000)  # there, and not a record
+    resumer = Resumer(tmp_path, checker=None)  # type: ignore[arg-type]
+    for name in ("rig1-demo-20260101T120000Z", "rig1-demo-20260101T120000Z.json"):
+        doc = parse_request(json.dumps({"command": "resume-test", "run": name}).encode())
+        with pytest.raises(RunRecordError, match="not a run record"):
+            resumer(doc["run"], 0.0)

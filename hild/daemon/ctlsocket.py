@@ -162,7 +162,7 @@ def parse_request(line: bytes) -> dict[str, Any]:
         if key in doc and (arg is None or arg.key != key):
             raise ValueError(f"{name} takes no {key}")
     if arg is not None and arg.key in doc:
-        arg.check(doc[arg.key])
+        doc[arg.key] = arg.check(doc[arg.key])  # as its check reads it (a run's name without .json, a step a float)
     elif spec is not None and spec.required:
         raise ValueError(f"{name}: name the {arg.key if arg else 'argument'} to {name}")
     if "timeout_s" in doc:
