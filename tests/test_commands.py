@@ -264,3 +264,42 @@ def test_a_run_named_with_its_json_suffix_is_looked_up_as_the_record_it_names(tm
         doc = parse_request(json.dumps({"command": "resume-test", "run": name}).encode())
         with pytest.raises(RunRecordError, match="not a run record"):
             resumer(doc["run"], 0.0)
+
+
+def test_a_step_too_large_for_a_float_is_refused_naming_it_and_the_socket_serves_on(served) -> None:
+    """A JSON integer of 400 digits parses (Python's limit is 4300) but is no float: the jog's check raised
+    OverflowError, which is no ValueError, out of the IO thread, and the socket answered no one after it."""
+    ctl, refused = served
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5.0)
+        s.connect(str(ctl.path))
+        s.sendall(b'{"command": "jog", "step": 1' + b"0" * 400 + b"}\n")
+        reply = json.loads(s.makefile("rb").readline() or b"null")
+    assert reply is not None and not reply["accepted"] and reply["reason"].startswith("step = 1000"), reply
+    assert "expected a finite step" in reply["reason"] and len(reply["reason"]) < 200
+    assert request(ctl.path, {"command": "status"})["accepted"]
+
+
+def test_whatever_an_arguments_check_raises_is_a_refusal_and_the_socket_serves_on(
+    served, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The checks of the table raise ValueError naming the key; one that fails otherwise is refused all the same
+    (naming the failure), never the end of the IO thread."""
+    import dataclasses
+
+    def boom(value: object) -> object:
+        raise TypeError("unsupported operand")
+
+    spec = commands.SPECS[Command.JOG]
+    assert spec.argument is not None
+    monkeypatch.setitem(commands.SPECS, Command.JOG, dataclasses.replace(spec, argument=dataclasses.replace(
+        spec.argument, check=boom)))  # fmt: skip
+    ctl, _ = served
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5.0)
+        s.connect(str(ctl.path))
+        s.sendall(b'{"command": "jog", "step": 0.001}\n')
+        reply = json.loads(s.makefile("rb").readline() or b"null")
+    assert reply is not None and not reply["accepted"], reply
+    assert reply["reason"] == "the request could not be checked: TypeError: unsupported operand"
+    assert request(ctl.path, {"command": "status"})["accepted"]

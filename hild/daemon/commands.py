@@ -127,9 +127,12 @@ def _jog(value: Any) -> float:
     """A jog's step [m] as a request carries it: a finite number, not zero, at most :data:`MAX_JOG_M`."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ValueError(f"step: a number of metres, not {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer of hundreds of digits: no float
+        v = math.inf
     if not (math.isfinite(v) and 0.0 < abs(v) <= MAX_JOG_M):
-        raise ValueError(f"step = {value!r} m: expected a finite step, not 0, of at most {MAX_JOG_M:g} m")
+        raise ValueError(f"step = {repr(value)[:40]} m: expected a finite step, not 0, of at most {MAX_JOG_M:g} m")
     return v
 
 

@@ -536,6 +536,10 @@ class ControlSocket:
         except ValueError as err:
             self._refuse(c, str(err))
             return
+        except Exception as err:  # a check's own failure: refused all the same, this thread serves on
+            log.exception("control request from %s could not be parsed", c.who)
+            self._refuse(c, describe(err))
+            return
         if doc["command"] == "watch":
             if self._watchers >= self.max_watchers:
                 self._refuse(c, f"too many watch clients ({self.max_watchers}): try again later", close=True)
