@@ -685,3 +685,28 @@ def test_hild_ctl_status_refused_prints_the_reason_not_an_empty_status(
     assert code == 1
     assert "status: refused: the request could not be checked: RuntimeError: no status yet (state INIT)" in out
     assert "0 cycles" not in out
+
+
+def test_clients_polling_status_do_not_lock_out_abort(tmp_path: Path) -> None:
+    """abort and status share the reserved worker and its queue; clients asking for status faster than it
+    answers filled that queue, and an abort arriving then was refused 'busy' (seen with fourteen clients
+    polling status: one abort in twelve refused). Status leaves room for aborts. Driven by hand: no worker runs,
+    so the queue is as full as the statuses make it."""
+    from hild.daemon.ctlsocket import RESERVED_QUEUE
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "RUNNING", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    try:
+        pollers = [_client(ctl.path, b'{"command": "status"}\n') for _ in range(RESERVED_QUEUE)]
+        aborter = _client(ctl.path, b'{"command": "abort"}\n')
+        ctl._accept()
+        clients = sorted(ctl._clients.values(), key=lambda c: c.fd)  # in the order they connected
+        for c in clients:
+            ctl._read(c)
+        assert clients[-1].busy, "the abort was refused: " + aborter.makefile("rb").readline().decode()
+        assert ctl._queues["reserved"].qsize() <= RESERVED_QUEUE
+        assert sum(c.busy for c in clients[:-1]) < RESERVED_QUEUE  # some statuses were told busy instead
+        for c in pollers + [aborter]:
+            c.close()
+    finally:
+        ctl.close()

@@ -76,6 +76,8 @@ RESERVED = frozenset(c for c, spec in SPECS.items() if spec.reserved)
 #: Requests waiting for each worker at most (the rest are refused as busy at once).
 RESERVED_QUEUE = 8
 WORK_QUEUE = 4
+#: Places of the reserved queue a ``status`` may not take: an ``abort`` finds one however many poll the status.
+ABORT_ROOM = 2
 _KEYS = ("command", *ARGUMENT_KEYS, "timeout_s")
 _WATCH_BUFFER = 1 << 20  # bytes of events a slow watch client may have pending before events are dropped
 _TICK_S = 0.05  # the IO thread looks at idle clients at least this often [s, wall]
@@ -549,12 +551,16 @@ class ControlSocket:
             c.inbuf.clear()
             self._say_doc(c, {"watching": True, "state": self.plane.state()})
             return
-        lane = "reserved" if Command(doc["command"]) in RESERVED else "work"
+        command = Command(doc["command"])
+        lane = "reserved" if command in RESERVED else "work"
+        q = self._queues[lane]
         try:
-            self._queues[lane].put_nowait((c, doc, self.plane.clock()))  # the arrival, on the deadlines' clock
+            if command is Command.STATUS and q.qsize() >= q.maxsize - ABORT_ROOM:  # this thread alone puts
+                raise queue.Full
+            q.put_nowait((c, doc, self.plane.clock()))  # the arrival, on the deadlines' clock
         except queue.Full:
             self.refused_busy += 1
-            self._refuse(c, f"busy: {self._queues[lane].maxsize} control requests are already waiting")
+            self._refuse(c, f"busy: {q.qsize()} control requests are already waiting")
             return
         c.busy = True
 
