@@ -782,3 +782,55 @@ class _Bytes:
 
     def to_bytes(self) -> bytes:
         return self.b
+
+
+def test_remote_status_queries_do_not_lock_out_a_remote_abort() -> None:
+    """As on the socket: status queries waiting for the reserved worker leave room for an abort (here the worker
+    is held in a status, and sixteen more wait behind it)."""
+    from hild.daemon.remote import QUEUE, RemoteControl
+
+    class Query:
+        def __init__(self, key: str) -> None:
+            self.key_expr, self.payload, self.replies = key, None, []
+
+        def __enter__(self) -> Query:
+            return self
+
+        def __exit__(self, *exc: Any) -> None:
+            pass
+
+        def reply(self, key: str, payload: str) -> None:
+            self.replies.append(json.loads(payload))
+
+    class Session:
+        def __init__(self) -> None:
+            self.callbacks: dict[str, Any] = {}
+
+        def declare_queryable(self, key: str, callback: Any) -> Any:
+            self.callbacks[key] = callback
+            return type("Queryable", (), {"undeclare": lambda self: None})()
+
+    release, answering = threading.Event(), threading.Event()
+
+    def status() -> dict[str, Any]:
+        answering.set()
+        assert release.wait(10.0)
+        return {}
+
+    plane = ControlPlane(Mailbox(), lambda c, d: None, status, lambda: "RUNNING")
+    session = Session()
+    rc = RemoteControl(session, RIG, OPERATORS, plane)
+    ask = session.callbacks[f"hild/{RIG}/ctl/op1/*"]
+    try:
+        ask(Query(f"hild/{RIG}/ctl/op1/status"))
+        assert answering.wait(10.0)  # the reserved worker is in that one
+        polls = [Query(f"hild/{RIG}/ctl/op1/status") for _ in range(QUEUE)]
+        for q in polls:
+            ask(q)
+        abort = Query(f"hild/{RIG}/ctl/op1/abort")
+        ask(abort)
+        assert abort.replies == [], abort.replies  # not refused at once: it waits its turn
+        assert any(q.replies and q.replies[0]["reason"].startswith("busy") for q in polls)
+    finally:
+        release.set()
+        rc.close()

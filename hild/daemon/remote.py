@@ -27,7 +27,7 @@ import time
 from typing import Any
 
 from hild.daemon.commands import Command, Reply
-from hild.daemon.ctlsocket import MAX_LINE, RESERVED, ControlPlane, describe, parse_request
+from hild.daemon.ctlsocket import ABORT_ROOM, MAX_LINE, RESERVED, ControlPlane, describe, parse_request
 from hild.errors import ConfigError
 from hild.telemetry.errors import TransportError
 from hild.telemetry.publisher import TelemetryPublisher
@@ -70,6 +70,7 @@ class RemoteControl:
         self._close_timeout_s = close_timeout_s
         self._q: queue.Queue[tuple[str, Any, float] | None] = queue.Queue(QUEUE)
         self._reserved: queue.Queue[tuple[str, Any, float] | None] = queue.Queue(QUEUE)  # abort, status
+        self._put = threading.Lock()  # Zenoh's threads put: a status's look at the room and its put are one
         self.answered = 0
         self.refused = 0
         self._queryables: list[Any] = []
@@ -91,11 +92,16 @@ class RemoteControl:
 
     def _callback(self, cn: str) -> Any:
         def on_query(query: Any) -> None:  # on a Zenoh thread: hand over, never wait
-            lane = self._reserved if str(query.key_expr).rpartition("/")[2] in _RESERVED else self._q
+            command = str(query.key_expr).rpartition("/")[2]
+            lane = self._reserved if command in _RESERVED else self._q
             try:
-                lane.put_nowait((cn, query, self.plane.clock()))
+                with self._put:
+                    if command == Command.STATUS.value and lane.qsize() >= QUEUE - ABORT_ROOM:  # room for aborts
+                        raise queue.Full
+                    lane.put_nowait((cn, query, self.plane.clock()))
             except queue.Full:
-                self._reply(query, self._refuse(cn, "?", f"busy: {QUEUE} remote commands are already waiting"))
+                busy = f"busy: {lane.qsize()} remote commands are already waiting"
+                self._reply(query, self._refuse(cn, "?", busy))
 
         return on_query
 
