@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import select
+import selectors
 import socket
 import threading
 import time
@@ -367,6 +368,345 @@ def test_an_event_for_a_client_evicted_earlier_in_the_same_batch_does_not_drop_t
         for w in watchers:
             assert json.loads(w.makefile("rb").readline())["watching"]
         for c in idle + watchers:
+            c.close()
+    finally:
+        ctl.close()
+
+
+def test_requests_sent_together_before_the_client_half_closes_are_all_answered(tmp_path: Path) -> None:
+    """``printf 'status\\nabort\\n' | socat - UNIX:...``: both lines, then the end of the client's input, before the
+    first is answered. The first reply must not close the connection with the second request unread: it was
+    never carried out nor answered (an abort, say). Driven by hand, one step at a time, no thread."""
+    box = Mailbox()
+    plane = ControlPlane(box, lambda cmd, doc: None, lambda: {}, lambda: "RUNNING", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    lane = ctl._queues["reserved"]
+    try:
+        c = _client(ctl.path, b'{"command": "status"}\n{"command": "status", "timeout_s": 2}\n')
+        c.shutdown(socket.SHUT_WR)
+        ctl._accept()
+        (sc,) = ctl._clients.values()
+        ctl._read(sc)  # both lines: the first is taken, the second waits behind it
+        ctl._read(sc)  # the end of the client's input
+        answered = []
+        while not lane.empty():
+            client, doc, received = lane.get_nowait()
+            answered.append(doc)
+            ctl._done.append((client, plane.handle(doc, client.who, received)))
+            ctl._deliver()
+        assert answered == [{"command": "status"}, {"command": "status", "timeout_s": 2}]
+        f = c.makefile("rb")
+        assert json.loads(f.readline())["accepted"] and json.loads(f.readline())["accepted"]
+        assert f.readline() == b"" and not ctl._clients  # then closed, nothing left behind
+        c.close()
+    finally:
+        ctl.close()
+
+
+def test_hild_ctl_watch_refused_by_the_daemon_exits_1_and_says_why(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The daemon's first line to a watch is ``watching`` or a refusal (too many watch clients); a refusal is
+    exit 1 with its reason, as for any other command, not exit 0 without a word."""
+    from hild.cli import main
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "READY", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, max_watchers=0).start()
+    try:
+        code = main(["ctl", "--socket", str(ctl.path), "--timeout", "5", "watch"])
+    finally:
+        ctl.close()
+    out = capsys.readouterr()
+    assert code == 1, (code, out)
+    assert "too many watch clients (0): try again later" in out.out + out.err
+
+
+def test_a_flood_of_bad_lines_in_one_read_is_not_answered_line_by_line_on_the_io_thread(tmp_path: Path) -> None:
+    """64 KiB of newlines is 65536 requests refused at once, each with its reply and audit: seconds of the one IO
+    thread's time (every other client, an abort's included, waits behind it), and megabytes of replies for a
+    client that reads none. Bad lines refused in a row are bounded; then the client is told why and closed."""
+    from hild.daemon.ctlsocket import MAX_LINE, MAX_REFUSED_IN_A_ROW
+
+    audits: list[tuple[str, str, str]] = []
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "RUNNING", lambda *a: audits.append(a))
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    try:
+        c = _client(ctl.path, b"\n" * MAX_LINE)
+        ctl._accept()
+        (sc,) = ctl._clients.values()
+        ctl._read(sc)
+        assert len(audits) == MAX_REFUSED_IN_A_ROW + 1, len(audits)
+        lines = c.makefile("rb").read().splitlines()
+        assert len(lines) == MAX_REFUSED_IN_A_ROW + 1 and not ctl._clients
+        assert all("not JSON" in json.loads(line)["reason"] for line in lines[:-1])
+        assert json.loads(lines[-1])["reason"] == (
+            f"closed: {MAX_REFUSED_IN_A_ROW} requests in a row refused at once; the rest is not read"
+        )
+        c.close()
+    finally:
+        ctl.close()
+
+
+def _io_pass(ctl: ControlSocket) -> None:
+    """One pass of the IO thread's loop (``ControlSocket._serve``), by hand: what the selector reports, then the
+    workers' replies and the clock's work."""
+    for key, mask in ctl._sel.select(0):
+        if key.data == "listen":
+            ctl._accept()
+        elif key.data != "wake":
+            if mask & selectors.EVENT_READ and ctl._live(key.data):
+                ctl._read(key.data)
+            if mask & selectors.EVENT_WRITE and ctl._live(key.data):
+                ctl._flush(key.data)
+    ctl._deliver()
+    ctl._expire()
+
+
+def _push(c: socket.socket, data: bytes) -> int:
+    """Send what ``c`` takes of ``data`` without blocking; the bytes sent."""
+    try:
+        return c.send(data)
+    except BlockingIOError:
+        return 0
+
+
+def test_a_client_sending_while_its_request_is_answered_is_not_read_without_bound(tmp_path: Path) -> None:
+    """While a request is answered (a program check, a wait for the loop: up to a minute) the client's further
+    input is kept for after it; a client that streams meanwhile must be held back by the kernel's buffers, not
+    grow the daemon's memory without bound. Driven by hand: the passes of the IO thread are the test's."""
+    from hild.daemon.ctlsocket import MAX_LINE
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "RUNNING", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path, b'{"command": "load", "program": "p"}\n')
+        c.setblocking(False)
+        _io_pass(ctl)
+        _io_pass(ctl)
+        (sc,) = ctl._clients.values()
+        assert sc.busy  # its load waits for the worker
+        for _ in range(100):
+            _push(c, b"x" * (1 << 16))
+            _io_pass(ctl)
+        assert len(sc.inbuf) <= 2 * (MAX_LINE + 1), len(sc.inbuf)
+        client, doc, received = ctl._queues["work"].get_nowait()  # the load is answered: then the rest is read
+        ctl._done.append((client, plane.handle(doc, client.who, received)))
+        for _ in range(100):
+            _io_pass(ctl)
+        c.setblocking(True)
+        first, last = c.makefile("rb").read().splitlines()
+        assert json.loads(first)["reason"] == "a program is running: stop or hold it first"
+        assert json.loads(last)["reason"] == f"request of more than {MAX_LINE} bytes is longer than {MAX_LINE}"
+        assert not ctl._clients
+        c.close()
+    finally:
+        ctl.close()
+
+
+def test_a_client_that_reads_no_replies_is_not_answered_without_bound(tmp_path: Path) -> None:
+    """A client streaming requests and reading none of the replies: they wait in the kernel, then in the daemon;
+    past a bound the daemon takes no more of its requests until it reads, and then answers every one."""
+    from hild.daemon.ctlsocket import MAX_LINE
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, lambda: {"pad": "x" * 4000}, lambda: "READY")
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    lane = ctl._queues["reserved"]
+
+    def worker() -> None:
+        while not lane.empty():
+            client, doc, received = lane.get_nowait()
+            ctl._done.append((client, plane.handle(doc, client.who, received)))
+
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path)
+        c.setblocking(False)
+        line = b'{"command": "status"}\n'
+        pending, sent = line * 2000, 0
+        for _ in range(400):
+            n = _push(c, pending)
+            sent, pending = sent + n, pending[n:]
+            _io_pass(ctl)
+            worker()
+            _io_pass(ctl)
+        (sc,) = ctl._clients.values()
+        assert len(sc.outbuf) <= 2 * MAX_LINE, len(sc.outbuf)
+        # the client reads now (and sends the rest of its requests): every one is answered, its end not waited for
+        got, replies = bytearray(), 0
+        for _ in range(100000):
+            n = _push(c, pending) if pending else 0
+            sent, pending = sent + n, pending[n:]
+            try:
+                data = c.recv(1 << 20)
+            except BlockingIOError:
+                data = b""
+            got += data
+            replies += data.count(b"\n")
+            if replies == 2000:
+                break
+            _io_pass(ctl)
+            worker()
+        assert sent == 2000 * len(line) and got.count(b"\n") == 2000
+        c.shutdown(socket.SHUT_WR)
+        for _ in range(100):
+            _io_pass(ctl)
+        assert all(json.loads(x)["accepted"] for x in got.splitlines()) and not ctl._clients
+        c.close()
+    finally:
+        ctl.close()
+
+
+def test_a_client_closed_whose_last_words_are_never_read_is_let_go(tmp_path: Path) -> None:
+    """A client that reads nothing is closed when idle, but its last word cannot be sent (its buffers are full):
+    it must not stay a client for ever (a descriptor and a slot each; enough of them and the daemon can open
+    no connection at all). Given the idle time once more to read, it is dropped."""
+    clock = Clock()
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, lambda: {"pad": "x" * 4000}, lambda: "READY")
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=clock, idle_timeout_s=10.0)
+    lane = ctl._queues["reserved"]
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path)
+        c.setblocking(False)
+        pending = b'{"command": "status"}\n' * 2000
+        for _ in range(400):
+            pending = pending[_push(c, pending) :]
+            _io_pass(ctl)
+            while not lane.empty():
+                client, doc, received = lane.get_nowait()
+                ctl._done.append((client, plane.handle(doc, client.who, received)))
+            _io_pass(ctl)
+        (sc,) = ctl._clients.values()
+        assert sc.outbuf and not sc.busy  # what it does not read waits in the daemon
+        clock.now += 10.5
+        _io_pass(ctl)
+        assert ctl.timed_out == 1 and sc.eof and sc.outbuf  # closed, its last word not sent: it reads nothing
+        clock.now += 10.5
+        _io_pass(ctl)
+        assert not ctl._clients and sc.conn.fileno() == -1
+        c.close()
+    finally:
+        ctl.close()
+
+
+def test_an_accept_that_fails_for_want_of_descriptors_is_not_tried_again_in_a_busy_loop(tmp_path: Path) -> None:
+    """When the daemon is out of descriptors (EMFILE) the listening socket stays readable and every accept fails:
+    the IO thread must not spin on it (a core, and the GIL the control loop needs) but try again at the accept
+    rate. The clock stands still here: one try, however many passes."""
+    import errno
+
+    class Listener:  # the real listening socket, whose accept fails as when no descriptor is left
+        def __init__(self, sock: socket.socket) -> None:
+            self.sock, self.tries = sock, 0
+
+        def fileno(self) -> int:
+            return self.sock.fileno()
+
+        def accept(self) -> Any:
+            self.tries += 1
+            raise OSError(errno.EMFILE, "Too many open files")
+
+        def close(self) -> None:
+            self.sock.close()
+
+    clock = Clock()
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "READY")
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=clock)
+    listener = ctl.sock = Listener(ctl.sock)  # type: ignore[assignment]
+    try:
+        ctl._listen(True)
+        c = _client(ctl.path)  # in the backlog: the listening socket is readable
+        for _ in range(50):
+            _io_pass(ctl)
+        assert listener.tries == 1, listener.tries
+        clock.now += 1.0  # the accept rate's time: tried again
+        for _ in range(5):
+            _io_pass(ctl)
+        assert listener.tries == 2, listener.tries
+        c.close()
+    finally:
+        ctl.close()
+
+
+def test_hild_ctl_watch_says_why_it_could_not_connect(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """As for every other command: a daemon whose backlog stays full (an accept storm) and a socket the user may
+    not open (not in group hild) are exit 3 with the reason, not a traceback."""
+    from hild.cli import main
+
+    path = tmp_path / "full.sock"
+    full = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    full.bind(str(path))
+    full.listen(0)  # nobody accepts: the backlog fills
+    queued = []
+    try:
+        while True:
+            q = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            q.setblocking(False)
+            queued.append(q)
+            q.connect(str(path))
+    except BlockingIOError:
+        pass
+    try:
+        assert main(["ctl", "--socket", str(path), "--timeout", "0.3", "watch"]) == 3
+        assert "took no connection: its backlog stayed full" in capsys.readouterr().err
+    finally:
+        for q in queued:
+            q.close()
+        full.close()
+
+    def denied(self: socket.socket, address: Any) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(socket.socket, "connect", denied)
+    assert main(["ctl", "--socket", str(path), "watch"]) == 3
+    assert "permission denied (are you in group hild?)" in capsys.readouterr().err
+
+
+def test_hild_ctl_status_refused_prints_the_reason_not_an_empty_status(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A status the daemon refuses (busy, withdrawn, a status that could not be read) carries no status document:
+    hild ctl must say why, not render an empty one ('0 cycles, 0 overruns') as if the daemon had said so."""
+    from hild.cli import main
+
+    def status() -> dict[str, Any]:
+        raise RuntimeError("no status yet")
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, status, lambda: "INIT", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane).start()
+    try:
+        code = main(["ctl", "--socket", str(ctl.path), "status"])
+    finally:
+        ctl.close()
+    out = capsys.readouterr().out
+    assert code == 1
+    assert "status: refused: the request could not be checked: RuntimeError: no status yet (state INIT)" in out
+    assert "0 cycles" not in out
+
+
+def test_clients_polling_status_do_not_lock_out_abort(tmp_path: Path) -> None:
+    """abort and status share the reserved worker and its queue; clients asking for status faster than it
+    answers filled that queue, and an abort arriving then was refused 'busy' (seen with fourteen clients
+    polling status: one abort in twelve refused). Status leaves room for aborts. Driven by hand: no worker runs,
+    so the queue is as full as the statuses make it."""
+    from hild.daemon.ctlsocket import RESERVED_QUEUE
+
+    plane = ControlPlane(Mailbox(), lambda cmd, doc: None, dict, lambda: "RUNNING", lambda *a: None)
+    ctl = ControlSocket(tmp_path / "rig.sock", plane, clock=Clock())
+    try:
+        pollers = [_client(ctl.path, b'{"command": "status"}\n') for _ in range(RESERVED_QUEUE)]
+        aborter = _client(ctl.path, b'{"command": "abort"}\n')
+        ctl._accept()
+        clients = sorted(ctl._clients.values(), key=lambda c: c.fd)  # in the order they connected
+        for c in clients:
+            ctl._read(c)
+        assert clients[-1].busy, "the abort was refused: " + aborter.makefile("rb").readline().decode()
+        assert ctl._queues["reserved"].qsize() <= RESERVED_QUEUE
+        assert sum(c.busy for c in clients[:-1]) < RESERVED_QUEUE  # some statuses were told busy instead
+        for c in pollers + [aborter]:
             c.close()
     finally:
         ctl.close()

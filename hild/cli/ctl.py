@@ -176,7 +176,7 @@ def _remote(args: argparse.Namespace, doc: dict[str, Any]) -> int:
 def _print_reply(args: argparse.Namespace, reply: dict[str, Any]) -> int:
     if args.json:
         print(json.dumps(reply, indent=2))
-    elif args.ctl_command == "status":
+    elif args.ctl_command == "status" and reply.get("accepted"):  # a refusal has no status: its reason is said
         print(format_status(reply))
     else:
         verdict = "accepted" if reply.get("accepted") else "refused"
@@ -265,21 +265,35 @@ def format_status(reply: dict[str, Any]) -> str:
 
 def _watch(path: Path, timeout_s: float) -> int:
     import socket
+    import time
+
+    from hild.daemon.ctlsocket import _connect
 
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
             s.settimeout(timeout_s)
-            s.connect(str(path))
+            _connect(s, path, time.monotonic() + timeout_s)  # tried again while the daemon's backlog is full
             s.sendall(b'{"command": "watch"}\n')
             f = s.makefile("rb")
             first = f.readline()
             if not first:
                 raise ConnectionError(f"the daemon on {path} closed the connection")
+            try:
+                said = json.loads(first)
+            except ValueError as err:
+                raise ConnectionError(f"the daemon on {path} answered with something that is not JSON") from err
+            if not (isinstance(said, dict) and said.get("watching") is True):  # refused (too many watch clients)
+                said = said if isinstance(said, dict) else {}
+                print(f"watch: refused: {said.get('reason', '')} (state {said.get('state', '?')})")
+                return EXIT_REFUSED
             s.settimeout(None)
             for line in f:
                 print(line.decode("utf-8", "replace").rstrip(), flush=True)
     except (FileNotFoundError, ConnectionRefusedError) as err:
         print(f"hild ctl: no daemon listens on {path}: {err.strerror}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    except PermissionError:
+        print(f"hild ctl: {path}: permission denied (are you in group hild?)", file=sys.stderr)
         return EXIT_NO_DAEMON
     except (ConnectionError, TimeoutError) as err:
         print(f"hild ctl: {err}", file=sys.stderr)

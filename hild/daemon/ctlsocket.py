@@ -55,6 +55,8 @@ MAX_LINE = 64 * 1024
 MAX_CLIENTS = 16
 MAX_WATCHERS = 8
 MAX_DEPTH = 8
+#: Requests of one client refused at once in a row (bad lines) before it is closed: one read is bounded work.
+MAX_REFUSED_IN_A_ROW = 16
 #: A client that sends no complete request for this long is closed (``watch`` clients excepted) [s].
 IDLE_TIMEOUT_S = 10.0
 #: New connections taken per second at most (and at once), so a storm of them is work bounded in time.
@@ -74,6 +76,8 @@ RESERVED = frozenset(c for c, spec in SPECS.items() if spec.reserved)
 #: Requests waiting for each worker at most (the rest are refused as busy at once).
 RESERVED_QUEUE = 8
 WORK_QUEUE = 4
+#: Places of the reserved queue a ``status`` may not take: an ``abort`` finds one however many poll the status.
+ABORT_ROOM = 2
 _KEYS = ("command", *ARGUMENT_KEYS, "timeout_s")
 _WATCH_BUFFER = 1 << 20  # bytes of events a slow watch client may have pending before events are dropped
 _TICK_S = 0.05  # the IO thread looks at idle clients at least this often [s, wall]
@@ -160,7 +164,7 @@ def parse_request(line: bytes) -> dict[str, Any]:
         if key in doc and (arg is None or arg.key != key):
             raise ValueError(f"{name} takes no {key}")
     if arg is not None and arg.key in doc:
-        arg.check(doc[arg.key])
+        doc[arg.key] = arg.check(doc[arg.key])  # as its check reads it (a run's name without .json, a step a float)
     elif spec is not None and spec.required:
         raise ValueError(f"{name}: name the {arg.key if arg else 'argument'} to {name}")
     if "timeout_s" in doc:
@@ -276,7 +280,7 @@ class ControlPlane:
 
 
 class _Client:
-    __slots__ = ("busy", "conn", "dropped", "eof", "fd", "inbuf", "mask", "outbuf", "since", "watch", "who")
+    __slots__ = ("busy", "conn", "dropped", "eof", "fd", "held", "inbuf", "mask", "outbuf", "since", "watch", "who")
 
     def __init__(self, conn: socket.socket, now: float) -> None:
         self.conn = conn
@@ -286,6 +290,7 @@ class _Client:
         self.outbuf = bytearray()
         self.since = now  # the start of the current idle time: the accept, or the last reply
         self.busy = False  # a request of it is being answered
+        self.held = False  # its next requests wait until it reads the replies it has pending
         self.watch = False
         self.eof = False
         self.who = ""
@@ -452,8 +457,9 @@ class ControlSocket:
                 conn, _ = self.sock.accept()
             except (BlockingIOError, InterruptedError):
                 return
-            except OSError:
-                return
+            except OSError:  # no descriptor left (EMFILE, ENFILE), no memory: tried again at the accept rate
+                self._tokens = 0.0
+                break
             self._tokens -= 1.0
             self.accepted += 1
             conn.setblocking(False)
@@ -498,10 +504,15 @@ class ControlSocket:
             return  # a watch client's further input is not read as requests
         c.inbuf += data
         self._lines(c)
+        self._interest(c)  # not read further while a request's worth waits or its replies are not read
 
     def _lines(self, c: _Client) -> None:
         """Take the client's next complete request, if it has none waiting for an answer."""
+        refused = 0
         while not c.busy and not c.watch and self._live(c):
+            if len(c.outbuf) > MAX_LINE:  # it reads no replies: none more until it does (the IO pass resumes it)
+                c.held = True
+                return
             nl = c.inbuf.find(b"\n", 0, MAX_LINE + 1)
             if nl < 0:
                 if len(c.inbuf) > MAX_LINE:  # the rest of an oversized line is not a request
@@ -509,9 +520,14 @@ class ControlSocket:
                 elif c.eof and c.inbuf:
                     self._refuse(c, "request is not JSON: no end of line before the client closed", close=True)
                 return
+            if refused >= MAX_REFUSED_IN_A_ROW:  # a flood of bad lines: never one reply each on this thread
+                why = f"closed: {MAX_REFUSED_IN_A_ROW} requests in a row refused at once; the rest is not read"
+                self._refuse(c, why, close=True)
+                return
             line = bytes(c.inbuf[:nl])
             del c.inbuf[: nl + 1]
             self._request(c, line)
+            refused += not (c.busy or c.watch)
 
     def _request(self, c: _Client, line: bytes) -> None:
         assert self.plane is not None
@@ -522,6 +538,10 @@ class ControlSocket:
         except ValueError as err:
             self._refuse(c, str(err))
             return
+        except Exception as err:  # a check's own failure: refused all the same, this thread serves on
+            log.exception("control request from %s could not be parsed", c.who)
+            self._refuse(c, describe(err))
+            return
         if doc["command"] == "watch":
             if self._watchers >= self.max_watchers:
                 self._refuse(c, f"too many watch clients ({self.max_watchers}): try again later", close=True)
@@ -531,12 +551,16 @@ class ControlSocket:
             c.inbuf.clear()
             self._say_doc(c, {"watching": True, "state": self.plane.state()})
             return
-        lane = "reserved" if Command(doc["command"]) in RESERVED else "work"
+        command = Command(doc["command"])
+        lane = "reserved" if command in RESERVED else "work"
+        q = self._queues[lane]
         try:
-            self._queues[lane].put_nowait((c, doc, self.plane.clock()))  # the arrival, on the deadlines' clock
+            if command is Command.STATUS and q.qsize() >= q.maxsize - ABORT_ROOM:  # this thread alone puts
+                raise queue.Full
+            q.put_nowait((c, doc, self.plane.clock()))  # the arrival, on the deadlines' clock
         except queue.Full:
             self.refused_busy += 1
-            self._refuse(c, f"busy: {self._queues[lane].maxsize} control requests are already waiting")
+            self._refuse(c, f"busy: {q.qsize()} control requests are already waiting")
             return
         c.busy = True
 
@@ -567,7 +591,7 @@ class ControlSocket:
                 self._drop(c)
                 return
             del c.outbuf[:sent]
-        if c.eof and not c.busy and not c.outbuf:
+        if c.eof and not c.busy and not c.outbuf and not c.inbuf:  # requests it sent before its end: answered first
             self._drop(c)
         else:
             self._interest(c)
@@ -576,14 +600,15 @@ class ControlSocket:
         """Watch the client for what it can do next: read (unless it ended) and write (when a reply is pending)."""
         if not self._live(c):
             return
-        mask = (0 if c.eof else selectors.EVENT_READ) | (selectors.EVENT_WRITE if c.outbuf else 0)
+        reading = not c.eof and (c.watch or (len(c.inbuf) <= MAX_LINE and len(c.outbuf) <= MAX_LINE))
+        mask = (selectors.EVENT_READ if reading else 0) | (selectors.EVENT_WRITE if c.outbuf else 0)
         if mask == c.mask:
             return
         if c.mask and mask:
             self._sel.modify(c.conn, mask, c)
         elif mask:
             self._sel.register(c.conn, mask, c)
-        else:  # it ended and waits for its answer: nothing to watch until the answer comes
+        else:  # it ended, or a request's worth waits behind the one answered: nothing to watch until the answer
             self._sel.unregister(c.conn)
         c.mask = mask
 
@@ -617,6 +642,7 @@ class ControlSocket:
                 continue
             self._say_doc(c, reply)
             self._lines(c)  # a request sent behind this one
+            self._interest(c)
         if self._events:
             lines = []
             while self._events:
@@ -635,10 +661,18 @@ class ControlSocket:
         if not self._listening and self._tokens + (now - self._refilled) * self._rate >= 1.0:
             self._listen(True)
         for c in list(self._clients.values()):
+            if c.held and len(c.outbuf) <= MAX_LINE:  # held back while its replies were not read: they are now
+                c.held = False
+                self._lines(c)
+                self._interest(c)
+            if not self._live(c):
+                continue
             if not c.watch and not c.busy and not c.eof and now - c.since > self.idle_timeout_s:
                 self.timed_out += 1
                 what = "a partial request" if c.inbuf else "no request"
                 self._say(c, f"closed: {what} for {self.idle_timeout_s:g} s", close=True)
+            elif not c.watch and not c.busy and c.eof and now - c.since > self.idle_timeout_s:
+                self._drop(c)  # closing, and its last words not read for as long: never a client for ever
 
     # -- the workers -------------------------------------------------------------------------------------------
     def _work(self, q: queue.Queue[Any]) -> None:
