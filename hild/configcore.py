@@ -29,6 +29,7 @@ import dataclasses
 import os
 import re
 import stat
+import sys
 import tomllib
 import types
 import typing
@@ -527,5 +528,10 @@ def parse_toml(
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise InputFileError(f"{p}: not valid TOML: {err}") from err
+    except ValueError as err:  # tomllib's int() of a decimal integer longer than Python reads: not its own error
+        raise InputFileError(
+            f"{p}: not valid TOML: an integer of more than {sys.get_int_max_str_digits()} digits "
+            "(the bound of a number)"
+        ) from err
     except RecursionError as err:  # not reached within the bounds above; kept so that it can never escape
         raise InputFileError(f"{p}: nested too deep for the TOML parser") from err

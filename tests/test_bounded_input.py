@@ -6,6 +6,7 @@ exit 2 in each command that reads the file."""
 from __future__ import annotations
 
 import os
+import re
 import resource
 import subprocess
 import sys
@@ -134,6 +135,22 @@ def test_a_toml_bomb_is_one_line_and_exit_2_in_every_command(
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nested more than" in err[0], err
+
+
+@pytest.mark.parametrize("command", ["check-config", "run", "sim"])
+def test_an_integer_longer_than_python_reads_is_one_line_and_exit_2_in_every_command(
+    tmp_path: Path, command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """tomllib turns a decimal integer into an int with int(), which refuses more than sys.get_int_max_str_digits()
+    digits with a plain ValueError (not a TOMLDecodeError): a 5 KB file must be refused as any malformed one."""
+    cfg = write(tmp_path / "long.toml", "[loop]\nrate = 1" + "0" * 5000 + "\n")
+    refused = rf"{re.escape(str(cfg))}: not valid TOML: an integer of more than \d+ digits"
+    with pytest.raises(ConfigError, match=refused):
+        load_toml(cfg)
+    argv = [command, str(cfg)] if command == "check-config" else [command, "--config", str(cfg)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "an integer of more than" in err[0], err
 
 
 def test_a_scenario_bomb_is_refused_by_name(tmp_path: Path) -> None:
