@@ -280,8 +280,23 @@ class _Shown:
         self.value = value
 
     def __repr__(self) -> str:
-        text = repr(self.value)
+        text = _repr(self.value)
         return text if len(text) <= MAX_SHOWN else f"{text[: MAX_SHOWN - 20]}... ({len(text)} characters)"
+
+
+def _repr(value: Any) -> str:
+    """``repr(value)``; an integer longer than Python's decimal repr (``0x`` and 5000 digits in a TOML file: more
+    than 4300 decimal digits, a ValueError) shown by its size, in the list or table that holds it too."""
+    try:
+        return repr(value)
+    except ValueError:
+        if isinstance(value, int):
+            return f"an integer of {value.bit_length()} bits"
+        if isinstance(value, list | tuple):
+            return "[" + ", ".join(map(_repr, value)) + "]"
+        if isinstance(value, dict):
+            return "{" + ", ".join(f"{_repr(k)}: {_repr(v)}" for k, v in value.items()) + "}"
+        return f"a {type(value).__name__}"
 
 
 def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterator[str]:

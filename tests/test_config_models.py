@@ -203,6 +203,20 @@ def test_a_huge_wrong_value_is_named_not_echoed(tmp_path: Path) -> None:
     assert len(str(err.value)) < 1000
 
 
+def test_an_integer_too_large_to_print_is_named_by_its_size(tmp_path: Path) -> None:
+    """0x followed by 5000 digits is a 20,000-bit integer that tomllib reads, whose decimal repr Python refuses
+    (more than 4300 digits): the message names the key, the value's size and the bound instead of ending in a
+    ValueError while it is written."""
+    f = tmp_path / "c.toml"
+    f.write_text("[loop]\nrate = 0x" + "f" * 5000 + "\n[safety]\ne2e_window = [0x" + "f" * 5000 + "]\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(f)
+    text = str(err.value)
+    assert "loop.rate = an integer of 20000 bits: expected number in [100, 10000] [Hz]" in text, text
+    assert "safety.e2e_window = [an integer of 20000 bits]: expected integer in [1, 1000000] [cycles]" in text, text
+    assert len(text) < 1000
+
+
 # --- [[detectors]]: the hostile corpus -------------------------------------------------------------------------
 
 GOOD_DETECTOR: dict[str, Any] = {"name": "runaway", "signal": "velocity", "lower": -0.2, "upper": 0.2,

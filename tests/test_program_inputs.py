@@ -84,6 +84,8 @@ def test_values_of_the_wrong_kind_are_refused_with_the_key_and_the_bound_and_lon
         "table": ("seconds = {a = 1}", "seconds = {'a': 1}"),
         "long": (f'seconds = "{"x" * 5000}{SECRET}"', "(5037 characters)"),
         "bigint": ("seconds = " + "9" * 300, "(300 digits)"),
+        # 20,000 bits in 5 KB of hex: an int whose decimal repr Python refuses (more than 4300 digits)
+        "hexint": ("seconds = 0x" + "f" * 5000, "seconds = an integer of 20000 bits: must be a valid number [s]"),
     }
     for name, (line, expected) in cases.items():
         (d / f"{name}.toml").write_text(HEAD + f'[[segments]]\ntype = "hold"\n{line}\n')

@@ -548,7 +548,10 @@ def _shown_value(v: Any) -> str:
     """A value from the file as a message shows it: a number as it is, a string cut to 40 characters, anything
     else by its type (a table or a long array is not echoed)."""
     if isinstance(v, bool | int | float | list | dict):
-        text = repr(v)
+        try:
+            text = repr(v)
+        except ValueError:  # an integer longer than Python's decimal repr (more than 4300 digits), or one holding it
+            return f"an integer of {v.bit_length()} bits" if isinstance(v, int) else f"a {type(v).__name__} of {len(v)}"
         if isinstance(v, list | dict) and len(text) > 40:
             return f"a {type(v).__name__} of {len(v)}"
         return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} digits)"
