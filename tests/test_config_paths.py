@@ -104,6 +104,24 @@ def test_every_path_key_is_joined_and_nothing_else() -> None:
     assert raw == {"control": "not a table", "sim": {"scenario": "/abs/plant.toml"}}
 
 
+@pytest.mark.parametrize(
+    ("section", "key"), [("rig", "runs_dir"), ("rig", "programs_dir"), ("rig", "drive_dir"), ("safety", "fault_file")]
+)
+def test_a_path_with_a_nul_character_is_refused_by_the_config_check_naming_its_key(
+    tmp_path: Path, section: str, key: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """TOML writes a NUL as \\u0000; no file name holds one (the OS calls refuse it with a ValueError), so such a
+    path passed the check and ended the daemon's start (a fault file's probe, the runs folder, a program's folder)
+    in a traceback. It is refused where the config is checked, by key, as any other bad value."""
+    from hild.cli import main
+
+    f = tmp_path / "c.toml"
+    f.write_text(f'[{section}]\n{key} = "state/x\\u0000y"\n')
+    assert main(["check-config", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert f"{section}.{key} = " in err and "NUL" in err and "Traceback" not in err, err
+
+
 def test_a_command_line_path_is_read_from_the_working_directory(rig_folder: Path) -> None:
     """``hild sim --scenario plant.toml`` names a file where the operator stands, not beside the config."""
     shutil.copy(config_dir() / "scenarios" / "realistic.toml", Path.cwd() / "plant.toml")

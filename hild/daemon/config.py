@@ -91,6 +91,14 @@ def is_real_bus(interface: str) -> bool:
     return interface != VIRTUAL_INTERFACE
 
 
+def _no_nul(path: str) -> str:
+    """``path``, or ValueError if it holds a NUL: no file name has one (every call of the OS with it raises
+    ValueError, a traceback where the daemon starts, not a refusal of its config)."""
+    if "\x00" in path:
+        raise ValueError("a path with a NUL character (\\x00): no file or folder is named so")
+    return path
+
+
 def _cycles(default: int, description: str, le: int = MAX_CYCLES) -> Any:
     return Field(default, ge=1, le=le, description=description, json_schema_extra=unit("cycles"))
 
@@ -115,6 +123,11 @@ class RigConfig(Section):
     drive_dir: str = Field(
         "", max_length=4096, description="the only folder drive files are read from; empty: programs_dir"
     )  # fmt: skip
+
+    @field_validator("runs_dir", "programs_dir", "drive_dir")
+    @classmethod
+    def _a_folder(cls, value: str) -> str:
+        return _no_nul(value)
 
 
 class LoopConfig(Section):
@@ -264,7 +277,7 @@ class SafetyConfig(Section):
         would be held locked for good (always latched) and a reset would unlink the lock or the run record."""
         if not value:
             return value
-        path = Path(value)
+        path = Path(_no_nul(value))
         for what, other, suffix in (
             ("instance lock", lock_file_of(value), ".lock"),
             ("run file", run_file_of(value), ".run"),
