@@ -158,3 +158,28 @@ def test_hild_sim_the_emulator_reads_its_configs_paths_beside_the_config_too(
     monkeypatch.chdir(tmp_path / "elsewhere")
     _can, sim, _source = read_config(str(rig / "emu.toml"))
     assert sim.scenario == str(rig / "plant.toml")
+
+
+def test_an_excitation_configs_gain_set_path_is_read_from_its_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``[excite] gains = "rig1-gains.toml"`` is the file beside the excitation config, as a daemon config's
+    ``control.gains`` is: not one in whatever folder ``hild excite`` was started from (``--check`` passed, then
+    ``--simulate`` or ``--sim`` failed after the plan, or took another file of that name)."""
+    from hild.commission.config import load_config as load_excite
+    from hild.commission.experiment import safe_controller
+    from hild.model.scenario import load_scenario
+
+    rig = tmp_path / "rig"
+    rig.mkdir()
+    shutil.copy(config_dir() / "gains" / "tuned.toml", rig / "rig1-gains.toml")
+    text = (config_dir() / "excite.toml").read_text()
+    assert 'gains = "tuned"' in text
+    (rig / "excite.toml").write_text(text.replace('gains = "tuned"', 'gains = "rig1-gains.toml"'))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    v = load_excite(rig / "excite.toml").values
+    assert v["gains"] == str(rig / "rig1-gains.toml")
+    sc = load_scenario("realistic")
+    safe_controller(v["controller"], v["gains"], v["gain_scale"], sc.nominal, sc.rate)  # loads that file
+    assert load_excite("excite").values["gains"] == "tuned"  # a name stays a shipped gain set

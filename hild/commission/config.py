@@ -130,6 +130,12 @@ def config_from_dict(
 
 
 def load_config(name_or_path: str | Path = "excite", overrides: dict[str, Any] | None = None) -> ExciteConfig:
-    """Load the shipped ``excite`` config or a file by path."""
+    """Load the shipped ``excite`` config or a file by path; a relative path of ``[excite] gains`` is read from the
+    file's own folder, as a daemon config's (a name without ``.toml`` or ``/`` is a shipped gain set)."""
     path = paths.resolve(str(name_or_path), "", what="excitation config")
-    return config_from_dict(load_toml(path), str(path), overrides)
+    raw = load_toml(path)
+    excite = raw.get("excite")
+    gains = excite.get("gains") if isinstance(excite, dict) else None
+    if isinstance(gains, str) and paths.is_path(gains):
+        excite["gains"] = paths.beside(gains, Path(path).absolute().parent)
+    return config_from_dict(raw, str(path), overrides)
