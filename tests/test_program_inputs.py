@@ -206,6 +206,38 @@ def test_a_bad_segment_in_a_long_repeat_is_reported_once(tmp_path: Path) -> None
     assert len(text.splitlines()) == 1 and "200 repeats would walk the reference +79.600 mm" in text
 
 
+def test_repeat_blocks_whose_plays_add_nothing_compile_in_bounded_time(tmp_path: Path) -> None:
+    """A ramp to where the reference already is (or a home segment at home) adds no piece, so three nested repeat
+    blocks of 10,000 plays each of one are 10^12 plays that never reach the MAX_PIECES bound: the compiler
+    walked every one (about 1 us each, days of CPU), and a daemon refused the program only when its checking
+    process was killed at its deadline. A play that adds nothing leaves the compiler where it was, so every later
+    play adds nothing too: the block ends there."""
+    import signal
+
+    d = _folder(tmp_path)
+    inner = '[[segments.segments.segments.segments]]\ntype = "ramp"\nto = 0.0\nvelocity = 0.01\n'
+    inner += '[[segments.segments.segments.segments]]\ntype = "home"\n'
+    (d / "idle.toml").write_text(
+        HEAD + HOLD + '[[segments]]\ntype = "repeat"\ncount = 10000\n'
+        '[[segments.segments]]\ntype = "repeat"\ncount = 10000\n'
+        '[[segments.segments.segments]]\ntype = "repeat"\ncount = 10000\n' + inner + HOLD
+    )
+    program = load_program("idle", d)
+
+    def late(_signum: int, _frame: object) -> None:
+        raise TimeoutError("the program still compiles after 10 s")
+
+    old = signal.signal(signal.SIGALRM, late)
+    signal.setitimer(signal.ITIMER_REAL, 10.0)
+    try:
+        ref = program.compile(0.0, 1000.0)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, old)
+    assert [(type(p).__name__, p.duration) for p in ref.pieces] == [("_Rest", 0.5), ("_Rest", 0.5)]
+    assert ref.pieces[1].label == "segments[2] (hold)"
+
+
 def test_a_program_too_long_to_check_is_refused_before_it_is_sampled(tmp_path: Path) -> None:
     d = _folder(tmp_path)
     segs = "".join(f'[[segments]]\ntype = "sine"\namplitude = 0.001\nfrequency = 0.{k + 1}\nseconds = 3600.0\n'

@@ -245,10 +245,12 @@ class _Compiler:
                     self.problems.append(f"{label}: repeat blocks nested deeper than {MAX_NESTING}")
                     continue
                 for k in range(s.count):
-                    y_in, mode_in = y, self.mode
+                    y_in, mode_in, pieces_in = y, self.mode, len(self.pieces)
                     y = self.emit(s.segments, y, f"{label}.", depth + 1, seg=index)
                     if self.too_many or self.problems:
                         break
+                    if len(self.pieces) == pieces_in and y == y_in and self.mode == mode_in:
+                        break  # a play that added nothing left all as it was: so would each play after it
                     # from its second play on, a block starts where it ended: one that does not end there
                     # again walks the reference by as much each time (one that ends in another mode than it
                     # starts in is entered again from the measured value each play: it cannot walk)
