@@ -92,6 +92,11 @@ def test_values_of_the_wrong_kind_are_refused_with_the_key_and_the_bound_and_lon
         msg = _refused(d, name)
         assert "segments[0] (hold)" in msg and expected in msg, (name, msg)
         assert len(msg) < 400, (name, len(msg))
+    # a segment's type of 20,000 bits (its decimal repr refused by Python) or a list holding one: named by its size
+    for name, value in (("hextype", "0x" + "f" * 5000), ("listtype", "[0x" + "f" * 5000 + "]")):
+        (d / f"{name}.toml").write_text(HEAD + f"[[segments]]\ntype = {value}\nseconds = 1.0\n")
+        msg = _refused(d, name)
+        assert "segments[0]: type = " in msg and "expected one of hold, ramp" in msg and len(msg) < 400, msg
     (d / "count.toml").write_text(HEAD + '[[segments]]\ntype = "repeat"\ncount = 1000000000000\n' + HOLD.replace(
         "[[segments]]", "[[segments.segments]]"))  # fmt: skip
     assert "count = 1000000000000: must be less than or equal to 10000" in _refused(d, "count")

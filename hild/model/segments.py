@@ -427,7 +427,8 @@ def _segment_tag(v: Any) -> str | None:
         kind, mode = getattr(v, "type", None), getattr(v, "mode", None)
     if kind is None:
         return None
-    kind = str(kind)
+    if not isinstance(kind, str):
+        return "?"  # no type is a number or a list (str() of a 20,000-bit integer raises, too)
     if ":" in kind:
         return "?"  # no tag: its type is said wrong (union_tag_invalid), as any other unknown type
     return kind + _FORCE_TAG if mode == "force" and kind in FORCE_TYPES else kind
@@ -640,7 +641,8 @@ def _problem(e: Any) -> str:
         return f"{head}: missing key 'type' (one of {', '.join(SEGMENT_TYPES)})"
     if kind == "union_tag_invalid":
         given = e["input"].get("type") if isinstance(e["input"], dict) else None
-        tag = str(given) if given is not None else (e.get("ctx") or {}).get("tag", e["input"])
+        tag = (given if isinstance(given, str) else _shown_value(given)) if given is not None else (
+            (e.get("ctx") or {}).get("tag", e["input"]))
         return f"{head}: type = {tag!r}: expected one of {', '.join(SEGMENT_TYPES)}"
     msg = str(e["msg"]).removeprefix("Value error, ").replace("Input should be", "must be")
     value = "" if kind in ("value_error",) else f" = {_shown_value(e['input'])}"
