@@ -139,6 +139,17 @@ def test_hostile_drive_files_are_refused_naming_the_file_as_given_and_never_thei
         assert "is outside the drive folder (rig.drive_dir" in _refused(d, "drv"), name
 
 
+def test_a_drive_file_name_with_a_nul_is_refused_naming_the_segment_and_key(tmp_path: Path) -> None:
+    """TOML writes a NUL as \\u0000; the OS calls refuse such a name with a ValueError, which escaped the program's
+    load (a daemon answered 'could not be checked (ValueError: embedded null byte)', naming no segment)."""
+    d = _folder(tmp_path)
+    _drive_program(d, "road\\u0000.csv")
+    msg = _refused(d, "drv")
+    assert "segments[0] (drive): file: a name with a NUL character" in msg, msg
+    with pytest.raises(ProgramError, match="NUL"):
+        load_program(str(d / "drv.toml"))  # unconfined (library use): the same
+
+
 def test_devices_fifos_and_growing_files_are_refused_by_the_bounded_reader_itself(tmp_path: Path) -> None:
     for dev, kind in (("/dev/zero", "a character device"), ("/dev/urandom", "a character device")):
         with pytest.raises(InputFileError, match=f"is {kind}, not a file"):

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from hild.model.peakvalley import MAX_FACTOR
 
@@ -360,6 +360,13 @@ class DriveSegment(_Segment):
         None, unit="m", doc="added to the file's positions (default: the drive starts where the segment does)", **_POS
     )
     blend: float = _key(0.25, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
+
+    @field_validator("file")
+    @classmethod
+    def _a_file_name(cls, value: str) -> str:
+        if "\x00" in value:  # every call of the OS with it raises ValueError
+            raise ValueError("a name with a NUL character (\\x00): no file is named so")
+        return value
 
 
 class RepeatSegment(_Segment):
