@@ -150,6 +150,16 @@ def test_a_drive_file_name_with_a_nul_is_refused_naming_the_segment_and_key(tmp_
         load_program(str(d / "drv.toml"))  # unconfined (library use): the same
 
 
+def test_a_drive_file_name_longer_than_a_path_is_refused_by_its_bound_not_echoed(tmp_path: Path) -> None:
+    """A name of 100,000 characters was looked for and its whole text repeated in the refusal (100 KB, more than
+    the 64 KiB line a `hild ctl` reply may be): it is refused by its length, the value cut as any other."""
+    d = _folder(tmp_path)
+    _drive_program(d, "a" * 100_000 + ".csv")
+    msg = _refused(d, "drv")
+    assert "segments[0] (drive): file = 'aaaa" in msg and "(100004 characters)" in msg and "4096" in msg, msg[:300]
+    assert len(msg) < 400, len(msg)
+
+
 def test_devices_fifos_and_growing_files_are_refused_by_the_bounded_reader_itself(tmp_path: Path) -> None:
     for dev, kind in (("/dev/zero", "a character device"), ("/dev/urandom", "a character device")):
         with pytest.raises(InputFileError, match=f"is {kind}, not a file"):

@@ -354,7 +354,9 @@ class WaypointsSegment(_Segment):
 class DriveSegment(_Segment):
     type: Literal["drive"]
     mode: Literal["position"] = _position_only("a drive file is a position series (t,position)")
-    file: str = _key(unit="path", doc="CSV (t,position) or Parquet, relative to the program file", min_length=1)
+    file: str = _key(
+        unit="path", doc="CSV (t,position) or Parquet, relative to the program file", min_length=1, max_length=4096
+    )
     cutoff: float = _key(10.0, unit="Hz", doc="zero-phase low-pass corner of the resampling", gt=0.0, le=200.0)
     offset: float | None = _key(
         None, unit="m", doc="added to the file's positions (default: the drive starts where the segment does)", **_POS
