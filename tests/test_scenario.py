@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import struct
 from pathlib import Path
@@ -77,6 +78,10 @@ def test_bad_trajectory_definitions(tmp_path: Path) -> None:
         load_scenario(str(_write(tmp_path, base + '[trajectories.w]\ntype = "waypoints"\npoints = [[0, 0], [1.0]]\n')))
     with pytest.raises(ScenarioError, match=r"scenario.trajectory = 'nope': not a trajectory of this scenario"):
         load_scenario(str(_write(tmp_path, '[scenario]\nname = "x"\ntrajectory = "nope"\n')))
+    # a type that is not a string (a list or a table cannot be looked up; a 20,000-bit integer has no decimal repr)
+    for value, shown in (("[1]", "[1]"), ("{a = 1}", "{'a': 1}"), ("0x" + "f" * 5000, "an integer of 20000 bits")):
+        with pytest.raises(ScenarioError, match=re.escape(f"trajectories.t.type = {shown}: expected one of sine")):
+            load_scenario(str(_write(tmp_path, base + f"[trajectories.t]\ntype = {value}\n")))
 
 
 def test_user_trajectories(tmp_path: Path) -> None:

@@ -41,7 +41,7 @@ from typing import Annotated, Any, ClassVar, Literal
 from pydantic import Field, ValidationError, field_validator
 
 from hild import paths
-from hild.configcore import problems, unit
+from hild.configcore import _Shown, problems, unit
 from hild.errors import ConfigError, ScenarioError
 from hild.model.force_reference import ForceSine, ForceSineSection
 from hild.model.params import UNCERTAIN, ParamsTable, PlantParams, params_from_table
@@ -456,8 +456,8 @@ def _trajectory(name: str, table: Any) -> Trajectory:
     if not isinstance(table, dict):
         raise ValueError(f"[{where}] must be a table")
     kind = table.get("type")
-    if kind not in TRAJECTORY_MODELS:
-        raise ValueError(f"{where}.type = {kind!r}: expected one of {', '.join(TRAJECTORY_TYPES)}")
+    if not isinstance(kind, str) or kind not in TRAJECTORY_MODELS:  # a list or a table is no key of the models
+        raise ValueError(f"{where}.type = {_Shown(kind)!r}: expected one of {', '.join(TRAJECTORY_TYPES)}")
     model = TRAJECTORY_MODELS[kind]
     try:
         return scenario_reference(model.model_validate(table, context=OPEN))
