@@ -178,6 +178,8 @@ SCENARIO_CASES = [
     ({"truth": {"scale": {"B": math.nan}}}, "truth.scale.B = nan: out of range"),
     ({"trajectories": {"w": {"type": "waypoints", "points": [[0.0, 0.0], [1.0, math.nan]]}}},
      r"trajectories.w.points[1][1] = nan: out of range, expected [time s, position m]"),
+    ({"trajectories": {"w": {"type": "waypoints", "points": [[0.0, 0.0], [0.5, 1e300]]}}},
+     "trajectories.w: points[1] = [0.5, 1e+300]: expected [time s, position m in [-0.5, 0.5]]"),
     ({"trajectories": {"c": {"type": "chirp", "f1": math.inf}}}, "trajectories.c.f1 = inf: out of range"),
     ({"load": {"steps": [[0.5, math.nan]]}}, "load.steps[0][1] = nan: out of range"),
     ({"scenario": {"name": "x", "seeds": list(range(2000))}}, "scenario.seeds = [0, 1,"),

@@ -348,6 +348,15 @@ class WaypointsSegment(_Segment):
     points: list[_Pair] = _key(doc="[time s, position m] waypoints", min_length=1, max_length=MAX_WAYPOINTS)
     prefilter: float = _key(20.0, unit="rad/s", doc="pole of the 4th-order prefilter", gt=0.0, le=2000.0)
 
+    @model_validator(mode="after")
+    def _positions(self) -> WaypointsSegment:
+        bad = [f"points[{i}] = {[t, y]!r}" for i, (t, y) in enumerate(self.points) if not abs(y) <= POSITION_BOUND]
+        if bad:
+            more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
+            bound = f"[-{POSITION_BOUND:g}, {POSITION_BOUND:g}]"
+            raise ValueError(", ".join(bad[:3]) + more + f": expected [time s, position m in {bound}]")
+        return self
+
 
 
 
