@@ -160,6 +160,25 @@ def test_a_drive_file_name_longer_than_a_path_is_refused_by_its_bound_not_echoed
     assert len(msg) < 400, len(msg)
 
 
+@pytest.mark.parametrize(("step", "rate", "expected"), [
+    (1e-9, 1000.0, "0 periods of the 1000 Hz loop"),  # 8 rows within 7 ns: nothing to resample
+    (0.0005, 1000.0, "3 periods of the 1000 Hz loop"),  # 3.5 ms
+    (0.005, 100.0, "3 periods of the 100 Hz loop"),  # 35 ms at the slowest loop rate: 4 samples
+])
+def test_a_drive_file_shorter_than_its_resampling_needs_is_refused_naming_the_segment(
+    tmp_path: Path, step: float, rate: float, expected: str
+) -> None:
+    """A drive file of 8 rows (the least it may have) spanning a few loop periods was resampled before its length
+    was checked: the quintic spline needs 6 samples (a scipy ValueError) and a span under one period divides by
+    zero (NaN), so the compile ended in 'could not be checked (ValueError: ...)' naming no segment."""
+    d = _folder(tmp_path)
+    (d / "short.csv").write_text("t,position\n" + "".join(f"{k * step!r},0.001\n" for k in range(8)))
+    _drive_program(d, "short.csv", "blend = 0.01\n")
+    with pytest.raises(ProgramError) as err:
+        load_program("drv", d).compile(0.0, rate)
+    assert "segments[0] (drive): " in str(err.value) and expected in str(err.value), str(err.value)
+
+
 def test_devices_fifos_and_growing_files_are_refused_by_the_bounded_reader_itself(tmp_path: Path) -> None:
     for dev, kind in (("/dev/zero", "a character device"), ("/dev/urandom", "a character device")):
         with pytest.raises(InputFileError, match=f"is {kind}, not a file"):

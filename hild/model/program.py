@@ -442,6 +442,11 @@ class _Compiler:
         table = self.tables.get((path, s.cutoff))
         if table is None:
             n = math.floor(series.duration * self.rate + 1e-9)
+            if n < MIN_DRIVE_ROWS:  # the quintic spline of the resampling needs six samples, a span one period
+                raise _Refused(
+                    f"file = {s.file!r}: spans {series.duration:.3g} s, {n} periods of the {self.rate:g} Hz loop; a "
+                    f"drive is resampled to at least {MIN_DRIVE_ROWS} of them"
+                )
             self.table_samples += n
             if self.table_samples > MAX_TABLE_SAMPLES:
                 raise _Refused(
