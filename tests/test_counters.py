@@ -68,8 +68,9 @@ type = "home"
 PROGRAMMED = 20 + 2 * 4
 
 
-def _checker(name: str, start: float) -> ProgramRun:
-    """The program compiled from ``start`` in this process (the daemon's checker also checks the envelope)."""
+def _checker(name: str, start: float, resume: Any = None) -> ProgramRun:
+    """The program compiled from ``start`` in this process (the daemon's checker also checks the envelope, and the
+    rest from ``resume``)."""
     prog = load_program(name)
     ref = prog.compile(start, RATE)
     return ProgramRun(prog.name, ref, source=name, file=Path(name).read_bytes())
@@ -320,6 +321,36 @@ def test_a_resumable_record_gives_the_rest_of_its_test_and_junk_around_it_is_ref
     (tmp_path / "garbage.json").write_bytes(b"\xff\x00" * 100)
     with pytest.raises(RunRecordError, match="not UTF-8|not a run record"):
         resume("garbage", 0.0)
+
+
+def test_the_rest_of_a_test_is_checked_against_the_limits_not_only_the_whole_program(tmp_path: Path) -> None:
+    """A cyclic piece resumed with fewer cycles left than its fades took is faded in and out over a quarter of what
+    is left (ProgramReference.resumed), more steeply than the piece that was checked: a 2 Hz sine whose fades took a
+    period each, resumed for its last cycle, fades over an eighth of a period and asks the nominal model for about
+    three times the load pressure it was checked for (more than the supply gives). Only the whole program was
+    checked before; the rest is checked too, and refused."""
+    from hild.app.programs import RigPrograms, close_worker
+    from hild.errors import ProgramLimitError
+
+    prog = tmp_path / "steep.toml"
+    prog.write_text(
+        '[program]\nname = "steep"\n[[segments]]\ntype = "sine"\namplitude = 0.025\nfrequency = 2.0\ncycles = 20\n'
+        "offset = 0.0\n"
+    )
+    sha = hashlib.sha256(prog.read_bytes()).hexdigest()
+    checker = RigPrograms(sim_config(rig={"programs_dir": str(tmp_path)}))
+    try:
+        assert checker(str(prog), 0.0).reference.counts.total == 20  # the whole program fits
+        resume = Resumer(tmp_path, checker)
+        _record(tmp_path, "early", program="steep", program_source=str(prog), program_sha256=sha,
+                counters={"total_cycles": 10, "programmed_cycles": 20, "piece": 0})  # fmt: skip
+        assert resume("early", 0.0).reference.counts.before[0] == 10  # half the cycles left: the same fades
+        _record(tmp_path, "late", program="steep", program_source=str(prog), program_sha256=sha,
+                counters={"total_cycles": 19, "programmed_cycles": 20, "piece": 0})  # fmt: skip
+        with pytest.raises(ProgramLimitError, match=r"load pressure [\d.]+ MPa .* exceeds"):
+            resume("late", 0.0)
+    finally:
+        close_worker()  # the checking worker this test started
 
 
 def test_hild_ctl_status_shows_the_test_s_counters() -> None:

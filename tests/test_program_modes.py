@@ -591,7 +591,7 @@ def test_a_test_interrupted_in_a_force_sine_resumes_in_force_control_and_ends_wi
     path.write_text(RESUME_FORCE)
     cfg = force_rig(hydraulics={"mode": "always"}, reference={"autostart": False})
 
-    def checker(name: str, start: float) -> ProgramRun:
+    def checker(name: str, start: float, resume: Any = None) -> ProgramRun:
         prog = load_program(name)
         ref = prog.compile(start, cfg.loop.rate)
         check_program(ref, program_limits(cfg.safety, cfg.model.nominal), cfg.model.nominal, cfg.loop.rate,

@@ -440,7 +440,7 @@ def test_a_real_test_resumed_after_a_fault_is_one_report_with_the_events_and_pea
     path = tmp_path / "fatigue.toml"
     path.write_text(text)
 
-    def checker(name: str, start: float) -> ProgramRun:
+    def checker(name: str, start: float, resume: Any = None) -> ProgramRun:
         prog = load_program(name)
         ref = prog.compile(start, tc.RATE)
         return ProgramRun(prog.name, ref, source=name, file=Path(name).read_bytes(), acquisition=prog.acquisition)

@@ -107,6 +107,9 @@ class _Job:
     sim_scenario: str = ""
     sim_key: str = ""
     rig_io: bool = False  # the config reads the rig I/O node: a program's ``input`` events may watch it
+    #: the rest of a test from this point is checked too: (piece, count, position [m]) of
+    #: :meth:`~hild.model.reference.ProgramReference.resumed` (hild.app.resume)
+    resume: tuple[int, int, float] | None = None
 
 
 def checked_program(
@@ -117,12 +120,15 @@ def checked_program(
     deadline_s: float = CHECK_DEADLINE_S,
     memory_bytes: int = CHECK_MEMORY_BYTES,
     folders: tuple[Path, Path] | None = None,
+    resume: tuple[int, int, float] | None = None,
 ) -> ProgramRun:
     """The program ``name`` compiled from ``start`` [m] (its home when unknown) and checked for ``cfg``, in a
     process of its own within ``memory_bytes`` and ``deadline_s``; :class:`ProgramError` (a ``ConfigError``) or
     :class:`ProgramLimitError` naming what is wrong otherwise. ``folders``: the (programs, drive files) folders
     it is confined to, default :func:`program_folders` of ``cfg`` (a request's confinement); a person's own
-    command line may name its own."""
+    command line may name its own. ``resume``: (piece, count, position [m]) of a test resumed at its count, whose
+    rest (:meth:`~hild.model.reference.ProgramReference.resumed`: its first cyclic piece faded in and out over
+    less time than it was) is checked as well as the whole program."""
     if not isinstance(name, str) or not 0 < len(name) <= 4096:
         raise ProgramError("program: a name or a path of 1 to 4096 characters")
     programs, drives = folders or program_folders(cfg)
@@ -140,6 +146,7 @@ def checked_program(
         force_limits(cfg),
         *_emulated(cfg),
         cfg.interlocks.reads_rig_io,
+        None if resume is None else (int(resume[0]), int(resume[1]), float(resume[2])),
     )
     return _run_job(job, deadline_s)
 
@@ -188,8 +195,8 @@ class RigPrograms:
     def __init__(self, cfg: DaemonConfig) -> None:
         self.cfg = cfg
 
-    def __call__(self, name: str, start: float) -> ProgramRun:
-        return checked_program(self.cfg, name, start=start)
+    def __call__(self, name: str, start: float, resume: tuple[int, int, float] | None = None) -> ProgramRun:
+        return checked_program(self.cfg, name, start=start, resume=resume)
 
 
 def _stderr_file() -> int:
@@ -413,6 +420,13 @@ def _check(job: _Job) -> ProgramRun:
     input_events_refused(program, job.rig_io, job.name)
     ref = program.compile(start=job.start if math.isfinite(job.start) else None, rate=job.rate)
     check_program(ref, job.limits, job.nominal, job.rate, _with_load_cell(job, ref))
+    if job.resume is not None:  # the rest of a test: its first piece's fades are shorter than the checked ones
+        try:
+            rest = ref.resumed(*job.resume)
+        except ValueError:  # not a point of this program: the resumer, which builds the same rest, says so
+            rest = None
+        if rest is not None:
+            check_program(rest, job.limits, job.nominal, job.rate, _with_load_cell(job, rest))
     text = b""
     if not program.source.startswith("<"):  # what the run record keeps; the digest is of these bytes
         try:

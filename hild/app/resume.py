@@ -80,7 +80,7 @@ class Resumer:
             )
         if not (isinstance(position, int | float) and math.isfinite(position)):
             raise RunRecordError("resume-test: the actuator's position is not known yet (no status): try again")
-        whole = self.checker(doc["program_source"], float(start))
+        whole = self.checker(doc["program_source"], float(start), resume=(piece, count, float(position)))
         if hashlib.sha256(whole.file).hexdigest() != doc["program_sha256"]:
             raise RunRecordError(
                 f"{where}: the program {doc['program_source'][:200]} changed since the test ran (its sha256 is not "

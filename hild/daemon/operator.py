@@ -45,9 +45,10 @@ AUDITS_PER_CYCLE = 4
 
 class ProgramChecker(Protocol):
     """Loads the program ``name`` (a name or a path), compiles it from ``start`` [m] (NaN: its home) and checks
-    it against the daemon's config, off the loop; raises an error naming the file, the segment or the limit."""
+    it against the daemon's config, off the loop; raises an error naming the file, the segment or the limit.
+    ``resume``: (piece, count, position [m]) of a test resumed there, whose rest is checked too."""
 
-    def __call__(self, name: str, start: float) -> ProgramRun: ...
+    def __call__(self, name: str, start: float, resume: tuple[int, int, float] | None = None) -> ProgramRun: ...
 
 
 class Resumer(Protocol):
