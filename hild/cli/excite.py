@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 
 from hild import extras
-from hild.cli.common import Progress, check_dbc, check_output, check_timed_cycles, positive_float, seed, writing
-from hild.commission.config import ExciteConfig, load_config
+from hild.cli.common import Progress, check_dbc, check_output, check_timed_cycles, field_type, seed, writing
+from hild.commission.config import ExciteConfig, ExciteSection, load_config
 from hild.commission.experiment import simulate_excitation
 from hild.commission.grid import MAX_FILL
 from hild.commission.plan import ExcitationPlan, plan_excitation
@@ -58,14 +58,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "model is the daemon config's control.model",
     )
     p.add_argument("--kind", choices=("multisine", "chirp"), default=None, help="override excite.kind")
-    p.add_argument("--amplitude", type=positive_float, default=None, metavar="M", help="override excite.amplitude [m]")
-    p.add_argument("--f-lo", type=positive_float, default=None, metavar="HZ", help="override excite.f_lo")
-    p.add_argument("--f-hi", type=positive_float, default=None, metavar="HZ", help="override excite.f_hi")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="override excite.duration")
+    # each bounded as the [excite] key it replaces, so that the option, not the file's key, is named
+    p.add_argument(
+        "--amplitude", type=field_type(ExciteSection, "amplitude"), default=None, metavar="M",
+        help="override excite.amplitude [m]",
+    )  # fmt: skip
+    p.add_argument(
+        "--f-lo", type=field_type(ExciteSection, "f_lo"), default=None, metavar="HZ", help="override excite.f_lo"
+    )
+    p.add_argument(
+        "--f-hi", type=field_type(ExciteSection, "f_hi"), default=None, metavar="HZ", help="override excite.f_hi"
+    )
+    p.add_argument(
+        "--duration", type=field_type(ExciteSection, "duration"), default=None, metavar="S",
+        help="override excite.duration",
+    )  # fmt: skip
     p.add_argument("--open-loop", action="store_true", help="play the shape as the valve command, no position loop")
     p.add_argument(
         "--amplitude-v",
-        type=positive_float,
+        type=field_type(ExciteSection, "amplitude_v"),
         default=None,
         metavar="V",
         help="open-loop peak command [V] (override excite.amplitude_v)",
