@@ -29,6 +29,7 @@ import dataclasses
 import os
 import re
 import stat
+import sys
 import tomllib
 import types
 import typing
@@ -279,8 +280,23 @@ class _Shown:
         self.value = value
 
     def __repr__(self) -> str:
-        text = repr(self.value)
+        text = _repr(self.value)
         return text if len(text) <= MAX_SHOWN else f"{text[: MAX_SHOWN - 20]}... ({len(text)} characters)"
+
+
+def _repr(value: Any) -> str:
+    """``repr(value)``; an integer longer than Python's decimal repr (``0x`` and 5000 digits in a TOML file: more
+    than 4300 decimal digits, a ValueError) shown by its size, in the list or table that holds it too."""
+    try:
+        return repr(value)
+    except ValueError:
+        if isinstance(value, int):
+            return f"an integer of {value.bit_length()} bits"
+        if isinstance(value, list | tuple):
+            return "[" + ", ".join(map(_repr, value)) + "]"
+        if isinstance(value, dict):
+            return "{" + ", ".join(f"{_repr(k)}: {_repr(v)}" for k, v in value.items()) + "}"
+        return f"a {type(value).__name__}"
 
 
 def _lines(err: ValidationError, model: type[BaseModel], prefix: str) -> Iterator[str]:
@@ -527,5 +543,10 @@ def parse_toml(
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise InputFileError(f"{p}: not valid TOML: {err}") from err
+    except ValueError as err:  # tomllib's int() of a decimal integer longer than Python reads: not its own error
+        raise InputFileError(
+            f"{p}: not valid TOML: an integer of more than {sys.get_int_max_str_digits()} digits "
+            "(the bound of a number)"
+        ) from err
     except RecursionError as err:  # not reached within the bounds above; kept so that it can never escape
         raise InputFileError(f"{p}: nested too deep for the TOML parser") from err

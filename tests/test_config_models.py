@@ -178,6 +178,8 @@ SCENARIO_CASES = [
     ({"truth": {"scale": {"B": math.nan}}}, "truth.scale.B = nan: out of range"),
     ({"trajectories": {"w": {"type": "waypoints", "points": [[0.0, 0.0], [1.0, math.nan]]}}},
      r"trajectories.w.points[1][1] = nan: out of range, expected [time s, position m]"),
+    ({"trajectories": {"w": {"type": "waypoints", "points": [[0.0, 0.0], [0.5, 1e300]]}}},
+     "trajectories.w: points[1] = [0.5, 1e+300]: expected [time s, position m in [-0.5, 0.5]]"),
     ({"trajectories": {"c": {"type": "chirp", "f1": math.inf}}}, "trajectories.c.f1 = inf: out of range"),
     ({"load": {"steps": [[0.5, math.nan]]}}, "load.steps[0][1] = nan: out of range"),
     ({"scenario": {"name": "x", "seeds": list(range(2000))}}, "scenario.seeds = [0, 1,"),
@@ -201,6 +203,20 @@ def test_a_huge_wrong_value_is_named_not_echoed(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"loop.rate = \[1000, 1000, .*\.\.\. \(\d+ characters\): expected") as err:
         load_config(f)
     assert len(str(err.value)) < 1000
+
+
+def test_an_integer_too_large_to_print_is_named_by_its_size(tmp_path: Path) -> None:
+    """0x followed by 5000 digits is a 20,000-bit integer that tomllib reads, whose decimal repr Python refuses
+    (more than 4300 digits): the message names the key, the value's size and the bound instead of ending in a
+    ValueError while it is written."""
+    f = tmp_path / "c.toml"
+    f.write_text("[loop]\nrate = 0x" + "f" * 5000 + "\n[safety]\ne2e_window = [0x" + "f" * 5000 + "]\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(f)
+    text = str(err.value)
+    assert "loop.rate = an integer of 20000 bits: expected number in [100, 10000] [Hz]" in text, text
+    assert "safety.e2e_window = [an integer of 20000 bits]: expected integer in [1, 1000000] [cycles]" in text, text
+    assert len(text) < 1000
 
 
 # --- [[detectors]]: the hostile corpus -------------------------------------------------------------------------

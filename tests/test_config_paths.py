@@ -104,6 +104,24 @@ def test_every_path_key_is_joined_and_nothing_else() -> None:
     assert raw == {"control": "not a table", "sim": {"scenario": "/abs/plant.toml"}}
 
 
+@pytest.mark.parametrize(
+    ("section", "key"), [("rig", "runs_dir"), ("rig", "programs_dir"), ("rig", "drive_dir"), ("safety", "fault_file")]
+)
+def test_a_path_with_a_nul_character_is_refused_by_the_config_check_naming_its_key(
+    tmp_path: Path, section: str, key: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """TOML writes a NUL as \\u0000; no file name holds one (the OS calls refuse it with a ValueError), so such a
+    path passed the check and ended the daemon's start (a fault file's probe, the runs folder, a program's folder)
+    in a traceback. It is refused where the config is checked, by key, as any other bad value."""
+    from hild.cli import main
+
+    f = tmp_path / "c.toml"
+    f.write_text(f'[{section}]\n{key} = "state/x\\u0000y"\n')
+    assert main(["check-config", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert f"{section}.{key} = " in err and "NUL" in err and "Traceback" not in err, err
+
+
 def test_a_command_line_path_is_read_from_the_working_directory(rig_folder: Path) -> None:
     """``hild sim --scenario plant.toml`` names a file where the operator stands, not beside the config."""
     shutil.copy(config_dir() / "scenarios" / "realistic.toml", Path.cwd() / "plant.toml")
@@ -140,3 +158,28 @@ def test_hild_sim_the_emulator_reads_its_configs_paths_beside_the_config_too(
     monkeypatch.chdir(tmp_path / "elsewhere")
     _can, sim, _source = read_config(str(rig / "emu.toml"))
     assert sim.scenario == str(rig / "plant.toml")
+
+
+def test_an_excitation_configs_gain_set_path_is_read_from_its_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``[excite] gains = "rig1-gains.toml"`` is the file beside the excitation config, as a daemon config's
+    ``control.gains`` is: not one in whatever folder ``hild excite`` was started from (``--check`` passed, then
+    ``--simulate`` or ``--sim`` failed after the plan, or took another file of that name)."""
+    from hild.commission.config import load_config as load_excite
+    from hild.commission.experiment import safe_controller
+    from hild.model.scenario import load_scenario
+
+    rig = tmp_path / "rig"
+    rig.mkdir()
+    shutil.copy(config_dir() / "gains" / "tuned.toml", rig / "rig1-gains.toml")
+    text = (config_dir() / "excite.toml").read_text()
+    assert 'gains = "tuned"' in text
+    (rig / "excite.toml").write_text(text.replace('gains = "tuned"', 'gains = "rig1-gains.toml"'))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    v = load_excite(rig / "excite.toml").values
+    assert v["gains"] == str(rig / "rig1-gains.toml")
+    sc = load_scenario("realistic")
+    safe_controller(v["controller"], v["gains"], v["gain_scale"], sc.nominal, sc.rate)  # loads that file
+    assert load_excite("excite").values["gains"] == "tuned"  # a name stays a shipped gain set

@@ -84,12 +84,19 @@ def test_values_of_the_wrong_kind_are_refused_with_the_key_and_the_bound_and_lon
         "table": ("seconds = {a = 1}", "seconds = {'a': 1}"),
         "long": (f'seconds = "{"x" * 5000}{SECRET}"', "(5037 characters)"),
         "bigint": ("seconds = " + "9" * 300, "(300 digits)"),
+        # 20,000 bits in 5 KB of hex: an int whose decimal repr Python refuses (more than 4300 digits)
+        "hexint": ("seconds = 0x" + "f" * 5000, "seconds = an integer of 20000 bits: must be a valid number [s]"),
     }
     for name, (line, expected) in cases.items():
         (d / f"{name}.toml").write_text(HEAD + f'[[segments]]\ntype = "hold"\n{line}\n')
         msg = _refused(d, name)
         assert "segments[0] (hold)" in msg and expected in msg, (name, msg)
         assert len(msg) < 400, (name, len(msg))
+    # a segment's type of 20,000 bits (its decimal repr refused by Python) or a list holding one: named by its size
+    for name, value in (("hextype", "0x" + "f" * 5000), ("listtype", "[0x" + "f" * 5000 + "]")):
+        (d / f"{name}.toml").write_text(HEAD + f"[[segments]]\ntype = {value}\nseconds = 1.0\n")
+        msg = _refused(d, name)
+        assert "segments[0]: type = " in msg and "expected one of hold, ramp" in msg and len(msg) < 400, msg
     (d / "count.toml").write_text(HEAD + '[[segments]]\ntype = "repeat"\ncount = 1000000000000\n' + HOLD.replace(
         "[[segments]]", "[[segments.segments]]"))  # fmt: skip
     assert "count = 1000000000000: must be less than or equal to 10000" in _refused(d, "count")
@@ -130,6 +137,46 @@ def test_hostile_drive_files_are_refused_naming_the_file_as_given_and_never_thei
     for name in ("/etc/shadow", "/proc/self/environ", "/dev/zero", "/dev/urandom", "zero.csv", "../../x.csv"):
         _drive_program(d, name)
         assert "is outside the drive folder (rig.drive_dir" in _refused(d, "drv"), name
+
+
+def test_a_drive_file_name_with_a_nul_is_refused_naming_the_segment_and_key(tmp_path: Path) -> None:
+    """TOML writes a NUL as \\u0000; the OS calls refuse such a name with a ValueError, which escaped the program's
+    load (a daemon answered 'could not be checked (ValueError: embedded null byte)', naming no segment)."""
+    d = _folder(tmp_path)
+    _drive_program(d, "road\\u0000.csv")
+    msg = _refused(d, "drv")
+    assert "segments[0] (drive): file: a name with a NUL character" in msg, msg
+    with pytest.raises(ProgramError, match="NUL"):
+        load_program(str(d / "drv.toml"))  # unconfined (library use): the same
+
+
+def test_a_drive_file_name_longer_than_a_path_is_refused_by_its_bound_not_echoed(tmp_path: Path) -> None:
+    """A name of 100,000 characters was looked for and its whole text repeated in the refusal (100 KB, more than
+    the 64 KiB line a `hild ctl` reply may be): it is refused by its length, the value cut as any other."""
+    d = _folder(tmp_path)
+    _drive_program(d, "a" * 100_000 + ".csv")
+    msg = _refused(d, "drv")
+    assert "segments[0] (drive): file = 'aaaa" in msg and "(100004 characters)" in msg and "4096" in msg, msg[:300]
+    assert len(msg) < 400, len(msg)
+
+
+@pytest.mark.parametrize(("step", "rate", "expected"), [
+    (1e-9, 1000.0, "0 periods of the 1000 Hz loop"),  # 8 rows within 7 ns: nothing to resample
+    (0.0005, 1000.0, "3 periods of the 1000 Hz loop"),  # 3.5 ms
+    (0.005, 100.0, "3 periods of the 100 Hz loop"),  # 35 ms at the slowest loop rate: 4 samples
+])
+def test_a_drive_file_shorter_than_its_resampling_needs_is_refused_naming_the_segment(
+    tmp_path: Path, step: float, rate: float, expected: str
+) -> None:
+    """A drive file of 8 rows (the least it may have) spanning a few loop periods was resampled before its length
+    was checked: the quintic spline needs 6 samples (a scipy ValueError) and a span under one period divides by
+    zero (NaN), so the compile ended in 'could not be checked (ValueError: ...)' naming no segment."""
+    d = _folder(tmp_path)
+    (d / "short.csv").write_text("t,position\n" + "".join(f"{k * step!r},0.001\n" for k in range(8)))
+    _drive_program(d, "short.csv", "blend = 0.01\n")
+    with pytest.raises(ProgramError) as err:
+        load_program("drv", d).compile(0.0, rate)
+    assert "segments[0] (drive): " in str(err.value) and expected in str(err.value), str(err.value)
 
 
 def test_devices_fifos_and_growing_files_are_refused_by_the_bounded_reader_itself(tmp_path: Path) -> None:
@@ -202,6 +249,38 @@ def test_a_bad_segment_in_a_long_repeat_is_reported_once(tmp_path: Path) -> None
         load_program("rep2", d).compile(0.0, cfg.loop.rate)
     text = str(walk.value)
     assert len(text.splitlines()) == 1 and "200 repeats would walk the reference +79.600 mm" in text
+
+
+def test_repeat_blocks_whose_plays_add_nothing_compile_in_bounded_time(tmp_path: Path) -> None:
+    """A ramp to where the reference already is (or a home segment at home) adds no piece, so three nested repeat
+    blocks of 10,000 plays each of one are 10^12 plays that never reach the MAX_PIECES bound: the compiler
+    walked every one (about 1 us each, days of CPU), and a daemon refused the program only when its checking
+    process was killed at its deadline. A play that adds nothing leaves the compiler where it was, so every later
+    play adds nothing too: the block ends there."""
+    import signal
+
+    d = _folder(tmp_path)
+    inner = '[[segments.segments.segments.segments]]\ntype = "ramp"\nto = 0.0\nvelocity = 0.01\n'
+    inner += '[[segments.segments.segments.segments]]\ntype = "home"\n'
+    (d / "idle.toml").write_text(
+        HEAD + HOLD + '[[segments]]\ntype = "repeat"\ncount = 10000\n'
+        '[[segments.segments]]\ntype = "repeat"\ncount = 10000\n'
+        '[[segments.segments.segments]]\ntype = "repeat"\ncount = 10000\n' + inner + HOLD
+    )
+    program = load_program("idle", d)
+
+    def late(_signum: int, _frame: object) -> None:
+        raise TimeoutError("the program still compiles after 10 s")
+
+    old = signal.signal(signal.SIGALRM, late)
+    signal.setitimer(signal.ITIMER_REAL, 10.0)
+    try:
+        ref = program.compile(0.0, 1000.0)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, old)
+    assert [(type(p).__name__, p.duration) for p in ref.pieces] == [("_Rest", 0.5), ("_Rest", 0.5)]
+    assert ref.pieces[1].label == "segments[2] (hold)"
 
 
 def test_a_program_too_long_to_check_is_refused_before_it_is_sampled(tmp_path: Path) -> None:

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from hild.model.peakvalley import MAX_FACTOR
 
@@ -348,18 +348,36 @@ class WaypointsSegment(_Segment):
     points: list[_Pair] = _key(doc="[time s, position m] waypoints", min_length=1, max_length=MAX_WAYPOINTS)
     prefilter: float = _key(20.0, unit="rad/s", doc="pole of the 4th-order prefilter", gt=0.0, le=2000.0)
 
+    @model_validator(mode="after")
+    def _positions(self) -> WaypointsSegment:
+        bad = [f"points[{i}] = {[t, y]!r}" for i, (t, y) in enumerate(self.points) if not abs(y) <= POSITION_BOUND]
+        if bad:
+            more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
+            bound = f"[-{POSITION_BOUND:g}, {POSITION_BOUND:g}]"
+            raise ValueError(", ".join(bad[:3]) + more + f": expected [time s, position m in {bound}]")
+        return self
+
 
 
 
 class DriveSegment(_Segment):
     type: Literal["drive"]
     mode: Literal["position"] = _position_only("a drive file is a position series (t,position)")
-    file: str = _key(unit="path", doc="CSV (t,position) or Parquet, relative to the program file", min_length=1)
+    file: str = _key(
+        unit="path", doc="CSV (t,position) or Parquet, relative to the program file", min_length=1, max_length=4096
+    )
     cutoff: float = _key(10.0, unit="Hz", doc="zero-phase low-pass corner of the resampling", gt=0.0, le=200.0)
     offset: float | None = _key(
         None, unit="m", doc="added to the file's positions (default: the drive starts where the segment does)", **_POS
     )
     blend: float = _key(0.25, unit="s", doc="fade in and out", ge=MIN_BLEND, le=60.0)
+
+    @field_validator("file")
+    @classmethod
+    def _a_file_name(cls, value: str) -> str:
+        if "\x00" in value:  # every call of the OS with it raises ValueError
+            raise ValueError("a name with a NUL character (\\x00): no file is named so")
+        return value
 
 
 class RepeatSegment(_Segment):
@@ -427,7 +445,8 @@ def _segment_tag(v: Any) -> str | None:
         kind, mode = getattr(v, "type", None), getattr(v, "mode", None)
     if kind is None:
         return None
-    kind = str(kind)
+    if not isinstance(kind, str):
+        return "?"  # no type is a number or a list (str() of a 20,000-bit integer raises, too)
     if ":" in kind:
         return "?"  # no tag: its type is said wrong (union_tag_invalid), as any other unknown type
     return kind + _FORCE_TAG if mode == "force" and kind in FORCE_TYPES else kind
@@ -548,7 +567,10 @@ def _shown_value(v: Any) -> str:
     """A value from the file as a message shows it: a number as it is, a string cut to 40 characters, anything
     else by its type (a table or a long array is not echoed)."""
     if isinstance(v, bool | int | float | list | dict):
-        text = repr(v)
+        try:
+            text = repr(v)
+        except ValueError:  # an integer longer than Python's decimal repr (more than 4300 digits), or one holding it
+            return f"an integer of {v.bit_length()} bits" if isinstance(v, int) else f"a {type(v).__name__} of {len(v)}"
         if isinstance(v, list | dict) and len(text) > 40:
             return f"a {type(v).__name__} of {len(v)}"
         return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} digits)"
@@ -637,7 +659,8 @@ def _problem(e: Any) -> str:
         return f"{head}: missing key 'type' (one of {', '.join(SEGMENT_TYPES)})"
     if kind == "union_tag_invalid":
         given = e["input"].get("type") if isinstance(e["input"], dict) else None
-        tag = str(given) if given is not None else (e.get("ctx") or {}).get("tag", e["input"])
+        tag = (given if isinstance(given, str) else _shown_value(given)) if given is not None else (
+            (e.get("ctx") or {}).get("tag", e["input"]))
         return f"{head}: type = {tag!r}: expected one of {', '.join(SEGMENT_TYPES)}"
     msg = str(e["msg"]).removeprefix("Value error, ").replace("Input should be", "must be")
     value = "" if kind in ("value_error",) else f" = {_shown_value(e['input'])}"
