@@ -20,7 +20,7 @@ from hild.model.program import check_drive, load_program, program_from_dict, rea
 from hild.model.program_check import check_program, program_limits
 from hild.model.reference import DriveTable, ProgramReference, stop_reference
 from hild.model.segments import MAX_NESTING
-from hild.model.trajectories import Sine
+from hild.model.trajectories import Sine, square_prefilter_floor
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DEMO = CONFIGS / "programs" / "demo.toml"
@@ -57,8 +57,15 @@ leaf = st.one_of(
         _cyclic_len("sine"),
     ),
     _with(
-        st.fixed_dictionaries(
-            {"type": st.just("square"), "amplitude": amp, "frequency": freq, "prefilter": st.floats(5.0, 40.0)}
+        freq.flatmap(  # a prefilter that keeps the square's transient within MAX_TRANSIENT_STEPS edges
+            lambda f: st.fixed_dictionaries(
+                {
+                    "type": st.just("square"),
+                    "amplitude": amp,
+                    "frequency": st.just(f),
+                    "prefilter": st.floats(max(5.0, square_prefilter_floor(f)), 40.0),
+                }
+            )
         ),
         _cyclic_len("square"),
     ),

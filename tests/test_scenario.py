@@ -16,7 +16,17 @@ from hild.errors import GainsError, ScenarioError
 from hild.model.gains import gains_to_toml, load_gains
 from hild.model.scenario import load_scenario, scenario_from_dict
 from hild.model.reference import ProgramReference, follow
-from hild.model.trajectories import Chirp, FilteredSteps, MultiSine, Sine, Square, Trajectory, filtered_waypoints
+from hild.model.trajectories import (
+    MAX_TRANSIENT_STEPS,
+    Chirp,
+    FilteredSteps,
+    MultiSine,
+    Sine,
+    Square,
+    Trajectory,
+    filtered_waypoints,
+    square_prefilter_floor,
+)
 
 
 def test_shipped_scenarios() -> None:
@@ -105,20 +115,29 @@ def _bits(r: tuple[float, ...]) -> bytes:
 
 amp = st.floats(-0.5, 0.5)
 freq = st.floats(0.01, 100.0)
+def _square(amplitude: float, frequency: float, u: float, default: bool) -> tuple[dict[str, float], Square]:
+    """A square's table: the prefilter left to its default where that keeps the transient within
+    MAX_TRANSIENT_STEPS edges (and ``default`` says so), else drawn (``u``) from what does, up to 2000 rad/s."""
+    lo = max(0.5, square_prefilter_floor(frequency))
+    d = {"amplitude": amplitude, "frequency": frequency}
+    if default and lo <= 20.0:
+        return d, Square(amplitude, frequency, 20.0)
+    d["prefilter"] = min(2000.0, lo + u * (2000.0 - lo))
+    return d, Square(amplitude, frequency, d["prefilter"])
+
+
 TABLES = {
     "sine": st.fixed_dictionaries(
         {"amplitude": amp, "frequency": freq}, optional={"offset": st.floats(-0.4, 0.4)}
     ).map(lambda d: (d, Sine(d["amplitude"], d["frequency"], d.get("offset", 0.0)))),
-    "square": st.fixed_dictionaries(
-        {"amplitude": amp, "frequency": freq}, optional={"prefilter": st.floats(0.5, 2000.0)}
-    ).map(lambda d: (d, Square(d["amplitude"], d["frequency"], d.get("prefilter", 20.0)))),
+    "square": st.tuples(amp, freq, st.floats(0.0, 1.0), st.booleans()).map(lambda c: _square(*c)),
     "multisine": st.lists(st.tuples(st.floats(-0.01, 0.01), freq), min_size=1, max_size=32).map(
         lambda c: ({"components": [list(x) for x in c]}, MultiSine(tuple(c)))
     ),
     "chirp": st.tuples(amp, freq, freq, st.floats(0.1, 3600.0)).map(
         lambda c: (dict(zip(("amplitude", "f0", "f1", "sweep"), c, strict=True)), Chirp(*c))
     ),
-    "waypoints": st.lists(st.tuples(st.floats(0.0, 100.0), amp), min_size=1, max_size=20).map(
+    "waypoints": st.lists(st.tuples(st.floats(0.0, 100.0), amp), min_size=1, max_size=MAX_TRANSIENT_STEPS).map(
         lambda p: ({"points": [list(x) for x in p]}, filtered_waypoints(p, 20.0))
     ),
 }
@@ -168,6 +187,56 @@ def test_a_trajectory_table_of_the_program_language_is_refused_where_a_scenario_
         load_scenario(str(_write(tmp_path, base + 'type = "sine"\nfrequency = 1.0\n')))  # no defaults any more
     with pytest.raises(ScenarioError, match=r"trajectories.t.frequency = 200.0: out of range"):
         load_scenario(str(_write(tmp_path, base + 'type = "sine"\namplitude = 0.01\nfrequency = 200.0\n')))
+
+
+def test_a_prefiltered_reference_with_more_steps_in_its_transient_than_a_cycle_sums_is_refused() -> None:
+    """A square sums one step response per edge still in the prefilter's transient, every cycle: a 40 Hz square at
+    the default 20 rad/s has 162 (about 240 us a call, a quarter of a 1 kHz period). Refused, naming the keys and
+    the prefilter that would do; the same for waypoints packed more densely than the transient."""
+
+    def table(tab: dict[str, object]) -> dict[str, object]:
+        return {"scenario": {"name": "x", "trajectory": "t"}, "trajectories": {"t": tab}}
+
+    floor = square_prefilter_floor(40.0)
+    with pytest.raises(ScenarioError, match=rf"trajectories.t: frequency = 40 Hz through prefilter = 20 rad/s keeps "
+                       rf"162 edges .* at most {MAX_TRANSIENT_STEPS} .* at least {floor:.3g} rad/s"):  # fmt: skip
+        scenario_from_dict(table({"type": "square", "amplitude": 0.01, "frequency": 40.0}))
+    ok = scenario_from_dict(table({"type": "square", "amplitude": 0.01, "frequency": 40.0, "prefilter": 229.0}))
+    assert Square(0.01, 40.0, 229.0).transient_steps() <= MAX_TRANSIENT_STEPS and ok.trajectory_named("t")
+    dense = [[i * 0.1, 0.001 * (i % 2)] for i in range(MAX_TRANSIENT_STEPS + 1)]  # 17 within 2 s (20 rad/s)
+    with pytest.raises(ScenarioError, match=rf"trajectories.t: 17 waypoints within 2 s .* at most 16"):
+        scenario_from_dict(table({"type": "waypoints", "points": dense}))
+    spaced = [[i * 2.5, 0.001 * (i % 2)] for i in range(1000)]
+    assert scenario_from_dict(table({"type": "waypoints", "points": spaced})).trajectory_named("t")
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    points=st.lists(st.tuples(st.floats(0.0, 20.0), st.floats(-0.5, 0.5)), min_size=1, max_size=40),
+    prefilter=st.sampled_from([0.5, 5.0, 20.0, 200.0]),
+    times=st.lists(st.floats(-1.0, 40.0), min_size=1, max_size=20),
+)
+def test_waypoints_evaluate_as_the_sum_of_every_step_through_the_prefilter(
+    points: list[tuple[float, float]], prefilter: float, times: list[float]
+) -> None:
+    """The bisection that skips the settled steps gives the definition: the sum over every step taken so far of
+    its jump times the prefilter's step response (value and three derivatives)."""
+    from hild.model.trajectories import _step_response
+
+    w = filtered_waypoints(points, prefilter)
+    for t in [*times, *w.times]:
+        want = [0.0, 0.0, 0.0, 0.0]
+        prev = 0.0
+        for ti, level in zip(w.times, w.levels, strict=True):
+            if ti > t:
+                break
+            r = _step_response(prefilter, t - ti)
+            for i in range(4):
+                want[i] += (level - prev) * r[i]
+            prev = level
+        got = w.eval(t)
+        for i, (g, x) in enumerate(zip(got, want, strict=True)):
+            assert math.isclose(g, x, rel_tol=1e-9, abs_tol=1e-9 * prefilter**i), (i, t, got, want)
 
 
 def test_syntax_error_and_missing_file(tmp_path: Path) -> None:

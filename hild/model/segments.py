@@ -49,6 +49,13 @@ from typing import Annotated, Any, Literal, get_args
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from hild.model.peakvalley import MAX_FACTOR
+from hild.model.trajectories import (
+    MAX_TRANSIENT_STEPS,
+    Square,
+    filtered_waypoints,
+    settling_window,
+    square_prefilter_floor,
+)
 
 #: Segments in one list (the program's, or a repeat block's).
 MAX_SEGMENTS = 64
@@ -293,6 +300,17 @@ class SquareSegment(_Cyclic):
     frequency: float = _key(unit="Hz", doc="frequency", gt=0.0, le=100.0)
     prefilter: float = _key(20.0, unit="rad/s", doc="pole of the 4th-order prefilter", gt=0.0, le=2000.0)
 
+    @model_validator(mode="after")
+    def _transient(self) -> SquareSegment:
+        steps = Square(self.amplitude, self.frequency, self.prefilter).transient_steps()
+        if steps > MAX_TRANSIENT_STEPS:
+            raise ValueError(
+                f"frequency = {self.frequency:g} Hz through prefilter = {self.prefilter:g} rad/s keeps {steps} edges "
+                f"in its transient at once, at most {MAX_TRANSIENT_STEPS} (the loop sums each every cycle): a prefilter "
+                f"of at least {square_prefilter_floor(self.frequency):.3g} rad/s, or a lower frequency"
+            )
+        return self
+
 
 _Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
 
@@ -355,9 +373,14 @@ class WaypointsSegment(_Segment):
             more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
             bound = f"[-{POSITION_BOUND:g}, {POSITION_BOUND:g}]"
             raise ValueError(", ".join(bad[:3]) + more + f": expected [time s, position m in {bound}]")
+        steps = filtered_waypoints([(t, y) for t, y in self.points], self.prefilter).transient_steps()
+        if steps > MAX_TRANSIENT_STEPS:
+            raise ValueError(
+                f"{steps} waypoints within {settling_window(self.prefilter):.3g} s (the transient of prefilter = "
+                f"{self.prefilter:g} rad/s), at most {MAX_TRANSIENT_STEPS} (the loop sums each every cycle): space them "
+                "further apart, raise the prefilter, or play the series as a drive segment"
+            )
         return self
-
-
 
 
 class DriveSegment(_Segment):

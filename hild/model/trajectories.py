@@ -8,6 +8,7 @@ the same reference can be evaluated by the offline simulation, the real-time loo
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -132,6 +133,19 @@ def _step_response(a: float, tau: float) -> Ref:
 
 #: Beyond this many time constants a step's transient is below 1e-12 of its size and is dropped.
 _SETTLED = 40.0
+#: The most steps a prefiltered reference (square, waypoints) may have in its transient at once: a call sums one
+#: step response for each (benchmarks/bench_program.py: a square of 16 edges costs several times a sine's call).
+MAX_TRANSIENT_STEPS = 16
+
+
+def square_prefilter_floor(frequency: float) -> float:
+    """The smallest prefilter [rad/s] that keeps a square of ``frequency`` [Hz] within :data:`MAX_TRANSIENT_STEPS`."""
+    return _SETTLED * 2.0 * frequency / (MAX_TRANSIENT_STEPS - 2)
+
+
+def settling_window(prefilter: float) -> float:
+    """The span [s] over which a step is in the prefilter's transient (``_SETTLED`` time constants)."""
+    return _SETTLED / prefilter
 
 
 @dataclass(frozen=True)
@@ -151,21 +165,25 @@ class FilteredSteps(Trajectory):
     def top_frequency(self) -> float:  # type: ignore[override]
         return self.prefilter / TWO_PI  # the prefilter's corner
 
+    def transient_steps(self) -> int:
+        """The most steps in the prefilter's transient at once (what one :meth:`eval` sums)."""
+        return _most_within(self.times, settling_window(self.prefilter))
+
     def eval(self, t: float) -> Ref:
+        """The steps settled before ``t`` are the level before the first that is not (a bisection finds both
+        ends), so a call costs the steps in the transient, not every step so far."""
         a = self.prefilter
+        times, levels = self.times, self.levels
+        end = bisect.bisect_right(times, t)
+        first = bisect.bisect_left(times, t - _SETTLED / a, 0, end)
+        base = levels[first - 1] if first else 0.0
         y = y1 = y2 = y3 = 0.0
-        prev = 0.0
-        base = 0.0
-        horizon = _SETTLED / a
-        for ti, level in zip(self.times, self.levels, strict=True):
-            if ti > t:
-                break
+        prev = base
+        for k in range(first, end):
+            level = levels[k]
             jump = level - prev
             prev = level
-            if t - ti > horizon:
-                base += jump
-                continue
-            r = _step_response(a, t - ti)
+            r = _step_response(a, t - times[k])
             y += jump * r[0]
             y1 += jump * r[1]
             y2 += jump * r[2]
@@ -190,6 +208,10 @@ class Square(Trajectory):
     def top_frequency(self) -> float:  # type: ignore[override]
         return self.prefilter / TWO_PI
 
+    def transient_steps(self) -> int:
+        """The most edges in the prefilter's transient at once (what one :meth:`eval` sums)."""
+        return math.floor(_SETTLED / self.prefilter * 2.0 * self.frequency) + 2
+
     def eval(self, t: float) -> Ref:
         a = self.prefilter
         half = 0.5 / self.frequency
@@ -209,6 +231,16 @@ class Square(Trajectory):
             y2 += jump * r[2]
             y3 += jump * r[3]
         return settled + y, y1, y2, y3
+
+
+def _most_within(times: Sequence[float], window: float) -> int:
+    """The most of the (sorted) ``times`` in any span of ``window`` (both ends in)."""
+    most = lo = 0
+    for hi, t in enumerate(times):
+        while t - times[lo] > window:
+            lo += 1
+        most = max(most, hi - lo + 1)
+    return most
 
 
 def filtered_waypoints(points: Sequence[tuple[float, float]], prefilter: float) -> FilteredSteps:
