@@ -33,6 +33,21 @@ def _last_frame_is_the_null_command(log: Path) -> None:
     assert len(enabled) > 50  # it was controlling when the signal came
 
 
+def _taken(spy: can.BusABC) -> list[can.Message]:
+    """Every frame ``spy`` received, and the spy shut down."""
+    frames = []
+    while (msg := spy.recv(timeout=0)) is not None:
+        frames.append(msg)
+    spy.shutdown()
+    return frames
+
+
+def _valve_commands(proto: Any, frames: list[can.Message]) -> list[tuple[Any, ...]]:
+    """The (command V, enable, ...) of each VALVE_COMMAND among ``frames``, in order."""
+    command = proto["VALVE_COMMAND"]
+    return [command.unpack(bytes(f.data))[2] for f in frames if f.arbitration_id == command.frame_id]
+
+
 @pytest.mark.parametrize(
     ("signals", "expected"),
     [
@@ -44,6 +59,7 @@ def _last_frame_is_the_null_command(log: Path) -> None:
     ],
     ids=["SIGABRT", "SIGQUIT", "second-SIGTERM"],
 )
+
 def test_a_fatal_signal_nulls_the_valve_and_exits_128_plus_n(
     tmp_path: Path, signals: tuple[signal.Signals, ...], expected: tuple[int, ...]
 ) -> None:
@@ -151,15 +167,11 @@ def test_a_fatal_signal_while_the_daemons_handlers_go_in_still_nulls_the_valve_a
         after = signal.getsignal(signal.SIGTERM)
         closed = not driver.is_open
         guard.restore()
-        frames = []
-        while (msg := spy.recv(timeout=0)) is not None:
-            frames.append(msg)
-        spy.shutdown()
+        frames = _taken(spy)
         if driver.is_open:
             driver.close()
     assert closed  # closed by the daemon's safe stop (its close sends the null command once more)
-    command_id = proto["VALVE_COMMAND"].frame_id
-    commands = [proto["VALVE_COMMAND"].unpack(bytes(f.data))[2] for f in frames if f.arbitration_id == command_id]
+    commands = _valve_commands(proto, frames)
     assert commands and all(v[0] == 0.0 and v[1] == 0 for v in commands)  # only null commands, enable off
     assert after == before
 
@@ -232,15 +244,11 @@ def test_a_signal_landing_as_the_hold_is_taken_still_gets_the_safe_stop(
     finally:
         closed = not driver.is_open
         emu_bus.shutdown()
-        frames = []
-        while (msg := spy.recv(timeout=0)) is not None:
-            frames.append(msg)
-        spy.shutdown()
+        frames = _taken(spy)
         if driver.is_open:
             driver.close()
     assert landed
-    command_id = proto["VALVE_COMMAND"].frame_id
-    commands = [proto["VALVE_COMMAND"].unpack(bytes(f.data))[2] for f in frames if f.arbitration_id == command_id]
+    commands = _valve_commands(proto, frames)
     assert sum(1 for v in commands if v[1]) > 50  # it was controlling when the signals came
     assert commands[-1][0] == 0.0 and commands[-1][1] == 0  # the last command: 0 V, enable off
     assert closed  # the driver closed by the safe stop (its close sends the null command once more)
