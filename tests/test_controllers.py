@@ -147,6 +147,27 @@ def test_pid_integrator_holds_while_saturated_in_the_direction_of_the_error() ->
     assert c.i_term < held  # integrates again once the error turns
 
 
+def test_pid_integrator_holds_while_the_supervisor_limits_the_command_below_u_max() -> None:
+    # The supervisor clamps the command at 1 V (its command limit, below the law's 10 V): the valve gets 1 V and
+    # the loop is told through applied(). The integrator must stop where the demand passes what was sent, not
+    # wind up to u_max, or it takes seconds of reversed error to unwind once the limit lets go.
+    c = PID(PIDGains(kp=200.0, ki=1e4, kd=0.0), NOMINAL, 1e-3)
+    for _ in range(2000):
+        u = c.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0)  # 1 mm error: P gives 0.2 V
+        if u != min(u, 1.0):
+            c.applied(1.0)
+    assert c.i_term < 1.0  # held once p + i reached the 1 V that was sent
+    held = c.i_term
+    c.step(0.0, 0.0, -0.001, 0.0, 0.0, 0.0)
+    assert c.i_term < held  # integrates again once the error turns
+    # the slew limit too: a command held below the demand holds the integrator in that direction
+    s = PID(PIDGains(kp=200.0, ki=1e4, kd=0.0), NOMINAL, 1e-3)
+    for k in range(50):
+        s.step(0.0, 0.0, 0.001, 0.0, 0.0, 0.0)
+        s.applied(0.001 * k)  # 1 V/s, far below what the demand asks
+    assert s.i_term < 0.06
+
+
 def test_pid_derivative_acts_on_measurement_not_on_reference_steps() -> None:
     c = PID(PIDGains(kp=0.0, ki=0.0, kd=5.0), NOMINAL, 1e-3)
     c.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -1,8 +1,9 @@
 """PID position control in SI units.
 
 Derivative on measurement through a first-order filter (no derivative kick on reference steps), conditional
-integration as anti-windup (the integrator holds while the output is saturated and the error would drive it
-further), output limits, and bumpless reset from the measured position.
+integration as anti-windup (the integrator holds while the output is limited, by its own range or by what the
+supervisor sent instead (:meth:`PID.applied`), and the error would drive it further), output limits, and
+bumpless reset from the measured position.
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ class PID(Controller):
         self._periods = 1  # sample periods since the last step (more after skipped ones)
         self._vf = z
         self._integral = z
-        self._u = z
+        self._u = z  # the command the valve got (the output, or what applied() said was sent instead)
+        self._demand = z  # the unlimited output p + i + d that command answered
         self.v_hat = z
         self.p_term = z
         self.i_term = z
@@ -73,13 +75,17 @@ class PID(Controller):
         self._periods = 1
         p_term = g.kp * e
         d_term = -g.kd * self._vf
-        # Conditional integration: integrate unless the last output was saturated in the direction of e.
+        # Conditional integration: integrate unless the last command was limited (clipped here, or shaped by the
+        # supervisor) below or above its demand in the direction of e.
         umax = self.u_max
-        pushing = o.where(self._u >= umax, e > 0.0, o.where(self._u <= -umax, e < 0.0, False))
+        sent, demand = self._u, self._demand
+        pushing = o.where(sent < demand, e > 0.0, o.where(sent > demand, e < 0.0, False))
         integral = o.where(pushing, self._integral, self._integral + g.ki * e * self.ts)
         self._integral = o.clip(integral, -umax, umax)
-        u = o.clip(p_term + self._integral + d_term, -umax, umax)
+        demand = p_term + self._integral + d_term
+        u = o.clip(demand, -umax, umax)
         self._u = u
+        self._demand = demand
         self.v_hat = self._vf
         self.p_term = p_term
         self.i_term = self._integral
@@ -89,7 +95,7 @@ class PID(Controller):
     def take_over(self, y0: Any, p_l0: Any, u0: Any) -> None:
         """Reset at ``y0`` with the integrator holding ``u0``: zero error gives the last command again."""
         self.reset(y0, p_l0)
-        self._integral = self._u = self.i_term = self.ops.clip(u0 + 0.0 * y0, -self.u_max, self.u_max)
+        self._integral = self._u = self._demand = self.i_term = self.ops.clip(u0 + 0.0 * y0, -self.u_max, self.u_max)
 
     def skip(self, n: int) -> None:
         # The next derivative spans n + 1 periods of motion.
