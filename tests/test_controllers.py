@@ -9,13 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hild.errors import ConfigError
+from hild.errors import ConfigError, GainsError
 from hild.model import controllers
 from hild.model.controllers.backstepping import BacksteppingLaw
 from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
 from hild.model.controllers.observer import design
 from hild.model.controllers.pid import PID, PIDGains
-from hild.model.gains import GainSet
+from hild.model.gains import GainSet, gains_from_dict
 from hild.model.ops import ARRAY, FLOAT
 from hild.model.params import PlantParams
 from hild.model.scenario import Scenario
@@ -132,6 +132,24 @@ def test_array_controller_runs_the_same_law_as_the_scalar_one(name: str, tuned: 
         uv = vector.step(y, pl, *ref)
         us = [s.step(float(y[i]), float(pl[i]), *ref) for i, s in enumerate(scalars)]
         np.testing.assert_allclose(uv, us, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("section", ["backstepping", "eso_bsmc", "eso_force"])
+@pytest.mark.parametrize(("key", "tiny"), [("eps2", 1e-120), ("eps3", 1e-170)])
+def test_a_vanishing_saturation_width_is_refused_naming_the_key(
+    section: str, key: str, tiny: float, tuned: GainSet
+) -> None:
+    # sat(s) = s / sqrt(s^2 + eps^2), its slope eps^2 / (s^2 + eps^2)^1.5: with such an eps (> 0, so it was
+    # accepted) eps^2 or eps^3 underflows and the law divides 0 by 0 at s = 0, as at every start from rest: the
+    # loop's step raised ZeroDivisionError. A width that makes the robust term a sign function is refused at load.
+    name = section.replace("_", "-")
+    raw = {section: {**tuned.for_controller(name).model_dump(), key: tiny}}
+    with pytest.raises(GainsError, match=rf"{section}\.{key} = {tiny!r}"):
+        gains_from_dict(raw, "g", "g.toml")
+    raw[section][key] = 1e-3  # a narrow but usable width still loads
+    c = controllers.make(name, gains_from_dict(raw, "g", "g.toml").for_controller(name), NOMINAL, 1e-3)
+    u = c.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0) if c.mode == "position" else c.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert math.isfinite(u)
 
 
 def test_pid_integrator_holds_while_saturated_in_the_direction_of_the_error() -> None:

@@ -41,14 +41,20 @@ def _gain(default: Any = ..., *, gt: float | None = 0.0, ge: float | None = None
     return Field(default, **bounds, le=le, description=doc, json_schema_extra=unit(unit_))
 
 
+#: The narrowest width of a robust term's saturation s / sqrt(s^2 + eps^2) (in its s's unit). Narrower, it is a sign
+#: function (the chattering the law avoids), and at widths far below (eps^2 or eps^3 underflowing) the law divided
+#: 0 by 0 at s = 0.
+EPS_MIN = 1e-6
+
+
 class RobustGains(Section):
     """The robust terms, the g3 floor and the output limit, shared by both backstepping laws (keyword only)."""
 
     mu2: float = _gain(1.5, ge=1.0, unit_="-")
-    eps2: float = _gain(0.6, unit_="m/s")
+    eps2: float = _gain(0.6, ge=EPS_MIN, unit_="m/s")
     delta2: float = _gain(0.0, ge=0.0, unit_="m/s^2")
     mu3: float = _gain(1.5, ge=1.0, unit_="-")
-    eps3: float = _gain(1.0, unit_="m/s^2")
+    eps3: float = _gain(1.0, ge=EPS_MIN, unit_="m/s^2")
     delta3: float = _gain(0.0, ge=0.0, unit_="m/s^3")
     g3_floor: float = _gain(0.05, le=1.0, unit_="x P_s")
     u_max: float = _gain(10.0, unit_="V")

@@ -40,7 +40,7 @@ from typing import Any, ClassVar
 from pydantic import Field
 
 from hild.configcore import unit
-from hild.model.controllers.backstepping import K, RobustGains, _gain
+from hild.model.controllers.backstepping import EPS_MIN, K, RobustGains, _gain
 from hild.model.controllers.base import (
     D2_HAT,
     D3_HAT,
@@ -155,10 +155,10 @@ class EsoForceGains(RobustGains):
     specimen_damping: float = _gain(0.0, gt=None, ge=0.0, le=MAX_DAMPING, unit_="N s/m", doc="c_s the law assumes")
     # the shared robust terms, bounded here (a force law's file is a new surface: nothing absurd gets in)
     mu2: float = _gain(1.5, ge=1.0, le=100.0, unit_="-")
-    eps2: float = _gain(0.6, le=1e3, unit_="m/s")
+    eps2: float = _gain(0.6, ge=EPS_MIN, le=1e3, unit_="m/s")
     delta2: float = _gain(0.0, ge=0.0, le=1e6, unit_="m/s^2")
     mu3: float = _gain(1.5, ge=1.0, le=100.0, unit_="-")
-    eps3: float = _gain(1.0, le=1e6, unit_="m/s^2")
+    eps3: float = _gain(1.0, ge=EPS_MIN, le=1e6, unit_="m/s^2")
     delta3: float = _gain(0.0, ge=0.0, le=1e9, unit_="m/s^3")
     u_max: float = _gain(10.0, le=10.0, unit_="V")
 
