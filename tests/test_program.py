@@ -18,9 +18,9 @@ from hild.errors import ConfigError, ProgramError, ProgramLimitError
 from hild.model.envelope import Limits
 from hild.model.program import check_drive, load_program, program_from_dict, read_drive
 from hild.model.program_check import check_program, program_limits
-from hild.model.reference import DriveTable, ProgramReference, stop_reference
+from hild.model.reference import DriveTable, ProgramReference, follow, stop_reference
 from hild.model.segments import MAX_NESTING
-from hild.model.trajectories import Sine, square_prefilter_floor
+from hild.model.trajectories import Chirp, Sine, Square, filtered_waypoints, square_prefilter_floor
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DEMO = CONFIGS / "programs" / "demo.toml"
@@ -434,6 +434,29 @@ def test_stop_brakes_bumplessly_and_ramps_home_within_its_bounds(t_stop: float, 
     assert end == (ref.home, 0.0, 0.0, 0.0) and stop.done(stop.duration)
     p = stop.progress(t_stop + 1e-3)
     assert p.index == p.count == 3 and p.name == "stop to home"
+
+
+@pytest.mark.parametrize(
+    "traj",
+    [
+        Square(0.01, 0.5, 20.0),
+        Chirp(0.005, 0.5, 3.0, 4.0),
+        filtered_waypoints([(0.0, 0.0), (0.5, 0.01), (1.5, -0.005), (2.5, 0.0)], 20.0),
+    ],
+    ids=["square", "chirp", "waypoints"],
+)
+def test_a_hold_of_a_followed_trajectory_brakes_within_the_acceleration_bound(traj: Any) -> None:
+    # A config's or a scenario's trajectory followed as a program (reference.follow): its hold brakes program time
+    # over a length timed by the trajectory's velocity. It was timed by the velocity at t = 0, which is 0 for a
+    # square or waypoints that start from rest (and a chirp's lowest): the shortest brake, 0.05 s, whatever the
+    # speed, and a hold during an edge decelerated at several times the bound.
+    ref = follow(traj, name="t", home=0.0, stop_velocity=0.01, acceleration=0.5)
+    own = max(abs(traj.eval(x)[2]) for x in np.arange(0.0, 6.0, 1e-3))
+    for t_hold in np.arange(0.0, 4.0, 0.05):
+        held = ref.hold_at(float(t_hold))
+        brake = held.warps[-1].length
+        acc = max(abs(held.eval(x)[2]) for x in np.linspace(t_hold, t_hold + brake, 400))
+        assert acc <= ref.acceleration * (1 + 1e-6) + own, (t_hold, brake, acc, own)
 
 
 @settings(max_examples=40, deadline=None)

@@ -38,7 +38,9 @@ import numpy as np
 
 from hild.model.counts import Counts
 from hild.model.segments import MAX_TOTAL_S
-from hild.model.trajectories import Ref, Trajectory, _smoothstep7
+from hild.model.trajectories import (
+    TWO_PI, Chirp, FilteredSteps, MultiSine, Offset, Ref, Sine, Square, Trajectory, _smoothstep7,
+)
 
 if TYPE_CHECKING:
     from hild.model.program import DriveSeries
@@ -115,6 +117,29 @@ class DriveTable:
 
 
 # -- compiled pieces -------------------------------------------------------------------------------------------
+
+#: The largest velocity of the 4th-order prefilter's response to a unit step, per rad/s of its pole: 27 e^-3 / 6.
+_PREFILTER_PEAK_RATE = 0.2241
+
+
+def _velocity_peak(ref: Trajectory) -> float:
+    """A bound on |y_d'| of a plain trajectory (what a hold's brake on it is timed by); 0 for a kind not known
+    here (its velocity at t = 0 then stands for it)."""
+    if isinstance(ref, Offset):
+        return _velocity_peak(ref.inner)
+    if isinstance(ref, Sine):
+        return abs(ref.amplitude) * TWO_PI * ref.frequency
+    if isinstance(ref, MultiSine):
+        return sum(abs(a) * TWO_PI * f for a, f in ref.components)
+    if isinstance(ref, Chirp):
+        return abs(ref.amplitude) * TWO_PI * max(ref.f0, ref.f1)
+    if isinstance(ref, Square):  # a 2 a edge's (alternating edges do not add up): what a square segment says
+        return 0.45 * abs(ref.amplitude) * ref.prefilter
+    if isinstance(ref, FilteredSteps):  # the largest steps, as many at once as are in the transient
+        jumps = sorted((abs(b - a) for a, b in zip((0.0, *ref.levels), ref.levels, strict=False)), reverse=True)
+        return _PREFILTER_PEAK_RATE * ref.prefilter * sum(jumps[: ref.transient_steps()])
+    return 0.0
+
 
 #: The rest a run of segments entered by a change of mode is given when its entry ramp is all of it (a ramp to
 #: where the run was compiled from), so that the run has a piece of its mode to change to [s].
@@ -893,6 +918,7 @@ def follow(
     piece = _Follow(ref, 0.0, duration)
     piece.label = getattr(ref, "name", name)
     piece.top_frequency = ref.top_frequency
+    piece.velocity_bound = max(piece.velocity_bound, _velocity_peak(ref))  # a hold brakes from its fastest
     piece.low, piece.high = min(piece.low, -ref.peak), max(piece.high, ref.peak)
     return ProgramReference(
         [piece], [0.0], program=name, count=1, home=home, stop_velocity=stop_velocity, acceleration=acceleration
