@@ -136,7 +136,8 @@ class CanDriver(IODriver):
         self._hpu_alive = E2ESender()
         self._hpu_period_ns = hpu.cycle_time_ms * 1_000_000
         self._hpu_due_ns = 0
-        self._hpu_level: object = _NO_LEVEL  # the level last sent (an object no level equals: none yet)
+        self._hpu_level: object = _NO_LEVEL  # the level last asked for (an object no level equals: none yet)
+        self._hpu_queued: object = _NO_LEVEL  # the level last queued on the bus (a refused send is not one)
         self._bus_factory = bus_factory
         self._bus: can.BusABC | None = None
         self._max_frames = self.config.max_frames_per_read
@@ -216,8 +217,10 @@ class CanDriver(IODriver):
             return
         if not self.write(0.0, False, now_ns=self.measurement.read_ns):
             log.warning("CAN close: the safe valve command (0 V, disabled) could not be queued")
-        if self._hpu_level in _HPU_PRESSURE and not self.request_hydraulics(_HPU_OFF, self.measurement.read_ns):
-            log.warning("CAN close: the power unit's OFF request could not be queued")
+        if self._hpu_level in _HPU_PRESSURE or self._hpu_queued in _HPU_PRESSURE:  # an OFF refused: once more
+            self._hpu_level = _HPU_OFF
+            if not self._send(self._hpu_msg, self._pack_hpu(self._hpu_alive.next(), _HPU_OFF)):
+                log.warning("CAN close: the power unit's OFF request could not be queued")
         self._bus = None
         try:
             bus.shutdown()
@@ -334,8 +337,9 @@ class CanDriver(IODriver):
 
         The power unit takes its pressure down when the requests (or the heartbeat) stop, so a controller that
         wants pressure calls this every cycle; a call that is not due costs two compares. :meth:`close` sends OFF
-        if the last request was not OFF. Raises :class:`~drivers.errors.EncodeError` for a level that is not 0,
-        1 or 2 (a bool or a float included): the level is the caller's, and a bad one is a bug upstream.
+        if the last request was not OFF, or if the last one queued asked for pressure (an OFF the bus refused).
+        Raises :class:`~drivers.errors.EncodeError` for a level that is not 0, 1 or 2 (a bool or a float
+        included): the level is the caller's, and a bad one is a bug upstream.
         """
         if level != self._hpu_level:
             if level.__class__ is bool or level not in _HPU_LEVELS:
@@ -347,7 +351,10 @@ class CanDriver(IODriver):
         self._require_bus()
         lv = self._hpu_level = int(level)
         self._hpu_due_ns = now_ns + self._hpu_period_ns
-        return self._send(self._hpu_msg, self._pack_hpu(self._hpu_alive.next(), lv))
+        if not self._send(self._hpu_msg, self._pack_hpu(self._hpu_alive.next(), lv)):
+            return False
+        self._hpu_queued = lv
+        return True
 
     @property
     def hydraulics_level(self) -> int | None:

@@ -268,6 +268,32 @@ def test_close_sends_no_request_if_none_asked_for_pressure(channel: str, rig: Fa
         assert _requests(rig) == requests  # the valve's safe command only: the traffic of a rig without a unit
 
 
+def test_close_sends_off_again_after_an_off_request_the_bus_refused(channel: str, rig: FakeRig) -> None:
+    """The unit last heard HIGH: an OFF the bus refused is not an OFF it heard, so close sends OFF once more."""
+    refusing = [False]
+
+    def bus_factory(**kwargs: Any) -> can.BusABC:
+        bus = can.Bus(**kwargs)
+        send = bus.send
+
+        def maybe(msg: can.Message, timeout: float | None = None) -> None:
+            if refusing[0] and msg.arbitration_id == PROTOCOL["HPU_REQUEST"].frame_id:
+                raise can.CanOperationError("transmit buffer full")
+            send(msg, timeout)
+
+        bus.send = maybe  # type: ignore[method-assign]
+        return bus
+
+    drv = CanDriver(CanConfig(channel=channel), PROTOCOL, bus_factory=bus_factory)
+    drv.open()
+    assert drv.request_hydraulics(HpuLevel.HIGH, 0)
+    refusing[0] = True
+    assert drv.request_hydraulics(HpuLevel.OFF, MS) is False  # counted, not queued
+    refusing[0] = False
+    drv.close()
+    assert _requests(rig) == [HpuLevel.HIGH, HpuLevel.OFF]
+
+
 def test_a_send_refusal_is_counted_not_raised(channel: str) -> None:
     class Refusing(can.BusABC):
         def __init__(self, **kwargs: Any) -> None:
