@@ -5,6 +5,7 @@ in (remote control, the control socket) are closed first. Every opener is replac
 
 from __future__ import annotations
 
+import signal
 import sys
 import types
 from contextlib import nullcontext
@@ -17,6 +18,7 @@ import pytest
 from drivers.errors import DriverInitError
 from hild.app import startup
 from hild.errors import HildError
+from hild.host.signals import FatalSignal
 
 #: What is opened, in order ("bus" opens the driver and the embedded emulator's bus together; "body" is the run).
 OPENING = (
@@ -89,6 +91,9 @@ class Rig:
                 self.transducers = SimpleNamespace(record=[])
                 self.ring = None
 
+            def run(self) -> Any:  # a fatal signal (the command line's guard) before the loop's own try began
+                raise FatalSignal(signal.SIGTERM)
+
         class Thread:
             def __init__(self, emulator: Any) -> None:
                 step("thread")
@@ -131,7 +136,7 @@ class Rig:
         programs.close_worker = lambda: undo("worker")  # type: ignore[attr-defined]
         mp.setitem(sys.modules, "hild.app.programs", programs)
 
-    def open(self, ran: bool = False) -> None:
+    def open(self, ran: bool = False, run: bool = False) -> None:
         cfg = SimpleNamespace(
             rig=SimpleNamespace(runs_dir="runs", name="rig1"),
             sim=SimpleNamespace(emulator="thread"),
@@ -148,6 +153,8 @@ class Rig:
         ) as session:
             if self.fail == "body":
                 raise Boom("body")
+            if run:
+                session.run()
             session.ran = ran
             self.events.append("body")
 
@@ -167,10 +174,21 @@ def test_a_failure_at_each_stage_undoes_what_was_opened_in_order(stage: str, mon
     assert rig.events == [*opened, *(f"undo {name}" for name, by in UNDOING if by in opened)]
 
 
-def test_a_driver_whose_daemon_ran_is_left_to_the_daemon(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_driver_whose_daemon_ran_is_closed_again_before_the_bus(monkeypatch: pytest.MonkeyPatch) -> None:
     rig = Rig(monkeypatch)
-    rig.open(ran=True)  # the daemon nulled the valve and closed its driver at the end of its run
-    assert rig.events == [*OPENING, *(f"undo {name}" for name, _ in UNDOING if name != "driver")]
+    rig.open(ran=True)  # the daemon closed its driver at the end of its run: closing it again is a no-op
+    assert rig.events == [*OPENING, *(f"undo {name}" for name, _ in UNDOING)]  # (test_driver: close idempotent)
+
+
+def test_a_fatal_signal_before_the_daemon_s_own_try_still_closes_its_driver_before_the_bus(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``Session.run`` marks the session run before ``Daemon.run`` is in the ``try`` that nulls the valve: a
+    signal landing there must not leave the driver open (its close sends the null command, then the bus goes)."""
+    rig = Rig(monkeypatch)
+    with pytest.raises(FatalSignal):
+        rig.open(run=True)
+    assert rig.events == [*OPENING[:-1], *(f"undo {name}" for name, _ in UNDOING)]
 
 
 def test_a_bus_that_cannot_be_opened_is_a_hild_error_after_the_socket_and_lock_are_let_go(

@@ -13,9 +13,9 @@ the bus (and in ``hild sim`` the emulator on the other end of the in-process vir
 report, the loop thread's real-time set-up, the daemon, telemetry (its threads off the loop's CPUs), the
 emulator thread where the config asks for one. On the way out (:class:`contextlib.ExitStack`): remote control
 and the control socket close, the run recorder, the emulator stops, the real-time set-up of the calling thread is
-undone, a driver whose daemon never ran is closed (it sends the null command first), the virtual bus is shut down,
-the program-checking worker ends, and the lock goes last. The daemon itself nulls the valve on every way out of
-its run.
+undone, the driver is closed (it sends the null command first; a no-op where its daemon closed it), the virtual
+bus is shut down, the program-checking worker ends, and the lock goes last. The daemon itself nulls the valve on
+every way out of its run.
 """
 
 from __future__ import annotations
@@ -167,8 +167,9 @@ def open_daemon(
         opened: IODriver = driver
 
         def release_driver() -> None:
-            if session is None or not session.ran:  # a daemon that ran closed its driver itself
-                opened.close()  # sends the null command before letting go
+            # on every way out, a session that ran too: a signal landing after Session.run marked it run and
+            # before the daemon's own try leaves the driver open; closing again is a no-op (IODriver.close)
+            opened.close()  # sends the null command before letting go
 
         bus.callback(release_driver)
         host = runtime.host_report()
