@@ -10,6 +10,11 @@ import math
 import json
 import os
 import pickle
+import signal
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -324,6 +329,50 @@ def test_the_check_is_killed_at_its_deadline_and_refused(worker: None) -> None:
         checked_program(sim_config(), "demo", deadline_s=0.001)
     assert programs._worker is None  # killed with its check; the next check starts another
     assert checked_program(sim_config(), "demo").name == "demo"
+
+
+def test_closing_the_worker_ends_a_check_under_way_at_once(
+    worker: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The daemon's way out ends the worker (``close_worker``) while a request's check may hold the worker: a
+    check that would answer only at its deadline must not keep the daemon's stop, and the rig's lock, that long
+    (systemd's TimeoutStopSec is shorter than the 30 s deadline)."""
+    got = tmp_path / "got"
+    code = f"import sys; sys.stdin.buffer.read(8); open({str(got)!r}, 'w').close(); sys.stdin.buffer.read()"
+
+    def hung_worker() -> subprocess.Popen[bytes]:  # takes the job, never answers
+        return subprocess.Popen(
+            [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True
+        )
+
+    monkeypatch.setattr(programs, "_start_worker", hung_worker)
+    errors: list[BaseException] = []
+
+    def check() -> None:
+        try:
+            checked_program(sim_config(), "demo", deadline_s=120.0)
+        except BaseException as err:  # noqa: BLE001  # what the check thread got, asserted below
+            errors.append(err)
+
+    checking = threading.Thread(target=check)
+    checking.start()
+    t_end = time.monotonic() + 60.0
+    while not got.exists() and checking.is_alive() and time.monotonic() < t_end:
+        time.sleep(0.01)
+    w = programs._worker
+    assert got.exists() and w is not None  # the job is with the worker, the check under way
+    closer = threading.Thread(target=programs.close_worker)
+    closer.start()
+    closer.join(20.0)
+    waited = closer.is_alive()
+    if waited:  # the current code: it waits for the check's deadline; end the worker by its handle
+        os.killpg(w.pid, signal.SIGKILL)
+        closer.join()
+    checking.join(20.0)
+    assert not waited, "close_worker waited for the check under way to reach its deadline"
+    assert w.poll() is not None and programs._worker is None
+    assert len(errors) == 1 and isinstance(errors[0], ProgramError), errors
+    assert "ended without an answer" in str(errors[0])
 
 
 def test_a_check_past_its_memory_bound_is_refused(worker: None) -> None:

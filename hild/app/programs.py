@@ -239,6 +239,10 @@ def start_worker() -> None:
 
 def close_worker() -> None:
     """End the checking worker (and a check under way); the next check starts another."""
+    w = _worker
+    if w is not None and w.returncode is None:  # a check under way holds the lock until its deadline: end it now
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(w.pid, signal.SIGKILL)  # its thread reads the end of the pipe: refused, the worker reaped
     with _lock:
         _stop_worker()
 
