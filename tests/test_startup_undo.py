@@ -34,6 +34,7 @@ UNDOING = (
     ("realtime", "realtime"),
     ("driver", "bus"),
     ("emu_bus", "bus"),
+    ("telemetry", "telemetry"),
     ("worker", "plane"),
     ("lock", "claim"),
 )
@@ -124,7 +125,7 @@ class Rig:
         mp.setattr(startup, "Daemon", Daemon)
         mp.setattr(startup, "RunRecorder", lambda cfg, ring, path, calibrations: step("recorder", thing("recorder")))
         mp.setattr(startup, "control_plane", lambda daemon: step("plane", object()))
-        mp.setattr(startup, "_publisher", lambda session, **kw: step("telemetry", object()))
+        mp.setattr(startup, "_publisher", lambda session, **kw: step("telemetry", thing("telemetry")))
         mp.setattr(startup, "off_loop_cpus", lambda setup: nullcontext())
         remote = types.ModuleType("hild.daemon.remote")
         remote.open_remote_control = lambda *a, **kw: step("remote", thing("remote"))  # type: ignore[attr-defined]
@@ -136,7 +137,7 @@ class Rig:
         programs.close_worker = lambda: undo("worker")  # type: ignore[attr-defined]
         mp.setitem(sys.modules, "hild.app.programs", programs)
 
-    def open(self, ran: bool = False, run: bool = False) -> None:
+    def open(self, ran: bool = False, run: bool = False, wait_subscriber_s: float = 0.0) -> None:
         cfg = SimpleNamespace(
             rig=SimpleNamespace(runs_dir="runs", name="rig1"),
             sim=SimpleNamespace(emulator="thread"),
@@ -148,6 +149,7 @@ class Rig:
             cfg,  # type: ignore[arg-type]
             rig=SimpleNamespace(can_log=None),  # type: ignore[arg-type]
             telemetry=True,
+            wait_subscriber_s=wait_subscriber_s,
             ctl_socket=Path("rig.sock"),
             install_signals=False,
         ) as session:
@@ -189,6 +191,24 @@ def test_a_fatal_signal_before_the_daemon_s_own_try_still_closes_its_driver_befo
     with pytest.raises(FatalSignal):
         rig.open(run=True)
     assert rig.events == [*OPENING[:-1], *(f"undo {name}" for name, _ in UNDOING)]
+
+
+def test_a_signal_while_waiting_for_a_subscriber_closes_the_telemetry_session_too(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``hild sim --telemetry --wait-subscriber S`` interrupted (Ctrl-C) while it waits: the Zenoh session it
+    opened (its port, its threads) is closed with the rest, as after any later step that fails."""
+    rig = Rig(monkeypatch)
+
+    def interrupted(publisher: Any, timeout_s: float) -> bool:
+        rig.events.append("wait")
+        raise FatalSignal(signal.SIGINT)
+
+    monkeypatch.setattr(startup.runtime, "wait_for_subscriber", interrupted)
+    with pytest.raises(FatalSignal):
+        rig.open(wait_subscriber_s=5.0)
+    opened = OPENING[: OPENING.index("telemetry") + 1]
+    assert rig.events == [*opened, "wait", *(f"undo {name}" for name, by in UNDOING if by in opened)]
 
 
 def test_a_bus_that_cannot_be_opened_is_a_hild_error_after_the_socket_and_lock_are_let_go(

@@ -14,8 +14,8 @@ report, the loop thread's real-time set-up, the daemon, telemetry (its threads o
 emulator thread where the config asks for one. On the way out (:class:`contextlib.ExitStack`): remote control
 and the control socket close, the run recorder, the emulator stops, the real-time set-up of the calling thread is
 undone, the driver is closed (it sends the null command first; a no-op where its daemon closed it), the virtual
-bus is shut down, the program-checking worker ends, and the lock goes last. The daemon itself nulls the valve on
-every way out of its run.
+bus is shut down, telemetry closes, the program-checking worker ends, and the lock goes last. The daemon itself
+nulls the valve on every way out of its run.
 """
 
 from __future__ import annotations
@@ -147,7 +147,8 @@ def open_daemon(
     # Undone in four stacks, each in reverse, on every way out (an undo step that raises does not skip the rest):
     # the ways commands come in (remote control, the control socket); the run recorder (after the loop: the rows
     # of the last run are in the ring still); the emulator thread, the real-time set-up, the driver (null command
-    # first) and the virtual bus; the checking worker and, last, the rig's lock: nothing holds the bus without it.
+    # first) and the virtual bus; telemetry, the checking worker and, last, the rig's lock: nothing holds the bus
+    # without it.
     with ExitStack() as claim, ExitStack() as bus, ExitStack() as records, ExitStack() as inputs:
         lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig and bus, its records' space reserved
         claim.callback(lock.release)
@@ -208,7 +209,11 @@ def open_daemon(
             log.info("operator commands on %s", ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
         if telemetry or (telemetry is None and cfg.telemetry.enabled):
-            session.publisher = _publisher(session, required=bool(telemetry), wait_s=wait_subscriber_s)
+            session.publisher = _publisher(session, required=bool(telemetry))
+            if session.publisher is not None:  # closed by a daemon that ran; by this after a later step failed
+                claim.callback(session.publisher.close)  # after the valve's null command and the bus
+                if wait_subscriber_s > 0:
+                    runtime.wait_for_subscriber(session.publisher, wait_subscriber_s)
         if cfg.remote.enabled and plane is not None:
             from hild.daemon.remote import open_remote_control
 
@@ -334,8 +339,8 @@ def _probe_writable(fault_file: Path) -> None:
         ) from err
 
 
-def _publisher(session: Session, *, required: bool, wait_s: float) -> Any:
-    """The daemon's telemetry publisher, after waiting up to ``wait_s`` for a subscriber."""
+def _publisher(session: Session, *, required: bool) -> Any:
+    """The daemon's telemetry publisher (None where it could not be opened and is not ``required``)."""
     cfg, daemon = session.cfg, session.daemon
     info = runtime.summary(cfg, session.host, session.setup)
     publisher = runtime.open_telemetry(cfg, daemon, info, session.setup)
@@ -347,7 +352,5 @@ def _publisher(session: Session, *, required: bool, wait_s: float) -> Any:
             f"connect {list(cfg.telemetry.connect)} (see the error above; another rig on the same port? "
             "give each its own --zenoh-listen)"
         )
-    if wait_s > 0:
-        runtime.wait_for_subscriber(publisher, wait_s)
     daemon.telemetry = publisher
     return publisher
