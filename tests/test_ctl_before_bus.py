@@ -3,14 +3,17 @@ without touching the bus, so nothing of it reaches the running daemon's stream."
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-from hild.app import startup
+from hild.app import programs, startup
+from hild.app.rig import EmbeddedRig
 from hild.daemon.commands import Mailbox
 from hild.daemon.ctlsocket import ControlPlane, ControlSocket
 from hild.errors import ConfigError
+from hild.model.scenario import load_scenario
 from tests.daemon_support import sim_config
 
 
@@ -32,3 +35,29 @@ def test_a_live_socket_is_refused_before_the_bus_is_opened(tmp_path: Path, monke
     finally:
         live.close()
     assert opened == []
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one for the loop")
+def test_the_checking_worker_starts_off_the_loop_s_cpus(tmp_path: Path) -> None:
+    """The worker and the control socket's threads are started by the loop thread after its real-time set-up
+    (``[realtime] cpus``): started there, they and every check the worker forks would run on the loop's CPU (a
+    check moves off only to CPUs it has besides)."""
+    before = os.sched_getaffinity(0)
+    loop_cpu = min(before)
+    cfg = sim_config(realtime={"cpus": [loop_cpu]})
+    try:
+        with startup.open_daemon(
+            cfg, rig=EmbeddedRig(load_scenario(cfg.sim.scenario)), ctl_socket=tmp_path / "rig.sock",
+            install_signals=False,
+        ) as session:  # fmt: skip
+            assert os.sched_getaffinity(0) == {loop_cpu}  # the loop thread, pinned
+            worker = programs._worker
+            assert worker is not None and worker.poll() is None
+            assert os.sched_getaffinity(worker.pid) == before - {loop_cpu}
+            control = session.daemon.operator.listeners[-1].__self__  # the socket's publish: its socket
+            assert isinstance(control, ControlSocket)
+            for thread in control._threads:  # the socket's threads (one of them restarts a worker killed at a deadline)
+                assert os.sched_getaffinity(thread.native_id) == before - {loop_cpu}, thread.name
+    finally:
+        programs.close_worker()  # ended by the session already; by its handle here if an assertion came first
+        os.sched_setaffinity(0, before)

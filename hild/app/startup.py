@@ -197,14 +197,16 @@ def open_daemon(
             recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path, lambda: daemon.transducers.record)
             records.callback(recorder.close)
             daemon.operator.resumer = Resumer(runs_path, daemon.operator.checker or RigPrograms(cfg), cfg.rig.name)
-        plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
+        with off_loop_cpus(setup):  # the checking worker (and each check it forks) inherits the CPUs: not the loop's
+            plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
         if plane is not None:
             from hild.app.programs import close_worker
 
             claim.callback(close_worker)
         if control is not None and plane is not None:
             control.plane = plane
-            control.start()
+            with off_loop_cpus(setup):  # its threads, as the emulator's and telemetry's, off the loop's CPUs
+                control.start()
             daemon.operator.listeners.append(control.publish)
             log.info("operator commands on %s", ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
