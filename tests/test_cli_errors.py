@@ -89,6 +89,9 @@ PROCESSES: list[tuple[str, list[str], int, str]] = [
     ("sim-dbc-empty", ["hild", "sim", "--config", "{tmp}/empty-dbc.toml"], 2, "has no messages"),
     ("sim-dbc-garbage", ["hild", "sim", "--config", "{tmp}/garbage-dbc.toml"], 2, "can.dbc {tmp}/garbage.dbc"),
     ("sim-config-cycles", ["hild", "sim", "--config", "{tmp}/long.toml"], 2, "is 3.6e+06 cycles"),
+    # a fault on a node the emulated plant does not have: refused as hild-sim refuses it, not a traceback
+    ("sim-fault-no-node", ["hild", "sim", "--duration", "0.2", "--fault", "silent:rig_io:at=0.1"], 2,
+     "faults act on rig_io, which the scenario does not send: configure [emulator.rig_io]"),
     ("run-json-dir", ["hild", "run", "--config", "vcan", "--json", f"{NO_DIR}/x"], 2, f"directory {NO_DIR} does"),
     ("run-cycles", ["hild", "run", "--config", "vcan", "--duration", "3600"], 2, "at most 1800000 cycles"),
     ("run-dbc-empty", ["hild", "run", "--config", "{tmp}/empty-dbc.toml"], 2, "has no messages"),

@@ -17,6 +17,7 @@ from typing import Any
 import can
 
 from hild.daemon.config import DaemonConfig
+from hild.errors import ConfigError
 from hild.model.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ def open_embedded(cfg: DaemonConfig, rig: EmbeddedRig, clock: Callable[[], int] 
     from drivers.can_driver import CanDriver
     from drivers.codec import Protocol
     from sim_target.emulator import Emulator
+    from sim_target.errors import SimConfigError
 
     protocol = Protocol.load(cfg.can.dbc)
     scenario = rig.scenario
@@ -95,7 +97,10 @@ def open_embedded(cfg: DaemonConfig, rig: EmbeddedRig, clock: Callable[[], int] 
         if rig.can_log is not None:
             tap = FrameTap(now=time.time if clock is None else lambda: clock() * 1e-9)
             tap.attach(emu_bus, rx=True)
-        emulator = Emulator(scenario, emu_bus, protocol, seed=rig.seed)
+        try:
+            emulator = Emulator(scenario, emu_bus, protocol, seed=rig.seed)
+        except SimConfigError as err:  # the scenario with the faults added (--fault): a bad argument, as in hild-sim
+            raise ConfigError(f"{scenario.source}: {err}") from err
         emu_step = emulator.step
 
         def step(now_ns: int) -> None:
