@@ -97,6 +97,21 @@ def test_a_bus_is_locked_by_interface_and_channel_and_a_killed_holder_does_not_b
         assert lock._sock is None
 
 
+def test_a_device_path_is_one_bus_whatever_link_names_it(tmp_path: Path) -> None:
+    """A serial adapter (slcan) is named by its device node: ``/dev/serial/by-id/...`` (the stable name) and the
+    ``/dev/ttyACM0`` it links to are one adapter, which two daemons must not both drive."""
+    device = tmp_path / "ttyACM-test"
+    device.write_text("")
+    by_id = tmp_path / "by-id"
+    by_id.mkdir()
+    (by_id / "usb-adapter-if00").symlink_to(device)
+    with BusLock("slcan", str(by_id / "usb-adapter-if00"), "rig1"):
+        for same in (str(device), f"{tmp_path}/by-id/../ttyACM-test"):
+            with pytest.raises(ConfigError, match="already controlled by another daemon"):
+                BusLock("slcan", same, "rig2").acquire()
+        BusLock("slcan", str(tmp_path / "ttyACM-other"), "rig2").acquire().release()  # another device: another bus
+
+
 def _copy_with_fault_file(tmp_path: Path, name: str) -> DaemonConfig:
     """The netns restart test's udp_multicast config, its latch in a directory of its own."""
     folder = tmp_path / name

@@ -3,10 +3,11 @@
 Two locks, taken before anything touches a bus:
 
 * :class:`BusLock`, one daemon per bus: a Linux abstract-namespace Unix socket bound to a name made of the
-  interface and channel (``hild/bus/socketcan:can0``). Whatever the config file and its ``fault_file``, a second
-  daemon for the same bus finds the name taken, and the listening socket's credentials (``SO_PEERCRED``) name the
-  holder's PID. The name is per network namespace, which is the scope of a CAN interface (``vcan0`` in one
-  namespace is not ``vcan0`` in another); it needs no file, no directory and no permission.
+  interface and channel (``hild/bus/socketcan:can0``; a device path resolved through its links). Whatever the
+  config file and its ``fault_file``, a second daemon for the same bus finds the name taken, and the listening
+  socket's credentials (``SO_PEERCRED``) name the holder's PID. The name is per network namespace, which is the
+  scope of a CAN interface (``vcan0`` in one namespace is not ``vcan0`` in another); it needs no file, no
+  directory and no permission.
 * :class:`InstanceLock`, one daemon per latch: an exclusive ``flock`` on ``<rig>.lock`` beside the fault latch,
   so that two daemons never write one latch (two configs naming one ``fault_file`` for two buses). The file
   keeps the holder's PID for the message a second daemon gets; a stale lock file never blocks a restart.
@@ -88,7 +89,12 @@ _NAME_MAX = 100
 
 
 def bus_lock_name(interface: str, channel: object) -> bytes:
-    """The abstract socket name (without its leading NUL) of the lock on one bus."""
+    """The abstract socket name (without its leading NUL) of the lock on one bus. A channel that is a device path
+    (a serial adapter: ``/dev/serial/by-id/...``, ``/dev/ttyACM0``) is named by the device node it resolves to:
+    every link to one adapter is one bus."""
+    if isinstance(channel, str) and channel.startswith("/"):
+        with contextlib.suppress(OSError, ValueError):  # a NUL in it: named as given
+            channel = os.path.realpath(channel)
     name = f"hild/bus/{interface}:{channel}".encode("utf-8", "backslashreplace")
     if len(name) > _NAME_MAX:
         name = b"hild/bus/sha256:" + hashlib.sha256(name).hexdigest().encode()
