@@ -3,6 +3,7 @@ without touching the bus, so nothing of it reaches the running daemon's stream."
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from hild.daemon.ctlsocket import ControlPlane, ControlSocket
 from hild.errors import ConfigError
 from hild.model.scenario import load_scenario
 from tests.daemon_support import sim_config
+from tests.telemetry_support import free_port
+from tests.tls_support import Authority
 
 
 def test_a_live_socket_is_refused_before_the_bus_is_opened(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -60,4 +63,30 @@ def test_the_checking_worker_starts_off_the_loop_s_cpus(tmp_path: Path) -> None:
                 assert os.sched_getaffinity(thread.native_id) == before - {loop_cpu}, thread.name
     finally:
         programs.close_worker()  # ended by the session already; by its handle here if an assertion came first
+        os.sched_setaffinity(0, before)
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one for the loop")
+def test_remote_control_s_own_session_starts_its_threads_off_the_loop_s_cpus(tmp_path: Path) -> None:
+    """Remote control without telemetry opens a Zenoh session of its own: its runtime threads inherit the CPUs of
+    the thread that opens it, the loop thread after its real-time set-up."""
+    lab = Authority(tmp_path / "lab", "lab-ca")
+    rig = lab.issue("localhost", "rig")
+    remote = {"enabled": True, "listen": [f"tls/localhost:{free_port()}"], "tls_ca": str(lab.path),
+              "tls_cert": str(rig.cert), "tls_key": str(rig.key), "operators": ["op1"]}  # fmt: skip
+    before = os.sched_getaffinity(0)
+    loop_cpu = min(before)
+    cfg = sim_config(realtime={"cpus": [loop_cpu]}, remote=remote, telemetry={"enabled": False})
+    tasks = set(os.listdir("/proc/self/task"))
+    try:
+        with startup.open_daemon(cfg, rig=EmbeddedRig(load_scenario(cfg.sim.scenario)), install_signals=False):
+            started = set(os.listdir("/proc/self/task")) - tasks
+            assert started  # the session's runtime threads
+            pinned = {}
+            for tid in started:
+                with contextlib.suppress(ProcessLookupError):  # a short-lived one that has ended since
+                    pinned[tid] = os.sched_getaffinity(int(tid))
+            assert pinned and all(cpus == before - {loop_cpu} for cpus in pinned.values()), pinned
+    finally:
+        programs.close_worker()
         os.sched_setaffinity(0, before)

@@ -219,7 +219,8 @@ def open_daemon(
         if cfg.remote.enabled and plane is not None:
             from hild.daemon.remote import open_remote_control
 
-            remote = open_remote_control(cfg.remote, cfg.rig.name, plane, telemetry=session.publisher)
+            with off_loop_cpus(setup):  # its own Zenoh session's threads (without telemetry), off the loop's CPUs
+                remote = open_remote_control(cfg.remote, cfg.rig.name, plane, telemetry=session.publisher)
             inputs.callback(remote.close)
         if emulator is not None and not lockstep:
             from sim_target.runner import EmulatorThread
