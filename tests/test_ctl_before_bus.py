@@ -42,16 +42,18 @@ def test_a_live_socket_is_refused_before_the_bus_is_opened(tmp_path: Path, monke
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one for the loop")
 def test_the_checking_worker_starts_off_the_loop_s_cpus(tmp_path: Path) -> None:
-    """The worker and the control socket's threads are started by the loop thread after its real-time set-up
-    (``[realtime] cpus``): started there, they and every check the worker forks would run on the loop's CPU (a
-    check moves off only to CPUs it has besides)."""
+    """The worker, the control socket's threads and the run recorder's are started by the loop thread after its
+    real-time set-up (``[realtime] cpus``): started there, they and every check the worker forks would run on the
+    loop's CPU (a check moves off only to CPUs it has besides)."""
     before = os.sched_getaffinity(0)
     loop_cpu = min(before)
     cfg = sim_config(realtime={"cpus": [loop_cpu]})
+    runs = tmp_path / "runs"
+    runs.mkdir()
     try:
         with startup.open_daemon(
             cfg, rig=EmbeddedRig(load_scenario(cfg.sim.scenario)), ctl_socket=tmp_path / "rig.sock",
-            install_signals=False,
+            install_signals=False, runs_dir=runs,
         ) as session:  # fmt: skip
             assert os.sched_getaffinity(0) == {loop_cpu}  # the loop thread, pinned
             worker = programs._worker
@@ -61,6 +63,8 @@ def test_the_checking_worker_starts_off_the_loop_s_cpus(tmp_path: Path) -> None:
             assert isinstance(control, ControlSocket)
             for thread in control._threads:  # the socket's threads (one of them restarts a worker killed at a deadline)
                 assert os.sched_getaffinity(thread.native_id) == before - {loop_cpu}, thread.name
+            recorder = session.daemon.runs._thread  # the run recorder's (it encodes and writes the runs' files)
+            assert os.sched_getaffinity(recorder.native_id) == before - {loop_cpu}, recorder.name
     finally:
         programs.close_worker()  # ended by the session already; by its handle here if an assertion came first
         os.sched_setaffinity(0, before)

@@ -194,7 +194,8 @@ def open_daemon(
             armed=program,
         )
         if runs_path is not None:
-            recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path, lambda: daemon.transducers.record)
+            with off_loop_cpus(setup):  # its thread encodes and writes the runs' files: not on the loop's CPUs
+                recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path, lambda: daemon.transducers.record)
             records.callback(recorder.close)
             daemon.operator.resumer = Resumer(runs_path, daemon.operator.checker or RigPrograms(cfg), cfg.rig.name)
         with off_loop_cpus(setup):  # the checking worker (and each check it forks) inherits the CPUs: not the loop's
