@@ -236,3 +236,42 @@ def test_hild_sim_rehearses_the_config_own_control_and_reference_unless_an_optio
     c = cfg("--scenario", "faults")
     assert (c.control.model, c.model.name, c.reference.scenario, c.trajectories.name) == ("paper",) * 4
     assert c.sim.scenario == "faults"
+
+
+def test_hild_sim_refuses_a_can_log_of_a_run_until_stopped(tmp_path: Path) -> None:
+    """The CAN log's frames are kept in memory until the run ends (some 3000 a second at 1 kHz): ``--ctl``
+    without ``--duration`` runs until stopped, so the log would grow without bound; a timed run is bounded."""
+    from hild.cli import build_parser
+    from hild.cli.sim import config_from_args
+    from hild.errors import ConfigError
+
+    def cfg(*argv: str) -> Any:
+        return config_from_args(build_parser(load="sim").parse_args(["sim", *argv]))
+
+    log = str(tmp_path / "run.log")
+    for argv in (("--ctl",), ("--ctl", "--program", "demo")):
+        with pytest.raises(ConfigError, match=r"--can-log .*: a run until stopped .*--duration S"):
+            cfg(*argv, "--can-log", log)
+    assert cfg("--ctl", "--duration", "5", "--can-log", log).loop.duration == 5.0
+    assert cfg("--program", "demo", "--can-log", log).loop.duration == 0.0  # ends when the program is home
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_hild_sim_refuses_a_can_log_of_a_program_longer_than_a_timed_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A program may run for hours (up to 24 h): its CAN log is bounded as a timed run's rows are."""
+    from hild.app import programs
+
+    long = tmp_path / "long.toml"
+    long.write_text('[program]\nname = "long"\n' + '[[segments]]\ntype = "hold"\nseconds = 3600.0\n')
+    monkeypatch.setattr("hild.cli.sim.simulate_in_loop", lambda *a, **kw: pytest.fail("the run started"))
+    try:
+        code = main(["sim", "--program", str(long), "--can-log", str(tmp_path / "run.log")])
+    finally:
+        programs.close_worker()  # the checking worker this test started, by its own handle
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    assert "--can-log" in _error_line(err) and "program long runs 3600 s" in _error_line(err)
+    assert not (tmp_path / "run.log").exists()
+

@@ -17,6 +17,7 @@ from hild.cli import sim_telemetry
 from hild.cli.common import (
     EXIT_STATUS_HELP,
     MAX_DURATION_S,
+    MAX_TIMED_CYCLES,
     bounded_float,
     check_dbc,
     check_output,
@@ -158,6 +159,13 @@ def run(args: argparse.Namespace) -> int:
             folder = Path(args.program).resolve().parent
             folders = (folder, folder)
         program = checked_program(cfg, args.program, start=scenario.initial_position, folders=folders)
+        cycles = program.reference.duration * cfg.loop.rate
+        if args.can_log is not None and args.duration is None and cycles > MAX_TIMED_CYCLES:
+            raise ConfigError(
+                f"--can-log {args.can_log}: program {program.name} runs {program.reference.duration:g} s "
+                f"({cycles:.3g} cycles at {cfg.loop.rate:g} Hz), and the log keeps its frames in memory until the "
+                f"run ends: at most {MAX_TIMED_CYCLES} cycles, as a timed run's rows; give --duration S"
+            )
     ctl = None
     if args.ctl:
         from hild.paths import runtime_dir
@@ -252,6 +260,11 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     cfg = load_config(args.config, given, defaults={"reference": {"autostart": True}})
     if cfg.loop.duration <= 0 and args.program is None and not args.ctl:
         raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration, --program, --ctl)")
+    if args.can_log is not None and args.ctl and args.duration is None:  # its frames are kept until the run ends
+        raise ConfigError(
+            f"--can-log {args.can_log}: a run until stopped (--ctl) would keep its frames without bound; "
+            "give --duration S"
+        )
     where = "--duration" if args.duration is not None else f"{cfg.source}: loop.duration"
     check_timed_cycles(cfg.loop.duration, cfg.loop.rate, where)
     return cfg
