@@ -13,9 +13,9 @@ the bus (and in ``hild sim`` the emulator on the other end of the in-process vir
 report, the loop thread's real-time set-up, the daemon, telemetry (its threads off the loop's CPUs), the
 emulator thread where the config asks for one. On the way out (:class:`contextlib.ExitStack`): remote control
 and the control socket close, the run recorder, the emulator stops, the real-time set-up of the calling thread is
-undone, a driver whose daemon never ran is closed (it sends the null command first), the virtual bus is shut down,
-the program-checking worker ends, and the lock goes last. The daemon itself nulls the valve on every way out of
-its run.
+undone, the driver is closed (it sends the null command first; a no-op where its daemon closed it), the virtual
+bus is shut down, telemetry closes, the program-checking worker ends, and the lock goes last. The daemon itself
+nulls the valve on every way out of its run.
 """
 
 from __future__ import annotations
@@ -147,7 +147,8 @@ def open_daemon(
     # Undone in four stacks, each in reverse, on every way out (an undo step that raises does not skip the rest):
     # the ways commands come in (remote control, the control socket); the run recorder (after the loop: the rows
     # of the last run are in the ring still); the emulator thread, the real-time set-up, the driver (null command
-    # first) and the virtual bus; the checking worker and, last, the rig's lock: nothing holds the bus without it.
+    # first) and the virtual bus; telemetry, the checking worker and, last, the rig's lock: nothing holds the bus
+    # without it.
     with ExitStack() as claim, ExitStack() as bus, ExitStack() as records, ExitStack() as inputs:
         lock = claim_rig(cfg)  # before any bus is touched: one daemon per rig and bus, its records' space reserved
         claim.callback(lock.release)
@@ -167,8 +168,9 @@ def open_daemon(
         opened: IODriver = driver
 
         def release_driver() -> None:
-            if session is None or not session.ran:  # a daemon that ran closed its driver itself
-                opened.close()  # sends the null command before letting go
+            # on every way out, a session that ran too: a signal landing after Session.run marked it run and
+            # before the daemon's own try leaves the driver open; closing again is a no-op (IODriver.close)
+            opened.close()  # sends the null command before letting go
 
         bus.callback(release_driver)
         host = runtime.host_report()
@@ -192,26 +194,34 @@ def open_daemon(
             armed=program,
         )
         if runs_path is not None:
-            recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path, lambda: daemon.transducers.record)
+            with off_loop_cpus(setup):  # its thread encodes and writes the runs' files: not on the loop's CPUs
+                recorder = daemon.runs = RunRecorder(cfg, daemon.ring, runs_path, lambda: daemon.transducers.record)
             records.callback(recorder.close)
             daemon.operator.resumer = Resumer(runs_path, daemon.operator.checker or RigPrograms(cfg), cfg.rig.name)
-        plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
+        with off_loop_cpus(setup):  # the checking worker (and each check it forks) inherits the CPUs: not the loop's
+            plane = control_plane(daemon) if ctl_socket is not None or cfg.remote.enabled else None
         if plane is not None:
             from hild.app.programs import close_worker
 
             claim.callback(close_worker)
         if control is not None and plane is not None:
             control.plane = plane
-            control.start()
+            with off_loop_cpus(setup):  # its threads, as the emulator's and telemetry's, off the loop's CPUs
+                control.start()
             daemon.operator.listeners.append(control.publish)
             log.info("operator commands on %s", ctl_socket)
         session = Session(cfg, daemon, driver, setup, host, emulator=emulator, tap=tap, can_log=rig and rig.can_log)
         if telemetry or (telemetry is None and cfg.telemetry.enabled):
-            session.publisher = _publisher(session, required=bool(telemetry), wait_s=wait_subscriber_s)
+            session.publisher = _publisher(session, required=bool(telemetry))
+            if session.publisher is not None:  # closed by a daemon that ran; by this after a later step failed
+                claim.callback(session.publisher.close)  # after the valve's null command and the bus
+                if wait_subscriber_s > 0:
+                    runtime.wait_for_subscriber(session.publisher, wait_subscriber_s)
         if cfg.remote.enabled and plane is not None:
             from hild.daemon.remote import open_remote_control
 
-            remote = open_remote_control(cfg.remote, cfg.rig.name, plane, telemetry=session.publisher)
+            with off_loop_cpus(setup):  # its own Zenoh session's threads (without telemetry), off the loop's CPUs
+                remote = open_remote_control(cfg.remote, cfg.rig.name, plane, telemetry=session.publisher)
             inputs.callback(remote.close)
         if emulator is not None and not lockstep:
             from sim_target.runner import EmulatorThread
@@ -333,8 +343,8 @@ def _probe_writable(fault_file: Path) -> None:
         ) from err
 
 
-def _publisher(session: Session, *, required: bool, wait_s: float) -> Any:
-    """The daemon's telemetry publisher, after waiting up to ``wait_s`` for a subscriber."""
+def _publisher(session: Session, *, required: bool) -> Any:
+    """The daemon's telemetry publisher (None where it could not be opened and is not ``required``)."""
     cfg, daemon = session.cfg, session.daemon
     info = runtime.summary(cfg, session.host, session.setup)
     publisher = runtime.open_telemetry(cfg, daemon, info, session.setup)
@@ -346,7 +356,5 @@ def _publisher(session: Session, *, required: bool, wait_s: float) -> Any:
             f"connect {list(cfg.telemetry.connect)} (see the error above; another rig on the same port? "
             "give each its own --zenoh-listen)"
         )
-    if wait_s > 0:
-        runtime.wait_for_subscriber(publisher, wait_s)
     daemon.telemetry = publisher
     return publisher
