@@ -183,3 +183,39 @@ def test_an_excitation_configs_gain_set_path_is_read_from_its_folder(
     sc = load_scenario("realistic")
     safe_controller(v["controller"], v["gains"], v["gain_scale"], sc.nominal, sc.rate)  # loads that file
     assert load_excite("excite").values["gains"] == "tuned"  # a name stays a shipped gain set
+
+
+def test_hild_sim_of_a_rigs_config_keeps_none_of_the_rigs_records(tmp_path: Path) -> None:
+    """A rig's config rehearsed in ``hild sim``: its faults do not latch the rig, its reset could not clear the
+    rig's latch, and its program runs do not join the rig's (where a resume would count them as the specimen's).
+    The same keys in a config on the virtual bus are kept: that is how the restart interlock is rehearsed."""
+    from hild.app.embedded import simulate_in_loop
+    from hild.model.scenario import load_scenario
+    from sim_target.faults import parse_fault
+    from tests.fakeclock import FakeClock
+
+    state, runs = tmp_path / "state", tmp_path / "runs"
+    state.mkdir()
+    text = (config_dir() / "rig.toml").read_text()
+    for old, new in (("/var/lib/hild/rig1.fault", str(state / "rig1.fault")), ("/var/lib/hild/runs", str(runs))):
+        assert text.count(old) == 1
+        text = text.replace(old, new)
+    rig = tmp_path / "rig.toml"
+    rig.write_text(text)
+    assert load_config(rig).safety.fault_file == str(state / "rig1.fault")  # the rig's own, where it runs
+    cfg = config_from_args(build_parser(load="sim").parse_args(["sim", "--config", str(rig), "--duration", "1"]))
+    assert (cfg.can.interface, cfg.safety.fault_file, cfg.rig.runs_dir) == ("virtual", "", "")
+    from hild.cli.excite import _daemon_config
+
+    excite = _daemon_config(build_parser(load="excite").parse_args(["excite", "--sim", "--config", str(rig)]), "sim")
+    assert (excite.can.interface, excite.safety.fault_file, excite.rig.runs_dir) == ("virtual", "", "")
+    clock = FakeClock(read_cost_ns=2_000, keep_sleeps=False)
+    run = simulate_in_loop(cfg, load_scenario(cfg.sim.scenario), faults=[parse_fault("silent:position:at=0.1")],
+                           clock=clock, sleep=clock.sleep)  # fmt: skip
+    assert run.report.fault == "POSITION_STALE"
+    assert list(state.iterdir()) == [] and not runs.exists()  # no latch, no run file, no runs
+    sim = tmp_path / "sim.toml"
+    sim.write_text((config_dir() / "sim.toml").read_text().replace("[safety]\n", f"[safety]\nfault_file = "
+                                                                   f"{str(state / 'sim.fault')!r}\n", 1))  # fmt: skip
+    cfg = config_from_args(build_parser(load="sim").parse_args(["sim", "--config", str(sim), "--duration", "1"]))
+    assert cfg.safety.fault_file == str(state / "sim.fault")

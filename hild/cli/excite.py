@@ -180,6 +180,7 @@ def _print_plan(plan: ExcitationPlan, model: str) -> None:
 
 
 def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
+    from hild.daemon.config import REHEARSAL
     from hild.daemon.config import load_config as load_daemon_config
 
     name = args.config or ("rig" if mode == "run" else "sim")
@@ -192,10 +193,11 @@ def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
         overrides["can"] = {"interface": "virtual", "channel": f"hild-excite-{os.getpid()}"}
     if args.fast:  # a loop that never sleeps gets no real-time priority
         overrides["realtime"] = {"sched_fifo": False, "mlockall": False}
-    cfg = load_daemon_config(name, overrides)
+    rehearsal = REHEARSAL if mode == "sim" else None  # as hild sim: none of a rig's records
+    cfg = load_daemon_config(name, overrides, rehearsal=rehearsal)
     if mode == "sim" and args.scenario is None and cfg.control.model != cfg.sim.scenario:
         # As in hild sim: the controller's nominal model is the emulated scenario's.
-        cfg = load_daemon_config(name, {**overrides, "control": {"model": cfg.sim.scenario}})
+        cfg = load_daemon_config(name, {**overrides, "control": {"model": cfg.sim.scenario}}, rehearsal=rehearsal)
     return cfg
 
 

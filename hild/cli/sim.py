@@ -30,7 +30,7 @@ from hild.cli.common import (
     write_output,
     writing,
 )
-from hild.daemon.config import DaemonConfig, LoopConfig, load_config
+from hild.daemon.config import REHEARSAL, DaemonConfig, LoopConfig, load_config
 from hild.daemon.runmetrics import control_window
 from hild.errors import ConfigError
 from hild.model.controllers import NAMES
@@ -257,7 +257,7 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
     # hild sim's own virtual bus starts tracking by itself unless its config says otherwise (the model's
     # default is off: a rig moves only on an operator's start)
     given = {k: v for k, v in overrides.items() if v}
-    cfg = load_config(args.config, given, defaults={"reference": {"autostart": True}})
+    cfg = load_config(args.config, given, defaults={"reference": {"autostart": True}}, rehearsal=REHEARSAL)
     if cfg.loop.duration <= 0 and args.program is None and not args.ctl:
         raise ConfigError(f"{cfg.source}: hild sim needs loop.duration > 0 (or --duration, --program, --ctl)")
     if args.can_log is not None and args.ctl and args.duration is None:  # its frames are kept until the run ends

@@ -791,17 +791,26 @@ def paths_beside(raw: dict[str, Any], folder: Path) -> None:
             table[key] = paths.beside(value, folder)
 
 
+#: What a simulation (``hild sim``, ``hild excite --sim``) replaces in a rig's config (one on a real bus) that it
+#: rehearses: it keeps none of the rig's records. Its faults would latch the rig, a reset in it would clear the
+#: rig's latch (a person's check before the cylinder moves again), and its program runs would join the rig's, where
+#: a resume counts them as the specimen's cycles. ``hild sim --runs DIR`` still records its runs, apart.
+REHEARSAL: dict[str, dict[str, Any]] = {"safety": {"fault_file": ""}, "rig": {"runs_dir": ""}}
+
+
 def load_config(
     path: str | os.PathLike[str],
     overrides: dict[str, dict[str, Any]] | None = None,
     defaults: dict[str, dict[str, Any]] | None = None,
+    rehearsal: dict[str, dict[str, Any]] | None = None,
 ) -> DaemonConfig:
     """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
     options) are applied to the raw table before validation, so they are checked like the file itself;
     ``defaults`` (the same form) only fill keys the file leaves out, and only in a config on the virtual bus
-    (``hild sim``'s autostart: a rig's config rehearsed in ``hild sim`` keeps the rig's standby). A relative path
-    in the file is read from the file's own folder (:func:`paths_beside`); one in ``overrides`` (a command line's)
-    from the working directory."""
+    (``hild sim``'s autostart: a rig's config rehearsed in ``hild sim`` keeps the rig's standby). ``rehearsal``
+    (the same form) replaces keys only in a config on a real bus, before ``overrides`` (``hild sim`` keeps none
+    of a rig's records: its latch, its run file, its runs). A relative path in the file is read from the file's
+    own folder (:func:`paths_beside`); one in ``overrides`` (a command line's) from the working directory."""
     p = paths.resolve(str(path), "", what="config") if not Path(path).exists() else Path(path)
     raw, data = load_toml_bytes(p, what="daemon config")
     digest = hashlib.sha256(data).hexdigest()
@@ -814,6 +823,10 @@ def load_config(
         if isinstance(table, dict):
             for key, value in values.items():
                 table.setdefault(key, value)
+    for section, values in (rehearsal or {}).items() if not on_virtual else ():
+        table = raw.setdefault(section, {})
+        if isinstance(table, dict):
+            table.update(values)
     for section, values in (overrides or {}).items():
         raw.setdefault(section, {})
         if not isinstance(raw[section], dict):
