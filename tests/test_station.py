@@ -218,6 +218,31 @@ def test_an_open_guard_holds_the_program_and_refuses_a_start() -> None:
     assert "RUNNING" in log.op[:held] and run.report.fault == "NONE"
 
 
+def test_an_open_guard_holds_the_program_from_where_it_is_without_a_step() -> None:
+    """The guard opens long after the last operator request: the hold brakes from the reference's state at that
+    cycle (along the path), not from the time of that request (which would step the reference back)."""
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("start", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 300, Command.START, SHORT),
+            ("end", state_for(OpState.HELD, 400), Command.STATUS, None),
+        ],
+        log,
+    )
+    guard = FaultSpec(kind="guard_open", target="rig_io", at=3.2)
+    run = run_sim(station(), faults=(guard,), on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 3, (plan.i, log.op[-1])
+    first_run, held = log.op.index("RUNNING"), log.op.index("HELD")
+    assert held - first_run > 500  # held some 0.5 s after the start: the request's time is long past
+    yd, u = run.rows["yd"], run.rows["u"]
+    running = np.abs(np.diff(yd[first_run + 1 : held])).max()
+    holding = np.abs(np.diff(yd[held - 1 : held + 300])).max()
+    assert holding <= running * 1.01, (holding, running)  # a brake slows the reference, it never jumps it
+    u_running = np.abs(np.diff(u[first_run + 1 : held])).max()
+    assert np.abs(np.diff(u[held - 1 : held + 300])).max() <= 2.0 * u_running
+
+
 def test_hild_ctl_status_shows_the_hydraulics_and_an_open_interlock() -> None:
     from hild.cli.ctl import format_status
 
@@ -328,3 +353,18 @@ def test_a_managed_autostart_that_would_jump_is_refused_and_leaves_the_hydraulic
     assert plan.i == 1
     assert set(log.hyd) == {Hyd.OFF} and set(log.level) <= {0, -1}
     assert not any(en for _, en, _ in run.commands)
+
+
+def test_a_managed_autostart_plays_its_whole_program_from_holding() -> None:
+    """The autostart's program starts at high pressure on the rare path with no operator request ever taken:
+    it is entered at the next cycle's time, so it plays all its 2 s (5 mm sine) before it goes home."""
+    log = Log()
+    plan = Plan([("end", lambda d, lg, s: "RUNNING" in lg.op[:-3000], Command.STATUS, None)], log)
+    run = run_sim(station(reference={"autostart": True}), on_cycle=plan, mailbox=Mailbox(), armed=SHORT)
+    assert plan.i == 1, (log.op[-1:], log.hyd[-1:])
+    ops = log.op
+    first_run = ops.index("RUNNING")
+    played = ops.index("STOPPING", first_run) - first_run
+    assert played >= 1900, played  # the 2 s program (at 1 kHz), not one cycle of it
+    assert np.abs(run.rows["yd"][first_run : first_run + played]).max() > 4e-3
+    assert run.report.fault == "NONE", run.report.reason

@@ -107,6 +107,7 @@ class Operator:
     def service(self, n: int, now_ns: int, y: float) -> None:
         d, motion = self.d, self.motion
         self._n = n
+        self._now_ns = now_ns  # every handler's time (a guard's hold, an autostart from HOLDING), not a request's
         if d.supervisor.events:
             self.take_events()
         if self.reset_ignored:
@@ -406,7 +407,6 @@ class Operator:
         det = self.d.detectors
         why = decide(req.command, self.op_state()) if det is None else det.decide(req.command, self.op_state())
         detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
-        self._now_ns = now_ns
         if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
             why = self.d.station.interlocks.refuses_motion(self.d.station.level)
             why = None if why is None else Refused(why)
