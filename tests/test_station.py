@@ -298,6 +298,34 @@ def test_a_stop_with_the_pressure_up_takes_it_down_in_order_first_and_a_second_s
     assert run.commands[-1] == (0.0, 0, 0)
 
 
+def test_a_stop_while_a_program_runs_holds_it_where_it_is_while_the_pressure_goes_down() -> None:
+    """SIGTERM (request_stop) mid-program with the pressure up: the program holds from the reference's state at
+    that cycle (a brake along the path, no step), whenever the rare path last ran."""
+    log = Log()
+    marks: dict[str, int] = {}
+
+    def plan(d: Daemon, now: int) -> None:
+        n = log.see(d)
+        if n == 50:
+            operator_says(d, Command.HYDRAULICS, "on")
+        if d.hydraulics.state is Hyd.HIGH and "start" not in marks and n > 400:
+            marks["start"] = n
+            operator_says(d, Command.START, SHORT)
+        if "start" in marks and "stop" not in marks and n == marks["start"] + 733:
+            marks["stop"] = n
+            d.request_stop()
+
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    assert run.report.stop_cause == "stop requested" and run.emulator.power_unit.state == HpuState.OFF
+    ops, yd, u = log.op, run.rows["yd"], run.rows["u"]
+    first_run, stop = ops.index("RUNNING"), marks["stop"]
+    assert ops[stop - 1] == "RUNNING" and ops[stop] == "HELD"
+    running = np.abs(np.diff(yd[first_run + 1 : stop])).max()
+    braking = np.abs(np.diff(yd[stop - 1 : stop + 200])).max()
+    assert braking <= running * 1.01, (braking, running)  # a brake slows the reference, it never jumps it
+    assert np.abs(np.diff(u[stop - 1 : stop + 200])).max() <= 2.0 * np.abs(np.diff(u[first_run + 1 : stop])).max()
+
+
 def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come_on_again() -> None:
     log = Log()
     plan = Plan(

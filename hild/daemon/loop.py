@@ -222,7 +222,7 @@ class Daemon:
             tick = ticker.wait()
             now = tick.scheduled_ns
             if flags.stop or flags.reset:  # rare: a signal or request_stop
-                op.signalled()
+                op.signalled(n, now)
             p0 = clock()
             if plant is not None:
                 plant.step(now)

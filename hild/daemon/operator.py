@@ -133,9 +133,11 @@ class Operator:
             if d.telemetry is not None:
                 d.telemetry.status(self.last_status)
 
-    def signalled(self) -> None:
-        """A stop (SIGTERM, SIGINT, :meth:`Daemon.request_stop`) or a fault reset (SIGHUP) flagged by a signal."""
+    def signalled(self, n: int, now_ns: int) -> None:
+        """A stop (SIGTERM, SIGINT, :meth:`Daemon.request_stop`) or a fault reset (SIGHUP) flagged by a signal,
+        seen before cycle ``n`` (its deadline ``now_ns``) runs."""
         d, sup, flags = self.d, self.d.supervisor, self.d.signals
+        self._n = n
         if flags.stop and not sup.stop_requested:
             cause = f"signal {signal.Signals(flags.stop_signal).name}" if flags.stop_signal else "stop requested"
             d.report.stop_cause = cause
@@ -146,8 +148,8 @@ class Operator:
                 flags.stop = False
                 self._winding = cause
                 if self.op_state() is OpState.RUNNING:
-                    self.motion.hold(None, self.motion.t_next(self._now_ns))
-                hyd.off(self._n)
+                    self.motion.hold(None, self.motion.t_ref(now_ns))  # from this cycle, which follows next
+                hyd.off(n)
                 d.station.changed = True
                 self.event("hydraulics", f"{cause}: the pressure down in order first", **hyd.status())
             else:
