@@ -326,6 +326,56 @@ def test_a_stop_while_a_program_runs_holds_it_where_it_is_while_the_pressure_goe
     assert np.abs(np.diff(u[stop - 1 : stop + 200])).max() <= 2.0 * np.abs(np.diff(u[first_run + 1 : stop])).max()
 
 
+def test_a_program_starts_only_at_high_pressure_and_not_at_low() -> None:
+    """``hydraulics low`` is the specimen's installation (holding, jog): a ``start`` there is refused naming the
+    pressure; after ``hydraulics high`` it is taken."""
+    log = Log()
+    plan = Plan(
+        [
+            ("low", state_for(OpState.READY, 50), Command.HYDRAULICS, "low"),
+            ("start", lambda d, lg, s: d.hydraulics.state is Hyd.LOW and s > 600, Command.START, SHORT),
+            ("high", lambda d, lg, s: s > 20, Command.HYDRAULICS, "high"),
+            ("again", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 100, Command.START, SHORT),
+            ("end", lambda d, lg, s: s > 200, Command.STATUS, None),
+        ],
+        log,
+    )
+    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    start = log.replies["start"].reply
+    assert start is not None and not start.accepted, start
+    assert "hydraulics LOW" in start.reason and "high pressure" in start.reason, start.reason
+    assert plan.i == 5, (plan.i, log.op[-1], log.hyd[-1])
+    again = log.replies["again"].reply
+    assert again is not None and again.accepted, again
+    assert "RUNNING" not in log.op[: log.op.index("HOLDING") + 600 + 20] and "RUNNING" in log.op
+
+
+def test_a_held_program_does_not_resume_while_a_stop_takes_the_pressure_down() -> None:
+    """A stop with the pressure up holds the program and takes the pressure down in order; a ``resume`` then
+    would play the program on a falling supply: refused, and the program stays held until the unit is off."""
+    log = Log()
+    marks: dict[str, Any] = {}
+
+    def plan(d: Daemon, now: int) -> None:
+        n = log.see(d)
+        if n == 50:
+            operator_says(d, Command.HYDRAULICS, "on")
+        if d.hydraulics.state is Hyd.HIGH and "start" not in marks and n > 400:
+            marks["start"] = n
+            operator_says(d, Command.START, SHORT)
+        if "start" in marks and "stop" not in marks and n == marks["start"] + 500:
+            marks["stop"] = n
+            d.request_stop()
+        if "stop" in marks and "resume" not in marks and n == marks["stop"] + 100:
+            marks["resume"] = operator_says(d, Command.RESUME)
+
+    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    resume = marks["resume"].reply
+    assert resume is not None and not resume.accepted, resume
+    assert "hydraulics TO_OFF" in resume.reason, resume.reason
+    assert "RUNNING" not in log.op[marks["stop"] :]
+
+
 def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come_on_again() -> None:
     log = Log()
     plan = Plan(

@@ -410,7 +410,7 @@ class Operator:
         why = decide(req.command, self.op_state()) if det is None else det.decide(req.command, self.op_state())
         detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
         if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
-            why = self.d.station.interlocks.refuses_motion(self.d.station.level)
+            why = self.d.station.interlocks.refuses_motion(self.d.station.level) or self._pressure_refuses(req.command)
             why = None if why is None else Refused(why)
         if why is None and req.command in _NOT_WHILE_ZEROING and self.d.transducers.zeroing and req.argument != "off":
             why = Refused("a zero is averaging the load cell: wait for its answer")  # hydraulics off is never held up
@@ -429,6 +429,14 @@ class Operator:
         else:
             accepted = False
         self._answered(req, accepted, why, detail)
+
+    def _pressure_refuses(self, command: Command) -> str | None:
+        """Why ``command`` is refused at the power unit's level: with the hydraulics on, a program starts or resumes
+        only at high pressure (low is for holding and jogging; on the way up or down the supply is not there)."""
+        hyd = self.d.hydraulics
+        if command in _PROGRAM_MOTION and hyd.closed_loop and not hyd.may_run:
+            return f"hydraulics {hyd.state.name}: a program starts or resumes at high pressure (hydraulics high)"
+        return None
 
     def _answered(self, req: Request, accepted: bool, why: Any, detail: dict[str, Any]) -> None:
         new_state = self.op_state().value
@@ -699,6 +707,8 @@ class Operator:
 
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
 _INTO_MOTION = (Command.START, Command.RESUME, Command.JOG, Command.RESUME_TEST, Command.MODE)
+#: Commands that play a program: with the hydraulics on, only at high pressure (Hydraulics.may_run).
+_PROGRAM_MOTION = (Command.START, Command.RESUME, Command.RESUME_TEST)
 #: Commands refused while a zero averages (the load must not change under it; ``hydraulics off`` is taken, and
 #: the zero is abandoned as the state changes).
 _NOT_WHILE_ZEROING = (
