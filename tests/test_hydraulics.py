@@ -123,6 +123,19 @@ def test_low_stops_at_low_and_high_goes_on_from_there() -> None:
     assert h.state is Hyd.LOW
 
 
+def test_low_goes_on_to_high_only_while_the_loop_holds_closed() -> None:
+    """At low, the dwell over: a loop opened by a trip (the supervisor's FAULT, valve null) keeps it at low; the
+    way up goes on once the loop holds closed again."""
+    h, unit = Hydraulics("managed", DWELL, TIMEOUT), Unit()
+    h.on(0)
+    run(h, unit, range(0, 8))
+    assert h.state is Hyd.LOW
+    trace = run(h, unit, range(8, 8 + 4 * DWELL), closed=False)
+    assert {(s, lvl) for _, s, lvl in trace} == {(Hyd.LOW, LOW_LEVEL)}
+    run(h, unit, range(8 + 4 * DWELL, 8 + 4 * DWELL + 1))
+    assert h.state is Hyd.TO_HIGH and h.level == HIGH_LEVEL
+
+
 def test_manual_mode_holds_closed_loop_from_the_operators_word_and_requests_nothing() -> None:
     h = Hydraulics("manual", DWELL, TIMEOUT)
     assert h.level == NO_REQUEST and h.state is Hyd.OFF

@@ -376,6 +376,28 @@ def test_a_held_program_does_not_resume_while_a_stop_takes_the_pressure_down() -
     assert "RUNNING" not in log.op[marks["stop"] :]
 
 
+def test_a_trip_on_the_way_up_leaves_the_pressure_low_with_the_loop_open() -> None:
+    """An abort (valve null, latched) during the dwell at low: the loop is open, so the sequence does not go on
+    to ask for high pressure (the pressure is left as it was); a reset and HOLDING take it on to high."""
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("abort", lambda d, lg, s: d.hydraulics.state is Hyd.LOW, Command.ABORT, None),
+            ("reset", lambda d, lg, s: s > 1500, Command.RESET, None),
+            ("end", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 100, Command.STATUS, None),
+        ],
+        log,
+    )
+    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    fault = log.op.index("FAULT")
+    latched = fault + log.op[fault:].index("INIT") if "INIT" in log.op[fault:] else len(log.op)
+    assert latched - fault > 1400  # latched for the 1.5 s
+    assert set(log.level[fault:latched]) == {1}, sorted(set(log.level[fault:latched]))  # low: never high meanwhile
+    assert plan.i == 4, (plan.i, log.op[-1], log.hyd[-1])
+    assert log.op[log.hyd.index(Hyd.TO_HIGH, latched)] == "HOLDING"  # on to high with the loop closed again
+
+
 def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come_on_again() -> None:
     log = Log()
     plan = Plan(

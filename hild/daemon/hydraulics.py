@@ -193,8 +193,8 @@ class Hydraulics:
         elif state is Hyd.LOW:
             if unit != UnitState.LOW:
                 self._fault(n, f"low pressure lost: the power unit reports {_name(unit)}")
-            elif self._target is Hyd.HIGH and n - self._low_since >= self._dwell:
-                self._go(Hyd.TO_HIGH, n, HIGH_LEVEL)
+            elif self._target is Hyd.HIGH and n - self._low_since >= self._dwell and loop_closed:
+                self._go(Hyd.TO_HIGH, n, HIGH_LEVEL)  # never up with the loop open (a trip left it at low)
         elif state is Hyd.TO_HIGH:
             if unit == UnitState.HIGH:
                 self._go(Hyd.HIGH, n, HIGH_LEVEL)
