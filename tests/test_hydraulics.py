@@ -136,6 +136,28 @@ def test_low_goes_on_to_high_only_while_the_loop_holds_closed() -> None:
     assert h.state is Hyd.TO_HIGH and h.level == HIGH_LEVEL
 
 
+def test_off_on_the_way_down_to_low_waits_for_low_and_its_dwell_before_off() -> None:
+    """``low`` from high, then ``off`` before the unit got down to low: the order is still high, low for the
+    dwell once the unit reports low, then off (not off while the unit is still coming down from high)."""
+    h, unit = Hydraulics("managed", DWELL, TIMEOUT), Unit(lag=2)
+    h.on(0)
+    run(h, unit, range(0, 40))
+    assert h.state is Hyd.HIGH
+    unit.lag = 4 * DWELL  # the supply falls slowly
+    assert h.low(40) is None and h.state is Hyd.TO_LOW
+    run(h, unit, range(40, 42))
+    assert h.off(42) is None and h.state is Hyd.TO_OFF and h.level == LOW_LEVEL
+    trace = [(n, h.step(n, unit.step(n, h.level), True, True), unit.state) for n in range(42, 42 + 8 * DWELL)]
+    off_at = next(n for n, lvl, _ in trace if lvl == OFF_LEVEL)
+    low_at = next((n for n, _, u in trace if u == UnitState.LOW), None)
+    assert low_at is not None and off_at >= low_at + DWELL, (low_at, off_at)
+    # on the way up to low (below it), off goes straight down as before
+    h2, unit2 = Hydraulics("managed", 0, TIMEOUT), Unit(lag=10)
+    h2.on(0)
+    run(h2, unit2, range(0, 3))
+    assert h2.state is Hyd.TO_LOW and h2.off(3) is None and h2.level == OFF_LEVEL
+
+
 def test_manual_mode_holds_closed_loop_from_the_operators_word_and_requests_nothing() -> None:
     h = Hydraulics("manual", DWELL, TIMEOUT)
     assert h.level == NO_REQUEST and h.state is Hyd.OFF

@@ -143,8 +143,9 @@ class Hydraulics:
         if self.mode == "manual" or self.state is Hyd.CLOSING:
             self._go(Hyd.OFF, n, self.level)
             return None
-        # from low (or on the way to it) straight down; from high through low for the dwell
-        at_low = self.state in (Hyd.LOW, Hyd.TO_LOW)
+        # from low (or on the way up to it: below it) straight down; from high (or on the way down from it) through
+        # low for the dwell once the unit reports low
+        at_low = self.state is Hyd.LOW or (self.state is Hyd.TO_LOW and self._low_since < 0)
         self._low_since = n if at_low else -1
         self._go(Hyd.TO_OFF, n, OFF_LEVEL if at_low and self._dwell == 0 else LOW_LEVEL)
         return None
@@ -185,6 +186,7 @@ class Hydraulics:
             return self.level
         if state is Hyd.CLOSING:
             if loop_closed:
+                self._low_since = -1  # on the way up: low not reached (off from here goes straight down)
                 self._go(Hyd.TO_LOW, n, LOW_LEVEL)
         elif state is Hyd.TO_LOW:
             if unit == UnitState.LOW:
