@@ -398,6 +398,39 @@ def test_a_trip_on_the_way_up_leaves_the_pressure_low_with_the_loop_open() -> No
     assert log.op[log.hyd.index(Hyd.TO_HIGH, latched)] == "HOLDING"  # on to high with the loop closed again
 
 
+def test_a_start_the_estop_trips_before_it_is_taken_does_not_start_after_the_reset() -> None:
+    """``start`` taken on the rare path of the cycle before the one that reads the e-stop chain open: the trip
+    comes first; after the chain is closed and the fault reset, the daemon is READY, the valve null, and it
+    stays there (a reset leads to READY, never into motion)."""
+    estop = FaultSpec(kind="estop_open", target="rig_io", at=1.0, duration=0.2)
+    cfg = {"hydraulics": {"mode": "always"}}
+    log = Log()
+
+    def find(d: Daemon, _now: int) -> None:
+        if log.see(d) > 1500:
+            d.request_stop()
+
+    run_sim(station(**cfg), faults=(estop,), on_cycle=find, mailbox=Mailbox())
+    seen = log.estop.index(0)  # the first cycle whose read sees the chain open (the same on every run)
+    log, sent = Log(), {}
+
+    def plan(d: Daemon, _now: int) -> None:
+        n = log.see(d)
+        if n == seen - 1:
+            sent["start"] = operator_says(d, Command.START)
+        elif n == seen + 600:
+            sent["reset"] = operator_says(d, Command.RESET)
+        elif n > seen + 1600:
+            d.request_stop()
+
+    run = run_sim(station(**cfg), faults=(estop,), on_cycle=plan, mailbox=Mailbox())
+    assert sent["start"].reply is not None and sent["start"].reply.accepted  # taken, then the trip came first
+    assert sent["reset"].reply is not None and sent["reset"].reply.accepted
+    tos = [(e["from"], e["to"]) for e in run.report.events]
+    assert tos == [("INIT", "READY"), ("READY", "FAULT"), ("FAULT", "INIT"), ("INIT", "READY"), ("READY", "STOPPED")]
+    assert not run.rows["enable"][: len(log.op)].any() and set(log.op[seen + 700 :]) == {"READY"}
+
+
 def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come_on_again() -> None:
     log = Log()
     plan = Plan(

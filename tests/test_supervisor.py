@@ -273,6 +273,24 @@ def test_a_reset_before_a_trip_is_not_remembered() -> None:
     assert r.sup.state is State.INIT
 
 
+def test_a_start_requested_just_before_a_trip_is_not_remembered_past_the_reset() -> None:
+    """A start asked for in READY and tripped before it was taken (a sensor fault in the next cycle): the reset
+    leads to READY and stays there; only a new start goes ACTIVE."""
+    r = Rig()
+    for _ in range(LIMITS.ready_cycles):
+        r.cycle()
+    assert r.sup.state is State.READY
+    r.sup.request_start()
+    assert not r.cycle(sensor_fault=True)
+    assert r.sup.state is State.FAULT
+    assert r.sup.request_reset() is True
+    for _ in range(LIMITS.ready_cycles + 50):
+        assert not r.cycle()
+    assert r.sup.state is State.READY
+    r.sup.request_start()
+    assert r.cycle() and r.sup.state is State.ACTIVE
+
+
 @pytest.mark.parametrize("timeout_s", [0.05, 0.2])
 def test_the_arm_window_is_the_amplifier_status_timeout(timeout_s: float) -> None:
     """The enable round trip may take amp_status_timeout (the status rate and the bus): not a fixed 50 ms."""

@@ -196,6 +196,7 @@ class Supervisor:
         if state is State.FAULT:
             self.fault = fault
             self.reason = reason
+            self.start_requested = False  # a start the trip came before is void: a reset leads to READY, no further
         self.events.append(Event(now_ns, state, prev, fault, reason))
 
     def trip(self, fault: Fault, reason: str, now_ns: int) -> None:
