@@ -138,11 +138,9 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
     c = [  # the hydraulics switched by hand: HOLDING, and the commands that need it
         Step(OpState.INIT, [Command.STATUS], settle=1),
         Step(OpState.READY, [Command.HYDRAULICS], arguments=on),
-        Step(
-            OpState.HOLDING,
-            [*refused_in(OpState.HOLDING), Command.STATUS, Command.JOG, Command.LOAD, Command.START],
-            argument=PROGRAM, arguments=jog, settle=50,
-        ),  # fmt: skip
+        Step(OpState.HOLDING, [*refused_in(OpState.HOLDING), Command.STATUS, Command.JOG], arguments=jog, settle=50),
+        # 500 cycles into HOLDING: the jog has reached its setpoint, where a start enters (one on its way is refused)
+        Step(OpState.HOLDING, [Command.LOAD, Command.START], argument=PROGRAM, settle=500),
         Step(OpState.RUNNING, [Command.STOP], settle=300),
         Step(OpState.HOLDING, [Command.RESUME_TEST], arguments={Command.RESUME_TEST: RESUMED}, settle=50),
         Step(OpState.RUNNING, [Command.STOP], settle=300),

@@ -431,6 +431,30 @@ def test_a_start_the_estop_trips_before_it_is_taken_does_not_start_after_the_res
     assert not run.rows["enable"][: len(log.op)].any() and set(log.op[seen + 700 :]) == {"READY"}
 
 
+def test_a_start_while_a_jog_moves_the_setpoint_is_refused_and_one_after_it_makes_no_step() -> None:
+    """A program starts from HOLDING at the setpoint at rest: while a jog is still on its way there, a ``start``
+    would step the reference to the jog's end in one cycle; it is refused naming the jog, and taken after it."""
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("jog", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 300, Command.JOG, 0.0025),
+            ("early", lambda d, lg, s: s > 20, Command.START, SHORT),
+            ("start", lambda d, lg, s: s > 600, Command.START, SHORT),
+            ("end", lambda d, lg, s: s > 400, Command.STATUS, None),
+        ],
+        log,
+    )
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    early = log.replies["early"].reply
+    assert early is not None and not early.accepted, early
+    assert "a jog is under way" in early.reason and "+2.478 mm" in early.reason, early.reason
+    assert plan.i == 5 and log.replies["start"].reply.accepted, log.replies
+    first_run = log.op.index("RUNNING")
+    steps = np.abs(np.diff(run.rows["yd"][first_run - 700 : first_run + 50]))
+    assert steps.max() < 5e-5, steps.max()  # the jog's 10 mm/s is 10 um a cycle; no step at the start
+
+
 def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come_on_again() -> None:
     log = Log()
     plan = Plan(

@@ -57,6 +57,8 @@ REARM_CYCLES = 2
 RECHECK_S = 0.01
 #: Counted segments the counters list (status, events, the run record: the first ones; a status stays small).
 PER_SEGMENT_SHOWN = 16
+#: HOLDING: how far the reference may be from the setpoint for a jog to count as over [m] (a start enters there).
+JOG_DONE = 1e-6
 
 
 class Phase(Enum):
@@ -329,6 +331,16 @@ class Motion:
         self.due = False
         if self.modal:  # one that begins with a force segment: from the next cycle
             self.change_mode(0.0)
+
+    def jogging(self, t: float) -> str | None:
+        """HOLDING: why a program may not be entered from the setpoint at ``t`` (the next cycle's time) because a
+        jog is still on its way there (its entry would step the reference to the setpoint), else None."""
+        if self.phase is not Phase.HOLDING or self.force or not self.controlling:  # re-arming: entered where it is
+            return None
+        y = self.reference.eval(t)[0]
+        if abs(y - self.setpoint) <= JOG_DONE:
+            return None
+        return f"a jog is under way (at {y * 1e3:+.3f} mm, to {self.setpoint * 1e3:+.3f} mm): start once it is there"
 
     def holding(self) -> None:
         """The next ACTIVE holds where the actuator is (the hydraulics came on, or a reset with them on)."""

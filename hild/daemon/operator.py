@@ -499,11 +499,16 @@ class Operator:
         return f"resuming test {test} of {program.name} at cycle {c.before[0]} of {c.total}"
 
     def _drifted(self, program: ProgramRun | None) -> Refused | None:
-        """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: a loaded
+        """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: in HOLDING
+        a jog still on its way to the setpoint the program is entered from; a loaded
         program whose actuator is no longer where it was compiled and checked from (it drifted since ``load``),
         or the config's own reference without a soft start (``[reference] soft_start = 0``) when the actuator
         is not where that reference begins. With a soft start the config's reference is entered from wherever
         the actuator is; a reference with no position to begin at (an open-loop excitation's) is not checked."""
+        if self.op_state() is OpState.HOLDING:  # entered from the setpoint: a jog must have got there
+            jog = self.motion.jogging(self.motion.t_next(self._now_ns))
+            if jog is not None:
+                return Refused(jog)
         if program is None and (self.motion.soft_start > 0.0 or self.d.cfg.reference.mode == "force"):
             return None  # a force reference rises from rest by itself, from the measured force
         y = self.d.driver.measurement.position.y
