@@ -218,6 +218,31 @@ def test_an_open_guard_holds_the_program_and_refuses_a_start() -> None:
     assert "RUNNING" in log.op[:held] and run.report.fault == "NONE"
 
 
+def test_an_open_guard_holds_the_program_from_where_it_is_without_a_step() -> None:
+    """The guard opens long after the last operator request: the hold brakes from the reference's state at that
+    cycle (along the path), not from the time of that request (which would step the reference back)."""
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("start", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 300, Command.START, SHORT),
+            ("end", state_for(OpState.HELD, 400), Command.STATUS, None),
+        ],
+        log,
+    )
+    guard = FaultSpec(kind="guard_open", target="rig_io", at=3.2)
+    run = run_sim(station(), faults=(guard,), on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 3, (plan.i, log.op[-1])
+    first_run, held = log.op.index("RUNNING"), log.op.index("HELD")
+    assert held - first_run > 500  # held some 0.5 s after the start: the request's time is long past
+    yd, u = run.rows["yd"], run.rows["u"]
+    running = np.abs(np.diff(yd[first_run + 1 : held])).max()
+    holding = np.abs(np.diff(yd[held - 1 : held + 300])).max()
+    assert holding <= running * 1.01, (holding, running)  # a brake slows the reference, it never jumps it
+    u_running = np.abs(np.diff(u[first_run + 1 : held])).max()
+    assert np.abs(np.diff(u[held - 1 : held + 300])).max() <= 2.0 * u_running
+
+
 def test_hild_ctl_status_shows_the_hydraulics_and_an_open_interlock() -> None:
     from hild.cli.ctl import format_status
 
@@ -271,6 +296,163 @@ def test_a_stop_with_the_pressure_up_takes_it_down_in_order_first_and_a_second_s
     run = run_sim(station(), on_cycle=impatient, mailbox=Mailbox())
     assert len(twice) == 2 and len(log.level) < twice[1] + 10  # the second stop ended the run at once
     assert run.commands[-1] == (0.0, 0, 0)
+
+
+def test_a_stop_while_a_program_runs_holds_it_where_it_is_while_the_pressure_goes_down() -> None:
+    """SIGTERM (request_stop) mid-program with the pressure up: the program holds from the reference's state at
+    that cycle (a brake along the path, no step), whenever the rare path last ran."""
+    log = Log()
+    marks: dict[str, int] = {}
+
+    def plan(d: Daemon, now: int) -> None:
+        n = log.see(d)
+        if n == 50:
+            operator_says(d, Command.HYDRAULICS, "on")
+        if d.hydraulics.state is Hyd.HIGH and "start" not in marks and n > 400:
+            marks["start"] = n
+            operator_says(d, Command.START, SHORT)
+        if "start" in marks and "stop" not in marks and n == marks["start"] + 733:
+            marks["stop"] = n
+            d.request_stop()
+
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    assert run.report.stop_cause == "stop requested" and run.emulator.power_unit.state == HpuState.OFF
+    ops, yd, u = log.op, run.rows["yd"], run.rows["u"]
+    first_run, stop = ops.index("RUNNING"), marks["stop"]
+    assert ops[stop - 1] == "RUNNING" and ops[stop] == "HELD"
+    running = np.abs(np.diff(yd[first_run + 1 : stop])).max()
+    braking = np.abs(np.diff(yd[stop - 1 : stop + 200])).max()
+    assert braking <= running * 1.01, (braking, running)  # a brake slows the reference, it never jumps it
+    assert np.abs(np.diff(u[stop - 1 : stop + 200])).max() <= 2.0 * np.abs(np.diff(u[first_run + 1 : stop])).max()
+
+
+def test_a_program_starts_only_at_high_pressure_and_not_at_low() -> None:
+    """``hydraulics low`` is the specimen's installation (holding, jog): a ``start`` there is refused naming the
+    pressure; after ``hydraulics high`` it is taken."""
+    log = Log()
+    plan = Plan(
+        [
+            ("low", state_for(OpState.READY, 50), Command.HYDRAULICS, "low"),
+            ("start", lambda d, lg, s: d.hydraulics.state is Hyd.LOW and s > 600, Command.START, SHORT),
+            ("high", lambda d, lg, s: s > 20, Command.HYDRAULICS, "high"),
+            ("again", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 100, Command.START, SHORT),
+            ("end", lambda d, lg, s: s > 200, Command.STATUS, None),
+        ],
+        log,
+    )
+    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    start = log.replies["start"].reply
+    assert start is not None and not start.accepted, start
+    assert "hydraulics LOW" in start.reason and "high pressure" in start.reason, start.reason
+    assert plan.i == 5, (plan.i, log.op[-1], log.hyd[-1])
+    again = log.replies["again"].reply
+    assert again is not None and again.accepted, again
+    assert "RUNNING" not in log.op[: log.op.index("HOLDING") + 600 + 20] and "RUNNING" in log.op
+
+
+def test_a_held_program_does_not_resume_while_a_stop_takes_the_pressure_down() -> None:
+    """A stop with the pressure up holds the program and takes the pressure down in order; a ``resume`` then
+    would play the program on a falling supply: refused, and the program stays held until the unit is off."""
+    log = Log()
+    marks: dict[str, Any] = {}
+
+    def plan(d: Daemon, now: int) -> None:
+        n = log.see(d)
+        if n == 50:
+            operator_says(d, Command.HYDRAULICS, "on")
+        if d.hydraulics.state is Hyd.HIGH and "start" not in marks and n > 400:
+            marks["start"] = n
+            operator_says(d, Command.START, SHORT)
+        if "start" in marks and "stop" not in marks and n == marks["start"] + 500:
+            marks["stop"] = n
+            d.request_stop()
+        if "stop" in marks and "resume" not in marks and n == marks["stop"] + 100:
+            marks["resume"] = operator_says(d, Command.RESUME)
+
+    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    resume = marks["resume"].reply
+    assert resume is not None and not resume.accepted, resume
+    assert "hydraulics TO_OFF" in resume.reason, resume.reason
+    assert "RUNNING" not in log.op[marks["stop"] :]
+
+
+def test_a_trip_on_the_way_up_leaves_the_pressure_low_with_the_loop_open() -> None:
+    """An abort (valve null, latched) during the dwell at low: the loop is open, so the sequence does not go on
+    to ask for high pressure (the pressure is left as it was); a reset and HOLDING take it on to high."""
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("abort", lambda d, lg, s: d.hydraulics.state is Hyd.LOW, Command.ABORT, None),
+            ("reset", lambda d, lg, s: s > 1500, Command.RESET, None),
+            ("end", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 100, Command.STATUS, None),
+        ],
+        log,
+    )
+    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    fault = log.op.index("FAULT")
+    latched = fault + log.op[fault:].index("INIT") if "INIT" in log.op[fault:] else len(log.op)
+    assert latched - fault > 1400  # latched for the 1.5 s
+    assert set(log.level[fault:latched]) == {1}, sorted(set(log.level[fault:latched]))  # low: never high meanwhile
+    assert plan.i == 4, (plan.i, log.op[-1], log.hyd[-1])
+    assert log.op[log.hyd.index(Hyd.TO_HIGH, latched)] == "HOLDING"  # on to high with the loop closed again
+
+
+def test_a_start_the_estop_trips_before_it_is_taken_does_not_start_after_the_reset() -> None:
+    """``start`` taken on the rare path of the cycle before the one that reads the e-stop chain open: the trip
+    comes first; after the chain is closed and the fault reset, the daemon is READY, the valve null, and it
+    stays there (a reset leads to READY, never into motion)."""
+    estop = FaultSpec(kind="estop_open", target="rig_io", at=1.0, duration=0.2)
+    cfg = {"hydraulics": {"mode": "always"}}
+    log = Log()
+
+    def find(d: Daemon, _now: int) -> None:
+        if log.see(d) > 1500:
+            d.request_stop()
+
+    run_sim(station(**cfg), faults=(estop,), on_cycle=find, mailbox=Mailbox())
+    seen = log.estop.index(0)  # the first cycle whose read sees the chain open (the same on every run)
+    log, sent = Log(), {}
+
+    def plan(d: Daemon, _now: int) -> None:
+        n = log.see(d)
+        if n == seen - 1:
+            sent["start"] = operator_says(d, Command.START)
+        elif n == seen + 600:
+            sent["reset"] = operator_says(d, Command.RESET)
+        elif n > seen + 1600:
+            d.request_stop()
+
+    run = run_sim(station(**cfg), faults=(estop,), on_cycle=plan, mailbox=Mailbox())
+    assert sent["start"].reply is not None and sent["start"].reply.accepted  # taken, then the trip came first
+    assert sent["reset"].reply is not None and sent["reset"].reply.accepted
+    tos = [(e["from"], e["to"]) for e in run.report.events]
+    assert tos == [("INIT", "READY"), ("READY", "FAULT"), ("FAULT", "INIT"), ("INIT", "READY"), ("READY", "STOPPED")]
+    assert not run.rows["enable"][: len(log.op)].any() and set(log.op[seen + 700 :]) == {"READY"}
+
+
+def test_a_start_while_a_jog_moves_the_setpoint_is_refused_and_one_after_it_makes_no_step() -> None:
+    """A program starts from HOLDING at the setpoint at rest: while a jog is still on its way there, a ``start``
+    would step the reference to the jog's end in one cycle; it is refused naming the jog, and taken after it."""
+    log = Log()
+    plan = Plan(
+        [
+            ("on", state_for(OpState.READY, 50), Command.HYDRAULICS, "on"),
+            ("jog", lambda d, lg, s: d.hydraulics.state is Hyd.HIGH and s > 300, Command.JOG, 0.0025),
+            ("early", lambda d, lg, s: s > 20, Command.START, SHORT),
+            ("start", lambda d, lg, s: s > 600, Command.START, SHORT),
+            ("end", lambda d, lg, s: s > 400, Command.STATUS, None),
+        ],
+        log,
+    )
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    early = log.replies["early"].reply
+    assert early is not None and not early.accepted, early
+    assert "a jog is under way" in early.reason and "+2.478 mm" in early.reason, early.reason
+    assert plan.i == 5 and log.replies["start"].reply.accepted, log.replies
+    first_run = log.op.index("RUNNING")
+    steps = np.abs(np.diff(run.rows["yd"][first_run - 700 : first_run + 50]))
+    assert steps.max() < 5e-5, steps.max()  # the jog's 10 mm/s is 10 um a cycle; no step at the start
 
 
 def test_after_an_estop_a_reset_clears_the_power_units_fault_and_hydraulics_come_on_again() -> None:
@@ -328,3 +510,18 @@ def test_a_managed_autostart_that_would_jump_is_refused_and_leaves_the_hydraulic
     assert plan.i == 1
     assert set(log.hyd) == {Hyd.OFF} and set(log.level) <= {0, -1}
     assert not any(en for _, en, _ in run.commands)
+
+
+def test_a_managed_autostart_plays_its_whole_program_from_holding() -> None:
+    """The autostart's program starts at high pressure on the rare path with no operator request ever taken:
+    it is entered at the next cycle's time, so it plays all its 2 s (5 mm sine) before it goes home."""
+    log = Log()
+    plan = Plan([("end", lambda d, lg, s: "RUNNING" in lg.op[:-3000], Command.STATUS, None)], log)
+    run = run_sim(station(reference={"autostart": True}), on_cycle=plan, mailbox=Mailbox(), armed=SHORT)
+    assert plan.i == 1, (log.op[-1:], log.hyd[-1:])
+    ops = log.op
+    first_run = ops.index("RUNNING")
+    played = ops.index("STOPPING", first_run) - first_run
+    assert played >= 1900, played  # the 2 s program (at 1 kHz), not one cycle of it
+    assert np.abs(run.rows["yd"][first_run : first_run + played]).max() > 4e-3
+    assert run.report.fault == "NONE", run.report.reason

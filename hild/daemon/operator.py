@@ -108,6 +108,7 @@ class Operator:
     def service(self, n: int, now_ns: int, y: float) -> None:
         d, motion = self.d, self.motion
         self._n = n
+        self._now_ns = now_ns  # every handler's time (a guard's hold, an autostart from HOLDING), not a request's
         if d.supervisor.events:
             self.take_events()
         if self.reset_ignored:
@@ -133,9 +134,11 @@ class Operator:
             if d.telemetry is not None:
                 d.telemetry.status(self.last_status)
 
-    def signalled(self) -> None:
-        """A stop (SIGTERM, SIGINT, :meth:`Daemon.request_stop`) or a fault reset (SIGHUP) flagged by a signal."""
+    def signalled(self, n: int, now_ns: int) -> None:
+        """A stop (SIGTERM, SIGINT, :meth:`Daemon.request_stop`) or a fault reset (SIGHUP) flagged by a signal,
+        seen before cycle ``n`` (its deadline ``now_ns``) runs."""
         d, sup, flags = self.d, self.d.supervisor, self.d.signals
+        self._n = n
         if flags.stop and not sup.stop_requested:
             cause = f"signal {signal.Signals(flags.stop_signal).name}" if flags.stop_signal else "stop requested"
             d.report.stop_cause = cause
@@ -146,8 +149,8 @@ class Operator:
                 flags.stop = False
                 self._winding = cause
                 if self.op_state() is OpState.RUNNING:
-                    self.motion.hold(None, self.motion.t_next(self._now_ns))
-                hyd.off(self._n)
+                    self.motion.hold(None, self.motion.t_ref(now_ns))  # from this cycle, which follows next
+                hyd.off(n)
                 d.station.changed = True
                 self.event("hydraulics", f"{cause}: the pressure down in order first", **hyd.status())
             else:
@@ -417,9 +420,8 @@ class Operator:
         det = self.d.detectors
         why = decide(req.command, self.op_state()) if det is None else det.decide(req.command, self.op_state())
         detail: dict[str, Any] = {"cycle": self.d.ring.written - 1}  # the cycle whose rare path took it
-        self._now_ns = now_ns
         if why is None and req.command in _INTO_MOTION:  # the e-stop chain or the guard refuse what moves
-            why = self.d.station.interlocks.refuses_motion(self.d.station.level)
+            why = self.d.station.interlocks.refuses_motion(self.d.station.level) or self._pressure_refuses(req.command)
             why = None if why is None else Refused(why)
         if why is None and req.command in _NOT_WHILE_ZEROING and self.d.transducers.zeroing and req.argument != "off":
             why = Refused("a zero is averaging the load cell: wait for its answer")  # hydraulics off is never held up
@@ -438,6 +440,14 @@ class Operator:
         else:
             accepted = False
         self._answered(req, accepted, why, detail)
+
+    def _pressure_refuses(self, command: Command) -> str | None:
+        """Why ``command`` is refused at the power unit's level: with the hydraulics on, a program starts or resumes
+        only at high pressure (low is for holding and jogging; on the way up or down the supply is not there)."""
+        hyd = self.d.hydraulics
+        if command in _PROGRAM_MOTION and hyd.closed_loop and not hyd.may_run:
+            return f"hydraulics {hyd.state.name}: a program starts or resumes at high pressure (hydraulics high)"
+        return None
 
     def _answered(self, req: Request, accepted: bool, why: Any, detail: dict[str, Any]) -> None:
         new_state = self.op_state().value
@@ -507,11 +517,16 @@ class Operator:
         return f"resuming test {test} of {program.name} at cycle {c.before[0]} of {c.total}"
 
     def _drifted(self, program: ProgramRun | None) -> Refused | None:
-        """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: a loaded
+        """Why a ``start`` is refused here because its first cycles would demand a jump nothing checked: in HOLDING
+        a jog still on its way to the setpoint the program is entered from; a loaded
         program whose actuator is no longer where it was compiled and checked from (it drifted since ``load``),
         or the config's own reference without a soft start (``[reference] soft_start = 0``) when the actuator
         is not where that reference begins. With a soft start the config's reference is entered from wherever
         the actuator is; a reference with no position to begin at (an open-loop excitation's) is not checked."""
+        if self.op_state() is OpState.HOLDING:  # entered from the setpoint: a jog must have got there
+            jog = self.motion.jogging(self.motion.t_next(self._now_ns))
+            if jog is not None:
+                return Refused(jog)
         if program is None and (self.motion.soft_start > 0.0 or self.d.cfg.reference.mode == "force"):
             return None  # a force reference rises from rest by itself, from the measured force
         y = self.d.driver.measurement.position.y
@@ -715,6 +730,8 @@ class Operator:
 
 #: Commands an open e-stop chain or guard refuses (hold, stop, abort and hydraulics off never are).
 _INTO_MOTION = (Command.START, Command.RESUME, Command.JOG, Command.RESUME_TEST, Command.MODE)
+#: Commands that play a program: with the hydraulics on, only at high pressure (Hydraulics.may_run).
+_PROGRAM_MOTION = (Command.START, Command.RESUME, Command.RESUME_TEST)
 #: Commands refused while a zero averages (the load must not change under it; ``hydraulics off`` is taken, and
 #: the zero is abandoned as the state changes).
 _NOT_WHILE_ZEROING = (
