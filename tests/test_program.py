@@ -392,9 +392,13 @@ def test_hold_and_resume_are_bumpless_and_resume_where_the_program_was(t_hold: f
     frozen = held.eval(t_hold + brake * (1 + 1e-12) + 1e-9)
     assert frozen[1:] == (0.0, 0.0, 0.0) and held.eval(t_hold + brake + pause + 5.0) == frozen
     assert held.progress(t_hold + brake).held and not held.done(t_hold + 100.0)
-    # the brake keeps to the program's path: within the positions the program reaches over it
-    path = [ref.eval(x)[0] for x in np.linspace(t_hold, t_hold + brake, 200)]
-    assert min(path) - 1e-9 <= frozen[0] <= max(path) + 1e-9
+    # the brake keeps to the program's path: within the positions the program reaches over it (sampled: a sample
+    # may miss the path's extreme by at most its largest acceleration times a spacing squared over 8)
+    xs = np.linspace(t_hold, t_hold + brake, 200)
+    samples = [ref.eval(x) for x in xs]
+    path = [r[0] for r in samples]
+    tol = 1e-9 + max(abs(r[2]) for r in samples) * (xs[1] - xs[0]) ** 2 / 8.0
+    assert min(path) - tol <= frozen[0] <= max(path) + tol
     t_res = t_hold + brake + pause
     going = held.resume(t_res)
     assert going.resume(t_res + 0.1) is going
