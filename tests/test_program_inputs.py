@@ -345,6 +345,7 @@ def test_closing_the_worker_ends_a_check_under_way_at_once(
             [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True
         )
 
+    programs.close_worker()  # a worker an earlier test in this process left would take the job and answer it
     monkeypatch.setattr(programs, "_start_worker", hung_worker)
     errors: list[BaseException] = []
 
@@ -360,7 +361,7 @@ def test_closing_the_worker_ends_a_check_under_way_at_once(
     while not got.exists() and checking.is_alive() and time.monotonic() < t_end:
         time.sleep(0.01)
     w = programs._worker
-    assert got.exists() and w is not None  # the job is with the worker, the check under way
+    assert got.exists() and w is not None, errors  # the job is with the worker, the check under way
     closer = threading.Thread(target=programs.close_worker)
     closer.start()
     closer.join(20.0)
