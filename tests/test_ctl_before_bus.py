@@ -41,10 +41,15 @@ def test_a_live_socket_is_refused_before_the_bus_is_opened(tmp_path: Path, monke
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one for the loop")
-def test_the_checking_worker_starts_off_the_loop_s_cpus(tmp_path: Path) -> None:
+@pytest.mark.parametrize("running_before", [False, True], ids=["started-by-the-daemon", "running-before"])
+def test_the_checking_worker_starts_off_the_loop_s_cpus(tmp_path: Path, running_before: bool) -> None:
     """The worker, the control socket's threads and the run recorder's are started by the loop thread after its
     real-time set-up (``[realtime] cpus``): started there, they and every check the worker forks would run on the
-    loop's CPU (a check moves off only to CPUs it has besides)."""
+    loop's CPU (a check moves off only to CPUs it has besides). A worker already running (a program checked
+    before the daemon opened, as ``hild sim --program``'s) has every CPU: it is moved off the loop's too."""
+    programs.close_worker()  # not one an earlier test in this process left
+    if running_before:
+        programs.start_worker()
     before = os.sched_getaffinity(0)
     loop_cpu = min(before)
     cfg = sim_config(realtime={"cpus": [loop_cpu]})

@@ -225,8 +225,8 @@ def _start_worker() -> subprocess.Popen[bytes]:
 
 
 def start_worker() -> None:
-    """Start the checking worker now (its imports take a second or two, at nice 10), so that the first ``load``
-    is answered as fast as the next ones; a daemon with a control plane calls it as it opens, before its loop
+    """Start the checking worker now (its imports take a second or two, at nice 10), on the calling thread's CPUs
+    (a worker already running is moved to them), so that the first ``load`` is answered as fast as the next ones; a daemon with a control plane calls it as it opens, before its loop
     runs: starting a process is a fork of the daemon, with the GIL held for milliseconds (a first ``load`` that
     started it cost the loop one 6 ms stall), so it is not done beside the running loop but after a check was
     killed at its deadline."""
@@ -235,6 +235,9 @@ def start_worker() -> None:
         if _worker is None or _worker.poll() is not None:
             _stop_worker()
             _worker = _start_worker()
+        elif hasattr(os, "sched_setaffinity"):  # kept (a check before the daemon opened started it): it goes to the
+            with contextlib.suppress(OSError):  # caller's CPUs, as one started now would (a daemon's: off its loop's)
+                os.sched_setaffinity(_worker.pid, os.sched_getaffinity(0))
 
 
 def close_worker() -> None:
