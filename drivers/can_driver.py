@@ -218,8 +218,8 @@ class CanDriver(IODriver):
         if not self.write(0.0, False, now_ns=self.measurement.read_ns):
             log.warning("CAN close: the safe valve command (0 V, disabled) could not be queued")
         if self._hpu_level in _HPU_PRESSURE or self._hpu_queued in _HPU_PRESSURE:  # an OFF refused: once more
-            self._hpu_level = _HPU_OFF
-            if not self._send(self._hpu_msg, self._pack_hpu(self._hpu_alive.next(), _HPU_OFF)):
+            self._hpu_level = _NO_LEVEL  # sent whatever was asked last
+            if not self.request_hydraulics(_HPU_OFF, self.measurement.read_ns):
                 log.warning("CAN close: the power unit's OFF request could not be queued")
         self._bus = None
         try:

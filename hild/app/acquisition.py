@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from hild.host.faultfile import sync_dir
+from hild.host.faultfile import replace_synced
 from hild.model.peakvalley import PeakValleyDetector
 from hild.model.segments import MAX_CAPTURES, Acquisition
 from hild.telemetry.schema import DTYPE
@@ -289,16 +289,10 @@ def write_tables(
         tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.tmp")
         try:
             pq.write_table(out, tmp)
-            fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
-            try:
-                os.fsync(fd)  # whole on disk before the run's JSON, written after, names it
-            finally:
-                os.close(fd)
-            os.replace(tmp, path)
+            replace_synced(tmp, Path(path))  # whole on disk before the run's JSON, written after, names it
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
-        sync_dir(Path(path))
         counts[name] = out.num_rows
     return counts
 

@@ -226,10 +226,10 @@ def _start_worker() -> subprocess.Popen[bytes]:
 
 def start_worker() -> None:
     """Start the checking worker now (its imports take a second or two, at nice 10), on the calling thread's CPUs
-    (a worker already running is moved to them), so that the first ``load`` is answered as fast as the next ones; a daemon with a control plane calls it as it opens, before its loop
-    runs: starting a process is a fork of the daemon, with the GIL held for milliseconds (a first ``load`` that
-    started it cost the loop one 6 ms stall), so it is not done beside the running loop but after a check was
-    killed at its deadline."""
+    (a worker already running is moved to them), so that the first ``load`` is answered as fast as the next ones;
+    a daemon with a control plane calls it as it opens, before its loop runs: starting a process is a fork of the
+    daemon, with the GIL held for milliseconds (a first ``load`` that started it cost the loop one 6 ms stall), so
+    it is not done beside the running loop but after a check was killed at its deadline."""
     global _worker
     with _lock:
         if _worker is None or _worker.poll() is not None:

@@ -65,7 +65,7 @@ from hild.app.acquisition import asks
 from hild.daemon.config import DaemonConfig
 from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError
-from hild.host.faultfile import sync_dir
+from hild.host.faultfile import replace_synced
 from hild.model.program import MAX_DRIVE_BYTES
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, SCHEMA_VERSION, rows_to_array
@@ -402,16 +402,10 @@ def _atomic(path: Path, write: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         write(tmp)
-        fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
+        replace_synced(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
-    sync_dir(path)
 
 
 def _copy_bounded(path: str | os.PathLike[str], dest: str | os.PathLike[str], max_bytes: int) -> str:

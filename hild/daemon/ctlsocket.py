@@ -175,6 +175,15 @@ def parse_request(line: bytes) -> dict[str, Any]:
     return doc
 
 
+def put_leaving_room(q: queue.Queue[Any], item: Any, command: str) -> None:
+    """Put ``item`` (a request of ``command``) on ``q`` or raise ``queue.Full``; a ``status`` leaves
+    :data:`ABORT_ROOM` places free, so that clients polling the status never fill the reserved queue before an
+    abort. The caller makes its look at the room and its put one (one thread, or a lock)."""
+    if command == Command.STATUS and q.qsize() >= q.maxsize - ABORT_ROOM:
+        raise queue.Full
+    q.put_nowait(item)
+
+
 def describe(err: BaseException) -> str:
     """What a refused request's reply says about an exception of its check: the message of an error that names
     the problem, and the kind of failure for one that does not (a deep nesting, memory, a parser's own error)."""
@@ -552,12 +561,9 @@ class ControlSocket:
             self._say_doc(c, {"watching": True, "state": self.plane.state()})
             return
         command = Command(doc["command"])
-        lane = "reserved" if command in RESERVED else "work"
-        q = self._queues[lane]
-        try:
-            if command is Command.STATUS and q.qsize() >= q.maxsize - ABORT_ROOM:  # this thread alone puts
-                raise queue.Full
-            q.put_nowait((c, doc, self.plane.clock()))  # the arrival, on the deadlines' clock
+        q = self._queues["reserved" if command in RESERVED else "work"]
+        try:  # this thread alone puts
+            put_leaving_room(q, (c, doc, self.plane.clock()), command)  # the arrival, on the deadlines' clock
         except queue.Full:
             self.refused_busy += 1
             self._refuse(c, f"busy: {q.qsize()} control requests are already waiting")

@@ -27,7 +27,7 @@ import time
 from typing import Any
 
 from hild.daemon.commands import Command, Reply
-from hild.daemon.ctlsocket import ABORT_ROOM, MAX_LINE, RESERVED, ControlPlane, describe, parse_request
+from hild.daemon.ctlsocket import MAX_LINE, RESERVED, ControlPlane, describe, parse_request, put_leaving_room
 from hild.errors import ConfigError
 from hild.telemetry.errors import TransportError
 from hild.telemetry.publisher import TelemetryPublisher
@@ -96,9 +96,7 @@ class RemoteControl:
             lane = self._reserved if command in _RESERVED else self._q
             try:
                 with self._put:
-                    if command == Command.STATUS.value and lane.qsize() >= QUEUE - ABORT_ROOM:  # room for aborts
-                        raise queue.Full
-                    lane.put_nowait((cn, query, self.plane.clock()))
+                    put_leaving_room(lane, (cn, query, self.plane.clock()), command)
             except queue.Full:
                 busy = f"busy: {lane.qsize()} remote commands are already waiting"
                 self._reply(query, self._refuse(cn, "?", busy))

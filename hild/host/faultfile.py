@@ -63,6 +63,18 @@ def write_all(fd: int, data: bytes, offset: int = 0) -> None:
         view, offset = view[n:], offset + n
 
 
+def replace_synced(tmp: str | os.PathLike[str], path: Path) -> None:
+    """``tmp``, written whole, fsynced and renamed onto ``path``, and the directory fsynced: a power cut leaves the
+    whole new file or the old one, never an empty or half one."""
+    fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    sync_dir(path)
+
+
 def sync_dir(path: Path) -> None:
     """fsync the directory holding ``path`` (a create, rename or unlink in it survives a power cut)."""
     dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)

@@ -59,7 +59,15 @@ from hild.model.segments import (
     ProgramHeader,
 )
 from hild.model.segments import problems as problems_of
-from hild.model.trajectories import Chirp, MultiSine, Sine, Square, Trajectory, filtered_waypoints
+from hild.model.trajectories import (
+    Chirp,
+    MultiSine,
+    Sine,
+    Square,
+    Trajectory,
+    filtered_waypoints,
+    square_velocity_peak,
+)
 from hild.tables import fail
 
 #: A program file [bytes].
@@ -374,7 +382,7 @@ class _Compiler:
             vb = sum(abs(a) * 2.0 * math.pi * fr for a, fr in s.components)
         else:  # a sine's velocity peak; a square's through the prefilter; a chirp's at its top frequency
             f = s.f0 if s.type == "chirp" else s.frequency
-            vb = 0.45 * amp * s.prefilter if s.type == "square" else amp * 2.0 * math.pi * top
+            vb = square_velocity_peak(amp, s.prefilter) if s.type == "square" else amp * 2.0 * math.pi * top
         cycles = getattr(s, "cycles", None)
         duration = cycles / f if cycles is not None else (s.seconds if s.seconds is not None else s.sweep)
         if duration > MAX_SEGMENT_S:

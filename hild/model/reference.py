@@ -39,7 +39,18 @@ import numpy as np
 from hild.model.counts import Counts
 from hild.model.segments import MAX_TOTAL_S
 from hild.model.trajectories import (
-    TWO_PI, Chirp, FilteredSteps, MultiSine, Offset, Ref, Sine, Square, Trajectory, _smoothstep7,
+    PREFILTER_PEAK_RATE,
+    TWO_PI,
+    Chirp,
+    FilteredSteps,
+    MultiSine,
+    Offset,
+    Ref,
+    Sine,
+    Square,
+    Trajectory,
+    _smoothstep7,
+    square_velocity_peak,
 )
 
 if TYPE_CHECKING:
@@ -118,10 +129,6 @@ class DriveTable:
 
 # -- compiled pieces -------------------------------------------------------------------------------------------
 
-#: The largest velocity of the 4th-order prefilter's response to a unit step, per rad/s of its pole: 27 e^-3 / 6.
-_PREFILTER_PEAK_RATE = 0.2241
-
-
 def _velocity_peak(ref: Trajectory) -> float:
     """A bound on |y_d'| of a plain trajectory (what a hold's brake on it is timed by); 0 for a kind not known
     here (its velocity at t = 0 then stands for it)."""
@@ -133,11 +140,11 @@ def _velocity_peak(ref: Trajectory) -> float:
         return sum(abs(a) * TWO_PI * f for a, f in ref.components)
     if isinstance(ref, Chirp):
         return abs(ref.amplitude) * TWO_PI * max(ref.f0, ref.f1)
-    if isinstance(ref, Square):  # a 2 a edge's (alternating edges do not add up): what a square segment says
-        return 0.45 * abs(ref.amplitude) * ref.prefilter
+    if isinstance(ref, Square):
+        return square_velocity_peak(ref.amplitude, ref.prefilter)
     if isinstance(ref, FilteredSteps):  # the largest steps, as many at once as are in the transient
         jumps = sorted((abs(b - a) for a, b in zip((0.0, *ref.levels), ref.levels, strict=False)), reverse=True)
-        return _PREFILTER_PEAK_RATE * ref.prefilter * sum(jumps[: ref.transient_steps()])
+        return PREFILTER_PEAK_RATE * ref.prefilter * sum(jumps[: ref.transient_steps()])
     return 0.0
 
 

@@ -306,8 +306,8 @@ class SquareSegment(_Cyclic):
         if steps > MAX_TRANSIENT_STEPS:
             raise ValueError(
                 f"frequency = {self.frequency:g} Hz through prefilter = {self.prefilter:g} rad/s keeps {steps} edges "
-                f"in its transient at once, at most {MAX_TRANSIENT_STEPS} (the loop sums each every cycle): a prefilter "
-                f"of at least {square_prefilter_floor(self.frequency):.3g} rad/s, or a lower frequency"
+                f"in its transient at once, at most {MAX_TRANSIENT_STEPS} (the loop sums each every cycle): a "
+                f"prefilter of at least {square_prefilter_floor(self.frequency):.3g} rad/s, or a lower frequency"
             )
         return self
 
@@ -377,8 +377,8 @@ class WaypointsSegment(_Segment):
         if steps > MAX_TRANSIENT_STEPS:
             raise ValueError(
                 f"{steps} waypoints within {settling_window(self.prefilter):.3g} s (the transient of prefilter = "
-                f"{self.prefilter:g} rad/s), at most {MAX_TRANSIENT_STEPS} (the loop sums each every cycle): space them "
-                "further apart, raise the prefilter, or play the series as a drive segment"
+                f"{self.prefilter:g} rad/s), at most {MAX_TRANSIENT_STEPS} (the loop sums each every cycle): space "
+                "them further apart, raise the prefilter, or play the series as a drive segment"
             )
         return self
 

@@ -143,6 +143,16 @@ def square_prefilter_floor(frequency: float) -> float:
     return _SETTLED * 2.0 * frequency / (MAX_TRANSIENT_STEPS - 2)
 
 
+#: The largest velocity of the 4th-order prefilter's response to a unit step, per rad/s of its pole: 27 e^-3 / 6.
+PREFILTER_PEAK_RATE = 0.2241
+
+
+def square_velocity_peak(amplitude: float, prefilter: float) -> float:
+    """A bound on |y_d'| of a square through its prefilter: one 2 ``amplitude`` edge's peak (alternating edges do
+    not add up), rounded up to 0.45 ``amplitude`` ``prefilter``."""
+    return 0.45 * abs(amplitude) * prefilter
+
+
 def settling_window(prefilter: float) -> float:
     """The span [s] over which a step is in the prefilter's transient (``_SETTLED`` time constants)."""
     return _SETTLED / prefilter

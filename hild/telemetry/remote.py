@@ -183,9 +183,7 @@ def _check_files(ca: str, cert: str, key: str) -> list[str]:
             continue
         if mode & 0o002:  # anyone could put their own CA (or certificate and key) in: chmod o-w
             problems.append(f"remote.{name} = {path!r}: writable by every user (mode {mode:04o}): chmod o-w")
-    if "tls_key" in datas:
-        mode = os.stat(key).st_mode & 0o777
-        if mode & 0o004:
+        if name == "tls_key" and mode & 0o004:
             problems.append(f"remote.tls_key = {key!r}: readable by every user (mode {mode:04o}): chmod 600 or 640")
     cas: list[Any] = []
     if "tls_ca" in datas:
