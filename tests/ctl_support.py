@@ -180,3 +180,46 @@ def served_daemon(
 
 def held_in(rig: Rig, state: OpState) -> None:
     assert rig.daemon.op_state() is state, rig.daemon.op_state()
+
+
+class Payload:
+    """A Zenoh payload's stand-in: its length and its bytes."""
+
+    def __init__(self, b: bytes) -> None:
+        self.b = b
+
+    def __len__(self) -> int:
+        return len(self.b)
+
+    def to_bytes(self) -> bytes:
+        return self.b
+
+
+class FakeQuery:
+    """A query as Zenoh's callback hands it (no network): its replies, and ``done`` once it was answered."""
+
+    def __init__(self, key: str, payload: bytes | None = None) -> None:
+        self.key_expr = key
+        self.payload = None if payload is None else Payload(payload)
+        self.replies: list[dict[str, Any]] = []
+        self.done = threading.Event()
+
+    def __enter__(self) -> FakeQuery:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.done.set()
+
+    def reply(self, key: str, payload: str) -> None:
+        self.replies.append(json.loads(payload))
+
+
+class FakeSession:
+    """A session that keeps the queryables' callbacks, for a test to call as Zenoh would."""
+
+    def __init__(self) -> None:
+        self.callbacks: dict[str, Any] = {}
+
+    def declare_queryable(self, key: str, callback: Any) -> Any:
+        self.callbacks[key] = callback
+        return type("Queryable", (), {"undeclare": lambda self: None})()

@@ -24,7 +24,7 @@ from hild.daemon.loop import Daemon
 from hild.daemon.operation import ProgramRun
 from hild.model.reference import follow
 from hild.model.trajectories import Sine
-from tests.ctl_support import Rig, send_line, served_daemon
+from tests.ctl_support import FakeQuery, Rig, send_line, served_daemon
 from tests.daemon_support import sim_config
 
 #: a sine about 0 whose home is 10 mm away at 5 mm/s: homing lasts over a second of loop time
@@ -340,27 +340,13 @@ def test_a_remote_request_whose_key_and_payload_disagree_is_answered_and_audited
     goes through the same audit, which the loop publishes as an event (this was the TypeError)."""
     from hild.daemon.remote import RemoteControl
 
-    class Query:
-        def __init__(self, key: str, payload: bytes) -> None:
-            self.key_expr, self.payload = key, _Payload(payload)
-
-    class _Payload:
-        def __init__(self, b: bytes) -> None:
-            self.b = b
-
-        def __len__(self) -> int:
-            return len(self.b)
-
-        def to_bytes(self) -> bytes:
-            return self.b
-
     audits: list[tuple[str, str, str]] = []
     from hild.daemon.commands import Mailbox
 
     plane = ControlPlane(Mailbox(), lambda c, d: None, dict, lambda: "RUNNING", lambda *a: audits.append(a))
     rc = RemoteControl.__new__(RemoteControl)
     rc.plane, rc.rig, rc.prefix, rc.refused, rc.answered = plane, "rig1", "hild", 0, 0
-    reply = rc._answer("op1", Query("hild/rig1/ctl/op1/start", b'{"command": "abort"}'), 0.0)
+    reply = rc._answer("op1", FakeQuery("hild/rig1/ctl/op1/start", b'{"command": "abort"}'), 0.0)
     assert reply == {
         "accepted": False,
         "reason": "the request says 'abort' but the key says 'start'",
@@ -369,7 +355,7 @@ def test_a_remote_request_whose_key_and_payload_disagree_is_answered_and_audited
     }
     assert audits == [("cert CN op1 (zenoh)", "start", reply["reason"])]
     for payload, want in [(b"[" * 30000, "nests deeper"), (b'{"command": "start", "x": NaN}', "NaN")]:
-        r = rc._answer("op1", Query("hild/rig1/ctl/op1/start", payload), 0.0)
+        r = rc._answer("op1", FakeQuery("hild/rig1/ctl/op1/start", payload), 0.0)
         assert not r["accepted"] and want in r["reason"]
 
 
@@ -394,20 +380,16 @@ def test_a_remote_query_without_a_payload_for_a_command_that_needs_its_argument_
     from hild.daemon.commands import Mailbox
     from hild.daemon.remote import RemoteControl
 
-    class Query:
-        def __init__(self, key: str) -> None:
-            self.key_expr, self.payload = key, None
-
     audits: list[tuple[str, str, str]] = []
     box = Mailbox()
     plane = ControlPlane(box, lambda c, d: None, dict, lambda: "READY", lambda *a: audits.append(a))
     rc = RemoteControl.__new__(RemoteControl)
     rc.plane, rc.rig, rc.prefix, rc.refused, rc.answered = plane, "rig1", "hild", 0, 0
     for command, key in [("hydraulics", "level"), ("jog", "step"), ("mode", "mode"), ("zero", "channel")]:
-        r = rc._answer("op1", Query(f"hild/rig1/ctl/op1/{command}"), plane.clock())
+        r = rc._answer("op1", FakeQuery(f"hild/rig1/ctl/op1/{command}"), plane.clock())
         assert not r["accepted"] and r["reason"] == f"{command}: name the {key} to {command}", r
         assert audits[-1] == ("cert CN op1 (zenoh)", command, r["reason"])
     assert box.submitted == 0 and box.poll() is None
     # a command that needs none is still the key's command: submitted (nobody polls here, so withdrawn at once)
-    r = rc._answer("op1", Query("hild/rig1/ctl/op1/abort"), plane.clock() - 0.74)
+    r = rc._answer("op1", FakeQuery("hild/rig1/ctl/op1/abort"), plane.clock() - 0.74)
     assert box.submitted == 1 and "did not take the command" in r["reason"]

@@ -41,6 +41,7 @@ from hild.telemetry.remote import (
     with_remote,
 )
 from hild.telemetry.synthetic import synthetic_row
+from tests.ctl_support import FakeQuery, FakeSession
 from tests.telemetry_support import free_port
 from tests.tls_support import Authority, Identity
 
@@ -742,14 +743,13 @@ def test_a_remote_abort_is_not_held_up_behind_another_operators_program_check() 
 
     box = Mailbox()
     plane = ControlPlane(box, validate, dict, lambda: "READY")
-    session = _FakeSession()
+    session = FakeSession()
     rc = RemoteControl(session, RIG, OPERATORS, plane)
     try:
-        load = _FakeQuery(f"hild/{RIG}/ctl/op2/load")
-        load.payload = _Bytes(b'{"command": "load", "program": "slow", "timeout_s": 30}')
+        load = FakeQuery(f"hild/{RIG}/ctl/op2/load", b'{"command": "load", "program": "slow", "timeout_s": 30}')
         session.callbacks[f"hild/{RIG}/ctl/op2/*"](load)
         assert checking.wait(20.0)  # op2's load is in its check
-        abort = _FakeQuery(f"hild/{RIG}/ctl/op1/abort")
+        abort = FakeQuery(f"hild/{RIG}/ctl/op1/abort")
         session.callbacks[f"hild/{RIG}/ctl/op1/*"](abort)
         req = None
         t_end = time.monotonic() + 20.0
@@ -762,45 +762,6 @@ def test_a_remote_abort_is_not_held_up_behind_another_operators_program_check() 
     finally:
         release.set()
         rc.close()
-
-
-class _Bytes:
-    def __init__(self, b: bytes) -> None:
-        self.b = b
-
-    def __len__(self) -> int:
-        return len(self.b)
-
-    def to_bytes(self) -> bytes:
-        return self.b
-
-
-class _FakeQuery:
-    """A query as Zenoh's callback hands it (no network): its replies, and ``done`` once it was answered."""
-
-    def __init__(self, key: str) -> None:
-        self.key_expr, self.payload, self.replies = key, None, []
-        self.done = threading.Event()
-
-    def __enter__(self) -> _FakeQuery:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.done.set()
-
-    def reply(self, key: str, payload: str) -> None:
-        self.replies.append(json.loads(payload))
-
-
-class _FakeSession:
-    """A session that keeps the queryables' callbacks, for a test to call as Zenoh would."""
-
-    def __init__(self) -> None:
-        self.callbacks: dict[str, Any] = {}
-
-    def declare_queryable(self, key: str, callback: Any) -> Any:
-        self.callbacks[key] = callback
-        return type("Queryable", (), {"undeclare": lambda self: None})()
 
 
 def test_remote_status_queries_do_not_lock_out_a_remote_abort() -> None:
@@ -816,16 +777,16 @@ def test_remote_status_queries_do_not_lock_out_a_remote_abort() -> None:
         return {}
 
     plane = ControlPlane(Mailbox(), lambda c, d: None, status, lambda: "RUNNING")
-    session = _FakeSession()
+    session = FakeSession()
     rc = RemoteControl(session, RIG, OPERATORS, plane)
     ask = session.callbacks[f"hild/{RIG}/ctl/op1/*"]
     try:
-        ask(_FakeQuery(f"hild/{RIG}/ctl/op1/status"))
+        ask(FakeQuery(f"hild/{RIG}/ctl/op1/status"))
         assert answering.wait(10.0)  # the reserved worker is in that one
-        polls = [_FakeQuery(f"hild/{RIG}/ctl/op1/status") for _ in range(QUEUE)]
+        polls = [FakeQuery(f"hild/{RIG}/ctl/op1/status") for _ in range(QUEUE)]
         for q in polls:
             ask(q)
-        abort = _FakeQuery(f"hild/{RIG}/ctl/op1/abort")
+        abort = FakeQuery(f"hild/{RIG}/ctl/op1/abort")
         ask(abort)
         assert abort.replies == [], abort.replies  # not refused at once: it waits its turn
         assert any(q.replies and q.replies[0]["reason"].startswith("busy") for q in polls)

@@ -4,6 +4,7 @@ and the guard (configs/station.toml's [hydraulics] and [interlocks] on configs/s
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -298,11 +299,11 @@ def test_a_stop_with_the_pressure_up_takes_it_down_in_order_first_and_a_second_s
     assert run.commands[-1] == (0.0, 0, 0)
 
 
-def test_a_stop_while_a_program_runs_holds_it_where_it_is_while_the_pressure_goes_down() -> None:
-    """SIGTERM (request_stop) mid-program with the pressure up: the program holds from the reference's state at
-    that cycle (a brake along the path, no step), whenever the rare path last ran."""
-    log = Log()
-    marks: dict[str, int] = {}
+def _stop_mid_program(
+    log: Log, marks: dict[str, Any], after: int, then: Callable[[Daemon, int], None] | None = None
+) -> Callable[[Daemon, int], None]:
+    """A cycle hook: the hydraulics on at cycle 50, SHORT started once at high pressure, a stop (SIGTERM's
+    request_stop) ``after`` cycles into it; the cycles of both in ``marks``; ``then(daemon, cycle)`` each cycle."""
 
     def plan(d: Daemon, now: int) -> None:
         n = log.see(d)
@@ -311,11 +312,21 @@ def test_a_stop_while_a_program_runs_holds_it_where_it_is_while_the_pressure_goe
         if d.hydraulics.state is Hyd.HIGH and "start" not in marks and n > 400:
             marks["start"] = n
             operator_says(d, Command.START, SHORT)
-        if "start" in marks and "stop" not in marks and n == marks["start"] + 733:
+        if "start" in marks and "stop" not in marks and n == marks["start"] + after:
             marks["stop"] = n
             d.request_stop()
+        if then is not None:
+            then(d, n)
 
-    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    return plan
+
+
+def test_a_stop_while_a_program_runs_holds_it_where_it_is_while_the_pressure_goes_down() -> None:
+    """SIGTERM (request_stop) mid-program with the pressure up: the program holds from the reference's state at
+    that cycle (a brake along the path, no step), whenever the rare path last ran."""
+    log = Log()
+    marks: dict[str, Any] = {}
+    run = run_sim(station(), on_cycle=_stop_mid_program(log, marks, 733), mailbox=Mailbox())
     assert run.report.stop_cause == "stop requested" and run.emulator.power_unit.state == HpuState.OFF
     ops, yd, u = log.op, run.rows["yd"], run.rows["u"]
     first_run, stop = ops.index("RUNNING"), marks["stop"]
@@ -356,20 +367,11 @@ def test_a_held_program_does_not_resume_while_a_stop_takes_the_pressure_down() -
     log = Log()
     marks: dict[str, Any] = {}
 
-    def plan(d: Daemon, now: int) -> None:
-        n = log.see(d)
-        if n == 50:
-            operator_says(d, Command.HYDRAULICS, "on")
-        if d.hydraulics.state is Hyd.HIGH and "start" not in marks and n > 400:
-            marks["start"] = n
-            operator_says(d, Command.START, SHORT)
-        if "start" in marks and "stop" not in marks and n == marks["start"] + 500:
-            marks["stop"] = n
-            d.request_stop()
+    def resume_after(d: Daemon, n: int) -> None:
         if "stop" in marks and "resume" not in marks and n == marks["stop"] + 100:
             marks["resume"] = operator_says(d, Command.RESUME)
 
-    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    run_sim(station(), on_cycle=_stop_mid_program(log, marks, 500, then=resume_after), mailbox=Mailbox())
     resume = marks["resume"].reply
     assert resume is not None and not resume.accepted, resume
     assert "hydraulics TO_OFF" in resume.reason, resume.reason
