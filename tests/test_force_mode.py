@@ -275,3 +275,20 @@ def test_hild_sims_summary_of_a_force_reference_is_in_newtons() -> None:
     assert 0.0 < m["mu_N"] < 12.0 and m["error_from"].startswith("measured force")
     active = run.rows[np.isfinite(run.rows["fd"])]
     assert active.size > 1500 and np.isnan(active["yd"]).all()  # the force reference in fd, yd NaN
+
+
+def test_a_force_reference_is_not_started_without_a_load_cell_sample() -> None:
+    """The config's force reference closes the loop on the load cell from its first cycle: with no load-cell
+    sample (a plant without one) its ``start`` is refused naming the signal, as ``mode force`` is, and the
+    daemon stays READY with the valve null; before, it was taken and tripped on the stale force a cycle later."""
+    realistic = str(config_dir() / "scenarios" / "realistic.toml")
+    cfg = force_rig(
+        reference={"mode": "force", "trajectory": "sine1hz", "scenario": "specimen"}, sim={"scenario": realistic}
+    )
+    script = Script([("start", lambda d, s: d.op_state() is OpState.READY and s > 200, Command.START, None)], tail=300)
+    run = run_sim(cfg, on_cycle=script, mailbox=Mailbox())
+    _, start = script.sent["start"]
+    assert start.reply is not None and not start.reply.accepted, start.reply
+    assert start.reply.reason == "no valid load-cell sample (SENSOR_FORCE): force control needs the load cell"
+    assert run.report.fault == "NONE", run.report.reason
+    assert set(script.op[-300:]) == {"READY"} and not run.rows["enable"].any()

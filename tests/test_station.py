@@ -527,3 +527,69 @@ def test_a_managed_autostart_plays_its_whole_program_from_holding() -> None:
     assert played >= 1900, played  # the 2 s program (at 1 kHz), not one cycle of it
     assert np.abs(run.rows["yd"][first_run : first_run + played]).max() > 4e-3
     assert run.report.fault == "NONE", run.report.reason
+
+
+def test_a_reset_is_refused_while_the_estop_chain_is_open_and_taken_once_it_is_closed() -> None:
+    """A reset with the chain still open would latch ESTOP again in the next cycle: the command is refused naming
+    the chain, and so is a signal's reset (said as an ignored reset); nothing is reset by either. Once the chain
+    reads closed the same reset is taken, INIT then READY."""
+    estop = FaultSpec(kind="estop_open", target="rig_io", at=1.0, duration=1.0)  # closed again at 2 s
+    log = Log()
+    signalled: dict[str, int] = {}
+
+    def open_chain(d: Daemon, _lg: Log, s: int) -> bool:
+        return d.op_state() is OpState.FAULT and d.driver.measurement.rig_io.estop_closed == 0 and s > 50
+
+    events: list[dict[str, Any]] = []
+
+    def signal_reset(d: Daemon, _lg: Log, s: int) -> bool:  # what SIGUSR1 does, once, while the chain is open
+        if s > 20 and not signalled:
+            d.operator.listeners.append(events.append)
+            d.signals.reset = True
+            signalled["at"] = len(log.op)
+        return s > 100
+
+    plan = Plan(
+        [
+            ("early", open_chain, Command.RESET, None),
+            ("after-signal", signal_reset, Command.STATUS, None),
+            ("closed", lambda d, lg, s: d.driver.measurement.rig_io.estop_closed == 1 and s > 10, Command.RESET, None),
+            ("end", state_for(OpState.READY, 50), Command.STATUS, None),
+        ],
+        log,
+    )
+    run = run_sim(station(hydraulics={"mode": "always"}), faults=(estop,), on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 4, (plan.i, log.op[-1:])
+    early = log.replies["early"].reply
+    assert early is not None and not early.accepted, early
+    assert early.reason == "e-stop: the e-stop chain is open (RIG_IO IO_EStop = 0): close the chain first, then reset"
+    assert early.state == "FAULT" and log.replies["after-signal"].reply.state == "FAULT"  # neither reset a thing
+    assert set(log.op[signalled["at"] : signalled["at"] + 50]) == {"FAULT"}
+    assert [e["reason"] for e in events if e["event"] == "reset_ignored"] == [
+        "fault reset ignored: e-stop: the e-stop chain is open (RIG_IO IO_EStop = 0): close the chain first, then "
+        "reset (state FAULT)"
+    ], events
+    assert log.replies["closed"].reply.accepted, log.replies["closed"].reply
+    tos = [(e["from"], e["to"]) for e in run.report.events]
+    assert tos == [("INIT", "READY"), ("READY", "FAULT"), ("FAULT", "INIT"), ("INIT", "READY"), ("READY", "STOPPED")]
+
+
+def test_a_jog_is_refused_on_the_way_up_and_taken_at_low_pressure() -> None:
+    """The loop holds closed from CLOSING on, but the supply is there only at low or high pressure: a jog on the
+    way up (TO_LOW) is refused naming the power unit's state; at LOW the same jog is taken."""
+    log = Log()
+    plan = Plan(
+        [
+            ("low", state_for(OpState.READY, 50), Command.HYDRAULICS, "low"),
+            ("early", lambda d, lg, s: d.hydraulics.state is Hyd.TO_LOW, Command.JOG, 0.001),
+            ("jog", lambda d, lg, s: d.hydraulics.state is Hyd.LOW and s > 10, Command.JOG, 0.001),
+            ("end", lambda d, lg, s: s > 300, Command.STATUS, None),
+        ],
+        log,
+    )
+    run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    assert plan.i == 4, (plan.i, log.op[-1:], log.hyd[-1:])
+    early = log.replies["early"].reply
+    assert early is not None and not early.accepted, early
+    assert early.reason == "hydraulics TO_LOW: a jog moves at low or high pressure, not on the way up or down"
+    assert log.replies["jog"].reply.accepted, log.replies["jog"].reply

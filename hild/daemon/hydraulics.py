@@ -104,6 +104,7 @@ class Hydraulics:
 
     @property
     def may_jog(self) -> bool:
+        """A jog may move the holding setpoint: low or high pressure, reached (not on the way up or down)."""
         return self.state in (Hyd.LOW, Hyd.HIGH)
 
     @property

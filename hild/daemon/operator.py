@@ -83,7 +83,7 @@ class Operator:
         self.listeners: list[Callable[[dict[str, Any]], None]] = []
         self.events = daemon.events
         self.last_status: dict[str, Any] = {}
-        self.reset_ignored = False  # a fault reset came with nothing latched: said so on the rare path
+        self.reset_ignored = ""  # why a signal's fault reset was not taken: said so on the rare path
         #: the latch and the run file (opened, their space reserved, before the bus by the start-up, else in run)
         self.records = records if records is not None else RigRecords(daemon.cfg.safety.fault_file)
         self.fault_file = self.records.latch
@@ -112,8 +112,8 @@ class Operator:
         if d.supervisor.events:
             self.take_events()
         if self.reset_ignored:
-            self.reset_ignored = False
-            self._reset_ignored(d.supervisor.state.name)
+            why, self.reset_ignored = self.reset_ignored, ""
+            self._reset_ignored(why, d.supervisor.state.name)
         if d.station.changed:
             self._station(n)
         if d.transducers.zeroing:  # a zero averaging (it keeps the rare path awake): this cycle's reading
@@ -157,9 +157,13 @@ class Operator:
                 sup.request_stop(cause)
         if flags.reset:
             flags.reset = False
+            chain_open = self._chain_refuses_reset()
+            if chain_open is not None:
+                self.reset_ignored = chain_open
+                return
             cleared = d.detectors.reset() if d.detectors is not None else []
             if not self._reset_latched() and not cleared:
-                self.reset_ignored = True
+                self.reset_ignored = "nothing is latched"
             elif cleared:
                 log.info("detectors reset by a signal: %s", ", ".join(cleared))
 
@@ -447,6 +451,8 @@ class Operator:
         hyd = self.d.hydraulics
         if command in _PROGRAM_MOTION and hyd.closed_loop and not hyd.may_run:
             return f"hydraulics {hyd.state.name}: a program starts or resumes at high pressure (hydraulics high)"
+        if command is Command.JOG and hyd.closed_loop and not hyd.may_jog:
+            return f"hydraulics {hyd.state.name}: a jog moves at low or high pressure, not on the way up or down"
         return None
 
     def _answered(self, req: Request, accepted: bool, why: Any, detail: dict[str, Any]) -> None:
@@ -467,6 +473,8 @@ class Operator:
         force_ref = req.argument is None and self.motion.armed is None and self.d.cfg.reference.mode == "force"
         if force_ref and self.op_state() is OpState.HOLDING:
             return Refused("the config's force reference starts from READY (enters force control as it starts)")
+        if force_ref and (no_cell := self._no_load_cell()) is not None:  # it closes the loop on the load cell
+            return no_cell
         program = req.argument or self.motion.armed
         refused = self._drifted(program) or self._past_due()
         if refused is not None:
@@ -475,6 +483,13 @@ class Operator:
         self._begin_program(program)
         past = self.d.transducers.past_due()  # past_due = "warn": said in the answer too
         return f"starting {program.name}" + (f" (warning: {'; '.join(past)})" if past else "")
+
+    def _no_load_cell(self) -> Refused | None:
+        """Why force control may not begin now: no valid, fresh load-cell sample to close the loop on."""
+        frc = self.d.driver.measurement.force
+        if frc.has_sample and frc.age_ns <= self.d.supervisor.stale_ns and frc.sensor == 0:
+            return None
+        return Refused("no valid load-cell sample (SENSOR_FORCE): force control needs the load cell")
 
     def _past_due(self) -> Refused | None:
         """A start refused for a calibration past its due date (``[calibration] past_due``)."""
@@ -553,7 +568,11 @@ class Operator:
 
     def _reset(self, _req: Request) -> str:
         """A latched fault (INIT, then READY) and the tripped detectors reset; the table takes a reset outside
-        FAULT only while a detector is tripped. Nothing moves."""
+        FAULT only while a detector is tripped. Nothing moves. Refused, with nothing reset, while the e-stop chain
+        is open or not known closed: it would latch again in the next cycle."""
+        chain_open = self._chain_refuses_reset()
+        if chain_open is not None:
+            return Refused(chain_open)
         det = self.d.detectors
         cleared = det.reset() if det is not None else []
         said = f"detectors reset: {', '.join(repr(c) for c in cleared)}" if cleared else ""
@@ -562,6 +581,13 @@ class Operator:
         if not said:  # the table takes a reset outside FAULT only while a detector is tripped
             return Refused("nothing is latched")
         return f"{said} (nothing moves)"
+
+    def _chain_refuses_reset(self) -> str | None:
+        """Why a reset is refused now: the e-stop chain open, or not known closed, in the newest cycle's read."""
+        st = self.d.station
+        if st.level is not Interlock.ESTOP:
+            return None
+        return f"e-stop: {st.interlocks.reason}: close the chain first, then reset"
 
     def _reset_latched(self) -> bool:
         """A reset of the latched fault (a command or SIGUSR1): the supervisor's, a limit recovery if the loop can
@@ -590,8 +616,8 @@ class Operator:
         if to_force:
             if motion.force_law is None:
                 return Refused("no force law: set [control] force_controller (eso-force or pid-force)")
-            if not (frc.has_sample and frc.age_ns <= d.supervisor.stale_ns and frc.sensor == 0):
-                return Refused("no valid load-cell sample (SENSOR_FORCE): force control needs the load cell")
+            if (no_cell := self._no_load_cell()) is not None:
+                return no_cell
             fmax = d.cfg.safety.force_max
             if not math.isnan(target) and abs(target) > fmax:
                 return Refused(f"force {target:+.1f} N beyond +-{fmax:.1f} N (safety.force_max)")
@@ -662,9 +688,10 @@ class Operator:
             detail = {"status": self.status()} if req.command is Command.STATUS else {}
             req.answer(Reply(why is None, why or "", OpState.STOPPED.value, detail))
 
-    def _reset_ignored(self, state: str) -> None:
-        """A fault reset that arrived while nothing was latched: ignored, said so, never remembered."""
-        reason = f"fault reset ignored: nothing is latched (state {state})"
+    def _reset_ignored(self, why: str, state: str) -> None:
+        """A signal's fault reset that was not taken (nothing latched, the e-stop chain open): said so, never
+        remembered."""
+        reason = f"fault reset ignored: {why} (state {state})"
         log.warning("%s", reason)
         self.d.notifier.status(reason)
         self.event("reset_ignored", reason, state=state)
