@@ -31,7 +31,7 @@ class Counts:
         "before", "cycles", "origin", "play", "play_before", "plays", "rate", "seg", "seg_before", "segments", "total",
     )  # fmt: skip
 
-    def __init__(self, **fields: Any) -> None:
+    def __init__(self, **fields: object) -> None:
         for k in self.__slots__:
             setattr(self, k, fields[k])
 

@@ -26,7 +26,7 @@ from hild import paths
 from hild.configcore import problems, unit_of
 from hild.errors import ConfigError, GainsError
 from hild.model.controllers import REGISTRY, section_of
-from hild.tables import fail, load_toml
+from hild.tables import Section, fail, load_toml
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ class GainSet:
     """The gains of the controllers one file tunes."""
 
     name: str
-    gains: dict[str, Any]  # controller name -> its gains model, for the sections the file holds
+    gains: dict[str, Section]  # controller name -> its gains model, for the sections the file holds
     source: str = ""
     _said: set[str] = field(default_factory=set, compare=False, repr=False)  # laws warned of running on defaults
 
@@ -45,7 +45,7 @@ class GainSet:
         section for, and those with defaults."""
         return [n for n in REGISTRY.names(mode) if n in self.gains or REGISTRY[n].defaults is not None]
 
-    def for_controller(self, controller: str) -> Any:
+    def for_controller(self, controller: str) -> Section:
         """The file's gains for ``controller``, else the law's default gains (a warning), else GainsError."""
         g = self.gains.get(controller)
         if g is not None:

@@ -12,6 +12,11 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+
+#: What a control law, the plant and the specimen compute on: a float (one scenario, the 1 kHz loop) or an array
+#: of float64 (many scenarios at once, the Monte Carlo), with the same code.
+Scalar = float | npt.NDArray[np.float64]
 
 
 def _where(cond: Any, a: Any, b: Any) -> Any:
@@ -36,7 +41,7 @@ class Ops:
     clip: Callable[..., Any]
     isfinite: Callable[..., Any]
 
-    def __init__(self, name: str, **funcs: Any) -> None:
+    def __init__(self, name: str, **funcs: Callable[..., Any]) -> None:
         self.name = name
         for key, fn in funcs.items():
             setattr(self, key, fn)

@@ -16,9 +16,9 @@ import numpy as np
 from pydantic import Field, create_model
 
 from hild.configcore import unit
+from hild.model.ops import Scalar
 from hild.tables import Section
 
-Scalar = Any  # float, or a numpy array for vectorised use
 
 
 @dataclass(frozen=True)
@@ -82,7 +82,7 @@ class PlantParams:
         """A copy with fields multiplied by ``factors`` (e.g. ``B=1.3``)."""
         return dataclasses.replace(self, **{k: getattr(self, k) * f for k, f in factors.items()})
 
-    def replace(self, **values: Any) -> PlantParams:
+    def replace(self, **values: Scalar) -> PlantParams:
         return dataclasses.replace(self, **values)
 
     def as_dict(self) -> dict[str, float]:
@@ -153,7 +153,7 @@ ParamsTable: type[Section] = create_model(  # type: ignore[call-overload]
 )
 
 
-def params_from_table(table: Any, base: PlantParams) -> PlantParams:
+def params_from_table(table: Section, base: PlantParams) -> PlantParams:
     """Apply a validated :data:`ParamsTable`: explicit values override ``base``, then ``scale`` multiplies."""
     values = {f.name: getattr(table, f.name) for f in dataclasses.fields(PlantParams)}
     factors = {f.name: getattr(table.scale, f.name) for f in dataclasses.fields(PlantParams)}

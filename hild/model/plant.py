@@ -20,13 +20,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 
-from hild.model.ops import ARRAY, FLOAT, Ops
+from hild.model.ops import ARRAY, FLOAT, Ops, Scalar
 from hild.model.params import PlantParams
 from hild.model.specimen import SpecimenParams, SpecimenState
+
+#: (y, v, P_L, u_v) or their time derivatives.
+State = tuple[Scalar, Scalar, Scalar, Scalar]
+#: (y', v', P_L', u_v') at a state (y, v, P_L, u_v), for command u [V] and load f_load [N].
+Derivatives = Callable[[Scalar, Scalar, Scalar, Scalar, Scalar, Scalar], State]
 
 
 @dataclass(frozen=True)
@@ -84,7 +89,7 @@ class Plant:
         self.derivatives = self._make_derivatives()
         self.reset()
 
-    def reset(self, y: Any = 0.0, v: Any = 0.0, p_l: Any = None, u_v: Any = 0.0) -> None:
+    def reset(self, y: Scalar = 0.0, v: Scalar = 0.0, p_l: Scalar | None = None, u_v: Scalar = 0.0) -> None:
         """Rest at ``y``: by default with P_L balancing the spring, so nothing moves."""
         if p_l is None:
             p_l = self._K * y / self._A
@@ -102,7 +107,7 @@ class Plant:
             self.derivatives = self._make_derivatives()
 
     @property
-    def supply(self) -> Any:
+    def supply(self) -> Scalar:
         """The supply pressure P_s the plant integrates with [Pa] (its parameters' unless :meth:`set_supply`)."""
         return self._Ps
 
@@ -118,13 +123,13 @@ class Plant:
         self.derivatives = self._make_derivatives()
 
     # -- model ------------------------------------------------------------------------------------------------
-    def flow(self, u_v: Any, p_l: Any) -> Any:
+    def flow(self, u_v: Scalar, p_l: Scalar) -> Scalar:
         """Q_L [m^3/s] for valve input ``u_v`` [V] at load pressure ``p_l`` [Pa]."""
         o = self.ops
         rad = o.maximum(o.where(u_v >= 0.0, self._Ps - p_l, self._Ps + p_l), 0.0)
         return self._kq * u_v * o.sqrt(rad)
 
-    def _make_derivatives(self) -> Any:
+    def _make_derivatives(self) -> Derivatives:
         # A closure over local constants: this is the inner loop of every simulation, and attribute lookups
         # and method calls cost more than the arithmetic here.
         kq, ch, area, m, b, k, ct, ps = self._kq, self._ch, self._A, self._m, self._B, self._K, self._Ct, self._Ps
@@ -133,14 +138,14 @@ class Plant:
         if self.specimen is not None:
             return self._specimen_derivatives()
 
-        def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+        def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
             """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
             q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
             return v, (area * p_l - b * v - k * y - f_load) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
 
         return derivatives
 
-    def _specimen_derivatives(self) -> Any:
+    def _specimen_derivatives(self) -> Derivatives:
         """The derivatives with the specimen's force at its present health (rebuilt when the health changes)."""
         kq, ch, area, m, b, k, ct, ps = self._kq, self._ch, self._A, self._m, self._B, self._K, self._Ct, self._Ps
         inv_tau = self._inv_tau
@@ -152,7 +157,7 @@ class Plant:
 
         if a and self.ops is FLOAT:  # the clip written out: a call per RK4 stage is a third of the specimen's cost
 
-            def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+            def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
                 q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
                 x = y - y0
                 x = -xc if x < -xc else (xc if x > xc else x)
@@ -161,7 +166,7 @@ class Plant:
 
         elif a:
 
-            def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+            def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
                 q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
                 x = clip(y - y0, -xc, xc)
                 f = f_load + hk * x * (1.0 - a * abs_(x)) + hc * v
@@ -169,21 +174,21 @@ class Plant:
 
         else:
 
-            def derivatives(y: Any, v: Any, p_l: Any, u_v: Any, u: Any, f_load: Any) -> tuple[Any, Any, Any, Any]:
+            def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
                 q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
                 f = f_load + hk * (y - y0) + hc * v
                 return v, (area * p_l - b * v - k * y - f) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
 
         return derivatives
 
-    def specimen_force(self) -> Any:
+    def specimen_force(self) -> Scalar:
         """F_s [N] at the present state: what a load cell in series with the specimen reads (0 without one)."""
         st = self.specimen_state
         if st is None:
             return 0.0
         return st.params.force(self.y, self.v, st.health)
 
-    def step(self, u: Any, f_load: Any, dt: float, substeps: int = 1) -> None:
+    def step(self, u: Scalar, f_load: Scalar, dt: float, substeps: int = 1) -> None:
         """Advance by ``dt`` [s] with ``u`` and ``f_load`` held; RK4 in ``substeps`` equal steps."""
         h = dt / substeps
         h2 = 0.5 * h
@@ -215,7 +220,7 @@ class Plant:
             self.derivatives = self._make_derivatives()
 
     # -- sensors ----------------------------------------------------------------------------------------------
-    def chamber_pressures(self) -> tuple[Any, Any]:
+    def chamber_pressures(self) -> tuple[Scalar, Scalar]:
         """(P_1, P_2) [Pa] of a symmetric, critically lapped valve: P_1 + P_2 = P_s, P_1 - P_2 = P_L."""
         return 0.5 * (self._Ps + self.p_l), 0.5 * (self._Ps - self.p_l)
 

@@ -57,6 +57,7 @@ from hild.model.segments import (
     REPEAT_WALK,
     ProgramFile,
     ProgramHeader,
+    TrajectorySegment,
 )
 from hild.model.segments import problems as problems_of
 from hild.model.trajectories import (
@@ -475,7 +476,7 @@ class _Compiler:
         return p
 
 
-def trajectory_of(s: Any, offset: float = 0.0) -> Trajectory:
+def trajectory_of(s: TrajectorySegment, offset: float = 0.0) -> Trajectory:
     """The plain trajectory of a sine, square, multisine, chirp or waypoints segment (a sine centred on
     ``offset``; the others about 0), from t = 0: what a program shapes with its fades, and what a scenario's
     trajectory plays as it is."""
@@ -490,7 +491,7 @@ def trajectory_of(s: Any, offset: float = 0.0) -> Trajectory:
     return filtered_waypoints([(a, b) for a, b in s.points], s.prefilter)
 
 
-def scenario_reference(s: Any) -> ProgramReference:
+def scenario_reference(s: TrajectorySegment) -> ProgramReference:
     """A scenario's ``[trajectories.NAME]`` table (a segment validated with ``context=OPEN``) as a one-segment
     program that plays until stopped: its trajectory from t = 0, unfaded (the daemon enters it with its soft
     start), evaluated bit for bit as the plain trajectory; home at 0, the program defaults' stop."""
@@ -529,7 +530,7 @@ def _drive_files(segments: Sequence[Any]) -> list[str]:
 
 
 def program_from_dict(
-    raw: Any,
+    raw: object,
     source: str = "<program>",
     drives: dict[str, DriveSeries] | None = None,
     *,

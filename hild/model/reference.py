@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hild.model.counts import Counts
-from hild.model.segments import MAX_TOTAL_S
+from hild.model.segments import MAX_TOTAL_S, Compensation, Event
 from hild.model.trajectories import (
     PREFILTER_PEAK_RATE,
     TWO_PI,
@@ -54,6 +54,7 @@ from hild.model.trajectories import (
 )
 
 if TYPE_CHECKING:
+    from hild.model.peakvalley import CompensatedSine
     from hild.model.program import DriveSeries
 
 #: Shortest brake of a hold or a stop [s].
@@ -187,9 +188,9 @@ class CyclicSpec:
     fit: int
     lower: float
     upper: float
-    compensation: Any = None
-    events: tuple[Any, ...] = ()
-    sine: Any = None
+    compensation: Compensation | None = None
+    events: tuple[Event, ...] = ()
+    sine: CompensatedSine | None = None
 
 
 class _Piece:

@@ -312,7 +312,7 @@ class Scenario:
             have = ", ".join(self.force_trajectories) or "none"
             raise ScenarioError(f"scenario {self.name!r}: no force trajectory {name!r}; it has {have}") from err
 
-    def with_overrides(self, **values: Any) -> Scenario:
+    def with_overrides(self, **values: object) -> Scenario:
         return dataclasses.replace(self, **values)
 
 

@@ -494,6 +494,9 @@ Segment = Annotated[
     Discriminator(_segment_tag),
 ]
 RepeatSegment.model_rebuild()
+#: A segment that is one plain trajectory (and a scenario's ``[trajectories.NAME]`` table); the force segments
+#: are subclasses of these.
+TrajectorySegment = SineSegment | SquareSegment | MultiSineSegment | ChirpSegment | WaypointsSegment
 
 
 class ProgramHeader(_Segment):

@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
+
+from hild.model.ops import Scalar
 
 
 #: The largest sqrt(k_s / m) h and c_s h / m of a specimen on an integration step h: at 0.5 an RK4 step is within
@@ -77,7 +78,7 @@ class SpecimenParams:
         """Displacement of the force's peak [m] (inf without softening)."""
         return self.x_ref / (2.0 * self.softening) if self.softening > 0.0 else math.inf
 
-    def force(self, y: Any, v: Any, health: Any = 1.0) -> Any:
+    def force(self, y: Scalar, v: Scalar, health: Scalar = 1.0) -> Scalar:
         """F_s [N] at position ``y`` [m], velocity ``v`` [m/s] and ``health`` (floats or arrays)."""
         xc = self.x_c
         if isinstance(y, np.ndarray) or isinstance(health, np.ndarray):
@@ -102,7 +103,7 @@ class SpecimenState:
 
     __slots__ = ("_array", "_consts", "_static", "direction", "extreme", "failed", "health", "params", "reversals")
 
-    def __init__(self, params: SpecimenParams, y: Any, array: bool, count: bool = True) -> None:
+    def __init__(self, params: SpecimenParams, y: Scalar, array: bool, count: bool = True) -> None:
         self.params = params
         self._array = array
         # count=False: a batch that reads no cycles (a tuning batch on an identified specimen, which can neither
@@ -134,10 +135,10 @@ class SpecimenState:
             self.health = 1.0
 
     @property
-    def cycles(self) -> Any:
+    def cycles(self) -> Scalar:
         return self.reversals / 2.0
 
-    def after_step(self, y: Any, v: Any) -> bool:
+    def after_step(self, y: Scalar, v: Scalar) -> bool:
         """Count a reversal, damage and failure at the new state; True if the health changed.
 
         On arrays made with ``count=False``, a specimen that can neither damage nor fail counts nothing: its

@@ -27,7 +27,7 @@ import importlib
 import math
 from collections.abc import Iterator, Mapping
 from importlib.metadata import entry_points
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 from pydantic import ValidationError
 
@@ -67,7 +67,7 @@ class Entry(NamedTuple):
     scale: tuple[str, ...]
     signals: tuple[Signal, ...]
     required: tuple[str, ...]  # the gains without a default (a gains file must give them)
-    defaults: Any  # the law's default gains (its gains model's, validated), or None if a gain is required
+    defaults: Section | None  # the law's default gains (its gains model's, validated), or None if a gain is required
     mode: str = "position"  # "position" or "force": what it controls
 
 
@@ -187,7 +187,7 @@ NAMES = REGISTRY.names("position")
 FORCE_NAMES = REGISTRY.names("force")
 
 
-def make(name: str, gains: Any, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> Controller:
+def make(name: str, gains: Section, nominal: PlantParams, ts: float, ops: Ops = FLOAT) -> Controller:
     """Build controller ``name`` (a position or a force law) with ``gains`` (its gains model) on the ``nominal``
     model, period ``ts``.
 

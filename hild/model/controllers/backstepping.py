@@ -21,17 +21,21 @@ and a model-based velocity observer.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from pydantic import Field
 
 from hild.configcore import unit
 from hild.model.controllers.base import NAN, S1, S2, S3, V_HAT, Y_HAT, Controller, Search, Signal
+from hild.model.ops import Scalar
 from hild.model.controllers.observer import design
 from hild.model.ops import FLOAT, Ops
 from hild.model.params import PlantParams
 from hild.tables import Section
+
+if TYPE_CHECKING:
+    from hild.model.controllers.eso_bsmc import EsoBsmcGains
 
 
 def _gain(default: Any = ..., *, gt: float | None = 0.0, ge: float | None = None, le: float | None = None,
@@ -76,7 +80,7 @@ K = Search("k", 5.0, 1000.0, sets=("k1", "k2", "k3"))
 class BacksteppingLaw:
     """The backstepping law with precomputed nominal coefficients; shared by both backstepping controllers."""
 
-    def __init__(self, nominal: PlantParams, g: Any, ops: Ops) -> None:
+    def __init__(self, nominal: PlantParams, g: BacksteppingGains | EsoBsmcGains, ops: Ops) -> None:
         p = nominal
         self.ops = ops
         self.k1, self.k2, self.k3 = g.k1, g.k2, g.k3
@@ -97,8 +101,8 @@ class BacksteppingLaw:
         self.g3 = NAN
 
     def alpha2_terms(
-        self, x1: Any, x2: Any, d2: Any, yd: Any, yd1: Any, yd2: Any
-    ) -> tuple[Any, Any, Any, Any, Any, Any, Any, Any]:
+        self, x1: Scalar, x2: Scalar, d2: Scalar, yd: Scalar, yd1: Scalar, yd2: Scalar
+    ) -> tuple[Scalar, Scalar, Scalar, Scalar, Scalar, Scalar, Scalar, Scalar]:
         """(s1, s2, f2, alpha2, d alpha2/d x1, d/d x2, d/d yd, d/d yd') with the analytic partials.
 
         alpha2 also depends on yd'' (partial 1) and d2_hat (partial -1).
@@ -124,18 +128,18 @@ class BacksteppingLaw:
 
     def __call__(
         self,
-        x1: Any,
-        x2: Any,
-        x3: Any,
-        p_l: Any,
-        d2: Any,
-        d3: Any,
-        d2dot: Any,
-        yd: Any,
-        yd1: Any,
-        yd2: Any,
-        yd3: Any,
-    ) -> Any:
+        x1: Scalar,
+        x2: Scalar,
+        x3: Scalar,
+        p_l: Scalar,
+        d2: Scalar,
+        d3: Scalar,
+        d2dot: Scalar,
+        yd: Scalar,
+        yd1: Scalar,
+        yd2: Scalar,
+        yd3: Scalar,
+    ) -> Scalar:
         """The command [V] from the state estimates, disturbance estimates and the reference."""
         o = self.ops
         s1, s2, f2, alpha2, da_x1, da_x2, da_yd, da_yd1 = self.alpha2_terms(x1, x2, d2, yd, yd1, yd2)
@@ -148,7 +152,7 @@ class BacksteppingLaw:
         self.s1, self.s2, self.s3, self.g3 = s1, s2, s3, g3
         return o.clip(num / g3, -self.u_max, self.u_max)
 
-    def g3_for(self, u: Any, p_l: Any) -> Any:
+    def g3_for(self, u: Scalar, p_l: Scalar) -> Scalar:
         """g3 for a given command sign at load pressure ``p_l`` (for observers fed the applied command)."""
         o = self.ops
         ps = self.ps
@@ -179,7 +183,7 @@ class Backstepping(Controller):
         self._l1, self._l2 = obs.gain
         self.reset()
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0) -> None:
         z = 0.0 * (y0 + p_l0)
         self._z1 = y0 + z
         self._z2 = z
@@ -188,7 +192,7 @@ class Backstepping(Controller):
         self.y_hat = y0 + z
         self.s1 = self.s2 = self.s3 = z
 
-    def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
+    def step(self, y: Scalar, p_l: Scalar, yd: Scalar, yd1: Scalar, yd2: Scalar, yd3: Scalar) -> Scalar:
         law = self.law
         w = self._x3_prev
         z1, z2 = self._z1, self._z2

@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
-from hild.model.ops import FLOAT, Ops
+from hild.model.ops import FLOAT, Ops, Scalar
 from hild.model.params import PlantParams
 
 NAN = math.nan
@@ -100,22 +100,22 @@ class Controller:
         self.u_max = float(u_max)
         self.ops = ops
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0) -> None:
         """Forget all state; start at rest at position ``y0`` [m] with load pressure ``p_l0`` [Pa]."""
         raise NotImplementedError
 
-    def take_over(self, y0: Any, p_l0: Any, u0: Any) -> None:
+    def take_over(self, y0: Scalar, p_l0: Scalar, u0: Scalar) -> None:
         """Start controlling from another loop's last command ``u0`` [V] at the measured ``y0``, ``p_l0`` (a
         switch of control mode): :meth:`reset` there, and a law that can balance its state so that holding
         ``y0`` gives ``u0`` does so (bumpless in the command). The default only resets."""
         self.reset(y0, p_l0)
 
-    def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
+    def step(self, y: Scalar, p_l: Scalar, yd: Scalar, yd1: Scalar, yd2: Scalar, yd3: Scalar) -> Scalar:
         """One sample: measured position ``y`` [m] and load pressure ``p_l`` [Pa], the reference and its first
         three derivatives; returns the command [V], finite and within +-``u_max``."""
         raise NotImplementedError
 
-    def applied(self, u: Any) -> None:
+    def applied(self, u: Scalar) -> None:
         """Tell the controller the command actually sent differs from the one it returned (supervisor limits).
 
         Observers and anti-windup then use what the valve really got. The default does nothing.
@@ -126,11 +126,11 @@ class Controller:
         command was held. Laws with a model advance it over that time, so that the next step's correction sees
         a time-consistent state rather than a jump of ``n`` periods in one. The default does nothing."""
 
-    def signals(self) -> dict[str, Any]:
+    def signals(self) -> dict[str, Scalar]:
         """The declared internal signals by name (not for the hot path)."""
         return {s.name: getattr(self, s.name) for s in self.SIGNALS}
 
-    def signal(self, name: str) -> Any:
+    def signal(self, name: str) -> Scalar:
         """The value of signal ``name``; NaN if this law does not declare it (not for the hot path)."""
         return getattr(self, name) if any(s.name == name for s in self.SIGNALS) else NAN
 
@@ -162,13 +162,15 @@ class ForceController(Controller):
         super().__init__(nominal, ts, u_max, ops)
         self.refused = 0
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0, f0: Any = 0.0, u0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0, f0: Scalar = 0.0, u0: Scalar = 0.0) -> None:
         """Forget all state; start at rest at position ``y0`` [m], load pressure ``p_l0`` [Pa] and measured force
         ``f0`` [N], the valve last commanded ``u0`` [V] (bumpless: a step with ``fd = f0`` and the same
         measurements returns ``u0``, up to the model's rounding)."""
         raise NotImplementedError
 
-    def step(self, y: Any, p_l: Any, f: Any, fd: Any, fd1: Any, fd2: Any, fd3: Any) -> Any:  # type: ignore[override]
+    def step(  # type: ignore[override]
+        self, y: Scalar, p_l: Scalar, f: Scalar, fd: Scalar, fd1: Scalar, fd2: Scalar, fd3: Scalar
+    ) -> Scalar:
         """One sample: measured position ``y`` [m], load pressure ``p_l`` [Pa] and force ``f`` [N], the force
         reference ``fd`` [N] and its first three derivatives; returns the command [V], finite, within
         +-``u_max``."""

@@ -17,14 +17,14 @@ d3_hat in u, and the derivative of d2_hat, low-passed with ``d2dot_tau``, in alp
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
 from hild.model.controllers.backstepping import K, BacksteppingLaw, RobustGains, _gain
 from hild.model.controllers.base import D2_HAT, D3_HAT, S1, S2, S3, V_HAT, Y_HAT, Controller, Search, Signal
 from hild.model.controllers.observer import design
-from hild.model.ops import FLOAT, Ops
+from hild.model.ops import FLOAT, Ops, Scalar
 from hild.model.params import PlantParams
 
 
@@ -73,7 +73,7 @@ class EsoBsmc(Controller):
         self._inv_ts = 1.0 / ts
         self.reset()
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0) -> None:
         z = 0.0 * (y0 + p_l0)
         x3 = self.law.am * p_l0 + z
         self._z1, self._z2, self._z3 = y0 + z, z, z
@@ -86,7 +86,7 @@ class EsoBsmc(Controller):
         self.y_hat = y0 + z
         self.s1 = self.s2 = self.s3 = z
 
-    def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
+    def step(self, y: Scalar, p_l: Scalar, yd: Scalar, yd1: Scalar, yd2: Scalar, yd3: Scalar) -> Scalar:
         law = self.law
         # Position ESO: predict over the last period with the x3 that was measured at its start, correct with y.
         w = self._x3_prev
@@ -120,13 +120,13 @@ class EsoBsmc(Controller):
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u
 
-    def take_over(self, y0: Any, p_l0: Any, u0: Any) -> None:
+    def take_over(self, y0: Scalar, p_l0: Scalar, u0: Scalar) -> None:
         """Reset at the measured state, the disturbance estimates balanced so that the model is at rest there
         with ``u0`` applied (:meth:`balance`): the first step holding ``y0`` returns about ``u0``."""
         self.reset(y0, p_l0)
         self.balance(self.ops.clip(u0 + 0.0 * y0, -self.u_max, self.u_max), p_l0)
 
-    def balance(self, u0: Any, p_l0: Any) -> None:
+    def balance(self, u0: Scalar, p_l0: Scalar) -> None:
         """Set d2_hat and d3_hat so that the model is at rest at the present estimates with ``u0`` applied."""
         law = self.law
         x3 = self._w1
@@ -153,5 +153,5 @@ class EsoBsmc(Controller):
         self._z1, self._z2, self._z3, self._w1, self._w2 = z1, z2, z3, w1, w2
         self._q_prev = g3u - e * z2
 
-    def applied(self, u: Any) -> None:
+    def applied(self, u: Scalar) -> None:
         self._q_prev = self.law.g3_for(u, self._pl_prev) * u - self.law.e * self._z2

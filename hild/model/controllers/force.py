@@ -35,7 +35,7 @@ gains file needs their sections only to change them.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from pydantic import Field
 
@@ -55,7 +55,7 @@ from hild.model.controllers.base import (
 )
 from hild.model.controllers.eso_bsmc import EsoBsmc, EsoBsmcGains
 from hild.model.controllers.pid import PID, PIDGains
-from hild.model.ops import FLOAT, Ops
+from hild.model.ops import FLOAT, Ops, Scalar
 from hild.model.params import PlantParams
 from hild.tables import Section
 
@@ -99,14 +99,16 @@ class PIDForce(ForceController):
         self._scalar = ops is FLOAT
         self.reset()
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0, f0: Any = 0.0, u0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0, f0: Scalar = 0.0, u0: Scalar = 0.0) -> None:
         self.refused = 0
         z = 0.0 * (y0 + p_l0 + f0)
         # bumpless: the integrator holds the last command, so that zero error gives it again
         self.inner.take_over(f0 + z, p_l0 + z, u0 + z)
         self._publish()
 
-    def step(self, y: Any, p_l: Any, f: Any, fd: Any, fd1: Any, fd2: Any, fd3: Any) -> Any:  # type: ignore[override]
+    def step(  # type: ignore[override]
+        self, y: Scalar, p_l: Scalar, f: Scalar, fd: Scalar, fd1: Scalar, fd2: Scalar, fd3: Scalar
+    ) -> Scalar:
         if self._scalar and not self.sane(y, p_l, f, fd, fd1, fd2, fd3):
             return self._refuse()
         u = self.inner.step(f, p_l, fd, fd1, fd2, fd3)
@@ -130,7 +132,7 @@ class PIDForce(ForceController):
     def skip(self, n: int) -> None:
         self.inner.skip(n)
 
-    def applied(self, u: Any) -> None:
+    def applied(self, u: Scalar) -> None:
         self.inner.applied(u)
 
 
@@ -194,14 +196,16 @@ class EsoForce(ForceController):
         self._scalar = ops is FLOAT
         self.reset()
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0, f0: Any = 0.0, u0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0, f0: Scalar = 0.0, u0: Scalar = 0.0) -> None:
         self.refused = 0
         z = 0.0 * (y0 + p_l0 + f0 + u0)
         self.inner.reset(f0 * self._inv_k + z, p_l0 + z)
         self.inner.balance(self.ops.clip(u0 + z, -self.u_max, self.u_max), p_l0 + z)
         self._publish()
 
-    def step(self, y: Any, p_l: Any, f: Any, fd: Any, fd1: Any, fd2: Any, fd3: Any) -> Any:  # type: ignore[override]
+    def step(  # type: ignore[override]
+        self, y: Scalar, p_l: Scalar, f: Scalar, fd: Scalar, fd1: Scalar, fd2: Scalar, fd3: Scalar
+    ) -> Scalar:
         if self._scalar and not self.sane(y, p_l, f, fd, fd1, fd2, fd3):
             self.refused += 1
             self.inner.skip(1)
@@ -225,5 +229,5 @@ class EsoForce(ForceController):
     def skip(self, n: int) -> None:
         self.inner.skip(n)
 
-    def applied(self, u: Any) -> None:
+    def applied(self, u: Scalar) -> None:
         self.inner.applied(u)

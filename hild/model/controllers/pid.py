@@ -9,13 +9,13 @@ bumpless reset from the measured position.
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from pydantic import Field
 
 from hild.configcore import unit
 from hild.model.controllers.base import D_TERM, I_TERM, P_TERM, V_HAT, Controller, Search, Signal
-from hild.model.ops import FLOAT, Ops
+from hild.model.ops import FLOAT, Ops, Scalar
 from hild.model.params import PlantParams
 from hild.tables import Section
 
@@ -52,7 +52,7 @@ class PID(Controller):
         self._a = math.exp(-ts / gains.derivative_tau)
         self.reset()
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0) -> None:
         z = 0.0 * y0
         self._y_prev = y0 + z
         self._periods = 1  # sample periods since the last step (more after skipped ones)
@@ -65,7 +65,7 @@ class PID(Controller):
         self.i_term = z
         self.d_term = z
 
-    def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
+    def step(self, y: Scalar, p_l: Scalar, yd: Scalar, yd1: Scalar, yd2: Scalar, yd3: Scalar) -> Scalar:
         o = self.ops
         g = self.gains
         e = yd - y
@@ -92,7 +92,7 @@ class PID(Controller):
         self.d_term = d_term
         return u
 
-    def take_over(self, y0: Any, p_l0: Any, u0: Any) -> None:
+    def take_over(self, y0: Scalar, p_l0: Scalar, u0: Scalar) -> None:
         """Reset at ``y0`` with the integrator holding ``u0``: zero error gives the last command again."""
         self.reset(y0, p_l0)
         self._integral = self._u = self._demand = self.i_term = self.ops.clip(u0 + 0.0 * y0, -self.u_max, self.u_max)
@@ -101,5 +101,5 @@ class PID(Controller):
         # The next derivative spans n + 1 periods of motion.
         self._periods += n
 
-    def applied(self, u: Any) -> None:
+    def applied(self, u: Scalar) -> None:
         self._u = u
