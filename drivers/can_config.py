@@ -99,7 +99,7 @@ class CanConfig(Section):
         return value
 
     @classmethod
-    def from_mapping(cls, table: Any) -> CanConfig:
+    def from_mapping(cls, table: object) -> CanConfig:
         """Build from a TOML-like table; unknown keys are refused, not ignored."""
         if not isinstance(table, dict):
             raise DriverConfigError(f"CAN config must be a table, got {type(table).__name__}")

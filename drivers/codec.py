@@ -188,7 +188,7 @@ class Protocol(Mapping[str, MessageCodec]):
         The loaded DBC; kept as :attr:`database`, the reference the fast path is tested against.
     """
 
-    def __init__(self, database: Any) -> None:
+    def __init__(self, database: cantools.database.can.Database) -> None:
         self.database = database
         self._by_name: dict[str, MessageCodec] = {}
         self._by_id: dict[int, MessageCodec] = {}

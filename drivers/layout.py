@@ -15,9 +15,12 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.errors import ProtocolError
+
+if TYPE_CHECKING:
+    from cantools.database.can import Database, Message, Signal
 
 #: DBC signal attribute naming the E2E role of a signal ("None", "Counter" or "CRC").
 E2E_SIGNAL_ATTR = "E2ESignal"
@@ -136,7 +139,7 @@ def _check_name(name: object) -> bool:
     return isinstance(name, str) and NAME_RE.fullmatch(name) is not None
 
 
-def _raw_bounds(msg: str, sig: Any) -> tuple[int, int]:
+def _raw_bounds(msg: str, sig: Signal) -> tuple[int, int]:
     """Raw values the strict encoder produces at its limits (the same expression as the encoder)."""
     if sig.minimum is None or sig.maximum is None:
         raise _fail(msg, sig.name, "has no [min|max] range; every signal needs one")
@@ -158,7 +161,7 @@ def _raw_bounds(msg: str, sig: Any) -> tuple[int, int]:
     return round((lo - sig.offset) / sig.scale), round((hi - sig.offset) / sig.scale)
 
 
-def signal_layout(msg: str, sig: Any) -> SignalLayout:
+def signal_layout(msg: str, sig: Signal) -> SignalLayout:
     """Check one cantools signal and turn it into a :class:`SignalLayout`."""
     if sig.byte_order != "little_endian":
         raise _fail(msg, sig.name, "is big-endian; the protocol is little-endian (Intel) only")
@@ -193,14 +196,14 @@ def signal_layout(msg: str, sig: Any) -> SignalLayout:
     return layout
 
 
-def _e2e_field(msg: str, sig: Any, role: str, bits: int, start: int | None) -> None:
+def _e2e_field(msg: str, sig: Signal, role: str, bits: int, start: int | None) -> None:
     if sig.length != bits or sig.is_signed or sig.scale != 1 or sig.offset != 0:
         raise _fail(msg, sig.name, f"the E2E {role} must be an unsigned {bits}-bit raw field")
     if start is not None and sig.start != start:
         raise _fail(msg, sig.name, f"the E2E {role} must be the last byte (start {start}), not {sig.start}")
 
 
-def message_layout(message: Any, db: Any) -> MessageLayout:
+def message_layout(message: Message, db: Database) -> MessageLayout:
     """Check one cantools message against the protocol's rules and turn it into a :class:`MessageLayout`."""
     name = message.name
     if not _check_name(name):

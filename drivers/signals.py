@@ -22,7 +22,7 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import cache
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from drivers.codec import FrameStatus, MessageCodec, Protocol
 from drivers.errors import ProtocolError
@@ -194,9 +194,9 @@ class Sample:
             if sig.rate is not None:
                 setattr(self, sig.field + "_rejected", math.nan)
 
-    if TYPE_CHECKING:  # the fields are slots of the generated class
+    if TYPE_CHECKING:  # the fields are slots of the generated class: a signal's value, or its rejected one
 
-        def __getattr__(self, name: str) -> Any: ...
+        def __getattr__(self, name: str) -> float: ...
 
     def __repr__(self) -> str:
         values = " ".join(f"{s.field}={getattr(self, s.field)!r}" for s in self.spec.signals)
@@ -251,7 +251,7 @@ class MeasurementBase:
 
     if TYPE_CHECKING:  # the inputs are slots of the generated class
 
-        def __getattr__(self, name: str) -> Any: ...
+        def __getattr__(self, name: str) -> Sample: ...
 
     @property
     def sensor_fault(self) -> bool:
