@@ -17,7 +17,7 @@ import ipaddress
 import json
 import re
 from collections.abc import Mapping
-from typing import Any, Literal, Self
+from typing import TYPE_CHECKING, Any, Literal, Self
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 
@@ -26,6 +26,9 @@ from hild.errors import ConfigError
 from hild.tables import fail
 from hild.telemetry.errors import SchemaError
 from hild.telemetry.schema import check_rig_name
+
+if TYPE_CHECKING:
+    import zenoh
 
 DEFAULT_PORT = 7447
 DEFAULT_LISTEN = (f"tcp/127.0.0.1:{DEFAULT_PORT}",)
@@ -179,7 +182,7 @@ def zenoh_config(
     gossip: bool = False,
     drop_wait_us: int | None = None,
     extra: Mapping[str, str] | None = None,
-) -> Any:
+) -> zenoh.Config:
     """A ``zenoh.Config`` with every network-facing setting made explicit.
 
     Listen endpoints are always set (Zenoh's own default for a peer is every interface), multicast scouting
@@ -202,7 +205,7 @@ def zenoh_config(
     return c
 
 
-def zenoh_config_for(cfg: TelemetryConfig) -> Any:
+def zenoh_config_for(cfg: TelemetryConfig) -> zenoh.Config:
     """The Zenoh config of a daemon's telemetry session."""
     return zenoh_config(
         cfg.mode,

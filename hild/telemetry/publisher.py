@@ -24,13 +24,16 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hild.telemetry import schema as _schema
 from hild.telemetry.config import TelemetryConfig, zenoh_config_for
 from hild.telemetry.errors import TransportError
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, describe, encode_batch
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +120,7 @@ class TelemetryPublisher:
         log.info("telemetry for rig %r: listen %s connect %s", cfg.rig, list(cfg.listen), list(cfg.connect))
 
     @property
-    def session(self) -> Any:
+    def session(self) -> zenoh.Session:
         """The Zenoh session, for what shares it off the loop (the remote-control queryables of ``hild.daemon``)."""
         return self._session
 
@@ -145,7 +148,7 @@ class TelemetryPublisher:
         self._status = dict(status)
         self._status_due = True
 
-    def event(self, kind: str, reason: str, **fields: Any) -> None:
+    def event(self, kind: str, reason: str, **fields: object) -> None:
         """Queue an event (a state change, a fault) with its reason and any JSON-able fields.
 
         Unless given, ``cycle`` and ``t`` are those of the last row written, so viewers place the event on

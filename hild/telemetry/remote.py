@@ -40,7 +40,7 @@ import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import Field
 
@@ -48,6 +48,9 @@ from hild.configcore import unit
 from hild.errors import ConfigError
 from hild.tables import Section, check
 from hild.telemetry.config import TelemetryConfig, check_endpoint, zenoh_config
+
+if TYPE_CHECKING:
+    import zenoh
 
 #: A certificate common name that is also a safe, literal key-expression chunk: no wildcard, no ``$``, no ``/``,
 #: no leading ``@`` (a verbatim chunk in Zenoh), at most 64 characters (X.509's upper bound for a CN).
@@ -354,7 +357,7 @@ def with_remote(tel: TelemetryConfig, cfg: RemoteConfig) -> TelemetryConfig:
     )
 
 
-def rig_zenoh_config(cfg: RemoteConfig, rig: str, prefix: str = "hild") -> Any:
+def rig_zenoh_config(cfg: RemoteConfig, rig: str, prefix: str = "hild") -> zenoh.Config:
     """A ``zenoh.Config`` for a rig session of its own that serves remote control (telemetry off)."""
     return zenoh_config("peer", cfg.listen, [], extra=rig_overrides(cfg, rig, prefix))
 
@@ -366,7 +369,7 @@ def client_zenoh_config(
     key: str | None,
     timeout_s: float = 1.0,
     extra: Mapping[str, str] | None = None,
-) -> Any:
+) -> zenoh.Config:
     """An operator's (or viewer's) client session to a rig's ``tls/HOST:PORT``, failing within ``timeout_s``."""
     check_endpoint(connect, "connect")
     tls: dict[str, Any] = {"root_ca_certificate": str(Path(ca).absolute())}
@@ -385,7 +388,7 @@ def client_zenoh_config(
 
 
 # ----- the operator's end -----------------------------------------------------------------------------------------
-def _close_bounded(session: Any, timeout_s: float) -> None:
+def _close_bounded(session: zenoh.Session, timeout_s: float) -> None:
     """Close a session in a daemon thread, waiting at most ``timeout_s`` (Zenoh's close can block on a dead link)."""
     import threading
 
@@ -394,7 +397,7 @@ def _close_bounded(session: Any, timeout_s: float) -> None:
     t.join(timeout_s)
 
 
-def open_client(connect: str, ca: str, cert: str | None, key: str | None, timeout_s: float) -> Any:
+def open_client(connect: str, ca: str, cert: str | None, key: str | None, timeout_s: float) -> zenoh.Session:
     """A client session to a rig's ``tls/HOST:PORT``; ``ConnectionError`` within about ``timeout_s`` if none."""
     import zenoh
 

@@ -19,11 +19,11 @@ import math
 import re
 import struct
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from operator import attrgetter
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -141,7 +141,25 @@ class _SignalSource:
         self.c = controller
 
 
-def controller_columns(controller: Any) -> tuple[Callable[[], tuple[float, ...]], tuple[str, ...]]:
+class DeclaredSignal(Protocol):
+    """One signal a control law declares (:class:`hild.model.controllers.Signal`, which telemetry does not import)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def unit(self) -> str: ...
+
+
+class Signalling(Protocol):
+    """What telemetry reads of a control law: its name and its declared signals (attributes of it by name)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def SIGNALS(self) -> Sequence[DeclaredSignal]: ...  # noqa: N802 - the law's class constant
+
+
+def controller_columns(controller: Signalling) -> tuple[Callable[[], tuple[float, ...]], tuple[str, ...]]:
     """Map a control law's declared signals into the row's :data:`CONTROLLER_COLUMNS`.
 
     Returns ``(get, unmapped)``: ``get()`` gives the values of the ten columns in row order in one C-level call

@@ -25,12 +25,16 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hild.errors import ConfigError
 from hild.telemetry.config import DEFAULT_LISTEN, check_endpoint, check_prefix, memory_limit, zenoh_config
 from hild.telemetry.errors import SchemaError, TransportError, ViewerError
 from hild.telemetry.schema import check_rig_name
+
+if TYPE_CHECKING:
+    import rerun as rr
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +71,7 @@ def _memory(text: str) -> str:
         raise argparse.ArgumentTypeError(str(err)) from err
 
 
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``view`` subcommand to an argparse ``subparsers`` object; its handler is :func:`run`."""
     p = subparsers.add_parser("view", help="plot rigs' telemetry live in Rerun", description=__doc__)
     p.add_argument("--rig", default="*", help="rig name, or * for every rig (default *)")
@@ -133,7 +137,7 @@ def check_args(args: argparse.Namespace) -> None:
         raise ConfigError(f"--connect {args.connect!r}: expected rerun+http://HOST:PORT/proxy")
 
 
-def open_recording(args: argparse.Namespace) -> Any:
+def open_recording(args: argparse.Namespace) -> rr.RecordingStream:
     """The Rerun recording stream with the sinks the options ask for."""
     import rerun as rr
 
@@ -297,7 +301,7 @@ def _install_sigterm(stopped: threading.Event) -> Callable[[], None]:
     return restore
 
 
-def _close_bounded(session: Any, timeout_s: float) -> None:
+def _close_bounded(session: zenoh.Session, timeout_s: float) -> None:
     done = threading.Event()
 
     def _close() -> None:
