@@ -74,7 +74,7 @@ class Section(BaseModel):
     #: Keys that may also be given by position, in this order (``FaultSpec("drop", "position", at=1.0)``).
     positional: ClassVar[tuple[str, ...]] = ()
 
-    def __init__(self, /, *args: Any, **data: Any) -> None:
+    def __init__(self, /, *args: object, **data: object) -> None:
         if len(args) > len(self.positional):
             raise TypeError(
                 f"{type(self).__name__} takes at most {len(self.positional)} positional arguments "
@@ -115,7 +115,7 @@ class Section(BaseModel):
             )
         return view(**{k: getattr(self, k) for k in cls.model_fields})
 
-    def replace(self, **changes: Any) -> Self:
+    def replace(self, **changes: object) -> Self:
         """A copy with ``changes``, validated like any other (``model_copy`` would not check them)."""
         return type(self)(**{**{k: getattr(self, k) for k in type(self).model_fields}, **changes})
 

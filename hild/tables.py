@@ -36,7 +36,7 @@ def fail(source: str, lines: list[str], error: type[ConfigError] = ConfigError) 
     return error(f"{source}: " + ("\n  " if len(lines) > 1 else "") + "\n  ".join(lines))
 
 
-def check(model: type[M], table: Any, source: str, prefix: str = "", error: type[ConfigError] = ConfigError) -> M:
+def check(model: type[M], table: object, source: str, prefix: str = "", error: type[ConfigError] = ConfigError) -> M:
     """``table`` validated as ``model``; else ``error`` listing every problem, keys named under ``prefix``."""
     if not isinstance(table, Mapping):
         raise fail(source, [f"[{prefix or 'file'}] must be a table, got {type(table).__name__}"], error)

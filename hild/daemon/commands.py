@@ -100,7 +100,7 @@ _REFUSALS: dict[str, str] = {
 MAX_PROGRAM = 4096
 
 
-def _program(value: Any) -> str:
+def _program(value: object) -> str:
     """A program argument as a request carries it: a name or a path (what it names is checked off the loop)."""
     if not isinstance(value, str):
         raise ValueError(f"program: a name or a path, not {type(value).__name__}")
@@ -123,7 +123,7 @@ MAX_JOG_M = 1.0
 HYDRAULICS_LEVELS = ("on", "off", "low", "high")
 
 
-def _jog(value: Any) -> float:
+def _jog(value: object) -> float:
     """A jog's step [m] as a request carries it: a finite number, not zero, at most :data:`MAX_JOG_M`."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ValueError(f"step: a number of metres, not {type(value).__name__}")
@@ -145,7 +145,7 @@ def _jog_of_cli(text: str) -> float:
     return mm * 1e-3
 
 
-def _level(value: Any) -> str:
+def _level(value: object) -> str:
     if not isinstance(value, str) or value not in HYDRAULICS_LEVELS:
         shown = repr(value)[:40]
         raise ValueError(f"level = {shown}: expected one of {', '.join(HYDRAULICS_LEVELS)}")
@@ -158,7 +158,7 @@ CONTROL_MODES = ("position", "force")
 MAX_FORCE_N = 1e7
 
 
-def _mode(value: Any) -> str:
+def _mode(value: object) -> str:
     """A control mode as a request carries it: ``position``, ``force`` or ``force:N`` (N finite, in newtons)."""
     if not isinstance(value, str):
         raise ValueError(f"mode: position, force or force:N (newtons), not {type(value).__name__}")
@@ -186,7 +186,7 @@ def mode_target(value: str) -> tuple[bool, float]:
 ZERO_CHANNELS = ("force",)
 
 
-def _channel(value: Any) -> str:
+def _channel(value: object) -> str:
     if not isinstance(value, str) or value not in ZERO_CHANNELS:
         shown = repr(value)[:40]
         raise ValueError(
@@ -199,7 +199,7 @@ MAX_RUN = 200
 _RUN_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
 
 
-def _run(value: Any) -> str:
+def _run(value: object) -> str:
     """A run record's name as a request carries it: the name of its JSON in the daemon's runs directory, with or
     without ``.json``; never a path (what it names is read off the loop, in that directory only)."""
     if not isinstance(value, str):
@@ -222,8 +222,8 @@ class Argument:
     request reaches the loop (a program, against the envelope), refused in a state the table refuses first."""
 
     key: str
-    check: Callable[[Any], Any]
-    of_cli: Callable[[str], Any] = str
+    check: Callable[[object], object]
+    of_cli: Callable[[str], object] = str
     checked: bool = False
 
 
@@ -340,7 +340,7 @@ class Request:
 
     command: Command
     who: str
-    argument: Any = None
+    argument: object = None
     text: str = ""
     reply: Reply | None = None
     deadline: float = math.inf

@@ -835,7 +835,7 @@ def load_config(
     return dataclasses.replace(config_from_dict(raw, str(p)), digest=digest)
 
 
-def read_file(raw: Any, source: str = "<config>") -> ConfigFile:
+def read_file(raw: object, source: str = "<config>") -> ConfigFile:
     """The sections of a daemon config table, checked (nothing it names is loaded); ConfigError lists all."""
     if not isinstance(raw, dict):
         raise fail(source, [f"a daemon config must be a table, got {type(raw).__name__}"])

@@ -44,7 +44,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from hild.daemon.commands import ARGUMENT_KEYS, SPECS, Command, Mailbox, OpState, Reply, Request, decide
 from hild.errors import ConfigError, HildError
@@ -103,7 +103,7 @@ def _user(uid: int) -> str:
         return "?"
 
 
-def _depth(value: Any) -> int:
+def _depth(value: object) -> int:
     """Nesting depth of parsed JSON, without recursion."""
     deepest, stack = 0, [(value, 1)]
     while stack:
@@ -175,7 +175,10 @@ def parse_request(line: bytes) -> dict[str, Any]:
     return doc
 
 
-def put_leaving_room(q: queue.Queue[Any], item: Any, command: str) -> None:
+T = TypeVar("T")
+
+
+def put_leaving_room(q: queue.Queue[T], item: T, command: str) -> None:
     """Put ``item`` (a request of ``command``) on ``q`` or raise ``queue.Full``; a ``status`` leaves
     :data:`ABORT_ROOM` places free, so that clients polling the status never fill the reserved queue before an
     abort. The caller makes its look at the room and its put one (one thread, or a lock)."""

@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hild.daemon.commands import OpState, Refused
 from hild.daemon.cyclic import CyclicWatch
@@ -50,6 +50,9 @@ from hild.model import controllers
 from hild.model.peakvalley import PeakValleyDetector
 from hild.model.reference import ProgramReference, _Tail, stop_reference
 from hild.model.trajectories import SoftStart, Trajectory
+
+if TYPE_CHECKING:
+    from drivers.signals import MeasurementBase
 
 #: Cycles that send the re-arm request (enable off) when control starts, before the valve is enabled.
 REARM_CYCLES = 2
@@ -85,7 +88,7 @@ class Motion:
         soft: float,
         event: Callable[..., None] | None = None,
         force_law: controllers.ForceController | None = None,
-        measurement: Any = None,
+        measurement: MeasurementBase | None = None,
         armed: ProgramRun | None = None,
         hydraulics: Hydraulics | None = None,
         inputs: Callable[[str], int] | None = None,
@@ -366,7 +369,7 @@ class Motion:
         return 0.0 if self.ref is not None else math.inf
 
     # -- the commands that move (called with the command's argument and the next cycle's reference time) ------
-    def hold(self, _argument: Any, t: float) -> str:
+    def hold(self, _argument: object, t: float) -> str:
         assert self.ref is not None
         self.ref = self.ref.hold_at(t)
         self.phase = Phase.HOLD
@@ -375,7 +378,7 @@ class Motion:
         self._count(_counted(self.ref))
         return "held"
 
-    def resume(self, _argument: Any, t: float) -> str:
+    def resume(self, _argument: object, t: float) -> str:
         assert self.ref is not None
         self.ref = self.ref.resume(t)
         self.phase = Phase.RUN
@@ -403,7 +406,7 @@ class Motion:
     def running_program(self) -> bool:
         return self.phase in (Phase.RUN, Phase.HOLD) and self.ref is not None
 
-    def stop(self, _argument: Any, t: float, why: str = "an operator's stop") -> str:
+    def stop(self, _argument: object, t: float, why: str = "an operator's stop") -> str:
         self._home(t)
         self.stopped, self.stop_why = True, why
         return "stopping: going home"

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 from hild.model.reference import ProgramReference, follow
+from hild.model.segments import Acquisition
 from hild.model.trajectories import Trajectory
 
 #: Velocity of the move home, and the acceleration bound of a hold and a stop, for the config's own reference
@@ -52,7 +52,7 @@ class ProgramRun:
     #: the test this run continues (a resumed test), or None: the run begins a test of its own
     test: TestLink | None = None
     #: what the run record stores besides every row (the program's ``[acquisition]``; None: nothing more)
-    acquisition: Any = None
+    acquisition: Acquisition | None = None
 
     @property
     def duration(self) -> float:

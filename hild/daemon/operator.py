@@ -368,7 +368,7 @@ class Operator:
         r = self.d.cfg.reference
         return config_program(self.d.config_reference, home=r.offset, mode=r.mode)
 
-    def event(self, kind: str, reason: str, **fields: Any) -> None:
+    def event(self, kind: str, reason: str, **fields: object) -> None:
         """One event to telemetry, to every listener, and (a program's event or a detector's, while a run is
         recorded) to the run's record (rare path)."""
         d = self.d
@@ -449,7 +449,7 @@ class Operator:
             return f"hydraulics {hyd.state.name}: a program starts or resumes at high pressure (hydraulics high)"
         return None
 
-    def _answered(self, req: Request, accepted: bool, why: Any, detail: dict[str, Any]) -> None:
+    def _answered(self, req: Request, accepted: bool, why: object, detail: dict[str, Any]) -> None:
         new_state = self.op_state().value
         if req.command is Command.STATUS:
             detail["status"] = self.status()
@@ -693,7 +693,7 @@ class Operator:
         }
 
     # -- the control plane's side (its threads, never the loop's) --------------------------------------------
-    def validate(self, command: Command, doc: dict[str, Any]) -> Any:
+    def validate(self, command: Command, doc: dict[str, Any]) -> object:
         """A request's argument, checked off the loop: a program named by ``start``/``load`` is loaded and
         checked by the checker, from the position of the last status (``ConfigError`` naming the file, the
         segment or the limit otherwise); an argument the command's spec does not check is passed as it is."""

@@ -24,7 +24,8 @@ import logging
 import queue
 import threading
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from hild.daemon.commands import Command, Reply
 from hild.daemon.ctlsocket import MAX_LINE, RESERVED, ControlPlane, describe, parse_request, put_leaving_room
@@ -32,6 +33,9 @@ from hild.errors import ConfigError
 from hild.telemetry.errors import TransportError
 from hild.telemetry.publisher import TelemetryPublisher
 from hild.telemetry.remote import CTL_LEAF, RemoteConfig, check_common_name, rig_overrides, rig_zenoh_config
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +58,7 @@ class RemoteControl:
 
     def __init__(
         self,
-        session: Any,
+        session: zenoh.Session,
         rig: str,
         operators: tuple[str, ...],
         plane: ControlPlane,
@@ -68,8 +72,8 @@ class RemoteControl:
         self.prefix = prefix
         self._owns = owns_session
         self._close_timeout_s = close_timeout_s
-        self._q: queue.Queue[tuple[str, Any, float] | None] = queue.Queue(QUEUE)
-        self._reserved: queue.Queue[tuple[str, Any, float] | None] = queue.Queue(QUEUE)  # abort, status
+        self._q: queue.Queue[tuple[str, zenoh.Query, float] | None] = queue.Queue(QUEUE)
+        self._reserved: queue.Queue[tuple[str, zenoh.Query, float] | None] = queue.Queue(QUEUE)  # abort, status
         self._put = threading.Lock()  # Zenoh's threads put: a status's look at the room and its put are one
         self.answered = 0
         self.refused = 0
@@ -90,8 +94,8 @@ class RemoteControl:
             raise
         log.info("remote control for rig %r: operators %s", rig, ", ".join(operators))
 
-    def _callback(self, cn: str) -> Any:
-        def on_query(query: Any) -> None:  # on a Zenoh thread: hand over, never wait
+    def _callback(self, cn: str) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:  # on a Zenoh thread: hand over, never wait
             command = str(query.key_expr).rpartition("/")[2]
             lane = self._reserved if command in _RESERVED else self._q
             try:
@@ -103,7 +107,7 @@ class RemoteControl:
 
         return on_query
 
-    def _work(self, q: queue.Queue[tuple[str, Any, float] | None]) -> None:
+    def _work(self, q: queue.Queue[tuple[str, zenoh.Query, float] | None]) -> None:
         while (item := q.get()) is not None:
             cn, query, received = item
             try:
@@ -113,7 +117,7 @@ class RemoteControl:
                 reply = self._refuse(cn, "?", describe(err))
             self._reply(query, reply)
 
-    def _answer(self, cn: str, query: Any, received: float) -> dict[str, Any]:
+    def _answer(self, cn: str, query: zenoh.Query, received: float) -> dict[str, Any]:
         who = who_of(cn)
         key = str(query.key_expr)
         own = f"{self.prefix}/{self.rig}/{CTL_LEAF}/{cn}/"
@@ -144,7 +148,7 @@ class RemoteControl:
         return Reply(False, reason, self.plane.state(), {"who": who}).as_dict()
 
     @staticmethod
-    def _reply(query: Any, reply: dict[str, Any]) -> None:
+    def _reply(query: zenoh.Query, reply: dict[str, Any]) -> None:
         try:
             with query:  # the end of the query: the operator's get completes with this one reply
                 query.reply(query.key_expr, json.dumps(reply, default=str))

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import Any
 
 from drivers.base import IODriver
+from hild.daemon.commands import OpState
 from hild.daemon.config import CALIBRATED, FULL_SCALE_MAX, CalibrationConfig
 
 log = logging.getLogger(__name__)
@@ -59,7 +60,7 @@ class Transducers:
         self.zeroing = False
         self._window = max(1, round(cfg.zero_window * rate))
         self._channel = ""
-        self._state: Any = None
+        self._state: OpState | None = None
         self._cycles = self._n = 0
         self._sum = 0.0
         self._done: Callable[[bool, str], None] | None = None
@@ -112,7 +113,7 @@ class Transducers:
         return None
 
     # -- the auto-zero (the loop's rare path) ----------------------------------------------------------------
-    def begin_zero(self, channel: str, state: Any, done: Callable[[bool, str], None]) -> str | None:
+    def begin_zero(self, channel: str, state: OpState, done: Callable[[bool, str], None]) -> str | None:
         """Start zeroing ``channel`` in operator state ``state``; ``done(accepted, reason)`` is called when it ends.
         None: begun; otherwise why not (nothing begun)."""
         if self.zeroing:
@@ -149,7 +150,7 @@ class Transducers:
             "(or check the cell)"
         )
 
-    def step(self, state: Any) -> None:
+    def step(self, state: OpState) -> None:
         """One cycle of a zero under way (the rare path, after this cycle's read)."""
         channel = self._channel
         if state != self._state:
