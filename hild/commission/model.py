@@ -20,7 +20,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import tomli_w
 from pydantic import Field, create_model
@@ -33,6 +33,9 @@ from hild.model.params import ParamsTable, PlantParams, params_from_table
 from hild.model.scenario import Noise, SpecimenSection
 from hild.model.specimen import SpecimenParams
 from hild.tables import Section, check, load_toml
+
+if TYPE_CHECKING:
+    from hild.commission.identify import Identification
 
 #: [nominal] field -> the lumped estimate its uncertainty comes from.
 UNCERTAINTY_OF = {
@@ -118,7 +121,7 @@ class Model:
     specimen: SpecimenParams | None = None
 
 
-def model_toml(ident: Any, description: str = "") -> str:
+def model_toml(ident: Identification, description: str = "") -> str:
     """Render an :class:`~hild.commission.identify.Identification` as a model file (written by tomli_w)."""
     fit = ident.fit.get(ident.method, {})
     info: dict[str, Any] = {

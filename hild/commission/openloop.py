@@ -20,10 +20,10 @@ is an index into a list, with no allocation and no envelope or multisine evaluat
 from __future__ import annotations
 
 import math
-from typing import Any
 
 from hild.commission.excitation import OpenLoopCommand
 from hild.model.controllers.base import Controller
+from hild.model.ops import Scalar
 from hild.model.params import PlantParams
 from hild.model.trajectories import Ref, Trajectory
 
@@ -67,11 +67,11 @@ class OpenLoopController(Controller):
         """Samples played since the last reset."""
         return self._k
 
-    def reset(self, y0: Any = 0.0, p_l0: Any = 0.0) -> None:
+    def reset(self, y0: Scalar = 0.0, p_l0: Scalar = 0.0) -> None:
         self._k = 0
         self.reference.position = float(y0)
 
-    def step(self, y: Any, p_l: Any, yd: Any, yd1: Any, yd2: Any, yd3: Any) -> Any:
+    def step(self, y: Scalar, p_l: Scalar, yd: Scalar, yd1: Scalar, yd2: Scalar, yd3: Scalar) -> Scalar:
         k = self._k
         if k >= self._n:
             return 0.0

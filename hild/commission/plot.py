@@ -3,21 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hild.commission.recording import Recording
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
-def _segments(ax: Any, t: np.ndarray, x: np.ndarray, **style: Any) -> None:
+    from hild.commission.identify import Identification
+
+
+def _segments(ax: Axes, t: np.ndarray, x: np.ndarray, **style: Any) -> None:
     """Plot each segment as its own line (no line across segment boundaries)."""
     label = style.pop("label", None)
     for i in range(t.shape[0]):
         ax.plot(t[i], x[i], label=label if i == 0 else None, **style)
 
 
-def plot_identification(ident: Any, rec: Recording, path: str | Path, title: str = "") -> None:
+def plot_identification(ident: Identification, rec: Recording, path: str | Path, title: str = "") -> None:
     """Write the PNG: four panels sharing the time axis."""
     import matplotlib
 

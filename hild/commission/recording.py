@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import io
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -109,7 +109,9 @@ class Recording:
         )
 
     @classmethod
-    def from_rows(cls, rows: Any, source: str = "", meta: dict[str, str] | None = None) -> Recording:
+    def from_rows(
+        cls, rows: np.ndarray | Mapping[str, np.ndarray], source: str = "", meta: dict[str, str] | None = None
+    ) -> Recording:
         """From per-cycle rows with fields ``t``, ``u``, ``y``, ``p1``, ``p2`` (SI) and optionally ``yd`` and ``f``:
         a numpy structured array or a mapping of column arrays."""
         names = rows.dtype.names if hasattr(rows, "dtype") and rows.dtype.names else tuple(rows)
@@ -221,7 +223,7 @@ def read_columns_file(path: str | Path) -> Recording:
     return from_columns(dict(zip(cols.names, cols.values, strict=True)), str(path), meta)
 
 
-def read_recording(path: str | Path, **options: Any) -> Recording:
+def read_recording(path: str | Path, **options: object) -> Recording:
     """Read a recording by suffix: ``.csv``, ``.parquet``, ``.log`` (candump; ``dbc=`` optional), ``.rrd``."""
     p = Path(path)
     if not p.is_file():

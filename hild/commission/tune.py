@@ -40,7 +40,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -61,6 +61,7 @@ from hild.model.simulate import (
     force_batch_groups,
 )
 from hild.model.trajectories import Chirp, Trajectory
+from hild.tables import Section
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +144,7 @@ class TuneSpec:
 class Evaluation:
     """What one gain vector does on the tuning Monte Carlo."""
 
-    gains: Any
+    gains: Section
     per_trajectory: dict[str, dict[str, float]]  # p95 mu/max_ss/chatter, saturation %, unstable counts
     unstable: int
     unstable_delayed: int
@@ -153,12 +154,16 @@ class Evaluation:
     cost: float = math.nan
 
 
-def get_gain(g: Any, p: Search) -> float:
+#: A gains model, kept as its own class through a change of its values.
+G = TypeVar("G", bound=Section)
+
+
+def get_gain(g: Section, p: Search) -> float:
     """The value of search dimension ``p`` in gains ``g`` (its first gain)."""
     return float(getattr(g, p.gains[0]))
 
 
-def set_gains(g: Any, space: tuple[Search, ...], values: dict[str, float]) -> Any:
+def set_gains(g: G, space: tuple[Search, ...], values: dict[str, float]) -> G:
     """``g`` with the dimensions of ``space`` named in ``values`` set (each sets all of its gains)."""
     by_name = {p.name: p for p in space}
     return g.replace(**{k: v for name, v in values.items() for k in by_name[name].gains})
@@ -191,7 +196,7 @@ class Tuner:
     def __init__(
         self,
         scenario: Scenario,
-        start: Any,
+        start: Section,
         spec: TuneSpec,
         plants: PlantParams,
         progress: Callable[[int, float], None] | None = None,
@@ -217,14 +222,14 @@ class Tuner:
 
     # -- parametrisation -------------------------------------------------------------------------------
     # Each dimension is searched in log(value), or in the value itself if its Search says log=False.
-    def x_of(self, g: Any) -> np.ndarray:
+    def x_of(self, g: Section) -> np.ndarray:
         v = np.array([get_gain(g, p) for p in self.space])
         return np.where(self._log, np.log(np.where(self._log, v, 1.0)), v)
 
     def _bound(self, i: int) -> np.ndarray:
         return np.array([math.log(p[i]) if p.log else p[i] for p in self.space])
 
-    def gains_of(self, x: np.ndarray) -> Any:
+    def gains_of(self, x: np.ndarray) -> Section:
         lo, hi = self._bound(1), self._bound(2)
         xs = np.clip(x, lo, hi)
         vals = {p.name: float(np.exp(xi) if p.log else xi) for p, xi in zip(self.space, xs, strict=True)}
@@ -250,10 +255,10 @@ class Tuner:
             groups.append(Group(self.trajectory(self.spec.trajectories[0]), self.spec.delay))
         return groups
 
-    def evaluate(self, g: Any) -> Evaluation:
+    def evaluate(self, g: Section) -> Evaluation:
         return self.evaluate_many([g])[0]
 
-    def evaluate_many(self, gains: list[Any]) -> list[Evaluation]:
+    def evaluate_many(self, gains: list[Section]) -> list[Evaluation]:
         """What each gain vector does on the tuning Monte Carlo; the runs of several vectors (every trajectory
         and the delayed run of each) in one vectorised simulation (:func:`batch_groups`), at most
         :data:`MAX_WIDTH` runs wide."""
@@ -280,7 +285,7 @@ class Tuner:
                 out.append(self._evaluation(g, res[j * len(groups) : (j + 1) * len(groups)]))
         return out
 
-    def _evaluation(self, g: Any, runs: list[BatchResult]) -> Evaluation:
+    def _evaluation(self, g: Section, runs: list[BatchResult]) -> Evaluation:
         per: dict[str, dict[str, float]] = {}
         unstable = 0
         w = self.spec.weights

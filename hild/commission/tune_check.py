@@ -35,6 +35,7 @@ from hild.model.simulate import (
     force_loop,
     summarize_batch,
 )
+from hild.tables import Section
 
 #: Plant parameters the Monte Carlo spreads (the valve lag joins them when the plant has one).
 SPREAD = ("m", "K", "B", "C_t", "C_d", "beta_e")
@@ -46,7 +47,7 @@ class Variant:
 
     label: str
     controller: str
-    gains: Any
+    gains: Section
     nominal: PlantParams
 
 
