@@ -266,7 +266,7 @@ def _targets(raw: object) -> dict[int, tuple[float, float]]:
 
 
 def write_tables(
-    rows_path: str, acq: Acquisition, mode: str, base: str, extra: dict[str, Any] | None = None
+    rows_path: str, acq: Acquisition, mode: str, base: str, extra: dict[str, object] | None = None
 ) -> dict[str, int]:
     """Read the run's rows (``<stem>.rows.parquet``), write each table as ``<base>.<name>.parquet`` (renamed into
     place whole), and return each one's rows by name. ``extra``: ``events`` (the run's events table's path) and

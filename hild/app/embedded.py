@@ -7,14 +7,19 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.busload import cyclic_load
 from hild.app.rig import EmbeddedRig
 from hild.app.startup import RunResult, open_daemon
 from hild.daemon.config import DaemonConfig
 from hild.daemon.runmetrics import run_metrics
-from hild.model.scenario import Scenario
+from hild.model.scenario import FaultSpec, Scenario
+
+if TYPE_CHECKING:
+    from hild.daemon.operation import ProgramRun
+    from hild.model.controllers import Controller
+    from hild.model.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -24,23 +29,23 @@ class SimRun(RunResult):
     """A run against the embedded emulator: the :class:`RunResult` and ``hild sim``'s summary of it (metrics,
     loop, bus, supervisor, telemetry), as its ``--json`` writes it."""
 
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: dict[str, object] = field(default_factory=dict)
 
 
 def simulate_in_loop(
     cfg: DaemonConfig,
     scenario: Scenario,
     *,
-    faults: list[Any] | None = None,
+    faults: list[FaultSpec] | None = None,
     seed: int | None = None,
     can_log: Path | None = None,
     telemetry: bool = False,
-    controller: Any = None,
-    reference: Any = None,
+    controller: Controller | None = None,
+    reference: Trajectory | None = None,
     wait_subscriber_s: float = 0.0,
     clock: Callable[[], int] | None = None,
     sleep: Callable[[float], None] | None = None,
-    program: Any = None,
+    program: ProgramRun | None = None,
     ctl_socket: Path | None = None,
     runs_dir: Path | None = None,
 ) -> SimRun:
@@ -71,7 +76,7 @@ def simulate_in_loop(
     return SimRun(**values, summary=summary(cfg, result))
 
 
-def summary(cfg: DaemonConfig, result: RunResult) -> dict[str, Any]:
+def summary(cfg: DaemonConfig, result: RunResult) -> dict[str, object]:
     """``hild sim``'s report of a run: tracking metrics, loop timing, bus and supervisor figures."""
     from drivers.codec import Protocol
 

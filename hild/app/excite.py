@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -43,6 +43,10 @@ from hild.model.controllers.base import Controller
 from hild.model.plant import LoadProfile
 from hild.model.scenario import Scenario
 from hild.model.trajectories import Trajectory
+
+if TYPE_CHECKING:
+    from drivers.base import IODriver
+    from hild.daemon.ports import LockstepPlant
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +154,7 @@ class ExciteResult:
     run: DaemonExcitation
     report: RunReport
     rows: np.ndarray
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: dict[str, object] = field(default_factory=dict)
     meta: dict[str, str] = field(default_factory=dict)
 
     def recording(self, source: str = "") -> Recording:
@@ -259,8 +263,8 @@ def excite_in_loop(
 def excite_on_bus(
     run: DaemonExcitation,
     *,
-    driver: Any = None,
-    plant: Any = None,
+    driver: IODriver | None = None,
+    plant: LockstepPlant | None = None,
     clock: Callable[[], int] = time.perf_counter_ns,
     sleep: Callable[[float], None] = time.sleep,
     install_signals: bool = True,

@@ -47,7 +47,7 @@ from hild.daemon.operation import ProgramRun
 from hild.errors import ConfigError, ExcitationError, ProgramError, ProgramLimitError
 from hild.model.envelope import Limits
 from hild.model.params import PlantParams
-from hild.model.program import MAX_PROGRAM_BYTES, load_program, program_events
+from hild.model.program import MAX_PROGRAM_BYTES, Program, load_program, program_events
 from hild.model.program_check import ForceLimits, check_program, program_limits
 from hild.model.reference import ProgramReference
 
@@ -410,7 +410,7 @@ def answer(job: _Job) -> bytes:
     return pickle.dumps(out)
 
 
-def input_events_refused(program: Any, rig_io: bool, shown: str) -> None:
+def input_events_refused(program: Program, rig_io: bool, shown: str) -> None:
     """:class:`ProgramError` naming each ``input`` event of ``program`` if the config reads no rig I/O node."""
     if rig_io:
         return

@@ -18,7 +18,7 @@ import can
 
 from hild.daemon.config import DaemonConfig
 from hild.errors import ConfigError
-from hild.model.scenario import Scenario
+from hild.model.scenario import FaultSpec, Scenario
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +28,7 @@ class EmbeddedRig:
     """The plant emulator of ``hild sim``: the scenario it plays, faults added to the scenario's, its seed."""
 
     scenario: Scenario
-    faults: tuple[Any, ...] = ()
+    faults: tuple[FaultSpec, ...] = ()
     seed: int | None = None
     can_log: Path | None = None
 
@@ -146,7 +146,7 @@ class FrameTap:
         bus.send = tapped  # type: ignore[method-assign]
         return bus
 
-    def factory(self, make: Any) -> Any:
+    def factory(self, make: Callable[..., can.BusABC]) -> Callable[..., can.BusABC]:
         def bus_factory(**kwargs: Any) -> can.BusABC:
             return self.attach(make(**kwargs), rx=False)
 

@@ -56,7 +56,7 @@ import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -69,6 +69,9 @@ from hild.host.faultfile import replace_synced
 from hild.model.program import MAX_DRIVE_BYTES
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, SCHEMA_VERSION, rows_to_array
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +147,7 @@ class RunRecorder:
         cfg: DaemonConfig,
         ring: TelemetryRing,
         directory: Path,
-        calibrations: Callable[[], tuple[dict[str, Any], ...]] = tuple,
+        calibrations: Callable[[], tuple[dict[str, object], ...]] = tuple,
     ) -> None:
         self.cfg = cfg
         self._calibrations = calibrations
@@ -161,7 +164,7 @@ class RunRecorder:
     def opened(self, program: ProgramRun, cycle: int) -> None:
         self._q.put(("open", program, cycle, time.time(), self._calibrations()))
 
-    def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, Any] | None = None) -> None:
+    def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, object] | None = None) -> None:
         self._q.put(("close", cycle, outcome, reason, time.time(), dict(counters or {})))
 
     def event(self, record: tuple[Any, ...]) -> None:
@@ -316,7 +319,7 @@ class RunRecorder:
         log.info("run %s recorded: %d rows, %s (%s)", base.name, rows.size, outcome, self.directory)
 
 
-def events_table(records: list[tuple[Any, ...]]) -> Any:
+def events_table(records: list[tuple[Any, ...]]) -> pa.Table:
     """The run's events as a pyarrow table of :data:`EVENT_COLUMNS` (strings cut to :data:`MAX_EVENT_TEXT`)."""
     import pyarrow as pa
 
@@ -396,7 +399,7 @@ def _acquire(base: Path, prog: ProgramRun, events: Path | None = None) -> dict[s
     return {"error": why}
 
 
-def _atomic(path: Path, write: Any) -> None:
+def _atomic(path: Path, write: Callable[[Path], object]) -> None:
     """``write(tmp)``, fsynced, then renamed onto ``path`` and the directory fsynced: a reader never sees half a
     file, and a power cut leaves the whole file or none (never an empty record, or one naming empty files)."""
     tmp = path.with_name(f".{path.name}.tmp")

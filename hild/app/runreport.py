@@ -103,7 +103,7 @@ class Run:
 
     json_path: Path
     stem: str
-    doc: dict[str, Any]
+    doc: dict[str, object]
     recording: Path
     rows: Path | None
     program: Path | None
@@ -302,7 +302,7 @@ class Report:
     events: list[Event]
     events_dropped: int
     events_recorded: bool
-    programs: list[tuple[str, dict[str, Any] | None, str]] = field(default_factory=list)
+    programs: list[tuple[str, dict[str, object] | None, str]] = field(default_factory=list)
     #: the test the runs are (its id; "" for records written before tests were counted)
     test_id: str = ""
     #: the test's cycles done by its last run, and its program's; -1 where the records do not say
@@ -751,7 +751,7 @@ def _fault_name(code: int) -> str:
         return f"fault {code}"
 
 
-def read_program(run: Run) -> tuple[dict[str, Any] | None, str]:
+def read_program(run: Run) -> tuple[dict[str, object] | None, str]:
     """The run's program table and its text (``None, ""`` when the run recorded no program file)."""
     if run.program is None:
         return None, ""

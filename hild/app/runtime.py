@@ -7,7 +7,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.can_driver import CanDriver
 from hild.daemon.config import DaemonConfig
@@ -21,6 +21,9 @@ from hild.host.rt import (
     set_affinity,
     set_sched_other,
 )
+
+if TYPE_CHECKING:
+    from hild.telemetry.publisher import TelemetryPublisher
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +82,7 @@ def open_driver(cfg: DaemonConfig) -> CanDriver:
     return driver
 
 
-def summary(cfg: DaemonConfig, host: HostReport | None, setup: RtSetup | None) -> dict[str, Any]:
+def summary(cfg: DaemonConfig, host: HostReport | None, setup: RtSetup | None) -> dict[str, object]:
     """Config, host and real-time facts for the status queryable."""
     out: dict[str, Any] = {"config": cfg.summary()}
     if host is not None:
@@ -106,7 +109,7 @@ def open_telemetry(cfg, daemon, info, setup):
 
 
 def wait_for_subscriber(
-    publisher: Any,
+    publisher: TelemetryPublisher,
     timeout_s: float,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,

@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from drivers.base import IODriver
 from drivers.errors import DriverError
@@ -51,6 +51,13 @@ from hild.host.runstate import RigRecords, lock_file_of
 if TYPE_CHECKING:
     import numpy as np
 
+    from hild.daemon.operation import ProgramRun
+    from hild.daemon.ports import LockstepPlant
+    from hild.model.controllers import Controller
+    from hild.model.trajectories import Trajectory
+    from hild.telemetry.publisher import TelemetryPublisher
+    from sim_target.emulator import Emulator
+
 log = logging.getLogger(__name__)
 
 
@@ -62,9 +69,9 @@ class RunResult:
     rows: np.ndarray
     lateness_ns: list[int]
     compute_ns: list[int]
-    bus: dict[str, Any]
-    telemetry: dict[str, Any] | None = None
-    emulator: dict[str, Any] | None = None
+    bus: dict[str, object]
+    telemetry: dict[str, object] | None = None
+    emulator: dict[str, object] | None = None
     frames_logged: int = 0
     lockstep: bool = False
     wait: str = ""
@@ -79,8 +86,8 @@ class Session:
     driver: IODriver
     setup: RtSetup | None
     host: HostReport | None
-    publisher: Any = None
-    emulator: Any = None
+    publisher: TelemetryPublisher | None = None
+    emulator: Emulator | None = None
     tap: FrameTap | None = None
     can_log: Path | None = None
     ran: bool = field(default=False, init=False)
@@ -115,9 +122,9 @@ def open_daemon(
     *,
     rig: EmbeddedRig | None = None,
     driver: IODriver | None = None,
-    plant: Any = None,
-    controller: Any = None,
-    reference: Any = None,
+    plant: LockstepPlant | None = None,
+    controller: Controller | None = None,
+    reference: Trajectory | None = None,
     telemetry: bool | None = None,
     wait_subscriber_s: float = 0.0,
     clock: Callable[[], int] | None = None,
@@ -125,7 +132,7 @@ def open_daemon(
     install_signals: bool = True,
     ctl_socket: Path | None = None,
     stop_when_done: bool = False,
-    program: Any = None,
+    program: ProgramRun | None = None,
     runs_dir: Path | str | None = None,
 ) -> Iterator[Session]:
     """Open everything a daemon run needs, yield the :class:`Session`, undo it all on the way out.
@@ -343,7 +350,7 @@ def _probe_writable(fault_file: Path) -> None:
         ) from err
 
 
-def _publisher(session: Session, *, required: bool) -> Any:
+def _publisher(session: Session, *, required: bool) -> TelemetryPublisher | None:
     """The daemon's telemetry publisher (None where it could not be opened and is not ``required``)."""
     cfg, daemon = session.cfg, session.daemon
     info = runtime.summary(cfg, session.host, session.setup)
