@@ -44,7 +44,6 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
 
 
 class Command(StrEnum):
@@ -325,9 +324,9 @@ class Reply:
     accepted: bool
     reason: str
     state: str
-    detail: dict[str, Any] = field(default_factory=dict)
+    detail: dict[str, object] = field(default_factory=dict)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, object]:
         return {"accepted": self.accepted, "reason": self.reason, "state": self.state, **self.detail}
 
 

@@ -699,7 +699,7 @@ class DaemonConfig:
             )
         return lines
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> dict[str, object]:
         """What the daemon reports about its config (status queries, start-up log)."""
         return {
             "overrides": self.overridden(),
@@ -775,7 +775,7 @@ PATH_KEYS = (
 NAME_OR_PATH_KEYS = (("control", "model"), ("control", "gains"), ("reference", "scenario"), ("sim", "scenario"))
 
 
-def paths_beside(raw: dict[str, Any], folder: Path) -> None:
+def paths_beside(raw: dict[str, object], folder: Path) -> None:
     """Join every relative path of a config table (:data:`PATH_KEYS`, and the paths of :data:`NAME_OR_PATH_KEYS`)
     to ``folder``, the config file's own, in place. A value that is not a string, or longer than a path may be,
     is left as it is for the models to refuse by its own value."""
@@ -800,9 +800,9 @@ REHEARSAL: dict[str, dict[str, Any]] = {"safety": {"fault_file": ""}, "rig": {"r
 
 def load_config(
     path: str | os.PathLike[str],
-    overrides: dict[str, dict[str, Any]] | None = None,
-    defaults: dict[str, dict[str, Any]] | None = None,
-    rehearsal: dict[str, dict[str, Any]] | None = None,
+    overrides: dict[str, dict[str, object]] | None = None,
+    defaults: dict[str, dict[str, object]] | None = None,
+    rehearsal: dict[str, dict[str, object]] | None = None,
 ) -> DaemonConfig:
     """Load, validate and resolve a daemon config file. ``overrides`` (section -> key -> value, e.g. from CLI
     options) are applied to the raw table before validation, so they are checked like the file itself;
@@ -845,7 +845,7 @@ def read_file(raw: object, source: str = "<config>") -> ConfigFile:
         raise fail(source, _name_detectors(problems(err, ConfigFile), raw)) from err
 
 
-def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> DaemonConfig:
+def config_from_dict(raw: dict[str, object], source: str = "<config>") -> DaemonConfig:
     problems_: list[str] = []
     try:
         f = ConfigFile.model_validate(raw)

@@ -131,7 +131,7 @@ def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a number a request may carry")
 
 
-def parse_request(line: bytes) -> dict[str, Any]:
+def parse_request(line: bytes) -> dict[str, object]:
     """A request line as a dict with a known ``command`` and well-typed fields; ``ValueError`` naming what is
     wrong (never echoing more than a few characters of it)."""
     if len(line) > MAX_LINE:
@@ -217,7 +217,7 @@ class ControlPlane:
         self,
         mailbox: Mailbox,
         validate: Validate,
-        status: Callable[[], dict[str, Any]],
+        status: Callable[[], dict[str, object]],
         state: Callable[[], str],
         on_refused: Callable[[str, str, str], None] | None = None,
         clock: Callable[[], float] | None = None,
@@ -229,11 +229,11 @@ class ControlPlane:
         self._on_refused = on_refused
         self.clock = clock or mailbox.clock
 
-    def deadline(self, doc: dict[str, Any], received: float) -> float:
+    def deadline(self, doc: dict[str, object], received: float) -> float:
         t = doc.get("timeout_s", DEFAULT_TIMEOUT_S)
         return received + max(t - REPLY_MARGIN_S, 0.5 * t)
 
-    def handle(self, doc: dict[str, Any], who: str, received: float | None = None) -> dict[str, Any]:
+    def handle(self, doc: dict[str, object], who: str, received: float | None = None) -> dict[str, object]:
         """Answer one request (already through :func:`parse_request`; not ``watch``); never raises."""
         name = str(doc.get("command", "?"))
         try:
@@ -273,7 +273,7 @@ class ControlPlane:
         reply = self.mailbox.submit(Request(command, who, argument, text), wait, state)
         return {**reply.as_dict(), "who": who}
 
-    def refuse(self, who: str, command: str, reason: str, state: str | None = None) -> dict[str, Any]:
+    def refuse(self, who: str, command: str, reason: str, state: str | None = None) -> dict[str, object]:
         """The reply to a request refused before the loop, and its audit."""
         self.refused(who, command, reason)
         if state is None:
@@ -418,7 +418,7 @@ class ControlSocket:
             if os.stat(self.path).st_ino == self._inode:  # ours still: not one a later daemon bound there
                 self.path.unlink()
 
-    def publish(self, event: dict[str, Any]) -> None:
+    def publish(self, event: dict[str, object]) -> None:
         """Hand an event to every ``watch`` client (the loop's call: a deque append and, at most once until the IO
         thread runs, one byte to wake it; serialised and sent there; dropped for a client that does not keep up)."""
         if self._watchers:
@@ -713,7 +713,7 @@ def _connect(s: socket.socket, path: Path, deadline: float) -> None:
             time.sleep(0.01)
 
 
-def request(path: Path, doc: dict[str, Any], timeout_s: float = CLIENT_TIMEOUT_S) -> dict[str, Any]:
+def request(path: Path, doc: dict[str, object], timeout_s: float = CLIENT_TIMEOUT_S) -> dict[str, object]:
     """One request to a control socket and its reply (the client side of ``hild ctl``).
 
     The request carries ``timeout_s`` (how long this waits), so the daemon withdraws it, never acting on it,

@@ -262,7 +262,7 @@ class CyclicWatch:
             self.leave()
         return True
 
-    def status(self) -> dict[str, Any] | None:
+    def status(self) -> dict[str, object] | None:
         """The watched segment's last cycle, for status (None: none watched)."""
         det, spec = self.det, self.spec
         if det is None or spec is None:

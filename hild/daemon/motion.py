@@ -601,7 +601,7 @@ class Motion:
         later = t + max(RECHECK_S, nxt - s)
         return min(later, self._mode_deadline(t)) if self.modal else later
 
-    def new_segment(self, t: float) -> dict[str, Any] | None:
+    def new_segment(self, t: float) -> dict[str, object] | None:
         """The program's progress if a top-level segment began since the last call (for an event), else None."""
         if self.ref is None or self.phase is not Phase.RUN:
             return None
@@ -623,7 +623,7 @@ class Motion:
         """Out of ACTIVE (a fault, a stop): the program is over."""
         self._idle()
 
-    def progress(self, t: float) -> dict[str, Any]:
+    def progress(self, t: float) -> dict[str, object]:
         """Program progress for status and events."""
         out: dict[str, Any] = {"phase": self.phase.value, "armed": self.armed.name if self.armed else ""}
         if self.program is not None and self.ref is not None:
@@ -653,7 +653,7 @@ class Motion:
         if ref is not None:
             self._counting = ref
 
-    def counters(self) -> dict[str, Any]:
+    def counters(self) -> dict[str, object]:
         """The test's counters: total cycles (over its resumed runs), programmed, per segment and per block
         play; while a program runs, at the last cycle; after, as its run ended (empty before any)."""
         c = self._counting

@@ -669,7 +669,7 @@ class Operator:
         self.d.notifier.status(reason)
         self.event("reset_ignored", reason, state=state)
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> dict[str, object]:
         """The daemon's state for status messages and queries."""
         d = self.d
         sup, st = d.supervisor, d.station
@@ -693,7 +693,7 @@ class Operator:
         }
 
     # -- the control plane's side (its threads, never the loop's) --------------------------------------------
-    def validate(self, command: Command, doc: dict[str, Any]) -> object:
+    def validate(self, command: Command, doc: dict[str, object]) -> object:
         """A request's argument, checked off the loop: a program named by ``start``/``load`` is loaded and
         checked by the checker, from the position of the last status (``ConfigError`` naming the file, the
         segment or the limit otherwise); an argument the command's spec does not check is passed as it is."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -32,13 +33,13 @@ class RunSink(Protocol):
     and ends, by cycle; it reads the rows from the ring and writes them off the loop's thread."""
 
     def opened(self, program: ProgramRun, cycle: int) -> None: ...
-    def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, Any] | None = None) -> None: ...
+    def closed(self, cycle: int, outcome: str, reason: str, counters: dict[str, object] | None = None) -> None: ...
     def event(self, record: tuple[Any, ...]) -> None: ...
 
 
 class TelemetrySink(Protocol):
     def service(self, until_ns: int = 0) -> None: ...
-    def status(self, status: dict[str, Any]) -> None: ...
+    def status(self, status: Mapping[str, object]) -> None: ...
     def event(self, kind: str, reason: str, **fields: object) -> None: ...
     def close(self) -> None: ...
 
@@ -57,7 +58,7 @@ class RunReport:
     final_state: str = ""
     fault: str = "NONE"
     reason: str = ""
-    events: list[dict[str, Any]] = field(default_factory=list)
+    events: list[dict[str, object]] = field(default_factory=list)
     active_from_cycle: int = -1
     stop_cause: str = ""
     watchdog_pets: int = 0

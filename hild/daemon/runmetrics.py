@@ -34,7 +34,7 @@ def _span(win: np.ndarray) -> float:
     return float(win["t"][-1] - win["t"][0]) if win.size > 1 else 0.0
 
 
-def run_metrics(cfg: DaemonConfig, rows: np.ndarray, report: RunReport, scenario: str = "") -> dict[str, Any]:
+def run_metrics(cfg: DaemonConfig, rows: np.ndarray, report: RunReport, scenario: str = "") -> dict[str, object]:
     """Metrics of the controlled window against the emulator's truth when the rows carry it, else against the
     measured position (which then includes the sensor's noise)."""
     force = cfg.reference.mode == "force"
