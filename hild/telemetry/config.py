@@ -17,7 +17,7 @@ import ipaddress
 import json
 import re
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, Literal, Self
+from typing import TYPE_CHECKING, Literal, Self
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 
@@ -157,7 +157,7 @@ class TelemetryConfig(TelemetrySection):
         return value
 
     @classmethod
-    def from_table(cls, table: Mapping[str, Any], source: str = "[telemetry]") -> TelemetryConfig:
+    def from_table(cls, table: Mapping[str, object], source: str = "[telemetry]") -> TelemetryConfig:
         """Validate a ``[telemetry]`` table (from TOML) and build the config; ConfigError names the key."""
         if "extra" in table:
             raise ConfigError(f"{source}: unknown key 'telemetry.extra'")
@@ -166,7 +166,7 @@ class TelemetryConfig(TelemetrySection):
         except ValidationError as err:
             raise fail(source, problems(err, TelemetryConfig, "telemetry")) from err
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> dict[str, object]:
         """Plain-data summary (answered by the query key)."""
         d = self.model_dump(exclude={"extra"})
         d["listen"], d["connect"] = list(self.listen), list(self.connect)

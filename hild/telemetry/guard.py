@@ -129,7 +129,7 @@ def _parse_constant(s: str) -> float:
     raise MessageError(Cause.JSON_NUMBER, f"number {s}: not finite")
 
 
-def parse_json(payload: bytes, what: str = "message") -> dict[str, Any]:
+def parse_json(payload: bytes, what: str = "message") -> dict[str, object]:
     """Parse a JSON object from outside within every bound of this module; :class:`MessageError` otherwise."""
     if len(payload) > MAX_JSON_BYTES:
         raise MessageError(Cause.JSON_TOO_LARGE, f"{what}: {len(payload)} bytes, more than {MAX_JSON_BYTES}")
@@ -199,7 +199,7 @@ def check_cycle(cycle: int, what: str) -> int:
     return int(cycle)
 
 
-def check_event(doc: dict[str, Any], key_rig: str) -> dict[str, Any]:
+def check_event(doc: dict[str, object], key_rig: str) -> dict[str, object]:
     """An event (``hild/<rig>/events``) checked field by field: ``kind``, ``reason``, ``state``, ``previous``,
     ``fault`` strings; ``t`` a time, ``cycle`` and ``mono_ns`` in range; ``rig`` the key's. Returns ``doc``."""
     what = "event"
@@ -218,7 +218,7 @@ def check_event(doc: dict[str, Any], key_rig: str) -> dict[str, Any]:
     return doc
 
 
-def check_status(doc: dict[str, Any], key_rig: str) -> dict[str, Any]:
+def check_status(doc: dict[str, object], key_rig: str) -> dict[str, object]:
     """A status document (``hild/<rig>/status``): ``rig`` the key's, ``state`` a name or a state number,
     ``fault`` and ``reason`` strings, ``cycles`` and ``mono_ns`` in range, ``telemetry`` and ``bus`` objects."""
     what = "status"
@@ -254,7 +254,7 @@ SCHEMA_KEYS: dict[str, type | tuple[type, ...]] = {
 FIELD_KEYS: dict[str, type] = {"name": str, "code": str, "offset": int, "unit": str, "doc": str}
 
 
-def check_query_reply(payload: bytes, key_rig: str | None = None) -> dict[str, Any]:
+def check_query_reply(payload: bytes, key_rig: str | None = None) -> dict[str, object]:
     """Parse and check the reply of ``hild/<rig>/query``: every key of :data:`QUERY_KEYS`, the ``schema``
     with every key of :data:`SCHEMA_KEYS` and a field list of :data:`FIELD_KEYS`, the status as
     :func:`check_status` checks it. Returns the document; :class:`MessageError` names what is wrong."""

@@ -16,7 +16,6 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -188,7 +187,7 @@ class Ingest:
         st.log.log_rows(rows)
         st.log.log_link(float(rows["t"][-1]), st.last_cycle, st.producer_lost, st.missing)
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> dict[str, object]:
         """Per-rig counters: rows, batches, missing, producer_lost, restarts; rejected messages, by cause."""
         per = {
             r: {
@@ -216,7 +215,7 @@ def write_rrd(
     chunk_rows: int = 10_000,
     window_s: float | None = None,
     application_id: str = "hild",
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """Write a recording of a finished run to an ``.rrd`` file, with the blueprint; return the counters.
 
     ``source`` is a structured array of the row dtype, raw rows (bytes, a multiple of the row size), or an

@@ -143,7 +143,7 @@ class TelemetryPublisher:
         elif self._tick % QUERY_POLL_CYCLES == 0:
             self.poll_query()
 
-    def status(self, status: Mapping[str, Any]) -> None:
+    def status(self, status: Mapping[str, object]) -> None:
         """Hand over the daemon's status (state, fault, loop and bus statistics); sent at a next service."""
         self._status = dict(status)
         self._status_due = True
@@ -160,7 +160,7 @@ class TelemetryPublisher:
         where = {"cycle": last[0], "t": last[1]} if last is not None else {}
         self._events.append({"kind": kind, "reason": reason, "mono_ns": self._clock(), **where, **fields})
 
-    def set_info(self, info: Mapping[str, Any]) -> None:
+    def set_info(self, info: Mapping[str, object]) -> None:
         """Set the configuration summary returned by the query key (controller, period, limits...)."""
         self._info = dict(info)
 
@@ -222,7 +222,7 @@ class TelemetryPublisher:
         return _matching(self._event_pub) and _matching(self._pub)
 
     # ----- documents --------------------------------------------------------------------------------------
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> dict[str, object]:
         """Counters of this publisher (also sent inside every status under ``telemetry``)."""
         return {
             "rows_written": self._reader.written(),
@@ -247,7 +247,7 @@ class TelemetryPublisher:
             tel["subscribers"] = f"unknown: {err}"
         return {"rig": self.cfg.rig, "mono_ns": self._clock(), **self._status, "telemetry": tel}
 
-    def query_doc(self) -> dict[str, Any]:
+    def query_doc(self) -> dict[str, object]:
         """The reply to a query: current status, configuration summaries and the row schema."""
         return {
             "rig": self.cfg.rig,

@@ -145,12 +145,12 @@ class RemoteConfig:
             raise ConfigError("\n  ".join(problems))
 
     @classmethod
-    def from_table(cls, table: Mapping[str, Any], source: str = "[remote]") -> RemoteConfig:
+    def from_table(cls, table: Mapping[str, object], source: str = "[remote]") -> RemoteConfig:
         """Validate a ``[remote]`` table (from TOML) and build the config; ConfigError names the key."""
         return cls.of(check(RemoteSection, table, source, "remote").model_dump())
 
     @classmethod
-    def of(cls, v: Mapping[str, Any]) -> RemoteConfig:
+    def of(cls, v: Mapping[str, object]) -> RemoteConfig:
         """From an already type-checked table (a :class:`RemoteSection` dumped)."""
         return cls(
             enabled=v["enabled"],
@@ -275,7 +275,7 @@ def _rule(rid: str, messages: Iterable[str], flow: str | list[str], keys: list[s
     }
 
 
-def access_control(rig: str, operators: Iterable[str], prefix: str = "hild") -> dict[str, Any]:
+def access_control(rig: str, operators: Iterable[str], prefix: str = "hild") -> dict[str, object]:
     """The rig session's ``access_control``: deny by default; see the module docstring for what it allows whom.
 
     Flows are seen from the rig: an operator's query comes in (``ingress``), the reply and the queryable's
@@ -417,10 +417,10 @@ def request(
     key: str,
     rig: str,
     cn: str,
-    doc: Mapping[str, Any],
+    doc: Mapping[str, object],
     timeout_s: float = 1.0,
     prefix: str = "hild",
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """One command to a rig over Zenoh with mutual TLS, and its reply (the remote side of ``hild ctl``).
 
     Sent to the operator's own key ``<p>/<rig>/ctl/<cn>/<command>``. ``ConnectionError`` when no session can be

@@ -9,7 +9,7 @@ the viewer process or after a run, never inside the control loop's process while
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -155,7 +155,7 @@ class RigLog:
         cols = rr.Scalars.columns(scalars=flat).partition([k] * n)
         rr.send_columns(rig_path(self.rig, leaf), indexes=indexes, columns=cols, recording=self.rec)
 
-    def log_event(self, doc: dict[str, Any]) -> None:
+    def log_event(self, doc: Mapping[str, object]) -> None:
         """Log an event (JSON object from ``hild/<rig>/events``) as a text log line at its time."""
         t = doc.get("t", self.last_t)
         self.rec.set_time("t", duration=float(t) if isinstance(t, int | float) else self.last_t)
@@ -164,7 +164,7 @@ class RigLog:
         text = f"{doc.get('kind', '?')}: {doc.get('reason', '')}" + (f"  {json.dumps(fields)}" if fields else "")
         self.rec.log(rig_path(self.rig, "events"), rr.TextLog(text, level=level))
 
-    def log_status(self, doc: dict[str, Any]) -> None:
+    def log_status(self, doc: Mapping[str, object]) -> None:
         """Log the latest status document (JSON from ``hild/<rig>/status``) as a text document."""
         self.rec.set_time("t", duration=self.last_t)
         state = doc.get("state")

@@ -23,7 +23,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from operator import attrgetter
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -263,7 +263,7 @@ def rows_to_array(rows: bytes | bytearray | memoryview) -> np.ndarray:
     return np.frombuffer(rows, dtype=DTYPE)
 
 
-def describe() -> dict[str, Any]:
+def describe() -> dict[str, object]:
     """The schema as plain data (answered by the query key, and printed by the docs)."""
     return {
         "version": SCHEMA_VERSION,

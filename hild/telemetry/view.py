@@ -226,7 +226,7 @@ def run(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> int
     return 0
 
 
-def serve(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+def serve(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> dict[str, object]:
     """Subscribe, ingest and log until told to stop; return the ingest counters, ``cpu_s`` and ``wall_s``."""
     import zenoh
 
