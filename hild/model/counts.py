@@ -94,7 +94,7 @@ class Counts:
             k += min(self.cycles[i], max(0, done))
         return k
 
-    def summary(self, i: int, count: int) -> dict[str, Any]:
+    def summary(self, i: int, count: int) -> dict[str, object]:
         """The counters at piece ``i`` with the test's ``count``: for status, events and the run record."""
         in_piece = count - self.before[i]
         _, seg_cycles = self.segments.get(self.seg[i] - 1, (0, 0))

@@ -63,7 +63,7 @@ class GainSet:
         return entry.defaults
 
 
-def gains_from_dict(raw: dict[str, Any], name: str, source: str = "<gains>") -> GainSet:
+def gains_from_dict(raw: dict[str, object], name: str, source: str = "<gains>") -> GainSet:
     """Validate a gains table: ``description`` and sections of registered laws, each checked against the law's
     gains model; every problem of the file is listed together."""
     laws = {section_of(n): n for n in REGISTRY}

@@ -54,6 +54,7 @@ from hild.model.segments import (
     MIN_BLEND,
     POSITION_BOUND,
     Acquisition,
+    Event,
     REPEAT_WALK,
     ProgramFile,
     ProgramHeader,
@@ -567,9 +568,9 @@ def program_from_dict(
     return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source, model.acquisition)
 
 
-def program_events(segments: Sequence[Any], prefix: str = "") -> list[tuple[str, Any]]:
+def program_events(segments: Sequence[Any], prefix: str = "") -> list[tuple[str, Event]]:
     """Every event of the program's segments, with where it is (``segments[1] (sine).events[0]``), in order."""
-    out: list[tuple[str, Any]] = []
+    out: list[tuple[str, Event]] = []
     for i, s in enumerate(segments):
         label = f"{prefix}segments[{i}] ({s.type})"
         if s.type == "repeat":

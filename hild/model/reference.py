@@ -388,7 +388,7 @@ class Progress:
     done: bool = False
     mode: str = "position"  # what the segment played controls
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, object]:
         rest = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("index", "count")}
         return {"segment": self.index + 1, "segments": self.count, **rest}
 
@@ -793,7 +793,7 @@ class ProgramReference(Trajectory):
             "position" if self.stopping else piece.mode,
         )
 
-    def count_at(self, t: float) -> dict[str, Any]:
+    def count_at(self, t: float) -> dict[str, object]:
         """The test's counters at ``t`` (rare path): total, programmed, per segment and per block play."""
         s = self.program_time(t)
         i = self._piece_at(s)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,7 @@ FORCE_COLUMNS = (
 )
 
 
-def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]] = COLUMNS) -> str:
+def table(rows: Sequence[Mapping[str, object]], columns: Sequence[tuple[str, str, str]] = COLUMNS) -> str:
     """Align ``rows`` (dicts) under ``columns`` (key, header, format)."""
     cells = [[h for _, h, _ in columns]]
     for r in rows:
@@ -74,7 +74,7 @@ def _numeric(v: str) -> bool:
     return True
 
 
-def paper_note(rows: Sequence[dict[str, Any]]) -> str:
+def paper_note(rows: Sequence[Mapping[str, object]]) -> str:
     """How each sine row compares with the paper's Table 1 (mu)."""
     out = []
     for r in rows:

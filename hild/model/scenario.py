@@ -326,7 +326,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     return scenario_from_dict(raw, str(path))
 
 
-def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
+def scenario_from_dict(raw: dict[str, object], source: str = "<scenario>") -> Scenario:
     """Validate a scenario table (as read from TOML) and build the :class:`Scenario`; all-or-nothing."""
     raw = dict(raw)
     trajectories_raw = raw.pop("trajectories", {})

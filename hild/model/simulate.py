@@ -628,7 +628,7 @@ def spread_plants(scenario: Scenario, n: int, spread: float | None = None, seed:
     return base.spread(rng, n, spread, mc.parameters)
 
 
-def summarize_batch(res: BatchResult) -> dict[str, Any]:
+def summarize_batch(res: BatchResult) -> dict[str, object]:
     """p50/p95/max of mu over the stable runs, and the counts of unstable and saturated runs."""
     mu = res.metrics["mu_mm"]
     ok = ~res.unstable
