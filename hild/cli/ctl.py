@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -91,7 +92,7 @@ def socket_path(args: argparse.Namespace) -> Path:
     return runtime_dir() / f"{args.rig}.sock"
 
 
-def request_doc(args: argparse.Namespace) -> dict[str, Any]:
+def request_doc(args: argparse.Namespace) -> dict[str, object]:
     """The request line of the command line; a program path is sent absolute (the daemon reads it)."""
     from hild.errors import ConfigError
 
@@ -219,7 +220,7 @@ def _counters_line(c: Any) -> list[str]:
     return [text]
 
 
-def format_status(reply: dict[str, Any]) -> str:
+def format_status(reply: Mapping[str, object]) -> str:
     """The daemon's status at a glance: state, fault, program progress, loop figures (from the status document of
     ``Operator.status``: its ``program`` is ``Motion.progress``, ``segment`` 1-based of ``segments``)."""
     st = reply.get("status") or {}

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from collections.abc import Mapping
 from typing import Any
 
 from hild.errors import ConfigError
@@ -93,7 +94,7 @@ def check_options(args: argparse.Namespace) -> None:
         raise ConfigError("--zenoh-mode client: give at least one --zenoh-connect (the router) and no --zenoh-listen")
 
 
-def overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+def overrides(args: argparse.Namespace) -> dict[str, dict[str, object]]:
     """Config overrides (section -> key -> value) from the checked options; validated again with the config."""
     out: dict[str, dict[str, Any]] = {}
     if args.rig is not None:
@@ -115,7 +116,7 @@ def overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return out
 
 
-def stats_line(stats: dict[str, Any], rig: str) -> str:
+def stats_line(stats: Mapping[str, object], rig: str) -> str:
     """One line of the publisher's counters for the run summary."""
     return (
         f"  telemetry  rig {rig}: {stats['rows_written']} rows written, {stats['rows_sent']} sent, "

@@ -75,7 +75,7 @@ class ExciteFile(Section):
 class ExciteConfig:
     """A validated excitation config."""
 
-    values: dict[str, Any]
+    values: dict[str, object]
     limits: Limits
     source: str = ""
 
@@ -99,7 +99,7 @@ class ExciteConfig:
 
 
 def config_from_dict(
-    raw: dict[str, Any], source: str = "<excite>", overrides: dict[str, Any] | None = None
+    raw: dict[str, object], source: str = "<excite>", overrides: dict[str, object] | None = None
 ) -> ExciteConfig:
     """Validate an excitation table (``overrides``: CLI values applied to ``[excite]`` before validation)."""
     raw = dict(raw)
@@ -129,7 +129,7 @@ def config_from_dict(
     return ExciteConfig(e, limits, source)
 
 
-def load_config(name_or_path: str | Path = "excite", overrides: dict[str, Any] | None = None) -> ExciteConfig:
+def load_config(name_or_path: str | Path = "excite", overrides: dict[str, object] | None = None) -> ExciteConfig:
     """Load the shipped ``excite`` config or a file by path; a relative path of ``[excite] gains`` is read from the
     file's own folder, as a daemon config's (a name without ``.toml`` or ``/`` is a shipped gain set)."""
     path = paths.resolve(str(name_or_path), "", what="excitation config")

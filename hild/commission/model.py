@@ -114,7 +114,7 @@ class Model:
     nominal: PlantParams
     uncertainty: dict[str, float]
     noise: dict[str, float]
-    info: dict[str, Any]
+    info: dict[str, object]
     estimates: dict[str, Estimate]
     source: str = ""
     #: the identified specimen (a model file's [specimen]); None: the recording had no force
@@ -180,7 +180,7 @@ def model_toml(ident: Identification, description: str = "") -> str:
     return header + tomli_w.dumps(doc)
 
 
-def model_from_dict(raw: dict[str, Any], source: str = "<model>") -> Model:
+def model_from_dict(raw: dict[str, object], source: str = "<model>") -> Model:
     v = check(ModelFile, raw, source)
     nom = v.nominal
     if all(getattr(nom, f.name) is None for f in dataclasses.fields(PlantParams)):

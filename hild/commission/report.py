@@ -4,6 +4,7 @@ fit."""
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from hild.commission.estimate import LUMPED, lumped_of
@@ -27,7 +28,7 @@ def estimate_rows(
     truth: PlantParams | None = None,
     truth_noise: dict[str, float] | None = None,
     truth_specimen: SpecimenParams | None = None,
-) -> list[dict[str, Any]]:
+) -> list[dict[str, object]]:
     """One row per estimate (lumped parameters, the specimen's when there is one, then noise levels)."""
     true = lumped_of(truth) if truth is not None else {}
     true.update(specimen_truth(truth_specimen))
@@ -72,7 +73,7 @@ TRUTH_COLUMNS = (
 )
 
 
-def estimate_table(rows: list[dict[str, Any]]) -> str:
+def estimate_table(rows: Sequence[Mapping[str, object]]) -> str:
     cols = ESTIMATE_COLUMNS + (TRUTH_COLUMNS if any("truth" in r for r in rows) else ())
     return table(rows, cols)
 
@@ -89,7 +90,7 @@ def fit_table(ident: Identification) -> str:
     )
 
 
-def summary(ident: Identification) -> dict[str, Any]:
+def summary(ident: Identification) -> dict[str, object]:
     """JSON-able summary."""
     return {
         "source": ident.source,

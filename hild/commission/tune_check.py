@@ -92,7 +92,7 @@ def check(
     delay: int = 2,
     mc_seed: int = 5,
     progress: Callable[[str], None] | None = None,
-) -> list[dict[str, Any]]:
+) -> list[dict[str, object]]:
     """One row per variant x trajectory; see the module docstring."""
     rows = []
     for v, traj in _each(variants, trajectories, progress):
@@ -163,7 +163,7 @@ def force_check(
     mc_seed: int = 5,
     duration: float | None = None,
     progress: Callable[[str], None] | None = None,
-) -> list[dict[str, Any]]:
+) -> list[dict[str, object]]:
     """:func:`check` for force laws: one row per variant x force reference, errors in N (``mu_N``, ...)."""
     rows = []
     scalar = functools.partial(force_loop, duration=duration)
