@@ -188,7 +188,7 @@ class CanDriver(IODriver):
 
     # -- lifecycle ---------------------------------------------------------------------------------------
 
-    def bus_kwargs(self) -> dict[str, Any]:
+    def bus_kwargs(self) -> dict[str, object]:
         """The keyword arguments ``open`` gives the bus factory."""
         cfg = self.config
         kwargs: dict[str, Any] = dict(cfg.bus_options)

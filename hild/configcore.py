@@ -513,7 +513,7 @@ def read_toml(
     max_key_parts: int = MAX_TOML_KEY_PARTS,
     shown: str = "",
     nofollow: bool = False,
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """The table of the TOML file ``path``, read with :func:`read_bounded` (``shown``, ``nofollow`` as there) and
     pre-scanned with :func:`prescan_toml` before ``tomllib`` parses it; :class:`InputFileError` naming the file
     otherwise (a missing, non-regular, oversized, deeply nested, non-UTF-8 or malformed file). Errors never quote
@@ -525,7 +525,7 @@ def read_toml(
 
 def parse_toml(
     data: bytes, source: str, *, max_depth: int = MAX_TOML_DEPTH, max_key_parts: int = MAX_TOML_KEY_PARTS
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """``data`` (the bytes of the file ``source``, already read within its bound) pre-scanned and parsed as
     :func:`read_toml` does."""
     p = source

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TypeVar
 
 from pydantic import BaseModel, ValidationError
 
@@ -46,7 +46,7 @@ def check(model: type[M], table: object, source: str, prefix: str = "", error: t
         raise fail(source, problems(err, model, prefix), error) from err
 
 
-def load_toml(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES, what: str = "TOML file") -> dict[str, Any]:
+def load_toml(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES, what: str = "TOML file") -> dict[str, object]:
     """Read a TOML file with :func:`hild.configcore.read_toml`: a missing, non-regular (FIFO, device),
     oversized (over ``max_bytes``, 1 MiB by default), deeply nested, non-UTF-8 or malformed file is a
     :class:`ConfigError` naming it, refused before ``tomllib`` runs wherever a bound is broken."""
@@ -58,7 +58,7 @@ def load_toml(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES, what: str = 
 
 def load_toml_bytes(
     path: str | Path, *, max_bytes: int = MAX_FILE_BYTES, what: str = "TOML file"
-) -> tuple[dict[str, Any], bytes]:
+) -> tuple[dict[str, object], bytes]:
     """As :func:`load_toml`, with the bytes that were parsed (read once: a digest of them is of what was used)."""
     try:
         data = read_bounded(path, max_bytes=max_bytes, what=what)

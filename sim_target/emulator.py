@@ -434,7 +434,7 @@ class Emulator:
     def integration_steps(self) -> int:
         return self._node.steps
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> dict[str, object]:
         """Counts of the run so far (allocates; for the end of a run, not the loop)."""
         return summarize(self)
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any
 
 from drivers.errorframes import (
     CAN_ERR_BUSERROR,
@@ -280,6 +279,6 @@ class FaultPlan:
         named = {f.spec.target for f in self.faults if f.spec.target != "all"}
         return named | {INPUT_KINDS[f.kind] for f in self.faults if f.kind in INPUT_KINDS}
 
-    def summary(self) -> list[dict[str, Any]]:
+    def summary(self) -> list[dict[str, str | int]]:
         """Per fault: its ``--fault`` label, frames acted on, error frames sent."""
         return [{"fault": f.label, "frames": f.hits, "error_frames": f.events} for f in self.faults]

@@ -8,7 +8,6 @@ grid step late) and sent in the same step, or later if a latency or a delay faul
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import can
 
@@ -114,7 +113,7 @@ class MessageTx:
         self.last: bytes | None = None
         self.sent = self.failed = self.dropped = self.suppressed = self.frozen = self.missed = 0
 
-    def counts(self) -> dict[str, Any]:
+    def counts(self) -> dict[str, str | int]:
         """The counts as a dict (allocates; for summaries)."""
         return {
             "id": f"{self.frame_id:#05x}",

@@ -48,7 +48,7 @@ class EmulatorStats:
         return {name: getattr(self, name) for name in self.__slots__}
 
 
-def summarize(emulator: Emulator) -> dict[str, Any]:
+def summarize(emulator: Emulator) -> dict[str, object]:
     """The counts of ``emulator`` so far as plain data (allocates; for the end of a run, not the loop)."""
     amp = emulator.amplifier
     rx = amp.receiver
