@@ -54,10 +54,16 @@ from hild.model.segments import (
     MIN_BLEND,
     POSITION_BOUND,
     Acquisition,
+    Compensation,
+    DriveSegment,
     Event,
+    MultiSineSegment,
     REPEAT_WALK,
     ProgramFile,
     ProgramHeader,
+    Segment,
+    SineSegment,
+    SquareSegment,
     TrajectorySegment,
 )
 from hild.model.segments import problems as problems_of
@@ -342,7 +348,7 @@ class _Compiler:
             return Entry(s.offset, v, a, mode)
         return Entry(math.nan, v, a, mode)  # holds only: they hold the measured value
 
-    def build(self, s: Any, y: float, label: str) -> list[_Piece]:
+    def build(self, s: Segment, y: float, label: str) -> list[_Piece]:
         h = self.program.header
         try:
             pieces = self._build(s, y, h)
@@ -353,7 +359,7 @@ class _Compiler:
             p.mode = s.mode
         return pieces
 
-    def _build(self, s: Any, y: float, h: ProgramHeader) -> list[_Piece]:
+    def _build(self, s: Segment, y: float, h: ProgramHeader) -> list[_Piece]:
         force = s.mode == "force"
         acc = h.force_acceleration if force else h.acceleration
         if s.type == "hold":
@@ -375,7 +381,7 @@ class _Compiler:
         pieces.append(self._cyclic(s, off))
         return pieces
 
-    def _cyclic(self, s: Any, off: float) -> _Piece:
+    def _cyclic(self, s: SineSegment | SquareSegment | MultiSineSegment, off: float) -> _Piece:
         inner = trajectory_of(s, off)
         add = 0.0 if s.type == "sine" else off
         amp, top = abs(s.amplitude) if s.type == "sine" else inner.peak, inner.top_frequency
@@ -405,8 +411,8 @@ class _Compiler:
         return p
 
     def _watched(
-        self, s: Any, comp: Any, sine: CompensatedSine | None, p: _Piece, off: float, amp: float, f: float,
-        blend: float, duration: float,
+        self, s: SineSegment, comp: Compensation | None, sine: CompensatedSine | None, p: _Piece, off: float,
+        amp: float, f: float, blend: float, duration: float,
     ) -> CyclicSpec:
         """The spec of a sine watched per cycle; compensated, the piece's envelope is checked in its stead:
         the command's worst case, its amplitude at ``max_factor`` times the target's plus what the per-cycle
@@ -437,7 +443,7 @@ class _Compiler:
             compensation=comp, events=tuple(s.events), sine=sine,
         )
 
-    def _drive(self, s: Any, y: float) -> _Piece:
+    def _drive(self, s: DriveSegment, y: float) -> _Piece:
         path = str(_beside(s.file, self.program.source))
         series = self.drives.get(path)
         if series is None:

@@ -90,7 +90,7 @@ def _timing(scenario: Scenario, rate: float | None, duration: float | None) -> t
 
 
 def _draws(
-    scenario: Scenario, controller: Any, rate: float | None, duration: float | None, seed: int
+    scenario: Scenario, controller: Controller, rate: float | None, duration: float | None, seed: int
 ) -> tuple[float, float, int, np.random.Generator, list[float], list[float], list[float]]:
     """A run's rate, period, samples and its noise draws in their order (position, input, load pressure), and
     the generator for any drawn after them; the controller must be built for the rate."""
