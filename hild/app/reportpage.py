@@ -20,13 +20,17 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hild import __version__
 from hild.app.runreport import AcquiredPeaks, Cycles, Report
 from hild.errors import OutputError
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 #: Cycles listed in the peak/valley table in full; a longer test lists its first and last half of these.
 TABLE_CYCLES = 200
@@ -82,7 +86,7 @@ def _table(
     return "".join(out)
 
 
-def _png(fig: Any) -> str:
+def _png(fig: Figure) -> str:
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
@@ -101,7 +105,7 @@ def _figure(rows: int = 1, height: float = 3.0) -> tuple[Any, Any]:
     return fig, axes[:, 0]
 
 
-def _marks(ax: Any, rep: Report) -> None:
+def _marks(ax: Axes, rep: Report) -> None:
     for b in rep.boundaries:
         ax.axvline(b, color="0.3", ls="--", lw=0.8)
     for ev in rep.events:
@@ -112,7 +116,7 @@ def _marks(ax: Any, rep: Report) -> None:
             ax.axvline(pe.t, color=EVENT_COLOUR, lw=1.6)
 
 
-def _signal(ax: Any, rep: Report, key: str, **style: Any) -> None:
+def _signal(ax: Axes, rep: Report, key: str, **style: Any) -> None:
     xs, ys = rep.signals[key].polyline()
     ax.plot(xs, ys, **style)
 

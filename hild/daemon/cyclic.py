@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 from hild.model.peakvalley import PeakValleyCompensator, PeakValleyDetector
 from hild.model.reference import CyclicSpec, _Piece
-from hild.model.segments import INPUT_STATES, STIFFNESS_BASELINE
+from hild.model.segments import INPUT_STATES, STIFFNESS_BASELINE, Event
 
 if TYPE_CHECKING:
     from hild.daemon.motion import Motion
@@ -179,7 +179,7 @@ class CyclicWatch:
             if self._act(ev, why, t):
                 return
 
-    def _holds(self, k: int, ev: Any, spec: CyclicSpec, piece: _Piece, tau: float) -> str | None:
+    def _holds(self, k: int, ev: Event, spec: CyclicSpec, piece: _Piece, tau: float) -> str | None:
         """Why ``ev``'s condition holds now (the event's reason), or None."""
         det = self.det
         assert det is not None
@@ -234,7 +234,7 @@ class CyclicWatch:
             return f"input {ev.input} {ev.state}{was} at cycle {self.counted}"
         return None
 
-    def _act(self, ev: Any, why: str, t: float) -> bool:
+    def _act(self, ev: Event, why: str, t: float) -> bool:
         """Take ``ev``'s action; True when it changed what the program plays (then nothing more this cycle)."""
         m = self.motion
         name = f"event {ev.name!r}" if ev.name else f"event {ev.condition}"
