@@ -207,7 +207,7 @@ def _watch_zenoh(args: argparse.Namespace, ep: str, ca: str, cert: str, key: str
         session.close()
 
 
-def _counters_line(c: Any) -> list[str]:
+def _counters_line(c: object) -> list[str]:
     """The test's counters (``program.counters``), one line; none for a daemon that has run no counted test."""
     if not isinstance(c, dict) or not isinstance(c.get("total_cycles"), int) or not c.get("programmed_cycles"):
         return []

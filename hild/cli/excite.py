@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from hild.commission.grid import MAX_FILL
 from hild.commission.plan import ExcitationPlan, plan_excitation
 from hild.errors import ConfigError, RecordingError
 from hild.model.scenario import load_scenario
+
+if TYPE_CHECKING:
+    from hild.daemon.config import DaemonConfig
 
 MODES = ("check", "simulate", "sim", "run")
 
@@ -179,7 +182,7 @@ def _print_plan(plan: ExcitationPlan, model: str) -> None:
     print(f"  inside the limits (margin x{plan.limits.margin:g})", file=sys.stderr)
 
 
-def _daemon_config(args: argparse.Namespace, mode: str) -> Any:
+def _daemon_config(args: argparse.Namespace, mode: str) -> DaemonConfig:
     from hild.daemon.config import REHEARSAL
     from hild.daemon.config import load_config as load_daemon_config
 
@@ -265,6 +268,6 @@ def _through_daemon(args: argparse.Namespace, mode: str, excite: ExciteConfig) -
     return 0 if rep.exit_code == 0 else rep.exit_code
 
 
-def _where(cfg: Any, mode: str) -> str:
+def _where(cfg: DaemonConfig, mode: str) -> str:
     bus = f"{cfg.can.interface}:{cfg.can.channel}"
     return f"the embedded emulator ({bus}, lock-step)" if mode == "sim" else bus

@@ -34,7 +34,7 @@ from hild.daemon.config import REHEARSAL, DaemonConfig, LoopConfig, load_config
 from hild.daemon.runmetrics import control_window
 from hild.errors import ConfigError
 from hild.model.controllers import NAMES
-from hild.model.scenario import load_scenario
+from hild.model.scenario import Scenario, load_scenario
 
 log = logging.getLogger(__name__)
 
@@ -282,7 +282,7 @@ def _faults(specs: list[str]) -> list[Any]:
     return out
 
 
-def _offline(cfg: DaemonConfig, scenario: Any, seed: int | None) -> dict[str, Any]:
+def _offline(cfg: DaemonConfig, scenario: Scenario, seed: int | None) -> dict[str, Any]:
     """``--compare``: the daemon run's controller (``[control]`` law, gains and model, not the emulated plant's
     nominal) and reference, offline on the emulated plant's scenario with the same seed."""
     from hild.model.simulate import build_controller, closed_loop

@@ -23,8 +23,16 @@ from hild.cli.common import (
     fraction,
     write_output,
 )
-from hild.commission.model import load_model
-from hild.commission.tune import FORCE_WEIGHTS, Tuner, TuneSpec, force_trajectories, get_gain, spread_specimen
+from hild.commission.model import Model, load_model
+from hild.commission.tune import (
+    FORCE_WEIGHTS,
+    Evaluation,
+    Tuner,
+    TuneSpec,
+    force_trajectories,
+    get_gain,
+    spread_specimen,
+)
 from hild.commission.tune_check import (
     COLUMNS,
     FORCE_COLUMNS,
@@ -38,7 +46,9 @@ from hild.errors import ConfigError
 from hild.model.controllers import FORCE_NAMES, NAMES, REGISTRY
 from hild.model.gains import GainSet, gains_to_toml, load_gains
 from hild.model.report import table
-from hild.model.scenario import load_scenario
+from hild.model.params import PlantParams
+from hild.model.scenario import Scenario, load_scenario
+from hild.tables import Section
 
 #: Most cost evaluations per controller (each runs --plants plants on every trajectory of the cost).
 MAX_EVALUATIONS = 2000
@@ -235,7 +245,9 @@ def run(args: argparse.Namespace) -> int:
     return _emit(args, text, summary, rows)
 
 
-def _tune(args: argparse.Namespace, sc: Any, start: Any, spec: TuneSpec, plants: Any) -> tuple[Tuner, Any, float]:
+def _tune(
+    args: argparse.Namespace, sc: Scenario, start: Section, spec: TuneSpec, plants: PlantParams
+) -> tuple[Tuner, Evaluation, float]:
     """One law tuned from the gains ``start`` behind a progress bar: the tuner, its best evaluation and the wall
     time [s]."""
     progress = Progress(args.evaluations + 1, f"tune {spec.controller}", quiet=args.quiet)
@@ -251,12 +263,12 @@ def _tune(args: argparse.Namespace, sc: Any, start: Any, spec: TuneSpec, plants:
     return tuner, best, time.perf_counter() - t0
 
 
-def _gains_change(cname: str, before: Any, after: Any) -> str:
+def _gains_change(cname: str, before: Section, after: Section) -> str:
     """Each searched gain of ``cname`` before -> after, as the report's line gives them."""
     return ", ".join(f"{p.name} {get_gain(before, p):.4g} -> {get_gain(after, p):.4g}" for p in REGISTRY[cname].search)
 
 
-def _summary(tuner: Tuner, best: Any, wall: float) -> dict[str, Any]:
+def _summary(tuner: Tuner, best: Evaluation, wall: float) -> dict[str, object]:
     """One law's tuning as the JSON report's ``tuning`` gives it."""
     return {
         "start_cost": tuner.start_eval.cost,
@@ -268,12 +280,12 @@ def _summary(tuner: Tuner, best: Any, wall: float) -> dict[str, Any]:
     }
 
 
-def _what(args: argparse.Namespace, sc: Any) -> str:
+def _what(args: argparse.Namespace, sc: Scenario) -> str:
     """What the gains were tuned on, for the report and the gains file."""
     return f"model {args.model.name}" if args.model is not None else f"the nominal model of {sc.name}"
 
 
-def _write_gains(args: argparse.Namespace, sc: Any, tuned: dict[str, Any]) -> GainSet:
+def _write_gains(args: argparse.Namespace, sc: Scenario, tuned: dict[str, Section]) -> GainSet:
     """The tuned gain set, written to ``--out`` if given."""
     result = GainSet("tuned-" + sc.name, tuned, str(args.out or ""))
     if args.out is not None:
@@ -293,7 +305,9 @@ def _emit(args: argparse.Namespace, text: str, summary: dict[str, Any], rows: li
     return 0
 
 
-def _variants(cname: str, current: Any, identified: Any, tuned: Any, sc: Any, model: Any) -> list[Variant]:
+def _variants(
+    cname: str, current: Section, identified: Section, tuned: Section, sc: Scenario, model: Model | None
+) -> list[Variant]:
     """The check's variants of one law: the current gains on the nominal model and (with a model, as
     ``identified``, the current gains as run on it) on the identified one, and the tuned gains on the model they
     were tuned on."""
@@ -307,9 +321,9 @@ def _variants(cname: str, current: Any, identified: Any, tuned: Any, sc: Any, mo
 
 def _check(
     args: argparse.Namespace,
-    sc: Any,
-    tsc: Any,
-    model: Any,
+    sc: Scenario,
+    tsc: Scenario,
+    model: Model | None,
     start: GainSet,
     result: GainSet,
     names: list[str],
