@@ -35,6 +35,7 @@ from hild.model.simulate import (
     force_loop,
     summarize_batch,
 )
+from hild.tables import Section
 
 #: Plant parameters the Monte Carlo spreads (the valve lag joins them when the plant has one).
 SPREAD = ("m", "K", "B", "C_t", "C_d", "beta_e")
@@ -46,7 +47,7 @@ class Variant:
 
     label: str
     controller: str
-    gains: Any
+    gains: Section
     nominal: PlantParams
 
 
@@ -91,7 +92,7 @@ def check(
     delay: int = 2,
     mc_seed: int = 5,
     progress: Callable[[str], None] | None = None,
-) -> list[dict[str, Any]]:
+) -> list[dict[str, object]]:
     """One row per variant x trajectory; see the module docstring."""
     rows = []
     for v, traj in _each(variants, trajectories, progress):
@@ -162,7 +163,7 @@ def force_check(
     mc_seed: int = 5,
     duration: float | None = None,
     progress: Callable[[str], None] | None = None,
-) -> list[dict[str, Any]]:
+) -> list[dict[str, object]]:
     """:func:`check` for force laws: one row per variant x force reference, errors in N (``mu_N``, ...)."""
     rows = []
     scalar = functools.partial(force_loop, duration=duration)

@@ -44,7 +44,6 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
 
 
 class Command(StrEnum):
@@ -100,7 +99,7 @@ _REFUSALS: dict[str, str] = {
 MAX_PROGRAM = 4096
 
 
-def _program(value: Any) -> str:
+def _program(value: object) -> str:
     """A program argument as a request carries it: a name or a path (what it names is checked off the loop)."""
     if not isinstance(value, str):
         raise ValueError(f"program: a name or a path, not {type(value).__name__}")
@@ -123,7 +122,7 @@ MAX_JOG_M = 1.0
 HYDRAULICS_LEVELS = ("on", "off", "low", "high")
 
 
-def _jog(value: Any) -> float:
+def _jog(value: object) -> float:
     """A jog's step [m] as a request carries it: a finite number, not zero, at most :data:`MAX_JOG_M`."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ValueError(f"step: a number of metres, not {type(value).__name__}")
@@ -145,7 +144,7 @@ def _jog_of_cli(text: str) -> float:
     return mm * 1e-3
 
 
-def _level(value: Any) -> str:
+def _level(value: object) -> str:
     if not isinstance(value, str) or value not in HYDRAULICS_LEVELS:
         shown = repr(value)[:40]
         raise ValueError(f"level = {shown}: expected one of {', '.join(HYDRAULICS_LEVELS)}")
@@ -158,7 +157,7 @@ CONTROL_MODES = ("position", "force")
 MAX_FORCE_N = 1e7
 
 
-def _mode(value: Any) -> str:
+def _mode(value: object) -> str:
     """A control mode as a request carries it: ``position``, ``force`` or ``force:N`` (N finite, in newtons)."""
     if not isinstance(value, str):
         raise ValueError(f"mode: position, force or force:N (newtons), not {type(value).__name__}")
@@ -186,7 +185,7 @@ def mode_target(value: str) -> tuple[bool, float]:
 ZERO_CHANNELS = ("force",)
 
 
-def _channel(value: Any) -> str:
+def _channel(value: object) -> str:
     if not isinstance(value, str) or value not in ZERO_CHANNELS:
         shown = repr(value)[:40]
         raise ValueError(
@@ -199,7 +198,7 @@ MAX_RUN = 200
 _RUN_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
 
 
-def _run(value: Any) -> str:
+def _run(value: object) -> str:
     """A run record's name as a request carries it: the name of its JSON in the daemon's runs directory, with or
     without ``.json``; never a path (what it names is read off the loop, in that directory only)."""
     if not isinstance(value, str):
@@ -222,8 +221,8 @@ class Argument:
     request reaches the loop (a program, against the envelope), refused in a state the table refuses first."""
 
     key: str
-    check: Callable[[Any], Any]
-    of_cli: Callable[[str], Any] = str
+    check: Callable[[object], object]
+    of_cli: Callable[[str], object] = str
     checked: bool = False
 
 
@@ -325,9 +324,9 @@ class Reply:
     accepted: bool
     reason: str
     state: str
-    detail: dict[str, Any] = field(default_factory=dict)
+    detail: dict[str, object] = field(default_factory=dict)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, object]:
         return {"accepted": self.accepted, "reason": self.reason, "state": self.state, **self.detail}
 
 
@@ -340,7 +339,7 @@ class Request:
 
     command: Command
     who: str
-    argument: Any = None
+    argument: object = None
     text: str = ""
     reply: Reply | None = None
     deadline: float = math.inf

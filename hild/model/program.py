@@ -54,9 +54,17 @@ from hild.model.segments import (
     MIN_BLEND,
     POSITION_BOUND,
     Acquisition,
+    Compensation,
+    DriveSegment,
+    Event,
+    MultiSineSegment,
     REPEAT_WALK,
     ProgramFile,
     ProgramHeader,
+    Segment,
+    SineSegment,
+    SquareSegment,
+    TrajectorySegment,
 )
 from hild.model.segments import problems as problems_of
 from hild.model.trajectories import (
@@ -340,7 +348,7 @@ class _Compiler:
             return Entry(s.offset, v, a, mode)
         return Entry(math.nan, v, a, mode)  # holds only: they hold the measured value
 
-    def build(self, s: Any, y: float, label: str) -> list[_Piece]:
+    def build(self, s: Segment, y: float, label: str) -> list[_Piece]:
         h = self.program.header
         try:
             pieces = self._build(s, y, h)
@@ -351,7 +359,7 @@ class _Compiler:
             p.mode = s.mode
         return pieces
 
-    def _build(self, s: Any, y: float, h: ProgramHeader) -> list[_Piece]:
+    def _build(self, s: Segment, y: float, h: ProgramHeader) -> list[_Piece]:
         force = s.mode == "force"
         acc = h.force_acceleration if force else h.acceleration
         if s.type == "hold":
@@ -373,7 +381,7 @@ class _Compiler:
         pieces.append(self._cyclic(s, off))
         return pieces
 
-    def _cyclic(self, s: Any, off: float) -> _Piece:
+    def _cyclic(self, s: SineSegment | SquareSegment | MultiSineSegment, off: float) -> _Piece:
         inner = trajectory_of(s, off)
         add = 0.0 if s.type == "sine" else off
         amp, top = abs(s.amplitude) if s.type == "sine" else inner.peak, inner.top_frequency
@@ -403,8 +411,8 @@ class _Compiler:
         return p
 
     def _watched(
-        self, s: Any, comp: Any, sine: CompensatedSine | None, p: _Piece, off: float, amp: float, f: float,
-        blend: float, duration: float,
+        self, s: SineSegment, comp: Compensation | None, sine: CompensatedSine | None, p: _Piece, off: float,
+        amp: float, f: float, blend: float, duration: float,
     ) -> CyclicSpec:
         """The spec of a sine watched per cycle; compensated, the piece's envelope is checked in its stead:
         the command's worst case, its amplitude at ``max_factor`` times the target's plus what the per-cycle
@@ -435,7 +443,7 @@ class _Compiler:
             compensation=comp, events=tuple(s.events), sine=sine,
         )
 
-    def _drive(self, s: Any, y: float) -> _Piece:
+    def _drive(self, s: DriveSegment, y: float) -> _Piece:
         path = str(_beside(s.file, self.program.source))
         series = self.drives.get(path)
         if series is None:
@@ -475,7 +483,7 @@ class _Compiler:
         return p
 
 
-def trajectory_of(s: Any, offset: float = 0.0) -> Trajectory:
+def trajectory_of(s: TrajectorySegment, offset: float = 0.0) -> Trajectory:
     """The plain trajectory of a sine, square, multisine, chirp or waypoints segment (a sine centred on
     ``offset``; the others about 0), from t = 0: what a program shapes with its fades, and what a scenario's
     trajectory plays as it is."""
@@ -490,7 +498,7 @@ def trajectory_of(s: Any, offset: float = 0.0) -> Trajectory:
     return filtered_waypoints([(a, b) for a, b in s.points], s.prefilter)
 
 
-def scenario_reference(s: Any) -> ProgramReference:
+def scenario_reference(s: TrajectorySegment) -> ProgramReference:
     """A scenario's ``[trajectories.NAME]`` table (a segment validated with ``context=OPEN``) as a one-segment
     program that plays until stopped: its trajectory from t = 0, unfaded (the daemon enters it with its soft
     start), evaluated bit for bit as the plain trajectory; home at 0, the program defaults' stop."""
@@ -529,7 +537,7 @@ def _drive_files(segments: Sequence[Any]) -> list[str]:
 
 
 def program_from_dict(
-    raw: Any,
+    raw: object,
     source: str = "<program>",
     drives: dict[str, DriveSeries] | None = None,
     *,
@@ -566,9 +574,9 @@ def program_from_dict(
     return Program(model.program, tuple(model.segments), tuple(sorted(have.items())), source, model.acquisition)
 
 
-def program_events(segments: Sequence[Any], prefix: str = "") -> list[tuple[str, Any]]:
+def program_events(segments: Sequence[Any], prefix: str = "") -> list[tuple[str, Event]]:
     """Every event of the program's segments, with where it is (``segments[1] (sine).events[0]``), in order."""
-    out: list[tuple[str, Any]] = []
+    out: list[tuple[str, Event]] = []
     for i, s in enumerate(segments):
         label = f"{prefix}segments[{i}] ({s.type})"
         if s.type == "repeat":

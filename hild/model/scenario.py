@@ -312,7 +312,7 @@ class Scenario:
             have = ", ".join(self.force_trajectories) or "none"
             raise ScenarioError(f"scenario {self.name!r}: no force trajectory {name!r}; it has {have}") from err
 
-    def with_overrides(self, **values: Any) -> Scenario:
+    def with_overrides(self, **values: object) -> Scenario:
         return dataclasses.replace(self, **values)
 
 
@@ -326,7 +326,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     return scenario_from_dict(raw, str(path))
 
 
-def scenario_from_dict(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
+def scenario_from_dict(raw: dict[str, object], source: str = "<scenario>") -> Scenario:
     """Validate a scenario table (as read from TOML) and build the :class:`Scenario`; all-or-nothing."""
     raw = dict(raw)
     trajectories_raw = raw.pop("trajectories", {})

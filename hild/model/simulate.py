@@ -90,7 +90,7 @@ def _timing(scenario: Scenario, rate: float | None, duration: float | None) -> t
 
 
 def _draws(
-    scenario: Scenario, controller: Any, rate: float | None, duration: float | None, seed: int
+    scenario: Scenario, controller: Controller, rate: float | None, duration: float | None, seed: int
 ) -> tuple[float, float, int, np.random.Generator, list[float], list[float], list[float]]:
     """A run's rate, period, samples and its noise draws in their order (position, input, load pressure), and
     the generator for any drawn after them; the controller must be built for the rate."""
@@ -628,7 +628,7 @@ def spread_plants(scenario: Scenario, n: int, spread: float | None = None, seed:
     return base.spread(rng, n, spread, mc.parameters)
 
 
-def summarize_batch(res: BatchResult) -> dict[str, Any]:
+def summarize_batch(res: BatchResult) -> dict[str, object]:
     """p50/p95/max of mu over the stable runs, and the counts of unstable and saturated runs."""
     mu = res.metrics["mu_mm"]
     ok = ~res.unstable

@@ -24,13 +24,16 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hild.telemetry import schema as _schema
 from hild.telemetry.config import TelemetryConfig, zenoh_config_for
 from hild.telemetry.errors import TransportError
 from hild.telemetry.ring import TelemetryRing
 from hild.telemetry.schema import ROW_SIZE, describe, encode_batch
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +120,7 @@ class TelemetryPublisher:
         log.info("telemetry for rig %r: listen %s connect %s", cfg.rig, list(cfg.listen), list(cfg.connect))
 
     @property
-    def session(self) -> Any:
+    def session(self) -> zenoh.Session:
         """The Zenoh session, for what shares it off the loop (the remote-control queryables of ``hild.daemon``)."""
         return self._session
 
@@ -140,12 +143,12 @@ class TelemetryPublisher:
         elif self._tick % QUERY_POLL_CYCLES == 0:
             self.poll_query()
 
-    def status(self, status: Mapping[str, Any]) -> None:
+    def status(self, status: Mapping[str, object]) -> None:
         """Hand over the daemon's status (state, fault, loop and bus statistics); sent at a next service."""
         self._status = dict(status)
         self._status_due = True
 
-    def event(self, kind: str, reason: str, **fields: Any) -> None:
+    def event(self, kind: str, reason: str, **fields: object) -> None:
         """Queue an event (a state change, a fault) with its reason and any JSON-able fields.
 
         Unless given, ``cycle`` and ``t`` are those of the last row written, so viewers place the event on
@@ -157,7 +160,7 @@ class TelemetryPublisher:
         where = {"cycle": last[0], "t": last[1]} if last is not None else {}
         self._events.append({"kind": kind, "reason": reason, "mono_ns": self._clock(), **where, **fields})
 
-    def set_info(self, info: Mapping[str, Any]) -> None:
+    def set_info(self, info: Mapping[str, object]) -> None:
         """Set the configuration summary returned by the query key (controller, period, limits...)."""
         self._info = dict(info)
 
@@ -219,7 +222,7 @@ class TelemetryPublisher:
         return _matching(self._event_pub) and _matching(self._pub)
 
     # ----- documents --------------------------------------------------------------------------------------
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> dict[str, object]:
         """Counters of this publisher (also sent inside every status under ``telemetry``)."""
         return {
             "rows_written": self._reader.written(),
@@ -244,7 +247,7 @@ class TelemetryPublisher:
             tel["subscribers"] = f"unknown: {err}"
         return {"rig": self.cfg.rig, "mono_ns": self._clock(), **self._status, "telemetry": tel}
 
-    def query_doc(self) -> dict[str, Any]:
+    def query_doc(self) -> dict[str, object]:
         """The reply to a query: current status, configuration summaries and the row schema."""
         return {
             "rig": self.cfg.rig,

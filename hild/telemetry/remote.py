@@ -40,7 +40,7 @@ import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import Field
 
@@ -48,6 +48,9 @@ from hild.configcore import unit
 from hild.errors import ConfigError
 from hild.tables import Section, check
 from hild.telemetry.config import TelemetryConfig, check_endpoint, zenoh_config
+
+if TYPE_CHECKING:
+    import zenoh
 
 #: A certificate common name that is also a safe, literal key-expression chunk: no wildcard, no ``$``, no ``/``,
 #: no leading ``@`` (a verbatim chunk in Zenoh), at most 64 characters (X.509's upper bound for a CN).
@@ -142,12 +145,12 @@ class RemoteConfig:
             raise ConfigError("\n  ".join(problems))
 
     @classmethod
-    def from_table(cls, table: Mapping[str, Any], source: str = "[remote]") -> RemoteConfig:
+    def from_table(cls, table: Mapping[str, object], source: str = "[remote]") -> RemoteConfig:
         """Validate a ``[remote]`` table (from TOML) and build the config; ConfigError names the key."""
         return cls.of(check(RemoteSection, table, source, "remote").model_dump())
 
     @classmethod
-    def of(cls, v: Mapping[str, Any]) -> RemoteConfig:
+    def of(cls, v: Mapping[str, object]) -> RemoteConfig:
         """From an already type-checked table (a :class:`RemoteSection` dumped)."""
         return cls(
             enabled=v["enabled"],
@@ -272,7 +275,7 @@ def _rule(rid: str, messages: Iterable[str], flow: str | list[str], keys: list[s
     }
 
 
-def access_control(rig: str, operators: Iterable[str], prefix: str = "hild") -> dict[str, Any]:
+def access_control(rig: str, operators: Iterable[str], prefix: str = "hild") -> dict[str, object]:
     """The rig session's ``access_control``: deny by default; see the module docstring for what it allows whom.
 
     Flows are seen from the rig: an operator's query comes in (``ingress``), the reply and the queryable's
@@ -354,7 +357,7 @@ def with_remote(tel: TelemetryConfig, cfg: RemoteConfig) -> TelemetryConfig:
     )
 
 
-def rig_zenoh_config(cfg: RemoteConfig, rig: str, prefix: str = "hild") -> Any:
+def rig_zenoh_config(cfg: RemoteConfig, rig: str, prefix: str = "hild") -> zenoh.Config:
     """A ``zenoh.Config`` for a rig session of its own that serves remote control (telemetry off)."""
     return zenoh_config("peer", cfg.listen, [], extra=rig_overrides(cfg, rig, prefix))
 
@@ -366,7 +369,7 @@ def client_zenoh_config(
     key: str | None,
     timeout_s: float = 1.0,
     extra: Mapping[str, str] | None = None,
-) -> Any:
+) -> zenoh.Config:
     """An operator's (or viewer's) client session to a rig's ``tls/HOST:PORT``, failing within ``timeout_s``."""
     check_endpoint(connect, "connect")
     tls: dict[str, Any] = {"root_ca_certificate": str(Path(ca).absolute())}
@@ -385,7 +388,7 @@ def client_zenoh_config(
 
 
 # ----- the operator's end -----------------------------------------------------------------------------------------
-def _close_bounded(session: Any, timeout_s: float) -> None:
+def _close_bounded(session: zenoh.Session, timeout_s: float) -> None:
     """Close a session in a daemon thread, waiting at most ``timeout_s`` (Zenoh's close can block on a dead link)."""
     import threading
 
@@ -394,7 +397,7 @@ def _close_bounded(session: Any, timeout_s: float) -> None:
     t.join(timeout_s)
 
 
-def open_client(connect: str, ca: str, cert: str | None, key: str | None, timeout_s: float) -> Any:
+def open_client(connect: str, ca: str, cert: str | None, key: str | None, timeout_s: float) -> zenoh.Session:
     """A client session to a rig's ``tls/HOST:PORT``; ``ConnectionError`` within about ``timeout_s`` if none."""
     import zenoh
 
@@ -414,10 +417,10 @@ def request(
     key: str,
     rig: str,
     cn: str,
-    doc: Mapping[str, Any],
+    doc: Mapping[str, object],
     timeout_s: float = 1.0,
     prefix: str = "hild",
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """One command to a rig over Zenoh with mutual TLS, and its reply (the remote side of ``hild ctl``).
 
     Sent to the operator's own key ``<p>/<rig>/ctl/<cn>/<command>``. ``ConnectionError`` when no session can be
