@@ -11,6 +11,7 @@ import signal
 import stat
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -304,12 +305,15 @@ head -c 61440 /dev/zero > "$STATE/filler"
 "$PY" -m hild sim --config "$CFG" --duration 1 > /dev/null 2> "$OUT/1.err"; echo $? > "$OUT/1.rc"
 rm -f "$STATE/filler"
 # 2. room at start; the test fills the directory once the loop runs; a fault trips at 3 s
-"$PY" -m hild sim --config "$CFG" --duration 4 --fault silent:position:at=3 --json "$OUT/2.json" 2> "$OUT/2.err"
+"$PY" -m hild sim --config "$CFG" --duration 3.5 --fault silent:position:at=3 --json "$OUT/2.json" 2> "$OUT/2.err"
 echo $? > "$OUT/2.rc"
 cat "$STATE/rig.fault" > "$OUT/latch" 2> /dev/null
-# 3. space freed: the next start comes up latched
+# 3. space freed: the next start comes up latched; the test stops it with a SIGTERM once it says so (a run
+# that never becomes ACTIVE would otherwise wait 10 s past its duration for an operator's reset)
 rm -f "$STATE/filler"
-"$PY" -m hild sim --config "$CFG" --duration 0.2 --json "$OUT/3.json" 2> "$OUT/3.err"; echo $? > "$OUT/3.rc"
+"$PY" -m hild sim --config "$CFG" --duration 0.2 --json "$OUT/3.json" 2> "$OUT/3.err" &
+echo $! > "$OUT/3.pid.tmp" && mv "$OUT/3.pid.tmp" "$OUT/3.pid"
+wait $!; echo $? > "$OUT/3.rc"
 """
 
 
@@ -318,7 +322,8 @@ def test_a_nearly_full_tmpfs_state_directory_refuses_the_start_and_keeps_a_latch
     """The issue's reproduction on a real file system: a 64 KiB tmpfs (``unshare --mount``: the mount is the
     child's own and goes with it) as the state directory. With 60 KiB of filler the start is refused (exit 2,
     naming the run file and ENOSPC); with room at start and the directory filled while the daemon runs, a
-    POSITION_STALE is latched all the same, and the start after the space is freed comes up latched."""
+    POSITION_STALE is latched all the same, and the start after the space is freed comes up latched (and ends
+    with exit 3 at the SIGTERM the test sends once it has said so)."""
     unshare = shutil.which("unshare")
     if unshare is None:
         pytest.skip("needs unshare (util-linux) for a private tmpfs mount")
@@ -338,6 +343,14 @@ def test_a_nearly_full_tmpfs_state_directory_refuses_the_start_and_keeps_a_latch
         with contextlib.suppress(OSError), filler.open("wb", buffering=0) as f:
             while True:
                 f.write(b"\0" * 4096)
+        early = [m for m in notify.drain() if "POSITION_STALE" in m]
+        assert not early, f"the fault tripped before the directory was full: {early}"  # else nothing was tested
+        notify.wait_for("LATCHED_BEFORE_START", 120)  # run 3's loop runs, held in FAULT
+        pid = out / "3.pid"
+        deadline = time.monotonic() + 10
+        while not pid.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(int(pid.read_text()), signal.SIGTERM)
         assert proc.wait(timeout=180) == 0
     finally:
         if proc.poll() is None:
@@ -352,6 +365,7 @@ def test_a_nearly_full_tmpfs_state_directory_refuses_the_start_and_keeps_a_latch
     assert (out / "latch").read_text().startswith("POSITION_STALE: no valid position sample")
     run3 = json.loads((out / "3.json").read_text())["supervisor"]
     assert run3["fault"] == "LATCHED_BEFORE_START" and "POSITION_STALE" in run3["reason"], run3
+    assert [(e["to"], e["reason"]) for e in run3["events"]][-1] == ("STOPPED", "signal SIGTERM"), run3
     assert (out / "3.rc").read_text().strip() == "3"
 
 
