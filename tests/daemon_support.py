@@ -15,6 +15,7 @@ from drivers.codec import Protocol
 from hild.daemon.commands import Command, Mailbox, Request
 from hild.daemon.config import DaemonConfig, load_config
 from hild.daemon.loop import Daemon, RunReport
+from hild.daemon.supervisor import State
 from hild.model.scenario import FaultSpec, Scenario, load_scenario
 from hild.telemetry.schema import rows_to_array
 from sim_target.emulator import Emulator
@@ -126,6 +127,33 @@ def run_sim(
         spy_bus.shutdown()
     _, data, _ = daemon.ring.reader(from_start=True).take()
     return SimRun(cfg, daemon, report, rows_to_array(data), commands, emulator)
+
+
+#: How long :func:`run_latched` lets a run stay in the FAULT it came up in (twice the 0.5 s of control its tests ask).
+LATCHED_HOLD_S = 1.0
+
+
+def run_latched(cfg: DaemonConfig, **kwargs: Any) -> SimRun:
+    """:func:`run_sim` of a start that comes up latched (FAULT from INIT, never ACTIVE), stopped after
+    :data:`LATCHED_HOLD_S` of FAULT. Left alone it would run 10 s past its ``loop.duration`` (``Operator.bounds``:
+    the time an operator has to reset it), 10 000 cycles of the same FAULT with no mailbox to bring a reset.
+    A run that never enters FAULT is not stopped here: it ends as :func:`run_sim`'s would, and its test's
+    assertion on the fault says so. ``on_cycle`` in ``kwargs`` is called first, each cycle."""
+    inner = kwargs.pop("on_cycle", None)
+    hold = int(LATCHED_HOLD_S * cfg.loop.rate)
+    in_fault = [0]
+
+    def stop_when_held(daemon: Daemon, now_ns: int) -> None:
+        if inner is not None:
+            inner(daemon, now_ns)
+        if daemon.supervisor.state is State.FAULT:
+            in_fault[0] += 1
+            if in_fault[0] == hold:
+                daemon.supervisor.request_stop(f"held latched for {LATCHED_HOLD_S:g} s (the test's end)")
+
+    run = run_sim(cfg, on_cycle=stop_when_held, **kwargs)
+    assert run.report.events and run.report.events[0]["to"] == "FAULT", run.report.events  # latched from INIT
+    return run
 
 
 def operator_says(daemon: Daemon, command: Command, argument: Any = None, who: str = "test operator") -> Request:

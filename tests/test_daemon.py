@@ -8,7 +8,7 @@ import pytest
 from hild.daemon.commands import Command, Mailbox
 from hild.daemon.supervisor import Fault, State
 from hild.model.scenario import FaultSpec
-from tests.daemon_support import SimRun, operator_says, run_sim, sim_config
+from tests.daemon_support import SimRun, operator_says, run_latched, run_sim, sim_config
 
 RATE = 1000.0
 FAULT_AT = 1.0  # s after the emulator's first step, which is the loop's first cycle
@@ -169,7 +169,7 @@ def test_reset_restarts_bumplessly_from_the_measured_position(tmp_path) -> None:
 def test_a_fault_latched_on_disk_holds_a_new_run_in_fault(tmp_path) -> None:
     fault_file = tmp_path / "rig.fault"
     fault_file.write_text("FOLLOWING_ERROR: following error 3.1 mm above 2 mm for 20 cycles\n")
-    run = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(fault_file)}))
+    run = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(fault_file)}))
     assert run.report.fault == Fault.LATCHED_BEFORE_START.name
     assert "FOLLOWING_ERROR" in run.report.reason
     assert all(en == 0 for _, en, _ in run.commands)  # it never enabled the valve

@@ -24,7 +24,7 @@ from hild.host import faultfile, runstate
 from hild.host.faultfile import UNREADABLE, FaultFile
 from hild.model.scenario import FaultSpec
 from hild.paths import config_dir
-from tests.daemon_support import run_sim, sim_config
+from tests.daemon_support import run_latched, run_sim, sim_config
 from tests.test_daemon_process import ROOT, NotifyListener, _env
 
 
@@ -138,7 +138,7 @@ def test_no_permission_counts_as_latched(tmp_path: Path) -> None:
 @pytest.mark.parametrize("kind", ["not utf-8", "truncated"])
 def test_the_daemon_comes_up_in_fault_on_an_unreadable_latch(tmp_path: Path, kind: str) -> None:
     path = _planted(tmp_path, kind)
-    run = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(path)}))
+    run = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(path)}))
     assert run.report.fault == Fault.LATCHED_BEFORE_START.name
     assert "fault file unreadable: " in run.report.reason
     assert all(en == 0 for _, en, _ in run.commands)  # it never enabled the valve
@@ -210,7 +210,7 @@ def test_a_disk_full_after_the_start_keeps_the_latch_and_the_next_start_is_latch
         claim_rig(sim_config(safety={"fault_file": str(latch)}))  # still full: refused, the latch untouched
     assert (FaultFile(latch).read() or "").startswith("POSITION_STALE")
     disk.full = False
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.LATCHED_BEFORE_START.name
     assert "POSITION_STALE" in again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)  # it never enabled the valve
@@ -245,7 +245,7 @@ def test_a_record_that_cannot_be_written_while_running_is_a_fault(tmp_path: Path
     assert not run.rows["enable"][tripped:].any()  # valve null from the trip on
     assert not latch.exists()  # the latch could not be written either
     disk.fail = disk.fail_rename = False
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.UNCLEAN_EXIT.name, again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
 
@@ -265,7 +265,7 @@ def test_a_latch_whose_write_fails_at_the_trip_is_written_at_the_stop(tmp_path: 
     text = runstate.RunState(tmp_path / "rig.run").previous(ran_before=True) or ""
     assert text.startswith("running pid") and "a fault not in the latch file: POSITION_STALE" in text
     del disk.replace
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.UNCLEAN_EXIT.name and "POSITION_STALE" in again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
 
@@ -293,7 +293,7 @@ def test_a_latch_write_cut_short_by_a_fatal_signal_is_written_on_the_way_out(tmp
     assert landed
     assert (FaultFile(latch).read() or "").startswith("POSITION_STALE: no valid position sample")
     del disk.replace
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.LATCHED_BEFORE_START.name and "POSITION_STALE" in again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
 

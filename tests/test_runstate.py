@@ -9,7 +9,7 @@ from pathlib import Path
 from hild.daemon.supervisor import Fault
 from hild.host.runstate import RigRecords, RunState, lock_file_of, run_file_of
 from hild.paths import config_dir
-from tests.daemon_support import run_sim, sim_config
+from tests.daemon_support import run_latched, run_sim, sim_config
 from tests.test_daemon_process import ROOT, NotifyListener, _env
 
 
@@ -96,7 +96,7 @@ def test_a_sigkill_after_the_run_file_was_deleted_restarts_unclean(tmp_path: Pat
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    restart = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(state / "rig.fault")}))
+    restart = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(state / "rig.fault")}))
     assert restart.report.fault == Fault.UNCLEAN_EXIT.name, restart.report.reason
     assert "rig.run missing at start" in restart.report.reason
     assert all(en == 0 for _, en, _ in restart.commands)
