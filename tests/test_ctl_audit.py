@@ -8,7 +8,9 @@ from tests.daemon_support import run_sim, sim_config
 
 
 def test_audits_of_refused_requests_are_events_and_the_loop_goes_on() -> None:
-    cfg = sim_config(loop={"duration": 0.3}, reference={"autostart": False})
+    # Never ACTIVE (no autostart): a loop.duration would end it only 10 s past it (the time for a reset); the
+    # test ends it itself, 250 cycles after the burst.
+    cfg = sim_config(loop={"duration": 0.0}, reference={"autostart": False})
     events: list[dict] = []
     burst = 3 * AUDITS_PER_CYCLE + 1
 
@@ -19,9 +21,12 @@ def test_audits_of_refused_requests_are_events_and_the_loop_goes_on() -> None:
             for k in range(burst):
                 refusal = {"who": "uid 0 (x) pid 1", "command": "load", "reason": f"no such program {k}"}
                 daemon.operator.audits.append(refusal)
+        if daemon.ticker.cycles == 300:
+            daemon.supervisor.request_stop("the test's 0.3 s")
 
     run = run_sim(cfg, on_cycle=refuse, mailbox=Mailbox())
     assert run.report.fault == "NONE" and run.report.exit_code == 0
+    assert run.report.events[-1]["reason"] == "the test's 0.3 s"  # the loop went on to the test's end
     refused = [e for e in events if e["event"] == "command"]
     assert [e["reason"] for e in refused] == [f"no such program {k}" for k in range(burst)]
     assert all(not e["accepted"] and e["command"] == "load" and e["state"] == "READY" for e in refused)
