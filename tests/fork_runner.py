@@ -3,9 +3,10 @@
     python -m tests.fork_runner [--preload MODULE ...] [--jobs N]   (requests on stdin, one JSON object a line)
 
 A request is ``{"id": ..., "argv": [MODULE, ARG, ...], "stdout": PATH, "stderr": PATH, "memory": BYTES,
-"timeout": S}``. This process imports the ``--preload`` modules once; each request is a child forked from it that
-sets its address-space limit (``RLIMIT_AS``, over the whole inherited address space), sends its fds 1 and 2 to
-the request's files, and runs MODULE as ``__main__`` with ``sys.argv`` as ``-m`` sets it (``runpy``, the
+"timeout": S}``, with an optional ``"cwd": PATH`` (the child's working directory; else this process's). This
+process imports the ``--preload`` modules once; each request is a child forked from it that sets its
+address-space limit (``RLIMIT_AS``, over the whole inherited address space), sends its fds 1 and 2 to the
+request's files, and runs MODULE as ``__main__`` with ``sys.argv`` as ``-m`` sets it (``runpy``, the
 interpreter's handling of ``SystemExit`` and of an uncaught exception, whose traceback goes to stderr). A child
 still running after ``timeout`` seconds is killed by its pid. Up to ``--jobs`` children run at once; each
 answer is a JSON line ``{"id": ..., "returncode": RC, "timed_out": BOOL}`` on stdout (a negative RC: the
@@ -37,6 +38,8 @@ def _child(req: dict[str, Any]) -> None:
     code = 1
     try:
         resource.setrlimit(resource.RLIMIT_AS, (req["memory"], req["memory"]))
+        if "cwd" in req:
+            os.chdir(req["cwd"])
         for fd, path in ((1, req["stdout"]), (2, req["stderr"])):
             f = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
             os.dup2(f, fd)

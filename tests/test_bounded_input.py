@@ -5,6 +5,7 @@ exit 2 in each command that reads the file."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import resource
@@ -13,6 +14,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -180,8 +182,11 @@ def test_a_dbc_that_is_not_a_bounded_regular_file_is_refused(tmp_path: Path, fif
         Protocol.load(path)
 
 
+MEMORY_LIMIT = 1 << 30
+
+
 def _limit_memory() -> None:
-    resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))
+    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
 
 
 def _cli(argv: list[str], tmp_path: Path) -> subprocess.CompletedProcess[str]:
@@ -191,11 +196,20 @@ def _cli(argv: list[str], tmp_path: Path) -> subprocess.CompletedProcess[str]:
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("command", ["check-config", "run", "sim", "hild-sim", "identify", "excite"])
-@pytest.mark.parametrize("bad", ["factor 1e400", "fifo", "/dev/zero"])
-def test_a_hostile_dbc_is_one_line_and_exit_2_in_every_command_that_loads_one(
-    tmp_path: Path, command: str, bad: str
-) -> None:
+HOSTILE_COMMANDS = ["check-config", "run", "sim", "hild-sim", "identify", "excite"]
+HOSTILE_DBCS = ["factor 1e400", "fifo", "/dev/zero"]
+#: The hostile DBC every command meets in a ``python -m`` of its own (its entry point from the interpreter's
+#: start); the others go through one runner that made the imports they share and forks each command line
+#: (``tests.fork_runner``: ``python -m`` semantics, the same address-space limit, over the inherited space too).
+IN_A_FRESH_INTERPRETER = "factor 1e400"
+#: What the forked command lines import before they load their DBC, once, in the runner.
+PRELOAD = ("hild.cli", "hild.cli.check_config", "hild.cli.run", "hild.cli.sim", "hild.cli.identify",
+           "hild.cli.excite", "hild.app.rig", "sim_target.runner", "sim_target.emulator")  # fmt: skip
+
+
+def _hostile_case(tmp_path: Path, command: str, bad: str) -> tuple[Path, list[str]]:
+    """The hostile DBC of a case in ``tmp_path`` (its own folder) and its command line, the module first (what
+    follows ``python -m``)."""
     if bad == "fifo":
         dbc = tmp_path / "pipe.dbc"
         os.mkfifo(dbc)
@@ -204,16 +218,64 @@ def test_a_hostile_dbc_is_one_line_and_exit_2_in_every_command_that_loads_one(
     else:
         dbc = write(tmp_path / "bad.dbc", bad_dbcs()[bad][0])
     cfg = _daemon_config(tmp_path, dbc)
-    hild = [sys.executable, "-m", "hild"]
     argv = {
-        "check-config": [*hild, "check-config", str(cfg)],
-        "run": [*hild, "run", "--config", str(cfg)],
-        "sim": [*hild, "sim", "--config", str(cfg)],
-        "hild-sim": [sys.executable, "-m", "hild.cli.emulator", "--config", str(cfg), "--duration", "0.1"],
-        "identify": [*hild, "identify", str(write(tmp_path / "r.log", "(0.0) vcan0 100#00\n")), "--dbc", str(dbc)],
-        "excite": [*hild, "excite", "--sim", "--config", str(cfg), "--out", str(tmp_path / "rec.csv")],
+        "check-config": ["hild", "check-config", str(cfg)],
+        "run": ["hild", "run", "--config", str(cfg)],
+        "sim": ["hild", "sim", "--config", str(cfg)],
+        "hild-sim": ["hild.cli.emulator", "--config", str(cfg), "--duration", "0.1"],
+        "identify": ["hild", "identify", str(write(tmp_path / "r.log", "(0.0) vcan0 100#00\n")), "--dbc", str(dbc)],
+        "excite": ["hild", "excite", "--sim", "--config", str(cfg), "--out", str(tmp_path / "rec.csv")],
     }[command]
-    done = _cli(argv, tmp_path)
+    return dbc, argv
+
+
+@pytest.fixture(scope="module")
+def forked(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, str], tuple[Path, Any]]:
+    """Every (bad, command) case but :data:`IN_A_FRESH_INTERPRETER`'s, each a process forked by one runner, two
+    at a time, in a folder of its own: (the DBC, the finished process) by case."""
+    cases, requests = {}, []
+    for bad in HOSTILE_DBCS:
+        for command in HOSTILE_COMMANDS:
+            if bad == IN_A_FRESH_INTERPRETER:
+                continue
+            tmp = tmp_path_factory.mktemp("hostile-dbc")
+            dbc, argv = _hostile_case(tmp, command, bad)
+            cases[bad, command] = dbc, argv, tmp
+            requests.append({"id": f"{bad}|{command}", "argv": argv, "memory": MEMORY_LIMIT, "timeout": 120,
+                             "stdout": str(tmp / "out"), "stderr": str(tmp / "err"), "cwd": str(tmp)})  # fmt: skip
+    runner = subprocess.Popen(
+        [sys.executable, "-m", "tests.fork_runner", "--jobs", "2", "--preload", *PRELOAD],
+        env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        answers, err = runner.communicate("".join(json.dumps(r) + "\n" for r in requests), timeout=4 * 120)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+            runner.wait()
+    assert runner.returncode == 0, err
+    done = {a["id"]: a for a in map(json.loads, answers.splitlines())}
+    assert set(done) == {r["id"] for r in requests}, answers
+    out = {}
+    for (bad, command), (dbc, argv, tmp) in cases.items():
+        a = done[f"{bad}|{command}"]
+        assert not a["timed_out"], f"{argv}: still running after 120 s"
+        proc = subprocess.CompletedProcess(argv, a["returncode"], (tmp / "out").read_text(), (tmp / "err").read_text())
+        out[bad, command] = dbc, proc
+    return out
+
+
+@pytest.mark.parametrize("command", HOSTILE_COMMANDS)
+@pytest.mark.parametrize("bad", HOSTILE_DBCS)
+def test_a_hostile_dbc_is_one_line_and_exit_2_in_every_command_that_loads_one(
+    tmp_path: Path, forked: dict[tuple[str, str], tuple[Path, Any]], command: str, bad: str
+) -> None:
+    if bad == IN_A_FRESH_INTERPRETER:
+        dbc, argv = _hostile_case(tmp_path, command, bad)
+        done = _cli([sys.executable, "-m", *argv], tmp_path)
+    else:
+        dbc, done = forked[bad, command]
     assert done.returncode == 2, (done.stdout, done.stderr)
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
