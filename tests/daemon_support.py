@@ -30,8 +30,16 @@ class SimRun:
     daemon: Daemon
     report: RunReport
     rows: np.ndarray
-    commands: list[tuple[float, int, int]]  # every VALVE_COMMAND frame on the bus: (command V, enable, rearm)
+    #: every VALVE_COMMAND frame on the bus, (command V, enable, rearm), or None: not captured (no ``spy``)
+    captured: list[tuple[float, int, int]] | None
     emulator: Emulator
+
+    @property
+    def commands(self) -> list[tuple[float, int, int]]:
+        """The command frames of the run; a run without the spy has none to give, and says so (never an empty
+        list, over which an ``all(...)`` would hold of frames nobody saw)."""
+        assert self.captured is not None, "no command frame was captured: run_sim(..., spy=True) keeps them"
+        return self.captured
 
     def first_row(self, cond: np.ndarray) -> int:
         idx = np.flatnonzero(cond)
@@ -60,14 +68,17 @@ def run_sim(
     stop_when_done: bool = False,
     armed: Any = None,
     today: Callable[[], Any] | None = None,
-    spy: bool = True,
+    spy: bool = False,
     wait: str | None = "sleep",
 ) -> SimRun:
-    """Run the daemon in lock-step with the emulator on a fake clock; capture every command frame on the bus.
+    """Run the daemon in lock-step with the emulator on a fake clock; with ``spy``, capture every command frame
+    on the bus (``commands``).
 
-    ``telemetry(daemon, clock)`` makes the publisher the loop services (on the fake clock), if given. Without
-    ``spy`` no command frame is captured (``commands`` is empty): the spy's queue holds a million frames, some
-    250 s of the bus, and a longer run would fill it and fail the daemon's sends. ``wait``: the loop's wake-up
+    ``telemetry(daemon, clock)`` makes the publisher the loop services (on the fake clock), if given. The spy
+    is a bus of its own on the channel, and python-can's virtual bus copies every frame sent to each other bus
+    on it: some 15-20 % of a simulated cycle's CPU, for the tests that look at the frames alone. Without it
+    ``commands`` refuses (an AssertionError), not an empty list. The spy's queue holds a million frames, some
+    250 s of the bus: a longer run would fill it and fail the daemon's sends. ``wait``: the loop's wake-up
     strategy; a plain sleep lands on the fake clock's deadline, where sleep+spin (the config's ``auto``, ``None``
     here) reads the fake clock some 100 times a cycle for its last 200 us, a fifth of a simulated cycle's CPU."""
     protocol = Protocol.load(cfg.can.dbc)
@@ -117,8 +128,8 @@ def run_sim(
     finally:
         emu_bus.shutdown()
     codec = protocol["VALVE_COMMAND"]
-    commands = []
-    while spy_bus is not None and (msg := spy_bus.recv(timeout=0)) is not None:
+    commands: list[tuple[float, int, int]] | None = None if spy_bus is None else []
+    while spy_bus is not None and commands is not None and (msg := spy_bus.recv(timeout=0)) is not None:
         if msg.is_error_frame or msg.arbitration_id != codec.frame_id:  # CAN_ERR_RESTARTED is 0x100 too
             continue
         _, _, values = codec.unpack(bytes(msg.data))
@@ -139,6 +150,7 @@ def run_latched(cfg: DaemonConfig, **kwargs: Any) -> SimRun:
     the time an operator has to reset it), 10 000 cycles of the same FAULT with no mailbox to bring a reset.
     A run that never enters FAULT is not stopped here: it ends as :func:`run_sim`'s would, and its test's
     assertion on the fault says so. ``on_cycle`` in ``kwargs`` is called first, each cycle."""
+    kwargs.setdefault("spy", True)  # its tests look at the frames: the valve never enabled
     inner = kwargs.pop("on_cycle", None)
     hold = int(LATCHED_HOLD_S * cfg.loop.rate)
     in_fault = [0]

@@ -67,7 +67,7 @@ def test_the_config_reference_without_a_soft_start_is_refused_away_from_its_star
                 sent["start"] = operator_says(daemon, Command.START)
 
         crept = load_scenario(cfg.sim.scenario).with_overrides(initial_position=-0.008)  # 8 mm from the start
-        run = run_sim(cfg, scenario=crept, on_cycle=script, mailbox=Mailbox())
+        run = run_sim(cfg, scenario=crept, on_cycle=script, mailbox=Mailbox(), spy=True)
         outcomes[soft] = (sent["start"].reply, run)  # type: ignore[attr-defined]
     refused, run0 = outcomes[0.0]
     assert not refused.accepted and refused.state == "READY"

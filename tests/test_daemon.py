@@ -50,7 +50,7 @@ def test_each_fault_reaches_the_safe_state_in_bounded_cycles_and_latches(
     fault: FaultSpec, expected: Fault, within: int
 ) -> None:
     cfg = sim_config(loop={"duration": 1.6}, safety={"following_error": 0.002})
-    run = run_sim(cfg, faults=(fault,))
+    run = run_sim(cfg, faults=(fault,), spy=True)
     assert run.report.fault == expected.name, run.report.reason
     assert run.report.final_state == "STOPPED"  # the run ended; the fault code stays
     fault_cycle, latency = _after_fault(run)
@@ -72,7 +72,7 @@ def test_a_load_the_cylinder_cannot_hold_trips_on_following_error(realistic) -> 
         loop={"duration": 1.6},
         safety={"following_error": 0.002, "pressure_max": 20e6, "override": ["pressure_max"]},
     )
-    run = run_sim(cfg, scenario=overload)
+    run = run_sim(cfg, scenario=overload, spy=True)
     assert run.report.fault == Fault.FOLLOWING_ERROR.name, run.report.reason
     fault_cycle, latency = _after_fault(run)
     assert latency <= 60  # the rod takes a few ms to lose 2 mm, then 20 cycles of confirmation
@@ -117,7 +117,7 @@ def test_amplifier_watchdog_latch_is_a_fault() -> None:
 
 
 def test_a_normal_run_tracks_and_ends_stopped_with_a_null_command_last() -> None:
-    run = run_sim(sim_config(loop={"duration": 3.0}))
+    run = run_sim(sim_config(loop={"duration": 3.0}), spy=True)
     assert run.report.final_state == State.STOPPED.name and run.report.fault == "NONE"
     states = [e["to"] for e in run.report.events]
     assert states == ["READY", "ACTIVE", "STOPPED"]
@@ -195,7 +195,7 @@ def test_overrun_streak_trips(monkeypatch: pytest.MonkeyPatch) -> None:
             daemon.clock.advance(1_500_000)  # every cycle now takes 1.5 periods
 
     monkeypatch.setattr("tests.daemon_support.FakeClock.advance", lambda self, ns: setattr(self, "now", self.now + ns))
-    run = run_sim(cfg, on_cycle=stall)
+    run = run_sim(cfg, on_cycle=stall, spy=True)
     assert run.report.fault == Fault.OVERRUN_STREAK.name
     assert run.commands[-1][:2] == (0.0, 0)
 
@@ -260,7 +260,7 @@ def test_a_flooded_receive_queue_trips_rx_backlog_within_truncated_cycles() -> N
     # fall ever further behind. Before: stale_cycles never fired, the loop went unstable, hit 10 V, and only
     # PRESSURE_LIMIT stopped it ~400 cycles later.
     cfg = sim_config(loop={"duration": 1.3}, safety={"following_error": 0.002})
-    run = run_sim(cfg, faults=(FaultSpec("backlog", "all", at=FAULT_AT, value=258),))
+    run = run_sim(cfg, faults=(FaultSpec("backlog", "all", at=FAULT_AT, value=258),), spy=True)
     assert run.report.fault == Fault.RX_BACKLOG.name, run.report.reason
     assert "safety.truncated_cycles = 10" in run.report.reason
     cycles, swing = _trip_and_swing(run, round(FAULT_AT * RATE))
@@ -320,7 +320,7 @@ def test_a_nan_pressure_from_a_driver_trips_pressure_limit_at_once() -> None:
 
         drv._read_frames = read_frames
 
-    run = run_sim(sim_config(loop={"duration": 1.2}), on_cycle=nan_pressure)
+    run = run_sim(sim_config(loop={"duration": 1.2}), on_cycle=nan_pressure, spy=True)
     assert run.report.fault == Fault.PRESSURE_LIMIT.name and "nan" in run.report.reason, run.report.reason
     cycles, swing = _trip_and_swing(run, round(FAULT_AT * RATE))
     assert cycles == 0 and swing == 0.0

@@ -92,10 +92,13 @@ class Watch:
 
 
 def run(
-    detectors: list[dict[str, Any]], script: list[tuple[str, int, Command]] | None = None, duration: float = 1.5
+    detectors: list[dict[str, Any]],
+    script: list[tuple[str, int, Command]] | None = None,
+    duration: float = 1.5,
+    spy: bool = False,
 ) -> tuple[SimRun, Watch]:
     w = Watch(script=list(script or ()))
-    r = run_sim(det_config(detectors, duration), on_cycle=w, mailbox=Mailbox())
+    r = run_sim(det_config(detectors, duration), on_cycle=w, mailbox=Mailbox(), spy=spy)
     assert not w.script, f"the script stuck at {w.script[0]} (last state {w.states[-1]})"
     return r, w
 
@@ -173,7 +176,7 @@ def test_an_interlock_nulls_the_valve_in_the_cycle_it_trips(
     upper = VELOCITY_BOUND if signal == "velocity" else bound_past(baseline, signal)
     name = f"{signal}-{action}"
     d = {"name": name, "signal": signal, "upper": upper, "action": action, "persistence": persistence}
-    r, w = run([d], script=[("FAULT", 5, Command.START), ("FAULT", 5, Command.RESET)], duration=1.2)
+    r, w = run([d], script=[("FAULT", 5, Command.START), ("FAULT", 5, Command.RESET)], duration=1.2, spy=True)
     rows = r.rows
     first = first_run_beyond(w, signal, upper, persistence)
     trip = first + persistence - 1  # the persistence-th cycle beyond: exactly
@@ -304,7 +307,7 @@ def test_a_detector_standing_at_the_first_ready_refuses_the_autostart() -> None:
         if len(w.states) == 300:
             daemon.request_stop()
 
-    r = run_sim(det_config([d], 0.0), on_cycle=hook, mailbox=Mailbox())
+    r = run_sim(det_config([d], 0.0), on_cycle=hook, mailbox=Mailbox(), spy=True)
     first = min(w.seen)  # the first cycle both sensors had a sample: tripped there (persistence 1)
     assert _trip_event(w, "low")["cycle"] == first and w.states[first + 1] is OpState.INIT
     refused = [e for e in w.events if e["event"] == "command" and e.get("who") == "autostart"]

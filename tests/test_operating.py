@@ -76,13 +76,13 @@ class Script:
             self.pending = list(step.commands)
 
 
-def _run(steps: list[Step], **cfg: dict) -> tuple:
+def _run(steps: list[Step], spy: bool = False, **cfg: dict) -> tuple:
     # wait "sleep": these runs judge no wake-up, and on the fake clock a plain sleep lands on the deadline where
     # sleep+spin reads it some 100 times a cycle
     loop = {"duration": 0.0, "wait": "sleep"}
     config = sim_config(loop=loop, reference={"autostart": False, "soft_start": 0.3}, **cfg)
     script = Script(steps)
-    run = run_sim(config, on_cycle=script, mailbox=Mailbox())
+    run = run_sim(config, on_cycle=script, mailbox=Mailbox(), spy=spy)
     assert script.i == len(steps), f"stuck before step {script.i}: {steps[script.i].state} (last {script.last})"
     return run, steps
 
@@ -114,7 +114,7 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         Step(OpState.FAULT, [*refused_in(OpState.FAULT), Command.STATUS, Command.RESET]),
         Step(OpState.READY, [Command.STATUS]),
     ]
-    run_a, _ = _run(a)
+    run_a, _ = _run(a, spy=True)
     b = [
         Step(OpState.INIT, [Command.ABORT], settle=1),
         Step(OpState.FAULT, [Command.RESET]),
@@ -133,7 +133,7 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         Step(OpState.RUNNING, [Command.HOLD], settle=400),
         Step(OpState.HELD, [Command.ABORT], settle=100),
     ]
-    run_b, _ = _run(b)
+    run_b, _ = _run(b, spy=True)
     on, off, jog = {Command.HYDRAULICS: "on"}, {Command.HYDRAULICS: "off"}, {Command.JOG: 0.001}
     c = [  # the hydraulics switched by hand: HOLDING, and the commands that need it
         Step(OpState.INIT, [Command.STATUS], settle=1),
@@ -150,7 +150,7 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
         Step(OpState.HOLDING, [Command.HYDRAULICS], arguments=off, settle=20),
         Step(OpState.READY, [Command.STATUS]),
     ]
-    run_c, _ = _run(c, hydraulics={"mode": "manual"})
+    run_c, _ = _run(c, spy=True, hydraulics={"mode": "manual"})
     zero, to_force, to_position = {Command.ZERO: "force"}, {Command.MODE: "force"}, {Command.MODE: "position"}
     d = [  # a load cell with its calibration and a force law: zero and mode where the table takes them
         Step(OpState.INIT, [Command.STATUS], settle=1),
@@ -164,7 +164,7 @@ def test_every_cell_of_the_table_through_the_daemon() -> None:
     ]
     force = {"serial": "LC-1", "calibrated": date(2026, 1, 1), "due": date(9999, 1, 1), "full_scale": 1e5}
     run_d, _ = _run(
-        d, hydraulics={"mode": "manual"}, calibration={"force": force}, sim={"scenario": "specimen"},
+        d, spy=True, hydraulics={"mode": "manual"}, calibration={"force": force}, sim={"scenario": "specimen"},
         control={"model": "specimen", "force_controller": "eso-force"}, safety={"force_max": 3500.0},
     )  # fmt: skip
     cells = set(_check(a) + _check(b) + _check(c) + _check(d))
@@ -194,7 +194,7 @@ def _no_motion_between_reset_and_start(run) -> None:
 def test_the_daemon_comes_up_in_standby_without_autostart() -> None:
     """A rig config (autostart false): READY with the valve null, and nothing moves until a start."""
     steps = [Step(OpState.READY, [Command.STATUS], settle=2000)]
-    run, _ = _run(steps)
+    run, _ = _run(steps, spy=True)
     assert [e["to"] for e in run.report.events] == ["READY", "STOPPED"]
     assert not any(enable for _, enable, _ in run.commands)
     assert steps[0].sent[0][1].reply.detail["status"]["op_state"] == "READY"

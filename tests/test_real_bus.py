@@ -104,7 +104,7 @@ def test_a_virtual_config_that_omits_autostart_stays_in_standby(tmp_path: Path) 
     path = tmp_path / "standby.toml"
     path.write_text(text.replace("autostart = true", "").replace('channel = "hild-sim"', 'channel = "standby-x"'))
     cfg = load_config(path, {"loop": {"duration": 0.5}, "realtime": {"sched_fifo": False, "mlockall": False}})
-    run = run_sim(cfg)
+    run = run_sim(cfg, spy=True)
     assert [e["to"] for e in run.report.events] == ["READY", "STOPPED"]
     assert not any(enable for _, enable, _ in run.commands)
 

@@ -101,7 +101,7 @@ def test_hydraulics_on_holds_closed_first_then_low_then_high_and_a_program_comes
         ],
         log,
     )
-    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox(), spy=True)
     assert plan.i == 4, (plan.i, log.op[-1], log.hyd[-1])
     assert all(r.reply is not None and r.reply.accepted for r in log.replies.values()), log.replies
     rows, level = run.rows, np.array(log.level)
@@ -275,7 +275,7 @@ def test_a_stop_with_the_pressure_up_takes_it_down_in_order_first_and_a_second_s
             stops.append(n)
             d.request_stop()  # SIGTERM: the pressure first
 
-    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox())
+    run = run_sim(station(), on_cycle=plan, mailbox=Mailbox(), spy=True)
     level = log.level[stops[0]:]
     assert list(dict.fromkeys(level)) == [2, 1, 0]  # high -> low (the dwell) -> off, in order
     enabled = run.rows["enable"][stops[0] : stops[0] + len(level)]
@@ -294,7 +294,7 @@ def test_a_stop_with_the_pressure_up_takes_it_down_in_order_first_and_a_second_s
             d.request_stop()
 
     log = Log()
-    run = run_sim(station(), on_cycle=impatient, mailbox=Mailbox())
+    run = run_sim(station(), on_cycle=impatient, mailbox=Mailbox(), spy=True)
     assert len(twice) == 2 and len(log.level) < twice[1] + 10  # the second stop ended the run at once
     assert run.commands[-1] == (0.0, 0, 0)
 
@@ -508,7 +508,7 @@ def test_a_managed_autostart_that_would_jump_is_refused_and_leaves_the_hydraulic
     log = Log()
     plan = Plan([("end", state_for(OpState.READY, 2000), Command.STATUS, None)], log)
     cfg = station(reference={"autostart": True, "soft_start": 0.0, "offset": 0.008})
-    run = run_sim(cfg, on_cycle=plan, mailbox=Mailbox())
+    run = run_sim(cfg, on_cycle=plan, mailbox=Mailbox(), spy=True)
     assert plan.i == 1
     assert set(log.hyd) == {Hyd.OFF} and set(log.level) <= {0, -1}
     assert not any(en for _, en, _ in run.commands)

@@ -41,7 +41,7 @@ def _run(port: int | None, outside: Any = None) -> tuple[SimRun, TelemetryPublis
             outside.put("hild/sim/**", b"\x00" * 64)
             outside.queries.append(outside.get("hild/sim/query"))
 
-    run = run_sim(cfg, faults=(FAULT,), telemetry=publisher if port else None, on_cycle=meddle)
+    run = run_sim(cfg, faults=(FAULT,), telemetry=publisher if port else None, on_cycle=meddle, spy=True)
     return run, (made[0] if made else None)
 
 
