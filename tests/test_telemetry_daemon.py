@@ -42,6 +42,8 @@ from tests.telemetry_support import free_port, rrd_index, rrd_scalar_rows
 
 RUN_S = 4.0  # the live run: several seconds at 1 kHz
 SHORT_S = 3.0
+#: each rig's run beside the other's: 1500 rows apiece to count, every one of them, once both have ended
+MULTI_S = 1.5
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +206,7 @@ def test_several_rigs_at_once_each_on_its_own_endpoint(
     sims = []
     t0 = time.monotonic()
     for i, port in enumerate(ports):
-        argv = sim_argv(work / f"multi{i}.json", SHORT_S, "--telemetry", "--rig", f"multi{i}",
+        argv = sim_argv(work / f"multi{i}.json", MULTI_S, "--telemetry", "--rig", f"multi{i}",
                         "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--wait-subscriber", "30")  # fmt: skip
         sims.append(procs.start(argv, stderr=subprocess.PIPE))
     parser = argparse.ArgumentParser()
