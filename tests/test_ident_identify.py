@@ -21,6 +21,7 @@ from hild.commission.equation_error import equation_error
 from hild.commission.estimate import lumped_of
 from hild.commission.identify import Identification, IdentifyOptions, identify
 from hild.commission.model import load_model, model_toml
+from hild.commission.noise import sensor_noise
 from hild.commission.recording import Recording
 from hild.errors import ConfigError, ScenarioError
 from hild.model.scenario import Noise, Scenario, load_scenario, scenario_from_dict
@@ -51,8 +52,13 @@ def test_recovers_the_realistic_true_plant(realistic_identified: Identification)
             assert 0.0 < est.rel_halfwidth < 3 * tol, name
 
 
-def test_recovers_the_noise_levels(realistic_identified: Identification) -> None:
+def test_recovers_the_noise_levels(
+    realistic_recording: tuple[Scenario, Recording], realistic_identified: Identification
+) -> None:
     noise = realistic_identified.noise
+    # the sensors' noise is the recording's own measurement (test_pressure_noise_is_measured_from_p1_plus_p2)
+    measured = sensor_noise(realistic_recording[1])
+    assert (noise["position"], noise["pressure"]) == (measured["position"], measured["pressure"])
     assert noise["position"].value == pytest.approx(4e-5, rel=0.05)
     assert noise["input"].value == pytest.approx(0.1, rel=0.15)
     assert (
@@ -61,10 +67,12 @@ def test_recovers_the_noise_levels(realistic_identified: Identification) -> None
 
 
 def test_pressure_noise_is_measured_from_p1_plus_p2() -> None:
-    sc, rec = record("realistic", noise=Noise(position=4e-5, input=0.1, pressure=3e4))
-    ident = identify(rec, sc.nominal)
-    assert ident.noise["pressure"].value == pytest.approx(3e4, rel=0.05)
-    assert ident.noise["pressure"].rel_halfwidth < 0.05
+    # identify's figure is sensor_noise's, unchanged (test_recovers_the_noise_levels): the measurement alone here,
+    # not the fits of a whole identification that asserts nothing more
+    _, rec = record("realistic", noise=Noise(position=4e-5, input=0.1, pressure=3e4))
+    pressure = sensor_noise(rec)["pressure"]
+    assert pressure.value == pytest.approx(3e4, rel=0.05)
+    assert pressure.rel_halfwidth < 0.05
 
 
 def test_fit_quality_is_reported_and_better_than_equation_error(realistic_identified: Identification) -> None:
