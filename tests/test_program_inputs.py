@@ -30,6 +30,7 @@ from hild.model.program import load_program, read_drive
 from hild.model.program_check import MAX_CHECK_SAMPLES, check_program, program_limits
 from hild.model.reference import DriveTable
 from tests.daemon_support import sim_config
+from tests.fakeclock import FakeClock, hild_sim_on
 
 SECRET = "root:*:19000:0:99999:7:::SECRET-TOKEN"
 HEAD = '[program]\nname = "p"\n'
@@ -441,7 +442,8 @@ def test_hild_sim_plays_a_program_named_by_path_on_its_own_command_line_from_tha
     (d / "road.csv").write_text("t,position\n" + rows)
     (d / "p.toml").write_text(HEAD + HOLD + '[[segments]]\ntype = "drive"\nfile = "road.csv"\ncutoff = 2.0\n')
     out = tmp_path / "out.json"
-    assert hild(["sim", "--program", str(d / "p.toml"), "--json", str(out)]) == 0, capsys.readouterr().err
+    with hild_sim_on(FakeClock(read_cost_ns=2_000, keep_sleeps=False)):  # the loop as fast as it computes
+        assert hild(["sim", "--program", str(d / "p.toml"), "--json", str(out)]) == 0, capsys.readouterr().err
     assert json.loads(out.read_text())["metrics"]["trajectory"] == "program p"
     (d / "q.toml").write_text(HEAD + '[[segments]]\ntype = "drive"\nfile = "../elsewhere.csv"\n')
     assert hild(["sim", "--program", str(d / "q.toml")]) == 2
