@@ -40,7 +40,7 @@ from tests.daemon_telemetry_support import (
 from tests.telemetry_probe import FOREIGN_PUTS
 from tests.telemetry_support import free_port, rrd_index, rrd_scalar_rows
 
-RUN_S = 4.0  # the live run: several seconds at 1 kHz
+RUN_S = 2.5  # the live run: 2500 rows at 1 kHz, the query at row 1000, the puts at 1500 and 1000 rows after them
 SHORT_S = 3.0
 #: each rig's run beside the other's: 1500 rows apiece to count, every one of them, once both have ended
 MULTI_S = 1.5
