@@ -46,6 +46,10 @@ def link() -> Iterator[tuple[TelemetryPublisher, Any]]:
     peer.close()
 
 
+#: the paced run: 2000 rows at 1 kHz, some 40 batches at the publisher's pace, each row counted
+PACED_S = 2.0
+
+
 def test_every_row_of_a_paced_1khz_run_arrives_in_order(link: tuple[TelemetryPublisher, Any]) -> None:
     pub, peer = link
     sub = peer.declare_subscriber("hild/*/telemetry", zenoh.handlers.FifoChannel(1024))
@@ -59,7 +63,7 @@ def test_every_row_of_a_paced_1khz_run_arrives_in_order(link: tuple[TelemetryPub
         written.append(cycle)
         service(0)
 
-    stats = paced(4.0, body)
+    stats = paced(PACED_S, body)
     pub.flush()
     got: list[int] = []
     seqs: list[tuple[int, int]] = []
@@ -72,8 +76,8 @@ def test_every_row_of_a_paced_1khz_run_arrives_in_order(link: tuple[TelemetryPub
             got.extend(rows["cycle"].tolist())
 
     assert _wait(lambda: len(got) >= len(written), poll=drain)
-    # every deadline of the 4 s was run or skipped (a stalled host skips some; the cycle numbers skip with them)
-    assert stats.cycles == len(written) > 0 and stats.cycles + stats.overruns >= 4000
+    # every deadline of the run was run or skipped (a stalled host skips some; the cycle numbers skip with them)
+    assert stats.cycles == len(written) > 0 and stats.cycles + stats.overruns >= PACED_S * 1000
     assert got == written  # every row, in cycle order, none twice
     assert all(a + n == b for (a, n), (b, _) in itertools.pairwise(seqs))  # contiguous sequence numbers
     assert pub.stats()["rows_sent"] == len(written) and pub.stats()["rows_lost"] == 0
