@@ -77,9 +77,12 @@ def served(tmp_path: Path) -> Iterator[Served]:
         yield s
     finally:
         release.set()
+        # the socket closed while the fake loop still answers: requests a test left queued behind a check are
+        # decided, and the socket's threads end at once (with the loop gone first, the check thread waits on
+        # an answer that never comes, until close gives up on it after 2 s)
+        s.ctl.close()
         stop.set()
         t.join()
-        s.ctl.close()
 
 
 def _client(path: Path, data: bytes = b"") -> socket.socket:
