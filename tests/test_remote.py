@@ -280,12 +280,27 @@ def test_bad_queries_of_an_operator_are_refused_with_the_reason_and_recorded(pki
 
 # ----- every subject against every key ----------------------------------------------------------------------------
 def _receives(session: Any, rig: Rig, key: str) -> bool:
-    """Whether a subscriber of ``session`` on ``key`` gets the rig's puts (an event, a status, a telemetry row).
+    """Whether a subscriber of ``session`` on ``key`` gets the rig's puts (:func:`_receive_all` of one)."""
+    return _receive_all({key: (session, key)}, rig)[key]
 
-    The rig puts all three every 50 ms until one arrives, for 1.8 s at most (the declaration's way to the rig,
+
+def _receive_all(subscriptions: dict[str, tuple[Any, str]], rig: Rig) -> dict[str, bool]:
+    """Whether each subscriber (name -> its session and key) gets the rig's puts (an event, a status, a telemetry
+    row), all declared at once.
+
+    The rig puts all three every 50 ms until each has one, for 1.8 s at most (the declaration's way to the rig,
     0.3 s, and 1.5 s more): an allowed subscription answers as soon as it is declared, a refused one is put to
-    through the whole window."""
-    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
+    through the whole window, the same window for every one of them."""
+    subs = {name: session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
+            for name, (session, key) in subscriptions.items()}  # fmt: skip
+    got = dict.fromkeys(subs, False)
+
+    def any_new() -> bool:
+        for name, sub in subs.items():
+            if not got[name] and sub.try_recv() is not None:
+                got[name] = True
+        return all(got.values())
+
     try:
         t_end = time.monotonic() + 0.3 + 1.5
         while time.monotonic() < t_end:
@@ -293,11 +308,12 @@ def _receives(session: Any, rig: Rig, key: str) -> bool:
             rig.pub.status({"state": "READY"})
             assert rig.pub.ring is not None
             rig.pub.ring.write_values(*synthetic_row(1, 1e-3))
-            if _wait(lambda: sub.try_recv() is not None, 0.05):
-                return True
-        return False
+            if _wait(any_new, 0.05):
+                break
+        return got
     finally:
-        sub.undeclare()
+        for sub in subs.values():
+            sub.undeclare()
 
 
 def test_every_subject_against_every_key(pki: Pki, rig: Rig) -> None:
@@ -322,14 +338,6 @@ def test_every_subject_against_every_key(pki: Pki, rig: Rig) -> None:
                 seen[who.cn, "query @"] = bool(ask(s, f"@/{rig_zid}/**", timeout_s=NO_REPLY_S))
                 for leaf in ("telemetry", "status", "events"):
                     seen[who.cn, f"subscribe {leaf}"] = _receives(s, rig, f"hild/{RIG}/{leaf}")
-                # A session of its own: this one's leaf subscriptions may not be undeclared at the router yet (a
-                # busy host), and a sample routed to the session for one of them reaches every local subscriber
-                # whose key matches, ``**`` included, whatever the ACL said of ``**``.
-                fresh = client(rig, who)
-                try:
-                    seen[who.cn, "subscribe **"] = _receives(fresh, rig, f"hild/{RIG}/**")
-                finally:
-                    fresh.close()
                 for leaf in ("telemetry", "events", f"ctl/{who.cn}/start"):
                     s.put(f"hild/{RIG}/{leaf}", b"injected")
                 s.delete(f"hild/{RIG}/status")
@@ -337,6 +345,17 @@ def test_every_subject_against_every_key(pki: Pki, rig: Rig) -> None:
                 seen[who.cn, "put"] = bool(sink)
             finally:
                 s.close()
+        # ``**`` from a session of its own: a session's leaf subscriptions may not be undeclared at the router yet
+        # (a busy host), and a sample routed to the session for one of them reaches every local subscriber whose
+        # key matches, ``**`` included, whatever the ACL said of ``**``. The three subjects' at once: one window.
+        fresh = {who.cn: client(rig, who) for who in (pki.op1, pki.op2, pki.viewer)}
+        try:
+            got = _receive_all({cn: (f, f"hild/{RIG}/**") for cn, f in fresh.items()}, rig)
+        finally:
+            for f in fresh.values():
+                f.close()
+        for cn, received in got.items():
+            seen[cn, "subscribe **"] = received
     finally:
         spy.undeclare()
     allowed = {
