@@ -780,6 +780,13 @@ def test_a_remote_abort_is_not_held_up_behind_another_operators_program_check() 
         assert abort.done.wait(20.0) and abort.replies[0]["accepted"] and not load.done.is_set()
     finally:
         release.set()
+        # the loop's side once more: op2's load, its check released, reaches the mailbox and is answered, and
+        # close finds its worker done (left unanswered, close gives up on that worker after its 2 s)
+        t_end = time.monotonic() + 5.0
+        while not load.done.is_set() and time.monotonic() < t_end:
+            if (late := box.poll()) is not None:
+                late.answer(Reply(False, "the test is over", "FAULT"))
+            time.sleep(0.001)
         rc.close()
 
 
