@@ -11,6 +11,7 @@ import signal
 import stat
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from hild.host import faultfile, runstate
 from hild.host.faultfile import UNREADABLE, FaultFile
 from hild.model.scenario import FaultSpec
 from hild.paths import config_dir
-from tests.daemon_support import run_sim, sim_config
+from tests.daemon_support import run_latched, run_sim, sim_config
 from tests.test_daemon_process import ROOT, NotifyListener, _env
 
 
@@ -137,7 +138,7 @@ def test_no_permission_counts_as_latched(tmp_path: Path) -> None:
 @pytest.mark.parametrize("kind", ["not utf-8", "truncated"])
 def test_the_daemon_comes_up_in_fault_on_an_unreadable_latch(tmp_path: Path, kind: str) -> None:
     path = _planted(tmp_path, kind)
-    run = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(path)}))
+    run = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(path)}))
     assert run.report.fault == Fault.LATCHED_BEFORE_START.name
     assert "fault file unreadable: " in run.report.reason
     assert all(en == 0 for _, en, _ in run.commands)  # it never enabled the valve
@@ -209,7 +210,7 @@ def test_a_disk_full_after_the_start_keeps_the_latch_and_the_next_start_is_latch
         claim_rig(sim_config(safety={"fault_file": str(latch)}))  # still full: refused, the latch untouched
     assert (FaultFile(latch).read() or "").startswith("POSITION_STALE")
     disk.full = False
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.LATCHED_BEFORE_START.name
     assert "POSITION_STALE" in again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)  # it never enabled the valve
@@ -244,7 +245,7 @@ def test_a_record_that_cannot_be_written_while_running_is_a_fault(tmp_path: Path
     assert not run.rows["enable"][tripped:].any()  # valve null from the trip on
     assert not latch.exists()  # the latch could not be written either
     disk.fail = disk.fail_rename = False
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.UNCLEAN_EXIT.name, again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
 
@@ -264,7 +265,7 @@ def test_a_latch_whose_write_fails_at_the_trip_is_written_at_the_stop(tmp_path: 
     text = runstate.RunState(tmp_path / "rig.run").previous(ran_before=True) or ""
     assert text.startswith("running pid") and "a fault not in the latch file: POSITION_STALE" in text
     del disk.replace
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.UNCLEAN_EXIT.name and "POSITION_STALE" in again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
 
@@ -292,7 +293,7 @@ def test_a_latch_write_cut_short_by_a_fatal_signal_is_written_on_the_way_out(tmp
     assert landed
     assert (FaultFile(latch).read() or "").startswith("POSITION_STALE: no valid position sample")
     del disk.replace
-    again = run_sim(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
+    again = run_latched(sim_config(loop={"duration": 0.5}, safety={"fault_file": str(latch)}))
     assert again.report.fault == Fault.LATCHED_BEFORE_START.name and "POSITION_STALE" in again.report.reason
     assert all(en == 0 for _, en, _ in again.commands)
 
@@ -304,12 +305,15 @@ head -c 61440 /dev/zero > "$STATE/filler"
 "$PY" -m hild sim --config "$CFG" --duration 1 > /dev/null 2> "$OUT/1.err"; echo $? > "$OUT/1.rc"
 rm -f "$STATE/filler"
 # 2. room at start; the test fills the directory once the loop runs; a fault trips at 3 s
-"$PY" -m hild sim --config "$CFG" --duration 4 --fault silent:position:at=3 --json "$OUT/2.json" 2> "$OUT/2.err"
+"$PY" -m hild sim --config "$CFG" --duration 3.5 --fault silent:position:at=3 --json "$OUT/2.json" 2> "$OUT/2.err"
 echo $? > "$OUT/2.rc"
 cat "$STATE/rig.fault" > "$OUT/latch" 2> /dev/null
-# 3. space freed: the next start comes up latched
+# 3. space freed: the next start comes up latched; the test stops it with a SIGTERM once it says so (a run
+# that never becomes ACTIVE would otherwise wait 10 s past its duration for an operator's reset)
 rm -f "$STATE/filler"
-"$PY" -m hild sim --config "$CFG" --duration 0.2 --json "$OUT/3.json" 2> "$OUT/3.err"; echo $? > "$OUT/3.rc"
+"$PY" -m hild sim --config "$CFG" --duration 0.2 --json "$OUT/3.json" 2> "$OUT/3.err" &
+echo $! > "$OUT/3.pid.tmp" && mv "$OUT/3.pid.tmp" "$OUT/3.pid"
+wait $!; echo $? > "$OUT/3.rc"
 """
 
 
@@ -318,7 +322,8 @@ def test_a_nearly_full_tmpfs_state_directory_refuses_the_start_and_keeps_a_latch
     """The issue's reproduction on a real file system: a 64 KiB tmpfs (``unshare --mount``: the mount is the
     child's own and goes with it) as the state directory. With 60 KiB of filler the start is refused (exit 2,
     naming the run file and ENOSPC); with room at start and the directory filled while the daemon runs, a
-    POSITION_STALE is latched all the same, and the start after the space is freed comes up latched."""
+    POSITION_STALE is latched all the same, and the start after the space is freed comes up latched (and ends
+    with exit 3 at the SIGTERM the test sends once it has said so)."""
     unshare = shutil.which("unshare")
     if unshare is None:
         pytest.skip("needs unshare (util-linux) for a private tmpfs mount")
@@ -338,6 +343,14 @@ def test_a_nearly_full_tmpfs_state_directory_refuses_the_start_and_keeps_a_latch
         with contextlib.suppress(OSError), filler.open("wb", buffering=0) as f:
             while True:
                 f.write(b"\0" * 4096)
+        early = [m for m in notify.drain() if "POSITION_STALE" in m]
+        assert not early, f"the fault tripped before the directory was full: {early}"  # else nothing was tested
+        notify.wait_for("LATCHED_BEFORE_START", 120)  # run 3's loop runs, held in FAULT
+        pid = out / "3.pid"
+        deadline = time.monotonic() + 10
+        while not pid.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(int(pid.read_text()), signal.SIGTERM)
         assert proc.wait(timeout=180) == 0
     finally:
         if proc.poll() is None:
@@ -352,6 +365,7 @@ def test_a_nearly_full_tmpfs_state_directory_refuses_the_start_and_keeps_a_latch
     assert (out / "latch").read_text().startswith("POSITION_STALE: no valid position sample")
     run3 = json.loads((out / "3.json").read_text())["supervisor"]
     assert run3["fault"] == "LATCHED_BEFORE_START" and "POSITION_STALE" in run3["reason"], run3
+    assert [(e["to"], e["reason"]) for e in run3["events"]][-1] == ("STOPPED", "signal SIGTERM"), run3
     assert (out / "3.rc").read_text().strip() == "3"
 
 
