@@ -20,6 +20,7 @@ idempotent :meth:`IODriver.close`, the context manager, and the open/closed stat
 from __future__ import annotations
 
 import math
+import operator
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from types import TracebackType
@@ -284,15 +285,17 @@ class IODriver(ABC):
 class _Rate:
     """The plausibility state of one input's rate-checked fields: the last accepted values with their receive
     times (seen: a reference exists), and the last rejected finite ones (pending: a new level that the next
-    sample may confirm). ``fields`` holds ``(field, rejected field, largest change per ns, index)``."""
+    sample may confirm). ``fields`` holds ``(field, rejected field, largest change per ns, index)``; the common
+    case reads them with ``get`` (one call: the value of one field, a tuple of several) against ``rates``."""
 
     __slots__ = (
         "dt_min",
         "fields",
         "from_ns",
+        "get",
         "m",
-        "new",
         "pending",
+        "rates",
         "ref",
         "ref_ns",
         "rej",
@@ -306,7 +309,7 @@ class _Rate:
         self.dt_min = 1
         self.bound({}, 1)
         n = len(self.fields)
-        self.ref, self.new, self.rej = [0.0] * n, [0.0] * n, [0.0] * n
+        self.ref, self.rej = [0.0] * n, [0.0] * n
         self.ref_ns = self.rej_ns = self.from_ns = 0  # from: receive time of the accepted sample before ref
         self.seen = self.pending = False
 
@@ -316,6 +319,8 @@ class _Rate:
             (field, field + "_rejected", min(bounds.get(rate, math.inf) * 1e-9, _NO_BOUND), i)
             for i, (field, rate) in enumerate(checked)
         )
+        self.get = operator.attrgetter(*(f[0] for f in self.fields))
+        self.rates = tuple(f[2] for f in self.fields)
         self.dt_min = dt_min_ns
 
     def check(self, s: Sample) -> None:
@@ -326,17 +331,31 @@ class _Rate:
         if dt < self.dt_min:
             dt = self.dt_min
         if self.seen:
-            ref, new = self.ref, self.new
-            for name, _, rate, i in self.fields:
-                v = new[i] = getattr(s, name)
-                d = v - ref[i]
-                bound = rate * dt
-                if not -bound <= d <= bound:
-                    break
+            ref, rates = self.ref, self.rates
+            if len(rates) == 1:  # one field (the position, the force): one read, one compare
+                v = self.get(s)
+                bound = rates[0] * dt
+                if -bound <= v - ref[0] <= bound:
+                    ref[0] = v
+                    self.from_ns, self.ref_ns, self.pending = self.ref_ns, t, False
+                    return
+            elif len(rates) == 2:  # two (the pressures): unrolled, the same compares
+                v0, v1 = self.get(s)
+                b0, b1 = rates[0] * dt, rates[1] * dt
+                if -b0 <= v0 - ref[0] <= b0 and -b1 <= v1 - ref[1] <= b1:
+                    ref[0], ref[1] = v0, v1
+                    self.from_ns, self.ref_ns, self.pending = self.ref_ns, t, False
+                    return
             else:
-                self.ref, self.new = new, ref
-                self.from_ns, self.ref_ns, self.pending = self.ref_ns, t, False
-                return
+                values = self.get(s)
+                for v, r, rate in zip(values, ref, rates):
+                    bound = rate * dt
+                    if not -bound <= v - r <= bound:
+                        break
+                else:
+                    ref[:] = values
+                    self.from_ns, self.ref_ns, self.pending = self.ref_ns, t, False
+                    return
         self._rare(s, t, dt)
 
     def _rare(self, s: Sample, t: int, dt: int) -> None:

@@ -22,6 +22,7 @@ from drivers.can_driver import CanDriver
 from drivers.codec import FrameStatus, Protocol
 from drivers.e2e import E2ESender
 from drivers.errors import DriverConfigError, DriverInitError, DriverOperationError, EncodeError, ProtocolError
+from drivers.signals import Input, Signal
 from tests.conftest import DBC_PATH
 from tests.worker_support import hold_other_threads, release_other_threads
 
@@ -724,6 +725,47 @@ def test_non_finite_values_from_any_driver_are_rejected_without_bounds() -> None
     m = drv.read(4 * MS)
     assert m.pressure.implausible == 1 and m.pressure.p1 == 5e6
     assert drv.stats.implausible == 3
+
+
+class _TriDriver(IODriver):
+    """A driver of one input with three rate-checked fields (the plausibility check's loop past its unrolled
+    one- and two-field cases)."""
+
+    TRI = Input("tri", "SENSOR_TRI", (Signal("a", "TRI_A", "r"), Signal("b", "TRI_B", "r"), Signal("c", "TRI_C", "r")))
+
+    def __init__(self) -> None:
+        super().__init__((self.TRI,))
+        self.values: list[tuple[float, float, float]] = []
+
+    def _open(self) -> None: ...
+    def _close(self) -> None: ...
+
+    def _read_frames(self, now_ns: int) -> tuple[int, bool]:
+        s = self.measurement.tri
+        s.a, s.b, s.c = self.values.pop(0)
+        self._arrived(s, FrameStatus.OK, 0, now_ns)
+        return 1, False
+
+    def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:
+        return True
+
+    def heartbeat(self, state: int, fault: int, bus_load: float | None, now_ns: int) -> bool:
+        return True
+
+    def bus_load(self, now_ns: int) -> BusLoad:
+        return BusLoad(0.0, 0.0, 1.0)
+
+
+def test_an_input_of_three_rate_checked_fields_is_held_when_any_one_of_them_jumps() -> None:
+    drv = _TriDriver()
+    drv.set_rates({"r": 1000.0}, 1e-3)  # 1000 /s: 2 over the two periods credited
+    drv.values = [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (1.5, 1.5, 9.0), (2.0, 2.0, 2.0), (2.5, math.nan, 2.5)]
+    for k, held in enumerate((False, False, True, False, True)):
+        m = drv.read((k + 1) * MS)
+        assert m.implausible == int(held), k
+    tri = drv.measurement.tri
+    assert (tri.a, tri.b, tri.c) == (2.0, 2.0, 2.0) and (tri.a_rejected, tri.c_rejected) == (2.5, 2.5)
+    assert math.isnan(tri.b_rejected) and drv.stats.implausible == 2
 
 
 def test_set_rates_checks_its_bounds() -> None:
