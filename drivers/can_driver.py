@@ -238,7 +238,8 @@ class CanDriver(IODriver):
 
     def _read_frames(self, now_ns: int) -> tuple[int, bool]:
         """Drain the receive queue (bounded) and decode each frame, dated by its receive timestamp; never blocks."""
-        recv = self._require_bus().recv
+        bus = self._bus
+        recv = (bus if bus is not None else self._require_bus()).recv
         if self._load_since_ns is None:
             self._load_since_ns = now_ns  # the bus-load window starts at the first read
         stats = self.stats
@@ -246,10 +247,10 @@ class CanDriver(IODriver):
         frames = bits = worst = 0
         truncated = False
         rx_now = self._rx_clock()
-        floor = self._lag_floor
+        floor, max_frames = self._lag_floor, self._max_frames
         try:
             while True:
-                if frames >= self._max_frames:
+                if frames >= max_frames:
                     truncated = True
                     break
                 msg = recv(0.0)
@@ -261,7 +262,9 @@ class CanDriver(IODriver):
                     continue
                 arb = msg.arbitration_id
                 rx_frames[arb] = rx_frames.get(arb, 0) + 1
-                dlc = msg.dlc if msg.dlc <= 8 else 8
+                dlc = msg.dlc
+                if dlc > 8:
+                    dlc = 8
                 bits += _BITS[dlc]
                 worst += _BITS_WORST[dlc]
                 inp = inputs.get(arb)
@@ -301,7 +304,8 @@ class CanDriver(IODriver):
 
         Raises :class:`~drivers.errors.EncodeError` if ``command_v`` is outside [-10, 10] V or not finite.
         """
-        self._require_bus()
+        if self._bus is None:
+            self._require_bus()
         data = self._pack_cmd(self._cmd_alive.next(), command_v, 1 if enable else 0, 1 if rearm else 0)
         return self._send(self._cmd_msg, data)
 
@@ -314,7 +318,8 @@ class CanDriver(IODriver):
         this node put on and took off the bus since the previous heartbeat (:meth:`bus_load`, computed only when
         one is due). Missed cycles are not caught up: after a gap the next one is due one cycle from now.
         """
-        self._require_bus()
+        if self._bus is None:
+            self._require_bus()
         due = self._hb_due_ns
         if state == self._hb_state and fault == self._hb_fault:
             if due is not None and now_ns < due:
