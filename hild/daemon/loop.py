@@ -216,7 +216,7 @@ class Daemon:
         # the driver updates these samples in place on every read (the load cell's NaN until its first frame)
         pos, pres, frc = drv.measurement.position, drv.measurement.pressure, drv.measurement.force
         station, row, ctrl_columns, stale_ns = self.station, TelemetryRow(), self._ctrl_columns, sup.stale_ns
-        watched, sequenced = station.watched, station.sequenced
+        watched, sequenced, active, stopped = station.watched, station.sequenced, State.ACTIVE, State.STOPPED
         e2e_total = stale_total = n = 0
         ticker.start()
         while True:
@@ -248,14 +248,14 @@ class Daemon:
                 elif motion.force:  # force control: the reference in N, the load cell the feedback
                     fd_row = r[0]
                     u = motion.force_command(y, p_l, r, c0)  # control, shape
-                    enable = sup.state is State.ACTIVE
+                    enable = sup.state is active
                 else:
                     yd, yd1, yd2, yd3 = r
                     u_req = ctrl.step(y, p_l, yd, yd1, yd2, yd3)  # control
                     u = sup.shape(u_req, y, yd, c0)  # shape
                     if u != u_req:
                         ctrl.applied(u)
-                    enable = sup.state is State.ACTIVE
+                    enable = sup.state is active
             else:
                 release()
             det = self.detectors  # [[detectors]] (hild.daemon.detector_actions): shaped, not yet written, any state
@@ -302,7 +302,7 @@ class Daemon:
                 tel.service(ticker.next_deadline_ns)
             if tick.lateness_ns < period and notifier.watchdog_if_due(c0):
                 self.report.watchdog_pets += 1
-            if state is State.STOPPED:
+            if state is stopped:
                 break
             if bounded:
                 op.bounds(n)

@@ -32,6 +32,12 @@ from hild.daemon.config import SafetyConfig
 
 __all__ = ["AmpState", "BusState", "Event", "Fault", "State", "Supervisor"]
 
+# The members the per-cycle checks compare with, bound once: reading one off its enum class goes through the
+# metaclass's __getattr__ hook (~100 ns a read on CPython 3.11), a module global costs ~15 ns.
+_STOPPED, _FAULT, _INIT, _READY, _ACTIVE = State.STOPPED, State.FAULT, State.INIT, State.READY, State.ACTIVE
+_BUS_OFF, _ERROR_PASSIVE = BusState.BUS_OFF, BusState.ERROR_PASSIVE
+_AMP_FAULT, _AMP_WATCHDOG, _AMP_ENABLED = AmpState.FAULT, AmpState.WATCHDOG_LATCHED, AmpState.ENABLED
+
 
 #: How far past the actuator's position (outward) the bound of a limit recovery lies [m]: noise and a load
 #: step's transient while holding stay inside it; a move outward beyond it trips again.
@@ -225,17 +231,17 @@ class Supervisor:
         """
         lim = self.limits
         pos, pres, amp = m.position, m.pressure, m.amp
-        if self.stop_requested and self.state is not State.STOPPED:
+        if self.stop_requested and self.state is not _STOPPED:
             self._go(State.STOPPED, now_ns, self.stop_reason)
         st = self.state
-        if st is State.STOPPED:
+        if st is _STOPPED:
             return False
         if self.standby_requested:
             reason, self.standby_requested = self.standby_requested, ""
-            if st is State.ACTIVE:
+            if st is _ACTIVE:
                 self._go(State.READY, now_ns, reason)
                 return False
-        if st is State.FAULT:
+        if st is _FAULT:
             if self.reset_requested:
                 self.reset_requested = False
                 self.fault = Fault.NONE
@@ -260,10 +266,10 @@ class Supervisor:
             )
             return False
         bus_state = m.bus_state
-        if bus_state == BusState.BUS_OFF:
+        if bus_state == _BUS_OFF:
             self.trip(Fault.BUS_OFF, "CAN controller is bus-off", now_ns)
             return False
-        if bus_state == BusState.ERROR_PASSIVE:
+        if bus_state == _ERROR_PASSIVE:
             self.trip(Fault.BUS_ERROR_PASSIVE, "CAN controller is error-passive", now_ns)
             return False
         if m.truncated:
@@ -298,9 +304,9 @@ class Supervisor:
         sensor_fault = pos.sensor != 0 or pres.sensor != 0
         pos_fresh = position_age_ns <= self.stale_ns
         pres_fresh = pressure_age_ns <= self.stale_ns
-        if st is State.INIT:
+        if st is _INIT:
             ok = pos_fresh and pres_fresh and not sensor_fault and amp_age_ns <= self.amp_timeout_ns
-            ok = ok and amp_state != AmpState.FAULT
+            ok = ok and amp_state != _AMP_FAULT
             self._ready = self._ready + 1 if ok else 0
             if self._ready >= lim.ready_cycles:
                 y = pos.y_rejected if pos.implausible else pos.y
@@ -390,7 +396,7 @@ class Supervisor:
                 now_ns,
             )
             return False
-        if amp_state == AmpState.FAULT:
+        if amp_state == _AMP_FAULT:
             self.trip(Fault.AMP_FAULT, "valve amplifier reports a fault", now_ns)
             return False
         if overrun_streak >= self.overrun_streak_trip:
@@ -398,7 +404,7 @@ class Supervisor:
                 Fault.OVERRUN_STREAK, f"{overrun_streak} overruns in a row (limit {self.overrun_streak_trip})", now_ns
             )
             return False
-        if st is State.READY:
+        if st is _READY:
             if not self.start_requested:
                 return False
             self.start_requested = False
@@ -411,10 +417,10 @@ class Supervisor:
         self.just_activated = False
         self.active_cycles += 1
         armed = self.active_cycles > self.arm_cycles
-        if amp_state == AmpState.WATCHDOG_LATCHED and armed:
+        if amp_state == _AMP_WATCHDOG and armed:
             self.trip(Fault.AMP_WATCHDOG, "valve amplifier latched its command watchdog", now_ns)
             return False
-        if armed and amp_state != AmpState.ENABLED:
+        if armed and amp_state != _AMP_ENABLED:
             self.trip(
                 Fault.AMP_NOT_ENABLED,
                 f"valve amplifier not enabled {self.arm_window_s * 1e3:.0f} ms after arming "
