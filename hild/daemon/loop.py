@@ -266,7 +266,7 @@ class Daemon:
             if sequenced:  # the power unit's sequence, on the loop closed or not this cycle
                 station.sequence(n, c0, motion.controlling)
             state = sup.state
-            drv.heartbeat(int(state), int(sup.fault), None, c0)
+            drv.heartbeat(state, sup.fault, None, c0)  # IntEnums: int() of them costs ~70 ns each
             c1 = clock()
             row.cycle = n  # row
             row.t = (now - ticker.origin_ns) * 1e-9
