@@ -147,6 +147,7 @@ class CanDriver(IODriver):
         self._lag_floor = rx_lag_floor
         self._bits = self._bits_worst = 0
         self._load_since_ns: int | None = None
+        self._bitrate = float(self.config.bitrate)  # a frozen config's, read once (a model's field read is slow)
 
     @property
     def receive_ids(self) -> tuple[int, ...]:
@@ -329,8 +330,8 @@ class CanDriver(IODriver):
             due = now_ns
         self._hb_state, self._hb_fault = state, fault
         self._hb_due_ns = due if due > now_ns else now_ns + self._hb_period_ns
-        if bus_load is None:
-            bus_load = self.bus_load(now_ns).nominal * 100.0
+        if bus_load is None:  # bus_load(now_ns).nominal * 100, without making the BusLoad
+            bus_load = self._load_window(now_ns)[0] / self._bitrate * 100.0
         load = 100 if not bus_load <= 100 else (round(bus_load) if bus_load > 0 else 0)  # -inf: 0, not OverflowError
         data = self._pack_hb(self._hb_alive.next(), fault, load, state)
         return self._send(self._hb_msg, data)
@@ -398,10 +399,15 @@ class CanDriver(IODriver):
 
         Data frames only, at their nominal and worst-case stuffed lengths; zero for an empty window.
         """
+        bits_per_s, worst_per_s = self._load_window(now_ns)
+        return BusLoad(bits_per_s, worst_per_s, self._bitrate)
+
+    def _load_window(self, now_ns: int) -> tuple[float, float]:
+        """Bits and worst-case bits per second since the previous call (or the first read); a new window begins."""
         since, self._load_since_ns = self._load_since_ns, now_ns
         bits, worst = self._bits, self._bits_worst
         self._bits = self._bits_worst = 0
         if since is None or now_ns <= since:
-            return BusLoad(0.0, 0.0, float(self.config.bitrate))
+            return 0.0, 0.0
         seconds = (now_ns - since) * 1e-9
-        return BusLoad(bits / seconds, worst / seconds, float(self.config.bitrate))
+        return bits / seconds, worst / seconds
