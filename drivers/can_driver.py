@@ -147,6 +147,7 @@ class CanDriver(IODriver):
         self._lag_floor = rx_lag_floor
         self._bits = self._bits_worst = 0
         self._load_since_ns: int | None = None
+        self._bitrate = float(self.config.bitrate)  # a frozen config's, read once (a model's field read is slow)
 
     @property
     def receive_ids(self) -> tuple[int, ...]:
@@ -238,7 +239,8 @@ class CanDriver(IODriver):
 
     def _read_frames(self, now_ns: int) -> tuple[int, bool]:
         """Drain the receive queue (bounded) and decode each frame, dated by its receive timestamp; never blocks."""
-        recv = self._require_bus().recv
+        bus = self._bus
+        recv = (bus if bus is not None else self._require_bus()).recv
         if self._load_since_ns is None:
             self._load_since_ns = now_ns  # the bus-load window starts at the first read
         stats = self.stats
@@ -246,10 +248,10 @@ class CanDriver(IODriver):
         frames = bits = worst = 0
         truncated = False
         rx_now = self._rx_clock()
-        floor = self._lag_floor
+        floor, max_frames = self._lag_floor, self._max_frames
         try:
             while True:
-                if frames >= self._max_frames:
+                if frames >= max_frames:
                     truncated = True
                     break
                 msg = recv(0.0)
@@ -261,7 +263,9 @@ class CanDriver(IODriver):
                     continue
                 arb = msg.arbitration_id
                 rx_frames[arb] = rx_frames.get(arb, 0) + 1
-                dlc = msg.dlc if msg.dlc <= 8 else 8
+                dlc = msg.dlc
+                if dlc > 8:
+                    dlc = 8
                 bits += _BITS[dlc]
                 worst += _BITS_WORST[dlc]
                 inp = inputs.get(arb)
@@ -301,7 +305,8 @@ class CanDriver(IODriver):
 
         Raises :class:`~drivers.errors.EncodeError` if ``command_v`` is outside [-10, 10] V or not finite.
         """
-        self._require_bus()
+        if self._bus is None:
+            self._require_bus()
         data = self._pack_cmd(self._cmd_alive.next(), command_v, 1 if enable else 0, 1 if rearm else 0)
         return self._send(self._cmd_msg, data)
 
@@ -314,7 +319,8 @@ class CanDriver(IODriver):
         this node put on and took off the bus since the previous heartbeat (:meth:`bus_load`, computed only when
         one is due). Missed cycles are not caught up: after a gap the next one is due one cycle from now.
         """
-        self._require_bus()
+        if self._bus is None:
+            self._require_bus()
         due = self._hb_due_ns
         if state == self._hb_state and fault == self._hb_fault:
             if due is not None and now_ns < due:
@@ -324,8 +330,8 @@ class CanDriver(IODriver):
             due = now_ns
         self._hb_state, self._hb_fault = state, fault
         self._hb_due_ns = due if due > now_ns else now_ns + self._hb_period_ns
-        if bus_load is None:
-            bus_load = self.bus_load(now_ns).nominal * 100.0
+        if bus_load is None:  # bus_load(now_ns).nominal * 100, without making the BusLoad
+            bus_load = self._load_window(now_ns)[0] / self._bitrate * 100.0
         load = 100 if not bus_load <= 100 else (round(bus_load) if bus_load > 0 else 0)  # -inf: 0, not OverflowError
         data = self._pack_hb(self._hb_alive.next(), fault, load, state)
         return self._send(self._hb_msg, data)
@@ -393,10 +399,15 @@ class CanDriver(IODriver):
 
         Data frames only, at their nominal and worst-case stuffed lengths; zero for an empty window.
         """
+        bits_per_s, worst_per_s = self._load_window(now_ns)
+        return BusLoad(bits_per_s, worst_per_s, self._bitrate)
+
+    def _load_window(self, now_ns: int) -> tuple[float, float]:
+        """Bits and worst-case bits per second since the previous call (or the first read); a new window begins."""
         since, self._load_since_ns = self._load_since_ns, now_ns
         bits, worst = self._bits, self._bits_worst
         self._bits = self._bits_worst = 0
         if since is None or now_ns <= since:
-            return BusLoad(0.0, 0.0, float(self.config.bitrate))
+            return 0.0, 0.0
         seconds = (now_ns - since) * 1e-9
-        return BusLoad(bits / seconds, worst / seconds, float(self.config.bitrate))
+        return bits / seconds, worst / seconds
