@@ -48,6 +48,13 @@ class Hyd(IntEnum):
     FAULT = 7  #: the unit failed, went stale or timed out: the loop trips
 
 
+# The members Hydraulics.step compares with every cycle, bound once: reading one off its enum class goes through
+# the metaclass's __getattr__ hook (~100 ns a read on CPython 3.11), a module global costs ~15 ns.
+_OFF, _CLOSING, _TO_LOW, _LOW, _TO_HIGH, _HIGH, _TO_OFF, _FAULT = (
+    Hyd.OFF, Hyd.CLOSING, Hyd.TO_LOW, Hyd.LOW, Hyd.TO_HIGH, Hyd.HIGH, Hyd.TO_OFF, Hyd.FAULT
+)
+_UNIT_OFF, _UNIT_LOW, _UNIT_HIGH, _UNIT_FAULT = UnitState.OFF, UnitState.LOW, UnitState.HIGH, UnitState.FAULT
+
 #: Levels of ``HPU_REQUEST.HPUREQ_Level`` (:class:`drivers.states.HpuLevel`); NO_REQUEST: this mode sends none.
 OFF_LEVEL, LOW_LEVEL, HIGH_LEVEL, NO_REQUEST = int(HpuLevel.OFF), int(HpuLevel.LOW), int(HpuLevel.HIGH), -1
 _PENDING = (Hyd.CLOSING, Hyd.TO_LOW, Hyd.TO_HIGH, Hyd.TO_OFF)
@@ -172,46 +179,46 @@ class Hydraulics:
         fresh, and whether the loop holds closed now; returns the level to request (:data:`NO_REQUEST`: none)."""
         state = self.state
         if self.mode != "managed":
-            if state is Hyd.CLOSING and loop_closed:
+            if state is _CLOSING and loop_closed:
                 self._go(self._target, n, NO_REQUEST)
-            elif state is Hyd.CLOSING and n - self._since >= self._timeout:
+            elif state is _CLOSING and n - self._since >= self._timeout:
                 self._fault(n, f"the loop did not close within {self._timeout} cycles")
             return self.level
-        if state is Hyd.OFF or state is Hyd.FAULT:
+        if state is _OFF or state is _FAULT:
             return self.level
         if not fresh:
             self._fault(n, "the power unit's status is stale")
             return self.level
-        if unit == UnitState.FAULT:
+        if unit == _UNIT_FAULT:
             self._fault(n, "the power unit reports a fault")
             return self.level
-        if state is Hyd.CLOSING:
+        if state is _CLOSING:
             if loop_closed:
                 self._low_since = -1  # on the way up: low not reached (off from here goes straight down)
-                self._go(Hyd.TO_LOW, n, LOW_LEVEL)
-        elif state is Hyd.TO_LOW:
-            if unit == UnitState.LOW:
+                self._go(_TO_LOW, n, LOW_LEVEL)
+        elif state is _TO_LOW:
+            if unit == _UNIT_LOW:
                 self._low_since = n
-                self._go(Hyd.LOW, n, LOW_LEVEL)
-        elif state is Hyd.LOW:
-            if unit != UnitState.LOW:
+                self._go(_LOW, n, LOW_LEVEL)
+        elif state is _LOW:
+            if unit != _UNIT_LOW:
                 self._fault(n, f"low pressure lost: the power unit reports {_name(unit)}")
-            elif self._target is Hyd.HIGH and n - self._low_since >= self._dwell and loop_closed:
-                self._go(Hyd.TO_HIGH, n, HIGH_LEVEL)  # never up with the loop open (a trip left it at low)
-        elif state is Hyd.TO_HIGH:
-            if unit == UnitState.HIGH:
-                self._go(Hyd.HIGH, n, HIGH_LEVEL)
-        elif state is Hyd.HIGH:
-            if unit != UnitState.HIGH:
+            elif self._target is _HIGH and n - self._low_since >= self._dwell and loop_closed:
+                self._go(_TO_HIGH, n, HIGH_LEVEL)  # never up with the loop open (a trip left it at low)
+        elif state is _TO_HIGH:
+            if unit == _UNIT_HIGH:
+                self._go(_HIGH, n, HIGH_LEVEL)
+        elif state is _HIGH:
+            if unit != _UNIT_HIGH:
                 self._fault(n, f"high pressure lost: the power unit reports {_name(unit)}")
-        elif state is Hyd.TO_OFF:
+        elif state is _TO_OFF:
             if self.level == LOW_LEVEL:
-                if self._low_since < 0 and unit == UnitState.LOW:
+                if self._low_since < 0 and unit == _UNIT_LOW:
                     self._low_since = n
                 if self._low_since >= 0 and n - self._low_since >= self._dwell:
                     self.level = OFF_LEVEL
-            elif unit == UnitState.OFF:
-                self._go(Hyd.OFF, n, OFF_LEVEL)
+            elif unit == _UNIT_OFF:
+                self._go(_OFF, n, OFF_LEVEL)
                 return self.level
         if self.state in _PENDING and n - self._since >= self._timeout:
             took = f"{self.state.name} took longer than {self._timeout} cycles"
