@@ -27,6 +27,7 @@ import resource
 import runpy
 import select
 import signal
+import subprocess
 import sys
 import time
 import traceback
@@ -68,6 +69,40 @@ def _child(req: dict[str, Any]) -> None:
         os.write(2, traceback.format_exc().encode(errors="replace"))  # the set-up itself failed
         code = 1
     os._exit(code & 0xFF)
+
+
+def run_forked(
+    requests: list[dict[str, Any]],
+    preload: tuple[str, ...],
+    jobs: int,
+    env: dict[str, str],
+    cwd: str | os.PathLike[str],
+    timeout: float,
+) -> dict[str, subprocess.CompletedProcess[str]]:
+    """Every request run by one runner (this module as ``python -m``, ``jobs`` at a time, ``preload`` imported
+    once), ended by its handle within ``timeout`` s: each request's finished process (its argv, return code and
+    the text of its stdout and stderr files) by its id. Asserts that the runner ended well, that every request
+    was answered and that none was still running at its own timeout."""
+    runner = subprocess.Popen(
+        [sys.executable, "-m", "tests.fork_runner", "--jobs", str(jobs), "--preload", *preload],
+        env=env, cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        answers, err = runner.communicate("".join(json.dumps(r) + "\n" for r in requests), timeout=timeout)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+            runner.wait()
+    assert runner.returncode == 0, err
+    done = {a["id"]: a for a in map(json.loads, answers.splitlines())}
+    assert set(done) == {r["id"] for r in requests}, answers
+    out = {}
+    for r in requests:
+        a = done[r["id"]]
+        assert not a["timed_out"], f"{r['argv']}: still running after {r['timeout']} s"
+        with open(r["stdout"]) as so, open(r["stderr"]) as se:
+            out[r["id"]] = subprocess.CompletedProcess(r["argv"], a["returncode"], so.read(), se.read())
+    return out
 
 
 def main() -> int:

@@ -5,7 +5,6 @@ exit 2 in each command that reads the file."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import resource
@@ -26,6 +25,7 @@ from hild.configcore import InputFileError
 from hild.daemon.config import load_config
 from hild.errors import ConfigError
 from hild.tables import load_toml
+from tests.fork_runner import run_forked
 from tests.hostile import SHIPPED, bad_dbcs, write
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -243,26 +243,9 @@ def forked(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, str], tu
             cases[bad, command] = dbc, argv, tmp
             requests.append({"id": f"{bad}|{command}", "argv": argv, "memory": MEMORY_LIMIT, "timeout": 120,
                              "stdout": str(tmp / "out"), "stderr": str(tmp / "err"), "cwd": str(tmp)})  # fmt: skip
-    runner = subprocess.Popen(
-        [sys.executable, "-m", "tests.fork_runner", "--jobs", "2", "--preload", *PRELOAD],
-        env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        answers, err = runner.communicate("".join(json.dumps(r) + "\n" for r in requests), timeout=4 * 120)
-    finally:
-        if runner.poll() is None:
-            runner.kill()
-            runner.wait()
-    assert runner.returncode == 0, err
-    done = {a["id"]: a for a in map(json.loads, answers.splitlines())}
-    assert set(done) == {r["id"] for r in requests}, answers
-    out = {}
-    for (bad, command), (dbc, argv, tmp) in cases.items():
-        a = done[f"{bad}|{command}"]
-        assert not a["timed_out"], f"{argv}: still running after 120 s"
-        proc = subprocess.CompletedProcess(argv, a["returncode"], (tmp / "out").read_text(), (tmp / "err").read_text())
-        out[bad, command] = dbc, proc
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = run_forked(requests, PRELOAD, 2, env, ROOT, 4 * 120)
+    return {(bad, command): (dbc, done[f"{bad}|{command}"]) for (bad, command), (dbc, _, _) in cases.items()}
     return out
 
 

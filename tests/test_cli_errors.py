@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from hild.cli import main
+from tests.fork_runner import run_forked
 
 ROOT = Path(__file__).resolve().parents[1]
 MEMORY_LIMIT = 2 << 30
@@ -174,30 +173,8 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
          "timeout": TIMEOUT_S, "stdout": str(logs / f"{name}.out"), "stderr": str(logs / f"{name}.err")}
         for name, argv, _, _ in PROCESSES
     ]  # fmt: skip
-    runner = subprocess.Popen(
-        [sys.executable, "-m", "tests.fork_runner", "--jobs", "4", "--preload", *PRELOAD],
-        env=env,
-        cwd=tmp,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        answers, err = runner.communicate("".join(json.dumps(r) + "\n" for r in requests), timeout=4 * TIMEOUT_S)
-    finally:
-        if runner.poll() is None:
-            runner.kill()
-            runner.wait()
-    assert runner.returncode == 0, err
-    done = {a["id"]: a for a in map(json.loads, answers.splitlines())}
-    assert set(done) == {r["id"] for r in requests}, answers
     out: dict[str, Any] = {"tmp": tmp}
-    for r in requests:
-        a = done[r["id"]]
-        assert not a["timed_out"], f"{r['argv']}: still running after {TIMEOUT_S} s"
-        stdout, stderr = Path(r["stdout"]).read_text(), Path(r["stderr"]).read_text()
-        out[r["id"]] = subprocess.CompletedProcess(r["argv"], a["returncode"], stdout, stderr)
+    out.update(run_forked(requests, PRELOAD, 4, env, tmp, 4 * TIMEOUT_S))
     return out
 
 

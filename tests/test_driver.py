@@ -687,23 +687,12 @@ def test_a_pressure_jump_faster_than_the_oil_allows_is_held(driver: CanDriver, r
     assert m.pressure.p1_rejected == pytest.approx(9.5e6)
 
 
-class _NanDriver(IODriver):
-    """Any driver that hands up a non-finite value: the base class's read rejects it."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.values = [(0.001, 5e6), (math.nan, 5e6), (0.001, math.nan), (0.001, math.inf)]
+class _BareDriver(IODriver):
+    """A driver whose bus is nothing: it opens, closes, writes and beats without a frame (what the read does
+    with the values its subclass hands up is the test)."""
 
     def _open(self) -> None: ...
     def _close(self) -> None: ...
-
-    def _read_frames(self, now_ns: int) -> tuple[int, bool]:
-        y, p = self.values.pop(0)
-        m = self.measurement
-        m.position.y, m.pressure.p1, m.pressure.p2 = y, p, 5e6
-        self._arrived(m.position, FrameStatus.OK, 0, now_ns)
-        self._arrived(m.pressure, FrameStatus.OK, 0, now_ns)
-        return 2, False
 
     def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:
         return True
@@ -713,6 +702,22 @@ class _NanDriver(IODriver):
 
     def bus_load(self, now_ns: int) -> BusLoad:
         return BusLoad(0.0, 0.0, 1.0)
+
+
+class _NanDriver(_BareDriver):
+    """Any driver that hands up a non-finite value: the base class's read rejects it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.values = [(0.001, 5e6), (math.nan, 5e6), (0.001, math.nan), (0.001, math.inf)]
+
+    def _read_frames(self, now_ns: int) -> tuple[int, bool]:
+        y, p = self.values.pop(0)
+        m = self.measurement
+        m.position.y, m.pressure.p1, m.pressure.p2 = y, p, 5e6
+        self._arrived(m.position, FrameStatus.OK, 0, now_ns)
+        self._arrived(m.pressure, FrameStatus.OK, 0, now_ns)
+        return 2, False
 
 
 def test_non_finite_values_from_any_driver_are_rejected_without_bounds() -> None:
@@ -727,7 +732,7 @@ def test_non_finite_values_from_any_driver_are_rejected_without_bounds() -> None
     assert drv.stats.implausible == 3
 
 
-class _TriDriver(IODriver):
+class _TriDriver(_BareDriver):
     """A driver of one input with three rate-checked fields (the plausibility check's loop past its unrolled
     one- and two-field cases)."""
 
@@ -737,23 +742,11 @@ class _TriDriver(IODriver):
         super().__init__((self.TRI,))
         self.values: list[tuple[float, float, float]] = []
 
-    def _open(self) -> None: ...
-    def _close(self) -> None: ...
-
     def _read_frames(self, now_ns: int) -> tuple[int, bool]:
         s = self.measurement.tri
         s.a, s.b, s.c = self.values.pop(0)
         self._arrived(s, FrameStatus.OK, 0, now_ns)
         return 1, False
-
-    def write(self, command_v: float, enable: bool, rearm: bool = False, *, now_ns: int) -> bool:
-        return True
-
-    def heartbeat(self, state: int, fault: int, bus_load: float | None, now_ns: int) -> bool:
-        return True
-
-    def bus_load(self, now_ns: int) -> BusLoad:
-        return BusLoad(0.0, 0.0, 1.0)
 
 
 def test_an_input_of_three_rate_checked_fields_is_held_when_any_one_of_them_jumps() -> None:
