@@ -292,3 +292,30 @@ def test_a_force_reference_is_not_started_without_a_load_cell_sample() -> None:
     assert start.reply.reason == "no valid load-cell sample (SENSOR_FORCE): force control needs the load cell"
     assert run.report.fault == "NONE", run.report.reason
     assert set(script.op[-300:]) == {"READY"} and not run.rows["enable"].any()
+
+
+def test_an_autostart_of_a_force_reference_is_refused_without_a_load_cell_sample() -> None:
+    """The autostart starts the config's reference as an operator's ``start`` would, and is refused as that
+    start is: with no load-cell sample (a plant without one) it is said as refused, naming the signal, and the
+    daemon stays READY with the valve null, never tripping on the stale force."""
+    realistic = str(config_dir() / "scenarios" / "realistic.toml")
+    cfg = force_rig(
+        reference={"mode": "force", "trajectory": "sine1hz", "scenario": "specimen", "autostart": True},
+        sim={"scenario": realistic},
+    )
+    events: list[dict[str, Any]] = []
+    script = Script([("end", lambda d, s: d.op_state() is OpState.READY and s > 500, Command.STATUS, None)], tail=10)
+
+    def hook(d: Daemon, now: int) -> None:
+        if events.append not in d.operator.listeners:
+            d.operator.listeners.append(events.append)
+        script(d, now)
+
+    run = run_sim(cfg, on_cycle=hook, mailbox=Mailbox())
+    assert run.report.fault == "NONE", run.report.reason
+    refused = [e for e in events if e["event"] == "command" and e.get("who") == "autostart"]
+    assert [(e["accepted"], e["reason"]) for e in refused] == [
+        (False, "no valid load-cell sample (SENSOR_FORCE): force control needs the load cell")
+    ], refused
+    ready = script.op.index("READY")
+    assert len(script.op) - ready > 400 and set(script.op[ready:]) == {"READY"} and not run.rows["enable"].any()
