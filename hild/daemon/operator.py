@@ -307,12 +307,13 @@ class Operator:
 
     def _refused_autostart(self, state: OpState) -> str | None:
         """Why the autostart's program may not start in ``state``: a tripped detector that would refuse an
-        operator's ``start``, the config's force reference with no load-cell sample (:meth:`_no_load_cell`, as
-        ``start`` refuses it), a start that would jump (:meth:`_drifted`), or a calibration past due
-        (:meth:`_past_due`); None if it may."""
+        operator's ``start``, the config's force reference with no load-cell sample when it would start now
+        (:meth:`_no_load_cell`, as ``start`` refuses it), a start that would jump (:meth:`_drifted`), or a
+        calibration past due (:meth:`_past_due`); None if it may."""
         det = self.d.detectors
         why = det.decide(Command.START, state) if det is not None else None
-        if why is None and self.motion.armed is None and self.d.cfg.reference.mode == "force":
+        starts_now = state is OpState.HOLDING or self.d.hydraulics.mode != "managed"  # managed: once at HIGH
+        if why is None and starts_now and self.motion.armed is None and self.d.cfg.reference.mode == "force":
             why = self._no_load_cell()  # it closes the loop on the load cell from its first cycle
         return why if why is not None else (self._drifted(self.motion.armed) or self._past_due())
 
