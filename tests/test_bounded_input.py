@@ -246,7 +246,6 @@ def forked(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, str], tu
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     done = run_forked(requests, PRELOAD, 2, env, ROOT, 4 * 120)
     return {(bad, command): (dbc, done[f"{bad}|{command}"]) for (bad, command), (dbc, _, _) in cases.items()}
-    return out
 
 
 @pytest.mark.parametrize("command", HOSTILE_COMMANDS)
