@@ -38,11 +38,11 @@ from hild.model.scenario import FaultSpec, Scenario
 from hild.paths import shipped_dbc
 from sim_target.amplifier import AmpState, ValveAmplifier
 from sim_target.errors import SimConfigError
-from sim_target.injection import FREEZE, SILENT, VALUE, FaultPlan, MessageFaults
+from sim_target.injection import FREEZE, NEVER, SILENT, VALUE, FaultPlan, MessageFaults
 from sim_target.outbox import Outbox
 from sim_target.plant_node import PlantNode, Truth
 from sim_target.power_unit import PowerUnit
-from sim_target.sensors import MessageTx, protocol_map
+from sim_target.sensors import MessageTx, Schedule, protocol_map
 from sim_target.stats import EmulatorStats, summarize
 
 _ENABLED = int(AmpState.ENABLED)
@@ -163,6 +163,15 @@ class Emulator:
         self._estop_f, self._guard_f = inputs["estop_open"], inputs["guard_open"]
         self._ready_f, self._iofault_f = inputs["hpu_not_ready"], inputs["io_fault"]
         self._hpufault_f = inputs["hpu_fault"]
+        #: The power unit's fault input, None when no fault drives it (the step then skips the call).
+        self._hpu_external = self._hpufault_f.active if self._hpufault_f.faults else None
+        self._backlog = self.faults.backlog
+        # The schedules the step loop reads every grid instant; a message the scenario does not send has one that
+        # is never due, so the loop needs no test for it.
+        never = Schedule(1.0, NEVER)
+        self._force_s = never if self._force_tx is None else self._force_tx.schedule
+        self._io_s = never if self._io_tx is None else self._io_tx.schedule
+        self._hpu_s = never if self._hpu_tx is None else self._hpu_tx.schedule
         self._bus_faults = self.faults.bus
         self._latency_ns = round(spec.sensor_latency * 1e9)
         self.outbox = Outbox(bus)
@@ -213,7 +222,7 @@ class Emulator:
         bus_faults = self._bus_faults
         if bus_faults is not None and now >= bus_faults.next_ns:
             bus_faults.run(now, outbox.send_error)
-        for f in self.faults.backlog:  # empty unless a backlog fault is planned
+        for f in self._backlog:  # empty unless a backlog fault is planned
             if f.active(now):
                 outbox.send_junk(int(f.value))
                 f.hits += int(f.value)
@@ -221,18 +230,24 @@ class Emulator:
             self._after_gap(now)
         amp = self.amplifier
         pos_s, pres_s, st_s = self._pos.schedule, self._pres.schedule, self._status.schedule
+        force_s, io_s, hpu_s = self._force_s, self._io_s, self._hpu_s
         held = outbox.held
         tick, advance = amp.tick, node.advance
-        hpu, extra = self.power_unit, self._extra
-        force = self._force_tx
+        hpu, hpu_external = self.power_unit, self._hpu_external
         while True:
             t = node.t_ns
             u = tick(t)
             if hpu is not None:
-                self._p_s = p_s = hpu.tick(t, self._hpufault_f.active(t))
-                node.set_supply(p_s, hpu.pressurised)
-            if extra:
-                self._extra_frames(t)
+                p_s = hpu.tick(t, hpu_external is not None and hpu_external(t))
+                if p_s != self._p_s:  # the node's supply follows from it: unchanged, nothing to set
+                    self._p_s = p_s
+                    node.set_supply(p_s, hpu.pressurised)
+            while io_s.due <= t:
+                self._rig_io(self._io_tx, t)  # type: ignore[arg-type]  # due: it exists
+                io_s.advance()
+            while hpu_s.due <= t:
+                self._hpu_status(self._hpu_tx, t)  # type: ignore[arg-type]  # due: it exists
+                hpu_s.advance()
             if held and held[0][0] <= t:
                 outbox.flush(t)
             while pos_s.due <= t:
@@ -241,10 +256,9 @@ class Emulator:
             while pres_s.due <= t:
                 self._pressure(t)
                 pres_s.advance()
-            if force is not None:
-                while force.schedule.due <= t:
-                    self._force(force, t)
-                    force.schedule.advance()
+            while force_s.due <= t:
+                self._force(self._force_tx, t)  # type: ignore[arg-type]  # due: it exists
+                force_s.advance()
             while st_s.due <= t:
                 self._amp_status(t)
                 st_s.advance()
@@ -373,18 +387,6 @@ class Emulator:
         u = hi if u > hi else (-hi if u < -hi else u)
         data = tx.last = tx.pack(tx.alive.next(), u, amp.rx_errors, amp.state)
         self.outbox.out(tx, data, flags, t, faults, self._node.t_ns)
-
-    def _extra_frames(self, t: int) -> None:
-        """The rig I/O node's and the power unit's frames due at ``t`` (only when the scenario has them)."""
-        io, hpu = self._io_tx, self._hpu_tx
-        if io is not None:
-            while io.schedule.due <= t:
-                self._rig_io(io, t)
-                io.schedule.advance()
-        if hpu is not None:
-            while hpu.schedule.due <= t:
-                self._hpu_status(hpu, t)
-                hpu.schedule.advance()
 
     def _rig_io(self, tx: MessageTx, t: int) -> None:
         faults = self._io_faults
