@@ -154,21 +154,20 @@ class PlantNode:
 
     def advance(self, u_amp: float, driving: bool) -> None:
         """Integrate one grid step with ``u_amp`` [V] held, plus input noise if the amplifier is ``driving``."""
-        h = self._h
         n = self.n
-        if driving and self._sigma:
-            k = int(n * self._noise_per_step + 1e-9)  # the noise period this step starts in
-            if k != self._noise_k:
-                self._noise_k = k
-                self._noise = self._gauss(0.0, self._sigma)
-            u = u_amp + self._noise
-        else:
-            u = u_amp
+        u = u_amp
         if driving:
             self.pressurised = True
+            if self._sigma:
+                k = int(n * self._noise_per_step + 1e-9)  # the noise period this step starts in
+                if k != self._noise_k:
+                    self._noise_k = k
+                    self._noise = self._gauss(0.0, self._sigma)
+                u = u_amp + self._noise
         if self.pressurised and self.supplied:
+            h = self._h
             load = self._load
-            self.plant.step(u, load(n * h) if load is not None else 0.0, h, 1)
+            self.plant.step(u, 0.0 if load is None else load(n * h), h, 1)
         self.u_applied = u
         n += 1
         self.n = n
@@ -206,5 +205,6 @@ class PlantNode:
         truth.p1, truth.p2 = p.chamber_pressures()
         truth.u_applied = self.u_applied
         truth.u_valve = p.u_v if p.has_lag else self.u_applied
-        truth.f_load = self.load(t)
+        load = self._load
+        truth.f_load = 0.0 if load is None else load(t)
         truth.f_specimen = p.specimen_force()
