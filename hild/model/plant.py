@@ -138,6 +138,16 @@ class Plant:
         if self.specimen is not None:
             return self._specimen_derivatives()
 
+        if self.ops is FLOAT:  # where and maximum written out: two calls per RK4 stage, a fifth of its cost
+
+            def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
+                """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
+                rad = ps - p_l if u_v >= 0.0 else ps + p_l
+                q = kq * u_v * sqrt(0.0 if 0.0 > rad else rad)  # max(rad, 0.0), NaN and -0.0 alike
+                return v, (area * p_l - b * v - k * y - f_load) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
+
+            return derivatives
+
         def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
             """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
             q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
@@ -155,10 +165,11 @@ class Plant:
         health = self.specimen_state.health if self.specimen_state is not None else 1.0
         hk, hc, y0, a, xc = health * sp.k, health * sp.c, sp.y0, sp.a, sp.x_c
 
-        if a and self.ops is FLOAT:  # the clip written out: a call per RK4 stage is a third of the specimen's cost
+        if a and self.ops is FLOAT:  # the clip, where and maximum written out: three calls per RK4 stage
 
             def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
-                q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
+                rad = ps - p_l if u_v >= 0.0 else ps + p_l
+                q = kq * u_v * sqrt(0.0 if 0.0 > rad else rad)  # max(rad, 0.0), NaN and -0.0 alike
                 x = y - y0
                 x = -xc if x < -xc else (xc if x > xc else x)
                 f = f_load + hk * x * (1.0 - a * abs(x)) + hc * v
