@@ -32,6 +32,8 @@ from hild.model.specimen import SpecimenParams, SpecimenState
 State = tuple[Scalar, Scalar, Scalar, Scalar]
 #: (y', v', P_L', u_v') at a state (y, v, P_L, u_v), for command u [V] and load f_load [N].
 Derivatives = Callable[[Scalar, Scalar, Scalar, Scalar, Scalar, Scalar], State]
+#: What a supply pressure may be (a tuple, not ``int | float``: that builds a union at every call).
+_REAL = (int, float)
 
 
 @dataclass(frozen=True)
@@ -117,7 +119,7 @@ class Plant:
         closure (about a microsecond), so call it when the supply changes, not every step."""
         if self.ops is not FLOAT:
             raise ValueError("set_supply: only a scalar plant's supply pressure can change")
-        if not (isinstance(p_s, int | float) and math.isfinite(p_s) and p_s >= 0.0):
+        if not (isinstance(p_s, _REAL) and math.isfinite(p_s) and p_s >= 0.0):
             raise ValueError(f"set_supply: supply pressure {p_s!r} Pa is not a finite number >= 0")
         self._Ps = float(p_s)
         self.derivatives = self._make_derivatives()
