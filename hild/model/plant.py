@@ -32,6 +32,8 @@ from hild.model.specimen import SpecimenParams, SpecimenState
 State = tuple[Scalar, Scalar, Scalar, Scalar]
 #: (y', v', P_L', u_v') at a state (y, v, P_L, u_v), for command u [V] and load f_load [N].
 Derivatives = Callable[[Scalar, Scalar, Scalar, Scalar, Scalar, Scalar], State]
+#: What a supply pressure may be (a tuple, not ``int | float``: that builds a union at every call).
+_REAL = (int, float)
 
 
 @dataclass(frozen=True)
@@ -117,7 +119,7 @@ class Plant:
         closure (about a microsecond), so call it when the supply changes, not every step."""
         if self.ops is not FLOAT:
             raise ValueError("set_supply: only a scalar plant's supply pressure can change")
-        if not (isinstance(p_s, int | float) and math.isfinite(p_s) and p_s >= 0.0):
+        if not (isinstance(p_s, _REAL) and math.isfinite(p_s) and p_s >= 0.0):
             raise ValueError(f"set_supply: supply pressure {p_s!r} Pa is not a finite number >= 0")
         self._Ps = float(p_s)
         self.derivatives = self._make_derivatives()
@@ -138,6 +140,16 @@ class Plant:
         if self.specimen is not None:
             return self._specimen_derivatives()
 
+        if self.ops is FLOAT:  # where and maximum written out: two calls per RK4 stage, a fifth of its cost
+
+            def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
+                """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
+                rad = ps - p_l if u_v >= 0.0 else ps + p_l
+                q = kq * u_v * sqrt(0.0 if 0.0 > rad else rad)  # max(rad, 0.0), NaN and -0.0 alike
+                return v, (area * p_l - b * v - k * y - f_load) / m, ch * (q - area * v - ct * p_l), (u - u_v) * inv_tau
+
+            return derivatives
+
         def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
             """(y', v', P_L', u_v') at a state, for command ``u`` [V] and load ``f_load`` [N]."""
             q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
@@ -155,10 +167,11 @@ class Plant:
         health = self.specimen_state.health if self.specimen_state is not None else 1.0
         hk, hc, y0, a, xc = health * sp.k, health * sp.c, sp.y0, sp.a, sp.x_c
 
-        if a and self.ops is FLOAT:  # the clip written out: a call per RK4 stage is a third of the specimen's cost
+        if a and self.ops is FLOAT:  # the clip, where and maximum written out: three calls per RK4 stage
 
             def derivatives(y: Scalar, v: Scalar, p_l: Scalar, u_v: Scalar, u: Scalar, f_load: Scalar) -> State:
-                q = kq * u_v * sqrt(maximum(where(u_v >= 0.0, ps - p_l, ps + p_l), 0.0))
+                rad = ps - p_l if u_v >= 0.0 else ps + p_l
+                q = kq * u_v * sqrt(0.0 if 0.0 > rad else rad)  # max(rad, 0.0), NaN and -0.0 alike
                 x = y - y0
                 x = -xc if x < -xc else (xc if x > xc else x)
                 f = f_load + hk * x * (1.0 - a * abs(x)) + hc * v
