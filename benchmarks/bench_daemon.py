@@ -10,10 +10,11 @@ chunks (bare, daemon, bare, daemon, ...) so that the host's drifting noise hits 
 
 * ``bare``: the Ticker alone, no work per cycle;
 * ``daemon``: ``hild sim`` (configs/sim.toml: ESO-BSMC on the realistic sine, the emulator in lock-step on the
-  virtual CAN bus): drain + supervise + control + command + heartbeat + telemetry row every cycle.
+  virtual CAN bus): drain + supervise + control + command + heartbeat + telemetry row every cycle (the row is
+  filled after the compute's clock stops: its cost is not in the compute figure).
 
 Reported: wake-up lateness p50/p90/p99/p99.9/max [us], cycles > 100 us late and overruns per 10k cycles, the
-ratios daemon/bare of p90 and p99, and the daemon's cycle compute time (drain to telemetry row; the emulator's
+ratios daemon/bare of p90 and p99, and the daemon's cycle compute time (from the read to the heartbeat; the emulator's
 lock-step step is measured apart, since on a rig it is not in the loop). Runs unchanged on a rig PC.
 
 ``--compare OTHER_TREE`` times this source tree against another one of the project (e.g. the tree before a
