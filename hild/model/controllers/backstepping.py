@@ -126,7 +126,7 @@ class BacksteppingLaw:
             k1 + k2 + rho_d,
         )
 
-    def __call__(
+    def command(
         self,
         x1: Scalar,
         x2: Scalar,
@@ -140,7 +140,8 @@ class BacksteppingLaw:
         yd2: Scalar,
         yd3: Scalar,
     ) -> Scalar:
-        """The command [V] from the state estimates, disturbance estimates and the reference."""
+        """The command [V] from the state estimates, disturbance estimates and the reference (a named method: calling
+        an instance through ``__call__`` costs ~2.5x a method call on CPython 3.11)."""
         o = self.ops
         s1, s2, f2, alpha2, da_x1, da_x2, da_yd, da_yd1 = self.alpha2_terms(x1, x2, d2, yd, yd1, yd2)
         s3 = x3 - alpha2
@@ -204,7 +205,7 @@ class Backstepping(Controller):
         self._z1, self._z2 = z1, z2
         x3 = law.am * p_l
         self._x3_prev = x3
-        u = law.__call__(z1, z2, x3, p_l, 0.0, 0.0, 0.0, yd, yd1, yd2, yd3)  # a method call: law(...) costs ~2.5x that
+        u = law.command(z1, z2, x3, p_l, 0.0, 0.0, 0.0, yd, yd1, yd2, yd3)
         self.y_hat, self.v_hat = z1, z2
         self.s1, self.s2, self.s3 = law.s1, law.s2, law.s3
         return u

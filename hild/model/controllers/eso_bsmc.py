@@ -109,7 +109,7 @@ class EsoBsmc(Controller):
         w2 = c2 + self._m2 * r2
         ad = self._ad
         d2dot = ad * self._d2dot + (1.0 - ad) * (z3 - d2_old) * self._inv_ts
-        u = law.__call__(z1, z2, w1, p_l, z3, w2, d2dot, yd, yd1, yd2, yd3)  # a method call: law(...) costs ~2.5x that
+        u = law.command(z1, z2, w1, p_l, z3, w2, d2dot, yd, yd1, yd2, yd3)
         self._z1, self._z2, self._z3 = z1, z2, z3
         self._w1, self._w2 = w1, w2
         self._d2dot = d2dot
