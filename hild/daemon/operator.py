@@ -157,12 +157,10 @@ class Operator:
                 sup.request_stop(cause)
         if flags.reset:
             flags.reset = False
-            chain_open = self._chain_refuses_reset()
-            if chain_open is not None:
-                self.reset_ignored = chain_open
-                return
-            cleared = d.detectors.reset() if d.detectors is not None else []
-            if not self._reset_latched() and not cleared:
+            refused, cleared, latched = self._reset_all()
+            if refused is not None:
+                self.reset_ignored = refused
+            elif not latched and not cleared:
                 self.reset_ignored = "nothing is latched"
             elif cleared:
                 log.info("detectors reset by a signal: %s", ", ".join(cleared))
@@ -574,34 +572,31 @@ class Operator:
         """A latched fault (INIT, then READY) and the tripped detectors reset; the table takes a reset outside
         FAULT only while a detector is tripped. Nothing moves. Refused, with nothing reset, while the e-stop chain
         is open or not known closed: it would latch again in the next cycle."""
-        chain_open = self._chain_refuses_reset()
-        if chain_open is not None:
-            return Refused(chain_open)
-        det = self.d.detectors
-        cleared = det.reset() if det is not None else []
+        refused, cleared, latched = self._reset_all()
+        if refused is not None:
+            return Refused(refused)
         said = f"detectors reset: {', '.join(repr(c) for c in cleared)}" if cleared else ""
-        if self._reset_latched():
+        if latched:
             return "fault reset: INIT, then READY (a program must be started again)" + (f"; {said}" if said else "")
         if not said:  # the table takes a reset outside FAULT only while a detector is tripped
             return Refused("nothing is latched")
         return f"{said} (nothing moves)"
 
-    def _chain_refuses_reset(self) -> str | None:
-        """Why a reset is refused now: the e-stop chain open, or not known closed, in the newest cycle's read."""
-        st = self.d.station
-        if st.level is not Interlock.ESTOP:
-            return None
-        return f"e-stop: {st.interlocks.reason}: close the chain first, then reset"
-
-    def _reset_latched(self) -> bool:
-        """A reset of the latched fault (a command or SIGUSR1): the supervisor's, a limit recovery if the loop can
-        hold where the actuator is, and a faulted power-unit sequence back to off with it (its pressure stays off
-        until ``hydraulics on``). Whether the supervisor took it."""
-        hyd = self.d.hydraulics
-        if not self.d.supervisor.request_reset(recover=hyd.closed_loop):
-            return False
+    def _reset_all(self) -> tuple[str | None, list[str], bool]:
+        """A reset (a command or SIGUSR1): refused, with nothing reset, while the e-stop chain is open or not known
+        closed in the newest cycle's read (why); else the tripped detectors reset (their names) and the latched
+        fault: the supervisor's, a limit recovery if the loop can hold where the actuator is, and a faulted
+        power-unit sequence back to off with it (its pressure stays off until ``hydraulics on``); whether the
+        supervisor took it."""
+        d = self.d
+        if d.station.level is Interlock.ESTOP:
+            return f"e-stop: {d.station.interlocks.reason}: close the chain first, then reset", [], False
+        cleared = d.detectors.reset() if d.detectors is not None else []
+        hyd = d.hydraulics
+        if not d.supervisor.request_reset(recover=hyd.closed_loop):
+            return None, cleared, False
         hyd.reset(self._n)
-        return True
+        return None, cleared, True
 
     def _status(self, _req: Request) -> str:
         return ""
