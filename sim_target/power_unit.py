@@ -183,17 +183,11 @@ class PowerUnit:
         if external:
             self.fault |= _EXTERNAL
         self._external = external
-        manual = self.manual
-        if manual is None:  # the watchdog (:meth:`_fresh` written out: this runs at every grid instant)
-            level = self.requested
-            if level != _OFF and not self.fault & _WATCHDOG:
-                wd = self._wd_ns
-                if not (t_ns - self._last_hb_ns < wd and t_ns - self._last_req_ns < wd):
-                    self.fault |= _WATCHDOG
-                    self.trips += 1
-                    self.trip_ns = t_ns
-        else:
-            level = manual
+        level = self.level
+        if self.manual is None and level != _OFF and not self.fault & _WATCHDOG and not self._fresh(t_ns):
+            self.fault |= _WATCHDOG
+            self.trips += 1
+            self.trip_ns = t_ns
         target = 0.0 if self.fault else self._levels[level]
         last = self._t_ns
         self._t_ns = t_ns
