@@ -123,13 +123,20 @@ def test_a_batch_of_another_schema_version_is_refused_and_said(
     rec.disconnect()
 
 
-def test_gaps_and_producer_losses_are_counted(tmp_path: Path, home: Path) -> None:
+def _ingest_with_a_gap(path: Path) -> tuple[rr.RecordingStream, Ingest, bytes]:
+    """A recording saved to ``path`` and an Ingest fed rig g's ten rows in two batches, the second saying its
+    producer lost rows 5..7 (sequence numbers 0 and 8): the recording, the Ingest and the ten rows."""
     rec = rr.RecordingStream("hild-test", make_default=False)
-    rec.save(str(tmp_path / "g.rrd"))
+    rec.save(str(path))
     ing = Ingest(rec)
     rows = b"".join(ROW.pack(*synthetic_row(c, c * 1e-3)) for c in range(10))
     ing.feed_batch(encode_batch("g", 0, rows[: 5 * ROW_SIZE]))
     ing.feed_batch(encode_batch("g", 8, rows[5 * ROW_SIZE :], lost=3))  # rows 5..7 never arrived
+    return rec, ing, rows
+
+
+def test_gaps_and_producer_losses_are_counted(tmp_path: Path, home: Path) -> None:
+    rec, ing, _ = _ingest_with_a_gap(tmp_path / "g.rrd")
     ing.flush()
     s = ing.stats()["rigs"]["g"]
     assert (s["rows"], s["missing"], s["producer_lost"], s["logged"]) == (10, 3, 3, 10)
@@ -138,12 +145,7 @@ def test_gaps_and_producer_losses_are_counted(tmp_path: Path, home: Path) -> Non
 
 def test_the_rows_a_producer_lost_before_it_restarted_stay_counted(tmp_path: Path, home: Path) -> None:
     """A restarted producer counts its losses from 0 again: the viewer's count is of the whole session."""
-    rec = rr.RecordingStream("hild-test", make_default=False)
-    rec.save(str(tmp_path / "r.rrd"))
-    ing = Ingest(rec)
-    rows = b"".join(ROW.pack(*synthetic_row(c, c * 1e-3)) for c in range(10))
-    ing.feed_batch(encode_batch("g", 0, rows[: 5 * ROW_SIZE]))
-    ing.feed_batch(encode_batch("g", 8, rows[5 * ROW_SIZE :], lost=3))  # its ring lost rows 5..7
+    rec, ing, rows = _ingest_with_a_gap(tmp_path / "r.rrd")  # its ring lost rows 5..7
     ing.feed_batch(encode_batch("g", 0, rows[: 4 * ROW_SIZE]))  # the producer restarted: seq 0, lost 0
     ing.feed_batch(encode_batch("g", 4, rows[4 * ROW_SIZE : 6 * ROW_SIZE], lost=0))
     ing.flush()
